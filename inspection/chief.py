@@ -1,0 +1,155 @@
+"""The chief: its 99 inspection points, the visibility and lighting tests, the k-means sensor.
+
+Pure, batched tensor functions (SPEC §2–4). Positions are in Hill's frame, m, chief at the origin.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+
+CHIEF_RADIUS = 10.0  # r, m: the sphere the points lie on
+NUM_POINTS = 99
+LIGHT_EPSILON = 1e-5  # m: the reference lifts a point this far along its normal before its Sun ray test
+MAX_KMEANS_ITERATIONS = 50
+MAX_CLUSTERS = math.ceil(NUM_POINTS / 10)  # k = ceil(N_pts / 10) is at most 10
+
+
+@functools.lru_cache(maxsize=8)
+def _points_cached(radius: float, requested: int) -> torch.Tensor:
+    # Deserno's equal-area construction asked for `requested` points (it returns 99 for 100).
+    area = 4.0 * math.pi / requested
+    d = math.sqrt(area)
+    rings = round(math.pi / d)
+    d_theta = math.pi / rings
+    d_phi = area / d_theta
+    points = []
+    for m in range(rings):
+        theta = math.pi * (m + 0.5) / rings
+        count = round(2.0 * math.pi * math.sin(theta) / d_phi)
+        for k in range(count):
+            phi = 2.0 * math.pi * k / count
+            points.append(
+                [math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta)]
+            )
+    return radius * torch.tensor(points, dtype=torch.float64)
+
+
+def inspection_points(
+    radius: float = CHIEF_RADIUS,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """The inspection points, [99, 3] m, ring by ring from +z down, azimuth ascending (SPEC §3)."""
+    return _points_cached(float(radius), 100).to(dtype=dtype, device=device)
+
+
+def sun_vector(sun_angle: torch.Tensor) -> torch.Tensor:
+    """Unit vector from the chief to the Sun, [..., 3], for ``sun_angle`` [..., 1] rad: [cos, -sin, 0]."""
+    return torch.cat([torch.cos(sun_angle), -torch.sin(sun_angle), torch.zeros_like(sun_angle)], dim=-1)
+
+
+def visible(position: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_RADIUS) -> torch.Tensor:
+    """Points on the deputy's side of the spherical horizon: n̂·ĉ ≥ r/‖c‖.
+
+    position: [..., 3] m; points: [P, 3] m → [..., P] bool. A deputy inside the sphere sees nothing.
+    """
+    # n̂·c ≥ r, written without dividing by ‖c‖ so that c = 0 stays finite.
+    return position @ (points / radius).T >= radius
+
+
+def lit(sun_angle: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_RADIUS) -> torch.Tensor:
+    """Points whose Sun ray, from the point lifted ε along its normal, misses the chief (SPEC §3).
+
+    sun_angle: [..., 1] rad; points: [P, 3] m → [..., P] bool.
+    """
+    eps = LIGHT_EPSILON
+    threshold = -math.sqrt(2.0 * radius * eps + eps * eps) / (radius + eps)
+    return sun_vector(sun_angle) @ (points / radius).T >= threshold
+
+
+def inspectable(
+    position: torch.Tensor,
+    sun_angle: torch.Tensor,
+    points: torch.Tensor,
+    illumination: bool = True,
+    radius: float = CHIEF_RADIUS,
+) -> torch.Tensor:
+    """Points the deputy inspects from ``position`` [..., 3] at ``sun_angle`` [..., 1] → [..., P] bool."""
+    seen = visible(position, points, radius)
+    return seen & lit(sun_angle, points, radius) if illumination else seen
+
+
+def _spread_seeds(eligible: torch.Tensor, slots: int) -> torch.Tensor:
+    """Indices [B, slots] of eligible points at evenly spaced ranks: a deterministic k-means seed.
+
+    Slot j of an env with c eligible points gets the eligible point of rank floor(j·c/k), where
+    k = ceil(c/10); slots at or beyond k get rank 0 (they are inactive).
+    """
+    count = eligible.sum(-1, keepdim=True)  # [B, 1]
+    k = torch.div(count + 9, 10, rounding_mode="floor").clamp_min(1)
+    j = torch.arange(slots, device=eligible.device)
+    rank = torch.where(j < k, torch.div(j * count, k, rounding_mode="floor"), torch.zeros_like(j))
+    # The index of the point with a given rank among the eligible ones, via the running count.
+    running = eligible.long().cumsum(-1)  # [B, P]
+    return torch.searchsorted(running, rank + 1).clamp_max(eligible.shape[-1] - 1)
+
+
+def kmeans(
+    points: torch.Tensor,
+    eligible: torch.Tensor,
+    centers: torch.Tensor,
+    fresh: torch.Tensor,
+    max_iterations: int = MAX_KMEANS_ITERATIONS,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batched Lloyd k-means over the eligible points of each env, k = ceil(count/10) per env.
+
+    points: [P, 3]; eligible: [B, P] bool; centers: [B, K, 3] the previous centres (warm start);
+    fresh: [B] bool, envs whose centres start anew (at reset). Slots at or beyond an env's k are
+    inactive. When k grows, new slots are seeded from the eligible points (as are fresh envs).
+    Returns (centers [B, K, 3], active [B, K] bool). Envs with no eligible point keep zeros.
+    Iterates only on envs whose assignment still changes, at most ``max_iterations`` times.
+    """
+    num_envs, slots = centers.shape[0], centers.shape[1]
+    count = eligible.sum(-1, keepdim=True)
+    k = torch.div(count + 9, 10, rounding_mode="floor")  # [B, 1]; 0 when nothing is eligible
+    active = torch.arange(slots, device=points.device) < k  # [B, K]
+    previous_k = (centers.abs().sum(-1) > 0).sum(-1, keepdim=True)
+    previous_k = torch.where(fresh.unsqueeze(-1), torch.zeros_like(previous_k), previous_k)
+    seeds = points[_spread_seeds(eligible, slots)]  # [B, K, 3]
+    reseed = (torch.arange(slots, device=points.device) >= previous_k) & active
+    centers = torch.where(reseed.unsqueeze(-1), seeds, centers)
+    centers = torch.where(active.unsqueeze(-1), centers, torch.zeros_like(centers))
+
+    # ‖p − c‖² = r² − 2 p·c + ‖c‖² with every ‖p‖ = r: the constant drops out of the argmin.
+    assignment = torch.full((num_envs, points.shape[0]), -1, dtype=torch.long, device=points.device)
+    todo = torch.arange(num_envs, device=points.device)[count.squeeze(-1) > 0]
+    for _ in range(max_iterations):
+        if todo.numel() == 0:
+            break
+        c = centers[todo]
+        score = (c * c).sum(-1).unsqueeze(-2) - 2.0 * points @ c.transpose(-1, -2)  # [b, P, K]
+        score = score.masked_fill(~active[todo].unsqueeze(-2), math.inf)
+        new = score.argmin(-1)  # [b, P]
+        members = torch.nn.functional.one_hot(new, slots).to(points.dtype) * eligible[todo].unsqueeze(-1)
+        size = members.sum(-2)  # [b, K]
+        mean = members.transpose(-1, -2) @ points / size.clamp_min(1.0).unsqueeze(-1)
+        centers[todo] = torch.where((size > 0).unsqueeze(-1), mean, c)
+        changed = (new != assignment[todo]).any(-1)
+        assignment[todo] = new
+        todo = todo[changed]
+    return centers, active
+
+
+def nearest_cluster_direction(position: torch.Tensor, centers: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+    """Unit vector from the chief toward the active centre closest to the deputy; zeros if none.
+
+    position: [B, 3] m; centers: [B, K, 3] m; active: [B, K] bool → [B, 3].
+    """
+    distance = (centers - position.unsqueeze(-2)).norm(dim=-1).masked_fill(~active, math.inf)
+    best = distance.argmin(-1)
+    center = centers[torch.arange(centers.shape[0], device=centers.device), best]
+    direction = center / center.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return torch.where(active.any(-1, keepdim=True), direction, torch.zeros_like(direction))

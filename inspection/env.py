@@ -1,0 +1,309 @@
+"""The batched inspection environment: a TensorDict-native torchrl ``EnvBase``."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from inspection import chief, dynamics
+from inspection.rta.cbf import barrier_values
+
+OBS_VARIANTS = ("none", "all")
+REWARDS = ("paper", "act3")
+SUN_ANGLE_OBS = ("wrapped", "unwrapped")
+
+# SPEC §5, option "act3": adaptive delta-v penalty scale.
+ACT3_SCALE_INIT, ACT3_SCALE_MIN, ACT3_SCALE_MAX = 1e-3, 1e-3, 0.1
+ACT3_SCALE_STEP, ACT3_SCALE_PERIOD = 5e-5, 1500
+
+
+def _check_choice(name: str, value, allowed: Sequence) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+
+
+def _check_positive(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+
+
+def observation_size(obs: str) -> int:
+    """Length of the observation vector of variant ``obs``: 6 ("none") or 11 ("all")."""
+    _check_choice("obs", obs, OBS_VARIANTS)
+    return 6 if obs == "none" else 11
+
+
+class InspectionEnv(EnvBase):
+    """Spacecraft inspection of a 99-point chief in CW dynamics, batched over ``batch_size`` [B].
+
+    | | |
+    |---|---|
+    | action | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env; held for ``dt`` s |
+    | observation | ``observation`` [B, 6 or 11] float64, raw: x, y, z (m), vx, vy, vz (m/s) and, for ``obs="all"``, n_p, θ_Sun (rad, wrapped to [-π, π) or unwrapped), the unit vector to the nearest uninspected cluster. Scale it with :func:`inspection.transforms.observation_norm` (SPEC §4) |
+    | state keys | ``position`` [B, 3] m, ``velocity`` [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool, ``num_inspected`` [B, 1], ``cluster_direction`` [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), ``step_count`` [B, 1] |
+    | per step | ``delta_v`` [B, 1] m/s of this step, ``success``, ``crash``, ``out_of_bounds`` [B, 1] bool, ``episode_delta_v`` and ``episode_reward`` [B, 1] so far |
+    | reward | "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (SPEC §5) |
+    | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of SPEC §6 is negative. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` without ``_reset`` starts exactly at the given state |
+    | end | terminated: all 99 inspected (success), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds); truncated: ``max_steps`` steps |
+
+    The k-means cluster sensor runs when ``sensor`` is true (default: only for ``obs="all"``, where the
+    policy sees it); otherwise ``cluster_direction`` stays zero.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        batch_size: Sequence[int] | int = (1,),
+        obs: str = "all",
+        illumination: bool = True,
+        reward: str = "paper",
+        crash_radius: float = 10.0,
+        max_distance: float = 1000.0,
+        max_steps: int = 1223,
+        dt: float = 10.0,
+        sun_angle_obs: str = "wrapped",
+        sensor: bool | None = None,
+        device: torch.device | str | None = None,
+        seed: int | None = None,
+    ):
+        batch_size = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
+        if len(batch_size) != 1 or not batch_size[0] >= 1:
+            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
+        _check_choice("obs", obs, OBS_VARIANTS)
+        _check_choice("reward", reward, REWARDS)
+        _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+        _check_choice("illumination", illumination, (True, False))
+        for name, value in (("crash_radius", crash_radius), ("max_distance", max_distance), ("dt", dt)):
+            _check_positive(name, value)
+        if not max_distance > crash_radius:
+            raise ValueError(f"max_distance must exceed crash_radius ({crash_radius}), got {max_distance}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+        super().__init__(batch_size=batch_size, device=device or "cpu")
+        self.obs, self.illumination, self.reward_mode = obs, bool(illumination), reward
+        self.crash_radius, self.max_distance = float(crash_radius), float(max_distance)
+        self.max_steps, self.dt, self.sun_angle_obs = max_steps, float(dt), sun_angle_obs
+        self.sensor = (obs == "all") if sensor is None else bool(sensor)
+        self.points = chief.inspection_points(device=self.device)
+        # act3 reward: the adaptive Δv scale and the episodes finished since its last update.
+        self.delta_v_scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=self.device)
+        self._finished_fraction_sum = torch.zeros((), dtype=torch.float64, device=self.device)
+        self._finished_count = torch.zeros((), dtype=torch.float64, device=self.device)
+        self._env_steps = 0
+        self.rng = torch.Generator(device=self.device)
+        self._make_spec()
+        self.set_seed(torch.seed() % (2**31) if seed is None else seed)
+
+    def _make_spec(self) -> None:
+        B, f64 = self.batch_size, torch.float64
+        flag = lambda: Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=self.device)  # noqa: E731
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*B, observation_size(self.obs)), dtype=f64),
+            position=Unbounded(shape=(*B, 3), dtype=f64),
+            velocity=Unbounded(shape=(*B, 3), dtype=f64),
+            sun_angle=Unbounded(shape=(*B, 1), dtype=f64),
+            inspected=Binary(n=chief.NUM_POINTS, shape=(*B, chief.NUM_POINTS), dtype=torch.bool),
+            num_inspected=Bounded(0, chief.NUM_POINTS, shape=(*B, 1), dtype=torch.int64),
+            cluster_direction=Bounded(-1.0, 1.0, shape=(*B, 3), dtype=f64),
+            cluster_centers=Unbounded(shape=(*B, chief.MAX_CLUSTERS, 3), dtype=f64),
+            step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64),
+            delta_v=Unbounded(shape=(*B, 1), dtype=f64),
+            episode_delta_v=Unbounded(shape=(*B, 1), dtype=f64),
+            episode_reward=Unbounded(shape=(*B, 1), dtype=f64),
+            success=flag(),
+            crash=flag(),
+            out_of_bounds=flag(),
+            shape=B,
+            device=self.device,
+        )
+        self.action_spec = Bounded(-dynamics.U_MAX, dynamics.U_MAX, shape=(*B, 3), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=(*B, 1), dtype=f64, device=self.device)
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=self.device)
+
+    # ---------------------------------------------------------------- reset
+    def sample_initial_states(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``n`` SPEC §5 start states: position [n, 3] m, velocity [n, 3] m/s, sun angle [n, 1] rad."""
+
+        def draw(low: float, high: float, shape) -> torch.Tensor:
+            u = torch.rand(shape, dtype=torch.float64, generator=self.rng, device=self.device)
+            return low + (high - low) * u
+
+        def direction(m: int) -> torch.Tensor:
+            azimuth, elevation = draw(0.0, 2 * math.pi, (m, 1)), draw(-math.pi / 2, math.pi / 2, (m, 1))
+            return torch.cat(
+                [elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()], dim=-1
+            )
+
+        position = torch.empty(n, 3, dtype=torch.float64, device=self.device)
+        velocity = torch.empty_like(position)
+        todo = torch.arange(n, device=self.device)
+        while todo.numel():
+            m = todo.numel()
+            position[todo] = draw(50.0, 100.0, (m, 1)) * direction(m)
+            velocity[todo] = draw(0.0, 0.3, (m, 1)) * direction(m)
+            h = barrier_values(torch.cat([position[todo], velocity[todo]], dim=-1))
+            todo = todo[(h < 0).any(-1)]
+        return position, velocity, draw(0.0, 2 * math.pi, (n, 1))
+
+    def _initial(self, position: torch.Tensor, velocity: torch.Tensor, sun_angle: torch.Tensor) -> dict:
+        n = position.shape[0]
+        zeros = lambda *s, dtype=torch.float64: torch.zeros(n, *s, dtype=dtype, device=self.device)  # noqa: E731
+        inspected = chief.inspectable(position, sun_angle, self.points, self.illumination)
+        state = {
+            "position": position,
+            "velocity": velocity,
+            "sun_angle": sun_angle,
+            "inspected": inspected,
+            "num_inspected": inspected.sum(-1, keepdim=True),
+            "step_count": zeros(1, dtype=torch.int64),
+            "delta_v": zeros(1),
+            "episode_delta_v": zeros(1),
+            "episode_reward": zeros(1),
+            "success": inspected.all(-1, keepdim=True),
+            "crash": zeros(1, dtype=torch.bool),
+            "out_of_bounds": zeros(1, dtype=torch.bool),
+            "done": zeros(1, dtype=torch.bool),
+            "terminated": zeros(1, dtype=torch.bool),
+            "truncated": zeros(1, dtype=torch.bool),
+        }
+        fresh = torch.ones(n, dtype=torch.bool, device=self.device)
+        centers = zeros(chief.MAX_CLUSTERS, 3)
+        state.update(self._sense(state, centers, fresh))
+        state["observation"] = self._observation(state)
+        return state
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B = self.batch_size[0]
+        given = tensordict is not None and "_reset" not in tensordict.keys() and "position" in tensordict.keys()
+        if given:
+            position, velocity, sun_angle = self._given_state(tensordict)
+            return TensorDict(self._initial(position, velocity, sun_angle), batch_size=self.batch_size, device=self.device)
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(B)
+        carried = tensordict is not None and all(k in tensordict.keys() for k in self.observation_spec.keys())
+        if mask is None or mask.all() or not carried:
+            return TensorDict(self._initial(*self.sample_initial_states(B)), batch_size=self.batch_size, device=self.device)
+        out = tensordict.select(*self.observation_spec.keys(), *self.done_spec.keys(), strict=False).clone()
+        index = mask.nonzero().squeeze(-1)
+        if index.numel():
+            fresh = self._initial(*self.sample_initial_states(index.numel()))
+            for key, value in fresh.items():
+                out[key][index] = value
+        return out
+
+    def _given_state(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        B = self.batch_size[0]
+        shapes = {"position": (B, 3), "velocity": (B, 3), "sun_angle": (B, 1)}
+        values = []
+        for key, shape in shapes.items():
+            if key not in td.keys():
+                raise ValueError(f"a reset to a given state needs {list(shapes)}; {key!r} is missing")
+            value = td[key]
+            if tuple(value.shape) != shape:
+                raise ValueError(f"{key} must have shape {list(shape)}, got {list(value.shape)}")
+            value = value.to(device=self.device, dtype=torch.float64)
+            if not torch.isfinite(value).all():
+                raise ValueError(f"{key} must be finite, got {value.tolist()}")
+            values.append(value)
+        return tuple(values)
+
+    # ----------------------------------------------------------------- step
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict["action"]
+        if tuple(action.shape) != (*self.batch_size, 3):
+            raise ValueError(f"action must have shape {[*self.batch_size, 3]} (N), got {list(action.shape)}")
+        if not torch.isfinite(action).all():
+            bad = (~torch.isfinite(action)).any(-1).nonzero().squeeze(-1).tolist()
+            raise ValueError(f"action must be finite; envs {bad} got NaN or inf, the state was not advanced")
+        thrust = dynamics.clip_thrust(action.to(torch.float64))
+        state = torch.cat([tensordict["position"], tensordict["velocity"]], dim=-1)
+        state = dynamics.step(state, thrust, self.dt)
+        position, velocity = state[..., :3], state[..., 3:]
+        sun_angle = tensordict["sun_angle"] + dynamics.MEAN_MOTION * self.dt
+        inspected = tensordict["inspected"] | chief.inspectable(position, sun_angle, self.points, self.illumination)
+        num_inspected = inspected.sum(-1, keepdim=True)
+        step_count = tensordict["step_count"] + 1
+        # Points seen at reset are paid at the first step.
+        paid = torch.where(step_count == 1, torch.zeros_like(num_inspected), tensordict["num_inspected"])
+        new_points = (num_inspected - paid).to(torch.float64)
+        delta_v = dynamics.delta_v(thrust, self.dt).unsqueeze(-1)
+        distance = position.norm(dim=-1, keepdim=True)
+        success = num_inspected >= chief.NUM_POINTS
+        crash = distance < self.crash_radius
+        out_of_bounds = distance > self.max_distance
+        terminated = success | crash | out_of_bounds
+        truncated = step_count >= self.max_steps
+        done = terminated | truncated
+        if self.reward_mode == "paper":
+            reward = 0.1 * new_points - 0.1 * delta_v
+        else:
+            reward = 0.01 * new_points + success.double() - crash.double() - self.delta_v_scale * delta_v
+            self._adapt_delta_v_scale(done, num_inspected)
+        out = {
+            "position": position,
+            "velocity": velocity,
+            "sun_angle": sun_angle,
+            "inspected": inspected,
+            "num_inspected": num_inspected,
+            "step_count": step_count,
+            "delta_v": delta_v,
+            "episode_delta_v": tensordict["episode_delta_v"] + delta_v,
+            "episode_reward": tensordict["episode_reward"] + reward,
+            "success": success,
+            "crash": crash,
+            "out_of_bounds": out_of_bounds,
+            "reward": reward,
+            "done": done,
+            "terminated": terminated,
+            "truncated": truncated,
+        }
+        fresh = torch.zeros(self.batch_size, dtype=torch.bool, device=self.device)
+        out.update(self._sense(out, tensordict["cluster_centers"], fresh))
+        out["observation"] = self._observation(out)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _adapt_delta_v_scale(self, done: torch.Tensor, num_inspected: torch.Tensor) -> None:
+        fraction = num_inspected.to(torch.float64) / chief.NUM_POINTS
+        self._finished_fraction_sum += (fraction * done).sum()
+        self._finished_count += done.sum()
+        before, self._env_steps = self._env_steps, self._env_steps + self.batch_size[0]
+        if self._env_steps // ACT3_SCALE_PERIOD == before // ACT3_SCALE_PERIOD:
+            return
+        mean = self._finished_fraction_sum / self._finished_count.clamp_min(1.0)
+        any_finished = self._finished_count > 0
+        change = torch.where(mean >= 0.9, ACT3_SCALE_STEP, torch.where(mean <= 0.8, -ACT3_SCALE_STEP, 0.0))
+        scale = (self.delta_v_scale + change * any_finished).clamp(ACT3_SCALE_MIN, ACT3_SCALE_MAX)
+        self.delta_v_scale.copy_(scale)
+        self._finished_fraction_sum.zero_()
+        self._finished_count.zero_()
+
+    # -------------------------------------------------------------- sensing
+    def _sense(self, state: dict, centers: torch.Tensor, fresh: torch.Tensor) -> dict:
+        """The k-means cluster sensor over uninspected (and, with illumination, lit) points."""
+        if not self.sensor:
+            return {"cluster_centers": torch.zeros_like(centers), "cluster_direction": torch.zeros_like(state["position"])}
+        eligible = ~state["inspected"]
+        if self.illumination:
+            eligible = eligible & chief.lit(state["sun_angle"], self.points)
+        centers, active = chief.kmeans(self.points, eligible, centers.clone(), fresh)
+        direction = chief.nearest_cluster_direction(state["position"], centers, active)
+        return {"cluster_centers": centers, "cluster_direction": direction}
+
+    def _observation(self, state: dict) -> torch.Tensor:
+        parts = [state["position"], state["velocity"]]
+        if self.obs == "all":
+            theta = state["sun_angle"]
+            if self.sun_angle_obs == "wrapped":
+                theta = torch.remainder(theta + math.pi, 2 * math.pi) - math.pi
+            parts += [state["num_inspected"].to(torch.float64), theta, state["cluster_direction"]]
+        return torch.cat(parts, dim=-1)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng.manual_seed(int(seed) if seed is not None else torch.seed() % (2**31))
