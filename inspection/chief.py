@@ -124,22 +124,26 @@ def kmeans(
     centers = torch.where(active.unsqueeze(-1), centers, torch.zeros_like(centers))
 
     # ‖p − c‖² = r² − 2 p·c + ‖c‖² with every ‖p‖ = r: the constant drops out of the argmin.
-    assignment = torch.full((num_envs, points.shape[0]), -1, dtype=torch.long, device=points.device)
+    weights = eligible.to(points.dtype)  # [B, P]
     todo = torch.arange(num_envs, device=points.device)[count.squeeze(-1) > 0]
+    everyone = todo.numel() == num_envs
     for _ in range(max_iterations):
         if todo.numel() == 0:
             break
-        c = centers[todo]
-        score = (c * c).sum(-1).unsqueeze(-2) - 2.0 * points @ c.transpose(-1, -2)  # [b, P, K]
-        score = score.masked_fill(~active[todo].unsqueeze(-2), math.inf)
-        new = score.argmin(-1)  # [b, P]
-        members = torch.nn.functional.one_hot(new, slots).to(points.dtype) * eligible[todo].unsqueeze(-1)
-        size = members.sum(-2)  # [b, K]
-        mean = members.transpose(-1, -2) @ points / size.clamp_min(1.0).unsqueeze(-1)
-        centers[todo] = torch.where((size > 0).unsqueeze(-1), mean, c)
-        changed = (new != assignment[todo]).any(-1)
-        assignment[todo] = new
-        todo = todo[changed]
+        c = centers if everyone else centers[todo]
+        w = weights if everyone else weights[todo]
+        norm = torch.where(active if everyone else active[todo], (c * c).sum(-1), math.inf)
+        new = (norm.unsqueeze(-2) - 2.0 * points @ c.transpose(-1, -2)).argmin(-1)  # [b, P]
+        size = torch.zeros_like(norm).scatter_add_(1, new, w)  # [b, K]
+        total = torch.zeros_like(c).scatter_add_(1, new.unsqueeze(-1).expand(-1, -1, 3), w.unsqueeze(-1) * points)
+        c = torch.where((size > 0).unsqueeze(-1), total / size.clamp_min(1.0).unsqueeze(-1), c)
+        # Lloyd has converged once the centres stop moving (a warm start often is there already).
+        changed = ((c - (centers if everyone else centers[todo])).abs() > 1e-12).flatten(1).any(-1)
+        if everyone:
+            centers = c
+        else:
+            centers[todo] = c
+        todo, everyone = todo[changed], False
     return centers, active
 
 
