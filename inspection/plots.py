@@ -1,0 +1,120 @@
+"""The paper's figures, from recorded episodes (matplotlib, Agg; each figure saved as PNG and PDF)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from inspection.chief import CHIEF_RADIUS, inspection_points  # noqa: E402
+
+COLLISION_RADIUS = 10.0  # m, r_d + r_c
+
+
+def save(figure: plt.Figure, path_without_suffix: str | Path) -> list[Path]:
+    """Save ``figure`` as ``<path>.png`` and ``<path>.pdf``; close it; return both paths."""
+    base = Path(path_without_suffix)
+    base.parent.mkdir(parents=True, exist_ok=True)
+    paths = [base.with_suffix(".png"), base.with_suffix(".pdf")]
+    for path in paths:
+        figure.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(figure)
+    return paths
+
+
+def draw_chief(ax, inspected: np.ndarray | None = None) -> None:
+    """The chief's sphere and its 99 points on a 3D axis, inspected points green, the others red."""
+    u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
+    r = CHIEF_RADIUS * 0.97
+    ax.plot_surface(r * np.cos(u) * np.sin(v), r * np.sin(u) * np.sin(v), r * np.cos(v), color="0.8", alpha=0.3, linewidth=0)
+    points = inspection_points().numpy()
+    seen = np.zeros(len(points), bool) if inspected is None else np.asarray(inspected, bool)
+    ax.scatter(*points[seen].T, s=6, c="tab:green", label="inspected")
+    ax.scatter(*points[~seen].T, s=6, c="tab:red", label="not inspected")
+
+
+def _equal_3d(ax, xyz: np.ndarray) -> None:
+    center = (xyz.max(0) + xyz.min(0)) / 2
+    half = max((xyz.max(0) - xyz.min(0)).max() / 2, CHIEF_RADIUS)
+    for axis, c in zip("xyz", center):
+        getattr(ax, f"set_{axis}lim")(c - half, c + half)
+
+
+def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray | None = None) -> None:
+    """Trajectories [T, 3] m in Hill's frame around the chief; ``positions`` maps a label to each."""
+    draw_chief(ax, inspected)
+    stacked = []
+    for label, xyz in positions.items():
+        ax.plot(*np.asarray(xyz).T, lw=1, label=label)
+        ax.scatter(*np.asarray(xyz)[0], marker="o", s=15)
+        stacked.append(np.asarray(xyz))
+    _equal_3d(ax, np.concatenate(stacked + [np.zeros((1, 3))]))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(fontsize=7, loc="upper left")
+
+
+def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], radius: float = COLLISION_RADIUS) -> None:
+    """Distance to the chief vs time with the safe (green) and unsafe (red) bands and the collision radius."""
+    top = max(float(np.max(d)) for d in distances.values()) * 1.05
+    ax.axhspan(radius, top, color="tab:green", alpha=0.12, label="safe")
+    ax.axhspan(0, radius, color="tab:red", alpha=0.12, label="unsafe")
+    ax.axhline(radius, color="k", ls=":", label=f"collision radius {radius:g} m")
+    for label, d in distances.items():
+        ax.plot(time, d, lw=1, label=label)
+    ax.set_ylim(0, top)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("distance to chief (m)")
+    ax.legend(fontsize=7)
+
+
+def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> plt.Figure:
+    """The paper's per-experiment panel for one episode.
+
+    ``episode``: ``time`` [T] s, ``position`` [T, 3] m, ``thrust`` [T, 3] N (applied), ``num_inspected`` [T],
+    ``delta_v`` [T] m/s per step, ``inspected`` [99] bool at the end; optional ``sensed_position`` [T, 3].
+    """
+    time = np.asarray(episode["time"])
+    figure = plt.figure(figsize=(13, 7.5))
+    ax = figure.add_subplot(2, 3, (1, 4), projection="3d")
+    positions = {"deputy": episode["position"]}
+    if "sensed_position" in episode:
+        positions["sensed"] = episode["sensed_position"]
+    trajectory_3d(ax, positions, episode.get("inspected"))
+    ax = figure.add_subplot(2, 3, 2)
+    ax.plot(time, episode["num_inspected"])
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("points inspected")
+    ax = figure.add_subplot(2, 3, 3)
+    for i, axis in enumerate("xyz"):
+        ax.plot(time, np.asarray(episode["thrust"])[:, i], lw=0.8, label=f"F{axis}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("thrust (N)")
+    ax.legend(fontsize=7)
+    ax = figure.add_subplot(2, 3, 5)
+    ax.plot(time, np.cumsum(episode["delta_v"]))
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("cumulative ΔV (m/s)")
+    ax = figure.add_subplot(2, 3, 6)
+    distance_axes(ax, time, {"deputy": np.linalg.norm(episode["position"], axis=-1)})
+    figure.suptitle(title)
+    figure.tight_layout()
+    return figure
+
+
+def metric_boxplots(groups: Mapping[str, Mapping[str, Sequence[float]]], metrics: Sequence[tuple[str, str]]) -> plt.Figure:
+    """Box plots of per-run metric values across seeds: ``groups[label][metric]`` lists one value per run."""
+    figure, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.4))
+    for ax, (key, label) in zip(np.atleast_1d(axes), metrics):
+        labels = list(groups)
+        ax.boxplot([groups[g][key] for g in labels])
+        ax.set_xticks(range(1, len(labels) + 1), labels, rotation=30, fontsize=7)
+        ax.set_title(label, fontsize=9)
+    figure.tight_layout()
+    return figure
