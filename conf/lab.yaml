@@ -1,0 +1,32 @@
+# Lab emulation (SPEC §8): python -m inspection.lab +experiment=1 [loop=closed]
+# The experiment group is chosen with +experiment=1..6 (not in the defaults list, so `+` appends it).
+# All nine runs of the paper: python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
+defaults:
+  - lab: default
+  - _self_
+
+loop: open            # open | closed | paper (the paper's loops of the experiment, one subfolder each)
+duration: 3000.0      # space s of each run (15000 ticks at S_t = 10); the paper does not give its lengths
+seed: 0               # motion-capture noise and gusts
+save_every: 500       # ticks between atomic rewrites of recording.npz
+figures: true
+progress: false       # tqdm bar per run
+num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
+compare_without_rta: null   # also run the same controller with the RTA off (null: only for experiment 2)
+
+# The four selected NNCs (SPEC §7): a training run folder or a checkpoint file each, relative to the
+# working directory or else to the repository root.
+policies:
+  baseline_none: policies/baseline_none.pt
+  best_none: policies/best_none.pt
+  baseline_all: policies/baseline_all.pt
+  best_all: policies/best_all.pt
+selected: null        # a selected.yaml (inspection.evaluate) whose entries override `policies`
+policy_path: null     # this run's NNC, overriding both
+
+hydra:
+  run:
+    dir: outputs/lab/${now:%Y-%m-%d}/${now:%H-%M-%S}_exp${oc.select:experiment.id,none}_${loop}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_lab
+    subdir: exp${oc.select:experiment.id,none}_${loop}_${hydra.job.num}

@@ -1,0 +1,15 @@
+"""Lab emulation of the inspection task (SPEC §8): a quadrotor in an aviary follows the scaled deputy.
+
+frames (space <-> lab scaling), quadrotor (tracking model), lab_rta (aviary walls and acceleration
+limits), mocap (motion capture), and the 50 Hz emulator loop of the paper's experiments.
+"""
+
+from inspection.lab.frames import LAB_RATE_HZ, LabScale
+from inspection.lab.lab_rta import LabRTA, LabRTAParams, lab_rta_filter, wall_barriers
+from inspection.lab.mocap import MocapParams, MotionCapture
+from inspection.lab.quadrotor import QuadrotorParams, QuadrotorState
+
+__all__ = [
+    "LAB_RATE_HZ", "LabScale", "LabRTA", "LabRTAParams", "lab_rta_filter", "wall_barriers",
+    "MocapParams", "MotionCapture", "QuadrotorParams", "QuadrotorState",
+]

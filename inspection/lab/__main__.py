@@ -1,0 +1,177 @@
+"""Hydra entry point of the lab emulation: ``python -m inspection.lab +experiment=1 [loop=closed]``.
+
+``+experiment=N`` (1..6, ``conf/experiment/N.yaml``) is required; ``loop`` is open (default), closed, or
+paper (the loops the paper ran for that experiment: open, and closed for 1-3, each in a subfolder).
+All nine of the paper's runs in one multirun:
+    python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
+
+Each run folder (or loop subfolder) gets ``recording.npz`` (written as it goes), ``summary.json`` and the
+figures (PNG + PDF). For experiment 2 the same LQR is also run without the RTA (``compare_without_rta``)
+to show the collision the RTA prevents.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+import yaml
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from inspection.lab import emulator, figures
+
+REPO = Path(__file__).resolve().parents[2]
+POLICY_NAMES = ("baseline_none", "best_none", "baseline_all", "best_all")
+
+
+def _resolve(path: str | Path) -> Path:
+    """A relative path from the working directory, else from the repository root (shipped policies)."""
+    path = Path(path).expanduser()
+    if path.is_absolute() or path.exists():
+        return path
+    return REPO / path if (REPO / path).exists() else path
+
+
+def _selected_entry(selected: Path, name: str) -> str | None:
+    if not selected.is_file():
+        raise FileNotFoundError(f"selected = {str(selected)!r} does not exist (inspection.evaluate writes it)")
+    table = yaml.safe_load(selected.read_text()) or {}
+    table = table.get("selected", table) if isinstance(table, dict) else {}
+    entry = table.get(name)
+    if isinstance(entry, dict):
+        entry = next((entry[k] for k in ("path", "checkpoint", "run_dir", "run") if k in entry), None)
+    return None if entry is None else str(entry)
+
+
+def policy_location(cfg: DictConfig) -> tuple[str, Path]:
+    """(name, path) of the run's NNC: ``policy_path``, else the selected.yaml entry, else ``policies``."""
+    name = cfg.experiment.policy
+    if name not in POLICY_NAMES:
+        raise ValueError(f"experiment.policy must be one of {list(POLICY_NAMES)} for an NNC, got {name!r}")
+    if cfg.policy_path:
+        return name, _resolve(cfg.policy_path)
+    if cfg.selected:
+        entry = _selected_entry(_resolve(cfg.selected), name)
+        if entry is not None:
+            return name, _resolve(entry)
+    return name, _resolve(cfg.policies[name])
+
+
+def make_controller(cfg: DictConfig):
+    """(controller, sun_angle_obs) of the experiment; a missing NNC is a FileNotFoundError naming it."""
+    kind = cfg.experiment.controller
+    if kind == "lqr":
+        return emulator.lqr_controller(), "wrapped"
+    if kind != "nnc":
+        raise ValueError(f"experiment.controller must be one of {list(emulator.CONTROLLERS)}, got {kind!r}")
+    from inspection.policy import load_policy
+
+    name, path = policy_location(cfg)
+    try:
+        policy = load_policy(path, obs=cfg.experiment.obs)
+    except FileNotFoundError as error:
+        raise FileNotFoundError(
+            f"experiment {cfg.experiment.id} needs the NNC {name!r} (obs={cfg.experiment.obs!r}) at "
+            f"{str(path)!r}, which is missing ({error}). Train one (python -m inspection.train "
+            f"+obs={cfg.experiment.obs}), select it (python -m inspection.evaluate, then selected=<its "
+            f"selected.yaml>), or pass policy_path=<run folder or checkpoint>."
+        ) from None
+    return emulator.nnc_controller(policy), policy.sun_angle_obs
+
+
+def check_experiment(cfg: DictConfig) -> None:
+    if "experiment" not in cfg or cfg.experiment is None:
+        raise ValueError("choose an experiment: python -m inspection.lab +experiment=N with N in 1..6 "
+                         "(conf/experiment/N.yaml)")
+    e = cfg.experiment
+    if e.get("id") not in (1, 2, 3, 4, 5, 6):
+        raise ValueError(f"experiment.id must be one of [1, 2, 3, 4, 5, 6], got {e.get('id')!r}")
+    if e.obs not in ("none", "all"):
+        raise ValueError(f"experiment.obs must be one of ['none', 'all'], got {e.obs!r}")
+    for key in ("position_scale", "time_scale"):
+        value = e[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+            raise ValueError(f"experiment.{key} must be a positive finite number, got {value!r}")
+
+
+def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, loop: str, directory: Path,
+            lab: emulator.LabSetup) -> dict:
+    directory.mkdir(parents=True, exist_ok=True)
+    progress = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=1, desc=f"experiment {experiment['id']} {loop}", unit="tick", mininterval=1.0)
+
+        def progress(done, total):
+            bar.total = total
+            bar.update(done - bar.n)
+
+    common = dict(lab=lab, duration=float(cfg.duration), seed=int(cfg.seed), save_every=int(cfg.save_every),
+                  sun_angle_obs=sun_angle_obs)
+    try:
+        rec = emulator.run(experiment, controller, loop, recording=directory / "recording.npz",
+                           progress=progress, **common)
+    finally:
+        if progress is not None:
+            bar.close()
+    summary = emulator.summarize(rec)
+    comparison = None
+    if experiment["rta"] and (cfg.compare_without_rta if cfg.compare_without_rta is not None
+                              else experiment["id"] == 2):
+        comparison = emulator.run({**experiment, "rta": False}, controller, loop,
+                                  recording=directory / "recording_without_rta.npz", **common)
+        summary["without_rta"] = {k: emulator.summarize(comparison)[k]
+                                  for k in ("min_distance_m", "collided", "points_inspected", "delta_v")}
+    if cfg.figures:
+        paths = figures.all_figures(rec, directory, without_rta=comparison)
+        summary["figures"] = [p.name for p in paths]
+    (directory / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="lab")
+def main(cfg: DictConfig) -> dict:
+    torch.set_num_threads(int(cfg.num_threads))  # one tick is tiny: threads only add contention
+    check_experiment(cfg)
+    loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
+    for loop in loops:
+        if loop not in emulator.LOOPS:
+            raise ValueError(f"loop must be one of {list(emulator.LOOPS) + ['paper']}, got {loop!r}")
+    experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
+    lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
+    controller, sun_angle_obs = make_controller(cfg)
+    out = Path(HydraConfig.get().runtime.output_dir)
+    summaries = {}
+    for loop in loops:
+        directory = out / loop if cfg.loop == "paper" else out
+        summaries[loop] = run_one(cfg, experiment, controller, sun_angle_obs, loop, directory, lab)
+        brief = {k: summaries[loop][k] for k in ("points_inspected", "delta_v", "min_distance_m", "rta_interventions",
+                                                 "lab_rta_interventions", "tracking_error_lab_cm")}
+        print(f"experiment {experiment['id']} {loop} loop: " + json.dumps(brief, default=float))
+    if cfg.loop == "paper":
+        (out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
+    return summaries
+
+
+def quote_experiment_names(argv: list[str]) -> list[str]:
+    """Hydra parses ``+experiment=1`` as an int, which a config-group override cannot be ("Config group
+    override must be a string or a list. Got int"): quote the numeric names, ``+experiment='1'``."""
+    quoted = []
+    for arg in argv:
+        match = re.fullmatch(r"(\+{0,2}experiment)=(\d+(?:,\d+)*)", arg)
+        if match:
+            arg = match.group(1) + "=" + ",".join(f"'{name}'" for name in match.group(2).split(","))
+        quoted.append(arg)
+    return quoted
+
+
+if __name__ == "__main__":
+    sys.argv = quote_experiment_names(sys.argv)
+    main()

@@ -1,0 +1,129 @@
+"""The paper's lab figures from a recording (``emulator.run``): PNG and PDF, matplotlib Agg.
+
+- ``trajectory``: simulated deputy vs sensed quadrotor (space frame) in 3-D and the x-y, x-z planes,
+  plus the relative speed of both (the sensed one is much noisier).
+- ``inspection``: points inspected, thrust (3 axes) and cumulative ΔV vs time, with RTA and lab-RTA
+  interventions marked.
+- ``distance`` (experiment 2, or any run with the RTA on): distance to the chief vs time, the safe set
+  (≥ 10 m) shaded green, the unsafe one red, the 10 m collision radius dotted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+SIM_STYLE = {"color": "tab:blue", "label": "simulated deputy", "lw": 1.2}
+SENSED_STYLE = {"color": "tab:orange", "label": "sensed quadrotor", "lw": 0.8, "alpha": 0.85}
+
+
+def _title(rec: Mapping) -> str:
+    return f"experiment {int(rec['meta_experiment'])}, {str(rec['meta_loop'])} loop"
+
+
+def _save(fig, directory: Path, name: str) -> list[Path]:
+    paths = [directory / f"{name}.png", directory / f"{name}.pdf"]
+    fig.savefig(paths[0], dpi=130, bbox_inches="tight")
+    fig.savefig(paths[1], bbox_inches="tight")
+    plt.close(fig)
+    return paths
+
+
+def _chief(ax, radius: float = 10.0, three_d: bool = False):
+    if three_d:
+        u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
+        ax.plot_wireframe(radius * np.cos(u) * np.sin(v), radius * np.sin(u) * np.sin(v), radius * np.cos(v),
+                          color="grey", lw=0.3)
+    else:
+        ax.add_patch(plt.Circle((0, 0), radius, color="grey", alpha=0.4))
+
+
+def trajectory(rec: Mapping, directory: Path) -> list[Path]:
+    sim, sensed, t = rec["simulated_state"], rec["sensed_state"], rec["time_space"]
+    fig = plt.figure(figsize=(13, 8.5))
+    ax = fig.add_subplot(2, 2, 1, projection="3d")
+    ax.plot(*sim[:, :3].T, **SIM_STYLE)
+    ax.plot(*sensed[:, :3].T, **SENSED_STYLE)
+    _chief(ax, three_d=True)
+    ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+    ax.legend(loc="upper left", fontsize=8)
+    for position, (i, j) in zip((2, 3), ((0, 1), (0, 2))):
+        ax = fig.add_subplot(2, 2, position)
+        ax.plot(sim[:, i], sim[:, j], **SIM_STYLE)
+        ax.plot(sensed[:, i], sensed[:, j], **SENSED_STYLE)
+        # the aviary walls in space units, where the quadrotor must stay
+        scale, origin = float(rec["meta_position_scale"]), np.asarray(rec["meta_origin"], dtype=float)
+        lo = (np.asarray(rec["meta_walls_lower"], dtype=float) - origin) * scale
+        hi = (np.asarray(rec["meta_walls_upper"], dtype=float) - origin) * scale
+        ax.add_patch(plt.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls="--",
+                                   color="k", lw=0.8, label="aviary walls"))
+        _chief(ax)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(f"{'xyz'[i]} [m]"), ax.set_ylabel(f"{'xyz'[j]} [m]")
+        ax.legend(fontsize=8)
+    ax = fig.add_subplot(2, 2, 4)
+    ax.plot(t, np.linalg.norm(sensed[:, 3:], axis=-1), **SENSED_STYLE)
+    ax.plot(t, np.linalg.norm(sim[:, 3:], axis=-1), **SIM_STYLE)
+    ax.set_xlabel("time [s]"), ax.set_ylabel("relative speed [m/s]"), ax.legend(fontsize=8)
+    fig.suptitle(f"{_title(rec)}: simulated vs sensed trajectory (space frame)")
+    return _save(fig, directory, "trajectory")
+
+
+def inspection(rec: Mapping, directory: Path) -> list[Path]:
+    t = rec["time_space"]
+    fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    axes[0].plot(t, rec["num_inspected"], color="tab:green")
+    axes[0].set_ylabel("points inspected"), axes[0].set_ylim(0, 100)
+    for i, c in enumerate(("tab:red", "tab:green", "tab:blue")):
+        axes[1].plot(t, rec["thrust"][:, i], color=c, lw=0.8, label=f"$u_{'xyz'[i]}$")
+    rta, lab = rec["rta_intervened"].astype(bool), rec["lab_rta_intervened"].astype(bool)
+    if rta.any():
+        axes[1].plot(t[rta], np.full(rta.sum(), 1.08), "|", color="k", ms=4, label="RTA intervened")
+    if lab.any():
+        axes[1].plot(t[lab], np.full(lab.sum(), -1.08), "|", color="tab:purple", ms=4, label="lab RTA intervened")
+    axes[1].set_ylabel("thrust [N]"), axes[1].set_ylim(-1.15, 1.15), axes[1].legend(fontsize=7, ncol=5)
+    axes[2].plot(t, rec["delta_v"], color="tab:brown")
+    axes[2].set_ylabel(r"$\Delta V$ [m/s]"), axes[2].set_xlabel("time [s]")
+    fig.suptitle(f"{_title(rec)}: inspection, thrust, ΔV")
+    return _save(fig, directory, "inspection")
+
+
+def distance(rec: Mapping, directory: Path, collision_radius: float = 10.0,
+             without_rta: Mapping | None = None) -> list[Path]:
+    t = rec["time_space"]
+    d_sim = np.linalg.norm(rec["simulated_state"][:, :3], axis=-1)
+    d_sensed = np.linalg.norm(rec["sensed_state"][:, :3], axis=-1)
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    top = max(float(d_sim.max()), float(d_sensed.max())) * 1.05
+    ax.axhspan(collision_radius, top, color="tab:green", alpha=0.12, label="safe")
+    ax.axhspan(0, collision_radius, color="tab:red", alpha=0.12, label="unsafe")
+    ax.axhline(collision_radius, color="k", ls=":", label=f"collision radius {collision_radius:g} m")
+    ax.plot(t, d_sim, **SIM_STYLE)
+    ax.plot(t, d_sensed, **SENSED_STYLE)
+    if without_rta is not None and int(without_rta["ticks"]):
+        d_alone = np.linalg.norm(without_rta["simulated_state"][:, :3], axis=-1)
+        ax.plot(without_rta["time_space"], d_alone, color="grey", ls="--", lw=1.0, label="simulated, RTA off")
+    ax.set_ylim(0, top), ax.set_xlabel("time [s]"), ax.set_ylabel("distance to chief [m]")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{_title(rec)}: relative distance")
+    return _save(fig, directory, "distance")
+
+
+def all_figures(rec: Mapping, directory: str | Path, with_distance: bool | None = None,
+                without_rta: Mapping | None = None) -> list[Path]:
+    """Every figure of the run into ``directory``; ``distance`` for experiment 2 or with a ``without_rta``
+    recording (drawn in it), unless ``with_distance`` says otherwise."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    if int(rec["ticks"]) == 0:
+        return []
+    paths = trajectory(rec, directory) + inspection(rec, directory)
+    if with_distance if with_distance is not None else (int(rec["meta_experiment"]) == 2 or without_rta is not None):
+        paths += distance(rec, directory, without_rta=without_rta)
+    return paths

@@ -1,0 +1,111 @@
+"""Space frame <-> lab frame: the scaling of SPEC §8 and the chief's place in the aviary.
+
+The space frame is Hill's frame (x radial, y along-track, z cross-track; m, s) with the chief at its
+origin. The lab frame is the aviary's (x, y horizontal, z up; m, s). The axes map one to one (Hill x to
+lab x, Hill y to lab y, Hill z to lab z, the cross-track axis vertical), and the chief sits at
+``origin`` in the lab. With position scale S_p and time scale S_t:
+
+    p_lab = origin + p_space / S_p        t_lab = t_space / S_t
+    v_lab = v_space * S_t / S_p           a_lab = a_space * S_t**2 / S_p
+
+One tick of the 50 Hz lab loop is 1/50 s of lab time, hence S_t/50 s of space time.
+
+Assumption (not published): the chief is mapped to ``origin = (0, 0, 1.5)`` m, the middle of an
+aviary whose floor is at z = 0 (see ``conf/lab/default.yaml``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+LAB_RATE_HZ = 50.0  # the lab loop (SPEC §8)
+
+
+def _positive(name: str, value: float) -> float:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class LabScale:
+    """The space <-> lab map of one experiment.
+
+    Attributes:
+        position_scale: S_p, space metres per lab metre (> 0).
+        time_scale: S_t, space seconds per lab second (> 0).
+        origin: lab position of the chief (the space origin), (3,) m.
+        rate_hz: lab loop rate, ticks per lab second (> 0).
+    """
+
+    position_scale: float
+    time_scale: float
+    origin: tuple[float, float, float] = (0.0, 0.0, 1.5)
+    rate_hz: float = LAB_RATE_HZ
+
+    def __post_init__(self):
+        object.__setattr__(self, "position_scale", _positive("position_scale", self.position_scale))
+        object.__setattr__(self, "time_scale", _positive("time_scale", self.time_scale))
+        object.__setattr__(self, "rate_hz", _positive("rate_hz", self.rate_hz))
+        origin = tuple(float(o) for o in self.origin)
+        if len(origin) != 3 or not all(math.isfinite(o) for o in origin):
+            raise ValueError(f"origin must be 3 finite numbers (lab m), got {self.origin!r}")
+        object.__setattr__(self, "origin", origin)
+
+    # --- time -------------------------------------------------------------------------------------
+    @property
+    def lab_dt(self) -> float:
+        """Lab seconds per tick (0.02 s at 50 Hz)."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def space_dt(self) -> float:
+        """Space seconds one tick advances the simulation: S_t / rate (0.2 s at S_t = 10)."""
+        return self.time_scale / self.rate_hz
+
+    def time_to_lab(self, t_space):
+        """Lab time (s) of a space time (s); tensors or floats."""
+        return t_space / self.time_scale
+
+    def time_to_space(self, t_lab):
+        """Space time (s) of a lab time (s); tensors or floats."""
+        return t_lab * self.time_scale
+
+    # --- kinematics -------------------------------------------------------------------------------
+    def _origin(self, like: torch.Tensor) -> torch.Tensor:
+        return torch.tensor(self.origin, dtype=like.dtype, device=like.device)
+
+    def position_to_lab(self, position: torch.Tensor) -> torch.Tensor:
+        """[..., 3] lab m from [..., 3] space m."""
+        return self._origin(position) + position / self.position_scale
+
+    def position_to_space(self, position: torch.Tensor) -> torch.Tensor:
+        """[..., 3] space m from [..., 3] lab m."""
+        return (position - self._origin(position)) * self.position_scale
+
+    def velocity_to_lab(self, velocity: torch.Tensor) -> torch.Tensor:
+        """[..., 3] lab m/s from [..., 3] space m/s."""
+        return velocity * (self.time_scale / self.position_scale)
+
+    def velocity_to_space(self, velocity: torch.Tensor) -> torch.Tensor:
+        """[..., 3] space m/s from [..., 3] lab m/s."""
+        return velocity * (self.position_scale / self.time_scale)
+
+    def acceleration_to_lab(self, acceleration: torch.Tensor) -> torch.Tensor:
+        """[..., 3] lab m/s^2 from [..., 3] space m/s^2."""
+        return acceleration * (self.time_scale**2 / self.position_scale)
+
+    def acceleration_to_space(self, acceleration: torch.Tensor) -> torch.Tensor:
+        """[..., 3] space m/s^2 from [..., 3] lab m/s^2."""
+        return acceleration * (self.position_scale / self.time_scale**2)
+
+    def state_to_lab(self, state: torch.Tensor) -> torch.Tensor:
+        """[..., 6] lab (position m, velocity m/s) from a [..., 6] space state."""
+        return torch.cat([self.position_to_lab(state[..., :3]), self.velocity_to_lab(state[..., 3:])], -1)
+
+    def state_to_space(self, state: torch.Tensor) -> torch.Tensor:
+        """[..., 6] space state from a [..., 6] lab (position m, velocity m/s)."""
+        return torch.cat([self.position_to_space(state[..., :3]), self.velocity_to_space(state[..., 3:])], -1)

@@ -1,0 +1,141 @@
+"""The lab RTA: keep the quadrotor inside the aviary and limit its acceleration per axis.
+
+The paper's lab RTA is described in Phillips et al. 2024 and not reproduced there (SPEC §8); this is
+our version, on the quadrotor's double-integrator model p'' = a, with the commanded acceleration
+a [..., 3] (lab m/s²) as the control.
+
+Constraints (per axis i, with the keep-in interval [lo_i, hi_i] = the walls shrunk by ``margin``):
+    upper wall: h = √(2 a_b (hi − p)) − v          lower wall: h = √(2 a_b (p − lo)) + v
+(for a distance d < 0, outside the interval, −√(2 a_b |d|) replaces √(2 a_b d), as in the space RTA's
+h1/h2), i.e. "the quadrotor can still stop before the boundary braking at a_b"; and |a_i| ≤ a_max,i.
+Each CBF row ḣ + α h ≥ 0 (α linear) bounds a_i alone:
+    a_i ≤ α h_up − a_b v / √(2 a_b |hi − p|)        a_i ≥ −α h_lo − a_b v / √(2 a_b |p − lo|)
+
+Why a closed form: the walls of a box, the acceleration limits and the cost ‖a − a_des‖² all
+separate by axis, so the 3-variable QP is three scalar QPs over an interval, solved by clipping a_des to
+[max(L, −a_max), min(U, a_max)]. On the boundary (h = 0, v > 0) the bound is a ≤ −a_b, so the QP stays
+feasible while a_b ≤ a_max; when it is not (outside the set, or both walls closer than braking allows)
+the axis is flagged ``infeasible`` and saturates the acceleration limit on the violated wall's side
+(both walls: the midpoint of the two bounds, clipped). Distances are floored at 1e-9 m so rows stay finite.
+
+Defaults (``conf/lab/default.yaml``; not published, chosen from the paper's hint that in experiment 1
+the lab RTA engaged near space [50, −50] m at S_p = 65, i.e. ≈ 0.8 lab m from the centre): walls at
+x, y ∈ [−1, 1] m and z ∈ [0, 3] m, margin 0.15 m (vehicle radius plus clearance), a_max = 2 m/s² per
+axis, a_b = 1 m/s², α = 5 1/s. "Intervened" when ‖a_des − a‖ > 1e-3 m/s².
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+_MIN_DISTANCE = 1e-9  # m
+
+
+@dataclass(frozen=True)
+class LabRTAParams:
+    """Aviary walls and filter constants (lab units)."""
+
+    lower: tuple[float, float, float] = (-1.0, -1.0, 0.0)  # walls and floor, m
+    upper: tuple[float, float, float] = (1.0, 1.0, 3.0)  # walls and ceiling, m
+    margin: float = 0.15  # m, the centre is kept this far inside the walls
+    max_acceleration: tuple[float, float, float] = (2.0, 2.0, 2.0)  # m/s^2 per axis
+    braking_acceleration: float = 1.0  # a_b, m/s^2, at most min(max_acceleration)
+    alpha: float = 5.0  # 1/s, linear class-K gain
+    intervention_tolerance: float = 1e-3  # m/s^2
+
+    def __post_init__(self):
+        lower, upper = tuple(map(float, self.lower)), tuple(map(float, self.upper))
+        acc = tuple(map(float, self.max_acceleration))
+        if len(lower) != 3 or len(upper) != 3 or len(acc) != 3:
+            raise ValueError(f"lower, upper, max_acceleration need 3 values each, got "
+                             f"{self.lower!r}, {self.upper!r}, {self.max_acceleration!r}")
+        if not self.margin >= 0:
+            raise ValueError(f"margin must be >= 0 m, got {self.margin!r}")
+        for i in range(3):
+            if not upper[i] - lower[i] > 2 * self.margin:
+                raise ValueError(f"axis {i}: walls {lower[i]}..{upper[i]} m leave no room inside a "
+                                 f"margin of {self.margin} m")
+        if not all(a > 0 for a in acc):
+            raise ValueError(f"max_acceleration must be > 0 on every axis, got {self.max_acceleration!r}")
+        if not 0 < self.braking_acceleration <= min(acc):
+            raise ValueError(f"braking_acceleration must be in (0, min(max_acceleration) = {min(acc)}], "
+                             f"got {self.braking_acceleration!r}")
+        if not self.alpha > 0:
+            raise ValueError(f"alpha must be > 0, got {self.alpha!r}")
+        object.__setattr__(self, "lower", lower)
+        object.__setattr__(self, "upper", upper)
+        object.__setattr__(self, "max_acceleration", acc)
+
+    def keep_in(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The keep-in interval (lo [3], hi [3]) in lab m, as tensors like ``like``."""
+        lo = torch.tensor(self.lower, dtype=like.dtype, device=like.device) + self.margin
+        hi = torch.tensor(self.upper, dtype=like.dtype, device=like.device) - self.margin
+        return lo, hi
+
+
+def _braking_root(distance: torch.Tensor, braking: float) -> torch.Tensor:
+    """Signed √(2 a_b |d|): the speed that can still be stopped within ``distance``."""
+    return torch.sign(distance) * torch.sqrt(2.0 * braking * distance.abs())
+
+
+def wall_barriers(position: torch.Tensor, velocity: torch.Tensor, params: LabRTAParams = LabRTAParams()):
+    """The six CBF values h [..., 6] (m/s): upper walls x, y, z then lower walls x, y, z; ≥ 0 is safe."""
+    lo, hi = params.keep_in(position)
+    a_b = params.braking_acceleration
+    h_up = _braking_root(hi - position, a_b) - velocity
+    h_lo = _braking_root(position - lo, a_b) + velocity
+    return torch.cat([h_up, h_lo], -1)
+
+
+def lab_rta_filter(
+    position: torch.Tensor,
+    velocity: torch.Tensor,
+    acceleration: torch.Tensor,
+    params: LabRTAParams = LabRTAParams(),
+) -> dict[str, torch.Tensor]:
+    """Filter a desired acceleration [..., 3] m/s² for a quadrotor at position/velocity [..., 3].
+
+    Returns ``acceleration`` [..., 3] (the safe one), ``intervened`` [...] bool, ``infeasible`` [...] bool
+    (some axis had no acceleration satisfying its rows), ``h`` [..., 6] (``wall_barriers``).
+    """
+    position, velocity = position.to(torch.float64), velocity.to(torch.float64)
+    desired = acceleration.to(torch.float64)
+    lo, hi = params.keep_in(position)
+    a_b, alpha = params.braking_acceleration, params.alpha
+    a_max = torch.tensor(params.max_acceleration, dtype=position.dtype, device=position.device)
+
+    d_up, d_lo = hi - position, position - lo
+    h = wall_barriers(position, velocity, params)
+    h_up, h_lo = h[..., :3], h[..., 3:]
+    # dh/dp = ∓ a_b / √(2 a_b |d|); ḣ = dh/dp v ± a
+    upper = alpha * h_up - a_b * velocity / torch.sqrt(2.0 * a_b * d_up.abs().clamp_min(_MIN_DISTANCE))
+    lower = -alpha * h_lo - a_b * velocity / torch.sqrt(2.0 * a_b * d_lo.abs().clamp_min(_MIN_DISTANCE))
+
+    top, bottom = torch.minimum(upper, a_max), torch.maximum(lower, -a_max)
+    infeasible_axis = bottom > top
+    filtered = torch.minimum(torch.maximum(desired, bottom), top)
+    # Backup where an axis has no feasible acceleration: brake as hard as allowed away from the
+    # violated wall(s); with both walls violated, aim between the two bounds.
+    backup = torch.where(upper < -a_max, -a_max, torch.where(lower > a_max, a_max, 0.5 * (lower + upper)))
+    backup = torch.where((upper < -a_max) & (lower > a_max), 0.5 * (lower + upper), backup)
+    backup = torch.maximum(torch.minimum(backup, a_max), -a_max)
+    safe = torch.where(infeasible_axis, backup, filtered)
+    intervened = (safe - desired).norm(dim=-1) > params.intervention_tolerance
+    return {"acceleration": safe, "intervened": intervened, "infeasible": infeasible_axis.any(-1), "h": h}
+
+
+class LabRTA:
+    """``lab_rta_filter`` with running counts: ``interventions`` and ``infeasible`` (ticks × batch)."""
+
+    def __init__(self, params: LabRTAParams = LabRTAParams()):
+        self.params = params
+        self.interventions = 0
+        self.infeasible = 0
+
+    def __call__(self, position, velocity, acceleration) -> dict[str, torch.Tensor]:
+        out = lab_rta_filter(position, velocity, acceleration, self.params)
+        self.interventions += int(out["intervened"].sum())
+        self.infeasible += int(out["infeasible"].sum())
+        return out

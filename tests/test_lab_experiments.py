@@ -1,0 +1,194 @@
+"""The lab emulation end to end: the six experiments on short horizons, open and closed loop, LabNoise."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from hydra import compose, initialize_config_dir
+from hydra.errors import MissingConfigException
+from omegaconf import OmegaConf
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from inspection import policy as nnc
+from inspection.env import InspectionEnv
+from inspection.lab import __main__ as cli
+from inspection.lab import emulator
+from inspection.lab.noise import LabNoise
+from inspection.transforms import observation_norm
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # one tick is a handful of tiny ops: extra threads only contend (10x slower on a busy machine)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _experiment(i):
+    return yaml.safe_load((CONF / "experiment" / f"{i}.yaml").read_text())
+
+
+@pytest.fixture(scope="module")
+def stand_in_policies(tmp_path_factory):
+    """Untrained NNCs in the training checkpoint format, with outputs large enough to move the deputy."""
+    directory = tmp_path_factory.mktemp("policies")
+    torch.manual_seed(0)
+    for obs in ("none", "all"):
+        network = nnc.policy_network(obs)
+        with torch.no_grad():
+            network[-1].weight.mul_(30.0)
+        nnc.save_checkpoint(directory / f"{obs}.pt", {
+            "format": nnc.CHECKPOINT_FORMAT, "version": nnc.CHECKPOINT_VERSION, "obs": obs,
+            "sun_angle_obs": "wrapped", "hidden": list(nnc.HIDDEN), "state_dict": network.state_dict(),
+            "value": nnc.value_network(obs).state_dict(), "config": {}})
+    return directory
+
+
+def _compose(*overrides):
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        return compose("lab", overrides=list(overrides))
+
+
+# --- the paper's findings on short horizons ----------------------------------------------------------------
+def test_experiment_2_rta_holds_10_m_where_the_lqr_alone_collides():
+    experiment = _experiment(2)
+    with_rta = emulator.summarize(emulator.run(experiment, emulator.lqr_controller(), duration=400.0))
+    alone = emulator.summarize(emulator.run({**experiment, "rta": False}, emulator.lqr_controller(), duration=400.0))
+    assert alone["collided"] and alone["min_distance_m"] < 1.0
+    assert with_rta["min_distance_m"] >= 10.0 - 1e-6 and with_rta["final_distance_m"] < 11.0
+    assert with_rta["rta_interventions"] > 0 and with_rta["rta_infeasible"] == 0
+    assert with_rta["inside_aviary"]
+
+
+def test_closed_loop_thrust_chatters_more_than_open_loop_on_experiment_1(stand_in_policies):
+    controller = emulator.nnc_controller(nnc.load_policy(stand_in_policies / "none.pt"))
+    experiment = _experiment(1)
+    open_loop = emulator.run(experiment, controller, "open", duration=100.0)
+    closed_loop = emulator.run(experiment, controller, "closed", duration=100.0)
+    tv_open, tv_closed = (emulator.total_variation(r["thrust"]) for r in (open_loop, closed_loop))
+    assert tv_closed > 5 * tv_open, (tv_open, tv_closed)
+    # the deputy is simulated in both: same start, diverging only through what the controller saw
+    assert np.array_equal(open_loop["simulated_state"][0], closed_loop["simulated_state"][0])
+
+
+@pytest.mark.parametrize("experiment_id", [1, 2, 3, 4, 5, 6])
+def test_each_experiment_runs_and_keeps_the_quadrotor_in_the_aviary(experiment_id, stand_in_policies, tmp_path):
+    obs = _experiment(experiment_id)["obs"]
+    cfg = _compose(f"+experiment='{experiment_id}'", f"policy_path={stand_in_policies / (obs + '.pt')}",
+                   "duration=40", "figures=false")
+    cli.check_experiment(cfg)
+    controller, sun_angle_obs = cli.make_controller(cfg)
+    lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab))
+    experiment = OmegaConf.to_container(cfg.experiment)
+    for loop in cfg.experiment.paper_loops:
+        summary = cli.run_one(cfg, experiment, controller, sun_angle_obs, loop, tmp_path / loop, lab)
+        on_disk = json.loads((tmp_path / loop / "summary.json").read_text())
+        for key in ("points_inspected", "delta_v", "min_distance_m", "rta_interventions", "lab_rta_interventions",
+                    "tracking_error_lab_cm", "tracking_error_space_m"):
+            assert key in on_disk
+        assert summary["ticks"] == round(40 / (experiment["time_scale"] / 50))
+        assert summary["inside_aviary"] and summary["completed"]
+        assert 0 < summary["tracking_error_lab_cm"] < 3.0
+        recording = emulator.load_recording(tmp_path / loop / "recording.npz")
+        assert int(recording["ticks"]) == summary["ticks"]
+        if not experiment["rta"]:
+            assert summary["rta_interventions"] == 0
+
+
+def test_lab_rta_stops_the_quadrotor_at_the_wall_when_the_deputy_leaves_the_aviary():
+    experiment = _experiment(1)
+
+    def push_out(state, observation):  # full thrust along +x: the scaled deputy leaves the aviary
+        return torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+
+    rec = emulator.run(experiment, push_out, "closed", duration=400.0)
+    summary = emulator.summarize(rec)
+    upper_keep_in = 1.0 - 0.15
+    assert rec["reference_lab"][:, 0].max() > 1.0  # the setpoint goes through the wall
+    assert summary["inside_aviary"] and rec["quadrotor_lab"][:, 0].max() < upper_keep_in + 0.03
+    assert summary["lab_rta_interventions"] > 0 and summary["tracking_error_lab_max_cm"] > 10
+
+
+# --- bad input, interrupted runs ---------------------------------------------------------------------------
+def test_bad_input_gives_clear_errors(tmp_path):
+    with pytest.raises(MissingConfigException, match="experiment/7"):
+        _compose("+experiment='7'")
+    with pytest.raises(ValueError, match="choose an experiment"):
+        cli.check_experiment(_compose())
+    with pytest.raises(ValueError, match="position_scale must be a positive finite number, got -65"):
+        cli.check_experiment(_compose("+experiment='1'", "experiment.position_scale=-65"))
+    with pytest.raises(ValueError, match="time_scale"):
+        emulator.run({**_experiment(1), "time_scale": 0.0}, emulator.lqr_controller(), duration=10.0)
+    with pytest.raises(FileNotFoundError, match="needs the NNC 'best_all'"):
+        cli.make_controller(_compose("+experiment='6'", f"policies.best_all={tmp_path / 'nothing.pt'}"))
+    with pytest.raises(ValueError, match="loop must be one of"):
+        emulator.run(_experiment(2), emulator.lqr_controller(), "sideways", duration=10.0)
+    assert cli.quote_experiment_names(["+experiment=1,2,3", "loop=paper"]) == ["+experiment='1','2','3'", "loop=paper"]
+
+
+def test_a_run_stopped_midway_leaves_a_readable_recording(tmp_path):
+    experiment, calls = _experiment(2), {"n": 0}
+    lqr = emulator.lqr_controller()
+
+    def flaky(state, observation):
+        calls["n"] += 1
+        if calls["n"] > 230:
+            raise KeyboardInterrupt  # as if Ctrl-C'd
+        return lqr(state, observation)
+
+    path = tmp_path / "recording.npz"
+    with pytest.raises(KeyboardInterrupt):
+        emulator.run(experiment, flaky, duration=200.0, recording=path, save_every=100)
+    rec = emulator.load_recording(path)
+    assert int(rec["ticks"]) == 230 and len(rec["thrust"]) == 230 and not bool(rec["meta_completed"])
+    assert not list(tmp_path.glob("*.tmp*"))
+    assert emulator.summarize(rec)["ticks"] == 230
+
+
+def test_cli_writes_recording_figures_and_summary(stand_in_policies, tmp_path):
+    run_dir = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-m", "inspection.lab", "+experiment=2", "loop=paper", "duration=30",
+         f"hydra.run.dir={run_dir}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    for loop in ("open", "closed"):
+        names = {p.name for p in (run_dir / loop).iterdir()}
+        assert {"recording.npz", "recording_without_rta.npz", "summary.json", "trajectory.png", "trajectory.pdf",
+                "inspection.png", "distance.png", "distance.pdf"} <= names
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert set(summary) == {"open", "closed"} and "without_rta" in summary["open"]
+
+
+# --- LabNoise ------------------------------------------------------------------------------------------------
+def test_lab_noise_transform_composes_and_matches_the_emulated_closed_loop():
+    env = TransformedEnv(InspectionEnv(batch_size=4, obs="all", seed=0), Compose(LabNoise(seed=0), *observation_norm("all")))
+    check_env_specs(env)
+    td = env.rollout(3)
+    measured, true = td["next", "measured_position"], td["next", "position"]
+    assert (measured != true).all() and ((measured - true).abs() < 3.0).all()
+    assert torch.allclose(td["next", "observation"][..., :3].double(), measured / 100.0, atol=1e-6)
+
+    # its noise is the emulator's: sensed minus simulated state of a drifting deputy (experiment 1 scales)
+    def coast(state, observation):
+        return torch.zeros(1, 3, dtype=torch.float64)
+
+    rec = emulator.run(_experiment(1), coast, duration=600.0)
+    lab_p = (rec["sensed_state"][500:, :3] - rec["simulated_state"][500:, :3]).std(0).mean()
+    lab_v = (rec["sensed_state"][500:, 3:] - rec["simulated_state"][500:, 3:]).std(0).mean()
+    state = torch.tensor(rec["simulated_state"][500:], dtype=torch.float64)
+    p, v = LabNoise(seed=1).measure(state[:, :3], state[:, 3:])
+    noise_p, noise_v = (p - state[:, :3]).std(0).mean(), (v - state[:, 3:]).std(0).mean()
+    assert 0.6 < float(noise_p) / lab_p < 1.6, (float(noise_p), lab_p)
+    assert 0.6 < float(noise_v) / lab_v < 1.6, (float(noise_v), lab_v)
+    assert noise_v / 0.5 > noise_p / 100  # in the policy's units the velocity is the noisier input
