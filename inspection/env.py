@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -13,9 +14,15 @@ from torchrl.envs import EnvBase
 from inspection import chief, dynamics
 from inspection.rta.cbf import barrier_values
 
+# torchrl 0.14 warns when a reset tensordict carries a state without set_state=...; starting from a given
+# state that way is this package's documented API (TransformedEnv resolves it before our env can).
+warnings.filterwarnings("ignore", message="A reset tensordict carrying state", category=FutureWarning)
+
 OBS_VARIANTS = ("none", "all")
 REWARDS = ("paper", "act3")
 SUN_ANGLE_OBS = ("wrapped", "unwrapped")
+STATE_KEYS = ("position", "velocity", "sun_angle", "inspected", "num_inspected", "cluster_centers", "step_count",
+              "episode_delta_v", "episode_reward")
 
 # SPEC §5, option "act3": adaptive delta-v penalty scale.
 ACT3_SCALE_INIT, ACT3_SCALE_MIN, ACT3_SCALE_MAX = 1e-3, 1e-3, 0.1
@@ -56,6 +63,7 @@ class InspectionEnv(EnvBase):
     """
 
     batch_locked = True
+    _supports_set_state = True
 
     def __init__(
         self,
@@ -122,6 +130,8 @@ class InspectionEnv(EnvBase):
             shape=B,
             device=self.device,
         )
+        # What a step reads back: declared as state so that resets and transforms pass it through.
+        self.state_spec = Composite({k: self.observation_spec[k].clone() for k in STATE_KEYS}, shape=B, device=self.device)
         self.action_spec = Bounded(-dynamics.U_MAX, dynamics.U_MAX, shape=(*B, 3), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=(*B, 1), dtype=f64, device=self.device)
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=self.device)
@@ -179,24 +189,35 @@ class InspectionEnv(EnvBase):
         return state
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        # torchrl resolves ``set_state``: true when the caller hands over a start state (see
+        # ``_resolve_set_state``), false on the collectors' auto-reset path.
         B = self.batch_size[0]
-        given = tensordict is not None and "_reset" not in tensordict.keys() and "position" in tensordict.keys()
-        if given:
-            position, velocity, sun_angle = self._given_state(tensordict)
-            return TensorDict(self._initial(position, velocity, sun_angle), batch_size=self.batch_size, device=self.device)
+        given = self._given_state(tensordict) if kwargs.get("set_state") else None
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(B)
-        carried = tensordict is not None and all(k in tensordict.keys() for k in self.observation_spec.keys())
-        if mask is None or mask.all() or not carried:
-            return TensorDict(self._initial(*self.sample_initial_states(B)), batch_size=self.batch_size, device=self.device)
-        out = tensordict.select(*self.observation_spec.keys(), *self.done_spec.keys(), strict=False).clone()
+        if mask is None or mask.all():
+            start = given if given is not None else self.sample_initial_states(B)
+            return TensorDict(self._initial(*start), batch_size=self.batch_size, device=self.device)
+        # A partial reset: new values for the flagged envs only. torchrl merges them into the running
+        # batch with the same mask, so the other rows are the input's (or zeros where it has none).
         index = mask.nonzero().squeeze(-1)
+        out = self.full_observation_spec.zero().update(self.full_done_spec.zero())
+        out.update(tensordict.select(*out.keys(), strict=False))
         if index.numel():
-            fresh = self._initial(*self.sample_initial_states(index.numel()))
-            for key, value in fresh.items():
+            start = [x[index] for x in given] if given is not None else self.sample_initial_states(index.numel())
+            for key, value in self._initial(*start).items():
                 out[key][index] = value
         return out
+
+    def _resolve_set_state(self, set_state, tensordict, select_reset_only):
+        # Our documented API: a reset tensordict with a start state and no ``_reset`` starts there,
+        # without torchrl's transition warning; one with ``_reset`` (a partial reset of a running
+        # batch, which carries its last state) draws new starts. set_state=True/False forces either.
+        if set_state is None and not select_reset_only and tensordict is not None:
+            keys = tensordict.keys()
+            return "position" in keys and "_reset" not in keys
+        return super()._resolve_set_state(set_state, tensordict, select_reset_only)
 
     def _given_state(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         B = self.batch_size[0]

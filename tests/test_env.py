@@ -256,3 +256,27 @@ def test_actions_are_clipped_to_one_newton():
     td["action"] = torch.tensor([[5.0, -3.0, 0.5]])
     out = env.step(td)["next"]
     assert out["delta_v"].item() == pytest.approx(2.5 / 12 * 10)
+
+
+def test_a_transformed_env_starts_at_a_given_state_too():
+    env = TransformedEnv(InspectionEnv(batch_size=[2], obs="all"), observation_norm("all"))
+    given = start(2, [21.8, -11.3, 41.8], [0.0, 0.0, 0.0], 3.42)
+    td = env.reset(given)
+    assert torch.equal(td["position"], given["position"]) and torch.equal(td["sun_angle"], given["sun_angle"])
+    assert torch.allclose(td["observation"][:, :3].double(), given["position"] / 100, atol=1e-6)
+    fresh = env.reset(given.clone(), set_state=False)
+    assert not torch.equal(fresh["position"], given["position"])
+
+
+def test_auto_resets_renew_only_the_finished_envs():
+    env = InspectionEnv(batch_size=[2], obs="all")
+    td = env.reset(TensorDict({
+        "position": torch.tensor([[15.0, 0, 0], [60.0, 0, 0]], dtype=torch.float64),
+        "velocity": torch.tensor([[-1.0, 0, 0], [0.0, 0, 0]], dtype=torch.float64),
+        "sun_angle": torch.zeros(2, 1, dtype=torch.float64)}, batch_size=[2]))
+    td["action"] = torch.zeros(2, 3)
+    stepped, td = env.step_and_maybe_reset(td)
+    assert stepped["next", "crash"][0].item() and not stepped["next", "done"][1].item()
+    assert torch.equal(td["position"][1], stepped["next", "position"][1])  # running env kept
+    assert td["step_count"][0].item() == 0 and 50 <= td["position"][0].norm().item() <= 100  # crashed env renewed
+    assert td["step_count"][1].item() == 1
