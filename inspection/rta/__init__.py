@@ -1,0 +1,29 @@
+"""Run time assurance: the six CBFs (``cbf``), the batched exact QP (``qp``), the ASIF filter (``filter``).
+
+``SafetyFilter`` (the torchrl action transform) lives in ``inspection.rta.transform`` and is imported lazily
+so that the filter itself needs only torch and tensordict.
+"""
+
+from inspection.rta.cbf import A_MAX, CBF_NAMES, CBFParams, barrier_values, barrier_values_and_gradients
+from inspection.rta.filter import InspectionRTA
+from inspection.rta.qp import solve_min_violation, solve_qp_exact
+
+__all__ = [
+    "A_MAX",
+    "CBF_NAMES",
+    "CBFParams",
+    "InspectionRTA",
+    "SafetyFilter",
+    "barrier_values",
+    "barrier_values_and_gradients",
+    "solve_min_violation",
+    "solve_qp_exact",
+]
+
+
+def __getattr__(name):
+    if name == "SafetyFilter":
+        from inspection.rta.transform import SafetyFilter
+
+        return SafetyFilter
+    raise AttributeError(f"module 'inspection.rta' has no attribute {name!r}")

@@ -1,0 +1,367 @@
+"""Batched QP  min_u ||u - u_des||^2  s.t.  G u <= b  for u in R^3, solved exactly.
+
+Three variables: the optimum is the projection of u_des onto the affine set of at most 3 linearly
+independent active rows (KKT + Caratheodory). So we enumerate every subset of <= 3 rows, solve each in
+closed form, drop the singular and the infeasible candidates, and keep the one with the smallest objective.
+Per-axis bounds lo <= u <= hi are handled apart from the general rows: a subset of bound rows only is never
+needed (if no general row is active, the optimum is clip(u_des, lo, hi)), nor one holding both bounds of an
+axis. For the filter (3 general rows after folding the axis-speed CBFs into the bounds, two of them
+antiparallel) that leaves 72 candidates instead of the 299 subsets of 12 rows.
+Every feasible candidate is a feasible point, so the smallest one is the optimum: no dual check is needed,
+and the answer is exact up to float64 rounding (KKT residuals ~1e-14).
+
+Closed forms, with r_i = a_i . u_des - b_i:
+- 0 rows: u = u_des.
+- 1 row: u = u_des - r_i a_i / |a_i|^2.
+- 2 rows: u = u_des - l_i a_i - l_j a_j with the 2x2 Gram system; det = |a_i x a_j|^2 (Lagrange identity).
+- 3 rows: the vertex, u = (b_i (a_j x a_k) + b_j (a_k x a_i) + b_k (a_i x a_j)) / det, det = a_i . (a_j x a_k).
+The 66 pairwise cross products are computed once and shared by the 2- and 3-row subsets.
+
+The enumeration runs without autograd; the chosen active set is then re-solved by one differentiable
+[N, 3, 3] linear solve, so gradients flow to u_des, G and b through the active set (the usual QP-layer
+derivative, exact away from degenerate points where the active set changes).
+
+Infeasible problems (no candidate satisfies all rows) are solved as a weighted least-violation problem
+over the hard box (``solve_min_violation``).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+
+import torch
+
+FEASIBILITY_TOL = 1e-9  # relative to 1 + |b_i| + |a_i|_1 max(1, |u|_inf): float64 rounding plus margin
+SINGULAR_TOL = 1e-12  # relative determinant below which a subset is treated as dependent
+_MIN_VIOLATION_CHUNK = 256  # states per chunk in the infeasible fallback (M = 6)
+
+
+@functools.lru_cache(maxsize=16)
+def _subset_tables(num_general: int, exclusive_pairs: tuple[tuple[int, int], ...]):
+    """Index tables of the enumeration, built once per row layout (on CPU).
+
+    Rows: ``num_general`` general rows, then the three upper bounds u_j <= hi_j, then the three lower bounds
+    -u_j <= -lo_j. Subsets made of bound rows only are dropped: if no general row is active the optimum is
+    clip(u_des, lo, hi), which is added as its own candidate. Subsets holding an exclusive pair (the two
+    bounds of one axis, or rows known to be antiparallel) are dropped too: they are singular.
+
+    Returns ``pairs [P, 2]`` (every pair i < j: their cross products are shared), ``cand_pairs [P']`` (index
+    into ``pairs``), ``triples [T, 3]``, ``triple_cross [T, 3]`` (pair index of (j, k), (k, i), (i, j)) and
+    ``triple_sign [T, 3]`` (the sign that turns the stored (min, max) order into the needed one).
+    """
+    num_rows = num_general + 6
+    excluded = {frozenset(p) for p in exclusive_pairs} | {frozenset((num_general + j, num_general + 3 + j)) for j in range(3)}
+    all_pairs = list(itertools.combinations(range(num_rows), 2))
+    pair_index = {p: n for n, p in enumerate(all_pairs)}
+
+    def ok(subset):
+        has_general = any(i < num_general for i in subset)
+        return has_general and not any(frozenset(p) in excluded for p in itertools.combinations(subset, 2))
+
+    singles = [i for i in range(num_general)]
+    cand_pairs = [p for p in all_pairs if ok(p)]
+    triples = [t for t in itertools.combinations(range(num_rows), 3) if ok(t)]
+    cross_idx, cross_sign = [], []
+    for i, j, k in triples:
+        idx, sign = [], []
+        for a, b in ((j, k), (k, i), (i, j)):
+            idx.append(pair_index[(min(a, b), max(a, b))])
+            sign.append(1.0 if a < b else -1.0)
+        cross_idx.append(idx)
+        cross_sign.append(sign)
+    return (
+        torch.tensor(singles, dtype=torch.long),
+        torch.tensor(all_pairs, dtype=torch.long).reshape(-1, 2),
+        torch.tensor([pair_index[p] for p in cand_pairs], dtype=torch.long),
+        torch.tensor(triples, dtype=torch.long).reshape(-1, 3),
+        torch.tensor(cross_idx, dtype=torch.long).reshape(-1, 3),
+        torch.tensor(cross_sign, dtype=torch.float64).reshape(-1, 3),
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def _tables_on(num_general, exclusive_pairs, device):
+    return tuple(t.to(device) for t in _subset_tables(num_general, exclusive_pairs))
+
+
+def stack_rows(G, b, lower, upper):
+    """All rows as one system: G [N, M + 6, 3], b [N, M + 6] (general, then u <= upper, then -u <= -lower)."""
+    N = G.shape[0]
+    eye = torch.eye(3, dtype=G.dtype, device=G.device).expand(N, 3, 3)
+    return torch.cat([G, eye, -eye], 1), torch.cat([b, upper, -lower], 1)
+
+
+def enumerate_candidates(
+    G: torch.Tensor,
+    b: torch.Tensor,
+    u_des: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    exclusive_pairs: tuple[tuple[int, int], ...] = (),
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All closed-form candidates: U [N, K, 3], valid [N, K] (non-singular), active [K, 3] row ids (-1 pad).
+
+    ``G`` [N, M, 3], ``b`` [N, M] general rows, ``lower``/``upper`` [N, 3] bounds, ``u_des`` [N, 3].
+    Row ids index the stacked system of ``stack_rows``. Order of K: clip, singles, pairs, triples.
+    """
+    N, M, _ = G.shape
+    singles, pairs, cand_pairs, triples, tri_cross, tri_sign = _tables_on(M, exclusive_pairs, G.device)
+    Gs, bs = stack_rows(G, b, lower, upper)
+    gram_diag = (Gs * Gs).sum(-1)  # [N, M + 6]
+    r = (Gs @ u_des[:, :, None])[..., 0] - bs  # [N, M + 6]
+
+    # one general row
+    g1 = gram_diag[:, :M]
+    valid1 = g1 > SINGULAR_TOL**2
+    U1 = u_des[:, None, :] - (r[:, :M] / torch.where(valid1, g1, torch.ones_like(g1)))[..., None] * G
+
+    # pairs: shared cross products
+    ai, aj = Gs[:, pairs[:, 0]], Gs[:, pairs[:, 1]]  # [N, P, 3]
+    cross = torch.linalg.cross(ai, aj, dim=-1)  # [N, P, 3]
+    pi, pj = pairs[cand_pairs, 0], pairs[cand_pairs, 1]
+    ci, cj = ai[:, cand_pairs], aj[:, cand_pairs]
+    gii, gjj = gram_diag[:, pi], gram_diag[:, pj]
+    gij = (ci * cj).sum(-1)
+    det2 = (cross[:, cand_pairs] ** 2).sum(-1)
+    valid2 = det2 > SINGULAR_TOL * gii * gjj
+    det2_safe = torch.where(valid2, det2, torch.ones_like(det2))
+    ri, rj = r[:, pi], r[:, pj]
+    li = (gjj * ri - gij * rj) / det2_safe
+    lj = (gii * rj - gij * ri) / det2_safe
+    U2 = u_des[:, None, :] - li[..., None] * ci - lj[..., None] * cj
+
+    # triples: the vertex by Cramer's rule with the shared cross products
+    c = cross[:, tri_cross] * tri_sign[None, :, :, None]  # [N, T, 3 (which), 3 (xyz)]
+    det3 = (Gs[:, triples[:, 0]] * c[:, :, 0]).sum(-1)
+    norms = gram_diag.sqrt()[:, triples].prod(-1)
+    valid3 = det3.abs() > SINGULAR_TOL * norms
+    det3_safe = torch.where(valid3, det3, torch.ones_like(det3))
+    U3 = (bs[:, triples][..., None] * c).sum(-2) / det3_safe[..., None]
+
+    U0 = torch.minimum(torch.maximum(u_des, lower), upper)[:, None, :]
+    U = torch.cat([U0, U1, U2, U3], dim=1)
+    valid = torch.cat([torch.ones_like(valid1[:, :1]), valid1, valid2, valid3], dim=1)
+    pad = torch.full((1, 3), -1, dtype=torch.long, device=G.device)
+    active = torch.cat(
+        [
+            pad,
+            torch.cat([singles[:, None], pad[:, :2].expand(len(singles), 2)], 1),
+            torch.cat([pairs[cand_pairs], pad[:, :1].expand(len(cand_pairs), 1)], 1),
+            triples,
+        ]
+    )
+    return U, valid, active
+
+
+def feasibility_tolerance(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor) -> torch.Tensor:
+    """Per-row slack [N, M] allowed in ``G u <= b``, scaled to the size of the row's terms."""
+    u_scale = u_des.abs().amax(-1, keepdim=True).clamp_min(1.0)
+    return FEASIBILITY_TOL * (1.0 + b.abs() + G.abs().sum(-1) * u_scale)
+
+
+def solve_active_set(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+    """Differentiable projection of u_des onto {G_S u = b_S}: u [N, 3] for active rows [N, 3] (-1 = none).
+
+    u = u_des - A^T (A A^T)^-1 (A u_des - b) with the padded rows of A zeroed and their Gram diagonal set to 1.
+    """
+    mask = active >= 0  # [N, 3]
+    idx = active.clamp_min(0)
+    A = torch.gather(G, 1, idx[..., None].expand(-1, -1, 3)) * mask[..., None]
+    bs = torch.gather(b, 1, idx) * mask
+    gram = A @ A.transpose(1, 2) + torch.diag_embed((~mask).to(G.dtype))
+    resid = (A @ u_des[:, :, None])[..., 0] - bs
+    lam = torch.linalg.solve(gram, resid[..., None])
+    return u_des - (A.transpose(1, 2) @ lam)[..., 0]
+
+
+def select_candidate(
+    G: torch.Tensor,
+    b: torch.Tensor,
+    u_des: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    exclusive_pairs: tuple[tuple[int, int], ...] = (),
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The enumeration itself, no autograd: (u [N, 3], feasible [N], active [N, 3]); see ``solve_qp_exact``.
+
+    Pure tensor code with static shapes, so it can be wrapped by ``torch.compile``.
+    """
+    U, valid, active_table = enumerate_candidates(G, b, u_des, lower, upper, exclusive_pairs)
+    ok = valid & (U >= lower[:, None] - FEASIBILITY_TOL * (1 + lower.abs()[:, None])).all(-1)
+    ok &= (U <= upper[:, None] + FEASIBILITY_TOL * (1 + upper.abs()[:, None])).all(-1)
+    tol = feasibility_tolerance(G, b, u_des)  # [N, M]
+    viol = U @ G.transpose(1, 2) - b[:, None, :]  # [N, K, M]
+    ok &= (viol <= tol[:, None, :]).all(-1)
+    obj = ((U - u_des[:, None, :]) ** 2).sum(-1)
+    obj = torch.where(ok, obj, torch.full_like(obj, float("inf")))
+    best = obj.argmin(-1)
+    feasible = ok.any(-1)
+    active = active_table[best]
+    active = torch.where(feasible[:, None], active, torch.full_like(active, -1))
+    u = torch.gather(U, 1, best[:, None, None].expand(-1, 1, 3))[:, 0]
+    return u, feasible, active
+
+
+def solve_qp_exact(
+    G: torch.Tensor,
+    b: torch.Tensor,
+    u_des: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    exclusive_pairs: tuple[tuple[int, int], ...] = (),
+    select=select_candidate,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Exact batched solve of  min ||u - u_des||^2  s.t.  G u <= b,  lower <= u <= upper.
+
+    States where clip(u_des, lower, upper) already satisfies every general row (most states, away from the
+    constraints) are answered by that clip, which is then the exact optimum; only the others go through the
+    enumeration (``select``, which may be a compiled ``select_candidate``).
+
+    Args:
+        G: [N, M, 3] float64 general rows. b: [N, M]. u_des: [N, 3]. lower, upper: [N, 3] bounds.
+        exclusive_pairs: general-row pairs that can never be active together (antiparallel rows).
+    Returns:
+        u [N, 3] (differentiable wrt G, b, bounds and u_des; meaningless where infeasible),
+        feasible [N] bool, active [N, 3] long: the chosen active set as ids of the ``stack_rows`` system
+        (-1 pad; all -1 for the clip candidate and where infeasible).
+    """
+    with torch.no_grad():
+        Gd, bd, ud, lo, hi = (t.detach() for t in (G, b, u_des, lower, upper))
+        clip = torch.minimum(torch.maximum(ud, lo), hi)
+        clip_ok = (clip >= lo - FEASIBILITY_TOL * (1 + lo.abs())).all(-1)
+        tol = feasibility_tolerance(Gd, bd, ud)
+        clip_ok &= ((Gd @ clip[:, :, None])[..., 0] - bd <= tol).all(-1)
+        u_fast = clip
+        feasible = clip_ok.clone()
+        active = torch.full_like(clip, -1, dtype=torch.long)
+        if not bool(clip_ok.all()):
+            idx = (~clip_ok).nonzero()[:, 0]
+            u_s, f_s, a_s = select(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], exclusive_pairs)
+            u_fast = u_fast.index_put((idx,), u_s)
+            feasible = feasible.index_put((idx,), f_s)
+            active = active.index_put((idx,), a_s)
+    tracked = (G, b, u_des, lower, upper)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tracked):
+        Gs, bs = stack_rows(G, b, lower, upper)
+        u = solve_active_set(Gs, bs, u_des, active)
+        # the clip candidate has no general row active: differentiate the clip itself
+        clip = torch.minimum(torch.maximum(u_des, lower), upper)
+        u = torch.where((active < 0).all(-1, keepdim=True), clip, u)
+    else:
+        u = u_fast
+    return u, feasible, active
+
+
+def solve_min_violation(
+    G: torch.Tensor,
+    b: torch.Tensor,
+    u_des: torch.Tensor,
+    weights: torch.Tensor,
+    u_max: float = 1.0,
+    penalty: float = 1e6,
+) -> torch.Tensor:
+    """Weighted least-violation control over the hard box, for problems with no feasible point.
+
+    Minimizes  ||u - u_des||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2  over |u_j| <= u_max. With the
+    large ``penalty`` this is, to within 1/penalty, the box point of least weighted squared violation, closest
+    to u_des among ties; ``weights`` [M] sets the priority (larger = violated last).
+
+    Exact by enumeration, like ``solve_qp_exact``: the objective is convex and C^1, so its minimizer is the
+    minimizer of one quadratic piece (rows in the penalized set P) on one face of the box (fixed coordinates
+    S); over the 2^M * 27 (P, S) pairs we solve each piece on its face and keep the box-feasible candidate with
+    the smallest true objective. Meant for the few infeasible states: cost 1728 3x3 solves each for M = 6.
+
+    Args:
+        G: [N, M, 3], b: [N, M], u_des: [N, 3], weights: [M] (positive). Returns u [N, 3], differentiable.
+    """
+    N, M, _ = G.shape
+    dev, dt = G.device, G.dtype
+    patterns = torch.tensor(list(itertools.product((0.0, 1.0), repeat=M)), dtype=dt, device=dev)  # [2^M, M]
+    faces = torch.tensor(list(itertools.product((0, 1, -1), repeat=3)), dtype=dt, device=dev)  # [27, 3]
+    w = weights.to(dt)
+    best = torch.empty(N, dtype=torch.long, device=dev)
+    with torch.no_grad():
+        Gd, bd, ud = G.detach(), b.detach(), u_des.detach()
+        # chunks keep the [chunk, 1728, M, 3] intermediates near 40 MB
+        chunk = max(1, _MIN_VIOLATION_CHUNK * 64 // 2**M)  # about 1728 x 128 candidates per chunk
+        for start in range(0, N, chunk):
+            sl = slice(start, start + chunk)
+            u = _min_violation_candidates(Gd[sl], bd[sl], ud[sl], w, patterns, faces, u_max, penalty)  # [n, C, 3]
+            inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+            excess = (u @ Gd[sl].transpose(1, 2) - bd[sl, None, :]).clamp_min(0.0)
+            obj = ((u - ud[sl, None, :]) ** 2).sum(-1) + penalty * (w * excess**2).sum(-1)
+            obj = torch.where(inside, obj, torch.full_like(obj, float("inf")))
+            best[sl] = obj.argmin(-1)
+        P = patterns[best // faces.shape[0]]
+        S = faces[best % faces.shape[0]]
+    return _min_violation_piece(G, b, u_des, w, P, S, u_max, penalty)
+
+
+def _piece_system(G, b, u_des, weights, P, S, u_max, penalty):
+    """The linear system H u = rhs of the pieces (P [C, M], S [C, 3]) for each state: H [N, C, 3, 3], rhs [N, C, 3].
+
+    H = I + penalty sum_{i in P} w_i a_i a_i^T, rhs = u_des + penalty sum_{i in P} w_i b_i a_i; the rows of the
+    fixed coordinates (S != 0) are replaced by the identity row and the bound.
+    """
+    N, M, _ = G.shape
+    wP = penalty * weights * P  # [C, M]
+    outer = (G[:, :, :, None] * G[:, :, None, :]).reshape(N, M, 9)
+    H = torch.eye(3, dtype=G.dtype, device=G.device).reshape(9) + torch.einsum("cm,nmk->nck", wP, outer)
+    H = H.reshape(N, -1, 3, 3)
+    rhs = u_des[:, None, :] + torch.einsum("cm,nmk->nck", wP, G * b[..., None])
+    fixed = S != 0  # [C, 3]
+    eye = torch.eye(3, dtype=G.dtype, device=G.device)
+    H = torch.where(fixed[None, :, :, None], eye.expand(fixed.shape[0], 3, 3)[None], H)
+    rhs = torch.where(fixed[None], (S * u_max)[None], rhs)
+    return H, rhs
+
+
+def _solve3(H: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """x with H x = rhs for [..., 3, 3] systems, by Cramer's rule (no per-matrix LAPACK call)."""
+    h0, h1, h2 = H.unbind(-2)
+    c0 = torch.linalg.cross(h1, h2, dim=-1)
+    c1 = torch.linalg.cross(h2, h0, dim=-1)
+    c2 = torch.linalg.cross(h0, h1, dim=-1)
+    det = (h0 * c0).sum(-1, keepdim=True)
+    return (rhs[..., 0:1] * c0 + rhs[..., 1:2] * c1 + rhs[..., 2:3] * c2) / det
+
+
+def _min_violation_candidates(G, b, u_des, weights, patterns, faces, u_max, penalty):
+    P = patterns.repeat_interleave(faces.shape[0], 0)  # [C, M]
+    S = faces.repeat(patterns.shape[0], 1)  # [C, 3]
+    H, rhs = _piece_system(G, b, u_des, weights, P, S, u_max, penalty)
+    return _solve3(H, rhs)  # [N, C, 3]
+
+
+def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
+    """The chosen piece per state (P [N, M], S [N, 3]), differentiable."""
+    wP = penalty * weights * P  # [N, M]
+    Gw = G * wP[..., None]
+    H = torch.eye(3, dtype=G.dtype, device=G.device) + Gw.transpose(-1, -2) @ G
+    rhs = u_des + (Gw * b[..., None]).sum(-2)
+    fixed = S != 0
+    H = torch.where(fixed[..., None], torch.eye(3, dtype=G.dtype, device=G.device).expand_as(H), H)
+    rhs = torch.where(fixed, S * u_max, rhs)
+    return torch.linalg.solve(H, rhs[..., None])[..., 0]
+
+
+def solve_qp_qpth(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, max_iter: int = 20):
+    """The same QP by qpth's batched primal-dual interior point method (optional backend).
+
+    qpth is imported here, not at module import: it is an optional dependency (see README, extra ``qp``).
+    Returns u [N, 3] and feasible [N] (a posteriori: all rows hold to 1e-6 at qpth's answer). qpth does not
+    certify its answers: in our measurements ~0.05 % of random problems stall (see benchmarks/rta_throughput.py).
+    """
+    try:
+        from qpth.qp import QPFunction, QPSolvers
+    except ImportError as err:  # pragma: no cover - depends on the install
+        raise ImportError(
+            "solver='qpth' needs qpth: pip install --no-deps qpth==0.0.18 && pip install cvxpy"
+        ) from err
+    N = G.shape[0]
+    Q = 2.0 * torch.eye(3, dtype=G.dtype, device=G.device).expand(N, 3, 3)
+    e = torch.empty(0, dtype=G.dtype, device=G.device)
+    u = QPFunction(verbose=-1, maxIter=max_iter, solver=QPSolvers.PDIPM_BATCHED)(Q, -2.0 * u_des, G, b, e, e)
+    resid = (G @ u.detach()[:, :, None])[..., 0] - b.detach()
+    return u, (resid <= 1e-6 * (1 + b.detach().abs())).all(-1)

@@ -1,0 +1,131 @@
+"""Closed-loop safety of the RTA filter with exact ZOH propagation (``inspection.dynamics.step``).
+
+Controllers: the LQR of experiment 2, max thrust toward the chief, uniform random thrust; start states from
+SPEC §5 (sampled here independently of the env). Safe means no sample with |p| < 10 m or |v_i| > 1 m/s
+beyond 1e-6. The full check (1000 episodes of 2000 s each at dt = 0.2 s) is marked slow; the default suite
+runs a short version. At dt = 10 s the continuous-time filter leaks; ``discrete_dt`` closes it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+import torch
+
+from inspection.controllers import lqr_control, random_control, toward_chief_control
+from inspection.dynamics import step
+from inspection.rta import InspectionRTA, barrier_values
+
+F64 = torch.float64
+BIAS = torch.tensor([0.0, -1e-3, -1e-3, -1e-3, -1e-3, -1e-3], dtype=F64)
+TOL = 1e-6
+
+
+def start_states(n: int, seed: int) -> torch.Tensor:
+    """SPEC §5: r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle;
+    states with a negative CBF (with bias) are redrawn."""
+    g = torch.Generator().manual_seed(seed)
+    rand = lambda *s: torch.rand(*s, dtype=F64, generator=g)  # noqa: E731
+
+    def direction(m):
+        az, el = 2 * math.pi * rand(m), math.pi * (rand(m) - 0.5)
+        return torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], -1)
+
+    out = torch.empty(0, 6, dtype=F64)
+    while out.shape[0] < n:
+        m = 2 * n
+        s = torch.cat([(50 + 50 * rand(m))[:, None] * direction(m), (0.3 * rand(m))[:, None] * direction(m)], -1)
+        out = torch.cat([out, s[((barrier_values(s) + BIAS) >= 0).all(-1)]])
+    return out[:n]
+
+
+CONTROLLERS = {
+    "lqr": lambda s, g: lqr_control(s),
+    "toward_chief": lambda s, g: toward_chief_control(s),
+    "random": lambda s, g: random_control(s, generator=g),
+}
+
+
+def run(controller: str, episodes: int, duration: float, dt: float, rta: InspectionRTA | None, seed: int = 0):
+    """Simulate; returns dict with the number of violating samples and episodes, min distance, max speed."""
+    g = torch.Generator().manual_seed(seed + 1)
+    s = start_states(episodes, seed)
+    ctrl = CONTROLLERS[controller]
+    bad_samples = 0
+    bad_episode = torch.zeros(episodes, dtype=torch.bool)
+    d_min = torch.full((episodes,), float("inf"), dtype=F64)
+    v_max = torch.zeros(episodes, dtype=F64)
+    infeasible = 0
+    for _ in range(round(duration / dt)):
+        u = ctrl(s, g)
+        if rta is None:
+            u = u.clamp(-1, 1)
+        else:
+            out = rta(s, u)
+            u = out["action"]
+            infeasible += int(out["infeasible"].sum())
+        s = step(s, u, dt)
+        d = s[:, :3].norm(dim=-1)
+        v = s[:, 3:].abs().amax(-1)
+        bad = (d < 10 - TOL) | (v > 1 + TOL)
+        bad_samples += int(bad.sum())
+        bad_episode |= bad
+        d_min = torch.minimum(d_min, d)
+        v_max = torch.maximum(v_max, v)
+    return {
+        "violating_samples": bad_samples,
+        "violating_episodes": int(bad_episode.sum()),
+        "min_distance": d_min.min().item(),
+        "max_axis_speed": v_max.max().item(),
+        "infeasible": infeasible,
+    }
+
+
+@pytest.mark.parametrize("controller", list(CONTROLLERS))
+def test_safe_at_lab_period_short(controller):
+    """64 episodes of 300 s at dt = 0.2 s: no violation."""
+    torch.set_num_threads(1)
+    res = run(controller, episodes=64, duration=300.0, dt=0.2, rta=InspectionRTA())
+    assert res["violating_samples"] == 0, res
+
+
+def test_unfiltered_controllers_do_collide():
+    """The check above means something: without RTA the LQR and the toward-chief controller crash."""
+    for controller in ("lqr", "toward_chief"):
+        res = run(controller, episodes=16, duration=600.0, dt=1.0, rta=None)
+        assert res["min_distance"] < 10, (controller, res)
+
+
+@pytest.mark.parametrize("controller", ["lqr", "toward_chief"])
+def test_discrete_rows_close_the_leak_at_dt10(controller):
+    """At the training step (dt = 10 s): the continuous-time filter leaks, the discrete option does not."""
+    torch.set_num_threads(1)
+    leak = run(controller, episodes=32, duration=2000.0, dt=10.0, rta=InspectionRTA())
+    fixed = run(controller, episodes=32, duration=2000.0, dt=10.0, rta=InspectionRTA(discrete_dt=10.0))
+    assert fixed["violating_samples"] == 0, fixed
+    assert leak["violating_samples"] > fixed["violating_samples"], leak
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", list(CONTROLLERS))
+def test_safe_at_lab_period_full(controller):
+    """The issue's check: 1000 episodes of 2000 s each at dt = 0.2 s (10^4 filtered steps of 1000 states)."""
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    res = run(controller, episodes=1000, duration=2000.0, dt=0.2, rta=InspectionRTA())
+    print(f"{controller}: {res}, {time.perf_counter() - t0:.0f} s")
+    assert res["violating_samples"] == 0, res
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", list(CONTROLLERS))
+def test_leak_at_dt10_full(controller):
+    """1000 episodes of 2000 s at dt = 10 s, continuous-time rows vs discrete rows."""
+    torch.set_num_threads(1)
+    leak = run(controller, episodes=1000, duration=2000.0, dt=10.0, rta=InspectionRTA())
+    fixed = run(controller, episodes=1000, duration=2000.0, dt=10.0, rta=InspectionRTA(discrete_dt=10.0))
+    print(f"{controller}: continuous {leak}; discrete {fixed}")
+    assert fixed["violating_samples"] == 0, fixed
+    assert fixed["violating_samples"] <= leak["violating_samples"]
