@@ -1,0 +1,7 @@
+# InspectionEnv keywords, the reference's option (SPEC §5): adaptive delta-v penalty, +1/-1 success/crash.
+reward: act3
+illumination: true
+crash_radius: 15.0     # m
+max_distance: 800.0    # m
+max_steps: 1223
+dt: 10.0               # s

@@ -1,0 +1,33 @@
+# PPO training of one NNC (SPEC §7): python -m inspection.train +obs=all seed=3
+# The obs group is chosen with +obs=none | +obs=all (not in the defaults list, so `+` appends it).
+defaults:
+  - env: paper        # paper | act3
+  - rta: "off"        # off | on (training with the safety filter in the loop)
+  - ppo: paper        # paper (Table 2) | fast
+  - override hydra/launcher: basic   # basic | joblib | submitit_slurm | slurm (conf/hydra/launcher/slurm.yaml)
+  - _self_
+
+seed: 0               # integer >= 0: network init, env starts, action noise
+device: auto          # auto (cuda when available, else cpu) | cpu | cuda | cuda:N
+num_threads: 1        # torch CPU threads (one per job when sweeping on few cores)
+
+train:
+  total_steps: ${ppo.total_steps}   # env steps; rounded up to whole batches
+  checkpoint_every: 50              # iterations between checkpoints (and one at the end)
+  keep_checkpoints: false           # also keep checkpoints/step_<N>.pt beside last.pt
+  eval_episodes: 20                 # deterministic episodes at the end (0: skip)
+  eval_seed: 12345                  # env seed of that evaluation (the same for every run)
+  resume: null                      # a run folder to continue from its last checkpoint
+  stop_after_iterations: null       # stop (as if killed) after this many iterations in this process
+  progress: true                    # tqdm progress bar
+
+hydra:
+  run:
+    dir: outputs/train/${now:%Y-%m-%d}/${now:%H-%M-%S}_${hydra.job.override_dirname}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    config:
+      override_dirname:
+        exclude_keys: [train.resume, train.progress, num_threads, device]

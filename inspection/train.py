@@ -1,0 +1,473 @@
+"""PPO training of one inspection NNC (SPEC §7), a Hydra entry point.
+
+Usage::
+
+    python -m inspection.train +obs=all seed=3                      # the paper preset (Table 2), 5e6 steps
+    python -m inspection.train +obs=none ppo=fast                   # the fast preset
+    python -m inspection.train +obs=all train.total_steps=30000     # a smaller budget
+    python -m inspection.train +obs=all env=act3 rta=on device=cuda
+    python -m inspection.train train.resume=outputs/train/<date>/<run>   # continue a killed run
+    python -m inspection.train -m +obs=none,all seed=0,1            # a sweep, one job after the other
+    python -m inspection.train -m hydra/launcher=joblib hydra.launcher.n_jobs=2 +obs=none,all seed=0,1
+    python -m inspection.train -m hydra/launcher=local2 ...          # the same: conf/hydra/launcher/local2.yaml
+    python -m inspection.train -m hydra/launcher=slurm hydra.launcher.partition=<p> +obs=none,all seed='range(10)'
+
+The algorithm is torchrl's ``ClipPPOLoss`` (clip 0.3, standardized advantages, no entropy bonus) with
+RLlib's additions, as the paper's RLlib PPO has them:
+- an adaptive KL penalty ``kl_coeff · KL(π_old ‖ π)`` (analytic, diagonal Gaussians) added to the loss;
+  ``kl_coeff`` ×1.5 when the iteration's mean KL > 2·target and ×0.5 when it is < target/2;
+- the value loss ``min((V − V_target)², value_clip)`` per sample (RLlib's ``vf_clip_param``), or with
+  ``ppo.value_clip_style=ppo2`` torchrl's ``clip_value`` (clipping the change of V instead).
+One iteration: collect ``batch_size`` steps from ``num_envs`` envs, GAE(γ, λ) with the old critic, then
+``epochs`` passes of minibatch Adam steps over the batch.
+
+TensorBoard, in the run folder (global step = env steps collected):
+- ``episode/{reward, return, num_inspected, delta_v, success, crash, out_of_bounds, length, count}``: means
+  over the episodes that ended in the iteration's batch (``reward`` = 0.1·n_p − 0.1·ΔV of SPEC §5;
+  ``return`` = the env's own reward sum, different only with ``env=act3``; ``count`` = how many ended);
+- ``loss/{objective, critic, kl_penalty, entropy, total}`` (means over the iteration's minibatches);
+- ``train/{kl, kl_coeff, clip_fraction, explained_variance, value_clip_fraction, learning_rate,
+  action_std, entropy, grad_norm}`` (``kl`` the mean analytic KL(π_old ‖ π) of the iteration's minibatches,
+  ``kl_coeff`` the coefficient used in the iteration, ``explained_variance`` of the collecting critic on
+  the GAE targets, ``value_clip_fraction`` the share of samples whose value loss was clipped,
+  ``action_std`` the policy's mean std in N, ``grad_norm`` before clipping);
+- ``perf/{env_steps_per_s, steps_per_s, collect_s, update_s}`` (collection only; whole iterations);
+- ``eval/{reward, num_inspected, delta_v, success, crash, length, ...}`` once at the end (deterministic);
+- hparams (obs, seed, presets, rta, batch, lr, ...) for TensorBoard's HPARAMS tab, and the config as text.
+
+Checkpoint ``<run>/checkpoints/last.pt`` (atomic; every ``train.checkpoint_every`` iterations and at the
+end; read with ``torch.load(weights_only=True)``, see :func:`inspection.policy.load_checkpoint`): a dict with
+``format`` ("inspection-ppo"), ``version``, ``obs``, ``sun_angle_obs``, ``observation_scale`` [6|11],
+``hidden``, ``state_dict`` (the actor MLP: observation -> mean, log-std), ``value`` (critic MLP),
+``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``,
+``env_kwargs``, ``rta`` (filter options or None), ``config`` (resolved, plain dict), ``choices`` (the
+config group choices), ``rng`` (torch, cuda and env generator states), ``env_state`` (act3 Δv scale).
+A resumed run starts fresh episodes (in-flight ones are lost) and goes on into the same folder.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from torch.distributions import kl_divergence
+from torch.utils.tensorboard import SummaryWriter
+from torch.utils.tensorboard.summary import hparams
+from torchrl.collectors import Collector
+from torchrl.modules import IndependentNormal
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from tqdm import tqdm
+
+from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
+from inspection.policy import (
+    CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, HIDDEN, DeterministicPolicy, evaluate, load_checkpoint,
+    make_env, policy_network, rta_options, save_checkpoint, stochastic_actor, summarize, value_network,
+    value_operator,
+)
+from inspection.transforms import observation_scale
+
+log = logging.getLogger(__name__)
+
+# What a resumed run may change; everything else comes from its checkpoint.
+RESUME_OVERRIDABLE = (
+    "train.resume", "train.total_steps", "train.stop_after_iterations", "train.checkpoint_every",
+    "train.keep_checkpoints", "train.eval_episodes", "train.progress", "num_threads", "device",
+)
+EVAL_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "out_of_bounds", "length")
+
+
+class ConfigError(ValueError):
+    """A config value that training cannot start with."""
+
+
+# ------------------------------------------------------------------ config
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda when available, else cpu; ``cuda[:N]`` must be available."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as error:
+        raise ConfigError(f"device must be auto, cpu, cuda or cuda:N, got {name!r}") from error
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={name!r} but CUDA is not available here; use device=cpu or device=auto")
+    _require(device.type in ("cpu", "cuda"), f"device must be auto, cpu, cuda or cuda:N, got {name!r}")
+    return device
+
+
+def validate(cfg: DictConfig) -> None:
+    """Every check that can fail before training starts, with the offending value in the message."""
+    if "obs" not in cfg:
+        raise ConfigError(
+            "choose the observation variant: add +obs=all (all sensors, 11 inputs) or +obs=none (no sensors, 6 inputs)"
+        )
+    _require(cfg.obs.variant in OBS_VARIANTS, f"obs.variant must be one of {list(OBS_VARIANTS)}, got {cfg.obs.variant!r}")
+    _require(cfg.obs.sun_angle_obs in SUN_ANGLE_OBS,
+             f"obs.sun_angle_obs must be one of {list(SUN_ANGLE_OBS)}, got {cfg.obs.sun_angle_obs!r}")
+    _require(_is_int(cfg.seed) and 0 <= cfg.seed < 2**31, f"seed must be an integer in [0, 2**31), got {cfg.seed!r}")
+    _require(_is_int(cfg.num_threads) and cfg.num_threads >= 1, f"num_threads must be an integer >= 1, got {cfg.num_threads!r}")
+    resolve_device(cfg.device)
+
+    ppo = cfg.ppo
+    for key in ("num_envs", "batch_size", "minibatch_size", "epochs", "total_steps"):
+        _require(_is_int(ppo[key]) and ppo[key] >= 1, f"ppo.{key} must be an integer >= 1, got {ppo[key]!r}")
+    _require(ppo.batch_size % ppo.minibatch_size == 0,
+             f"ppo.batch_size ({ppo.batch_size}) must be a multiple of ppo.minibatch_size ({ppo.minibatch_size})")
+    _require(ppo.batch_size % ppo.num_envs == 0,
+             f"ppo.batch_size ({ppo.batch_size}) must be a multiple of ppo.num_envs ({ppo.num_envs})")
+    _require(_is_number(ppo.lr) and ppo.lr > 0, f"ppo.lr must be a positive number, got {ppo.lr!r}")
+    _require(_is_number(ppo.gamma) and 0 < ppo.gamma <= 1, f"ppo.gamma must be in (0, 1], got {ppo.gamma!r}")
+    _require(_is_number(ppo.gae_lambda) and 0 <= ppo.gae_lambda <= 1, f"ppo.gae_lambda must be in [0, 1], got {ppo.gae_lambda!r}")
+    _require(_is_number(ppo.clip_epsilon) and ppo.clip_epsilon > 0, f"ppo.clip_epsilon must be > 0, got {ppo.clip_epsilon!r}")
+    for key in ("critic_coeff", "entropy_coeff", "kl_coeff"):
+        _require(_is_number(ppo[key]) and ppo[key] >= 0, f"ppo.{key} must be a number >= 0, got {ppo[key]!r}")
+    _require(_is_number(ppo.kl_target) and ppo.kl_target > 0, f"ppo.kl_target must be > 0, got {ppo.kl_target!r}")
+    _require(_is_number(ppo.init_log_std), f"ppo.init_log_std must be a number, got {ppo.init_log_std!r}")
+    _require(ppo.value_clip is None or (_is_number(ppo.value_clip) and ppo.value_clip > 0),
+             f"ppo.value_clip must be null or > 0, got {ppo.value_clip!r}")
+    _require(ppo.value_clip_style in ("rllib", "ppo2"),
+             f"ppo.value_clip_style must be one of ['rllib', 'ppo2'], got {ppo.value_clip_style!r}")
+    _require(ppo.max_grad_norm is None or (_is_number(ppo.max_grad_norm) and ppo.max_grad_norm > 0),
+             f"ppo.max_grad_norm must be null or > 0, got {ppo.max_grad_norm!r}")
+
+    train = cfg.train
+    _require(_is_int(train.total_steps) and train.total_steps >= 1,
+             f"train.total_steps must be an integer >= 1, got {train.total_steps!r}")
+    _require(_is_int(train.checkpoint_every) and train.checkpoint_every >= 1,
+             f"train.checkpoint_every must be an integer >= 1, got {train.checkpoint_every!r}")
+    _require(_is_int(train.eval_episodes) and train.eval_episodes >= 0,
+             f"train.eval_episodes must be an integer >= 0, got {train.eval_episodes!r}")
+    _require(_is_int(train.eval_seed) and train.eval_seed >= 0, f"train.eval_seed must be an integer >= 0, got {train.eval_seed!r}")
+    _require(train.stop_after_iterations is None or (_is_int(train.stop_after_iterations) and train.stop_after_iterations >= 1),
+             f"train.stop_after_iterations must be null or an integer >= 1, got {train.stop_after_iterations!r}")
+    _require("enabled" in cfg.rta and isinstance(cfg.rta.enabled, bool),
+             f"the rta group needs enabled: true | false, got {OmegaConf.to_container(cfg.rta)}")
+
+
+def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> DictConfig:
+    """The checkpoint's config with the few command-line overrides a resumed run may change."""
+    allowed = set(RESUME_OVERRIDABLE)
+    given = []
+    for override in overrides:
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key not in allowed:
+            raise ConfigError(
+                f"train.resume continues a run with the config of its checkpoint; only {sorted(allowed)} may be "
+                f"given, got {override!r}"
+            )
+        given.append(key)
+    # keys newer than the checkpoint keep this command's defaults; the checkpoint wins everywhere else
+    resumed = OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), checkpoint["config"])
+    for key in given:
+        OmegaConf.update(resumed, key, OmegaConf.select(cfg, key), merge=False)
+    OmegaConf.set_struct(resumed, True)
+    return resumed
+
+
+# ------------------------------------------------------------------ helpers
+def update_kl_coeff(kl_coeff: float, kl: float, target: float) -> float:
+    """RLlib's adaptive KL coefficient."""
+    if kl > 2.0 * target:
+        return kl_coeff * 1.5
+    if kl < 0.5 * target:
+        return kl_coeff * 0.5
+    return kl_coeff
+
+
+def finished_episodes(data) -> dict[str, torch.Tensor]:
+    """SPEC §5 metrics of the episodes that ended in a collected batch [B, T] (each [n_ended])."""
+    done = data["next", "done"].squeeze(-1)
+    ended = data["next"][done]
+    num_inspected = ended["num_inspected"].squeeze(-1).double()
+    delta_v = ended["episode_delta_v"].squeeze(-1)
+    return {
+        "reward": 0.1 * num_inspected - 0.1 * delta_v,
+        "return": ended["episode_reward"].squeeze(-1),
+        "num_inspected": num_inspected,
+        "delta_v": delta_v,
+        "success": ended["success"].squeeze(-1).double(),
+        "crash": ended["crash"].squeeze(-1).double(),
+        "out_of_bounds": ended["out_of_bounds"].squeeze(-1).double(),
+        "length": ended["step_count"].squeeze(-1).double(),
+    }
+
+
+def explained_variance(target: torch.Tensor, prediction: torch.Tensor) -> float:
+    total = target.var(correction=0)
+    return (1.0 - (target - prediction).var(correction=0) / total).item() if total > 0 else float("nan")
+
+
+def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
+    """The run's hparams for TensorBoard's HPARAMS tab; the metrics are the eval/* and episode/* scalars."""
+    ppo = cfg.ppo
+    values = {
+        "obs": cfg.obs.variant, "seed": cfg.seed, "ppo": choices.get("ppo", "?"), "env": choices.get("env", "?"),
+        "rta": bool(cfg.rta.enabled), "reward": cfg.env.reward, "num_envs": ppo.num_envs,
+        "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size, "epochs": ppo.epochs, "lr": ppo.lr,
+        "total_steps": cfg.train.total_steps, "device": str(device), "sun_angle_obs": cfg.obs.sun_angle_obs,
+    }
+    metrics = {f"eval/{key}": 0.0 for key in EVAL_TAGS} | {"episode/reward": 0.0, "episode/success": 0.0}
+    experiment, session_start, _ = hparams(values, metrics)
+    writer.file_writer.add_summary(experiment)
+    writer.file_writer.add_summary(session_start)
+
+
+def rng_state(env) -> dict:
+    state = {"torch": torch.get_rng_state(), "env": env.base_env.rng.get_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(env, state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    env.base_env.rng.set_state(state["env"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# -------------------------------------------------------------------- train
+def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
+    """Train with a validated config, writing events and checkpoints into ``run_dir``; returns a summary."""
+    started = time.perf_counter()
+    ppo, choices = cfg.ppo, dict(choices or {})
+    obs, sun_angle_obs, seed = cfg.obs.variant, cfg.obs.sun_angle_obs, cfg.seed
+    num_envs, batch_size, minibatch_size, epochs = ppo.num_envs, ppo.batch_size, ppo.minibatch_size, ppo.epochs
+    num_iterations = math.ceil(cfg.train.total_steps / batch_size)
+    total_steps = num_iterations * batch_size
+    env_kwargs = OmegaConf.to_container(cfg.env, resolve=True)
+    rta = rta_options(OmegaConf.to_container(cfg.rta, resolve=True))
+    config = OmegaConf.to_container(cfg, resolve=True)
+    torch.set_num_threads(cfg.num_threads)
+    device = resolve_device(cfg.device)
+
+    # ---- env, networks, loss
+    torch.manual_seed(seed)
+    env = make_env(obs, num_envs, env=env_kwargs, rta=rta, sun_angle_obs=sun_angle_obs, device=device, seed=seed)
+    actor_net = policy_network(obs, init_log_std=ppo.init_log_std).to(device)
+    value_net = value_network(obs).to(device)
+    actor, critic = stochastic_actor(actor_net, env.action_spec), value_operator(value_net)
+    rllib_value_clip = ppo.value_clip if ppo.value_clip_style == "rllib" else None
+    loss_module = ClipPPOLoss(
+        actor, critic,
+        clip_epsilon=ppo.clip_epsilon,
+        entropy_bonus=ppo.entropy_coeff > 0,
+        entropy_coeff=ppo.entropy_coeff if ppo.entropy_coeff > 0 else None,
+        critic_coeff=ppo.critic_coeff,
+        loss_critic_type="l2",
+        normalize_advantage=ppo.normalize_advantage,
+        clip_value=ppo.value_clip if ppo.value_clip_style == "ppo2" else None,
+        reduction="none",  # per-sample losses, so that the RLlib value clip can act on each sample
+    )
+    gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
+    parameters = list(actor_net.parameters()) + list(value_net.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=ppo.lr)
+    kl_coeff, collected, iteration = float(ppo.kl_coeff), 0, 0
+
+    if checkpoint is not None:
+        actor_net.load_state_dict(checkpoint["state_dict"])
+        value_net.load_state_dict(checkpoint["value"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        kl_coeff, collected, iteration = checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"]
+        set_rng_state(env, checkpoint["rng"])
+        env.base_env.delta_v_scale.copy_(checkpoint["env_state"]["delta_v_scale"])
+        log.info("resuming %s at iteration %d, %d of %d steps", run_dir, iteration, collected, total_steps)
+    start_iteration, start_collected = iteration, collected
+
+    def write_checkpoint(finished: bool) -> None:
+        state = {
+            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "obs": obs, "sun_angle_obs": sun_angle_obs, "observation_scale": observation_scale(obs, sun_angle_obs),
+            "hidden": list(HIDDEN), "state_dict": actor_net.state_dict(), "value": value_net.state_dict(),
+            "optimizer": optimizer.state_dict(), "kl_coeff": kl_coeff, "collected_steps": collected,
+            "iteration": iteration, "total_steps": total_steps, "finished": finished,
+            "env_kwargs": env_kwargs, "rta": rta, "config": config, "choices": choices,
+            "rng": rng_state(env), "env_state": {"delta_v_scale": env.base_env.delta_v_scale.clone()},
+        }
+        save_checkpoint(run_dir / "checkpoints" / CHECKPOINT_NAME, state)
+        if cfg.train.keep_checkpoints:
+            save_checkpoint(run_dir / "checkpoints" / f"step_{collected:09d}.pt", state)
+
+    # ---- logging
+    # on resume, hide what the killed process logged after its last checkpoint
+    writer = SummaryWriter(str(run_dir), purge_step=collected + 1 if checkpoint is not None else None)
+    if checkpoint is None:
+        write_hparams(writer, cfg, choices, device)
+        writer.add_text("config", f"```\n{OmegaConf.to_yaml(cfg)}\n```")
+    progress = tqdm(total=total_steps, initial=collected, unit="step", unit_scale=True, dynamic_ncols=True,
+                    disable=not cfg.train.progress, desc=f"obs={obs} seed={seed}")
+    log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", run_dir, obs, seed,
+             choices.get("ppo", "?"), "on" if rta is not None else "off", num_iterations, batch_size, device,
+             torch.get_num_threads())
+
+    # ---- the loop
+    remaining = num_iterations - iteration
+    stop_after = cfg.train.stop_after_iterations
+    first_iteration, stopped = None, False
+    collector = None
+    if remaining > 0:
+        collector = Collector(env, actor, frames_per_batch=batch_size, total_frames=remaining * batch_size, device=device)
+    tick = time.perf_counter()
+    for data in collector or []:
+        collect_s = time.perf_counter() - tick
+        iteration += 1
+        collected += data.numel()
+        episodes = finished_episodes(data)
+
+        # advantages with the critic that collected the batch
+        with torch.no_grad():
+            gae(data)
+        flat = data.reshape(-1)
+        stats = defaultdict(list)
+        for _ in range(epochs):
+            for index in torch.randperm(batch_size, device=device).split(minibatch_size):
+                minibatch = flat[index]
+                out = loss_module(minibatch)
+                dist = actor.get_dist(minibatch.select("observation"))
+                old_dist = IndependentNormal(minibatch["loc"], minibatch["scale"], tanh_loc=False)
+                kl = kl_divergence(old_dist, dist).mean()
+                objective = out["loss_objective"].mean()
+                critic_loss = out["loss_critic"]
+                if rllib_value_clip is not None:
+                    stats["value_clip_fraction"].append((critic_loss > rllib_value_clip * ppo.critic_coeff).float().mean())
+                    critic_loss = critic_loss.clamp(max=rllib_value_clip * ppo.critic_coeff)
+                elif "value_clip_fraction" in out.keys():
+                    stats["value_clip_fraction"].append(out["value_clip_fraction"])
+                critic_loss = critic_loss.mean()
+                loss = objective + critic_loss + kl_coeff * kl
+                if "loss_entropy" in out.keys():
+                    loss = loss + out["loss_entropy"].mean()
+                    stats["entropy_loss"].append(out["loss_entropy"].mean().detach())
+
+                optimizer.zero_grad()
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(parameters, ppo.max_grad_norm or float("inf"))
+                optimizer.step()
+
+                stats["objective"].append(objective.detach())
+                stats["critic"].append(critic_loss.detach())
+                stats["kl"].append(kl.detach())
+                stats["total"].append(loss.detach())
+                stats["clip_fraction"].append(out["clip_fraction"].detach())
+                stats["entropy"].append(dist.entropy().mean().detach())
+                stats["grad_norm"].append(grad_norm.detach())
+        means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
+        update_s = time.perf_counter() - tick - collect_s
+
+        # ---- log the iteration
+        step = collected
+        if episodes["reward"].numel():
+            for key, value in episodes.items():
+                writer.add_scalar(f"episode/{key}", value.mean().item(), step)
+            writer.add_scalar("episode/count", episodes["reward"].numel(), step)
+        writer.add_scalar("loss/objective", means["objective"], step)
+        writer.add_scalar("loss/critic", means["critic"], step)
+        writer.add_scalar("loss/kl_penalty", kl_coeff * means["kl"], step)
+        writer.add_scalar("loss/entropy", means.get("entropy_loss", 0.0), step)
+        writer.add_scalar("loss/total", means["total"], step)
+        writer.add_scalar("train/kl", means["kl"], step)
+        writer.add_scalar("train/kl_coeff", kl_coeff, step)
+        writer.add_scalar("train/clip_fraction", means["clip_fraction"], step)
+        writer.add_scalar("train/explained_variance", explained_variance(flat["value_target"], flat["state_value"]), step)
+        if "value_clip_fraction" in means:
+            writer.add_scalar("train/value_clip_fraction", means["value_clip_fraction"], step)
+        writer.add_scalar("train/learning_rate", optimizer.param_groups[0]["lr"], step)
+        writer.add_scalar("train/action_std", flat["scale"].mean().item(), step)
+        writer.add_scalar("train/entropy", means["entropy"], step)
+        writer.add_scalar("train/grad_norm", means["grad_norm"], step)
+        writer.add_scalar("perf/env_steps_per_s", data.numel() / collect_s, step)
+        writer.add_scalar("perf/steps_per_s", data.numel() / (collect_s + update_s), step)
+        writer.add_scalar("perf/collect_s", collect_s, step)
+        writer.add_scalar("perf/update_s", update_s, step)
+        if first_iteration is None:
+            first_iteration = {"iteration": iteration, **means}
+
+        kl_coeff = update_kl_coeff(kl_coeff, means["kl"], ppo.kl_target)
+        progress.update(data.numel())
+        if episodes["reward"].numel():
+            progress.set_postfix(reward=f"{episodes['reward'].mean():.2f}", n_p=f"{episodes['num_inspected'].mean():.1f}",
+                                 dv=f"{episodes['delta_v'].mean():.1f}", kl=f"{means['kl']:.4f}", refresh=False)
+        if iteration % cfg.train.checkpoint_every == 0 and iteration < num_iterations:
+            write_checkpoint(finished=False)
+        if stop_after is not None and iteration - start_iteration >= stop_after \
+                and iteration < num_iterations:
+            stopped = True
+            break
+        tick = time.perf_counter()
+    if collector is not None:
+        collector.shutdown()
+    progress.close()
+    wall_s = time.perf_counter() - started
+    summary = {"run_dir": str(run_dir), "collected_steps": collected, "total_steps": total_steps,
+               "iteration": iteration, "wall_time_s": wall_s, "first_iteration": first_iteration,
+               "stopped": stopped, "eval": None}
+    if stopped:
+        log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; "
+                 "continue with train.resume=%s", iteration, stop_after, collected, total_steps, run_dir)
+        writer.close()
+        return summary
+    write_checkpoint(finished=True)
+
+    # ---- deterministic evaluation
+    steps_here = collected - start_collected
+    message = f"done: {collected} steps, {iteration} iterations; {steps_here} steps in {wall_s:.1f} s here ({steps_here / wall_s:.0f} steps/s)"
+    if cfg.train.eval_episodes > 0:
+        eval_env = make_env(obs, cfg.train.eval_episodes, env=env_kwargs, rta=rta, sun_angle_obs=sun_angle_obs,
+                            device=device, seed=cfg.train.eval_seed)
+        policy = DeterministicPolicy(actor_net, obs, sun_angle_obs)
+        result = summarize(evaluate(policy, eval_env))
+        for key in EVAL_TAGS:
+            writer.add_scalar(f"eval/{key}", result[key], collected)
+        summary["eval"] = result
+        message += (
+            f"; deterministic eval over {cfg.train.eval_episodes} episodes: reward {result['reward']:.2f} ± "
+            f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± {result['num_inspected_std']:.1f}, "
+            f"ΔV {result['delta_v']:.1f} ± {result['delta_v_std']:.1f} m/s, success {100 * result['success']:.0f} %"
+        )
+    writer.close()
+    log.info(message)
+    return summary
+
+
+# An absolute path: works for `python -m inspection.train` and for callers that import main().
+CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
+def main(cfg: DictConfig) -> dict:
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
+    choices = {key: value for key, value in hydra_cfg.runtime.choices.items() if not key.startswith("hydra")}
+    checkpoint = None
+    if cfg.train.resume is not None:
+        checkpoint = load_checkpoint(cfg.train.resume)
+        cfg = resumed_config(cfg, checkpoint, list(hydra_cfg.overrides.task))
+        run_dir = Path(checkpoint["path"]).resolve().parent.parent
+        choices = checkpoint["choices"]
+    validate(cfg)
+    return train(cfg, run_dir, checkpoint, choices)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,341 @@
+"""PPO training through its real Hydra entry point (``python -m inspection.train``), checkpoints, load_policy."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from inspection.policy import (
+    CHECKPOINT_NAME, DeterministicPolicy, evaluate, load_checkpoint, load_policy, make_env, save_checkpoint,
+)
+from inspection.train import ConfigError, update_kl_coeff, validate
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = REPO / "conf"
+QUIET = ["train.progress=false", "num_threads=1"]
+
+
+def run_train(*args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "inspection.train", *args], cwd=REPO, env=env,
+                            capture_output=True, text=True, timeout=timeout)
+    if check and result.returncode != 0:
+        raise AssertionError(f"training failed ({result.returncode}):\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
+    return result
+
+
+def scalars(run_dir: Path) -> EventAccumulator:
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    return events
+
+
+def first_iteration_losses(run_dir: Path) -> list[float]:
+    events = scalars(run_dir)
+    return [events.Scalars(tag)[0].value for tag in ("loss/objective", "loss/critic", "train/kl", "train/clip_fraction")]
+
+
+# ------------------------------------------------------------- the 30k run
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """The issue's check: ``+obs=all seed=3 train.total_steps=30000`` with the paper preset."""
+    run_dir = tmp_path_factory.mktemp("train") / "run"
+    started = time.perf_counter()
+    result = run_train("+obs=all", "seed=3", "train.total_steps=30000", "train.eval_episodes=5",
+                       f"hydra.run.dir={run_dir}", *QUIET)
+    return run_dir, result, time.perf_counter() - started
+
+
+def test_paper_preset_30k_steps_finishes_with_checkpoint_and_events(trained_run):
+    run_dir, result, seconds = trained_run
+    assert seconds < 120, f"the 30k-step paper-preset run took {seconds:.0f} s (target < 120 s)"
+    assert "done: 30000 steps, 20 iterations" in result.stdout
+    assert "deterministic eval over 5 episodes" in result.stdout
+    checkpoint = load_checkpoint(run_dir)
+    assert checkpoint["collected_steps"] == 30000 and checkpoint["iteration"] == 20 and checkpoint["finished"]
+    assert checkpoint["obs"] == "all" and checkpoint["config"]["seed"] == 3
+    assert checkpoint["choices"] == {"obs": "all", "env": "paper", "rta": "off", "ppo": "paper"}
+    assert {"optimizer", "kl_coeff", "rng", "value", "observation_scale"} <= checkpoint.keys()
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    assert (run_dir / ".hydra" / "config.yaml").is_file()
+
+
+def test_event_files_hold_the_documented_tags(trained_run):
+    run_dir, _, _ = trained_run
+    events = scalars(run_dir)
+    tags = set(events.Tags()["scalars"])
+    expected = {
+        "episode/reward", "episode/return", "episode/num_inspected", "episode/delta_v", "episode/success",
+        "episode/length", "episode/count", "loss/objective", "loss/critic", "loss/kl_penalty", "loss/total",
+        "train/kl", "train/kl_coeff", "train/clip_fraction", "train/explained_variance",
+        "train/value_clip_fraction", "train/learning_rate", "train/action_std", "perf/env_steps_per_s",
+        "perf/steps_per_s", "eval/reward", "eval/num_inspected", "eval/delta_v", "eval/success",
+    }
+    assert expected <= tags, sorted(expected - tags)
+    assert len(events.Scalars("episode/reward")) >= 5
+    assert len(events.Scalars("train/kl")) == 20
+    assert events.Scalars("train/kl")[-1].step == 30000
+    assert events.Scalars("train/kl_coeff")[0].value == pytest.approx(0.2)
+    assert events.Scalars("train/learning_rate")[0].value == pytest.approx(5e-5)
+    assert events.PluginTagToContent("hparams")  # the HPARAMS tab's experiment and session
+
+
+def test_load_policy_gives_the_deterministic_mean(trained_run):
+    run_dir, _, _ = trained_run
+    policy = load_policy(run_dir, obs="all")
+    assert isinstance(policy, DeterministicPolicy)
+    assert (policy.obs, policy.sun_angle_obs, policy.observation_size) == ("all", "wrapped", 11)
+    assert policy.metadata["collected_steps"] == 30000 and policy.config["seed"] == 3
+    assert policy.env_kwargs["crash_radius"] == 10.0 and policy.rta is None
+    observation = torch.randn(7, 11)
+    action = policy(observation)
+    assert action.shape == (7, 3) and action.dtype == torch.float32 and not action.requires_grad
+    assert action.abs().max() <= 1.0
+    raw = policy.network(observation)[:, :3].clamp(-1, 1)
+    torch.testing.assert_close(action, raw)
+    assert load_policy(run_dir / "checkpoints" / CHECKPOINT_NAME).metadata["iteration"] == 20
+    env = policy.make_env(3, seed=0, max_steps=20)
+    metrics = evaluate(policy, env)
+    assert metrics["length"].max() <= 20 and set(metrics) >= {"reward", "num_inspected", "delta_v", "success"}
+
+
+def test_load_policy_errors(trained_run, tmp_path):
+    run_dir, _, _ = trained_run
+    with pytest.raises(ValueError, match="obs='all'.*asked for obs='none'"):
+        load_policy(run_dir, obs="none")
+    with pytest.raises(ValueError, match="11 inputs"):
+        load_policy(run_dir)(torch.zeros(2, 6))
+    with pytest.raises(FileNotFoundError, match="no such run folder"):
+        load_policy(tmp_path / "missing")
+    with pytest.raises(FileNotFoundError, match="no checkpoint in"):
+        load_policy(tmp_path)
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes((run_dir / "checkpoints" / CHECKPOINT_NAME).read_bytes()[:5000])
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        load_policy(corrupt)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(ValueError, match="not an inspection-ppo checkpoint"):
+        load_policy(foreign)
+
+
+def test_checkpoint_write_is_atomic(tmp_path):
+    path = save_checkpoint(tmp_path / "a" / "c.pt", {"x": torch.ones(2)})
+    assert torch.load(path, weights_only=True)["x"].sum() == 2
+    assert [p.name for p in path.parent.iterdir()] == ["c.pt"]  # no temporary left behind
+
+
+# ------------------------------------------------------------ determinism
+def test_same_seed_same_first_iteration_losses_other_seed_differs(tmp_path):
+    sweep = tmp_path / "sweep"
+    run_train("-m", "+obs=none", "seed=0,1", "train.total_steps=1500", "train.eval_episodes=0",
+              f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=seed${seed}", *QUIET)
+    run_train("+obs=none", "seed=0", "train.total_steps=1500", "train.eval_episodes=0",
+              f"hydra.run.dir={tmp_path / 'again'}", *QUIET)
+    seed0, seed1 = first_iteration_losses(sweep / "seed0"), first_iteration_losses(sweep / "seed1")
+    again = first_iteration_losses(tmp_path / "again")
+    assert seed0 == again
+    assert seed0 != seed1
+    first = load_checkpoint(sweep / "seed0")["state_dict"]
+    second = load_checkpoint(tmp_path / "again")["state_dict"]
+    assert all(torch.equal(first[k], second[k]) for k in first)
+
+
+# ----------------------------------------------------------------- resume
+def run_main_in_process(monkeypatch, capsys, *args: str) -> tuple[int | None, str]:
+    """``inspection.train.main`` with a command line, in this process; (exit code or None, output)."""
+    from inspection import train as train_module
+
+    monkeypatch.setattr(sys, "argv", ["inspection.train", *args])
+    monkeypatch.setenv("HYDRA_FULL_ERROR", "0")
+    code = None
+    try:
+        train_module.main()
+    except SystemExit as exit_info:
+        code = exit_info.code
+    captured = capsys.readouterr()
+    return code, captured.out + captured.err
+
+
+def test_resume_after_an_interruption_ends_with_the_full_step_count(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "run"
+    stopped = run_train("+obs=none", "seed=2", "train.total_steps=6000", "train.checkpoint_every=1",
+                        "train.stop_after_iterations=2", "train.eval_episodes=0", f"hydra.run.dir={run_dir}", *QUIET)
+    assert "stopped after iteration 2" in stopped.stdout and "done:" not in stopped.stdout
+    checkpoint = load_checkpoint(run_dir)
+    assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (3000, 2, False)
+
+    code, output = run_main_in_process(monkeypatch, capsys, f"train.resume={run_dir}", "seed=5",
+                                       f"hydra.run.dir={tmp_path / 'bad'}")
+    assert code not in (0, None) and "may be given, got 'seed=5'" in output
+
+    resumed = run_train(f"train.resume={run_dir}", f"hydra.run.dir={tmp_path / 'resume'}", *QUIET)
+    assert "resuming" in resumed.stdout and "done: 6000 steps, 4 iterations" in resumed.stdout
+    checkpoint = load_checkpoint(run_dir)
+    assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (6000, 4, True)
+    assert checkpoint["config"]["seed"] == 2
+    steps = [event.step for event in scalars(run_dir).Scalars("train/kl")]
+    assert steps == [1500, 3000, 4500, 6000]
+
+
+@pytest.mark.slow
+def test_resume_after_a_kill(tmp_path):
+    run_dir = tmp_path / "run"
+    args = ["+obs=none", "seed=4", "train.total_steps=15000", "train.checkpoint_every=2", "train.eval_episodes=2",
+            f"hydra.run.dir={run_dir}", *QUIET]
+    process = subprocess.Popen([sys.executable, "-m", "inspection.train", *args], cwd=REPO,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not (run_dir / "checkpoints" / CHECKPOINT_NAME).exists() and time.time() < deadline:
+            time.sleep(0.2)
+        os.kill(process.pid, signal.SIGKILL)
+    finally:
+        process.wait()
+    before = load_checkpoint(run_dir)
+    assert not before["finished"] and before["collected_steps"] < 15000
+    run_train(f"train.resume={run_dir}", f"hydra.run.dir={tmp_path / 'resume'}", *QUIET)
+    after = load_checkpoint(run_dir)
+    assert after["finished"] and after["collected_steps"] == 15000
+
+
+# ------------------------------------------------------------------ sweeps
+def check_sweep(sweep: Path) -> None:
+    jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))  # .submitit
+    assert jobs == [f"+obs={obs},seed={seed},train.eval_episodes=0,train.total_steps=3000"
+                    for obs in ("all", "none") for seed in (0, 1)]
+    for job in jobs:
+        checkpoint = load_checkpoint(sweep / job)
+        assert checkpoint["finished"] and checkpoint["collected_steps"] == 3000
+        assert f"+obs={checkpoint['obs']},seed={checkpoint['config']['seed']}," in job
+        assert checkpoint["config"]["num_threads"] == 1
+        assert scalars(sweep / job).Scalars("episode/reward")
+
+
+def test_sweep_basic_launcher_runs_four_jobs(tmp_path):
+    sweep = tmp_path / "multirun"
+    run_train("-m", "+obs=none,all", "seed=0,1", "train.total_steps=3000", "train.eval_episodes=0",
+              f"hydra.sweep.dir={sweep}", *QUIET)
+    check_sweep(sweep)
+
+
+def test_sweep_joblib_launcher_two_workers_one_thread(tmp_path):
+    sweep = tmp_path / "multirun"
+    result = run_train("-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "+obs=none,all", "seed=0,1",
+                       "train.total_steps=3000", "train.eval_episodes=0", f"hydra.sweep.dir={sweep}", *QUIET)
+    assert "Joblib" in result.stdout + result.stderr
+    assert "threads=1" in result.stdout
+    check_sweep(sweep)
+
+
+@pytest.mark.slow
+def test_sweep_submitit_local(tmp_path):
+    sweep = tmp_path / "multirun"
+    run_train("-m", "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10", "+obs=none,all", "seed=0,1",
+              "train.total_steps=3000", "train.eval_episodes=0", f"hydra.sweep.dir={sweep}", *QUIET, timeout=600)
+    check_sweep(sweep)
+
+
+# --------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ([], "add +obs=all (all sensors, 11 inputs) or +obs=none"),
+        (["+obs=foo"], "Could not find 'obs/foo'"),
+        (["+obs=all", "seed=-1"], "seed must be an integer in [0, 2**31), got -1"),
+        (["+obs=all", "ppo.minibatch_size=1000"], "ppo.batch_size (1500) must be a multiple of ppo.minibatch_size (1000)"),
+        (["+obs=all", "ppo.lerning_rate=1"], "Key 'lerning_rate' is not in struct"),
+    ],
+)
+def test_bad_input_fails_before_training(tmp_path, monkeypatch, capsys, args, message):
+    """In-process through the same Hydra entry point (``inspection.train.main``) to skip interpreter starts."""
+    run_dir = tmp_path / "run"
+    code, output = run_main_in_process(monkeypatch, capsys, *args, f"hydra.run.dir={run_dir}", *QUIET)
+    assert code not in (0, None)
+    assert message in output
+    assert not list(run_dir.glob("events.out.tfevents.*")) and not (run_dir / "checkpoints").exists()
+
+
+def test_missing_obs_fails_from_the_command_line(tmp_path):
+    result = run_train(f"hydra.run.dir={tmp_path / 'run'}", check=False)
+    assert result.returncode != 0 and "add +obs=all (all sensors, 11 inputs) or +obs=none" in result.stderr
+
+
+def composed(*overrides: str):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("train", overrides=list(overrides), return_hydra_config=True)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("ppo.num_envs=7", "must be a multiple of ppo.num_envs (7)"),
+        ("ppo.lr=0", "ppo.lr must be a positive number, got 0"),
+        ("ppo.value_clip_style=foo", "value_clip_style must be one of ['rllib', 'ppo2'], got 'foo'"),
+        ("train.total_steps=0", "train.total_steps must be an integer >= 1, got 0"),
+        ("device=tpu", "device must be auto, cpu, cuda or cuda:N"),
+        ("num_threads=0", "num_threads must be an integer >= 1"),
+    ],
+)
+def test_validate_names_the_offending_value(override, message):
+    cfg = composed("+obs=none", override)
+    with pytest.raises(ConfigError) as error:
+        validate(cfg)
+    assert message in str(error.value)
+
+
+def test_presets_and_output_folders():
+    cfg = composed("+obs=all")
+    validate(cfg)
+    assert cfg.ppo.total_steps == cfg.train.total_steps == 5_000_000
+    assert (cfg.ppo.batch_size, cfg.ppo.minibatch_size, cfg.ppo.epochs, cfg.ppo.lr) == (1500, 1500, 30, 5e-5)
+    assert (cfg.ppo.gamma, cfg.ppo.gae_lambda, cfg.ppo.clip_epsilon, cfg.ppo.kl_coeff, cfg.ppo.kl_target) == (
+        0.99, 0.928544, 0.3, 0.2, 0.01)
+    assert cfg.hydra.run.dir.startswith("outputs/train/")
+    assert cfg.hydra.sweep.dir.startswith("outputs/multirun/")
+    assert cfg.hydra.sweep.subdir == "+obs=all"  # ${hydra.job.override_dirname}
+    fast = composed("+obs=all", "ppo=fast")
+    validate(fast)
+    assert fast.ppo.num_envs > cfg.ppo.num_envs and fast.ppo.epochs < cfg.ppo.epochs
+    act3 = composed("+obs=none", "env=act3")
+    assert (act3.env.reward, act3.env.crash_radius, act3.env.max_distance) == ("act3", 15.0, 800.0)
+    on = composed("+obs=none", "rta=on")
+    validate(on)
+    assert on.rta.enabled is True
+
+
+def test_kl_coefficient_follows_rllib():
+    assert update_kl_coeff(0.2, 0.03, 0.01) == pytest.approx(0.3)
+    assert update_kl_coeff(0.2, 0.004, 0.01) == pytest.approx(0.1)
+    assert update_kl_coeff(0.2, 0.01, 0.01) == 0.2
+
+
+def test_training_with_the_filter_in_the_loop(tmp_path):
+    run_dir = tmp_path / "run"
+    result = run_train("+obs=none", "rta=on", "train.total_steps=1500", "train.eval_episodes=2",
+                       f"hydra.run.dir={run_dir}", *QUIET)
+    assert "rta=on" in result.stdout and "done: 1500 steps" in result.stdout
+    policy = load_policy(run_dir)
+    assert policy.rta is not None and policy.rta["solver"] == "exact"
+    assert "rta_intervened" in policy.make_env(2, seed=0).reset().keys()
+    assert "rta_intervened" not in policy.make_env(2, rta=False, seed=0).reset().keys()
+
+
+def test_make_env_with_and_without_the_filter():
+    env = make_env("none", 4, seed=0)
+    td = env.reset()
+    assert td["observation"].shape == (4, 6) and td["observation"].dtype == torch.float32
+    assert "is_init" in td.keys()
+    filtered = make_env("none", 2, rta={"enabled": True}, seed=0)
+    td = filtered.rand_step(filtered.reset())
+    assert "rta_intervened" in td["next"].keys()
+    assert make_env("none", 2, rta={"enabled": False}).transform[-1] is not None
