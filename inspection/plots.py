@@ -77,8 +77,8 @@ def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], rad
 def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> plt.Figure:
     """The paper's per-experiment panel for one episode.
 
-    ``episode``: ``time`` [T] s, ``position`` [T, 3] m, ``thrust`` [T, 3] N (applied), ``num_inspected`` [T],
-    ``delta_v`` [T] m/s per step, ``inspected`` [99] bool at the end; optional ``sensed_position`` [T, 3].
+    ``episode``: ``time`` [T] s, ``position`` [T, 3] m, ``num_inspected`` [T], ``thrust`` [T - 1, 3] N (applied)
+    and ``delta_v`` [T - 1] m/s, each step's, held over the step, ``inspected`` [99] bool at the end; optional ``sensed_position`` [T, 3].
     """
     time = np.asarray(episode["time"])
     figure = plt.figure(figsize=(13, 7.5))
@@ -92,13 +92,14 @@ def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> plt.Fi
     ax.set_xlabel("time (s)")
     ax.set_ylabel("points inspected")
     ax = figure.add_subplot(2, 3, 3)
+    thrust = np.asarray(episode["thrust"])
     for i, axis in enumerate("xyz"):
-        ax.plot(time, np.asarray(episode["thrust"])[:, i], lw=0.8, label=f"F{axis}")
+        ax.plot(time[: len(thrust)], thrust[:, i], lw=0.8, drawstyle="steps-post", label=f"F{axis}")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("thrust (N)")
     ax.legend(fontsize=7)
     ax = figure.add_subplot(2, 3, 5)
-    ax.plot(time, np.cumsum(episode["delta_v"]))
+    ax.plot(time, np.concatenate([[0.0], np.cumsum(episode["delta_v"])]))
     ax.set_xlabel("time (s)")
     ax.set_ylabel("cumulative ΔV (m/s)")
     ax = figure.add_subplot(2, 3, 6)

@@ -1,0 +1,20 @@
+# Evaluate every trained NNC under `run` (a run folder or a sweep folder):
+#   python -m inspection.evaluate run=outputs/multirun/<date>/<time>
+run: ???             # required: a folder holding checkpoints/last.pt, or a folder above several
+episodes: 100        # deterministic episodes per run and RTA setting
+seed: 2024           # env seed of the evaluation starts: the same episodes for every run
+rta: [false, true]   # evaluate with the safety filter off and/or on
+rta_options:         # SafetyFilter keywords of the RTA-on evaluation (conf/rta/on.yaml lists them)
+  discrete_dt: null  # null: the reference's continuous rows (they leak at dt = 10 s); 10.0: discrete-time rows
+obs: null            # null: each run's own variant; none | all: require it
+max_steps: null      # shorter episodes than the training env's (null: its own, 1223)
+record: 1            # episodes recorded for the figures
+figures: true
+export: true         # TorchScript (and ONNX where the exporter works) with the normalization folded in
+progress: true
+ship: null           # a folder (e.g. policies) to write the selected NNCs into, slim, for the lab
+num_threads: 2
+
+hydra:
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}

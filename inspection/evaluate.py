@@ -1,0 +1,432 @@
+"""Evaluate trained NNCs into the paper's Table 3; select the baseline and best NNCs; figures; export.
+
+    python -m inspection.evaluate run=outputs/multirun/2026-12-12/10-00-00   # a sweep (or one run folder)
+
+For every run folder under ``run`` (a folder holding ``checkpoints/last.pt``) it plays ``episodes``
+deterministic episodes from the fixed ``seed`` with the RTA off and on, and writes into
+``<run>/evaluation/``: ``metrics.json``, ``metrics.csv``, ``episodes.csv`` (one row per episode),
+figures of the first episode, TensorBoard hparams, and the exported policy. Into ``<run root>/evaluation/``:
+``table3.md`` (laid out like the paper's Table 3, mean ± std), ``runs.csv``, ``selected.yaml`` (read by the
+lab experiments), box plots across seeds and a TensorBoard custom-scalars layout.
+
+Selection, per observation variant, on the RTA-off evaluation: **best** = the highest mean reward;
+**baseline** = the run of median mean reward (the lower median, the best excluded when there are two or
+more runs). The paper's baseline NNCs are ordinary members of the population, which orbit the chief and
+inspect nearly everything at a higher ΔV, not its worst; the median is a reproducible stand-in for "a
+typical NNC".
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+import yaml
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+from torch.utils.tensorboard import SummaryWriter
+from torchrl.envs.utils import step_mdp
+from tqdm.auto import tqdm
+
+from inspection import plots
+from inspection.policy import CHECKPOINT_NAME, DeterministicPolicy, load_policy
+from inspection.transforms import observation_scale
+
+# (per-episode key, Table 3 label); the first four are the paper's columns.
+METRICS = (
+    ("num_inspected", "n_p"),
+    ("delta_v", "ΔV (m/s)"),
+    ("success", "success"),
+    ("reward", "reward"),
+    ("min_distance", "min distance (m)"),
+    ("max_speed", "max speed (m/s)"),
+    ("rta_intervention_rate", "RTA intervention rate"),
+    ("rta_infeasible", "RTA infeasible steps"),
+)
+PAPER_TABLE_3 = {  # SPEC §7: mean, std of n_p, ΔV, success (%), reward
+    "baseline none": ((98.6, 0.49), (73.6, 36.9), 59, (2.50, 3.73)),
+    "best none": ((95.3, 13.7), (36.2, 8.98), 93, (5.83, 0.93)),
+    "baseline all": ((90.5, 13.9), (14.4, 4.70), 40, (7.56, 1.30)),
+    "best all": ((96.5, 10.8), (10.0, 2.56), 78, (8.61, 1.13)),
+}
+APPLIED_ACTION_KEYS = ("action_applied", "action_safe", "rta_action")
+
+
+# ------------------------------------------------------------------ rollouts
+@torch.no_grad()
+def run_episodes(policy: nn.Module, env, record: int = 1) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
+    """One deterministic episode in each of the env's B sub-envs; record the first ``record`` of them.
+
+    Returns per-episode metrics, each [B]: ``num_inspected``, ``delta_v`` (m/s), ``success``, ``reward``
+    (0.1·n_p − 0.1·ΔV), ``return`` (the env's own reward sum), ``length`` (steps), ``crash``,
+    ``out_of_bounds``, ``min_distance`` (m), ``max_speed`` (m/s), ``rta_intervention_rate`` and
+    ``rta_infeasible`` (zero without a safety filter); and the recorded episodes (time, position,
+    velocity, thrust, num_inspected, delta_v, inspected at the end).
+    """
+    td = env.reset()
+    B = td.batch_size[0]
+    base = env.base_env
+    finished = torch.zeros(B, dtype=torch.bool)
+    final = {}
+    min_distance = td["position"].norm(dim=-1)
+    max_speed = td["velocity"].norm(dim=-1)
+    interventions = torch.zeros(B, dtype=torch.float64)
+    infeasible = torch.zeros(B, dtype=torch.float64)
+    record = min(record, B)
+    trace = {k: [] for k in ("position", "velocity", "thrust", "num_inspected", "delta_v")}
+    trace["position"].append(td["position"][:record].clone())
+    trace["velocity"].append(td["velocity"][:record].clone())
+    trace["num_inspected"].append(td["num_inspected"][:record, 0].clone())
+    for _ in range(base.max_steps):
+        td["action"] = policy(td["observation"])
+        td = env.step(td)
+        nxt = td["next"]
+        alive = ~finished
+        applied = next((nxt[k] for k in APPLIED_ACTION_KEYS if k in nxt.keys()), None)
+        if applied is None:
+            applied = td["action"].to(torch.float64).clamp(-1.0, 1.0)
+        if "rta_intervened" in nxt.keys():
+            interventions += (nxt["rta_intervened"].reshape(B) & alive).double()
+            infeasible += (nxt["rta_infeasible"].reshape(B) & alive).double()
+        min_distance = torch.where(alive, torch.minimum(min_distance, nxt["position"].norm(dim=-1)), min_distance)
+        max_speed = torch.where(alive, torch.maximum(max_speed, nxt["velocity"].norm(dim=-1)), max_speed)
+        trace["position"].append(nxt["position"][:record].clone())
+        trace["velocity"].append(nxt["velocity"][:record].clone())
+        trace["thrust"].append(applied[:record].to(torch.float64).clone())
+        trace["num_inspected"].append(nxt["num_inspected"][:record, 0].clone())
+        trace["delta_v"].append(nxt["delta_v"][:record, 0].clone())
+        done = nxt["done"].reshape(B) & alive
+        for key in ("num_inspected", "episode_delta_v", "episode_reward", "success", "crash", "out_of_bounds", "step_count"):
+            value = nxt[key].reshape(B).to(torch.float64)
+            final[key] = torch.where(done, value, final.get(key, torch.zeros_like(value)))
+        if record:
+            final.setdefault("inspected", nxt["inspected"][:record].clone())
+            keep = done[:record].unsqueeze(-1) | ~finished[:record].unsqueeze(-1)
+            final["inspected"] = torch.where(keep, nxt["inspected"][:record], final["inspected"])
+        finished |= done
+        if finished.all():
+            break
+        td = step_mdp(td)
+    length = final["step_count"]
+    metrics = {
+        "num_inspected": final["num_inspected"],
+        "delta_v": final["episode_delta_v"],
+        "success": final["success"],
+        "reward": 0.1 * final["num_inspected"] - 0.1 * final["episode_delta_v"],
+        "return": final["episode_reward"],
+        "length": length,
+        "crash": final["crash"],
+        "out_of_bounds": final["out_of_bounds"],
+        "min_distance": min_distance,
+        "max_speed": max_speed,
+        "rta_intervention_rate": interventions / length.clamp_min(1.0),
+        "rta_infeasible": infeasible,
+    }
+    metrics = {k: v.numpy() for k, v in metrics.items()}
+    episodes = []
+    dt = base.dt
+    for i in range(record):
+        steps = int(length[i])
+        episodes.append({
+            "time": np.arange(steps + 1) * dt,
+            "position": torch.stack(trace["position"])[: steps + 1, i].numpy(),
+            "velocity": torch.stack(trace["velocity"])[: steps + 1, i].numpy(),
+            "num_inspected": torch.stack(trace["num_inspected"])[: steps + 1, i].numpy(),
+            # thrust [T - 1, 3] and delta_v [T - 1]: step t's, held from time t·dt to (t + 1)·dt.
+            "thrust": torch.stack(trace["thrust"])[:steps, i].numpy(),
+            "delta_v": torch.stack(trace["delta_v"])[:steps, i].numpy(),
+            "inspected": final["inspected"][i].numpy(),
+        })
+    return metrics, episodes
+
+
+def summarize(metrics: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """Mean and population std (``<key>_std``) of each per-episode metric."""
+    out = {}
+    for key, value in metrics.items():
+        out[key] = float(np.mean(value))
+        out[f"{key}_std"] = float(np.std(value))
+    return out
+
+
+# ------------------------------------------------------------------- export
+class ExportedPolicy(nn.Module):
+    """The deterministic NNC with its SPEC §4 normalization folded in: raw observation → thrust (N)."""
+
+    def __init__(self, policy: DeterministicPolicy):
+        super().__init__()
+        self.network = policy.network
+        self.register_buffer("scale", observation_scale(policy.obs, policy.sun_angle_obs).to(torch.float32))
+
+    def forward(self, raw_observation: torch.Tensor) -> torch.Tensor:
+        return self.network(raw_observation.to(torch.float32) * self.scale)[..., :3].clamp(-1.0, 1.0)
+
+
+def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
+    """Write ``policy.pt`` (TorchScript) and, where the exporter works, ``policy.onnx``; say what happened."""
+    module = ExportedPolicy(policy).eval()
+    example = torch.zeros(1, policy.observation_size)
+    notes = {}
+    scripted = torch.jit.trace(module, example)
+    _atomic(folder / "policy.pt", lambda f: torch.jit.save(scripted, f))
+    notes["torchscript"] = "policy.pt"
+    try:
+        buffer = io.BytesIO()
+        torch.onnx.export(module, (example,), buffer, input_names=["observation"], output_names=["action"],
+                          dynamic_axes={"observation": {0: "batch"}, "action": {0: "batch"}}, dynamo=False)
+        _atomic(folder / "policy.onnx", lambda f: f.write(buffer.getvalue()))
+        notes["onnx"] = "policy.onnx"
+    except Exception as error:  # the exporter needs the optional onnx package
+        notes["onnx"] = f"not exported: {type(error).__name__}: {error}".splitlines()[0]
+    return notes
+
+
+# ------------------------------------------------------------------- ship
+SHIPPED_KEYS = ("format", "version", "obs", "sun_angle_obs", "observation_scale", "hidden", "state_dict",
+                "collected_steps", "iteration", "finished", "env_kwargs", "rta", "config", "choices")
+
+
+def ship_selected(selected: Mapping[str, Mapping], folder: str | Path) -> list[Path]:
+    """Write the selected NNCs as slim checkpoints ``<folder>/<name>.pt`` (policy weights, normalization,
+    config; no critic, optimizer or RNG state) plus ``<folder>/selected.yaml`` naming their sources."""
+    from inspection.policy import load_checkpoint, save_checkpoint
+
+    folder = Path(folder)
+    written, sources = [], {}
+    for name, choice in selected.items():
+        checkpoint = load_checkpoint(choice["run"])
+        slim = {k: checkpoint[k] for k in SHIPPED_KEYS if k in checkpoint}
+        slim["value"] = {}  # the critic is not needed to act
+        written.append(save_checkpoint(folder / f"{name}.pt", slim))
+        sources[name] = {"path": f"{name}.pt", "source": str(choice["run"]), "reward": float(choice["reward"]),
+                         "seed": checkpoint["config"].get("seed"), "steps": checkpoint.get("collected_steps")}
+    _write_text(folder / "selected.yaml", yaml.safe_dump(sources, sort_keys=False))
+    return written
+
+
+# ------------------------------------------------------------------- files
+def _atomic(path: Path, write) -> None:
+    """Write ``path`` through a temporary file beside it and ``os.replace``: never a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(temporary, "wb") as file:
+            write(file)
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+
+
+def _write_text(path: Path, text: str) -> None:
+    _atomic(path, lambda f: f.write(text.encode()))
+
+
+def _csv(rows: Sequence[Mapping]) -> str:
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    return out.getvalue()
+
+
+def find_runs(root: str | Path) -> list[Path]:
+    """Run folders (each holding ``checkpoints/last.pt``) at or under ``root``, sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"run must be a run folder or a sweep folder, got {str(root)!r}, which is not a folder")
+    if (root / "checkpoints" / CHECKPOINT_NAME).is_file():
+        return [root]
+    runs = sorted(p.parent.parent for p in root.rglob(f"checkpoints/{CHECKPOINT_NAME}"))
+    if not runs:
+        raise FileNotFoundError(f"no trained NNC under {str(root)!r}: no */checkpoints/{CHECKPOINT_NAME} found")
+    return runs
+
+
+def run_info(run: Path, policy: DeterministicPolicy) -> dict:
+    """What identifies a run in the tables: name, obs, seed, preset, env and training rta."""
+    config = policy.config or {}
+    choices = policy.metadata.get("choices") or {}
+    return {
+        "run": str(run),
+        "name": run.name,
+        "obs": policy.obs,
+        "seed": config.get("seed"),
+        "preset": choices.get("ppo", "?"),
+        "env": choices.get("env", "?"),
+        "train_rta": choices.get("rta", "on" if policy.rta else "off"),
+        "steps": policy.metadata.get("collected_steps"),
+    }
+
+
+def _rta_name(on: bool) -> str:
+    return "on" if on else "off"
+
+
+# ----------------------------------------------------------------- selection
+def select(rows: Sequence[Mapping]) -> dict[str, dict]:
+    """``best``/``baseline`` per obs variant from the RTA-off rows (see the module docstring)."""
+    selected = {}
+    for obs in ("none", "all"):
+        runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"), key=lambda r: r["reward"])
+        if not runs:
+            continue
+        best = runs[-1]
+        pool = runs[:-1] or runs
+        baseline = pool[(len(pool) - 1) // 2]
+        selected[f"best_{obs}"] = {"run": best["run"], "reward": best["reward"]}
+        selected[f"baseline_{obs}"] = {"run": baseline["run"], "reward": baseline["reward"]}
+    return selected
+
+
+def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
+    """Markdown: the selected NNCs laid out like the paper's Table 3 beside it, then every run."""
+
+    def cell(row, key, percent=False):
+        if percent:
+            return f"{100 * row[key]:.0f} %"
+        return f"{row[key]:.3g} ± {row[key + '_std']:.3g}"
+
+    lines = ["# Table 3: NNC performance", "",
+             "| NNC | RTA | n_p | ΔV (m/s) | success | reward | paper n_p | paper ΔV | paper success | paper reward |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    by_run = {(r["run"], r["rta"]): r for r in rows}
+    for label in ("baseline none", "best none", "baseline all", "best all"):
+        choice = selected.get(label.replace(" ", "_"))
+        if choice is None:
+            continue
+        p = PAPER_TABLE_3[label]
+        paper = [f"{p[0][0]} ± {p[0][1]}", f"{p[1][0]} ± {p[1][1]}", f"{p[2]} %", f"{p[3][0]} ± {p[3][1]}"]
+        for rta in ("off", "on"):
+            row = by_run.get((choice["run"], rta))
+            if row is None:
+                continue
+            ours = [cell(row, "num_inspected"), cell(row, "delta_v"), cell(row, "success", True), cell(row, "reward")]
+            lines.append(f"| {label} ({row['name']}) | {rta} | " + " | ".join(ours + (paper if rta == "off" else ["", "", "", ""])) + " |")
+    lines += ["", "## Every run", "",
+              "| run | obs | seed | preset | RTA | " + " | ".join(label for _, label in METRICS) + " |",
+              "|---|---|---|---|---|" + "---|" * len(METRICS)]
+    for r in rows:
+        values = [cell(r, key, key == "success") for key, _ in METRICS]
+        lines.append(f"| {r['name']} | {r['obs']} | {r['seed']} | {r['preset']} | {r['rta']} | " + " | ".join(values) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# -------------------------------------------------------------- tensorboard
+def write_hparams(folder: Path, info: Mapping, rta: str, summary: Mapping[str, float], step: int) -> None:
+    """HParams (obs, seed, preset, env, rta) with the metric values, and tagged scalars per obs variant."""
+    writer = SummaryWriter(log_dir=str(folder / "tensorboard" / f"rta_{rta}"))
+    hparams = {"obs": info["obs"], "seed": int(info["seed"] or 0), "preset": str(info["preset"]),
+               "env": str(info["env"]), "train_rta": str(info["train_rta"]), "eval_rta": rta}
+    metrics = {f"eval/{key}": summary[key] for key, _ in METRICS}
+    writer.add_hparams(hparams, metrics, run_name=".")
+    for key, _ in METRICS:
+        writer.add_scalar(f"eval_{info['obs']}/{key}", summary[key], step)
+    writer.close()
+
+
+def write_layout(folder: Path) -> None:
+    """A custom-scalars layout: each Table 3 metric with the two obs variants side by side."""
+    layout = {
+        label: {f"{label}, obs {obs}": ["Multiline", [f"eval_{obs}/{key}"]] for obs in ("none", "all")}
+        for key, label in METRICS
+    }
+    writer = SummaryWriter(log_dir=str(folder / "tensorboard"))
+    writer.add_custom_scalars(layout)
+    writer.close()
+
+
+# --------------------------------------------------------------------- main
+def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: Sequence[bool] = (False, True),
+                  obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
+                  progress: bool = True, max_steps: int | None = None, ship: str | Path | None = None,
+                  rta_options: Mapping | None = None) -> dict:
+    """Evaluate every run under ``root``; write the per-run and per-sweep files; return the rows.
+
+    ``max_steps`` shortens the episodes (None: the training env's, 1223 for the paper). ``ship``: a
+    folder to write the selected NNCs into (:func:`ship_selected`; the lab's default is ``policies/``).
+    ``rta_options``: ``SafetyFilter`` keywords of the RTA-on evaluation (e.g. ``discrete_dt=10.0``).
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    rta = [bool(r) for r in rta]
+    if not rta:
+        raise ValueError("rta must list at least one of [false, true]")
+    root = Path(root)
+    runs = find_runs(root)
+    # Load every policy before writing anything: a bad checkpoint stops the whole job with no output.
+    policies = [(run, load_policy(run, obs)) for run in runs]
+
+    rows, groups = [], {}
+    jobs = [(run, policy, on) for run, policy in policies for on in rta]
+    bar = tqdm(jobs, desc="evaluate", unit="run", disable=not progress)
+    per_run: dict[Path, dict] = {}
+    for run, policy, on in bar:
+        bar.set_postfix_str(f"{run.name} rta={_rta_name(on)}")
+        filter_options = dict(rta_options or {}) if on else False
+        env = policy.make_env(episodes, rta=filter_options, seed=seed, **({} if max_steps is None else {"max_steps": max_steps}))
+        metrics, recorded = run_episodes(policy, env, record)
+        info = run_info(run, policy)
+        summary = summarize(metrics)
+        row = {**info, "rta": _rta_name(on), "episodes": episodes, **summary}
+        rows.append(row)
+        entry = per_run.setdefault(run, {"info": info, "results": {}, "episodes": [], "recorded": {}})
+        entry["results"][_rta_name(on)] = summary
+        entry["recorded"][_rta_name(on)] = recorded
+        for i in range(episodes):
+            entry["episodes"].append({"rta": _rta_name(on), "episode": i, **{k: float(v[i]) for k, v in metrics.items()}})
+
+    for run, entry in per_run.items():
+        folder = run / "evaluation"
+        info = entry["info"]
+        policy = dict(policies)[run]
+        result = {**info, "episodes": episodes, "seed_eval": seed, "results": entry["results"]}
+        if export:
+            result["export"] = export_policy(policy, folder)
+        _write_text(folder / "metrics.json", json.dumps(result, indent=2))
+        _write_text(folder / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
+        _write_text(folder / "episodes.csv", _csv(entry["episodes"]))
+        for rta_name, summary in entry["results"].items():
+            write_hparams(folder, info, rta_name, summary, int(info["steps"] or 0))
+            if figures and entry["recorded"][rta_name]:
+                title = f"{info['name']}: obs {info['obs']}, RTA {rta_name}"
+                plots.save(plots.episode_figure(entry["recorded"][rta_name][0], title), folder / "figures" / f"episode_rta_{rta_name}")
+        groups.setdefault(f"{info['obs']}", {k: [] for k, _ in METRICS})
+        for key, _ in METRICS:
+            groups[info["obs"]][key].append(entry["results"]["off" if "off" in entry["results"] else "on"][key])
+
+    out = root / "evaluation"
+    selected = select(rows)
+    _write_text(out / "table3.md", table3(rows, selected))
+    _write_text(out / "runs.csv", _csv(rows))
+    _write_text(out / "selected.yaml", yaml.safe_dump({"episodes": episodes, "seed": seed, **selected}, sort_keys=False))
+    if figures:
+        plots.save(plots.metric_boxplots(groups, METRICS[:4]), out / "boxplots")
+    write_layout(out)
+    if ship is not None:
+        ship_selected(selected, ship)
+    return {"rows": rows, "selected": selected, "folder": out}
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(int(cfg.num_threads))
+    result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, list(cfg.rta), cfg.obs, cfg.record, cfg.figures,
+                           cfg.export, cfg.progress, cfg.max_steps, cfg.ship,
+                           OmegaConf.to_container(cfg.rta_options, resolve=True))
+    print((result["folder"] / "table3.md").read_text())
+    print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
+
+
+if __name__ == "__main__":
+    main()

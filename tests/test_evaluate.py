@@ -1,0 +1,156 @@
+"""End to end: a tiny real sweep (2 obs × 2 seeds) through the Hydra entry points, then evaluation."""
+
+import csv
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from inspection.evaluate import evaluate_runs, find_runs
+from inspection.policy import load_policy
+from inspection.transforms import observation_scale
+
+ROOT = Path(__file__).resolve().parents[1]
+EPISODES = 6
+
+
+def run(*args, cwd=ROOT):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("sweep")
+    out = run("-m", "inspection.train", "-m", "+obs=none,all", "seed=0,1", "train.total_steps=1500",
+              "train.eval_episodes=0", "train.progress=false", f"hydra.sweep.dir={folder}")
+    assert out.returncode == 0, out.stderr[-3000:]
+    out = run("-m", "inspection.evaluate", f"run={folder}", f"episodes={EPISODES}", "max_steps=300", "progress=false")
+    assert out.returncode == 0, out.stderr[-3000:]
+    return folder
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_the_sweep_has_four_evaluated_runs(sweep):
+    runs = find_runs(sweep)
+    assert len(runs) == 4
+    for r in runs:
+        for name in ("metrics.json", "metrics.csv", "episodes.csv", "policy.pt", "figures/episode_rta_off.png",
+                     "figures/episode_rta_on.pdf"):
+            assert (r / "evaluation" / name).is_file(), (r, name)
+    for name in ("table3.md", "runs.csv", "selected.yaml", "boxplots.png", "boxplots.pdf"):
+        assert (sweep / "evaluation" / name).is_file(), name
+
+
+def test_table_numbers_match_a_recomputation_from_the_saved_episodes(sweep):
+    table = (sweep / "evaluation" / "table3.md").read_text()
+    for r in find_runs(sweep):
+        episodes = read_csv(r / "evaluation" / "episodes.csv")
+        for rta in ("off", "on"):
+            rows = [e for e in episodes if e["rta"] == rta]
+            assert len(rows) == EPISODES
+            n_p = np.array([float(e["num_inspected"]) for e in rows])
+            dv = np.array([float(e["delta_v"]) for e in rows])
+            reward = np.array([float(e["reward"]) for e in rows])
+            assert np.allclose(reward, 0.1 * n_p - 0.1 * dv)
+            success = np.array([float(e["success"]) for e in rows])
+            assert np.array_equal(success, (n_p == 99).astype(float))
+            line = next(l for l in table.splitlines() if l.startswith(f"| {r.name} |") and f"| {rta} |" in l)
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            expected = [f"{n_p.mean():.3g} ± {n_p.std():.3g}", f"{dv.mean():.3g} ± {dv.std():.3g}",
+                        f"{100 * success.mean():.0f} %", f"{reward.mean():.3g} ± {reward.std():.3g}"]
+            assert cells[5:9] == expected, (line, expected)
+
+
+def test_selection_picks_the_highest_reward_as_best(sweep):
+    selected = yaml.safe_load((sweep / "evaluation" / "selected.yaml").read_text())
+    rows = read_csv(sweep / "evaluation" / "runs.csv")
+    for obs in ("none", "all"):
+        off = [r for r in rows if r["obs"] == obs and r["rta"] == "off"]
+        best = max(off, key=lambda r: float(r["reward"]))
+        assert selected[f"best_{obs}"]["run"] == best["run"]
+        others = [r["run"] for r in off if r["run"] != best["run"]]
+        assert selected[f"baseline_{obs}"]["run"] in others
+
+
+def test_hparams_and_custom_scalars_are_in_the_event_files(sweep):
+    r = find_runs(sweep)[0]
+    acc = EventAccumulator(str(r / "evaluation" / "tensorboard" / "rta_off"), size_guidance={"scalars": 0}).Reload()
+    assert "hparams" in acc.PluginTagToContent("hparams") or acc.PluginTagToContent("hparams")
+    tags = acc.Tags()["scalars"]
+    assert any(t.endswith("/reward") for t in tags), tags
+    layout = EventAccumulator(str(sweep / "evaluation" / "tensorboard")).Reload()
+    assert layout.PluginTagToContent("custom_scalars")
+
+
+def test_exports_match_the_module(sweep):
+    r = find_runs(sweep)[0]
+    policy = load_policy(r)
+    scale = observation_scale(policy.obs, policy.sun_angle_obs).float()
+    raw = torch.randn(64, policy.observation_size) * torch.tensor([80.0] * 3 + [0.2] * 3 + [30.0, 2.0, 1.0, 1.0, 1.0])[: policy.observation_size]
+    expected = policy(raw * scale)
+    scripted = torch.jit.load(str(r / "evaluation" / "policy.pt"))
+    assert torch.allclose(scripted(raw), expected, atol=1e-6)
+    onnx_path = r / "evaluation" / "policy.onnx"
+    if onnx_path.exists():
+        import onnxruntime
+
+        session = onnxruntime.InferenceSession(str(onnx_path))
+        (out,) = session.run(None, {"observation": raw.numpy()})
+        assert np.allclose(out, expected.numpy(), atol=1e-5)
+
+
+def test_shipping_the_selected_policies(sweep, tmp_path):
+    from inspection.evaluate import ship_selected
+
+    selected = yaml.safe_load((sweep / "evaluation" / "selected.yaml").read_text())
+    choices = {k: v for k, v in selected.items() if k.startswith(("best_", "baseline_"))}
+    written = ship_selected(choices, tmp_path)
+    assert len(written) == 4
+    for path in written:
+        assert path.stat().st_size < 600_000
+        shipped = load_policy(path)
+        original = load_policy(choices[path.stem]["run"])
+        obs = torch.randn(16, shipped.observation_size)
+        assert torch.equal(shipped(obs), original(obs))
+    assert set(yaml.safe_load((tmp_path / "selected.yaml").read_text())) == set(choices)
+
+
+def _no_new_files(folder, before):
+    return sorted(p for p in folder.rglob("*") if p not in before)
+
+
+def test_a_folder_without_checkpoints_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no trained NNC"):
+        evaluate_runs(tmp_path, episodes=2)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_corrupt_checkpoint_is_a_clear_error_and_writes_nothing(sweep, tmp_path):
+    import shutil
+
+    good = find_runs(sweep)[0]
+    shutil.copytree(good / "checkpoints", tmp_path / "good" / "checkpoints")
+    (tmp_path / "bad" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "bad" / "checkpoints" / "last.pt").write_bytes(b"not a checkpoint")
+    before = set(tmp_path.rglob("*"))
+    with pytest.raises(ValueError, match="corrupt|not a readable"):
+        evaluate_runs(tmp_path, episodes=2)
+    assert _no_new_files(tmp_path, before) == []
+
+
+def test_the_other_obs_variant_is_a_clear_error(sweep):
+    none_run = next(r for r in find_runs(sweep) if load_policy(r).obs == "none")
+    with pytest.raises(ValueError, match="obs='none'"):
+        evaluate_runs(none_run, episodes=2, obs="all")
