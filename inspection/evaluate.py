@@ -348,12 +348,14 @@ def write_layout(folder: Path) -> None:
 def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: Sequence[bool] = (False, True),
                   obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
                   progress: bool = True, max_steps: int | None = None, ship: str | Path | None = None,
-                  rta_options: Mapping | None = None) -> dict:
+                  rta_options: Mapping | None = None, lab_noise: Mapping | None = None) -> dict:
     """Evaluate every run under ``root``; write the per-run and per-sweep files; return the rows.
 
     ``max_steps`` shortens the episodes (None: the training env's, 1223 for the paper). ``ship``: a
     folder to write the selected NNCs into (:func:`ship_selected`; the lab's default is ``policies/``).
     ``rta_options``: ``SafetyFilter`` keywords of the RTA-on evaluation (e.g. ``discrete_dt=10.0``).
+    ``lab_noise``: ``LabNoise`` keywords (``+lab_noise=on``): evaluate on the state the lab would measure;
+    ``None`` keeps each run's training setting.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
@@ -374,7 +376,8 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     for run, policy, on in bar:
         bar.set_postfix_str(f"{run.name} rta={_rta_name(on)}")
         filter_options = dict(rta_options or {}) if on else False
-        env = policy.make_env(episodes, rta=filter_options, seed=seed, **({} if max_steps is None else {"max_steps": max_steps}))
+        env = policy.make_env(episodes, rta=filter_options, seed=seed, lab_noise=lab_noise,
+                              **({} if max_steps is None else {"max_steps": max_steps}))
         metrics, recorded = run_episodes(policy, env, record)
         info = run_info(run, policy)
         summary = summarize(metrics)
@@ -423,7 +426,8 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.num_threads))
     result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, list(cfg.rta), cfg.obs, cfg.record, cfg.figures,
                            cfg.export, cfg.progress, cfg.max_steps, cfg.ship,
-                           OmegaConf.to_container(cfg.rta_options, resolve=True))
+                           OmegaConf.to_container(cfg.rta_options, resolve=True),
+                           OmegaConf.to_container(cfg.lab_noise, resolve=True) if "lab_noise" in cfg else None)
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
 

@@ -60,15 +60,19 @@ def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray
     ax.legend(fontsize=7, loc="upper left")
 
 
-def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], radius: float = COLLISION_RADIUS) -> None:
-    """Distance to the chief vs time with the safe (green) and unsafe (red) bands and the collision radius."""
-    top = max(float(np.max(d)) for d in distances.values()) * 1.05
+def safety_bands(ax, top: float, radius: float = COLLISION_RADIUS) -> None:
+    """The paper's distance-plot background: safe (green) above the collision radius, unsafe (red) below."""
     ax.axhspan(radius, top, color="tab:green", alpha=0.12, label="safe")
     ax.axhspan(0, radius, color="tab:red", alpha=0.12, label="unsafe")
     ax.axhline(radius, color="k", ls=":", label=f"collision radius {radius:g} m")
+    ax.set_ylim(0, top)
+
+
+def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], radius: float = COLLISION_RADIUS) -> None:
+    """Distance to the chief vs time with the safe (green) and unsafe (red) bands and the collision radius."""
+    safety_bands(ax, max(float(np.max(d)) for d in distances.values()) * 1.05, radius)
     for label, d in distances.items():
         ax.plot(time, d, lw=1, label=label)
-    ax.set_ylim(0, top)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("distance to chief (m)")
     ax.legend(fontsize=7)

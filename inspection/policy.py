@@ -106,7 +106,7 @@ class DeterministicPolicy(nn.Module):
 
     def __init__(self, network: nn.Module, obs: str, sun_angle_obs: str = "wrapped", clip: bool = True,
                  env_kwargs: Mapping | None = None, rta: Mapping | None = None, config: Mapping | None = None,
-                 metadata: Mapping | None = None):
+                 metadata: Mapping | None = None, lab_noise: Mapping | None = None):
         super().__init__()
         _check_choice("obs", obs, OBS_VARIANTS)
         _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
@@ -115,6 +115,7 @@ class DeterministicPolicy(nn.Module):
         self.observation_size = observation_size(obs)
         self.env_kwargs = dict(env_kwargs or {})
         self.rta = dict(rta) if rta else None
+        self.lab_noise = dict(lab_noise) if lab_noise is not None else None
         self.config = dict(config or {})
         self.metadata = dict(metadata or {})
 
@@ -132,14 +133,16 @@ class DeterministicPolicy(nn.Module):
         return TensorDictModule(self, in_keys=["observation"], out_keys=["action"])
 
     def make_env(self, num_envs: int = 1, *, rta: bool | Mapping | None = None, device=None, seed: int | None = None,
-                 **env_overrides) -> TransformedEnv:
+                 lab_noise: bool | Mapping | None = None, **env_overrides) -> TransformedEnv:
         """An env this policy can drive: its training env kwargs (``env_overrides`` win) and obs variant.
 
-        ``rta``: ``None`` keeps the training setting, ``False`` turns the filter off, ``True`` or options on.
+        ``rta`` and ``lab_noise``: ``None`` keeps the training setting, ``False`` turns it off, ``True`` or
+        options on.
         """
         rta = self.rta if rta is None else rta
+        lab_noise = self.lab_noise if lab_noise is None else lab_noise
         return make_env(self.obs, num_envs, env={**self.env_kwargs, **env_overrides}, rta=rta,
-                        sun_angle_obs=self.sun_angle_obs, device=device, seed=seed)
+                        sun_angle_obs=self.sun_angle_obs, device=device, seed=seed, lab_noise=lab_noise)
 
 
 # ----------------------------------------------------------------------- env
@@ -166,8 +169,19 @@ def rta_options(rta: bool | Mapping | None) -> dict | None:
     return options
 
 
+def lab_noise_options(lab_noise: bool | Mapping | None) -> dict | None:
+    """The ``LabNoise`` keywords of a lab_noise setting (``None`` when off): a bool or the config group."""
+    if lab_noise is None or lab_noise is False:
+        return None
+    if lab_noise is True:
+        return {}
+    options = {k: v for k, v in dict(lab_noise).items() if k != "_target_"}
+    return options if options.pop("enabled", True) else None
+
+
 def make_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None, rta: bool | Mapping | None = None,
-             sun_angle_obs: str = "wrapped", device=None, seed: int | None = None) -> TransformedEnv:
+             sun_angle_obs: str = "wrapped", device=None, seed: int | None = None,
+             lab_noise: bool | Mapping | None = None) -> TransformedEnv:
     """``InspectionEnv(batch_size=[num_envs], obs, **env)`` with the transforms the policy needs.
 
     Args:
@@ -176,14 +190,27 @@ def make_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None,
         rta: ``None``/``False`` (off), ``True`` (the filter's defaults) or the rta config group
             (``enabled`` plus ``SafetyFilter`` keywords). The filter acts on the action the base env
             receives; the rollout keeps the policy's own action (the right one for PPO log-probs).
+        lab_noise: ``None``/``False`` (off), ``True`` or the lab_noise config group (``LabNoise`` keywords):
+            the policy and the filter see the state the lab's closed loop would measure. With it on, a
+            filter left at the default ``position``/``velocity`` keys reads ``measured_position`` /
+            ``measured_velocity`` instead, as the lab's RTA does.
     """
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
     base = InspectionEnv(batch_size=[num_envs], obs=obs, sun_angle_obs=sun_angle_obs, device=device, seed=seed,
                          **dict(env or {}))
     transforms = [InitTracker()]
+    noise = lab_noise_options(lab_noise)
+    if noise is not None:
+        from inspection.lab.noise import LabNoise
+
+        transforms.append(LabNoise(**noise))
     options = rta_options(rta)
     if options is not None:
+        if noise is not None:
+            for name in ("position", "velocity"):
+                if options.get(f"{name}_key", name) == name:
+                    options[f"{name}_key"] = f"measured_{name}"
         transforms.append(_safety_filter(options))
     transforms.append(observation_norm(obs, sun_angle_obs))
     return TransformedEnv(base, Compose(*transforms))
@@ -319,6 +346,7 @@ def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bo
     return DeterministicPolicy(
         network.eval(), variant, checkpoint["sun_angle_obs"], clip=clip, env_kwargs=checkpoint.get("env_kwargs"),
         rta=checkpoint.get("rta"), config=checkpoint["config"], metadata=metadata,
+        lab_noise=checkpoint.get("lab_noise"),
     ).eval()
 
 

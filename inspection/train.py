@@ -69,7 +69,7 @@ from tqdm import tqdm
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
 from inspection.policy import (
     CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, HIDDEN, DeterministicPolicy, evaluate, load_checkpoint,
-    make_env, policy_network, rta_options, save_checkpoint, stochastic_actor, summarize, value_network,
+    lab_noise_options, make_env, policy_network, rta_options, save_checkpoint, stochastic_actor, summarize, value_network,
     value_operator,
 )
 from inspection.transforms import observation_scale
@@ -258,13 +258,16 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     total_steps = num_iterations * batch_size
     env_kwargs = OmegaConf.to_container(cfg.env, resolve=True)
     rta = rta_options(OmegaConf.to_container(cfg.rta, resolve=True))
+    lab_noise = OmegaConf.select(cfg, "lab_noise")
+    lab_noise = lab_noise_options(OmegaConf.to_container(lab_noise, resolve=True) if lab_noise is not None else None)
     config = OmegaConf.to_container(cfg, resolve=True)
     torch.set_num_threads(cfg.num_threads)
     device = resolve_device(cfg.device)
 
     # ---- env, networks, loss
     torch.manual_seed(seed)
-    env = make_env(obs, num_envs, env=env_kwargs, rta=rta, sun_angle_obs=sun_angle_obs, device=device, seed=seed)
+    env = make_env(obs, num_envs, env=env_kwargs, rta=rta, sun_angle_obs=sun_angle_obs, device=device, seed=seed,
+                   lab_noise=lab_noise)
     actor_net = policy_network(obs, init_log_std=ppo.init_log_std).to(device)
     value_net = value_network(obs).to(device)
     actor, critic = stochastic_actor(actor_net, env.action_spec), value_operator(value_net)
@@ -302,7 +305,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
             "hidden": list(HIDDEN), "state_dict": actor_net.state_dict(), "value": value_net.state_dict(),
             "optimizer": optimizer.state_dict(), "kl_coeff": kl_coeff, "collected_steps": collected,
             "iteration": iteration, "total_steps": total_steps, "finished": finished,
-            "env_kwargs": env_kwargs, "rta": rta, "config": config, "choices": choices,
+            "env_kwargs": env_kwargs, "rta": rta, "lab_noise": lab_noise, "config": config, "choices": choices,
             "rng": rng_state(env), "env_state": {"delta_v_scale": env.base_env.delta_v_scale.clone()},
         }
         save_checkpoint(run_dir / "checkpoints" / CHECKPOINT_NAME, state)

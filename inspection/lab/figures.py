@@ -19,6 +19,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from inspection import plots  # noqa: E402
+
 SIM_STYLE = {"color": "tab:blue", "label": "simulated deputy", "lw": 1.2}
 SENSED_STYLE = {"color": "tab:orange", "label": "sensed quadrotor", "lw": 0.8, "alpha": 0.85}
 
@@ -28,11 +30,7 @@ def _title(rec: Mapping) -> str:
 
 
 def _save(fig, directory: Path, name: str) -> list[Path]:
-    paths = [directory / f"{name}.png", directory / f"{name}.pdf"]
-    fig.savefig(paths[0], dpi=130, bbox_inches="tight")
-    fig.savefig(paths[1], bbox_inches="tight")
-    plt.close(fig)
-    return paths
+    return plots.save(fig, directory / name)
 
 
 def _chief(ax, radius: float = 10.0, three_d: bool = False):
@@ -100,16 +98,13 @@ def distance(rec: Mapping, directory: Path, collision_radius: float = 10.0,
     d_sim = np.linalg.norm(rec["simulated_state"][:, :3], axis=-1)
     d_sensed = np.linalg.norm(rec["sensed_state"][:, :3], axis=-1)
     fig, ax = plt.subplots(figsize=(9, 4.5))
-    top = max(float(d_sim.max()), float(d_sensed.max())) * 1.05
-    ax.axhspan(collision_radius, top, color="tab:green", alpha=0.12, label="safe")
-    ax.axhspan(0, collision_radius, color="tab:red", alpha=0.12, label="unsafe")
-    ax.axhline(collision_radius, color="k", ls=":", label=f"collision radius {collision_radius:g} m")
+    plots.safety_bands(ax, max(float(d_sim.max()), float(d_sensed.max())) * 1.05, collision_radius)
     ax.plot(t, d_sim, **SIM_STYLE)
     ax.plot(t, d_sensed, **SENSED_STYLE)
     if without_rta is not None and int(without_rta["ticks"]):
         d_alone = np.linalg.norm(without_rta["simulated_state"][:, :3], axis=-1)
         ax.plot(without_rta["time_space"], d_alone, color="grey", ls="--", lw=1.0, label="simulated, RTA off")
-    ax.set_ylim(0, top), ax.set_xlabel("time [s]"), ax.set_ylabel("distance to chief [m]")
+    ax.set_xlabel("time [s]"), ax.set_ylabel("distance to chief [m]")
     ax.legend(fontsize=8)
     ax.set_title(f"{_title(rec)}: relative distance")
     return _save(fig, directory, "distance")
