@@ -39,6 +39,22 @@ def _check_positive(name: str, value) -> None:
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
+POSITION_SCALE = 100.0  # m: the paper assumes the task happens within 100 m
+VELOCITY_SCALE = 0.5  # m/s: "each velocity value is multiplied by 2"
+POINTS_SCALE = 100.0
+
+
+def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
+    """Per-entry factors [6 or 11] from the physical observation (m, m/s, count, rad, unit vector) to the
+    SPEC §4 one: 1/100 for positions, 2 for velocities, 1/100 for n_p, 1/π for a wrapped θ_Sun."""
+    _check_choice("obs", obs, OBS_VARIANTS)
+    _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+    scale = [1 / POSITION_SCALE] * 3 + [1 / VELOCITY_SCALE] * 3
+    if obs == "all":
+        scale += [1 / POINTS_SCALE, 1 / math.pi if sun_angle_obs == "wrapped" else 1.0, 1.0, 1.0, 1.0]
+    return torch.tensor(scale, dtype=torch.float64)
+
+
 def observation_size(obs: str) -> int:
     """Length of the observation vector of variant ``obs``: 6 ("none") or 11 ("all")."""
     _check_choice("obs", obs, OBS_VARIANTS)
@@ -51,7 +67,7 @@ class InspectionEnv(EnvBase):
     | | |
     |---|---|
     | action | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env; held for ``dt`` s |
-    | observation | ``observation`` [B, 6 or 11] float64, raw: x, y, z (m), vx, vy, vz (m/s) and, for ``obs="all"``, n_p, θ_Sun (rad, wrapped to [-π, π) or unwrapped), the unit vector to the nearest uninspected cluster. Scale it with :func:`inspection.transforms.observation_norm` (SPEC §4) |
+    | observation | ``observation`` [B, 6 or 11] float64, SPEC §4: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
     | state keys | ``position`` [B, 3] m, ``velocity`` [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool, ``num_inspected`` [B, 1], ``cluster_direction`` [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), ``step_count`` [B, 1] |
     | per step | ``delta_v`` [B, 1] m/s of this step, ``success``, ``crash``, ``out_of_bounds`` [B, 1] bool, ``episode_delta_v`` and ``episode_reward`` [B, 1] so far |
     | reward | "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (SPEC §5) |
@@ -99,6 +115,7 @@ class InspectionEnv(EnvBase):
         self.max_steps, self.dt, self.sun_angle_obs = max_steps, float(dt), sun_angle_obs
         self.sensor = (obs == "all") if sensor is None else bool(sensor)
         self.points = chief.inspection_points(device=self.device)
+        self.observation_scale = observation_scale(obs, sun_angle_obs).to(self.device)
         # act3 reward: the adaptive Δv scale and the episodes finished since its last update.
         self.delta_v_scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=self.device)
         self._finished_fraction_sum = torch.zeros((), dtype=torch.float64, device=self.device)
@@ -324,7 +341,7 @@ class InspectionEnv(EnvBase):
             if self.sun_angle_obs == "wrapped":
                 theta = torch.remainder(theta + math.pi, 2 * math.pi) - math.pi
             parts += [state["num_inspected"].to(torch.float64), theta, state["cluster_direction"]]
-        return torch.cat(parts, dim=-1)
+        return torch.cat(parts, dim=-1) * self.observation_scale
 
     def _set_seed(self, seed: int | None) -> None:
         self.rng.manual_seed(int(seed) if seed is not None else torch.seed() % (2**31))

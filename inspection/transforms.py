@@ -1,40 +1,22 @@
-"""Composable torchrl transforms of the inspection env: observation normalization (SPEC §4).
+"""Composable torchrl transforms of the inspection env: the policy's float32 door (SPEC §4).
 
 The safety filter lives in :mod:`inspection.rta.transform` and the lab noise in :mod:`inspection.lab.noise`;
-both are re-exported here so that one import gives every transform.
+``observation_scale`` (the SPEC §4 factors) lives in :mod:`inspection.env` and is re-exported here.
 """
 
 from __future__ import annotations
 
-import math
+from torchrl.envs import Compose, DoubleToFloat
 
-import torch
-from torchrl.envs import Compose, DoubleToFloat, ObservationNorm
-
-from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, _check_choice
-
-POSITION_SCALE = 100.0  # m: the paper assumes the task happens within 100 m
-VELOCITY_SCALE = 0.5  # m/s: "each velocity value is multiplied by 2"
-POINTS_SCALE = 100.0
-
-
-def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
-    """Per-entry factors [6 or 11] that turn the env's raw observation into the SPEC §4 one."""
-    _check_choice("obs", obs, OBS_VARIANTS)
-    _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
-    scale = [1 / POSITION_SCALE] * 3 + [1 / VELOCITY_SCALE] * 3
-    if obs == "all":
-        scale += [1 / POINTS_SCALE, 1 / math.pi if sun_angle_obs == "wrapped" else 1.0, 1.0, 1.0, 1.0]
-    return torch.tensor(scale, dtype=torch.float64)
+from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, _check_choice, observation_scale  # noqa: F401 (re-export)
 
 
 def observation_norm(obs: str = "all", sun_angle_obs: str = "wrapped") -> Compose:
-    """SPEC §4 scaling of ``observation`` and a float32 cast of it and of ``reward``, for the policy's door.
+    """The policy's door: ``observation`` and ``reward`` cast to float32; the state keys stay float64.
 
-    The base env's state keys stay float64.
+    The env itself emits SPEC §4's normalized observation (float64), so that its ``observation`` is
+    the one the SPEC defines; ``obs`` and ``sun_angle_obs`` are checked against the same choices.
     """
-    scale = observation_scale(obs, sun_angle_obs)
-    return Compose(
-        ObservationNorm(loc=torch.zeros_like(scale), scale=scale, in_keys=["observation"], standard_normal=False),
-        DoubleToFloat(in_keys=["observation", "reward"]),
-    )
+    _check_choice("obs", obs, OBS_VARIANTS)
+    _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+    return Compose(DoubleToFloat(in_keys=["observation", "reward"]))

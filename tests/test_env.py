@@ -39,9 +39,13 @@ def test_check_env_specs(B, obs, normalize):
     assert td["position"].dtype == torch.float64 and td["velocity"].dtype == torch.float64
 
 
-def test_normalized_observation_is_the_spec_scaling():
-    env = TransformedEnv(InspectionEnv(batch_size=[8], obs="all", seed=3), observation_norm("all"))
+@pytest.mark.parametrize("door", [False, True])
+def test_the_observation_is_the_spec_vector(door):
+    env = InspectionEnv(batch_size=[8], obs="all", seed=3)
+    if door:
+        env = TransformedEnv(env, observation_norm("all"))
     td = env.rand_step(env.reset())["next"]
+    assert td["observation"].dtype == (torch.float32 if door else torch.float64)
     o = td["observation"].double()
     assert torch.allclose(o[:, :3], td["position"] / 100, atol=1e-6)
     assert torch.allclose(o[:, 3:6], td["velocity"] * 2, atol=1e-6)

@@ -41,7 +41,6 @@ from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA, LabRTAParams
 from inspection.lab.mocap import MocapParams, MotionCapture
-from inspection.transforms import observation_scale
 
 LOOPS = ("open", "closed")
 FEEDBACK = ("onboard", "measured")
@@ -76,18 +75,13 @@ RECORD_KEYS = {
 Controller = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor], obs: str | None = None,
-                   sun_angle_obs: str | None = None) -> Controller:
-    """An NNC (e.g. ``inspection.policy.load_policy``'s) as a ``Controller``: SPEC §4 normalization and
-    float32 at the policy's door. ``obs``/``sun_angle_obs`` default to the policy's attributes."""
-    obs = obs or getattr(policy, "obs", None)
-    if obs is None:
-        raise ValueError("nnc_controller needs obs ('none' | 'all') for a policy without an .obs attribute")
-    scale = observation_scale(obs, sun_angle_obs or getattr(policy, "sun_angle_obs", "wrapped"))
+def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller:
+    """An NNC (e.g. ``inspection.policy.load_policy``'s) as a ``Controller``: it takes the SPEC §4
+    observation (the env's), float32 at the policy's door."""
 
     def control(state: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            action = policy((observation * scale).to(torch.float32))
+            action = policy(observation.to(torch.float32))
         return torch.as_tensor(action).to(F64).reshape(1, 3)
 
     return control
@@ -164,6 +158,7 @@ def run(
 
     env = InspectionEnv(batch_size=1, obs=experiment["obs"], illumination=bool(experiment["illumination"]),
                         dt=scale.space_dt, max_steps=ticks + 1, sun_angle_obs=sun_angle_obs, seed=int(seed))
+    state_scale = env.observation_scale[:6]
     x0 = torch.tensor([experiment["initial_state"]], dtype=F64)
     td = env.reset(TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:],
                                "sun_angle": torch.tensor([[float(experiment["sun_angle"])]], dtype=F64)},
@@ -199,7 +194,8 @@ def run(
             sensed = scale.state_to_space(sensed_lab)
 
             seen = simulated if loop == "open" else sensed
-            observation = torch.cat([seen, td["observation"][:, 6:]], -1)
+            # The env's observation is SPEC §4-scaled; the controller sees the state of its loop likewise.
+            observation = torch.cat([seen * state_scale, td["observation"][:, 6:]], -1)
             u_desired = controller(seen, observation)
             if rta is not None:
                 filtered = rta(seen, u_desired)

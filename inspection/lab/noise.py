@@ -17,8 +17,8 @@ env's velocities are a few tenths of m/s: the paper's "much noisier" relative sp
 
 The transform reads the true ``position`` and ``velocity`` [B, 3] (space m, m/s), writes
 ``measured_position`` and ``measured_velocity`` [B, 3] (float64, declared in the observation spec) and,
-unless ``observation_key`` is None, puts them into the first six entries of the raw ``observation``: put
-it *before* the observation normalization in the ``Compose``, and point ``SafetyFilter``'s state keys at
+unless ``observation_key`` is None, puts them, SPEC §4-scaled, into the first six entries of the
+``observation``: put it *before* the float32 cast (``observation_norm``) in the ``Compose``, and point ``SafetyFilter``'s state keys at
 the measured ones to filter on what the lab would see. The env's own ``position``/``velocity`` are untouched,
 so the dynamics, the points and the metrics stay those of the true state.
 """
@@ -32,6 +32,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from inspection.env import POSITION_SCALE, VELOCITY_SCALE
 from inspection.lab.frames import LAB_RATE_HZ, LabScale
 from inspection.lab.mocap import MocapParams
 
@@ -93,9 +94,10 @@ class LabNoise(Transform):
         next_tensordict.set("measured_position", position)
         next_tensordict.set("measured_velocity", velocity)
         if self.observation_key is not None:
+            # The env's observation is SPEC §4-scaled: scale the measured state the same way.
             observation = next_tensordict[self.observation_key].clone()
-            observation[..., :3] = position.to(observation.dtype)
-            observation[..., 3:6] = velocity.to(observation.dtype)
+            observation[..., :3] = (position / POSITION_SCALE).to(observation.dtype)
+            observation[..., 3:6] = (velocity / VELOCITY_SCALE).to(observation.dtype)
             next_tensordict.set(self.observation_key, observation)
         return next_tensordict
 
