@@ -21,23 +21,20 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import hydra
-import numpy as np
 import torch
 import yaml
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.utils.tensorboard import SummaryWriter
-from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from inspection import plots
-from inspection.policy import CHECKPOINT_NAME, DeterministicPolicy, load_policy
+from inspection.policy import CHECKPOINT_NAME, DeterministicPolicy, load_policy, run_episodes, summarize
 from inspection.transforms import observation_scale
 
 # (per-episode key, Table 3 label); the first four are the paper's columns.
@@ -57,104 +54,6 @@ PAPER_TABLE_3 = {  # SPEC §7: mean, std of n_p, ΔV, success (%), reward
     "baseline all": ((90.5, 13.9), (14.4, 4.70), 40, (7.56, 1.30)),
     "best all": ((96.5, 10.8), (10.0, 2.56), 78, (8.61, 1.13)),
 }
-APPLIED_ACTION_KEYS = ("action_applied", "action_safe", "rta_action")
-
-
-# ------------------------------------------------------------------ rollouts
-@torch.no_grad()
-def run_episodes(policy: nn.Module, env, record: int = 1) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
-    """One deterministic episode in each of the env's B sub-envs; record the first ``record`` of them.
-
-    Returns per-episode metrics, each [B]: ``num_inspected``, ``delta_v`` (m/s), ``success``, ``reward``
-    (0.1·n_p − 0.1·ΔV), ``return`` (the env's own reward sum), ``length`` (steps), ``crash``,
-    ``out_of_bounds``, ``min_distance`` (m), ``max_speed`` (m/s), ``rta_intervention_rate`` and
-    ``rta_infeasible`` (zero without a safety filter); and the recorded episodes (time, position,
-    velocity, thrust, num_inspected, delta_v, inspected at the end).
-    """
-    td = env.reset()
-    B = td.batch_size[0]
-    base = env.base_env
-    finished = torch.zeros(B, dtype=torch.bool)
-    final = {}
-    min_distance = td["position"].norm(dim=-1)
-    max_speed = td["velocity"].norm(dim=-1)
-    interventions = torch.zeros(B, dtype=torch.float64)
-    infeasible = torch.zeros(B, dtype=torch.float64)
-    record = min(record, B)
-    trace = {k: [] for k in ("position", "velocity", "thrust", "num_inspected", "delta_v")}
-    trace["position"].append(td["position"][:record].clone())
-    trace["velocity"].append(td["velocity"][:record].clone())
-    trace["num_inspected"].append(td["num_inspected"][:record, 0].clone())
-    for _ in range(base.max_steps):
-        td["action"] = policy(td["observation"])
-        td = env.step(td)
-        nxt = td["next"]
-        alive = ~finished
-        applied = next((nxt[k] for k in APPLIED_ACTION_KEYS if k in nxt.keys()), None)
-        if applied is None:
-            applied = td["action"].to(torch.float64).clamp(-1.0, 1.0)
-        if "rta_intervened" in nxt.keys():
-            interventions += (nxt["rta_intervened"].reshape(B) & alive).double()
-            infeasible += (nxt["rta_infeasible"].reshape(B) & alive).double()
-        min_distance = torch.where(alive, torch.minimum(min_distance, nxt["position"].norm(dim=-1)), min_distance)
-        max_speed = torch.where(alive, torch.maximum(max_speed, nxt["velocity"].norm(dim=-1)), max_speed)
-        trace["position"].append(nxt["position"][:record].clone())
-        trace["velocity"].append(nxt["velocity"][:record].clone())
-        trace["thrust"].append(applied[:record].to(torch.float64).clone())
-        trace["num_inspected"].append(nxt["num_inspected"][:record, 0].clone())
-        trace["delta_v"].append(nxt["delta_v"][:record, 0].clone())
-        done = nxt["done"].reshape(B) & alive
-        for key in ("num_inspected", "episode_delta_v", "episode_reward", "success", "crash", "out_of_bounds", "step_count"):
-            value = nxt[key].reshape(B).to(torch.float64)
-            final[key] = torch.where(done, value, final.get(key, torch.zeros_like(value)))
-        if record:
-            final.setdefault("inspected", nxt["inspected"][:record].clone())
-            keep = done[:record].unsqueeze(-1) | ~finished[:record].unsqueeze(-1)
-            final["inspected"] = torch.where(keep, nxt["inspected"][:record], final["inspected"])
-        finished |= done
-        if finished.all():
-            break
-        td = step_mdp(td)
-    length = final["step_count"]
-    metrics = {
-        "num_inspected": final["num_inspected"],
-        "delta_v": final["episode_delta_v"],
-        "success": final["success"],
-        "reward": 0.1 * final["num_inspected"] - 0.1 * final["episode_delta_v"],
-        "return": final["episode_reward"],
-        "length": length,
-        "crash": final["crash"],
-        "out_of_bounds": final["out_of_bounds"],
-        "min_distance": min_distance,
-        "max_speed": max_speed,
-        "rta_intervention_rate": interventions / length.clamp_min(1.0),
-        "rta_infeasible": infeasible,
-    }
-    metrics = {k: v.numpy() for k, v in metrics.items()}
-    episodes = []
-    dt = base.dt
-    for i in range(record):
-        steps = int(length[i])
-        episodes.append({
-            "time": np.arange(steps + 1) * dt,
-            "position": torch.stack(trace["position"])[: steps + 1, i].numpy(),
-            "velocity": torch.stack(trace["velocity"])[: steps + 1, i].numpy(),
-            "num_inspected": torch.stack(trace["num_inspected"])[: steps + 1, i].numpy(),
-            # thrust [T - 1, 3] and delta_v [T - 1]: step t's, held from time t·dt to (t + 1)·dt.
-            "thrust": torch.stack(trace["thrust"])[:steps, i].numpy(),
-            "delta_v": torch.stack(trace["delta_v"])[:steps, i].numpy(),
-            "inspected": final["inspected"][i].numpy(),
-        })
-    return metrics, episodes
-
-
-def summarize(metrics: Mapping[str, np.ndarray]) -> dict[str, float]:
-    """Mean and population std (``<key>_std``) of each per-episode metric."""
-    out = {}
-    for key, value in metrics.items():
-        out[key] = float(np.mean(value))
-        out[f"{key}_std"] = float(np.std(value))
-    return out
 
 
 # ------------------------------------------------------------------- export

@@ -9,7 +9,7 @@
   observation normalization; the policy sees a float32 ``observation`` [B, 6 | 11].
 - :func:`save_checkpoint` (atomic) / :func:`load_checkpoint` (``weights_only=True``).
 - :func:`load_policy`: a trained run (or checkpoint file) as a :class:`DeterministicPolicy`, the mean action.
-- :func:`evaluate`: deterministic episodes and their SPEC §5 metrics.
+- :func:`run_episodes` / :func:`evaluate`: deterministic episodes, their SPEC §5 and safety metrics, recorded.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
@@ -218,41 +219,95 @@ def make_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None,
 
 # --------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate(policy: nn.Module, env: TransformedEnv) -> dict[str, torch.Tensor]:
-    """One deterministic episode in each of the env's B sub-envs (fresh reset, no auto-reset).
+def run_episodes(policy: nn.Module, env: TransformedEnv, record: int = 0) -> tuple[dict[str, torch.Tensor], list[dict]]:
+    """One deterministic episode in each of the env's B sub-envs; record the first ``record`` of them.
 
-    ``policy``: float32 observation [B, d] -> action [B, 3] (e.g. a :class:`DeterministicPolicy`).
-    Returns SPEC §5 metrics per episode, each [B]: ``reward`` (0.1·n_p − 0.1·ΔV), ``return`` (the env's
-    own reward sum, equal to ``reward`` for the paper reward), ``num_inspected``, ``delta_v`` (m/s),
-    ``success``, ``crash``, ``out_of_bounds``, ``length`` (steps).
+    Returns per-episode metrics, each [B]: ``num_inspected``, ``delta_v`` (m/s), ``success``, ``reward``
+    (0.1·n_p − 0.1·ΔV), ``return`` (the env's own reward sum), ``length`` (steps), ``crash``,
+    ``out_of_bounds``, ``min_distance`` (m), ``max_speed`` (m/s), ``rta_intervention_rate`` and
+    ``rta_infeasible`` (zero without a safety filter), each a float64 tensor; and the recorded episodes
+    as numpy arrays (time, position, velocity, thrust, num_inspected, delta_v, inspected at the end).
     """
-    keys = ("num_inspected", "episode_delta_v", "episode_reward", "success", "crash", "out_of_bounds", "step_count")
     td = env.reset()
     B = td.batch_size[0]
-    finished = torch.zeros(B, dtype=torch.bool, device=td.device)
-    result = {key: torch.zeros(B, dtype=torch.float64, device=td.device) for key in keys}
-    max_steps = env.base_env.max_steps
-    for _ in range(max_steps):
+    base = env.base_env
+    finished = torch.zeros(B, dtype=torch.bool)
+    final = {}
+    min_distance = td["position"].norm(dim=-1)
+    max_speed = td["velocity"].norm(dim=-1)
+    interventions = torch.zeros(B, dtype=torch.float64)
+    infeasible = torch.zeros(B, dtype=torch.float64)
+    record = min(record, B)
+    trace = {k: [] for k in ("position", "velocity", "thrust", "num_inspected", "delta_v")}
+    trace["position"].append(td["position"][:record].clone())
+    trace["velocity"].append(td["velocity"][:record].clone())
+    trace["num_inspected"].append(td["num_inspected"][:record, 0].clone())
+    for _ in range(base.max_steps):
         td["action"] = policy(td["observation"])
         td = env.step(td)
-        done = td["next", "done"].reshape(B) & ~finished
-        for key in keys:
-            result[key] = torch.where(done, td["next", key].reshape(B).to(torch.float64), result[key])
+        nxt = td["next"]
+        alive = ~finished
+        if "action_applied" in nxt.keys():  # the safety filter's output
+            applied = nxt["action_applied"]
+        else:
+            applied = td["action"].to(torch.float64).clamp(-1.0, 1.0)
+        if "rta_intervened" in nxt.keys():
+            interventions += (nxt["rta_intervened"].reshape(B) & alive).double()
+            infeasible += (nxt["rta_infeasible"].reshape(B) & alive).double()
+        min_distance = torch.where(alive, torch.minimum(min_distance, nxt["position"].norm(dim=-1)), min_distance)
+        max_speed = torch.where(alive, torch.maximum(max_speed, nxt["velocity"].norm(dim=-1)), max_speed)
+        trace["position"].append(nxt["position"][:record].clone())
+        trace["velocity"].append(nxt["velocity"][:record].clone())
+        trace["thrust"].append(applied[:record].to(torch.float64).clone())
+        trace["num_inspected"].append(nxt["num_inspected"][:record, 0].clone())
+        trace["delta_v"].append(nxt["delta_v"][:record, 0].clone())
+        done = nxt["done"].reshape(B) & alive
+        for key in ("num_inspected", "episode_delta_v", "episode_reward", "success", "crash", "out_of_bounds", "step_count"):
+            value = nxt[key].reshape(B).to(torch.float64)
+            final[key] = torch.where(done, value, final.get(key, torch.zeros_like(value)))
+        if record:
+            final.setdefault("inspected", nxt["inspected"][:record].clone())
+            keep = done[:record].unsqueeze(-1) | ~finished[:record].unsqueeze(-1)
+            final["inspected"] = torch.where(keep, nxt["inspected"][:record], final["inspected"])
         finished |= done
         if finished.all():
             break
         td = step_mdp(td)
-    num_inspected, delta_v = result["num_inspected"], result["episode_delta_v"]
-    return {
-        "reward": 0.1 * num_inspected - 0.1 * delta_v,
-        "return": result["episode_reward"],
-        "num_inspected": num_inspected,
-        "delta_v": delta_v,
-        "success": result["success"],
-        "crash": result["crash"],
-        "out_of_bounds": result["out_of_bounds"],
-        "length": result["step_count"],
+    length = final["step_count"]
+    metrics = {
+        "num_inspected": final["num_inspected"],
+        "delta_v": final["episode_delta_v"],
+        "success": final["success"],
+        "reward": 0.1 * final["num_inspected"] - 0.1 * final["episode_delta_v"],
+        "return": final["episode_reward"],
+        "length": length,
+        "crash": final["crash"],
+        "out_of_bounds": final["out_of_bounds"],
+        "min_distance": min_distance,
+        "max_speed": max_speed,
+        "rta_intervention_rate": interventions / length.clamp_min(1.0),
+        "rta_infeasible": infeasible,
     }
+    episodes = []
+    dt = base.dt
+    for i in range(record):
+        steps = int(length[i])
+        episodes.append({
+            "time": np.arange(steps + 1) * dt,
+            "position": torch.stack(trace["position"])[: steps + 1, i].numpy(),
+            "velocity": torch.stack(trace["velocity"])[: steps + 1, i].numpy(),
+            "num_inspected": torch.stack(trace["num_inspected"])[: steps + 1, i].numpy(),
+            # thrust [T - 1, 3] and delta_v [T - 1]: step t's, held from time t·dt to (t + 1)·dt.
+            "thrust": torch.stack(trace["thrust"])[:steps, i].numpy(),
+            "delta_v": torch.stack(trace["delta_v"])[:steps, i].numpy(),
+            "inspected": final["inspected"][i].numpy(),
+        })
+    return metrics, episodes
+
+
+def evaluate(policy: nn.Module, env: TransformedEnv) -> dict[str, torch.Tensor]:
+    """The per-episode metrics of :func:`run_episodes`, nothing recorded."""
+    return run_episodes(policy, env)[0]
 
 
 def summarize(metrics: Mapping[str, torch.Tensor]) -> dict[str, float]:

@@ -17,8 +17,7 @@ with d = |p|, v_r = p.v / d (m/s).
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 
