@@ -332,3 +332,19 @@ def test_lqr_solves_the_riccati_equation():
     assert (torch.linalg.eigvalsh(X) > 0).all()
     K = lqr_gain()
     assert (torch.linalg.eigvals(A - B @ K).real < 0).all()
+
+
+def test_float64_numpy_inputs_are_taken_as_tensors():
+    import numpy as np
+
+    rta = InspectionRTA()
+    state = np.array([[60.0, 0.0, 0.0, 0.0, 0.0, 0.0], [20.0, 5.0, 0.0, -0.4, 0.0, 0.0]])
+    u_des = np.array([[-1.0, 0.0, 0.0], [-1.0, 0.2, 0.0]])
+    out = rta(state, u_des)
+    ref = rta(torch.from_numpy(state), torch.from_numpy(u_des))
+    assert torch.equal(out["action"], ref["action"])
+    # Full thrust at rest 60 m out, toward the chief: h1's row binds, u_x = -12 (alpha(h1) + 3 n^2 x).
+    n, a_max = 0.001027, 1 / 12 - 3 * 0.001027**2 * 1000 - 2 * 0.001027
+    h1 = (2 * a_max * 50.0) ** 0.5
+    expected = -12 * (0.01 * h1 + 0.001 * h1**3 + 3 * n**2 * 60.0)
+    assert abs(out["action"][0, 0].item() - expected) < 1e-9

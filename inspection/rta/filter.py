@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -238,7 +239,12 @@ class InspectionRTA(nn.Module):
         return u, infeasible
 
     def forward(self, state: torch.Tensor, u_des: torch.Tensor) -> TensorDict:
-        """Filter ``u_des`` [N, 3] (N, float64) at ``state`` [N, 6] (m, m/s, float64); see the class doc."""
+        """Filter ``u_des`` [N, 3] (N, float64) at ``state`` [N, 6] (m, m/s, float64); see the class doc.
+
+        float64 numpy arrays are taken as tensors (the reference works in numpy); other dtypes are errors.
+        """
+        state = torch.from_numpy(state) if isinstance(state, np.ndarray) else state
+        u_des = torch.from_numpy(u_des) if isinstance(u_des, np.ndarray) else u_des
         check_state(state)
         if not isinstance(u_des, torch.Tensor):
             raise ValueError(f"u_des must be a torch.Tensor of shape [N, 3], got {type(u_des).__name__}")
