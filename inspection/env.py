@@ -220,7 +220,7 @@ class InspectionEnv(EnvBase):
         # batch with the same mask, so the other rows are the input's (or zeros where it has none).
         index = mask.nonzero().squeeze(-1)
         out = self.full_observation_spec.zero().update(self.full_done_spec.zero())
-        out.update(tensordict.select(*out.keys(), strict=False))
+        out.update(tensordict.select(*out.keys(), strict=False).clone())  # never write into the caller's tensors
         if index.numel():
             start = [x[index] for x in given] if given is not None else self.sample_initial_states(index.numel())
             for key, value in self._initial(*start).items():
