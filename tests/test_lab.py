@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-import yaml
+from conftest import experiment_config
 
 from inspection import dynamics
 from inspection.lab import quadrotor
@@ -18,17 +18,8 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # the lab's tensors are tiny: extra threads only contend (10x slower on a busy machine)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def _experiment(i):
-    return yaml.safe_load((CONF / "experiment" / f"{i}.yaml").read_text())
+pytestmark = pytest.mark.usefixtures("one_thread")
+_experiment = experiment_config
 
 
 # --- frames -----------------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
+from conftest import experiment_config
 from hydra import compose, initialize_config_dir
 from hydra.errors import MissingConfigException
 from omegaconf import OmegaConf
@@ -26,17 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # one tick is a handful of tiny ops: extra threads only contend (10x slower on a busy machine)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def _experiment(i):
-    return yaml.safe_load((CONF / "experiment" / f"{i}.yaml").read_text())
+pytestmark = pytest.mark.usefixtures("one_thread")
+_experiment = experiment_config
 
 
 @pytest.fixture(scope="module")
