@@ -37,6 +37,12 @@ SINGULAR_TOL = 1e-12  # relative determinant below which a subset is treated as 
 _MIN_VIOLATION_CHUNK = 256  # states per chunk in the infeasible fallback (M = 6)
 
 
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Dot product over the last dim (3) of equally shaped tensors; einsum runs it as a batched matmul,
+    several times faster on CPU than ``(a * b).sum(-1)`` over so short a dimension."""
+    return torch.einsum("...d,...d->...", a, b)
+
+
 @functools.lru_cache(maxsize=16)
 def _subset_tables(num_general: int, exclusive_pairs: tuple[tuple[int, int], ...]):
     """Index tables of the enumeration, built once per row layout (on CPU).
@@ -108,7 +114,7 @@ def enumerate_candidates(
     N, M, _ = G.shape
     singles, pairs, cand_pairs, triples, tri_cross, tri_sign = _tables_on(M, exclusive_pairs, G.device)
     Gs, bs = stack_rows(G, b, lower, upper)
-    gram_diag = (Gs * Gs).sum(-1)  # [N, M + 6]
+    gram_diag = _dot(Gs, Gs)  # [N, M + 6]
     r = (Gs @ u_des[:, :, None])[..., 0] - bs  # [N, M + 6]
 
     # one general row
@@ -122,8 +128,9 @@ def enumerate_candidates(
     pi, pj = pairs[cand_pairs, 0], pairs[cand_pairs, 1]
     ci, cj = ai[:, cand_pairs], aj[:, cand_pairs]
     gii, gjj = gram_diag[:, pi], gram_diag[:, pj]
-    gij = (ci * cj).sum(-1)
-    det2 = (cross[:, cand_pairs] ** 2).sum(-1)
+    gij = _dot(ci, cj)
+    cross2 = cross[:, cand_pairs]
+    det2 = _dot(cross2, cross2)
     valid2 = det2 > SINGULAR_TOL * gii * gjj
     det2_safe = torch.where(valid2, det2, torch.ones_like(det2))
     ri, rj = r[:, pi], r[:, pj]
@@ -133,11 +140,11 @@ def enumerate_candidates(
 
     # triples: the vertex by Cramer's rule with the shared cross products
     c = cross[:, tri_cross] * tri_sign[None, :, :, None]  # [N, T, 3 (which), 3 (xyz)]
-    det3 = (Gs[:, triples[:, 0]] * c[:, :, 0]).sum(-1)
+    det3 = _dot(Gs[:, triples[:, 0]], c[:, :, 0])
     norms = gram_diag.sqrt()[:, triples].prod(-1)
     valid3 = det3.abs() > SINGULAR_TOL * norms
     det3_safe = torch.where(valid3, det3, torch.ones_like(det3))
-    U3 = (bs[:, triples][..., None] * c).sum(-2) / det3_safe[..., None]
+    U3 = torch.einsum("ntw,ntwd->ntd", bs[:, triples], c) / det3_safe[..., None]
 
     U0 = torch.minimum(torch.maximum(u_des, lower), upper)[:, None, :]
     U = torch.cat([U0, U1, U2, U3], dim=1)
@@ -193,7 +200,8 @@ def select_candidate(
     tol = feasibility_tolerance(G, b, u_des)  # [N, M]
     viol = U @ G.transpose(1, 2) - b[:, None, :]  # [N, K, M]
     ok &= (viol <= tol[:, None, :]).all(-1)
-    obj = ((U - u_des[:, None, :]) ** 2).sum(-1)
+    step = U - u_des[:, None, :]
+    obj = _dot(step, step)
     obj = torch.where(ok, obj, torch.full_like(obj, float("inf")))
     best = obj.argmin(-1)
     feasible = ok.any(-1)
@@ -201,6 +209,26 @@ def select_candidate(
     active = torch.where(feasible[:, None], active, torch.full_like(active, -1))
     u = torch.gather(U, 1, best[:, None, None].expand(-1, 1, 3))[:, 0]
     return u, feasible, active
+
+
+def _single_row_optimum(G, b, u_des, lower, upper, tol):
+    """For each state, a feasible projection of u_des onto one general row it violates, if there is one.
+
+    Returns u [n, 3], active [n, 3] (the row id, then -1 pad) and found [n] bool.
+    """
+    gram = _dot(G, G)  # [n, M]
+    r = (G @ u_des[:, :, None])[..., 0] - b  # [n, M], > 0: violated at u_des
+    usable = (r > 0) & (gram > SINGULAR_TOL**2)
+    lam = r / torch.where(usable, gram, torch.ones_like(gram))
+    U = u_des[:, None, :] - lam[..., None] * G  # [n, M, 3]
+    ok = usable & (U >= lower[:, None] - FEASIBILITY_TOL * (1 + lower.abs()[:, None])).all(-1)
+    ok &= (U <= upper[:, None] + FEASIBILITY_TOL * (1 + upper.abs()[:, None])).all(-1)
+    ok &= (U @ G.transpose(1, 2) - b[:, None, :] <= tol[:, None, :]).all(-1)
+    found = ok.any(-1)
+    row = ok.to(torch.int8).argmax(-1)  # the first usable row
+    u = torch.gather(U, 1, row[:, None, None].expand(-1, 1, 3))[:, 0]
+    active = torch.stack([row, torch.full_like(row, -1), torch.full_like(row, -1)], -1)
+    return u, active, found
 
 
 def solve_qp_exact(
@@ -215,8 +243,9 @@ def solve_qp_exact(
     """Exact batched solve of  min ||u - u_des||^2  s.t.  G u <= b,  lower <= u <= upper.
 
     States where clip(u_des, lower, upper) already satisfies every general row (most states, away from the
-    constraints) are answered by that clip, which is then the exact optimum; only the others go through the
-    enumeration (``select``, which may be a compiled ``select_candidate``).
+    constraints) are answered by that clip, which is then the exact optimum; states where the projection
+    onto a single violated row is feasible are answered by it (also exact); only the others go through
+    the enumeration (``select``, which may be a compiled ``select_candidate``).
 
     Args:
         G: [N, M, 3] float64 general rows. b: [N, M]. u_des: [N, 3]. lower, upper: [N, 3] bounds.
@@ -235,8 +264,20 @@ def solve_qp_exact(
         u_fast = clip
         feasible = clip_ok.clone()
         active = torch.full_like(clip, -1, dtype=torch.long)
+        idx = None
         if not bool(clip_ok.all()):
             idx = (~clip_ok).nonzero()[:, 0]
+            # Second fast path: the projection of u_des onto one row it violates is the optimum when it is
+            # feasible (KKT with that row alone active, multiplier r_i / |a_i|^2 > 0; the QP is strictly
+            # convex, so it is the enumeration's answer too).
+            u_1, a_1, one = _single_row_optimum(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], tol[idx])
+            if bool(one.any()):
+                hit = idx[one]
+                u_fast = u_fast.index_put((hit,), u_1[one])
+                feasible = feasible.index_put((hit,), torch.ones_like(hit, dtype=torch.bool))
+                active = active.index_put((hit,), a_1[one])
+                idx = idx[~one]
+        if idx is not None and idx.numel():
             u_s, f_s, a_s = select(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], exclusive_pairs)
             u_fast = u_fast.index_put((idx,), u_s)
             feasible = feasible.index_put((idx,), f_s)
