@@ -348,3 +348,29 @@ def test_float64_numpy_inputs_are_taken_as_tensors():
     h1 = (2 * a_max * 50.0) ** 0.5
     expected = -12 * (0.01 * h1 + 0.001 * h1**3 + 3 * n**2 * 60.0)
     assert abs(out["action"][0, 0].item() - expected) < 1e-9
+
+
+def test_the_fast_paths_agree_with_the_full_enumeration():
+    # States 10.5-13.5 m out and closing: most answers come from the single-violated-row fast path.
+    g = torch.Generator().manual_seed(11)
+    n = 4000
+    direction = torch.randn(n, 3, dtype=F64, generator=g)
+    direction /= direction.norm(dim=-1, keepdim=True)
+    p = direction * (10.5 + 3 * torch.rand(n, 1, dtype=F64, generator=g))
+    v = -direction * 0.3 * torch.rand(n, 1, dtype=F64, generator=g) + 0.05 * torch.randn(n, 3, dtype=F64, generator=g)
+    state = torch.cat([p, v], -1)
+    u_des = 2 * (2 * torch.rand(n, 3, dtype=F64, generator=g) - 1)
+    from inspection.rta import qp
+
+    rta = InspectionRTA()
+    G, b = full_qp(state)
+    G, b = G[:, :6], b[:, :6]  # the six CBF rows; the box goes in as bounds
+    lower = torch.full((n, 3), -1.0, dtype=F64)
+    upper = torch.full((n, 3), 1.0, dtype=F64)
+    fast, fast_ok, _ = qp.solve_qp_exact(G, b, u_des, lower, upper)
+    full, full_ok, _ = qp.select_candidate(G, b, u_des, lower, upper)
+    assert torch.equal(fast_ok, full_ok) and fast_ok.float().mean() > 0.5
+    assert (fast[fast_ok] - full[fast_ok]).abs().max() <= 1e-12
+    single, _, found = qp._single_row_optimum(G, b, u_des, lower, upper, qp.feasibility_tolerance(G, b, u_des))
+    assert found.float().mean() > 0.1  # the fast path is exercised
+    assert torch.allclose(rta(state, u_des)["action"], fast.clamp(-1, 1), atol=1e-12)
