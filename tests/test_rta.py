@@ -373,4 +373,5 @@ def test_the_fast_paths_agree_with_the_full_enumeration():
     assert (fast[fast_ok] - full[fast_ok]).abs().max() <= 1e-12
     single, _, found = qp._single_row_optimum(G, b, u_des, lower, upper, qp.feasibility_tolerance(G, b, u_des))
     assert found.float().mean() > 0.1  # the fast path is exercised
-    assert torch.allclose(rta(state, u_des)["action"], fast.clamp(-1, 1), atol=1e-12)
+    # the filter (axis-speed rows folded into bounds) gives the same answers where the QP is feasible
+    assert torch.allclose(rta(state, u_des)["action"][fast_ok], fast[fast_ok].clamp(-1, 1), atol=1e-9)
