@@ -167,6 +167,13 @@ def feasibility_tolerance(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor)
     return FEASIBILITY_TOL * (1.0 + b.abs() + G.abs().sum(-1) * u_scale)
 
 
+def candidates_feasible(U, G, b, lower, upper, tol) -> torch.Tensor:
+    """[N, K] bool: candidates U [N, K, 3] within the bounds and every row (slack ``tol`` [N, M])."""
+    ok = (U >= lower[:, None] - FEASIBILITY_TOL * (1 + lower.abs()[:, None])).all(-1)
+    ok &= (U <= upper[:, None] + FEASIBILITY_TOL * (1 + upper.abs()[:, None])).all(-1)
+    return ok & (U @ G.transpose(1, 2) - b[:, None, :] <= tol[:, None, :]).all(-1)
+
+
 def solve_active_set(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
     """Differentiable projection of u_des onto {G_S u = b_S}: u [N, 3] for active rows [N, 3] (-1 = none).
 
@@ -195,11 +202,7 @@ def select_candidate(
     Pure tensor code with static shapes, so it can be wrapped by ``torch.compile``.
     """
     U, valid, active_table = enumerate_candidates(G, b, u_des, lower, upper, exclusive_pairs)
-    ok = valid & (U >= lower[:, None] - FEASIBILITY_TOL * (1 + lower.abs()[:, None])).all(-1)
-    ok &= (U <= upper[:, None] + FEASIBILITY_TOL * (1 + upper.abs()[:, None])).all(-1)
-    tol = feasibility_tolerance(G, b, u_des)  # [N, M]
-    viol = U @ G.transpose(1, 2) - b[:, None, :]  # [N, K, M]
-    ok &= (viol <= tol[:, None, :]).all(-1)
+    ok = valid & candidates_feasible(U, G, b, lower, upper, feasibility_tolerance(G, b, u_des))
     step = U - u_des[:, None, :]
     obj = _dot(step, step)
     obj = torch.where(ok, obj, torch.full_like(obj, float("inf")))
@@ -221,9 +224,7 @@ def _single_row_optimum(G, b, u_des, lower, upper, tol):
     usable = (r > 0) & (gram > SINGULAR_TOL**2)
     lam = r / torch.where(usable, gram, torch.ones_like(gram))
     U = u_des[:, None, :] - lam[..., None] * G  # [n, M, 3]
-    ok = usable & (U >= lower[:, None] - FEASIBILITY_TOL * (1 + lower.abs()[:, None])).all(-1)
-    ok &= (U <= upper[:, None] + FEASIBILITY_TOL * (1 + upper.abs()[:, None])).all(-1)
-    ok &= (U @ G.transpose(1, 2) - b[:, None, :] <= tol[:, None, :]).all(-1)
+    ok = usable & candidates_feasible(U, G, b, lower, upper, tol)
     found = ok.any(-1)
     row = ok.to(torch.int8).argmax(-1)  # the first usable row
     u = torch.gather(U, 1, row[:, None, None].expand(-1, 1, 3))[:, 0]
