@@ -256,11 +256,12 @@ def run_episodes(policy: nn.Module, env: TransformedEnv, record: int = 0) -> tup
             infeasible += (nxt["rta_infeasible"].reshape(B) & alive).double()
         min_distance = torch.where(alive, torch.minimum(min_distance, nxt["position"].norm(dim=-1)), min_distance)
         max_speed = torch.where(alive, torch.maximum(max_speed, nxt["velocity"].norm(dim=-1)), max_speed)
-        trace["position"].append(nxt["position"][:record].clone())
-        trace["velocity"].append(nxt["velocity"][:record].clone())
-        trace["thrust"].append(applied[:record].to(torch.float64).clone())
-        trace["num_inspected"].append(nxt["num_inspected"][:record, 0].clone())
-        trace["delta_v"].append(nxt["delta_v"][:record, 0].clone())
+        if record:
+            trace["position"].append(nxt["position"][:record].clone())
+            trace["velocity"].append(nxt["velocity"][:record].clone())
+            trace["thrust"].append(applied[:record].to(torch.float64).clone())
+            trace["num_inspected"].append(nxt["num_inspected"][:record, 0].clone())
+            trace["delta_v"].append(nxt["delta_v"][:record, 0].clone())
         done = nxt["done"].reshape(B) & alive
         for key in ("num_inspected", "episode_delta_v", "episode_reward", "success", "crash", "out_of_bounds", "step_count"):
             value = nxt[key].reshape(B).to(torch.float64)
@@ -289,17 +290,17 @@ def run_episodes(policy: nn.Module, env: TransformedEnv, record: int = 0) -> tup
         "rta_infeasible": infeasible,
     }
     episodes = []
-    dt = base.dt
+    stacked = {k: torch.stack(v).numpy() for k, v in trace.items()} if record else {}
     for i in range(record):
         steps = int(length[i])
         episodes.append({
-            "time": np.arange(steps + 1) * dt,
-            "position": torch.stack(trace["position"])[: steps + 1, i].numpy(),
-            "velocity": torch.stack(trace["velocity"])[: steps + 1, i].numpy(),
-            "num_inspected": torch.stack(trace["num_inspected"])[: steps + 1, i].numpy(),
+            "time": np.arange(steps + 1) * base.dt,
+            "position": stacked["position"][: steps + 1, i],
+            "velocity": stacked["velocity"][: steps + 1, i],
+            "num_inspected": stacked["num_inspected"][: steps + 1, i],
             # thrust [T - 1, 3] and delta_v [T - 1]: step t's, held from time t·dt to (t + 1)·dt.
-            "thrust": torch.stack(trace["thrust"])[:steps, i].numpy(),
-            "delta_v": torch.stack(trace["delta_v"])[:steps, i].numpy(),
+            "thrust": stacked["thrust"][:steps, i],
+            "delta_v": stacked["delta_v"][:steps, i],
             "inspected": final["inspected"][i].numpy(),
         })
     return metrics, episodes

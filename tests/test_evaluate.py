@@ -84,11 +84,23 @@ def test_selection_picks_the_highest_reward_as_best(sweep):
 
 
 def test_hparams_and_custom_scalars_are_in_the_event_files(sweep):
-    r = find_runs(sweep)[0]
-    acc = EventAccumulator(str(r / "evaluation" / "tensorboard" / "rta_off"), size_guidance={"scalars": 0}).Reload()
-    assert "hparams" in acc.PluginTagToContent("hparams") or acc.PluginTagToContent("hparams")
-    tags = acc.Tags()["scalars"]
-    assert any(t.endswith("/reward") for t in tags), tags
+    import json
+
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    for r in find_runs(sweep):
+        metrics = json.loads((r / "evaluation" / "metrics.json").read_text())
+        for rta in ("off", "on"):
+            acc = EventAccumulator(str(r / "evaluation" / "tensorboard" / f"rta_{rta}"), size_guidance={"scalars": 0}).Reload()
+            start = plugin_data_pb2.HParamsPluginData.FromString(
+                acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]).session_start_info
+            assert start.hparams["obs"].string_value == metrics["obs"]
+            assert start.hparams["eval_rta"].string_value == rta
+            assert int(start.hparams["seed"].number_value) == metrics["seed"]
+            # the HParams metric and the obs-tagged scalar carry the metrics.json value
+            expected = metrics["results"][rta]["reward"]
+            assert abs(acc.Scalars("eval/reward")[0].value - expected) < 1e-5
+            assert abs(acc.Scalars(f"eval_{metrics['obs']}/reward")[0].value - expected) < 1e-5
     layout = EventAccumulator(str(sweep / "evaluation" / "tensorboard")).Reload()
     assert layout.PluginTagToContent("custom_scalars")
 
