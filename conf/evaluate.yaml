@@ -15,6 +15,16 @@ progress: true
 ship: null           # a folder (e.g. policies) to write the selected NNCs into, slim, for the lab
 num_threads: 2
 
+# Folder names: <time>-<id>_<overrides>, unique per launch (inspection/runs.py); the results go to <run>/evaluation/
 hydra:
+  job:
+    config:
+      override_dirname:
+        kv_sep: "-"
+        item_sep: "_"
+        exclude_keys: [run, progress, num_threads, ship, ship_overwrite]
   run:
-    dir: outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: outputs/evaluate/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}-${inspection.run_id:}_evaluate
+    subdir: ${inspection.join:${hydra.job.num},${hydra.job.override_dirname}}

@@ -24,9 +24,17 @@ policies:
 selected: null        # a selected.yaml (inspection.evaluate) whose entries override `policies`
 policy_path: null     # this run's NNC, overriding both
 
+# Folder names: <time>-<id>_<overrides>, unique per launch (inspection/runs.py)
 hydra:
+  job:
+    name: lab         # the log is lab.log (not __main__.log)
+    config:
+      override_dirname:
+        kv_sep: "-"
+        item_sep: "_"
+        exclude_keys: [progress, num_threads]
   run:
-    dir: outputs/lab/${now:%Y-%m-%d}/${now:%H-%M-%S}_exp${oc.select:experiment.id,none}_${loop}
+    dir: outputs/lab/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}
   sweep:
-    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_lab
-    subdir: exp${oc.select:experiment.id,none}_${loop}_${hydra.job.num}
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}-${inspection.run_id:}_lab
+    subdir: ${inspection.join:${hydra.job.num},${hydra.job.override_dirname}}

@@ -21,13 +21,16 @@ train:
   stop_after_iterations: null       # stop (as if killed) after this many iterations in this process
   progress: true                    # tqdm progress bar
 
+# Folder names paste into run= and train.resume= unquoted: <time>-<id>_<overrides> (inspection/runs.py)
 hydra:
   run:
-    dir: outputs/train/${now:%Y-%m-%d}/${now:%H-%M-%S}_${hydra.job.override_dirname}
+    dir: outputs/train/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}
   sweep:
-    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}-${inspection.run_id:}_train
+    subdir: ${inspection.join:${hydra.job.num},${hydra.job.override_dirname}}
   job:
     config:
       override_dirname:
+        kv_sep: "-"
+        item_sep: "_"
         exclude_keys: [train.resume, train.progress, num_threads, device]

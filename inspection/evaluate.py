@@ -33,7 +33,7 @@ from torch import nn
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
-from inspection import plots
+from inspection import plots, runs
 from inspection.policy import CHECKPOINT_NAME, DeterministicPolicy, load_policy, run_episodes, summarize
 from inspection.transforms import observation_scale
 
@@ -318,6 +318,9 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     if ship is not None:
         ship_selected(selected, ship)
     return {"rows": rows, "selected": selected, "folder": out}
+
+
+runs.register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")

@@ -6,7 +6,7 @@ Usage::
     python -m inspection.train +obs=none ppo=fast                   # the fast preset
     python -m inspection.train +obs=all train.total_steps=30000     # a smaller budget
     python -m inspection.train +obs=all env=act3 rta=on device=cuda
-    python -m inspection.train train.resume=outputs/train/<date>/<run>   # continue a killed run
+    python -m inspection.train train.resume=outputs/train/<date>/<run>   # continue a killed run (the printed folder)
     python -m inspection.train -m +obs=none,all seed=0,1            # a sweep, one job after the other
     python -m inspection.train -m hydra/launcher=joblib hydra.launcher.n_jobs=2 +obs=none,all seed=0,1
     python -m inspection.train -m hydra/launcher=local2 ...          # the same: conf/hydra/launcher/local2.yaml
@@ -66,6 +66,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
+from inspection import runs
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
 from inspection.policy import (
     CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, HIDDEN, DeterministicPolicy, evaluate, load_checkpoint,
@@ -320,7 +321,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         writer.add_text("config", f"```\n{OmegaConf.to_yaml(cfg)}\n```")
     progress = tqdm(total=total_steps, initial=collected, unit="step", unit_scale=True, dynamic_ncols=True,
                     disable=not cfg.train.progress, desc=f"obs={obs} seed={seed}")
-    log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", run_dir, obs, seed,
+    log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", runs.shown(run_dir), obs, seed,
              choices.get("ppo", "?"), "on" if rta is not None else "off", num_iterations, batch_size, device,
              torch.get_num_threads())
 
@@ -426,8 +427,9 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
                "iteration": iteration, "wall_time_s": wall_s, "first_iteration": first_iteration,
                "stopped": stopped, "eval": None}
     if stopped:
-        log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; "
-                 "continue with train.resume=%s", iteration, stop_after, collected, total_steps, run_dir)
+        log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
+                 "python -m inspection.train train.resume=%s", iteration, stop_after, collected, total_steps,
+                 runs.shown(run_dir))
         writer.close()
         return summary
     write_checkpoint(finished=True)
@@ -450,11 +452,13 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         )
     writer.close()
     log.info(message)
+    log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(run_dir))
     return summary
 
 
 # An absolute path: works for `python -m inspection.train` and for callers that import main().
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+runs.register_resolvers()  # before @hydra.main composes conf/train.yaml, here and in every worker that imports us
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")

@@ -161,6 +161,24 @@ def test_cli_writes_recording_figures_and_summary(stand_in_policies, tmp_path):
     assert set(summary) == {"open", "closed"} and "without_rta" in summary["open"]
 
 
+def test_two_lab_launches_at_once_with_different_seeds_get_a_folder_each(tmp_path):
+    """Experiment 2 (the LQR, no NNC needed) twice at once, seeds 0 and 1, from default folder names."""
+    processes = [subprocess.Popen([sys.executable, "-m", "inspection.lab", "+experiment=2", "duration=20",
+                                   "figures=false", f"seed={seed}"], cwd=tmp_path, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True) for seed in (0, 1)]
+    outputs = [p.communicate(timeout=300)[0] for p in processes]
+    assert [p.returncode for p in processes] == [0, 0], outputs
+    folders = sorted((tmp_path / "outputs" / "lab").glob("*/*"))
+    assert len(folders) == 2, folders
+    for folder in folders:
+        seed = 0 if folder.name.endswith("_seed-0") else 1
+        assert folder.name.endswith(f"_experiment-2_duration-20_figures-false_seed-{seed}")
+        assert f"seed={seed}" in (folder / ".hydra" / "overrides.yaml").read_text()
+        assert int(emulator.load_recording(folder / "recording.npz")["meta_seed"]) == seed
+        assert (folder / "lab.log").is_file() and not (folder / "__main__.log").exists()
+    assert {f.name[-1] for f in folders} == {"0", "1"}
+
+
 # --- LabNoise ------------------------------------------------------------------------------------------------
 def test_lab_noise_transform_composes_and_matches_the_emulated_closed_loop():
     env = TransformedEnv(InspectionEnv(batch_size=4, obs="all", seed=0), Compose(LabNoise(seed=0), *observation_norm("all")))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -24,9 +25,9 @@ CONF = REPO / "conf"
 QUIET = ["train.progress=false", "num_threads=1"]
 
 
-def run_train(*args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
+def run_train(*args: str, timeout: float = 300, check: bool = True, cwd: Path = REPO) -> subprocess.CompletedProcess:
     env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
-    result = subprocess.run([sys.executable, "-m", "inspection.train", *args], cwd=REPO, env=env,
+    result = subprocess.run([sys.executable, "-m", "inspection.train", *args], cwd=cwd, env=env,
                             capture_output=True, text=True, timeout=timeout)
     if check and result.returncode != 0:
         raise AssertionError(f"training failed ({result.returncode}):\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
@@ -150,6 +151,58 @@ def test_same_seed_same_first_iteration_losses_other_seed_differs(tmp_path):
     assert all(torch.equal(first[k], second[k]) for k in first)
 
 
+# ------------------------------------------------------- printed commands
+def run_printed(command: str, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
+    """A command as training printed it, pasted into a shell (unquoted) with ``extra`` arguments after it."""
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1",
+           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    assert command.startswith("python -m inspection.") and "'" not in command and '"' not in command, command
+    result = subprocess.run(" ".join([command, *extra]), shell=True, cwd=cwd, env=env, capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, f"{command}:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+def printed_command(output: str, after: str) -> str:
+    line = next(line for line in output.splitlines() if after in line)
+    return line.split(after, 1)[1].strip()
+
+
+def test_the_printed_folder_pastes_into_evaluate_and_resume(tmp_path):
+    """Default folder names (no hydra.run.dir): the commands training prints work when pasted as they are."""
+    stopped = run_train("+obs=none", "seed=3", "train.total_steps=3000", "train.checkpoint_every=1",
+                        "train.stop_after_iterations=1", "train.eval_episodes=0", *QUIET, cwd=tmp_path)
+    (run_dir,) = (tmp_path / "outputs" / "train").glob("*/*")
+    assert re.fullmatch(r"\d\d-\d\d-\d\d-[0-9a-f]{6}_obs-none_seed-3_train.checkpoint_every-1_"
+                        r"train.eval_episodes-0_train.stop_after_iterations-1_train.total_steps-3000", run_dir.name)
+    resume = printed_command(stopped.stdout, "continue with: ")
+    assert resume == f"python -m inspection.train train.resume={run_dir.relative_to(tmp_path)}"
+    resumed = run_printed(resume, tmp_path, *QUIET)
+    assert "done: 3000 steps, 2 iterations" in resumed.stdout
+    evaluate = printed_command(resumed.stdout, "evaluate with: ")
+    assert evaluate == f"python -m inspection.evaluate run={run_dir.relative_to(tmp_path)}"
+    run_printed(evaluate, tmp_path, "episodes=2", "max_steps=20", "figures=false", "export=false", "progress=false")
+    assert (run_dir / "evaluation" / "metrics.json").is_file()
+
+
+def launch(module: str, *args: str, cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", module, *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def test_two_identical_launches_at_once_get_a_folder_each(tmp_path):
+    args = ["+obs=none", "seed=0", "train.total_steps=1500", "train.eval_episodes=0", *QUIET]
+    processes = [launch("inspection.train", *args, cwd=tmp_path) for _ in range(2)]
+    outputs = [p.communicate(timeout=300)[0] for p in processes]
+    assert [p.returncode for p in processes] == [0, 0], outputs
+    folders = sorted((tmp_path / "outputs" / "train").glob("*/*"))
+    assert len(folders) == 2, folders
+    for folder in folders:
+        assert load_checkpoint(folder)["finished"] and len(list(folder.glob("events.out.tfevents.*"))) == 1
+        assert sum(f"run {folder.relative_to(tmp_path)}:" in out for out in outputs) == 1
+
+
 # ----------------------------------------------------------------- resume
 def run_main_in_process(monkeypatch, capsys, *args: str) -> tuple[int | None, str]:
     """``inspection.train.main`` with a command line, in this process; (exit code or None, output)."""
@@ -211,12 +264,13 @@ def test_resume_after_a_kill(tmp_path):
 # ------------------------------------------------------------------ sweeps
 def check_sweep(sweep: Path) -> None:
     jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))  # .submitit
-    assert jobs == [f"+obs={obs},seed={seed},train.eval_episodes=0,train.total_steps=3000"
-                    for obs in ("all", "none") for seed in (0, 1)]
+    # <job number>_<overrides>, in launch order: +obs=none,all seed=0,1
+    assert jobs == [f"{i}_obs-{obs}_seed-{seed}_train.eval_episodes-0_train.total_steps-3000"
+                    for i, (obs, seed) in enumerate((obs, seed) for obs in ("none", "all") for seed in (0, 1))]
     for job in jobs:
         checkpoint = load_checkpoint(sweep / job)
         assert checkpoint["finished"] and checkpoint["collected_steps"] == 3000
-        assert f"+obs={checkpoint['obs']},seed={checkpoint['config']['seed']}," in job
+        assert f"_obs-{checkpoint['obs']}_seed-{checkpoint['config']['seed']}_" in job
         assert checkpoint["config"]["num_threads"] == 1
         assert scalars(sweep / job).Scalars("episode/reward")
 
@@ -302,7 +356,7 @@ def test_presets_and_output_folders():
         0.99, 0.928544, 0.3, 0.2, 0.01)
     assert cfg.hydra.run.dir.startswith("outputs/train/")
     assert cfg.hydra.sweep.dir.startswith("outputs/multirun/")
-    assert cfg.hydra.sweep.subdir == "+obs=all"  # ${hydra.job.override_dirname}
+    assert cfg.hydra.job.override_dirname == "+obs-all"  # the folder name makes it obs-all
     fast = composed("+obs=all", "ppo=fast")
     validate(fast)
     assert fast.ppo.num_envs > cfg.ppo.num_envs and fast.ppo.epochs < cfg.ppo.epochs

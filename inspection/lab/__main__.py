@@ -24,6 +24,7 @@ import yaml
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from inspection import runs
 from inspection.lab import emulator, figures
 
 REPO = Path(__file__).resolve().parents[2]
@@ -134,6 +135,9 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
         summary["figures"] = [p.name for p in paths]
     (directory / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+runs.register_resolvers()  # before @hydra.main composes conf/lab.yaml
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="lab")

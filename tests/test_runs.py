@@ -1,0 +1,43 @@
+"""Run folder names (inspection.runs): path-safe, unique per launch, and what Hydra makes of them."""
+
+import re
+
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from inspection import runs
+from inspection.train import CONFIG_DIR  # noqa: F401  (registers the resolvers, as the entry points do)
+
+SAFE = re.compile(r"[A-Za-z0-9._-]+")
+
+
+def test_path_safe_keeps_only_characters_an_override_value_takes_unquoted():
+    assert runs.path_safe("+obs-all_seed-3") == "obs-all_seed-3"
+    assert runs.path_safe("+experiment-'2'_loop-closed") == "experiment-2_loop-closed"
+    assert runs.path_safe("rta-[false,true]_x-a b=c") == "rta-false-true-_x-a-b-c"
+    assert runs.path_safe("policy_path-/tmp/p/none.pt") == "policy_path-tmp-p-none.pt"
+    assert runs.path_safe(".hidden") == "hidden"
+    long = runs.path_safe("k-" + "v" * 300)
+    assert len(long) == runs.MAX_NAME and SAFE.fullmatch(long) and long != runs.path_safe("k-" + "v" * 299)
+    assert runs.join_name("12-00-00-abcdef", "") == "12-00-00-abcdef"
+    assert runs.join_name(3, "+obs-all") == "3_obs-all"
+
+
+def _dirs(config_name: str, *overrides: str) -> dict:
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        cfg = compose(config_name, overrides=list(overrides), return_hydra_config=True)
+    OmegaConf.update(cfg, "hydra.job.num", 0, force_add=True)
+    return {"run": cfg.hydra.run.dir, "sweep": cfg.hydra.sweep.dir, "subdir": cfg.hydra.sweep.subdir}
+
+
+def test_each_entry_point_names_its_folders_safely_and_uniquely():
+    for name, overrides in (("train", ["+obs=all", "seed=3", "num_threads=1"]),
+                            ("evaluate", ["run=outputs/train/x", "episodes=5"]),
+                            ("lab", ["+experiment='2'", "seed=1", "loop=closed"])):
+        first, second = _dirs(name, *overrides), _dirs(name, *overrides)
+        assert first["run"] != second["run"] and first["sweep"] != second["sweep"]  # a fresh id per launch
+        for value in first.values():
+            assert all(SAFE.fullmatch(part) for part in value.split("/")), value
+    assert _dirs("train", "+obs=all", "seed=3", "num_threads=1")["run"].endswith("_obs-all_seed-3")
+    assert _dirs("lab", "+experiment='2'", "seed=1")["subdir"] == "0_experiment-2_seed-1"
+    assert _dirs("evaluate", "run=outputs/train/x", "episodes=5")["run"].endswith("_episodes-5")
