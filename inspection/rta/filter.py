@@ -26,6 +26,7 @@ whatever the period); it is off by default.
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -60,6 +61,30 @@ def _compiled_select():
             return select_candidate(*args)
 
     return select
+
+
+# rows are scaled down where an entry passes this: the least-violation fallback squares residuals times 1e8
+_ROW_SCALE_LIMIT = 1e50
+
+
+def _sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rows ``G u <= b`` that the solvers can take at any finite state: (G, b, impossible [N, M] bool).
+
+    At absurd states (|p| or |v| ~ 1e150 and beyond) the barrier terms overflow. A row with b = +inf holds for
+    every u: it becomes 0 <= 0. A row with b = -inf or NaN, or a non-finite G, holds for no u: it becomes
+    0 <= -1, which makes the QP infeasible (flagged), and it is marked ``impossible`` so the least-violation
+    fallback ignores it (no control changes it). Finite rows with entries beyond 1e50 are divided by their
+    size (same half-space) so no product in the solvers overflows. Rows of sane states are unchanged.
+    """
+    finite_G = torch.isfinite(G).all(-1)
+    always = finite_G & (b == math.inf)
+    impossible = ~finite_G | torch.isnan(b) | (b == -math.inf)
+    blank = always | impossible
+    G = torch.where(blank[..., None], torch.zeros_like(G), G)
+    b = torch.where(always, torch.zeros_like(b), torch.where(impossible, -torch.ones_like(b), b))
+    size = torch.maximum(G.abs().amax(-1), b.abs())
+    scale = torch.where(size > _ROW_SCALE_LIMIT, size / _ROW_SCALE_LIMIT, torch.ones_like(size))
+    return G / scale[..., None], b / scale, impossible
 
 
 class InspectionRTA(nn.Module):
@@ -216,7 +241,8 @@ class InspectionRTA(nn.Module):
     def _solve(
         self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """u [N, 3] and infeasible [N] for the six CBF rows G [N, 6, 3], b [N, 6] plus the box."""
+        """u [N, 3] and infeasible [N] for the CBF rows G [N, M, 3], b [N, M] plus the box; u_des in the box."""
+        G, b, impossible = _sane_rows(G, b)
         if self.solver == "exact":
             if continuous:
                 lower, upper = self._bounds_from_axis_rows(G, b)
@@ -234,8 +260,15 @@ class InspectionRTA(nn.Module):
         if infeasible.any():
             idx = infeasible.nonzero()[:, 0]
             weights = self.violation_weights if continuous else self.discrete_weights
-            u_fb = solve_min_violation(G[idx], b[idx], u_des[idx], weights, self.u_max)
+            # a row no control can change (non-finite at this state) takes no part in the least violation
+            b_fb = torch.where(impossible, torch.zeros_like(b), b)
+            u_fb = solve_min_violation(G[idx], b_fb[idx], u_des[idx], weights, self.u_max)
             u = u.index_put((idx,), u_fb)
+        # last line of defence: an answer that is not a number is no answer; flag it and coast
+        lost = ~torch.isfinite(u).all(-1)
+        if bool(lost.any()):
+            u = torch.where(lost[:, None], torch.zeros_like(u), u)
+            infeasible = infeasible | lost
         return u, infeasible
 
     def forward(self, state: torch.Tensor, u_des: torch.Tensor) -> TensorDict:
@@ -260,15 +293,19 @@ class InspectionRTA(nn.Module):
         if state.device != self.A.device:
             raise ValueError(f"state is on {state.device}, the filter on {self.A.device}: move one of them")
 
+        # The actuator saturates each axis at u_max: the filter protects the command that can be applied, so
+        # an out-of-box u_des is first clipped to the box (SPEC: actions are clipped before use) and the QP
+        # projects the clipped command. This also keeps every term of the QP the size of the box.
+        u_box = u_des.clamp(-self.u_max, self.u_max)
         G, b, h = self.continuous_rows(state)
         if self.discrete_dt is None:
-            u, infeasible = self._solve(G, b, u_des, continuous=True)
+            u, infeasible = self._solve(G, b, u_box, continuous=True)
         else:
-            u = u_des.clamp(-self.u_max, self.u_max)
+            u = u_box
             for _ in range(self.discrete_iters):
                 # linearize at the current answer; the detach keeps autograd to the last solve's active set
                 Gd, bd = self.discrete_rows(state, u.detach().clamp(-self.u_max, self.u_max))
-                u, infeasible = self._solve(Gd, bd, u_des, continuous=False)
+                u, infeasible = self._solve(Gd, bd, u_box, continuous=False)
         action = u.clamp(-self.u_max, self.u_max)
         intervened = torch.linalg.vector_norm(u_des - action, dim=-1) > self.intervention_tol
         return TensorDict(

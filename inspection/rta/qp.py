@@ -29,12 +29,15 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 
 import torch
 
-FEASIBILITY_TOL = 1e-9  # relative to 1 + |b_i| + |a_i|_1 max(1, |u|_inf): float64 rounding plus margin
+FEASIBILITY_TOL = 1e-9  # relative to 1 + |b_i| + |a_i|_1 max(1, bound): float64 rounding plus margin
 SINGULAR_TOL = 1e-12  # relative determinant below which a subset is treated as dependent
-_MIN_VIOLATION_CHUNK = 256  # states per chunk in the infeasible fallback (M = 6)
+ENUMERATION_CHUNK = 16384  # states per call of the enumeration (about 30 MB of candidates each)
+_MIN_VIOLATION_CHUNK = 256  # states per chunk in the enumeration of the infeasible fallback (M = 6)
+MIN_VIOLATION_NEWTON_STEPS = 8  # active-set steps before a state falls back to the enumeration
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -161,9 +164,13 @@ def enumerate_candidates(
     return U, valid, active
 
 
-def feasibility_tolerance(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor) -> torch.Tensor:
-    """Per-row slack [N, M] allowed in ``G u <= b``, scaled to the size of the row's terms."""
-    u_scale = u_des.abs().amax(-1, keepdim=True).clamp_min(1.0)
+def feasibility_tolerance(G: torch.Tensor, b: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """Per-row slack [N, M] allowed in ``G u <= b``, scaled to the size of the row's terms at a point of the box.
+
+    The scale is that of G u for u in [lower, upper], never that of u_des: a desired control of 1e9 N must
+    not buy a row slack (it once did, and a huge command then passed a violated collision row).
+    """
+    u_scale = torch.maximum(lower.abs(), upper.abs()).amax(-1, keepdim=True).clamp_min(1.0)
     return FEASIBILITY_TOL * (1.0 + b.abs() + G.abs().sum(-1) * u_scale)
 
 
@@ -202,7 +209,7 @@ def select_candidate(
     Pure tensor code with static shapes, so it can be wrapped by ``torch.compile``.
     """
     U, valid, active_table = enumerate_candidates(G, b, u_des, lower, upper, exclusive_pairs)
-    ok = valid & candidates_feasible(U, G, b, lower, upper, feasibility_tolerance(G, b, u_des))
+    ok = valid & candidates_feasible(U, G, b, lower, upper, feasibility_tolerance(G, b, lower, upper))
     step = U - u_des[:, None, :]
     obj = _dot(step, step)
     obj = torch.where(ok, obj, torch.full_like(obj, float("inf")))
@@ -260,7 +267,7 @@ def solve_qp_exact(
         Gd, bd, ud, lo, hi = (t.detach() for t in (G, b, u_des, lower, upper))
         clip = torch.minimum(torch.maximum(ud, lo), hi)
         clip_ok = (clip >= lo - FEASIBILITY_TOL * (1 + lo.abs())).all(-1)
-        tol = feasibility_tolerance(Gd, bd, ud)
+        tol = feasibility_tolerance(Gd, bd, lo, hi)
         clip_ok &= ((Gd @ clip[:, :, None])[..., 0] - bd <= tol).all(-1)
         u_fast = clip
         feasible = clip_ok.clone()
@@ -278,11 +285,12 @@ def solve_qp_exact(
                 feasible = feasible.index_put((hit,), torch.ones_like(hit, dtype=torch.bool))
                 active = active.index_put((hit,), a_1[one])
                 idx = idx[~one]
-        if idx is not None and idx.numel():
-            u_s, f_s, a_s = select(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], exclusive_pairs)
-            u_fast = u_fast.index_put((idx,), u_s)
-            feasible = feasible.index_put((idx,), f_s)
-            active = active.index_put((idx,), a_s)
+        # the enumeration in chunks: its [n, 72, 3] candidates would take GBs for a million states at once
+        for part in () if idx is None else idx.split(ENUMERATION_CHUNK):
+            u_s, f_s, a_s = select(Gd[part], bd[part], ud[part], lo[part], hi[part], exclusive_pairs)
+            u_fast = u_fast.index_put((part,), u_s)
+            feasible = feasible.index_put((part,), f_s)
+            active = active.index_put((part,), a_s)
     tracked = (G, b, u_des, lower, upper)
     if torch.is_grad_enabled() and any(t.requires_grad for t in tracked):
         Gs, bs = stack_rows(G, b, lower, upper)
@@ -302,20 +310,149 @@ def solve_min_violation(
     weights: torch.Tensor,
     u_max: float = 1.0,
     penalty: float = 1e6,
+    max_newton: int = MIN_VIOLATION_NEWTON_STEPS,
 ) -> torch.Tensor:
     """Weighted least-violation control over the hard box, for problems with no feasible point.
 
-    Minimizes  ||u - u_des||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2  over |u_j| <= u_max. With the
-    large ``penalty`` this is, to within 1/penalty, the box point of least weighted squared violation, closest
-    to u_des among ties; ``weights`` [M] sets the priority (larger = violated last).
+    Minimizes  f(u) = ||u - u_des||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2  over |u_j| <= u_max. With
+    the large ``penalty`` this is, to within 1/penalty, the box point of least weighted squared violation,
+    closest to u_des among ties; ``weights`` [M] sets the priority (larger = violated last).
 
-    Exact by enumeration, like ``solve_qp_exact``: the objective is convex and C^1, so its minimizer is the
-    minimizer of one quadratic piece (rows in the penalized set P) on one face of the box (fixed coordinates
-    S); over the 2^M * 27 (P, S) pairs we solve each piece on its face and keep the box-feasible candidate with
-    the smallest true objective. Meant for the few infeasible states: cost 1728 3x3 solves each for M = 6.
+    f is strictly convex and C^1, so its minimizer over the box is the minimizer of one quadratic piece (the
+    rows in the penalized set P) on one face of the box (the coordinates S held at a bound). Found in two
+    stages, both exact for this problem:
+
+    1. A batched active-set Newton iteration (``_min_violation_newton``): from clip(u_des), take the pattern
+       (P, S) of the current point, solve that piece on that face in closed form, clip, repeat. Its answer is
+       kept only where it is *certified*: the pattern of the piece's solution is the pattern it was solved
+       for, the free coordinates lie in the box and the held ones have multipliers of the right sign. That
+       is the KKT system of the convex problem, so a certified point is the unique global minimizer.
+    2. Where the iteration is not certified within ``max_newton`` steps (rare: none in our test sets), the
+       full enumeration of the 2^M * 27 (P, S) pieces (``min_violation_by_enumeration``), chunked so memory
+       stays bounded.
 
     Args:
-        G: [N, M, 3], b: [N, M], u_des: [N, 3], weights: [M] (positive). Returns u [N, 3], differentiable.
+        G: [N, M, 3], b: [N, M] finite, u_des: [N, 3], weights: [M] (positive). Returns u [N, 3],
+        differentiable (through the chosen piece).
+    """
+    w = weights.to(G.dtype)
+    with torch.no_grad():
+        Gd, bd, ud = G.detach(), b.detach(), u_des.detach()
+        P, S, certified, seen = _min_violation_newton(Gd, bd, ud, w, u_max, penalty, max_newton)
+        if not bool(certified.all()):
+            idx = (~certified).nonzero()[:, 0]
+            P_l, S_l, ok = _min_violation_local(Gd[idx], bd[idx], ud[idx], w, seen[idx], u_max, penalty)
+            P, S = P.index_put((idx,), P_l), S.index_put((idx,), S_l)
+            idx = idx[~ok]
+            if idx.numel():
+                P_e, S_e = min_violation_by_enumeration(Gd[idx], bd[idx], ud[idx], w, u_max, penalty)
+                P, S = P.index_put((idx,), P_e), S.index_put((idx,), S_e)
+    return _min_violation_piece(G, b, u_des, w, P, S, u_max, penalty)
+
+
+_LOCAL_ROWS = 3  # the local enumeration handles states with at most this many rows seen violated
+
+
+def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty):
+    """Enumerate the pieces whose rows are a subset of ``seen`` [n, M] (on every face): (P, S, certified).
+
+    2^3 * 27 = 216 pieces per state instead of 2^M * 27; the best box-feasible one is certified with
+    ``_piece_is_optimal``, so a wrong guess of the rows costs a fall back to the full enumeration, never a
+    wrong answer.
+    """
+    n, M, _ = G.shape
+    dev, dt = G.device, G.dtype
+    ok_rows = seen.sum(-1) <= _LOCAL_ROWS
+    rank = (seen.long().cumsum(-1) - 1).clamp_min(0)  # [n, M]: position of a seen row among the seen ones
+    codes = torch.arange(2**_LOCAL_ROWS, device=dev)
+    bits = (codes[None, :, None] >> rank[:, None, :]) & 1  # [n, 8, M]
+    patterns = (seen[:, None, :] & (bits > 0)).to(dt)
+    faces = torch.tensor(list(itertools.product((0, 1, -1), repeat=3)), dtype=dt, device=dev)  # [27, 3]
+    P = patterns.repeat_interleave(faces.shape[0], 1)  # [n, C, M]
+    S = faces.repeat(patterns.shape[1], 1).expand(n, -1, -1)  # [n, C, 3]
+    H, rhs = _piece_system(G, b, u_des, weights, P, S, u_max, penalty)
+    u = _solve3(H, rhs)
+    inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+    excess = (u @ G.transpose(1, 2) - b[:, None, :]).clamp_min(0.0)
+    obj = ((u - u_des[:, None, :]) ** 2).sum(-1) + penalty * (weights * excess**2).sum(-1)
+    best = torch.where(inside, obj, torch.full_like(obj, math.inf)).argmin(-1)
+    take = lambda t: t.gather(1, best[:, None, None].expand(-1, 1, t.shape[-1]))[:, 0]  # noqa: E731
+    P_best, S_best, u_best = take(P), take(S), take(u)
+    certified = ok_rows & _piece_is_optimal(G, b, u_des, weights, P_best, S_best, u_best, u_max, penalty)
+    return P_best, S_best, certified
+
+
+def _min_violation_pattern(G, b, u, u_des, weights, u_max, penalty):
+    """The piece (P [n, M], S [n, 3]) that f is at u [n, 3] (in the box), and half of f's gradient g [n, 3].
+
+    P: the rows violated at u. S: +1 / -1 for coordinates at the upper / lower bound whose gradient points out
+    of the box (held there), 0 for the free ones.
+    """
+    r = (G @ u[:, :, None])[..., 0] - b  # [n, M]
+    P = (r > 0).to(G.dtype)
+    g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
+    # within 1e-9 of a bound counts as on it: the line search only approaches a bound it does not cross
+    edge = u_max * (1 - 1e-9)
+    S = torch.where((u >= edge) & (g < 0), 1.0, torch.where((u <= -edge) & (g > 0), -1.0, 0.0)).to(G.dtype)
+    return P, S, r, g
+
+
+def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps):
+    """The active-set iteration of ``solve_min_violation``: (P [n, M], S [n, 3], certified [n] bool, seen [n, M]).
+
+    Each step solves the piece (P, S) of the current point u; where that solution satisfies the piece's own
+    pattern (the KKT conditions, see ``solve_min_violation``) the state is certified and keeps the piece,
+    elsewhere u moves to the solution clipped to the box. ``seen`` marks the rows that were violated at some
+    iterate: near a kink the iteration can flip between two pieces, and the optimum's rows are then among
+    these (``_min_violation_local``).
+    """
+    n = G.shape[0]
+    u = u_des.clamp(-u_max, u_max)
+    P = torch.zeros_like(b)
+    S = torch.zeros_like(u)
+    seen = torch.zeros_like(b, dtype=torch.bool)
+    certified = torch.zeros(n, dtype=torch.bool, device=G.device)
+    todo = torch.arange(n, device=G.device)
+    for _ in range(steps):
+        Gt, bt, ut = G[todo], b[todo], u_des[todo]
+        Pt, St, _, _ = _min_violation_pattern(Gt, bt, u[todo], ut, weights, u_max, penalty)
+        seen[todo] |= Pt > 0
+        u_piece = _min_violation_piece(Gt, bt, ut, weights, Pt, St, u_max, penalty)
+        done = _piece_is_optimal(Gt, bt, ut, weights, Pt, St, u_piece, u_max, penalty)
+        hit = todo[done]
+        certified[hit] = True
+        P[hit], S[hit] = Pt[done], St[done]
+        keep = ~done
+        u[todo[keep]] = u_piece[keep].clamp(-u_max, u_max)
+        todo = todo[keep]
+        if todo.numel() == 0:
+            break
+    return P, S, certified, seen
+
+
+def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):
+    """[n] bool: u [n, 3], the solution of the piece (P, S), satisfies the KKT conditions of f over the box.
+
+    It lies in the box, its violated rows are P (rows within rounding of zero may go either way: the two
+    pieces meet there) and the held coordinates S push out of the box. f is convex, so such a u is the
+    unique global minimizer.
+    """
+    r = (G @ u[:, :, None])[..., 0] - b
+    g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
+    row_tol = 1e-12 * (1.0 + b.abs() + G.abs().sum(-1) * u_max)
+    inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+    consistent = torch.where(P > 0, r >= -row_tol, r <= row_tol).all(-1)
+    grad_tol = 1e-9 * (1.0 + (u - u_des).abs() + penalty * ((weights * P * r.abs())[..., None] * G.abs()).sum(-2))
+    pushes_out = torch.where(S > 0, g <= grad_tol, torch.where(S < 0, g >= -grad_tol, True)).all(-1)
+    return inside & consistent & pushes_out
+
+
+def min_violation_by_enumeration(G, b, u_des, weights, u_max: float = 1.0, penalty: float = 1e6):
+    """The (P [N, M], S [N, 3]) piece of the least-violation problem by enumerating all 2^M * 27 pieces.
+
+    Each piece is solved on its face in closed form; the box-feasible candidate of smallest true objective
+    wins. Exact, and slow (1728 3x3 solves per state for M = 6): the fallback of ``solve_min_violation`` and
+    the independent check in the tests. Chunked so the [chunk, 1728, M, 3] intermediates stay near 40 MB.
     """
     N, M, _ = G.shape
     dev, dt = G.device, G.dtype
@@ -323,39 +460,36 @@ def solve_min_violation(
     faces = torch.tensor(list(itertools.product((0, 1, -1), repeat=3)), dtype=dt, device=dev)  # [27, 3]
     w = weights.to(dt)
     best = torch.empty(N, dtype=torch.long, device=dev)
-    with torch.no_grad():
-        Gd, bd, ud = G.detach(), b.detach(), u_des.detach()
-        # chunks keep the [chunk, 1728, M, 3] intermediates near 40 MB
-        chunk = max(1, _MIN_VIOLATION_CHUNK * 64 // 2**M)  # about 1728 x 128 candidates per chunk
-        for start in range(0, N, chunk):
-            sl = slice(start, start + chunk)
-            u = _min_violation_candidates(Gd[sl], bd[sl], ud[sl], w, patterns, faces, u_max, penalty)  # [n, C, 3]
-            inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
-            excess = (u @ Gd[sl].transpose(1, 2) - bd[sl, None, :]).clamp_min(0.0)
-            obj = ((u - ud[sl, None, :]) ** 2).sum(-1) + penalty * (w * excess**2).sum(-1)
-            obj = torch.where(inside, obj, torch.full_like(obj, float("inf")))
-            best[sl] = obj.argmin(-1)
-        P = patterns[best // faces.shape[0]]
-        S = faces[best % faces.shape[0]]
-    return _min_violation_piece(G, b, u_des, w, P, S, u_max, penalty)
+    chunk = max(1, _MIN_VIOLATION_CHUNK * 64 // 2**M)
+    for start in range(0, N, chunk):
+        sl = slice(start, start + chunk)
+        u = _min_violation_candidates(G[sl], b[sl], u_des[sl], w, patterns, faces, u_max, penalty)  # [n, C, 3]
+        inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+        excess = (u @ G[sl].transpose(1, 2) - b[sl, None, :]).clamp_min(0.0)
+        obj = ((u - u_des[sl, None, :]) ** 2).sum(-1) + penalty * (w * excess**2).sum(-1)
+        obj = torch.where(inside, obj, torch.full_like(obj, float("inf")))
+        best[sl] = obj.argmin(-1)
+    return patterns[best // faces.shape[0]], faces[best % faces.shape[0]]
 
 
 def _piece_system(G, b, u_des, weights, P, S, u_max, penalty):
-    """The linear system H u = rhs of the pieces (P [C, M], S [C, 3]) for each state: H [N, C, 3, 3], rhs [N, C, 3].
+    """The linear system H u = rhs of the pieces (P [C, M] or [N, C, M], S [C, 3] or [N, C, 3]) for each state: H [N, C, 3, 3], rhs [N, C, 3].
 
     H = I + penalty sum_{i in P} w_i a_i a_i^T, rhs = u_des + penalty sum_{i in P} w_i b_i a_i; the rows of the
     fixed coordinates (S != 0) are replaced by the identity row and the bound.
     """
     N, M, _ = G.shape
-    wP = penalty * weights * P  # [C, M]
+    wP = penalty * weights * P  # [C, M] or [N, C, M]
     outer = (G[:, :, :, None] * G[:, :, None, :]).reshape(N, M, 9)
-    H = torch.eye(3, dtype=G.dtype, device=G.device).reshape(9) + torch.einsum("cm,nmk->nck", wP, outer)
+    spec = "cm,nmk->nck" if P.dim() == 2 else "ncm,nmk->nck"
+    H = torch.eye(3, dtype=G.dtype, device=G.device).reshape(9) + torch.einsum(spec, wP, outer)
     H = H.reshape(N, -1, 3, 3)
-    rhs = u_des[:, None, :] + torch.einsum("cm,nmk->nck", wP, G * b[..., None])
-    fixed = S != 0  # [C, 3]
-    eye = torch.eye(3, dtype=G.dtype, device=G.device)
-    H = torch.where(fixed[None, :, :, None], eye.expand(fixed.shape[0], 3, 3)[None], H)
-    rhs = torch.where(fixed[None], (S * u_max)[None], rhs)
+    rhs = u_des[:, None, :] + torch.einsum(spec, wP, G * b[..., None])
+    fixed = S != 0  # [C, 3] or [N, C, 3]
+    if fixed.dim() == 2:
+        fixed, S = fixed[None], S[None]
+    H = torch.where(fixed[..., None], torch.eye(3, dtype=G.dtype, device=G.device), H)
+    rhs = torch.where(fixed, S * u_max, rhs)
     return H, rhs
 
 
