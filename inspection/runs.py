@@ -1,4 +1,4 @@
-"""Run folders of the Hydra entry points: names that paste into overrides and never collide.
+"""Run folders of the Hydra entry points: names that paste, one writer at a time, nothing left by a failed start.
 
 Names. A run folder is ``<time>-<id>_<overrides>`` (``conf/*.yaml``, ``hydra.run.dir``), e.g.
 ``outputs/train/2026-12-13/20-51-14-3fa2c1_obs-all_seed-3``: ``<id>`` is random per launch, so two
@@ -9,20 +9,42 @@ configs use are registered by :func:`register_resolvers`, which every entry modu
 ``@hydra.main`` (and so does every worker process that imports it, as joblib's and submitit's do):
 
 - ``${inspection.run_id:}``: 6 random hex digits, drawn once per launch (cached, as Hydra's ``now``);
-- ``${inspection.join:a,b,...}``: the non-empty parts made path-safe and joined with ``_``.
+- ``${inspection.join:a,b,...}``: the non-empty parts made path-safe and joined with ``_``;
+- ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one;
+- ``${inspection.resume_subdir:<train.resume>,<stamp>}``: where Hydra records this launch's config:
+  ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one (its own ``.hydra`` stays).
+
+One writer. :func:`lock_run` holds an OS lock (``flock``) on ``<run>/.lock`` for as long as a process
+writes the run; a second process is refused with the folder and the holder's pid. The kernel releases
+the lock when its holder dies, however it dies (``kill -9`` included).
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import hashlib
+import logging
+import os
 import re
 import secrets
+import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
+log = logging.getLogger(__name__)
+
+LOCK_NAME = ".lock"
 MAX_NAME = 120  # characters of a folder name (file systems allow 255 bytes)
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+_TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")  # save_checkpoint's ``.<name>.<pid>.tmp``
+
+
+class RunInUse(RuntimeError):
+    """Another live process holds the run folder."""
 
 
 # ------------------------------------------------------------------- names
@@ -39,10 +61,34 @@ def join_name(*parts) -> str:
     return "_".join(p for p in (path_safe(part) for part in parts if part is not None) if p)
 
 
+def resumable_folder(resume: str | None) -> Path | None:
+    """The run folder of a ``train.resume`` value (a run folder, its checkpoints folder or a checkpoint
+    file) when it holds a checkpoint; ``None`` otherwise (training then reports what is wrong)."""
+    if resume is None or str(resume) == "":
+        return None
+    path = Path(str(resume)).expanduser()
+    if path.is_file():
+        path = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+    elif path.name == "checkpoints":
+        path = path.parent
+    return path if (path / "checkpoints").is_dir() else None
+
+
+def _resume_dir(resume, new: str) -> str:
+    folder = resumable_folder(resume)
+    return new if folder is None else str(folder)
+
+
+def _resume_subdir(resume, stamp: str) -> str:
+    return ".hydra" if resumable_folder(resume) is None else f".hydra/resume-{path_safe(stamp)}"
+
+
 def register_resolvers() -> None:
     """Register the ``inspection.*`` resolvers of ``conf/`` (idempotent)."""
     OmegaConf.register_new_resolver("inspection.run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
+    OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)
+    OmegaConf.register_new_resolver("inspection.resume_subdir", _resume_subdir, replace=True)
 
 
 def shown(path: str | Path) -> str:
@@ -52,3 +98,91 @@ def shown(path: str | Path) -> str:
         return str(path.relative_to(Path.cwd()))
     except ValueError:
         return str(path)
+
+
+# -------------------------------------------------------------------- lock
+def _holder(lock_file: Path) -> str:
+    try:
+        return lock_file.read_text().strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+@contextlib.contextmanager
+def lock_run(folder: str | Path) -> Iterator[Path]:
+    """Hold ``<folder>/.lock`` while the block writes the run; :class:`RunInUse` if a live process has it."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lock_file = folder / LOCK_NAME
+    descriptor = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as error:
+            if error.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise
+            raise RunInUse(
+                f"run folder {shown(folder)!r} is in use by another process (pid {_holder(lock_file)}): two processes "
+                "must not write one run. Wait for it to end (or stop it), then try again."
+            ) from None
+        os.ftruncate(descriptor, 0)
+        os.write(descriptor, f"{os.getpid()}\n".encode())
+        yield folder
+    finally:
+        os.close(descriptor)  # releases the lock; the file stays (removing it would race a waiting process)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_orphaned_temporaries(folder: str | Path) -> list[Path]:
+    """Delete the ``.<name>.<pid>.tmp`` files that dead processes left in ``folder`` mid-write."""
+    removed = []
+    folder = Path(folder)
+    for path in sorted(folder.glob(".*.tmp")) if folder.is_dir() else []:
+        match = _TEMPORARY.match(path.name)
+        if match and int(match["pid"]) != os.getpid() and not _alive(int(match["pid"])):
+            path.unlink(missing_ok=True)
+            removed.append(path)
+            log.info("removed %s, left by process %s, which died while writing it", path, match["pid"])
+    return removed
+
+
+# ------------------------------------------------------------- failed starts
+def discard_failed_start(output_dir: str | Path, output_subdir: str | None, log_name: str) -> None:
+    """Remove what Hydra created for a launch that failed before writing anything of its own.
+
+    A new run folder holding only Hydra's record (``.hydra/``, ``<job>.log``) goes, and so does its date
+    folder if that is left empty; in a resumed run only this launch's ``.hydra/resume-*`` record goes.
+    """
+    output_dir = Path(output_dir)
+    if not output_dir.is_dir():
+        return
+    record = Path(output_subdir) if output_subdir else None
+    if record is not None and record.parts[:1] == (".hydra",) and len(record.parts) > 1:
+        shutil.rmtree(output_dir / record, ignore_errors=True)
+        return
+    if all(p.name in (".hydra", log_name, LOCK_NAME) for p in output_dir.iterdir()):
+        shutil.rmtree(output_dir, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            output_dir.parent.rmdir()  # only if empty
+
+
+@contextlib.contextmanager
+def discarded_on_failure() -> Iterator[None]:
+    """Inside a Hydra job: on an exception, :func:`discard_failed_start` of the job's folder, then re-raise."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        yield
+    except BaseException:
+        hydra = HydraConfig.get()
+        discard_failed_start(hydra.runtime.output_dir, hydra.output_subdir, f"{hydra.job.name}.log")
+        raise

@@ -47,6 +47,7 @@ A resumed run starts fresh episodes (in-flight ones are lost) and goes on into t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -186,6 +187,14 @@ def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> D
     return resumed
 
 
+def check_resume(cfg: DictConfig, checkpoint: dict) -> None:
+    """A resumed run's budget must cover the steps it has collected."""
+    collected = checkpoint["collected_steps"]
+    _require(cfg.train.total_steps >= collected,
+             f"train.total_steps={cfg.train.total_steps} is below the {collected} steps {runs.shown(Path(checkpoint['path']).parent.parent)!r} "
+             f"has already collected; give train.total_steps >= {collected} to resume it")
+
+
 # ------------------------------------------------------------------ helpers
 def update_kl_coeff(kl_coeff: float, kl: float, target: float) -> float:
     """RLlib's adaptive KL coefficient."""
@@ -296,7 +305,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         kl_coeff, collected, iteration = checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"]
         set_rng_state(env, checkpoint["rng"])
         env.base_env.delta_v_scale.copy_(checkpoint["env_state"]["delta_v_scale"])
-        log.info("resuming %s at iteration %d, %d of %d steps", run_dir, iteration, collected, total_steps)
+        log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), iteration, collected, total_steps)
     start_iteration, start_collected = iteration, collected
 
     def write_checkpoint(finished: bool) -> None:
@@ -463,17 +472,26 @@ runs.register_resolvers()  # before @hydra.main composes conf/train.yaml, here a
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
 def main(cfg: DictConfig) -> dict:
+    """Validate, take the run folder's lock, train. A launch that fails before training leaves no folder
+    (in a resumed run: no record of itself) behind."""
     hydra_cfg = HydraConfig.get()
-    run_dir = Path(hydra_cfg.runtime.output_dir)
-    choices = {key: value for key, value in hydra_cfg.runtime.choices.items() if not key.startswith("hydra")}
-    checkpoint = None
-    if cfg.train.resume is not None:
-        checkpoint = load_checkpoint(cfg.train.resume)
-        cfg = resumed_config(cfg, checkpoint, list(hydra_cfg.overrides.task))
-        run_dir = Path(checkpoint["path"]).resolve().parent.parent
-        choices = checkpoint["choices"]
-    validate(cfg)
-    return train(cfg, run_dir, checkpoint, choices)
+    with contextlib.ExitStack() as hold:
+        with runs.discarded_on_failure():
+            run_dir = Path(hydra_cfg.runtime.output_dir)
+            choices = {key: value for key, value in hydra_cfg.runtime.choices.items() if not key.startswith("hydra")}
+            checkpoint = None
+            if cfg.train.resume is not None:
+                checkpoint = load_checkpoint(cfg.train.resume)
+                cfg = resumed_config(cfg, checkpoint, list(hydra_cfg.overrides.task))
+                run_dir = Path(checkpoint["path"]).resolve().parent.parent
+                choices = checkpoint["choices"]
+            validate(cfg)
+            hold.enter_context(runs.lock_run(run_dir))
+            if checkpoint is not None:
+                checkpoint = load_checkpoint(checkpoint["path"])  # as the last writer left it
+                check_resume(cfg, checkpoint)
+                runs.remove_orphaned_temporaries(run_dir / "checkpoints")
+        return train(cfg, run_dir, checkpoint, choices)
 
 
 if __name__ == "__main__":

@@ -226,18 +226,59 @@ def test_resume_after_an_interruption_ends_with_the_full_step_count(tmp_path, mo
     assert "stopped after iteration 2" in stopped.stdout and "done:" not in stopped.stdout
     checkpoint = load_checkpoint(run_dir)
     assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (3000, 2, False)
+    record = (run_dir / ".hydra" / "config.yaml").read_text()
 
-    code, output = run_main_in_process(monkeypatch, capsys, f"train.resume={run_dir}", "seed=5",
-                                       f"hydra.run.dir={tmp_path / 'bad'}")
+    code, output = run_main_in_process(monkeypatch, capsys, f"train.resume={run_dir}", "seed=5")
     assert code not in (0, None) and "may be given, got 'seed=5'" in output
+    code, output = run_main_in_process(monkeypatch, capsys, f"train.resume={run_dir}", "train.total_steps=1500")
+    assert code not in (0, None)
+    assert f"train.total_steps=1500 is below the 3000 steps {str(run_dir)!r} has already collected" in output
+    assert load_checkpoint(run_dir)["collected_steps"] == 3000
+    assert [p.name for p in (run_dir / ".hydra").iterdir() if p.is_dir()] == []  # refused launches leave no record
 
-    resumed = run_train(f"train.resume={run_dir}", f"hydra.run.dir={tmp_path / 'resume'}", *QUIET)
+    resumed = run_train(f"train.resume={run_dir}", *QUIET)  # no hydra.run.dir: the run's own folder
     assert "resuming" in resumed.stdout and "done: 6000 steps, 4 iterations" in resumed.stdout
     checkpoint = load_checkpoint(run_dir)
     assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (6000, 4, True)
     assert checkpoint["config"]["seed"] == 2
     steps = [event.step for event in scalars(run_dir).Scalars("train/kl")]
     assert steps == [1500, 3000, 4500, 6000]
+    # the run's own log holds the whole story; its .hydra keeps the original config and records the resume
+    log = (run_dir / "train.log").read_text()
+    assert log.index("stopped after iteration 2") < log.index("resuming") < log.index("done: 6000 steps")
+    assert (run_dir / ".hydra" / "config.yaml").read_text() == record
+    (resume_record,) = (run_dir / ".hydra").glob("resume-*")
+    assert f"train.resume={run_dir}" in (resume_record / "overrides.yaml").read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no stray folder beside it
+
+
+def wait_for(path: Path, seconds: float = 120) -> None:
+    deadline = time.time() + seconds
+    while not path.exists():
+        assert time.time() < deadline, f"{path} did not appear within {seconds} s"
+        time.sleep(0.2)
+
+
+def test_a_live_run_cannot_be_resumed_and_a_killed_one_can(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "run"
+    live = launch("inspection.train", "+obs=none", "seed=1", "train.total_steps=150000", "train.checkpoint_every=1",
+                  "train.eval_episodes=0", f"hydra.run.dir={run_dir}", *QUIET, cwd=tmp_path)
+    try:
+        wait_for(run_dir / "checkpoints" / CHECKPOINT_NAME)
+        code, output = run_main_in_process(monkeypatch, capsys, f"train.resume={run_dir}", "train.total_steps=150000")
+        assert code not in (0, None)
+        assert f"run folder {str(run_dir)!r} is in use by another process (pid {live.pid})" in output
+        assert live.poll() is None  # it goes on
+    finally:
+        live.kill()
+        live.communicate()
+    # what a kill -9 mid-write leaves: a temporary beside last.pt, named after the dead writer
+    orphan = run_dir / "checkpoints" / f".{CHECKPOINT_NAME}.{live.pid}.tmp"
+    orphan.write_bytes(b"half a checkpoint")
+    collected = load_checkpoint(run_dir)["collected_steps"]
+    resumed = run_train(f"train.resume={run_dir}", f"train.total_steps={collected + 1500}", *QUIET)
+    assert f"done: {collected + 1500} steps" in resumed.stdout
+    assert not orphan.exists() and f"removed {orphan}" in resumed.stdout
 
 
 @pytest.mark.slow
@@ -256,7 +297,7 @@ def test_resume_after_a_kill(tmp_path):
         process.wait()
     before = load_checkpoint(run_dir)
     assert not before["finished"] and before["collected_steps"] < 15000
-    run_train(f"train.resume={run_dir}", f"hydra.run.dir={tmp_path / 'resume'}", *QUIET)
+    run_train(f"train.resume={run_dir}", *QUIET)
     after = load_checkpoint(run_dir)
     assert after["finished"] and after["collected_steps"] == 15000
 
@@ -316,12 +357,13 @@ def test_bad_input_fails_before_training(tmp_path, monkeypatch, capsys, args, me
     code, output = run_main_in_process(monkeypatch, capsys, *args, f"hydra.run.dir={run_dir}", *QUIET)
     assert code not in (0, None)
     assert message in output
-    assert not list(run_dir.glob("events.out.tfevents.*")) and not (run_dir / "checkpoints").exists()
+    assert not run_dir.exists()  # a failed start leaves no folder behind
 
 
 def test_missing_obs_fails_from_the_command_line(tmp_path):
-    result = run_train(f"hydra.run.dir={tmp_path / 'run'}", check=False)
+    result = run_train(check=False, cwd=tmp_path)  # the default folder: created by Hydra, removed on the failure
     assert result.returncode != 0 and "add +obs=all (all sensors, 11 inputs) or +obs=none" in result.stderr
+    assert [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")] == ["outputs", "outputs/train"]
 
 
 def composed(*overrides: str):
