@@ -46,6 +46,10 @@ CONTROLLERS = {
     "toward_chief": lambda s, g: toward_chief_control(s),
     "random": lambda s, g: random_control(s, generator=g),
 }
+# -m p/|p|: a command toward the chief of any magnitude (a policy's raw output is unbounded)
+HUGE = (1.0, 1e3, 1e6, 1e9, 1e12)
+for _m in HUGE:
+    CONTROLLERS[f"toward_chief_{_m:g}"] = lambda s, g, m=_m: -m * s[:, :3] / s[:, :3].norm(dim=-1, keepdim=True)
 
 
 def run(controller: str, episodes: int, duration: float, dt: float, rta: InspectionRTA | None, seed: int = 0):
@@ -129,3 +133,60 @@ def test_leak_at_dt10_full(controller):
     print(f"{controller}: continuous {leak}; discrete {fixed}")
     assert fixed["violating_samples"] == 0, fixed
     assert fixed["violating_samples"] <= leak["violating_samples"]
+
+
+@pytest.mark.parametrize("magnitude", [1e6, 1e12])
+def test_huge_commands_toward_the_chief_short(magnitude):
+    """-m p/|p| with m up to 1e12 at dt = 0.2 s, 32 episodes of 300 s: no sample inside 10 m (they used to
+    crash all 32 deputies at m = 1e10)."""
+    torch.set_num_threads(1)
+    res = run(f"toward_chief_{magnitude:g}", episodes=32, duration=300.0, dt=0.2, rta=InspectionRTA())
+    assert res["violating_samples"] == 0 and res["min_distance"] >= 10.0, res
+    # the check means something: unfiltered, these runs crash
+    crash = run(f"toward_chief_{magnitude:g}", episodes=32, duration=300.0, dt=0.2, rta=None)
+    assert crash["min_distance"] < 10.0, crash
+
+
+def env_min_distance(magnitude: float, envs: int, steps: int, rta: bool = True) -> tuple[float, int]:
+    """-m p/|p| through the env at dt = 0.2 s, rta on (SafetyFilter) or off: (min |p| over all steps, crashes)."""
+    from inspection.policy import make_env
+
+    env = make_env("none", envs, env={"dt": 0.2, "max_steps": steps}, rta=rta, seed=0)
+
+    def policy(td):
+        p = td["position"]
+        td["action"] = (-magnitude * p / p.norm(dim=-1, keepdim=True)).to(torch.float32)
+        return td
+
+    with torch.no_grad():
+        out = env.rollout(steps, policy, break_when_any_done=False)
+    distance = out["next", "position"].norm(dim=-1)
+    return distance.min().item(), int(out["next", "crash"].sum())
+
+
+def test_huge_commands_through_the_env_short():
+    """The same through the SafetyFilter transform in the env (rta=on), 16 envs x 300 s at m = 1e12."""
+    torch.set_num_threads(1)
+    d_min, crashes = env_min_distance(1e12, envs=16, steps=1500)
+    assert crashes == 0 and d_min >= 10.0, (d_min, crashes)
+    assert env_min_distance(1e12, envs=16, steps=500, rta=False)[1] > 0  # unfiltered, they crash
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("magnitude", HUGE)
+def test_huge_commands_toward_the_chief_full(magnitude):
+    """The issue's check: 200 episodes of 2000 s at dt = 0.2 s for each magnitude."""
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    res = run(f"toward_chief_{magnitude:g}", episodes=200, duration=2000.0, dt=0.2, rta=InspectionRTA())
+    print(f"m={magnitude:g}: {res}, {time.perf_counter() - t0:.0f} s")
+    assert res["violating_samples"] == 0 and res["min_distance"] >= 10.0, res
+
+
+@pytest.mark.slow
+def test_huge_commands_through_the_env_full():
+    """200 deputies x 2000 s (10^4 steps) through the env with rta=on at m = 1e12."""
+    torch.set_num_threads(1)
+    d_min, crashes = env_min_distance(1e12, envs=200, steps=10_000)
+    print(f"env, m=1e12: min distance {d_min:.6f} m, crashes {crashes}")
+    assert crashes == 0 and d_min >= 10.0, (d_min, crashes)
