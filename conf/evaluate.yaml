@@ -11,7 +11,7 @@ max_steps: null      # shorter episodes than the training env's (null: its own, 
 record: 1            # episodes recorded for the figures
 figures: true
 export: true         # TorchScript (and ONNX where the exporter works) with the normalization folded in
-progress: true
+progress: auto       # tqdm bar: auto (in a terminal, not when CI is set) | true | false
 ship: null           # a folder (e.g. policies) to write the selected NNCs into, slim, for the lab
 num_threads: 2
 

@@ -10,7 +10,7 @@ duration: 3000.0      # space s of each run (15000 ticks at S_t = 10); the paper
 seed: 0               # motion-capture noise and gusts
 save_every: 500       # ticks between atomic rewrites of recording.npz
 figures: true
-progress: false       # tqdm bar per run
+progress: auto        # tqdm bar per run: auto (in a terminal, not when CI is set) | true | false
 num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
 compare_without_rta: null   # also run the same controller with the RTA off (null: only for experiment 2)
 

@@ -19,7 +19,7 @@ train:
   eval_seed: 12345                  # env seed of that evaluation (the same for every run)
   resume: null                      # a run folder to continue from its last checkpoint
   stop_after_iterations: null       # stop (as if killed) after this many iterations in this process
-  progress: true                    # tqdm progress bar
+  progress: auto                    # tqdm bar: auto (in a terminal, not when CI is set) | true | false
 
 # Folder names paste into run= and train.resume= unquoted: <time>-<id>_<overrides> (inspection/runs.py)
 hydra:

@@ -246,10 +246,11 @@ def write_layout(folder: Path) -> None:
 # --------------------------------------------------------------------- main
 def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: Sequence[bool] = (False, True),
                   obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
-                  progress: bool = True, max_steps: int | None = None, ship: str | Path | None = None,
+                  progress: bool | str = "auto", max_steps: int | None = None, ship: str | Path | None = None,
                   rta_options: Mapping | None = None, lab_noise: Mapping | None = None) -> dict:
     """Evaluate every run under ``root``; write the per-run and per-sweep files; return the rows.
 
+    ``progress``: true, false or "auto" (a bar in a terminal, none when ``CI`` is set).
     ``max_steps`` shortens the episodes (None: the training env's, 1223 for the paper). ``ship``: a
     folder to write the selected NNCs into (:func:`ship_selected`; the lab's default is ``policies/``).
     ``rta_options``: ``SafetyFilter`` keywords of the RTA-on evaluation (e.g. ``discrete_dt=10.0``).
@@ -270,7 +271,7 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
 
     rows, groups = [], {}
     jobs = [(run, policy, on) for run, policy in policies for on in rta]
-    bar = tqdm(jobs, desc="evaluate", unit="run", disable=not progress)
+    bar = tqdm(jobs, desc="evaluate", unit="run", disable=not runs.show_progress(progress))
     per_run: dict[Path, dict] = {}
     for run, policy, on in bar:
         bar.set_postfix_str(f"{run.name} rta={_rta_name(on)}")

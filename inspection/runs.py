@@ -30,6 +30,7 @@ import os
 import re
 import secrets
 import shutil
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -186,3 +187,16 @@ def discarded_on_failure() -> Iterator[None]:
         hydra = HydraConfig.get()
         discard_failed_start(hydra.runtime.output_dir, hydra.output_subdir, f"{hydra.job.name}.log")
         raise
+
+
+# ---------------------------------------------------------------- progress
+def show_progress(setting) -> bool:
+    """Whether a ``progress`` setting shows a bar: ``true``/``false``, or ``auto`` (the default): shown in a
+    terminal, hidden when ``CI`` is set or stderr is not a terminal (logs, pipes, batch jobs)."""
+    if isinstance(setting, bool):
+        return setting
+    if setting != "auto":
+        raise ValueError(f"progress must be one of [true, false, 'auto'], got {setting!r}")
+    if os.environ.get("CI", "").lower() not in ("", "0", "false"):
+        return False
+    return sys.stderr is not None and sys.stderr.isatty()

@@ -163,6 +163,8 @@ def validate(cfg: DictConfig) -> None:
     _require(_is_int(train.eval_seed) and train.eval_seed >= 0, f"train.eval_seed must be an integer >= 0, got {train.eval_seed!r}")
     _require(train.stop_after_iterations is None or (_is_int(train.stop_after_iterations) and train.stop_after_iterations >= 1),
              f"train.stop_after_iterations must be null or an integer >= 1, got {train.stop_after_iterations!r}")
+    _require(train.progress in (True, False, "auto"),
+             f"train.progress must be one of [true, false, 'auto'], got {train.progress!r}")
     _require("enabled" in cfg.rta and isinstance(cfg.rta.enabled, bool),
              f"the rta group needs enabled: true | false, got {OmegaConf.to_container(cfg.rta)}")
 
@@ -329,7 +331,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         write_hparams(writer, cfg, choices, device)
         writer.add_text("config", f"```\n{OmegaConf.to_yaml(cfg)}\n```")
     progress = tqdm(total=total_steps, initial=collected, unit="step", unit_scale=True, dynamic_ncols=True,
-                    disable=not cfg.train.progress, desc=f"obs={obs} seed={seed}")
+                    disable=not runs.show_progress(cfg.train.progress), desc=f"obs={obs} seed={seed}")
     log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", runs.shown(run_dir), obs, seed,
              choices.get("ppo", "?"), "on" if rta is not None else "off", num_iterations, batch_size, device,
              torch.get_num_threads())

@@ -179,6 +179,40 @@ def test_two_lab_launches_at_once_with_different_seeds_get_a_folder_each(tmp_pat
     assert {f.name[-1] for f in folders} == {"0", "1"}
 
 
+def _run_in_a_terminal(args, cwd, **env) -> str:
+    """Run ``python -m inspection.lab`` with stderr on a pseudo-terminal, as a user's shell would; what it drew."""
+    import fcntl
+    import os
+    import pty
+    import struct
+    import termios
+
+    main, secondary = pty.openpty()
+    fcntl.ioctl(secondary, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # 24 x 120, as a terminal has
+    environment = {k: v for k, v in os.environ.items() if k != "CI"} | env
+    process = subprocess.Popen([sys.executable, "-m", "inspection.lab", *args], cwd=cwd, env=environment,
+                               stdout=subprocess.DEVNULL, stderr=secondary)
+    os.close(secondary)
+    drawn = b""
+    while True:
+        try:
+            chunk = os.read(main, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        drawn += chunk
+    os.close(main)
+    assert process.wait(timeout=300) == 0, drawn.decode(errors="replace")[-2000:]
+    return drawn.decode(errors="replace")
+
+
+def test_the_lab_shows_a_progress_bar_in_a_terminal_by_default_and_none_in_ci(tmp_path):
+    args = ["+experiment=2", "duration=20", "figures=false", "compare_without_rta=false"]
+    assert "experiment 2 open: 100%" in _run_in_a_terminal(args, tmp_path)
+    assert "experiment 2 open" not in _run_in_a_terminal(args, tmp_path, CI="true")
+
+
 # --- LabNoise ------------------------------------------------------------------------------------------------
 def test_lab_noise_transform_composes_and_matches_the_emulated_closed_loop():
     env = TransformedEnv(InspectionEnv(batch_size=4, obs="all", seed=0), Compose(LabNoise(seed=0), *observation_norm("all")))

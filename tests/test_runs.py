@@ -41,3 +41,28 @@ def test_each_entry_point_names_its_folders_safely_and_uniquely():
     assert _dirs("train", "+obs=all", "seed=3", "num_threads=1")["run"].endswith("_obs-all_seed-3")
     assert _dirs("lab", "+experiment='2'", "seed=1")["subdir"] == "0_experiment-2_seed-1"
     assert _dirs("evaluate", "run=outputs/train/x", "episodes=5")["run"].endswith("_episodes-5")
+
+
+def test_progress_auto_shows_in_a_terminal_only_and_never_in_ci(monkeypatch):
+    import io
+    import os
+    import sys
+
+    import pytest
+
+    main, secondary = os.openpty()
+    terminal = os.fdopen(secondary, "w")
+    try:
+        monkeypatch.delenv("CI", raising=False)
+        monkeypatch.setattr(sys, "stderr", terminal)
+        assert runs.show_progress("auto")
+        monkeypatch.setenv("CI", "true")
+        assert not runs.show_progress("auto") and runs.show_progress(True)
+        monkeypatch.delenv("CI")
+        monkeypatch.setattr(sys, "stderr", io.StringIO())
+        assert not runs.show_progress("auto") and not runs.show_progress(False) and runs.show_progress(True)
+        with pytest.raises(ValueError, match="progress must be one of \\[true, false, 'auto'\\], got 'yes'"):
+            runs.show_progress("yes")
+    finally:
+        terminal.close()
+        os.close(main)

@@ -105,7 +105,7 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
             lab: emulator.LabSetup) -> dict:
     directory.mkdir(parents=True, exist_ok=True)
     progress = None
-    if cfg.progress:
+    if runs.show_progress(cfg.progress):
         from tqdm import tqdm
 
         bar = tqdm(total=1, desc=f"experiment {experiment['id']} {loop}", unit="tick", mininterval=1.0)
