@@ -33,8 +33,9 @@ from torch import nn
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
-from inspection import plots, runs
+from inspection import plots
 from inspection.policy import CHECKPOINT_NAME, DeterministicPolicy, load_policy, run_episodes, summarize
+from inspection.runs import register_resolvers, show_progress
 from inspection.transforms import observation_scale
 
 # (per-episode key, Table 3 label); the first four are the paper's columns.
@@ -271,7 +272,7 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
 
     rows, groups = [], {}
     jobs = [(run, policy, on) for run, policy in policies for on in rta]
-    bar = tqdm(jobs, desc="evaluate", unit="run", disable=not runs.show_progress(progress))
+    bar = tqdm(jobs, desc="evaluate", unit="run", disable=not show_progress(progress))
     per_run: dict[Path, dict] = {}
     for run, policy, on in bar:
         bar.set_postfix_str(f"{run.name} rta={_rta_name(on)}")
@@ -321,7 +322,7 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     return {"rows": rows, "selected": selected, "folder": out}
 
 
-runs.register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
+register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
