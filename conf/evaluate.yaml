@@ -13,6 +13,7 @@ figures: true
 export: true         # TorchScript (and ONNX where the exporter works) with the normalization folded in
 progress: auto       # tqdm bar: auto (in a terminal, not when CI is set) | true | false
 ship: null           # a folder (e.g. policies) to write the selected NNCs into, slim, for the lab
+ship_overwrite: false  # replace shipped files that git tracks there (policies/ holds the lab's defaults)
 num_threads: 2
 
 # Folder names: <time>-<id>_<overrides>, unique per launch (inspection/runs.py); the results go to <run>/evaluation/

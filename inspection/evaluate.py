@@ -22,6 +22,7 @@ import csv
 import io
 import json
 import os
+import subprocess
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -94,11 +95,45 @@ SHIPPED_KEYS = ("format", "version", "obs", "sun_angle_obs", "observation_scale"
                 "collected_steps", "iteration", "finished", "env_kwargs", "rta", "config", "choices")
 
 
-def ship_selected(selected: Mapping[str, Mapping], folder: str | Path) -> list[Path]:
+SHIPPED_NAMES = ("baseline_none.pt", "best_none.pt", "baseline_all.pt", "best_all.pt", "selected.yaml")
+
+
+def tracked_by_git(paths: Sequence[Path]) -> list[Path]:
+    """Those of ``paths`` that exist and that git tracks (none outside a git work tree, or without git)."""
+    tracked = []
+    for path in paths:
+        if not path.is_file():
+            continue
+        try:
+            result = subprocess.run(["git", "ls-files", "--error-unmatch", "--", path.name], cwd=path.parent,
+                                    capture_output=True)
+        except OSError:  # no git here
+            return []
+        if result.returncode == 0:
+            tracked.append(path)
+    return tracked
+
+
+def check_ship_folder(folder: str | Path, overwrite: bool = False) -> None:
+    """Refuse to overwrite shipped NNCs that git tracks (the lab's defaults in ``policies/``) unless told to."""
+    if overwrite:
+        return
+    tracked = tracked_by_git([Path(folder) / name for name in SHIPPED_NAMES])
+    if tracked:
+        raise FileExistsError(
+            f"ship={str(folder)} would overwrite files tracked by git: {', '.join(str(p) for p in tracked)}. "
+            "Add ship_overwrite=true to replace them, or ship into another folder (ship=<folder>)."
+        )
+
+
+def ship_selected(selected: Mapping[str, Mapping], folder: str | Path, overwrite: bool = False) -> list[Path]:
     """Write the selected NNCs as slim checkpoints ``<folder>/<name>.pt`` (policy weights, normalization,
-    config; no critic, optimizer or RNG state) plus ``<folder>/selected.yaml`` naming their sources."""
+    config; no critic, optimizer or RNG state) plus ``<folder>/selected.yaml`` naming their sources.
+
+    Files that git tracks there are replaced only with ``overwrite`` (:func:`check_ship_folder`)."""
     from inspection.policy import load_checkpoint, save_checkpoint
 
+    check_ship_folder(folder, overwrite)
     folder = Path(folder)
     written, sources = [], {}
     for name, choice in selected.items():
@@ -248,12 +283,14 @@ def write_layout(folder: Path) -> None:
 def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: Sequence[bool] = (False, True),
                   obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
                   progress: bool | str = "auto", max_steps: int | None = None, ship: str | Path | None = None,
-                  rta_options: Mapping | None = None, lab_noise: Mapping | None = None) -> dict:
+                  rta_options: Mapping | None = None, lab_noise: Mapping | None = None,
+                  ship_overwrite: bool = False) -> dict:
     """Evaluate every run under ``root``; write the per-run and per-sweep files; return the rows.
 
     ``progress``: true, false or "auto" (a bar in a terminal, none when ``CI`` is set).
     ``max_steps`` shortens the episodes (None: the training env's, 1223 for the paper). ``ship``: a
-    folder to write the selected NNCs into (:func:`ship_selected`; the lab's default is ``policies/``).
+    folder to write the selected NNCs into (:func:`ship_selected`; the lab's default is ``policies/``), whose
+    git-tracked files are replaced only with ``ship_overwrite``.
     ``rta_options``: ``SafetyFilter`` keywords of the RTA-on evaluation (e.g. ``discrete_dt=10.0``).
     ``lab_noise``: ``LabNoise`` keywords (``+lab_noise=on``): evaluate on the state the lab would measure;
     ``None`` keeps each run's training setting.
@@ -265,6 +302,8 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     rta = [bool(r) for r in rta]
     if not rta:
         raise ValueError("rta must list at least one of [false, true]")
+    if ship is not None:
+        check_ship_folder(ship, ship_overwrite)  # before the evaluation, not after it
     root = Path(root)
     runs = find_runs(root)
     # Load every policy before writing anything: a bad checkpoint stops the whole job with no output.
@@ -318,7 +357,7 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
         plots.save(plots.metric_boxplots(groups, METRICS[:4]), out / "boxplots")
     write_layout(out)
     if ship is not None:
-        ship_selected(selected, ship)
+        ship_selected(selected, ship, ship_overwrite)
     return {"rows": rows, "selected": selected, "folder": out}
 
 
@@ -331,7 +370,8 @@ def main(cfg: DictConfig) -> None:
     result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, list(cfg.rta), cfg.obs, cfg.record, cfg.figures,
                            cfg.export, cfg.progress, cfg.max_steps, cfg.ship,
                            OmegaConf.to_container(cfg.rta_options, resolve=True),
-                           OmegaConf.to_container(cfg.lab_noise, resolve=True) if "lab_noise" in cfg else None)
+                           OmegaConf.to_container(cfg.lab_noise, resolve=True) if "lab_noise" in cfg else None,
+                           cfg.ship_overwrite)
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
 

@@ -138,6 +138,30 @@ def test_shipping_the_selected_policies(sweep, tmp_path):
     assert set(yaml.safe_load((tmp_path / "selected.yaml").read_text())) == set(choices)
 
 
+def test_ship_refuses_to_overwrite_files_git_tracks_unless_told(sweep, tmp_path):
+    from inspection.evaluate import ship_selected
+
+    policies = tmp_path / "repo" / "policies"
+    policies.mkdir(parents=True)
+    (policies / "best_all.pt").write_bytes(b"the lab's default NNC")
+    subprocess.run(["git", "init", "-q"], cwd=policies.parent, check=True)
+    subprocess.run(["git", "add", "policies/best_all.pt"], cwd=policies.parent, check=True)
+    out = run("-m", "inspection.evaluate", f"run={sweep}", f"ship={policies}", "episodes=2", "max_steps=20",
+              "progress=false", f"hydra.run.dir={tmp_path / 'evaluate'}")
+    assert out.returncode != 0
+    assert f"ship={policies} would overwrite files tracked by git: {policies / 'best_all.pt'}" in out.stderr
+    assert "ship_overwrite=true" in out.stderr
+    assert (policies / "best_all.pt").read_bytes() == b"the lab's default NNC"
+    assert sorted(p.name for p in policies.iterdir()) == ["best_all.pt"]
+
+    selected = yaml.safe_load((sweep / "evaluation" / "selected.yaml").read_text())
+    choices = {k: v for k, v in selected.items() if k.startswith(("best_", "baseline_"))}
+    with pytest.raises(FileExistsError, match="tracked by git"):
+        ship_selected(choices, policies)
+    ship_selected(choices, policies, overwrite=True)
+    assert load_policy(policies / "best_all.pt").obs == "all"
+
+
 def _no_new_files(folder, before):
     return sorted(p for p in folder.rglob("*") if p not in before)
 
