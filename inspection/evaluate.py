@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from inspection import plots
 from inspection.policy import CHECKPOINT_NAME, DeterministicPolicy, load_policy, run_episodes, summarize
-from inspection.runs import register_resolvers, show_progress
+from inspection.runs import discarded_on_failure, register_resolvers, show_progress
 from inspection.transforms import observation_scale
 
 # (per-episode key, Table 3 label); the first four are the paper's columns.
@@ -367,11 +367,12 @@ register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.num_threads))
-    result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, list(cfg.rta), cfg.obs, cfg.record, cfg.figures,
-                           cfg.export, cfg.progress, cfg.max_steps, cfg.ship,
-                           OmegaConf.to_container(cfg.rta_options, resolve=True),
-                           OmegaConf.to_container(cfg.lab_noise, resolve=True) if "lab_noise" in cfg else None,
-                           cfg.ship_overwrite)
+    with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
+        result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, list(cfg.rta), cfg.obs, cfg.record, cfg.figures,
+                               cfg.export, cfg.progress, cfg.max_steps, cfg.ship,
+                               OmegaConf.to_container(cfg.rta_options, resolve=True),
+                               OmegaConf.to_container(cfg.lab_noise, resolve=True) if "lab_noise" in cfg else None,
+                               cfg.ship_overwrite)
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
 

@@ -12,6 +12,30 @@ import pytest  # noqa: E402
 import yaml  # noqa: E402
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
+OUTPUTS = CONF.parent / "outputs"
+
+
+def _run_folders() -> set[Path]:
+    """outputs/<kind>/<date>/<run> (and the levels above): what an entry point launched in the repo adds."""
+    return {p for pattern in ("*", "*/*", "*/*/*") for p in OUTPUTS.glob(pattern)}
+
+
+@pytest.fixture(autouse=True, scope="session")
+def the_session_writes_nothing_into_the_repos_outputs():
+    """The same for the whole session, module fixtures included (they start before a test's own check)."""
+    before = _run_folders()
+    yield
+    added = sorted(str(p.relative_to(OUTPUTS)) for p in _run_folders() - before)
+    assert not added, f"the test session wrote into the repository's outputs/: {added}"
+
+
+@pytest.fixture(autouse=True)
+def writes_nothing_into_the_repos_outputs(the_session_writes_nothing_into_the_repos_outputs):
+    """Tests write into temporary folders only (hydra.run.dir=<tmp> or cwd=<tmp>), never into outputs/."""
+    before = _run_folders()
+    yield
+    added = sorted(str(p.relative_to(OUTPUTS)) for p in _run_folders() - before)
+    assert not added, f"this test wrote into the repository's outputs/: {added}"
 
 
 @pytest.fixture

@@ -31,7 +31,8 @@ def sweep(tmp_path_factory):
     out = run("-m", "inspection.train", "-m", "+obs=none,all", "seed=0,1", "train.total_steps=1500",
               "train.eval_episodes=0", "train.progress=false", f"hydra.sweep.dir={folder}")
     assert out.returncode == 0, out.stderr[-3000:]
-    out = run("-m", "inspection.evaluate", f"run={folder}", f"episodes={EPISODES}", "max_steps=300", "progress=false")
+    out = run("-m", "inspection.evaluate", f"run={folder}", f"episodes={EPISODES}", "max_steps=300", "progress=false",
+              cwd=tmp_path_factory.mktemp("cwd"))  # its own outputs/evaluate/... goes there, not into the repo
     assert out.returncode == 0, out.stderr[-3000:]
     return folder
 
@@ -170,6 +171,12 @@ def test_a_folder_without_checkpoints_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no trained NNC"):
         evaluate_runs(tmp_path, episodes=2)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failed_evaluation_from_the_command_line_leaves_no_folder(tmp_path):
+    out = run("-m", "inspection.evaluate", f"run={tmp_path / 'missing'}", cwd=tmp_path)
+    assert out.returncode != 0 and "which is not a folder" in out.stderr
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()] and not list((tmp_path / "outputs" / "evaluate").glob("*"))
 
 
 def test_a_corrupt_checkpoint_is_a_clear_error_and_writes_nothing(sweep, tmp_path):

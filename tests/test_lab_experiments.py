@@ -128,6 +128,13 @@ def test_bad_input_gives_clear_errors(tmp_path):
     assert cli.quote_experiment_names(["+experiment=1,2,3", "loop=paper"]) == ["+experiment='1','2','3'", "loop=paper"]
 
 
+def test_a_bad_config_from_the_command_line_leaves_no_folder(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "inspection.lab", "+experiment=1", "experiment.position_scale=-65"],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode != 0 and "position_scale must be a positive finite number, got -65" in result.stderr
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()] and not list((tmp_path / "outputs" / "lab").glob("*"))
+
+
 def test_a_run_stopped_midway_leaves_a_readable_recording(tmp_path):
     experiment, calls = _experiment(2), {"n": 0}
     lqr = emulator.lqr_controller()

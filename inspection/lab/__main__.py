@@ -143,24 +143,27 @@ runs.register_resolvers()  # before @hydra.main composes conf/lab.yaml
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="lab")
 def main(cfg: DictConfig) -> dict:
     torch.set_num_threads(int(cfg.num_threads))  # one tick is tiny: threads only add contention
-    check_experiment(cfg)
-    loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
-    for loop in loops:
-        if loop not in emulator.LOOPS:
-            raise ValueError(f"loop must be one of {list(emulator.LOOPS) + ['paper']}, got {loop!r}")
-    experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
-    lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
-    controller, sun_angle_obs = make_controller(cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
-    summaries = {}
-    for loop in loops:
-        directory = out / loop if cfg.loop == "paper" else out
-        summaries[loop] = run_one(cfg, experiment, controller, sun_angle_obs, loop, directory, lab)
-        brief = {k: summaries[loop][k] for k in ("points_inspected", "delta_v", "min_distance_m", "rta_interventions",
-                                                 "lab_rta_interventions", "tracking_error_lab_cm")}
-        print(f"experiment {experiment['id']} {loop} loop: " + json.dumps(brief, default=float))
-    if cfg.loop == "paper":
-        (out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
+    with runs.discarded_on_failure():  # a bad config leaves no folder behind; a stopped run keeps its recording
+        check_experiment(cfg)
+        loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
+        for loop in loops:
+            if loop not in emulator.LOOPS:
+                raise ValueError(f"loop must be one of {list(emulator.LOOPS) + ['paper']}, got {loop!r}")
+        experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
+        lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
+        controller, sun_angle_obs = make_controller(cfg)
+        with runs.lock_run(out):
+            summaries = {}
+            for loop in loops:
+                directory = out / loop if cfg.loop == "paper" else out
+                summaries[loop] = run_one(cfg, experiment, controller, sun_angle_obs, loop, directory, lab)
+                brief = {k: summaries[loop][k] for k in ("points_inspected", "delta_v", "min_distance_m",
+                                                         "rta_interventions", "lab_rta_interventions",
+                                                         "tracking_error_lab_cm")}
+                print(f"experiment {experiment['id']} {loop} loop: " + json.dumps(brief, default=float))
+            if cfg.loop == "paper":
+                (out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
     return summaries
 
 
