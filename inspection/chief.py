@@ -103,48 +103,66 @@ def kmeans(
     centers: torch.Tensor,
     fresh: torch.Tensor,
     max_iterations: int = MAX_KMEANS_ITERATIONS,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    settled: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Batched Lloyd k-means over the eligible points of each env, k = ceil(count/10) per env.
 
     points: [P, 3]; eligible: [B, P] bool; centers: [B, K, 3] the previous centres (warm start);
     fresh: [B] bool, envs whose centres start anew (at reset). Slots at or beyond an env's k are
     inactive. When k grows, new slots are seeded from the eligible points (as are fresh envs).
-    Returns (centers [B, K, 3], active [B, K] bool). Envs with no eligible point keep zeros.
+    settled: [B] bool or None, envs whose ``centers`` are known to be an exact Lloyd fixed point of this
+    very ``eligible`` set (the caller's record from the last call): they are returned as they are, which is
+    what a pass would give them (a fixed point maps to itself), without the pass.
+    Returns (centers [B, K, 3], active [B, K] bool, settled [B] bool: the last pass left the centres exactly
+    where they were, or there is nothing to cluster). Envs with no eligible point keep zeros.
     Iterates only on envs whose assignment still changes, at most ``max_iterations`` times.
     """
     num_envs, slots = centers.shape[0], centers.shape[1]
     count = eligible.sum(-1, keepdim=True)
     k = torch.div(count + 9, 10, rounding_mode="floor")  # [B, 1]; 0 when nothing is eligible
     active = torch.arange(slots, device=points.device) < k  # [B, K]
-    previous_k = (centers.abs().sum(-1) > 0).sum(-1, keepdim=True)
-    previous_k = torch.where(fresh.unsqueeze(-1), torch.zeros_like(previous_k), previous_k)
-    seeds = points[_spread_seeds(eligible, slots)]  # [B, K, 3]
-    reseed = (torch.arange(slots, device=points.device) >= previous_k) & active
-    centers = torch.where(reseed.unsqueeze(-1), seeds, centers)
+    skip = (count.squeeze(-1) == 0) if settled is None else (settled & ~fresh) | (count.squeeze(-1) == 0)
+    todo = (~skip).nonzero().squeeze(-1)
+    out_settled = skip.clone()
+    previous = centers
+    # slots past k hold zeros (envs with nothing eligible: all of them)
     centers = torch.where(active.unsqueeze(-1), centers, torch.zeros_like(centers))
+    if todo.numel() == 0:
+        return centers, active, out_settled
+
+    # the envs to iterate on, compacted; written back as each one converges
+    c_all, el, act = previous[todo], eligible[todo], active[todo]
+    previous_k = (c_all.abs().sum(-1) > 0).sum(-1, keepdim=True)
+    previous_k = torch.where(fresh[todo].unsqueeze(-1), torch.zeros_like(previous_k), previous_k)
+    seeds = points[_spread_seeds(el, slots)]  # [b, K, 3]
+    reseed = (torch.arange(slots, device=points.device) >= previous_k) & act
+    c = torch.where(reseed.unsqueeze(-1), seeds, c_all)
+    c = torch.where(act.unsqueeze(-1), c, torch.zeros_like(c))
+    centers = centers.index_put((todo,), c)
 
     # ‖p − c‖² = r² − 2 p·c + ‖c‖² with every ‖p‖ = r: the constant drops out of the argmin.
-    weights = eligible.to(points.dtype)  # [B, P]
-    todo = torch.arange(num_envs, device=points.device)[count.squeeze(-1) > 0]
-    everyone = todo.numel() == num_envs
+    w = el.to(points.dtype)  # [b, P]
+    wp = w.unsqueeze(-1) * points  # [b, P, 3]
     for _ in range(max_iterations):
-        if todo.numel() == 0:
-            break
-        c = centers if everyone else centers[todo]
-        w = weights if everyone else weights[todo]
-        norm = torch.where(active if everyone else active[todo], (c * c).sum(-1), math.inf)
+        norm = torch.where(act, (c * c).sum(-1), math.inf)
         new = (norm.unsqueeze(-2) - 2.0 * points @ c.transpose(-1, -2)).argmin(-1)  # [b, P]
         size = torch.zeros_like(norm).scatter_add_(1, new, w)  # [b, K]
-        total = torch.zeros_like(c).scatter_add_(1, new.unsqueeze(-1).expand(-1, -1, 3), w.unsqueeze(-1) * points)
-        c = torch.where((size > 0).unsqueeze(-1), total / size.clamp_min(1.0).unsqueeze(-1), c)
+        total = torch.zeros_like(c).scatter_add_(1, new.unsqueeze(-1).expand(-1, -1, 3), wp)
+        moved = torch.where((size > 0).unsqueeze(-1), total / size.clamp_min(1.0).unsqueeze(-1), c)
+        step = (moved - c).abs().flatten(1).amax(-1)
+        c = moved
         # Lloyd has converged once the centres stop moving (a warm start often is there already).
-        changed = ((c - (centers if everyone else centers[todo])).abs() > 1e-12).flatten(1).any(-1)
-        if everyone:
-            centers = c
-        else:
-            centers[todo] = c
-        todo, everyone = todo[changed], False
-    return centers, active
+        go_on = step > 1e-12
+        if not bool(go_on.all()):
+            stop = ~go_on
+            centers = centers.index_put((todo[stop],), c[stop])
+            out_settled = out_settled.index_put((todo[stop],), step[stop] == 0)
+            todo, c, w, wp, act = todo[go_on], c[go_on], w[go_on], wp[go_on], act[go_on]
+            if todo.numel() == 0:
+                break
+    else:
+        centers = centers.index_put((todo,), c)
+    return centers, active, out_settled
 
 
 def nearest_cluster_direction(position: torch.Tensor, centers: torch.Tensor, active: torch.Tensor) -> torch.Tensor:

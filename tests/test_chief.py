@@ -97,7 +97,7 @@ def test_kmeans_returns_lloyd_fixed_points_with_k_per_env():
     eligible[1] = True
     centers = torch.zeros(64, chief.MAX_CLUSTERS, 3, dtype=torch.float64)
     fresh = torch.ones(64, dtype=torch.bool)
-    centers, active = chief.kmeans(POINTS, eligible, centers, fresh)
+    centers, active, _ = chief.kmeans(POINTS, eligible, centers, fresh)
     counts = eligible.sum(-1)
     assert torch.equal(active.sum(-1), (counts + 9) // 10)
     for b in range(64):
@@ -113,8 +113,8 @@ def test_kmeans_returns_lloyd_fixed_points_with_k_per_env():
 def test_kmeans_warm_start_keeps_converged_centres():
     eligible = torch.zeros(2, 99, dtype=torch.bool)
     eligible[:, 40:75] = True
-    centers, active = chief.kmeans(POINTS, eligible, torch.zeros(2, 10, 3, dtype=torch.float64), torch.ones(2, dtype=torch.bool))
-    again, active2 = chief.kmeans(POINTS, eligible, centers.clone(), torch.zeros(2, dtype=torch.bool))
+    centers, active, _ = chief.kmeans(POINTS, eligible, torch.zeros(2, 10, 3, dtype=torch.float64), torch.ones(2, dtype=torch.bool))
+    again, active2, _ = chief.kmeans(POINTS, eligible, centers.clone(), torch.zeros(2, dtype=torch.bool))
     assert torch.equal(active, active2) and torch.allclose(again, centers)
 
 

@@ -284,3 +284,29 @@ def test_auto_resets_renew_only_the_finished_envs():
     assert torch.equal(td["position"][1], stepped["next", "position"][1])  # running env kept
     assert td["step_count"][0].item() == 0 and 50 <= td["position"][0].norm().item() <= 100  # crashed env renewed
     assert td["step_count"][1].item() == 1
+
+
+def test_sensor_cache_matches_a_full_recompute_on_long_rollouts():
+    """The sensor skips the Lloyd pass of envs whose eligible set did not change since a call that left
+    their centres an exact fixed point. On 600 steps x 128 envs of random thrust with resets, every
+    step's centres and cluster direction are bitwise those of k-means rerun on every env from the last
+    step's centres (the path without the cache), and the cache is in use for most env-steps."""
+    from inspection import chief
+
+    B = 128
+    env = InspectionEnv(batch_size=[B], obs="all", seed=3)
+    td = env.reset()
+    g = torch.Generator().manual_seed(4)
+    skipped = 0
+    for _ in range(600):
+        td["action"] = 2 * torch.rand(B, 3, generator=g) - 1
+        out, td_next = env.step_and_maybe_reset(td)
+        nxt = out["next"]
+        eligible = ~nxt["inspected"] & chief.lit(nxt["sun_angle"], env.points)
+        fresh = torch.zeros(B, dtype=torch.bool)
+        centers, active, _ = chief.kmeans(env.points, eligible, td["cluster_centers"].clone(), fresh)
+        assert torch.equal(centers, nxt["cluster_centers"])
+        assert torch.equal(chief.nearest_cluster_direction(nxt["position"], centers, active), nxt["cluster_direction"])
+        skipped += int((td["cluster_settled"][:, 0] & (td["cluster_eligible"] == eligible).all(-1)).sum())
+        td = td_next
+    assert skipped > 0.4 * 600 * B
