@@ -2,20 +2,50 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium
 import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
-from inspection.env import InspectionEnv, observation_size
+from inspection import chief, dynamics
+from inspection.env import InspectionEnv, observation_scale, observation_size
 from inspection.transforms import observation_norm
+
+START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box
+
+
+def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUND) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) [6 | 11] of the SPEC §4 observation over any episode of ``env`` that starts within
+    ``max_distance`` at a speed <= ``start_speed`` (m/s).
+
+    The speed changes at most at a = √3·u_max/m (thrust) + 3n²·r (the CW tidal terms; the Coriolis
+    term turns the velocity without changing its size) for ``max_steps·dt`` s, and the last step ends at
+    most one step's travel beyond ``max_distance``: r = max_distance + v·dt + a·dt², solved for r by a few
+    fixed-point passes (they converge because 3n²·dt·(T + dt) << 1).
+    """
+    n, duration = dynamics.MEAN_MOTION, env.max_steps * env.dt
+    radius = env.max_distance
+    for _ in range(20):
+        acceleration = math.sqrt(3.0) * dynamics.U_MAX / dynamics.MASS + 3.0 * n**2 * radius
+        speed = start_speed + acceleration * duration
+        radius = env.max_distance + speed * env.dt + acceleration * env.dt**2
+    high, low = [radius] * 3 + [speed] * 3, [-radius] * 3 + [-speed] * 3
+    if env.obs == "all":  # n_p, θ_Sun (wrapped: [-π, π); unwrapped: θ0 in [0, 2π) growing at n), cluster direction
+        sun = (-math.pi, math.pi) if env.sun_angle_obs == "wrapped" else (0.0, 2.0 * math.pi + n * duration)
+        low += [0.0, sun[0], -1.0, -1.0, -1.0]
+        high += [float(chief.NUM_POINTS), sun[1], 1.0, 1.0, 1.0]
+    scale = observation_scale(env.obs, env.sun_angle_obs).numpy()
+    return (np.asarray(low) * scale).astype(np.float32), (np.asarray(high) * scale).astype(np.float32)
 
 
 class InspectionGymEnv(gymnasium.Env):
     """The inspection task for one deputy, with the SPEC §4 normalized float32 observation.
 
-    Keyword arguments go to :class:`inspection.env.InspectionEnv`. ``info`` carries ``num_inspected``,
+    Keyword arguments go to :class:`inspection.env.InspectionEnv`. The observation space is finite:
+    :func:`observation_bounds` (for the env's own starts, and any within ``max_distance`` below 10 m/s). ``info`` carries ``num_inspected``,
     ``delta_v`` (this step), ``episode_delta_v``, ``success``, ``crash`` and ``out_of_bounds``.
     """
 
@@ -24,12 +54,11 @@ class InspectionGymEnv(gymnasium.Env):
     def __init__(self, **env_kwargs):
         env_kwargs.setdefault("obs", "all")
         env_kwargs.pop("batch_size", None)
-        self._env = TransformedEnv(
-            InspectionEnv(batch_size=[1], **env_kwargs),
-            observation_norm(env_kwargs["obs"], env_kwargs.get("sun_angle_obs", "wrapped")),
-        )
-        size = observation_size(env_kwargs["obs"])
-        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
+        base = InspectionEnv(batch_size=[1], **env_kwargs)
+        self._env = TransformedEnv(base, observation_norm(env_kwargs["obs"], env_kwargs.get("sun_angle_obs", "wrapped")))
+        low, high = observation_bounds(base)
+        self.observation_space = gymnasium.spaces.Box(low, high, shape=(observation_size(env_kwargs["obs"]),),
+                                                      dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self._td = None
 

@@ -357,13 +357,24 @@ def checkpoint_path(path_or_run_dir: str | Path) -> Path:
 REQUIRED_KEYS = ("format", "version", "obs", "sun_angle_obs", "hidden", "state_dict", "value", "config")
 
 
+def _load_failure(error: Exception) -> str:
+    """What torch.load said, less its advice to load untrusted files with weights_only=False."""
+    text = str(error)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    lines = [line.strip() for line in text.splitlines() if line.strip() and "weights_only" not in line]
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
+
+
 def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
     """Read a training checkpoint with ``torch.load(weights_only=True)``; clear errors when it is not one."""
     path = checkpoint_path(path_or_run_dir)
     try:
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:
-        raise ValueError(f"{str(path)!r} is not a readable checkpoint (corrupt or truncated?): {error}") from error
+        # torch's own message advises weights_only=False, which would run whatever code the file holds
+        raise ValueError(f"{str(path)!r} is not a readable checkpoint: corrupt, truncated or not written by "
+                         f"inspection.train ({_load_failure(error)})") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{str(path)!r} is not an {CHECKPOINT_FORMAT} checkpoint written by inspection.train")
     missing = [key for key in REQUIRED_KEYS if key not in checkpoint]

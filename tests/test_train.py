@@ -129,6 +129,16 @@ def test_load_policy_errors(trained_run, tmp_path):
         load_policy(foreign)
 
 
+def test_a_random_bytes_checkpoint_is_a_clear_error_that_never_advises_weights_only_false(tmp_path):
+    path = tmp_path / "random.pt"
+    path.write_bytes(bytes(range(256)) * 16)
+    with pytest.raises(ValueError, match="is not a readable checkpoint: corrupt, truncated or not written by "
+                                         "inspection.train \\(UnpicklingError") as error:
+        load_checkpoint(path)
+    assert "weights_only" not in str(error.value)
+    assert error.value.__cause__ is None and error.value.__suppress_context__  # torch's advice is not chained either
+
+
 def test_checkpoint_write_is_atomic(tmp_path):
     path = save_checkpoint(tmp_path / "a" / "c.pt", {"x": torch.ones(2)})
     assert torch.load(path, weights_only=True)["x"].sum() == 2
@@ -376,6 +386,8 @@ def composed(*overrides: str):
     [
         ("ppo.num_envs=7", "must be a multiple of ppo.num_envs (7)"),
         ("ppo.lr=0", "ppo.lr must be a positive number, got 0"),
+        ("ppo.batch_size=2.5", "ppo.batch_size must be an integer >= 1, got 2.5"),
+        ("train.progress=sometimes", "train.progress must be one of [true, false, 'auto'], got 'sometimes'"),
         ("ppo.value_clip_style=foo", "value_clip_style must be one of ['rllib', 'ppo2'], got 'foo'"),
         ("train.total_steps=0", "train.total_steps must be an integer >= 1, got 0"),
         ("device=tpu", "device must be auto, cpu, cuda or cuda:N"),
