@@ -10,10 +10,16 @@ Rows:
 - ``exact+compile``: the enumeration wrapped by ``torch.compile`` (dynamic shapes); compile time excluded.
 - ``qpth``: ``InspectionRTA(solver="qpth")`` when qpth is installed; plus its disagreement rate with exact.
 
-Two state distributions: ``start`` (SPEC §5 start states, u_des uniform in the box: most states need no
-enumeration, the clip is already optimal) and ``boundary`` (states within a few metres of the collision
-radius, closing, u_des toward the chief: every state goes through the enumeration). Timings are the minimum
-over ``--repeats`` runs (the machine is shared).
+Three state distributions: ``start`` (the paper's start states, u_des uniform in the box: most states need
+no enumeration, the clip is already optimal), ``boundary`` (states within a few metres of the collision
+radius, closing, u_des toward the chief: every state goes through the enumeration) and ``adversarial``
+(10-13 m out, closing at up to 0.55 m/s, desired thrusts toward the chief of magnitude 1 to 1e12 N: about a
+quarter of the QPs are infeasible and go through the least-violation fallback). Timings are the minimum
+over ``--repeats`` runs (the machine is shared). For the adversarial group the rate is also given against
+the reference filter (jax + quadprog, one state at a time), measured at 3.1e3 filtered/s on this kind of
+machine beside our filter; that number is a constant here, the in-process baseline is ``loop``.
+
+``--million``: N = 10^6 adversarial states in one call: wall time and the growth of the peak resident memory.
 """
 
 from __future__ import annotations
@@ -39,11 +45,37 @@ def states(kind: str, n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor
         dv = torch.randn(n, 3, dtype=F64, generator=g)
         v = dv / dv.norm(dim=-1, keepdim=True) * 0.3 * rand(n, 1)
         u = 2 * rand(n, 3) - 1
-    else:
+    elif kind == "boundary":
         p = d * (10.5 + 3 * rand(n, 1))
         v = -d * 0.1 * rand(n, 1) + 0.02 * torch.randn(n, 3, dtype=F64, generator=g)
         u = -d + 0.2 * torch.randn(n, 3, dtype=F64, generator=g)
+    elif kind == "adversarial":
+        p = d * (10 + 3 * rand(n, 1))
+        v = -d * 0.55 * rand(n, 1) + 0.05 * torch.randn(n, 3, dtype=F64, generator=g)
+        u = 10 ** (12 * rand(n, 1)) * (-d + 0.3 * torch.randn(n, 3, dtype=F64, generator=g))
+    else:
+        raise ValueError(f"kind must be one of {list(KINDS)}, got {kind!r}")
     return torch.cat([p, v], -1), u
+
+
+KINDS = ("start", "boundary", "adversarial")
+REFERENCE_RATE = 3.1e3  # filtered/s of the reference filter (jax + quadprog), measured beside ours
+
+
+def million(repeats: int) -> None:
+    """N = 10^6 adversarial states in one call: seconds and peak-memory growth (ru_maxrss, MB)."""
+    import resource
+
+    s, u = states("adversarial", 1_000_000, seed=2)
+    rta = InspectionRTA()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    best = timeit(lambda: rta(s, u), max(1, repeats // 3))
+    grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - before
+    out = rta(s, u)
+    print(
+        f"\n[million] N = 10^6 adversarial: {best:.2f} s ({1e6 / best:.0f} filtered/s), peak memory +{grown:.0f} MB, "
+        f"{100 * out['infeasible'].float().mean():.1f} % infeasible"
+    )
 
 
 def timeit(fn, repeats: int) -> float:
@@ -62,6 +94,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--no-qpth", action="store_true")
+    ap.add_argument("--million", action="store_true", help="also N = 10^6 adversarial states (time, memory)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     sizes = (1, 64, 1024, 4096)
@@ -88,7 +121,7 @@ def main() -> None:
             print("qpth not installed: pip install --no-deps qpth==0.0.18 && pip install cvxpy")
 
     print(f"threads={args.threads}; filtered controls/s (min over {args.repeats} runs)")
-    for kind in ("start", "boundary"):
+    for kind in KINDS:
         print(f"\n[{kind}] {'N':>5} {'loop':>10} {'exact':>10} {'ratio':>7} {'compile':>10} {'ratio':>7} {'qpth':>10} {'ratio':>7}")
         for n in sizes:
             s, u = states(kind, n)
@@ -107,6 +140,15 @@ def main() -> None:
                 rate = n / timeit(lambda: qpth_rta(s, u), max(1, args.repeats // 2))
                 row += f" {rate:>10.0f} {rate / loop:>7.1f}"
             print(row)
+        if kind == "adversarial":
+            s, u = states(kind, 4096)
+            rate = 4096 / timeit(lambda: exact(s, u), args.repeats)
+            share = exact(s, u)["infeasible"].float().mean()
+            print(f"[{kind}] N = 4096: {rate:.0f} filtered/s = {rate / REFERENCE_RATE:.1f}x the reference filter's "
+                  f"{REFERENCE_RATE:.0f}/s; {100 * share:.1f} % infeasible")
+
+    if args.million:
+        million(args.repeats)
 
     if qpth_rta is not None:
         # qpth's failure rate on the same problems: answers off the exact optimum, or flagged infeasible

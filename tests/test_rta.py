@@ -377,8 +377,9 @@ def test_the_fast_paths_agree_with_the_full_enumeration():
     full, full_ok, _ = qp.select_candidate(G, b, u_des, lower, upper)
     assert torch.equal(fast_ok, full_ok) and fast_ok.float().mean() > 0.5
     assert (fast[fast_ok] - full[fast_ok]).abs().max() <= 1e-12
-    single, _, found = qp._single_row_optimum(G, b, u_des, lower, upper, qp.feasibility_tolerance(G, b, lower, upper))
+    single, _, found, empty = qp._row_and_box_optimum(G, b, u_des, lower, upper, qp.feasibility_tolerance(G, b, lower, upper))
     assert found.float().mean() > 0.1  # the fast path is exercised
+    assert not (empty & full_ok).any()  # the infeasibility test never rejects a feasible problem
     # the filter (axis-speed rows folded into bounds) gives the same answers where the QP is feasible
     # (the filter clips u_des to the box before its QP: compare with the solver on the clipped command)
     boxed, boxed_ok, _ = qp.solve_qp_exact(G, b, u_des.clamp(-1, 1), lower, upper)

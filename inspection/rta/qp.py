@@ -221,22 +221,61 @@ def select_candidate(
     return u, feasible, active
 
 
-def _single_row_optimum(G, b, u_des, lower, upper, tol):
-    """For each state, a feasible projection of u_des onto one general row it violates, if there is one.
+def _row_and_box_optimum(G, b, u_des, lower, upper, tol):
+    """The QP with one general row and the box, for each general row: a fast path and an infeasibility test.
 
-    Returns u [n, 3], active [n, 3] (the row id, then -1 pad) and found [n] bool.
+    For row i alone, min ||u - u_des||^2 s.t. a_i . u <= b_i, lower <= u <= upper has the solution
+    u(l) = clip(u_des - l a_i, lower, upper) with the multiplier l >= 0 the root of the non-increasing,
+    piecewise linear phi(l) = a_i . u(l) - b_i (l = 0 if phi(0) <= 0). Its breakpoints are where a coordinate
+    reaches a bound, l = (u_des_j - bound_j) / a_ij: six at most, so the root is exact (linear between
+    them). That is the optimum of a relaxation of the full QP: where it satisfies every other row, it is the
+    full QP's optimum (the QP is strictly convex). And where phi stays above the tolerance even past the last
+    breakpoint, no box point satisfies row i: the QP is infeasible, no enumeration needed.
+
+    Returns u [n, 3], active [n, 3] (ids of the ``stack_rows`` system: the row, then the bounds the clip
+    holds, -1 pad), found [n] bool, infeasible [n] bool (some row no box point satisfies, or an empty axis).
     """
-    gram = _dot(G, G)  # [n, M]
-    r = (G @ u_des[:, :, None])[..., 0] - b  # [n, M], > 0: violated at u_des
-    usable = (r > 0) & (gram > SINGULAR_TOL**2)
-    lam = r / torch.where(usable, gram, torch.ones_like(gram))
-    U = u_des[:, None, :] - lam[..., None] * G  # [n, M, 3]
-    ok = usable & candidates_feasible(U, G, b, lower, upper, tol)
+    n, M, _ = G.shape
+    dead = (lower > upper).any(-1)
+    ud = u_des[:, None, :]  # [n, 1, 3]
+    lo, hi = lower[:, None, :], upper[:, None, :]
+    safe = torch.where(G != 0, G, torch.ones_like(G))
+    # breakpoints [n, M, 7]: 0 and the six bound crossings (the ones at l <= 0 do not matter)
+    crossings = torch.cat([(ud - lo) / safe, (ud - hi) / safe], -1)
+    crossings = torch.where(torch.cat([G, G], -1) != 0, crossings, torch.zeros_like(crossings)).clamp_min(0.0)
+    knots = torch.cat([torch.zeros_like(crossings[..., :1]), crossings], -1).sort(-1).values  # [n, M, 7]
+    u_at = torch.minimum(torch.maximum(ud[:, :, None, :] - knots[..., None] * G[:, :, None, :], lo[:, :, None, :]), hi[:, :, None, :])
+    phi = (u_at * G[:, :, None, :]).sum(-1) - b[..., None]  # [n, M, 7], non-increasing along the knots
+    row_tol = tol[..., None]
+    infeasible = dead | (phi[..., -1] > tol).any(-1)
+    below = phi <= 0
+    first = below.to(torch.int8).argmax(-1)  # [n, M]: first knot with phi <= 0 (0 if the row holds at u_des)
+    reachable = below.any(-1)
+    k_hi = first[..., None]
+    k_lo = (first - 1).clamp_min(0)[..., None]
+    l_lo, l_hi = knots.gather(-1, k_lo)[..., 0], knots.gather(-1, k_hi)[..., 0]
+    p_lo, p_hi = phi.gather(-1, k_lo)[..., 0], phi.gather(-1, k_hi)[..., 0]
+    span = p_lo - p_hi
+    lam = torch.where(span > 0, l_lo + p_lo * (l_hi - l_lo) / torch.where(span > 0, span, torch.ones_like(span)), l_hi)
+    lam = torch.where(first == 0, torch.zeros_like(lam), lam)
+    free = ud - lam[..., None] * G  # [n, M, 3]
+    U = torch.minimum(torch.maximum(free, lo), hi)
+    usable = reachable & (phi[..., 0] > 0) & (lam > 0)  # the row is violated at the clip and binds
+    ok = usable & candidates_feasible(U, G, b, lower, upper, tol) & ~dead[:, None]
     found = ok.any(-1)
-    row = ok.to(torch.int8).argmax(-1)  # the first usable row
-    u = torch.gather(U, 1, row[:, None, None].expand(-1, 1, 3))[:, 0]
-    active = torch.stack([row, torch.full_like(row, -1), torch.full_like(row, -1)], -1)
-    return u, active, found
+    row = ok.to(torch.int8).argmax(-1)  # [n]
+    pick = lambda t: t.gather(1, row[:, None, None].expand(-1, 1, t.shape[-1]))[:, 0]  # noqa: E731
+    u, free_row = pick(U), pick(free)
+    # active set for the derivative: the row and the bounds the clip holds (upper: M + j, lower: M + 3 + j)
+    j = torch.arange(3, device=G.device)
+    bound_id = torch.where(free_row > upper, M + j, torch.where(free_row < lower, M + 3 + j, -1))  # [n, 3]
+    held = bound_id >= 0
+    order = torch.argsort((~held).to(torch.int8), dim=-1, stable=True)  # held bounds first
+    bound_id = bound_id.gather(1, order)
+    active = torch.cat([row[:, None], bound_id[:, :2]], -1)
+    # three held bounds: the row is degenerate there, the vertex is fixed by the bounds alone
+    active = torch.where(held.all(-1, keepdim=True), bound_id, active)
+    return u, active, found & ~infeasible, infeasible
 
 
 def solve_qp_exact(
@@ -251,9 +290,10 @@ def solve_qp_exact(
     """Exact batched solve of  min ||u - u_des||^2  s.t.  G u <= b,  lower <= u <= upper.
 
     States where clip(u_des, lower, upper) already satisfies every general row (most states, away from the
-    constraints) are answered by that clip, which is then the exact optimum; states where the projection
-    onto a single violated row is feasible are answered by it (also exact); only the others go through
-    the enumeration (``select``, which may be a compiled ``select_candidate``).
+    constraints) are answered by that clip, which is then the exact optimum; states where the optimum with
+    one violated row and the box satisfies the other rows are answered by it (also exact); states where one
+    row alone has no point in the box are infeasible at once; only the others go through the enumeration
+    (``select``, which may be a compiled ``select_candidate``).
 
     Args:
         G: [N, M, 3] float64 general rows. b: [N, M]. u_des: [N, 3]. lower, upper: [N, 3] bounds.
@@ -275,16 +315,15 @@ def solve_qp_exact(
         idx = None
         if not bool(clip_ok.all()):
             idx = (~clip_ok).nonzero()[:, 0]
-            # Second fast path: the projection of u_des onto one row it violates is the optimum when it is
-            # feasible (KKT with that row alone active, multiplier r_i / |a_i|^2 > 0; the QP is strictly
-            # convex, so it is the enumeration's answer too).
-            u_1, a_1, one = _single_row_optimum(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], tol[idx])
+            # Second fast path and a cheap infeasibility test: one violated row with the box, solved exactly
+            # (``_row_and_box_optimum``); its answer is the optimum where it satisfies the other rows too.
+            u_1, a_1, one, empty = _row_and_box_optimum(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], tol[idx])
             if bool(one.any()):
                 hit = idx[one]
                 u_fast = u_fast.index_put((hit,), u_1[one])
                 feasible = feasible.index_put((hit,), torch.ones_like(hit, dtype=torch.bool))
                 active = active.index_put((hit,), a_1[one])
-                idx = idx[~one]
+            idx = idx[~one & ~empty]  # the certainly infeasible stay flagged (feasible False), not enumerated
         # the enumeration in chunks: its [n, 72, 3] candidates would take GBs for a million states at once
         for part in () if idx is None else idx.split(ENUMERATION_CHUNK):
             u_s, f_s, a_s = select(Gd[part], bd[part], ud[part], lo[part], hi[part], exclusive_pairs)
