@@ -10,7 +10,7 @@ obs: null            # null: each run's own variant; none | all: require it
 max_steps: null      # shorter episodes than the training env's (null: its own, 1223)
 record: 1            # episodes recorded for the figures
 figures: true
-export: true         # TorchScript (and ONNX where the exporter works) with the normalization folded in
+export: true         # policy.pt2 (torch.export) and policy.onnx (dynamo exporter), the normalization folded in
 progress: auto       # tqdm bar: auto (in a terminal, not when CI is set) | true | false
 ship: null           # a folder (e.g. policies) to write the selected NNCs into, slim, for the lab
 ship_overwrite: false  # replace shipped files that git tracks there (policies/ holds the lab's defaults)

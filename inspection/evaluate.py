@@ -18,11 +18,15 @@ typical NNC".
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
+import logging
 import os
 import subprocess
+import tempfile
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -72,22 +76,44 @@ class ExportedPolicy(nn.Module):
 
 
 def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
-    """Write ``policy.pt`` (TorchScript) and, where the exporter works, ``policy.onnx``; say what happened."""
+    """Write ``policy.pt2`` (``torch.export``; run it with ``torch.export.load(path).module()``) and, where
+    the exporter works, ``policy.onnx`` (``torch.onnx.export(..., dynamo=True)``, which needs onnxscript);
+    both take a batch of any size. Say what happened."""
     module = ExportedPolicy(policy).eval()
-    example = torch.zeros(1, policy.observation_size)
+    example = torch.zeros(2, policy.observation_size)  # a batch of 1 would be specialized to a constant
+    batch = {0: torch.export.Dim("batch")}
     notes = {}
-    scripted = torch.jit.trace(module, example)
-    _atomic(folder / "policy.pt", lambda f: torch.jit.save(scripted, f))
-    notes["torchscript"] = "policy.pt"
+    program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
+    _atomic(folder / "policy.pt2", lambda f: torch.export.save(program, f))
+    notes["torch_export"] = "policy.pt2"
     try:
-        buffer = io.BytesIO()
-        torch.onnx.export(module, (example,), buffer, input_names=["observation"], output_names=["action"],
-                          dynamic_axes={"observation": {0: "batch"}, "action": {0: "batch"}}, dynamo=False)
-        _atomic(folder / "policy.onnx", lambda f: f.write(buffer.getvalue()))
+        with _quiet_onnx_exporter():
+            onnx_program = torch.onnx.export(module, (example,), input_names=["observation"], output_names=["action"],
+                                             dynamic_shapes=(batch,), dynamo=True, verbose=False)
+        with tempfile.TemporaryDirectory() as scratch:  # ONNXProgram.save wants a path
+            onnx_program.save(str(Path(scratch) / "policy.onnx"))
+            data = (Path(scratch) / "policy.onnx").read_bytes()
+        _atomic(folder / "policy.onnx", lambda f: f.write(data))
         notes["onnx"] = "policy.onnx"
-    except Exception as error:  # the exporter needs the optional onnx package
+    except Exception as error:  # the exporter needs the optional onnx and onnxscript packages
         notes["onnx"] = f"not exported: {type(error).__name__}: {error}".splitlines()[0]
     return notes
+
+
+@contextlib.contextmanager
+def _quiet_onnx_exporter():
+    """Silence what torch 2.13's ONNX exporter says about itself, not about our model: a warning per
+    torchvision operator it skips when torchvision is absent, and a FutureWarning its own decomposition
+    pass raises on torch's pytree ``LeafSpec``."""
+    registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = registration.level
+    registration.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)", category=FutureWarning)
+            yield
+    finally:
+        registration.setLevel(level)
 
 
 # ------------------------------------------------------------------- ship

@@ -46,7 +46,8 @@ def test_the_sweep_has_four_evaluated_runs(sweep):
     runs = find_runs(sweep)
     assert len(runs) == 4
     for r in runs:
-        for name in ("metrics.json", "metrics.csv", "episodes.csv", "policy.pt", "figures/episode_rta_off.png",
+        for name in ("metrics.json", "metrics.csv", "episodes.csv", "policy.pt2", "policy.onnx",
+                     "figures/episode_rta_off.png",
                      "figures/episode_rta_on.pdf"):
             assert (r / "evaluation" / name).is_file(), (r, name)
     for name in ("table3.md", "runs.csv", "selected.yaml", "boxplots.png", "boxplots.pdf"):
@@ -112,15 +113,28 @@ def test_exports_match_the_module(sweep):
     scale = observation_scale(policy.obs, policy.sun_angle_obs).float()
     raw = torch.randn(64, policy.observation_size) * torch.tensor([80.0] * 3 + [0.2] * 3 + [30.0, 2.0, 1.0, 1.0, 1.0])[: policy.observation_size]
     expected = policy(raw * scale)
-    scripted = torch.jit.load(str(r / "evaluation" / "policy.pt"))
-    assert torch.allclose(scripted(raw), expected, atol=1e-6)
-    onnx_path = r / "evaluation" / "policy.onnx"
-    if onnx_path.exists():
-        import onnxruntime
+    exported = torch.export.load(str(r / "evaluation" / "policy.pt2")).module()
+    assert torch.allclose(exported(raw), expected, atol=1e-6)
+    assert torch.allclose(exported(raw[:1]), expected[:1], atol=1e-6)  # any batch size, one included
+    import onnxruntime
 
-        session = onnxruntime.InferenceSession(str(onnx_path))
-        (out,) = session.run(None, {"observation": raw.numpy()})
-        assert np.allclose(out, expected.numpy(), atol=1e-5)
+    session = onnxruntime.InferenceSession(str(r / "evaluation" / "policy.onnx"))
+    for batch in (raw, raw[:1]):
+        (out,) = session.run(None, {"observation": batch.numpy()})
+        assert np.allclose(out, policy(batch * scale).numpy(), atol=1e-5)
+
+
+def test_the_export_raises_no_deprecation_or_future_warning(sweep, tmp_path):
+    import warnings
+
+    from inspection.evaluate import export_policy
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        notes = export_policy(load_policy(find_runs(sweep)[0]), tmp_path)
+    assert notes == {"torch_export": "policy.pt2", "onnx": "policy.onnx"}
+    assert not [f"{w.category.__name__}: {w.message}" for w in caught
+                if issubclass(w.category, (DeprecationWarning, FutureWarning))]
 
 
 def test_shipping_the_selected_policies(sweep, tmp_path):
