@@ -150,3 +150,19 @@ def test_least_violation_is_differentiable():
     G, b, u, w = infeasible_problems(400, seed=8)
     G, b, u = G[:6], b[:6], u[:6].clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda x: qp.solve_min_violation(G, b, x, w), (u,), atol=1e-5)
+
+
+def test_empty_batch_and_chunks():
+    """N = 0 gives empty answers; N past the filter's chunk gives bitwise the answers of small batches."""
+    from inspection.rta import filter as rta_filter
+
+    rta = InspectionRTA()
+    out = rta(torch.zeros(0, 6, dtype=F64), torch.zeros(0, 3, dtype=F64))
+    assert out["action"].shape == (0, 3) and out["infeasible"].shape == (0,)
+    n = rta_filter.FILTER_CHUNK + 5000
+    s = near_states(n, seed=9)
+    g = torch.Generator().manual_seed(10)
+    u = 1e6 * torch.randn(n, 3, dtype=F64, generator=g)
+    whole = rta(s, u)
+    parts = torch.cat([rta(s[i : i + 4096], u[i : i + 4096]) for i in range(0, n, 4096)])
+    assert torch.equal(whole["action"], parts["action"]) and torch.equal(whole["infeasible"], parts["infeasible"])

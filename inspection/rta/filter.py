@@ -63,6 +63,7 @@ def _compiled_select():
     return select
 
 
+FILTER_CHUNK = 32768  # states per pass through the solver stages
 # rows are scaled down where an entry passes this: the least-violation fallback squares residuals times 1e8
 _ROW_SCALE_LIMIT = 1e50
 
@@ -293,6 +294,13 @@ class InspectionRTA(nn.Module):
         if state.device != self.A.device:
             raise ValueError(f"state is on {state.device}, the filter on {self.A.device}: move one of them")
 
+        if state.shape[0] <= FILTER_CHUNK:
+            return self._filter(state, u_des)
+        # in chunks: every stage's temporaries then stay bounded whatever N (10^6 states take < 2 GB)
+        parts = [self._filter(s, u) for s, u in zip(state.split(FILTER_CHUNK), u_des.split(FILTER_CHUNK))]
+        return torch.cat(parts)
+
+    def _filter(self, state: torch.Tensor, u_des: torch.Tensor) -> TensorDict:
         # The actuator saturates each axis at u_max: the filter protects the command that can be applied, so
         # an out-of-box u_des is first clipped to the box (SPEC: actions are clipped before use) and the QP
         # projects the clipped command. This also keeps every term of the QP the size of the box.
