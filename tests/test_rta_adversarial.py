@@ -166,3 +166,27 @@ def test_empty_batch_and_chunks():
     whole = rta(s, u)
     parts = torch.cat([rta(s[i : i + 4096], u[i : i + 4096]) for i in range(0, n, 4096)])
     assert torch.equal(whole["action"], parts["action"]) and torch.equal(whole["infeasible"], parts["infeasible"])
+
+
+def test_gradients_through_the_row_and_box_path():
+    """Where the answer is one row plus held bounds (the second fast path), autograd through the filter
+    matches finite differences, wrt u_des and the state."""
+    s = near_states(2000, seed=11)
+    g = torch.Generator().manual_seed(12)
+    u = 2 * torch.rand(2000, 3, dtype=F64, generator=g) - 1
+    rta = InspectionRTA()
+    G, b, _ = rta.continuous_rows(s)
+    lower, upper = rta._bounds_from_axis_rows(G, b)
+    tol = qp.feasibility_tolerance(G[:, :3], b[:, :3], lower, upper)
+    clip = torch.minimum(torch.maximum(u, lower), upper)
+    clip_ok = ((G[:, :3] @ clip[:, :, None])[..., 0] - b[:, :3] <= tol).all(-1)
+    _, active, found, _ = qp._row_and_box_optimum(G[:, :3], b[:, :3], u, lower, upper, tol)
+    held = (active[:, 1:] >= 3).any(-1)  # a bound is active beside the row
+    out = rta(s, u)
+    slack = (G @ out["action"][:, :, None])[..., 0] - b
+    inactive_clear = ((slack.abs() > 1e-3) | (slack.abs() < 1e-12)).all(-1)
+    pick = (found & held & ~clip_ok & inactive_clear & ~out["infeasible"]).nonzero()[:, 0][:8]
+    assert pick.numel() >= 4
+    s, u = s[pick], u[pick]
+    assert torch.autograd.gradcheck(lambda x: rta(s, x)["action"], (u.clone().requires_grad_(),))
+    assert torch.autograd.gradcheck(lambda x: rta(x, u)["action"], (s.clone().requires_grad_(),), atol=1e-5)
