@@ -214,10 +214,10 @@ def _run_in_a_terminal(args, cwd, **env) -> str:
     return drawn.decode(errors="replace")
 
 
-def test_the_lab_shows_a_progress_bar_in_a_terminal_by_default_and_none_in_ci(tmp_path):
+def test_the_lab_shows_a_progress_bar_in_a_terminal_by_default(tmp_path):
+    """(CI and pipes hide it: tests/test_runs.py checks show_progress's rules.)"""
     args = ["+experiment=2", "duration=20", "figures=false", "compare_without_rta=false"]
     assert "experiment 2 open: 100%" in _run_in_a_terminal(args, tmp_path)
-    assert "experiment 2 open" not in _run_in_a_terminal(args, tmp_path, CI="true")
 
 
 # --- LabNoise ------------------------------------------------------------------------------------------------
