@@ -40,6 +40,8 @@ _D_FLOOR = 1e-9
 _H3_EPS = 1e-5
 
 CBF_NAMES = ("chief_collision", "keep_in", "speed_distance", "speed_x", "speed_y", "speed_z")
+# least-violation priority of h1..h6 (larger = violated last): the chief collision first
+PAPER_WEIGHTS = (100.0, 1.0, 1.0, 10.0, 10.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -95,46 +97,155 @@ def _signed_sqrt_term(gap: torch.Tensor, a_max: float) -> tuple[torch.Tensor, to
     return value, a_max / root
 
 
-def barrier_values_and_gradients(
-    state: torch.Tensor, params: CBFParams = CBFParams()
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """h [N, 6] (without bias) and its gradient dh/dx [N, 6, 6] (CBF, state component).
-
-    ``state``: [N, 6] float64 (m, m/s). Rows of h in SPEC order: collision, keep-in, speed vs distance,
-    speed x, y, z.
-    """
+def _radial(state: torch.Tensor):
+    """d [N], p_hat [N, 3], v_r [N] and d v_r / d p [N, 3] (d v_r / d v = p_hat), guarded at p = 0."""
     p, v = state[:, :3], state[:, 3:]
-    N = state.shape[0]
     d = torch.linalg.vector_norm(p, dim=-1)
     d_safe = d.clamp_min(_D_FLOOR)
     p_hat = p / d_safe[:, None]
     v_r = (p * v).sum(-1) / d_safe
-    # d v_r / d p = (v - v_r p_hat) / d, d v_r / d v = p_hat
-    dvr_dp = (v - v_r[:, None] * p_hat) / d_safe[:, None]
+    return d, p_hat, v_r, (v - v_r[:, None] * p_hat) / d_safe[:, None]
 
-    h = state.new_empty(N, 6)
-    grad = state.new_zeros(N, 6, 6)
 
-    root1, slope1 = _signed_sqrt_term(d - params.collision_radius, params.a_max)
-    h[:, 0] = root1 + v_r
-    grad[:, 0, :3] = slope1[:, None] * p_hat + dvr_dp
-    grad[:, 0, 3:] = p_hat
+@dataclass(frozen=True)
+class CBF:
+    """One control barrier function h(x) >= 0 of the filter's constraint set: one row of its QP.
 
-    root2, slope2 = _signed_sqrt_term(params.max_distance - d, params.a_max)
-    h[:, 1] = root2 - v_r
-    grad[:, 1, :3] = -slope2[:, None] * p_hat - dvr_dp
-    grad[:, 1, 3:] = -p_hat
+    A constraint is data: its class gives h and its gradient (``value_and_gradient``), the fields its class-K
+    term alpha(s) = alpha_linear s + alpha_cubic s^3 with s = h + bias (for s < 0: negative_gain alpha(s) +
+    negative_offset), its priority ``weight`` in the least-violation fallback, and ``axis``: j when the
+    row's control coefficient lies on u_j alone for every state (the solver folds such rows into bounds).
+    Add a constraint to the filter by adding an instance to its set (``InspectionRTA(extra_constraints=...)``).
+    """
 
-    p_soft = torch.sqrt((p * p).sum(-1) + _H3_EPS)
-    v_soft = torch.sqrt((v * v).sum(-1) + _H3_EPS)
-    h[:, 2] = params.nu0 + params.nu1 * p_soft - v_soft
-    grad[:, 2, :3] = params.nu1 * p / p_soft[:, None]
-    grad[:, 2, 3:] = -v / v_soft[:, None]
+    name: str
+    alpha_linear: float
+    alpha_cubic: float
+    bias: float = 0.0
+    weight: float = 1.0
+    negative_gain: float = 10.0
+    negative_offset: float = -0.01
 
-    h[:, 3:] = params.v_max**2 - v * v
-    idx = torch.arange(3)
-    grad[:, 3 + idx, 3 + idx] = -2.0 * v
-    return h, grad
+    axis = None  # class attribute: None, or the one control axis the row acts on
+
+    def value_and_gradient(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """h [N] (without bias) and dh/dx [N, 6] at ``state`` [N, 6] (m, m/s)."""
+        raise NotImplementedError
+
+    def strengthening(self, h: torch.Tensor) -> torch.Tensor:
+        """The alpha term of the row, [N], at h [N]."""
+        s = h + self.bias
+        alpha = self.alpha_linear * s + self.alpha_cubic * s**3
+        return torch.where(s >= 0, alpha, self.negative_gain * alpha + self.negative_offset)
+
+
+@dataclass(frozen=True)
+class ChiefCollision(CBF):
+    """h1: +-sqrt(2 a_max |d - r_c|) + v_r (- inside r_c): the deputy can still brake before the chief."""
+
+    collision_radius: float = COLLISION_RADIUS
+    a_max: float = A_MAX
+
+    def value_and_gradient(self, state):
+        d, p_hat, v_r, dvr_dp = _radial(state)
+        root, slope = _signed_sqrt_term(d - self.collision_radius, self.a_max)
+        return root + v_r, torch.cat([slope[:, None] * p_hat + dvr_dp, p_hat], -1)
+
+
+@dataclass(frozen=True)
+class KeepIn(CBF):
+    """h2: +-sqrt(2 a_max |r_max - d|) - v_r (- outside r_max): the deputy can still brake before r_max."""
+
+    max_distance: float = MAX_DISTANCE
+    a_max: float = A_MAX
+
+    def value_and_gradient(self, state):
+        d, p_hat, v_r, dvr_dp = _radial(state)
+        root, slope = _signed_sqrt_term(self.max_distance - d, self.a_max)
+        return root - v_r, torch.cat([-slope[:, None] * p_hat - dvr_dp, -p_hat], -1)
+
+
+@dataclass(frozen=True)
+class SpeedDistance(CBF):
+    """h3: nu0 + nu1 sqrt(|p|^2 + 1e-5) - sqrt(|v|^2 + 1e-5): slower closer in."""
+
+    nu0: float = NU0
+    nu1: float = NU1
+
+    def value_and_gradient(self, state):
+        p, v = state[:, :3], state[:, 3:]
+        p_soft = torch.sqrt((p * p).sum(-1) + _H3_EPS)
+        v_soft = torch.sqrt((v * v).sum(-1) + _H3_EPS)
+        grad = torch.cat([self.nu1 * p / p_soft[:, None], -v / v_soft[:, None]], -1)
+        return self.nu0 + self.nu1 * p_soft - v_soft, grad
+
+
+@dataclass(frozen=True)
+class AxisSpeed(CBF):
+    """h4..h6: v_max^2 - v_j^2 for one axis j (its row acts on u_j alone)."""
+
+    velocity_axis: int = 0
+    v_max: float = V_MAX
+
+    @property
+    def axis(self):
+        return self.velocity_axis
+
+    def value_and_gradient(self, state):
+        v = state[:, 3 + self.velocity_axis]
+        onehot = torch.zeros(6, dtype=state.dtype, device=state.device)
+        onehot[3 + self.velocity_axis] = 1.0
+        return self.v_max**2 - v * v, (-2.0 * v)[:, None] * onehot
+
+
+@dataclass(frozen=True)
+class PlaneKeepOut(CBF):
+    """Stay on the side normal . p >= offset of a plane (m): +-sqrt(2 a_max |n.p - c|) + n.v, like h1 with the
+    plane in place of the chief's sphere. Not one of the paper's six: an example of a constraint added as data.
+    """
+
+    normal: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    offset: float = 0.0
+    a_max: float = A_MAX
+
+    def value_and_gradient(self, state):
+        n = state.new_tensor(self.normal)
+        n = n / n.norm()
+        gap = state[:, :3] @ n - self.offset
+        root, slope = _signed_sqrt_term(gap, self.a_max)
+        return root + state[:, 3:] @ n, torch.cat([slope[:, None] * n, n.expand(state.shape[0], 3)], -1)
+
+
+def paper_cbfs(params: CBFParams = CBFParams(), weights: tuple[float, ...] = PAPER_WEIGHTS) -> tuple[CBF, ...]:
+    """The paper's six CBFs (h1..h6, in that order) with the constants of ``params``."""
+    common = lambda i: dict(  # noqa: E731
+        name=CBF_NAMES[i], alpha_linear=params.alpha_linear[i], alpha_cubic=params.alpha_cubic[i],
+        bias=params.bias[i], weight=weights[i], negative_gain=params.negative_gain,
+        negative_offset=params.negative_offset,
+    )
+    return (
+        ChiefCollision(**common(0), collision_radius=params.collision_radius, a_max=params.a_max),
+        KeepIn(**common(1), max_distance=params.max_distance, a_max=params.a_max),
+        SpeedDistance(**common(2), nu0=params.nu0, nu1=params.nu1),
+        *(AxisSpeed(**common(3 + j), velocity_axis=j, v_max=params.v_max) for j in range(3)),
+    )
+
+
+def barriers(state: torch.Tensor, cbfs) -> tuple[torch.Tensor, torch.Tensor]:
+    """h [N, K] (without bias) and dh/dx [N, K, 6] of a constraint set ``cbfs`` (K entries) at state [N, 6]."""
+    values, grads = zip(*(c.value_and_gradient(state) for c in cbfs))
+    return torch.stack(values, -1), torch.stack(grads, 1)
+
+
+def barrier_values_and_gradients(
+    state: torch.Tensor, params: CBFParams = CBFParams()
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """h [N, 6] (without bias) and its gradient dh/dx [N, 6, 6] (CBF, state component) of the paper's six.
+
+    ``state``: [N, 6] float64 (m, m/s). Rows of h in the paper's order: collision, keep-in, speed vs
+    distance, speed x, y, z.
+    """
+    return barriers(state, paper_cbfs(params))
 
 
 def barrier_values(state: torch.Tensor, params: CBFParams = CBFParams()) -> torch.Tensor:
@@ -143,27 +254,26 @@ def barrier_values(state: torch.Tensor, params: CBFParams = CBFParams()) -> torc
 
 
 def strengthening(h: torch.Tensor, params: CBFParams = CBFParams()) -> torch.Tensor:
-    """The alpha term of each row, [N, 6]: alpha(s) with s = h + bias, or 10 alpha(s) - 0.01 where s < 0."""
-    lin = h.new_tensor(params.alpha_linear)
-    cub = h.new_tensor(params.alpha_cubic)
-    s = h + h.new_tensor(params.bias)
-    alpha = lin * s + cub * s**3
-    return torch.where(s >= 0, alpha, params.negative_gain * alpha + params.negative_offset)
+    """The alpha term of each of the paper's six rows, [N, 6]: alpha(s) with s = h + bias, or 10 alpha(s) - 0.01
+    where s < 0."""
+    return torch.stack([c.strengthening(h[:, i]) for i, c in enumerate(paper_cbfs(params))], -1)
 
 
 def constraint_rows(
     state: torch.Tensor,
     A: torch.Tensor,
     B: torch.Tensor,
-    params: CBFParams = CBFParams(),
+    cbfs: CBFParams | tuple[CBF, ...] = CBFParams(),
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The CBF rows as ``G u <= b``: G [N, 6, 3] (1/N... per newton), b [N, 6], and h [N, 6].
+    """The CBF rows as ``G u <= b``: G [N, K, 3] (per newton), b [N, K], and h [N, K].
 
     Row i is grad h_i . (A x + B u) + alpha_term_i >= 0, i.e. ``-(grad h_i B) u <= grad h_i A x + alpha_term_i``
-    (continuous time, units of h per second). ``A`` [6, 6], ``B`` [6, 3] are the CW matrices.
+    (continuous time, units of h per second). ``A`` [6, 6], ``B`` [6, 3] are the CW matrices; ``cbfs`` is a
+    constraint set, or ``CBFParams`` for the paper's six.
     """
-    h, grad = barrier_values_and_gradients(state, params)
-    drift = grad @ (state @ A.T)[:, :, None]  # [N, 6, 1]
-    G = -(grad @ B)  # [N, 6, 3]
-    b = drift[..., 0] + strengthening(h, params)
+    cbfs = paper_cbfs(cbfs) if isinstance(cbfs, CBFParams) else tuple(cbfs)
+    h, grad = barriers(state, cbfs)
+    drift = grad @ (state @ A.T)[:, :, None]  # [N, K, 1]
+    G = -(grad @ B)  # [N, K, 3]
+    b = drift[..., 0] + torch.stack([c.strengthening(h[:, i]) for i, c in enumerate(cbfs)], -1)
     return G, b, h

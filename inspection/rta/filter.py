@@ -26,6 +26,7 @@ whatever the period); it is off by default.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -35,14 +36,19 @@ from tensordict import TensorDict
 from torch import nn
 
 from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
-from inspection.rta.cbf import CBFParams, barrier_values_and_gradients, check_state, constraint_rows
+from inspection.rta.cbf import (
+    CBF,
+    AxisSpeed,
+    CBFParams,
+    ChiefCollision,
+    KeepIn,
+    check_state,
+    constraint_rows,
+    paper_cbfs,
+)
 from inspection.rta.qp import select_candidate, solve_min_violation, solve_qp_exact, solve_qp_qpth
 
 SOLVERS = ("exact", "qpth")
-# discrete rows (see InspectionRTA.discrete_rows): 4-6 are v+_j <= w_j, 7-9 are -v+_j <= w_j
-_DISCRETE_EXCLUSIVE = ((4, 7), (5, 8), (6, 9))
-# infeasible fallback priority of the discrete rows: collision, distance and speeds first
-_DISCRETE_WEIGHTS = (100.0, 1.0, 1.0, 100.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0)
 
 
 def _compiled_select():
@@ -88,22 +94,47 @@ def _sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     return G / scale[..., None], b / scale, impossible
 
 
+def _smooth_barrier(c: CBF, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """g [N] and dg/dx [N, 6] of the discrete-time rows: a smooth barrier with the zero set of ``c``.
+
+    h1 and h2 hold a square root with an infinite slope at their boundary; g1 = 2 a_max (d - r_c) + v_r |v_r|
+    and g2 = 2 a_max (r_max - d) - v_r |v_r| have the same zero sets and signs and are smooth. Any other
+    constraint: g = h + bias.
+    """
+    if isinstance(c, (ChiefCollision, KeepIn)):
+        pos, vel = x[:, :3], x[:, 3:]
+        d = torch.linalg.vector_norm(pos, dim=-1).clamp_min(1e-9)
+        p_hat = pos / d[:, None]
+        v_r = (pos * vel).sum(-1) / d
+        dd = torch.cat([p_hat, torch.zeros_like(p_hat)], -1)  # d d / d x
+        dvr = torch.cat([(vel - v_r[:, None] * p_hat) / d[:, None], p_hat], -1)  # d v_r / d x
+        dg1 = 2 * c.a_max * dd + 2 * v_r.abs()[:, None] * dvr
+        if isinstance(c, ChiefCollision):
+            return 2 * c.a_max * (d - c.collision_radius) + v_r * v_r.abs(), dg1
+        return 2 * c.a_max * (c.max_distance - d) - v_r * v_r.abs(), -dg1
+    h, grad = c.value_and_gradient(x)
+    return h + c.bias, grad
+
+
 class InspectionRTA(nn.Module):
     """The ASIF filter. ``rta(state [N, 6], u_des [N, 3] N)`` -> TensorDict with batch size [N]:
 
     - ``action`` [N, 3] float64, N: the filtered thrust, inside [-u_max, u_max]^3.
     - ``intervened`` [N] bool: ||u_des - action|| > ``intervention_tol`` (1e-2 N).
     - ``infeasible`` [N] bool: no control satisfies all rows; ``action`` is then the least-violation control.
-    - ``h`` [N, 6] float64: h1..h6 at ``state`` in SPEC order, without bias.
+    - ``h`` [N, K] float64: the K constraints' h at ``state`` (h1..h6 for the paper's set), without bias.
 
     Args:
         params: CBF constants (defaults: the paper's, a_max from constants).
         mean_motion: n, rad/s. mass: kg. u_max: N per axis.
         solver: one of ``SOLVERS``.
         intervention_tol: N.
-        violation_weights: priority of the six rows in the infeasible fallback (larger = kept longer).
+        violation_weights: priority of the constraints in the infeasible fallback (larger = kept longer), one
+            per constraint; default each constraint's own ``weight`` (the paper's: 100, 1, 1, 10, 10, 10).
         discrete_dt: None (continuous-time rows, the reference) or the hold time in s for discrete rows.
         discrete_iters: sequential-QP iterations of the discrete option.
+        constraints: the constraint set (``inspection.rta.cbf.CBF`` instances); default the paper's six.
+        extra_constraints: constraints appended to the set (e.g. a ``PlaneKeepOut``).
         compile_solver: wrap the enumeration in ``torch.compile`` (dynamic shapes): about 2x the eager
             throughput once compiled (tens of seconds the first time). Falls back to eager if compilation fails.
     """
@@ -116,16 +147,16 @@ class InspectionRTA(nn.Module):
         u_max: float = U_MAX,
         solver: str = "exact",
         intervention_tol: float = 1e-2,
-        violation_weights: tuple[float, ...] = (100.0, 1.0, 1.0, 10.0, 10.0, 10.0),
+        violation_weights: tuple[float, ...] | None = None,
         discrete_dt: float | None = None,
         discrete_iters: int = 2,
         compile_solver: bool = False,
+        constraints: tuple[CBF, ...] | None = None,
+        extra_constraints: tuple[CBF, ...] = (),
     ):
         super().__init__()
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {list(SOLVERS)}, got {solver!r}")
-        if len(violation_weights) != 6 or not all(w > 0 for w in violation_weights):
-            raise ValueError(f"violation_weights must be 6 positive numbers, got {violation_weights!r}")
         if discrete_dt is not None and not discrete_dt > 0:
             raise ValueError(f"discrete_dt must be None or a positive number of seconds, got {discrete_dt!r}")
         if not (isinstance(discrete_iters, int) and discrete_iters >= 1):
@@ -133,6 +164,19 @@ class InspectionRTA(nn.Module):
         if not u_max > 0:
             raise ValueError(f"u_max must be positive (N), got {u_max!r}")
         self.params = params if params is not None else CBFParams()
+        cbfs = (tuple(constraints) if constraints is not None else paper_cbfs(self.params)) + tuple(extra_constraints)
+        bad = [c for c in cbfs if not isinstance(c, CBF)]
+        if bad or not cbfs:
+            raise ValueError(f"constraints must be a non-empty set of inspection.rta.cbf.CBF instances, got {bad or cbfs!r}")
+        if violation_weights is not None:
+            weights = tuple(violation_weights)
+            if len(weights) != len(cbfs) or not all(w > 0 for w in weights):
+                raise ValueError(
+                    f"violation_weights must be {len(cbfs)} positive numbers (one per constraint), got {violation_weights!r}"
+                )
+            cbfs = tuple(dataclasses.replace(c, weight=float(w)) for c, w in zip(cbfs, weights))
+        self.cbfs = cbfs
+        self.cbf_names = tuple(c.name for c in cbfs)
         self.mean_motion, self.mass, self.u_max = float(mean_motion), float(mass), float(u_max)
         self.solver = solver
         self.intervention_tol = float(intervention_tol)
@@ -141,102 +185,123 @@ class InspectionRTA(nn.Module):
         self._select = select_candidate
         if compile_solver:
             self._select = _compiled_select()
+        # continuous-time layout: rows on one control axis fold into bounds, the others stay general rows;
+        # a chief-collision and a keep-in row (both along p_hat, opposite signs) are never active together
+        self._axis_rows = [(i, c.axis) for i, c in enumerate(cbfs) if c.axis is not None]
+        self._general = [i for i, c in enumerate(cbfs) if c.axis is None]
+        kinds = [type(cbfs[i]) for i in self._general]
+        self._exclusive = tuple(
+            (a, b) for a in range(len(kinds)) for b in range(a + 1, len(kinds)) if {kinds[a], kinds[b]} == {ChiefCollision, KeepIn}
+        )
         A, B = cw_matrices(mean_motion, mass)
         self.register_buffer("A", A, persistent=False)
         self.register_buffer("B", B, persistent=False)
-        self.register_buffer("violation_weights", torch.tensor(violation_weights, dtype=torch.float64), persistent=False)
+        self.register_buffer(
+            "violation_weights", torch.tensor([c.weight for c in cbfs], dtype=torch.float64), persistent=False
+        )
         eye = torch.eye(3, dtype=torch.float64)
         self.register_buffer("box_G", torch.cat([eye, -eye]), persistent=False)  # [6, 3]
         if self.discrete_dt is not None:
             Phi, Gamma = zoh_matrices(self.discrete_dt, mean_motion, mass)
             self.register_buffer("Phi", Phi, persistent=False)
             self.register_buffer("Gamma", Gamma, persistent=False)
-            lin = torch.tensor(self.params.alpha_linear, dtype=torch.float64)
-            self.register_buffer("decay", torch.exp(-lin * self.discrete_dt), persistent=False)
-            self.register_buffer(
-                "discrete_weights", torch.tensor(_DISCRETE_WEIGHTS, dtype=torch.float64), persistent=False
-            )
+            self._discrete_layout()
 
     def extra_repr(self) -> str:
-        return f"solver={self.solver!r}, discrete_dt={self.discrete_dt}, a_max={self.params.a_max:.10f}"
+        return f"solver={self.solver!r}, discrete_dt={self.discrete_dt}, constraints={list(self.cbf_names)}"
 
     # --- rows -------------------------------------------------------------------------------------------
     def continuous_rows(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """CBF rows ``G u <= b`` (G [N, 6, 3], b [N, 6]) of SPEC §6 and h [N, 6] at ``state``."""
-        return constraint_rows(state, self.A, self.B, self.params)
+        """CBF rows ``G u <= b`` (G [N, K, 3], b [N, K]) of the K constraints and h [N, K] at ``state``."""
+        return constraint_rows(state, self.A, self.B, self.cbfs)
+
+    def _discrete_layout(self) -> None:
+        """Which discrete-time rows each constraint contributes (see ``discrete_rows``), their weights and the
+        pairs of them never active together."""
+        linear, distance, speed = [], [], []
+        for i, c in enumerate(self.cbfs):
+            if isinstance(c, AxisSpeed):
+                speed.append(i)
+            else:
+                linear.append(i)
+                if isinstance(c, ChiefCollision):
+                    distance.append(i)
+        self._discrete = (linear, distance, speed)
+        w = [self.cbfs[i].weight for i in linear + distance + speed + speed]
+        self.register_buffer("discrete_weights", torch.tensor(w, dtype=torch.float64), persistent=False)
+        first = len(linear) + len(distance)
+        self._discrete_exclusive = tuple((first + k, first + len(speed) + k) for k in range(len(speed)))
+        lin = torch.tensor([c.alpha_linear for c in self.cbfs], dtype=torch.float64)
+        self.register_buffer("decay", torch.exp(-lin * self.discrete_dt), persistent=False)
 
     def discrete_rows(self, state: torch.Tensor, u_lin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Discrete-time rows over one hold of ``discrete_dt`` s, linearized at u_lin [N, 3]: G [N, 10, 3], b [N, 10].
+        """Discrete-time rows over one hold of ``discrete_dt`` s, linearized at u_lin [N, 3]: G [N, R, 3], b [N, R].
 
-        With x+ = Phi x + Gamma u and decay_i = exp(-alpha_linear_i dt):
-        0. collision, g1 = 2 a_max (d - r_c) + v_r |v_r| (zero set and sign of h1, but smooth: h1's square
-           root has an infinite slope at d = r_c, where a linearization breaks): g1(x+) >= decay_1 g1(x);
-        1. keep-in, g2 = 2 a_max (r_max - d) - v_r |v_r|, likewise;
-        2. h3(x+) + bias >= decay_3 (h3(x) + bias);
-        3. |p+| >= r_c + 0.1 mm through p_hat . p+(u) >= r_c + 0.1 mm with p_hat the direction of p+(u_lin): a supporting
-           hyperplane of the ball, so the row implies |p+| >= r_c exactly (not only to first order);
-        4-9. |v+_j| <= w_j with w_j^2 = v_max^2 + bias - decay_j (h_j(x) + bias): exact, v+ is affine in u.
-        Rows 0-2 are first order in u; the sequential solve re-linearizes at each answer.
+        With x+ = Phi x + Gamma u and decay_i = exp(-alpha_linear_i dt), each constraint gives, in this order:
+        - every constraint but the axis speeds: g_i(x+) >= decay_i g_i(x), first order in u at u_lin. For the
+          chief collision g1 = 2 a_max (d - r_c) + v_r |v_r| and the keep-in g2 = 2 a_max (r_max - d) -
+          v_r |v_r| (the zero sets and signs of h1, h2, but smooth: their square roots have an infinite slope
+          at the boundary, where a linearization breaks); for the others g = h + bias;
+        - a chief collision also gives |p+| >= r_c + 0.1 mm through p_hat . p+(u) >= r_c + 0.1 mm with p_hat the
+          direction of p+(u_lin): a supporting hyperplane of the ball, so it implies |p+| >= r_c exactly;
+        - an axis speed j gives v+_j <= w and -v+_j <= w, w^2 = v_max^2 + bias - decay_j (h_j(x) + bias): exact,
+          v+ is affine in u.
+        The sequential solve re-linearizes at each answer.
         """
-        p = self.params
         N = state.shape[0]
         x_next = state @ self.Phi.T + u_lin @ self.Gamma.T
-
-        def smooth_barriers(x):
-            pos, vel = x[:, :3], x[:, 3:]
-            d = torch.linalg.vector_norm(pos, dim=-1).clamp_min(1e-9)
-            p_hat = pos / d[:, None]
-            v_r = (pos * vel).sum(-1) / d
-            dd = torch.cat([p_hat, torch.zeros_like(p_hat)], -1)  # d d / d x
-            dvr = torch.cat([(vel - v_r[:, None] * p_hat) / d[:, None], p_hat], -1)  # d v_r / d x
-            g1 = 2 * p.a_max * (d - p.collision_radius) + v_r * v_r.abs()
-            g2 = 2 * p.a_max * (p.max_distance - d) - v_r * v_r.abs()
-            dg1 = 2 * p.a_max * dd + 2 * v_r.abs()[:, None] * dvr
-            return torch.stack([g1, g2], -1), torch.stack([dg1, -dg1], 1), p_hat
-
-        g_now, _, _ = smooth_barriers(state)
-        g_next, dg_next, p_hat_next = smooth_barriers(x_next)
-        h_now, _ = barrier_values_and_gradients(state, p)
-        h_next, dh_next = barrier_values_and_gradients(x_next, p)
-        bias = state.new_tensor(p.bias)
-
-        value_next = torch.cat([g_next, h_next[:, 2:3] + bias[2]], -1)  # [N, 3]
-        target = torch.cat([g_now, h_now[:, 2:3] + bias[2]], -1) * self.decay[:3]
-        slope = torch.cat([dg_next, dh_next[:, 2:3]], 1) @ self.Gamma  # [N, 3, 3]: d value / d u
-        G_lin = -slope
-        b_lin = value_next - (slope @ u_lin[:, :, None])[..., 0] - target
-
+        linear, distance, speed = self._discrete
+        G_rows, b_rows = [], []
+        for i in linear:
+            c = self.cbfs[i]
+            (g_now, _), (g_next, dg_next) = _smooth_barrier(c, state), _smooth_barrier(c, x_next)
+            slope = dg_next @ self.Gamma  # [N, 3]: d g(x+) / d u
+            G_rows.append(-slope)
+            b_rows.append(g_next - (slope * u_lin).sum(-1) - self.decay[i] * g_now)
         Phi_p, Gamma_p = self.Phi[:3], self.Gamma[:3]
-        G_dist = -(p_hat_next @ Gamma_p)[:, None, :]
-        # 0.1 mm of margin: the env may round the action to float32 (~1e-7 m after a 10 s hold) and tests d < r_c
-        b_dist = ((p_hat_next * (state @ Phi_p.T)).sum(-1) - p.collision_radius - 1e-4)[:, None]
-
+        p_next = x_next[:, :3]
+        p_hat_next = p_next / torch.linalg.vector_norm(p_next, dim=-1, keepdim=True).clamp_min(1e-9)
+        for i in distance:
+            G_rows.append(-(p_hat_next @ Gamma_p))
+            # 0.1 mm of margin: the env may round the action to float32 (~1e-7 m after a 10 s hold)
+            b_rows.append((p_hat_next * (state @ Phi_p.T)).sum(-1) - self.cbfs[i].collision_radius - 1e-4)
         Phi_v, Gamma_v = self.Phi[3:], self.Gamma[3:]
-        w = torch.sqrt((p.v_max**2 + bias[3:] - self.decay[3:] * (h_now[:, 3:] + bias[3:])).clamp_min(0.0))
         v_free = state @ Phi_v.T  # [N, 3]
-        G_vel = torch.cat([Gamma_v.expand(N, 3, 3), -Gamma_v.expand(N, 3, 3)], 1)
-        b_vel = torch.cat([w - v_free, w + v_free], 1)
-        return torch.cat([G_lin, G_dist, G_vel], 1), torch.cat([b_lin, b_dist, b_vel], 1)
+        w = {}
+        for i in speed:
+            c = self.cbfs[i]
+            h_now, _ = c.value_and_gradient(state)
+            w[i] = torch.sqrt((c.v_max**2 + c.bias - self.decay[i] * (h_now + c.bias)).clamp_min(0.0))
+        for sign in (1.0, -1.0):
+            for i in speed:
+                j = self.cbfs[i].velocity_axis
+                G_rows.append(sign * Gamma_v[j].expand(N, 3))
+                b_rows.append(w[i] - sign * v_free[:, j])
+        return torch.stack(G_rows, 1), torch.stack(b_rows, 1)
 
     def _bounds_from_axis_rows(self, G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fold the continuous-time axis-speed rows (h4..h6: (2 v_j / m) u_j <= b_j) into the box.
+        """Fold the continuous-time rows that act on one control axis (the axis speeds: (2 v_j / m) u_j <= b_j)
+        into the box: lower, upper [N, 3].
 
-        Each of these rows involves u_j alone, so with the box it is a bound lo_j <= u_j <= hi_j; the QP then
-        has 3 general rows instead of 6 (same feasible set, same optimum, 72 candidates instead of 299).
-        Ratios are clamped to +-2 u_max: a bound past the box is either inactive or (below -u_max) makes the
-        axis infeasible, and stays finite.
+        Each such row involves u_j alone, so with the box it is a bound lo_j <= u_j <= hi_j; the QP then has
+        only the general rows (same feasible set, same optimum: 72 candidates instead of 299 for the paper's
+        six). Ratios are clamped to +-2 u_max: a bound past the box is either inactive or (below -u_max)
+        makes the axis infeasible, and stays finite.
         """
-        coef = torch.diagonal(G[:, 3:6, :], dim1=1, dim2=2)  # [N, 3]
-        rhs = b[:, 3:6]
-        safe = torch.where(coef != 0, coef, torch.ones_like(coef))
-        ratio = (rhs / safe).clamp(-2 * self.u_max, 2 * self.u_max)
-        u_max = torch.full_like(rhs, self.u_max)
-        upper = torch.where(coef > 0, torch.minimum(ratio, u_max), u_max)
-        lower = torch.where(coef < 0, torch.maximum(ratio, -u_max), -u_max)
-        # a zero row with a negative right-hand side can never hold: empty the axis
-        dead = (coef == 0) & (rhs < 0)
-        upper = torch.where(dead, -u_max, upper)
-        lower = torch.where(dead, u_max, lower)
+        N = G.shape[0]
+        full = G.new_full((N,), self.u_max)
+        upper, lower = [full] * 3, [-full] * 3
+        dead = [torch.zeros(N, dtype=torch.bool, device=G.device)] * 3
+        for i, j in self._axis_rows:
+            coef, rhs = G[:, i, j], b[:, i]
+            ratio = (rhs / torch.where(coef != 0, coef, torch.ones_like(coef))).clamp(-2 * self.u_max, 2 * self.u_max)
+            upper[j] = torch.where(coef > 0, torch.minimum(upper[j], ratio), upper[j])
+            lower[j] = torch.where(coef < 0, torch.maximum(lower[j], ratio), lower[j])
+            # a zero row with a negative right-hand side can never hold: empty the axis
+            dead[j] = dead[j] | ((coef == 0) & (rhs < 0))
+        upper, lower, dead = torch.stack(upper, -1), torch.stack(lower, -1), torch.stack(dead, -1)
+        upper = torch.where(dead, torch.full_like(upper, -self.u_max), upper)
+        lower = torch.where(dead, torch.full_like(lower, self.u_max), lower)
         return lower, upper
 
     def _solve(
@@ -247,11 +312,11 @@ class InspectionRTA(nn.Module):
         if self.solver == "exact":
             if continuous:
                 lower, upper = self._bounds_from_axis_rows(G, b)
-                # h1's row is -p_hat/m, h2's is +p_hat/m: never active together
-                u, feasible, _ = solve_qp_exact(G[:, :3], b[:, :3], u_des, lower, upper, ((0, 1),), self._select)
+                general = self._general
+                u, feasible, _ = solve_qp_exact(G[:, general], b[:, general], u_des, lower, upper, self._exclusive, self._select)
             else:
                 box = u_des.new_full(u_des.shape, self.u_max)
-                u, feasible, _ = solve_qp_exact(G, b, u_des, -box, box, _DISCRETE_EXCLUSIVE, self._select)
+                u, feasible, _ = solve_qp_exact(G, b, u_des, -box, box, self._discrete_exclusive, self._select)
         else:
             N = G.shape[0]
             Gf = torch.cat([G, self.box_G.expand(N, 6, 3)], 1)

@@ -12,7 +12,7 @@ filter's record of the step is written into the step's output (``next``):
 | ``action_applied`` | [*B, 3] float64, N | the filtered action the base env received (before its cast to the action spec's dtype) |
 | ``rta_intervened`` | [*B, 1] bool | ‖action_desired − action_applied‖ > 1e-2 N |
 | ``rta_infeasible`` | [*B, 1] bool | the QP had no feasible point; ``action_applied`` is the least-violation control |
-| ``h`` | [*B, 6] float64 | h1..h6 (SPEC §6 order, no bias) at the state the filter read for this step |
+| ``h`` | [*B, K] float64 | the K constraints' h (the filter's order: h1..h6 for the paper's set; no bias) at the state the filter read for this step |
 
 At reset they are zeros / False, and ``h`` is that of the reset state. How: ``_inv_call`` computes
 everything and writes it into the shallow copy it was given; torchrl passes that same copy to ``_step``,
@@ -27,7 +27,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from inspection.dynamics import U_MAX
-from inspection.rta.cbf import barrier_values
+from inspection.rta.cbf import barriers
 from inspection.rta.filter import InspectionRTA
 
 RECORD_KEYS = ("action_desired", "action_applied", "rta_intervened", "rta_infeasible", "h")
@@ -81,7 +81,7 @@ class SafetyFilter(Transform):
         tensordict.set("action_applied", applied)
         tensordict.set("rta_intervened", out["intervened"].reshape(*batch, 1))
         tensordict.set("rta_infeasible", out["infeasible"].reshape(*batch, 1))
-        tensordict.set("h", out["h"].reshape(*batch, 6))
+        tensordict.set("h", out["h"].reshape(*batch, len(self.rta.cbfs)))
         return tensordict
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -100,9 +100,9 @@ class SafetyFilter(Transform):
         tensordict_reset.set("rta_infeasible", zeros(1, dtype=torch.bool))
         try:
             state = self._state(tensordict_reset)
-            h = barrier_values(state.reshape(-1, 6), self.rta.params).reshape(*batch, 6)
+            h = barriers(state.reshape(-1, 6), self.rta.cbfs)[0].reshape(*batch, len(self.rta.cbfs))
         except KeyError:
-            h = zeros(6)  # the measured keys of a lab loop may appear only after the first step
+            h = zeros(len(self.rta.cbfs))  # the measured keys of a lab loop may appear only after the first step
         tensordict_reset.set("h", h)
         return tensordict_reset
 
@@ -114,7 +114,7 @@ class SafetyFilter(Transform):
         observation_spec["action_applied"] = Bounded(-U_MAX, U_MAX, shape=(*B, 3), dtype=f64, device=dev)
         observation_spec["rta_intervened"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
         observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
-        observation_spec["h"] = Unbounded(shape=(*B, 6), dtype=f64, device=dev)
+        observation_spec["h"] = Unbounded(shape=(*B, len(self.rta.cbfs)), dtype=f64, device=dev)
         return observation_spec
 
 
