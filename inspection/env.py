@@ -21,8 +21,9 @@ warnings.filterwarnings("ignore", message="A reset tensordict carrying state", c
 OBS_VARIANTS = ("none", "all")
 REWARDS = ("paper", "act3")
 SUN_ANGLE_OBS = ("wrapped", "unwrapped")
-STATE_KEYS = ("position", "velocity", "sun_angle", "inspected", "num_inspected", "cluster_centers",
-              "cluster_eligible", "cluster_settled", "step_count", "episode_delta_v", "episode_reward")
+STATE_KEYS = ("position", "velocity", "sun_angle", "inspected", "num_inspected", "cluster_centers", "step_count",
+              "episode_delta_v", "episode_reward")
+SENSOR_CACHE_KEYS = ("cluster_eligible", "cluster_settled")  # state of the sensor's cache, only with the sensor on
 
 # SPEC §5, option "act3": adaptive delta-v penalty scale.
 ACT3_SCALE_INIT, ACT3_SCALE_MIN, ACT3_SCALE_MAX = 1e-3, 1e-3, 0.1
@@ -68,7 +69,7 @@ class InspectionEnv(EnvBase):
     |---|---|
     | action | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env; held for ``dt`` s |
     | observation | ``observation`` [B, 6 or 11] float64, SPEC §4: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
-    | state keys | ``position`` [B, 3] m, ``velocity`` [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool, ``num_inspected`` [B, 1], ``cluster_direction`` [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1] |
+    | state keys | ``position`` [B, 3] m, ``velocity`` [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool, ``num_inspected`` [B, 1], ``cluster_direction`` [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1] |
     | per step | ``delta_v`` [B, 1] m/s of this step, ``success``, ``crash``, ``out_of_bounds`` [B, 1] bool, ``episode_delta_v`` and ``episode_reward`` [B, 1] so far |
     | reward | "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (SPEC §5) |
     | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of SPEC §6 is negative. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` without ``_reset`` starts exactly at the given state |
@@ -137,8 +138,6 @@ class InspectionEnv(EnvBase):
             num_inspected=Bounded(0, chief.NUM_POINTS, shape=(*B, 1), dtype=torch.int64),
             cluster_direction=Bounded(-1.0, 1.0, shape=(*B, 3), dtype=f64),
             cluster_centers=Unbounded(shape=(*B, chief.MAX_CLUSTERS, 3), dtype=f64),
-            cluster_eligible=Binary(n=chief.NUM_POINTS, shape=(*B, chief.NUM_POINTS), dtype=torch.bool),
-            cluster_settled=flag(),
             step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64),
             delta_v=Unbounded(shape=(*B, 1), dtype=f64),
             episode_delta_v=Unbounded(shape=(*B, 1), dtype=f64),
@@ -149,8 +148,14 @@ class InspectionEnv(EnvBase):
             shape=B,
             device=self.device,
         )
+        if self.sensor:
+            self.observation_spec["cluster_eligible"] = Binary(
+                n=chief.NUM_POINTS, shape=(*B, chief.NUM_POINTS), dtype=torch.bool, device=self.device
+            )
+            self.observation_spec["cluster_settled"] = flag()
         # What a step reads back: declared as state so that resets and transforms pass it through.
-        self.state_spec = Composite({k: self.observation_spec[k].clone() for k in STATE_KEYS}, shape=B, device=self.device)
+        keys = STATE_KEYS + (SENSOR_CACHE_KEYS if self.sensor else ())
+        self.state_spec = Composite({k: self.observation_spec[k].clone() for k in keys}, shape=B, device=self.device)
         self.action_spec = Bounded(-dynamics.U_MAX, dynamics.U_MAX, shape=(*B, 3), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=(*B, 1), dtype=f64, device=self.device)
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=self.device)
@@ -267,7 +272,9 @@ class InspectionEnv(EnvBase):
         state = dynamics.step(state, thrust, self.dt)
         position, velocity = state[..., :3], state[..., 3:]
         sun_angle = tensordict["sun_angle"] + dynamics.MEAN_MOTION * self.dt
-        inspected = tensordict["inspected"] | chief.inspectable(position, sun_angle, self.points, self.illumination)
+        lit = chief.lit(sun_angle, self.points) if self.illumination else None
+        seen = chief.visible(position, self.points)
+        inspected = tensordict["inspected"] | (seen & lit if lit is not None else seen)
         num_inspected = inspected.sum(-1, keepdim=True)
         step_count = tensordict["step_count"] + 1
         # Points seen at reset are paid at the first step.
@@ -305,7 +312,7 @@ class InspectionEnv(EnvBase):
             "truncated": truncated,
         }
         fresh = torch.zeros(self.batch_size, dtype=torch.bool, device=self.device)
-        out.update(self._sense(out, tensordict, fresh))
+        out.update(self._sense(out, tensordict, fresh, lit))
         out["observation"] = self._observation(out)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
@@ -325,25 +332,21 @@ class InspectionEnv(EnvBase):
         self._finished_count.zero_()
 
     # -------------------------------------------------------------- sensing
-    def _sense(self, state: dict, previous, fresh: torch.Tensor) -> dict:
+    def _sense(self, state: dict, previous, fresh: torch.Tensor, lit: torch.Tensor | None = None) -> dict:
         """The k-means cluster sensor over uninspected (and, with illumination, lit) points.
 
         ``previous`` holds the last step's ``cluster_centers`` and, except at reset, ``cluster_eligible`` and
         ``cluster_settled``: an env whose eligible set has not changed since a call that left its centres an
-        exact fixed point keeps them without a Lloyd pass (the pass would return them unchanged).
+        exact fixed point keeps them without a Lloyd pass (the pass would return them unchanged). ``lit``:
+        the lighting of the points at ``state``'s Sun angle when the caller has it.
         """
         centers = previous["cluster_centers"]
         B = centers.shape[0]
         if not self.sensor:
-            return {
-                "cluster_centers": torch.zeros_like(centers),
-                "cluster_direction": torch.zeros_like(state["position"]),
-                "cluster_eligible": torch.zeros(B, chief.NUM_POINTS, dtype=torch.bool, device=self.device),
-                "cluster_settled": torch.zeros(B, 1, dtype=torch.bool, device=self.device),
-            }
+            return {"cluster_centers": torch.zeros_like(centers), "cluster_direction": torch.zeros_like(state["position"])}
         eligible = ~state["inspected"]
         if self.illumination:
-            eligible = eligible & chief.lit(state["sun_angle"], self.points)
+            eligible = eligible & (lit if lit is not None else chief.lit(state["sun_angle"], self.points))
         settled = None
         if "cluster_settled" in previous.keys():
             settled = previous["cluster_settled"].reshape(B) & (previous["cluster_eligible"] == eligible).all(-1)
