@@ -17,6 +17,7 @@ with d = |p|, v_r = p.v / d (m/s).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -275,5 +276,19 @@ def constraint_rows(
     h, grad = barriers(state, cbfs)
     drift = grad @ (state @ A.T)[:, :, None]  # [N, K, 1]
     G = -(grad @ B)  # [N, K, 3]
-    b = drift[..., 0] + torch.stack([c.strengthening(h[:, i]) for i, c in enumerate(cbfs)], -1)
-    return G, b, h
+    return G, drift[..., 0] + _alpha_terms(h, cbfs), h
+
+
+@functools.lru_cache(maxsize=32)
+def _alpha_table(cbfs: tuple[CBF, ...]) -> torch.Tensor:
+    """[5, K] float64: alpha_linear, alpha_cubic, bias, negative_gain, negative_offset of each constraint."""
+    fields = ("alpha_linear", "alpha_cubic", "bias", "negative_gain", "negative_offset")
+    return torch.tensor([[getattr(c, f) for c in cbfs] for f in fields], dtype=torch.float64)
+
+
+def _alpha_terms(h: torch.Tensor, cbfs: tuple[CBF, ...]) -> torch.Tensor:
+    """The alpha term of every row at once, [N, K] (``CBF.strengthening`` of each, vectorized)."""
+    lin, cub, bias, gain, offset = _alpha_table(cbfs).to(h.device)
+    s = h + bias
+    alpha = lin * s + cub * s**3
+    return torch.where(s >= 0, alpha, gain * alpha + offset)

@@ -83,6 +83,10 @@ def _sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     fallback ignores it (no control changes it). Finite rows with entries beyond 1e50 are divided by their
     size (same half-space) so no product in the solvers overflows. Rows of sane states are unchanged.
     """
+    if b.numel() == 0 or bool(
+        (G.abs().amax() <= _ROW_SCALE_LIMIT) & (b.abs().amax() <= _ROW_SCALE_LIMIT)  # False for NaN and inf
+    ):
+        return G, b, torch.zeros_like(b, dtype=torch.bool)  # sane already (every state short of absurd)
     finite_G = torch.isfinite(G).all(-1)
     always = finite_G & (b == math.inf)
     impossible = ~finite_G | torch.isnan(b) | (b == -math.inf)
@@ -189,6 +193,10 @@ class InspectionRTA(nn.Module):
         # a chief-collision and a keep-in row (both along p_hat, opposite signs) are never active together
         self._axis_rows = [(i, c.axis) for i, c in enumerate(cbfs) if c.axis is not None]
         self._general = [i for i, c in enumerate(cbfs) if c.axis is None]
+        self._axis_index = (
+            torch.tensor([i for i, _ in self._axis_rows], dtype=torch.long),
+            torch.tensor([j for _, j in self._axis_rows], dtype=torch.long),
+        )
         kinds = [type(cbfs[i]) for i in self._general]
         self._exclusive = tuple(
             (a, b) for a in range(len(kinds)) for b in range(a + 1, len(kinds)) if {kinds[a], kinds[b]} == {ChiefCollision, KeepIn}
@@ -289,19 +297,22 @@ class InspectionRTA(nn.Module):
         makes the axis infeasible, and stays finite.
         """
         N = G.shape[0]
-        full = G.new_full((N,), self.u_max)
-        upper, lower = [full] * 3, [-full] * 3
-        dead = [torch.zeros(N, dtype=torch.bool, device=G.device)] * 3
-        for i, j in self._axis_rows:
-            coef, rhs = G[:, i, j], b[:, i]
-            ratio = (rhs / torch.where(coef != 0, coef, torch.ones_like(coef))).clamp(-2 * self.u_max, 2 * self.u_max)
-            upper[j] = torch.where(coef > 0, torch.minimum(upper[j], ratio), upper[j])
-            lower[j] = torch.where(coef < 0, torch.maximum(lower[j], ratio), lower[j])
-            # a zero row with a negative right-hand side can never hold: empty the axis
-            dead[j] = dead[j] | ((coef == 0) & (rhs < 0))
-        upper, lower, dead = torch.stack(upper, -1), torch.stack(lower, -1), torch.stack(dead, -1)
-        upper = torch.where(dead, torch.full_like(upper, -self.u_max), upper)
-        lower = torch.where(dead, torch.full_like(lower, self.u_max), lower)
+        full = G.new_full((N, 3), self.u_max)
+        if not self._axis_rows:
+            return -full, full
+        rows, axes = (t.to(G.device) for t in self._axis_index)
+        coef = G[:, rows, axes]  # [N, R]: each row's coefficient on its axis
+        rhs = b[:, rows]
+        ratio = (rhs / torch.where(coef != 0, coef, torch.ones_like(coef))).clamp(-2 * self.u_max, 2 * self.u_max)
+        index = axes.expand(N, -1)
+        upper = full.scatter_reduce(1, index, torch.where(coef > 0, ratio, full[:, :1]), "amin", include_self=True)
+        lower = (-full).scatter_reduce(1, index, torch.where(coef < 0, ratio, -full[:, :1]), "amax", include_self=True)
+        # a zero row with a negative right-hand side can never hold: empty the axis
+        dead = torch.zeros_like(full, dtype=torch.bool).scatter_reduce(
+            1, index, (coef == 0) & (rhs < 0), "amax", include_self=True
+        )
+        upper = torch.where(dead, -full, upper)
+        lower = torch.where(dead, full, lower)
         return lower, upper
 
     def _solve(
