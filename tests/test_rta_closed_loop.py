@@ -190,3 +190,30 @@ def test_huge_commands_through_the_env_full():
     d_min, crashes = env_min_distance(1e12, envs=200, steps=10_000)
     print(f"env, m=1e12: min distance {d_min:.6f} m, crashes {crashes}")
     assert crashes == 0 and d_min >= 10.0, (d_min, crashes)
+
+
+def test_a_seventh_constraint_is_honoured_in_closed_loop():
+    """A plane keep-out (y >= -45 m) added as one entry of the filter's constraint set: a controller pushing
+    along -y at full thrust never crosses it (dt = 0.2 s, 64 episodes of 300 s), while the paper's six alone
+    let it through, and the six still hold."""
+    from inspection.rta.cbf import PlaneKeepOut
+
+    torch.set_num_threads(1)
+    plane = PlaneKeepOut(name="plane_y", alpha_linear=0.01, alpha_cubic=0.001, weight=100.0,
+                         normal=(0.0, 1.0, 0.0), offset=-45.0)
+    s0 = start_states(400, seed=21)
+    s0 = s0[(plane.value_and_gradient(s0)[0] + plane.bias >= 0)][:64]
+    push = torch.tensor([0.0, -1.0, 0.0], dtype=F64).expand(64, 3)
+
+    def fly(rta):
+        s, y_min, d_min = s0.clone(), math.inf, math.inf
+        for _ in range(1500):
+            s = step(s, rta(s, push)["action"], 0.2)
+            y_min, d_min = min(y_min, s[:, 1].min().item()), min(d_min, s[:, :3].norm(dim=-1).min().item())
+        return y_min, d_min
+
+    with_plane = InspectionRTA(extra_constraints=(plane,))
+    assert with_plane.cbf_names[-1] == "plane_y" and with_plane(s0, push)["h"].shape == (64, 7)
+    y_min, d_min = fly(with_plane)
+    assert y_min >= -45.0 and d_min >= 10.0, (y_min, d_min)
+    assert fly(InspectionRTA())[0] < -45.0  # the check means something: without the plane they cross it
