@@ -1,11 +1,14 @@
 # Evaluate every trained NNC under `run` (a run folder or a sweep folder):
 #   python -m inspection.evaluate run=outputs/multirun/<date>/<time>
+defaults:
+  - rta: "on"         # the filter of the RTA-on evaluation: rta.discrete_dt=10.0 ... (rta=off: only RTA off)
+  - lab_noise: "off"  # on: evaluate on the state the lab would measure (off keeps each run's own setting)
+  - _self_
+
 run: ???             # required: a folder holding checkpoints/last.pt, or a folder above several
 episodes: 100        # deterministic episodes per run and RTA setting
 seed: 2024           # env seed of the evaluation starts: the same episodes for every run
-rta: [false, true]   # evaluate with the safety filter off and/or on
-rta_options:         # SafetyFilter keywords of the RTA-on evaluation (conf/rta/on.yaml lists them)
-  discrete_dt: null  # null: the reference's continuous rows (they leak at dt = 10 s); 10.0: discrete-time rows
+rta_modes: ["off", "on"]   # evaluate with the safety filter off and/or on (on uses the rta group's options)
 obs: null            # null: each run's own variant; none | all: require it
 max_steps: null      # shorter episodes than the training env's (null: its own, 1223)
 record: 1            # episodes recorded for the figures

@@ -3,6 +3,7 @@
 # All nine runs of the paper: python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
 defaults:
   - lab: default
+  - rta: "on"         # the filter of the experiments that run one (experiment.rta): rta.discrete_dt=0.2 ...; off: none
   - _self_
 
 loop: open            # open | closed | paper (the paper's loops of the experiment, one subfolder each)

@@ -2,10 +2,15 @@
 # The obs group is chosen with +obs=none | +obs=all (not in the defaults list, so `+` appends it).
 defaults:
   - env: paper        # paper | act3
-  - rta: "off"        # off | on (training with the safety filter in the loop)
+  - rta: "off"        # off | on (training with the safety filter in the loop); options: rta.discrete_dt=10 ...
+  - lab_noise: "off"  # off | on (train on the state the lab's closed loop would measure)
   - ppo: paper        # paper (Table 2) | fast
   - override hydra/launcher: basic   # basic | joblib | submitit_slurm | slurm (conf/hydra/launcher/slurm.yaml)
   - _self_
+
+# The env's transforms, in the order they act (inspection/factory.py): each a _target_ node of its group,
+# left out when its enabled is false. The observation normalization always comes last.
+transforms: ["${lab_noise}", "${rta}"]
 
 seed: 0               # integer >= 0: network init, env starts, action noise
 device: auto          # auto (cuda when available, else cpu) | cpu | cuda | cuda:N

@@ -39,7 +39,10 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from inspection import plots
-from inspection.policy import CHECKPOINT_NAME, DeterministicPolicy, load_policy, run_episodes, summarize
+from inspection.policy import (
+    CHECKPOINT_NAME, DeterministicPolicy, lab_noise_options, load_policy, run_episodes, summarize,
+)
+from inspection.policy import rta_options as filter_options_of  # evaluate_runs has a parameter rta_options
 from inspection.runs import discarded_on_failure, register_resolvers, show_progress
 from inspection.transforms import observation_scale
 
@@ -306,7 +309,7 @@ def write_layout(folder: Path) -> None:
 
 
 # --------------------------------------------------------------------- main
-def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: Sequence[bool] = (False, True),
+def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: Sequence[bool | str] = (False, True),
                   obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
                   progress: bool | str = "auto", max_steps: int | None = None, ship: str | Path | None = None,
                   rta_options: Mapping | None = None, lab_noise: Mapping | None = None,
@@ -317,17 +320,20 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     ``max_steps`` shortens the episodes (None: the training env's, 1223 for the paper). ``ship``: a
     folder to write the selected NNCs into (:func:`ship_selected`; the lab's default is ``policies/``), whose
     git-tracked files are replaced only with ``ship_overwrite``.
-    ``rta_options``: ``SafetyFilter`` keywords of the RTA-on evaluation (e.g. ``discrete_dt=10.0``).
-    ``lab_noise``: ``LabNoise`` keywords (``+lab_noise=on``): evaluate on the state the lab would measure;
+    ``rta``: the modes, "off" and/or "on" (or booleans). ``rta_options``: ``SafetyFilter`` keywords of the
+    RTA-on evaluation (e.g. ``discrete_dt=10.0``).
+    ``lab_noise``: ``LabNoise`` keywords (``lab_noise=on``): evaluate on the state the lab would measure;
     ``None`` keeps each run's training setting.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    rta = [bool(r) for r in rta]
-    if not rta:
-        raise ValueError("rta must list at least one of [false, true]")
+    modes = {False: False, True: True, "off": False, "on": True}
+    bad = [r for r in rta if not isinstance(r, (bool, str)) or r not in modes]
+    if bad or not rta:
+        raise ValueError(f"rta_modes must list one or both of ['off', 'on'], got {list(rta)!r}")
+    rta = list(dict.fromkeys(modes[r] for r in rta))
     if ship is not None:
         check_ship_folder(ship, ship_overwrite)  # before the evaluation, not after it
     root = Path(root)
@@ -359,7 +365,8 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
         folder = run / "evaluation"
         info = entry["info"]
         policy = dict(policies)[run]
-        result = {**info, "episodes": episodes, "seed_eval": seed, "results": entry["results"]}
+        result = {**info, "episodes": episodes, "seed_eval": seed, "rta_options": dict(rta_options or {}),
+                  "results": entry["results"]}
         if export:
             result["export"] = export_policy(policy, folder)
         _write_text(folder / "metrics.json", json.dumps(result, indent=2))
@@ -394,10 +401,12 @@ register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.num_threads))
     with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
-        result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, list(cfg.rta), cfg.obs, cfg.record, cfg.figures,
-                               cfg.export, cfg.progress, cfg.max_steps, cfg.ship,
-                               OmegaConf.to_container(cfg.rta_options, resolve=True),
-                               OmegaConf.to_container(cfg.lab_noise, resolve=True) if "lab_noise" in cfg else None,
+        # the rta group holds the options of the RTA-on evaluation; rta=off (enabled: false) drops that mode
+        filter_options = filter_options_of(OmegaConf.to_container(cfg.rta, resolve=True))
+        modes = [m for m in cfg.rta_modes if filter_options is not None or m in ("off", False)]
+        result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, modes, cfg.obs, cfg.record, cfg.figures,
+                               cfg.export, cfg.progress, cfg.max_steps, cfg.ship, filter_options,
+                               lab_noise_options(OmegaConf.to_container(cfg.lab_noise, resolve=True)),
                                cfg.ship_overwrite)
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")

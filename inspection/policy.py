@@ -5,8 +5,8 @@
   whose log-std is a network output (RLlib's ``DiagGaussian``, ``free_log_std=False``). Samples are not
   squashed: the env clips them to [-1, 1] N, as RLlib's action clipping does, and the log-probabilities
   PPO needs are those of the unclipped samples.
-- :func:`make_env`: ``InspectionEnv`` [B] + ``InitTracker`` (+ ``SafetyFilter`` with rta on) + the SPEC §4
-  observation normalization; the policy sees a float32 ``observation`` [B, 6 | 11].
+- :func:`make_env`: a policy's env from its training settings (rta, lab noise), assembled by
+  :func:`inspection.factory.make_env`; the policy sees a float32 ``observation`` [B, 6 | 11].
 - :func:`save_checkpoint` (atomic) / :func:`load_checkpoint` (``weights_only=True``).
 - :func:`load_policy`: a trained run (or checkpoint file) as a :class:`DeterministicPolicy`, the mean action.
 - :func:`run_episodes` / :func:`evaluate`: deterministic episodes, their SPEC §5 and safety metrics, recorded.
@@ -23,12 +23,13 @@ import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import TensorSpec
-from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import step_mdp
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, InspectionEnv, _check_choice, observation_size
-from inspection.transforms import observation_norm, observation_scale
+from inspection import factory
+from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, _check_choice, observation_size
+from inspection.transforms import observation_scale
 
 HIDDEN = (256, 256)
 ACTION_SIZE = 3
@@ -147,15 +148,8 @@ class DeterministicPolicy(nn.Module):
 
 
 # ----------------------------------------------------------------------- env
-def _safety_filter(options: Mapping):
-    try:
-        from inspection.rta.transform import SafetyFilter
-    except ImportError as error:
-        raise RuntimeError(
-            f"rta=on needs the SafetyFilter transform in inspection.rta.transform, which cannot be imported ({error}); "
-            "train with rta=off"
-        ) from error
-    return SafetyFilter(**options)
+SAFETY_FILTER_TARGET = "inspection.rta.transform.SafetyFilter"
+LAB_NOISE_TARGET = "inspection.lab.noise.LabNoise"
 
 
 def rta_options(rta: bool | Mapping | None) -> dict | None:
@@ -164,7 +158,7 @@ def rta_options(rta: bool | Mapping | None) -> dict | None:
         return None
     if rta is True:
         return {}
-    options = dict(rta)
+    options = {k: v for k, v in dict(rta).items() if k != "_target_"}
     if not options.pop("enabled", True):
         return None
     return options
@@ -196,25 +190,19 @@ def make_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None,
             filter left at the default ``position``/``velocity`` keys reads ``measured_position`` /
             ``measured_velocity`` instead, as the lab's RTA does.
     """
-    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-    base = InspectionEnv(batch_size=[num_envs], obs=obs, sun_angle_obs=sun_angle_obs, device=device, seed=seed,
-                         **dict(env or {}))
-    transforms = [InitTracker()]
+    transforms = []
     noise = lab_noise_options(lab_noise)
     if noise is not None:
-        from inspection.lab.noise import LabNoise
-
-        transforms.append(LabNoise(**noise))
+        transforms.append({"_target_": LAB_NOISE_TARGET, **noise})
     options = rta_options(rta)
     if options is not None:
         if noise is not None:
             for name in ("position", "velocity"):
                 if options.get(f"{name}_key", name) == name:
                     options[f"{name}_key"] = f"measured_{name}"
-        transforms.append(_safety_filter(options))
-    transforms.append(observation_norm(obs, sun_angle_obs))
-    return TransformedEnv(base, Compose(*transforms))
+        transforms.append({"_target_": SAFETY_FILTER_TARGET, **options})
+    return factory.make_env(obs, num_envs, env=env, transforms=transforms, sun_angle_obs=sun_angle_obs,
+                            device=device, seed=seed)
 
 
 # --------------------------------------------------------------- evaluation

@@ -67,11 +67,11 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
-from inspection import runs
+from inspection import factory, runs
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
 from inspection.policy import (
     CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, HIDDEN, DeterministicPolicy, evaluate, load_checkpoint,
-    lab_noise_options, make_env, policy_network, rta_options, save_checkpoint, stochastic_actor, summarize, value_network,
+    lab_noise_options, policy_network, rta_options, save_checkpoint, stochastic_actor, summarize, value_network,
     value_operator,
 )
 from inspection.transforms import observation_scale
@@ -167,6 +167,10 @@ def validate(cfg: DictConfig) -> None:
              f"train.progress must be one of [true, false, 'auto'], got {train.progress!r}")
     _require("enabled" in cfg.rta and isinstance(cfg.rta.enabled, bool),
              f"the rta group needs enabled: true | false, got {OmegaConf.to_container(cfg.rta)}")
+    _require(OmegaConf.is_list(cfg.get("transforms")), f"transforms must be a list of transform configs, got {cfg.get('transforms')!r}")
+    for spec in OmegaConf.to_container(cfg.transforms, resolve=True):
+        _require(spec is None or (isinstance(spec, dict) and "_target_" in spec),
+                 f"each entry of transforms needs _target_ (or is null), got {spec!r}")
 
 
 def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> DictConfig:
@@ -269,6 +273,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     num_iterations = math.ceil(cfg.train.total_steps / batch_size)
     total_steps = num_iterations * batch_size
     env_kwargs = OmegaConf.to_container(cfg.env, resolve=True)
+    transforms = OmegaConf.to_container(cfg.transforms, resolve=True)
     rta = rta_options(OmegaConf.to_container(cfg.rta, resolve=True))
     lab_noise = OmegaConf.select(cfg, "lab_noise")
     lab_noise = lab_noise_options(OmegaConf.to_container(lab_noise, resolve=True) if lab_noise is not None else None)
@@ -278,8 +283,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
     # ---- env, networks, loss
     torch.manual_seed(seed)
-    env = make_env(obs, num_envs, env=env_kwargs, rta=rta, sun_angle_obs=sun_angle_obs, device=device, seed=seed,
-                   lab_noise=lab_noise)
+    env = factory.make_env(obs, num_envs, env=env_kwargs, transforms=transforms, sun_angle_obs=sun_angle_obs,
+                           device=device, seed=seed)
     actor_net = policy_network(obs, init_log_std=ppo.init_log_std).to(device)
     value_net = value_network(obs).to(device)
     actor, critic = stochastic_actor(actor_net, env.action_spec), value_operator(value_net)
@@ -317,7 +322,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
             "hidden": list(HIDDEN), "state_dict": actor_net.state_dict(), "value": value_net.state_dict(),
             "optimizer": optimizer.state_dict(), "kl_coeff": kl_coeff, "collected_steps": collected,
             "iteration": iteration, "total_steps": total_steps, "finished": finished,
-            "env_kwargs": env_kwargs, "rta": rta, "lab_noise": lab_noise, "config": config, "choices": choices,
+            "env_kwargs": env_kwargs, "rta": rta, "lab_noise": lab_noise, "transforms": transforms,
+            "config": config, "choices": choices,
             "rng": rng_state(env), "env_state": {"delta_v_scale": env.base_env.delta_v_scale.clone()},
         }
         save_checkpoint(run_dir / "checkpoints" / CHECKPOINT_NAME, state)
@@ -449,8 +455,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     steps_here = collected - start_collected
     message = f"done: {collected} steps, {iteration} iterations; {steps_here} steps in {wall_s:.1f} s here ({steps_here / wall_s:.0f} steps/s)"
     if cfg.train.eval_episodes > 0:
-        eval_env = make_env(obs, cfg.train.eval_episodes, env=env_kwargs, rta=rta, sun_angle_obs=sun_angle_obs,
-                            device=device, seed=cfg.train.eval_seed)
+        eval_env = factory.make_env(obs, cfg.train.eval_episodes, env=env_kwargs, transforms=transforms,
+                                    sun_angle_obs=sun_angle_obs, device=device, seed=cfg.train.eval_seed)
         policy = DeterministicPolicy(actor_net, obs, sun_angle_obs)
         result = summarize(evaluate(policy, eval_env))
         for key in EVAL_TAGS:

@@ -12,7 +12,7 @@ from inspection.controllers import ControllerPolicy, LQRPolicy, toward_chief_con
 from inspection.dynamics import ORBIT_PERIOD
 from inspection.env import InspectionEnv
 from inspection.rta import InspectionRTA, SafetyFilter
-from inspection.rta.transform import RECORD_KEYS, safety_filter_from_config
+from inspection.rta.transform import RECORD_KEYS
 
 F64 = torch.float64
 EXP_STATE = {"position": [21.8, -11.3, 41.8], "velocity": [0.0, 0.0, 0.0], "sun_angle": [3.42]}
@@ -80,14 +80,20 @@ def test_reads_state_from_configured_keys():
         env.step(experiment_start(env).set("action", torch.zeros(1, 3)))
 
 
-def test_config_group():
+def test_config_group_builds_through_the_factory():
+    """conf/rta/*.yaml are transform specs: off builds nothing, on a SafetyFilter with its options, and an
+    override of an option reaches the filter."""
     from omegaconf import OmegaConf
+
+    from inspection.factory import build_transform
 
     off = OmegaConf.load("conf/rta/off.yaml")
     on = OmegaConf.load("conf/rta/on.yaml")
-    assert safety_filter_from_config(off) is None
-    f = safety_filter_from_config(on)
+    assert build_transform(off) is None
+    f = build_transform(on)
     assert isinstance(f, SafetyFilter) and f.rta.solver == "exact" and f.rta.discrete_dt is None
+    on.discrete_dt = 0.2
+    assert build_transform(on).rta.discrete_dt == 0.2
 
 
 def _run_experiment_2(rta: bool, dt: float, discrete: bool):

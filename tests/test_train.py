@@ -64,7 +64,7 @@ def test_paper_preset_30k_steps_finishes_with_checkpoint_and_events(trained_run)
     checkpoint = load_checkpoint(run_dir)
     assert checkpoint["collected_steps"] == 30000 and checkpoint["iteration"] == 20 and checkpoint["finished"]
     assert checkpoint["obs"] == "all" and checkpoint["config"]["seed"] == 3
-    assert checkpoint["choices"] == {"obs": "all", "env": "paper", "rta": "off", "ppo": "paper"}
+    assert checkpoint["choices"] == {"obs": "all", "env": "paper", "rta": "off", "lab_noise": "off", "ppo": "paper"}
     assert {"optimizer", "kl_coeff", "rng", "value", "observation_scale"} <= checkpoint.keys()
     assert list(run_dir.glob("events.out.tfevents.*"))
     assert (run_dir / ".hydra" / "config.yaml").is_file()

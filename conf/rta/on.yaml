@@ -1,4 +1,5 @@
 # Run time assurance on: the ASIF filter of SPEC §6 on the action path (inspection.rta.SafetyFilter).
+_target_: inspection.rta.transform.SafetyFilter
 enabled: true
 # where the filter reads the state it protects ([B, 3] each); the lab's closed loop points these at measured keys
 position_key: position

@@ -25,6 +25,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import runs
+from inspection.policy import rta_options as filter_options
 from inspection.lab import emulator, figures
 
 REPO = Path(__file__).resolve().parents[2]
@@ -114,8 +115,11 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
             bar.total = total
             bar.update(done - bar.n)
 
+    options = filter_options(OmegaConf.to_container(cfg.rta, resolve=True)) or {}
+    # the lab feeds the filter the state of its loop itself: the transform's key options do not apply
+    options = {k: v for k, v in options.items() if k not in ("position_key", "velocity_key", "action_key")}
     common = dict(lab=lab, duration=float(cfg.duration), seed=int(cfg.seed), save_every=int(cfg.save_every),
-                  sun_angle_obs=sun_angle_obs)
+                  sun_angle_obs=sun_angle_obs, rta_options=options)
     try:
         rec = emulator.run(experiment, controller, loop, recording=directory / "recording.npz",
                            progress=progress, **common)
@@ -123,6 +127,7 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
         if progress is not None:
             bar.close()
     summary = emulator.summarize(rec)
+    summary["rta_options"] = options if experiment["rta"] else None  # the filter this run flew with
     comparison = None
     if experiment["rta"] and (cfg.compare_without_rta if cfg.compare_without_rta is not None
                               else experiment["id"] == 2):
@@ -151,6 +156,10 @@ def main(cfg: DictConfig) -> dict:
             if loop not in emulator.LOOPS:
                 raise ValueError(f"loop must be one of {list(emulator.LOOPS) + ['paper']}, got {loop!r}")
         experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
+        # the rta group holds the filter's options (the same as in train and evaluate); rta=off turns it off in
+        # every experiment, experiment.rta says whether the experiment runs it at all
+        options = filter_options(OmegaConf.to_container(cfg.rta, resolve=True))
+        experiment["rta"] = bool(experiment["rta"]) and options is not None
         lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
         controller, sun_angle_obs = make_controller(cfg)
         with runs.lock_run(out):

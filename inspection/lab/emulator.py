@@ -139,6 +139,7 @@ def run(
     save_every: int = 500,
     progress: Callable[[int, int], None] | None = None,
     sun_angle_obs: str = "wrapped",
+    rta_options: Mapping | None = None,
 ) -> dict[str, np.ndarray]:
     """Emulate ``experiment`` (a ``conf/experiment/*.yaml`` mapping) for ``duration`` space s.
 
@@ -167,7 +168,7 @@ def run(
     if experiment["rta"]:
         from inspection.rta import InspectionRTA
 
-        rta = InspectionRTA()
+        rta = InspectionRTA(**dict(rta_options or {}))
     A, B = dynamics.cw_matrices()
     lab_rta = LabRTA(lab.lab_rta)
     start = scale.state_to_lab(x0)

@@ -116,12 +116,3 @@ class SafetyFilter(Transform):
         observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
         observation_spec["h"] = Unbounded(shape=(*B, len(self.rta.cbfs)), dtype=f64, device=dev)
         return observation_spec
-
-
-def safety_filter_from_config(cfg) -> SafetyFilter | None:
-    """``SafetyFilter`` from a ``conf/rta`` mapping (``enabled`` plus the constructor's arguments), or None
-    when ``enabled`` is false."""
-    values = dict(cfg)
-    if not values.pop("enabled", False):
-        return None
-    return SafetyFilter(**values)
