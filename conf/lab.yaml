@@ -1,4 +1,4 @@
-# Lab emulation (SPEC §8): python -m inspection.lab +experiment=1 [loop=closed]
+# Lab emulation (docs/lab.md): python -m inspection.lab +experiment=1 [loop=closed]
 # The experiment group is chosen with +experiment=1..6 (not in the defaults list, so `+` appends it).
 # All nine runs of the paper: python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
 defaults:
@@ -15,7 +15,7 @@ progress: auto        # tqdm bar per run: auto (in a terminal, not when CI is se
 num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
 compare_without_rta: null   # also run the same controller with the RTA off (null: only for experiment 2)
 
-# The four selected NNCs (SPEC §7): a training run folder or a checkpoint file each, relative to the
+# The four selected NNCs (docs/training.md): a training run folder or a checkpoint file each, relative to the
 # working directory or else to the repository root.
 policies:
   baseline_none: policies/baseline_none.pt

@@ -1,4 +1,4 @@
-# PPO training of one NNC (SPEC §7): python -m inspection.train +obs=all seed=3
+# PPO training of one NNC (docs/training.md): python -m inspection.train +obs=all seed=3
 # The obs group is chosen with +obs=none | +obs=all (not in the defaults list, so `+` appends it).
 defaults:
   - env: paper        # paper | act3

@@ -1,6 +1,6 @@
 """The chief: its 99 inspection points, the visibility and lighting tests, the k-means sensor.
 
-Pure, batched tensor functions (SPEC §2–4). Positions are in Hill's frame, m, chief at the origin.
+Pure, batched tensor functions (docs/dynamics.md and docs/observations_and_reward.md). Positions are in Hill's frame, m, chief at the origin.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def inspection_points(
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
-    """The inspection points, [99, 3] m, ring by ring from +z down, azimuth ascending (SPEC §3)."""
+    """The inspection points, [99, 3] m, ring by ring from +z down, azimuth ascending (docs/chief.md)."""
     return _points_cached(float(radius), 100).to(dtype=dtype, device=device)
 
 
@@ -61,7 +61,7 @@ def visible(position: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_
 
 
 def lit(sun_angle: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_RADIUS) -> torch.Tensor:
-    """Points whose Sun ray, from the point lifted ε along its normal, misses the chief (SPEC §3).
+    """Points whose Sun ray, from the point lifted ε along its normal, misses the chief (docs/chief.md).
 
     sun_angle: [..., 1] rad; points: [P, 3] m → [..., P] bool.
     """

@@ -25,7 +25,7 @@ STATE_KEYS = ("position", "velocity", "sun_angle", "inspected", "num_inspected",
               "episode_delta_v", "episode_reward")
 SENSOR_CACHE_KEYS = ("cluster_eligible", "cluster_settled")  # state of the sensor's cache, only with the sensor on
 
-# SPEC §5, option "act3": adaptive delta-v penalty scale.
+# docs/observations_and_reward.md, option "act3": adaptive delta-v penalty scale.
 ACT3_SCALE_INIT, ACT3_SCALE_MIN, ACT3_SCALE_MAX = 1e-3, 1e-3, 0.1
 ACT3_SCALE_STEP, ACT3_SCALE_PERIOD = 5e-5, 1500
 
@@ -47,7 +47,7 @@ POINTS_SCALE = 100.0
 
 def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
     """Per-entry factors [6 or 11] from the physical observation (m, m/s, count, rad, unit vector) to the
-    SPEC §4 one: 1/100 for positions, 2 for velocities, 1/100 for n_p, 1/π for a wrapped θ_Sun."""
+    docs/observations_and_reward.md one: 1/100 for positions, 2 for velocities, 1/100 for n_p, 1/π for a wrapped θ_Sun."""
     _check_choice("obs", obs, OBS_VARIANTS)
     _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
     scale = [1 / POSITION_SCALE] * 3 + [1 / VELOCITY_SCALE] * 3
@@ -68,11 +68,11 @@ class InspectionEnv(EnvBase):
     | | |
     |---|---|
     | action | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env; held for ``dt`` s |
-    | observation | ``observation`` [B, 6 or 11] float64, SPEC §4: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
+    | observation | ``observation`` [B, 6 or 11] float64, docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
     | state keys | ``position`` [B, 3] m, ``velocity`` [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool, ``num_inspected`` [B, 1], ``cluster_direction`` [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1] |
     | per step | ``delta_v`` [B, 1] m/s of this step, ``success``, ``crash``, ``out_of_bounds`` [B, 1] bool, ``episode_delta_v`` and ``episode_reward`` [B, 1] so far |
-    | reward | "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (SPEC §5) |
-    | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of SPEC §6 is negative. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` without ``_reset`` starts exactly at the given state |
+    | reward | "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (docs/observations_and_reward.md) |
+    | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` without ``_reset`` starts exactly at the given state |
     | end | terminated: all 99 inspected (success), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds); truncated: ``max_steps`` steps |
 
     The k-means cluster sensor runs when ``sensor`` is true (default: only for ``obs="all"``, where the
@@ -162,7 +162,7 @@ class InspectionEnv(EnvBase):
 
     # ---------------------------------------------------------------- reset
     def sample_initial_states(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``n`` SPEC §5 start states: position [n, 3] m, velocity [n, 3] m/s, sun angle [n, 1] rad."""
+        """``n`` docs/observations_and_reward.md start states: position [n, 3] m, velocity [n, 3] m/s, sun angle [n, 1] rad."""
 
         def draw(low: float, high: float, shape) -> torch.Tensor:
             u = torch.rand(shape, dtype=torch.float64, generator=self.rng, device=self.device)

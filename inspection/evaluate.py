@@ -57,7 +57,7 @@ METRICS = (
     ("rta_intervention_rate", "RTA intervention rate"),
     ("rta_infeasible", "RTA infeasible steps"),
 )
-PAPER_TABLE_3 = {  # SPEC §7: mean, std of n_p, ΔV, success (%), reward
+PAPER_TABLE_3 = {  # docs/training.md: mean, std of n_p, ΔV, success (%), reward
     "baseline none": ((98.6, 0.49), (73.6, 36.9), 59, (2.50, 3.73)),
     "best none": ((95.3, 13.7), (36.2, 8.98), 93, (5.83, 0.93)),
     "baseline all": ((90.5, 13.9), (14.4, 4.70), 40, (7.56, 1.30)),
@@ -67,7 +67,7 @@ PAPER_TABLE_3 = {  # SPEC §7: mean, std of n_p, ΔV, success (%), reward
 
 # ------------------------------------------------------------------- export
 class ExportedPolicy(nn.Module):
-    """The deterministic NNC with its SPEC §4 normalization folded in: raw observation → thrust (N)."""
+    """The deterministic NNC with its docs/observations_and_reward.md normalization folded in: raw observation → thrust (N)."""
 
     def __init__(self, policy: DeterministicPolicy):
         super().__init__()

@@ -18,7 +18,7 @@ START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0
 
 
 def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUND) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) [6 | 11] of the SPEC §4 observation over any episode of ``env`` that starts within
+    """(low, high) [6 | 11] of the docs/observations_and_reward.md observation over any episode of ``env`` that starts within
     ``max_distance`` at a speed <= ``start_speed`` (m/s).
 
     The speed changes at most at a = √3·u_max/m (thrust) + 3n²·r (the CW tidal terms; the Coriolis
@@ -42,7 +42,7 @@ def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUN
 
 
 class InspectionGymEnv(gymnasium.Env):
-    """The inspection task for one deputy, with the SPEC §4 normalized float32 observation.
+    """The inspection task for one deputy, with the docs/observations_and_reward.md normalized float32 observation.
 
     Keyword arguments go to :class:`inspection.env.InspectionEnv`. The observation space is finite:
     :func:`observation_bounds` (for the env's own starts, and any within ``max_distance`` below 10 m/s). ``info`` carries ``num_inspected``,

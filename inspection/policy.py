@@ -1,4 +1,4 @@
-"""The NNC (SPEC §7): actor and critic networks, the training env, checkpoints and a deterministic policy.
+"""The NNC (docs/training.md): actor and critic networks, the training env, checkpoints and a deterministic policy.
 
 - :func:`policy_network` / :func:`value_network`: 2×256 tanh MLPs with RLlib's initialization.
 - :func:`stochastic_actor`: the training policy, a torchrl ``ProbabilisticActor`` over a diagonal Gaussian
@@ -9,7 +9,7 @@
   :func:`inspection.factory.make_env`; the policy sees a float32 ``observation`` [B, 6 | 11].
 - :func:`save_checkpoint` (atomic) / :func:`load_checkpoint` (``weights_only=True``).
 - :func:`load_policy`: a trained run (or checkpoint file) as a :class:`DeterministicPolicy`, the mean action.
-- :func:`run_episodes` / :func:`evaluate`: deterministic episodes, their SPEC §5 and safety metrics, recorded.
+- :func:`run_episodes` / :func:`evaluate`: deterministic episodes, their docs/observations_and_reward.md and safety metrics, recorded.
 """
 
 from __future__ import annotations

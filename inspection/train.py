@@ -1,4 +1,4 @@
-"""PPO training of one inspection NNC (SPEC §7), a Hydra entry point.
+"""PPO training of one inspection NNC (docs/training.md), a Hydra entry point.
 
 Usage::
 
@@ -23,7 +23,7 @@ One iteration: collect ``batch_size`` steps from ``num_envs`` envs, GAE(γ, λ) 
 
 TensorBoard, in the run folder (global step = env steps collected):
 - ``episode/{reward, return, num_inspected, delta_v, success, crash, out_of_bounds, length, count}``: means
-  over the episodes that ended in the iteration's batch (``reward`` = 0.1·n_p − 0.1·ΔV of SPEC §5;
+  over the episodes that ended in the iteration's batch (``reward`` = 0.1·n_p − 0.1·ΔV of docs/observations_and_reward.md;
   ``return`` = the env's own reward sum, different only with ``env=act3``; ``count`` = how many ended);
 - ``loss/{objective, critic, kl_penalty, entropy, total}`` (means over the iteration's minibatches);
 - ``train/{kl, kl_coeff, clip_fraction, explained_variance, value_clip_fraction, learning_rate,
@@ -212,7 +212,7 @@ def update_kl_coeff(kl_coeff: float, kl: float, target: float) -> float:
 
 
 def finished_episodes(data) -> dict[str, torch.Tensor]:
-    """SPEC §5 metrics of the episodes that ended in a collected batch [B, T] (each [n_ended])."""
+    """docs/observations_and_reward.md metrics of the episodes that ended in a collected batch [B, T] (each [n_ended])."""
     done = data["next", "done"].squeeze(-1)
     ended = data["next"][done]
     num_inspected = ended["num_inspected"].squeeze(-1).double()

@@ -1,7 +1,7 @@
-"""Composable torchrl transforms of the inspection env: the policy's float32 door (SPEC §4).
+"""Composable torchrl transforms of the inspection env: the policy's float32 door (docs/observations_and_reward.md).
 
 The safety filter lives in :mod:`inspection.rta.transform` and the lab noise in :mod:`inspection.lab.noise`;
-``observation_scale`` (the SPEC §4 factors) lives in :mod:`inspection.env` and is re-exported here.
+``observation_scale`` (the docs/observations_and_reward.md factors) lives in :mod:`inspection.env` and is re-exported here.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, _check_choice, observati
 def observation_norm(obs: str = "all", sun_angle_obs: str = "wrapped") -> Compose:
     """The policy's door: ``observation`` and ``reward`` cast to float32; the state keys stay float64.
 
-    The env itself emits SPEC §4's normalized observation (float64), so that its ``observation`` is
-    the one the SPEC defines; ``obs`` and ``sun_angle_obs`` are checked against the same choices.
+    The env itself emits docs/observations_and_reward.md's normalized observation (float64), so that its ``observation`` is
+    the one docs/observations_and_reward.md defines; ``obs`` and ``sun_angle_obs`` are checked against the same choices.
     """
     _check_choice("obs", obs, OBS_VARIANTS)
     _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)

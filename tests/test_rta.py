@@ -20,7 +20,7 @@ A_CW, B_CW = cw_matrices()
 
 
 def random_states(n: int, seed: int = 0) -> torch.Tensor:
-    """[n, 6] states: a mix of the SPEC start region, near-boundary and hard ones (incl. unsafe)."""
+    """[n, 6] states: a mix of the paper's start region, near-boundary and hard ones (incl. unsafe)."""
     g = torch.Generator().manual_seed(seed)
     rand = lambda *s: torch.rand(*s, dtype=F64, generator=g)  # noqa: E731
     direction = torch.randn(n, 3, dtype=F64, generator=g)
@@ -41,7 +41,7 @@ def random_states(n: int, seed: int = 0) -> torch.Tensor:
 
 
 def full_qp(state: torch.Tensor):
-    """The 12 rows G u <= b of SPEC §6 (6 CBF rows, then u <= 1, -u <= 1), rebuilt from cbf.constraint_rows."""
+    """The 12 rows G u <= b of docs/filter.md (6 CBF rows, then u <= 1, -u <= 1), rebuilt from cbf.constraint_rows."""
     G, b, _ = constraint_rows(state, A_CW, B_CW)
     N = state.shape[0]
     eye = torch.eye(3, dtype=F64).expand(N, 3, 3)

@@ -1,7 +1,7 @@
 """Closed-loop safety of the RTA filter with exact ZOH propagation (``inspection.dynamics.step``).
 
 Controllers: the LQR of experiment 2, max thrust toward the chief, uniform random thrust; start states from
-SPEC §5 (sampled here independently of the env). Safe means no sample with |p| < 10 m or |v_i| > 1 m/s
+docs/observations_and_reward.md (sampled here independently of the env). Safe means no sample with |p| < 10 m or |v_i| > 1 m/s
 beyond 1e-6. The full check (1000 episodes of 2000 s each at dt = 0.2 s) is marked slow; the default suite
 runs a short version. At dt = 10 s the continuous-time filter leaks; ``discrete_dt`` closes it.
 """
@@ -24,7 +24,7 @@ TOL = 1e-6
 
 
 def start_states(n: int, seed: int) -> torch.Tensor:
-    """SPEC §5: r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle;
+    """docs/observations_and_reward.md: r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle;
     states with a negative CBF (with bias) are redrawn."""
     g = torch.Generator().manual_seed(seed)
     rand = lambda *s: torch.rand(*s, dtype=F64, generator=g)  # noqa: E731

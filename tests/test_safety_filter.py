@@ -118,7 +118,7 @@ def _run_experiment_2(rta: bool, dt: float, discrete: bool):
 
 
 def test_experiment_2_lqr_with_rta_holds_10m_for_two_orbits():
-    """SPEC §8 initial state, dt = 10 s env with the discrete-time rows (the continuous rows leak at 10 s)."""
+    """docs/lab.md initial state, dt = 10 s env with the discrete-time rows (the continuous rows leak at 10 s)."""
     d, infeasible, crash = _run_experiment_2(rta=True, dt=10.0, discrete=True)
     assert d.min() >= 10.0 - 1e-6
     assert d[-600:].max() < 10.5  # and the LQR keeps pushing it to the boundary

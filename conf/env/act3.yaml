@@ -1,4 +1,4 @@
-# InspectionEnv keywords, the reference's option (SPEC §5): adaptive delta-v penalty, +1/-1 success/crash.
+# InspectionEnv keywords, the reference's option (docs/observations_and_reward.md): adaptive delta-v penalty, +1/-1 success/crash.
 reward: act3
 illumination: true
 crash_radius: 15.0     # m

@@ -1,4 +1,4 @@
-# InspectionEnv keywords, paper defaults (SPEC §5).
+# InspectionEnv keywords, paper defaults (docs/observations_and_reward.md).
 reward: paper          # 0.1 per new point - 0.1 delta-v
 illumination: true
 crash_radius: 10.0     # m

@@ -1,4 +1,4 @@
-# Experiment 1 (paper Table 4, SPEC §8): NNC, no sensors, RTA off, illumination off
+# Experiment 1 (paper Table 4, docs/lab.md): NNC, no sensors, RTA off, illumination off
 id: 1
 controller: nnc         # nnc | lqr
 policy: baseline_none   # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)

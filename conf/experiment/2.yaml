@@ -1,4 +1,4 @@
-# Experiment 2 (paper Table 4, SPEC §8): LQR driving to the origin, RTA on, illumination off
+# Experiment 2 (paper Table 4, docs/lab.md): LQR driving to the origin, RTA on, illumination off
 id: 2
 controller: lqr         # nnc | lqr
 policy: null            # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)

@@ -1,4 +1,4 @@
-# Experiment 3 (paper Table 4, SPEC §8): NNC, no sensors, RTA on, illumination off
+# Experiment 3 (paper Table 4, docs/lab.md): NNC, no sensors, RTA on, illumination off
 id: 3
 controller: nnc         # nnc | lqr
 policy: baseline_none   # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)

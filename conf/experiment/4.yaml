@@ -1,4 +1,4 @@
-# Experiment 4 (paper Table 4, SPEC §8): NNC, all sensors, RTA off, illumination on
+# Experiment 4 (paper Table 4, docs/lab.md): NNC, all sensors, RTA off, illumination on
 id: 4
 controller: nnc         # nnc | lqr
 policy: baseline_all    # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)

@@ -1,4 +1,4 @@
-# Experiment 5 (paper Table 4, SPEC §8): best NNC, no sensors, RTA on, illumination on
+# Experiment 5 (paper Table 4, docs/lab.md): best NNC, no sensors, RTA on, illumination on
 id: 5
 controller: nnc         # nnc | lqr
 policy: best_none       # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)

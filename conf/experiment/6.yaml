@@ -1,4 +1,4 @@
-# Experiment 6 (paper Table 4, SPEC §8): best NNC, all sensors, RTA on, illumination on
+# Experiment 6 (paper Table 4, docs/lab.md): best NNC, all sensors, RTA on, illumination on
 id: 6
 controller: nnc         # nnc | lqr
 policy: best_all        # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)

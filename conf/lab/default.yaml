@@ -1,4 +1,4 @@
-# Lab emulation constants (SPEC §8). The paper does not publish these: they are our assumptions,
+# Lab emulation constants (docs/lab.md). The paper does not publish these: they are our assumptions,
 # documented in inspection/lab/{frames,quadrotor,lab_rta,mocap}.py. Lab units: m, s.
 rate_hz: 50.0                  # lab loop; one tick advances space time by S_t / rate_hz
 origin: [0.0, 0.0, 1.5]        # lab position of the chief (Hill x, y, z -> lab x, y, z up), m

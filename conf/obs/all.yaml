@@ -1,4 +1,4 @@
-# All sensors (SPEC §4): 11 inputs — position/100, velocity/0.5, n_p/100, θ_Sun, unit vector to the
+# All sensors (docs/observations_and_reward.md): 11 inputs — position/100, velocity/0.5, n_p/100, θ_Sun, unit vector to the
 # nearest uninspected cluster.
 variant: all
 sun_angle_obs: wrapped   # wrapped (to [-π, π), /π; default) | unwrapped (raw radians, the reference)

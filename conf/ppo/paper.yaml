@@ -1,4 +1,4 @@
-# The paper's Table 2 with RLlib PPO semantics (SPEC §7).
+# The paper's Table 2 with RLlib PPO semantics (docs/training.md).
 total_steps: 5000000
 num_envs: 10              # parallel envs in the batched InspectionEnv (RLlib's rollout workers × envs)
 batch_size: 1500          # env steps per iteration (train batch)

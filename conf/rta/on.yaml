@@ -1,4 +1,4 @@
-# Run time assurance on: the ASIF filter of SPEC §6 on the action path (inspection.rta.SafetyFilter).
+# Run time assurance on: the ASIF filter of docs/filter.md on the action path (inspection.rta.SafetyFilter).
 _target_: inspection.rta.transform.SafetyFilter
 enabled: true
 # where the filter reads the state it protects ([B, 3] each); the lab's closed loop points these at measured keys

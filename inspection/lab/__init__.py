@@ -1,4 +1,4 @@
-"""Lab emulation of the inspection task (SPEC §8): a quadrotor in an aviary follows the scaled deputy.
+"""Lab emulation of the inspection task (docs/lab.md): a quadrotor in an aviary follows the scaled deputy.
 
 frames (space <-> lab scaling), quadrotor (tracking model), lab_rta (aviary walls and acceleration
 limits), mocap (motion capture), and the 50 Hz emulator loop of the paper's experiments.

@@ -1,4 +1,4 @@
-"""The 50 Hz lab loop of SPEC §8, open and closed loop, recorded tick by tick.
+"""The 50 Hz lab loop of docs/lab.md, open and closed loop, recorded tick by tick.
 
 Each tick k (lab time k/50 s, space time k·S_t/50 s):
 1. motion capture measures the quadrotor: sensed lab state -> space frame (``LabScale.state_to_space``);
@@ -76,7 +76,7 @@ Controller = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller:
-    """An NNC (e.g. ``inspection.policy.load_policy``'s) as a ``Controller``: it takes the SPEC §4
+    """An NNC (e.g. ``inspection.policy.load_policy``'s) as a ``Controller``: it takes the docs/observations_and_reward.md
     observation (the env's), float32 at the policy's door."""
 
     def control(state: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
@@ -195,7 +195,7 @@ def run(
             sensed = scale.state_to_space(sensed_lab)
 
             seen = simulated if loop == "open" else sensed
-            # The env's observation is SPEC §4-scaled; the controller sees the state of its loop likewise.
+            # The env's observation is docs/observations_and_reward.md-scaled; the controller sees the state of its loop likewise.
             observation = torch.cat([seen * state_scale, td["observation"][:, 6:]], -1)
             u_desired = controller(seen, observation)
             if rta is not None:

@@ -1,4 +1,4 @@
-"""Space frame <-> lab frame: the scaling of SPEC §8 and the chief's place in the aviary.
+"""Space frame <-> lab frame: the scaling of docs/lab.md and the chief's place in the aviary.
 
 The space frame is Hill's frame (x radial, y along-track, z cross-track; m, s) with the chief at its
 origin. The lab frame is the aviary's (x, y horizontal, z up; m, s). The axes map one to one (Hill x to
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-LAB_RATE_HZ = 50.0  # the lab loop (SPEC §8)
+LAB_RATE_HZ = 50.0  # the lab loop (docs/lab.md)
 
 
 def _positive(name: str, value: float) -> float:

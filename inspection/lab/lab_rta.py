@@ -1,6 +1,6 @@
 """The lab RTA: keep the quadrotor inside the aviary and limit its acceleration per axis.
 
-The paper's lab RTA is described in Phillips et al. 2024 and not reproduced there (SPEC §8); this is
+The paper's lab RTA is described in Phillips et al. 2024 and not reproduced there (docs/lab.md); this is
 our version, on the quadrotor's double-integrator model p'' = a, with the commanded acceleration
 a [..., 3] (lab m/s²) as the control.
 

@@ -1,6 +1,6 @@
 """Motion capture: noisy, late positions, and velocities from their differences.
 
-Model (SPEC §8 publishes only proxies: ≈ 0.15 mm static and < 2 mm dynamic error, 8–26 ms latency):
+Model (docs/lab.md publishes only proxies: ≈ 0.15 mm static and < 2 mm dynamic error, 8–26 ms latency):
 - the measurement at tick k is the true position of tick k − latency_ticks plus white Gaussian noise,
   per axis, of std  position_std + position_std_per_speed · ‖v‖  (markers blur when moving);
 - the measured velocity is the backward difference of consecutive measured positions over one tick,

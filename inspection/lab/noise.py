@@ -1,6 +1,6 @@
 """``LabNoise``: the state a controller and the RTA see in the lab's closed loop, for any env step.
 
-The lab's closed loop (SPEC §8) feeds the NNC and the RTA the quadrotor's motion-capture state converted
+The lab's closed loop (docs/lab.md) feeds the NNC and the RTA the quadrotor's motion-capture state converted
 to the space frame. Relative to the simulated deputy that state is off by (lab units, then scaled):
 - the quadrotor's tracking deviation: position std ``tracking_position_std`` and velocity std
   ``tracking_velocity_std`` per axis (defaults 5.3 mm, 9.1 mm/s: our quadrotor model hovering in its
@@ -17,7 +17,7 @@ env's velocities are a few tenths of m/s: the paper's "much noisier" relative sp
 
 The transform reads the true ``position`` and ``velocity`` [B, 3] (space m, m/s), writes
 ``measured_position`` and ``measured_velocity`` [B, 3] (float64, declared in the observation spec) and,
-unless ``observation_key`` is None, puts them, SPEC §4-scaled, into the first six entries of the
+unless ``observation_key`` is None, puts them, docs/observations_and_reward.md-scaled, into the first six entries of the
 ``observation``: put it *before* the float32 cast (``observation_norm``) in the ``Compose``, and point ``SafetyFilter``'s state keys at
 the measured ones to filter on what the lab would see. The env's own ``position``/``velocity`` are untouched,
 so the dynamics, the points and the metrics stay those of the true state.
@@ -94,7 +94,7 @@ class LabNoise(Transform):
         next_tensordict.set("measured_position", position)
         next_tensordict.set("measured_velocity", velocity)
         if self.observation_key is not None:
-            # The env's observation is SPEC §4-scaled: scale the measured state the same way.
+            # The env's observation is docs/observations_and_reward.md-scaled: scale the measured state the same way.
             observation = next_tensordict[self.observation_key].clone()
             observation[..., :3] = (position / POSITION_SCALE).to(observation.dtype)
             observation[..., 3:6] = (velocity / VELOCITY_SCALE).to(observation.dtype)

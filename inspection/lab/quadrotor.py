@@ -1,6 +1,6 @@
 """A quadrotor that tracks a lab-frame position/velocity/acceleration setpoint.
 
-Not the LINCS vehicle (its model is unpublished, SPEC §8): a translational model with the parts that
+Not the LINCS vehicle (its model is unpublished, docs/lab.md): a translational model with the parts that
 shape how a real one follows a reference, every number configurable (``conf/lab/default.yaml``).
 
 Model, per tick of the 50 Hz loop (the command is held over the tick and integrated in ``substeps``):

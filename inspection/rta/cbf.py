@@ -1,4 +1,4 @@
-"""The six control barrier functions of the inspection task (SPEC §6), with analytic gradients.
+"""The six control barrier functions of the inspection task (docs/filter.md), with analytic gradients.
 
 Pure, batched tensor functions of a state ``[N, 6]`` = (x, y, z, vx, vy, vz) in Hill's frame (m, m/s),
 float64. ``h >= 0`` is safe. Every function stays finite at ``d = r_c``, ``d = r_max`` and ``p = 0``
@@ -47,7 +47,7 @@ PAPER_WEIGHTS = (100.0, 1.0, 1.0, 10.0, 10.0, 10.0)
 
 @dataclass(frozen=True)
 class CBFParams:
-    """Constants of the six CBFs; the defaults are the paper's (SPEC §6)."""
+    """Constants of the six CBFs; the defaults are the paper's (docs/filter.md)."""
 
     collision_radius: float = COLLISION_RADIUS
     max_distance: float = MAX_DISTANCE
@@ -55,7 +55,7 @@ class CBFParams:
     a_max: float = A_MAX
     nu0: float = NU0
     nu1: float = NU1
-    # alpha(s) = alpha_linear * s + alpha_cubic * s^3, per CBF in SPEC order.
+    # alpha(s) = alpha_linear * s + alpha_cubic * s^3, per CBF in the paper's order (h1..h6).
     alpha_linear: tuple[float, ...] = (0.01, 0.01, 0.05, 0.1, 0.1, 0.1)
     alpha_cubic: tuple[float, ...] = (0.001, 0.001, 0.005, 0.01, 0.01, 0.01)
     bias: tuple[float, ...] = (0.0, -1e-3, -1e-3, -1e-3, -1e-3, -1e-3)

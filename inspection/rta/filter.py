@@ -1,4 +1,4 @@
-"""InspectionRTA: the active set invariance filter (ASIF) of the paper with the six CBFs of SPEC §6.
+"""InspectionRTA: the active set invariance filter (ASIF) of the paper with the six CBFs of docs/filter.md.
 
     u_act = argmin_u ||u - u_des||^2
             s.t.  grad h_i(x) . (A x + B u) + alpha_term_i(h_i(x)) >= 0,  i = 1..6   (continuous time)
@@ -20,7 +20,7 @@ over one zero-order-hold step of that length, x+ = Phi x + Gamma u (``discrete_r
 satisfy  b(x+) >= exp(-alpha_linear dt) b(x),  the collision and keep-in barriers in a smooth form with the
 same zero set, plus two rows that are exact: |p+| >= r_c (a supporting hyperplane) and |v+_j| <= v_max.
 The rows are linear in u or linearized and re-solved ``discrete_iters`` times (sequential QP from
-clip(u_des)). This is our addition, not the reference's (SPEC §6: the reference uses the continuous rows
+clip(u_des)). This is our addition, not the reference's (docs/filter.md: the reference uses the continuous rows
 whatever the period); it is off by default.
 """
 
@@ -378,7 +378,7 @@ class InspectionRTA(nn.Module):
 
     def _filter(self, state: torch.Tensor, u_des: torch.Tensor) -> TensorDict:
         # The actuator saturates each axis at u_max: the filter protects the command that can be applied, so
-        # an out-of-box u_des is first clipped to the box (SPEC: actions are clipped before use) and the QP
+        # an out-of-box u_des is first clipped to the box (the env clips actions before use, docs/dynamics.md) and the QP
         # projects the clipped command. This also keeps every term of the QP the size of the box.
         u_box = u_des.clamp(-self.u_max, self.u_max)
         G, b, h = self.continuous_rows(state)
