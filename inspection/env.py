@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 
 import torch
@@ -14,9 +13,6 @@ from torchrl.envs import EnvBase
 from inspection import chief, dynamics
 from inspection.rta.cbf import barrier_values
 
-# torchrl 0.14 warns when a reset tensordict carries a state without set_state=...; starting from a given
-# state that way is this package's documented API (TransformedEnv resolves it before our env can).
-warnings.filterwarnings("ignore", message="A reset tensordict carrying state", category=FutureWarning)
 
 OBS_VARIANTS = ("none", "all")
 REWARDS = ("paper", "act3")

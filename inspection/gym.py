@@ -76,7 +76,7 @@ class InspectionGymEnv(gymnasium.Env):
                 {k: torch.as_tensor(options[k], dtype=torch.float64).reshape(1, -1) for k in ("position", "velocity", "sun_angle")},
                 batch_size=[1],
             )
-        self._td = self._env.reset(start)
+        self._td = self._env.reset(start, set_state=True) if start is not None else self._env.reset()
         return self._td["observation"][0].numpy().copy(), self._info(self._td)
 
     def step(self, action):

@@ -1,14 +1,12 @@
-"""The paper's figures, from recorded episodes (matplotlib, Agg; each figure saved as PNG and PDF)."""
+"""The paper's figures, from recorded episodes (matplotlib ``Figure`` objects, no pyplot and no global backend
+change; each figure saved as PNG and PDF)."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure
 import numpy as np  # noqa: E402
 
 from inspection.chief import CHIEF_RADIUS, inspection_points  # noqa: E402
@@ -16,14 +14,13 @@ from inspection.chief import CHIEF_RADIUS, inspection_points  # noqa: E402
 COLLISION_RADIUS = 10.0  # m, r_d + r_c
 
 
-def save(figure: plt.Figure, path_without_suffix: str | Path) -> list[Path]:
-    """Save ``figure`` as ``<path>.png`` and ``<path>.pdf``; close it; return both paths."""
+def save(figure: Figure, path_without_suffix: str | Path) -> list[Path]:
+    """Save ``figure`` as ``<path>.png`` and ``<path>.pdf``; return both paths."""
     base = Path(path_without_suffix)
     base.parent.mkdir(parents=True, exist_ok=True)
     paths = [base.with_suffix(".png"), base.with_suffix(".pdf")]
     for path in paths:
         figure.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(figure)
     return paths
 
 
@@ -78,14 +75,14 @@ def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], rad
     ax.legend(fontsize=7)
 
 
-def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> plt.Figure:
+def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
     """The paper's per-experiment panel for one episode.
 
     ``episode``: ``time`` [T] s, ``position`` [T, 3] m, ``num_inspected`` [T], ``thrust`` [T - 1, 3] N (applied)
     and ``delta_v`` [T - 1] m/s, each step's, held over the step, ``inspected`` [99] bool at the end; optional ``sensed_position`` [T, 3].
     """
     time = np.asarray(episode["time"])
-    figure = plt.figure(figsize=(13, 7.5))
+    figure = Figure(figsize=(13, 7.5))
     ax = figure.add_subplot(2, 3, (1, 4), projection="3d")
     positions = {"deputy": episode["position"]}
     if "sensed_position" in episode:
@@ -113,9 +110,10 @@ def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> plt.Fi
     return figure
 
 
-def metric_boxplots(groups: Mapping[str, Mapping[str, Sequence[float]]], metrics: Sequence[tuple[str, str]]) -> plt.Figure:
+def metric_boxplots(groups: Mapping[str, Mapping[str, Sequence[float]]], metrics: Sequence[tuple[str, str]]) -> Figure:
     """Box plots of per-run metric values across seeds: ``groups[label][metric]`` lists one value per run."""
-    figure, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.4))
+    figure = Figure(figsize=(3.2 * len(metrics), 3.4))
+    axes = figure.subplots(1, len(metrics))
     for ax, (key, label) in zip(np.atleast_1d(axes), metrics):
         labels = list(groups)
         ax.boxplot([groups[g][key] for g in labels])

@@ -163,7 +163,7 @@ def run(
     x0 = torch.tensor([experiment["initial_state"]], dtype=F64)
     td = env.reset(TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:],
                                "sun_angle": torch.tensor([[float(experiment["sun_angle"])]], dtype=F64)},
-                              batch_size=[1]))
+                              batch_size=[1]), set_state=True)
     rta = None
     if experiment["rta"]:
         from inspection.rta import InspectionRTA

@@ -1,4 +1,4 @@
-"""The paper's lab figures from a recording (``emulator.run``): PNG and PDF, matplotlib Agg.
+"""The paper's lab figures from a recording (``emulator.run``): PNG and PDF, matplotlib ``Figure`` objects (no pyplot).
 
 - ``trajectory``: simulated deputy vs sensed quadrotor (space frame) in 3-D and the x-y, x-z planes,
   plus the relative speed of both (the sensed one is much noisier).
@@ -13,10 +13,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
 import numpy as np  # noqa: E402
 
 from inspection import plots  # noqa: E402
@@ -39,12 +37,12 @@ def _chief(ax, radius: float = 10.0, three_d: bool = False):
         ax.plot_wireframe(radius * np.cos(u) * np.sin(v), radius * np.sin(u) * np.sin(v), radius * np.cos(v),
                           color="grey", lw=0.3)
     else:
-        ax.add_patch(plt.Circle((0, 0), radius, color="grey", alpha=0.4))
+        ax.add_patch(Circle((0, 0), radius, color="grey", alpha=0.4))
 
 
 def trajectory(rec: Mapping, directory: Path) -> list[Path]:
     sim, sensed, t = rec["simulated_state"], rec["sensed_state"], rec["time_space"]
-    fig = plt.figure(figsize=(13, 8.5))
+    fig = Figure(figsize=(13, 8.5))
     ax = fig.add_subplot(2, 2, 1, projection="3d")
     ax.plot(*sim[:, :3].T, **SIM_STYLE)
     ax.plot(*sensed[:, :3].T, **SENSED_STYLE)
@@ -59,7 +57,7 @@ def trajectory(rec: Mapping, directory: Path) -> list[Path]:
         scale, origin = float(rec["meta_position_scale"]), np.asarray(rec["meta_origin"], dtype=float)
         lo = (np.asarray(rec["meta_walls_lower"], dtype=float) - origin) * scale
         hi = (np.asarray(rec["meta_walls_upper"], dtype=float) - origin) * scale
-        ax.add_patch(plt.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls="--",
+        ax.add_patch(Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls="--",
                                    color="k", lw=0.8, label="aviary walls"))
         _chief(ax)
         ax.set_aspect("equal", adjustable="datalim")
@@ -75,7 +73,8 @@ def trajectory(rec: Mapping, directory: Path) -> list[Path]:
 
 def inspection(rec: Mapping, directory: Path) -> list[Path]:
     t = rec["time_space"]
-    fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    fig = Figure(figsize=(9, 9))
+    axes = fig.subplots(3, 1, sharex=True)
     axes[0].plot(t, rec["num_inspected"], color="tab:green")
     axes[0].set_ylabel("points inspected"), axes[0].set_ylim(0, 100)
     for i, c in enumerate(("tab:red", "tab:green", "tab:blue")):
@@ -97,7 +96,8 @@ def distance(rec: Mapping, directory: Path, collision_radius: float = 10.0,
     t = rec["time_space"]
     d_sim = np.linalg.norm(rec["simulated_state"][:, :3], axis=-1)
     d_sensed = np.linalg.norm(rec["sensed_state"][:, :3], axis=-1)
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig = Figure(figsize=(9, 4.5))
+    ax = fig.subplots()
     plots.safety_bands(ax, max(float(d_sim.max()), float(d_sensed.max())) * 1.05, collision_radius)
     ax.plot(t, d_sim, **SIM_STYLE)
     ax.plot(t, d_sensed, **SENSED_STYLE)
