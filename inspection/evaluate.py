@@ -39,10 +39,11 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from inspection import plots
-from inspection.policy import (
-    CHECKPOINT_NAME, DeterministicPolicy, lab_noise_options, load_policy, run_episodes, summarize,
-)
-from inspection.policy import rta_options as filter_options_of  # evaluate_runs has a parameter rta_options
+from inspection.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_policy, save_checkpoint, slim
+from inspection.factory import lab_noise_options
+from inspection.factory import rta_options as filter_options_of  # evaluate_runs has a parameter rta_options
+from inspection.networks import DeterministicPolicy
+from inspection.rollout import run_episodes, summarize
 from inspection.runs import discarded_on_failure, register_resolvers, show_progress
 from inspection.transforms import observation_scale
 
@@ -120,10 +121,6 @@ def _quiet_onnx_exporter():
 
 
 # ------------------------------------------------------------------- ship
-SHIPPED_KEYS = ("format", "version", "obs", "sun_angle_obs", "observation_scale", "hidden", "state_dict",
-                "collected_steps", "iteration", "finished", "env_kwargs", "rta", "config", "choices")
-
-
 SHIPPED_NAMES = ("baseline_none.pt", "best_none.pt", "baseline_all.pt", "best_all.pt", "selected.yaml")
 
 
@@ -160,16 +157,13 @@ def ship_selected(selected: Mapping[str, Mapping], folder: str | Path, overwrite
     config; no critic, optimizer or RNG state) plus ``<folder>/selected.yaml`` naming their sources.
 
     Files that git tracks there are replaced only with ``overwrite`` (:func:`check_ship_folder`)."""
-    from inspection.policy import load_checkpoint, save_checkpoint
 
     check_ship_folder(folder, overwrite)
     folder = Path(folder)
     written, sources = [], {}
     for name, choice in selected.items():
         checkpoint = load_checkpoint(choice["run"])
-        slim = {k: checkpoint[k] for k in SHIPPED_KEYS if k in checkpoint}
-        slim["value"] = {}  # the critic is not needed to act
-        written.append(save_checkpoint(folder / f"{name}.pt", slim))
+        written.append(save_checkpoint(folder / f"{name}.pt", slim(checkpoint)))
         sources[name] = {"path": f"{name}.pt", "source": str(choice["run"]), "reward": float(choice["reward"]),
                          "seed": checkpoint["config"].get("seed"), "steps": checkpoint.get("collected_steps")}
     _write_text(folder / "selected.yaml", yaml.safe_dump(sources, sort_keys=False))

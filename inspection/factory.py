@@ -82,3 +82,61 @@ def make_env(
                          **keywords)
     chain = [InitTracker(), *(t for t in built if t is not None), observation_norm(obs, sun_angle_obs)]
     return TransformedEnv(base, Compose(*chain))
+
+
+# ------------------------------------------------- a policy's env from its training settings
+SAFETY_FILTER_TARGET = "inspection.rta.transform.SafetyFilter"
+LAB_NOISE_TARGET = "inspection.lab.noise.LabNoise"
+
+
+def rta_options(rta: bool | Mapping | None) -> dict | None:
+    """The SafetyFilter keywords of an rta setting (``None`` when off): a bool or an ``rta`` config group."""
+    if rta is None or rta is False:
+        return None
+    if rta is True:
+        return {}
+    options = {k: v for k, v in dict(rta).items() if k != "_target_"}
+    if not options.pop("enabled", True):
+        return None
+    return options
+
+
+def lab_noise_options(lab_noise: bool | Mapping | None) -> dict | None:
+    """The ``LabNoise`` keywords of a lab_noise setting (``None`` when off): a bool or the config group."""
+    if lab_noise is None or lab_noise is False:
+        return None
+    if lab_noise is True:
+        return {}
+    options = {k: v for k, v in dict(lab_noise).items() if k != "_target_"}
+    return options if options.pop("enabled", True) else None
+
+
+def policy_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None, rta: bool | Mapping | None = None,
+             sun_angle_obs: str = "wrapped", device=None, seed: int | None = None,
+             lab_noise: bool | Mapping | None = None) -> TransformedEnv:
+    """``InspectionEnv(batch_size=[num_envs], obs, **env)`` with the transforms the policy needs.
+
+    Args:
+        obs: "none" | "all".
+        env: ``InspectionEnv`` keywords (reward, illumination, crash_radius, max_distance, max_steps, dt).
+        rta: ``None``/``False`` (off), ``True`` (the filter's defaults) or the rta config group
+            (``enabled`` plus ``SafetyFilter`` keywords). The filter acts on the action the base env
+            receives; the rollout keeps the policy's own action (the right one for PPO log-probs).
+        lab_noise: ``None``/``False`` (off), ``True`` or the lab_noise config group (``LabNoise`` keywords):
+            the policy and the filter see the state the lab's closed loop would measure. With it on, a
+            filter left at the default ``position``/``velocity`` keys reads ``measured_position`` /
+            ``measured_velocity`` instead, as the lab's RTA does.
+    """
+    transforms = []
+    noise = lab_noise_options(lab_noise)
+    if noise is not None:
+        transforms.append({"_target_": LAB_NOISE_TARGET, **noise})
+    options = rta_options(rta)
+    if options is not None:
+        if noise is not None:
+            for name in ("position", "velocity"):
+                if options.get(f"{name}_key", name) == name:
+                    options[f"{name}_key"] = f"measured_{name}"
+        transforms.append({"_target_": SAFETY_FILTER_TARGET, **options})
+    return make_env(obs, num_envs, env=env, transforms=transforms, sun_angle_obs=sun_angle_obs, device=device,
+                    seed=seed)

@@ -36,7 +36,7 @@ TensorBoard, in the run folder (global step = env steps collected):
 - hparams (obs, seed, presets, rta, batch, lr, ...) for TensorBoard's HPARAMS tab, and the config as text.
 
 Checkpoint ``<run>/checkpoints/last.pt`` (atomic; every ``train.checkpoint_every`` iterations and at the
-end; read with ``torch.load(weights_only=True)``, see :func:`inspection.policy.load_checkpoint`): a dict with
+end; read with ``torch.load(weights_only=True)``, see :func:`inspection.checkpoint.load_checkpoint`): a dict with
 ``format`` ("inspection-ppo"), ``version``, ``obs``, ``sun_angle_obs``, ``observation_scale`` [6|11],
 ``hidden``, ``state_dict`` (the actor MLP: observation -> mean, log-std), ``value`` (critic MLP),
 ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``,
@@ -69,11 +69,12 @@ from tqdm import tqdm
 
 from inspection import factory, runs
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
-from inspection.policy import (
-    CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, HIDDEN, DeterministicPolicy, evaluate, load_checkpoint,
-    lab_noise_options, policy_network, rta_options, save_checkpoint, stochastic_actor, summarize, value_network,
-    value_operator,
+from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
+from inspection.factory import lab_noise_options, rta_options
+from inspection.networks import (
+    HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator,
 )
+from inspection.rollout import episode_metrics, evaluate, summarize
 from inspection.transforms import observation_scale
 
 log = logging.getLogger(__name__)
@@ -214,19 +215,7 @@ def update_kl_coeff(kl_coeff: float, kl: float, target: float) -> float:
 def finished_episodes(data) -> dict[str, torch.Tensor]:
     """docs/observations_and_reward.md metrics of the episodes that ended in a collected batch [B, T] (each [n_ended])."""
     done = data["next", "done"].squeeze(-1)
-    ended = data["next"][done]
-    num_inspected = ended["num_inspected"].squeeze(-1).double()
-    delta_v = ended["episode_delta_v"].squeeze(-1)
-    return {
-        "reward": 0.1 * num_inspected - 0.1 * delta_v,
-        "return": ended["episode_reward"].squeeze(-1),
-        "num_inspected": num_inspected,
-        "delta_v": delta_v,
-        "success": ended["success"].squeeze(-1).double(),
-        "crash": ended["crash"].squeeze(-1).double(),
-        "out_of_bounds": ended["out_of_bounds"].squeeze(-1).double(),
-        "length": ended["step_count"].squeeze(-1).double(),
-    }
+    return episode_metrics(data["next"][done])
 
 
 def explained_variance(target: torch.Tensor, prediction: torch.Tensor) -> float:

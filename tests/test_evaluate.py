@@ -13,7 +13,7 @@ import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from inspection.evaluate import evaluate_runs, find_runs
-from inspection.policy import load_policy
+from inspection.checkpoint import load_policy
 from inspection.transforms import observation_scale
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from inspection import policy as nnc
+from inspection import checkpoint, networks
 from inspection.env import InspectionEnv
 from inspection.lab import __main__ as cli
 from inspection.lab import emulator
@@ -36,13 +36,13 @@ def stand_in_policies(tmp_path_factory):
     directory = tmp_path_factory.mktemp("policies")
     torch.manual_seed(0)
     for obs in ("none", "all"):
-        network = nnc.policy_network(obs)
+        network = networks.policy_network(obs)
         with torch.no_grad():
             network[-1].weight.mul_(30.0)
-        nnc.save_checkpoint(directory / f"{obs}.pt", {
-            "format": nnc.CHECKPOINT_FORMAT, "version": nnc.CHECKPOINT_VERSION, "obs": obs,
-            "sun_angle_obs": "wrapped", "hidden": list(nnc.HIDDEN), "state_dict": network.state_dict(),
-            "value": nnc.value_network(obs).state_dict(), "config": {}})
+        checkpoint.save_checkpoint(directory / f"{obs}.pt", {
+            "format": checkpoint.CHECKPOINT_FORMAT, "version": checkpoint.CHECKPOINT_VERSION, "obs": obs,
+            "sun_angle_obs": "wrapped", "hidden": list(networks.HIDDEN), "state_dict": network.state_dict(),
+            "value": networks.value_network(obs).state_dict(), "config": {}})
     return directory
 
 
@@ -63,7 +63,7 @@ def test_experiment_2_rta_holds_10_m_where_the_lqr_alone_collides():
 
 
 def test_closed_loop_thrust_chatters_more_than_open_loop_on_experiment_1(stand_in_policies):
-    controller = emulator.nnc_controller(nnc.load_policy(stand_in_policies / "none.pt"))
+    controller = emulator.nnc_controller(checkpoint.load_policy(stand_in_policies / "none.pt"))
     experiment = _experiment(1)
     open_loop = emulator.run(experiment, controller, "open", duration=100.0)
     closed_loop = emulator.run(experiment, controller, "closed", duration=100.0)

@@ -1,8 +1,8 @@
-"""The training/evaluation env of inspection.policy.make_env: transforms compose in the right order."""
+"""The training/evaluation env of inspection.factory.policy_env: transforms compose in the right order."""
 
 import torch
 
-from inspection.policy import make_env
+from inspection.factory import policy_env as make_env
 from inspection.rta.cbf import barrier_values
 
 

@@ -15,9 +15,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from inspection.policy import (
-    CHECKPOINT_NAME, DeterministicPolicy, evaluate, load_checkpoint, load_policy, make_env, save_checkpoint,
-)
+from inspection.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_policy, save_checkpoint
+from inspection.factory import policy_env as make_env
+from inspection.networks import DeterministicPolicy
+from inspection.rollout import evaluate
 from inspection.train import ConfigError, update_kl_coeff, validate
 
 REPO = Path(__file__).resolve().parents[1]

@@ -25,7 +25,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import runs
-from inspection.policy import rta_options as filter_options
+from inspection.factory import rta_options as filter_options
 from inspection.lab import emulator, figures
 
 REPO = Path(__file__).resolve().parents[2]
@@ -72,7 +72,7 @@ def make_controller(cfg: DictConfig):
         return emulator.lqr_controller(), "wrapped"
     if kind != "nnc":
         raise ValueError(f"experiment.controller must be one of {list(emulator.CONTROLLERS)}, got {kind!r}")
-    from inspection.policy import load_policy
+    from inspection.checkpoint import load_policy
 
     name, path = policy_location(cfg)
     try:

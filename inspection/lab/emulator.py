@@ -41,6 +41,7 @@ from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA, LabRTAParams
 from inspection.lab.mocap import MocapParams, MotionCapture
+from inspection.rollout import paper_reward
 
 LOOPS = ("open", "closed")
 FEEDBACK = ("onboard", "measured")
@@ -76,7 +77,7 @@ Controller = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller:
-    """An NNC (e.g. ``inspection.policy.load_policy``'s) as a ``Controller``: it takes the docs/observations_and_reward.md
+    """An NNC (e.g. ``inspection.checkpoint.load_policy``'s) as a ``Controller``: it takes the docs/observations_and_reward.md
     observation (the env's), float32 at the policy's door."""
 
     def control(state: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
@@ -279,6 +280,7 @@ def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = 10.0) -> dict
         "wall_seconds": float(rec.get("meta_wall_seconds", float("nan"))),
         "points_inspected": int(rec["num_inspected"][-1]),
         "delta_v": float(rec["delta_v"][-1]),
+        "reward": float(paper_reward(int(rec["num_inspected"][-1]), float(rec["delta_v"][-1]))),
         "min_distance_m": float(distance.min()),
         "min_sensed_distance_m": float(sensed_distance.min()),
         "collided": bool(distance.min() < crash_radius),

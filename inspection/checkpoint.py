@@ -1,0 +1,141 @@
+"""The one checkpoint format of a trained NNC, read with ``torch.load(weights_only=True)``.
+
+A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can read it):
+
+| key | meaning |
+|---|---|
+| ``format``, ``version`` | "inspection-ppo", 1 |
+| ``obs``, ``sun_angle_obs``, ``observation_scale`` | the observation variant and its factors |
+| ``hidden``, ``state_dict`` | the actor MLP (observation -> mean, log-std) |
+| ``value`` | the critic MLP (empty in a slim checkpoint) |
+| ``env_kwargs``, ``rta``, ``lab_noise``, ``transforms`` | the env it trained in (factory specs) |
+| ``config``, ``choices`` | the run's resolved config and its group choices |
+| ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only) |
+
+:data:`SHIPPED_KEYS` is the slim form the lab reads (``slim``). Written atomically by :func:`save_checkpoint`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+
+from inspection.env import OBS_VARIANTS, _check_choice
+from inspection.networks import DeterministicPolicy, policy_network
+from inspection.transforms import observation_scale
+
+CHECKPOINT_FORMAT = "inspection-ppo"
+CHECKPOINT_VERSION = 1
+CHECKPOINT_NAME = "last.pt"
+
+
+def save_checkpoint(path: str | Path, checkpoint: Mapping) -> Path:
+    """Write ``checkpoint`` to ``path`` atomically: a temporary file beside it, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(temporary, "wb") as file:
+            torch.save(dict(checkpoint), file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    finally:
+        if temporary.exists():
+            temporary.unlink()
+    return path
+
+
+def checkpoint_path(path_or_run_dir: str | Path) -> Path:
+    """The checkpoint file of a run folder (``<run>/checkpoints/last.pt``), a checkpoints folder or a file."""
+    path = Path(path_or_run_dir)
+    if path.is_file():
+        return path
+    for candidate in (path / "checkpoints" / CHECKPOINT_NAME, path / CHECKPOINT_NAME):
+        if candidate.is_file():
+            return candidate
+    if not path.exists():
+        raise FileNotFoundError(f"no such run folder or checkpoint: {str(path)!r}")
+    raise FileNotFoundError(
+        f"no checkpoint in {str(path)!r}: looked for checkpoints/{CHECKPOINT_NAME} and {CHECKPOINT_NAME} "
+        "(a run writes its first one after train.checkpoint_every iterations)"
+    )
+
+
+REQUIRED_KEYS = ("format", "version", "obs", "sun_angle_obs", "hidden", "state_dict", "value", "config")
+
+
+def _load_failure(error: Exception) -> str:
+    """What torch.load said, less its advice to load untrusted files with weights_only=False."""
+    text = str(error)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    lines = [line.strip() for line in text.splitlines() if line.strip() and "weights_only" not in line]
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
+
+
+def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
+    """Read a training checkpoint with ``torch.load(weights_only=True)``; clear errors when it is not one."""
+    path = checkpoint_path(path_or_run_dir)
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:
+        # torch's own message advises weights_only=False, which would run whatever code the file holds
+        raise ValueError(f"{str(path)!r} is not a readable checkpoint: corrupt, truncated or not written by "
+                         f"inspection.train ({_load_failure(error)})") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{str(path)!r} is not an {CHECKPOINT_FORMAT} checkpoint written by inspection.train")
+    missing = [key for key in REQUIRED_KEYS if key not in checkpoint]
+    if missing:
+        raise ValueError(f"{str(path)!r}: checkpoint lacks {missing}")
+    if checkpoint["version"] > CHECKPOINT_VERSION:
+        raise ValueError(f"{str(path)!r}: checkpoint version {checkpoint['version']} is newer than this code's "
+                         f"{CHECKPOINT_VERSION}")
+    checkpoint["path"] = str(path)
+    return checkpoint
+
+
+def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bool = True,
+                map_location="cpu") -> DeterministicPolicy:
+    """The trained NNC of a run folder (or checkpoint file) as a :class:`DeterministicPolicy` in eval mode.
+
+    ``obs`` (if given) must be the checkpoint's observation variant. Raises ``FileNotFoundError`` when there
+    is no checkpoint and ``ValueError`` when it is corrupt, not ours, or for the wrong variant.
+    """
+    checkpoint = load_checkpoint(path_or_run_dir, map_location)
+    variant = checkpoint["obs"]
+    if obs is not None:
+        _check_choice("obs", obs, OBS_VARIANTS)
+        if obs != variant:
+            raise ValueError(f"{checkpoint['path']!r} is an NNC for obs={variant!r}, asked for obs={obs!r}")
+    expected = observation_scale(variant, checkpoint["sun_angle_obs"])
+    if "observation_scale" in checkpoint and not torch.allclose(checkpoint["observation_scale"].double(), expected):
+        raise ValueError(f"{checkpoint['path']!r} was trained with an observation normalization this code does not "
+                         "produce; retrain or fix inspection.transforms")
+    network = policy_network(variant, tuple(checkpoint["hidden"])).requires_grad_(False)
+    try:
+        network.load_state_dict(checkpoint["state_dict"])
+    except RuntimeError as error:
+        raise ValueError(f"{checkpoint['path']!r}: the policy weights do not fit the network: {error}") from error
+    metadata = {key: checkpoint.get(key) for key in ("path", "collected_steps", "iteration", "finished", "choices")}
+    return DeterministicPolicy(
+        network.eval(), variant, checkpoint["sun_angle_obs"], clip=clip, env_kwargs=checkpoint.get("env_kwargs"),
+        rta=checkpoint.get("rta"), config=checkpoint["config"], metadata=metadata,
+        lab_noise=checkpoint.get("lab_noise"),
+    ).eval()
+
+
+# The slim form the lab reads: the policy, its normalization and where it came from; no optimizer, no critic.
+SHIPPED_KEYS = ("format", "version", "obs", "sun_angle_obs", "observation_scale", "hidden", "state_dict",
+                "collected_steps", "iteration", "finished", "env_kwargs", "rta", "config", "choices")
+
+
+def slim(checkpoint: Mapping) -> dict:
+    """The slim checkpoint of a full one (``SHIPPED_KEYS``, an empty critic): what the lab needs to act."""
+    out = {k: checkpoint[k] for k in SHIPPED_KEYS if k in checkpoint}
+    out["value"] = {}
+    return out
+

@@ -1,0 +1,136 @@
+"""The NNC's networks (paper Table 2): actor and critic MLPs, the training policy and the deterministic one.
+
+- :func:`policy_network` / :func:`value_network`: 2×256 tanh MLPs with RLlib's initialization.
+- :func:`stochastic_actor`: the training policy, a torchrl ``ProbabilisticActor`` over a diagonal Gaussian
+  whose log-std is a network output (RLlib's ``DiagGaussian``, ``free_log_std=False``). Samples are not
+  squashed: the env clips them to [-1, 1] N, as RLlib's action clipping does, and the log-probabilities
+  PPO needs are those of the unclipped samples.
+- :class:`DeterministicPolicy`: the trained NNC, the mean action, with the env it was trained in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import TensorSpec
+from torchrl.envs import TransformedEnv
+from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+
+from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, _check_choice, observation_size
+from inspection.factory import policy_env
+
+HIDDEN = (256, 256)
+ACTION_SIZE = 3
+
+
+def _normc_(linear: nn.Linear, std: float) -> nn.Linear:
+    """RLlib's ``normc_initializer``: each output unit's weight row has norm ``std``; zero bias."""
+    with torch.no_grad():
+        linear.weight.normal_(0.0, 1.0)
+        linear.weight.mul_(std / linear.weight.pow(2).sum(dim=1, keepdim=True).sqrt())
+        linear.bias.zero_()
+    return linear
+
+
+def mlp(in_features: int, out_features: int, hidden: tuple[int, ...] = HIDDEN, output_std: float = 0.01) -> nn.Sequential:
+    """``Linear Tanh Linear Tanh Linear``: hidden layers normc(1.0), output layer normc(``output_std``)."""
+    layers, width = [], in_features
+    for size in hidden:
+        layers += [_normc_(nn.Linear(width, size), 1.0), nn.Tanh()]
+        width = size
+    layers.append(_normc_(nn.Linear(width, out_features), output_std))
+    return nn.Sequential(*layers)
+
+
+def policy_network(obs: str, hidden: tuple[int, ...] = HIDDEN, init_log_std: float = 0.0) -> nn.Sequential:
+    """observation [..., 6 | 11] -> [..., 6]: the mean of the 3 thrusts, then their log-std.
+
+    ``init_log_std`` is the initial bias of the log-std outputs (RLlib: 0, a std of 1 N at the start).
+    """
+    network = mlp(observation_size(obs), 2 * ACTION_SIZE, hidden)
+    with torch.no_grad():
+        network[-1].bias[ACTION_SIZE:] = init_log_std
+    return network
+
+
+def value_network(obs: str, hidden: tuple[int, ...] = HIDDEN) -> nn.Sequential:
+    """observation [..., 6 | 11] -> state value [..., 1] (a separate network, RLlib ``vf_share_layers=False``)."""
+    return mlp(observation_size(obs), 1, hidden)
+
+
+def stochastic_actor(network: nn.Module, action_spec: TensorSpec | None = None) -> ProbabilisticActor:
+    """The training policy: writes ``loc``, ``scale`` = exp(log-std), ``action`` and ``action_log_prob``."""
+    module = TensorDictModule(
+        nn.Sequential(network, NormalParamExtractor(scale_mapping="exp")),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=IndependentNormal,
+        distribution_kwargs={"tanh_loc": False},
+        return_log_prob=True,
+    )
+
+
+def value_operator(network: nn.Module) -> ValueOperator:
+    """The critic: ``observation`` -> ``state_value``."""
+    return ValueOperator(network, in_keys=["observation"])
+
+
+class DeterministicPolicy(nn.Module):
+    """The deterministic NNC: normalized float32 observation [..., 6 | 11] -> mean thrust [..., 3] N.
+
+    The mean is clipped to [-1, 1] N like every action the env applies (``clip=False`` returns it raw).
+    Attributes: ``obs`` ("none" | "all"), ``sun_angle_obs``, ``observation_size``, ``env_kwargs`` (the
+    ``InspectionEnv`` keywords it was trained with, for :meth:`make_env`), ``rta`` (the training filter's
+    options, ``None`` when off), ``config`` (the run's resolved config, a plain dict) and ``metadata``
+    (the checkpoint's step count, iteration, path, ...).
+    """
+
+    def __init__(self, network: nn.Module, obs: str, sun_angle_obs: str = "wrapped", clip: bool = True,
+                 env_kwargs: Mapping | None = None, rta: Mapping | None = None, config: Mapping | None = None,
+                 metadata: Mapping | None = None, lab_noise: Mapping | None = None):
+        super().__init__()
+        _check_choice("obs", obs, OBS_VARIANTS)
+        _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+        self.network = network
+        self.obs, self.sun_angle_obs, self.clip = obs, sun_angle_obs, clip
+        self.observation_size = observation_size(obs)
+        self.env_kwargs = dict(env_kwargs or {})
+        self.rta = dict(rta) if rta else None
+        self.lab_noise = dict(lab_noise) if lab_noise is not None else None
+        self.config = dict(config or {})
+        self.metadata = dict(metadata or {})
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        if observation.shape[-1] != self.observation_size:
+            raise ValueError(
+                f"this policy was trained with obs={self.obs!r} ({self.observation_size} inputs), "
+                f"got an observation of shape {list(observation.shape)}"
+            )
+        mean = self.network(observation.to(torch.float32))[..., :ACTION_SIZE]
+        return mean.clamp(-1.0, 1.0) if self.clip else mean
+
+    def as_module(self) -> TensorDictModule:
+        """The policy as a tensordict module: ``observation`` -> ``action``, for env rollouts."""
+        return TensorDictModule(self, in_keys=["observation"], out_keys=["action"])
+
+    def make_env(self, num_envs: int = 1, *, rta: bool | Mapping | None = None, device=None, seed: int | None = None,
+                 lab_noise: bool | Mapping | None = None, **env_overrides) -> TransformedEnv:
+        """An env this policy can drive: its training env kwargs (``env_overrides`` win) and obs variant.
+
+        ``rta`` and ``lab_noise``: ``None`` keeps the training setting, ``False`` turns it off, ``True`` or
+        options on.
+        """
+        rta = self.rta if rta is None else rta
+        lab_noise = self.lab_noise if lab_noise is None else lab_noise
+        return policy_env(self.obs, num_envs, env={**self.env_kwargs, **env_overrides}, rta=rta,
+                          sun_angle_obs=self.sun_angle_obs, device=device, seed=seed, lab_noise=lab_noise)
+
+
