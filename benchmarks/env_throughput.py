@@ -22,17 +22,17 @@ from inspection import chief, dynamics
 from inspection.env import InspectionEnv
 
 
-def batched_rate(B: int, obs: str, steps: int) -> float:
+def batched_rate(B: int, obs: str, steps: int, warmup: int = 5) -> float:
     env = InspectionEnv(batch_size=[B], obs=obs, seed=0)
     td = env.reset()
     gen = torch.Generator().manual_seed(0)
-    actions = [torch.rand(B, 3, generator=gen) * 0.2 - 0.1 for _ in range(steps + 5)]
-    for i in range(5):
+    actions = [torch.rand(B, 3, generator=gen) * 0.2 - 0.1 for _ in range(steps + warmup)]
+    for i in range(warmup):
         td["action"] = actions[i]
         _, td = env.step_and_maybe_reset(td)
     start = time.perf_counter()
     for i in range(steps):
-        td["action"] = actions[i + 5]
+        td["action"] = actions[i + warmup]
         _, td = env.step_and_maybe_reset(td)
     return B * steps / (time.perf_counter() - start)
 
@@ -81,14 +81,17 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=50, help="timed steps per batch size")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 4096])
+    parser.add_argument("--warmup", type=int, default=5,
+                        help="steps before timing: 5 times the start of the episodes, where the sensor's eligible sets "
+                             "change most (its cache helps least); a few hundred times the middle of them")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {args.threads} threads, {args.steps} steps per measurement")
+    print(f"torch {torch.__version__}, {args.threads} threads, {args.steps} steps per measurement after {args.warmup}")
     print(f"{'obs':>4} {'B':>6} {'batched env-steps/s':>20} {'numpy loop':>12} {'ratio':>8}")
     for obs in ("none", "all"):
         baseline = numpy_loop_rate(64, obs, 20)
         for B in args.batch_sizes:
-            rate = batched_rate(B, obs, args.steps if B > 1 else 4 * args.steps)
+            rate = batched_rate(B, obs, args.steps if B > 1 else 4 * args.steps, args.warmup)
             print(f"{obs:>4} {B:>6} {rate:>20.3g} {baseline:>12.3g} {rate / baseline:>8.1f}x")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -14,7 +15,6 @@ from inspection import chief, dynamics
 from inspection.rta.cbf import barrier_values
 
 
-OBS_VARIANTS = ("none", "all")
 REWARDS = ("paper", "act3")
 SUN_ANGLE_OBS = ("wrapped", "unwrapped")
 STATE_KEYS = ("position", "velocity", "sun_angle", "inspected", "num_inspected", "cluster_centers", "step_count",
@@ -41,21 +41,51 @@ VELOCITY_SCALE = 0.5  # m/s: "each velocity value is multiplied by 2"
 POINTS_SCALE = 100.0
 
 
+@dataclass(frozen=True)
+class Feature:
+    """One block of the observation vector: the state key it reads, its size and its factor (the factor of
+    ``sun_angle`` depends on ``sun_angle_obs``: 1/π wrapped, 1 unwrapped)."""
+
+    key: str
+    size: int
+    scale: float
+
+
+FEATURES = {
+    "position": Feature("position", 3, 1 / POSITION_SCALE),
+    "velocity": Feature("velocity", 3, 1 / VELOCITY_SCALE),
+    "num_inspected": Feature("num_inspected", 1, 1 / POINTS_SCALE),
+    "sun_angle": Feature("sun_angle", 1, 1 / math.pi),
+    "cluster_direction": Feature("cluster_direction", 3, 1.0),  # needs the k-means sensor
+}
+# The observation variants as data: a variant is the features it concatenates, in order. Adding one is an
+# entry here and a conf/obs/<name>.yaml (variant: <name>); everything else reads sizes and scales from here.
+OBSERVATIONS: dict[str, tuple[str, ...]] = {
+    "none": ("position", "velocity"),
+    "all": ("position", "velocity", "num_inspected", "sun_angle", "cluster_direction"),
+}
+OBS_VARIANTS = OBSERVATIONS  # the allowed names (a live view: a variant added to OBSERVATIONS is allowed too)
+
+
+def observation_features(obs: str) -> tuple[Feature, ...]:
+    _check_choice("obs", obs, OBSERVATIONS)
+    return tuple(FEATURES[name] for name in OBSERVATIONS[obs])
+
+
 def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
-    """Per-entry factors [6 or 11] from the physical observation (m, m/s, count, rad, unit vector) to the
+    """Per-entry factors [n] from the physical observation (m, m/s, count, rad, unit vector) to the
     docs/observations_and_reward.md one: 1/100 for positions, 2 for velocities, 1/100 for n_p, 1/π for a wrapped θ_Sun."""
-    _check_choice("obs", obs, OBS_VARIANTS)
     _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
-    scale = [1 / POSITION_SCALE] * 3 + [1 / VELOCITY_SCALE] * 3
-    if obs == "all":
-        scale += [1 / POINTS_SCALE, 1 / math.pi if sun_angle_obs == "wrapped" else 1.0, 1.0, 1.0, 1.0]
+    scale = []
+    for f in observation_features(obs):
+        factor = 1.0 if (f.key == "sun_angle" and sun_angle_obs == "unwrapped") else f.scale
+        scale += [factor] * f.size
     return torch.tensor(scale, dtype=torch.float64)
 
 
 def observation_size(obs: str) -> int:
-    """Length of the observation vector of variant ``obs``: 6 ("none") or 11 ("all")."""
-    _check_choice("obs", obs, OBS_VARIANTS)
-    return 6 if obs == "none" else 11
+    """Length of the observation vector of variant ``obs`` (6 for "none", 11 for "all")."""
+    return sum(f.size for f in observation_features(obs))
 
 
 class InspectionEnv(EnvBase):
@@ -64,14 +94,14 @@ class InspectionEnv(EnvBase):
     | | |
     |---|---|
     | action | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env; held for ``dt`` s |
-    | observation | ``observation`` [B, 6 or 11] float64, docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
+    | observation | ``observation`` [B, n] float64 (6 for "none", 11 for "all": the features of ``OBSERVATIONS``), docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
     | state keys | ``position`` [B, 3] m, ``velocity`` [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool, ``num_inspected`` [B, 1], ``cluster_direction`` [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1] |
     | per step | ``delta_v`` [B, 1] m/s of this step, ``success``, ``crash``, ``out_of_bounds`` [B, 1] bool, ``episode_delta_v`` and ``episode_reward`` [B, 1] so far |
     | reward | "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (docs/observations_and_reward.md) |
     | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` without ``_reset`` starts exactly at the given state |
     | end | terminated: all 99 inspected (success), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds); truncated: ``max_steps`` steps |
 
-    The k-means cluster sensor runs when ``sensor`` is true (default: only for ``obs="all"``, where the
+    The k-means cluster sensor runs when ``sensor`` is true (default: only for variants that observe ``cluster_direction``, where the
     policy sees it); otherwise ``cluster_direction`` stays zero.
     """
 
@@ -110,7 +140,8 @@ class InspectionEnv(EnvBase):
         self.obs, self.illumination, self.reward_mode = obs, bool(illumination), reward
         self.crash_radius, self.max_distance = float(crash_radius), float(max_distance)
         self.max_steps, self.dt, self.sun_angle_obs = max_steps, float(dt), sun_angle_obs
-        self.sensor = (obs == "all") if sensor is None else bool(sensor)
+        wants_sensor = "cluster_direction" in OBSERVATIONS[obs]
+        self.sensor = wants_sensor if sensor is None else bool(sensor)
         self.points = chief.inspection_points(device=self.device)
         self.observation_scale = observation_scale(obs, sun_angle_obs).to(self.device)
         # act3 reward: the adaptive Δv scale and the episodes finished since its last update.
@@ -356,12 +387,12 @@ class InspectionEnv(EnvBase):
         }
 
     def _observation(self, state: dict) -> torch.Tensor:
-        parts = [state["position"], state["velocity"]]
-        if self.obs == "all":
-            theta = state["sun_angle"]
-            if self.sun_angle_obs == "wrapped":
-                theta = torch.remainder(theta + math.pi, 2 * math.pi) - math.pi
-            parts += [state["num_inspected"].to(torch.float64), theta, state["cluster_direction"]]
+        parts = []
+        for feature in observation_features(self.obs):
+            value = state[feature.key].to(torch.float64)
+            if feature.key == "sun_angle" and self.sun_angle_obs == "wrapped":
+                value = torch.remainder(value + math.pi, 2 * math.pi) - math.pi
+            parts.append(value)
         return torch.cat(parts, dim=-1) * self.observation_scale
 
     def _set_seed(self, seed: int | None) -> None:

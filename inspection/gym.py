@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
 from inspection import chief, dynamics
-from inspection.env import InspectionEnv, observation_scale, observation_size
+from inspection.env import InspectionEnv, observation_features, observation_scale, observation_size
 from inspection.transforms import observation_norm
 
 START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box
@@ -32,11 +32,14 @@ def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUN
         acceleration = math.sqrt(3.0) * dynamics.U_MAX / dynamics.MASS + 3.0 * n**2 * radius
         speed = start_speed + acceleration * duration
         radius = env.max_distance + speed * env.dt + acceleration * env.dt**2
-    high, low = [radius] * 3 + [speed] * 3, [-radius] * 3 + [-speed] * 3
-    if env.obs == "all":  # n_p, θ_Sun (wrapped: [-π, π); unwrapped: θ0 in [0, 2π) growing at n), cluster direction
-        sun = (-math.pi, math.pi) if env.sun_angle_obs == "wrapped" else (0.0, 2.0 * math.pi + n * duration)
-        low += [0.0, sun[0], -1.0, -1.0, -1.0]
-        high += [float(chief.NUM_POINTS), sun[1], 1.0, 1.0, 1.0]
+    # θ_Sun wrapped: [-π, π); unwrapped: θ0 in [0, 2π) growing at n
+    sun = (-math.pi, math.pi) if env.sun_angle_obs == "wrapped" else (0.0, 2.0 * math.pi + n * duration)
+    bounds = {"position": (-radius, radius), "velocity": (-speed, speed), "num_inspected": (0.0, float(chief.NUM_POINTS)),
+              "sun_angle": sun, "cluster_direction": (-1.0, 1.0)}
+    low, high = [], []
+    for feature in observation_features(env.obs):
+        low += [bounds[feature.key][0]] * feature.size
+        high += [bounds[feature.key][1]] * feature.size
     scale = observation_scale(env.obs, env.sun_angle_obs).numpy()
     return (np.asarray(low) * scale).astype(np.float32), (np.asarray(high) * scale).astype(np.float32)
 

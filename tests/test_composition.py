@@ -86,3 +86,29 @@ def test_the_same_option_reaches_the_filter_in_the_lab(tmp_path):
     assert summaries["discrete"]["rta_options"]["discrete_dt"] == 0.2
     assert summaries["discrete"]["delta_v"] != summaries["continuous"]["delta_v"]
     assert summaries["discrete"]["min_distance_m"] >= 10.0 - 1e-6
+
+
+def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path, monkeypatch):
+    """pos_only (the position alone, 3 inputs): an entry in inspection.env.OBSERVATIONS and a conf/obs file
+    (here in a searched folder of the test's own). It trains a few iterations and evaluates."""
+    from inspection import env as env_module
+    from inspection import evaluate, train
+
+    monkeypatch.setitem(env_module.OBSERVATIONS, "pos_only", ("position",))
+    extra = tmp_path / "conf"
+    (extra / "obs").mkdir(parents=True)
+    (extra / "obs" / "pos_only.yaml").write_text("variant: pos_only\nsun_angle_obs: wrapped\n")
+    cfg = composed("train", "+obs=pos_only", f"hydra.searchpath=[file://{extra}]", "ppo=fast", "ppo.num_envs=8",
+                   "ppo.batch_size=512", "ppo.minibatch_size=256", "ppo.epochs=2", "train.total_steps=1024",
+                   "train.eval_episodes=2", "train.progress=false")
+    train.validate(cfg)
+    run = tmp_path / "run"
+    summary = train.train(cfg, run, choices={"obs": "pos_only"})
+    assert summary["eval"]["length"] > 0
+    result = evaluate.evaluate_runs(run, episodes=3, max_steps=30, figures=False, export=False, progress=False)
+    assert {row["obs"] for row in result["rows"]} == {"pos_only"}
+    from inspection.checkpoint import load_policy
+
+    policy = load_policy(run)
+    assert policy.observation_size == 3
+    assert policy.make_env(2, seed=0).reset()["observation"].shape == (2, 3)
