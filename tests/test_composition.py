@@ -112,3 +112,30 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
     policy = load_policy(run)
     assert policy.observation_size == 3
     assert policy.make_env(2, seed=0).reset()["observation"].shape == (2, 3)
+
+
+def test_layers_import_one_way():
+    """dynamics, chief and the filter's core at the bottom; env and transforms above; training, evaluation and
+    the lab on top. Nothing outside inspection/lab imports it; the bottom imports nothing above it."""
+    import ast
+
+    package = REPO / "inspection"
+
+    def imports(path: Path) -> set[str]:
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module)
+                names |= {f"{node.module}.{a.name}" for a in node.names}
+            elif isinstance(node, ast.Import):
+                names |= {a.name for a in node.names}
+        return {n for n in names if n.startswith("inspection")}
+
+    above = ("inspection.env", "inspection.factory", "inspection.train", "inspection.evaluate", "inspection.lab",
+             "inspection.networks", "inspection.checkpoint", "inspection.rollout", "inspection.transforms")
+    for path in package.rglob("*.py"):
+        found = imports(path)
+        if "lab" not in path.relative_to(package).parts:
+            assert not any(n.startswith("inspection.lab") for n in found), (path, found)
+        if path.name in ("dynamics.py", "chief.py") or path.parent.name == "rta" and path.name in ("cbf.py", "qp.py", "filter.py"):
+            assert not any(n.startswith(above) for n in found), (path, found)
