@@ -221,6 +221,25 @@ def select_candidate(
     return u, feasible, active
 
 
+def _single_row_optimum(G, b, u_des, lower, upper, tol):
+    """For each state, a feasible projection of u_des onto one general row it violates, if there is one
+    (KKT with that row alone active, multiplier r_i / |a_i|^2 > 0: then it is the optimum).
+
+    Returns u [n, 3], active [n, 3] (the row id, then -1 pad) and found [n] bool.
+    """
+    gram = _dot(G, G)  # [n, M]
+    r = (G @ u_des[:, :, None])[..., 0] - b  # [n, M], > 0: violated at u_des
+    usable = (r > 0) & (gram > SINGULAR_TOL**2)
+    lam = r / torch.where(usable, gram, torch.ones_like(gram))
+    U = u_des[:, None, :] - lam[..., None] * G  # [n, M, 3]
+    ok = usable & candidates_feasible(U, G, b, lower, upper, tol)
+    found = ok.any(-1)
+    row = ok.to(torch.int8).argmax(-1)  # the first usable row
+    u = torch.gather(U, 1, row[:, None, None].expand(-1, 1, 3))[:, 0]
+    active = torch.stack([row, torch.full_like(row, -1), torch.full_like(row, -1)], -1)
+    return u, active, found
+
+
 def _row_and_box_optimum(G, b, u_des, lower, upper, tol):
     """The QP with one general row and the box, for each general row: a fast path and an infeasibility test.
 
@@ -290,8 +309,9 @@ def solve_qp_exact(
     """Exact batched solve of  min ||u - u_des||^2  s.t.  G u <= b,  lower <= u <= upper.
 
     States where clip(u_des, lower, upper) already satisfies every general row (most states, away from the
-    constraints) are answered by that clip, which is then the exact optimum; states where the optimum with
-    one violated row and the box satisfies the other rows are answered by it (also exact); states where one
+    constraints) are answered by that clip, which is then the exact optimum; states where the projection onto
+    one violated row is feasible, or else the optimum with one violated row and the box satisfies the other
+    rows, are answered by it (also exact); states where one
     row alone has no point in the box are infeasible at once; only the others go through the enumeration
     (``select``, which may be a compiled ``select_candidate``).
 
@@ -315,15 +335,25 @@ def solve_qp_exact(
         idx = None
         if not bool(clip_ok.all()):
             idx = (~clip_ok).nonzero()[:, 0]
-            # Second fast path and a cheap infeasibility test: one violated row with the box, solved exactly
-            # (``_row_and_box_optimum``); its answer is the optimum where it satisfies the other rows too.
-            u_1, a_1, one, empty = _row_and_box_optimum(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], tol[idx])
+            # Second fast path: the projection onto one violated row, where it lies in the box and satisfies
+            # the other rows (the cheapest exact answer near one boundary).
+            u_1, a_1, one = _single_row_optimum(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], tol[idx])
             if bool(one.any()):
                 hit = idx[one]
                 u_fast = u_fast.index_put((hit,), u_1[one])
                 feasible = feasible.index_put((hit,), torch.ones_like(hit, dtype=torch.bool))
                 active = active.index_put((hit,), a_1[one])
-            idx = idx[~one & ~empty]  # the certainly infeasible stay flagged (feasible False), not enumerated
+                idx = idx[~one]
+            # Third fast path and a cheap infeasibility test: one violated row with the box, solved exactly
+            # (``_row_and_box_optimum``); its answer is the optimum where it satisfies the other rows too.
+            if idx.numel():
+                u_1, a_1, one, empty = _row_and_box_optimum(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], tol[idx])
+                if bool(one.any()):
+                    hit = idx[one]
+                    u_fast = u_fast.index_put((hit,), u_1[one])
+                    feasible = feasible.index_put((hit,), torch.ones_like(hit, dtype=torch.bool))
+                    active = active.index_put((hit,), a_1[one])
+                idx = idx[~one & ~empty]  # the certainly infeasible stay flagged (feasible False), not enumerated
         # the enumeration in chunks: its [n, 72, 3] candidates would take GBs for a million states at once
         for part in () if idx is None else idx.split(ENUMERATION_CHUNK):
             u_s, f_s, a_s = select(Gd[part], bd[part], ud[part], lo[part], hi[part], exclusive_pairs)
