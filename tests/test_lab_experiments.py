@@ -242,3 +242,36 @@ def test_lab_noise_transform_composes_and_matches_the_emulated_closed_loop():
     assert 0.6 < float(noise_p) / lab_p < 1.6, (float(noise_p), lab_p)
     assert 0.6 < float(noise_v) / lab_v < 1.6, (float(noise_v), lab_v)
     assert noise_v / 0.5 > noise_p / 100  # in the policy's units the velocity is the noisier input
+
+
+# Experiments 2 and 3 as the hand-written loop gave them (seed 0), measured with that loop before the lab became
+# the env + LabLoop + SafetyFilter composition: (points, ΔV m/s, min distance m, RTA interventions)
+HAND_WRITTEN_LOOP = {
+    300.0: {"2-open": (38, 0.811648479523213, 10.198562030151992, 1500),
+            "3-open": (64, 0.7053469215950442, 15.05183627690418, 821)},
+    600.0: {"2-open": (38, 0.8222870202324717, 10.000469358580974, 3000),
+            "2-closed": (38, 27.06963622829232, 9.654495674563318, 2712),
+            "3-open": (74, 1.7354887145780578, 15.05183627690418, 950),
+            "3-closed": (38, 6.096205631315588, 14.848121390812377, 690)},
+}
+
+
+def _composed_lab_matches(duration: float) -> None:
+    for name, expected in HAND_WRITTEN_LOOP[duration].items():
+        exp, loop = name.split("-")
+        experiment = experiment_config(int(exp))
+        controller = (emulator.lqr_controller() if experiment["controller"] == "lqr"
+                      else emulator.nnc_controller(checkpoint.load_policy(ROOT / "policies" / f"{experiment['policy']}.pt")))
+        s = emulator.summarize(emulator.run(experiment, controller, loop, duration=duration, seed=0))
+        assert (s["points_inspected"], s["delta_v"], s["min_distance_m"], s["rta_interventions"]) == expected, name
+
+
+def test_the_composed_lab_reproduces_the_hand_written_loop(one_thread):
+    """Open loop, 300 space s: bit for bit the numbers of the loop the composition replaced."""
+    _composed_lab_matches(300.0)
+
+
+@pytest.mark.slow
+def test_the_composed_lab_reproduces_the_hand_written_loop_in_both_loops(one_thread):
+    """600 space s, open and closed loop (the closed loop draws its noise in the same order): bit for bit."""
+    _composed_lab_matches(600.0)

@@ -1,17 +1,15 @@
 """The 50 Hz lab loop of docs/lab.md, open and closed loop, recorded tick by tick.
 
-Each tick k (lab time k/50 s, space time k·S_t/50 s):
-1. motion capture measures the quadrotor: sensed lab state -> space frame (``LabScale.state_to_space``);
-2. the controller (NNC or LQR) and, if on, the RTA see the simulated deputy's state (open loop) or that
-   sensed state (closed loop); in closed loop the NNC's other inputs (n_p, θ_Sun, cluster direction)
-   stay the simulation's, which is where the inspection is computed (the paper records points and
-   ΔV "based on the simulated position and control");
-3. the simulated deputy integrates the (filtered, clipped) thrust over S_t/50 s: an ``InspectionEnv``
-   with dt = S_t/50 does it, with ``inspection.dynamics.step``, the Sun, the points (illumination per
-   experiment) and the cluster sensor;
-4. the quadrotor's position loop takes the scaled new deputy state as its setpoint (position, velocity,
-   and the CW acceleration of the applied thrust as feedforward), the lab RTA filters its command and
-   the quadrotor flies 1/50 s.
+The lab is the one composition (``inspection.factory.make_env``): the ``InspectionEnv`` at the lab tick
+(dt = S_t/50 s: the dynamics, the Sun, the points with the experiment's illumination, the cluster sensor),
+then ``LabLoop`` (``inspection/lab/loop.py``: the quadrotor tracking the scaled deputy, the lab RTA, the motion
+capture), then, if the experiment runs one, the ``SafetyFilter`` on the state of its loop. Each tick k (lab
+time k/50 s, space time k·S_t/50 s):
+1. the controller (NNC or LQR) sees the simulated deputy's state (open loop) or the motion-capture state
+   in the space frame (closed loop, ``measured_*``; the NNC's observation then carries it too, while n_p,
+   θ_Sun and the cluster direction stay the simulation's, where the paper records points and ΔV);
+2. the filter, on that same state, and the env step with the (filtered, clipped) thrust;
+3. ``LabLoop`` flies the quadrotor toward the new scaled deputy state and measures it for tick k + 1.
 
 Everything is written into arrays (``RECORD_KEYS``) and saved with ``np.savez`` every ``save_every``
 ticks through a temporary file and ``os.replace``, and once more at the end or on an exception or
@@ -36,11 +34,12 @@ import torch
 from tensordict import TensorDict
 
 from inspection import dynamics
-from inspection.env import InspectionEnv
+from inspection.factory import SAFETY_FILTER_TARGET, make_env
 from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
-from inspection.lab.lab_rta import LabRTA, LabRTAParams
-from inspection.lab.mocap import MocapParams, MotionCapture
+from inspection.lab.lab_rta import LabRTAParams
+from inspection.lab.loop import LabLoop
+from inspection.lab.mocap import MocapParams
 from inspection.rollout import paper_reward
 
 LOOPS = ("open", "closed")
@@ -158,24 +157,23 @@ def run(
     ticks = max(1, int(round(duration / scale.space_dt)))
     generator = torch.Generator().manual_seed(int(seed))
 
-    env = InspectionEnv(batch_size=1, obs=experiment["obs"], illumination=bool(experiment["illumination"]),
-                        dt=scale.space_dt, max_steps=ticks + 1, sun_angle_obs=sun_angle_obs, seed=int(seed))
-    state_scale = env.observation_scale[:6]
+    # The lab is the env at the lab tick plus what the lab adds (inspection.lab.loop.LabLoop), then, if the
+    # experiment runs one, the safety filter on the state of its loop: the simulated one (open) or the
+    # motion-capture one (closed).
+    closed = loop == "closed"
+    transforms = [LabLoop(scale, lab, generator, obs=experiment["obs"], closed=closed)]
+    if experiment["rta"]:
+        prefix = "measured_" if closed else ""
+        transforms.append({"_target_": SAFETY_FILTER_TARGET, "position_key": f"{prefix}position",
+                           "velocity_key": f"{prefix}velocity", **dict(rta_options or {})})
+    env = make_env(experiment["obs"], 1, env={"illumination": bool(experiment["illumination"]), "dt": scale.space_dt,
+                                              "max_steps": ticks + 1},
+                   transforms=transforms, sun_angle_obs=sun_angle_obs, seed=int(seed))
     x0 = torch.tensor([experiment["initial_state"]], dtype=F64)
     td = env.reset(TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:],
                                "sun_angle": torch.tensor([[float(experiment["sun_angle"])]], dtype=F64)},
                               batch_size=[1]), set_state=True)
-    rta = None
-    if experiment["rta"]:
-        from inspection.rta import InspectionRTA
-
-        rta = InspectionRTA(**dict(rta_options or {}))
-    A, B = dynamics.cw_matrices()
-    lab_rta = LabRTA(lab.lab_rta)
-    start = scale.state_to_lab(x0)
-    vehicle = quadrotor.hover(start[:, :3], start[:, 3:])
-    mocap = MotionCapture(lab.mocap, scale.lab_dt, generator)
-    mocap.reset(vehicle.position, vehicle.velocity)
+    seen_keys = ("measured_position", "measured_velocity") if closed else ("position", "velocity")
 
     arrays = {k: np.zeros((ticks, *shape), dtype=dtype) for k, (shape, dtype) in RECORD_KEYS.items()}
     meta = {"experiment": int(experiment["id"]), "loop": loop, "position_scale": scale.position_scale,
@@ -190,51 +188,32 @@ def run(
     try:
         for k in range(ticks):
             simulated = torch.cat([td["position"], td["velocity"]], -1)
-            sun_angle = float(td["sun_angle"][0, 0])
-            sensed_position, sensed_velocity = mocap.measure(vehicle.position, vehicle.velocity)
-            sensed_lab = torch.cat([sensed_position, sensed_velocity], -1)
-            sensed = scale.state_to_space(sensed_lab)
-
-            seen = simulated if loop == "open" else sensed
-            # The env's observation is docs/observations_and_reward.md-scaled; the controller sees the state of its loop likewise.
-            observation = torch.cat([seen * state_scale, td["observation"][:, 6:]], -1)
-            u_desired = controller(seen, observation)
-            if rta is not None:
-                filtered = rta(seen, u_desired)
-                thrust, h = filtered["action"], filtered["h"]
-                intervened, infeasible = bool(filtered["intervened"][0]), bool(filtered["infeasible"][0])
+            seen = torch.cat([td[key] for key in seen_keys], -1)
+            u_desired = controller(seen, td["observation"])
+            # with a filter the command goes in as it is (float64) and comes out in the env's dtype; without,
+            # it goes to the env in the env's action dtype
+            td["action"] = u_desired if experiment["rta"] else u_desired.to(torch.float32)
+            nxt = env.step(td)["next"]
+            if experiment["rta"]:
+                thrust = nxt["action_applied"].to(torch.float32).to(F64)  # what the deputy received
+                h, intervened, infeasible = nxt["h"], bool(nxt["rta_intervened"][0, 0]), bool(nxt["rta_infeasible"][0, 0])
             else:
-                thrust, h, intervened, infeasible = u_desired, torch.full((1, 6), math.nan, dtype=F64), False, False
-            thrust = dynamics.clip_thrust(thrust)
-
-            td["action"] = thrust.to(torch.float32)  # the env's action spec; it casts back to float64
-            td = env.step(td)["next"]
-            thrust = thrust.to(torch.float32).to(F64)  # what the deputy received
-
-            nxt = torch.cat([td["position"], td["velocity"]], -1)
-            reference = scale.state_to_lab(nxt)
-            reference_acceleration = scale.acceleration_to_lab((nxt @ A.T + thrust @ B.T)[:, 3:])
-            if lab.feedback == "measured":
-                fb_position, fb_velocity = sensed_position, sensed_velocity
-            else:
-                fb_position, fb_velocity = vehicle.position, vehicle.velocity
-            command = quadrotor.tracking_acceleration(fb_position, fb_velocity, reference[:, :3], reference[:, 3:],
-                                                      reference_acceleration, lab.quadrotor)
-            safe = lab_rta(fb_position, fb_velocity, command)
-            true_lab = torch.cat([vehicle.position, vehicle.velocity], -1)
-            vehicle = quadrotor.step(vehicle, safe["acceleration"], scale.lab_dt, lab.quadrotor, generator)
-
+                thrust = dynamics.clip_thrust(td["action"].to(F64))
+                h, intervened, infeasible = torch.full((1, 6), math.nan, dtype=F64), False, False
             row = {
                 "time_space": k * scale.space_dt, "time_lab": k * scale.lab_dt,
-                "simulated_state": simulated[0], "sensed_state": sensed[0], "sensed_lab": sensed_lab[0],
-                "quadrotor_lab": true_lab[0], "reference_lab": reference[0],
-                "sun_angle": sun_angle,
+                "simulated_state": simulated[0], "sensed_state": torch.cat([td["measured_position"], td["measured_velocity"]], -1)[0],
+                "sensed_lab": td["sensed_lab"][0], "quadrotor_lab": td["quadrotor_lab"][0],
+                "reference_lab": nxt["lab_reference"][0], "sun_angle": float(td["sun_angle"][0, 0]),
                 "thrust_desired": u_desired[0], "thrust": thrust[0],
-                "delta_v": float(td["episode_delta_v"][0, 0]), "num_inspected": int(td["num_inspected"][0, 0]),
+                "delta_v": float(nxt["episode_delta_v"][0, 0]), "num_inspected": int(nxt["num_inspected"][0, 0]),
                 "rta_intervened": intervened, "rta_infeasible": infeasible, "h": h[0],
-                "lab_acceleration_desired": command[0], "lab_acceleration": safe["acceleration"][0],
-                "lab_rta_intervened": bool(safe["intervened"][0]), "lab_rta_infeasible": bool(safe["infeasible"][0]),
+                "lab_acceleration_desired": nxt["lab_acceleration_desired"][0],
+                "lab_acceleration": nxt["lab_acceleration"][0],
+                "lab_rta_intervened": bool(nxt["lab_rta_intervened"][0, 0]),
+                "lab_rta_infeasible": bool(nxt["lab_rta_infeasible"][0, 0]),
             }
+            td = nxt
             for key, value in row.items():
                 arrays[key][k] = value.detach().numpy() if isinstance(value, torch.Tensor) else value
             done = k + 1

@@ -56,6 +56,7 @@ class SafetyFilter(Transform):
             raise ValueError(f"pass either rta or rta keyword arguments, got both (kwargs {sorted(rta_kwargs)})")
         self.rta = rta if rta is not None else InspectionRTA(**rta_kwargs)
         self.position_key, self.velocity_key, self.action_key = position_key, velocity_key, action_key
+        self._dtype = None  # the base env's action dtype, looked up once
 
     def _state(self, tensordict: TensorDictBase) -> torch.Tensor:
         parts = []
@@ -76,13 +77,24 @@ class SafetyFilter(Transform):
         u_des = action.to(torch.float64)
         out = self.rta(state.reshape(-1, 6), u_des.reshape(-1, 3))
         applied = out["action"].reshape(*batch, 3)
-        tensordict.set(self.action_key, applied.to(action.dtype))
+        # the base env gets its action spec's dtype (float32 here), whatever the policy wrote: a float64
+        # command (the lab's controllers) is filtered in float64 and rounded once, as the env would round it
+        tensordict.set(self.action_key, applied.to(self._action_dtype(action)))
         tensordict.set("action_desired", u_des)
         tensordict.set("action_applied", applied)
         tensordict.set("rta_intervened", out["intervened"].reshape(*batch, 1))
         tensordict.set("rta_infeasible", out["infeasible"].reshape(*batch, 1))
         tensordict.set("h", out["h"].reshape(*batch, len(self.rta.cbfs)))
         return tensordict
+
+    def _action_dtype(self, action: torch.Tensor) -> torch.dtype:
+        if self._dtype is None:
+            parent = self.parent
+            try:
+                self._dtype = parent.full_action_spec[self.action_key].dtype if parent is not None else action.dtype
+            except (KeyError, AttributeError):
+                self._dtype = action.dtype
+        return self._dtype
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         # ``tensordict`` is the copy _inv_call wrote into (see the module doc)

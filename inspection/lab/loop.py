@@ -1,0 +1,125 @@
+"""``LabLoop``: what the lab adds to the env at the lab tick, as a torchrl transform (docs/lab.md).
+
+The lab is the same ``InspectionEnv`` at dt = S_t / 50 s with, per step, the quadrotor and the motion capture
+around it. This transform owns them (their state lives here, between steps) and, at each step:
+
+1. takes the step's applied thrust (the base env's action, after the safety filter) and the new simulated
+   deputy state, scales them to the lab (``LabScale``): the quadrotor's setpoint (position, velocity and the
+   CW acceleration of that thrust as feedforward);
+2. runs the quadrotor's position loop on the feedback of ``lab.feedback`` (its onboard state, or the last
+   measurement), the lab RTA on its command, and flies the quadrotor one lab tick;
+3. measures it with the motion capture and writes, for the next tick, ``measured_position`` /
+   ``measured_velocity`` [B, 3] (space m, m/s), ``sensed_lab`` and ``quadrotor_lab`` [B, 6] (lab m, m/s);
+   and the transition's ``lab_reference`` [B, 6], ``lab_acceleration_desired``, ``lab_acceleration`` [B, 3]
+   (lab m/s²), ``lab_rta_intervened``, ``lab_rta_infeasible`` [B, 1].
+
+In the closed loop (``closed=True``) it also puts the measured state, scaled as the env scales its own, into
+the observation's position and velocity entries, so a policy and a ``SafetyFilter`` pointed at the measured
+keys see what the lab would feed them. Put it before the filter in the ``Compose``. At reset the quadrotor
+hovers at the scaled start state and is measured once.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Binary, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from inspection import dynamics
+from inspection.env import observation_features
+from inspection.lab import quadrotor
+from inspection.lab.frames import LabScale
+from inspection.lab.lab_rta import LabRTA
+from inspection.lab.mocap import MotionCapture
+
+F64 = torch.float64
+STATE_KEYS = ("measured_position", "measured_velocity", "sensed_lab", "quadrotor_lab")
+TRANSITION_KEYS = ("lab_reference", "lab_acceleration_desired", "lab_acceleration", "lab_rta_intervened",
+                   "lab_rta_infeasible")
+
+
+class LabLoop(Transform):
+    """The quadrotor, the lab RTA and the motion capture around an env at the lab tick (module doc).
+
+    Args:
+        scale: the experiment's ``LabScale`` (S_p, S_t, the lab origin and rate).
+        lab: the ``emulator.LabSetup`` (quadrotor, lab RTA, motion capture, feedback).
+        generator: the random stream of the motion capture and the gusts.
+        obs: the env's observation variant (where its position and velocity entries are).
+        closed: write the measured state into the observation (the closed loop).
+    """
+
+    def __init__(self, scale: LabScale, lab, generator: torch.Generator, obs: str = "none", closed: bool = False):
+        super().__init__(in_keys=[], out_keys=list(STATE_KEYS + TRANSITION_KEYS))
+        self.scale, self.lab, self.generator, self.closed = scale, lab, generator, bool(closed)
+        self.lab_rta = LabRTA(lab.lab_rta)
+        self.mocap = MotionCapture(lab.mocap, scale.lab_dt, generator)
+        self.A, self.B = dynamics.cw_matrices()
+        # the observation's entries of the position and velocity features, and their factors
+        self._entries, start = {}, 0
+        for feature in observation_features(obs):
+            self._entries[feature.key] = (slice(start, start + feature.size), feature.scale)
+            start += feature.size
+        self.vehicle = None
+        self._sensed = None
+
+    def _measure(self, out: TensorDictBase) -> TensorDictBase:
+        position, velocity = self.mocap.measure(self.vehicle.position, self.vehicle.velocity)
+        self._sensed = (position, velocity)
+        sensed_lab = torch.cat([position, velocity], -1)
+        sensed = self.scale.state_to_space(sensed_lab)
+        out.set("measured_position", sensed[:, :3])
+        out.set("measured_velocity", sensed[:, 3:])
+        out.set("sensed_lab", sensed_lab)
+        out.set("quadrotor_lab", torch.cat([self.vehicle.position, self.vehicle.velocity], -1))
+        if self.closed:
+            observation = out["observation"].clone()
+            for key, value in (("position", sensed[:, :3]), ("velocity", sensed[:, 3:])):
+                if key in self._entries:
+                    entries, factor = self._entries[key]
+                    observation[:, entries] = (value * factor).to(observation.dtype)
+            out.set("observation", observation)
+        return out
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        start = self.scale.state_to_lab(torch.cat([tensordict_reset["position"], tensordict_reset["velocity"]], -1))
+        self.vehicle = quadrotor.hover(start[:, :3], start[:, 3:])
+        self.mocap.reset(self.vehicle.position, self.vehicle.velocity)
+        B = tensordict_reset.batch_size
+        for key, size in (("lab_reference", 6), ("lab_acceleration_desired", 3), ("lab_acceleration", 3)):
+            tensordict_reset.set(key, torch.zeros(*B, size, dtype=F64))
+        for key in ("lab_rta_intervened", "lab_rta_infeasible"):
+            tensordict_reset.set(key, torch.zeros(*B, 1, dtype=torch.bool))
+        return self._measure(tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # what the deputy received: the base env's action (after any filter), clipped as the env clips it
+        thrust = dynamics.clip_thrust(tensordict["action"].to(F64))
+        nxt = torch.cat([next_tensordict["position"], next_tensordict["velocity"]], -1)
+        reference = self.scale.state_to_lab(nxt)
+        reference_acceleration = self.scale.acceleration_to_lab((nxt @ self.A.T + thrust @ self.B.T)[:, 3:])
+        if self.lab.feedback == "measured":
+            position, velocity = self._sensed
+        else:
+            position, velocity = self.vehicle.position, self.vehicle.velocity
+        command = quadrotor.tracking_acceleration(position, velocity, reference[:, :3], reference[:, 3:],
+                                                  reference_acceleration, self.lab.quadrotor)
+        safe = self.lab_rta(position, velocity, command)
+        self.vehicle = quadrotor.step(self.vehicle, safe["acceleration"], self.scale.lab_dt, self.lab.quadrotor,
+                                      self.generator)
+        next_tensordict.set("lab_reference", reference)
+        next_tensordict.set("lab_acceleration_desired", command)
+        next_tensordict.set("lab_acceleration", safe["acceleration"])
+        next_tensordict.set("lab_rta_intervened", safe["intervened"].reshape(-1, 1))
+        next_tensordict.set("lab_rta_infeasible", safe["infeasible"].reshape(-1, 1))
+        return self._measure(next_tensordict)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        B, dev = observation_spec.shape, observation_spec.device
+        for key, size in (("measured_position", 3), ("measured_velocity", 3), ("sensed_lab", 6), ("quadrotor_lab", 6),
+                          ("lab_reference", 6), ("lab_acceleration_desired", 3), ("lab_acceleration", 3)):
+            observation_spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
+        for key in ("lab_rta_intervened", "lab_rta_infeasible"):
+            observation_spec[key] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
+        return observation_spec
