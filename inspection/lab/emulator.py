@@ -40,6 +40,7 @@ from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTAParams
 from inspection.lab.loop import LabLoop
 from inspection.lab.mocap import MocapParams
+from inspection.rta.transform import SafetyFilter
 from inspection.rollout import paper_reward
 
 LOOPS = ("open", "closed")
@@ -63,7 +64,7 @@ RECORD_KEYS = {
     "num_inspected": ((), np.int64),  # after the tick
     "rta_intervened": ((), np.bool_),
     "rta_infeasible": ((), np.bool_),
-    "h": ((6,), np.float64),  # the six CBFs at the state the RTA saw (NaN with the RTA off)
+    "h": ((6,), np.float64),  # the filter's K constraints at the state it saw (K = 6 for the paper's; NaN without)
     "lab_acceleration_desired": ((3,), np.float64),  # position loop output, lab m/s^2
     "lab_acceleration": ((3,), np.float64),  # after the lab RTA, lab m/s^2
     "lab_rta_intervened": ((), np.bool_),
@@ -175,7 +176,10 @@ def run(
                               batch_size=[1]), set_state=True)
     seen_keys = ("measured_position", "measured_velocity") if closed else ("position", "velocity")
 
-    arrays = {k: np.zeros((ticks, *shape), dtype=dtype) for k, (shape, dtype) in RECORD_KEYS.items()}
+    filters = [t for t in env.transform if isinstance(t, SafetyFilter)]
+    constraints = len(filters[0].rta.cbfs) if filters else RECORD_KEYS["h"][0][0]
+    shapes = {**RECORD_KEYS, "h": ((constraints,), np.float64)}
+    arrays = {k: np.zeros((ticks, *shape), dtype=dtype) for k, (shape, dtype) in shapes.items()}
     meta = {"experiment": int(experiment["id"]), "loop": loop, "position_scale": scale.position_scale,
             "time_scale": scale.time_scale, "duration": float(duration), "seed": int(seed),
             "origin": np.asarray(lab.origin), "walls_lower": np.asarray(lab.lab_rta.lower),
@@ -199,7 +203,7 @@ def run(
                 h, intervened, infeasible = nxt["h"], bool(nxt["rta_intervened"][0, 0]), bool(nxt["rta_infeasible"][0, 0])
             else:
                 thrust = dynamics.clip_thrust(td["action"].to(F64))
-                h, intervened, infeasible = torch.full((1, 6), math.nan, dtype=F64), False, False
+                h, intervened, infeasible = torch.full((1, constraints), math.nan, dtype=F64), False, False
             row = {
                 "time_space": k * scale.space_dt, "time_lab": k * scale.lab_dt,
                 "simulated_state": simulated[0], "sensed_state": torch.cat([td["measured_position"], td["measured_velocity"]], -1)[0],
