@@ -123,9 +123,18 @@ class InspectionEnv(EnvBase):
         device: torch.device | str | None = None,
         seed: int | None = None,
     ):
-        batch_size = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
-        if len(batch_size) != 1 or not batch_size[0] >= 1:
-            raise ValueError(f"batch_size must be [B] with B >= 1, got {list(batch_size)}")
+        given = batch_size
+        if isinstance(batch_size, int) and not isinstance(batch_size, bool):
+            batch_size = [batch_size]
+        if (
+            not isinstance(batch_size, (list, tuple, torch.Size))
+            or len(batch_size) != 1
+            or isinstance(batch_size[0], bool)
+            or not isinstance(batch_size[0], int)
+            or batch_size[0] < 1
+        ):
+            raise ValueError(f"batch_size must be an integer B >= 1 or [B], got {given!r}")
+        batch_size = torch.Size(batch_size)
         _check_choice("obs", obs, OBS_VARIANTS)
         _check_choice("reward", reward, REWARDS)
         _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)

@@ -310,3 +310,9 @@ def test_sensor_cache_matches_a_full_recompute_on_long_rollouts():
         skipped += int((td["cluster_settled"][:, 0] & (td["cluster_eligible"] == eligible).all(-1)).sum())
         td = td_next
     assert skipped > 0.4 * 600 * B
+
+
+@pytest.mark.parametrize("batch_size", [2.5, True, [0], "4", [2, 3]])
+def test_bad_batch_sizes_are_clear_errors(batch_size):
+    with pytest.raises(ValueError, match=r"batch_size must be an integer B >= 1 or \[B\], got"):
+        InspectionEnv(batch_size=batch_size)

@@ -25,6 +25,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import runs
+from inspection.env import OBSERVATIONS
 from inspection.factory import rta_options as filter_options
 from inspection.lab import emulator, figures
 
@@ -94,8 +95,8 @@ def check_experiment(cfg: DictConfig) -> None:
     e = cfg.experiment
     if e.get("id") not in (1, 2, 3, 4, 5, 6):
         raise ValueError(f"experiment.id must be one of [1, 2, 3, 4, 5, 6], got {e.get('id')!r}")
-    if e.obs not in ("none", "all"):
-        raise ValueError(f"experiment.obs must be one of ['none', 'all'], got {e.obs!r}")
+    if e.obs not in OBSERVATIONS:
+        raise ValueError(f"experiment.obs must be one of {list(OBSERVATIONS)}, got {e.obs!r}")
     for key in ("position_scale", "time_scale"):
         value = e[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):

@@ -17,7 +17,7 @@ env's velocities are a few tenths of m/s: the paper's "much noisier" relative sp
 
 The transform reads the true ``position`` and ``velocity`` [B, 3] (space m, m/s), writes
 ``measured_position`` and ``measured_velocity`` [B, 3] (float64, declared in the observation spec) and,
-unless ``observation_key`` is None, puts them, docs/observations_and_reward.md-scaled, into the first six entries of the
+unless ``observation_key`` is None, puts them, docs/observations_and_reward.md-scaled, into the position and velocity entries of the
 ``observation``: put it *before* the float32 cast (``observation_norm``) in the ``Compose``, and point ``SafetyFilter``'s state keys at
 the measured ones to filter on what the lab would see. The env's own ``position``/``velocity`` are untouched,
 so the dynamics, the points and the metrics stay those of the true state.
@@ -32,7 +32,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from inspection.env import POSITION_SCALE, VELOCITY_SCALE
+from inspection.env import OBSERVATIONS, observation_features
 from inspection.lab.frames import LAB_RATE_HZ, LabScale
 from inspection.lab.mocap import MocapParams
 
@@ -70,6 +70,14 @@ class LabNoise(Transform):
         self.tracking_position_std = float(tracking_position_std)
         self.tracking_velocity_std = float(tracking_velocity_std)
         self.observation_key = observation_key
+        # per observation size, the entries of the position and velocity features (the variants' layouts)
+        self._entries = {}
+        for variant in OBSERVATIONS:
+            layout, start = {}, 0
+            for feature in observation_features(variant):
+                layout[feature.key] = (slice(start, start + feature.size), feature.scale)
+                start += feature.size
+            self._entries.setdefault(start, layout)
         self.generator = torch.Generator()
         self.generator.manual_seed(torch.seed() % 2**63 if seed is None else int(seed))
 
@@ -94,10 +102,13 @@ class LabNoise(Transform):
         next_tensordict.set("measured_position", position)
         next_tensordict.set("measured_velocity", velocity)
         if self.observation_key is not None:
-            # The env's observation is docs/observations_and_reward.md-scaled: scale the measured state the same way.
+            # The env's observation is docs/observations_and_reward.md-scaled: scale the measured state the same
+            # way, into the entries of the position and velocity features (their place in the variant's layout)
             observation = next_tensordict[self.observation_key].clone()
-            observation[..., :3] = (position / POSITION_SCALE).to(observation.dtype)
-            observation[..., 3:6] = (velocity / VELOCITY_SCALE).to(observation.dtype)
+            for key, value in (("position", position), ("velocity", velocity)):
+                if key in self._entries.get(observation.shape[-1], {}):
+                    entries, factor = self._entries[observation.shape[-1]][key]
+                    observation[..., entries] = (value * factor).to(observation.dtype)
             next_tensordict.set(self.observation_key, observation)
         return next_tensordict
 
