@@ -117,7 +117,7 @@ def kmeans(
     where they were, or there is nothing to cluster). Envs with no eligible point keep zeros.
     Iterates only on envs whose assignment still changes, at most ``max_iterations`` times.
     """
-    num_envs, slots = centers.shape[0], centers.shape[1]
+    slots = centers.shape[1]
     count = eligible.sum(-1, keepdim=True)
     k = torch.div(count + 9, 10, rounding_mode="floor")  # [B, 1]; 0 when nothing is eligible
     active = torch.arange(slots, device=points.device) < k  # [B, K]

@@ -265,7 +265,6 @@ def _row_and_box_optimum(G, b, u_des, lower, upper, tol):
     knots = torch.cat([torch.zeros_like(crossings[..., :1]), crossings], -1).sort(-1).values  # [n, M, 7]
     u_at = torch.minimum(torch.maximum(ud[:, :, None, :] - knots[..., None] * G[:, :, None, :], lo[:, :, None, :]), hi[:, :, None, :])
     phi = (u_at * G[:, :, None, :]).sum(-1) - b[..., None]  # [n, M, 7], non-increasing along the knots
-    row_tol = tol[..., None]
     infeasible = dead | (phi[..., -1] > tol).any(-1)
     below = phi <= 0
     first = below.to(torch.int8).argmax(-1)  # [n, M]: first knot with phi <= 0 (0 if the row holds at u_des)
