@@ -72,6 +72,15 @@ def observation_features(obs: str) -> tuple[Feature, ...]:
     return tuple(FEATURES[name] for name in OBSERVATIONS[obs])
 
 
+def observation_entries(obs: str) -> dict[str, tuple[slice, float]]:
+    """Where each feature of variant ``obs`` sits in its observation vector, and its factor: {key: (slice, scale)}."""
+    entries, start = {}, 0
+    for feature in observation_features(obs):
+        entries[feature.key] = (slice(start, start + feature.size), feature.scale)
+        start += feature.size
+    return entries
+
+
 def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
     """Per-entry factors [n] from the physical observation (m, m/s, count, rad, unit vector) to the
     docs/observations_and_reward.md one: 1/100 for positions, 2 for velocities, 1/100 for n_p, 1/π for a wrapped θ_Sun."""

@@ -27,7 +27,7 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from inspection import dynamics
-from inspection.env import observation_features
+from inspection.env import observation_entries
 from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA
@@ -56,11 +56,7 @@ class LabLoop(Transform):
         self.lab_rta = LabRTA(lab.lab_rta)
         self.mocap = MotionCapture(lab.mocap, scale.lab_dt, generator)
         self.A, self.B = dynamics.cw_matrices()
-        # the observation's entries of the position and velocity features, and their factors
-        self._entries, start = {}, 0
-        for feature in observation_features(obs):
-            self._entries[feature.key] = (slice(start, start + feature.size), feature.scale)
-            start += feature.size
+        self._entries = observation_entries(obs)  # where the position and velocity sit in the observation
         self.vehicle = None
         self._sensed = None
 

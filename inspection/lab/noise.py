@@ -32,7 +32,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from inspection.env import OBSERVATIONS, observation_features
+from inspection.env import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab.frames import LAB_RATE_HZ, LabScale
 from inspection.lab.mocap import MocapParams
 
@@ -73,11 +73,7 @@ class LabNoise(Transform):
         # per observation size, the entries of the position and velocity features (the variants' layouts)
         self._entries = {}
         for variant in OBSERVATIONS:
-            layout, start = {}, 0
-            for feature in observation_features(variant):
-                layout[feature.key] = (slice(start, start + feature.size), feature.scale)
-                start += feature.size
-            self._entries.setdefault(start, layout)
+            self._entries.setdefault(observation_size(variant), observation_entries(variant))
         self.generator = torch.Generator()
         self.generator.manual_seed(torch.seed() % 2**63 if seed is None else int(seed))
 
