@@ -5,9 +5,18 @@
 For every run folder under ``run`` (a folder holding ``checkpoints/last.pt``) it plays ``episodes``
 deterministic episodes from the fixed ``seed`` with the RTA off and on, and writes into
 ``<run>/evaluation/``: ``metrics.json``, ``metrics.csv``, ``episodes.csv`` (one row per episode),
-figures of the first episode, TensorBoard hparams, and the exported policy. Into ``<run root>/evaluation/``:
-``table3.md`` (laid out like the paper's Table 3, mean ± std), ``runs.csv``, ``selected.yaml`` (read by the
-lab experiments), box plots across seeds and a TensorBoard custom-scalars layout.
+figures of the first episode and the exported policy. Into ``<run root>/evaluation/``: ``table3.md`` (laid
+out like the paper's Table 3, mean ± std), ``runs.csv``, ``selected.yaml`` (read by the lab experiments) and
+box plots across seeds.
+
+TensorBoard: into the run folder itself (one event file ``*.evaluation``, replaced by the next evaluation),
+so that the run's one HParams row (written by :mod:`inspection.train`) gets these metrics beside its
+training hparams; the episode index is the step. Per RTA mode ``<rta>`` (off | on):
+``evaluation/rta_<rta>/episode/<metric>`` (each episode), ``evaluation/rta_<rta>/mean/<metric>`` (the running
+mean; its last point is the Table 3 mean, the HParams column), for the metrics of ``metrics.csv``, and the
+histograms ``evaluation_distribution/rta_<rta>/{reward, num_inspected, delta_v, min_distance}``. The end-of-training
+evaluation of :mod:`inspection.train` is tagged ``train_eval/`` (another seed, fewer episodes): never mixed.
+The custom-scalars layout is :func:`inspection.train.dashboard_layout`, written into every run folder.
 
 Selection, per observation variant, on the RTA-off evaluation: **best** = the highest mean reward;
 **baseline** = the run of median mean reward (the lower median, the best excluded when there are two or
@@ -279,27 +288,22 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
 
 
 # -------------------------------------------------------------- tensorboard
-def write_hparams(folder: Path, info: Mapping, rta: str, summary: Mapping[str, float], step: int) -> None:
-    """HParams (obs, seed, preset, env, rta) with the metric values, and tagged scalars per obs variant."""
-    writer = SummaryWriter(log_dir=str(folder / "tensorboard" / f"rta_{rta}"))
-    hparams = {"obs": info["obs"], "seed": int(info["seed"] or 0), "preset": str(info["preset"]),
-               "env": str(info["env"]), "train_rta": str(info["train_rta"]), "eval_rta": rta}
-    metrics = {f"eval/{key}": summary[key] for key, _ in METRICS}
-    writer.add_hparams(hparams, metrics, run_name=".")
-    for key, _ in METRICS:
-        writer.add_scalar(f"eval_{info['obs']}/{key}", summary[key], step)
-    writer.close()
+EVENT_SUFFIX = ".evaluation"
 
 
-def write_layout(folder: Path) -> None:
-    """A custom-scalars layout: each Table 3 metric with the two obs variants side by side."""
-    layout = {
-        label: {f"{label}, obs {obs}": ["Multiline", [f"eval_{obs}/{key}"]] for obs in ("none", "all")}
-        for key, label in METRICS
-    }
-    writer = SummaryWriter(log_dir=str(folder / "tensorboard"))
-    writer.add_custom_scalars(layout)
+def write_tensorboard(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tensor]]) -> Path:
+    """The evaluation's TensorBoard file in the run folder (see the module docstring); the previous
+    evaluation's file is replaced. ``per_mode``: RTA mode ("off" | "on") -> per-episode metrics [episodes]."""
+    from inspection.train import EVALUATION_PREFIX, dashboard_layout, write_episode_series
+
+    for old in run.glob(f"events.out.tfevents.*{EVENT_SUFFIX}"):
+        old.unlink()
+    writer = SummaryWriter(log_dir=str(run), filename_suffix=EVENT_SUFFIX)
+    for rta, metrics in per_mode.items():
+        write_episode_series(writer, EVALUATION_PREFIX.format(rta=rta), metrics, [key for key, _ in METRICS])
+    writer.add_custom_scalars(dashboard_layout())  # also for runs trained before train wrote it
     writer.close()
+    return max(run.glob(f"events.out.tfevents.*{EVENT_SUFFIX}"), key=lambda path: path.stat().st_mtime)
 
 
 # --------------------------------------------------------------------- main
@@ -349,8 +353,9 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
         summary = summarize(metrics)
         row = {**info, "rta": _rta_name(on), "episodes": episodes, **summary}
         rows.append(row)
-        entry = per_run.setdefault(run, {"info": info, "results": {}, "episodes": [], "recorded": {}})
+        entry = per_run.setdefault(run, {"info": info, "results": {}, "episodes": [], "recorded": {}, "metrics": {}})
         entry["results"][_rta_name(on)] = summary
+        entry["metrics"][_rta_name(on)] = metrics
         entry["recorded"][_rta_name(on)] = recorded
         for i in range(episodes):
             entry["episodes"].append({"rta": _rta_name(on), "episode": i, **{k: float(v[i]) for k, v in metrics.items()}})
@@ -366,8 +371,8 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
         _write_text(folder / "metrics.json", json.dumps(result, indent=2))
         _write_text(folder / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
         _write_text(folder / "episodes.csv", _csv(entry["episodes"]))
-        for rta_name, summary in entry["results"].items():
-            write_hparams(folder, info, rta_name, summary, int(info["steps"] or 0))
+        write_tensorboard(run, entry["metrics"])
+        for rta_name in entry["results"]:
             if figures and entry["recorded"][rta_name]:
                 title = f"{info['name']}: obs {info['obs']}, RTA {rta_name}"
                 plots.save(plots.episode_figure(entry["recorded"][rta_name][0], title), folder / "figures" / f"episode_rta_{rta_name}")
@@ -382,7 +387,6 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     _write_text(out / "selected.yaml", yaml.safe_dump({"episodes": episodes, "seed": seed, **selected}, sort_keys=False))
     if figures:
         plots.save(plots.metric_boxplots(groups, METRICS[:4]), out / "boxplots")
-    write_layout(out)
     if ship is not None:
         ship_selected(selected, ship, ship_overwrite)
     return {"rows": rows, "selected": selected, "folder": out}

@@ -32,8 +32,18 @@ TensorBoard, in the run folder (global step = env steps collected):
   the GAE targets, ``value_clip_fraction`` the share of samples whose value loss was clipped,
   ``action_std`` the policy's mean std in N, ``grad_norm`` before clipping);
 - ``perf/{env_steps_per_s, steps_per_s, collect_s, update_s}`` (collection only; whole iterations);
-- ``eval/{reward, num_inspected, delta_v, success, crash, length, ...}`` once at the end (deterministic);
-- hparams (obs, seed, presets, rta, batch, lr, ...) for TensorBoard's HPARAMS tab, and the config as text.
+- ``train_eval/...``: the deterministic evaluation at the end of training (``train.eval_episodes`` episodes
+  from ``train.eval_seed``; not :mod:`inspection.evaluate`'s, whose tags start with ``evaluation/``), with the
+  episode index as step: ``train_eval/episode/<metric>`` each episode, ``train_eval/mean/<metric>`` the running
+  mean (its last point is the mean over all episodes), for ``<metric>`` in reward, num_inspected, delta_v,
+  success, crash, out_of_bounds, length; histograms ``train_eval_distribution/{reward, num_inspected, delta_v}``;
+- hparams for TensorBoard's HPARAMS tab, one row per run: trial id ``<obs> s<seed> <preset>`` (plus env,
+  rta and lab noise when not the defaults), hparams ``name, obs, seed, preset`` (the ``ppo`` choice, paper |
+  fast), ``env, rta, lab_noise, reward, num_envs, batch_size, minibatch_size, epochs, lr, total_steps,
+  device, sun_angle_obs``; metric columns ``train_eval/mean/*``, ``evaluation/rta_{off,on}/mean/*`` (filled
+  once ``inspection.evaluate`` wrote into the run folder) and ``episode/reward``, ``episode/success``
+  (:data:`HPARAMS_METRICS`); the config as text;
+- a custom-scalars layout (:func:`dashboard_layout`): training curves and per-episode evaluation of all runs.
 
 Checkpoint ``<run>/checkpoints/last.pt`` (atomic; every ``train.checkpoint_every`` iterations and at the
 end; read with ``torch.load(weights_only=True)``, see :func:`inspection.checkpoint.load_checkpoint`): a dict with
@@ -61,6 +71,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch.distributions import kl_divergence
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
+from tensorboard.plugins.hparams import plugin_data_pb2
 from torchrl.collectors import Collector
 from torchrl.modules import IndependentNormal
 from torchrl.objectives import ClipPPOLoss
@@ -85,6 +96,32 @@ RESUME_OVERRIDABLE = (
     "train.keep_checkpoints", "train.eval_episodes", "train.progress", "num_threads", "device",
 )
 EVAL_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "out_of_bounds", "length")
+# The tag prefixes of the two deterministic evaluations, never mixed: train's own at the end of training
+# (train.eval_seed) and inspection.evaluate's (its seed, 2024 by default), one per RTA mode.
+TRAIN_EVAL_PREFIX = "train_eval"
+EVALUATION_PREFIX = "evaluation/rta_{rta}"
+# The HParams metric columns, the same in every run (TensorBoard shows the columns of one run's experiment).
+HPARAMS_METRIC_KEYS = ("reward", "num_inspected", "delta_v", "success")
+HPARAMS_METRICS = (
+    tuple(f"{EVALUATION_PREFIX.format(rta=rta)}/mean/{key}" for rta in ("off", "on") for key in HPARAMS_METRIC_KEYS)
+    + tuple(f"{TRAIN_EVAL_PREFIX}/mean/{key}" for key in HPARAMS_METRIC_KEYS)
+    + ("episode/reward", "episode/success")
+)
+HISTOGRAM_KEYS = ("reward", "num_inspected", "delta_v", "min_distance")
+# The hparams the HParams table shows by default (TensorBoard shows five, those marked "differs" first).
+HPARAMS_SHOWN = ("obs", "seed", "preset", "env", "rta")
+_SHORT = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV", "success": "success"}
+
+
+def metric_display_name(tag: str) -> str:
+    """A short HParams column header: ``evaluation/rta_off/mean/delta_v`` -> ``eval RTA off: ΔV``."""
+    parts = tag.split("/")
+    key = _SHORT.get(parts[-1], parts[-1])
+    if parts[0] == "evaluation":
+        return f"eval {parts[1].replace('rta_', 'RTA ')}: {key}"
+    if parts[0] == TRAIN_EVAL_PREFIX:
+        return f"train_eval: {key}"
+    return f"training {parts[0]}: {key}"
 
 
 class ConfigError(ValueError):
@@ -223,19 +260,95 @@ def explained_variance(target: torch.Tensor, prediction: torch.Tensor) -> float:
     return (1.0 - (target - prediction).var(correction=0) / total).item() if total > 0 else float("nan")
 
 
+def run_label(cfg: DictConfig, choices: dict) -> str:
+    """A short name of a run for TensorBoard (the HParams trial id): ``<obs> s<seed> <preset>``, plus the env,
+    rta and lab-noise choices when they are not the defaults (``none s1 fast``, ``all s3 paper rta-on``)."""
+    label = f"{cfg.obs.variant} s{cfg.seed} {choices.get('ppo', '?')}"
+    for group, default in (("env", "paper"), ("rta", "off"), ("lab_noise", "off")):
+        if choices.get(group, default) != default:
+            label += f" {group}-{choices[group]}"
+    return label
+
+
 def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
-    """The run's hparams for TensorBoard's HPARAMS tab; the metrics are the eval/* and episode/* scalars."""
+    """The run's hparams for TensorBoard's HPARAMS tab, one row per run named by :func:`run_label`.
+
+    The metric columns (:data:`HPARAMS_METRICS`) are scalars of this run folder: ``train_eval/mean/*`` from
+    the end of training, ``evaluation/rta_{off,on}/mean/*`` written later by ``inspection.evaluate``."""
     ppo = cfg.ppo
+    label = run_label(cfg, choices)
     values = {
-        "obs": cfg.obs.variant, "seed": cfg.seed, "ppo": choices.get("ppo", "?"), "env": choices.get("env", "?"),
-        "rta": bool(cfg.rta.enabled), "reward": cfg.env.reward, "num_envs": ppo.num_envs,
+        "name": label, "obs": cfg.obs.variant, "seed": cfg.seed, "preset": choices.get("ppo", "?"),
+        "env": choices.get("env", "?"), "rta": choices.get("rta", "on" if cfg.rta.enabled else "off"),
+        "lab_noise": choices.get("lab_noise", "off"), "reward": cfg.env.reward, "num_envs": ppo.num_envs,
         "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size, "epochs": ppo.epochs, "lr": ppo.lr,
         "total_steps": cfg.train.total_steps, "device": str(device), "sun_angle_obs": cfg.obs.sun_angle_obs,
     }
-    metrics = {f"eval/{key}": 0.0 for key in EVAL_TAGS} | {"episode/reward": 0.0, "episode/success": 0.0}
-    experiment, session_start, _ = hparams(values, metrics)
+    experiment, session_start, _ = hparams(values, {tag: 0.0 for tag in HPARAMS_METRICS})
+    # short column headers; obs, seed, preset, env and rta shown by default
+    value = experiment.value[0]
+    data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
+    for info in data.experiment.hparam_infos:
+        info.differs = info.name in HPARAMS_SHOWN
+    for info in data.experiment.metric_infos:
+        info.display_name = metric_display_name(info.name.tag)
+    value.metadata.plugin_data.content = data.SerializeToString()
+    # the trial id shown in the HParams table: the short label, not the long folder name
+    value = session_start.value[0]
+    data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
+    data.session_start_info.group_name = label
+    value.metadata.plugin_data.content = data.SerializeToString()
     writer.file_writer.add_summary(experiment)
     writer.file_writer.add_summary(session_start)
+    writer.add_custom_scalars(dashboard_layout())
+
+
+def dashboard_layout() -> dict:
+    """The custom-scalars layout, the same in every run folder (TensorBoard merges them): training curves
+    per env step, and both deterministic evaluations per episode (running mean and each episode)."""
+    labels = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV (m/s)", "success": "success"}
+    return {
+        "training (per env step)": {
+            f"episode/{key}: {label}": ["Multiline", [f"^episode/{key}$"]] for key, label in labels.items()
+        },
+        **{
+            f"inspection.evaluate, RTA {rta} (running mean over episodes; the last point is Table 3's mean)": {
+                f"{label}, RTA {rta}": ["Multiline", [f"^evaluation/rta_{rta}/mean/{key}$"]] for key, label in labels.items()
+            } for rta in ("off", "on")
+        },
+        "inspection.evaluate (each episode)": {
+            f"{label}, RTA {rta}": ["Multiline", [f"^evaluation/rta_{rta}/episode/{key}$"]]
+            for key, label in labels.items() for rta in ("off", "on")
+        },
+        "train_eval: the end-of-training evaluation (train.eval_seed; running mean over episodes)": {
+            f"{label}": ["Multiline", [f"^{TRAIN_EVAL_PREFIX}/mean/{key}$"]] for key, label in labels.items()
+        },
+    }
+
+
+def write_episode_series(writer: SummaryWriter, prefix: str, metrics: dict[str, torch.Tensor],
+                         keys=EVAL_TAGS) -> None:
+    """Per-episode metrics [n] as series over the episode index: ``<prefix>/episode/<key>`` (each episode),
+    ``<prefix>/mean/<key>`` (the running mean; its last point is the mean) and, for :data:`HISTOGRAM_KEYS`,
+    the histogram :func:`distribution_tag`. Used by train (``train_eval``) and ``inspection.evaluate``."""
+    for key in keys:
+        if key not in metrics:
+            continue
+        values = metrics[key].double().reshape(-1)
+        running = values.cumsum(0) / torch.arange(1, values.numel() + 1, dtype=torch.float64)
+        for i, (value, mean) in enumerate(zip(values.tolist(), running.tolist())):
+            writer.add_scalar(f"{prefix}/episode/{key}", value, i)
+            writer.add_scalar(f"{prefix}/mean/{key}", mean, i)
+        if values.numel() and key in HISTOGRAM_KEYS:
+            writer.add_histogram(distribution_tag(prefix, key), values.float(), 0)
+
+
+def distribution_tag(prefix: str, key: str) -> str:
+    """The histogram tag of a metric: ``train_eval`` -> ``train_eval_distribution/<key>``, ``evaluation/rta_off``
+    -> ``evaluation_distribution/rta_off/<key>`` (a group of its own in TensorBoard's TIME SERIES, after the
+    scalar series; one card per run)."""
+    head, _, tail = prefix.partition("/")
+    return "/".join(part for part in (f"{head}_distribution", tail, key) if part)
 
 
 def rng_state(env) -> dict:
@@ -447,9 +560,9 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         eval_env = factory.make_env(obs, cfg.train.eval_episodes, env=env_kwargs, transforms=transforms,
                                     sun_angle_obs=sun_angle_obs, device=device, seed=cfg.train.eval_seed)
         policy = DeterministicPolicy(actor_net, obs, sun_angle_obs)
-        result = summarize(evaluate(policy, eval_env))
-        for key in EVAL_TAGS:
-            writer.add_scalar(f"eval/{key}", result[key], collected)
+        episodes = evaluate(policy, eval_env)
+        result = summarize(episodes)
+        write_episode_series(writer, TRAIN_EVAL_PREFIX, episodes)
         summary["eval"] = result
         message += (
             f"; deterministic eval over {cfg.train.eval_episodes} episodes: reward {result['reward']:.2f} ± "

@@ -85,26 +85,55 @@ def test_selection_picks_the_highest_reward_as_best(sweep):
         assert selected[f"baseline_{obs}"]["run"] in others
 
 
-def test_hparams_and_custom_scalars_are_in_the_event_files(sweep):
+def test_tensorboard_files_hold_one_hparams_row_per_run_and_per_episode_series(sweep):
+    """evaluate writes into the run folder itself: no extra TensorBoard runs, the run's one HParams session
+    (from training, preset included) gets the evaluation/rta_*/mean/* columns, per-episode series over the
+    episode index, histograms, and the custom-scalars layout; no tag shared with train's train_eval/."""
     import json
 
     from tensorboard.plugins.hparams import plugin_data_pb2
 
+    from inspection.train import HPARAMS_METRICS
+
+    assert not list(sweep.rglob("tensorboard"))  # no evaluation/tensorboard/rta_* runs any more
     for r in find_runs(sweep):
         metrics = json.loads((r / "evaluation" / "metrics.json").read_text())
+        events = sorted(p.parent for p in r.rglob("events.out.tfevents.*"))
+        assert set(events) == {r}, events  # one TensorBoard run per trained run
+        acc = EventAccumulator(str(r), size_guidance={"scalars": 0, "histograms": 0}).Reload()
+        content = acc.PluginTagToContent("hparams")
+        assert set(content) == {"_hparams_/experiment", "_hparams_/session_start_info"}  # written once, by train
+        start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"]).session_start_info
+        assert start.hparams["obs"].string_value == metrics["obs"]
+        assert start.hparams["preset"].string_value == metrics["preset"] == "paper"
+        assert int(start.hparams["seed"].number_value) == metrics["seed"]
+        assert start.group_name == f"{metrics['obs']} s{metrics['seed']} paper"
+        tags = set(acc.Tags()["scalars"])
+        assert not [t for t in tags if t.startswith(("eval/", "eval_", "train_eval/"))], sorted(tags)
+        # every HParams metric column of evaluation/ has its value in this run: the metrics.json mean
+        columns = [m for m in HPARAMS_METRICS if m.startswith("evaluation/")]
+        assert columns and set(columns) <= tags
         for rta in ("off", "on"):
-            acc = EventAccumulator(str(r / "evaluation" / "tensorboard" / f"rta_{rta}"), size_guidance={"scalars": 0}).Reload()
-            start = plugin_data_pb2.HParamsPluginData.FromString(
-                acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]).session_start_info
-            assert start.hparams["obs"].string_value == metrics["obs"]
-            assert start.hparams["eval_rta"].string_value == rta
-            assert int(start.hparams["seed"].number_value) == metrics["seed"]
-            # the HParams metric and the obs-tagged scalar carry the metrics.json value
-            expected = metrics["results"][rta]["reward"]
-            assert abs(acc.Scalars("eval/reward")[0].value - expected) < 1e-5
-            assert abs(acc.Scalars(f"eval_{metrics['obs']}/reward")[0].value - expected) < 1e-5
-    layout = EventAccumulator(str(sweep / "evaluation" / "tensorboard")).Reload()
-    assert layout.PluginTagToContent("custom_scalars")
+            for key in ("reward", "num_inspected", "delta_v", "success", "min_distance"):
+                episodes = acc.Scalars(f"evaluation/rta_{rta}/episode/{key}")
+                means = acc.Scalars(f"evaluation/rta_{rta}/mean/{key}")
+                assert [e.step for e in episodes] == list(range(EPISODES)) == [e.step for e in means]
+                assert means[-1].value == pytest.approx(metrics["results"][rta][key], rel=1e-5, abs=1e-5)
+            assert {f"evaluation_distribution/rta_{rta}/{key}" for key in ("reward", "num_inspected", "delta_v", "min_distance")} \
+                <= set(acc.Tags()["histograms"])
+        assert acc.Tensors("custom_scalars__config__")
+
+
+def test_a_second_evaluation_replaces_the_first_one_s_event_file(tmp_path):
+    from inspection.evaluate import EVENT_SUFFIX, write_tensorboard
+
+    run = tmp_path / "run"
+    run.mkdir()
+    for value in (1.0, 2.0):
+        write_tensorboard(run, {"off": {"reward": torch.tensor([value, value])}})
+    assert len(list(run.glob(f"events.out.tfevents.*{EVENT_SUFFIX}"))) == 1
+    acc = EventAccumulator(str(run), size_guidance={"scalars": 0}).Reload()
+    assert [e.value for e in acc.Scalars("evaluation/rta_off/episode/reward")] == [2.0, 2.0]
 
 
 def test_exports_match_the_module(sweep):

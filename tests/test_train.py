@@ -80,15 +80,66 @@ def test_event_files_hold_the_documented_tags(trained_run):
         "episode/length", "episode/count", "loss/objective", "loss/critic", "loss/kl_penalty", "loss/total",
         "train/kl", "train/kl_coeff", "train/clip_fraction", "train/explained_variance",
         "train/value_clip_fraction", "train/learning_rate", "train/action_std", "perf/env_steps_per_s",
-        "perf/steps_per_s", "eval/reward", "eval/num_inspected", "eval/delta_v", "eval/success",
+        "perf/steps_per_s", "train_eval/mean/reward", "train_eval/mean/num_inspected", "train_eval/mean/delta_v",
+        "train_eval/mean/success", "train_eval/episode/reward", "train_eval/episode/success",
     }
     assert expected <= tags, sorted(expected - tags)
+    # the end-of-training evaluation never shares a prefix with inspection.evaluate's (evaluation/...)
+    assert not [t for t in tags if t.startswith(("eval/", "evaluation/"))], sorted(tags)
     assert len(events.Scalars("episode/reward")) >= 5
     assert len(events.Scalars("train/kl")) == 20
     assert events.Scalars("train/kl")[-1].step == 30000
     assert events.Scalars("train/kl_coeff")[0].value == pytest.approx(0.2)
     assert events.Scalars("train/learning_rate")[0].value == pytest.approx(5e-5)
     assert events.PluginTagToContent("hparams")  # the HPARAMS tab's experiment and session
+
+
+def test_end_of_training_evaluation_is_a_series_over_its_episodes(trained_run):
+    """train_eval/episode/* has one point per episode (step = episode index), train_eval/mean/* their running
+    mean, whose last point is the mean the log prints; the distributions are histograms."""
+    run_dir, result, _ = trained_run
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0, "histograms": 0}).Reload()
+    for key in ("reward", "num_inspected", "delta_v", "success", "length"):
+        episodes = events.Scalars(f"train_eval/episode/{key}")
+        means = events.Scalars(f"train_eval/mean/{key}")
+        assert [e.step for e in episodes] == [0, 1, 2, 3, 4] == [e.step for e in means]
+        values = [e.value for e in episodes]
+        for i, mean in enumerate(means):
+            assert mean.value == pytest.approx(sum(values[: i + 1]) / (i + 1), rel=1e-5, abs=1e-6)
+    assert {f"train_eval_distribution/{key}" for key in ("reward", "num_inspected", "delta_v")} \
+        <= set(events.Tags()["histograms"])
+    printed = float(result.stdout.split("deterministic eval over 5 episodes: reward ")[1].split()[0])
+    assert events.Scalars("train_eval/mean/reward")[-1].value == pytest.approx(printed, abs=0.006)
+
+
+def test_hparams_row_holds_the_preset_a_short_trial_id_and_both_evaluations(trained_run):
+    from tensorboard.plugins.custom_scalar import layout_pb2
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    from inspection.train import HPARAMS_METRICS
+
+    run_dir, _, _ = trained_run
+    events = scalars(run_dir)
+    content = events.PluginTagToContent("hparams")
+    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"]).session_start_info
+    assert start.group_name == "all s3 paper"  # the HParams trial id
+    hp = start.hparams
+    assert (hp["name"].string_value, hp["obs"].string_value, hp["preset"].string_value) == ("all s3 paper", "all", "paper")
+    assert (hp["env"].string_value, hp["rta"].string_value, int(hp["seed"].number_value)) == ("paper", "off", 3)
+    experiment = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
+    metrics = [m.name.tag for m in experiment.metric_infos]
+    assert metrics == list(HPARAMS_METRICS)
+    assert {"evaluation/rta_off/mean/reward", "evaluation/rta_on/mean/reward", "train_eval/mean/reward"} <= set(metrics)
+    assert all(m.name.group == "" for m in experiment.metric_infos)  # looked up in the run folder itself
+    assert {m.display_name for m in experiment.metric_infos} >= {"eval RTA off: reward", "train_eval: n_p"}
+    shown = {h.name for h in experiment.hparam_infos if h.differs}
+    assert shown == {"obs", "seed", "preset", "env", "rta"}
+    # the train_eval metric columns have values in this run
+    tags = set(events.Tags()["scalars"])
+    assert {m for m in metrics if m.startswith("train_eval/")} <= tags
+    layout = layout_pb2.Layout.FromString(events.Tensors("custom_scalars__config__")[0].tensor_proto.string_val[0])
+    regexes = [r for c in layout.category for chart in c.chart for r in chart.multiline.tag]
+    assert "^episode/reward$" in regexes and "^evaluation/rta_off/mean/reward$" in regexes
 
 
 def test_load_policy_gives_the_deterministic_mean(trained_run):
