@@ -168,6 +168,7 @@ class InspectionEnv(EnvBase):
         self._finished_count = torch.zeros((), dtype=torch.float64, device=self.device)
         self._env_steps = 0
         self.rng = torch.Generator(device=self.device)
+        self._zeros = None  # the partial reset's template, built on first use
         self._make_spec()
         self.set_seed(torch.seed() % (2**31) if seed is None else seed)
 
@@ -271,7 +272,9 @@ class InspectionEnv(EnvBase):
         # A partial reset: new values for the flagged envs only. torchrl merges them into the running
         # batch with the same mask, so the other rows are the input's (or zeros where it has none).
         index = mask.nonzero().squeeze(-1)
-        out = self.full_observation_spec.zero().update(self.full_done_spec.zero())
+        if self._zeros is None:  # zeros from the specs cost milliseconds to build: once, then cloned
+            self._zeros = self.full_observation_spec.zero().update(self.full_done_spec.zero())
+        out = self._zeros.clone()
         out.update(tensordict.select(*out.keys(), strict=False).clone())  # never write into the caller's tensors
         if index.numel():
             start = [x[index] for x in given] if given is not None else self.sample_initial_states(index.numel())
