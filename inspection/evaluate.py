@@ -242,7 +242,7 @@ def _rta_name(on: bool) -> str:
 def select(rows: Sequence[Mapping]) -> dict[str, dict]:
     """``best``/``baseline`` per obs variant from the RTA-off rows (see the module docstring)."""
     selected = {}
-    for obs in ("none", "all"):
+    for obs in dict.fromkeys(r["obs"] for r in rows):  # every variant present, in the order of the rows
         runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"), key=lambda r: r["reward"])
         if not runs:
             continue
@@ -278,6 +278,11 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
                 continue
             ours = [cell(row, "num_inspected"), cell(row, "delta_v"), cell(row, "success", True), cell(row, "reward")]
             lines.append(f"| {label} ({row['name']}) | {rta} | " + " | ".join(ours + (paper if rta == "off" else ["", "", "", ""])) + " |")
+    alone = [obs for obs in ("none", "all")
+             if f"best_{obs}" in selected and selected[f"best_{obs}"]["run"] == selected[f"baseline_{obs}"]["run"]]
+    if alone:
+        lines += ["", f"Note: only one run with obs {' and '.join(alone)}: its baseline and best are that same run "
+                      "(the selection needs several seeds per variant; the paper trained 10)."]
     lines += ["", "## Every run", "",
               "| run | obs | seed | preset | RTA | " + " | ".join(label for _, label in METRICS) + " |",
               "|---|---|---|---|---|" + "---|" * len(METRICS)]
@@ -374,7 +379,8 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
         write_tensorboard(run, entry["metrics"])
         for rta_name in entry["results"]:
             if figures and entry["recorded"][rta_name]:
-                title = f"{info['name']}: obs {info['obs']}, RTA {rta_name}"
+                # the trial id of the HParams tab (obs, seed, preset), not the run's long folder name
+                title = f"obs {info['obs']}, seed {info['seed']}, {info['preset']} preset: RTA {rta_name}"
                 plots.save(plots.episode_figure(entry["recorded"][rta_name][0], title), folder / "figures" / f"episode_rta_{rta_name}")
         groups.setdefault(f"{info['obs']}", {k: [] for k, _ in METRICS})
         for key, _ in METRICS:

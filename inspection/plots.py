@@ -62,6 +62,8 @@ def safety_bands(ax, top: float, radius: float = COLLISION_RADIUS) -> None:
     ax.axhspan(radius, top, color="tab:green", alpha=0.12, label="safe")
     ax.axhspan(0, radius, color="tab:red", alpha=0.12, label="unsafe")
     ax.axhline(radius, color="k", ls=":", label=f"collision radius {radius:g} m")
+    if top > 20 * radius:  # a distance axis to hundreds of metres would squash the unsafe band to a line:
+        ax.set_yscale("symlog", linthresh=radius)  # linear up to the collision radius, logarithmic above
     ax.set_ylim(0, top)
 
 

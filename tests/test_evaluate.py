@@ -239,3 +239,23 @@ def test_the_other_obs_variant_is_a_clear_error(sweep):
     none_run = next(r for r in find_runs(sweep) if load_policy(r).obs == "none")
     with pytest.raises(ValueError, match="obs='none'"):
         evaluate_runs(none_run, episodes=2, obs="all")
+
+
+def test_one_run_per_variant_is_said_in_table3():
+    """With a single run of a variant its best and baseline are the same run; Table 3 says so."""
+    from inspection.evaluate import select, table3
+
+    def row(name, obs, reward):
+        from inspection.evaluate import METRICS
+
+        metrics = {k: 1.0 for k, _ in METRICS}
+        metrics.update({f"{k}_std": 0.0 for k, _ in METRICS})
+        return {**metrics, "reward": reward, "run": name, "name": name, "obs": obs, "rta": "off", "seed": 0,
+                "preset": "fast"}
+
+    rows = [row("a", "none", 1.0), row("b", "all", 2.0), row("c", "all", 3.0)]
+    selected = select(rows)
+    assert selected["best_none"]["run"] == selected["baseline_none"]["run"] == "a"
+    assert selected["best_all"]["run"] == "c" and selected["baseline_all"]["run"] == "b"
+    text = table3(rows, selected)
+    assert "only one run with obs none" in text and "obs all" not in text.split("Note:")[1].split("\n")[0]
