@@ -78,7 +78,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
-from inspection import factory, runs
+from inspection import factory, runs, schema
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
 from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
 from inspection.factory import lab_noise_options, rta_options
@@ -577,6 +577,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
 # An absolute path: works for `python -m inspection.train` and for callers that import main().
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+schema.register()  # the typed schemas of conf/ppo and the train node
 runs.register_resolvers()  # before @hydra.main composes conf/train.yaml, here and in every worker that imports us
 
 

@@ -12,7 +12,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from inspection import factory
+from inspection import factory, schema
 from inspection.lab.noise import LabNoise
 from inspection.rta.transform import SafetyFilter
 
@@ -21,6 +21,7 @@ CONF = str(REPO / "conf")
 
 
 def composed(name: str, *overrides: str):
+    schema.register()
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         return compose(config_name=name, overrides=list(overrides))
 

@@ -24,6 +24,9 @@ def test_path_safe_keeps_only_characters_an_override_value_takes_unquoted():
 
 
 def _dirs(config_name: str, *overrides: str) -> dict:
+    from inspection import schema
+
+    schema.register()
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose(config_name, overrides=list(overrides), return_hydra_config=True)
     OmegaConf.update(cfg, "hydra.job.num", 0, force_add=True)

@@ -410,7 +410,7 @@ def test_sweep_submitit_local(tmp_path):
         (["+obs=foo"], "Could not find 'obs/foo'"),
         (["+obs=all", "seed=-1"], "seed must be an integer in [0, 2**31), got -1"),
         (["+obs=all", "ppo.minibatch_size=1000"], "ppo.batch_size (1500) must be a multiple of ppo.minibatch_size (1000)"),
-        (["+obs=all", "ppo.lerning_rate=1"], "Key 'lerning_rate' is not in struct"),
+        (["+obs=all", "ppo.lerning_rate=1"], "Key 'lerning_rate' not in 'PPOSchema'"),
     ],
 )
 def test_bad_input_fails_before_training(tmp_path, monkeypatch, capsys, args, message):
@@ -433,12 +433,23 @@ def composed(*overrides: str):
         return compose("train", overrides=list(overrides), return_hydra_config=True)
 
 
+def test_the_schema_types_the_config_before_anything_runs(tmp_path):
+    """A value of the wrong type stops the composition (inspection/schema.py): Hydra names the key, the value
+    and the type, and no run folder is made."""
+    result = run_train("+obs=none", "ppo.batch_size=2.5", f"hydra.run.dir={tmp_path / 'run'}", check=False, cwd=tmp_path)
+    assert result.returncode != 0
+    assert "Value '2.5' of type 'float' could not be converted to Integer" in result.stderr
+    assert "full_key: ppo.batch_size" in result.stderr
+    result = run_train("+obs=none", "train.eval_episodes=many", f"hydra.run.dir={tmp_path / 'run'}", check=False,
+                       cwd=tmp_path)
+    assert "full_key: train.eval_episodes" in result.stderr and not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize(
     "override, message",
     [
         ("ppo.num_envs=7", "must be a multiple of ppo.num_envs (7)"),
         ("ppo.lr=0", "ppo.lr must be a positive number, got 0"),
-        ("ppo.batch_size=2.5", "ppo.batch_size must be an integer >= 1, got 2.5"),
         ("train.progress=sometimes", "train.progress must be one of [true, false, 'auto'], got 'sometimes'"),
         ("ppo.value_clip_style=foo", "value_clip_style must be one of ['rllib', 'ppo2'], got 'foo'"),
         ("train.total_steps=0", "train.total_steps must be an integer >= 1, got 0"),

@@ -1,4 +1,8 @@
-# The paper's Table 2 with RLlib PPO semantics (docs/training.md).
+# The paper's Table 2 with RLlib PPO semantics (docs/training.md). Typed by inspection.schema.PPOSchema.
+defaults:
+  - ppo_schema
+  - _self_
+
 total_steps: 5000000
 num_envs: 10              # parallel envs in the batched InspectionEnv (RLlib's rollout workers × envs)
 batch_size: 1500          # env steps per iteration (train batch)
