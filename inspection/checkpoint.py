@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 import torch
@@ -30,6 +31,41 @@ from inspection.transforms import observation_scale
 CHECKPOINT_FORMAT = "inspection-ppo"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "last.pt"
+
+
+@dataclass
+class Checkpoint:
+    """The checkpoint format as one typed definition (the module's table); ``to_dict`` is what is written.
+
+    The required fields are those every checkpoint holds (a slim one too); the training state is optional.
+    """
+
+    obs: str
+    sun_angle_obs: str
+    hidden: list
+    state_dict: dict  # the actor MLP: observation -> mean, log-std
+    value: dict  # the critic MLP ({} in a slim checkpoint)
+    config: dict  # the run's resolved config
+    choices: dict = field(default_factory=dict)
+    env_kwargs: dict = field(default_factory=dict)
+    rta: dict | None = None
+    lab_noise: dict | None = None
+    transforms: list = field(default_factory=list)
+    collected_steps: int = 0
+    iteration: int = 0
+    total_steps: int = 0
+    finished: bool = False
+    optimizer: dict | None = None
+    kl_coeff: float | None = None
+    rng: dict | None = None
+    env_state: dict | None = None
+
+    def to_dict(self) -> dict:
+        """The dict ``torch.save`` writes: format, version, the observation factors and every field."""
+        out = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+               "observation_scale": observation_scale(self.obs, self.sun_angle_obs)}
+        out.update({f.name: getattr(self, f.name) for f in fields(self)})
+        return out
 
 
 def save_checkpoint(path: str | Path, checkpoint: Mapping) -> Path:
@@ -65,7 +101,8 @@ def checkpoint_path(path_or_run_dir: str | Path) -> Path:
     )
 
 
-REQUIRED_KEYS = ("format", "version", "obs", "sun_angle_obs", "hidden", "state_dict", "value", "config")
+REQUIRED_KEYS = ("format", "version") + tuple(f.name for f in fields(Checkpoint) if f.default is MISSING
+                                               and f.default_factory is MISSING)
 
 
 def _load_failure(error: Exception) -> str:

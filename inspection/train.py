@@ -46,12 +46,8 @@ TensorBoard, in the run folder (global step = env steps collected):
 - a custom-scalars layout (:func:`dashboard_layout`): training curves and per-episode evaluation of all runs.
 
 Checkpoint ``<run>/checkpoints/last.pt`` (atomic; every ``train.checkpoint_every`` iterations and at the
-end; read with ``torch.load(weights_only=True)``, see :func:`inspection.checkpoint.load_checkpoint`): a dict with
-``format`` ("inspection-ppo"), ``version``, ``obs``, ``sun_angle_obs``, ``observation_scale`` [6|11],
-``hidden``, ``state_dict`` (the actor MLP: observation -> mean, log-std), ``value`` (critic MLP),
-``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``,
-``env_kwargs``, ``rta`` (filter options or None), ``config`` (resolved, plain dict), ``choices`` (the
-config group choices), ``rng`` (torch, cuda and env generator states), ``env_state`` (act3 Δv scale).
+end): an :class:`inspection.checkpoint.Checkpoint` written as a dict (the format's one definition, read with
+``torch.load(weights_only=True)`` by :func:`inspection.checkpoint.load_checkpoint`).
 A resumed run starts fresh episodes (in-flight ones are lost) and goes on into the same folder.
 """
 
@@ -80,13 +76,12 @@ from tqdm import tqdm
 
 from inspection import factory, runs, schema
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
-from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
+from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
 from inspection.factory import lab_noise_options, rta_options
 from inspection.networks import (
     HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator,
 )
 from inspection.rollout import episode_metrics, evaluate, summarize
-from inspection.transforms import observation_scale
 
 log = logging.getLogger(__name__)
 
@@ -418,16 +413,13 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     start_iteration, start_collected = iteration, collected
 
     def write_checkpoint(finished: bool) -> None:
-        state = {
-            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-            "obs": obs, "sun_angle_obs": sun_angle_obs, "observation_scale": observation_scale(obs, sun_angle_obs),
-            "hidden": list(HIDDEN), "state_dict": actor_net.state_dict(), "value": value_net.state_dict(),
-            "optimizer": optimizer.state_dict(), "kl_coeff": kl_coeff, "collected_steps": collected,
-            "iteration": iteration, "total_steps": total_steps, "finished": finished,
-            "env_kwargs": env_kwargs, "rta": rta, "lab_noise": lab_noise, "transforms": transforms,
-            "config": config, "choices": choices,
-            "rng": rng_state(env), "env_state": {"delta_v_scale": env.base_env.delta_v_scale.clone()},
-        }
+        state = Checkpoint(
+            obs=obs, sun_angle_obs=sun_angle_obs, hidden=list(HIDDEN), state_dict=actor_net.state_dict(),
+            value=value_net.state_dict(), config=config, choices=choices, env_kwargs=env_kwargs, rta=rta,
+            lab_noise=lab_noise, transforms=transforms, collected_steps=collected, iteration=iteration,
+            total_steps=total_steps, finished=finished, optimizer=optimizer.state_dict(), kl_coeff=kl_coeff,
+            rng=rng_state(env), env_state={"delta_v_scale": env.base_env.delta_v_scale.clone()},
+        ).to_dict()
         save_checkpoint(run_dir / "checkpoints" / CHECKPOINT_NAME, state)
         if cfg.train.keep_checkpoints:
             save_checkpoint(run_dir / "checkpoints" / f"step_{collected:09d}.pt", state)
