@@ -40,4 +40,7 @@ hydra:
       override_dirname:
         kv_sep: "-"
         item_sep: "_"
-        exclude_keys: [train.resume, train.progress, num_threads, device]
+        # folder names (and so TensorBoard's run names) keep what tells runs apart: obs, seed, presets, env, rta...;
+        # the budget and bookkeeping overrides stay in .hydra/overrides.yaml
+        exclude_keys: [train.resume, train.progress, num_threads, device, train.total_steps, train.eval_episodes,
+                       train.eval_seed, train.checkpoint_every, train.keep_checkpoints, train.stop_after_iterations]

@@ -235,8 +235,8 @@ def test_the_printed_folder_pastes_into_evaluate_and_resume(tmp_path):
     stopped = run_train("+obs=none", "seed=3", "train.total_steps=3000", "train.checkpoint_every=1",
                         "train.stop_after_iterations=1", "train.eval_episodes=0", *QUIET, cwd=tmp_path)
     (run_dir,) = (tmp_path / "outputs" / "train").glob("*/*")
-    assert re.fullmatch(r"\d\d-\d\d-\d\d-[0-9a-f]{6}_obs-none_seed-3_train.checkpoint_every-1_"
-                        r"train.eval_episodes-0_train.stop_after_iterations-1_train.total_steps-3000", run_dir.name)
+    # budget and bookkeeping overrides stay out of the name (they are in .hydra/overrides.yaml)
+    assert re.fullmatch(r"\d\d-\d\d-\d\d-[0-9a-f]{6}_obs-none_seed-3", run_dir.name)
     resume = printed_command(stopped.stdout, "continue with: ")
     assert resume == f"python -m inspection.train train.resume={run_dir.relative_to(tmp_path)}"
     resumed = run_printed(resume, tmp_path, *QUIET)
@@ -368,12 +368,12 @@ def test_resume_after_a_kill(tmp_path):
 def check_sweep(sweep: Path) -> None:
     jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))  # .submitit
     # <job number>_<overrides>, in launch order: +obs=none,all seed=0,1
-    assert jobs == [f"{i}_obs-{obs}_seed-{seed}_train.eval_episodes-0_train.total_steps-3000"
+    assert jobs == [f"{i}_obs-{obs}_seed-{seed}"
                     for i, (obs, seed) in enumerate((obs, seed) for obs in ("none", "all") for seed in (0, 1))]
     for job in jobs:
         checkpoint = load_checkpoint(sweep / job)
         assert checkpoint["finished"] and checkpoint["collected_steps"] == 3000
-        assert f"_obs-{checkpoint['obs']}_seed-{checkpoint['config']['seed']}_" in job
+        assert job.endswith(f"_obs-{checkpoint['obs']}_seed-{checkpoint['config']['seed']}")
         assert checkpoint["config"]["num_threads"] == 1
         assert scalars(sweep / job).Scalars("episode/reward")
 
