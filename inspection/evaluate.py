@@ -53,7 +53,7 @@ from inspection.factory import lab_noise_options
 from inspection.factory import rta_options as filter_options_of  # evaluate_runs has a parameter rta_options
 from inspection.networks import DeterministicPolicy
 from inspection.rollout import run_episodes, summarize
-from inspection.runs import discarded_on_failure, register_resolvers, show_progress
+from inspection.runs import discarded_on_failure, lock_run, register_resolvers, show_progress
 from inspection.transforms import observation_scale
 
 # (per-episode key, Table 3 label); the first four are the paper's columns.
@@ -343,6 +343,15 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     runs = find_runs(root)
     # Load every policy before writing anything: a bad checkpoint stops the whole job with no output.
     policies = [(run, load_policy(run, obs)) for run in runs]
+    with contextlib.ExitStack() as locks:  # one writer per run: a training or another evaluation holds it
+        for run in runs:
+            locks.enter_context(lock_run(run))
+        return _evaluate_locked(root, policies, episodes, seed, rta, record, figures, export, progress, max_steps,
+                                ship, rta_options, lab_noise, ship_overwrite)
+
+
+def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, export, progress, max_steps, ship,
+                     rta_options, lab_noise, ship_overwrite) -> dict:
 
     rows, groups = [], {}
     jobs = [(run, policy, on) for run, policy in policies for on in rta]

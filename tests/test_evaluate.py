@@ -259,3 +259,32 @@ def test_one_run_per_variant_is_said_in_table3():
     assert selected["best_all"]["run"] == "c" and selected["baseline_all"]["run"] == "b"
     text = table3(rows, selected)
     assert "only one run with obs none" in text and "obs all" not in text.split("Note:")[1].split("\n")[0]
+
+
+def test_an_evaluation_never_writes_a_run_another_process_holds(sweep):
+    """A run folder held by a live writer (a training, another evaluation) is refused before any output."""
+    import multiprocessing
+
+    from inspection.evaluate import evaluate_runs
+    from inspection.runs import RunInUse, lock_run
+
+    run = next(p.parent.parent for p in sorted(sweep.rglob("last.pt")))
+    ready, release = multiprocessing.Event(), multiprocessing.Event()
+
+    def hold():
+        with lock_run(run):
+            ready.set()
+            release.wait(60)
+
+    holder = multiprocessing.get_context("fork").Process(target=hold)
+    holder.start()
+    try:
+        assert ready.wait(30)
+        before = sorted(p.name for p in (run / "evaluation").glob("*")) if (run / "evaluation").exists() else []
+        with pytest.raises(RunInUse, match="in use by another process"):
+            evaluate_runs(run, episodes=2, max_steps=10, figures=False, export=False, progress=False)
+        after = sorted(p.name for p in (run / "evaluation").glob("*")) if (run / "evaluation").exists() else []
+        assert after == before
+    finally:
+        release.set()
+        holder.join(30)

@@ -275,3 +275,19 @@ def test_the_composed_lab_reproduces_the_hand_written_loop(one_thread):
 def test_the_composed_lab_reproduces_the_hand_written_loop_in_both_loops(one_thread):
     """600 space s, open and closed loop (the closed loop draws its noise in the same order): bit for bit."""
     _composed_lab_matches(600.0)
+
+
+def test_selected_yaml_entries_are_relative_to_the_yaml(tmp_path, monkeypatch):
+    """A shipped selected.yaml names its NNCs beside it ("baseline_none.pt"): they resolve there from any
+    working directory."""
+    import shutil
+
+    folder = tmp_path / "shipped"
+    folder.mkdir()
+    shutil.copy(ROOT / "policies" / "baseline_none.pt", folder / "baseline_none.pt")
+    (folder / "selected.yaml").write_text("baseline_none:\n  path: baseline_none.pt\n")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    cfg = _compose("+experiment='3'", f"selected={folder / 'selected.yaml'}")
+    assert cli.policy_location(cfg) == ("baseline_none", folder / "baseline_none.pt")

@@ -60,9 +60,12 @@ def policy_location(cfg: DictConfig) -> tuple[str, Path]:
     if cfg.policy_path:
         return name, _resolve(cfg.policy_path)
     if cfg.selected:
-        entry = _selected_entry(_resolve(cfg.selected), name)
+        selected = _resolve(cfg.selected)
+        entry = _selected_entry(selected, name)
         if entry is not None:
-            return name, _resolve(entry)
+            # a relative entry is relative to the selected.yaml that names it (shipped: "best_all.pt" beside it)
+            beside = selected.parent / entry
+            return name, beside if not Path(entry).is_absolute() and beside.exists() else _resolve(entry)
     return name, _resolve(cfg.policies[name])
 
 
