@@ -49,8 +49,7 @@ from tqdm.auto import tqdm
 
 from inspection import plots
 from inspection.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_policy, save_checkpoint, slim
-from inspection.factory import lab_noise_options
-from inspection.factory import rta_options as filter_options_of  # evaluate_runs has a parameter rta_options
+from inspection.factory import transform_options
 from inspection.networks import DeterministicPolicy
 from inspection.rollout import run_episodes, summarize
 from inspection.runs import discarded_on_failure, lock_run, register_resolvers, show_progress
@@ -415,11 +414,11 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.num_threads))
     with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
         # the rta group holds the options of the RTA-on evaluation; rta=off (enabled: false) drops that mode
-        filter_options = filter_options_of(OmegaConf.to_container(cfg.rta, resolve=True))
+        filter_options = transform_options(OmegaConf.to_container(cfg.rta, resolve=True))
         modes = [m for m in cfg.rta_modes if filter_options is not None or m in ("off", False)]
         result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, modes, cfg.obs, cfg.record, cfg.figures,
                                cfg.export, cfg.progress, cfg.max_steps, cfg.ship, filter_options,
-                               lab_noise_options(OmegaConf.to_container(cfg.lab_noise, resolve=True)),
+                               transform_options(OmegaConf.to_container(cfg.lab_noise, resolve=True)),
                                cfg.ship_overwrite)
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")

@@ -89,25 +89,14 @@ SAFETY_FILTER_TARGET = "inspection.rta.transform.SafetyFilter"
 LAB_NOISE_TARGET = "inspection.lab.noise.LabNoise"
 
 
-def rta_options(rta: bool | Mapping | None) -> dict | None:
-    """The SafetyFilter keywords of an rta setting (``None`` when off): a bool or an ``rta`` config group."""
-    if rta is None or rta is False:
+def transform_options(setting: bool | Mapping | None) -> dict | None:
+    """The keywords of a transform setting, ``None`` when it is off: ``None``/``False`` (off), ``True`` (the
+    defaults) or a config group node (``_target_`` and ``enabled`` dropped; ``enabled: false`` is off)."""
+    if setting is None or setting is False:
         return None
-    if rta is True:
+    if setting is True:
         return {}
-    options = {k: v for k, v in dict(rta).items() if k != "_target_"}
-    if not options.pop("enabled", True):
-        return None
-    return options
-
-
-def lab_noise_options(lab_noise: bool | Mapping | None) -> dict | None:
-    """The ``LabNoise`` keywords of a lab_noise setting (``None`` when off): a bool or the config group."""
-    if lab_noise is None or lab_noise is False:
-        return None
-    if lab_noise is True:
-        return {}
-    options = {k: v for k, v in dict(lab_noise).items() if k != "_target_"}
+    options = {k: v for k, v in dict(setting).items() if k != "_target_"}
     return options if options.pop("enabled", True) else None
 
 
@@ -128,10 +117,10 @@ def policy_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = Non
             ``measured_velocity`` instead, as the lab's RTA does.
     """
     transforms = []
-    noise = lab_noise_options(lab_noise)
+    noise = transform_options(lab_noise)
     if noise is not None:
         transforms.append({"_target_": LAB_NOISE_TARGET, **noise})
-    options = rta_options(rta)
+    options = transform_options(rta)
     if options is not None:
         if noise is not None:
             for name in ("position", "velocity"):

@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from inspection import runs
 from inspection.env import OBSERVATIONS
-from inspection.factory import rta_options as filter_options
+from inspection.factory import transform_options as filter_options
 from inspection.lab import emulator, figures
 
 REPO = Path(__file__).resolve().parents[2]

@@ -108,6 +108,16 @@ def _radial(state: torch.Tensor):
     return d, p_hat, v_r, (v - v_r[:, None] * p_hat) / d_safe[:, None]
 
 
+def _braking_margin(state: torch.Tensor, a_max: float, radius: float, sign: float):
+    """sign (2 a_max (d - radius) + v_r |v_r|) [N] and its gradient [N, 6]: the braking margin toward (sign
+    +1, from outside) or away from (sign -1, from inside) a sphere, smooth where the square-root forms are not."""
+    d, p_hat, v_r, dvr_dp = _radial(state)
+    grad = 2 * a_max * torch.cat([p_hat, torch.zeros_like(p_hat)], -1) + 2 * v_r.abs()[:, None] * torch.cat(
+        [dvr_dp, p_hat], -1
+    )
+    return sign * (2 * a_max * (d - radius) + v_r * v_r.abs()), sign * grad
+
+
 @dataclass(frozen=True)
 class CBF:
     """One control barrier function h(x) >= 0 of the filter's constraint set: one row of its QP.
@@ -133,6 +143,12 @@ class CBF:
         """h [N] (without bias) and dh/dx [N, 6] at ``state`` [N, 6] (m, m/s)."""
         raise NotImplementedError
 
+    def smooth_value_and_gradient(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """g [N] and dg/dx [N, 6]: a smooth barrier with the zero set and sign of h + bias, for the discrete-time
+        rows (they linearize it). By default h + bias itself."""
+        h, grad = self.value_and_gradient(state)
+        return h + self.bias, grad
+
     def strengthening(self, h: torch.Tensor) -> torch.Tensor:
         """The alpha term of the row, [N], at h [N]."""
         s = h + self.bias
@@ -152,6 +168,10 @@ class ChiefCollision(CBF):
         root, slope = _signed_sqrt_term(d - self.collision_radius, self.a_max)
         return root + v_r, torch.cat([slope[:, None] * p_hat + dvr_dp, p_hat], -1)
 
+    def smooth_value_and_gradient(self, state):
+        """g1 = 2 a_max (d - r_c) + v_r |v_r|: h1's zero set and sign, without its infinite slope at d = r_c."""
+        return _braking_margin(state, self.a_max, self.collision_radius, 1.0)
+
 
 @dataclass(frozen=True)
 class KeepIn(CBF):
@@ -164,6 +184,10 @@ class KeepIn(CBF):
         d, p_hat, v_r, dvr_dp = _radial(state)
         root, slope = _signed_sqrt_term(self.max_distance - d, self.a_max)
         return root - v_r, torch.cat([-slope[:, None] * p_hat - dvr_dp, -p_hat], -1)
+
+    def smooth_value_and_gradient(self, state):
+        """g2 = 2 a_max (r_max - d) - v_r |v_r|: h2's zero set and sign, without its infinite slope at r_max."""
+        return _braking_margin(state, self.a_max, self.max_distance, -1.0)
 
 
 @dataclass(frozen=True)

@@ -98,28 +98,6 @@ def _sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     return G / scale[..., None], b / scale, impossible
 
 
-def _smooth_barrier(c: CBF, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """g [N] and dg/dx [N, 6] of the discrete-time rows: a smooth barrier with the zero set of ``c``.
-
-    h1 and h2 hold a square root with an infinite slope at their boundary; g1 = 2 a_max (d - r_c) + v_r |v_r|
-    and g2 = 2 a_max (r_max - d) - v_r |v_r| have the same zero sets and signs and are smooth. Any other
-    constraint: g = h + bias.
-    """
-    if isinstance(c, (ChiefCollision, KeepIn)):
-        pos, vel = x[:, :3], x[:, 3:]
-        d = torch.linalg.vector_norm(pos, dim=-1).clamp_min(1e-9)
-        p_hat = pos / d[:, None]
-        v_r = (pos * vel).sum(-1) / d
-        dd = torch.cat([p_hat, torch.zeros_like(p_hat)], -1)  # d d / d x
-        dvr = torch.cat([(vel - v_r[:, None] * p_hat) / d[:, None], p_hat], -1)  # d v_r / d x
-        dg1 = 2 * c.a_max * dd + 2 * v_r.abs()[:, None] * dvr
-        if isinstance(c, ChiefCollision):
-            return 2 * c.a_max * (d - c.collision_radius) + v_r * v_r.abs(), dg1
-        return 2 * c.a_max * (c.max_distance - d) - v_r * v_r.abs(), -dg1
-    h, grad = c.value_and_gradient(x)
-    return h + c.bias, grad
-
-
 class InspectionRTA(nn.Module):
     """The ASIF filter. ``rta(state [N, 6], u_des [N, 3] N)`` -> TensorDict with batch size [N]:
 
@@ -262,7 +240,7 @@ class InspectionRTA(nn.Module):
         G_rows, b_rows = [], []
         for i in linear:
             c = self.cbfs[i]
-            (g_now, _), (g_next, dg_next) = _smooth_barrier(c, state), _smooth_barrier(c, x_next)
+            (g_now, _), (g_next, dg_next) = c.smooth_value_and_gradient(state), c.smooth_value_and_gradient(x_next)
             slope = dg_next @ self.Gamma  # [N, 3]: d g(x+) / d u
             G_rows.append(-slope)
             b_rows.append(g_next - (slope * u_lin).sum(-1) - self.decay[i] * g_now)

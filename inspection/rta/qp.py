@@ -459,7 +459,7 @@ def _min_violation_pattern(G, b, u, u_des, weights, u_max, penalty):
     r = (G @ u[:, :, None])[..., 0] - b  # [n, M]
     P = (r > 0).to(G.dtype)
     g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
-    # within 1e-9 of a bound counts as on it: the line search only approaches a bound it does not cross
+    # within 1e-9 of a bound counts as on it (a clipped iterate sits there up to rounding)
     edge = u_max * (1 - 1e-9)
     S = torch.where((u >= edge) & (g < 0), 1.0, torch.where((u <= -edge) & (g > 0), -1.0, 0.0)).to(G.dtype)
     return P, S, r, g
