@@ -1,6 +1,7 @@
 # Evaluate every trained NNC under `run` (a run folder or a sweep folder):
 #   python -m inspection.evaluate run=outputs/multirun/<date>/<time>
 defaults:
+  - env: paper        # every run is evaluated in this env (crash 10 m, bounds 1000 m): Table 3 on one footing
   - rta: "on"         # the filter of the RTA-on evaluation: rta.discrete_dt=10.0 ... (rta=off: only RTA off)
   - lab_noise: "off"  # on: evaluate on the state the lab would measure (off keeps each run's own setting)
   - _self_
@@ -10,7 +11,8 @@ episodes: 100        # deterministic episodes per run and RTA setting
 seed: 2024           # env seed of the evaluation starts: the same episodes for every run
 rta_modes: ["off", "on"]   # evaluate with the safety filter off and/or on (on uses the rta group's options)
 obs: null            # null: each run's own variant; none | all: require it
-max_steps: null      # shorter episodes than the training env's (null: its own, 1223)
+in_training_env: false   # true: each run in its own training env instead of the env group's
+max_steps: null      # shorter episodes (null: the env's own, 1223)
 record: 1            # episodes recorded for the figures
 figures: true
 export: true         # policy.pt2 (torch.export) and policy.onnx (dynamo exporter), the normalization folded in

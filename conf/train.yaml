@@ -23,7 +23,8 @@ train:
   keep_checkpoints: false           # also keep checkpoints/step_<N>.pt beside last.pt
   eval_episodes: 20                 # deterministic episodes at the end (0: skip)
   eval_seed: 12345                  # env seed of that evaluation (the same for every run)
-  resume: null                      # a run folder to continue from its last checkpoint
+  resume: null                      # a run folder to continue from its last checkpoint; auto: this job's own
+                                    # folder when it holds one (fixed sweep folders: finished jobs are skipped)
   stop_after_iterations: null       # stop (as if killed) after this many iterations in this process
   progress: auto                    # tqdm bar: auto (in a terminal, not when CI is set) | true | false
 

@@ -315,7 +315,7 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
                   obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
                   progress: bool | str = "auto", max_steps: int | None = None, ship: str | Path | None = None,
                   rta_options: Mapping | None = None, lab_noise: Mapping | None = None,
-                  ship_overwrite: bool = False) -> dict:
+                  ship_overwrite: bool = False, env: Mapping | None = None) -> dict:
     """Evaluate every run under ``root``; write the per-run and per-sweep files; return the rows.
 
     ``progress``: true, false or "auto" (a bar in a terminal, none when ``CI`` is set).
@@ -326,6 +326,9 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     RTA-on evaluation (e.g. ``discrete_dt=10.0``).
     ``lab_noise``: ``LabNoise`` keywords (``lab_noise=on``): evaluate on the state the lab would measure;
     ``None`` keeps each run's training setting.
+    ``env``: ``InspectionEnv`` keywords every run is evaluated in (the CLI's default: the paper's env, crash
+    radius 10 m, bounds 1000 m, illumination on, so that runs trained in another env stand on one footing);
+    ``None`` evaluates each run in its own training env. ``max_steps`` wins over ``env["max_steps"]``.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
@@ -336,6 +339,8 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     if bad or not rta:
         raise ValueError(f"rta_modes must list one or both of ['off', 'on'], got {list(rta)!r}")
     rta = list(dict.fromkeys(modes[r] for r in rta))
+    if env is not None and not isinstance(env, Mapping):
+        raise ValueError(f"env must be a mapping of InspectionEnv keywords or None, got {env!r}")
     if ship is not None:
         check_ship_folder(ship, ship_overwrite)  # before the evaluation, not after it
     root = Path(root)
@@ -346,11 +351,12 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
         for run in runs:
             locks.enter_context(lock_run(run))
         return _evaluate_locked(root, policies, episodes, seed, rta, record, figures, export, progress, max_steps,
-                                ship, rta_options, lab_noise, ship_overwrite)
+                                ship, rta_options, lab_noise, ship_overwrite, env)
 
 
 def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, export, progress, max_steps, ship,
-                     rta_options, lab_noise, ship_overwrite) -> dict:
+                     rta_options, lab_noise, ship_overwrite, env) -> dict:
+    env_overrides = {**(env or {}), **({} if max_steps is None else {"max_steps": max_steps})}
 
     rows, groups = [], {}
     jobs = [(run, policy, on) for run, policy in policies for on in rta]
@@ -359,9 +365,8 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
     for run, policy, on in bar:
         bar.set_postfix_str(f"{run.name} rta={_rta_name(on)}")
         filter_options = dict(rta_options or {}) if on else False
-        env = policy.make_env(episodes, rta=filter_options, seed=seed, lab_noise=lab_noise,
-                              **({} if max_steps is None else {"max_steps": max_steps}))
-        metrics, recorded = run_episodes(policy, env, record)
+        eval_env = policy.make_env(episodes, rta=filter_options, seed=seed, lab_noise=lab_noise, **env_overrides)
+        metrics, recorded = run_episodes(policy, eval_env, record)
         info = run_info(run, policy)
         summary = summarize(metrics)
         row = {**info, "rta": _rta_name(on), "episodes": episodes, **summary}
@@ -378,7 +383,7 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
         info = entry["info"]
         policy = dict(policies)[run]
         result = {**info, "episodes": episodes, "seed_eval": seed, "rta_options": dict(rta_options or {}),
-                  "results": entry["results"]}
+                  "env_eval": {**policy.env_kwargs, **env_overrides}, "results": entry["results"]}
         if export:
             result["export"] = export_policy(policy, folder)
         _write_text(folder / "metrics.json", json.dumps(result, indent=2))
@@ -406,6 +411,14 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
     return {"rows": rows, "selected": selected, "folder": out}
 
 
+def evaluation_env(cfg: DictConfig) -> dict | None:
+    """The env keywords every run is evaluated in: the ``env`` group's (the paper's by default), or ``None``
+    with ``in_training_env=true`` (each run in its own training env)."""
+    if not isinstance(cfg.in_training_env, bool):
+        raise ValueError(f"in_training_env must be true or false, got {cfg.in_training_env!r}")
+    return None if cfg.in_training_env else OmegaConf.to_container(cfg.env, resolve=True)
+
+
 register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 
 
@@ -419,7 +432,7 @@ def main(cfg: DictConfig) -> None:
         result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, modes, cfg.obs, cfg.record, cfg.figures,
                                cfg.export, cfg.progress, cfg.max_steps, cfg.ship, filter_options,
                                transform_options(OmegaConf.to_container(cfg.lab_noise, resolve=True)),
-                               cfg.ship_overwrite)
+                               cfg.ship_overwrite, evaluation_env(cfg))
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
 

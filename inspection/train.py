@@ -90,6 +90,7 @@ RESUME_OVERRIDABLE = (
     "train.resume", "train.total_steps", "train.stop_after_iterations", "train.checkpoint_every",
     "train.keep_checkpoints", "train.eval_episodes", "train.progress", "num_threads", "device",
 )
+AUTO_RESUME = "auto"  # train.resume=auto: go on in this job's own folder when it holds a checkpoint
 EVAL_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "out_of_bounds", "length")
 # The tag prefixes of the two deterministic evaluations, never mixed: train's own at the end of training
 # (train.eval_seed) and inspection.evaluate's (its seed, 2024 by default), one per RTA mode.
@@ -224,6 +225,39 @@ def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> D
         OmegaConf.update(resumed, key, OmegaConf.select(cfg, key), merge=False)
     OmegaConf.set_struct(resumed, True)
     return resumed
+
+
+def _flat(config, prefix: str = "") -> dict:
+    if isinstance(config, dict):
+        out = {}
+        for key, value in config.items():
+            out.update(_flat(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: config}
+
+
+def config_differences(cfg: DictConfig, checkpoint: dict) -> list[str]:
+    """The keys (with both values) where a composed config and a checkpoint's disagree, leaving out what a
+    resumed run may change (:data:`RESUME_OVERRIDABLE`) and keys one of them lacks (newer code)."""
+    ours = _flat(OmegaConf.to_container(cfg, resolve=True))
+    theirs = _flat(checkpoint["config"])
+    return [f"{key}: {theirs[key]!r} in the checkpoint, {ours[key]!r} now" for key in sorted(ours.keys() & theirs.keys())
+            if key not in RESUME_OVERRIDABLE and ours[key] != theirs[key]]
+
+
+def auto_resume(cfg: DictConfig, run_dir: Path) -> dict | None:
+    """``train.resume=auto``: the checkpoint in this job's own folder, if it holds one, else ``None`` (a new
+    run). For a sweep whose folders are fixed (``hydra.sweep.subdir`` without time stamps, as
+    ``inspection.reproduce`` launches it): a relaunch goes on where each job stopped. The config must be the
+    checkpoint's, budget keys aside."""
+    path = run_dir / "checkpoints" / CHECKPOINT_NAME
+    if not path.is_file():
+        return None
+    checkpoint = load_checkpoint(path)
+    differences = config_differences(cfg, checkpoint)
+    _require(not differences, f"train.resume=auto: {runs.shown(run_dir)!r} holds a run with another config "
+                              f"({'; '.join(differences)}); give this job another folder or remove that one")
+    return checkpoint
 
 
 def check_resume(cfg: DictConfig, checkpoint: dict) -> None:
@@ -583,15 +617,27 @@ def main(cfg: DictConfig) -> dict:
             run_dir = Path(hydra_cfg.runtime.output_dir)
             choices = {key: value for key, value in hydra_cfg.runtime.choices.items() if not key.startswith("hydra")}
             checkpoint = None
-            if cfg.train.resume is not None:
+            if cfg.train.resume == AUTO_RESUME:
+                validate(cfg)
+                hold.enter_context(runs.lock_run(run_dir))
+                checkpoint = auto_resume(cfg, run_dir)
+                if checkpoint is not None:
+                    overridable = [o for o in hydra_cfg.overrides.task if o.split("=", 1)[0].lstrip("+~") in RESUME_OVERRIDABLE]
+                    cfg = resumed_config(cfg, checkpoint, overridable)
+            elif cfg.train.resume is not None:
                 checkpoint = load_checkpoint(cfg.train.resume)
                 cfg = resumed_config(cfg, checkpoint, list(hydra_cfg.overrides.task))
                 run_dir = Path(checkpoint["path"]).resolve().parent.parent
                 choices = checkpoint["choices"]
             validate(cfg)
-            hold.enter_context(runs.lock_run(run_dir))
+            if cfg.train.resume != AUTO_RESUME:
+                hold.enter_context(runs.lock_run(run_dir))
             if checkpoint is not None:
                 checkpoint = load_checkpoint(checkpoint["path"])  # as the last writer left it
+                if cfg.train.resume == AUTO_RESUME and checkpoint["finished"] \
+                        and checkpoint["collected_steps"] >= cfg.train.total_steps:
+                    log.info("%s is finished (%d steps): skipped", runs.shown(run_dir), checkpoint["collected_steps"])
+                    return {"run_dir": str(run_dir), "collected_steps": checkpoint["collected_steps"], "skipped": True}
                 check_resume(cfg, checkpoint)
                 runs.remove_orphaned_temporaries(run_dir / "checkpoints")
         return train(cfg, run_dir, checkpoint, choices)

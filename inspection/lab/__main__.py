@@ -107,7 +107,7 @@ def check_experiment(cfg: DictConfig) -> None:
 
 
 def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, loop: str, directory: Path,
-            lab: emulator.LabSetup) -> dict:
+            lab: emulator.LabSetup, policy_path: str | None = None) -> dict:
     directory.mkdir(parents=True, exist_ok=True)
     progress = None
     if runs.show_progress(cfg.progress):
@@ -132,6 +132,9 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
             bar.close()
     summary = emulator.summarize(rec)
     summary["rta_options"] = options if experiment["rta"] else None  # the filter this run flew with
+    summary["controller"] = experiment["controller"]
+    summary["policy"] = experiment.get("policy") if experiment["controller"] == "nnc" else None
+    summary["policy_path"] = policy_path  # the NNC file it flew (None for the LQR)
     comparison = None
     if experiment["rta"] and (cfg.compare_without_rta if cfg.compare_without_rta is not None
                               else experiment["id"] == 2):
@@ -166,11 +169,12 @@ def main(cfg: DictConfig) -> dict:
         experiment["rta"] = bool(experiment["rta"]) and options is not None
         lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
         controller, sun_angle_obs = make_controller(cfg)
+        policy_path = str(policy_location(cfg)[1].resolve()) if cfg.experiment.controller == "nnc" else None
         with runs.lock_run(out):
             summaries = {}
             for loop in loops:
                 directory = out / loop if cfg.loop == "paper" else out
-                summaries[loop] = run_one(cfg, experiment, controller, sun_angle_obs, loop, directory, lab)
+                summaries[loop] = run_one(cfg, experiment, controller, sun_angle_obs, loop, directory, lab, policy_path)
                 brief = {k: summaries[loop][k] for k in ("points_inspected", "delta_v", "min_distance_m",
                                                          "rta_interventions", "lab_rta_interventions",
                                                          "tracking_error_lab_cm")}

@@ -1,0 +1,29 @@
+# The whole paper by one command (docs/reproduce.md): train both observation variants over N seeds, evaluate into
+# Table 3 in the paper's env, select and ship the four NNCs, run the paper's nine lab runs with them, write
+# <root>/report.md with its figures.
+#   python -m inspection.reproduce scale=smoke      # the whole chain at tiny budgets (minutes; for tests)
+#   python -m inspection.reproduce scale=fast       # the fast preset, 10 seeds per variant
+#   python -m inspection.reproduce scale=paper 'launcher_overrides=[hydra.launcher.partition=<p>]'   # Table 2, Slurm
+# A second launch with the same scale goes on where the first stopped: finished trainings are skipped, a killed
+# one resumes from its checkpoint, a stage whose inputs have not changed is not redone.
+defaults:
+  - scale: fast       # smoke | fast | paper
+  - _self_
+
+root: outputs/reproduce/${scale.name}   # everything of the reproduction goes here (a relaunch goes on in it)
+seeds: ${scale.seeds}                   # seeds 0..N-1 per observation variant
+observations: [none, all]
+stages: [train, evaluate, lab, report]  # any subset, in this order
+launcher: ${scale.launcher}             # the Hydra launcher of the training and lab sweeps: basic | local2 | slurm
+launcher_overrides: []                  # given to both sweeps, e.g. ["hydra.launcher.partition=cpu"]
+train_overrides: []                     # more overrides for every training job, e.g. ["device=cuda"]
+install_policies: false                 # also ship the four NNCs into policies/ (the lab's defaults), replacing them
+progress: auto                          # progress bars: auto (in a terminal, not when CI is set) | true | false
+
+hydra:
+  job:
+    name: reproduce
+    chdir: false
+  run:
+    dir: ${root}
+  output_subdir: .hydra/${now:%Y-%m-%d_%H-%M-%S}

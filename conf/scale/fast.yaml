@@ -1,0 +1,18 @@
+# The fast preset (conf/ppo/fast.yaml) at 2e6 steps, 10 seeds per variant like the paper: about 95 min on 2 cores
+# (two jobs at a time), Table 3 from 100 episodes per run in the paper's env.
+name: fast
+seeds: 10
+launcher: local2
+train:
+  ppo: fast
+  env: paper
+  total_steps: 2000000
+  overrides: []
+evaluate:
+  episodes: 100
+  max_steps: null
+  export: true
+lab:
+  duration: 3000.0
+report:
+  bootstrap_reps: 10000   # resamples of the across-seed intervals

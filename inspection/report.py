@@ -1,0 +1,380 @@
+"""The reproduction's report (docs/reproduce.md): ``<root>/report.md`` and ``report.json`` from the files the
+stages wrote, figures in ``<root>/figures``, learning curves in TensorBoard under ``<root>/tensorboard``.
+
+Everything is recomputed from the per-episode files (``<run>/evaluation/episodes.csv``), the training event
+files and the lab's ``summary.json``, never taken from another table:
+
+- **Table 3**: the four selected NNCs (``<root>/train/evaluation/selected.yaml``), mean ± std (population std,
+  as Table 3 of :mod:`inspection.evaluate`) over their evaluation episodes, beside the paper's rows;
+- **across seeds**: per observation variant and RTA mode, each run's mean over its episodes, then the
+  interquartile mean (IQM: the mean of the middle 50 % of runs) with a 95 % stratified-bootstrap percentile
+  interval (``rliable``, :data:`BOOTSTRAP_REPS` resamples, a fixed seed), for reward, n_p, ΔV and success;
+- **learning curves**: the training episodes' means (``episode/<metric>`` of :mod:`inspection.train`) per run,
+  interpolated onto a common grid of env steps; the mean over seeds and a 95 % bootstrap band of that mean;
+- **the lab**: one row per run of the nine (experiment, loop), with links to its figures.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import yaml
+from matplotlib.figure import Figure
+
+from inspection import plots
+
+METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
+SELECTED = ("baseline_none", "best_none", "baseline_all", "best_all")
+BOOTSTRAP_REPS = 10000
+BOOTSTRAP_SEED = 0
+CURVE_POINTS = 100
+LAB_COLUMNS = (("points_inspected", "points"), ("delta_v", "ΔV (m/s)"), ("min_distance_m", "min ‖p‖ (m)"),
+               ("rta_interventions", "RTA interventions"), ("lab_rta_interventions", "lab-RTA interventions"),
+               ("thrust_total_variation", "thrust total variation"), ("tracking_error_lab_cm", "tracking error (lab cm)"))
+
+
+# -------------------------------------------------------------------- reading
+def read_episodes(run: Path) -> list[dict]:
+    """``<run>/evaluation/episodes.csv`` as rows of floats (``rta`` kept as text)."""
+    with open(run / "evaluation" / "episodes.csv", newline="") as file:
+        return [{k: (v if k == "rta" else float(v)) for k, v in row.items()} for row in csv.DictReader(file)]
+
+
+def run_means(runs: Mapping[str, Sequence[dict]], rta: str) -> dict[str, dict[str, float]]:
+    """Per run: the mean of each metric over its episodes with the RTA ``rta``."""
+    out = {}
+    for name, episodes in runs.items():
+        rows = [e for e in episodes if e["rta"] == rta]
+        if rows:
+            out[name] = {key: float(np.mean([e[key] for e in rows])) for key, _ in METRICS}
+    return out
+
+
+def iqm_with_interval(scores: np.ndarray, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED) -> np.ndarray:
+    """Per column of per-run scores [runs, metrics]: the IQM and its 95 % stratified-bootstrap percentile
+    interval (rliable; runs resampled with replacement), as [3, metrics] rows (iqm, low, high)."""
+    import logging
+    import warnings
+
+    from rliable import library as rly
+    from rliable import metrics as rly_metrics
+
+    scores = np.asarray(scores, dtype=np.float64)
+    scores = scores.reshape(len(scores), -1)
+
+    def per_column(sample: np.ndarray) -> np.ndarray:
+        return np.array([rly_metrics.aggregate_iqm(sample[:, j]) for j in range(sample.shape[1])])
+
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.WARNING)  # rliable logs a line per call
+    try:
+        with warnings.catch_warnings():  # arch deprecating the random_state rliable hands it
+            warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+            point, interval = rly.get_interval_estimates({"x": scores}, per_column, reps=reps,
+                                                         random_state=np.random.RandomState(seed))
+    finally:
+        absl.setLevel(level)
+    return np.stack([point["x"], interval["x"][0], interval["x"][1]])
+
+
+def read_curves(run: Path, tags: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The training scalars ``tags`` of a run folder: tag -> (steps, values)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    curves = {}
+    for events in sorted(run.glob("events.out.tfevents.*")):
+        if events.name.endswith(".evaluation"):
+            continue
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        for tag in tags:
+            if tag in accumulator.Tags()["scalars"]:
+                steps, values = curves.get(tag, (np.empty(0), np.empty(0)))
+                points = accumulator.Scalars(tag)
+                curves[tag] = (np.concatenate([steps, [p.step for p in points]]),
+                               np.concatenate([values, [p.value for p in points]]))
+    for tag, (steps, values) in curves.items():  # a resumed run's events: later files win at equal steps
+        order = np.argsort(steps, kind="stable")
+        steps, values = steps[order], values[order]
+        last = np.r_[steps[1:] != steps[:-1], True]
+        curves[tag] = (steps[last], values[last])
+    return curves
+
+
+def band_over_seeds(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = CURVE_POINTS,
+                    reps: int = 2000, seed: int = BOOTSTRAP_SEED) -> dict[str, np.ndarray]:
+    """Curves of several runs on a common grid of steps (from the latest first step to the earliest last
+    step): ``step``, ``mean`` over runs, ``low``/``high`` the 95 % bootstrap interval of that mean."""
+    curves = [c for c in curves if len(c[0])]
+    if not curves:
+        return {}
+    start = max(float(s[0]) for s, _ in curves)
+    end = min(float(s[-1]) for s, _ in curves)
+    grid = np.linspace(start, end, points) if end > start else np.array([end])
+    values = np.stack([np.interp(grid, s, v) for s, v in curves])  # [runs, points]
+    rng = np.random.default_rng(seed)
+    resampled = values[rng.integers(0, len(values), size=(reps, len(values)))].mean(axis=1)  # [reps, points]
+    return {"step": grid, "mean": values.mean(axis=0), "low": np.percentile(resampled, 2.5, axis=0),
+            "high": np.percentile(resampled, 97.5, axis=0), "runs": np.array(len(values))}
+
+
+# -------------------------------------------------------------------- figures
+def learning_figure(bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]) -> Figure:
+    """bands[variant][metric] -> the mean and band over seeds vs env steps, one panel per metric."""
+    figure = Figure(figsize=(12, 7.5))
+    axes = figure.subplots(2, 2).ravel()
+    for ax, (key, label) in zip(axes, METRICS):
+        for variant, per_metric in bands.items():
+            band = per_metric.get(key)
+            if not band:
+                continue
+            line, = ax.plot(band["step"], band["mean"], lw=1.5, label=f"obs {variant} ({int(band['runs'])} runs)")
+            ax.fill_between(band["step"], band["low"], band["high"], color=line.get_color(), alpha=0.25, lw=0)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    figure.suptitle("training episodes: mean over seeds, 95 % bootstrap band of the mean")
+    figure.tight_layout()
+    return figure
+
+
+def interval_figure(stats: Mapping[str, Mapping[str, Mapping[str, float]]]) -> Figure:
+    """stats[row label][metric] -> IQM with its interval, one panel per metric (rliable's interval plot)."""
+    labels = list(stats)
+    figure = Figure(figsize=(3.3 * len(METRICS), 0.55 * len(labels) + 1.6))
+    axes = figure.subplots(1, len(METRICS))
+    for ax, (key, label) in zip(np.atleast_1d(axes), METRICS):
+        for i, row in enumerate(labels):
+            s = stats[row][key]
+            ax.plot([s["low"], s["high"]], [i, i], lw=6, alpha=0.5, solid_capstyle="butt")
+            ax.plot([s["iqm"]], [i], "k|", ms=14)
+        ax.set_yticks(range(len(labels)), labels if ax is np.atleast_1d(axes)[0] else [""] * len(labels), fontsize=8)
+        ax.set_title(f"IQM {label}", fontsize=9)
+        ax.grid(axis="x", alpha=0.3)
+    figure.tight_layout()
+    return figure
+
+
+def write_learning_tensorboard(folder: Path, bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]) -> None:
+    """One TensorBoard run per variant (``<folder>/obs-<variant>``): ``learning/<metric>/{mean, low, high}``
+    per env step, and a custom-scalars margin chart per metric (the band drawn around the mean)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    layout = {"reproduction: learning curves (mean over seeds, 95 % bootstrap band)": {
+        label: ["Margin", [f"learning/{key}/mean", f"learning/{key}/low", f"learning/{key}/high"]]
+        for key, label in METRICS}}
+    for variant, per_metric in bands.items():
+        run = folder / f"obs-{variant}"
+        for old in run.glob("events.out.tfevents.*"):
+            old.unlink()
+        writer = SummaryWriter(str(run))
+        for key, band in per_metric.items():
+            for i, step in enumerate(band["step"]):
+                for part in ("mean", "low", "high"):
+                    writer.add_scalar(f"learning/{key}/{part}", float(band[part][i]), int(round(step)))
+        writer.add_custom_scalars(layout)
+        writer.close()
+
+
+# -------------------------------------------------------------------- tables
+def _number(value: float) -> str:
+    return f"{value:.3g}"
+
+
+def _mean_std(values: Sequence[float], percent: bool = False) -> str:
+    values = np.asarray(values, dtype=np.float64)
+    if percent:
+        return f"{100 * values.mean():.0f} %"
+    return f"{_number(values.mean())} ± {_number(values.std())}"
+
+
+def _interval(s: Mapping[str, float], percent: bool = False) -> str:
+    if percent:
+        return f"{100 * s['iqm']:.0f} % [{100 * s['low']:.0f}, {100 * s['high']:.0f}]"
+    return f"{_number(s['iqm'])} [{_number(s['low'])}, {_number(s['high'])}]"
+
+
+def _relative(path: Path, root: Path) -> str:
+    return os.path.relpath(path, root)
+
+
+def _stage_times(root: Path) -> dict[str, float]:
+    times = {}
+    for stage in ("train", "evaluate", "lab", "report"):
+        try:
+            stamp = json.loads((root / "stages" / f"{stage}.json").read_text())
+            times[stage] = float(stamp.get("total_wall_s", stamp.get("wall_s", float("nan"))))
+        except (OSError, ValueError):
+            pass
+    return times
+
+
+def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: int = BOOTSTRAP_REPS) -> Path:
+    """Write ``<root>/report.md`` (+ ``report.json``, figures, TensorBoard) from the stages' files.
+    ``cfg``: the reproduction's config (its scale is named in the report); ``bootstrap_reps``: resamples of
+    the across-seed intervals."""
+    from inspection.evaluate import PAPER_TABLE_3
+
+    root = Path(root)
+    evaluation = root / "train" / "evaluation"
+    selected_file = evaluation / "selected.yaml"
+    if not selected_file.is_file():
+        raise FileNotFoundError(f"{selected_file} is missing: run the evaluate stage first (stages=[evaluate,report])")
+    selected = yaml.safe_load(selected_file.read_text())
+    runs = sorted(p.parent.parent for p in (root / "train").glob("*/evaluation/episodes.csv"))
+    info = {run.name: json.loads((run / "evaluation" / "metrics.json").read_text()) for run in runs}
+    episodes = {run.name: read_episodes(run) for run in runs}
+    figures = root / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    data: dict = {"root": str(root), "written": time.strftime("%Y-%m-%d %H:%M:%S"), "stage_wall_s": _stage_times(root),
+                  "bootstrap_reps": bootstrap_reps}
+    if cfg is not None:
+        scale = cfg["scale"]
+        data["scale"] = {"name": scale["name"], "seeds": cfg["seeds"], "ppo": scale["train"]["ppo"],
+                         "env": scale["train"]["env"], "total_steps": scale["train"]["total_steps"]}
+    variants = [v for v in ("none", "all") if any(i["obs"] == v for i in info.values())]
+
+    # ---- Table 3: the selected NNCs
+    table3 = []
+    for name in SELECTED:
+        if name not in selected:
+            continue
+        run = Path(selected[name]["run"]).name
+        for rta in ("off", "on"):
+            rows = [e for e in episodes[run] if e["rta"] == rta]
+            if not rows:
+                continue
+            table3.append({"nnc": name.replace("_", " "), "run": run, "rta": rta, "episodes": len(rows),
+                           **{key: float(np.mean([e[key] for e in rows])) for key, _ in METRICS},
+                           **{f"{key}_std": float(np.std([e[key] for e in rows])) for key, _ in METRICS}})
+    data["table3"] = table3
+
+    # ---- across seeds: IQM and intervals
+    stats = {}
+    for variant in variants:
+        for rta in ("off", "on"):
+            means = run_means({n: e for n, e in episodes.items() if info[n]["obs"] == variant}, rta)
+            if not means:
+                continue
+            label = f"obs {variant}, RTA {rta}"
+            stats[label] = {"runs": len(means), "variant": variant, "rta": rta}
+            scores = np.array([[m[key] for key, _ in METRICS] for m in means.values()])  # [runs, metrics]
+            estimates = iqm_with_interval(scores, reps=bootstrap_reps)
+            for j, (key, _) in enumerate(METRICS):
+                stats[label][key] = {"iqm": float(estimates[0, j]), "low": float(estimates[1, j]),
+                                     "high": float(estimates[2, j]), "mean": float(scores[:, j].mean())}
+    data["across_seeds"] = stats
+    if stats:
+        plots.save(interval_figure({k: v for k, v in stats.items()}), figures / "iqm_intervals")
+
+    # ---- learning curves
+    bands = {}
+    for variant in variants:
+        per_run = [read_curves(root / "train" / name, [f"episode/{key}" for key, _ in METRICS])
+                   for name in info if info[name]["obs"] == variant]
+        bands[variant] = {key: band for key, _ in METRICS
+                          if (band := band_over_seeds([c[f"episode/{key}"] for c in per_run if f"episode/{key}" in c]))}
+    if any(bands.values()):
+        plots.save(learning_figure(bands), figures / "learning_curves")
+        write_learning_tensorboard(root / "tensorboard", bands)
+    data["learning_curves"] = {v: {k: {p: np.asarray(b[p]).tolist() for p in ("step", "mean", "low", "high")}
+                                   for k, b in per.items()} for v, per in bands.items()}
+
+    # ---- the lab
+    lab_rows = []
+    for summary_file in sorted((root / "lab").glob("experiment-*/summary.json")):
+        summaries = json.loads(summary_file.read_text())
+        for loop, summary in summaries.items():
+            if not isinstance(summary, dict) or "experiment" not in summary:
+                continue
+            figure_files = [summary_file.parent / loop / f for f in summary.get("figures", []) if f.endswith(".png")]
+            lab_rows.append({"experiment": summary["experiment"], "loop": loop,
+                             "controller": (summary.get("policy") or summary.get("controller") or "?").replace("_", " "),
+                             **{key: summary.get(key) for key, _ in LAB_COLUMNS},
+                             "without_rta": summary.get("without_rta"),
+                             "figures": [_relative(f, root) for f in figure_files]})
+    data["lab"] = lab_rows
+
+    _atomic_text(root / "report.json", json.dumps(data, indent=2) + "\n")
+    _atomic_text(root / "report.md", _markdown(root, data, stats, table3, lab_rows, PAPER_TABLE_3))
+    return root / "report.md"
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(text)
+    os.replace(temporary, path)
+
+
+def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list, paper: Mapping) -> str:
+    scale = data.get("scale", {})
+    lines = [f"# Reproduction: scale {scale.get('name', '?')}", ""]
+    if scale:
+        lines += [f"`python -m inspection.reproduce scale={scale['name']}`: {scale['seeds']} seeds per observation "
+                  f"variant, the {scale['ppo']} preset trained in the {scale['env']} env for {scale['total_steps']} "
+                  "steps each; every run evaluated in the paper's env (crash radius 10 m, bounds 1000 m, illumination on, "
+                  "the paper's reward formula) from seed 2024, RTA off and on.", ""]
+    times = data["stage_wall_s"]
+    if times:
+        lines += ["Wall time per stage: " + ", ".join(f"{stage} {seconds / 60:.1f} min" for stage, seconds in times.items()), ""]
+
+    lines += ["## Table 3: the selected NNCs beside the paper's", "",
+              "Mean ± std over the evaluation episodes (best: highest mean reward of its variant, RTA off; baseline: "
+              "the median run). The paper's columns are its Table 3 (\"NNC expected performance\"; it does not say whether "
+              "the RTA was on), beside our RTA-off rows.", "",
+              "| NNC | run | RTA | n_p | ΔV (m/s) | success | reward | paper n_p | paper ΔV | paper success | paper reward |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for row in table3:
+        p = paper[row["nnc"]]
+        ours = [f"{_number(row['num_inspected'])} ± {_number(row['num_inspected_std'])}",
+                f"{_number(row['delta_v'])} ± {_number(row['delta_v_std'])}", f"{100 * row['success']:.0f} %",
+                f"{_number(row['reward'])} ± {_number(row['reward_std'])}"]
+        theirs = [f"{p[0][0]} ± {p[0][1]}", f"{p[1][0]} ± {p[1][1]}", f"{p[2]} %", f"{p[3][0]} ± {p[3][1]}"]
+        lines.append(f"| {row['nnc']} | {row['run']} | {row['rta']} | " + " | ".join(ours) + " | "
+                     + " | ".join(theirs if row["rta"] == "off" else [""] * 4) + " |")
+
+    lines += ["", "## Across seeds: interquartile mean and 95 % interval", "",
+              "Each run's mean over its episodes; over the runs of a variant the IQM and a 95 % stratified-bootstrap "
+              "interval (rliable). The paper reports only its selected NNCs (rows above).", "",
+              "| variant | RTA | runs | reward | n_p | ΔV (m/s) | success |", "|---|---|---|---|---|---|---|"]
+    for label, s in stats.items():
+        lines.append(f"| obs {s['variant']} | {s['rta']} | {s['runs']} | " + " | ".join(
+            _interval(s[key], key == "success") for key, _ in METRICS) + " |")
+    if stats:
+        lines += ["", "![IQM and intervals](figures/iqm_intervals.png)"]
+    if data["learning_curves"]:
+        lines += ["", "## Learning curves", "",
+                  "Training episodes that ended in each iteration (mean over seeds, 95 % bootstrap band of the mean); "
+                  f"also in TensorBoard: `tensorboard --logdir {_relative(root / 'tensorboard', Path.cwd())}` "
+                  "(CUSTOM SCALARS, margin charts).", "", "![learning curves](figures/learning_curves.png)"]
+    boxplots = root / "train" / "evaluation" / "boxplots.png"
+    if boxplots.is_file():
+        lines += ["", "Per-run values across seeds (RTA off):", "", f"![box plots]({_relative(boxplots, root)})"]
+
+    if lab_rows:
+        lines += ["", "## The lab: the paper's nine runs", "",
+                  "Flown with this reproduction's NNCs (`policies/` of this folder); space units unless marked.", "",
+                  "| exp | loop | controller | " + " | ".join(label for _, label in LAB_COLUMNS) + " | figures |",
+                  "|---|---|---|" + "---|" * (len(LAB_COLUMNS) + 1)]
+        for row in lab_rows:
+            cells = []
+            for key, _ in LAB_COLUMNS:
+                value = row[key]
+                cells.append("" if value is None else (f"{value}" if isinstance(value, int) else _number(value)))
+            links = " ".join(f"[{Path(f).stem}]({f})" for f in row["figures"])
+            lines.append(f"| {row['experiment']} | {row['loop']} | {row['controller']} | " + " | ".join(cells) + f" | {links} |")
+        without = [r for r in lab_rows if r["without_rta"]]
+        for row in without:
+            w = row["without_rta"]
+            lines.append("")
+            lines.append(f"Experiment {row['experiment']} ({row['loop']} loop) without the RTA: min ‖p‖ "
+                         f"{_number(w['min_distance_m'])} m ({'collided' if w['collided'] else 'no collision'}).")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,256 @@
+"""The paper by one command (docs/reproduce.md), a Hydra entry point.
+
+    python -m inspection.reproduce scale=smoke     # the whole chain at tiny budgets
+    python -m inspection.reproduce scale=fast      # the fast preset, 10 seeds per observation variant
+    python -m inspection.reproduce scale=paper 'launcher_overrides=[hydra.launcher.partition=<p>]'
+
+Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>`` by default):
+
+1. ``train``: one Hydra multirun of :mod:`inspection.train` over ``+obs=none,all`` × ``seed=0..N-1`` into
+   ``<root>/train/obs-<variant>_seed-<seed>`` (fixed names, ``train.resume=auto``: a relaunch skips finished
+   jobs and resumes killed ones), through the scale's launcher (two local jobs, or Slurm);
+2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` in the paper's env, RTA off
+   and on, into ``<root>/train/evaluation`` (Table 3, selection), the four NNCs shipped into ``<root>/policies``
+   (and into ``policies/`` only with ``install_policies=true``);
+3. ``lab``: one Hydra multirun of :mod:`inspection.lab` over the six experiments with ``loop=paper`` (the nine
+   runs of the paper) flying ``<root>/policies``, into ``<root>/lab/experiment-<N>``;
+4. ``report``: :func:`inspection.report.write_report`: ``<root>/report.md``, ``<root>/report.json``, figures in
+   ``<root>/figures``, learning curves in TensorBoard under ``<root>/tensorboard``.
+
+A stage records what it was computed from in ``<root>/stages/<stage>.json``; a relaunch redoes the evaluation
+and the lab only when that changed (new checkpoints, other settings).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from inspection import runs
+from inspection.checkpoint import CHECKPOINT_NAME
+from inspection.env import OBSERVATIONS
+
+log = logging.getLogger(__name__)
+
+STAGES = ("train", "evaluate", "lab", "report")
+LAUNCHERS = ("basic", "local2", "joblib", "slurm", "submitit_slurm", "submitit_local")
+EXPERIMENTS = (1, 2, 3, 4, 5, 6)
+EVALUATION_SEED = 2024  # the evaluation's env seed, inspection.evaluate's default
+
+
+class ReproduceError(ValueError):
+    """A reproduction setting that cannot run."""
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def validate(cfg: DictConfig) -> None:
+    """Every check that can fail before any stage starts, naming the value and what is allowed."""
+    def require(ok: bool, message: str) -> None:
+        if not ok:
+            raise ReproduceError(message)
+
+    require(_is_int(cfg.seeds) and cfg.seeds >= 1, f"seeds must be an integer >= 1, got {cfg.seeds!r}")
+    stages = list(cfg.stages)
+    require(stages and all(s in STAGES for s in stages) and len(set(stages)) == len(stages),
+            f"stages must list some of {list(STAGES)}, each once, got {stages!r}")
+    observations = list(cfg.observations)
+    require(observations and all(o in OBSERVATIONS for o in observations),
+            f"observations must list some of {list(OBSERVATIONS)}, got {observations!r}")
+    require(cfg.launcher in LAUNCHERS, f"launcher must be one of {list(LAUNCHERS)}, got {cfg.launcher!r}")
+    train = cfg.scale.train
+    require(_is_int(train.total_steps) and train.total_steps >= 1,
+            f"scale.train.total_steps must be an integer >= 1, got {train.total_steps!r}")
+    evaluation = cfg.scale.evaluate
+    require(_is_int(evaluation.episodes) and evaluation.episodes >= 1,
+            f"scale.evaluate.episodes must be an integer >= 1, got {evaluation.episodes!r}")
+    require(evaluation.max_steps is None or (_is_int(evaluation.max_steps) and evaluation.max_steps >= 1),
+            f"scale.evaluate.max_steps must be null or an integer >= 1, got {evaluation.max_steps!r}")
+    duration = cfg.scale.lab.duration
+    require(isinstance(duration, (int, float)) and not isinstance(duration, bool) and 0 < duration < float("inf"),
+            f"scale.lab.duration must be a positive number of space seconds, got {duration!r}")
+    require(isinstance(cfg.install_policies, bool), f"install_policies must be true or false, got {cfg.install_policies!r}")
+    reps = cfg.scale.report.bootstrap_reps
+    require(_is_int(reps) and reps >= 100, f"scale.report.bootstrap_reps must be an integer >= 100, got {reps!r}")
+    runs.show_progress(cfg.progress)  # raises on a bad value
+    for key in ("train_overrides", "launcher_overrides"):
+        require(OmegaConf.is_list(cfg[key]) and all(isinstance(o, str) and "=" in o for o in cfg[key]),
+                f"{key} must be a list of key=value overrides, got {cfg[key]!r}")
+
+
+# ------------------------------------------------------------------ stamps
+def _stamp_path(root: Path, stage: str) -> Path:
+    return root / "stages" / f"{stage}.json"
+
+
+def read_stamp(root: Path, stage: str) -> dict | None:
+    try:
+        return json.loads(_stamp_path(root, stage).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_stamp(root: Path, stage: str, inputs: dict, outcome: dict, wall_s: float, total_wall_s: float) -> None:
+    """``<root>/stages/<stage>.json`` (atomic): what the stage was computed from, what it made, its wall time
+    in this launch and summed over the launches with the same inputs (a resumed training)."""
+    path = _stamp_path(root, stage)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(json.dumps({"inputs": inputs, "outcome": outcome, "wall_s": wall_s, "total_wall_s": total_wall_s,
+                                     "finished": time.strftime("%Y-%m-%d %H:%M:%S")}, indent=2) + "\n")
+    os.replace(temporary, path)
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "missing"
+
+
+def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
+    """The run folders the train stage makes, in its order."""
+    return [root / "train" / f"obs-{obs}_seed-{seed}" for obs in cfg.observations for seed in range(cfg.seeds)]
+
+
+# ------------------------------------------------------------------ stages
+def _python(*args: str) -> list[str]:
+    return [sys.executable, "-m", *args]
+
+
+def _launch(command: list[str]) -> None:
+    """Run a child entry point with our stdout/stderr (its progress bars and logs show as they come)."""
+    log.info("running: %s", " ".join(command))
+    result = subprocess.run(command, env={**os.environ, "HYDRA_FULL_ERROR": "1"})
+    if result.returncode != 0:
+        raise RuntimeError(f"{' '.join(command[2:4])} failed (exit {result.returncode}); the command was:\n  "
+                           + " ".join(command) + "\nfix what it says and launch the reproduction again: finished "
+                                                  "work is kept")
+
+
+def train_command(root: Path, cfg: DictConfig) -> list[str]:
+    train = cfg.scale.train
+    return _python(
+        "inspection.train", "-m", f"+obs={','.join(cfg.observations)}", f"seed=range(0,{cfg.seeds})",
+        f"ppo={train.ppo}", f"env={train.env}", f"train.total_steps={train.total_steps}", "train.resume=auto",
+        f"train.progress={cfg.progress}", "num_threads=1", f"hydra/launcher={cfg.launcher}",
+        f"hydra.sweep.dir={root / 'train'}", "hydra.sweep.subdir=obs-${obs.variant}_seed-${seed}",
+        *train.overrides, *cfg.train_overrides, *cfg.launcher_overrides,
+    )
+
+
+def stage_train(root: Path, cfg: DictConfig) -> dict:
+    _launch(train_command(root, cfg))
+    missing = [str(run) for run in training_runs(root, cfg) if not (run / "checkpoints" / CHECKPOINT_NAME).is_file()]
+    if missing:
+        raise RuntimeError(f"training ended without a checkpoint in {missing}")
+    return {"runs": len(training_runs(root, cfg))}
+
+
+def evaluation_inputs(root: Path, cfg: DictConfig) -> dict:
+    checkpoints = {run.name: _digest(run / "checkpoints" / CHECKPOINT_NAME) for run in training_runs(root, cfg)}
+    return {"checkpoints": checkpoints, **OmegaConf.to_container(cfg.scale.evaluate, resolve=True),
+            "seed": EVALUATION_SEED, "install_policies": cfg.install_policies}
+
+
+def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
+    from inspection.evaluate import ship_selected
+    from inspection.evaluate import evaluate_runs
+
+    hydra_dir = Path(__file__).resolve().parents[1] / "conf"
+    paper_env = OmegaConf.to_container(OmegaConf.load(hydra_dir / "env" / "paper.yaml"))
+    evaluation = cfg.scale.evaluate
+    result = evaluate_runs(root / "train", episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"),
+                           record=1, figures=True, export=evaluation.export, progress=cfg.progress,
+                           max_steps=evaluation.max_steps, ship=root / "policies", env=paper_env)
+    if cfg.install_policies:
+        ship_selected(result["selected"], Path(__file__).resolve().parents[1] / "policies", overwrite=True)
+    return {"selected": {k: Path(v["run"]).name for k, v in result["selected"].items()}}
+
+
+def lab_inputs(root: Path, cfg: DictConfig) -> dict:
+    return {"selected": _digest(root / "policies" / "selected.yaml"), "duration": float(cfg.scale.lab.duration)}
+
+
+def lab_command(root: Path, cfg: DictConfig, experiments) -> list[str]:
+    return _python(
+        "inspection.lab", "-m", f"+experiment={','.join(str(e) for e in experiments)}", "loop=paper",
+        f"selected={root / 'policies' / 'selected.yaml'}", f"duration={float(cfg.scale.lab.duration)}",
+        f"progress={cfg.progress}", f"hydra/launcher={cfg.launcher}", f"hydra.sweep.dir={root / 'lab'}",
+        "hydra.sweep.subdir=experiment-${experiment.id}", *cfg.launcher_overrides,
+    )
+
+
+def stage_lab(root: Path, cfg: DictConfig, redo: bool) -> dict:
+    """The nine runs; with ``redo`` false, only the experiments without a summary (killed before the end)."""
+    todo = [e for e in EXPERIMENTS if redo or not (root / "lab" / f"experiment-{e}" / "summary.json").is_file()]
+    if todo:
+        _launch(lab_command(root, cfg, todo))
+    return {"experiments": list(EXPERIMENTS), "ran": todo}
+
+
+def reproduce(cfg: DictConfig) -> Path:
+    """Run the configured stages; return the report's path (or the root when no report was asked for)."""
+    validate(cfg)
+    root = Path(cfg.root).resolve()
+    stages = [s for s in STAGES if s in cfg.stages]
+    log.info("reproduction %s into %s: %s; %d seeds × %s, %s preset in env %s, %d steps each", cfg.scale.name,
+             runs.shown(root), " → ".join(stages), cfg.seeds, "/".join(cfg.observations), cfg.scale.train.ppo,
+             cfg.scale.train.env, cfg.scale.train.total_steps)
+    for number, stage in enumerate(stages, 1):
+        started = time.perf_counter()
+        previous = read_stamp(root, stage)
+        log.info("[%d/%d] %s", number, len(stages), stage)
+        if stage == "train":
+            inputs = {"command": train_command(root, cfg)[3:]}
+            outcome = stage_train(root, cfg)
+        elif stage == "evaluate":
+            inputs = evaluation_inputs(root, cfg)
+            if previous is not None and previous.get("inputs") == inputs and (root / "policies" / "selected.yaml").is_file():
+                log.info("evaluation is up to date with the checkpoints (%s): kept", runs.shown(_stamp_path(root, stage)))
+                continue
+            outcome = stage_evaluate(root, cfg)
+        elif stage == "lab":
+            inputs = lab_inputs(root, cfg)
+            if inputs["selected"] == "missing":
+                raise ReproduceError(f"the lab needs the shipped NNCs {runs.shown(root / 'policies' / 'selected.yaml')}: "
+                                     "run the evaluate stage first")
+            outcome = stage_lab(root, cfg, redo=previous is None or previous.get("inputs") != inputs)
+        else:
+            from inspection.report import write_report
+
+            inputs = {}
+            outcome = {"report": str(write_report(root, OmegaConf.to_container(cfg, resolve=True),
+                                                  cfg.scale.report.bootstrap_reps))}
+        wall_s = time.perf_counter() - started
+        same = previous is not None and previous.get("inputs") == inputs
+        total = wall_s + (previous.get("total_wall_s", 0.0) if same and stage == "train" else 0.0)
+        write_stamp(root, stage, inputs, outcome, wall_s, total)
+        log.info("%s done in %.0f s", stage, wall_s)
+    report = root / "report.md"
+    if "report" in stages:
+        print(f"wrote {runs.shown(report)}")
+        return report
+    return root
+
+
+runs.register_resolvers()
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="reproduce")
+def main(cfg: DictConfig) -> str:
+    with runs.discarded_on_failure():  # a refused launch leaves no record of itself
+        validate(cfg)
+    return str(reproduce(cfg))
+
+
+if __name__ == "__main__":
+    main()

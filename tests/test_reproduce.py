@@ -1,0 +1,204 @@
+"""The one-command reproduction, end to end at scale=smoke through its Hydra entry point; its report's tables
+recomputed here from the per-episode files, the lab recordings and the training event files."""
+
+import csv
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from scipy.stats import trim_mean
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from inspection.checkpoint import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def reproduce(*args, cwd):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "inspection.reproduce", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=900)
+
+
+def policies_state():
+    return {p.name: p.read_bytes() for p in sorted((ROOT / "policies").iterdir()) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("cwd")
+    before = policies_state()
+    out = reproduce("scale=smoke", "progress=false", cwd=cwd)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    root = cwd / "outputs" / "reproduce" / "smoke"
+    assert f"wrote {Path('outputs/reproduce/smoke/report.md')}" in out.stdout
+    assert policies_state() == before, "the reproduction must not write into policies/ unless asked"
+    return root, out
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def table_rows(markdown: str, heading: str) -> list[list[str]]:
+    """The body rows of the first table after ``heading``, as cells."""
+    section = markdown.split(heading, 1)[1]
+    rows = []
+    for line in section.splitlines():
+        if line.startswith("|"):
+            rows.append([c.strip() for c in line.strip("|").split("|")])
+        elif rows:
+            break
+    return rows[2:]  # header and rule
+
+
+def episode_means(run: Path, rta: str) -> dict[str, np.ndarray]:
+    rows = [r for r in read_csv(run / "evaluation" / "episodes.csv") if r["rta"] == rta]
+    return {key: np.array([float(r[key]) for r in rows]) for key in ("reward", "num_inspected", "delta_v", "success")}
+
+
+def test_every_stage_wrote_its_part(smoke):
+    root, _ = smoke
+    runs = sorted(p.name for p in (root / "train").iterdir() if (p / "checkpoints" / "last.pt").is_file())
+    assert runs == ["obs-all_seed-0", "obs-all_seed-1", "obs-none_seed-0", "obs-none_seed-1"]
+    for run in runs:
+        checkpoint = load_checkpoint(root / "train" / run)
+        assert checkpoint["finished"] and checkpoint["choices"]["ppo"] == "fast"
+        assert checkpoint["config"]["seed"] == int(run[-1]) and checkpoint["obs"] == run.split("_")[0][4:]
+    for name in ("baseline_none", "best_none", "baseline_all", "best_all"):
+        assert (root / "policies" / f"{name}.pt").is_file()
+    for experiment in range(1, 7):
+        loops = ["open", "closed"] if experiment <= 3 else ["open"]
+        for loop in loops:
+            assert (root / "lab" / f"experiment-{experiment}" / loop / "recording.npz").is_file()
+    for name in ("report.md", "report.json", "figures/learning_curves.png", "figures/iqm_intervals.png"):
+        assert (root / name).is_file(), name
+    for stage in ("train", "evaluate", "lab", "report"):
+        assert json.loads((root / "stages" / f"{stage}.json").read_text())["wall_s"] > 0
+
+
+def test_evaluation_stands_on_the_paper_env(smoke):
+    root, _ = smoke
+    metrics = json.loads((root / "train" / "obs-all_seed-0" / "evaluation" / "metrics.json").read_text())
+    assert metrics["env_eval"]["crash_radius"] == 10.0 and metrics["env_eval"]["max_distance"] == 1000.0
+    assert metrics["env_eval"]["reward"] == "paper" and metrics["env_eval"]["illumination"] is True
+    assert metrics["env_eval"]["max_steps"] == 150  # the smoke scale's short episodes
+
+
+def test_table3_is_recomputed_from_the_episodes(smoke):
+    root, _ = smoke
+    report = (root / "report.md").read_text()
+    rows = table_rows(report, "## Table 3")
+    assert len(rows) == 8  # four NNCs, RTA off and on
+    # the selection, redone: best = highest mean reward (RTA off), baseline = the other of two runs
+    for variant in ("none", "all"):
+        rewards = {seed: episode_means(root / "train" / f"obs-{variant}_seed-{seed}", "off")["reward"].mean()
+                   for seed in (0, 1)}
+        best = max(rewards, key=rewards.get)
+        assert [r[1] for r in rows if r[0] == f"best {variant}"] == [f"obs-{variant}_seed-{best}"] * 2
+        assert [r[1] for r in rows if r[0] == f"baseline {variant}"] == [f"obs-{variant}_seed-{1 - best}"] * 2
+    for nnc, run, rta, n_p, delta_v, success, reward, *paper in rows:
+        values = episode_means(root / "train" / run, rta)
+        assert n_p == f"{values['num_inspected'].mean():.3g} ± {values['num_inspected'].std():.3g}"
+        assert delta_v == f"{values['delta_v'].mean():.3g} ± {values['delta_v'].std():.3g}"
+        assert success == f"{100 * values['success'].mean():.0f} %"
+        assert reward == f"{values['reward'].mean():.3g} ± {values['reward'].std():.3g}"
+        # the paper's Table 3 beside the RTA-off rows
+        expected = {"baseline none": "2.5 ± 3.73", "best none": "5.83 ± 0.93", "baseline all": "7.56 ± 1.3",
+                    "best all": "8.61 ± 1.13"}[nnc]
+        assert paper[3] == (expected if rta == "off" else "")
+
+
+def test_across_seed_iqm_and_intervals_are_recomputed(smoke):
+    root, _ = smoke
+    rows = table_rows((root / "report.md").read_text(), "## Across seeds")
+    assert [(r[0], r[1], r[2]) for r in rows] == [("obs none", "off", "2"), ("obs none", "on", "2"),
+                                                   ("obs all", "off", "2"), ("obs all", "on", "2")]
+    for variant, rta, _, *cells in rows:
+        runs = [root / "train" / f"obs-{variant[4:]}_seed-{seed}" for seed in (0, 1)]
+        for key, cell in zip(("reward", "num_inspected", "delta_v", "success"), cells):
+            per_run = np.array([episode_means(run, rta)[key].mean() for run in runs])
+            match = re.fullmatch(r"([-\d.e+]+)( %)? \[([-\d.e+]+), ([-\d.e+]+)\]", cell)
+            assert match, cell
+            scale = 100 if key == "success" else 1
+            iqm, low, high = (float(match.group(i)) / scale for i in (1, 3, 4))
+            expected = trim_mean(per_run, 0.25)  # the IQM: the mean of the middle 50 % of runs
+            assert iqm == pytest.approx(expected, rel=5e-3, abs=0.006 if key == "success" else 1e-9)
+            # a bootstrap interval of the IQM of two runs lies within them
+            # (three significant digits printed)
+            slack = 5e-3 * np.abs(per_run).max() + (0.006 if key == "success" else 1e-9)
+            assert per_run.min() - slack <= low <= iqm + slack and iqm - slack <= high <= per_run.max() + slack
+    data = json.loads((root / "report.json").read_text())
+    assert data["across_seeds"]["obs all, RTA off"]["runs"] == 2
+
+
+def test_lab_table_matches_the_recordings(smoke):
+    root, _ = smoke
+    rows = table_rows((root / "report.md").read_text(), "## The lab")
+    assert [(r[0], r[1]) for r in rows] == [("1", "open"), ("1", "closed"), ("2", "open"), ("2", "closed"),
+                                            ("3", "open"), ("3", "closed"), ("4", "open"), ("5", "open"), ("6", "open")]
+    for experiment, loop, controller, points, delta_v, min_distance, *_ in rows:
+        config = yaml.safe_load((ROOT / "conf" / "experiment" / f"{experiment}.yaml").read_text())
+        assert controller == (config["policy"] or config["controller"]).replace("_", " ")
+        recording = np.load(root / "lab" / f"experiment-{experiment}" / loop / "recording.npz")
+        assert int(points) == int(recording["num_inspected"][-1])
+        assert float(delta_v) == pytest.approx(float(recording["delta_v"][-1]), rel=5e-3)
+        distance = np.linalg.norm(recording["simulated_state"][:, :3], axis=-1).min()
+        assert float(min_distance) == pytest.approx(distance, rel=5e-3)
+    # the lab flew this reproduction's NNCs
+    summary = json.loads((root / "lab" / "experiment-1" / "open" / "summary.json").read_text())
+    selected = yaml.safe_load((root / "policies" / "selected.yaml").read_text())
+    assert summary["policy"] == "baseline_none"
+    assert Path(summary["policy_path"]) == (root / "policies" / selected["baseline_none"]["path"]).resolve()
+
+
+def test_learning_curves_are_the_mean_over_seeds(smoke):
+    root, _ = smoke
+    data = json.loads((root / "report.json").read_text())["learning_curves"]["all"]["reward"]
+    curves = []
+    for seed in (0, 1):
+        events = [f for f in (root / "train" / f"obs-all_seed-{seed}").glob("events.out.tfevents.*")
+                  if not f.name.endswith(".evaluation")]
+        accumulator = EventAccumulator(str(events[0]), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        points = accumulator.Scalars("episode/reward")
+        curves.append(([p.step for p in points], [p.value for p in points]))
+    step = np.array(data["step"])
+    expected = np.mean([np.interp(step, s, v) for s, v in curves], axis=0)
+    np.testing.assert_allclose(data["mean"], expected, rtol=1e-6)
+    assert np.all(np.array(data["low"]) <= expected + 1e-9) and np.all(expected <= np.array(data["high"]) + 1e-9)
+    # and in TensorBoard, with a margin chart
+    accumulator = EventAccumulator(str(root / "tensorboard" / "obs-all"), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    tb = accumulator.Scalars("learning/reward/mean")
+    np.testing.assert_allclose([p.value for p in tb], expected, rtol=1e-5)
+
+
+def test_a_relaunch_goes_on_and_redoes_nothing(smoke):
+    root, _ = smoke
+    cwd = root.parents[2]
+    lab_mtime = (root / "lab" / "experiment-2" / "summary.json").stat().st_mtime
+    out = reproduce("scale=smoke", "progress=false", cwd=cwd)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    text = out.stdout + out.stderr
+    assert text.count("is finished") == 4 and "skipped" in text
+    assert "evaluation is up to date" in text
+    assert (root / "lab" / "experiment-2" / "summary.json").stat().st_mtime == lab_mtime
+
+
+def test_bad_settings_are_refused_before_anything_runs(tmp_path):
+    for override, message in (("seeds=0", "seeds must be an integer >= 1, got 0"),
+                              ("stages=[train,fly]", "stages must list some of"),
+                              ("launcher=cloud", "launcher must be one of"),
+                              ("observations=[some]", "observations must list some of")):
+        out = reproduce("scale=smoke", override, cwd=tmp_path)
+        assert out.returncode != 0 and message in out.stderr, (override, out.stderr[-2000:])
+    assert not (tmp_path / "outputs" / "reproduce" / "smoke" / "train").exists()
