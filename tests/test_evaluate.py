@@ -288,3 +288,23 @@ def test_an_evaluation_never_writes_a_run_another_process_holds(sweep):
     finally:
         release.set()
         holder.join(30)
+
+
+def test_table3_is_measured_in_the_paper_env_whatever_env_a_run_trained_in(tmp_path):
+    """An env=act3 run (crash radius 15 m, bounds 800 m) is evaluated in the paper's env (10 m, 1000 m) unless
+    in_training_env=true."""
+    import json
+
+    run_dir = tmp_path / "act3"
+    out = run("-m", "inspection.train", "+obs=none", "env=act3", "train.total_steps=1500", "train.eval_episodes=0",
+              "train.progress=false", f"hydra.run.dir={run_dir}")
+    assert out.returncode == 0, out.stderr[-3000:]
+    found = {}
+    for extra in ([], ["in_training_env=true"]):
+        out = run("-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=20", "progress=false",
+                  "figures=false", "export=false", *extra, cwd=tmp_path)
+        assert out.returncode == 0, out.stderr[-3000:]
+        found[bool(extra)] = json.loads((run_dir / "evaluation" / "metrics.json").read_text())["env_eval"]
+    assert (found[False]["crash_radius"], found[False]["max_distance"], found[False]["reward"]) == (10.0, 1000.0, "paper")
+    assert (found[True]["crash_radius"], found[True]["max_distance"], found[True]["reward"]) == (15.0, 800.0, "act3")
+    assert found[False]["max_steps"] == found[True]["max_steps"] == 20

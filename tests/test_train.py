@@ -510,3 +510,26 @@ def test_make_env_with_and_without_the_filter():
     td = filtered.rand_step(filtered.reset())
     assert "rta_intervened" in td["next"].keys()
     assert make_env("none", 2, rta={"enabled": False}).transform[-1] is not None
+
+
+# ---------------------------------------------------------- resume=auto
+def test_resume_auto_in_fixed_sweep_folders_goes_on_skips_finished_and_refuses_another_config(tmp_path):
+    """inspection.reproduce's training: a relaunch of the same sweep resumes killed jobs from their checkpoint,
+    skips finished ones, and refuses a folder whose run has another config."""
+    sweep = tmp_path / "sweep"
+    common = ["-m", "+obs=none", "seed=0,1", "train.total_steps=3000", "train.eval_episodes=0", "train.resume=auto",
+              f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=obs-${obs.variant}_seed-${seed}", *QUIET]
+    first = run_train(*common, "train.checkpoint_every=1", "train.stop_after_iterations=1")
+    assert first.stdout.count("stopped after iteration 1") + first.stderr.count("stopped after iteration 1") == 2
+    for seed in (0, 1):
+        assert load_checkpoint(sweep / f"obs-none_seed-{seed}")["collected_steps"] == 1500
+    second = run_train(*common)
+    text = second.stdout + second.stderr
+    assert text.count("resuming") == 2 and text.count("done: 3000 steps, 2 iterations; 1500 steps") == 2
+    third = run_train(*common)
+    text = third.stdout + third.stderr
+    assert text.count("is finished (3000 steps): skipped") == 2 and "done:" not in text
+    refused = run_train(*common, "ppo.lr=0.1", check=False)
+    assert refused.returncode != 0
+    assert "ppo.lr: 5e-05 in the checkpoint, 0.1 now" in refused.stderr
+    assert load_checkpoint(sweep / "obs-none_seed-0")["config"]["ppo"]["lr"] == 5e-05  # untouched
