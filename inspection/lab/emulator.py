@@ -38,6 +38,7 @@ from inspection.factory import SAFETY_FILTER_TARGET, make_env
 from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTAParams
+from inspection.lab.estimator import EstimatorParams, StateEstimator
 from inspection.lab.loop import LabLoop
 from inspection.lab.mocap import MocapParams
 from inspection.rta.transform import SafetyFilter
@@ -54,6 +55,8 @@ RECORD_KEYS = {
     "time_lab": ((), np.float64),  # s
     "simulated_state": ((6,), np.float64),  # deputy, space m, m/s
     "sensed_state": ((6,), np.float64),  # motion capture converted to space, m, m/s
+    "estimated_state": ((6,), np.float64),  # the state estimator's, space m, m/s (NaN without one)
+    "estimate_std": ((2,), np.float64),  # its 1σ of position and velocity, space m, m/s (NaN without one)
     "sensed_lab": ((6,), np.float64),  # motion capture, lab m, m/s
     "quadrotor_lab": ((6,), np.float64),  # true quadrotor, lab m, m/s
     "reference_lab": ((6,), np.float64),  # the quadrotor's setpoint during the tick, lab m, m/s
@@ -83,7 +86,7 @@ def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller
     def control(state: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
             action = policy(observation.to(torch.float32))
-        return torch.as_tensor(action).to(F64).reshape(1, 3)
+        return torch.as_tensor(action).to(F64).reshape(-1, 3)
 
     return control
 
@@ -129,6 +132,90 @@ def load_recording(path: str | Path) -> dict[str, np.ndarray]:
         return {k: data[k] for k in data.files}
 
 
+def _lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, seed: int, sun_angle_obs: str,
+             rta_options: Mapping | None, estimator: EstimatorParams | None, num_envs: int):
+    """The lab's env for ``num_envs`` vehicles (one noise stream: each draws its own), reset at the
+    experiment's start: (env, reset tensordict, the keys of the state the controller sees, scale, ticks)."""
+    if loop not in LOOPS:
+        raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a positive number of space seconds, got {duration!r}")
+    scale = LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz)
+    ticks = max(1, int(round(duration / scale.space_dt)))
+    generator = torch.Generator().manual_seed(int(seed))
+
+    # The lab is the env at the lab tick plus what the lab adds (inspection.lab.loop.LabLoop), then, if the
+    # experiment runs one, the safety filter on the state of its loop: the simulated one (open) or the
+    # motion-capture one (closed; its Kalman estimate with an estimator).
+    closed = loop == "closed"
+    transforms = [LabLoop(scale, lab, generator, obs=experiment["obs"], closed=closed)]
+    if estimator is not None:
+        transforms.append(StateEstimator(scale, lab.mocap, lab.quadrotor, estimator, obs=experiment["obs"], closed=closed))
+    measured = "estimated_" if estimator is not None else "measured_"
+    if experiment["rta"]:
+        prefix = measured if closed else ""
+        transforms.append({"_target_": SAFETY_FILTER_TARGET, "position_key": f"{prefix}position",
+                           "velocity_key": f"{prefix}velocity", **dict(rta_options or {})})
+    env = make_env(experiment["obs"], num_envs, env={"illumination": bool(experiment["illumination"]),
+                                                     "dt": scale.space_dt, "max_steps": ticks + 1},
+                   transforms=transforms, sun_angle_obs=sun_angle_obs, seed=int(seed))
+    x0 = torch.tensor([experiment["initial_state"]], dtype=F64).expand(num_envs, 6)
+    sun = torch.full((num_envs, 1), float(experiment["sun_angle"]), dtype=F64)
+    td = env.reset(TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:], "sun_angle": sun}, batch_size=[num_envs]),
+                   set_state=True)
+    seen_keys = (f"{measured}position", f"{measured}velocity") if closed else ("position", "velocity")
+    return env, td, seen_keys, scale, ticks
+
+
+def run_vehicles(
+    experiment: Mapping,
+    controller: Controller,
+    loop: str = "open",
+    vehicles: int = 100,
+    lab: LabSetup | None = None,
+    duration: float = 3000.0,
+    seed: int = 0,
+    sun_angle_obs: str = "wrapped",
+    rta_options: Mapping | None = None,
+    estimator: EstimatorParams | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """``vehicles`` runs of ``experiment`` at once, each with its own motion-capture noise and gusts (one
+    batched env), not recorded: per run [vehicles], the minimum distance to the chief of the simulated deputy
+    (``min_distance_m``) and of the true quadrotor in space units (``min_quadrotor_distance_m``), ΔV,
+    points inspected, RTA interventions and the thrust's total variation. ``controller`` takes [V, 6] states."""
+    if not (isinstance(vehicles, int) and not isinstance(vehicles, bool) and vehicles >= 1):
+        raise ValueError(f"vehicles must be an integer >= 1, got {vehicles!r}")
+    lab = lab or LabSetup()
+    env, td, seen_keys, scale, ticks = _lab_env(experiment, loop, lab, duration, seed, sun_angle_obs, rta_options,
+                                                estimator, vehicles)
+    origin = torch.tensor(lab.origin, dtype=F64)
+    min_distance = torch.linalg.vector_norm(td["position"], dim=-1)
+    min_quadrotor = torch.linalg.vector_norm((td["quadrotor_lab"][:, :3] - origin) * scale.position_scale, dim=-1)
+    variation = torch.zeros(vehicles, dtype=F64)
+    interventions = torch.zeros(vehicles, dtype=torch.long)
+    previous = None
+    for k in range(ticks):
+        u_desired = controller(torch.cat([td[key] for key in seen_keys], -1), td["observation"]).reshape(vehicles, 3)
+        td["action"] = u_desired if experiment["rta"] else u_desired.to(torch.float32)
+        nxt = env.step(td)["next"]
+        thrust = nxt["action_applied"].to(torch.float32).to(F64) if experiment["rta"] else dynamics.clip_thrust(u_desired)
+        if experiment["rta"]:
+            interventions += nxt["rta_intervened"][:, 0].long()
+        if previous is not None:
+            variation += (thrust - previous).abs().sum(-1)
+        previous = thrust
+        td = nxt
+        min_distance = torch.minimum(min_distance, torch.linalg.vector_norm(td["position"], dim=-1))
+        quad = torch.linalg.vector_norm((td["quadrotor_lab"][:, :3] - origin) * scale.position_scale, dim=-1)
+        min_quadrotor = torch.minimum(min_quadrotor, quad)
+        if progress is not None:
+            progress(k + 1, ticks)
+    return {"min_distance_m": min_distance.numpy(), "min_quadrotor_distance_m": min_quadrotor.numpy(),
+            "delta_v": td["episode_delta_v"][:, 0].numpy(), "points_inspected": td["num_inspected"][:, 0].numpy(),
+            "rta_interventions": interventions.numpy(), "thrust_total_variation": variation.numpy()}
+
+
 def run(
     experiment: Mapping,
     controller: Controller,
@@ -141,40 +228,21 @@ def run(
     progress: Callable[[int, int], None] | None = None,
     sun_angle_obs: str = "wrapped",
     rta_options: Mapping | None = None,
+    estimator: EstimatorParams | None = None,
 ) -> dict[str, np.ndarray]:
     """Emulate ``experiment`` (a ``conf/experiment/*.yaml`` mapping) for ``duration`` space s.
 
     ``controller``: see ``Controller`` (``nnc_controller`` or ``lqr_controller``). ``loop``: "open" |
     "closed". ``sun_angle_obs``: the θ_Sun convention of the NNC's observation (its training env's).
+    ``estimator``: with ``EstimatorParams``, the Kalman estimate of the motion capture
+    (``inspection.lab.estimator``) is computed each tick and, in the closed loop, is what the controller and
+    the filter see instead of the raw measurement.
     Returns the recording (``RECORD_KEYS`` arrays over the ticks, ``ticks``, ``meta_*``), also written to
     ``recording`` if given.
     """
-    if loop not in LOOPS:
-        raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
-    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration must be a positive number of space seconds, got {duration!r}")
     lab = lab or LabSetup()
-    scale = LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz)
-    ticks = max(1, int(round(duration / scale.space_dt)))
-    generator = torch.Generator().manual_seed(int(seed))
-
-    # The lab is the env at the lab tick plus what the lab adds (inspection.lab.loop.LabLoop), then, if the
-    # experiment runs one, the safety filter on the state of its loop: the simulated one (open) or the
-    # motion-capture one (closed).
-    closed = loop == "closed"
-    transforms = [LabLoop(scale, lab, generator, obs=experiment["obs"], closed=closed)]
-    if experiment["rta"]:
-        prefix = "measured_" if closed else ""
-        transforms.append({"_target_": SAFETY_FILTER_TARGET, "position_key": f"{prefix}position",
-                           "velocity_key": f"{prefix}velocity", **dict(rta_options or {})})
-    env = make_env(experiment["obs"], 1, env={"illumination": bool(experiment["illumination"]), "dt": scale.space_dt,
-                                              "max_steps": ticks + 1},
-                   transforms=transforms, sun_angle_obs=sun_angle_obs, seed=int(seed))
-    x0 = torch.tensor([experiment["initial_state"]], dtype=F64)
-    td = env.reset(TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:],
-                               "sun_angle": torch.tensor([[float(experiment["sun_angle"])]], dtype=F64)},
-                              batch_size=[1]), set_state=True)
-    seen_keys = ("measured_position", "measured_velocity") if closed else ("position", "velocity")
+    env, td, seen_keys, scale, ticks = _lab_env(experiment, loop, lab, duration, seed, sun_angle_obs, rta_options,
+                                                estimator, 1)
 
     filters = [t for t in env.transform if isinstance(t, SafetyFilter)]
     constraints = len(filters[0].rta.cbfs) if filters else RECORD_KEYS["h"][0][0]
@@ -185,7 +253,7 @@ def run(
             "origin": np.asarray(lab.origin), "walls_lower": np.asarray(lab.lab_rta.lower),
             "walls_upper": np.asarray(lab.lab_rta.upper), "margin": lab.lab_rta.margin,
             "feedback": lab.feedback, "illumination": bool(experiment["illumination"]),
-            "rta": bool(experiment["rta"])}
+            "rta": bool(experiment["rta"]), "estimator": estimator is not None}
     path = None if recording is None else Path(recording)
     done = 0
     wall_start = time.perf_counter()
@@ -208,6 +276,9 @@ def run(
                 "time_space": k * scale.space_dt, "time_lab": k * scale.lab_dt,
                 "simulated_state": simulated[0], "sensed_state": torch.cat([td["measured_position"], td["measured_velocity"]], -1)[0],
                 "sensed_lab": td["sensed_lab"][0], "quadrotor_lab": td["quadrotor_lab"][0],
+                "estimated_state": (torch.cat([td["estimated_position"], td["estimated_velocity"]], -1)[0]
+                                    if estimator is not None else np.full(6, np.nan)),
+                "estimate_std": td["estimate_std"][0] if estimator is not None else np.full(2, np.nan),
                 "reference_lab": nxt["lab_reference"][0], "sun_angle": float(td["sun_angle"][0, 0]),
                 "thrust_desired": u_desired[0], "thrust": thrust[0],
                 "delta_v": float(nxt["episode_delta_v"][0, 0]), "num_inspected": int(nxt["num_inspected"][0, 0]),
@@ -266,6 +337,8 @@ def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = 10.0) -> dict
         "reward": float(paper_reward(int(rec["num_inspected"][-1]), float(rec["delta_v"][-1]))),
         "min_distance_m": float(distance.min()),
         "min_sensed_distance_m": float(sensed_distance.min()),
+        # the true vehicle: the quadrotor's lab position in space units (what the closed loop must keep safe)
+        "min_quadrotor_distance_m": float(np.linalg.norm((quad - origin) * scale, axis=-1).min()),
         "collided": bool(distance.min() < crash_radius),
         "final_distance_m": float(distance[-1]),
         "rta_interventions": int(rec["rta_intervened"].sum()),

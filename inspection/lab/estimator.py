@@ -1,0 +1,179 @@
+"""A state estimator for the closed loop: a Kalman filter on the motion-capture positions (docs/lab.md,
+"State estimation").
+
+The closed loop of the paper feeds the controller and the filter raw motion-capture positions and
+finite-difference velocities (``mocap.py``): velocity noise ≈ √2 σ / dt, 20 ms late. Here, per axis and
+per vehicle, a constant-acceleration model (state p, v, a; white jerk of spectral density ``q``):
+
+    x_{k+1} = F x_k + w_k,   F = [[1, dt, dt²/2], [0, 1, dt], [0, 0, 1]],
+    Q = q [[dt⁵/20, dt⁴/8, dt³/6], [dt⁴/8, dt³/3, dt²/2], [dt³/6, dt²/2, dt]],
+    z_k = p_{k−L} + n_k,   n_k ~ N(0, σ²),   σ = position_std + position_std_per_speed · ‖v̂‖,
+
+the motion capture's own noise model (``MocapParams``: σ grows with the speed, here the estimate's) and
+latency L = ``latency_ticks``. The filter estimates the state of the measured instant (k − L) and
+predicts it L ticks ahead to now, with its covariance; the three axes share one covariance (the same R and Q).
+
+The jerk density comes from the quadrotor model (``quadrotor.py``): the gusts are an Ornstein-Uhlenbeck
+acceleration of stationary std σ_g and correlation time τ, whose increments over a tick have variance
+≈ 2 σ_g² dt / τ, a white jerk of density 2 σ_g²/τ; the position loop's reaction to them about doubles the
+acceleration's changes, so ``q = jerk_factor · 2 σ_g² / τ`` with ``jerk_factor`` 4 (variance, so twice
+the std). The estimate's error stays inside its own 3σ on ≥ 99 % of ticks (``tests/test_estimator.py``).
+
+``StateEstimator`` is the torchrl transform: after ``LabLoop`` (which writes ``sensed_lab``) it writes
+``estimated_position`` / ``estimated_velocity`` [B, 3] (space m, m/s) and ``estimate_std`` [B, 2] (the 1σ of
+position and velocity, space m and m/s, the largest over the axes), and in the closed loop puts the estimate
+into the observation's position and velocity entries (instead of the raw measurement).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from inspection.env import observation_entries
+from inspection.lab.frames import LabScale
+from inspection.lab.mocap import MocapParams
+from inspection.lab.quadrotor import QuadrotorParams
+
+F64 = torch.float64
+ESTIMATE_KEYS = ("estimated_position", "estimated_velocity", "estimate_std")
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """Kalman filter settings (lab units); ``jerk_density`` None: from the quadrotor's gusts (module doc)."""
+
+    jerk_density: float | None = None  # q, (m/s³)² s
+    jerk_factor: float = 4.0           # q = jerk_factor · 2 σ_g² / τ when jerk_density is None
+    initial_velocity_std: float = 0.05  # m/s, the prior at reset (the vehicle hovers)
+    initial_acceleration_std: float = 0.5  # m/s²
+
+    def __post_init__(self):
+        if self.jerk_density is not None and not self.jerk_density > 0:
+            raise ValueError(f"jerk_density must be None or > 0, got {self.jerk_density!r}")
+        for name in ("jerk_factor", "initial_velocity_std", "initial_acceleration_std"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+
+    def density(self, quad: QuadrotorParams) -> float:
+        if self.jerk_density is not None:
+            return float(self.jerk_density)
+        return self.jerk_factor * 2.0 * quad.gust_std**2 / quad.gust_time_constant
+
+
+class MocapKalman:
+    """The constant-acceleration Kalman filter of the module doc for a batch of vehicles (lab units).
+
+    ``reset(position)``, then each tick ``update(measured_position) -> (position, velocity, std)`` with
+    ``position``, ``velocity`` [B, 3] the estimate of now and ``std`` [B, 2] its position and velocity 1σ.
+    """
+
+    def __init__(self, mocap: MocapParams, dt: float, jerk_density: float, initial_velocity_std: float = 0.05,
+                 initial_acceleration_std: float = 0.5):
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0 s, got {dt!r}")
+        if not jerk_density > 0:
+            raise ValueError(f"jerk_density must be > 0, got {jerk_density!r}")
+        self.mocap, self.dt, self.latency = mocap, float(dt), int(mocap.latency_ticks)
+        self.prior = (initial_velocity_std**2, initial_acceleration_std**2)
+        t = self.dt
+        self.F = torch.tensor([[1.0, t, t * t / 2], [0.0, 1.0, t], [0.0, 0.0, 1.0]], dtype=F64)
+        self.Q = jerk_density * torch.tensor([[t**5 / 20, t**4 / 8, t**3 / 6], [t**4 / 8, t**3 / 3, t**2 / 2],
+                                              [t**3 / 6, t**2 / 2, t]], dtype=F64)
+        self.x = None  # [B, 3 axes, 3 (p, v, a)], the state of the measured instant
+        self.P = None  # [B, 3, 3], shared by the axes
+
+    def _noise_variance(self, speed: torch.Tensor) -> torch.Tensor:
+        return (self.mocap.position_std + self.mocap.position_std_per_speed * speed) ** 2
+
+    def reset(self, position: torch.Tensor) -> None:
+        """Start at the measured ``position`` [B, 3] (lab m), hovering."""
+        position = position.to(F64)
+        B = position.shape[0]
+        self.x = torch.zeros(B, 3, 3, dtype=F64)
+        self.x[:, :, 0] = position
+        r = self._noise_variance(torch.zeros(B, dtype=F64))
+        self.P = torch.zeros(B, 3, 3, dtype=F64)
+        self.P[:, 0, 0], self.P[:, 1, 1], self.P[:, 2, 2] = r, self.prior[0], self.prior[1]
+
+    def _predict(self, x: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return x @ self.F.T, self.F @ P @ self.F.T + self.Q
+
+    def update(self, measured: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One tick: predict the measured instant, correct with ``measured`` [B, 3] (lab m), predict to now."""
+        if self.x is None:
+            self.reset(measured)
+        else:
+            self.x, self.P = self._predict(self.x, self.P)
+        r = self._noise_variance(torch.linalg.vector_norm(self.x[:, :, 1], dim=-1))  # [B]
+        s = self.P[:, 0, 0] + r
+        gain = self.P[:, :, 0] / s[:, None]  # [B, 3]
+        innovation = measured.to(F64) - self.x[:, :, 0]  # [B, 3 axes]
+        self.x = self.x + innovation[:, :, None] * gain[:, None, :]
+        self.P = self.P - gain[:, :, None] * self.P[:, None, 0, :]
+        self.P = 0.5 * (self.P + self.P.transpose(1, 2))
+        x, P = self.x, self.P
+        for _ in range(self.latency):  # the measurement is L ticks old: predict it to now
+            x, P = self._predict(x, P)
+        std = torch.stack([P[:, 0, 0], P[:, 1, 1]], -1).clamp_min(0.0).sqrt()
+        return x[:, :, 0], x[:, :, 1], std
+
+
+class StateEstimator(Transform):
+    """The Kalman estimate of the measured vehicle, in the space frame, after ``LabLoop`` (module doc).
+
+    Args:
+        scale: the experiment's ``LabScale``.
+        mocap: the motion capture's ``MocapParams`` (its noise model and latency).
+        quad: the ``QuadrotorParams`` (the gusts set the default jerk density).
+        params: ``EstimatorParams``.
+        obs: the env's observation variant; closed: write the estimate into the observation.
+    """
+
+    def __init__(self, scale: LabScale, mocap: MocapParams, quad: QuadrotorParams,
+                 params: EstimatorParams = EstimatorParams(), obs: str = "none", closed: bool = False):
+        super().__init__(in_keys=[], out_keys=list(ESTIMATE_KEYS))
+        self.scale, self.closed = scale, bool(closed)
+        self.kalman = MocapKalman(mocap, scale.lab_dt, params.density(quad), params.initial_velocity_std,
+                                  params.initial_acceleration_std)
+        self._entries = observation_entries(obs)
+
+    def _estimate(self, out: TensorDictBase, reset: bool) -> TensorDictBase:
+        measured = out["sensed_lab"][:, :3]
+        if reset:
+            self.kalman.reset(measured)
+        position, velocity, std = self.kalman.update(measured) if not reset else (
+            measured.to(F64), torch.zeros_like(measured, dtype=F64), self._reset_std(measured))
+        space = self.scale.state_to_space(torch.cat([position, velocity], -1))
+        factor = torch.tensor([self.scale.position_scale, self.scale.position_scale / self.scale.time_scale], dtype=F64)
+        out.set("estimated_position", space[:, :3])
+        out.set("estimated_velocity", space[:, 3:])
+        out.set("estimate_std", std * factor)
+        if self.closed:
+            observation = out["observation"].clone()
+            for key, value in (("position", space[:, :3]), ("velocity", space[:, 3:])):
+                if key in self._entries:
+                    entries, scale = self._entries[key]
+                    observation[:, entries] = (value * scale).to(observation.dtype)
+            out.set("observation", observation)
+        return out
+
+    def _reset_std(self, measured: torch.Tensor) -> torch.Tensor:
+        P = self.kalman.P
+        return torch.stack([P[:, 0, 0], P[:, 1, 1]], -1).sqrt()
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._estimate(tensordict_reset, reset=True)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._estimate(next_tensordict, reset=False)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        B, dev = observation_spec.shape, observation_spec.device
+        for key, size in (("estimated_position", 3), ("estimated_velocity", 3), ("estimate_std", 2)):
+            observation_spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
+        return observation_spec

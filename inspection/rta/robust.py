@@ -1,0 +1,46 @@
+"""The robust margin of the filter (docs/filter.md, "Robust margin"): protect the true state when the filter
+sees only an estimate of it.
+
+Assumption (bounded error): the true position and velocity are within ``δ_p`` (m) and ``δ_v`` (m/s) of the
+estimate the filter reads, ‖p − p̂‖ ≤ δ_p and ‖v − v̂‖ ≤ δ_v.
+
+The chief-collision barrier depends on the state through the distance d = ‖p‖ and the radial velocity
+v_r = p·v/‖p‖ only, and grows with both. Over the error ball, d ≥ d̂ − δ_p exactly and v_r ≥ v̂_r − δ_v to
+first order in δ_p/d̂; so the filter is handed the *worst-case state*
+
+    p' = p̂ − δ_p p̂/‖p̂‖,   v' = v̂ − δ_v p̂/‖p̂‖
+
+(closer to the chief by δ_p and closing faster by δ_v), whose chief-collision barrier is at most the true
+state's. Where the filter keeps ‖p'‖ ≥ r_c, the true distance is ‖p‖ ≥ d̂ − δ_p = ‖p'‖ ≥ r_c. The
+other rows are evaluated at p', v' too (the keep-in is then less conservative by δ_p, the speed limits
+move by at most δ_v): the guarantee is the chief collision's. Where d̂ ≤ δ_p the worst case is inside the
+chief; p' is then kept 1 mm out along p̂ (the filter flags it infeasible and pushes away).
+
+A margin of zero returns the state itself (bit for bit the nominal filter).
+"""
+
+from __future__ import annotations
+
+import torch
+
+_INSIDE = 1e-3  # m: where the margin swallows the whole distance, p' stays this far out along p_hat
+
+
+def worst_case_state(state: torch.Tensor, position_margin: torch.Tensor | float,
+                     velocity_margin: torch.Tensor | float = 0.0) -> torch.Tensor:
+    """The worst-case state [N, 6] of the module doc for estimates ``state`` [N, 6] and margins (floats or
+    [N] / [N, 1] tensors, m and m/s, ≥ 0)."""
+    position_margin = torch.as_tensor(position_margin, dtype=state.dtype, device=state.device).reshape(-1, 1)
+    velocity_margin = torch.as_tensor(velocity_margin, dtype=state.dtype, device=state.device).reshape(-1, 1)
+    if bool((position_margin < 0).any()) or bool((velocity_margin < 0).any()) \
+            or not bool(torch.isfinite(position_margin).all() and torch.isfinite(velocity_margin).all()):
+        raise ValueError("robust margins must be finite and >= 0, got position "
+                         f"{position_margin.flatten()[:4].tolist()}, velocity {velocity_margin.flatten()[:4].tolist()}")
+    p, v = state[:, :3], state[:, 3:]
+    d = torch.linalg.vector_norm(p, dim=-1, keepdim=True)
+    direction = p / d.clamp_min(1e-12)
+    shifted = (d - position_margin).clamp_min(_INSIDE)
+    # where a margin is zero its part of the state passes bit for bit (direction * d is not p to the last bit)
+    p_worst = torch.where(position_margin == 0, p, direction * shifted)
+    v_worst = torch.where(velocity_margin == 0, v, v - velocity_margin * direction)
+    return torch.cat([p_worst, v_worst], -1)
