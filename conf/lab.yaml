@@ -14,6 +14,16 @@ figures: true
 progress: auto        # tqdm bar per run: auto (in a terminal, not when CI is set) | true | false
 num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
 compare_without_rta: null   # also run the same controller with the RTA off (null: only for experiment 2)
+# The closed loop's state (docs/lab.md "State estimation"): estimator.enabled=true feeds the controller and the
+# filter a Kalman estimate of the motion capture instead of raw positions and differenced velocities;
+# robust=true (with the estimator) widens the filter's margin by rta.robust_sigmas of the estimate's sigma
+estimator:
+  enabled: false
+  jerk_density: null        # (m/s^3)^2 s; null: jerk_factor * 2 gust_std^2 / gust_time_constant
+  jerk_factor: 4.0
+  initial_velocity_std: 0.05
+  initial_acceleration_std: 0.5
+robust: false
 
 # The four selected NNCs (docs/training.md): a training run folder or a checkpoint file each, relative to the
 # working directory or else to the repository root.

@@ -12,3 +12,10 @@ discrete_dt: null
 discrete_iters: 2
 # ||u_des - u_act|| above this counts as an intervention, N
 intervention_tol: 0.01
+# robust margin (docs/filter.md): a bound on the error of the state the filter reads (m, m/s); the filter then
+# protects the worst-case state. robust_std_key: a key holding that state's 1 sigma [B, 2] (the lab's
+# estimator writes estimate_std; lab.yaml's robust=true sets it), whose robust_sigmas multiples add to the margins
+robust_position_margin: 0.0
+robust_velocity_margin: 0.0
+robust_std_key: null
+robust_sigmas: 3.0

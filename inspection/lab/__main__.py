@@ -12,6 +12,7 @@ to show the collision the RTA prevents.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -28,6 +29,7 @@ from inspection import runs
 from inspection.env import OBSERVATIONS
 from inspection.factory import transform_options as filter_options
 from inspection.lab import emulator, figures
+from inspection.lab.estimator import EstimatorParams
 
 REPO = Path(__file__).resolve().parents[2]
 POLICY_NAMES = ("baseline_none", "best_none", "baseline_all", "best_all")
@@ -106,6 +108,18 @@ def check_experiment(cfg: DictConfig) -> None:
             raise ValueError(f"experiment.{key} must be a positive finite number, got {value!r}")
 
 
+def estimator_params(cfg: DictConfig) -> EstimatorParams | None:
+    """The closed loop's estimator settings (``estimator.enabled``), checked with ``robust``."""
+    settings = OmegaConf.to_container(cfg.estimator, resolve=True)
+    enabled = settings.pop("enabled", False)
+    if not isinstance(enabled, bool) or not isinstance(cfg.robust, bool):
+        raise ValueError(f"estimator.enabled and robust must be true or false, got {enabled!r}, {cfg.robust!r}")
+    if cfg.robust and not enabled:
+        raise ValueError("robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true "
+                         "(or give fixed bounds: rta.robust_position_margin=<m> rta.robust_velocity_margin=<m/s>)")
+    return EstimatorParams(**settings) if enabled else None
+
+
 def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, loop: str, directory: Path,
             lab: emulator.LabSetup, policy_path: str | None = None) -> dict:
     directory.mkdir(parents=True, exist_ok=True)
@@ -122,8 +136,11 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
     options = filter_options(OmegaConf.to_container(cfg.rta, resolve=True)) or {}
     # the lab feeds the filter the state of its loop itself: the transform's key options do not apply
     options = {k: v for k, v in options.items() if k not in ("position_key", "velocity_key", "action_key")}
+    estimator = estimator_params(cfg)
+    if cfg.robust and experiment["rta"]:
+        options["robust_std_key"] = "estimate_std"
     common = dict(lab=lab, duration=float(cfg.duration), seed=int(cfg.seed), save_every=int(cfg.save_every),
-                  sun_angle_obs=sun_angle_obs, rta_options=options)
+                  sun_angle_obs=sun_angle_obs, rta_options=options, estimator=estimator)
     try:
         rec = emulator.run(experiment, controller, loop, recording=directory / "recording.npz",
                            progress=progress, **common)
@@ -132,6 +149,7 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
             bar.close()
     summary = emulator.summarize(rec)
     summary["rta_options"] = options if experiment["rta"] else None  # the filter this run flew with
+    summary["estimator"] = None if estimator is None else dataclasses.asdict(estimator)
     summary["controller"] = experiment["controller"]
     summary["policy"] = experiment.get("policy") if experiment["controller"] == "nnc" else None
     summary["policy_path"] = policy_path  # the NNC file it flew (None for the LQR)
@@ -158,6 +176,7 @@ def main(cfg: DictConfig) -> dict:
     out = Path(HydraConfig.get().runtime.output_dir)
     with runs.discarded_on_failure():  # a bad config leaves no folder behind; a stopped run keeps its recording
         check_experiment(cfg)
+        estimator_params(cfg)
         loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
         for loop in loops:
             if loop not in emulator.LOOPS:
