@@ -1,0 +1,176 @@
+"""The closed-loop robustness study (docs/lab.md, "State estimation"; README "Closed loop under noise"):
+
+    python -m inspection.lab.robustness                      # 100 noise draws per setting, 3000 space s
+    python -m inspection.lab.robustness --vehicles 10 --duration 600 --out outputs/robustness-short
+
+Experiment 2 (the LQR pushing into the chief, RTA on) in every setting of :data:`SETTINGS`, and experiments 1
+and 3 (NNCs of ``policies/``) open, closed and closed with the estimator, each as ``--vehicles`` runs with
+their own motion-capture noise and gusts (``emulator.run_vehicles``). Writes ``<out>/robustness.md`` and
+``robustness.json`` (per setting: the closest approach of the true vehicle, the quadrotor in space units,
+over all runs; of the simulated deputy; ΔV; thrust total variation; points) and the figures: experiment 2's
+distance to the chief over time, one run per setting, and experiment 1's thrust in closed loop with and
+without the estimator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from matplotlib.figure import Figure
+
+from inspection import plots
+from inspection.lab import emulator
+from inspection.lab.estimator import EstimatorParams
+
+REPO = Path(__file__).resolve().parents[2]
+# setting: (loop, estimator, filter options)
+SETTINGS = {
+    "open": ("open", False, {}),
+    "open, discrete rows": ("open", False, {"discrete_dt": 0.2}),
+    "closed (the paper's)": ("closed", False, {}),
+    "closed + estimator": ("closed", True, {}),
+    "closed + estimator + robust": ("closed", True, {"robust_std_key": "estimate_std"}),
+    "closed + estimator + robust + discrete": ("closed", True, {"robust_std_key": "estimate_std", "discrete_dt": 0.2}),
+}
+NNC_SETTINGS = ("open", "closed (the paper's)", "closed + estimator")
+
+
+def experiment(number: int) -> dict:
+    return yaml.safe_load((REPO / "conf" / "experiment" / f"{number}.yaml").read_text())
+
+
+def controller_of(config: dict):
+    """(controller, sun_angle_obs) of an experiment: the LQR or its NNC from ``policies/``."""
+    if config["controller"] == "lqr":
+        return emulator.lqr_controller(), "wrapped"
+    from inspection.checkpoint import load_policy
+
+    policy = load_policy(REPO / "policies" / f"{config['policy']}.pt", obs=config["obs"])
+    return emulator.nnc_controller(policy), policy.sun_angle_obs
+
+
+def options(setting: str, robust_margin: float) -> dict:
+    loop, estimator, rta = SETTINGS[setting]
+    rta = dict(rta)
+    if "robust_std_key" in rta and robust_margin > 0:
+        rta["robust_position_margin"] = robust_margin
+    return {"loop": loop, "estimator": EstimatorParams() if estimator else None, "rta_options": rta}
+
+
+def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=print) -> dict:
+    rows = []
+    plan = [(2, s) for s in SETTINGS] + [(n, s) for n in (1, 3) for s in NNC_SETTINGS]
+    for number, setting in plan:
+        config = experiment(number)
+        controller, sun_angle_obs = controller_of(config)
+        started = time.perf_counter()
+        out = emulator.run_vehicles(config, controller, vehicles=vehicles, duration=duration, seed=seed,
+                                    sun_angle_obs=sun_angle_obs, **options(setting, robust_margin))
+        row = {"experiment": number, "setting": setting, "vehicles": vehicles,
+               "min_quadrotor_distance_m": float(out["min_quadrotor_distance_m"].min()),
+               "min_distance_m": float(out["min_distance_m"].min()),
+               "delta_v": float(out["delta_v"].mean()), "delta_v_max": float(out["delta_v"].max()),
+               "thrust_total_variation": float(out["thrust_total_variation"].mean()),
+               "points_inspected": float(out["points_inspected"].mean()),
+               "wall_s": time.perf_counter() - started}
+        rows.append(row)
+        log(f"experiment {number}, {setting}: " + json.dumps({k: round(v, 4) if isinstance(v, float) else v
+                                                             for k, v in row.items()}))
+    return {"vehicles": vehicles, "duration": duration, "robust_margin": robust_margin, "seed": seed, "rows": rows}
+
+
+def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
+    """Experiment 2: the true vehicle's distance to the chief over time, one run per closed-loop setting."""
+    config = experiment(2)
+    controller, _ = controller_of(config)
+    figure = Figure(figsize=(9, 4.5))
+    ax = figure.add_subplot(1, 1, 1)
+    top = 0.0
+    for setting in ("open", "closed (the paper's)", "closed + estimator", "closed + estimator + robust"):
+        rec = emulator.run(config, controller, duration=duration, seed=seed, **options(setting, robust_margin))
+        quad = (rec["quadrotor_lab"][:, :3] - np.asarray(rec["meta_origin"])) * float(rec["meta_position_scale"])
+        distance = np.linalg.norm(quad, axis=-1)
+        ax.plot(rec["time_space"], distance, lw=1, label=f"{setting} (min {distance.min():.3f} m)")
+        top = max(top, float(distance.max()))
+    plots.safety_bands(ax, top * 1.05)
+    ax.set_ylim(9.0, min(top * 1.05, 16.0))
+    ax.set_xlabel("space time (s)")
+    ax.set_ylabel("true vehicle's distance to the chief (m)")
+    ax.set_title("experiment 2 (LQR into the chief, RTA on): the quadrotor, in space units")
+    ax.legend(fontsize=7)
+    figure.tight_layout()
+    return figure
+
+
+def thrust_figure(duration: float, seed: int) -> Figure:
+    """Experiment 1's NNC thrust in closed loop, raw measurement against the estimator."""
+    config = experiment(1)
+    controller, sun_angle_obs = controller_of(config)
+    figure = Figure(figsize=(10, 5))
+    axes = figure.subplots(2, 1, sharex=True)
+    for ax, setting in zip(axes, ("closed (the paper's)", "closed + estimator")):
+        rec = emulator.run(config, controller, duration=duration, seed=seed, sun_angle_obs=sun_angle_obs,
+                           **options(setting, 0.0))
+        for i, axis in enumerate("xyz"):
+            ax.plot(rec["time_space"], rec["thrust"][:, i], lw=0.6, label=f"F{axis}")
+        ax.set_ylabel("thrust (N)")
+        ax.set_title(f"experiment 1, {setting}: total variation {emulator.total_variation(rec['thrust']):.1f} N",
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1].set_xlabel("space time (s)")
+    figure.tight_layout()
+    return figure
+
+
+def markdown(result: dict) -> str:
+    lines = [f"# Closed loop under noise: {result['vehicles']} noise draws per setting, {result['duration']:g} space s",
+             "", "| exp | setting | true vehicle's min ‖p‖ (m) | simulated min ‖p‖ (m) | ΔV mean (max) (m/s) | "
+                 "thrust total variation | points |", "|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['experiment']} | {r['setting']} | {r['min_quadrotor_distance_m']:.4f} | {r['min_distance_m']:.4f} "
+                     f"| {r['delta_v']:.1f} ({r['delta_v_max']:.1f}) | {r['thrust_total_variation']:.1f} | "
+                     f"{r['points_inspected']:.1f} |")
+    lines += ["", f"Robust: margin 3σ of the estimate plus {result['robust_margin']:g} m.", "",
+              "![distance](distance_experiment_2.png)", "", "![thrust](thrust_experiment_1.png)"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(prog="python -m inspection.lab.robustness", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--vehicles", type=int, default=100, help="noise draws per setting (default 100)")
+    parser.add_argument("--duration", type=float, default=3000.0, help="space seconds per run (default 3000)")
+    parser.add_argument("--robust-margin", type=float, default=0.0,
+                        help="fixed position bound added to the robust settings' 3σ margin, m (default 0)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="outputs/robustness")
+    args = parser.parse_args(argv)
+    if args.vehicles < 1:
+        parser.error(f"--vehicles must be >= 1, got {args.vehicles}")
+    if not (0 < args.duration < float("inf")):
+        parser.error(f"--duration must be a positive number of space seconds, got {args.duration}")
+    if not (0 <= args.robust_margin < float("inf")):
+        parser.error(f"--robust-margin must be >= 0 m, got {args.robust_margin}")
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = study(args.vehicles, args.duration, args.robust_margin, args.seed)
+    temporary = out / f".robustness.json.{os.getpid()}.tmp"
+    temporary.write_text(json.dumps(result, indent=2) + "\n")
+    os.replace(temporary, out / "robustness.json")
+    plots.save(distance_figure(args.duration, args.robust_margin, args.seed), out / "distance_experiment_2")
+    plots.save(thrust_figure(args.duration, args.seed), out / "thrust_experiment_1")
+    (out / "robustness.md").write_text(markdown(result))
+    print(f"wrote {out / 'robustness.md'}")
+    return out / "robustness.md"
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
