@@ -162,3 +162,28 @@ def test_a_zero_margin_reproduces_the_nominal_lab_run_bit_for_bit():
                         rta_options={"robust_position_margin": 0.0, "robust_velocity_margin": 0.0})
     for key in ("simulated_state", "thrust", "quadrotor_lab", "h"):
         assert np.array_equal(nominal[key], zero[key]), key
+
+
+def test_the_robustness_study_runs_every_setting_and_refuses_bad_arguments(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "study"
+    done = subprocess.run([sys.executable, "-m", "inspection.lab.robustness", "--vehicles", "2", "--duration", "4",
+                           "--out", str(out)], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads((out / "robustness.json").read_text())
+    settings = [(r["experiment"], r["setting"]) for r in result["rows"]]
+    assert len(settings) == 6 + 3 + 3 and all(r["vehicles"] == 2 for r in result["rows"])
+    # every row's true-vehicle distance is a real distance from the start (~48 m) after 4 s
+    assert all(40.0 < r["min_quadrotor_distance_m"] < 60.0 for r in result["rows"])
+    for name in ("robustness.md", "distance_experiment_2.png", "thrust_experiment_1.png"):
+        assert (out / name).is_file(), name
+    for bad, message in ((["--vehicles", "0"], "--vehicles must be >= 1, got 0"),
+                         (["--duration", "-1"], "--duration must be a positive number"),
+                         (["--robust-margin", "nan"], "--robust-margin must be >= 0 m")):
+        refused = subprocess.run([sys.executable, "-m", "inspection.lab.robustness", *bad, "--out", str(tmp_path / "x")],
+                                 cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+    assert not (tmp_path / "x").exists()
