@@ -23,6 +23,7 @@ estimator:
   jerk_factor: 4.0
   initial_velocity_std: 0.05
   initial_acceleration_std: 0.5
+  controller_jerk_scale: 0.005  # the controller's smoother estimate: q times this (null: the filter's estimate)
 robust: false
 
 # The four selected NNCs (docs/training.md): a training run folder or a checkpoint file each, relative to the

@@ -163,7 +163,8 @@ def _lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, see
     sun = torch.full((num_envs, 1), float(experiment["sun_angle"]), dtype=F64)
     td = env.reset(TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:], "sun_angle": sun}, batch_size=[num_envs]),
                    set_state=True)
-    seen_keys = (f"{measured}position", f"{measured}velocity") if closed else ("position", "velocity")
+    seen = "smoothed_" if estimator is not None else "measured_"  # the controller's (the filter reads estimated_*)
+    seen_keys = (f"{seen}position", f"{seen}velocity") if closed else ("position", "velocity")
     return env, td, seen_keys, scale, ticks
 
 

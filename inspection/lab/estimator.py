@@ -21,8 +21,12 @@ the std). The estimate's error stays inside its own 3σ on ≥ 99 % of ticks (``
 
 ``StateEstimator`` is the torchrl transform: after ``LabLoop`` (which writes ``sensed_lab``) it writes
 ``estimated_position`` / ``estimated_velocity`` [B, 3] (space m, m/s) and ``estimate_std`` [B, 2] (the 1σ of
-position and velocity, space m and m/s, the largest over the axes), and in the closed loop puts the estimate
-into the observation's position and velocity entries (instead of the raw measurement).
+position and velocity, space m and m/s, the largest over the axes): the estimate the safety filter reads,
+honest about its error. The controller gets a second, smoother one, ``smoothed_position`` /
+``smoothed_velocity``: the same filter with q scaled by ``controller_jerk_scale`` (0.005), which trusts the
+model more, lags the gusts a little and passes far less measurement noise to the NNC (whose thrust
+otherwise chatters); in the closed loop it replaces the raw measurement in the observation. The filter
+does not use it: its error is outside its σ too often to bound anything.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from inspection.lab.mocap import MocapParams
 from inspection.lab.quadrotor import QuadrotorParams
 
 F64 = torch.float64
-ESTIMATE_KEYS = ("estimated_position", "estimated_velocity", "estimate_std")
+ESTIMATE_KEYS = ("estimated_position", "estimated_velocity", "estimate_std", "smoothed_position", "smoothed_velocity")
 
 
 @dataclass(frozen=True)
@@ -51,10 +55,14 @@ class EstimatorParams:
     jerk_factor: float = 4.0           # q = jerk_factor · 2 σ_g² / τ when jerk_density is None
     initial_velocity_std: float = 0.05  # m/s, the prior at reset (the vehicle hovers)
     initial_acceleration_std: float = 0.5  # m/s²
+    # the controller's estimate: the same filter with q scaled by this (smoother, later; None: the filter's own)
+    controller_jerk_scale: float | None = 0.005
 
     def __post_init__(self):
         if self.jerk_density is not None and not self.jerk_density > 0:
             raise ValueError(f"jerk_density must be None or > 0, got {self.jerk_density!r}")
+        if self.controller_jerk_scale is not None and not self.controller_jerk_scale > 0:
+            raise ValueError(f"controller_jerk_scale must be None or > 0, got {self.controller_jerk_scale!r}")
         for name in ("jerk_factor", "initial_velocity_std", "initial_acceleration_std"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -140,19 +148,33 @@ class StateEstimator(Transform):
         self.scale, self.closed = scale, bool(closed)
         self.kalman = MocapKalman(mocap, scale.lab_dt, params.density(quad), params.initial_velocity_std,
                                   params.initial_acceleration_std)
+        self.smoother = None if params.controller_jerk_scale is None else MocapKalman(
+            mocap, scale.lab_dt, params.density(quad) * params.controller_jerk_scale, params.initial_velocity_std,
+            params.initial_acceleration_std)
         self._entries = observation_entries(obs)
+
+    def _run(self, kalman: MocapKalman, measured: torch.Tensor, reset: bool):
+        if reset:
+            kalman.reset(measured)
+            P = kalman.P
+            return measured.to(F64), torch.zeros_like(measured, dtype=F64), torch.stack([P[:, 0, 0], P[:, 1, 1]], -1).sqrt()
+        return kalman.update(measured)
 
     def _estimate(self, out: TensorDictBase, reset: bool) -> TensorDictBase:
         measured = out["sensed_lab"][:, :3]
-        if reset:
-            self.kalman.reset(measured)
-        position, velocity, std = self.kalman.update(measured) if not reset else (
-            measured.to(F64), torch.zeros_like(measured, dtype=F64), self._reset_std(measured))
+        position, velocity, std = self._run(self.kalman, measured, reset)
         space = self.scale.state_to_space(torch.cat([position, velocity], -1))
         factor = torch.tensor([self.scale.position_scale, self.scale.position_scale / self.scale.time_scale], dtype=F64)
         out.set("estimated_position", space[:, :3])
         out.set("estimated_velocity", space[:, 3:])
         out.set("estimate_std", std * factor)
+        if self.smoother is not None:
+            smooth = self.scale.state_to_space(torch.cat(self._run(self.smoother, measured, reset)[:2], -1))
+        else:
+            smooth = space
+        out.set("smoothed_position", smooth[:, :3])
+        out.set("smoothed_velocity", smooth[:, 3:])
+        space = smooth  # what the controller sees
         if self.closed:
             observation = out["observation"].clone()
             for key, value in (("position", space[:, :3]), ("velocity", space[:, 3:])):
@@ -162,10 +184,6 @@ class StateEstimator(Transform):
             out.set("observation", observation)
         return out
 
-    def _reset_std(self, measured: torch.Tensor) -> torch.Tensor:
-        P = self.kalman.P
-        return torch.stack([P[:, 0, 0], P[:, 1, 1]], -1).sqrt()
-
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._estimate(tensordict_reset, reset=True)
 
@@ -174,6 +192,7 @@ class StateEstimator(Transform):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         B, dev = observation_spec.shape, observation_spec.device
-        for key, size in (("estimated_position", 3), ("estimated_velocity", 3), ("estimate_std", 2)):
+        for key, size in (("estimated_position", 3), ("estimated_velocity", 3), ("estimate_std", 2),
+                          ("smoothed_position", 3), ("smoothed_velocity", 3)):
             observation_spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
         return observation_spec
