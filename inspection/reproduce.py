@@ -249,7 +249,12 @@ runs.register_resolvers()
 def main(cfg: DictConfig) -> str:
     with runs.discarded_on_failure():  # a refused launch leaves no record of itself
         validate(cfg)
-    return str(reproduce(cfg))
+        lock = runs.lock_run(Path(cfg.root))  # one reproduction per folder: a second launch is refused
+        lock.__enter__()
+    try:
+        return str(reproduce(cfg))
+    finally:
+        lock.__exit__(None, None, None)
 
 
 if __name__ == "__main__":

@@ -202,3 +202,12 @@ def test_bad_settings_are_refused_before_anything_runs(tmp_path):
         out = reproduce("scale=smoke", override, cwd=tmp_path)
         assert out.returncode != 0 and message in out.stderr, (override, out.stderr[-2000:])
     assert not (tmp_path / "outputs" / "reproduce" / "smoke" / "train").exists()
+
+
+def test_a_second_reproduction_into_the_same_folder_is_refused(smoke):
+    from inspection.runs import lock_run
+
+    root, _ = smoke
+    with lock_run(root):  # as a live reproduction holds it
+        out = reproduce("scale=smoke", "progress=false", cwd=root.parents[2])
+    assert out.returncode != 0 and "is in use by another process" in out.stderr
