@@ -93,19 +93,20 @@ def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
     controller, _ = controller_of(config)
     figure = Figure(figsize=(9, 4.5))
     ax = figure.add_subplot(1, 1, 1)
-    top = 0.0
+    top, lowest = 0.0, 0.0
     for setting in ("open", "closed (the paper's)", "closed + estimator", "closed + estimator + robust"):
         rec = emulator.run(config, controller, duration=duration, seed=seed, **options(setting, robust_margin))
         quad = (rec["quadrotor_lab"][:, :3] - np.asarray(rec["meta_origin"])) * float(rec["meta_position_scale"])
         distance = np.linalg.norm(quad, axis=-1)
         ax.plot(rec["time_space"], distance, lw=1, label=f"{setting} (min {distance.min():.3f} m)")
-        top = max(top, float(distance.max()))
+        top, lowest = max(top, float(distance.max())), max(lowest, float(distance.min()))
     plots.safety_bands(ax, top * 1.05)
-    ax.set_ylim(9.0, min(top * 1.05, 16.0))
+    ax.set_ylim(8.0, min(top * 1.05, lowest + 4.0))  # the approach's tail cut: the settled distances matter
+    ax.set_yscale("linear")
     ax.set_xlabel("space time (s)")
     ax.set_ylabel("true vehicle's distance to the chief (m)")
     ax.set_title("experiment 2 (LQR into the chief, RTA on): the quadrotor, in space units")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper right", framealpha=0.9)
     figure.tight_layout()
     return figure
 
