@@ -3,7 +3,7 @@
 # <root>/report.md with its figures.
 #   python -m inspection.reproduce scale=smoke      # the whole chain at tiny budgets (minutes; for tests)
 #   python -m inspection.reproduce scale=fast       # the fast preset, 10 seeds per variant
-#   python -m inspection.reproduce scale=paper 'launcher_overrides=[hydra.launcher.partition=<p>]'   # Table 2, Slurm
+#   python -m inspection.reproduce scale=paper 'launcher_overrides=["hydra.launcher.partition=<p>"]'   # Table 2, Slurm
 # A second launch with the same scale goes on where the first stopped: finished trainings are skipped, a killed
 # one resumes from its checkpoint, a stage whose inputs have not changed is not redone.
 defaults:

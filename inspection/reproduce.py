@@ -2,7 +2,7 @@
 
     python -m inspection.reproduce scale=smoke     # the whole chain at tiny budgets
     python -m inspection.reproduce scale=fast      # the fast preset, 10 seeds per observation variant
-    python -m inspection.reproduce scale=paper 'launcher_overrides=[hydra.launcher.partition=<p>]'
+    python -m inspection.reproduce scale=paper 'launcher_overrides=["hydra.launcher.partition=<p>"]'
 
 Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>`` by default):
 

@@ -1,6 +1,6 @@
 # The paper's own training settings (Table 2, conf/ppo/paper.yaml), 10 seeds per variant, 5e6 steps each: about
 # 65 min per run on one core, meant for a cluster through the Slurm launcher (conf/hydra/launcher/slurm.yaml; give
-# launcher_overrides=[hydra.launcher.partition=<p>]). Trained in the act3 env (docs/reproduce.md says why);
+# 'launcher_overrides=["hydra.launcher.partition=<p>"]'). Trained in the act3 env (docs/reproduce.md says why);
 # evaluated, like every scale, in the paper's env.
 name: paper
 seeds: 10
