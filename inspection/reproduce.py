@@ -23,6 +23,7 @@ and the lab only when that changed (new checkpoints, other settings).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -247,14 +248,11 @@ runs.register_resolvers()
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="reproduce")
 def main(cfg: DictConfig) -> str:
-    with runs.discarded_on_failure():  # a refused launch leaves no record of itself
-        validate(cfg)
-        lock = runs.lock_run(Path(cfg.root))  # one reproduction per folder: a second launch is refused
-        lock.__enter__()
-    try:
+    with contextlib.ExitStack() as hold:
+        with runs.discarded_on_failure():  # a refused launch leaves no record of itself
+            validate(cfg)
+            hold.enter_context(runs.lock_run(Path(cfg.root)))  # one reproduction per folder
         return str(reproduce(cfg))
-    finally:
-        lock.__exit__(None, None, None)
 
 
 if __name__ == "__main__":

@@ -40,6 +40,7 @@ from torchrl.envs.transforms import Transform
 
 from inspection.env import observation_entries
 from inspection.lab.frames import LabScale
+from inspection.lab.loop import substitute_state
 from inspection.lab.mocap import MocapParams
 from inspection.lab.quadrotor import QuadrotorParams
 
@@ -174,14 +175,8 @@ class StateEstimator(Transform):
             smooth = space
         out.set("smoothed_position", smooth[:, :3])
         out.set("smoothed_velocity", smooth[:, 3:])
-        space = smooth  # what the controller sees
-        if self.closed:
-            observation = out["observation"].clone()
-            for key, value in (("position", space[:, :3]), ("velocity", space[:, 3:])):
-                if key in self._entries:
-                    entries, scale = self._entries[key]
-                    observation[:, entries] = (value * scale).to(observation.dtype)
-            out.set("observation", observation)
+        if self.closed:  # the controller sees the smoothed estimate
+            substitute_state(out, self._entries, smooth)
         return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

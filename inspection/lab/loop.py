@@ -39,6 +39,17 @@ TRANSITION_KEYS = ("lab_reference", "lab_acceleration_desired", "lab_acceleratio
                    "lab_rta_infeasible")
 
 
+def substitute_state(out: TensorDictBase, entries: dict, state: torch.Tensor) -> None:
+    """Put ``state`` [B, 6] (space m, m/s) into ``out``'s observation where its position and velocity entries
+    are (``observation_entries``), scaled as the env scales its own: what the closed loop feeds a policy."""
+    observation = out["observation"].clone()
+    for key, value in (("position", state[:, :3]), ("velocity", state[:, 3:])):
+        if key in entries:
+            index, factor = entries[key]
+            observation[:, index] = (value * factor).to(observation.dtype)
+    out.set("observation", observation)
+
+
 class LabLoop(Transform):
     """The quadrotor, the lab RTA and the motion capture around an env at the lab tick (module doc).
 
@@ -70,12 +81,7 @@ class LabLoop(Transform):
         out.set("sensed_lab", sensed_lab)
         out.set("quadrotor_lab", torch.cat([self.vehicle.position, self.vehicle.velocity], -1))
         if self.closed:
-            observation = out["observation"].clone()
-            for key, value in (("position", sensed[:, :3]), ("velocity", sensed[:, 3:])):
-                if key in self._entries:
-                    entries, factor = self._entries[key]
-                    observation[:, entries] = (value * factor).to(observation.dtype)
-            out.set("observation", observation)
+            substitute_state(out, self._entries, sensed)
         return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
