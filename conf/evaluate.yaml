@@ -19,6 +19,7 @@ export: true         # policy.pt2 (torch.export) and policy.onnx (dynamo exporte
 progress: auto       # tqdm bar: auto (in a terminal, not when CI is set) | true | false
 ship: null           # a folder (e.g. policies) to write the selected NNCs into, slim, for the lab
 ship_overwrite: false  # replace shipped files that git tracks there (policies/ holds the lab's defaults)
+folder: evaluation   # results into <run>/<folder>/ and <run root>/<folder>/ (e.g. evaluation-closed_loop beside the standard one)
 num_threads: 2
 
 # Folder names: <time>-<id>_<overrides>, unique per launch (inspection/runs.py); the results go to <run>/evaluation/

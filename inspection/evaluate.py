@@ -33,6 +33,7 @@ import io
 import json
 import logging
 import os
+import re
 import subprocess
 import tempfile
 import warnings
@@ -49,7 +50,7 @@ from tqdm.auto import tqdm
 
 from inspection import plots
 from inspection.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_policy, save_checkpoint, slim
-from inspection.factory import transform_options
+from inspection.factory import noise_spec, transform_options
 from inspection.networks import DeterministicPolicy
 from inspection.rollout import run_episodes, summarize
 from inspection.runs import discarded_on_failure, lock_run, register_resolvers, show_progress
@@ -293,21 +294,27 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
 
 # -------------------------------------------------------------- tensorboard
 EVENT_SUFFIX = ".evaluation"
+DEFAULT_FOLDER = "evaluation"  # <run>/evaluation/ and <root>/evaluation/
+FOLDER_NAME = re.compile(r"[A-Za-z0-9._-]+")
 
 
-def write_tensorboard(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tensor]]) -> Path:
+def write_tensorboard(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tensor]],
+                      folder: str = DEFAULT_FOLDER) -> Path:
     """The evaluation's TensorBoard file in the run folder (see the module docstring); the previous
-    evaluation's file is replaced. ``per_mode``: RTA mode ("off" | "on") -> per-episode metrics [episodes]."""
+    evaluation's file is replaced. ``per_mode``: RTA mode ("off" | "on") -> per-episode metrics [episodes].
+    An evaluation into another ``folder`` keeps its own file (suffix ``.<folder>``) and tags (``<folder>/...``)."""
     from inspection.train import EVALUATION_PREFIX, dashboard_layout, write_episode_series
 
-    for old in run.glob(f"events.out.tfevents.*{EVENT_SUFFIX}"):
+    suffix = EVENT_SUFFIX if folder == DEFAULT_FOLDER else f".{folder}"
+    prefix = EVALUATION_PREFIX if folder == DEFAULT_FOLDER else folder + "/rta_{rta}"
+    for old in run.glob(f"events.out.tfevents.*{suffix}"):
         old.unlink()
-    writer = SummaryWriter(log_dir=str(run), filename_suffix=EVENT_SUFFIX)
+    writer = SummaryWriter(log_dir=str(run), filename_suffix=suffix)
     for rta, metrics in per_mode.items():
-        write_episode_series(writer, EVALUATION_PREFIX.format(rta=rta), metrics, [key for key, _ in METRICS])
+        write_episode_series(writer, prefix.format(rta=rta), metrics, [key for key, _ in METRICS])
     writer.add_custom_scalars(dashboard_layout())  # also for runs trained before train wrote it
     writer.close()
-    return max(run.glob(f"events.out.tfevents.*{EVENT_SUFFIX}"), key=lambda path: path.stat().st_mtime)
+    return max(run.glob(f"events.out.tfevents.*{suffix}"), key=lambda path: path.stat().st_mtime)
 
 
 # --------------------------------------------------------------------- main
@@ -315,7 +322,7 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
                   obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
                   progress: bool | str = "auto", max_steps: int | None = None, ship: str | Path | None = None,
                   rta_options: Mapping | None = None, lab_noise: Mapping | None = None,
-                  ship_overwrite: bool = False, env: Mapping | None = None) -> dict:
+                  ship_overwrite: bool = False, env: Mapping | None = None, folder: str = DEFAULT_FOLDER) -> dict:
     """Evaluate every run under ``root``; write the per-run and per-sweep files; return the rows.
 
     ``progress``: true, false or "auto" (a bar in a terminal, none when ``CI`` is set).
@@ -329,7 +336,12 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     ``env``: ``InspectionEnv`` keywords every run is evaluated in (the CLI's default: the paper's env, crash
     radius 10 m, bounds 1000 m, illumination on, so that runs trained in another env stand on one footing);
     ``None`` evaluates each run in its own training env. ``max_steps`` wins over ``env["max_steps"]``.
+    ``folder``: the name of the folders the results go to, in each run and in ``root`` (``evaluation``; another
+    name, e.g. ``evaluation-closed_loop``, keeps an evaluation in other settings beside the standard one).
     """
+    if not (isinstance(folder, str) and FOLDER_NAME.fullmatch(folder) and folder not in (".", "..", "checkpoints")):
+        raise ValueError(f"folder must be a plain folder name (letters, digits, '.', '_', '-'; not 'checkpoints'), "
+                         f"got {folder!r}")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -351,11 +363,11 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
         for run in runs:
             locks.enter_context(lock_run(run))
         return _evaluate_locked(root, policies, episodes, seed, rta, record, figures, export, progress, max_steps,
-                                ship, rta_options, lab_noise, ship_overwrite, env)
+                                ship, rta_options, lab_noise, ship_overwrite, env, folder)
 
 
 def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, export, progress, max_steps, ship,
-                     rta_options, lab_noise, ship_overwrite, env) -> dict:
+                     rta_options, lab_noise, ship_overwrite, env, folder) -> dict:
     env_overrides = {**(env or {}), **({} if max_steps is None else {"max_steps": max_steps})}
 
     rows, groups = [], {}
@@ -379,27 +391,29 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
             entry["episodes"].append({"rta": _rta_name(on), "episode": i, **{k: float(v[i]) for k, v in metrics.items()}})
 
     for run, entry in per_run.items():
-        folder = run / "evaluation"
+        out = run / folder
         info = entry["info"]
         policy = dict(policies)[run]
         result = {**info, "episodes": episodes, "seed_eval": seed, "rta_options": dict(rta_options or {}),
-                  "env_eval": {**policy.env_kwargs, **env_overrides}, "results": entry["results"]}
+                  "env_eval": {**policy.env_kwargs, **env_overrides},
+                  "lab_noise_eval": dict(lab_noise) if lab_noise is not None else policy.lab_noise,
+                  "results": entry["results"]}
         if export:
-            result["export"] = export_policy(policy, folder)
-        _write_text(folder / "metrics.json", json.dumps(result, indent=2))
-        _write_text(folder / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
-        _write_text(folder / "episodes.csv", _csv(entry["episodes"]))
-        write_tensorboard(run, entry["metrics"])
+            result["export"] = export_policy(policy, out)
+        _write_text(out / "metrics.json", json.dumps(result, indent=2))
+        _write_text(out / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
+        _write_text(out / "episodes.csv", _csv(entry["episodes"]))
+        write_tensorboard(run, entry["metrics"], folder)
         for rta_name in entry["results"]:
             if figures and entry["recorded"][rta_name]:
                 # the trial id of the HParams tab (obs, seed, preset), not the run's long folder name
                 title = f"obs {info['obs']}, seed {info['seed']}, {info['preset']} preset: RTA {rta_name}"
-                plots.save(plots.episode_figure(entry["recorded"][rta_name][0], title), folder / "figures" / f"episode_rta_{rta_name}")
+                plots.save(plots.episode_figure(entry["recorded"][rta_name][0], title), out / "figures" / f"episode_rta_{rta_name}")
         groups.setdefault(f"{info['obs']}", {k: [] for k, _ in METRICS})
         for key, _ in METRICS:
             groups[info["obs"]][key].append(entry["results"]["off" if "off" in entry["results"] else "on"][key])
 
-    out = root / "evaluation"
+    out = root / folder
     selected = select(rows)
     _write_text(out / "table3.md", table3(rows, selected))
     _write_text(out / "runs.csv", _csv(rows))
@@ -431,8 +445,8 @@ def main(cfg: DictConfig) -> None:
         modes = [m for m in cfg.rta_modes if filter_options is not None or m in ("off", False)]
         result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, modes, cfg.obs, cfg.record, cfg.figures,
                                cfg.export, cfg.progress, cfg.max_steps, cfg.ship, filter_options,
-                               transform_options(OmegaConf.to_container(cfg.lab_noise, resolve=True)),
-                               cfg.ship_overwrite, evaluation_env(cfg))
+                               noise_spec(OmegaConf.to_container(cfg.lab_noise, resolve=True)),
+                               cfg.ship_overwrite, evaluation_env(cfg), cfg.folder)
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
 

@@ -100,6 +100,16 @@ def transform_options(setting: bool | Mapping | None) -> dict | None:
     return options if options.pop("enabled", True) else None
 
 
+def noise_spec(setting: bool | Mapping | None) -> dict | None:
+    """The transform spec of a lab_noise setting (see :func:`transform_options`), ``None`` when it is off: its
+    own ``_target_`` (``LabNoise``, ``LabInTheLoop``) kept, ``LabNoise`` when it names none (older checkpoints)."""
+    options = transform_options(setting)
+    if options is None:
+        return None
+    target = setting.get("_target_", LAB_NOISE_TARGET) if isinstance(setting, Mapping) else LAB_NOISE_TARGET
+    return {"_target_": target, **options}
+
+
 def policy_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None, rta: bool | Mapping | None = None,
              sun_angle_obs: str = "wrapped", device=None, seed: int | None = None,
              lab_noise: bool | Mapping | None = None) -> TransformedEnv:
@@ -111,15 +121,16 @@ def policy_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = Non
         rta: ``None``/``False`` (off), ``True`` (the filter's defaults) or the rta config group
             (``enabled`` plus ``SafetyFilter`` keywords). The filter acts on the action the base env
             receives; the rollout keeps the policy's own action (the right one for PPO log-probs).
-        lab_noise: ``None``/``False`` (off), ``True`` or the lab_noise config group (``LabNoise`` keywords):
+        lab_noise: ``None``/``False`` (off), ``True`` or the lab_noise config group (its ``_target_``, ``LabNoise``
+            when it names none, and that transform's keywords):
             the policy and the filter see the state the lab's closed loop would measure. With it on, a
             filter left at the default ``position``/``velocity`` keys reads ``measured_position`` /
             ``measured_velocity`` instead, as the lab's RTA does.
     """
     transforms = []
-    noise = transform_options(lab_noise)
+    noise = noise_spec(lab_noise)
     if noise is not None:
-        transforms.append({"_target_": LAB_NOISE_TARGET, **noise})
+        transforms.append(noise)
     options = transform_options(rta)
     if options is not None:
         if noise is not None:

@@ -77,7 +77,7 @@ from tqdm import tqdm
 from inspection import factory, runs, schema
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
 from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
-from inspection.factory import transform_options
+from inspection.factory import noise_spec, transform_options
 from inspection.networks import (
     HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator,
 )
@@ -407,7 +407,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     transforms = OmegaConf.to_container(cfg.transforms, resolve=True)
     rta = transform_options(OmegaConf.to_container(cfg.rta, resolve=True))
     lab_noise = OmegaConf.select(cfg, "lab_noise")
-    lab_noise = transform_options(OmegaConf.to_container(lab_noise, resolve=True) if lab_noise is not None else None)
+    lab_noise = noise_spec(OmegaConf.to_container(lab_noise, resolve=True) if lab_noise is not None else None)
     config = OmegaConf.to_container(cfg, resolve=True)
     torch.set_num_threads(cfg.num_threads)
     device = resolve_device(cfg.device)

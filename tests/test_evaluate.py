@@ -308,3 +308,9 @@ def test_table3_is_measured_in_the_paper_env_whatever_env_a_run_trained_in(tmp_p
     assert (found[False]["crash_radius"], found[False]["max_distance"], found[False]["reward"]) == (10.0, 1000.0, "paper")
     assert (found[True]["crash_radius"], found[True]["max_distance"], found[True]["reward"]) == (15.0, 800.0, "act3")
     assert found[False]["max_steps"] == found[True]["max_steps"] == 20
+
+
+@pytest.mark.parametrize("folder", ["../elsewhere", "a/b", "", "checkpoints", ".."])
+def test_an_evaluation_folder_that_is_no_plain_name_is_refused_before_any_work(tmp_path, folder):
+    with pytest.raises(ValueError, match="folder must be a plain folder name"):
+        evaluate_runs(tmp_path / "no-such-run", folder=folder)

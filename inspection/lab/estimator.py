@@ -112,8 +112,8 @@ class MocapKalman:
     def _predict(self, x: torch.Tensor, P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return x @ self.F.T, self.F @ P @ self.F.T + self.Q
 
-    def update(self, measured: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One tick: predict the measured instant, correct with ``measured`` [B, 3] (lab m), predict to now."""
+    def correct(self, measured: torch.Tensor) -> None:
+        """Predict the measured instant and correct it with ``measured`` [B, 3] (lab m)."""
         if self.x is None:
             self.reset(measured)
         else:
@@ -125,11 +125,19 @@ class MocapKalman:
         self.x = self.x + innovation[:, :, None] * gain[:, None, :]
         self.P = self.P - gain[:, :, None] * self.P[:, None, 0, :]
         self.P = 0.5 * (self.P + self.P.transpose(1, 2))
+
+    def estimate(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The estimate of now: the corrected state predicted over the latency; (position, velocity, std)."""
         x, P = self.x, self.P
         for _ in range(self.latency):  # the measurement is L ticks old: predict it to now
             x, P = self._predict(x, P)
         std = torch.stack([P[:, 0, 0], P[:, 1, 1]], -1).clamp_min(0.0).sqrt()
         return x[:, :, 0], x[:, :, 1], std
+
+    def update(self, measured: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One tick: predict the measured instant, correct with ``measured`` [B, 3] (lab m), predict to now."""
+        self.correct(measured)
+        return self.estimate()
 
 
 class StateEstimator(Transform):

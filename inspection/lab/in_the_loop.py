@@ -1,0 +1,225 @@
+"""``LabInTheLoop``: the lab's closed loop flown under every env step, for robust training and evaluation
+(docs/lab.md, "Training in the loop").
+
+``LabNoise`` draws the closed loop's measurement error independently at each 10 s training step. This
+transform runs the loop itself instead: under one env step of ``dt`` space s it flies the lab's ticks
+(``dt / space_dt``: 50 at S_t = 10 and 50 Hz), each as ``LabLoop`` does one (``loop.py``):
+
+1. the deputy's reference at the tick, exact (the step's start state and held thrust, CW propagated to the
+   tick's time, scaled to the lab), with the CW acceleration of that thrust as feedforward;
+2. the quadrotor's position loop on its onboard (or the measured, ``lab.feedback``) state, the quadrotor
+   model with its gusts over the tick (``quadrotor.py``);
+3. the motion capture (``mocap.py``: its noise, its latency) and, with ``estimator`` on, the two Kalman
+   filters of the lab's estimator (``estimator.py``): the filter's estimate with its 1σ and the controller's
+   smoother one.
+
+The filters, the quadrotor and the motion capture carry on across steps, as in the lab, and start again
+(hovering at the scaled start state) where an env is reset. At the end of the step it writes, like ``LabNoise``:
+``measured_position`` / ``measured_velocity`` [B, 3] (space m, m/s): the state the safety filter reads (the
+estimate; without the estimator the raw motion capture with its finite-difference velocity, the paper's
+closed loop), ``estimate_std`` [B, 2] (with the estimator: the 1σ of position and velocity, space units,
+what ``SafetyFilter``'s ``robust_std_key`` reads), and puts the controller's state (the smoothed estimate, or
+the raw measurement) into the observation's position and velocity entries. The env's own state, the
+points and ΔV stay the simulation's.
+
+The lab RTA (the lab volume's box) is off by default: training episodes range beyond the lab's volume,
+where it would hold the quadrotor back and the "measurement" would stop following the deputy.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from inspection import dynamics
+from inspection.env import observation_entries, observation_size, OBSERVATIONS
+from inspection.lab import quadrotor
+from inspection.lab.estimator import EstimatorParams, MocapKalman
+from inspection.lab.frames import LabScale
+from inspection.lab.lab_rta import LabRTA
+from inspection.lab.loop import substitute_state
+from inspection.lab.mocap import MotionCapture
+
+F64 = torch.float64
+
+
+def _lab_setup(lab: Mapping | None):
+    from inspection.lab.emulator import LabSetup  # the emulator builds envs through the factory: import late
+
+    return LabSetup.from_config(dict(lab or {}))
+
+
+class LabInTheLoop(Transform):
+    """See the module docstring.
+
+    Args:
+        position_scale, time_scale: S_p, S_t of the emulated experiment (default: experiments 1–3).
+        estimator: run the lab's state estimator (``StateEstimator``'s filters) on the motion capture.
+        estimator_params: ``EstimatorParams`` keywords.
+        lab: the ``lab`` config group's constants (``conf/lab/default.yaml``: quadrotor, mocap, lab_rta,
+            rate_hz, feedback); missing keys take their defaults.
+        lab_rta: run the lab volume's RTA on the quadrotor's command (module doc: off by default).
+        env_dt: the env's step in space s (None: the base env's ``dt``); a whole number of ticks.
+        observation_key: the raw observation whose position and velocity entries get the controller's state
+            (None: only write the keys).
+        seed: of the transform's own generator (None: nondeterministic).
+    """
+
+    def __init__(self, position_scale: float = 65.0, time_scale: float = 10.0, estimator: bool = True,
+                 estimator_params: Mapping | None = None, lab: Mapping | None = None, lab_rta: bool = False,
+                 env_dt: float | None = None, observation_key: str | None = "observation", seed: int | None = None):
+        self.estimator = bool(estimator)
+        out_keys = ["measured_position", "measured_velocity"] + (["estimate_std"] if self.estimator else [])
+        super().__init__(in_keys=["position", "velocity"], out_keys=out_keys)
+        self.lab = _lab_setup(lab)
+        self.scale = LabScale(position_scale, time_scale, origin=self.lab.origin, rate_hz=self.lab.rate_hz)
+        self.params = EstimatorParams(**dict(estimator_params or {}))
+        if env_dt is not None and not (isinstance(env_dt, (int, float)) and math.isfinite(env_dt) and env_dt > 0):
+            raise ValueError(f"env_dt must be None or a number of space seconds > 0, got {env_dt!r}")
+        self.env_dt = None if env_dt is None else float(env_dt)
+        self.lab_rta = LabRTA(self.lab.lab_rta) if lab_rta else None
+        self.observation_key = observation_key
+        self._entries = {observation_size(v): observation_entries(v) for v in OBSERVATIONS}
+        self.generator = torch.Generator()
+        self.generator.manual_seed(torch.seed() % 2**63 if seed is None else int(seed))
+        self.A, self.B = dynamics.cw_matrices()
+        self._propagation = None  # (Phi [N, 6, 6], Gamma [N, 6, 3]) from the step's start to each tick
+        self.vehicle = None
+        self.mocap = None
+        self.filters = None  # (the filter's Kalman, the controller's) with the estimator
+
+    # ------------------------------------------------------------------ setup
+    def ticks(self) -> int:
+        """Lab ticks per env step (the env's dt over the tick's space seconds)."""
+        dt = self.env_dt if self.env_dt is not None else float(self.parent.base_env.dt)
+        ticks = dt / self.scale.space_dt
+        if not (ticks >= 1 and abs(ticks - round(ticks)) < 1e-9 * ticks):
+            raise ValueError(f"the env step of {dt} space s is not a whole number of lab ticks of "
+                             f"{self.scale.space_dt} space s (S_t / rate_hz); choose time_scale or rate_hz to fit")
+        return int(round(ticks))
+
+    def _tick_propagation(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._propagation is None:
+            n, h = self.ticks(), self.scale.space_dt
+            matrices = [dynamics.zoh_matrices(j * h, dtype=F64) for j in range(1, n + 1)]
+            self._propagation = (torch.stack([m[0] for m in matrices]), torch.stack([m[1] for m in matrices]))
+        return self._propagation
+
+    def _new_filters(self, measured: torch.Tensor) -> tuple[MocapKalman, ...]:
+        q = self.params.density(self.lab.quadrotor)
+        scales = [1.0] + ([self.params.controller_jerk_scale] if self.params.controller_jerk_scale else [])
+        filters = []
+        for s in scales:
+            kalman = MocapKalman(self.lab.mocap, self.scale.lab_dt, q * s, self.params.initial_velocity_std,
+                                 self.params.initial_acceleration_std)
+            kalman.reset(measured)
+            filters.append(kalman)
+        return tuple(filters)
+
+    # ------------------------------------------------------------------ the loop
+    def _start(self, start_lab: torch.Tensor, mask: torch.Tensor | None) -> None:
+        """(Re)start the vehicles where ``mask`` [B] is true (all when None) hovering at ``start_lab`` [B, 6]."""
+        fresh = quadrotor.hover(start_lab[:, :3], start_lab[:, 3:])
+        mocap = MotionCapture(self.lab.mocap, self.scale.lab_dt, self.generator)
+        mocap.reset(fresh.position, fresh.velocity)
+        last = mocap.measure(fresh.position, fresh.velocity)  # measured once at the start, as LabLoop does
+        measured = last[0]
+        if mask is None or self.vehicle is None or mask.all():
+            self.vehicle, self.mocap, self._last = fresh, mocap, last
+            self.filters = self._new_filters(measured) if self.estimator else None
+            return
+        m = mask[:, None]
+        self.vehicle = quadrotor.QuadrotorState(*(torch.where(m, f, o) for f, o in zip(fresh, self.vehicle)))
+        history = [(torch.where(m, fp, op), torch.where(m, fv, ov))
+                   for (fp, fv), (op, ov) in zip(mocap._history, self.mocap._history)]
+        self.mocap._history.clear()
+        self.mocap._history.extend(history)
+        self.mocap._previous = torch.where(m, mocap._previous, self.mocap._previous)
+        self._last = tuple(torch.where(m, f, o) for f, o in zip(last, self._last))
+        if self.estimator:
+            mm = mask[:, None, None]
+            for old, new in zip(self.filters, self._new_filters(measured)):
+                old.x, old.P = torch.where(mm, new.x, old.x), torch.where(mm, new.P, old.P)
+
+    def _fly(self, start: torch.Tensor, thrust: torch.Tensor) -> None:
+        """The step's ticks from the true start state [B, 6] (space) with ``thrust`` [B, 3] N held."""
+        Phi, Gamma = self._tick_propagation()
+        states = torch.einsum("nij,bj->nbi", Phi, start) + torch.einsum("nij,bj->nbi", Gamma, thrust)  # [N, B, 6]
+        references = self.scale.state_to_lab(states)
+        accelerations = self.scale.acceleration_to_lab((states @ self.A.T + thrust @ self.B.T)[..., 3:])
+        params = self.lab.quadrotor
+        for reference, acceleration in zip(references, accelerations):
+            if self.lab.feedback == "measured":
+                position, velocity = self._last
+            else:
+                position, velocity = self.vehicle.position, self.vehicle.velocity
+            command = quadrotor.tracking_acceleration(position, velocity, reference[:, :3], reference[:, 3:],
+                                                      acceleration, params)
+            if self.lab_rta is not None:
+                command = self.lab_rta(position, velocity, command)["acceleration"]
+            self.vehicle = quadrotor.step(self.vehicle, command, self.scale.lab_dt, params, self.generator)
+            self._last = self.mocap.measure(self.vehicle.position, self.vehicle.velocity)
+            if self.estimator:
+                for kalman in self.filters:
+                    kalman.correct(self._last[0])
+        if self.estimator:  # only the step's last tick is seen
+            self._estimates = [kalman.estimate() for kalman in self.filters]
+
+    def _write(self, out: TensorDictBase) -> TensorDictBase:
+        if self.estimator:
+            position, velocity, std = self._estimates[0]
+            filtered = self.scale.state_to_space(torch.cat([position, velocity], -1))
+            controller = self.scale.state_to_space(torch.cat(self._estimates[-1][:2], -1))
+            factor = torch.tensor([self.scale.position_scale, self.scale.position_scale / self.scale.time_scale],
+                                  dtype=F64)
+            out.set("estimate_std", std * factor)
+        else:
+            filtered = controller = self.scale.state_to_space(torch.cat(self._last, -1))
+        out.set("measured_position", filtered[:, :3])
+        out.set("measured_velocity", filtered[:, 3:])
+        if self.observation_key is not None:
+            entries = self._entries.get(out[self.observation_key].shape[-1], {})
+            substitute_state(out, entries, controller)
+        return out
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._tick_propagation()  # a step that is no whole number of ticks is refused here, before any step
+        start = torch.cat([tensordict_reset["position"], tensordict_reset["velocity"]], -1).to(F64)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is not None:
+            mask = mask.reshape(start.shape[0], -1).any(-1)
+        self._start(self.scale.state_to_lab(start), mask)
+        if self.estimator:  # at a start the estimate is the measured position, at rest (StateEstimator's)
+            lab = self._last[0]
+            zeros = torch.zeros_like(lab)
+            fresh = [(lab, zeros, torch.stack([k.P[:, 0, 0], k.P[:, 1, 1]], -1).sqrt()) for k in self.filters]
+            if mask is not None and getattr(self, "_estimates", None) is not None and not mask.all():
+                m = mask[:, None]
+                fresh = [tuple(torch.where(m, f, o) for f, o in zip(new, old))
+                         for new, old in zip(fresh, self._estimates)]
+            self._estimates = fresh
+        return self._write(tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # what the deputy received: the base env's action (after any filter), clipped as the env clips it
+        thrust = dynamics.clip_thrust(tensordict["action"].to(F64))
+        start = torch.cat([tensordict["position"], tensordict["velocity"]], -1).to(F64)
+        self._fly(start, thrust)
+        return self._write(next_tensordict)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError("LabInTheLoop flies the lab under env steps: use it in a TransformedEnv, not on a tensordict")
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        reference = observation_spec["position"]
+        for key in ("measured_position", "measured_velocity"):
+            observation_spec[key] = Unbounded(shape=reference.shape, dtype=F64, device=reference.device)
+        if self.estimator:
+            shape = (*reference.shape[:-1], 2)
+            observation_spec["estimate_std"] = Unbounded(shape=shape, dtype=F64, device=reference.device)
+        return observation_spec
