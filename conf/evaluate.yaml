@@ -3,7 +3,7 @@
 defaults:
   - env: paper        # every run is evaluated in this env (crash 10 m, bounds 1000 m): Table 3 on one footing
   - rta: "on"         # the filter of the RTA-on evaluation: rta.discrete_dt=10.0 ... (rta=off: only RTA off)
-  - lab_noise: "off"  # on: evaluate on the state the lab would measure (off keeps each run's own setting)
+  - lab_noise: "off"  # on: on the state the lab would measure; closed_loop: in that loop (off: none; each run's own with in_training_env=true)
   - _self_
 
 run: ???             # required: a folder holding checkpoints/last.pt, or a folder above several

@@ -4,7 +4,7 @@ defaults:
   - train_schema      # the types of the train node (inspection/schema.py)
   - env: paper        # paper | act3
   - rta: "off"        # off | on (training with the safety filter in the loop); options: rta.discrete_dt=10 ...
-  - lab_noise: "off"  # off | on (train on the state the lab's closed loop would measure)
+  - lab_noise: "off"  # off | on (train on the state the lab's closed loop would measure) | closed_loop (in that loop)
   - ppo: paper        # paper (Table 2) | fast
   - override hydra/launcher: basic   # basic | joblib | submitit_slurm | slurm (conf/hydra/launcher/slurm.yaml)
   - _self_

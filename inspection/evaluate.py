@@ -321,7 +321,7 @@ def write_tensorboard(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tenso
 def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: Sequence[bool | str] = (False, True),
                   obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
                   progress: bool | str = "auto", max_steps: int | None = None, ship: str | Path | None = None,
-                  rta_options: Mapping | None = None, lab_noise: Mapping | None = None,
+                  rta_options: Mapping | None = None, lab_noise: Mapping | bool | None = None,
                   ship_overwrite: bool = False, env: Mapping | None = None, folder: str = DEFAULT_FOLDER) -> dict:
     """Evaluate every run under ``root``; write the per-run and per-sweep files; return the rows.
 
@@ -331,8 +331,9 @@ def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: 
     git-tracked files are replaced only with ``ship_overwrite``.
     ``rta``: the modes, "off" and/or "on" (or booleans). ``rta_options``: ``SafetyFilter`` keywords of the
     RTA-on evaluation (e.g. ``discrete_dt=10.0``).
-    ``lab_noise``: ``LabNoise`` keywords (``lab_noise=on``): evaluate on the state the lab would measure;
-    ``None`` keeps each run's training setting.
+    ``lab_noise``: a lab_noise transform spec (``factory.noise_spec``: ``LabNoise`` or ``LabInTheLoop`` and
+    its keywords): evaluate on the state the lab would measure; ``False`` evaluates without one, ``None`` keeps
+    each run's training setting (the CLI: ``False`` unless ``in_training_env=true``).
     ``env``: ``InspectionEnv`` keywords every run is evaluated in (the CLI's default: the paper's env, crash
     radius 10 m, bounds 1000 m, illumination on, so that runs trained in another env stand on one footing);
     ``None`` evaluates each run in its own training env. ``max_steps`` wins over ``env["max_steps"]``.
@@ -396,7 +397,8 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
         policy = dict(policies)[run]
         result = {**info, "episodes": episodes, "seed_eval": seed, "rta_options": dict(rta_options or {}),
                   "env_eval": {**policy.env_kwargs, **env_overrides},
-                  "lab_noise_eval": dict(lab_noise) if lab_noise is not None else policy.lab_noise,
+                  "lab_noise_eval": (dict(lab_noise) if isinstance(lab_noise, Mapping) else
+                                     policy.lab_noise if lab_noise is None else None),
                   "results": entry["results"]}
         if export:
             result["export"] = export_policy(policy, out)
@@ -425,6 +427,16 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
     return {"rows": rows, "selected": selected, "folder": out}
 
 
+def evaluation_noise(cfg: DictConfig) -> dict | bool | None:
+    """The lab_noise every run is evaluated with: the group's transform (``lab_noise=on|closed_loop``); with it
+    off, none (``False``: the paper's env has none, whatever the run trained with), or each run's own with
+    ``in_training_env=true`` (``None``)."""
+    spec = noise_spec(OmegaConf.to_container(cfg.lab_noise, resolve=True))
+    if spec is None:
+        return None if cfg.in_training_env is True else False
+    return spec
+
+
 def evaluation_env(cfg: DictConfig) -> dict | None:
     """The env keywords every run is evaluated in: the ``env`` group's (the paper's by default), or ``None``
     with ``in_training_env=true`` (each run in its own training env)."""
@@ -445,7 +457,7 @@ def main(cfg: DictConfig) -> None:
         modes = [m for m in cfg.rta_modes if filter_options is not None or m in ("off", False)]
         result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, modes, cfg.obs, cfg.record, cfg.figures,
                                cfg.export, cfg.progress, cfg.max_steps, cfg.ship, filter_options,
-                               noise_spec(OmegaConf.to_container(cfg.lab_noise, resolve=True)),
+                               evaluation_noise(cfg),
                                cfg.ship_overwrite, evaluation_env(cfg), cfg.folder)
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")

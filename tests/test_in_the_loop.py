@@ -128,3 +128,11 @@ def test_training_and_evaluation_in_the_loop_through_the_entry_points(tmp_path):
     assert metrics["lab_noise_eval"]["_target_"] == "inspection.lab.in_the_loop.LabInTheLoop"
     assert not (run_dir / "evaluation").exists()  # the standard evaluation's folder is not touched
     assert list(run_dir.glob("events.out.tfevents.*.evaluation-closed_loop"))
+
+    # the standard evaluation is the paper's env, without the loop the run trained in
+    standard = subprocess.run([sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2",
+                               "max_steps=20", "figures=false", "export=false", "progress=false", "rta=off",
+                               f"hydra.run.dir={tmp_path / 'eval-standard'}"], capture_output=True, text=True,
+                              timeout=300, env=env)
+    assert standard.returncode == 0, standard.stdout[-2000:] + standard.stderr[-2000:]
+    assert json.loads((run_dir / "evaluation" / "metrics.json").read_text())["lab_noise_eval"] is None

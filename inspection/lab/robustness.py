@@ -2,6 +2,7 @@
 
     python -m inspection.lab.robustness                      # 100 noise draws per setting, 3000 space s
     python -m inspection.lab.robustness --vehicles 10 --duration 600 --out outputs/robustness-short
+    python -m inspection.lab.robustness --nnc shipped=shipped --nnc robust=outputs/train/<date>/<run>   # NNCs
 
 Experiment 2 (the LQR pushing into the chief, RTA on) in every setting of :data:`SETTINGS`, and experiments 1
 and 3 (NNCs of ``policies/``) open, closed and closed with the estimator, each as ``--vehicles`` runs with
@@ -10,6 +11,10 @@ their own motion-capture noise and gusts (``emulator.run_vehicles``). Writes ``<
 over all runs; of the simulated deputy; ΔV; thrust total variation; points) and the figures: experiment 2's
 distance to the chief over time, one run per setting, and experiment 1's thrust in closed loop with and
 without the estimator.
+
+With ``--nnc NAME=PATH`` (repeated) it compares NNCs instead, e.g. one trained in the loop
+(``lab_noise=closed_loop``) against the shipped one: experiments 1 and 3 open, closed and closed with the
+estimator, each NNC on the same noise draws, and their thrust in closed loop with the estimator.
 """
 
 from __future__ import annotations
@@ -47,13 +52,14 @@ def experiment(number: int) -> dict:
     return yaml.safe_load((REPO / "conf" / "experiment" / f"{number}.yaml").read_text())
 
 
-def controller_of(config: dict):
-    """(controller, sun_angle_obs) of an experiment: the LQR or its NNC from ``policies/``."""
+def controller_of(config: dict, policy_path: str | Path | None = None):
+    """(controller, sun_angle_obs) of an experiment: the LQR or its NNC, from ``policies/`` or ``policy_path``
+    (a checkpoint or run folder of the experiment's observation variant)."""
     if config["controller"] == "lqr":
         return emulator.lqr_controller(), "wrapped"
     from inspection.checkpoint import load_policy
 
-    policy = load_policy(REPO / "policies" / f"{config['policy']}.pt", obs=config["obs"])
+    policy = load_policy(policy_path or REPO / "policies" / f"{config['policy']}.pt", obs=config["obs"])
     return emulator.nnc_controller(policy), policy.sun_angle_obs
 
 
@@ -65,16 +71,22 @@ def options(setting: str, robust_margin: float) -> dict:
     return {"loop": loop, "estimator": EstimatorParams() if estimator else None, "rta_options": rta}
 
 
-def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=print) -> dict:
+def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=print,
+          nncs: dict[str, str | Path | None] | None = None) -> dict:
+    """Every setting of the plan; ``nncs`` (name -> checkpoint, None: the experiment's own from ``policies/``):
+    only experiments 1 and 3, once per NNC, each on the same noise draws (the same ``seed``)."""
     rows = []
-    plan = [(2, s) for s in SETTINGS] + [(n, s) for n in (1, 3) for s in NNC_SETTINGS]
-    for number, setting in plan:
+    if nncs is None:
+        plan = [(2, s, None, None) for s in SETTINGS] + [(n, s, None, None) for n in (1, 3) for s in NNC_SETTINGS]
+    else:
+        plan = [(n, s, name, path) for n in (1, 3) for name, path in nncs.items() for s in NNC_SETTINGS]
+    for number, setting, name, path in plan:
         config = experiment(number)
-        controller, sun_angle_obs = controller_of(config)
+        controller, sun_angle_obs = controller_of(config, path)
         started = time.perf_counter()
         out = emulator.run_vehicles(config, controller, vehicles=vehicles, duration=duration, seed=seed,
                                     sun_angle_obs=sun_angle_obs, **options(setting, robust_margin))
-        row = {"experiment": number, "setting": setting, "vehicles": vehicles,
+        row = {"experiment": number, "setting": setting, "vehicles": vehicles, **({"nnc": name} if name else {}),
                "min_quadrotor_distance_m": float(out["min_quadrotor_distance_m"].min()),
                "min_distance_m": float(out["min_distance_m"].min()),
                "delta_v": float(out["delta_v"].mean()), "delta_v_max": float(out["delta_v"].max()),
@@ -131,17 +143,58 @@ def thrust_figure(duration: float, seed: int) -> Figure:
     return figure
 
 
+def nnc_thrust_figure(nncs: dict[str, str | Path | None], number: int, duration: float, seed: int) -> Figure:
+    """One experiment's thrust in closed loop with the estimator, one panel per NNC (the same noise draw)."""
+    config = experiment(number)
+    figure = Figure(figsize=(10, 2.6 * len(nncs) + 0.6))
+    axes = figure.subplots(len(nncs), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (name, path) in zip(axes, nncs.items()):
+        controller, sun_angle_obs = controller_of(config, path)
+        rec = emulator.run(config, controller, duration=duration, seed=seed, sun_angle_obs=sun_angle_obs,
+                           **options("closed + estimator", 0.0))
+        for i, axis in enumerate("xyz"):
+            ax.plot(rec["time_space"], rec["thrust"][:, i], lw=0.6, label=f"F{axis}")
+        ax.set_ylabel("thrust (N)")
+        ax.set_title(f"experiment {number}, closed + estimator, NNC {name}: total variation "
+                     f"{emulator.total_variation(rec['thrust']):.1f} N, {int(rec['num_inspected'][-1])} points", fontsize=9)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1].set_xlabel("space time (s)")
+    figure.tight_layout()
+    return figure
+
+
 def markdown(result: dict) -> str:
+    nnc = "nncs" in result
     lines = [f"# Closed loop under noise: {result['vehicles']} noise draws per setting, {result['duration']:g} space s",
-             "", "| exp | setting | true vehicle's min ‖p‖ (m) | simulated min ‖p‖ (m) | ΔV mean (max) (m/s) | "
-                 "thrust total variation | points |", "|---|---|---|---|---|---|---|"]
+             "", f"| exp | {'NNC | ' if nnc else ''}setting | true vehicle's min ‖p‖ (m) | simulated min ‖p‖ (m) | "
+                 "ΔV mean (max) (m/s) | thrust total variation | points |", "|---|---|---|---|---|---|---|" + ("---|" if nnc else "")]
     for r in result["rows"]:
-        lines.append(f"| {r['experiment']} | {r['setting']} | {r['min_quadrotor_distance_m']:.4f} | {r['min_distance_m']:.4f} "
-                     f"| {r['delta_v']:.1f} ({r['delta_v_max']:.1f}) | {r['thrust_total_variation']:.1f} | "
-                     f"{r['points_inspected']:.1f} |")
-    lines += ["", f"Robust: margin 3σ of the estimate plus {result['robust_margin']:g} m.", "",
-              "![distance](distance_experiment_2.png)", "", "![thrust](thrust_experiment_1.png)"]
+        lines.append(f"| {r['experiment']} | {r['nnc'] + ' | ' if nnc else ''}{r['setting']} | {r['min_quadrotor_distance_m']:.4f} "
+                     f"| {r['min_distance_m']:.4f} | {r['delta_v']:.1f} ({r['delta_v_max']:.1f}) | "
+                     f"{r['thrust_total_variation']:.1f} | {r['points_inspected']:.1f} |")
+    if nnc:
+        lines += ["", "NNCs: " + ", ".join(f"{k} = {v or 'the experiment own (policies/)'}" for k, v in result["nncs"].items()),
+                  "", "![thrust](thrust_experiment_3.png)", "", "![thrust](thrust_experiment_1.png)"]
+    else:
+        lines += ["", f"Robust: margin 3σ of the estimate plus {result['robust_margin']:g} m.", "",
+                  "![distance](distance_experiment_2.png)", "", "![thrust](thrust_experiment_1.png)"]
     return "\n".join(lines) + "\n"
+
+
+def parse_nnc(text: str) -> tuple[str, Path | None]:
+    """``NAME=PATH`` (a checkpoint or run folder; ``NAME=shipped``: the experiment's own from ``policies/``)."""
+    name, sep, path = text.partition("=")
+    if not sep or not name or not path:
+        raise argparse.ArgumentTypeError(f"--nnc takes NAME=PATH (or NAME=shipped), got {text!r}")
+    if path == "shipped":
+        return name, None
+    from inspection.checkpoint import load_checkpoint
+
+    try:
+        load_checkpoint(path)
+    except (FileNotFoundError, ValueError, OSError) as error:
+        raise argparse.ArgumentTypeError(f"--nnc {name}={path}: no checkpoint there ({error})") from error
+    return name, Path(path)
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -152,6 +205,9 @@ def main(argv: list[str] | None = None) -> Path:
                         help="fixed position bound added to the robust settings' 3σ margin, m (default 0)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="outputs/robustness")
+    parser.add_argument("--nnc", action="append", type=parse_nnc, metavar="NAME=PATH",
+                        help="compare NNCs (obs none: experiments 1 and 3) on the same noise draws instead of the "
+                             "study: a checkpoint or run folder, or NAME=shipped (policies/); repeatable")
     args = parser.parse_args(argv)
     if args.vehicles < 1:
         parser.error(f"--vehicles must be >= 1, got {args.vehicles}")
@@ -162,12 +218,21 @@ def main(argv: list[str] | None = None) -> Path:
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    result = study(args.vehicles, args.duration, args.robust_margin, args.seed)
+    nncs = dict(args.nnc) if args.nnc else None
+    if nncs is not None and len(nncs) != len(args.nnc):
+        parser.error(f"--nnc names must differ, got {[name for name, _ in args.nnc]}")
+    result = study(args.vehicles, args.duration, args.robust_margin, args.seed, nncs=nncs)
+    if nncs is not None:
+        result["nncs"] = {name: str(path) if path else None for name, path in nncs.items()}
     temporary = out / f".robustness.json.{os.getpid()}.tmp"
     temporary.write_text(json.dumps(result, indent=2) + "\n")
     os.replace(temporary, out / "robustness.json")
-    plots.save(distance_figure(args.duration, args.robust_margin, args.seed), out / "distance_experiment_2")
-    plots.save(thrust_figure(args.duration, args.seed), out / "thrust_experiment_1")
+    if nncs is None:
+        plots.save(distance_figure(args.duration, args.robust_margin, args.seed), out / "distance_experiment_2")
+        plots.save(thrust_figure(args.duration, args.seed), out / "thrust_experiment_1")
+    else:
+        for number in (3, 1):
+            plots.save(nnc_thrust_figure(nncs, number, args.duration, args.seed), out / f"thrust_experiment_{number}")
     (out / "robustness.md").write_text(markdown(result))
     print(f"wrote {out / 'robustness.md'}")
     return out / "robustness.md"
