@@ -90,7 +90,7 @@ def read_curves(run: Path, tags: Sequence[str]) -> dict[str, tuple[np.ndarray, n
 
     curves = {}
     for events in sorted(run.glob("events.out.tfevents.*")):
-        if events.name.endswith(".evaluation"):
+        if ".evaluation" in events.name:  # an evaluation's file (.evaluation, .evaluation-closed_loop, ...)
             continue
         accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
         accumulator.Reload()
