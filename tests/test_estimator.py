@@ -187,3 +187,32 @@ def test_the_robustness_study_runs_every_setting_and_refuses_bad_arguments(tmp_p
                                  cwd=tmp_path, capture_output=True, text=True, timeout=120)
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_the_nnc_comparison_flies_every_nnc_on_the_same_noise_draws(tmp_path):
+    """The shipped NNC under two names (one by path): the same noise draws give the same numbers, row for row."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "compare"
+    args = [sys.executable, "-m", "inspection.lab.robustness", "--vehicles", "2", "--duration", "6", "--out", str(out),
+            "--nnc", "shipped=shipped", "--nnc", f"again={ROOT / 'policies' / 'baseline_none.pt'}",
+            "--settings", "open", "closed + estimator"]
+    done = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads((out / "robustness.json").read_text())
+    rows = {(r["experiment"], r["setting"], r["nnc"]): r for r in result["rows"]}
+    assert len(rows) == 2 * 2 * 2
+    for (number, setting, nnc), row in rows.items():
+        if nnc == "again":
+            twin = rows[(number, setting, "shipped")]
+            for key in ("min_quadrotor_distance_m", "delta_v", "thrust_total_variation", "points_inspected"):
+                assert row[key] == twin[key], (number, setting, key)
+    assert (out / "thrust_experiment_3.png").is_file() and "| shipped |" in (out / "robustness.md").read_text()
+    for bad, message in ((["--nnc", "x"], "--nnc takes NAME=PATH"), (["--nnc", f"x={tmp_path}"], "no checkpoint there"),
+                         (["--settings", "open"], "give --nnc too")):
+        refused = subprocess.run([sys.executable, "-m", "inspection.lab.robustness", *bad, "--out", str(tmp_path / "y")],
+                                 cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+    assert not (tmp_path / "y").exists()

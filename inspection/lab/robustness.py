@@ -72,14 +72,14 @@ def options(setting: str, robust_margin: float) -> dict:
 
 
 def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=print,
-          nncs: dict[str, str | Path | None] | None = None) -> dict:
+          nncs: dict[str, str | Path | None] | None = None, settings: list[str] | None = None) -> dict:
     """Every setting of the plan; ``nncs`` (name -> checkpoint, None: the experiment's own from ``policies/``):
     only experiments 1 and 3, once per NNC, each on the same noise draws (the same ``seed``)."""
     rows = []
     if nncs is None:
         plan = [(2, s, None, None) for s in SETTINGS] + [(n, s, None, None) for n in (1, 3) for s in NNC_SETTINGS]
     else:
-        plan = [(n, s, name, path) for n in (1, 3) for name, path in nncs.items() for s in NNC_SETTINGS]
+        plan = [(n, s, name, path) for n in (1, 3) for name, path in nncs.items() for s in settings or NNC_SETTINGS]
     for number, setting, name, path in plan:
         config = experiment(number)
         controller, sun_angle_obs = controller_of(config, path)
@@ -208,7 +208,11 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--nnc", action="append", type=parse_nnc, metavar="NAME=PATH",
                         help="compare NNCs (obs none: experiments 1 and 3) on the same noise draws instead of the "
                              "study: a checkpoint or run folder, or NAME=shipped (policies/); repeatable")
+    parser.add_argument("--settings", nargs="+", choices=NNC_SETTINGS, metavar="SETTING",
+                        help=f"with --nnc: the settings to fly, of {list(NNC_SETTINGS)} (default all)")
     args = parser.parse_args(argv)
+    if args.settings and not args.nnc:
+        parser.error("--settings selects the settings of an --nnc comparison; give --nnc too")
     if args.vehicles < 1:
         parser.error(f"--vehicles must be >= 1, got {args.vehicles}")
     if not (0 < args.duration < float("inf")):
@@ -221,7 +225,7 @@ def main(argv: list[str] | None = None) -> Path:
     nncs = dict(args.nnc) if args.nnc else None
     if nncs is not None and len(nncs) != len(args.nnc):
         parser.error(f"--nnc names must differ, got {[name for name, _ in args.nnc]}")
-    result = study(args.vehicles, args.duration, args.robust_margin, args.seed, nncs=nncs)
+    result = study(args.vehicles, args.duration, args.robust_margin, args.seed, nncs=nncs, settings=args.settings)
     if nncs is not None:
         result["nncs"] = {name: str(path) if path else None for name, path in nncs.items()}
     temporary = out / f".robustness.json.{os.getpid()}.tmp"
