@@ -24,6 +24,7 @@ estimator:
   initial_velocity_std: 0.05
   initial_acceleration_std: 0.5
   controller_jerk_scale: 0.005  # the controller's smoother estimate: q times this (null: the filter's estimate)
+  filter_reads: estimate    # estimate (the filter's, with its 1 sigma) | smoothed (the controller's: less chatter, no sigma)
 robust: false
 
 # The four selected NNCs (docs/training.md): a training run folder or a checkpoint file each, relative to the

@@ -175,7 +175,7 @@ def test_the_robustness_study_runs_every_setting_and_refuses_bad_arguments(tmp_p
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads((out / "robustness.json").read_text())
     settings = [(r["experiment"], r["setting"]) for r in result["rows"]]
-    assert len(settings) == 6 + 3 + 3 and all(r["vehicles"] == 2 for r in result["rows"])
+    assert len(settings) == 6 + 4 + 4 and all(r["vehicles"] == 2 for r in result["rows"])
     # every row's true-vehicle distance is a real distance from the start (~48 m) after 4 s
     assert all(40.0 < r["min_quadrotor_distance_m"] < 60.0 for r in result["rows"])
     for name in ("robustness.md", "distance_experiment_2.png", "thrust_experiment_1.png"):
@@ -216,3 +216,17 @@ def test_the_nnc_comparison_flies_every_nnc_on_the_same_noise_draws(tmp_path):
                                  cwd=tmp_path, capture_output=True, text=True, timeout=120)
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
     assert not (tmp_path / "y").exists()
+
+
+def test_the_filter_on_the_smoothed_estimate_reads_it_and_refuses_the_robust_margin():
+    smoothed = EstimatorParams(filter_reads="smoothed")
+    env, td, seen, _, _ = emulator._lab_env(EXPERIMENT_2, "closed", emulator.LabSetup(), 10.0, 0, "wrapped", {},
+                                           smoothed, 1)
+    safety = next(t for t in env.transform if isinstance(t, SafetyFilter))
+    assert (safety.position_key, safety.velocity_key) == ("smoothed_position", "smoothed_velocity")
+    assert seen == ("smoothed_position", "smoothed_velocity")  # the controller's, as before
+    with pytest.raises(ValueError, match="filter_reads"):
+        EstimatorParams(filter_reads="raw")
+    with pytest.raises(ValueError, match="no honest σ"):
+        emulator.run(EXPERIMENT_2, emulator.lqr_controller(), "closed", duration=1.0, estimator=smoothed,
+                     rta_options={"robust_std_key": "estimate_std"})

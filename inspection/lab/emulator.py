@@ -151,7 +151,10 @@ def _lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, see
     transforms = [LabLoop(scale, lab, generator, obs=experiment["obs"], closed=closed)]
     if estimator is not None:
         transforms.append(StateEstimator(scale, lab.mocap, lab.quadrotor, estimator, obs=experiment["obs"], closed=closed))
-    measured = "estimated_" if estimator is not None else "measured_"
+    measured = "measured_" if estimator is None else "smoothed_" if estimator.filter_reads == "smoothed" else "estimated_"
+    if measured == "smoothed_" and closed and (rta_options or {}).get("robust_std_key"):
+        raise ValueError("the robust margin is 3σ of the filter's estimate: with estimator.filter_reads=smoothed the "
+                         "filter reads the controller's estimate, which has no honest σ; use filter_reads=estimate")
     if experiment["rta"]:
         prefix = measured if closed else ""
         transforms.append({"_target_": SAFETY_FILTER_TARGET, "position_key": f"{prefix}position",

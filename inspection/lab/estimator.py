@@ -45,6 +45,7 @@ from inspection.lab.mocap import MocapParams
 from inspection.lab.quadrotor import QuadrotorParams
 
 F64 = torch.float64
+FILTER_READS = ("estimate", "smoothed")
 ESTIMATE_KEYS = ("estimated_position", "estimated_velocity", "estimate_std", "smoothed_position", "smoothed_velocity")
 
 
@@ -58,8 +59,13 @@ class EstimatorParams:
     initial_acceleration_std: float = 0.5  # m/s²
     # the controller's estimate: the same filter with q scaled by this (smoother, later; None: the filter's own)
     controller_jerk_scale: float | None = 0.005
+    # the state the safety filter reads: "estimate" (the filter's, with its honest 1σ; the robust margin needs
+    # it) or "smoothed" (the controller's: less noise for the filter to chatter on, a little later, no σ)
+    filter_reads: str = "estimate"
 
     def __post_init__(self):
+        if self.filter_reads not in FILTER_READS:
+            raise ValueError(f"filter_reads must be one of {list(FILTER_READS)}, got {self.filter_reads!r}")
         if self.jerk_density is not None and not self.jerk_density > 0:
             raise ValueError(f"jerk_density must be None or > 0, got {self.jerk_density!r}")
         if self.controller_jerk_scale is not None and not self.controller_jerk_scale > 0:

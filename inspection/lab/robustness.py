@@ -44,8 +44,10 @@ SETTINGS = {
     "closed + estimator": ("closed", True, {}),
     "closed + estimator + robust": ("closed", True, {"robust_std_key": "estimate_std"}),
     "closed + estimator + robust + discrete": ("closed", True, {"robust_std_key": "estimate_std", "discrete_dt": 0.2}),
+    # the filter on the controller's smoothed estimate, discrete rows at the tick: experiment 3's chatter
+    "closed + estimator, filter on smoothed + discrete": ("closed", {"filter_reads": "smoothed"}, {"discrete_dt": 0.2}),
 }
-NNC_SETTINGS = ("open", "closed (the paper's)", "closed + estimator")
+NNC_SETTINGS = ("open", "closed (the paper's)", "closed + estimator", "closed + estimator, filter on smoothed + discrete")
 
 
 def experiment(number: int) -> dict:
@@ -68,7 +70,8 @@ def options(setting: str, robust_margin: float) -> dict:
     rta = dict(rta)
     if "robust_std_key" in rta and robust_margin > 0:
         rta["robust_position_margin"] = robust_margin
-    return {"loop": loop, "estimator": EstimatorParams() if estimator else None, "rta_options": rta}
+    params = EstimatorParams(**estimator) if isinstance(estimator, dict) else EstimatorParams() if estimator else None
+    return {"loop": loop, "estimator": params, "rta_options": rta}
 
 
 def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=print,
@@ -77,7 +80,8 @@ def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=p
     only experiments 1 and 3, once per NNC, each on the same noise draws (the same ``seed``)."""
     rows = []
     if nncs is None:
-        plan = [(2, s, None, None) for s in SETTINGS] + [(n, s, None, None) for n in (1, 3) for s in NNC_SETTINGS]
+        plan = [(2, s, None, None) for s in SETTINGS if s not in NNC_SETTINGS[3:]] + [(n, s, None, None) for n in (1, 3)
+                                                                                 for s in NNC_SETTINGS]
     else:
         plan = [(n, s, name, path) for n in (1, 3) for name, path in nncs.items() for s in settings or NNC_SETTINGS]
     for number, setting, name, path in plan:
