@@ -178,7 +178,7 @@ def test_the_robustness_study_runs_every_setting_and_refuses_bad_arguments(tmp_p
     assert len(settings) == 6 + 4 + 4 and all(r["vehicles"] == 2 for r in result["rows"])
     # every row's true-vehicle distance is a real distance from the start (~48 m) after 4 s
     assert all(40.0 < r["min_quadrotor_distance_m"] < 60.0 for r in result["rows"])
-    for name in ("robustness.md", "distance_experiment_2.png", "thrust_experiment_1.png"):
+    for name in ("robustness.md", "distance_experiment_2.png", "thrust_experiment_1.png", "thrust_experiment_3.png"):
         assert (out / name).is_file(), name
     for bad, message in ((["--vehicles", "0"], "--vehicles must be >= 1, got 0"),
                          (["--duration", "-1"], "--duration must be a positive number"),

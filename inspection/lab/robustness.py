@@ -9,7 +9,7 @@ and 3 (NNCs of ``policies/``) open, closed and closed with the estimator, each a
 their own motion-capture noise and gusts (``emulator.run_vehicles``). Writes ``<out>/robustness.md`` and
 ``robustness.json`` (per setting: the closest approach of the true vehicle, the quadrotor in space units,
 over all runs; of the simulated deputy; ΔV; thrust total variation; points) and the figures: experiment 2's
-distance to the chief over time, one run per setting, and experiment 1's thrust in closed loop with and
+distance to the chief over time, one run per setting, and experiment 1's and 3's thrust in closed loop with and
 without the estimator.
 
 With ``--nnc NAME=PATH`` (repeated) it compares NNCs instead, e.g. one trained in the loop
@@ -127,24 +127,28 @@ def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
     return figure
 
 
-def thrust_figure(duration: float, seed: int) -> Figure:
-    """Experiment 1's NNC thrust in closed loop, raw measurement against the estimator."""
-    config = experiment(1)
+def thrust_figure(duration: float, seed: int, number: int = 1,
+                  settings: tuple[str, ...] = ("closed (the paper's)", "closed + estimator")) -> Figure:
+    """An experiment's NNC thrust in closed loop, one panel per setting (raw measurement, estimator, ...)."""
+    config = experiment(number)
     controller, sun_angle_obs = controller_of(config)
-    figure = Figure(figsize=(10, 5))
-    axes = figure.subplots(2, 1, sharex=True)
-    for ax, setting in zip(axes, ("closed (the paper's)", "closed + estimator")):
+    figure = Figure(figsize=(10, 2.5 * len(settings) + 0.5))
+    axes = figure.subplots(len(settings), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, setting in zip(axes, settings):
         rec = emulator.run(config, controller, duration=duration, seed=seed, sun_angle_obs=sun_angle_obs,
                            **options(setting, 0.0))
         for i, axis in enumerate("xyz"):
             ax.plot(rec["time_space"], rec["thrust"][:, i], lw=0.6, label=f"F{axis}")
         ax.set_ylabel("thrust (N)")
-        ax.set_title(f"experiment 1, {setting}: total variation {emulator.total_variation(rec['thrust']):.1f} N",
-                     fontsize=9)
+        ax.set_title(f"experiment {number}, {setting}: total variation {emulator.total_variation(rec['thrust']):.1f} N, "
+                     f"{int(rec['num_inspected'][-1])} points", fontsize=9)
         ax.legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("space time (s)")
     figure.tight_layout()
     return figure
+
+
+EXPERIMENT_3_SETTINGS = ("closed (the paper's)", "closed + estimator", "closed + estimator, filter on smoothed + discrete")
 
 
 def nnc_thrust_figure(nncs: dict[str, str | Path | None], number: int, duration: float, seed: int) -> Figure:
@@ -181,7 +185,8 @@ def markdown(result: dict) -> str:
                   "", "![thrust](thrust_experiment_3.png)", "", "![thrust](thrust_experiment_1.png)"]
     else:
         lines += ["", f"Robust: margin 3σ of the estimate plus {result['robust_margin']:g} m.", "",
-                  "![distance](distance_experiment_2.png)", "", "![thrust](thrust_experiment_1.png)"]
+                  "![distance](distance_experiment_2.png)", "", "![thrust](thrust_experiment_1.png)", "",
+                  "![thrust](thrust_experiment_3.png)"]
     return "\n".join(lines) + "\n"
 
 
@@ -238,6 +243,7 @@ def main(argv: list[str] | None = None) -> Path:
     if nncs is None:
         plots.save(distance_figure(args.duration, args.robust_margin, args.seed), out / "distance_experiment_2")
         plots.save(thrust_figure(args.duration, args.seed), out / "thrust_experiment_1")
+        plots.save(thrust_figure(args.duration, args.seed, 3, EXPERIMENT_3_SETTINGS), out / "thrust_experiment_3")
     else:
         for number in (3, 1):
             plots.save(nnc_thrust_figure(nncs, number, args.duration, args.seed), out / f"thrust_experiment_{number}")
