@@ -126,7 +126,8 @@ def band_over_seeds(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int
 
 
 # -------------------------------------------------------------------- figures
-def learning_figure(bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]) -> Figure:
+def learning_figure(bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]], prefix: str = "obs ",
+                    title: str = "training episodes: mean over seeds, 95 % bootstrap band of the mean") -> Figure:
     """bands[variant][metric] -> the mean and band over seeds vs env steps, one panel per metric."""
     figure = Figure(figsize=(12, 7.5))
     axes = figure.subplots(2, 2).ravel()
@@ -135,13 +136,13 @@ def learning_figure(bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]])
             band = per_metric.get(key)
             if not band:
                 continue
-            line, = ax.plot(band["step"], band["mean"], lw=1.5, label=f"obs {variant} ({int(band['runs'])} runs)")
+            line, = ax.plot(band["step"], band["mean"], lw=1.5, label=f"{prefix}{variant} ({int(band['runs'])} runs)")
             ax.fill_between(band["step"], band["low"], band["high"], color=line.get_color(), alpha=0.25, lw=0)
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    figure.suptitle("training episodes: mean over seeds, 95 % bootstrap band of the mean")
+    figure.suptitle(title)
     figure.tight_layout()
     return figure
 
@@ -378,3 +379,42 @@ def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list,
             lines.append(f"Experiment {row['experiment']} ({row['loop']} loop) without the RTA: min ‖p‖ "
                          f"{_number(w['min_distance_m'])} m ({'collided' if w['collided'] else 'no collision'}).")
     return "\n".join(lines) + "\n"
+
+
+# -------------------------------------------------------------------- curves of chosen runs
+def curves_main(argv: Sequence[str] | None = None) -> Path:
+    """``python -m inspection.report --run LABEL=FOLDER ... --out FIGURE``: the training curves of chosen runs
+    (a folder with several runs under it: their mean and band), one line per label."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m inspection.report", description=curves_main.__doc__.split("\n")[0])
+    parser.add_argument("--run", action="append", required=True, metavar="LABEL=FOLDER",
+                        help="a training run folder, or a folder of runs (averaged), under a label; repeatable")
+    parser.add_argument("--out", required=True, help="the figure's path without suffix (.png and .pdf are written)")
+    parser.add_argument("--title", default="training episodes (each run's own env and reward)")
+    args = parser.parse_args(argv)
+    chosen = {}
+    for text in args.run:
+        label, sep, folder = text.partition("=")
+        if not sep or not label or not folder:
+            parser.error(f"--run takes LABEL=FOLDER, got {text!r}")
+        runs = sorted(path.parent.parent for path in Path(folder).glob("**/checkpoints/last.pt"))
+        if not runs:
+            parser.error(f"--run {label}={folder}: no training run (checkpoints/last.pt) at or under it")
+        chosen[label] = runs
+    tags = [f"episode/{key}" for key, _ in METRICS]
+    bands = {}
+    for label, runs in chosen.items():
+        per_run = [read_curves(run, tags) for run in runs]
+        bands[label] = {key: band for key, _ in METRICS
+                        if (band := band_over_seeds([c[f"episode/{key}"] for c in per_run if f"episode/{key}" in c]))}
+    out = Path(args.out)
+    plots.save(learning_figure(bands, prefix="", title=args.title), out)
+    print(f"wrote {out}.png")
+    return out
+
+
+if __name__ == "__main__":
+    import sys
+
+    curves_main(sys.argv[1:])
