@@ -37,7 +37,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from inspection import dynamics
-from inspection.env import observation_entries, observation_size, OBSERVATIONS
+from inspection.env import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab import quadrotor
 from inspection.lab.estimator import EstimatorParams, MocapKalman
 from inspection.lab.frames import LabScale
@@ -92,6 +92,7 @@ class LabInTheLoop(Transform):
         self.vehicle = None
         self.mocap = None
         self.filters = None  # (the filter's Kalman, the controller's) with the estimator
+        self._estimates = None  # per filter: (position, velocity, std) of the step's last tick, lab units
 
     # ------------------------------------------------------------------ setup
     def ticks(self) -> int:
@@ -198,7 +199,7 @@ class LabInTheLoop(Transform):
             lab = self._last[0]
             zeros = torch.zeros_like(lab)
             fresh = [(lab, zeros, torch.stack([k.P[:, 0, 0], k.P[:, 1, 1]], -1).sqrt()) for k in self.filters]
-            if mask is not None and getattr(self, "_estimates", None) is not None and not mask.all():
+            if mask is not None and self._estimates is not None and not mask.all():
                 m = mask[:, None]
                 fresh = [tuple(torch.where(m, f, o) for f, o in zip(new, old))
                          for new, old in zip(fresh, self._estimates)]

@@ -127,20 +127,20 @@ def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
     return figure
 
 
-def thrust_figure(duration: float, seed: int, number: int = 1,
-                  settings: tuple[str, ...] = ("closed (the paper's)", "closed + estimator")) -> Figure:
-    """An experiment's NNC thrust in closed loop, one panel per setting (raw measurement, estimator, ...)."""
+def _thrust_panels(number: int, panels: list[tuple[str, str, str | Path | None]], duration: float,
+                   seed: int) -> Figure:
+    """An experiment's thrust, one panel per (label, setting, NNC checkpoint or None for ``policies/``)."""
     config = experiment(number)
-    controller, sun_angle_obs = controller_of(config)
-    figure = Figure(figsize=(10, 2.5 * len(settings) + 0.5))
-    axes = figure.subplots(len(settings), 1, sharex=True, squeeze=False)[:, 0]
-    for ax, setting in zip(axes, settings):
+    figure = Figure(figsize=(10, 2.5 * len(panels) + 0.5))
+    axes = figure.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (label, setting, path) in zip(axes, panels):
+        controller, sun_angle_obs = controller_of(config, path)
         rec = emulator.run(config, controller, duration=duration, seed=seed, sun_angle_obs=sun_angle_obs,
                            **options(setting, 0.0))
         for i, axis in enumerate("xyz"):
             ax.plot(rec["time_space"], rec["thrust"][:, i], lw=0.6, label=f"F{axis}")
         ax.set_ylabel("thrust (N)")
-        ax.set_title(f"experiment {number}, {setting}: total variation {emulator.total_variation(rec['thrust']):.1f} N, "
+        ax.set_title(f"experiment {number}, {label}: total variation {emulator.total_variation(rec['thrust']):.1f} N, "
                      f"{int(rec['num_inspected'][-1])} points", fontsize=9)
         ax.legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("space time (s)")
@@ -148,27 +148,20 @@ def thrust_figure(duration: float, seed: int, number: int = 1,
     return figure
 
 
+def thrust_figure(duration: float, seed: int, number: int = 1,
+                  settings: tuple[str, ...] = ("closed (the paper's)", "closed + estimator")) -> Figure:
+    """An experiment's NNC thrust in closed loop, one panel per setting (raw measurement, estimator, ...)."""
+    return _thrust_panels(number, [(setting, setting, None) for setting in settings], duration, seed)
+
+
 EXPERIMENT_3_SETTINGS = ("closed (the paper's)", "closed + estimator", "closed + estimator, filter on smoothed + discrete")
 
 
 def nnc_thrust_figure(nncs: dict[str, str | Path | None], number: int, duration: float, seed: int) -> Figure:
     """One experiment's thrust in closed loop with the estimator, one panel per NNC (the same noise draw)."""
-    config = experiment(number)
-    figure = Figure(figsize=(10, 2.6 * len(nncs) + 0.6))
-    axes = figure.subplots(len(nncs), 1, sharex=True, squeeze=False)[:, 0]
-    for ax, (name, path) in zip(axes, nncs.items()):
-        controller, sun_angle_obs = controller_of(config, path)
-        rec = emulator.run(config, controller, duration=duration, seed=seed, sun_angle_obs=sun_angle_obs,
-                           **options("closed + estimator", 0.0))
-        for i, axis in enumerate("xyz"):
-            ax.plot(rec["time_space"], rec["thrust"][:, i], lw=0.6, label=f"F{axis}")
-        ax.set_ylabel("thrust (N)")
-        ax.set_title(f"experiment {number}, closed + estimator, NNC {name}: total variation "
-                     f"{emulator.total_variation(rec['thrust']):.1f} N, {int(rec['num_inspected'][-1])} points", fontsize=9)
-        ax.legend(fontsize=7, loc="upper right")
-    axes[-1].set_xlabel("space time (s)")
-    figure.tight_layout()
-    return figure
+    setting = "closed + estimator"
+    return _thrust_panels(number, [(f"{setting}, NNC {name}", setting, path) for name, path in nncs.items()],
+                          duration, seed)
 
 
 def markdown(result: dict) -> str:
