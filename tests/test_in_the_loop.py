@@ -136,3 +136,40 @@ def test_training_and_evaluation_in_the_loop_through_the_entry_points(tmp_path):
                               timeout=300, env=env)
     assert standard.returncode == 0, standard.stdout[-2000:] + standard.stderr[-2000:]
     assert json.loads((run_dir / "evaluation" / "metrics.json").read_text())["lab_noise_eval"] is None
+
+
+def _loop_env(seed=5):
+    return make_env("none", 2, env={"illumination": False}, transforms=[LabInTheLoop(seed=seed)], seed=0)
+
+
+def _step(env, td, thrust):
+    td = td.clone()
+    td["action"] = thrust
+    return env.step(td)["next"]
+
+
+def test_a_nan_action_is_refused_before_the_lab_flies():
+    """A NaN (or inf) thrust is refused by the env with the envs it came from, and the loop's quadrotor, motion
+    capture and filters do not move: the next good step equals that of a loop that never saw the NaN."""
+    good = torch.tensor([[0.3, -0.2, 0.1], [-1.0, 0.5, 0.0]], dtype=F64)
+    poisoned, clean = _loop_env(), _loop_env()
+    td_p, td_c = _reset(poisoned, START), _reset(clean, START)
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"action must be finite; envs \[1\]"):
+            _step(poisoned, td_p, torch.tensor([[0.1, 0.0, 0.0], [0.0, bad, 0.0]], dtype=F64))
+    after_p, after_c = _step(poisoned, td_p, good), _step(clean, td_c, good)
+    for key in ("position", "measured_position", "measured_velocity", "estimate_std", "observation"):
+        torch.testing.assert_close(after_p[key], after_c[key], rtol=0, atol=0)
+
+
+def test_a_huge_action_flies_as_the_clipped_thrust():
+    """1e300 N (and -1e300) is the 1 N box's corner to the deputy and to the lab's reference: the loop
+    stays finite and equals the loop given the clipped thrust itself."""
+    huge = torch.tensor([[1e300, -1e300, 0.0], [-1e300, 1e300, 1e300]], dtype=F64)
+    big, clipped = _loop_env(), _loop_env()
+    td_b, td_c = _reset(big, START), _reset(clipped, START)
+    for _ in range(3):
+        td_b, td_c = _step(big, td_b, huge), _step(clipped, td_c, huge.clamp(-1.0, 1.0))
+        for key in ("position", "measured_position", "measured_velocity", "estimate_std", "observation"):
+            assert torch.isfinite(td_b[key]).all(), key
+            torch.testing.assert_close(td_b[key], td_c[key], rtol=0, atol=0)

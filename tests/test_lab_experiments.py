@@ -246,6 +246,9 @@ def test_lab_noise_transform_composes_and_matches_the_emulated_closed_loop():
 
 # Experiments 2 and 3 as the hand-written loop gave them (seed 0), measured with that loop before the lab became
 # the env + LabLoop + SafetyFilter composition: (points, ΔV m/s, min distance m, RTA interventions)
+# The NNC of those measurements (experiment 3): the baseline no-sensors NNC shipped in policies/ then, kept here
+# after policies/ moved to the reproduction's NNCs
+HAND_WRITTEN_LOOP_NNC = ROOT / "tests" / "data" / "hand_written_loop_baseline_none.pt"
 HAND_WRITTEN_LOOP = {
     300.0: {"2-open": (38, 0.811648479523213, 10.198562030151992, 1500),
             "3-open": (64, 0.7053469215950442, 15.05183627690418, 821)},
@@ -261,7 +264,7 @@ def _composed_lab_matches(duration: float) -> None:
         exp, loop = name.split("-")
         experiment = experiment_config(int(exp))
         controller = (emulator.lqr_controller() if experiment["controller"] == "lqr"
-                      else emulator.nnc_controller(checkpoint.load_policy(ROOT / "policies" / f"{experiment['policy']}.pt")))
+                      else emulator.nnc_controller(checkpoint.load_policy(HAND_WRITTEN_LOOP_NNC)))
         s = emulator.summarize(emulator.run(experiment, controller, loop, duration=duration, seed=0))
         assert (s["points_inspected"], s["delta_v"], s["min_distance_m"], s["rta_interventions"]) == expected, name
 
