@@ -230,3 +230,23 @@ def test_the_filter_on_the_smoothed_estimate_reads_it_and_refuses_the_robust_mar
     with pytest.raises(ValueError, match="no honest σ"):
         emulator.run(EXPERIMENT_2, emulator.lqr_controller(), "closed", duration=1.0, estimator=smoothed,
                      rta_options={"robust_std_key": "estimate_std"})
+
+
+# ------------------------------------------------------------------ the lab study's claims (slow)
+@pytest.mark.slow
+def test_experiment_3_with_the_filter_on_the_smoothed_estimate_keeps_its_points_and_stops_the_chatter():
+    """README "Closed loop under noise" with the shipped NNC, on 10 noise draws: the paper's closed loop loses
+    points and its thrust chatters; the filter on the controller's smoothed estimate with discrete rows at the
+    tick keeps the points within 5 of the open loop and the total variation 10x below the paper's closed loop."""
+    from inspection.lab.robustness import controller_of, experiment, options
+
+    config = experiment(3)
+    controller, sun_angle_obs = controller_of(config)
+    runs = {setting: emulator.run_vehicles(config, controller, vehicles=10, duration=3000.0, seed=1,
+                                           sun_angle_obs=sun_angle_obs, **options(setting, 0.0))
+            for setting in ("open", "closed (the paper's)", "closed + estimator, filter on smoothed + discrete")}
+    points = {s: float(r["points_inspected"].mean()) for s, r in runs.items()}
+    variation = {s: float(r["thrust_total_variation"].mean()) for s, r in runs.items()}
+    assert points["closed (the paper's)"] < points["open"] - 10, points  # the loss this setting removes
+    assert points["closed + estimator, filter on smoothed + discrete"] >= points["open"] - 5, points
+    assert variation["closed + estimator, filter on smoothed + discrete"] * 10 <= variation["closed (the paper's)"], variation
