@@ -278,6 +278,9 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
                 continue
             ours = [cell(row, "num_inspected"), cell(row, "delta_v"), cell(row, "success", True), cell(row, "reward")]
             lines.append(f"| {label} ({row['name']}) | {rta} | " + " | ".join(ours + (paper if rta == "off" else ["", "", "", ""])) + " |")
+    if not selected and rows:
+        lines += ["", "No selection: it is made on the RTA-off evaluation, and this one ran only "
+                      f"rta_modes={sorted({r['rta'] for r in rows})} (every run is below)."]
     alone = [obs for obs in ("none", "all")
              if f"best_{obs}" in selected and selected[f"best_{obs}"]["run"] == selected[f"baseline_{obs}"]["run"]]
     if alone:

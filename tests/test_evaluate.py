@@ -259,6 +259,12 @@ def test_one_run_per_variant_is_said_in_table3():
     assert selected["best_all"]["run"] == "c" and selected["baseline_all"]["run"] == "b"
     text = table3(rows, selected)
     assert "only one run with obs none" in text and "obs all" not in text.split("Note:")[1].split("\n")[0]
+    assert "No selection" not in text
+    # an RTA-on-only evaluation selects nothing, and the table says why instead of standing empty
+    on_only = [{**r, "rta": "on"} for r in rows]
+    assert select(on_only) == {}
+    text = table3(on_only, {})
+    assert "No selection" in text and "rta_modes=['on']" in text and text.count("| c | all |") == 1
 
 
 def test_an_evaluation_never_writes_a_run_another_process_holds(sweep):
