@@ -122,7 +122,7 @@ def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
     ax.set_xlabel("space time (s)")
     ax.set_ylabel("true vehicle's distance to the chief (m)")
     ax.set_title("experiment 2 (LQR into the chief, RTA on): the quadrotor, in space units")
-    ax.legend(fontsize=7, loc="upper right", framealpha=0.9)
+    ax.legend(fontsize=7, loc="center right", framealpha=0.9)  # the band between the settled curves is free
     figure.tight_layout()
     return figure
 
