@@ -387,9 +387,12 @@ def curves_main(argv: Sequence[str] | None = None) -> Path:
     (a folder with several runs under it: their mean and band), one line per label."""
     import argparse
 
+    from inspection.evaluate import find_runs
+
     parser = argparse.ArgumentParser(prog="python -m inspection.report", description=curves_main.__doc__.split("\n")[0])
     parser.add_argument("--run", action="append", required=True, metavar="LABEL=FOLDER",
-                        help="a training run folder, or a folder of runs (averaged), under a label; repeatable")
+                        help="a training run folder, or a folder of runs (averaged; symbolic links are not followed), "
+                             "under a label; repeatable")
     parser.add_argument("--out", required=True, help="the figure's path without suffix (.png and .pdf are written)")
     parser.add_argument("--title", default="training episodes (each run's own env and reward)")
     args = parser.parse_args(argv)
@@ -398,10 +401,10 @@ def curves_main(argv: Sequence[str] | None = None) -> Path:
         label, sep, folder = text.partition("=")
         if not sep or not label or not folder:
             parser.error(f"--run takes LABEL=FOLDER, got {text!r}")
-        runs = sorted(path.parent.parent for path in Path(folder).glob("**/checkpoints/last.pt"))
-        if not runs:
-            parser.error(f"--run {label}={folder}: no training run (checkpoints/last.pt) at or under it")
-        chosen[label] = runs
+        try:
+            chosen[label] = find_runs(folder)
+        except FileNotFoundError as error:
+            parser.error(f"--run {label}={folder}: {error}")
     tags = [f"episode/{key}" for key, _ in METRICS]
     bands = {}
     for label, runs in chosen.items():

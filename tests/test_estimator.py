@@ -175,7 +175,10 @@ def test_the_robustness_study_runs_every_setting_and_refuses_bad_arguments(tmp_p
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads((out / "robustness.json").read_text())
     settings = [(r["experiment"], r["setting"]) for r in result["rows"]]
-    assert len(settings) == 6 + 4 + 4 and all(r["vehicles"] == 2 for r in result["rows"])
+    # experiment 2 in its six settings, 3 in four, 1 (no filter) in the three that are not filter-only
+    assert len(settings) == 6 + 4 + 3 and all(r["vehicles"] == 2 for r in result["rows"])
+    assert (1, "closed + estimator, filter on smoothed + discrete") not in settings
+    assert (3, "closed + estimator, filter on smoothed + discrete") in settings
     # every row's true-vehicle distance is a real distance from the start (~48 m) after 4 s
     assert all(40.0 < r["min_quadrotor_distance_m"] < 60.0 for r in result["rows"])
     for name in ("robustness.md", "distance_experiment_2.png", "thrust_experiment_1.png", "thrust_experiment_3.png"):

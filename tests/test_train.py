@@ -535,14 +535,16 @@ def test_resume_auto_in_fixed_sweep_folders_goes_on_skips_finished_and_refuses_a
     assert load_checkpoint(sweep / "obs-none_seed-0")["config"]["ppo"]["lr"] == 5e-05  # untouched
 
 
-def test_the_curves_of_chosen_runs_come_as_a_figure_and_bad_runs_are_refused(trained_run, tmp_path):
+def test_the_curves_of_chosen_runs_come_as_a_figure_and_bad_runs_are_refused(trained_run, tmp_path, capsys):
     from inspection.report import curves_main
 
     run_dir, _, _ = trained_run
     out = curves_main(["--run", f"paper preset={run_dir}", "--out", str(tmp_path / "curves")])
     assert out.with_suffix(".png").is_file() and out.with_suffix(".png").stat().st_size > 10_000
-    for bad, message in ((["--run", "x"], "LABEL=FOLDER"), (["--run", f"x={tmp_path / 'none'}"], "no training run")):
+    (tmp_path / "empty").mkdir()
+    for bad, message in ((["--run", "x"], "LABEL=FOLDER"), (["--run", f"x={tmp_path / 'none'}"], "not a folder"),
+                         (["--run", f"x={tmp_path / 'empty'}"], "no trained NNC")):
         with pytest.raises(SystemExit) as stop:
             curves_main([*bad, "--out", str(tmp_path / "y")])
-        assert stop.value.code == 2
+        assert stop.value.code == 2 and message in capsys.readouterr().err, bad
     assert not (tmp_path / "y.png").exists()

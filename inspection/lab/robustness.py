@@ -74,6 +74,13 @@ def options(setting: str, robust_margin: float) -> dict:
     return {"loop": loop, "estimator": params, "rta_options": rta}
 
 
+def changes_only_the_filter(setting: str) -> bool:
+    """Whether ``setting`` differs from its loop and estimator only in what the safety filter does (its rows, its
+    margin, the state it reads): an experiment without a filter flies it as that plainer setting."""
+    _, estimator, rta = SETTINGS[setting]
+    return bool(rta) or (isinstance(estimator, dict) and "filter_reads" in estimator)
+
+
 def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=print,
           nncs: dict[str, str | Path | None] | None = None, settings: list[str] | None = None) -> dict:
     """Every setting of the plan; ``nncs`` (name -> checkpoint, None: the experiment's own from ``policies/``):
@@ -84,6 +91,8 @@ def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=p
                                                                                  for s in NNC_SETTINGS]
     else:
         plan = [(n, s, name, path) for n in (1, 3) for name, path in nncs.items() for s in settings or NNC_SETTINGS]
+    # experiment 1 runs without a filter: a filter-only setting would fly "closed + estimator" again
+    plan = [p for p in plan if experiment(p[0])["rta"] or not changes_only_the_filter(p[1])]
     for number, setting, name, path in plan:
         config = experiment(number)
         controller, sun_angle_obs = controller_of(config, path)
