@@ -17,7 +17,6 @@ A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can re
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
@@ -70,18 +69,9 @@ class Checkpoint:
 
 def save_checkpoint(path: str | Path, checkpoint: Mapping) -> Path:
     """Write ``checkpoint`` to ``path`` atomically: a temporary file beside it, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(temporary, "wb") as file:
-            torch.save(dict(checkpoint), file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
+    from inspection.runs import atomic_write
+
+    path = atomic_write(path, lambda file: torch.save(dict(checkpoint), file))
     return path
 
 

@@ -32,7 +32,6 @@ import csv
 import io
 import json
 import logging
-import os
 import re
 import subprocess
 import tempfile
@@ -51,6 +50,7 @@ from tqdm.auto import tqdm
 from inspection import plots
 from inspection.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_policy, save_checkpoint, slim
 from inspection.factory import noise_spec, transform_options
+from inspection.runs import atomic_text, atomic_write
 from inspection.networks import DeterministicPolicy
 from inspection.rollout import run_episodes, summarize
 from inspection.runs import discarded_on_failure, lock_run, register_resolvers, show_progress
@@ -97,7 +97,7 @@ def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
     batch = {0: torch.export.Dim("batch")}
     notes = {}
     program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
-    _atomic(folder / "policy.pt2", lambda f: torch.export.save(program, f))
+    atomic_write(folder / "policy.pt2", lambda f: torch.export.save(program, f))
     notes["torch_export"] = "policy.pt2"
     try:
         with _quiet_onnx_exporter():
@@ -106,7 +106,7 @@ def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
         with tempfile.TemporaryDirectory() as scratch:  # ONNXProgram.save wants a path
             onnx_program.save(str(Path(scratch) / "policy.onnx"))
             data = (Path(scratch) / "policy.onnx").read_bytes()
-        _atomic(folder / "policy.onnx", lambda f: f.write(data))
+        atomic_write(folder / "policy.onnx", lambda f: f.write(data))
         notes["onnx"] = "policy.onnx"
     except Exception as error:  # the exporter needs the optional onnx and onnxscript packages
         notes["onnx"] = f"not exported: {type(error).__name__}: {error}".splitlines()[0]
@@ -175,26 +175,11 @@ def ship_selected(selected: Mapping[str, Mapping], folder: str | Path, overwrite
         written.append(save_checkpoint(folder / f"{name}.pt", slim(checkpoint)))
         sources[name] = {"path": f"{name}.pt", "source": str(choice["run"]), "reward": float(choice["reward"]),
                          "seed": checkpoint["config"].get("seed"), "steps": checkpoint.get("collected_steps")}
-    _write_text(folder / "selected.yaml", yaml.safe_dump(sources, sort_keys=False))
+    atomic_text(folder / "selected.yaml", yaml.safe_dump(sources, sort_keys=False))
     return written
 
 
 # ------------------------------------------------------------------- files
-def _atomic(path: Path, write) -> None:
-    """Write ``path`` through a temporary file beside it and ``os.replace``: never a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(temporary, "wb") as file:
-            write(file)
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
-
-
-def _write_text(path: Path, text: str) -> None:
-    _atomic(path, lambda f: f.write(text.encode()))
 
 
 def _csv(rows: Sequence[Mapping]) -> str:
@@ -405,9 +390,9 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
                   "results": entry["results"]}
         if export:
             result["export"] = export_policy(policy, out)
-        _write_text(out / "metrics.json", json.dumps(result, indent=2))
-        _write_text(out / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
-        _write_text(out / "episodes.csv", _csv(entry["episodes"]))
+        atomic_text(out / "metrics.json", json.dumps(result, indent=2))
+        atomic_text(out / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
+        atomic_text(out / "episodes.csv", _csv(entry["episodes"]))
         write_tensorboard(run, entry["metrics"], folder)
         for rta_name in entry["results"]:
             if figures and entry["recorded"][rta_name]:
@@ -420,9 +405,9 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
 
     out = root / folder
     selected = select(rows)
-    _write_text(out / "table3.md", table3(rows, selected))
-    _write_text(out / "runs.csv", _csv(rows))
-    _write_text(out / "selected.yaml", yaml.safe_dump({"episodes": episodes, "seed": seed, **selected}, sort_keys=False))
+    atomic_text(out / "table3.md", table3(rows, selected))
+    atomic_text(out / "runs.csv", _csv(rows))
+    atomic_text(out / "selected.yaml", yaml.safe_dump({"episodes": episodes, "seed": seed, **selected}, sort_keys=False))
     if figures:
         plots.save(plots.metric_boxplots(groups, METRICS[:4]), out / "boxplots")
     if ship is not None:

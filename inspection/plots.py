@@ -3,6 +3,7 @@ change; each figure saved as PNG and PDF)."""
 
 from __future__ import annotations
 
+
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -10,17 +11,19 @@ from matplotlib.figure import Figure
 import numpy as np  # noqa: E402
 
 from inspection.chief import CHIEF_RADIUS, inspection_points  # noqa: E402
+from inspection.runs import atomic_write  # noqa: E402
 
 COLLISION_RADIUS = 10.0  # m, r_d + r_c
 
 
 def save(figure: Figure, path_without_suffix: str | Path) -> list[Path]:
-    """Save ``figure`` as ``<path>.png`` and ``<path>.pdf``; return both paths."""
+    """Save ``figure`` as ``<path>.png`` and ``<path>.pdf``, each through a temporary file beside it and
+    ``os.replace`` (a run killed mid-save leaves the previous figure, never half of one); return both paths."""
     base = Path(path_without_suffix)
     base.parent.mkdir(parents=True, exist_ok=True)
     paths = [base.with_suffix(".png"), base.with_suffix(".pdf")]
     for path in paths:
-        figure.savefig(path, dpi=120, bbox_inches="tight")
+        atomic_write(path, lambda file: figure.savefig(file, format=path.suffix[1:], dpi=120, bbox_inches="tight"))
     return paths
 
 

@@ -28,6 +28,7 @@ import yaml
 from matplotlib.figure import Figure
 
 from inspection import plots
+from inspection.runs import atomic_text
 
 METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
 SELECTED = ("baseline_none", "best_none", "baseline_all", "best_all")
@@ -304,15 +305,9 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
                              "figures": [_relative(f, root) for f in figure_files]})
     data["lab"] = lab_rows
 
-    _atomic_text(root / "report.json", json.dumps(data, indent=2) + "\n")
-    _atomic_text(root / "report.md", _markdown(root, data, stats, table3, lab_rows, PAPER_TABLE_3))
+    atomic_text(root / "report.json", json.dumps(data, indent=2) + "\n")
+    atomic_text(root / "report.md", _markdown(root, data, stats, table3, lab_rows, PAPER_TABLE_3))
     return root / "report.md"
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
 
 
 def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list, paper: Mapping) -> str:

@@ -106,11 +106,8 @@ def write_stamp(root: Path, stage: str, inputs: dict, outcome: dict, wall_s: flo
     """``<root>/stages/<stage>.json`` (atomic): what the stage was computed from, what it made, its wall time
     in this launch and summed over the launches with the same inputs (a resumed training)."""
     path = _stamp_path(root, stage)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(json.dumps({"inputs": inputs, "outcome": outcome, "wall_s": wall_s, "total_wall_s": total_wall_s,
-                                     "finished": time.strftime("%Y-%m-%d %H:%M:%S")}, indent=2) + "\n")
-    os.replace(temporary, path)
+    runs.atomic_text(path, json.dumps({"inputs": inputs, "outcome": outcome, "wall_s": wall_s, "total_wall_s": total_wall_s,
+                                  "finished": time.strftime("%Y-%m-%d %H:%M:%S")}, indent=2) + "\n")
 
 
 def _digest(path: Path) -> str:

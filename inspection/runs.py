@@ -17,6 +17,10 @@ configs use are registered by :func:`register_resolvers`, which every entry modu
 One writer. :func:`lock_run` holds an OS lock (``flock``) on ``<run>/.lock`` for as long as a process
 writes the run; a second process is refused with the folder and the holder's pid. The kernel releases
 the lock when its holder dies, however it dies (``kill -9`` included).
+
+Atomic files. :func:`atomic_write` / :func:`atomic_text` write every file the entry points leave (checkpoints,
+tables, figures, recordings) through a temporary file beside it and ``os.replace``: a process killed mid-write
+leaves the previous file or none, never half of one.
 """
 
 from __future__ import annotations
@@ -200,3 +204,26 @@ def show_progress(setting) -> bool:
     if os.environ.get("CI", "").lower() not in ("", "0", "false"):
         return False
     return sys.stderr is not None and sys.stderr.isatty()
+
+
+# ------------------------------------------------------------------- atomic files
+def atomic_write(path: str | Path, write) -> Path:
+    """Write ``path`` by ``write(file)`` (a binary file object) into a temporary file beside it, flushed to
+    disk, then ``os.replace`` it into place (module doc); the temporary file never outlives a failure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(temporary, "wb") as file:
+            write(file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+    return path
+
+
+def atomic_text(path: str | Path, text: str) -> Path:
+    """:func:`atomic_write` of ``text`` (UTF-8)."""
+    return atomic_write(path, lambda file: file.write(text.encode()))

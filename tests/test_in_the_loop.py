@@ -4,7 +4,6 @@ the same ticks the lab emulator flies at 50 Hz (checked against the emulator's o
 the entry points."""
 
 import json
-import math
 
 import pytest
 import torch

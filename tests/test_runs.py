@@ -2,6 +2,8 @@
 
 import re
 
+import pytest
+
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -69,3 +71,30 @@ def test_progress_auto_shows_in_a_terminal_only_and_never_in_ci(monkeypatch):
     finally:
         terminal.close()
         os.close(main)
+
+
+def test_a_write_that_dies_midway_leaves_the_previous_file(tmp_path):
+    """runs.atomic_write: an exception inside the write, or a SIGKILL of the writing process, leaves the file as
+    it was and (for the exception) no temporary; every figure, table and checkpoint goes through it."""
+    import signal
+    import subprocess
+    import sys
+
+    from inspection.runs import atomic_text, atomic_write
+
+    path = atomic_text(tmp_path / "table.md", "old\n")
+
+    def dies(file):
+        file.write(b"half of the new ")
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        atomic_write(path, dies)
+    assert path.read_text() == "old\n" and sorted(p.name for p in tmp_path.iterdir()) == ["table.md"]
+    # a real kill -9 in the middle of the write: the previous file stands (a temporary may remain, never the file)
+    script = ("import os, signal, sys\nfrom inspection.runs import atomic_write\n"
+              "def write(f):\n    f.write(b'half'); f.flush(); os.kill(os.getpid(), signal.SIGKILL)\n"
+              f"atomic_write({str(path)!r}, write)\n")
+    killed = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
+    assert killed.returncode == -signal.SIGKILL
+    assert path.read_text() == "old\n"

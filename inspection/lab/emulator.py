@@ -23,7 +23,6 @@ inspection done within a few hundred seconds and closed-loop effects after one c
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -35,6 +34,7 @@ from tensordict import TensorDict
 
 from inspection import dynamics
 from inspection.factory import SAFETY_FILTER_TARGET, make_env
+from inspection.runs import atomic_write
 from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTAParams
@@ -120,10 +120,8 @@ class LabSetup:
 
 
 def _save(path: Path, arrays: dict[str, np.ndarray], ticks: int, meta: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, ticks=np.int64(ticks), **{k: v[:ticks] for k, v in arrays.items()},
-             **{f"meta_{k}": np.asarray(v) for k, v in meta.items()})
-    os.replace(tmp, path)
+    atomic_write(path, lambda file: np.savez(file, ticks=np.int64(ticks), **{k: v[:ticks] for k, v in arrays.items()},
+                                             **{f"meta_{k}": np.asarray(v) for k, v in meta.items()}))
 
 
 def load_recording(path: str | Path) -> dict[str, np.ndarray]:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ import yaml
 from matplotlib.figure import Figure
 
 from inspection import plots
+from inspection.runs import atomic_text
 from inspection.lab import emulator
 from inspection.lab.estimator import EstimatorParams
 
@@ -239,9 +239,7 @@ def main(argv: list[str] | None = None) -> Path:
     result = study(args.vehicles, args.duration, args.robust_margin, args.seed, nncs=nncs, settings=args.settings)
     if nncs is not None:
         result["nncs"] = {name: str(path) if path else None for name, path in nncs.items()}
-    temporary = out / f".robustness.json.{os.getpid()}.tmp"
-    temporary.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(temporary, out / "robustness.json")
+    atomic_text(out / "robustness.json", json.dumps(result, indent=2) + "\n")
     if nncs is None:
         plots.save(distance_figure(args.duration, args.robust_margin, args.seed), out / "distance_experiment_2")
         plots.save(thrust_figure(args.duration, args.seed), out / "thrust_experiment_1")
@@ -249,7 +247,7 @@ def main(argv: list[str] | None = None) -> Path:
     else:
         for number in (3, 1):
             plots.save(nnc_thrust_figure(nncs, number, args.duration, args.seed), out / f"thrust_experiment_{number}")
-    (out / "robustness.md").write_text(markdown(result))
+    atomic_text(out / "robustness.md", markdown(result))
     print(f"wrote {out / 'robustness.md'}")
     return out / "robustness.md"
 
