@@ -12,9 +12,12 @@ from torchrl.envs import TransformedEnv
 
 from inspection import chief, dynamics
 from inspection.env import InspectionEnv, observation_features, observation_scale, observation_size
+from inspection.rollout import END_KEYS, episode_metrics
 from inspection.transforms import observation_norm
 
 START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box
+STEP_INFO_KEYS = ("num_inspected", "delta_v", "episode_delta_v", "success", "crash", "out_of_bounds", "step_count")
+RENDER_MODES = (None,)  # the env draws nothing
 
 
 def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUND) -> tuple[np.ndarray, np.ndarray]:
@@ -45,19 +48,37 @@ def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUN
 
 
 class InspectionGymEnv(gymnasium.Env):
-    """The inspection task for one deputy, with the docs/observations_and_reward.md normalized float32 observation.
+    """The inspection task for one deputy, with the docs/observations_and_reward.md normalized float32 observation
+    (docs/gymnasium.md).
 
-    Keyword arguments go to :class:`inspection.env.InspectionEnv`. The observation space is finite:
-    :func:`observation_bounds` (for the env's own starts, and any within ``max_distance`` below 10 m/s). ``info`` carries ``num_inspected``,
-    ``delta_v`` (this step), ``episode_delta_v``, ``success``, ``crash`` and ``out_of_bounds``.
+    | | |
+    |---|---|
+    | observation | Box [6 | 11] float32, finite: :func:`observation_bounds` (for the env's own starts, and any within ``max_distance`` below 10 m/s) |
+    | action | Box [3] float32 in [-1, 1], thrust N (the env clips it) |
+    | reward | the env's (``reward="paper"``: 0.1·(new points) − 0.1·Δv) |
+    | info, every step | ``num_inspected``, ``delta_v`` (this step, m/s), ``episode_delta_v`` (m/s so far), ``success``, ``crash``, ``out_of_bounds``, ``step_count``, ``is_success`` (= ``success``: the key Stable-Baselines3 reads when an episode ends) |
+    | info, the step that ends the episode | also ``episode_metrics``: :func:`inspection.rollout.episode_metrics` of it as floats (``num_inspected``, ``delta_v``, ``success``, ``reward`` (the paper's), ``return``, ``crash``, ``out_of_bounds``, ``length``), the numbers train and evaluate report |
+    | episode end | terminated: success, crash or out of bounds; truncated: ``max_steps`` steps (1223 by default), the same step as the registration's ``max_episode_steps`` |
+
+    Keyword arguments go to :class:`inspection.env.InspectionEnv`; ``render_mode`` must be None (the env draws
+    nothing). ``max_steps`` is the env's own truncation; gymnasium's ``TimeLimit`` (the registration's
+    ``max_episode_steps``) ends episodes at the same step, so a different episode length needs both:
+    ``gymnasium.make(..., max_steps=N, max_episode_steps=N)``.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, **env_kwargs):
+    def __init__(self, render_mode: str | None = None, **env_kwargs):
+        if render_mode not in RENDER_MODES:
+            raise ValueError(
+                f"render_mode must be one of {list(RENDER_MODES)} (the env draws nothing), got {render_mode!r}; "
+                "stable_baselines3's make_vec_env passes render_mode='rgb_array' unless env_kwargs sets render_mode=None"
+            )
+        self.render_mode = render_mode
         env_kwargs.setdefault("obs", "all")
         env_kwargs.pop("batch_size", None)
         base = InspectionEnv(batch_size=[1], **env_kwargs)
+        self.max_steps = base.max_steps  # steps: the env's own truncation
         self._env = TransformedEnv(base, observation_norm(env_kwargs["obs"], env_kwargs.get("sun_angle_obs", "wrapped")))
         low, high = observation_bounds(base)
         self.observation_space = gymnasium.spaces.Box(low, high, shape=(observation_size(env_kwargs["obs"]),),
@@ -65,9 +86,13 @@ class InspectionGymEnv(gymnasium.Env):
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self._td = None
 
-    def _info(self, td) -> dict:
-        keys = ("num_inspected", "delta_v", "episode_delta_v", "success", "crash", "out_of_bounds")
-        return {k: td[k][0].item() for k in keys}
+    @staticmethod
+    def _info(td, done: bool = False) -> dict:
+        info = {k: td[k][0].item() for k in STEP_INFO_KEYS}
+        info["is_success"] = info["success"]
+        if done:
+            info["episode_metrics"] = {k: v.item() for k, v in episode_metrics({k: td[k][0] for k in END_KEYS}).items()}
+        return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -89,10 +114,11 @@ class InspectionGymEnv(gymnasium.Env):
         self._td["action"] = action
         out = self._env.step(self._td)["next"]
         self._td = out.exclude("reward", "done", "terminated", "truncated")
+        terminated, truncated = bool(out["terminated"][0, 0]), bool(out["truncated"][0, 0])
         return (
             out["observation"][0].numpy().copy(),
             float(out["reward"][0, 0]),
-            bool(out["terminated"][0, 0]),
-            bool(out["truncated"][0, 0]),
-            self._info(out),
+            terminated,
+            truncated,
+            self._info(out, done=terminated or truncated),
         )

@@ -1,9 +1,19 @@
+import importlib.util
+import inspect
+import warnings
+from pathlib import Path
+
 import gymnasium
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import inspection  # noqa: F401  (registers the env)
+from inspection import chief, dynamics
+from inspection.env import InspectionEnv, observation_entries
+
+ROOT = Path(__file__).resolve().parents[1]
+ZERO = np.zeros(3, dtype=np.float32)
 
 
 @pytest.mark.parametrize("obs", ["none", "all"])
@@ -38,3 +48,100 @@ def test_the_observation_space_is_finite_and_holds_a_full_thrust_escape(obs, sun
         assert space.contains(o), o
         o, _, terminated, truncated, info = env.step(np.ones(3, dtype=np.float32))
     assert space.contains(o) and info["out_of_bounds"]
+    # full thrust on three axes: 3 N · dt / m of ΔV per step (docs/dynamics.md)
+    metrics = info["episode_metrics"]
+    assert metrics["out_of_bounds"] == 1.0 and not info["is_success"]
+    assert metrics["delta_v"] == pytest.approx(metrics["length"] * 3.0 * 10.0 / dynamics.MASS)
+
+
+def run_episode(env, action=ZERO, **start):
+    """Steps of ``action`` (thrust [3] N) from ``start`` (position m, velocity m/s, sun_angle rad) to the episode's
+    end: every step's (observation, terminated, truncated, info)."""
+    env.reset(options={"sun_angle": [0.0], **start} if start else None)
+    steps, done = [], False
+    while not done:
+        observation, _, terminated, truncated, info = env.step(action)
+        steps.append((observation, terminated, truncated, info))
+        done = terminated or truncated
+    return steps
+
+
+def test_a_dive_into_the_chief_ends_with_a_crash_and_no_success():
+    env = gymnasium.make("inspection/Inspection-v0", obs="all")
+    # 1 m/s straight at the chief from 35 m: 25 m, 15 m, then 5 m < the 10 m crash radius at the third step
+    steps = run_episode(env, position=[35.0, 0.0, 0.0], velocity=[-1.0, 0.0, 0.0])
+    points, scale = observation_entries("all")["num_inspected"]
+    for observation, _, _, info in steps:  # the info's count is the one the policy sees
+        assert info["num_inspected"] == round(float(observation[points][0]) / scale)
+    assert [info["step_count"] for *_, info in steps] == [1, 2, 3]
+    assert all("episode_metrics" not in info for *_, info in steps[:-1])
+    _, terminated, truncated, info = steps[-1]
+    assert terminated and not truncated
+    assert info["crash"] and not info["is_success"] and not info["success"] and not info["out_of_bounds"]
+    metrics = info["episode_metrics"]
+    assert metrics["crash"] == 1.0 and metrics["success"] == 0.0 and metrics["length"] == 3.0
+    assert metrics["delta_v"] == 0.0 and metrics["reward"] == pytest.approx(0.1 * info["num_inspected"])  # no thrust
+
+
+def test_an_orbit_that_sees_every_point_ends_with_is_success():
+    env = gymnasium.make("inspection/Inspection-v0", obs="all")
+    # a closed CW ellipse around the chief (ẏ0 = -2n·x0) tilted by an out-of-plane drift: no thrust needed
+    steps = run_episode(env, position=[100.0, 0.0, 0.0], velocity=[0.0, -2 * dynamics.MEAN_MOTION * 100.0, 0.1])
+    assert not any(info["is_success"] for *_, info in steps[:-1])
+    observation, terminated, truncated, info = steps[-1]
+    assert terminated and not truncated and len(steps) < env.unwrapped.max_steps
+    assert info["is_success"] is True and info["num_inspected"] == chief.NUM_POINTS
+    assert info["episode_metrics"]["success"] == 1.0 and info["episode_metrics"]["crash"] == 0.0
+    points, scale = observation_entries("all")["num_inspected"]
+    assert round(float(observation[points][0]) / scale) == chief.NUM_POINTS
+
+
+def test_the_time_limit_and_the_envs_own_truncation_end_the_same_step():
+    env = gymnasium.make("inspection/Inspection-v0", obs="none")
+    max_steps = inspect.signature(InspectionEnv.__init__).parameters["max_steps"].default
+    assert env.spec.max_episode_steps == env.unwrapped.max_steps == max_steps == 1223
+    # at rest 500 m along track: a CW equilibrium that sees one side of the chief, so only time ends it
+    steps = run_episode(env, position=[0.0, 500.0, 0.0], velocity=[0.0, 0.0, 0.0])
+    assert len(steps) == max_steps
+    assert not any(terminated or truncated for _, terminated, truncated, _ in steps[:-1])
+    _, terminated, truncated, info = steps[-1]
+    # truncated, not terminated (a library bootstraps the value there), and by the env itself: only the
+    # env's own end of episode writes episode_metrics, so a TimeLimit ending it first would leave them out
+    assert truncated and not terminated
+    assert info["episode_metrics"]["length"] == max_steps and not info["out_of_bounds"]
+    short = gymnasium.make("inspection/Inspection-v0", obs="none", max_steps=5, max_episode_steps=5)
+    steps = run_episode(short, position=[0.0, 500.0, 0.0], velocity=[0.0, 0.0, 0.0])
+    assert len(steps) == 5 and steps[-1][2] and steps[-1][3]["episode_metrics"]["length"] == 5
+
+
+def test_render_mode_none_is_accepted_and_any_other_is_refused_by_name():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env = gymnasium.make("inspection/Inspection-v0", obs="none", render_mode=None)
+    assert env.unwrapped.render_mode is None
+    assert not [w for w in caught if "render_mode" in str(w.message)]
+    with warnings.catch_warnings(), pytest.raises(ValueError, match=r"render_mode must be one of \[None\].*got 'rgb_array'"):
+        warnings.simplefilter("ignore")  # gymnasium's own warning about the mode, before the env refuses it
+        gymnasium.make("inspection/Inspection-v0", obs="none", render_mode="rgb_array")
+
+
+def load_recipe():
+    pytest.importorskip("stable_baselines3")
+    spec = importlib.util.spec_from_file_location("sb3_recipe", ROOT / "benchmarks" / "sb3_recipe.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    return recipe
+
+
+def test_stable_baselines3_trains_the_recipe_through_make_vec_env_without_warnings():
+    recipe = load_recipe()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model = recipe.make_model(seed=0, n_envs=2, n_steps=64, batch_size=64, n_epochs=2)
+        assert model.policy.log_std.detach().numpy() == pytest.approx([-2.3] * 3)  # std 0.1 N, not SB3's 1 N
+        model.learn(total_timesteps=256)
+    assert model.num_timesteps == 256
+    assert not [str(w.message) for w in caught if "render" in str(w.message)]
+    observation = model.get_env().reset()
+    action, _ = model.predict(observation, deterministic=True)
+    assert action.shape == (2, 3) and np.isfinite(action).all()
