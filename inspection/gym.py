@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import secrets
 
 import gymnasium
 import numpy as np
@@ -77,6 +78,9 @@ class InspectionGymEnv(gymnasium.Env):
         self.render_mode = render_mode
         env_kwargs.setdefault("obs", "all")
         env_kwargs.pop("batch_size", None)
+        # InspectionEnv without a seed reseeds torch's global generator (torch.seed()), which would undo a
+        # library's torch.manual_seed made before it builds its envs; an OS-drawn seed leaves it alone
+        env_kwargs.setdefault("seed", secrets.randbits(31))
         base = InspectionEnv(batch_size=[1], **env_kwargs)
         self.max_steps = base.max_steps  # steps: the env's own truncation
         self._env = TransformedEnv(base, observation_norm(env_kwargs["obs"], env_kwargs.get("sun_angle_obs", "wrapped")))

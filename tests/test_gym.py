@@ -6,6 +6,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 import inspection  # noqa: F401  (registers the env)
@@ -25,6 +26,17 @@ def test_gymnasium_make_passes_check_env(obs):
     o, r, terminated, truncated, info = env.step(np.zeros(3, dtype=np.float32))
     assert isinstance(r, float) and not terminated and not truncated
     assert set(info) >= {"num_inspected", "delta_v", "success"}
+
+
+def test_making_and_running_the_env_leaves_torchs_global_generator_alone():
+    # a library seeds torch, then builds its envs (CleanRL's order): its draws must not change
+    torch.manual_seed(0)
+    expected = torch.rand(3)
+    torch.manual_seed(0)
+    env = gymnasium.make("inspection/Inspection-v0", obs="all")
+    env.reset()
+    env.step(ZERO)
+    assert torch.equal(torch.rand(3), expected)
 
 
 def test_seeded_resets_repeat():
