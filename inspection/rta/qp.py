@@ -579,15 +579,23 @@ def _min_violation_candidates(G, b, u_des, weights, patterns, faces, u_max, pena
 
 
 def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
-    """The chosen piece per state (P [N, M], S [N, 3]), differentiable."""
-    wP = penalty * weights * P  # [N, M]
-    Gw = G * wP[..., None]
-    H = torch.eye(3, dtype=G.dtype, device=G.device) + Gw.transpose(-1, -2) @ G
-    rhs = u_des + (Gw * b[..., None]).sum(-2)
+    """The chosen piece per state (P [N, M], S [N, 3]), differentiable.
+
+    The piece's normal equations (I + Gᵀ W G) u = u_des + Gᵀ W b (W = penalty · weights · P) are solved as the
+    least-squares problem they come from, min ‖u − t‖² + ‖√W (G u − b)‖², by QR of the stacked [I; √W G]: at
+    absurd states (‖G_i‖ ~ 1e9 and more) the normal matrix is singular in float64 (I lost beside Gᵀ W G ~ 1e24),
+    the stacked one is not. A component on a box face (S ≠ 0) is fixed there: its column of G is moved to the
+    right-hand side and its target t_j = S_j u_max."""
     fixed = S != 0
-    H = torch.where(fixed[..., None], torch.eye(3, dtype=G.dtype, device=G.device).expand_as(H), H)
-    rhs = torch.where(fixed, S * u_max, rhs)
-    return torch.linalg.solve(H, rhs[..., None])[..., 0]
+    target = torch.where(fixed, S * u_max, u_des)  # [N, 3]
+    root = (penalty * weights * P).sqrt()[..., None]  # [N, M, 1]
+    A = root * G
+    residual = root[..., 0] * b - (A * torch.where(fixed, target, torch.zeros_like(target))[:, None, :]).sum(-1)
+    A = torch.where(fixed[:, None, :], torch.zeros_like(A), A)
+    eye = torch.eye(3, dtype=G.dtype, device=G.device).expand(G.shape[0], 3, 3)
+    stacked = torch.cat([eye, A], -2)  # [N, 3 + M, 3], full column rank
+    rhs = torch.cat([target, residual], -1)[..., None]
+    return torch.linalg.lstsq(stacked, rhs, driver="gels").solution[..., 0]
 
 
 def solve_qp_qpth(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, max_iter: int = 20):
