@@ -1,8 +1,16 @@
 """inspection: safe autonomous spacecraft inspection with TorchRL (CW env, CBF run time assurance, PPO, lab emulation)."""
 
+from pathlib import Path
+
 import gymnasium
 
 __version__ = "0.1.0"
 
+# Package data, so a wheel carries them: the Hydra configs and the shipped NNCs (nothing looks for a repository).
+CONFIG_DIR = Path(__file__).resolve().parent / "conf"
+POLICIES_DIR = Path(__file__).resolve().parent / "policies"
+
 if "inspection/Inspection-v0" not in gymnasium.registry:
-    gymnasium.register(id="inspection/Inspection-v0", entry_point="inspection.gym:InspectionGymEnv")
+    # max_episode_steps = InspectionEnv's max_steps: TimeLimit and the env's own truncation end the same step
+    gymnasium.register(id="inspection/Inspection-v0", entry_point="inspection.gym:InspectionGymEnv",
+                       max_episode_steps=1223)

@@ -4,11 +4,11 @@ A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can re
 
 | key | meaning |
 |---|---|
-| ``format``, ``version`` | "inspection-ppo", 1 |
+| ``format``, ``version`` | "inspection-ppo", 2 |
 | ``obs``, ``sun_angle_obs``, ``observation_scale`` | the observation variant and its factors |
 | ``hidden``, ``state_dict`` | the actor MLP (observation -> mean, log-std) |
 | ``value`` | the critic MLP (empty in a slim checkpoint) |
-| ``env_kwargs``, ``rta``, ``lab_noise``, ``transforms`` | the env it trained in (factory specs) |
+| ``composition`` | the env it trained in: ``inspection.factory.Composition.to_dict`` (obs, env keywords, transform specs by slot) |
 | ``config``, ``choices`` | the run's resolved config and its group choices |
 | ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only) |
 
@@ -17,6 +17,8 @@ A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can re
 
 from __future__ import annotations
 
+import errno
+import os
 from collections.abc import Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
@@ -24,11 +26,12 @@ from pathlib import Path
 import torch
 
 from inspection.env import OBS_VARIANTS, _check_choice
+from inspection.factory import Composition
 from inspection.networks import DeterministicPolicy, policy_network
 from inspection.transforms import observation_scale
 
 CHECKPOINT_FORMAT = "inspection-ppo"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 CHECKPOINT_NAME = "last.pt"
 
 
@@ -45,11 +48,8 @@ class Checkpoint:
     state_dict: dict  # the actor MLP: observation -> mean, log-std
     value: dict  # the critic MLP ({} in a slim checkpoint)
     config: dict  # the run's resolved config
+    composition: dict  # the env it trained in (inspection.factory.Composition.to_dict)
     choices: dict = field(default_factory=dict)
-    env_kwargs: dict = field(default_factory=dict)
-    rta: dict | None = None
-    lab_noise: dict | None = None
-    transforms: list = field(default_factory=list)
     collected_steps: int = 0
     iteration: int = 0
     total_steps: int = 0
@@ -75,6 +75,25 @@ def save_checkpoint(path: str | Path, checkpoint: Mapping) -> Path:
     return path
 
 
+def _unresolvable(path: Path) -> str | None:
+    """Why ``path`` does not resolve when a symbolic link on it is a loop or points nowhere (else None)."""
+    for part in (*reversed(path.parents), path):  # from the root: past a loop, lstat fails and is_symlink is False
+        if not part.is_symlink():
+            continue
+        try:
+            part.stat()
+        except OSError as error:
+            if error.errno == errno.ELOOP:
+                why = f"{str(part)!r} is a symbolic link loop"
+            elif error.errno == errno.ENOENT:
+                why = f"{str(part)!r} is a symbolic link to {os.readlink(part)!r}, which does not exist"
+            else:
+                continue
+            where = "" if part == path else f"{str(path)!r} cannot be resolved: "
+            return f"{where}{why}; give a run folder or a checkpoint file"
+    return None
+
+
 def checkpoint_path(path_or_run_dir: str | Path) -> Path:
     """The checkpoint file of a run folder (``<run>/checkpoints/last.pt``), a checkpoints folder or a file."""
     path = Path(path_or_run_dir)
@@ -84,11 +103,28 @@ def checkpoint_path(path_or_run_dir: str | Path) -> Path:
         if candidate.is_file():
             return candidate
     if not path.exists():
-        raise FileNotFoundError(f"no such run folder or checkpoint: {str(path)!r}")
+        raise FileNotFoundError(_unresolvable(path) or f"no such run folder or checkpoint: {str(path)!r}")
+    for candidate in (path, path / "checkpoints" / CHECKPOINT_NAME, path / CHECKPOINT_NAME):
+        if candidate.suffix == ".pt" and candidate.is_dir():
+            raise FileNotFoundError(f"{str(candidate)!r} is a folder, not a checkpoint file: give a run folder or "
+                                    f"a {CHECKPOINT_NAME} that inspection.train wrote")
     raise FileNotFoundError(
         f"no checkpoint in {str(path)!r}: looked for checkpoints/{CHECKPOINT_NAME} and {CHECKPOINT_NAME} "
         "(a run writes its first one after train.checkpoint_every iterations)"
     )
+
+
+def find_runs(root: str | Path) -> list[Path]:
+    """Run folders (each holding ``checkpoints/last.pt``) at or under ``root``, sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"run must be a run folder or a sweep folder, got {str(root)!r}, which is not a folder")
+    if (root / "checkpoints" / CHECKPOINT_NAME).is_file():
+        return [root]
+    runs = sorted(p.parent.parent for p in root.rglob(f"checkpoints/{CHECKPOINT_NAME}"))
+    if not runs:
+        raise FileNotFoundError(f"no trained NNC under {str(root)!r}: no */checkpoints/{CHECKPOINT_NAME} found")
+    return runs
 
 
 REQUIRED_KEYS = ("format", "version") + tuple(f.name for f in fields(Checkpoint) if f.default is MISSING
@@ -107,6 +143,9 @@ def _load_failure(error: Exception) -> str:
 def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
     """Read a training checkpoint with ``torch.load(weights_only=True)``; clear errors when it is not one."""
     path = checkpoint_path(path_or_run_dir)
+    if path.stat().st_size == 0:
+        raise ValueError(f"{str(path)!r} is empty (0 bytes): a checkpoint is a file inspection.train wrote (atomically: "
+                         "never empty)")
     try:
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:
@@ -115,14 +154,30 @@ def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
                          f"inspection.train ({_load_failure(error)})") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{str(path)!r} is not an {CHECKPOINT_FORMAT} checkpoint written by inspection.train")
+    if checkpoint.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{str(path)!r}: checkpoint version {checkpoint.get('version')!r}, this code reads version "
+                         f"{CHECKPOINT_VERSION} only (retrain, or train with the version of inspection that wrote it)")
     missing = [key for key in REQUIRED_KEYS if key not in checkpoint]
     if missing:
         raise ValueError(f"{str(path)!r}: checkpoint lacks {missing}")
-    if checkpoint["version"] > CHECKPOINT_VERSION:
-        raise ValueError(f"{str(path)!r}: checkpoint version {checkpoint['version']} is newer than this code's "
-                         f"{CHECKPOINT_VERSION}")
+    non_finite = _non_finite(checkpoint)
+    if non_finite:  # refused here, not as a NaN action mid-run that names no file
+        raise ValueError(f"{str(path)!r} holds non-finite weights: {'; '.join(non_finite)}. The weights must be finite: "
+                         "take an earlier checkpoint of the run, or retrain it")
     checkpoint["path"] = str(path)
     return checkpoint
+
+
+def _non_finite(checkpoint: Mapping) -> list[str]:
+    """The actor's and critic's tensors holding NaN or inf, each with its counts: ``state_dict['0.weight']: 1 NaN``."""
+    found = []
+    for part in ("state_dict", "value"):
+        for name, tensor in (checkpoint.get(part) or {}).items():
+            if torch.is_tensor(tensor) and tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                counts = {"NaN": int(tensor.isnan().sum()), "infinite": int(tensor.isinf().sum())}
+                found.append(f"{part}[{name!r}]: " + ", ".join(f"{n} {kind}" for kind, n in counts.items() if n)
+                             + f" of {tensor.numel()} values")
+    return found
 
 
 def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bool = True,
@@ -148,16 +203,13 @@ def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bo
     except RuntimeError as error:
         raise ValueError(f"{checkpoint['path']!r}: the policy weights do not fit the network: {error}") from error
     metadata = {key: checkpoint.get(key) for key in ("path", "collected_steps", "iteration", "finished", "choices")}
-    return DeterministicPolicy(
-        network.eval(), variant, checkpoint["sun_angle_obs"], clip=clip, env_kwargs=checkpoint.get("env_kwargs"),
-        rta=checkpoint.get("rta"), config=checkpoint["config"], metadata=metadata,
-        lab_noise=checkpoint.get("lab_noise"),
-    ).eval()
+    return DeterministicPolicy(network.eval(), Composition.from_dict(checkpoint["composition"]), clip=clip,
+                               config=checkpoint["config"], metadata=metadata).eval()
 
 
 # The slim form the lab reads: the policy, its normalization and where it came from; no optimizer, no critic.
 SHIPPED_KEYS = ("format", "version", "obs", "sun_angle_obs", "observation_scale", "hidden", "state_dict",
-                "collected_steps", "iteration", "finished", "env_kwargs", "rta", "config", "choices")
+                "collected_steps", "iteration", "finished", "composition", "config", "choices")
 
 
 def slim(checkpoint: Mapping) -> dict:

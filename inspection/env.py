@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -12,7 +13,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from inspection import chief, dynamics
-from inspection.rta.cbf import barrier_values
+from inspection.rta.cbf import COLLISION_RADIUS, barrier_values
 
 
 REWARDS = ("paper", "act3")
@@ -123,7 +124,7 @@ class InspectionEnv(EnvBase):
         obs: str = "all",
         illumination: bool = True,
         reward: str = "paper",
-        crash_radius: float = 10.0,
+        crash_radius: float = COLLISION_RADIUS,
         max_distance: float = 1000.0,
         max_steps: int = 1223,
         dt: float = 10.0,
@@ -170,7 +171,7 @@ class InspectionEnv(EnvBase):
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
         self._make_spec()
-        self.set_seed(torch.seed() % (2**31) if seed is None else seed)
+        self.set_seed(seed)
 
     def _make_spec(self) -> None:
         B, f64 = self.batch_size, torch.float64
@@ -417,4 +418,5 @@ class InspectionEnv(EnvBase):
         return torch.cat(parts, dim=-1) * self.observation_scale
 
     def _set_seed(self, seed: int | None) -> None:
-        self.rng.manual_seed(int(seed) if seed is not None else torch.seed() % (2**31))
+        # without a seed, one from the OS: torch.seed() would reseed torch's global generator as a side effect
+        self.rng.manual_seed(int(seed) if seed is not None else secrets.randbits(31))

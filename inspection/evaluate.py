@@ -16,7 +16,7 @@ training hparams; the episode index is the step. Per RTA mode ``<rta>`` (off | o
 mean; its last point is the Table 3 mean, the HParams column), for the metrics of ``metrics.csv``, and the
 histograms ``evaluation_distribution/rta_<rta>/{reward, num_inspected, delta_v, min_distance}``. The end-of-training
 evaluation of :mod:`inspection.train` is tagged ``train_eval/`` (another seed, fewer episodes): never mixed.
-The custom-scalars layout is :func:`inspection.train.dashboard_layout`, written into every run folder.
+The custom-scalars layout is :func:`inspection.tensorboard.dashboard_layout`, written into every run folder.
 
 Selection, per observation variant, on the RTA-off evaluation: **best** = the highest mean reward;
 **baseline** = the run of median mean reward (the lower median, the best excluded when there are two or
@@ -37,6 +37,7 @@ import subprocess
 import tempfile
 import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
@@ -45,16 +46,19 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.utils.tensorboard import SummaryWriter
-from tqdm.auto import tqdm
 
 from inspection import plots
-from inspection.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_policy, save_checkpoint, slim
-from inspection.factory import noise_spec, transform_options
+from inspection.checkpoint import find_runs, load_checkpoint, load_policy, save_checkpoint, slim
+from inspection.factory import Composition, transform_enabled
 from inspection.runs import atomic_text, atomic_write
 from inspection.networks import DeterministicPolicy
-from inspection.rollout import run_episodes, summarize
-from inspection.runs import discarded_on_failure, lock_run, register_resolvers, show_progress
+from inspection.rollout import PAPER_TABLE_3, run_episodes, summarize
+from inspection.progress import Progress, check_every, show_bar
+from inspection.runs import cli, discarded_on_failure, lock_run, one_line_errors, register_resolvers, shown
+from inspection.tensorboard import EVALUATION_PREFIX, dashboard_layout, write_episode_series
 from inspection.transforms import observation_scale
+
+log = logging.getLogger(__name__)
 
 # (per-episode key, Table 3 label); the first four are the paper's columns.
 METRICS = (
@@ -67,12 +71,6 @@ METRICS = (
     ("rta_intervention_rate", "RTA intervention rate"),
     ("rta_infeasible", "RTA infeasible steps"),
 )
-PAPER_TABLE_3 = {  # docs/training.md: mean, std of n_p, ΔV, success (%), reward
-    "baseline none": ((98.6, 0.49), (73.6, 36.9), 59, (2.50, 3.73)),
-    "best none": ((95.3, 13.7), (36.2, 8.98), 93, (5.83, 0.93)),
-    "baseline all": ((90.5, 13.9), (14.4, 4.70), 40, (7.56, 1.30)),
-    "best all": ((96.5, 10.8), (10.0, 2.56), 78, (8.61, 1.13)),
-}
 
 
 # ------------------------------------------------------------------- export
@@ -190,19 +188,6 @@ def _csv(rows: Sequence[Mapping]) -> str:
     return out.getvalue()
 
 
-def find_runs(root: str | Path) -> list[Path]:
-    """Run folders (each holding ``checkpoints/last.pt``) at or under ``root``, sorted."""
-    root = Path(root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"run must be a run folder or a sweep folder, got {str(root)!r}, which is not a folder")
-    if (root / "checkpoints" / CHECKPOINT_NAME).is_file():
-        return [root]
-    runs = sorted(p.parent.parent for p in root.rglob(f"checkpoints/{CHECKPOINT_NAME}"))
-    if not runs:
-        raise FileNotFoundError(f"no trained NNC under {str(root)!r}: no */checkpoints/{CHECKPOINT_NAME} found")
-    return runs
-
-
 def run_info(run: Path, policy: DeterministicPolicy) -> dict:
     """What identifies a run in the tables: name, obs, seed, preset, env and training rta."""
     config = policy.config or {}
@@ -214,13 +199,9 @@ def run_info(run: Path, policy: DeterministicPolicy) -> dict:
         "seed": config.get("seed"),
         "preset": choices.get("ppo", "?"),
         "env": choices.get("env", "?"),
-        "train_rta": choices.get("rta", "on" if policy.rta else "off"),
+        "train_rta": "on" if policy.composition.enabled("rta") else "off",
         "steps": policy.metadata.get("collected_steps"),
     }
-
-
-def _rta_name(on: bool) -> str:
-    return "on" if on else "off"
 
 
 # ----------------------------------------------------------------- selection
@@ -291,8 +272,6 @@ def write_tensorboard(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tenso
     """The evaluation's TensorBoard file in the run folder (see the module docstring); the previous
     evaluation's file is replaced. ``per_mode``: RTA mode ("off" | "on") -> per-episode metrics [episodes].
     An evaluation into another ``folder`` keeps its own file (suffix ``.<folder>``) and tags (``<folder>/...``)."""
-    from inspection.train import EVALUATION_PREFIX, dashboard_layout, write_episode_series
-
     suffix = EVENT_SUFFIX if folder == DEFAULT_FOLDER else f".{folder}"
     prefix = EVALUATION_PREFIX if folder == DEFAULT_FOLDER else folder + "/rta_{rta}"
     for old in run.glob(f"events.out.tfevents.*{suffix}"):
@@ -306,96 +285,137 @@ def write_tensorboard(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tenso
 
 
 # --------------------------------------------------------------------- main
-def evaluate_runs(root: str | Path, episodes: int = 100, seed: int = 2024, rta: Sequence[bool | str] = (False, True),
-                  obs: str | None = None, record: int = 1, figures: bool = True, export: bool = True,
-                  progress: bool | str = "auto", max_steps: int | None = None, ship: str | Path | None = None,
-                  rta_options: Mapping | None = None, lab_noise: Mapping | bool | None = None,
-                  ship_overwrite: bool = False, env: Mapping | None = None, folder: str = DEFAULT_FOLDER) -> dict:
-    """Evaluate every run under ``root``; write the per-run and per-sweep files; return the rows.
+SAFETY_FILTER = {"_target_": "inspection.rta.transform.SafetyFilter"}  # the RTA-on mode's filter by default
 
-    ``progress``: true, false or "auto" (a bar in a terminal, none when ``CI`` is set).
-    ``max_steps`` shortens the episodes (None: the training env's, 1223 for the paper). ``ship``: a
-    folder to write the selected NNCs into (:func:`ship_selected`; the lab's default is ``policies/``), whose
-    git-tracked files are replaced only with ``ship_overwrite``.
-    ``rta``: the modes, "off" and/or "on" (or booleans). ``rta_options``: ``SafetyFilter`` keywords of the
-    RTA-on evaluation (e.g. ``discrete_dt=10.0``).
-    ``lab_noise``: a lab_noise transform spec (``factory.noise_spec``: ``LabNoise`` or ``LabInTheLoop`` and
-    its keywords): evaluate on the state the lab would measure; ``False`` evaluates without one, ``None`` keeps
-    each run's training setting (the CLI: ``False`` unless ``in_training_env=true``).
-    ``env``: ``InspectionEnv`` keywords every run is evaluated in (the CLI's default: the paper's env, crash
-    radius 10 m, bounds 1000 m, illumination on, so that runs trained in another env stand on one footing);
-    ``None`` evaluates each run in its own training env. ``max_steps`` wins over ``env["max_steps"]``.
-    ``folder``: the name of the folders the results go to, in each run and in ``root`` (``evaluation``; another
-    name, e.g. ``evaluation-closed_loop``, keeps an evaluation in other settings beside the standard one).
+
+@dataclass(frozen=True)
+class EvaluationSettings:
+    """How :func:`evaluate_runs` evaluates. Each run's env is its stored composition (the checkpoint's
+    ``composition``: base env keywords and transforms by slot) replayed with these replacements:
+
+    - ``env``: ``InspectionEnv`` keywords merged over the run's (the CLI's default: the paper's env, crash radius
+      10 m, bounds 1000 m, illumination on, so that runs trained in other envs stand on one footing); ``None``
+      keeps each run's own. ``max_steps`` shortens the episodes (wins over ``env["max_steps"]``).
+    - ``transforms``: slot -> spec, replacing those slots (e.g. ``lab_noise`` switched off: the paper's env has
+      none, whatever the run trained with); a slot not named keeps the run's own transform.
+    - ``rta``: the modes, "off" and/or "on"; ``rta_spec`` the filter of the RTA-on mode (a ``SafetyFilter``
+      spec; its state keys default to those of the run's own ``rta`` slot, so a run trained on measured
+      states is filtered on them, when ``transforms`` replaces none). The RTA-off mode switches the slot off.
+    - ``ship``: a folder to write the selected NNCs into (:func:`ship_selected`), whose git-tracked files are
+      replaced only with ``ship_overwrite``. ``folder``: the results' folder name, in each run and in the root.
     """
-    if not (isinstance(folder, str) and FOLDER_NAME.fullmatch(folder) and folder not in (".", "..", "checkpoints")):
-        raise ValueError(f"folder must be a plain folder name (letters, digits, '.', '_', '-'; not 'checkpoints'), "
-                         f"got {folder!r}")
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    modes = {False: False, True: True, "off": False, "on": True}
-    bad = [r for r in rta if not isinstance(r, (bool, str)) or r not in modes]
-    if bad or not rta:
-        raise ValueError(f"rta_modes must list one or both of ['off', 'on'], got {list(rta)!r}")
-    rta = list(dict.fromkeys(modes[r] for r in rta))
-    if env is not None and not isinstance(env, Mapping):
-        raise ValueError(f"env must be a mapping of InspectionEnv keywords or None, got {env!r}")
-    if ship is not None:
-        check_ship_folder(ship, ship_overwrite)  # before the evaluation, not after it
+
+    episodes: int = 100
+    seed: int = 2024
+    rta: Sequence[str] = ("off", "on")
+    rta_spec: Mapping = field(default_factory=lambda: dict(SAFETY_FILTER))
+    transforms: Mapping = field(default_factory=dict)
+    env: Mapping | None = None
+    max_steps: int | None = None
+    obs: str | None = None
+    record: int = 1
+    figures: bool = True
+    export: bool = True
+    progress: bool | str = "auto"
+    progress_every: float = 30.0
+    ship: str | Path | None = None
+    ship_overwrite: bool = False
+    folder: str = DEFAULT_FOLDER
+
+    def __post_init__(self):
+        folder, episodes, seed = self.folder, self.episodes, self.seed
+        if not (isinstance(folder, str) and FOLDER_NAME.fullmatch(folder) and folder not in (".", "..", "checkpoints")):
+            raise ValueError(f"folder must be a plain folder name (letters, digits, '.', '_', '-'; not 'checkpoints'), "
+                             f"got {folder!r}")
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+            raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        if isinstance(self.rta, str) or not self.rta or any(r not in ("off", "on") for r in self.rta):
+            raise ValueError(f"rta_modes must list one or both of ['off', 'on'], got {self.rta!r}")
+        object.__setattr__(self, "rta", tuple(dict.fromkeys(self.rta)))
+        if self.env is not None and not isinstance(self.env, Mapping):
+            raise ValueError(f"env must be a mapping of InspectionEnv keywords or None, got {self.env!r}")
+        if not isinstance(self.rta_spec, Mapping) or "_target_" not in self.rta_spec:
+            raise ValueError(f"rta_spec must be a transform spec with _target_, got {self.rta_spec!r}")
+        if not isinstance(self.transforms, Mapping):
+            raise ValueError(f"transforms must map slot names to transform specs, got {self.transforms!r}")
+        show_bar(self.progress)  # a bad setting fails here, before any work
+        check_every(self.progress_every)
+
+    def composition(self, stored: Composition, rta: str) -> Composition:
+        """The env of one run in one RTA mode: its stored composition with this evaluation's replacements."""
+        env = {**(self.env or {}), **({} if self.max_steps is None else {"max_steps": self.max_steps})}
+        spec = {**dict(self.rta_spec), "enabled": rta == "on"}
+        own = stored.transforms.get("rta")
+        if rta == "on" and not self.transforms and isinstance(own, Mapping):
+            # every transform of the run is kept: filter the state its own filter read (measured, with lab noise)
+            spec = {**{k: own[k] for k in ("position_key", "velocity_key") if k in own}, **spec}
+        return stored.replace(env, **dict(self.transforms), rta=spec)
+
+
+def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) -> dict:
+    """Evaluate every run under ``root`` (see :class:`EvaluationSettings`); write the per-run and per-sweep
+    files; return the rows, the selection and the folder written."""
+    settings = settings or EvaluationSettings()
+    if settings.ship is not None:
+        check_ship_folder(settings.ship, settings.ship_overwrite)  # before the evaluation, not after it
     root = Path(root)
     runs = find_runs(root)
     # Load every policy before writing anything: a bad checkpoint stops the whole job with no output.
-    policies = [(run, load_policy(run, obs)) for run in runs]
+    policies = [(run, load_policy(run, settings.obs)) for run in runs]
     with contextlib.ExitStack() as locks:  # one writer per run: a training or another evaluation holds it
         for run in runs:
             locks.enter_context(lock_run(run))
-        return _evaluate_locked(root, policies, episodes, seed, rta, record, figures, export, progress, max_steps,
-                                ship, rta_options, lab_noise, ship_overwrite, env, folder)
+        return _evaluate_locked(root, policies, settings)
 
 
-def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, export, progress, max_steps, ship,
-                     rta_options, lab_noise, ship_overwrite, env, folder) -> dict:
-    env_overrides = {**(env or {}), **({} if max_steps is None else {"max_steps": max_steps})}
-
+def _evaluate_locked(root: Path, policies, settings: EvaluationSettings) -> dict:
     rows, groups = [], {}
-    jobs = [(run, policy, on) for run, policy in policies for on in rta]
-    bar = tqdm(jobs, desc="evaluate", unit="run", disable=not show_progress(progress))
+    jobs = [(run, policy, rta) for run, policy in policies for rta in settings.rta]
+    log.info("evaluating %d run(s), RTA %s, %d episodes each, into %s and <run>/%s", len(policies),
+             " and ".join(settings.rta), settings.episodes, shown(root / settings.folder), settings.folder)
+    progress = Progress(len(jobs), f"evaluate {settings.episodes} episodes", unit="evaluation", setting=settings.progress,
+                        every=settings.progress_every, logger=log)
     per_run: dict[Path, dict] = {}
-    for run, policy, on in bar:
-        bar.set_postfix_str(f"{run.name} rta={_rta_name(on)}")
-        filter_options = dict(rta_options or {}) if on else False
-        eval_env = policy.make_env(episodes, rta=filter_options, seed=seed, lab_noise=lab_noise, **env_overrides)
-        metrics, recorded = run_episodes(policy, eval_env, record)
+    for run, policy, rta in jobs:
+        composition = settings.composition(policy.composition, rta)
+        eval_env = composition.build(settings.episodes, seed=settings.seed)
+        metrics, recorded = run_episodes(policy, eval_env, settings.record)
         info = run_info(run, policy)
         summary = summarize(metrics)
-        row = {**info, "rta": _rta_name(on), "episodes": episodes, **summary}
-        rows.append(row)
-        entry = per_run.setdefault(run, {"info": info, "results": {}, "episodes": [], "recorded": {}, "metrics": {}})
-        entry["results"][_rta_name(on)] = summary
-        entry["metrics"][_rta_name(on)] = metrics
-        entry["recorded"][_rta_name(on)] = recorded
-        for i in range(episodes):
-            entry["episodes"].append({"rta": _rta_name(on), "episode": i, **{k: float(v[i]) for k, v in metrics.items()}})
+        rows.append({**info, "rta": rta, "episodes": settings.episodes, **summary})
+        entry = per_run.setdefault(run, {"info": info, "results": {}, "episodes": [], "recorded": {}, "metrics": {},
+                                         "composition": {}})
+        entry["results"][rta] = summary
+        entry["metrics"][rta] = metrics
+        entry["recorded"][rta] = recorded
+        entry["composition"][rta] = composition.to_dict()
+        for i in range(settings.episodes):
+            entry["episodes"].append({"rta": rta, "episode": i, **{k: float(v[i]) for k, v in metrics.items()}})
+        progress.update(1, run=f"{run.name} rta={rta}", n_p=round(summary["num_inspected"], 1),
+                        reward=round(summary["reward"], 2))
+    progress.close()
 
+    folder = settings.folder
     for run, entry in per_run.items():
         out = run / folder
         info = entry["info"]
         policy = dict(policies)[run]
-        result = {**info, "episodes": episodes, "seed_eval": seed, "rta_options": dict(rta_options or {}),
-                  "env_eval": {**policy.env_kwargs, **env_overrides},
-                  "lab_noise_eval": (dict(lab_noise) if isinstance(lab_noise, Mapping) else
-                                     policy.lab_noise if lab_noise is None else None),
-                  "results": entry["results"]}
-        if export:
+        first = next(iter(entry["composition"].values()))
+        noise = first["transforms"].get("lab_noise")
+        result = {**info, "episodes": settings.episodes, "seed_eval": settings.seed,
+                  "rta_options": dict(settings.rta_spec), "env_eval": first["env"],
+                  "lab_noise_eval": noise if transform_enabled(noise) else None,
+                  "composition_eval": entry["composition"], "results": entry["results"]}
+        if settings.export:
             result["export"] = export_policy(policy, out)
         atomic_text(out / "metrics.json", json.dumps(result, indent=2))
         atomic_text(out / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
         atomic_text(out / "episodes.csv", _csv(entry["episodes"]))
         write_tensorboard(run, entry["metrics"], folder)
         for rta_name in entry["results"]:
-            if figures and entry["recorded"][rta_name]:
+            if settings.figures and entry["recorded"][rta_name]:
                 # the trial id of the HParams tab (obs, seed, preset), not the run's long folder name
                 title = f"obs {info['obs']}, seed {info['seed']}, {info['preset']} preset: RTA {rta_name}"
                 plots.save(plots.episode_figure(entry["recorded"][rta_name][0], title), out / "figures" / f"episode_rta_{rta_name}")
@@ -407,49 +427,46 @@ def _evaluate_locked(root, policies, episodes, seed, rta, record, figures, expor
     selected = select(rows)
     atomic_text(out / "table3.md", table3(rows, selected))
     atomic_text(out / "runs.csv", _csv(rows))
-    atomic_text(out / "selected.yaml", yaml.safe_dump({"episodes": episodes, "seed": seed, **selected}, sort_keys=False))
-    if figures:
+    atomic_text(out / "selected.yaml", yaml.safe_dump({"episodes": settings.episodes, "seed": settings.seed, **selected},
+                                                      sort_keys=False))
+    if settings.figures:
         plots.save(plots.metric_boxplots(groups, METRICS[:4]), out / "boxplots")
-    if ship is not None:
-        ship_selected(selected, ship, ship_overwrite)
+    if settings.ship is not None:
+        ship_selected(selected, settings.ship, settings.ship_overwrite)
     return {"rows": rows, "selected": selected, "folder": out}
 
 
-def evaluation_noise(cfg: DictConfig) -> dict | bool | None:
-    """The lab_noise every run is evaluated with: the group's transform (``lab_noise=on|closed_loop``); with it
-    off, none (``False``: the paper's env has none, whatever the run trained with), or each run's own with
-    ``in_training_env=true`` (``None``)."""
-    spec = noise_spec(OmegaConf.to_container(cfg.lab_noise, resolve=True))
-    if spec is None:
-        return None if cfg.in_training_env is True else False
-    return spec
-
-
-def evaluation_env(cfg: DictConfig) -> dict | None:
-    """The env keywords every run is evaluated in: the ``env`` group's (the paper's by default), or ``None``
-    with ``in_training_env=true`` (each run in its own training env)."""
+def settings_from_config(cfg: DictConfig) -> EvaluationSettings:
+    """The CLI's settings: the env group's env and no lab noise (the paper's), or each run's own env and
+    lab noise with ``in_training_env=true``; a lab_noise group that is on replaces the run's in either case.
+    The rta group is the RTA-on mode's filter; ``rta=off`` drops that mode."""
     if not isinstance(cfg.in_training_env, bool):
         raise ValueError(f"in_training_env must be true or false, got {cfg.in_training_env!r}")
-    return None if cfg.in_training_env else OmegaConf.to_container(cfg.env, resolve=True)
+    rta_spec = OmegaConf.to_container(cfg.rta, resolve=True)
+    noise = OmegaConf.to_container(cfg.lab_noise, resolve=True)
+    keep_own_noise = cfg.in_training_env and not transform_enabled(noise)
+    modes = [m for m in cfg.rta_modes if transform_enabled(rta_spec) or m == "off"]
+    return EvaluationSettings(
+        episodes=cfg.episodes, seed=cfg.seed, rta=tuple(modes),
+        rta_spec={k: v for k, v in rta_spec.items() if k != "enabled"},
+        transforms={} if keep_own_noise else {"lab_noise": noise},
+        env=None if cfg.in_training_env else OmegaConf.to_container(cfg.env, resolve=True),
+        max_steps=cfg.max_steps, obs=cfg.obs, record=cfg.record, figures=cfg.figures, export=cfg.export,
+        progress=cfg.progress, progress_every=cfg.progress_every, ship=cfg.ship, ship_overwrite=cfg.ship_overwrite, folder=cfg.folder)
 
 
 register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
+@hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
+@one_line_errors
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.num_threads))
     with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
-        # the rta group holds the options of the RTA-on evaluation; rta=off (enabled: false) drops that mode
-        filter_options = transform_options(OmegaConf.to_container(cfg.rta, resolve=True))
-        modes = [m for m in cfg.rta_modes if filter_options is not None or m in ("off", False)]
-        result = evaluate_runs(cfg.run, cfg.episodes, cfg.seed, modes, cfg.obs, cfg.record, cfg.figures,
-                               cfg.export, cfg.progress, cfg.max_steps, cfg.ship, filter_options,
-                               evaluation_noise(cfg),
-                               cfg.ship_overwrite, evaluation_env(cfg), cfg.folder)
+        result = evaluate_runs(cfg.run, settings_from_config(cfg))
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
 
 
 if __name__ == "__main__":
-    main()
+    cli(main)

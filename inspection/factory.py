@@ -1,6 +1,6 @@
 """The one place an env is assembled: the base ``InspectionEnv``, then the transforms a config lists, in order.
 
-Every entry point (train, evaluate, the lab's NNC envs) builds its env here::
+Every entry point (train, evaluate, the lab) builds its env here::
 
     base = InspectionEnv(batch_size=[num_envs], obs=..., **env)
     TransformedEnv(base, Compose(InitTracker(), *transforms, observation_norm(obs)))
@@ -12,14 +12,16 @@ Every entry point (train, evaluate, the lab's NNC envs) builds its env here::
   keep its options beside it (``conf/rta/off.yaml``, ``conf/lab_noise/off.yaml``);
 - ``None`` (left out).
 
-In the configs, ``transforms: ["${lab_noise}", "${rta}"]`` lists the groups in the order they act on a step:
+In the configs, ``transforms: {lab_noise: ${lab_noise}, rta: ${rta}}`` names the slots in the order they act:
 the lab's measurement noise first (so the filter and the policy see the measured state), then the safety
 filter on the action path. The observation normalization (the policy's float32 door) always comes last.
+A :class:`Composition` is that recipe as data: train stores it in the checkpoint, evaluate replays it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 from torchrl.envs import Compose, InitTracker, Transform, TransformedEnv
 
@@ -60,7 +62,7 @@ def make_env(
     num_envs: int = 1,
     *,
     env: Mapping | None = None,
-    transforms: Sequence = (),
+    transforms: Sequence | Mapping = (),
     sun_angle_obs: str = "wrapped",
     device=None,
     seed: int | None = None,
@@ -72,11 +74,13 @@ def make_env(
         obs: the observation variant ("none" | "all").
         env: ``InspectionEnv`` keywords (reward, illumination, crash_radius, max_distance, max_steps, dt); a
             ``_target_`` key, if any, is ignored (the base env is always ``InspectionEnv``).
-        transforms: transform specs (see the module doc), e.g. a ``LabNoise`` then a ``SafetyFilter``.
+        transforms: transform specs (see the module doc), e.g. a ``LabNoise`` then a ``SafetyFilter``, in a
+            sequence or by slot name (a mapping, in order).
     """
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-    built = [build_transform(spec) for spec in transforms]  # bad specs fail before the env is made
+    specs = transforms.values() if isinstance(transforms, Mapping) else transforms
+    built = [build_transform(spec) for spec in specs]  # bad specs fail before the env is made
     keywords = {str(k): v for k, v in dict(env or {}).items() if k != "_target_"}
     base = InspectionEnv(batch_size=[num_envs], obs=obs, sun_angle_obs=sun_angle_obs, device=device, seed=seed,
                          **keywords)
@@ -84,59 +88,49 @@ def make_env(
     return TransformedEnv(base, Compose(*chain))
 
 
-# ------------------------------------------------- a policy's env from its training settings
-SAFETY_FILTER_TARGET = "inspection.rta.transform.SafetyFilter"
-LAB_NOISE_TARGET = "inspection.lab.noise.LabNoise"
+# ------------------------------------------------- the composition, stored and replayed
+@dataclass(frozen=True)
+class Composition:
+    """What an env is, as data: the observation variant, the base env's keywords and the transform specs by
+    slot, in the order they act. Train stores it in every checkpoint (:meth:`to_dict`); evaluate rebuilds the
+    run's env from it (:meth:`replace` swaps one slot, e.g. the filter, and keeps every other transform).
 
-
-def transform_options(setting: bool | Mapping | None) -> dict | None:
-    """The keywords of a transform setting, ``None`` when it is off: ``None``/``False`` (off), ``True`` (the
-    defaults) or a config group node (``_target_`` and ``enabled`` dropped; ``enabled: false`` is off)."""
-    if setting is None or setting is False:
-        return None
-    if setting is True:
-        return {}
-    options = {k: v for k, v in dict(setting).items() if k != "_target_"}
-    return options if options.pop("enabled", True) else None
-
-
-def noise_spec(setting: bool | Mapping | None) -> dict | None:
-    """The transform spec of a lab_noise setting (see :func:`transform_options`), ``None`` when it is off: its
-    own ``_target_`` (``LabNoise``, ``LabInTheLoop``) kept, ``LabNoise`` when it names none (older checkpoints)."""
-    options = transform_options(setting)
-    if options is None:
-        return None
-    target = setting.get("_target_", LAB_NOISE_TARGET) if isinstance(setting, Mapping) else LAB_NOISE_TARGET
-    return {"_target_": target, **options}
-
-
-def policy_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None, rta: bool | Mapping | None = None,
-             sun_angle_obs: str = "wrapped", device=None, seed: int | None = None,
-             lab_noise: bool | Mapping | None = None) -> TransformedEnv:
-    """``InspectionEnv(batch_size=[num_envs], obs, **env)`` with the transforms the policy needs.
-
-    Args:
-        obs: "none" | "all".
-        env: ``InspectionEnv`` keywords (reward, illumination, crash_radius, max_distance, max_steps, dt).
-        rta: ``None``/``False`` (off), ``True`` (the filter's defaults) or the rta config group
-            (``enabled`` plus ``SafetyFilter`` keywords). The filter acts on the action the base env
-            receives; the rollout keeps the policy's own action (the right one for PPO log-probs).
-        lab_noise: ``None``/``False`` (off), ``True`` or the lab_noise config group (its ``_target_``, ``LabNoise``
-            when it names none, and that transform's keywords):
-            the policy and the filter see the state the lab's closed loop would measure. With it on, a
-            filter left at the default ``position``/``velocity`` keys reads ``measured_position`` /
-            ``measured_velocity`` instead, as the lab's RTA does.
+    ``transforms`` maps a slot name (the config's ``transforms`` keys: ``lab_noise``, ``rta``, or any a user
+    adds) to a transform spec of the module doc.
     """
-    transforms = []
-    noise = noise_spec(lab_noise)
-    if noise is not None:
-        transforms.append(noise)
-    options = transform_options(rta)
-    if options is not None:
-        if noise is not None:
-            for name in ("position", "velocity"):
-                if options.get(f"{name}_key", name) == name:
-                    options[f"{name}_key"] = f"measured_{name}"
-        transforms.append({"_target_": SAFETY_FILTER_TARGET, **options})
-    return make_env(obs, num_envs, env=env, transforms=transforms, sun_angle_obs=sun_angle_obs, device=device,
-                    seed=seed)
+
+    obs: str
+    sun_angle_obs: str = "wrapped"
+    env: Mapping = field(default_factory=dict)
+    transforms: Mapping = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not isinstance(self.transforms, Mapping):
+            raise ValueError(f"transforms must map slot names to transform specs, got {self.transforms!r}")
+        object.__setattr__(self, "env", {str(k): v for k, v in dict(self.env).items() if k != "_target_"})
+        object.__setattr__(self, "transforms", {str(k): v for k, v in dict(self.transforms).items()})
+
+    def replace(self, env: Mapping | None = None, **transforms) -> "Composition":
+        """The same composition with ``env`` keywords merged over its own and the given slots replaced (a slot
+        it lacks is added after the others: last on the action path, before the observation normalization)."""
+        return Composition(self.obs, self.sun_angle_obs, {**self.env, **dict(env or {})},
+                           {**self.transforms, **transforms})
+
+    def build(self, num_envs: int = 1, *, device=None, seed: int | None = None) -> TransformedEnv:
+        """The env: :func:`make_env` of this composition for ``num_envs`` parallel envs."""
+        return make_env(self.obs, num_envs, env=self.env, transforms=self.transforms,
+                        sun_angle_obs=self.sun_angle_obs, device=device, seed=seed)
+
+    def enabled(self, slot: str) -> bool:
+        """Whether ``slot`` holds a transform that is switched on."""
+        return transform_enabled(self.transforms.get(slot))
+
+    def to_dict(self) -> dict:
+        """Plain containers (what a checkpoint holds; ``torch.load(weights_only=True)`` reads them back)."""
+        return {"obs": self.obs, "sun_angle_obs": self.sun_angle_obs, "env": dict(self.env),
+                "transforms": dict(self.transforms)}
+
+    @classmethod
+    def from_dict(cls, stored: Mapping) -> "Composition":
+        return cls(stored["obs"], stored.get("sun_angle_obs", "wrapped"), stored.get("env", {}),
+                   stored.get("transforms", {}))

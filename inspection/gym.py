@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import secrets
 
 import gymnasium
 import numpy as np
@@ -18,7 +17,8 @@ from inspection.transforms import observation_norm
 
 START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box
 STEP_INFO_KEYS = ("num_inspected", "delta_v", "episode_delta_v", "success", "crash", "out_of_bounds", "step_count")
-RENDER_MODES = (None,)  # the env draws nothing
+RENDER_MODES = (None, "rgb_array")  # rgb_array: a top view of the deputy and the points it has seen
+RENDER_SIZE = 128  # pixels
 
 
 def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUND) -> tuple[np.ndarray, np.ndarray]:
@@ -61,26 +61,21 @@ class InspectionGymEnv(gymnasium.Env):
     | info, the step that ends the episode | also ``episode_metrics``: :func:`inspection.rollout.episode_metrics` of it as floats (``num_inspected``, ``delta_v``, ``success``, ``reward`` (the paper's), ``return``, ``crash``, ``out_of_bounds``, ``length``), the numbers train and evaluate report |
     | episode end | terminated: success, crash or out of bounds; truncated: ``max_steps`` steps (1223 by default), the same step as the registration's ``max_episode_steps`` |
 
-    Keyword arguments go to :class:`inspection.env.InspectionEnv`; ``render_mode`` must be None (the env draws
-    nothing). ``max_steps`` is the env's own truncation; gymnasium's ``TimeLimit`` (the registration's
+    Keyword arguments go to :class:`inspection.env.InspectionEnv`; ``render_mode`` is None or ``rgb_array``
+    (:meth:`render`: a top view, x-y plane, of the deputy and the inspected points). ``max_steps`` is the env's own truncation; gymnasium's ``TimeLimit`` (the registration's
     ``max_episode_steps``) ends episodes at the same step, so a different episode length needs both:
     ``gymnasium.make(..., max_steps=N, max_episode_steps=N)``.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, render_mode: str | None = None, **env_kwargs):
         if render_mode not in RENDER_MODES:
             raise ValueError(
-                f"render_mode must be one of {list(RENDER_MODES)} (the env draws nothing), got {render_mode!r}; "
-                "stable_baselines3's make_vec_env passes render_mode='rgb_array' unless env_kwargs sets render_mode=None"
-            )
+                f"render_mode must be one of {list(RENDER_MODES)}, got {render_mode!r}")
         self.render_mode = render_mode
         env_kwargs.setdefault("obs", "all")
         env_kwargs.pop("batch_size", None)
-        # InspectionEnv without a seed reseeds torch's global generator (torch.seed()), which would undo a
-        # library's torch.manual_seed made before it builds its envs; an OS-drawn seed leaves it alone
-        env_kwargs.setdefault("seed", secrets.randbits(31))
         base = InspectionEnv(batch_size=[1], **env_kwargs)
         self.max_steps = base.max_steps  # steps: the env's own truncation
         self._env = TransformedEnv(base, observation_norm(env_kwargs["obs"], env_kwargs.get("sun_angle_obs", "wrapped")))
@@ -110,6 +105,26 @@ class InspectionGymEnv(gymnasium.Env):
             )
         self._td = self._env.reset(start, set_state=True) if start is not None else self._env.reset()
         return self._td["observation"][0].numpy().copy(), self._info(self._td)
+
+    def render(self) -> np.ndarray | None:
+        """``rgb_array``: [RENDER_SIZE, RENDER_SIZE, 3] uint8, the Hill x-y plane out to ``max_distance``: the chief's
+        points drawn at the centre, magnified (±4 chief radii; grey, green once inspected) and the deputy (red).
+        None without a render mode."""
+        if self.render_mode is None or self._td is None:
+            return None
+        size, base = RENDER_SIZE, self._env.base_env
+        image = np.full((size, size, 3), 255, dtype=np.uint8)
+
+        def pixels(xy: np.ndarray, extent: float) -> np.ndarray:
+            return np.clip(((xy / extent + 1.0) * 0.5 * (size - 1)).round().astype(int), 0, size - 1)
+
+        points = chief.inspection_points().numpy()[:, :2]
+        seen = self._td["inspected"][0].numpy().astype(bool)
+        for (col, row), inspected in zip(pixels(points, 4 * chief.CHIEF_RADIUS), seen):
+            image[size - 1 - row, col] = (40, 170, 60) if inspected else (150, 150, 150)
+        col, row = pixels(self._td["position"][0, :2].numpy(), base.max_distance)
+        image[max(0, size - 2 - row):size - row, max(0, col - 1):col + 1] = (220, 30, 30)
+        return image
 
     def step(self, action):
         if self._td is None:

@@ -5,22 +5,24 @@
   whose log-std is a network output (RLlib's ``DiagGaussian``, ``free_log_std=False``). Samples are not
   squashed: the env clips them to [-1, 1] N, as RLlib's action clipping does, and the log-probabilities
   PPO needs are those of the unclipped samples.
-- :class:`DeterministicPolicy`: the trained NNC, the mean action, with the env it was trained in.
+- :class:`DeterministicPolicy`: the trained NNC, the mean action, with the composition of the env it was trained in.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import TensorSpec
-from torchrl.envs import TransformedEnv
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, _check_choice, observation_size
-from inspection.factory import policy_env
+
+if TYPE_CHECKING:  # a policy holds its composition as data; the networks build no env
+    from inspection.factory import Composition
 
 HIDDEN = (256, 256)
 ACTION_SIZE = 3
@@ -87,24 +89,21 @@ class DeterministicPolicy(nn.Module):
     """The deterministic NNC: normalized float32 observation [..., 6 | 11] -> mean thrust [..., 3] N.
 
     The mean is clipped to [-1, 1] N like every action the env applies (``clip=False`` returns it raw).
-    Attributes: ``obs`` ("none" | "all"), ``sun_angle_obs``, ``observation_size``, ``env_kwargs`` (the
-    ``InspectionEnv`` keywords it was trained with, for :meth:`make_env`), ``rta`` (the training filter's
-    options, ``None`` when off), ``config`` (the run's resolved config, a plain dict) and ``metadata``
-    (the checkpoint's step count, iteration, path, ...).
+    Attributes: ``composition`` (the env it was trained in, an ``inspection.factory.Composition``: build it,
+    or replace a slot first, to get an env it can drive), ``obs``, ``sun_angle_obs``, ``observation_size``,
+    ``config`` (the run's resolved config, a plain dict) and ``metadata`` (the checkpoint's step count,
+    iteration, path, ...).
     """
 
-    def __init__(self, network: nn.Module, obs: str, sun_angle_obs: str = "wrapped", clip: bool = True,
-                 env_kwargs: Mapping | None = None, rta: Mapping | None = None, config: Mapping | None = None,
-                 metadata: Mapping | None = None, lab_noise: Mapping | None = None):
+    def __init__(self, network: nn.Module, composition: Composition, clip: bool = True,
+                 config: Mapping | None = None, metadata: Mapping | None = None):
         super().__init__()
-        _check_choice("obs", obs, OBS_VARIANTS)
-        _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+        _check_choice("obs", composition.obs, OBS_VARIANTS)
+        _check_choice("sun_angle_obs", composition.sun_angle_obs, SUN_ANGLE_OBS)
         self.network = network
-        self.obs, self.sun_angle_obs, self.clip = obs, sun_angle_obs, clip
-        self.observation_size = observation_size(obs)
-        self.env_kwargs = dict(env_kwargs or {})
-        self.rta = dict(rta) if rta else None
-        self.lab_noise = dict(lab_noise) if lab_noise is not None else None
+        self.composition, self.clip = composition, clip
+        self.obs, self.sun_angle_obs = composition.obs, composition.sun_angle_obs
+        self.observation_size = observation_size(self.obs)
         self.config = dict(config or {})
         self.metadata = dict(metadata or {})
 
@@ -116,21 +115,3 @@ class DeterministicPolicy(nn.Module):
             )
         mean = self.network(observation.to(torch.float32))[..., :ACTION_SIZE]
         return mean.clamp(-1.0, 1.0) if self.clip else mean
-
-    def as_module(self) -> TensorDictModule:
-        """The policy as a tensordict module: ``observation`` -> ``action``, for env rollouts."""
-        return TensorDictModule(self, in_keys=["observation"], out_keys=["action"])
-
-    def make_env(self, num_envs: int = 1, *, rta: bool | Mapping | None = None, device=None, seed: int | None = None,
-                 lab_noise: bool | Mapping | None = None, **env_overrides) -> TransformedEnv:
-        """An env this policy can drive: its training env kwargs (``env_overrides`` win) and obs variant.
-
-        ``rta`` and ``lab_noise``: ``None`` keeps the training setting, ``False`` turns it off, ``True`` or
-        options on.
-        """
-        rta = self.rta if rta is None else rta
-        lab_noise = self.lab_noise if lab_noise is None else lab_noise
-        return policy_env(self.obs, num_envs, env={**self.env_kwargs, **env_overrides}, rta=rta,
-                          sun_angle_obs=self.sun_angle_obs, device=device, seed=seed, lab_noise=lab_noise)
-
-

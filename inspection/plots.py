@@ -11,9 +11,8 @@ from matplotlib.figure import Figure
 import numpy as np  # noqa: E402
 
 from inspection.chief import CHIEF_RADIUS, inspection_points  # noqa: E402
+from inspection.rta.cbf import COLLISION_RADIUS  # noqa: E402  (m, r_d + r_c)
 from inspection.runs import atomic_write  # noqa: E402
-
-COLLISION_RADIUS = 10.0  # m, r_d + r_c
 
 
 def save(figure: Figure, path_without_suffix: str | Path) -> list[Path]:

@@ -12,6 +12,9 @@ files and the lab's ``summary.json``, never taken from another table:
 - **learning curves**: the training episodes' means (``episode/<metric>`` of :mod:`inspection.train`) per run,
   interpolated onto a common grid of env steps; the mean over seeds and a 95 % bootstrap band of that mean;
 - **the lab**: one row per run of the nine (experiment, loop), with links to its figures.
+
+What the runs were evaluated in (env, lab noise, seed, RTA modes) is read from each run's
+``evaluation/metrics.json``, not assumed: a run evaluated in other settings than the rest is named.
 """
 
 from __future__ import annotations
@@ -191,13 +194,6 @@ def _number(value: float) -> str:
     return f"{value:.3g}"
 
 
-def _mean_std(values: Sequence[float], percent: bool = False) -> str:
-    values = np.asarray(values, dtype=np.float64)
-    if percent:
-        return f"{100 * values.mean():.0f} %"
-    return f"{_number(values.mean())} ± {_number(values.std())}"
-
-
 def _interval(s: Mapping[str, float], percent: bool = False) -> str:
     if percent:
         return f"{100 * s['iqm']:.0f} % [{100 * s['low']:.0f}, {100 * s['high']:.0f}]"
@@ -206,6 +202,32 @@ def _interval(s: Mapping[str, float], percent: bool = False) -> str:
 
 def _relative(path: Path, root: Path) -> str:
     return os.path.relpath(path, root)
+
+
+def evaluation_setting(metrics: Mapping) -> str:
+    """What one run was evaluated in, in words, from its ``evaluation/metrics.json``: the env (the paper's when its
+    keywords are ``conf/env/paper.yaml``'s, episode length aside), the lab noise, the seed and the RTA modes."""
+    from inspection import CONFIG_DIR
+
+    env, noise = metrics.get("env_eval") or {}, metrics.get("lab_noise_eval")
+    paper = yaml.safe_load((CONFIG_DIR / "env" / "paper.yaml").read_text())
+    # a keyword it lacks is InspectionEnv's default, which is the paper's
+    is_paper = noise is None and all(env.get(k, v) == v for k, v in paper.items() if k != "max_steps")
+    parts = []
+    for key, text in (("crash_radius", "crash radius {:g} m"), ("max_distance", "bounds {:g} m"),
+                      ("max_steps", "{}-step episodes")):
+        if env.get(key) is not None:
+            parts.append(text.format(env[key]))
+    if "illumination" in env:
+        parts.append(f"illumination {'on' if env['illumination'] else 'off'}")
+    if "reward" in env:
+        parts.append("the paper's reward formula" if env["reward"] == "paper" else f"the {env['reward']} reward")
+    parts.append("no lab noise" if noise is None else
+                 f"lab noise {str(noise.get('_target_', '?')).rsplit('.', 1)[-1]}" if isinstance(noise, Mapping)
+                 else f"lab noise {noise!r}")
+    modes = " and ".join(metrics.get("results", {})) or "?"
+    where = "the paper's env" if is_paper else "an env other than the paper's"
+    return f"{where} ({', '.join(parts)}) from seed {metrics.get('seed_eval', '?')}, RTA {modes}"
 
 
 def _stage_times(root: Path) -> dict[str, float]:
@@ -223,7 +245,7 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
     """Write ``<root>/report.md`` (+ ``report.json``, figures, TensorBoard) from the stages' files.
     ``cfg``: the reproduction's config (its scale is named in the report); ``bootstrap_reps``: resamples of
     the across-seed intervals."""
-    from inspection.evaluate import PAPER_TABLE_3
+    from inspection.rollout import PAPER_TABLE_3
 
     root = Path(root)
     evaluation = root / "train" / "evaluation"
@@ -243,6 +265,10 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
         data["scale"] = {"name": scale["name"], "seeds": cfg["seeds"], "ppo": scale["train"]["ppo"],
                          "env": scale["train"]["env"], "total_steps": scale["train"]["total_steps"]}
     variants = [v for v in ("none", "all") if any(i["obs"] == v for i in info.values())]
+    settings: dict[str, list[str]] = {}  # what the runs were evaluated in -> the runs
+    for name, metrics in info.items():
+        settings.setdefault(evaluation_setting(metrics), []).append(name)
+    data["evaluation"] = [{"setting": setting, "runs": names} for setting, names in settings.items()]
 
     # ---- Table 3: the selected NNCs
     table3 = []
@@ -316,8 +342,13 @@ def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list,
     if scale:
         lines += [f"`python -m inspection.reproduce scale={scale['name']}`: {scale['seeds']} seeds per observation "
                   f"variant, the {scale['ppo']} preset trained in the {scale['env']} env for {scale['total_steps']} "
-                  "steps each; every run evaluated in the paper's env (crash radius 10 m, bounds 1000 m, illumination on, "
-                  "the paper's reward formula) from seed 2024, RTA off and on.", ""]
+                  "steps each.", ""]
+    evaluated = data.get("evaluation", [])
+    if len(evaluated) == 1:
+        lines += [f"Every run evaluated in {evaluated[0]['setting']} (each run's `evaluation/metrics.json`).", ""]
+    elif evaluated:
+        lines += ["The runs were not all evaluated in the same settings (each run's `evaluation/metrics.json`):", ""]
+        lines += [f"- {e['setting']}: {', '.join(e['runs'])}" for e in evaluated] + [""]
     times = data["stage_wall_s"]
     if times:
         lines += ["Wall time per stage: " + ", ".join(f"{stage} {seconds / 60:.1f} min" for stage, seconds in times.items()), ""]
@@ -382,7 +413,7 @@ def curves_main(argv: Sequence[str] | None = None) -> Path:
     (a folder with several runs under it: their mean and band), one line per label."""
     import argparse
 
-    from inspection.evaluate import find_runs
+    from inspection.checkpoint import find_runs
 
     parser = argparse.ArgumentParser(prog="python -m inspection.report", description=curves_main.__doc__.split("\n")[0])
     parser.add_argument("--run", action="append", required=True, metavar="LABEL=FOLDER",

@@ -9,9 +9,9 @@ Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>``
 1. ``train``: one Hydra multirun of :mod:`inspection.train` over ``+obs=none,all`` × ``seed=0..N-1`` into
    ``<root>/train/obs-<variant>_seed-<seed>`` (fixed names, ``train.resume=auto``: a relaunch skips finished
    jobs and resumes killed ones), through the scale's launcher (two local jobs, or Slurm);
-2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` in the paper's env, RTA off
-   and on, into ``<root>/train/evaluation`` (Table 3, selection), the four NNCs shipped into ``<root>/policies``
-   (and into ``policies/`` only with ``install_policies=true``);
+2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` in the paper's env (no lab noise,
+   whatever the runs trained with), RTA off and on, into ``<root>/train/evaluation`` (Table 3, selection), the
+   four NNCs shipped into ``<root>/policies`` (and into ``policies/`` only with ``install_policies=true``);
 3. ``lab``: one Hydra multirun of :mod:`inspection.lab` over the six experiments with ``loop=paper`` (the nine
    runs of the paper) flying ``<root>/policies``, into ``<root>/lab/experiment-<N>``;
 4. ``report``: :func:`inspection.report.write_report`: ``<root>/report.md``, ``<root>/report.json``, figures in
@@ -28,6 +28,7 @@ import hashlib
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -36,7 +37,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from inspection import runs
+from inspection import CONFIG_DIR, POLICIES_DIR, runs
+from inspection.progress import check_every, show_bar
 from inspection.checkpoint import CHECKPOINT_NAME
 from inspection.env import OBSERVATIONS
 
@@ -84,7 +86,8 @@ def validate(cfg: DictConfig) -> None:
     require(isinstance(cfg.install_policies, bool), f"install_policies must be true or false, got {cfg.install_policies!r}")
     reps = cfg.scale.report.bootstrap_reps
     require(_is_int(reps) and reps >= 100, f"scale.report.bootstrap_reps must be an integer >= 100, got {reps!r}")
-    runs.show_progress(cfg.progress)  # raises on a bad value
+    show_bar(cfg.progress)  # raises on a bad value
+    check_every(cfg.progress_every)
     for key in ("train_overrides", "launcher_overrides"):
         require(OmegaConf.is_list(cfg[key]) and all(isinstance(o, str) and "=" in o for o in cfg[key]),
                 f"{key} must be a list of key=value overrides, got {cfg[key]!r}")
@@ -124,12 +127,44 @@ def _python(*args: str) -> list[str]:
     return [sys.executable, "-m", *args]
 
 
+# Ends the process group it leads (the sweep and every job process under it) when its stdin closes: when we
+# end, however we end (SIGKILL included, the kernel closes our end of the pipe), or once the sweep is done.
+_GUARD = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); sys.stdin.buffer.read(); "
+          "os.killpg(os.getpgrp(), signal.SIGKILL)")
+
+
+def _in_group(group: int) -> dict:
+    """``Popen`` keywords that start the child in process group ``group`` (0: a new one it leads)."""
+    if sys.version_info >= (3, 11):
+        return {"process_group": group}  # set by the C fork code: no Python runs between fork and exec
+    return {"preexec_fn": lambda: os.setpgid(0, group)}
+
+
 def _launch(command: list[str]) -> None:
-    """Run a child entry point with our stdout/stderr (its progress bars and logs show as they come)."""
+    """Run a child entry point with our stdout/stderr (its progress bars and logs show as they come).
+
+    The child and all its processes (a launcher's job processes: joblib workers) run in a process group led by
+    a guard that kills the group when we end: a reproduction killed with ``kill -9`` leaves no training behind
+    that would hold the run folders (:class:`inspection.runs.RunInUse`) against the relaunch. Ctrl-C reaches
+    that group through us (it is not the terminal's foreground group)."""
     log.info("running: %s", " ".join(command))
-    result = subprocess.run(command, env={**os.environ, "HYDRA_FULL_ERROR": "1"})
-    if result.returncode != 0:
-        raise RuntimeError(f"{' '.join(command[2:4])} failed (exit {result.returncode}); the command was:\n  "
+    guard = subprocess.Popen([sys.executable, "-c", _GUARD], stdin=subprocess.PIPE, **_in_group(0))
+    try:
+        child = subprocess.Popen(command, env={**os.environ, "HYDRA_FULL_ERROR": "1"}, stdin=subprocess.DEVNULL,
+                                 **_in_group(guard.pid))
+        try:
+            returncode = child.wait()
+        except BaseException:  # Ctrl-C (or a signal turned exception): the jobs hear it as they would in our group
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(guard.pid, signal.SIGINT)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.wait(timeout=30)
+            raise
+    finally:
+        guard.stdin.close()  # whatever of the group is left ends with the guard
+        guard.wait()
+    if returncode != 0:
+        raise RuntimeError(f"{' '.join(command[2:4])} failed (exit {returncode}); the command was:\n  "
                            + " ".join(command) + "\nfix what it says and launch the reproduction again: finished "
                                                   "work is kept")
 
@@ -139,7 +174,7 @@ def train_command(root: Path, cfg: DictConfig) -> list[str]:
     return _python(
         "inspection.train", "-m", f"+obs={','.join(cfg.observations)}", f"seed=range(0,{cfg.seeds})",
         f"ppo={train.ppo}", f"env={train.env}", f"train.total_steps={train.total_steps}", "train.resume=auto",
-        f"train.progress={cfg.progress}", "num_threads=1", f"hydra/launcher={cfg.launcher}",
+        f"progress={cfg.progress}", f"progress_every={cfg.progress_every}", "num_threads=1", f"hydra/launcher={cfg.launcher}",
         f"hydra.sweep.dir={root / 'train'}", "hydra.sweep.subdir=obs-${obs.variant}_seed-${seed}",
         *train.overrides, *cfg.train_overrides, *cfg.launcher_overrides,
     )
@@ -156,21 +191,26 @@ def stage_train(root: Path, cfg: DictConfig) -> dict:
 def evaluation_inputs(root: Path, cfg: DictConfig) -> dict:
     checkpoints = {run.name: _digest(run / "checkpoints" / CHECKPOINT_NAME) for run in training_runs(root, cfg)}
     return {"checkpoints": checkpoints, **OmegaConf.to_container(cfg.scale.evaluate, resolve=True),
-            "seed": EVALUATION_SEED, "install_policies": cfg.install_policies}
+            "seed": EVALUATION_SEED, "install_policies": cfg.install_policies,
+            # what stage_evaluate evaluates in: a stamp without them (each run in its own lab noise) is redone
+            "env": "paper", "lab_noise": "off"}
 
 
 def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
-    from inspection.evaluate import ship_selected
-    from inspection.evaluate import evaluate_runs
+    from inspection.evaluate import EvaluationSettings, evaluate_runs, ship_selected
 
-    hydra_dir = Path(__file__).resolve().parents[1] / "conf"
-    paper_env = OmegaConf.to_container(OmegaConf.load(hydra_dir / "env" / "paper.yaml"))
+    def group(name: str, option: str) -> dict:
+        return OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / name / f"{option}.yaml"))
+
     evaluation = cfg.scale.evaluate
-    result = evaluate_runs(root / "train", episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"),
-                           record=1, figures=True, export=evaluation.export, progress=cfg.progress,
-                           max_steps=evaluation.max_steps, ship=root / "policies", env=paper_env)
+    # the paper's env for every run, whatever it trained with: its env keywords and no lab noise
+    settings = EvaluationSettings(
+        episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"), env=group("env", "paper"),
+        transforms={"lab_noise": group("lab_noise", "off")}, max_steps=evaluation.max_steps, export=evaluation.export,
+        progress=cfg.progress, progress_every=cfg.progress_every, ship=root / "policies")
+    result = evaluate_runs(root / "train", settings)
     if cfg.install_policies:
-        ship_selected(result["selected"], Path(__file__).resolve().parents[1] / "policies", overwrite=True)
+        ship_selected(result["selected"], POLICIES_DIR, overwrite=True)
     return {"selected": {k: Path(v["run"]).name for k, v in result["selected"].items()}}
 
 
@@ -182,7 +222,8 @@ def lab_command(root: Path, cfg: DictConfig, experiments) -> list[str]:
     return _python(
         "inspection.lab", "-m", f"+experiment={','.join(str(e) for e in experiments)}", "loop=paper",
         f"selected={root / 'policies' / 'selected.yaml'}", f"duration={float(cfg.scale.lab.duration)}",
-        f"progress={cfg.progress}", f"hydra/launcher={cfg.launcher}", f"hydra.sweep.dir={root / 'lab'}",
+        f"progress={cfg.progress}", f"progress_every={cfg.progress_every}", f"hydra/launcher={cfg.launcher}",
+        f"hydra.sweep.dir={root / 'lab'}",
         "hydra.sweep.subdir=experiment-${experiment.id}", *cfg.launcher_overrides,
     )
 
@@ -243,7 +284,8 @@ def reproduce(cfg: DictConfig) -> Path:
 runs.register_resolvers()
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="reproduce")
+@hydra.main(version_base="1.3", config_path="conf", config_name="reproduce")
+@runs.one_line_errors
 def main(cfg: DictConfig) -> str:
     with contextlib.ExitStack() as hold:
         with runs.discarded_on_failure():  # a refused launch leaves no record of itself
@@ -253,4 +295,4 @@ def main(cfg: DictConfig) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    runs.cli(main)

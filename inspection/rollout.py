@@ -17,6 +17,13 @@ from torchrl.envs.utils import step_mdp
 # what an episode ended with, as the env reports it (the keys episode_metrics reads)
 END_KEYS = ("num_inspected", "episode_delta_v", "episode_reward", "success", "crash", "out_of_bounds", "step_count")
 
+PAPER_TABLE_3 = {  # docs/training.md: mean, std of n_p, ΔV, success (%), reward
+    "baseline none": ((98.6, 0.49), (73.6, 36.9), 59, (2.50, 3.73)),
+    "best none": ((95.3, 13.7), (36.2, 8.98), 93, (5.83, 0.93)),
+    "baseline all": ((90.5, 13.9), (14.4, 4.70), 40, (7.56, 1.30)),
+    "best all": ((96.5, 10.8), (10.0, 2.56), 78, (8.61, 1.13)),
+}
+
 
 def paper_reward(num_inspected, delta_v):
     """The paper's episode reward, 0.1 n_p - 0.1 ΔV (Table 3's column), of tensors, arrays or numbers."""

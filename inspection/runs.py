@@ -193,19 +193,6 @@ def discarded_on_failure() -> Iterator[None]:
         raise
 
 
-# ---------------------------------------------------------------- progress
-def show_progress(setting) -> bool:
-    """Whether a ``progress`` setting shows a bar: ``true``/``false``, or ``auto`` (the default): shown in a
-    terminal, hidden when ``CI`` is set or stderr is not a terminal (logs, pipes, batch jobs)."""
-    if isinstance(setting, bool):
-        return setting
-    if setting != "auto":
-        raise ValueError(f"progress must be one of [true, false, 'auto'], got {setting!r}")
-    if os.environ.get("CI", "").lower() not in ("", "0", "false"):
-        return False
-    return sys.stderr is not None and sys.stderr.isatty()
-
-
 # ------------------------------------------------------------------- atomic files
 def atomic_write(path: str | Path, write) -> Path:
     """Write ``path`` by ``write(file)`` (a binary file object) into a temporary file beside it, flushed to
@@ -227,3 +214,68 @@ def atomic_write(path: str | Path, write) -> Path:
 def atomic_text(path: str | Path, text: str) -> Path:
     """:func:`atomic_write` of ``text`` (UTF-8)."""
     return atomic_write(path, lambda file: file.write(text.encode()))
+
+
+# ------------------------------------------------------------------- the command line
+def error_line(error: BaseException) -> str:
+    """One line for a user's mistake: Hydra's composition errors (``seed=abc``: the override, what OmegaConf
+    said and the key) and our own ValueErrors (the value and what is allowed), without a traceback."""
+    parts, seen = [], error
+    while seen is not None and len(parts) < 3:
+        lines = [line.strip() for line in str(seen).splitlines() if line.strip()]
+        key = next((line for line in lines if line.startswith("full_key:")), None)
+        text = (lines[0] if lines else type(seen).__name__) + (f" ({key})" if key and key != lines[0] else "")
+        heading = next((i for i, line in enumerate(lines) if line.startswith("Available options")), None)
+        if heading is not None:  # Hydra's missing group option: the options follow, one a line
+            after = lines[heading + 1:]
+            options = after[:next((i for i, o in enumerate(after) if o.endswith(":")), len(after))]
+            text += f"; available: {', '.join(options)}"
+        if text not in parts:
+            parts.append(text)
+        seen = seen.__cause__
+    return "error: " + ": ".join(parts)
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    return HydraException, OmegaConfBaseException, ValueError, FileNotFoundError, RunInUse
+
+
+def _traces_asked() -> bool:
+    return os.environ.get("INSPECTION_TRACEBACK", "") not in ("", "0")
+
+
+def one_line_errors(task):
+    """Decorate a Hydra task function (under ``@hydra.main``): a user's mistake (a value out of range, a missing
+    file, a run in use) ends the command with one line on stderr and exit status 2, before any work; any other
+    error keeps its traceback. ``INSPECTION_TRACEBACK=1`` shows the traceback of every error."""
+    import functools
+
+    @functools.wraps(task)
+    def run(cfg):
+        try:
+            return task(cfg)
+        except _user_errors() as error:
+            if _traces_asked():
+                raise
+            print(error_line(error), file=sys.stderr)
+            raise SystemExit(2) from None
+
+    return run
+
+
+def cli(main) -> None:
+    """Run a Hydra ``main`` as a command: a config that does not compose (``seed=abc`` against a typed key, a group
+    option that does not exist) ends with one line and exit status 2, not Hydra's report of several lines."""
+    if _traces_asked():
+        return main()
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra re-raises its composition errors to us instead of printing them
+    try:
+        main()
+    except _user_errors() as error:
+        print(error_line(error), file=sys.stderr)
+        raise SystemExit(2) from None
+    finally:
+        os.environ.pop("HYDRA_FULL_ERROR", None)

@@ -11,7 +11,7 @@ Hydra composes; so must code that composes these configs itself (``hydra.compose
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Optional
 
 from omegaconf import MISSING
 
@@ -51,7 +51,6 @@ class TrainSchema:
     eval_seed: int = MISSING
     resume: Optional[str] = None
     stop_after_iterations: Optional[int] = None
-    progress: Any = "auto"  # auto | true | false: a string or a bool, checked in validate
 
 
 _registered = False

@@ -66,18 +66,18 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torch.distributions import kl_divergence
 from torch.utils.tensorboard import SummaryWriter
-from torch.utils.tensorboard.summary import hparams
-from tensorboard.plugins.hparams import plugin_data_pb2
 from torchrl.collectors import Collector
 from torchrl.modules import IndependentNormal
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
-from tqdm import tqdm
 
-from inspection import factory, runs, schema
+from inspection import runs, schema
+from inspection.progress import PROGRESS_SETTINGS, Progress, check_every
+from inspection.runs import cli, one_line_errors
+from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series, write_hparams
 from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
 from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
-from inspection.factory import noise_spec, transform_options
+from inspection.factory import Composition
 from inspection.networks import (
     HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator,
 )
@@ -88,38 +88,9 @@ log = logging.getLogger(__name__)
 # What a resumed run may change; everything else comes from its checkpoint.
 RESUME_OVERRIDABLE = (
     "train.resume", "train.total_steps", "train.stop_after_iterations", "train.checkpoint_every",
-    "train.keep_checkpoints", "train.eval_episodes", "train.progress", "num_threads", "device",
+    "train.keep_checkpoints", "train.eval_episodes", "progress", "progress_every", "num_threads", "device",
 )
 AUTO_RESUME = "auto"  # train.resume=auto: go on in this job's own folder when it holds a checkpoint
-EVAL_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "out_of_bounds", "length")
-# The tag prefixes of the two deterministic evaluations, never mixed: train's own at the end of training
-# (train.eval_seed) and inspection.evaluate's (its seed, 2024 by default), one per RTA mode.
-TRAIN_EVAL_PREFIX = "train_eval"
-EVALUATION_PREFIX = "evaluation/rta_{rta}"
-# The HParams metric columns, the same in every run (TensorBoard shows the columns of one run's experiment).
-HPARAMS_METRIC_KEYS = ("reward", "num_inspected", "delta_v", "success")
-HPARAMS_METRICS = (
-    tuple(f"{EVALUATION_PREFIX.format(rta=rta)}/mean/{key}" for rta in ("off", "on") for key in HPARAMS_METRIC_KEYS)
-    + tuple(f"{TRAIN_EVAL_PREFIX}/mean/{key}" for key in HPARAMS_METRIC_KEYS)
-    + ("episode/reward", "episode/success")
-)
-HISTOGRAM_KEYS = ("reward", "num_inspected", "delta_v", "min_distance")
-# The hparams the HParams table shows by default (TensorBoard shows five, those marked "differs" first).
-HPARAMS_SHOWN = ("obs", "seed", "preset", "env", "rta")
-_SHORT = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV", "success": "success"}
-
-
-def metric_display_name(tag: str) -> str:
-    """A short HParams column header: ``evaluation/rta_off/mean/delta_v`` -> ``eval RTA off: ΔV``."""
-    parts = tag.split("/")
-    key = _SHORT.get(parts[-1], parts[-1])
-    if parts[0] == "evaluation":
-        return f"eval {parts[1].replace('rta_', 'RTA ')}: {key}"
-    if parts[0] == TRAIN_EVAL_PREFIX:
-        return f"train_eval: {key}"
-    return f"training {parts[0]}: {key}"
-
-
 class ConfigError(ValueError):
     """A config value that training cannot start with."""
 
@@ -197,14 +168,15 @@ def validate(cfg: DictConfig) -> None:
     _require(_is_int(train.eval_seed) and train.eval_seed >= 0, f"train.eval_seed must be an integer >= 0, got {train.eval_seed!r}")
     _require(train.stop_after_iterations is None or (_is_int(train.stop_after_iterations) and train.stop_after_iterations >= 1),
              f"train.stop_after_iterations must be null or an integer >= 1, got {train.stop_after_iterations!r}")
-    _require(train.progress in (True, False, "auto"),
-             f"train.progress must be one of [true, false, 'auto'], got {train.progress!r}")
+    _require(cfg.progress in PROGRESS_SETTINGS, f"progress must be one of [true, false, 'auto'], got {cfg.progress!r}")
+    check_every(cfg.progress_every)
     _require("enabled" in cfg.rta and isinstance(cfg.rta.enabled, bool),
              f"the rta group needs enabled: true | false, got {OmegaConf.to_container(cfg.rta)}")
-    _require(OmegaConf.is_list(cfg.get("transforms")), f"transforms must be a list of transform configs, got {cfg.get('transforms')!r}")
-    for spec in OmegaConf.to_container(cfg.transforms, resolve=True):
+    _require(OmegaConf.is_dict(cfg.get("transforms")),
+             f"transforms must map slot names to transform configs, got {cfg.get('transforms')!r}")
+    for slot, spec in OmegaConf.to_container(cfg.transforms, resolve=True).items():
         _require(spec is None or (isinstance(spec, dict) and "_target_" in spec),
-                 f"each entry of transforms needs _target_ (or is null), got {spec!r}")
+                 f"transforms.{slot} needs _target_ (or is null), got {spec!r}")
 
 
 def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> DictConfig:
@@ -289,97 +261,6 @@ def explained_variance(target: torch.Tensor, prediction: torch.Tensor) -> float:
     return (1.0 - (target - prediction).var(correction=0) / total).item() if total > 0 else float("nan")
 
 
-def run_label(cfg: DictConfig, choices: dict) -> str:
-    """A short name of a run for TensorBoard (the HParams trial id): ``<obs> s<seed> <preset>``, plus the env,
-    rta and lab-noise choices when they are not the defaults (``none s1 fast``, ``all s3 paper rta-on``)."""
-    label = f"{cfg.obs.variant} s{cfg.seed} {choices.get('ppo', '?')}"
-    for group, default in (("env", "paper"), ("rta", "off"), ("lab_noise", "off")):
-        if choices.get(group, default) != default:
-            label += f" {group}-{choices[group]}"
-    return label
-
-
-def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
-    """The run's hparams for TensorBoard's HPARAMS tab, one row per run named by :func:`run_label`.
-
-    The metric columns (:data:`HPARAMS_METRICS`) are scalars of this run folder: ``train_eval/mean/*`` from
-    the end of training, ``evaluation/rta_{off,on}/mean/*`` written later by ``inspection.evaluate``."""
-    ppo = cfg.ppo
-    label = run_label(cfg, choices)
-    values = {
-        "name": label, "obs": cfg.obs.variant, "seed": cfg.seed, "preset": choices.get("ppo", "?"),
-        "env": choices.get("env", "?"), "rta": choices.get("rta", "on" if cfg.rta.enabled else "off"),
-        "lab_noise": choices.get("lab_noise", "off"), "reward": cfg.env.reward, "num_envs": ppo.num_envs,
-        "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size, "epochs": ppo.epochs, "lr": ppo.lr,
-        "total_steps": cfg.train.total_steps, "device": str(device), "sun_angle_obs": cfg.obs.sun_angle_obs,
-    }
-    experiment, session_start, _ = hparams(values, {tag: 0.0 for tag in HPARAMS_METRICS})
-    # short column headers; obs, seed, preset, env and rta shown by default
-    value = experiment.value[0]
-    data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
-    for info in data.experiment.hparam_infos:
-        info.differs = info.name in HPARAMS_SHOWN
-    for info in data.experiment.metric_infos:
-        info.display_name = metric_display_name(info.name.tag)
-    value.metadata.plugin_data.content = data.SerializeToString()
-    # the trial id shown in the HParams table: the short label, not the long folder name
-    value = session_start.value[0]
-    data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
-    data.session_start_info.group_name = label
-    value.metadata.plugin_data.content = data.SerializeToString()
-    writer.file_writer.add_summary(experiment)
-    writer.file_writer.add_summary(session_start)
-    writer.add_custom_scalars(dashboard_layout())
-
-
-def dashboard_layout() -> dict:
-    """The custom-scalars layout, the same in every run folder (TensorBoard merges them): training curves
-    per env step, and both deterministic evaluations per episode (running mean and each episode)."""
-    labels = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV (m/s)", "success": "success"}
-    return {
-        "training (per env step)": {
-            f"episode/{key}: {label}": ["Multiline", [f"^episode/{key}$"]] for key, label in labels.items()
-        },
-        **{
-            f"inspection.evaluate, RTA {rta} (running mean over episodes; the last point is Table 3's mean)": {
-                f"{label}, RTA {rta}": ["Multiline", [f"^evaluation/rta_{rta}/mean/{key}$"]] for key, label in labels.items()
-            } for rta in ("off", "on")
-        },
-        "inspection.evaluate (each episode)": {
-            f"{label}, RTA {rta}": ["Multiline", [f"^evaluation/rta_{rta}/episode/{key}$"]]
-            for key, label in labels.items() for rta in ("off", "on")
-        },
-        "train_eval: the end-of-training evaluation (train.eval_seed; running mean over episodes)": {
-            f"{label}": ["Multiline", [f"^{TRAIN_EVAL_PREFIX}/mean/{key}$"]] for key, label in labels.items()
-        },
-    }
-
-
-def write_episode_series(writer: SummaryWriter, prefix: str, metrics: dict[str, torch.Tensor],
-                         keys=EVAL_TAGS) -> None:
-    """Per-episode metrics [n] as series over the episode index: ``<prefix>/episode/<key>`` (each episode),
-    ``<prefix>/mean/<key>`` (the running mean; its last point is the mean) and, for :data:`HISTOGRAM_KEYS`,
-    the histogram :func:`distribution_tag`. Used by train (``train_eval``) and ``inspection.evaluate``."""
-    for key in keys:
-        if key not in metrics:
-            continue
-        values = metrics[key].double().reshape(-1)
-        running = values.cumsum(0) / torch.arange(1, values.numel() + 1, dtype=torch.float64)
-        for i, (value, mean) in enumerate(zip(values.tolist(), running.tolist())):
-            writer.add_scalar(f"{prefix}/episode/{key}", value, i)
-            writer.add_scalar(f"{prefix}/mean/{key}", mean, i)
-        if values.numel() and key in HISTOGRAM_KEYS:
-            writer.add_histogram(distribution_tag(prefix, key), values.float(), 0)
-
-
-def distribution_tag(prefix: str, key: str) -> str:
-    """The histogram tag of a metric: ``train_eval`` -> ``train_eval_distribution/<key>``, ``evaluation/rta_off``
-    -> ``evaluation_distribution/rta_off/<key>`` (a group of its own in TensorBoard's TIME SERIES, after the
-    scalar series; one card per run)."""
-    head, _, tail = prefix.partition("/")
-    return "/".join(part for part in (f"{head}_distribution", tail, key) if part)
-
-
 def rng_state(env) -> dict:
     state = {"torch": torch.get_rng_state(), "env": env.base_env.rng.get_state()}
     if torch.cuda.is_available():
@@ -394,20 +275,97 @@ def set_rng_state(env, state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def ppo_update(flat, loss_module: ClipPPOLoss, actor, optimizer: torch.optim.Optimizer, parameters: list, ppo,
+               kl_coeff: float) -> dict[str, float]:
+    """``ppo.epochs`` passes of minibatch SGD over one batch ``flat`` [batch] (advantages already in it): the
+    clipped objective, the critic loss with RLlib's value clip (``value_clip_style=rllib``) or ClipPPOLoss's,
+    the adaptive KL penalty at ``kl_coeff``, optional entropy, gradient-norm clipping. Returns the means of
+    the losses and diagnostics over the minibatches."""
+    rllib_value_clip = ppo.value_clip if ppo.value_clip_style == "rllib" else None
+    stats = defaultdict(list)
+    for _ in range(ppo.epochs):
+        for index in torch.randperm(flat.numel(), device=flat.device).split(ppo.minibatch_size):
+            minibatch = flat[index]
+            out = loss_module(minibatch)
+            dist = actor.get_dist(minibatch.select("observation"))
+            old_dist = IndependentNormal(minibatch["loc"], minibatch["scale"], tanh_loc=False)
+            kl = kl_divergence(old_dist, dist).mean()
+            objective = out["loss_objective"].mean()
+            critic_loss = out["loss_critic"]
+            if rllib_value_clip is not None:
+                stats["value_clip_fraction"].append((critic_loss > rllib_value_clip * ppo.critic_coeff).float().mean())
+                critic_loss = critic_loss.clamp(max=rllib_value_clip * ppo.critic_coeff)
+            elif "value_clip_fraction" in out.keys():
+                stats["value_clip_fraction"].append(out["value_clip_fraction"])
+            critic_loss = critic_loss.mean()
+            loss = objective + critic_loss + kl_coeff * kl
+            if "loss_entropy" in out.keys():
+                loss = loss + out["loss_entropy"].mean()
+                stats["entropy_loss"].append(out["loss_entropy"].mean().detach())
+
+            optimizer.zero_grad()
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(parameters, ppo.max_grad_norm or float("inf"))
+            optimizer.step()
+
+            stats["objective"].append(objective.detach())
+            stats["critic"].append(critic_loss.detach())
+            stats["kl"].append(kl.detach())
+            stats["total"].append(loss.detach())
+            stats["clip_fraction"].append(out["clip_fraction"].detach())
+            stats["entropy"].append(dist.entropy().mean().detach())
+            stats["grad_norm"].append(grad_norm.detach())
+    return {key: torch.stack(values).mean().item() for key, values in stats.items()}
+
+
+def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict, kl_coeff: float, flat, optimizer,
+                  steps: int, collect_s: float, update_s: float) -> None:
+    """One iteration's TensorBoard scalars at env step ``step``: the finished episodes' means, the losses, the
+    PPO diagnostics and the timing of ``steps`` collected in ``collect_s`` and learned from in ``update_s``."""
+    if episodes["reward"].numel():
+        for key, value in episodes.items():
+            writer.add_scalar(f"episode/{key}", value.mean().item(), step)
+        writer.add_scalar("episode/count", episodes["reward"].numel(), step)
+    writer.add_scalar("loss/objective", means["objective"], step)
+    writer.add_scalar("loss/critic", means["critic"], step)
+    writer.add_scalar("loss/kl_penalty", kl_coeff * means["kl"], step)
+    writer.add_scalar("loss/entropy", means.get("entropy_loss", 0.0), step)
+    writer.add_scalar("loss/total", means["total"], step)
+    writer.add_scalar("train/kl", means["kl"], step)
+    writer.add_scalar("train/kl_coeff", kl_coeff, step)
+    writer.add_scalar("train/clip_fraction", means["clip_fraction"], step)
+    writer.add_scalar("train/explained_variance", explained_variance(flat["value_target"], flat["state_value"]), step)
+    if "value_clip_fraction" in means:
+        writer.add_scalar("train/value_clip_fraction", means["value_clip_fraction"], step)
+    writer.add_scalar("train/learning_rate", optimizer.param_groups[0]["lr"], step)
+    writer.add_scalar("train/action_std", flat["scale"].mean().item(), step)
+    writer.add_scalar("train/entropy", means["entropy"], step)
+    writer.add_scalar("train/grad_norm", means["grad_norm"], step)
+    writer.add_scalar("perf/env_steps_per_s", steps / collect_s, step)
+    writer.add_scalar("perf/steps_per_s", steps / (collect_s + update_s), step)
+    writer.add_scalar("perf/collect_s", collect_s, step)
+    writer.add_scalar("perf/update_s", update_s, step)
+
+
+def final_evaluation(policy: DeterministicPolicy, episodes: int, seed: int, device, writer: SummaryWriter) -> dict:
+    """``episodes`` deterministic episodes in the run's own env (its composition) from the env seed ``seed``,
+    written as ``train_eval/`` series; returns their summary (means and stds)."""
+    metrics = evaluate(policy, policy.composition.build(episodes, device=device, seed=seed))
+    write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics)
+    return summarize(metrics)
+
+
 # -------------------------------------------------------------------- train
 def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
     """Train with a validated config, writing events and checkpoints into ``run_dir``; returns a summary."""
     started = time.perf_counter()
     ppo, choices = cfg.ppo, dict(choices or {})
     obs, sun_angle_obs, seed = cfg.obs.variant, cfg.obs.sun_angle_obs, cfg.seed
-    num_envs, batch_size, minibatch_size, epochs = ppo.num_envs, ppo.batch_size, ppo.minibatch_size, ppo.epochs
+    num_envs, batch_size = ppo.num_envs, ppo.batch_size
     num_iterations = math.ceil(cfg.train.total_steps / batch_size)
     total_steps = num_iterations * batch_size
-    env_kwargs = OmegaConf.to_container(cfg.env, resolve=True)
-    transforms = OmegaConf.to_container(cfg.transforms, resolve=True)
-    rta = transform_options(OmegaConf.to_container(cfg.rta, resolve=True))
-    lab_noise = OmegaConf.select(cfg, "lab_noise")
-    lab_noise = noise_spec(OmegaConf.to_container(lab_noise, resolve=True) if lab_noise is not None else None)
+    composition = Composition(obs, sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
+                              OmegaConf.to_container(cfg.transforms, resolve=True))
     config = OmegaConf.to_container(cfg, resolve=True)
     torch.set_num_threads(cfg.num_threads)
     # Saturated tanh units give float32 gradients below 1e-38 (denormals), on which CPU arithmetic runs 10-100x
@@ -418,12 +376,10 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
     # ---- env, networks, loss
     torch.manual_seed(seed)
-    env = factory.make_env(obs, num_envs, env=env_kwargs, transforms=transforms, sun_angle_obs=sun_angle_obs,
-                           device=device, seed=seed)
+    env = composition.build(num_envs, device=device, seed=seed)
     actor_net = policy_network(obs, init_log_std=ppo.init_log_std).to(device)
     value_net = value_network(obs).to(device)
     actor, critic = stochastic_actor(actor_net, env.action_spec), value_operator(value_net)
-    rllib_value_clip = ppo.value_clip if ppo.value_clip_style == "rllib" else None
     loss_module = ClipPPOLoss(
         actor, critic,
         clip_epsilon=ppo.clip_epsilon,
@@ -453,8 +409,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     def write_checkpoint(finished: bool) -> None:
         state = Checkpoint(
             obs=obs, sun_angle_obs=sun_angle_obs, hidden=list(HIDDEN), state_dict=actor_net.state_dict(),
-            value=value_net.state_dict(), config=config, choices=choices, env_kwargs=env_kwargs, rta=rta,
-            lab_noise=lab_noise, transforms=transforms, collected_steps=collected, iteration=iteration,
+            value=value_net.state_dict(), config=config, choices=choices, composition=composition.to_dict(), collected_steps=collected, iteration=iteration,
             total_steps=total_steps, finished=finished, optimizer=optimizer.state_dict(), kl_coeff=kl_coeff,
             rng=rng_state(env), env_state={"delta_v_scale": env.base_env.delta_v_scale.clone()},
         ).to_dict()
@@ -468,10 +423,10 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     if checkpoint is None:
         write_hparams(writer, cfg, choices, device)
         writer.add_text("config", f"```\n{OmegaConf.to_yaml(cfg)}\n```")
-    progress = tqdm(total=total_steps, initial=collected, unit="step", unit_scale=True, dynamic_ncols=True,
-                    disable=not runs.show_progress(cfg.train.progress), desc=f"obs={obs} seed={seed}")
+    progress = Progress(total_steps, f"train obs={obs} seed={seed}", setting=cfg.progress, every=cfg.progress_every,
+                        initial=collected, logger=log)
     log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", runs.shown(run_dir), obs, seed,
-             choices.get("ppo", "?"), "on" if rta is not None else "off", num_iterations, batch_size, device,
+             choices.get("ppo", "?"), "on" if composition.enabled("rta") else "off", num_iterations, batch_size, device,
              torch.get_num_threads())
 
     # ---- the loop
@@ -492,75 +447,18 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         with torch.no_grad():
             gae(data)
         flat = data.reshape(-1)
-        stats = defaultdict(list)
-        for _ in range(epochs):
-            for index in torch.randperm(batch_size, device=device).split(minibatch_size):
-                minibatch = flat[index]
-                out = loss_module(minibatch)
-                dist = actor.get_dist(minibatch.select("observation"))
-                old_dist = IndependentNormal(minibatch["loc"], minibatch["scale"], tanh_loc=False)
-                kl = kl_divergence(old_dist, dist).mean()
-                objective = out["loss_objective"].mean()
-                critic_loss = out["loss_critic"]
-                if rllib_value_clip is not None:
-                    stats["value_clip_fraction"].append((critic_loss > rllib_value_clip * ppo.critic_coeff).float().mean())
-                    critic_loss = critic_loss.clamp(max=rllib_value_clip * ppo.critic_coeff)
-                elif "value_clip_fraction" in out.keys():
-                    stats["value_clip_fraction"].append(out["value_clip_fraction"])
-                critic_loss = critic_loss.mean()
-                loss = objective + critic_loss + kl_coeff * kl
-                if "loss_entropy" in out.keys():
-                    loss = loss + out["loss_entropy"].mean()
-                    stats["entropy_loss"].append(out["loss_entropy"].mean().detach())
-
-                optimizer.zero_grad()
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(parameters, ppo.max_grad_norm or float("inf"))
-                optimizer.step()
-
-                stats["objective"].append(objective.detach())
-                stats["critic"].append(critic_loss.detach())
-                stats["kl"].append(kl.detach())
-                stats["total"].append(loss.detach())
-                stats["clip_fraction"].append(out["clip_fraction"].detach())
-                stats["entropy"].append(dist.entropy().mean().detach())
-                stats["grad_norm"].append(grad_norm.detach())
-        means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
+        means = ppo_update(flat, loss_module, actor, optimizer, parameters, ppo, kl_coeff)
         update_s = time.perf_counter() - tick - collect_s
 
-        # ---- log the iteration
-        step = collected
-        if episodes["reward"].numel():
-            for key, value in episodes.items():
-                writer.add_scalar(f"episode/{key}", value.mean().item(), step)
-            writer.add_scalar("episode/count", episodes["reward"].numel(), step)
-        writer.add_scalar("loss/objective", means["objective"], step)
-        writer.add_scalar("loss/critic", means["critic"], step)
-        writer.add_scalar("loss/kl_penalty", kl_coeff * means["kl"], step)
-        writer.add_scalar("loss/entropy", means.get("entropy_loss", 0.0), step)
-        writer.add_scalar("loss/total", means["total"], step)
-        writer.add_scalar("train/kl", means["kl"], step)
-        writer.add_scalar("train/kl_coeff", kl_coeff, step)
-        writer.add_scalar("train/clip_fraction", means["clip_fraction"], step)
-        writer.add_scalar("train/explained_variance", explained_variance(flat["value_target"], flat["state_value"]), step)
-        if "value_clip_fraction" in means:
-            writer.add_scalar("train/value_clip_fraction", means["value_clip_fraction"], step)
-        writer.add_scalar("train/learning_rate", optimizer.param_groups[0]["lr"], step)
-        writer.add_scalar("train/action_std", flat["scale"].mean().item(), step)
-        writer.add_scalar("train/entropy", means["entropy"], step)
-        writer.add_scalar("train/grad_norm", means["grad_norm"], step)
-        writer.add_scalar("perf/env_steps_per_s", data.numel() / collect_s, step)
-        writer.add_scalar("perf/steps_per_s", data.numel() / (collect_s + update_s), step)
-        writer.add_scalar("perf/collect_s", collect_s, step)
-        writer.add_scalar("perf/update_s", update_s, step)
+        log_iteration(writer, collected, episodes, means, kl_coeff, flat, optimizer, data.numel(), collect_s, update_s)
         if first_iteration is None:
             first_iteration = {"iteration": iteration, **means}
 
         kl_coeff = update_kl_coeff(kl_coeff, means["kl"], ppo.kl_target)
-        progress.update(data.numel())
-        if episodes["reward"].numel():
-            progress.set_postfix(reward=f"{episodes['reward'].mean():.2f}", n_p=f"{episodes['num_inspected'].mean():.1f}",
-                                 dv=f"{episodes['delta_v'].mean():.1f}", kl=f"{means['kl']:.4f}", refresh=False)
+        latest = {} if not episodes["reward"].numel() else {
+            "reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
+            "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
+        progress.update(data.numel(), **latest)
         if iteration % cfg.train.checkpoint_every == 0 and iteration < num_iterations:
             write_checkpoint(finished=False)
         if stop_after is not None and iteration - start_iteration >= stop_after \
@@ -587,13 +485,9 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     steps_here = collected - start_collected
     message = f"done: {collected} steps, {iteration} iterations; {steps_here} steps in {wall_s:.1f} s here ({steps_here / wall_s:.0f} steps/s)"
     if cfg.train.eval_episodes > 0:
-        eval_env = factory.make_env(obs, cfg.train.eval_episodes, env=env_kwargs, transforms=transforms,
-                                    sun_angle_obs=sun_angle_obs, device=device, seed=cfg.train.eval_seed)
-        policy = DeterministicPolicy(actor_net, obs, sun_angle_obs)
-        episodes = evaluate(policy, eval_env)
-        result = summarize(episodes)
-        write_episode_series(writer, TRAIN_EVAL_PREFIX, episodes)
-        summary["eval"] = result
+        summary["eval"] = final_evaluation(DeterministicPolicy(actor_net, composition), cfg.train.eval_episodes,
+                                           cfg.train.eval_seed, device, writer)
+        result = summary["eval"]
         message += (
             f"; deterministic eval over {cfg.train.eval_episodes} episodes: reward {result['reward']:.2f} ± "
             f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± {result['num_inspected_std']:.1f}, "
@@ -602,16 +496,16 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     writer.close()
     log.info(message)
     log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(run_dir))
+    print(f"wrote {runs.shown(run_dir)} (checkpoints/last.pt, TensorBoard events)")
     return summary
 
 
-# An absolute path: works for `python -m inspection.train` and for callers that import main().
-CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 schema.register()  # the typed schemas of conf/ppo and the train node
 runs.register_resolvers()  # before @hydra.main composes conf/train.yaml, here and in every worker that imports us
 
 
-@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
+@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+@one_line_errors
 def main(cfg: DictConfig) -> dict:
     """Validate, take the run folder's lock, train. A launch that fails before training leaves no folder
     (in a resumed run: no record of itself) behind."""
@@ -648,4 +542,4 @@ def main(cfg: DictConfig) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli(main)

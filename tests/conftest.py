@@ -11,8 +11,9 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 import yaml  # noqa: E402
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
-OUTPUTS = CONF.parent / "outputs"
+from inspection import CONFIG_DIR as CONF  # noqa: E402
+
+OUTPUTS = Path(__file__).resolve().parents[1] / "outputs"
 
 
 def _run_folders() -> set[Path]:

@@ -4,6 +4,8 @@ and the same override means the same everywhere. Real Hydra configs, real entry 
 from __future__ import annotations
 
 import json
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -12,12 +14,13 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from inspection import CONFIG_DIR
 from inspection import factory, schema
 from inspection.lab.noise import LabNoise
 from inspection.rta.transform import SafetyFilter
 
 REPO = Path(__file__).resolve().parents[1]
-CONF = str(REPO / "conf")
+CONF = str(CONFIG_DIR)
 
 
 def composed(name: str, *overrides: str):
@@ -52,7 +55,7 @@ def test_a_transform_can_be_switched_off_or_replaced_in_config():
 def test_the_same_option_reaches_the_filter_in_evaluate(tmp_path):
     """A tiny run, then the evaluation with rta.discrete_dt=10.0: the RTA-on evaluation used that filter."""
     run = tmp_path / "run"
-    args = ["+obs=none", "train.total_steps=1500", "train.eval_episodes=0", "train.progress=false", "num_threads=1",
+    args = ["+obs=none", "train.total_steps=1500", "train.eval_episodes=0", "progress=false", "num_threads=1",
             f"hydra.run.dir={run}"]
     subprocess.run([sys.executable, "-m", "inspection.train", *args], cwd=REPO, check=True, capture_output=True)
     result = subprocess.run(
@@ -101,42 +104,147 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
     (extra / "obs" / "pos_only.yaml").write_text("variant: pos_only\nsun_angle_obs: wrapped\n")
     cfg = composed("train", "+obs=pos_only", f"hydra.searchpath=[file://{extra}]", "ppo=fast", "ppo.num_envs=8",
                    "ppo.batch_size=512", "ppo.minibatch_size=256", "ppo.epochs=2", "train.total_steps=1024",
-                   "train.eval_episodes=2", "train.progress=false")
+                   "train.eval_episodes=2", "progress=false")
     train.validate(cfg)
     run = tmp_path / "run"
     summary = train.train(cfg, run, choices={"obs": "pos_only"})
     assert summary["eval"]["length"] > 0
-    result = evaluate.evaluate_runs(run, episodes=3, max_steps=30, figures=False, export=False, progress=False)
+    settings = evaluate.EvaluationSettings(episodes=3, max_steps=30, figures=False, export=False, progress=False)
+    result = evaluate.evaluate_runs(run, settings)
     assert {row["obs"] for row in result["rows"]} == {"pos_only"}
     from inspection.checkpoint import load_policy
 
     policy = load_policy(run)
     assert policy.observation_size == 3
-    assert policy.make_env(2, seed=0).reset()["observation"].shape == (2, 3)
+    assert policy.composition.build(2, seed=0).reset()["observation"].shape == (2, 3)
+
+
+# Every module's floor: a module imports (or names by a ``_target_``-style string) only modules on its floor or
+# below; the entry points of floor 6 do not reach into each other. The lab sits on them, the reproduction on top.
+FLOORS = {
+    0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "schema",
+        "progress", "conf"),
+    1: ("env", "rollout", "plots", "tensorboard"),
+    2: ("transforms", "rta.transform", "rta"),
+    3: ("networks",),
+    4: ("factory", "gym"),
+    5: ("checkpoint",),
+    6: ("train", "evaluate", "report"),
+    8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),
+    9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator"),
+    10: ("lab.in_the_loop",),
+    11: ("lab.emulator",),
+    12: ("lab.__main__", "lab.robustness"),
+    13: ("reproduce",),  # drives train, evaluate, the lab and the report
+}
+ENTRY_POINTS = FLOORS[6]
+
+
+def _floor(module: str) -> int | None:
+    """The floor of ``inspection.<module>`` (its own, or that of the nearest package listed)."""
+    name = module.removeprefix("inspection.").removesuffix(".__init__")
+    while name:
+        for floor, names in FLOORS.items():
+            if name in names:
+                return floor
+        name = name.rpartition(".")[0]
+    return None
+
+
+def _references(path: Path) -> set[str]:
+    """The inspection modules a file imports at run time or names in a dotted string (a ``_target_``)."""
+    import ast
+
+    tree = ast.parse(path.read_text())
+    typing_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+                   and getattr(node.test, "id", None) == "TYPE_CHECKING" for n in ast.walk(node)}
+    names = set()
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("inspection."):
+            names.add(node.module)
+        elif isinstance(node, ast.Import):
+            names |= {a.name for a in node.names if a.name.startswith("inspection.")}
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and \
+                re.fullmatch(r"inspection(\.\w+)+", node.value):
+            names.add(node.value.rpartition(".")[0] if node.value.rpartition(".")[2][:1].isupper() else node.value)
+    return names
 
 
 def test_layers_import_one_way():
-    """dynamics, chief and the filter's core at the bottom; env and transforms above; training, evaluation and
-    the lab on top. Nothing outside inspection/lab imports it; the bottom imports nothing above it."""
-    import ast
-
+    """No arrow runs up: not by an import, not by a dotted name in code (a factory naming a lab transform)."""
     package = REPO / "inspection"
+    modules = {".".join(p.relative_to(package).with_suffix("").parts): p for p in package.rglob("*.py")}
+    modules.pop("__init__")
+    unplaced = [m for m in modules if _floor(m) is None]
+    assert not unplaced, f"give these modules a floor in FLOORS: {unplaced}"
+    upward = []
+    for module, path in modules.items():
+        for target in _references(path):
+            floor, mine = _floor(target), _floor(module)
+            if floor is None:
+                continue
+            if floor > mine or (floor == mine == 6 and target.removeprefix("inspection.") != module):
+                upward.append(f"{module} (floor {mine}) -> {target} (floor {floor})")
+    assert not upward, "arrows that run up:\n" + "\n".join(upward)
 
-    def imports(path: Path) -> set[str]:
-        names = set()
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom) and node.module:
-                names.add(node.module)
-                names |= {f"{node.module}.{a.name}" for a in node.names}
-            elif isinstance(node, ast.Import):
-                names |= {a.name for a in node.names}
-        return {n for n in names if n.startswith("inspection")}
 
-    above = ("inspection.env", "inspection.factory", "inspection.train", "inspection.evaluate", "inspection.lab",
-             "inspection.networks", "inspection.checkpoint", "inspection.rollout", "inspection.transforms")
-    for path in package.rglob("*.py"):
-        found = imports(path)
-        if "lab" not in path.relative_to(package).parts:
-            assert not any(n.startswith("inspection.lab") for n in found), (path, found)
-        if path.name in ("dynamics.py", "chief.py") or path.parent.name == "rta" and path.name in ("cbf.py", "qp.py", "filter.py"):
-            assert not any(n.startswith(above) for n in found), (path, found)
+@pytest.mark.parametrize("source, arrow", [
+    ("from inspection.train import dashboard_layout", "evaluate"),  # evaluate reaching into train
+    ("from inspection.factory import make_env", "networks"),  # a network class building envs
+    ("from inspection.lab.emulator import LabSetup", "lab/in_the_loop"),
+    ("LAB_NOISE = 'inspection.lab.noise.LabNoise'", "factory"),  # a _target_ string of the top floor
+])
+def test_the_layer_check_catches_each_arrow(tmp_path, source, arrow):
+    module = arrow.replace("/", ".")
+    path = tmp_path / "probe.py"
+    path.write_text(source + "\n")
+    found = _references(path)
+    assert any(_floor(t) > _floor(module) or (_floor(t) == _floor(module) == 6) for t in found), found
+
+
+PROBE = '''
+from torchrl.envs.transforms import Transform
+
+
+class ScaledThrust(Transform):
+    """Test only: the action the base env receives is the policy's times ``factor``."""
+
+    def __init__(self, factor: float):
+        super().__init__(in_keys_inv=["action"], out_keys_inv=["action"])
+        self.factor = factor
+
+    def _inv_apply_transform(self, action):
+        return action * self.factor
+'''
+
+
+def test_a_transform_trained_with_is_replayed_by_the_evaluation(tmp_path):
+    """A transform named only by this test's _target_ (the thrust scaled to zero) is stored in the checkpoint and
+    rebuilt by ``inspection.evaluate``: every evaluated episode spends exactly no ΔV (the NNC alone does)."""
+    (tmp_path / "probe_module.py").write_text(PROBE)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path), "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    run_dir = tmp_path / "run"
+    trained = subprocess.run(
+        [sys.executable, "-m", "inspection.train", "+obs=none", "ppo=fast", "train.total_steps=512", "ppo.num_envs=8",
+         "ppo.batch_size=512", "ppo.minibatch_size=256", "ppo.epochs=1", "train.eval_episodes=2",
+         "+transforms.probe={_target_: probe_module.ScaledThrust, factor: 0.0}", f"hydra.run.dir={run_dir}"],
+        capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    evaluated = subprocess.run(
+        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=3", "max_steps=30", "figures=false",
+         "export=false", f"hydra.run.dir={tmp_path / 'eval'}"], capture_output=True, text=True, timeout=300, env=env,
+        cwd=tmp_path)
+    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    metrics = json.loads((run_dir / "evaluation" / "metrics.json").read_text())
+    for mode in ("off", "on"):
+        assert metrics["composition_eval"][mode]["transforms"]["probe"]["_target_"] == "probe_module.ScaledThrust"
+        assert metrics["results"][mode]["delta_v"] == 0.0 and metrics["results"][mode]["delta_v_std"] == 0.0
+    # the same NNC without the probe spends ΔV: the zero above is the probe's doing
+    from inspection.checkpoint import load_policy
+    from inspection.rollout import evaluate
+
+    policy = load_policy(run_dir)
+    alone = evaluate(policy, policy.composition.replace({"max_steps": 30}, probe=None).build(3, seed=2024))
+    assert alone["delta_v"].min() > 0

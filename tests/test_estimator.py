@@ -10,6 +10,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from inspection import CONFIG_DIR
 from inspection.controllers import lqr_control
 from inspection.factory import make_env
 from inspection.lab import emulator
@@ -20,7 +21,7 @@ from inspection.rta.transform import SafetyFilter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-EXPERIMENT_2 = yaml.safe_load((ROOT / "conf" / "experiment" / "2.yaml").read_text())
+EXPERIMENT_2 = yaml.safe_load((CONFIG_DIR / "experiment" / "2.yaml").read_text())
 
 
 # ------------------------------------------------------------------ estimator
@@ -200,7 +201,7 @@ def test_the_nnc_comparison_flies_every_nnc_on_the_same_noise_draws(tmp_path):
 
     out = tmp_path / "compare"
     args = [sys.executable, "-m", "inspection.lab.robustness", "--vehicles", "2", "--duration", "6", "--out", str(out),
-            "--nnc", "shipped=shipped", "--nnc", f"again={ROOT / 'policies' / 'baseline_none.pt'}",
+            "--nnc", "shipped=shipped", "--nnc", f"again={ROOT / 'inspection' / 'policies' / 'baseline_none.pt'}",
             "--settings", "open", "closed + estimator"]
     done = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]

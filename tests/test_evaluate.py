@@ -12,7 +12,8 @@ import torch
 import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from inspection.evaluate import evaluate_runs, find_runs
+from inspection.checkpoint import find_runs
+from inspection.evaluate import EvaluationSettings, evaluate_runs
 from inspection.checkpoint import load_policy
 from inspection.transforms import observation_scale
 
@@ -29,7 +30,7 @@ def run(*args, cwd=ROOT):
 def sweep(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sweep")
     out = run("-m", "inspection.train", "-m", "+obs=none,all", "seed=0,1", "train.total_steps=1500",
-              "train.eval_episodes=0", "train.progress=false", f"hydra.sweep.dir={folder}")
+              "train.eval_episodes=0", "progress=false", f"hydra.sweep.dir={folder}")
     assert out.returncode == 0, out.stderr[-3000:]
     out = run("-m", "inspection.evaluate", f"run={folder}", f"episodes={EPISODES}", "max_steps=300", "progress=false",
               cwd=tmp_path_factory.mktemp("cwd"))  # its own outputs/evaluate/... goes there, not into the repo
@@ -93,7 +94,7 @@ def test_tensorboard_files_hold_one_hparams_row_per_run_and_per_episode_series(s
 
     from tensorboard.plugins.hparams import plugin_data_pb2
 
-    from inspection.train import HPARAMS_METRICS
+    from inspection.tensorboard import HPARAMS_METRICS
 
     assert not list(sweep.rglob("tensorboard"))  # no evaluation/tensorboard/rta_* runs any more
     for r in find_runs(sweep):
@@ -212,7 +213,7 @@ def _no_new_files(folder, before):
 
 def test_a_folder_without_checkpoints_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no trained NNC"):
-        evaluate_runs(tmp_path, episodes=2)
+        evaluate_runs(tmp_path, EvaluationSettings(episodes=2))
     assert list(tmp_path.iterdir()) == []
 
 
@@ -231,14 +232,14 @@ def test_a_corrupt_checkpoint_is_a_clear_error_and_writes_nothing(sweep, tmp_pat
     (tmp_path / "bad" / "checkpoints" / "last.pt").write_bytes(b"not a checkpoint")
     before = set(tmp_path.rglob("*"))
     with pytest.raises(ValueError, match="corrupt|not a readable"):
-        evaluate_runs(tmp_path, episodes=2)
+        evaluate_runs(tmp_path, EvaluationSettings(episodes=2))
     assert _no_new_files(tmp_path, before) == []
 
 
 def test_the_other_obs_variant_is_a_clear_error(sweep):
     none_run = next(r for r in find_runs(sweep) if load_policy(r).obs == "none")
     with pytest.raises(ValueError, match="obs='none'"):
-        evaluate_runs(none_run, episodes=2, obs="all")
+        evaluate_runs(none_run, EvaluationSettings(episodes=2, obs="all"))
 
 
 def test_one_run_per_variant_is_said_in_table3():
@@ -271,7 +272,6 @@ def test_an_evaluation_never_writes_a_run_another_process_holds(sweep):
     """A run folder held by a live writer (a training, another evaluation) is refused before any output."""
     import multiprocessing
 
-    from inspection.evaluate import evaluate_runs
     from inspection.runs import RunInUse, lock_run
 
     run = next(p.parent.parent for p in sorted(sweep.rglob("last.pt")))
@@ -288,7 +288,7 @@ def test_an_evaluation_never_writes_a_run_another_process_holds(sweep):
         assert ready.wait(30)
         before = sorted(p.name for p in (run / "evaluation").glob("*")) if (run / "evaluation").exists() else []
         with pytest.raises(RunInUse, match="in use by another process"):
-            evaluate_runs(run, episodes=2, max_steps=10, figures=False, export=False, progress=False)
+            evaluate_runs(run, EvaluationSettings(episodes=2, max_steps=10, figures=False, export=False, progress=False))
         after = sorted(p.name for p in (run / "evaluation").glob("*")) if (run / "evaluation").exists() else []
         assert after == before
     finally:
@@ -303,7 +303,7 @@ def test_table3_is_measured_in_the_paper_env_whatever_env_a_run_trained_in(tmp_p
 
     run_dir = tmp_path / "act3"
     out = run("-m", "inspection.train", "+obs=none", "env=act3", "train.total_steps=1500", "train.eval_episodes=0",
-              "train.progress=false", f"hydra.run.dir={run_dir}")
+              "progress=false", f"hydra.run.dir={run_dir}")
     assert out.returncode == 0, out.stderr[-3000:]
     found = {}
     for extra in ([], ["in_training_env=true"]):
@@ -319,4 +319,4 @@ def test_table3_is_measured_in_the_paper_env_whatever_env_a_run_trained_in(tmp_p
 @pytest.mark.parametrize("folder", ["../elsewhere", "a/b", "", "checkpoints", ".."])
 def test_an_evaluation_folder_that_is_no_plain_name_is_refused_before_any_work(tmp_path, folder):
     with pytest.raises(ValueError, match="folder must be a plain folder name"):
-        evaluate_runs(tmp_path / "no-such-run", folder=folder)
+        evaluate_runs(tmp_path / "no-such-run", EvaluationSettings(folder=folder))

@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 import inspection  # noqa: F401  (registers the env)
 from inspection import chief, dynamics
 from inspection.env import InspectionEnv, observation_entries
+from inspection.gym import InspectionGymEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 ZERO = np.zeros(3, dtype=np.float32)
@@ -126,15 +127,22 @@ def test_the_time_limit_and_the_envs_own_truncation_end_the_same_step():
     assert len(steps) == 5 and steps[-1][2] and steps[-1][3]["episode_metrics"]["length"] == 5
 
 
-def test_render_mode_none_is_accepted_and_any_other_is_refused_by_name():
+def test_render_modes_none_and_rgb_array_are_accepted_and_any_other_is_refused_by_name():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         env = gymnasium.make("inspection/Inspection-v0", obs="none", render_mode=None)
+        drawn = gymnasium.make("inspection/Inspection-v0", obs="none", render_mode="rgb_array")
     assert env.unwrapped.render_mode is None
-    assert not [w for w in caught if "render_mode" in str(w.message)]
-    with warnings.catch_warnings(), pytest.raises(ValueError, match=r"render_mode must be one of \[None\].*got 'rgb_array'"):
-        warnings.simplefilter("ignore")  # gymnasium's own warning about the mode, before the env refuses it
-        gymnasium.make("inspection/Inspection-v0", obs="none", render_mode="rgb_array")
+    assert not [w for w in caught if "render" in str(w.message)]
+    drawn.reset(seed=0, options={"position": [0.0, 500.0, 0.0], "velocity": [0.0, 0.0, 0.0], "sun_angle": [0.0]})
+    image = drawn.render()
+    assert image.shape == (128, 128, 3) and image.dtype == np.uint8
+    # the deputy 500 m along +y of 1000 m: red at the column of the centre, a quarter of the way down
+    red = np.argwhere((image[..., 0] > 200) & (image[..., 1] < 80))
+    assert abs(red[:, 1].mean() - 63.5) <= 1.5 and abs(red[:, 0].mean() - 31.75) <= 1.5
+    # (gymnasium.make itself turns "human" into rgb_array frames in a window of its own)
+    with pytest.raises(ValueError, match=r"render_mode must be one of \[None, 'rgb_array'\], got 'ansi'"):
+        InspectionGymEnv(obs="none", render_mode="ansi")
 
 
 def load_recipe():

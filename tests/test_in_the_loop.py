@@ -104,13 +104,15 @@ def test_training_and_evaluation_in_the_loop_through_the_entry_points(tmp_path):
     env = {"HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
     train = subprocess.run([sys.executable, "-m", "inspection.train", "+obs=none", "lab_noise=closed_loop",
                             "train.total_steps=3000", "train.eval_episodes=2", f"hydra.run.dir={run_dir}",
-                            "train.progress=false", "num_threads=1"], capture_output=True, text=True, timeout=300, env=env)
+                            "progress=false", "num_threads=1"], capture_output=True, text=True, timeout=300, env=env)
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-2000:]
     checkpoint = load_checkpoint(run_dir)
     assert checkpoint["choices"]["lab_noise"] == "closed_loop"
-    assert checkpoint["lab_noise"]["_target_"] == "inspection.lab.in_the_loop.LabInTheLoop"
+    assert checkpoint["composition"]["transforms"]["lab_noise"]["_target_"] == "inspection.lab.in_the_loop.LabInTheLoop"
     policy = load_policy(run_dir)
-    built = policy.make_env(2, rta=True, seed=1)
+    from inspection.evaluate import EvaluationSettings
+
+    built = EvaluationSettings().composition(policy.composition, "on").build(2, seed=1)
     kinds = [type(t) for t in built.transform]
     assert LabInTheLoop in kinds and kinds.index(LabInTheLoop) < kinds.index(SafetyFilter)
     safety = next(t for t in built.transform if isinstance(t, SafetyFilter))

@@ -2,19 +2,19 @@
 
 import math
 import re
-from pathlib import Path
 
 import pytest
 import torch
 from conftest import experiment_config
 
+from inspection import CONFIG_DIR
 from inspection import dynamics
 from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA, LabRTAParams, lab_rta_filter
 from inspection.lab.mocap import MocapParams, MotionCapture
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
+CONF = CONFIG_DIR
 F64 = torch.float64
 
 

@@ -15,6 +15,8 @@ from omegaconf import OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+from inspection.factory import Composition
+from inspection import CONFIG_DIR
 from inspection import checkpoint, networks
 from inspection.env import InspectionEnv
 from inspection.lab import __main__ as cli
@@ -23,7 +25,7 @@ from inspection.lab.noise import LabNoise
 from inspection.transforms import observation_norm
 
 ROOT = Path(__file__).resolve().parents[1]
-CONF = ROOT / "conf"
+CONF = CONFIG_DIR
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -42,7 +44,8 @@ def stand_in_policies(tmp_path_factory):
         checkpoint.save_checkpoint(directory / f"{obs}.pt", {
             "format": checkpoint.CHECKPOINT_FORMAT, "version": checkpoint.CHECKPOINT_VERSION, "obs": obs,
             "sun_angle_obs": "wrapped", "hidden": list(networks.HIDDEN), "state_dict": network.state_dict(),
-            "value": networks.value_network(obs).state_dict(), "config": {}})
+            "value": networks.value_network(obs).state_dict(), "config": {},
+            "composition": Composition(obs).to_dict()})
     return directory
 
 
@@ -215,9 +218,9 @@ def _run_in_a_terminal(args, cwd, **env) -> str:
 
 
 def test_the_lab_shows_a_progress_bar_in_a_terminal_by_default(tmp_path):
-    """(CI and pipes hide it: tests/test_runs.py checks show_progress's rules.)"""
+    """(CI and pipes get log lines instead: tests/test_runs.py checks show_bar's rules, tests/test_cli.py the lines.)"""
     args = ["+experiment=2", "duration=20", "figures=false", "compare_without_rta=false"]
-    assert "experiment 2 open: 100%" in _run_in_a_terminal(args, tmp_path)
+    assert "experiment 2 open loop: 100%" in _run_in_a_terminal(args, tmp_path)
 
 
 # --- LabNoise ------------------------------------------------------------------------------------------------
@@ -266,17 +269,22 @@ def _composed_lab_matches(duration: float) -> None:
         controller = (emulator.lqr_controller() if experiment["controller"] == "lqr"
                       else emulator.nnc_controller(checkpoint.load_policy(HAND_WRITTEN_LOOP_NNC)))
         s = emulator.summarize(emulator.run(experiment, controller, loop, duration=duration, seed=0))
-        assert (s["points_inspected"], s["delta_v"], s["min_distance_m"], s["rta_interventions"]) == expected, name
+        points, delta_v, min_distance, interventions = expected
+        assert (s["points_inspected"], s["rta_interventions"]) == (points, interventions), name
+        # the float sums to 1e-12: the LQR gain comes from scipy's Riccati solver, whose last bits move between
+        # scipy/numpy releases (10.198562030151617 against the recorded ...992 with today's wheels)
+        assert s["delta_v"] == pytest.approx(delta_v, rel=1e-12, abs=0), name
+        assert s["min_distance_m"] == pytest.approx(min_distance, rel=1e-12, abs=0), name
 
 
 def test_the_composed_lab_reproduces_the_hand_written_loop(one_thread):
-    """Open loop, 300 space s: bit for bit the numbers of the loop the composition replaced."""
+    """Open loop, 300 space s: the numbers of the loop the composition replaced (counts exact, sums to 1e-12)."""
     _composed_lab_matches(300.0)
 
 
 @pytest.mark.slow
 def test_the_composed_lab_reproduces_the_hand_written_loop_in_both_loops(one_thread):
-    """600 space s, open and closed loop (the closed loop draws its noise in the same order): bit for bit."""
+    """600 space s, open and closed loop (the closed loop draws its noise in the same order): the same numbers."""
     _composed_lab_matches(600.0)
 
 
@@ -287,7 +295,7 @@ def test_selected_yaml_entries_are_relative_to_the_yaml(tmp_path, monkeypatch):
 
     folder = tmp_path / "shipped"
     folder.mkdir()
-    shutil.copy(ROOT / "policies" / "baseline_none.pt", folder / "baseline_none.pt")
+    shutil.copy(ROOT / "inspection" / "policies" / "baseline_none.pt", folder / "baseline_none.pt")
     (folder / "selected.yaml").write_text("baseline_none:\n  path: baseline_none.pt\n")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()

@@ -7,11 +7,11 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import yaml
 from scipy.stats import trim_mean
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -28,7 +28,7 @@ def reproduce(*args, cwd):
 
 
 def policies_state():
-    return {p.name: p.read_bytes() for p in sorted((ROOT / "policies").iterdir()) if p.is_file()}
+    return {p.name: p.read_bytes() for p in sorted((ROOT / "inspection" / "policies").iterdir()) if p.is_file()}
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +91,39 @@ def test_evaluation_stands_on_the_paper_env(smoke):
     assert metrics["env_eval"]["crash_radius"] == 10.0 and metrics["env_eval"]["max_distance"] == 1000.0
     assert metrics["env_eval"]["reward"] == "paper" and metrics["env_eval"]["illumination"] is True
     assert metrics["env_eval"]["max_steps"] == 150  # the smoke scale's short episodes
+
+
+def test_runs_trained_in_the_lab_loop_are_evaluated_without_it_and_the_report_reads_what_they_were(tmp_path):
+    from inspection.report import write_report
+
+    out = reproduce("scale=smoke", "seeds=1", "observations=[none]", "stages=[train,evaluate,report]",
+                    "scale.train.total_steps=256", "scale.evaluate.episodes=2", "scale.evaluate.max_steps=20",
+                    'train_overrides=["lab_noise=closed_loop","ppo.batch_size=256","ppo.minibatch_size=128"]',
+                    "progress=false", cwd=tmp_path)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    root = tmp_path / "outputs" / "reproduce" / "smoke"
+    run = root / "train" / "obs-none_seed-0"
+    assert load_checkpoint(run)["choices"]["lab_noise"] == "closed_loop"  # trained in the lab's loop
+    metrics_file = run / "evaluation" / "metrics.json"
+    metrics = json.loads(metrics_file.read_text())
+    assert metrics["lab_noise_eval"] is None, metrics["lab_noise_eval"]  # Table 3 in the paper's env: no lab noise
+    assert metrics["env_eval"]["crash_radius"] == 10.0 and metrics["seed_eval"] == 2024
+    assert ("Every run evaluated in the paper's env (crash radius 10 m, bounds 1000 m, 20-step episodes, illumination "
+            "on, the paper's reward formula, no lab noise) from seed 2024, RTA off and on") in (root / "report.md").read_text()
+    # an evaluation stamped by a version that kept each run's lab noise is redone on a relaunch
+    stamp = json.loads((root / "stages" / "evaluate.json").read_text())
+    for key in ("env", "lab_noise"):
+        stamp["inputs"].pop(key, None)
+    (root / "stages" / "evaluate.json").write_text(json.dumps(stamp))
+    again = reproduce("scale=smoke", "seeds=1", "observations=[none]", "stages=[evaluate]", "scale.evaluate.episodes=2",
+                      "scale.evaluate.max_steps=20", "progress=false", cwd=tmp_path)
+    assert again.returncode == 0 and "evaluation is up to date" not in again.stdout + again.stderr, again.stderr[-3000:]
+    # the report states what metrics.json says, not what the reproduction meant to do
+    metrics["lab_noise_eval"] = {"_target_": "inspection.lab.in_the_loop.LabInTheLoop", "seed": None}
+    metrics_file.write_text(json.dumps(metrics))
+    report = write_report(root, bootstrap_reps=100).read_text()
+    assert "Every run evaluated in an env other than the paper's (" in report and "lab noise LabInTheLoop)" in report
+    assert "the paper's env (" not in report
 
 
 def test_table3_is_recomputed_from_the_episodes(smoke):
@@ -202,6 +235,46 @@ def test_bad_settings_are_refused_before_anything_runs(tmp_path):
         out = reproduce("scale=smoke", override, cwd=tmp_path)
         assert out.returncode != 0 and message in out.stderr, (override, out.stderr[-2000:])
     assert not (tmp_path / "outputs" / "reproduce" / "smoke" / "train").exists()
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads process states from /proc")
+def test_a_killed_reproduction_takes_its_training_jobs_with_it_and_one_relaunch_finishes(tmp_path):
+    # local2: the job trains in a joblib worker, a grandchild of the reproduction; 16 iterations of about a second
+    args = ("scale=smoke", "seeds=1", "observations=[none]", "stages=[train,evaluate,report]", "launcher=local2",
+            "scale.train.total_steps=32768", 'train_overrides=["train.checkpoint_every=1"]', "scale.evaluate.episodes=2",
+            "scale.evaluate.max_steps=20", "progress=false")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    first = subprocess.Popen([sys.executable, "-m", "inspection.reproduce", *args], cwd=tmp_path, env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    root = tmp_path / "outputs" / "reproduce" / "smoke"
+    run = root / "train" / "obs-none_seed-0"
+    deadline = time.monotonic() + 240
+    try:
+        while not (run / "checkpoints" / "last.pt").is_file():  # training, its first iteration written
+            assert first.poll() is None, f"the reproduction ended (exit {first.returncode}) before its training did"
+            assert time.monotonic() < deadline, "no checkpoint after 240 s"
+            time.sleep(0.1)
+        trainer = int((run / ".lock").read_text())
+    finally:
+        first.kill()  # SIGKILL: no handler, no finally block of its own runs
+        first.wait()
+    assert trainer != first.pid
+    deadline = time.monotonic() + 5
+    while _alive(trainer) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    outlived = _alive(trainer)
+    out = reproduce(*args, cwd=tmp_path)  # one relaunch
+    assert out.returncode == 0 and "RunInUse" not in out.stderr, out.stdout[-3000:] + out.stderr[-3000:]
+    assert (root / "report.md").is_file() and load_checkpoint(run)["finished"]
+    assert not outlived, f"the training job (pid {trainer}) outlived the reproduction killed with SIGKILL"
 
 
 def test_a_second_reproduction_into_the_same_folder_is_refused(smoke):

@@ -149,9 +149,10 @@ def test_huge_commands_toward_the_chief_short(magnitude):
 
 def env_min_distance(magnitude: float, envs: int, steps: int, rta: bool = True) -> tuple[float, int]:
     """-m p/|p| through the env at dt = 0.2 s, rta on (SafetyFilter) or off: (min |p| over all steps, crashes)."""
-    from inspection.factory import policy_env as make_env
+    from inspection.factory import make_env
 
-    env = make_env("none", envs, env={"dt": 0.2, "max_steps": steps}, rta=rta, seed=0)
+    spec = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": rta}
+    env = make_env("none", envs, env={"dt": 0.2, "max_steps": steps}, transforms=[spec], seed=0)
 
     def policy(td):
         p = td["position"]

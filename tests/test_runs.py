@@ -7,8 +7,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from inspection.progress import show_bar
 from inspection import runs
-from inspection.train import CONFIG_DIR  # noqa: F401  (registers the resolvers, as the entry points do)
+import inspection.train  # noqa: F401  (registers the resolvers, as the entry points do)
+from inspection import CONFIG_DIR
 
 SAFE = re.compile(r"[A-Za-z0-9._-]+")
 
@@ -29,7 +31,7 @@ def _dirs(config_name: str, *overrides: str) -> dict:
     from inspection import schema
 
     schema.register()
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose(config_name, overrides=list(overrides), return_hydra_config=True)
     OmegaConf.update(cfg, "hydra.job.num", 0, force_add=True)
     return {"run": cfg.hydra.run.dir, "sweep": cfg.hydra.sweep.dir, "subdir": cfg.hydra.sweep.subdir}
@@ -60,14 +62,14 @@ def test_progress_auto_shows_in_a_terminal_only_and_never_in_ci(monkeypatch):
     try:
         monkeypatch.delenv("CI", raising=False)
         monkeypatch.setattr(sys, "stderr", terminal)
-        assert runs.show_progress("auto")
+        assert show_bar("auto")
         monkeypatch.setenv("CI", "true")
-        assert not runs.show_progress("auto") and runs.show_progress(True)
+        assert not show_bar("auto") and show_bar(True)
         monkeypatch.delenv("CI")
         monkeypatch.setattr(sys, "stderr", io.StringIO())
-        assert not runs.show_progress("auto") and not runs.show_progress(False) and runs.show_progress(True)
+        assert not show_bar("auto") and not show_bar(False) and show_bar(True)
         with pytest.raises(ValueError, match="progress must be one of \\[true, false, 'auto'\\], got 'yes'"):
-            runs.show_progress("yes")
+            show_bar("yes")
     finally:
         terminal.close()
         os.close(main)

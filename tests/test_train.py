@@ -15,15 +15,16 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from inspection import CONFIG_DIR
 from inspection.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_policy, save_checkpoint
-from inspection.factory import policy_env as make_env
+from inspection.factory import make_env
 from inspection.networks import DeterministicPolicy
 from inspection.rollout import evaluate
 from inspection.train import ConfigError, update_kl_coeff, validate
 
 REPO = Path(__file__).resolve().parents[1]
-CONF = REPO / "conf"
-QUIET = ["train.progress=false", "num_threads=1"]
+CONF = CONFIG_DIR
+QUIET = ["progress=false", "num_threads=1"]
 
 
 def run_train(*args: str, timeout: float = 300, check: bool = True, cwd: Path = REPO) -> subprocess.CompletedProcess:
@@ -116,7 +117,7 @@ def test_hparams_row_holds_the_preset_a_short_trial_id_and_both_evaluations(trai
     from tensorboard.plugins.custom_scalar import layout_pb2
     from tensorboard.plugins.hparams import plugin_data_pb2
 
-    from inspection.train import HPARAMS_METRICS
+    from inspection.tensorboard import HPARAMS_METRICS
 
     run_dir, _, _ = trained_run
     events = scalars(run_dir)
@@ -148,7 +149,7 @@ def test_load_policy_gives_the_deterministic_mean(trained_run):
     assert isinstance(policy, DeterministicPolicy)
     assert (policy.obs, policy.sun_angle_obs, policy.observation_size) == ("all", "wrapped", 11)
     assert policy.metadata["collected_steps"] == 30000 and policy.config["seed"] == 3
-    assert policy.env_kwargs["crash_radius"] == 10.0 and policy.rta is None
+    assert policy.composition.env["crash_radius"] == 10.0 and not policy.composition.enabled("rta")
     observation = torch.randn(7, 11)
     action = policy(observation)
     assert action.shape == (7, 3) and action.dtype == torch.float32 and not action.requires_grad
@@ -156,7 +157,7 @@ def test_load_policy_gives_the_deterministic_mean(trained_run):
     raw = policy.network(observation)[:, :3].clamp(-1, 1)
     torch.testing.assert_close(action, raw)
     assert load_policy(run_dir / "checkpoints" / CHECKPOINT_NAME).metadata["iteration"] == 20
-    env = policy.make_env(3, seed=0, max_steps=20)
+    env = policy.composition.replace({"max_steps": 20}).build(3, seed=0)
     metrics = evaluate(policy, env)
     assert metrics["length"].max() <= 20 and set(metrics) >= {"reward", "num_inspected", "delta_v", "success"}
 
@@ -450,7 +451,7 @@ def test_the_schema_types_the_config_before_anything_runs(tmp_path):
     [
         ("ppo.num_envs=7", "must be a multiple of ppo.num_envs (7)"),
         ("ppo.lr=0", "ppo.lr must be a positive number, got 0"),
-        ("train.progress=sometimes", "train.progress must be one of [true, false, 'auto'], got 'sometimes'"),
+        ("progress=sometimes", "progress must be one of [true, false, 'auto'], got 'sometimes'"),
         ("ppo.value_clip_style=foo", "value_clip_style must be one of ['rllib', 'ppo2'], got 'foo'"),
         ("train.total_steps=0", "train.total_steps must be an integer >= 1, got 0"),
         ("device=tpu", "device must be auto, cpu, cuda or cuda:N"),
@@ -496,9 +497,10 @@ def test_training_with_the_filter_in_the_loop(tmp_path):
                        f"hydra.run.dir={run_dir}", *QUIET)
     assert "rta=on" in result.stdout and "done: 1500 steps" in result.stdout
     policy = load_policy(run_dir)
-    assert policy.rta is not None and policy.rta["solver"] == "exact"
-    assert "rta_intervened" in policy.make_env(2, seed=0).reset().keys()
-    assert "rta_intervened" not in policy.make_env(2, rta=False, seed=0).reset().keys()
+    assert policy.composition.enabled("rta") and policy.composition.transforms["rta"]["solver"] == "exact"
+    assert "rta_intervened" in policy.composition.build(2, seed=0).reset().keys()
+    off = policy.composition.replace(rta=None)
+    assert "rta_intervened" not in off.build(2, seed=0).reset().keys()
 
 
 def test_make_env_with_and_without_the_filter():
@@ -506,10 +508,11 @@ def test_make_env_with_and_without_the_filter():
     td = env.reset()
     assert td["observation"].shape == (4, 6) and td["observation"].dtype == torch.float32
     assert "is_init" in td.keys()
-    filtered = make_env("none", 2, rta={"enabled": True}, seed=0)
+    spec = {"_target_": "inspection.rta.transform.SafetyFilter"}
+    filtered = make_env("none", 2, transforms=[spec], seed=0)
     td = filtered.rand_step(filtered.reset())
     assert "rta_intervened" in td["next"].keys()
-    assert make_env("none", 2, rta={"enabled": False}).transform[-1] is not None
+    assert len(make_env("none", 2, transforms=[{**spec, "enabled": False}]).transform) == len(env.transform)
 
 
 # ---------------------------------------------------------- resume=auto

@@ -4,6 +4,7 @@ defaults:
   - env: paper        # every run is evaluated in this env (crash 10 m, bounds 1000 m): Table 3 on one footing
   - rta: "on"         # the filter of the RTA-on evaluation: rta.discrete_dt=10.0 ... (rta=off: only RTA off)
   - lab_noise: "off"  # on: on the state the lab would measure; closed_loop: in that loop (off: none; each run's own with in_training_env=true)
+  - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 
 run: ???             # required: a folder holding checkpoints/last.pt, or a folder above several
@@ -16,7 +17,8 @@ max_steps: null      # shorter episodes (null: the env's own, 1223)
 record: 1            # episodes recorded for the figures
 figures: true
 export: true         # policy.pt2 (torch.export) and policy.onnx (dynamo exporter), the normalization folded in
-progress: auto       # tqdm bar: auto (in a terminal, not when CI is set) | true | false
+progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
+progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
 ship: null           # a folder (e.g. policies) to write the selected NNCs into, slim, for the lab
 ship_overwrite: false  # replace shipped files that git tracks there (policies/ holds the lab's defaults)
 folder: evaluation   # results into <run>/<folder>/ and <run root>/<folder>/ (e.g. evaluation-closed_loop beside the standard one)
@@ -29,7 +31,7 @@ hydra:
       override_dirname:
         kv_sep: "-"
         item_sep: "_"
-        exclude_keys: [run, progress, num_threads, ship, ship_overwrite]
+        exclude_keys: [run, progress, progress_every, num_threads, ship, ship_overwrite]
   run:
     dir: outputs/evaluate/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}
   sweep:

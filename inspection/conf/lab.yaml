@@ -4,6 +4,7 @@
 defaults:
   - lab: default
   - rta: "on"         # the filter of the experiments that run one (experiment.rta): rta.discrete_dt=0.2 ...; off: none
+  - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 
 loop: open            # open | closed | paper (the paper's loops of the experiment, one subfolder each)
@@ -11,7 +12,8 @@ duration: 3000.0      # space s of each run (15000 ticks at S_t = 10); the paper
 seed: 0               # motion-capture noise and gusts
 save_every: 500       # ticks between atomic rewrites of recording.npz
 figures: true
-progress: auto        # tqdm bar per run: auto (in a terminal, not when CI is set) | true | false
+progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
+progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
 num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
 compare_without_rta: null   # also run the same controller with the RTA off (null: only for experiment 2)
 # The closed loop's state (docs/lab.md "State estimation"): estimator.enabled=true feeds the controller and the
@@ -28,7 +30,7 @@ estimator:
 robust: false
 
 # The four selected NNCs (docs/training.md): a training run folder or a checkpoint file each, relative to the
-# working directory or else to the repository root.
+# working directory or else to the package (policies/...: the NNCs shipped inside inspection/policies).
 policies:
   baseline_none: policies/baseline_none.pt
   best_none: policies/best_none.pt
@@ -45,7 +47,7 @@ hydra:
       override_dirname:
         kv_sep: "-"
         item_sep: "_"
-        exclude_keys: [progress, num_threads]
+        exclude_keys: [progress, progress_every, num_threads]
   run:
     dir: outputs/lab/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}
   sweep:

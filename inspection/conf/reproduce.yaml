@@ -8,6 +8,7 @@
 # one resumes from its checkpoint, a stage whose inputs have not changed is not redone.
 defaults:
   - scale: fast       # smoke | fast | paper
+  - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 
 root: outputs/reproduce/${scale.name}   # everything of the reproduction goes here (a relaunch goes on in it)
@@ -18,7 +19,8 @@ launcher: ${scale.launcher}             # the Hydra launcher of the training and
 launcher_overrides: []                  # given to both sweeps, e.g. ["hydra.launcher.partition=cpu"]
 train_overrides: []                     # more overrides for every training job, e.g. ["device=cuda"]
 install_policies: false                 # also ship the four NNCs into policies/ (the lab's defaults), replacing them
-progress: auto                          # progress bars: auto (in a terminal, not when CI is set) | true | false
+progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
+progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
 
 hydra:
   job:

@@ -7,15 +7,21 @@ defaults:
   - lab_noise: "off"  # off | on (train on the state the lab's closed loop would measure) | closed_loop (in that loop)
   - ppo: paper        # paper (Table 2) | fast
   - override hydra/launcher: basic   # basic | joblib | submitit_slurm | slurm (conf/hydra/launcher/slurm.yaml)
+  - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 
-# The env's transforms, in the order they act (inspection/factory.py): each a _target_ node of its group,
-# left out when its enabled is false. The observation normalization always comes last.
-transforms: ["${lab_noise}", "${rta}"]
+# The env's transforms by slot, in the order they act (inspection/factory.py): each a _target_ node, left out
+# when its enabled is false; the observation normalization always comes last. Stored in every checkpoint and
+# replayed by evaluate. Add one: '+transforms.mine={_target_: my.module.MyTransform, option: 1}'
+transforms:
+  lab_noise: ${lab_noise}
+  rta: ${rta}
 
 seed: 0               # integer >= 0: network init, env starts, action noise
 device: auto          # auto (cuda when available, else cpu) | cpu | cuda | cuda:N
 num_threads: 1        # torch CPU threads (one per job when sweeping on few cores)
+progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
+progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
 
 train:
   total_steps: ${ppo.total_steps}   # env steps; rounded up to whole batches
@@ -26,7 +32,6 @@ train:
   resume: null                      # a run folder to continue from its last checkpoint; auto: this job's own
                                     # folder when it holds one (fixed sweep folders: finished jobs are skipped)
   stop_after_iterations: null       # stop (as if killed) after this many iterations in this process
-  progress: auto                    # tqdm bar: auto (in a terminal, not when CI is set) | true | false
 
 # Folder names paste into run= and train.resume= unquoted: <time>-<id>_<overrides> (inspection/runs.py)
 hydra:
@@ -43,5 +48,5 @@ hydra:
         item_sep: "_"
         # folder names (and so TensorBoard's run names) keep what tells runs apart: obs, seed, presets, env, rta...;
         # the budget and bookkeeping overrides stay in .hydra/overrides.yaml
-        exclude_keys: [train.resume, train.progress, num_threads, device, train.total_steps, train.eval_episodes,
+        exclude_keys: [train.resume, progress, progress_every, num_threads, device, train.total_steps, train.eval_episodes,
                        train.eval_seed, train.checkpoint_every, train.keep_checkpoints, train.stop_after_iterations]

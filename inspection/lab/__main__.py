@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import re
 import sys
@@ -25,33 +26,40 @@ import yaml
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from inspection import runs
+from inspection import POLICIES_DIR, runs
 from inspection.env import OBSERVATIONS
-from inspection.factory import transform_options as filter_options
+from inspection.factory import transform_enabled
 from inspection.lab import emulator, figures
 from inspection.lab.estimator import EstimatorParams
+from inspection.progress import Progress, check_every, show_bar
 
-REPO = Path(__file__).resolve().parents[2]
+log = logging.getLogger(__name__)
+
 POLICY_NAMES = ("baseline_none", "best_none", "baseline_all", "best_all")
 
 
 def _resolve(path: str | Path) -> Path:
-    """A relative path from the working directory, else from the repository root (shipped policies)."""
+    """A relative path from the working directory, else from the package (``policies/...``: the shipped NNCs)."""
     path = Path(path).expanduser()
     if path.is_absolute() or path.exists():
         return path
-    return REPO / path if (REPO / path).exists() else path
+    shipped = POLICIES_DIR.parent / path
+    return shipped if shipped.exists() else path
 
 
 def _selected_entry(selected: Path, name: str) -> str | None:
+    if selected.is_dir():
+        raise FileNotFoundError(f"selected={str(selected)!r} is a folder, not a selected.yaml: give the file "
+                                "inspection.evaluate writes (<sweep>/evaluation/selected.yaml)")
     if not selected.is_file():
         raise FileNotFoundError(f"selected = {str(selected)!r} does not exist (inspection.evaluate writes it)")
     table = yaml.safe_load(selected.read_text()) or {}
-    table = table.get("selected", table) if isinstance(table, dict) else {}
-    entry = table.get(name)
-    if isinstance(entry, dict):
-        entry = next((entry[k] for k in ("path", "checkpoint", "run_dir", "run") if k in entry), None)
-    return None if entry is None else str(entry)
+    entry = table.get(name) if isinstance(table, dict) else None
+    if not isinstance(entry, dict):
+        return None
+    # a shipped folder names its slim checkpoint (path); inspection.evaluate's selection names the run folder
+    location = entry.get("path", entry.get("run"))
+    return None if location is None else str(location)
 
 
 def policy_location(cfg: DictConfig) -> tuple[str, Path]:
@@ -84,13 +92,28 @@ def make_controller(cfg: DictConfig):
     try:
         policy = load_policy(path, obs=cfg.experiment.obs)
     except FileNotFoundError as error:
+        if cfg.policy_path:  # the user's path, not the experiment's default name it replaces
+            raise FileNotFoundError(
+                f"experiment {cfg.experiment.id} needs an NNC with obs={cfg.experiment.obs!r}, and "
+                f"policy_path={cfg.policy_path!r} gives none: {error}. Give policy_path a training run folder or a "
+                f"checkpoint file (python -m inspection.train +obs={cfg.experiment.obs} makes one)."
+            ) from None
         raise FileNotFoundError(
             f"experiment {cfg.experiment.id} needs the NNC {name!r} (obs={cfg.experiment.obs!r}) at "
-            f"{str(path)!r}, which is missing ({error}). Train one (python -m inspection.train "
+            f"{str(path)!r}: {error}. Train one (python -m inspection.train "
             f"+obs={cfg.experiment.obs}), select it (python -m inspection.evaluate, then selected=<its "
             f"selected.yaml>), or pass policy_path=<run folder or checkpoint>."
         ) from None
     return emulator.nnc_controller(policy), policy.sun_angle_obs
+
+
+def filter_options(cfg: DictConfig) -> dict | None:
+    """The rta group's ``SafetyFilter`` options (None when it is off), less the keys of the state it reads:
+    the lab feeds the filter the state of its loop itself."""
+    spec = OmegaConf.to_container(cfg.rta, resolve=True)
+    if not transform_enabled(spec):
+        return None
+    return {k: v for k, v in spec.items() if k not in ("_target_", "enabled", "position_key", "velocity_key", "action_key")}
 
 
 def check_experiment(cfg: DictConfig) -> None:
@@ -123,19 +146,14 @@ def estimator_params(cfg: DictConfig) -> EstimatorParams | None:
 def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, loop: str, directory: Path,
             lab: emulator.LabSetup, policy_path: str | None = None) -> dict:
     directory.mkdir(parents=True, exist_ok=True)
-    progress = None
-    if runs.show_progress(cfg.progress):
-        from tqdm import tqdm
+    shown = Progress(1, f"experiment {experiment['id']} {loop} loop", unit="tick", setting=cfg.progress,
+                     every=cfg.progress_every, logger=log)
 
-        bar = tqdm(total=1, desc=f"experiment {experiment['id']} {loop}", unit="tick", mininterval=1.0)
+    def progress(done: int, total: int) -> None:
+        shown.set_total(total)
+        shown.update(done - shown.done)
 
-        def progress(done, total):
-            bar.total = total
-            bar.update(done - bar.n)
-
-    options = filter_options(OmegaConf.to_container(cfg.rta, resolve=True)) or {}
-    # the lab feeds the filter the state of its loop itself: the transform's key options do not apply
-    options = {k: v for k, v in options.items() if k not in ("position_key", "velocity_key", "action_key")}
+    options = filter_options(cfg) or {}
     estimator = estimator_params(cfg)
     if cfg.robust and experiment["rta"]:
         options["robust_std_key"] = "estimate_std"
@@ -145,8 +163,7 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
         rec = emulator.run(experiment, controller, loop, recording=directory / "recording.npz",
                            progress=progress, **common)
     finally:
-        if progress is not None:
-            bar.close()
+        shown.close()
     summary = emulator.summarize(rec)
     summary["rta_options"] = options if experiment["rta"] else None  # the filter this run flew with
     summary["estimator"] = None if estimator is None else dataclasses.asdict(estimator)
@@ -163,20 +180,23 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
     if cfg.figures:
         paths = figures.all_figures(rec, directory, without_rta=comparison)
         summary["figures"] = [p.name for p in paths]
-    (directory / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    runs.atomic_text(directory / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
 runs.register_resolvers()  # before @hydra.main composes conf/lab.yaml
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="lab")
+@hydra.main(version_base="1.3", config_path="../conf", config_name="lab")
+@runs.one_line_errors
 def main(cfg: DictConfig) -> dict:
     torch.set_num_threads(int(cfg.num_threads))  # one tick is tiny: threads only add contention
     out = Path(HydraConfig.get().runtime.output_dir)
     with runs.discarded_on_failure():  # a bad config leaves no folder behind; a stopped run keeps its recording
         check_experiment(cfg)
         estimator_params(cfg)
+        show_bar(cfg.progress)  # bad settings fail here, before any work
+        check_every(cfg.progress_every)
         loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
         for loop in loops:
             if loop not in emulator.LOOPS:
@@ -184,12 +204,13 @@ def main(cfg: DictConfig) -> dict:
         experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
         # the rta group holds the filter's options (the same as in train and evaluate); rta=off turns it off in
         # every experiment, experiment.rta says whether the experiment runs it at all
-        options = filter_options(OmegaConf.to_container(cfg.rta, resolve=True))
-        experiment["rta"] = bool(experiment["rta"]) and options is not None
+        experiment["rta"] = bool(experiment["rta"]) and filter_options(cfg) is not None
         lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
         controller, sun_angle_obs = make_controller(cfg)
         policy_path = str(policy_location(cfg)[1].resolve()) if cfg.experiment.controller == "nnc" else None
         with runs.lock_run(out):
+            log.info("experiment %s (%s loop%s, %g space s) into %s", experiment["id"], cfg.loop,
+                     "s" if len(loops) > 1 else "", float(cfg.duration), runs.shown(out))
             summaries = {}
             for loop in loops:
                 directory = out / loop if cfg.loop == "paper" else out
@@ -197,9 +218,10 @@ def main(cfg: DictConfig) -> dict:
                 brief = {k: summaries[loop][k] for k in ("points_inspected", "delta_v", "min_distance_m",
                                                          "rta_interventions", "lab_rta_interventions",
                                                          "tracking_error_lab_cm")}
-                print(f"experiment {experiment['id']} {loop} loop: " + json.dumps(brief, default=float))
+                log.info(f"experiment {experiment['id']} {loop} loop: " + json.dumps(brief, default=float))
             if cfg.loop == "paper":
-                (out / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
+                runs.atomic_text(out / "summary.json", json.dumps(summaries, indent=2) + "\n")
+    print(f"wrote {runs.shown(out)} (summary.json, recording.npz{', figures' if cfg.figures else ''})")
     return summaries
 
 
@@ -217,4 +239,4 @@ def quote_experiment_names(argv: list[str]) -> list[str]:
 
 if __name__ == "__main__":
     sys.argv = quote_experiment_names(sys.argv)
-    main()
+    runs.cli(main)

@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,19 +32,17 @@ import torch
 from tensordict import TensorDict
 
 from inspection import dynamics
-from inspection.factory import SAFETY_FILTER_TARGET, make_env
+from inspection.factory import make_env
 from inspection.runs import atomic_write
-from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
-from inspection.lab.lab_rta import LabRTAParams
 from inspection.lab.estimator import EstimatorParams, StateEstimator
 from inspection.lab.loop import LabLoop
-from inspection.lab.mocap import MocapParams
+from inspection.lab.setup import LabSetup
+from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.rta.transform import SafetyFilter
 from inspection.rollout import paper_reward
 
 LOOPS = ("open", "closed")
-FEEDBACK = ("onboard", "measured")
 CONTROLLERS = ("nnc", "lqr")
 F64 = torch.float64
 
@@ -91,34 +88,6 @@ def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller
     return control
 
 
-@dataclass
-class LabSetup:
-    """Everything a run needs besides the experiment: lab constants (``conf/lab/default.yaml``)."""
-
-    origin: tuple[float, float, float] = (0.0, 0.0, 1.5)
-    rate_hz: float = 50.0
-    feedback: str = "onboard"
-    lab_rta: LabRTAParams = field(default_factory=LabRTAParams)
-    quadrotor: quadrotor.QuadrotorParams = field(default_factory=quadrotor.QuadrotorParams)
-    mocap: MocapParams = field(default_factory=MocapParams)
-
-    @classmethod
-    def from_config(cls, cfg: Mapping) -> LabSetup:
-        """From the ``lab`` config group (a mapping of plain values)."""
-        feedback = cfg.get("feedback", "onboard")
-        if feedback not in FEEDBACK:
-            raise ValueError(f"lab.feedback must be one of {list(FEEDBACK)}, got {feedback!r}")
-        tup = lambda d: {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in dict(d).items()}  # noqa: E731
-        return cls(
-            origin=tuple(cfg.get("origin", (0.0, 0.0, 1.5))),
-            rate_hz=float(cfg.get("rate_hz", 50.0)),
-            feedback=feedback,
-            lab_rta=LabRTAParams(**tup(cfg.get("lab_rta", {}))),
-            quadrotor=quadrotor.QuadrotorParams(**dict(cfg.get("quadrotor", {}))),
-            mocap=MocapParams(**dict(cfg.get("mocap", {}))),
-        )
-
-
 def _save(path: Path, arrays: dict[str, np.ndarray], ticks: int, meta: dict) -> None:
     atomic_write(path, lambda file: np.savez(file, ticks=np.int64(ticks), **{k: v[:ticks] for k, v in arrays.items()},
                                              **{f"meta_{k}": np.asarray(v) for k, v in meta.items()}))
@@ -155,8 +124,8 @@ def _lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, see
                          "filter reads the controller's estimate, which has no honest σ; use filter_reads=estimate")
     if experiment["rta"]:
         prefix = measured if closed else ""
-        transforms.append({"_target_": SAFETY_FILTER_TARGET, "position_key": f"{prefix}position",
-                           "velocity_key": f"{prefix}velocity", **dict(rta_options or {})})
+        transforms.append(SafetyFilter(position_key=f"{prefix}position", velocity_key=f"{prefix}velocity",
+                                       **dict(rta_options or {})))
     env = make_env(experiment["obs"], num_envs, env={"illumination": bool(experiment["illumination"]),
                                                      "dt": scale.space_dt, "max_steps": ticks + 1},
                    transforms=transforms, sun_angle_obs=sun_angle_obs, seed=int(seed))
@@ -313,7 +282,7 @@ def total_variation(signal: np.ndarray) -> float:
     return float(np.abs(np.diff(signal, axis=0)).sum()) if len(signal) > 1 else 0.0
 
 
-def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = 10.0) -> dict:
+def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = COLLISION_RADIUS) -> dict:
     """The run's numbers (``summary.json``) from a recording."""
     n = int(rec["ticks"])
     if n == 0:

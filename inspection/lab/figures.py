@@ -18,6 +18,8 @@ from matplotlib.patches import Circle, Rectangle
 import numpy as np  # noqa: E402
 
 from inspection import plots  # noqa: E402
+from inspection.chief import CHIEF_RADIUS  # noqa: E402
+from inspection.rta.cbf import COLLISION_RADIUS  # noqa: E402
 
 SIM_STYLE = {"color": "tab:blue", "label": "simulated deputy", "lw": 1.2}
 SENSED_STYLE = {"color": "tab:orange", "label": "sensed quadrotor", "lw": 0.8, "alpha": 0.85}
@@ -31,7 +33,7 @@ def _save(fig, directory: Path, name: str) -> list[Path]:
     return plots.save(fig, directory / name)
 
 
-def _chief(ax, radius: float = 10.0, three_d: bool = False):
+def _chief(ax, radius: float = CHIEF_RADIUS, three_d: bool = False):
     if three_d:
         u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
         ax.plot_wireframe(radius * np.cos(u) * np.sin(v), radius * np.sin(u) * np.sin(v), radius * np.cos(v),
@@ -91,7 +93,7 @@ def inspection(rec: Mapping, directory: Path) -> list[Path]:
     return _save(fig, directory, "inspection")
 
 
-def distance(rec: Mapping, directory: Path, collision_radius: float = 10.0,
+def distance(rec: Mapping, directory: Path, collision_radius: float = COLLISION_RADIUS,
              without_rta: Mapping | None = None) -> list[Path]:
     t = rec["time_space"]
     d_sim = np.linalg.norm(rec["simulated_state"][:, :3], axis=-1)

@@ -44,13 +44,12 @@ from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA
 from inspection.lab.loop import substitute_state
 from inspection.lab.mocap import MotionCapture
+from inspection.lab.setup import LabSetup
 
 F64 = torch.float64
 
 
-def _lab_setup(lab: Mapping | None):
-    from inspection.lab.emulator import LabSetup  # the emulator builds envs through the factory: import late
-
+def _lab_setup(lab: Mapping | None) -> LabSetup:
     return LabSetup.from_config(dict(lab or {}))
 
 

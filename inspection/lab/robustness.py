@@ -30,12 +30,11 @@ import torch
 import yaml
 from matplotlib.figure import Figure
 
-from inspection import plots
+from inspection import CONFIG_DIR, POLICIES_DIR, plots
 from inspection.runs import atomic_text
 from inspection.lab import emulator
 from inspection.lab.estimator import EstimatorParams
 
-REPO = Path(__file__).resolve().parents[2]
 # setting: (loop, estimator, filter options)
 SETTINGS = {
     "open": ("open", False, {}),
@@ -51,7 +50,7 @@ NNC_SETTINGS = ("open", "closed (the paper's)", "closed + estimator", "closed + 
 
 
 def experiment(number: int) -> dict:
-    return yaml.safe_load((REPO / "conf" / "experiment" / f"{number}.yaml").read_text())
+    return yaml.safe_load((CONFIG_DIR / "experiment" / f"{number}.yaml").read_text())
 
 
 def controller_of(config: dict, policy_path: str | Path | None = None):
@@ -61,7 +60,7 @@ def controller_of(config: dict, policy_path: str | Path | None = None):
         return emulator.lqr_controller(), "wrapped"
     from inspection.checkpoint import load_policy
 
-    policy = load_policy(policy_path or REPO / "policies" / f"{config['policy']}.pt", obs=config["obs"])
+    policy = load_policy(policy_path or POLICIES_DIR / f"{config['policy']}.pt", obs=config["obs"])
     return emulator.nnc_controller(policy), policy.sun_angle_obs
 
 

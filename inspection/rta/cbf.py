@@ -149,12 +149,6 @@ class CBF:
         h, grad = self.value_and_gradient(state)
         return h + self.bias, grad
 
-    def strengthening(self, h: torch.Tensor) -> torch.Tensor:
-        """The alpha term of the row, [N], at h [N]."""
-        s = h + self.bias
-        alpha = self.alpha_linear * s + self.alpha_cubic * s**3
-        return torch.where(s >= 0, alpha, self.negative_gain * alpha + self.negative_offset)
-
 
 @dataclass(frozen=True)
 class ChiefCollision(CBF):
@@ -278,12 +272,6 @@ def barrier_values(state: torch.Tensor, params: CBFParams = CBFParams()) -> torc
     return barrier_values_and_gradients(state, params)[0]
 
 
-def strengthening(h: torch.Tensor, params: CBFParams = CBFParams()) -> torch.Tensor:
-    """The alpha term of each of the paper's six rows, [N, 6]: alpha(s) with s = h + bias, or 10 alpha(s) - 0.01
-    where s < 0."""
-    return torch.stack([c.strengthening(h[:, i]) for i, c in enumerate(paper_cbfs(params))], -1)
-
-
 def constraint_rows(
     state: torch.Tensor,
     A: torch.Tensor,
@@ -311,7 +299,8 @@ def _alpha_table(cbfs: tuple[CBF, ...]) -> torch.Tensor:
 
 
 def _alpha_terms(h: torch.Tensor, cbfs: tuple[CBF, ...]) -> torch.Tensor:
-    """The alpha term of every row at once, [N, K] (``CBF.strengthening`` of each, vectorized)."""
+    """The alpha term of every row at once, [N, K]: with s = h + bias, alpha(s) = alpha_linear s + alpha_cubic s³
+    where s >= 0, negative_gain alpha(s) + negative_offset where s < 0."""
     lin, cub, bias, gain, offset = _alpha_table(cbfs).to(h.device)
     s = h + bias
     alpha = lin * s + cub * s**3

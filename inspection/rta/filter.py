@@ -374,32 +374,3 @@ class InspectionRTA(nn.Module):
             {"action": action, "intervened": intervened, "infeasible": infeasible, "h": h},
             batch_size=[state.shape[0]],
         )
-
-    @torch.no_grad()
-    def filtered_step(
-        self, state: torch.Tensor, u_des: torch.Tensor, dt: float, substeps: int = 1
-    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Propagate ``state`` [N, 6] over ``dt`` s holding the desired thrust ``u_des`` [N, 3] and re-running
-        the filter every dt/substeps s (exact ZOH between calls). The sub-stepping fix for long holds, for a
-        simulator that can apply a thrust that changes inside a step.
-
-        Returns the next state [N, 6] and, over the substeps, ``thrust`` [N, 3] (mean applied thrust, N),
-        ``delta_v`` [N] (m/s), ``intervened`` [N] (any), ``infeasible`` [N] (any).
-        """
-        if not (isinstance(substeps, int) and substeps >= 1):
-            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
-        h = dt / substeps
-        Phi, Gamma = zoh_matrices(h, self.mean_motion, self.mass, state.dtype, state.device)
-        thrust = torch.zeros_like(u_des)
-        dv = state.new_zeros(state.shape[0])
-        intervened = torch.zeros(state.shape[0], dtype=torch.bool, device=state.device)
-        infeasible = torch.zeros_like(intervened)
-        for _ in range(substeps):
-            out = self(state, u_des)
-            u = out["action"]
-            state = state @ Phi.T + u @ Gamma.T
-            thrust += u / substeps
-            dv += u.abs().sum(-1) / self.mass * h
-            intervened |= out["intervened"]
-            infeasible |= out["infeasible"]
-        return state, {"thrust": thrust, "delta_v": dv, "intervened": intervened, "infeasible": infeasible}

@@ -1,0 +1,121 @@
+"""How a long job speaks: a progress bar in a terminal, plain log lines everywhere else.
+
+On a cluster, under ``nohup``, in CI or behind ``| cat`` there is no terminal and a bar shows nothing useful, so
+:class:`Progress` writes one line through :mod:`logging` every ``every`` seconds instead (and once at the end)::
+
+    train obs=all seed=0: 49152/200704 steps (24 %), 1.8e+03 steps/s, ETA 1 min 24 s; reward 5.75, n_p 61.5
+
+The lines go to every handler of the logger: the console and, in a Hydra job, the job's log file. The
+setting is ``progress`` in every entry point's config (``auto``: a bar in a terminal unless ``CI`` is set, lines
+otherwise; ``true``: a bar; ``false``: lines only) and ``progress_every`` (seconds between lines, default 30).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+
+PROGRESS_SETTINGS = (True, False, "auto")
+
+
+def show_bar(setting) -> bool:
+    """Whether a ``progress`` setting shows a bar: ``true``/``false``, or ``auto``: in a terminal, not when ``CI``
+    is set or stderr is not a terminal (logs, pipes, batch jobs)."""
+    if isinstance(setting, bool):
+        return setting
+    if setting != "auto":
+        raise ValueError(f"progress must be one of [true, false, 'auto'], got {setting!r}")
+    if os.environ.get("CI", "").lower() not in ("", "0", "false"):
+        return False
+    return sys.stderr is not None and sys.stderr.isatty()
+
+
+def check_every(every) -> float:
+    """``progress_every`` as seconds (> 0, finite)."""
+    if isinstance(every, bool) or not isinstance(every, (int, float)) or not (0 < every < math.inf):
+        raise ValueError(f"progress_every must be a number of seconds > 0, got {every!r}")
+    return float(every)
+
+
+def duration(seconds: float) -> str:
+    """``3725`` -> ``1 h 2 min``, ``84.2`` -> ``1 min 24 s``, ``7`` -> ``7 s``."""
+    seconds = max(0, int(round(seconds)))
+    hours, rest = divmod(seconds, 3600)
+    minutes, secs = divmod(rest, 60)
+    if hours:
+        return f"{hours} h {minutes} min"
+    return f"{minutes} min {secs} s" if minutes else f"{secs} s"
+
+
+class Progress:
+    """Progress of ``total`` units of work (steps, ticks, runs), shown as :mod:`inspection.progress` says.
+
+    ``update(n, **metrics)`` adds ``n`` done units and replaces the latest metrics shown; ``close()`` writes the
+    last line. ``clock`` is for tests.
+    """
+
+    def __init__(self, total: int, description: str, *, unit: str = "step", setting=True, every: float = 30.0,
+                 initial: int = 0, logger: logging.Logger | None = None, clock: Callable[[], float] = time.monotonic):
+        self.total, self.description, self.unit = int(total), description, unit
+        self.done, self.started_at = int(initial), int(initial)
+        self.every, self.logger, self.clock = check_every(every), logger or logging.getLogger("inspection"), clock
+        self.metrics: dict[str, object] = {}
+        self.start = self.last = clock()
+        self.logged = None  # the count the last line showed
+        self.bar = None
+        if show_bar(setting):
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, initial=self.done, unit=unit, unit_scale=True, dynamic_ncols=True,
+                            desc=description)
+
+    def set_total(self, total: int) -> None:
+        self.total = int(total)
+        if self.bar is not None:
+            self.bar.total = self.total
+
+    def update(self, n: int = 1, **metrics) -> None:
+        self.done += int(n)
+        self.metrics.update(metrics)
+        if self.bar is not None:
+            self.bar.update(int(n))
+            if metrics:
+                self.bar.set_postfix({k: _short(v) for k, v in self.metrics.items()}, refresh=False)
+            return
+        now = self.clock()
+        if now - self.last >= self.every:
+            self.last, self.logged = now, self.done
+            self.logger.info(self.line(now))
+
+    def line(self, now: float | None = None) -> str:
+        """The plain line: done/total, percent, rate, ETA and the latest metrics."""
+        now = self.clock() if now is None else now
+        elapsed = max(now - self.start, 1e-9)
+        rate = (self.done - self.started_at) / elapsed
+        text = f"{self.description}: {self.done}/{self.total} {self.unit}s"
+        if self.total > 0:
+            text += f" ({100 * self.done / self.total:.0f} %)"
+        text += f", {rate:.3g} {self.unit}s/s"
+        left = self.total - self.done
+        if left > 0 and rate > 0:
+            text += f", ETA {duration(left / rate)}"
+        elif left <= 0:
+            text += f", took {duration(elapsed)}"
+        if self.metrics:
+            text += "; " + ", ".join(f"{k} {_short(v)}" for k, v in self.metrics.items())
+        return text
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        elif self.logged != self.done:
+            self.logged = self.done
+            self.logger.info(self.line())
+
+
+def _short(value) -> str:
+    return f"{value:.3g}" if isinstance(value, float) else str(value)

@@ -1,0 +1,135 @@
+"""What inspection writes for TensorBoard, in one place: the tags, the HParams row of a run and the dashboard
+layout. Used by :mod:`inspection.train` (training curves, hparams, the end-of-training evaluation) and
+:mod:`inspection.evaluate` (the Table 3 evaluation), read back by :mod:`inspection.report`.
+
+Tags: ``episode/<metric>`` (training episodes per env step), ``train_eval/{episode,mean}/<metric>`` (the
+end-of-training evaluation), ``evaluation/rta_<off|on>/{episode,mean}/<metric>`` (inspection.evaluate), the
+histograms of :func:`distribution_tag`; the custom-scalars layout is :func:`dashboard_layout`.
+"""
+
+from __future__ import annotations
+
+import torch
+from omegaconf import DictConfig
+from tensorboard.plugins.hparams import plugin_data_pb2
+from torch.utils.tensorboard import SummaryWriter
+from torch.utils.tensorboard.summary import hparams
+
+EVAL_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "out_of_bounds", "length")
+# The tag prefixes of the two deterministic evaluations, never mixed: train's own at the end of training
+# (train.eval_seed) and inspection.evaluate's (its seed, 2024 by default), one per RTA mode.
+TRAIN_EVAL_PREFIX = "train_eval"
+EVALUATION_PREFIX = "evaluation/rta_{rta}"
+# The HParams metric columns, the same in every run (TensorBoard shows the columns of one run's experiment).
+HPARAMS_METRIC_KEYS = ("reward", "num_inspected", "delta_v", "success")
+HPARAMS_METRICS = (
+    tuple(f"{EVALUATION_PREFIX.format(rta=rta)}/mean/{key}" for rta in ("off", "on") for key in HPARAMS_METRIC_KEYS)
+    + tuple(f"{TRAIN_EVAL_PREFIX}/mean/{key}" for key in HPARAMS_METRIC_KEYS)
+    + ("episode/reward", "episode/success")
+)
+HISTOGRAM_KEYS = ("reward", "num_inspected", "delta_v", "min_distance")
+# The hparams the HParams table shows by default (TensorBoard shows five, those marked "differs" first).
+HPARAMS_SHOWN = ("obs", "seed", "preset", "env", "rta")
+_SHORT = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV", "success": "success"}
+
+
+def metric_display_name(tag: str) -> str:
+    """A short HParams column header: ``evaluation/rta_off/mean/delta_v`` -> ``eval RTA off: ΔV``."""
+    parts = tag.split("/")
+    key = _SHORT.get(parts[-1], parts[-1])
+    if parts[0] == "evaluation":
+        return f"eval {parts[1].replace('rta_', 'RTA ')}: {key}"
+    if parts[0] == TRAIN_EVAL_PREFIX:
+        return f"train_eval: {key}"
+    return f"training {parts[0]}: {key}"
+
+
+def run_label(cfg: DictConfig, choices: dict) -> str:
+    """A short name of a run for TensorBoard (the HParams trial id): ``<obs> s<seed> <preset>``, plus the env,
+    rta and lab-noise choices when they are not the defaults (``none s1 fast``, ``all s3 paper rta-on``)."""
+    label = f"{cfg.obs.variant} s{cfg.seed} {choices.get('ppo', '?')}"
+    for group, default in (("env", "paper"), ("rta", "off"), ("lab_noise", "off")):
+        if choices.get(group, default) != default:
+            label += f" {group}-{choices[group]}"
+    return label
+
+
+def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
+    """The run's hparams for TensorBoard's HPARAMS tab, one row per run named by :func:`run_label`.
+
+    The metric columns (:data:`HPARAMS_METRICS`) are scalars of this run folder: ``train_eval/mean/*`` from
+    the end of training, ``evaluation/rta_{off,on}/mean/*`` written later by ``inspection.evaluate``."""
+    ppo = cfg.ppo
+    label = run_label(cfg, choices)
+    values = {
+        "name": label, "obs": cfg.obs.variant, "seed": cfg.seed, "preset": choices.get("ppo", "?"),
+        "env": choices.get("env", "?"), "rta": choices.get("rta", "on" if cfg.rta.enabled else "off"),
+        "lab_noise": choices.get("lab_noise", "off"), "reward": cfg.env.reward, "num_envs": ppo.num_envs,
+        "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size, "epochs": ppo.epochs, "lr": ppo.lr,
+        "total_steps": cfg.train.total_steps, "device": str(device), "sun_angle_obs": cfg.obs.sun_angle_obs,
+    }
+    experiment, session_start, _ = hparams(values, {tag: 0.0 for tag in HPARAMS_METRICS})
+    # short column headers; obs, seed, preset, env and rta shown by default
+    value = experiment.value[0]
+    data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
+    for info in data.experiment.hparam_infos:
+        info.differs = info.name in HPARAMS_SHOWN
+    for info in data.experiment.metric_infos:
+        info.display_name = metric_display_name(info.name.tag)
+    value.metadata.plugin_data.content = data.SerializeToString()
+    # the trial id shown in the HParams table: the short label, not the long folder name
+    value = session_start.value[0]
+    data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
+    data.session_start_info.group_name = label
+    value.metadata.plugin_data.content = data.SerializeToString()
+    writer.file_writer.add_summary(experiment)
+    writer.file_writer.add_summary(session_start)
+    writer.add_custom_scalars(dashboard_layout())
+
+
+def dashboard_layout() -> dict:
+    """The custom-scalars layout, the same in every run folder (TensorBoard merges them): training curves
+    per env step, and both deterministic evaluations per episode (running mean and each episode)."""
+    labels = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV (m/s)", "success": "success"}
+    return {
+        "training (per env step)": {
+            f"episode/{key}: {label}": ["Multiline", [f"^episode/{key}$"]] for key, label in labels.items()
+        },
+        **{
+            f"inspection.evaluate, RTA {rta} (running mean over episodes; the last point is Table 3's mean)": {
+                f"{label}, RTA {rta}": ["Multiline", [f"^evaluation/rta_{rta}/mean/{key}$"]] for key, label in labels.items()
+            } for rta in ("off", "on")
+        },
+        "inspection.evaluate (each episode)": {
+            f"{label}, RTA {rta}": ["Multiline", [f"^evaluation/rta_{rta}/episode/{key}$"]]
+            for key, label in labels.items() for rta in ("off", "on")
+        },
+        "train_eval: the end-of-training evaluation (train.eval_seed; running mean over episodes)": {
+            f"{label}": ["Multiline", [f"^{TRAIN_EVAL_PREFIX}/mean/{key}$"]] for key, label in labels.items()
+        },
+    }
+
+
+def write_episode_series(writer: SummaryWriter, prefix: str, metrics: dict[str, torch.Tensor],
+                         keys=EVAL_TAGS) -> None:
+    """Per-episode metrics [n] as series over the episode index: ``<prefix>/episode/<key>`` (each episode),
+    ``<prefix>/mean/<key>`` (the running mean; its last point is the mean) and, for :data:`HISTOGRAM_KEYS`,
+    the histogram :func:`distribution_tag`. Used by train (``train_eval``) and ``inspection.evaluate``."""
+    for key in keys:
+        if key not in metrics:
+            continue
+        values = metrics[key].double().reshape(-1)
+        running = values.cumsum(0) / torch.arange(1, values.numel() + 1, dtype=torch.float64)
+        for i, (value, mean) in enumerate(zip(values.tolist(), running.tolist())):
+            writer.add_scalar(f"{prefix}/episode/{key}", value, i)
+            writer.add_scalar(f"{prefix}/mean/{key}", mean, i)
+        if values.numel() and key in HISTOGRAM_KEYS:
+            writer.add_histogram(distribution_tag(prefix, key), values.float(), 0)
+
+
+def distribution_tag(prefix: str, key: str) -> str:
+    """The histogram tag of a metric: ``train_eval`` -> ``train_eval_distribution/<key>``, ``evaluation/rta_off``
+    -> ``evaluation_distribution/rta_off/<key>`` (a group of its own in TensorBoard's TIME SERIES, after the
+    scalar series; one card per run)."""
+    head, _, tail = prefix.partition("/")
+    return "/".join(part for part in (f"{head}_distribution", tail, key) if part)
