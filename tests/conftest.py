@@ -51,3 +51,20 @@ def one_thread():
 def experiment_config(i: int) -> dict:
     """conf/experiment/<i>.yaml as a dict."""
     return yaml.safe_load((CONF / "experiment" / f"{i}.yaml").read_text())
+
+
+@pytest.fixture(autouse=True)
+def the_test_leaves_the_standard_streams_as_it_found_them(request):
+    """A test (or a library it drives in this process) that leaves sys.stdout / sys.stderr replaced or closed
+    breaks every later test that prints, and pytest's own report at the end ("lost sys.stderr"): put them
+    back and say which test did it."""
+    import sys
+    import warnings
+
+    before = sys.stdout, sys.stderr
+    yield
+    for name, stream in zip(("stdout", "stderr"), before):
+        now = getattr(sys, name)
+        if now is not stream or getattr(now, "closed", False):
+            setattr(sys, name, stream if not getattr(stream, "closed", False) else getattr(sys, f"__{name}__"))
+            warnings.warn(f"{request.node.nodeid} left sys.{name} replaced or closed; restored", stacklevel=1)

@@ -153,15 +153,34 @@ def load_recipe():
     return recipe
 
 
+SB3_CLIENT = """
+import importlib.util, sys, warnings
+import numpy as np
+spec = importlib.util.spec_from_file_location("sb3_recipe", sys.argv[1])
+recipe = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(recipe)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    model = recipe.make_model(seed=0, n_envs=2, n_steps=64, batch_size=64, n_epochs=2)
+    assert np.allclose(model.policy.log_std.detach().numpy(), [-2.3] * 3)  # std 0.1 N, not SB3's 1 N
+    model.learn(total_timesteps=256)
+assert model.num_timesteps == 256, model.num_timesteps
+render = [str(w.message) for w in caught if "render" in str(w.message)]
+assert not render, render
+observation = model.get_env().reset()
+action, _ = model.predict(observation, deterministic=True)
+assert action.shape == (2, 3) and np.isfinite(action).all()
+print("sb3 client ok")
+"""
+
+
 def test_stable_baselines3_trains_the_recipe_through_make_vec_env_without_warnings():
-    recipe = load_recipe()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        model = recipe.make_model(seed=0, n_envs=2, n_steps=64, batch_size=64, n_epochs=2)
-        assert model.policy.log_std.detach().numpy() == pytest.approx([-2.3] * 3)  # std 0.1 N, not SB3's 1 N
-        model.learn(total_timesteps=256)
-    assert model.num_timesteps == 256
-    assert not [str(w.message) for w in caught if "render" in str(w.message)]
-    observation = model.get_env().reset()
-    action, _ = model.predict(observation, deterministic=True)
-    assert action.shape == (2, 3) and np.isfinite(action).all()
+    """A third-party client in a process of its own, as a user runs it (SB3 sets up its own logging and
+    output streams, which a shared test process does not need to inherit)."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("stable_baselines3")
+    out = subprocess.run([sys.executable, "-c", SB3_CLIENT, str(ROOT / "benchmarks" / "sb3_recipe.py")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "sb3 client ok" in out.stdout, out.stdout[-2000:] + out.stderr[-3000:]
