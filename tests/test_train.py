@@ -267,19 +267,11 @@ def test_two_identical_launches_at_once_get_a_folder_each(tmp_path):
 
 
 # ----------------------------------------------------------------- resume
-def run_main_in_process(monkeypatch, capsys, *args: str) -> tuple[int | None, str]:
-    """``inspection.train.main`` with a command line, in this process; (exit code or None, output)."""
-    from inspection import train as train_module
-
-    monkeypatch.setattr(sys, "argv", ["inspection.train", *args])
-    monkeypatch.setenv("HYDRA_FULL_ERROR", "0")
-    code = None
-    try:
-        train_module.main()
-    except SystemExit as exit_info:
-        code = exit_info.code
-    captured = capsys.readouterr()
-    return code, captured.out + captured.err
+def run_command(*args: str) -> tuple[int | None, str]:
+    """``python -m inspection.train`` with a command line: (exit code, stdout + stderr). In a process of its own:
+    an in-process Hydra job reconfigures this process's logging onto streams that later tests close."""
+    result = run_train(*args, check=False)
+    return result.returncode, result.stdout + result.stderr
 
 
 def test_resume_after_an_interruption_ends_with_the_full_step_count(tmp_path, monkeypatch, capsys):
@@ -291,9 +283,9 @@ def test_resume_after_an_interruption_ends_with_the_full_step_count(tmp_path, mo
     assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (3000, 2, False)
     record = (run_dir / ".hydra" / "config.yaml").read_text()
 
-    code, output = run_main_in_process(monkeypatch, capsys, f"train.resume={run_dir}", "seed=5")
+    code, output = run_command(f"train.resume={run_dir}", "seed=5")
     assert code not in (0, None) and "may be given, got 'seed=5'" in output
-    code, output = run_main_in_process(monkeypatch, capsys, f"train.resume={run_dir}", "train.total_steps=1500")
+    code, output = run_command(f"train.resume={run_dir}", "train.total_steps=1500")
     assert code not in (0, None)
     assert f"train.total_steps=1500 is below the 3000 steps {str(run_dir)!r} has already collected" in output
     assert load_checkpoint(run_dir)["collected_steps"] == 3000
@@ -328,7 +320,7 @@ def test_a_live_run_cannot_be_resumed_and_a_killed_one_can(tmp_path, monkeypatch
                   "train.eval_episodes=0", f"hydra.run.dir={run_dir}", *QUIET, cwd=tmp_path)
     try:
         wait_for(run_dir / "checkpoints" / CHECKPOINT_NAME)
-        code, output = run_main_in_process(monkeypatch, capsys, f"train.resume={run_dir}", "train.total_steps=150000")
+        code, output = run_command(f"train.resume={run_dir}", "train.total_steps=150000")
         assert code not in (0, None)
         assert f"run folder {str(run_dir)!r} is in use by another process (pid {live.pid})" in output
         assert live.poll() is None  # it goes on
@@ -415,9 +407,9 @@ def test_sweep_submitit_local(tmp_path):
     ],
 )
 def test_bad_input_fails_before_training(tmp_path, monkeypatch, capsys, args, message):
-    """In-process through the same Hydra entry point (``inspection.train.main``) to skip interpreter starts."""
+    """Through the command line: a bad setting stops before any work and leaves no folder."""
     run_dir = tmp_path / "run"
-    code, output = run_main_in_process(monkeypatch, capsys, *args, f"hydra.run.dir={run_dir}", *QUIET)
+    code, output = run_command(*args, f"hydra.run.dir={run_dir}", *QUIET)
     assert code not in (0, None)
     assert message in output
     assert not run_dir.exists()  # a failed start leaves no folder behind
