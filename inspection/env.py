@@ -98,6 +98,68 @@ def observation_size(obs: str) -> int:
     return sum(f.size for f in observation_features(obs))
 
 
+class AdaptiveDeltaVScale:
+    """The act3 reward's adaptive Δv penalty scale s (docs/observations_and_reward.md): starts at 0.001, stays in
+    [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished since
+    the last update is >= 0.9, s -= 5e-5 if it is <= 0.8. Its state: ``scale``, the finished episodes' sums and
+    the env-step count."""
+
+    def __init__(self, device=None):
+        self.scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=device)
+        self._fraction_sum = torch.zeros((), dtype=torch.float64, device=device)
+        self._count = torch.zeros((), dtype=torch.float64, device=device)
+        self.env_steps = 0
+
+    def update(self, done: torch.Tensor, num_inspected: torch.Tensor, steps: int) -> None:
+        """After ``steps`` env steps that ended the episodes flagged in ``done`` [B, 1] with ``num_inspected`` [B, 1]."""
+        fraction = num_inspected.to(torch.float64) / chief.NUM_POINTS
+        self._fraction_sum += (fraction * done).sum()
+        self._count += done.sum()
+        before, self.env_steps = self.env_steps, self.env_steps + steps
+        if self.env_steps // ACT3_SCALE_PERIOD == before // ACT3_SCALE_PERIOD:
+            return
+        mean = self._fraction_sum / self._count.clamp_min(1.0)
+        any_finished = self._count > 0
+        change = torch.where(mean >= 0.9, ACT3_SCALE_STEP, torch.where(mean <= 0.8, -ACT3_SCALE_STEP, 0.0))
+        self.scale.copy_((self.scale + change * any_finished).clamp(ACT3_SCALE_MIN, ACT3_SCALE_MAX))
+        self._fraction_sum.zero_()
+        self._count.zero_()
+
+
+def uniform(low: float, high: float, shape, generator: torch.Generator, device) -> torch.Tensor:
+    """float64 draws from U[low, high) of ``shape`` with ``generator``."""
+    return low + (high - low) * torch.rand(shape, dtype=torch.float64, generator=generator, device=device)
+
+
+def sample_deputy_starts(
+    n: int, generator: torch.Generator, device, reject=None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` start states of docs/observations_and_reward.md: position [n, 3] m, velocity [n, 3] m/s.
+
+    Radius ~ U[50, 100] m and speed ~ U[0, 0.3] m/s, each with a direction uniform in azimuth and elevation
+    angle; a state where one of the six CBFs is negative is drawn again. ``reject(index [m], position [m, 3],
+    velocity [m, 3]) -> [m] bool`` adds a rule of the caller's (the team's spacing): rows it flags are drawn again.
+    """
+
+    def direction(m: int) -> torch.Tensor:
+        azimuth = uniform(0.0, 2 * math.pi, (m, 1), generator, device)
+        elevation = uniform(-math.pi / 2, math.pi / 2, (m, 1), generator, device)
+        return torch.cat([elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()], dim=-1)
+
+    position = torch.empty(n, 3, dtype=torch.float64, device=device)
+    velocity = torch.empty_like(position)
+    todo = torch.arange(n, device=device)
+    while todo.numel():
+        m = todo.numel()
+        position[todo] = uniform(50.0, 100.0, (m, 1), generator, device) * direction(m)
+        velocity[todo] = uniform(0.0, 0.3, (m, 1), generator, device) * direction(m)
+        again = (barrier_values(torch.cat([position[todo], velocity[todo]], dim=-1)) < 0).any(-1)
+        if reject is not None:
+            again = again | reject(todo, position[todo], velocity[todo])
+        todo = todo[again]
+    return position, velocity
+
+
 class InspectionEnv(EnvBase):
     """Spacecraft inspection of a 99-point chief in CW dynamics, batched over ``batch_size`` [B].
 
@@ -164,10 +226,7 @@ class InspectionEnv(EnvBase):
         self.points = chief.inspection_points(device=self.device)
         self.observation_scale = observation_scale(obs, sun_angle_obs).to(self.device)
         # act3 reward: the adaptive Δv scale and the episodes finished since its last update.
-        self.delta_v_scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=self.device)
-        self._finished_fraction_sum = torch.zeros((), dtype=torch.float64, device=self.device)
-        self._finished_count = torch.zeros((), dtype=torch.float64, device=self.device)
-        self._env_steps = 0
+        self.act3_scale = AdaptiveDeltaVScale(self.device)
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
         self._make_spec()
@@ -210,27 +269,8 @@ class InspectionEnv(EnvBase):
     # ---------------------------------------------------------------- reset
     def sample_initial_states(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``n`` docs/observations_and_reward.md start states: position [n, 3] m, velocity [n, 3] m/s, sun angle [n, 1] rad."""
-
-        def draw(low: float, high: float, shape) -> torch.Tensor:
-            u = torch.rand(shape, dtype=torch.float64, generator=self.rng, device=self.device)
-            return low + (high - low) * u
-
-        def direction(m: int) -> torch.Tensor:
-            azimuth, elevation = draw(0.0, 2 * math.pi, (m, 1)), draw(-math.pi / 2, math.pi / 2, (m, 1))
-            return torch.cat(
-                [elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()], dim=-1
-            )
-
-        position = torch.empty(n, 3, dtype=torch.float64, device=self.device)
-        velocity = torch.empty_like(position)
-        todo = torch.arange(n, device=self.device)
-        while todo.numel():
-            m = todo.numel()
-            position[todo] = draw(50.0, 100.0, (m, 1)) * direction(m)
-            velocity[todo] = draw(0.0, 0.3, (m, 1)) * direction(m)
-            h = barrier_values(torch.cat([position[todo], velocity[todo]], dim=-1))
-            todo = todo[(h < 0).any(-1)]
-        return position, velocity, draw(0.0, 2 * math.pi, (n, 1))
+        position, velocity = sample_deputy_starts(n, self.rng, self.device)
+        return position, velocity, uniform(0.0, 2 * math.pi, (n, 1), self.rng, self.device)
 
     def _initial(self, position: torch.Tensor, velocity: torch.Tensor, sun_angle: torch.Tensor) -> dict:
         n = position.shape[0]
@@ -365,20 +405,13 @@ class InspectionEnv(EnvBase):
         out["observation"] = self._observation(out)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
+    @property
+    def delta_v_scale(self) -> torch.Tensor:
+        """The act3 reward's adaptive Δv scale s (a 0-dim tensor; train saves and restores it in place)."""
+        return self.act3_scale.scale
+
     def _adapt_delta_v_scale(self, done: torch.Tensor, num_inspected: torch.Tensor) -> None:
-        fraction = num_inspected.to(torch.float64) / chief.NUM_POINTS
-        self._finished_fraction_sum += (fraction * done).sum()
-        self._finished_count += done.sum()
-        before, self._env_steps = self._env_steps, self._env_steps + self.batch_size[0]
-        if self._env_steps // ACT3_SCALE_PERIOD == before // ACT3_SCALE_PERIOD:
-            return
-        mean = self._finished_fraction_sum / self._finished_count.clamp_min(1.0)
-        any_finished = self._finished_count > 0
-        change = torch.where(mean >= 0.9, ACT3_SCALE_STEP, torch.where(mean <= 0.8, -ACT3_SCALE_STEP, 0.0))
-        scale = (self.delta_v_scale + change * any_finished).clamp(ACT3_SCALE_MIN, ACT3_SCALE_MAX)
-        self.delta_v_scale.copy_(scale)
-        self._finished_fraction_sum.zero_()
-        self._finished_count.zero_()
+        self.act3_scale.update(done, num_inspected, self.batch_size[0])
 
     # -------------------------------------------------------------- sensing
     def _sense(self, state: dict, previous, fresh: torch.Tensor, lit: torch.Tensor | None = None) -> dict:

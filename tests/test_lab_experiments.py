@@ -271,10 +271,13 @@ def _composed_lab_matches(duration: float) -> None:
         s = emulator.summarize(emulator.run(experiment, controller, loop, duration=duration, seed=0))
         points, delta_v, min_distance, interventions = expected
         assert (s["points_inspected"], s["rta_interventions"]) == (points, interventions), name
-        # the float sums to 1e-12: the LQR gain comes from scipy's Riccati solver, whose last bits move between
-        # scipy/numpy releases (10.198562030151617 against the recorded ...992 with today's wheels)
-        assert s["delta_v"] == pytest.approx(delta_v, rel=1e-12, abs=0), name
-        assert s["min_distance_m"] == pytest.approx(min_distance, rel=1e-12, abs=0), name
+        # The float sums to 1e-12 for the LQR, whose gain comes from scipy's Riccati solver (its last bits move
+        # between scipy/numpy releases: 10.198562030151617 against the recorded ...992 with today's wheels).
+        # The NNC runs in float32, and float32 matmuls round differently on CPUs with other SIMD kernels
+        # (CI measured delta_v 0.7053469143928219 against the recorded ...215950442, 1e-8 relative): 1e-6.
+        rel = 1e-12 if experiment["controller"] == "lqr" else 1e-6
+        assert s["delta_v"] == pytest.approx(delta_v, rel=rel, abs=0), name
+        assert s["min_distance_m"] == pytest.approx(min_distance, rel=rel, abs=0), name
 
 
 def test_the_composed_lab_reproduces_the_hand_written_loop(one_thread):
