@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import Compose, DoubleToFloat, EnvBase
 
 from inspection import chief, dynamics
 from inspection.env import (
@@ -440,3 +440,9 @@ class TeamInspectionEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self.rng.manual_seed(int(seed) if seed is not None else secrets.randbits(31))
+
+
+def team_observation_norm() -> Compose:
+    """The team policy's float32 door: each deputy's ``observation`` and ``reward`` cast to float32 (the state stays
+    float64), as :func:`inspection.transforms.observation_norm` does for one deputy."""
+    return Compose(DoubleToFloat(in_keys=[(GROUP, "observation"), (GROUP, "reward")]))

@@ -1,0 +1,103 @@
+"""A PettingZoo parallel adapter for the team env: one team, numpy in and out (docs/teams.md).
+
+``InspectionParallelEnv(num_deputies=3, obs="all")`` has agents ``deputy_0 .. deputy_{M-1}``; every step takes a
+dict of thrusts and returns PettingZoo's five dicts. The episode is the team's: all agents end together (and
+``agents`` is then empty, as PettingZoo's parallel API asks).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import gymnasium
+import numpy as np
+import torch
+from pettingzoo import ParallelEnv
+from torchrl.envs import TransformedEnv
+
+from inspection.gym import observation_bounds
+from inspection.team.env import GROUP, TeamInspectionEnv, team_observation_norm
+
+TEAM_INFO_KEYS = ("num_inspected", "episode_delta_v", "success", "crash", "deputy_collision", "out_of_bounds",
+                  "min_pair_distance", "step_count")
+
+
+class InspectionParallelEnv(ParallelEnv):
+    """The team task for PettingZoo clients.
+
+    | | |
+    |---|---|
+    | agents | ``deputy_0`` … ``deputy_{M-1}`` |
+    | observation | Box float32 per agent: the team env's ``("deputies", "observation")`` row of that deputy, bounded by the single env's bounds (:func:`inspection.gym.observation_bounds`) and, for the teammate blocks, twice them |
+    | action | Box [3] float32 in [-1, 1], thrust N (the env clips it) |
+    | reward | each deputy's (``reward="paper"``: the team reward, the same for all) |
+    | info | the team's ``num_inspected``, ``episode_delta_v``, ``success``, ``crash``, ``deputy_collision``, ``out_of_bounds``, ``min_pair_distance``, ``step_count``; each deputy's ``delta_v`` |
+
+    Keyword arguments go to :class:`inspection.team.TeamInspectionEnv` (batch size 1).
+    """
+
+    metadata = {"name": "inspection_team_v0", "render_modes": []}
+
+    def __init__(self, num_deputies: int = 2, **env_kwargs):
+        env_kwargs.pop("batch_size", None)
+        base = TeamInspectionEnv(batch_size=[1], num_deputies=num_deputies, **env_kwargs)
+        self._base = base
+        self._env = TransformedEnv(base, team_observation_norm())
+        self.possible_agents = [f"deputy_{i}" for i in range(num_deputies)]
+        self.agents: list[str] = []
+        low, high = observation_bounds(base)
+        # a teammate block is a difference of two deputies' positions and velocities: twice the single bounds
+        # (in the scaled units: the position and velocity entries of the own block, doubled)
+        reach = 2.0 * np.abs(np.concatenate([high[:3], high[3:6]]))
+        low = np.concatenate([low, np.tile(-reach, num_deputies - 1)]).astype(np.float32)
+        high = np.concatenate([high, np.tile(reach, num_deputies - 1)]).astype(np.float32)
+        self._observation_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
+        self._action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self._td = None
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019 (PettingZoo asks for the same space object every call)
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._observation_space
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._action_space
+
+    def _observations(self, td) -> dict:
+        o = td[GROUP, "observation"][0].numpy()
+        return {agent: o[i].copy() for i, agent in enumerate(self.possible_agents)}
+
+    def _infos(self, td) -> dict:
+        team = {k: td[k][0].item() for k in TEAM_INFO_KEYS}
+        delta_v = td[GROUP, "delta_v"][0, :, 0].tolist()
+        return {agent: {**team, "delta_v": delta_v[i]} for i, agent in enumerate(self.possible_agents)}
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._env.set_seed(seed)
+        self._td = self._env.reset()
+        self.agents = list(self.possible_agents)
+        return self._observations(self._td), self._infos(self._td)
+
+    def step(self, actions: dict):
+        if self._td is None or not self.agents:
+            raise RuntimeError("call reset() before step() (and again after the episode ends)")
+        missing = [a for a in self.possible_agents if a not in actions]
+        if missing:
+            raise ValueError(f"actions must hold one thrust per agent; missing {missing}")
+        thrust = np.stack([np.asarray(actions[a], dtype=np.float32).reshape(3) for a in self.possible_agents])
+        self._td[GROUP, "action"] = torch.from_numpy(thrust).unsqueeze(0)
+        out = self._env.step(self._td)["next"]
+        self._td = out
+        terminated, truncated = bool(out["terminated"][0, 0]), bool(out["truncated"][0, 0])
+        rewards = out[GROUP, "reward"][0, :, 0].tolist()
+        result = (
+            self._observations(out),
+            {a: float(rewards[i]) for i, a in enumerate(self.possible_agents)},
+            {a: terminated for a in self.possible_agents},
+            {a: truncated for a in self.possible_agents},
+            self._infos(out),
+        )
+        if terminated or truncated:
+            self.agents = []
+        return result
