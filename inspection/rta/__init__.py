@@ -1,4 +1,5 @@
-"""Run time assurance: the six CBFs (``cbf``), the batched exact QP (``qp``), the ASIF filter (``filter``).
+"""Run time assurance: the six CBFs (``cbf``), the batched exact QP (``qp``), the ASIF filter (``filter``), the
+filter of a team of deputies (``team``, docs/teams.md).
 
 ``SafetyFilter`` (the torchrl action transform) lives in ``inspection.rta.transform`` and is imported lazily
 so that the filter itself needs only torch and tensordict.
@@ -7,6 +8,7 @@ so that the filter itself needs only torch and tensordict.
 from inspection.rta.cbf import A_MAX, CBF_NAMES, CBFParams, barrier_values, barrier_values_and_gradients
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.qp import solve_min_violation, solve_qp_exact
+from inspection.rta.team import TeamRTA
 
 __all__ = [
     "A_MAX",
@@ -14,6 +16,7 @@ __all__ = [
     "CBFParams",
     "InspectionRTA",
     "SafetyFilter",
+    "TeamRTA",
     "barrier_values",
     "barrier_values_and_gradients",
     "solve_min_violation",

@@ -13,6 +13,12 @@ float64. ``h >= 0`` is safe. Every function stays finite at ``d = r_c``, ``d = r
 | 4-6 | v_max^2 - v_i^2                                      | 0.1 s + 0.01 s^3    | -1e-3 |
 
 with d = |p|, v_r = p.v / d (m/s).
+
+A constraint may also read the state *relative to another spacecraft*: an entry with ``other = k`` (such as
+``DeputyCollision``, the pair barrier of a team, docs/teams.md) is evaluated at x - x_k, with x_k the k-th of
+the ``others`` [N, J, 6] handed to ``barriers`` / ``constraint_rows``. Its row takes x_k to drift by CW
+without control (x_k' = A x_k), so ∇h·(x' - x_k') = ∇h·A (x - x_k) + ∇h·B u: the rows of a relative entry
+are those of the relative state, with the deputy's own control.
 """
 
 from __future__ import annotations
@@ -138,6 +144,7 @@ class CBF:
     negative_offset: float = -0.01
 
     axis = None  # class attribute: None, or the one control axis the row acts on
+    other = None  # class attribute: None (reads the deputy's state), or k (reads x - others[:, k])
 
     def value_and_gradient(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """h [N] (without bias) and dh/dx [N, 6] at ``state`` [N, 6] (m, m/s)."""
@@ -235,6 +242,29 @@ class PlaneKeepOut(CBF):
         return root + state[:, 3:] @ n, torch.cat([slope[:, None] * n, n.expand(state.shape[0], 3)], -1)
 
 
+@dataclass(frozen=True)
+class DeputyCollision(CBF):
+    """Two deputies apart (the reference's ``ConstraintCWHDeputyCollision``), on the relative state
+    Δx = x_i - x_k [N, 6] of this deputy i and the teammate ``other`` = k:
+
+        h = +-sqrt(4 a_max |d - R|) + Δp.Δv / d   (- when d < R),  d = |Δp|, R = ``collision_radius``.
+
+    4 a_max rather than h1's 2 a_max: both deputies can brake, so their separation can be braked at 2 a_max,
+    and sqrt(2 (2 a_max) (d - R)) is the closing speed that this stops within d - R. Guarded at d = R and
+    Δp = 0 like h1 (``_SQRT_FLOOR``, ``_D_FLOOR``): finite there, where the reference returns NaN.
+    """
+
+    collision_radius: float = COLLISION_RADIUS
+    a_max: float = A_MAX
+    other: int = 0
+
+    def value_and_gradient(self, state):
+        d, p_hat, v_r, dvr_dp = _radial(state)
+        # sqrt(2 a' |gap|) with a' = 2 a_max is sqrt(4 a_max |gap|); its slope a' / sqrt(...)
+        root, slope = _signed_sqrt_term(d - self.collision_radius, 2.0 * self.a_max)
+        return root + v_r, torch.cat([slope[:, None] * p_hat + dvr_dp, p_hat], -1)
+
+
 def paper_cbfs(params: CBFParams = CBFParams(), weights: tuple[float, ...] = PAPER_WEIGHTS) -> tuple[CBF, ...]:
     """The paper's six CBFs (h1..h6, in that order) with the constants of ``params``."""
     common = lambda i: dict(  # noqa: E731
@@ -250,9 +280,27 @@ def paper_cbfs(params: CBFParams = CBFParams(), weights: tuple[float, ...] = PAP
     )
 
 
-def barriers(state: torch.Tensor, cbfs) -> tuple[torch.Tensor, torch.Tensor]:
-    """h [N, K] (without bias) and dh/dx [N, K, 6] of a constraint set ``cbfs`` (K entries) at state [N, 6]."""
-    values, grads = zip(*(c.value_and_gradient(state) for c in cbfs))
+def _frame(state: torch.Tensor, cbf: CBF, others: torch.Tensor | None) -> torch.Tensor:
+    """The state [N, 6] that ``cbf`` reads: the deputy's own, or for an entry with ``other = k`` the state
+    relative to ``others[:, k]`` ([N, J, 6])."""
+    if cbf.other is None:
+        return state
+    if others is None or not 0 <= cbf.other < others.shape[1]:
+        count = None if others is None else others.shape[1]
+        raise ValueError(
+            f"constraint {cbf.name!r} reads the state relative to others[:, {cbf.other}], "
+            f"but {'no others were given' if others is None else f'others holds {count} states'}"
+        )
+    return state - others[:, cbf.other]
+
+
+def barriers(state: torch.Tensor, cbfs, others: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """h [N, K] (without bias) and dh/dx [N, K, 6] of a constraint set ``cbfs`` (K entries) at state [N, 6].
+
+    ``others`` [N, J, 6]: the other spacecraft that relative entries (``other = k``) read; for such an entry
+    the gradient is the one wrt the relative state (= wrt the deputy's state; wrt x_k it is its negative).
+    """
+    values, grads = zip(*(c.value_and_gradient(_frame(state, c, others)) for c in cbfs))
     return torch.stack(values, -1), torch.stack(grads, 1)
 
 
@@ -277,18 +325,24 @@ def constraint_rows(
     A: torch.Tensor,
     B: torch.Tensor,
     cbfs: CBFParams | tuple[CBF, ...] = CBFParams(),
+    others: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The CBF rows as ``G u <= b``: G [N, K, 3] (per newton), b [N, K], and h [N, K].
 
     Row i is grad h_i . (A x + B u) + alpha_term_i >= 0, i.e. ``-(grad h_i B) u <= grad h_i A x + alpha_term_i``
     (continuous time, units of h per second). ``A`` [6, 6], ``B`` [6, 3] are the CW matrices; ``cbfs`` is a
-    constraint set, or ``CBFParams`` for the paper's six.
+    constraint set, or ``CBFParams`` for the paper's six. A relative entry (``other = k``) reads x - others[:, k]
+    and its row is that of the relative state: the other spacecraft drifts by CW, uncontrolled (module doc).
     """
     cbfs = paper_cbfs(cbfs) if isinstance(cbfs, CBFParams) else tuple(cbfs)
-    h, grad = barriers(state, cbfs)
-    drift = grad @ (state @ A.T)[:, :, None]  # [N, K, 1]
+    h, grad = barriers(state, cbfs, others)
+    if all(c.other is None for c in cbfs):
+        drift = (grad @ (state @ A.T)[:, :, None])[..., 0]  # [N, K]
+    else:
+        frames = torch.stack([_frame(state, c, others) for c in cbfs], 1)  # [N, K, 6]
+        drift = (grad * (frames @ A.T)).sum(-1)
     G = -(grad @ B)  # [N, K, 3]
-    return G, drift[..., 0] + _alpha_terms(h, cbfs), h
+    return G, drift + _alpha_terms(h, cbfs), h
 
 
 @functools.lru_cache(maxsize=32)

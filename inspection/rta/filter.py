@@ -22,6 +22,11 @@ same zero set, plus two rows that are exact: |p+| >= r_c (a supporting hyperplan
 The rows are linear in u or linearized and re-solved ``discrete_iters`` times (sequential QP from
 clip(u_des)). This is our addition, not the reference's (docs/filter.md: the reference uses the continuous rows
 whatever the period); it is off by default.
+
+Other spacecraft (``others``): a constraint that reads the state relative to another spacecraft (``other = k``,
+e.g. ``cbf.DeputyCollision``) takes the k-th of ``rta(state, u_des, others=[N, J, 6])``, drifting by CW without
+control; this is how ``inspection.rta.team.TeamRTA`` filters each deputy of a team (docs/teams.md).
+Continuous-time rows only.
 """
 
 from __future__ import annotations
@@ -106,6 +111,8 @@ class InspectionRTA(nn.Module):
     - ``infeasible`` [N] bool: no control satisfies all rows; ``action`` is then the least-violation control.
     - ``h`` [N, K] float64: the K constraints' h at ``state`` (h1..h6 for the paper's set), without bias.
 
+    ``others`` [N, J, 6] (optional, float64): the other spacecraft that relative constraints read (module doc).
+
     Args:
         params: CBF constants (defaults: the paper's, a_max from constants).
         mean_motion: n, rad/s. mass: kg. u_max: N per axis.
@@ -157,6 +164,9 @@ class InspectionRTA(nn.Module):
                     f"violation_weights must be {len(cbfs)} positive numbers (one per constraint), got {violation_weights!r}"
                 )
             cbfs = tuple(dataclasses.replace(c, weight=float(w)) for c, w in zip(cbfs, weights))
+        if discrete_dt is not None and any(c.other is not None for c in cbfs):
+            raise ValueError("discrete_dt takes constraints on the deputy's own state only; relative constraints "
+                             f"{[c.name for c in cbfs if c.other is not None]} have continuous-time rows")
         self.cbfs = cbfs
         self.cbf_names = tuple(c.name for c in cbfs)
         self.mean_motion, self.mass, self.u_max = float(mean_motion), float(mass), float(u_max)
@@ -197,9 +207,12 @@ class InspectionRTA(nn.Module):
         return f"solver={self.solver!r}, discrete_dt={self.discrete_dt}, constraints={list(self.cbf_names)}"
 
     # --- rows -------------------------------------------------------------------------------------------
-    def continuous_rows(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """CBF rows ``G u <= b`` (G [N, K, 3], b [N, K]) of the K constraints and h [N, K] at ``state``."""
-        return constraint_rows(state, self.A, self.B, self.cbfs)
+    def continuous_rows(
+        self, state: torch.Tensor, others: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """CBF rows ``G u <= b`` (G [N, K, 3], b [N, K]) of the K constraints and h [N, K] at ``state``
+        (relative constraints read ``others`` [N, J, 6])."""
+        return constraint_rows(state, self.A, self.B, self.cbfs, others)
 
     def _discrete_layout(self) -> None:
         """Which discrete-time rows each constraint contributes (see ``discrete_rows``), their weights and the
@@ -326,9 +339,10 @@ class InspectionRTA(nn.Module):
             infeasible = infeasible | lost
         return u, infeasible
 
-    def forward(self, state: torch.Tensor, u_des: torch.Tensor) -> TensorDict:
+    def forward(self, state: torch.Tensor, u_des: torch.Tensor, others: torch.Tensor | None = None) -> TensorDict:
         """Filter ``u_des`` [N, 3] (N, float64) at ``state`` [N, 6] (m, m/s, float64); see the class doc.
 
+        ``others`` [N, J, 6]: the spacecraft that relative constraints read (module doc); needed only then.
         float64 numpy arrays are taken as tensors (the reference works in numpy); other dtypes are errors.
         """
         state = torch.from_numpy(state) if isinstance(state, np.ndarray) else state
@@ -347,19 +361,45 @@ class InspectionRTA(nn.Module):
             raise ValueError(f"u_des must be finite; rows {bad} hold NaN or inf")
         if state.device != self.A.device:
             raise ValueError(f"state is on {state.device}, the filter on {self.A.device}: move one of them")
+        others = self._check_others(others, state)
 
         if state.shape[0] <= FILTER_CHUNK:
-            return self._filter(state, u_des)
+            return self._filter(state, u_des, others)
         # in chunks: every stage's temporaries then stay bounded whatever N (10^6 states take < 2 GB)
-        parts = [self._filter(s, u) for s, u in zip(state.split(FILTER_CHUNK), u_des.split(FILTER_CHUNK))]
+        chunks = [None] * len(state.split(FILTER_CHUNK)) if others is None else others.split(FILTER_CHUNK)
+        parts = [self._filter(s, u, o) for s, u, o in zip(state.split(FILTER_CHUNK), u_des.split(FILTER_CHUNK), chunks)]
         return torch.cat(parts)
 
-    def _filter(self, state: torch.Tensor, u_des: torch.Tensor) -> TensorDict:
+    def _check_others(self, others, state: torch.Tensor) -> torch.Tensor | None:
+        """``others`` validated: None, or a finite float64 [N, J, 6] with J covering every relative constraint."""
+        needed = max((c.other + 1 for c in self.cbfs if c.other is not None), default=0)
+        if others is None:
+            if needed:
+                raise ValueError(f"the constraint set reads {needed} other spacecraft: pass others [N, {needed}, 6]")
+            return None
+        others = torch.from_numpy(others) if isinstance(others, np.ndarray) else others
+        if not isinstance(others, torch.Tensor):
+            raise ValueError(f"others must be a torch.Tensor of shape [N, J, 6], got {type(others).__name__}")
+        if others.dim() != 3 or others.shape[0] != state.shape[0] or others.shape[-1] != 6 or others.shape[1] < needed:
+            raise ValueError(
+                f"others must have shape [N, J, 6] with N = {state.shape[0]} (the state's) and J >= {needed}, "
+                f"got {list(others.shape)}"
+            )
+        if others.dtype != torch.float64:
+            raise ValueError(f"others must be float64 (the filter runs in float64), got {others.dtype}")
+        if not torch.isfinite(others).all():
+            bad = (~torch.isfinite(others)).flatten(1).any(-1).nonzero().flatten()[:5].tolist()
+            raise ValueError(f"others must be finite; rows {bad} hold NaN or inf")
+        if others.device != state.device:
+            raise ValueError(f"others is on {others.device}, the state on {state.device}: move one of them")
+        return others
+
+    def _filter(self, state: torch.Tensor, u_des: torch.Tensor, others: torch.Tensor | None = None) -> TensorDict:
         # The actuator saturates each axis at u_max: the filter protects the command that can be applied, so
         # an out-of-box u_des is first clipped to the box (the env clips actions before use, docs/dynamics.md) and the QP
         # projects the clipped command. This also keeps every term of the QP the size of the box.
         u_box = u_des.clamp(-self.u_max, self.u_max)
-        G, b, h = self.continuous_rows(state)
+        G, b, h = self.continuous_rows(state, others)
         if self.discrete_dt is None:
             u, infeasible = self._solve(G, b, u_box, continuous=True)
         else:

@@ -23,6 +23,27 @@ derivative, exact away from degenerate points where the active set changes).
 
 Infeasible problems (no candidate satisfies all rows) are solved as a weighted least-violation problem
 over the hard box (``solve_min_violation``).
+
+Any number of variables (``solve_qp_active_set``, the team filter's joint QP in 3M variables, docs/teams.md):
+the enumeration grows combinatorially, so there the same QP, min ||u - t||^2 s.t. C u <= d, lower <= u <= upper,
+is solved by the dual active-set method of Goldfarb and Idnani, batched. The Hessian is the identity, so with
+the working set W (linearly independent rows, at most n) the primal step is the projection z = (I - A_W^T
+(A_W A_W^T)^-1 A_W) a_p of the most violated row a_p, and the dual step r = (A_W A_W^T)^-1 A_W a_p. A step of
+length t = min(full, partial) moves u <- u - t z, lambda_W <- lambda_W - t r, lambda_p <- lambda_p + t, which
+keeps u the minimizer over {A_W u = d_W} with multipliers >= 0 (dual feasible) and decreases a_p u. The full
+step (a_p u = d_p) adds p to W; the partial one drops the row whose multiplier reaches 0 first. Each iterate is
+dual feasible and the dual objective never decreases, so the method ends, in at most a few times n + rows
+steps in practice: at a primal feasible point (the optimum), or where a_p is a combination of the rows of W
+with multipliers r <= 0 and no row can be dropped (a Farkas certificate: the QP is infeasible). One batched
+[T, n, n] linear solve per step, for the T states not yet done; no Python loop over the batch. The answer
+is re-solved on its final working set by one differentiable linear solve (gradients to t, C, d and the
+bounds) and certified by its KKT conditions: primal feasibility within the feasibility tolerance, multipliers
+>= 0, stationarity and tight working rows. A state not certified within the iteration cap is reported so.
+
+The least-violation problem in n variables (``solve_min_violation_active_set``) is that same QP in (u, s):
+min ||u - t||^2 + ||s||^2 s.t. G_i u - s_i / sqrt(penalty w_i) <= b_i, u in the box; at its optimum
+s_i = sqrt(penalty w_i) max(0, G_i u - b_i), so it minimizes f of ``solve_min_violation`` exactly. It always
+has a feasible point (any s large enough), and every row has its own s, so its rows are independent.
 """
 
 from __future__ import annotations
@@ -95,9 +116,9 @@ def _tables_on(num_general, exclusive_pairs, device):
 
 
 def stack_rows(G, b, lower, upper):
-    """All rows as one system: G [N, M + 6, 3], b [N, M + 6] (general, then u <= upper, then -u <= -lower)."""
-    N = G.shape[0]
-    eye = torch.eye(3, dtype=G.dtype, device=G.device).expand(N, 3, 3)
+    """All rows as one system: G [N, M + 2n, n], b [N, M + 2n] (general, then u <= upper, then -u <= -lower)."""
+    N, _, n = G.shape
+    eye = torch.eye(n, dtype=G.dtype, device=G.device).expand(N, n, n)
     return torch.cat([G, eye, -eye], 1), torch.cat([b, upper, -lower], 1)
 
 
@@ -592,8 +613,9 @@ def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
     A = root * G
     residual = root[..., 0] * b - (A * torch.where(fixed, target, torch.zeros_like(target))[:, None, :]).sum(-1)
     A = torch.where(fixed[:, None, :], torch.zeros_like(A), A)
-    eye = torch.eye(3, dtype=G.dtype, device=G.device).expand(G.shape[0], 3, 3)
-    stacked = torch.cat([eye, A], -2)  # [N, 3 + M, 3], full column rank
+    n = G.shape[-1]
+    eye = torch.eye(n, dtype=G.dtype, device=G.device).expand(G.shape[0], n, n)
+    stacked = torch.cat([eye, A], -2)  # [N, n + M, n], full column rank
     rhs = torch.cat([target, residual], -1)[..., None]
     return torch.linalg.lstsq(stacked, rhs, driver="gels").solution[..., 0]
 
@@ -617,3 +639,222 @@ def solve_qp_qpth(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, max_ite
     u = QPFunction(verbose=-1, maxIter=max_iter, solver=QPSolvers.PDIPM_BATCHED)(Q, -2.0 * u_des, G, b, e, e)
     resid = (G @ u.detach()[:, :, None])[..., 0] - b.detach()
     return u, (resid <= 1e-6 * (1 + b.detach().abs())).all(-1)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Any number of variables: a batched dual active-set method (module doc)
+ACTIVE_SET_DEPENDENT_TOL = 1e-12  # |z|^2 of a unit row below which it counts as a combination of the working set
+ACTIVE_SET_RATIO_TOL = 1e-12  # dual-step coefficients r_k at or below this count as <= 0 (no drop through row k)
+KKT_TOL = 1e-9  # relative, for the multipliers' sign and the stationarity of the certified answer
+
+
+def _active_set_tolerance(C: torch.Tensor, d: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """``feasibility_tolerance`` of the stacked rows C [N, R, n], d [N, R] with bounds that may be infinite: the
+    scale of u is that of the finite bounds (at least 1)."""
+    finite = lambda t: torch.where(torch.isfinite(t), t.abs(), torch.zeros_like(t))  # noqa: E731
+    u_scale = torch.maximum(finite(lower), finite(upper)).amax(-1, keepdim=True).clamp_min(1.0)
+    return FEASIBILITY_TOL * (1.0 + d.abs() + C.abs().sum(-1) * u_scale)
+
+
+def _working_rows(C: torch.Tensor, d: torch.Tensor, slots: torch.Tensor):
+    """The rows in the working set (``slots`` [T, n], -1 = empty): A [T, n, n] (zero rows where empty), d_W [T, n]
+    and the Gram matrix A A^T with ones on the diagonal of the empty slots (so it stays invertible)."""
+    valid = slots >= 0
+    idx = slots.clamp_min(0)
+    A = torch.gather(C, 1, idx[..., None].expand(-1, -1, C.shape[-1])) * valid[..., None]
+    d_w = torch.gather(d, 1, idx) * valid
+    gram = A @ A.transpose(1, 2) + torch.diag_embed((~valid).to(C.dtype))
+    return A, d_w, gram, valid
+
+
+def _dual_active_set(C, d, tol, target, lower, upper, max_iterations):
+    """The iteration of ``solve_qp_active_set`` on unit rows C [N, R, n], d [N, R] (stacked, bounds included), no
+    autograd: (slots [N, n] long, status [N] int8: 1 optimal, 2 infeasible, 0 iteration cap reached).
+
+    Starts from the clip of ``target`` to the bounds with the clipped bounds as working set (their multipliers
+    |t - clip| >= 0): the minimizer over that set, dual feasible, as the method needs.
+    """
+    N, R, n = C.shape
+    K = R - 2 * n
+    dev = C.device
+    u = torch.minimum(torch.maximum(target, lower), upper)
+    j = torch.arange(n, device=dev)
+    slots = torch.where(target > upper, K + j, torch.where(target < lower, K + n + j, -1)).expand(N, n).clone()
+    lam = (target - u).abs()
+    p = torch.full((N,), -1, dtype=torch.long, device=dev)
+    lam_p = torch.zeros(N, dtype=C.dtype, device=dev)
+    status = torch.zeros(N, dtype=torch.int8, device=dev)
+    # a zero row with d < 0 holds for no u
+    zero_rows = ~(C != 0).any(-1)
+    status[((d < -tol) & zero_rows).any(-1)] = 2
+    work = (status == 0).nonzero()[:, 0]
+    out_slots = slots.clone()
+    # the states still iterating, compacted: iterate, working set, multipliers, row being added and its multiplier
+    u, sl, lam, p, lam_p, Cw, dw, tolw = (t[work] for t in (u, slots, lam, p, lam_p, C, d, tol))
+    for _ in range(max_iterations):
+        if work.numel() == 0:
+            break
+        T = work.numel()
+        rows = torch.arange(T, device=dev)
+        valid = sl >= 0
+        # a new row to add where none is being added: the most violated one (rows of unit norm)
+        excess = (Cw @ u[:, :, None])[..., 0] - dw - tolw  # [T, R]
+        # (empty slots scatter into a spare last column, so they never overwrite a row's mark)
+        in_set = torch.zeros(T, R + 1, dtype=torch.bool, device=dev).scatter(1, torch.where(valid, sl, R), True)[:, :R]
+        worst, which = torch.where(in_set, torch.full_like(excess, -math.inf), excess).max(-1)
+        fresh = p < 0
+        optimal = fresh & ~(worst > 0)
+        p = torch.where(fresh, which, p)
+        lam_p = torch.where(fresh, torch.zeros_like(lam_p), lam_p)
+        A, _, gram, _ = _working_rows(Cw, dw, sl)
+        a = Cw[rows, p]  # [T, n]
+        r = torch.linalg.solve(gram, (A @ a[:, :, None]))[..., 0] * valid  # dual step
+        z = a - (A.transpose(1, 2) @ r[:, :, None])[..., 0]  # primal step: a_p projected off the working rows
+        zz = (z * z).sum(-1)
+        dependent = (zz <= ACTIVE_SET_DEPENDENT_TOL) | valid.all(-1)
+        s_p = (a * u).sum(-1) - dw[rows, p]
+        t_full = (s_p / torch.where(dependent, torch.ones_like(zz), zz)).clamp_min(0.0)
+        t_full = torch.where(dependent, torch.full_like(zz, math.inf), t_full)  # to where a_p u = d_p
+        droppable = valid & (r > ACTIVE_SET_RATIO_TOL)
+        ratio = torch.where(droppable, lam / torch.where(droppable, r, torch.ones_like(r)), torch.full_like(r, math.inf))
+        t_part, k = ratio.min(-1)
+        infeasible = ~optimal & dependent & torch.isinf(t_part)
+        moving = ~optimal & ~infeasible
+        t = torch.where(moving, torch.minimum(t_full, t_part), torch.zeros_like(zz))
+        u = u - t[:, None] * z
+        lam = torch.where(valid, lam - t[:, None] * r, torch.zeros_like(lam)).clamp_min(0.0)
+        lam_p = lam_p + t
+        full = moving & (t_full <= t_part)
+        drop = moving & ~full
+        # full step: p joins the working set in its first empty slot (there is one: z != 0)
+        first_empty = (~valid).to(torch.int8).argmax(-1)
+        add = torch.zeros_like(valid).scatter(1, first_empty[:, None], full[:, None])
+        sl = torch.where(add, p[:, None], sl)
+        lam = torch.where(add, lam_p[:, None], lam)
+        p = torch.where(full, torch.full_like(p, -1), p)
+        # partial step: the row whose multiplier reached zero leaves
+        gone = torch.zeros_like(valid).scatter(1, k[:, None], drop[:, None])
+        sl = torch.where(gone, torch.full_like(sl, -1), sl)
+        lam = torch.where(gone, torch.zeros_like(lam), lam)
+        finished = optimal | infeasible
+        status[work[optimal]] = 1
+        status[work[infeasible]] = 2
+        out_slots[work[finished]] = sl[finished]
+        keep = ~finished
+        work = work[keep]
+        u, sl, lam, p, lam_p, Cw, dw, tolw = (t[keep] for t in (u, sl, lam, p, lam_p, Cw, dw, tolw))
+    out_slots[work] = sl
+    return out_slots, status
+
+
+def solve_qp_active_set(
+    C: torch.Tensor,
+    d: torch.Tensor,
+    target: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    max_iterations: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Exact batched solve of  min ||u - target||^2  s.t.  C u <= d,  lower <= u <= upper,  u in R^n (module doc).
+
+    Args:
+        C: [N, K, n] float64, d: [N, K] finite general rows. target: [N, n]. lower, upper: [N, n] bounds (may be
+        -inf / +inf). max_iterations: cap of the active-set loop, default 4 (n + K + 2n).
+    Returns:
+        u [N, n]: differentiable wrt target, C, d and the bounds through the final working set; meaningful where
+        ``certified``. certified [N] bool: the KKT conditions hold at u (it is then the optimum). infeasible [N]
+        bool: a certificate that no point satisfies the rows and bounds. active [N, n] long: the working set as
+        ids of the ``stack_rows`` system (-1 pad). A state neither certified nor infeasible did not converge.
+    """
+    K, n = C.shape[1:]
+    if max_iterations is None:
+        max_iterations = 4 * (3 * n + K)
+    Cs, ds = stack_rows(C, d, lower, upper)
+    # infinite bounds are rows that never bind: a finite stand-in keeps inf out of the (differentiable) algebra
+    bounded = torch.isfinite(ds)
+    ds = torch.where(bounded, ds, torch.zeros_like(ds))
+    with torch.no_grad():
+        Cd, dd = Cs.detach(), ds.detach()
+        tol = _active_set_tolerance(Cd, dd, lower.detach(), upper.detach())
+        norm = torch.linalg.vector_norm(Cd, dim=-1)
+        scale = torch.where(norm > 0, norm, torch.ones_like(norm))
+        # unit rows: the same half-spaces, a well-scaled working-set Gram matrix
+        Cu, du, tolu = Cd / scale[..., None], torch.where(bounded, dd / scale, math.inf), tol / scale
+        dead = (lower.detach() > upper.detach() + FEASIBILITY_TOL * (1 + upper.detach().abs())).any(-1)
+        slots, status = _dual_active_set(Cu, du, tolu, target.detach(), lower.detach(), upper.detach(), max_iterations)
+        status = torch.where(dead, torch.full_like(status, 2), status)
+    # the answer on its working set, differentiable: u = t - A^T (A A^T)^-1 (A t - d_W) with unit rows A
+    norm = torch.linalg.vector_norm(Cs, dim=-1, keepdim=True)
+    unit = Cs / torch.where(norm > 0, norm, torch.ones_like(norm))
+    d_unit = ds / torch.where(norm[..., 0] > 0, norm[..., 0], torch.ones_like(norm[..., 0]))
+    A, d_w, gram, valid = _working_rows(unit, d_unit, slots)
+    lam = torch.linalg.solve(gram, ((A @ target[:, :, None])[..., 0] - d_w)[..., None])[..., 0] * valid
+    u = target - (A.transpose(1, 2) @ lam[:, :, None])[..., 0]
+    with torch.no_grad():
+        ud, lamd, Ad = u.detach(), lam.detach(), A.detach()
+        resid = (Cu @ ud[:, :, None])[..., 0] - du  # [N, R]
+        primal = (resid <= tolu).all(-1)
+        step = (target.detach() - ud).abs().sum(-1, keepdim=True)
+        dual = (lamd >= -KKT_TOL * (1 + step)).all(-1)
+        station = ud - target.detach() + (Ad.transpose(1, 2) @ lamd[:, :, None])[..., 0]
+        stationary = (station.abs() <= KKT_TOL * (1 + target.detach().abs() + lamd.abs().sum(-1, keepdim=True))).all(-1)
+        tight = torch.where(valid, ((Ad @ ud[:, :, None])[..., 0] - torch.gather(du, 1, slots.clamp_min(0))).abs()
+                            <= torch.gather(tolu, 1, slots.clamp_min(0)), True).all(-1)
+        certified = (status == 1) & primal & dual & stationary & tight & torch.isfinite(ud).all(-1)
+    return u, certified, status == 2, slots
+
+
+def solve_min_violation_active_set(
+    G: torch.Tensor,
+    b: torch.Tensor,
+    target: torch.Tensor,
+    weights: torch.Tensor,
+    u_max: float = 1.0,
+    penalty: float = 1e6,
+    max_newton: int = 2 * MIN_VIOLATION_NEWTON_STEPS,
+    max_iterations: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted least-violation control in n variables over the box |u_j| <= u_max, for problems with no
+    feasible point: the minimizer of f(u) = ||u - target||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2, the
+    objective of ``solve_min_violation`` (its 3-variable case), found in two stages:
+
+    1. the certified active-set Newton iteration of ``solve_min_violation`` (it is written for any n);
+    2. where it is not certified within ``max_newton`` steps: the QP in (u, s) of the module doc, by
+       ``solve_qp_active_set``. Its working set gives the piece of f (P: the rows in it, S: the bounds in it),
+       which is solved again as the least-squares problem it is (``_min_violation_piece``: the multipliers of
+       the (u, s) problem are ~penalty, too large for its own re-solve to be accurate) and certified by the
+       same KKT test as stage 1 (``_piece_is_optimal``).
+
+    Args:
+        G: [N, K, n], b: [N, K] finite. target: [N, n] in the box. weights: [K] positive.
+    Returns:
+        u [N, n] (differentiable through the chosen piece), certified [N] bool (the KKT conditions of f over
+        the box hold at u: it is the unique minimizer).
+    """
+    K, n = G.shape[1:]
+    w = weights.to(G.dtype)
+    with torch.no_grad():
+        Gd, bd, td = G.detach(), b.detach(), target.detach()
+        P, S, certified, _ = _min_violation_newton(Gd, bd, td, w, u_max, penalty, max_newton)
+        if not bool(certified.all()):
+            idx = (~certified).nonzero()[:, 0]
+            m = idx.numel()
+            # s_i enters its row as -s_i / sqrt(penalty w_i): sum_i s_i^2 is then penalty sum_i w_i excess_i^2
+            slack = -torch.diag_embed((1.0 / (penalty * w).sqrt()).expand(m, K))  # [m, K, K]
+            C = torch.cat([Gd[idx], slack], -1)  # [m, K, n + K]
+            inf = torch.full((m, K), math.inf, dtype=G.dtype, device=G.device)
+            box = torch.full((m, n), u_max, dtype=G.dtype, device=G.device)
+            _, _, _, slots = solve_qp_active_set(
+                C, bd[idx], torch.cat([td[idx], torch.zeros_like(inf)], -1),
+                torch.cat([-box, -inf], -1), torch.cat([box, inf], -1), max_iterations,
+            )
+            # rows of the stacked system: K general, then n + K upper bounds, then n + K lower bounds
+            member = torch.zeros(m, 3 * K + 2 * n + 1, dtype=torch.bool, device=G.device)
+            member = member.scatter(1, torch.where(slots >= 0, slots, member.shape[1] - 1), True)
+            P_q = member[:, :K].to(G.dtype)
+            S_q = member[:, K:K + n].to(G.dtype) - member[:, 2 * K + n:2 * K + 2 * n].to(G.dtype)
+            u_q = _min_violation_piece(Gd[idx], bd[idx], td[idx], w, P_q, S_q, u_max, penalty)
+            ok = _piece_is_optimal(Gd[idx], bd[idx], td[idx], w, P_q, S_q, u_q, u_max, penalty)
+            P, S = P.index_put((idx,), P_q), S.index_put((idx,), S_q)
+            certified = certified.index_put((idx,), ok)
+    return _min_violation_piece(G, b, target, w, P, S, u_max, penalty), certified

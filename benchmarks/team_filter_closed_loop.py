@@ -1,0 +1,156 @@
+"""Closed-loop safety of the team filter (``TeamRTA``, docs/teams.md) against an adversarial controller.
+
+    python benchmarks/team_filter_closed_loop.py [--episodes 200] [--duration 2000] [--teams 2 3 5]
+                                                 [--out results/team_filter_closed_loop.json]
+
+Each deputy is pushed toward its nearest teammate and toward the chief, u_i = -m (p_i - p_j)/|p_i - p_j| -
+m p_i/|p_i| (j the nearest teammate), for m in {1, 1e3, 1e12} N (the filter clips to the box first), at
+dt = 0.2 s with exact zero-order-hold propagation (``inspection.dynamics.step``). Starts: positions 50-100 m
+from the chief in uniform directions, teams redrawn until every pair is >= 20 m apart, speeds U[0, 0.3] m/s,
+every barrier (the six with their bias, the pair barriers) >= 0 at the start. The episodes are split evenly
+between the three magnitudes. For every M and both modes the script prints and writes the minima over all
+samples of the pair distances and of the distances to the chief, and the count of infeasible team-steps,
+with the commit, date, machine and command (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from inspection.dynamics import step
+from inspection.rta import barrier_values
+from inspection.rta.team import MODES, TeamRTA, pair_barrier
+from inspection.runs import atomic_text
+
+F64 = torch.float64
+MAGNITUDES = (1.0, 1e3, 1e12)
+BIAS = torch.tensor([0.0, -1e-3, -1e-3, -1e-3, -1e-3, -1e-3], dtype=F64)
+
+
+def start_states(teams: int, num_deputies: int, seed: int = 0) -> torch.Tensor:
+    """[teams, M, 6]: the starts of the module doc."""
+    g = torch.Generator().manual_seed(seed)
+    rand = lambda *s: torch.rand(*s, dtype=F64, generator=g)  # noqa: E731
+
+    def direction(*shape):
+        d = torch.randn(*shape, 3, dtype=F64, generator=g)
+        return d / d.norm(dim=-1, keepdim=True)
+
+    out = torch.empty(0, num_deputies, 6, dtype=F64)
+    while out.shape[0] < teams:
+        m = 4 * teams
+        p = (50 + 50 * rand(m, num_deputies, 1)) * direction(m, num_deputies)
+        v = 0.3 * rand(m, num_deputies, 1) * direction(m, num_deputies)
+        s = torch.cat([p, v], -1)
+        gap = (p[:, :, None] - p[:, None]).norm(dim=-1).masked_fill(torch.eye(num_deputies, dtype=torch.bool), math.inf)
+        ok = (gap >= 20).flatten(1).all(-1)
+        ok &= ((barrier_values(s.reshape(-1, 6)) + BIAS) >= 0).all(-1).reshape(m, num_deputies).all(-1)
+        ok &= (pair_barrier(s)[0] >= 0).flatten(1).all(-1)
+        out = torch.cat([out, s[ok]])
+    return out[:teams]
+
+
+def adversary(states: torch.Tensor, magnitude: torch.Tensor) -> torch.Tensor:
+    """u_des [N, M, 3]: -m (p_i - p_j)/|p_i - p_j| toward the nearest teammate j, -m p_i/|p_i| toward the chief."""
+    p = states[..., :3]
+    M = p.shape[1]
+    rel = p[:, :, None] - p[:, None]  # [N, M, M, 3]: p_i - p_j
+    gap = rel.norm(dim=-1).masked_fill(torch.eye(M, dtype=torch.bool), math.inf)
+    push = -p / p.norm(dim=-1, keepdim=True)
+    if M > 1:
+        nearest = gap.argmin(-1)  # [N, M]
+        r = torch.gather(rel, 2, nearest[..., None, None].expand(-1, -1, 1, 3))[:, :, 0]
+        push = push - r / r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return magnitude[:, None, None] * push
+
+
+def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0.2, seed: int = 0,
+             rta: TeamRTA | None = None) -> dict:
+    """Fly ``teams`` teams for ``steps`` steps (magnitudes split evenly) with the filter in ``mode`` (None: none);
+    returns the minima of the pair and chief distances over all samples and the infeasible team-steps."""
+    states = start_states(teams, num_deputies, seed)
+    magnitude = torch.tensor(MAGNITUDES, dtype=F64).repeat(math.ceil(teams / len(MAGNITUDES)))[:teams]
+    filt = None if mode == "none" else (rta or TeamRTA(mode))
+    pair_min = chief_min = math.inf
+    infeasible = 0
+    eye = torch.eye(num_deputies, dtype=torch.bool)
+    for _ in range(steps):
+        u = adversary(states, magnitude)
+        if filt is None:
+            u = u.clamp(-1.0, 1.0)
+        else:
+            out = filt(states, u)
+            u = out["action"]
+            infeasible += int(out["infeasible"].sum())
+        states = step(states, u, dt)
+        p = states[..., :3]
+        chief_min = min(chief_min, p.norm(dim=-1).min().item())
+        if num_deputies > 1:
+            pair_min = min(pair_min, (p[:, :, None] - p[:, None]).norm(dim=-1).masked_fill(eye, math.inf).min().item())
+    return {"min_pair_distance": pair_min, "min_chief_distance": chief_min, "infeasible_team_steps": infeasible}
+
+
+def git_state() -> dict:
+    """``commit`` of the working tree and ``modified``: the tracked files that differ from it (``unknown`` without git)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+        modified = subprocess.run(["git", "diff", "HEAD", "--name-only"], cwd=root, capture_output=True, text=True,
+                                  check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": "unknown", "modified": []}
+    return {"commit": commit, "modified": modified}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=200, help="teams per M and mode (default 200)")
+    parser.add_argument("--duration", type=float, default=2000.0, help="episode length in s (default 2000)")
+    parser.add_argument("--dt", type=float, default=0.2, help="control period in s (default 0.2)")
+    parser.add_argument("--teams", type=int, nargs="+", default=[2, 3, 5], help="team sizes M (default 2 3 5)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="results/team_filter_closed_loop.json", help="the results file (JSON)")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or not args.duration > 0 or not args.dt > 0:
+        parser.error(f"need --episodes >= 1, --duration > 0 and --dt > 0, got {args.episodes}, {args.duration}, {args.dt}")
+    torch.set_num_threads(1)
+    steps = round(args.duration / args.dt)
+    rows = []
+    for M in args.teams:
+        for mode in MODES:
+            started = time.perf_counter()
+            res = simulate(M, mode, args.episodes, steps, args.dt, args.seed)
+            res = {"M": M, "mode": mode, **res, "seconds": round(time.perf_counter() - started, 1)}
+            rows.append(res)
+            print(f"M={M} {mode:>13}: min pair distance {res['min_pair_distance']:.6f} m, min chief distance "
+                  f"{res['min_chief_distance']:.6f} m, infeasible team-steps {res['infeasible_team_steps']} "
+                  f"({res['seconds']:.0f} s)", flush=True)
+    result = {
+        "what": "TeamRTA closed loop: each deputy pushed toward its nearest teammate and the chief with magnitude "
+                f"{list(MAGNITUDES)} N (split over the teams), dt = {args.dt} s, {args.episodes} teams of "
+                f"{args.duration:g} s per M and mode; minima over all samples",
+        **git_state(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"node": platform.node(), "processor": platform.processor(), "platform": platform.platform(),
+                    "torch_threads": torch.get_num_threads(), "torch": torch.__version__},
+        "command": " ".join([sys.executable.rsplit("/", 1)[-1], *sys.argv]) if argv is None
+        else " ".join(["python", "benchmarks/team_filter_closed_loop.py", *argv]),
+        "results": rows,
+    }
+    atomic_text(args.out, json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

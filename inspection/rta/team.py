@@ -1,0 +1,283 @@
+"""TeamRTA: the run-time-assurance filter of a team of M deputies (1 <= M <= 8) around one chief (docs/teams.md).
+
+Each deputy i is a CW spacecraft, x_i' = A x_i + B u_i (``inspection.dynamics``), with the thrust box
+|u_i,j| <= u_max. Its filter keeps the six CBFs of the single filter (``InspectionRTA``, docs/filter.md) and,
+for every teammate j, the pair barrier of the reference's ``ConstraintCWHDeputyCollision``
+(``cbf.DeputyCollision``): with Δp = p_i - p_j, Δv = v_i - v_j, d = |Δp|, R = 10 m,
+
+    h_ij = +-sqrt(4 a_max |d - R|) + Δp.Δv / d        (- when d < R),   alpha(s) = 0.01 s + 0.001 s^3, bias 0,
+
+with the single filter's negative branch (s < 0: 10 alpha(s) - 0.01). h_ij = h_ji depends on Δx = x_i - x_j only,
+so dh/dx_j = -dh/dx_i = -g_ij (``pair_barrier`` gives g_ij = dh_ij/dΔx). Its row is
+
+    g_ij . (A Δx + B u_i - B u_j) + alpha_term(h_ij) >= 0,
+
+i.e. ``-(g_ij B) u_i + (g_ij B) u_j <= g_ij A Δx + alpha_term``. Two modes:
+
+- ``decentralized`` (the reference's semantics): deputy i's QP has its own 3 controls and takes u_j = 0 (j
+  drifts by CW): rows 6 + (M - 1), min ||u_i - u_des,i||^2 over them and the box. The pair row of j is one more
+  entry of deputy i's constraint set, a ``DeputyCollision`` reading x_i - x_j (``cbf`` module doc), so the M
+  QPs of a team are N M independent 3-variable QPs of ``InspectionRTA``, solved as one batch with its exact
+  solver (pair rows as general rows, the axis speeds folded into bounds) and its least-violation fallback
+  (``qp.solve_min_violation``, pair rows weighted like the chief collision).
+- ``centralized`` (ours): one QP over the team's 3M controls, min sum_i ||u_i - u_des,i||^2, with each
+  deputy's six rows on its own controls, each pair row once (for the pair {i, j}, with both controls) and the
+  box on every control. Solved in stages, each exact:
+  1. without its pair rows the joint QP splits into the M single QPs: where their answers (``InspectionRTA``'s
+     exact solver) satisfy every pair row, they are the joint optimum (the optimum of a relaxation that is
+     feasible for the full problem; the QP is strictly convex). Teams far apart end here;
+  2. the others: the joint QP by the batched dual active-set method ``qp.solve_qp_active_set`` (Goldfarb-
+     Idnani) in 3M variables, the axis speeds folded into bounds as in the single filter, started from the clip,
+     re-solved on its final working set by a differentiable linear solve and certified by its KKT conditions.
+  3. Infeasible (a deputy's six rows have no point in the box, or a Farkas certificate of the joint QP) or not
+     certified: ``infeasible`` is set and the action is the joint least-violation control over the joint box,
+     min ||u - u_des||^2 + 1e6 sum_rows w_r max(0, G_r u - b_r)^2 with the single filter's weights for the
+     six rows of each deputy (axis speeds not folded) and ``pair_weight`` for the pair rows
+     (``qp.solve_min_violation_active_set``, certified by its KKT conditions); where even that is not
+     certified, the decentralized filter's answer (still flagged).
+  With M = 1 there is no pair row and both modes are ``InspectionRTA`` itself (bit for bit).
+
+Both modes: float64, batched over N teams (no Python loop over teams or deputies), u_des clipped to the box
+first (as ``InspectionRTA``), gradients of ``action`` wrt u_des through the final active sets, finite at d = R
+and Δp = 0 (the guards of ``cbf``).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices
+from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, check_state, constraint_rows
+from inspection.rta.filter import InspectionRTA, _sane_rows
+from inspection.rta.qp import feasibility_tolerance, solve_min_violation_active_set, solve_qp_active_set
+
+MODES = ("decentralized", "centralized")
+MAX_DEPUTIES = 8
+PAIR_WEIGHT = 100.0  # least-violation priority of a pair row: that of the chief collision
+TEAM_CHUNK = 4096  # teams per pass of the centralized solver
+
+
+def pair_constraint(other: int = 0, collision_radius: float = COLLISION_RADIUS, a_max: float | None = None,
+                    weight: float = PAIR_WEIGHT) -> DeputyCollision:
+    """The pair barrier's constraint entry for teammate slot ``other``: alpha(s) = 0.01 s + 0.001 s^3, bias 0."""
+    return DeputyCollision(
+        name=f"deputy_collision_{other}", alpha_linear=0.01, alpha_cubic=0.001, bias=0.0, weight=weight,
+        collision_radius=collision_radius, a_max=CBFParams().a_max if a_max is None else a_max, other=other,
+    )
+
+
+def teammates(num_deputies: int, device=None) -> torch.Tensor:
+    """[M, M - 1] long: row i lists the teammates j != i of deputy i in increasing order."""
+    table = torch.arange(num_deputies, device=device).expand(num_deputies, num_deputies)
+    keep = ~torch.eye(num_deputies, dtype=torch.bool, device=device)
+    return table[keep].reshape(num_deputies, num_deputies - 1)
+
+
+def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """h_ij [..., M, M] and g_ij = dh_ij / dΔx_ij [..., M, M, 6] (Δx_ij = x_i - x_j) for states [..., M, 6] (m, m/s).
+
+    dh_ij/dx_i = g_ij, dh_ij/dx_j = -g_ij. The diagonal (no pair) holds h = +inf and g = 0.
+    """
+    pair = pair_constraint() if pair is None else pair
+    M = states.shape[-2]
+    rel = states[..., :, None, :] - states[..., None, :, :]  # [..., M, M, 6]
+    h, g = pair.value_and_gradient(rel.reshape(-1, 6))
+    h, g = h.reshape(rel.shape[:-1]), g.reshape(rel.shape)
+    diagonal = torch.eye(M, dtype=torch.bool, device=states.device)
+    h = torch.where(diagonal, torch.full_like(h, float("inf")), h)
+    return h, torch.where(diagonal[..., None], torch.zeros_like(g), g)
+
+
+class TeamRTA(nn.Module):
+    """The team filter. ``rta(states [N, M, 6], u_des [N, M, 3] N)`` -> TensorDict with batch size [N]:
+
+    - ``action`` [N, M, 3] float64, N: the filtered thrusts, inside [-u_max, u_max]^3.
+    - ``intervened`` [N, M] bool: ||u_des,i - action_i|| > ``intervention_tol``.
+    - ``infeasible`` [N] bool: some deputy's QP (decentralized) or the joint QP (centralized) has no point;
+      ``action`` is then the least-violation control (module doc).
+    - ``h`` [N, M, 6] float64: the six CBFs of each deputy, without bias.
+    - ``h_pair`` [N, M, M] float64: h_ij (symmetric), +inf on the diagonal.
+
+    Args:
+        mode: one of ``MODES``.
+        params: the six CBFs' constants (``CBFParams``; a_max also sets the pair barrier's).
+        mean_motion: rad/s. mass: kg. u_max: N per axis.
+        intervention_tol: N.
+        violation_weights: the six CBFs' least-violation weights (default the paper's 100, 1, 1, 10, 10, 10).
+        pair_radius: R, m (r_d + r_d). pair_weight: a pair row's least-violation weight.
+        max_iterations: cap of the centralized active-set loop (default ``qp.solve_qp_active_set``'s).
+    """
+
+    def __init__(
+        self,
+        mode: str = "decentralized",
+        params: CBFParams | None = None,
+        mean_motion: float = MEAN_MOTION,
+        mass: float = MASS,
+        u_max: float = U_MAX,
+        intervention_tol: float = 1e-2,
+        violation_weights: tuple[float, ...] | None = None,
+        pair_radius: float = COLLISION_RADIUS,
+        pair_weight: float = PAIR_WEIGHT,
+        max_iterations: int | None = None,
+    ):
+        super().__init__()
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
+        if not pair_radius > 0:
+            raise ValueError(f"pair_radius must be positive (m), got {pair_radius!r}")
+        if not pair_weight > 0:
+            raise ValueError(f"pair_weight must be positive, got {pair_weight!r}")
+        if max_iterations is not None and not (isinstance(max_iterations, int) and max_iterations >= 1):
+            raise ValueError(f"max_iterations must be None or an integer >= 1, got {max_iterations!r}")
+        self.mode = mode
+        self.params = params if params is not None else CBFParams()
+        self.u_max = float(u_max)
+        self.intervention_tol = float(intervention_tol)
+        self.max_iterations = max_iterations
+        self.pair = pair_constraint(0, pair_radius, self.params.a_max, pair_weight)
+        options = dict(params=self.params, mean_motion=mean_motion, mass=mass, u_max=u_max,
+                       intervention_tol=intervention_tol, violation_weights=violation_weights)
+        six = InspectionRTA(**options).cbfs
+        if violation_weights is not None:  # the pair entries keep their own weight
+            options["violation_weights"] = None
+        # filters[M - 1]: a deputy's filter in a team of M, its six CBFs then one pair entry per teammate slot
+        self.filters = nn.ModuleList(
+            InspectionRTA(**options, constraints=six,
+                          extra_constraints=tuple(pair_constraint(k, pair_radius, self.params.a_max, pair_weight)
+                                                  for k in range(M - 1)))
+            for M in range(1, MAX_DEPUTIES + 1)
+        )
+        A, B = cw_matrices(mean_motion, mass)
+        self.register_buffer("A", A, persistent=False)
+        self.register_buffer("B", B, persistent=False)
+
+    def extra_repr(self) -> str:
+        return f"mode={self.mode!r}, pair_radius={self.pair.collision_radius}, u_max={self.u_max}"
+
+    # --- input ------------------------------------------------------------------------------------------
+    def _check(self, states, u_des) -> None:
+        if not isinstance(states, torch.Tensor) or states.dim() != 3 or states.shape[-1] != 6:
+            shape = list(states.shape) if isinstance(states, torch.Tensor) else type(states).__name__
+            raise ValueError(f"states must be a tensor of shape [N, M, 6] (x, y, z, vx, vy, vz per deputy), got {shape}")
+        N, M, _ = states.shape
+        if not 1 <= M <= MAX_DEPUTIES:
+            raise ValueError(f"a team has 1 to {MAX_DEPUTIES} deputies (states [N, M, 6]), got M = {M}")
+        if not isinstance(u_des, torch.Tensor) or u_des.shape != (N, M, 3):
+            shape = list(u_des.shape) if isinstance(u_des, torch.Tensor) else type(u_des).__name__
+            raise ValueError(f"u_des must be a tensor of shape [N, M, 3] = {[N, M, 3]} (the states'), got {shape}")
+        check_state(states.reshape(N * M, 6), "states")
+        if u_des.dtype != torch.float64:
+            raise ValueError(f"u_des must be float64 (the filter runs in float64), got {u_des.dtype}")
+        if not torch.isfinite(u_des).all():
+            bad = (~torch.isfinite(u_des)).flatten(1).any(-1).nonzero().flatten()[:5].tolist()
+            raise ValueError(f"u_des must be finite; teams {bad} hold NaN or inf")
+        if states.device != self.A.device or u_des.device != self.A.device:
+            raise ValueError(f"states and u_des must be on the filter's device {self.A.device}, got "
+                             f"{states.device} and {u_des.device}")
+
+    def forward(self, states: torch.Tensor, u_des: torch.Tensor) -> TensorDict:
+        """Filter ``u_des`` [N, M, 3] (N, float64) at ``states`` [N, M, 6] (m, m/s, float64); see the class doc."""
+        self._check(states, u_des)
+        N, M, _ = states.shape
+        # the actuator saturates: protect the command that can be applied (as InspectionRTA._filter)
+        u_box = u_des.clamp(-self.u_max, self.u_max)
+        if self.mode == "decentralized" or M == 1:
+            action, infeasible, h = self._decentralized(states, u_box)
+        elif N <= TEAM_CHUNK:
+            action, infeasible, h = self._centralized(states, u_box)
+        else:
+            parts = [self._centralized(s, u) for s, u in zip(states.split(TEAM_CHUNK), u_box.split(TEAM_CHUNK))]
+            action, infeasible, h = (torch.cat(t) for t in zip(*parts))
+        action = action.clamp(-self.u_max, self.u_max)
+        return TensorDict(
+            {
+                "action": action,
+                "intervened": torch.linalg.vector_norm(u_des - action, dim=-1) > self.intervention_tol,
+                "infeasible": infeasible,
+                "h": h,
+                "h_pair": pair_barrier(states, self.pair)[0],
+            },
+            batch_size=[N],
+        )
+
+    # --- the two modes ----------------------------------------------------------------------------------
+    def _decentralized(self, states: torch.Tensor, u_box: torch.Tensor):
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]): N M single-deputy QPs, each with its teammates as
+        drifting others."""
+        N, M, _ = states.shape
+        others = None if M == 1 else states[:, teammates(M, states.device)].reshape(N * M, M - 1, 6)
+        out = self.filters[M - 1](states.reshape(N * M, 6), u_box.reshape(N * M, 3), others)
+        return (out["action"].reshape(N, M, 3), out["infeasible"].reshape(N, M).any(-1),
+                out["h"][:, :6].reshape(N, M, 6))
+
+    def _pair_rows(self, states: torch.Tensor):
+        """The joint pair rows, each pair {i < j} once: C [N, P, 3M] (g B on both deputies' controls), d [N, P],
+        and ``impossible`` [N, P] (rows ``_sane_rows`` found non-finite)."""
+        N, M, _ = states.shape
+        first, second = torch.triu_indices(M, M, 1, device=states.device)
+        P = first.numel()
+        # the row of deputy ``first`` with ``second`` as its drifting other: G = -g B, its coefficient on u_first
+        G, d, _ = constraint_rows(states[:, first].reshape(N * P, 6), self.A, self.B, (self.pair,),
+                                  states[:, second].reshape(N * P, 1, 6))
+        G, d, impossible = _sane_rows(G.reshape(N, P, 3), d.reshape(N, P))
+        eye = torch.eye(M, dtype=states.dtype, device=states.device)
+        on = (eye[first] - eye[second])[None, :, :, None]  # [1, P, M, 1]: +1 on u_first, -1 on u_second
+        return (on * G[:, :, None, :]).reshape(N, P, 3 * M), d, impossible
+
+    def _centralized(self, states: torch.Tensor, u_box: torch.Tensor):
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]) of the joint QP, by the stages of the module doc."""
+        N, M, _ = states.shape
+        n = 3 * M
+        single = self.filters[0]
+        x, target = states.reshape(N * M, 6), u_box.reshape(N * M, 3)
+        G6, b6, h = single.continuous_rows(x)
+        G6, b6, impossible6 = _sane_rows(G6, b6)
+        # stage 1: the M single QPs (the joint QP without its pair rows)
+        u, deputy_infeasible = single._solve(G6, b6, target, continuous=True)
+        u = u.reshape(N, n)
+        infeasible = deputy_infeasible.reshape(N, M).any(-1)
+        C_pair, d_pair, impossible_pair = self._pair_rows(states)
+        lower, upper = (t.reshape(N, n) for t in single._bounds_from_axis_rows(G6, b6))
+        tol = feasibility_tolerance(C_pair, d_pair, lower, upper)
+        pairs_hold = ((C_pair @ u.detach()[:, :, None])[..., 0] - d_pair <= tol).all(-1)
+        # stage 2: the joint QP where a pair row binds
+        joint = (~infeasible & ~pairs_hold).nonzero()[:, 0]
+        failed = infeasible.clone()
+        if joint.numel():
+            general = single._general
+            C_own = _block_diagonal(G6[:, general].reshape(N, M, len(general), 3))  # [N, M k, 3M]
+            C = torch.cat([C_own, C_pair], 1)[joint]
+            d = torch.cat([b6[:, general].reshape(N, -1), d_pair], 1)[joint]
+            u_joint, certified, _, _ = solve_qp_active_set(
+                C, d, u_box.reshape(N, n)[joint], lower[joint], upper[joint], self.max_iterations
+            )
+            u = u.index_put((joint[certified],), u_joint[certified])
+            failed = failed.index_put((joint[~certified],), torch.ones_like(joint[~certified], dtype=torch.bool))
+        # stage 3: the joint least-violation control where the joint QP is infeasible or not certified
+        lost = failed.nonzero()[:, 0]
+        if lost.numel():
+            C_all = torch.cat([_block_diagonal(G6.reshape(N, M, 6, 3)), C_pair], 1)[lost]
+            # a row no control changes (non-finite at this state) takes no part in the least violation
+            b_all = torch.where(torch.cat([impossible6.reshape(N, -1), impossible_pair], 1), 0.0,
+                                torch.cat([b6.reshape(N, -1), d_pair], 1))[lost]
+            weights = torch.cat([single.violation_weights.repeat(M),
+                                 torch.full_like(d_pair[0], self.pair.weight)])
+            u_fb, certified = solve_min_violation_active_set(C_all, b_all, u_box.reshape(N, n)[lost], weights, self.u_max)
+            u = u.index_put((lost,), u_fb)
+            if not bool(certified.all()):
+                rest = lost[~certified]
+                u = u.index_put((rest,), self._decentralized(states[rest], u_box[rest])[0].reshape(-1, n))
+        # last line of defence, as InspectionRTA's: an answer that is not a number is no answer; flag it, coast
+        not_finite = ~torch.isfinite(u).all(-1)
+        u = torch.where(not_finite[:, None], torch.zeros_like(u), u)
+        return u.reshape(N, M, 3), failed | not_finite, h.reshape(N, M, 6)
+
+
+def _block_diagonal(G: torch.Tensor) -> torch.Tensor:
+    """Rows of each deputy on its own controls: G [N, M, k, 3] -> [N, M k, 3 M]."""
+    N, M, k, _ = G.shape
+    eye = torch.eye(M, dtype=G.dtype, device=G.device)
+    return (eye[None, :, None, :, None] * G[:, :, :, None, :]).reshape(N, M * k, 3 * M)
