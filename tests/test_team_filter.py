@@ -399,11 +399,11 @@ def test_bad_input_is_refused_with_a_clear_error(mode):
     states, u_des = team_states(4, 2, seed=80)
     bad = states.clone()
     bad[1, 0, 2] = float("nan")
-    with pytest.raises(ValueError, match="finite"):
+    with pytest.raises(ValueError, match=r"states must be finite; teams \[1\] hold NaN"):
         rta(bad, u_des)
     bad_u = u_des.clone()
     bad_u[2, 1, 0] = float("inf")
-    with pytest.raises(ValueError, match="u_des must be finite"):
+    with pytest.raises(ValueError, match=r"u_des must be finite; teams \[2\]"):
         rta(states, bad_u)
     with pytest.raises(ValueError, match=r"states must be a tensor of shape \[N, M, 6\]"):
         rta(states[:, 0], u_des)

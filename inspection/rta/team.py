@@ -49,7 +49,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices
-from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, check_state, constraint_rows
+from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, constraint_rows
 from inspection.rta.filter import InspectionRTA, _sane_rows
 from inspection.rta.qp import feasibility_tolerance, solve_min_violation_active_set, solve_qp_active_set
 
@@ -168,12 +168,12 @@ class TeamRTA(nn.Module):
         if not isinstance(u_des, torch.Tensor) or u_des.shape != (N, M, 3):
             shape = list(u_des.shape) if isinstance(u_des, torch.Tensor) else type(u_des).__name__
             raise ValueError(f"u_des must be a tensor of shape [N, M, 3] = {[N, M, 3]} (the states'), got {shape}")
-        check_state(states.reshape(N * M, 6), "states")
-        if u_des.dtype != torch.float64:
-            raise ValueError(f"u_des must be float64 (the filter runs in float64), got {u_des.dtype}")
-        if not torch.isfinite(u_des).all():
-            bad = (~torch.isfinite(u_des)).flatten(1).any(-1).nonzero().flatten()[:5].tolist()
-            raise ValueError(f"u_des must be finite; teams {bad} hold NaN or inf")
+        for name, value in (("states", states), ("u_des", u_des)):
+            if value.dtype != torch.float64:
+                raise ValueError(f"{name} must be float64 (the filter runs in float64), got {value.dtype}")
+            if not torch.isfinite(value).all():
+                bad = (~torch.isfinite(value)).flatten(1).any(-1).nonzero().flatten()[:5].tolist()
+                raise ValueError(f"{name} must be finite; teams {bad} hold NaN or inf")
         if states.device != self.A.device or u_des.device != self.A.device:
             raise ValueError(f"states and u_des must be on the filter's device {self.A.device}, got "
                              f"{states.device} and {u_des.device}")
