@@ -125,6 +125,19 @@ def resolve_device(name: str) -> torch.device:
 
 def validate(cfg: DictConfig) -> None:
     """Every check that can fail before training starts, with the offending value in the message."""
+    check_training(cfg)
+    _require("enabled" in cfg.rta and isinstance(cfg.rta.enabled, bool),
+             f"the rta group needs enabled: true | false, got {OmegaConf.to_container(cfg.rta)}")
+    _require(OmegaConf.is_dict(cfg.get("transforms")),
+             f"transforms must map slot names to transform configs, got {cfg.get('transforms')!r}")
+    for slot, spec in OmegaConf.to_container(cfg.transforms, resolve=True).items():
+        _require(spec is None or (isinstance(spec, dict) and "_target_" in spec),
+                 f"transforms.{slot} needs _target_ (or is null), got {spec!r}")
+
+
+def check_training(cfg: DictConfig) -> None:
+    """The checks every PPO entry point shares (this one and ``inspection.team.train``): obs, seed, threads,
+    device, the ppo and train nodes, progress."""
     if "obs" not in cfg:
         raise ConfigError(
             "choose the observation variant: add +obs=all (all sensors, 11 inputs) or +obs=none (no sensors, 6 inputs)"
@@ -170,13 +183,6 @@ def validate(cfg: DictConfig) -> None:
              f"train.stop_after_iterations must be null or an integer >= 1, got {train.stop_after_iterations!r}")
     _require(cfg.progress in PROGRESS_SETTINGS, f"progress must be one of [true, false, 'auto'], got {cfg.progress!r}")
     check_every(cfg.progress_every)
-    _require("enabled" in cfg.rta and isinstance(cfg.rta.enabled, bool),
-             f"the rta group needs enabled: true | false, got {OmegaConf.to_container(cfg.rta)}")
-    _require(OmegaConf.is_dict(cfg.get("transforms")),
-             f"transforms must map slot names to transform configs, got {cfg.get('transforms')!r}")
-    for slot, spec in OmegaConf.to_container(cfg.transforms, resolve=True).items():
-        _require(spec is None or (isinstance(spec, dict) and "_target_" in spec),
-                 f"transforms.{slot} needs _target_ (or is null), got {spec!r}")
 
 
 def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> DictConfig:
@@ -217,15 +223,15 @@ def config_differences(cfg: DictConfig, checkpoint: dict) -> list[str]:
             if key not in RESUME_OVERRIDABLE and ours[key] != theirs[key]]
 
 
-def auto_resume(cfg: DictConfig, run_dir: Path) -> dict | None:
+def auto_resume(cfg: DictConfig, run_dir: Path, load=load_checkpoint) -> dict | None:
     """``train.resume=auto``: the checkpoint in this job's own folder, if it holds one, else ``None`` (a new
     run). For a sweep whose folders are fixed (``hydra.sweep.subdir`` without time stamps, as
     ``inspection.reproduce`` launches it): a relaunch goes on where each job stopped. The config must be the
-    checkpoint's, budget keys aside."""
+    checkpoint's, budget keys aside. ``load`` reads the checkpoint (the team's has a format of its own)."""
     path = run_dir / "checkpoints" / CHECKPOINT_NAME
     if not path.is_file():
         return None
-    checkpoint = load_checkpoint(path)
+    checkpoint = load(path)
     differences = config_differences(cfg, checkpoint)
     _require(not differences, f"train.resume=auto: {runs.shown(run_dir)!r} holds a run with another config "
                               f"({'; '.join(differences)}); give this job another folder or remove that one")
@@ -275,20 +281,25 @@ def set_rng_state(env, state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def _key(group: str | None, name: str):
+    return name if group is None else (group, name)
+
+
 def ppo_update(flat, loss_module: ClipPPOLoss, actor, optimizer: torch.optim.Optimizer, parameters: list, ppo,
-               kl_coeff: float) -> dict[str, float]:
+               kl_coeff: float, group: str | None = None) -> dict[str, float]:
     """``ppo.epochs`` passes of minibatch SGD over one batch ``flat`` [batch] (advantages already in it): the
     clipped objective, the critic loss with RLlib's value clip (``value_clip_style=rllib``) or ClipPPOLoss's,
     the adaptive KL penalty at ``kl_coeff``, optional entropy, gradient-norm clipping. Returns the means of
-    the losses and diagnostics over the minibatches."""
+    the losses and diagnostics over the minibatches. ``group``: the agent group whose ``observation``, ``loc``
+    and ``scale`` the policy reads and writes (a team's ``deputies``; the KL is then the mean over its agents)."""
     rllib_value_clip = ppo.value_clip if ppo.value_clip_style == "rllib" else None
     stats = defaultdict(list)
     for _ in range(ppo.epochs):
         for index in torch.randperm(flat.numel(), device=flat.device).split(ppo.minibatch_size):
             minibatch = flat[index]
             out = loss_module(minibatch)
-            dist = actor.get_dist(minibatch.select("observation"))
-            old_dist = IndependentNormal(minibatch["loc"], minibatch["scale"], tanh_loc=False)
+            dist = actor.get_dist(minibatch.select(_key(group, "observation")))
+            old_dist = IndependentNormal(minibatch[_key(group, "loc")], minibatch[_key(group, "scale")], tanh_loc=False)
             kl = kl_divergence(old_dist, dist).mean()
             objective = out["loss_objective"].mean()
             critic_loss = out["loss_critic"]
@@ -319,9 +330,10 @@ def ppo_update(flat, loss_module: ClipPPOLoss, actor, optimizer: torch.optim.Opt
 
 
 def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict, kl_coeff: float, flat, optimizer,
-                  steps: int, collect_s: float, update_s: float) -> None:
+                  steps: int, collect_s: float, update_s: float, group: str | None = None) -> None:
     """One iteration's TensorBoard scalars at env step ``step``: the finished episodes' means, the losses, the
-    PPO diagnostics and the timing of ``steps`` collected in ``collect_s`` and learned from in ``update_s``."""
+    PPO diagnostics and the timing of ``steps`` collected in ``collect_s`` and learned from in ``update_s``
+    (``group``: the agent group holding the values and the policy's ``scale``, as in :func:`ppo_update`)."""
     if episodes["reward"].numel():
         for key, value in episodes.items():
             writer.add_scalar(f"episode/{key}", value.mean().item(), step)
@@ -334,11 +346,12 @@ def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict,
     writer.add_scalar("train/kl", means["kl"], step)
     writer.add_scalar("train/kl_coeff", kl_coeff, step)
     writer.add_scalar("train/clip_fraction", means["clip_fraction"], step)
-    writer.add_scalar("train/explained_variance", explained_variance(flat["value_target"], flat["state_value"]), step)
+    writer.add_scalar("train/explained_variance",
+                      explained_variance(flat[_key(group, "value_target")], flat[_key(group, "state_value")]), step)
     if "value_clip_fraction" in means:
         writer.add_scalar("train/value_clip_fraction", means["value_clip_fraction"], step)
     writer.add_scalar("train/learning_rate", optimizer.param_groups[0]["lr"], step)
-    writer.add_scalar("train/action_std", flat["scale"].mean().item(), step)
+    writer.add_scalar("train/action_std", flat[_key(group, "scale")].mean().item(), step)
     writer.add_scalar("train/entropy", means["entropy"], step)
     writer.add_scalar("train/grad_norm", means["grad_norm"], step)
     writer.add_scalar("perf/env_steps_per_s", steps / collect_s, step)
@@ -504,11 +517,10 @@ schema.register()  # the typed schemas of conf/ppo and the train node
 runs.register_resolvers()  # before @hydra.main composes conf/train.yaml, here and in every worker that imports us
 
 
-@hydra.main(version_base="1.3", config_path="conf", config_name="train")
-@one_line_errors
-def main(cfg: DictConfig) -> dict:
-    """Validate, take the run folder's lock, train. A launch that fails before training leaves no folder
-    (in a resumed run: no record of itself) behind."""
+def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint) -> dict:
+    """Inside a Hydra job: validate (``check``), take the run folder's lock, find the checkpoint to resume from
+    (``load`` reads it), then ``run(cfg, run_dir, checkpoint, choices)``. A launch that fails before training
+    leaves no folder (in a resumed run: no record of itself) behind. Shared with ``inspection.team.train``."""
     hydra_cfg = HydraConfig.get()
     with contextlib.ExitStack() as hold:
         with runs.discarded_on_failure():
@@ -516,29 +528,36 @@ def main(cfg: DictConfig) -> dict:
             choices = {key: value for key, value in hydra_cfg.runtime.choices.items() if not key.startswith("hydra")}
             checkpoint = None
             if cfg.train.resume == AUTO_RESUME:
-                validate(cfg)
+                check(cfg)
                 hold.enter_context(runs.lock_run(run_dir))
-                checkpoint = auto_resume(cfg, run_dir)
+                checkpoint = auto_resume(cfg, run_dir, load)
                 if checkpoint is not None:
                     overridable = [o for o in hydra_cfg.overrides.task if o.split("=", 1)[0].lstrip("+~") in RESUME_OVERRIDABLE]
                     cfg = resumed_config(cfg, checkpoint, overridable)
             elif cfg.train.resume is not None:
-                checkpoint = load_checkpoint(cfg.train.resume)
+                checkpoint = load(cfg.train.resume)
                 cfg = resumed_config(cfg, checkpoint, list(hydra_cfg.overrides.task))
                 run_dir = Path(checkpoint["path"]).resolve().parent.parent
                 choices = checkpoint["choices"]
-            validate(cfg)
+            check(cfg)
             if cfg.train.resume != AUTO_RESUME:
                 hold.enter_context(runs.lock_run(run_dir))
             if checkpoint is not None:
-                checkpoint = load_checkpoint(checkpoint["path"])  # as the last writer left it
+                checkpoint = load(checkpoint["path"])  # as the last writer left it
                 if cfg.train.resume == AUTO_RESUME and checkpoint["finished"] \
                         and checkpoint["collected_steps"] >= cfg.train.total_steps:
                     log.info("%s is finished (%d steps): skipped", runs.shown(run_dir), checkpoint["collected_steps"])
                     return {"run_dir": str(run_dir), "collected_steps": checkpoint["collected_steps"], "skipped": True}
                 check_resume(cfg, checkpoint)
                 runs.remove_orphaned_temporaries(run_dir / "checkpoints")
-        return train(cfg, run_dir, checkpoint, choices)
+        return run(cfg, run_dir, checkpoint, choices)
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+@one_line_errors
+def main(cfg: DictConfig) -> dict:
+    """Validate, take the run folder's lock, train (:func:`launch`)."""
+    return launch(cfg, train)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,130 @@
+"""The team's networks (docs/teams.md, "Training a team"): the deputies' policy and critic, MAPPO and IPPO.
+
+Every network is the single NNC's 2×256 tanh MLP with RLlib's initialization (:func:`inspection.networks.mlp`),
+applied per deputy to the agent group's ``("deputies", "observation")`` [..., M, n]:
+
+| | shared (``team.policy=shared``, default) | per deputy (``team.policy=per_deputy``) |
+|---|---|---|
+| policy | one MLP for every deputy: the deputy index is no input, so permuting the deputies permutes the actions | deputy i's own MLP |
+| critic, MAPPO (``team.algorithm=mappo``) | V_i = one MLP of (o_i, o_1, ..., o_M): each deputy's value from the whole team's observations | deputy i's own MLP of (o_i, o_1, ..., o_M) |
+| critic, IPPO (``team.algorithm=ippo``) | V_i = one MLP of o_i | deputy i's own MLP of o_i |
+
+The critic shares its weights when the policy does (torchrl's MAPPO/IPPO examples tie both to one flag). The
+centralized critic puts the deputy's own observation first, so a shared one still gives each deputy its own
+value (the act3 reward's Δv term differs per deputy); torchrl's ``MultiAgentMLP(centralized=True)`` with shared
+weights gives one value for the whole team.
+
+Why :class:`DeputyMLPs` and not ``torchrl.modules.MultiAgentMLP``: the CPU matrix product rounds a row's last bits
+by where the row lies (its place in a kernel's block, its memory alignment), so one product over the [B·M] rows of a
+team batch (a 1 × 3 team here), or one over a deputy's strided [B, n] slice (a 7 × 3 batch), is not bit-exact under
+a permutation of the deputies. The shared network runs once per deputy on an aligned copy of its slice, so a
+permuted team gets exactly the permuted actions (tests/test_team_train.py).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+
+from inspection.networks import ACTION_SIZE, HIDDEN, mlp
+from inspection.team.env import GROUP, team_observation_size
+
+POLICIES = ("shared", "per_deputy")
+ALGORITHMS = {"mappo": "centralized", "ippo": "per_deputy"}  # the algorithm -> its critic's kind
+
+
+def _check(name: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+
+
+class DeputyMLPs(nn.Module):
+    """Per deputy i: ``networks[i]`` (or ``networks[0]`` when ``shared``) of its input, [..., M, n] -> [..., M, out].
+
+    ``centralized``: deputy i's input is its own row followed by all M rows, [n + M·n]; else its own row [n].
+    """
+
+    def __init__(self, num_deputies: int, in_features: int, out_features: int, *, shared: bool,
+                 centralized: bool = False, hidden: tuple[int, ...] = HIDDEN, output_std: float = 0.01):
+        super().__init__()
+        self.num_deputies, self.shared, self.centralized = num_deputies, shared, centralized
+        width = in_features * (1 + num_deputies) if centralized else in_features
+        self.networks = nn.ModuleList(mlp(width, out_features, hidden, output_std)
+                                      for _ in range(1 if shared else num_deputies))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[-2] != self.num_deputies:
+            raise ValueError(f"expected {self.num_deputies} deputies in dim -2, got an input of shape {list(x.shape)}")
+        team = x.flatten(-2) if self.centralized else None
+        out = []
+        for i in range(self.num_deputies):
+            own = x[..., i, :].contiguous()  # an aligned copy: BLAS rounds by alignment too
+            network = self.networks[0 if self.shared else i]
+            out.append(network(torch.cat([own, team], dim=-1) if self.centralized else own))
+        return torch.stack(out, dim=-2)
+
+
+def team_policy_network(obs: str, num_deputies: int, policy: str = "shared", hidden: tuple[int, ...] = HIDDEN,
+                        init_log_std: float = 0.0) -> DeputyMLPs:
+    """observation [..., M, n] -> [..., M, 6]: each deputy's mean thrust (3), then its log-std (3), as
+    :func:`inspection.networks.policy_network` (``init_log_std`` the initial log-std bias)."""
+    _check("team.policy", policy, POLICIES)
+    network = DeputyMLPs(num_deputies, team_observation_size(obs, num_deputies), 2 * ACTION_SIZE,
+                         shared=policy == "shared", hidden=hidden)
+    with torch.no_grad():
+        for each in network.networks:
+            each[-1].bias[ACTION_SIZE:] = init_log_std
+    return network
+
+
+def team_value_network(obs: str, num_deputies: int, policy: str = "shared", algorithm: str = "mappo",
+                       hidden: tuple[int, ...] = HIDDEN) -> DeputyMLPs:
+    """observation [..., M, n] -> each deputy's state value [..., M, 1]: centralized for MAPPO, own for IPPO."""
+    _check("team.policy", policy, POLICIES)
+    _check("team.algorithm", algorithm, ALGORITHMS)
+    return DeputyMLPs(num_deputies, team_observation_size(obs, num_deputies), 1, shared=policy == "shared",
+                      centralized=ALGORITHMS[algorithm] == "centralized", hidden=hidden)
+
+
+def team_actor(network: nn.Module) -> ProbabilisticActor:
+    """The training policy over the group: writes ``("deputies", k)`` for k in ``loc``, ``scale`` = exp(log-std),
+    ``action`` [B, M, 3] and ``action_log_prob`` [B, M] (each deputy's own: the PPO ratio is per deputy)."""
+    module = TensorDictModule(
+        nn.Sequential(network, NormalParamExtractor(scale_mapping="exp")),
+        in_keys=[(GROUP, "observation")],
+        out_keys=[(GROUP, "loc"), (GROUP, "scale")],
+    )
+    return ProbabilisticActor(
+        module,
+        in_keys={"loc": (GROUP, "loc"), "scale": (GROUP, "scale")},
+        out_keys=[(GROUP, "action")],
+        distribution_class=IndependentNormal,
+        distribution_kwargs={"tanh_loc": False},
+        return_log_prob=True,
+        log_prob_key=(GROUP, "action_log_prob"),
+    )
+
+
+def team_critic(network: nn.Module) -> ValueOperator:
+    """The critic: ``("deputies", "observation")`` -> ``("deputies", "state_value")`` [B, M, 1]."""
+    return ValueOperator(network, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "state_value")])
+
+
+class TeamMean(nn.Module):
+    """The deterministic team policy: observation [..., M, n] -> each deputy's mean thrust [..., M, 3] N, clipped
+    to [-1, 1] N like every action the env applies (``clip=False``: raw). Casts the observation to float32."""
+
+    def __init__(self, network: nn.Module, clip: bool = True):
+        super().__init__()
+        self.network, self.clip = network, clip
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        mean = self.network(observation.to(torch.float32))[..., :ACTION_SIZE]
+        return mean.clamp(-1.0, 1.0) if self.clip else mean
+
+
+def deterministic_team_policy(network: nn.Module, clip: bool = True) -> TensorDictModule:
+    """A team tensordict's ``("deputies", "observation")`` -> ``("deputies", "action")``: the policy's mean."""
+    return TensorDictModule(TeamMean(network, clip), in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action")])

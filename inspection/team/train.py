@@ -1,0 +1,316 @@
+"""MAPPO and IPPO training of a team of deputies (docs/teams.md, "Training a team"), a Hydra entry point.
+
+Usage::
+
+    python -m inspection.team.train +obs=all team=3 seed=0                   # MAPPO, one policy shared by 3 deputies
+    python -m inspection.team.train +obs=all team=3 team.algorithm=ippo      # IPPO: each deputy's critic sees its own observation
+    python -m inspection.team.train +obs=all team=3 team.policy=per_deputy   # one policy per deputy (the reference's setup)
+    python -m inspection.team.train +obs=all team=3 ppo=fast train.total_steps=300000
+    python -m inspection.team.train train.resume=outputs/team_train/<date>/<run>   # continue a killed run
+    python -m inspection.team.train -m +obs=all team=1,2,3 seed=0,1                # a sweep into outputs/multirun/
+
+The team env is ``TeamInspectionEnv`` (torchrl's agent-group layout: ``("deputies", k)`` at [B, M]) with the
+float32 door ``team_observation_norm``. The networks are :mod:`inspection.team.networks` (shared or per-deputy
+policy; MAPPO's centralized or IPPO's per-deputy critic). PPO is :mod:`inspection.train`'s, piece by piece (its
+``ppo_update`` with RLlib's adaptive KL penalty and value clip, the presets ``ppo=paper|fast``, the config checks,
+resume, progress lines), on torchrl's ``ClipPPOLoss`` and ``GAE`` with the group's nested keys:
+- each deputy's transition is a sample with its own action log-probability (the ratio is per deputy), its own
+  reward (paper: the team's, the same for all; act3: shared terms minus its own Δv penalty), its own value and
+  its own GAE advantage over the team's episode (the team's end is every deputy's end);
+- advantages are standardized per deputy over each minibatch (``normalize_advantage_exclude_dims``);
+- a step is a team step (M deputy transitions): ``ppo.batch_size``, ``ppo.minibatch_size`` and
+  ``train.total_steps`` count team steps.
+
+TensorBoard, in the run folder (global step = team steps collected):
+- ``episode/{reward, num_inspected, delta_v, success, crash, deputy_collision, out_of_bounds, length,
+  min_pair_distance, count}``: means over the team episodes that ended in the iteration's batch, as
+  :func:`inspection.team.rollout.team_episode_metrics` defines them (``reward`` = 0.1·team n_p − 0.1·team ΔV,
+  ``delta_v`` the sum over the deputies; no ``min_pair_distance`` for M = 1);
+- ``deputy_<i>/{delta_v, return}``: deputy i's ΔV and its own reward sum over those episodes;
+- ``loss/*``, ``train/*``, ``perf/*``: inspection.train's PPO diagnostics (``train/kl`` the mean over deputies);
+- ``train_eval/{episode,mean}/<metric>``: the deterministic evaluation at the end (``train.eval_episodes`` teams
+  from ``train.eval_seed``, :func:`inspection.team.rollout.run_team_episodes`), as inspection.train writes it;
+  hparams for TensorBoard's HPARAMS tab.
+
+Checkpoint ``<run>/checkpoints/last.pt``: :class:`inspection.team.checkpoint.TeamCheckpoint` (atomic; every
+``train.checkpoint_every`` iterations and at the end); :func:`inspection.team.checkpoint.load_team_policy` reads
+the trained team back.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import MISSING, DictConfig, OmegaConf
+from torch.utils.tensorboard import SummaryWriter
+from torch.utils.tensorboard.summary import hparams
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from inspection import runs, schema
+from inspection.checkpoint import CHECKPOINT_NAME, save_checkpoint
+from inspection.networks import HIDDEN
+from inspection.progress import Progress
+from inspection.rollout import summarize
+from inspection.runs import cli, one_line_errors
+from inspection.team.checkpoint import TeamCheckpoint, env_keywords, load_team_checkpoint
+from inspection.team.env import GROUP, MAX_DEPUTIES, TeamInspectionEnv, team_observation_norm
+from inspection.team.networks import (
+    ALGORITHMS, POLICIES, deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
+)
+from inspection.team.rollout import finished_team_episodes, run_team_episodes
+from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
+from inspection.train import (
+    ConfigError, check_training, launch, log_iteration, ppo_update, resolve_device, rng_state, set_rng_state,
+    update_kl_coeff,
+)
+
+log = logging.getLogger(__name__)
+
+# the team metrics of inspection.team.rollout that the curves show (min_pair_distance only for M > 1)
+TEAM_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "deputy_collision", "out_of_bounds", "length",
+             "min_pair_distance")
+# ClipPPOLoss's and GAE's keys: the group's (torchrl's defaults are top-level)
+NESTED_KEYS = {"value": (GROUP, "state_value"),
+               **{name: (GROUP, name) for name in ("reward", "done", "terminated", "advantage", "value_target")}}
+
+
+@dataclass
+class TeamSchema:
+    """conf/team/*.yaml: the team and its algorithm (checked further by :func:`validate`)."""
+
+    num_deputies: int = MISSING
+    policy: str = MISSING  # shared | per_deputy
+    algorithm: str = MISSING  # mappo (centralized critic) | ippo (per-deputy critic)
+
+
+# ------------------------------------------------------------------ config
+def validate(cfg: DictConfig) -> None:
+    """inspection.train's checks (obs, seed, device, ppo, train, progress), then the team's."""
+    check_training(cfg)
+    team = cfg.team
+    M = team.num_deputies
+    if isinstance(M, bool) or not isinstance(M, int) or not 1 <= M <= MAX_DEPUTIES:
+        raise ConfigError(f"team.num_deputies must be an integer in [1, {MAX_DEPUTIES}], got {M!r}")
+    if team.policy not in POLICIES:
+        raise ConfigError(f"team.policy must be one of {list(POLICIES)}, got {team.policy!r}")
+    if team.algorithm not in ALGORITHMS:
+        raise ConfigError(f"team.algorithm must be one of {list(ALGORITHMS)}, got {team.algorithm!r}")
+
+
+# ------------------------------------------------------------------ pieces
+def make_env(keywords: dict, num_envs: int, device, seed: int) -> TransformedEnv:
+    """``TeamInspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door."""
+    base = TeamInspectionEnv(batch_size=[num_envs], device=device, seed=seed, **keywords)
+    return TransformedEnv(base, Compose(InitTracker(), team_observation_norm()))
+
+
+def write_team_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
+    """The run's row in TensorBoard's HPARAMS tab, named ``<obs> M<M> <algorithm> <policy> s<seed> <preset>``."""
+    ppo, team = cfg.ppo, cfg.team
+    label = f"{cfg.obs.variant} M{team.num_deputies} {team.algorithm} {team.policy} s{cfg.seed} {choices.get('ppo', '?')}"
+    values = {"name": label, "obs": cfg.obs.variant, "num_deputies": team.num_deputies, "algorithm": team.algorithm,
+              "policy": team.policy, "seed": cfg.seed, "preset": choices.get("ppo", "?"), "env": choices.get("env", "?"),
+              "num_envs": ppo.num_envs, "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size,
+              "epochs": ppo.epochs, "lr": ppo.lr, "total_steps": cfg.train.total_steps, "device": str(device)}
+    metrics = [f"{TRAIN_EVAL_PREFIX}/mean/{key}" for key in ("reward", "num_inspected", "delta_v", "success")]
+    experiment, session_start, _ = hparams(values, {tag: 0.0 for tag in metrics + ["episode/reward", "episode/success"]})
+    writer.file_writer.add_summary(experiment)
+    writer.file_writer.add_summary(session_start)
+
+
+# -------------------------------------------------------------------- train
+def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
+    """Train a team with a validated config, writing events and checkpoints into ``run_dir``; returns a summary."""
+    started = time.perf_counter()
+    ppo, team, choices = cfg.ppo, cfg.team, dict(choices or {})
+    obs, seed, M = cfg.obs.variant, cfg.seed, team.num_deputies
+    num_envs, batch_size = ppo.num_envs, ppo.batch_size
+    num_iterations = math.ceil(cfg.train.total_steps / batch_size)
+    total_steps = num_iterations * batch_size
+    config = OmegaConf.to_container(cfg, resolve=True)
+    torch.set_num_threads(cfg.num_threads)
+    torch.set_flush_denormal(True)  # saturated tanh units: see inspection.train
+    device = resolve_device(cfg.device)
+
+    # ---- env, networks, loss
+    torch.manual_seed(seed)
+    env = make_env({"num_deputies": M, "obs": obs, "sun_angle_obs": cfg.obs.sun_angle_obs,
+                    **OmegaConf.to_container(cfg.env, resolve=True)}, num_envs, device, seed)
+    keywords = env_keywords(env.base_env)
+    tags = TEAM_TAGS if M > 1 else tuple(t for t in TEAM_TAGS if t != "min_pair_distance")  # +inf for one deputy
+    actor_net = team_policy_network(obs, M, team.policy, init_log_std=ppo.init_log_std).to(device)
+    value_net = team_value_network(obs, M, team.policy, team.algorithm).to(device)
+    actor, critic = team_actor(actor_net), team_critic(value_net)
+    loss_module = ClipPPOLoss(
+        actor, critic,
+        clip_epsilon=ppo.clip_epsilon,
+        entropy_bonus=ppo.entropy_coeff > 0,
+        entropy_coeff=ppo.entropy_coeff if ppo.entropy_coeff > 0 else None,
+        critic_coeff=ppo.critic_coeff,
+        loss_critic_type="l2",
+        normalize_advantage=ppo.normalize_advantage,
+        normalize_advantage_exclude_dims=(-2,),  # the deputy dim of the advantage [minibatch, M, 1]
+        clip_value=ppo.value_clip if ppo.value_clip_style == "ppo2" else None,
+        reduction="none",  # per-sample losses, so that the RLlib value clip can act on each sample
+    )
+    loss_module.set_keys(**NESTED_KEYS)
+    gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
+    gae.set_keys(**NESTED_KEYS)
+    parameters = list(actor_net.parameters()) + list(value_net.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=ppo.lr)
+    kl_coeff, collected, iteration = float(ppo.kl_coeff), 0, 0
+
+    if checkpoint is not None:
+        actor_net.load_state_dict(checkpoint["state_dict"])
+        value_net.load_state_dict(checkpoint["value"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        kl_coeff, collected, iteration = checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"]
+        set_rng_state(env, checkpoint["rng"])
+        env.base_env.delta_v_scale.copy_(checkpoint["env_state"]["delta_v_scale"])
+        log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), iteration, collected, total_steps)
+    start_iteration, start_collected = iteration, collected
+
+    def write_checkpoint(finished: bool) -> None:
+        state = TeamCheckpoint(
+            env=keywords, policy=team.policy, algorithm=team.algorithm, hidden=list(HIDDEN),
+            state_dict=actor_net.state_dict(), value=value_net.state_dict(), config=config, choices=choices,
+            collected_steps=collected, iteration=iteration, total_steps=total_steps, finished=finished,
+            optimizer=optimizer.state_dict(), kl_coeff=kl_coeff, rng=rng_state(env),
+            env_state={"delta_v_scale": env.base_env.delta_v_scale.clone()},
+        ).to_dict()
+        save_checkpoint(run_dir / "checkpoints" / CHECKPOINT_NAME, state)
+        if cfg.train.keep_checkpoints:
+            save_checkpoint(run_dir / "checkpoints" / f"step_{collected:09d}.pt", state)
+
+    # ---- logging
+    writer = SummaryWriter(str(run_dir), purge_step=collected + 1 if checkpoint is not None else None)
+    if checkpoint is None:
+        write_team_hparams(writer, cfg, choices, device)
+        writer.add_text("config", f"```\n{OmegaConf.to_yaml(cfg)}\n```")
+    progress = Progress(total_steps, f"team train M={M} {team.algorithm} obs={obs} seed={seed}", setting=cfg.progress,
+                        every=cfg.progress_every, initial=collected, logger=log)
+    log.info("run %s: obs=%s M=%d %s policy=%s seed=%d ppo=%s, %d iterations of %d team steps on %s, threads=%d",
+             runs.shown(run_dir), obs, M, team.algorithm, team.policy, seed, choices.get("ppo", "?"), num_iterations,
+             batch_size, device, torch.get_num_threads())
+
+    # ---- the loop
+    remaining = num_iterations - iteration
+    stop_after = cfg.train.stop_after_iterations
+    stopped, collector = False, None
+    if remaining > 0:
+        collector = Collector(env, actor, frames_per_batch=batch_size, total_frames=remaining * batch_size, device=device)
+    tick = time.perf_counter()
+    for data in collector or []:  # data [num_envs, T], the deputies at [num_envs, T, M]
+        collect_s = time.perf_counter() - tick
+        iteration += 1
+        collected += data.numel()
+        done = data["next", "done"].squeeze(-1)
+        metrics = finished_team_episodes(data)
+        episodes = {key: metrics[key] for key in tags}
+        deputies = {"delta_v": metrics["deputy_delta_v"], "return": data["next", GROUP, "episode_reward"][done][..., 0]}
+
+        # advantages with the critic that collected the batch
+        with torch.no_grad():
+            gae(data)
+        flat = data.reshape(-1)
+        means = ppo_update(flat, loss_module, actor, optimizer, parameters, ppo, kl_coeff, group=GROUP)
+        update_s = time.perf_counter() - tick - collect_s
+
+        log_iteration(writer, collected, episodes, means, kl_coeff, flat, optimizer, data.numel(), collect_s, update_s,
+                      group=GROUP)
+        if done.any():
+            for key, values in deputies.items():  # [n, M]
+                for i, mean in enumerate(values.mean(0).tolist()):
+                    writer.add_scalar(f"deputy_{i}/{key}", mean, collected)
+
+        kl_coeff = update_kl_coeff(kl_coeff, means["kl"], ppo.kl_target)
+        latest = {} if not done.any() else {
+            "reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
+            "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
+        progress.update(data.numel(), **latest)
+        if iteration % cfg.train.checkpoint_every == 0 and iteration < num_iterations:
+            write_checkpoint(finished=False)
+        if stop_after is not None and iteration - start_iteration >= stop_after and iteration < num_iterations:
+            stopped = True
+            break
+        tick = time.perf_counter()
+    if collector is not None:
+        collector.shutdown()
+    progress.close()
+    wall_s = time.perf_counter() - started
+    summary = {"run_dir": str(run_dir), "collected_steps": collected, "total_steps": total_steps,
+               "iteration": iteration, "wall_time_s": wall_s, "stopped": stopped, "eval": None}
+    if stopped:
+        log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
+                 "python -m inspection.team.train train.resume=%s", iteration, stop_after, collected, total_steps,
+                 runs.shown(run_dir))
+        writer.close()
+        return summary
+    write_checkpoint(finished=True)
+
+    # ---- deterministic evaluation
+    steps_here = collected - start_collected
+    message = f"done: {collected} steps, {iteration} iterations; {steps_here} steps in {wall_s:.1f} s here"
+    if cfg.train.eval_episodes > 0:
+        eval_env = make_env(keywords, cfg.train.eval_episodes, device, cfg.train.eval_seed)
+        metrics, _ = run_team_episodes(deterministic_team_policy(actor_net), eval_env)
+        write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys=tags)
+        result = summary["eval"] = summarize(metrics)
+        message += (
+            f"; deterministic eval over {cfg.train.eval_episodes} team episodes: reward {result['reward']:.2f} ± "
+            f"{result['reward_std']:.2f}, team n_p {result['num_inspected']:.1f} ± {result['num_inspected_std']:.1f}, "
+            f"team ΔV {result['delta_v']:.1f} ± {result['delta_v_std']:.1f} m/s, success {100 * result['success']:.0f} %, "
+            f"crash {100 * result['crash']:.0f} %, deputy collision {100 * result['deputy_collision']:.0f} %"
+        )
+    writer.close()
+    log.info(message)
+    print(f"wrote {runs.shown(run_dir)} (checkpoints/last.pt, TensorBoard events)")
+    return summary
+
+
+def register() -> None:
+    """The team group's schema in Hydra's ConfigStore (conf/team/*.yaml name ``team_schema``), with inspection's."""
+    from hydra.core.config_store import ConfigStore
+
+    schema.register()
+    ConfigStore.instance().store(group="team", name="team_schema", node=TeamSchema)
+
+
+register()
+runs.register_resolvers()
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="team_train")
+@one_line_errors
+def main(cfg: DictConfig) -> dict:
+    """Validate, take the run folder's lock, train (:func:`inspection.train.launch` with the team's pieces)."""
+    return launch(cfg, train, check=validate, load=load_team_checkpoint)
+
+
+def quote_team_names(argv: list[str]) -> list[str]:
+    """Hydra parses ``team=3`` as an int, which a config-group override cannot be ("Config group override must be
+    a string or a list. Got int"): quote the numeric names, ``team='3'``, ``team='1','2','3'`` (as the lab does for
+    its experiments)."""
+    quoted = []
+    for arg in argv:
+        match = re.fullmatch(r"(\+{0,2}team)=(\d+(?:,\d+)*)", arg)
+        if match:
+            arg = match.group(1) + "=" + ",".join(f"'{name}'" for name in match.group(2).split(","))
+        quoted.append(arg)
+    return quoted
+
+
+if __name__ == "__main__":
+    sys.argv = quote_team_names(sys.argv)
+    cli(main)

@@ -1,0 +1,223 @@
+"""MAPPO / IPPO team training (docs/teams.md, "Training a team"): the networks' symmetries, the real Hydra entry
+point (``python -m inspection.team.train``), its events, checkpoint, resume and one-line errors."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from inspection.checkpoint import CHECKPOINT_NAME, save_checkpoint
+from inspection.team import GROUP, TeamInspectionEnv
+from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
+from inspection.team.networks import (
+    deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
+)
+from inspection.team.train import quote_team_names
+
+REPO = Path(__file__).resolve().parents[1]
+QUIET = ["progress=false", "num_threads=1"]
+# 3 iterations of 256 team steps (4 teams × 64 steps), 20-step episodes so that some end in every batch
+TINY = ["ppo=fast", "ppo.num_envs=4", "ppo.batch_size=256", "ppo.minibatch_size=128", "ppo.epochs=1",
+        "env.max_steps=20", "train.total_steps=768", "train.eval_episodes=2", *QUIET]
+
+
+def run_team_train(*args: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "inspection.team.train", *args], cwd=REPO, env=env,
+                            capture_output=True, text=True, timeout=timeout)
+    if check and result.returncode != 0:
+        raise AssertionError(f"team training failed ({result.returncode}):\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
+    return result
+
+
+def scalars(run_dir: Path) -> EventAccumulator:
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    return events
+
+
+def team_td(M: int, obs: str = "all", B: int = 5, seed: int = 0):
+    """A reset team tensordict of the real env (float32 observations, as the policy sees them)."""
+    td = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs=obs, seed=seed).reset()
+    td[GROUP, "observation"] = td[GROUP, "observation"].float()
+    return td
+
+
+def permuted(td, order):
+    out = td.clone()
+    out[GROUP] = td[GROUP][:, list(order)]
+    return out
+
+
+# ------------------------------------------------------------ the networks
+@pytest.mark.parametrize("M, B", [(2, 7), (3, 1), (3, 7)])
+def test_the_shared_policy_is_permutation_equivariant_exactly(M, B):
+    """Permuting the deputies of a team tensordict permutes the actions the same way, bit for bit: the mean of the
+    deterministic policy and the training policy's loc and scale. (One matrix product over the B·M rows fails
+    this at B = 1, one over each deputy's strided slice at B = 7: inspection/team/networks.py.)"""
+    torch.manual_seed(0)
+    network = team_policy_network("all", M, "shared", init_log_std=-1.0)
+    for each in network.networks:  # weights of a trained size: the default output layer is 100× smaller
+        each[-1].weight.data.mul_(100.0)
+    policy, actor = deterministic_team_policy(network, clip=False), team_actor(network)
+    td = team_td(M, B=B)
+    action = policy(td.clone())[GROUP, "action"]
+    params = actor.get_dist_params(td.clone())
+    assert not torch.equal(action[:, 0], action[:, 1])  # the deputies see different observations and act differently
+    for order in itertools.permutations(range(M)):
+        assert torch.equal(policy(permuted(td, order))[GROUP, "action"], action[:, list(order)]), order
+        moved = actor.get_dist_params(permuted(td, order))
+        assert torch.equal(moved[GROUP, "loc"], params[GROUP, "loc"][:, list(order)]), order
+        assert torch.equal(moved[GROUP, "scale"], params[GROUP, "scale"][:, list(order)]), order
+
+
+def test_per_deputy_policies_differ_per_deputy():
+    """The same observation for every deputy: one shared policy gives one action, per-deputy policies one each."""
+    torch.manual_seed(0)
+    td = team_td(3)
+    same = td.clone()
+    same[GROUP, "observation"] = td[GROUP, "observation"][:, :1].expand(-1, 3, -1).clone()
+    shared = deterministic_team_policy(team_policy_network("all", 3, "shared"))(same.clone())[GROUP, "action"]
+    each = deterministic_team_policy(team_policy_network("all", 3, "per_deputy"))(same.clone())[GROUP, "action"]
+    assert torch.equal(shared[:, 0], shared[:, 1]) and torch.equal(shared[:, 0], shared[:, 2])
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        assert (each[:, i] - each[:, j]).abs().min() > 0, (i, j)
+    # and a permuted team does not get the permuted actions
+    network = team_policy_network("all", 3, "per_deputy")
+    policy = deterministic_team_policy(network)
+    assert not torch.equal(policy(permuted(td, (1, 2, 0)))[GROUP, "action"], policy(td.clone())[GROUP, "action"][:, [1, 2, 0]])
+
+
+@pytest.mark.parametrize("policy", ["shared", "per_deputy"])
+def test_the_centralized_critic_sees_the_teammates_and_the_ippo_critic_does_not(policy):
+    torch.manual_seed(0)
+    td = team_td(3)
+    other = td.clone()
+    other[GROUP, "observation"][:, 1:] += torch.randn_like(other[GROUP, "observation"][:, 1:])  # teammates of 0
+    for algorithm, depends in (("mappo", True), ("ippo", False)):
+        critic = team_critic(team_value_network("all", 3, policy, algorithm))
+        value, moved = critic(td.clone())[GROUP, "state_value"], critic(other.clone())[GROUP, "state_value"]
+        assert value.shape == (5, 3, 1)
+        if depends:
+            assert (value[:, 0] - moved[:, 0]).abs().min() > 0, algorithm
+        else:
+            assert torch.equal(value[:, 0], moved[:, 0]), algorithm
+        assert not torch.equal(value[:, 1:], moved[:, 1:])  # their own observations changed
+
+
+def test_numeric_team_names_are_quoted_for_hydra():
+    assert quote_team_names(["x", "team=3", "-m", "team=1,2,3", "team.num_deputies=4", "+obs=all"]) == \
+        ["x", "team='3'", "-m", "team='1','2','3'", "team.num_deputies=4", "+obs=all"]
+
+
+# ------------------------------------------------- the real entry point
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("team") / "run"
+    result = run_team_train("+obs=all", "team=3", "seed=0", *TINY, f"hydra.run.dir={run_dir}")
+    return run_dir, result
+
+
+def test_a_tiny_run_writes_team_and_deputy_curves_and_a_checkpoint(tiny_run):
+    run_dir, result = tiny_run
+    assert any(line.startswith("wrote ") for line in result.stdout.splitlines()), result.stdout
+    assert "done: 768 steps, 3 iterations" in result.stdout
+    assert "deterministic eval over 2 team episodes: reward " in result.stdout and "team n_p " in result.stdout
+    events = scalars(run_dir)
+    tags = set(events.Tags()["scalars"])
+    team = {f"episode/{key}" for key in ("reward", "num_inspected", "delta_v", "success", "crash", "deputy_collision",
+                                         "out_of_bounds", "length", "min_pair_distance")}
+    deputies = {f"deputy_{i}/{key}" for i in range(3) for key in ("delta_v", "return")}
+    ppo = {"loss/objective", "loss/critic", "loss/kl_penalty", "loss/total", "train/kl", "train/kl_coeff",
+           "train/clip_fraction", "train/explained_variance", "train/value_clip_fraction", "train/action_std",
+           "train/grad_norm", "perf/env_steps_per_s"}
+    evaluation = {f"train_eval/mean/{key}" for key in ("reward", "num_inspected", "delta_v", "success")}
+    assert team | deputies | ppo | evaluation <= tags, sorted((team | deputies | ppo | evaluation) - tags)
+    assert "deputy_3/delta_v" not in tags
+    assert [e.step for e in events.Scalars("train/kl")] == [256, 512, 768]
+    # the team's episode reward is 0.1 n_p - 0.1 ΔV of the team (ΔV the deputies' sum), as the curves show it
+    reward, n_p, delta_v = (events.Scalars(f"episode/{k}")[0].value for k in ("reward", "num_inspected", "delta_v"))
+    assert reward == pytest.approx(0.1 * n_p - 0.1 * delta_v, abs=1e-4)
+    assert delta_v == pytest.approx(sum(events.Scalars(f"deputy_{i}/delta_v")[0].value for i in range(3)), rel=1e-5)
+    assert events.PluginTagToContent("hparams")
+
+    checkpoint = load_team_checkpoint(run_dir)
+    assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (768, 3, True)
+    assert (checkpoint["policy"], checkpoint["algorithm"], checkpoint["critic"]) == ("shared", "mappo", "centralized")
+    assert checkpoint["env"] == {"num_deputies": 3, "obs": "all", "sun_angle_obs": "wrapped", "reward": "paper",
+                                 "illumination": True, "crash_radius": 10.0, "collision_distance": 10.0,
+                                 "max_distance": 1000.0, "max_steps": 20, "dt": 10.0, "start_separation": 20.0}
+    assert {"optimizer", "kl_coeff", "rng", "value", "state_dict", "config", "choices"} <= checkpoint.keys()
+    assert checkpoint["env_state"]["delta_v_scale"].item() == pytest.approx(0.001)
+    assert checkpoint["choices"]["team"] == "3" and checkpoint["config"]["team"]["num_deputies"] == 3
+    assert [p.name for p in (run_dir / "checkpoints").iterdir()] == [CHECKPOINT_NAME]  # atomic: no temporary left
+
+
+def test_load_team_policy_rebuilds_the_env_and_acts_with_the_mean(tiny_run):
+    run_dir, _ = tiny_run
+    policy, keywords = load_team_policy(run_dir)
+    env = TeamInspectionEnv(batch_size=[4], seed=1, **keywords)
+    td = env.reset()
+    action = policy(td.clone())[GROUP, "action"]
+    assert action.shape == (4, 3, 3) and action.dtype == torch.float32 and not action.requires_grad
+    assert torch.equal(policy(td.clone())[GROUP, "action"], action)  # deterministic
+    raw = load_team_policy(run_dir, clip=False)[0](td.clone())[GROUP, "action"]
+    assert torch.equal(action, raw.clamp(-1, 1))
+    assert env.rollout(5, policy)[GROUP, "action"].shape == (4, 5, 3, 3)
+
+
+def test_a_single_nnc_checkpoint_is_refused_by_name(tmp_path):
+    path = save_checkpoint(tmp_path / "single.pt", {"format": "inspection-ppo", "version": 2})
+    with pytest.raises(ValueError, match="single deputy's NNC: inspection.checkpoint.load_policy reads it"):
+        load_team_policy(path)
+
+
+def test_resume_after_one_iteration_ends_at_the_uninterrupted_step_count(tiny_run, tmp_path):
+    uninterrupted, _ = tiny_run
+    run_dir = tmp_path / "run"
+    stopped = run_team_train("+obs=all", "team=3", "seed=0", *TINY, "train.checkpoint_every=1",
+                             "train.stop_after_iterations=1", f"hydra.run.dir={run_dir}")
+    assert "stopped after iteration 1" in stopped.stdout and "done:" not in stopped.stdout
+    assert f"python -m inspection.team.train train.resume={run_dir}" in stopped.stdout
+    assert load_team_checkpoint(run_dir)["collected_steps"] == 256
+    resumed = run_team_train(f"train.resume={run_dir}", "train.stop_after_iterations=null", *QUIET)
+    assert "resuming" in resumed.stdout and "done: 768 steps, 3 iterations" in resumed.stdout
+    ours, theirs = load_team_checkpoint(run_dir), load_team_checkpoint(uninterrupted)
+    assert ours["finished"] and (ours["collected_steps"], ours["iteration"]) == (theirs["collected_steps"], theirs["iteration"])
+    assert [e.step for e in scalars(run_dir).Scalars("train/kl")] == [256, 512, 768]
+
+
+@pytest.mark.parametrize("override, message", [
+    ("team.num_deputies=9", "error: team.num_deputies must be an integer in [1, 8], got 9"),
+    ("team.algorithm=xyz", "error: team.algorithm must be one of ['mappo', 'ippo'], got 'xyz'"),
+    ("seed=abc", "error: seed must be an integer in [0, 2**31), got 'abc'"),
+])
+def test_a_bad_value_is_one_line_and_exit_code_2_before_any_work(tmp_path, override, message):
+    run_dir = tmp_path / "run"
+    result = run_team_train("+obs=all", "team=3", override, f"hydra.run.dir={run_dir}", *QUIET, check=False)
+    assert result.returncode == 2
+    assert result.stderr.splitlines() == [message]
+    assert not run_dir.exists()  # no folder left behind
+
+
+def test_a_sweep_trains_one_deputy_with_the_shared_policy_and_ippo(tmp_path):
+    """``-m team=1,2``: a job per team into the sweep folder; M = 1 (shared policy, IPPO) trains like any team."""
+    sweep = tmp_path / "multirun"
+    run_team_train("-m", "+obs=none", "team=1,2", "team.algorithm=ippo", *TINY, f"hydra.sweep.dir={sweep}",
+                   "hydra.sweep.subdir=${hydra.job.num}_M${team.num_deputies}")
+    jobs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert [p.name for p in jobs] == ["0_M1", "1_M2"]
+    one = load_team_checkpoint(jobs[0])
+    assert one["finished"] and one["collected_steps"] == 768 and one["env"]["num_deputies"] == 1
+    assert (one["policy"], one["algorithm"], one["critic"]) == ("shared", "ippo", "per_deputy")
+    tags = set(scalars(jobs[0]).Tags()["scalars"])
+    assert {"episode/reward", "deputy_0/delta_v", "train_eval/mean/num_inspected"} <= tags
+    assert "episode/min_pair_distance" not in tags  # no pairs in a team of one
+    assert load_team_checkpoint(jobs[1])["env"]["num_deputies"] == 2
