@@ -16,6 +16,14 @@ from inspection import CONFIG_DIR as CONF  # noqa: E402
 OUTPUTS = Path(__file__).resolve().parents[1] / "outputs"
 
 
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by marks
+def pytest_collection_modifyitems(config, items):
+    """The test tiers (README "Tests"): a test without an ``integration`` or ``slow`` mark is a ``unit`` test."""
+    for item in items:
+        if all(item.get_closest_marker(name) is None for name in ("integration", "slow")):
+            item.add_marker(pytest.mark.unit)
+
+
 def _run_folders() -> set[Path]:
     """outputs/<kind>/<date>/<run> (and the levels above): what an entry point launched in the repo adds."""
     return {p for pattern in ("*", "*/*", "*/*/*") for p in OUTPUTS.glob(pattern)}

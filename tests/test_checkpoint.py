@@ -52,6 +52,7 @@ def test_non_finite_weights_are_refused_at_load_naming_file_and_tensor(tmp_path,
     load_policy(SHIPPED)  # the shipped one itself is fine
 
 
+@pytest.mark.integration
 def test_the_lab_refuses_a_nan_policy_before_it_flies(tmp_path):
     path = _spoiled(tmp_path / "nan.pt", float("nan"))
     run = tmp_path / "run"
@@ -94,6 +95,7 @@ def test_a_folder_where_the_checkpoint_file_belongs_is_called_a_folder(tmp_path)
         load_policy(tmp_path / "run")
 
 
+@pytest.mark.integration
 def test_the_lab_names_the_policy_path_it_was_given(tmp_path):
     missing = tmp_path / "nothing.pt"
     with pytest.raises(FileNotFoundError) as error:
@@ -106,6 +108,7 @@ def test_the_lab_names_the_policy_path_it_was_given(tmp_path):
         cli.make_controller(_compose("+experiment='1'", f"policy_path={loop}"))
 
 
+@pytest.mark.integration
 def test_the_lab_says_a_folder_given_as_selected_is_a_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match=f"selected={str(tmp_path)!r} is a folder, not a selected.yaml"):
         cli.make_controller(_compose("+experiment='1'", f"selected={tmp_path}"))

@@ -10,6 +10,8 @@ import pytest
 
 from inspection.progress import Progress, duration
 
+pytestmark = pytest.mark.integration  # the entry points, run as a user runs them (README: test tiers)
+
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 ENV.pop("HYDRA_FULL_ERROR", None)
 ENV.pop("INSPECTION_TRACEBACK", None)

@@ -52,6 +52,7 @@ def test_a_transform_can_be_switched_off_or_replaced_in_config():
         factory.make_env("none", 1, transforms=[{"solver": "exact"}])
 
 
+@pytest.mark.integration
 def test_the_same_option_reaches_the_filter_in_evaluate(tmp_path):
     """A tiny run, then the evaluation with rta.discrete_dt=10.0: the RTA-on evaluation used that filter."""
     run = tmp_path / "run"
@@ -74,6 +75,7 @@ def test_the_same_option_reaches_the_filter_in_evaluate(tmp_path):
     assert set(json.loads((run / "evaluation" / "metrics.json").read_text())["results"]) == {"off"}
 
 
+@pytest.mark.integration
 def test_the_same_option_reaches_the_filter_in_the_lab(tmp_path):
     """Experiment 2 (LQR + RTA) with the filter's discrete-time rows at the lab tick: the run records that
     filter, and it flies differently from the continuous rows."""
@@ -92,6 +94,7 @@ def test_the_same_option_reaches_the_filter_in_the_lab(tmp_path):
     assert summaries["discrete"]["min_distance_m"] >= 10.0 - 1e-6
 
 
+@pytest.mark.integration
 def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path, monkeypatch):
     """pos_only (the position alone, 3 inputs): an entry in inspection.env.OBSERVATIONS and a conf/obs file
     (here in a searched folder of the test's own). It trains a few iterations and evaluates."""
@@ -125,11 +128,12 @@ FLOORS = {
     0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "schema",
         "progress", "conf"),
     1: ("env", "rollout", "plots", "tensorboard"),
-    2: ("transforms", "rta.transform", "rta"),
-    3: ("networks",),
-    4: ("factory", "gym"),
-    5: ("checkpoint",),
-    6: ("train", "evaluate", "report"),
+    2: ("transforms", "rta.transform", "rta", "team.env"),
+    3: ("networks", "team", "team.rollout", "team.transforms"),
+    4: ("factory", "gym", "team.networks"),
+    5: ("checkpoint", "team.pettingzoo"),
+    6: ("train", "evaluate", "report", "team.checkpoint"),
+    7: ("team.train", "team.evaluate", "team.reproduce"),  # teams of deputies: beside the single deputy's entry points
     8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),
     9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator"),
     10: ("lab.in_the_loop",),
@@ -220,6 +224,7 @@ class ScaledThrust(Transform):
 '''
 
 
+@pytest.mark.integration
 def test_a_transform_trained_with_is_replayed_by_the_evaluation(tmp_path):
     """A transform named only by this test's _target_ (the thrust scaled to zero) is stored in the checkpoint and
     rebuilt by ``inspection.evaluate``: every evaluated episode spends exactly no ΔV (the NNC alone does)."""

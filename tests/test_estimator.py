@@ -147,12 +147,14 @@ def closest_approach(margin: tuple[float, float], error: tuple[float, float], mo
     return closest
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("mode", ["outward", "flip", "random"])
 def test_the_margin_keeps_the_true_state_safe_under_an_adversarial_bounded_error(mode):
     error = (1.0, 0.05)  # m, m/s: the bound the margin assumes, and what the adversary uses to the full
     assert closest_approach(error, error, mode) >= 10.0 - 1e-3
 
 
+@pytest.mark.integration
 def test_without_the_margin_the_same_adversary_gets_in():
     assert closest_approach((0.0, 0.0), (1.0, 0.05), "outward") < 9.5
 
@@ -165,6 +167,7 @@ def test_a_zero_margin_reproduces_the_nominal_lab_run_bit_for_bit():
         assert np.array_equal(nominal[key], zero[key]), key
 
 
+@pytest.mark.integration
 def test_the_robustness_study_runs_every_setting_and_refuses_bad_arguments(tmp_path):
     import json
     import subprocess
@@ -193,6 +196,7 @@ def test_the_robustness_study_runs_every_setting_and_refuses_bad_arguments(tmp_p
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.integration
 def test_the_nnc_comparison_flies_every_nnc_on_the_same_noise_draws(tmp_path):
     """The shipped NNC under two names (one by path): the same noise draws give the same numbers, row for row."""
     import json

@@ -17,6 +17,8 @@ from inspection.evaluate import EvaluationSettings, evaluate_runs
 from inspection.checkpoint import load_policy
 from inspection.transforms import observation_scale
 
+pytestmark = pytest.mark.integration  # the entry points, run as a user runs them (README: test tiers)
+
 ROOT = Path(__file__).resolve().parents[1]
 EPISODES = 6
 

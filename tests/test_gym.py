@@ -174,6 +174,7 @@ print("sb3 client ok")
 """
 
 
+@pytest.mark.integration
 def test_stable_baselines3_trains_the_recipe_through_make_vec_env_without_warnings():
     """A third-party client in a process of its own, as a user runs it (SB3 sets up its own logging and
     output streams, which a shared test process does not need to inherit)."""

@@ -16,6 +16,8 @@ from inspection.lab.frames import LabScale
 from inspection.lab.in_the_loop import LabInTheLoop
 from inspection.lab.loop import LabLoop
 
+pytestmark = pytest.mark.integration  # the entry points, run as a user runs them (README: test tiers)
+
 F64 = torch.float64
 START = torch.tensor([[21.8, -11.3, 41.8, 0.0, 0.0, 0.0], [-30.0, 25.0, 10.0, 0.05, -0.02, 0.01]], dtype=F64)
 

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONF = CONFIG_DIR
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.integration]  # the lab entry point and its runs (README: test tiers)
 _experiment = experiment_config
 
 

@@ -18,6 +18,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from inspection.checkpoint import load_checkpoint
 
+pytestmark = pytest.mark.integration  # the entry points, run as a user runs them (README: test tiers)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

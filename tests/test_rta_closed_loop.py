@@ -18,6 +18,8 @@ from inspection.controllers import lqr_control, random_control, toward_chief_con
 from inspection.dynamics import step
 from inspection.rta import InspectionRTA, barrier_values
 
+pytestmark = pytest.mark.integration  # closed loops of hundreds of filtered steps (README: test tiers)
+
 F64 = torch.float64
 BIAS = torch.tensor([0.0, -1e-3, -1e-3, -1e-3, -1e-3, -1e-3], dtype=F64)
 TOL = 1e-6
@@ -193,6 +195,7 @@ def test_huge_commands_through_the_env_full():
     assert crashes == 0 and d_min >= 10.0, (d_min, crashes)
 
 
+@pytest.mark.slow
 def test_a_seventh_constraint_is_honoured_in_closed_loop():
     """A plane keep-out (y >= -45 m) added as one entry of the filter's constraint set: a controller pushing
     along -y at full thrust never crosses it (dt = 0.2 s, 64 episodes of 300 s), while the paper's six alone

@@ -12,6 +12,8 @@ from inspection import runs
 import inspection.train  # noqa: F401  (registers the resolvers, as the entry points do)
 from inspection import CONFIG_DIR
 
+pytestmark = pytest.mark.integration  # the entry points, run as a user runs them (README: test tiers)
+
 SAFE = re.compile(r"[A-Za-z0-9._-]+")
 
 

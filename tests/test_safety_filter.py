@@ -117,6 +117,7 @@ def _run_experiment_2(rta: bool, dt: float, discrete: bool):
     return torch.cat(distance), torch.cat(infeasible).any(), torch.cat(crash).any()
 
 
+@pytest.mark.slow
 def test_experiment_2_lqr_with_rta_holds_10m_for_two_orbits():
     """docs/lab.md initial state, dt = 10 s env with the discrete-time rows (the continuous rows leak at 10 s)."""
     d, infeasible, crash = _run_experiment_2(rta=True, dt=10.0, discrete=True)

@@ -49,6 +49,7 @@ def collision_course(env):
     return env
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("mode,magnitude", [("decentralized", 1.0), ("decentralized", 1e12), ("centralized", 1e12)])
 def test_the_filter_holds_a_collision_course_at_10_m(mode, magnitude):
     """M = 3, 0.2 s steps, 30 s: unfiltered the push collides both teams; filtered no sample comes within 10 m of a
