@@ -125,7 +125,7 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 # Every module's floor: a module imports (or names by a ``_target_``-style string) only modules on its floor or
 # below; the entry points of floor 6 do not reach into each other. The lab sits on them, the reproduction on top.
 FLOORS = {
-    0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "schema",
+    0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "schema", "results",
         "progress", "conf"),
     1: ("env", "rollout", "plots", "tensorboard"),
     2: ("transforms", "rta.transform", "rta", "team.env"),

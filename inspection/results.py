@@ -1,0 +1,57 @@
+"""Results files: each measured number lives in a JSON file written by the command that measured it, stamped
+with the commit, the date, the machine and the command line (README "Results").
+
+    write_results("results/team_env_throughput.json", {"ratios": ...})
+
+The file is written atomically (``inspection.runs.atomic_text``): a killed benchmark leaves the previous one.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from inspection.runs import atomic_text
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def git_state() -> dict:
+    """``commit`` of the checkout and ``modified``: the tracked files that differ from it (``unknown`` without git,
+    e.g. from an installed wheel)."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                                check=True).stdout.strip()
+        modified = subprocess.run(["git", "diff", "HEAD", "--name-only"], cwd=REPO, capture_output=True, text=True,
+                                  check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": "unknown", "modified": []}
+    return {"commit": commit, "modified": modified}
+
+
+def stamp() -> dict:
+    """Where a number came from: commit, UTC date, machine (node, processor, cores, torch threads, device) and the
+    command line that ran."""
+    return {
+        **git_state(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"node": platform.node(), "processor": platform.processor() or platform.machine(),
+                    "platform": platform.platform(), "cpu_count": os.cpu_count(),
+                    "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+                    "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+    }
+
+
+def write_results(path: str | Path, data: dict) -> Path:
+    """``data`` with a ``stamp`` (:func:`stamp`) as JSON at ``path`` (atomic); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_text(path, json.dumps({"stamp": stamp(), **data}, indent=2, default=float) + "\n")
