@@ -1,0 +1,30 @@
+# Evaluate every trained team under `run` (a team run folder or a folder above several), docs/teams.md:
+#   python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_team_train
+run: ???             # required: a folder holding a team checkpoint (checkpoints/last.pt), or a folder above several
+episodes: 100        # deterministic team episodes per run and filter setting
+seed: 2024           # env seed of the evaluation starts: the same episodes for every run of a team size
+rta_modes: ["off", "decentralized", "centralized"]   # the team filter off, per deputy (the reference's), or joint
+in_training_env: false   # true: each run in its own training env instead of the paper's (crash 10 m, bounds 1000 m)
+max_steps: null      # shorter episodes (null: the env's own, 1223)
+figures: true        # trajectories_<setting>.png|pdf per run
+progress: auto       # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
+progress_every: 30   # seconds between progress lines when there is no bar (logs, pipes, clusters)
+num_threads: 2
+
+defaults:
+  - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
+  - _self_
+
+# The results go into <run>/team_evaluation/; this folder only holds the launch's log
+hydra:
+  job:
+    config:
+      override_dirname:
+        kv_sep: "-"
+        item_sep: "_"
+        exclude_keys: [run, progress, progress_every, num_threads]
+  run:
+    dir: outputs/team_evaluate/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}-${inspection.run_id:}_team_evaluate
+    subdir: ${inspection.join:${hydra.job.num},${hydra.job.override_dirname}}

@@ -1,0 +1,83 @@
+"""The team evaluation entry point (inspection.team.evaluate), run as a user runs it."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from inspection.team.checkpoint import load_team_policy
+from inspection.team.evaluate import evaluation_env
+from inspection.team.rollout import run_team_episodes
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "CI": "1"}
+
+
+def run(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env=ENV, capture_output=True, text=True,
+                          timeout=600)
+
+
+@pytest.fixture(scope="module")
+def two_team_runs(tmp_path_factory):
+    """Two seeds of a team of 2 trained for one fast iteration, under one folder."""
+    root = tmp_path_factory.mktemp("teams")
+    for seed in (0, 1):
+        result = run("inspection.team.train", "+obs=none", "team=2", "ppo=fast", "train.total_steps=8192",
+                     "train.eval_episodes=0", f"seed={seed}", f"hydra.run.dir={root / f'seed{seed}'}", cwd=root)
+        assert result.returncode == 0, result.stderr[-2000:]
+    return root
+
+
+def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_runs, tmp_path):
+    root = two_team_runs
+    result = run("inspection.team.evaluate", f"run={root}", "episodes=6", "max_steps=60", "seed=7",
+                 f"hydra.run.dir={tmp_path / 'launch'}", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert f"wrote {root / 'team_evaluation'}" in result.stdout or "wrote " in result.stdout
+    table = (root / "team_evaluation" / "team_table.md").read_text()
+    for setting in ("off", "decentralized", "centralized"):
+        assert f"| 2 | mappo | shared | {setting} | 2 |" in table
+    rows = list(csv.DictReader((root / "team_evaluation" / "team_runs.csv").open()))
+    assert len(rows) == 6
+    for seed in (0, 1):
+        stored = json.loads((root / f"seed{seed}" / "team_evaluation" / "metrics.json").read_text())
+        assert stored["env"] == "paper" and stored["episodes"] == 6
+        for setting in ("off", "decentralized", "centralized"):
+            episodes = stored["settings"][setting]["episodes"]
+            assert len(episodes["num_inspected"]) == 6 and max(episodes["length"]) <= 60
+            row = next(r for r in rows if r["run"].endswith(f"seed{seed}") and r["rta"] == setting)
+            assert float(row["num_inspected"]) == pytest.approx(sum(episodes["num_inspected"]) / 6, rel=1e-12)
+            assert float(row["crash"]) == sum(episodes["crash"])
+            assert float(row["min_pair_distance"]) == pytest.approx(min(episodes["min_pair_distance"]), rel=1e-12)
+            per_deputy = [sum(d) / 2 for d in episodes["deputy_delta_v"]]
+            assert float(row["deputy_delta_v"]) == pytest.approx(sum(per_deputy) / 6, rel=1e-12)
+        assert (root / f"seed{seed}" / "team_evaluation" / "trajectories_centralized.png").is_file()
+    # the unfiltered numbers are the policy's own episodes in the paper env from the same seed, replayed here
+    policy, keywords = load_team_policy(root / "seed0")
+    metrics, _ = run_team_episodes(policy, evaluation_env(keywords, "off", 6, 7, max_steps=60))
+    off = json.loads((root / "seed0" / "team_evaluation" / "metrics.json").read_text())["settings"]["off"]["episodes"]
+    assert off["num_inspected"] == metrics["num_inspected"].tolist()
+    assert torch.allclose(torch.tensor(off["delta_v"], dtype=torch.float64), metrics["delta_v"], rtol=1e-12)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["rta_modes=[maybe]"], "rta_modes must be a non-empty list of ['off', 'decentralized', 'centralized']"),
+    (["episodes=0"], "episodes must be an integer >= 1, got 0"),
+    (["run=does/not/exist"], "'does/not/exist', which is not a folder"),
+])
+def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, args, message):
+    given = {a.split("=")[0] for a in args}
+    base = [] if "run" in given else [f"run={two_team_runs}"]
+    result = run("inspection.team.evaluate", *base, *args, f"hydra.run.dir={tmp_path / 'launch'}", cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], result.stderr
+    assert not (tmp_path / "launch").exists()
