@@ -12,6 +12,7 @@ the k-means, which runs once per team.
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import torch
@@ -42,6 +43,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--deputies", type=int, default=4096, help="deputies stepped per call (B x M)")
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the medians are compared")
     parser.add_argument("--sizes", default="1,2,3,5", help="team sizes M, comma separated")
     parser.add_argument("--out", default="results/team_env_throughput.json")
     args = parser.parse_args(argv)
@@ -51,15 +53,22 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(args.threads)
     rows = []
     for obs in ("none", "all"):
-        single = rate(InspectionEnv(batch_size=[args.deputies], obs=obs, seed=0), args.deputies, args.steps, False)
+        single_env = InspectionEnv(batch_size=[args.deputies], obs=obs, seed=0)
         for M in sizes:
             B = max(1, args.deputies // M)
-            team = rate(TeamInspectionEnv(batch_size=[B], num_deputies=M, obs=obs, seed=0), B * M, args.steps, True)
+            team_env = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs=obs, seed=0)
+            # interleaved, the median of each: a noisy machine slows both alike, and the ratio holds
+            singles, teams = [], []
+            for _ in range(args.repeats):
+                singles.append(rate(single_env, args.deputies, args.steps, False))
+                teams.append(rate(team_env, B * M, args.steps, True))
+            single, team = statistics.median(singles), statistics.median(teams)
             rows.append({"obs": obs, "M": M, "teams": B, "team_deputy_steps_per_s": round(team),
                          "single_env_steps_per_s": round(single), "ratio": round(team / single, 3)})
             print(f"obs={obs:4} M={M}: team {team:10.0f} deputy-steps/s ({B} teams), single {single:10.0f} "
                   f"env-steps/s: ratio {team / single:.2f}", flush=True)
-    path = write_results(args.out, {"what": __doc__.split("\n")[0], "threads": args.threads, "rows": rows})
+    path = write_results(args.out, {"what": __doc__.split("\n")[0], "threads": args.threads, "steps": args.steps,
+                                    "repeats": args.repeats, "rows": rows})
     print(f"wrote {path}")
     return {"rows": rows}
 

@@ -61,6 +61,16 @@ def pair_distances(position: torch.Tensor) -> torch.Tensor:
     return distance.masked_fill(torch.eye(M, dtype=torch.bool, device=position.device), math.inf)
 
 
+def first_seer(seen: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+    """[B, P] int64: the lowest index of the deputies that see each point in ``seen`` [B, M, P], ``before`` [B, P]
+    where none does. A loop over the M <= 8 deputies: a reduction over the deputy axis (argmax, amin) is 10-50x
+    slower on CPU than M selections."""
+    first = before
+    for i in reversed(range(seen.shape[1])):
+        first = torch.where(seen[:, i], i, first)
+    return first
+
+
 def teammate_features(position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
     """Per deputy i, its teammates sorted by distance to i (nearest first), each as (p_j − p_i)/100 and
     (v_j − v_i)/0.5: [B, M, 6 (M − 1)] from position, velocity [B, M, 3]. Ties keep the lower index first."""
@@ -242,7 +252,7 @@ class TeamInspectionEnv(EnvBase):
         team = {
             "sun_angle": sun_angle,
             "inspected": inspected,
-            "first_seen_by": torch.where(inspected, seen.to(torch.int8).argmax(1), -1).to(torch.int64),
+            "first_seen_by": first_seer(seen, torch.full_like(inspected, -1, dtype=torch.int64)),
             "num_inspected": inspected.sum(-1, keepdim=True),
             "step_count": zeros(1, dtype=torch.int64),
             "episode_delta_v": zeros(1),
@@ -334,7 +344,7 @@ class TeamInspectionEnv(EnvBase):
         before = tensordict["inspected"]
         newly = seen & ~before.unsqueeze(1)
         inspected = before | seen.any(1)
-        first = torch.where(newly.any(1), newly.to(torch.int8).argmax(1), tensordict["first_seen_by"])
+        first = first_seer(newly, tensordict["first_seen_by"])
         num_inspected = inspected.sum(-1, keepdim=True)
         step_count = tensordict["step_count"] + 1
         # points seen at reset are paid at the first step
