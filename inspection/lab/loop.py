@@ -13,6 +13,12 @@ around it. This transform owns them (their state lives here, between steps) and,
    and the transition's ``lab_reference`` [B, 6], ``lab_acceleration_desired``, ``lab_acceleration`` [B, 3]
    (lab m/s²), ``lab_rta_intervened``, ``lab_rta_infeasible`` [B, 1].
 
+With ``group`` (a team env's agent group, e.g. ``"deputies"``) it reads the group's ``position``, ``velocity``
+and ``action`` [B, M, ...] and writes every key above under the group, [B, M, ...]: one quadrotor per deputy,
+batched (the quadrotor, the lab RTA and the motion capture are batched functions of ``[..., 3]``). ``lab_rta``
+replaces the single vehicle's ``LabRTA`` by any callable of the same signature, e.g. one that also keeps the
+vehicles apart (``inspection.lab.team.TeamLabRTA``).
+
 In the closed loop (``closed=True``) it also puts the measured state, scaled as the env scales its own, into
 the observation's position and velocity entries, so a policy and a ``SafetyFilter`` pointed at the measured
 keys see what the lab would feed them. Put it before the filter in the ``Compose``. At reset the quadrotor
@@ -39,15 +45,15 @@ TRANSITION_KEYS = ("lab_reference", "lab_acceleration_desired", "lab_acceleratio
                    "lab_rta_infeasible")
 
 
-def substitute_state(out: TensorDictBase, entries: dict, state: torch.Tensor) -> None:
-    """Put ``state`` [B, 6] (space m, m/s) into ``out``'s observation where its position and velocity entries
+def substitute_state(out: TensorDictBase, entries: dict, state: torch.Tensor, key="observation") -> None:
+    """Put ``state`` [..., 6] (space m, m/s) into ``out``'s observation where its position and velocity entries
     are (``observation_entries``), scaled as the env scales its own: what the closed loop feeds a policy."""
-    observation = out["observation"].clone()
-    for key, value in (("position", state[:, :3]), ("velocity", state[:, 3:])):
-        if key in entries:
-            index, factor = entries[key]
-            observation[:, index] = (value * factor).to(observation.dtype)
-    out.set("observation", observation)
+    observation = out[key].clone()
+    for name, value in (("position", state[..., :3]), ("velocity", state[..., 3:])):
+        if name in entries:
+            index, factor = entries[name]
+            observation[..., index] = (value * factor).to(observation.dtype)
+    out.set(key, observation)
 
 
 class LabLoop(Transform):
@@ -59,69 +65,80 @@ class LabLoop(Transform):
         generator: the random stream of the motion capture and the gusts.
         obs: the env's observation variant (where its position and velocity entries are).
         closed: write the measured state into the observation (the closed loop).
+        group: the agent group of a team env (keys under it, [B, M, ...]); None: the single env's root keys.
+        lab_rta: a callable ``(position, velocity, acceleration) -> dict`` like ``LabRTA``; default
+            ``LabRTA(lab.lab_rta)``.
     """
 
-    def __init__(self, scale: LabScale, lab, generator: torch.Generator, obs: str = "none", closed: bool = False):
-        super().__init__(in_keys=[], out_keys=list(STATE_KEYS + TRANSITION_KEYS))
+    def __init__(self, scale: LabScale, lab, generator: torch.Generator, obs: str = "none", closed: bool = False,
+                 group: str | None = None, lab_rta=None):
+        keys = STATE_KEYS + TRANSITION_KEYS
+        super().__init__(in_keys=[], out_keys=list(keys) if group is None else [(group, k) for k in keys])
+        self.group = group
         self.scale, self.lab, self.generator, self.closed = scale, lab, generator, bool(closed)
-        self.lab_rta = LabRTA(lab.lab_rta)
+        self.lab_rta = LabRTA(lab.lab_rta) if lab_rta is None else lab_rta
         self.mocap = MotionCapture(lab.mocap, scale.lab_dt, generator)
         self.A, self.B = dynamics.cw_matrices()
         self._entries = observation_entries(obs)  # where the position and velocity sit in the observation
         self.vehicle = None
         self._sensed = None
 
+    def _key(self, key: str):
+        return key if self.group is None else (self.group, key)
+
     def _measure(self, out: TensorDictBase) -> TensorDictBase:
         position, velocity = self.mocap.measure(self.vehicle.position, self.vehicle.velocity)
         self._sensed = (position, velocity)
         sensed_lab = torch.cat([position, velocity], -1)
         sensed = self.scale.state_to_space(sensed_lab)
-        out.set("measured_position", sensed[:, :3])
-        out.set("measured_velocity", sensed[:, 3:])
-        out.set("sensed_lab", sensed_lab)
-        out.set("quadrotor_lab", torch.cat([self.vehicle.position, self.vehicle.velocity], -1))
+        out.set(self._key("measured_position"), sensed[..., :3])
+        out.set(self._key("measured_velocity"), sensed[..., 3:])
+        out.set(self._key("sensed_lab"), sensed_lab)
+        out.set(self._key("quadrotor_lab"), torch.cat([self.vehicle.position, self.vehicle.velocity], -1))
         if self.closed:
-            substitute_state(out, self._entries, sensed)
+            substitute_state(out, self._entries, sensed, self._key("observation"))
         return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        start = self.scale.state_to_lab(torch.cat([tensordict_reset["position"], tensordict_reset["velocity"]], -1))
-        self.vehicle = quadrotor.hover(start[:, :3], start[:, 3:])
+        state = torch.cat([tensordict_reset[self._key("position")], tensordict_reset[self._key("velocity")]], -1)
+        start = self.scale.state_to_lab(state)
+        self.vehicle = quadrotor.hover(start[..., :3], start[..., 3:])
         self.mocap.reset(self.vehicle.position, self.vehicle.velocity)
-        B = tensordict_reset.batch_size
+        shape = state.shape[:-1]  # [B] or [B, M]
         for key, size in (("lab_reference", 6), ("lab_acceleration_desired", 3), ("lab_acceleration", 3)):
-            tensordict_reset.set(key, torch.zeros(*B, size, dtype=F64))
+            tensordict_reset.set(self._key(key), torch.zeros(*shape, size, dtype=F64))
         for key in ("lab_rta_intervened", "lab_rta_infeasible"):
-            tensordict_reset.set(key, torch.zeros(*B, 1, dtype=torch.bool))
+            tensordict_reset.set(self._key(key), torch.zeros(*shape, 1, dtype=torch.bool))
         return self._measure(tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         # what the deputy received: the base env's action (after any filter), clipped as the env clips it
-        thrust = dynamics.clip_thrust(tensordict["action"].to(F64))
-        nxt = torch.cat([next_tensordict["position"], next_tensordict["velocity"]], -1)
+        thrust = dynamics.clip_thrust(tensordict[self._key("action")].to(F64))
+        nxt = torch.cat([next_tensordict[self._key("position")], next_tensordict[self._key("velocity")]], -1)
         reference = self.scale.state_to_lab(nxt)
-        reference_acceleration = self.scale.acceleration_to_lab((nxt @ self.A.T + thrust @ self.B.T)[:, 3:])
+        reference_acceleration = self.scale.acceleration_to_lab((nxt @ self.A.T + thrust @ self.B.T)[..., 3:])
         if self.lab.feedback == "measured":
             position, velocity = self._sensed
         else:
             position, velocity = self.vehicle.position, self.vehicle.velocity
-        command = quadrotor.tracking_acceleration(position, velocity, reference[:, :3], reference[:, 3:],
+        command = quadrotor.tracking_acceleration(position, velocity, reference[..., :3], reference[..., 3:],
                                                   reference_acceleration, self.lab.quadrotor)
         safe = self.lab_rta(position, velocity, command)
         self.vehicle = quadrotor.step(self.vehicle, safe["acceleration"], self.scale.lab_dt, self.lab.quadrotor,
                                       self.generator)
-        next_tensordict.set("lab_reference", reference)
-        next_tensordict.set("lab_acceleration_desired", command)
-        next_tensordict.set("lab_acceleration", safe["acceleration"])
-        next_tensordict.set("lab_rta_intervened", safe["intervened"].reshape(-1, 1))
-        next_tensordict.set("lab_rta_infeasible", safe["infeasible"].reshape(-1, 1))
+        next_tensordict.set(self._key("lab_reference"), reference)
+        next_tensordict.set(self._key("lab_acceleration_desired"), command)
+        next_tensordict.set(self._key("lab_acceleration"), safe["acceleration"])
+        next_tensordict.set(self._key("lab_rta_intervened"), safe["intervened"].unsqueeze(-1))
+        next_tensordict.set(self._key("lab_rta_infeasible"), safe["infeasible"].unsqueeze(-1))
         return self._measure(next_tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        B, dev = observation_spec.shape, observation_spec.device
+        spec = observation_spec if self.group is None else observation_spec[self.group]
+        B, dev = spec.shape, observation_spec.device
         for key, size in (("measured_position", 3), ("measured_velocity", 3), ("sensed_lab", 6), ("quadrotor_lab", 6),
                           ("lab_reference", 6), ("lab_acceleration_desired", 3), ("lab_acceleration", 3)):
-            observation_spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
+            spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
         for key in ("lab_rta_intervened", "lab_rta_infeasible"):
-            observation_spec[key] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
+            spec[key] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
         return observation_spec

@@ -1,0 +1,29 @@
+# The team in the lab (docs/teams.md "The team in the lab"): python -m inspection.lab.team +team_experiment=collision_course
+# The course is chosen with +team_experiment=<name> (conf/team_experiment/<name>.yaml; not in the defaults, so `+`).
+defaults:
+  - lab: default
+  - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
+  - _self_
+
+filters: ["off", decentralized, centralized]   # the team filter of each run (inspection.lab.team.FILTERS)
+duration: null        # space s of each run (null: the course's)
+seed: 0               # motion-capture noise and gusts (the same stream for every run)
+num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
+# the numbers (JSON, stamped by inspection.results) and the figure (PNG + PDF) share this base, relative to the
+# working directory
+results: results/lab_${team_experiment.name}
+figures: true
+
+hydra:
+  job:
+    name: lab_team
+    config:
+      override_dirname:
+        kv_sep: "-"
+        item_sep: "_"
+        exclude_keys: [num_threads]
+  run:
+    dir: outputs/lab_team/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}-${inspection.run_id:}_lab_team
+    subdir: ${inspection.join:${hydra.job.num},${hydra.job.override_dirname}}

@@ -1,0 +1,295 @@
+"""The team in the lab (docs/teams.md "The team in the lab"): M quadrotors in one aviary, each flying its deputy.
+
+The lab of one deputy (docs/lab.md) is the env at the lab tick plus ``LabLoop``; the team's lab is the same with
+the team env: ``TeamInspectionEnv`` at dt = S_t/50 s, then ``LabLoop(group="deputies")`` (one quadrotor, one lab
+RTA and one motion-capture track per deputy, batched [B, M]), then, if the run has one, ``TeamSafetyFilter`` on
+the simulated team state (the open loop: the controller and the filter see the simulation).
+
+What the team adds in the aviary: the quadrotors must also keep off each other. ``TeamLabRTA`` is the lab RTA of
+one vehicle (the walls and the acceleration box, ``lab_rta.lab_rta_filter``) with, first, a separation barrier
+per pair, built like the wall rows on the double integrator p'' = a: with Δp = p_i − p_j, d = ‖Δp‖, n = Δp/d,
+ḋ = n·Δv and the minimum lab distance d_sep,
+
+    h_ij = √(2 a_b (d − d_sep)) + ḋ        ("the pair can still stop before d_sep braking at a_b"),
+    ḣ_ij = a_b ḋ / √(2 a_b (d − d_sep)) + (‖Δv‖² − ḋ²)/d + n·(a_i − a_j) ≥ −α h_ij,
+
+(−√(2 a_b |d − d_sep|) below d_sep, as the walls' negative branch). Each vehicle takes half of the row, the
+other half being its partner's: n·a_i ≥ ½ (−α h_ij − a_b ḋ/√(2 a_b |d − d_sep|) − (‖Δv‖² − ḋ²)/d), and the
+command is projected onto these half-spaces one pair after another (exact for one neighbour, a sequential
+projection for two or more), then the wall filter clips it: the walls have the last word.
+
+Our choice of d_sep (``conf/lab_team.yaml``, ``separation.distance``): 0.12 lab m by default. The space filter
+keeps the deputies R = 10 m apart, R/S_p = 0.154 lab m at S_p = 65; d_sep sits below it by a tracking budget of
+≈ 3 cm (the quadrotors follow their references within ≈ 1 cm, docs/lab.md), so it is silent while the team
+filter holds its 10 m and catches the vehicles when the filter is off (the LQRs alone collide in space, the
+quadrotors then stop short of each other instead of following them). It is a lab limit, not the space one:
+its interventions are counted like the wall RTA's.
+
+The collision course (``conf/team_experiment/collision_course.yaml``): deputy i flies experiment 2's LQR toward
+deputy ``target[i]``'s current state, u_i = clip(−K (x_i − x_target(i))) (i -> i + 1 mod M by default), so the
+LQRs alone drive the team into each other. ``run_collision_course`` runs it with the team filter off,
+decentralized and centralized, and records per tick the simulated pair distances (space m) and the quadrotors'
+(lab m); ``figure`` draws the pair distance over time with the 10 m line and the trajectories.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, TransformedEnv
+
+from inspection.controllers import lqr_control
+from inspection.lab.frames import LabScale
+from inspection.lab.lab_rta import LabRTAParams, lab_rta_filter
+from inspection.lab.loop import LabLoop
+from inspection.lab.setup import LabSetup
+from inspection.rta.cbf import COLLISION_RADIUS
+from inspection.team.env import GROUP, TeamInspectionEnv, pair_distances
+from inspection.team.transforms import TeamSafetyFilter
+
+F64 = torch.float64
+FILTERS = ("off", "decentralized", "centralized")
+log = logging.getLogger(__name__)
+_MIN_DISTANCE = 1e-9  # m
+
+
+@dataclass(frozen=True)
+class SeparationParams:
+    """The lab separation between quadrotors (lab units; module doc)."""
+
+    distance: float = 0.12  # d_sep, m between vehicle centres
+    braking_acceleration: float = 1.0  # a_b of the pair, m/s^2
+    alpha: float = 5.0  # 1/s
+
+    def __post_init__(self):
+        for name in ("distance", "braking_acceleration", "alpha"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"separation {name} must be a positive number, got {value!r}")
+
+
+def separation_barriers(position: torch.Tensor, velocity: torch.Tensor,
+                        params: SeparationParams = SeparationParams()) -> torch.Tensor:
+    """h_ij [..., M, M] m/s for quadrotors at position, velocity [..., M, 3] (lab m, m/s); +inf on the diagonal."""
+    return _pair_rows(position, velocity, params)[0]
+
+
+def _pair_rows(position, velocity, params):
+    """(h [..., M, M], n [..., M, M, 3] unit Δp = p_i − p_j, bound [..., M, M]: n·a_i ≥ bound for each j)."""
+    M = position.shape[-2]
+    dp = position.unsqueeze(-2) - position.unsqueeze(-3)  # [..., i, j, 3] = p_i - p_j
+    dv = velocity.unsqueeze(-2) - velocity.unsqueeze(-3)
+    d = dp.norm(dim=-1).clamp_min(_MIN_DISTANCE)
+    n = dp / d.unsqueeze(-1)
+    d_dot = (n * dv).sum(-1)
+    gap = d - params.distance
+    root = torch.sign(gap) * torch.sqrt(2.0 * params.braking_acceleration * gap.abs())
+    h = root + d_dot
+    slope = params.braking_acceleration * d_dot / torch.sqrt(2.0 * params.braking_acceleration
+                                                              * gap.abs().clamp_min(_MIN_DISTANCE))
+    curvature = ((dv * dv).sum(-1) - d_dot**2) / d
+    bound = 0.5 * (-params.alpha * h - slope - curvature)
+    eye = torch.eye(M, dtype=torch.bool, device=position.device)
+    return h.masked_fill(eye, math.inf), n, bound.masked_fill(eye, -math.inf)
+
+
+def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, acceleration: torch.Tensor,
+                        walls: LabRTAParams = LabRTAParams(),
+                        separation: SeparationParams = SeparationParams()) -> dict[str, torch.Tensor]:
+    """The lab RTA of M quadrotors at position, velocity [..., M, 3] on their commands [..., M, 3] (lab m/s²):
+    the pair separation rows, then the walls (module doc). Returns ``acceleration`` [..., M, 3], ``intervened``
+    and ``infeasible`` [..., M] bool, ``h`` [..., M, 6] (the walls') and ``h_pair`` [..., M, M]."""
+    position, velocity = position.to(F64), velocity.to(F64)
+    command = acceleration.to(F64)
+    h_pair, n, bound = _pair_rows(position, velocity, separation)
+    for j in range(position.shape[-2]):
+        normal, need = n[..., j, :], bound[..., j]  # vehicle i's row for its pair with j (i = j: no row)
+        shortfall = (need - (normal * command).sum(-1)).clamp_min(0.0)
+        command = command + shortfall.unsqueeze(-1) * normal
+    out = lab_rta_filter(position, velocity, command, walls)
+    out["intervened"] = (out["acceleration"] - acceleration.to(F64)).norm(dim=-1) > walls.intervention_tolerance
+    out["h_pair"] = h_pair
+    return out
+
+
+class TeamLabRTA:
+    """``team_lab_rta_filter`` with running counts, the drop-in ``lab_rta`` of ``LabLoop`` (as ``LabRTA``)."""
+
+    def __init__(self, walls: LabRTAParams = LabRTAParams(), separation: SeparationParams = SeparationParams()):
+        self.params, self.separation = walls, separation
+        self.interventions = 0
+        self.infeasible = 0
+
+    def __call__(self, position, velocity, acceleration) -> dict[str, torch.Tensor]:
+        out = team_lab_rta_filter(position, velocity, acceleration, self.params, self.separation)
+        self.interventions += int(out["intervened"].sum())
+        self.infeasible += int(out["infeasible"].sum())
+        return out
+
+
+def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: torch.Generator, ticks: int,
+                 team_filter: str = "off", separation: SeparationParams = SeparationParams(), batch_size: int = 1,
+                 illumination: bool = False, seed: int = 0) -> TransformedEnv:
+    """The team's lab for ``batch_size`` teams of ``num_deputies``: the team env at the lab tick, ``LabLoop`` per
+    deputy (with ``TeamLabRTA``), then the team filter (``team_filter`` in ``FILTERS``) on the simulated state."""
+    if team_filter not in FILTERS:
+        raise ValueError(f"team_filter must be one of {list(FILTERS)}, got {team_filter!r}")
+    base = TeamInspectionEnv(batch_size=batch_size, num_deputies=num_deputies, obs="none", illumination=illumination,
+                             dt=scale.space_dt, max_steps=ticks + 1, seed=seed)
+    transforms = [LabLoop(scale, lab, generator, obs="none", group=GROUP, lab_rta=TeamLabRTA(lab.lab_rta, separation))]
+    if team_filter != "off":
+        transforms.append(TeamSafetyFilter(mode=team_filter))
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def collision_course_control(position: torch.Tensor, velocity: torch.Tensor, target: Sequence[int]) -> torch.Tensor:
+    """u_i = clip(−K (x_i − x_target(i))) [B, M, 3] N for position, velocity [B, M, 3]: each deputy's LQR toward
+    its target's current state (experiment 2's LQR, ``inspection.controllers``)."""
+    state = torch.cat([position, velocity], -1).to(F64)
+    relative = state - state[:, list(target)]
+    return lqr_control(relative.reshape(-1, 6)).reshape(state.shape[0], state.shape[1], 3)
+
+
+def _target(course: Mapping, M: int) -> list[int]:
+    target = course.get("target")
+    target = [(i + 1) % M for i in range(M)] if target is None else [int(t) for t in target]
+    if len(target) != M or any(t == i or not 0 <= t < M for i, t in enumerate(target)):
+        raise ValueError(f"target must give each of the {M} deputies another deputy's index, got {target!r}")
+    return target
+
+
+def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetup | None = None,
+                         duration: float | None = None, seed: int = 0) -> dict[str, np.ndarray]:
+    """One collision course (``course``: ``position_scale``, ``time_scale``, ``initial_position`` and
+    ``initial_velocity`` [M][3] space m, m/s, ``sun_angle`` rad, ``duration`` space s, optional ``target``) in the
+    open loop, with the team filter ``team_filter``. Returns arrays over the K + 1 ticks (the reset and each tick):
+    ``time_space`` [K+1] s, ``position`` [K+1, M, 3] space m (simulated), ``quadrotor_lab`` [K+1, M, 6] lab m, m/s,
+    ``pair_distance`` [K+1] the closest simulated pair, space m, ``quadrotor_pair_distance`` [K+1] the closest
+    quadrotors, lab m, ``lab_rta_interventions`` [] and ``rta_interventions`` [] (ticks × deputies)."""
+    lab = lab or LabSetup()
+    duration = float(course["duration"] if duration is None else duration)
+    scale = LabScale(course["position_scale"], course["time_scale"], lab.origin, lab.rate_hz)
+    ticks = max(1, int(round(duration / scale.space_dt)))
+    position = torch.tensor(course["initial_position"], dtype=F64).unsqueeze(0)
+    velocity = torch.tensor(course["initial_velocity"], dtype=F64).unsqueeze(0)
+    M = position.shape[1]
+    target = _target(course, M)
+    generator = torch.Generator().manual_seed(int(seed))
+    env = team_lab_env(M, scale, lab, generator, ticks, team_filter, SeparationParams(**dict(course.get("separation")
+                                                                                            or {})), seed=int(seed))
+    td = env.reset(TensorDict({GROUP: TensorDict({"position": position, "velocity": velocity}, batch_size=[1, M]),
+                               "sun_angle": torch.full((1, 1), float(course["sun_angle"]), dtype=F64)},
+                              batch_size=[1]), set_state=True)
+    record = {"position": [td[GROUP, "position"][0]], "quadrotor_lab": [td[GROUP, "quadrotor_lab"][0]]}
+    rta_interventions = 0
+    for _ in range(ticks):
+        td[GROUP, "action"] = collision_course_control(td[GROUP, "position"], td[GROUP, "velocity"], target).float()
+        td = env.step(td)["next"]
+        record["position"].append(td[GROUP, "position"][0])
+        record["quadrotor_lab"].append(td[GROUP, "quadrotor_lab"][0])
+        if team_filter != "off":
+            rta_interventions += int(td[GROUP, "rta_intervened"].sum())
+    position = torch.stack(record["position"])
+    quadrotor_lab = torch.stack(record["quadrotor_lab"])
+    return {
+        "time_space": np.arange(ticks + 1) * scale.space_dt,
+        "position": position.numpy(),
+        "quadrotor_lab": quadrotor_lab.numpy(),
+        "pair_distance": pair_distances(position).flatten(1).amin(-1).numpy(),
+        "quadrotor_pair_distance": pair_distances(quadrotor_lab[..., :3]).flatten(1).amin(-1).numpy(),
+        "lab_rta_interventions": np.int64(env.transform[0].lab_rta.interventions),
+        "rta_interventions": np.int64(rta_interventions),
+    }
+
+
+def inside_aviary(quadrotor_lab: np.ndarray, walls: LabRTAParams = LabRTAParams()) -> bool:
+    """Every quadrotor position ``quadrotor_lab`` [..., 6 or 3] lab m inside the aviary's walls."""
+    p = np.asarray(quadrotor_lab)[..., :3]
+    return bool(((p >= np.asarray(walls.lower)) & (p <= np.asarray(walls.upper))).all())
+
+
+def figure(runs: Mapping[str, Mapping[str, np.ndarray]], collision_radius: float = COLLISION_RADIUS):
+    """The paper-style figure of the collision course: the closest pair's distance over time per run (the
+    ``collision_radius`` line dashed) and each run's trajectories in Hill's y-z plane, where the course runs
+    (space m; o start, x end, * the chief)."""
+    from matplotlib.figure import Figure  # the top floor's plotting, scoped: no import-time backend
+
+    fig = Figure(figsize=(4.0 * (1 + len(runs)), 3.6))
+    axes = fig.subplots(1, 1 + len(runs))
+    for name, run in runs.items():
+        axes[0].plot(run["time_space"], run["pair_distance"], label=f"filter {name}")
+    axes[0].axhline(collision_radius, color="k", ls="--", lw=1, label=f"{collision_radius:g} m")
+    axes[0].set(xlabel="time (space s)", ylabel="closest pair distance (m)", ylim=(0, None))
+    axes[0].legend(fontsize=8)
+    for ax, (name, run) in zip(axes[1:], runs.items()):
+        p = run["position"]
+        for i in range(p.shape[1]):
+            line, = ax.plot(p[:, i, 1], p[:, i, 2], lw=1, label=f"deputy {i}")
+            ax.plot(p[0, i, 1], p[0, i, 2], "o", color=line.get_color(), ms=4)
+            ax.plot(p[-1, i, 1], p[-1, i, 2], "x", color=line.get_color(), ms=5)
+        ax.plot(0, 0, "k*", ms=8)
+        ax.set(title=f"filter {name}", xlabel="y along-track (m)", ylabel="z cross-track (m)", aspect="equal")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def summarize(runs: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, float]]:
+    """Per run: the minimum pair distance (space m, simulated), the quadrotors' (lab m), the team filter's and the
+    lab RTA's interventions (ticks × deputies), and whether every quadrotor stayed inside the aviary."""
+    return {name: {"min_pair_distance_m": float(run["pair_distance"].min()),
+                   "min_quadrotor_pair_distance_lab_m": float(run["quadrotor_pair_distance"].min()),
+                   "rta_interventions": int(run["rta_interventions"]),
+                   "lab_rta_interventions": int(run["lab_rta_interventions"]),
+                   "inside_aviary": inside_aviary(run["quadrotor_lab"])}
+            for name, run in runs.items()}
+
+
+def main(cfg) -> dict:
+    """``python -m inspection.lab.team +team_experiment=collision_course``: the course with each of ``cfg.filters``,
+    the numbers into ``<cfg.results>.json`` (``inspection.results.write_results``) and the figure beside them."""
+    from omegaconf import OmegaConf
+
+    from inspection import plots
+    from inspection import runs as run_folders
+    from inspection.results import write_results
+
+    with run_folders.discarded_on_failure():  # a bad config leaves no run folder behind
+        if "team_experiment" not in cfg:
+            raise ValueError("choose a course: +team_experiment=collision_course (conf/team_experiment/<name>.yaml)")
+        torch.set_num_threads(int(cfg.num_threads))
+        course = OmegaConf.to_container(cfg.team_experiment, resolve=True)
+        filters = list(cfg.filters)
+        for name in filters:
+            if name not in FILTERS:
+                raise ValueError(f"filters must be drawn from {list(FILTERS)}, got {name!r}")
+        lab = LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
+    runs = {}
+    for name in filters:
+        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed))
+        log.info("filter %s: %s", name, summarize({name: runs[name]})[name])
+    summary = summarize(runs)
+    data = {"course": course, "collision_radius_m": COLLISION_RADIUS,
+            "separation_lab_m": SeparationParams(**dict(course.get("separation") or {})).distance,
+            "duration_space_s": float(runs[filters[0]]["time_space"][-1]), "seed": int(cfg.seed), "runs": summary}
+    path = write_results(f"{cfg.results}.json", data)
+    if cfg.figures:
+        plots.save(figure(runs), cfg.results)
+    print(f"wrote {path}" + (" and its figure (PNG + PDF)" if cfg.figures else ""))
+    return summary
+
+
+if __name__ == "__main__":
+    import hydra
+
+    from inspection import runs as run_folders
+
+    run_folders.register_resolvers()  # before @hydra.main composes conf/lab_team.yaml
+    run_folders.cli(hydra.main(version_base="1.3", config_path="../conf", config_name="lab_team")(
+        run_folders.one_line_errors(main)))

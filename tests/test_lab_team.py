@@ -1,0 +1,134 @@
+"""The team in the lab (inspection/lab/team.py): the collision course, the aviary, the lab separation, and M = 1
+against the single lab loop."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from tensordict import TensorDict
+
+from inspection.controllers import lqr_control
+from inspection.lab.emulator import _lab_env
+from inspection.lab.frames import LabScale
+from inspection.lab.lab_rta import LabRTAParams, lab_rta_filter
+from inspection.lab.setup import LabSetup
+from inspection.lab.team import (
+    SeparationParams,
+    inside_aviary,
+    run_collision_course,
+    separation_barriers,
+    team_lab_env,
+    team_lab_rta_filter,
+)
+from inspection.team.env import GROUP
+
+F64 = torch.float64
+CONF = Path(__file__).resolve().parents[1] / "inspection" / "conf"
+
+
+def course(**overrides):
+    with open(CONF / "team_experiment" / "collision_course.yaml") as file:
+        config = yaml.safe_load(file)
+    return {**config, **overrides}
+
+
+# a short course: 30 m apart along-track, closing at 0.3 m/s each; the LQRs alone meet within 60 s
+SHORT = dict(initial_position=[[0.0, -15.0, 20.0], [0.0, 15.0, 20.0]],
+             initial_velocity=[[0.0, 0.3, 0.0], [0.0, -0.3, 0.0]], duration=60.0)
+
+
+@pytest.fixture(scope="module")
+def short_runs():
+    return {name: run_collision_course(course(**SHORT), name) for name in ("off", "decentralized", "centralized")}
+
+
+def test_the_lqrs_alone_collide(short_runs):
+    assert short_runs["off"]["pair_distance"].min() < 5.0  # m: deep inside the 10 m pair sphere
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_the_team_filter_holds_ten_metres(short_runs, mode):
+    run = short_runs[mode]
+    assert run["pair_distance"].min() >= 10.0 - 1e-2  # the decentralized leak is mm (docs/teams.md)
+    assert run["pair_distance"].min() < 15.0  # the course presses the pair together (the full one to 10.0 m)
+    assert run["rta_interventions"] > 0
+
+
+def test_every_quadrotor_stays_inside_the_aviary(short_runs):
+    for run in short_runs.values():
+        assert inside_aviary(run["quadrotor_lab"])
+        assert np.isfinite(run["quadrotor_lab"]).all()
+
+
+def test_the_lab_separation_keeps_colliding_deputies_quadrotors_apart(short_runs):
+    # the deputies collide in space; their quadrotors stop near d_sep instead (gusts push them a few mm in)
+    run = short_runs["off"]
+    assert run["quadrotor_pair_distance"].min() > SeparationParams().distance - 0.02
+    assert run["lab_rta_interventions"] > 0
+
+
+def test_three_deputies_in_a_ring():
+    ring = dict(initial_position=[[0.0, -15.0, 20.0], [0.0, 15.0, 20.0], [0.0, 0.0, 46.0]],
+                initial_velocity=[[0.0] * 3] * 3, duration=40.0)
+    off = run_collision_course(course(**ring), "off")
+    on = run_collision_course(course(**ring), "centralized")
+    assert off["pair_distance"].min() < 10.0
+    assert on["pair_distance"].min() >= 10.0 - 1e-2
+    assert inside_aviary(off["quadrotor_lab"]) and inside_aviary(on["quadrotor_lab"])
+
+
+def test_separation_filter_against_the_analytic_rows():
+    walls, params = LabRTAParams(), SeparationParams()
+    # two vehicles 0.3 m apart on x, closing at 1 m/s: h = sqrt(2 (0.3 - 0.12)) - 1 < 0
+    position = torch.tensor([[[-0.15, 0.0, 1.5], [0.15, 0.0, 1.5]]], dtype=F64)
+    velocity = torch.tensor([[[0.5, 0.0, 0.0], [-0.5, 0.0, 0.0]]], dtype=F64)
+    h = separation_barriers(position, velocity, params)
+    assert h[0, 0, 1].item() == pytest.approx(np.sqrt(2 * 0.18) - 1.0)
+    assert h[0, 0, 0].item() == np.inf
+    out = team_lab_rta_filter(position, velocity, torch.zeros(1, 2, 3, dtype=F64), walls, params)
+    # vehicle 0's row: n = -x, n.a_0 >= 0.5 (-alpha h - a_b d_dot / sqrt(2 a_b (d - d_sep))), d_dot = -1
+    bound = 0.5 * (-params.alpha * h[0, 0, 1].item() + 1.0 / np.sqrt(2 * 0.18))
+    assert out["acceleration"][0, 0, 0].item() == pytest.approx(-bound)
+    assert out["acceleration"][0, 1, 0].item() == pytest.approx(bound)
+    assert out["intervened"].all()
+    # far apart: the walls' filter alone
+    position = torch.tensor([[[-0.5, 0.0, 1.5], [0.5, 0.0, 1.5]]], dtype=F64)
+    command = torch.randn(1, 2, 3, dtype=F64, generator=torch.Generator().manual_seed(0))
+    alone = lab_rta_filter(position, torch.zeros_like(position), command, walls)
+    both = team_lab_rta_filter(position, torch.zeros_like(position), command, walls, params)
+    torch.testing.assert_close(both["acceleration"], alone["acceleration"], rtol=0, atol=0)
+
+
+def test_one_deputy_is_the_single_lab_loop_bit_for_bit():
+    with open(CONF / "experiment" / "2.yaml") as file:
+        experiment = {**yaml.safe_load(file), "rta": False}
+    lab, duration, seed = LabSetup(), 20.0, 3
+    env, td, _, scale, ticks = _lab_env(experiment, "open", lab, duration, seed, "wrapped", None, None, 1)
+    team = team_lab_env(1, LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz),
+                        lab, torch.Generator().manual_seed(seed), ticks, "off", seed=seed)
+    x0 = torch.tensor(experiment["initial_state"], dtype=F64).reshape(1, 1, 6)
+    tt = team.reset(TensorDict({GROUP: TensorDict({"position": x0[..., :3], "velocity": x0[..., 3:]}, batch_size=[1, 1]),
+                                "sun_angle": torch.full((1, 1), experiment["sun_angle"], dtype=F64)}, batch_size=[1]),
+                    set_state=True)
+    for _ in range(ticks):
+        for key in ("quadrotor_lab", "measured_position", "measured_velocity"):
+            torch.testing.assert_close(tt[GROUP, key][:, 0], td[key], rtol=0, atol=0)
+        u = lqr_control(torch.cat([td["position"], td["velocity"]], -1))
+        td["action"] = u.float()
+        tt[GROUP, "action"] = u.float().unsqueeze(1)
+        td, tt = env.step(td)["next"], team.step(tt)["next"]
+    for key in ("lab_reference", "lab_acceleration", "quadrotor_lab"):
+        torch.testing.assert_close(tt[GROUP, key][:, 0], td[key], rtol=0, atol=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_the_full_collision_course(mode):
+    off, on = run_collision_course(course(), "off"), run_collision_course(course(), mode)
+    assert off["pair_distance"].min() < 1.0
+    assert on["pair_distance"].min() >= 10.0 - 1e-2
+    assert inside_aviary(off["quadrotor_lab"]) and inside_aviary(on["quadrotor_lab"])
