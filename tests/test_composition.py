@@ -133,13 +133,14 @@ FLOORS = {
     4: ("factory", "gym", "team.networks"),
     5: ("checkpoint", "team.pettingzoo"),
     6: ("train", "evaluate", "report", "team.checkpoint"),
-    7: ("team.train", "team.evaluate", "team.reproduce"),  # teams of deputies: beside the single deputy's entry points
+    7: ("team.train", "team.evaluate"),  # teams of deputies: beside the single deputy's entry points
     8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),
     9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator"),
     10: ("lab.in_the_loop",),
     11: ("lab.emulator",),
     12: ("lab.__main__", "lab.robustness"),
     13: ("reproduce",),  # drives train, evaluate, the lab and the report
+    14: ("team.reproduce",),  # drives the team's train and evaluate through reproduce's launcher
 }
 ENTRY_POINTS = FLOORS[6]
 

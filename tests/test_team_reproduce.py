@@ -1,0 +1,45 @@
+"""The team study by one command (inspection.team.reproduce), at the smoke scale, as a user runs it."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "CI": "1"}
+
+
+def reproduce(root, *args):
+    return subprocess.run([sys.executable, "-m", "inspection.team.reproduce", "team_scale=smoke", f"root={root}",
+                           "rta_modes=[off,centralized]", *args], cwd=root.parent, env=ENV, capture_output=True,
+                          text=True, timeout=900)
+
+
+def test_the_smoke_study_reports_every_team_size_and_a_relaunch_trains_nothing_again(tmp_path):
+    root = tmp_path / "study"
+    first = reproduce(root)
+    assert first.returncode == 0, first.stderr[-3000:]
+    report = (root / "report.md").read_text()
+    for size, algorithm in ((1, "ippo"), (2, "mappo")):
+        for setting in ("off", "centralized"):
+            assert f"| {size} | {algorithm} | shared | {setting} | 2 |" in report
+    assert '"commit"' in report and '"command"' in report  # stamped
+    checkpoint = root / "train" / "team-2_seed-1" / "checkpoints" / "last.pt"
+    written = checkpoint.stat().st_mtime_ns
+    # a killed run (a folder without a finished checkpoint) is trained again; finished ones are skipped
+    (root / "train" / "team-1_seed-0" / "checkpoints" / "last.pt").unlink()
+    again = reproduce(root, "stages=[train,report]")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "team of 2: every seed is trained, skipped" in again.stderr + again.stdout
+    assert checkpoint.stat().st_mtime_ns == written
+    assert (root / "train" / "team-1_seed-0" / "checkpoints" / "last.pt").is_file()
+
+
+def test_a_bad_setting_is_one_line_before_anything_runs(tmp_path):
+    result = reproduce(tmp_path / "study", "team_scale.team_sizes=[1,9]")
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        "error: team_scale.team_sizes must list distinct integers in [1, 8], got [1, 9]"]
+    assert not (tmp_path / "study" / "train").exists()
