@@ -2,8 +2,8 @@ import os
 
 import torch
 
-# Two cores are shared by the whole suite; keep torch from oversubscribing them.
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# Two cores are shared by the whole suite; keep torch from oversubscribing them (one thread per xdist worker).
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else max(1, min(2, os.cpu_count() or 1)))
 
 
 from pathlib import Path  # noqa: E402

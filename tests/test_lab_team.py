@@ -26,6 +26,8 @@ from inspection.lab.team import (
 )
 from inspection.team.env import GROUP
 
+pytestmark = pytest.mark.integration  # lab runs of the team (README: test tiers)
+
 F64 = torch.float64
 CONF = Path(__file__).resolve().parents[1] / "inspection" / "conf"
 

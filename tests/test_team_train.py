@@ -125,6 +125,7 @@ def tiny_run(tmp_path_factory):
     return run_dir, result
 
 
+@pytest.mark.integration
 def test_a_tiny_run_writes_team_and_deputy_curves_and_a_checkpoint(tiny_run):
     run_dir, result = tiny_run
     assert any(line.startswith("wrote ") for line in result.stdout.splitlines()), result.stdout
@@ -160,6 +161,7 @@ def test_a_tiny_run_writes_team_and_deputy_curves_and_a_checkpoint(tiny_run):
     assert [p.name for p in (run_dir / "checkpoints").iterdir()] == [CHECKPOINT_NAME]  # atomic: no temporary left
 
 
+@pytest.mark.integration
 def test_load_team_policy_rebuilds_the_env_and_acts_with_the_mean(tiny_run):
     run_dir, _ = tiny_run
     policy, keywords = load_team_policy(run_dir)
@@ -179,6 +181,7 @@ def test_a_single_nnc_checkpoint_is_refused_by_name(tmp_path):
         load_team_policy(path)
 
 
+@pytest.mark.integration
 def test_resume_after_one_iteration_ends_at_the_uninterrupted_step_count(tiny_run, tmp_path):
     uninterrupted, _ = tiny_run
     run_dir = tmp_path / "run"
@@ -194,6 +197,7 @@ def test_resume_after_one_iteration_ends_at_the_uninterrupted_step_count(tiny_ru
     assert [e.step for e in scalars(run_dir).Scalars("train/kl")] == [256, 512, 768]
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("override, message", [
     ("team.num_deputies=9", "error: team.num_deputies must be an integer in [1, 8], got 9"),
     ("team.algorithm=xyz", "error: team.algorithm must be one of ['mappo', 'ippo'], got 'xyz'"),
@@ -207,6 +211,7 @@ def test_a_bad_value_is_one_line_and_exit_code_2_before_any_work(tmp_path, overr
     assert not run_dir.exists()  # no folder left behind
 
 
+@pytest.mark.integration
 def test_a_sweep_trains_one_deputy_with_the_shared_policy_and_ippo(tmp_path):
     """``-m team=1,2``: a job per team into the sweep folder; M = 1 (shared policy, IPPO) trains like any team."""
     sweep = tmp_path / "multirun"
