@@ -383,7 +383,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     torch.set_num_threads(cfg.num_threads)
     # Saturated tanh units give float32 gradients below 1e-38 (denormals), on which CPU arithmetic runs 10-100x
     # slower: the paper preset's backward pass went from 13 to 150 ms late in a 5e6-step run. Flushing them to
-    # zero left 14 resumed iterations bit for bit the same (README "Benchmarks", benchmarks/train_denormals.py).
+    # zero left 14 resumed iterations bit for bit the same (README "Results", benchmarks row: benchmarks/train_denormals.py).
     torch.set_flush_denormal(True)
     device = resolve_device(cfg.device)
 

@@ -1,4 +1,4 @@
-"""The closed-loop robustness study (docs/lab.md, "State estimation"; README "Closed loop under noise"):
+"""The closed-loop robustness study (docs/lab.md, "State estimation"; README "Results"):
 
     python -m inspection.lab.robustness                      # 100 noise draws per setting, 3000 space s
     python -m inspection.lab.robustness --vehicles 10 --duration 600 --out outputs/robustness-short

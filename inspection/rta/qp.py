@@ -623,7 +623,7 @@ def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
 def solve_qp_qpth(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, max_iter: int = 20):
     """The same QP by qpth's batched primal-dual interior point method (optional backend).
 
-    qpth is imported here, not at module import: it is an optional dependency (see README, extra ``qp``).
+    qpth is imported here, not at module import: it is an optional dependency (see README "Install").
     Returns u [N, 3] and feasible [N] (a posteriori: all rows hold to 1e-6 at qpth's answer). qpth does not
     certify its answers: in our measurements ~0.05 % of random problems stall (see benchmarks/rta_throughput.py).
     """
