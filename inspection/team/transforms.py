@@ -39,23 +39,29 @@ class TeamSafetyFilter(Transform):
         mode: ``decentralized`` (each deputy's QP, teammates drifting: the reference) or ``centralized`` (one QP
             over the team's 3M controls), :class:`inspection.rta.team.TeamRTA`.
         rta: a ``TeamRTA``; default one built from ``mode`` and ``rta_kwargs``.
+        position_key, velocity_key: the group's keys the protected state is read from, [B, M, 3] each (m, m/s;
+            default the simulated ``position`` / ``velocity``; a lab loop can point them at measured keys).
     """
 
-    def __init__(self, mode: str = "decentralized", rta: TeamRTA | None = None, **rta_kwargs):
+    def __init__(self, mode: str = "decentralized", rta: TeamRTA | None = None, position_key: str = "position",
+                 velocity_key: str = "velocity", **rta_kwargs):
         action_key = (GROUP, "action")
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         if rta is not None and rta_kwargs:
             raise ValueError(f"pass either rta or rta keyword arguments, got both (kwargs {sorted(rta_kwargs)})")
+        for name, key in (("position_key", position_key), ("velocity_key", velocity_key)):
+            if not isinstance(key, str) or not key:
+                raise ValueError(f"{name} must name a key of the {GROUP!r} group (a str), got {key!r}")
         self.rta = rta if rta is not None else TeamRTA(mode=mode, **rta_kwargs)
+        self.state_keys = ((GROUP, position_key), (GROUP, velocity_key))
 
-    @staticmethod
-    def _states(tensordict: TensorDictBase) -> torch.Tensor:
+    def _states(self, tensordict: TensorDictBase) -> torch.Tensor:
         keys = tensordict.keys(include_nested=True)
-        for key in ((GROUP, "position"), (GROUP, "velocity")):
+        for key in self.state_keys:
             if key not in keys:
                 raise KeyError(f"TeamSafetyFilter reads the team's state from {key!r}, which is missing from the "
-                               f"tensordict (a team env's output holds it)")
-        return torch.cat([tensordict[GROUP, "position"], tensordict[GROUP, "velocity"]], -1).to(torch.float64)
+                               f"tensordict (a team env's output holds ('deputies', 'position'/'velocity'))")
+        return torch.cat([tensordict[key] for key in self.state_keys], -1).to(torch.float64)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action"))
