@@ -1,7 +1,7 @@
 """Filtered deputy-states per second of the team filter (``TeamRTA``, docs/teams.md), both modes, as ratios to the
 single filter (``InspectionRTA`` on the same N M deputy states, no pair rows) run in the same process.
 
-    python benchmarks/team_filter.py [--teams 4096] [--sizes 2 3 5] [--repeats 5] [--threads 1]
+    python benchmarks/team_filter.py [--teams 4096] [--sizes 2 3 5] [--repeats 5] [--threads 1] [--out results/team_filter.json]
 
 States: N teams of M deputies within ~14 sqrt(M/2) m of a point 200 m from the chief, drifting toward their
 centroid at up to 0.8 m/s, each commanded toward the centroid (plus noise): the pair rows bind for many teams,
@@ -18,6 +18,7 @@ import time
 
 import torch
 
+from inspection.results import write_results
 from inspection.rta import InspectionRTA, TeamRTA
 
 F64 = torch.float64
@@ -54,6 +55,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--sizes", type=int, nargs="+", default=[2, 3, 5], help="team sizes M (default 2 3 5)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--out", default="results/team_filter.json", help="the results file (JSON)")
     args = parser.parse_args(argv)
     if args.teams < 1 or args.repeats < 1:
         parser.error(f"--teams and --repeats must be positive, got {args.teams}, {args.repeats}")
@@ -78,6 +80,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                      f" ({row[mode]['infeasible_teams']} infeasible teams, {row[mode]['intervened']:.0%} intervened)")
         print(line, flush=True)
         rows.append(row)
+    path = write_results(args.out, {"what": __doc__.split("\n")[0], "teams": args.teams, "threads": args.threads,
+                                    "repeats": args.repeats, "rows": rows})
+    print(f"wrote {path}")
     return rows
 
 
