@@ -65,7 +65,8 @@ def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_ru
     metrics, _ = run_team_episodes(policy, evaluation_env(keywords, "off", 6, 7, max_steps=60))
     off = json.loads((root / "seed0" / "team_evaluation" / "metrics.json").read_text())["settings"]["off"]["episodes"]
     assert off["num_inspected"] == metrics["num_inspected"].tolist()
-    assert torch.allclose(torch.tensor(off["delta_v"], dtype=torch.float64), metrics["delta_v"], rtol=1e-12)
+    # the float32 policy's last bits differ between processes (other kernels, other threads): ΔV to 1e-6
+    assert torch.allclose(torch.tensor(off["delta_v"], dtype=torch.float64), metrics["delta_v"], rtol=1e-6)
 
 
 @pytest.mark.parametrize("args, message", [

@@ -161,7 +161,7 @@ def test_load_policy_gives_the_deterministic_mean(trained_run):
     policy = load_policy(run_dir, obs="all")
     assert isinstance(policy, DeterministicPolicy)
     assert (policy.obs, policy.sun_angle_obs, policy.observation_size) == ("all", "wrapped", 11)
-    assert policy.metadata["collected_steps"] == 30000 and policy.config["seed"] == 3
+    assert policy.metadata["collected_steps"] == STEPS and policy.config["seed"] == 3
     assert policy.composition.env["crash_radius"] == 10.0 and not policy.composition.enabled("rta")
     observation = torch.randn(7, 11)
     action = policy(observation)
@@ -169,7 +169,7 @@ def test_load_policy_gives_the_deterministic_mean(trained_run):
     assert action.abs().max() <= 1.0
     raw = policy.network(observation)[:, :3].clamp(-1, 1)
     torch.testing.assert_close(action, raw)
-    assert load_policy(run_dir / "checkpoints" / CHECKPOINT_NAME).metadata["iteration"] == 20
+    assert load_policy(run_dir / "checkpoints" / CHECKPOINT_NAME).metadata["iteration"] == ITERATIONS
     env = policy.composition.replace({"max_steps": 20}).build(3, seed=0)
     metrics = evaluate(policy, env)
     assert metrics["length"].max() <= 20 and set(metrics) >= {"reward", "num_inspected", "delta_v", "success"}
