@@ -24,14 +24,7 @@ the git commit, date, machine and command line to ``--out``. docs/gymnasium.md s
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
-import os
-import platform
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -41,7 +34,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 import inspection  # noqa: F401  (registers the env)
-from inspection.runs import atomic_text
+from inspection.results import write_results
 
 ENV_ID = "inspection/Inspection-v0"
 # render_mode=None: make_vec_env would pass "rgb_array", which the env refuses (it draws nothing).
@@ -122,18 +115,6 @@ class Progress(BaseCallback):
               f"success {row[2]:.2f}  length {row[3]:6.1f}", flush=True)
 
 
-def git_state() -> dict:
-    """``commit`` of the working tree and ``modified``: the tracked files that differ from it (``unknown`` without git)."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-        modified = subprocess.run(["git", "diff", "HEAD", "--name-only"], cwd=root, capture_output=True, text=True,
-                                  check=True).stdout.split()
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": "unknown", "modified": []}
-    return {"commit": commit, "modified": modified}
-
-
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=100_000, help="env steps of training (default 100000)")
@@ -164,12 +145,7 @@ def main(argv: list[str] | None = None) -> dict:
         "what": "Stable-Baselines3 PPO on gymnasium.make('inspection/Inspection-v0', obs='all'): "
                 f"{EVAL_EPISODES} deterministic episodes from seeded starts (reset(seed={EVAL_SEED} + i)) after training, "
                 "before training (the same initialization), and of uniform random thrust",
-        **git_state(),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-                    "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
-                    "torch": torch.__version__, "stable_baselines3": __import__("stable_baselines3").__version__},
-        "command": " ".join([sys.executable.rsplit("/", 1)[-1], *sys.argv]) if argv is None else " ".join(argv),
+        "stable_baselines3": __import__("stable_baselines3").__version__,
         "recipe": {"env_id": ENV_ID, "env_kwargs": ENV_KWARGS, "n_envs": N_ENVS, "ppo": PPO_KWARGS,
                    "policy_kwargs": {**POLICY_KWARGS, "activation_fn": POLICY_KWARGS["activation_fn"].__name__},
                    "seed": args.seed},
@@ -181,7 +157,7 @@ def main(argv: list[str] | None = None) -> dict:
         "random_thrust": random,
         "training_curve": {"columns": ["env_steps", "num_inspected", "success", "length"], "rows": progress.curve},
     }
-    atomic_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_results(args.out, result)
     print(f"wrote {args.out} ({result['total_seconds']:.0f} s in all)")
     return result
 

@@ -16,21 +16,15 @@ with the commit, date, machine and command (``--out``).
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import math
-import platform
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import torch
 
 from inspection.dynamics import step
 from inspection.rta import barrier_values
 from inspection.rta.team import MODES, TeamRTA, pair_barrier
-from inspection.runs import atomic_text
+from inspection.results import write_results
 
 F64 = torch.float64
 MAGNITUDES = (1.0, 1e3, 1e12)
@@ -100,18 +94,6 @@ def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0
     return {"min_pair_distance": pair_min, "min_chief_distance": chief_min, "infeasible_team_steps": infeasible}
 
 
-def git_state() -> dict:
-    """``commit`` of the working tree and ``modified``: the tracked files that differ from it (``unknown`` without git)."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-        modified = subprocess.run(["git", "diff", "HEAD", "--name-only"], cwd=root, capture_output=True, text=True,
-                                  check=True).stdout.split()
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": "unknown", "modified": []}
-    return {"commit": commit, "modified": modified}
-
-
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=200, help="teams per M and mode (default 200)")
@@ -139,15 +121,9 @@ def main(argv: list[str] | None = None) -> dict:
         "what": "TeamRTA closed loop: each deputy pushed toward its nearest teammate and the chief with magnitude "
                 f"{list(MAGNITUDES)} N (split over the teams), dt = {args.dt} s, {args.episodes} teams of "
                 f"{args.duration:g} s per M and mode; minima over all samples",
-        **git_state(),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"node": platform.node(), "processor": platform.processor(), "platform": platform.platform(),
-                    "torch_threads": torch.get_num_threads(), "torch": torch.__version__},
-        "command": " ".join([sys.executable.rsplit("/", 1)[-1], *sys.argv]) if argv is None
-        else " ".join(["python", "benchmarks/team_filter_closed_loop.py", *argv]),
         "results": rows,
     }
-    atomic_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_results(args.out, result)
     print(f"wrote {args.out}")
     return result
 
