@@ -150,14 +150,17 @@ def trajectory_figure(episode: Mapping[str, np.ndarray], title: str):
     points on a map of azimuth and elevation, coloured by the deputy that saw each first (grey: never seen)."""
     from matplotlib.figure import Figure
 
-    from inspection.plots import _equal_3d, draw_chief
+    from inspection.chief import CHIEF_RADIUS
+    from inspection.plots import _equal_3d
 
     figure = Figure(figsize=(11, 4.8))
     ax = figure.add_subplot(1, 2, 1, projection="3d")
     positions, first, points = episode["position"], episode["first_seen_by"], episode["points"]
     M = positions.shape[1]
     colors = [f"C{i}" for i in range(M)]
-    draw_chief(ax, first >= 0)
+    u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]  # the chief (its points are on the map at the right)
+    ax.plot_surface(CHIEF_RADIUS * np.cos(u) * np.sin(v), CHIEF_RADIUS * np.sin(u) * np.sin(v), CHIEF_RADIUS * np.cos(v),
+                    color="0.6", alpha=0.5, linewidth=0)
     for i in range(M):
         ax.plot(*positions[:, i].T, lw=1, color=colors[i], label=f"deputy {i}")
         ax.scatter(*positions[0, i], marker="o", s=15, color=colors[i])
