@@ -1,0 +1,136 @@
+"""Where training's time goes, as ratios measured in one process (issue 21's baseline).
+
+    python benchmarks/train_throughput.py [--envs 64] [--minibatch 2048] [--repeats 5] [--threads 1] [--out results/train_throughput.json]
+
+1. **The update:** one PPO minibatch step of ``inspection.train.ppo_update`` (torchrl's ``ClipPPOLoss``, the RLlib
+   KL penalty and value clip, backward, gradient clipping, Adam) against a plain-tensor step of the same two 2×256
+   tanh networks on the same minibatch (diagonal Gaussian log-prob, clipped ratio, clipped value loss, analytic
+   KL, backward, Adam), written here without torchrl. Ratio = ours / plain (1.0: no overhead).
+2. **Collection:** torchrl's ``Collector`` with the policy in the loop, as ``inspection.train`` runs it, against the
+   env alone stepping the same number of env steps with precomputed actions at the same B and obs. Ratio =
+   collector env-steps/s / env-only env-steps/s.
+The fast preset's settings (obs all, 64 envs, minibatch 2048). Each timing is the minimum over ``--repeats``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from types import SimpleNamespace
+
+import torch
+from torch.distributions import Normal
+from torchrl.collectors import Collector
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from inspection.factory import Composition
+from inspection.networks import policy_network, stochastic_actor, value_network, value_operator
+from inspection.results import write_results
+from inspection.train import ppo_update
+
+PPO = SimpleNamespace(epochs=1, value_clip=10.0, value_clip_style="rllib", critic_coeff=1.0, max_grad_norm=0.5,
+                      clip_epsilon=0.3, kl_coeff=0.2, lr=2e-4, gamma=0.99, gae_lambda=0.928544)
+
+
+def best(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def plain_step(actor_net, value_net, optimizer, batch: dict, kl_coeff: float) -> None:
+    """The same minibatch step in plain tensors: what the update's arithmetic costs without a framework."""
+    out = actor_net(batch["observation"])
+    loc, scale = out[:, :3], out[:, 3:].exp()
+    dist = Normal(loc, scale)
+    log_prob = dist.log_prob(batch["action"]).sum(-1)
+    advantage = batch["advantage"]
+    advantage = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)
+    ratio = (log_prob - batch["log_prob"]).exp()
+    objective = -torch.minimum(ratio * advantage, ratio.clamp(1 - PPO.clip_epsilon, 1 + PPO.clip_epsilon) * advantage)
+    value = value_net(batch["observation"]).squeeze(-1)
+    critic = ((value - batch["value_target"]) ** 2).clamp(max=PPO.value_clip)
+    old = Normal(batch["loc"], batch["scale"])
+    kl = torch.distributions.kl_divergence(old, dist).sum(-1)
+    loss = objective.mean() + PPO.critic_coeff * critic.mean() + kl_coeff * kl.mean()
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_([p for g in optimizer.param_groups for p in g["params"]], PPO.max_grad_norm)
+    optimizer.step()
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--minibatch", type=int, default=2048)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="results/train_throughput.json")
+    args = parser.parse_args(argv)
+    if min(args.envs, args.minibatch, args.repeats, args.threads) < 1 or args.minibatch % args.envs:
+        parser.error(f"need positive --envs, --minibatch, --repeats, --threads and minibatch a multiple of envs, got "
+                     f"{args.envs}, {args.minibatch}, {args.repeats}, {args.threads}")
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # as inspection.train does
+    torch.manual_seed(0)
+    PPO.minibatch_size = args.minibatch
+    env = Composition("all").build(args.envs, seed=0)
+    actor_net, value_net = policy_network("all", init_log_std=-2.3), value_network("all")
+    actor, critic = stochastic_actor(actor_net, env.action_spec), value_operator(value_net)
+    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=PPO.clip_epsilon, entropy_bonus=False,
+                              critic_coeff=PPO.critic_coeff, loss_critic_type="l2", normalize_advantage=True,
+                              reduction="none")
+    parameters = list(actor_net.parameters()) + list(value_net.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=PPO.lr)
+
+    # one batch from the real collector, with GAE, as train builds it
+    frames = args.minibatch
+    collector = Collector(env, actor, frames_per_batch=frames, total_frames=-1)
+    iterator = iter(collector)
+    data = next(iterator)
+    with torch.no_grad():
+        GAE(gamma=PPO.gamma, lmbda=PPO.gae_lambda, value_network=critic, average_gae=False)(data)
+    flat = data.reshape(-1)
+
+    ours = best(lambda: ppo_update(flat, loss_module, actor, optimizer, parameters, PPO, PPO.kl_coeff), args.repeats)
+    batch = {"observation": flat["observation"], "action": flat["action"], "log_prob": flat["action_log_prob"],
+             "advantage": flat["advantage"].squeeze(-1), "value_target": flat["value_target"].squeeze(-1),
+             "loc": flat["loc"], "scale": flat["scale"]}
+    plain = best(lambda: plain_step(actor_net, value_net, optimizer, batch, PPO.kl_coeff), args.repeats)
+
+    collect = best(lambda: next(iterator), args.repeats)
+    collector.shutdown()
+    base = env.base_env
+    td = base.reset()
+    actions = [torch.rand(args.envs, 3) * 0.2 - 0.1 for _ in range(frames // args.envs)]
+
+    def env_only():
+        nonlocal td
+        for action in actions:
+            td["action"] = action
+            _, td = base.step_and_maybe_reset(td)
+
+    env_alone = best(env_only, args.repeats)
+    rows = {
+        "update": {"ours_ms": round(1e3 * ours, 2), "plain_ms": round(1e3 * plain, 2), "ratio": round(ours / plain, 3)},
+        "collection": {"collector_steps_per_s": round(frames / collect), "env_only_steps_per_s": round(frames / env_alone),
+                       "ratio": round(env_alone / collect, 3)},
+        "population": "not implemented yet (train.population)",
+    }
+    print(f"update: ppo_update {1e3 * ours:.1f} ms, plain step {1e3 * plain:.1f} ms per minibatch of {args.minibatch}: "
+          f"{ours / plain:.2f}x the plain step")
+    print(f"collection: collector {frames / collect:.0f} env-steps/s, env alone {frames / env_alone:.0f}: "
+          f"{env_alone / collect:.2f} of the env-only rate (B = {args.envs}, obs all, the policy in the loop)")
+    path = write_results(args.out, {"what": __doc__.split("\n")[0], "envs": args.envs, "minibatch": args.minibatch,
+                                    "threads": args.threads, "repeats": args.repeats, "rows": rows})
+    print(f"wrote {path}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
