@@ -37,6 +37,22 @@ def _check_positive(name: str, value) -> None:
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
+def check_batch_size(batch_size) -> torch.Size:
+    """``B`` or ``[B]`` (an integer >= 1) as ``torch.Size([B])``; a clear error for anything else."""
+    given = batch_size
+    if isinstance(batch_size, int) and not isinstance(batch_size, bool):
+        batch_size = [batch_size]
+    if (
+        not isinstance(batch_size, (list, tuple, torch.Size))
+        or len(batch_size) != 1
+        or isinstance(batch_size[0], bool)
+        or not isinstance(batch_size[0], int)
+        or batch_size[0] < 1
+    ):
+        raise ValueError(f"batch_size must be an integer B >= 1 or [B], got {given!r}")
+    return torch.Size(batch_size)
+
+
 POSITION_SCALE = 100.0  # m: the paper assumes the task happens within 100 m
 VELOCITY_SCALE = 0.5  # m/s: "each velocity value is multiplied by 2"
 POINTS_SCALE = 100.0
@@ -195,18 +211,7 @@ class InspectionEnv(EnvBase):
         device: torch.device | str | None = None,
         seed: int | None = None,
     ):
-        given = batch_size
-        if isinstance(batch_size, int) and not isinstance(batch_size, bool):
-            batch_size = [batch_size]
-        if (
-            not isinstance(batch_size, (list, tuple, torch.Size))
-            or len(batch_size) != 1
-            or isinstance(batch_size[0], bool)
-            or not isinstance(batch_size[0], int)
-            or batch_size[0] < 1
-        ):
-            raise ValueError(f"batch_size must be an integer B >= 1 or [B], got {given!r}")
-        batch_size = torch.Size(batch_size)
+        batch_size = check_batch_size(batch_size)
         _check_choice("obs", obs, OBS_VARIANTS)
         _check_choice("reward", reward, REWARDS)
         _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)

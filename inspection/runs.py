@@ -266,6 +266,20 @@ def one_line_errors(task):
     return run
 
 
+def quote_numeric_group(argv: list[str], group: str) -> list[str]:
+    """Hydra parses ``team=3`` as an int, which a config-group override cannot be ("Config group override must be
+    a string or a list. Got int"): quote the numeric option names of ``group``, ``team='3'``, ``team='1','2','3'``
+    (``+`` prefixes kept)."""
+    pattern = re.compile(rf"(\+{{0,2}}{re.escape(group)})=(\d+(?:,\d+)*)")
+    quoted = []
+    for arg in argv:
+        match = pattern.fullmatch(arg)
+        if match:
+            arg = match.group(1) + "=" + ",".join(f"'{name}'" for name in match.group(2).split(","))
+        quoted.append(arg)
+    return quoted
+
+
 def cli(main) -> None:
     """Run a Hydra ``main`` as a command: a config that does not compose (``seed=abc`` against a typed key, a group
     option that does not exist) ends with one line and exit status 2, not Hydra's report of several lines."""

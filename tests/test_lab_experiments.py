@@ -17,7 +17,7 @@ from torchrl.envs.utils import check_env_specs
 
 from inspection.factory import Composition
 from inspection import CONFIG_DIR
-from inspection import checkpoint, networks
+from inspection import checkpoint, networks, runs
 from inspection.env import InspectionEnv
 from inspection.lab import __main__ as cli
 from inspection.lab import emulator
@@ -128,7 +128,7 @@ def test_bad_input_gives_clear_errors(tmp_path):
         cli.make_controller(_compose("+experiment='6'", f"policies.best_all={tmp_path / 'nothing.pt'}"))
     with pytest.raises(ValueError, match="loop must be one of"):
         emulator.run(_experiment(2), emulator.lqr_controller(), "sideways", duration=10.0)
-    assert cli.quote_experiment_names(["+experiment=1,2,3", "loop=paper"]) == ["+experiment='1','2','3'", "loop=paper"]
+    assert runs.quote_numeric_group(["+experiment=1,2,3", "loop=paper"], "experiment") == ["+experiment='1','2','3'", "loop=paper"]
 
 
 def test_a_bad_config_from_the_command_line_leaves_no_folder(tmp_path):

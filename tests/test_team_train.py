@@ -19,7 +19,7 @@ from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
-from inspection.team.train import quote_team_names
+from inspection.runs import quote_numeric_group
 
 REPO = Path(__file__).resolve().parents[1]
 QUIET = ["progress=false", "num_threads=1"]
@@ -113,7 +113,7 @@ def test_the_centralized_critic_sees_the_teammates_and_the_ippo_critic_does_not(
 
 
 def test_numeric_team_names_are_quoted_for_hydra():
-    assert quote_team_names(["x", "team=3", "-m", "team=1,2,3", "team.num_deputies=4", "+obs=all"]) == \
+    assert quote_numeric_group(["x", "team=3", "-m", "team=1,2,3", "team.num_deputies=4", "+obs=all"], "team") == \
         ["x", "team='3'", "-m", "team='1','2','3'", "team.num_deputies=4", "+obs=all"]
 
 

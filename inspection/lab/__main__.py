@@ -16,7 +16,6 @@ import dataclasses
 import json
 import logging
 import math
-import re
 import sys
 from pathlib import Path
 
@@ -225,18 +224,7 @@ def main(cfg: DictConfig) -> dict:
     return summaries
 
 
-def quote_experiment_names(argv: list[str]) -> list[str]:
-    """Hydra parses ``+experiment=1`` as an int, which a config-group override cannot be ("Config group
-    override must be a string or a list. Got int"): quote the numeric names, ``+experiment='1'``."""
-    quoted = []
-    for arg in argv:
-        match = re.fullmatch(r"(\+{0,2}experiment)=(\d+(?:,\d+)*)", arg)
-        if match:
-            arg = match.group(1) + "=" + ",".join(f"'{name}'" for name in match.group(2).split(","))
-        quoted.append(arg)
-    return quoted
-
 
 if __name__ == "__main__":
-    sys.argv = quote_experiment_names(sys.argv)
+    sys.argv = runs.quote_numeric_group(sys.argv, "experiment")
     runs.cli(main)

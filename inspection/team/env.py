@@ -29,6 +29,7 @@ from inspection.env import (
     AdaptiveDeltaVScale,
     _check_choice,
     _check_positive,
+    check_batch_size,
     observation_features,
     observation_scale,
     observation_size,
@@ -121,17 +122,7 @@ class TeamInspectionEnv(EnvBase):
         device: torch.device | str | None = None,
         seed: int | None = None,
     ):
-        given = batch_size
-        if isinstance(batch_size, int) and not isinstance(batch_size, bool):
-            batch_size = [batch_size]
-        if (
-            not isinstance(batch_size, (list, tuple, torch.Size))
-            or len(batch_size) != 1
-            or isinstance(batch_size[0], bool)
-            or not isinstance(batch_size[0], int)
-            or batch_size[0] < 1
-        ):
-            raise ValueError(f"batch_size must be an integer B >= 1 or [B], got {given!r}")
+        batch_size = check_batch_size(batch_size)
         if isinstance(num_deputies, bool) or not isinstance(num_deputies, int) or not 1 <= num_deputies <= MAX_DEPUTIES:
             raise ValueError(f"num_deputies must be an integer in [1, {MAX_DEPUTIES}], got {num_deputies!r}")
         _check_choice("obs", obs, OBSERVATIONS)
@@ -148,7 +139,7 @@ class TeamInspectionEnv(EnvBase):
             raise ValueError(f"max_distance must exceed crash_radius ({crash_radius}), got {max_distance}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
-        super().__init__(batch_size=torch.Size(batch_size), device=device or "cpu")
+        super().__init__(batch_size=batch_size, device=device or "cpu")
         self.num_deputies = num_deputies
         self.obs, self.illumination, self.reward_mode = obs, bool(illumination), reward
         self.crash_radius, self.collision_distance = float(crash_radius), float(collision_distance)

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import logging
 import math
-import re
 import sys
 import time
 from dataclasses import dataclass
@@ -298,19 +297,7 @@ def main(cfg: DictConfig) -> dict:
     return launch(cfg, train, check=validate, load=load_team_checkpoint)
 
 
-def quote_team_names(argv: list[str]) -> list[str]:
-    """Hydra parses ``team=3`` as an int, which a config-group override cannot be ("Config group override must be
-    a string or a list. Got int"): quote the numeric names, ``team='3'``, ``team='1','2','3'`` (as the lab does for
-    its experiments)."""
-    quoted = []
-    for arg in argv:
-        match = re.fullmatch(r"(\+{0,2}team)=(\d+(?:,\d+)*)", arg)
-        if match:
-            arg = match.group(1) + "=" + ",".join(f"'{name}'" for name in match.group(2).split(","))
-        quoted.append(arg)
-    return quoted
-
 
 if __name__ == "__main__":
-    sys.argv = quote_team_names(sys.argv)
+    sys.argv = runs.quote_numeric_group(sys.argv, "team")
     cli(main)
