@@ -16,13 +16,11 @@ training hparams; the episode index is the step. Per RTA mode ``<rta>`` (off | o
 mean; its last point is the Table 3 mean, the HParams column), for the metrics of ``metrics.csv``, and the
 histograms ``evaluation_distribution/rta_<rta>/{reward, num_inspected, delta_v, min_distance}``. The end-of-training
 evaluation of :mod:`inspection.train` is tagged ``train_eval/`` (another seed, fewer episodes): never mixed.
-The custom-scalars layout is :func:`inspection.tensorboard.dashboard_layout`, written into every run folder.
+The custom-scalars layout is :func:`inspection.tensorboard.dashboard_layout`, written into every run folder
+(:func:`inspection.tensorboard.write_evaluation_events`).
 
-Selection, per observation variant, on the RTA-off evaluation: **best** = the highest mean reward;
-**baseline** = the run of median mean reward (the lower median, the best excluded when there are two or
-more runs). The paper's baseline NNCs are ordinary members of the population, which orbit the chief and
-inspect nearly everything at a higher ΔV, not its worst; the median is a reproducible stand-in for "a
-typical NNC".
+The selection (best and baseline per observation variant) and Table 3 are :mod:`inspection.selection`'s; the
+exported policy and the shipped NNCs (``ship=<folder>``) :mod:`inspection.export`'s.
 """
 
 from __future__ import annotations
@@ -33,9 +31,6 @@ import io
 import json
 import logging
 import re
-import subprocess
-import tempfile
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,247 +39,21 @@ import hydra
 import torch
 import yaml
 from omegaconf import DictConfig, OmegaConf
-from torch import nn
-from torch.utils.tensorboard import SummaryWriter
 
 from inspection import plots
-from inspection.checkpoint import find_runs, load_checkpoint, load_policy, save_checkpoint, slim
+from inspection.checkpoint import find_runs, load_policy
+from inspection.export import check_ship_folder, export_policy, ship_selected
 from inspection.factory import Composition, transform_enabled
-from inspection.runs import atomic_text, atomic_write
-from inspection.networks import DeterministicPolicy
-from inspection.rollout import PAPER_TABLE_3, run_episodes, summarize
 from inspection.progress import Progress, check_every, show_bar
-from inspection.runs import cli, discarded_on_failure, lock_run, one_line_errors, register_resolvers, shown
-from inspection.tensorboard import EVALUATION_PREFIX, dashboard_layout, write_episode_series
-from inspection.transforms import observation_scale
+from inspection.rollout import run_episodes, summarize
+from inspection.runs import atomic_text, cli, discarded_on_failure, lock_run, one_line_errors, register_resolvers, shown
+from inspection.selection import METRICS, run_info, select, table3
+from inspection.tensorboard import write_evaluation_events
 
 log = logging.getLogger(__name__)
 
-# (per-episode key, Table 3 label); the first four are the paper's columns.
-METRICS = (
-    ("num_inspected", "n_p"),
-    ("delta_v", "ΔV (m/s)"),
-    ("success", "success"),
-    ("reward", "reward"),
-    ("min_distance", "min distance (m)"),
-    ("max_speed", "max speed (m/s)"),
-    ("rta_intervention_rate", "RTA intervention rate"),
-    ("rta_infeasible", "RTA infeasible steps"),
-)
-
-
-# ------------------------------------------------------------------- export
-class ExportedPolicy(nn.Module):
-    """The deterministic NNC with its docs/observations_and_reward.md normalization folded in: raw observation → thrust (N)."""
-
-    def __init__(self, policy: DeterministicPolicy):
-        super().__init__()
-        self.network = policy.network
-        self.register_buffer("scale", observation_scale(policy.obs, policy.sun_angle_obs).to(torch.float32))
-
-    def forward(self, raw_observation: torch.Tensor) -> torch.Tensor:
-        return self.network(raw_observation.to(torch.float32) * self.scale)[..., :3].clamp(-1.0, 1.0)
-
-
-def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
-    """Write ``policy.pt2`` (``torch.export``; run it with ``torch.export.load(path).module()``) and, where
-    the exporter works, ``policy.onnx`` (``torch.onnx.export(..., dynamo=True)``, which needs onnxscript);
-    both take a batch of any size. Say what happened."""
-    module = ExportedPolicy(policy).eval()
-    example = torch.zeros(2, policy.observation_size)  # a batch of 1 would be specialized to a constant
-    batch = {0: torch.export.Dim("batch")}
-    notes = {}
-    program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
-    atomic_write(folder / "policy.pt2", lambda f: torch.export.save(program, f))
-    notes["torch_export"] = "policy.pt2"
-    try:
-        with _quiet_onnx_exporter():
-            onnx_program = torch.onnx.export(module, (example,), input_names=["observation"], output_names=["action"],
-                                             dynamic_shapes=(batch,), dynamo=True, verbose=False)
-        with tempfile.TemporaryDirectory() as scratch:  # ONNXProgram.save wants a path
-            onnx_program.save(str(Path(scratch) / "policy.onnx"))
-            data = (Path(scratch) / "policy.onnx").read_bytes()
-        atomic_write(folder / "policy.onnx", lambda f: f.write(data))
-        notes["onnx"] = "policy.onnx"
-    except Exception as error:  # the exporter needs the optional onnx and onnxscript packages
-        notes["onnx"] = f"not exported: {type(error).__name__}: {error}".splitlines()[0]
-    return notes
-
-
-@contextlib.contextmanager
-def _quiet_onnx_exporter():
-    """Silence what torch 2.13's ONNX exporter says about itself, not about our model: a warning per
-    torchvision operator it skips when torchvision is absent, and a FutureWarning its own decomposition
-    pass raises on torch's pytree ``LeafSpec``."""
-    registration = logging.getLogger("torch.onnx._internal.exporter._registration")
-    level = registration.level
-    registration.setLevel(logging.ERROR)
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)", category=FutureWarning)
-            yield
-    finally:
-        registration.setLevel(level)
-
-
-# ------------------------------------------------------------------- ship
-SHIPPED_NAMES = ("baseline_none.pt", "best_none.pt", "baseline_all.pt", "best_all.pt", "selected.yaml")
-
-
-def tracked_by_git(paths: Sequence[Path]) -> list[Path]:
-    """Those of ``paths`` that exist and that git tracks (none outside a git work tree, or without git)."""
-    tracked = []
-    for path in paths:
-        if not path.is_file():
-            continue
-        try:
-            result = subprocess.run(["git", "ls-files", "--error-unmatch", "--", path.name], cwd=path.parent,
-                                    capture_output=True)
-        except OSError:  # no git here
-            return []
-        if result.returncode == 0:
-            tracked.append(path)
-    return tracked
-
-
-def check_ship_folder(folder: str | Path, overwrite: bool = False) -> None:
-    """Refuse to overwrite shipped NNCs that git tracks (the lab's defaults in ``policies/``) unless told to."""
-    if overwrite:
-        return
-    tracked = tracked_by_git([Path(folder) / name for name in SHIPPED_NAMES])
-    if tracked:
-        raise FileExistsError(
-            f"ship={str(folder)} would overwrite files tracked by git: {', '.join(str(p) for p in tracked)}. "
-            "Add ship_overwrite=true to replace them, or ship into another folder (ship=<folder>)."
-        )
-
-
-def ship_selected(selected: Mapping[str, Mapping], folder: str | Path, overwrite: bool = False) -> list[Path]:
-    """Write the selected NNCs as slim checkpoints ``<folder>/<name>.pt`` (policy weights, normalization,
-    config; no critic, optimizer or RNG state) plus ``<folder>/selected.yaml`` naming their sources.
-
-    Files that git tracks there are replaced only with ``overwrite`` (:func:`check_ship_folder`)."""
-
-    check_ship_folder(folder, overwrite)
-    folder = Path(folder)
-    written, sources = [], {}
-    for name, choice in selected.items():
-        checkpoint = load_checkpoint(choice["run"])
-        written.append(save_checkpoint(folder / f"{name}.pt", slim(checkpoint)))
-        sources[name] = {"path": f"{name}.pt", "source": str(choice["run"]), "reward": float(choice["reward"]),
-                         "seed": checkpoint["config"].get("seed"), "steps": checkpoint.get("collected_steps")}
-    atomic_text(folder / "selected.yaml", yaml.safe_dump(sources, sort_keys=False))
-    return written
-
-
-# ------------------------------------------------------------------- files
-
-
-def _csv(rows: Sequence[Mapping]) -> str:
-    out = io.StringIO()
-    writer = csv.DictWriter(out, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    return out.getvalue()
-
-
-def run_info(run: Path, policy: DeterministicPolicy) -> dict:
-    """What identifies a run in the tables: name, obs, seed, preset, env and training rta."""
-    config = policy.config or {}
-    choices = policy.metadata.get("choices") or {}
-    return {
-        "run": str(run),
-        "name": run.name,
-        "obs": policy.obs,
-        "seed": config.get("seed"),
-        "preset": choices.get("ppo", "?"),
-        "env": choices.get("env", "?"),
-        "train_rta": "on" if policy.composition.enabled("rta") else "off",
-        "steps": policy.metadata.get("collected_steps"),
-    }
-
-
-# ----------------------------------------------------------------- selection
-def select(rows: Sequence[Mapping]) -> dict[str, dict]:
-    """``best``/``baseline`` per obs variant from the RTA-off rows (see the module docstring)."""
-    selected = {}
-    for obs in dict.fromkeys(r["obs"] for r in rows):  # every variant present, in the order of the rows
-        runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"), key=lambda r: r["reward"])
-        if not runs:
-            continue
-        best = runs[-1]
-        pool = runs[:-1] or runs
-        baseline = pool[(len(pool) - 1) // 2]
-        selected[f"best_{obs}"] = {"run": best["run"], "reward": best["reward"]}
-        selected[f"baseline_{obs}"] = {"run": baseline["run"], "reward": baseline["reward"]}
-    return selected
-
-
-def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
-    """Markdown: the selected NNCs laid out like the paper's Table 3 beside it, then every run."""
-
-    def cell(row, key, percent=False):
-        if percent:
-            return f"{100 * row[key]:.0f} %"
-        return f"{row[key]:.3g} ± {row[key + '_std']:.3g}"
-
-    lines = ["# Table 3: NNC performance", "",
-             "| NNC | RTA | n_p | ΔV (m/s) | success | reward | paper n_p | paper ΔV | paper success | paper reward |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    by_run = {(r["run"], r["rta"]): r for r in rows}
-    for label in ("baseline none", "best none", "baseline all", "best all"):
-        choice = selected.get(label.replace(" ", "_"))
-        if choice is None:
-            continue
-        p = PAPER_TABLE_3[label]
-        paper = [f"{p[0][0]} ± {p[0][1]}", f"{p[1][0]} ± {p[1][1]}", f"{p[2]} %", f"{p[3][0]} ± {p[3][1]}"]
-        for rta in ("off", "on"):
-            row = by_run.get((choice["run"], rta))
-            if row is None:
-                continue
-            ours = [cell(row, "num_inspected"), cell(row, "delta_v"), cell(row, "success", True), cell(row, "reward")]
-            lines.append(f"| {label} ({row['name']}) | {rta} | " + " | ".join(ours + (paper if rta == "off" else ["", "", "", ""])) + " |")
-    if not selected and rows:
-        lines += ["", "No selection: it is made on the RTA-off evaluation, and this one ran only "
-                      f"rta_modes={sorted({r['rta'] for r in rows})} (every run is below)."]
-    alone = [obs for obs in ("none", "all")
-             if f"best_{obs}" in selected and selected[f"best_{obs}"]["run"] == selected[f"baseline_{obs}"]["run"]]
-    if alone:
-        lines += ["", f"Note: only one run with obs {' and '.join(alone)}: its baseline and best are that same run "
-                      "(the selection needs several seeds per variant; the paper trained 10)."]
-    lines += ["", "## Every run", "",
-              "| run | obs | seed | preset | RTA | " + " | ".join(label for _, label in METRICS) + " |",
-              "|---|---|---|---|---|" + "---|" * len(METRICS)]
-    for r in rows:
-        values = [cell(r, key, key == "success") for key, _ in METRICS]
-        lines.append(f"| {r['name']} | {r['obs']} | {r['seed']} | {r['preset']} | {r['rta']} | " + " | ".join(values) + " |")
-    return "\n".join(lines) + "\n"
-
-
-# -------------------------------------------------------------- tensorboard
-EVENT_SUFFIX = ".evaluation"
 DEFAULT_FOLDER = "evaluation"  # <run>/evaluation/ and <root>/evaluation/
 FOLDER_NAME = re.compile(r"[A-Za-z0-9._-]+")
-
-
-def write_tensorboard(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tensor]],
-                      folder: str = DEFAULT_FOLDER) -> Path:
-    """The evaluation's TensorBoard file in the run folder (see the module docstring); the previous
-    evaluation's file is replaced. ``per_mode``: RTA mode ("off" | "on") -> per-episode metrics [episodes].
-    An evaluation into another ``folder`` keeps its own file (suffix ``.<folder>``) and tags (``<folder>/...``)."""
-    suffix = EVENT_SUFFIX if folder == DEFAULT_FOLDER else f".{folder}"
-    prefix = EVALUATION_PREFIX if folder == DEFAULT_FOLDER else folder + "/rta_{rta}"
-    for old in run.glob(f"events.out.tfevents.*{suffix}"):
-        old.unlink()
-    writer = SummaryWriter(log_dir=str(run), filename_suffix=suffix)
-    for rta, metrics in per_mode.items():
-        write_episode_series(writer, prefix.format(rta=rta), metrics, [key for key, _ in METRICS])
-    writer.add_custom_scalars(dashboard_layout())  # also for runs trained before train wrote it
-    writer.close()
-    return max(run.glob(f"events.out.tfevents.*{suffix}"), key=lambda path: path.stat().st_mtime)
-
-
-# --------------------------------------------------------------------- main
 SAFETY_FILTER = {"_target_": "inspection.rta.transform.SafetyFilter"}  # the RTA-on mode's filter by default
 
 
@@ -301,8 +70,9 @@ class EvaluationSettings:
     - ``rta``: the modes, "off" and/or "on"; ``rta_spec`` the filter of the RTA-on mode (a ``SafetyFilter``
       spec; its state keys default to those of the run's own ``rta`` slot, so a run trained on measured
       states is filtered on them, when ``transforms`` replaces none). The RTA-off mode switches the slot off.
-    - ``ship``: a folder to write the selected NNCs into (:func:`ship_selected`), whose git-tracked files are
-      replaced only with ``ship_overwrite``. ``folder``: the results' folder name, in each run and in the root.
+    - ``ship``: a folder to write the selected NNCs into (:func:`inspection.export.ship_selected`), whose
+      git-tracked files are replaced only with ``ship_overwrite``. ``folder``: the results' folder name, in each
+      run and in the root.
     """
 
     episodes: int = 100
@@ -413,7 +183,7 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings) -> dict
         atomic_text(out / "metrics.json", json.dumps(result, indent=2))
         atomic_text(out / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
         atomic_text(out / "episodes.csv", _csv(entry["episodes"]))
-        write_tensorboard(run, entry["metrics"], folder)
+        write_evaluation_events(run, entry["metrics"], [key for key, _ in METRICS], folder)
         for rta_name in entry["results"]:
             if settings.figures and entry["recorded"][rta_name]:
                 # the trial id of the HParams tab (obs, seed, preset), not the run's long folder name
@@ -434,6 +204,14 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings) -> dict
     if settings.ship is not None:
         ship_selected(selected, settings.ship, settings.ship_overwrite)
     return {"rows": rows, "selected": selected, "folder": out}
+
+
+def _csv(rows: Sequence[Mapping]) -> str:
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    return out.getvalue()
 
 
 def settings_from_config(cfg: DictConfig) -> EvaluationSettings:

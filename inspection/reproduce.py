@@ -197,7 +197,8 @@ def evaluation_inputs(root: Path, cfg: DictConfig) -> dict:
 
 
 def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
-    from inspection.evaluate import EvaluationSettings, evaluate_runs, ship_selected
+    from inspection.evaluate import EvaluationSettings, evaluate_runs
+    from inspection.export import ship_selected
 
     def group(name: str, option: str) -> dict:
         return OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / name / f"{option}.yaml"))

@@ -4,10 +4,14 @@ layout. Used by :mod:`inspection.train` (training curves, hparams, the end-of-tr
 
 Tags: ``episode/<metric>`` (training episodes per env step), ``train_eval/{episode,mean}/<metric>`` (the
 end-of-training evaluation), ``evaluation/rta_<off|on>/{episode,mean}/<metric>`` (inspection.evaluate), the
-histograms of :func:`distribution_tag`; the custom-scalars layout is :func:`dashboard_layout`.
+histograms of :func:`distribution_tag`; the custom-scalars layout is :func:`dashboard_layout`. The evaluation's
+event file is :func:`write_evaluation_events`.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
@@ -133,3 +137,23 @@ def distribution_tag(prefix: str, key: str) -> str:
     scalar series; one card per run)."""
     head, _, tail = prefix.partition("/")
     return "/".join(part for part in (f"{head}_distribution", tail, key) if part)
+
+
+def write_evaluation_events(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tensor]], keys: Sequence[str],
+                            folder: str = "evaluation") -> Path:
+    """An evaluation's event file in the run folder itself, so that the run's one HParams row (from training) gets
+    its metrics beside the training hparams; the previous evaluation's file is replaced. ``per_mode``: RTA mode
+    ("off" | "on") -> per-episode metrics [episodes], written as the series ``<folder>/rta_<rta>/...`` of
+    :func:`write_episode_series` for ``keys``, with the custom-scalars layout.
+
+    The file's suffix is ``.<folder>``: the default folder's tags are :data:`EVALUATION_PREFIX` (the HParams
+    columns), an evaluation into another folder (``evaluation-closed_loop``) keeps a file and tags of its own."""
+    suffix = f".{folder}"
+    for old in run.glob(f"events.out.tfevents.*{suffix}"):
+        old.unlink()
+    writer = SummaryWriter(log_dir=str(run), filename_suffix=suffix)
+    for rta, metrics in per_mode.items():
+        write_episode_series(writer, f"{folder}/rta_{rta}", metrics, keys)
+    writer.add_custom_scalars(dashboard_layout())  # also for runs trained before train wrote it
+    writer.close()
+    return max(run.glob(f"events.out.tfevents.*{suffix}"), key=lambda path: path.stat().st_mtime)

@@ -127,11 +127,11 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 FLOORS = {
     0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "schema", "results",
         "progress", "conf"),
-    1: ("env", "rollout", "plots", "tensorboard"),
+    1: ("env", "rollout", "plots", "tensorboard", "selection"),
     2: ("transforms", "rta.transform", "rta", "team.env"),
     3: ("networks", "team", "team.rollout", "team.transforms"),
     4: ("factory", "gym", "team.networks"),
-    5: ("checkpoint", "team.pettingzoo"),
+    5: ("checkpoint", "export", "team.pettingzoo"),
     6: ("train", "evaluate", "report", "team.checkpoint"),
     7: ("team.train", "team.evaluate"),  # teams of deputies: beside the single deputy's entry points
     8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),

@@ -128,13 +128,13 @@ def test_tensorboard_files_hold_one_hparams_row_per_run_and_per_episode_series(s
 
 
 def test_a_second_evaluation_replaces_the_first_one_s_event_file(tmp_path):
-    from inspection.evaluate import EVENT_SUFFIX, write_tensorboard
+    from inspection.tensorboard import write_evaluation_events
 
     run = tmp_path / "run"
     run.mkdir()
     for value in (1.0, 2.0):
-        write_tensorboard(run, {"off": {"reward": torch.tensor([value, value])}})
-    assert len(list(run.glob(f"events.out.tfevents.*{EVENT_SUFFIX}"))) == 1
+        write_evaluation_events(run, {"off": {"reward": torch.tensor([value, value])}}, ["reward"])
+    assert len(list(run.glob("events.out.tfevents.*.evaluation"))) == 1
     acc = EventAccumulator(str(run), size_guidance={"scalars": 0}).Reload()
     assert [e.value for e in acc.Scalars("evaluation/rta_off/episode/reward")] == [2.0, 2.0]
 
@@ -159,7 +159,7 @@ def test_exports_match_the_module(sweep):
 def test_the_export_raises_no_deprecation_or_future_warning(sweep, tmp_path):
     import warnings
 
-    from inspection.evaluate import export_policy
+    from inspection.export import export_policy
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -170,7 +170,7 @@ def test_the_export_raises_no_deprecation_or_future_warning(sweep, tmp_path):
 
 
 def test_shipping_the_selected_policies(sweep, tmp_path):
-    from inspection.evaluate import ship_selected
+    from inspection.export import ship_selected
 
     selected = yaml.safe_load((sweep / "evaluation" / "selected.yaml").read_text())
     choices = {k: v for k, v in selected.items() if k.startswith(("best_", "baseline_"))}
@@ -186,7 +186,7 @@ def test_shipping_the_selected_policies(sweep, tmp_path):
 
 
 def test_ship_refuses_to_overwrite_files_git_tracks_unless_told(sweep, tmp_path):
-    from inspection.evaluate import ship_selected
+    from inspection.export import ship_selected
 
     policies = tmp_path / "repo" / "policies"
     policies.mkdir(parents=True)
@@ -246,10 +246,10 @@ def test_the_other_obs_variant_is_a_clear_error(sweep):
 
 def test_one_run_per_variant_is_said_in_table3():
     """With a single run of a variant its best and baseline are the same run; Table 3 says so."""
-    from inspection.evaluate import select, table3
+    from inspection.selection import select, table3
 
     def row(name, obs, reward):
-        from inspection.evaluate import METRICS
+        from inspection.selection import METRICS
 
         metrics = {k: 1.0 for k, _ in METRICS}
         metrics.update({f"{k}_std": 0.0 for k, _ in METRICS})

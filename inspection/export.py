@@ -1,0 +1,132 @@
+"""The NNCs leaving the project: a policy exported for other runtimes, and the selected NNCs shipped as slim
+checkpoints (the lab's defaults in ``policies/``).
+
+- :func:`export_policy`: ``policy.pt2`` (``torch.export``) and, where the exporter works, ``policy.onnx``, of
+  :class:`ExportedPolicy`: the deterministic NNC with its observation normalization folded in, raw observation
+  → thrust (N), any batch size.
+- :func:`ship_selected`: the NNCs of a selection (:func:`inspection.selection.select`) as ``<folder>/<name>.pt``
+  plus ``selected.yaml`` naming their sources; files that git tracks there are replaced only when told
+  (:func:`check_ship_folder`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import subprocess
+import tempfile
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+import yaml
+from torch import nn
+
+from inspection.checkpoint import load_checkpoint, save_checkpoint, slim
+from inspection.networks import DeterministicPolicy
+from inspection.runs import atomic_text, atomic_write
+from inspection.transforms import observation_scale
+
+
+class ExportedPolicy(nn.Module):
+    """The deterministic NNC with its docs/observations_and_reward.md normalization folded in: raw observation → thrust (N)."""
+
+    def __init__(self, policy: DeterministicPolicy):
+        super().__init__()
+        self.network = policy.network
+        self.register_buffer("scale", observation_scale(policy.obs, policy.sun_angle_obs).to(torch.float32))
+
+    def forward(self, raw_observation: torch.Tensor) -> torch.Tensor:
+        return self.network(raw_observation.to(torch.float32) * self.scale)[..., :3].clamp(-1.0, 1.0)
+
+
+def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
+    """Write ``policy.pt2`` (``torch.export``; run it with ``torch.export.load(path).module()``) and, where
+    the exporter works, ``policy.onnx`` (``torch.onnx.export(..., dynamo=True)``, which needs onnxscript);
+    both take a batch of any size. Say what happened."""
+    module = ExportedPolicy(policy).eval()
+    example = torch.zeros(2, policy.observation_size)  # a batch of 1 would be specialized to a constant
+    batch = {0: torch.export.Dim("batch")}
+    notes = {}
+    program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
+    atomic_write(folder / "policy.pt2", lambda f: torch.export.save(program, f))
+    notes["torch_export"] = "policy.pt2"
+    try:
+        with _quiet_onnx_exporter():
+            onnx_program = torch.onnx.export(module, (example,), input_names=["observation"], output_names=["action"],
+                                             dynamic_shapes=(batch,), dynamo=True, verbose=False)
+        with tempfile.TemporaryDirectory() as scratch:  # ONNXProgram.save wants a path
+            onnx_program.save(str(Path(scratch) / "policy.onnx"))
+            data = (Path(scratch) / "policy.onnx").read_bytes()
+        atomic_write(folder / "policy.onnx", lambda f: f.write(data))
+        notes["onnx"] = "policy.onnx"
+    except Exception as error:  # the exporter needs the optional onnx and onnxscript packages
+        notes["onnx"] = f"not exported: {type(error).__name__}: {error}".splitlines()[0]
+    return notes
+
+
+@contextlib.contextmanager
+def _quiet_onnx_exporter():
+    """Silence what torch 2.13's ONNX exporter says about itself, not about our model: a warning per
+    torchvision operator it skips when torchvision is absent, and a FutureWarning its own decomposition
+    pass raises on torch's pytree ``LeafSpec``."""
+    registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = registration.level
+    registration.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)", category=FutureWarning)
+            yield
+    finally:
+        registration.setLevel(level)
+
+
+# ------------------------------------------------------------------- ship
+SHIPPED_NAMES = ("baseline_none.pt", "best_none.pt", "baseline_all.pt", "best_all.pt", "selected.yaml")
+
+
+def tracked_by_git(paths: Sequence[Path]) -> list[Path]:
+    """Those of ``paths`` that exist and that git tracks (none outside a git work tree, or without git)."""
+    tracked = []
+    for path in paths:
+        if not path.is_file():
+            continue
+        try:
+            result = subprocess.run(["git", "ls-files", "--error-unmatch", "--", path.name], cwd=path.parent,
+                                    capture_output=True)
+        except OSError:  # no git here
+            return []
+        if result.returncode == 0:
+            tracked.append(path)
+    return tracked
+
+
+def check_ship_folder(folder: str | Path, overwrite: bool = False) -> None:
+    """Refuse to overwrite shipped NNCs that git tracks (the lab's defaults in ``policies/``) unless told to."""
+    if overwrite:
+        return
+    tracked = tracked_by_git([Path(folder) / name for name in SHIPPED_NAMES])
+    if tracked:
+        raise FileExistsError(
+            f"ship={str(folder)} would overwrite files tracked by git: {', '.join(str(p) for p in tracked)}. "
+            "Add ship_overwrite=true to replace them, or ship into another folder (ship=<folder>)."
+        )
+
+
+def ship_selected(selected: Mapping[str, Mapping], folder: str | Path, overwrite: bool = False) -> list[Path]:
+    """Write the selected NNCs as slim checkpoints ``<folder>/<name>.pt`` (policy weights, normalization,
+    config; no critic, optimizer or RNG state) plus ``<folder>/selected.yaml`` naming their sources.
+
+    Files that git tracks there are replaced only with ``overwrite`` (:func:`check_ship_folder`)."""
+
+    check_ship_folder(folder, overwrite)
+    folder = Path(folder)
+    written, sources = [], {}
+    for name, choice in selected.items():
+        checkpoint = load_checkpoint(choice["run"])
+        written.append(save_checkpoint(folder / f"{name}.pt", slim(checkpoint)))
+        sources[name] = {"path": f"{name}.pt", "source": str(choice["run"]), "reward": float(choice["reward"]),
+                         "seed": checkpoint["config"].get("seed"), "steps": checkpoint.get("collected_steps")}
+    atomic_text(folder / "selected.yaml", yaml.safe_dump(sources, sort_keys=False))
+    return written

@@ -1,0 +1,105 @@
+"""The selection of the baseline and best NNCs and the paper's Table 3, from the evaluation's rows (one per run
+and RTA mode: :func:`run_info` and the mean and std of each metric of :data:`METRICS`).
+
+Selection, per observation variant, on the RTA-off evaluation: **best** = the highest mean reward;
+**baseline** = the run of median mean reward (the lower median, the best excluded when there are two or
+more runs). The paper's baseline NNCs are ordinary members of the population, which orbit the chief and
+inspect nearly everything at a higher ΔV, not its worst; the median is a reproducible stand-in for "a
+typical NNC".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from inspection.rollout import PAPER_TABLE_3
+
+if TYPE_CHECKING:
+    from inspection.networks import DeterministicPolicy
+
+
+# (per-episode key, Table 3 label); the first four are the paper's columns.
+METRICS = (
+    ("num_inspected", "n_p"),
+    ("delta_v", "ΔV (m/s)"),
+    ("success", "success"),
+    ("reward", "reward"),
+    ("min_distance", "min distance (m)"),
+    ("max_speed", "max speed (m/s)"),
+    ("rta_intervention_rate", "RTA intervention rate"),
+    ("rta_infeasible", "RTA infeasible steps"),
+)
+
+
+def run_info(run: Path, policy: DeterministicPolicy) -> dict:
+    """What identifies a run in the tables: name, obs, seed, preset, env and training rta."""
+    config = policy.config or {}
+    choices = policy.metadata.get("choices") or {}
+    return {
+        "run": str(run),
+        "name": run.name,
+        "obs": policy.obs,
+        "seed": config.get("seed"),
+        "preset": choices.get("ppo", "?"),
+        "env": choices.get("env", "?"),
+        "train_rta": "on" if policy.composition.enabled("rta") else "off",
+        "steps": policy.metadata.get("collected_steps"),
+    }
+
+
+def select(rows: Sequence[Mapping]) -> dict[str, dict]:
+    """``best``/``baseline`` per obs variant from the RTA-off rows (see the module docstring)."""
+    selected = {}
+    for obs in dict.fromkeys(r["obs"] for r in rows):  # every variant present, in the order of the rows
+        runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"), key=lambda r: r["reward"])
+        if not runs:
+            continue
+        best = runs[-1]
+        pool = runs[:-1] or runs
+        baseline = pool[(len(pool) - 1) // 2]
+        selected[f"best_{obs}"] = {"run": best["run"], "reward": best["reward"]}
+        selected[f"baseline_{obs}"] = {"run": baseline["run"], "reward": baseline["reward"]}
+    return selected
+
+
+def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
+    """Markdown: the selected NNCs laid out like the paper's Table 3 beside it, then every run."""
+
+    def cell(row, key, percent=False):
+        if percent:
+            return f"{100 * row[key]:.0f} %"
+        return f"{row[key]:.3g} ± {row[key + '_std']:.3g}"
+
+    lines = ["# Table 3: NNC performance", "",
+             "| NNC | RTA | n_p | ΔV (m/s) | success | reward | paper n_p | paper ΔV | paper success | paper reward |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    by_run = {(r["run"], r["rta"]): r for r in rows}
+    for label in ("baseline none", "best none", "baseline all", "best all"):
+        choice = selected.get(label.replace(" ", "_"))
+        if choice is None:
+            continue
+        p = PAPER_TABLE_3[label]
+        paper = [f"{p[0][0]} ± {p[0][1]}", f"{p[1][0]} ± {p[1][1]}", f"{p[2]} %", f"{p[3][0]} ± {p[3][1]}"]
+        for rta in ("off", "on"):
+            row = by_run.get((choice["run"], rta))
+            if row is None:
+                continue
+            ours = [cell(row, "num_inspected"), cell(row, "delta_v"), cell(row, "success", True), cell(row, "reward")]
+            lines.append(f"| {label} ({row['name']}) | {rta} | " + " | ".join(ours + (paper if rta == "off" else ["", "", "", ""])) + " |")
+    if not selected and rows:
+        lines += ["", "No selection: it is made on the RTA-off evaluation, and this one ran only "
+                      f"rta_modes={sorted({r['rta'] for r in rows})} (every run is below)."]
+    alone = [obs for obs in ("none", "all")
+             if f"best_{obs}" in selected and selected[f"best_{obs}"]["run"] == selected[f"baseline_{obs}"]["run"]]
+    if alone:
+        lines += ["", f"Note: only one run with obs {' and '.join(alone)}: its baseline and best are that same run "
+                      "(the selection needs several seeds per variant; the paper trained 10)."]
+    lines += ["", "## Every run", "",
+              "| run | obs | seed | preset | RTA | " + " | ".join(label for _, label in METRICS) + " |",
+              "|---|---|---|---|---|" + "---|" * len(METRICS)]
+    for r in rows:
+        values = [cell(r, key, key == "success") for key, _ in METRICS]
+        lines.append(f"| {r['name']} | {r['obs']} | {r['seed']} | {r['preset']} | {r['rta']} | " + " | ".join(values) + " |")
+    return "\n".join(lines) + "\n"
