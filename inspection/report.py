@@ -32,9 +32,9 @@ from matplotlib.figure import Figure
 
 from inspection import plots
 from inspection.runs import atomic_text
+from inspection.selection import SELECTED, TABLE3_HEADER, table3_row
 
 METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
-SELECTED = ("baseline_none", "best_none", "baseline_all", "best_all")
 BOOTSTRAP_REPS = 10000
 BOOTSTRAP_SEED = 0
 CURVE_POINTS = 100
@@ -245,8 +245,6 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
     """Write ``<root>/report.md`` (+ ``report.json``, figures, TensorBoard) from the stages' files.
     ``cfg``: the reproduction's config (its scale is named in the report); ``bootstrap_reps``: resamples of
     the across-seed intervals."""
-    from inspection.rollout import PAPER_TABLE_3
-
     root = Path(root)
     evaluation = root / "train" / "evaluation"
     selected_file = evaluation / "selected.yaml"
@@ -332,11 +330,11 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
     data["lab"] = lab_rows
 
     atomic_text(root / "report.json", json.dumps(data, indent=2) + "\n")
-    atomic_text(root / "report.md", _markdown(root, data, stats, table3, lab_rows, PAPER_TABLE_3))
+    atomic_text(root / "report.md", _markdown(root, data, stats, table3, lab_rows))
     return root / "report.md"
 
 
-def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list, paper: Mapping) -> str:
+def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list) -> str:
     scale = data.get("scale", {})
     lines = [f"# Reproduction: scale {scale.get('name', '?')}", ""]
     if scale:
@@ -357,16 +355,8 @@ def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list,
               "Mean ± std over the evaluation episodes (best: highest mean reward of its variant, RTA off; baseline: "
               "the median run). The paper's columns are its Table 3 (\"NNC expected performance\"; it does not say whether "
               "the RTA was on), beside our RTA-off rows.", "",
-              "| NNC | run | RTA | n_p | ΔV (m/s) | success | reward | paper n_p | paper ΔV | paper success | paper reward |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for row in table3:
-        p = paper[row["nnc"]]
-        ours = [f"{_number(row['num_inspected'])} ± {_number(row['num_inspected_std'])}",
-                f"{_number(row['delta_v'])} ± {_number(row['delta_v_std'])}", f"{100 * row['success']:.0f} %",
-                f"{_number(row['reward'])} ± {_number(row['reward_std'])}"]
-        theirs = [f"{p[0][0]} ± {p[0][1]}", f"{p[1][0]} ± {p[1][1]}", f"{p[2]} %", f"{p[3][0]} ± {p[3][1]}"]
-        lines.append(f"| {row['nnc']} | {row['run']} | {row['rta']} | " + " | ".join(ours) + " | "
-                     + " | ".join(theirs if row["rta"] == "off" else [""] * 4) + " |")
+              *TABLE3_HEADER]
+    lines += [table3_row(row["nnc"], row["run"], row) for row in table3]
 
     lines += ["", "## Across seeds: interquartile mean and 95 % interval", "",
               "Each run's mean over its episodes; over the runs of a variant the IQM and a 95 % stratified-bootstrap "

@@ -64,30 +64,46 @@ def select(rows: Sequence[Mapping]) -> dict[str, dict]:
     return selected
 
 
+# The selection's names, in the order of Table 3's rows
+SELECTED = ("baseline_none", "best_none", "baseline_all", "best_all")
+TABLE3_HEADER = (
+    "| NNC | run | RTA | n_p | ΔV (m/s) | success | reward | paper n_p | paper ΔV | paper success | paper reward |",
+    "|---|---|---|---|---|---|---|---|---|---|---|",
+)
+
+
+def cell(row: Mapping, key: str) -> str:
+    """One metric of a table row: ``mean ± std`` (the std is ``row[key + "_std"]``); success a percentage."""
+    if key == "success":
+        return f"{100 * row[key]:.0f} %"
+    return f"{row[key]:.3g} ± {row[key + '_std']:.3g}"
+
+
+def table3_row(nnc: str, run: str, row: Mapping) -> str:
+    """A row under :data:`TABLE3_HEADER`: the selected NNC ``nnc`` ("best all"), the name of its ``run``, and
+    ``row``'s RTA mode (``row["rta"]``) and n_p, ΔV, success and reward (:func:`cell`); beside an RTA-off row
+    the paper's (its Table 3 does not say whether the RTA was on)."""
+    ours = [cell(row, key) for key in ("num_inspected", "delta_v", "success", "reward")]
+    if row["rta"] == "off":
+        p = PAPER_TABLE_3[nnc]
+        paper = [f"{p[0][0]} ± {p[0][1]}", f"{p[1][0]} ± {p[1][1]}", f"{p[2]} %", f"{p[3][0]} ± {p[3][1]}"]
+    else:
+        paper = [""] * 4
+    return f"| {nnc} | {run} | {row['rta']} | " + " | ".join(ours + paper) + " |"
+
+
 def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
     """Markdown: the selected NNCs laid out like the paper's Table 3 beside it, then every run."""
-
-    def cell(row, key, percent=False):
-        if percent:
-            return f"{100 * row[key]:.0f} %"
-        return f"{row[key]:.3g} ± {row[key + '_std']:.3g}"
-
-    lines = ["# Table 3: NNC performance", "",
-             "| NNC | RTA | n_p | ΔV (m/s) | success | reward | paper n_p | paper ΔV | paper success | paper reward |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["# Table 3: NNC performance", "", *TABLE3_HEADER]
     by_run = {(r["run"], r["rta"]): r for r in rows}
-    for label in ("baseline none", "best none", "baseline all", "best all"):
-        choice = selected.get(label.replace(" ", "_"))
+    for name in SELECTED:
+        choice = selected.get(name)
         if choice is None:
             continue
-        p = PAPER_TABLE_3[label]
-        paper = [f"{p[0][0]} ± {p[0][1]}", f"{p[1][0]} ± {p[1][1]}", f"{p[2]} %", f"{p[3][0]} ± {p[3][1]}"]
         for rta in ("off", "on"):
             row = by_run.get((choice["run"], rta))
-            if row is None:
-                continue
-            ours = [cell(row, "num_inspected"), cell(row, "delta_v"), cell(row, "success", True), cell(row, "reward")]
-            lines.append(f"| {label} ({row['name']}) | {rta} | " + " | ".join(ours + (paper if rta == "off" else ["", "", "", ""])) + " |")
+            if row is not None:
+                lines.append(table3_row(name.replace("_", " "), row["name"], row))
     if not selected and rows:
         lines += ["", "No selection: it is made on the RTA-off evaluation, and this one ran only "
                       f"rta_modes={sorted({r['rta'] for r in rows})} (every run is below)."]
@@ -100,6 +116,6 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
               "| run | obs | seed | preset | RTA | " + " | ".join(label for _, label in METRICS) + " |",
               "|---|---|---|---|---|" + "---|" * len(METRICS)]
     for r in rows:
-        values = [cell(r, key, key == "success") for key, _ in METRICS]
+        values = [cell(r, key) for key, _ in METRICS]
         lines.append(f"| {r['name']} | {r['obs']} | {r['seed']} | {r['preset']} | {r['rta']} | " + " | ".join(values) + " |")
     return "\n".join(lines) + "\n"
