@@ -1,58 +1,262 @@
-"""Typed schemas of the training config (Hydra structured configs): Hydra checks every value's type while it
-composes, and names the key, the value and the type in its error (``ppo.batch_size=2.5``: "Value '2.5' of
-type 'float' could not be converted to Integer, full_key: ppo.batch_size"). Ranges and relations between
-values (a batch that is a multiple of the minibatch, ...) stay in ``inspection.train.validate``.
+"""Typed configs: one schema per config group and per entry point, checked when the config is composed.
 
-``register()`` puts the schemas into Hydra's ConfigStore: ``conf/ppo/paper.yaml`` names ``ppo_schema`` in its
-defaults, ``conf/train.yaml`` names ``train_schema`` for its ``train`` node. The entry points call it before
-Hydra composes; so must code that composes these configs itself (``hydra.compose``).
+Two layers of checks, both before any work:
+
+1. **Types and choices, by Hydra while it composes.** Every group's node is a structured config: a value of
+   the wrong type (``seed=abc``) or a choice outside its enum (``obs.variant=al``) stops the composition
+   with the key, the value and what is allowed (``Invalid value 'al', expected one of [none, all]``). The
+   choices are enums built from the tuples that define them in the code below (``rta.filter.SOLVERS``, ...),
+   so an option added there is allowed here; the observation variants are read live from
+   ``env.OBSERVATIONS`` (checked by :func:`checked`), so that a test can add one.
+2. **Ranges and relations, by :func:`checked` right after.** A field declares its range in its metadata
+   (:func:`number`), a schema its relations between fields in ``relations``; :func:`checked` walks the
+   composed config against the entry point's schema and raises :class:`ConfigError` with one line that names
+   the key, its value and the range (``ppo.lr must be > 0, got -1.0``).
+
+:func:`checked` returns the config with the enums as plain strings, so what a checkpoint stores is plain
+containers (``torch.load(weights_only=True)`` reads them back).
+
+:func:`register` stores the entry points' schemas in Hydra's ConfigStore; each primary config names its schema
+first in its defaults list (``conf/train.yaml``: ``- train_config``), which types the groups merged after it.
+The entry points call it before Hydra composes; so must code that composes these configs itself
+(``hydra.compose``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Optional
+import dataclasses
+import math
+import operator
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, Optional
 
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+from inspection.env import OBSERVATIONS, REWARDS, SUN_ANGLE_OBS
+from inspection.rta.filter import SOLVERS
+from inspection.team.env import MAX_DEPUTIES
+from inspection.team.networks import ALGORITHMS, POLICIES
+
+
+class ConfigError(ValueError):
+    """A config value an entry point cannot start with (one line: the key, the value, what is allowed)."""
+
+
+def choices(name: str, allowed) -> type[Enum]:
+    """An enum whose members are the ``allowed`` names (each member's name is its value, and it compares and
+    hashes as that string)."""
+    from enum import StrEnum
+
+    return StrEnum(name, {str(option): str(option) for option in allowed})
+
+
+SunAngleObs = choices("SunAngleObs", SUN_ANGLE_OBS)
+Reward = choices("Reward", REWARDS)
+Solver = choices("Solver", SOLVERS)
+ValueClipStyle = choices("ValueClipStyle", ("rllib", "ppo2"))
+TeamPolicy = choices("TeamPolicy", POLICIES)
+TeamAlgorithm = choices("TeamAlgorithm", ALGORITHMS)
+
+
+def number(default: Any = MISSING, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
+           lt: float | None = None):
+    """A numeric field with its range (checked by :func:`checked`; ``None`` passes for Optional fields)."""
+    return field(default=default, metadata={"ge": ge, "gt": gt, "le": le, "lt": lt})
+
+
+def one_of(allowed, default: Any = MISSING):
+    """A field whose choices an enum cannot hold: of mixed types (``progress: auto | true | false``), or read
+    live from a table that may grow (``obs.variant``: the keys of ``env.OBSERVATIONS``, so that a third variant
+    is one entry there and one file in conf/obs)."""
+    return field(default=default, metadata={"one_of": allowed})
+
+
+def _range_error(key: str, value, meta: dict) -> str | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return f"{key} must be a finite number, got {value!r}"
+    tests = {"ge": (">=", operator.ge), "gt": (">", operator.gt), "le": ("<=", operator.le), "lt": ("<", operator.lt)}
+    bounds = [(sign, meta[name], test) for name, (sign, test) in tests.items() if meta.get(name) is not None]
+    if all(test(value, bound) for _, bound, test in bounds):
+        return None
+    shown = {2**31: "2**31"}  # a bound as its config spelling would read
+    return f"{key} must be {' and '.join(f'{sign} {shown.get(bound, bound)}' for sign, bound, _ in bounds)}, got {value!r}"
+
+
+def _schema_of(f: dataclasses.Field) -> type | None:
+    """The dataclass a field holds (its type, or the one inside ``Optional[...]``), else None."""
+    hint = _HINTS.get(f.type, f.type)
+    return hint if isinstance(hint, type) and dataclasses.is_dataclass(hint) else None
+
+
+def _problems(node, schema: type, prefix: str) -> list[str]:
+    """Every range and relation that ``node`` breaks, as ``<key> must be ..., got ...`` lines."""
+    problems = []
+    for f in dataclasses.fields(schema):
+        key, value = f"{prefix}{f.name}", node.get(f.name)
+        inner = _schema_of(f)
+        if inner is not None:
+            if value is not None:
+                problems += _problems(value, inner, f"{key}.")
+        elif {"ge", "gt", "le", "lt"} & f.metadata.keys():
+            problems += [p for p in [_range_error(key, value, f.metadata)] if p]
+        elif "one_of" in f.metadata and value not in f.metadata["one_of"]:
+            allowed = ", ".join(str(o).lower() if isinstance(o, bool) else str(o) for o in f.metadata["one_of"])
+            problems.append(f"{key} must be one of [{allowed}], got {value!r}")
+    if not problems and hasattr(schema, "relations"):
+        problems += schema.relations(node, prefix)
+    return problems
+
+
+def checked(cfg: DictConfig, schema: type) -> DictConfig:
+    """The composed ``cfg`` checked against ``schema``'s ranges and relations (the types and choices Hydra has
+    checked already), as a plain struct config (enums as strings). Raises :class:`ConfigError` naming the
+    first key out of range."""
+    problems = _problems(cfg, schema, "")
+    if problems:
+        raise ConfigError(problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+    plain = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False, enum_to_str=True))
+    OmegaConf.set_struct(plain, True)
+    return plain
+
+
+# ---------------------------------------------------------------------------------- the groups
+@dataclass
+class ObsSchema:
+    """conf/obs/*.yaml: the observation variant (docs/observations_and_reward.md)."""
+
+    variant: str = one_of(OBSERVATIONS)
+    sun_angle_obs: SunAngleObs = SunAngleObs.wrapped
+
+
+@dataclass
+class EnvSchema:
+    """conf/env/*.yaml: InspectionEnv's keywords."""
+
+    reward: Reward = MISSING
+    illumination: bool = True
+    crash_radius: float = number(gt=0)
+    max_distance: float = number(gt=0)
+    max_steps: int = number(ge=1)
+    dt: float = number(gt=0)
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        if node.max_distance <= node.crash_radius:
+            return [f"{prefix}max_distance ({node.max_distance}) must be > {prefix}crash_radius ({node.crash_radius})"]
+        return []
+
+
+@dataclass
+class RTASchema:
+    """conf/rta/*.yaml: the SafetyFilter transform (docs/filter.md)."""
+
+    _target_: str = "inspection.rta.transform.SafetyFilter"
+    enabled: bool = MISSING
+    position_key: str = "position"
+    velocity_key: str = "velocity"
+    solver: Solver = Solver.exact
+    discrete_dt: Optional[float] = number(None, gt=0)
+    discrete_iters: int = number(2, ge=1)
+    intervention_tol: float = number(0.01, ge=0)
+    robust_position_margin: float = number(0.0, ge=0)
+    robust_velocity_margin: float = number(0.0, ge=0)
+    robust_std_key: Optional[str] = None
+    robust_sigmas: float = number(3.0, ge=0)
 
 
 @dataclass
 class PPOSchema:
     """conf/ppo/*.yaml: docs/training.md (the paper's Table 2 with RLlib's semantics, and the fast preset)."""
 
-    total_steps: int = MISSING
-    num_envs: int = MISSING
-    batch_size: int = MISSING
-    minibatch_size: int = MISSING
-    epochs: int = MISSING
-    lr: float = MISSING
-    gamma: float = MISSING
-    gae_lambda: float = MISSING
-    clip_epsilon: float = MISSING
-    critic_coeff: float = MISSING
-    entropy_coeff: float = MISSING
-    value_clip: Optional[float] = MISSING
-    value_clip_style: str = MISSING
-    kl_coeff: float = MISSING
-    kl_target: float = MISSING
+    total_steps: int = number(ge=1)
+    num_envs: int = number(ge=1)
+    batch_size: int = number(ge=1)
+    minibatch_size: int = number(ge=1)
+    epochs: int = number(ge=1)
+    lr: float = number(gt=0)
+    gamma: float = number(gt=0, le=1)
+    gae_lambda: float = number(ge=0, le=1)
+    clip_epsilon: float = number(gt=0)
+    critic_coeff: float = number(ge=0)
+    entropy_coeff: float = number(ge=0)
+    value_clip: Optional[float] = number(gt=0)
+    value_clip_style: ValueClipStyle = MISSING
+    kl_coeff: float = number(ge=0)
+    kl_target: float = number(gt=0)
     normalize_advantage: bool = MISSING
-    max_grad_norm: Optional[float] = MISSING
-    init_log_std: float = MISSING
+    max_grad_norm: Optional[float] = number(gt=0)
+    init_log_std: float = number()
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        return [f"{prefix}batch_size ({node.batch_size}) must be a multiple of {prefix}{key} ({node[key]})"
+                for key in ("minibatch_size", "num_envs") if node.batch_size % node[key]]
 
 
 @dataclass
 class TrainSchema:
-    """The ``train`` node of conf/train.yaml."""
+    """The ``train`` node of conf/train.yaml and conf/team_train.yaml."""
 
-    total_steps: int = MISSING
-    checkpoint_every: int = MISSING
+    total_steps: int = number(ge=1)
+    checkpoint_every: int = number(ge=1)
     keep_checkpoints: bool = MISSING
-    eval_episodes: int = MISSING
-    eval_seed: int = MISSING
+    eval_episodes: int = number(ge=0)
+    eval_seed: int = number(ge=0)
     resume: Optional[str] = None
-    stop_after_iterations: Optional[int] = None
+    stop_after_iterations: Optional[int] = number(None, ge=1)
 
 
+@dataclass
+class TeamSchema:
+    """conf/team/*.yaml: the team and its algorithm (docs/teams.md)."""
+
+    num_deputies: int = number(ge=1, le=MAX_DEPUTIES)
+    policy: TeamPolicy = MISSING
+    algorithm: TeamAlgorithm = MISSING
+
+
+PROGRESS = ("auto", True, False)
+
+
+@dataclass
+class RunSchema:
+    """What every training entry point has at its top: seed, device, threads, progress."""
+
+    seed: int = number(0, ge=0, lt=2**31)
+    device: str = "auto"  # checked by inspection.train.resolve_device (it asks torch what is available)
+    num_threads: int = number(1, ge=1)
+    progress: Any = one_of(PROGRESS, "auto")
+    progress_every: float = number(30.0, gt=0)
+
+
+@dataclass
+class TrainConfig(RunSchema):
+    """conf/train.yaml (``python -m inspection.train``)."""
+
+    obs: Optional[ObsSchema] = None  # +obs=all | +obs=none (required: inspection.train says so)
+    env: EnvSchema = MISSING
+    rta: RTASchema = MISSING
+    lab_noise: Any = MISSING  # a transform spec (_target_, enabled, its class's keywords: LabNoise or LabInTheLoop)
+    ppo: PPOSchema = MISSING
+    train: TrainSchema = MISSING
+    transforms: Any = MISSING  # slot -> a transform spec (_target_ and keywords) or null
+
+
+@dataclass
+class TeamTrainConfig(RunSchema):
+    """conf/team_train.yaml (``python -m inspection.team.train``)."""
+
+    obs: Optional[ObsSchema] = None
+    env: EnvSchema = MISSING
+    ppo: PPOSchema = MISSING
+    team: TeamSchema = MISSING
+    train: TrainSchema = MISSING
+
+
+_HINTS: dict = {}  # the string annotations (``from __future__ import annotations``) -> their types
 _registered = False
 
 
@@ -64,6 +268,21 @@ def register() -> None:
     from hydra.core.config_store import ConfigStore
 
     store = ConfigStore.instance()
-    store.store(group="ppo", name="ppo_schema", node=PPOSchema)
-    store.store(name="train_schema", node=TrainSchema, package="train")
+    store.store(name="train_config", node=TrainConfig)
+    store.store(name="team_train_config", node=TeamTrainConfig)
     _registered = True
+
+
+def _resolve_hints() -> None:
+    import typing
+
+    for schema in (ObsSchema, EnvSchema, RTASchema, PPOSchema, TrainSchema, TeamSchema, RunSchema, TrainConfig,
+                   TeamTrainConfig):
+        hints = typing.get_type_hints(schema)
+        for f in dataclasses.fields(schema):
+            hint = hints[f.name]
+            inner = [a for a in typing.get_args(hint) if a is not type(None)]
+            _HINTS[f.type] = inner[0] if typing.get_origin(hint) is typing.Union and len(inner) == 1 else hint
+
+
+_resolve_hints()

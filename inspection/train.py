@@ -72,10 +72,10 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from inspection import runs, schema
-from inspection.progress import PROGRESS_SETTINGS, Progress, check_every
+from inspection.schema import ConfigError
+from inspection.progress import Progress
 from inspection.runs import cli, one_line_errors
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series, write_hparams
-from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS
 from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
 from inspection.factory import Composition
 from inspection.networks import (
@@ -91,19 +91,7 @@ RESUME_OVERRIDABLE = (
     "train.keep_checkpoints", "train.eval_episodes", "progress", "progress_every", "num_threads", "device",
 )
 AUTO_RESUME = "auto"  # train.resume=auto: go on in this job's own folder when it holds a checkpoint
-class ConfigError(ValueError):
-    """A config value that training cannot start with."""
-
-
 # ------------------------------------------------------------------ config
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_number(value) -> bool:
-    return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
-
-
 def _require(ok: bool, message: str) -> None:
     if not ok:
         raise ConfigError(message)
@@ -123,66 +111,23 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def validate(cfg: DictConfig) -> None:
-    """Every check that can fail before training starts, with the offending value in the message."""
-    check_training(cfg)
-    _require("enabled" in cfg.rta and isinstance(cfg.rta.enabled, bool),
-             f"the rta group needs enabled: true | false, got {OmegaConf.to_container(cfg.rta)}")
-    _require(OmegaConf.is_dict(cfg.get("transforms")),
-             f"transforms must map slot names to transform configs, got {cfg.get('transforms')!r}")
-    for slot, spec in OmegaConf.to_container(cfg.transforms, resolve=True).items():
-        _require(spec is None or (isinstance(spec, dict) and "_target_" in spec),
-                 f"transforms.{slot} needs _target_ (or is null), got {spec!r}")
-
-
-def check_training(cfg: DictConfig) -> None:
-    """The checks every PPO entry point shares (this one and ``inspection.team.train``): obs, seed, threads,
-    device, the ppo and train nodes, progress."""
-    if "obs" not in cfg:
+def validate(cfg: DictConfig, config_schema: type = schema.TrainConfig) -> DictConfig:
+    """Every check that can fail before training starts (:func:`inspection.schema.checked` against
+    ``config_schema``, the obs choice, the device, the transform specs), with the offending value in the
+    message; returns the checked config (plain strings). Shared with ``inspection.team.train``."""
+    if cfg.get("obs") is None:
         raise ConfigError(
             "choose the observation variant: add +obs=all (all sensors, 11 inputs) or +obs=none (no sensors, 6 inputs)"
         )
-    _require(cfg.obs.variant in OBS_VARIANTS, f"obs.variant must be one of {list(OBS_VARIANTS)}, got {cfg.obs.variant!r}")
-    _require(cfg.obs.sun_angle_obs in SUN_ANGLE_OBS,
-             f"obs.sun_angle_obs must be one of {list(SUN_ANGLE_OBS)}, got {cfg.obs.sun_angle_obs!r}")
-    _require(_is_int(cfg.seed) and 0 <= cfg.seed < 2**31, f"seed must be an integer in [0, 2**31), got {cfg.seed!r}")
-    _require(_is_int(cfg.num_threads) and cfg.num_threads >= 1, f"num_threads must be an integer >= 1, got {cfg.num_threads!r}")
+    cfg = schema.checked(cfg, config_schema)
     resolve_device(cfg.device)
-
-    ppo = cfg.ppo
-    for key in ("num_envs", "batch_size", "minibatch_size", "epochs", "total_steps"):
-        _require(_is_int(ppo[key]) and ppo[key] >= 1, f"ppo.{key} must be an integer >= 1, got {ppo[key]!r}")
-    _require(ppo.batch_size % ppo.minibatch_size == 0,
-             f"ppo.batch_size ({ppo.batch_size}) must be a multiple of ppo.minibatch_size ({ppo.minibatch_size})")
-    _require(ppo.batch_size % ppo.num_envs == 0,
-             f"ppo.batch_size ({ppo.batch_size}) must be a multiple of ppo.num_envs ({ppo.num_envs})")
-    _require(_is_number(ppo.lr) and ppo.lr > 0, f"ppo.lr must be a positive number, got {ppo.lr!r}")
-    _require(_is_number(ppo.gamma) and 0 < ppo.gamma <= 1, f"ppo.gamma must be in (0, 1], got {ppo.gamma!r}")
-    _require(_is_number(ppo.gae_lambda) and 0 <= ppo.gae_lambda <= 1, f"ppo.gae_lambda must be in [0, 1], got {ppo.gae_lambda!r}")
-    _require(_is_number(ppo.clip_epsilon) and ppo.clip_epsilon > 0, f"ppo.clip_epsilon must be > 0, got {ppo.clip_epsilon!r}")
-    for key in ("critic_coeff", "entropy_coeff", "kl_coeff"):
-        _require(_is_number(ppo[key]) and ppo[key] >= 0, f"ppo.{key} must be a number >= 0, got {ppo[key]!r}")
-    _require(_is_number(ppo.kl_target) and ppo.kl_target > 0, f"ppo.kl_target must be > 0, got {ppo.kl_target!r}")
-    _require(_is_number(ppo.init_log_std), f"ppo.init_log_std must be a number, got {ppo.init_log_std!r}")
-    _require(ppo.value_clip is None or (_is_number(ppo.value_clip) and ppo.value_clip > 0),
-             f"ppo.value_clip must be null or > 0, got {ppo.value_clip!r}")
-    _require(ppo.value_clip_style in ("rllib", "ppo2"),
-             f"ppo.value_clip_style must be one of ['rllib', 'ppo2'], got {ppo.value_clip_style!r}")
-    _require(ppo.max_grad_norm is None or (_is_number(ppo.max_grad_norm) and ppo.max_grad_norm > 0),
-             f"ppo.max_grad_norm must be null or > 0, got {ppo.max_grad_norm!r}")
-
-    train = cfg.train
-    _require(_is_int(train.total_steps) and train.total_steps >= 1,
-             f"train.total_steps must be an integer >= 1, got {train.total_steps!r}")
-    _require(_is_int(train.checkpoint_every) and train.checkpoint_every >= 1,
-             f"train.checkpoint_every must be an integer >= 1, got {train.checkpoint_every!r}")
-    _require(_is_int(train.eval_episodes) and train.eval_episodes >= 0,
-             f"train.eval_episodes must be an integer >= 0, got {train.eval_episodes!r}")
-    _require(_is_int(train.eval_seed) and train.eval_seed >= 0, f"train.eval_seed must be an integer >= 0, got {train.eval_seed!r}")
-    _require(train.stop_after_iterations is None or (_is_int(train.stop_after_iterations) and train.stop_after_iterations >= 1),
-             f"train.stop_after_iterations must be null or an integer >= 1, got {train.stop_after_iterations!r}")
-    _require(cfg.progress in PROGRESS_SETTINGS, f"progress must be one of [true, false, 'auto'], got {cfg.progress!r}")
-    check_every(cfg.progress_every)
+    if "transforms" in cfg:
+        _require(OmegaConf.is_dict(cfg.transforms),
+                 f"transforms must map slot names to transform configs, got {cfg.transforms!r}")
+        for slot, spec in OmegaConf.to_container(cfg.transforms, resolve=True).items():
+            _require(spec is None or (isinstance(spec, dict) and "_target_" in spec),
+                     f"transforms.{slot} needs _target_ (or is null), got {spec!r}")
+    return cfg
 
 
 def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> DictConfig:
@@ -528,7 +473,7 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint) -> dict:
             choices = {key: value for key, value in hydra_cfg.runtime.choices.items() if not key.startswith("hydra")}
             checkpoint = None
             if cfg.train.resume == AUTO_RESUME:
-                check(cfg)
+                cfg = check(cfg)
                 hold.enter_context(runs.lock_run(run_dir))
                 checkpoint = auto_resume(cfg, run_dir, load)
                 if checkpoint is not None:
@@ -539,7 +484,7 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint) -> dict:
                 cfg = resumed_config(cfg, checkpoint, list(hydra_cfg.overrides.task))
                 run_dir = Path(checkpoint["path"]).resolve().parent.parent
                 choices = checkpoint["choices"]
-            check(cfg)
+            cfg = check(cfg)
             if cfg.train.resume != AUTO_RESUME:
                 hold.enter_context(runs.lock_run(run_dir))
             if checkpoint is not None:

@@ -108,7 +108,7 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
     cfg = composed("train", "+obs=pos_only", f"hydra.searchpath=[file://{extra}]", "ppo=fast", "ppo.num_envs=8",
                    "ppo.batch_size=512", "ppo.minibatch_size=256", "ppo.epochs=2", "train.total_steps=1024",
                    "train.eval_episodes=2", "progress=false")
-    train.validate(cfg)
+    cfg = train.validate(cfg)
     run = tmp_path / "run"
     summary = train.train(cfg, run, choices={"obs": "pos_only"})
     assert summary["eval"]["length"] > 0
@@ -125,13 +125,13 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 # Every module's floor: a module imports (or names by a ``_target_``-style string) only modules on its floor or
 # below; the entry points of floor 6 do not reach into each other. The lab sits on them, the reproduction on top.
 FLOORS = {
-    0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "schema", "results",
+    0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "results",
         "progress", "conf"),
     1: ("env", "rollout", "plots", "tensorboard", "selection"),
     2: ("transforms", "rta.transform", "rta", "team.env"),
     3: ("networks", "team", "team.rollout", "team.transforms"),
     4: ("factory", "gym", "team.networks"),
-    5: ("checkpoint", "export", "team.pettingzoo"),
+    5: ("checkpoint", "export", "team.pettingzoo", "schema"),
     6: ("train", "evaluate", "report", "team.checkpoint"),
     7: ("team.train", "team.evaluate"),  # teams of deputies: beside the single deputy's entry points
     8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),

@@ -199,9 +199,11 @@ def test_resume_after_one_iteration_ends_at_the_uninterrupted_step_count(tiny_ru
 
 @pytest.mark.integration
 @pytest.mark.parametrize("override, message", [
-    ("team.num_deputies=9", "error: team.num_deputies must be an integer in [1, 8], got 9"),
-    ("team.algorithm=xyz", "error: team.algorithm must be one of ['mappo', 'ippo'], got 'xyz'"),
-    ("seed=abc", "error: seed must be an integer in [0, 2**31), got 'abc'"),
+    ("team.num_deputies=9", "error: team.num_deputies must be >= 1 and <= 8, got 9"),
+    ("team.algorithm=xyz", "error: Error merging override team.algorithm=xyz: Invalid value 'xyz', expected one of "
+                           "[mappo, ippo] (full_key: team.algorithm)"),
+    ("seed=abc", "error: Error merging override seed=abc: Value 'abc' of type 'str' could not be converted to Integer "
+                 "(full_key: seed)"),
 ])
 def test_a_bad_value_is_one_line_and_exit_code_2_before_any_work(tmp_path, override, message):
     run_dir = tmp_path / "run"

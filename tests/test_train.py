@@ -417,9 +417,11 @@ def test_sweep_submitit_local(tmp_path):
     [
         ([], "add +obs=all (all sensors, 11 inputs) or +obs=none"),
         (["+obs=foo"], "Could not find 'obs/foo'"),
-        (["+obs=all", "seed=-1"], "seed must be an integer in [0, 2**31), got -1"),
+        (["+obs=all", "seed=-1"], "seed must be >= 0 and < 2**31, got -1"),
         (["+obs=all", "ppo.minibatch_size=1000"], "ppo.batch_size (1500) must be a multiple of ppo.minibatch_size (1000)"),
         (["+obs=all", "ppo.lerning_rate=1"], "Key 'lerning_rate' not in 'PPOSchema'"),
+        (["+obs=all", "ppo.value_clip_style=foo"], "Invalid value 'foo', expected one of [rllib, ppo2]"),
+        (["+obs=all", "ppo.lr=-1"], "ppo.lr must be > 0, got -1.0"),
     ],
 )
 def test_bad_input_fails_before_training(tmp_path, monkeypatch, capsys, args, message):
@@ -458,12 +460,13 @@ def test_the_schema_types_the_config_before_anything_runs(tmp_path):
     "override, message",
     [
         ("ppo.num_envs=7", "must be a multiple of ppo.num_envs (7)"),
-        ("ppo.lr=0", "ppo.lr must be a positive number, got 0"),
-        ("progress=sometimes", "progress must be one of [true, false, 'auto'], got 'sometimes'"),
-        ("ppo.value_clip_style=foo", "value_clip_style must be one of ['rllib', 'ppo2'], got 'foo'"),
-        ("train.total_steps=0", "train.total_steps must be an integer >= 1, got 0"),
+        ("ppo.lr=0", "ppo.lr must be > 0, got 0"),
+        ("progress=sometimes", "progress must be one of [auto, true, false], got 'sometimes'"),
+        ("train.total_steps=0", "train.total_steps must be >= 1, got 0"),
+        ("env.max_distance=8", "env.max_distance (8.0) must be > env.crash_radius (10.0)"),
+        ("rta.discrete_dt=0", "rta.discrete_dt must be > 0, got 0.0"),
         ("device=tpu", "device must be auto, cpu, cuda or cuda:N"),
-        ("num_threads=0", "num_threads must be an integer >= 1"),
+        ("num_threads=0", "num_threads must be >= 1, got 0"),
     ],
 )
 def test_validate_names_the_offending_value(override, message):
@@ -474,8 +477,7 @@ def test_validate_names_the_offending_value(override, message):
 
 
 def test_presets_and_output_folders():
-    cfg = composed("+obs=all")
-    validate(cfg)
+    cfg = validate(composed("+obs=all"))
     assert cfg.ppo.total_steps == cfg.train.total_steps == 5_000_000
     assert (cfg.ppo.batch_size, cfg.ppo.minibatch_size, cfg.ppo.epochs, cfg.ppo.lr) == (1500, 1500, 30, 5e-5)
     assert (cfg.ppo.gamma, cfg.ppo.gae_lambda, cfg.ppo.clip_epsilon, cfg.ppo.kl_coeff, cfg.ppo.kl_target) == (

@@ -1,7 +1,7 @@
 # PPO training of one NNC (docs/training.md): python -m inspection.train +obs=all seed=3
 # The obs group is chosen with +obs=none | +obs=all (not in the defaults list, so `+` appends it).
 defaults:
-  - train_schema      # the types of the train node (inspection/schema.py)
+  - train_config      # the types and ranges of every key (inspection/schema.py: TrainConfig)
   - env: paper        # paper | act3
   - rta: "off"        # off | on (training with the safety filter in the loop); options: rta.discrete_dt=10 ...
   - lab_noise: "off"  # off | on (train on the state the lab's closed loop would measure) | closed_loop (in that loop)

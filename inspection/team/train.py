@@ -43,12 +43,11 @@ import logging
 import math
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 from torchrl.collectors import Collector
@@ -63,16 +62,14 @@ from inspection.progress import Progress
 from inspection.rollout import summarize
 from inspection.runs import cli, one_line_errors
 from inspection.team.checkpoint import TeamCheckpoint, env_keywords, load_team_checkpoint
-from inspection.team.env import GROUP, MAX_DEPUTIES, TeamInspectionEnv, team_observation_norm
+from inspection.team.env import GROUP, TeamInspectionEnv, team_observation_norm
 from inspection.team.networks import (
-    ALGORITHMS, POLICIES, deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
+    deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
 from inspection.team.rollout import finished_team_episodes, run_team_episodes
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
-from inspection.train import (
-    ConfigError, check_training, launch, log_iteration, ppo_update, resolve_device, rng_state, set_rng_state,
-    update_kl_coeff,
-)
+from inspection.train import launch, log_iteration, ppo_update, resolve_device, rng_state, set_rng_state, update_kl_coeff
+from inspection.train import validate as train_validate
 
 log = logging.getLogger(__name__)
 
@@ -84,27 +81,10 @@ NESTED_KEYS = {"value": (GROUP, "state_value"),
                **{name: (GROUP, name) for name in ("reward", "done", "terminated", "advantage", "value_target")}}
 
 
-@dataclass
-class TeamSchema:
-    """conf/team/*.yaml: the team and its algorithm (checked further by :func:`validate`)."""
-
-    num_deputies: int = MISSING
-    policy: str = MISSING  # shared | per_deputy
-    algorithm: str = MISSING  # mappo (centralized critic) | ippo (per-deputy critic)
-
-
 # ------------------------------------------------------------------ config
-def validate(cfg: DictConfig) -> None:
-    """inspection.train's checks (obs, seed, device, ppo, train, progress), then the team's."""
-    check_training(cfg)
-    team = cfg.team
-    M = team.num_deputies
-    if isinstance(M, bool) or not isinstance(M, int) or not 1 <= M <= MAX_DEPUTIES:
-        raise ConfigError(f"team.num_deputies must be an integer in [1, {MAX_DEPUTIES}], got {M!r}")
-    if team.policy not in POLICIES:
-        raise ConfigError(f"team.policy must be one of {list(POLICIES)}, got {team.policy!r}")
-    if team.algorithm not in ALGORITHMS:
-        raise ConfigError(f"team.algorithm must be one of {list(ALGORITHMS)}, got {team.algorithm!r}")
+def validate(cfg: DictConfig) -> DictConfig:
+    """inspection.train's checks against the team's schema (:class:`inspection.schema.TeamTrainConfig`)."""
+    return train_validate(cfg, schema.TeamTrainConfig)
 
 
 # ------------------------------------------------------------------ pieces
@@ -278,15 +258,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     return summary
 
 
-def register() -> None:
-    """The team group's schema in Hydra's ConfigStore (conf/team/*.yaml name ``team_schema``), with inspection's."""
-    from hydra.core.config_store import ConfigStore
-
-    schema.register()
-    ConfigStore.instance().store(group="team", name="team_schema", node=TeamSchema)
-
-
-register()
+schema.register()
 runs.register_resolvers()
 
 

@@ -1,7 +1,4 @@
-# The paper's Table 2 with RLlib PPO semantics (docs/training.md). Typed by inspection.schema.PPOSchema.
-defaults:
-  - ppo_schema
-  - _self_
+# The paper's Table 2 with RLlib PPO semantics (docs/training.md). Typed by inspection.schema.PPOSchema (through conf/train.yaml's train_config).
 
 total_steps: 5000000
 num_envs: 10              # parallel envs in the batched InspectionEnv (RLlib's rollout workers × envs)

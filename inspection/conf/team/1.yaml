@@ -1,8 +1,5 @@
 # One deputy through the team code (docs/teams.md): the single-deputy task, a check of the team pieces. With one
 # deputy MAPPO's critic would see the same observation twice, so the default is IPPO (PPO as inspection.train does it).
-defaults:
-  - team_schema     # the types of this group (inspection/team/train.py)
-  - _self_
 
 num_deputies: 1
 policy: shared      # shared (one policy for every deputy) | per_deputy (one each)

@@ -1,7 +1,4 @@
 # A team of 3 deputies (docs/teams.md): MAPPO with one policy shared by the deputies.
-defaults:
-  - team_schema     # the types of this group (inspection/team/train.py)
-  - _self_
 
 num_deputies: 3
 policy: shared      # shared (one policy for every deputy) | per_deputy (one each, the reference's setup)
