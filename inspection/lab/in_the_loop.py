@@ -3,7 +3,7 @@
 
 ``LabNoise`` draws the closed loop's measurement error independently at each 10 s training step. This
 transform runs the loop itself instead: under one env step of ``dt`` space s it flies the lab's ticks
-(``dt / space_dt``: 50 at S_t = 10 and 50 Hz), each as ``LabLoop`` does one (``loop.py``):
+(``dt / space_dt``: 50 at S_t = 10 and 50 Hz), each the tick ``LabLoop`` flies (``loop.lab_tick``):
 
 1. the deputy's reference at the tick, exact (the step's start state and held thrust, CW propagated to the
    tick's time, scaled to the lab), with the CW acceleration of that thrust as feedforward;
@@ -42,7 +42,7 @@ from inspection.lab import quadrotor
 from inspection.lab.estimator import EstimatorParams, MocapKalman
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA
-from inspection.lab.loop import substitute_state
+from inspection.lab.loop import lab_reference, lab_tick, substitute_state
 from inspection.lab.mocap import MotionCapture
 from inspection.lab.setup import LabSetup
 
@@ -150,20 +150,11 @@ class LabInTheLoop(Transform):
         """The step's ticks from the true start state [B, 6] (space) with ``thrust`` [B, 3] N held."""
         Phi, Gamma = self._tick_propagation()
         states = torch.einsum("nij,bj->nbi", Phi, start) + torch.einsum("nij,bj->nbi", Gamma, thrust)  # [N, B, 6]
-        references = self.scale.state_to_lab(states)
-        accelerations = self.scale.acceleration_to_lab((states @ self.A.T + thrust @ self.B.T)[..., 3:])
-        params = self.lab.quadrotor
+        references, accelerations = lab_reference(states, thrust, self.scale, self.A, self.B)
         for reference, acceleration in zip(references, accelerations):
-            if self.lab.feedback == "measured":
-                position, velocity = self._last
-            else:
-                position, velocity = self.vehicle.position, self.vehicle.velocity
-            command = quadrotor.tracking_acceleration(position, velocity, reference[:, :3], reference[:, 3:],
-                                                      acceleration, params)
-            if self.lab_rta is not None:
-                command = self.lab_rta(position, velocity, command)["acceleration"]
-            self.vehicle = quadrotor.step(self.vehicle, command, self.scale.lab_dt, params, self.generator)
-            self._last = self.mocap.measure(self.vehicle.position, self.vehicle.velocity)
+            tick = lab_tick(self.vehicle, self._last, reference, acceleration, self.lab, self.mocap, self.scale.lab_dt,
+                            self.generator, self.lab_rta)
+            self.vehicle, self._last = tick.vehicle, tick.measured
             if self.estimator:
                 for kalman in self.filters:
                     kalman.correct(self._last[0])

@@ -23,9 +23,14 @@ In the closed loop (``closed=True``) it also puts the measured state, scaled as 
 the observation's position and velocity entries, so a policy and a ``SafetyFilter`` pointed at the measured
 keys see what the lab would feed them. Put it before the filter in the ``Compose``. At reset the quadrotor
 hovers at the scaled start state and is measured once.
+
+The tick itself (``lab_reference`` then ``lab_tick``) is written once, here: ``LabInTheLoop`` flies the same
+function under each env step.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDictBase
@@ -43,6 +48,43 @@ F64 = torch.float64
 STATE_KEYS = ("measured_position", "measured_velocity", "sensed_lab", "quadrotor_lab")
 TRANSITION_KEYS = ("lab_reference", "lab_acceleration_desired", "lab_acceleration", "lab_rta_intervened",
                    "lab_rta_infeasible")
+
+
+def lab_reference(state: torch.Tensor, thrust: torch.Tensor, scale: LabScale, A: torch.Tensor,
+                  B: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The quadrotor's setpoint for the deputy at ``state`` [..., 6] (space m, m/s) under ``thrust`` [..., 3] N
+    (broadcast against it): the reference [..., 6] (lab m, m/s) and, as feedforward, the CW acceleration
+    (A x + B u)[3:] of that thrust [..., 3] (lab m/s²). ``A``, ``B``: ``dynamics.cw_matrices()``."""
+    reference = scale.state_to_lab(state)
+    acceleration = scale.acceleration_to_lab((state @ A.T + thrust @ B.T)[..., 3:])
+    return reference, acceleration
+
+
+class LabTick(NamedTuple):
+    """What one lab tick did (lab units, ``[..., 3]``)."""
+
+    vehicle: quadrotor.QuadrotorState  # the quadrotor after the tick
+    measured: tuple[torch.Tensor, torch.Tensor]  # the motion capture's (position m, velocity m/s) after it
+    command: torch.Tensor  # the position loop's acceleration, m/s²
+    rta: dict | None  # the lab RTA's output (``acceleration``, ``intervened``, ``infeasible``); None without one
+
+
+def lab_tick(vehicle: quadrotor.QuadrotorState, measured: tuple[torch.Tensor, torch.Tensor],
+             reference: torch.Tensor, reference_acceleration: torch.Tensor, lab, mocap: MotionCapture, dt: float,
+             generator: torch.Generator, lab_rta=None) -> LabTick:
+    """One lab tick of ``dt`` lab s: the position loop toward ``reference`` [..., 6] with its feedforward
+    ``reference_acceleration`` [..., 3] (``lab_reference``) on the feedback of ``lab.feedback`` (the onboard state
+    or ``measured``, the last measurement), the lab RTA on its command (``lab_rta``: a callable like ``LabRTA``;
+    None: none), the quadrotor flown over the tick with its gusts, then measured by ``mocap``."""
+    if lab.feedback == "measured":
+        position, velocity = measured
+    else:
+        position, velocity = vehicle.position, vehicle.velocity
+    command = quadrotor.tracking_acceleration(position, velocity, reference[..., :3], reference[..., 3:],
+                                              reference_acceleration, lab.quadrotor)
+    rta = None if lab_rta is None else lab_rta(position, velocity, command)
+    vehicle = quadrotor.step(vehicle, command if rta is None else rta["acceleration"], dt, lab.quadrotor, generator)
+    return LabTick(vehicle, mocap.measure(vehicle.position, vehicle.velocity), command, rta)
 
 
 def substitute_state(out: TensorDictBase, entries: dict, state: torch.Tensor, key="observation") -> None:
@@ -86,9 +128,8 @@ class LabLoop(Transform):
     def _key(self, key: str):
         return key if self.group is None else (self.group, key)
 
-    def _measure(self, out: TensorDictBase) -> TensorDictBase:
-        position, velocity = self.mocap.measure(self.vehicle.position, self.vehicle.velocity)
-        self._sensed = (position, velocity)
+    def _write_state(self, out: TensorDictBase) -> TensorDictBase:
+        position, velocity = self._sensed
         sensed_lab = torch.cat([position, velocity], -1)
         sensed = self.scale.state_to_space(sensed_lab)
         out.set(self._key("measured_position"), sensed[..., :3])
@@ -104,34 +145,28 @@ class LabLoop(Transform):
         start = self.scale.state_to_lab(state)
         self.vehicle = quadrotor.hover(start[..., :3], start[..., 3:])
         self.mocap.reset(self.vehicle.position, self.vehicle.velocity)
+        self._sensed = self.mocap.measure(self.vehicle.position, self.vehicle.velocity)
         shape = state.shape[:-1]  # [B] or [B, M]
         for key, size in (("lab_reference", 6), ("lab_acceleration_desired", 3), ("lab_acceleration", 3)):
             tensordict_reset.set(self._key(key), torch.zeros(*shape, size, dtype=F64))
         for key in ("lab_rta_intervened", "lab_rta_infeasible"):
             tensordict_reset.set(self._key(key), torch.zeros(*shape, 1, dtype=torch.bool))
-        return self._measure(tensordict_reset)
+        return self._write_state(tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         # what the deputy received: the base env's action (after any filter), clipped as the env clips it
         thrust = dynamics.clip_thrust(tensordict[self._key("action")].to(F64))
         nxt = torch.cat([next_tensordict[self._key("position")], next_tensordict[self._key("velocity")]], -1)
-        reference = self.scale.state_to_lab(nxt)
-        reference_acceleration = self.scale.acceleration_to_lab((nxt @ self.A.T + thrust @ self.B.T)[..., 3:])
-        if self.lab.feedback == "measured":
-            position, velocity = self._sensed
-        else:
-            position, velocity = self.vehicle.position, self.vehicle.velocity
-        command = quadrotor.tracking_acceleration(position, velocity, reference[..., :3], reference[..., 3:],
-                                                  reference_acceleration, self.lab.quadrotor)
-        safe = self.lab_rta(position, velocity, command)
-        self.vehicle = quadrotor.step(self.vehicle, safe["acceleration"], self.scale.lab_dt, self.lab.quadrotor,
-                                      self.generator)
+        reference, reference_acceleration = lab_reference(nxt, thrust, self.scale, self.A, self.B)
+        tick = lab_tick(self.vehicle, self._sensed, reference, reference_acceleration, self.lab, self.mocap,
+                        self.scale.lab_dt, self.generator, self.lab_rta)
+        self.vehicle, self._sensed = tick.vehicle, tick.measured
         next_tensordict.set(self._key("lab_reference"), reference)
-        next_tensordict.set(self._key("lab_acceleration_desired"), command)
-        next_tensordict.set(self._key("lab_acceleration"), safe["acceleration"])
-        next_tensordict.set(self._key("lab_rta_intervened"), safe["intervened"].unsqueeze(-1))
-        next_tensordict.set(self._key("lab_rta_infeasible"), safe["infeasible"].unsqueeze(-1))
-        return self._measure(next_tensordict)
+        next_tensordict.set(self._key("lab_acceleration_desired"), tick.command)
+        next_tensordict.set(self._key("lab_acceleration"), tick.rta["acceleration"])
+        next_tensordict.set(self._key("lab_rta_intervened"), tick.rta["intervened"].unsqueeze(-1))
+        next_tensordict.set(self._key("lab_rta_infeasible"), tick.rta["infeasible"].unsqueeze(-1))
+        return self._write_state(next_tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         spec = observation_spec if self.group is None else observation_spec[self.group]
