@@ -7,7 +7,8 @@ Model (docs/lab.md publishes only proxies: ≈ 0.15 mm static and < 2 mm dynamic
   (p̂_k − p̂_{k−1}) / dt, so its noise is about √2 σ / dt: ≈ 10 mm/s at rest, ≈ 80 mm/s at 1 m/s,
   far noisier than the position (the paper's "much noisier" relative speed).
 
-Defaults (``conf/lab/default.yaml``): position_std 0.15 mm, position_std_per_speed 1 mm per m/s (so
+Defaults (``MocapParams``, their one definition: ``conf/lab/default.yaml`` and ``conf/lab_noise/on.yaml`` leave
+them out): position_std 0.15 mm, position_std_per_speed 1 mm per m/s (so
 ≈ 1.8 mm mean 3-D error at 1 m/s), latency 1 tick = 20 ms at 50 Hz (inside 8–26 ms).
 Before the first tick the vehicle is taken to have hovered at its initial position (the buffer is
 filled with it), so the first velocity is noise only. Tensors float64, ``[..., 3]`` lab m, m/s.

@@ -24,7 +24,6 @@ quadrotor:                     # PD + feedforward position loop, tilt/thrust lim
   gust_time_constant: 1.0      # s
   substeps: 10
 
-mocap:                         # paper proxies: 0.15 mm static, < 2 mm dynamic, 8-26 ms latency
-  position_std: 1.5e-4         # m at rest
-  position_std_per_speed: 1.0e-3      # m per m/s
-  latency_ticks: 1             # 20 ms at 50 Hz
+# motion capture: MocapParams' defaults (inspection/lab/mocap.py, their one definition); set one with
+# +lab.mocap.position_std=... (position_std, position_std_per_speed, latency_ticks)
+mocap: {}

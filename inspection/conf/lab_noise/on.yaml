@@ -9,9 +9,8 @@ lab_noise:
   time_scale: 10.0                # S_t (1-3: 10; 4: 20; 5: 15; 6: 20)
   tracking_position_std: 5.3e-3   # lab m per axis, the quadrotor model hovering in its gusts
   tracking_velocity_std: 9.1e-3   # lab m/s per axis
-  position_std: 1.5e-4            # lab m, motion capture at rest
-  position_std_per_speed: 1.0e-3  # lab m per m/s
-  latency_ticks: 1                # 20 ms at 50 Hz
+  # the motion capture's position_std, position_std_per_speed, latency_ticks: MocapParams' defaults
+  # (inspection/lab/mocap.py); set one with +lab_noise.position_std=...
   rate_hz: 50.0
   observation_key: observation    # overwrite its first six entries (null: only write the measured keys)
   seed: null
