@@ -9,9 +9,6 @@ torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else max(1, min
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
-import yaml  # noqa: E402
-
-from inspection import CONFIG_DIR as CONF  # noqa: E402
 
 OUTPUTS = Path(__file__).resolve().parents[1] / "outputs"
 
@@ -57,8 +54,10 @@ def one_thread():
 
 
 def experiment_config(i: int) -> dict:
-    """conf/experiment/<i>.yaml as a dict."""
-    return yaml.safe_load((CONF / "experiment" / f"{i}.yaml").read_text())
+    """conf/experiment/<i>.yaml as a dict, composed with its defaults as Hydra composes it."""
+    from inspection.lab.emulator import experiment_config as composed
+
+    return composed(i)
 
 
 @pytest.fixture(autouse=True)

@@ -5,12 +5,10 @@ a zero margin that changes nothing."""
 import numpy as np
 import pytest
 import torch
-import yaml
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from inspection import CONFIG_DIR
 from inspection.controllers import lqr_control
 from inspection.factory import make_env
 from inspection.lab import emulator
@@ -21,7 +19,7 @@ from inspection.rta.transform import SafetyFilter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-EXPERIMENT_2 = yaml.safe_load((CONFIG_DIR / "experiment" / "2.yaml").read_text())
+EXPERIMENT_2 = emulator.experiment_config(2)
 
 
 # ------------------------------------------------------------------ estimator
@@ -246,9 +244,9 @@ def test_experiment_3_with_the_filter_on_the_smoothed_estimate_keeps_its_points_
     """README "Closed loop under noise" with the shipped NNC, on 10 noise draws: the paper's closed loop loses
     points and its thrust chatters; the filter on the controller's smoothed estimate with discrete rows at the
     tick keeps the points within 5 of the open loop and the total variation 10x below the paper's closed loop."""
-    from inspection.lab.robustness import controller_of, experiment, options
+    from inspection.lab.robustness import controller_of, options
 
-    config = experiment(3)
+    config = emulator.experiment_config(3)
     controller, sun_angle_obs = controller_of(config)
     runs = {setting: emulator.run_vehicles(config, controller, vehicles=10, duration=3000.0, seed=1,
                                            sun_angle_obs=sun_angle_obs, **options(setting, 0.0))

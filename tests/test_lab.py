@@ -234,3 +234,17 @@ def test_experiment_configs_match_the_paper_table():
                 cfg["position_scale"], cfg["time_scale"]) == row
         assert cfg["obs"] == ("all" if i in (4, 6) else "none")
         assert cfg["initial_state"] == [21.8, -11.3, 41.8, 0.0, 0.0, 0.0] and cfg["sun_angle"] == 3.42
+
+
+def test_an_experiment_read_without_hydra_is_the_one_hydra_composes():
+    """``emulator.experiment_config`` (the robustness study's and the tests' reader) composes an experiment's
+    defaults (the shared start, conf/experiment/_common.yaml) as ``+experiment=N`` does."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from inspection.lab.emulator import experiment_config
+
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        for i in range(1, 7):
+            composed = OmegaConf.to_container(compose("lab", overrides=[f"+experiment='{i}'"]).experiment)
+            assert experiment_config(i) == composed

@@ -12,7 +12,7 @@ import yaml
 from tensordict import TensorDict
 
 from inspection.controllers import lqr_control
-from inspection.lab.emulator import _lab_env
+from inspection.lab.emulator import _lab_env, experiment_config
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTAParams, lab_rta_filter
 from inspection.lab.setup import LabSetup
@@ -106,8 +106,7 @@ def test_separation_filter_against_the_analytic_rows():
 
 
 def test_one_deputy_is_the_single_lab_loop_bit_for_bit():
-    with open(CONF / "experiment" / "2.yaml") as file:
-        experiment = {**yaml.safe_load(file), "rta": False}
+    experiment = {**experiment_config(2), "rta": False}
     lab, duration, seed = LabSetup(), 20.0, 3
     env, td, _, scale, ticks = _lab_env(experiment, "open", lab, duration, seed, "wrapped", None, None, 1)
     team = team_lab_env(1, LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz),

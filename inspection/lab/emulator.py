@@ -29,9 +29,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from tensordict import TensorDict
 
-from inspection import dynamics
+from inspection import CONFIG_DIR, dynamics
 from inspection.factory import make_env
 from inspection.runs import atomic_write
 from inspection.lab.frames import LabScale
@@ -74,6 +75,19 @@ RECORD_KEYS = {
 # A controller maps the state it is given [1, 6] (space m, m/s) and the env's raw observation with the
 # same state substituted [1, 6 or 11] to a desired thrust [1, 3] N (float64).
 Controller = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def experiment_config(number: int | str) -> dict:
+    """``conf/experiment/<number>.yaml`` as Hydra's ``+experiment=<number>`` composes it, for code that reads an
+    experiment without Hydra: the configs of its ``defaults`` list (the group's ``_common.yaml``, what every
+    experiment shares) merged in order, ``_self_`` (last where it is not listed) the experiment's own keys."""
+    folder = CONFIG_DIR / "experiment"
+    own = yaml.safe_load((folder / f"{number}.yaml").read_text())
+    defaults = own.pop("defaults", [])
+    config = {}
+    for name in defaults if "_self_" in defaults else [*defaults, "_self_"]:
+        config.update(own if name == "_self_" else yaml.safe_load((folder / f"{name}.yaml").read_text()))
+    return config
 
 
 def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller:

@@ -27,10 +27,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from matplotlib.figure import Figure
 
-from inspection import CONFIG_DIR, POLICIES_DIR, plots
+from inspection import POLICIES_DIR, plots
 from inspection.runs import atomic_text
 from inspection.lab import emulator
 from inspection.lab.estimator import EstimatorParams
@@ -47,10 +46,6 @@ SETTINGS = {
     "closed + estimator, filter on smoothed + discrete": ("closed", {"filter_reads": "smoothed"}, {"discrete_dt": 0.2}),
 }
 NNC_SETTINGS = ("open", "closed (the paper's)", "closed + estimator", "closed + estimator, filter on smoothed + discrete")
-
-
-def experiment(number: int) -> dict:
-    return yaml.safe_load((CONFIG_DIR / "experiment" / f"{number}.yaml").read_text())
 
 
 def controller_of(config: dict, policy_path: str | Path | None = None):
@@ -91,9 +86,9 @@ def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=p
     else:
         plan = [(n, s, name, path) for n in (1, 3) for name, path in nncs.items() for s in settings or NNC_SETTINGS]
     # experiment 1 runs without a filter: a filter-only setting would fly "closed + estimator" again
-    plan = [p for p in plan if experiment(p[0])["rta"] or not changes_only_the_filter(p[1])]
+    plan = [p for p in plan if emulator.experiment_config(p[0])["rta"] or not changes_only_the_filter(p[1])]
     for number, setting, name, path in plan:
-        config = experiment(number)
+        config = emulator.experiment_config(number)
         controller, sun_angle_obs = controller_of(config, path)
         started = time.perf_counter()
         out = emulator.run_vehicles(config, controller, vehicles=vehicles, duration=duration, seed=seed,
@@ -113,7 +108,7 @@ def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=p
 
 def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
     """Experiment 2: the true vehicle's distance to the chief over time, one run per closed-loop setting."""
-    config = experiment(2)
+    config = emulator.experiment_config(2)
     controller, _ = controller_of(config)
     figure = Figure(figsize=(9, 4.5))
     ax = figure.add_subplot(1, 1, 1)
@@ -138,7 +133,7 @@ def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
 def _thrust_panels(number: int, panels: list[tuple[str, str, str | Path | None]], duration: float,
                    seed: int) -> Figure:
     """An experiment's thrust, one panel per (label, setting, NNC checkpoint or None for ``policies/``)."""
-    config = experiment(number)
+    config = emulator.experiment_config(number)
     figure = Figure(figsize=(10, 2.5 * len(panels) + 0.5))
     axes = figure.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
     for ax, (label, setting, path) in zip(axes, panels):

@@ -1,4 +1,7 @@
 # Experiment 3 (paper Table 4, docs/lab.md): NNC, no sensors, RTA on, illumination off
+defaults:
+  - _common   # the start every experiment shares (_common.yaml)
+  - _self_
 id: 3
 controller: nnc         # nnc | lqr
 policy: baseline_none   # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)
@@ -8,5 +11,3 @@ illumination: false
 position_scale: 65.0    # S_p, space m per lab m
 time_scale: 10.0        # S_t, space s per lab s
 paper_loops: [open, closed]  # loops the paper ran (all open; 1-3 also closed)
-initial_state: [21.8, -11.3, 41.8, 0.0, 0.0, 0.0]   # m, m/s (Hill's frame)
-sun_angle: 3.42  # rad

@@ -1,4 +1,7 @@
 # Experiment 5 (paper Table 4, docs/lab.md): best NNC, no sensors, RTA on, illumination on
+defaults:
+  - _common   # the start every experiment shares (_common.yaml)
+  - _self_
 id: 5
 controller: nnc         # nnc | lqr
 policy: best_none       # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)
@@ -8,5 +11,3 @@ illumination: true
 position_scale: 65.0    # S_p, space m per lab m
 time_scale: 15.0        # S_t, space s per lab s
 paper_loops: [open]  # loops the paper ran (all open; 1-3 also closed)
-initial_state: [21.8, -11.3, 41.8, 0.0, 0.0, 0.0]   # m, m/s (Hill's frame)
-sun_angle: 3.42  # rad
