@@ -40,7 +40,7 @@ import torch
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from inspection import plots
+from inspection import plots, schema
 from inspection.checkpoint import find_runs, load_policy
 from inspection.export import check_ship_folder, export_policy, ship_selected
 from inspection.factory import Composition, transform_enabled
@@ -218,8 +218,6 @@ def settings_from_config(cfg: DictConfig) -> EvaluationSettings:
     """The CLI's settings: the env group's env and no lab noise (the paper's), or each run's own env and
     lab noise with ``in_training_env=true``; a lab_noise group that is on replaces the run's in either case.
     The rta group is the RTA-on mode's filter; ``rta=off`` drops that mode."""
-    if not isinstance(cfg.in_training_env, bool):
-        raise ValueError(f"in_training_env must be true or false, got {cfg.in_training_env!r}")
     rta_spec = OmegaConf.to_container(cfg.rta, resolve=True)
     noise = OmegaConf.to_container(cfg.lab_noise, resolve=True)
     keep_own_noise = cfg.in_training_env and not transform_enabled(noise)
@@ -233,14 +231,16 @@ def settings_from_config(cfg: DictConfig) -> EvaluationSettings:
         progress=cfg.progress, progress_every=cfg.progress_every, ship=cfg.ship, ship_overwrite=cfg.ship_overwrite, folder=cfg.folder)
 
 
+schema.register()
 register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
-    torch.set_num_threads(int(cfg.num_threads))
     with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
+        cfg = schema.checked(cfg, schema.EvaluateConfig)
+        torch.set_num_threads(int(cfg.num_threads))
         result = evaluate_runs(cfg.run, settings_from_config(cfg))
     print((result["folder"] / "table3.md").read_text())
     print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")

@@ -37,15 +37,12 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from inspection import CONFIG_DIR, POLICIES_DIR, runs
-from inspection.progress import check_every, show_bar
+from inspection import CONFIG_DIR, POLICIES_DIR, runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME
-from inspection.env import OBSERVATIONS
+from inspection.schema import STAGES
 
 log = logging.getLogger(__name__)
 
-STAGES = ("train", "evaluate", "lab", "report")
-LAUNCHERS = ("basic", "local2", "joblib", "slurm", "submitit_slurm", "submitit_local")
 EXPERIMENTS = (1, 2, 3, 4, 5, 6)
 EVALUATION_SEED = 2024  # the evaluation's env seed, inspection.evaluate's default
 
@@ -54,43 +51,10 @@ class ReproduceError(ValueError):
     """A reproduction setting that cannot run."""
 
 
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def validate(cfg: DictConfig) -> None:
-    """Every check that can fail before any stage starts, naming the value and what is allowed."""
-    def require(ok: bool, message: str) -> None:
-        if not ok:
-            raise ReproduceError(message)
-
-    require(_is_int(cfg.seeds) and cfg.seeds >= 1, f"seeds must be an integer >= 1, got {cfg.seeds!r}")
-    stages = list(cfg.stages)
-    require(stages and all(s in STAGES for s in stages) and len(set(stages)) == len(stages),
-            f"stages must list some of {list(STAGES)}, each once, got {stages!r}")
-    observations = list(cfg.observations)
-    require(observations and all(o in OBSERVATIONS for o in observations),
-            f"observations must list some of {list(OBSERVATIONS)}, got {observations!r}")
-    require(cfg.launcher in LAUNCHERS, f"launcher must be one of {list(LAUNCHERS)}, got {cfg.launcher!r}")
-    train = cfg.scale.train
-    require(_is_int(train.total_steps) and train.total_steps >= 1,
-            f"scale.train.total_steps must be an integer >= 1, got {train.total_steps!r}")
-    evaluation = cfg.scale.evaluate
-    require(_is_int(evaluation.episodes) and evaluation.episodes >= 1,
-            f"scale.evaluate.episodes must be an integer >= 1, got {evaluation.episodes!r}")
-    require(evaluation.max_steps is None or (_is_int(evaluation.max_steps) and evaluation.max_steps >= 1),
-            f"scale.evaluate.max_steps must be null or an integer >= 1, got {evaluation.max_steps!r}")
-    duration = cfg.scale.lab.duration
-    require(isinstance(duration, (int, float)) and not isinstance(duration, bool) and 0 < duration < float("inf"),
-            f"scale.lab.duration must be a positive number of space seconds, got {duration!r}")
-    require(isinstance(cfg.install_policies, bool), f"install_policies must be true or false, got {cfg.install_policies!r}")
-    reps = cfg.scale.report.bootstrap_reps
-    require(_is_int(reps) and reps >= 100, f"scale.report.bootstrap_reps must be an integer >= 100, got {reps!r}")
-    show_bar(cfg.progress)  # raises on a bad value
-    check_every(cfg.progress_every)
-    for key in ("train_overrides", "launcher_overrides"):
-        require(OmegaConf.is_list(cfg[key]) and all(isinstance(o, str) and "=" in o for o in cfg[key]),
-                f"{key} must be a list of key=value overrides, got {cfg[key]!r}")
+def validate(cfg: DictConfig) -> DictConfig:
+    """Every check that can fail before any stage starts (:class:`inspection.schema.ReproduceConfig`), naming
+    the value and what is allowed; returns the checked config."""
+    return schema.checked(cfg, schema.ReproduceConfig)
 
 
 # ------------------------------------------------------------------ stamps
@@ -239,7 +203,7 @@ def stage_lab(root: Path, cfg: DictConfig, redo: bool) -> dict:
 
 def reproduce(cfg: DictConfig) -> Path:
     """Run the configured stages; return the report's path (or the root when no report was asked for)."""
-    validate(cfg)
+    cfg = validate(cfg)
     root = Path(cfg.root).resolve()
     stages = [s for s in STAGES if s in cfg.stages]
     log.info("reproduction %s into %s: %s; %d seeds × %s, %s preset in env %s, %d steps each", cfg.scale.name,
@@ -282,6 +246,7 @@ def reproduce(cfg: DictConfig) -> Path:
     return root
 
 
+schema.register()
 runs.register_resolvers()
 
 
@@ -290,7 +255,7 @@ runs.register_resolvers()
 def main(cfg: DictConfig) -> str:
     with contextlib.ExitStack() as hold:
         with runs.discarded_on_failure():  # a refused launch leaves no record of itself
-            validate(cfg)
+            cfg = validate(cfg)
             hold.enter_context(runs.lock_run(Path(cfg.root)))  # one reproduction per folder
         return str(reproduce(cfg))
 

@@ -29,12 +29,13 @@ import math
 import operator
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any, Optional
+from typing import Any, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.env import OBSERVATIONS, REWARDS, SUN_ANGLE_OBS
 from inspection.rta.filter import SOLVERS
+from inspection.rta.team import SETTINGS as TEAM_FILTERS
 from inspection.team.env import MAX_DEPUTIES
 from inspection.team.networks import ALGORITHMS, POLICIES
 
@@ -72,6 +73,16 @@ def one_of(allowed, default: Any = MISSING):
     return field(default=default, metadata={"one_of": allowed})
 
 
+def some_of(allowed, default: Any = MISSING):
+    """A list of distinct choices, at least one (``stages: [train, evaluate]``); ``allowed`` may be a live table."""
+    return field(default=default, metadata={"some_of": allowed})
+
+
+def _spelled(allowed) -> str:
+    """Choices as a config spells them: ``auto, true, false``."""
+    return ", ".join(str(o).lower() if isinstance(o, bool) else str(o) for o in allowed)
+
+
 def _range_error(key: str, value, meta: dict) -> str | None:
     if value is None:
         return None
@@ -103,8 +114,11 @@ def _problems(node, schema: type, prefix: str) -> list[str]:
         elif {"ge", "gt", "le", "lt"} & f.metadata.keys():
             problems += [p for p in [_range_error(key, value, f.metadata)] if p]
         elif "one_of" in f.metadata and value not in f.metadata["one_of"]:
-            allowed = ", ".join(str(o).lower() if isinstance(o, bool) else str(o) for o in f.metadata["one_of"])
-            problems.append(f"{key} must be one of [{allowed}], got {value!r}")
+            problems.append(f"{key} must be one of [{_spelled(f.metadata['one_of'])}], got {value!r}")
+        elif "some_of" in f.metadata:
+            listed = list(value)
+            if not listed or len(set(listed)) < len(listed) or any(v not in f.metadata["some_of"] for v in listed):
+                problems.append(f"{key} must list some of [{_spelled(f.metadata['some_of'])}], each once, got {listed}")
     if not problems and hasattr(schema, "relations"):
         problems += schema.relations(node, prefix)
     return problems
@@ -256,6 +270,165 @@ class TeamTrainConfig(RunSchema):
     train: TrainSchema = MISSING
 
 
+@dataclass
+class EvaluateConfig:
+    """conf/evaluate.yaml (``python -m inspection.evaluate``)."""
+
+    run: str = MISSING
+    episodes: int = number(100, ge=1)
+    seed: int = number(2024, ge=0)
+    rta_modes: List[str] = some_of(("off", "on"))
+    obs: Optional[str] = None
+    in_training_env: bool = False
+    max_steps: Optional[int] = number(None, ge=1)
+    record: int = number(1, ge=0)
+    figures: bool = True
+    export: bool = True
+    progress: Any = one_of(PROGRESS, "auto")
+    progress_every: float = number(30.0, gt=0)
+    ship: Optional[str] = None
+    ship_overwrite: bool = False
+    folder: str = "evaluation"
+    num_threads: int = number(2, ge=1)
+    env: EnvSchema = MISSING
+    rta: RTASchema = MISSING
+    lab_noise: Any = MISSING
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        allowed = [None, *OBSERVATIONS]
+        return [] if node.obs in allowed else [f"{prefix}obs must be one of [null, {_spelled(OBSERVATIONS)}], got {node.obs!r}"]
+
+
+STAGES = ("train", "evaluate", "lab", "report")  # inspection.reproduce's, in their order
+LAUNCHERS = ("basic", "local2", "joblib", "slurm", "submitit_slurm", "submitit_local")
+Launcher = choices("Launcher", LAUNCHERS)
+
+
+def _overrides_relation(node, prefix: str, keys: tuple[str, ...]) -> list[str]:
+    return [f"{prefix}{key} must be a list of key=value overrides, got {list(node[key])}" for key in keys
+            if any("=" not in str(o) for o in node[key])]
+
+
+@dataclass
+class ScaleTrainSchema:
+    ppo: str = MISSING
+    env: str = MISSING
+    total_steps: int = number(ge=1)
+    overrides: List[str] = field(default_factory=list)
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        return _overrides_relation(node, prefix, ("overrides",))
+
+
+@dataclass
+class ScaleEvaluateSchema:
+    episodes: int = number(ge=1)
+    max_steps: Optional[int] = number(None, ge=1)
+    export: bool = True
+
+
+@dataclass
+class ScaleLabSchema:
+    duration: float = number(gt=0)  # space s of each experiment
+
+
+@dataclass
+class ScaleReportSchema:
+    bootstrap_reps: int = number(10000, ge=100)
+
+
+@dataclass
+class ScaleSchema:
+    """conf/scale/*.yaml: the reproduction's size."""
+
+    name: str = MISSING
+    seeds: int = number(ge=1)
+    launcher: Launcher = MISSING
+    train: ScaleTrainSchema = MISSING
+    evaluate: ScaleEvaluateSchema = MISSING
+    lab: ScaleLabSchema = MISSING
+    report: ScaleReportSchema = MISSING
+
+
+@dataclass
+class ReproduceConfig:
+    """conf/reproduce.yaml (``python -m inspection.reproduce``)."""
+
+    scale: ScaleSchema = MISSING
+    root: str = MISSING
+    seeds: int = number(ge=1)
+    observations: List[str] = some_of(OBSERVATIONS)
+    stages: List[str] = some_of(STAGES)
+    launcher: Launcher = MISSING
+    launcher_overrides: List[str] = field(default_factory=list)
+    train_overrides: List[str] = field(default_factory=list)
+    install_policies: bool = False
+    progress: Any = one_of(PROGRESS, "auto")
+    progress_every: float = number(30.0, gt=0)
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        return _overrides_relation(node, prefix, ("train_overrides", "launcher_overrides"))
+
+
+@dataclass
+class TeamEvaluateConfig:
+    """conf/team_evaluate.yaml (``python -m inspection.team.evaluate``)."""
+
+    run: str = MISSING
+    episodes: int = number(100, ge=1)
+    seed: int = number(2024, ge=0)
+    rta_modes: List[str] = some_of(TEAM_FILTERS)
+    in_training_env: bool = False
+    max_steps: Optional[int] = number(None, ge=1)
+    figures: bool = True
+    progress: Any = one_of(PROGRESS, "auto")
+    progress_every: float = number(30.0, gt=0)
+    num_threads: int = number(2, ge=1)
+
+
+TEAM_STAGES = ("train", "evaluate", "report")  # inspection.team.reproduce's, in their order
+
+
+@dataclass
+class TeamScaleSchema:
+    """conf/team_scale/*.yaml: the team study's size."""
+
+    name: str = MISSING
+    team_sizes: List[int] = MISSING
+    seeds: int = number(ge=1)
+    obs: str = one_of(OBSERVATIONS)
+    ppo: str = MISSING
+    total_steps: int = number(ge=1)
+    launcher: Launcher = MISSING
+    train_overrides: List[str] = field(default_factory=list)
+    episodes: int = number(ge=1)
+    max_steps: Optional[int] = number(None, ge=1)
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        sizes = list(node.team_sizes)
+        problems = _overrides_relation(node, prefix, ("train_overrides",))
+        if not sizes or len(set(sizes)) < len(sizes) or any(not 1 <= m <= MAX_DEPUTIES for m in sizes):
+            problems.append(f"{prefix}team_sizes must list distinct integers in [1, {MAX_DEPUTIES}], got {sizes}")
+        return problems
+
+
+@dataclass
+class TeamReproduceConfig:
+    """conf/team_reproduce.yaml (``python -m inspection.team.reproduce``)."""
+
+    team_scale: TeamScaleSchema = MISSING
+    root: str = MISSING
+    stages: List[str] = some_of(TEAM_STAGES)
+    rta_modes: List[str] = some_of(TEAM_FILTERS)
+    seed: int = number(2024, ge=0)
+    progress: Any = one_of(PROGRESS, "auto")
+    progress_every: float = number(30.0, gt=0)
+
+
 _HINTS: dict = {}  # the string annotations (``from __future__ import annotations``) -> their types
 _registered = False
 
@@ -268,16 +441,18 @@ def register() -> None:
     from hydra.core.config_store import ConfigStore
 
     store = ConfigStore.instance()
-    store.store(name="train_config", node=TrainConfig)
-    store.store(name="team_train_config", node=TeamTrainConfig)
+    for name, node in (("train_config", TrainConfig), ("team_train_config", TeamTrainConfig),
+                       ("evaluate_config", EvaluateConfig), ("reproduce_config", ReproduceConfig),
+                       ("team_evaluate_config", TeamEvaluateConfig), ("team_reproduce_config", TeamReproduceConfig)):
+        store.store(name=name, node=node)
     _registered = True
 
 
 def _resolve_hints() -> None:
     import typing
 
-    for schema in (ObsSchema, EnvSchema, RTASchema, PPOSchema, TrainSchema, TeamSchema, RunSchema, TrainConfig,
-                   TeamTrainConfig):
+    schemas = [v for v in globals().values() if isinstance(v, type) and dataclasses.is_dataclass(v)]
+    for schema in schemas:
         hints = typing.get_type_hints(schema)
         for f in dataclasses.fields(schema):
             hint = hints[f.name]

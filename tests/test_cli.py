@@ -76,13 +76,15 @@ def test_training_outside_a_terminal_speaks_at_the_interval(tmp_path):
 
 
 @pytest.mark.parametrize("module, override, says", [
-    ("inspection.train", "seed=abc", "seed must be an integer"),
-    ("inspection.train", "train.total_steps=-5", "train.total_steps must be an integer >= 1, got -5"),
+    ("inspection.train", "seed=abc", "Value 'abc' of type 'str' could not be converted to Integer (full_key: seed)"),
+    ("inspection.train", "train.total_steps=-5", "train.total_steps must be >= 1, got -5"),
     ("inspection.train", "ppo.batch_size=2.5", "ppo.batch_size"),
     ("inspection.train", "rta=maybe", "available: off, on"),
-    ("inspection.train", "progress=sometimes", "progress must be one of [true, false, 'auto'], got 'sometimes'"),
+    ("inspection.train", "progress=sometimes", "progress must be one of [auto, true, false], got 'sometimes'"),
     ("inspection.evaluate", "run=does/not/exist", "'does/not/exist', which is not a folder"),
     ("inspection.lab", "+experiment=7", "available: 1, 2, 3, 4, 5, 6"),
+    ("inspection.evaluate", "episodes=0", "episodes must be >= 1, got 0"),
+    ("inspection.reproduce", "scale.lab.duration=-1", "scale.lab.duration must be > 0, got -1.0"),
 ])
 def test_a_bad_setting_is_one_line_and_exit_status_2(tmp_path, module, override, says):
     extra = ["+obs=all"] if module == "inspection.train" else []

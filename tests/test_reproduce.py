@@ -230,10 +230,11 @@ def test_a_relaunch_goes_on_and_redoes_nothing(smoke):
 
 
 def test_bad_settings_are_refused_before_anything_runs(tmp_path):
-    for override, message in (("seeds=0", "seeds must be an integer >= 1, got 0"),
+    for override, message in (("seeds=0", "seeds must be >= 1, got 0"),
                               ("stages=[train,fly]", "stages must list some of"),
-                              ("launcher=cloud", "launcher must be one of"),
-                              ("observations=[some]", "observations must list some of")):
+                              ("launcher=cloud", "Invalid value 'cloud', expected one of [basic, local2"),
+                              ("observations=[some]", "observations must list some of"),
+                              ("train_overrides=[oops]", "train_overrides must be a list of key=value overrides")):
         out = reproduce("scale=smoke", override, cwd=tmp_path)
         assert out.returncode != 0 and message in out.stderr, (override, out.stderr[-2000:])
     assert not (tmp_path / "outputs" / "reproduce" / "smoke" / "train").exists()

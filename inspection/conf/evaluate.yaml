@@ -1,6 +1,7 @@
 # Evaluate every trained NNC under `run` (a run folder or a sweep folder):
 #   python -m inspection.evaluate run=outputs/multirun/<date>/<time>
 defaults:
+  - evaluate_config   # the types and ranges of every key (inspection/schema.py)
   - env: paper        # every run is evaluated in this env (crash 10 m, bounds 1000 m): Table 3 on one footing
   - rta: "on"         # the filter of the RTA-on evaluation: rta.discrete_dt=10.0 ... (rta=off: only RTA off)
   - lab_noise: "off"  # on: on the state the lab would measure; closed_loop: in that loop (off: none; each run's own with in_training_env=true)

@@ -7,6 +7,7 @@
 # A second launch with the same scale goes on where the first stopped: finished trainings are skipped, a killed
 # one resumes from its checkpoint, a stage whose inputs have not changed is not redone.
 defaults:
+  - reproduce_config   # the types and ranges of every key (inspection/schema.py)
   - scale: fast       # smoke | fast | paper
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_

@@ -12,6 +12,7 @@ progress_every: 30   # seconds between progress lines when there is no bar (logs
 num_threads: 2
 
 defaults:
+  - team_evaluate_config   # the types and ranges of every key (inspection/schema.py)
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 

@@ -54,6 +54,7 @@ from inspection.rta.filter import InspectionRTA, _sane_rows
 from inspection.rta.qp import feasibility_tolerance, solve_min_violation_active_set, solve_qp_active_set
 
 MODES = ("decentralized", "centralized")
+SETTINGS = ("off", *MODES)  # a team filter setting: off, or one of the modes
 MAX_DEPUTIES = 8
 PAIR_WEIGHT = 100.0  # least-violation priority of a pair row: that of the chief collision
 TEAM_CHUNK = 4096  # teams per pass of the centralized solver

@@ -36,9 +36,10 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
-from inspection import runs
+from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME
-from inspection.progress import PROGRESS_SETTINGS, Progress, check_every
+from inspection.progress import Progress
+from inspection.rta.team import SETTINGS as RTA_SETTINGS
 from inspection.rollout import summarize
 from inspection.runs import atomic_text, cli, discarded_on_failure, one_line_errors
 from inspection.team.checkpoint import TEAM_CHECKPOINT_FORMAT, load_team_checkpoint, load_team_policy
@@ -49,7 +50,6 @@ from inspection.team.transforms import TeamSafetyFilter
 log = logging.getLogger(__name__)
 
 FOLDER = "team_evaluation"
-RTA_SETTINGS = ("off", "decentralized", "centralized")
 PAPER_ENV = {"reward": "paper", "crash_radius": 10.0, "max_distance": 1000.0}  # where Table 3 is measured
 # Table 3's team columns: (metric, label, how a run's episodes become one number)
 COLUMNS = (
@@ -253,19 +253,16 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
     return {"folder": folder, "rows": rows, "table": table}
 
 
+schema.register()
 runs.register_resolvers()
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="team_evaluate")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
-    if cfg.progress not in PROGRESS_SETTINGS:
-        raise EvaluationError(f"progress must be one of [true, false, 'auto'], got {cfg.progress!r}")
-    check_every(cfg.progress_every)
-    if isinstance(cfg.num_threads, bool) or not isinstance(cfg.num_threads, int) or cfg.num_threads < 1:
-        raise EvaluationError(f"num_threads must be an integer >= 1, got {cfg.num_threads!r}")
-    torch.set_num_threads(int(cfg.num_threads))
     with discarded_on_failure():
+        cfg = schema.checked(cfg, schema.TeamEvaluateConfig)
+        torch.set_num_threads(int(cfg.num_threads))
         result = evaluate_team_runs(
             cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_modes=OmegaConf.to_container(cfg.rta_modes),
             in_training_env=bool(cfg.in_training_env), max_steps=cfg.max_steps, figures=bool(cfg.figures),

@@ -29,50 +29,19 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from inspection import runs
+from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME
-from inspection.env import OBSERVATIONS
-from inspection.progress import check_every
 from inspection.reproduce import _launch, _python
 from inspection.results import stamp
 from inspection.runs import atomic_text, cli, one_line_errors
-from inspection.team.env import MAX_DEPUTIES
-from inspection.team.evaluate import RTA_SETTINGS, evaluate_team_runs
+from inspection.team.evaluate import evaluate_team_runs
 
 log = logging.getLogger(__name__)
 
-STAGES = ("train", "evaluate", "report")
 
-
-class TeamReproduceError(ValueError):
-    """A setting the team study cannot run with."""
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def validate(cfg: DictConfig) -> None:
-    """Every check that can fail before any stage starts, naming the value and what is allowed."""
-    def require(ok: bool, message: str) -> None:
-        if not ok:
-            raise TeamReproduceError(message)
-
-    scale = cfg.team_scale
-    require(_is_int(scale.seeds) and scale.seeds >= 1, f"team_scale.seeds must be an integer >= 1, got {scale.seeds!r}")
-    sizes = list(scale.team_sizes)
-    require(sizes and all(_is_int(m) and 1 <= m <= MAX_DEPUTIES for m in sizes) and len(set(sizes)) == len(sizes),
-            f"team_scale.team_sizes must list distinct integers in [1, {MAX_DEPUTIES}], got {sizes!r}")
-    require(scale.obs in OBSERVATIONS, f"team_scale.obs must be one of {list(OBSERVATIONS)}, got {scale.obs!r}")
-    require(_is_int(scale.total_steps) and scale.total_steps >= 1,
-            f"team_scale.total_steps must be an integer >= 1, got {scale.total_steps!r}")
-    require(_is_int(scale.episodes) and scale.episodes >= 1, f"team_scale.episodes must be an integer >= 1, got {scale.episodes!r}")
-    stages = list(cfg.stages)
-    require(stages and all(s in STAGES for s in stages) and len(set(stages)) == len(stages),
-            f"stages must list some of {list(STAGES)}, each once, got {stages!r}")
-    modes = list(cfg.rta_modes)
-    require(modes and all(m in RTA_SETTINGS for m in modes), f"rta_modes must list some of {list(RTA_SETTINGS)}, got {modes!r}")
-    check_every(cfg.progress_every)
+def validate(cfg: DictConfig) -> DictConfig:
+    """Every check that can fail before any stage starts (:class:`inspection.schema.TeamReproduceConfig`)."""
+    return schema.checked(cfg, schema.TeamReproduceConfig)
 
 
 def run_folder(root: Path, size: int, seed: int) -> Path:
@@ -131,7 +100,7 @@ def write_report(root: Path, cfg: DictConfig, times: dict) -> Path:
 
 
 def reproduce(cfg: DictConfig) -> Path:
-    validate(cfg)
+    cfg = validate(cfg)
     root = Path(cfg.root)
     root.mkdir(parents=True, exist_ok=True)
     times = {}
@@ -151,12 +120,15 @@ def reproduce(cfg: DictConfig) -> Path:
     return root / "report.md"
 
 
+schema.register()
 runs.register_resolvers()
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="team_reproduce")
 @one_line_errors
 def main(cfg: DictConfig) -> str:
+    with runs.discarded_on_failure():  # a refused launch leaves no record of itself
+        cfg = validate(cfg)
     log.info("team study into %s: %s", runs.shown(cfg.root), OmegaConf.to_container(cfg.team_scale))
     report = reproduce(cfg)
     print(f"wrote {runs.shown(report)} (and {runs.shown(Path(cfg.root) / 'train')}: the runs and their evaluation)")
