@@ -25,8 +25,10 @@ The entry points call it before Hydra composes; so must code that composes these
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import operator
+import typing
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, List, Optional
@@ -96,9 +98,19 @@ def _range_error(key: str, value, meta: dict) -> str | None:
     return f"{key} must be {' and '.join(f'{sign} {shown.get(bound, bound)}' for sign, bound, _ in bounds)}, got {value!r}"
 
 
-def _schema_of(f: dataclasses.Field) -> type | None:
-    """The dataclass a field holds (its type, or the one inside ``Optional[...]``), else None."""
-    hint = _HINTS.get(f.type, f.type)
+@functools.cache
+def _hints(schema: type) -> dict:
+    """A schema's field types, resolved (its module writes them as strings), ``Optional[X]`` as ``X``."""
+    resolved = {}
+    for name, hint in typing.get_type_hints(schema).items():
+        inner = [a for a in typing.get_args(hint) if a is not type(None)]
+        resolved[name] = inner[0] if typing.get_origin(hint) is typing.Union and len(inner) == 1 else hint
+    return resolved
+
+
+def _schema_of(schema: type, f: dataclasses.Field) -> type | None:
+    """The dataclass a field of ``schema`` holds (its type, or the one inside ``Optional[...]``), else None."""
+    hint = _hints(schema)[f.name]
     return hint if isinstance(hint, type) and dataclasses.is_dataclass(hint) else None
 
 
@@ -107,7 +119,7 @@ def _problems(node, schema: type, prefix: str) -> list[str]:
     problems = []
     for f in dataclasses.fields(schema):
         key, value = f"{prefix}{f.name}", node.get(f.name)
-        inner = _schema_of(f)
+        inner = _schema_of(schema, f)
         if inner is not None:
             if value is not None:
                 problems += _problems(value, inner, f"{key}.")
@@ -429,7 +441,6 @@ class TeamReproduceConfig:
     progress_every: float = number(30.0, gt=0)
 
 
-_HINTS: dict = {}  # the string annotations (``from __future__ import annotations``) -> their types
 _registered = False
 
 
@@ -446,18 +457,3 @@ def register() -> None:
                        ("team_evaluate_config", TeamEvaluateConfig), ("team_reproduce_config", TeamReproduceConfig)):
         store.store(name=name, node=node)
     _registered = True
-
-
-def _resolve_hints() -> None:
-    import typing
-
-    schemas = [v for v in globals().values() if isinstance(v, type) and dataclasses.is_dataclass(v)]
-    for schema in schemas:
-        hints = typing.get_type_hints(schema)
-        for f in dataclasses.fields(schema):
-            hint = hints[f.name]
-            inner = [a for a in typing.get_args(hint) if a is not type(None)]
-            _HINTS[f.type] = inner[0] if typing.get_origin(hint) is typing.Union and len(inner) == 1 else hint
-
-
-_resolve_hints()

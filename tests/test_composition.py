@@ -135,7 +135,7 @@ FLOORS = {
     6: ("train", "evaluate", "report", "team.checkpoint"),
     7: ("team.train", "team.evaluate"),  # teams of deputies: beside the single deputy's entry points
     8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),
-    9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator"),
+    9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator", "lab.schema"),
     10: ("lab.in_the_loop",),
     11: ("lab.emulator",),
     12: ("lab.__main__", "lab.robustness"),

@@ -81,7 +81,7 @@ def test_each_experiment_runs_and_keeps_the_quadrotor_in_the_aviary(experiment_i
     obs = _experiment(experiment_id)["obs"]
     cfg = _compose(f"+experiment='{experiment_id}'", f"policy_path={stand_in_policies / (obs + '.pt')}",
                    "duration=40", "figures=false")
-    cli.check_experiment(cfg)
+    cfg = cli.validate(cfg)
     controller, sun_angle_obs = cli.make_controller(cfg)
     lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab))
     experiment = OmegaConf.to_container(cfg.experiment)
@@ -119,9 +119,11 @@ def test_bad_input_gives_clear_errors(tmp_path):
     with pytest.raises(MissingConfigException, match="experiment/7"):
         _compose("+experiment='7'")
     with pytest.raises(ValueError, match="choose an experiment"):
-        cli.check_experiment(_compose())
-    with pytest.raises(ValueError, match="position_scale must be a positive finite number, got -65"):
-        cli.check_experiment(_compose("+experiment='1'", "experiment.position_scale=-65"))
+        cli.validate(_compose())
+    with pytest.raises(ValueError, match="experiment.position_scale must be > 0, got -65"):
+        cli.validate(_compose("+experiment='1'", "experiment.position_scale=-65"))
+    with pytest.raises(ValueError, match="lab.quadrotor: damping must be >= 0, got -1"):
+        cli.validate(_compose("+experiment='1'", "lab.quadrotor.damping=-1"))
     with pytest.raises(ValueError, match="time_scale"):
         emulator.run({**_experiment(1), "time_scale": 0.0}, emulator.lqr_controller(), duration=10.0)
     with pytest.raises(FileNotFoundError, match="needs the NNC 'best_all'"):
@@ -134,7 +136,7 @@ def test_bad_input_gives_clear_errors(tmp_path):
 def test_a_bad_config_from_the_command_line_leaves_no_folder(tmp_path):
     result = subprocess.run([sys.executable, "-m", "inspection.lab", "+experiment=1", "experiment.position_scale=-65"],
                             cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert result.returncode != 0 and "position_scale must be a positive finite number, got -65" in result.stderr
+    assert result.returncode != 0 and "experiment.position_scale must be > 0, got -65" in result.stderr
     assert not [p for p in tmp_path.rglob("*") if p.is_file()] and not list((tmp_path / "outputs" / "lab").glob("*"))
 
 

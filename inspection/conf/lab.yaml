@@ -2,6 +2,7 @@
 # The experiment group is chosen with +experiment=1..6 (not in the defaults list, so `+` appends it).
 # All nine runs of the paper: python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
 defaults:
+  - lab_config   # the types and ranges of every key (inspection/lab/schema.py)
   - lab: default
   - rta: "on"         # the filter of the experiments that run one (experiment.rta): rta.discrete_dt=0.2 ...; off: none
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones

@@ -1,6 +1,7 @@
 # The team in the lab (docs/teams.md "The team in the lab"): python -m inspection.lab.team +team_experiment=collision_course
 # The course is chosen with +team_experiment=<name> (conf/team_experiment/<name>.yaml; not in the defaults, so `+`).
 defaults:
+  - lab_team_config   # the types and ranges of every key (inspection/lab/schema.py)
   - lab: default
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import sys
 from pathlib import Path
 
@@ -25,12 +24,13 @@ import yaml
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from inspection import POLICIES_DIR, runs
-from inspection.env import OBSERVATIONS
+from inspection import POLICIES_DIR, runs, schema
 from inspection.factory import transform_enabled
 from inspection.lab import emulator, figures
 from inspection.lab.estimator import EstimatorParams
-from inspection.progress import Progress, check_every, show_bar
+from inspection.lab import schema as lab_schema
+from inspection.lab.schema import LabConfig
+from inspection.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -115,31 +115,19 @@ def filter_options(cfg: DictConfig) -> dict | None:
     return {k: v for k, v in spec.items() if k not in ("_target_", "enabled", "position_key", "velocity_key", "action_key")}
 
 
-def check_experiment(cfg: DictConfig) -> None:
-    if "experiment" not in cfg or cfg.experiment is None:
+def validate(cfg: DictConfig) -> DictConfig:
+    """The experiment's presence, then every type, range and relation of :class:`inspection.lab.schema.LabConfig`;
+    returns the checked config."""
+    if cfg.get("experiment") is None:
         raise ValueError("choose an experiment: python -m inspection.lab +experiment=N with N in 1..6 "
                          "(conf/experiment/N.yaml)")
-    e = cfg.experiment
-    if e.get("id") not in (1, 2, 3, 4, 5, 6):
-        raise ValueError(f"experiment.id must be one of [1, 2, 3, 4, 5, 6], got {e.get('id')!r}")
-    if e.obs not in OBSERVATIONS:
-        raise ValueError(f"experiment.obs must be one of {list(OBSERVATIONS)}, got {e.obs!r}")
-    for key in ("position_scale", "time_scale"):
-        value = e[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-            raise ValueError(f"experiment.{key} must be a positive finite number, got {value!r}")
+    return schema.checked(cfg, LabConfig)
 
 
 def estimator_params(cfg: DictConfig) -> EstimatorParams | None:
-    """The closed loop's estimator settings (``estimator.enabled``), checked with ``robust``."""
+    """The closed loop's estimator (``estimator.enabled``), None when it is off."""
     settings = OmegaConf.to_container(cfg.estimator, resolve=True)
-    enabled = settings.pop("enabled", False)
-    if not isinstance(enabled, bool) or not isinstance(cfg.robust, bool):
-        raise ValueError(f"estimator.enabled and robust must be true or false, got {enabled!r}, {cfg.robust!r}")
-    if cfg.robust and not enabled:
-        raise ValueError("robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true "
-                         "(or give fixed bounds: rta.robust_position_margin=<m> rta.robust_velocity_margin=<m/s>)")
-    return EstimatorParams(**settings) if enabled else None
+    return EstimatorParams(**settings) if settings.pop("enabled") else None
 
 
 def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, loop: str, directory: Path,
@@ -183,23 +171,18 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
     return summary
 
 
+lab_schema.register()
 runs.register_resolvers()  # before @hydra.main composes conf/lab.yaml
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="lab")
 @runs.one_line_errors
 def main(cfg: DictConfig) -> dict:
-    torch.set_num_threads(int(cfg.num_threads))  # one tick is tiny: threads only add contention
     out = Path(HydraConfig.get().runtime.output_dir)
     with runs.discarded_on_failure():  # a bad config leaves no folder behind; a stopped run keeps its recording
-        check_experiment(cfg)
-        estimator_params(cfg)
-        show_bar(cfg.progress)  # bad settings fail here, before any work
-        check_every(cfg.progress_every)
+        cfg = validate(cfg)  # bad settings fail here, before any work
+        torch.set_num_threads(int(cfg.num_threads))  # one tick is tiny: threads only add contention
         loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
-        for loop in loops:
-            if loop not in emulator.LOOPS:
-                raise ValueError(f"loop must be one of {list(emulator.LOOPS) + ['paper']}, got {loop!r}")
         experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
         # the rta group holds the filter's options (the same as in train and evaluate); rta=off turns it off in
         # every experiment, experiment.rta says whether the experiment runs it at all

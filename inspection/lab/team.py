@@ -50,11 +50,11 @@ from inspection.lab.lab_rta import LabRTAParams, lab_rta_filter
 from inspection.lab.loop import LabLoop
 from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
+from inspection.rta.team import SETTINGS as FILTERS
 from inspection.team.env import GROUP, TeamInspectionEnv, pair_distances
 from inspection.team.transforms import TeamSafetyFilter
 
 F64 = torch.float64
-FILTERS = ("off", "decentralized", "centralized")
 log = logging.getLogger(__name__)
 _MIN_DISTANCE = 1e-9  # m
 
@@ -256,19 +256,18 @@ def main(cfg) -> dict:
     the numbers into ``<cfg.results>.json`` (``inspection.results.write_results``) and the figure beside them."""
     from omegaconf import OmegaConf
 
-    from inspection import plots
+    from inspection import plots, schema
     from inspection import runs as run_folders
+    from inspection.lab.schema import LabTeamConfig
     from inspection.results import write_results
 
     with run_folders.discarded_on_failure():  # a bad config leaves no run folder behind
-        if "team_experiment" not in cfg:
+        if cfg.get("team_experiment") is None:
             raise ValueError("choose a course: +team_experiment=collision_course (conf/team_experiment/<name>.yaml)")
+        cfg = schema.checked(cfg, LabTeamConfig)
         torch.set_num_threads(int(cfg.num_threads))
         course = OmegaConf.to_container(cfg.team_experiment, resolve=True)
         filters = list(cfg.filters)
-        for name in filters:
-            if name not in FILTERS:
-                raise ValueError(f"filters must be drawn from {list(FILTERS)}, got {name!r}")
         lab = LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
     runs = {}
     for name in filters:
@@ -290,6 +289,9 @@ if __name__ == "__main__":
 
     from inspection import runs as run_folders
 
+    from inspection.lab import schema as lab_schema
+
+    lab_schema.register()
     run_folders.register_resolvers()  # before @hydra.main composes conf/lab_team.yaml
     run_folders.cli(hydra.main(version_base="1.3", config_path="../conf", config_name="lab_team")(
         run_folders.one_line_errors(main)))

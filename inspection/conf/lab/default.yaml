@@ -1,29 +1,13 @@
-# Lab emulation constants (docs/lab.md). The paper does not publish these: they are our assumptions,
-# documented in inspection/lab/{frames,quadrotor,lab_rta,mocap}.py. Lab units: m, s.
-rate_hz: 50.0                  # lab loop; one tick advances space time by S_t / rate_hz
-origin: [0.0, 0.0, 1.5]        # lab position of the chief (Hill x, y, z -> lab x, y, z up), m
-feedback: onboard              # state the quadrotor's position loop and lab RTA use: onboard (exact estimate) | measured (motion capture)
-
-lab_rta:                       # aviary keep-in and acceleration limits as CBFs on the double integrator
-  lower: [-1.0, -1.0, 0.0]     # walls and floor, m (paper: walls ~0.8-1 m from the origin along x, y)
-  upper: [1.0, 1.0, 3.0]       # walls and ceiling, m
-  margin: 0.15                 # m, vehicle radius plus clearance
-  max_acceleration: [2.0, 2.0, 2.0]   # m/s^2 per axis
-  braking_acceleration: 1.0    # m/s^2, the CBF's a_b (<= max_acceleration)
-  alpha: 5.0                   # 1/s, linear class-K gain
-  intervention_tolerance: 1.0e-3      # m/s^2
-
-quadrotor:                     # PD + feedforward position loop, tilt/thrust limits, lag, drag, OU gusts
-  natural_frequency: 5.0       # rad/s
-  damping: 1.0
-  attitude_time_constant: 0.05 # s
-  max_tilt: 0.5235987755982988 # rad (30 deg)
-  max_vertical_acceleration: 5.0      # m/s^2
-  drag: 0.2                    # 1/s
-  gust_std: 0.15               # m/s^2 per axis, stationary
-  gust_time_constant: 1.0      # s
-  substeps: 10
-
-# motion capture: MocapParams' defaults (inspection/lab/mocap.py, their one definition); set one with
-# +lab.mocap.position_std=... (position_std, position_std_per_speed, latency_ticks)
-mocap: {}
+# Lab emulation constants (docs/lab.md). The paper does not publish these: they are our assumptions, each with
+# its one definition and its reason in the dataclass that holds it (inspection/lab/schema.py types this group
+# from them, so every key exists and takes its default from there). Lab units: m, s. Set one with, e.g.,
+#   lab.rate_hz=100 lab.feedback=measured lab.quadrotor.gust_std=0.3 lab.mocap.position_std=2e-4
+# and see them all with: python -m inspection.lab +experiment=1 --cfg job --package lab
+#   rate_hz, origin, feedback                    inspection/lab/setup.py     LabSetup (onboard | measured feedback)
+#   lab_rta.{lower, upper, margin, max_acceleration, braking_acceleration, alpha, intervention_tolerance}
+#                                                inspection/lab/lab_rta.py   LabRTAParams (the aviary's keep-in CBFs)
+#   quadrotor.{natural_frequency, damping, attitude_time_constant, max_tilt, max_vertical_acceleration, drag,
+#              gust_std, gust_time_constant, substeps}
+#                                                inspection/lab/quadrotor.py QuadrotorParams
+#   mocap.{position_std, position_std_per_speed, latency_ticks}
+#                                                inspection/lab/mocap.py     MocapParams

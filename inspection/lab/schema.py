@@ -1,0 +1,192 @@
+"""Typed configs of the lab's entry points (``conf/lab.yaml``, ``conf/lab_team.yaml``), as :mod:`inspection.schema`
+types the others.
+
+The lab's constants have one definition each: the parameter dataclasses (``LabSetup`` with ``LabRTAParams``,
+``QuadrotorParams``, ``MocapParams``; ``EstimatorParams``; ``SeparationParams``). Hydra cannot merge into their
+frozen instances, so :func:`mirror` derives a config schema from each (the same fields, types and defaults, not
+frozen, tuples as lists): ``conf/lab/default.yaml`` restates no value, and ``lab.mocap.position_std=2e-4`` sets
+one. Their ranges are the dataclasses' own checks (``__post_init__``), run by the ``relations`` below on the
+composed values, so a bad value stops the command before any work with its key in the message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+from omegaconf import MISSING
+
+from inspection.env import OBSERVATIONS
+from inspection.lab.estimator import EstimatorParams
+from inspection.lab.setup import LabSetup
+from inspection.lab.team import FILTERS, SeparationParams
+from inspection.schema import PROGRESS, RTASchema, choices, number, one_of, some_of
+
+EXPERIMENTS = (1, 2, 3, 4, 5, 6)
+LOOPS = ("open", "closed")
+Loop = choices("Loop", LOOPS)
+LoopSetting = choices("LoopSetting", (*LOOPS, "paper"))  # paper: the loops the paper ran for the experiment
+Controller = choices("Controller", ("nnc", "lqr"))
+
+
+def mirror(params: type, extra: tuple = ()) -> type:
+    """A config schema of the dataclass ``params``: its fields with their types and defaults, nested dataclasses
+    mirrored too, tuples as lists (``extra``: more ``(name, type, field)`` entries)."""
+    hints = typing.get_type_hints(params)
+    entries = []
+    for f in dataclasses.fields(params):
+        hint = hints[f.name]
+        if type(None) in typing.get_args(hint):  # ``float | None``, which OmegaConf reads only as Optional[float]
+            hint = Optional[next(a for a in typing.get_args(hint) if a is not type(None))]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(hint):
+            nested = mirror(hint)
+            entries.append((f.name, nested, field(default_factory=nested)))
+        elif typing.get_origin(hint) is tuple:
+            entries.append((f.name, List[float], field(default_factory=lambda d=default: list(d))))
+        else:
+            entries.append((f.name, hint, field(default=default)))
+    return dataclasses.make_dataclass(f"{params.__name__}Schema", [*extra, *entries])
+
+
+LabSchema = mirror(LabSetup)  # conf/lab/*.yaml
+EstimatorSchema = mirror(EstimatorParams, extra=(("enabled", bool, field(default=False)),))
+SeparationSchema = mirror(SeparationParams)
+
+
+def _built(build, key: str | None) -> list[str]:
+    """What a parameter dataclass's own checks say of the composed values, with the config key in front (None:
+    the message names it already)."""
+    try:
+        build()
+    except (TypeError, ValueError) as error:
+        return [str(error) if key is None else f"{key}: {error}"]
+    return []
+
+
+def _lab_problems(node, prefix: str) -> list[str]:
+    """The lab group's values through its dataclasses, each part named by its key (``lab.mocap: ...``)."""
+    from omegaconf import OmegaConf
+
+    lab = OmegaConf.to_container(node.lab, resolve=True)
+    parts = {f.name: hint for f, hint in ((f, typing.get_type_hints(LabSetup)[f.name]) for f in dataclasses.fields(LabSetup))
+             if dataclasses.is_dataclass(hint)}
+    problems = [p for name, params in parts.items()
+                for p in _built(lambda: params(**{k: tuple(v) if isinstance(v, list) else v for k, v in lab[name].items()}),
+                                f"{prefix}lab.{name}")]
+    return problems or _built(lambda: LabSetup.from_config(lab), None)
+
+
+@dataclass
+class ExperimentSchema:
+    """conf/experiment/<N>.yaml: one of the paper's six experiments (docs/lab.md)."""
+
+    id: int = one_of(EXPERIMENTS)
+    controller: Controller = MISSING
+    policy: Optional[str] = None
+    obs: str = one_of(OBSERVATIONS)
+    rta: bool = MISSING
+    illumination: bool = MISSING
+    position_scale: float = number(gt=0)  # S_p, space m per lab m
+    time_scale: float = number(gt=0)  # S_t, space s per lab s
+    paper_loops: List[Loop] = MISSING
+    initial_state: List[float] = MISSING  # m, m/s (Hill's frame)
+    sun_angle: float = number()  # rad
+
+
+@dataclass
+class LabConfig:
+    """conf/lab.yaml (``python -m inspection.lab +experiment=N``)."""
+
+    lab: LabSchema = MISSING
+    rta: RTASchema = MISSING
+    experiment: Optional[ExperimentSchema] = None  # +experiment=N (required: inspection.lab says so)
+    loop: LoopSetting = LoopSetting.open
+    duration: float = number(3000.0, gt=0)
+    seed: int = number(0, ge=0)
+    save_every: int = number(500, ge=1)
+    figures: bool = True
+    progress: Any = one_of(PROGRESS, "auto")
+    progress_every: float = number(30.0, gt=0)
+    num_threads: int = number(1, ge=1)
+    compare_without_rta: Optional[bool] = None
+    estimator: EstimatorSchema = field(default_factory=EstimatorSchema)
+    robust: bool = False
+    policies: Dict[str, str] = field(default_factory=dict)
+    selected: Optional[str] = None
+    policy_path: Optional[str] = None
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        from omegaconf import OmegaConf
+
+        settings = OmegaConf.to_container(node.estimator, resolve=True)
+        settings.pop("enabled")
+        problems = _lab_problems(node, prefix) + _built(lambda: EstimatorParams(**settings), f"{prefix}estimator")
+        if node.robust and not node.estimator.enabled:
+            problems.append("robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true "
+                            "(or give fixed bounds: rta.robust_position_margin=<m> rta.robust_velocity_margin=<m/s>)")
+        return problems
+
+
+@dataclass
+class TeamExperimentSchema:
+    """conf/team_experiment/<name>.yaml: a team course in the lab (docs/teams.md)."""
+
+    name: str = MISSING
+    position_scale: float = number(gt=0)
+    time_scale: float = number(gt=0)
+    initial_position: List[List[float]] = MISSING  # [M][3] space m
+    initial_velocity: List[List[float]] = MISSING  # [M][3] space m/s
+    target: Any = None
+    sun_angle: float = number()
+    duration: float = number(gt=0)  # space s
+    separation: SeparationSchema = field(default_factory=SeparationSchema)
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        from omegaconf import OmegaConf
+
+        separation = OmegaConf.to_container(node.separation, resolve=True)
+        problems = _built(lambda: SeparationParams(**separation), f"{prefix}separation")
+        shapes = [len(node.initial_position), len(node.initial_velocity)]
+        if shapes[0] != shapes[1] or any(len(row) != 3 for row in [*node.initial_position, *node.initial_velocity]):
+            problems.append(f"{prefix}initial_position and {prefix}initial_velocity must both be [M][3], got "
+                            f"{OmegaConf.to_container(node.initial_position)} and {OmegaConf.to_container(node.initial_velocity)}")
+        return problems
+
+
+@dataclass
+class LabTeamConfig:
+    """conf/lab_team.yaml (``python -m inspection.lab.team +team_experiment=<name>``)."""
+
+    lab: LabSchema = MISSING
+    team_experiment: Optional[TeamExperimentSchema] = None  # +team_experiment=<name> (required)
+    filters: List[str] = some_of(FILTERS)
+    duration: Optional[float] = number(None, gt=0)
+    seed: int = number(0, ge=0)
+    num_threads: int = number(1, ge=1)
+    results: str = MISSING
+    figures: bool = True
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        return _lab_problems(node, prefix)
+
+
+_registered = False
+
+
+def register() -> None:
+    """Store the lab's schemas in Hydra's ConfigStore (once per process)."""
+    global _registered
+    if _registered:
+        return
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    store.store(name="lab_config", node=LabConfig)
+    store.store(name="lab_team_config", node=LabTeamConfig)
+    _registered = True
