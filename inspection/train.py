@@ -54,10 +54,12 @@ A resumed run starts fresh episodes (in-flight ones are lost) and goes on into t
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
@@ -67,7 +69,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch.distributions import kl_divergence
 from torch.utils.tensorboard import SummaryWriter
 from torchrl.collectors import Collector
-from torchrl.modules import IndependentNormal
+from torchrl.envs import TransformedEnv
+from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -313,31 +316,55 @@ def final_evaluation(policy: DeterministicPolicy, episodes: int, seed: int, devi
     return summarize(metrics)
 
 
-# -------------------------------------------------------------------- train
-def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
-    """Train with a validated config, writing events and checkpoints into ``run_dir``; returns a summary."""
-    started = time.perf_counter()
-    ppo, choices = cfg.ppo, dict(choices or {})
-    obs, sun_angle_obs, seed = cfg.obs.variant, cfg.obs.sun_angle_obs, cfg.seed
-    num_envs, batch_size = ppo.num_envs, ppo.batch_size
-    num_iterations = math.ceil(cfg.train.total_steps / batch_size)
-    total_steps = num_iterations * batch_size
-    composition = Composition(obs, sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
-                              OmegaConf.to_container(cfg.transforms, resolve=True))
+# -------------------------------------------------------------------- build
+@dataclass
+class Run:
+    """One run's fixed facts: its validated config (and the plain dict a checkpoint stores), the group choices,
+    the folder, the device and the budget rounded up to whole iterations. Shared with ``inspection.team.train``."""
+    cfg: DictConfig
+    config: dict
+    choices: dict
+    run_dir: Path
+    device: torch.device
+    num_iterations: int
+    total_steps: int
+
+
+def start(cfg: DictConfig, run_dir: Path, choices: dict | None) -> Run:
+    """Set torch's threads and denormal flushing, resolve the device and round the budget up to whole iterations."""
+    num_iterations = math.ceil(cfg.train.total_steps / cfg.ppo.batch_size)
     config = OmegaConf.to_container(cfg, resolve=True)
     torch.set_num_threads(cfg.num_threads)
     # Saturated tanh units give float32 gradients below 1e-38 (denormals), on which CPU arithmetic runs 10-100x
     # slower: the paper preset's backward pass went from 13 to 150 ms late in a 5e6-step run. Flushing them to
-    # zero left 14 resumed iterations bit for bit the same (README "Results", benchmarks row: benchmarks/train_denormals.py).
+    # zero left 14 resumed iterations bit for bit the same (benchmarks/train_denormals.py measures the cost).
     torch.set_flush_denormal(True)
-    device = resolve_device(cfg.device)
+    return Run(cfg, config, dict(choices or {}), run_dir, resolve_device(cfg.device), num_iterations,
+               num_iterations * cfg.ppo.batch_size)
 
-    # ---- env, networks, loss
-    torch.manual_seed(seed)
-    env = composition.build(num_envs, device=device, seed=seed)
-    actor_net = policy_network(obs, init_log_std=ppo.init_log_std).to(device)
-    value_net = value_network(obs).to(device)
-    actor, critic = stochastic_actor(actor_net, env.action_spec), value_operator(value_net)
+
+@dataclass
+class Learner:
+    """What PPO trains and a checkpoint saves: the env it collects in, the networks and their torchrl operators,
+    the loss, GAE, Adam over both networks, and the counters (the adaptive KL coefficient, the env steps
+    collected, the iterations done). Shared with ``inspection.team.train``."""
+    env: TransformedEnv
+    actor_net: torch.nn.Module
+    value_net: torch.nn.Module
+    actor: ProbabilisticActor
+    critic: ValueOperator
+    loss_module: ClipPPOLoss
+    gae: GAE
+    optimizer: torch.optim.Optimizer
+    parameters: list
+    kl_coeff: float
+    collected: int = 0
+    iteration: int = 0
+
+
+def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None, **loss_options) -> Learner:
+    """ClipPPOLoss, GAE and Adam for built networks. ``keys``: the loss's and GAE's keys where they are not
+    torchrl's defaults (a team's group); ``loss_options``: more ClipPPOLoss keywords."""
     loss_module = ClipPPOLoss(
         actor, critic,
         clip_epsilon=ppo.clip_epsilon,
@@ -348,104 +375,184 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         normalize_advantage=ppo.normalize_advantage,
         clip_value=ppo.value_clip if ppo.value_clip_style == "ppo2" else None,
         reduction="none",  # per-sample losses, so that the RLlib value clip can act on each sample
+        **loss_options,
     )
+    if keys:
+        loss_module.set_keys(**keys)
     gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
+    if keys:
+        gae.set_keys(**keys)
     parameters = list(actor_net.parameters()) + list(value_net.parameters())
-    optimizer = torch.optim.Adam(parameters, lr=ppo.lr)
-    kl_coeff, collected, iteration = float(ppo.kl_coeff), 0, 0
+    return Learner(env, actor_net, value_net, actor, critic, loss_module, gae, torch.optim.Adam(parameters, lr=ppo.lr),
+                   parameters, float(ppo.kl_coeff))
 
-    if checkpoint is not None:
-        actor_net.load_state_dict(checkpoint["state_dict"])
-        value_net.load_state_dict(checkpoint["value"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        kl_coeff, collected, iteration = checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"]
-        set_rng_state(env, checkpoint["rng"])
-        env.base_env.delta_v_scale.copy_(checkpoint["env_state"]["delta_v_scale"])
-        log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), iteration, collected, total_steps)
-    start_iteration, start_collected = iteration, collected
 
-    def write_checkpoint(finished: bool) -> None:
-        state = Checkpoint(
-            obs=obs, sun_angle_obs=sun_angle_obs, hidden=list(HIDDEN), state_dict=actor_net.state_dict(),
-            value=value_net.state_dict(), config=config, choices=choices, composition=composition.to_dict(), collected_steps=collected, iteration=iteration,
-            total_steps=total_steps, finished=finished, optimizer=optimizer.state_dict(), kl_coeff=kl_coeff,
-            rng=rng_state(env), env_state={"delta_v_scale": env.base_env.delta_v_scale.clone()},
-        ).to_dict()
-        save_checkpoint(run_dir / "checkpoints" / CHECKPOINT_NAME, state)
-        if cfg.train.keep_checkpoints:
-            save_checkpoint(run_dir / "checkpoints" / f"step_{collected:09d}.pt", state)
+def build(cfg: DictConfig, composition: Composition, device: torch.device, seed: int) -> Learner:
+    """The env of ``composition`` for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)``
+    in this order: env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
+    ppo = cfg.ppo
+    torch.manual_seed(seed)
+    env = composition.build(ppo.num_envs, device=device, seed=seed)
+    actor_net = policy_network(cfg.obs.variant, init_log_std=ppo.init_log_std).to(device)
+    value_net = value_network(cfg.obs.variant).to(device)
+    return make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
+                        value_operator(value_net), ppo)
 
-    # ---- logging
+
+# -------------------------------------------------------------------- checkpoints
+def restore(learner: Learner, checkpoint: dict) -> None:
+    """Go on from ``checkpoint``: weights, Adam, counters, RNG and the env's state. Shared with the team's."""
+    learner.actor_net.load_state_dict(checkpoint["state_dict"])
+    learner.value_net.load_state_dict(checkpoint["value"])
+    learner.optimizer.load_state_dict(checkpoint["optimizer"])
+    learner.kl_coeff, learner.collected, learner.iteration = (
+        checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"])
+    set_rng_state(learner.env, checkpoint["rng"])
+    learner.env.base_env.delta_v_scale.copy_(checkpoint["env_state"]["delta_v_scale"])
+
+
+def training_state(learner: Learner, run: Run, finished: bool) -> dict:
+    """The checkpoint fields that :func:`restore` reads and the run's, as both checkpoint formats hold them."""
+    env = learner.env
+    return {"state_dict": learner.actor_net.state_dict(), "value": learner.value_net.state_dict(),
+            "config": run.config, "choices": run.choices, "collected_steps": learner.collected,
+            "iteration": learner.iteration, "total_steps": run.total_steps, "finished": finished,
+            "optimizer": learner.optimizer.state_dict(), "kl_coeff": learner.kl_coeff, "rng": rng_state(env),
+            "env_state": {"delta_v_scale": env.base_env.delta_v_scale.clone()}}
+
+
+def save_state(run: Run, state: dict, collected: int) -> None:
+    """``<run>/checkpoints/last.pt`` and, with ``train.keep_checkpoints``, ``step_<collected>.pt`` (atomic)."""
+    save_checkpoint(run.run_dir / "checkpoints" / CHECKPOINT_NAME, state)
+    if run.cfg.train.keep_checkpoints:
+        save_checkpoint(run.run_dir / "checkpoints" / f"step_{collected:09d}.pt", state)
+
+
+def write_checkpoint(learner: Learner, run: Run, composition: Composition, finished: bool) -> None:
+    """The run's :class:`inspection.checkpoint.Checkpoint`: the policy with its composition, and the training state."""
+    state = Checkpoint(obs=composition.obs, sun_angle_obs=composition.sun_angle_obs, hidden=list(HIDDEN),
+                       composition=composition.to_dict(), **training_state(learner, run, finished)).to_dict()
+    save_state(run, state, learner.collected)
+
+
+# -------------------------------------------------------------------- collect / update / log
+def open_writer(run: Run, collected: int, resumed: bool, hparams=write_hparams) -> SummaryWriter:
+    """The run folder's TensorBoard writer; a new run's gets its ``hparams`` row and the config as text."""
     # on resume, hide what the killed process logged after its last checkpoint
-    writer = SummaryWriter(str(run_dir), purge_step=collected + 1 if checkpoint is not None else None)
-    if checkpoint is None:
-        write_hparams(writer, cfg, choices, device)
-        writer.add_text("config", f"```\n{OmegaConf.to_yaml(cfg)}\n```")
-    progress = Progress(total_steps, f"train obs={obs} seed={seed}", setting=cfg.progress, every=cfg.progress_every,
-                        initial=collected, logger=log)
-    log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", runs.shown(run_dir), obs, seed,
-             choices.get("ppo", "?"), "on" if composition.enabled("rta") else "off", num_iterations, batch_size, device,
-             torch.get_num_threads())
+    writer = SummaryWriter(str(run.run_dir), purge_step=collected + 1 if resumed else None)
+    if not resumed:
+        hparams(writer, run.cfg, run.choices, run.device)
+        writer.add_text("config", f"```\n{OmegaConf.to_yaml(run.cfg)}\n```")
+    return writer
 
-    # ---- the loop
-    remaining = num_iterations - iteration
-    stop_after = cfg.train.stop_after_iterations
-    first_iteration, stopped = None, False
-    collector = None
+
+def progress_fields(episodes: dict, means: dict) -> dict:
+    """What a progress line shows of an iteration: its ended episodes' means (none ended: nothing) and the KL."""
+    if not episodes["reward"].numel():
+        return {}
+    return {"reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
+            "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
+
+
+def iteration(learner: Learner, run: Run, writer: SummaryWriter, data, collect_s: float) -> tuple[dict, dict]:
+    """Learn from one batch ``data`` [num_envs, T] collected in ``collect_s`` and log it: GAE with the critic that
+    collected it, :func:`ppo_update`, :func:`log_iteration`. Returns the ended episodes' metrics and the means."""
+    tick = time.perf_counter()
+    episodes = finished_episodes(data)
+    with torch.no_grad():  # advantages with the critic that collected the batch
+        learner.gae(data)
+    flat = data.reshape(-1)
+    means = ppo_update(flat, learner.loss_module, learner.actor, learner.optimizer, learner.parameters, run.cfg.ppo,
+                       learner.kl_coeff)
+    log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat, learner.optimizer, data.numel(),
+                  collect_s, time.perf_counter() - tick)
+    return episodes, means
+
+
+def collect_and_update(learner: Learner, run: Run, progress: Progress, step, save) -> tuple[bool, dict | None]:
+    """Collect ``ppo.batch_size`` steps at a time and learn from them (``step(data, collect_s)`` returns the
+    episodes and means of :func:`iteration`), then adapt the KL coefficient, until the budget is collected or
+    ``train.stop_after_iterations`` more iterations are done; ``save(finished=False)`` every
+    ``train.checkpoint_every`` iterations. Returns whether it stopped early and the first iteration's means.
+    Shared with ``inspection.team.train``."""
+    train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
+    start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
+    stopped, first_iteration, collector = False, None, None
     if remaining > 0:
-        collector = Collector(env, actor, frames_per_batch=batch_size, total_frames=remaining * batch_size, device=device)
+        collector = Collector(learner.env, learner.actor, frames_per_batch=batch_size,
+                              total_frames=remaining * batch_size, device=run.device)
     tick = time.perf_counter()
     for data in collector or []:
         collect_s = time.perf_counter() - tick
-        iteration += 1
-        collected += data.numel()
-        episodes = finished_episodes(data)
-
-        # advantages with the critic that collected the batch
-        with torch.no_grad():
-            gae(data)
-        flat = data.reshape(-1)
-        means = ppo_update(flat, loss_module, actor, optimizer, parameters, ppo, kl_coeff)
-        update_s = time.perf_counter() - tick - collect_s
-
-        log_iteration(writer, collected, episodes, means, kl_coeff, flat, optimizer, data.numel(), collect_s, update_s)
+        learner.iteration += 1
+        learner.collected += data.numel()
+        episodes, means = step(data, collect_s)
         if first_iteration is None:
-            first_iteration = {"iteration": iteration, **means}
-
-        kl_coeff = update_kl_coeff(kl_coeff, means["kl"], ppo.kl_target)
-        latest = {} if not episodes["reward"].numel() else {
-            "reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
-            "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
-        progress.update(data.numel(), **latest)
-        if iteration % cfg.train.checkpoint_every == 0 and iteration < num_iterations:
-            write_checkpoint(finished=False)
-        if stop_after is not None and iteration - start_iteration >= stop_after \
-                and iteration < num_iterations:
+            first_iteration = {"iteration": learner.iteration, **means}
+        learner.kl_coeff = update_kl_coeff(learner.kl_coeff, means["kl"], run.cfg.ppo.kl_target)
+        progress.update(data.numel(), **progress_fields(episodes, means))
+        unfinished = learner.iteration < run.num_iterations
+        if learner.iteration % train_cfg.checkpoint_every == 0 and unfinished:
+            save(finished=False)
+        if train_cfg.stop_after_iterations is not None and unfinished \
+                and learner.iteration - start_iteration >= train_cfg.stop_after_iterations:
             stopped = True
             break
         tick = time.perf_counter()
     if collector is not None:
         collector.shutdown()
+    return stopped, first_iteration
+
+
+# -------------------------------------------------------------------- train
+def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
+    """Train with a validated config, writing events and checkpoints into ``run_dir``; returns a summary."""
+    started = time.perf_counter()
+    obs, seed = cfg.obs.variant, cfg.seed
+    composition = Composition(obs, cfg.obs.sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
+                              OmegaConf.to_container(cfg.transforms, resolve=True))
+    run = start(cfg, run_dir, choices)
+    learner = build(cfg, composition, run.device, seed)
+    if checkpoint is not None:
+        restore(learner, checkpoint)
+        log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), learner.iteration,
+                 learner.collected, run.total_steps)
+    start_collected = learner.collected
+
+    writer = open_writer(run, learner.collected, resumed=checkpoint is not None)
+    progress = Progress(run.total_steps, f"train obs={obs} seed={seed}", setting=cfg.progress, every=cfg.progress_every,
+                        initial=learner.collected, logger=log)
+    log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", runs.shown(run_dir),
+             obs, seed, run.choices.get("ppo", "?"), "on" if composition.enabled("rta") else "off", run.num_iterations,
+             cfg.ppo.batch_size, run.device, torch.get_num_threads())
+
+    save = functools.partial(write_checkpoint, learner, run, composition)
+    stopped, first_iteration = collect_and_update(learner, run, progress,
+                                                  functools.partial(iteration, learner, run, writer), save)
     progress.close()
-    wall_s = time.perf_counter() - started
-    summary = {"run_dir": str(run_dir), "collected_steps": collected, "total_steps": total_steps,
-               "iteration": iteration, "wall_time_s": wall_s, "first_iteration": first_iteration,
-               "stopped": stopped, "eval": None}
+    summary = {"run_dir": str(run_dir), "collected_steps": learner.collected, "total_steps": run.total_steps,
+               "iteration": learner.iteration, "wall_time_s": time.perf_counter() - started,
+               "first_iteration": first_iteration, "stopped": stopped, "eval": None}
     if stopped:
         log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
-                 "python -m inspection.train train.resume=%s", iteration, stop_after, collected, total_steps,
-                 runs.shown(run_dir))
+                 "python -m inspection.train train.resume=%s", learner.iteration, cfg.train.stop_after_iterations,
+                 learner.collected, run.total_steps, runs.shown(run_dir))
         writer.close()
         return summary
-    write_checkpoint(finished=True)
+    save(finished=True)
+    return finish(learner, run, composition, writer, summary, learner.collected - start_collected)
 
-    # ---- deterministic evaluation
-    steps_here = collected - start_collected
-    message = f"done: {collected} steps, {iteration} iterations; {steps_here} steps in {wall_s:.1f} s here ({steps_here / wall_s:.0f} steps/s)"
+
+def finish(learner: Learner, run: Run, composition: Composition, writer: SummaryWriter, summary: dict,
+           steps_here: int) -> dict:
+    """The end of a run that collected its budget: the deterministic evaluation (``train.eval_episodes``, from
+    ``train.eval_seed``) into the summary and TensorBoard, the closing log lines."""
+    cfg, wall_s = run.cfg, summary["wall_time_s"]
+    message = (f"done: {learner.collected} steps, {learner.iteration} iterations; {steps_here} steps in {wall_s:.1f} s "
+               f"here ({steps_here / wall_s:.0f} steps/s)")
     if cfg.train.eval_episodes > 0:
-        summary["eval"] = final_evaluation(DeterministicPolicy(actor_net, composition), cfg.train.eval_episodes,
-                                           cfg.train.eval_seed, device, writer)
-        result = summary["eval"]
+        result = summary["eval"] = final_evaluation(DeterministicPolicy(learner.actor_net, composition),
+                                                    cfg.train.eval_episodes, cfg.train.eval_seed, run.device, writer)
         message += (
             f"; deterministic eval over {cfg.train.eval_episodes} episodes: reward {result['reward']:.2f} ± "
             f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± {result['num_inspected_std']:.1f}, "
@@ -453,8 +560,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         )
     writer.close()
     log.info(message)
-    log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(run_dir))
-    print(f"wrote {runs.shown(run_dir)} (checkpoints/last.pt, TensorBoard events)")
+    log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(run.run_dir))
+    print(f"wrote {runs.shown(run.run_dir)} (checkpoints/last.pt, TensorBoard events)")
     return summary
 
 

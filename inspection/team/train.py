@@ -39,8 +39,8 @@ the trained team back.
 
 from __future__ import annotations
 
+import functools
 import logging
-import math
 import sys
 import time
 from pathlib import Path
@@ -50,13 +50,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
-from torchrl.collectors import Collector
 from torchrl.envs import Compose, InitTracker, TransformedEnv
-from torchrl.objectives import ClipPPOLoss
-from torchrl.objectives.value import GAE
 
 from inspection import runs, schema
-from inspection.checkpoint import CHECKPOINT_NAME, save_checkpoint
 from inspection.networks import HIDDEN
 from inspection.progress import Progress
 from inspection.rollout import summarize
@@ -68,7 +64,10 @@ from inspection.team.networks import (
 )
 from inspection.team.rollout import finished_team_episodes, run_team_episodes
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
-from inspection.train import launch, log_iteration, ppo_update, resolve_device, rng_state, set_rng_state, update_kl_coeff
+from inspection.train import (
+    Learner, Run, collect_and_update, launch, log_iteration, make_learner, open_writer, ppo_update, restore, save_state,
+    start, training_state,
+)
 from inspection.train import validate as train_validate
 
 log = logging.getLogger(__name__)
@@ -108,142 +107,101 @@ def write_team_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, de
     writer.file_writer.add_summary(session_start)
 
 
+# -------------------------------------------------------------------- build
+def build(cfg: DictConfig, device: torch.device, seed: int) -> Learner:
+    """The team env for ``ppo.num_envs`` teams and fresh networks, all from ``torch.manual_seed(seed)`` in this
+    order: env, policy, critic; the loss and GAE on the group's keys, advantages standardized per deputy."""
+    ppo, team, obs = cfg.ppo, cfg.team, cfg.obs.variant
+    torch.manual_seed(seed)
+    env = make_env({"num_deputies": team.num_deputies, "obs": obs, "sun_angle_obs": cfg.obs.sun_angle_obs,
+                    **OmegaConf.to_container(cfg.env, resolve=True)}, ppo.num_envs, device, seed)
+    actor_net = team_policy_network(obs, team.num_deputies, team.policy, init_log_std=ppo.init_log_std).to(device)
+    value_net = team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device)
+    return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), ppo,
+                        keys=NESTED_KEYS,
+                        normalize_advantage_exclude_dims=(-2,))  # the deputy dim of the advantage [minibatch, M, 1]
+
+
+def write_checkpoint(learner: Learner, run: Run, keywords: dict, finished: bool) -> None:
+    """The run's :class:`inspection.team.checkpoint.TeamCheckpoint`: the team env's keywords, the networks' layout
+    and the training state."""
+    team = run.cfg.team
+    state = TeamCheckpoint(env=keywords, policy=team.policy, algorithm=team.algorithm, hidden=list(HIDDEN),
+                           **training_state(learner, run, finished)).to_dict()
+    save_state(run, state, learner.collected)
+
+
+# -------------------------------------------------------------------- collect / update / log
+def iteration(learner: Learner, run: Run, tags: tuple, writer: SummaryWriter, data, collect_s: float) -> tuple[dict, dict]:
+    """Learn from one batch ``data`` [num_envs, T] (the deputies at [num_envs, T, M]) collected in ``collect_s``
+    and log it, each deputy's ΔV and return too. Returns the ended team episodes' ``tags`` and the means."""
+    tick = time.perf_counter()
+    done = data["next", "done"].squeeze(-1)
+    metrics = finished_team_episodes(data)
+    episodes = {key: metrics[key] for key in tags}
+    deputies = {"delta_v": metrics["deputy_delta_v"], "return": data["next", GROUP, "episode_reward"][done][..., 0]}
+    with torch.no_grad():  # advantages with the critic that collected the batch
+        learner.gae(data)
+    flat = data.reshape(-1)
+    means = ppo_update(flat, learner.loss_module, learner.actor, learner.optimizer, learner.parameters, run.cfg.ppo,
+                       learner.kl_coeff, group=GROUP)
+    log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat, learner.optimizer, data.numel(),
+                  collect_s, time.perf_counter() - tick, group=GROUP)
+    if done.any():
+        for key, values in deputies.items():  # [n, M]
+            for i, mean in enumerate(values.mean(0).tolist()):
+                writer.add_scalar(f"deputy_{i}/{key}", mean, learner.collected)
+    return episodes, means
+
+
 # -------------------------------------------------------------------- train
 def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
     """Train a team with a validated config, writing events and checkpoints into ``run_dir``; returns a summary."""
     started = time.perf_counter()
-    ppo, team, choices = cfg.ppo, cfg.team, dict(choices or {})
-    obs, seed, M = cfg.obs.variant, cfg.seed, team.num_deputies
-    num_envs, batch_size = ppo.num_envs, ppo.batch_size
-    num_iterations = math.ceil(cfg.train.total_steps / batch_size)
-    total_steps = num_iterations * batch_size
-    config = OmegaConf.to_container(cfg, resolve=True)
-    torch.set_num_threads(cfg.num_threads)
-    torch.set_flush_denormal(True)  # saturated tanh units: see inspection.train
-    device = resolve_device(cfg.device)
-
-    # ---- env, networks, loss
-    torch.manual_seed(seed)
-    env = make_env({"num_deputies": M, "obs": obs, "sun_angle_obs": cfg.obs.sun_angle_obs,
-                    **OmegaConf.to_container(cfg.env, resolve=True)}, num_envs, device, seed)
-    keywords = env_keywords(env.base_env)
+    team, obs, seed, M = cfg.team, cfg.obs.variant, cfg.seed, cfg.team.num_deputies
+    run = start(cfg, run_dir, choices)
+    learner = build(cfg, run.device, seed)
+    keywords = env_keywords(learner.env.base_env)
     tags = TEAM_TAGS if M > 1 else tuple(t for t in TEAM_TAGS if t != "min_pair_distance")  # +inf for one deputy
-    actor_net = team_policy_network(obs, M, team.policy, init_log_std=ppo.init_log_std).to(device)
-    value_net = team_value_network(obs, M, team.policy, team.algorithm).to(device)
-    actor, critic = team_actor(actor_net), team_critic(value_net)
-    loss_module = ClipPPOLoss(
-        actor, critic,
-        clip_epsilon=ppo.clip_epsilon,
-        entropy_bonus=ppo.entropy_coeff > 0,
-        entropy_coeff=ppo.entropy_coeff if ppo.entropy_coeff > 0 else None,
-        critic_coeff=ppo.critic_coeff,
-        loss_critic_type="l2",
-        normalize_advantage=ppo.normalize_advantage,
-        normalize_advantage_exclude_dims=(-2,),  # the deputy dim of the advantage [minibatch, M, 1]
-        clip_value=ppo.value_clip if ppo.value_clip_style == "ppo2" else None,
-        reduction="none",  # per-sample losses, so that the RLlib value clip can act on each sample
-    )
-    loss_module.set_keys(**NESTED_KEYS)
-    gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
-    gae.set_keys(**NESTED_KEYS)
-    parameters = list(actor_net.parameters()) + list(value_net.parameters())
-    optimizer = torch.optim.Adam(parameters, lr=ppo.lr)
-    kl_coeff, collected, iteration = float(ppo.kl_coeff), 0, 0
-
     if checkpoint is not None:
-        actor_net.load_state_dict(checkpoint["state_dict"])
-        value_net.load_state_dict(checkpoint["value"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        kl_coeff, collected, iteration = checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"]
-        set_rng_state(env, checkpoint["rng"])
-        env.base_env.delta_v_scale.copy_(checkpoint["env_state"]["delta_v_scale"])
-        log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), iteration, collected, total_steps)
-    start_iteration, start_collected = iteration, collected
+        restore(learner, checkpoint)
+        log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), learner.iteration,
+                 learner.collected, run.total_steps)
+    start_collected = learner.collected
 
-    def write_checkpoint(finished: bool) -> None:
-        state = TeamCheckpoint(
-            env=keywords, policy=team.policy, algorithm=team.algorithm, hidden=list(HIDDEN),
-            state_dict=actor_net.state_dict(), value=value_net.state_dict(), config=config, choices=choices,
-            collected_steps=collected, iteration=iteration, total_steps=total_steps, finished=finished,
-            optimizer=optimizer.state_dict(), kl_coeff=kl_coeff, rng=rng_state(env),
-            env_state={"delta_v_scale": env.base_env.delta_v_scale.clone()},
-        ).to_dict()
-        save_checkpoint(run_dir / "checkpoints" / CHECKPOINT_NAME, state)
-        if cfg.train.keep_checkpoints:
-            save_checkpoint(run_dir / "checkpoints" / f"step_{collected:09d}.pt", state)
-
-    # ---- logging
-    writer = SummaryWriter(str(run_dir), purge_step=collected + 1 if checkpoint is not None else None)
-    if checkpoint is None:
-        write_team_hparams(writer, cfg, choices, device)
-        writer.add_text("config", f"```\n{OmegaConf.to_yaml(cfg)}\n```")
-    progress = Progress(total_steps, f"team train M={M} {team.algorithm} obs={obs} seed={seed}", setting=cfg.progress,
-                        every=cfg.progress_every, initial=collected, logger=log)
+    writer = open_writer(run, learner.collected, resumed=checkpoint is not None, hparams=write_team_hparams)
+    progress = Progress(run.total_steps, f"team train M={M} {team.algorithm} obs={obs} seed={seed}",
+                        setting=cfg.progress, every=cfg.progress_every, initial=learner.collected, logger=log)
     log.info("run %s: obs=%s M=%d %s policy=%s seed=%d ppo=%s, %d iterations of %d team steps on %s, threads=%d",
-             runs.shown(run_dir), obs, M, team.algorithm, team.policy, seed, choices.get("ppo", "?"), num_iterations,
-             batch_size, device, torch.get_num_threads())
+             runs.shown(run_dir), obs, M, team.algorithm, team.policy, seed, run.choices.get("ppo", "?"),
+             run.num_iterations, cfg.ppo.batch_size, run.device, torch.get_num_threads())
 
-    # ---- the loop
-    remaining = num_iterations - iteration
-    stop_after = cfg.train.stop_after_iterations
-    stopped, collector = False, None
-    if remaining > 0:
-        collector = Collector(env, actor, frames_per_batch=batch_size, total_frames=remaining * batch_size, device=device)
-    tick = time.perf_counter()
-    for data in collector or []:  # data [num_envs, T], the deputies at [num_envs, T, M]
-        collect_s = time.perf_counter() - tick
-        iteration += 1
-        collected += data.numel()
-        done = data["next", "done"].squeeze(-1)
-        metrics = finished_team_episodes(data)
-        episodes = {key: metrics[key] for key in tags}
-        deputies = {"delta_v": metrics["deputy_delta_v"], "return": data["next", GROUP, "episode_reward"][done][..., 0]}
-
-        # advantages with the critic that collected the batch
-        with torch.no_grad():
-            gae(data)
-        flat = data.reshape(-1)
-        means = ppo_update(flat, loss_module, actor, optimizer, parameters, ppo, kl_coeff, group=GROUP)
-        update_s = time.perf_counter() - tick - collect_s
-
-        log_iteration(writer, collected, episodes, means, kl_coeff, flat, optimizer, data.numel(), collect_s, update_s,
-                      group=GROUP)
-        if done.any():
-            for key, values in deputies.items():  # [n, M]
-                for i, mean in enumerate(values.mean(0).tolist()):
-                    writer.add_scalar(f"deputy_{i}/{key}", mean, collected)
-
-        kl_coeff = update_kl_coeff(kl_coeff, means["kl"], ppo.kl_target)
-        latest = {} if not done.any() else {
-            "reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
-            "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
-        progress.update(data.numel(), **latest)
-        if iteration % cfg.train.checkpoint_every == 0 and iteration < num_iterations:
-            write_checkpoint(finished=False)
-        if stop_after is not None and iteration - start_iteration >= stop_after and iteration < num_iterations:
-            stopped = True
-            break
-        tick = time.perf_counter()
-    if collector is not None:
-        collector.shutdown()
+    save = functools.partial(write_checkpoint, learner, run, keywords)
+    stopped, _ = collect_and_update(learner, run, progress, functools.partial(iteration, learner, run, tags, writer), save)
     progress.close()
-    wall_s = time.perf_counter() - started
-    summary = {"run_dir": str(run_dir), "collected_steps": collected, "total_steps": total_steps,
-               "iteration": iteration, "wall_time_s": wall_s, "stopped": stopped, "eval": None}
+    summary = {"run_dir": str(run_dir), "collected_steps": learner.collected, "total_steps": run.total_steps,
+               "iteration": learner.iteration, "wall_time_s": time.perf_counter() - started, "stopped": stopped,
+               "eval": None}
     if stopped:
         log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
-                 "python -m inspection.team.train train.resume=%s", iteration, stop_after, collected, total_steps,
-                 runs.shown(run_dir))
+                 "python -m inspection.team.train train.resume=%s", learner.iteration, cfg.train.stop_after_iterations,
+                 learner.collected, run.total_steps, runs.shown(run_dir))
         writer.close()
         return summary
-    write_checkpoint(finished=True)
+    save(finished=True)
+    return finish(learner, run, keywords, tags, writer, summary, learner.collected - start_collected)
 
-    # ---- deterministic evaluation
-    steps_here = collected - start_collected
-    message = f"done: {collected} steps, {iteration} iterations; {steps_here} steps in {wall_s:.1f} s here"
+
+def finish(learner: Learner, run: Run, keywords: dict, tags: tuple, writer: SummaryWriter, summary: dict,
+           steps_here: int) -> dict:
+    """The end of a run that collected its budget: the deterministic evaluation (``train.eval_episodes`` teams
+    from ``train.eval_seed``) into the summary and TensorBoard, the closing log lines."""
+    cfg = run.cfg
+    message = (f"done: {learner.collected} steps, {learner.iteration} iterations; {steps_here} steps in "
+               f"{summary['wall_time_s']:.1f} s here")
     if cfg.train.eval_episodes > 0:
-        eval_env = make_env(keywords, cfg.train.eval_episodes, device, cfg.train.eval_seed)
-        metrics, _ = run_team_episodes(deterministic_team_policy(actor_net), eval_env)
+        eval_env = make_env(keywords, cfg.train.eval_episodes, run.device, cfg.train.eval_seed)
+        metrics, _ = run_team_episodes(deterministic_team_policy(learner.actor_net), eval_env)
         write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys=tags)
         result = summary["eval"] = summarize(metrics)
         message += (
@@ -254,7 +212,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         )
     writer.close()
     log.info(message)
-    print(f"wrote {runs.shown(run_dir)} (checkpoints/last.pt, TensorBoard events)")
+    print(f"wrote {runs.shown(run.run_dir)} (checkpoints/last.pt, TensorBoard events)")
     return summary
 
 
