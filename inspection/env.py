@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import secrets
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -16,7 +17,6 @@ from inspection import chief, dynamics
 from inspection.rta.cbf import COLLISION_RADIUS, barrier_values
 
 
-REWARDS = ("paper", "act3")
 SUN_ANGLE_OBS = ("wrapped", "unwrapped")
 STATE_KEYS = ("position", "velocity", "sun_angle", "inspected", "num_inspected", "cluster_centers", "step_count",
               "episode_delta_v", "episode_reward")
@@ -114,6 +114,61 @@ def observation_size(obs: str) -> int:
     return sum(f.size for f in observation_features(obs))
 
 
+@dataclass(frozen=True)
+class RewardTerms:
+    """The reward as named terms (docs/observations_and_reward.md); per step::
+
+        new_point · (new points) + success · [all inspected] − crash · [crash] − delta_v · Δv
+
+    ``delta_v`` None: the act3 reward's adaptive scale s (:class:`AdaptiveDeltaVScale`) instead of a constant."""
+
+    new_point: float
+    delta_v: float | None
+    success: float = 0.0
+    crash: float = 0.0
+
+    def __post_init__(self):
+        for name in ("new_point", "success", "crash") + (("delta_v",) if self.delta_v is not None else ()):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"reward term {name} must be a finite number, got {value!r}")
+
+
+# The named rewards (``reward="paper"``); a mapping of RewardTerms' fields gives any other.
+REWARDS: dict[str, RewardTerms] = {
+    "paper": RewardTerms(new_point=0.1, delta_v=0.1),  # 0.1 per new point − 0.1 per m/s: a return is 0.1·n_p − 0.1·ΔV
+    "act3": RewardTerms(new_point=0.01, delta_v=None, success=1.0, crash=1.0),  # the reference's training reward
+}
+
+
+def reward_terms(reward) -> RewardTerms:
+    """A reward given by name (a key of :data:`REWARDS`), as a mapping of :class:`RewardTerms` fields
+    (``{new_point: 0.2, delta_v: 0.1}``), or as terms."""
+    if isinstance(reward, RewardTerms):
+        return reward
+    if isinstance(reward, str):
+        _check_choice("reward", reward, REWARDS)
+        return REWARDS[reward]
+    if isinstance(reward, Mapping):
+        fields = [f.name for f in dataclasses.fields(RewardTerms)]
+        unknown = sorted(set(reward) - set(fields))
+        if unknown or not {"new_point", "delta_v"} <= set(reward):
+            raise ValueError(f"reward terms are {fields} (new_point and delta_v required), got {dict(reward)!r}")
+        return RewardTerms(**reward)
+    raise ValueError(f"reward must be one of {list(REWARDS)} or a mapping of reward terms, got {reward!r}")
+
+
+def step_reward(terms: RewardTerms, new_points: torch.Tensor, delta_v: torch.Tensor, success: torch.Tensor,
+                crash: torch.Tensor, delta_v_scale: torch.Tensor) -> torch.Tensor:
+    """One step's reward [..., 1] from the step's new points, Δv (m/s), success and crash flags [..., 1]."""
+    reward = terms.new_point * new_points
+    if terms.success:
+        reward = reward + terms.success * success.double()
+    if terms.crash:
+        reward = reward - terms.crash * crash.double()
+    return reward - (delta_v_scale if terms.delta_v is None else terms.delta_v) * delta_v
+
+
 class AdaptiveDeltaVScale:
     """The act3 reward's adaptive Δv penalty scale s (docs/observations_and_reward.md): starts at 0.001, stays in
     [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished since
@@ -140,6 +195,19 @@ class AdaptiveDeltaVScale:
         self.scale.copy_((self.scale + change * any_finished).clamp(ACT3_SCALE_MIN, ACT3_SCALE_MAX))
         self._fraction_sum.zero_()
         self._count.zero_()
+
+    def state_dict(self) -> dict:
+        """Everything the next update depends on (a checkpoint holds it: a resumed run adapts as the run would)."""
+        return {"delta_v_scale": self.scale.clone(), "fraction_sum": self._fraction_sum.clone(),
+                "count": self._count.clone(), "env_steps": self.env_steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        """In place (the env's reward reads ``scale``); a state holding only ``delta_v_scale`` keeps the rest."""
+        self.scale.copy_(state["delta_v_scale"])
+        if "fraction_sum" in state:
+            self._fraction_sum.copy_(state["fraction_sum"])
+            self._count.copy_(state["count"])
+            self.env_steps = int(state["env_steps"])
 
 
 def uniform(low: float, high: float, shape, generator: torch.Generator, device) -> torch.Tensor:
@@ -185,7 +253,7 @@ class InspectionEnv(EnvBase):
     | observation | ``observation`` [B, n] float64 (6 for "none", 11 for "all": the features of ``OBSERVATIONS``), docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
     | state keys | ``position`` [B, 3] m, ``velocity`` [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool, ``num_inspected`` [B, 1], ``cluster_direction`` [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1] |
     | per step | ``delta_v`` [B, 1] m/s of this step, ``success``, ``crash``, ``out_of_bounds`` [B, 1] bool, ``episode_delta_v`` and ``episode_reward`` [B, 1] so far |
-    | reward | "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (docs/observations_and_reward.md) |
+    | reward | named terms (:class:`RewardTerms`, :func:`step_reward`): "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (docs/observations_and_reward.md); or a mapping of the terms |
     | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` without ``_reset`` starts exactly at the given state |
     | end | terminated: all 99 inspected (success), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds); truncated: ``max_steps`` steps |
 
@@ -213,7 +281,7 @@ class InspectionEnv(EnvBase):
     ):
         batch_size = check_batch_size(batch_size)
         _check_choice("obs", obs, OBS_VARIANTS)
-        _check_choice("reward", reward, REWARDS)
+        terms = reward_terms(reward)
         _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
         _check_choice("illumination", illumination, (True, False))
         for name, value in (("crash_radius", crash_radius), ("max_distance", max_distance), ("dt", dt)):
@@ -223,14 +291,14 @@ class InspectionEnv(EnvBase):
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         super().__init__(batch_size=batch_size, device=device or "cpu")
-        self.obs, self.illumination, self.reward_mode = obs, bool(illumination), reward
+        self.obs, self.illumination, self.reward_terms = obs, bool(illumination), terms
         self.crash_radius, self.max_distance = float(crash_radius), float(max_distance)
         self.max_steps, self.dt, self.sun_angle_obs = max_steps, float(dt), sun_angle_obs
         wants_sensor = "cluster_direction" in OBSERVATIONS[obs]
         self.sensor = wants_sensor if sensor is None else bool(sensor)
         self.points = chief.inspection_points(device=self.device)
         self.observation_scale = observation_scale(obs, sun_angle_obs).to(self.device)
-        # act3 reward: the adaptive Δv scale and the episodes finished since its last update.
+        # the adaptive Δv scale (act3's; inert with a constant delta_v term) and the episodes since its last update
         self.act3_scale = AdaptiveDeltaVScale(self.device)
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
@@ -382,11 +450,9 @@ class InspectionEnv(EnvBase):
         terminated = success | crash | out_of_bounds
         truncated = step_count >= self.max_steps
         done = terminated | truncated
-        if self.reward_mode == "paper":
-            reward = 0.1 * new_points - 0.1 * delta_v
-        else:
-            reward = 0.01 * new_points + success.double() - crash.double() - self.delta_v_scale * delta_v
-            self._adapt_delta_v_scale(done, num_inspected)
+        reward = step_reward(self.reward_terms, new_points, delta_v, success, crash, self.delta_v_scale)
+        if self.reward_terms.delta_v is None:
+            self.act3_scale.update(done, num_inspected, self.batch_size[0])
         out = {
             "position": position,
             "velocity": velocity,
@@ -412,11 +478,8 @@ class InspectionEnv(EnvBase):
 
     @property
     def delta_v_scale(self) -> torch.Tensor:
-        """The act3 reward's adaptive Δv scale s (a 0-dim tensor; train saves and restores it in place)."""
+        """The act3 reward's adaptive Δv scale s (a 0-dim tensor; ``act3_scale`` holds its whole state)."""
         return self.act3_scale.scale
-
-    def _adapt_delta_v_scale(self, done: torch.Tensor, num_inspected: torch.Tensor) -> None:
-        self.act3_scale.update(done, num_inspected, self.batch_size[0])
 
     # -------------------------------------------------------------- sensing
     def _sense(self, state: dict, previous, fresh: torch.Tensor, lit: torch.Tensor | None = None) -> dict:

@@ -221,7 +221,9 @@ def evaluation_setting(metrics: Mapping) -> str:
     if "illumination" in env:
         parts.append(f"illumination {'on' if env['illumination'] else 'off'}")
     if "reward" in env:
-        parts.append("the paper's reward formula" if env["reward"] == "paper" else f"the {env['reward']} reward")
+        reward = env["reward"]
+        parts.append("the paper's reward formula" if reward == "paper" else
+                     f"the {reward} reward" if isinstance(reward, str) else f"the reward terms {reward}")
     parts.append("no lab noise" if noise is None else
                  f"lab noise {str(noise.get('_target_', '?')).rsplit('.', 1)[-1]}" if isinstance(noise, Mapping)
                  else f"lab noise {noise!r}")

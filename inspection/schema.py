@@ -35,7 +35,7 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from inspection.env import OBSERVATIONS, REWARDS, SUN_ANGLE_OBS
+from inspection.env import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import SETTINGS as TEAM_FILTERS
 from inspection.team.env import MAX_DEPUTIES
@@ -55,7 +55,6 @@ def choices(name: str, allowed) -> type[Enum]:
 
 
 SunAngleObs = choices("SunAngleObs", SUN_ANGLE_OBS)
-Reward = choices("Reward", REWARDS)
 Solver = choices("Solver", SOLVERS)
 ValueClipStyle = choices("ValueClipStyle", ("rllib", "ppo2"))
 TeamPolicy = choices("TeamPolicy", POLICIES)
@@ -161,7 +160,7 @@ class ObsSchema:
 class EnvSchema:
     """conf/env/*.yaml: InspectionEnv's keywords."""
 
-    reward: Reward = MISSING
+    reward: Any = MISSING  # a name of env.REWARDS (paper | act3) or the terms: {new_point: 0.2, delta_v: 0.1, ...}
     illumination: bool = True
     crash_radius: float = number(gt=0)
     max_distance: float = number(gt=0)
@@ -170,9 +169,14 @@ class EnvSchema:
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
+        problems = []
+        try:
+            reward_terms(OmegaConf.to_container(node.reward) if OmegaConf.is_config(node.reward) else node.reward)
+        except ValueError as error:
+            problems.append(f"{prefix}{error}")
         if node.max_distance <= node.crash_radius:
-            return [f"{prefix}max_distance ({node.max_distance}) must be > {prefix}crash_radius ({node.crash_radius})"]
-        return []
+            problems.append(f"{prefix}max_distance ({node.max_distance}) must be > {prefix}crash_radius ({node.crash_radius})")
+        return problems
 
 
 @dataclass

@@ -68,7 +68,7 @@ def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device:
     values = {
         "name": label, "obs": cfg.obs.variant, "seed": cfg.seed, "preset": choices.get("ppo", "?"),
         "env": choices.get("env", "?"), "rta": choices.get("rta", "on" if cfg.rta.enabled else "off"),
-        "lab_noise": choices.get("lab_noise", "off"), "reward": cfg.env.reward, "num_envs": ppo.num_envs,
+        "lab_noise": choices.get("lab_noise", "off"), "reward": cfg.env.reward if isinstance(cfg.env.reward, str) else "custom", "num_envs": ppo.num_envs,
         "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size, "epochs": ppo.epochs, "lr": ppo.lr,
         "total_steps": cfg.train.total_steps, "device": str(device), "sun_angle_obs": cfg.obs.sun_angle_obs,
     }

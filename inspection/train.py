@@ -408,7 +408,7 @@ def restore(learner: Learner, checkpoint: dict) -> None:
     learner.kl_coeff, learner.collected, learner.iteration = (
         checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"])
     set_rng_state(learner.env, checkpoint["rng"])
-    learner.env.base_env.delta_v_scale.copy_(checkpoint["env_state"]["delta_v_scale"])
+    learner.env.base_env.act3_scale.load_state_dict(checkpoint["env_state"])  # the adaptive Δv scale, mid-period
 
 
 def training_state(learner: Learner, run: Run, finished: bool) -> dict:
@@ -418,7 +418,7 @@ def training_state(learner: Learner, run: Run, finished: bool) -> dict:
             "config": run.config, "choices": run.choices, "collected_steps": learner.collected,
             "iteration": learner.iteration, "total_steps": run.total_steps, "finished": finished,
             "optimizer": learner.optimizer.state_dict(), "kl_coeff": learner.kl_coeff, "rng": rng_state(env),
-            "env_state": {"delta_v_scale": env.base_env.delta_v_scale.clone()}}
+            "env_state": env.base_env.act3_scale.state_dict()}
 
 
 def save_state(run: Run, state: dict, collected: int) -> None:

@@ -92,6 +92,53 @@ def test_episode_rewards_sum_to_the_table_3_reward():
     assert torch.allclose(td["episode_reward"], expected, atol=1e-9)
 
 
+def test_reward_terms_given_as_a_mapping():
+    """Terms of the caller's: the episode's return is their formula over its points, Δv and ends (an independent
+    sum over the steps), and the paper's terms spelled out give the named reward bit for bit."""
+    B, terms = 16, {"new_point": 0.3, "delta_v": 0.05, "success": 2.0, "crash": 7.0}
+    rewards = {}
+    for reward in ("paper", {"new_point": 0.1, "delta_v": 0.1}, terms):
+        env = InspectionEnv(batch_size=[B], obs="none", reward=reward, seed=5)
+        gen = torch.Generator().manual_seed(0)
+        td = start(B, [0.0, 0, 0], [-0.05, 0, 0])
+        td["position"][:, 0] = 11.0 + torch.arange(B, dtype=torch.float64)  # the nearest crash within the 8 steps
+        td = env.reset(td)
+        steps, crashes, dv = [], torch.zeros(B, 1), torch.zeros(B, 1, dtype=torch.float64)
+        points, ended = td["num_inspected"], torch.zeros(B, 1, dtype=torch.bool)
+        for _ in range(8):
+            td["action"] = (torch.rand(B, 3, generator=gen) - 0.5) * 0.4
+            out = env.step(td)["next"]
+            alive = ~ended  # a crashed deputy may fly on through the chief: its episode ended at the crash
+            steps.append(out["reward"] * alive)
+            crashes += (out["crash"] & alive).double()
+            dv += out["delta_v"] * alive
+            points = torch.where(alive, out["num_inspected"], points)  # n_p when the episode ended
+            ended = ended | out["done"]
+            td = out
+        rewards[str(reward)] = torch.stack(steps)
+        if reward is terms:
+            # episodes ended by a crash or not: the return holds n_p, ΔV and the crash penalty
+            expected = 0.3 * points.double() - 0.05 * dv - 7.0 * crashes
+            assert crashes.sum() > 0 and torch.allclose(rewards[str(reward)].sum(0), expected, atol=1e-9)
+    assert torch.equal(rewards["paper"], rewards[str({"new_point": 0.1, "delta_v": 0.1})])
+
+
+def test_the_adaptive_scale_resumes_from_its_state():
+    """A scale restored from another's state_dict mid-period adapts as the original goes on (the checkpoint's
+    promise); a state holding only the scale (older checkpoints) restores the scale."""
+    env, twin = (InspectionEnv(batch_size=[500], obs="none", reward="act3") for _ in range(2))
+    done, good = torch.ones(500, 1, dtype=torch.bool), torch.full((500, 1), 95)
+    env.act3_scale.update(done, good, 500)
+    env.act3_scale.update(done, good, 500)  # 1000 of the 1500 steps of a period
+    twin.act3_scale.load_state_dict(env.act3_scale.state_dict())
+    for scale in (env.act3_scale, twin.act3_scale):
+        scale.update(done, good, 500)
+    assert twin.delta_v_scale.item() == env.delta_v_scale.item() == pytest.approx(1e-3 + 5e-5)
+    fresh = InspectionEnv(batch_size=[1], obs="none", reward="act3")
+    fresh.act3_scale.load_state_dict({"delta_v_scale": torch.tensor(0.05, dtype=torch.float64)})
+    assert fresh.delta_v_scale.item() == 0.05
+
+
 def test_1223_steps_truncate():
     # At rest on the along-track axis is an equilibrium of CW; from +y only half the chief is visible.
     env = InspectionEnv(batch_size=[1], obs="none")
@@ -140,13 +187,13 @@ def test_act3_adaptive_delta_v_scale():
     good = torch.full((500, 1), 95)
     bad = torch.full((500, 1), 50)
     for _ in range(3):  # 1500 env steps: one update, up
-        env._adapt_delta_v_scale(done, good)
+        env.act3_scale.update(done, good, env.batch_size[0])
     assert env.delta_v_scale.item() == pytest.approx(1e-3 + 5e-5)
     for _ in range(6):  # two updates down, clamped at the minimum
-        env._adapt_delta_v_scale(done, bad)
+        env.act3_scale.update(done, bad, env.batch_size[0])
     assert env.delta_v_scale.item() == pytest.approx(1e-3)
     for _ in range(3):  # nothing finished: no change
-        env._adapt_delta_v_scale(~done, good)
+        env.act3_scale.update(~done, good, env.batch_size[0])
     assert env.delta_v_scale.item() == pytest.approx(1e-3)
 
 
@@ -218,6 +265,9 @@ def test_all_points_inspected_gives_zero_cluster_direction_and_success():
     [
         ({"obs": "al"}, "obs must be one of \\['none', 'all'\\], got 'al'"),
         ({"reward": "dense"}, "reward must be one of"),
+        ({"reward": {"new_point": 0.1}}, "new_point and delta_v required"),
+        ({"reward": {"new_point": 0.1, "delta_v": float("nan")}}, "delta_v must be a finite number"),
+        ({"reward": {"new_point": 0.1, "delta_v": 0.1, "bonus": 1}}, "reward terms are"),
         ({"batch_size": [0]}, "batch_size"),
         ({"batch_size": [2, 3]}, "batch_size"),
         ({"dt": -1.0}, "dt"),

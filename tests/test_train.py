@@ -322,6 +322,20 @@ def test_resume_after_an_interruption_ends_with_the_full_step_count(tmp_path, mo
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no stray folder beside it
 
 
+def test_a_resumed_act3_run_keeps_its_adaptive_scale_mid_period(tmp_path):
+    """The act3 reward's Δv scale adapts every 1500 env steps on the episodes finished since its last update: a
+    run stopped at 1024 steps and resumed must go on counting from there (its checkpoint holds the scale's whole
+    state), so at the end the scale has counted every step the run collected, as one uninterrupted run does."""
+    run_dir = tmp_path / "run"
+    small = ["+obs=none", "env=act3", "ppo=fast", "ppo.num_envs=8", "ppo.batch_size=512", "ppo.minibatch_size=512",
+             "ppo.epochs=1", "train.total_steps=2048", "train.checkpoint_every=1", "train.eval_episodes=0", *QUIET]
+    run_train(*small, "train.stop_after_iterations=2", f"hydra.run.dir={run_dir}")
+    assert load_checkpoint(run_dir)["env_state"]["env_steps"] == 1024
+    run_train(f"train.resume={run_dir}", *QUIET)
+    final = load_checkpoint(run_dir)
+    assert final["collected_steps"] == 2048 and final["env_state"]["env_steps"] == 2048
+
+
 def wait_for(path: Path, seconds: float = 120) -> None:
     deadline = time.time() + seconds
     while not path.exists():

@@ -8,7 +8,7 @@
 | ``hidden``, ``state_dict`` | the policy (:func:`inspection.team.networks.team_policy_network`: observation -> mean, log-std per deputy) |
 | ``value`` | the critic (:func:`inspection.team.networks.team_value_network`) |
 | ``config``, ``choices`` | the run's resolved config and its group choices |
-| ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state; ``env_state`` holds the act3 reward's adaptive ``delta_v_scale`` |
+| ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state; ``env_state`` holds the act3 reward's adaptive Δv scale (``AdaptiveDeltaVScale.state_dict``) |
 
 Written atomically by :func:`inspection.checkpoint.save_checkpoint` to ``<run>/checkpoints/last.pt``.
 """
