@@ -10,7 +10,7 @@ train:
   env: act3
   total_steps: 5000000
   # the initial action std 0.1 N instead of RLlib's 1 N: with 1 N the no-sensors variant burns > 300 m/s of
-  # delta-v even at 5e6 steps; with 0.1 N both variants pass the paper's best NNCs (README "Table 3, reproduced")
+  # delta-v even at 5e6 steps; with 0.1 N both variants pass the paper's best NNCs (docs/training.md, the fast preset's reason)
   overrides: ["ppo.init_log_std=-2.3"]
 evaluate:
   episodes: 100
