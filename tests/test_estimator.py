@@ -241,7 +241,7 @@ def test_the_filter_on_the_smoothed_estimate_reads_it_and_refuses_the_robust_mar
 # ------------------------------------------------------------------ the lab study's claims (slow)
 @pytest.mark.slow
 def test_experiment_3_with_the_filter_on_the_smoothed_estimate_keeps_its_points_and_stops_the_chatter():
-    """README "Closed loop under noise" with the shipped NNC, on 10 noise draws: the paper's closed loop loses
+    """docs/lab.md "State estimation" with the shipped NNC, on 10 noise draws: the paper's closed loop loses
     points and its thrust chatters; the filter on the controller's smoothed estimate with discrete rows at the
     tick keeps the points within 5 of the open loop and the total variation 10x below the paper's closed loop."""
     from inspection.lab.robustness import controller_of, options
