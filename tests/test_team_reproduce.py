@@ -37,6 +37,32 @@ def test_the_smoke_study_reports_every_team_size_and_a_relaunch_trains_nothing_a
     assert (root / "train" / "team-1_seed-0" / "checkpoints" / "last.pt").is_file()
 
 
+def test_a_relaunch_goes_on_with_a_stopped_training_from_its_checkpoint(tmp_path):
+    """A team run stopped after its first of two iterations (as if killed) is resumed by the relaunch, not trained
+    again: its events hold both iterations once, and the budget is the study's."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from inspection.team.checkpoint import load_team_checkpoint
+
+    root = tmp_path / "study"
+    small = ["team_scale.team_sizes=[2]", "team_scale.seeds=1", "team_scale.total_steps=4096", "stages=[train]"]
+    overrides = ",".join(f"'{o}'" for o in ("ppo.num_envs=16", "ppo.batch_size=2048", "ppo.minibatch_size=1024",
+                                               "ppo.epochs=1", "train.eval_episodes=0"))
+    stop = "'train.stop_after_iterations=1','train.checkpoint_every=1'"
+    stopped = reproduce(root, *small, f"team_scale.train_overrides=[{overrides},{stop}]")
+    assert stopped.returncode != 0 and "without a finished checkpoint" in stopped.stderr
+    run = root / "train" / "team-2_seed-0"
+    assert load_team_checkpoint(run)["collected_steps"] == 2048
+    again = reproduce(root, *small, f"team_scale.train_overrides=[{overrides}]")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resuming" in again.stdout + again.stderr
+    checkpoint = load_team_checkpoint(run)
+    assert checkpoint["finished"] and (checkpoint["collected_steps"], checkpoint["iteration"]) == (4096, 2)
+    events = EventAccumulator(str(run))
+    events.Reload()
+    assert [e.step for e in events.Scalars("train/kl")] == [2048, 4096]
+
+
 def test_a_bad_setting_is_one_line_before_anything_runs(tmp_path):
     result = reproduce(tmp_path / "study", "team_scale.team_sizes=[1,9]")
     assert result.returncode == 2

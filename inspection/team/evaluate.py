@@ -36,7 +36,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
-from inspection import runs, schema
+from inspection import CONFIG_DIR, runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME
 from inspection.progress import Progress
 from inspection.rta.team import SETTINGS as RTA_SETTINGS
@@ -50,7 +50,9 @@ from inspection.team.transforms import TeamSafetyFilter
 log = logging.getLogger(__name__)
 
 FOLDER = "team_evaluation"
-PAPER_ENV = {"reward": "paper", "crash_radius": 10.0, "max_distance": 1000.0}  # where Table 3 is measured
+# where Table 3 is measured: conf/env/paper.yaml's reward, crash radius and bounds (their one definition)
+PAPER_ENV = {key: value for key, value in OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "env" / "paper.yaml")).items()
+             if key in ("reward", "crash_radius", "max_distance")}
 # Table 3's team columns: (metric, label, how a run's episodes become one number)
 COLUMNS = (
     ("num_inspected", "team n_p", "mean"),

@@ -6,8 +6,9 @@
 Three stages into ``root`` (``outputs/team_reproduce/<scale>`` by default):
 
 1. ``train``: per team size M, one Hydra multirun of :mod:`inspection.team.train` over the seeds into
-   ``<root>/train/team-<M>_seed-<seed>`` (fixed names). A relaunch skips the runs whose checkpoint is finished and
-   trains again the ones a kill left unfinished (their folder is cleared first);
+   ``<root>/train/team-<M>_seed-<seed>`` (fixed names) with ``train.resume=auto``: a relaunch skips the runs whose
+   checkpoint is finished, goes on with the ones a kill left unfinished from their last checkpoint, and trains
+   again the ones killed before their first;
 2. ``evaluate``: :func:`inspection.team.evaluate.evaluate_team_runs` over ``<root>/train`` (the paper's env, the team
    filter off, decentralized and centralized) into ``<root>/train/team_evaluation``;
 3. ``report``: ``<root>/report.md``: the team table, the settings and what each stage took, stamped
@@ -63,14 +64,15 @@ def stage_train(root: Path, cfg: DictConfig) -> dict:
     trained = 0
     for size in scale.team_sizes:
         todo = [seed for seed in range(scale.seeds) if not finished(run_folder(root, size, seed))]
-        for seed in todo:  # what a killed training left: it starts again
-            shutil.rmtree(run_folder(root, size, seed), ignore_errors=True)
+        for seed in todo:  # killed before its first checkpoint: nothing to go on from, its events start again
+            if not (run_folder(root, size, seed) / "checkpoints" / CHECKPOINT_NAME).is_file():
+                shutil.rmtree(run_folder(root, size, seed), ignore_errors=True)
         if not todo:
             log.info("team of %d: every seed is trained, skipped", size)
             continue
         _launch(_python(
             "inspection.team.train", "-m", f"+obs={scale.obs}", f"team={size}", f"seed={','.join(map(str, todo))}",
-            f"ppo={scale.ppo}", f"train.total_steps={scale.total_steps}", f"progress={cfg.progress}",
+            f"ppo={scale.ppo}", f"train.total_steps={scale.total_steps}", "train.resume=auto", f"progress={cfg.progress}",
             f"progress_every={cfg.progress_every}", "num_threads=1", f"hydra/launcher={scale.launcher}",
             f"hydra.sweep.dir={root / 'train'}", f"hydra.sweep.subdir=team-{size}_seed-${{seed}}",
             *scale.train_overrides,
