@@ -60,6 +60,21 @@ def test_the_team_filter_holds_ten_metres(short_runs, mode):
     assert run["rta_interventions"] > 0
 
 
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_the_closed_loop_filters_the_measured_state(mode):
+    """The closed loop: the LQRs and the team filter read each deputy's motion-capture state, not the simulated one;
+    on the short course the filter still holds the simulated pair >= 10 m where the LQRs alone meet (the full
+    course's leak of up to 0.9 m is in docs/teams.md)."""
+    off = run_collision_course(course(**SHORT), "off", loop="closed")
+    on = run_collision_course(course(**SHORT), mode, loop="closed")
+    assert off["pair_distance"].min() < 5.0 and on["pair_distance"].min() >= 10.0
+    assert on["rta_interventions"] > 0 and inside_aviary(on["quadrotor_lab"])
+    open_loop = run_collision_course(course(**SHORT), mode)
+    assert not np.array_equal(on["position"], open_loop["position"])  # the measured state steered it
+    with pytest.raises(ValueError, match="loop must be one of"):
+        run_collision_course(course(**SHORT), mode, loop="sideways")
+
+
 def test_every_quadrotor_stays_inside_the_aviary(short_runs):
     for run in short_runs.values():
         assert inside_aviary(run["quadrotor_lab"])

@@ -7,12 +7,13 @@ defaults:
   - _self_
 
 filters: ["off", decentralized, centralized]   # the team filter of each run (inspection.lab.team.FILTERS)
+loop: open            # open: the LQRs and the team filter read the simulated state | closed: the measured one
 duration: null        # space s of each run (null: the course's)
 seed: 0               # motion-capture noise and gusts (the same stream for every run)
 num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
 # the numbers (JSON, stamped by inspection.results) and the figure (PNG + PDF) share this base, relative to the
 # working directory
-results: results/lab_${team_experiment.name}
+results: results/lab_${team_experiment.name}_${loop}
 figures: true
 
 hydra:

@@ -165,6 +165,7 @@ class LabTeamConfig:
     lab: LabSchema = MISSING
     team_experiment: Optional[TeamExperimentSchema] = None  # +team_experiment=<name> (required)
     filters: List[str] = some_of(FILTERS)
+    loop: Loop = Loop.open  # open: the LQRs and the filter read the simulated state; closed: the measured one
     duration: Optional[float] = number(None, gt=0)
     seed: int = number(0, ge=0)
     num_threads: int = number(1, ge=1)

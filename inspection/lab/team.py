@@ -133,18 +133,28 @@ class TeamLabRTA:
         return out
 
 
+LOOPS = ("open", "closed")
+
+
 def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: torch.Generator, ticks: int,
                  team_filter: str = "off", separation: SeparationParams = SeparationParams(), batch_size: int = 1,
-                 illumination: bool = False, seed: int = 0) -> TransformedEnv:
+                 illumination: bool = False, seed: int = 0, loop: str = "open") -> TransformedEnv:
     """The team's lab for ``batch_size`` teams of ``num_deputies``: the team env at the lab tick, ``LabLoop`` per
-    deputy (with ``TeamLabRTA``), then the team filter (``team_filter`` in ``FILTERS``) on the simulated state."""
+    deputy (with ``TeamLabRTA``), then the team filter (``team_filter`` in ``FILTERS``) on the simulated state
+    (``loop="open"``) or on each deputy's state as the motion capture measures it (``"closed"``: the single
+    deputy's closed loop, docs/lab.md)."""
     if team_filter not in FILTERS:
         raise ValueError(f"team_filter must be one of {list(FILTERS)}, got {team_filter!r}")
+    if loop not in LOOPS:
+        raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
+    closed = loop == "closed"
     base = TeamInspectionEnv(batch_size=batch_size, num_deputies=num_deputies, obs="none", illumination=illumination,
                              dt=scale.space_dt, max_steps=ticks + 1, seed=seed)
-    transforms = [LabLoop(scale, lab, generator, obs="none", group=GROUP, lab_rta=TeamLabRTA(lab.lab_rta, separation))]
+    transforms = [LabLoop(scale, lab, generator, obs="none", closed=closed, group=GROUP,
+                          lab_rta=TeamLabRTA(lab.lab_rta, separation))]
     if team_filter != "off":
-        transforms.append(TeamSafetyFilter(mode=team_filter))
+        keys = ({"position_key": "measured_position", "velocity_key": "measured_velocity"} if closed else {})
+        transforms.append(TeamSafetyFilter(mode=team_filter, **keys))
     return TransformedEnv(base, Compose(*transforms))
 
 
@@ -165,10 +175,11 @@ def _target(course: Mapping, M: int) -> list[int]:
 
 
 def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetup | None = None,
-                         duration: float | None = None, seed: int = 0) -> dict[str, np.ndarray]:
+                         duration: float | None = None, seed: int = 0, loop: str = "open") -> dict[str, np.ndarray]:
     """One collision course (``course``: ``position_scale``, ``time_scale``, ``initial_position`` and
     ``initial_velocity`` [M][3] space m, m/s, ``sun_angle`` rad, ``duration`` space s, optional ``target``) in the
-    open loop, with the team filter ``team_filter``. Returns arrays over the K + 1 ticks (the reset and each tick):
+    open loop (the LQRs and the filter read the simulated state) or the closed loop (both read the measured one),
+    with the team filter ``team_filter``. Returns arrays over the K + 1 ticks (the reset and each tick):
     ``time_space`` [K+1] s, ``position`` [K+1, M, 3] space m (simulated), ``quadrotor_lab`` [K+1, M, 6] lab m, m/s,
     ``pair_distance`` [K+1] the closest simulated pair, space m, ``quadrotor_pair_distance`` [K+1] the closest
     quadrotors, lab m, ``lab_rta_interventions`` [] and ``rta_interventions`` [] (ticks × deputies)."""
@@ -182,14 +193,16 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     target = _target(course, M)
     generator = torch.Generator().manual_seed(int(seed))
     env = team_lab_env(M, scale, lab, generator, ticks, team_filter, SeparationParams(**dict(course.get("separation")
-                                                                                            or {})), seed=int(seed))
+                                                                                            or {})), seed=int(seed),
+                       loop=loop)
+    read = ("measured_position", "measured_velocity") if loop == "closed" else ("position", "velocity")
     td = env.reset(TensorDict({GROUP: TensorDict({"position": position, "velocity": velocity}, batch_size=[1, M]),
                                "sun_angle": torch.full((1, 1), float(course["sun_angle"]), dtype=F64)},
                               batch_size=[1]), set_state=True)
     record = {"position": [td[GROUP, "position"][0]], "quadrotor_lab": [td[GROUP, "quadrotor_lab"][0]]}
     rta_interventions = 0
     for _ in range(ticks):
-        td[GROUP, "action"] = collision_course_control(td[GROUP, "position"], td[GROUP, "velocity"], target).float()
+        td[GROUP, "action"] = collision_course_control(td[GROUP, read[0]], td[GROUP, read[1]], target).float()
         td = env.step(td)["next"]
         record["position"].append(td[GROUP, "position"][0])
         record["quadrotor_lab"].append(td[GROUP, "quadrotor_lab"][0])
@@ -271,12 +284,13 @@ def main(cfg) -> dict:
         lab = LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
     runs = {}
     for name in filters:
-        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed))
+        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop)
         log.info("filter %s: %s", name, summarize({name: runs[name]})[name])
     summary = summarize(runs)
     data = {"course": course, "collision_radius_m": COLLISION_RADIUS,
             "separation_lab_m": SeparationParams(**dict(course.get("separation") or {})).distance,
-            "duration_space_s": float(runs[filters[0]]["time_space"][-1]), "seed": int(cfg.seed), "runs": summary}
+            "duration_space_s": float(runs[filters[0]]["time_space"][-1]), "seed": int(cfg.seed), "loop": cfg.loop,
+            "runs": summary}
     path = write_results(f"{cfg.results}.json", data)
     if cfg.figures:
         plots.save(figure(runs), cfg.results)
