@@ -2,8 +2,8 @@
 
     python benchmarks/train_throughput.py [--envs 64] [--minibatch 2048] [--repeats 5] [--threads 1] [--out results/train_throughput.json]
 
-1. **The update:** one PPO minibatch step of ``inspection.train.ppo_update`` (torchrl's ``ClipPPOLoss``, the RLlib
-   KL penalty and value clip, backward, gradient clipping, Adam) against a plain-tensor step of the same two 2×256
+1. **The update:** one PPO minibatch step of ``inspection.train.ppo_update`` (its plain-tensor ``ppo_loss``: the
+   clipped surrogate, the RLlib KL penalty and value clip; backward, gradient clipping, Adam) against a plain-tensor step of the same two 2×256
    tanh networks on the same minibatch (diagonal Gaussian log-prob, clipped ratio, clipped value loss, analytic
    KL, backward, Adam), written here without torchrl. Ratio = ours / plain (1.0: no overhead).
 2. **Collection:** torchrl's ``Collector`` with the policy in the loop, as ``inspection.train`` runs it, against the
@@ -21,16 +21,15 @@ from types import SimpleNamespace
 import torch
 from torch.distributions import Normal
 from torchrl.collectors import Collector
-from torchrl.objectives import ClipPPOLoss
-from torchrl.objectives.value import GAE
 
 from inspection.factory import Composition
 from inspection.networks import policy_network, stochastic_actor, value_network, value_operator
 from inspection.results import write_results
-from inspection.train import ppo_update
+from inspection.train import make_learner, ppo_update
 
 PPO = SimpleNamespace(epochs=1, value_clip=10.0, value_clip_style="rllib", critic_coeff=1.0, max_grad_norm=0.5,
-                      clip_epsilon=0.3, kl_coeff=0.2, lr=2e-4, gamma=0.99, gae_lambda=0.928544)
+                      clip_epsilon=0.3, kl_coeff=0.2, lr=2e-4, gamma=0.99, gae_lambda=0.928544, entropy_coeff=0.0,
+                      normalize_advantage=True)
 
 
 def best(fn, repeats: int) -> float:
@@ -82,22 +81,18 @@ def main(argv: list[str] | None = None) -> dict:
     env = Composition("all").build(args.envs, seed=0)
     actor_net, value_net = policy_network("all", init_log_std=-2.3), value_network("all")
     actor, critic = stochastic_actor(actor_net, env.action_spec), value_operator(value_net)
-    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=PPO.clip_epsilon, entropy_bonus=False,
-                              critic_coeff=PPO.critic_coeff, loss_critic_type="l2", normalize_advantage=True,
-                              reduction="none")
-    parameters = list(actor_net.parameters()) + list(value_net.parameters())
-    optimizer = torch.optim.Adam(parameters, lr=PPO.lr)
-
+    learner = make_learner(env, actor_net, value_net, actor, critic, PPO)
+    optimizer = learner.optimizer
     # one batch from the real collector, with GAE, as train builds it
     frames = args.minibatch
     collector = Collector(env, actor, frames_per_batch=frames, total_frames=-1)
     iterator = iter(collector)
     data = next(iterator)
     with torch.no_grad():
-        GAE(gamma=PPO.gamma, lmbda=PPO.gae_lambda, value_network=critic, average_gae=False)(data)
+        learner.gae(data)
     flat = data.reshape(-1)
 
-    ours = best(lambda: ppo_update(flat, loss_module, actor, optimizer, parameters, PPO, PPO.kl_coeff), args.repeats)
+    ours = best(lambda: ppo_update(flat, learner, PPO), args.repeats)
     batch = {"observation": flat["observation"], "action": flat["action"], "log_prob": flat["action_log_prob"],
              "advantage": flat["advantage"].squeeze(-1), "value_target": flat["value_target"].squeeze(-1),
              "loc": flat["loc"], "scale": flat["scale"]}

@@ -12,8 +12,9 @@ Usage::
     python -m inspection.train -m hydra/launcher=local2 ...          # the same: conf/hydra/launcher/local2.yaml
     python -m inspection.train -m hydra/launcher=slurm hydra.launcher.partition=<p> +obs=none,all seed='range(10)'
 
-The algorithm is torchrl's ``ClipPPOLoss`` (clip 0.3, standardized advantages, no entropy bonus) with
-RLlib's additions, as the paper's RLlib PPO has them:
+The algorithm is torchrl's ``ClipPPOLoss`` (clip 0.3, standardized advantages, no entropy bonus), written in
+plain tensors (:func:`ppo_loss`: one policy forward per minibatch, no tensordict in the inner loop; tested
+against ClipPPOLoss in tests/test_ppo_loss.py), with RLlib's additions, as the paper's RLlib PPO has them:
 - an adaptive KL penalty ``kl_coeff · KL(π_old ‖ π)`` (analytic, diagonal Gaussians) added to the loss;
   ``kl_coeff`` ×1.5 when the iteration's mean KL > 2·target and ×0.5 when it is < target/2;
 - the value loss ``min((V − V_target)², value_clip)`` per sample (RLlib's ``vf_clip_param``), or with
@@ -66,12 +67,11 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from torch.distributions import kl_divergence
+from torch.distributions import Normal, kl_divergence
 from torch.utils.tensorboard import SummaryWriter
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
-from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
-from torchrl.objectives import ClipPPOLoss
+from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives.value import GAE
 
 from inspection import runs, schema
@@ -233,47 +233,83 @@ def _key(group: str | None, name: str):
     return name if group is None else (group, name)
 
 
-def ppo_update(flat, loss_module: ClipPPOLoss, actor, optimizer: torch.optim.Optimizer, parameters: list, ppo,
-               kl_coeff: float, group: str | None = None) -> dict[str, float]:
-    """``ppo.epochs`` passes of minibatch SGD over one batch ``flat`` [batch] (advantages already in it): the
-    clipped objective, the critic loss with RLlib's value clip (``value_clip_style=rllib``) or ClipPPOLoss's,
-    the adaptive KL penalty at ``kl_coeff``, optional entropy, gradient-norm clipping. Returns the means of
-    the losses and diagnostics over the minibatches. ``group``: the agent group whose ``observation``, ``loc``
-    and ``scale`` the policy reads and writes (a team's ``deputies``; the KL is then the mean over its agents)."""
-    rllib_value_clip = ppo.value_clip if ppo.value_clip_style == "rllib" else None
+SCALE_MIN = 1e-4  # the policy's smallest std, N (torchrl's NormalParamExtractor bound, which the actor applies)
+MINIBATCH_KEYS = ("observation", "action", "action_log_prob", "advantage", "value_target", "state_value", "loc", "scale")
+
+
+def standardize(advantage: torch.Tensor, exclude_dims: tuple[int, ...] = ()) -> torch.Tensor:
+    """(A − mean) / std over every dim but ``exclude_dims`` (a team's deputy dim: each deputy's own), the std with
+    Bessel's correction and at least float32's resolution, as torchrl standardizes."""
+    if not exclude_dims:
+        mean, std = advantage.mean(), advantage.std()
+    else:
+        excluded = {d % advantage.ndim for d in exclude_dims}
+        dims = tuple(d for d in range(advantage.ndim) if d not in excluded)
+        mean, std = advantage.mean(dim=dims, keepdim=True), advantage.std(dim=dims, keepdim=True)
+    return (advantage - mean) / std.clamp_min(torch.finfo(torch.float).resolution)
+
+
+def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict, ppo, kl_coeff: float,
+             exclude_dims: tuple[int, ...] = ()) -> tuple[torch.Tensor, dict]:
+    """One minibatch's PPO loss in plain tensors, and its diagnostics: torchrl's ``ClipPPOLoss`` (the clipped
+    surrogate on the log-ratio, the l2 critic with ``ppo2``'s clip of the change of V) with RLlib's additions (the
+    critic loss clamped at ``value_clip`` per sample, the analytic KL(π_old ‖ π) at ``kl_coeff``).
+
+    ``batch``: :data:`MINIBATCH_KEYS` as tensors, ``observation`` [N, (M,) n], ``action``, ``loc``, ``scale``
+    [N, (M,) 3], ``action_log_prob`` [N, (M)], ``advantage``, ``value_target``, ``state_value`` [N, (M,) 1]. The
+    policy's output [..., 6] is the mean and log-std of the 3 thrusts (:func:`inspection.networks.policy_network`)."""
+    loc, log_std = actor_net(batch["observation"]).chunk(2, -1)
+    dist = Normal(loc, log_std.exp().clamp_min(SCALE_MIN))
+    advantage = batch["advantage"]
+    if ppo.normalize_advantage and advantage.numel() > 1:
+        advantage = standardize(advantage, exclude_dims)
+    log_weight = (dist.log_prob(batch["action"]).sum(-1) - batch["action_log_prob"]).unsqueeze(-1)
+    epsilon = torch.tensor(ppo.clip_epsilon, dtype=log_weight.dtype, device=log_weight.device)
+    clipped = log_weight.clamp((-epsilon).log1p(), epsilon.log1p())
+    objective = -torch.minimum(log_weight.exp() * advantage, clipped.exp() * advantage).mean()
+    stats = {"objective": objective, "clip_fraction": (clipped != log_weight).float().mean()}
+
+    value, target = value_net(batch["observation"]), batch["value_target"]
+    critic = (value - target) ** 2
+    if ppo.value_clip_style == "ppo2" and ppo.value_clip is not None:
+        change = value - batch["state_value"]
+        kept = change.clamp(-ppo.value_clip, ppo.value_clip)
+        stats["value_clip_fraction"] = (kept != change).float().mean()
+        critic = torch.maximum(critic, (batch["state_value"] + kept - target) ** 2)
+    critic = ppo.critic_coeff * critic
+    if ppo.value_clip_style == "rllib" and ppo.value_clip is not None:
+        stats["value_clip_fraction"] = (critic > ppo.value_clip * ppo.critic_coeff).float().mean()
+        critic = critic.clamp(max=ppo.value_clip * ppo.critic_coeff)
+    stats["critic"] = critic.mean()
+
+    stats["kl"] = kl_divergence(Normal(batch["loc"], batch["scale"]), dist).sum(-1).mean()
+    entropy = dist.entropy().sum(-1)
+    stats["entropy"] = entropy.mean()
+    loss = objective + stats["critic"] + kl_coeff * stats["kl"]
+    if ppo.entropy_coeff > 0:
+        stats["entropy_loss"] = -ppo.entropy_coeff * entropy.mean()
+        loss = loss + stats["entropy_loss"]
+    stats["total"] = loss
+    return loss, stats
+
+
+def ppo_update(flat, learner: Learner, ppo, group: str | None = None) -> dict[str, float]:
+    """``ppo.epochs`` passes of minibatch SGD over one batch ``flat`` [batch] (advantages already in it):
+    :func:`ppo_loss` at the learner's KL coefficient, backward, gradient-norm clipping, Adam. Returns the means of
+    the losses and diagnostics over the minibatches. ``group``: the agent group whose keys hold the batch (a
+    team's ``deputies``; the KL is then the mean over its agents)."""
+    batch = {name: flat.get(_key(group, name)) for name in MINIBATCH_KEYS}
     stats = defaultdict(list)
     for _ in range(ppo.epochs):
         for index in torch.randperm(flat.numel(), device=flat.device).split(ppo.minibatch_size):
-            minibatch = flat[index]
-            out = loss_module(minibatch)
-            dist = actor.get_dist(minibatch.select(_key(group, "observation")))
-            old_dist = IndependentNormal(minibatch[_key(group, "loc")], minibatch[_key(group, "scale")], tanh_loc=False)
-            kl = kl_divergence(old_dist, dist).mean()
-            objective = out["loss_objective"].mean()
-            critic_loss = out["loss_critic"]
-            if rllib_value_clip is not None:
-                stats["value_clip_fraction"].append((critic_loss > rllib_value_clip * ppo.critic_coeff).float().mean())
-                critic_loss = critic_loss.clamp(max=rllib_value_clip * ppo.critic_coeff)
-            elif "value_clip_fraction" in out.keys():
-                stats["value_clip_fraction"].append(out["value_clip_fraction"])
-            critic_loss = critic_loss.mean()
-            loss = objective + critic_loss + kl_coeff * kl
-            if "loss_entropy" in out.keys():
-                loss = loss + out["loss_entropy"].mean()
-                stats["entropy_loss"].append(out["loss_entropy"].mean().detach())
-
-            optimizer.zero_grad()
+            loss, step = ppo_loss(learner.actor_net, learner.value_net, {k: v[index] for k, v in batch.items()}, ppo,
+                                  learner.kl_coeff, learner.advantage_exclude_dims)
+            learner.optimizer.zero_grad()
             loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(parameters, ppo.max_grad_norm or float("inf"))
-            optimizer.step()
-
-            stats["objective"].append(objective.detach())
-            stats["critic"].append(critic_loss.detach())
-            stats["kl"].append(kl.detach())
-            stats["total"].append(loss.detach())
-            stats["clip_fraction"].append(out["clip_fraction"].detach())
-            stats["entropy"].append(dist.entropy().mean().detach())
-            stats["grad_norm"].append(grad_norm.detach())
+            step["grad_norm"] = torch.nn.utils.clip_grad_norm_(learner.parameters, ppo.max_grad_norm or float("inf"))
+            learner.optimizer.step()
+            for key, value in step.items():
+                stats[key].append(value.detach())
     return {key: torch.stack(values).mean().item() for key, values in stats.items()}
 
 
@@ -353,38 +389,25 @@ class Learner:
     value_net: torch.nn.Module
     actor: ProbabilisticActor
     critic: ValueOperator
-    loss_module: ClipPPOLoss
     gae: GAE
     optimizer: torch.optim.Optimizer
     parameters: list
     kl_coeff: float
     collected: int = 0
     iteration: int = 0
+    advantage_exclude_dims: tuple = ()  # dims standardized apart (a team's deputies)
 
 
-def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None, **loss_options) -> Learner:
-    """ClipPPOLoss, GAE and Adam for built networks. ``keys``: the loss's and GAE's keys where they are not
-    torchrl's defaults (a team's group); ``loss_options``: more ClipPPOLoss keywords."""
-    loss_module = ClipPPOLoss(
-        actor, critic,
-        clip_epsilon=ppo.clip_epsilon,
-        entropy_bonus=ppo.entropy_coeff > 0,
-        entropy_coeff=ppo.entropy_coeff if ppo.entropy_coeff > 0 else None,
-        critic_coeff=ppo.critic_coeff,
-        loss_critic_type="l2",
-        normalize_advantage=ppo.normalize_advantage,
-        clip_value=ppo.value_clip if ppo.value_clip_style == "ppo2" else None,
-        reduction="none",  # per-sample losses, so that the RLlib value clip can act on each sample
-        **loss_options,
-    )
-    if keys:
-        loss_module.set_keys(**keys)
+def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None,
+                 advantage_exclude_dims: tuple = ()) -> Learner:
+    """GAE and Adam for built networks (the loss is :func:`ppo_loss`). ``keys``: GAE's keys where they are not
+    torchrl's defaults (a team's group); ``advantage_exclude_dims``: see :func:`standardize`."""
     gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
     if keys:
         gae.set_keys(**keys)
     parameters = list(actor_net.parameters()) + list(value_net.parameters())
-    return Learner(env, actor_net, value_net, actor, critic, loss_module, gae, torch.optim.Adam(parameters, lr=ppo.lr),
-                   parameters, float(ppo.kl_coeff))
+    return Learner(env, actor_net, value_net, actor, critic, gae, torch.optim.Adam(parameters, lr=ppo.lr),
+                   parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims))
 
 
 def build(cfg: DictConfig, composition: Composition, device: torch.device, seed: int) -> Learner:
@@ -462,8 +485,7 @@ def iteration(learner: Learner, run: Run, writer: SummaryWriter, data, collect_s
     with torch.no_grad():  # advantages with the critic that collected the batch
         learner.gae(data)
     flat = data.reshape(-1)
-    means = ppo_update(flat, learner.loss_module, learner.actor, learner.optimizer, learner.parameters, run.cfg.ppo,
-                       learner.kl_coeff)
+    means = ppo_update(flat, learner, run.cfg.ppo)
     log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat, learner.optimizer, data.numel(),
                   collect_s, time.perf_counter() - tick)
     return episodes, means

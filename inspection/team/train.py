@@ -13,11 +13,11 @@ The team env is ``TeamInspectionEnv`` (torchrl's agent-group layout: ``("deputie
 float32 door ``team_observation_norm``. The networks are :mod:`inspection.team.networks` (shared or per-deputy
 policy; MAPPO's centralized or IPPO's per-deputy critic). PPO is :mod:`inspection.train`'s, piece by piece (its
 ``ppo_update`` with RLlib's adaptive KL penalty and value clip, the presets ``ppo=paper|fast``, the config checks,
-resume, progress lines), on torchrl's ``ClipPPOLoss`` and ``GAE`` with the group's nested keys:
+resume, progress lines), its plain-tensor loss and torchrl's ``GAE`` on the group's nested keys:
 - each deputy's transition is a sample with its own action log-probability (the ratio is per deputy), its own
   reward (paper: the team's, the same for all; act3: shared terms minus its own Δv penalty), its own value and
   its own GAE advantage over the team's episode (the team's end is every deputy's end);
-- advantages are standardized per deputy over each minibatch (``normalize_advantage_exclude_dims``);
+- advantages are standardized per deputy over each minibatch (``advantage_exclude_dims``);
 - a step is a team step (M deputy transitions): ``ppo.batch_size``, ``ppo.minibatch_size`` and
   ``train.total_steps`` count team steps.
 
@@ -75,7 +75,7 @@ log = logging.getLogger(__name__)
 # the team metrics of inspection.team.rollout that the curves show (min_pair_distance only for M > 1)
 TEAM_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "deputy_collision", "out_of_bounds", "length",
              "min_pair_distance")
-# ClipPPOLoss's and GAE's keys: the group's (torchrl's defaults are top-level)
+# GAE's keys: the group's (torchrl's defaults are top-level)
 NESTED_KEYS = {"value": (GROUP, "state_value"),
                **{name: (GROUP, name) for name in ("reward", "done", "terminated", "advantage", "value_target")}}
 
@@ -119,7 +119,7 @@ def build(cfg: DictConfig, device: torch.device, seed: int) -> Learner:
     value_net = team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device)
     return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), ppo,
                         keys=NESTED_KEYS,
-                        normalize_advantage_exclude_dims=(-2,))  # the deputy dim of the advantage [minibatch, M, 1]
+                        advantage_exclude_dims=(-2,))  # the deputy dim of the advantage [minibatch, M, 1]
 
 
 def write_checkpoint(learner: Learner, run: Run, keywords: dict, finished: bool) -> None:
@@ -143,8 +143,7 @@ def iteration(learner: Learner, run: Run, tags: tuple, writer: SummaryWriter, da
     with torch.no_grad():  # advantages with the critic that collected the batch
         learner.gae(data)
     flat = data.reshape(-1)
-    means = ppo_update(flat, learner.loss_module, learner.actor, learner.optimizer, learner.parameters, run.cfg.ppo,
-                       learner.kl_coeff, group=GROUP)
+    means = ppo_update(flat, learner, run.cfg.ppo, group=GROUP)
     log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat, learner.optimizer, data.numel(),
                   collect_s, time.perf_counter() - tick, group=GROUP)
     if done.any():
