@@ -6,9 +6,9 @@
    clipped surrogate, the RLlib KL penalty and value clip; backward, gradient clipping, Adam) against a plain-tensor step of the same two 2×256
    tanh networks on the same minibatch (diagonal Gaussian log-prob, clipped ratio, clipped value loss, analytic
    KL, backward, Adam), written here without torchrl. Ratio = ours / plain (1.0: no overhead).
-2. **Collection:** torchrl's ``Collector`` with the policy in the loop, as ``inspection.train`` runs it, against the
-   env alone stepping the same number of env steps with precomputed actions at the same B and obs. Ratio =
-   collector env-steps/s / env-only env-steps/s.
+2. **Collection:** ``inspection.collect.rollouts`` with the policy in the loop, as ``inspection.train`` runs it (and,
+   for reference, torchrl's ``Collector``, which it replaced), against the env alone stepping the same number of
+   env steps with precomputed actions at the same B and obs. Ratio = collection env-steps/s / env-only env-steps/s.
 The fast preset's settings (obs all, 64 envs, minibatch 2048). Each timing is the minimum over ``--repeats``.
 """
 
@@ -22,6 +22,7 @@ import torch
 from torch.distributions import Normal
 from torchrl.collectors import Collector
 
+from inspection.collect import rollouts
 from inspection.factory import Composition
 from inspection.networks import policy_network, stochastic_actor, value_network, value_operator
 from inspection.results import write_results
@@ -87,7 +88,9 @@ def main(argv: list[str] | None = None) -> dict:
     frames = args.minibatch
     collector = Collector(env, actor, frames_per_batch=frames, total_frames=-1)
     iterator = iter(collector)
-    data = next(iterator)
+    next(iterator)
+    lean = rollouts(env, actor, frames, 10**12)
+    data = next(lean)
     with torch.no_grad():
         learner.gae(data)
     flat = data.reshape(-1)
@@ -98,7 +101,8 @@ def main(argv: list[str] | None = None) -> dict:
              "loc": flat["loc"], "scale": flat["scale"]}
     plain = best(lambda: plain_step(actor_net, value_net, optimizer, batch, PPO.kl_coeff), args.repeats)
 
-    collect = best(lambda: next(iterator), args.repeats)
+    collect = best(lambda: next(lean), args.repeats)
+    torchrl_collect = best(lambda: next(iterator), args.repeats)
     collector.shutdown()
     base = env.base_env
     td = base.reset()
@@ -113,14 +117,16 @@ def main(argv: list[str] | None = None) -> dict:
     env_alone = best(env_only, args.repeats)
     rows = {
         "update": {"ours_ms": round(1e3 * ours, 2), "plain_ms": round(1e3 * plain, 2), "ratio": round(ours / plain, 3)},
-        "collection": {"collector_steps_per_s": round(frames / collect), "env_only_steps_per_s": round(frames / env_alone),
-                       "ratio": round(env_alone / collect, 3)},
+        "collection": {"rollouts_steps_per_s": round(frames / collect), "env_only_steps_per_s": round(frames / env_alone),
+                       "ratio": round(env_alone / collect, 3), "torchrl_collector_steps_per_s": round(frames / torchrl_collect),
+                       "torchrl_collector_ratio": round(env_alone / torchrl_collect, 3)},
         "population": "not implemented yet (train.population)",
     }
     print(f"update: ppo_update {1e3 * ours:.1f} ms, plain step {1e3 * plain:.1f} ms per minibatch of {args.minibatch}: "
           f"{ours / plain:.2f}x the plain step")
-    print(f"collection: collector {frames / collect:.0f} env-steps/s, env alone {frames / env_alone:.0f}: "
-          f"{env_alone / collect:.2f} of the env-only rate (B = {args.envs}, obs all, the policy in the loop)")
+    print(f"collection: rollouts {frames / collect:.0f} env-steps/s, env alone {frames / env_alone:.0f}: "
+          f"{env_alone / collect:.2f} of the env-only rate (B = {args.envs}, obs all, the policy in the loop; "
+          f"torchrl's Collector: {env_alone / torchrl_collect:.2f})")
     path = write_results(args.out, {"what": __doc__.split("\n")[0], "envs": args.envs, "minibatch": args.minibatch,
                                     "threads": args.threads, "repeats": args.repeats, "rows": rows})
     print(f"wrote {path}")

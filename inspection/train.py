@@ -69,7 +69,6 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torch.distributions import Normal, kl_divergence
 from torch.utils.tensorboard import SummaryWriter
-from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives.value import GAE
@@ -79,6 +78,7 @@ from inspection.schema import ConfigError
 from inspection.progress import Progress
 from inspection.runs import cli, one_line_errors
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series, write_hparams
+from inspection.collect import rollouts
 from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
 from inspection.factory import Composition
 from inspection.networks import (
@@ -499,12 +499,10 @@ def collect_and_update(learner: Learner, run: Run, progress: Progress, step, sav
     Shared with ``inspection.team.train``."""
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
-    stopped, first_iteration, collector = False, None, None
-    if remaining > 0:
-        collector = Collector(learner.env, learner.actor, frames_per_batch=batch_size,
-                              total_frames=remaining * batch_size, device=run.device)
+    stopped, first_iteration = False, None
+    batches = rollouts(learner.env, learner.actor, batch_size, remaining * batch_size)
     tick = time.perf_counter()
-    for data in collector or []:
+    for data in batches:
         collect_s = time.perf_counter() - tick
         learner.iteration += 1
         learner.collected += data.numel()
@@ -521,8 +519,6 @@ def collect_and_update(learner: Learner, run: Run, progress: Progress, step, sav
             stopped = True
             break
         tick = time.perf_counter()
-    if collector is not None:
-        collector.shutdown()
     return stopped, first_iteration
 
 

@@ -127,7 +127,7 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 FLOORS = {
     0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "results",
         "progress", "conf"),
-    1: ("env", "rollout", "plots", "tensorboard", "selection"),
+    1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
     2: ("transforms", "rta.transform", "rta", "team.env"),
     3: ("networks", "team", "team.rollout", "team.transforms"),
     4: ("factory", "gym", "team.networks"),

@@ -1,0 +1,54 @@
+"""inspection.collect.rollouts against torchrl's Collector: the same batches, key by key, bit for bit (the
+Collector is the independent implementation), through episode ends and auto-resets, for one deputy (with the
+safety filter on the action path) and for a team."""
+
+import pytest
+import torch
+from torchrl.collectors import Collector
+
+from inspection.collect import rollouts
+from inspection.factory import Composition
+from inspection.networks import policy_network, stochastic_actor
+from inspection.team.networks import team_actor, team_policy_network
+from inspection.team.train import make_env as make_team_env
+
+FILTER = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
+
+
+def single():
+    env = Composition("all", env={"max_steps": 20}, transforms={"rta": FILTER}).build(8, seed=0)
+    return env, stochastic_actor(policy_network("all", init_log_std=-1.0), env.action_spec)
+
+
+def team():
+    env = make_team_env({"num_deputies": 2, "obs": "none", "max_steps": 20}, 4, "cpu", 0)
+    return env, team_actor(team_policy_network("none", 2, init_log_std=-1.0))
+
+
+def batches(make, lean: bool, frames: int, total: int) -> list:
+    torch.manual_seed(0)
+    env, actor = make()
+    if lean:
+        return list(rollouts(env, actor, frames, total))
+    collector = Collector(env, actor, frames_per_batch=frames, total_frames=total)
+    out = [data.exclude(("collector", "traj_ids")) for data in collector]
+    collector.shutdown()
+    return out
+
+
+@pytest.mark.parametrize("make, frames", [(single, 64), (team, 32)], ids=["single", "team"])
+def test_the_lean_loop_gives_the_collectors_batches(make, frames):
+    theirs, ours = batches(make, False, frames, 4 * frames), batches(make, True, frames, 4 * frames)
+    assert len(ours) == len(theirs) == 4
+    assert any(bool(d["next", "done"].any()) for d in ours)  # episodes end and reset within the batches
+    for mine, reference in zip(ours, theirs):
+        assert mine.batch_size == reference.batch_size
+        assert set(mine.keys(True, True)) == set(reference.keys(True, True))
+        for key in reference.keys(True, True):
+            assert torch.equal(mine[key], reference[key]), key
+
+
+def test_a_batch_that_is_no_whole_number_of_env_steps_is_refused():
+    env, actor = single()
+    with pytest.raises(ValueError, match="frames_per_batch \\(60\\) must be a multiple"):
+        next(rollouts(env, actor, 60, 120))
