@@ -8,7 +8,8 @@
    KL, backward, Adam), written here without torchrl. Ratio = ours / plain (1.0: no overhead).
 2. **Collection:** ``inspection.collect.rollouts`` with the policy in the loop, as ``inspection.train`` runs it (and,
    for reference, torchrl's ``Collector``, which it replaced), against the env alone stepping the same number of
-   env steps with precomputed actions at the same B and obs. Ratio = collection env-steps/s / env-only env-steps/s.
+   env steps with the actions the policy took, from the same start (so with the same resets), at the same B and
+   obs. Ratio = collection env-steps/s / env-only env-steps/s.
 The fast preset's settings (obs all, 64 envs, minibatch 2048). Each timing is the minimum over ``--repeats``.
 """
 
@@ -64,6 +65,34 @@ def plain_step(actor_net, value_net, optimizer, batch: dict, kl_coeff: float) ->
     optimizer.step()
 
 
+def collection_times(actor, sampling, envs: int, frames: int, repeats: int) -> tuple[float, float, float]:
+    """The best times of one batch of ``frames`` env steps: ``rollouts`` with the policy's plain-tensor sampling in
+    the loop (``sampling``, as train collects), torchrl's ``Collector`` with the torchrl ``actor``, and the env alone replaying the actions the policy took from the same start (the
+    same env seed, so the same episode ends and resets: only the loop and the policy differ)."""
+    lean, collector, alone = [], [], []
+    for repeat in range(repeats + 1):
+        env = Composition("all").build(envs, seed=repeat)
+        start = time.perf_counter()
+        data = next(rollouts(env, sampling, frames, frames))
+        lean.append(time.perf_counter() - start)
+        replay = Composition("all").build(envs, seed=repeat).base_env
+        start = time.perf_counter()
+        td = replay.reset()
+        for action in data["action"].unbind(1):
+            td["action"] = action
+            _, td = replay.step_and_maybe_reset(td)
+        alone.append(time.perf_counter() - start)
+        if not torch.equal(td["position"], data["next", "position"][:, -1]) and not data["next", "done"][:, -1].any():
+            raise RuntimeError("the replay left the policy's trajectory: the env-only baseline is not the same work")
+        torchrl = Collector(Composition("all").build(envs, seed=repeat), actor, frames_per_batch=frames,
+                            total_frames=frames)
+        start = time.perf_counter()
+        next(iter(torchrl))
+        collector.append(time.perf_counter() - start)
+        torchrl.shutdown()
+    return min(lean[1:]), min(collector[1:]), min(alone[1:])  # the first is a warm-up
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--envs", type=int, default=64)
@@ -89,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
     collector = Collector(env, actor, frames_per_batch=frames, total_frames=-1)
     iterator = iter(collector)
     next(iterator)
-    lean = rollouts(env, actor, frames, 10**12)
+    lean = rollouts(env, learner.sampling, frames, 10**12)
     data = next(lean)
     with torch.no_grad():
         learner.gae(data)
@@ -101,20 +130,8 @@ def main(argv: list[str] | None = None) -> dict:
              "loc": flat["loc"], "scale": flat["scale"]}
     plain = best(lambda: plain_step(actor_net, value_net, optimizer, batch, PPO.kl_coeff), args.repeats)
 
-    collect = best(lambda: next(lean), args.repeats)
-    torchrl_collect = best(lambda: next(iterator), args.repeats)
+    collect, torchrl_collect, env_alone = collection_times(actor, learner.sampling, args.envs, frames, args.repeats)
     collector.shutdown()
-    base = env.base_env
-    td = base.reset()
-    actions = [torch.rand(args.envs, 3) * 0.2 - 0.1 for _ in range(frames // args.envs)]
-
-    def env_only():
-        nonlocal td
-        for action in actions:
-            td["action"] = action
-            _, td = base.step_and_maybe_reset(td)
-
-    env_alone = best(env_only, args.repeats)
     rows = {
         "update": {"ours_ms": round(1e3 * ours, 2), "plain_ms": round(1e3 * plain, 2), "ratio": round(ours / plain, 3)},
         "collection": {"rollouts_steps_per_s": round(frames / collect), "env_only_steps_per_s": round(frames / env_alone),

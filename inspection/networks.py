@@ -80,6 +80,30 @@ def stochastic_actor(network: nn.Module, action_spec: TensorSpec | None = None) 
     )
 
 
+SCALE_MIN = 1e-4  # N: the smallest std, NormalParamExtractor's bound
+
+
+class SamplingPolicy:
+    """The training policy's sampling in plain tensors, for collection: what :func:`stochastic_actor` (or the team's
+    ``team_actor``) writes, ``loc``, ``scale``, ``action`` and ``action_log_prob``, drawn the same way
+    (``torch.normal``, so the same random stream gives the same actions) without its tensordict modules.
+    ``group``: the agent group holding the keys (a team's ``deputies``)."""
+
+    def __init__(self, network: nn.Module, group: str | None = None):
+        self.network = network
+        self.key = (lambda name: name) if group is None else (lambda name: (group, name))
+
+    def __call__(self, tensordict):
+        loc, log_std = self.network(tensordict.get(self.key("observation"))).chunk(2, -1)
+        scale = log_std.exp().clamp_min(SCALE_MIN)
+        action = torch.normal(loc, scale)
+        tensordict.set(self.key("loc"), loc)
+        tensordict.set(self.key("scale"), scale)
+        tensordict.set(self.key("action"), action)
+        tensordict.set(self.key("action_log_prob"), torch.distributions.Normal(loc, scale).log_prob(action).sum(-1))
+        return tensordict
+
+
 def value_operator(network: nn.Module) -> ValueOperator:
     """The critic: ``observation`` -> ``state_value``."""
     return ValueOperator(network, in_keys=["observation"])

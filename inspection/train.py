@@ -82,7 +82,7 @@ from inspection.collect import rollouts
 from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
 from inspection.factory import Composition
 from inspection.networks import (
-    HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator,
+    HIDDEN, DeterministicPolicy, SamplingPolicy, policy_network, stochastic_actor, value_network, value_operator,
 )
 from inspection.rollout import episode_metrics, evaluate, summarize
 
@@ -396,18 +396,21 @@ class Learner:
     collected: int = 0
     iteration: int = 0
     advantage_exclude_dims: tuple = ()  # dims standardized apart (a team's deputies)
+    sampling: SamplingPolicy | None = None  # the actor's sampling in plain tensors, for collection
 
 
 def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None,
-                 advantage_exclude_dims: tuple = ()) -> Learner:
-    """GAE and Adam for built networks (the loss is :func:`ppo_loss`). ``keys``: GAE's keys where they are not
-    torchrl's defaults (a team's group); ``advantage_exclude_dims``: see :func:`standardize`."""
+                 advantage_exclude_dims: tuple = (), group: str | None = None) -> Learner:
+    """GAE and Adam for built networks (the loss is :func:`ppo_loss`, the collection's sampling
+    ``SamplingPolicy``). ``keys``: GAE's keys where they are not torchrl's defaults (a team's group, ``group``);
+    ``advantage_exclude_dims``: see :func:`standardize`."""
     gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
     if keys:
         gae.set_keys(**keys)
     parameters = list(actor_net.parameters()) + list(value_net.parameters())
     return Learner(env, actor_net, value_net, actor, critic, gae, torch.optim.Adam(parameters, lr=ppo.lr),
-                   parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims))
+                   parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims),
+                   sampling=SamplingPolicy(actor_net, group))
 
 
 def build(cfg: DictConfig, composition: Composition, device: torch.device, seed: int) -> Learner:
@@ -500,7 +503,7 @@ def collect_and_update(learner: Learner, run: Run, progress: Progress, step, sav
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
     stopped, first_iteration = False, None
-    batches = rollouts(learner.env, learner.actor, batch_size, remaining * batch_size)
+    batches = rollouts(learner.env, learner.sampling, batch_size, remaining * batch_size)
     tick = time.perf_counter()
     for data in batches:
         collect_s = time.perf_counter() - tick

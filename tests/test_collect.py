@@ -1,6 +1,7 @@
-"""inspection.collect.rollouts against torchrl's Collector: the same batches, key by key, bit for bit (the
-Collector is the independent implementation), through episode ends and auto-resets, for one deputy (with the
-safety filter on the action path) and for a team."""
+"""inspection.collect.rollouts with the plain-tensor sampling policy (networks.SamplingPolicy) against torchrl's
+Collector with the torchrl actor: the same batches, key by key, bit for bit (the Collector and the actor are the
+independent implementation), through episode ends and auto-resets, for one deputy (with the safety filter on the
+action path) and for a team."""
 
 import pytest
 import torch
@@ -8,7 +9,7 @@ from torchrl.collectors import Collector
 
 from inspection.collect import rollouts
 from inspection.factory import Composition
-from inspection.networks import policy_network, stochastic_actor
+from inspection.networks import SamplingPolicy, policy_network, stochastic_actor
 from inspection.team.networks import team_actor, team_policy_network
 from inspection.team.train import make_env as make_team_env
 
@@ -17,19 +18,23 @@ FILTER = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
 
 def single():
     env = Composition("all", env={"max_steps": 20}, transforms={"rta": FILTER}).build(8, seed=0)
-    return env, stochastic_actor(policy_network("all", init_log_std=-1.0), env.action_spec)
+    network = policy_network("all", init_log_std=-1.0)
+    return env, stochastic_actor(network, env.action_spec), SamplingPolicy(network)
 
 
 def team():
     env = make_team_env({"num_deputies": 2, "obs": "none", "max_steps": 20}, 4, "cpu", 0)
-    return env, team_actor(team_policy_network("none", 2, init_log_std=-1.0))
+    network = team_policy_network("none", 2, init_log_std=-1.0)
+    return env, team_actor(network), SamplingPolicy(network, group="deputies")
 
 
 def batches(make, lean: bool, frames: int, total: int) -> list:
+    """The batches of ``rollouts`` with the plain-tensor sampling policy (``lean``) or of torchrl's Collector with
+    the torchrl actor, from the same seeds."""
     torch.manual_seed(0)
-    env, actor = make()
+    env, actor, sampling = make()
     if lean:
-        return list(rollouts(env, actor, frames, total))
+        return list(rollouts(env, sampling, frames, total))
     collector = Collector(env, actor, frames_per_batch=frames, total_frames=total)
     out = [data.exclude(("collector", "traj_ids")) for data in collector]
     collector.shutdown()
@@ -49,6 +54,6 @@ def test_the_lean_loop_gives_the_collectors_batches(make, frames):
 
 
 def test_a_batch_that_is_no_whole_number_of_env_steps_is_refused():
-    env, actor = single()
+    env, _, actor = single()
     with pytest.raises(ValueError, match="frames_per_batch \\(60\\) must be a multiple"):
         next(rollouts(env, actor, 60, 120))

@@ -118,7 +118,7 @@ def build(cfg: DictConfig, device: torch.device, seed: int) -> Learner:
     actor_net = team_policy_network(obs, team.num_deputies, team.policy, init_log_std=ppo.init_log_std).to(device)
     value_net = team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device)
     return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), ppo,
-                        keys=NESTED_KEYS,
+                        keys=NESTED_KEYS, group=GROUP,
                         advantage_exclude_dims=(-2,))  # the deputy dim of the advantage [minibatch, M, 1]
 
 
