@@ -6,8 +6,12 @@ batches [B, T] (T = frames_per_batch / B) of the env's root and ``"next"`` entri
 (``step_and_maybe_reset``). It leaves out what training here does not read: trajectory ids, the split into
 trajectories, device casts, the collector's policy-weight and seed bookkeeping, and it stacks the T steps once
 per batch. ``tests/test_collect.py`` checks its batches against the Collector's, key by key, bit for bit.
-Why: the Collector's bookkeeping per step took about half the time of the env's own step at the fast preset's
-B = 64 (``benchmarks/train_throughput.py``, results/train_throughput.json).
+
+It is not faster than the Collector: measured against the env alone replaying the same actions (the same
+resets), both collect at about 0.7 of the env-only rate at the fast preset's B = 64
+(``benchmarks/train_throughput.py``, results/train_throughput.json). What the rest costs per step is the policy's
+forward and draw (≈ 0.5 ms, half of it the 2×256 MLP) and the transforms around the env (≈ 0.5 ms), not the
+collector. It is kept because it is the whole of collection in twenty lines, the same for one deputy and a team.
 """
 
 from __future__ import annotations
