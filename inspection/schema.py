@@ -11,7 +11,7 @@ Two layers of checks, both before any work:
 2. **Ranges and relations, by :func:`checked` right after.** A field declares its range in its metadata
    (:func:`number`), a schema its relations between fields in ``relations``; :func:`checked` walks the
    composed config against the entry point's schema and raises :class:`ConfigError` with one line that names
-   the key, its value and the range (``ppo.lr must be > 0, got -1.0``).
+   the key, its value and the range (``ppo.lr must be > 0 and <= 1, got -1.0``).
 
 :func:`checked` returns the config with the enums as plain strings, so what a checkpoint stores is plain
 containers (``torch.load(weights_only=True)`` reads them back).
@@ -93,8 +93,10 @@ def _range_error(key: str, value, meta: dict) -> str | None:
     bounds = [(sign, meta[name], test) for name, (sign, test) in tests.items() if meta.get(name) is not None]
     if all(test(value, bound) for _, bound, test in bounds):
         return None
-    shown = {2**31: "2**31"}  # a bound as its config spelling would read
-    return f"{key} must be {' and '.join(f'{sign} {shown.get(bound, bound)}' for sign, bound, _ in bounds)}, got {value!r}"
+    def shown(bound) -> str:  # a bound as its config spelling would read
+        return "2**31" if bound == 2**31 else f"{bound:g}" if isinstance(bound, float) else str(bound)
+
+    return f"{key} must be {' and '.join(f'{sign} {shown(bound)}' for sign, bound, _ in bounds)}, got {value!r}"
 
 
 @functools.cache
@@ -206,7 +208,7 @@ class PPOSchema:
     batch_size: int = number(ge=1)
     minibatch_size: int = number(ge=1)
     epochs: int = number(ge=1)
-    lr: float = number(gt=0)
+    lr: float = number(gt=0, le=1)  # Adam's step size: above 1 it is no learning rate
     gamma: float = number(gt=0, le=1)
     gae_lambda: float = number(ge=0, le=1)
     clip_epsilon: float = number(gt=0)
@@ -214,11 +216,11 @@ class PPOSchema:
     entropy_coeff: float = number(ge=0)
     value_clip: Optional[float] = number(gt=0)
     value_clip_style: ValueClipStyle = MISSING
-    kl_coeff: float = number(ge=0)
+    kl_coeff: float = number(ge=0, le=1e6)
     kl_target: float = number(gt=0)
     normalize_advantage: bool = MISSING
     max_grad_norm: Optional[float] = number(gt=0)
-    init_log_std: float = number()
+    init_log_std: float = number(ge=-20, le=5)  # an initial std from 2e-9 to 148 N (the thrust box is 1 N)
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:

@@ -310,7 +310,17 @@ def ppo_update(flat, learner: Learner, ppo, group: str | None = None) -> dict[st
             learner.optimizer.step()
             for key, value in step.items():
                 stats[key].append(value.detach())
-    return {key: torch.stack(values).mean().item() for key, values in stats.items()}
+    means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
+    bad = sorted(key for key, value in means.items() if not math.isfinite(value))
+    if bad:
+        raise TrainingDiverged(f"training diverged at iteration {learner.iteration}: {', '.join(bad)} not finite "
+                               f"(kl_coeff {learner.kl_coeff:g}); the last checkpoint holds the last finite networks: "
+                               f"train again with other settings (a smaller ppo.lr, ppo.max_grad_norm=0.5, ...)")
+    return means
+
+
+class TrainingDiverged(ValueError):
+    """An update whose losses are not finite (NaN or inf): the networks are lost, the run stops."""
 
 
 def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict, kl_coeff: float, flat, optimizer,

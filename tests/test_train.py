@@ -435,7 +435,7 @@ def test_sweep_submitit_local(tmp_path):
         (["+obs=all", "ppo.minibatch_size=1000"], "ppo.batch_size (1500) must be a multiple of ppo.minibatch_size (1000)"),
         (["+obs=all", "ppo.lerning_rate=1"], "Key 'lerning_rate' not in 'PPOSchema'"),
         (["+obs=all", "ppo.value_clip_style=foo"], "Invalid value 'foo', expected one of [rllib, ppo2]"),
-        (["+obs=all", "ppo.lr=-1"], "ppo.lr must be > 0, got -1.0"),
+        (["+obs=all", "ppo.lr=-1"], "ppo.lr must be > 0 and <= 1, got -1.0"),
     ],
 )
 def test_bad_input_fails_before_training(tmp_path, monkeypatch, capsys, args, message):
@@ -474,11 +474,15 @@ def test_the_schema_types_the_config_before_anything_runs(tmp_path):
     "override, message",
     [
         ("ppo.num_envs=7", "must be a multiple of ppo.num_envs (7)"),
-        ("ppo.lr=0", "ppo.lr must be > 0, got 0"),
+        ("ppo.lr=0", "ppo.lr must be > 0 and <= 1, got 0"),
         ("progress=sometimes", "progress must be one of [auto, true, false], got 'sometimes'"),
         ("train.total_steps=0", "train.total_steps must be >= 1, got 0"),
         ("env.max_distance=8", "env.max_distance (8.0) must be > env.crash_radius (10.0)"),
         ("rta.discrete_dt=0", "rta.discrete_dt must be > 0, got 0.0"),
+        ("ppo.lr=1e300", "ppo.lr must be > 0 and <= 1, got 1e+300"),
+        ("ppo.lr=nan", "ppo.lr must be a finite number, got nan"),
+        ("ppo.init_log_std=1e300", "ppo.init_log_std must be >= -20 and <= 5, got 1e+300"),
+        ("ppo.kl_coeff=1e300", "ppo.kl_coeff must be >= 0 and <= 1e+06, got 1e+300"),
         ("device=tpu", "device must be auto, cpu, cuda or cuda:N"),
         ("num_threads=0", "num_threads must be >= 1, got 0"),
     ],
