@@ -46,6 +46,10 @@ class ConfigError(ValueError):
     """A config value an entry point cannot start with (one line: the key, the value, what is allowed)."""
 
 
+MAX_BATCH = 2**20  # envs or episodes in one batch: beyond, the k-means sensor alone needs more memory than a machine has
+MAX_DURATION = 1e6  # space s of one lab run (185 orbits; 5e6 ticks at S_t = 10): beyond, a recording outgrows memory
+
+
 def choices(name: str, allowed) -> type[Enum]:
     """An enum whose members are the ``allowed`` names (each member's name is its value, and it compares and
     hashes as that string)."""
@@ -204,7 +208,7 @@ class PPOSchema:
     """conf/ppo/*.yaml: docs/training.md (the paper's Table 2 with RLlib's semantics, and the fast preset)."""
 
     total_steps: int = number(ge=1)
-    num_envs: int = number(ge=1)
+    num_envs: int = number(ge=1, le=MAX_BATCH)
     batch_size: int = number(ge=1)
     minibatch_size: int = number(ge=1)
     epochs: int = number(ge=1)
@@ -235,7 +239,7 @@ class TrainSchema:
     total_steps: int = number(ge=1)
     checkpoint_every: int = number(ge=1)
     keep_checkpoints: bool = MISSING
-    eval_episodes: int = number(ge=0)
+    eval_episodes: int = number(ge=0, le=MAX_BATCH)
     eval_seed: int = number(ge=0)
     resume: Optional[str] = None
     stop_after_iterations: Optional[int] = number(None, ge=1)
@@ -293,7 +297,7 @@ class EvaluateConfig:
     """conf/evaluate.yaml (``python -m inspection.evaluate``)."""
 
     run: str = MISSING
-    episodes: int = number(100, ge=1)
+    episodes: int = number(100, ge=1, le=MAX_BATCH)
     seed: int = number(2024, ge=0)
     rta_modes: List[str] = some_of(("off", "on"))
     obs: Optional[str] = None
@@ -342,14 +346,14 @@ class ScaleTrainSchema:
 
 @dataclass
 class ScaleEvaluateSchema:
-    episodes: int = number(ge=1)
+    episodes: int = number(ge=1, le=MAX_BATCH)
     max_steps: Optional[int] = number(None, ge=1)
     export: bool = True
 
 
 @dataclass
 class ScaleLabSchema:
-    duration: float = number(gt=0)  # space s of each experiment
+    duration: float = number(gt=0, le=MAX_DURATION)  # space s of each experiment
 
 
 @dataclass
@@ -396,7 +400,7 @@ class TeamEvaluateConfig:
     """conf/team_evaluate.yaml (``python -m inspection.team.evaluate``)."""
 
     run: str = MISSING
-    episodes: int = number(100, ge=1)
+    episodes: int = number(100, ge=1, le=MAX_BATCH)
     seed: int = number(2024, ge=0)
     rta_modes: List[str] = some_of(TEAM_FILTERS)
     in_training_env: bool = False
@@ -422,7 +426,7 @@ class TeamScaleSchema:
     total_steps: int = number(ge=1)
     launcher: Launcher = MISSING
     train_overrides: List[str] = field(default_factory=list)
-    episodes: int = number(ge=1)
+    episodes: int = number(ge=1, le=MAX_BATCH)
     max_steps: Optional[int] = number(None, ge=1)
 
     @staticmethod

@@ -122,6 +122,8 @@ def test_bad_input_gives_clear_errors(tmp_path):
         cli.validate(_compose())
     with pytest.raises(ValueError, match="experiment.position_scale must be > 0, got -65"):
         cli.validate(_compose("+experiment='1'", "experiment.position_scale=-65"))
+    with pytest.raises(ValueError, match=r"duration must be > 0 and <= 1e\+06, got 1e\+300"):
+        cli.validate(_compose("+experiment='1'", "duration=1e300"))
     with pytest.raises(ValueError, match="lab.quadrotor: damping must be >= 0, got -1"):
         cli.validate(_compose("+experiment='1'", "lab.quadrotor.damping=-1"))
     with pytest.raises(ValueError, match="time_scale"):

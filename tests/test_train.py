@@ -483,6 +483,7 @@ def test_the_schema_types_the_config_before_anything_runs(tmp_path):
         ("ppo.lr=nan", "ppo.lr must be a finite number, got nan"),
         ("ppo.init_log_std=1e300", "ppo.init_log_std must be >= -20 and <= 5, got 1e+300"),
         ("ppo.kl_coeff=1e300", "ppo.kl_coeff must be >= 0 and <= 1e+06, got 1e+300"),
+        ("ppo.num_envs=100000000", "ppo.num_envs must be >= 1 and <= 1048576, got 100000000"),
         ("device=tpu", "device must be auto, cpu, cuda or cuda:N"),
         ("num_threads=0", "num_threads must be >= 1, got 0"),
     ],

@@ -22,7 +22,7 @@ from inspection.env import OBSERVATIONS
 from inspection.lab.estimator import EstimatorParams
 from inspection.lab.setup import LabSetup
 from inspection.lab.team import FILTERS, SeparationParams
-from inspection.schema import PROGRESS, RTASchema, choices, number, one_of, some_of
+from inspection.schema import MAX_DURATION, PROGRESS, RTASchema, choices, number, one_of, some_of
 
 EXPERIMENTS = (1, 2, 3, 4, 5, 6)
 LOOPS = ("open", "closed")
@@ -104,7 +104,7 @@ class LabConfig:
     rta: RTASchema = MISSING
     experiment: Optional[ExperimentSchema] = None  # +experiment=N (required: inspection.lab says so)
     loop: LoopSetting = LoopSetting.open
-    duration: float = number(3000.0, gt=0)
+    duration: float = number(3000.0, gt=0, le=MAX_DURATION)
     seed: int = number(0, ge=0)
     save_every: int = number(500, ge=1)
     figures: bool = True
@@ -142,7 +142,7 @@ class TeamExperimentSchema:
     initial_velocity: List[List[float]] = MISSING  # [M][3] space m/s
     target: Any = None
     sun_angle: float = number()
-    duration: float = number(gt=0)  # space s
+    duration: float = number(gt=0, le=MAX_DURATION)  # space s
     separation: SeparationSchema = field(default_factory=SeparationSchema)
 
     @staticmethod
@@ -166,7 +166,7 @@ class LabTeamConfig:
     team_experiment: Optional[TeamExperimentSchema] = None  # +team_experiment=<name> (required)
     filters: List[str] = some_of(FILTERS)
     loop: Loop = Loop.open  # open: the LQRs and the filter read the simulated state; closed: the measured one
-    duration: Optional[float] = number(None, gt=0)
+    duration: Optional[float] = number(None, gt=0, le=MAX_DURATION)
     seed: int = number(0, ge=0)
     num_threads: int = number(1, ge=1)
     results: str = MISSING
