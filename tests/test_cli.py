@@ -83,10 +83,10 @@ def test_training_outside_a_terminal_speaks_at_the_interval(tmp_path):
     ("inspection.train", "progress=sometimes", "progress must be one of [auto, true, false], got 'sometimes'"),
     ("inspection.evaluate", "run=does/not/exist", "'does/not/exist', which is not a folder"),
     ("inspection.lab", "+experiment=7", "available: 1, 2, 3, 4, 5, 6"),
-    ("inspection.evaluate", "episodes=0", "episodes must be >= 1, got 0"),
+    ("inspection.evaluate", "episodes=0", "episodes must be >= 1 and <= 1048576, got 0"),
     ("inspection.train", "ppo.kl_coeff=1e6 ppo.lr=1 ppo=fast ppo.batch_size=640 ppo.minibatch_size=640 "
                          "train.total_steps=640", "training diverged at iteration 1"),
-    ("inspection.reproduce", "scale.lab.duration=-1", "scale.lab.duration must be > 0, got -1.0"),
+    ("inspection.reproduce", "scale.lab.duration=-1", "scale.lab.duration must be > 0 and <= 1e+06, got -1.0"),
 ])
 def test_a_bad_setting_is_one_line_and_exit_status_2(tmp_path, module, override, says):
     extra = ["+obs=all"] if module == "inspection.train" else []

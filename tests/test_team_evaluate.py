@@ -71,7 +71,7 @@ def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_ru
 
 @pytest.mark.parametrize("args, message", [
     (["rta_modes=[maybe]"], "rta_modes must list some of [off, decentralized, centralized], each once, got ['maybe']"),
-    (["episodes=0"], "episodes must be >= 1, got 0"),
+    (["episodes=0"], "episodes must be >= 1 and <= 1048576, got 0"),
     (["run=does/not/exist"], "'does/not/exist', which is not a folder"),
 ])
 def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, args, message):
