@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 
 import torch
 
-from inspection.results import write_results
+from inspection.results import best_time, write_results
 from inspection.rta import InspectionRTA, TeamRTA
 
 F64 = torch.float64
@@ -37,16 +36,6 @@ def team_states(n: int, M: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tens
     v = 0.8 * torch.rand(n, M, 1, dtype=F64, generator=g) * inward + 0.05 * torch.randn(n, M, 3, dtype=F64, generator=g)
     u = inward + 0.5 * torch.randn(n, M, 3, dtype=F64, generator=g)
     return torch.cat([c + offset, v], -1), u
-
-
-def best_time(fn, repeats: int) -> float:
-    fn()  # warm-up: caches of the subset tables and the CW matrices
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

@@ -26,22 +26,12 @@ from torchrl.collectors import Collector
 from inspection.collect import rollouts
 from inspection.factory import Composition
 from inspection.networks import policy_network, stochastic_actor, value_network, value_operator
-from inspection.results import write_results
+from inspection.results import best_time, write_results
 from inspection.train import make_learner, ppo_update
 
 PPO = SimpleNamespace(epochs=1, value_clip=10.0, value_clip_style="rllib", critic_coeff=1.0, max_grad_norm=0.5,
                       clip_epsilon=0.3, kl_coeff=0.2, lr=2e-4, gamma=0.99, gae_lambda=0.928544, entropy_coeff=0.0,
                       normalize_advantage=True)
-
-
-def best(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def plain_step(actor_net, value_net, optimizer, batch: dict, kl_coeff: float) -> None:
@@ -124,11 +114,11 @@ def main(argv: list[str] | None = None) -> dict:
         learner.gae(data)
     flat = data.reshape(-1)
 
-    ours = best(lambda: ppo_update(flat, learner, PPO), args.repeats)
+    ours = best_time(lambda: ppo_update(flat, learner, PPO), args.repeats)
     batch = {"observation": flat["observation"], "action": flat["action"], "log_prob": flat["action_log_prob"],
              "advantage": flat["advantage"].squeeze(-1), "value_target": flat["value_target"].squeeze(-1),
              "loc": flat["loc"], "scale": flat["scale"]}
-    plain = best(lambda: plain_step(actor_net, value_net, optimizer, batch, PPO.kl_coeff), args.repeats)
+    plain = best_time(lambda: plain_step(actor_net, value_net, optimizer, batch, PPO.kl_coeff), args.repeats)
 
     collect, torchrl_collect, env_alone = collection_times(actor, learner.sampling, args.envs, frames, args.repeats)
     collector.shutdown()

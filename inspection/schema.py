@@ -451,19 +451,15 @@ class TeamReproduceConfig:
     progress_every: float = number(30.0, gt=0)
 
 
-_registered = False
+ENTRY_POINTS = {"train_config": TrainConfig, "team_train_config": TeamTrainConfig, "evaluate_config": EvaluateConfig,
+                "reproduce_config": ReproduceConfig, "team_evaluate_config": TeamEvaluateConfig,
+                "team_reproduce_config": TeamReproduceConfig}
 
 
-def register() -> None:
-    """Store the schemas in Hydra's ConfigStore (once per process)."""
-    global _registered
-    if _registered:
-        return
+def register(schemas: dict | None = None) -> None:
+    """Store entry-point schemas (name -> schema; default :data:`ENTRY_POINTS`) in Hydra's ConfigStore, where each
+    primary config's defaults list names them. Storing one again replaces it with itself."""
     from hydra.core.config_store import ConfigStore
 
-    store = ConfigStore.instance()
-    for name, node in (("train_config", TrainConfig), ("team_train_config", TeamTrainConfig),
-                       ("evaluate_config", EvaluateConfig), ("reproduce_config", ReproduceConfig),
-                       ("team_evaluate_config", TeamEvaluateConfig), ("team_reproduce_config", TeamReproduceConfig)):
-        store.store(name=name, node=node)
-    _registered = True
+    for name, node in (ENTRY_POINTS if schemas is None else schemas).items():
+        ConfigStore.instance().store(name=name, node=node)

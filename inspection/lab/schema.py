@@ -23,6 +23,7 @@ from inspection.lab.estimator import EstimatorParams
 from inspection.lab.setup import LabSetup
 from inspection.lab.team import FILTERS, SeparationParams
 from inspection.schema import MAX_DURATION, PROGRESS, RTASchema, choices, number, one_of, some_of
+from inspection.schema import register as schema_register
 
 EXPERIMENTS = (1, 2, 3, 4, 5, 6)
 LOOPS = ("open", "closed")
@@ -177,17 +178,6 @@ class LabTeamConfig:
         return _lab_problems(node, prefix)
 
 
-_registered = False
-
-
 def register() -> None:
-    """Store the lab's schemas in Hydra's ConfigStore (once per process)."""
-    global _registered
-    if _registered:
-        return
-    from hydra.core.config_store import ConfigStore
-
-    store = ConfigStore.instance()
-    store.store(name="lab_config", node=LabConfig)
-    store.store(name="lab_team_config", node=LabTeamConfig)
-    _registered = True
+    """Store the lab's schemas in Hydra's ConfigStore (:func:`inspection.schema.register`)."""
+    schema_register({"lab_config": LabConfig, "lab_team_config": LabTeamConfig})
