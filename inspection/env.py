@@ -173,19 +173,36 @@ class AdaptiveDeltaVScale:
     """The act3 reward's adaptive Δv penalty scale s (docs/observations_and_reward.md): starts at 0.001, stays in
     [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished since
     the last update is >= 0.9, s -= 5e-5 if it is <= 0.8. Its state: ``scale``, the finished episodes' sums and
-    the env-step count."""
+    the env-step count.
 
-    def __init__(self, device=None):
-        self.scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=device)
-        self._fraction_sum = torch.zeros((), dtype=torch.float64, device=device)
-        self._count = torch.zeros((), dtype=torch.float64, device=device)
+    ``groups=G``: G scales in one env of G equal blocks of envs (a population's members,
+    ``inspection.population``), each adapted on its own block's episodes and env steps as a separate run's env
+    adapts its own; ``scale`` is then [G] and :meth:`per_env` spreads it over the envs."""
+
+    def __init__(self, device=None, groups: int | None = None):
+        shape = () if groups is None else (groups,)
+        self.groups = groups
+        self.scale = torch.full(shape, ACT3_SCALE_INIT, dtype=torch.float64, device=device)
+        self._fraction_sum = torch.zeros(shape, dtype=torch.float64, device=device)
+        self._count = torch.zeros(shape, dtype=torch.float64, device=device)
         self.env_steps = 0
+
+    def per_env(self) -> torch.Tensor:
+        """The scale the reward reads: 0-dim, or with groups [B, 1] (group g's over its block of envs)."""
+        if self.groups is None:
+            return self.scale
+        return self.scale.repeat_interleave(self._block).unsqueeze(-1)
 
     def update(self, done: torch.Tensor, num_inspected: torch.Tensor, steps: int) -> None:
         """After ``steps`` env steps that ended the episodes flagged in ``done`` [B, 1] with ``num_inspected`` [B, 1]."""
         fraction = num_inspected.to(torch.float64) / chief.NUM_POINTS
-        self._fraction_sum += (fraction * done).sum()
-        self._count += done.sum()
+        if self.groups is None:
+            self._fraction_sum += (fraction * done).sum()
+            self._count += done.sum()
+        else:  # each group its own block of envs, and so steps / G env steps
+            self._fraction_sum += (fraction * done).reshape(self.groups, -1).sum(-1)
+            self._count += done.reshape(self.groups, -1).sum(-1)
+            steps //= self.groups
         before, self.env_steps = self.env_steps, self.env_steps + steps
         if self.env_steps // ACT3_SCALE_PERIOD == before // ACT3_SCALE_PERIOD:
             return
@@ -196,10 +213,23 @@ class AdaptiveDeltaVScale:
         self._fraction_sum.zero_()
         self._count.zero_()
 
-    def state_dict(self) -> dict:
-        """Everything the next update depends on (a checkpoint holds it: a resumed run adapts as the run would)."""
-        return {"delta_v_scale": self.scale.clone(), "fraction_sum": self._fraction_sum.clone(),
-                "count": self._count.clone(), "env_steps": self.env_steps}
+    @property
+    def _block(self) -> int:
+        return self._envs // self.groups
+
+    def bind(self, num_envs: int) -> AdaptiveDeltaVScale:
+        """Fix the env count the groups split (their blocks must be equal); returns itself."""
+        if self.groups is not None and num_envs % self.groups:
+            raise ValueError(f"{num_envs} envs do not split into {self.groups} equal groups")
+        self._envs = num_envs
+        return self
+
+    def state_dict(self, group: int | None = None) -> dict:
+        """Everything the next update depends on (a checkpoint holds it: a resumed run adapts as the run would);
+        ``group``: that group's alone, as a separate run's env would hold it."""
+        pick = (lambda t: t.clone()) if group is None else (lambda t: t[group].clone())
+        return {"delta_v_scale": pick(self.scale), "fraction_sum": pick(self._fraction_sum),
+                "count": pick(self._count), "env_steps": self.env_steps}
 
     def load_state_dict(self, state: dict) -> None:
         """In place (the env's reward reads ``scale``); a state holding only ``delta_v_scale`` keeps the rest."""
@@ -299,7 +329,7 @@ class InspectionEnv(EnvBase):
         self.points = chief.inspection_points(device=self.device)
         self.observation_scale = observation_scale(obs, sun_angle_obs).to(self.device)
         # the adaptive Δv scale (act3's; inert with a constant delta_v term) and the episodes since its last update
-        self.act3_scale = AdaptiveDeltaVScale(self.device)
+        self.act3_scale = AdaptiveDeltaVScale(self.device).bind(self.batch_size[0])
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
         self._make_spec()
@@ -478,8 +508,9 @@ class InspectionEnv(EnvBase):
 
     @property
     def delta_v_scale(self) -> torch.Tensor:
-        """The act3 reward's adaptive Δv scale s (a 0-dim tensor; ``act3_scale`` holds its whole state)."""
-        return self.act3_scale.scale
+        """The act3 reward's adaptive Δv scale s (a 0-dim tensor, or [B, 1] with groups; ``act3_scale`` holds its
+        whole state)."""
+        return self.act3_scale.per_env()
 
     # -------------------------------------------------------------- sensing
     def _sense(self, state: dict, previous, fresh: torch.Tensor, lit: torch.Tensor | None = None) -> dict:

@@ -232,6 +232,13 @@ class PPOSchema:
                 for key in ("minibatch_size", "num_envs") if node.batch_size % node[key]]
 
 
+# the ppo keys a population's members may differ in (inspection.population: each has a per-member form)
+POPULATION_KEYS = ("ppo.lr", "ppo.clip_epsilon", "ppo.entropy_coeff", "ppo.kl_coeff", "ppo.kl_target",
+                   "ppo.max_grad_norm", "ppo.init_log_std")
+PopulationKey = choices("PopulationKey", POPULATION_KEYS)
+MAX_POPULATION = 256
+
+
 @dataclass
 class TrainSchema:
     """The ``train`` node of conf/train.yaml and conf/team_train.yaml."""
@@ -243,6 +250,20 @@ class TrainSchema:
     eval_seed: int = number(ge=0)
     resume: Optional[str] = None
     stop_after_iterations: Optional[int] = number(None, ge=1)
+    population: int = number(1, ge=1, le=MAX_POPULATION)  # members trained in one process (inspection.population)
+    population_key: Optional[PopulationKey] = None  # the grid's key: members differ in it, not in their seed
+    population_values: List[float] = dataclasses.field(default_factory=list)  # the grid: one value per member
+    member_dir: Optional[str] = None  # where members go: a path with {obs} {seed} {value} {name}; null: <job>/<name>
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        if node.population_key is None:
+            return [f"{prefix}population_values is the grid of {prefix}population_key: give both, got values "
+                    f"{list(node.population_values)} and no key"] if len(node.population_values) else []
+        if len(node.population_values) != node.population:
+            return [f"{prefix}population_values must hold {prefix}population={node.population} values (one per member) "
+                    f"for {prefix}population_key={node.population_key}, got {list(node.population_values)}"]
+        return []
 
 
 @dataclass
@@ -280,6 +301,13 @@ class TrainConfig(RunSchema):
     train: TrainSchema = MISSING
     transforms: Any = MISSING  # slot -> a transform spec (_target_ and keywords) or null
 
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        envs = node.train.population * node.ppo.num_envs
+        return [] if envs <= MAX_BATCH else [
+            f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
+            f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
+
 
 @dataclass
 class TeamTrainConfig(RunSchema):
@@ -290,6 +318,12 @@ class TeamTrainConfig(RunSchema):
     ppo: PPOSchema = MISSING
     team: TeamSchema = MISSING
     train: TrainSchema = MISSING
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        return [] if node.train.population == 1 else [
+            f"train.population is inspection.train's (one deputy); a team trains one run per job, got "
+            f"train.population={node.train.population}"]
 
 
 @dataclass

@@ -171,12 +171,13 @@ def config_differences(cfg: DictConfig, checkpoint: dict) -> list[str]:
             if key not in RESUME_OVERRIDABLE and ours[key] != theirs[key]]
 
 
-def auto_resume(cfg: DictConfig, run_dir: Path, load=load_checkpoint) -> dict | None:
+def auto_resume(cfg: DictConfig, run_dir: Path, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict | None:
     """``train.resume=auto``: the checkpoint in this job's own folder, if it holds one, else ``None`` (a new
     run). For a sweep whose folders are fixed (``hydra.sweep.subdir`` without time stamps, as
     ``inspection.reproduce`` launches it): a relaunch goes on where each job stopped. The config must be the
-    checkpoint's, budget keys aside. ``load`` reads the checkpoint (the team's has a format of its own)."""
-    path = run_dir / "checkpoints" / CHECKPOINT_NAME
+    checkpoint's, budget keys aside. ``load`` reads the checkpoint ``checkpoints/<name>`` (the team's and a
+    population's have formats of their own)."""
+    path = run_dir / "checkpoints" / name
     if not path.is_file():
         return None
     checkpoint = load(path)
@@ -249,45 +250,51 @@ def standardize(advantage: torch.Tensor, exclude_dims: tuple[int, ...] = ()) -> 
     return (advantage - mean) / std.clamp_min(torch.finfo(torch.float).resolution)
 
 
-def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict, ppo, kl_coeff: float,
-             exclude_dims: tuple[int, ...] = ()) -> tuple[torch.Tensor, dict]:
+def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict, ppo, kl_coeff,
+             exclude_dims: tuple[int, ...] = (), members: bool = False) -> tuple[torch.Tensor, dict]:
     """One minibatch's PPO loss in plain tensors, and its diagnostics: torchrl's ``ClipPPOLoss`` (the clipped
     surrogate on the log-ratio, the l2 critic with ``ppo2``'s clip of the change of V) with RLlib's additions (the
     critic loss clamped at ``value_clip`` per sample, the analytic KL(π_old ‖ π) at ``kl_coeff``).
 
     ``batch``: :data:`MINIBATCH_KEYS` as tensors, ``observation`` [N, (M,) n], ``action``, ``loc``, ``scale``
     [N, (M,) 3], ``action_log_prob`` [N, (M)], ``advantage``, ``value_target``, ``state_value`` [N, (M,) 1]. The
-    policy's output [..., 6] is the mean and log-std of the 3 thrusts (:func:`inspection.networks.policy_network`)."""
+    policy's output [..., 6] is the mean and log-std of the 3 thrusts (:func:`inspection.networks.policy_network`).
+
+    ``members``: a population's batch, every tensor [K, N, ...] with member k's samples in row k (its own networks,
+    ``inspection.population``): the loss and every diagnostic are then per-member means [K], and ``kl_coeff``,
+    ``ppo.clip_epsilon`` and ``ppo.entropy_coeff`` may be [K] tensors, one value per member."""
+    mean = (lambda x: x.flatten(1).mean(1)) if members else torch.mean
     loc, log_std = actor_net(batch["observation"]).chunk(2, -1)
     dist = Normal(loc, log_std.exp().clamp_min(SCALE_MIN))
     advantage = batch["advantage"]
     if ppo.normalize_advantage and advantage.numel() > 1:
         advantage = standardize(advantage, exclude_dims)
     log_weight = (dist.log_prob(batch["action"]).sum(-1) - batch["action_log_prob"]).unsqueeze(-1)
-    epsilon = torch.tensor(ppo.clip_epsilon, dtype=log_weight.dtype, device=log_weight.device)
+    epsilon = torch.as_tensor(ppo.clip_epsilon, dtype=log_weight.dtype, device=log_weight.device)
+    epsilon = epsilon.reshape(-1, *(1,) * (log_weight.ndim - 1)) if epsilon.ndim else epsilon  # one per member
     clipped = log_weight.clamp((-epsilon).log1p(), epsilon.log1p())
-    objective = -torch.minimum(log_weight.exp() * advantage, clipped.exp() * advantage).mean()
-    stats = {"objective": objective, "clip_fraction": (clipped != log_weight).float().mean()}
+    objective = -mean(torch.minimum(log_weight.exp() * advantage, clipped.exp() * advantage))
+    stats = {"objective": objective, "clip_fraction": mean((clipped != log_weight).float())}
 
     value, target = value_net(batch["observation"]), batch["value_target"]
     critic = (value - target) ** 2
     if ppo.value_clip_style == "ppo2" and ppo.value_clip is not None:
         change = value - batch["state_value"]
         kept = change.clamp(-ppo.value_clip, ppo.value_clip)
-        stats["value_clip_fraction"] = (kept != change).float().mean()
+        stats["value_clip_fraction"] = mean((kept != change).float())
         critic = torch.maximum(critic, (batch["state_value"] + kept - target) ** 2)
     critic = ppo.critic_coeff * critic
     if ppo.value_clip_style == "rllib" and ppo.value_clip is not None:
-        stats["value_clip_fraction"] = (critic > ppo.value_clip * ppo.critic_coeff).float().mean()
+        stats["value_clip_fraction"] = mean((critic > ppo.value_clip * ppo.critic_coeff).float())
         critic = critic.clamp(max=ppo.value_clip * ppo.critic_coeff)
-    stats["critic"] = critic.mean()
+    stats["critic"] = mean(critic)
 
-    stats["kl"] = kl_divergence(Normal(batch["loc"], batch["scale"]), dist).sum(-1).mean()
+    stats["kl"] = mean(kl_divergence(Normal(batch["loc"], batch["scale"]), dist).sum(-1))
     entropy = dist.entropy().sum(-1)
-    stats["entropy"] = entropy.mean()
+    stats["entropy"] = mean(entropy)
     loss = objective + stats["critic"] + kl_coeff * stats["kl"]
-    if ppo.entropy_coeff > 0:
-        stats["entropy_loss"] = -ppo.entropy_coeff * entropy.mean()
+    if bool((torch.as_tensor(ppo.entropy_coeff) > 0).any()):
+        stats["entropy_loss"] = -ppo.entropy_coeff * stats["entropy"]
         loss = loss + stats["entropy_loss"]
     stats["total"] = loss
     return loss, stats
@@ -323,8 +330,8 @@ class TrainingDiverged(ValueError):
     """An update whose losses are not finite (NaN or inf): the networks are lost, the run stops."""
 
 
-def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict, kl_coeff: float, flat, optimizer,
-                  steps: int, collect_s: float, update_s: float, group: str | None = None) -> None:
+def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict, kl_coeff: float, flat,
+                  learning_rate: float, steps: int, collect_s: float, update_s: float, group: str | None = None) -> None:
     """One iteration's TensorBoard scalars at env step ``step``: the finished episodes' means, the losses, the
     PPO diagnostics and the timing of ``steps`` collected in ``collect_s`` and learned from in ``update_s``
     (``group``: the agent group holding the values and the policy's ``scale``, as in :func:`ppo_update`)."""
@@ -344,7 +351,7 @@ def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict,
                       explained_variance(flat[_key(group, "value_target")], flat[_key(group, "state_value")]), step)
     if "value_clip_fraction" in means:
         writer.add_scalar("train/value_clip_fraction", means["value_clip_fraction"], step)
-    writer.add_scalar("train/learning_rate", optimizer.param_groups[0]["lr"], step)
+    writer.add_scalar("train/learning_rate", learning_rate, step)
     writer.add_scalar("train/action_std", flat[_key(group, "scale")].mean().item(), step)
     writer.add_scalar("train/entropy", means["entropy"], step)
     writer.add_scalar("train/grad_norm", means["grad_norm"], step)
@@ -499,7 +506,8 @@ def iteration(learner: Learner, run: Run, writer: SummaryWriter, data, collect_s
         learner.gae(data)
     flat = data.reshape(-1)
     means = ppo_update(flat, learner, run.cfg.ppo)
-    log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat, learner.optimizer, data.numel(),
+    log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat,
+                  learner.optimizer.param_groups[0]["lr"], data.numel(),
                   collect_s, time.perf_counter() - tick)
     return episodes, means
 
@@ -600,10 +608,11 @@ schema.register()  # the typed schemas of conf/ppo and the train node
 runs.register_resolvers()  # before @hydra.main composes conf/train.yaml, here and in every worker that imports us
 
 
-def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint) -> dict:
+def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict:
     """Inside a Hydra job: validate (``check``), take the run folder's lock, find the checkpoint to resume from
     (``load`` reads it), then ``run(cfg, run_dir, checkpoint, choices)``. A launch that fails before training
-    leaves no folder (in a resumed run: no record of itself) behind. Shared with ``inspection.team.train``."""
+    leaves no folder (in a resumed run: no record of itself) behind. ``name``: the checkpoint file ``load`` reads
+    in ``<run>/checkpoints``. Shared with ``inspection.team.train`` and ``inspection.population``."""
     hydra_cfg = HydraConfig.get()
     with contextlib.ExitStack() as hold:
         with runs.discarded_on_failure():
@@ -613,7 +622,7 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint) -> dict:
             if cfg.train.resume == AUTO_RESUME:
                 cfg = check(cfg)
                 hold.enter_context(runs.lock_run(run_dir))
-                checkpoint = auto_resume(cfg, run_dir, load)
+                checkpoint = auto_resume(cfg, run_dir, load, name)
                 if checkpoint is not None:
                     overridable = [o for o in hydra_cfg.overrides.task if o.split("=", 1)[0].lstrip("+~") in RESUME_OVERRIDABLE]
                     cfg = resumed_config(cfg, checkpoint, overridable)
@@ -639,7 +648,13 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint) -> dict:
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 @one_line_errors
 def main(cfg: DictConfig) -> dict:
-    """Validate, take the run folder's lock, train (:func:`launch`)."""
+    """Validate, take the run folder's lock, train (:func:`launch`); ``train.population=K`` (or a resumed
+    population's folder) trains K members in one process (:mod:`inspection.population`)."""
+    from inspection import population
+
+    if cfg.train.get("population", 1) != 1 or cfg.train.get("population_key") is not None \
+            or population.holds_population(cfg.train.resume):
+        return launch(cfg, population.train, population.validate, population.load, population.POPULATION_NAME)
     return launch(cfg, train)
 
 

@@ -32,6 +32,12 @@ train:
   resume: null                      # a run folder to continue from its last checkpoint; auto: this job's own
                                     # folder when it holds one (fixed sweep folders: finished jobs are skipped)
   stop_after_iterations: null       # stop (as if killed) after this many iterations in this process
+  # Populations (inspection/population.py, docs/training.md): K members in one process, each a run folder of its own
+  population: 1                     # K: seeds seed..seed+K-1, or with population_key the grid's K values at seed
+  population_key: null              # ppo.lr | ppo.clip_epsilon | ppo.entropy_coeff | ppo.kl_coeff | ppo.kl_target |
+                                    # ppo.max_grad_norm | ppo.init_log_std: the key the members differ in
+  population_values: []             # the grid: 'train.population_values=[1e-4,2e-4,4e-4]' (one per member)
+  member_dir: null                  # null: <job>/seed-<s> (or <key>-<value>); else a path with {obs} {seed} {value} {name}
 
 # Folder names paste into run= and train.resume= unquoted: <time>-<id>_<overrides> (inspection/runs.py)
 hydra:
@@ -49,4 +55,5 @@ hydra:
         # folder names (and so TensorBoard's run names) keep what tells runs apart: obs, seed, presets, env, rta...;
         # the budget and bookkeeping overrides stay in .hydra/overrides.yaml
         exclude_keys: [train.resume, progress, progress_every, num_threads, device, train.total_steps, train.eval_episodes,
-                       train.eval_seed, train.checkpoint_every, train.keep_checkpoints, train.stop_after_iterations]
+                       train.eval_seed, train.checkpoint_every, train.keep_checkpoints, train.stop_after_iterations,
+                       train.member_dir, train.population_values]

@@ -144,7 +144,8 @@ def iteration(learner: Learner, run: Run, tags: tuple, writer: SummaryWriter, da
         learner.gae(data)
     flat = data.reshape(-1)
     means = ppo_update(flat, learner, run.cfg.ppo, group=GROUP)
-    log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat, learner.optimizer, data.numel(),
+    log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat,
+                  learner.optimizer.param_groups[0]["lr"], data.numel(),
                   collect_s, time.perf_counter() - tick, group=GROUP)
     if done.any():
         for key, values in deputies.items():  # [n, M]

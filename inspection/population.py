@@ -1,0 +1,592 @@
+"""Populations: K members of ``inspection.train`` trained in one process (docs/training.md, "Populations").
+
+    python -m inspection.train +obs=all ppo=fast train.population=10                  # seeds 0..9
+    python -m inspection.train +obs=all ppo=fast train.population=3 train.population_key=ppo.lr \\
+        'train.population_values=[1e-4,2e-4,4e-4]'                                   # a grid at one seed
+
+A member is a run. It has its own networks, Adam state, KL coefficient, learning rate and act3 Δv scale, and
+its own folder (``<job>/<member>``, or ``train.member_dir``) with TensorBoard events and ``checkpoints/last.pt``
+in a separate run's format: evaluate, select, ship and ``train.resume`` read it unchanged, and its config is
+the one a separate run of that seed (or value) would have. What the members share is the machinery: one env of
+K × ``ppo.num_envs`` (member k drives envs k·E .. (k+1)·E − 1), one collection, batched matmuls over the
+members' stacked weights (:class:`StackedMLP`) and one Adam over the stacked tensors (:class:`StackedAdam`).
+
+The population's own state, every member's checkpoint in one atomic file, is ``<job>/checkpoints/population.pt``
+(written before the members' files): ``train.resume=<job>`` and ``train.resume=auto`` go on from it.
+
+Equivalence to separate runs is statistical, not bitwise. A member's networks start from the weights a separate
+run of its seed draws (``torch.manual_seed(seed)``, then policy, then critic), and its loss, clipping, Adam
+and KL schedule are a separate run's (tests/test_population.py checks them against torch's Adam and
+:func:`inspection.train.ppo_loss` member by member). But its env starts, its action noise and its minibatch
+orders come from the population's streams (seeded with the first member's seed), not from its own.
+
+A member whose update is not finite is stopped alone: its networks go back to the last finite ones, its
+folder keeps the checkpoint written then, and the others go on (its envs keep running with the frozen policy,
+their data unused).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import logging
+import math
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from types import SimpleNamespace
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
+
+from inspection import runs, schema
+from inspection.checkpoint import Checkpoint, save_checkpoint
+from inspection.collect import rollouts
+from inspection.env import AdaptiveDeltaVScale
+from inspection.factory import Composition
+from inspection.networks import HIDDEN, DeterministicPolicy, SamplingPolicy, policy_network, value_network
+from inspection.progress import Progress
+from inspection.schema import ConfigError
+from inspection import train as single
+
+log = logging.getLogger(__name__)
+
+POPULATION_NAME = "population.pt"
+POPULATION_FORMAT = "inspection-population"
+POPULATION_VERSION = 1
+# what a member's config keeps of the population's: everything but these (a separate run's values)
+MEMBER_DEFAULTS = {"train.population": 1, "train.population_key": None, "train.population_values": [],
+                   "train.member_dir": None}
+
+
+# ------------------------------------------------------------------ stacked networks and Adam
+class StackedMLP(nn.Module):
+    """K copies of one :func:`inspection.networks.mlp` (``Linear Tanh … Linear``) with their weights stacked:
+    [K, N, in] -> [K, N, out], member k through its own weights, one batched matmul per layer."""
+
+    def __init__(self, networks: Sequence[nn.Sequential]):
+        super().__init__()
+        self.layers = [str(i) for i, module in enumerate(networks[0]) if isinstance(module, nn.Linear)]
+        for network in networks:
+            kinds = [type(m) for m in network]
+            if kinds != [nn.Linear if str(i) in self.layers else nn.Tanh for i in range(len(kinds))]:
+                raise ValueError(f"StackedMLP stacks Linear/Tanh MLPs of one shape, got {network}")
+        self.weights = nn.ParameterList(
+            [nn.Parameter(torch.stack([n[int(i)].weight.detach() for n in networks])) for i in self.layers])
+        self.biases = nn.ParameterList(
+            [nn.Parameter(torch.stack([n[int(i)].bias.detach() for n in networks])) for i in self.layers])
+
+    @property
+    def members(self) -> int:
+        return self.weights[0].shape[0]
+
+    def ordered_parameters(self) -> list[nn.Parameter]:
+        """weight, bias of each layer in turn: the order of ``nn.Sequential.parameters()`` (Adam's state order)."""
+        return [p for pair in zip(self.weights, self.biases) for p in pair]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        last = len(self.weights) - 1
+        for j, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+            if j < last:
+                x = torch.tanh(x)
+        return x
+
+    def member_state_dict(self, k: int) -> dict[str, torch.Tensor]:
+        """Member k's weights as its ``nn.Sequential``'s ``state_dict``."""
+        out = {}
+        for name, weight, bias in zip(self.layers, self.weights, self.biases):
+            out[f"{name}.weight"] = weight[k].detach().clone()
+            out[f"{name}.bias"] = bias[k].detach().clone()
+        return out
+
+    @torch.no_grad()
+    def load_member(self, k: int, state: dict) -> None:
+        for name, weight, bias in zip(self.layers, self.weights, self.biases):
+            weight[k].copy_(state[f"{name}.weight"])
+            bias[k].copy_(state[f"{name}.bias"])
+
+
+class MemberView(nn.Module):
+    """A stacked network seen from an env of K blocks: [K·E, ..., n] (member-major) -> [K·E, ..., out]."""
+
+    def __init__(self, network: StackedMLP):
+        super().__init__()
+        self.network = network
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.network(x.reshape(self.network.members, -1, x.shape[-1]))
+        return out.reshape(*x.shape[:-1], out.shape[-1])
+
+
+def _per_member(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return values.reshape(-1, *(1,) * (like.ndim - 1))
+
+
+class StackedAdam:
+    """torch's Adam (its default, non-amsgrad update) for K members' stacked parameters, with a learning rate
+    and a step count per member; ``step(alive)`` moves only the members flagged alive. Member k's state converts
+    to and from a ``torch.optim.Adam`` ``state_dict`` over that member's parameters (:meth:`member_state_dict`)."""
+
+    def __init__(self, parameters: list[nn.Parameter], lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.parameters, self.betas, self.eps = parameters, betas, eps
+        self.lr = lr.to(torch.float64)
+        self.steps = torch.zeros_like(self.lr)
+        self.exp_avg = [torch.zeros_like(p) for p in parameters]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in parameters]
+
+    def zero_grad(self) -> None:
+        for p in self.parameters:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self, alive: torch.Tensor) -> None:
+        beta1, beta2 = self.betas
+        self.steps += alive.to(self.steps.dtype)
+        steps = self.steps.clamp_min(1.0)  # a member that has not stepped is masked below
+        step_size = self.lr / (1 - beta1 ** steps)
+        bias_correction2_sqrt = (1 - beta2 ** steps).sqrt()
+        for p, m, v in zip(self.parameters, self.exp_avg, self.exp_avg_sq):
+            keep = _per_member(alive, p)
+            grad = p.grad
+            m_new = m.lerp(grad, 1 - beta1)
+            v_new = v * beta2 + (1 - beta2) * grad * grad
+            denom = (v_new.sqrt() / _per_member(bias_correction2_sqrt, p).to(p.dtype)).add_(self.eps)
+            p_new = p - _per_member(step_size, p).to(p.dtype) * m_new / denom
+            p.copy_(torch.where(keep, p_new, p))
+            m.copy_(torch.where(keep, m_new, m))
+            v.copy_(torch.where(keep, v_new, v))
+
+    def member_state_dict(self, k: int) -> dict:
+        """Member k's state in the format of ``torch.optim.Adam(member_parameters, lr).state_dict()``."""
+        template = torch.optim.Adam([torch.zeros(1)], lr=float(self.lr[k]), betas=self.betas, eps=self.eps)
+        group = {**template.state_dict()["param_groups"][0], "params": list(range(len(self.parameters)))}
+        if self.steps[k] == 0:
+            return {"state": {}, "param_groups": [group]}
+        state = {i: {"step": torch.tensor(float(self.steps[k])), "exp_avg": m[k].clone(), "exp_avg_sq": v[k].clone()}
+                 for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq))}
+        return {"state": state, "param_groups": [group]}
+
+    @torch.no_grad()
+    def load_member(self, k: int, state: dict) -> None:
+        self.lr[k] = state["param_groups"][0]["lr"]
+        if not state["state"]:
+            self.steps[k] = 0
+            return
+        self.steps[k] = float(state["state"][0]["step"])
+        for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq)):
+            m[k].copy_(state["state"][i]["exp_avg"].reshape(m[k].shape))
+            v[k].copy_(state["state"][i]["exp_avg_sq"].reshape(v[k].shape))
+
+    def snapshot(self) -> list[torch.Tensor]:
+        return [t.clone() for t in (*self.exp_avg, *self.exp_avg_sq, self.steps)]
+
+    @torch.no_grad()
+    def restore_members(self, snapshot: list[torch.Tensor], members: torch.Tensor) -> None:
+        for t, saved in zip((*self.exp_avg, *self.exp_avg_sq, self.steps), snapshot):
+            t.copy_(torch.where(_per_member(members, t), saved, t))
+
+
+def clip_grad_norms(parameters: list[nn.Parameter], max_norm: torch.Tensor) -> torch.Tensor:
+    """``torch.nn.utils.clip_grad_norm_`` per member: member k's gradients scaled to at most ``max_norm[k]``.
+    Returns the norms before clipping [K]."""
+    norms = torch.stack([p.grad.flatten(1).norm(dim=1) for p in parameters]).norm(dim=0)
+    coefficient = (max_norm.to(norms.dtype) / (norms + 1e-6)).clamp(max=1.0)
+    for p in parameters:
+        p.grad.mul_(_per_member(coefficient, p.grad))
+    return norms
+
+
+# ------------------------------------------------------------------ members
+@dataclasses.dataclass
+class Member:
+    """One member: its name, seed, grid value (or None), config (a separate run's) and folder."""
+    name: str
+    seed: int
+    value: float | None
+    cfg: DictConfig
+    folder: Path
+
+
+def population_size(cfg: DictConfig) -> int:
+    return int(cfg.train.get("population", 1) or 1)
+
+
+def member_configs(cfg: DictConfig) -> list[tuple[str, int, float | None, DictConfig]]:
+    """(name, seed, value, config) per member: seeds ``seed .. seed+K-1``, or the grid's values at ``seed``."""
+    K, key = population_size(cfg), cfg.train.population_key
+    out = []
+    for k in range(K):
+        member = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+        for name, default in MEMBER_DEFAULTS.items():
+            OmegaConf.update(member, name, default, merge=False)
+        if key is None:
+            seed, value, name = cfg.seed + k, None, f"seed-{cfg.seed + k}"
+        else:
+            seed, value = cfg.seed, float(cfg.train.population_values[k])
+            name = runs.path_safe(f"{key.split('.')[-1]}-{value:g}")
+            OmegaConf.update(member, key, value, merge=False)
+        member.seed = seed
+        OmegaConf.set_struct(member, True)
+        out.append((name, seed, value, member))
+    return out
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """:func:`inspection.train.validate`, then every member's own config (a grid value out of its key's range is
+    named with the key)."""
+    cfg = single.validate(cfg)
+    for name, _, _, member in member_configs(cfg):
+        try:
+            schema.checked(member, schema.TrainConfig)
+        except ConfigError as error:
+            raise ConfigError(f"train.population member {name}: {error}") from None
+    return cfg
+
+
+def member_folder(cfg: DictConfig, run_dir: Path, name: str, seed: int, value: float | None) -> Path:
+    """``<job>/<name>``, or ``train.member_dir`` formatted with ``{obs} {seed} {value} {name}``."""
+    if cfg.train.member_dir is None:
+        return run_dir / name
+    try:
+        return Path(cfg.train.member_dir.format(obs=cfg.obs.variant, seed=seed, value=value, name=name))
+    except (KeyError, IndexError, ValueError) as error:
+        raise ConfigError(f"train.member_dir may use {{obs}} {{seed}} {{value}} {{name}}, got "
+                          f"{cfg.train.member_dir!r} ({error})") from None
+
+
+# ------------------------------------------------------------------ the population
+@dataclasses.dataclass
+class Population:
+    """What a population trains and its checkpoint saves (the stacked counterpart of ``train.Learner``)."""
+    env: object
+    actor: StackedMLP
+    critic: StackedMLP
+    optimizer: StackedAdam
+    parameters: list
+    settings: SimpleNamespace  # the ppo node, its grid key a [K] tensor
+    kl_coeff: torch.Tensor  # [K], float64
+    kl_target: torch.Tensor  # [K]
+    max_grad_norm: torch.Tensor  # [K]
+    alive: torch.Tensor  # [K] bool
+    envs_per_member: int
+    sampling: SamplingPolicy
+    collected: int = 0  # env steps per member
+    iteration: int = 0
+    diverged_at: dict = dataclasses.field(default_factory=dict)  # member index -> the iteration it stopped at
+
+    @property
+    def members(self) -> int:
+        return self.actor.members
+
+
+def _grid(cfg: DictConfig, key: str, K: int) -> torch.Tensor:
+    """ppo ``key``'s value per member [K], float64: the grid's where it is the grid key."""
+    if cfg.train.population_key == f"ppo.{key}":
+        return torch.tensor([float(v) for v in cfg.train.population_values], dtype=torch.float64)
+    value = cfg.ppo[key]
+    return torch.full((K,), math.inf if value is None else float(value), dtype=torch.float64)
+
+
+def build(cfg: DictConfig, composition: Composition, device: torch.device, members: list[Member]) -> Population:
+    """Each member's networks as a separate run of its seed draws them, stacked; one env of K × num_envs seeded
+    with the first member's seed; the act3 Δv scale per member."""
+    ppo, K = cfg.ppo, len(members)
+    actors, critics = [], []
+    for member in members:
+        torch.manual_seed(member.seed)
+        actors.append(policy_network(cfg.obs.variant, init_log_std=member.cfg.ppo.init_log_std))
+        critics.append(value_network(cfg.obs.variant))
+    torch.manual_seed(members[0].seed)
+    env = composition.build(K * ppo.num_envs, device=device, seed=members[0].seed)
+    env.base_env.act3_scale = AdaptiveDeltaVScale(env.device, groups=K).bind(K * ppo.num_envs)
+    actor, critic = StackedMLP(actors).to(device), StackedMLP(critics).to(device)
+    parameters = actor.ordered_parameters() + critic.ordered_parameters()
+    settings = SimpleNamespace(**OmegaConf.to_container(ppo, resolve=True))
+    for key in ("clip_epsilon", "entropy_coeff"):
+        setattr(settings, key, _grid(cfg, key, K).to(device))
+    return Population(env, actor, critic, StackedAdam(parameters, _grid(cfg, "lr", K).to(device)), parameters,
+                      settings, _grid(cfg, "kl_coeff", K), _grid(cfg, "kl_target", K), _grid(cfg, "max_grad_norm", K).to(device),
+                      torch.ones(K, dtype=torch.bool, device=device), ppo.num_envs,
+                      SamplingPolicy(MemberView(actor)))
+
+
+# ------------------------------------------------------------------ one iteration
+def advantages(population: Population, data) -> None:
+    """GAE(γ, λ) with each member's critic into ``data`` [K·E, T]: ``state_value``, ``advantage``,
+    ``value_target`` (torchrl's ``GAE`` with ``average_gae=False``, as :mod:`inspection.train` uses it)."""
+    critic = MemberView(population.critic)
+    with torch.no_grad():
+        value, next_value = critic(data["observation"]), critic(data["next", "observation"])
+        advantage, target = vec_generalized_advantage_estimate(
+            population.settings.gamma, population.settings.gae_lambda, value, next_value, data["next", "reward"],
+            done=data["next", "done"], terminated=data["next", "terminated"], time_dim=-2)
+    data.set("state_value", value)
+    data.set("advantage", advantage)
+    data.set("value_target", target)
+
+
+def update(population: Population, flat) -> dict[str, torch.Tensor]:
+    """``ppo.epochs`` passes of minibatch steps over ``flat`` [K, N] (member k's samples in row k, each member
+    its own minibatch order): :func:`inspection.train.ppo_loss` per member, per-member gradient clipping and
+    Adam. Returns each diagnostic's mean over the minibatches, [K] per key."""
+    ppo, K = population.settings, population.members
+    batch = {name: flat.get(name) for name in single.MINIBATCH_KEYS}
+    rows = torch.arange(K, device=flat.device).unsqueeze(1)
+    stats = defaultdict(list)
+    kl_coeff = population.kl_coeff.to(flat.device, torch.float32)
+    for _ in range(ppo.epochs):
+        order = torch.rand(K, flat.shape[1], device=flat.device).argsort(dim=1)
+        for index in order.split(ppo.minibatch_size, dim=1):
+            loss, step = single.ppo_loss(population.actor, population.critic,
+                                         {k: v[rows, index] for k, v in batch.items()}, ppo, kl_coeff,
+                                         exclude_dims=(0,), members=True)
+            population.optimizer.zero_grad()
+            loss.sum().backward()
+            step["grad_norm"] = clip_grad_norms(population.parameters, population.max_grad_norm)
+            population.optimizer.step(population.alive)
+            for key, value in step.items():
+                stats[key].append(value.detach())
+    return {key: torch.stack(values).mean(0) for key, values in stats.items()}
+
+
+def stop_diverged(population: Population, means: dict, saved: tuple) -> list[int]:
+    """Members whose means are not finite: back to their weights and Adam state before the update, stopped.
+    Returns their indices (newly stopped)."""
+    finite = torch.stack([torch.isfinite(v) for v in means.values()]).all(0)
+    newly = (~finite & population.alive).nonzero().flatten().tolist()
+    if newly:
+        bad = torch.zeros_like(population.alive)
+        bad[newly] = True
+        with torch.no_grad():
+            for p, before in zip(population.parameters, saved[0]):
+                p.copy_(torch.where(_per_member(bad, p), before, p))
+        population.optimizer.restore_members(saved[1], bad)
+        population.alive &= ~bad
+        for k in newly:
+            population.diverged_at[k] = population.iteration
+    return newly
+
+
+def update_kl_coeffs(population: Population, kl: torch.Tensor) -> None:
+    """:func:`inspection.train.update_kl_coeff` per member (the stopped keep theirs)."""
+    kl = kl.to(torch.float64).cpu()
+    coeff, target = population.kl_coeff, population.kl_target
+    new = torch.where(kl > 2.0 * target, coeff * 1.5, torch.where(kl < 0.5 * target, coeff * 0.5, coeff))
+    population.kl_coeff = torch.where(population.alive.cpu(), new, coeff)
+
+
+# ------------------------------------------------------------------ checkpoints
+def member_network(population: Population, k: int, obs: str) -> nn.Sequential:
+    network = policy_network(obs).to(population.actor.weights[0].device)
+    network.load_state_dict(population.actor.member_state_dict(k))
+    return network
+
+
+def member_state(population: Population, k: int, member: Member, run: single.Run, composition: Composition,
+                 finished: bool) -> dict:
+    """Member k's checkpoint: what a separate run of its config writes (``train.write_checkpoint``)."""
+    return Checkpoint(
+        obs=composition.obs, sun_angle_obs=composition.sun_angle_obs, hidden=list(HIDDEN),
+        composition=composition.to_dict(), state_dict=population.actor.member_state_dict(k),
+        value=population.critic.member_state_dict(k), config=OmegaConf.to_container(member.cfg, resolve=True),
+        choices=run.choices, collected_steps=population.collected, iteration=population.iteration,
+        total_steps=run.total_steps, finished=finished, optimizer=population.optimizer.member_state_dict(k),
+        kl_coeff=float(population.kl_coeff[k]), rng=single.rng_state(population.env),
+        env_state=population.env.base_env.act3_scale.state_dict(k)).to_dict()
+
+
+def save(population: Population, run: single.Run, members: list[Member], member_runs: list[single.Run],
+         composition: Composition, finished: bool) -> None:
+    """``<job>/checkpoints/population.pt`` (every member, atomic), then each running member's own checkpoint."""
+    states = [member_state(population, k, m, run, composition, finished) for k, m in enumerate(members)]
+    state = {"format": POPULATION_FORMAT, "version": POPULATION_VERSION, "config": run.config, "choices": run.choices,
+             "collected_steps": population.collected, "iteration": population.iteration,
+             "total_steps": run.total_steps, "finished": finished, "members": states,
+             "member_folders": [str(m.folder) for m in members], "alive": population.alive.tolist(),
+             "diverged_at": {str(k): v for k, v in population.diverged_at.items()},
+             "rng": single.rng_state(population.env), "env_state": population.env.base_env.act3_scale.state_dict()}
+    save_checkpoint(run.run_dir / "checkpoints" / POPULATION_NAME, state)
+    for k, member_run in enumerate(member_runs):
+        if population.alive[k]:
+            single.save_state(member_run, states[k], population.collected)
+
+
+def load(path_or_run_dir) -> dict:
+    """A population checkpoint (``<job>/checkpoints/population.pt`` or its job folder), ``weights_only``."""
+    path = Path(path_or_run_dir)
+    if path.is_dir():
+        path = path / "checkpoints" / POPULATION_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"no population checkpoint {str(path)!r}: a population job writes "
+                                f"checkpoints/{POPULATION_NAME} after train.checkpoint_every iterations")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise ValueError(f"{str(path)!r} is not a readable population checkpoint ({type(error).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") != POPULATION_FORMAT or state.get("version") != POPULATION_VERSION:
+        raise ValueError(f"{str(path)!r} is not an {POPULATION_FORMAT} v{POPULATION_VERSION} checkpoint")
+    state["path"] = str(path)
+    return state
+
+
+def holds_population(folder) -> bool:
+    """Whether ``folder`` (a ``train.resume`` value) is a population job's."""
+    return folder is not None and folder != single.AUTO_RESUME and (Path(folder) / "checkpoints" / POPULATION_NAME).is_file()
+
+
+def restore(population: Population, checkpoint: dict) -> None:
+    for k, state in enumerate(checkpoint["members"]):
+        population.actor.load_member(k, state["state_dict"])
+        population.critic.load_member(k, state["value"])
+        population.optimizer.load_member(k, state["optimizer"])
+        population.kl_coeff[k] = state["kl_coeff"]
+    population.alive.copy_(torch.tensor(checkpoint["alive"]))
+    population.diverged_at = {int(k): v for k, v in checkpoint["diverged_at"].items()}
+    population.collected, population.iteration = checkpoint["collected_steps"], checkpoint["iteration"]
+    single.set_rng_state(population.env, checkpoint["rng"])
+    population.env.base_env.act3_scale.load_state_dict(checkpoint["env_state"])
+
+
+# ------------------------------------------------------------------ train
+def log_members(population: Population, writers: list, data, flat, means: dict, collect_s: float,
+                update_s: float) -> list[dict]:
+    """Each running member's iteration into its own TensorBoard run, as ``train.iteration`` logs a separate
+    run's (``perf/*``: the member's steps over the population's time). Returns the members' ended episodes."""
+    E, T = population.envs_per_member, data.shape[1]
+    episodes = []
+    for k, writer in enumerate(writers):
+        member_episodes = single.finished_episodes(data[k * E:(k + 1) * E])
+        episodes.append(member_episodes)
+        if population.alive[k]:
+            single.log_iteration(writer, population.collected, member_episodes,
+                                 {key: float(v[k]) for key, v in means.items()}, float(population.kl_coeff[k]),
+                                 flat[k], float(population.optimizer.lr[k]), E * T, collect_s, update_s)
+    return episodes
+
+
+def progress_fields(episodes: list[dict], means: dict, alive: torch.Tensor) -> dict:
+    """The progress line of a population: the running members' ended episodes pooled, their mean KL."""
+    pooled = {key: torch.cat([e[key] for e, a in zip(episodes, alive.tolist()) if a]) for key in episodes[0]} \
+        if alive.any() else {"reward": torch.zeros(0)}
+    fields = single.progress_fields(pooled, {"kl": float(means["kl"][alive].mean()) if alive.any() else math.nan})
+    return {**fields, "members": int(alive.sum())}
+
+
+def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
+    """Train the population of a validated config into ``run_dir`` (the job) and its members' folders."""
+    started = time.perf_counter()
+    composition = Composition(cfg.obs.variant, cfg.obs.sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
+                              OmegaConf.to_container(cfg.transforms, resolve=True))
+    run = single.start(cfg, run_dir, choices)
+    members = [Member(name, seed, value, member_cfg, member_folder(cfg, run_dir, name, seed, value))
+               for name, seed, value, member_cfg in member_configs(cfg)]
+    population = build(cfg, composition, run.device, members)
+    if checkpoint is not None:
+        restore(population, checkpoint)
+        log.info("resuming population %s at iteration %d, %d of %d steps per member", runs.shown(run_dir),
+                 population.iteration, population.collected, run.total_steps)
+    member_runs = [dataclasses.replace(run, cfg=m.cfg, config=OmegaConf.to_container(m.cfg, resolve=True),
+                                       run_dir=m.folder) for m in members]
+    K, batch_size = len(members), cfg.ppo.batch_size
+    with contextlib.ExitStack() as hold:
+        for member in members:
+            hold.enter_context(runs.lock_run(member.folder))
+            runs.remove_orphaned_temporaries(member.folder / "checkpoints")
+            if checkpoint is None:  # the record Hydra keeps of a separate run's config
+                runs.atomic_text(member.folder / ".hydra" / "config.yaml", OmegaConf.to_yaml(member.cfg))
+        writers = [hold.enter_context(contextlib.closing(single.open_writer(member_run, population.collected,
+                                                                            resumed=checkpoint is not None)))
+                   for member_run in member_runs]
+        log.info("population %s: %d members (%s) of obs=%s ppo=%s, %d iterations of %d steps each on one env of "
+                 "%d, %s, threads=%d", runs.shown(run_dir), K, ", ".join(m.name for m in members), cfg.obs.variant,
+                 run.choices.get("ppo", "?"), run.num_iterations, batch_size, K * cfg.ppo.num_envs, run.device,
+                 torch.get_num_threads())
+        progress = Progress(K * run.total_steps, f"train population K={K} obs={cfg.obs.variant}", setting=cfg.progress,
+                            every=cfg.progress_every, initial=K * population.collected, logger=log)
+        stopped = loop(population, run, members, member_runs, composition, writers, progress)
+        progress.close()
+        summary = {"run_dir": str(run_dir), "members": [str(m.folder) for m in members], "collected_steps": population.collected,
+                   "total_steps": run.total_steps, "iteration": population.iteration, "stopped": stopped,
+                   "diverged": {members[k].name: it for k, it in population.diverged_at.items()},
+                   "wall_time_s": time.perf_counter() - started, "eval": None}
+        if stopped:
+            log.info("stopped after iteration %d (train.stop_after_iterations=%d); continue with: python -m "
+                     "inspection.train train.resume=%s", population.iteration, cfg.train.stop_after_iterations,
+                     runs.shown(run_dir))
+            return summary
+        save(population, run, members, member_runs, composition, finished=True)
+        summary["eval"] = final_evaluations(population, members, composition, writers, run)
+    log.info("done: %d members, %d steps each in %.1f s (%.0f steps/s in all)", K, population.collected,
+             summary["wall_time_s"], K * population.collected / summary["wall_time_s"])
+    for k, member in enumerate(members):
+        if k in population.diverged_at:
+            print(f"diverged {runs.shown(member.folder)} (at iteration {population.diverged_at[k]}: its checkpoint "
+                  "holds the last finite networks)")
+        else:
+            print(f"wrote {runs.shown(member.folder)} (checkpoints/last.pt, TensorBoard events)")
+    log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(run_dir))
+    return summary
+
+
+def loop(population: Population, run: single.Run, members, member_runs, composition, writers, progress) -> bool:
+    """Collect and learn until the budget is collected (or ``train.stop_after_iterations``); returns whether it
+    stopped early. Checkpoints every ``train.checkpoint_every`` iterations."""
+    cfg, K = run.cfg, population.members
+    start_iteration = population.iteration
+    remaining = run.num_iterations - population.iteration
+    batches = rollouts(population.env, population.sampling, K * cfg.ppo.batch_size, remaining * K * cfg.ppo.batch_size)
+    checkpoint = functools.partial(save, population, run, members, member_runs, composition)
+    tick = time.perf_counter()
+    for data in batches:
+        collect_s = time.perf_counter() - tick
+        tick = time.perf_counter()
+        population.iteration += 1
+        population.collected += cfg.ppo.batch_size
+        advantages(population, data)
+        flat = data.reshape(K, -1)
+        saved = ([p.detach().clone() for p in population.parameters], population.optimizer.snapshot())
+        means = update(population, flat)
+        for k in stop_diverged(population, means, saved):
+            log.warning("member %s diverged at iteration %d (not finite: %s); it stops with its last finite networks, "
+                        "the others go on", members[k].name, population.iteration,
+                        ", ".join(key for key, v in means.items() if not torch.isfinite(v[k])))
+            single.save_state(member_runs[k], member_state(population, k, members[k], run, composition, False),
+                              population.collected)
+        if not population.alive.any():
+            raise single.TrainingDiverged(f"every member of the population diverged by iteration {population.iteration}")
+        episodes = log_members(population, writers, data, flat, means, collect_s, time.perf_counter() - tick)
+        update_kl_coeffs(population, means["kl"])
+        progress.update(K * cfg.ppo.batch_size, **progress_fields(episodes, means, population.alive))
+        unfinished = population.iteration < run.num_iterations
+        if population.iteration % cfg.train.checkpoint_every == 0 and unfinished:
+            checkpoint(finished=False)
+        if cfg.train.stop_after_iterations is not None and unfinished \
+                and population.iteration - start_iteration >= cfg.train.stop_after_iterations:
+            return True
+        tick = time.perf_counter()
+    return False
+
+
+def final_evaluations(population: Population, members, composition, writers, run: single.Run) -> list | None:
+    """Each running member's ``train.eval_episodes`` deterministic episodes into its own TensorBoard run."""
+    episodes = run.cfg.train.eval_episodes
+    if episodes <= 0:
+        return None
+    results = []
+    for k, (member, writer) in enumerate(zip(members, writers)):
+        if not population.alive[k]:
+            results.append(None)
+            continue
+        policy = DeterministicPolicy(member_network(population, k, run.cfg.obs.variant), composition)
+        result = single.final_evaluation(policy, episodes, run.cfg.train.eval_seed, run.device, writer)
+        log.info("%s: deterministic eval over %d episodes: reward %.2f, n_p %.1f, ΔV %.1f m/s, success %.0f %%",
+                 member.name, episodes, result["reward"], result["num_inspected"], result["delta_v"],
+                 100 * result["success"])
+        results.append(result)
+    return results
+
