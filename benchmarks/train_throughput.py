@@ -10,13 +10,26 @@
    for reference, torchrl's ``Collector``, which it replaced), against the env alone stepping the same number of
    env steps with the actions the policy took, from the same start (so with the same resets), at the same B and
    obs. Ratio = collection env-steps/s / env-only env-steps/s.
-The fast preset's settings (obs all, 64 envs, minibatch 2048). Each timing is the minimum over ``--repeats``.
+3. **Populations:** ``train.population`` (inspection.population) against separate runs on this machine's 2 cores,
+   through the real entry point (``python -m inspection.train +obs=all ppo=fast``, ``--population-steps`` steps per
+   run or member, no final evaluation), each configuration timed once: 10 separate runs two at a time (one pair
+   measured: a pair of one-thread jobs, as the README's sweeps run them), against two populations of K = 5 at a
+   time (one thread each, as ``inspection.reproduce`` runs the obs none and all populations side by side) and one
+   population of K = 10 on two threads. Rate = run steps per second of wall time (process start included) and of
+   training (the ``done:`` line); ratio = population / separate.
+The fast preset's settings (obs all, 64 envs, minibatch 2048). Each timing in 1 and 2 is the minimum over ``--repeats``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import torch
@@ -83,12 +96,53 @@ def collection_times(actor, sampling, envs: int, frames: int, repeats: int) -> t
     return min(lean[1:]), min(collector[1:]), min(alone[1:])  # the first is a warm-up
 
 
+DONE = re.compile(r"done: .*? in ([0-9.]+) s")
+
+
+def train_jobs(jobs: list[list[str]], folder: Path) -> tuple[float, list[float]]:
+    """Run the ``inspection.train`` jobs (override lists) at once, one thread each unless told; returns the wall
+    time of them all and each one's training seconds (its ``done:`` line)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "1"}
+    tick = time.perf_counter()
+    processes = [subprocess.Popen([sys.executable, "-m", "inspection.train", "+obs=all", "ppo=fast", "train.eval_episodes=0",
+                                   "progress=false", f"hydra.run.dir={folder / str(i)}", *job], env=env, text=True,
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for i, job in enumerate(jobs)]
+    outputs = [process.communicate()[0] for process in processes]
+    wall = time.perf_counter() - tick
+    for process, output in zip(processes, outputs):
+        if process.returncode:
+            raise RuntimeError(f"a benchmark job failed:\n{output[-2000:]}")
+    return wall, [float(DONE.search(output).group(1)) for output in outputs]
+
+
+def population_rates(steps: int) -> dict:
+    """Run steps per second of 10 runs as separate jobs two at a time, as two K = 5 populations at a time and as
+    one K = 10 population on two threads (see the module docstring)."""
+    budget = [f"train.total_steps={steps}"]
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        pair_wall, pair_train = train_jobs([[*budget, "seed=0"], [*budget, "seed=1"]], folder / "separate")
+        halves_wall, halves_train = train_jobs([[*budget, "seed=0", "train.population=5"],
+                                                [*budget, "seed=5", "train.population=5"]], folder / "halves")
+        one_wall, one_train = train_jobs([[*budget, "train.population=10", "num_threads=2"]], folder / "one")
+    separate = {"wall": 2 * steps / pair_wall, "train": 2 * steps / max(pair_train)}
+    rows = {"separate_two_at_a_time": {k: round(v) for k, v in separate.items()}}
+    for name, wall, train in (("two_populations_of_5", halves_wall, max(halves_train)),
+                              ("one_population_of_10_two_threads", one_wall, max(one_train))):
+        rate = {"wall": 10 * steps / wall, "train": 10 * steps / train}
+        rows[name] = {**{k: round(v) for k, v in rate.items()},
+                      **{f"ratio_{k}": round(rate[k] / separate[k], 3) for k in rate}}
+    return {"steps_per_run": steps, "steps_per_s": rows}
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--minibatch", type=int, default=2048)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--population-steps", type=int, default=65536,
+                        help="steps per run or member of the population row (0: skip it)")
     parser.add_argument("--out", default="results/train_throughput.json")
     args = parser.parse_args(argv)
     if min(args.envs, args.minibatch, args.repeats, args.threads) < 1 or args.minibatch % args.envs:
@@ -127,13 +181,18 @@ def main(argv: list[str] | None = None) -> dict:
         "collection": {"rollouts_steps_per_s": round(frames / collect), "env_only_steps_per_s": round(frames / env_alone),
                        "ratio": round(env_alone / collect, 3), "torchrl_collector_steps_per_s": round(frames / torchrl_collect),
                        "torchrl_collector_ratio": round(env_alone / torchrl_collect, 3)},
-        "population": "not implemented yet (train.population)",
     }
+    if args.population_steps:
+        rows["population"] = population_rates(args.population_steps)
     print(f"update: ppo_update {1e3 * ours:.1f} ms, plain step {1e3 * plain:.1f} ms per minibatch of {args.minibatch}: "
           f"{ours / plain:.2f}x the plain step")
     print(f"collection: rollouts {frames / collect:.0f} env-steps/s, env alone {frames / env_alone:.0f}: "
           f"{env_alone / collect:.2f} of the env-only rate (B = {args.envs}, obs all, the policy in the loop; "
           f"torchrl's Collector: {env_alone / torchrl_collect:.2f})")
+    if args.population_steps:
+        for name, row in rows["population"]["steps_per_s"].items():
+            ratio = f" ({row['ratio_wall']:.2f}x wall, {row['ratio_train']:.2f}x training)" if "ratio_wall" in row else ""
+            print(f"population: {name}: {row['wall']} run steps/s of wall time, {row['train']} of training{ratio}")
     path = write_results(args.out, {"what": __doc__.split("\n")[0], "envs": args.envs, "minibatch": args.minibatch,
                                     "threads": args.threads, "repeats": args.repeats, "rows": rows})
     print(f"wrote {path}")

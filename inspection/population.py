@@ -485,6 +485,11 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     run = single.start(cfg, run_dir, choices)
     members = [Member(name, seed, value, member_cfg, member_folder(cfg, run_dir, name, seed, value))
                for name, seed, value, member_cfg in member_configs(cfg)]
+    if checkpoint is None:  # a new population writes no member over a run that is there
+        taken = [runs.shown(m.folder) for m in members if (m.folder / "checkpoints" / single.CHECKPOINT_NAME).exists()]
+        if taken:
+            raise ConfigError(f"train.population: {', '.join(taken)} already hold a run; a new population writes no member "
+                              "over one: remove them, or give train.member_dir another place")
     population = build(cfg, composition, run.device, members)
     if checkpoint is not None:
         restore(population, checkpoint)

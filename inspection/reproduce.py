@@ -6,9 +6,11 @@
 
 Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>`` by default):
 
-1. ``train``: one Hydra multirun of :mod:`inspection.train` over ``+obs=none,all`` × ``seed=0..N-1`` into
-   ``<root>/train/obs-<variant>_seed-<seed>`` (fixed names, ``train.resume=auto``: a relaunch skips finished
-   jobs and resumes killed ones), through the scale's launcher (two local jobs, or Slurm);
+1. ``train``: one Hydra multirun of :mod:`inspection.train` into ``<root>/train/obs-<variant>_seed-<seed>`` (fixed
+   names, ``train.resume=auto``: a relaunch skips finished jobs and resumes killed ones), through the scale's
+   launcher (two local jobs, or Slurm): with ``scale.train.population`` (smoke, fast) over ``+obs=none,all``, one
+   population of the N seeds per variant (:mod:`inspection.population`, jobs ``<root>/train/population_obs-<variant>``);
+   else over ``+obs=none,all`` × ``seed=0..N-1`` as separate jobs (paper: one Slurm job per run);
 2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` in the paper's env (no lab noise,
    whatever the runs trained with), RTA off and on, into ``<root>/train/evaluation`` (Table 3, selection), the
    four NNCs shipped into ``<root>/policies`` (and into ``policies/`` only with ``install_policies=true``);
@@ -39,6 +41,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from inspection import CONFIG_DIR, POLICIES_DIR, runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME
+from inspection.population import POPULATION_NAME
 from inspection.schema import STAGES
 
 log = logging.getLogger(__name__)
@@ -133,13 +136,33 @@ def _launch(command: list[str]) -> None:
                                                   "work is kept")
 
 
+def separate_runs_exist(root: Path, cfg: DictConfig) -> bool:
+    """Whether an earlier launch trained the runs as separate jobs (run checkpoints, no population's)."""
+    populations = list((root / "train").glob(f"population_obs-*/checkpoints/{POPULATION_NAME}"))
+    return not populations and any((run / "checkpoints" / CHECKPOINT_NAME).is_file() for run in training_runs(root, cfg))
+
+
+def uses_populations(root: Path, cfg: DictConfig) -> bool:
+    """``scale.train.population``: one population of the seeds per observation variant (inspection.population),
+    when there are two seeds or more, unless an earlier launch trained separate runs here (those go on as they are)."""
+    return bool(cfg.scale.train.population) and cfg.seeds > 1 and not separate_runs_exist(root, cfg)
+
+
 def train_command(root: Path, cfg: DictConfig) -> list[str]:
+    """The training sweep: over obs × seeds as separate jobs, or over obs with a population of the seeds each,
+    whose members go into the same ``<root>/train/obs-<variant>_seed-<seed>`` folders."""
     train = cfg.scale.train
+    if uses_populations(root, cfg):
+        jobs = ["seed=0", f"train.population={cfg.seeds}",
+                f"train.member_dir='{root / 'train'}/obs-{{obs}}_seed-{{seed}}'",
+                "hydra.sweep.subdir=population_obs-${obs.variant}"]
+    else:
+        jobs = [f"seed=range(0,{cfg.seeds})", "hydra.sweep.subdir=obs-${obs.variant}_seed-${seed}"]
     return _python(
-        "inspection.train", "-m", f"+obs={','.join(cfg.observations)}", f"seed=range(0,{cfg.seeds})",
+        "inspection.train", "-m", f"+obs={','.join(cfg.observations)}", jobs[0],
         f"ppo={train.ppo}", f"env={train.env}", f"train.total_steps={train.total_steps}", "train.resume=auto",
         f"progress={cfg.progress}", f"progress_every={cfg.progress_every}", "num_threads=1", f"hydra/launcher={cfg.launcher}",
-        f"hydra.sweep.dir={root / 'train'}", "hydra.sweep.subdir=obs-${obs.variant}_seed-${seed}",
+        f"hydra.sweep.dir={root / 'train'}", *jobs[1:],
         *train.overrides, *cfg.train_overrides, *cfg.launcher_overrides,
     )
 

@@ -371,6 +371,7 @@ class ScaleTrainSchema:
     ppo: str = MISSING
     env: str = MISSING
     total_steps: int = number(ge=1)
+    population: bool = False  # one population of the seeds per observation variant (inspection.population)
     overrides: List[str] = field(default_factory=list)
 
     @staticmethod

@@ -133,7 +133,7 @@ FLOORS = {
     4: ("factory", "gym", "team.networks"),
     5: ("checkpoint", "export", "team.pettingzoo", "schema"),
     6: ("train", "evaluate", "report", "team.checkpoint"),
-    7: ("team.train", "team.evaluate"),  # teams of deputies: beside the single deputy's entry points
+    7: ("team.train", "team.evaluate", "population"),  # teams of deputies, populations: built on train's parts
     8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),
     9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator", "lab.schema"),
     10: ("lab.in_the_loop",),
@@ -169,12 +169,19 @@ def _references(path: Path) -> set[str]:
             continue
         if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("inspection."):
             names.add(node.module)
+        elif isinstance(node, ast.ImportFrom) and node.module == "inspection":  # from inspection import train
+            names |= {f"inspection.{a.name}" for a in node.names}
         elif isinstance(node, ast.Import):
             names |= {a.name for a in node.names if a.name.startswith("inspection.")}
         elif isinstance(node, ast.Constant) and isinstance(node.value, str) and \
                 re.fullmatch(r"inspection(\.\w+)+", node.value):
             names.add(node.value.rpartition(".")[0] if node.value.rpartition(".")[2][:1].isupper() else node.value)
     return names
+
+
+# The one arrow up, by design: ``python -m inspection.train train.population=K`` hands the job to the population
+# trainer, which is built on train's parts; train imports it inside main only, never at module level.
+DISPATCHES = {("train", "population")}
 
 
 def test_layers_import_one_way():
@@ -189,6 +196,8 @@ def test_layers_import_one_way():
         for target in _references(path):
             floor, mine = _floor(target), _floor(module)
             if floor is None:
+                continue
+            if (module, target.removeprefix("inspection.")) in DISPATCHES:
                 continue
             if floor > mine or (floor == mine == 6 and target.removeprefix("inspection.") != module):
                 upward.append(f"{module} (floor {mine}) -> {target} (floor {floor})")

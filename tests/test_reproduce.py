@@ -224,7 +224,10 @@ def test_a_relaunch_goes_on_and_redoes_nothing(smoke):
     out = reproduce("scale=smoke", "progress=false", cwd=cwd)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     text = out.stdout + out.stderr
-    assert text.count("is finished") == 4 and "skipped" in text
+    # smoke trains each variant's seeds as one population (scale.train.population): two finished jobs
+    assert text.count("is finished") == 2 and "skipped" in text
+    assert {p.parent.parent.name for p in (root / "train").glob("*/checkpoints/population.pt")} == \
+        {"population_obs-none", "population_obs-all"}
     assert "evaluation is up to date" in text
     assert (root / "lab" / "experiment-2" / "summary.json").stat().st_mtime == lab_mtime
 

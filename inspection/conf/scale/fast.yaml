@@ -7,6 +7,7 @@ train:
   ppo: fast
   env: paper
   total_steps: 2000000
+  population: true    # the 10 seeds of a variant as one population: two jobs, not twenty (benchmarks/train_throughput.py)
   overrides: []
 evaluate:
   episodes: 100

@@ -9,6 +9,7 @@ train:
   ppo: paper
   env: act3
   total_steps: 5000000
+  population: false   # one Slurm job per run: a cluster runs them side by side
   # the initial action std 0.1 N instead of RLlib's 1 N: with 1 N the no-sensors variant burns > 300 m/s of
   # delta-v even at 5e6 steps; with 0.1 N both variants pass the paper's best NNCs (docs/training.md, the fast preset's reason)
   overrides: ["ppo.init_log_std=-2.3"]

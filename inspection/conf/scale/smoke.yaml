@@ -6,6 +6,7 @@ train:
   ppo: fast
   env: paper
   total_steps: 4096
+  population: true    # the seeds of a variant as one population (inspection/population.py)
   overrides: [ppo.num_envs=16, ppo.batch_size=2048, ppo.minibatch_size=1024, ppo.epochs=1, train.eval_episodes=0,
               env.max_steps=100]   # short training episodes, so that some end and the learning curves have points
 evaluate:
