@@ -100,7 +100,8 @@ class SamplingPolicy:
         tensordict.set(self.key("loc"), loc)
         tensordict.set(self.key("scale"), scale)
         tensordict.set(self.key("action"), action)
-        tensordict.set(self.key("action_log_prob"), torch.distributions.Normal(loc, scale).log_prob(action).sum(-1))
+        tensordict.set(self.key("action_log_prob"), torch.distributions.Normal(loc, scale, validate_args=False)
+                       .log_prob(action).sum(-1))
         return tensordict
 
 

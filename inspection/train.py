@@ -265,7 +265,9 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
     ``ppo.clip_epsilon`` and ``ppo.entropy_coeff`` may be [K] tensors, one value per member."""
     mean = (lambda x: x.flatten(1).mean(1)) if members else torch.mean
     loc, log_std = actor_net(batch["observation"]).chunk(2, -1)
-    dist = Normal(loc, log_std.exp().clamp_min(SCALE_MIN))
+    # no argument checks: a non-finite output must reach the means (TrainingDiverged, or a population member
+    # stopped alone), not raise mid-update; the arithmetic is the same
+    dist = Normal(loc, log_std.exp().clamp_min(SCALE_MIN), validate_args=False)
     advantage = batch["advantage"]
     if ppo.normalize_advantage and advantage.numel() > 1:
         advantage = standardize(advantage, exclude_dims)
@@ -289,7 +291,7 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
         critic = critic.clamp(max=ppo.value_clip * ppo.critic_coeff)
     stats["critic"] = mean(critic)
 
-    stats["kl"] = mean(kl_divergence(Normal(batch["loc"], batch["scale"]), dist).sum(-1))
+    stats["kl"] = mean(kl_divergence(Normal(batch["loc"], batch["scale"], validate_args=False), dist).sum(-1))
     entropy = dist.entropy().sum(-1)
     stats["entropy"] = mean(entropy)
     loss = objective + stats["critic"] + kl_coeff * stats["kl"]
