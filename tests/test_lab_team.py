@@ -148,3 +148,68 @@ def test_the_full_collision_course(mode):
     assert off["pair_distance"].min() < 1.0
     assert on["pair_distance"].min() >= 10.0 - 1e-2
     assert inside_aviary(off["quadrotor_lab"]) and inside_aviary(on["quadrotor_lab"])
+
+
+# ------------------------------------------------------------------ a trained team
+def trained_course(**overrides):
+    with open(CONF / "team_experiment" / "trained_team.yaml") as file:
+        config = yaml.safe_load(file)
+    return {**config, **overrides}
+
+
+TEAM_POLICY = Path(__file__).resolve().parents[1] / "inspection" / "policies" / "team_3_all.pt"
+
+
+@pytest.fixture(scope="module")
+def trained_runs():
+    """The shipped team of 3 for 120 space s (600 ticks), filter off and centralized."""
+    return {name: run_collision_course(trained_course(duration=120.0), name, policy_path=TEAM_POLICY)
+            for name in ("off", "centralized")}
+
+
+def test_the_shipped_team_is_a_slim_team_of_three_that_sees_everything():
+    from inspection.team.checkpoint import load_team_checkpoint
+
+    checkpoint = load_team_checkpoint(TEAM_POLICY)
+    assert checkpoint["env"]["num_deputies"] == 3 and checkpoint["env"]["obs"] == "all"
+    assert checkpoint["env"]["illumination"] and checkpoint["optimizer"] is None and checkpoint["value"] == {}
+    assert checkpoint["finished"]
+
+
+@pytest.mark.parametrize("name", ["off", "centralized"])
+def test_a_trained_team_inspects_in_the_lab(trained_runs, name):
+    run = trained_runs[name]
+    points = run["num_inspected"]
+    assert np.all(np.diff(points) >= 0) and points[-1] > points[0]  # the team's set only grows, and grows
+    assert run["chief_distance"].min() > 10.0  # no crash
+    assert inside_aviary(run["quadrotor_lab"])
+
+
+def test_the_filtered_trained_team_keeps_its_pairs_apart(trained_runs):
+    run = trained_runs["centralized"]
+    assert run["pair_distance"].min() >= 10.0 - 1e-6
+    assert run["pair_distance"][0] > 10.0
+
+
+def test_a_team_policy_of_another_size_is_refused():
+    two = trained_course(initial_position=[[50.0, 0.0, 25.0], [-25.0, 45.0, -20.0]],
+                         initial_velocity=[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], duration=1.0)
+    with pytest.raises(ValueError, match="is a team of 3 deputies; the course starts 2"):
+        run_collision_course(two, "off", policy_path=TEAM_POLICY)
+
+
+def test_the_trained_team_course_through_its_entry_point(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    results = tmp_path / "lab_trained_team"
+    out = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=trained_team", "duration=20",
+                          "filters=[decentralized]", f"results={results}", f"hydra.run.dir={tmp_path / 'run'}"],
+                         capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    data = json.loads(results.with_suffix(".json").read_text())
+    row = data["runs"]["decentralized"]
+    assert row["min_pair_distance_m"] >= 10.0 - 1e-2 and row["points_inspected"] > 0
+    assert data["course"]["policy"] == "team_3_all.pt"
+    assert results.with_suffix(".png").is_file()

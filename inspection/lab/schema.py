@@ -142,6 +142,7 @@ class TeamExperimentSchema:
     initial_position: List[List[float]] = MISSING  # [M][3] space m
     initial_velocity: List[List[float]] = MISSING  # [M][3] space m/s
     target: Any = None
+    policy: Optional[str] = None  # a trained team flies instead of the LQRs: a team run folder, or a shipped name
     sun_angle: float = number()
     duration: float = number(gt=0, le=MAX_DURATION)  # space s
     separation: SeparationSchema = field(default_factory=SeparationSchema)

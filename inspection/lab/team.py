@@ -38,6 +38,7 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -51,7 +52,7 @@ from inspection.lab.loop import LabLoop
 from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.rta.team import SETTINGS as FILTERS
-from inspection.team.env import GROUP, TeamInspectionEnv, pair_distances
+from inspection.team.env import GROUP, TeamInspectionEnv, pair_distances, team_observation_norm
 from inspection.team.transforms import TeamSafetyFilter
 
 F64 = torch.float64
@@ -138,23 +139,26 @@ LOOPS = ("open", "closed")
 
 def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: torch.Generator, ticks: int,
                  team_filter: str = "off", separation: SeparationParams = SeparationParams(), batch_size: int = 1,
-                 illumination: bool = False, seed: int = 0, loop: str = "open") -> TransformedEnv:
-    """The team's lab for ``batch_size`` teams of ``num_deputies``: the team env at the lab tick, ``LabLoop`` per
-    deputy (with ``TeamLabRTA``), then the team filter (``team_filter`` in ``FILTERS``) on the simulated state
-    (``loop="open"``) or on each deputy's state as the motion capture measures it (``"closed"``: the single
-    deputy's closed loop, docs/lab.md)."""
+                 illumination: bool = False, seed: int = 0, loop: str = "open", obs: str = "none",
+                 sun_angle_obs: str = "wrapped") -> TransformedEnv:
+    """The team's lab for ``batch_size`` teams of ``num_deputies``: the team env at the lab tick (observation
+    ``obs``), ``LabLoop`` per deputy (with ``TeamLabRTA``), then the team filter (``team_filter`` in ``FILTERS``) on
+    the simulated state (``loop="open"``) or on each deputy's state as the motion capture measures it
+    (``"closed"``: the single deputy's closed loop, docs/lab.md; the observation then holds the measured state
+    too), then the team policy's float32 door."""
     if team_filter not in FILTERS:
         raise ValueError(f"team_filter must be one of {list(FILTERS)}, got {team_filter!r}")
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
     closed = loop == "closed"
-    base = TeamInspectionEnv(batch_size=batch_size, num_deputies=num_deputies, obs="none", illumination=illumination,
-                             dt=scale.space_dt, max_steps=ticks + 1, seed=seed)
-    transforms = [LabLoop(scale, lab, generator, obs="none", closed=closed, group=GROUP,
+    base = TeamInspectionEnv(batch_size=batch_size, num_deputies=num_deputies, obs=obs, sun_angle_obs=sun_angle_obs,
+                             illumination=illumination, dt=scale.space_dt, max_steps=ticks + 1, seed=seed)
+    transforms = [LabLoop(scale, lab, generator, obs=obs, closed=closed, group=GROUP,
                           lab_rta=TeamLabRTA(lab.lab_rta, separation))]
     if team_filter != "off":
         keys = ({"position_key": "measured_position", "velocity_key": "measured_velocity"} if closed else {})
         transforms.append(TeamSafetyFilter(mode=team_filter, **keys))
+    transforms.append(team_observation_norm())
     return TransformedEnv(base, Compose(*transforms))
 
 
@@ -175,14 +179,21 @@ def _target(course: Mapping, M: int) -> list[int]:
 
 
 def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetup | None = None,
-                         duration: float | None = None, seed: int = 0, loop: str = "open") -> dict[str, np.ndarray]:
+                         duration: float | None = None, seed: int = 0, loop: str = "open",
+                         policy_path: str | None = None) -> dict[str, np.ndarray]:
     """One collision course (``course``: ``position_scale``, ``time_scale``, ``initial_position`` and
     ``initial_velocity`` [M][3] space m, m/s, ``sun_angle`` rad, ``duration`` space s, optional ``target``) in the
     open loop (the LQRs and the filter read the simulated state) or the closed loop (both read the measured one),
     with the team filter ``team_filter``. Returns arrays over the K + 1 ticks (the reset and each tick):
     ``time_space`` [K+1] s, ``position`` [K+1, M, 3] space m (simulated), ``quadrotor_lab`` [K+1, M, 6] lab m, m/s,
     ``pair_distance`` [K+1] the closest simulated pair, space m, ``quadrotor_pair_distance`` [K+1] the closest
-    quadrotors, lab m, ``lab_rta_interventions`` [] and ``rta_interventions`` [] (ticks × deputies)."""
+    quadrotors, lab m, ``lab_rta_interventions`` [] and ``rta_interventions`` [] (ticks × deputies),
+    ``chief_distance`` [K+1] the deputy closest to the chief, space m, and ``num_inspected`` [K+1] the team's points.
+
+    ``policy_path``: a trained team (``inspection.team.train``'s run folder or checkpoint) flies instead of the
+    LQRs: its deterministic policy acts at every lab tick on its own observation of the team (the env it trained
+    in: obs, Sun-angle encoding, illumination on), measured in the closed loop; ``course["target"]`` is then
+    unused. Its team size must be the course's."""
     lab = lab or LabSetup()
     duration = float(course["duration"] if duration is None else duration)
     scale = LabScale(course["position_scale"], course["time_scale"], lab.origin, lab.rate_hz)
@@ -190,22 +201,39 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     position = torch.tensor(course["initial_position"], dtype=F64).unsqueeze(0)
     velocity = torch.tensor(course["initial_velocity"], dtype=F64).unsqueeze(0)
     M = position.shape[1]
-    target = _target(course, M)
+    policy, keywords = (None, {"obs": "none", "sun_angle_obs": "wrapped", "illumination": False})
+    if policy_path is not None:
+        from inspection.team.checkpoint import load_team_policy  # the top floor reads the team's checkpoints
+
+        policy, keywords = load_team_policy(policy_path)
+        if keywords["num_deputies"] != M:
+            raise ValueError(f"{str(policy_path)!r} is a team of {keywords['num_deputies']} deputies; the course "
+                             f"starts {M} (give initial_position and initial_velocity for {keywords['num_deputies']})")
+    else:
+        target = _target(course, M)
     generator = torch.Generator().manual_seed(int(seed))
     env = team_lab_env(M, scale, lab, generator, ticks, team_filter, SeparationParams(**dict(course.get("separation")
                                                                                             or {})), seed=int(seed),
-                       loop=loop)
+                       loop=loop, obs=keywords["obs"], sun_angle_obs=keywords["sun_angle_obs"],
+                       illumination=keywords["illumination"])
     read = ("measured_position", "measured_velocity") if loop == "closed" else ("position", "velocity")
     td = env.reset(TensorDict({GROUP: TensorDict({"position": position, "velocity": velocity}, batch_size=[1, M]),
                                "sun_angle": torch.full((1, 1), float(course["sun_angle"]), dtype=F64)},
                               batch_size=[1]), set_state=True)
-    record = {"position": [td[GROUP, "position"][0]], "quadrotor_lab": [td[GROUP, "quadrotor_lab"][0]]}
+    keys = ("position", "quadrotor_lab")
+    record = {key: [td[GROUP, key][0]] for key in keys}
+    record["num_inspected"] = [td["num_inspected"][0, 0]]
     rta_interventions = 0
     for _ in range(ticks):
-        td[GROUP, "action"] = collision_course_control(td[GROUP, read[0]], td[GROUP, read[1]], target).float()
+        if policy is None:
+            td[GROUP, "action"] = collision_course_control(td[GROUP, read[0]], td[GROUP, read[1]], target).float()
+        else:
+            with torch.no_grad():
+                td = policy(td)
         td = env.step(td)["next"]
-        record["position"].append(td[GROUP, "position"][0])
-        record["quadrotor_lab"].append(td[GROUP, "quadrotor_lab"][0])
+        for key in keys:
+            record[key].append(td[GROUP, key][0])
+        record["num_inspected"].append(td["num_inspected"][0, 0])
         if team_filter != "off":
             rta_interventions += int(td[GROUP, "rta_intervened"].sum())
     position = torch.stack(record["position"])
@@ -218,6 +246,8 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
         "quadrotor_pair_distance": pair_distances(quadrotor_lab[..., :3]).flatten(1).amin(-1).numpy(),
         "lab_rta_interventions": np.int64(env.transform[0].lab_rta.interventions),
         "rta_interventions": np.int64(rta_interventions),
+        "chief_distance": position.norm(dim=-1).amin(-1).numpy(),
+        "num_inspected": torch.stack(record["num_inspected"]).numpy(),
     }
 
 
@@ -227,20 +257,27 @@ def inside_aviary(quadrotor_lab: np.ndarray, walls: LabRTAParams = LabRTAParams(
     return bool(((p >= np.asarray(walls.lower)) & (p <= np.asarray(walls.upper))).all())
 
 
-def figure(runs: Mapping[str, Mapping[str, np.ndarray]], collision_radius: float = COLLISION_RADIUS):
-    """The paper-style figure of the collision course: the closest pair's distance over time per run (the
-    ``collision_radius`` line dashed) and each run's trajectories in Hill's y-z plane, where the course runs
-    (space m; o start, x end, * the chief)."""
+def figure(runs: Mapping[str, Mapping[str, np.ndarray]], collision_radius: float = COLLISION_RADIUS,
+           points: bool = False):
+    """The paper-style figure of a course: the closest pair's distance over time per run (the
+    ``collision_radius`` line dashed), with ``points`` the team's points inspected over time, and each run's
+    trajectories in Hill's y-z plane, where the course runs (space m; o start, x end, * the chief)."""
     from matplotlib.figure import Figure  # the top floor's plotting, scoped: no import-time backend
 
-    fig = Figure(figsize=(4.0 * (1 + len(runs)), 3.6))
-    axes = fig.subplots(1, 1 + len(runs))
+    panels = 1 + int(points)
+    fig = Figure(figsize=(4.0 * (panels + len(runs)), 3.6))
+    axes = fig.subplots(1, panels + len(runs))
     for name, run in runs.items():
         axes[0].plot(run["time_space"], run["pair_distance"], label=f"filter {name}")
+        if points:
+            axes[1].plot(run["time_space"], run["num_inspected"], label=f"filter {name}")
     axes[0].axhline(collision_radius, color="k", ls="--", lw=1, label=f"{collision_radius:g} m")
     axes[0].set(xlabel="time (space s)", ylabel="closest pair distance (m)", ylim=(0, None))
     axes[0].legend(fontsize=8)
-    for ax, (name, run) in zip(axes[1:], runs.items()):
+    if points:
+        axes[1].set(xlabel="time (space s)", ylabel="points inspected by the team", ylim=(0, 100))
+        axes[1].legend(fontsize=8)
+    for ax, (name, run) in zip(axes[panels:], runs.items()):
         p = run["position"]
         for i in range(p.shape[1]):
             line, = ax.plot(p[:, i, 1], p[:, i, 2], lw=1, label=f"deputy {i}")
@@ -248,7 +285,7 @@ def figure(runs: Mapping[str, Mapping[str, np.ndarray]], collision_radius: float
             ax.plot(p[-1, i, 1], p[-1, i, 2], "x", color=line.get_color(), ms=5)
         ax.plot(0, 0, "k*", ms=8)
         ax.set(title=f"filter {name}", xlabel="y along-track (m)", ylabel="z cross-track (m)", aspect="equal")
-    axes[1].legend(fontsize=8)
+    axes[panels].legend(fontsize=8)
     fig.tight_layout()
     return fig
 
@@ -257,6 +294,8 @@ def summarize(runs: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[st
     """Per run: the minimum pair distance (space m, simulated), the quadrotors' (lab m), the team filter's and the
     lab RTA's interventions (ticks × deputies), and whether every quadrotor stayed inside the aviary."""
     return {name: {"min_pair_distance_m": float(run["pair_distance"].min()),
+                   "min_chief_distance_m": float(run["chief_distance"].min()),
+                   "points_inspected": int(run["num_inspected"][-1]),
                    "min_quadrotor_pair_distance_lab_m": float(run["quadrotor_pair_distance"].min()),
                    "rta_interventions": int(run["rta_interventions"]),
                    "lab_rta_interventions": int(run["lab_rta_interventions"]),
@@ -282,9 +321,14 @@ def main(cfg) -> dict:
         course = OmegaConf.to_container(cfg.team_experiment, resolve=True)
         filters = list(cfg.filters)
         lab = LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
+    policy = course.get("policy")
+    if policy is not None and not Path(policy).exists():  # a name: one of the shipped policies (package data)
+        from inspection import POLICIES_DIR
+
+        policy = str(POLICIES_DIR / policy)
     runs = {}
     for name in filters:
-        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop)
+        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop, policy)
         log.info("filter %s: %s", name, summarize({name: runs[name]})[name])
     summary = summarize(runs)
     data = {"course": course, "collision_radius_m": COLLISION_RADIUS,
@@ -293,7 +337,7 @@ def main(cfg) -> dict:
             "runs": summary}
     path = write_results(f"{cfg.results}.json", data)
     if cfg.figures:
-        plots.save(figure(runs), cfg.results)
+        plots.save(figure(runs, points=policy is not None), cfg.results)
     print(f"wrote {path}" + (" and its figure (PNG + PDF)" if cfg.figures else ""))
     return summary
 

@@ -10,7 +10,8 @@
 | ``config``, ``choices`` | the run's resolved config and its group choices |
 | ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state; ``env_state`` holds the act3 reward's adaptive Δv scale (``AdaptiveDeltaVScale.state_dict``) |
 
-Written atomically by :func:`inspection.checkpoint.save_checkpoint` to ``<run>/checkpoints/last.pt``.
+Written atomically by :func:`inspection.checkpoint.save_checkpoint` to ``<run>/checkpoints/last.pt``;
+:func:`ship_team` writes the slim form the lab flies (:func:`slim_team`).
 """
 
 from __future__ import annotations
@@ -118,3 +119,18 @@ def load_team_policy(path_or_run_dir: str | Path, *, clip: bool = True,
         raise ValueError(f"{checkpoint['path']!r}: the policy weights do not fit the network: {error}") from error
     policy = deterministic_team_policy(network.requires_grad_(False), clip=clip).eval()
     return policy, keywords
+
+
+def slim_team(checkpoint: dict) -> dict:
+    """The slim form of a team checkpoint the lab flies (``inspection/policies/team_3_all.pt``): the policy, the env
+    keywords, the config and the counters; no critic (``value`` empty), optimizer, RNG or env state."""
+    out = {key: value for key, value in checkpoint.items() if key != "path"}
+    out.update(value={}, optimizer=None, rng=None, env_state=None)
+    return out
+
+
+def ship_team(run: str | Path, destination: str | Path) -> Path:
+    """Write the slim checkpoint of team run ``run`` to ``destination`` (atomic); returns the path."""
+    from inspection.checkpoint import save_checkpoint
+
+    return save_checkpoint(destination, slim_team(load_team_checkpoint(run)))
