@@ -32,6 +32,7 @@ import dataclasses
 import functools
 import logging
 import math
+import os
 import time
 from collections import defaultdict
 from collections.abc import Sequence
@@ -534,7 +535,9 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
                   "holds the last finite networks)")
         else:
             print(f"wrote {runs.shown(member.folder)} (checkpoints/last.pt, TensorBoard events)")
-    log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(run_dir))
+    folders = [m.folder.resolve() for m in members]
+    common = run_dir if cfg.train.member_dir is None else Path(os.path.commonpath(folders))
+    log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(common))
     return summary
 
 
