@@ -51,7 +51,7 @@ def plain_step(actor_net, value_net, optimizer, batch: dict, kl_coeff: float) ->
     """The same minibatch step in plain tensors: what the update's arithmetic costs without a framework."""
     out = actor_net(batch["observation"])
     loc, scale = out[:, :3], out[:, 3:].exp()
-    dist = Normal(loc, scale)
+    dist = Normal(loc, scale, validate_args=False)  # as ppo_loss: no argument checks, the same arithmetic
     log_prob = dist.log_prob(batch["action"]).sum(-1)
     advantage = batch["advantage"]
     advantage = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)
@@ -59,7 +59,7 @@ def plain_step(actor_net, value_net, optimizer, batch: dict, kl_coeff: float) ->
     objective = -torch.minimum(ratio * advantage, ratio.clamp(1 - PPO.clip_epsilon, 1 + PPO.clip_epsilon) * advantage)
     value = value_net(batch["observation"]).squeeze(-1)
     critic = ((value - batch["value_target"]) ** 2).clamp(max=PPO.value_clip)
-    old = Normal(batch["loc"], batch["scale"])
+    old = Normal(batch["loc"], batch["scale"], validate_args=False)
     kl = torch.distributions.kl_divergence(old, dist).sum(-1)
     loss = objective.mean() + PPO.critic_coeff * critic.mean() + kl_coeff * kl.mean()
     optimizer.zero_grad()
