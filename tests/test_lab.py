@@ -242,8 +242,10 @@ def test_an_experiment_read_without_hydra_is_the_one_hydra_composes():
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
+    from inspection.lab import schema as lab_schema
     from inspection.lab.emulator import experiment_config
 
+    lab_schema.register()  # as the lab's entry point does before Hydra composes (else this test passes only after one)
     with initialize_config_dir(str(CONF), version_base="1.3"):
         for i in range(1, 7):
             composed = OmegaConf.to_container(compose("lab", overrides=[f"+experiment='{i}'"]).experiment)

@@ -120,6 +120,35 @@ def test_separation_filter_against_the_analytic_rows():
     torch.testing.assert_close(both["acceleration"], alone["acceleration"], rtol=0, atol=0)
 
 
+def test_at_a_wall_the_pair_rows_and_the_walls_hold_together():
+    """Vehicle 0 near the +x wall and moving to it, vehicle 1 closing along the wall: the pair's row for vehicle 0
+    pushes partly into the wall. Projecting the pair rows first and clipping at the walls after loses that row
+    (the hazard of results/lab_trained_team_open.json); the joint projection keeps both, checked against the
+    rows as separation_barriers and the walls define them."""
+    from inspection.lab.lab_rta import acceleration_bounds
+    from inspection.lab.team import _pair_rows
+
+    walls, params = LabRTAParams(), SeparationParams()
+    position = torch.tensor([[[0.84, 0.0, 1.5], [0.80, 0.14, 1.5]]], dtype=F64)
+    velocity = torch.tensor([[[0.05, 0.0, 0.0], [0.0, -0.3, 0.0]]], dtype=F64)
+    command = torch.zeros(1, 2, 3, dtype=F64)
+    _, n, bound = _pair_rows(position, velocity, params)
+    rows = lambda a: torch.stack([(n[0, 0, 1] * a[0, 0]).sum() - bound[0, 0, 1],  # noqa: E731
+                                  (n[0, 1, 0] * a[0, 1]).sum() - bound[0, 1, 0]])
+    limits = acceleration_bounds(position, velocity, walls)
+    # the old order: each row's projection, then the walls' clip
+    old = command.clone()
+    for j in range(2):
+        shortfall = (bound[..., j] - (n[..., j, :] * old).sum(-1)).clamp_min(0.0)
+        old = old + shortfall.unsqueeze(-1) * n[..., j, :]
+    old = lab_rta_filter(position, velocity, old, walls)["acceleration"]
+    assert rows(old)[0] < -1e-3  # it loses vehicle 0's pair row
+    out = team_lab_rta_filter(position, velocity, command, walls, params)["acceleration"]
+    assert (rows(out) >= -1e-9).all()
+    assert (out >= limits["bottom"] - 1e-12).all() and (out <= limits["top"] + 1e-12).all()
+    assert torch.isclose(old[0, 0, 0], limits["top"][0, 0, 0])  # the wall clipped vehicle 0's x, losing the row
+
+
 def test_one_deputy_is_the_single_lab_loop_bit_for_bit():
     experiment = {**experiment_config(2), "rta": False}
     lab, duration, seed = LabSetup(), 20.0, 3

@@ -89,6 +89,23 @@ def wall_barriers(position: torch.Tensor, velocity: torch.Tensor, params: LabRTA
     return torch.cat([h_up, h_lo], -1)
 
 
+def acceleration_bounds(position: torch.Tensor, velocity: torch.Tensor,
+                        params: LabRTAParams = LabRTAParams()) -> dict[str, torch.Tensor]:
+    """The wall rows as per-axis acceleration bounds [..., 3] m/s² at position/velocity [..., 3]: ``lower`` and
+    ``upper`` (the barriers' rows alone), ``bottom`` and ``top`` (with the acceleration box), and ``h`` [..., 6]."""
+    lo, hi = params.keep_in(position)
+    a_b, alpha = params.braking_acceleration, params.alpha
+    a_max = torch.tensor(params.max_acceleration, dtype=position.dtype, device=position.device)
+    d_up, d_lo = hi - position, position - lo
+    h = wall_barriers(position, velocity, params)
+    h_up, h_lo = h[..., :3], h[..., 3:]
+    # dh/dp = ∓ a_b / √(2 a_b |d|); ḣ = dh/dp v ± a
+    upper = alpha * h_up - a_b * velocity / torch.sqrt(2.0 * a_b * d_up.abs().clamp_min(_MIN_DISTANCE))
+    lower = -alpha * h_lo - a_b * velocity / torch.sqrt(2.0 * a_b * d_lo.abs().clamp_min(_MIN_DISTANCE))
+    return {"lower": lower, "upper": upper, "bottom": torch.maximum(lower, -a_max), "top": torch.minimum(upper, a_max),
+            "h": h}
+
+
 def lab_rta_filter(
     position: torch.Tensor,
     velocity: torch.Tensor,
@@ -102,18 +119,9 @@ def lab_rta_filter(
     """
     position, velocity = position.to(torch.float64), velocity.to(torch.float64)
     desired = acceleration.to(torch.float64)
-    lo, hi = params.keep_in(position)
-    a_b, alpha = params.braking_acceleration, params.alpha
+    bounds = acceleration_bounds(position, velocity, params)
+    lower, upper, bottom, top, h = (bounds[k] for k in ("lower", "upper", "bottom", "top", "h"))
     a_max = torch.tensor(params.max_acceleration, dtype=position.dtype, device=position.device)
-
-    d_up, d_lo = hi - position, position - lo
-    h = wall_barriers(position, velocity, params)
-    h_up, h_lo = h[..., :3], h[..., 3:]
-    # dh/dp = ∓ a_b / √(2 a_b |d|); ḣ = dh/dp v ± a
-    upper = alpha * h_up - a_b * velocity / torch.sqrt(2.0 * a_b * d_up.abs().clamp_min(_MIN_DISTANCE))
-    lower = -alpha * h_lo - a_b * velocity / torch.sqrt(2.0 * a_b * d_lo.abs().clamp_min(_MIN_DISTANCE))
-
-    top, bottom = torch.minimum(upper, a_max), torch.maximum(lower, -a_max)
     infeasible_axis = bottom > top
     filtered = torch.minimum(torch.maximum(desired, bottom), top)
     # Backup where an axis has no feasible acceleration: brake as hard as allowed away from the

@@ -14,9 +14,12 @@ per pair, built like the wall rows on the double integrator p'' = a: with Δp = 
     ḣ_ij = a_b ḋ / √(2 a_b (d − d_sep)) + (‖Δv‖² − ḋ²)/d + n·(a_i − a_j) ≥ −α h_ij,
 
 (−√(2 a_b |d − d_sep|) below d_sep, as the walls' negative branch). Each vehicle takes half of the row, the
-other half being its partner's: n·a_i ≥ ½ (−α h_ij − a_b ḋ/√(2 a_b |d − d_sep|) − (‖Δv‖² − ḋ²)/d), and the
-command is projected onto these half-spaces one pair after another (exact for one neighbour, a sequential
-projection for two or more), then the wall filter clips it: the walls have the last word.
+other half being its partner's: n·a_i ≥ ½ (−α h_ij − a_b ḋ/√(2 a_b |d − d_sep|) − (‖Δv‖² − ḋ²)/d). Each
+vehicle's command is projected onto its pair half-spaces and the walls' per-axis bounds at once (one exact
+3-variable QP, ``inspection.rta.qp.solve_qp_exact``). Where that QP has no solution, the command is projected onto
+the half-spaces one pair after another and the wall filter clips it: the walls have the last word. (The
+sequential order alone, the first version, let a wall undo a pair row: two quadrotors pinned at the walls came
+within 1 mm, ``tests/test_lab_team.py::test_at_a_wall_the_pair_rows_and_the_walls_hold_together``.)
 
 Our choice of d_sep (``conf/lab_team.yaml``, ``separation.distance``): 0.12 lab m by default. The space filter
 keeps the deputies R = 10 m apart, R/S_p = 0.154 lab m at S_p = 65; d_sep sits below it by a tracking budget of
@@ -47,7 +50,7 @@ from torchrl.envs import Compose, TransformedEnv
 
 from inspection.controllers import lqr_control
 from inspection.lab.frames import LabScale
-from inspection.lab.lab_rta import LabRTAParams, lab_rta_filter
+from inspection.lab.lab_rta import LabRTAParams, acceleration_bounds, lab_rta_filter
 from inspection.lab.loop import LabLoop
 from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
@@ -107,16 +110,38 @@ def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, accelera
     the pair separation rows, then the walls (module doc). Returns ``acceleration`` [..., M, 3], ``intervened``
     and ``infeasible`` [..., M] bool, ``h`` [..., M, 6] (the walls') and ``h_pair`` [..., M, M]."""
     position, velocity = position.to(F64), velocity.to(F64)
-    command = acceleration.to(F64)
+    desired = acceleration.to(F64)
     h_pair, n, bound = _pair_rows(position, velocity, separation)
+    command = desired
     for j in range(position.shape[-2]):
         normal, need = n[..., j, :], bound[..., j]  # vehicle i's row for its pair with j (i = j: no row)
         shortfall = (need - (normal * command).sum(-1)).clamp_min(0.0)
         command = command + shortfall.unsqueeze(-1) * normal
-    out = lab_rta_filter(position, velocity, command, walls)
-    out["intervened"] = (out["acceleration"] - acceleration.to(F64)).norm(dim=-1) > walls.intervention_tolerance
+    out = lab_rta_filter(position, velocity, command, walls)  # the sequential projection, then the walls
+    joint, solved = _joint_projection(position, velocity, desired, n, bound, walls)
+    out["acceleration"] = torch.where(solved.unsqueeze(-1), joint, out["acceleration"])
+    out["intervened"] = (out["acceleration"] - desired).norm(dim=-1) > walls.intervention_tolerance
     out["h_pair"] = h_pair
     return out
+
+
+def _joint_projection(position, velocity, desired, n, bound, walls):
+    """Each vehicle's command projected onto its pair rows and the walls' bounds at once (one 3-variable QP per
+    vehicle, ``inspection.rta.qp.solve_qp_exact``): ``(acceleration [..., M, 3], solved [..., M])``, solved where
+    the walls' axes are feasible and the QP is. Elsewhere the walls have the last word (the caller's fallback)."""
+    from inspection.rta.qp import solve_qp_exact
+
+    bounds = acceleration_bounds(position, velocity, walls)
+    bottom, top = bounds["bottom"], bounds["top"]
+    M = position.shape[-2]
+    eye = torch.eye(M, dtype=torch.bool, device=position.device)
+    G = torch.where(eye.unsqueeze(-1), 0.0, -n)  # n·a_i >= bound  <=>  -n·a_i <= -bound; no row for i = j
+    b = torch.where(eye, 1.0, -bound)
+    shape = desired.shape
+    u, feasible, _ = solve_qp_exact(G.reshape(-1, M, 3), b.reshape(-1, M), desired.reshape(-1, 3),
+                                    bottom.reshape(-1, 3), top.reshape(-1, 3))
+    solved = feasible.reshape(shape[:-1]) & (bottom <= top).all(-1) & torch.isfinite(u).all(-1).reshape(shape[:-1])
+    return u.reshape(shape), solved
 
 
 class TeamLabRTA:
