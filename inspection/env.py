@@ -187,11 +187,12 @@ class AdaptiveDeltaVScale:
         self._count = torch.zeros(shape, dtype=torch.float64, device=device)
         self.env_steps = 0
 
-    def per_env(self) -> torch.Tensor:
-        """The scale the reward reads: 0-dim, or with groups [B, 1] (group g's over its block of envs)."""
+    def per_env(self, num_envs: int) -> torch.Tensor:
+        """The scale the reward of ``num_envs`` envs reads: 0-dim, or with groups [num_envs, 1] (group g's over its
+        block of num_envs / G envs)."""
         if self.groups is None:
             return self.scale
-        return self.scale.repeat_interleave(self._block).unsqueeze(-1)
+        return self.scale.repeat_interleave(num_envs // self.groups).unsqueeze(-1)
 
     def update(self, done: torch.Tensor, num_inspected: torch.Tensor, steps: int) -> None:
         """After ``steps`` env steps that ended the episodes flagged in ``done`` [B, 1] with ``num_inspected`` [B, 1]."""
@@ -212,17 +213,6 @@ class AdaptiveDeltaVScale:
         self.scale.copy_((self.scale + change * any_finished).clamp(ACT3_SCALE_MIN, ACT3_SCALE_MAX))
         self._fraction_sum.zero_()
         self._count.zero_()
-
-    @property
-    def _block(self) -> int:
-        return self._envs // self.groups
-
-    def bind(self, num_envs: int) -> AdaptiveDeltaVScale:
-        """Fix the env count the groups split (their blocks must be equal); returns itself."""
-        if self.groups is not None and num_envs % self.groups:
-            raise ValueError(f"{num_envs} envs do not split into {self.groups} equal groups")
-        self._envs = num_envs
-        return self
 
     def state_dict(self, group: int | None = None) -> dict:
         """Everything the next update depends on (a checkpoint holds it: a resumed run adapts as the run would);
@@ -329,7 +319,7 @@ class InspectionEnv(EnvBase):
         self.points = chief.inspection_points(device=self.device)
         self.observation_scale = observation_scale(obs, sun_angle_obs).to(self.device)
         # the adaptive Δv scale (act3's; inert with a constant delta_v term) and the episodes since its last update
-        self.act3_scale = AdaptiveDeltaVScale(self.device).bind(self.batch_size[0])
+        self.act3_scale = AdaptiveDeltaVScale(self.device)
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
         self._make_spec()
@@ -510,7 +500,7 @@ class InspectionEnv(EnvBase):
     def delta_v_scale(self) -> torch.Tensor:
         """The act3 reward's adaptive Δv scale s (a 0-dim tensor, or [B, 1] with groups; ``act3_scale`` holds its
         whole state)."""
-        return self.act3_scale.per_env()
+        return self.act3_scale.per_env(self.batch_size[0])
 
     # -------------------------------------------------------------- sensing
     def _sense(self, state: dict, previous, fresh: torch.Tensor, lit: torch.Tensor | None = None) -> dict:

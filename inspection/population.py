@@ -45,7 +45,7 @@ from torch import nn
 from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
 
 from inspection import runs, schema
-from inspection.checkpoint import Checkpoint, save_checkpoint
+from inspection.checkpoint import Checkpoint, _non_finite, save_checkpoint
 from inspection.collect import rollouts
 from inspection.env import AdaptiveDeltaVScale
 from inspection.factory import Composition
@@ -241,11 +241,17 @@ def validate(cfg: DictConfig) -> DictConfig:
     """:func:`inspection.train.validate`, then every member's own config (a grid value out of its key's range is
     named with the key)."""
     cfg = single.validate(cfg)
-    for name, _, _, member in member_configs(cfg):
+    folders = {}
+    for name, seed, value, member in member_configs(cfg):
         try:
             schema.checked(member, schema.TrainConfig)
         except ConfigError as error:
             raise ConfigError(f"train.population member {name}: {error}") from None
+        folders.setdefault(member_folder(cfg, Path("<job>"), name, seed, value), []).append(name)
+    shared = [f"{', '.join(names)} -> {str(folder)!r}" for folder, names in folders.items() if len(names) > 1]
+    if shared:
+        raise ConfigError(f"train.member_dir={cfg.train.member_dir!r} puts several members in one folder ({'; '.join(shared)}): "
+                          "give it {seed} (or {value}, {name} for a grid)")
     return cfg
 
 
@@ -304,7 +310,7 @@ def build(cfg: DictConfig, composition: Composition, device: torch.device, membe
         critics.append(value_network(cfg.obs.variant))
     torch.manual_seed(members[0].seed)
     env = composition.build(K * ppo.num_envs, device=device, seed=members[0].seed)
-    env.base_env.act3_scale = AdaptiveDeltaVScale(env.device, groups=K).bind(K * ppo.num_envs)
+    env.base_env.act3_scale = AdaptiveDeltaVScale(env.device, groups=K)
     actor, critic = StackedMLP(actors).to(device), StackedMLP(critics).to(device)
     parameters = actor.ordered_parameters() + critic.ordered_parameters()
     settings = SimpleNamespace(**OmegaConf.to_container(ppo, resolve=True))
@@ -431,8 +437,24 @@ def load(path_or_run_dir) -> dict:
         raise ValueError(f"{str(path)!r} is not a readable population checkpoint ({type(error).__name__})") from None
     if not isinstance(state, dict) or state.get("format") != POPULATION_FORMAT or state.get("version") != POPULATION_VERSION:
         raise ValueError(f"{str(path)!r} is not an {POPULATION_FORMAT} v{POPULATION_VERSION} checkpoint")
+    bad = [f"member {k}: {problem}" for k, member in enumerate(state.get("members", [])) for problem in _non_finite(member)]
+    if bad:
+        raise ValueError(f"{str(path)!r} holds non-finite weights ({'; '.join(bad)}): take the members' own checkpoints")
+    # killed between population.pt and the members' own files: not finished until every running member's file is
+    if state["finished"] and not all(_member_current(Path(folder), state) for folder, alive
+                                     in zip(state["member_folders"], state["alive"]) if alive):
+        state["finished"] = False
     state["path"] = str(path)
     return state
+
+
+def _member_current(folder: Path, state: dict) -> bool:
+    """Whether the member folder's checkpoint is the population's last (same steps, finished as it is)."""
+    try:
+        member = torch.load(folder / "checkpoints" / single.CHECKPOINT_NAME, map_location="cpu", weights_only=True)
+    except Exception:
+        return False
+    return member.get("collected_steps") == state["collected_steps"] and member.get("finished") == state["finished"]
 
 
 def holds_population(folder) -> bool:

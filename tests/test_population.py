@@ -145,8 +145,8 @@ def test_population_advantages_are_torchrls_gae_with_each_members_critic():
 
 
 def test_a_grouped_act3_scale_adapts_each_block_as_a_separate_env_would():
-    grouped = AdaptiveDeltaVScale(groups=2).bind(8)
-    separate = [AdaptiveDeltaVScale().bind(4) for _ in range(2)]
+    grouped = AdaptiveDeltaVScale(groups=2)
+    separate = [AdaptiveDeltaVScale() for _ in range(2)]
     g = torch.Generator().manual_seed(3)
     for _ in range(3 * ACT3_SCALE_PERIOD // 4):
         done = torch.rand(8, 1, generator=g) < 0.05
@@ -158,7 +158,7 @@ def test_a_grouped_act3_scale_adapts_each_block_as_a_separate_env_would():
         for key, value in scale.state_dict().items():
             assert torch.equal(torch.as_tensor(grouped.state_dict(k)[key]), torch.as_tensor(value)), key
     assert grouped.scale[0] > grouped.scale[1]  # the blocks adapted apart
-    assert torch.equal(grouped.per_env()[:4, 0], grouped.scale[0].expand(4))
+    assert torch.equal(grouped.per_env(8)[:4, 0], grouped.scale[0].expand(4))
 
 
 def test_a_member_whose_update_is_not_finite_stops_alone():
@@ -275,15 +275,39 @@ def test_a_grid_member_that_diverges_leaves_the_other_to_finish(tmp_path):
     assert not diverged["finished"] and diverged["config"]["ppo"]["lr"] == 1.0
 
 
+@pytest.mark.integration
+def test_a_population_killed_between_its_files_finishes_its_members_on_relaunch(tmp_path):
+    """population.pt is written before the members' own files: a kill between them leaves population.pt finished
+    and a member behind. The relaunch (train.resume=auto) must not skip the job as finished."""
+    import shutil
+
+    job = tmp_path / "job"
+    args = ["+obs=none", "train.population=2", *BUDGET, "train.checkpoint_every=1", "train.eval_episodes=0",
+            "train.resume=auto", f"hydra.run.dir={job}", *QUIET]
+    run_train(*args, "train.stop_after_iterations=1")
+    older = tmp_path / "older.pt"
+    shutil.copy(job / "seed-1" / "checkpoints" / "last.pt", older)  # the member as it was after iteration 1
+    run_train(*args)
+    assert load_checkpoint(job / "seed-1")["finished"]
+    shutil.copy(older, job / "seed-1" / "checkpoints" / "last.pt")  # as if killed before its final write
+    result = run_train(*args)
+    assert "is finished" not in result.stdout + result.stderr
+    member = load_checkpoint(job / "seed-1")
+    assert member["finished"] and member["collected_steps"] == 2048
+
+
 @pytest.mark.parametrize("override, message", [
     ("train.population=0", "train.population must be >= 1 and <= 256, got 0"),
     ("train.population_key=ppo.lr", "train.population_values must hold train.population=1 values"),
     ("train.population_values=[1e-3]", "give both"),
     ("train.population_key=ppo.gamma", "train.population_key"),
+    ("train.population=2 train.member_dir=/tmp/one_folder", "puts several members in one folder"),
+    ("train.population=2 train.population_key=ppo.lr train.population_values=[1e-4,1e-4]",
+     "puts several members in one folder"),
 ])
 @pytest.mark.integration
 def test_bad_population_settings_are_one_line_errors_before_any_folder(tmp_path, override, message):
-    result = run_train("+obs=none", override, f"hydra.run.dir={tmp_path / 'job'}", *QUIET, check=False)
+    result = run_train("+obs=none", *override.split(), f"hydra.run.dir={tmp_path / 'job'}", *QUIET, check=False)
     assert result.returncode == 2 and message in result.stderr, result.stderr[-2000:]
     assert not (tmp_path / "job").exists()
 
