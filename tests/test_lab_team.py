@@ -234,9 +234,13 @@ def test_the_trained_team_course_through_its_entry_point(tmp_path):
 
     results = tmp_path / "lab_trained_team"
     out = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=trained_team", "duration=20",
-                          "filters=[decentralized]", f"results={results}", f"hydra.run.dir={tmp_path / 'run'}"],
+                          "filters=[decentralized]", f"results={results}", f"hydra.run.dir={tmp_path / 'run'}",
+                          "progress=false", "progress_every=0.01"],
                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
+    # it speaks while it flies: progress lines, the last one at 100 %
+    lines = [line for line in (out.stdout + out.stderr).splitlines() if "trained_team open loop, filter decentralized" in line]
+    assert len(lines) >= 2 and "100/100 ticks (100 %)" in lines[-1], lines
     data = json.loads(results.with_suffix(".json").read_text())
     row = data["runs"]["decentralized"]
     assert row["min_pair_distance_m"] >= 10.0 - 1e-2 and row["points_inspected"] > 0

@@ -11,6 +11,8 @@ loop: open            # open: the LQRs and the team filter read the simulated st
 duration: null        # space s of each run (null: the course's)
 seed: 0               # motion-capture noise and gusts (the same stream for every run)
 num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
+progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
+progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
 # the numbers (JSON, stamped by inspection.results) and the figure (PNG + PDF) share this base, relative to the
 # working directory
 results: results/lab_${team_experiment.name}_${loop}

@@ -173,6 +173,8 @@ class LabTeamConfig:
     num_threads: int = number(1, ge=1)
     results: str = MISSING
     figures: bool = True
+    progress: Any = one_of(PROGRESS, "auto")
+    progress_every: float = number(30.0, gt=0)
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:

@@ -205,7 +205,7 @@ def _target(course: Mapping, M: int) -> list[int]:
 
 def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetup | None = None,
                          duration: float | None = None, seed: int = 0, loop: str = "open",
-                         policy_path: str | None = None) -> dict[str, np.ndarray]:
+                         policy_path: str | None = None, progress=None) -> dict[str, np.ndarray]:
     """One collision course (``course``: ``position_scale``, ``time_scale``, ``initial_position`` and
     ``initial_velocity`` [M][3] space m, m/s, ``sun_angle`` rad, ``duration`` space s, optional ``target``) in the
     open loop (the LQRs and the filter read the simulated state) or the closed loop (both read the measured one),
@@ -218,7 +218,7 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     ``policy_path``: a trained team (``inspection.team.train``'s run folder or checkpoint) flies instead of the
     LQRs: its deterministic policy acts at every lab tick on its own observation of the team (the env it trained
     in: obs, Sun-angle encoding, illumination on), measured in the closed loop; ``course["target"]`` is then
-    unused. Its team size must be the course's."""
+    unused. Its team size must be the course's. ``progress(done, total)`` is called after every tick."""
     lab = lab or LabSetup()
     duration = float(course["duration"] if duration is None else duration)
     scale = LabScale(course["position_scale"], course["time_scale"], lab.origin, lab.rate_hz)
@@ -249,7 +249,9 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     record = {key: [td[GROUP, key][0]] for key in keys}
     record["num_inspected"] = [td["num_inspected"][0, 0]]
     rta_interventions = 0
-    for _ in range(ticks):
+    for tick in range(ticks):
+        if progress is not None:
+            progress(tick, ticks)
         if policy is None:
             td[GROUP, "action"] = collision_course_control(td[GROUP, read[0]], td[GROUP, read[1]], target).float()
         else:
@@ -351,9 +353,20 @@ def main(cfg) -> dict:
         from inspection import POLICIES_DIR
 
         policy = str(POLICIES_DIR / policy)
+    from inspection.progress import Progress
+
     runs = {}
     for name in filters:
-        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop, policy)
+        shown = Progress(1, f"{course['name']} {cfg.loop} loop, filter {name}", unit="tick", setting=cfg.progress,
+                         every=cfg.progress_every, logger=log)
+
+        def progress(done: int, total: int) -> None:
+            shown.set_total(total)
+            shown.update(done - shown.done)
+
+        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop, policy, progress)
+        shown.update(shown.total - shown.done)
+        shown.close()
         log.info("filter %s: %s", name, summarize({name: runs[name]})[name])
     summary = summarize(runs)
     data = {"course": course, "collision_radius_m": COLLISION_RADIUS,
