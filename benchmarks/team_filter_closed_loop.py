@@ -1,7 +1,7 @@
 """Closed-loop safety of the team filter (``TeamRTA``, docs/teams.md) against an adversarial controller.
 
     python benchmarks/team_filter_closed_loop.py [--episodes 200] [--duration 2000] [--teams 2 3 5]
-                                                 [--out results/team_filter_closed_loop.json]
+                                                 [--dt 0.2] [--discrete] [--out results/team_filter_closed_loop.json]
 
 Each deputy is pushed toward its nearest teammate and toward the chief, u_i = -m (p_i - p_j)/|p_i - p_j| -
 m p_i/|p_i| (j the nearest teammate), for m in {1, 1e3, 1e12} N (the filter clips to the box first), at
@@ -69,12 +69,13 @@ def adversary(states: torch.Tensor, magnitude: torch.Tensor) -> torch.Tensor:
 
 
 def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0.2, seed: int = 0,
-             rta: TeamRTA | None = None) -> dict:
+             rta: TeamRTA | None = None, discrete: bool = False) -> dict:
     """Fly ``teams`` teams for ``steps`` steps (magnitudes split evenly) with the filter in ``mode`` (None: none);
-    returns the minima of the pair and chief distances over all samples and the infeasible team-steps."""
+    returns the minima of the pair and chief distances over all samples and the infeasible team-steps.
+    ``discrete``: the filter's discrete-time rows over one hold of dt (``TeamRTA(discrete_dt=dt)``)."""
     states = start_states(teams, num_deputies, seed)
     magnitude = torch.tensor(MAGNITUDES, dtype=F64).repeat(math.ceil(teams / len(MAGNITUDES)))[:teams]
-    filt = None if mode == "none" else (rta or TeamRTA(mode))
+    filt = None if mode == "none" else (rta or TeamRTA(mode, discrete_dt=dt if discrete else None))
     pair_min = chief_min = math.inf
     infeasible = 0
     eye = torch.eye(num_deputies, dtype=torch.bool)
@@ -101,6 +102,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--dt", type=float, default=0.2, help="control period in s (default 0.2)")
     parser.add_argument("--teams", type=int, nargs="+", default=[2, 3, 5], help="team sizes M (default 2 3 5)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--discrete", action="store_true",
+                        help="the filter's discrete-time rows over one hold of --dt (for the 10 s training step)")
     parser.add_argument("--out", default="results/team_filter_closed_loop.json", help="the results file (JSON)")
     args = parser.parse_args(argv)
     if args.episodes < 1 or not args.duration > 0 or not args.dt > 0:
@@ -111,7 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
     for M in args.teams:
         for mode in MODES:
             started = time.perf_counter()
-            res = simulate(M, mode, args.episodes, steps, args.dt, args.seed)
+            res = simulate(M, mode, args.episodes, steps, args.dt, args.seed, discrete=args.discrete)
             res = {"M": M, "mode": mode, **res, "seconds": round(time.perf_counter() - started, 1)}
             rows.append(res)
             print(f"M={M} {mode:>13}: min pair distance {res['min_pair_distance']:.6f} m, min chief distance "
@@ -120,7 +123,9 @@ def main(argv: list[str] | None = None) -> dict:
     result = {
         "what": "TeamRTA closed loop: each deputy pushed toward its nearest teammate and the chief with magnitude "
                 f"{list(MAGNITUDES)} N (split over the teams), dt = {args.dt} s, {args.episodes} teams of "
-                f"{args.duration:g} s per M and mode; minima over all samples",
+                f"{args.duration:g} s per M and mode, "
+                + ("discrete-time rows over one hold" if args.discrete else "continuous-time rows")
+                + "; minima over all samples",
         "results": rows,
     }
     write_results(args.out, result)

@@ -440,6 +440,7 @@ class TeamEvaluateConfig:
     rta_modes: List[str] = some_of(TEAM_FILTERS)
     in_training_env: bool = False
     max_steps: Optional[int] = number(None, ge=1)
+    discrete_dt: Optional[float] = number(None, gt=0)
     figures: bool = True
     progress: Any = one_of(PROGRESS, "auto")
     progress_every: float = number(30.0, gt=0)

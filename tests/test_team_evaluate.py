@@ -73,6 +73,7 @@ def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_ru
     (["rta_modes=[maybe]"], "rta_modes must list some of [off, decentralized, centralized], each once, got ['maybe']"),
     (["episodes=0"], "episodes must be >= 1 and <= 1048576, got 0"),
     (["run=does/not/exist"], "'does/not/exist', which is not a folder"),
+    (["discrete_dt=-10"], "discrete_dt must be > 0, got -10"),
 ])
 def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, args, message):
     given = {a.split("=")[0] for a in args}
@@ -82,3 +83,17 @@ def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, ar
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], result.stderr
     assert not (tmp_path / "launch").exists()
+
+
+def test_the_discrete_rows_in_the_evaluation(two_team_runs, tmp_path):
+    """discrete_dt=10: the filters' discrete rows over the 10 s step; stored with the metrics, named in the table."""
+    root = two_team_runs / "seed0"
+    result = run("inspection.team.evaluate", f"run={root}", "episodes=4", "max_steps=40", "discrete_dt=10",
+                 "rta_modes=[decentralized,centralized]", "figures=false", f"hydra.run.dir={tmp_path / 'launch'}",
+                 cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    stored = json.loads((root / "team_evaluation" / "metrics.json").read_text())
+    assert stored["discrete_dt"] == 10
+    assert "discrete-time rows over 10 s" in (root / "team_evaluation" / "team_table.md").read_text()
+    env = evaluation_env(load_team_policy(root)[1], "centralized", 2, 0, discrete_dt=10.0)
+    assert env.transform[0].rta.discrete_dt == 10.0

@@ -483,3 +483,172 @@ def test_closed_loop_adversary_long(tmp_path):
         floor = R if row["mode"] == "centralized" else R - 1e-2
         assert row["min_pair_distance"] >= floor and row["min_chief_distance"] >= floor, row
     assert all(math.isfinite(row["min_pair_distance"]) for row in result["results"])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# discrete time (the 10 s training step): TeamRTA(discrete_dt=...)
+
+DT = 10.0
+
+
+def reference_zoh(dt: float):
+    """Phi [6, 6], Gamma [6, 3] of the exact zero-order hold, from the matrix exponential of [[A, B], [0, 0]] dt."""
+    aug = torch.zeros(9, 9, dtype=F64)
+    aug[:6, :6], aug[:6, 6:] = A_CW, B_CW
+    E = torch.matrix_exp(aug * dt)
+    return E[:6, :6], E[:6, 6:]
+
+
+def reference_smooth_pair(rel: torch.Tensor) -> torch.Tensor:
+    """g = 4 a_max (d - R) + v_r |v_r| of a relative state [..., 6], from the formula (zero set of h_ij)."""
+    d = rel[..., :3].norm(dim=-1)
+    v_r = (rel[..., :3] * rel[..., 3:]).sum(-1) / d
+    return 4 * A_MAX * (d - R) + v_r * v_r.abs()
+
+
+def reference_discrete_pair_rows(xi: torch.Tensor, xj: torch.Tensor):
+    """The two pair rows at the free drift on w = u_i - u_j (rows @ w <= rhs), rebuilt: the smooth barrier
+    g(Phi dx + Gamma w) >= exp(-0.01 dt) g(dx) to first order in w at w = 0, and p_hat . dp+(w) >= R + 1e-4 with
+    p_hat the direction of the drifted dp."""
+    Phi, Gamma = reference_zoh(DT)
+    rel = xi - xj
+    free = (Phi @ rel).requires_grad_(True)
+    g_free = reference_smooth_pair(free)
+    (grad,) = torch.autograd.grad(g_free, free)
+    slope = grad @ Gamma
+    smooth = (-slope, g_free.detach() - math.exp(-0.01 * DT) * reference_smooth_pair(rel))
+    p_hat = free.detach()[:3] / free.detach()[:3].norm()
+    plane = (-(p_hat @ Gamma[:3]), p_hat @ free.detach()[:3] - R - 1e-4)
+    return torch.stack([smooth[0], plane[0]]), torch.stack([smooth[1], plane[1]])
+
+
+def reference_discrete_qp(states: torch.Tensor, u_des: torch.Tensor, mode: str, team: int):
+    """One team's discrete QP(s) of a single sequential step (discrete_iters = 1): each deputy's discrete rows
+    from ``InspectionRTA(discrete_dt).discrete_rows`` at its clipped command (tests/test_rta*.py check them),
+    the pair rows rebuilt above; decentralized: half of each pair's slack to each deputy."""
+    s, target = states[team], u_des[team].clamp(-1, 1)
+    M = s.shape[0]
+    G6, b6 = InspectionRTA(discrete_dt=DT).discrete_rows(s, target)
+    pair = {(i, j): reference_discrete_pair_rows(s[i], s[j]) for i in range(M) for j in range(M) if i != j}
+    if mode == "decentralized":
+        return [(torch.cat([G6[i]] + [pair[i, j][0] for j in range(M) if j != i]),
+                 torch.cat([b6[i]] + [0.5 * pair[i, j][1] for j in range(M) if j != i])) for i in range(M)]
+    G = torch.zeros(G6.shape[1] * M, 3 * M, dtype=F64)
+    for i in range(M):
+        G[G6.shape[1] * i:G6.shape[1] * (i + 1), 3 * i:3 * i + 3] = G6[i]
+    rows, rhs = [G], [b6.reshape(-1)]
+    for i in range(M):
+        for j in range(i + 1, M):
+            coef, b = pair[i, j]
+            row = torch.zeros(2, 3 * M, dtype=F64)
+            row[:, 3 * i:3 * i + 3], row[:, 3 * j:3 * j + 3] = coef, -coef
+            rows.append(row)
+            rhs.append(b)
+    return torch.cat(rows), torch.cat(rhs)
+
+
+def pair_gaps(states: torch.Tensor) -> torch.Tensor:
+    """[N]: the smallest pair distance of each team."""
+    p = states[..., :3]
+    M = p.shape[1]
+    return (p[:, :, None] - p[:, None]).norm(dim=-1).masked_fill(torch.eye(M, dtype=torch.bool), math.inf).flatten(1).min(-1).values
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_discrete_one_deputy_is_the_single_discrete_filter_bit_for_bit(mode):
+    g = torch.Generator().manual_seed(41)
+    n = 1000
+    d = torch.randn(n, 3, dtype=F64, generator=g)
+    d = d / d.norm(dim=-1, keepdim=True)
+    s = torch.cat([d * (12 + 40 * torch.rand(n, 1, dtype=F64, generator=g)),
+                   -0.5 * torch.rand(n, 1, dtype=F64, generator=g) * d + 0.2 * torch.randn(n, 3, dtype=F64, generator=g)], -1)
+    u = 10 ** (3 * torch.rand(n, 1, dtype=F64, generator=g)) * torch.randn(n, 3, dtype=F64, generator=g)
+    team, single = TeamRTA(mode, discrete_dt=DT)(s[:, None], u[:, None]), InspectionRTA(discrete_dt=DT)(s, u)
+    assert single["intervened"].any()
+    assert torch.equal(team["action"][:, 0], single["action"])
+    assert torch.equal(team["infeasible"], single["infeasible"])
+    assert torch.equal(team["h"][:, 0], single["h"])
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("M", [2, 3])
+def test_discrete_rows_against_cvxpy(mode, M):
+    """One sequential step (discrete_iters = 1): the answer is the optimum of the QP rebuilt here (the ZOH from
+    the matrix exponential, the smooth pair barrier and its gradient by autograd of its formula) by cvxpy."""
+    states, u_des = team_states(48, M, seed=50 + M, spread=16.0, closing=0.5)
+    out = TeamRTA(mode, discrete_dt=DT, discrete_iters=1)(states, u_des)
+    checked = binding = 0
+    for k in range(states.shape[0]):
+        if out["infeasible"][k] or pair_gaps(states[k:k + 1])[0] < R:
+            continue
+        qps = reference_discrete_qp(states, u_des, mode, k)
+        targets = u_des[k].clamp(-1, 1)
+        if mode == "centralized":
+            qps, targets, answers = [qps], [targets.reshape(-1)], [out["action"][k].reshape(-1)]
+        else:
+            answers = list(out["action"][k])
+        for (G, b), t, u in zip(qps, targets, answers):
+            expected = cvxpy_qp(G, b, t)
+            assert expected is not None, k  # the filter found the QP feasible; so must the reference
+            assert torch.allclose(u, expected, atol=1e-5), (k, u, expected)
+            binding += bool((G @ expected - b > -1e-6)[-2 * (M - 1) if mode == "decentralized" else -M * (M - 1):].any())
+        checked += 1
+    assert checked >= 20 and binding >= 5, (checked, binding)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_discrete_answer_keeps_the_next_pair_sample_outside_R(mode):
+    """Teams closing on each other: clipped, the commands take pairs inside 10 m after one 10 s hold; filtered
+    with the discrete rows, no team that the filter finds feasible has a pair inside 10 m at the next sample
+    (exact ZOH of ``dynamics.step``)."""
+    states, u_des = team_states(256, 3, seed=60, spread=18.0, closing=0.4)
+    start_ok = pair_gaps(states) >= R
+    states, u_des = states[start_ok], u_des[start_ok]
+    assert (pair_gaps(step(states, u_des.clamp(-1, 1), DT)) < R).sum() >= 20
+    out = TeamRTA(mode, discrete_dt=DT)(states, u_des)
+    feasible = ~out["infeasible"]
+    assert feasible.float().mean() > 0.8
+    assert (pair_gaps(step(states, out["action"], DT))[feasible] >= R).all()
+
+
+@pytest.mark.parametrize("M", [2, 3])
+def test_closed_loop_at_the_training_step(M):
+    """12 teams, 200 steps of 10 s (2000 s), the adversary of benchmarks/team_filter_closed_loop.py: the
+    continuous-time rows let pair or chief samples inside 10 m; the discrete rows, in both modes, do not."""
+    torch.set_num_threads(1)
+    sim = closed_loop_module().simulate
+    leaks = [sim(M, mode, teams=12, steps=200, dt=DT) for mode in MODES]
+    assert any(min(r["min_pair_distance"], r["min_chief_distance"]) < R for r in leaks), leaks
+    for mode in MODES:
+        res = sim(M, mode, teams=12, steps=200, dt=DT, discrete=True)
+        assert res["min_pair_distance"] >= R and res["min_chief_distance"] >= R, (mode, res)
+
+
+@pytest.mark.parametrize("mode, iters", [("decentralized", 2), ("centralized", 1)])
+def test_discrete_gradcheck_with_an_active_pair_row(mode, iters):
+    """Two deputies 16 m apart closing at 0.3 m/s each, commanded toward each other: d action / d u_des through
+    the discrete solve (torch.autograd.gradcheck). The gradient holds the linearization point fixed (as
+    InspectionRTA's discrete rows): exact where the binding rows do not move with u_des, the decentralized pair
+    rows (linearized at the free drift) and the centralized first solve's (also at the free drift)."""
+    states = torch.tensor([[[200.0, 0.0, 0.0, 0.3, 0.0, 0.0], [216.0, 1.0, 0.5, -0.3, 0.0, 0.0]]], dtype=F64)
+    u_des = torch.tensor([[[0.5, 0.3, -0.2], [-0.6, 0.1, 0.25]]], dtype=F64, requires_grad=True)
+    rta = TeamRTA(mode, discrete_dt=DT, discrete_iters=iters)
+    out = rta(states, u_des.detach())
+    assert out["intervened"].all() and not out["infeasible"].any()
+    assert pair_gaps(step(states, out["action"], DT))[0] >= R
+    assert torch.autograd.gradcheck(lambda x: rta(states, x)["action"], (u_des,), eps=1e-6, atol=1e-6)
+
+
+def test_discrete_dt_is_checked():
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="discrete_dt"):
+            TeamRTA("centralized", discrete_dt=bad)
+
+
+@pytest.mark.slow
+def test_closed_loop_adversary_long_at_the_training_step(tmp_path):
+    """The long version at dt = 10 s with the discrete rows: M = 2, 3, 5, 200 teams of 2000 s, both modes, no
+    pair or chief sample inside 10 m."""
+    result = closed_loop_module().main(["--dt", "10", "--discrete", "--out", str(tmp_path / "closed_loop.json")])
+    for row in result["results"]:
+        assert row["min_pair_distance"] >= R and row["min_chief_distance"] >= R, row

@@ -6,6 +6,7 @@ seed: 2024           # env seed of the evaluation starts: the same episodes for 
 rta_modes: ["off", "decentralized", "centralized"]   # the team filter off, per deputy (the reference's), or joint
 in_training_env: false   # true: each run in its own training env instead of the paper's (crash 10 m, bounds 1000 m)
 max_steps: null      # shorter episodes (null: the env's own, 1223)
+discrete_dt: null    # null: the filters' continuous-time rows (the reference) | 10: discrete rows over the 10 s step
 figures: true        # trajectories_<setting>.png|pdf per run
 progress: auto       # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
 progress_every: 30   # seconds between progress lines when there is no bar (logs, pipes, clusters)

@@ -264,6 +264,10 @@ class DeputyCollision(CBF):
         root, slope = _signed_sqrt_term(d - self.collision_radius, 2.0 * self.a_max)
         return root + v_r, torch.cat([slope[:, None] * p_hat + dvr_dp, p_hat], -1)
 
+    def smooth_value_and_gradient(self, state):
+        """g = 4 a_max (d - R) + v_r |v_r|: h's zero set and sign, without its infinite slope at d = R."""
+        return _braking_margin(state, 2.0 * self.a_max, self.collision_radius, 1.0)
+
 
 def paper_cbfs(params: CBFParams = CBFParams(), weights: tuple[float, ...] = PAPER_WEIGHTS) -> tuple[CBF, ...]:
     """The paper's six CBFs (h1..h6, in that order) with the constants of ``params``."""

@@ -146,8 +146,8 @@ class InspectionRTA(nn.Module):
         super().__init__()
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {list(SOLVERS)}, got {solver!r}")
-        if discrete_dt is not None and not discrete_dt > 0:
-            raise ValueError(f"discrete_dt must be None or a positive number of seconds, got {discrete_dt!r}")
+        if discrete_dt is not None and not 0 < discrete_dt < math.inf:
+            raise ValueError(f"discrete_dt must be None or a positive, finite number of seconds, got {discrete_dt!r}")
         if not (isinstance(discrete_iters, int) and discrete_iters >= 1):
             raise ValueError(f"discrete_iters must be an integer >= 1, got {discrete_iters!r}")
         if not u_max > 0:
@@ -307,9 +307,13 @@ class InspectionRTA(nn.Module):
         return lower, upper
 
     def _solve(
-        self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool
+        self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
+        weights: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """u [N, 3] and infeasible [N] for the CBF rows G [N, M, 3], b [N, M] plus the box; u_des in the box."""
+        """u [N, 3] and infeasible [N] for the CBF rows G [N, M, 3], b [N, M] plus the box; u_des in the box.
+
+        ``weights`` [M]: the rows' least-violation priorities, default the constraints' (discrete rows may carry
+        rows of their caller after this filter's own, ``TeamRTA``'s pair rows)."""
         G, b, impossible = _sane_rows(G, b)
         if self.solver == "exact":
             if continuous:
@@ -327,7 +331,8 @@ class InspectionRTA(nn.Module):
         infeasible = ~feasible
         if infeasible.any():
             idx = infeasible.nonzero()[:, 0]
-            weights = self.violation_weights if continuous else self.discrete_weights
+            if weights is None:
+                weights = self.violation_weights if continuous else self.discrete_weights
             # a row no control can change (non-finite at this state) takes no part in the least violation
             b_fb = torch.where(impossible, torch.zeros_like(b), b)
             u_fb = solve_min_violation(G[idx], b_fb[idx], u_des[idx], weights, self.u_max)

@@ -37,6 +37,16 @@ i.e. ``-(g_ij B) u_i + (g_ij B) u_j <= g_ij A Δx + alpha_term``. Two modes:
      certified, the decentralized filter's answer (still flagged).
   With M = 1 there is no pair row and both modes are ``InspectionRTA`` itself (bit for bit).
 
+Discrete time (``discrete_dt``, ours; docs/teams.md "Discrete time"): the rows hold at the sample only, so over a
+long hold (the 10 s training step) pairs and the chief's sphere can be crossed between filter calls. With
+``discrete_dt`` set, each deputy's six rows are ``InspectionRTA``'s discrete rows and each pair {i, j} has two rows
+on w = u_i - u_j over one zero-order hold, Δx+ = Phi Δx + Gamma w (``_pair_step``): the smooth barrier
+g = 4 a_max (d - R) + v_r |v_r| decays at most by exp(-0.01 dt), to first order, and |Δp+| >= R + 0.1 mm through a
+supporting hyperplane (exact). Decentralized: the pair rows at the free drift (w = 0, antisymmetric in i, j), half
+of each pair's slack to each deputy, so the two deputies' rows add up to the pair's; solved per deputy by the
+dual active-set method. Centralized: the joint QP of all rows by the stages above, re-linearized at each answer
+(``discrete_iters``), the pair rows of the first solve at the free drift.
+
 Both modes: float64, batched over N teams (no Python loop over teams or deputies), u_des clipped to the box
 first (as ``InspectionRTA``), gradients of ``action`` wrt u_des through the final active sets, finite at d = R
 and Δp = 0 (the guards of ``cbf``).
@@ -44,14 +54,20 @@ and Δp = 0 (the guards of ``cbf``).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 from torch import nn
 
-from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices
+from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
 from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, constraint_rows
 from inspection.rta.filter import InspectionRTA, _sane_rows
-from inspection.rta.qp import feasibility_tolerance, solve_min_violation_active_set, solve_qp_active_set
+from inspection.rta.qp import (
+    feasibility_tolerance,
+    solve_min_violation_active_set,
+    solve_qp_active_set,
+)
 
 MODES = ("decentralized", "centralized")
 SETTINGS = ("off", *MODES)  # a team filter setting: off, or one of the modes
@@ -109,6 +125,9 @@ class TeamRTA(nn.Module):
         violation_weights: the six CBFs' least-violation weights (default the paper's 100, 1, 1, 10, 10, 10).
         pair_radius: R, m (r_d + r_d). pair_weight: a pair row's least-violation weight.
         max_iterations: cap of the centralized active-set loop (default ``qp.solve_qp_active_set``'s).
+        discrete_dt: None (continuous-time rows, the reference) or the hold time in s: every row becomes its
+            discrete-time form over one zero-order hold of that length (module doc, "Discrete time").
+        discrete_iters: sequential-QP iterations of the discrete rows (as ``InspectionRTA``'s).
     """
 
     def __init__(
@@ -123,6 +142,8 @@ class TeamRTA(nn.Module):
         pair_radius: float = COLLISION_RADIUS,
         pair_weight: float = PAIR_WEIGHT,
         max_iterations: int | None = None,
+        discrete_dt: float | None = None,
+        discrete_iters: int = 2,
     ):
         super().__init__()
         if mode not in MODES:
@@ -154,9 +175,19 @@ class TeamRTA(nn.Module):
         A, B = cw_matrices(mean_motion, mass)
         self.register_buffer("A", A, persistent=False)
         self.register_buffer("B", B, persistent=False)
+        # discrete time: each deputy's six rows are InspectionRTA's discrete rows, the pair rows ours (module doc)
+        self.discrete = None if discrete_dt is None else InspectionRTA(
+            **options, constraints=six, discrete_dt=discrete_dt, discrete_iters=discrete_iters)
+        self.discrete_dt = None if discrete_dt is None else self.discrete.discrete_dt
+        if self.discrete is not None:
+            Phi, Gamma = zoh_matrices(self.discrete_dt, mean_motion, mass)
+            self.register_buffer("Phi", Phi, persistent=False)
+            self.register_buffer("Gamma", Gamma, persistent=False)
+            self.pair_decay = math.exp(-self.pair.alpha_linear * self.discrete_dt)
 
     def extra_repr(self) -> str:
-        return f"mode={self.mode!r}, pair_radius={self.pair.collision_radius}, u_max={self.u_max}"
+        return (f"mode={self.mode!r}, pair_radius={self.pair.collision_radius}, u_max={self.u_max}, "
+                f"discrete_dt={self.discrete_dt}")
 
     # --- input ------------------------------------------------------------------------------------------
     def _check(self, states, u_des) -> None:
@@ -185,12 +216,13 @@ class TeamRTA(nn.Module):
         N, M, _ = states.shape
         # the actuator saturates: protect the command that can be applied (as InspectionRTA._filter)
         u_box = u_des.clamp(-self.u_max, self.u_max)
-        if self.mode == "decentralized" or M == 1:
+        if self.discrete is not None and (self.mode == "decentralized" or M == 1):
+            action, infeasible, h = self._decentralized_discrete(states, u_box)
+        elif self.mode == "decentralized" or M == 1:
             action, infeasible, h = self._decentralized(states, u_box)
-        elif N <= TEAM_CHUNK:
-            action, infeasible, h = self._centralized(states, u_box)
         else:
-            parts = [self._centralized(s, u) for s, u in zip(states.split(TEAM_CHUNK), u_box.split(TEAM_CHUNK))]
+            solve = self._centralized if self.discrete is None else self._centralized_discrete
+            parts = [solve(s, u) for s, u in zip(states.split(TEAM_CHUNK), u_box.split(TEAM_CHUNK))]
             action, infeasible, h = (torch.cat(t) for t in zip(*parts))
         action = action.clamp(-self.u_max, self.u_max)
         return TensorDict(
@@ -231,24 +263,36 @@ class TeamRTA(nn.Module):
     def _centralized(self, states: torch.Tensor, u_box: torch.Tensor):
         """(action [N, M, 3], infeasible [N], h [N, M, 6]) of the joint QP, by the stages of the module doc."""
         N, M, _ = states.shape
-        n = 3 * M
         single = self.filters[0]
-        x, target = states.reshape(N * M, 6), u_box.reshape(N * M, 3)
-        G6, b6, h = single.continuous_rows(x)
+        G6, b6, h = single.continuous_rows(states.reshape(N * M, 6))
+        u, infeasible = self._joint(states, u_box, single, G6, b6, *self._pair_rows(states), continuous=True)
+        return u, infeasible, h.reshape(N, M, 6)
+
+    def _joint(self, states, u_box, single: InspectionRTA, G6, b6, C_pair, d_pair, impossible_pair, continuous: bool):
+        """(action [N, M, 3], infeasible [N]): the joint QP of each deputy's rows G6 [N M, k, 3] <= b6 on its own
+        controls (``single``'s continuous or discrete rows), the pair rows C_pair [N, P, 3M] <= d_pair and the box."""
+        N, M, _ = states.shape
+        n = 3 * M
+        target = u_box.reshape(N * M, 3)
         G6, b6, impossible6 = _sane_rows(G6, b6)
         # stage 1: the M single QPs (the joint QP without its pair rows)
-        u, deputy_infeasible = single._solve(G6, b6, target, continuous=True)
+        u, deputy_infeasible = single._solve(G6, b6, target, continuous=continuous)
         u = u.reshape(N, n)
         infeasible = deputy_infeasible.reshape(N, M).any(-1)
-        C_pair, d_pair, impossible_pair = self._pair_rows(states)
-        lower, upper = (t.reshape(N, n) for t in single._bounds_from_axis_rows(G6, b6))
+        if continuous:  # the axis speeds fold into bounds (InspectionRTA's layout)
+            lower, upper = (t.reshape(N, n) for t in single._bounds_from_axis_rows(G6, b6))
+            general, weights6 = single._general, single.violation_weights
+        else:  # discrete rows are all general (a velocity after the hold moves with two axes' thrust)
+            upper = u_box.new_full((N, n), self.u_max)
+            lower = -upper
+            general, weights6 = list(range(G6.shape[1])), single.discrete_weights
         tol = feasibility_tolerance(C_pair, d_pair, lower, upper)
         pairs_hold = ((C_pair @ u.detach()[:, :, None])[..., 0] - d_pair <= tol).all(-1)
         # stage 2: the joint QP where a pair row binds
         joint = (~infeasible & ~pairs_hold).nonzero()[:, 0]
         failed = infeasible.clone()
+        k = G6.shape[1]
         if joint.numel():
-            general = single._general
             C_own = _block_diagonal(G6[:, general].reshape(N, M, len(general), 3))  # [N, M k, 3M]
             C = torch.cat([C_own, C_pair], 1)[joint]
             d = torch.cat([b6[:, general].reshape(N, -1), d_pair], 1)[joint]
@@ -260,21 +304,126 @@ class TeamRTA(nn.Module):
         # stage 3: the joint least-violation control where the joint QP is infeasible or not certified
         lost = failed.nonzero()[:, 0]
         if lost.numel():
-            C_all = torch.cat([_block_diagonal(G6.reshape(N, M, 6, 3)), C_pair], 1)[lost]
+            C_all = torch.cat([_block_diagonal(G6.reshape(N, M, k, 3)), C_pair], 1)[lost]
             # a row no control changes (non-finite at this state) takes no part in the least violation
             b_all = torch.where(torch.cat([impossible6.reshape(N, -1), impossible_pair], 1), 0.0,
                                 torch.cat([b6.reshape(N, -1), d_pair], 1))[lost]
-            weights = torch.cat([single.violation_weights.repeat(M),
-                                 torch.full_like(d_pair[0], self.pair.weight)])
+            weights = torch.cat([weights6.repeat(M), torch.full_like(d_pair[0], self.pair.weight)])
             u_fb, certified = solve_min_violation_active_set(C_all, b_all, u_box.reshape(N, n)[lost], weights, self.u_max)
             u = u.index_put((lost,), u_fb)
             if not bool(certified.all()):
                 rest = lost[~certified]
-                u = u.index_put((rest,), self._decentralized(states[rest], u_box[rest])[0].reshape(-1, n))
+                fallback = self._decentralized if continuous else self._decentralized_discrete
+                u = u.index_put((rest,), fallback(states[rest], u_box[rest])[0].reshape(-1, n))
         # last line of defence, as InspectionRTA's: an answer that is not a number is no answer; flag it, coast
         not_finite = ~torch.isfinite(u).all(-1)
         u = torch.where(not_finite[:, None], torch.zeros_like(u), u)
-        return u.reshape(N, M, 3), failed | not_finite, h.reshape(N, M, 6)
+        return u.reshape(N, M, 3), failed | not_finite
+
+    # --- discrete time ----------------------------------------------------------------------------------
+    def _pair_step(self, rel: torch.Tensor, w_lin: torch.Tensor | None):
+        """The two discrete rows of pairs with relative states rel = x_i - x_j [..., 6] over one hold, on the
+        relative control w = u_i - u_j, linearized at w_lin [..., 3] (None: w = 0, the free drift):
+        (coef [..., 2, 3], rhs [..., 2]) with  coef . w <= rhs  for
+        - the smooth barrier g = 4 a_max (d - R) + v_r |v_r| (h's zero set): g(rel+) >= decay g(rel), first order;
+        - |Δp+| >= R + 0.1 mm through p_hat . Δp+(w) >= R + 0.1 mm, p_hat the direction of Δp+(w_lin) (of Δp where
+          that is 0): a supporting hyperplane of the ball, exact.
+        """
+        free = rel @ self.Phi.T
+        lin = free if w_lin is None else free + w_lin @ self.Gamma.T
+        shape = rel.shape[:-1]
+        g_now, _ = self.pair.smooth_value_and_gradient(rel.reshape(-1, 6))
+        g_lin, dg_lin = self.pair.smooth_value_and_gradient(lin.reshape(-1, 6))
+        g_now, g_lin, dg_lin = g_now.reshape(shape), g_lin.reshape(shape), dg_lin.reshape(*shape, 6)
+        slope = dg_lin @ self.Gamma  # [..., 3]: d g(rel+) / d w
+        offset = 0.0 if w_lin is None else (slope * w_lin).sum(-1)
+        smooth_rhs = g_lin - offset - self.pair_decay * g_now
+        p_lin = lin[..., :3]
+        length = torch.linalg.vector_norm(p_lin, dim=-1, keepdim=True)
+        p_now = rel[..., :3]
+        p_hat = torch.where(length > 1e-9, p_lin / length.clamp_min(1e-9),
+                            p_now / torch.linalg.vector_norm(p_now, dim=-1, keepdim=True).clamp_min(1e-9))
+        # 0.1 mm of margin, as InspectionRTA's chief row: the env may round the action to float32
+        plane_rhs = (p_hat * free[..., :3]).sum(-1) - self.pair.collision_radius - 1e-4
+        coef = torch.stack([-slope, -(p_hat @ self.Gamma[:3])], -2)
+        return coef, torch.stack([smooth_rhs, plane_rhs], -1)
+
+    def _decentralized_discrete(self, states: torch.Tensor, u_box: torch.Tensor):
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]): each deputy's QP with its six discrete rows and, per
+        teammate, the two pair rows with half of the pair's slack (module doc, "Discrete time")."""
+        N, M, _ = states.shape
+        f = self.discrete
+        x, target = states.reshape(N * M, 6), u_box.reshape(N * M, 3)
+        if M > 1:
+            rel = states[:, :, None] - states[:, teammates(M, states.device)]  # [N, M, M - 1, 6]
+            coef, rhs = self._pair_step(rel, None)  # linearized at the free drift: antisymmetric in (i, j)
+            G_pair, b_pair = coef.reshape(N * M, 2 * (M - 1), 3), (0.5 * rhs).reshape(N * M, 2 * (M - 1))
+        else:
+            G_pair, b_pair = x.new_zeros(N * M, 0, 3), x.new_zeros(N * M, 0)
+        weights = torch.cat([f.discrete_weights, f.discrete_weights.new_full((2 * (M - 1),), self.pair.weight)])
+        u = target
+        for _ in range(f.discrete_iters):
+            G6, b6 = f.discrete_rows(x, u.detach().clamp(-self.u_max, self.u_max))
+            if M == 1:  # InspectionRTA's discrete solve itself
+                u, infeasible = f._solve(G6, b6, target, continuous=False)
+            else:
+                u, infeasible = self._solve_rows(torch.cat([G6, G_pair], 1), torch.cat([b6, b_pair], 1), target, weights)
+        h = f.continuous_rows(x)[2]
+        return u.reshape(N, M, 3), infeasible.reshape(N, M).any(-1), h.reshape(N, M, 6)
+
+    def _solve_rows(self, G: torch.Tensor, b: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
+        """(u [K, 3], infeasible [K]): min ||u - target||^2 s.t. G u <= b and the box, for many rows (a deputy's
+        discrete rows, then its teammates'), by the dual active-set method (the enumerations of
+        ``solve_qp_exact`` and ``solve_min_violation`` grow with the rows combinatorially). Where it is not
+        certified (flagged): the least-violation control (``solve_min_violation_active_set``), and where that is
+        not certified either, the answer of the deputy's own discrete rows (``InspectionRTA``'s, still flagged)."""
+        G, b, impossible = _sane_rows(G, b)
+        box = target.new_full(target.shape, self.u_max)
+        u, certified, _, _ = solve_qp_active_set(G, b, target, -box, box, self.max_iterations)
+        failed = ~certified
+        if bool(failed.any()):
+            idx = failed.nonzero()[:, 0]
+            # a row no control changes (non-finite at this state) takes no part in the least violation
+            b_fb = torch.where(impossible, torch.zeros_like(b), b)
+            u_fb, ok = solve_min_violation_active_set(G[idx], b_fb[idx], target[idx], weights, self.u_max)
+            if not bool(ok.all()):
+                own = self.discrete.discrete_weights.numel()
+                rest = idx[~ok]
+                u_own, _ = self.discrete._solve(G[rest, :own], b[rest, :own], target[rest], continuous=False)
+                u_fb = u_fb.index_put(((~ok).nonzero()[:, 0],), u_own)
+            u = u.index_put((idx,), u_fb)
+        lost = ~torch.isfinite(u).all(-1)
+        return torch.where(lost[:, None], torch.zeros_like(u), u), failed | lost
+
+    def _centralized_discrete(self, states: torch.Tensor, u_box: torch.Tensor):
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]): the joint QP of the discrete rows, re-linearized at
+        each answer (sequential QP): the first solve takes each deputy's rows at its clipped command and the pair
+        rows at the free drift (where the decentralized answer is a feasible point), the next ones both at the
+        last answer; a team whose new QP is infeasible where the last one was not keeps the last answer."""
+        N, M, _ = states.shape
+        f = self.discrete
+        x = states.reshape(N * M, 6)
+        first, second = torch.triu_indices(M, M, 1, device=states.device)
+        eye = torch.eye(M, dtype=states.dtype, device=states.device)
+        on = (eye[first] - eye[second])[None, :, None, :, None]  # [1, P, 1, M, 1]: +1 on u_first, -1 on u_second
+        rel = states[:, first] - states[:, second]  # [N, P, 6]
+        u, infeasible = u_box, None
+        for k in range(f.discrete_iters):
+            u_lin = u.detach().clamp(-self.u_max, self.u_max)
+            G6, b6 = f.discrete_rows(x, u_lin.reshape(N * M, 3))
+            w_lin = None if k == 0 else u_lin[:, first] - u_lin[:, second]
+            coef, rhs = self._pair_step(rel, w_lin)  # [N, P, 2, 3], [N, P, 2]
+            C_pair = (on * coef[:, :, :, None, :]).reshape(N, -1, 3 * M)
+            C_pair, d_pair, impossible_pair = _sane_rows(C_pair, rhs.reshape(N, -1))
+            u_new, infeasible_new = self._joint(states, u_box, f, G6, b6, C_pair, d_pair, impossible_pair,
+                                                continuous=False)
+            if infeasible is None:
+                u, infeasible = u_new, infeasible_new
+            else:
+                keep = infeasible_new & ~infeasible
+                u = torch.where(keep[:, None, None], u, u_new)
+                infeasible = infeasible & infeasible_new
+        return u, infeasible, f.continuous_rows(x)[2].reshape(N, M, 6)
 
 
 def _block_diagonal(G: torch.Tensor) -> torch.Tensor:

@@ -91,14 +91,14 @@ def find_team_runs(root: str | Path) -> list[Path]:
 
 
 def evaluation_env(keywords: Mapping, setting: str, episodes: int, seed: int, in_training_env: bool = False,
-                   max_steps: int | None = None) -> TransformedEnv:
+                   max_steps: int | None = None, discrete_dt: float | None = None) -> TransformedEnv:
     """``episodes`` teams of the run's size and observation in the paper's env (or its own), with the filter of
-    ``setting`` (``RTA_SETTINGS``) on the action path."""
+    ``setting`` (``RTA_SETTINGS``) on the action path (``discrete_dt``: its discrete-time rows, ``TeamRTA``)."""
     env_keywords = dict(keywords) if in_training_env else {**keywords, **PAPER_ENV}
     if max_steps is not None:
         env_keywords["max_steps"] = max_steps
     base = TeamInspectionEnv(batch_size=[episodes], seed=seed, **env_keywords)
-    chain = ([TeamSafetyFilter(setting)] if setting != "off" else []) + [team_observation_norm()]
+    chain = ([TeamSafetyFilter(setting, discrete_dt=discrete_dt)] if setting != "off" else []) + [team_observation_norm()]
     return TransformedEnv(base, Compose(*chain))
 
 
@@ -197,7 +197,7 @@ def _plain(metrics: Mapping[str, torch.Tensor]) -> dict:
 def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
                        rta_modes: Sequence[str] = RTA_SETTINGS, in_training_env: bool = False,
                        max_steps: int | None = None, figures: bool = True, progress: str | bool = "auto",
-                       progress_every: float = 30, bootstrap_reps: int = 2000) -> dict:
+                       progress_every: float = 30, bootstrap_reps: int = 2000, discrete_dt: float | None = None) -> dict:
     """Evaluate every team run under ``root`` (module doc); returns ``{"folder", "rows", "table"}``."""
     rta_modes = list(rta_modes)
     bad = [m for m in rta_modes if m not in RTA_SETTINGS]
@@ -209,6 +209,8 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
         raise EvaluationError(f"seed must be an integer >= 0, got {seed!r}")
     if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
         raise EvaluationError(f"max_steps must be null or an integer >= 1, got {max_steps!r}")
+    if discrete_dt is not None and not (isinstance(discrete_dt, (int, float)) and 0 < discrete_dt < math.inf):
+        raise EvaluationError(f"discrete_dt must be null or a positive number of seconds, got {discrete_dt!r}")
     root = Path(root)
     team_runs = find_team_runs(root)
     teams = [(run, *load_team_policy(run)) for run in team_runs]  # every checkpoint is read before any work
@@ -219,7 +221,7 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
         checkpoint = load_team_checkpoint(run)
         per_setting = {}
         for setting in rta_modes:
-            env = evaluation_env(keywords, setting, episodes, seed, in_training_env, max_steps)
+            env = evaluation_env(keywords, setting, episodes, seed, in_training_env, max_steps, discrete_dt)
             metrics, recorded = run_team_episodes(policy, env, record=1 if figures else 0)
             summary = summarize({k: v if v.dim() == 1 else v.mean(-1) for k, v in metrics.items()})
             per_setting[setting] = {"summary": summary, "episodes": _plain(metrics)}
@@ -236,12 +238,14 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
                 save(trajectory_figure(recorded[0], title), run / FOLDER / f"trajectories_{setting}")
             bar.update(1, run=run.name, rta=setting, n_p=round(row["num_inspected"], 1))
         evaluated = {"episodes": episodes, "seed": seed, "env": "training" if in_training_env else "paper",
-                     "settings": per_setting}
+                     "discrete_dt": discrete_dt, "settings": per_setting}
         atomic_text(run / FOLDER / "metrics.json", json.dumps(evaluated, indent=1, default=float) + "\n")
     bar.close()
     folder = (root if len(team_runs) > 1 or root != team_runs[0] else team_runs[0]) / FOLDER
     table = team_table(rows, reps=bootstrap_reps)
     where = "runs' own envs" if in_training_env else "paper env (crash 10 m, bounds 1000 m)"
+    if discrete_dt is not None:
+        where += f", the filter's discrete-time rows over {discrete_dt:g} s"
     header = (f"# Teams: Table 3's columns\n\n{episodes} deterministic episodes per run and setting from env seed "
               f"{seed}, in the {where}; "
               "each cell: the interquartile mean over runs of the runs' numbers (means; the minimum for the pair "
@@ -268,7 +272,7 @@ def main(cfg: DictConfig) -> None:
         result = evaluate_team_runs(
             cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_modes=OmegaConf.to_container(cfg.rta_modes),
             in_training_env=bool(cfg.in_training_env), max_steps=cfg.max_steps, figures=bool(cfg.figures),
-            progress=cfg.progress, progress_every=cfg.progress_every)
+            progress=cfg.progress, progress_every=cfg.progress_every, discrete_dt=cfg.discrete_dt)
     print(result["table"])
     print(f"wrote {runs.shown(result['folder'])} (team_table.md, team_runs.csv) and */{FOLDER}/ per run")
 
