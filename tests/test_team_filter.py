@@ -476,7 +476,7 @@ def test_closed_loop_adversary_long(tmp_path):
 
     The centralized mode keeps every sample out of both spheres. The decentralized mode (the reference's
     semantics: each deputy assumes its teammates drift) has no joint guarantee and leaks by millimetres under
-    this adversary (docs/teams.md: 0.74 mm into a pair sphere and 2.9 mm into the chief's over 48 teams per M);
+    this adversary (results/team_filter_closed_loop.json: up to 0.4 mm into a pair sphere and 4.9 mm into the chief's);
     its check is that the leak stays below 1 cm."""
     result = closed_loop_module().main(["--out", str(tmp_path / "closed_loop.json")])
     for row in result["results"]:
