@@ -9,7 +9,10 @@
 2. **Collection:** ``inspection.collect.rollouts`` with the policy in the loop, as ``inspection.train`` runs it (and,
    for reference, torchrl's ``Collector``, which it replaced), against the env alone stepping the same number of
    env steps with the actions the policy took, from the same start (so with the same resets), at the same B and
-   obs. Ratio = collection env-steps/s / env-only env-steps/s.
+   obs. Ratio = collection env-steps/s / env-only env-steps/s, against two baselines: the bare ``InspectionEnv``
+   (``ratio``) and the composed env that training steps, the bare env inside its ``TransformedEnv`` (InitTracker
+   and the float32 door, ``inspection.factory``; ``ratio_composed_env``): the first counts the policy, the loop and
+   the transforms as collection's cost, the second the policy and the loop only.
 3. **Populations:** ``train.population`` (inspection.population) against separate runs on this machine's 2 cores,
    through the real entry point (``python -m inspection.train +obs=all ppo=fast``, ``--population-steps`` steps per
    run or member, no final evaluation), each configuration timed once: 10 separate runs two at a time (one pair
@@ -68,32 +71,34 @@ def plain_step(actor_net, value_net, optimizer, batch: dict, kl_coeff: float) ->
     optimizer.step()
 
 
-def collection_times(actor, sampling, envs: int, frames: int, repeats: int) -> tuple[float, float, float]:
+def collection_times(actor, sampling, envs: int, frames: int, repeats: int) -> tuple[float, float, float, float]:
     """The best times of one batch of ``frames`` env steps: ``rollouts`` with the policy's plain-tensor sampling in
     the loop (``sampling``, as train collects), torchrl's ``Collector`` with the torchrl ``actor``, and the env alone replaying the actions the policy took from the same start (the
-    same env seed, so the same episode ends and resets: only the loop and the policy differ)."""
-    lean, collector, alone = [], [], []
+    same env seed, so the same episode ends and resets: only the loop and the policy differ), bare and composed."""
+    lean, collector, alone, composed = [], [], [], []
     for repeat in range(repeats + 1):
         env = Composition("all").build(envs, seed=repeat)
         start = time.perf_counter()
         data = next(rollouts(env, sampling, frames, frames))
         lean.append(time.perf_counter() - start)
-        replay = Composition("all").build(envs, seed=repeat).base_env
-        start = time.perf_counter()
-        td = replay.reset()
-        for action in data["action"].unbind(1):
-            td["action"] = action
-            _, td = replay.step_and_maybe_reset(td)
-        alone.append(time.perf_counter() - start)
-        if not torch.equal(td["position"], data["next", "position"][:, -1]) and not data["next", "done"][:, -1].any():
-            raise RuntimeError("the replay left the policy's trajectory: the env-only baseline is not the same work")
+        for times, bare in ((alone, True), (composed, False)):
+            replay = Composition("all").build(envs, seed=repeat)
+            replay = replay.base_env if bare else replay
+            start = time.perf_counter()
+            td = replay.reset()
+            for action in data["action"].unbind(1):
+                td["action"] = action
+                _, td = replay.step_and_maybe_reset(td)
+            times.append(time.perf_counter() - start)
+            if not torch.equal(td["position"], data["next", "position"][:, -1]) and not data["next", "done"][:, -1].any():
+                raise RuntimeError("the replay left the policy's trajectory: the env-only baseline is not the same work")
         torchrl = Collector(Composition("all").build(envs, seed=repeat), actor, frames_per_batch=frames,
                             total_frames=frames)
         start = time.perf_counter()
         next(iter(torchrl))
         collector.append(time.perf_counter() - start)
         torchrl.shutdown()
-    return min(lean[1:]), min(collector[1:]), min(alone[1:])  # the first is a warm-up
+    return min(lean[1:]), min(collector[1:]), min(alone[1:]), min(composed[1:])  # the first is a warm-up
 
 
 DONE = re.compile(r"done: .*? in ([0-9.]+) s")
@@ -174,12 +179,16 @@ def main(argv: list[str] | None = None) -> dict:
              "loc": flat["loc"], "scale": flat["scale"]}
     plain = best_time(lambda: plain_step(actor_net, value_net, optimizer, batch, PPO.kl_coeff), args.repeats)
 
-    collect, torchrl_collect, env_alone = collection_times(actor, learner.sampling, args.envs, frames, args.repeats)
+    collect, torchrl_collect, env_alone, env_composed = collection_times(actor, learner.sampling, args.envs, frames,
+                                                                         args.repeats)
     collector.shutdown()
     rows = {
         "update": {"ours_ms": round(1e3 * ours, 2), "plain_ms": round(1e3 * plain, 2), "ratio": round(ours / plain, 3)},
         "collection": {"rollouts_steps_per_s": round(frames / collect), "env_only_steps_per_s": round(frames / env_alone),
-                       "ratio": round(env_alone / collect, 3), "torchrl_collector_steps_per_s": round(frames / torchrl_collect),
+                       "ratio": round(env_alone / collect, 3),
+                       "composed_env_steps_per_s": round(frames / env_composed),
+                       "ratio_composed_env": round(env_composed / collect, 3),
+                       "torchrl_collector_steps_per_s": round(frames / torchrl_collect),
                        "torchrl_collector_ratio": round(env_alone / torchrl_collect, 3)},
     }
     if args.population_steps:
@@ -188,7 +197,8 @@ def main(argv: list[str] | None = None) -> dict:
           f"{ours / plain:.2f}x the plain step")
     print(f"collection: rollouts {frames / collect:.0f} env-steps/s, env alone {frames / env_alone:.0f}: "
           f"{env_alone / collect:.2f} of the env-only rate (B = {args.envs}, obs all, the policy in the loop; "
-          f"torchrl's Collector: {env_alone / torchrl_collect:.2f})")
+          f"torchrl's Collector: {env_alone / torchrl_collect:.2f}); the composed env alone {frames / env_composed:.0f}: "
+          f"{env_composed / collect:.2f} of its rate")
     if args.population_steps:
         for name, row in rows["population"]["steps_per_s"].items():
             ratio = f" ({row['ratio_wall']:.2f}x wall, {row['ratio_train']:.2f}x training)" if "ratio_wall" in row else ""
