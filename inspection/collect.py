@@ -8,10 +8,12 @@ trajectories, device casts, the collector's policy-weight and seed bookkeeping, 
 per batch. ``tests/test_collect.py`` checks its batches against the Collector's, key by key, bit for bit.
 
 It is not faster than the Collector: measured against the env alone replaying the same actions (the same
-resets), both collect at about 0.7 of the env-only rate at the fast preset's B = 64
-(``benchmarks/train_throughput.py``, results/train_throughput.json). What the rest costs per step is the policy's
-forward and draw (≈ 0.5 ms, half of it the 2×256 MLP) and the transforms around the env (≈ 0.5 ms), not the
-collector. It is kept because it is the whole of collection in twenty lines, the same for one deputy and a team.
+resets) at the fast preset's B = 64 (``benchmarks/train_throughput.py``, results/train_throughput.json), both
+collect at about 0.7 of the bare env's rate and about 0.83 of the composed env's (the bare env inside the
+``TransformedEnv`` that training steps). The policy's forward and draw cost ≈ 0.45 ms a step (0.27 ms of it the
+2×256 MLP, compute-bound), the transforms around the env (InitTracker, the float32 door, and most of all the
+partial resets through ``TransformedEnv``) ≈ 18 % of the bare env's time; the loop itself little. It is kept
+because it is the whole of collection in twenty lines, the same for one deputy and a team.
 """
 
 from __future__ import annotations
