@@ -358,8 +358,9 @@ def test_least_violation_in_n_variables():
 # adversarial inputs
 
 
+@pytest.mark.parametrize("discrete_dt", [None, 10.0], ids=["continuous", "discrete"])
 @pytest.mark.parametrize("mode", MODES)
-def test_singular_pair_geometry_stays_finite(mode):
+def test_singular_pair_geometry_stays_finite(mode, discrete_dt):
     """d = R exactly and d = 0 (two deputies at one point): finite h, rows and answers, in the box."""
     states = torch.tensor(
         [
@@ -370,7 +371,7 @@ def test_singular_pair_geometry_stays_finite(mode):
         dtype=F64,
     )
     u_des = torch.tensor([[[1.0, 0, 0], [-1.0, 0, 0]]] * 3, dtype=F64)
-    rta = TeamRTA(mode)
+    rta = TeamRTA(mode, discrete_dt=discrete_dt)
     h, g = pair_barrier(states)
     assert h[0, 0, 1].item() == pytest.approx(-0.2, abs=1e-11)  # sqrt(0) (floored: 1e-12) + dp.dv/d = -2 / 10
     for t in (h[:, 0, 1], g, *rta._pair_rows(states)[:2]):
@@ -381,10 +382,11 @@ def test_singular_pair_geometry_stays_finite(mode):
     assert out["action"][0, 0, 0] < 1.0 and out["action"][0, 1, 0] > -1.0
 
 
+@pytest.mark.parametrize("discrete_dt", [None, 10.0], ids=["continuous", "discrete"])
 @pytest.mark.parametrize("mode", MODES)
-def test_huge_commands_are_clipped_first(mode):
+def test_huge_commands_are_clipped_first(mode, discrete_dt):
     states, u_des = team_states(16, 3, seed=70)
-    rta = TeamRTA(mode)
+    rta = TeamRTA(mode, discrete_dt=discrete_dt)
     for m in (1e12, 1e300):
         huge = m * u_des
         out = rta(states, huge)
@@ -419,9 +421,10 @@ def test_bad_input_is_refused_with_a_clear_error(mode):
         TeamRTA("central")
 
 
+@pytest.mark.parametrize("discrete_dt", [None, 10.0], ids=["continuous", "discrete"])
 @pytest.mark.parametrize("mode", MODES)
-def test_empty_batch(mode):
-    out = TeamRTA(mode)(torch.zeros(0, 3, 6, dtype=F64), torch.zeros(0, 3, 3, dtype=F64))
+def test_empty_batch(mode, discrete_dt):
+    out = TeamRTA(mode, discrete_dt=discrete_dt)(torch.zeros(0, 3, 6, dtype=F64), torch.zeros(0, 3, 3, dtype=F64))
     assert out.batch_size == torch.Size([0])
     assert out["action"].shape == (0, 3, 3) and out["intervened"].shape == (0, 3)
     assert out["infeasible"].shape == (0,) and out["h"].shape == (0, 3, 6) and out["h_pair"].shape == (0, 3, 3)

@@ -413,8 +413,8 @@ class TeamRTA(nn.Module):
             G6, b6 = f.discrete_rows(x, u_lin.reshape(N * M, 3))
             w_lin = None if k == 0 else u_lin[:, first] - u_lin[:, second]
             coef, rhs = self._pair_step(rel, w_lin)  # [N, P, 2, 3], [N, P, 2]
-            C_pair = (on * coef[:, :, :, None, :]).reshape(N, -1, 3 * M)
-            C_pair, d_pair, impossible_pair = _sane_rows(C_pair, rhs.reshape(N, -1))
+            C_pair = (on * coef[:, :, :, None, :]).reshape(N, 2 * first.numel(), 3 * M)
+            C_pair, d_pair, impossible_pair = _sane_rows(C_pair, rhs.reshape(N, 2 * first.numel()))
             u_new, infeasible_new = self._joint(states, u_box, f, G6, b6, C_pair, d_pair, impossible_pair,
                                                 continuous=False)
             if infeasible is None:
