@@ -264,8 +264,9 @@ def test_modes_agree_where_no_pair_row_binds():
     assert torch.equal(dec["infeasible"], cen["infeasible"])
 
 
+@pytest.mark.parametrize("discrete_dt", [None, 10.0], ids=["continuous", "discrete"])
 @pytest.mark.parametrize("mode", MODES)
-def test_one_deputy_is_the_single_filter_bit_for_bit(mode):
+def test_one_deputy_is_the_single_filter_bit_for_bit(mode, discrete_dt):
     g = torch.Generator().manual_seed(40)
     n = 2000
     d = torch.randn(n, 3, dtype=F64, generator=g)
@@ -274,7 +275,8 @@ def test_one_deputy_is_the_single_filter_bit_for_bit(mode):
     v = -0.6 * torch.rand(n, 1, dtype=F64, generator=g) * d + 0.3 * torch.randn(n, 3, dtype=F64, generator=g)
     s = torch.cat([p, v], -1)
     u = 10 ** (3 * torch.rand(n, 1, dtype=F64, generator=g)) * torch.randn(n, 3, dtype=F64, generator=g)
-    team, single = TeamRTA(mode)(s[:, None], u[:, None]), InspectionRTA()(s, u)
+    team = TeamRTA(mode, discrete_dt=discrete_dt)(s[:, None], u[:, None])
+    single = InspectionRTA(discrete_dt=discrete_dt)(s, u)
     assert single["infeasible"].any() and single["intervened"].any()  # the set holds hard states too
     assert torch.equal(team["action"][:, 0], single["action"])
     assert torch.equal(team["intervened"][:, 0], single["intervened"])
@@ -555,22 +557,6 @@ def pair_gaps(states: torch.Tensor) -> torch.Tensor:
     p = states[..., :3]
     M = p.shape[1]
     return (p[:, :, None] - p[:, None]).norm(dim=-1).masked_fill(torch.eye(M, dtype=torch.bool), math.inf).flatten(1).min(-1).values
-
-
-@pytest.mark.parametrize("mode", MODES)
-def test_discrete_one_deputy_is_the_single_discrete_filter_bit_for_bit(mode):
-    g = torch.Generator().manual_seed(41)
-    n = 1000
-    d = torch.randn(n, 3, dtype=F64, generator=g)
-    d = d / d.norm(dim=-1, keepdim=True)
-    s = torch.cat([d * (12 + 40 * torch.rand(n, 1, dtype=F64, generator=g)),
-                   -0.5 * torch.rand(n, 1, dtype=F64, generator=g) * d + 0.2 * torch.randn(n, 3, dtype=F64, generator=g)], -1)
-    u = 10 ** (3 * torch.rand(n, 1, dtype=F64, generator=g)) * torch.randn(n, 3, dtype=F64, generator=g)
-    team, single = TeamRTA(mode, discrete_dt=DT)(s[:, None], u[:, None]), InspectionRTA(discrete_dt=DT)(s, u)
-    assert single["intervened"].any()
-    assert torch.equal(team["action"][:, 0], single["action"])
-    assert torch.equal(team["infeasible"], single["infeasible"])
-    assert torch.equal(team["h"][:, 0], single["h"])
 
 
 @pytest.mark.parametrize("mode", MODES)
