@@ -209,8 +209,9 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
         raise EvaluationError(f"seed must be an integer >= 0, got {seed!r}")
     if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
         raise EvaluationError(f"max_steps must be null or an integer >= 1, got {max_steps!r}")
-    if discrete_dt is not None and not (isinstance(discrete_dt, (int, float)) and 0 < discrete_dt < math.inf):
-        raise EvaluationError(f"discrete_dt must be null or a positive number of seconds, got {discrete_dt!r}")
+    if discrete_dt is not None and (isinstance(discrete_dt, bool) or not isinstance(discrete_dt, (int, float))
+                                    or not 0 < discrete_dt < math.inf):
+        raise EvaluationError(f"discrete_dt must be null or a positive, finite number of seconds, got {discrete_dt!r}")
     root = Path(root)
     team_runs = find_team_runs(root)
     teams = [(run, *load_team_policy(run)) for run in team_runs]  # every checkpoint is read before any work
