@@ -1,7 +1,8 @@
 """Closed-loop safety of the team filter (``TeamRTA``, docs/teams.md) against an adversarial controller.
 
     python benchmarks/team_filter_closed_loop.py [--episodes 200] [--duration 2000] [--teams 2 3 5]
-                                                 [--dt 0.2] [--discrete] [--out results/team_filter_closed_loop.json]
+                                                 [--dt 0.2] [--discrete] [--estimate-error M M_PER_S [--robust]]
+                                                 [--out results/team_filter_closed_loop.json]
 
 Each deputy is pushed toward its nearest teammate and toward the chief, u_i = -m (p_i - p_j)/|p_i - p_j| -
 m p_i/|p_i| (j the nearest teammate), for m in {1, 1e3, 1e12} N (the filter clips to the box first), at
@@ -10,7 +11,10 @@ from the chief in uniform directions, teams redrawn until every pair is >= 20 m 
 every barrier (the six with their bias, the pair barriers) >= 0 at the start. The episodes are split evenly
 between the three magnitudes. For every M and both modes the script prints and writes the minima over all
 samples of the pair distances and of the distances to the chief, and the count of infeasible team-steps,
-with the commit, date, machine and command (``--out``).
+with the commit, date, machine and command (``--out``). With ``--estimate-error`` the filter reads a lying
+estimate (``lying_estimate``: every deputy looks farther from its nearest teammate and from the chief, and
+moving away, by the given position and velocity error); ``--robust`` gives the filter margins of that size
+(``TeamRTA``'s robust margin, docs/teams.md); the minima stay the true states'.
 """
 
 from __future__ import annotations
@@ -68,11 +72,24 @@ def adversary(states: torch.Tensor, magnitude: torch.Tensor) -> torch.Tensor:
     return magnitude[:, None, None] * push
 
 
+def lying_estimate(states: torch.Tensor, error: tuple[float, float]) -> torch.Tensor:
+    """The estimate [N, M, 6] a filter reads when each deputy's position is off by ``error[0]`` m and its velocity
+    by ``error[1]`` m/s, both along the unit vector away from its nearest teammate and from the chief (their
+    normalized sum): the team looks farther apart and farther out, and moving apart, than it is."""
+    p = states[..., :3]
+    away = -adversary(states, torch.ones(states.shape[0], dtype=F64))  # away from the chief + from the teammate
+    away = away / away.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return torch.cat([p + error[0] * away, states[..., 3:] + error[1] * away], -1)
+
+
 def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0.2, seed: int = 0,
-             rta: TeamRTA | None = None, discrete: bool = False) -> dict:
+             rta: TeamRTA | None = None, discrete: bool = False, error: tuple[float, float] | None = None,
+             robust: bool = False) -> dict:
     """Fly ``teams`` teams for ``steps`` steps (magnitudes split evenly) with the filter in ``mode`` (None: none);
     returns the minima of the pair and chief distances over all samples and the infeasible team-steps.
-    ``discrete``: the filter's discrete-time rows over one hold of dt (``TeamRTA(discrete_dt=dt)``)."""
+    ``discrete``: the filter's discrete-time rows over one hold of dt (``TeamRTA(discrete_dt=dt)``).
+    ``error``: the filter reads ``lying_estimate(states, error)`` instead of the states; ``robust``: with margins
+    equal to that error (the robust margin, ``TeamRTA(..., margins)``). The minima are the true states'."""
     states = start_states(teams, num_deputies, seed)
     magnitude = torch.tensor(MAGNITUDES, dtype=F64).repeat(math.ceil(teams / len(MAGNITUDES)))[:teams]
     filt = None if mode == "none" else (rta or TeamRTA(mode, discrete_dt=dt if discrete else None))
@@ -84,7 +101,9 @@ def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0
         if filt is None:
             u = u.clamp(-1.0, 1.0)
         else:
-            out = filt(states, u)
+            read = states if error is None else lying_estimate(states, error)
+            margins = torch.tensor(error, dtype=F64).expand(*states.shape[:2], 2) if robust else None
+            out = filt(read, u, margins)
             u = out["action"]
             infeasible += int(out["infeasible"].sum())
         states = step(states, u, dt)
@@ -104,17 +123,28 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--discrete", action="store_true",
                         help="the filter's discrete-time rows over one hold of --dt (for the 10 s training step)")
+    parser.add_argument("--estimate-error", type=float, nargs=2, default=None, metavar=("M", "M_PER_S"),
+                        help="the filter reads a lying estimate, each deputy off by this much in position and "
+                             "velocity, away from its nearest teammate and the chief (lying_estimate)")
+    parser.add_argument("--robust", action="store_true",
+                        help="with --estimate-error: the filter's robust margins equal to that error")
     parser.add_argument("--out", default="results/team_filter_closed_loop.json", help="the results file (JSON)")
     args = parser.parse_args(argv)
     if args.episodes < 1 or not args.duration > 0 or not args.dt > 0:
         parser.error(f"need --episodes >= 1, --duration > 0 and --dt > 0, got {args.episodes}, {args.duration}, {args.dt}")
+    error = None if args.estimate_error is None else tuple(args.estimate_error)
+    if error is not None and not all(math.isfinite(e) and e >= 0 for e in error):
+        parser.error(f"--estimate-error takes two finite numbers >= 0 (m, m/s), got {args.estimate_error}")
+    if args.robust and error is None:
+        parser.error("--robust sets the margins to the estimate's error: give --estimate-error M M_PER_S")
     torch.set_num_threads(1)
     steps = round(args.duration / args.dt)
     rows = []
     for M in args.teams:
         for mode in MODES:
             started = time.perf_counter()
-            res = simulate(M, mode, args.episodes, steps, args.dt, args.seed, discrete=args.discrete)
+            res = simulate(M, mode, args.episodes, steps, args.dt, args.seed, discrete=args.discrete, error=error,
+                           robust=args.robust)
             res = {"M": M, "mode": mode, **res, "seconds": round(time.perf_counter() - started, 1)}
             rows.append(res)
             print(f"M={M} {mode:>13}: min pair distance {res['min_pair_distance']:.6f} m, min chief distance "
@@ -125,7 +155,9 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{list(MAGNITUDES)} N (split over the teams), dt = {args.dt} s, {args.episodes} teams of "
                 f"{args.duration:g} s per M and mode, "
                 + ("discrete-time rows over one hold" if args.discrete else "continuous-time rows")
-                + "; minima over all samples",
+                + ("" if error is None else f"; the filter reads an estimate off by {error[0]} m and {error[1]} m/s "
+                   "(lying_estimate)" + (", with robust margins of that size" if args.robust else ", no margin"))
+                + "; minima over all samples (true states)",
         "results": rows,
     }
     write_results(args.out, result)

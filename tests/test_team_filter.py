@@ -181,7 +181,7 @@ def test_pair_row_is_the_rate_of_h_along_the_cw_flow(inside):
     assert torch.allclose(code_rate, expected, rtol=1e-6, atol=1e-8), (code_rate - expected).abs().max()
 
     rta = TeamRTA("centralized")
-    C, d, _ = rta._pair_rows(torch.stack([xi, xj], 1))
+    C, d, _ = rta._pair_rows(*rta.protected_states(torch.stack([xi, xj], 1)))
     u = torch.cat([ui, uj], -1)
     slack = d[:, 0] - (C[:, 0] * u).sum(-1)
     assert torch.allclose(slack, expected + reference_alpha(h[:, 0, 1]), rtol=1e-6, atol=1e-8)
@@ -376,7 +376,7 @@ def test_singular_pair_geometry_stays_finite(mode, discrete_dt):
     rta = TeamRTA(mode, discrete_dt=discrete_dt)
     h, g = pair_barrier(states)
     assert h[0, 0, 1].item() == pytest.approx(-0.2, abs=1e-11)  # sqrt(0) (floored: 1e-12) + dp.dv/d = -2 / 10
-    for t in (h[:, 0, 1], g, *rta._pair_rows(states)[:2]):
+    for t in (h[:, 0, 1], g, *rta._pair_rows(*rta.protected_states(states))[:2]):
         assert torch.isfinite(t).all()
     out = rta(states, u_des)
     assert torch.isfinite(out["action"]).all() and (out["action"].abs() <= 1).all()

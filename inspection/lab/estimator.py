@@ -155,18 +155,25 @@ class StateEstimator(Transform):
         quad: the ``QuadrotorParams`` (the gusts set the default jerk density).
         params: ``EstimatorParams``.
         obs: the env's observation variant; closed: write the estimate into the observation.
+        group: the agent group of a team env (``LabLoop``'s ``group``): reads ``(group, "sensed_lab")`` [B, M, 6]
+            and writes every key under the group, [B, M, ...], one filter per vehicle; None: the single env's.
     """
 
     def __init__(self, scale: LabScale, mocap: MocapParams, quad: QuadrotorParams,
-                 params: EstimatorParams = EstimatorParams(), obs: str = "none", closed: bool = False):
-        super().__init__(in_keys=[], out_keys=list(ESTIMATE_KEYS))
-        self.scale, self.closed = scale, bool(closed)
+                 params: EstimatorParams = EstimatorParams(), obs: str = "none", closed: bool = False,
+                 group: str | None = None):
+        super().__init__(in_keys=[], out_keys=list(ESTIMATE_KEYS) if group is None
+                         else [(group, key) for key in ESTIMATE_KEYS])
+        self.scale, self.closed, self.group = scale, bool(closed), group
         self.kalman = MocapKalman(mocap, scale.lab_dt, params.density(quad), params.initial_velocity_std,
                                   params.initial_acceleration_std)
         self.smoother = None if params.controller_jerk_scale is None else MocapKalman(
             mocap, scale.lab_dt, params.density(quad) * params.controller_jerk_scale, params.initial_velocity_std,
             params.initial_acceleration_std)
         self._entries = observation_entries(obs)
+
+    def _key(self, key: str):
+        return key if self.group is None else (self.group, key)
 
     def _run(self, kalman: MocapKalman, measured: torch.Tensor, reset: bool):
         if reset:
@@ -176,21 +183,24 @@ class StateEstimator(Transform):
         return kalman.update(measured)
 
     def _estimate(self, out: TensorDictBase, reset: bool) -> TensorDictBase:
-        measured = out["sensed_lab"][:, :3]
+        sensed = out[self._key("sensed_lab")]
+        batch = sensed.shape[:-1]  # [B] or [B, M]: the filters run over the vehicles flattened
+        measured = sensed[..., :3].reshape(-1, 3)
         position, velocity, std = self._run(self.kalman, measured, reset)
-        space = self.scale.state_to_space(torch.cat([position, velocity], -1))
+        space = self.scale.state_to_space(torch.cat([position, velocity], -1)).reshape(*batch, 6)
         factor = torch.tensor([self.scale.position_scale, self.scale.position_scale / self.scale.time_scale], dtype=F64)
-        out.set("estimated_position", space[:, :3])
-        out.set("estimated_velocity", space[:, 3:])
-        out.set("estimate_std", std * factor)
+        out.set(self._key("estimated_position"), space[..., :3])
+        out.set(self._key("estimated_velocity"), space[..., 3:])
+        out.set(self._key("estimate_std"), (std * factor).reshape(*batch, 2))
         if self.smoother is not None:
             smooth = self.scale.state_to_space(torch.cat(self._run(self.smoother, measured, reset)[:2], -1))
+            smooth = smooth.reshape(*batch, 6)
         else:
             smooth = space
-        out.set("smoothed_position", smooth[:, :3])
-        out.set("smoothed_velocity", smooth[:, 3:])
+        out.set(self._key("smoothed_position"), smooth[..., :3])
+        out.set(self._key("smoothed_velocity"), smooth[..., 3:])
         if self.closed:  # the controller sees the smoothed estimate
-            substitute_state(out, self._entries, smooth)
+            substitute_state(out, self._entries, smooth, self._key("observation"))
         return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -200,8 +210,9 @@ class StateEstimator(Transform):
         return self._estimate(next_tensordict, reset=False)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        B, dev = observation_spec.shape, observation_spec.device
+        spec = observation_spec if self.group is None else observation_spec[self.group]
+        B, dev = spec.shape, observation_spec.device
         for key, size in (("estimated_position", 3), ("estimated_velocity", 3), ("estimate_std", 2),
                           ("smoothed_position", 3), ("smoothed_velocity", 3)):
-            observation_spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
+            spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
         return observation_spec

@@ -80,6 +80,19 @@ def _lab_problems(node, prefix: str) -> list[str]:
     return problems or _built(lambda: LabSetup.from_config(lab), None)
 
 
+def _estimator_problems(node, prefix: str, alternative: str = "") -> list[str]:
+    """The ``estimator`` block through ``EstimatorParams``, and ``robust`` only with the estimator's estimate."""
+    from omegaconf import OmegaConf
+
+    settings = OmegaConf.to_container(node.estimator, resolve=True)
+    settings.pop("enabled")
+    problems = _built(lambda: EstimatorParams(**settings), f"{prefix}estimator")
+    if node.robust and not node.estimator.enabled:
+        problems.append(f"robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true"
+                        f"{alternative}")
+    return problems
+
+
 @dataclass
 class ExperimentSchema:
     """conf/experiment/<N>.yaml: one of the paper's six experiments (docs/lab.md)."""
@@ -121,15 +134,8 @@ class LabConfig:
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        from omegaconf import OmegaConf
-
-        settings = OmegaConf.to_container(node.estimator, resolve=True)
-        settings.pop("enabled")
-        problems = _lab_problems(node, prefix) + _built(lambda: EstimatorParams(**settings), f"{prefix}estimator")
-        if node.robust and not node.estimator.enabled:
-            problems.append("robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true "
-                            "(or give fixed bounds: rta.robust_position_margin=<m> rta.robust_velocity_margin=<m/s>)")
-        return problems
+        return _lab_problems(node, prefix) + _estimator_problems(
+            node, prefix, " (or give fixed bounds: rta.robust_position_margin=<m> rta.robust_velocity_margin=<m/s>)")
 
 
 @dataclass
@@ -175,10 +181,17 @@ class LabTeamConfig:
     figures: bool = True
     progress: Any = one_of(PROGRESS, "auto")
     progress_every: float = number(30.0, gt=0)
+    estimator: EstimatorSchema = field(default_factory=EstimatorSchema)
+    robust: bool = False
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        return _lab_problems(node, prefix)
+        problems = _lab_problems(node, prefix) + _estimator_problems(node, prefix)
+        if node.robust and node.estimator.enabled and node.estimator.filter_reads != "estimate":
+            problems.append("robust=true is 3 sigma of the filter's estimate: with estimator.filter_reads="
+                            f"{node.estimator.filter_reads} the filter reads the controller's estimate, which has no "
+                            "honest sigma; use estimator.filter_reads=estimate")
+        return problems
 
 
 def register() -> None:

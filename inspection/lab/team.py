@@ -37,6 +37,7 @@ decentralized and centralized, and records per tick the simulated pair distances
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -49,6 +50,7 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 
 from inspection.controllers import lqr_control
+from inspection.lab.estimator import EstimatorParams, StateEstimator
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTAParams, acceleration_bounds, lab_rta_filter
 from inspection.lab.loop import LabLoop
@@ -165,26 +167,49 @@ LOOPS = ("open", "closed")
 def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: torch.Generator, ticks: int,
                  team_filter: str = "off", separation: SeparationParams = SeparationParams(), batch_size: int = 1,
                  illumination: bool = False, seed: int = 0, loop: str = "open", obs: str = "none",
-                 sun_angle_obs: str = "wrapped") -> TransformedEnv:
+                 sun_angle_obs: str = "wrapped", estimator: EstimatorParams | None = None,
+                 robust: bool = False) -> TransformedEnv:
     """The team's lab for ``batch_size`` teams of ``num_deputies``: the team env at the lab tick (observation
-    ``obs``), ``LabLoop`` per deputy (with ``TeamLabRTA``), then the team filter (``team_filter`` in ``FILTERS``) on
-    the simulated state (``loop="open"``) or on each deputy's state as the motion capture measures it
-    (``"closed"``: the single deputy's closed loop, docs/lab.md; the observation then holds the measured state
-    too), then the team policy's float32 door."""
+    ``obs``), ``LabLoop`` per deputy (with ``TeamLabRTA``), with ``estimator`` the lab's Kalman estimator per
+    vehicle (``StateEstimator(group=...)``), then the team filter (``team_filter`` in ``FILTERS``) on the
+    simulated state (``loop="open"``) or on each deputy's state as the lab measures it (``"closed"``: the single
+    deputy's closed loop, docs/lab.md: the raw motion capture, or with the estimator its estimate; the
+    observation then holds the measured state too, the estimator's smoothed one), then the team policy's float32
+    door. ``robust``: the filter's margin is ``robust_sigmas`` (3) times each deputy's estimate σ (needs the
+    estimator reading ``estimate``)."""
     if team_filter not in FILTERS:
         raise ValueError(f"team_filter must be one of {list(FILTERS)}, got {team_filter!r}")
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
+    if robust and (estimator is None or estimator.filter_reads != "estimate"):
+        raise ValueError("robust=true widens the team filter's margin by 3 sigma of the estimator's estimate: turn "
+                         "the estimator on (estimator.enabled=true) with estimator.filter_reads=estimate")
     closed = loop == "closed"
     base = TeamInspectionEnv(batch_size=batch_size, num_deputies=num_deputies, obs=obs, sun_angle_obs=sun_angle_obs,
                              illumination=illumination, dt=scale.space_dt, max_steps=ticks + 1, seed=seed)
     transforms = [LabLoop(scale, lab, generator, obs=obs, closed=closed, group=GROUP,
                           lab_rta=TeamLabRTA(lab.lab_rta, separation))]
+    if estimator is not None:
+        transforms.append(StateEstimator(scale, lab.mocap, lab.quadrotor, estimator, obs=obs, closed=closed,
+                                         group=GROUP))
     if team_filter != "off":
-        keys = ({"position_key": "measured_position", "velocity_key": "measured_velocity"} if closed else {})
-        transforms.append(TeamSafetyFilter(mode=team_filter, **keys))
+        prefix = filter_reads(estimator) if closed else ""
+        transforms.append(TeamSafetyFilter(mode=team_filter, position_key=f"{prefix}position",
+                                           velocity_key=f"{prefix}velocity",
+                                           robust_std_key="estimate_std" if robust else None))
     transforms.append(team_observation_norm())
     return TransformedEnv(base, Compose(*transforms))
+
+
+def filter_reads(estimator: EstimatorParams | None) -> str:
+    """The prefix of the group's keys the closed loop's filter reads: the raw motion capture's ``measured_``, or
+    the estimator's ``estimated_`` / ``smoothed_`` (``EstimatorParams.filter_reads``)."""
+    return "measured_" if estimator is None else f"{estimator.filter_reads}_".replace("estimate_", "estimated_")
+
+
+def controller_reads(estimator: EstimatorParams | None) -> str:
+    """The prefix of what the closed loop's controller reads: the raw motion capture or the smoothed estimate."""
+    return "measured_" if estimator is None else "smoothed_"
 
 
 def collision_course_control(position: torch.Tensor, velocity: torch.Tensor, target: Sequence[int]) -> torch.Tensor:
@@ -205,7 +230,8 @@ def _target(course: Mapping, M: int) -> list[int]:
 
 def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetup | None = None,
                          duration: float | None = None, seed: int = 0, loop: str = "open",
-                         policy_path: str | None = None, progress=None) -> dict[str, np.ndarray]:
+                         policy_path: str | None = None, progress=None, estimator: EstimatorParams | None = None,
+                         robust: bool = False) -> dict[str, np.ndarray]:
     """One collision course (``course``: ``position_scale``, ``time_scale``, ``initial_position`` and
     ``initial_velocity`` [M][3] space m, m/s, ``sun_angle`` rad, ``duration`` space s, optional ``target``) in the
     open loop (the LQRs and the filter read the simulated state) or the closed loop (both read the measured one),
@@ -218,7 +244,9 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     ``policy_path``: a trained team (``inspection.team.train``'s run folder or checkpoint) flies instead of the
     LQRs: its deterministic policy acts at every lab tick on its own observation of the team (the env it trained
     in: obs, Sun-angle encoding, illumination on), measured in the closed loop; ``course["target"]`` is then
-    unused. Its team size must be the course's. ``progress(done, total)`` is called after every tick."""
+    unused. Its team size must be the course's. ``progress(done, total)`` is called after every tick.
+    ``estimator``, ``robust``: the closed loop's Kalman estimate and the filter's robust margin (``team_lab_env``);
+    the LQRs then read the smoothed estimate, as the single lab's controllers do."""
     lab = lab or LabSetup()
     duration = float(course["duration"] if duration is None else duration)
     scale = LabScale(course["position_scale"], course["time_scale"], lab.origin, lab.rate_hz)
@@ -240,8 +268,9 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     env = team_lab_env(M, scale, lab, generator, ticks, team_filter, SeparationParams(**dict(course.get("separation")
                                                                                             or {})), seed=int(seed),
                        loop=loop, obs=keywords["obs"], sun_angle_obs=keywords["sun_angle_obs"],
-                       illumination=keywords["illumination"])
-    read = ("measured_position", "measured_velocity") if loop == "closed" else ("position", "velocity")
+                       illumination=keywords["illumination"], estimator=estimator, robust=robust)
+    seen = controller_reads(estimator) if loop == "closed" else ""
+    read = (f"{seen}position", f"{seen}velocity")
     td = env.reset(TensorDict({GROUP: TensorDict({"position": position, "velocity": velocity}, batch_size=[1, M]),
                                "sun_angle": torch.full((1, 1), float(course["sun_angle"]), dtype=F64)},
                               batch_size=[1]), set_state=True)
@@ -348,6 +377,8 @@ def main(cfg) -> dict:
         course = OmegaConf.to_container(cfg.team_experiment, resolve=True)
         filters = list(cfg.filters)
         lab = LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
+        estimator = OmegaConf.to_container(cfg.estimator, resolve=True)
+        estimator = EstimatorParams(**estimator) if estimator.pop("enabled") else None
     policy = course.get("policy")
     if policy is not None and not Path(policy).exists():  # a name: one of the shipped policies (package data)
         from inspection import POLICIES_DIR
@@ -364,7 +395,8 @@ def main(cfg) -> dict:
             shown.set_total(total)
             shown.update(done - shown.done)
 
-        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop, policy, progress)
+        runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop, policy, progress,
+                                          estimator, bool(cfg.robust))
         shown.update(shown.total - shown.done)
         shown.close()
         log.info("filter %s: %s", name, summarize({name: runs[name]})[name])
@@ -372,6 +404,7 @@ def main(cfg) -> dict:
     data = {"course": course, "collision_radius_m": COLLISION_RADIUS,
             "separation_lab_m": SeparationParams(**dict(course.get("separation") or {})).distance,
             "duration_space_s": float(runs[filters[0]]["time_space"][-1]), "seed": int(cfg.seed), "loop": cfg.loop,
+            "estimator": None if estimator is None else dataclasses.asdict(estimator), "robust": bool(cfg.robust),
             "runs": summary}
     path = write_results(f"{cfg.results}.json", data)
     if cfg.figures:

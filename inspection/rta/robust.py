@@ -44,3 +44,22 @@ def worst_case_state(state: torch.Tensor, position_margin: torch.Tensor | float,
     p_worst = torch.where(position_margin == 0, p, direction * shifted)
     v_worst = torch.where(velocity_margin == 0, v, v - velocity_margin * direction)
     return torch.cat([p_worst, v_worst], -1)
+
+
+def checked_options(position_margin, velocity_margin, std_key, sigmas) -> tuple[tuple[float, float], str | None, float]:
+    """The robust options of a safety-filter transform, checked: ``((δ_p, δ_v), std_key, sigmas)``."""
+    for name, value in (("robust_position_margin", position_margin), ("robust_velocity_margin", velocity_margin),
+                        ("robust_sigmas", sigmas)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value < float("inf")):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    if std_key is not None and not isinstance(std_key, (str, tuple)):
+        raise ValueError(f"robust_std_key must be a tensordict key (str) or None, got {std_key!r}")
+    return (float(position_margin), float(velocity_margin)), std_key, float(sigmas)
+
+
+def margins(shape: torch.Size, fixed: tuple[float, float], std: torch.Tensor | None, sigmas: float,
+            device=None) -> torch.Tensor:
+    """The margins [*shape, 2] (m, m/s): the fixed bounds plus ``sigmas`` times the 1σ ``std`` [*shape, 2] when
+    given (the lab estimator's ``estimate_std``)."""
+    out = torch.tensor(fixed, dtype=torch.float64, device=device).expand(*shape, 2)
+    return out if std is None else out + sigmas * std.to(torch.float64).reshape(*shape, 2)

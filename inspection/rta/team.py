@@ -47,6 +47,12 @@ of each pair's slack to each deputy, so the two deputies' rows add up to the pai
 dual active-set method. Centralized: the joint QP of all rows by the stages above, re-linearized at each answer
 (``discrete_iters``), the pair rows of the first solve at the free drift.
 
+Robust margin (``margins``, ours; docs/teams.md "Robust margin"): where each deputy's state read is within δ_p,i m
+and δ_v,i m/s of the truth, the rows are built at worst cases instead (``protected_states``): each deputy's six
+rows at its worst-case state for the chief (``inspection.rta.robust``), each pair row at the worst-case relative
+state, Δp and Δv moved by δ_i + δ_j toward a closing pair (the pair barrier grows with the distance and the radial
+velocity, as the chief's). Zero margins are the nominal filter bit for bit.
+
 Both modes: float64, batched over N teams (no Python loop over teams or deputies), u_des clipped to the box
 first (as ``InspectionRTA``), gradients of ``action`` wrt u_des through the final active sets, finite at d = R
 and Δp = 0 (the guards of ``cbf``).
@@ -63,6 +69,7 @@ from torch import nn
 from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
 from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, constraint_rows
 from inspection.rta.filter import InspectionRTA, _sane_rows
+from inspection.rta.robust import worst_case_state
 from inspection.rta.qp import (
     feasibility_tolerance,
     solve_min_violation_active_set,
@@ -210,19 +217,59 @@ class TeamRTA(nn.Module):
             raise ValueError(f"states and u_des must be on the filter's device {self.A.device}, got "
                              f"{states.device} and {u_des.device}")
 
-    def forward(self, states: torch.Tensor, u_des: torch.Tensor) -> TensorDict:
-        """Filter ``u_des`` [N, M, 3] (N, float64) at ``states`` [N, M, 6] (m, m/s, float64); see the class doc."""
-        self._check(states, u_des)
+    def _check_margins(self, margins, shape) -> None:
+        N, M, _ = shape
+        if not isinstance(margins, torch.Tensor) or margins.shape != (N, M, 2):
+            got = list(margins.shape) if isinstance(margins, torch.Tensor) else type(margins).__name__
+            raise ValueError(f"margins must be a tensor of shape [N, M, 2] = {[N, M, 2]} (position m, velocity m/s "
+                             f"per deputy), got {got}")
+        if margins.dtype != torch.float64 or margins.device != self.A.device:
+            raise ValueError(f"margins must be float64 on the filter's device {self.A.device}, got {margins.dtype} "
+                             f"on {margins.device}")
+        if not bool(torch.isfinite(margins).all()) or bool((margins < 0).any()):
+            bad = (~torch.isfinite(margins) | (margins < 0)).flatten(1).any(-1).nonzero().flatten()[:5].tolist()
+            raise ValueError(f"margins must be finite and >= 0 (m, m/s); teams {bad} are not")
+
+    def protected_states(self, states: torch.Tensor, margins: torch.Tensor | None = None):
+        """The states the rows are built at: ``(own [N, M, 6], others [N, M, M - 1, 6] or None)``, ``others[:, i, k]``
+        standing for deputy i's k-th teammate (``teammates``). Without margins (or all zero) they are the states
+        read. With margins δ [N, M, 2] (the robust margin, docs/teams.md "Robust margin"): ``own`` is each deputy's
+        worst-case state for the chief (``inspection.rta.robust.worst_case_state`` with its δ), and each pair's
+        relative state Δx_ij = x_i − x_j is replaced by its worst case with δ_i + δ_j (the pair barrier, like the
+        chief's, depends on Δx through the distance and the radial velocity only and grows with both), written
+        as the teammate ``own_i − Δx'_ij``: every pair row reads Δx'_ij exactly as it reads Δx_ij."""
         N, M, _ = states.shape
+        slots = teammates(M, states.device)
+        if margins is None or not bool((margins != 0).any()):
+            return states, (None if M == 1 else states[:, slots])
+        own = worst_case_state(states.reshape(-1, 6), margins[..., 0].reshape(-1),
+                               margins[..., 1].reshape(-1)).reshape(N, M, 6)
+        if M == 1:
+            return own, None
+        rel = states[:, :, None] - states[:, slots]  # [N, M, M - 1, 6]
+        pair = margins[:, :, None] + margins[:, slots]  # δ_i + δ_j
+        rel = worst_case_state(rel.reshape(-1, 6), pair[..., 0].reshape(-1), pair[..., 1].reshape(-1))
+        return own, own[:, :, None] - rel.reshape(N, M, M - 1, 6)
+
+    def forward(self, states: torch.Tensor, u_des: torch.Tensor, margins: torch.Tensor | None = None) -> TensorDict:
+        """Filter ``u_des`` [N, M, 3] (N, float64) at ``states`` [N, M, 6] (m, m/s, float64); see the class doc.
+        ``margins`` [N, M, 2] (m, m/s, >= 0, optional): a bound on the error of each deputy's state read; the rows
+        then protect the worst cases of ``protected_states``."""
+        self._check(states, u_des)
+        if margins is not None:
+            self._check_margins(margins, states.shape)
+        N, M, _ = states.shape
+        own, others = self.protected_states(states, margins)
         # the actuator saturates: protect the command that can be applied (as InspectionRTA._filter)
         u_box = u_des.clamp(-self.u_max, self.u_max)
         if self.discrete is not None and (self.mode == "decentralized" or M == 1):
-            action, infeasible, h = self._decentralized_discrete(states, u_box)
+            action, infeasible, h = self._decentralized_discrete(own, others, u_box)
         elif self.mode == "decentralized" or M == 1:
-            action, infeasible, h = self._decentralized(states, u_box)
+            action, infeasible, h = self._decentralized(own, others, u_box)
         else:
             solve = self._centralized if self.discrete is None else self._centralized_discrete
-            parts = [solve(s, u) for s, u in zip(states.split(TEAM_CHUNK), u_box.split(TEAM_CHUNK))]
+            parts = [solve(s, o, u) for s, o, u in zip(own.split(TEAM_CHUNK), others.split(TEAM_CHUNK),
+                                                       u_box.split(TEAM_CHUNK))]
             action, infeasible, h = (torch.cat(t) for t in zip(*parts))
         action = action.clamp(-self.u_max, self.u_max)
         return TensorDict(
@@ -237,38 +284,41 @@ class TeamRTA(nn.Module):
         )
 
     # --- the two modes ----------------------------------------------------------------------------------
-    def _decentralized(self, states: torch.Tensor, u_box: torch.Tensor):
-        """(action [N, M, 3], infeasible [N], h [N, M, 6]): N M single-deputy QPs, each with its teammates as
-        drifting others."""
+    def _decentralized(self, states: torch.Tensor, others: torch.Tensor | None, u_box: torch.Tensor):
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]): N M single-deputy QPs, each with its teammates
+        ``others`` [N, M, M - 1, 6] (``protected_states``) as drifting others."""
         N, M, _ = states.shape
-        others = None if M == 1 else states[:, teammates(M, states.device)].reshape(N * M, M - 1, 6)
+        others = None if M == 1 else others.reshape(N * M, M - 1, 6)
         out = self.filters[M - 1](states.reshape(N * M, 6), u_box.reshape(N * M, 3), others)
         return (out["action"].reshape(N, M, 3), out["infeasible"].reshape(N, M).any(-1),
                 out["h"][:, :6].reshape(N, M, 6))
 
-    def _pair_rows(self, states: torch.Tensor):
+    def _pair_rows(self, states: torch.Tensor, others: torch.Tensor):
         """The joint pair rows, each pair {i < j} once: C [N, P, 3M] (g B on both deputies' controls), d [N, P],
         and ``impossible`` [N, P] (rows ``_sane_rows`` found non-finite)."""
         N, M, _ = states.shape
         first, second = torch.triu_indices(M, M, 1, device=states.device)
         P = first.numel()
-        # the row of deputy ``first`` with ``second`` as its drifting other: G = -g B, its coefficient on u_first
+        # the row of deputy ``first`` with ``second`` (its teammate slot second - 1) as its drifting other: G = -g B,
+        # its coefficient on u_first
         G, d, _ = constraint_rows(states[:, first].reshape(N * P, 6), self.A, self.B, (self.pair,),
-                                  states[:, second].reshape(N * P, 1, 6))
+                                  others[:, first, second - 1].reshape(N * P, 1, 6))
         G, d, impossible = _sane_rows(G.reshape(N, P, 3), d.reshape(N, P))
         eye = torch.eye(M, dtype=states.dtype, device=states.device)
         on = (eye[first] - eye[second])[None, :, :, None]  # [1, P, M, 1]: +1 on u_first, -1 on u_second
         return (on * G[:, :, None, :]).reshape(N, P, 3 * M), d, impossible
 
-    def _centralized(self, states: torch.Tensor, u_box: torch.Tensor):
+    def _centralized(self, states: torch.Tensor, others: torch.Tensor, u_box: torch.Tensor):
         """(action [N, M, 3], infeasible [N], h [N, M, 6]) of the joint QP, by the stages of the module doc."""
         N, M, _ = states.shape
         single = self.filters[0]
         G6, b6, h = single.continuous_rows(states.reshape(N * M, 6))
-        u, infeasible = self._joint(states, u_box, single, G6, b6, *self._pair_rows(states), continuous=True)
+        u, infeasible = self._joint(states, others, u_box, single, G6, b6, *self._pair_rows(states, others),
+                                    continuous=True)
         return u, infeasible, h.reshape(N, M, 6)
 
-    def _joint(self, states, u_box, single: InspectionRTA, G6, b6, C_pair, d_pair, impossible_pair, continuous: bool):
+    def _joint(self, states, others, u_box, single: InspectionRTA, G6, b6, C_pair, d_pair, impossible_pair,
+               continuous: bool):
         """(action [N, M, 3], infeasible [N]): the joint QP of each deputy's rows G6 [N M, k, 3] <= b6 on its own
         controls (``single``'s continuous or discrete rows), the pair rows C_pair [N, P, 3M] <= d_pair and the box."""
         N, M, _ = states.shape
@@ -314,7 +364,7 @@ class TeamRTA(nn.Module):
             if not bool(certified.all()):
                 rest = lost[~certified]
                 fallback = self._decentralized if continuous else self._decentralized_discrete
-                u = u.index_put((rest,), fallback(states[rest], u_box[rest])[0].reshape(-1, n))
+                u = u.index_put((rest,), fallback(states[rest], others[rest], u_box[rest])[0].reshape(-1, n))
         # last line of defence, as InspectionRTA's: an answer that is not a number is no answer; flag it, coast
         not_finite = ~torch.isfinite(u).all(-1)
         u = torch.where(not_finite[:, None], torch.zeros_like(u), u)
@@ -348,14 +398,14 @@ class TeamRTA(nn.Module):
         coef = torch.stack([-slope, -(p_hat @ self.Gamma[:3])], -2)
         return coef, torch.stack([smooth_rhs, plane_rhs], -1)
 
-    def _decentralized_discrete(self, states: torch.Tensor, u_box: torch.Tensor):
+    def _decentralized_discrete(self, states: torch.Tensor, others: torch.Tensor | None, u_box: torch.Tensor):
         """(action [N, M, 3], infeasible [N], h [N, M, 6]): each deputy's QP with its six discrete rows and, per
         teammate, the two pair rows with half of the pair's slack (module doc, "Discrete time")."""
         N, M, _ = states.shape
         f = self.discrete
         x, target = states.reshape(N * M, 6), u_box.reshape(N * M, 3)
         if M > 1:
-            rel = states[:, :, None] - states[:, teammates(M, states.device)]  # [N, M, M - 1, 6]
+            rel = states[:, :, None] - others  # [N, M, M - 1, 6]
             coef, rhs = self._pair_step(rel, None)  # linearized at the free drift: antisymmetric in (i, j)
             G_pair, b_pair = coef.reshape(N * M, 2 * (M - 1), 3), (0.5 * rhs).reshape(N * M, 2 * (M - 1))
         else:
@@ -395,7 +445,7 @@ class TeamRTA(nn.Module):
         lost = ~torch.isfinite(u).all(-1)
         return torch.where(lost[:, None], torch.zeros_like(u), u), failed | lost
 
-    def _centralized_discrete(self, states: torch.Tensor, u_box: torch.Tensor):
+    def _centralized_discrete(self, states: torch.Tensor, others: torch.Tensor, u_box: torch.Tensor):
         """(action [N, M, 3], infeasible [N], h [N, M, 6]): the joint QP of the discrete rows, re-linearized at
         each answer (sequential QP): the first solve takes each deputy's rows at its clipped command and the pair
         rows at the free drift (where the decentralized answer is a feasible point), the next ones both at the
@@ -406,7 +456,7 @@ class TeamRTA(nn.Module):
         first, second = torch.triu_indices(M, M, 1, device=states.device)
         eye = torch.eye(M, dtype=states.dtype, device=states.device)
         on = (eye[first] - eye[second])[None, :, None, :, None]  # [1, P, 1, M, 1]: +1 on u_first, -1 on u_second
-        rel = states[:, first] - states[:, second]  # [N, P, 6]
+        rel = states[:, first] - others[:, first, second - 1]  # [N, P, 6]
         u, infeasible = u_box, None
         for k in range(f.discrete_iters):
             u_lin = u.detach().clamp(-self.u_max, self.u_max)
@@ -415,7 +465,7 @@ class TeamRTA(nn.Module):
             coef, rhs = self._pair_step(rel, w_lin)  # [N, P, 2, 3], [N, P, 2]
             C_pair = (on * coef[:, :, :, None, :]).reshape(N, 2 * first.numel(), 3 * M)
             C_pair, d_pair, impossible_pair = _sane_rows(C_pair, rhs.reshape(N, 2 * first.numel()))
-            u_new, infeasible_new = self._joint(states, u_box, f, G6, b6, C_pair, d_pair, impossible_pair,
+            u_new, infeasible_new = self._joint(states, others, u_box, f, G6, b6, C_pair, d_pair, impossible_pair,
                                                 continuous=False)
             if infeasible is None:
                 u, infeasible = u_new, infeasible_new

@@ -29,7 +29,7 @@ from torchrl.envs.transforms import Transform
 from inspection.dynamics import U_MAX
 from inspection.rta.cbf import barriers
 from inspection.rta.filter import InspectionRTA
-from inspection.rta.robust import worst_case_state
+from inspection.rta.robust import checked_options, margins, worst_case_state
 
 RECORD_KEYS = ("action_desired", "action_applied", "rta_intervened", "rta_infeasible", "h")
 
@@ -65,14 +65,8 @@ class SafetyFilter(Transform):
             raise ValueError(f"pass either rta or rta keyword arguments, got both (kwargs {sorted(rta_kwargs)})")
         self.rta = rta if rta is not None else InspectionRTA(**rta_kwargs)
         self.position_key, self.velocity_key, self.action_key = position_key, velocity_key, action_key
-        for name, value in (("robust_position_margin", robust_position_margin),
-                            ("robust_velocity_margin", robust_velocity_margin), ("robust_sigmas", robust_sigmas)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value < float("inf")):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        if robust_std_key is not None and not isinstance(robust_std_key, str):
-            raise ValueError(f"robust_std_key must be a tensordict key (str) or None, got {robust_std_key!r}")
-        self.robust_margins = (float(robust_position_margin), float(robust_velocity_margin))
-        self.robust_std_key, self.robust_sigmas = robust_std_key, float(robust_sigmas)
+        self.robust_margins, self.robust_std_key, self.robust_sigmas = checked_options(
+            robust_position_margin, robust_velocity_margin, robust_std_key, robust_sigmas)
         self._dtype = None  # the base env's action dtype, looked up once
 
     def _state(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -94,16 +88,14 @@ class SafetyFilter(Transform):
         if self.robust_std_key is None and position == 0.0 and velocity == 0.0:
             return state
         flat = state.reshape(-1, 6)
-        margin_p = torch.full((flat.shape[0],), position, dtype=torch.float64, device=flat.device)
-        margin_v = torch.full_like(margin_p, velocity)
+        std = None
         if self.robust_std_key is not None:
             std = tensordict.get(self.robust_std_key, None)
             if std is None:
                 raise KeyError(f"SafetyFilter reads the robust margin's std from {self.robust_std_key!r}, which is "
                                f"missing from the tensordict (keys: {sorted(map(str, tensordict.keys()))})")
-            std = std.to(torch.float64).reshape(-1, 2)
-            margin_p, margin_v = margin_p + self.robust_sigmas * std[:, 0], margin_v + self.robust_sigmas * std[:, 1]
-        return worst_case_state(flat, margin_p, margin_v).reshape(state.shape)
+        delta = margins(flat.shape[:1], self.robust_margins, std, self.robust_sigmas, flat.device)
+        return worst_case_state(flat, delta[:, 0], delta[:, 1]).reshape(state.shape)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(self.action_key)

@@ -10,7 +10,7 @@ writes its record of the step into the step's output:
 | ``("deputies", "action_desired")`` | [B, M, 3] float64, N | each deputy's action as it came |
 | ``("deputies", "action_applied")`` | [B, M, 3] float64, N | the filtered action the env received |
 | ``("deputies", "rta_intervened")`` | [B, M, 1] bool | ‖desired − applied‖ > 1e-2 N for that deputy |
-| ``("deputies", "h")`` | [B, M, 6] float64 | each deputy's six CBFs at the state read |
+| ``("deputies", "h")`` | [B, M, 6] float64 | each deputy's six CBFs at the state protected (the worst case with a robust margin) |
 | ``rta_infeasible`` | [B, 1] bool | a deputy's QP (decentralized) or the team's QP (centralized) had no point |
 | ``h_pair`` | [B, M, M] float64 | the pair barriers h_ij (+inf on the diagonal) |
 
@@ -26,6 +26,7 @@ from torchrl.envs.transforms import Transform
 
 from inspection.dynamics import U_MAX
 from inspection.rta.cbf import barriers
+from inspection.rta.robust import checked_options, margins
 from inspection.rta.team import TeamRTA, pair_barrier
 from inspection.team.env import GROUP
 
@@ -41,10 +42,16 @@ class TeamSafetyFilter(Transform):
         rta: a ``TeamRTA``; default one built from ``mode`` and ``rta_kwargs``.
         position_key, velocity_key: the group's keys the protected state is read from, [B, M, 3] each (m, m/s;
             default the simulated ``position`` / ``velocity``; a lab loop can point them at measured keys).
+        robust_position_margin, robust_velocity_margin: a bound on the error of each deputy's state read (m, m/s,
+            >= 0): the filter protects the worst cases of ``TeamRTA.protected_states`` (0: the nominal filter).
+        robust_std_key: a key of the group holding each deputy's 1σ [B, M, 2] (position m, velocity m/s; the lab's
+            estimator writes ``estimate_std``), whose ``robust_sigmas`` multiples are added to the margins.
     """
 
     def __init__(self, mode: str = "decentralized", rta: TeamRTA | None = None, position_key: str = "position",
-                 velocity_key: str = "velocity", **rta_kwargs):
+                 velocity_key: str = "velocity", robust_position_margin: float = 0.0,
+                 robust_velocity_margin: float = 0.0, robust_std_key: str | None = None, robust_sigmas: float = 3.0,
+                 **rta_kwargs):
         action_key = (GROUP, "action")
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         if rta is not None and rta_kwargs:
@@ -54,6 +61,23 @@ class TeamSafetyFilter(Transform):
                 raise ValueError(f"{name} must name a key of the {GROUP!r} group (a str), got {key!r}")
         self.rta = rta if rta is not None else TeamRTA(mode=mode, **rta_kwargs)
         self.state_keys = ((GROUP, position_key), (GROUP, velocity_key))
+        self.robust_margins, self.robust_std_key, self.robust_sigmas = checked_options(
+            robust_position_margin, robust_velocity_margin, robust_std_key, robust_sigmas)
+        if robust_std_key is not None and (not isinstance(robust_std_key, str) or not robust_std_key):
+            raise ValueError(f"robust_std_key must name a key of the {GROUP!r} group (a str) or be None, got "
+                             f"{robust_std_key!r}")
+
+    def _margins(self, tensordict: TensorDictBase, shape) -> torch.Tensor | None:
+        """Each deputy's margins [B, M, 2] (None: the nominal filter)."""
+        if self.robust_std_key is None and self.robust_margins == (0.0, 0.0):
+            return None
+        std = None
+        if self.robust_std_key is not None:
+            std = tensordict.get((GROUP, self.robust_std_key), None)
+            if std is None:
+                raise KeyError(f"TeamSafetyFilter reads the robust margin's std from {(GROUP, self.robust_std_key)!r}, "
+                               f"which is missing from the tensordict (the lab's StateEstimator(group=...) writes it)")
+        return margins(shape, self.robust_margins, std, self.robust_sigmas, self.rta.A.device)
 
     def _states(self, tensordict: TensorDictBase) -> torch.Tensor:
         keys = tensordict.keys(include_nested=True)
@@ -68,7 +92,7 @@ class TeamSafetyFilter(Transform):
         states = self._states(tensordict)
         B, M = states.shape[:2]
         u_des = action.to(torch.float64)
-        out = self.rta(states, u_des)
+        out = self.rta(states, u_des, self._margins(tensordict, (B, M)))
         applied = out["action"]
         tensordict.set((GROUP, "action"), applied.to(action.dtype if action.dtype != torch.float64 else torch.float32))
         tensordict.set((GROUP, "action_desired"), u_des)
