@@ -275,6 +275,15 @@ class TeamSchema:
     algorithm: TeamAlgorithm = MISSING
 
 
+@dataclass
+class TeamTrainRTASchema:
+    """conf/team_train.yaml's ``rta``: the team filter in the training env (docs/teams.md "Training with the
+    filter")."""
+
+    mode: str = one_of(TEAM_FILTERS, "off")
+    discrete_dt: Optional[float] = number(None, gt=0)
+
+
 PROGRESS = ("auto", True, False)
 
 
@@ -318,9 +327,13 @@ class TeamTrainConfig(RunSchema):
     ppo: PPOSchema = MISSING
     team: TeamSchema = MISSING
     train: TrainSchema = MISSING
+    rta: TeamTrainRTASchema = field(default_factory=TeamTrainRTASchema)
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
+        if node.rta.discrete_dt is not None and node.rta.mode == "off":
+            return [f"rta.discrete_dt={node.rta.discrete_dt} sets the team filter's rows, but rta.mode=off trains "
+                    "without a filter: add rta.mode=decentralized or rta.mode=centralized"]
         return [] if node.train.population == 1 else [
             f"train.population is inspection.train's (one deputy); a team trains one run per job, got "
             f"train.population={node.train.population}"]

@@ -228,3 +228,83 @@ def test_a_sweep_trains_one_deputy_with_the_shared_policy_and_ippo(tmp_path):
     assert {"episode/reward", "deputy_0/delta_v", "train_eval/mean/num_inspected"} <= tags
     assert "episode/min_pair_distance" not in tags  # no pairs in a team of one
     assert load_team_checkpoint(jobs[1])["env"]["num_deputies"] == 2
+
+
+# ------------------------------------------------- training under the team filter
+def composed(*overrides: str):
+    from hydra import compose, initialize_config_dir
+
+    from inspection import runs, schema
+    from inspection.team.train import validate
+
+    schema.register()
+    runs.register_resolvers()
+    with initialize_config_dir(str(REPO / "inspection" / "conf"), version_base="1.3"):
+        return validate(compose("team_train", overrides=["+obs=all", "team='3'", "ppo=fast", "ppo.num_envs=8",
+                                                         *overrides]))
+
+
+def toward_teammates_and_chief(td):
+    """Each deputy pushed at 1e3 N toward its nearest teammate and the chief (docs/teams.md's adversary)."""
+    p = td[GROUP, "position"]
+    gap = p.unsqueeze(2) - p.unsqueeze(1)
+    d = gap.norm(dim=-1) + torch.eye(p.shape[1], dtype=p.dtype) * 1e12
+    mate = -torch.take_along_dim(gap, d.argmin(-1)[..., None, None].expand(-1, -1, 1, 3), dim=2).squeeze(2)
+    td[GROUP, "action"] = (1e3 * (mate / mate.norm(dim=-1, keepdim=True) - p / p.norm(dim=-1, keepdim=True))).float()
+    return td
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_the_training_env_of_rta_mode_filters_the_action_the_env_receives(mode):
+    """``rta.mode`` builds the learner's env with the team filter: under an adversary the rollout keeps the
+    policy's raw actions (what PPO's ratio needs), the env moves every deputy by the filtered one (the ZOH of 10 s
+    from the recorded state), and with the discrete rows no deputy is ever within 10 m of a teammate or the
+    chief; ``rta.mode=off`` builds the plain env."""
+    from inspection.dynamics import step
+    from inspection.team.train import build
+
+    learner = build(composed(f"rta.mode={mode}", "rta.discrete_dt=10"), torch.device("cpu"), 0)
+    data = learner.env.rollout(40, toward_teammates_and_chief, break_when_any_done=False)
+    raw, applied = data[GROUP, "action"], data["next", GROUP, "action_applied"]
+    pushed = toward_teammates_and_chief(data.reshape(-1).clone())[GROUP, "action"].reshape(raw.shape)
+    torch.testing.assert_close(raw, pushed, rtol=0, atol=0)  # the rollout keeps the adversary's 1e3 N
+    intervened = data["next", GROUP, "rta_intervened"].squeeze(-1)
+    assert intervened.float().mean() > 0.5 and (applied.abs() <= 1.0).all()
+    state = torch.cat([data[GROUP, "position"], data[GROUP, "velocity"]], -1)
+    moved = torch.cat([data["next", GROUP, "position"], data["next", GROUP, "velocity"]], -1)
+    running = ~data["next", "done"].squeeze(-1)  # a done step's next state is the reset's
+    expected = step(state.reshape(-1, 6), applied.to(torch.float32).to(torch.float64).reshape(-1, 3), 10.0)
+    torch.testing.assert_close(moved[running], expected.reshape(state.shape)[running], rtol=1e-9, atol=1e-6)
+    p = data["next", GROUP, "position"]
+    pair = (p.unsqueeze(-2) - p.unsqueeze(-3)).norm(dim=-1) + torch.eye(3, dtype=p.dtype) * 1e9
+    assert pair.min() >= 10.0 and p.norm(dim=-1).min() >= 10.0
+    assert not data["next", "deputy_collision"].any() and not data["next", "crash"].any()
+    plain = build(composed("rta.mode=off"), torch.device("cpu"), 0)
+    assert ("next", GROUP, "action_applied") not in plain.env.rollout(2, toward_teammates_and_chief).keys(True)
+
+
+@pytest.mark.integration
+def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    result = run_team_train("+obs=all", "team=3", "seed=0", *TINY, "rta.mode=centralized", "rta.discrete_dt=10",
+                            f"hydra.run.dir={run_dir}")
+    assert "rta=centralized (discrete_dt=10)" in result.stderr + result.stdout
+    assert "done: 768 steps, 3 iterations" in result.stdout
+    checkpoint = load_team_checkpoint(run_dir)
+    assert checkpoint["config"]["rta"] == {"mode": "centralized", "discrete_dt": 10.0}
+    events = scalars(run_dir)
+    assert [e.step for e in events.Scalars("train/kl")] == [256, 512, 768]
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("override, message", [
+    ("rta.discrete_dt=10", "error: rta.discrete_dt=10.0 sets the team filter's rows, but rta.mode=off trains without "
+                           "a filter: add rta.mode=decentralized or rta.mode=centralized"),
+    ("rta.mode=sideways", "error: rta.mode must be one of [off, decentralized, centralized], got 'sideways'"),
+    ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0, got -10.0"),
+])
+def test_a_bad_team_filter_is_one_line_before_any_work(tmp_path, override, message):
+    run_dir = tmp_path / "run"
+    result = run_team_train("+obs=all", "team=3", override, f"hydra.run.dir={run_dir}", *QUIET, check=False)
+    assert result.returncode == 2 and result.stderr.splitlines() == [message], result.stderr
+    assert not run_dir.exists()

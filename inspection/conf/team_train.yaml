@@ -15,6 +15,12 @@ num_threads: 1        # torch CPU threads (one per job when sweeping on few core
 progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
 progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
 
+# the team filter in the training env (TeamSafetyFilter, docs/teams.md "Training with the filter"): the policy
+# learns under it, the rollout keeps its raw actions (PPO's ratio), the env receives the filtered ones
+rta:
+  mode: "off"         # off | decentralized | centralized
+  discrete_dt: null   # null: continuous-time rows | the env's dt (10): the discrete rows over its hold
+
 train:
   total_steps: ${ppo.total_steps}   # team steps; rounded up to whole batches
   checkpoint_every: 50              # iterations between checkpoints (and one at the end)

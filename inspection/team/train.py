@@ -6,11 +6,15 @@ Usage::
     python -m inspection.team.train +obs=all team=3 team.algorithm=ippo      # IPPO: each deputy's critic sees its own observation
     python -m inspection.team.train +obs=all team=3 team.policy=per_deputy   # one policy per deputy (the reference's setup)
     python -m inspection.team.train +obs=all team=3 ppo=fast train.total_steps=300000
+    python -m inspection.team.train +obs=all team=3 rta.mode=centralized rta.discrete_dt=10   # train under the filter
     python -m inspection.team.train train.resume=outputs/team_train/<date>/<run>   # continue a killed run
     python -m inspection.team.train -m +obs=all team=1,2,3 seed=0,1                # a sweep into outputs/multirun/
 
 The team env is ``TeamInspectionEnv`` (torchrl's agent-group layout: ``("deputies", k)`` at [B, M]) with the
-float32 door ``team_observation_norm``. The networks are :mod:`inspection.team.networks` (shared or per-deputy
+float32 door ``team_observation_norm`` and, with ``rta.mode`` other than off, the team filter ``TeamSafetyFilter``
+on the action path (the rollout keeps the policy's raw actions, so PPO's ratio is the policy's; the env gets
+the filtered ones; ``rta.discrete_dt`` = the env's dt gives the discrete rows of its hold). The networks are
+:mod:`inspection.team.networks` (shared or per-deputy
 policy; MAPPO's centralized or IPPO's per-deputy critic). PPO is :mod:`inspection.train`'s, piece by piece (its
 ``ppo_update`` with RLlib's adaptive KL penalty and value clip, the presets ``ppo=paper|fast``, the config checks,
 resume, progress lines), its plain-tensor loss and torchrl's ``GAE`` on the group's nested keys:
@@ -58,11 +62,13 @@ from inspection.progress import Progress
 from inspection.rollout import summarize
 from inspection.runs import cli, one_line_errors
 from inspection.team.checkpoint import TeamCheckpoint, env_keywords, load_team_checkpoint
+from inspection.rta.team import TeamRTA
 from inspection.team.env import GROUP, TeamInspectionEnv, team_observation_norm
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
 from inspection.team.rollout import finished_team_episodes, run_team_episodes
+from inspection.team.transforms import TeamSafetyFilter
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
 from inspection.train import (
     Learner, Run, collect_and_update, launch, log_iteration, make_learner, open_writer, ppo_update, restore, save_state,
@@ -87,10 +93,15 @@ def validate(cfg: DictConfig) -> DictConfig:
 
 
 # ------------------------------------------------------------------ pieces
-def make_env(keywords: dict, num_envs: int, device, seed: int) -> TransformedEnv:
-    """``TeamInspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door."""
+def make_env(keywords: dict, num_envs: int, device, seed: int, rta: dict | None = None) -> TransformedEnv:
+    """``TeamInspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door; with ``rta`` (the config's
+    ``rta`` block: ``mode`` off | decentralized | centralized, ``discrete_dt``) the team filter on the action path."""
     base = TeamInspectionEnv(batch_size=[num_envs], device=device, seed=seed, **keywords)
-    return TransformedEnv(base, Compose(InitTracker(), team_observation_norm()))
+    transforms = [InitTracker()]
+    if rta is not None and rta["mode"] != "off":
+        filter_ = TeamRTA(rta["mode"], discrete_dt=rta.get("discrete_dt")).to(base.device)
+        transforms.append(TeamSafetyFilter(rta=filter_))
+    return TransformedEnv(base, Compose(*transforms, team_observation_norm()))
 
 
 def write_team_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
@@ -98,6 +109,7 @@ def write_team_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, de
     ppo, team = cfg.ppo, cfg.team
     label = f"{cfg.obs.variant} M{team.num_deputies} {team.algorithm} {team.policy} s{cfg.seed} {choices.get('ppo', '?')}"
     values = {"name": label, "obs": cfg.obs.variant, "num_deputies": team.num_deputies, "algorithm": team.algorithm,
+              "rta": cfg.rta.mode, "rta_discrete_dt": cfg.rta.discrete_dt or 0.0,
               "policy": team.policy, "seed": cfg.seed, "preset": choices.get("ppo", "?"), "env": choices.get("env", "?"),
               "num_envs": ppo.num_envs, "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size,
               "epochs": ppo.epochs, "lr": ppo.lr, "total_steps": cfg.train.total_steps, "device": str(device)}
@@ -114,7 +126,8 @@ def build(cfg: DictConfig, device: torch.device, seed: int) -> Learner:
     ppo, team, obs = cfg.ppo, cfg.team, cfg.obs.variant
     torch.manual_seed(seed)
     env = make_env({"num_deputies": team.num_deputies, "obs": obs, "sun_angle_obs": cfg.obs.sun_angle_obs,
-                    **OmegaConf.to_container(cfg.env, resolve=True)}, ppo.num_envs, device, seed)
+                    **OmegaConf.to_container(cfg.env, resolve=True)}, ppo.num_envs, device, seed,
+                   OmegaConf.to_container(cfg.rta, resolve=True))
     actor_net = team_policy_network(obs, team.num_deputies, team.policy, init_log_std=ppo.init_log_std).to(device)
     value_net = team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device)
     return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), ppo,
@@ -172,8 +185,9 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     writer = open_writer(run, learner.collected, resumed=checkpoint is not None, hparams=write_team_hparams)
     progress = Progress(run.total_steps, f"team train M={M} {team.algorithm} obs={obs} seed={seed}",
                         setting=cfg.progress, every=cfg.progress_every, initial=learner.collected, logger=log)
-    log.info("run %s: obs=%s M=%d %s policy=%s seed=%d ppo=%s, %d iterations of %d team steps on %s, threads=%d",
-             runs.shown(run_dir), obs, M, team.algorithm, team.policy, seed, run.choices.get("ppo", "?"),
+    log.info("run %s: obs=%s M=%d %s policy=%s seed=%d ppo=%s rta=%s, %d iterations of %d team steps on %s, "
+             "threads=%d", runs.shown(run_dir), obs, M, team.algorithm, team.policy, seed, run.choices.get("ppo", "?"),
+             cfg.rta.mode if cfg.rta.discrete_dt is None else f"{cfg.rta.mode} (discrete_dt={cfg.rta.discrete_dt:g})",
              run.num_iterations, cfg.ppo.batch_size, run.device, torch.get_num_threads())
 
     save = functools.partial(write_checkpoint, learner, run, keywords)
@@ -200,7 +214,8 @@ def finish(learner: Learner, run: Run, keywords: dict, tags: tuple, writer: Summ
     message = (f"done: {learner.collected} steps, {learner.iteration} iterations; {steps_here} steps in "
                f"{summary['wall_time_s']:.1f} s here")
     if cfg.train.eval_episodes > 0:
-        eval_env = make_env(keywords, cfg.train.eval_episodes, run.device, cfg.train.eval_seed)
+        eval_env = make_env(keywords, cfg.train.eval_episodes, run.device, cfg.train.eval_seed,
+                            OmegaConf.to_container(cfg.rta, resolve=True))  # the run's own env, its filter too
         metrics, _ = run_team_episodes(deterministic_team_policy(learner.actor_net), eval_env)
         write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys=tags)
         result = summary["eval"] = summarize(metrics)
