@@ -123,8 +123,9 @@ def test_separation_filter_against_the_analytic_rows():
 def test_at_a_wall_the_pair_rows_and_the_walls_hold_together():
     """Vehicle 0 near the +x wall and moving to it, vehicle 1 closing along the wall: the pair's row for vehicle 0
     pushes partly into the wall. Projecting the pair rows first and clipping at the walls after loses that row
-    (the hazard of results/lab_trained_team_open.json); the joint projection keeps both, checked against the
-    rows as separation_barriers and the walls define them."""
+    (the hazard of results/lab_trained_team_open.json); the team projection keeps the pair's whole row (vehicle 1
+    takes what vehicle 0 cannot) and the walls, checked against the rows as separation_barriers and the walls
+    define them."""
     from inspection.lab.lab_rta import acceleration_bounds
     from inspection.lab.team import _pair_rows
 
@@ -144,9 +145,48 @@ def test_at_a_wall_the_pair_rows_and_the_walls_hold_together():
     old = lab_rta_filter(position, velocity, old, walls)["acceleration"]
     assert rows(old)[0] < -1e-3  # it loses vehicle 0's pair row
     out = team_lab_rta_filter(position, velocity, command, walls, params)["acceleration"]
-    assert (rows(out) >= -1e-9).all()
+    assert rows(out).sum() >= -1e-9  # the two halves together: n_01.(a_0 - a_1) >= 2 bound_01
     assert (out >= limits["bottom"] - 1e-12).all() and (out <= limits["top"] + 1e-12).all()
     assert torch.isclose(old[0, 0, 0], limits["top"][0, 0, 0])  # the wall clipped vehicle 0's x, losing the row
+
+
+def test_the_team_projection_is_the_joint_qp_against_cvxpy():
+    """Three quadrotors close together in the aviary, random states and commands: where the team's QP is feasible
+    the filter's answer is its optimum, min sum ||a_i - a_des,i||^2 over every pair's whole row and every vehicle's
+    wall bounds, rebuilt here from the barrier formulas of the module doc and solved by cvxpy."""
+    cp = pytest.importorskip("cvxpy")
+    from inspection.lab.lab_rta import acceleration_bounds
+
+    walls, params = LabRTAParams(), SeparationParams()
+    g = torch.Generator().manual_seed(11)
+    checked = 0
+    for _ in range(40):
+        centre = torch.tensor([0.0, 0.0, 1.5], dtype=F64) + 0.4 * (torch.rand(3, dtype=F64, generator=g) - 0.5)
+        position = (centre + 0.25 * (torch.rand(3, 3, dtype=F64, generator=g) - 0.5)).unsqueeze(0)
+        velocity = 0.4 * (torch.rand(1, 3, 3, dtype=F64, generator=g) - 0.5)
+        desired = 2.0 * (torch.rand(1, 3, 3, dtype=F64, generator=g) - 0.5)
+        out = team_lab_rta_filter(position, velocity, desired, walls, params)["acceleration"][0]
+        limits = acceleration_bounds(position, velocity, walls)
+        a = cp.Variable((3, 3))
+        rows = []
+        for i in range(3):
+            for j in range(i + 1, 3):
+                dp, dv = (position[0, i] - position[0, j]).numpy(), (velocity[0, i] - velocity[0, j]).numpy()
+                d = np.linalg.norm(dp)
+                n, d_dot = dp / d, dp @ dv / d
+                gap = d - params.distance
+                h = np.sign(gap) * np.sqrt(2 * params.braking_acceleration * abs(gap)) + d_dot
+                rate = params.braking_acceleration * d_dot / np.sqrt(2 * params.braking_acceleration * abs(gap)) \
+                    + (dv @ dv - d_dot**2) / d
+                rows.append(n @ (a[i] - a[j]) + rate >= -params.alpha * h)
+        box = [a >= limits["bottom"][0].numpy(), a <= limits["top"][0].numpy()]
+        problem = cp.Problem(cp.Minimize(cp.sum_squares(a - desired[0].numpy())), rows + box)
+        problem.solve(solver=cp.CLARABEL)
+        if problem.status != "optimal":
+            continue
+        checked += 1
+        np.testing.assert_allclose(out.numpy(), a.value, atol=2e-5)
+    assert checked >= 20
 
 
 def test_one_deputy_is_the_single_lab_loop_bit_for_bit():

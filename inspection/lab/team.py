@@ -13,13 +13,16 @@ per pair, built like the wall rows on the double integrator p'' = a: with Δp = 
     h_ij = √(2 a_b (d − d_sep)) + ḋ        ("the pair can still stop before d_sep braking at a_b"),
     ḣ_ij = a_b ḋ / √(2 a_b (d − d_sep)) + (‖Δv‖² − ḋ²)/d + n·(a_i − a_j) ≥ −α h_ij,
 
-(−√(2 a_b |d − d_sep|) below d_sep, as the walls' negative branch). Each vehicle takes half of the row, the
-other half being its partner's: n·a_i ≥ ½ (−α h_ij − a_b ḋ/√(2 a_b |d − d_sep|) − (‖Δv‖² − ḋ²)/d). Each
-vehicle's command is projected onto its pair half-spaces and the walls' per-axis bounds at once (one exact
-3-variable QP, ``inspection.rta.qp.solve_qp_exact``). Where that QP has no solution, the command is projected onto
-the half-spaces one pair after another and the wall filter clips it: the walls have the last word. (The
-sequential order alone, the first version, let a wall undo a pair row: two quadrotors pinned at the walls came
-within 1 mm, ``tests/test_lab_team.py::test_at_a_wall_the_pair_rows_and_the_walls_hold_together``.)
+(−√(2 a_b |d − d_sep|) below d_sep, as the walls' negative branch). The team's commands are projected onto all
+the pair rows and every vehicle's wall bounds at once: one QP over the 3M accelerations, min Σ_i ‖a_i − a_des,i‖²
+(``_team_projection``, the batched dual active-set method ``inspection.rta.qp.solve_qp_active_set``, certified by
+its KKT conditions), so a vehicle pinned at a wall leaves a row to its partner. Where that QP has no certified
+answer, each vehicle takes half of each row, the other half being its partner's,
+n·a_i ≥ ½ (−α h_ij − a_b ḋ/√(2 a_b |d − d_sep|) − (‖Δv‖² − ḋ²)/d), and its command is projected onto its half-spaces
+and its wall bounds at once (one exact 3-variable QP, ``inspection.rta.qp.solve_qp_exact``); where that has no
+solution either, onto the half-spaces one pair after another, and the wall filter clips it: the walls have the
+last word. (The sequential order alone, the first version, let a wall undo a pair row: two quadrotors pinned at
+the walls came within 1 mm, ``tests/test_lab_team.py::test_at_a_wall_the_pair_rows_and_the_walls_hold_together``.)
 
 Our choice of d_sep (``conf/lab_team.yaml``, ``separation.distance``): 0.12 lab m by default. The space filter
 keeps the deputies R = 10 m apart, R/S_p = 0.154 lab m at S_p = 65; d_sep sits below it by a tracking budget of
@@ -122,6 +125,9 @@ def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, accelera
     out = lab_rta_filter(position, velocity, command, walls)  # the sequential projection, then the walls
     joint, solved = _joint_projection(position, velocity, desired, n, bound, walls)
     out["acceleration"] = torch.where(solved.unsqueeze(-1), joint, out["acceleration"])
+    if position.shape[-2] > 1:
+        team, solved = _team_projection(position, velocity, desired, n, bound, walls)
+        out["acceleration"] = torch.where(solved[..., None, None], team, out["acceleration"])
     out["intervened"] = (out["acceleration"] - desired).norm(dim=-1) > walls.intervention_tolerance
     out["h_pair"] = h_pair
     return out
@@ -144,6 +150,32 @@ def _joint_projection(position, velocity, desired, n, bound, walls):
                                     bottom.reshape(-1, 3), top.reshape(-1, 3))
     solved = feasible.reshape(shape[:-1]) & (bottom <= top).all(-1) & torch.isfinite(u).all(-1).reshape(shape[:-1])
     return u.reshape(shape), solved
+
+
+def _team_projection(position, velocity, desired, n, bound, walls):
+    """All the vehicles' commands projected at once: min sum_i ||a_i - a_des,i||^2 over the team's 3M accelerations
+    s.t. every pair's whole row n_ij.(a_i - a_j) >= 2 bound_ij (the two halves added) and each vehicle's wall
+    bounds, by the batched dual active-set method (``inspection.rta.qp.solve_qp_active_set``), certified by its KKT
+    conditions: ``(acceleration [..., M, 3], solved [...])``. A vehicle pinned at a wall that cannot take its half
+    of a row leaves it to its partner here; where the team QP has no certified answer, the per-vehicle QPs and the
+    walls' last word stand (the caller's fallback)."""
+    from inspection.rta.qp import solve_qp_active_set
+
+    bounds = acceleration_bounds(position, velocity, walls)
+    M = position.shape[-2]
+    lead = position.shape[:-2]
+    first, second = torch.triu_indices(M, M, 1, device=position.device)
+    eye = torch.eye(M, dtype=position.dtype, device=position.device)
+    normal = n[..., first, second, :]  # [..., P, 3]: n_ij = (p_i - p_j)/d
+    # -n.(a_i - a_j) <= -2 bound_ij, on the team's controls [a_0, ..., a_{M-1}]
+    C = -((eye[first] - eye[second])[..., :, None] * normal[..., None, :]).reshape(*lead, first.numel(), 3 * M)
+    d = -2.0 * bound[..., first, second]
+    flat = lambda t, *s: t.reshape(-1, *s)  # noqa: E731
+    u, certified, _, _ = solve_qp_active_set(flat(C, first.numel(), 3 * M), flat(d, first.numel()),
+                                             flat(desired, 3 * M), flat(bounds["bottom"], 3 * M),
+                                             flat(bounds["top"], 3 * M))
+    solved = certified & (flat(bounds["bottom"], 3 * M) <= flat(bounds["top"], 3 * M)).all(-1) & torch.isfinite(u).all(-1)
+    return u.reshape(desired.shape), solved.reshape(lead)
 
 
 class TeamLabRTA:
