@@ -36,7 +36,7 @@ from inspection import CONFIG_DIR, dynamics
 from inspection.factory import make_env
 from inspection.runs import atomic_write
 from inspection.lab.frames import LabScale
-from inspection.lab.estimator import EstimatorParams, StateEstimator
+from inspection.lab.estimator import EstimatorParams, StateEstimator, controller_prefix, filter_prefix
 from inspection.lab.loop import LabLoop
 from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
@@ -132,7 +132,7 @@ def _lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, see
     transforms = [LabLoop(scale, lab, generator, obs=experiment["obs"], closed=closed)]
     if estimator is not None:
         transforms.append(StateEstimator(scale, lab.mocap, lab.quadrotor, estimator, obs=experiment["obs"], closed=closed))
-    measured = "measured_" if estimator is None else "smoothed_" if estimator.filter_reads == "smoothed" else "estimated_"
+    measured = filter_prefix(estimator)
     if measured == "smoothed_" and closed and (rta_options or {}).get("robust_std_key"):
         raise ValueError("the robust margin is 3σ of the filter's estimate: with estimator.filter_reads=smoothed the "
                          "filter reads the controller's estimate, which has no honest σ; use filter_reads=estimate")
@@ -147,7 +147,7 @@ def _lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, see
     sun = torch.full((num_envs, 1), float(experiment["sun_angle"]), dtype=F64)
     td = env.reset(TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:], "sun_angle": sun}, batch_size=[num_envs]),
                    set_state=True)
-    seen = "smoothed_" if estimator is not None else "measured_"  # the controller's (the filter reads estimated_*)
+    seen = controller_prefix(estimator)  # the controller's (the filter reads estimated_*)
     seen_keys = (f"{seen}position", f"{seen}velocity") if closed else ("position", "velocity")
     return env, td, seen_keys, scale, ticks
 

@@ -80,6 +80,19 @@ class EstimatorParams:
         return self.jerk_factor * 2.0 * quad.gust_std**2 / quad.gust_time_constant
 
 
+def filter_prefix(params: "EstimatorParams | None") -> str:
+    """The prefix of the keys the closed loop's safety filter reads: the raw motion capture's ``measured_``, or the
+    estimator's ``estimated_`` / ``smoothed_`` (``EstimatorParams.filter_reads``)."""
+    if params is None:
+        return "measured_"
+    return "smoothed_" if params.filter_reads == "smoothed" else "estimated_"
+
+
+def controller_prefix(params: "EstimatorParams | None") -> str:
+    """The prefix of what the closed loop's controller reads: the raw motion capture or the smoothed estimate."""
+    return "measured_" if params is None else "smoothed_"
+
+
 class MocapKalman:
     """The constant-acceleration Kalman filter of the module doc for a batch of vehicles (lab units).
 

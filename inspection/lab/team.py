@@ -53,7 +53,7 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 
 from inspection.controllers import lqr_control
-from inspection.lab.estimator import EstimatorParams, StateEstimator
+from inspection.lab.estimator import EstimatorParams, StateEstimator, controller_prefix, filter_prefix
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTAParams, acceleration_bounds, lab_rta_filter
 from inspection.lab.loop import LabLoop
@@ -225,23 +225,12 @@ def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: t
         transforms.append(StateEstimator(scale, lab.mocap, lab.quadrotor, estimator, obs=obs, closed=closed,
                                          group=GROUP))
     if team_filter != "off":
-        prefix = filter_reads(estimator) if closed else ""
+        prefix = filter_prefix(estimator) if closed else ""
         transforms.append(TeamSafetyFilter(mode=team_filter, position_key=f"{prefix}position",
                                            velocity_key=f"{prefix}velocity",
                                            robust_std_key="estimate_std" if robust else None))
     transforms.append(team_observation_norm())
     return TransformedEnv(base, Compose(*transforms))
-
-
-def filter_reads(estimator: EstimatorParams | None) -> str:
-    """The prefix of the group's keys the closed loop's filter reads: the raw motion capture's ``measured_``, or
-    the estimator's ``estimated_`` / ``smoothed_`` (``EstimatorParams.filter_reads``)."""
-    return "measured_" if estimator is None else f"{estimator.filter_reads}_".replace("estimate_", "estimated_")
-
-
-def controller_reads(estimator: EstimatorParams | None) -> str:
-    """The prefix of what the closed loop's controller reads: the raw motion capture or the smoothed estimate."""
-    return "measured_" if estimator is None else "smoothed_"
 
 
 def collision_course_control(position: torch.Tensor, velocity: torch.Tensor, target: Sequence[int]) -> torch.Tensor:
@@ -301,7 +290,7 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
                                                                                             or {})), seed=int(seed),
                        loop=loop, obs=keywords["obs"], sun_angle_obs=keywords["sun_angle_obs"],
                        illumination=keywords["illumination"], estimator=estimator, robust=robust)
-    seen = controller_reads(estimator) if loop == "closed" else ""
+    seen = controller_prefix(estimator) if loop == "closed" else ""
     read = (f"{seen}position", f"{seen}velocity")
     td = env.reset(TensorDict({GROUP: TensorDict({"position": position, "velocity": velocity}, batch_size=[1, M]),
                                "sun_angle": torch.full((1, 1), float(course["sun_angle"]), dtype=F64)},
