@@ -286,3 +286,21 @@ def test_the_trained_team_course_through_its_entry_point(tmp_path):
     assert row["min_pair_distance_m"] >= 10.0 - 1e-2 and row["points_inspected"] > 0
     assert data["course"]["policy"] == "team_3_all.pt"
     assert results.with_suffix(".png").is_file()
+
+
+@pytest.mark.parametrize("overrides, suffix", [([], ""), (["estimator.enabled=true"], "_estimator"),
+                                               (["estimator.enabled=true", "robust=true"], "_robust")])
+def test_the_default_results_name_says_what_the_filter_read(overrides, suffix):
+    # a run on the estimate must not overwrite the raw motion capture's file (the names the docs link to)
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from inspection import CONFIG_DIR
+    from inspection.lab.schema import register
+    from inspection.runs import register_resolvers
+
+    register()
+    register_resolvers()
+    with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("lab_team", overrides=["+team_experiment=collision_course", "loop=closed", *overrides])
+    assert OmegaConf.to_container(cfg, resolve=True)["results"] == f"results/lab_collision_course_closed{suffix}"

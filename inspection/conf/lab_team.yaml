@@ -26,8 +26,8 @@ num_threads: 1        # torch CPU threads: one tick is tiny, more threads only a
 progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
 progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
 # the numbers (JSON, stamped by inspection.results) and the figure (PNG + PDF) share this base, relative to the
-# working directory
-results: results/lab_${team_experiment.name}_${loop}
+# working directory; a run on the estimate ends in _estimator, with the margin in _robust
+results: results/lab_${team_experiment.name}_${loop}${inspection.state_suffix:${estimator.enabled},${robust}}
 figures: true
 
 hydra:
