@@ -13,8 +13,9 @@ configs use are registered by :func:`register_resolvers`, which every entry modu
 - ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one;
 - ``${inspection.resume_subdir:<train.resume>,<stamp>}``: where Hydra records this launch's config:
   ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one (its own ``.hydra`` stays);
-- ``${inspection.state_suffix:<estimator.enabled>,<robust>}``: ``""``, ``"_estimator"`` or ``"_robust"``, so that
-  the team lab's default results name of a run on the estimate never overwrites the raw motion capture's.
+- ``${inspection.state_suffix:<estimator.enabled>,<robust>,<robust_sigmas>}``: ``""``, ``"_estimator"``,
+  ``"_robust"`` (3 sigma) or ``"_robust_<s>sigma"``, so that the team lab's default results name of a run on the
+  estimate never overwrites the raw motion capture's, nor one margin another's.
 
 One writer. :func:`lock_run` holds an OS lock (``flock``) on ``<run>/.lock`` for as long as a process
 writes the run; a second process is refused with the folder and the holder's pid. The kernel releases
@@ -90,8 +91,10 @@ def _resume_subdir(resume, stamp: str) -> str:
     return ".hydra" if resumable_folder(resume) is None else f".hydra/resume-{path_safe(stamp)}"
 
 
-def state_suffix(estimator: bool, robust: bool) -> str:
-    return "_robust" if robust else "_estimator" if estimator else ""
+def state_suffix(estimator: bool, robust: bool, sigmas: float = 3.0) -> str:
+    if robust:
+        return "_robust" if float(sigmas) == 3.0 else f"_robust_{path_safe(f'{float(sigmas):g}')}sigma"
+    return "_estimator" if estimator else ""
 
 
 def register_resolvers() -> None:

@@ -289,7 +289,9 @@ def test_the_trained_team_course_through_its_entry_point(tmp_path):
 
 
 @pytest.mark.parametrize("overrides, suffix", [([], ""), (["estimator.enabled=true"], "_estimator"),
-                                               (["estimator.enabled=true", "robust=true"], "_robust")])
+                                               (["estimator.enabled=true", "robust=true"], "_robust"),
+                                               (["estimator.enabled=true", "robust=true", "robust_sigmas=1.5"],
+                                                "_robust_1.5sigma")])
 def test_the_default_results_name_says_what_the_filter_read(overrides, suffix):
     # a run on the estimate must not overwrite the raw motion capture's file (the names the docs link to)
     from hydra import compose, initialize_config_dir

@@ -209,11 +209,34 @@ def test_the_closed_loop_with_the_estimator_and_the_margin_holds_the_pair():
                              estimator=EstimatorParams(filter_reads="smoothed"))
 
 
+def test_the_lab_margin_is_robust_sigmas_times_each_estimate_sigma():
+    """robust_sigmas reaches the team filter: its margins are that many of each deputy's estimate σ (the
+    estimator's ``estimate_std``), checked against the σ the lab env wrote on the same tick."""
+    from inspection.lab.frames import LabScale
+    from inspection.lab.setup import LabSetup
+    from inspection.lab.team import team_lab_env
+    from inspection.team.transforms import TeamSafetyFilter
+
+    lab, course = LabSetup(), short_course()
+    scale = LabScale(course["position_scale"], course["time_scale"], lab.origin, lab.rate_hz)
+    env = team_lab_env(2, scale, lab, torch.Generator().manual_seed(0), 10, "centralized", loop="closed",
+                       estimator=EstimatorParams(), robust=True, robust_sigmas=1.5)
+    team_filter = next(t for t in env.transform if isinstance(t, TeamSafetyFilter))
+    td = env.rollout(3, break_when_any_done=False)
+    std = td["next", GROUP, "estimate_std"][:, -1]
+    torch.testing.assert_close(team_filter._margins(td["next"][:, -1], (1, 2)), 1.5 * std.to(torch.float64),
+                               rtol=0, atol=0)
+
+
 @pytest.mark.integration
-def test_the_entry_point_refuses_robust_without_the_estimator(tmp_path):
+@pytest.mark.parametrize("overrides, message", [
+    (["robust=true"], "robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true"),
+    (["estimator.enabled=true", "robust=true", "robust_sigmas=0"], "robust_sigmas"),
+])
+def test_the_entry_point_refuses_robust_without_the_estimator(tmp_path, overrides, message):
     done = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=collision_course",
-                           "loop=closed", "robust=true", f"hydra.run.dir={tmp_path / 'run'}",
+                           "loop=closed", *overrides, f"hydra.run.dir={tmp_path / 'run'}",
                            f"results={tmp_path / 'x'}"], capture_output=True, text=True, cwd=tmp_path)
     assert done.returncode != 0
-    assert "robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true" in done.stderr
+    assert message in done.stderr, done.stderr[-800:]
     assert not (tmp_path / "x.json").exists() and not (tmp_path / "run").exists()

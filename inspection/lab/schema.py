@@ -183,12 +183,13 @@ class LabTeamConfig:
     progress_every: float = number(30.0, gt=0)
     estimator: EstimatorSchema = field(default_factory=EstimatorSchema)
     robust: bool = False
+    robust_sigmas: float = number(3.0, gt=0)   # the margin in multiples of each deputy's estimate sigma
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
         problems = _lab_problems(node, prefix) + _estimator_problems(node, prefix)
         if node.robust and node.estimator.enabled and node.estimator.filter_reads != "estimate":
-            problems.append("robust=true is 3 sigma of the filter's estimate: with estimator.filter_reads="
+            problems.append("robust=true is a multiple of the filter's estimate's sigma: with estimator.filter_reads="
                             f"{node.estimator.filter_reads} the filter reads the controller's estimate, which has no "
                             "honest sigma; use estimator.filter_reads=estimate")
         return problems

@@ -200,7 +200,7 @@ def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: t
                  team_filter: str = "off", separation: SeparationParams = SeparationParams(), batch_size: int = 1,
                  illumination: bool = False, seed: int = 0, loop: str = "open", obs: str = "none",
                  sun_angle_obs: str = "wrapped", estimator: EstimatorParams | None = None,
-                 robust: bool = False) -> TransformedEnv:
+                 robust: bool = False, robust_sigmas: float = 3.0) -> TransformedEnv:
     """The team's lab for ``batch_size`` teams of ``num_deputies``: the team env at the lab tick (observation
     ``obs``), ``LabLoop`` per deputy (with ``TeamLabRTA``), with ``estimator`` the lab's Kalman estimator per
     vehicle (``StateEstimator(group=...)``), then the team filter (``team_filter`` in ``FILTERS``) on the
@@ -214,7 +214,7 @@ def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: t
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
     if robust and (estimator is None or estimator.filter_reads != "estimate"):
-        raise ValueError("robust=true widens the team filter's margin by 3 sigma of the estimator's estimate: turn "
+        raise ValueError("robust=true widens the team filter's margin by the estimator's sigma: turn "
                          "the estimator on (estimator.enabled=true) with estimator.filter_reads=estimate")
     closed = loop == "closed"
     base = TeamInspectionEnv(batch_size=batch_size, num_deputies=num_deputies, obs=obs, sun_angle_obs=sun_angle_obs,
@@ -228,7 +228,8 @@ def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: t
         prefix = filter_prefix(estimator) if closed else ""
         transforms.append(TeamSafetyFilter(mode=team_filter, position_key=f"{prefix}position",
                                            velocity_key=f"{prefix}velocity",
-                                           robust_std_key="estimate_std" if robust else None))
+                                           robust_std_key="estimate_std" if robust else None,
+                                           robust_sigmas=float(robust_sigmas)))
     transforms.append(team_observation_norm())
     return TransformedEnv(base, Compose(*transforms))
 
@@ -252,7 +253,7 @@ def _target(course: Mapping, M: int) -> list[int]:
 def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetup | None = None,
                          duration: float | None = None, seed: int = 0, loop: str = "open",
                          policy_path: str | None = None, progress=None, estimator: EstimatorParams | None = None,
-                         robust: bool = False) -> dict[str, np.ndarray]:
+                         robust: bool = False, robust_sigmas: float = 3.0) -> dict[str, np.ndarray]:
     """One collision course (``course``: ``position_scale``, ``time_scale``, ``initial_position`` and
     ``initial_velocity`` [M][3] space m, m/s, ``sun_angle`` rad, ``duration`` space s, optional ``target``) in the
     open loop (the LQRs and the filter read the simulated state) or the closed loop (both read the measured one),
@@ -266,7 +267,8 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     LQRs: its deterministic policy acts at every lab tick on its own observation of the team (the env it trained
     in: obs, Sun-angle encoding, illumination on), measured in the closed loop; ``course["target"]`` is then
     unused. Its team size must be the course's. ``progress(done, total)`` is called after every tick.
-    ``estimator``, ``robust``: the closed loop's Kalman estimate and the filter's robust margin (``team_lab_env``);
+    ``estimator``, ``robust``, ``robust_sigmas``: the closed loop's Kalman estimate and the filter's robust margin
+    (``team_lab_env``);
     the LQRs then read the smoothed estimate, as the single lab's controllers do."""
     lab = lab or LabSetup()
     duration = float(course["duration"] if duration is None else duration)
@@ -289,7 +291,8 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     env = team_lab_env(M, scale, lab, generator, ticks, team_filter, SeparationParams(**dict(course.get("separation")
                                                                                             or {})), seed=int(seed),
                        loop=loop, obs=keywords["obs"], sun_angle_obs=keywords["sun_angle_obs"],
-                       illumination=keywords["illumination"], estimator=estimator, robust=robust)
+                       illumination=keywords["illumination"], estimator=estimator, robust=robust,
+                       robust_sigmas=robust_sigmas)
     seen = controller_prefix(estimator) if loop == "closed" else ""
     read = (f"{seen}position", f"{seen}velocity")
     td = env.reset(TensorDict({GROUP: TensorDict({"position": position, "velocity": velocity}, batch_size=[1, M]),
@@ -417,7 +420,7 @@ def main(cfg) -> dict:
             shown.update(done - shown.done)
 
         runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop, policy, progress,
-                                          estimator, bool(cfg.robust))
+                                          estimator, bool(cfg.robust), float(cfg.robust_sigmas))
         shown.update(shown.total - shown.done)
         shown.close()
         log.info("filter %s: %s", name, summarize({name: runs[name]})[name])
@@ -426,7 +429,7 @@ def main(cfg) -> dict:
             "separation_lab_m": SeparationParams(**dict(course.get("separation") or {})).distance,
             "duration_space_s": float(runs[filters[0]]["time_space"][-1]), "seed": int(cfg.seed), "loop": cfg.loop,
             "estimator": None if estimator is None else dataclasses.asdict(estimator), "robust": bool(cfg.robust),
-            "runs": summary}
+            "robust_sigmas": float(cfg.robust_sigmas) if cfg.robust else None, "runs": summary}
     path = write_results(f"{cfg.results}.json", data)
     if cfg.figures:
         plots.save(figure(runs, points=policy is not None), cfg.results)
