@@ -1,6 +1,7 @@
 """Ten seeds as populations against ten separate runs: wall time and the across-seed IQM of the trained NNCs.
 
-    python benchmarks/population_study.py [--steps 500000] [--seeds 10] [--episodes 100] [--out results/population_vs_separate.json]
+    python benchmarks/population_study.py [--steps 500000] [--seeds 10] [--episodes 100] [--arms separate populations]
+        [--calibration-steps 65536] [--root outputs/population_study] [--out results/population_vs_separate.json]
 
 Both arms run the README's commands on this machine's 2 cores, fast preset, obs all, ``--steps`` steps per run:
 - separate: ``python -m inspection.train -m +obs=all ppo=fast seed=range(0,N) hydra/launcher=local2`` (two one-thread
@@ -12,15 +13,25 @@ paper's env, RTA off, the same evaluation seed for all). Per metric (reward, n_p
 IQM over the runs' means with its 95 % stratified-bootstrap interval (inspection.report.iqm_with_interval), for
 both arms, and whether the two intervals overlap. Statistical equivalence is the claim, not bitwise equality:
 docs/training.md ("Populations") says what differs.
+
+At 2×10⁶ steps an arm takes hours on 2 cores, so the arms can run apart (``--arms separate``, then ``--arms
+populations`` with the same ``--root``; an arm is done once ``<root>/<arm>/arm.json`` is written, and the results file
+is written once both are). Since the machine's speed drifts from day to day, each arm is bracketed by a
+**calibration**: the same pair of one-thread ``python -m inspection.train +obs=all ppo=fast`` jobs of 65,536 steps
+(``--calibration-steps``; benchmarks/train_throughput.py's ``train_jobs``) timed before and after it. The file gives the raw wall times, their
+ratio, and the ratio of each arm's wall time in units of its own calibration (``speedup_wall_calibrated``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +39,10 @@ import numpy as np
 from inspection.report import iqm_with_interval, read_episodes, run_means
 from inspection.checkpoint import find_runs
 from inspection.results import write_results
+from inspection.runs import atomic_text
+from train_throughput import train_jobs
 
+ARMS = ("separate", "populations")
 METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
 
 
@@ -47,47 +61,84 @@ def arm_scores(root: Path) -> tuple[list[str], np.ndarray]:
     return [Path(r).name for r in means], np.array([[m[key] for key, _ in METRICS] for m in means.values()])
 
 
-def main(argv: list[str] | None = None) -> dict:
+def calibration_s(steps: int) -> float:
+    """Wall seconds of the calibration: two one-thread fast-preset jobs of ``steps`` each at once."""
+    with tempfile.TemporaryDirectory() as tmp:
+        wall, _ = train_jobs([[f"train.total_steps={steps}", f"seed={seed}"] for seed in (0, 1)], Path(tmp))
+    return round(wall, 1)
+
+
+def run_arm(arm: str, root: Path, args) -> dict:
+    """Train and evaluate one arm between two calibrations; its record is ``<root>/<arm>/arm.json``."""
+    common = ["+obs=all", "ppo=fast", f"train.total_steps={args.steps}", "train.eval_episodes=0", "num_threads=1",
+              "progress=false", "hydra/launcher=local2", f"hydra.sweep.dir={root / arm}"]
+    half = args.seeds // 2
+    jobs = {"separate": [f"seed=range(0,{args.seeds})", "hydra.sweep.subdir=seed-${seed}"],
+            "populations": [f"seed=0,{half}", f"train.population={half}", "hydra.sweep.subdir=from-seed-${seed}"]}
+    before = calibration_s(args.calibration_steps)
+    wall = command("inspection.train", "-m", *jobs[arm], *common)
+    after = calibration_s(args.calibration_steps)
+    command("inspection.evaluate", f"run={root / arm}", f"episodes={args.episodes}", "rta_modes=[off]", "record=0",
+            "figures=false", "export=false", "progress=false", f"hydra.run.dir={root / arm / 'evaluation-job'}")
+    names, scores = arm_scores(root / arm)
+    stats = iqm_with_interval(scores)
+    record = {"wall_s": round(wall, 1), "calibration_s": {"before": before, "after": after},
+              "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "runs": names,
+              "iqm": {label: {"iqm": float(stats[0, j]), "low": float(stats[1, j]), "high": float(stats[2, j])}
+                      for j, (_, label) in enumerate(METRICS)}}
+    atomic_text(root / arm / "arm.json", json.dumps(record, indent=2) + "\n")
+    print(f"{arm}: {record['wall_s']:.0f} s between calibrations of {before:.0f} and {after:.0f} s; " + "; ".join(
+        f"{label} {v['iqm']:.3g} [{v['low']:.3g}, {v['high']:.3g}]" for label, v in record["iqm"].items()), flush=True)
+    return record
+
+
+def main(argv: list[str] | None = None) -> dict | None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=500_000)
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--arms", nargs="+", default=list(ARMS), help="the arms to run now (default both)")
+    parser.add_argument("--calibration-steps", type=int, default=65_536)
     parser.add_argument("--root", default="outputs/population_study")
     parser.add_argument("--out", default="results/population_vs_separate.json")
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.episodes < 1 or args.seeds < 2 or args.seeds % 2:
-        parser.error(f"need --steps, --episodes >= 1 and an even --seeds >= 2, got {args.steps}, {args.episodes}, {args.seeds}")
+    if min(args.steps, args.episodes, args.calibration_steps) < 1 or args.seeds < 2 or args.seeds % 2:
+        parser.error(f"need --steps, --episodes, --calibration-steps >= 1 and an even --seeds >= 2, got {args.steps}, "
+                     f"{args.episodes}, {args.calibration_steps}, {args.seeds}")
+    if not args.arms or set(args.arms) - set(ARMS) or len(set(args.arms)) < len(args.arms):
+        parser.error(f"--arms takes each of {', '.join(ARMS)} at most once, got {args.arms}")
     root = Path(args.root).resolve()
-    if root.exists():
-        parser.error(f"--root {str(root)!r} exists: give a new folder (the study trains from scratch)")
-    common = ["+obs=all", "ppo=fast", f"train.total_steps={args.steps}", "train.eval_episodes=0", "num_threads=1",
-              "progress=false", "hydra/launcher=local2"]
-    half = args.seeds // 2
-    walls = {
-        "separate": command("inspection.train", "-m", f"seed=range(0,{args.seeds})", *common,
-                            f"hydra.sweep.dir={root / 'separate'}", "hydra.sweep.subdir=seed-${seed}"),
-        "populations": command("inspection.train", "-m", f"seed=0,{half}", f"train.population={half}", *common,
-                               f"hydra.sweep.dir={root / 'populations'}", "hydra.sweep.subdir=from-seed-${seed}"),
-    }
-    arms = {}
-    for arm in walls:
-        command("inspection.evaluate", f"run={root / arm}", f"episodes={args.episodes}", "rta_modes=[off]", "record=0",
-                "figures=false", "export=false", "progress=false", f"hydra.run.dir={root / arm / 'evaluation-job'}")
-        names, scores = arm_scores(root / arm)
-        stats = iqm_with_interval(scores)
-        arms[arm] = {"wall_s": round(walls[arm], 1), "runs": names,
-                     "iqm": {label: {"iqm": float(stats[0, j]), "low": float(stats[1, j]), "high": float(stats[2, j])}
-                             for j, (_, label) in enumerate(METRICS)}}
+    settings = {"steps": args.steps, "seeds": args.seeds, "episodes": args.episodes,
+                "calibration_steps": args.calibration_steps}
+    stored = root / "study.json"
+    if stored.exists() and json.loads(stored.read_text()) != settings:
+        parser.error(f"--root {str(root)!r} holds a study with {stored.read_text().strip()}, not {settings}: "
+                     "give its settings or a new folder")
+    for arm in args.arms:
+        if (root / arm).exists():
+            state = "is done" if (root / arm / "arm.json").exists() else "was started and not finished"
+            parser.error(f"arm {arm!r} in {str(root)!r} {state}: give a new --root, or remove {str(root / arm)!r} "
+                         "to run it again (the study trains from scratch)")
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_text(stored, json.dumps(settings) + "\n")
+    for arm in args.arms:
+        run_arm(arm, root, args)
+    missing = [arm for arm in ARMS if not (root / arm / "arm.json").exists()]
+    if missing:
+        print(f"the study needs the arm {missing[0]!r} too: python benchmarks/population_study.py --steps {args.steps} "
+              f"--seeds {args.seeds} --episodes {args.episodes} --calibration-steps {args.calibration_steps} "
+              f"--arms {' '.join(missing)} --root {root} --out {args.out}")
+        return None
+    arms = {arm: json.loads((root / arm / "arm.json").read_text()) for arm in ARMS}
     overlap = {label: bool(arms["separate"]["iqm"][label]["low"] <= arms["populations"]["iqm"][label]["high"]
                            and arms["populations"]["iqm"][label]["low"] <= arms["separate"]["iqm"][label]["high"])
                for _, label in METRICS}
-    data = {"what": __doc__.split("\n")[0], "steps_per_run": args.steps, "seeds": args.seeds, "episodes": args.episodes,
-            "arms": arms, "intervals_overlap": overlap,
-            "speedup_wall": round(walls["separate"] / walls["populations"], 3)}
-    for arm, row in arms.items():
-        print(f"{arm}: {row['wall_s']:.0f} s; " + "; ".join(
-            f"{label} {v['iqm']:.3g} [{v['low']:.3g}, {v['high']:.3g}]" for label, v in row["iqm"].items()))
-    print(f"populations {data['speedup_wall']:.2f}x faster in wall time; intervals overlap: {overlap}")
+    in_calibrations = {arm: row["wall_s"] / (0.5 * sum(row["calibration_s"].values())) for arm, row in arms.items()}
+    data = {"what": __doc__.split("\n")[0], **settings, "arms": arms, "intervals_overlap": overlap,
+            "speedup_wall": round(arms["separate"]["wall_s"] / arms["populations"]["wall_s"], 3),
+            "speedup_wall_calibrated": round(in_calibrations["separate"] / in_calibrations["populations"], 3)}
+    print(f"populations {data['speedup_wall']:.2f}x faster in wall time ({data['speedup_wall_calibrated']:.2f}x in "
+          f"units of each arm's calibration); intervals overlap: {overlap}")
     print(f"wrote {write_results(args.out, data)}")
     return data
 
