@@ -15,11 +15,13 @@ both arms, and whether the two intervals overlap. Statistical equivalence is the
 docs/training.md ("Populations") says what differs.
 
 At 2×10⁶ steps an arm takes hours on 2 cores, so the arms can run apart (``--arms separate``, then ``--arms
-populations`` with the same ``--root``; an arm is done once ``<root>/<arm>/arm.json`` is written, and the results file
-is written once both are). Since the machine's speed drifts from day to day, each arm is bracketed by a
-**calibration**: the same pair of one-thread ``python -m inspection.train +obs=all ppo=fast`` jobs of 65,536 steps
-(``--calibration-steps``; benchmarks/train_throughput.py's ``train_jobs``) timed before and after it. The file gives the raw wall times, their
-ratio, and the ratio of each arm's wall time in units of its own calibration (``speedup_wall_calibrated``).
+populations`` with the same ``--root`` and ``--out``). An arm is done once ``<root>/<arm>/arm.json`` is written;
+``--out`` holds the arms done so far, and the comparison once both are, so a study whose root is gone is finished
+from the committed file (``--arms`` with no arm only writes it). Since the machine's speed drifts from day to day,
+each arm is bracketed by a **calibration**: the same pair of one-thread ``python -m inspection.train +obs=all
+ppo=fast`` jobs of ``--calibration-steps`` each (benchmarks/train_throughput.py's ``train_jobs``), timed before and
+after it. The file gives the raw wall times, their ratio, and the ratio of each arm's wall time in units of its own
+calibration (``speedup_wall_calibrated``).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import numpy as np
 
 from inspection.report import iqm_with_interval, read_episodes, run_means
 from inspection.checkpoint import find_runs
-from inspection.results import write_results
+from inspection.results import stamp, write_results
 from inspection.runs import atomic_text
 from train_throughput import train_jobs
 
@@ -82,7 +84,7 @@ def run_arm(arm: str, root: Path, args) -> dict:
             "figures=false", "export=false", "progress=false", f"hydra.run.dir={root / arm / 'evaluation-job'}")
     names, scores = arm_scores(root / arm)
     stats = iqm_with_interval(scores)
-    record = {"wall_s": round(wall, 1), "calibration_s": {"before": before, "after": after},
+    record = {"trained_at": stamp(), "wall_s": round(wall, 1), "calibration_s": {"before": before, "after": after},
               "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "runs": names,
               "iqm": {label: {"iqm": float(stats[0, j]), "low": float(stats[1, j]), "high": float(stats[2, j])}
                       for j, (_, label) in enumerate(METRICS)}}
@@ -92,12 +94,29 @@ def run_arm(arm: str, root: Path, args) -> dict:
     return record
 
 
+def arms_done(root: Path, out: Path, settings: dict) -> dict:
+    """The finished arms of the study with ``settings``: from ``out`` (a results file of these settings, which a
+    commit keeps when the root is gone) and from the root's ``arm.json`` files."""
+    done = {}
+    try:
+        stored = json.loads(out.read_text())
+    except (OSError, ValueError):
+        stored = {}
+    if all(stored.get(key) == value for key, value in settings.items()):
+        done.update({arm: {**row, "where": str(out)} for arm, row in stored.get("arms", {}).items() if arm in ARMS})
+    for arm in ARMS:
+        if (root / arm / "arm.json").exists():
+            done[arm] = {**json.loads((root / arm / "arm.json").read_text()), "where": str(root / arm / "arm.json")}
+    return done
+
+
 def main(argv: list[str] | None = None) -> dict | None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=500_000)
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--arms", nargs="+", default=list(ARMS), help="the arms to run now (default both)")
+    parser.add_argument("--arms", nargs="*", default=list(ARMS),
+                        help="the arms to run now (default both; none: only write --out from the arms done)")
     parser.add_argument("--calibration-steps", type=int, default=65_536)
     parser.add_argument("--root", default="outputs/population_study")
     parser.add_argument("--out", default="results/population_vs_separate.json")
@@ -105,7 +124,7 @@ def main(argv: list[str] | None = None) -> dict | None:
     if min(args.steps, args.episodes, args.calibration_steps) < 1 or args.seeds < 2 or args.seeds % 2:
         parser.error(f"need --steps, --episodes, --calibration-steps >= 1 and an even --seeds >= 2, got {args.steps}, "
                      f"{args.episodes}, {args.calibration_steps}, {args.seeds}")
-    if not args.arms or set(args.arms) - set(ARMS) or len(set(args.arms)) < len(args.arms):
+    if set(args.arms) - set(ARMS) or len(set(args.arms)) < len(args.arms):
         parser.error(f"--arms takes each of {', '.join(ARMS)} at most once, got {args.arms}")
     root = Path(args.root).resolve()
     settings = {"steps": args.steps, "seeds": args.seeds, "episodes": args.episodes,
@@ -114,32 +133,38 @@ def main(argv: list[str] | None = None) -> dict | None:
     if stored.exists() and json.loads(stored.read_text()) != settings:
         parser.error(f"--root {str(root)!r} holds a study with {stored.read_text().strip()}, not {settings}: "
                      "give its settings or a new folder")
+    done = arms_done(root, Path(args.out), settings)
     for arm in args.arms:
+        if arm in done:
+            parser.error(f"arm {arm!r} of this study is done ({done[arm]['where']}): give a new --root and --out to "
+                         "run it again")
         if (root / arm).exists():
-            state = "is done" if (root / arm / "arm.json").exists() else "was started and not finished"
-            parser.error(f"arm {arm!r} in {str(root)!r} {state}: give a new --root, or remove {str(root / arm)!r} "
-                         "to run it again (the study trains from scratch)")
+            parser.error(f"arm {arm!r} in {str(root)!r} was started and not finished: give a new --root, or remove "
+                         f"{str(root / arm)!r} to run it again (the study trains from scratch)")
     root.mkdir(parents=True, exist_ok=True)
     atomic_text(stored, json.dumps(settings) + "\n")
     for arm in args.arms:
-        run_arm(arm, root, args)
-    missing = [arm for arm in ARMS if not (root / arm / "arm.json").exists()]
+        done[arm] = {**run_arm(arm, root, args), "where": str(root / arm / "arm.json")}
+    arms = {arm: done[arm] for arm in ARMS if arm in done}
+    data = {"what": __doc__.split("\n")[0], **settings, "arms": arms}
+    missing = [arm for arm in ARMS if arm not in done]
     if missing:
+        data["missing_arms"] = missing
         print(f"the study needs the arm {missing[0]!r} too: python benchmarks/population_study.py --steps {args.steps} "
               f"--seeds {args.seeds} --episodes {args.episodes} --calibration-steps {args.calibration_steps} "
               f"--arms {' '.join(missing)} --root {root} --out {args.out}")
-        return None
-    arms = {arm: json.loads((root / arm / "arm.json").read_text()) for arm in ARMS}
-    overlap = {label: bool(arms["separate"]["iqm"][label]["low"] <= arms["populations"]["iqm"][label]["high"]
-                           and arms["populations"]["iqm"][label]["low"] <= arms["separate"]["iqm"][label]["high"])
-               for _, label in METRICS}
-    in_calibrations = {arm: row["wall_s"] / (0.5 * sum(row["calibration_s"].values())) for arm, row in arms.items()}
-    data = {"what": __doc__.split("\n")[0], **settings, "arms": arms, "intervals_overlap": overlap,
-            "speedup_wall": round(arms["separate"]["wall_s"] / arms["populations"]["wall_s"], 3),
-            "speedup_wall_calibrated": round(in_calibrations["separate"] / in_calibrations["populations"], 3)}
-    print(f"populations {data['speedup_wall']:.2f}x faster in wall time ({data['speedup_wall_calibrated']:.2f}x in "
-          f"units of each arm's calibration); intervals overlap: {overlap}")
-    print(f"wrote {write_results(args.out, data)}")
+    else:
+        data["intervals_overlap"] = {
+            label: bool(arms["separate"]["iqm"][label]["low"] <= arms["populations"]["iqm"][label]["high"]
+                        and arms["populations"]["iqm"][label]["low"] <= arms["separate"]["iqm"][label]["high"])
+            for _, label in METRICS}
+        in_calibrations = {arm: row["wall_s"] / (0.5 * sum(row["calibration_s"].values())) for arm, row in arms.items()}
+        data["speedup_wall"] = round(arms["separate"]["wall_s"] / arms["populations"]["wall_s"], 3)
+        data["speedup_wall_calibrated"] = round(in_calibrations["separate"] / in_calibrations["populations"], 3)
+        print(f"populations {data['speedup_wall']:.2f}x faster in wall time ({data['speedup_wall_calibrated']:.2f}x in "
+              f"units of each arm's calibration); intervals overlap: {data['intervals_overlap']}")
+    if arms:
+        print(f"wrote {write_results(args.out, data)}")
     return data
 
 

@@ -20,7 +20,10 @@ Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>``
    ``<root>/figures``, learning curves in TensorBoard under ``<root>/tensorboard``.
 
 A stage records what it was computed from in ``<root>/stages/<stage>.json``; a relaunch redoes the evaluation
-and the lab only when that changed (new checkpoints, other settings).
+and the lab only when that changed (new checkpoints, other settings). While a stage runs, a clock
+(:class:`StageClock`) writes ``<root>/stages/<stage>.running.json`` every few seconds, so that a launch killed
+part-way (``kill -9``, a session's end) still counts: the stamp's ``total_wall_s`` is the stage's wall time summed
+over every launch with the same inputs, killed ones included up to their last tick.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -78,6 +82,63 @@ def write_stamp(root: Path, stage: str, inputs: dict, outcome: dict, wall_s: flo
     path = _stamp_path(root, stage)
     runs.atomic_text(path, json.dumps({"inputs": inputs, "outcome": outcome, "wall_s": wall_s, "total_wall_s": total_wall_s,
                                   "finished": time.strftime("%Y-%m-%d %H:%M:%S")}, indent=2) + "\n")
+
+
+class StageClock:
+    """A stage's wall time over launches. Started, it adds the time of a killed earlier launch with the same inputs
+    (``<stage>.running.json``, written every ``tick_s`` by a daemon thread while the stage runs: at most one tick
+    is lost to a ``kill -9``) and, for ``train`` (which a relaunch continues), the total of its last finished
+    launch with the same inputs; :meth:`finish` stops it and removes the running record. A stage that ends with an
+    exception leaves the record, up to date, for the next launch."""
+
+    tick_s = 5.0
+
+    def __init__(self, root: Path, stage: str, inputs: dict, previous: dict | None):
+        self.path = root / "stages" / f"{stage}.running.json"
+        self.inputs = inputs
+        try:
+            running = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            running = None
+        if running is not None and running.get("inputs") == inputs:
+            self.earlier_s = float(running["earlier_s"]) + float(running["launch_s"])
+        elif stage == "train" and previous is not None and previous.get("inputs") == inputs:
+            self.earlier_s = float(previous.get("total_wall_s", previous.get("wall_s", 0.0)))
+        else:
+            self.earlier_s = 0.0
+        self.started = time.perf_counter()
+        self._stop = threading.Event()
+        self._write()
+        self._thread = threading.Thread(target=self._run, name=f"{stage}-clock", daemon=True)
+        self._thread.start()
+
+    @property
+    def launch_s(self) -> float:
+        return time.perf_counter() - self.started
+
+    def _write(self) -> None:
+        runs.atomic_text(self.path, json.dumps({"inputs": self.inputs, "earlier_s": self.earlier_s,
+                                                "launch_s": self.launch_s,
+                                                "updated": time.strftime("%Y-%m-%d %H:%M:%S")}) + "\n")
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.tick_s):
+            with contextlib.suppress(OSError):  # a full disk loses a tick, not the stage
+                self._write()
+
+    def stop(self) -> None:
+        """Stop the ticks, leaving the running record up to date (what a relaunch adds)."""
+        self._stop.set()
+        self._thread.join()
+        with contextlib.suppress(OSError):
+            self._write()
+
+    def finish(self) -> tuple[float, float]:
+        """Stop; returns (this launch's wall time, the total over launches) and removes the running record."""
+        self.stop()
+        wall = self.launch_s
+        self.path.unlink(missing_ok=True)
+        return wall, self.earlier_s + wall
 
 
 def _digest(path: Path) -> str:
@@ -224,6 +285,17 @@ def stage_lab(root: Path, cfg: DictConfig, redo: bool) -> dict:
     return {"experiments": list(EXPERIMENTS), "ran": todo}
 
 
+def stage_inputs(root: Path, cfg: DictConfig, stage: str) -> dict:
+    """What a stage is computed from (its stamp's ``inputs``): a relaunch with the same ones goes on from it."""
+    if stage == "train":
+        return {"command": train_command(root, cfg)[3:]}
+    if stage == "evaluate":
+        return evaluation_inputs(root, cfg)
+    if stage == "lab":
+        return lab_inputs(root, cfg)
+    return {}
+
+
 def reproduce(cfg: DictConfig) -> Path:
     """Run the configured stages; return the report's path (or the root when no report was asked for)."""
     cfg = validate(cfg)
@@ -233,35 +305,35 @@ def reproduce(cfg: DictConfig) -> Path:
              runs.shown(root), " → ".join(stages), cfg.seeds, "/".join(cfg.observations), cfg.scale.train.ppo,
              cfg.scale.train.env, cfg.scale.train.total_steps)
     for number, stage in enumerate(stages, 1):
-        started = time.perf_counter()
         previous = read_stamp(root, stage)
         log.info("[%d/%d] %s", number, len(stages), stage)
-        if stage == "train":
-            inputs = {"command": train_command(root, cfg)[3:]}
-            outcome = stage_train(root, cfg)
-        elif stage == "evaluate":
-            inputs = evaluation_inputs(root, cfg)
-            if previous is not None and previous.get("inputs") == inputs and (root / "policies" / "selected.yaml").is_file():
-                log.info("evaluation is up to date with the checkpoints (%s): kept", runs.shown(_stamp_path(root, stage)))
-                continue
-            outcome = stage_evaluate(root, cfg)
-        elif stage == "lab":
-            inputs = lab_inputs(root, cfg)
-            if inputs["selected"] == "missing":
-                raise ReproduceError(f"the lab needs the shipped NNCs {runs.shown(root / 'policies' / 'selected.yaml')}: "
-                                     "run the evaluate stage first")
-            outcome = stage_lab(root, cfg, redo=previous is None or previous.get("inputs") != inputs)
-        else:
-            from inspection.report import write_report
+        inputs = stage_inputs(root, cfg, stage)
+        if stage == "evaluate" and previous is not None and previous.get("inputs") == inputs \
+                and (root / "policies" / "selected.yaml").is_file():
+            log.info("evaluation is up to date with the checkpoints (%s): kept", runs.shown(_stamp_path(root, stage)))
+            continue
+        if stage == "lab" and inputs["selected"] == "missing":
+            raise ReproduceError(f"the lab needs the shipped NNCs {runs.shown(root / 'policies' / 'selected.yaml')}: "
+                                 "run the evaluate stage first")
+        clock = StageClock(root, stage, inputs, previous)
+        try:
+            if stage == "train":
+                outcome = stage_train(root, cfg)
+            elif stage == "evaluate":
+                outcome = stage_evaluate(root, cfg)
+            elif stage == "lab":
+                outcome = stage_lab(root, cfg, redo=previous is None or previous.get("inputs") != inputs)
+            else:
+                from inspection.report import write_report
 
-            inputs = {}
-            outcome = {"report": str(write_report(root, OmegaConf.to_container(cfg, resolve=True),
-                                                  cfg.scale.report.bootstrap_reps))}
-        wall_s = time.perf_counter() - started
-        same = previous is not None and previous.get("inputs") == inputs
-        total = wall_s + (previous.get("total_wall_s", 0.0) if same and stage == "train" else 0.0)
+                outcome = {"report": str(write_report(root, OmegaConf.to_container(cfg, resolve=True),
+                                                      cfg.scale.report.bootstrap_reps))}
+        except BaseException:
+            clock.stop()  # the time so far stays for the relaunch
+            raise
+        wall_s, total = clock.finish()
         write_stamp(root, stage, inputs, outcome, wall_s, total)
-        log.info("%s done in %.0f s", stage, wall_s)
+        log.info("%s done in %.0f s (%.0f s over its launches)", stage, wall_s, total)
     report = root / "report.md"
     if "report" in stages:
         print(f"wrote {runs.shown(report)}")

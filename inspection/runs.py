@@ -13,9 +13,6 @@ configs use are registered by :func:`register_resolvers`, which every entry modu
 - ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one;
 - ``${inspection.resume_subdir:<train.resume>,<stamp>}``: where Hydra records this launch's config:
   ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one (its own ``.hydra`` stays);
-- ``${inspection.state_suffix:<estimator.enabled>,<robust>,<robust_sigmas>}``: ``""``, ``"_estimator"``,
-  ``"_robust"`` (3 sigma) or ``"_robust_<s>sigma"``, so that the team lab's default results name of a run on the
-  estimate never overwrites the raw motion capture's, nor one margin another's.
 
 One writer. :func:`lock_run` holds an OS lock (``flock``) on ``<run>/.lock`` for as long as a process
 writes the run; a second process is refused with the folder and the holder's pid. The kernel releases
@@ -91,19 +88,12 @@ def _resume_subdir(resume, stamp: str) -> str:
     return ".hydra" if resumable_folder(resume) is None else f".hydra/resume-{path_safe(stamp)}"
 
 
-def state_suffix(estimator: bool, robust: bool, sigmas: float = 3.0) -> str:
-    if robust:
-        return "_robust" if float(sigmas) == 3.0 else f"_robust_{path_safe(f'{float(sigmas):g}')}sigma"
-    return "_estimator" if estimator else ""
-
-
 def register_resolvers() -> None:
     """Register the ``inspection.*`` resolvers of ``conf/`` (idempotent)."""
     OmegaConf.register_new_resolver("inspection.run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_subdir", _resume_subdir, replace=True)
-    OmegaConf.register_new_resolver("inspection.state_suffix", state_suffix, replace=True)
 
 
 def shown(path: str | Path) -> str:

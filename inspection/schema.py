@@ -288,14 +288,20 @@ PROGRESS = ("auto", True, False)
 
 
 @dataclass
-class RunSchema:
-    """What every training entry point has at its top: seed, device, threads, progress."""
+class ProgressSchema:
+    """What every long-running entry point has: how it shows progress (inspection.progress)."""
+
+    progress: Any = one_of(PROGRESS, "auto")
+    progress_every: float = number(30.0, gt=0)
+
+
+@dataclass
+class RunSchema(ProgressSchema):
+    """What every training entry point has at its top: seed, device, threads (and progress)."""
 
     seed: int = number(0, ge=0, lt=2**31)
     device: str = "auto"  # checked by inspection.train.resolve_device (it asks torch what is available)
     num_threads: int = number(1, ge=1)
-    progress: Any = one_of(PROGRESS, "auto")
-    progress_every: float = number(30.0, gt=0)
 
 
 @dataclass
@@ -340,7 +346,7 @@ class TeamTrainConfig(RunSchema):
 
 
 @dataclass
-class EvaluateConfig:
+class EvaluateConfig(ProgressSchema):
     """conf/evaluate.yaml (``python -m inspection.evaluate``)."""
 
     run: str = MISSING
@@ -353,8 +359,6 @@ class EvaluateConfig:
     record: int = number(1, ge=0)
     figures: bool = True
     export: bool = True
-    progress: Any = one_of(PROGRESS, "auto")
-    progress_every: float = number(30.0, gt=0)
     ship: Optional[str] = None
     ship_overwrite: bool = False
     folder: str = "evaluation"
@@ -423,7 +427,7 @@ class ScaleSchema:
 
 
 @dataclass
-class ReproduceConfig:
+class ReproduceConfig(ProgressSchema):
     """conf/reproduce.yaml (``python -m inspection.reproduce``)."""
 
     scale: ScaleSchema = MISSING
@@ -435,8 +439,6 @@ class ReproduceConfig:
     launcher_overrides: List[str] = field(default_factory=list)
     train_overrides: List[str] = field(default_factory=list)
     install_policies: bool = False
-    progress: Any = one_of(PROGRESS, "auto")
-    progress_every: float = number(30.0, gt=0)
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
@@ -444,7 +446,7 @@ class ReproduceConfig:
 
 
 @dataclass
-class TeamEvaluateConfig:
+class TeamEvaluateConfig(ProgressSchema):
     """conf/team_evaluate.yaml (``python -m inspection.team.evaluate``)."""
 
     run: str = MISSING
@@ -455,8 +457,6 @@ class TeamEvaluateConfig:
     max_steps: Optional[int] = number(None, ge=1)
     discrete_dt: Optional[float] = number(None, gt=0)
     figures: bool = True
-    progress: Any = one_of(PROGRESS, "auto")
-    progress_every: float = number(30.0, gt=0)
     num_threads: int = number(2, ge=1)
 
 
@@ -488,7 +488,7 @@ class TeamScaleSchema:
 
 
 @dataclass
-class TeamReproduceConfig:
+class TeamReproduceConfig(ProgressSchema):
     """conf/team_reproduce.yaml (``python -m inspection.team.reproduce``)."""
 
     team_scale: TeamScaleSchema = MISSING
@@ -496,8 +496,6 @@ class TeamReproduceConfig:
     stages: List[str] = some_of(TEAM_STAGES)
     rta_modes: List[str] = some_of(TEAM_FILTERS)
     seed: int = number(2024, ge=0)
-    progress: Any = one_of(PROGRESS, "auto")
-    progress_every: float = number(30.0, gt=0)
 
 
 ENTRY_POINTS = {"train_config": TrainConfig, "team_train_config": TeamTrainConfig, "evaluate_config": EvaluateConfig,

@@ -1,6 +1,7 @@
 """The one-command reproduction, end to end at scale=smoke through its Hydra entry point; its report's tables
 recomputed here from the per-episode files, the lab recordings and the training event files."""
 
+import contextlib
 import csv
 import json
 import os
@@ -258,13 +259,21 @@ def test_a_killed_reproduction_takes_its_training_jobs_with_it_and_one_relaunch_
             "scale.train.total_steps=32768", 'train_overrides=["train.checkpoint_every=1"]', "scale.evaluate.episodes=2",
             "scale.evaluate.max_steps=20", "progress=false")
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    launched = time.monotonic()
     first = subprocess.Popen([sys.executable, "-m", "inspection.reproduce", *args], cwd=tmp_path, env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     root = tmp_path / "outputs" / "reproduce" / "smoke"
     run = root / "train" / "obs-none_seed-0"
+    clock = root / "stages" / "train.running.json"
     deadline = time.monotonic() + 240
+
+    def ticked() -> bool:  # the stage clock has written a record past its start
+        with contextlib.suppress(OSError, ValueError):
+            return json.loads(clock.read_text())["launch_s"] > 0
+        return False
+
     try:
-        while not (run / "checkpoints" / "last.pt").is_file():  # training, its first iteration written
+        while not (run / "checkpoints" / "last.pt").is_file() or not ticked():  # training, its first iteration written
             assert first.poll() is None, f"the reproduction ended (exit {first.returncode}) before its training did"
             assert time.monotonic() < deadline, "no checkpoint after 240 s"
             time.sleep(0.1)
@@ -272,7 +281,11 @@ def test_a_killed_reproduction_takes_its_training_jobs_with_it_and_one_relaunch_
     finally:
         first.kill()  # SIGKILL: no handler, no finally block of its own runs
         first.wait()
+    lifetime = time.monotonic() - launched
     assert trainer != first.pid
+    # the killed launch's training time is on record, no more than it lived
+    killed_s = json.loads(clock.read_text())["launch_s"]
+    assert 0 < killed_s < lifetime
     deadline = time.monotonic() + 5
     while _alive(trainer) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -281,6 +294,12 @@ def test_a_killed_reproduction_takes_its_training_jobs_with_it_and_one_relaunch_
     assert out.returncode == 0 and "RunInUse" not in out.stderr, out.stdout[-3000:] + out.stderr[-3000:]
     assert (root / "report.md").is_file() and load_checkpoint(run)["finished"]
     assert not outlived, f"the training job (pid {trainer}) outlived the reproduction killed with SIGKILL"
+    # the stage's wall time counts both launches: the killed one to its last tick, then the relaunch's
+    stamp = json.loads((root / "stages" / "train.json").read_text())
+    assert stamp["total_wall_s"] == pytest.approx(killed_s + stamp["wall_s"], abs=1e-6)
+    assert not clock.exists()
+    report = json.loads((root / "report.json").read_text())
+    assert report["stage_wall_s"]["train"] == pytest.approx(stamp["total_wall_s"])
 
 
 def test_a_second_reproduction_into_the_same_folder_is_refused(smoke):

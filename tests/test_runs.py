@@ -31,8 +31,10 @@ def test_path_safe_keeps_only_characters_an_override_value_takes_unquoted():
 
 def _dirs(config_name: str, *overrides: str) -> dict:
     from inspection import schema
+    from inspection.lab import schema as lab_schema
 
     schema.register()
+    lab_schema.register()  # the lab's config schema (its entry point registers it; a test on its own must too)
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose(config_name, overrides=list(overrides), return_hydra_config=True)
     OmegaConf.update(cfg, "hydra.job.num", 0, force_add=True)

@@ -29,7 +29,7 @@ progress_every: 30    # seconds between progress lines when there is no bar (log
 # the numbers (JSON, stamped by inspection.results) and the figure (PNG + PDF) share this base, relative to the
 # working directory; a run on the estimate ends in _estimator, with the margin in _robust (_robust_<s>sigma
 # when robust_sigmas is not 3)
-results: results/lab_${team_experiment.name}_${loop}${inspection.state_suffix:${estimator.enabled},${robust},${robust_sigmas}}
+results: results/lab_${team_experiment.name}_${loop}${inspection.lab.state_suffix:${estimator.enabled},${robust},${robust_sigmas}}
 figures: true
 
 hydra:

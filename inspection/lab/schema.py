@@ -16,13 +16,14 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
 
 from inspection.env import OBSERVATIONS
 from inspection.lab.estimator import EstimatorParams
 from inspection.lab.setup import LabSetup
-from inspection.lab.team import FILTERS, SeparationParams
-from inspection.schema import MAX_DURATION, PROGRESS, RTASchema, choices, number, one_of, some_of
+from inspection.lab.team import FILTERS, ROBUST_SIGMAS, SeparationParams
+from inspection.runs import path_safe
+from inspection.schema import MAX_DURATION, ProgressSchema, RTASchema, choices, number, one_of, some_of
 from inspection.schema import register as schema_register
 
 EXPERIMENTS = (1, 2, 3, 4, 5, 6)
@@ -111,7 +112,7 @@ class ExperimentSchema:
 
 
 @dataclass
-class LabConfig:
+class LabConfig(ProgressSchema):
     """conf/lab.yaml (``python -m inspection.lab +experiment=N``)."""
 
     lab: LabSchema = MISSING
@@ -122,8 +123,6 @@ class LabConfig:
     seed: int = number(0, ge=0)
     save_every: int = number(500, ge=1)
     figures: bool = True
-    progress: Any = one_of(PROGRESS, "auto")
-    progress_every: float = number(30.0, gt=0)
     num_threads: int = number(1, ge=1)
     compare_without_rta: Optional[bool] = None
     estimator: EstimatorSchema = field(default_factory=EstimatorSchema)
@@ -167,7 +166,7 @@ class TeamExperimentSchema:
 
 
 @dataclass
-class LabTeamConfig:
+class LabTeamConfig(ProgressSchema):
     """conf/lab_team.yaml (``python -m inspection.lab.team +team_experiment=<name>``)."""
 
     lab: LabSchema = MISSING
@@ -179,11 +178,9 @@ class LabTeamConfig:
     num_threads: int = number(1, ge=1)
     results: str = MISSING
     figures: bool = True
-    progress: Any = one_of(PROGRESS, "auto")
-    progress_every: float = number(30.0, gt=0)
     estimator: EstimatorSchema = field(default_factory=EstimatorSchema)
     robust: bool = False
-    robust_sigmas: float = number(3.0, gt=0)   # the margin in multiples of each deputy's estimate sigma
+    robust_sigmas: float = number(ROBUST_SIGMAS, gt=0)   # the margin in multiples of each deputy's estimate sigma
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
@@ -195,6 +192,18 @@ class LabTeamConfig:
         return problems
 
 
+def state_suffix(estimator: bool, robust: bool, sigmas: float = ROBUST_SIGMAS) -> str:
+    """The end of the team lab's default results name (``${inspection.lab.state_suffix:<estimator.enabled>,<robust>,
+    <robust_sigmas>}`` in conf/lab_team.yaml): ``""``, ``"_estimator"``, ``"_robust"`` (the default margin) or
+    ``"_robust_<s>sigma"``, so that a run on the estimate never overwrites the raw motion capture's, nor one margin
+    another's."""
+    if robust:
+        return "_robust" if float(sigmas) == ROBUST_SIGMAS else f"_robust_{path_safe(f'{float(sigmas):g}')}sigma"
+    return "_estimator" if estimator else ""
+
+
 def register() -> None:
-    """Store the lab's schemas in Hydra's ConfigStore (:func:`inspection.schema.register`)."""
+    """Store the lab's schemas in Hydra's ConfigStore (:func:`inspection.schema.register`) and register the team
+    lab's naming resolver (:func:`state_suffix`)."""
     schema_register({"lab_config": LabConfig, "lab_team_config": LabTeamConfig})
+    OmegaConf.register_new_resolver("inspection.lab.state_suffix", state_suffix, replace=True)

@@ -66,6 +66,7 @@ from inspection.team.transforms import TeamSafetyFilter
 F64 = torch.float64
 log = logging.getLogger(__name__)
 _MIN_DISTANCE = 1e-9  # m
+ROBUST_SIGMAS = 3.0  # the robust margin's default width, in multiples of each deputy's estimate sigma
 
 
 @dataclass(frozen=True)
@@ -200,7 +201,7 @@ def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: t
                  team_filter: str = "off", separation: SeparationParams = SeparationParams(), batch_size: int = 1,
                  illumination: bool = False, seed: int = 0, loop: str = "open", obs: str = "none",
                  sun_angle_obs: str = "wrapped", estimator: EstimatorParams | None = None,
-                 robust: bool = False, robust_sigmas: float = 3.0) -> TransformedEnv:
+                 robust: bool = False, robust_sigmas: float = ROBUST_SIGMAS) -> TransformedEnv:
     """The team's lab for ``batch_size`` teams of ``num_deputies``: the team env at the lab tick (observation
     ``obs``), ``LabLoop`` per deputy (with ``TeamLabRTA``), with ``estimator`` the lab's Kalman estimator per
     vehicle (``StateEstimator(group=...)``), then the team filter (``team_filter`` in ``FILTERS``) on the
@@ -253,7 +254,7 @@ def _target(course: Mapping, M: int) -> list[int]:
 def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetup | None = None,
                          duration: float | None = None, seed: int = 0, loop: str = "open",
                          policy_path: str | None = None, progress=None, estimator: EstimatorParams | None = None,
-                         robust: bool = False, robust_sigmas: float = 3.0) -> dict[str, np.ndarray]:
+                         robust: bool = False, robust_sigmas: float = ROBUST_SIGMAS) -> dict[str, np.ndarray]:
     """One collision course (``course``: ``position_scale``, ``time_scale``, ``initial_position`` and
     ``initial_velocity`` [M][3] space m, m/s, ``sun_angle`` rad, ``duration`` space s, optional ``target``) in the
     open loop (the LQRs and the filter read the simulated state) or the closed loop (both read the measured one),
