@@ -1,12 +1,13 @@
 """Env-steps/s of the batched InspectionEnv against a plain per-env numpy loop of the same physics.
 
-    python benchmarks/env_throughput.py [--steps 50] [--threads 2]
+    python benchmarks/env_throughput.py [--steps 50] [--threads 2] [--device cpu|cuda]
 
 For each batch size B and observation variant it times ``env.step_and_maybe_reset`` with random
 thrust (partial resets included), and, in the same process, a per-env numpy loop doing the same work
 (ZOH step, visibility and lighting of the 99 points, and for obs="all" a Lloyd k-means over the
 eligible points). It prints env-steps/s and the ratio. Targets (2 cores): >= 2e5 env-steps/s at
-B = 4096 with obs none, >= 5e4 with obs all.
+B = 4096 with obs none, >= 5e4 with obs all. With ``--device cuda`` the batched env runs on the GPU (float64
+physics there too) and the numpy loop on the CPU, as before: the ratio is then the GPU's gain over a per-env loop.
 """
 
 from __future__ import annotations
@@ -20,20 +21,24 @@ import torch
 
 from inspection import chief, dynamics
 from inspection.env import InspectionEnv
+from inspection.results import synchronize
+from inspection.train import resolve_device
 
 
-def batched_rate(B: int, obs: str, steps: int, warmup: int = 5) -> float:
-    env = InspectionEnv(batch_size=[B], obs=obs, seed=0)
+def batched_rate(B: int, obs: str, steps: int, warmup: int = 5, device: torch.device | str = "cpu") -> float:
+    env = InspectionEnv(batch_size=[B], obs=obs, seed=0, device=device)
     td = env.reset()
     gen = torch.Generator().manual_seed(0)
-    actions = [torch.rand(B, 3, generator=gen) * 0.2 - 0.1 for _ in range(steps + warmup)]
+    actions = [(torch.rand(B, 3, generator=gen) * 0.2 - 0.1).to(device) for _ in range(steps + warmup)]
     for i in range(warmup):
         td["action"] = actions[i]
         _, td = env.step_and_maybe_reset(td)
+    synchronize()
     start = time.perf_counter()
     for i in range(steps):
         td["action"] = actions[i + warmup]
         _, td = env.step_and_maybe_reset(td)
+    synchronize()
     return B * steps / (time.perf_counter() - start)
 
 
@@ -84,14 +89,21 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5,
                         help="steps before timing: 5 times the start of the episodes, where the sensor's eligible sets "
                              "change most (its cache helps least); a few hundred times the middle of them")
+    parser.add_argument("--device", default="cpu", help="where the batched env runs: cpu | cuda | cuda:N | auto")
     args = parser.parse_args()
+    try:
+        device = resolve_device(args.device)
+    except ValueError as error:
+        parser.error(str(error))
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {args.threads} threads, {args.steps} steps per measurement after {args.warmup}")
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    print(f"torch {torch.__version__}, batched env on {device} ({name}), {args.threads} threads, {args.steps} steps per "
+          f"measurement after {args.warmup}")
     print(f"{'obs':>4} {'B':>6} {'batched env-steps/s':>20} {'numpy loop':>12} {'ratio':>8}")
     for obs in ("none", "all"):
         baseline = numpy_loop_rate(64, obs, 20)
         for B in args.batch_sizes:
-            rate = batched_rate(B, obs, args.steps if B > 1 else 4 * args.steps, args.warmup)
+            rate = batched_rate(B, obs, args.steps if B > 1 else 4 * args.steps, args.warmup, device)
             print(f"{obs:>4} {B:>6} {rate:>20.3g} {baseline:>12.3g} {rate / baseline:>8.1f}x")
 
 

@@ -19,7 +19,7 @@ populations`` with the same ``--root`` and ``--out``). An arm is done once ``<ro
 ``--out`` holds the arms done so far, and the comparison once both are, so a study whose root is gone is finished
 from the committed file (``--arms`` with no arm only writes it). Since the machine's speed drifts from day to day,
 each arm is bracketed by a **calibration**: the same pair of one-thread ``python -m inspection.train +obs=all
-ppo=fast`` jobs of ``--calibration-steps`` each (benchmarks/train_throughput.py's ``train_jobs``), timed before and
+ppo=fast`` jobs of ``--calibration-steps`` each (benchmarks/train_throughput.py's ``calibration_s``), timed before and
 after it. The file gives the raw wall times, their ratio, and the ratio of each arm's wall time in units of its own
 calibration (``speedup_wall_calibrated``).
 """
@@ -31,7 +31,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -42,7 +41,7 @@ from inspection.report import iqm_with_interval, read_episodes, run_means
 from inspection.checkpoint import find_runs
 from inspection.results import stamp, write_results
 from inspection.runs import atomic_text
-from train_throughput import train_jobs
+from train_throughput import calibration_s
 
 ARMS = ("separate", "populations")
 METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
@@ -61,13 +60,6 @@ def arm_scores(root: Path) -> tuple[list[str], np.ndarray]:
     runs = find_runs(root)
     means = run_means({str(run): read_episodes(run) for run in runs}, "off")
     return [Path(r).name for r in means], np.array([[m[key] for key, _ in METRICS] for m in means.values()])
-
-
-def calibration_s(steps: int) -> float:
-    """Wall seconds of the calibration: two one-thread fast-preset jobs of ``steps`` each at once."""
-    with tempfile.TemporaryDirectory() as tmp:
-        wall, _ = train_jobs([[f"train.total_steps={steps}", f"seed={seed}"] for seed in (0, 1)], Path(tmp))
-    return round(wall, 1)
 
 
 def run_arm(arm: str, root: Path, args) -> dict:

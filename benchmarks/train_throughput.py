@@ -1,6 +1,7 @@
 """Where training's time goes, as ratios measured in one process (issue 21's baseline).
 
-    python benchmarks/train_throughput.py [--envs 64] [--minibatch 2048] [--repeats 5] [--threads 1] [--out results/train_throughput.json]
+    python benchmarks/train_throughput.py [--envs 64] [--minibatch 2048] [--repeats 5] [--threads 1] [--device cpu]
+        [--out results/train_throughput.json]
 
 1. **The update:** one PPO minibatch step of ``inspection.train.ppo_update`` (its plain-tensor ``ppo_loss``: the
    clipped surrogate, the RLlib KL penalty and value clip; backward, gradient clipping, Adam) against a plain-tensor step of the same two 2×256
@@ -21,6 +22,8 @@
    population of K = 10 on two threads. Rate = run steps per second of wall time (process start included) and of
    training (the ``done:`` line); ratio = population / separate.
 The fast preset's settings (obs all, 64 envs, minibatch 2048). Each timing in 1 and 2 is the minimum over ``--repeats``.
+``--device cuda`` runs all three on the GPU (the population row's jobs with ``device=cuda``); every line printed
+and the file name the device.
 """
 
 from __future__ import annotations
@@ -42,8 +45,8 @@ from torchrl.collectors import Collector
 from inspection.collect import rollouts
 from inspection.factory import Composition
 from inspection.networks import policy_network, stochastic_actor, value_network, value_operator
-from inspection.results import best_time, write_results
-from inspection.train import make_learner, ppo_update
+from inspection.results import best_time, synchronize, write_results
+from inspection.train import make_learner, ppo_update, resolve_device
 
 PPO = SimpleNamespace(epochs=1, value_clip=10.0, value_clip_style="rllib", critic_coeff=1.0, max_grad_norm=0.5,
                       clip_epsilon=0.3, kl_coeff=0.2, lr=2e-4, gamma=0.99, gae_lambda=0.928544, entropy_coeff=0.0,
@@ -71,31 +74,38 @@ def plain_step(actor_net, value_net, optimizer, batch: dict, kl_coeff: float) ->
     optimizer.step()
 
 
-def collection_times(actor, sampling, envs: int, frames: int, repeats: int) -> tuple[float, float, float, float]:
+def collection_times(actor, sampling, envs: int, frames: int, repeats: int,
+                     device: torch.device) -> tuple[float, float, float, float]:
     """The best times of one batch of ``frames`` env steps: ``rollouts`` with the policy's plain-tensor sampling in
     the loop (``sampling``, as train collects), torchrl's ``Collector`` with the torchrl ``actor``, and the env alone replaying the actions the policy took from the same start (the
     same env seed, so the same episode ends and resets: only the loop and the policy differ), bare and composed."""
     lean, collector, alone, composed = [], [], [], []
     for repeat in range(repeats + 1):
-        env = Composition("all").build(envs, seed=repeat)
+        env = Composition("all").build(envs, device=device, seed=repeat)
+        synchronize()
         start = time.perf_counter()
         data = next(rollouts(env, sampling, frames, frames))
+        synchronize()
         lean.append(time.perf_counter() - start)
         for times, bare in ((alone, True), (composed, False)):
-            replay = Composition("all").build(envs, seed=repeat)
+            replay = Composition("all").build(envs, device=device, seed=repeat)
             replay = replay.base_env if bare else replay
+            synchronize()
             start = time.perf_counter()
             td = replay.reset()
             for action in data["action"].unbind(1):
                 td["action"] = action
                 _, td = replay.step_and_maybe_reset(td)
+            synchronize()
             times.append(time.perf_counter() - start)
             if not torch.equal(td["position"], data["next", "position"][:, -1]) and not data["next", "done"][:, -1].any():
                 raise RuntimeError("the replay left the policy's trajectory: the env-only baseline is not the same work")
-        torchrl = Collector(Composition("all").build(envs, seed=repeat), actor, frames_per_batch=frames,
+        torchrl = Collector(Composition("all").build(envs, device=device, seed=repeat), actor, frames_per_batch=frames,
                             total_frames=frames)
+        synchronize()
         start = time.perf_counter()
         next(iter(torchrl))
+        synchronize()
         collector.append(time.perf_counter() - start)
         torchrl.shutdown()
     return min(lean[1:]), min(collector[1:]), min(alone[1:]), min(composed[1:])  # the first is a warm-up
@@ -104,26 +114,51 @@ def collection_times(actor, sampling, envs: int, frames: int, repeats: int) -> t
 DONE = re.compile(r"done: .*? in ([0-9.]+) s")
 
 
-def train_jobs(jobs: list[list[str]], folder: Path) -> tuple[float, list[float]]:
-    """Run the ``inspection.train`` jobs (override lists) at once, one thread each unless told; returns the wall
-    time of them all and each one's training seconds (its ``done:`` line)."""
+def train_process(job: list[str], folder: Path) -> subprocess.Popen:
+    """``python -m inspection.train`` with the fast preset and the ``job``'s overrides (obs all unless it gives
+    ``+obs=``) into ``folder``, one thread unless told, its output into ``folder/console.log`` (a file, not a
+    pipe: a full pipe would stall the job)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "1"}
+    obs = [] if any(o.startswith("+obs=") for o in job) else ["+obs=all"]
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "console.log", "w") as console:  # the child holds its own copy of the descriptor
+        return subprocess.Popen([sys.executable, "-m", "inspection.train", "ppo=fast", "train.eval_episodes=0",
+                                 "progress=false", f"hydra.run.dir={folder}", *obs, *job], env=env,
+                                stdout=console, stderr=subprocess.STDOUT)
+
+
+def training_seconds(process: subprocess.Popen, folder: Path) -> float:
+    """A finished :func:`train_process`'s training seconds (its ``done:`` line); its output when it failed."""
+    process.wait()
+    output = (folder / "console.log").read_text()
+    if process.returncode:
+        raise RuntimeError(f"a benchmark job failed:\n{output[-2000:]}")
+    return float(DONE.search(output).group(1))
+
+
+def train_jobs(jobs: list[list[str]], folder: Path) -> tuple[float, list[float]]:
+    """Run the ``inspection.train`` jobs (override lists, :func:`train_process`) at once; returns the wall time of
+    them all and each one's training seconds."""
     tick = time.perf_counter()
-    processes = [subprocess.Popen([sys.executable, "-m", "inspection.train", "+obs=all", "ppo=fast", "train.eval_episodes=0",
-                                   "progress=false", f"hydra.run.dir={folder / str(i)}", *job], env=env, text=True,
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for i, job in enumerate(jobs)]
-    outputs = [process.communicate()[0] for process in processes]
+    processes = [train_process(job, folder / str(i)) for i, job in enumerate(jobs)]
+    for process in processes:
+        process.wait()
     wall = time.perf_counter() - tick
-    for process, output in zip(processes, outputs):
-        if process.returncode:
-            raise RuntimeError(f"a benchmark job failed:\n{output[-2000:]}")
-    return wall, [float(DONE.search(output).group(1)) for output in outputs]
+    return wall, [training_seconds(process, folder / str(i)) for i, process in enumerate(processes)]
 
 
-def population_rates(steps: int) -> dict:
+def calibration_s(steps: int) -> float:
+    """Wall seconds of a **calibration**: two one-thread fast-preset jobs of ``steps`` each at once, the unit in
+    which measurements taken on different days (the machine's speed drifts) are compared."""
+    with tempfile.TemporaryDirectory() as tmp:
+        wall, _ = train_jobs([[f"train.total_steps={steps}", f"seed={seed}"] for seed in (0, 1)], Path(tmp))
+    return round(wall, 1)
+
+
+def population_rates(steps: int, device: torch.device) -> dict:
     """Run steps per second of 10 runs as separate jobs two at a time, as two K = 5 populations at a time and as
-    one K = 10 population on two threads (see the module docstring)."""
-    budget = [f"train.total_steps={steps}"]
+    one K = 10 population on two threads (see the module docstring), on ``device``."""
+    budget = [f"train.total_steps={steps}", f"device={device}"]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         pair_wall, pair_train = train_jobs([[*budget, "seed=0"], [*budget, "seed=1"]], folder / "separate")
@@ -148,17 +183,22 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--population-steps", type=int, default=65536,
                         help="steps per run or member of the population row (0: skip it)")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N | auto")
     parser.add_argument("--out", default="results/train_throughput.json")
     args = parser.parse_args(argv)
     if min(args.envs, args.minibatch, args.repeats, args.threads) < 1 or args.minibatch % args.envs:
         parser.error(f"need positive --envs, --minibatch, --repeats, --threads and minibatch a multiple of envs, got "
                      f"{args.envs}, {args.minibatch}, {args.repeats}, {args.threads}")
+    try:
+        device = resolve_device(args.device)
+    except ValueError as error:
+        parser.error(str(error))
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as inspection.train does
     torch.manual_seed(0)
     PPO.minibatch_size = args.minibatch
-    env = Composition("all").build(args.envs, seed=0)
-    actor_net, value_net = policy_network("all", init_log_std=-2.3), value_network("all")
+    env = Composition("all").build(args.envs, device=device, seed=0)
+    actor_net, value_net = policy_network("all", init_log_std=-2.3).to(device), value_network("all").to(device)
     actor, critic = stochastic_actor(actor_net, env.action_spec), value_operator(value_net)
     learner = make_learner(env, actor_net, value_net, actor, critic, PPO)
     optimizer = learner.optimizer
@@ -180,7 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
     plain = best_time(lambda: plain_step(actor_net, value_net, optimizer, batch, PPO.kl_coeff), args.repeats)
 
     collect, torchrl_collect, env_alone, env_composed = collection_times(actor, learner.sampling, args.envs, frames,
-                                                                         args.repeats)
+                                                                         args.repeats, device)
     collector.shutdown()
     rows = {
         "update": {"ours_ms": round(1e3 * ours, 2), "plain_ms": round(1e3 * plain, 2), "ratio": round(ours / plain, 3)},
@@ -192,7 +232,9 @@ def main(argv: list[str] | None = None) -> dict:
                        "torchrl_collector_ratio": round(env_alone / torchrl_collect, 3)},
     }
     if args.population_steps:
-        rows["population"] = population_rates(args.population_steps)
+        rows["population"] = population_rates(args.population_steps, device)
+    print(f"on {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else "")
+          + f", {args.threads} thread(s)")
     print(f"update: ppo_update {1e3 * ours:.1f} ms, plain step {1e3 * plain:.1f} ms per minibatch of {args.minibatch}: "
           f"{ours / plain:.2f}x the plain step")
     print(f"collection: rollouts {frames / collect:.0f} env-steps/s, env alone {frames / env_alone:.0f}: "
@@ -203,7 +245,8 @@ def main(argv: list[str] | None = None) -> dict:
         for name, row in rows["population"]["steps_per_s"].items():
             ratio = f" ({row['ratio_wall']:.2f}x wall, {row['ratio_train']:.2f}x training)" if "ratio_wall" in row else ""
             print(f"population: {name}: {row['wall']} run steps/s of wall time, {row['train']} of training{ratio}")
-    path = write_results(args.out, {"what": __doc__.split("\n")[0], "envs": args.envs, "minibatch": args.minibatch,
+    path = write_results(args.out, {"what": __doc__.split("\n")[0], "device": str(device), "envs": args.envs,
+                                    "minibatch": args.minibatch,
                                     "threads": args.threads, "repeats": args.repeats, "rows": rows})
     print(f"wrote {path}")
     return rows

@@ -8,8 +8,9 @@ Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>``
 
 1. ``train``: one Hydra multirun of :mod:`inspection.train` into ``<root>/train/obs-<variant>_seed-<seed>`` (fixed
    names, ``train.resume=auto``: a relaunch skips finished jobs and resumes killed ones), through the scale's
-   launcher (two local jobs, or Slurm): with ``scale.train.population`` (smoke, fast) over ``+obs=none,all``, one
-   population of the N seeds per variant (:mod:`inspection.population`, jobs ``<root>/train/population_obs-<variant>``);
+   launcher (two local jobs, or Slurm): with ``scale.train.population`` (smoke, fast) over ``+obs=none,all``,
+   the N seeds of a variant as populations (:mod:`inspection.population`) of ``scale.train.population_size``
+   (:func:`population_layout`; jobs ``<root>/train/population_obs-<variant>[_seed-<first seed>]``);
    else over ``+obs=none,all`` × ``seed=0..N-1`` as separate jobs (paper: one Slurm job per run);
 2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` in the paper's env (no lab noise,
    whatever the runs trained with), RTA off and on, into ``<root>/train/evaluation`` (Table 3, selection), the
@@ -151,7 +152,7 @@ def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
 
 
 # ------------------------------------------------------------------ stages
-def _python(*args: str) -> list[str]:
+def python_module(*args: str) -> list[str]:
     return [sys.executable, "-m", *args]
 
 
@@ -168,7 +169,7 @@ def _in_group(group: int) -> dict:
     return {"preexec_fn": lambda: os.setpgid(0, group)}
 
 
-def _launch(command: list[str]) -> None:
+def launch(command: list[str]) -> None:
     """Run a child entry point with our stdout/stderr (its progress bars and logs show as they come).
 
     The child and all its processes (a launcher's job processes: joblib workers) run in a process group led by
@@ -203,23 +204,42 @@ def separate_runs_exist(root: Path, cfg: DictConfig) -> bool:
     return not populations and any((run / "checkpoints" / CHECKPOINT_NAME).is_file() for run in training_runs(root, cfg))
 
 
+def population_layout(cfg: DictConfig) -> tuple[int, list[int]]:
+    """(members per population, each population's first seed): the seeds 0..N-1 in equal populations of the
+    largest size that divides N and is at most ``scale.train.population_size`` (all N when it is unset)."""
+    cap = min(cfg.scale.train.population_size or cfg.seeds, cfg.seeds)
+    size = max(d for d in range(1, cap + 1) if cfg.seeds % d == 0)
+    return size, list(range(0, cfg.seeds, size))
+
+
+def population_jobs(cfg: DictConfig) -> list[str]:
+    """The population jobs' folders under ``<root>/train``: one per variant, or one per variant and first seed."""
+    size, firsts = population_layout(cfg)
+    if size == cfg.seeds:
+        return [f"population_obs-{obs}" for obs in cfg.observations]
+    return [f"population_obs-{obs}_seed-{first}" for obs in cfg.observations for first in firsts]
+
+
 def uses_populations(root: Path, cfg: DictConfig) -> bool:
-    """``scale.train.population``: one population of the seeds per observation variant (inspection.population),
-    when there are two seeds or more, unless an earlier launch trained separate runs here (those go on as they are)."""
-    return bool(cfg.scale.train.population) and cfg.seeds > 1 and not separate_runs_exist(root, cfg)
+    """``scale.train.population``: the seeds of each observation variant as populations (inspection.population,
+    :func:`population_layout`) when they hold two members or more, unless an earlier launch trained separate
+    runs here (those go on as they are)."""
+    return (bool(cfg.scale.train.population) and population_layout(cfg)[0] > 1
+            and not separate_runs_exist(root, cfg))
 
 
 def train_command(root: Path, cfg: DictConfig) -> list[str]:
-    """The training sweep: over obs × seeds as separate jobs, or over obs with a population of the seeds each,
-    whose members go into the same ``<root>/train/obs-<variant>_seed-<seed>`` folders."""
+    """The training sweep: over obs × seeds as separate jobs, or over obs (× first seeds) with populations of the
+    seeds, whose members go into the same ``<root>/train/obs-<variant>_seed-<seed>`` folders."""
     train = cfg.scale.train
     if uses_populations(root, cfg):
-        jobs = ["seed=0", f"train.population={cfg.seeds}",
-                f"train.member_dir='{root / 'train'}/obs-{{obs}}_seed-{{seed}}'",
-                "hydra.sweep.subdir=population_obs-${obs.variant}"]
+        size, firsts = population_layout(cfg)
+        subdir = "population_obs-${obs.variant}" + ("" if size == cfg.seeds else "_seed-${seed}")
+        jobs = [f"seed={','.join(map(str, firsts))}", f"train.population={size}",
+                f"train.member_dir='{root / 'train'}/obs-{{obs}}_seed-{{seed}}'", f"hydra.sweep.subdir={subdir}"]
     else:
         jobs = [f"seed=range(0,{cfg.seeds})", "hydra.sweep.subdir=obs-${obs.variant}_seed-${seed}"]
-    return _python(
+    return python_module(
         "inspection.train", "-m", f"+obs={','.join(cfg.observations)}", jobs[0],
         f"ppo={train.ppo}", f"env={train.env}", f"train.total_steps={train.total_steps}", "train.resume=auto",
         f"progress={cfg.progress}", f"progress_every={cfg.progress_every}", "num_threads=1", f"hydra/launcher={cfg.launcher}",
@@ -229,7 +249,16 @@ def train_command(root: Path, cfg: DictConfig) -> list[str]:
 
 
 def stage_train(root: Path, cfg: DictConfig) -> dict:
-    _launch(train_command(root, cfg))
+    if uses_populations(root, cfg):
+        checkpoints = (root / "train").glob(f"population_obs-*/checkpoints/{POPULATION_NAME}")
+        trained = sorted(path.parents[1].name for path in checkpoints)
+        other = [name for name in trained if name not in population_jobs(cfg)]
+        if other:
+            raise ReproduceError(
+                f"{runs.shown(root / 'train')} holds the populations {trained}, and scale.train.population_size="
+                f"{cfg.scale.train.population_size} with seeds={cfg.seeds} trains {population_jobs(cfg)}: give the "
+                "size they were trained with, or another root")
+    launch(train_command(root, cfg))
     missing = [str(run) for run in training_runs(root, cfg) if not (run / "checkpoints" / CHECKPOINT_NAME).is_file()]
     if missing:
         raise RuntimeError(f"training ended without a checkpoint in {missing}")
@@ -268,7 +297,7 @@ def lab_inputs(root: Path, cfg: DictConfig) -> dict:
 
 
 def lab_command(root: Path, cfg: DictConfig, experiments) -> list[str]:
-    return _python(
+    return python_module(
         "inspection.lab", "-m", f"+experiment={','.join(str(e) for e in experiments)}", "loop=paper",
         f"selected={root / 'policies' / 'selected.yaml'}", f"duration={float(cfg.scale.lab.duration)}",
         f"progress={cfg.progress}", f"progress_every={cfg.progress_every}", f"hydra/launcher={cfg.launcher}",
@@ -281,7 +310,7 @@ def stage_lab(root: Path, cfg: DictConfig, redo: bool) -> dict:
     """The nine runs; with ``redo`` false, only the experiments without a summary (killed before the end)."""
     todo = [e for e in EXPERIMENTS if redo or not (root / "lab" / f"experiment-{e}" / "summary.json").is_file()]
     if todo:
-        _launch(lab_command(root, cfg, todo))
+        launch(lab_command(root, cfg, todo))
     return {"experiments": list(EXPERIMENTS), "ran": todo}
 
 

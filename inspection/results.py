@@ -58,13 +58,21 @@ def write_results(path: str | Path, data: dict) -> Path:
     return atomic_text(path, json.dumps({"stamp": stamp(), **data}, indent=2, default=float) + "\n")
 
 
+def synchronize() -> None:
+    """Wait for the GPU's queued work, when CUDA is in use, so that a clock read after it counts that work."""
+    if torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
 def best_time(fn, repeats: int) -> float:
     """The fastest of ``repeats`` calls of ``fn`` in seconds, after one warm-up call (caches, lazy tables): the
-    benchmarks' timing, whose ratios are taken in one process."""
+    benchmarks' timing, whose ratios are taken in one process (on a GPU, each call's queued work included)."""
     fn()
     times = []
     for _ in range(repeats):
+        synchronize()
         start = time.perf_counter()
         fn()
+        synchronize()
         times.append(time.perf_counter() - start)
     return min(times)

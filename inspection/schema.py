@@ -388,7 +388,10 @@ class ScaleTrainSchema:
     ppo: str = MISSING
     env: str = MISSING
     total_steps: int = number(ge=1)
-    population: bool = False  # one population of the seeds per observation variant (inspection.population)
+    population: bool = False  # the seeds of a variant as populations (inspection.population), not separate jobs
+    # members per population (docs/reproduce.md): the seeds split into equal populations of the largest size that
+    # divides them and is at most this (None: one population of all the seeds of a variant)
+    population_size: Optional[int] = number(None, ge=1, le=MAX_POPULATION)
     overrides: List[str] = field(default_factory=list)
 
     @staticmethod

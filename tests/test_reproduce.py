@@ -309,3 +309,117 @@ def test_a_second_reproduction_into_the_same_folder_is_refused(smoke):
     with lock_run(root):  # as a live reproduction holds it
         out = reproduce("scale=smoke", "progress=false", cwd=root.parents[2])
     assert out.returncode != 0 and "is in use by another process" in out.stderr
+
+
+def wall_benchmark(*args, cwd, **popen):
+    """``python benchmarks/reproduce_wall.py <args>`` (the reproduction's wall time in calibrations)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, str(ROOT / "benchmarks" / "reproduce_wall.py"), *args]
+    if popen:
+        return subprocess.Popen(command, cwd=cwd, env=env, **popen)
+    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads process states from /proc")
+def test_the_wall_time_benchmark_spans_a_killed_launch_in_calibrations(tmp_path):
+    root, out = tmp_path / "root", tmp_path / "wall.json"
+    args = ("--scale", "smoke", "--root", str(root), "--calibration-steps", "4096", "--out", str(out), "seeds=1",
+            "observations=[none]", "stages=[train]", "scale.train.total_steps=32768",
+            'train_overrides=["train.checkpoint_every=1"]', "progress=false")
+    for bad, message in ((("--scale", "huge"), "--scale must be one of ['fast', 'paper', 'smoke'], got 'huge'"),
+                         (("--root", str(root), "root=elsewhere"), "give the scale and the root as --scale and --root")):
+        refused = wall_benchmark(*bad, cwd=tmp_path)
+        assert refused.returncode != 0 and message in refused.stderr, refused.stderr[-2000:]
+    assert not root.exists(), "a refused benchmark must not start anything"
+
+    first = wall_benchmark(*args, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    clock = root / "stages" / "train.running.json"
+    deadline = time.monotonic() + 300
+    try:
+        while True:  # the reproduction's training has ticked: the first launch is inside the reproduction
+            with contextlib.suppress(OSError, ValueError):
+                if json.loads(clock.read_text())["launch_s"] > 0:
+                    break
+            assert first.poll() is None, f"the benchmark ended (exit {first.returncode}) before the training did"
+            assert time.monotonic() < deadline, "no training after 300 s"
+            time.sleep(0.1)
+    finally:
+        first.kill()  # SIGKILL: the reproduction's guard takes it and its jobs down
+        first.wait()
+    killed_s = json.loads(clock.read_text())["launch_s"]
+    first_launch = json.loads((root / "wall_launches.json").read_text())["launches"]
+    assert len(first_launch) == 1 and first_launch[0]["calibration_before_s"] > 0 and "ended" not in first_launch[0]
+
+    other = wall_benchmark(*args[:5], "8192", *args[6:], cwd=tmp_path)  # another calibration on the same root
+    assert other.returncode != 0 and "wall_launches.json" in other.stderr and "8192" in other.stderr, other.stderr
+
+    tick = time.monotonic()
+    done = wall_benchmark(*args, cwd=tmp_path)
+    relaunch_s = time.monotonic() - tick
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    data = json.loads(out.read_text())
+    stamp = json.loads((root / "stages" / "train.json").read_text())
+    launches = data["launches"]
+    assert len(launches) == 2 and "calibration_after_s" not in launches[0]
+    assert 0 < launches[1]["launch_s"] < relaunch_s
+    calibrations = [launches[0]["calibration_before_s"], launches[1]["calibration_before_s"],
+                    launches[1]["calibration_after_s"]]
+    assert min(calibrations) > 0 and sum(calibrations) < relaunch_s + first_launch[0]["calibration_before_s"]
+    # the training's time over both launches, the killed one to its last tick, and that in mean calibrations
+    assert data["stage_wall_s"] == {"train": pytest.approx(killed_s + stamp["wall_s"], abs=0.05)}
+    assert data["total_wall_s"] == pytest.approx(stamp["total_wall_s"], abs=0.05)
+    assert data["total_in_calibrations"] == pytest.approx(stamp["total_wall_s"] / np.mean(calibrations), abs=0.05)
+
+
+def _reproduce_config(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    from inspection import CONFIG_DIR, reproduce as entry
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return entry.validate(compose("reproduce", overrides=list(overrides)))
+
+
+def test_the_seeds_split_into_equal_populations_of_at_most_the_scale_size(tmp_path):
+    from inspection.reproduce import population_layout
+
+    for seeds, size, expected in ((10, 5, (5, [0, 5])), (10, None, (10, [0])), (10, 4, (2, [0, 2, 4, 6, 8])),
+                                  (3, 5, (3, [0])), (7, 5, (1, list(range(7)))), (12, 5, (4, [0, 4, 8])),
+                                  (1, 5, (1, [0]))):
+        cfg = _reproduce_config("scale=fast", f"seeds={seeds}", f"scale.train.population_size={size or 'null'}")
+        layout = population_layout(cfg)
+        assert layout == expected, (seeds, size, layout)
+        assert seeds % layout[0] == 0 and layout[0] <= min(size or seeds, seeds)  # equal, within the cap
+        assert all(seeds % d or d <= layout[0] for d in range(1, min(size or seeds, seeds) + 1))  # the largest such
+    refused = reproduce("scale=fast", "scale.train.population_size=0", cwd=tmp_path)
+    assert refused.returncode != 0 and "scale.train.population_size must be >= 1 and <= 256, got 0" in refused.stderr, refused.stderr[-2000:]
+
+
+def test_a_root_trained_in_another_population_layout_is_refused(tmp_path):
+    from inspection.reproduce import ReproduceError, stage_train, train_command
+
+    cfg = _reproduce_config("scale=fast", f"root={tmp_path}", "scale.train.population_size=5")
+    command = train_command(tmp_path, cfg)
+    assert "seed=0,5" in command and "train.population=5" in command
+    assert "hydra.sweep.subdir=population_obs-${obs.variant}_seed-${seed}" in command
+    # seven seeds have no divisor from 2 to 5: separate runs
+    seven = train_command(tmp_path, _reproduce_config("scale=fast", f"root={tmp_path}", "seeds=7",
+                                                      "scale.train.population_size=5"))
+    assert "seed=range(0,7)" in seven and not any(o.startswith("train.population=") for o in seven)
+    (tmp_path / "train" / "population_obs-all" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "train" / "population_obs-all" / "checkpoints" / "population.pt").write_bytes(b"")
+    with pytest.raises(ReproduceError, match=r"holds the populations \['population_obs-all'\].*population_size=5"):
+        stage_train(tmp_path, cfg)
+
+
+def test_populations_of_part_of_the_seeds_train_every_member_into_its_run_folder(tmp_path):
+    out = reproduce("scale=smoke", "seeds=4", "scale.train.population_size=2", "stages=[train]", "progress=false",
+                    cwd=tmp_path)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    train = tmp_path / "outputs" / "reproduce" / "smoke" / "train"
+    jobs = sorted(p.name for p in train.glob("population_obs-*") if (p / "checkpoints" / "population.pt").is_file())
+    assert jobs == [f"population_obs-{obs}_seed-{first}" for obs in ("all", "none") for first in (0, 2)]
+    for obs in ("none", "all"):
+        for seed in range(4):
+            checkpoint = load_checkpoint(train / f"obs-{obs}_seed-{seed}")
+            assert checkpoint["finished"] and checkpoint["config"]["seed"] == seed and checkpoint["obs"] == obs

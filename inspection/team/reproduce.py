@@ -14,7 +14,7 @@ Three stages into ``root`` (``outputs/team_reproduce/<scale>`` by default):
 3. ``report``: ``<root>/report.md``: the team table, the settings and what each stage took, stamped
    (:mod:`inspection.results`).
 
-The training sweeps run through :func:`inspection.reproduce._launch`: a reproduction killed with ``kill -9``
+The training sweeps run through :func:`inspection.reproduce.launch`: a reproduction killed with ``kill -9``
 takes its training jobs with it.
 """
 
@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME
-from inspection.reproduce import _launch, _python
+from inspection.reproduce import launch, python_module
 from inspection.results import stamp
 from inspection.runs import atomic_text, cli, one_line_errors
 from inspection.team.evaluate import evaluate_team_runs
@@ -70,7 +70,7 @@ def stage_train(root: Path, cfg: DictConfig) -> dict:
         if not todo:
             log.info("team of %d: every seed is trained, skipped", size)
             continue
-        _launch(_python(
+        launch(python_module(
             "inspection.team.train", "-m", f"+obs={scale.obs}", f"team={size}", f"seed={','.join(map(str, todo))}",
             f"ppo={scale.ppo}", f"train.total_steps={scale.total_steps}", "train.resume=auto", f"progress={cfg.progress}",
             f"progress_every={cfg.progress_every}", "num_threads=1", f"hydra/launcher={scale.launcher}",

@@ -1,4 +1,4 @@
-# The fast preset (conf/ppo/fast.yaml) at 2e6 steps, 10 seeds per variant like the paper: about 95 min on 2 cores
+# The fast preset (conf/ppo/fast.yaml) at 2e6 steps, 10 seeds per variant like the paper: hours on 2 cores
 # (two jobs at a time), Table 3 from 100 episodes per run in the paper's env.
 name: fast
 seeds: 10
