@@ -40,7 +40,7 @@ def stage_times(root: Path) -> dict:
         path = root / "stages" / f"{stage}.json"
         if path.is_file():
             record = json.loads(path.read_text())
-            times[stage] = float(record.get("total_wall_s", record["wall_s"]))
+            times[stage] = round(float(record.get("total_wall_s", record["wall_s"])), 1)
     return times
 
 

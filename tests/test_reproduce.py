@@ -366,9 +366,9 @@ def test_the_wall_time_benchmark_spans_a_killed_launch_in_calibrations(tmp_path)
                     launches[1]["calibration_after_s"]]
     assert min(calibrations) > 0 and sum(calibrations) < relaunch_s + first_launch[0]["calibration_before_s"]
     # the training's time over both launches, the killed one to its last tick, and that in mean calibrations
-    assert data["stage_wall_s"] == {"train": pytest.approx(killed_s + stamp["wall_s"], abs=0.05)}
-    assert data["total_wall_s"] == pytest.approx(stamp["total_wall_s"], abs=0.05)
-    assert data["total_in_calibrations"] == pytest.approx(stamp["total_wall_s"] / np.mean(calibrations), abs=0.05)
+    assert data["stage_wall_s"] == {"train": pytest.approx(killed_s + stamp["wall_s"], abs=0.06)}
+    assert data["total_wall_s"] == pytest.approx(stamp["total_wall_s"], abs=0.06)
+    assert data["total_in_calibrations"] == pytest.approx(stamp["total_wall_s"] / np.mean(calibrations), abs=0.06)
 
 
 def _reproduce_config(*overrides):
