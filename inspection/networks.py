@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
@@ -81,6 +83,7 @@ def stochastic_actor(network: nn.Module, action_spec: TensorSpec | None = None) 
 
 
 SCALE_MIN = 1e-4  # N: the smallest std, NormalParamExtractor's bound
+LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 class SamplingPolicy:
@@ -100,8 +103,10 @@ class SamplingPolicy:
         tensordict.set(self.key("loc"), loc)
         tensordict.set(self.key("scale"), scale)
         tensordict.set(self.key("action"), action)
-        tensordict.set(self.key("action_log_prob"), torch.distributions.Normal(loc, scale, validate_args=False)
-                       .log_prob(action).sum(-1))
+        # torch.distributions.Normal(loc, scale).log_prob(action), its formula and order of operations (so the
+        # same bits) without building the distribution each step
+        log_prob = -((action - loc) ** 2) / (2 * scale**2) - scale.log() - LOG_SQRT_2PI
+        tensordict.set(self.key("action_log_prob"), log_prob.sum(-1))
         return tensordict
 
 

@@ -1,13 +1,15 @@
 """inspection.collect.rollouts with the plain-tensor sampling policy (networks.SamplingPolicy) against torchrl's
-Collector with the torchrl actor: the same batches, key by key, bit for bit (the Collector and the actor are the
-independent implementation), through episode ends and auto-resets, for one deputy (with the safety filter on the
-action path) and for a team."""
+Collector with the torchrl actor: the same batches, key by key, bit for bit, dtype for dtype (the Collector and the
+actor are the independent implementation), through episode ends and auto-resets (one at a batch's last step, so
+the next batch starts from a reset), for one deputy as training composes it (the loop steps the base env and does
+the door in bulk), with the safety filter on the action path (the loop steps the whole env), and for a team."""
 
 import pytest
 import torch
+from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 
-from inspection.collect import rollouts
+from inspection.collect import bulk_door, rollouts
 from inspection.factory import Composition
 from inspection.networks import SamplingPolicy, policy_network, stochastic_actor
 from inspection.team.networks import team_actor, team_policy_network
@@ -18,6 +20,12 @@ FILTER = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
 
 def single():
     env = Composition("all", env={"max_steps": 20}, transforms={"rta": FILTER}).build(8, seed=0)
+    network = policy_network("all", init_log_std=-1.0)
+    return env, stochastic_actor(network, env.action_spec), SamplingPolicy(network)
+
+
+def plain():
+    env = Composition("all", env={"max_steps": 16}).build(8, seed=0)
     network = policy_network("all", init_log_std=-1.0)
     return env, stochastic_actor(network, env.action_spec), SamplingPolicy(network)
 
@@ -36,20 +44,28 @@ def batches(make, lean: bool, frames: int, total: int) -> list:
     if lean:
         return list(rollouts(env, sampling, frames, total))
     collector = Collector(env, actor, frames_per_batch=frames, total_frames=total)
-    out = [data.exclude(("collector", "traj_ids")) for data in collector]
+    out = [data.exclude("collector") for data in collector]
     collector.shutdown()
     return out
 
 
-@pytest.mark.parametrize("make, frames", [(single, 64), (team, 32)], ids=["single", "team"])
-def test_the_lean_loop_gives_the_collectors_batches(make, frames):
+@pytest.mark.parametrize("make, frames, door", [(plain, 64, True), (single, 64, False), (team, 32, True)],
+                         ids=["single", "single-filtered", "team"])
+def test_the_lean_loop_gives_the_collectors_batches(make, frames, door):
+    assert (bulk_door(make()[0]) is not None) == door
     theirs, ours = batches(make, False, frames, 4 * frames), batches(make, True, frames, 4 * frames)
     assert len(ours) == len(theirs) == 4
     assert any(bool(d["next", "done"].any()) for d in ours)  # episodes end and reset within the batches
+    if make is plain:  # 16-step episodes, 8 steps a batch: the second batch ends on a reset
+        assert bool(ours[1]["next", "done"][:, -1].all()) and bool(ours[2]["is_init"][:, 0].all())
     for mine, reference in zip(ours, theirs):
         assert mine.batch_size == reference.batch_size
         assert set(mine.keys(True, True)) == set(reference.keys(True, True))
+        for key in reference.keys(True):  # nested tensordicts keep their own batch sizes (a team's [B, T, N])
+            if isinstance(reference[key], TensorDictBase):
+                assert mine[key].batch_size == reference[key].batch_size, key
         for key in reference.keys(True, True):
+            assert mine[key].dtype == reference[key].dtype, key
             assert torch.equal(mine[key], reference[key]), key
 
 
