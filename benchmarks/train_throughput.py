@@ -21,7 +21,12 @@
    time (one thread each, as ``inspection.reproduce`` runs the obs none and all populations side by side) and one
    population of K = 10 on two threads. Rate = run steps per second of wall time (process start included) and of
    training (the ``done:`` line); ratio = population / separate.
-The fast preset's settings (obs all, 64 envs, minibatch 2048). Each timing in 1 and 2 is the minimum over ``--repeats``.
+The fast preset's settings (obs all, 64 envs, minibatch 2048). Each timing in 1 is the minimum over ``--repeats``.
+In 2 each loop runs interleaved with the two baselines step by step (before each policy call the bare and the
+composed env replay the previous action, timed apart), and the times are summed over ``--repeats`` batches of
+one long collection (as training collects) after a warm-up batch: on a
+shared host the speed swings by 2x within minutes, and separate timings of a loop and its baseline, even the
+minimum of several, measured the swing more than the loop.
 ``--device cuda`` runs all three on the GPU (the population row's jobs with ``device=cuda``); every line printed
 and the file name the device.
 """
@@ -39,6 +44,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import torch
+from tensordict.nn import TensorDictModuleBase
 from torch.distributions import Normal
 from torchrl.collectors import Collector
 
@@ -74,41 +80,95 @@ def plain_step(actor_net, value_net, optimizer, batch: dict, kl_coeff: float) ->
     optimizer.step()
 
 
-def collection_times(actor, sampling, envs: int, frames: int, repeats: int,
-                     device: torch.device) -> tuple[float, float, float, float]:
-    """The best times of one batch of ``frames`` env steps: ``rollouts`` with the policy's plain-tensor sampling in
-    the loop (``sampling``, as train collects), torchrl's ``Collector`` with the torchrl ``actor``, and the env alone replaying the actions the policy took from the same start (the
-    same env seed, so the same episode ends and resets: only the loop and the policy differ), bare and composed."""
-    lean, collector, alone, composed = [], [], [], []
-    for repeat in range(repeats + 1):
-        env = Composition("all").build(envs, device=device, seed=repeat)
+class Replay:
+    """An env that replays, one step behind, the actions a collection loop takes: timed on its own, it is the
+    env-only baseline of that loop interleaved with it step by step, so the two meet the same moment's machine
+    (on a shared host the speed swings by 2x within minutes: separate timings of the two are not comparable)."""
+
+    def __init__(self, env):
+        self.env, self.seconds, self.td = env, 0.0, None
+
+    def step(self, action: torch.Tensor | None) -> None:
         synchronize()
         start = time.perf_counter()
-        data = next(rollouts(env, sampling, frames, frames))
+        if self.td is None:
+            self.td = self.env.reset()
+        else:
+            self.td["action"] = action
+            _, self.td = self.env.step_and_maybe_reset(self.td)
         synchronize()
-        lean.append(time.perf_counter() - start)
-        for times, bare in ((alone, True), (composed, False)):
-            replay = Composition("all").build(envs, device=device, seed=repeat)
-            replay = replay.base_env if bare else replay
+        self.seconds += time.perf_counter() - start
+
+
+class Interleaved(TensorDictModuleBase):
+    """A policy that, before each call, steps the replays with the action of its previous call (the first call
+    resets them) and keeps the time that took apart from the loop's. A tensordict module, as the Collector
+    wants its policies."""
+
+    def __init__(self, policy, replays: list[Replay], key="action"):
+        super().__init__()
+        self.policy, self.replays, self.key, self.action = policy, replays, key, None
+        self.in_keys = list(getattr(policy, "in_keys", ["observation"]))
+        self.out_keys = list(getattr(policy, "out_keys", ["loc", "scale", key, "action_log_prob"]))
+
+    def catch_up(self) -> None:
+        for replay in self.replays:
+            replay.step(self.action)
+
+    def forward(self, tensordict):
+        self.catch_up()
+        out = self.policy(tensordict)
+        self.action = out.get(self.key)
+        return out
+
+    @property
+    def replay_seconds(self) -> float:
+        return sum(replay.seconds for replay in self.replays)
+
+
+def collection_times(actor, sampling, envs: int, frames: int, repeats: int,
+                     device: torch.device) -> dict:
+    """Each loop's time against the bare and the composed env replaying its actions, interleaved step by step
+    (:class:`Replay`), summed over ``repeats`` batches of ``frames`` env steps after a warm-up batch, the loop
+    going on across batches as in training: ``rollouts`` with the policy's plain-tensor sampling in the loop
+    (``sampling``, as train collects) and torchrl's ``Collector`` with the torchrl ``actor``. The replays start
+    from the same env seed as their loop, so they meet the same episode ends and resets: only the loop and the
+    policy differ."""
+    totals = {}
+    for name in ("rollouts", "collector"):
+        env = Composition("all").build(envs, device=device, seed=0)
+        policy = Interleaved(sampling if name == "rollouts" else actor, [])
+        total = frames * (repeats + 1)
+        if name == "rollouts":
+            batches = rollouts(env, policy, frames, total)
+        else:  # its construction calls the policy once on a made-up tensordict: the replays join after it
+            collector = Collector(env, policy, frames_per_batch=frames, total_frames=total)
+            batches = iter(collector)
+            policy.action = None
+        bare = Replay(Composition("all").build(envs, device=device, seed=0).base_env)
+        composed = Replay(Composition("all").build(envs, device=device, seed=0))
+        policy.replays = [bare, composed]
+        row = {"loop": 0.0, "bare": 0.0, "composed": 0.0}
+        for repeat in range(repeats + 1):
+            before = {"replays": policy.replay_seconds, "bare": bare.seconds, "composed": composed.seconds}
             synchronize()
             start = time.perf_counter()
-            td = replay.reset()
-            for action in data["action"].unbind(1):
-                td["action"] = action
-                _, td = replay.step_and_maybe_reset(td)
+            data = next(batches)
             synchronize()
-            times.append(time.perf_counter() - start)
-            if not torch.equal(td["position"], data["next", "position"][:, -1]) and not data["next", "done"][:, -1].any():
-                raise RuntimeError("the replay left the policy's trajectory: the env-only baseline is not the same work")
-        torchrl = Collector(Composition("all").build(envs, device=device, seed=repeat), actor, frames_per_batch=frames,
-                            total_frames=frames)
-        synchronize()
-        start = time.perf_counter()
-        next(iter(torchrl))
-        synchronize()
-        collector.append(time.perf_counter() - start)
-        torchrl.shutdown()
-    return min(lean[1:]), min(collector[1:]), min(alone[1:]), min(composed[1:])  # the first is a warm-up
+            wall = time.perf_counter() - start
+            if repeat:  # the first is a warm-up
+                row["loop"] += wall - (policy.replay_seconds - before["replays"])  # the loop's own time
+                row["bare"] += bare.seconds - before["bare"]
+                row["composed"] += composed.seconds - before["composed"]
+        if name == "collector":
+            collector.shutdown()
+        policy.catch_up()  # the last action: the replays have now taken every step the loop took
+        for replay in (bare, composed):
+            if not torch.equal(replay.td["position"], data["next", "position"][:, -1]) and \
+                    not data["next", "done"][:, -1].any():
+                raise RuntimeError(f"the replay left {name}'s trajectory: the env-only baseline is not the same work")
+        totals[name] = row
+    return totals
 
 
 DONE = re.compile(r"done: .*? in ([0-9.]+) s")
@@ -219,17 +279,23 @@ def main(argv: list[str] | None = None) -> dict:
              "loc": flat["loc"], "scale": flat["scale"]}
     plain = best_time(lambda: plain_step(actor_net, value_net, optimizer, batch, PPO.kl_coeff), args.repeats)
 
-    collect, torchrl_collect, env_alone, env_composed = collection_times(actor, learner.sampling, args.envs, frames,
-                                                                         args.repeats, device)
+    times = collection_times(actor, learner.sampling, args.envs, frames, args.repeats, device)
     collector.shutdown()
+    steps = frames * args.repeats
+    lean, theirs = times["rollouts"], times["collector"]
     rows = {
         "update": {"ours_ms": round(1e3 * ours, 2), "plain_ms": round(1e3 * plain, 2), "ratio": round(ours / plain, 3)},
-        "collection": {"rollouts_steps_per_s": round(frames / collect), "env_only_steps_per_s": round(frames / env_alone),
-                       "ratio": round(env_alone / collect, 3),
-                       "composed_env_steps_per_s": round(frames / env_composed),
-                       "ratio_composed_env": round(env_composed / collect, 3),
-                       "torchrl_collector_steps_per_s": round(frames / torchrl_collect),
-                       "torchrl_collector_ratio": round(env_alone / torchrl_collect, 3)},
+        "collection": {"rollouts_steps_per_s": round(steps / lean["loop"]),
+                       "env_only_steps_per_s": round(steps / lean["bare"]),
+                       "ratio": round(lean["bare"] / lean["loop"], 3),
+                       "composed_env_steps_per_s": round(steps / lean["composed"]),
+                       "ratio_composed_env": round(lean["composed"] / lean["loop"], 3),
+                       "torchrl_collector_steps_per_s": round(steps / theirs["loop"]),
+                       "torchrl_collector_env_only_steps_per_s": round(steps / theirs["bare"]),
+                       "torchrl_collector_ratio": round(theirs["bare"] / theirs["loop"], 3),
+                       "torchrl_collector_ratio_composed_env": round(theirs["composed"] / theirs["loop"], 3),
+                       "steps": steps, "measured": "each loop interleaved step by step with the env replaying its "
+                                                   "actions; sums over the repeats"},
     }
     if args.population_steps:
         rows["population"] = population_rates(args.population_steps, device)
@@ -237,10 +303,11 @@ def main(argv: list[str] | None = None) -> dict:
           + f", {args.threads} thread(s)")
     print(f"update: ppo_update {1e3 * ours:.1f} ms, plain step {1e3 * plain:.1f} ms per minibatch of {args.minibatch}: "
           f"{ours / plain:.2f}x the plain step")
-    print(f"collection: rollouts {frames / collect:.0f} env-steps/s, env alone {frames / env_alone:.0f}: "
-          f"{env_alone / collect:.2f} of the env-only rate (B = {args.envs}, obs all, the policy in the loop; "
-          f"torchrl's Collector: {env_alone / torchrl_collect:.2f}); the composed env alone {frames / env_composed:.0f}: "
-          f"{env_composed / collect:.2f} of its rate")
+    row = rows["collection"]
+    print(f"collection: rollouts {row['rollouts_steps_per_s']} env-steps/s, the env alone {row['env_only_steps_per_s']}"
+          f" (interleaved): {row['ratio']:.2f} of the env-only rate (B = {args.envs}, obs all, the policy in the "
+          f"loop), {row['ratio_composed_env']:.2f} of the composed env's; torchrl's Collector: "
+          f"{row['torchrl_collector_ratio']:.2f} and {row['torchrl_collector_ratio_composed_env']:.2f}")
     if args.population_steps:
         for name, row in rows["population"]["steps_per_s"].items():
             ratio = f" ({row['ratio_wall']:.2f}x wall, {row['ratio_train']:.2f}x training)" if "ratio_wall" in row else ""

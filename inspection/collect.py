@@ -15,10 +15,13 @@ after every step and reset), the stacked batch's ``("next", observation)`` and `
 once, and ``is_init`` is written from the done flags (true at the very first step and after every env that
 ended, as ``InitTracker`` sets it from torchrl's ``_reset``; false in ``"next"``). Through ``TransformedEnv`` each
 step and partial reset pays for the wrapper's plumbing (the inverse and forward calls, the reset's merge and the
-door's per-step casts), ≈ 18 % of the bare env's time at the fast preset's B = 64; in bulk it costs a few
-microseconds a step. With a slot switched on (a transform acting on the action or the observation each step)
-the loop steps the whole ``TransformedEnv`` as the Collector does. docs/training.md (PPO, the collection
-bullet) says how it is measured: benchmarks/train_throughput.py, results/train_throughput.json.
+door's per-step casts); in bulk it costs a few microseconds a step. With a slot switched on (a transform acting
+on the action or the observation each step) the loop steps the whole ``TransformedEnv`` as the Collector does.
+
+The policy may leave per-step work for the batch: a ``complete(batch)`` method, when it has one, runs on each
+stacked batch before it is yielded (``networks.SamplingPolicy`` computes the log-probabilities there, one
+vectorized formula instead of one per step). docs/training.md (PPO, the collection bullet) says how collection
+is measured: benchmarks/train_throughput.py, results/train_throughput.json.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int) -> 
     steps = frames_per_batch // B
     door = bulk_door(env)
     stepped = env if door is None else env.base_env
+    complete = getattr(policy, "complete", None)  # per-step work the policy leaves for the whole batch
     carrier = stepped.reset()
     first = True  # the very first root is_init is true everywhere (a full reset)
     collected = 0
@@ -56,6 +60,8 @@ def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int) -> 
         if door is not None:
             door.finish(batch, first)
             first = False
+        if complete is not None:
+            complete(batch)
         yield batch
 
 
@@ -96,15 +102,13 @@ def _stack(tds: list, dim: int) -> TensorDict:
 class BulkDoor:
     """``InitTracker`` (root ``is_init``) and ``DoubleToFloat(keys)``, applied to a collected batch at once."""
 
-    def __init__(self, keys: list):
-        self.keys = keys
+    def __init__(self, keys: list, root: list):
+        self.keys, self.root = keys, root  # the door's keys; those of them the policy reads (observations)
         self.previous_done = None  # the last step's done flags of the batch before, [B, 1]
 
     def cast_root(self, carrier: TensorDictBase) -> None:
-        for key in self.keys:
-            value = carrier.get(key, None)
-            if value is not None and value.dtype == torch.float64:
-                carrier.set(key, value.to(torch.float32))
+        for key in self.root:
+            carrier.set(key, carrier.get(key).to(torch.float32))
 
     def finish(self, batch: TensorDictBase, first: bool) -> None:
         time_dim = batch.batch_dims - 1
@@ -141,4 +145,6 @@ def bulk_door(env: EnvBase) -> BulkDoor | None:
         return None
     if list(cast.in_keys) != list(cast.out_keys):
         return None
-    return BulkDoor(list(cast.in_keys))
+    observed = set(env.base_env.full_observation_spec.keys(True, True))
+    keys = list(cast.in_keys)
+    return BulkDoor(keys, [key for key in keys if key in observed])

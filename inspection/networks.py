@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
+from torch.nn import functional as F
 from torchrl.data import TensorSpec
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
@@ -90,24 +91,38 @@ class SamplingPolicy:
     """The training policy's sampling in plain tensors, for collection: what :func:`stochastic_actor` (or the team's
     ``team_actor``) writes, ``loc``, ``scale``, ``action`` and ``action_log_prob``, drawn the same way
     (``torch.normal``, so the same random stream gives the same actions) without its tensordict modules.
-    ``group``: the agent group holding the keys (a team's ``deputies``)."""
+    ``group``: the agent group holding the keys (a team's ``deputies``).
+
+    A call writes ``loc``, ``scale`` and ``action``; :meth:`complete` writes ``action_log_prob`` for a whole
+    collected batch at once (``inspection.collect.rollouts`` calls it), with the formula and order of operations
+    of ``torch.distributions.Normal.log_prob``, so with the same bits as the actor's per-step value
+    (tests/test_collect.py). An :func:`mlp` network runs as its layers' functions, without module calls."""
 
     def __init__(self, network: nn.Module, group: str | None = None):
         self.network = network
         self.key = (lambda name: name) if group is None else (lambda name: (group, name))
+        plain = type(network) is nn.Sequential and all(type(layer) in (nn.Linear, nn.Tanh) for layer in network)
+        self.forward = self._layers if plain else network
+
+    def _layers(self, x: torch.Tensor) -> torch.Tensor:
+        # nn.Linear and nn.Tanh's own functions, layer by layer: the same bits as calling the Sequential
+        for layer in self.network:
+            x = F.linear(x, layer.weight, layer.bias) if type(layer) is nn.Linear else torch.tanh(x)
+        return x
 
     def __call__(self, tensordict):
-        loc, log_std = self.network(tensordict.get(self.key("observation"))).chunk(2, -1)
+        loc, log_std = self.forward(tensordict.get(self.key("observation"))).chunk(2, -1)
         scale = log_std.exp().clamp_min(SCALE_MIN)
-        action = torch.normal(loc, scale)
         tensordict.set(self.key("loc"), loc)
         tensordict.set(self.key("scale"), scale)
-        tensordict.set(self.key("action"), action)
-        # torch.distributions.Normal(loc, scale).log_prob(action), its formula and order of operations (so the
-        # same bits) without building the distribution each step
-        log_prob = -((action - loc) ** 2) / (2 * scale**2) - scale.log() - LOG_SQRT_2PI
-        tensordict.set(self.key("action_log_prob"), log_prob.sum(-1))
+        tensordict.set(self.key("action"), torch.normal(loc, scale))
         return tensordict
+
+    def complete(self, batch) -> None:
+        """``action_log_prob`` = Σ log N(action; loc, scale) over the action's entries, for every step of ``batch``."""
+        loc, scale, action = (batch.get(self.key(name)) for name in ("loc", "scale", "action"))
+        log_prob = -((action - loc) ** 2) / (2 * scale**2) - scale.log() - LOG_SQRT_2PI
+        batch.set(self.key("action_log_prob"), log_prob.sum(-1))
 
 
 def value_operator(network: nn.Module) -> ValueOperator:

@@ -73,3 +73,36 @@ def test_a_batch_that_is_no_whole_number_of_env_steps_is_refused():
     env, _, actor = single()
     with pytest.raises(ValueError, match="frames_per_batch \\(60\\) must be a multiple"):
         next(rollouts(env, actor, 60, 120))
+
+
+def _throughput_benchmark():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "train_throughput.py"
+    sys.path.insert(0, str(path.parent))  # it imports its neighbours
+    spec = importlib.util.spec_from_file_location("train_throughput_under_test", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("seed, same", [(0, True), (1, False)])
+def test_the_benchmarks_replay_takes_the_loops_steps_one_behind(seed, same):
+    """benchmarks/train_throughput.py times collection against an env replaying the loop's actions, interleaved:
+    from the loop's env seed the replay ends where the loop's batch ends (through resets, across batches); from
+    another seed it does not (so the check that guards the benchmark can fail)."""
+    bench = _throughput_benchmark()
+    torch.manual_seed(0)
+    env, _, sampling = plain()
+    policy = bench.Interleaved(sampling, [])
+    batches = rollouts(env, policy, 64, 3 * 64)
+    replay = bench.Replay(Composition("all", env={"max_steps": 16}).build(8, seed=seed).base_env)
+    policy.replays = [replay]
+    collected = list(batches)
+    policy.catch_up()
+    data = collected[-1]
+    assert any(bool(d["next", "done"].any()) for d in collected)  # through a reset
+    assert torch.equal(replay.td["position"], data["next", "position"][:, -1]) == same
+    assert replay.seconds > 0
