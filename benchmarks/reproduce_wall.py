@@ -11,6 +11,11 @@ reproduction stopped (docs/reproduce.md, "Going on after a stop"), and each laun
 ``<root>/wall_launches.json``. The reproduction's own stage clocks sum its stages over every launch, killed ones
 included (``<root>/stages/<stage>.json``, ``total_wall_s``). When the reproduction has finished, ``--out`` holds
 those stage times, their total, every launch's calibrations, and the total in units of their mean.
+
+A killed launch's time counts up to its kill, so the iterations since each job's last checkpoint are counted twice.
+Across sessions, checkpoint more often than the preset's 50 iterations (half an hour for a population of 10 here):
+``'train_overrides=["train.checkpoint_every=10"]'`` (a budget key, outside the runs' identity), and stop a launch
+just after the slower job has written one.
 """
 
 from __future__ import annotations
