@@ -110,6 +110,8 @@ class Interleaved(TensorDictModuleBase):
         self.policy, self.replays, self.key, self.action = policy, replays, key, None
         self.in_keys = list(getattr(policy, "in_keys", ["observation"]))
         self.out_keys = list(getattr(policy, "out_keys", ["loc", "scale", key, "action_log_prob"]))
+        if hasattr(policy, "complete"):  # the per-batch work rollouts asks the policy for (its log-probabilities)
+            self.complete = policy.complete
 
     def catch_up(self) -> None:
         for replay in self.replays:

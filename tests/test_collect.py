@@ -106,3 +106,4 @@ def test_the_benchmarks_replay_takes_the_loops_steps_one_behind(seed, same):
     assert any(bool(d["next", "done"].any()) for d in collected)  # through a reset
     assert torch.equal(replay.td["position"], data["next", "position"][:, -1]) == same
     assert replay.seconds > 0
+    assert "action_log_prob" in data.keys()  # the wrapper passes on the policy's per-batch work: the same loop is timed
