@@ -1,5 +1,6 @@
 """Lab building blocks: scaling, quadrotor tracking, lab RTA, motion capture, experiment configs."""
 
+import dataclasses
 import math
 import re
 
@@ -250,3 +251,18 @@ def test_an_experiment_read_without_hydra_is_the_one_hydra_composes():
         for i in range(1, 7):
             composed = OmegaConf.to_container(compose("lab", overrides=[f"+experiment='{i}'"]).experiment)
             assert experiment_config(i) == composed
+
+
+def test_the_lab_schemas_pickle_by_reference():
+    """Hydra's joblib and Slurm launchers send the ConfigStore to their workers by cloudpickle, which sends a class
+    by value unless a module holds it under its name; by value, the mirrored schemas' MISSING defaults come back
+    as other objects and the workers cannot compose the lab group."""
+    import pickle
+
+    from inspection.lab import schema
+
+    mirrored = [schema.LabSchema, schema.EstimatorSchema, schema.SeparationSchema]
+    nested = [f.type for cls in mirrored for f in dataclasses.fields(cls) if dataclasses.is_dataclass(f.type)]
+    assert len(nested) >= 3  # the lab's rta, quadrotor and mocap blocks
+    for cls in [*mirrored, *nested, schema.LabConfig, schema.LabTeamConfig]:
+        assert pickle.loads(pickle.dumps(cls)) is cls

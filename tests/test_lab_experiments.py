@@ -309,3 +309,16 @@ def test_selected_yaml_entries_are_relative_to_the_yaml(tmp_path, monkeypatch):
     monkeypatch.chdir(elsewhere)
     cfg = _compose("+experiment='3'", f"selected={folder / 'selected.yaml'}")
     assert cli.policy_location(cfg) == ("baseline_none", folder / "baseline_none.pt")
+
+
+def test_a_lab_sweep_runs_in_joblib_workers(tmp_path):
+    """The reproduction's lab stage at scale=fast: a multirun through the local2 launcher, whose workers get
+    Hydra's ConfigStore by cloudpickle and compose the lab's typed group there."""
+    result = subprocess.run([sys.executable, "-m", "inspection.lab", "-m", "+experiment=1,2", "loop=open",
+                             "duration=3.0", "progress=false", "figures=false", "hydra/launcher=local2",
+                             f"hydra.sweep.dir={tmp_path}", "hydra.sweep.subdir=experiment-${experiment.id}"],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    for experiment in (1, 2):
+        summary = json.loads((tmp_path / f"experiment-{experiment}" / "summary.json").read_text())
+        assert (summary["experiment"], summary["loop"], summary["completed"]) == (experiment, "open", True)

@@ -50,7 +50,13 @@ def mirror(params: type, extra: tuple = ()) -> type:
             entries.append((f.name, List[float], field(default_factory=lambda d=default: list(d))))
         else:
             entries.append((f.name, hint, field(default=default)))
-    return dataclasses.make_dataclass(f"{params.__name__}Schema", [*extra, *entries])
+    schema = dataclasses.make_dataclass(f"{params.__name__}Schema", [*extra, *entries])
+    # importable under its own name, so that pickle and cloudpickle send it by reference: by value (the default
+    # for a class no module holds), its fields' MISSING sentinels come back as other objects, which OmegaConf
+    # takes for defaults, and the lab's sweeps fail in their joblib or Slurm workers
+    schema.__module__, schema.__qualname__ = __name__, schema.__name__
+    globals()[schema.__name__] = schema
+    return schema
 
 
 LabSchema = mirror(LabSetup)  # conf/lab/*.yaml
