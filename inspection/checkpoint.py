@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from inspection.env import OBS_VARIANTS, _check_choice
-from inspection.factory import Composition
+from inspection.factory import Composition, UntrustedSpec
 from inspection.networks import DeterministicPolicy, policy_network
 from inspection.transforms import observation_scale
 
@@ -181,11 +181,13 @@ def _non_finite(checkpoint: Mapping) -> list[str]:
 
 
 def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bool = True,
-                map_location="cpu") -> DeterministicPolicy:
+                map_location="cpu", trusted: bool = False) -> DeterministicPolicy:
     """The trained NNC of a run folder (or checkpoint file) as a :class:`DeterministicPolicy` in eval mode.
 
     ``obs`` (if given) must be the checkpoint's observation variant. Raises ``FileNotFoundError`` when there
-    is no checkpoint and ``ValueError`` when it is corrupt, not ours, or for the wrong variant.
+    is no checkpoint and ``ValueError`` when it is corrupt, not ours, or for the wrong variant; its stored
+    composition is data: :class:`inspection.factory.UntrustedSpec` (a ``ValueError``) names a slot that is not
+    a registered transform of plain options, unless ``trusted`` (docs/composition.md#a-checkpoint-is-data).
     """
     checkpoint = load_checkpoint(path_or_run_dir, map_location)
     variant = checkpoint["obs"]
@@ -203,7 +205,12 @@ def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bo
     except RuntimeError as error:
         raise ValueError(f"{checkpoint['path']!r}: the policy weights do not fit the network: {error}") from error
     metadata = {key: checkpoint.get(key) for key in ("path", "collected_steps", "iteration", "finished", "choices")}
-    return DeterministicPolicy(network.eval(), Composition.from_dict(checkpoint["composition"]), clip=clip,
+    try:
+        composition = Composition.from_dict(checkpoint["composition"], trusted=trusted)
+    except UntrustedSpec as error:
+        raise UntrustedSpec(f"{checkpoint['path']!r} was refused, nothing built: its stored composition's {error}. "
+                            "Evaluate it only if you trust the file: trust=true (Python: trusted=True)") from None
+    return DeterministicPolicy(network.eval(), composition, clip=clip,
                                config=checkpoint["config"], metadata=metadata).eval()
 
 

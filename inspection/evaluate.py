@@ -70,6 +70,8 @@ class EvaluationSettings:
     - ``rta``: the modes, "off" and/or "on"; ``rta_spec`` the filter of the RTA-on mode (a ``SafetyFilter``
       spec; its state keys default to those of the run's own ``rta`` slot, so a run trained on measured
       states is filtered on them, when ``transforms`` replaces none). The RTA-off mode switches the slot off.
+    - ``trusted``: build whatever the checkpoints' stored compositions name (default: registered transforms only,
+      :func:`inspection.checkpoint.load_policy`).
     - ``ship``: a folder to write the selected NNCs into (:func:`inspection.export.ship_selected`), whose
       git-tracked files are replaced only with ``ship_overwrite``. ``folder``: the results' folder name, in each
       run and in the root.
@@ -91,6 +93,7 @@ class EvaluationSettings:
     ship: str | Path | None = None
     ship_overwrite: bool = False
     folder: str = DEFAULT_FOLDER
+    trusted: bool = False
 
     def __post_init__(self):
         folder, episodes, seed = self.folder, self.episodes, self.seed
@@ -133,7 +136,7 @@ def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) 
     root = Path(root)
     runs = find_runs(root)
     # Load every policy before writing anything: a bad checkpoint stops the whole job with no output.
-    policies = [(run, load_policy(run, settings.obs)) for run in runs]
+    policies = [(run, load_policy(run, settings.obs, trusted=settings.trusted)) for run in runs]
     with contextlib.ExitStack() as locks:  # one writer per run: a training or another evaluation holds it
         for run in runs:
             locks.enter_context(lock_run(run))
@@ -228,7 +231,8 @@ def settings_from_config(cfg: DictConfig) -> EvaluationSettings:
         transforms={} if keep_own_noise else {"lab_noise": noise},
         env=None if cfg.in_training_env else OmegaConf.to_container(cfg.env, resolve=True),
         max_steps=cfg.max_steps, obs=cfg.obs, record=cfg.record, figures=cfg.figures, export=cfg.export,
-        progress=cfg.progress, progress_every=cfg.progress_every, ship=cfg.ship, ship_overwrite=cfg.ship_overwrite, folder=cfg.folder)
+        progress=cfg.progress, progress_every=cfg.progress_every, ship=cfg.ship, ship_overwrite=cfg.ship_overwrite, folder=cfg.folder,
+        trusted=cfg.trust)
 
 
 schema.register()

@@ -16,13 +16,22 @@ In the configs, ``transforms: {lab_noise: ${lab_noise}, rta: ${rta}}`` names the
 the lab's measurement noise first (so the filter and the policy see the measured state), then the safety
 filter on the action path. The observation normalization (the policy's float32 door) always comes last.
 A :class:`Composition` is that recipe as data: train stores it in the checkpoint, evaluate replays it.
+
+A stored composition is data from a file someone else may have written: replaying it builds only a registered
+transform (:func:`registered_transform`: a torchrl ``Transform`` class of ``inspection`` or ``torchrl.envs``)
+from plain options, without Hydra (no nested ``_target_``, no interpolation), and refuses anything else by
+name before any env is made; ``trusted=True`` lifts the rule for a file its user vouches for
+(docs/composition.md#a-checkpoint-is-data).
 """
 
 from __future__ import annotations
 
+import importlib
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import torch
 from torchrl.envs import Compose, InitTracker, Transform, TransformedEnv
 
 from inspection.env import InspectionEnv
@@ -38,8 +47,95 @@ def transform_enabled(spec) -> bool:
     return True
 
 
-def build_transform(spec) -> Transform | None:
-    """A transform from its spec (see the module doc), or None when it is switched off."""
+# ------------------------------------------------- what a stored composition may build
+REGISTERED_PACKAGES = ("inspection", "torchrl.envs")  # their Transform classes are what a stored spec may name
+_DOTTED = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)+")
+_registered: dict[str, type] = {}  # classes a program registered itself (register_transform)
+
+
+class UntrustedSpec(ValueError):
+    """A stored transform spec that names something other than a registered transform, or holds code."""
+
+
+def register_transform(cls: type) -> type:
+    """Let stored compositions name ``cls`` (a torchrl ``Transform`` subclass of the caller's own), by its
+    ``module.QualifiedName``; returns ``cls`` (usable as a class decorator). A program that registers a class
+    vouches for it; a file never can."""
+    if not (isinstance(cls, type) and issubclass(cls, Transform)):
+        raise ValueError(f"register_transform takes a torchrl Transform subclass, got {cls!r}")
+    _registered[f"{cls.__module__}.{cls.__qualname__}"] = cls
+    return cls
+
+
+def registered_transform(target) -> type:
+    """The Transform class a stored ``_target_`` names, when it is registered: a class of the caller's
+    (:func:`register_transform`) or a ``Transform`` subclass defined in a module of ``REGISTERED_PACKAGES``.
+    Raises :class:`UntrustedSpec` naming ``target`` otherwise; only those packages' modules are imported."""
+    if isinstance(target, str) and target in _registered:
+        return _registered[target]
+    if not (isinstance(target, str) and _DOTTED.fullmatch(target)):
+        raise UntrustedSpec(f"_target_ must be a dotted class name, got {target!r}")
+    module_name, _, name = target.rpartition(".")
+    if any(part.startswith("_") for part in target.split(".")):  # no __main__, no private names
+        raise UntrustedSpec(f"{target!r} is not a registered transform (a private or __main__ name)")
+    if not any(module_name == p or module_name.startswith(p + ".") for p in REGISTERED_PACKAGES):
+        raise UntrustedSpec(f"{target!r} is not a registered transform (a torchrl Transform of "
+                            f"{' or '.join(REGISTERED_PACKAGES)})")
+    try:
+        found = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError):
+        raise UntrustedSpec(f"{target!r} names no class of {module_name!r}") from None
+    if not (isinstance(found, type) and issubclass(found, Transform)):
+        raise UntrustedSpec(f"{target!r} is not a registered transform (it is no torchrl Transform class)")
+    return found
+
+
+HYDRA_KEYS = ("_target_", "_args_", "_partial_", "_recursive_", "_convert_")
+
+
+def check_plain_data(value, where: str) -> None:
+    """Raise :class:`UntrustedSpec` when ``value`` holds anything but data: a Hydra key (``_target_``, ...) at
+    any depth, or an object other than None, bool, int, float, str, a tensor, a list/tuple or a str-keyed dict."""
+    if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
+        return
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            check_plain_data(item, f"{where}[{i}]")
+        return
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise UntrustedSpec(f"{where} has a key {key!r} that is not a string")
+            if key in HYDRA_KEYS:
+                raise UntrustedSpec(f"{where} holds {key}: {item!r} (a stored spec builds no nested objects)")
+            check_plain_data(item, f"{where}.{key}")
+        return
+    raise UntrustedSpec(f"{where} holds a {type(value).__name__}, not plain data")
+
+
+def check_stored(spec, slot: str = "?") -> None:
+    """Raise :class:`UntrustedSpec` (naming ``slot`` and what it holds) unless ``spec`` is None or a mapping of a
+    registered ``_target_`` and plain-data options: what :func:`build_transform` builds with ``trusted=False``."""
+    if spec is None:
+        return
+    if not isinstance(spec, Mapping):
+        raise UntrustedSpec(f"transform slot {slot!r} holds a {type(spec).__name__}, not a spec mapping")
+    try:
+        registered_transform(spec.get("_target_"))
+        for key, value in spec.items():
+            if key in HYDRA_KEYS and key != "_target_":
+                raise UntrustedSpec(f"it holds {key}: {value!r}")
+            if key != "_target_":
+                check_plain_data(value, f"option {key!r}")
+    except UntrustedSpec as error:
+        raise UntrustedSpec(f"transform slot {slot!r}: {error}") from None
+
+
+def build_transform(spec, trusted: bool = True) -> Transform | None:
+    """A transform from its spec (see the module doc), or None when it is switched off.
+
+    ``trusted=False`` (a spec read from a file): only what :func:`check_stored` passes, built as
+    ``cls(**options)`` without Hydra; ``True`` (the user's own config): ``hydra.utils.instantiate``."""
     if not transform_enabled(spec):
         return None
     if isinstance(spec, Transform):
@@ -49,9 +145,14 @@ def build_transform(spec) -> Transform | None:
     options = {str(k): v for k, v in dict(spec).items() if k != "enabled"}
     if "_target_" not in options:
         raise ValueError(f"a transform mapping needs _target_ (the class to build), got keys {sorted(options)}")
-    from hydra.utils import instantiate  # Hydra only where a config asks for it
+    if trusted:
+        from hydra.utils import instantiate  # Hydra only where a config asks for it
 
-    transform = instantiate(options, _convert_="all")
+        transform = instantiate(options, _convert_="all")
+    else:
+        check_stored(spec)
+        cls = registered_transform(options.pop("_target_"))
+        transform = cls(**options)
     if not isinstance(transform, Transform):
         raise ValueError(f"{options['_target_']} built a {type(transform).__name__}, not a torchrl Transform")
     return transform
@@ -66,6 +167,7 @@ def make_env(
     sun_angle_obs: str = "wrapped",
     device=None,
     seed: int | None = None,
+    trusted: bool = True,
 ) -> TransformedEnv:
     """``InspectionEnv(batch_size=[num_envs], obs, **env)`` with ``transforms`` (specs, in order) between the
     ``InitTracker`` and the observation normalization.
@@ -76,11 +178,12 @@ def make_env(
             ``_target_`` key, if any, is ignored (the base env is always ``InspectionEnv``).
         transforms: transform specs (see the module doc), e.g. a ``LabNoise`` then a ``SafetyFilter``, in a
             sequence or by slot name (a mapping, in order).
+        trusted: False for specs read from a file: only registered transforms, see :func:`build_transform`.
     """
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
     specs = transforms.values() if isinstance(transforms, Mapping) else transforms
-    built = [build_transform(spec) for spec in specs]  # bad specs fail before the env is made
+    built = [build_transform(spec, trusted) for spec in specs]  # bad specs fail before the env is made
     keywords = {str(k): v for k, v in dict(env or {}).items() if k != "_target_"}
     base = InspectionEnv(batch_size=[num_envs], obs=obs, sun_angle_obs=sun_angle_obs, device=device, seed=seed,
                          **keywords)
@@ -96,30 +199,37 @@ class Composition:
     run's env from it (:meth:`replace` swaps one slot, e.g. the filter, and keeps every other transform).
 
     ``transforms`` maps a slot name (the config's ``transforms`` keys: ``lab_noise``, ``rta``, or any a user
-    adds) to a transform spec of the module doc.
+    adds) to a transform spec of the module doc. ``trusted`` is False for a composition read from a file
+    (:meth:`from_dict`): then every spec is checked when the composition is made (:func:`check_stored`), and
+    built without Hydra; one made by code, from the user's own config, is trusted.
     """
 
     obs: str
     sun_angle_obs: str = "wrapped"
     env: Mapping = field(default_factory=dict)
     transforms: Mapping = field(default_factory=dict)
+    trusted: bool = field(default=True, compare=False)  # where it came from, not what it is
 
     def __post_init__(self):
         if not isinstance(self.transforms, Mapping):
             raise ValueError(f"transforms must map slot names to transform specs, got {self.transforms!r}")
         object.__setattr__(self, "env", {str(k): v for k, v in dict(self.env).items() if k != "_target_"})
         object.__setattr__(self, "transforms", {str(k): v for k, v in dict(self.transforms).items()})
+        if not self.trusted:
+            check_plain_data(self.env, "env")
+            for slot, spec in self.transforms.items():
+                check_stored(spec, slot)
 
     def replace(self, env: Mapping | None = None, **transforms) -> "Composition":
         """The same composition with ``env`` keywords merged over its own and the given slots replaced (a slot
         it lacks is added after the others: last on the action path, before the observation normalization)."""
         return Composition(self.obs, self.sun_angle_obs, {**self.env, **dict(env or {})},
-                           {**self.transforms, **transforms})
+                           {**self.transforms, **transforms}, self.trusted)
 
     def build(self, num_envs: int = 1, *, device=None, seed: int | None = None) -> TransformedEnv:
         """The env: :func:`make_env` of this composition for ``num_envs`` parallel envs."""
         return make_env(self.obs, num_envs, env=self.env, transforms=self.transforms,
-                        sun_angle_obs=self.sun_angle_obs, device=device, seed=seed)
+                        sun_angle_obs=self.sun_angle_obs, device=device, seed=seed, trusted=self.trusted)
 
     def enabled(self, slot: str) -> bool:
         """Whether ``slot`` holds a transform that is switched on."""
@@ -131,6 +241,8 @@ class Composition:
                 "transforms": dict(self.transforms)}
 
     @classmethod
-    def from_dict(cls, stored: Mapping) -> "Composition":
+    def from_dict(cls, stored: Mapping, trusted: bool = False) -> "Composition":
+        """A stored composition (:meth:`to_dict`'s), checked unless ``trusted``: :class:`UntrustedSpec` names
+        the first slot that is not a registered transform of plain options."""
         return cls(stored["obs"], stored.get("sun_angle_obs", "wrapped"), stored.get("env", {}),
-                   stored.get("transforms", {}))
+                   stored.get("transforms", {}), trusted)

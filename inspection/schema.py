@@ -363,6 +363,7 @@ class EvaluateConfig(ProgressSchema):
     ship_overwrite: bool = False
     folder: str = "evaluation"
     num_threads: int = number(2, ge=1)
+    trust: bool = False
     env: EnvSchema = MISSING
     rta: RTASchema = MISSING
     lab_noise: Any = MISSING

@@ -247,10 +247,14 @@ def test_a_transform_trained_with_is_replayed_by_the_evaluation(tmp_path):
          "+transforms.probe={_target_: probe_module.ScaledThrust, factor: 0.0}", f"hydra.run.dir={run_dir}"],
         capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
     assert trained.returncode == 0, trained.stderr[-3000:]
-    evaluated = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=3", "max_steps=30", "figures=false",
-         "export=false", f"hydra.run.dir={tmp_path / 'eval'}"], capture_output=True, text=True, timeout=300, env=env,
-        cwd=tmp_path)
+    evaluate = [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=3", "max_steps=30",
+                "figures=false", "export=false", f"hydra.run.dir={tmp_path / 'eval'}"]
+    # a class no registered package defines is code the checkpoint names: refused unless the user trusts the file
+    refused = subprocess.run(evaluate, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert refused.returncode == 2 and "probe_module.ScaledThrust" in refused.stderr, refused.stderr[-3000:]
+    assert not (run_dir / "evaluation").exists()
+    evaluated = subprocess.run([*evaluate, "trust=true"], capture_output=True, text=True, timeout=300, env=env,
+                               cwd=tmp_path)
     assert evaluated.returncode == 0, evaluated.stderr[-3000:]
     metrics = json.loads((run_dir / "evaluation" / "metrics.json").read_text())
     for mode in ("off", "on"):
@@ -260,6 +264,6 @@ def test_a_transform_trained_with_is_replayed_by_the_evaluation(tmp_path):
     from inspection.checkpoint import load_policy
     from inspection.rollout import evaluate
 
-    policy = load_policy(run_dir)
+    policy = load_policy(run_dir, trusted=True)
     alone = evaluate(policy, policy.composition.replace({"max_steps": 30}, probe=None).build(3, seed=2024))
     assert alone["delta_v"].min() > 0

@@ -39,6 +39,7 @@ policies:
   best_all: policies/best_all.pt
 selected: null        # a selected.yaml (inspection.evaluate) whose entries override `policies`
 policy_path: null     # this run's NNC, overriding both
+trust: false          # true: accept an NNC whose stored composition names unregistered transforms (only files you trust)
 
 # Folder names: <time>-<id>_<overrides>, unique per launch (inspection/runs.py)
 hydra:

@@ -89,7 +89,7 @@ def make_controller(cfg: DictConfig):
 
     name, path = policy_location(cfg)
     try:
-        policy = load_policy(path, obs=cfg.experiment.obs)
+        policy = load_policy(path, obs=cfg.experiment.obs, trusted=bool(cfg.trust))
     except FileNotFoundError as error:
         if cfg.policy_path:  # the user's path, not the experiment's default name it replaces
             raise FileNotFoundError(

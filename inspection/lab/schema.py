@@ -136,6 +136,7 @@ class LabConfig(ProgressSchema):
     policies: Dict[str, str] = field(default_factory=dict)
     selected: Optional[str] = None
     policy_path: Optional[str] = None
+    trust: bool = False
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:

@@ -23,6 +23,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from inspection.checkpoint import CHECKPOINT_FORMAT, _load_failure, _non_finite, checkpoint_path
+from inspection.factory import UntrustedSpec, check_plain_data
 from inspection.team.env import TeamInspectionEnv
 from inspection.team.networks import ALGORITHMS, deterministic_team_policy, team_policy_network
 
@@ -93,6 +94,10 @@ def load_team_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dic
     missing = [key for key in REQUIRED_KEYS if key not in checkpoint]
     if missing:
         raise ValueError(f"{str(path)!r}: team checkpoint lacks {missing}")
+    try:  # the env keywords are data: no Hydra node among them (docs/composition.md#a-checkpoint-is-data)
+        check_plain_data(checkpoint["env"], "env")
+    except UntrustedSpec as error:
+        raise UntrustedSpec(f"{str(path)!r} was refused: its {error}") from None
     non_finite = _non_finite(checkpoint)
     if non_finite:
         raise ValueError(f"{str(path)!r} holds non-finite weights: {'; '.join(non_finite)}")
