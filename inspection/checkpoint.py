@@ -168,6 +168,23 @@ def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
     return checkpoint
 
 
+def read_each(runs, read, log) -> tuple[list, list[str]]:
+    """``([(run, read(run)), ...], refusals)``: every run that ``read`` accepts, in order; a run it refuses (a
+    ``ValueError`` or ``OSError``: empty, corrupt, not ours, untrusted, the wrong variant) is left out with one
+    line on ``log`` (its message, which names the file). Raises the first refusal when every run is refused."""
+    read_runs, errors = [], []
+    for run in runs:
+        try:
+            read_runs.append((run, read(run)))
+        except (ValueError, OSError) as error:
+            errors.append(error)
+    if errors and not read_runs:
+        raise errors[0]  # the entry point's one line
+    for error in errors:
+        log.warning("refused, not evaluated: %s", error)
+    return read_runs, [str(error) for error in errors]
+
+
 def _non_finite(checkpoint: Mapping) -> list[str]:
     """The actor's and critic's tensors holding NaN or inf, each with its counts: ``state_dict['0.weight']: 1 NaN``."""
     found = []

@@ -41,7 +41,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import plots, schema
-from inspection.checkpoint import find_runs, load_policy
+from inspection.checkpoint import find_runs, load_policy, read_each
 from inspection.export import check_ship_folder, export_policy, ship_selected
 from inspection.factory import Composition, transform_enabled
 from inspection.progress import Progress, check_every, show_bar
@@ -72,6 +72,7 @@ class EvaluationSettings:
       states is filtered on them, when ``transforms`` replaces none). The RTA-off mode switches the slot off.
     - ``trusted``: build whatever the checkpoints' stored compositions name (default: registered transforms only,
       :func:`inspection.checkpoint.load_policy`).
+    - ``select_unfinished``: let the selection pick runs that did not finish training (marked in every table).
     - ``ship``: a folder to write the selected NNCs into (:func:`inspection.export.ship_selected`), whose
       git-tracked files are replaced only with ``ship_overwrite``. ``folder``: the results' folder name, in each
       run and in the root.
@@ -94,6 +95,7 @@ class EvaluationSettings:
     ship_overwrite: bool = False
     folder: str = DEFAULT_FOLDER
     trusted: bool = False
+    select_unfinished: bool = False
 
     def __post_init__(self):
         folder, episodes, seed = self.folder, self.episodes, self.seed
@@ -135,15 +137,15 @@ def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) 
         check_ship_folder(settings.ship, settings.ship_overwrite)  # before the evaluation, not after it
     root = Path(root)
     runs = find_runs(root)
-    # Load every policy before writing anything: a bad checkpoint stops the whole job with no output.
-    policies = [(run, load_policy(run, settings.obs, trusted=settings.trusted)) for run in runs]
+    # Every policy is read before anything is written: a refused run is one line, and the others go on.
+    policies, refused = read_each(runs, lambda run: load_policy(run, settings.obs, trusted=settings.trusted), log)
     with contextlib.ExitStack() as locks:  # one writer per run: a training or another evaluation holds it
-        for run in runs:
+        for run, _ in policies:
             locks.enter_context(lock_run(run))
-        return _evaluate_locked(root, policies, settings)
+        return _evaluate_locked(root, policies, settings, refused)
 
 
-def _evaluate_locked(root: Path, policies, settings: EvaluationSettings) -> dict:
+def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused: Sequence[str] = ()) -> dict:
     rows, groups = [], {}
     jobs = [(run, policy, rta) for run, policy in policies for rta in settings.rta]
     log.info("evaluating %d run(s), RTA %s, %d episodes each, into %s and <run>/%s", len(policies),
@@ -197,8 +199,9 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings) -> dict
             groups[info["obs"]][key].append(entry["results"]["off" if "off" in entry["results"] else "on"][key])
 
     out = root / folder
-    selected = select(rows)
-    atomic_text(out / "table3.md", table3(rows, selected))
+    selected = select(rows, settings.select_unfinished)
+    refusals = "".join(f"\n- {reason}" for reason in refused)
+    atomic_text(out / "table3.md", table3(rows, selected) + (f"\nRefused, not evaluated:\n{refusals}\n" if refused else ""))
     atomic_text(out / "runs.csv", _csv(rows))
     atomic_text(out / "selected.yaml", yaml.safe_dump({"episodes": settings.episodes, "seed": settings.seed, **selected},
                                                       sort_keys=False))
@@ -232,7 +235,7 @@ def settings_from_config(cfg: DictConfig) -> EvaluationSettings:
         env=None if cfg.in_training_env else OmegaConf.to_container(cfg.env, resolve=True),
         max_steps=cfg.max_steps, obs=cfg.obs, record=cfg.record, figures=cfg.figures, export=cfg.export,
         progress=cfg.progress, progress_every=cfg.progress_every, ship=cfg.ship, ship_overwrite=cfg.ship_overwrite, folder=cfg.folder,
-        trusted=cfg.trust)
+        trusted=cfg.trust, select_unfinished=cfg.select_unfinished)
 
 
 schema.register()

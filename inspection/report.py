@@ -269,6 +269,7 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
     for name, metrics in info.items():
         settings.setdefault(evaluation_setting(metrics), []).append(name)
     data["evaluation"] = [{"setting": setting, "runs": names} for setting, names in settings.items()]
+    data["unfinished"] = sorted(name for name, metrics in info.items() if not metrics.get("finished", True))
 
     # ---- Table 3: the selected NNCs
     table3 = []
@@ -349,6 +350,9 @@ def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list)
     elif evaluated:
         lines += ["The runs were not all evaluated in the same settings (each run's `evaluation/metrics.json`):", ""]
         lines += [f"- {e['setting']}: {', '.join(e['runs'])}" for e in evaluated] + [""]
+    if data.get("unfinished"):
+        lines += [f"Unfinished runs (never selected; counted in the statistics across seeds): "
+                  f"{', '.join(data['unfinished'])}.", ""]
     times = data["stage_wall_s"]
     if times:
         lines += ["Wall time per stage: " + ", ".join(f"{stage} {seconds / 60:.1f} min" for stage, seconds in times.items()), ""]

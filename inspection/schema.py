@@ -364,6 +364,7 @@ class EvaluateConfig(ProgressSchema):
     folder: str = "evaluation"
     num_threads: int = number(2, ge=1)
     trust: bool = False
+    select_unfinished: bool = False
     env: EnvSchema = MISSING
     rta: RTASchema = MISSING
     lab_noise: Any = MISSING

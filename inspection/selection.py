@@ -3,7 +3,9 @@ and RTA mode: :func:`run_info` and the mean and std of each metric of :data:`MET
 
 Selection, per observation variant, on the RTA-off evaluation: **best** = the highest mean reward;
 **baseline** = the run of median mean reward (the lower median, the best excluded when there are two or
-more runs). The paper's baseline NNCs are ordinary members of the population, which orbit the chief and
+more runs). Only finished runs are selected (a run stopped early, or a population member that diverged and
+kept its initial weights, is ``finished: false``): every table marks the others, and ``unfinished=True``
+selects among them too. The paper's baseline NNCs are ordinary members of the population, which orbit the chief and
 inspect nearly everything at a higher ΔV, not its worst; the median is a reproducible stand-in for "a
 typical NNC".
 """
@@ -46,14 +48,22 @@ def run_info(run: Path, policy: DeterministicPolicy) -> dict:
         "env": choices.get("env", "?"),
         "train_rta": "on" if policy.composition.enabled("rta") else "off",
         "steps": policy.metadata.get("collected_steps"),
+        "finished": bool(policy.metadata.get("finished")),
     }
 
 
-def select(rows: Sequence[Mapping]) -> dict[str, dict]:
-    """``best``/``baseline`` per obs variant from the RTA-off rows (see the module docstring)."""
+def shown_name(row: Mapping) -> str:
+    """A run's name in a table: marked when the run did not finish its training (rows without the key did)."""
+    return row["name"] if row.get("finished", True) else f"{row['name']} (unfinished)"
+
+
+def select(rows: Sequence[Mapping], unfinished: bool = False) -> dict[str, dict]:
+    """``best``/``baseline`` per obs variant from the RTA-off rows of finished runs (all runs with
+    ``unfinished``; see the module docstring)."""
     selected = {}
     for obs in dict.fromkeys(r["obs"] for r in rows):  # every variant present, in the order of the rows
-        runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"), key=lambda r: r["reward"])
+        runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"
+                       and (unfinished or r.get("finished", True))), key=lambda r: r["reward"])
         if not runs:
             continue
         best = runs[-1]
@@ -103,10 +113,15 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
         for rta in ("off", "on"):
             row = by_run.get((choice["run"], rta))
             if row is not None:
-                lines.append(table3_row(name.replace("_", " "), row["name"], row))
-    if not selected and rows:
+                lines.append(table3_row(name.replace("_", " "), shown_name(row), row))
+    if not selected and rows and not any(r["rta"] == "off" for r in rows):
         lines += ["", "No selection: it is made on the RTA-off evaluation, and this one ran only "
                       f"rta_modes={sorted({r['rta'] for r in rows})} (every run is below)."]
+    unselected = [obs for obs in dict.fromkeys(r["obs"] for r in rows)
+                  if f"best_{obs}" not in selected and any(r["obs"] == obs and r["rta"] == "off" for r in rows)]
+    if unselected:
+        lines += ["", f"No selection for obs {' and '.join(unselected)}: none of its runs finished training "
+                      "(select_unfinished=true selects among them)."]
     alone = [obs for obs in ("none", "all")
              if f"best_{obs}" in selected and selected[f"best_{obs}"]["run"] == selected[f"baseline_{obs}"]["run"]]
     if alone:
@@ -117,5 +132,5 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
               "|---|---|---|---|---|" + "---|" * len(METRICS)]
     for r in rows:
         values = [cell(r, key) for key, _ in METRICS]
-        lines.append(f"| {r['name']} | {r['obs']} | {r['seed']} | {r['preset']} | {r['rta']} | " + " | ".join(values) + " |")
+        lines.append(f"| {shown_name(r)} | {r['obs']} | {r['seed']} | {r['preset']} | {r['rta']} | " + " | ".join(values) + " |")
     return "\n".join(lines) + "\n"

@@ -225,17 +225,48 @@ def test_a_failed_evaluation_from_the_command_line_leaves_no_folder(tmp_path):
     assert not [p for p in tmp_path.rglob("*") if p.is_file()] and not list((tmp_path / "outputs" / "evaluate").glob("*"))
 
 
-def test_a_corrupt_checkpoint_is_a_clear_error_and_writes_nothing(sweep, tmp_path):
+def test_a_corrupt_checkpoint_is_refused_and_the_good_runs_are_evaluated(sweep, tmp_path, caplog):
+    """One bad run among good ones is one line and left out (nothing written into it); alone it is the error."""
     import shutil
 
     good = find_runs(sweep)[0]
     shutil.copytree(good / "checkpoints", tmp_path / "good" / "checkpoints")
-    (tmp_path / "bad" / "checkpoints").mkdir(parents=True)
-    (tmp_path / "bad" / "checkpoints" / "last.pt").write_bytes(b"not a checkpoint")
-    before = set(tmp_path.rglob("*"))
+    bad = tmp_path / "bad" / "checkpoints" / "last.pt"
+    bad.parent.mkdir(parents=True)
+    bad.write_bytes(b"not a checkpoint")
+    before = set((tmp_path / "bad").rglob("*"))
+    everything = set(tmp_path.rglob("*"))
     with pytest.raises(ValueError, match="corrupt|not a readable"):
-        evaluate_runs(tmp_path, EvaluationSettings(episodes=2))
-    assert _no_new_files(tmp_path, before) == []
+        evaluate_runs(tmp_path / "bad", EvaluationSettings(episodes=2))
+    assert _no_new_files(tmp_path, everything) == []
+    with caplog.at_level("WARNING"):
+        result = evaluate_runs(tmp_path, EvaluationSettings(episodes=2, max_steps=10, figures=False, export=False,
+                                                            progress=False))
+    assert [row["name"] for row in result["rows"]] == ["good", "good"]
+    refusals = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
+    assert len(refusals) == 1 and str(bad) in refusals[0] and "\n" not in refusals[0]
+    assert set((tmp_path / "bad").rglob("*")) == before
+    assert str(bad) in (result["folder"] / "table3.md").read_text().split("Refused, not evaluated:")[1]
+
+
+def test_an_unfinished_run_is_marked_and_never_selected_unless_asked():
+    """A population member that diverged (initial weights, ``finished: false``) beats the finished runs on
+    reward here: it is marked in both tables and selected only with ``unfinished=True``."""
+    from inspection.selection import METRICS, select, table3
+
+    def row(name, reward, finished):
+        metrics = {k: 1.0 for k, _ in METRICS} | {f"{k}_std": 0.0 for k, _ in METRICS}
+        return {**metrics, "reward": reward, "run": name, "name": name, "obs": "all", "rta": "off", "seed": 0,
+                "preset": "fast", "finished": finished}
+
+    rows = [row("a", 1.0, True), row("b", 2.0, True), row("diverged", 9.0, False)]
+    selected = select(rows)
+    assert selected["best_all"]["run"] == "b" and selected["baseline_all"]["run"] == "a"
+    assert "| diverged (unfinished) | all |" in table3(rows, selected)
+    assert select(rows, unfinished=True)["best_all"]["run"] == "diverged"
+    assert "| best all | diverged (unfinished) |" in table3(rows, select(rows, unfinished=True))
+    only = [row("diverged", 9.0, False)]
+    assert select(only) == {} and "none of its runs finished" in table3(only, {})
 
 
 def test_the_other_obs_variant_is_a_clear_error(sweep):

@@ -24,6 +24,7 @@ ship: null           # a folder (e.g. policies) to write the selected NNCs into,
 ship_overwrite: false  # replace shipped files that git tracks there (policies/ holds the lab's defaults)
 folder: evaluation   # results into <run>/<folder>/ and <run root>/<folder>/ (e.g. evaluation-closed_loop beside the standard one)
 num_threads: 2
+select_unfinished: false  # true: the selection may pick runs that did not finish training (marked "(unfinished)" in the tables)
 trust: false         # true: replay whatever the checkpoints' stored compositions name (only files you trust; default: registered transforms only)
 
 # Folder names: <time>-<id>_<overrides>, unique per launch (inspection/runs.py); the results go to <run>/evaluation/

@@ -37,12 +37,12 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
 from inspection import CONFIG_DIR, runs, schema
-from inspection.checkpoint import CHECKPOINT_NAME
+from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, read_each
 from inspection.progress import Progress
 from inspection.rta.team import SETTINGS as RTA_SETTINGS
 from inspection.rollout import summarize
 from inspection.runs import atomic_text, cli, discarded_on_failure, one_line_errors
-from inspection.team.checkpoint import TEAM_CHECKPOINT_FORMAT, load_team_checkpoint, load_team_policy
+from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
 from inspection.team.env import TeamInspectionEnv, team_observation_norm
 from inspection.team.rollout import run_team_episodes
 from inspection.team.transforms import TeamSafetyFilter
@@ -80,9 +80,13 @@ def find_team_runs(root: str | Path) -> list[Path]:
     candidates = [root] if (root / "checkpoints" / CHECKPOINT_NAME).is_file() else \
         sorted(p.parent.parent for p in root.rglob(f"checkpoints/{CHECKPOINT_NAME}"))
     found = []
-    for run in candidates:
-        stored = torch.load(run / "checkpoints" / CHECKPOINT_NAME, map_location="cpu", weights_only=True)
-        if isinstance(stored, dict) and stored.get("format") == TEAM_CHECKPOINT_FORMAT:
+    for run in candidates:  # a single deputy's run is not a team's; one that cannot be read is refused later
+        try:
+            stored = torch.load(run / "checkpoints" / CHECKPOINT_NAME, map_location="cpu", weights_only=True)
+        except Exception:
+            found.append(run)
+            continue
+        if not (isinstance(stored, dict) and stored.get("format") == CHECKPOINT_FORMAT):
             found.append(run)
     if not found:
         raise FileNotFoundError(f"no trained team under {str(root)!r}: no checkpoints/{CHECKPOINT_NAME} written by "
@@ -134,7 +138,9 @@ def team_table(rows: Sequence[Mapping], reps: int = 2000) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for key in sorted(groups, key=lambda k: (k[0], k[1], k[2], RTA_SETTINGS.index(k[3]))):
         members = groups[key]
-        cells = [str(key[0]), key[1], key[2], key[3], str(len(members))]
+        unfinished = sum(not m.get("finished", True) for m in members)
+        cells = [str(key[0]), key[1], key[2], key[3],
+                 f"{len(members)} ({unfinished} unfinished)" if unfinished else str(len(members))]
         for metric, _, _ in COLUMNS:
             scores = np.array([m[metric] for m in members], dtype=np.float64)
             scores = scores[np.isfinite(scores)]
@@ -214,12 +220,15 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
         raise EvaluationError(f"discrete_dt must be null or a positive, finite number of seconds, got {discrete_dt!r}")
     root = Path(root)
     team_runs = find_team_runs(root)
-    teams = [(run, *load_team_policy(run)) for run in team_runs]  # every checkpoint is read before any work
+    # every checkpoint is read before any work; a refused one is one line, and the others go on
+    teams, refused = read_each(team_runs, lambda run: (*load_team_policy(run), load_team_checkpoint(run)), log)
+    folder = (root if len(team_runs) > 1 or root != team_runs[0] else team_runs[0]) / FOLDER
+    log.info("evaluating %d team run(s), settings %s, %d episodes each, into %s and <run>/%s", len(teams),
+             ", ".join(rta_modes), episodes, runs.shown(folder), FOLDER)
     bar = Progress(len(teams) * len(rta_modes), f"evaluate teams, {episodes} episodes", unit="evaluation",
                    setting=progress, every=progress_every, logger=log)
     rows = []
-    for run, policy, keywords in teams:
-        checkpoint = load_team_checkpoint(run)
+    for run, (policy, keywords, checkpoint) in teams:
         per_setting = {}
         for setting in rta_modes:
             env = evaluation_env(keywords, setting, episodes, seed, in_training_env, max_steps, discrete_dt)
@@ -228,7 +237,7 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
             per_setting[setting] = {"summary": summary, "episodes": _plain(metrics)}
             row = {"run": runs.shown(run), "num_deputies": keywords["num_deputies"], "obs": keywords["obs"],
                    "algorithm": checkpoint["algorithm"], "policy": checkpoint["policy"],
-                   "seed": checkpoint["config"].get("seed"), "rta": setting,
+                   "seed": checkpoint["config"].get("seed"), "finished": bool(checkpoint["finished"]), "rta": setting,
                    **run_scores({k: np.asarray(v).mean(-1) if np.ndim(v) == 2 else v
                                  for k, v in per_setting[setting]["episodes"].items()})}
             rows.append(row)
@@ -242,7 +251,6 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
                      "discrete_dt": discrete_dt, "settings": per_setting}
         atomic_text(run / FOLDER / "metrics.json", json.dumps(evaluated, indent=1, default=float) + "\n")
     bar.close()
-    folder = (root if len(team_runs) > 1 or root != team_runs[0] else team_runs[0]) / FOLDER
     table = team_table(rows, reps=bootstrap_reps)
     where = "runs' own envs" if in_training_env else "paper env (crash 10 m, bounds 1000 m)"
     if discrete_dt is not None:
@@ -251,7 +259,8 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
               f"{seed}, in the {where}; "
               "each cell: the interquartile mean over runs of the runs' numbers (means; the minimum for the pair "
               "distance; counts for crashes and collisions) and its 95 % stratified-bootstrap interval.\n\n")
-    atomic_text(folder / "team_table.md", header + table)
+    refusals = "".join(f"\n- {reason}" for reason in refused)
+    atomic_text(folder / "team_table.md", header + table + (f"\nRefused, not evaluated:\n{refusals}\n" if refused else ""))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(rows[0]))
     writer.writeheader()
