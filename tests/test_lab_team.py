@@ -64,7 +64,7 @@ def test_the_team_filter_holds_ten_metres(short_runs, mode):
 def test_the_closed_loop_filters_the_measured_state(mode):
     """The closed loop: the LQRs and the team filter read each deputy's motion-capture state, not the simulated one;
     on the short course the filter still holds the simulated pair >= 10 m where the LQRs alone meet (the full
-    course's leak of up to 0.9 m is in docs/teams.md)."""
+    course's leak on the raw motion capture is in results/lab_collision_course_closed.json)."""
     off = run_collision_course(course(**SHORT), "off", loop="closed")
     on = run_collision_course(course(**SHORT), mode, loop="closed")
     assert off["pair_distance"].min() < 5.0 and on["pair_distance"].min() >= 10.0
