@@ -12,44 +12,16 @@ Usage::
     python -m inspection.train -m hydra/launcher=local2 ...          # the same: conf/hydra/launcher/local2.yaml
     python -m inspection.train -m hydra/launcher=slurm hydra.launcher.partition=<p> +obs=none,all seed='range(10)'
 
-The algorithm is torchrl's ``ClipPPOLoss`` (clip 0.3, standardized advantages, no entropy bonus), written in
-plain tensors (:func:`ppo_loss`: one policy forward per minibatch, no tensordict in the inner loop; tested
-against ClipPPOLoss in tests/test_ppo_loss.py), with RLlib's additions, as the paper's RLlib PPO has them:
-- an adaptive KL penalty ``kl_coeff · KL(π_old ‖ π)`` (analytic, diagonal Gaussians) added to the loss;
-  ``kl_coeff`` ×1.5 when the iteration's mean KL > 2·target and ×0.5 when it is < target/2;
-- the value loss ``min((V − V_target)², value_clip)`` per sample (RLlib's ``vf_clip_param``), or with
-  ``ppo.value_clip_style=ppo2`` torchrl's ``clip_value`` (clipping the change of V instead).
-One iteration: collect ``batch_size`` steps from ``num_envs`` envs, GAE(γ, λ) with the old critic, then
-``epochs`` passes of minibatch Adam steps over the batch.
+PPO as the paper's RLlib PPO has it: torchrl's ``ClipPPOLoss`` in plain tensors (:func:`ppo_loss`) plus RLlib's
+adaptive KL penalty and clamped value loss; one iteration collects ``batch_size`` steps from ``num_envs`` envs
+(``inspection.collect.rollouts``), computes GAE with the collecting critic and runs ``epochs`` passes of
+minibatch Adam steps. ``train.population=K`` hands the job to :mod:`inspection.population`. The run folder gets
+TensorBoard events, an HPARAMS row, the custom-scalars layout and ``checkpoints/last.pt`` (atomic, an
+:class:`inspection.checkpoint.Checkpoint`); ``train.resume`` goes on from it.
 
-TensorBoard, in the run folder (global step = env steps collected):
-- ``episode/{reward, return, num_inspected, delta_v, success, crash, out_of_bounds, length, count}``: means
-  over the episodes that ended in the iteration's batch (``reward`` = 0.1·n_p − 0.1·ΔV of docs/observations_and_reward.md;
-  ``return`` = the env's own reward sum, different only with ``env=act3``; ``count`` = how many ended);
-- ``loss/{objective, critic, kl_penalty, entropy, total}`` (means over the iteration's minibatches);
-- ``train/{kl, kl_coeff, clip_fraction, explained_variance, value_clip_fraction, learning_rate,
-  action_std, entropy, grad_norm}`` (``kl`` the mean analytic KL(π_old ‖ π) of the iteration's minibatches,
-  ``kl_coeff`` the coefficient used in the iteration, ``explained_variance`` of the collecting critic on
-  the GAE targets, ``value_clip_fraction`` the share of samples whose value loss was clipped,
-  ``action_std`` the policy's mean std in N, ``grad_norm`` before clipping);
-- ``perf/{env_steps_per_s, steps_per_s, collect_s, update_s}`` (collection only; whole iterations);
-- ``train_eval/...``: the deterministic evaluation at the end of training (``train.eval_episodes`` episodes
-  from ``train.eval_seed``; not :mod:`inspection.evaluate`'s, whose tags start with ``evaluation/``), with the
-  episode index as step: ``train_eval/episode/<metric>`` each episode, ``train_eval/mean/<metric>`` the running
-  mean (its last point is the mean over all episodes), for ``<metric>`` in reward, num_inspected, delta_v,
-  success, crash, out_of_bounds, length; histograms ``train_eval_distribution/{reward, num_inspected, delta_v}``;
-- hparams for TensorBoard's HPARAMS tab, one row per run: trial id ``<obs> s<seed> <preset>`` (plus env,
-  rta and lab noise when not the defaults), hparams ``name, obs, seed, preset`` (the ``ppo`` choice, paper |
-  fast), ``env, rta, lab_noise, reward, num_envs, batch_size, minibatch_size, epochs, lr, total_steps,
-  device, sun_angle_obs``; metric columns ``train_eval/mean/*``, ``evaluation/rta_{off,on}/mean/*`` (filled
-  once ``inspection.evaluate`` wrote into the run folder) and ``episode/reward``, ``episode/success``
-  (:data:`HPARAMS_METRICS`); the config as text;
-- a custom-scalars layout (:func:`dashboard_layout`): training curves and per-episode evaluation of all runs.
-
-Checkpoint ``<run>/checkpoints/last.pt`` (atomic; every ``train.checkpoint_every`` iterations and at the
-end): an :class:`inspection.checkpoint.Checkpoint` written as a dict (the format's one definition, read with
-``torch.load(weights_only=True)`` by :func:`inspection.checkpoint.load_checkpoint`).
-A resumed run starts fresh episodes (in-flight ones are lost) and goes on into the same folder.
+Semantics and why: docs/training.md#ppo-hyperparameters-table-2 (the loss, RLlib's terms, the presets),
+docs/training.md#what-a-run-writes (every tag, the HPARAMS row, the checkpoint),
+docs/training.md#populations-many-runs-in-one-process.
 """
 
 from __future__ import annotations

@@ -1,61 +1,18 @@
-"""TeamRTA: the run-time-assurance filter of a team of M deputies (1 <= M <= 8) around one chief (docs/teams.md).
+"""TeamRTA: the run-time-assurance filter of a team of M deputies (1 <= M <= 8) around one chief.
 
-Each deputy i is a CW spacecraft, x_i' = A x_i + B u_i (``inspection.dynamics``), with the thrust box
-|u_i,j| <= u_max. Its filter keeps the six CBFs of the single filter (``InspectionRTA``, docs/filter.md) and,
-for every teammate j, the pair barrier of the reference's ``ConstraintCWHDeputyCollision``
-(``cbf.DeputyCollision``): with Δp = p_i - p_j, Δv = v_i - v_j, d = |Δp|, R = 10 m,
+Each deputy keeps the six CBFs of the single filter (``InspectionRTA``, docs/filter.md) and gains one pair barrier
+per teammate (``cbf.DeputyCollision``, the reference's ``ConstraintCWHDeputyCollision``; ``pair_barrier`` gives
+h_ij [..., M, M] and g_ij = dh_ij/dΔx). Two modes: ``decentralized`` (the reference's: each deputy's own QP with
+its teammates drifting, N M independent 3-variable QPs of ``InspectionRTA``'s exact solver) and ``centralized``
+(ours: one QP over the team's 3M controls, solved by the team split, then ``qp.solve_qp_active_set``, certified;
+the joint least-violation control where infeasible). Options: ``discrete_dt`` (rows over one zero-order hold,
+the pair's slack halved between the deputies in the decentralized mode) and ``margins`` (rows at worst-case
+states of an estimate). Batched over N teams, float64, u_des clipped to the box first, differentiable wrt u_des,
+finite at d = R and Δp = 0; with M = 1 both modes are ``InspectionRTA`` bit for bit.
 
-    h_ij = +-sqrt(4 a_max |d - R|) + Δp.Δv / d        (- when d < R),   alpha(s) = 0.01 s + 0.001 s^3, bias 0,
-
-with the single filter's negative branch (s < 0: 10 alpha(s) - 0.01). h_ij = h_ji depends on Δx = x_i - x_j only,
-so dh/dx_j = -dh/dx_i = -g_ij (``pair_barrier`` gives g_ij = dh_ij/dΔx). Its row is
-
-    g_ij . (A Δx + B u_i - B u_j) + alpha_term(h_ij) >= 0,
-
-i.e. ``-(g_ij B) u_i + (g_ij B) u_j <= g_ij A Δx + alpha_term``. Two modes:
-
-- ``decentralized`` (the reference's semantics): deputy i's QP has its own 3 controls and takes u_j = 0 (j
-  drifts by CW): rows 6 + (M - 1), min ||u_i - u_des,i||^2 over them and the box. The pair row of j is one more
-  entry of deputy i's constraint set, a ``DeputyCollision`` reading x_i - x_j (``cbf`` module doc), so the M
-  QPs of a team are N M independent 3-variable QPs of ``InspectionRTA``, solved as one batch with its exact
-  solver (pair rows as general rows, the axis speeds folded into bounds) and its least-violation fallback
-  (``qp.solve_min_violation``, pair rows weighted like the chief collision).
-- ``centralized`` (ours): one QP over the team's 3M controls, min sum_i ||u_i - u_des,i||^2, with each
-  deputy's six rows on its own controls, each pair row once (for the pair {i, j}, with both controls) and the
-  box on every control. Solved in stages, each exact:
-  1. without its pair rows the joint QP splits into the M single QPs: where their answers (``InspectionRTA``'s
-     exact solver) satisfy every pair row, they are the joint optimum (the optimum of a relaxation that is
-     feasible for the full problem; the QP is strictly convex). Teams far apart end here;
-  2. the others: the joint QP by the batched dual active-set method ``qp.solve_qp_active_set`` (Goldfarb-
-     Idnani) in 3M variables, the axis speeds folded into bounds as in the single filter, started from the clip,
-     re-solved on its final working set by a differentiable linear solve and certified by its KKT conditions.
-  3. Infeasible (a deputy's six rows have no point in the box, or a Farkas certificate of the joint QP) or not
-     certified: ``infeasible`` is set and the action is the joint least-violation control over the joint box,
-     min ||u - u_des||^2 + 1e6 sum_rows w_r max(0, G_r u - b_r)^2 with the single filter's weights for the
-     six rows of each deputy (axis speeds not folded) and ``pair_weight`` for the pair rows
-     (``qp.solve_min_violation_active_set``, certified by its KKT conditions); where even that is not
-     certified, the decentralized filter's answer (still flagged).
-  With M = 1 there is no pair row and both modes are ``InspectionRTA`` itself (bit for bit).
-
-Discrete time (``discrete_dt``, ours; docs/teams.md "Discrete time"): the rows hold at the sample only, so over a
-long hold (the 10 s training step) pairs and the chief's sphere can be crossed between filter calls. With
-``discrete_dt`` set, each deputy's six rows are ``InspectionRTA``'s discrete rows and each pair {i, j} has two rows
-on w = u_i - u_j over one zero-order hold, Δx+ = Phi Δx + Gamma w (``_pair_step``): the smooth barrier
-g = 4 a_max (d - R) + v_r |v_r| decays at most by exp(-0.01 dt), to first order, and |Δp+| >= R + 0.1 mm through a
-supporting hyperplane (exact). Decentralized: the pair rows at the free drift (w = 0, antisymmetric in i, j), half
-of each pair's slack to each deputy, so the two deputies' rows add up to the pair's; solved per deputy by the
-dual active-set method. Centralized: the joint QP of all rows by the stages above, re-linearized at each answer
-(``discrete_iters``), the pair rows of the first solve at the free drift.
-
-Robust margin (``margins``, ours; docs/teams.md "Robust margin"): where each deputy's state read is within δ_p,i m
-and δ_v,i m/s of the truth, the rows are built at worst cases instead (``protected_states``): each deputy's six
-rows at its worst-case state for the chief (``inspection.rta.robust``), each pair row at the worst-case relative
-state, Δp and Δv moved by δ_i + δ_j toward a closing pair (the pair barrier grows with the distance and the radial
-velocity, as the chief's). Zero margins are the nominal filter bit for bit.
-
-Both modes: float64, batched over N teams (no Python loop over teams or deputies), u_des clipped to the box
-first (as ``InspectionRTA``), gradients of ``action`` wrt u_des through the final active sets, finite at d = R
-and Δp = 0 (the guards of ``cbf``).
+Semantics, formulas and why: docs/teams.md#the-team-filter (#the-pair-barrier, #two-modes,
+#the-solver-of-the-centralized-mode, #infeasible-teams, #discrete-time-the-10-s-training-step,
+#robust-margin-an-estimate-of-the-state).
 """
 
 from __future__ import annotations

@@ -10,35 +10,14 @@ Usage::
     python -m inspection.team.train train.resume=outputs/team_train/<date>/<run>   # continue a killed run
     python -m inspection.team.train -m +obs=all team=1,2,3 seed=0,1                # a sweep into outputs/multirun/
 
-The team env is ``TeamInspectionEnv`` (torchrl's agent-group layout: ``("deputies", k)`` at [B, M]) with the
-float32 door ``team_observation_norm`` and, with ``rta.mode`` other than off, the team filter ``TeamSafetyFilter``
-on the action path (the rollout keeps the policy's raw actions, so PPO's ratio is the policy's; the env gets
-the filtered ones; ``rta.discrete_dt`` = the env's dt gives the discrete rows of its hold). The networks are
-:mod:`inspection.team.networks` (shared or per-deputy
-policy; MAPPO's centralized or IPPO's per-deputy critic). PPO is :mod:`inspection.train`'s, piece by piece (its
-``ppo_update`` with RLlib's adaptive KL penalty and value clip, the presets ``ppo=paper|fast``, the config checks,
-resume, progress lines), its plain-tensor loss and torchrl's ``GAE`` on the group's nested keys:
-- each deputy's transition is a sample with its own action log-probability (the ratio is per deputy), its own
-  reward (paper: the team's, the same for all; act3: shared terms minus its own Δv penalty), its own value and
-  its own GAE advantage over the team's episode (the team's end is every deputy's end);
-- advantages are standardized per deputy over each minibatch (``advantage_exclude_dims``);
-- a step is a team step (M deputy transitions): ``ppo.batch_size``, ``ppo.minibatch_size`` and
-  ``train.total_steps`` count team steps.
+The team env is ``TeamInspectionEnv`` (torchrl's agent group ``deputies`` at [B, M]) with ``team_observation_norm``
+and, with ``rta.mode``, ``TeamSafetyFilter`` on the action path; the networks are :mod:`inspection.team.networks`
+(shared or per-deputy policy, MAPPO's centralized or IPPO's own critic); PPO is :mod:`inspection.train`'s, piece by
+piece, on the group's keys, each deputy's step one sample and a step a team step. The run folder gets TensorBoard
+events over team steps and ``checkpoints/last.pt`` (:class:`inspection.team.checkpoint.TeamCheckpoint`, read back by
+:func:`inspection.team.checkpoint.load_team_policy`).
 
-TensorBoard, in the run folder (global step = team steps collected):
-- ``episode/{reward, num_inspected, delta_v, success, crash, deputy_collision, out_of_bounds, length,
-  min_pair_distance, count}``: means over the team episodes that ended in the iteration's batch, as
-  :func:`inspection.team.rollout.team_episode_metrics` defines them (``reward`` = 0.1·team n_p − 0.1·team ΔV,
-  ``delta_v`` the sum over the deputies; no ``min_pair_distance`` for M = 1);
-- ``deputy_<i>/{delta_v, return}``: deputy i's ΔV and its own reward sum over those episodes;
-- ``loss/*``, ``train/*``, ``perf/*``: inspection.train's PPO diagnostics (``train/kl`` the mean over deputies);
-- ``train_eval/{episode,mean}/<metric>``: the deterministic evaluation at the end (``train.eval_episodes`` teams
-  from ``train.eval_seed``, :func:`inspection.team.rollout.run_team_episodes`), as inspection.train writes it;
-  hparams for TensorBoard's HPARAMS tab.
-
-Checkpoint ``<run>/checkpoints/last.pt``: :class:`inspection.team.checkpoint.TeamCheckpoint` (atomic; every
-``train.checkpoint_every`` iterations and at the end); :func:`inspection.team.checkpoint.load_team_policy` reads
-the trained team back.
+Semantics and why: docs/teams.md#training-a-team.
 """
 
 from __future__ import annotations
