@@ -25,6 +25,7 @@ The entry points call it before Hydra composes; so must code that composes these
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import functools
 import math
 import operator
@@ -119,9 +120,18 @@ def _schema_of(schema: type, f: dataclasses.Field) -> type | None:
     return hint if isinstance(hint, type) and dataclasses.is_dataclass(hint) else None
 
 
+def _unknown(key: str, name: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(name, known, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return f"{key} is not a setting here{hint}; the settings are [{', '.join(known)}]"
+
+
 def _problems(node, schema: type, prefix: str) -> list[str]:
-    """Every range and relation that ``node`` breaks, as ``<key> must be ..., got ...`` lines."""
-    problems = []
+    """Every range and relation that ``node`` breaks, as ``<key> must be ..., got ...`` lines; a key the schema
+    lacks (``+ppo.lrr=1``: a ``+`` adds nothing a typed group does not have) first."""
+    known = [f.name for f in dataclasses.fields(schema)]
+    problems = [_unknown(f"{prefix}{key}", key, known) for key in (node.keys() if OmegaConf.is_dict(node) else ())
+                if key not in known]
     for f in dataclasses.fields(schema):
         key, value = f"{prefix}{f.name}", node.get(f.name)
         inner = _schema_of(schema, f)

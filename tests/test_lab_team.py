@@ -305,4 +305,23 @@ def test_the_default_results_name_says_what_the_filter_read(overrides, suffix):
     register_resolvers()
     with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("lab_team", overrides=["+team_experiment=collision_course", "loop=closed", *overrides])
-    assert OmegaConf.to_container(cfg, resolve=True)["results"] == f"results/lab_collision_course_closed{suffix}"
+    assert OmegaConf.to_container(cfg, resolve=True)["results"] == f"lab_collision_course_closed{suffix}"
+
+
+def test_the_team_lab_writes_into_its_run_folder_not_into_results(tmp_path):
+    """Run from a clone, the default results name went to results/ and overwrote a tracked file: now a bare name
+    goes into the run's folder, and the folder it prints; results/ is written only when ``results=`` says so."""
+    import subprocess
+    import sys
+
+    tracked = tmp_path / "results" / "lab_collision_course_open.json"
+    tracked.parent.mkdir()
+    tracked.write_text("tracked")
+    run = tmp_path / "run"
+    out = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=collision_course",
+                          "duration=20", "filters=[off]", "figures=false", f"hydra.run.dir={run}", "progress=false"],
+                         capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert tracked.read_text() == "tracked" and sorted(tracked.parent.iterdir()) == [tracked]
+    written = run / "lab_collision_course_open.json"
+    assert written.is_file() and f"wrote {written}" in out.stdout

@@ -26,10 +26,11 @@ robust_sigmas: 3.0
 num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
 progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
 progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
-# the numbers (JSON, stamped by inspection.results) and the figure (PNG + PDF) share this base, relative to the
-# working directory; a run on the estimate ends in _estimator, with the margin in _robust (_robust_<s>sigma
-# when robust_sigmas is not 3)
-results: results/lab_${team_experiment.name}_${loop}${inspection.lab.state_suffix:${estimator.enabled},${robust},${robust_sigmas}}
+# the numbers (JSON, stamped by inspection.results) and the figure (PNG + PDF) share this base: a bare name goes
+# into the run's folder (outputs/lab_team/...), a path (results=results/<name>) where it says, from the working
+# directory; a run on the estimate ends in _estimator, with the margin in _robust (_robust_<s>sigma when
+# robust_sigmas is not 3)
+results: lab_${team_experiment.name}_${loop}${inspection.lab.state_suffix:${estimator.enabled},${robust},${robust_sigmas}}
 figures: true
 
 hydra:

@@ -384,6 +384,16 @@ def summarize(runs: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[st
             for name, run in runs.items()}
 
 
+def results_base(results: str) -> Path:
+    """Where ``results=`` writes: a bare name into the run's folder (Hydra's output dir; the working directory
+    outside Hydra), a path with a folder in it where it says: the tracked ``results/`` only when asked for."""
+    if Path(results).parent != Path("."):
+        return Path(results)
+    from hydra.core.hydra_config import HydraConfig
+
+    return (Path(HydraConfig.get().runtime.output_dir) if HydraConfig.initialized() else Path.cwd()) / results
+
+
 def main(cfg) -> dict:
     """``python -m inspection.lab.team +team_experiment=collision_course``: the course with each of ``cfg.filters``,
     the numbers into ``<cfg.results>.json`` (``inspection.results.write_results``) and the figure beside them."""
@@ -431,9 +441,10 @@ def main(cfg) -> dict:
             "duration_space_s": float(runs[filters[0]]["time_space"][-1]), "seed": int(cfg.seed), "loop": cfg.loop,
             "estimator": None if estimator is None else dataclasses.asdict(estimator), "robust": bool(cfg.robust),
             "robust_sigmas": float(cfg.robust_sigmas) if cfg.robust else None, "runs": summary}
-    path = write_results(f"{cfg.results}.json", data)
+    base = results_base(cfg.results)
+    path = write_results(f"{base}.json", data)
     if cfg.figures:
-        plots.save(figure(runs, points=policy is not None), cfg.results)
+        plots.save(figure(runs, points=policy is not None), base)
     print(f"wrote {path}" + (" and its figure (PNG + PDF)" if cfg.figures else ""))
     return summary
 
