@@ -385,3 +385,87 @@ def test_the_fast_paths_agree_with_the_full_enumeration():
     # (the filter clips u_des to the box before its QP: compare with the solver on the clipped command)
     boxed, boxed_ok, _ = qp.solve_qp_exact(G, b, u_des.clamp(-1, 1), lower, upper)
     assert torch.allclose(rta(state, u_des)["action"][boxed_ok], boxed[boxed_ok].clamp(-1, 1), atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# rows and tolerance by hand (docs/filter.md "Constraint rows", "Feasibility tolerance")
+
+
+def _rows_by_hand(state):
+    """(G [6][3], b [6]) of the six continuous-time rows at one state, from the formulas of docs/filter.md written
+    out in floats: G_i = -(1/m) dh_i/dv, b_i = dh_i/dp . v + dh_i/dv . f + alpha_term_i, with f the CW drift
+    acceleration (3n^2 x + 2n vy, -2n vx, -n^2 z)."""
+    n, m = 0.001027, 12.0
+    a = 1 / 12 - 3 * n * n * 1000 - 2 * n
+    x, y, z, vx, vy, vz = state
+    p, v = (x, y, z), (vx, vy, vz)
+    f = (3 * n * n * x + 2 * n * vy, -2 * n * vx, -n * n * z)
+    dot = lambda u, w: sum(i * j for i, j in zip(u, w))  # noqa: E731
+    d = math.sqrt(dot(p, p))
+    p_hat = tuple(c / d for c in p)
+    v_r = dot(p, v) / d
+    dvr_dp = tuple((vi - v_r * ph) / d for vi, ph in zip(v, p_hat))
+
+    def alpha(s, linear, cubic):
+        value = linear * s + cubic * s**3
+        return value if s >= 0 else 10 * value - 0.01
+
+    rows = []
+    # h1 = +-sqrt(2a |d - 10|) + v_r; d/dd of either branch is a / sqrt(2a |d - 10|)
+    root = math.sqrt(2 * a * abs(d - 10))
+    h1 = (root if d >= 10 else -root) + v_r
+    rows.append(([a / root * ph + q for ph, q in zip(p_hat, dvr_dp)], list(p_hat), alpha(h1, 0.01, 0.001)))
+    # h2 = +-sqrt(2a |1000 - d|) - v_r, bias -1e-3
+    root = math.sqrt(2 * a * abs(1000 - d))
+    h2 = (root if d <= 1000 else -root) - v_r
+    rows.append(([-a / root * ph - q for ph, q in zip(p_hat, dvr_dp)], [-ph for ph in p_hat], alpha(h2 - 1e-3, 0.01, 0.001)))
+    # h3 = 0.2 + 2n sqrt(|p|^2 + 1e-5) - sqrt(|v|^2 + 1e-5), bias -1e-3, alpha 0.05 s + 0.005 s^3
+    p_soft, v_soft = math.sqrt(dot(p, p) + 1e-5), math.sqrt(dot(v, v) + 1e-5)
+    h3 = 0.2 + 2 * n * p_soft - v_soft
+    rows.append(([2 * n * c / p_soft for c in p], [-c / v_soft for c in v], alpha(h3 - 1e-3, 0.05, 0.005)))
+    # h4..h6 = 1 - v_j^2, bias -1e-3, alpha 0.1 s + 0.01 s^3
+    for j in range(3):
+        grad_v = [0.0, 0.0, 0.0]
+        grad_v[j] = -2 * v[j]
+        rows.append(([0.0, 0.0, 0.0], grad_v, alpha(1 - v[j] ** 2 - 1e-3, 0.1, 0.01)))
+    G = [[-g / m for g in grad_v] for _, grad_v, _ in rows]
+    b = [dot(grad_p, v) + dot(grad_v, f) + term for grad_p, grad_v, term in rows]
+    return G, b
+
+
+def test_all_six_rows_hand_computed():
+    """G and b of h1..h6 (both branches of the signed roots and of the strengthening term) against the formulas
+    written out in floats; h3's alpha and h1/h2's slopes have no other hand check."""
+    states = [
+        (30.0, 40.0, 0.0, 0.1, -0.2, 0.05),  # everything safe, s >= 0
+        (-70.0, 25.0, 40.0, -0.2, 0.1, 0.15),  # a generic point, every component non-zero
+        (0.0, 8.0, 0.0, 0.0, 0.3, 0.0),  # inside r_c (h1's minus branch, s1 < 0) and h3 < 0 (its 10 alpha - 0.01)
+        (3.0, -4.0, 1200.0, 0.2, 0.0, -0.3),  # outside r_max: h2's minus branch, s2 < 0
+        (80.0, -20.0, 10.0, 0.95, -0.6, 0.4),  # fast: h3 < 0 far out
+    ]
+    G, b, _ = constraint_rows(torch.tensor(states, dtype=F64), A_CW, B_CW)
+    for k, state in enumerate(states):
+        G_hand, b_hand = _rows_by_hand(state)
+        assert G[k].tolist() == [pytest.approx(row, rel=1e-12, abs=1e-15) for row in G_hand], k
+        assert b[k].tolist() == pytest.approx(b_hand, rel=1e-10, abs=1e-14), k
+    # the branches meant: s1 < 0 at state 2, s2 < 0 at state 3, s3 < 0 at states 2 and 4
+    h = barrier_values(torch.tensor(states, dtype=F64))
+    assert h[2, 0] < 0 and h[3, 1] < 0 and h[2, 2] < 0 and h[4, 2] < 0 and (h[:2] > 1e-3).all()
+
+
+def test_a_row_crossed_by_more_than_its_tolerance_is_projected():
+    """At rest 60 m out on x, h1's row is -u_x / 12 <= b1 with b1 = 3 n^2 60 + alpha(sqrt(2 a 50)) (by hand), so
+    the optimum of a command below u_x = -12 b1 is on that line. A command crossing it by 30 times the row's
+    tolerance 1e-9 (1 + |b1| + 1/12) (docs/filter.md) is projected onto it, not passed as if it held."""
+    n = 0.001027
+    a = 1 / 12 - 3 * n * n * 1000 - 2 * n
+    h1 = math.sqrt(2 * a * 50.0)
+    b1 = 3 * n * n * 60 + 0.01 * h1 + 0.001 * h1**3
+    u_line = -12 * b1
+    tol = 1e-9 * (1 + abs(b1) + 1 / 12)
+    state = torch.tensor([[60.0, 0.0, 0.0, 0.0, 0.0, 0.0]] * 2, dtype=F64)
+    u_des = torch.tensor([[u_line - 12 * 30 * tol, 0.2, -0.1], [u_line + 12 * 30 * tol, 0.2, -0.1]], dtype=F64)
+    out = InspectionRTA()(state, u_des)
+    assert not out["infeasible"].any()
+    assert out["action"][0].tolist() == pytest.approx([u_line, 0.2, -0.1], abs=1e-12)  # onto the line
+    assert torch.equal(out["action"][1], u_des[1])  # on the safe side: passed as it is
