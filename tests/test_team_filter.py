@@ -451,6 +451,53 @@ def test_infeasible_states_are_flagged_with_a_finite_answer_that_pushes_apart(mo
     assert (apart > 0).all()
 
 
+PAPER_WEIGHTS = [100.0, 1.0, 1.0, 10.0, 10.0, 10.0]  # h1..h6, docs/filter.md "Least-violation fallback"
+
+
+def cvxpy_least_violation(G: torch.Tensor, b: torch.Tensor, target: torch.Tensor, pair_weight: float) -> torch.Tensor:
+    """argmin over |u|_inf <= 1 of |u - target|^2 + 1e6 sum_r w_r max(0, G_r u - b_r)^2 by Clarabel, for the rows of
+    ``reference_rows`` (each deputy's six, weighted 100, 1, 1, 10, 10, 10, then the pair rows, ``pair_weight``).
+    The objective is divided by 1e6: the same minimizer, a better scaled problem."""
+    six = 6 * (G.shape[1] // 3)
+    weights = torch.tensor(PAPER_WEIGHTS * (six // 6) + [pair_weight] * (G.shape[0] - six), dtype=F64)
+    u = cp.Variable(G.shape[1])
+    excess = cp.pos(G.numpy() @ u - b.numpy())
+    objective = 1e-6 * cp.sum_squares(u - target.numpy()) + cp.sum(cp.multiply(weights.numpy(), cp.square(excess)))
+    problem = cp.Problem(cp.Minimize(objective), [cp.abs(u) <= 1])
+    problem.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-10)
+    assert problem.status == "optimal", problem.status
+    return torch.tensor(u.value, dtype=F64)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_least_violation_weighs_a_pair_row_like_the_chief_collision(mode):
+    """Infeasible teams: the answer is cvxpy's least-violation control over the rows rebuilt here, weight 100 on a
+    pair row (docs/teams.md) and the paper's on each deputy's six. In the two built teams deputy 0 flees its
+    teammate 9 m behind (inside R) at over 1 m/s: the pair row asks for thrust away from the teammate, the speed
+    rows for braking. With the pair row at weight 1 braking wins: that answer is another one (checked)."""
+    built = torch.tensor([[[300.0, 0, 0, 1.1, 0, 0], [291.0, 0.5, 0, 1.8, 0, 0]],
+                          [[0, -250.0, 40, 0, -1.05, 0.1], [0.3, -241.5, 40, 0, -1.9, 0.1]]], dtype=F64)
+    built_u = torch.tensor([[[0.2, 0.1, 0], [0.3, 0, 0.1]], [[0, 0.3, 0], [0.1, -0.5, 0]]], dtype=F64)
+    crowded, crowded_u = team_states(16, 2, seed=91, spread=8.0, closing=1.5)
+    states, u_des = torch.cat([built, crowded]), torch.cat([built_u, crowded_u])
+    out = TeamRTA(mode)(states, u_des)
+    assert out["infeasible"][:2].all() and out["infeasible"].sum() >= 8
+    for k in out["infeasible"].nonzero()[:, 0].tolist():
+        if mode == "centralized":
+            G, b = reference_rows(states, mode, k)
+            problems = [(G, b, u_des[k].reshape(-1).clamp(-1, 1), out["action"][k].reshape(-1))]
+        else:
+            problems = [(G, b, u_des[k, i].clamp(-1, 1), out["action"][k, i])
+                        for i, (G, b) in enumerate(reference_rows(states, mode, k))]
+        for G, b, target, u in problems:
+            expected = cvxpy_least_violation(G, b, target, 100.0)
+            assert (u - expected).abs().max().item() <= 1e-6, (k, u, expected)
+        if k < 2:  # a built team: deputy 0's controls (the first three in either mode) under a weak pair row
+            G, b, target, u = problems[0]
+            weak = cvxpy_least_violation(G, b, target, 1.0)
+            assert (u[:3] - weak[:3]).abs().max().item() > 0.5, (k, u, weak)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # closed loop
 
