@@ -105,6 +105,43 @@ def test_a_point_seen_only_by_deputy_2_counts_once_for_the_team():
     assert nxt[GROUP, "reward"].flatten().tolist() == pytest.approx([0.1 * int(union.sum())] * 3, abs=1e-12)
 
 
+def _sweep_by_hand(steps: int = 4):
+    """Two deputies 30 m off the z axis, 60 m below the chief, rising at 3 m/s (no thrust, no illumination), and
+    per step the points each deputy sees at the env's positions by ``_visible_by_hand``: (env's step outputs,
+    by-hand sights [2, 99] per step, the reset's first)."""
+    env = TeamInspectionEnv(batch_size=[1], num_deputies=2, obs="all", illumination=False, seed=0)
+    td = env.reset(team_start([[30.0, 0.0, -60.0], [0.0, 30.0, -60.0]], [[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]]))
+    outputs, sights = [td], [torch.stack([_visible_by_hand(p) for p in td[GROUP, "position"][0].tolist()])]
+    for _ in range(steps):
+        td = step_team(env, td, torch.zeros(2, 3))
+        outputs.append(td)
+        sights.append(torch.stack([_visible_by_hand(p) for p in td[GROUP, "position"][0].tolist()]))
+    return outputs, sights
+
+
+def test_shared_inspection_on_every_step_is_the_union_of_what_each_deputy_saw():
+    """After each step: ``inspected`` is the union over deputies and over the steps so far of the by-hand sights,
+    ``num_inspected`` its size, a point new to both deputies in one step counts once in the reward and goes to
+    deputy 0, and a point only deputy 1 sees is the team's (and deputy 1's) on a step, not only at the reset."""
+    outputs, sights = _sweep_by_hand()
+    union = sights[0].any(0)
+    first = torch.where(sights[0][0], 0, torch.where(sights[0][1], 1, -1))
+    both_new_after_first = only_1_new = 0
+    for t in range(1, len(outputs)):
+        td, new = outputs[t], sights[t] & ~union
+        first = torch.where(first >= 0, first, torch.where(new[0], 0, torch.where(new[1], 1, -1)))
+        paid = 0 if t == 1 else int(union.sum())  # the reset's points are paid at the first step
+        union = union | sights[t].any(0)
+        assert torch.equal(td["inspected"][0], union), t
+        assert td["num_inspected"].item() == int(union.sum()), t
+        assert torch.equal(td["first_seen_by"][0], first), t
+        # no thrust: the paper reward is 0.1 per point new to the team, the same for both deputies
+        assert td[GROUP, "reward"].flatten().tolist() == pytest.approx([0.1 * (int(union.sum()) - paid)] * 2, abs=1e-12), t
+        both_new_after_first += int((new[0] & new[1]).sum()) if t >= 2 else 0
+        only_1_new += int((new[1] & ~new[0]).sum())
+    assert both_new_after_first >= 3 and only_1_new >= 3, (both_new_after_first, only_1_new)  # the cases meant
+
+
 def test_team_reward_sums_the_deputies_delta_v_and_act3_punishes_every_deputy_for_one_crash():
     positions = [[200.0, 0.0, 0.0], [-200.0, 0.0, 0.0]]
     env = TeamInspectionEnv(batch_size=[1], num_deputies=2, illumination=False, seed=0)
