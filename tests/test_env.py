@@ -173,6 +173,45 @@ def test_crash_and_out_of_bounds_terminate():
     assert not out["success"].any()
 
 
+def _inspectable_by_hand(position, sun_angle, illumination=True):
+    """[99] bool: visible from ``position`` (n.c >= 10) and, with illumination, lit: n.s >= -sqrt(2 r eps + eps^2)
+    / (r + eps) with s = (cos, -sin, 0) of ``sun_angle``, r = 10 m, eps = 1e-5 m (docs/chief.md), point by point."""
+    from inspection.chief import inspection_points
+
+    eps, r = 1e-5, 10.0
+    threshold = -math.sqrt(2 * r * eps + eps * eps) / (r + eps)
+    sun = (math.cos(sun_angle), -math.sin(sun_angle), 0.0)
+    out = []
+    for point in inspection_points().tolist():
+        normal = [c / r for c in point]
+        visible = sum(n * c for n, c in zip(normal, position)) >= r
+        lit = sum(n * c for n, c in zip(normal, sun)) >= threshold
+        out.append(visible and (lit or not illumination))
+    return torch.tensor(out)
+
+
+def test_a_visible_point_on_the_dark_side_is_not_inspected():
+    """60 m out on x: with the Sun at pi/2 (toward -y) half of the visible cap is dark, at pi all of it. At the
+    reset and after a step, ``inspected`` is the by-hand visible-and-lit set, without the visible dark points."""
+    env = InspectionEnv(batch_size=[2], obs="all", seed=0)
+    sun = [math.pi / 2, math.pi]
+    td = env.reset(TensorDict({"position": torch.tensor([[60.0, 0, 0]] * 2, dtype=torch.float64),
+                               "velocity": torch.tensor([[0.0, 0.1, 0]] * 2, dtype=torch.float64),
+                               "sun_angle": torch.tensor([[a] for a in sun], dtype=torch.float64)}, batch_size=[2]))
+    expected = torch.stack([_inspectable_by_hand([60.0, 0, 0], a) for a in sun])
+    visible = torch.stack([_inspectable_by_hand([60.0, 0, 0], a, illumination=False) for a in sun])
+    assert expected[1].sum() == 0 and 0 < expected[0].sum() < visible[0].sum()  # dark points in sight, both envs
+    assert torch.equal(td["inspected"], expected)
+    assert td["num_inspected"].flatten().tolist() == expected.sum(-1).tolist()
+    td["action"] = torch.zeros(2, 3)
+    nxt = env.step(td)["next"]
+    expected = expected | torch.stack([_inspectable_by_hand(nxt["position"][k].tolist(), nxt["sun_angle"][k].item())
+                                       for k in range(2)])
+    assert torch.equal(nxt["inspected"], expected)
+    assert nxt["num_inspected"].flatten().tolist() == expected.sum(-1).tolist()
+    assert (visible & ~expected).any(-1).all()
+
+
 def test_act3_preset_radii():
     env = InspectionEnv(batch_size=[1], obs="none", reward="act3", crash_radius=15.0, max_distance=800.0)
     td = env.reset(start(1, [16.0, 0, 0], [-0.2, 0, 0]))
