@@ -112,3 +112,32 @@ def test_the_lab_names_the_policy_path_it_was_given(tmp_path):
 def test_the_lab_says_a_folder_given_as_selected_is_a_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match=f"selected={str(tmp_path)!r} is a folder, not a selected.yaml"):
         cli.make_controller(_compose("+experiment='1'", f"selected={tmp_path}"))
+
+
+def test_a_checkpoint_write_killed_midway_leaves_the_previous_file(tmp_path):
+    """save_checkpoint over an existing checkpoint, dying in the middle of the write (an exception raised while
+    the new one is serialized, then a SIGKILL of the writing process there): the previous file is intact."""
+    import signal
+
+    from inspection.checkpoint import save_checkpoint
+
+    path = tmp_path / "run" / "checkpoints" / CHECKPOINT_NAME
+    save_checkpoint(path, {"iteration": 1, "x": torch.arange(4.0)})
+    previous = path.read_bytes()
+
+    class DiesWhenWritten:
+        def __reduce__(self):
+            raise RuntimeError("killed midway")
+
+    with pytest.raises(RuntimeError, match="killed midway"):
+        save_checkpoint(path, {"iteration": 2, "x": torch.zeros(1000), "tail": DiesWhenWritten()})
+    assert path.read_bytes() == previous
+    script = ("import os, signal, torch\nfrom inspection.checkpoint import save_checkpoint\n"
+              "class Dies:\n    def __reduce__(self):\n        os.kill(os.getpid(), signal.SIGKILL)\n"
+              f"save_checkpoint({str(path)!r}, {{'iteration': 3, 'x': torch.zeros(10**6), 'tail': Dies()}})\n")
+    killed = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    assert path.read_bytes() == previous
+    loaded = torch.load(path, weights_only=True)
+    assert loaded["iteration"] == 1 and torch.equal(loaded["x"], torch.arange(4.0))
