@@ -93,6 +93,39 @@ def test_stacked_adam_and_clipping_follow_torchs_adam_member_by_member():
         assert torch.equal(p[2], before)
 
 
+def test_each_member_counts_its_own_adam_steps_like_torchs_adam_run_on_it_alone():
+    """Member 1 sits out step 3 and goes on, member 2 stops after step 2: each member's weights and Adam state
+    (step count, moments) are those of a torch.optim.Adam stepped on that member alone, only when it ran."""
+    actors, critics = members(K=3)
+    stacked_a, stacked_c = population.StackedMLP(actors), population.StackedMLP(critics)
+    parameters = stacked_a.ordered_parameters() + stacked_c.ordered_parameters()
+    lr = torch.tensor([1e-2, 3e-3, 1e-2])
+    adam = population.StackedAdam(parameters, lr)
+    own = [list(a.parameters()) + list(c.parameters()) for a, c in zip(actors, critics)]
+    references = [torch.optim.Adam(p, lr=float(r)) for p, r in zip(own, lr)]
+    runs = torch.tensor([[True, True, True], [True, True, True], [True, False, False],
+                         [True, True, False], [True, True, False], [True, True, False]])
+    g = torch.Generator().manual_seed(4)
+    for alive in runs:
+        grads = [torch.randn(p.shape, generator=g) for p in parameters]
+        for p, grad in zip(parameters, grads):
+            p.grad = grad.clone()
+        adam.step(alive)
+        for k in alive.nonzero()[:, 0].tolist():
+            for p, grad in zip(own[k], grads):
+                p.grad = grad[k].clone()
+            references[k].step()
+    for k, ran in enumerate(runs.sum(0).tolist()):
+        for p, mine in zip(own[k], parameters):
+            torch.testing.assert_close(mine[k], p, rtol=1e-5, atol=1e-7)
+        state, reference = adam.member_state_dict(k), references[k].state_dict()
+        for i, entry in reference["state"].items():
+            assert float(state["state"][i]["step"]) == float(entry["step"]) == ran, (k, i)
+            torch.testing.assert_close(state["state"][i]["exp_avg"], entry["exp_avg"], rtol=1e-5, atol=1e-12)
+            torch.testing.assert_close(state["state"][i]["exp_avg_sq"], entry["exp_avg_sq"], rtol=1e-5, atol=1e-12)
+    assert runs.sum(0).tolist() == [6, 5, 2]
+
+
 def test_the_population_loss_gives_each_member_the_gradient_of_its_own_loss():
     """ppo_loss(members=True) on stacked networks against ppo_loss of each member's own networks on its rows,
     per-member clip epsilon and KL coefficients (the grid's forms)."""
@@ -187,6 +220,59 @@ def test_a_member_whose_update_is_not_finite_stops_alone():
     kl_before = pop.kl_coeff.clone()
     population.update_kl_coeffs(pop, means["kl"])
     assert pop.kl_coeff[0] == kl_before[0]
+
+
+def test_each_member_adapts_and_uses_its_own_kl_coefficient():
+    """Two rounds of the KL rule (x1.5 above 2 kl_target, x0.5 below kl_target / 2) move the members' coefficients
+    apart, 2 -> 4.5 and 2 -> 0.5 (by hand); then one update of two epochs on a full-batch minibatch gives each
+    member the weights of its own networks trained alone (ppo_loss at its coefficient, clip_grad_norm_,
+    torch.optim.Adam). The KL term acts from the second epoch on, where the policy has moved off the batch's."""
+    composition = Composition("none", "wrapped", {}, {})
+    cfg = OmegaConf.create({"obs": {"variant": "none"}, "train": {"population_key": None, "population_values": []},
+                            "ppo": {"num_envs": 8, "clip_epsilon": 0.3, "entropy_coeff": 0.0, "lr": 1e-2,
+                                    "kl_coeff": 2.0, "kl_target": 0.01, "max_grad_norm": 0.5, "gamma": 0.99,
+                                    "gae_lambda": 0.95, "init_log_std": 0.0, "epochs": 2, "minibatch_size": 128,
+                                    "critic_coeff": 1.0, "value_clip": 10.0, "value_clip_style": "rllib",
+                                    "normalize_advantage": True}})
+    built = [population.Member(f"seed-{s}", s, None, cfg, Path(".")) for s in (0, 1)]
+    pop = population.build(cfg, composition, torch.device("cpu"), built)
+    for _ in range(2):
+        population.update_kl_coeffs(pop, torch.tensor([1.0, 1e-4]))  # member 0 far above its target, 1 below
+    assert pop.kl_coeff.tolist() == pytest.approx([2.0 * 1.5 * 1.5, 2.0 * 0.5 * 0.5], rel=1e-12)
+    data = next(rollouts(pop.env, pop.sampling, 16 * 16, 16 * 16))
+    population.advantages(pop, data)
+    flat = data.reshape(2, -1)
+    assert flat.shape[1] == cfg.ppo.minibatch_size  # one minibatch: its order does not matter
+    alone = []
+    for k in range(2):
+        actor, critic = policy_network("none"), value_network("none")
+        actor.load_state_dict(pop.actor.member_state_dict(k))
+        critic.load_state_dict(pop.critic.member_state_dict(k))
+        alone.append((actor, critic))
+    population.update(pop, flat)
+    settings = SimpleNamespace(clip_epsilon=0.3, entropy_coeff=0.0, critic_coeff=1.0, value_clip=10.0,
+                               value_clip_style="rllib", normalize_advantage=True)
+
+    def trained_alone(k: int, kl_coeff: float) -> dict:
+        actor, critic = policy_network("none"), value_network("none")
+        actor.load_state_dict(alone[k][0].state_dict())
+        critic.load_state_dict(alone[k][1].state_dict())
+        parameters = list(actor.parameters()) + list(critic.parameters())
+        adam = torch.optim.Adam(parameters, lr=1e-2)
+        batch = {key: flat.get(key)[k] for key in MINIBATCH_KEYS}
+        for _ in range(2):
+            loss, _ = ppo_loss(actor, critic, batch, settings, kl_coeff)
+            adam.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(parameters, 0.5)
+            adam.step()
+        return actor.state_dict()
+
+    gap = lambda a, b: max((a[n] - b[n]).abs().max().item() for n in a)  # noqa: E731
+    for k, (own, other) in enumerate(((4.5, 0.5), (0.5, 4.5))):
+        mine = pop.actor.member_state_dict(k)
+        assert gap(mine, trained_alone(k, own)) <= 1e-4, k
+        assert gap(mine, trained_alone(k, other)) >= 1e-3, k  # the coefficient shows in one update
 
 
 # ------------------------------------------------------------------ the entry point
