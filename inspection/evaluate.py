@@ -129,14 +129,14 @@ class EvaluationSettings:
         return stored.replace(env, **dict(self.transforms), rta=spec)
 
 
-def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) -> dict:
-    """Evaluate every run under ``root`` (see :class:`EvaluationSettings`); write the per-run and per-sweep
-    files; return the rows, the selection and the folder written."""
+def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None, skip: Sequence[Path] = ()) -> dict:
+    """Evaluate every run under ``root`` but those in ``skip`` (see :class:`EvaluationSettings`); write the
+    per-run and per-sweep files; return the rows, the selection and the folder written."""
     settings = settings or EvaluationSettings()
     if settings.ship is not None:
         check_ship_folder(settings.ship, settings.ship_overwrite)  # before the evaluation, not after it
     root = Path(root)
-    runs = find_runs(root)
+    runs = [run for run in find_runs(root) if run not in set(skip)]
     # Every policy is read before anything is written: a refused run is one line, and the others go on.
     policies, refused = read_each(runs, lambda run: load_policy(run, settings.obs, trusted=settings.trusted), log)
     with contextlib.ExitStack() as locks:  # one writer per run: a training or another evaluation holds it
@@ -242,15 +242,62 @@ schema.register()
 register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 
 
+def team_settings(rta_modes: Sequence[str]) -> list[str]:
+    """The team filter settings of the evaluation's ``rta_modes``: off, and for "on" both team modes
+    (``inspection.rta.team.MODES``: per deputy, the reference's, and joint)."""
+    from inspection.rta.team import MODES
+
+    return [setting for mode in rta_modes for setting in (("off",) if mode == "off" else MODES)]
+
+
+def _team_runs(root: Path) -> list[Path]:
+    """The runs under ``root`` whose checkpoint is a team's (``inspection.team.checkpoint``); a file that cannot be
+    read is not a team's here (the single evaluation refuses it in one line)."""
+    from inspection.team.checkpoint import TEAM_CHECKPOINT_FORMAT
+
+    found = []
+    for run in find_runs(root):
+        try:
+            stored = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
+        except Exception:
+            continue
+        if isinstance(stored, dict) and stored.get("format") == TEAM_CHECKPOINT_FORMAT:
+            found.append(run)
+    return found
+
+
+def evaluate_teams(cfg: DictConfig) -> dict:
+    """The team runs under ``cfg.run`` through :func:`inspection.team.evaluate.evaluate_team_runs`, with this
+    config's episodes, seed, env choice, episode length, the filter's discrete rows and ``rta_modes``
+    (:func:`team_settings`)."""
+    from inspection.team.evaluate import evaluate_team_runs
+
+    modes = [m for m in cfg.rta_modes if transform_enabled(OmegaConf.to_container(cfg.rta)) or m == "off"]
+    return evaluate_team_runs(cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_modes=team_settings(modes),
+                              in_training_env=bool(cfg.in_training_env), max_steps=cfg.max_steps,
+                              figures=bool(cfg.figures), progress=cfg.progress, progress_every=cfg.progress_every,
+                              discrete_dt=cfg.rta.discrete_dt)
+
+
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
+    """Every run under ``run``: a single deputy's into Table 3 (:func:`evaluate_runs`), a team's into the team
+    table (:func:`evaluate_teams`); a folder may hold both."""
     with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
         cfg = schema.checked(cfg, schema.EvaluateConfig)
         torch.set_num_threads(int(cfg.num_threads))
-        result = evaluate_runs(cfg.run, settings_from_config(cfg))
-    print((result["folder"] / "table3.md").read_text())
-    print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
+        root = Path(cfg.run)
+        teams = _team_runs(root) if root.is_dir() else []
+        only_teams = bool(teams) and len(teams) == len(find_runs(root))
+        team_result = evaluate_teams(cfg) if teams else None
+        result = None if only_teams else evaluate_runs(cfg.run, settings_from_config(cfg), skip=teams)
+    if team_result is not None:
+        print(team_result["table"])
+        print(f"wrote {shown(team_result['folder'])} (team_table.md, team_runs.csv) and */team_evaluation/ per team run")
+    if result is not None:
+        print((result["folder"] / "table3.md").read_text())
+        print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
 
 
 if __name__ == "__main__":

@@ -97,3 +97,38 @@ def test_the_discrete_rows_in_the_evaluation(two_team_runs, tmp_path):
     assert "discrete-time rows over 10 s" in (root / "team_evaluation" / "team_table.md").read_text()
     env = evaluation_env(load_team_policy(root)[1], "centralized", 2, 0, discrete_dt=10.0)
     assert env.transform[0].rta.discrete_dt == 10.0
+
+
+def test_the_one_evaluation_reads_team_runs_and_single_runs_side_by_side(two_team_runs, tmp_path):
+    """``inspection.evaluate run=`` on a folder of two team runs and one single deputy's run: the teams into the
+    team table (RTA on: both team modes), the single run into Table 3, both folders named; the team table's
+    numbers are those of the team evaluation itself (same episodes, seed, settings)."""
+    import shutil
+
+    from inspection import POLICIES_DIR
+
+    root = tmp_path / "mixed"
+    shutil.copytree(two_team_runs, root, ignore=shutil.ignore_patterns("team_evaluation"))
+    (root / "single" / "checkpoints").mkdir(parents=True)
+    shutil.copy(POLICIES_DIR / "baseline_none.pt", root / "single" / "checkpoints" / "last.pt")
+    out = run("inspection.evaluate", f"run={root}", "episodes=2", "max_steps=20", "figures=false", "export=false",
+              "progress=false", f"hydra.run.dir={tmp_path / 'evaluate'}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "mixed/team_evaluation (team_table.md" in out.stdout and "mixed/evaluation (table3.md" in out.stdout
+    rows = list(csv.DictReader((root / "team_evaluation" / "team_runs.csv").open()))
+    assert sorted({r["rta"] for r in rows}) == ["centralized", "decentralized", "off"] and len(rows) == 6
+    assert [r["name"] for r in csv.DictReader((root / "evaluation" / "runs.csv").open())] == ["single", "single"]
+    alone = tmp_path / "alone"
+    shutil.copytree(two_team_runs, alone, ignore=shutil.ignore_patterns("team_evaluation"))
+    team = run("inspection.team.evaluate", f"run={alone}", "episodes=2", "max_steps=20", "figures=false",
+               "progress=false", f"hydra.run.dir={tmp_path / 'team_evaluate'}", cwd=tmp_path)
+    assert team.returncode == 0, team.stderr[-3000:]
+    expected = list(csv.DictReader((alone / "team_evaluation" / "team_runs.csv").open()))
+    drop = ("run",)
+    assert [{k: v for k, v in r.items() if k not in drop} for r in rows] == \
+        [{k: v for k, v in r.items() if k not in drop} for r in expected]
+    # rta_modes=[off]: the teams without a filter only
+    off = run("inspection.evaluate", f"run={alone}", "episodes=2", "max_steps=20", "figures=false", "progress=false",
+              "rta_modes=[off]", f"hydra.run.dir={tmp_path / 'evaluate_off'}", cwd=tmp_path)
+    assert off.returncode == 0, off.stderr[-3000:]
+    assert {r["rta"] for r in csv.DictReader((alone / "team_evaluation" / "team_runs.csv").open())} == {"off"}
