@@ -514,6 +514,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
             raise ConfigError(f"train.population: {', '.join(taken)} already hold a run; a new population writes no member "
                               "over one: remove them, or give train.member_dir another place")
     population = build(cfg, composition, run.device, members)
+    single.stopped_before_training()
     if checkpoint is not None:
         restore(population, checkpoint)
         log.info("resuming population %s at iteration %d, %d of %d steps per member", runs.shown(run_dir),
@@ -525,6 +526,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         for member in members:
             hold.enter_context(runs.lock_run(member.folder))
             runs.remove_orphaned_temporaries(member.folder / "checkpoints")
+            runs.check_writable(member.folder / "checkpoints")
             if checkpoint is None:  # the record Hydra keeps of a separate run's config
                 runs.atomic_text(member.folder / ".hydra" / "config.yaml", OmegaConf.to_yaml(member.cfg))
         writers = [hold.enter_context(contextlib.closing(single.open_writer(member_run, population.collected,
@@ -565,7 +567,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
 def loop(population: Population, run: single.Run, members, member_runs, composition, writers, progress) -> bool:
     """Collect and learn until the budget is collected (or ``train.stop_after_iterations``); returns whether it
-    stopped early. Checkpoints every ``train.checkpoint_every`` iterations."""
+    stopped early. Checkpoints every ``train.checkpoint_every`` iterations, and on a stop signal before it raises
+    :class:`inspection.runs.Stopped` (``inspection.train.stop_at_safe_point``)."""
     cfg, K = run.cfg, population.members
     start_iteration = population.iteration
     remaining = run.num_iterations - population.iteration
@@ -595,6 +598,8 @@ def loop(population: Population, run: single.Run, members, member_runs, composit
         unfinished = population.iteration < run.num_iterations
         if population.iteration % cfg.train.checkpoint_every == 0 and unfinished:
             checkpoint(finished=False)
+        if unfinished:
+            single.stop_at_safe_point(population.iteration, population.collected, run.total_steps, checkpoint, progress)
         if cfg.train.stop_after_iterations is not None and unfinished \
                 and population.iteration - start_iteration >= cfg.train.stop_after_iterations:
             return True

@@ -10,9 +10,11 @@ configs use are registered by :func:`register_resolvers`, which every entry modu
 
 - ``${inspection.run_id:}``: 6 random hex digits, drawn once per launch (cached, as Hydra's ``now``);
 - ``${inspection.join:a,b,...}``: the non-empty parts made path-safe and joined with ``_``;
-- ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one;
-- ``${inspection.resume_subdir:<train.resume>,<stamp>}``: where Hydra records this launch's config:
-  ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one (its own ``.hydra`` stays);
+- ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one.
+
+The train entry points record a launch's config themselves (:func:`record_launch`, ``hydra.output_subdir: null``),
+once they hold the run folder: ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one (its own
+``.hydra`` stays).
 
 One writer. :func:`lock_run` holds an OS lock (``flock``) on ``<run>/.lock`` for as long as a process
 writes the run; a second process is refused with the folder and the holder's pid. The kernel releases
@@ -20,7 +22,14 @@ the lock when its holder dies, however it dies (``kill -9`` included).
 
 Atomic files. :func:`atomic_write` / :func:`atomic_text` write every file the entry points leave (checkpoints,
 tables, figures, recordings) through a temporary file beside it and ``os.replace``: a process killed mid-write
-leaves the previous file or none, never half of one.
+leaves the previous file or none, never half of one. A write the system refuses (a full disk, a read-only
+folder, a file where a folder should be) raises :class:`CannotWrite`, which names the path and the cause.
+
+Stops. :func:`handling_stops` turns SIGINT (Ctrl-C), SIGTERM and SIGUSR1 (what Slurm sends before a time limit)
+into a request that a training loop reads at its next safe point (:func:`stop_signal`): it writes its
+checkpoint and raises :class:`Stopped`, whose one line says how to go on; the command ends with
+:data:`STOPPED_STATUS`. A second signal stops at once, from the last checkpoint written (docs/training.md,
+"Stops and exit statuses").
 """
 
 from __future__ import annotations
@@ -33,8 +42,12 @@ import logging
 import os
 import re
 import secrets
+import shlex
 import shutil
+import signal
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -48,8 +61,30 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 _TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")  # save_checkpoint's ``.<name>.<pid>.tmp``
 
 
+STOPPED_STATUS = 75  # the exit status of a run stopped by a signal (sysexits' EX_TEMPFAIL: go on later)
+WRITE_FAILED_STATUS = 1  # the exit status of a write the system refused (one line; other failures: a traceback)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)
+
+
 class RunInUse(RuntimeError):
     """Another live process holds the run folder."""
+
+
+class CannotWrite(OSError):
+    """The system refused to write ``filename`` (``strerror``: the cause, ``errno`` its number)."""
+
+    def __str__(self) -> str:
+        return f"cannot write {shown(self.filename)!r}: {self.strerror}"
+
+
+class Stopped(BaseException):
+    """A command ended before its work was done, on request or because a write failed: ``line`` (one line) says
+    what happened and how to go on; the command exits with ``status``. A ``BaseException``, as ``KeyboardInterrupt``:
+    a sweep's basic launcher stops with it instead of going on to the next job."""
+
+    def __init__(self, line: str, status: int = STOPPED_STATUS):
+        super().__init__(line)
+        self.line, self.status = line, status
 
 
 # ------------------------------------------------------------------- names
@@ -84,8 +119,6 @@ def _resume_dir(resume, new: str) -> str:
     return new if folder is None else str(folder)
 
 
-def _resume_subdir(resume, stamp: str) -> str:
-    return ".hydra" if resumable_folder(resume) is None else f".hydra/resume-{path_safe(stamp)}"
 
 
 def register_resolvers() -> None:
@@ -93,7 +126,6 @@ def register_resolvers() -> None:
     OmegaConf.register_new_resolver("inspection.run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)
-    OmegaConf.register_new_resolver("inspection.resume_subdir", _resume_subdir, replace=True)
 
 
 def shown(path: str | Path) -> str:
@@ -117,9 +149,14 @@ def _holder(lock_file: Path) -> str:
 def lock_run(folder: str | Path) -> Iterator[Path]:
     """Hold ``<folder>/.lock`` while the block writes the run; :class:`RunInUse` if a live process has it."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     lock_file = folder / LOCK_NAME
-    descriptor = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        descriptor = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as error:
+        if not _write_refused(error):
+            raise
+        raise _refused(lock_file if error.filename is None else Path(error.filename), error) from None
     try:
         try:
             fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -161,59 +198,201 @@ def remove_orphaned_temporaries(folder: str | Path) -> list[Path]:
 
 
 # ------------------------------------------------------------- failed starts
-def discard_failed_start(output_dir: str | Path, output_subdir: str | None, log_name: str) -> None:
-    """Remove what Hydra created for a launch that failed before writing anything of its own.
+START_FILES = (".hydra", LOCK_NAME)  # what a launch writes before the work (with its log file)
 
-    A new run folder holding only Hydra's record (``.hydra/``, ``<job>.log``) goes, and so does its date
-    folder if that is left empty; in a resumed run only this launch's ``.hydra/resume-*`` record goes.
+
+def own_files(folder: str | Path, log_name: str) -> set[str]:
+    """The files of ``folder`` (recursively, relative paths) other than a launch's record, log and lock."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return set()
+    skipped = (*START_FILES, log_name)
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")
+            if not p.is_dir() and p.relative_to(folder).parts[0] not in skipped}
+
+
+def _remove_empty_parents(folder: Path) -> None:
+    """The empty folders above ``folder`` that an entry point made (``outputs/<entry>/<date>``): up to the working
+    directory when ``folder`` lies below it, else its parent only."""
+    cwd = Path.cwd().resolve()
+    folder = folder.resolve()
+    parents = list(folder.parents)
+    below = cwd in parents
+    for parent in parents[:parents.index(cwd)] if below else parents[:1]:
+        try:
+            parent.rmdir()  # only if empty
+        except OSError:
+            return
+
+
+def discard_failed_start(output_dir: str | Path, output_subdir: str | None, log_name: str,
+                         before: set[str] | None = None, folder: bool = True) -> None:
+    """Remove what a launch that failed before writing anything of its own created.
+
+    A new run folder holding no file but the launch's record (``.hydra/``, ``<job>.log``, ``.lock``) goes, and so do the
+    folders above it it leaves empty; in a resumed run only this launch's ``.hydra/resume-*`` record goes, and only
+    while the run's files are those it found (``before``, :func:`own_files`); a folder whose only record that was
+    goes as a new one. Call it holding the run's lock: the
+    folder of a live process is never this launch's to remove (``folder=False``: only a record of its own goes).
     """
     output_dir = Path(output_dir)
     if not output_dir.is_dir():
         return
     record = Path(output_subdir) if output_subdir else None
     if record is not None and record.parts[:1] == (".hydra",) and len(record.parts) > 1:
-        shutil.rmtree(output_dir / record, ignore_errors=True)
-        return
-    if all(p.name in (".hydra", log_name, LOCK_NAME) for p in output_dir.iterdir()):
-        shutil.rmtree(output_dir, ignore_errors=True)
+        if before is None or own_files(output_dir, log_name) == before:
+            shutil.rmtree(output_dir / record, ignore_errors=True)
         with contextlib.suppress(OSError):
-            output_dir.parent.rmdir()  # only if empty
+            (output_dir / ".hydra").rmdir()  # only if no other launch recorded itself
+        if (output_dir / ".hydra").exists():
+            return
+    if folder and not own_files(output_dir, log_name):
+        shutil.rmtree(output_dir, ignore_errors=True)
+        _remove_empty_parents(output_dir)
+
+
+def record_subdir(resume) -> str:
+    """Where a launch records its config in the run folder: ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of
+    a resumed one (``resume``: a folder holding a checkpoint; its own ``.hydra`` stays)."""
+    if resumable_folder(resume) is None:
+        return ".hydra"
+    return f".hydra/resume-{time.strftime('%Y-%m-%d_%H-%M-%S')}-{secrets.token_hex(3)}"
+
+
+def record_launch(folder: str | Path, subdir: str, task_cfg) -> Path:
+    """Hydra's record of this launch (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``, as Hydra writes them)
+    in ``<folder>/<subdir>``. The train entry points write it themselves, after taking the run's lock
+    (``hydra.output_subdir: null``): a launch refused for a live run leaves that run's record as it was."""
+    from hydra.core.hydra_config import HydraConfig
+
+    hydra = HydraConfig.get()
+    where = Path(folder) / subdir
+    atomic_text(where / "config.yaml", OmegaConf.to_yaml(task_cfg))
+    atomic_text(where / "hydra.yaml", OmegaConf.to_yaml(OmegaConf.create({"hydra": hydra})))
+    atomic_text(where / "overrides.yaml", OmegaConf.to_yaml(OmegaConf.create(list(hydra.overrides.task))))
+    return where
 
 
 @contextlib.contextmanager
-def discarded_on_failure() -> Iterator[None]:
-    """Inside a Hydra job: on an exception, :func:`discard_failed_start` of the job's folder, then re-raise."""
+def discarded_on_failure(output_subdir: str | None = None, before: set[str] | None = None) -> Iterator[None]:
+    """Inside a Hydra job: on an exception, :func:`discard_failed_start` of the job's folder, then re-raise; after a
+    :class:`RunInUse` only a record of this launch's own goes (the folder is the holder's). ``output_subdir``: where the launch recorded
+    itself when not Hydra's own ``hydra.output_subdir``."""
     from hydra.core.hydra_config import HydraConfig
 
     try:
         yield
-    except BaseException:
+    except BaseException as error:
         hydra = HydraConfig.get()
-        discard_failed_start(hydra.runtime.output_dir, hydra.output_subdir, f"{hydra.job.name}.log")
+        discard_failed_start(hydra.runtime.output_dir, output_subdir or hydra.output_subdir, f"{hydra.job.name}.log",
+                             before, folder=not isinstance(error, RunInUse))
         raise
 
 
 # ------------------------------------------------------------------- atomic files
+class _Watched:
+    """A file whose ``write`` remembers the OSError it raised: a serializer (``torch.save``) that turns it into
+    its own error ("unexpected pos") still lets :func:`atomic_write` name the system's cause."""
+
+    def __init__(self, file):
+        self.file, self.error = file, None
+
+    def write(self, data):
+        try:
+            return self.file.write(data)
+        except OSError as error:
+            self.error = error
+            raise
+
+    def __getattr__(self, name):
+        return getattr(self.file, name)
+
+
+def _refused(path: Path, error: OSError) -> CannotWrite:
+    cause = error.strerror or os.strerror(error.errno or 0)
+    if error.errno in (errno.EEXIST, errno.ENOTDIR):
+        cause += " (a file where a folder is needed)"
+    return CannotWrite(error.errno, cause, str(error.filename or path))
+
+
 def atomic_write(path: str | Path, write) -> Path:
     """Write ``path`` by ``write(file)`` (a binary file object) into a temporary file beside it, flushed to
-    disk, then ``os.replace`` it into place (module doc); the temporary file never outlives a failure."""
+    disk, then ``os.replace`` it into place (module doc); the temporary file never outlives a failure. A write the
+    system refuses raises :class:`CannotWrite` (the previous file stays as it was)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    watched = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         with open(temporary, "wb") as file:
-            write(file)
+            watched = _Watched(file)
+            write(watched)
             file.flush()
             os.fsync(file.fileno())
         os.replace(temporary, path)
+    except OSError as error:
+        raise _refused(path if error.filename is None else Path(error.filename), error) from None
+    except Exception:
+        if watched is not None and watched.error is not None:
+            raise _refused(path, watched.error) from None
+        raise
     finally:
-        temporary.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            temporary.unlink(missing_ok=True)
     return path
 
 
 def atomic_text(path: str | Path, text: str) -> Path:
     """:func:`atomic_write` of ``text`` (UTF-8)."""
     return atomic_write(path, lambda file: file.write(text.encode()))
+
+
+def check_writable(folder: str | Path) -> None:
+    """Make ``folder`` and write a file into it (removed again), so that a run that could not save learns it
+    before any work: :class:`CannotWrite` otherwise."""
+    probe = atomic_text(Path(folder) / f".probe.{os.getpid()}", "")
+    probe.unlink()
+
+
+# ------------------------------------------------------------------- stops
+_received: list[str] = []  # the stop signals received since handling_stops began (signals are process-wide)
+
+
+def stop_signal() -> str | None:
+    """The name of the first stop signal received (``SIGINT``, ``SIGTERM``, ``SIGUSR1``), else ``None``."""
+    return _received[0] if _received else None
+
+
+@contextlib.contextmanager
+def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
+    """While the block runs, the first of ``signals`` is a request (:func:`stop_signal`) that the loop honours at
+    its next safe point; the second raises :class:`Stopped` at once. The handlers before it come back after it.
+    Outside the main thread (where Python cannot handle signals) it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handle(number, frame):
+        name = signal.Signals(number).name
+        _received.append(name)
+        if len(_received) > 1:
+            raise Stopped(f"stopped by a second signal ({name}) before the checkpoint of the first ({_received[0]})")
+
+    _received.clear()
+    previous = {number: signal.signal(number, handle) for number in signals}
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        _received.clear()
+
+
+def entry_command(*arguments: str) -> str:
+    """``python -m <this entry module> <arguments>``; without arguments, the command line of this launch."""
+    main = sys.modules.get("__main__")
+    module = getattr(getattr(main, "__spec__", None), "name", None) or "inspection.train"
+    return " ".join(["python", "-m", module, *map(shlex.quote, arguments or sys.argv[1:])])
 
 
 # ------------------------------------------------------------------- the command line
@@ -247,21 +426,63 @@ def _traces_asked() -> bool:
     return os.environ.get("INSPECTION_TRACEBACK", "") not in ("", "0")
 
 
+# what the system says when it refuses a write: no access, a read-only or full file system, a file in the way
+_WRITE_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.ENOTDIR,
+                 errno.EEXIST, errno.EISDIR}
+
+
+def _write_refused(error: BaseException) -> bool:
+    return isinstance(error, CannotWrite) or (isinstance(error, OSError) and error.errno in _WRITE_ERRNOS
+                                              and not isinstance(error, FileNotFoundError))
+
+
+def _to_log_files(line: str) -> None:
+    """``line`` into the job's log files too (the console has it on stderr)."""
+    record = logging.LogRecord("inspection", logging.WARNING, __file__, 0, line, None, None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            with contextlib.suppress(Exception):
+                handler.handle(record)
+
+
+def _ended(error: BaseException) -> SystemExit | None:
+    """What a command ends with for ``error``: one line on stderr and its exit status (None: keep the traceback).
+    A stop (:class:`Stopped`): its line and status; a refused write: the path and the cause, status 1; a user's
+    mistake: :func:`error_line`, status 2."""
+    if isinstance(error, Stopped):
+        line, status = error.line, error.status
+        _to_log_files(line)
+    elif _write_refused(error):
+        if not isinstance(error, CannotWrite):
+            error = _refused(Path(error.filename or "?"), error)
+        line, status = f"error: {error}", WRITE_FAILED_STATUS
+    elif isinstance(error, _user_errors()):
+        line, status = error_line(error), 2
+    else:
+        return None
+    print(line, file=sys.stderr)
+    return SystemExit(status)
+
+
 def one_line_errors(task):
     """Decorate a Hydra task function (under ``@hydra.main``): a user's mistake (a value out of range, a missing
-    file, a run in use) ends the command with one line on stderr and exit status 2, before any work; any other
-    error keeps its traceback. ``INSPECTION_TRACEBACK=1`` shows the traceback of every error."""
+    file, a run in use) ends the command with one line on stderr and exit status 2, before any work; a stop
+    (:class:`Stopped`) with its line and status, a write the system refused with one line naming the path and the
+    cause (status 1); any other error keeps its traceback. ``INSPECTION_TRACEBACK=1`` shows the traceback of every
+    error (a stop's line stays one line)."""
     import functools
 
     @functools.wraps(task)
     def run(cfg):
         try:
             return task(cfg)
-        except _user_errors() as error:
-            if _traces_asked():
+        except (Stopped, Exception) as error:
+            if _traces_asked() and not isinstance(error, Stopped):
                 raise
-            print(error_line(error), file=sys.stderr)
-            raise SystemExit(2) from None
+            ending = _ended(error)
+            if ending is None:
+                raise
+            raise ending from None
 
     return run
 
@@ -282,14 +503,17 @@ def quote_numeric_group(argv: list[str], group: str) -> list[str]:
 
 def cli(main) -> None:
     """Run a Hydra ``main`` as a command: a config that does not compose (``seed=abc`` against a typed key, a group
-    option that does not exist) ends with one line and exit status 2, not Hydra's report of several lines."""
+    option that does not exist) ends with one line and exit status 2, not Hydra's report of several lines; so does
+    a folder Hydra cannot make (one line, status 1) and a stop raised outside a job."""
     if _traces_asked():
         return main()
     os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra re-raises its composition errors to us instead of printing them
     try:
         main()
-    except _user_errors() as error:
-        print(error_line(error), file=sys.stderr)
-        raise SystemExit(2) from None
+    except (Stopped, Exception) as error:
+        ending = _ended(error)
+        if ending is None:
+            raise
+        raise ending from None
     finally:
         os.environ.pop("HYDRA_FULL_ERROR", None)

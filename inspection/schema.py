@@ -48,6 +48,9 @@ class ConfigError(ValueError):
 
 MAX_BATCH = 2**20  # envs or episodes in one batch: beyond, the k-means sensor alone needs more memory than a machine has
 MAX_DURATION = 1e6  # space s of one lab run (185 orbits; 5e6 ticks at S_t = 10): beyond, a recording outgrows memory
+# env steps of one training budget: 11.6 days at 10^6 steps/s, far beyond any device's rate here (docs/training.md,
+# "Budgets"); a larger budget is a typo, not a run
+MAX_STEPS = 10**12
 
 
 def choices(name: str, allowed) -> type[Enum]:
@@ -69,6 +72,13 @@ def number(default: Any = MISSING, *, ge: float | None = None, gt: float | None 
            lt: float | None = None):
     """A numeric field with its range (checked by :func:`checked`; ``None`` passes for Optional fields)."""
     return field(default=default, metadata={"ge": ge, "gt": gt, "le": le, "lt": lt})
+
+
+def steps(default: Any = MISSING):
+    """A budget of env steps, as a person types it: an integer, or a float with an integral value (``1e6`` is
+    1000000; ``1.5`` is refused), from 1 to :data:`MAX_STEPS`. :func:`checked` returns it as an int. (Typed ``Any``
+    for Hydra, which refuses a float for an int field.)"""
+    return field(default=default, metadata={"ge": 1, "le": MAX_STEPS, "integral": True})
 
 
 def one_of(allowed, default: Any = MISSING):
@@ -98,7 +108,11 @@ def _range_error(key: str, value, meta: dict) -> str | None:
     if all(test(value, bound) for _, bound, test in bounds):
         return None
     def shown(bound) -> str:  # a bound as its config spelling would read
-        return "2**31" if bound == 2**31 else f"{bound:g}" if isinstance(bound, float) else str(bound)
+        if bound == 2**31:
+            return "2**31"
+        if isinstance(bound, int) and bound >= 10**6 and str(bound).rstrip("0") == "1":
+            return f"1e{len(str(bound)) - 1}"
+        return f"{bound:g}" if isinstance(bound, float) else str(bound)
 
     return f"{key} must be {' and '.join(f'{sign} {shown(bound)}' for sign, bound, _ in bounds)}, got {value!r}"
 
@@ -119,17 +133,33 @@ def _schema_of(schema: type, f: dataclasses.Field) -> type | None:
     return hint if isinstance(hint, type) and dataclasses.is_dataclass(hint) else None
 
 
-def _problems(node, schema: type, prefix: str) -> list[str]:
-    """Every range and relation that ``node`` breaks, as ``<key> must be ..., got ...`` lines."""
+def _integral_error(key: str, value) -> str | None:
+    if isinstance(value, float) and math.isfinite(value) and not value.is_integer():
+        return f"{key} must be a whole number of steps, got {value!r}"
+    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+        return f"{key} must be a whole number of steps, got {value!r}"
+    return None
+
+
+def _problems(node, schema: type, prefix: str, integral: dict | None = None) -> list[str]:
+    """Every range and relation that ``node`` breaks, as ``<key> must be ..., got ...`` lines; ``integral``
+    collects the floats with integral values of :func:`steps` fields (key -> the int)."""
     problems = []
+    integral = {} if integral is None else integral
     for f in dataclasses.fields(schema):
         key, value = f"{prefix}{f.name}", node.get(f.name)
         inner = _schema_of(schema, f)
         if inner is not None:
             if value is not None:
-                problems += _problems(value, inner, f"{key}.")
+                problems += _problems(value, inner, f"{key}.", integral)
+        elif f.metadata.get("integral") and _integral_error(key, value):
+            problems.append(_integral_error(key, value))
         elif {"ge", "gt", "le", "lt"} & f.metadata.keys():
-            problems += [p for p in [_range_error(key, value, f.metadata)] if p]
+            error = _range_error(key, value, f.metadata)
+            if error:
+                problems.append(error)
+            elif f.metadata.get("integral") and isinstance(value, float):
+                integral[key] = int(value)
         elif "one_of" in f.metadata and value not in f.metadata["one_of"]:
             problems.append(f"{key} must be one of [{_spelled(f.metadata['one_of'])}], got {value!r}")
         elif "some_of" in f.metadata:
@@ -145,10 +175,13 @@ def checked(cfg: DictConfig, schema: type) -> DictConfig:
     """The composed ``cfg`` checked against ``schema``'s ranges and relations (the types and choices Hydra has
     checked already), as a plain struct config (enums as strings). Raises :class:`ConfigError` naming the
     first key out of range."""
-    problems = _problems(cfg, schema, "")
+    integral = {}
+    problems = _problems(cfg, schema, "", integral)
     if problems:
         raise ConfigError(problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
     plain = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False, enum_to_str=True))
+    for key, value in integral.items():  # 1e6 -> 1000000 (an interpolation of such a key gets the int too)
+        OmegaConf.update(plain, key, value, merge=False)
     OmegaConf.set_struct(plain, True)
     return plain
 
@@ -207,7 +240,7 @@ class RTASchema:
 class PPOSchema:
     """conf/ppo/*.yaml: docs/training.md (the paper's Table 2 with RLlib's semantics, and the fast preset)."""
 
-    total_steps: int = number(ge=1)
+    total_steps: Any = steps()
     num_envs: int = number(ge=1, le=MAX_BATCH)
     batch_size: int = number(ge=1)
     minibatch_size: int = number(ge=1)
@@ -243,7 +276,7 @@ MAX_POPULATION = 256
 class TrainSchema:
     """The ``train`` node of conf/train.yaml and conf/team_train.yaml."""
 
-    total_steps: int = number(ge=1)
+    total_steps: Any = steps()
     checkpoint_every: int = number(ge=1)
     keep_checkpoints: bool = MISSING
     eval_episodes: int = number(ge=0, le=MAX_BATCH)
@@ -387,7 +420,7 @@ def _overrides_relation(node, prefix: str, keys: tuple[str, ...]) -> list[str]:
 class ScaleTrainSchema:
     ppo: str = MISSING
     env: str = MISSING
-    total_steps: int = number(ge=1)
+    total_steps: Any = steps()
     population: bool = False  # the seeds of a variant as populations (inspection.population), not separate jobs
     # members per population (docs/reproduce.md): the seeds split into equal populations of the largest size that
     # divides them and is at most this (None: one population of all the seeds of a variant)
@@ -475,7 +508,7 @@ class TeamScaleSchema:
     seeds: int = number(ge=1)
     obs: str = one_of(OBSERVATIONS)
     ppo: str = MISSING
-    total_steps: int = number(ge=1)
+    total_steps: Any = steps()
     launcher: Launcher = MISSING
     train_overrides: List[str] = field(default_factory=list)
     episodes: int = number(ge=1, le=MAX_BATCH)

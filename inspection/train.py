@@ -187,12 +187,21 @@ def auto_resume(cfg: DictConfig, run_dir: Path, load=load_checkpoint, name: str 
     return checkpoint
 
 
+def rounded_budget(total_steps: int, batch_size: int) -> int:
+    """The steps a budget of ``total_steps`` collects: whole batches of ``batch_size``, rounded up."""
+    return math.ceil(total_steps / batch_size) * batch_size
+
+
 def check_resume(cfg: DictConfig, checkpoint: dict) -> None:
-    """A resumed run's budget must cover the steps it has collected."""
+    """A resumed run's budget (rounded up to whole batches, as training collects it) must cover the steps it has
+    collected."""
     collected = checkpoint["collected_steps"]
-    _require(cfg.train.total_steps >= collected,
-             f"train.total_steps={cfg.train.total_steps} is below the {collected} steps {runs.shown(Path(checkpoint['path']).parent.parent)!r} "
-             f"has already collected; give train.total_steps >= {collected} to resume it")
+    budget = rounded_budget(cfg.train.total_steps, cfg.ppo.batch_size)
+    rounded = "" if budget == cfg.train.total_steps else f" ({budget} in whole batches of {cfg.ppo.batch_size})"
+    _require(budget >= collected,
+             f"train.total_steps={cfg.train.total_steps}{rounded} is below the {collected} steps "
+             f"{runs.shown(Path(checkpoint['path']).parent.parent)!r} has already collected; give train.total_steps "
+             f">= {collected} to resume it")
 
 
 # ------------------------------------------------------------------ helpers
@@ -387,7 +396,7 @@ class Run:
 
 def start(cfg: DictConfig, run_dir: Path, choices: dict | None) -> Run:
     """Set torch's threads and denormal flushing, resolve the device and round the budget up to whole iterations."""
-    num_iterations = math.ceil(cfg.train.total_steps / cfg.ppo.batch_size)
+    num_iterations = rounded_budget(cfg.train.total_steps, cfg.ppo.batch_size) // cfg.ppo.batch_size
     config = OmegaConf.to_container(cfg, resolve=True)
     torch.set_num_threads(cfg.num_threads)
     # Saturated tanh units give float32 gradients below 1e-38 (denormals), on which CPU arithmetic runs 10-100x
@@ -481,8 +490,20 @@ def write_checkpoint(learner: Learner, run: Run, composition: Composition, finis
 
 
 # -------------------------------------------------------------------- collect / update / log
+EVENTS_GLOB = "events.out.tfevents.*"
+
+
 def open_writer(run: Run, collected: int, resumed: bool, hparams=write_hparams) -> SummaryWriter:
-    """The run folder's TensorBoard writer; a new run's gets its ``hparams`` row and the config as text."""
+    """The run folder's TensorBoard writer; a new run's gets its ``hparams`` row and the config as text. A new run
+    first removes the event files an earlier start left in its folder without a checkpoint (killed before its
+    first one): its steps and its hparams row would show beside this run's."""
+    if not resumed:
+        stale = sorted(run.run_dir.glob(EVENTS_GLOB))
+        for path in stale:
+            path.unlink()
+        if stale:
+            log.info("removed %d TensorBoard event file(s) of an earlier start in %s that left no checkpoint",
+                     len(stale), runs.shown(run.run_dir))
     # on resume, hide what the killed process logged after its last checkpoint
     writer = SummaryWriter(str(run.run_dir), purge_step=collected + 1 if resumed else None)
     if not resumed:
@@ -514,11 +535,25 @@ def iteration(learner: Learner, run: Run, writer: SummaryWriter, data, collect_s
     return episodes, means
 
 
+def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, progress: Progress) -> None:
+    """Between iterations (the networks, Adam, counters and RNG agree: what a checkpoint holds), on a stop signal
+    (:func:`inspection.runs.stop_signal`): ``save(finished=False)``, then :class:`inspection.runs.Stopped`.
+    Shared with :mod:`inspection.population`."""
+    name = runs.stop_signal()
+    if name is None:
+        return
+    save(finished=False)
+    progress.close()
+    raise runs.Stopped(f"stopped by {name} after iteration {iteration} ({collected} of {total_steps} steps), "
+                       "checkpoint written")
+
+
 def collect_and_update(learner: Learner, run: Run, progress: Progress, step, save) -> tuple[bool, dict | None]:
     """Collect ``ppo.batch_size`` steps at a time and learn from them (``step(data, collect_s)`` returns the
     episodes and means of :func:`iteration`), then adapt the KL coefficient, until the budget is collected or
     ``train.stop_after_iterations`` more iterations are done; ``save(finished=False)`` every
-    ``train.checkpoint_every`` iterations. Returns whether it stopped early and the first iteration's means.
+    ``train.checkpoint_every`` iterations, and before it raises :class:`inspection.runs.Stopped` on a stop signal
+    (:func:`stop_at_safe_point`). Returns whether it stopped early and the first iteration's means.
     Shared with ``inspection.team.train``."""
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
@@ -537,6 +572,8 @@ def collect_and_update(learner: Learner, run: Run, progress: Progress, step, sav
         unfinished = learner.iteration < run.num_iterations
         if learner.iteration % train_cfg.checkpoint_every == 0 and unfinished:
             save(finished=False)
+        if unfinished:
+            stop_at_safe_point(learner.iteration, learner.collected, run.total_steps, save, progress)
         if train_cfg.stop_after_iterations is not None and unfinished \
                 and learner.iteration - start_iteration >= train_cfg.stop_after_iterations:
             stopped = True
@@ -559,6 +596,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), learner.iteration,
                  learner.collected, run.total_steps)
     start_collected = learner.collected
+    stopped_before_training()
 
     writer = open_writer(run, learner.collected, resumed=checkpoint is not None)
     progress = Progress(run.total_steps, f"train obs={obs} seed={seed}", setting=cfg.progress, every=cfg.progress_every,
@@ -582,6 +620,14 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         return summary
     save(finished=True)
     return finish(learner, run, composition, writer, summary, learner.collected - start_collected)
+
+
+def stopped_before_training() -> None:
+    """A stop signal that came while the run was being set up: :class:`inspection.runs.Stopped`, before anything of
+    the run's own is written. Shared with ``inspection.team.train`` and :mod:`inspection.population`."""
+    name = runs.stop_signal()
+    if name is not None:
+        raise runs.Stopped(f"stopped by {name} before training began, nothing new written")
 
 
 def finish(learner: Learner, run: Run, composition: Composition, writer: SummaryWriter, summary: dict,
@@ -611,19 +657,25 @@ runs.register_resolvers()  # before @hydra.main composes conf/train.yaml, here a
 
 
 def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict:
-    """Inside a Hydra job: validate (``check``), take the run folder's lock, find the checkpoint to resume from
-    (``load`` reads it), then ``run(cfg, run_dir, checkpoint, choices)``. A launch that fails before training
-    leaves no folder (in a resumed run: no record of itself) behind. ``name``: the checkpoint file ``load`` reads
-    in ``<run>/checkpoints``. Shared with ``inspection.team.train`` and ``inspection.population``."""
+    """Inside a Hydra job: take the run folder's lock, validate (``check``), find the checkpoint to resume from
+    (``load`` reads it), record the launch (``.hydra``, or ``.hydra/resume-*`` of a resumed run), then
+    ``run(cfg, run_dir, checkpoint, choices)`` with stop signals handled (:func:`inspection.runs.handling_stops`).
+    A launch refused because another process holds the folder touches nothing in it; one that fails before training
+    writes anything leaves no folder (in a resumed run: no record of itself) behind. A stop or a refused write ends
+    with one line that says how to go on (:func:`go_on`). ``name``: the checkpoint file ``load`` reads in
+    ``<run>/checkpoints``. Shared with ``inspection.team.train`` and ``inspection.population``."""
     hydra_cfg = HydraConfig.get()
+    output_dir, log_name = Path(hydra_cfg.runtime.output_dir), f"{hydra_cfg.job.name}.log"
+    task_cfg = cfg
     with contextlib.ExitStack() as hold:
-        with runs.discarded_on_failure():
-            run_dir = Path(hydra_cfg.runtime.output_dir)
+        hold.enter_context(runs.handling_stops())
+        hold.enter_context(runs.lock_run(output_dir))  # first: the folder may be a live run's
+        before, record, run_dir = runs.own_files(output_dir, log_name), None, output_dir
+        try:
             choices = {key: value for key, value in hydra_cfg.runtime.choices.items() if not key.startswith("hydra")}
             checkpoint = None
             if cfg.train.resume == AUTO_RESUME:
                 cfg = check(cfg)
-                hold.enter_context(runs.lock_run(run_dir))
                 checkpoint = auto_resume(cfg, run_dir, load, name)
                 if checkpoint is not None:
                     overridable = [o for o in hydra_cfg.overrides.task if o.split("=", 1)[0].lstrip("+~") in RESUME_OVERRIDABLE]
@@ -634,8 +686,11 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str
                 run_dir = Path(checkpoint["path"]).resolve().parent.parent
                 choices = checkpoint["choices"]
             cfg = check(cfg)
-            if cfg.train.resume != AUTO_RESUME:
+            if run_dir.resolve() != output_dir.resolve():
                 hold.enter_context(runs.lock_run(run_dir))
+            if checkpoint is None and (run_dir / "checkpoints" / name).exists():
+                raise ConfigError(f"{runs.shown(run_dir)!r} holds a run (checkpoints/{name}): go on with it with "
+                                  f"train.resume={runs.shown(run_dir)}, or give this run another folder")
             if checkpoint is not None:
                 checkpoint = load(checkpoint["path"])  # as the last writer left it
                 if cfg.train.resume == AUTO_RESUME and checkpoint["finished"] \
@@ -643,8 +698,32 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str
                     log.info("%s is finished (%d steps): skipped", runs.shown(run_dir), checkpoint["collected_steps"])
                     return {"run_dir": str(run_dir), "collected_steps": checkpoint["collected_steps"], "skipped": True}
                 check_resume(cfg, checkpoint)
+            record = ".hydra" if checkpoint is None else runs.record_subdir(run_dir)
+            runs.record_launch(output_dir, record, task_cfg)
+            if checkpoint is not None:
                 runs.remove_orphaned_temporaries(run_dir / "checkpoints")
-        return run(cfg, run_dir, checkpoint, choices)
+            runs.check_writable(run_dir / "checkpoints")
+            try:
+                return run(cfg, run_dir, checkpoint, choices)
+            except runs.Stopped as stop:
+                raise runs.Stopped(f"{stop.line}: {go_on(cfg, run_dir, name)}", stop.status) from None
+            except runs.CannotWrite as error:
+                kept = "its last checkpoint is intact; " if (run_dir / "checkpoints" / name).is_file() else ""
+                raise runs.Stopped(f"error: {error}; {kept}{go_on(cfg, run_dir, name, 'once it can be written')}",
+                                   runs.WRITE_FAILED_STATUS) from None
+        except BaseException:
+            runs.discard_failed_start(output_dir, record, log_name, before)
+            raise
+
+
+def go_on(cfg: DictConfig, run_dir: Path, name: str = CHECKPOINT_NAME, when: str = "") -> str:
+    """How a stopped launch goes on: ``train.resume=<run>`` from its checkpoint, or this launch's own command line
+    (``train.resume=auto`` resumes; a run with no checkpoint yet starts again)."""
+    checkpoint = run_dir / "checkpoints" / name
+    when = f" {when}" if when else ""
+    if cfg.train.resume == AUTO_RESUME or not checkpoint.is_file():
+        return f"{'start again' if not checkpoint.is_file() else 'go on'}{when} with: {runs.entry_command()}"
+    return f"go on{when} with: {runs.entry_command(f'train.resume={runs.shown(run_dir)}')}"
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")

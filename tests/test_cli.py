@@ -77,7 +77,11 @@ def test_training_outside_a_terminal_speaks_at_the_interval(tmp_path):
 
 @pytest.mark.parametrize("module, override, says", [
     ("inspection.train", "seed=abc", "Value 'abc' of type 'str' could not be converted to Integer (full_key: seed)"),
-    ("inspection.train", "train.total_steps=-5", "train.total_steps must be >= 1, got -5"),
+    ("inspection.train", "train.total_steps=-5", "train.total_steps must be >= 1 and <= 1e12, got -5"),
+    ("inspection.train", "train.total_steps=1.5", "train.total_steps must be a whole number of steps, got 1.5"),
+    # a budget no machine finishes (10^16 steps: 3e5 years at 10^6 steps/s) is a typo: refused with the bound
+    ("inspection.train", "train.total_steps=10000000000000000", "train.total_steps must be >= 1 and <= 1e12, got 10000000000000000"),
+    ("inspection.train", "train.total_steps=1e16", "train.total_steps must be >= 1 and <= 1e12, got 1e+16"),
     ("inspection.train", "ppo.batch_size=2.5", "ppo.batch_size"),
     ("inspection.train", "rta=maybe", "available: off, on"),
     ("inspection.train", "progress=sometimes", "progress must be one of [auto, true, false], got 'sometimes'"),
@@ -96,3 +100,19 @@ def test_a_bad_setting_is_one_line_and_exit_status_2(tmp_path, module, override,
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], out.stderr
     assert not (tmp_path / "outputs").exists() or not any((tmp_path / "outputs").rglob("*.pt"))
+    if "diverged" not in says:  # refused before any work: no folder at all, not even an empty outputs/<entry>/
+        assert list(tmp_path.iterdir()) == [], sorted(tmp_path.rglob("*"))
+
+
+def test_a_budget_typed_as_a_person_types_it_is_taken(tmp_path):
+    """``train.total_steps=2.048e3`` (Hydra reads a float) is the integer 2048: two batches of 1024."""
+    out = subprocess.run([sys.executable, "-m", "inspection.train", "+obs=none", "ppo=fast", "ppo.num_envs=8",
+                          "ppo.batch_size=1024", "ppo.minibatch_size=1024", "ppo.epochs=1", "train.total_steps=2.048e3",
+                          "train.eval_episodes=0", "progress=false", f"hydra.run.dir={tmp_path / 'run'}"],
+                         capture_output=True, text=True, timeout=300, env=ENV, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "done: 2048 steps, 2 iterations" in out.stdout
+    from inspection.checkpoint import load_checkpoint
+
+    stored = load_checkpoint(tmp_path / "run")["config"]["train"]["total_steps"]
+    assert stored == 2048 and type(stored) is int

@@ -34,7 +34,7 @@ train:
 hydra:
   run:
     dir: ${inspection.resume_dir:${train.resume},outputs/team_train/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}}
-  output_subdir: ${inspection.resume_subdir:${train.resume},${now:%Y-%m-%d_%H-%M-%S}-${inspection.run_id:}}
+  output_subdir: null  # inspection.train.launch records the launch itself, once it holds the run folder
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}-${inspection.run_id:}_team_train
     subdir: ${inspection.join:${hydra.job.num},${hydra.job.override_dirname}}

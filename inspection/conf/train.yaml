@@ -43,7 +43,7 @@ train:
 hydra:
   run:  # a new run gets a new folder; train.resume goes on in the run's own folder, recording itself in .hydra/resume-*
     dir: ${inspection.resume_dir:${train.resume},outputs/train/${now:%Y-%m-%d}/${inspection.join:${now:%H-%M-%S}-${inspection.run_id:},${hydra.job.override_dirname}}}
-  output_subdir: ${inspection.resume_subdir:${train.resume},${now:%Y-%m-%d_%H-%M-%S}-${inspection.run_id:}}
+  output_subdir: null  # inspection.train.launch records the launch itself, once it holds the run folder
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}-${inspection.run_id:}_train
     subdir: ${inspection.join:${hydra.job.num},${hydra.job.override_dirname}}

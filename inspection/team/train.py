@@ -72,7 +72,7 @@ from inspection.team.transforms import TeamSafetyFilter
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
 from inspection.train import (
     Learner, Run, collect_and_update, launch, log_iteration, make_learner, open_writer, ppo_update, restore, save_state,
-    start, training_state,
+    start, stopped_before_training, training_state,
 )
 from inspection.train import validate as train_validate
 
@@ -181,6 +181,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), learner.iteration,
                  learner.collected, run.total_steps)
     start_collected = learner.collected
+    stopped_before_training()
 
     writer = open_writer(run, learner.collected, resumed=checkpoint is not None, hparams=write_team_hparams)
     progress = Progress(run.total_steps, f"team train M={M} {team.algorithm} obs={obs} seed={seed}",
