@@ -349,9 +349,21 @@ def atomic_text(path: str | Path, text: str) -> Path:
 
 def check_writable(folder: str | Path) -> None:
     """Make ``folder`` and write a file into it (removed again), so that a run that could not save learns it
-    before any work: :class:`CannotWrite` otherwise."""
-    probe = atomic_text(Path(folder) / f".probe.{os.getpid()}", "")
-    probe.unlink()
+    before any work: :class:`CannotWrite` otherwise. (The probe is named as a temporary file: one a kill leaves
+    behind goes with :func:`remove_orphaned_temporaries`.)"""
+    folder = Path(folder)
+    probe = folder / f".probe.{os.getpid()}.tmp"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with open(probe, "wb") as file:
+            file.write(b"probe")
+            file.flush()
+            os.fsync(file.fileno())
+    except OSError as error:
+        raise _refused(folder if error.filename is None else Path(error.filename), error) from None
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------- stops
@@ -437,12 +449,15 @@ def _write_refused(error: BaseException) -> bool:
 
 
 def _to_log_files(line: str) -> None:
-    """``line`` into the job's log files too (the console has it on stderr)."""
+    """``line`` into the job's log files too (the console has it on stderr); silently not where the log cannot be
+    written (a full disk: logging would print a traceback of its own)."""
     record = logging.LogRecord("inspection", logging.WARNING, __file__, 0, line, None, None)
     for handler in logging.getLogger().handlers:
         if isinstance(handler, logging.FileHandler):
             with contextlib.suppress(Exception):
-                handler.handle(record)
+                stream = handler.stream or handler._open()
+                stream.write(handler.format(record) + handler.terminator)
+                stream.flush()
 
 
 def _ended(error: BaseException) -> SystemExit | None:

@@ -49,7 +49,9 @@ TensorBoard, in the run folder (global step = env steps collected):
 Checkpoint ``<run>/checkpoints/last.pt`` (atomic; every ``train.checkpoint_every`` iterations and at the
 end): an :class:`inspection.checkpoint.Checkpoint` written as a dict (the format's one definition, read with
 ``torch.load(weights_only=True)`` by :func:`inspection.checkpoint.load_checkpoint`).
-A resumed run starts fresh episodes (in-flight ones are lost) and goes on into the same folder.
+A resumed run starts fresh episodes (in-flight ones are lost) and goes on into the same folder. Ctrl-C, SIGTERM and
+SIGUSR1 write the checkpoint at the end of the iteration in progress and end with one line that says how to go on,
+exit status 75 (docs/training.md, "Stopping and going on").
 """
 
 from __future__ import annotations

@@ -282,8 +282,9 @@ def test_a_population_killed_between_its_files_finishes_its_members_on_relaunch(
     import shutil
 
     job = tmp_path / "job"
-    args = ["+obs=none", "train.population=2", *BUDGET, "train.checkpoint_every=1", "train.eval_episodes=0",
-            "train.resume=auto", f"hydra.run.dir={job}", *QUIET]
+    # a budget that is not whole batches (1500 -> 2 batches of 1024): the relaunch is checked against what it collects
+    args = ["+obs=none", "train.population=2", *BUDGET, "train.total_steps=1500", "train.checkpoint_every=1",
+            "train.eval_episodes=0", "train.resume=auto", f"hydra.run.dir={job}", *QUIET]
     run_train(*args, "train.stop_after_iterations=1")
     older = tmp_path / "older.pt"
     shutil.copy(job / "seed-1" / "checkpoints" / "last.pt", older)  # the member as it was after iteration 1
@@ -294,6 +295,40 @@ def test_a_population_killed_between_its_files_finishes_its_members_on_relaunch(
     assert "is finished" not in result.stdout + result.stderr
     member = load_checkpoint(job / "seed-1")
     assert member["finished"] and member["collected_steps"] == 2048
+
+
+@pytest.mark.integration
+def test_ctrl_c_stops_a_population_with_every_members_checkpoint_and_one_line(tmp_path):
+    import re
+    import signal
+    import time
+
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    env.pop("INSPECTION_TRACEBACK", None)
+    process = subprocess.Popen([sys.executable, "-m", "inspection.train", "+obs=none", "train.population=2", *BUDGET,
+                                "train.total_steps=1e6", "train.eval_episodes=0", "hydra.run.dir=job", *QUIET],
+                               cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 180
+        while "iterations of" not in ((tmp_path / "job" / "train.log").read_text() if (tmp_path / "job" / "train.log").exists() else ""):
+            assert time.time() < deadline and process.poll() is None, process.communicate()
+            time.sleep(0.1)
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=180)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 75 and "Traceback" not in out + err, err
+    (line,) = err.strip().splitlines()
+    match = re.fullmatch(r"stopped by SIGINT after iteration (\d+) \((\d+) of 1000448 steps\), checkpoint written: "
+                         r"go on with: python -m inspection.train train.resume=job", line)
+    assert match, line
+    iteration, collected = int(match[1]), int(match[2])
+    assert collected == iteration * 1024
+    assert population.load(tmp_path / "job")["collected_steps"] == collected
+    for member in ("seed-0", "seed-1"):
+        assert load_checkpoint(tmp_path / "job" / member)["collected_steps"] == collected
 
 
 @pytest.mark.parametrize("override, message", [

@@ -104,3 +104,103 @@ def test_a_write_that_dies_midway_leaves_the_previous_file(tmp_path):
     killed = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
     assert killed.returncode == -signal.SIGKILL
     assert path.read_text() == "old\n"
+
+
+# ------------------------------------------------------------------- stops
+@pytest.mark.parametrize("first, second", [("SIGINT", "SIGINT"), ("SIGTERM", "SIGINT"), ("SIGUSR1", "SIGTERM")])
+def test_a_stop_signal_is_a_request_and_a_second_one_stops_at_once(first, second):
+    """runs.handling_stops: the first signal only records itself (the loop checkpoints at its next safe point); a
+    second raises Stopped where the program is; the handlers before it come back."""
+    import os
+    import signal
+
+    before = {number: signal.getsignal(number) for number in runs.STOP_SIGNALS}
+    with runs.handling_stops():
+        assert runs.stop_signal() is None
+        os.kill(os.getpid(), getattr(signal, first))
+        assert runs.stop_signal() == first  # delivered before os.kill returns (to this, the main thread)
+        with pytest.raises(runs.Stopped) as stop:
+            os.kill(os.getpid(), getattr(signal, second))
+        assert stop.value.status == runs.STOPPED_STATUS == 75
+        assert stop.value.line == f"stopped by a second signal ({second}) before the checkpoint of the first ({first})"
+    assert runs.stop_signal() is None
+    assert {number: signal.getsignal(number) for number in runs.STOP_SIGNALS} == before
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Ctrl-C outside a run: Python's own
+
+
+# ------------------------------------------------------------------- refused writes
+def test_a_write_to_a_full_disk_names_the_path_and_the_cause_and_keeps_the_previous_file(tmp_path):
+    """/dev/full answers every write with ENOSPC, as a full file system does: the temporary file of the atomic
+    write is made a link to it. torch.save buries that error under its own ("unexpected pos")."""
+    import errno
+    import os
+
+    import torch
+
+    from inspection.checkpoint import save_checkpoint
+    from inspection.runs import CannotWrite
+
+    path = tmp_path / "checkpoints" / "last.pt"
+    old = {"format": "inspection-ppo", "weights": torch.arange(4.0)}
+    save_checkpoint(path, old)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.symlink_to("/dev/full")
+    with pytest.raises(CannotWrite) as refused:
+        save_checkpoint(path, {"format": "inspection-ppo", "weights": torch.zeros(100_000)})
+    assert refused.value.errno == errno.ENOSPC
+    assert str(refused.value) == f"cannot write {str(path)!r}: No space left on device"
+    assert torch.equal(torch.load(path, weights_only=True)["weights"], old["weights"])  # the previous file stands
+    assert not temporary.exists() and not os.path.lexists(temporary)
+    with pytest.raises(CannotWrite) as refused:  # a file where a folder is needed
+        runs.atomic_text(path / "inside.txt", "x")
+    assert str(refused.value) == f"cannot write {str(path)!r}: File exists (a file where a folder is needed)"
+
+
+# ------------------------------------------------------------------- a refused launch
+HOLDER = r"""
+import fcntl, os, sys
+folder = sys.argv[1]
+descriptor = os.open(os.path.join(folder, ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+os.write(descriptor, f"{os.getpid()}\n".encode())  # as runs.lock_run does
+print("holding", flush=True)
+sys.stdin.read()  # until the test closes it
+"""
+
+
+@pytest.mark.parametrize("resume", [None, "auto"])
+def test_a_launch_refused_for_a_live_run_touches_nothing_of_it(tmp_path, resume):
+    """A run's first moments after taking its lock: its folder holds only its record (.hydra), its log and the lock.
+    A second launch into that folder is refused, and must leave every file of the first as it was (it used to
+    remove the folder, or put its own overrides.yaml in place of the holder's)."""
+    import os
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    for name, text in (("config.yaml", "seed: 1\n"), ("hydra.yaml", "hydra: {}\n"), ("overrides.yaml", "- seed=1\n")):
+        (run / ".hydra" / name).write_text(text)
+    (run / "train.log").write_text("[the holder's first line]\n")
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(run)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert holder.stdout.readline() == "holding\n"
+        files = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+        stamps = {p: p.stat().st_mtime_ns for p in files}
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        env.pop("INSPECTION_TRACEBACK", None)
+        refused = subprocess.run([sys.executable, "-m", "inspection.train", "+obs=none", "ppo=fast", "seed=2",
+                                  *([f"train.resume={resume}"] if resume else []), f"hydra.run.dir={run}"],
+                                 capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+        assert refused.returncode == 2
+        assert refused.stderr.strip().splitlines() == [
+            f"error: run folder 'run' is in use by another process (pid {holder.pid}): two processes must not write one "
+            "run. Wait for it to end (or stop it), then try again."]
+        assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == files
+        assert {p: p.stat().st_mtime_ns for p in files} == stamps
+        assert sorted(p.relative_to(run).as_posix() for p in run.rglob("*")) == sorted(
+            p.relative_to(run).as_posix() for p in [*files, run / ".hydra"])  # nothing added
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)

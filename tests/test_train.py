@@ -17,6 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from inspection import CONFIG_DIR
 from inspection.checkpoint import CHECKPOINT_NAME, load_checkpoint, load_policy, save_checkpoint
+from inspection.runs import STOPPED_STATUS, WRITE_FAILED_STATUS
 from inspection.factory import make_env
 from inspection.networks import DeterministicPolicy
 from inspection.rollout import evaluate
@@ -450,7 +451,7 @@ def test_bad_input_fails_before_training(tmp_path, monkeypatch, capsys, args, me
 def test_missing_obs_fails_from_the_command_line(tmp_path):
     result = run_train(check=False, cwd=tmp_path)  # the default folder: created by Hydra, removed on the failure
     assert result.returncode != 0 and "add +obs=all (all sensors, 11 inputs) or +obs=none" in result.stderr
-    assert [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")] == ["outputs", "outputs/train"]
+    assert list(tmp_path.rglob("*")) == []  # not even an empty outputs/train/<date>
 
 
 def composed(*overrides: str):
@@ -581,3 +582,164 @@ def test_the_curves_of_chosen_runs_come_as_a_figure_and_bad_runs_are_refused(tra
             curves_main([*bad, "--out", str(tmp_path / "y")])
         assert stop.value.code == 2 and message in capsys.readouterr().err, bad
     assert not (tmp_path / "y.png").exists()
+
+
+# ------------------------------------------------------- stops and refused writes
+TINY = ["+obs=none", "ppo=fast", "ppo.num_envs=8", "ppo.batch_size=1024", "ppo.minibatch_size=1024", "ppo.epochs=1",
+        "train.eval_episodes=0", *QUIET]  # iterations of 1024 steps, a fraction of a second each
+
+
+def start_train(*args: str, cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    env.pop("INSPECTION_TRACEBACK", None)
+    return subprocess.Popen([sys.executable, "-m", "inspection.train", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_line(path: Path, text: str, count: int = 1, seconds: float = 180) -> None:
+    deadline = time.time() + seconds
+    while not (path.is_file() and path.read_text().count(text) >= count):
+        assert time.time() < deadline, f"{text!r} did not appear {count} time(s) in {path} within {seconds} s"
+        time.sleep(0.1)
+
+
+def signalled(process: subprocess.Popen, log: Path, number: int, launches: int = 1) -> tuple[str, str]:
+    """Send ``number`` once the run logged the line before its first iteration (``launches``: the how-manieth launch
+    into that log), then wait for its end."""
+    try:
+        wait_for_line(log, "iterations of", launches)
+        process.send_signal(number)
+        return process.communicate(timeout=180)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+
+
+STOP_LINE = re.compile(r"stopped by (SIG\w+) after iteration (\d+) \((\d+) of (\d+) steps\), checkpoint written: "
+                       r"go on with: (python -m inspection\.train .*)")
+
+
+def test_ctrl_c_writes_a_checkpoint_and_ends_with_one_line_that_says_how_to_go_on(tmp_path):
+    """SIGINT mid-run (a budget typed as a person types it, 1e6): a checkpoint at the end of the iteration, one line
+    on stderr with the command that goes on, exit status 75; the pasted command finishes the run, each step once."""
+    process = start_train(*TINY, "train.total_steps=1e6", "train.checkpoint_every=1000", "hydra.run.dir=run", cwd=tmp_path)
+    out, err = signalled(process, tmp_path / "run" / "train.log", signal.SIGINT)
+    assert process.returncode == STOPPED_STATUS, err
+    assert "Traceback" not in out + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    name, iteration, collected, total, command = STOP_LINE.fullmatch(lines[0]).groups()
+    assert (name, int(total)) == ("SIGINT", 977 * 1024)  # 1e6 steps in whole batches of 1024
+    assert int(collected) == int(iteration) * 1024 and command == "python -m inspection.train train.resume=run"
+    checkpoint = load_checkpoint(tmp_path / "run")  # written by the stop: the periodic ones come every 1000 iterations
+    assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (int(collected), int(iteration), False)
+    assert lines[0] in (tmp_path / "run" / "train.log").read_text()
+
+    budget = int(collected) + 1024
+    resumed = run_printed(command, tmp_path, f"train.total_steps={budget}", *QUIET)
+    assert f"done: {budget} steps, {int(iteration) + 1} iterations" in resumed.stdout
+    assert [e.step for e in scalars(tmp_path / "run").Scalars("loss/total")] == list(range(1024, budget + 1, 1024))
+
+
+def test_sigterm_and_sigusr1_stop_a_resume_auto_run_that_goes_on_with_its_own_command(tmp_path):
+    """What a scheduler sends (SIGTERM; SIGUSR1 before a time limit) stops as Ctrl-C does. A job launched with
+    train.resume=auto goes on with its own command line, from its checkpoint."""
+    args = [*TINY, "train.total_steps=1e6", "train.checkpoint_every=1000", "train.resume=auto", "hydra.run.dir=run"]
+    log = tmp_path / "run" / "train.log"
+    out, err = signalled(start_train(*args, cwd=tmp_path), log, signal.SIGTERM)
+    name, iteration, collected, _, command = STOP_LINE.fullmatch(err.strip()).groups()
+    assert name == "SIGTERM" and command == "python -m inspection.train " + " ".join(args)
+    process = start_train(*args, cwd=tmp_path)  # the printed command, again
+    out, err = signalled(process, log, signal.SIGUSR1, launches=2)
+    assert process.returncode == STOPPED_STATUS, err
+    assert f"resuming run at iteration {iteration}, {collected} of" in out
+    name, later, more, _, again = STOP_LINE.fullmatch(err.strip()).groups()
+    assert name == "SIGUSR1" and again == command and int(later) > int(iteration)
+    assert load_checkpoint(tmp_path / "run")["collected_steps"] == int(more) == int(later) * 1024
+
+
+def test_a_fresh_start_in_the_folder_of_one_killed_before_its_first_checkpoint_shows_each_step_once(tmp_path):
+    """A run stopped before its first checkpoint (train.stop_after_iterations stops as if killed) and relaunched
+    with train.resume=auto starts afresh in its folder: TensorBoard must show each step once, one hparams row."""
+    args = [*TINY, "train.total_steps=3072", "train.checkpoint_every=100", "train.resume=auto", "hydra.run.dir=run"]
+    run_train(*args, "train.stop_after_iterations=2", cwd=tmp_path)
+    assert not (tmp_path / "run" / "checkpoints" / CHECKPOINT_NAME).exists()
+    again = run_train(*args, cwd=tmp_path)
+    assert "done: 3072 steps, 3 iterations" in again.stdout
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    assert [e.step for e in scalars(tmp_path / "run").Scalars("loss/total")] == [1024, 2048, 3072]
+    rows = [value for path in (tmp_path / "run").glob("events.out.tfevents.*") for event in EventFileLoader(str(path)).Load()
+            for value in event.summary.value if value.tag == "_hparams_/session_start_info"]
+    assert len(rows) == 1  # one hparams row
+
+
+def test_a_start_that_fails_building_the_env_leaves_nothing(tmp_path):
+    result = run_train(*TINY, "+transforms.mine={_target_: inspection.env.NoSuchTransform}", "hydra.run.dir=run",
+                       check=False, cwd=tmp_path)
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "inspection.env.NoSuchTransform" in result.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def one_line(result: subprocess.CompletedProcess) -> str:
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stdout, result.stdout[-2000:] + result.stderr[-3000:]
+    return lines[0]
+
+
+def test_a_file_where_the_checkpoints_folder_should_be_is_one_line_before_any_work(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoints").write_text("in the way")
+    result = run_train(*TINY, "train.total_steps=2048", "hydra.run.dir=run", check=False, cwd=tmp_path)
+    assert result.returncode == WRITE_FAILED_STATUS
+    assert one_line(result) == "error: cannot write 'run/checkpoints': File exists (a file where a folder is needed)"
+    assert not list((tmp_path / "run").glob("events.out.tfevents.*"))  # before any work
+
+
+def test_an_output_folder_that_cannot_be_written_is_one_line(tmp_path):
+    """A read-only file system (root: permissions do not bite), else a folder without write permission."""
+    closed = tmp_path / "closed"
+    closed.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(closed)], capture_output=True)
+    if mounted.returncode:
+        closed.chmod(0o555)
+    try:
+        result = run_train(*TINY, "train.total_steps=2048", f"hydra.run.dir={closed / 'run'}", check=False)
+        assert result.returncode == WRITE_FAILED_STATUS
+        cause = "Read-only file system" if mounted.returncode == 0 else "Permission denied"
+        assert one_line(result) == f"error: cannot write {str(closed / 'run')!r}: {cause}"
+    finally:
+        if mounted.returncode == 0:
+            subprocess.run(["umount", "-l", str(closed)], check=True)
+        closed.chmod(0o755)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 3 MiB file system (tmpfs; mounting needs root): a checkpoint of ``TINY`` (1.7 MB) fits, its next atomic
+    write (a second copy beside it) does not."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)], capture_output=True)
+    if mounted.returncode:
+        pytest.skip(f"cannot mount a small file system here: {mounted.stderr.decode().strip()}")
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=True)
+
+
+def test_a_full_disk_is_one_line_keeps_the_last_checkpoint_and_the_run_goes_on_once_there_is_space(tmp_path, small_disk):
+    result = run_train(*TINY, "train.total_steps=4096", "train.checkpoint_every=1", "hydra.run.dir=disk/run",
+                       check=False, cwd=tmp_path)
+    assert result.returncode == WRITE_FAILED_STATUS
+    line = one_line(result)
+    assert line.startswith("error: cannot write 'disk/run/checkpoints/last.pt': No space left on device; its last "
+                           "checkpoint is intact; go on once it can be written with: "), line
+    assert load_checkpoint(tmp_path / "disk" / "run")["collected_steps"] == 1024  # the first; the second did not fit
+    assert sorted(p.name for p in (small_disk / "run" / "checkpoints").iterdir()) == [CHECKPOINT_NAME]  # no temporary
+    subprocess.run(["mount", "-o", "remount,size=64m", str(small_disk)], check=True)  # space again
+    resumed = run_printed(line.split(" with: ", 1)[1], tmp_path, *QUIET)
+    assert "done: 4096 steps, 4 iterations" in resumed.stdout
