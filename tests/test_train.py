@@ -477,7 +477,10 @@ def test_the_schema_types_the_config_before_anything_runs(tmp_path):
         ("ppo.num_envs=7", "must be a multiple of ppo.num_envs (7)"),
         ("ppo.lr=0", "ppo.lr must be > 0 and <= 1, got 0"),
         ("progress=sometimes", "progress must be one of [auto, true, false], got 'sometimes'"),
-        ("train.total_steps=0", "train.total_steps must be >= 1, got 0"),
+        ("train.total_steps=0", "train.total_steps must be >= 1 and <= 1e12, got 0"),
+        ("train.total_steps=1000.5", "train.total_steps must be a whole number of steps, got 1000.5"),
+        ("ppo.total_steps=1.5", "ppo.total_steps must be a whole number of steps, got 1.5"),
+        ("train.total_steps=1000000000001", "train.total_steps must be >= 1 and <= 1e12, got 1000000000001"),
         ("env.max_distance=8", "env.max_distance (8.0) must be > env.crash_radius (10.0)"),
         ("rta.discrete_dt=0", "rta.discrete_dt must be > 0, got 0.0"),
         ("ppo.lr=1e300", "ppo.lr must be > 0 and <= 1, got 1e+300"),
@@ -494,6 +497,13 @@ def test_validate_names_the_offending_value(override, message):
     with pytest.raises(ConfigError) as error:
         validate(cfg)
     assert message in str(error.value)
+
+
+def test_a_budget_typed_as_a_float_with_an_integral_value_is_an_int():
+    cfg = validate(composed("+obs=none", "ppo.total_steps=2e6"))  # train.total_steps follows ppo's
+    assert (cfg.ppo.total_steps, cfg.train.total_steps) == (2_000_000, 2_000_000)
+    assert type(cfg.ppo.total_steps) is int and type(cfg.train.total_steps) is int
+    assert validate(composed("+obs=none", "train.total_steps=1e12")).train.total_steps == 10**12  # the bound itself
 
 
 def test_presets_and_output_folders():
