@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from inspection.env import OBS_VARIANTS, _check_choice
-from inspection.factory import Composition
+from inspection.factory import Composition, UntrustedSpec
 from inspection.networks import DeterministicPolicy, policy_network
 from inspection.transforms import observation_scale
 
@@ -168,6 +168,23 @@ def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
     return checkpoint
 
 
+def read_each(runs, read, log) -> tuple[list, list[str]]:
+    """``([(run, read(run)), ...], refusals)``: every run that ``read`` accepts, in order; a run it refuses (a
+    ``ValueError`` or ``OSError``: empty, corrupt, not ours, untrusted, the wrong variant) is left out with one
+    line on ``log`` (its message, which names the file). Raises the first refusal when every run is refused."""
+    read_runs, errors = [], []
+    for run in runs:
+        try:
+            read_runs.append((run, read(run)))
+        except (ValueError, OSError) as error:
+            errors.append(error)
+    if errors and not read_runs:
+        raise errors[0]  # the entry point's one line
+    for error in errors:
+        log.warning("refused, not evaluated: %s", error)
+    return read_runs, [str(error) for error in errors]
+
+
 def _non_finite(checkpoint: Mapping) -> list[str]:
     """The actor's and critic's tensors holding NaN or inf, each with its counts: ``state_dict['0.weight']: 1 NaN``."""
     found = []
@@ -181,11 +198,13 @@ def _non_finite(checkpoint: Mapping) -> list[str]:
 
 
 def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bool = True,
-                map_location="cpu") -> DeterministicPolicy:
+                map_location="cpu", trusted: bool = False) -> DeterministicPolicy:
     """The trained NNC of a run folder (or checkpoint file) as a :class:`DeterministicPolicy` in eval mode.
 
     ``obs`` (if given) must be the checkpoint's observation variant. Raises ``FileNotFoundError`` when there
-    is no checkpoint and ``ValueError`` when it is corrupt, not ours, or for the wrong variant.
+    is no checkpoint and ``ValueError`` when it is corrupt, not ours, or for the wrong variant; its stored
+    composition is data: :class:`inspection.factory.UntrustedSpec` (a ``ValueError``) names a slot that is not
+    a registered transform of plain options, unless ``trusted`` (docs/composition.md#a-checkpoint-is-data).
     """
     checkpoint = load_checkpoint(path_or_run_dir, map_location)
     variant = checkpoint["obs"]
@@ -203,7 +222,12 @@ def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bo
     except RuntimeError as error:
         raise ValueError(f"{checkpoint['path']!r}: the policy weights do not fit the network: {error}") from error
     metadata = {key: checkpoint.get(key) for key in ("path", "collected_steps", "iteration", "finished", "choices")}
-    return DeterministicPolicy(network.eval(), Composition.from_dict(checkpoint["composition"]), clip=clip,
+    try:
+        composition = Composition.from_dict(checkpoint["composition"], trusted=trusted)
+    except UntrustedSpec as error:
+        raise UntrustedSpec(f"{checkpoint['path']!r} was refused, nothing built: its stored composition's {error}. "
+                            "Evaluate it only if you trust the file: trust=true (Python: trusted=True)") from None
+    return DeterministicPolicy(network.eval(), composition, clip=clip,
                                config=checkpoint["config"], metadata=metadata).eval()
 
 
