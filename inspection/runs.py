@@ -29,7 +29,7 @@ Stops. :func:`handling_stops` turns SIGINT (Ctrl-C), SIGTERM and SIGUSR1 (what S
 into a request that a training loop reads at its next safe point (:func:`stop_signal`): it writes its
 checkpoint and raises :class:`Stopped`, whose one line says how to go on; the command ends with
 :data:`STOPPED_STATUS`. A second signal stops at once, from the last checkpoint written (docs/training.md,
-"Stops and exit statuses").
+"Stopping and going on").
 """
 
 from __future__ import annotations
@@ -229,11 +229,11 @@ def discard_failed_start(output_dir: str | Path, output_subdir: str | None, log_
                          before: set[str] | None = None, folder: bool = True) -> None:
     """Remove what a launch that failed before writing anything of its own created.
 
-    A new run folder holding no file but the launch's record (``.hydra/``, ``<job>.log``, ``.lock``) goes, and so do the
-    folders above it it leaves empty; in a resumed run only this launch's ``.hydra/resume-*`` record goes, and only
-    while the run's files are those it found (``before``, :func:`own_files`); a folder whose only record that was
-    goes as a new one. Call it holding the run's lock: the
-    folder of a live process is never this launch's to remove (``folder=False``: only a record of its own goes).
+    A new run folder holding no file but the launch's record (``.hydra/``, ``<job>.log``, ``.lock``) goes, and so do
+    the folders above it that it leaves empty. Of a folder that other launches recorded themselves in (a resumed run)
+    only this launch's record ``output_subdir`` (``.hydra/resume-*``) goes, and only while the run's files are those
+    it found (``before``, :func:`own_files`). Call it holding the run's lock: the folder of a live process is never
+    this launch's to remove (``folder=False``: only a record of its own goes).
     """
     output_dir = Path(output_dir)
     if not output_dir.is_dir():
@@ -274,18 +274,17 @@ def record_launch(folder: str | Path, subdir: str, task_cfg) -> Path:
 
 
 @contextlib.contextmanager
-def discarded_on_failure(output_subdir: str | None = None, before: set[str] | None = None) -> Iterator[None]:
+def discarded_on_failure() -> Iterator[None]:
     """Inside a Hydra job: on an exception, :func:`discard_failed_start` of the job's folder, then re-raise; after a
-    :class:`RunInUse` only a record of this launch's own goes (the folder is the holder's). ``output_subdir``: where the launch recorded
-    itself when not Hydra's own ``hydra.output_subdir``."""
+    :class:`RunInUse` only Hydra's record of this launch goes, if it has one of its own (the folder is the holder's)."""
     from hydra.core.hydra_config import HydraConfig
 
     try:
         yield
     except BaseException as error:
         hydra = HydraConfig.get()
-        discard_failed_start(hydra.runtime.output_dir, output_subdir or hydra.output_subdir, f"{hydra.job.name}.log",
-                             before, folder=not isinstance(error, RunInUse))
+        discard_failed_start(hydra.runtime.output_dir, hydra.output_subdir, f"{hydra.job.name}.log",
+                             folder=not isinstance(error, RunInUse))
         raise
 
 
@@ -379,7 +378,8 @@ def stop_signal() -> str | None:
 def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
     """While the block runs, the first of ``signals`` is a request (:func:`stop_signal`) that the loop honours at
     its next safe point; the second raises :class:`Stopped` at once. The handlers before it come back after it.
-    Outside the main thread (where Python cannot handle signals) it does nothing."""
+    A signal ignored when the block begins stays ignored; outside the main thread (where Python cannot handle
+    signals) it does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -391,7 +391,9 @@ def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
             raise Stopped(f"stopped by a second signal ({name}) before the checkpoint of the first ({_received[0]})")
 
     _received.clear()
-    previous = {number: signal.signal(number, handle) for number in signals}
+    # a signal the process was started to ignore stays ignored (a script's `cmd &` ignores SIGINT: Ctrl-C is the script's)
+    previous = {number: signal.signal(number, handle) for number in signals
+                if signal.getsignal(number) is not signal.SIG_IGN}
     try:
         yield
     finally:
