@@ -131,7 +131,8 @@ def test_a_stop_signal_is_a_request_and_a_second_one_stops_at_once(first, second
 # ------------------------------------------------------------------- refused writes
 def test_a_write_to_a_full_disk_names_the_path_and_the_cause_and_keeps_the_previous_file(tmp_path):
     """/dev/full answers every write with ENOSPC, as a full file system does: the temporary file of the atomic
-    write is made a link to it. torch.save buries that error under its own ("unexpected pos")."""
+    write is made a link to it. (A file system that fills midway, where torch.save buries the error under its own
+    "unexpected pos": tests/test_train.py, a 3 MiB tmpfs.)"""
     import errno
     import os
 
