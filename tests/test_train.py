@@ -669,6 +669,28 @@ def test_sigterm_and_sigusr1_stop_a_resume_auto_run_that_goes_on_with_its_own_co
     assert load_checkpoint(tmp_path / "run")["collected_steps"] == int(more) == int(later) * 1024
 
 
+def test_a_stop_while_the_run_is_set_up_leaves_no_folder_and_says_to_start_again(tmp_path):
+    """The lock file appears once the stop handlers are in place, before the env is built: a SIGINT then stops the
+    run before it writes anything of its own."""
+    args = [*TINY, "train.total_steps=1e6", "hydra.run.dir=outputs/run"]
+    process = start_train(*args, cwd=tmp_path)
+    try:
+        deadline = time.time() + 180
+        while not (tmp_path / "outputs" / "run" / ".lock").exists():
+            assert time.time() < deadline and process.poll() is None, process.communicate()
+            time.sleep(0.01)
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=180)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == STOPPED_STATUS, err
+    assert err.strip().splitlines() == ["stopped by SIGINT before training began, nothing new written: start again with: "
+                                        f"python -m inspection.train {' '.join(args)}"]
+    assert list(tmp_path.iterdir()) == []  # not even outputs/
+
+
 def test_a_fresh_start_in_the_folder_of_one_killed_before_its_first_checkpoint_shows_each_step_once(tmp_path):
     """A run stopped before its first checkpoint (train.stop_after_iterations stops as if killed) and relaunched
     with train.resume=auto starts afresh in its folder: TensorBoard must show each step once, one hparams row."""
