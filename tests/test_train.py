@@ -705,6 +705,14 @@ def test_a_fresh_start_in_the_folder_of_one_killed_before_its_first_checkpoint_s
     rows = [value for path in (tmp_path / "run").glob("events.out.tfevents.*") for event in EventFileLoader(str(path)).Load()
             for value in event.summary.value if value.tag == "_hparams_/session_start_info"]
     assert len(rows) == 1  # one hparams row
+    # a new start (no train.resume) in a folder that now holds a run is refused, and leaves the run's record as it was
+    record = (tmp_path / "run" / ".hydra" / "overrides.yaml").read_text()
+    refused = run_train(*TINY, "train.total_steps=1024", "hydra.run.dir=run", check=False, cwd=tmp_path)
+    assert refused.returncode == 2 and refused.stderr.strip().splitlines() == [
+        "error: 'run' holds a run (checkpoints/last.pt): go on with it with train.resume=run, or give this run another "
+        "folder"], refused.stderr
+    assert (tmp_path / "run" / ".hydra" / "overrides.yaml").read_text() == record
+    assert load_checkpoint(tmp_path / "run")["collected_steps"] == 3072
 
 
 def test_a_start_that_fails_building_the_env_leaves_nothing(tmp_path):
