@@ -126,7 +126,7 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 # below; the entry points of floor 6 do not reach into each other. The lab sits on them, the reproduction on top.
 FLOORS = {
     0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "results",
-        "progress", "conf"),
+        "progress", "conf", "slurm"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
     2: ("transforms", "rta.transform", "rta", "team.env"),
     3: ("networks", "team", "team.rollout", "team.transforms"),

@@ -1,0 +1,1 @@
+"""The project's Hydra plugins: the Slurm launcher of ``hydra/launcher=slurm`` (inspection/slurm.py)."""

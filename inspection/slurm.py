@@ -1,0 +1,245 @@
+"""Sweeps on Slurm: the launcher behind ``hydra/launcher=slurm`` (docs/cluster.md).
+
+hydra-submitit-launcher submits a sweep as one ``sbatch`` job array and runs each job through submitit; this
+module keeps that (the same settings, ``conf/hydra/launcher/slurm.yaml``) and changes what the launching command
+does while it waits and after:
+
+- It follows the jobs through ``squeue`` (and ``scontrol`` for the state of one that ended), never ``sacct``:
+  on a cluster without accounting submitit's ``sacct`` fails at every poll ("Bypassing sacct error") and a job
+  that ends without a result (killed, cancelled, a one-line error's exit status 2) stays UNKNOWN, so the
+  launching command would wait forever.
+- Each job that ends is one line as it ends, and the command ends with a summary of the sweep: which jobs
+  finished, which failed and the last line of their error file. Exit status 1 when any failed.
+- A job that fails with an exception writes it at the end of its own error file (Hydra hands the exception back
+  to the launching command only).
+- A job that Slurm requeues (preemption, or the time limit with ``max_num_timeout`` > 0: submitit's signal,
+  ``signal_delay_s`` before the limit) goes on from its own checkpoint: the requeued job gets
+  ``train.resume=auto`` when its entry point has ``train.resume`` and it gave none.
+
+The plugin class Hydra instantiates is ``hydra_plugins.inspection_slurm.slurm_launcher.SlurmLauncher`` (Hydra
+takes launchers from the ``hydra_plugins`` package only); it hands everything to :func:`launch`.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+QUEUE_POLL_MAX_S = 30.0  # squeue at 2, 4, 8, 16 s after the submission, then every 30 s: one call for the whole array
+RESULT_POLL_S = 1.0  # how often the result files are looked for (a file system check, no Slurm call)
+GONE_POLLS = 2  # a job missing from squeue this many polls in a row without a result has ended without one
+ENDED = "ended"  # the state of a job that left the queue when Slurm no longer remembers it (MinJobAge)
+
+
+def submitit_launcher(params: dict, hydra_context, task_function, config):
+    """hydra-submitit-launcher's Slurm launcher with ``params`` (``conf/hydra/launcher/slurm.yaml``), set up."""
+    from hydra_plugins.hydra_submitit_launcher.submitit_launcher import SlurmLauncher
+
+    launcher = SlurmLauncher(**params)
+    launcher.setup(hydra_context=hydra_context, task_function=task_function, config=config)
+    return launcher
+
+
+# ------------------------------------------------------------------ inside each job
+class Job:
+    """What each array task runs: the plugin's job (``run_job`` of one sweep entry), with its failure at the end of
+    the job's error file, and a requeue that goes on from the job's checkpoint (module doc)."""
+
+    def __init__(self, launcher):
+        self.launcher = launcher
+
+    def __call__(self, overrides: list[str], *rest):
+        from hydra.core.utils import JobStatus
+
+        result = self.launcher(overrides, *rest)
+        if result.status == JobStatus.FAILED:
+            error = result._return_value
+            traceback.print_exception(type(error), error, error.__traceback__, file=sys.stderr)
+            sys.stderr.flush()
+        return result
+
+    def checkpoint(self, overrides: list[str], *rest):
+        """Called by submitit in the job when Slurm signals it (preemption, or the time limit near): the job to
+        requeue, with ``train.resume=auto`` added where it applies (:func:`requeued_overrides`)."""
+        import submitit
+
+        return submitit.helpers.DelayedSubmission(self, requeued_overrides(overrides, self.launcher.config), *rest)
+
+
+def requeued_overrides(overrides: list[str], config) -> list[str]:
+    """A requeued job's overrides: ``train.resume=auto`` added when the entry point has ``train.resume`` (null) and
+    the job gave none, so that it goes on from its own folder's checkpoint instead of starting over in it."""
+    from omegaconf import OmegaConf
+
+    if any(o.lstrip("+~").startswith("train.resume=") for o in overrides):
+        return list(overrides)
+    if OmegaConf.select(config, "train", default=None) is None or "resume" not in config.train:
+        return list(overrides)
+    return [*overrides, "train.resume=auto"]
+
+
+# ------------------------------------------------------------------ the queue
+def queue_states(array_ids: list[str]) -> dict[str, str] | None:
+    """``{job id: state}`` of the array tasks still in the queue (``2_0``: PENDING, RUNNING, COMPLETING, ...);
+    ``None`` when squeue does not answer (the controller busy or restarting: ask again later)."""
+    out = subprocess.run(["squeue", "-h", "-r", "-o", "%i|%T", "-j", ",".join(array_ids)], capture_output=True,
+                         text=True)
+    if out.returncode != 0:
+        # squeue fails on a list of ids it no longer knows at all: none of them is queued
+        return {} if "Invalid job id" in out.stderr else None
+    states = {}
+    for line in out.stdout.splitlines():
+        job_id, _, state = line.strip().partition("|")
+        if state:
+            states[job_id] = state
+    return states
+
+
+def ended_state(job_id: str) -> str:
+    """The final state of a job that left the queue (``FAILED (exit 2)``, ``CANCELLED``, ``TIMEOUT``, ...), from
+    ``scontrol`` while the controller remembers it, else :data:`ENDED`."""
+    out = subprocess.run(["scontrol", "show", "job", "-o", job_id], capture_output=True, text=True)
+    fields = dict(item.partition("=")[::2] for item in out.stdout.split()) if out.returncode == 0 else {}
+    state = fields.get("JobState", ENDED)
+    code = fields.get("ExitCode", "0:0").partition(":")[0]
+    return state if code in ("", "0") else f"{state} (exit {code})"
+
+
+def last_line(path: Path) -> str:
+    """The last non-empty line of a log file, or ``""``."""
+    try:
+        lines = [line.strip() for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return ""
+    return lines[-1] if lines else ""
+
+
+# ------------------------------------------------------------------ the launching command
+@dataclass
+class Outcome:
+    """How one job of the sweep ended."""
+
+    number: int
+    overrides: str
+    job_id: str
+    finished: bool
+    result: object = None  # the job's hydra JobReturn, when it left one
+    reason: str = ""  # why it failed: the state and the error's last line
+    log: str = ""  # its error file
+
+    def line(self) -> str:
+        head = f"#{self.number} {self.job_id} {self.overrides}"
+        if self.finished:
+            return f"finished  {head} -> {_shown(self.result.hydra_cfg.hydra.runtime.output_dir)}"
+        return f"failed    {head}: {self.reason} (log: {_shown(self.log)})"
+
+
+def _shown(path) -> str:
+    from inspection.runs import shown
+
+    return shown(path)
+
+
+def _outcome(job, number: int, overrides: str) -> Outcome:
+    """The outcome of a job that has ended (its result file is there, or it left the queue without one)."""
+    from hydra.core.utils import JobStatus
+
+    outcome = Outcome(number, overrides, job.job_id, finished=False, log=str(job.paths.stderr))
+    if not job.paths.result_pickle.exists():
+        outcome.reason = ended_state(job.job_id)
+        line = last_line(job.paths.stderr)
+        outcome.reason += f": {line}" if line else ", no result and an empty error file"
+        return outcome
+    try:
+        outcome.result = job.results()[0]
+    except Exception as error:  # submitit's own failure (the job's exception outside Hydra, a requeue refused)
+        outcome.reason = last_line(job.paths.stderr) or str(error).strip().splitlines()[-1]
+        return outcome
+    if outcome.result.status == JobStatus.FAILED:
+        error = outcome.result._return_value
+        outcome.reason = f"{type(error).__name__}: " + (str(error).strip().splitlines() or [""])[0]
+        return outcome
+    outcome.finished = True
+    return outcome
+
+
+def wait(jobs: list, numbers: list[int], overrides: list[str], clock=time.monotonic, sleep=time.sleep) -> list[Outcome]:
+    """Wait until every job has left a result or left the queue; one log line per job as it ends."""
+    outcomes: dict[int, Outcome] = {}
+    missing = {i: 0 for i in range(len(jobs))}  # polls in a row that squeue did not list the job
+    array_ids = sorted({job.job_id.split("_")[0] for job in jobs})
+    started = next_queue = clock()
+    while len(outcomes) < len(jobs):
+        ended = [i for i in missing if jobs[i].paths.result_pickle.exists()]
+        if clock() >= next_queue:
+            states = queue_states(array_ids)
+            delay = min(QUEUE_POLL_MAX_S, max(2.0, (clock() - started) / 2))
+            if states is not None:
+                for i in missing:
+                    missing[i] = 0 if jobs[i].job_id in states else missing[i] + 1
+                ended += [i for i, count in missing.items() if count >= GONE_POLLS and i not in ended]
+                if any(0 < count < GONE_POLLS for count in missing.values()):
+                    delay = 2.0  # one gone from the queue: its result file, if it wrote one, shows by then
+            next_queue = clock() + delay
+        for i in ended:
+            missing.pop(i)
+            outcomes[i] = _outcome(jobs[i], numbers[i], overrides[i])
+            log.info("%s (%d of %d jobs ended)", outcomes[i].line(), len(outcomes), len(jobs))
+        if len(outcomes) < len(jobs):
+            sleep(RESULT_POLL_S)
+    return [outcomes[i] for i in range(len(jobs))]
+
+
+def summary(sweep_dir: str, outcomes: list[Outcome]) -> str:
+    """The sweep in a few lines: how many finished and failed, then one line per job."""
+    failed = sum(not o.finished for o in outcomes)
+    head = f"sweep {_shown(sweep_dir)}: {len(outcomes) - failed} of {len(outcomes)} jobs finished"
+    head += f", {failed} failed" if failed else ""
+    return "\n".join([head, *(f"  {o.line()}" for o in outcomes)])
+
+
+def _executor(launcher):
+    """The submitit executor of the plugin's settings, as ``BaseSubmititLauncher.launch`` builds it."""
+    import submitit
+    from hydra_plugins.hydra_submitit_launcher.config import BaseQueueConf
+    from omegaconf import OmegaConf
+
+    params = launcher.params
+    init_keys = {"submitit_folder", "max_num_timeout"}
+    executor = submitit.AutoExecutor(cluster="slurm", folder=params["submitit_folder"],
+                                     slurm_max_num_timeout=params["max_num_timeout"])
+    shared = set(OmegaConf.structured(BaseQueueConf).keys())
+    executor.update_parameters(**{key if key in shared else f"slurm_{key}": value for key, value in params.items()
+                                  if key not in init_keys})
+    return executor
+
+
+def launch(launcher, job_overrides, initial_job_idx: int) -> list:
+    """Submit the sweep as one job array, wait for it (:func:`wait`), print its :func:`summary`; the jobs' Hydra
+    results when all finished, else exit status 1 after the summary."""
+    from hydra.core.singleton import Singleton
+    from hydra.core.utils import filter_overrides
+
+    sweep_dir = Path(str(launcher.config.hydra.sweep.dir))
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    numbers = [initial_job_idx + i for i in range(len(job_overrides))]
+    shown = [" ".join(filter_overrides(o)) for o in job_overrides]
+    arguments = [(list(o), "hydra.sweep.dir", n, f"job_id_for_{n}", Singleton.get_state())
+                 for o, n in zip(job_overrides, numbers)]
+    jobs = _executor(launcher).map_array(Job(launcher), *zip(*arguments))
+    log.info("submitted %d jobs as Slurm array %s into %s; their logs:", len(jobs), jobs[0].job_id.split("_")[0],
+             _shown(sweep_dir))
+    for job, number, text in zip(jobs, numbers, shown):
+        log.info("  #%d %s %s: %s", number, job.job_id, text, _shown(job.paths.stdout))
+    outcomes = wait(jobs, numbers, shown)
+    print(summary(sweep_dir, outcomes), flush=True)
+    if not all(o.finished for o in outcomes):
+        raise SystemExit(1)
+    return [o.result for o in outcomes]
