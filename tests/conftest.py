@@ -15,9 +15,10 @@ OUTPUTS = Path(__file__).resolve().parents[1] / "outputs"
 
 @pytest.hookimpl(tryfirst=True)  # before -m deselects by marks
 def pytest_collection_modifyitems(config, items):
-    """The test tiers (README "Test"): a test without an ``integration`` or ``slow`` mark is a ``unit`` test."""
+    """The test tiers (README "Test"): a test without an ``integration``, ``slow`` or ``cluster`` mark is a ``unit``
+    test."""
     for item in items:
-        if all(item.get_closest_marker(name) is None for name in ("integration", "slow")):
+        if all(item.get_closest_marker(name) is None for name in ("integration", "slow", "cluster")):
             item.add_marker(pytest.mark.unit)
 
 
