@@ -113,9 +113,11 @@ def ended_state(job_id: str) -> str:
 
 
 def last_line(path: Path) -> str:
-    """The last non-empty line of a log file, or ``""``."""
+    """The last non-empty line of a job's error file that is not submitit's own (``submitit WARNING ... Bypassing
+    signal SIGTERM``), or ``""``."""
     try:
-        lines = [line.strip() for line in path.read_text(errors="replace").splitlines() if line.strip()]
+        lines = [line.strip() for line in path.read_text(errors="replace").splitlines()
+                 if line.strip() and not line.startswith("submitit ")]
     except OSError:
         return ""
     return lines[-1] if lines else ""
@@ -155,7 +157,7 @@ def _outcome(job, number: int, overrides: str) -> Outcome:
     if not job.paths.result_pickle.exists():
         outcome.reason = ended_state(job.job_id)
         line = last_line(job.paths.stderr)
-        outcome.reason += f": {line}" if line else ", no result and an empty error file"
+        outcome.reason += f": {line}" if line else ", no result"
         return outcome
     try:
         outcome.result = job.results()[0]

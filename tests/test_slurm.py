@@ -41,8 +41,9 @@ def test_a_requeued_training_job_goes_on_from_its_own_checkpoint():
     assert requeued_overrides(["run=runs/a"], evaluate) == ["run=runs/a"]
 
 
-def test_the_last_line_of_a_log_is_its_last_non_empty_line(tmp_path):
+def test_the_error_of_a_job_is_the_last_line_of_its_error_file_that_is_its_own(tmp_path):
     log = Path(tmp_path / "job.err")
     assert last_line(log) == ""  # not written yet
-    log.write_text("Traceback (most recent call last):\n  ...\nKeyError: 'x'\n\n  \n")
-    assert last_line(log) == "KeyError: 'x'"
+    log.write_text("Traceback (most recent call last):\n  ...\nKeyError: 'x'\n\n  \n"
+                   "submitit WARNING (2026-12-23 16:13:02,072) - Bypassing signal SIGTERM\n")
+    assert last_line(log) == "KeyError: 'x'"  # the job's error, not submitit's note of the signal after it

@@ -21,4 +21,8 @@ loggers:
     level: INFO
   __main__:
     level: INFO
+  submitit:   # a Slurm job's own lines (signals, requeue), once each in our format, not also through its handler
+    level: INFO
+    handlers: [console, file]
+    propagate: false
 disable_existing_loggers: false
