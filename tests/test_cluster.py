@@ -40,6 +40,16 @@ def slurm():
     assert "local* up" in partition, partition
 
 
+@pytest.fixture(autouse=True)
+def no_job_outlives_its_test(tmp_path):
+    """A test that fails midway leaves no job of its own on the cluster (its jobs run in its temporary folder)."""
+    yield
+    queued = subprocess.run(["squeue", "-h", "-o", "%A %Z"], capture_output=True, text=True).stdout.split("\n")
+    mine = [line.split()[0] for line in queued if line.strip() and line.split()[1].startswith(str(tmp_path))]
+    if mine:
+        subprocess.run(["scancel", *mine])
+
+
 def command(*args: str) -> list[str]:
     return [sys.executable, "-m", "inspection.train", "-m", "hydra/launcher=slurm", *args]
 
@@ -122,17 +132,22 @@ def test_a_population_trains_as_one_slurm_job(slurm, tmp_path):
 def test_two_jobs_in_one_folder_one_is_refused_by_the_run_lock(slurm, tmp_path):
     """Two array tasks, one folder (``hydra.sweep.subdir`` without the job number): the run lock holds across the
     two Slurm jobs; the one refused ends its error file with the one-line error naming the holder's pid."""
-    steps = 12 * BATCH  # long enough that the second job starts while the first trains
+    cpus = int(subprocess.run(["sinfo", "-h", "-o", "%c"], capture_output=True, text=True).stdout.split()[0])
+    assert cpus >= 2, f"two jobs at once need 2 CPUs on the node, it has {cpus}"
+    steps = 30 * BATCH  # long enough that the second job starts while the first trains
     result = sweep(tmp_path, "+obs=none", "seed=0,1", *SMALL, f"train.total_steps={steps}", "hydra.sweep.dir=sweep",
                    "hydra.sweep.subdir=same")
     output = result.stdout + result.stderr
     assert result.returncode == 1, output
     assert "sweep sweep: 1 of 2 jobs finished, 1 failed" in result.stdout
     run = tmp_path / "sweep" / "same"
+    left = sorted(p.name for p in run.iterdir())
     checkpoint = load_checkpoint(run)
     assert checkpoint["finished"] and checkpoint["collected_steps"] == steps
     winner = checkpoint["config"]["seed"]
-    (events,) = run.glob("events.out.tfevents.*")
+    events = list(run.glob("events.out.tfevents.*"))
+    assert len(events) == 1, f"one events file in {run}, found {left}"
+    (events,) = events
     pid = events.name.split(".")[-2]  # the writer's process: events.out.tfevents.<time>.<host>.<pid>.0
     refused = job_logs(output)[1 - winner].with_name(job_logs(output)[1 - winner].name.replace(".out", ".err"))
     error = (f"error: run folder 'sweep/same' is in use by another process (pid {pid}): two processes must not "
