@@ -30,6 +30,8 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
+from inspection.runs import shown
+
 log = logging.getLogger(__name__)
 
 QUEUE_POLL_MAX_S = 30.0  # squeue at 2, 4, 8, 16 s after the submission, then every 30 s: one call for the whole array
@@ -139,14 +141,8 @@ class Outcome:
     def line(self) -> str:
         head = f"#{self.number} {self.job_id} {self.overrides}"
         if self.finished:
-            return f"finished  {head} -> {_shown(self.result.hydra_cfg.hydra.runtime.output_dir)}"
-        return f"failed    {head}: {self.reason} (log: {_shown(self.log)})"
-
-
-def _shown(path) -> str:
-    from inspection.runs import shown
-
-    return shown(path)
+            return f"finished  {head} -> {shown(self.result.hydra_cfg.hydra.runtime.output_dir)}"
+        return f"failed    {head}: {self.reason} (log: {shown(self.log)})"
 
 
 def _outcome(job, number: int, overrides: str) -> Outcome:
@@ -172,37 +168,37 @@ def _outcome(job, number: int, overrides: str) -> Outcome:
     return outcome
 
 
-def wait(jobs: list, numbers: list[int], overrides: list[str], clock=time.monotonic, sleep=time.sleep) -> list[Outcome]:
+def wait(jobs: list, numbers: list[int], overrides: list[str]) -> list[Outcome]:
     """Wait until every job has left a result or left the queue; one log line per job as it ends."""
     outcomes: dict[int, Outcome] = {}
     missing = {i: 0 for i in range(len(jobs))}  # polls in a row that squeue did not list the job
     array_ids = sorted({job.job_id.split("_")[0] for job in jobs})
-    started = next_queue = clock()
+    started = next_queue = time.monotonic()
     while len(outcomes) < len(jobs):
         ended = [i for i in missing if jobs[i].paths.result_pickle.exists()]
-        if clock() >= next_queue:
+        if time.monotonic() >= next_queue:
             states = queue_states(array_ids)
-            delay = min(QUEUE_POLL_MAX_S, max(2.0, (clock() - started) / 2))
+            delay = min(QUEUE_POLL_MAX_S, max(2.0, (time.monotonic() - started) / 2))
             if states is not None:
                 for i in missing:
                     missing[i] = 0 if jobs[i].job_id in states else missing[i] + 1
                 ended += [i for i, count in missing.items() if count >= GONE_POLLS and i not in ended]
                 if any(0 < count < GONE_POLLS for count in missing.values()):
                     delay = 2.0  # one gone from the queue: its result file, if it wrote one, shows by then
-            next_queue = clock() + delay
+            next_queue = time.monotonic() + delay
         for i in ended:
             missing.pop(i)
             outcomes[i] = _outcome(jobs[i], numbers[i], overrides[i])
             log.info("%s (%d of %d jobs ended)", outcomes[i].line(), len(outcomes), len(jobs))
         if len(outcomes) < len(jobs):
-            sleep(RESULT_POLL_S)
+            time.sleep(RESULT_POLL_S)
     return [outcomes[i] for i in range(len(jobs))]
 
 
 def summary(sweep_dir: str, outcomes: list[Outcome]) -> str:
     """The sweep in a few lines: how many finished and failed, then one line per job."""
     failed = sum(not o.finished for o in outcomes)
-    head = f"sweep {_shown(sweep_dir)}: {len(outcomes) - failed} of {len(outcomes)} jobs finished"
+    head = f"sweep {shown(sweep_dir)}: {len(outcomes) - failed} of {len(outcomes)} jobs finished"
     head += f", {failed} failed" if failed else ""
     return "\n".join([head, *(f"  {o.line()}" for o in outcomes)])
 
@@ -231,16 +227,18 @@ def launch(launcher, job_overrides, initial_job_idx: int) -> list:
 
     sweep_dir = Path(str(launcher.config.hydra.sweep.dir))
     sweep_dir.mkdir(parents=True, exist_ok=True)
+    if "mode" in launcher.config.hydra.sweep:  # as the plugin does
+        sweep_dir.chmod(int(str(launcher.config.hydra.sweep.mode), 8))
     numbers = [initial_job_idx + i for i in range(len(job_overrides))]
-    shown = [" ".join(filter_overrides(o)) for o in job_overrides]
+    texts = [" ".join(filter_overrides(o)) for o in job_overrides]
     arguments = [(list(o), "hydra.sweep.dir", n, f"job_id_for_{n}", Singleton.get_state())
                  for o, n in zip(job_overrides, numbers)]
     jobs = _executor(launcher).map_array(Job(launcher), *zip(*arguments))
     log.info("submitted %d jobs as Slurm array %s into %s; their logs:", len(jobs), jobs[0].job_id.split("_")[0],
-             _shown(sweep_dir))
-    for job, number, text in zip(jobs, numbers, shown):
-        log.info("  #%d %s %s: %s", number, job.job_id, text, _shown(job.paths.stdout))
-    outcomes = wait(jobs, numbers, shown)
+             shown(sweep_dir))
+    for job, number, text in zip(jobs, numbers, texts):
+        log.info("  #%d %s %s: %s", number, job.job_id, text, shown(job.paths.stdout))
+    outcomes = wait(jobs, numbers, texts)
     print(summary(sweep_dir, outcomes), flush=True)
     if not all(o.finished for o in outcomes):
         raise SystemExit(1)
