@@ -154,7 +154,7 @@ def _problems(node, schema: type, prefix: str, integral: dict | None = None) -> 
     floats with integral values of :func:`steps` fields (key -> the int)."""
     known = [f.name for f in dataclasses.fields(schema)]
     problems = [_unknown(f"{prefix}{key}", key, known) for key in (node.keys() if OmegaConf.is_dict(node) else ())
-                if key not in known]
+                if key not in known and not (key == "hydra" and not prefix)]  # Hydra's own node, when composed with it
     integral = {} if integral is None else integral
     for f in dataclasses.fields(schema):
         key, value = f"{prefix}{f.name}", node.get(f.name)
