@@ -22,7 +22,7 @@ import torch
 from inspection import chief, dynamics
 from inspection.env import InspectionEnv
 from inspection.results import synchronize
-from inspection.train import resolve_device
+from inspection.trainer import resolve_device
 
 
 def batched_rate(B: int, obs: str, steps: int, warmup: int = 5, device: torch.device | str = "cpu") -> float:

@@ -3,7 +3,7 @@
     python benchmarks/train_throughput.py [--envs 64] [--minibatch 2048] [--repeats 5] [--threads 1] [--device cpu]
         [--out results/train_throughput.json]
 
-1. **The update:** one PPO minibatch step of ``inspection.train.ppo_update`` (its plain-tensor ``ppo_loss``: the
+1. **The update:** one PPO minibatch step of ``inspection.ppo.ppo_update`` (its plain-tensor ``ppo_loss``: the
    clipped surrogate, the RLlib KL penalty and value clip; backward, gradient clipping, Adam) against a plain-tensor step of the same two 2×256
    tanh networks on the same minibatch (diagonal Gaussian log-prob, clipped ratio, clipped value loss, analytic
    KL, backward, Adam), written here without torchrl. Ratio = ours / plain (1.0: no overhead).
@@ -52,7 +52,8 @@ from inspection.collect import rollouts
 from inspection.factory import Composition
 from inspection.networks import policy_network, stochastic_actor, value_network, value_operator
 from inspection.results import best_time, synchronize, write_results
-from inspection.train import make_learner, ppo_update, resolve_device
+from inspection.ppo import make_learner, ppo_update
+from inspection.trainer import resolve_device
 
 PPO = SimpleNamespace(epochs=1, value_clip=10.0, value_clip_style="rllib", critic_coeff=1.0, max_grad_norm=0.5,
                       clip_epsilon=0.3, kl_coeff=0.2, lr=2e-4, gamma=0.99, gae_lambda=0.928544, entropy_coeff=0.0,

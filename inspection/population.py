@@ -17,7 +17,7 @@ The population's own state, every member's checkpoint in one atomic file, is ``<
 Equivalence to separate runs is statistical, not bitwise. A member's networks start from the weights a separate
 run of its seed draws (``torch.manual_seed(seed)``, then policy, then critic), and its loss, clipping, Adam
 and KL schedule are a separate run's (tests/test_population.py checks them against torch's Adam and
-:func:`inspection.train.ppo_loss` member by member). But its env starts, its action noise and its minibatch
+:func:`inspection.ppo.ppo_loss` member by member). But its env starts, its action noise and its minibatch
 orders come from the population's streams (seeded with the first member's seed), not from its own.
 
 A member whose update is not finite is stopped alone: its networks go back to the last finite ones, its
@@ -52,7 +52,8 @@ from inspection.factory import Composition
 from inspection.networks import HIDDEN, DeterministicPolicy, SamplingPolicy, policy_network, value_network
 from inspection.progress import Progress
 from inspection.schema import ConfigError
-from inspection import train as single
+from inspection import trainer as single
+from inspection.ppo import MINIBATCH_KEYS, TrainingDiverged, ppo_loss
 
 log = logging.getLogger(__name__)
 
@@ -238,7 +239,7 @@ def member_configs(cfg: DictConfig) -> list[tuple[str, int, float | None, DictCo
 
 
 def validate(cfg: DictConfig) -> DictConfig:
-    """:func:`inspection.train.validate`, then every member's own config (a grid value out of its key's range is
+    """:func:`inspection.trainer.validate`, then every member's own config (a grid value out of its key's range is
     named with the key)."""
     cfg = single.validate(cfg)
     folders = {}
@@ -269,7 +270,7 @@ def member_folder(cfg: DictConfig, run_dir: Path, name: str, seed: int, value: f
 # ------------------------------------------------------------------ the population
 @dataclasses.dataclass
 class Population:
-    """What a population trains and its checkpoint saves (the stacked counterpart of ``train.Learner``)."""
+    """What a population trains and its checkpoint saves (the stacked counterpart of ``inspection.ppo.Learner``)."""
     env: object
     actor: StackedMLP
     critic: StackedMLP
@@ -339,17 +340,17 @@ def advantages(population: Population, data) -> None:
 
 def update(population: Population, flat) -> dict[str, torch.Tensor]:
     """``ppo.epochs`` passes of minibatch steps over ``flat`` [K, N] (member k's samples in row k, each member
-    its own minibatch order): :func:`inspection.train.ppo_loss` per member, per-member gradient clipping and
+    its own minibatch order): :func:`inspection.ppo.ppo_loss` per member, per-member gradient clipping and
     Adam. Returns each diagnostic's mean over the minibatches, [K] per key."""
     ppo, K = population.settings, population.members
-    batch = {name: flat.get(name) for name in single.MINIBATCH_KEYS}
+    batch = {name: flat.get(name) for name in MINIBATCH_KEYS}
     rows = torch.arange(K, device=flat.device).unsqueeze(1)
     stats = defaultdict(list)
     kl_coeff = population.kl_coeff.to(flat.device, torch.float32)
     for _ in range(ppo.epochs):
         order = torch.rand(K, flat.shape[1], device=flat.device).argsort(dim=1)
         for index in order.split(ppo.minibatch_size, dim=1):
-            loss, step = single.ppo_loss(population.actor, population.critic,
+            loss, step = ppo_loss(population.actor, population.critic,
                                          {k: v[rows, index] for k, v in batch.items()}, ppo, kl_coeff,
                                          exclude_dims=(0,), members=True)
             population.optimizer.zero_grad()
@@ -380,7 +381,7 @@ def stop_diverged(population: Population, means: dict, saved: tuple) -> list[int
 
 
 def update_kl_coeffs(population: Population, kl: torch.Tensor) -> None:
-    """:func:`inspection.train.update_kl_coeff` per member (the stopped keep theirs)."""
+    """:func:`inspection.ppo.update_kl_coeff` per member (the stopped keep theirs)."""
     kl = kl.to(torch.float64).cpu()
     coeff, target = population.kl_coeff, population.kl_target
     new = torch.where(kl > 2.0 * target, coeff * 1.5, torch.where(kl < 0.5 * target, coeff * 0.5, coeff))
@@ -396,7 +397,7 @@ def member_network(population: Population, k: int, obs: str) -> nn.Sequential:
 
 def member_state(population: Population, k: int, member: Member, run: single.Run, composition: Composition,
                  finished: bool) -> dict:
-    """Member k's checkpoint: what a separate run of its config writes (``train.write_checkpoint``)."""
+    """Member k's checkpoint: what a separate run of its config writes (``inspection.trainer.write_checkpoint``)."""
     return Checkpoint(
         obs=composition.obs, sun_angle_obs=composition.sun_angle_obs, hidden=list(HIDDEN),
         composition=composition.to_dict(), state_dict=population.actor.member_state_dict(k),
@@ -478,7 +479,7 @@ def restore(population: Population, checkpoint: dict) -> None:
 # ------------------------------------------------------------------ train
 def log_members(population: Population, writers: list, data, flat, means: dict, collect_s: float,
                 update_s: float) -> list[dict]:
-    """Each running member's iteration into its own TensorBoard run, as ``train.iteration`` logs a separate
+    """Each running member's iteration into its own TensorBoard run, as ``inspection.trainer.iteration`` logs a separate
     run's (``perf/*``: the member's steps over the population's time). Returns the members' ended episodes."""
     E, T = population.envs_per_member, data.shape[1]
     episodes = []
@@ -568,7 +569,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 def loop(population: Population, run: single.Run, members, member_runs, composition, writers, progress) -> bool:
     """Collect and learn until the budget is collected (or ``train.stop_after_iterations``); returns whether it
     stopped early. Checkpoints every ``train.checkpoint_every`` iterations, and on a stop signal before it raises
-    :class:`inspection.runs.Stopped` (``inspection.train.stop_at_safe_point``)."""
+    :class:`inspection.runs.Stopped` (``inspection.trainer.stop_at_safe_point``)."""
     cfg, K = run.cfg, population.members
     start_iteration = population.iteration
     remaining = run.num_iterations - population.iteration
@@ -591,7 +592,7 @@ def loop(population: Population, run: single.Run, members, member_runs, composit
             single.save_state(member_runs[k], member_state(population, k, members[k], run, composition, False),
                               population.collected)
         if not population.alive.any():
-            raise single.TrainingDiverged(f"every member of the population diverged by iteration {population.iteration}")
+            raise TrainingDiverged(f"every member of the population diverged by iteration {population.iteration}")
         episodes = log_members(population, writers, data, flat, means, collect_s, time.perf_counter() - tick)
         update_kl_coeffs(population, means["kl"])
         progress.update(K * cfg.ppo.batch_size, **progress_fields(episodes, means, population.alive))

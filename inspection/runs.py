@@ -405,8 +405,9 @@ def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
 def entry_command(*arguments: str) -> str:
     """``python -m <this entry module> <arguments>``; without arguments, the command line of this launch."""
     main = sys.modules.get("__main__")
-    module = getattr(getattr(main, "__spec__", None), "name", None) or "inspection.train"
-    return " ".join(["python", "-m", module, *map(shlex.quote, arguments or sys.argv[1:])])
+    module = getattr(getattr(main, "__spec__", None), "name", None)
+    program = ["python", "-m", module] if module else ["python", sys.argv[0]]  # run as a script, or in-process
+    return " ".join([*program, *map(shlex.quote, arguments or sys.argv[1:])])
 
 
 # ------------------------------------------------------------------- the command line

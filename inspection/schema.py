@@ -343,7 +343,7 @@ class RunSchema(ProgressSchema):
     """What every training entry point has at its top: seed, device, threads (and progress)."""
 
     seed: int = number(0, ge=0, lt=2**31)
-    device: str = "auto"  # checked by inspection.train.resolve_device (it asks torch what is available)
+    device: str = "auto"  # checked by inspection.trainer.resolve_device (it asks torch what is available)
     num_threads: int = number(1, ge=1)
 
 

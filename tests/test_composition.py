@@ -99,7 +99,7 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
     """pos_only (the position alone, 3 inputs): an entry in inspection.env.OBSERVATIONS and a conf/obs file
     (here in a searched folder of the test's own). It trains a few iterations and evaluates."""
     from inspection import env as env_module
-    from inspection import evaluate, train
+    from inspection import evaluate, trainer
 
     monkeypatch.setitem(env_module.OBSERVATIONS, "pos_only", ("position",))
     extra = tmp_path / "conf"
@@ -108,9 +108,9 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
     cfg = composed("train", "+obs=pos_only", f"hydra.searchpath=[file://{extra}]", "ppo=fast", "ppo.num_envs=8",
                    "ppo.batch_size=512", "ppo.minibatch_size=256", "ppo.epochs=2", "train.total_steps=1024",
                    "train.eval_episodes=2", "progress=false")
-    cfg = train.validate(cfg)
+    cfg = trainer.validate(cfg)
     run = tmp_path / "run"
-    summary = train.train(cfg, run, choices={"obs": "pos_only"})
+    summary = trainer.train(cfg, run, choices={"obs": "pos_only"})
     assert summary["eval"]["length"] > 0
     settings = evaluate.EvaluationSettings(episodes=3, max_steps=30, figures=False, export=False, progress=False)
     result = evaluate.evaluate_runs(run, settings)
@@ -131,9 +131,10 @@ FLOORS = {
     2: ("transforms", "rta.transform", "rta", "team.env"),
     3: ("networks", "team", "team.rollout", "team.transforms"),
     4: ("factory", "gym", "team.networks"),
-    5: ("checkpoint", "export", "team.pettingzoo", "schema"),
-    6: ("train", "evaluate", "report", "team.checkpoint"),
-    7: ("team.train", "team.evaluate", "population"),  # teams of deputies, populations: built on train's parts
+    5: ("checkpoint", "export", "team.pettingzoo", "schema", "ppo"),
+    6: ("trainer", "report", "team.checkpoint"),
+    7: ("team.train", "team.evaluate", "population"),  # teams of deputies, populations: built on the trainer's parts
+    7.5: ("train", "evaluate"),  # the entry points over one deputy's and a team's parts (a population's too)
     8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),
     9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator", "lab.schema"),
     10: ("lab.in_the_loop",),
@@ -142,7 +143,7 @@ FLOORS = {
     13: ("reproduce",),  # drives train, evaluate, the lab and the report
     14: ("team.reproduce",),  # drives the team's train and evaluate through reproduce's launcher
 }
-ENTRY_POINTS = FLOORS[6]
+ENTRY_FLOORS = (6, 7.5)  # modules on these floors do not reach into each other (entry points and the loop they share)
 
 
 def _floor(module: str) -> int | None:
@@ -179,9 +180,7 @@ def _references(path: Path) -> set[str]:
     return names
 
 
-# The one arrow up, by design: ``python -m inspection.train train.population=K`` hands the job to the population
-# trainer, which is built on train's parts; train imports it inside main only, never at module level.
-DISPATCHES = {("train", "population")}
+DISPATCHES: set = set()  # no arrow up: the entry point train sits above the population it hands a job to
 
 
 def test_layers_import_one_way():
@@ -199,13 +198,14 @@ def test_layers_import_one_way():
                 continue
             if (module, target.removeprefix("inspection.")) in DISPATCHES:
                 continue
-            if floor > mine or (floor == mine == 6 and target.removeprefix("inspection.") != module):
+            if floor > mine or (floor == mine and mine in ENTRY_FLOORS and target.removeprefix("inspection.") != module):
                 upward.append(f"{module} (floor {mine}) -> {target} (floor {floor})")
     assert not upward, "arrows that run up:\n" + "\n".join(upward)
 
 
 @pytest.mark.parametrize("source, arrow", [
     ("from inspection.train import dashboard_layout", "evaluate"),  # evaluate reaching into train
+    ("from inspection import train", "population"),  # the library reaching into the entry point that uses it
     ("from inspection.factory import make_env", "networks"),  # a network class building envs
     ("from inspection.lab.emulator import LabSetup", "lab/in_the_loop"),
     ("LAB_NOISE = 'inspection.lab.noise.LabNoise'", "factory"),  # a _target_ string of the top floor
@@ -215,7 +215,7 @@ def test_the_layer_check_catches_each_arrow(tmp_path, source, arrow):
     path = tmp_path / "probe.py"
     path.write_text(source + "\n")
     found = _references(path)
-    assert any(_floor(t) > _floor(module) or (_floor(t) == _floor(module) == 6) for t in found), found
+    assert any(_floor(t) > _floor(module) or (_floor(t) == _floor(module) and _floor(t) in ENTRY_FLOORS) for t in found), found
 
 
 PROBE = '''

@@ -1,5 +1,5 @@
 """Populations (inspection.population): the stacked parts against their per-member references (each member's own
-nn.Sequential, torch's Adam and clip_grad_norm_, inspection.train.ppo_loss on the member's own networks, torchrl's
+nn.Sequential, torch's Adam and clip_grad_norm_, inspection.ppo.ppo_loss on the member's own networks, torchrl's
 GAE, separate act3 scales), a member that diverges alone, and the Hydra entry point: member folders a separate
 run's tools read unchanged, resume."""
 
@@ -24,7 +24,7 @@ from inspection.collect import rollouts
 from inspection.env import ACT3_SCALE_PERIOD, AdaptiveDeltaVScale
 from inspection.factory import Composition
 from inspection.networks import policy_network, value_network, value_operator
-from inspection.train import MINIBATCH_KEYS, ppo_loss
+from inspection.ppo import MINIBATCH_KEYS, ppo_loss
 
 REPO = Path(__file__).resolve().parents[1]
 QUIET = ["progress=false", "num_threads=1"]

@@ -21,7 +21,8 @@ from inspection.runs import STOPPED_STATUS, WRITE_FAILED_STATUS
 from inspection.factory import make_env
 from inspection.networks import DeterministicPolicy
 from inspection.rollout import evaluate
-from inspection.train import ConfigError, update_kl_coeff, validate
+from inspection.ppo import update_kl_coeff
+from inspection.trainer import ConfigError, validate
 
 pytestmark = pytest.mark.integration  # the entry points, run as a user runs them (README: test tiers)
 

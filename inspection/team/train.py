@@ -49,11 +49,11 @@ from inspection.team.networks import (
 from inspection.team.rollout import finished_team_episodes, run_team_episodes
 from inspection.team.transforms import TeamSafetyFilter
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
-from inspection.train import (
+from inspection.trainer import (
     Learner, Run, collect_and_update, launch, log_iteration, make_learner, open_writer, ppo_update, restore, save_state,
     start, stopped_before_training, training_state,
 )
-from inspection.train import validate as train_validate
+from inspection.trainer import validate as train_validate
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +218,7 @@ runs.register_resolvers()
 @hydra.main(version_base="1.3", config_path="../conf", config_name="team_train")
 @one_line_errors
 def main(cfg: DictConfig) -> dict:
-    """Validate, take the run folder's lock, train (:func:`inspection.train.launch` with the team's pieces)."""
+    """Validate, take the run folder's lock, train (:func:`inspection.trainer.launch` with the team's pieces)."""
     return launch(cfg, train, check=validate, load=load_team_checkpoint)
 
 

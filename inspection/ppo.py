@@ -1,0 +1,170 @@
+"""PPO's loss and update in plain tensors (docs/training.md#ppo-hyperparameters-table-2): torchrl's
+``ClipPPOLoss`` with RLlib's adaptive KL penalty and clamped value loss (:func:`ppo_loss`), ``ppo.epochs`` passes of
+minibatch Adam (:func:`ppo_update`), and the :class:`Learner` they train (networks, GAE, Adam, counters). Used by
+the single deputy's, the team's and the population's loops (:mod:`inspection.trainer`)."""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+
+import torch
+from torch.distributions import Normal, kl_divergence
+from torchrl.envs import TransformedEnv
+from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.objectives.value import GAE
+
+from inspection.networks import SamplingPolicy
+
+
+def update_kl_coeff(kl_coeff: float, kl: float, target: float) -> float:
+    """RLlib's adaptive KL coefficient."""
+    if kl > 2.0 * target:
+        return kl_coeff * 1.5
+    if kl < 0.5 * target:
+        return kl_coeff * 0.5
+    return kl_coeff
+
+
+def explained_variance(target: torch.Tensor, prediction: torch.Tensor) -> float:
+    total = target.var(correction=0)
+    return (1.0 - (target - prediction).var(correction=0) / total).item() if total > 0 else float("nan")
+
+
+def group_key(group: str | None, name: str):
+    return name if group is None else (group, name)
+
+
+SCALE_MIN = 1e-4  # the policy's smallest std, N (torchrl's NormalParamExtractor bound, which the actor applies)
+MINIBATCH_KEYS = ("observation", "action", "action_log_prob", "advantage", "value_target", "state_value", "loc", "scale")
+
+
+def standardize(advantage: torch.Tensor, exclude_dims: tuple[int, ...] = ()) -> torch.Tensor:
+    """(A − mean) / std over every dim but ``exclude_dims`` (a team's deputy dim: each deputy's own), the std with
+    Bessel's correction and at least float32's resolution, as torchrl standardizes."""
+    if not exclude_dims:
+        mean, std = advantage.mean(), advantage.std()
+    else:
+        excluded = {d % advantage.ndim for d in exclude_dims}
+        dims = tuple(d for d in range(advantage.ndim) if d not in excluded)
+        mean, std = advantage.mean(dim=dims, keepdim=True), advantage.std(dim=dims, keepdim=True)
+    return (advantage - mean) / std.clamp_min(torch.finfo(torch.float).resolution)
+
+
+def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict, ppo, kl_coeff,
+             exclude_dims: tuple[int, ...] = (), members: bool = False) -> tuple[torch.Tensor, dict]:
+    """One minibatch's PPO loss in plain tensors, and its diagnostics: torchrl's ``ClipPPOLoss`` (the clipped
+    surrogate on the log-ratio, the l2 critic with ``ppo2``'s clip of the change of V) with RLlib's additions (the
+    critic loss clamped at ``value_clip`` per sample, the analytic KL(π_old ‖ π) at ``kl_coeff``).
+
+    ``batch``: :data:`MINIBATCH_KEYS` as tensors, ``observation`` [N, (M,) n], ``action``, ``loc``, ``scale``
+    [N, (M,) 3], ``action_log_prob`` [N, (M)], ``advantage``, ``value_target``, ``state_value`` [N, (M,) 1]. The
+    policy's output [..., 6] is the mean and log-std of the 3 thrusts (:func:`inspection.networks.policy_network`).
+
+    ``members``: a population's batch, every tensor [K, N, ...] with member k's samples in row k (its own networks,
+    ``inspection.population``): the loss and every diagnostic are then per-member means [K], and ``kl_coeff``,
+    ``ppo.clip_epsilon`` and ``ppo.entropy_coeff`` may be [K] tensors, one value per member."""
+    mean = (lambda x: x.flatten(1).mean(1)) if members else torch.mean
+    loc, log_std = actor_net(batch["observation"]).chunk(2, -1)
+    # no argument checks: a non-finite output must reach the means (TrainingDiverged, or a population member
+    # stopped alone), not raise mid-update; the arithmetic is the same
+    dist = Normal(loc, log_std.exp().clamp_min(SCALE_MIN), validate_args=False)
+    advantage = batch["advantage"]
+    if ppo.normalize_advantage and advantage.numel() > 1:
+        advantage = standardize(advantage, exclude_dims)
+    log_weight = (dist.log_prob(batch["action"]).sum(-1) - batch["action_log_prob"]).unsqueeze(-1)
+    epsilon = torch.as_tensor(ppo.clip_epsilon, dtype=log_weight.dtype, device=log_weight.device)
+    epsilon = epsilon.reshape(-1, *(1,) * (log_weight.ndim - 1)) if epsilon.ndim else epsilon  # one per member
+    clipped = log_weight.clamp((-epsilon).log1p(), epsilon.log1p())
+    objective = -mean(torch.minimum(log_weight.exp() * advantage, clipped.exp() * advantage))
+    stats = {"objective": objective, "clip_fraction": mean((clipped != log_weight).float())}
+
+    value, target = value_net(batch["observation"]), batch["value_target"]
+    critic = (value - target) ** 2
+    if ppo.value_clip_style == "ppo2" and ppo.value_clip is not None:
+        change = value - batch["state_value"]
+        kept = change.clamp(-ppo.value_clip, ppo.value_clip)
+        stats["value_clip_fraction"] = mean((kept != change).float())
+        critic = torch.maximum(critic, (batch["state_value"] + kept - target) ** 2)
+    critic = ppo.critic_coeff * critic
+    if ppo.value_clip_style == "rllib" and ppo.value_clip is not None:
+        stats["value_clip_fraction"] = mean((critic > ppo.value_clip * ppo.critic_coeff).float())
+        critic = critic.clamp(max=ppo.value_clip * ppo.critic_coeff)
+    stats["critic"] = mean(critic)
+
+    stats["kl"] = mean(kl_divergence(Normal(batch["loc"], batch["scale"], validate_args=False), dist).sum(-1))
+    entropy = dist.entropy().sum(-1)
+    stats["entropy"] = mean(entropy)
+    loss = objective + stats["critic"] + kl_coeff * stats["kl"]
+    if bool((torch.as_tensor(ppo.entropy_coeff) > 0).any()):
+        stats["entropy_loss"] = -ppo.entropy_coeff * stats["entropy"]
+        loss = loss + stats["entropy_loss"]
+    stats["total"] = loss
+    return loss, stats
+
+
+def ppo_update(flat, learner: Learner, ppo, group: str | None = None) -> dict[str, float]:
+    """``ppo.epochs`` passes of minibatch SGD over one batch ``flat`` [batch] (advantages already in it):
+    :func:`ppo_loss` at the learner's KL coefficient, backward, gradient-norm clipping, Adam. Returns the means of
+    the losses and diagnostics over the minibatches. ``group``: the agent group whose keys hold the batch (a
+    team's ``deputies``; the KL is then the mean over its agents)."""
+    batch = {name: flat.get(group_key(group, name)) for name in MINIBATCH_KEYS}
+    stats = defaultdict(list)
+    for _ in range(ppo.epochs):
+        for index in torch.randperm(flat.numel(), device=flat.device).split(ppo.minibatch_size):
+            loss, step = ppo_loss(learner.actor_net, learner.value_net, {k: v[index] for k, v in batch.items()}, ppo,
+                                  learner.kl_coeff, learner.advantage_exclude_dims)
+            learner.optimizer.zero_grad()
+            loss.backward()
+            step["grad_norm"] = torch.nn.utils.clip_grad_norm_(learner.parameters, ppo.max_grad_norm or float("inf"))
+            learner.optimizer.step()
+            for key, value in step.items():
+                stats[key].append(value.detach())
+    means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
+    bad = sorted(key for key, value in means.items() if not math.isfinite(value))
+    if bad:
+        raise TrainingDiverged(f"training diverged at iteration {learner.iteration}: {', '.join(bad)} not finite "
+                               f"(kl_coeff {learner.kl_coeff:g}); the last checkpoint holds the last finite networks: "
+                               f"train again with other settings (a smaller ppo.lr, ppo.max_grad_norm=0.5, ...)")
+    return means
+
+
+class TrainingDiverged(ValueError):
+    """An update whose losses are not finite (NaN or inf): the networks are lost, the run stops."""
+
+
+@dataclass
+class Learner:
+    """What PPO trains and a checkpoint saves: the env it collects in, the networks and their torchrl operators,
+    the loss, GAE, Adam over both networks, and the counters (the adaptive KL coefficient, the env steps
+    collected, the iterations done). Shared with ``inspection.team.train``."""
+    env: TransformedEnv
+    actor_net: torch.nn.Module
+    value_net: torch.nn.Module
+    actor: ProbabilisticActor
+    critic: ValueOperator
+    gae: GAE
+    optimizer: torch.optim.Optimizer
+    parameters: list
+    kl_coeff: float
+    collected: int = 0
+    iteration: int = 0
+    advantage_exclude_dims: tuple = ()  # dims standardized apart (a team's deputies)
+    sampling: SamplingPolicy | None = None  # the actor's sampling in plain tensors, for collection
+
+
+def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None,
+                 advantage_exclude_dims: tuple = (), group: str | None = None) -> Learner:
+    """GAE and Adam for built networks (the loss is :func:`ppo_loss`, the collection's sampling
+    ``SamplingPolicy``). ``keys``: GAE's keys where they are not torchrl's defaults (a team's group, ``group``);
+    ``advantage_exclude_dims``: see :func:`standardize`."""
+    gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
+    if keys:
+        gae.set_keys(**keys)
+    parameters = list(actor_net.parameters()) + list(value_net.parameters())
+    return Learner(env, actor_net, value_net, actor, critic, gae, torch.optim.Adam(parameters, lr=ppo.lr),
+                   parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims),
+                   sampling=SamplingPolicy(actor_net, group))
+
+

@@ -1,0 +1,522 @@
+"""The training loop of one run (docs/training.md): its config checks and resume rules, the run's facts
+(:class:`Run`), the env and networks (:func:`build`), collection and update (:func:`collect_and_update`, PPO from
+:mod:`inspection.ppo`), TensorBoard (:func:`open_writer`, :func:`log_iteration`), checkpoints (:func:`write_checkpoint`,
+:func:`restore`), stops at safe points, and the Hydra job around it (:func:`launch`). The entry point is
+:mod:`inspection.train`; the team's (:mod:`inspection.team.train`) and the population's (:mod:`inspection.population`)
+loops are built on these parts.
+
+Semantics and why: docs/training.md#what-a-run-writes, docs/training.md#stopping-and-going-on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.tensorboard import SummaryWriter
+
+from inspection import runs, schema
+from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
+from inspection.collect import rollouts
+from inspection.factory import Composition
+from inspection.networks import HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator
+from inspection.ppo import Learner, group_key, make_learner, ppo_update, update_kl_coeff, explained_variance
+from inspection.progress import Progress
+from inspection.rollout import episode_metrics, evaluate, summarize
+from inspection.schema import ConfigError
+from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series, write_hparams
+
+log = logging.getLogger(__name__)
+
+# What a resumed run may change; everything else comes from its checkpoint.
+RESUME_OVERRIDABLE = (
+    "train.resume", "train.total_steps", "train.stop_after_iterations", "train.checkpoint_every",
+    "train.keep_checkpoints", "train.eval_episodes", "progress", "progress_every", "num_threads", "device",
+)
+AUTO_RESUME = "auto"  # train.resume=auto: go on in this job's own folder when it holds a checkpoint
+# ------------------------------------------------------------------ config
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda when available, else cpu; ``cuda[:N]`` must be available."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as error:
+        raise ConfigError(f"device must be auto, cpu, cuda or cuda:N, got {name!r}") from error
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={name!r} but CUDA is not available here; use device=cpu or device=auto")
+    _require(device.type in ("cpu", "cuda"), f"device must be auto, cpu, cuda or cuda:N, got {name!r}")
+    return device
+
+
+def validate(cfg: DictConfig, config_schema: type = schema.TrainConfig) -> DictConfig:
+    """Every check that can fail before training starts (:func:`inspection.schema.checked` against
+    ``config_schema``, the obs choice, the device, the transform specs), with the offending value in the
+    message; returns the checked config (plain strings). Shared with ``inspection.team.train``."""
+    if cfg.get("obs") is None:
+        raise ConfigError(
+            "choose the observation variant: add +obs=all (all sensors, 11 inputs) or +obs=none (no sensors, 6 inputs)"
+        )
+    cfg = schema.checked(cfg, config_schema)
+    resolve_device(cfg.device)
+    if "transforms" in cfg:
+        _require(OmegaConf.is_dict(cfg.transforms),
+                 f"transforms must map slot names to transform configs, got {cfg.transforms!r}")
+        for slot, spec in OmegaConf.to_container(cfg.transforms, resolve=True).items():
+            _require(spec is None or (isinstance(spec, dict) and "_target_" in spec),
+                     f"transforms.{slot} needs _target_ (or is null), got {spec!r}")
+    return cfg
+
+
+def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> DictConfig:
+    """The checkpoint's config with the few command-line overrides a resumed run may change."""
+    allowed = set(RESUME_OVERRIDABLE)
+    given = []
+    for override in overrides:
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key not in allowed:
+            raise ConfigError(
+                f"train.resume continues a run with the config of its checkpoint; only {sorted(allowed)} may be "
+                f"given, got {override!r}"
+            )
+        given.append(key)
+    # keys newer than the checkpoint keep this command's defaults; the checkpoint wins everywhere else
+    resumed = OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), checkpoint["config"])
+    for key in given:
+        OmegaConf.update(resumed, key, OmegaConf.select(cfg, key), merge=False)
+    OmegaConf.set_struct(resumed, True)
+    return resumed
+
+
+def _flat(config, prefix: str = "") -> dict:
+    if isinstance(config, dict):
+        out = {}
+        for key, value in config.items():
+            out.update(_flat(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: config}
+
+
+def config_differences(cfg: DictConfig, checkpoint: dict) -> list[str]:
+    """The keys (with both values) where a composed config and a checkpoint's disagree, leaving out what a
+    resumed run may change (:data:`RESUME_OVERRIDABLE`) and keys one of them lacks (newer code)."""
+    ours = _flat(OmegaConf.to_container(cfg, resolve=True))
+    theirs = _flat(checkpoint["config"])
+    return [f"{key}: {theirs[key]!r} in the checkpoint, {ours[key]!r} now" for key in sorted(ours.keys() & theirs.keys())
+            if key not in RESUME_OVERRIDABLE and ours[key] != theirs[key]]
+
+
+def auto_resume(cfg: DictConfig, run_dir: Path, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict | None:
+    """``train.resume=auto``: the checkpoint in this job's own folder, if it holds one, else ``None`` (a new
+    run). For a sweep whose folders are fixed (``hydra.sweep.subdir`` without time stamps, as
+    ``inspection.reproduce`` launches it): a relaunch goes on where each job stopped. The config must be the
+    checkpoint's, budget keys aside. ``load`` reads the checkpoint ``checkpoints/<name>`` (the team's and a
+    population's have formats of their own)."""
+    path = run_dir / "checkpoints" / name
+    if not path.is_file():
+        return None
+    checkpoint = load(path)
+    differences = config_differences(cfg, checkpoint)
+    _require(not differences, f"train.resume=auto: {runs.shown(run_dir)!r} holds a run with another config "
+                              f"({'; '.join(differences)}); give this job another folder or remove that one")
+    return checkpoint
+
+
+def rounded_budget(total_steps: int, batch_size: int) -> int:
+    """The steps a budget of ``total_steps`` collects: whole batches of ``batch_size``, rounded up."""
+    return math.ceil(total_steps / batch_size) * batch_size
+
+
+def check_resume(cfg: DictConfig, checkpoint: dict) -> None:
+    """A resumed run's budget (rounded up to whole batches, as training collects it) must cover the steps it has
+    collected."""
+    collected = checkpoint["collected_steps"]
+    budget = rounded_budget(cfg.train.total_steps, cfg.ppo.batch_size)
+    rounded = "" if budget == cfg.train.total_steps else f" ({budget} in whole batches of {cfg.ppo.batch_size})"
+    _require(budget >= collected,
+             f"train.total_steps={cfg.train.total_steps}{rounded} is below the {collected} steps "
+             f"{runs.shown(Path(checkpoint['path']).parent.parent)!r} has already collected; give train.total_steps "
+             f">= {collected} to resume it")
+
+
+# ------------------------------------------------------------------ helpers
+def finished_episodes(data) -> dict[str, torch.Tensor]:
+    """docs/observations_and_reward.md metrics of the episodes that ended in a collected batch [B, T] (each [n_ended])."""
+    done = data["next", "done"].squeeze(-1)
+    return episode_metrics(data["next"][done])
+
+
+def rng_state(env) -> dict:
+    state = {"torch": torch.get_rng_state(), "env": env.base_env.rng.get_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(env, state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    env.base_env.rng.set_state(state["env"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict, kl_coeff: float, flat,
+                  learning_rate: float, steps: int, collect_s: float, update_s: float, group: str | None = None) -> None:
+    """One iteration's TensorBoard scalars at env step ``step``: the finished episodes' means, the losses, the
+    PPO diagnostics and the timing of ``steps`` collected in ``collect_s`` and learned from in ``update_s``
+    (``group``: the agent group holding the values and the policy's ``scale``, as in :func:`ppo_update`)."""
+    if episodes["reward"].numel():
+        for key, value in episodes.items():
+            writer.add_scalar(f"episode/{key}", value.mean().item(), step)
+        writer.add_scalar("episode/count", episodes["reward"].numel(), step)
+    writer.add_scalar("loss/objective", means["objective"], step)
+    writer.add_scalar("loss/critic", means["critic"], step)
+    writer.add_scalar("loss/kl_penalty", kl_coeff * means["kl"], step)
+    writer.add_scalar("loss/entropy", means.get("entropy_loss", 0.0), step)
+    writer.add_scalar("loss/total", means["total"], step)
+    writer.add_scalar("train/kl", means["kl"], step)
+    writer.add_scalar("train/kl_coeff", kl_coeff, step)
+    writer.add_scalar("train/clip_fraction", means["clip_fraction"], step)
+    writer.add_scalar("train/explained_variance",
+                      explained_variance(flat[group_key(group, "value_target")], flat[group_key(group, "state_value")]), step)
+    if "value_clip_fraction" in means:
+        writer.add_scalar("train/value_clip_fraction", means["value_clip_fraction"], step)
+    writer.add_scalar("train/learning_rate", learning_rate, step)
+    writer.add_scalar("train/action_std", flat[group_key(group, "scale")].mean().item(), step)
+    writer.add_scalar("train/entropy", means["entropy"], step)
+    writer.add_scalar("train/grad_norm", means["grad_norm"], step)
+    writer.add_scalar("perf/env_steps_per_s", steps / collect_s, step)
+    writer.add_scalar("perf/steps_per_s", steps / (collect_s + update_s), step)
+    writer.add_scalar("perf/collect_s", collect_s, step)
+    writer.add_scalar("perf/update_s", update_s, step)
+
+
+def final_evaluation(policy: DeterministicPolicy, episodes: int, seed: int, device, writer: SummaryWriter) -> dict:
+    """``episodes`` deterministic episodes in the run's own env (its composition) from the env seed ``seed``,
+    written as ``train_eval/`` series; returns their summary (means and stds)."""
+    metrics = evaluate(policy, policy.composition.build(episodes, device=device, seed=seed))
+    write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics)
+    return summarize(metrics)
+
+
+# -------------------------------------------------------------------- build
+@dataclass
+class Run:
+    """One run's fixed facts: its validated config (and the plain dict a checkpoint stores), the group choices,
+    the folder, the device and the budget rounded up to whole iterations. Shared with ``inspection.team.train``."""
+    cfg: DictConfig
+    config: dict
+    choices: dict
+    run_dir: Path
+    device: torch.device
+    num_iterations: int
+    total_steps: int
+
+
+def start(cfg: DictConfig, run_dir: Path, choices: dict | None) -> Run:
+    """Set torch's threads and denormal flushing, resolve the device and round the budget up to whole iterations."""
+    num_iterations = rounded_budget(cfg.train.total_steps, cfg.ppo.batch_size) // cfg.ppo.batch_size
+    config = OmegaConf.to_container(cfg, resolve=True)
+    torch.set_num_threads(cfg.num_threads)
+    # Saturated tanh units give float32 gradients below 1e-38 (denormals), on which CPU arithmetic runs 10-100x
+    # slower: the paper preset's backward pass went from 13 to 150 ms late in a 5e6-step run. Flushing them to
+    # zero left 14 resumed iterations bit for bit the same (benchmarks/train_denormals.py measures the cost).
+    torch.set_flush_denormal(True)
+    return Run(cfg, config, dict(choices or {}), run_dir, resolve_device(cfg.device), num_iterations,
+               num_iterations * cfg.ppo.batch_size)
+
+
+def build(cfg: DictConfig, composition: Composition, device: torch.device, seed: int) -> Learner:
+    """The env of ``composition`` for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)``
+    in this order: env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
+    ppo = cfg.ppo
+    torch.manual_seed(seed)
+    env = composition.build(ppo.num_envs, device=device, seed=seed)
+    actor_net = policy_network(cfg.obs.variant, init_log_std=ppo.init_log_std).to(device)
+    value_net = value_network(cfg.obs.variant).to(device)
+    return make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
+                        value_operator(value_net), ppo)
+
+
+# -------------------------------------------------------------------- checkpoints
+def restore(learner: Learner, checkpoint: dict) -> None:
+    """Go on from ``checkpoint``: weights, Adam, counters, RNG and the env's state. Shared with the team's."""
+    learner.actor_net.load_state_dict(checkpoint["state_dict"])
+    learner.value_net.load_state_dict(checkpoint["value"])
+    learner.optimizer.load_state_dict(checkpoint["optimizer"])
+    learner.kl_coeff, learner.collected, learner.iteration = (
+        checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"])
+    set_rng_state(learner.env, checkpoint["rng"])
+    learner.env.base_env.act3_scale.load_state_dict(checkpoint["env_state"])  # the adaptive Δv scale, mid-period
+
+
+def training_state(learner: Learner, run: Run, finished: bool) -> dict:
+    """The checkpoint fields that :func:`restore` reads and the run's, as both checkpoint formats hold them."""
+    env = learner.env
+    return {"state_dict": learner.actor_net.state_dict(), "value": learner.value_net.state_dict(),
+            "config": run.config, "choices": run.choices, "collected_steps": learner.collected,
+            "iteration": learner.iteration, "total_steps": run.total_steps, "finished": finished,
+            "optimizer": learner.optimizer.state_dict(), "kl_coeff": learner.kl_coeff, "rng": rng_state(env),
+            "env_state": env.base_env.act3_scale.state_dict()}
+
+
+def save_state(run: Run, state: dict, collected: int) -> None:
+    """``<run>/checkpoints/last.pt`` and, with ``train.keep_checkpoints``, ``step_<collected>.pt`` (atomic)."""
+    save_checkpoint(run.run_dir / "checkpoints" / CHECKPOINT_NAME, state)
+    if run.cfg.train.keep_checkpoints:
+        save_checkpoint(run.run_dir / "checkpoints" / f"step_{collected:09d}.pt", state)
+
+
+def write_checkpoint(learner: Learner, run: Run, composition: Composition, finished: bool) -> None:
+    """The run's :class:`inspection.checkpoint.Checkpoint`: the policy with its composition, and the training state."""
+    state = Checkpoint(obs=composition.obs, sun_angle_obs=composition.sun_angle_obs, hidden=list(HIDDEN),
+                       composition=composition.to_dict(), **training_state(learner, run, finished)).to_dict()
+    save_state(run, state, learner.collected)
+
+
+# -------------------------------------------------------------------- collect / update / log
+EVENTS_GLOB = "events.out.tfevents.*"
+
+
+def open_writer(run: Run, collected: int, resumed: bool, hparams=write_hparams) -> SummaryWriter:
+    """The run folder's TensorBoard writer; a new run's gets its ``hparams`` row and the config as text. A new run
+    first removes the event files an earlier start left in its folder without a checkpoint (killed before its
+    first one): its steps and its hparams row would show beside this run's."""
+    if not resumed:
+        stale = sorted(run.run_dir.glob(EVENTS_GLOB))
+        for path in stale:
+            path.unlink()
+        if stale:
+            log.info("removed %d TensorBoard event file(s) of an earlier start in %s that left no checkpoint",
+                     len(stale), runs.shown(run.run_dir))
+    # on resume, hide what the killed process logged after its last checkpoint
+    writer = SummaryWriter(str(run.run_dir), purge_step=collected + 1 if resumed else None)
+    if not resumed:
+        hparams(writer, run.cfg, run.choices, run.device)
+        writer.add_text("config", f"```\n{OmegaConf.to_yaml(run.cfg)}\n```")
+    return writer
+
+
+def progress_fields(episodes: dict, means: dict) -> dict:
+    """What a progress line shows of an iteration: its ended episodes' means (none ended: nothing) and the KL."""
+    if not episodes["reward"].numel():
+        return {}
+    return {"reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
+            "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
+
+
+def iteration(learner: Learner, run: Run, writer: SummaryWriter, data, collect_s: float) -> tuple[dict, dict]:
+    """Learn from one batch ``data`` [num_envs, T] collected in ``collect_s`` and log it: GAE with the critic that
+    collected it, :func:`ppo_update`, :func:`log_iteration`. Returns the ended episodes' metrics and the means."""
+    tick = time.perf_counter()
+    episodes = finished_episodes(data)
+    with torch.no_grad():  # advantages with the critic that collected the batch
+        learner.gae(data)
+    flat = data.reshape(-1)
+    means = ppo_update(flat, learner, run.cfg.ppo)
+    log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat,
+                  learner.optimizer.param_groups[0]["lr"], data.numel(),
+                  collect_s, time.perf_counter() - tick)
+    return episodes, means
+
+
+def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, progress: Progress) -> None:
+    """Between iterations (the networks, Adam, counters and RNG agree: what a checkpoint holds), on a stop signal
+    (:func:`inspection.runs.stop_signal`): ``save(finished=False)``, then :class:`inspection.runs.Stopped`.
+    Shared with :mod:`inspection.population`."""
+    name = runs.stop_signal()
+    if name is None:
+        return
+    save(finished=False)
+    progress.close()
+    raise runs.Stopped(f"stopped by {name} after iteration {iteration} ({collected} of {total_steps} steps), "
+                       "checkpoint written")
+
+
+def collect_and_update(learner: Learner, run: Run, progress: Progress, step, save) -> tuple[bool, dict | None]:
+    """Collect ``ppo.batch_size`` steps at a time and learn from them (``step(data, collect_s)`` returns the
+    episodes and means of :func:`iteration`), then adapt the KL coefficient, until the budget is collected or
+    ``train.stop_after_iterations`` more iterations are done; ``save(finished=False)`` every
+    ``train.checkpoint_every`` iterations, and before it raises :class:`inspection.runs.Stopped` on a stop signal
+    (:func:`stop_at_safe_point`). Returns whether it stopped early and the first iteration's means.
+    Shared with ``inspection.team.train``."""
+    train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
+    start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
+    stopped, first_iteration = False, None
+    batches = rollouts(learner.env, learner.sampling, batch_size, remaining * batch_size)
+    tick = time.perf_counter()
+    for data in batches:
+        collect_s = time.perf_counter() - tick
+        learner.iteration += 1
+        learner.collected += data.numel()
+        episodes, means = step(data, collect_s)
+        if first_iteration is None:
+            first_iteration = {"iteration": learner.iteration, **means}
+        learner.kl_coeff = update_kl_coeff(learner.kl_coeff, means["kl"], run.cfg.ppo.kl_target)
+        progress.update(data.numel(), **progress_fields(episodes, means))
+        unfinished = learner.iteration < run.num_iterations
+        if learner.iteration % train_cfg.checkpoint_every == 0 and unfinished:
+            save(finished=False)
+        if unfinished:
+            stop_at_safe_point(learner.iteration, learner.collected, run.total_steps, save, progress)
+        if train_cfg.stop_after_iterations is not None and unfinished \
+                and learner.iteration - start_iteration >= train_cfg.stop_after_iterations:
+            stopped = True
+            break
+        tick = time.perf_counter()
+    return stopped, first_iteration
+
+
+# -------------------------------------------------------------------- train
+def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
+    """Train with a validated config, writing events and checkpoints into ``run_dir``; returns a summary."""
+    started = time.perf_counter()
+    obs, seed = cfg.obs.variant, cfg.seed
+    composition = Composition(obs, cfg.obs.sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
+                              OmegaConf.to_container(cfg.transforms, resolve=True))
+    run = start(cfg, run_dir, choices)
+    learner = build(cfg, composition, run.device, seed)
+    if checkpoint is not None:
+        restore(learner, checkpoint)
+        log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), learner.iteration,
+                 learner.collected, run.total_steps)
+    start_collected = learner.collected
+    stopped_before_training()
+
+    writer = open_writer(run, learner.collected, resumed=checkpoint is not None)
+    progress = Progress(run.total_steps, f"train obs={obs} seed={seed}", setting=cfg.progress, every=cfg.progress_every,
+                        initial=learner.collected, logger=log)
+    log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", runs.shown(run_dir),
+             obs, seed, run.choices.get("ppo", "?"), "on" if composition.enabled("rta") else "off", run.num_iterations,
+             cfg.ppo.batch_size, run.device, torch.get_num_threads())
+
+    save = functools.partial(write_checkpoint, learner, run, composition)
+    stopped, first_iteration = collect_and_update(learner, run, progress,
+                                                  functools.partial(iteration, learner, run, writer), save)
+    progress.close()
+    summary = {"run_dir": str(run_dir), "collected_steps": learner.collected, "total_steps": run.total_steps,
+               "iteration": learner.iteration, "wall_time_s": time.perf_counter() - started,
+               "first_iteration": first_iteration, "stopped": stopped, "eval": None}
+    if stopped:
+        log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
+                 "python -m inspection.train train.resume=%s", learner.iteration, cfg.train.stop_after_iterations,
+                 learner.collected, run.total_steps, runs.shown(run_dir))
+        writer.close()
+        return summary
+    save(finished=True)
+    return finish(learner, run, composition, writer, summary, learner.collected - start_collected)
+
+
+def stopped_before_training() -> None:
+    """A stop signal that came while the run was being set up: :class:`inspection.runs.Stopped`, before anything of
+    the run's own is written. Shared with ``inspection.team.train`` and :mod:`inspection.population`."""
+    name = runs.stop_signal()
+    if name is not None:
+        raise runs.Stopped(f"stopped by {name} before training began, nothing new written")
+
+
+def finish(learner: Learner, run: Run, composition: Composition, writer: SummaryWriter, summary: dict,
+           steps_here: int) -> dict:
+    """The end of a run that collected its budget: the deterministic evaluation (``train.eval_episodes``, from
+    ``train.eval_seed``) into the summary and TensorBoard, the closing log lines."""
+    cfg, wall_s = run.cfg, summary["wall_time_s"]
+    message = (f"done: {learner.collected} steps, {learner.iteration} iterations; {steps_here} steps in {wall_s:.1f} s "
+               f"here ({steps_here / wall_s:.0f} steps/s)")
+    if cfg.train.eval_episodes > 0:
+        result = summary["eval"] = final_evaluation(DeterministicPolicy(learner.actor_net, composition),
+                                                    cfg.train.eval_episodes, cfg.train.eval_seed, run.device, writer)
+        message += (
+            f"; deterministic eval over {cfg.train.eval_episodes} episodes: reward {result['reward']:.2f} ± "
+            f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± {result['num_inspected_std']:.1f}, "
+            f"ΔV {result['delta_v']:.1f} ± {result['delta_v_std']:.1f} m/s, success {100 * result['success']:.0f} %"
+        )
+    writer.close()
+    log.info(message)
+    log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(run.run_dir))
+    print(f"wrote {runs.shown(run.run_dir)} (checkpoints/last.pt, TensorBoard events)")
+    return summary
+
+
+
+
+def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict:
+    """Inside a Hydra job: take the run folder's lock, validate (``check``), find the checkpoint to resume from
+    (``load`` reads it), record the launch (``.hydra``, or ``.hydra/resume-*`` of a resumed run), then
+    ``run(cfg, run_dir, checkpoint, choices)`` with stop signals handled (:func:`inspection.runs.handling_stops`).
+    A launch refused because another process holds the folder touches nothing in it; one that fails before training
+    writes anything leaves no folder (in a resumed run: no record of itself) behind. A stop or a refused write ends
+    with one line that says how to go on (:func:`go_on`). ``name``: the checkpoint file ``load`` reads in
+    ``<run>/checkpoints``. Shared with ``inspection.team.train`` and ``inspection.population``."""
+    hydra_cfg = HydraConfig.get()
+    output_dir, log_name = Path(hydra_cfg.runtime.output_dir), f"{hydra_cfg.job.name}.log"
+    task_cfg = cfg
+    with contextlib.ExitStack() as hold:
+        hold.enter_context(runs.handling_stops())
+        hold.enter_context(runs.lock_run(output_dir))  # first: the folder may be a live run's
+        before, record, run_dir = runs.own_files(output_dir, log_name), None, output_dir
+        try:
+            choices = {key: value for key, value in hydra_cfg.runtime.choices.items() if not key.startswith("hydra")}
+            checkpoint = None
+            if cfg.train.resume == AUTO_RESUME:
+                cfg = check(cfg)
+                checkpoint = auto_resume(cfg, run_dir, load, name)
+                if checkpoint is not None:
+                    overridable = [o for o in hydra_cfg.overrides.task if o.split("=", 1)[0].lstrip("+~") in RESUME_OVERRIDABLE]
+                    cfg = resumed_config(cfg, checkpoint, overridable)
+            elif cfg.train.resume is not None:
+                checkpoint = load(cfg.train.resume)
+                cfg = resumed_config(cfg, checkpoint, list(hydra_cfg.overrides.task))
+                run_dir = Path(checkpoint["path"]).resolve().parent.parent
+                choices = checkpoint["choices"]
+            cfg = check(cfg)
+            if run_dir.resolve() != output_dir.resolve():
+                hold.enter_context(runs.lock_run(run_dir))
+            if checkpoint is None and (run_dir / "checkpoints" / name).exists():
+                raise ConfigError(f"{runs.shown(run_dir)!r} holds a run (checkpoints/{name}): go on with it with "
+                                  f"train.resume={runs.shown(run_dir)}, or give this run another folder")
+            if checkpoint is not None:
+                checkpoint = load(checkpoint["path"])  # as the last writer left it
+                if cfg.train.resume == AUTO_RESUME and checkpoint["finished"] \
+                        and checkpoint["collected_steps"] >= cfg.train.total_steps:
+                    log.info("%s is finished (%d steps): skipped", runs.shown(run_dir), checkpoint["collected_steps"])
+                    return {"run_dir": str(run_dir), "collected_steps": checkpoint["collected_steps"], "skipped": True}
+                check_resume(cfg, checkpoint)
+            record = ".hydra" if checkpoint is None else runs.record_subdir(run_dir)
+            runs.record_launch(output_dir, record, task_cfg)
+            if checkpoint is not None:
+                runs.remove_orphaned_temporaries(run_dir / "checkpoints")
+            runs.check_writable(run_dir / "checkpoints")
+            try:
+                return run(cfg, run_dir, checkpoint, choices)
+            except runs.Stopped as stop:
+                raise runs.Stopped(f"{stop.line}: {go_on(cfg, run_dir, name)}", stop.status) from None
+            except runs.CannotWrite as error:
+                kept = "its last checkpoint is intact; " if (run_dir / "checkpoints" / name).is_file() else ""
+                raise runs.Stopped(f"error: {error}; {kept}{go_on(cfg, run_dir, name, 'once it can be written')}",
+                                   runs.WRITE_FAILED_STATUS) from None
+        except BaseException:
+            runs.discard_failed_start(output_dir, record, log_name, before)
+            raise
+
+
+def go_on(cfg: DictConfig, run_dir: Path, name: str = CHECKPOINT_NAME, when: str = "") -> str:
+    """How a stopped launch goes on: ``train.resume=<run>`` from its checkpoint, or this launch's own command line
+    (``train.resume=auto`` resumes; a run with no checkpoint yet starts again)."""
+    checkpoint = run_dir / "checkpoints" / name
+    when = f" {when}" if when else ""
+    if cfg.train.resume == AUTO_RESUME or not checkpoint.is_file():
+        return f"{'start again' if not checkpoint.is_file() else 'go on'}{when} with: {runs.entry_command()}"
+    return f"go on{when} with: {runs.entry_command(f'train.resume={runs.shown(run_dir)}')}"
