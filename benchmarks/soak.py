@@ -1,5 +1,5 @@
 """Kill a training again and again, relaunch it each time, and check that nothing was lost (docs/training.md,
-"Stops and going on").
+"Stopping and going on").
 
     python benchmarks/soak.py --kills 20 --out results/soak.json          # a population of 2 and a team of 2
     python benchmarks/soak.py --kills 3 --jobs team --root /tmp/soak       # quicker

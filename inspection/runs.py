@@ -84,7 +84,7 @@ class Stopped(BaseException):
 
     def __init__(self, line: str, status: int = STOPPED_STATUS):
         super().__init__(line)
-        self.line, self.status = line, status
+        self.line, self.status, self.printed = line, status, False
 
 
 # ------------------------------------------------------------------- names
@@ -377,7 +377,9 @@ def stop_signal() -> str | None:
 @contextlib.contextmanager
 def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
     """While the block runs, the first of ``signals`` is a request (:func:`stop_signal`) that the loop honours at
-    its next safe point; the second raises :class:`Stopped` at once. The handlers before it come back after it.
+    its next safe point; the second raises :class:`Stopped` at once. The handlers before it come back after it, and
+    a handler of a program's own that the stop signal would have reached (submitit's, which requeues a Slurm job on
+    its signal) is called once the block has stopped: after the checkpoint, with the stop's line already printed.
     A signal ignored when the block begins stays ignored; outside the main thread (where Python cannot handle
     signals) it does nothing."""
     if threading.current_thread() is not threading.main_thread():
@@ -396,6 +398,16 @@ def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
                 if signal.getsignal(number) is not signal.SIG_IGN}
     try:
         yield
+    except Stopped as stop:
+        number = signal.Signals[_received[0]] if _received else None
+        handler = previous.get(number)
+        for signalnum, before in previous.items():
+            signal.signal(signalnum, before)
+        if callable(handler) and handler is not signal.default_int_handler:
+            print(stop.line, file=sys.stderr)
+            stop.printed = True
+            handler(number, None)
+        raise
     finally:
         for number, handler in previous.items():
             signal.signal(number, handler)
@@ -469,6 +481,8 @@ def _ended(error: BaseException) -> SystemExit | None:
     if isinstance(error, Stopped):
         line, status = error.line, error.status
         _to_log_files(line)
+        if error.printed:
+            return SystemExit(status)
     elif _write_refused(error):
         if not isinstance(error, CannotWrite):
             error = _refused(Path(error.filename or "?"), error)

@@ -128,6 +128,28 @@ def test_a_stop_signal_is_a_request_and_a_second_one_stops_at_once(first, second
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Ctrl-C outside a run: Python's own
 
 
+def test_a_handler_of_a_programs_own_gets_the_stop_signal_after_the_stop(capsys):
+    """A job launched by submitit has submitit's handler on its signal (it requeues the Slurm job): the stop first
+    writes its checkpoint and prints its line, then that handler runs, as it would have without us."""
+    import os
+    import signal
+
+    heard = []
+    before = signal.signal(signal.SIGUSR1, lambda number, frame: heard.append(number))
+    try:
+        with pytest.raises(runs.Stopped) as stop:
+            with runs.handling_stops():
+                os.kill(os.getpid(), signal.SIGUSR1)
+                assert heard == []  # ours, for now
+                raise runs.Stopped("stopped by SIGUSR1 after iteration 3: go on with: ...")
+        assert heard == [signal.SIGUSR1] and stop.value.printed
+        assert capsys.readouterr().err == "stopped by SIGUSR1 after iteration 3: go on with: ...\n"
+        os.kill(os.getpid(), signal.SIGUSR1)  # the program's handler is back
+        assert heard == [signal.SIGUSR1] * 2
+    finally:
+        signal.signal(signal.SIGUSR1, before)
+
+
 # ------------------------------------------------------------------- refused writes
 def test_a_write_to_a_full_disk_names_the_path_and_the_cause_and_keeps_the_previous_file(tmp_path):
     """/dev/full answers every write with ENOSPC, as a full file system does: the temporary file of the atomic
