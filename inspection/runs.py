@@ -25,7 +25,7 @@ tables, figures, recordings) through a temporary file beside it and ``os.replace
 leaves the previous file or none, never half of one. A write the system refuses (a full disk, a read-only
 folder, a file where a folder should be) raises :class:`CannotWrite`, which names the path and the cause.
 
-Stops. :func:`handling_stops` turns SIGINT (Ctrl-C), SIGTERM and SIGUSR1 (what Slurm sends before a time limit)
+Stops. :func:`handling_stops` turns SIGINT (Ctrl-C), SIGTERM, SIGUSR1 and SIGUSR2 (what Slurm sends before a time limit)
 into a request that a training loop reads at its next safe point (:func:`stop_signal`): it writes its
 checkpoint and raises :class:`Stopped`, whose one line says how to go on; the command ends with
 :data:`STOPPED_STATUS`. A second signal stops at once, from the last checkpoint written (docs/training.md,
@@ -63,7 +63,9 @@ _TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")  # save_checkpoi
 
 STOPPED_STATUS = 75  # the exit status of a run stopped by a signal (sysexits' EX_TEMPFAIL: go on later)
 WRITE_FAILED_STATUS = 1  # the exit status of a write the system refused (one line; other failures: a traceback)
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)
+# SIGUSR2: submitit's signal before a Slurm time limit or at a preemption; its own handler (the requeue) runs after
+# the checkpoint, so a requeued job goes on from the iteration the signal interrupted
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2)
 
 
 class RunInUse(RuntimeError):
@@ -370,7 +372,7 @@ _received: list[str] = []  # the stop signals received since handling_stops bega
 
 
 def stop_signal() -> str | None:
-    """The name of the first stop signal received (``SIGINT``, ``SIGTERM``, ``SIGUSR1``), else ``None``."""
+    """The name of the first stop signal received (``SIGINT``, ``SIGTERM``, ``SIGUSR1``, ``SIGUSR2``), else ``None``."""
     return _received[0] if _received else None
 
 

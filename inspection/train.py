@@ -19,7 +19,7 @@ minibatch Adam steps (:mod:`inspection.ppo`, the loop :mod:`inspection.trainer`)
 TensorBoard events, an HPARAMS row, the custom-scalars layout and ``checkpoints/last.pt`` (atomic, an
 :class:`inspection.checkpoint.Checkpoint`); ``train.resume`` goes on from it.
 
-Ctrl-C, SIGTERM and SIGUSR1 write the checkpoint at the end of the iteration in progress and end with one line
+Ctrl-C, SIGTERM, SIGUSR1 and SIGUSR2 (submitit's, under Slurm) write the checkpoint at the end of the iteration in progress and end with one line
 that says how to go on, exit status 75.
 
 Semantics and why: docs/training.md#ppo-hyperparameters-table-2 (the loss, RLlib's terms, the presets),
