@@ -2,7 +2,7 @@
 "Stopping and going on").
 
     python benchmarks/soak.py --kills 20 --out results/soak.json          # a population of 2 and a team of 2
-    python benchmarks/soak.py --kills 3 --jobs team --root /tmp/soak       # quicker
+    python benchmarks/soak.py --kills 3 --jobs team --total-steps 16384 --max-delay 8   # quicker
 
 Each job is launched as a user launches it (``python -m inspection.train ... train.resume=auto`` into one fixed
 folder), sent a signal after a random delay (SIGKILL, SIGTERM or SIGUSR1 in turn, so every kind lands at random
@@ -65,7 +65,7 @@ def steps_of(run: Path) -> list[int]:
     return sorted(steps)
 
 
-def soak(job: str, folder: Path, kills: int, total_steps: int, seed: int) -> dict:
+def soak(job: str, folder: Path, kills: int, total_steps: int, seed: int, max_delay: float = 20.0) -> dict:
     """Launch, kill after a random delay, relaunch, ``kills`` times; then one launch to the end; then check."""
     rng = random.Random(seed)
     command = commands(job, folder, total_steps)
@@ -76,7 +76,7 @@ def soak(job: str, folder: Path, kills: int, total_steps: int, seed: int) -> dic
         process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
         sent = None
         if landed < kills:
-            delay = rng.uniform(0.5, 20.0)  # from before the first checkpoint to mid-run
+            delay = rng.uniform(0.5, max_delay)  # from before the first checkpoint to mid-run
             try:
                 process.wait(timeout=delay)
             except subprocess.TimeoutExpired:
@@ -129,9 +129,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--kills", type=int, default=20, help="signals that land per job (default 20)")
     parser.add_argument("--jobs", nargs="+", default=["population", "team"], choices=["population", "team"])
-    parser.add_argument("--total-steps", type=int, default=16 * BATCH, help=f"each run's budget (default {16 * BATCH})")
+    parser.add_argument("--total-steps", type=int, default=400 * BATCH, help=f"each run's budget (default {400 * BATCH})")
     parser.add_argument("--root", type=Path, default=None, help="where the jobs' folders go (default: a temporary one)")
     parser.add_argument("--seed", type=int, default=0, help="the delays' random seed")
+    parser.add_argument("--max-delay", type=float, default=20.0, help="the longest wait before a signal, s (default 20)")
     parser.add_argument("--out", type=Path, default=None, help="write the summary as stamped JSON here")
     args = parser.parse_args(argv)
     if args.kills < 0 or args.total_steps < BATCH:
@@ -141,7 +142,11 @@ def main(argv=None) -> int:
     root = args.root or Path(tempfile.mkdtemp(prefix="soak-"))
     if any((root / job).exists() for job in args.jobs):
         parser.error(f"{root} already holds a soak's folders: give a new --root")
-    results = [soak(job, root / job, args.kills, args.total_steps, args.seed) for job in args.jobs]
+    results = [soak(job, root / job, args.kills, args.total_steps, args.seed, args.max_delay) for job in args.jobs]
+    for r in results:  # a run that finished before its signals landed soaked less than asked: a bigger budget
+        if r["kills"] < args.kills:
+            r["problems"].append(f"{r['job']}: finished after {r['kills']} of {args.kills} signals: give a larger "
+                                 "--total-steps")
     problems = [p for r in results for p in r["problems"]]
     for r in results:
         print(f"{r['job']}: {r['kills']} signals landed over {len(r['launches'])} launches; "

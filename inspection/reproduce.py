@@ -183,15 +183,21 @@ def launch(command: list[str]) -> None:
                                  **_in_group(guard.pid))
         try:
             returncode = child.wait()
-        except BaseException:  # Ctrl-C (or a signal turned exception): the jobs hear it as they would in our group
+        except BaseException as error:  # Ctrl-C (or a signal turned exception): the jobs hear it as in our group
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(guard.pid, signal.SIGINT)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 child.wait(timeout=30)
+            if isinstance(error, KeyboardInterrupt):  # its trainings write their checkpoints: one line, not a trace
+                raise runs.Stopped(f"stopped by SIGINT during {' '.join(command[2:4])}: go on with: "
+                                   f"{runs.entry_command()}") from None
             raise
     finally:
         guard.stdin.close()  # whatever of the group is left ends with the guard
         guard.wait()
+    if returncode == runs.STOPPED_STATUS:  # a signal stopped the stage's jobs at their checkpoints
+        raise runs.Stopped(f"{' '.join(command[2:4])} was stopped by a signal, its checkpoints written: go on with: "
+                           f"{runs.entry_command()}")
     if returncode != 0:
         raise RuntimeError(f"{' '.join(command[2:4])} failed (exit {returncode}); the command was:\n  "
                            + " ".join(command) + "\nfix what it says and launch the reproduction again: finished "

@@ -423,3 +423,18 @@ def test_populations_of_part_of_the_seeds_train_every_member_into_its_run_folder
         for seed in range(4):
             checkpoint = load_checkpoint(train / f"obs-{obs}_seed-{seed}")
             assert checkpoint["finished"] and checkpoint["config"]["seed"] == seed and checkpoint["obs"] == obs
+
+
+def test_a_stage_stopped_by_a_signal_is_a_stop_not_a_failure():
+    """A training stage ended by Ctrl-C or a scheduler (exit status 75, its checkpoints written) stops the
+    reproduction with one line that says how to go on and the same status; another failure stays an error."""
+    import sys
+
+    from inspection import reproduce, runs
+
+    with pytest.raises(runs.Stopped) as stop:
+        reproduce.launch([sys.executable, "-c", f"import sys; sys.exit({runs.STOPPED_STATUS})"])
+    assert stop.value.status == runs.STOPPED_STATUS and "go on with: python" in stop.value.line
+    assert "\n" not in stop.value.line
+    with pytest.raises(RuntimeError, match="failed \\(exit 3\\)"):
+        reproduce.launch([sys.executable, "-c", "import sys; sys.exit(3)"])

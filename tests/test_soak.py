@@ -15,8 +15,9 @@ SPEC.loader.exec_module(soak)
 
 @pytest.mark.integration
 def test_killed_and_relaunched_runs_lose_nothing(tmp_path):
-    total = 8 * soak.BATCH
-    assert soak.main(["--kills", "3", "--total-steps", str(total), "--root", str(tmp_path), "--seed", "1"]) == 0
+    total = 24 * soak.BATCH  # long enough that three signals land before the run ends
+    assert soak.main(["--kills", "3", "--total-steps", str(total), "--root", str(tmp_path), "--seed", "1",
+                      "--max-delay", "8"]) == 0
     team = tmp_path / "team"
     assert soak.check("team", team, total) == []
     # the check can fail: a budget it did not train is missing steps, a copied event file repeats every step
