@@ -38,9 +38,6 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.env import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
-from inspection.rta.team import SETTINGS as TEAM_FILTERS
-from inspection.team.env import MAX_DEPUTIES
-from inspection.team.networks import ALGORITHMS, POLICIES
 
 
 class ConfigError(ValueError):
@@ -62,8 +59,6 @@ def choices(name: str, allowed) -> type[Enum]:
 SunAngleObs = choices("SunAngleObs", SUN_ANGLE_OBS)
 Solver = choices("Solver", SOLVERS)
 ValueClipStyle = choices("ValueClipStyle", ("rllib", "ppo2"))
-TeamPolicy = choices("TeamPolicy", POLICIES)
-TeamAlgorithm = choices("TeamAlgorithm", ALGORITHMS)
 
 
 def number(default: Any = MISSING, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
@@ -276,24 +271,6 @@ class TrainSchema:
         return []
 
 
-@dataclass
-class TeamSchema:
-    """conf/team/*.yaml: the team and its algorithm (docs/teams.md)."""
-
-    num_deputies: int = number(ge=1, le=MAX_DEPUTIES)
-    policy: TeamPolicy = MISSING
-    algorithm: TeamAlgorithm = MISSING
-
-
-@dataclass
-class TeamTrainRTASchema:
-    """conf/team_train.yaml's ``rta``: the team filter in the training env (docs/teams.md "Training with the
-    filter")."""
-
-    mode: str = one_of(TEAM_FILTERS, "off")
-    discrete_dt: Optional[float] = number(None, gt=0)
-
-
 PROGRESS = ("auto", True, False)
 
 
@@ -335,27 +312,6 @@ class TrainConfig(RunSchema):
 
 
 @dataclass
-class TeamTrainConfig(RunSchema):
-    """conf/team_train.yaml (``python -m inspection.team.train``)."""
-
-    obs: Optional[ObsSchema] = None
-    env: EnvSchema = MISSING
-    ppo: PPOSchema = MISSING
-    team: TeamSchema = MISSING
-    train: TrainSchema = MISSING
-    rta: TeamTrainRTASchema = field(default_factory=TeamTrainRTASchema)
-
-    @staticmethod
-    def relations(node, prefix: str) -> list[str]:
-        if node.rta.discrete_dt is not None and node.rta.mode == "off":
-            return [f"rta.discrete_dt={node.rta.discrete_dt} sets the team filter's rows, but rta.mode=off trains "
-                    "without a filter: add rta.mode=decentralized or rta.mode=centralized"]
-        return [] if node.train.population == 1 else [
-            f"train.population is inspection.train's (one deputy); a team trains one run per job, got "
-            f"train.population={node.train.population}"]
-
-
-@dataclass
 class EvaluateConfig(ProgressSchema):
     """conf/evaluate.yaml (``python -m inspection.evaluate``)."""
 
@@ -390,7 +346,7 @@ LAUNCHERS = ("basic", "local2", "joblib", "slurm", "submitit_slurm", "submitit_l
 Launcher = choices("Launcher", LAUNCHERS)
 
 
-def _overrides_relation(node, prefix: str, keys: tuple[str, ...]) -> list[str]:
+def overrides_relation(node, prefix: str, keys: tuple[str, ...]) -> list[str]:
     return [f"{prefix}{key} must be a list of key=value overrides, got {list(node[key])}" for key in keys
             if any("=" not in str(o) for o in node[key])]
 
@@ -408,7 +364,7 @@ class ScaleTrainSchema:
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        return _overrides_relation(node, prefix, ("overrides",))
+        return overrides_relation(node, prefix, ("overrides",))
 
 
 @dataclass
@@ -457,65 +413,11 @@ class ReproduceConfig(ProgressSchema):
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        return _overrides_relation(node, prefix, ("train_overrides", "launcher_overrides"))
+        return overrides_relation(node, prefix, ("train_overrides", "launcher_overrides"))
 
 
-@dataclass
-class TeamEvaluateConfig(ProgressSchema):
-    """conf/team_evaluate.yaml (``python -m inspection.team.evaluate``)."""
-
-    run: str = MISSING
-    episodes: int = number(100, ge=1, le=MAX_BATCH)
-    seed: int = number(2024, ge=0)
-    rta_modes: List[str] = some_of(TEAM_FILTERS)
-    in_training_env: bool = False
-    max_steps: Optional[int] = number(None, ge=1)
-    discrete_dt: Optional[float] = number(None, gt=0)
-    figures: bool = True
-    num_threads: int = number(2, ge=1)
-
-
-TEAM_STAGES = ("train", "evaluate", "report")  # inspection.team.reproduce's, in their order
-
-
-@dataclass
-class TeamScaleSchema:
-    """conf/team_scale/*.yaml: the team study's size."""
-
-    name: str = MISSING
-    team_sizes: List[int] = MISSING
-    seeds: int = number(ge=1)
-    obs: str = one_of(OBSERVATIONS)
-    ppo: str = MISSING
-    total_steps: int = number(ge=1)
-    launcher: Launcher = MISSING
-    train_overrides: List[str] = field(default_factory=list)
-    episodes: int = number(ge=1, le=MAX_BATCH)
-    max_steps: Optional[int] = number(None, ge=1)
-
-    @staticmethod
-    def relations(node, prefix: str) -> list[str]:
-        sizes = list(node.team_sizes)
-        problems = _overrides_relation(node, prefix, ("train_overrides",))
-        if not sizes or len(set(sizes)) < len(sizes) or any(not 1 <= m <= MAX_DEPUTIES for m in sizes):
-            problems.append(f"{prefix}team_sizes must list distinct integers in [1, {MAX_DEPUTIES}], got {sizes}")
-        return problems
-
-
-@dataclass
-class TeamReproduceConfig(ProgressSchema):
-    """conf/team_reproduce.yaml (``python -m inspection.team.reproduce``)."""
-
-    team_scale: TeamScaleSchema = MISSING
-    root: str = MISSING
-    stages: List[str] = some_of(TEAM_STAGES)
-    rta_modes: List[str] = some_of(TEAM_FILTERS)
-    seed: int = number(2024, ge=0)
-
-
-ENTRY_POINTS = {"train_config": TrainConfig, "team_train_config": TeamTrainConfig, "evaluate_config": EvaluateConfig,
-                "reproduce_config": ReproduceConfig, "team_evaluate_config": TeamEvaluateConfig,
-                "team_reproduce_config": TeamReproduceConfig}
+# the single deputy's entry points (the team's: inspection.team.schema, the lab's: inspection.lab.schema)
+ENTRY_POINTS = {"train_config": TrainConfig, "evaluate_config": EvaluateConfig, "reproduce_config": ReproduceConfig}
 
 
 def register(schemas: dict | None = None) -> None:

@@ -123,26 +123,37 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 
 
 # Every module's floor: a module imports (or names by a ``_target_``-style string) only modules on its floor or
-# below; the entry points of floor 6 do not reach into each other. The lab sits on them, the reproduction on top.
+# below; the entry points of floor 6 do not reach into each other. The lab's parts that training composes (its
+# physics, its noise and its loop in the training env, lab_noise=on | closed_loop) sit low; its entry points on top.
 FLOORS = {
     0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "results",
-        "progress", "conf"),
+        "progress", "conf", "lab", "lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.setup"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
-    2: ("transforms", "rta.transform", "rta", "team.env"),
+    2: ("transforms", "rta.transform", "rta", "team.env", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
     3: ("networks", "team", "team.rollout", "team.transforms"),
     4: ("factory", "gym", "team.networks"),
-    5: ("checkpoint", "export", "team.pettingzoo", "schema"),
+    5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema"),
     6: ("train", "evaluate", "report", "team.checkpoint"),
     7: ("team.train", "team.evaluate", "population"),  # teams of deputies, populations: built on train's parts
-    8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),
-    9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator", "lab.schema"),
-    10: ("lab.in_the_loop",),
+    8: ("lab.figures",),
+    9: ("lab.schema",),
+    10: ("lab.team",),
     11: ("lab.emulator",),
     12: ("lab.__main__", "lab.robustness"),
     13: ("reproduce",),  # drives train, evaluate, the lab and the report
     14: ("team.reproduce",),  # drives the team's train and evaluate through reproduce's launcher
 }
 ENTRY_POINTS = FLOORS[6]
+# The team's modules: the single deputy's never reference them, so its entry points do not load the team's stack.
+TEAM = ("team", "lab.team")
+
+# Each primary config (conf/<name>.yaml) is its entry point's; the files of a group are composed by every entry
+# point whose defaults list names the group or that takes it appended (+obs=all), and sit on the lowest of their
+# floors: a _target_ they name is built there (conf/lab_noise/* by train, so LabNoise must be on train's floor).
+PRIMARY_CONFIGS = {"train": "train", "evaluate": "evaluate", "reproduce": "reproduce", "lab": "lab.__main__",
+                   "lab_team": "lab.team", "team_train": "team.train", "team_evaluate": "team.evaluate",
+                   "team_reproduce": "team.reproduce"}
+APPENDED_GROUPS = {"train": ("obs",), "team_train": ("obs",), "lab": ("experiment",), "lab_team": ("team_experiment",)}
 
 
 def _floor(module: str) -> int | None:
@@ -156,10 +167,60 @@ def _floor(module: str) -> int | None:
     return None
 
 
+def _in_team(name: str) -> bool:
+    name = name.removeprefix("inspection.")
+    return any(name == t or name.startswith(t + ".") for t in TEAM)
+
+
+def _conf_homes() -> dict[str, list[str]]:
+    """The entry modules that compose each primary config (``train.yaml``) and each group (``lab_noise``)."""
+    import yaml
+
+    homes = {}
+    for name, module in PRIMARY_CONFIGS.items():
+        homes.setdefault(f"{name}.yaml", []).append(module)
+        defaults = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text()).get("defaults", [])
+        groups = [next(iter(d)).removeprefix("override ").removeprefix("optional ") for d in defaults
+                  if isinstance(d, dict)]
+        for group in [*groups, *APPENDED_GROUPS.get(name, ())]:
+            homes.setdefault(group, []).append(module)
+    return homes
+
+
+def _conf_home(relative: str) -> tuple[str, int, bool] | None:
+    """(source name, floor, a team file) of ``conf/<relative>``: its entry points' lowest floor; None: no entry
+    point composes it."""
+    path = Path(relative)
+    modules = _conf_homes().get(path.name if len(path.parts) == 1 else path.parent.as_posix())
+    if not modules:
+        return None
+    return f"conf/{relative}", min(_floor(m) for m in modules), all(_in_team(m) for m in modules)
+
+
+def _module_named(dotted: str) -> str:
+    """The module of a dotted name: ``inspection.lab.noise.LabNoise`` -> ``inspection.lab.noise``."""
+    return dotted.rpartition(".")[0] if dotted.rpartition(".")[2][:1].isupper() else dotted
+
+
 def _references(path: Path) -> set[str]:
-    """The inspection modules a file imports at run time or names in a dotted string (a ``_target_``)."""
+    """The inspection modules a file imports at run time or names in a dotted string (a ``_target_``); of a YAML
+    file, the modules its ``_target_`` values name."""
     import ast
 
+    if path.suffix == ".yaml":
+        import yaml
+
+        names, todo = set(), [yaml.safe_load(path.read_text())]
+        while todo:
+            node = todo.pop()
+            if isinstance(node, dict):
+                target = node.get("_target_")
+                if isinstance(target, str) and re.fullmatch(r"inspection(\.\w+)+", target):
+                    names.add(_module_named(target))
+                todo += list(node.values())
+            elif isinstance(node, list):
+                todo += node
+        return names
     tree = ast.parse(path.read_text())
     typing_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
                    and getattr(node.test, "id", None) == "TYPE_CHECKING" for n in ast.walk(node)}
@@ -175,7 +236,7 @@ def _references(path: Path) -> set[str]:
             names |= {a.name for a in node.names if a.name.startswith("inspection.")}
         elif isinstance(node, ast.Constant) and isinstance(node.value, str) and \
                 re.fullmatch(r"inspection(\.\w+)+", node.value):
-            names.add(node.value.rpartition(".")[0] if node.value.rpartition(".")[2][:1].isupper() else node.value)
+            names.add(_module_named(node.value))
     return names
 
 
@@ -184,38 +245,74 @@ def _references(path: Path) -> set[str]:
 DISPATCHES = {("train", "population")}
 
 
-def test_layers_import_one_way():
-    """No arrow runs up: not by an import, not by a dotted name in code (a factory naming a lab transform)."""
+def _arrow(source: str, floor: int, team: bool, target: str) -> str | None:
+    """What is wrong with ``source`` (a module or a conf file on ``floor``; ``team``: one of the team's)
+    referencing ``target`` (``inspection.<module>``), or None."""
+    name, to = target.removeprefix("inspection."), _floor(target)
+    if to is None or (source, name) in DISPATCHES:
+        return None
+    if to > floor:
+        return f"{source} (floor {floor}) -> {target} (floor {to}): up a floor"
+    if to == floor == 6 and name != source:
+        return f"{source} -> {target}: one entry point reaching into another"
+    if _in_team(name) and not team:
+        return f"{source} -> {target}: the single deputy loading the team's modules"
+    return None
+
+
+def _sources() -> dict[str, tuple[Path, int | None, bool]]:
+    """Every module and conf file: (path, floor, a team one)."""
     package = REPO / "inspection"
     modules = {".".join(p.relative_to(package).with_suffix("").parts): p for p in package.rglob("*.py")}
     modules.pop("__init__")
-    unplaced = [m for m in modules if _floor(m) is None]
-    assert not unplaced, f"give these modules a floor in FLOORS: {unplaced}"
-    upward = []
-    for module, path in modules.items():
-        for target in _references(path):
-            floor, mine = _floor(target), _floor(module)
-            if floor is None:
-                continue
-            if (module, target.removeprefix("inspection.")) in DISPATCHES:
-                continue
-            if floor > mine or (floor == mine == 6 and target.removeprefix("inspection.") != module):
-                upward.append(f"{module} (floor {mine}) -> {target} (floor {floor})")
-    assert not upward, "arrows that run up:\n" + "\n".join(upward)
+    sources = {m: (p, _floor(m), _in_team(m)) for m, p in modules.items()}
+    for path in sorted(CONFIG_DIR.rglob("*.yaml")):
+        home = _conf_home(path.relative_to(CONFIG_DIR).as_posix())
+        sources[f"conf/{path.relative_to(CONFIG_DIR).as_posix()}"] = (path, *(home[1:] if home else (None, False)))
+    return sources
 
 
-@pytest.mark.parametrize("source, arrow", [
-    ("from inspection.train import dashboard_layout", "evaluate"),  # evaluate reaching into train
-    ("from inspection.factory import make_env", "networks"),  # a network class building envs
-    ("from inspection.lab.emulator import LabSetup", "lab/in_the_loop"),
-    ("LAB_NOISE = 'inspection.lab.noise.LabNoise'", "factory"),  # a _target_ string of the top floor
+def test_layers_import_one_way():
+    """No arrow runs up: not by an import, not by a dotted name in code (a factory naming a lab transform), not by
+    a ``_target_`` in a config (train building a transform of the lab's top floor); the single deputy loads
+    nothing of the team's."""
+    sources = _sources()
+    unplaced = [name for name, (_, floor, _) in sources.items() if floor is None]
+    assert not unplaced, f"give these a floor (FLOORS; a conf file: PRIMARY_CONFIGS or APPENDED_GROUPS): {unplaced}"
+    arrows = [arrow for name, (path, floor, team) in sources.items() for target in _references(path)
+              if (arrow := _arrow(name, floor, team, target))]
+    assert not arrows, "arrows that run up:\n" + "\n".join(arrows)
+
+
+@pytest.mark.parametrize("name, source, home", [
+    ("probe.py", "from inspection.train import dashboard_layout", "evaluate"),  # evaluate reaching into train
+    ("probe.py", "from inspection.factory import make_env", "networks"),  # a network class building envs
+    ("probe.py", "from inspection.lab.emulator import LabSetup", "lab.in_the_loop"),
+    ("probe.py", "LAB_NOISE = 'inspection.lab.emulator.LabSetup'", "factory"),  # a _target_ string of the top floor
+    # issue 33: the lab's schema importing the team lab, which imports the lab's schema
+    ("probe.py", "from inspection.lab.team import SeparationParams", "lab.schema"),
+    # issue 33: the single deputy's schema importing the team's stack, which every entry point then loads
+    ("probe.py", "from inspection.team.env import MAX_DEPUTIES", "schema"),
+    ("probe.py", "from inspection.team.networks import POLICIES", "schema"),
+    # issue 33: a training config naming a transform of the lab's top floor, which train instantiates
+    ("lab_noise/probe.yaml", "lab_noise:\n  _target_: inspection.lab.emulator.Probe\n", "conf"),
+    ("rta/probe.yaml", "_target_: inspection.lab.robustness.Probe\n", "conf"),
+    ("env/probe.yaml", "wrapped: {inner: [{_target_: inspection.evaluate.Probe}]}\n", "conf"),
 ])
-def test_the_layer_check_catches_each_arrow(tmp_path, source, arrow):
-    module = arrow.replace("/", ".")
-    path = tmp_path / "probe.py"
-    path.write_text(source + "\n")
-    found = _references(path)
-    assert any(_floor(t) > _floor(module) or (_floor(t) == _floor(module) == 6) for t in found), found
+def test_the_layer_check_catches_each_arrow(tmp_path, name, source, home):
+    path = tmp_path / name
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(source)
+    where = _conf_home(name) if home == "conf" else (home, _floor(home), _in_team(home))
+    arrows = [a for t in _references(path) if (a := _arrow(*where, t))]
+    assert arrows, _references(path)
+
+
+def test_a_file_of_a_group_no_entry_point_composes_has_no_floor():
+    assert _conf_home("lab_noise/on.yaml")[1:] == (6, False)  # train's and evaluate's: train's floor
+    assert _conf_home("experiment/2.yaml")[1:] == (12, False)  # the lab's
+    assert _conf_home("team/3.yaml")[1:] == (7, True)
+    assert _conf_home("nowhere/probe.yaml") is None
 
 
 PROBE = '''

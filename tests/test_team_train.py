@@ -234,10 +234,11 @@ def test_a_sweep_trains_one_deputy_with_the_shared_policy_and_ippo(tmp_path):
 def composed(*overrides: str):
     from hydra import compose, initialize_config_dir
 
-    from inspection import runs, schema
+    from inspection import runs
+    from inspection.team import schema as team_schema
     from inspection.team.train import validate
 
-    schema.register()
+    team_schema.register()
     runs.register_resolvers()
     with initialize_config_dir(str(REPO / "inspection" / "conf"), version_base="1.3"):
         return validate(compose("team_train", overrides=["+obs=all", "team='3'", "ppo=fast", "ppo.num_envs=8",

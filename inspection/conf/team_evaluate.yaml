@@ -13,7 +13,7 @@ progress_every: 30   # seconds between progress lines when there is no bar (logs
 num_threads: 2
 
 defaults:
-  - team_evaluate_config   # the types and ranges of every key (inspection/schema.py)
+  - team_evaluate_config   # the types and ranges of every key (inspection/team/schema.py)
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 

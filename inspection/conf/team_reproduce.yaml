@@ -4,7 +4,7 @@
 #   python -m inspection.team.reproduce team_scale=fast     # M = 1, 2, 3, three seeds each
 # A second launch goes on: finished trainings are skipped, a killed one is trained again.
 defaults:
-  - team_reproduce_config   # the types and ranges of every key (inspection/schema.py)
+  - team_reproduce_config   # the types and ranges of every key (inspection/team/schema.py)
   - team_scale: fast   # smoke | fast
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_

@@ -1,7 +1,7 @@
 # MAPPO / IPPO training of a team of deputies (docs/teams.md): python -m inspection.team.train +obs=all team=3 seed=0
 # The obs group is chosen with +obs=none | +obs=all (not in the defaults list, so `+` appends it).
 defaults:
-  - team_train_config # the types and ranges of every key (inspection/schema.py: TeamTrainConfig)
+  - team_train_config # the types and ranges of every key (inspection/team/schema.py: TeamTrainConfig)
   - env: paper        # paper | act3 (the team env's reward and bounds)
   - ppo: paper        # paper (Table 2) | fast; batch sizes and budgets count team steps
   - team: "3"         # 1 | 2 | 3 (conf/team/<M>.yaml); options: team.num_deputies=4 team.algorithm=ippo team.policy=per_deputy

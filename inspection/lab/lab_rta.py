@@ -26,6 +26,7 @@ axis, a_b = 1 m/s², α = 5 1/s. "Intervened" when ‖a_des − a‖ > 1e-3 m/s�
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -73,6 +74,22 @@ class LabRTAParams:
         lo = torch.tensor(self.lower, dtype=like.dtype, device=like.device) + self.margin
         hi = torch.tensor(self.upper, dtype=like.dtype, device=like.device) - self.margin
         return lo, hi
+
+
+@dataclass(frozen=True)
+class SeparationParams:
+    """The lab separation between quadrotors (lab units): the pair rows of the team's lab RTA
+    (``inspection.lab.team.TeamLabRTA``, docs/teams.md "The team in the lab")."""
+
+    distance: float = 0.12  # d_sep, m between vehicle centres
+    braking_acceleration: float = 1.0  # a_b of the pair, m/s^2
+    alpha: float = 5.0  # 1/s
+
+    def __post_init__(self):
+        for name in ("distance", "braking_acceleration", "alpha"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"separation {name} must be a positive number, got {value!r}")
 
 
 def _braking_root(distance: torch.Tensor, braking: float) -> torch.Tensor:

@@ -21,7 +21,9 @@ from omegaconf import MISSING, OmegaConf
 from inspection.env import OBSERVATIONS
 from inspection.lab.estimator import EstimatorParams
 from inspection.lab.setup import LabSetup
-from inspection.lab.team import FILTERS, ROBUST_SIGMAS, SeparationParams
+from inspection.lab.lab_rta import SeparationParams
+from inspection.rta.robust import ROBUST_SIGMAS
+from inspection.rta.team import SETTINGS as FILTERS
 from inspection.runs import path_safe
 from inspection.schema import MAX_DURATION, ProgressSchema, RTASchema, choices, number, one_of, some_of
 from inspection.schema import register as schema_register

@@ -44,7 +44,6 @@ import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -55,10 +54,11 @@ from torchrl.envs import Compose, TransformedEnv
 from inspection.controllers import lqr_control
 from inspection.lab.estimator import EstimatorParams, StateEstimator, controller_prefix, filter_prefix
 from inspection.lab.frames import LabScale
-from inspection.lab.lab_rta import LabRTAParams, acceleration_bounds, lab_rta_filter
+from inspection.lab.lab_rta import LabRTAParams, SeparationParams, acceleration_bounds, lab_rta_filter
 from inspection.lab.loop import LabLoop
 from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
+from inspection.rta.robust import ROBUST_SIGMAS
 from inspection.rta.team import SETTINGS as FILTERS
 from inspection.team.env import GROUP, TeamInspectionEnv, pair_distances, team_observation_norm
 from inspection.team.transforms import TeamSafetyFilter
@@ -66,22 +66,6 @@ from inspection.team.transforms import TeamSafetyFilter
 F64 = torch.float64
 log = logging.getLogger(__name__)
 _MIN_DISTANCE = 1e-9  # m
-ROBUST_SIGMAS = 3.0  # the robust margin's default width, in multiples of each deputy's estimate sigma
-
-
-@dataclass(frozen=True)
-class SeparationParams:
-    """The lab separation between quadrotors (lab units; module doc)."""
-
-    distance: float = 0.12  # d_sep, m between vehicle centres
-    braking_acceleration: float = 1.0  # a_b of the pair, m/s^2
-    alpha: float = 5.0  # 1/s
-
-    def __post_init__(self):
-        for name in ("distance", "braking_acceleration", "alpha"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"separation {name} must be a positive number, got {value!r}")
 
 
 def separation_barriers(position: torch.Tensor, velocity: torch.Tensor,

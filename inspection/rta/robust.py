@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import torch
 
+ROBUST_SIGMAS = 3.0  # the margin's default width where it reads an estimate's sigma, in multiples of it
 _INSIDE = 1e-3  # m: where the margin swallows the whole distance, p' stays this far out along p_hat
 
 

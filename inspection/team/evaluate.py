@@ -42,6 +42,7 @@ from inspection.progress import Progress
 from inspection.rta.team import SETTINGS as RTA_SETTINGS
 from inspection.rollout import summarize
 from inspection.runs import atomic_text, cli, discarded_on_failure, one_line_errors
+from inspection.team import schema as team_schema
 from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
 from inspection.team.env import TeamInspectionEnv, team_observation_norm
 from inspection.team.rollout import run_team_episodes
@@ -269,7 +270,7 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
     return {"folder": folder, "rows": rows, "table": table}
 
 
-schema.register()
+team_schema.register()
 runs.register_resolvers()
 
 
@@ -277,7 +278,7 @@ runs.register_resolvers()
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     with discarded_on_failure():
-        cfg = schema.checked(cfg, schema.TeamEvaluateConfig)
+        cfg = schema.checked(cfg, team_schema.TeamEvaluateConfig)
         torch.set_num_threads(int(cfg.num_threads))
         result = evaluate_team_runs(
             cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_modes=OmegaConf.to_container(cfg.rta_modes),

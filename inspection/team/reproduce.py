@@ -35,14 +35,15 @@ from inspection.checkpoint import CHECKPOINT_NAME
 from inspection.reproduce import launch, python_module
 from inspection.results import stamp
 from inspection.runs import atomic_text, cli, one_line_errors
+from inspection.team import schema as team_schema
 from inspection.team.evaluate import evaluate_team_runs
 
 log = logging.getLogger(__name__)
 
 
 def validate(cfg: DictConfig) -> DictConfig:
-    """Every check that can fail before any stage starts (:class:`inspection.schema.TeamReproduceConfig`)."""
-    return schema.checked(cfg, schema.TeamReproduceConfig)
+    """Every check that can fail before any stage starts (:class:`inspection.team.schema.TeamReproduceConfig`)."""
+    return schema.checked(cfg, team_schema.TeamReproduceConfig)
 
 
 def run_folder(root: Path, size: int, seed: int) -> Path:
@@ -122,7 +123,7 @@ def reproduce(cfg: DictConfig) -> Path:
     return root / "report.md"
 
 
-schema.register()
+team_schema.register()
 runs.register_resolvers()
 
 

@@ -35,7 +35,7 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-from inspection import runs, schema
+from inspection import runs
 from inspection.networks import HIDDEN
 from inspection.progress import Progress
 from inspection.rollout import summarize
@@ -43,6 +43,7 @@ from inspection.runs import cli, one_line_errors
 from inspection.team.checkpoint import TeamCheckpoint, env_keywords, load_team_checkpoint
 from inspection.rta.team import TeamRTA
 from inspection.team.env import GROUP, TeamInspectionEnv, team_observation_norm
+from inspection.team import schema as team_schema
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
@@ -67,8 +68,8 @@ NESTED_KEYS = {"value": (GROUP, "state_value"),
 
 # ------------------------------------------------------------------ config
 def validate(cfg: DictConfig) -> DictConfig:
-    """inspection.train's checks against the team's schema (:class:`inspection.schema.TeamTrainConfig`)."""
-    return train_validate(cfg, schema.TeamTrainConfig)
+    """inspection.train's checks against the team's schema (:class:`inspection.team.schema.TeamTrainConfig`)."""
+    return train_validate(cfg, team_schema.TeamTrainConfig)
 
 
 # ------------------------------------------------------------------ pieces
@@ -210,7 +211,7 @@ def finish(learner: Learner, run: Run, keywords: dict, tags: tuple, writer: Summ
     return summary
 
 
-schema.register()
+team_schema.register()
 runs.register_resolvers()
 
 
