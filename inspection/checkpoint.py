@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from inspection.env import OBS_VARIANTS, _check_choice
+from inspection.env import OBS_VARIANTS, check_choice
 from inspection.factory import Composition, UntrustedSpec
 from inspection.networks import DeterministicPolicy, policy_network
 from inspection.transforms import observation_scale
@@ -131,7 +131,7 @@ REQUIRED_KEYS = ("format", "version") + tuple(f.name for f in fields(Checkpoint)
                                                and f.default_factory is MISSING)
 
 
-def _load_failure(error: Exception) -> str:
+def load_failure(error: Exception) -> str:
     """What torch.load said, less its advice to load untrusted files with weights_only=False."""
     text = str(error)
     if "WeightsUnpickler error:" in text:
@@ -151,7 +151,7 @@ def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
     except Exception as error:
         # torch's own message advises weights_only=False, which would run whatever code the file holds
         raise ValueError(f"{str(path)!r} is not a readable checkpoint: corrupt, truncated or not written by "
-                         f"inspection.train ({_load_failure(error)})") from None
+                         f"inspection.train ({load_failure(error)})") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{str(path)!r} is not an {CHECKPOINT_FORMAT} checkpoint written by inspection.train")
     if checkpoint.get("version") != CHECKPOINT_VERSION:
@@ -160,7 +160,7 @@ def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
     missing = [key for key in REQUIRED_KEYS if key not in checkpoint]
     if missing:
         raise ValueError(f"{str(path)!r}: checkpoint lacks {missing}")
-    non_finite = _non_finite(checkpoint)
+    non_finite = non_finite_tensors(checkpoint)
     if non_finite:  # refused here, not as a NaN action mid-run that names no file
         raise ValueError(f"{str(path)!r} holds non-finite weights: {'; '.join(non_finite)}. The weights must be finite: "
                          "take an earlier checkpoint of the run, or retrain it")
@@ -185,7 +185,7 @@ def read_each(runs, read, log) -> tuple[list, list[str]]:
     return read_runs, [str(error) for error in errors]
 
 
-def _non_finite(checkpoint: Mapping) -> list[str]:
+def non_finite_tensors(checkpoint: Mapping) -> list[str]:
     """The actor's and critic's tensors holding NaN or inf, each with its counts: ``state_dict['0.weight']: 1 NaN``."""
     found = []
     for part in ("state_dict", "value"):
@@ -195,6 +195,9 @@ def _non_finite(checkpoint: Mapping) -> list[str]:
                 found.append(f"{part}[{name!r}]: " + ", ".join(f"{n} {kind}" for kind, n in counts.items() if n)
                              + f" of {tensor.numel()} values")
     return found
+
+
+_non_finite = non_finite_tensors  # inspection.population's spelling until it imports non_finite_tensors (issue 33)
 
 
 def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bool = True,
@@ -209,7 +212,7 @@ def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bo
     checkpoint = load_checkpoint(path_or_run_dir, map_location)
     variant = checkpoint["obs"]
     if obs is not None:
-        _check_choice("obs", obs, OBS_VARIANTS)
+        check_choice("obs", obs, OBS_VARIANTS)
         if obs != variant:
             raise ValueError(f"{checkpoint['path']!r} is an NNC for obs={variant!r}, asked for obs={obs!r}")
     expected = observation_scale(variant, checkpoint["sun_angle_obs"])

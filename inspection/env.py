@@ -27,12 +27,14 @@ ACT3_SCALE_INIT, ACT3_SCALE_MIN, ACT3_SCALE_MAX = 1e-3, 1e-3, 0.1
 ACT3_SCALE_STEP, ACT3_SCALE_PERIOD = 5e-5, 1500
 
 
-def _check_choice(name: str, value, allowed: Sequence) -> None:
+def check_choice(name: str, value, allowed: Sequence) -> None:
+    """Raise ``ValueError`` naming ``name``, ``value`` and the ``allowed`` ones unless ``value`` is one of them."""
     if value not in allowed:
         raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
 
 
-def _check_positive(name: str, value) -> None:
+def check_positive(name: str, value) -> None:
+    """Raise ``ValueError`` naming ``name`` and ``value`` unless it is a positive finite number (not a bool)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
@@ -85,7 +87,7 @@ OBS_VARIANTS = OBSERVATIONS  # the allowed names (a live view: a variant added t
 
 
 def observation_features(obs: str) -> tuple[Feature, ...]:
-    _check_choice("obs", obs, OBSERVATIONS)
+    check_choice("obs", obs, OBSERVATIONS)
     return tuple(FEATURES[name] for name in OBSERVATIONS[obs])
 
 
@@ -101,7 +103,7 @@ def observation_entries(obs: str) -> dict[str, tuple[slice, float]]:
 def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
     """Per-entry factors [n] from the physical observation (m, m/s, count, rad, unit vector) to the
     docs/observations_and_reward.md one: 1/100 for positions, 2 for velocities, 1/100 for n_p, 1/π for a wrapped θ_Sun."""
-    _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+    check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
     scale = []
     for f in observation_features(obs):
         factor = 1.0 if (f.key == "sun_angle" and sun_angle_obs == "unwrapped") else f.scale
@@ -147,7 +149,7 @@ def reward_terms(reward) -> RewardTerms:
     if isinstance(reward, RewardTerms):
         return reward
     if isinstance(reward, str):
-        _check_choice("reward", reward, REWARDS)
+        check_choice("reward", reward, REWARDS)
         return REWARDS[reward]
     if isinstance(reward, Mapping):
         fields = [f.name for f in dataclasses.fields(RewardTerms)]
@@ -300,12 +302,12 @@ class InspectionEnv(EnvBase):
         seed: int | None = None,
     ):
         batch_size = check_batch_size(batch_size)
-        _check_choice("obs", obs, OBS_VARIANTS)
+        check_choice("obs", obs, OBS_VARIANTS)
         terms = reward_terms(reward)
-        _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
-        _check_choice("illumination", illumination, (True, False))
+        check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+        check_choice("illumination", illumination, (True, False))
         for name, value in (("crash_radius", crash_radius), ("max_distance", max_distance), ("dt", dt)):
-            _check_positive(name, value)
+            check_positive(name, value)
         if not max_distance > crash_radius:
             raise ValueError(f"max_distance must exceed crash_radius ({crash_radius}), got {max_distance}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:

@@ -22,7 +22,7 @@ from torch.nn import functional as F
 from torchrl.data import TensorSpec
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, _check_choice, observation_size
+from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, check_choice, observation_size
 
 if TYPE_CHECKING:  # a policy holds its composition as data; the networks build no env
     from inspection.factory import Composition
@@ -143,8 +143,8 @@ class DeterministicPolicy(nn.Module):
     def __init__(self, network: nn.Module, composition: Composition, clip: bool = True,
                  config: Mapping | None = None, metadata: Mapping | None = None):
         super().__init__()
-        _check_choice("obs", composition.obs, OBS_VARIANTS)
-        _check_choice("sun_angle_obs", composition.sun_angle_obs, SUN_ANGLE_OBS)
+        check_choice("obs", composition.obs, OBS_VARIANTS)
+        check_choice("sun_angle_obs", composition.sun_angle_obs, SUN_ANGLE_OBS)
         self.network = network
         self.composition, self.clip = composition, clip
         self.obs, self.sun_angle_obs = composition.obs, composition.sun_angle_obs

@@ -37,7 +37,8 @@ def draw_chief(ax, inspected: np.ndarray | None = None) -> None:
     ax.scatter(*points[~seen].T, s=6, c="tab:red", label="not inspected")
 
 
-def _equal_3d(ax, xyz: np.ndarray) -> None:
+def equal_3d(ax, xyz: np.ndarray) -> None:
+    """Equal x, y, z limits on the 3-D axes ``ax``, a cube around the points ``xyz`` [K, 3] m (at least the chief)."""
     center = (xyz.max(0) + xyz.min(0)) / 2
     half = max((xyz.max(0) - xyz.min(0)).max() / 2, CHIEF_RADIUS)
     for axis, c in zip("xyz", center):
@@ -52,7 +53,7 @@ def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray
         ax.plot(*np.asarray(xyz).T, lw=1, label=label)
         ax.scatter(*np.asarray(xyz)[0], marker="o", s=15)
         stacked.append(np.asarray(xyz))
-    _equal_3d(ax, np.concatenate(stacked + [np.zeros((1, 3))]))
+    equal_3d(ax, np.concatenate(stacked + [np.zeros((1, 3))]))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")

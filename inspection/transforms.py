@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from torchrl.envs import Compose, DoubleToFloat
 
-from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, _check_choice, observation_scale  # noqa: F401 (re-export)
+from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, check_choice, observation_scale  # noqa: F401 (re-export)
 
 
 def observation_norm(obs: str = "all", sun_angle_obs: str = "wrapped") -> Compose:
@@ -17,6 +17,6 @@ def observation_norm(obs: str = "all", sun_angle_obs: str = "wrapped") -> Compos
     The env itself emits docs/observations_and_reward.md's normalized observation (float64), so that its ``observation`` is
     the one docs/observations_and_reward.md defines; ``obs`` and ``sun_angle_obs`` are checked against the same choices.
     """
-    _check_choice("obs", obs, OBS_VARIANTS)
-    _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+    check_choice("obs", obs, OBS_VARIANTS)
+    check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
     return Compose(DoubleToFloat(in_keys=["observation", "reward"]))

@@ -315,6 +315,75 @@ def test_a_file_of_a_group_no_entry_point_composes_has_no_floor():
     assert _conf_home("nowhere/probe.yaml") is None
 
 
+def _private_reaches(path: Path) -> list[str]:
+    """Where a module uses another module's underscore names: ``from m import _name``, or ``x._name`` on anything
+    but ``self``, ``cls`` or ``super()`` for a ``_name`` the module does not define itself (a def, a class, an
+    assignment, ``self._name = ...``). Dunders are no one's private."""
+    import ast
+
+    tree = ast.parse(path.read_text())
+    own = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            own.add(node.name)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            own.add(node.id)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store) and \
+                isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"):
+            own.add(node.attr)
+
+    def private(name: str) -> bool:
+        return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            found += [f"from {node.module} import {a.name}" for a in node.names if private(a.name)]
+        elif isinstance(node, ast.Attribute) and private(node.attr) and node.attr not in own:
+            base = node.value
+            if isinstance(base, ast.Name) and base.id in ("self", "cls"):
+                continue
+            if isinstance(base, ast.Call) and getattr(base.func, "id", None) == "super":
+                continue
+            found.append(ast.unparse(node))
+    return sorted(set(found))
+
+
+# issue 33 (item 4): inspection/population.py still imports the checkpoint's old private spelling (that file is
+# another change's); drop the entry when it imports ``non_finite_tensors``
+PRIVATE_ALLOWED = {("population", "from inspection.checkpoint import _non_finite")}
+
+
+def test_no_module_reaches_into_another_modules_private_names():
+    """What a module takes from another is that module's public API (documented: what it takes and returns), never
+    an underscore name: renaming a private helper must not break a second module."""
+    package = REPO / "inspection"
+    reaches = [f"{module}: {reach}" for path in sorted(package.rglob("*.py"))
+               for module in [".".join(path.relative_to(package).with_suffix("").parts)]
+               for reach in _private_reaches(path) if (module, reach) not in PRIVATE_ALLOWED]
+    assert not reaches, "private names used across modules:\n" + "\n".join(reaches)
+
+
+@pytest.mark.parametrize("source, reach", [
+    ("from inspection.env import _check_choice\n", "from inspection.env import _check_choice"),
+    ("def f(rta, G, b, u):\n    return rta._solve(G, b, u, continuous=True)\n", "rta._solve"),
+    ("def f(rta):\n    return rta._general\n", "rta._general"),
+    ("class T:\n    def f(self, mocap):\n        self.mocap._history.clear()\n", "self.mocap._history"),
+])
+def test_the_private_check_catches_each_reach(tmp_path, source, reach):
+    path = tmp_path / "probe.py"
+    path.write_text(source)
+    assert _private_reaches(path) == [reach]
+
+
+def test_the_private_check_leaves_a_module_its_own_names(tmp_path):
+    path = tmp_path / "probe.py"
+    path.write_text("class M:\n    def __init__(self):\n        self._history = []\n"
+                    "    def take(self, other):\n        self._history = list(other._history) + [type(other).__name__]\n"
+                    "    def _reset(self, td):\n        return super()._reset(td)\n")
+    assert _private_reaches(path) == []
+
+
 PROBE = '''
 from torchrl.envs.transforms import Transform
 

@@ -224,6 +224,23 @@ def test_mocap_noise_latency_and_velocity_from_differences():
     assert 3 * 0.15e-3 < dynamic < 2e-3  # < 2 mm dynamic error at 1 m/s, well above static
 
 
+def test_mocap_take_restarts_the_masked_vehicles_from_another_system():
+    """``take``: vehicle 0 continues from the other system (its latency buffer and last measurement), vehicle 1 from
+    its own. Noiseless, latency 1 tick: the first measurement is each buffer's start, the next the new position,
+    whose velocity differences against that start (hand values)."""
+    quiet = MocapParams(position_std=0.0, position_std_per_speed=0.0, latency_ticks=1)
+    own, other = MotionCapture(quiet, dt=0.02), MotionCapture(quiet, dt=0.02)
+    own.reset(torch.tensor([[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], dtype=F64))
+    other.reset(torch.tensor([[5.0, 0.0, 0.0], [6.0, 0.0, 0.0]], dtype=F64))
+    own.take(other, torch.tensor([True, False]))
+    now, still = torch.full((2, 3), 9.0, dtype=F64), torch.zeros(2, 3, dtype=F64)
+    position, velocity = own.measure(now, still)
+    assert position[:, 0].tolist() == [5.0, 2.0] and velocity.abs().max() == 0.0
+    position, velocity = own.measure(now, still)
+    assert position[:, 0].tolist() == [9.0, 9.0]
+    assert velocity[:, 0].tolist() == pytest.approx([(9.0 - 5.0) / 0.02, (9.0 - 2.0) / 0.02])
+
+
 # --- experiment configs -------------------------------------------------------------------------------
 def test_experiment_configs_match_the_paper_table():
     table = {1: ("nnc", "baseline_none", False, False, 65, 10), 2: ("lqr", None, True, False, 65, 10),

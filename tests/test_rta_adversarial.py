@@ -176,7 +176,7 @@ def test_gradients_through_the_row_and_box_path():
     u = 2 * torch.rand(2000, 3, dtype=F64, generator=g) - 1
     rta = InspectionRTA()
     G, b, _ = rta.continuous_rows(s)
-    lower, upper = rta._bounds_from_axis_rows(G, b)
+    lower, upper = rta.bounds_from_axis_rows(G, b)
     tol = qp.feasibility_tolerance(G[:, :3], b[:, :3], lower, upper)
     clip = torch.minimum(torch.maximum(u, lower), upper)
     clip_ok = ((G[:, :3] @ clip[:, :, None])[..., 0] - b[:, :3] <= tol).all(-1)

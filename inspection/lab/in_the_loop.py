@@ -135,11 +135,7 @@ class LabInTheLoop(Transform):
             return
         m = mask[:, None]
         self.vehicle = quadrotor.QuadrotorState(*(torch.where(m, f, o) for f, o in zip(fresh, self.vehicle)))
-        history = [(torch.where(m, fp, op), torch.where(m, fv, ov))
-                   for (fp, fv), (op, ov) in zip(mocap._history, self.mocap._history)]
-        self.mocap._history.clear()
-        self.mocap._history.extend(history)
-        self.mocap._previous = torch.where(m, mocap._previous, self.mocap._previous)
+        self.mocap.take(mocap, mask)
         self._last = tuple(torch.where(m, f, o) for f, o in zip(last, self._last))
         if self.estimator:
             mm = mask[:, None, None]

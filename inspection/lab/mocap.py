@@ -41,7 +41,8 @@ class MocapParams:
 class MotionCapture:
     """One motion-capture system for a batch of vehicles, sampled once per lab tick.
 
-    ``reset(position)`` then, every tick, ``measure(position, velocity) -> (position, velocity)``.
+    ``reset(position)`` then, every tick, ``measure(position, velocity) -> (position, velocity)``;
+    ``take(other, mask)`` restarts some vehicles of the batch from another system's state.
     """
 
     def __init__(self, params: MocapParams = MocapParams(), dt: float = 0.02,
@@ -75,3 +76,15 @@ class MotionCapture:
         velocity_measured = (measured - self._previous) / self.dt
         self._previous = measured
         return measured, velocity_measured
+
+    def take(self, other: MotionCapture, mask: torch.Tensor) -> None:
+        """Where ``mask`` [B] (bool) is true, take ``other``'s state for vehicle b: its latency buffer (the true
+        positions and velocities of the last ``latency_ticks`` + 1 ticks, lab m, m/s) and its last measured
+        position (lab m, what the next velocity differences against); elsewhere keep this one's. Both systems
+        track the same batch [B, 3] with the same ``latency_ticks`` (the partial reset of a batch of vehicles)."""
+        m = mask[:, None]
+        history = [(torch.where(m, p_other, p), torch.where(m, v_other, v))
+                   for (p_other, v_other), (p, v) in zip(other._history, self._history)]
+        self._history.clear()
+        self._history.extend(history)
+        self._previous = torch.where(m, other._previous, self._previous)

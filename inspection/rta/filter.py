@@ -79,8 +79,9 @@ FILTER_CHUNK = 32768  # states per pass through the solver stages
 _ROW_SCALE_LIMIT = 1e50
 
 
-def _sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Rows ``G u <= b`` that the solvers can take at any finite state: (G, b, impossible [N, M] bool).
+def sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rows ``G u <= b`` (G [N, M, n], b [N, M], float64; u in N) that the solvers can take at any finite state:
+    (G [N, M, n], b [N, M], impossible [N, M] bool).
 
     At absurd states (|p| or |v| ~ 1e150 and beyond) the barrier terms overflow. A row with b = +inf holds for
     every u: it becomes 0 <= 0. A row with b = -inf or NaN, or a non-finite G, holds for no u: it becomes
@@ -112,6 +113,10 @@ class InspectionRTA(nn.Module):
     - ``h`` [N, K] float64: the K constraints' h at ``state`` (h1..h6 for the paper's set), without bias.
 
     ``others`` [N, J, 6] (optional, float64): the other spacecraft that relative constraints read (module doc).
+
+    Its solver is public for filters built on it (``inspection.rta.team.TeamRTA`` adds rows to each deputy's):
+    ``continuous_rows`` and ``discrete_rows`` give the rows, ``bounds_from_axis_rows`` folds the rows of one
+    control axis into bounds, ``general_rows`` lists the others, and ``solve`` solves a batch of them.
 
     Args:
         params: CBF constants (defaults: the paper's, a_max from constants).
@@ -180,12 +185,13 @@ class InspectionRTA(nn.Module):
         # continuous-time layout: rows on one control axis fold into bounds, the others stay general rows;
         # a chief-collision and a keep-in row (both along p_hat, opposite signs) are never active together
         self._axis_rows = [(i, c.axis) for i, c in enumerate(cbfs) if c.axis is not None]
-        self._general = [i for i, c in enumerate(cbfs) if c.axis is None]
+        # the constraints (indices into the K continuous-time rows) that bounds_from_axis_rows leaves as rows
+        self.general_rows: list[int] = [i for i, c in enumerate(cbfs) if c.axis is None]
         self._axis_index = (
             torch.tensor([i for i, _ in self._axis_rows], dtype=torch.long),
             torch.tensor([j for _, j in self._axis_rows], dtype=torch.long),
         )
-        kinds = [type(cbfs[i]) for i in self._general]
+        kinds = [type(cbfs[i]) for i in self.general_rows]
         self._exclusive = tuple(
             (a, b) for a in range(len(kinds)) for b in range(a + 1, len(kinds)) if {kinds[a], kinds[b]} == {ChiefCollision, KeepIn}
         )
@@ -278,9 +284,10 @@ class InspectionRTA(nn.Module):
                 b_rows.append(w[i] - sign * v_free[:, j])
         return torch.stack(G_rows, 1), torch.stack(b_rows, 1)
 
-    def _bounds_from_axis_rows(self, G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def bounds_from_axis_rows(self, G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Fold the continuous-time rows that act on one control axis (the axis speeds: (2 v_j / m) u_j <= b_j)
-        into the box: lower, upper [N, 3].
+        into the box: for the K rows G [N, K, 3] (per N), b [N, K] of ``continuous_rows``, the bounds
+        ``(lower, upper)`` [N, 3] N on the thrust, within [-2 u_max, 2 u_max].
 
         Each such row involves u_j alone, so with the box it is a bound lo_j <= u_j <= hi_j; the QP then has
         only the general rows (same feasible set, same optimum: 72 candidates instead of 299 for the paper's
@@ -306,19 +313,24 @@ class InspectionRTA(nn.Module):
         lower = torch.where(dead, full, lower)
         return lower, upper
 
-    def _solve(
+    def solve(
         self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
         weights: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """u [N, 3] and infeasible [N] for the CBF rows G [N, M, 3], b [N, M] plus the box; u_des in the box.
+        """min ||u - u_des||^2 over the box subject to G u <= b: ``(u [N, 3] N, infeasible [N] bool)``.
 
-        ``weights`` [M]: the rows' least-violation priorities, default the constraints' (discrete rows may carry
-        rows of their caller after this filter's own, ``TeamRTA``'s pair rows)."""
-        G, b, impossible = _sane_rows(G, b)
+        Takes the rows G [N, M, 3] (per N), b [N, M] and u_des [N, 3] N inside the box, all float64:
+        ``continuous=True`` the K rows of ``continuous_rows`` (the axis rows fold into bounds, the exact solver
+        takes ``general_rows``), ``continuous=False`` the rows of ``discrete_rows``, optionally followed by rows of
+        the caller's (``TeamRTA``'s pair rows). Where no u satisfies every row, ``u`` is the box control of least
+        weighted violation and ``infeasible`` is set; ``weights`` [M]: the rows' priorities in that fallback
+        (default: the constraints' ``violation_weights``, or ``discrete_weights``). A u that is not finite is
+        returned as 0 and flagged."""
+        G, b, impossible = sane_rows(G, b)
         if self.solver == "exact":
             if continuous:
-                lower, upper = self._bounds_from_axis_rows(G, b)
-                general = self._general
+                lower, upper = self.bounds_from_axis_rows(G, b)
+                general = self.general_rows
                 u, feasible, _ = solve_qp_exact(G[:, general], b[:, general], u_des, lower, upper, self._exclusive, self._select)
             else:
                 box = u_des.new_full(u_des.shape, self.u_max)
@@ -406,13 +418,13 @@ class InspectionRTA(nn.Module):
         u_box = u_des.clamp(-self.u_max, self.u_max)
         G, b, h = self.continuous_rows(state, others)
         if self.discrete_dt is None:
-            u, infeasible = self._solve(G, b, u_box, continuous=True)
+            u, infeasible = self.solve(G, b, u_box, continuous=True)
         else:
             u = u_box
             for _ in range(self.discrete_iters):
                 # linearize at the current answer; the detach keeps autograd to the last solve's active set
                 Gd, bd = self.discrete_rows(state, u.detach().clamp(-self.u_max, self.u_max))
-                u, infeasible = self._solve(Gd, bd, u_box, continuous=False)
+                u, infeasible = self.solve(Gd, bd, u_box, continuous=False)
         action = u.clamp(-self.u_max, self.u_max)
         intervened = torch.linalg.vector_norm(u_des - action, dim=-1) > self.intervention_tol
         return TensorDict(

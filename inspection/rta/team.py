@@ -25,7 +25,7 @@ from torch import nn
 
 from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
 from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, constraint_rows
-from inspection.rta.filter import InspectionRTA, _sane_rows
+from inspection.rta.filter import InspectionRTA, sane_rows
 from inspection.rta.robust import worst_case_state
 from inspection.rta.qp import (
     feasibility_tolerance,
@@ -252,7 +252,7 @@ class TeamRTA(nn.Module):
 
     def _pair_rows(self, states: torch.Tensor, others: torch.Tensor):
         """The joint pair rows, each pair {i < j} once: C [N, P, 3M] (g B on both deputies' controls), d [N, P],
-        and ``impossible`` [N, P] (rows ``_sane_rows`` found non-finite)."""
+        and ``impossible`` [N, P] (rows ``sane_rows`` found non-finite)."""
         N, M, _ = states.shape
         first, second = torch.triu_indices(M, M, 1, device=states.device)
         P = first.numel()
@@ -260,7 +260,7 @@ class TeamRTA(nn.Module):
         # its coefficient on u_first
         G, d, _ = constraint_rows(states[:, first].reshape(N * P, 6), self.A, self.B, (self.pair,),
                                   others[:, first, second - 1].reshape(N * P, 1, 6))
-        G, d, impossible = _sane_rows(G.reshape(N, P, 3), d.reshape(N, P))
+        G, d, impossible = sane_rows(G.reshape(N, P, 3), d.reshape(N, P))
         eye = torch.eye(M, dtype=states.dtype, device=states.device)
         on = (eye[first] - eye[second])[None, :, :, None]  # [1, P, M, 1]: +1 on u_first, -1 on u_second
         return (on * G[:, :, None, :]).reshape(N, P, 3 * M), d, impossible
@@ -281,14 +281,14 @@ class TeamRTA(nn.Module):
         N, M, _ = states.shape
         n = 3 * M
         target = u_box.reshape(N * M, 3)
-        G6, b6, impossible6 = _sane_rows(G6, b6)
+        G6, b6, impossible6 = sane_rows(G6, b6)
         # stage 1: the M single QPs (the joint QP without its pair rows)
-        u, deputy_infeasible = single._solve(G6, b6, target, continuous=continuous)
+        u, deputy_infeasible = single.solve(G6, b6, target, continuous=continuous)
         u = u.reshape(N, n)
         infeasible = deputy_infeasible.reshape(N, M).any(-1)
         if continuous:  # the axis speeds fold into bounds (InspectionRTA's layout)
-            lower, upper = (t.reshape(N, n) for t in single._bounds_from_axis_rows(G6, b6))
-            general, weights6 = single._general, single.violation_weights
+            lower, upper = (t.reshape(N, n) for t in single.bounds_from_axis_rows(G6, b6))
+            general, weights6 = single.general_rows, single.violation_weights
         else:  # discrete rows are all general (a velocity after the hold moves with two axes' thrust)
             upper = u_box.new_full((N, n), self.u_max)
             lower = -upper
@@ -372,7 +372,7 @@ class TeamRTA(nn.Module):
         for _ in range(f.discrete_iters):
             G6, b6 = f.discrete_rows(x, u.detach().clamp(-self.u_max, self.u_max))
             if M == 1:  # InspectionRTA's discrete solve itself
-                u, infeasible = f._solve(G6, b6, target, continuous=False)
+                u, infeasible = f.solve(G6, b6, target, continuous=False)
             else:
                 u, infeasible = self._solve_rows(torch.cat([G6, G_pair], 1), torch.cat([b6, b_pair], 1), target, weights)
         h = f.continuous_rows(x)[2]
@@ -384,7 +384,7 @@ class TeamRTA(nn.Module):
         ``solve_qp_exact`` and ``solve_min_violation`` grow with the rows combinatorially). Where it is not
         certified (flagged): the least-violation control (``solve_min_violation_active_set``), and where that is
         not certified either, the answer of the deputy's own discrete rows (``InspectionRTA``'s, still flagged)."""
-        G, b, impossible = _sane_rows(G, b)
+        G, b, impossible = sane_rows(G, b)
         box = target.new_full(target.shape, self.u_max)
         u, certified, _, _ = solve_qp_active_set(G, b, target, -box, box, self.max_iterations)
         failed = ~certified
@@ -396,7 +396,7 @@ class TeamRTA(nn.Module):
             if not bool(ok.all()):
                 own = self.discrete.discrete_weights.numel()
                 rest = idx[~ok]
-                u_own, _ = self.discrete._solve(G[rest, :own], b[rest, :own], target[rest], continuous=False)
+                u_own, _ = self.discrete.solve(G[rest, :own], b[rest, :own], target[rest], continuous=False)
                 u_fb = u_fb.index_put(((~ok).nonzero()[:, 0],), u_own)
             u = u.index_put((idx,), u_fb)
         lost = ~torch.isfinite(u).all(-1)
@@ -421,7 +421,7 @@ class TeamRTA(nn.Module):
             w_lin = None if k == 0 else u_lin[:, first] - u_lin[:, second]
             coef, rhs = self._pair_step(rel, w_lin)  # [N, P, 2, 3], [N, P, 2]
             C_pair = (on * coef[:, :, :, None, :]).reshape(N, 2 * first.numel(), 3 * M)
-            C_pair, d_pair, impossible_pair = _sane_rows(C_pair, rhs.reshape(N, 2 * first.numel()))
+            C_pair, d_pair, impossible_pair = sane_rows(C_pair, rhs.reshape(N, 2 * first.numel()))
             u_new, infeasible_new = self._joint(states, others, u_box, f, G6, b6, C_pair, d_pair, impossible_pair,
                                                 continuous=False)
             if infeasible is None:

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from tensordict.nn import TensorDictModule
 
-from inspection.checkpoint import CHECKPOINT_FORMAT, _load_failure, _non_finite, checkpoint_path
+from inspection.checkpoint import CHECKPOINT_FORMAT, checkpoint_path, load_failure, non_finite_tensors
 from inspection.factory import UntrustedSpec, check_plain_data
 from inspection.team.env import TeamInspectionEnv
 from inspection.team.networks import ALGORITHMS, deterministic_team_policy, team_policy_network
@@ -81,7 +81,7 @@ def load_team_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dic
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:
         raise ValueError(f"{str(path)!r} is not a readable checkpoint: corrupt, truncated or not written by "
-                         f"inspection.team.train ({_load_failure(error)})") from None
+                         f"inspection.team.train ({load_failure(error)})") from None
     found = checkpoint.get("format") if isinstance(checkpoint, dict) else None
     if found != TEAM_CHECKPOINT_FORMAT:
         single = " (it is a single deputy's NNC: inspection.checkpoint.load_policy reads it)" \
@@ -98,7 +98,7 @@ def load_team_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dic
         check_plain_data(checkpoint["env"], "env")
     except UntrustedSpec as error:
         raise UntrustedSpec(f"{str(path)!r} was refused: its {error}") from None
-    non_finite = _non_finite(checkpoint)
+    non_finite = non_finite_tensors(checkpoint)
     if non_finite:
         raise ValueError(f"{str(path)!r} holds non-finite weights: {'; '.join(non_finite)}")
     checkpoint["path"] = str(path)

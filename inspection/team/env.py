@@ -27,9 +27,9 @@ from inspection.env import (
     SUN_ANGLE_OBS,
     VELOCITY_SCALE,
     AdaptiveDeltaVScale,
-    _check_choice,
-    _check_positive,
     check_batch_size,
+    check_choice,
+    check_positive,
     observation_features,
     observation_scale,
     observation_size,
@@ -125,13 +125,13 @@ class TeamInspectionEnv(EnvBase):
         batch_size = check_batch_size(batch_size)
         if isinstance(num_deputies, bool) or not isinstance(num_deputies, int) or not 1 <= num_deputies <= MAX_DEPUTIES:
             raise ValueError(f"num_deputies must be an integer in [1, {MAX_DEPUTIES}], got {num_deputies!r}")
-        _check_choice("obs", obs, OBSERVATIONS)
-        _check_choice("reward", reward, REWARDS)
-        _check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
-        _check_choice("illumination", illumination, (True, False))
+        check_choice("obs", obs, OBSERVATIONS)
+        check_choice("reward", reward, REWARDS)
+        check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+        check_choice("illumination", illumination, (True, False))
         for name, value in (("crash_radius", crash_radius), ("collision_distance", collision_distance),
                             ("max_distance", max_distance), ("dt", dt)):
-            _check_positive(name, value)
+            check_positive(name, value)
         if isinstance(start_separation, bool) or not isinstance(start_separation, (int, float)) \
                 or not 0 <= start_separation <= 50 or not math.isfinite(start_separation):
             raise ValueError(f"start_separation must be a number of m in [0, 50], got {start_separation!r}")

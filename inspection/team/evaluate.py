@@ -160,7 +160,7 @@ def trajectory_figure(episode: Mapping[str, np.ndarray], title: str):
     from matplotlib.figure import Figure
 
     from inspection.chief import CHIEF_RADIUS
-    from inspection.plots import _equal_3d
+    from inspection.plots import equal_3d
 
     figure = Figure(figsize=(11, 4.8))
     ax = figure.add_subplot(1, 2, 1, projection="3d")
@@ -173,7 +173,7 @@ def trajectory_figure(episode: Mapping[str, np.ndarray], title: str):
     for i in range(M):
         ax.plot(*positions[:, i].T, lw=1, color=colors[i], label=f"deputy {i}")
         ax.scatter(*positions[0, i], marker="o", s=15, color=colors[i])
-    _equal_3d(ax, np.concatenate([positions.reshape(-1, 3), points]))
+    equal_3d(ax, np.concatenate([positions.reshape(-1, 3), points]))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
