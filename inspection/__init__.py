@@ -4,6 +4,8 @@ from pathlib import Path
 
 import gymnasium
 
+from inspection.constants import EPISODE_STEPS
+
 __version__ = "0.1.0"
 
 # Package data, so a wheel carries them: the Hydra configs and the shipped NNCs (nothing looks for a repository).
@@ -13,4 +15,4 @@ POLICIES_DIR = Path(__file__).resolve().parent / "policies"
 if "inspection/Inspection-v0" not in gymnasium.registry:
     # max_episode_steps = InspectionEnv's max_steps: TimeLimit and the env's own truncation end the same step
     gymnasium.register(id="inspection/Inspection-v0", entry_point="inspection.gym:InspectionGymEnv",
-                       max_episode_steps=1223)
+                       max_episode_steps=EPISODE_STEPS)

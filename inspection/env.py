@@ -14,6 +14,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from inspection import chief, dynamics
+from inspection.constants import EPISODE_STEPS, MAX_DISTANCE
 from inspection.rta.cbf import COLLISION_RADIUS, barrier_values
 
 
@@ -293,8 +294,8 @@ class InspectionEnv(EnvBase):
         illumination: bool = True,
         reward: str = "paper",
         crash_radius: float = COLLISION_RADIUS,
-        max_distance: float = 1000.0,
-        max_steps: int = 1223,
+        max_distance: float = MAX_DISTANCE,
+        max_steps: int = EPISODE_STEPS,
         dt: float = 10.0,
         sun_angle_obs: str = "wrapped",
         sensor: bool | None = None,

@@ -42,6 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from inspection import plots, schema
 from inspection.checkpoint import find_runs, load_policy, read_each
+from inspection.constants import EVALUATION_SEED
 from inspection.export import check_ship_folder, export_policy, ship_selected
 from inspection.factory import Composition, transform_enabled
 from inspection.progress import Progress, check_every, show_bar
@@ -79,7 +80,7 @@ class EvaluationSettings:
     """
 
     episodes: int = 100
-    seed: int = 2024
+    seed: int = EVALUATION_SEED
     rta: Sequence[str] = ("off", "on")
     rta_spec: Mapping = field(default_factory=lambda: dict(SAFETY_FILTER))
     transforms: Mapping = field(default_factory=dict)

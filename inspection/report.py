@@ -31,7 +31,7 @@ import yaml
 from matplotlib.figure import Figure
 
 from inspection import plots
-from inspection.runs import atomic_text
+from inspection.runs import atomic_text, composed_group
 from inspection.selection import SELECTED, TABLE3_HEADER, table3_row
 
 METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
@@ -207,10 +207,8 @@ def _relative(path: Path, root: Path) -> str:
 def evaluation_setting(metrics: Mapping) -> str:
     """What one run was evaluated in, in words, from its ``evaluation/metrics.json``: the env (the paper's when its
     keywords are ``conf/env/paper.yaml``'s, episode length aside), the lab noise, the seed and the RTA modes."""
-    from inspection import CONFIG_DIR
-
     env, noise = metrics.get("env_eval") or {}, metrics.get("lab_noise_eval")
-    paper = yaml.safe_load((CONFIG_DIR / "env" / "paper.yaml").read_text())
+    paper = composed_group("env", "paper")
     # a keyword it lacks is InspectionEnv's default, which is the paper's
     is_paper = noise is None and all(env.get(k, v) == v for k, v in paper.items() if k != "max_steps")
     parts = []

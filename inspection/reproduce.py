@@ -44,15 +44,15 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from inspection import CONFIG_DIR, POLICIES_DIR, runs, schema
+from inspection import POLICIES_DIR, runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME
+from inspection.constants import EVALUATION_SEED
 from inspection.population import POPULATION_NAME
 from inspection.schema import STAGES
 
 log = logging.getLogger(__name__)
 
 EXPERIMENTS = (1, 2, 3, 4, 5, 6)
-EVALUATION_SEED = 2024  # the evaluation's env seed, inspection.evaluate's default
 
 
 class ReproduceError(ValueError):
@@ -277,14 +277,11 @@ def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
     from inspection.evaluate import EvaluationSettings, evaluate_runs
     from inspection.export import ship_selected
 
-    def group(name: str, option: str) -> dict:
-        return OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / name / f"{option}.yaml"))
-
     evaluation = cfg.scale.evaluate
     # the paper's env for every run, whatever it trained with: its env keywords and no lab noise
     settings = EvaluationSettings(
-        episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"), env=group("env", "paper"),
-        transforms={"lab_noise": group("lab_noise", "off")}, max_steps=evaluation.max_steps, export=evaluation.export,
+        episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"), env=runs.composed_group("env", "paper"),
+        transforms={"lab_noise": runs.composed_group("lab_noise", "off")}, max_steps=evaluation.max_steps, export=evaluation.export,
         progress=cfg.progress, progress_every=cfg.progress_every, ship=root / "policies")
     result = evaluate_runs(root / "train", settings)
     if cfg.install_policies:

@@ -13,6 +13,10 @@ configs use are registered by :func:`register_resolvers`, which every entry modu
 - ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one;
 - ``${inspection.resume_subdir:<train.resume>,<stamp>}``: where Hydra records this launch's config:
   ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one (its own ``.hydra`` stays);
+- ``${inspection.const:NAME}``: a number the code shares with the configs (:mod:`inspection.constants`).
+
+Code that reads a config outside an entry point's composition reads it through Hydra too
+(:func:`composed_group`), never as a bare YAML file: the configs' ``${...}`` and defaults lists hold.
 
 One writer. :func:`lock_run` holds an OS lock (``flock``) on ``<run>/.lock`` for as long as a process
 writes the run; a second process is refused with the folder and the holder's pid. The kernel releases
@@ -26,8 +30,10 @@ leaves the previous file or none, never half of one.
 from __future__ import annotations
 
 import contextlib
+import copy
 import errno
 import fcntl
+import functools
 import hashlib
 import logging
 import os
@@ -39,6 +45,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from omegaconf import OmegaConf
+
+from inspection.constants import constant
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +102,41 @@ def register_resolvers() -> None:
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_subdir", _resume_subdir, replace=True)
+    OmegaConf.register_new_resolver("inspection.const", constant, replace=True)
+
+
+def composed_group(group: str, option: str | int) -> dict:
+    """``conf/<group>/<option>.yaml`` as ``+<group>=<option>`` composes it (its defaults list merged in order, every
+    ``${...}`` resolved), as plain containers: the group's node only (a file that also writes elsewhere, ``# @package
+    _global_``, gives its own group's part). Composed by Hydra's compose API on :data:`inspection.CONFIG_DIR`, also
+    inside a running entry point (whose Hydra is put back after). ``ValueError`` for an option no file has."""
+    if not re.fullmatch(r"[\w.-]+", str(option)) or not re.fullmatch(r"[\w/]+", group):
+        raise ValueError(f"a config group and option are names ([A-Za-z0-9_.-]), got {group!r} and {option!r}")
+    return copy.deepcopy(_composed_group(group, str(option)))
+
+
+@functools.cache
+def _composed_group(group: str, option: str) -> dict:
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import MissingConfigException
+
+    from inspection import CONFIG_DIR
+
+    register_resolvers()
+    running = GlobalHydra.instance().hydra  # an entry point's, while one runs
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose(overrides=[f"+{group}='{option}'"])
+    except MissingConfigException:
+        raise ValueError(f"conf/{group} has no option {option!r}") from None
+    finally:
+        if running is not None:
+            GlobalHydra.instance().clear()
+            GlobalHydra.instance().initialize(running)
+    node = OmegaConf.select(cfg, group.replace("/", "."))
+    return OmegaConf.to_container(node, resolve=True)
 
 
 def shown(path: str | Path) -> str:

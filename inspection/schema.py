@@ -19,7 +19,8 @@ containers (``torch.load(weights_only=True)`` reads them back).
 :func:`register` stores the entry points' schemas in Hydra's ConfigStore; each primary config names its schema
 first in its defaults list (``conf/train.yaml``: ``- train_config``), which types the groups merged after it.
 The entry points call it before Hydra composes; so must code that composes these configs itself
-(``hydra.compose``).
+(``hydra.compose``). The team's schemas are :mod:`inspection.team.schema`'s, the lab's :mod:`inspection.lab.schema`'s
+(each with its ``register``), so that the single deputy's entry points load neither.
 """
 
 from __future__ import annotations
@@ -36,8 +37,10 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from inspection.constants import EVALUATION_SEED
 from inspection.env import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
+from inspection.runs import register_resolvers
 
 
 class ConfigError(ValueError):
@@ -317,7 +320,7 @@ class EvaluateConfig(ProgressSchema):
 
     run: str = MISSING
     episodes: int = number(100, ge=1, le=MAX_BATCH)
-    seed: int = number(2024, ge=0)
+    seed: int = number(EVALUATION_SEED, ge=0)
     rta_modes: List[str] = some_of(("off", "on"))
     obs: Optional[str] = None
     in_training_env: bool = False
@@ -422,8 +425,10 @@ ENTRY_POINTS = {"train_config": TrainConfig, "evaluate_config": EvaluateConfig, 
 
 def register(schemas: dict | None = None) -> None:
     """Store entry-point schemas (name -> schema; default :data:`ENTRY_POINTS`) in Hydra's ConfigStore, where each
-    primary config's defaults list names them. Storing one again replaces it with itself."""
+    primary config's defaults list names them, and register the resolvers the configs use
+    (:func:`inspection.runs.register_resolvers`). Storing one again replaces it with itself."""
     from hydra.core.config_store import ConfigStore
 
+    register_resolvers()
     for name, node in (ENTRY_POINTS if schemas is None else schemas).items():
         ConfigStore.instance().store(name=name, node=node)

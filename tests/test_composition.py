@@ -127,7 +127,7 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 # physics, its noise and its loop in the training env, lab_noise=on | closed_loop) sit low; its entry points on top.
 FLOORS = {
     0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "results",
-        "progress", "conf", "lab", "lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.setup"),
+        "progress", "conf", "constants", "lab", "lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.setup"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
     2: ("transforms", "rta.transform", "rta", "team.env", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
     3: ("networks", "team", "team.rollout", "team.transforms"),
@@ -382,6 +382,91 @@ def test_the_private_check_leaves_a_module_its_own_names(tmp_path):
                     "    def take(self, other):\n        self._history = list(other._history) + [type(other).__name__]\n"
                     "    def _reset(self, td):\n        return super()._reset(td)\n")
     assert _private_reaches(path) == []
+
+
+def test_code_reads_a_config_as_hydra_composes_it_also_inside_an_entry_point(tmp_path):
+    """``runs.composed_group`` (the lab's experiments, the paper env of the team evaluation and the report): the
+    group's file through Hydra, its defaults list merged and its ``${...}`` resolved; inside another running Hydra
+    (an entry point's stage) it reads inspection's configs and puts that Hydra back."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from inspection import runs
+
+    (tmp_path / "app.yaml").write_text("answer: 42\n")
+    runs._composed_group.cache_clear()  # compose now, inside the other Hydra
+    with initialize_config_dir(config_dir=str(tmp_path), version_base="1.3"):
+        experiment = runs.composed_group("experiment", 4)
+        paper = runs.composed_group("env", "paper")
+        assert compose("app").answer == 42  # the running Hydra, back
+    assert not GlobalHydra.instance().is_initialized()
+    # paper Table 4, experiment 4: baseline_all, S_p = 300, S_t = 20; the start every experiment shares comes first
+    assert list(experiment)[:2] == ["initial_state", "sun_angle"] and "defaults" not in experiment
+    assert experiment["initial_state"] == [21.8, -11.3, 41.8, 0.0, 0.0, 0.0] and experiment["sun_angle"] == 3.42
+    assert (experiment["id"], experiment["policy"], experiment["position_scale"], experiment["time_scale"]) == \
+        (4, "baseline_all", 300.0, 20.0)
+    assert paper == {"reward": "paper", "illumination": True, "crash_radius": 10.0, "max_distance": 1000.0,
+                     "max_steps": 1223, "dt": 10.0}  # the paper's env: 1223 steps of 10 s, r_max 1000 m
+    with pytest.raises(ValueError, match="conf/experiment has no option '7'"):
+        runs.composed_group("experiment", 7)
+
+
+def test_only_hydra_reads_the_configs():
+    """A config is read through Hydra only (an entry point's composition, or ``runs.composed_group``): no other
+    module names ``inspection.CONFIG_DIR``, beside which a bare YAML read would skip the defaults lists and the
+    ``${...}`` (``conf/env/paper.yaml``'s episode length is one)."""
+    import ast
+
+    readers = []
+    for path in sorted((REPO / "inspection").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        names = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)} | \
+            {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)} | \
+            {a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
+        if "CONFIG_DIR" in names:
+            readers.append(path.relative_to(REPO).as_posix())
+    assert readers == ["inspection/__init__.py", "inspection/runs.py"], readers
+
+
+def test_each_shared_number_has_one_definition():
+    """The paper's 1223 steps, its 1000 m bound and the evaluation seed 2024 are written in inspection/constants.py
+    only: the code imports them, the configs read them as ``${inspection.const:NAME}``, and they compose to the
+    paper's values."""
+    import ast
+
+    import yaml
+
+    found = []
+    for path in sorted((REPO / "inspection").rglob("*.py")):
+        if path.name == "constants.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and type(node.value) is int and node.value in (1223, 2024):
+                found.append(f"{path.name}:{node.lineno}: {node.value}")
+            elif isinstance(node, ast.arguments):
+                args = node.posonlyargs + node.args
+                pairs = [*zip(args[len(args) - len(node.defaults):], node.defaults),
+                         *zip(node.kwonlyargs, node.kw_defaults)]
+                found += [f"{path.name}:{d.lineno}: max_distance = {d.value}" for a, d in pairs
+                          if a.arg == "max_distance" and isinstance(d, ast.Constant)]
+            elif isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant) and \
+                    any(getattr(t, "id", None) == "MAX_DISTANCE" for t in node.targets):
+                found.append(f"{path.name}:{node.lineno}: MAX_DISTANCE = {node.value.value}")
+    for path in sorted(CONFIG_DIR.rglob("*.yaml")):
+        todo = [("", yaml.safe_load(path.read_text()))]
+        while todo:
+            key, node = todo.pop()
+            if isinstance(node, dict):
+                todo += list(node.items())
+            elif isinstance(node, list):
+                todo += [(key, n) for n in node]
+            elif (type(node) is int and node in (1223, 2024)) or (key == "max_distance" and node == 1000):
+                found.append(f"{path.relative_to(CONFIG_DIR)}: {key}: {node}")
+    assert not found, "write these as inspection.constants' names:\n" + "\n".join(found)
+    train, evaluate = composed("train", "+obs=all"), composed("evaluate", "run=x")
+    assert (train.env.max_steps, train.env.max_distance, evaluate.seed) == (1223, 1000.0, 2024)
+    assert composed("train", "+obs=all", "env=act3").env.max_steps == 1223
+    with pytest.raises(Exception, match="inspection.const must name one of"):
+        OmegaConf.to_container(OmegaConf.create({"x": "${inspection.const:EPISODE_STEP}"}), resolve=True)
 
 
 PROBE = '''

@@ -10,7 +10,7 @@ defaults:
 
 run: ???             # required: a folder holding checkpoints/last.pt, or a folder above several
 episodes: 100        # deterministic episodes per run and RTA setting
-seed: 2024           # env seed of the evaluation starts: the same episodes for every run
+seed: ${inspection.const:EVALUATION_SEED}   # env seed of the evaluation starts (2024): the same episodes for every run
 rta_modes: ["off", "on"]   # evaluate with the safety filter off and/or on (on uses the rta group's options)
 obs: null            # null: each run's own variant; none | all: require it
 in_training_env: false   # true: each run in its own training env instead of the env group's

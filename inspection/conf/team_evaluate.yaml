@@ -2,7 +2,7 @@
 #   python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_team_train
 run: ???             # required: a folder holding a team checkpoint (checkpoints/last.pt), or a folder above several
 episodes: 100        # deterministic team episodes per run and filter setting
-seed: 2024           # env seed of the evaluation starts: the same episodes for every run of a team size
+seed: ${inspection.const:EVALUATION_SEED}   # env seed of the evaluation starts (2024): the same episodes for every run of a team size
 rta_modes: ["off", "decentralized", "centralized"]   # the team filter off, per deputy (the reference's), or joint
 in_training_env: false   # true: each run in its own training env instead of the paper's (crash 10 m, bounds 1000 m)
 max_steps: null      # shorter episodes (null: the env's own, 1223)

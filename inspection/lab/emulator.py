@@ -29,12 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from tensordict import TensorDict
 
-from inspection import CONFIG_DIR, dynamics
+from inspection import dynamics
 from inspection.factory import make_env
-from inspection.runs import atomic_write
+from inspection.runs import atomic_write, composed_group
 from inspection.lab.frames import LabScale
 from inspection.lab.estimator import EstimatorParams, StateEstimator, controller_prefix, filter_prefix
 from inspection.lab.loop import LabLoop
@@ -78,16 +77,10 @@ Controller = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def experiment_config(number: int | str) -> dict:
-    """``conf/experiment/<number>.yaml`` as Hydra's ``+experiment=<number>`` composes it, for code that reads an
-    experiment without Hydra: the configs of its ``defaults`` list (the group's ``_common.yaml``, what every
-    experiment shares) merged in order, ``_self_`` (last where it is not listed) the experiment's own keys."""
-    folder = CONFIG_DIR / "experiment"
-    own = yaml.safe_load((folder / f"{number}.yaml").read_text())
-    defaults = own.pop("defaults", [])
-    config = {}
-    for name in defaults if "_self_" in defaults else [*defaults, "_self_"]:
-        config.update(own if name == "_self_" else yaml.safe_load((folder / f"{name}.yaml").read_text()))
-    return config
+    """``conf/experiment/<number>.yaml`` as Hydra's ``+experiment=<number>`` composes it (its ``defaults``: the
+    group's ``_common.yaml``, what every experiment shares, then the experiment's own keys), for code that reads an
+    experiment outside the lab's entry point (:func:`inspection.runs.composed_group`)."""
+    return composed_group("experiment", number)
 
 
 def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller:

@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import torch
 
+from inspection.constants import MAX_DISTANCE  # r_max, m
 from inspection.dynamics import MASS, MEAN_MOTION, U_MAX
 
 COLLISION_RADIUS = 10.0  # r_d + r_c, m
-MAX_DISTANCE = 1000.0  # r_max, m
 V_MAX = 1.0  # m/s, per axis
 NU0 = 0.2  # m/s
 NU1 = 2.0 * MEAN_MOTION  # 1/s

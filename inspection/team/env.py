@@ -20,6 +20,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase
 
 from inspection import chief, dynamics
+from inspection.constants import EPISODE_STEPS, MAX_DISTANCE
 from inspection.env import (
     OBSERVATIONS,
     POSITION_SCALE,
@@ -113,8 +114,8 @@ class TeamInspectionEnv(EnvBase):
         reward: str = "paper",
         crash_radius: float = COLLISION_RADIUS,
         collision_distance: float = 2 * DEPUTY_RADIUS,
-        max_distance: float = 1000.0,
-        max_steps: int = 1223,
+        max_distance: float = MAX_DISTANCE,
+        max_steps: int = EPISODE_STEPS,
         dt: float = 10.0,
         sun_angle_obs: str = "wrapped",
         start_separation: float = START_SEPARATION,

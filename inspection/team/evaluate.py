@@ -36,8 +36,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
-from inspection import CONFIG_DIR, runs, schema
+from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, read_each
+from inspection.constants import EVALUATION_SEED
 from inspection.progress import Progress
 from inspection.rta.team import SETTINGS as RTA_SETTINGS
 from inspection.rollout import summarize
@@ -51,9 +52,14 @@ from inspection.team.transforms import TeamSafetyFilter
 log = logging.getLogger(__name__)
 
 FOLDER = "team_evaluation"
-# where Table 3 is measured: conf/env/paper.yaml's reward, crash radius and bounds (their one definition)
-PAPER_ENV = {key: value for key, value in OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "env" / "paper.yaml")).items()
-             if key in ("reward", "crash_radius", "max_distance")}
+
+
+def paper_env() -> dict:
+    """Where Table 3 is measured: conf/env/paper.yaml's reward, crash radius and bounds (their one definition)."""
+    return {key: value for key, value in runs.composed_group("env", "paper").items()
+            if key in ("reward", "crash_radius", "max_distance")}
+
+
 # Table 3's team columns: (metric, label, how a run's episodes become one number)
 COLUMNS = (
     ("num_inspected", "team n_p", "mean"),
@@ -99,7 +105,7 @@ def evaluation_env(keywords: Mapping, setting: str, episodes: int, seed: int, in
                    max_steps: int | None = None, discrete_dt: float | None = None) -> TransformedEnv:
     """``episodes`` teams of the run's size and observation in the paper's env (or its own), with the filter of
     ``setting`` (``RTA_SETTINGS``) on the action path (``discrete_dt``: its discrete-time rows, ``TeamRTA``)."""
-    env_keywords = dict(keywords) if in_training_env else {**keywords, **PAPER_ENV}
+    env_keywords = dict(keywords) if in_training_env else {**keywords, **paper_env()}
     if max_steps is not None:
         env_keywords["max_steps"] = max_steps
     base = TeamInspectionEnv(batch_size=[episodes], seed=seed, **env_keywords)
@@ -201,7 +207,7 @@ def _plain(metrics: Mapping[str, torch.Tensor]) -> dict:
     return {k: v.tolist() for k, v in metrics.items()}
 
 
-def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
+def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = EVALUATION_SEED,
                        rta_modes: Sequence[str] = RTA_SETTINGS, in_training_env: bool = False,
                        max_steps: int | None = None, figures: bool = True, progress: str | bool = "auto",
                        progress_every: float = 30, bootstrap_reps: int = 2000, discrete_dt: float | None = None) -> dict:

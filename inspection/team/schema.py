@@ -13,6 +13,7 @@ from typing import List, Optional
 
 from omegaconf import MISSING
 
+from inspection.constants import EVALUATION_SEED
 from inspection.env import OBSERVATIONS
 from inspection.rta.team import SETTINGS as TEAM_FILTERS
 from inspection.schema import (
@@ -72,7 +73,7 @@ class TeamEvaluateConfig(ProgressSchema):
 
     run: str = MISSING
     episodes: int = number(100, ge=1, le=MAX_BATCH)
-    seed: int = number(2024, ge=0)
+    seed: int = number(EVALUATION_SEED, ge=0)
     rta_modes: List[str] = some_of(TEAM_FILTERS)
     in_training_env: bool = False
     max_steps: Optional[int] = number(None, ge=1)
@@ -116,7 +117,7 @@ class TeamReproduceConfig(ProgressSchema):
     root: str = MISSING
     stages: List[str] = some_of(TEAM_STAGES)
     rta_modes: List[str] = some_of(TEAM_FILTERS)
-    seed: int = number(2024, ge=0)
+    seed: int = number(EVALUATION_SEED, ge=0)
 
 
 ENTRY_POINTS = {"team_train_config": TeamTrainConfig, "team_evaluate_config": TeamEvaluateConfig,

@@ -3,5 +3,5 @@ reward: act3
 illumination: true
 crash_radius: 15.0     # m
 max_distance: 800.0    # m
-max_steps: 1223
+max_steps: ${inspection.const:EPISODE_STEPS}   # 1223 (inspection/constants.py)
 dt: 10.0               # s

@@ -2,6 +2,6 @@
 reward: paper          # 0.1 per new point - 0.1 delta-v
 illumination: true
 crash_radius: 10.0     # m
-max_distance: 1000.0   # m
-max_steps: 1223        # ≈ 2 orbits
+max_distance: ${inspection.const:MAX_DISTANCE}   # m, 1000 (inspection/constants.py: the one definition)
+max_steps: ${inspection.const:EPISODE_STEPS}      # 1223 steps, ≈ 2 orbits
 dt: 10.0               # s

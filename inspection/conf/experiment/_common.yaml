@@ -1,5 +1,5 @@
 # What experiments 1-6 share (paper Table 4, docs/lab.md): the deputy's start. Each <N>.yaml composes it first
-# in its defaults list, so the experiment's own keys come after it (Hydra's +experiment=N, and
-# inspection.lab.emulator.experiment_config for code that reads an experiment without Hydra).
+# in its defaults list, so the experiment's own keys come after it (Hydra's +experiment=N, which
+# inspection.lab.emulator.experiment_config composes for code outside the lab's entry point).
 initial_state: [21.8, -11.3, 41.8, 0.0, 0.0, 0.0]   # m, m/s (Hill's frame)
 sun_angle: 3.42  # rad
