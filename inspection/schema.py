@@ -51,12 +51,13 @@ MAX_BATCH = 2**20  # envs or episodes in one batch: beyond, the k-means sensor a
 MAX_DURATION = 1e6  # space s of one lab run (185 orbits; 5e6 ticks at S_t = 10): beyond, a recording outgrows memory
 
 
-def choices(name: str, allowed) -> type[Enum]:
+def choices(name: str, allowed, module: str = __name__) -> type[Enum]:
     """An enum whose members are the ``allowed`` names (each member's name is its value, and it compares and
-    hashes as that string)."""
+    hashes as that string). ``module``: the module that holds it under ``name``, so that pickle (Hydra's joblib and
+    Slurm launchers send the ConfigStore by cloudpickle) sends it by reference."""
     from enum import StrEnum
 
-    return StrEnum(name, {str(option): str(option) for option in allowed})
+    return StrEnum(name, {str(option): str(option) for option in allowed}, module=module)
 
 
 SunAngleObs = choices("SunAngleObs", SUN_ANGLE_OBS)

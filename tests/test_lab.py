@@ -1,6 +1,7 @@
 """Lab building blocks: scaling, quadrotor tracking, lab RTA, motion capture, experiment configs."""
 
 import dataclasses
+import enum
 import math
 import re
 
@@ -281,5 +282,19 @@ def test_the_lab_schemas_pickle_by_reference():
     mirrored = [schema.LabSchema, schema.EstimatorSchema, schema.SeparationSchema]
     nested = [f.type for cls in mirrored for f in dataclasses.fields(cls) if dataclasses.is_dataclass(f.type)]
     assert len(nested) >= 3  # the lab's rta, quadrotor and mocap blocks
-    for cls in [*mirrored, *nested, schema.LabConfig, schema.LabTeamConfig]:
+    for cls in [*mirrored, *nested, schema.LabConfig, schema.LabTeamConfig, schema.Loop, schema.LoopSetting,
+                schema.Controller]:
         assert pickle.loads(pickle.dumps(cls)) is cls
+
+
+def test_the_schemas_of_every_entry_point_pickle_by_reference():
+    """As the lab's: the single deputy's and the team's schemas and their choice enums come back as themselves."""
+    import pickle
+
+    from inspection import schema
+    from inspection.team import schema as team_schema
+
+    for module in (schema, team_schema):
+        for cls in [*module.ENTRY_POINTS.values(), *(v for v in vars(module).values()
+                                                     if isinstance(v, type) and issubclass(v, enum.Enum))]:
+            assert pickle.loads(pickle.dumps(cls)) is cls, cls

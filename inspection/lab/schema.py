@@ -30,9 +30,9 @@ from inspection.schema import register as schema_register
 
 EXPERIMENTS = (1, 2, 3, 4, 5, 6)
 LOOPS = ("open", "closed")
-Loop = choices("Loop", LOOPS)
-LoopSetting = choices("LoopSetting", (*LOOPS, "paper"))  # paper: the loops the paper ran for the experiment
-Controller = choices("Controller", ("nnc", "lqr"))
+Loop = choices("Loop", LOOPS, module=__name__)
+LoopSetting = choices("LoopSetting", (*LOOPS, "paper"), module=__name__)  # paper: the loops the paper ran
+Controller = choices("Controller", ("nnc", "lqr"), module=__name__)
 
 
 def mirror(params: type, extra: tuple = ()) -> type:

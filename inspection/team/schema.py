@@ -24,8 +24,8 @@ from inspection.schema import register as schema_register
 from inspection.team.env import MAX_DEPUTIES
 from inspection.team.networks import ALGORITHMS, POLICIES
 
-TeamPolicy = choices("TeamPolicy", POLICIES)
-TeamAlgorithm = choices("TeamAlgorithm", ALGORITHMS)
+TeamPolicy = choices("TeamPolicy", POLICIES, module=__name__)
+TeamAlgorithm = choices("TeamAlgorithm", ALGORITHMS, module=__name__)
 
 
 @dataclass
