@@ -45,7 +45,7 @@ from torch import nn
 from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
 
 from inspection import runs, schema
-from inspection.checkpoint import Checkpoint, _non_finite, save_checkpoint
+from inspection.checkpoint import Checkpoint, non_finite_tensors, save_checkpoint
 from inspection.collect import rollouts
 from inspection.env import AdaptiveDeltaVScale
 from inspection.factory import Composition
@@ -438,7 +438,7 @@ def load(path_or_run_dir) -> dict:
         raise ValueError(f"{str(path)!r} is not a readable population checkpoint ({type(error).__name__})") from None
     if not isinstance(state, dict) or state.get("format") != POPULATION_FORMAT or state.get("version") != POPULATION_VERSION:
         raise ValueError(f"{str(path)!r} is not an {POPULATION_FORMAT} v{POPULATION_VERSION} checkpoint")
-    bad = [f"member {k}: {problem}" for k, member in enumerate(state.get("members", [])) for problem in _non_finite(member)]
+    bad = [f"member {k}: {problem}" for k, member in enumerate(state.get("members", [])) for problem in non_finite_tensors(member)]
     if bad:
         raise ValueError(f"{str(path)!r} holds non-finite weights ({'; '.join(bad)}): take the members' own checkpoints")
     # killed between population.pt and the members' own files: not finished until every running member's file is

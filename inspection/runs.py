@@ -10,11 +10,13 @@ configs use are registered by :func:`register_resolvers`, which every entry modu
 
 - ``${inspection.run_id:}``: 6 random hex digits, drawn once per launch (cached, as Hydra's ``now``);
 - ``${inspection.join:a,b,...}``: the non-empty parts made path-safe and joined with ``_``;
-- ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one.
+- ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one;
+- ``${inspection.const:NAME}``: a number the code shares with the configs (:mod:`inspection.constants`).
 
 The train entry points record a launch's config themselves (:func:`record_launch`, ``hydra.output_subdir: null``),
 once they hold the run folder: ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one (its own
-``.hydra`` stays).
+``.hydra`` stays). Code that reads a config outside an entry point's composition reads it through Hydra too
+(:func:`composed_group`), never as a bare YAML file: the configs' ``${...}`` and defaults lists hold.
 
 One writer. :func:`lock_run` holds an OS lock (``flock``) on ``<run>/.lock`` for as long as a process
 writes the run; a second process is refused with the folder and the holder's pid. The kernel releases
@@ -35,8 +37,10 @@ checkpoint and raises :class:`Stopped`, whose one line says how to go on; the co
 from __future__ import annotations
 
 import contextlib
+import copy
 import errno
 import fcntl
+import functools
 import hashlib
 import logging
 import os
@@ -52,6 +56,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from omegaconf import OmegaConf
+
+from inspection.constants import constant
 
 log = logging.getLogger(__name__)
 
@@ -128,6 +134,41 @@ def register_resolvers() -> None:
     OmegaConf.register_new_resolver("inspection.run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)
+    OmegaConf.register_new_resolver("inspection.const", constant, replace=True)
+
+
+def composed_group(group: str, option: str | int) -> dict:
+    """``conf/<group>/<option>.yaml`` as ``+<group>=<option>`` composes it (its defaults list merged in order, every
+    ``${...}`` resolved), as plain containers: the group's node only (a file that also writes elsewhere, ``# @package
+    _global_``, gives its own group's part). Composed by Hydra's compose API on :data:`inspection.CONFIG_DIR`, also
+    inside a running entry point (whose Hydra is put back after). ``ValueError`` for an option no file has."""
+    if not re.fullmatch(r"[\w.-]+", str(option)) or not re.fullmatch(r"[\w/]+", group):
+        raise ValueError(f"a config group and option are names ([A-Za-z0-9_.-]), got {group!r} and {option!r}")
+    return copy.deepcopy(_composed_group(group, str(option)))
+
+
+@functools.cache
+def _composed_group(group: str, option: str) -> dict:
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import MissingConfigException
+
+    from inspection import CONFIG_DIR
+
+    register_resolvers()
+    running = GlobalHydra.instance().hydra  # an entry point's, while one runs
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose(overrides=[f"+{group}='{option}'"])
+    except MissingConfigException:
+        raise ValueError(f"conf/{group} has no option {option!r}") from None
+    finally:
+        if running is not None:
+            GlobalHydra.instance().clear()
+            GlobalHydra.instance().initialize(running)
+    node = OmegaConf.select(cfg, group.replace("/", "."))
+    return OmegaConf.to_container(node, resolve=True)
 
 
 def shown(path: str | Path) -> str:

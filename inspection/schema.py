@@ -19,7 +19,8 @@ containers (``torch.load(weights_only=True)`` reads them back).
 :func:`register` stores the entry points' schemas in Hydra's ConfigStore; each primary config names its schema
 first in its defaults list (``conf/train.yaml``: ``- train_config``), which types the groups merged after it.
 The entry points call it before Hydra composes; so must code that composes these configs itself
-(``hydra.compose``).
+(``hydra.compose``). The team's schemas are :mod:`inspection.team.schema`'s, the lab's :mod:`inspection.lab.schema`'s
+(each with its ``register``), so that the single deputy's entry points load neither.
 """
 
 from __future__ import annotations
@@ -36,11 +37,10 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from inspection.constants import EVALUATION_SEED
 from inspection.env import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
-from inspection.rta.team import SETTINGS as TEAM_FILTERS
-from inspection.team.env import MAX_DEPUTIES
-from inspection.team.networks import ALGORITHMS, POLICIES
+from inspection.runs import register_resolvers
 
 
 class ConfigError(ValueError):
@@ -54,19 +54,18 @@ MAX_DURATION = 1e6  # space s of one lab run (185 orbits; 5e6 ticks at S_t = 10)
 MAX_STEPS = 10**12
 
 
-def choices(name: str, allowed) -> type[Enum]:
+def choices(name: str, allowed, module: str = __name__) -> type[Enum]:
     """An enum whose members are the ``allowed`` names (each member's name is its value, and it compares and
-    hashes as that string)."""
+    hashes as that string). ``module``: the module that holds it under ``name``, so that pickle (Hydra's joblib and
+    Slurm launchers send the ConfigStore by cloudpickle) sends it by reference."""
     from enum import StrEnum
 
-    return StrEnum(name, {str(option): str(option) for option in allowed})
+    return StrEnum(name, {str(option): str(option) for option in allowed}, module=module)
 
 
 SunAngleObs = choices("SunAngleObs", SUN_ANGLE_OBS)
 Solver = choices("Solver", SOLVERS)
 ValueClipStyle = choices("ValueClipStyle", ("rllib", "ppo2"))
-TeamPolicy = choices("TeamPolicy", POLICIES)
-TeamAlgorithm = choices("TeamAlgorithm", ALGORITHMS)
 
 
 def number(default: Any = MISSING, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
@@ -309,24 +308,6 @@ class TrainSchema:
         return []
 
 
-@dataclass
-class TeamSchema:
-    """conf/team/*.yaml: the team and its algorithm (docs/teams.md)."""
-
-    num_deputies: int = number(ge=1, le=MAX_DEPUTIES)
-    policy: TeamPolicy = MISSING
-    algorithm: TeamAlgorithm = MISSING
-
-
-@dataclass
-class TeamTrainRTASchema:
-    """conf/team_train.yaml's ``rta``: the team filter in the training env (docs/teams.md "Training with the
-    filter")."""
-
-    mode: str = one_of(TEAM_FILTERS, "off")
-    discrete_dt: Optional[float] = number(None, gt=0)
-
-
 PROGRESS = ("auto", True, False)
 
 
@@ -368,33 +349,12 @@ class TrainConfig(RunSchema):
 
 
 @dataclass
-class TeamTrainConfig(RunSchema):
-    """conf/team_train.yaml (``python -m inspection.team.train``)."""
-
-    obs: Optional[ObsSchema] = None
-    env: EnvSchema = MISSING
-    ppo: PPOSchema = MISSING
-    team: TeamSchema = MISSING
-    train: TrainSchema = MISSING
-    rta: TeamTrainRTASchema = field(default_factory=TeamTrainRTASchema)
-
-    @staticmethod
-    def relations(node, prefix: str) -> list[str]:
-        if node.rta.discrete_dt is not None and node.rta.mode == "off":
-            return [f"rta.discrete_dt={node.rta.discrete_dt} sets the team filter's rows, but rta.mode=off trains "
-                    "without a filter: add rta.mode=decentralized or rta.mode=centralized"]
-        return [] if node.train.population == 1 else [
-            f"train.population is inspection.train's (one deputy); a team trains one run per job, got "
-            f"train.population={node.train.population}"]
-
-
-@dataclass
 class EvaluateConfig(ProgressSchema):
     """conf/evaluate.yaml (``python -m inspection.evaluate``)."""
 
     run: str = MISSING
     episodes: int = number(100, ge=1, le=MAX_BATCH)
-    seed: int = number(2024, ge=0)
+    seed: int = number(EVALUATION_SEED, ge=0)
     rta_modes: List[str] = some_of(("off", "on"))
     obs: Optional[str] = None
     in_training_env: bool = False
@@ -423,7 +383,7 @@ LAUNCHERS = ("basic", "local2", "joblib", "slurm", "submitit_slurm", "submitit_l
 Launcher = choices("Launcher", LAUNCHERS)
 
 
-def _overrides_relation(node, prefix: str, keys: tuple[str, ...]) -> list[str]:
+def overrides_relation(node, prefix: str, keys: tuple[str, ...]) -> list[str]:
     return [f"{prefix}{key} must be a list of key=value overrides, got {list(node[key])}" for key in keys
             if any("=" not in str(o) for o in node[key])]
 
@@ -441,7 +401,7 @@ class ScaleTrainSchema:
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        return _overrides_relation(node, prefix, ("overrides",))
+        return overrides_relation(node, prefix, ("overrides",))
 
 
 @dataclass
@@ -490,71 +450,19 @@ class ReproduceConfig(ProgressSchema):
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        return _overrides_relation(node, prefix, ("train_overrides", "launcher_overrides"))
+        return overrides_relation(node, prefix, ("train_overrides", "launcher_overrides"))
 
 
-@dataclass
-class TeamEvaluateConfig(ProgressSchema):
-    """conf/team_evaluate.yaml (``python -m inspection.team.evaluate``)."""
-
-    run: str = MISSING
-    episodes: int = number(100, ge=1, le=MAX_BATCH)
-    seed: int = number(2024, ge=0)
-    rta_modes: List[str] = some_of(TEAM_FILTERS)
-    in_training_env: bool = False
-    max_steps: Optional[int] = number(None, ge=1)
-    discrete_dt: Optional[float] = number(None, gt=0)
-    figures: bool = True
-    num_threads: int = number(2, ge=1)
-
-
-TEAM_STAGES = ("train", "evaluate", "report")  # inspection.team.reproduce's, in their order
-
-
-@dataclass
-class TeamScaleSchema:
-    """conf/team_scale/*.yaml: the team study's size."""
-
-    name: str = MISSING
-    team_sizes: List[int] = MISSING
-    seeds: int = number(ge=1)
-    obs: str = one_of(OBSERVATIONS)
-    ppo: str = MISSING
-    total_steps: Any = steps()
-    launcher: Launcher = MISSING
-    train_overrides: List[str] = field(default_factory=list)
-    episodes: int = number(ge=1, le=MAX_BATCH)
-    max_steps: Optional[int] = number(None, ge=1)
-
-    @staticmethod
-    def relations(node, prefix: str) -> list[str]:
-        sizes = list(node.team_sizes)
-        problems = _overrides_relation(node, prefix, ("train_overrides",))
-        if not sizes or len(set(sizes)) < len(sizes) or any(not 1 <= m <= MAX_DEPUTIES for m in sizes):
-            problems.append(f"{prefix}team_sizes must list distinct integers in [1, {MAX_DEPUTIES}], got {sizes}")
-        return problems
-
-
-@dataclass
-class TeamReproduceConfig(ProgressSchema):
-    """conf/team_reproduce.yaml (``python -m inspection.team.reproduce``)."""
-
-    team_scale: TeamScaleSchema = MISSING
-    root: str = MISSING
-    stages: List[str] = some_of(TEAM_STAGES)
-    rta_modes: List[str] = some_of(TEAM_FILTERS)
-    seed: int = number(2024, ge=0)
-
-
-ENTRY_POINTS = {"train_config": TrainConfig, "team_train_config": TeamTrainConfig, "evaluate_config": EvaluateConfig,
-                "reproduce_config": ReproduceConfig, "team_evaluate_config": TeamEvaluateConfig,
-                "team_reproduce_config": TeamReproduceConfig}
+# the single deputy's entry points (the team's: inspection.team.schema, the lab's: inspection.lab.schema)
+ENTRY_POINTS = {"train_config": TrainConfig, "evaluate_config": EvaluateConfig, "reproduce_config": ReproduceConfig}
 
 
 def register(schemas: dict | None = None) -> None:
     """Store entry-point schemas (name -> schema; default :data:`ENTRY_POINTS`) in Hydra's ConfigStore, where each
-    primary config's defaults list names them. Storing one again replaces it with itself."""
+    primary config's defaults list names them, and register the resolvers the configs use
+    (:func:`inspection.runs.register_resolvers`). Storing one again replaces it with itself."""
     from hydra.core.config_store import ConfigStore
 
+    register_resolvers()
     for name, node in (ENTRY_POINTS if schemas is None else schemas).items():
         ConfigStore.instance().store(name=name, node=node)

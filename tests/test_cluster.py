@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from inspection.checkpoint import load_checkpoint
@@ -238,8 +239,10 @@ RESUMABLE = ["+obs=none", "seed=0", *SMALL, f"train.total_steps={STEPS}", "train
 
 def test_submitits_signal_requeues_the_job_and_it_goes_on(slurm, tmp_path):
     """The signal Slurm sends ``signal_delay_s`` before the time limit (or on preemption), SIGUSR2 for submitit:
-    the job is requeued and, given no ``train.resume``, goes on from its own checkpoint (``train.resume=auto`` added
-    by the launcher), to the full budget, in the same launching command."""
+    training writes its checkpoint at the end of the iteration in progress, submitit requeues the job and, given no
+    ``train.resume``, it goes on from that checkpoint (``train.resume=auto`` added by the launcher), to the full
+    budget, in the same launching command: every TensorBoard step once, and the final weights bit for bit those
+    of the same run trained without a stop."""
     process = subprocess.Popen(command(*RESUMABLE, "hydra.sweep.dir=sweep"), cwd=tmp_path, env=environment(),
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -268,3 +271,11 @@ def test_submitits_signal_requeues_the_job_and_it_goes_on(slurm, tmp_path):
     checkpoint = load_checkpoint(run)
     assert checkpoint["finished"] and checkpoint["collected_steps"] == STEPS
     assert "train.resume=auto" in (run / ".hydra" / "overrides.yaml").read_text()  # the requeued job's record
+    assert loss_steps(run) == list(range(BATCH, STEPS + 1, BATCH))  # no step twice, none missing
+    alone = subprocess.run([sys.executable, "-m", "inspection.train", *RESUMABLE, "hydra.run.dir=alone"], cwd=tmp_path,
+                           env=environment(), capture_output=True, text=True, timeout=300)
+    assert alone.returncode == 0, alone.stderr[-2000:]
+    uninterrupted = load_checkpoint(tmp_path / "alone")
+    for part in ("state_dict", "value"):
+        for name, tensor in uninterrupted[part].items():
+            assert torch.equal(checkpoint[part][name], tensor), (part, name)

@@ -123,27 +123,40 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 
 
 # Every module's floor: a module imports (or names by a ``_target_``-style string) only modules on its floor or
-# below; the entry points of floor 6 do not reach into each other. The lab sits on them, the reproduction on top.
+# below; the entry points of floor 6 do not reach into each other. The lab's parts that training composes (its
+# physics, its noise and its loop in the training env, lab_noise=on | closed_loop) sit low; its entry points on top.
 FLOORS = {
     0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "results",
-        "progress", "conf", "slurm"),
+        "progress", "conf", "slurm", "constants", "lab", "lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta",
+        "lab.setup"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
-    2: ("transforms", "rta.transform", "rta", "team.env"),
+    2: ("transforms", "rta.transform", "rta", "team.env", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
     3: ("networks", "team", "team.rollout", "team.transforms"),
     4: ("factory", "gym", "team.networks"),
-    5: ("checkpoint", "export", "team.pettingzoo", "schema", "ppo"),
+    5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema", "ppo"),
     6: ("trainer", "report", "team.checkpoint"),
     7: ("team.train", "team.evaluate", "population"),  # teams of deputies, populations: built on the trainer's parts
     7.5: ("train", "evaluate"),  # the entry points over one deputy's and a team's parts (a population's too)
-    8: ("lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta", "lab.figures"),
-    9: ("lab", "lab.setup", "lab.loop", "lab.noise", "lab.estimator", "lab.schema"),
-    10: ("lab.in_the_loop",),
+    8: ("lab.figures",),
+    9: ("lab.schema",),
+    10: ("lab.team",),
     11: ("lab.emulator",),
     12: ("lab.__main__", "lab.robustness"),
     13: ("reproduce",),  # drives train, evaluate, the lab and the report
     14: ("team.reproduce",),  # drives the team's train and evaluate through reproduce's launcher
 }
 ENTRY_FLOORS = (6, 7.5)  # modules on these floors do not reach into each other (entry points and the loop they share)
+UNIFIED = 7.5  # the entry points of one deputy and of a team: they may hand a team's run to the team's parts
+# The team's modules: the single deputy's never reference them, so its entry points do not load the team's stack.
+TEAM = ("team", "lab.team")
+
+# Each primary config (conf/<name>.yaml) is its entry point's; the files of a group are composed by every entry
+# point whose defaults list names the group or that takes it appended (+obs=all), and sit on the lowest of their
+# floors: a _target_ they name is built there (conf/lab_noise/* by train, so LabNoise must be on train's floor).
+PRIMARY_CONFIGS = {"train": "train", "evaluate": "evaluate", "reproduce": "reproduce", "lab": "lab.__main__",
+                   "lab_team": "lab.team", "team_train": "team.train", "team_evaluate": "team.evaluate",
+                   "team_reproduce": "team.reproduce"}
+APPENDED_GROUPS = {"train": ("obs",), "team_train": ("obs",), "lab": ("experiment",), "lab_team": ("team_experiment",)}
 
 
 def _floor(module: str) -> int | None:
@@ -157,10 +170,60 @@ def _floor(module: str) -> int | None:
     return None
 
 
+def _in_team(name: str) -> bool:
+    name = name.removeprefix("inspection.")
+    return any(name == t or name.startswith(t + ".") for t in TEAM)
+
+
+def _conf_homes() -> dict[str, list[str]]:
+    """The entry modules that compose each primary config (``train.yaml``) and each group (``lab_noise``)."""
+    import yaml
+
+    homes = {}
+    for name, module in PRIMARY_CONFIGS.items():
+        homes.setdefault(f"{name}.yaml", []).append(module)
+        defaults = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text()).get("defaults", [])
+        groups = [next(iter(d)).removeprefix("override ").removeprefix("optional ") for d in defaults
+                  if isinstance(d, dict)]
+        for group in [*groups, *APPENDED_GROUPS.get(name, ())]:
+            homes.setdefault(group, []).append(module)
+    return homes
+
+
+def _conf_home(relative: str) -> tuple[str, int, bool] | None:
+    """(source name, floor, a team file) of ``conf/<relative>``: its entry points' lowest floor; None: no entry
+    point composes it."""
+    path = Path(relative)
+    modules = _conf_homes().get(path.name if len(path.parts) == 1 else path.parent.as_posix())
+    if not modules:
+        return None
+    return f"conf/{relative}", min(_floor(m) for m in modules), all(_in_team(m) for m in modules)
+
+
+def _module_named(dotted: str) -> str:
+    """The module of a dotted name: ``inspection.lab.noise.LabNoise`` -> ``inspection.lab.noise``."""
+    return dotted.rpartition(".")[0] if dotted.rpartition(".")[2][:1].isupper() else dotted
+
+
 def _references(path: Path) -> set[str]:
-    """The inspection modules a file imports at run time or names in a dotted string (a ``_target_``)."""
+    """The inspection modules a file imports at run time or names in a dotted string (a ``_target_``); of a YAML
+    file, the modules its ``_target_`` values name."""
     import ast
 
+    if path.suffix == ".yaml":
+        import yaml
+
+        names, todo = set(), [yaml.safe_load(path.read_text())]
+        while todo:
+            node = todo.pop()
+            if isinstance(node, dict):
+                target = node.get("_target_")
+                if isinstance(target, str) and re.fullmatch(r"inspection(\.\w+)+", target):
+                    names.add(_module_named(target))
+                todo += list(node.values())
+            elif isinstance(node, list):
+                todo += node
+        return names
     tree = ast.parse(path.read_text())
     typing_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
                    and getattr(node.test, "id", None) == "TYPE_CHECKING" for n in ast.walk(node)}
@@ -176,46 +239,237 @@ def _references(path: Path) -> set[str]:
             names |= {a.name for a in node.names if a.name.startswith("inspection.")}
         elif isinstance(node, ast.Constant) and isinstance(node.value, str) and \
                 re.fullmatch(r"inspection(\.\w+)+", node.value):
-            names.add(node.value.rpartition(".")[0] if node.value.rpartition(".")[2][:1].isupper() else node.value)
+            names.add(_module_named(node.value))
     return names
 
 
 DISPATCHES: set = set()  # no arrow up: the entry point train sits above the population it hands a job to
 
 
-def test_layers_import_one_way():
-    """No arrow runs up: not by an import, not by a dotted name in code (a factory naming a lab transform)."""
+def _arrow(source: str, floor: int, team: bool, target: str) -> str | None:
+    """What is wrong with ``source`` (a module or a conf file on ``floor``; ``team``: one of the team's)
+    referencing ``target`` (``inspection.<module>``), or None."""
+    name, to = target.removeprefix("inspection."), _floor(target)
+    if to is None or (source, name) in DISPATCHES:
+        return None
+    if to > floor:
+        return f"{source} (floor {floor}) -> {target} (floor {to}): up a floor"
+    if to == floor and floor in ENTRY_FLOORS and name != source:
+        return f"{source} -> {target}: one entry point reaching into another"
+    if _in_team(name) and not team and floor != UNIFIED:
+        return f"{source} -> {target}: the single deputy loading the team's modules"
+    return None
+
+
+def _sources() -> dict[str, tuple[Path, int | None, bool]]:
+    """Every module and conf file: (path, floor, a team one)."""
     package = REPO / "inspection"
     modules = {".".join(p.relative_to(package).with_suffix("").parts): p for p in package.rglob("*.py")}
     modules.pop("__init__")
-    unplaced = [m for m in modules if _floor(m) is None]
-    assert not unplaced, f"give these modules a floor in FLOORS: {unplaced}"
-    upward = []
-    for module, path in modules.items():
-        for target in _references(path):
-            floor, mine = _floor(target), _floor(module)
-            if floor is None:
-                continue
-            if (module, target.removeprefix("inspection.")) in DISPATCHES:
-                continue
-            if floor > mine or (floor == mine and mine in ENTRY_FLOORS and target.removeprefix("inspection.") != module):
-                upward.append(f"{module} (floor {mine}) -> {target} (floor {floor})")
-    assert not upward, "arrows that run up:\n" + "\n".join(upward)
+    sources = {m: (p, _floor(m), _in_team(m)) for m, p in modules.items()}
+    for path in sorted(CONFIG_DIR.rglob("*.yaml")):
+        home = _conf_home(path.relative_to(CONFIG_DIR).as_posix())
+        sources[f"conf/{path.relative_to(CONFIG_DIR).as_posix()}"] = (path, *(home[1:] if home else (None, False)))
+    return sources
 
 
-@pytest.mark.parametrize("source, arrow", [
-    ("from inspection.train import dashboard_layout", "evaluate"),  # evaluate reaching into train
-    ("from inspection import train", "population"),  # the library reaching into the entry point that uses it
-    ("from inspection.factory import make_env", "networks"),  # a network class building envs
-    ("from inspection.lab.emulator import LabSetup", "lab/in_the_loop"),
-    ("LAB_NOISE = 'inspection.lab.noise.LabNoise'", "factory"),  # a _target_ string of the top floor
+def test_layers_import_one_way():
+    """No arrow runs up: not by an import, not by a dotted name in code (a factory naming a lab transform), not by
+    a ``_target_`` in a config (train building a transform of the lab's top floor); the single deputy loads
+    nothing of the team's."""
+    sources = _sources()
+    unplaced = [name for name, (_, floor, _) in sources.items() if floor is None]
+    assert not unplaced, f"give these a floor (FLOORS; a conf file: PRIMARY_CONFIGS or APPENDED_GROUPS): {unplaced}"
+    arrows = [arrow for name, (path, floor, team) in sources.items() for target in _references(path)
+              if (arrow := _arrow(name, floor, team, target))]
+    assert not arrows, "arrows that run up:\n" + "\n".join(arrows)
+
+
+@pytest.mark.parametrize("name, source, home", [
+    ("probe.py", "from inspection.train import dashboard_layout", "evaluate"),  # evaluate reaching into train
+    ("probe.py", "from inspection import train", "population"),  # the library reaching into the entry point above it
+    ("probe.py", "from inspection import trainer", "ppo"),  # the loss reaching into the loop that uses it
+    ("probe.py", "from inspection.factory import make_env", "networks"),  # a network class building envs
+    ("probe.py", "from inspection.lab.emulator import LabSetup", "lab.in_the_loop"),
+    ("probe.py", "LAB_NOISE = 'inspection.lab.emulator.LabSetup'", "factory"),  # a _target_ string of the top floor
+    # issue 33: the lab's schema importing the team lab, which imports the lab's schema
+    ("probe.py", "from inspection.lab.team import SeparationParams", "lab.schema"),
+    # issue 33: the single deputy's schema importing the team's stack, which every entry point then loads
+    ("probe.py", "from inspection.team.env import MAX_DEPUTIES", "schema"),
+    ("probe.py", "from inspection.team.networks import POLICIES", "schema"),
+    # issue 33: a training config naming a transform of the lab's top floor, which train instantiates
+    ("lab_noise/probe.yaml", "lab_noise:\n  _target_: inspection.lab.emulator.Probe\n", "conf"),
+    ("rta/probe.yaml", "_target_: inspection.lab.robustness.Probe\n", "conf"),
+    ("env/probe.yaml", "wrapped: {inner: [{_target_: inspection.evaluate.Probe}]}\n", "conf"),
 ])
-def test_the_layer_check_catches_each_arrow(tmp_path, source, arrow):
-    module = arrow.replace("/", ".")
+def test_the_layer_check_catches_each_arrow(tmp_path, name, source, home):
+    path = tmp_path / name
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(source)
+    where = _conf_home(name) if home == "conf" else (home, _floor(home), _in_team(home))
+    arrows = [a for t in _references(path) if (a := _arrow(*where, t))]
+    assert arrows, _references(path)
+
+
+def test_a_file_of_a_group_no_entry_point_composes_has_no_floor():
+    assert _conf_home("lab_noise/on.yaml")[1:] == (6, False)  # train's and evaluate's: train's floor
+    assert _conf_home("experiment/2.yaml")[1:] == (12, False)  # the lab's
+    assert _conf_home("team/3.yaml")[1:] == (7, True)
+    assert _conf_home("nowhere/probe.yaml") is None
+
+
+def _private_reaches(path: Path) -> list[str]:
+    """Where a module uses another module's underscore names: ``from m import _name``, or ``x._name`` on anything
+    but ``self``, ``cls`` or ``super()`` for a ``_name`` the module does not define itself (a def, a class, an
+    assignment, ``self._name = ...``). Dunders are no one's private."""
+    import ast
+
+    tree = ast.parse(path.read_text())
+    own = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            own.add(node.name)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            own.add(node.id)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store) and \
+                isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"):
+            own.add(node.attr)
+
+    def private(name: str) -> bool:
+        return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            found += [f"from {node.module} import {a.name}" for a in node.names if private(a.name)]
+        elif isinstance(node, ast.Attribute) and private(node.attr) and node.attr not in own:
+            base = node.value
+            if isinstance(base, ast.Name) and base.id in ("self", "cls"):
+                continue
+            if isinstance(base, ast.Call) and getattr(base.func, "id", None) == "super":
+                continue
+            found.append(ast.unparse(node))
+    return sorted(set(found))
+
+
+# issue 33 (item 4): inspection/population.py still imports the checkpoint's old private spelling (that file is
+# another change's); drop the entry when it imports ``non_finite_tensors``
+PRIVATE_ALLOWED: set = set()  # none: what a module takes from another is its public API
+
+
+def test_no_module_reaches_into_another_modules_private_names():
+    """What a module takes from another is that module's public API (documented: what it takes and returns), never
+    an underscore name: renaming a private helper must not break a second module."""
+    package = REPO / "inspection"
+    reaches = [f"{module}: {reach}" for path in sorted(package.rglob("*.py"))
+               for module in [".".join(path.relative_to(package).with_suffix("").parts)]
+               for reach in _private_reaches(path) if (module, reach) not in PRIVATE_ALLOWED]
+    assert not reaches, "private names used across modules:\n" + "\n".join(reaches)
+
+
+@pytest.mark.parametrize("source, reach", [
+    ("from inspection.env import _check_choice\n", "from inspection.env import _check_choice"),
+    ("def f(rta, G, b, u):\n    return rta._solve(G, b, u, continuous=True)\n", "rta._solve"),
+    ("def f(rta):\n    return rta._general\n", "rta._general"),
+    ("class T:\n    def f(self, mocap):\n        self.mocap._history.clear()\n", "self.mocap._history"),
+])
+def test_the_private_check_catches_each_reach(tmp_path, source, reach):
     path = tmp_path / "probe.py"
-    path.write_text(source + "\n")
-    found = _references(path)
-    assert any(_floor(t) > _floor(module) or (_floor(t) == _floor(module) and _floor(t) in ENTRY_FLOORS) for t in found), found
+    path.write_text(source)
+    assert _private_reaches(path) == [reach]
+
+
+def test_the_private_check_leaves_a_module_its_own_names(tmp_path):
+    path = tmp_path / "probe.py"
+    path.write_text("class M:\n    def __init__(self):\n        self._history = []\n"
+                    "    def take(self, other):\n        self._history = list(other._history) + [type(other).__name__]\n"
+                    "    def _reset(self, td):\n        return super()._reset(td)\n")
+    assert _private_reaches(path) == []
+
+
+def test_code_reads_a_config_as_hydra_composes_it_also_inside_an_entry_point(tmp_path):
+    """``runs.composed_group`` (the lab's experiments, the paper env of the team evaluation and the report): the
+    group's file through Hydra, its defaults list merged and its ``${...}`` resolved; inside another running Hydra
+    (an entry point's stage) it reads inspection's configs and puts that Hydra back."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from inspection import runs
+
+    (tmp_path / "app.yaml").write_text("answer: 42\n")
+    runs._composed_group.cache_clear()  # compose now, inside the other Hydra
+    with initialize_config_dir(config_dir=str(tmp_path), version_base="1.3"):
+        experiment = runs.composed_group("experiment", 4)
+        paper = runs.composed_group("env", "paper")
+        assert compose("app").answer == 42  # the running Hydra, back
+    assert not GlobalHydra.instance().is_initialized()
+    # paper Table 4, experiment 4: baseline_all, S_p = 300, S_t = 20; the start every experiment shares comes first
+    assert list(experiment)[:2] == ["initial_state", "sun_angle"] and "defaults" not in experiment
+    assert experiment["initial_state"] == [21.8, -11.3, 41.8, 0.0, 0.0, 0.0] and experiment["sun_angle"] == 3.42
+    assert (experiment["id"], experiment["policy"], experiment["position_scale"], experiment["time_scale"]) == \
+        (4, "baseline_all", 300.0, 20.0)
+    assert paper == {"reward": "paper", "illumination": True, "crash_radius": 10.0, "max_distance": 1000.0,
+                     "max_steps": 1223, "dt": 10.0}  # the paper's env: 1223 steps of 10 s, r_max 1000 m
+    with pytest.raises(ValueError, match="conf/experiment has no option '7'"):
+        runs.composed_group("experiment", 7)
+
+
+def test_only_hydra_reads_the_configs():
+    """A config is read through Hydra only (an entry point's composition, or ``runs.composed_group``): no other
+    module names ``inspection.CONFIG_DIR``, beside which a bare YAML read would skip the defaults lists and the
+    ``${...}`` (``conf/env/paper.yaml``'s episode length is one)."""
+    import ast
+
+    readers = []
+    for path in sorted((REPO / "inspection").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        names = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)} | \
+            {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)} | \
+            {a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
+        if "CONFIG_DIR" in names:
+            readers.append(path.relative_to(REPO).as_posix())
+    assert readers == ["inspection/__init__.py", "inspection/runs.py"], readers
+
+
+def test_each_shared_number_has_one_definition():
+    """The paper's 1223 steps, its 1000 m bound and the evaluation seed 2024 are written in inspection/constants.py
+    only: the code imports them, the configs read them as ``${inspection.const:NAME}``, and they compose to the
+    paper's values."""
+    import ast
+
+    import yaml
+
+    found = []
+    for path in sorted((REPO / "inspection").rglob("*.py")):
+        if path.name == "constants.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and type(node.value) is int and node.value in (1223, 2024):
+                found.append(f"{path.name}:{node.lineno}: {node.value}")
+            elif isinstance(node, ast.arguments):
+                args = node.posonlyargs + node.args
+                pairs = [*zip(args[len(args) - len(node.defaults):], node.defaults),
+                         *zip(node.kwonlyargs, node.kw_defaults)]
+                found += [f"{path.name}:{d.lineno}: max_distance = {d.value}" for a, d in pairs
+                          if a.arg == "max_distance" and isinstance(d, ast.Constant)]
+            elif isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant) and \
+                    any(getattr(t, "id", None) == "MAX_DISTANCE" for t in node.targets):
+                found.append(f"{path.name}:{node.lineno}: MAX_DISTANCE = {node.value.value}")
+    for path in sorted(CONFIG_DIR.rglob("*.yaml")):
+        todo = [("", yaml.safe_load(path.read_text()))]
+        while todo:
+            key, node = todo.pop()
+            if isinstance(node, dict):
+                todo += list(node.items())
+            elif isinstance(node, list):
+                todo += [(key, n) for n in node]
+            elif (type(node) is int and node in (1223, 2024)) or (key == "max_distance" and node == 1000):
+                found.append(f"{path.relative_to(CONFIG_DIR)}: {key}: {node}")
+    assert not found, "write these as inspection.constants' names:\n" + "\n".join(found)
+    train, evaluate = composed("train", "+obs=all"), composed("evaluate", "run=x")
+    assert (train.env.max_steps, train.env.max_distance, evaluate.seed) == (1223, 1000.0, 2024)
+    assert composed("train", "+obs=all", "env=act3").env.max_steps == 1223
+    with pytest.raises(Exception, match="inspection.const must name one of"):
+        OmegaConf.to_container(OmegaConf.create({"x": "${inspection.const:EPISODE_STEP}"}), resolve=True)
 
 
 PROBE = '''

@@ -21,16 +21,18 @@ from omegaconf import MISSING, OmegaConf
 from inspection.env import OBSERVATIONS
 from inspection.lab.estimator import EstimatorParams
 from inspection.lab.setup import LabSetup
-from inspection.lab.team import FILTERS, ROBUST_SIGMAS, SeparationParams
+from inspection.lab.lab_rta import SeparationParams
+from inspection.rta.robust import ROBUST_SIGMAS
+from inspection.rta.team import SETTINGS as FILTERS
 from inspection.runs import path_safe
 from inspection.schema import MAX_DURATION, ProgressSchema, RTASchema, choices, number, one_of, some_of
 from inspection.schema import register as schema_register
 
 EXPERIMENTS = (1, 2, 3, 4, 5, 6)
 LOOPS = ("open", "closed")
-Loop = choices("Loop", LOOPS)
-LoopSetting = choices("LoopSetting", (*LOOPS, "paper"))  # paper: the loops the paper ran for the experiment
-Controller = choices("Controller", ("nnc", "lqr"))
+Loop = choices("Loop", LOOPS, module=__name__)
+LoopSetting = choices("LoopSetting", (*LOOPS, "paper"), module=__name__)  # paper: the loops the paper ran
+Controller = choices("Controller", ("nnc", "lqr"), module=__name__)
 
 
 def mirror(params: type, extra: tuple = ()) -> type:

@@ -36,12 +36,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
-from inspection import CONFIG_DIR, runs, schema
+from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, read_each
+from inspection.constants import EVALUATION_SEED
 from inspection.progress import Progress
 from inspection.rta.team import SETTINGS as RTA_SETTINGS
 from inspection.rollout import summarize
 from inspection.runs import atomic_text, cli, discarded_on_failure, one_line_errors
+from inspection.team import schema as team_schema
 from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
 from inspection.team.env import TeamInspectionEnv, team_observation_norm
 from inspection.team.rollout import run_team_episodes
@@ -50,9 +52,14 @@ from inspection.team.transforms import TeamSafetyFilter
 log = logging.getLogger(__name__)
 
 FOLDER = "team_evaluation"
-# where Table 3 is measured: conf/env/paper.yaml's reward, crash radius and bounds (their one definition)
-PAPER_ENV = {key: value for key, value in OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "env" / "paper.yaml")).items()
-             if key in ("reward", "crash_radius", "max_distance")}
+
+
+def paper_env() -> dict:
+    """Where Table 3 is measured: conf/env/paper.yaml's reward, crash radius and bounds (their one definition)."""
+    return {key: value for key, value in runs.composed_group("env", "paper").items()
+            if key in ("reward", "crash_radius", "max_distance")}
+
+
 # Table 3's team columns: (metric, label, how a run's episodes become one number)
 COLUMNS = (
     ("num_inspected", "team n_p", "mean"),
@@ -98,7 +105,7 @@ def evaluation_env(keywords: Mapping, setting: str, episodes: int, seed: int, in
                    max_steps: int | None = None, discrete_dt: float | None = None) -> TransformedEnv:
     """``episodes`` teams of the run's size and observation in the paper's env (or its own), with the filter of
     ``setting`` (``RTA_SETTINGS``) on the action path (``discrete_dt``: its discrete-time rows, ``TeamRTA``)."""
-    env_keywords = dict(keywords) if in_training_env else {**keywords, **PAPER_ENV}
+    env_keywords = dict(keywords) if in_training_env else {**keywords, **paper_env()}
     if max_steps is not None:
         env_keywords["max_steps"] = max_steps
     base = TeamInspectionEnv(batch_size=[episodes], seed=seed, **env_keywords)
@@ -159,7 +166,7 @@ def trajectory_figure(episode: Mapping[str, np.ndarray], title: str):
     from matplotlib.figure import Figure
 
     from inspection.chief import CHIEF_RADIUS
-    from inspection.plots import _equal_3d
+    from inspection.plots import equal_3d
 
     figure = Figure(figsize=(11, 4.8))
     ax = figure.add_subplot(1, 2, 1, projection="3d")
@@ -172,7 +179,7 @@ def trajectory_figure(episode: Mapping[str, np.ndarray], title: str):
     for i in range(M):
         ax.plot(*positions[:, i].T, lw=1, color=colors[i], label=f"deputy {i}")
         ax.scatter(*positions[0, i], marker="o", s=15, color=colors[i])
-    _equal_3d(ax, np.concatenate([positions.reshape(-1, 3), points]))
+    equal_3d(ax, np.concatenate([positions.reshape(-1, 3), points]))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
@@ -200,7 +207,7 @@ def _plain(metrics: Mapping[str, torch.Tensor]) -> dict:
     return {k: v.tolist() for k, v in metrics.items()}
 
 
-def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
+def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = EVALUATION_SEED,
                        rta_modes: Sequence[str] = RTA_SETTINGS, in_training_env: bool = False,
                        max_steps: int | None = None, figures: bool = True, progress: str | bool = "auto",
                        progress_every: float = 30, bootstrap_reps: int = 2000, discrete_dt: float | None = None) -> dict:
@@ -269,7 +276,7 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = 2024,
     return {"folder": folder, "rows": rows, "table": table}
 
 
-schema.register()
+team_schema.register()
 runs.register_resolvers()
 
 
@@ -277,7 +284,7 @@ runs.register_resolvers()
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     with discarded_on_failure():
-        cfg = schema.checked(cfg, schema.TeamEvaluateConfig)
+        cfg = schema.checked(cfg, team_schema.TeamEvaluateConfig)
         torch.set_num_threads(int(cfg.num_threads))
         result = evaluate_team_runs(
             cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_modes=OmegaConf.to_container(cfg.rta_modes),
