@@ -62,7 +62,7 @@ class Job:
 
         result = self.launcher(overrides, *rest)
         if result.status == JobStatus.FAILED:
-            error = result._return_value
+            error = failure(result)
             traceback.print_exception(type(error), error, error.__traceback__, file=sys.stderr)
             sys.stderr.flush()
         return result
@@ -73,6 +73,15 @@ class Job:
         import submitit
 
         return submitit.helpers.DelayedSubmission(self, requeued_overrides(overrides, self.launcher.config), *rest)
+
+
+def failure(result) -> BaseException:
+    """The exception a failed Hydra job ended with (``JobReturn.return_value`` raises it)."""
+    try:
+        result.return_value
+    except BaseException as error:  # noqa: BLE001 - the job's own exception, whatever it is
+        return error
+    raise ValueError(f"the job did not fail (status {result.status})")
 
 
 def requeued_overrides(overrides: list[str], config) -> list[str]:
@@ -161,7 +170,7 @@ def _outcome(job, number: int, overrides: str) -> Outcome:
         outcome.reason = last_line(job.paths.stderr) or str(error).strip().splitlines()[-1]
         return outcome
     if outcome.result.status == JobStatus.FAILED:
-        error = outcome.result._return_value
+        error = failure(outcome.result)
         outcome.reason = f"{type(error).__name__}: " + (str(error).strip().splitlines() or [""])[0]
         return outcome
     outcome.finished = True

@@ -312,7 +312,7 @@ def test_the_layer_check_catches_each_arrow(tmp_path, name, source, home):
 
 
 def test_a_file_of_a_group_no_entry_point_composes_has_no_floor():
-    assert _conf_home("lab_noise/on.yaml")[1:] == (6, False)  # train's and evaluate's: train's floor
+    assert _conf_home("lab_noise/on.yaml")[1:] == (7.5, False)  # train's and evaluate's floor
     assert _conf_home("experiment/2.yaml")[1:] == (12, False)  # the lab's
     assert _conf_home("team/3.yaml")[1:] == (7, True)
     assert _conf_home("nowhere/probe.yaml") is None
@@ -354,7 +354,9 @@ def _private_reaches(path: Path) -> list[str]:
 
 # issue 33 (item 4): inspection/population.py still imports the checkpoint's old private spelling (that file is
 # another change's); drop the entry when it imports ``non_finite_tensors``
-PRIVATE_ALLOWED: set = set()  # none: what a module takes from another is its public API
+# logging's FileHandler opens a delayed stream only through _open: a stop's line goes to the log without emit, whose
+# own error report would print a traceback on a full disk (runs._to_log_files)
+PRIVATE_ALLOWED = {("runs", "handler._open")}
 
 
 def test_no_module_reaches_into_another_modules_private_names():
