@@ -457,12 +457,16 @@ def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
         _received.clear()
 
 
+_QUOTED_GROUP = re.compile(r"^\+{0,2}[\w.]+=(?:'\d+',)*'\d+'$")  # team='3' (quote_numeric_group's)
+
+
 def entry_command(*arguments: str) -> str:
     """``python -m <this entry module> <arguments>``; without arguments, the command line of this launch."""
     main = sys.modules.get("__main__")
     module = getattr(getattr(main, "__spec__", None), "name", None)
     program = ["python", "-m", module] if module else ["python", sys.argv[0]]  # run as a script, or in-process
-    return " ".join([*program, *map(shlex.quote, arguments or sys.argv[1:])])
+    typed = [_QUOTED_GROUP.sub(lambda m: m.group(0).replace("'", ""), arg) for arg in arguments or sys.argv[1:]]
+    return " ".join([*program, *map(shlex.quote, typed)])  # team=3 as the user typed it, not quote_numeric_group's
 
 
 # ------------------------------------------------------------------- the command line

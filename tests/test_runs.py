@@ -1,5 +1,6 @@
 """Run folder names (inspection.runs): path-safe, unique per launch, and what Hydra makes of them."""
 
+import sys
 import re
 
 import pytest
@@ -227,3 +228,12 @@ def test_a_launch_refused_for_a_live_run_touches_nothing_of_it(tmp_path, resume)
     finally:
         holder.stdin.close()
         holder.wait(timeout=60)
+
+
+def test_the_go_on_command_reads_as_the_user_typed_it(monkeypatch):
+    """quote_numeric_group makes ``team=3`` Hydra's ``team='3'``; the command a stop prints gives it back as typed,
+    and quotes what a shell needs quoted."""
+    typed = ["+obs=none", "team=3", "team=1,2", "seed=3", "hydra.run.dir=a b"]
+    monkeypatch.setattr(sys, "argv", ["prog", *runs.quote_numeric_group(typed, "team")])
+    assert runs.quote_numeric_group(typed, "team")[1] == "team='3'"  # what Hydra gets
+    assert runs.entry_command().split(" ", 3)[3] == "+obs=none team=3 team=1,2 seed=3 'hydra.run.dir=a b'"
