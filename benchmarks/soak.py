@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--kills", type=int, default=20, help="signals that land per job (default 20)")
     parser.add_argument("--jobs", nargs="+", default=["population", "team"], choices=["population", "team"])
-    parser.add_argument("--total-steps", type=int, default=400 * BATCH, help=f"each run's budget (default {400 * BATCH})")
+    parser.add_argument("--total-steps", type=int, default=700 * BATCH, help=f"each run's budget (default {700 * BATCH})")
     parser.add_argument("--root", type=Path, default=None, help="where the jobs' folders go (default: a temporary one)")
     parser.add_argument("--seed", type=int, default=0, help="the delays' random seed")
     parser.add_argument("--max-delay", type=float, default=20.0, help="the longest wait before a signal, s (default 20)")
