@@ -236,4 +236,5 @@ def test_the_go_on_command_reads_as_the_user_typed_it(monkeypatch):
     typed = ["+obs=none", "team=3", "team=1,2", "seed=3", "hydra.run.dir=a b"]
     monkeypatch.setattr(sys, "argv", ["prog", *runs.quote_numeric_group(typed, "team")])
     assert runs.quote_numeric_group(typed, "team")[1] == "team='3'"  # what Hydra gets
-    assert runs.entry_command().split(" ", 3)[3] == "+obs=none team=3 team=1,2 seed=3 'hydra.run.dir=a b'"
+    # python -m <module> (run with -m) or python prog (in-process): the arguments follow either way
+    assert runs.entry_command().endswith(" +obs=none team=3 team=1,2 seed=3 'hydra.run.dir=a b'")
