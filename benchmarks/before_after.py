@@ -31,10 +31,13 @@ the placeholders ``{python}``, ``{out}`` (the side's output folder) and the size
 package removed from ``sys.modules`` and the after worktree's imported: each side's objects run through their own
 module globals (the code files are printed, and each side's modules are put back in ``sys.modules`` while it runs,
 so a lazy import inside a function finds its own side). Before and after repeats are interleaved (the order
-alternating) and the median of the per-repeat ratios after / before is reported: the single env's steps/s with obs
-none and all, a short training's steps/s (``inspection.trainer.train`` on the composed ``ppo=fast`` config), the
-team env's deputy-steps/s and the team and single filters' states/s. Each side's objects come from small factories
-(:data:`FACTORIES`) that look for the names each commit has (``hasattr``): add one when a name moves.
+alternating, after one untimed call each) and the median of the per-repeat ratios after / before is reported: the
+single env's steps/s with obs none and all, the team env's deputy-steps/s (M = 3), the single filter's states/s and
+the team filter's deputy-states/s in both modes (benchmarks/team_filter.py's mix), the deputy-episodes/s of a
+shipped NNC's and of the shipped team's deterministic episodes (team filter off and decentralized), and a short
+training's steps/s (``inspection.trainer.train`` on the composed ``ppo=fast`` config). Each side's objects come from
+small factories (:data:`FACTORIES`) that look for the names each commit has (``hasattr``): add one when a name
+moves; a row whose part a side lacks is skipped with the reason.
 
 ``--quick`` runs the same comparisons at small sizes (a few episodes and steps). ``--write [PATH]`` writes a
 stamped JSON (default ``results/before_after.json``; run ``python benchmarks/results_index.py`` after adding one).
@@ -434,6 +437,40 @@ def single_filter():
     return importlib.import_module("inspection.rta").InspectionRTA()
 
 
+def single_evaluation(path: Path, episodes: int, max_steps: int) -> Callable[[], int]:
+    """``play()``: ``episodes`` deterministic episodes of the NNC at ``path`` in its replayed composition; returns
+    the deputy-episodes played."""
+    from inspection.checkpoint import load_policy
+    from inspection.rollout import run_episodes
+
+    policy = load_policy(path)
+    composition = policy.composition.replace({"max_steps": max_steps})
+
+    def play() -> int:
+        run_episodes(policy, composition.build(episodes, seed=2024))
+        return episodes
+
+    return play
+
+
+def team_evaluation(path: Path, episodes: int, max_steps: int, setting: str) -> Callable[[], int]:
+    """``play()``: ``episodes`` deterministic team episodes of the team at ``path`` with the team filter
+    ``setting``; returns the deputy-episodes played."""
+    if importlib.util.find_spec("inspection.team.evaluate") is None:
+        raise LookupError("no team evaluation found: add its factory to before_after.team_evaluation")
+    from inspection.team.checkpoint import load_team_policy
+    from inspection.team.evaluate import evaluation_env
+    from inspection.team.rollout import run_team_episodes
+
+    policy, keywords = load_team_policy(path)
+
+    def play() -> int:
+        run_team_episodes(policy, evaluation_env(keywords, setting, episodes, 2024, max_steps=max_steps))
+        return episodes * keywords["num_deputies"]
+
+    return play
+
+
 def trainer(worktree: Path, overrides: list[str]) -> Callable[[Path], object]:
     """``train(run_dir)``: the side's trainer on its composed ``train`` config (composed, validated and resolved
     now, while this side's schemas and resolvers are the registered ones)."""
@@ -453,7 +490,7 @@ def trainer(worktree: Path, overrides: list[str]) -> Callable[[Path], object]:
 
 
 FACTORIES = {"single_env": single_env, "team_env": team_env, "team_filter": team_filter,
-             "single_filter": single_filter}
+             "single_filter": single_filter, "single_evaluation": single_evaluation, "team_evaluation": team_evaluation}
 
 
 @dataclass
@@ -497,12 +534,22 @@ class Sides:
         if not where.is_relative_to(worktree.resolve()):
             raise RuntimeError(f"the {name} side imported {where}, not its worktree {worktree}")
         side.objects = dict(FACTORIES)  # resolved inside their side: the names they import are its own
-        side.objects["train"] = trainer(worktree, train_overrides)
+        try:
+            side.objects["train"] = trainer(worktree, train_overrides)
+        except Exception as error:  # an API this script does not know yet: that row is skipped, the others run
+            side.objects["train"] = unavailable(f"the {name} side's training: {error!r}")
         from inspection.env import InspectionEnv
 
         side.objects["code"] = {"inspection": str(where), "InspectionEnv._step": InspectionEnv._step.__code__.co_filename}
         side.modules = side_modules()
         return side
+
+
+def unavailable(message: str) -> Callable:
+    def fail(*args, **kwargs):
+        raise LookupError(message)
+
+    return fail
 
 
 def env_rate(env, steps: int, warmup: int = 5) -> float:
@@ -550,12 +597,15 @@ def interleaved(sides: Sides, pair: list[Side], measure: Callable[[Side], float]
             **{f"{name}_rates": [round(x, 1) for x in values] for name, values in rates.items()}}
 
 
-def filter_rate(rta, states, u_des) -> float:
-    """States/s of one call of the filter ``rta`` (after one untimed call: lazy tables, caches)."""
-    rta(states, u_des)
-    start = time.perf_counter()
-    rta(states, u_des)
-    return states[..., 0].numel() / (time.perf_counter() - start)
+def filter_rate(rta, states, u_des, calls: int = 3) -> float:
+    """States/s of the filter ``rta``: the fastest of ``calls`` calls (one call is milliseconds: a shared machine's
+    hiccup is the size of it)."""
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        rta(states, u_des)
+        times.append(time.perf_counter() - start)
+    return states[..., 0].numel() / min(times)
 
 
 def speed(args, wts: dict[str, Path]) -> dict:
@@ -583,11 +633,11 @@ def speed(args, wts: dict[str, Path]) -> dict:
     def row(name: str, make, measure) -> None:
         try:
             built = per_side(sides, pair, make)
-        except LookupError as error:
-            rows[name] = {"skipped": str(error)}
-            print(f"speed {name}: skipped: {error}", flush=True)
+            rows[name] = interleaved(sides, pair, lambda side: measure(built[side.name]), repeats)
+        except Exception as error:  # a side without the part (LookupError) or whose API moved: the other rows run
+            rows[name] = {"skipped": repr(error)}
+            print(f"speed {name}: skipped: {error!r}", flush=True)
             return
-        rows[name] = interleaved(sides, pair, lambda side: measure(built[side.name]), repeats)
         r = rows[name]
         print(f"speed {name}: after / before {r['ratio']:.3f} (median of {r['ratios']}; per s before "
               f"{r['before_rates']}, after {r['after_rates']})", flush=True)
@@ -602,6 +652,20 @@ def speed(args, wts: dict[str, Path]) -> dict:
     for mode in ("decentralized", "centralized"):
         row(f"team_filter_{mode}_M{deputies}_deputy_states_per_s",
             lambda side, mode=mode: side.objects["team_filter"](mode), lambda rta: filter_rate(rta, states, u_des))
+
+    def evaluation_rate(play) -> float:
+        start = time.perf_counter()
+        played = play()
+        return played / (time.perf_counter() - start)
+
+    shipped = wts["before"] / "inspection" / "policies"  # the same files for both sides
+    episodes, max_steps = (4, 30) if args.quick else (32, 200)
+    row("single_evaluation_deputy_episodes_per_s",
+        lambda side: side.objects["single_evaluation"](shipped / "best_all.pt", episodes, max_steps), evaluation_rate)
+    for setting in ("off", "decentralized"):
+        row(f"team_evaluation_{setting}_deputy_episodes_per_s",
+            lambda side, setting=setting: side.objects["team_evaluation"](shipped / "team_3_all.pt", episodes, max_steps,
+                                                                          setting), evaluation_rate)
 
     def train_rate(train) -> float:
         with tempfile.TemporaryDirectory() as run, contextlib.redirect_stdout(io.StringIO()):
