@@ -562,12 +562,10 @@ def env_rate(env, steps: int, warmup: int = 5) -> float:
     gen = torch.Generator().manual_seed(0)
     actions = [torch.rand(spec.shape, generator=gen, dtype=spec.dtype) * 0.2 - 0.1 for _ in range(steps + warmup)]
     td = env.reset()
-    for i in range(warmup):
-        td[key] = actions[i]
-        _, td = env.step_and_maybe_reset(td)
-    start = time.perf_counter()
-    for i in range(steps):
-        td[key] = actions[warmup + i]
+    for i, action in enumerate(actions):
+        if i == warmup:  # the first steps untimed: the episodes' starts, where the sensor's cache helps least
+            start = time.perf_counter()
+        td[key] = action
         _, td = env.step_and_maybe_reset(td)
     return math.prod(spec.shape[:-1]) * steps / (time.perf_counter() - start)
 
