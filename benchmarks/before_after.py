@@ -156,6 +156,10 @@ class Comparison:
         self.count += 1
         self.differences.append(f"{where}: only {side} has it")
 
+    def absent(self, what: str) -> None:
+        self.count += 1
+        self.differences.append(f"{what}: written by neither side (a command that writes elsewhere?)")
+
 
 def number(value) -> float | None:
     if isinstance(value, bool):
@@ -266,7 +270,7 @@ def scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
 def compare_scalars(c: Comparison, name: str, runs: tuple[Path, Path]) -> None:
     before, after = ({tag: found[tag] for tag in c.kept(found)} for found in map(scalars, runs))
     if not before and not after:
-        c.missing(f"{name}: TensorBoard scalars", "neither side")
+        c.absent(f"{name}: TensorBoard scalars")
     for tag in paired(c, before, after, f"{name}: tag "):
         b, a = before[tag], after[tag]
         if [s for s, _ in b] != [s for s, _ in a]:
@@ -296,7 +300,7 @@ def each_file(c: Comparison, outs, worktrees, pattern: str, compare) -> None:
     """``compare(c, name, (before_text, after_text))`` for every file matching ``pattern`` (paths unplaced)."""
     matched = pairs(outs, pattern)
     if not matched:
-        c.missing(f"files {pattern}", "neither side")
+        c.absent(f"files {pattern}")
     for name, before, after in matched:
         if before is None or after is None:
             c.missing(name, "before" if after is None else "after")
@@ -328,7 +332,7 @@ def compare_train(c: Comparison, outs, wts) -> None:
     if all(p.is_file() for p in last):
         compare_weights(c, "last.pt", last)
     else:
-        c.missing("run/checkpoints/last.pt", "one side or neither")
+        c.absent("run/checkpoints/last.pt on one side or both")
 
 
 def compare_team(c: Comparison, outs, wts) -> None:
@@ -396,6 +400,7 @@ def run_check(key: str, args, commits: dict, wts: dict[str, Path], scratch: Path
         compare_lab(c, pair, trees)
     identical = c.count == 0 and c.compared > 0
     verdict = (f"identical ({c.compared} values)" if identical else
+               f"NOTHING COMPARED ({c.count} expected outputs missing)" if c.compared == 0 else
                f"DIFFERENT: {c.count} of {c.compared} values, the largest numeric difference {c.max_abs:.3g}")
     record.update(verdict=verdict, identical=identical, compared=c.compared, differences=c.count,
                   max_abs_difference=c.max_abs, first_differences=c.differences[:SHOWN], notes=c.notes)
@@ -719,6 +724,9 @@ def main(argv: list[str] | None = None) -> int:
         if commit is None:
             parser.error(f"{name} must name a commit here (a branch, tag or hash), got {rev!r}")
     commits = {"before": before, "after": after}
+    if before == after and args.before is None:
+        print(f"note: the merge base of {args.after} and main is {args.after} itself: both sides are one commit "
+              "(give --before)", flush=True)
     # the stamp of this checkout, taken now: the speed rows replace this process's inspection package
     from inspection.results import write_results
 
