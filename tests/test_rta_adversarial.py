@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from inspection.dynamics import cw_matrices
-from inspection.rta import InspectionRTA, qp
+from inspection.rta import InspectionRTA, least_violation, qp
 from inspection.rta.cbf import constraint_rows
 
 F64 = torch.float64
@@ -123,33 +123,33 @@ def infeasible_problems(n: int, seed: int):
     return G, b, u[bad], rta.violation_weights
 
 
-@pytest.mark.parametrize("newton_steps", [qp.MIN_VIOLATION_NEWTON_STEPS, 1])
+@pytest.mark.parametrize("newton_steps", [least_violation.MIN_VIOLATION_NEWTON_STEPS, 1])
 def test_least_violation_matches_the_full_enumeration(newton_steps):
     """The fast fallback (active-set iteration, then the local enumeration, then the full one where neither is
     certified) gives the enumeration's answer to 1e-9. With one Newton step most states take the later
     stages, so each stage is checked."""
     G, b, u, w = infeasible_problems(6000, seed=6)
     assert G.shape[0] > 500
-    fast = qp.solve_min_violation(G, b, u, w, max_newton=newton_steps)
-    P, S = qp.min_violation_by_enumeration(G, b, u, w)
-    ref = qp._min_violation_piece(G, b, u, w, P, S, 1.0, 1e6)
+    fast = least_violation.solve_min_violation(G, b, u, w, max_newton=newton_steps)
+    P, S = least_violation.min_violation_by_enumeration(G, b, u, w)
+    ref = least_violation._min_violation_piece(G, b, u, w, P, S, 1.0, 1e6)
     assert (fast - ref).abs().max() <= 1e-9
 
 
 def test_least_violation_stages_are_exercised():
     """The certificate is what makes the fast stages safe to trust; check that it does reject some."""
     G, b, u, w = infeasible_problems(6000, seed=7)
-    _, _, certified, seen = qp._min_violation_newton(G, b, u, w, 1.0, 1e6, qp.MIN_VIOLATION_NEWTON_STEPS)
+    _, _, certified, seen = least_violation._min_violation_newton(G, b, u, w, 1.0, 1e6, least_violation.MIN_VIOLATION_NEWTON_STEPS)
     assert 0.8 < certified.float().mean() < 1.0
     idx = (~certified).nonzero()[:, 0]
-    _, _, local_ok = qp._min_violation_local(G[idx], b[idx], u[idx], w, seen[idx], 1.0, 1e6)
+    _, _, local_ok = least_violation._min_violation_local(G[idx], b[idx], u[idx], w, seen[idx], 1.0, 1e6)
     assert local_ok.any()
 
 
 def test_least_violation_is_differentiable():
     G, b, u, w = infeasible_problems(400, seed=8)
     G, b, u = G[:6], b[:6], u[:6].clone().requires_grad_()
-    assert torch.autograd.gradcheck(lambda x: qp.solve_min_violation(G, b, x, w), (u,), atol=1e-5)
+    assert torch.autograd.gradcheck(lambda x: least_violation.solve_min_violation(G, b, x, w), (u,), atol=1e-5)
 
 
 def test_empty_batch_and_chunks():

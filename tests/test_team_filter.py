@@ -19,7 +19,8 @@ import torch
 from inspection.dynamics import cw_matrices, step
 from inspection.rta import A_MAX, InspectionRTA
 from inspection.rta.cbf import constraint_rows
-from inspection.rta.qp import solve_min_violation, solve_min_violation_active_set, solve_qp_active_set
+from inspection.rta.least_violation import solve_min_violation, solve_min_violation_active_set
+from inspection.rta.qp import solve_qp_active_set
 from inspection.rta.team import TeamRTA, pair_barrier
 
 cp = pytest.importorskip("cvxpy")

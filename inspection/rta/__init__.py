@@ -7,7 +7,8 @@ so that the filter itself needs only torch and tensordict.
 
 from inspection.rta.cbf import A_MAX, CBF_NAMES, CBFParams, barrier_values, barrier_values_and_gradients
 from inspection.rta.filter import InspectionRTA
-from inspection.rta.qp import solve_min_violation, solve_qp_exact
+from inspection.rta.least_violation import solve_min_violation
+from inspection.rta.qp import solve_qp_exact
 from inspection.rta.team import TeamRTA
 
 __all__ = [

@@ -9,7 +9,7 @@ Batched over states, float64, no Python loop over the batch. Exact QP (``solver=
 active-set enumeration (``inspection.rta.qp``); ``solver="qpth"`` uses qpth's interior point method.
 
 Infeasible QPs (the reference warns and passes u_des through): we flag them (``infeasible``) and return the
-box control of least weighted constraint violation (``qp.solve_min_violation``). Default priority
+box control of least weighted constraint violation (``least_violation.solve_min_violation``). Default priority
 ``violation_weights`` = (100, 1, 1, 10, 10, 10): the chief collision row first, then the three axis speed
 limits, then keep-in and speed-vs-distance.
 
@@ -51,7 +51,8 @@ from inspection.rta.cbf import (
     constraint_rows,
     paper_cbfs,
 )
-from inspection.rta.qp import select_candidate, solve_min_violation, solve_qp_exact, solve_qp_qpth
+from inspection.rta.least_violation import solve_min_violation
+from inspection.rta.qp import select_candidate, solve_qp_exact, solve_qp_qpth
 
 SOLVERS = ("exact", "qpth")
 
@@ -321,8 +322,8 @@ class InspectionRTA(nn.Module):
 
         Takes the rows G [N, M, 3] (per N), b [N, M] and u_des [N, 3] N inside the box, all float64:
         ``continuous=True`` the K rows of ``continuous_rows`` (the axis rows fold into bounds, the exact solver
-        takes ``general_rows``), ``continuous=False`` the rows of ``discrete_rows``, optionally followed by rows of
-        the caller's (``TeamRTA``'s pair rows). Where no u satisfies every row, ``u`` is the box control of least
+        takes ``general_rows``), ``continuous=False`` the rows of ``discrete_rows``; either optionally followed by
+        rows of the caller's (``TeamRTA``'s pair rows), which are general rows and need ``weights``. Where no u satisfies every row, ``u`` is the box control of least
         weighted violation and ``infeasible`` is set; ``weights`` [M]: the rows' priorities in that fallback
         (default: the constraints' ``violation_weights``, or ``discrete_weights``). A u that is not finite is
         returned as 0 and flagged."""
@@ -330,7 +331,7 @@ class InspectionRTA(nn.Module):
         if self.solver == "exact":
             if continuous:
                 lower, upper = self.bounds_from_axis_rows(G, b)
-                general = self.general_rows
+                general = self.general_rows + list(range(len(self.cbfs), G.shape[1]))
                 u, feasible, _ = solve_qp_exact(G[:, general], b[:, general], u_des, lower, upper, self._exclusive, self._select)
             else:
                 box = u_des.new_full(u_des.shape, self.u_max)

@@ -17,6 +17,7 @@ Semantics, formulas and why: docs/teams.md#the-team-filter (#the-pair-barrier, #
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -27,11 +28,8 @@ from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matri
 from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, constraint_rows
 from inspection.rta.filter import InspectionRTA, sane_rows
 from inspection.rta.robust import worst_case_state
-from inspection.rta.qp import (
-    feasibility_tolerance,
-    solve_min_violation_active_set,
-    solve_qp_active_set,
-)
+from inspection.rta.least_violation import solve_min_violation_active_set
+from inspection.rta.qp import feasibility_tolerance, solve_qp_active_set
 
 MODES = ("decentralized", "centralized")
 SETTINGS = ("off", *MODES)  # a team filter setting: off, or one of the modes
@@ -63,12 +61,15 @@ def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None) -> t
     """
     pair = pair_constraint() if pair is None else pair
     M = states.shape[-2]
-    rel = states[..., :, None, :] - states[..., None, :, :]  # [..., M, M, 6]
-    h, g = pair.value_and_gradient(rel.reshape(-1, 6))
-    h, g = h.reshape(rel.shape[:-1]), g.reshape(rel.shape)
-    diagonal = torch.eye(M, dtype=torch.bool, device=states.device)
-    h = torch.where(diagonal, torch.full_like(h, float("inf")), h)
-    return h, torch.where(diagonal[..., None], torch.zeros_like(g), g)
+    first, second = torch.triu_indices(M, M, 1, device=states.device)
+    rel = states[..., first, :] - states[..., second, :]  # [..., P, 6]: each pair once, i < j
+    h_p, g_p = pair.value_and_gradient(rel.reshape(-1, 6))
+    h = states.new_full((*states.shape[:-1], M), float("inf"))
+    g = states.new_zeros((*states.shape[:-1], M, 6))
+    h[..., first, second] = h[..., second, first] = h_p.reshape(rel.shape[:-1])
+    g[..., first, second, :] = g_p.reshape(rel.shape)
+    g[..., second, first, :] = -g_p.reshape(rel.shape)
+    return h, g
 
 
 class TeamRTA(nn.Module):
@@ -129,13 +130,10 @@ class TeamRTA(nn.Module):
         six = InspectionRTA(**options).cbfs
         if violation_weights is not None:  # the pair entries keep their own weight
             options["violation_weights"] = None
-        # filters[M - 1]: a deputy's filter in a team of M, its six CBFs then one pair entry per teammate slot
-        self.filters = nn.ModuleList(
-            InspectionRTA(**options, constraints=six,
-                          extra_constraints=tuple(pair_constraint(k, pair_radius, self.params.a_max, pair_weight)
-                                                  for k in range(M - 1)))
-            for M in range(1, MAX_DEPUTIES + 1)
-        )
+        # filters[0]: a deputy's own filter, its six CBFs; the team adds its pair rows (``pair_rows``)
+        self.filters = nn.ModuleList([InspectionRTA(**options, constraints=six)])
+        # the pair barrier on a relative state given as the state itself (the teammate drifts: A x_i - A x_j)
+        self.relative_pair = dataclasses.replace(self.pair, other=None)
         A, B = cw_matrices(mean_motion, mass)
         self.register_buffer("A", A, persistent=False)
         self.register_buffer("B", B, persistent=False)
@@ -243,12 +241,31 @@ class TeamRTA(nn.Module):
     # --- the two modes ----------------------------------------------------------------------------------
     def _decentralized(self, states: torch.Tensor, others: torch.Tensor | None, u_box: torch.Tensor):
         """(action [N, M, 3], infeasible [N], h [N, M, 6]): N M single-deputy QPs, each with its teammates
-        ``others`` [N, M, M - 1, 6] (``protected_states``) as drifting others."""
+        ``others`` [N, M, M - 1, 6] (``protected_states``) as drifting others, in one batch of the single
+        filter's solver (its six rows, then the deputy's M - 1 pair rows as more general rows)."""
         N, M, _ = states.shape
-        others = None if M == 1 else others.reshape(N * M, M - 1, 6)
-        out = self.filters[M - 1](states.reshape(N * M, 6), u_box.reshape(N * M, 3), others)
-        return (out["action"].reshape(N, M, 3), out["infeasible"].reshape(N, M).any(-1),
-                out["h"][:, :6].reshape(N, M, 6))
+        single = self.filters[0]
+        if M == 1:
+            out = single(states.reshape(N, 6), u_box.reshape(N, 3))
+            return out["action"].reshape(N, 1, 3), out["infeasible"], out["h"].reshape(N, 1, 6)
+        G6, b6, h = single.continuous_rows(states.reshape(N * M, 6))
+        G_pair, b_pair, _ = self.pair_rows(states, others)  # [N, M, M - 1, 3], [N, M, M - 1]
+        weights = torch.cat([single.violation_weights, single.violation_weights.new_full((M - 1,), self.pair.weight)])
+        u, infeasible = single.solve(torch.cat([G6, G_pair.reshape(N * M, M - 1, 3)], 1),
+                                     torch.cat([b6, b_pair.reshape(N * M, M - 1)], 1),
+                                     u_box.reshape(N * M, 3), continuous=True, weights=weights)
+        return (u.clamp(-self.u_max, self.u_max).reshape(N, M, 3), infeasible.reshape(N, M).any(-1),
+                h.reshape(N, M, 6))
+
+    def pair_rows(self, states: torch.Tensor, others: torch.Tensor):
+        """Each deputy's continuous-time pair rows with its teammates drifting, ``G u_i <= b``: G [N, M, M - 1, 3],
+        b [N, M, M - 1] and h [N, M, M - 1] (teammate slot k of deputy i: ``teammates``), at ``states``
+        [N, M, 6] and ``others`` [N, M, M - 1, 6] (``protected_states``). The row of the pair's joint QP is G on
+        u_i and -G on u_j (the CW drift of both deputies, A x_i - A x_j, is the drift of the relative state)."""
+        N, M, _ = states.shape
+        rel = (states[:, :, None] - others).reshape(-1, 6)
+        G, b, h = constraint_rows(rel, self.A, self.B, (self.relative_pair,))
+        return G.reshape(N, M, M - 1, 3), b.reshape(N, M, M - 1), h.reshape(N, M, M - 1)
 
     def _pair_rows(self, states: torch.Tensor, others: torch.Tensor):
         """The joint pair rows, each pair {i < j} once: C [N, P, 3M] (g B on both deputies' controls), d [N, P],
@@ -258,8 +275,8 @@ class TeamRTA(nn.Module):
         P = first.numel()
         # the row of deputy ``first`` with ``second`` (its teammate slot second - 1) as its drifting other: G = -g B,
         # its coefficient on u_first
-        G, d, _ = constraint_rows(states[:, first].reshape(N * P, 6), self.A, self.B, (self.pair,),
-                                  others[:, first, second - 1].reshape(N * P, 1, 6))
+        rel = states[:, first] - others[:, first, second - 1]  # [N, P, 6]
+        G, d, _ = constraint_rows(rel.reshape(N * P, 6), self.A, self.B, (self.relative_pair,))
         G, d, impossible = sane_rows(G.reshape(N, P, 3), d.reshape(N, P))
         eye = torch.eye(M, dtype=states.dtype, device=states.device)
         on = (eye[first] - eye[second])[None, :, :, None]  # [1, P, M, 1]: +1 on u_first, -1 on u_second

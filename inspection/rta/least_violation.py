@@ -1,0 +1,320 @@
+"""The weighted least-violation control of an infeasible QP: the box point closest to u_des among those of least
+weighted squared row violation,
+
+    min_u  f(u) = ||u - u_des||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2   s.t.  |u_j| <= u_max.
+
+f is strictly convex and C^1: its minimizer over the box is unique, and it is the minimizer of one quadratic
+piece (the rows in the penalized set P) on one face of the box (the coordinates S held at a bound). Every
+stage below finds a candidate piece and keeps it only where the KKT conditions of f over the box hold at its
+solution (``_piece_is_optimal``), so each is exact, and a failed stage costs a later one, never a wrong answer.
+
+3 variables (``solve_min_violation``, the single filter's and each deputy's of a decentralized team):
+1. an active-set Newton iteration on (P, S) from clip(u_des) (``_min_violation_newton``);
+2. the pieces whose rows were seen violated by that iteration (``_min_violation_local``, at most 3 rows);
+3. for more than ``ENUMERATED_ROWS`` rows (a deputy with teammates), the QP in (u, s) below;
+4. the enumeration of all 2^M * 27 pieces (``min_violation_by_enumeration``), the reference the tests use.
+
+n variables (``solve_min_violation_active_set``, the centralized team's): stage 1, then the QP in (u, s),
+min ||u - t||^2 + ||s||^2 s.t. G_i u - s_i / sqrt(penalty w_i) <= b_i, u in the box, solved by
+``qp.solve_qp_active_set``; at its optimum s_i = sqrt(penalty w_i) max(0, G_i u - b_i), so it minimizes f
+exactly. It always has a feasible point (any s large enough), and every row has its own s, so its rows are
+independent.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+
+from inspection.rta.qp import solve_qp_active_set
+
+_MIN_VIOLATION_CHUNK = 256  # states per chunk in the enumeration of the infeasible fallback (M = 6)
+MIN_VIOLATION_NEWTON_STEPS = 8  # active-set steps before a state falls back to the enumeration
+# rows up to which the full enumeration (2^M * 27 pieces) is the last stage: the single filter's six (1728
+# pieces); past them (a deputy's six and its pair rows) the QP in (u, s) comes first
+ENUMERATED_ROWS = 6
+
+
+def solve_min_violation(
+    G: torch.Tensor,
+    b: torch.Tensor,
+    u_des: torch.Tensor,
+    weights: torch.Tensor,
+    u_max: float = 1.0,
+    penalty: float = 1e6,
+    max_newton: int = MIN_VIOLATION_NEWTON_STEPS,
+) -> torch.Tensor:
+    """Weighted least-violation control over the hard box, for problems with no feasible point.
+
+    Minimizes  f(u) = ||u - u_des||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2  over |u_j| <= u_max. With
+    the large ``penalty`` this is, to within 1/penalty, the box point of least weighted squared violation,
+    closest to u_des among ties; ``weights`` [M] sets the priority (larger = violated last).
+
+    Found by the stages of the module doc, each certified by the KKT conditions of f over the box
+    (``_piece_is_optimal``): the Newton iteration on (P, S) (``max_newton`` steps), the local enumeration, for
+    M > ``ENUMERATED_ROWS`` the QP in (u, s), and the full enumeration of the 2^M * 27 pieces for the rest.
+
+    Args:
+        G: [N, M, 3], b: [N, M] finite, u_des: [N, 3], weights: [M] (positive). Returns u [N, 3],
+        differentiable (through the chosen piece).
+    """
+    w = weights.to(G.dtype)
+    with torch.no_grad():
+        Gd, bd, ud = G.detach(), b.detach(), u_des.detach()
+        P, S, certified, seen = _min_violation_newton(Gd, bd, ud, w, u_max, penalty, max_newton)
+        if not bool(certified.all()):
+            idx = (~certified).nonzero()[:, 0]
+            if G.shape[1] > ENUMERATED_ROWS:  # many rows: seldom 3 or fewer seen violated, the QP in (u, s)
+                P_l, S_l, ok = _slack_qp_piece(Gd[idx], bd[idx], ud[idx], w, u_max, penalty)
+            else:  # the pieces of the rows seen violated
+                P_l, S_l, ok = _min_violation_local(Gd[idx], bd[idx], ud[idx], w, seen[idx], u_max, penalty)
+            P, S = P.index_put((idx,), P_l), S.index_put((idx,), S_l)
+            idx = idx[~ok]
+            if idx.numel():
+                P_e, S_e = min_violation_by_enumeration(Gd[idx], bd[idx], ud[idx], w, u_max, penalty)
+                P, S = P.index_put((idx,), P_e), S.index_put((idx,), S_e)
+    return _min_violation_piece(G, b, u_des, w, P, S, u_max, penalty)
+
+
+_LOCAL_ROWS = 3  # the local enumeration handles states with at most this many rows seen violated
+
+
+def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty):
+    """Enumerate the pieces whose rows are a subset of ``seen`` [n, M] (on every face): (P, S, certified).
+
+    2^3 * 27 = 216 pieces per state instead of 2^M * 27; the best box-feasible one is certified with
+    ``_piece_is_optimal``, so a wrong guess of the rows costs a fall back to the full enumeration, never a
+    wrong answer.
+    """
+    n, M, _ = G.shape
+    dev, dt = G.device, G.dtype
+    ok_rows = seen.sum(-1) <= _LOCAL_ROWS
+    rank = (seen.long().cumsum(-1) - 1).clamp_min(0)  # [n, M]: position of a seen row among the seen ones
+    codes = torch.arange(2**_LOCAL_ROWS, device=dev)
+    bits = (codes[None, :, None] >> rank[:, None, :]) & 1  # [n, 8, M]
+    patterns = (seen[:, None, :] & (bits > 0)).to(dt)
+    faces = torch.tensor(list(itertools.product((0, 1, -1), repeat=3)), dtype=dt, device=dev)  # [27, 3]
+    P = patterns.repeat_interleave(faces.shape[0], 1)  # [n, C, M]
+    S = faces.repeat(patterns.shape[1], 1).expand(n, -1, -1)  # [n, C, 3]
+    H, rhs = _piece_system(G, b, u_des, weights, P, S, u_max, penalty)
+    u = _solve3(H, rhs)
+    inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+    excess = (u @ G.transpose(1, 2) - b[:, None, :]).clamp_min(0.0)
+    obj = ((u - u_des[:, None, :]) ** 2).sum(-1) + penalty * (weights * excess**2).sum(-1)
+    best = torch.where(inside, obj, torch.full_like(obj, math.inf)).argmin(-1)
+    take = lambda t: t.gather(1, best[:, None, None].expand(-1, 1, t.shape[-1]))[:, 0]  # noqa: E731
+    P_best, S_best, u_best = take(P), take(S), take(u)
+    certified = ok_rows & _piece_is_optimal(G, b, u_des, weights, P_best, S_best, u_best, u_max, penalty)
+    return P_best, S_best, certified
+
+
+def _min_violation_pattern(G, b, u, u_des, weights, u_max, penalty):
+    """The piece (P [n, M], S [n, 3]) that f is at u [n, 3] (in the box), and half of f's gradient g [n, 3].
+
+    P: the rows violated at u. S: +1 / -1 for coordinates at the upper / lower bound whose gradient points out
+    of the box (held there), 0 for the free ones.
+    """
+    r = (G @ u[:, :, None])[..., 0] - b  # [n, M]
+    P = (r > 0).to(G.dtype)
+    g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
+    # within 1e-9 of a bound counts as on it (a clipped iterate sits there up to rounding)
+    edge = u_max * (1 - 1e-9)
+    S = torch.where((u >= edge) & (g < 0), 1.0, torch.where((u <= -edge) & (g > 0), -1.0, 0.0)).to(G.dtype)
+    return P, S, r, g
+
+
+def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps):
+    """The active-set iteration of ``solve_min_violation``: (P [n, M], S [n, 3], certified [n] bool, seen [n, M]).
+
+    Each step solves the piece (P, S) of the current point u; where that solution satisfies the piece's own
+    pattern (the KKT conditions, see ``solve_min_violation``) the state is certified and keeps the piece,
+    elsewhere u moves to the solution clipped to the box. ``seen`` marks the rows that were violated at some
+    iterate: near a kink the iteration can flip between two pieces, and the optimum's rows are then among
+    these (``_min_violation_local``).
+    """
+    n = G.shape[0]
+    u = u_des.clamp(-u_max, u_max)
+    P = torch.zeros_like(b)
+    S = torch.zeros_like(u)
+    seen = torch.zeros_like(b, dtype=torch.bool)
+    certified = torch.zeros(n, dtype=torch.bool, device=G.device)
+    todo = torch.arange(n, device=G.device)
+    for _ in range(steps):
+        Gt, bt, ut = G[todo], b[todo], u_des[todo]
+        Pt, St, _, _ = _min_violation_pattern(Gt, bt, u[todo], ut, weights, u_max, penalty)
+        seen[todo] |= Pt > 0
+        u_piece = _min_violation_piece(Gt, bt, ut, weights, Pt, St, u_max, penalty)
+        done = _piece_is_optimal(Gt, bt, ut, weights, Pt, St, u_piece, u_max, penalty)
+        hit = todo[done]
+        certified[hit] = True
+        P[hit], S[hit] = Pt[done], St[done]
+        keep = ~done
+        u[todo[keep]] = u_piece[keep].clamp(-u_max, u_max)
+        todo = todo[keep]
+        if todo.numel() == 0:
+            break
+    return P, S, certified, seen
+
+
+def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):
+    """[n] bool: u [n, 3], the solution of the piece (P, S), satisfies the KKT conditions of f over the box.
+
+    It lies in the box, its violated rows are P (rows within rounding of zero may go either way: the two
+    pieces meet there) and the held coordinates S push out of the box. f is convex, so such a u is the
+    unique global minimizer.
+    """
+    r = (G @ u[:, :, None])[..., 0] - b
+    g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
+    row_tol = 1e-12 * (1.0 + b.abs() + G.abs().sum(-1) * u_max)
+    inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+    consistent = torch.where(P > 0, r >= -row_tol, r <= row_tol).all(-1)
+    grad_tol = 1e-9 * (1.0 + (u - u_des).abs() + penalty * ((weights * P * r.abs())[..., None] * G.abs()).sum(-2))
+    pushes_out = torch.where(S > 0, g <= grad_tol, torch.where(S < 0, g >= -grad_tol, True)).all(-1)
+    return inside & consistent & pushes_out
+
+
+def min_violation_by_enumeration(G, b, u_des, weights, u_max: float = 1.0, penalty: float = 1e6):
+    """The (P [N, M], S [N, 3]) piece of the least-violation problem by enumerating all 2^M * 27 pieces.
+
+    Each piece is solved on its face in closed form; the box-feasible candidate of smallest true objective
+    wins. Exact, and slow (1728 3x3 solves per state for M = 6): the fallback of ``solve_min_violation`` and
+    the independent check in the tests. Chunked so the [chunk, 1728, M, 3] intermediates stay near 40 MB.
+    """
+    N, M, _ = G.shape
+    dev, dt = G.device, G.dtype
+    patterns = torch.tensor(list(itertools.product((0.0, 1.0), repeat=M)), dtype=dt, device=dev)  # [2^M, M]
+    faces = torch.tensor(list(itertools.product((0, 1, -1), repeat=3)), dtype=dt, device=dev)  # [27, 3]
+    w = weights.to(dt)
+    best = torch.empty(N, dtype=torch.long, device=dev)
+    chunk = max(1, _MIN_VIOLATION_CHUNK * 64 // 2**M)
+    for start in range(0, N, chunk):
+        sl = slice(start, start + chunk)
+        u = _min_violation_candidates(G[sl], b[sl], u_des[sl], w, patterns, faces, u_max, penalty)  # [n, C, 3]
+        inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+        excess = (u @ G[sl].transpose(1, 2) - b[sl, None, :]).clamp_min(0.0)
+        obj = ((u - u_des[sl, None, :]) ** 2).sum(-1) + penalty * (w * excess**2).sum(-1)
+        obj = torch.where(inside, obj, torch.full_like(obj, float("inf")))
+        best[sl] = obj.argmin(-1)
+    return patterns[best // faces.shape[0]], faces[best % faces.shape[0]]
+
+
+def _piece_system(G, b, u_des, weights, P, S, u_max, penalty):
+    """The linear system H u = rhs of the pieces (P [C, M] or [N, C, M], S [C, 3] or [N, C, 3]) for each state: H [N, C, 3, 3], rhs [N, C, 3].
+
+    H = I + penalty sum_{i in P} w_i a_i a_i^T, rhs = u_des + penalty sum_{i in P} w_i b_i a_i; the rows of the
+    fixed coordinates (S != 0) are replaced by the identity row and the bound.
+    """
+    N, M, _ = G.shape
+    wP = penalty * weights * P  # [C, M] or [N, C, M]
+    outer = (G[:, :, :, None] * G[:, :, None, :]).reshape(N, M, 9)
+    spec = "cm,nmk->nck" if P.dim() == 2 else "ncm,nmk->nck"
+    H = torch.eye(3, dtype=G.dtype, device=G.device).reshape(9) + torch.einsum(spec, wP, outer)
+    H = H.reshape(N, -1, 3, 3)
+    rhs = u_des[:, None, :] + torch.einsum(spec, wP, G * b[..., None])
+    fixed = S != 0  # [C, 3] or [N, C, 3]
+    if fixed.dim() == 2:
+        fixed, S = fixed[None], S[None]
+    H = torch.where(fixed[..., None], torch.eye(3, dtype=G.dtype, device=G.device), H)
+    rhs = torch.where(fixed, S * u_max, rhs)
+    return H, rhs
+
+
+def _solve3(H: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """x with H x = rhs for [..., 3, 3] systems, by Cramer's rule (no per-matrix LAPACK call)."""
+    h0, h1, h2 = H.unbind(-2)
+    c0 = torch.linalg.cross(h1, h2, dim=-1)
+    c1 = torch.linalg.cross(h2, h0, dim=-1)
+    c2 = torch.linalg.cross(h0, h1, dim=-1)
+    det = (h0 * c0).sum(-1, keepdim=True)
+    return (rhs[..., 0:1] * c0 + rhs[..., 1:2] * c1 + rhs[..., 2:3] * c2) / det
+
+
+def _min_violation_candidates(G, b, u_des, weights, patterns, faces, u_max, penalty):
+    P = patterns.repeat_interleave(faces.shape[0], 0)  # [C, M]
+    S = faces.repeat(patterns.shape[0], 1)  # [C, 3]
+    H, rhs = _piece_system(G, b, u_des, weights, P, S, u_max, penalty)
+    return _solve3(H, rhs)  # [N, C, 3]
+
+
+def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
+    """The chosen piece per state (P [N, M], S [N, 3]), differentiable.
+
+    The piece's normal equations (I + Gᵀ W G) u = u_des + Gᵀ W b (W = penalty · weights · P) are solved as the
+    least-squares problem they come from, min ‖u − t‖² + ‖√W (G u − b)‖², by QR of the stacked [I; √W G]: at
+    absurd states (‖G_i‖ ~ 1e9 and more) the normal matrix is singular in float64 (I lost beside Gᵀ W G ~ 1e24),
+    the stacked one is not. A component on a box face (S ≠ 0) is fixed there: its column of G is moved to the
+    right-hand side and its target t_j = S_j u_max."""
+    fixed = S != 0
+    target = torch.where(fixed, S * u_max, u_des)  # [N, 3]
+    root = (penalty * weights * P).sqrt()[..., None]  # [N, M, 1]
+    A = root * G
+    residual = root[..., 0] * b - (A * torch.where(fixed, target, torch.zeros_like(target))[:, None, :]).sum(-1)
+    A = torch.where(fixed[:, None, :], torch.zeros_like(A), A)
+    n = G.shape[-1]
+    eye = torch.eye(n, dtype=G.dtype, device=G.device).expand(G.shape[0], n, n)
+    stacked = torch.cat([eye, A], -2)  # [N, n + M, n], full column rank
+    rhs = torch.cat([target, residual], -1)[..., None]
+    return torch.linalg.lstsq(stacked, rhs, driver="gels").solution[..., 0]
+
+
+def solve_min_violation_active_set(
+    G: torch.Tensor,
+    b: torch.Tensor,
+    target: torch.Tensor,
+    weights: torch.Tensor,
+    u_max: float = 1.0,
+    penalty: float = 1e6,
+    max_newton: int = 2 * MIN_VIOLATION_NEWTON_STEPS,
+    max_iterations: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted least-violation control in n variables over the box |u_j| <= u_max, for problems with no
+    feasible point: the minimizer of f(u) = ||u - target||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2, the
+    objective of ``solve_min_violation`` (its 3-variable case), found in two stages:
+
+    1. the certified active-set Newton iteration of ``solve_min_violation`` (it is written for any n);
+    2. where it is not certified within ``max_newton`` steps: the QP in (u, s) of the module doc, by
+       ``solve_qp_active_set``. Its working set gives the piece of f (P: the rows in it, S: the bounds in it),
+       which is solved again as the least-squares problem it is (``_min_violation_piece``: the multipliers of
+       the (u, s) problem are ~penalty, too large for its own re-solve to be accurate) and certified by the
+       same KKT test as stage 1 (``_piece_is_optimal``).
+
+    Args:
+        G: [N, K, n], b: [N, K] finite. target: [N, n] in the box. weights: [K] positive.
+    Returns:
+        u [N, n] (differentiable through the chosen piece), certified [N] bool (the KKT conditions of f over
+        the box hold at u: it is the unique minimizer).
+    """
+    w = weights.to(G.dtype)
+    with torch.no_grad():
+        Gd, bd, td = G.detach(), b.detach(), target.detach()
+        P, S, certified, _ = _min_violation_newton(Gd, bd, td, w, u_max, penalty, max_newton)
+        if not bool(certified.all()):
+            idx = (~certified).nonzero()[:, 0]
+            P_q, S_q, ok = _slack_qp_piece(Gd[idx], bd[idx], td[idx], w, u_max, penalty, max_iterations)
+            P, S = P.index_put((idx,), P_q), S.index_put((idx,), S_q)
+            certified = certified.index_put((idx,), ok)
+    return _min_violation_piece(G, b, target, w, P, S, u_max, penalty), certified
+
+
+def _slack_qp_piece(G, b, target, weights, u_max, penalty, max_iterations=None):
+    """The piece (P [m, K], S [m, n]) of f at the optimum of the QP in (u, s) of the module doc, solved by
+    ``solve_qp_active_set``, and certified [m] bool (``_piece_is_optimal`` at the piece's own solution)."""
+    m, K, n = G.shape
+    # s_i enters its row as -s_i / sqrt(penalty w_i): sum_i s_i^2 is then penalty sum_i w_i excess_i^2
+    slack = -torch.diag_embed((1.0 / (penalty * weights).sqrt()).expand(m, K))  # [m, K, K]
+    C = torch.cat([G, slack], -1)  # [m, K, n + K]
+    inf = torch.full((m, K), math.inf, dtype=G.dtype, device=G.device)
+    box = torch.full((m, n), u_max, dtype=G.dtype, device=G.device)
+    _, _, _, slots = solve_qp_active_set(
+        C, b, torch.cat([target, torch.zeros_like(inf)], -1),
+        torch.cat([-box, -inf], -1), torch.cat([box, inf], -1), max_iterations,
+    )
+    # rows of the stacked system: K general, then n + K upper bounds, then n + K lower bounds
+    member = torch.zeros(m, 3 * K + 2 * n + 1, dtype=torch.bool, device=G.device)
+    member = member.scatter(1, torch.where(slots >= 0, slots, member.shape[1] - 1), True)
+    P = member[:, :K].to(G.dtype)
+    S = member[:, K:K + n].to(G.dtype) - member[:, 2 * K + n:2 * K + 2 * n].to(G.dtype)
+    u = _min_violation_piece(G, b, target, weights, P, S, u_max, penalty)
+    return P, S, _piece_is_optimal(G, b, target, weights, P, S, u, u_max, penalty)
