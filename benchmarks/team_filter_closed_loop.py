@@ -1,17 +1,18 @@
 """Closed-loop safety of the team filter (``TeamRTA``, docs/teams.md) against an adversarial controller.
 
-    python benchmarks/team_filter_closed_loop.py [--episodes 200] [--duration 2000] [--teams 2 3 5]
-                                                 [--dt 0.2] [--discrete] [--estimate-error M M_PER_S [--robust]]
-                                                 [--out results/team_filter_closed_loop.json]
+    python benchmarks/team_filter_closed_loop.py [--episodes 200] [--duration 2000] [--teams 2 3 4 5]
+                                                 [--dt 0.2 1] [--discrete] [--estimate-error M M_PER_S [--robust]]
+                                                 [--small] [--out results/team_filter_closed_loop.json]
 
 Each deputy is pushed toward its nearest teammate and toward the chief, u_i = -m (p_i - p_j)/|p_i - p_j| -
-m p_i/|p_i| (j the nearest teammate), for m in {1, 1e3, 1e12} N (the filter clips to the box first), at
-dt = 0.2 s with exact zero-order-hold propagation (``inspection.dynamics.step``). Starts: positions 50-100 m
+m p_i/|p_i| (j the nearest teammate), for m in {1, 1e3, 1e12} N (the filter clips to the box first), at each
+control period ``--dt`` with exact zero-order-hold propagation (``inspection.dynamics.step``). Starts: positions 50-100 m
 from the chief in uniform directions, teams redrawn until every pair is >= 20 m apart, speeds U[0, 0.3] m/s,
 every barrier (the six with their bias, the pair barriers) >= 0 at the start. The episodes are split evenly
 between the three magnitudes. For every M and both modes the script prints and writes the minima over all
-samples of the pair distances and of the distances to the chief, and the count of infeasible team-steps,
-with the commit, date, machine and command (``--out``). With ``--estimate-error`` the filter reads a lying
+samples of the pair distances and of the distances to the chief, how far those fall inside the 10 m spheres
+(the leaks), and the count of infeasible team-steps, per M and dt, with the commit, date, machine and command
+(``--out``). ``--small``: 6 teams of 20 s, written nowhere unless ``--out`` is given (a check that it runs). With ``--estimate-error`` the filter reads a lying
 estimate (``lying_estimate``: every deputy looks farther from its nearest teammate and from the chief, and
 moving away, by the given position and velocity error); ``--robust`` gives the filter margins of that size
 (``TeamRTA``'s robust margin, docs/teams.md); the minima stay the true states'.
@@ -27,7 +28,8 @@ import torch
 
 from inspection.dynamics import step
 from inspection.rta import barrier_values
-from inspection.rta.team import MODES, TeamRTA, pair_barrier
+from inspection.rta.cbf import COLLISION_RADIUS
+from inspection.rta.team import MAX_DEPUTIES, MODES, TeamRTA, pair_barrier
 from inspection.results import write_results
 
 F64 = torch.float64
@@ -118,8 +120,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=200, help="teams per M and mode (default 200)")
     parser.add_argument("--duration", type=float, default=2000.0, help="episode length in s (default 2000)")
-    parser.add_argument("--dt", type=float, default=0.2, help="control period in s (default 0.2)")
-    parser.add_argument("--teams", type=int, nargs="+", default=[2, 3, 5], help="team sizes M (default 2 3 5)")
+    parser.add_argument("--dt", type=float, nargs="+", default=[0.2, 1.0], help="control periods in s (default 0.2 1)")
+    parser.add_argument("--teams", type=int, nargs="+", default=[2, 3, 4, 5], help="team sizes M (default 2 3 4 5)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--discrete", action="store_true",
                         help="the filter's discrete-time rows over one hold of --dt (for the 10 s training step)")
@@ -128,28 +130,39 @@ def main(argv: list[str] | None = None) -> dict:
                              "velocity, away from its nearest teammate and the chief (lying_estimate)")
     parser.add_argument("--robust", action="store_true",
                         help="with --estimate-error: the filter's robust margins equal to that error")
-    parser.add_argument("--out", default="results/team_filter_closed_loop.json", help="the results file (JSON)")
+    parser.add_argument("--small", action="store_true", help="6 teams of 20 s, no results file unless --out")
+    parser.add_argument("--out", default=None, help="the results file (JSON; default results/team_filter_closed_loop.json)")
     args = parser.parse_args(argv)
-    if args.episodes < 1 or not args.duration > 0 or not args.dt > 0:
-        parser.error(f"need --episodes >= 1, --duration > 0 and --dt > 0, got {args.episodes}, {args.duration}, {args.dt}")
+    if args.small:
+        args.episodes, args.duration = 6, 20.0
+    out = args.out if args.out is not None or args.small else "results/team_filter_closed_loop.json"
+    if args.episodes < 1 or not args.duration > 0 or not all(dt > 0 for dt in args.dt):
+        parser.error(f"need --episodes >= 1, --duration > 0 and every --dt > 0, got {args.episodes}, {args.duration}, "
+                     f"{args.dt}")
+    if not all(1 <= M <= MAX_DEPUTIES for M in args.teams):
+        parser.error(f"--teams must be team sizes from 1 to {MAX_DEPUTIES}, got {args.teams}")
     error = None if args.estimate_error is None else tuple(args.estimate_error)
     if error is not None and not all(math.isfinite(e) and e >= 0 for e in error):
         parser.error(f"--estimate-error takes two finite numbers >= 0 (m, m/s), got {args.estimate_error}")
     if args.robust and error is None:
         parser.error("--robust sets the margins to the estimate's error: give --estimate-error M M_PER_S")
     torch.set_num_threads(1)
-    steps = round(args.duration / args.dt)
     rows = []
-    for M in args.teams:
-        for mode in MODES:
-            started = time.perf_counter()
-            res = simulate(M, mode, args.episodes, steps, args.dt, args.seed, discrete=args.discrete, error=error,
-                           robust=args.robust)
-            res = {"M": M, "mode": mode, **res, "seconds": round(time.perf_counter() - started, 1)}
-            rows.append(res)
-            print(f"M={M} {mode:>13}: min pair distance {res['min_pair_distance']:.6f} m, min chief distance "
-                  f"{res['min_chief_distance']:.6f} m, infeasible team-steps {res['infeasible_team_steps']} "
-                  f"({res['seconds']:.0f} s)", flush=True)
+    for dt in args.dt:
+        steps = max(1, round(args.duration / dt))
+        for M in args.teams:
+            for mode in MODES:
+                started = time.perf_counter()
+                res = simulate(M, mode, args.episodes, steps, dt, args.seed, discrete=args.discrete, error=error,
+                               robust=args.robust)
+                leaks = {"pair_leak": max(0.0, COLLISION_RADIUS - res["min_pair_distance"]),
+                         "chief_leak": max(0.0, COLLISION_RADIUS - res["min_chief_distance"])}
+                res = {"M": M, "dt": dt, "mode": mode, **res, **leaks, "seconds": round(time.perf_counter() - started, 1)}
+                rows.append(res)
+                print(f"dt={dt:g} s M={M} {mode:>13}: min pair distance {res['min_pair_distance']:.6f} m (leak "
+                      f"{res['pair_leak']:.2e} m), min chief distance {res['min_chief_distance']:.6f} m (leak "
+                      f"{res['chief_leak']:.2e} m), infeasible team-steps {res['infeasible_team_steps']} "
+                      f"({res['seconds']:.0f} s)", flush=True)
     result = {
         "what": "TeamRTA closed loop: each deputy pushed toward its nearest teammate and the chief with magnitude "
                 f"{list(MAGNITUDES)} N (split over the teams), dt = {args.dt} s, {args.episodes} teams of "
@@ -157,11 +170,12 @@ def main(argv: list[str] | None = None) -> dict:
                 + ("discrete-time rows over one hold" if args.discrete else "continuous-time rows")
                 + ("" if error is None else f"; the filter reads an estimate off by {error[0]} m and {error[1]} m/s "
                    "(lying_estimate)" + (", with robust margins of that size" if args.robust else ", no margin"))
-                + "; minima over all samples (true states)",
+                + "; minima over all samples (true states), leaks into the 10 m spheres",
         "results": rows,
     }
-    write_results(args.out, result)
-    print(f"wrote {args.out}")
+    if out is not None:
+        write_results(out, result)
+        print(f"wrote {out}")
     return result
 
 

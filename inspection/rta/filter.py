@@ -317,30 +317,36 @@ class InspectionRTA(nn.Module):
     def solve(
         self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
         weights: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """min ||u - u_des||^2 over the box subject to G u <= b: ``(u [N, 3] N, infeasible [N] bool)``.
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """min ||u - u_des||^2 over the box subject to G u <= b: ``(u [N, 3] N, infeasible [N] bool, active [N, 3])``.
 
         Takes the rows G [N, M, 3] (per N), b [N, M] and u_des [N, 3] N inside the box, all float64:
         ``continuous=True`` the K rows of ``continuous_rows`` (the axis rows fold into bounds, the exact solver
         takes ``general_rows``), ``continuous=False`` the rows of ``discrete_rows``; either optionally followed by
-        rows of the caller's (``TeamRTA``'s pair rows), which are general rows and need ``weights``. Where no u satisfies every row, ``u`` is the box control of least
-        weighted violation and ``infeasible`` is set; ``weights`` [M]: the rows' priorities in that fallback
-        (default: the constraints' ``violation_weights``, or ``discrete_weights``). A u that is not finite is
-        returned as 0 and flagged."""
+        rows of the caller's (``TeamRTA``'s pair rows), which are general rows and need ``weights``. Where no u
+        satisfies every row, ``u`` is the box control of least weighted violation and ``infeasible`` is set;
+        ``weights`` [M]: the rows' priorities in that fallback (default: the constraints' ``violation_weights``,
+        or ``discrete_weights``). A u that is not finite is returned as 0 and flagged. ``active``: the rows active
+        at u (long, -1 pad; all -1 where u is the clip of u_des to the bounds, where infeasible, and for
+        ``solver="qpth"``) as ids of the solved system: the general rows in order (continuous: ``general_rows``,
+        then the caller's), then u_j <= upper_j, then -u_j <= -lower_j (j = x, y, z; continuous: the bounds of
+        ``bounds_from_axis_rows``)."""
         G, b, impossible = sane_rows(G, b)
         if self.solver == "exact":
             if continuous:
                 lower, upper = self.bounds_from_axis_rows(G, b)
                 general = self.general_rows + list(range(len(self.cbfs), G.shape[1]))
-                u, feasible, _ = solve_qp_exact(G[:, general], b[:, general], u_des, lower, upper, self._exclusive, self._select)
+                u, feasible, active = solve_qp_exact(G[:, general], b[:, general], u_des, lower, upper, self._exclusive,
+                                                     self._select)
             else:
                 box = u_des.new_full(u_des.shape, self.u_max)
-                u, feasible, _ = solve_qp_exact(G, b, u_des, -box, box, self._discrete_exclusive, self._select)
+                u, feasible, active = solve_qp_exact(G, b, u_des, -box, box, self._discrete_exclusive, self._select)
         else:
             N = G.shape[0]
             Gf = torch.cat([G, self.box_G.expand(N, 6, 3)], 1)
             bf = torch.cat([b, b.new_full((N, 6), self.u_max)], 1)
             u, feasible = solve_qp_qpth(Gf, bf, u_des)
+            active = torch.full_like(u, -1, dtype=torch.long)
         infeasible = ~feasible
         if infeasible.any():
             idx = infeasible.nonzero()[:, 0]
@@ -355,7 +361,7 @@ class InspectionRTA(nn.Module):
         if bool(lost.any()):
             u = torch.where(lost[:, None], torch.zeros_like(u), u)
             infeasible = infeasible | lost
-        return u, infeasible
+        return u, infeasible, torch.where(infeasible[:, None], torch.full_like(active, -1), active)
 
     def forward(self, state: torch.Tensor, u_des: torch.Tensor, others: torch.Tensor | None = None) -> TensorDict:
         """Filter ``u_des`` [N, 3] (N, float64) at ``state`` [N, 6] (m, m/s, float64); see the class doc.
@@ -419,13 +425,13 @@ class InspectionRTA(nn.Module):
         u_box = u_des.clamp(-self.u_max, self.u_max)
         G, b, h = self.continuous_rows(state, others)
         if self.discrete_dt is None:
-            u, infeasible = self.solve(G, b, u_box, continuous=True)
+            u, infeasible, _ = self.solve(G, b, u_box, continuous=True)
         else:
             u = u_box
             for _ in range(self.discrete_iters):
                 # linearize at the current answer; the detach keeps autograd to the last solve's active set
                 Gd, bd = self.discrete_rows(state, u.detach().clamp(-self.u_max, self.u_max))
-                u, infeasible = self.solve(Gd, bd, u_box, continuous=False)
+                u, infeasible, _ = self.solve(Gd, bd, u_box, continuous=False)
         action = u.clamp(-self.u_max, self.u_max)
         intervened = torch.linalg.vector_norm(u_des - action, dim=-1) > self.intervention_tol
         return TensorDict(

@@ -289,32 +289,45 @@ def solve_min_violation_active_set(
     w = weights.to(G.dtype)
     with torch.no_grad():
         Gd, bd, td = G.detach(), b.detach(), target.detach()
-        P, S, certified, _ = _min_violation_newton(Gd, bd, td, w, u_max, penalty, max_newton)
-        if not bool(certified.all()):
+        P, S, certified, seen = _min_violation_newton(Gd, bd, td, w, u_max, penalty, max_newton)
+        # the QP in (u, s), first with slacks on the rows the iteration saw violated only, then on every row
+        for soft in (seen, None):
             idx = (~certified).nonzero()[:, 0]
-            P_q, S_q, ok = _slack_qp_piece(Gd[idx], bd[idx], td[idx], w, u_max, penalty, max_iterations)
+            if idx.numel() == 0:
+                break
+            P_q, S_q, ok = _slack_qp_piece(Gd[idx], bd[idx], td[idx], w, u_max, penalty, max_iterations,
+                                           None if soft is None else soft[idx])
             P, S = P.index_put((idx,), P_q), S.index_put((idx,), S_q)
             certified = certified.index_put((idx,), ok)
     return _min_violation_piece(G, b, target, w, P, S, u_max, penalty), certified
 
 
-def _slack_qp_piece(G, b, target, weights, u_max, penalty, max_iterations=None):
+def _slack_qp_piece(G, b, target, weights, u_max, penalty, max_iterations=None, soft=None):
     """The piece (P [m, K], S [m, n]) of f at the optimum of the QP in (u, s) of the module doc, solved by
-    ``solve_qp_active_set``, and certified [m] bool (``_piece_is_optimal`` at the piece's own solution)."""
+    ``solve_qp_active_set``, and certified [m] bool (``_piece_is_optimal`` at the piece's own solution).
+
+    ``soft`` [m, K] bool (optional): only these rows get a slack, the others stay hard rows, so the QP has
+    n + max(soft rows) variables instead of n + K. Its optimum is f's where the rows f violates are among
+    them; elsewhere the certificate fails, never a wrong answer."""
     m, K, n = G.shape
-    # s_i enters its row as -s_i / sqrt(penalty w_i): sum_i s_i^2 is then penalty sum_i w_i excess_i^2
-    slack = -torch.diag_embed((1.0 / (penalty * weights).sqrt()).expand(m, K))  # [m, K, K]
-    C = torch.cat([G, slack], -1)  # [m, K, n + K]
-    inf = torch.full((m, K), math.inf, dtype=G.dtype, device=G.device)
+    if soft is None:
+        soft = torch.ones(m, K, dtype=torch.bool, device=G.device)
+    order = torch.argsort((~soft).to(torch.int8), dim=-1, stable=True)  # the soft rows first
+    L = int(soft.sum(-1).max())
+    G_o, b_o = G.gather(1, order[..., None].expand(-1, -1, n)), b.gather(1, order)
+    # s_k enters soft row k as -s_k / sqrt(penalty w_k): sum_k s_k^2 is then penalty sum_k w_k excess_k^2
+    coef = -soft.gather(1, order)[:, :L].to(G.dtype) / (penalty * weights[order[:, :L]]).sqrt()  # [m, L]
+    slack = torch.cat([torch.diag_embed(coef), coef.new_zeros(m, K - L, L)], 1)  # [m, K, L]
+    inf = torch.full((m, L), math.inf, dtype=G.dtype, device=G.device)
     box = torch.full((m, n), u_max, dtype=G.dtype, device=G.device)
     _, _, _, slots = solve_qp_active_set(
-        C, b, torch.cat([target, torch.zeros_like(inf)], -1),
+        torch.cat([G_o, slack], -1), b_o, torch.cat([target, torch.zeros_like(inf)], -1),
         torch.cat([-box, -inf], -1), torch.cat([box, inf], -1), max_iterations,
     )
-    # rows of the stacked system: K general, then n + K upper bounds, then n + K lower bounds
-    member = torch.zeros(m, 3 * K + 2 * n + 1, dtype=torch.bool, device=G.device)
+    # rows of the stacked system: K general, then n + L upper bounds, then n + L lower bounds
+    member = torch.zeros(m, K + 2 * (n + L) + 1, dtype=torch.bool, device=G.device)
     member = member.scatter(1, torch.where(slots >= 0, slots, member.shape[1] - 1), True)
-    P = member[:, :K].to(G.dtype)
-    S = member[:, K:K + n].to(G.dtype) - member[:, 2 * K + n:2 * K + 2 * n].to(G.dtype)
+    P = torch.zeros_like(b).scatter(1, order, member[:, :K].to(G.dtype))
+    S = member[:, K:K + n].to(G.dtype) - member[:, K + n + L:K + 2 * n + L].to(G.dtype)
     u = _min_violation_piece(G, b, target, weights, P, S, u_max, penalty)
     return P, S, _piece_is_optimal(G, b, target, weights, P, S, u, u_max, penalty)

@@ -443,20 +443,29 @@ def _working_rows(C: torch.Tensor, d: torch.Tensor, slots: torch.Tensor):
     return A, d_w, gram, valid
 
 
-def _dual_active_set(C, d, tol, target, lower, upper, max_iterations):
+def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=None):
     """The iteration of ``solve_qp_active_set`` on unit rows C [N, R, n], d [N, R] (stacked, bounds included), no
     autograd: (slots [N, n] long, status [N] int8: 1 optimal, 2 infeasible, 0 iteration cap reached).
 
     Starts from the clip of ``target`` to the bounds with the clipped bounds as working set (their multipliers
-    |t - clip| >= 0): the minimizer over that set, dual feasible, as the method needs.
+    |t - clip| >= 0): the minimizer over that set, dual feasible, as the method needs. Or from ``working`` [N, n]
+    (independent rows, -1 empty): u the projection of the target onto them, with their multipliers, which must
+    be >= 0 (the working set of an optimum of a relaxation, e.g. the team split's).
     """
     N, R, n = C.shape
     K = R - 2 * n
     dev = C.device
-    u = torch.minimum(torch.maximum(target, lower), upper)
-    j = torch.arange(n, device=dev)
-    slots = torch.where(target > upper, K + j, torch.where(target < lower, K + n + j, -1)).expand(N, n).clone()
-    lam = (target - u).abs()
+    if working is None:
+        u = torch.minimum(torch.maximum(target, lower), upper)
+        j = torch.arange(n, device=dev)
+        slots = torch.where(target > upper, K + j, torch.where(target < lower, K + n + j, -1)).expand(N, n).clone()
+        lam = (target - u).abs()
+    else:
+        slots = working.clone()
+        A, d_w, gram, valid = _working_rows(C, torch.where(torch.isfinite(d), d, torch.zeros_like(d)), slots)
+        lam = torch.linalg.solve(gram, ((A @ target[:, :, None])[..., 0] - d_w)[..., None])[..., 0] * valid
+        u = target - (A.transpose(1, 2) @ lam[:, :, None])[..., 0]
+        lam = lam.clamp_min(0.0)
     p = torch.full((N,), -1, dtype=torch.long, device=dev)
     lam_p = torch.zeros(N, dtype=C.dtype, device=dev)
     status = torch.zeros(N, dtype=torch.int8, device=dev)
@@ -531,12 +540,15 @@ def solve_qp_active_set(
     lower: torch.Tensor,
     upper: torch.Tensor,
     max_iterations: int | None = None,
+    working: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Exact batched solve of  min ||u - target||^2  s.t.  C u <= d,  lower <= u <= upper,  u in R^n (module doc).
 
     Args:
         C: [N, K, n] float64, d: [N, K] finite general rows. target: [N, n]. lower, upper: [N, n] bounds (may be
-        -inf / +inf). max_iterations: cap of the active-set loop, default 4 (n + K + 2n).
+        -inf / +inf). max_iterations: cap of the active-set loop, default 4 (n + K + 2n). working: [N, n] long,
+        optional: a start of the method, ids of independent rows of the ``stack_rows`` system (-1 empty) whose
+        multipliers at the projection of the target onto them are >= 0 (a relaxation's optimum).
     Returns:
         u [N, n]: differentiable wrt target, C, d and the bounds through the final working set; meaningful where
         ``certified``. certified [N] bool: the KKT conditions hold at u (it is then the optimum). infeasible [N]
@@ -558,7 +570,8 @@ def solve_qp_active_set(
         # unit rows: the same half-spaces, a well-scaled working-set Gram matrix
         Cu, du, tolu = Cd / scale[..., None], torch.where(bounded, dd / scale, math.inf), tol / scale
         dead = (lower.detach() > upper.detach() + FEASIBILITY_TOL * (1 + upper.detach().abs())).any(-1)
-        slots, status = _dual_active_set(Cu, du, tolu, target.detach(), lower.detach(), upper.detach(), max_iterations)
+        slots, status = _dual_active_set(Cu, du, tolu, target.detach(), lower.detach(), upper.detach(), max_iterations,
+                                         working)
         status = torch.where(dead, torch.full_like(status, 2), status)
     # the answer on its working set, differentiable: u = t - A^T (A A^T)^-1 (A t - d_W) with unit rows A
     norm = torch.linalg.vector_norm(Cs, dim=-1, keepdim=True)

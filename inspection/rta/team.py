@@ -251,7 +251,7 @@ class TeamRTA(nn.Module):
         G6, b6, h = single.continuous_rows(states.reshape(N * M, 6))
         G_pair, b_pair, _ = self.pair_rows(states, others)  # [N, M, M - 1, 3], [N, M, M - 1]
         weights = torch.cat([single.violation_weights, single.violation_weights.new_full((M - 1,), self.pair.weight)])
-        u, infeasible = single.solve(torch.cat([G6, G_pair.reshape(N * M, M - 1, 3)], 1),
+        u, infeasible, _ = single.solve(torch.cat([G6, G_pair.reshape(N * M, M - 1, 3)], 1),
                                      torch.cat([b6, b_pair.reshape(N * M, M - 1)], 1),
                                      u_box.reshape(N * M, 3), continuous=True, weights=weights)
         return (u.clamp(-self.u_max, self.u_max).reshape(N, M, 3), infeasible.reshape(N, M).any(-1),
@@ -300,7 +300,7 @@ class TeamRTA(nn.Module):
         target = u_box.reshape(N * M, 3)
         G6, b6, impossible6 = sane_rows(G6, b6)
         # stage 1: the M single QPs (the joint QP without its pair rows)
-        u, deputy_infeasible = single.solve(G6, b6, target, continuous=continuous)
+        u, deputy_infeasible, active = single.solve(G6, b6, target, continuous=continuous)
         u = u.reshape(N, n)
         infeasible = deputy_infeasible.reshape(N, M).any(-1)
         if continuous:  # the axis speeds fold into bounds (InspectionRTA's layout)
@@ -320,11 +320,18 @@ class TeamRTA(nn.Module):
             C_own = _block_diagonal(G6[:, general].reshape(N, M, len(general), 3))  # [N, M k, 3M]
             C = torch.cat([C_own, C_pair], 1)[joint]
             d = torch.cat([b6[:, general].reshape(N, -1), d_pair], 1)[joint]
-            u_joint, certified, _, _ = solve_qp_active_set(
-                C, d, u_box.reshape(N, n)[joint], lower[joint], upper[joint], self.max_iterations
-            )
-            u = u.index_put((joint[certified],), u_joint[certified])
-            failed = failed.index_put((joint[~certified],), torch.ones_like(joint[~certified], dtype=torch.bool))
+            # started from the team split's working sets (its multipliers are >= 0: each single QP's optimum), so
+            # only the pair rows remain to add; where that start certifies nothing, from the clip
+            start = _joint_working_set(active, target, lower.reshape(-1, 3), upper.reshape(-1, 3), M, len(general),
+                                       C_pair.shape[1])[joint]
+            for working in (start, None):
+                u_joint, certified, _, _ = solve_qp_active_set(
+                    C, d, u_box.reshape(N, n)[joint], lower[joint], upper[joint], self.max_iterations, working
+                )
+                u = u.index_put((joint[certified],), u_joint[certified])
+                joint, C, d = joint[~certified], C[~certified], d[~certified]
+                start = start[~certified]
+            failed = failed.index_put((joint,), torch.ones_like(joint, dtype=torch.bool))
         # stage 3: the joint least-violation control where the joint QP is infeasible or not certified
         lost = failed.nonzero()[:, 0]
         if lost.numel():
@@ -389,7 +396,7 @@ class TeamRTA(nn.Module):
         for _ in range(f.discrete_iters):
             G6, b6 = f.discrete_rows(x, u.detach().clamp(-self.u_max, self.u_max))
             if M == 1:  # InspectionRTA's discrete solve itself
-                u, infeasible = f.solve(G6, b6, target, continuous=False)
+                u, infeasible, _ = f.solve(G6, b6, target, continuous=False)
             else:
                 u, infeasible = self._solve_rows(torch.cat([G6, G_pair], 1), torch.cat([b6, b_pair], 1), target, weights)
         h = f.continuous_rows(x)[2]
@@ -413,7 +420,7 @@ class TeamRTA(nn.Module):
             if not bool(ok.all()):
                 own = self.discrete.discrete_weights.numel()
                 rest = idx[~ok]
-                u_own, _ = self.discrete.solve(G[rest, :own], b[rest, :own], target[rest], continuous=False)
+                u_own, _, _ = self.discrete.solve(G[rest, :own], b[rest, :own], target[rest], continuous=False)
                 u_fb = u_fb.index_put(((~ok).nonzero()[:, 0],), u_own)
             u = u.index_put((idx,), u_fb)
         lost = ~torch.isfinite(u).all(-1)
@@ -455,3 +462,20 @@ def _block_diagonal(G: torch.Tensor) -> torch.Tensor:
     N, M, k, _ = G.shape
     eye = torch.eye(M, dtype=G.dtype, device=G.device)
     return (eye[None, :, None, :, None] * G[:, :, :, None, :]).reshape(N, M * k, 3 * M)
+
+
+def _joint_working_set(active: torch.Tensor, target: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, M: int,
+                       general: int, pairs: int) -> torch.Tensor:
+    """The team split's working set in the joint system: [N, 3M] long ids of ``qp.stack_rows`` over the joint
+    rows (M ``general`` own rows, then ``pairs`` pair rows; then u <= upper, then -u <= -lower, 3M each), from
+    each deputy's ``active`` [N M, 3] (``InspectionRTA.solve``'s ids: ``general`` rows, 3 upper, 3 lower bounds;
+    all -1 for the clip, whose held bounds are read off ``target``, ``lower``, ``upper`` [N M, 3])."""
+    K, n = M * general + pairs, 3 * M
+    first = 3 * torch.arange(M, device=active.device).repeat(active.shape[0] // M)[:, None]  # [N M, 1]: 3 i
+    row = torch.where(active < general, first // 3 * general + active,
+                      torch.where(active < general + 3, K + first + active - general, K + n + first + active - general - 3))
+    row = torch.where(active < 0, -1, row)
+    axis = first + torch.arange(3, device=active.device)
+    held = torch.where(target > upper, K + axis, torch.where(target < lower, K + n + axis, -1))
+    return torch.where((active < 0).all(-1, keepdim=True), held, row).reshape(-1, n)
+
