@@ -77,7 +77,7 @@ def run_arm(arm: str, root: Path, args) -> dict:
     before = calibration_s(args.calibration_steps)
     wall = command("inspection.train", "-m", *jobs[arm], *common, f"num_threads={threads}", threads=threads)
     after = calibration_s(args.calibration_steps)
-    command("inspection.evaluate", f"run={root / arm}", f"episodes={args.episodes}", "rta_modes=[off]", "record=0",
+    command("inspection.evaluate", f"run={root / arm}", f"episodes={args.episodes}", "rta_settings=[off]", "record=0",
             "figures=false", "export=false", "progress=false", f"hydra.run.dir={root / arm / 'evaluation-job'}")
     names, scores = arm_scores(root / arm)
     stats = iqm_with_interval(scores)

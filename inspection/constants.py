@@ -11,6 +11,7 @@ from __future__ import annotations
 EPISODE_STEPS = 1223  # steps of 10 s in the paper's episode (≈ 2 orbits)
 MAX_DISTANCE = 1000.0  # r_max, m: the paper env's bound (an episode ends beyond it) and its filter's keep-in radius
 EVALUATION_SEED = 2024  # env seed of the evaluations' episodes: the same starts for every run evaluated
+GROUP = "deputies"  # torchrl's agent group of a team env: its per-deputy keys live under it
 
 # what ``${inspection.const:NAME}`` may read: names, not code
 CONSTANTS = {"EPISODE_STEPS": EPISODE_STEPS, "MAX_DISTANCE": MAX_DISTANCE, "EVALUATION_SEED": EVALUATION_SEED}
@@ -21,3 +22,19 @@ def constant(name: str) -> int | float:
     if name not in CONSTANTS:
         raise ValueError(f"inspection.const must name one of {list(CONSTANTS)}, got {name!r}")
     return CONSTANTS[name]
+
+
+# the old spellings of the filter's settings (docs/filter.md "Filter settings"): an entry point refuses each in one
+# line naming its new one
+RENAMED = {"rta_modes": "rta_settings", "filters": "rta_settings", "robust_sigmas": "rta.robust_sigmas",
+           "discrete_dt": "rta.discrete_dt", "lab.lab_rta.intervention_tolerance": "lab.lab_rta.intervention_tol"}
+
+
+def renamed(overrides: list[str]) -> str | None:
+    """The line refusing the first of ``overrides`` (``key=value``) that uses an old spelling, else None."""
+    for override in overrides:
+        key, equals, value = override.partition("=")
+        key = key.lstrip("+~")
+        if equals and key in RENAMED:
+            return f"error: {key} is spelled {RENAMED[key]} now: {RENAMED[key]}={value}"
+    return None

@@ -47,6 +47,7 @@ from inspection.export import check_ship_folder, export_policy, ship_selected
 from inspection.factory import Composition, transform_enabled
 from inspection.progress import Progress, check_every, show_bar
 from inspection.rollout import run_episodes, summarize
+from inspection.rta.transform import resolved_settings
 from inspection.runs import atomic_text, cli, discarded_on_failure, lock_run, one_line_errors, register_resolvers, shown
 from inspection.selection import METRICS, run_info, select, table3
 from inspection.tensorboard import write_evaluation_events
@@ -108,7 +109,7 @@ class EvaluationSettings:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
         if isinstance(self.rta, str) or not self.rta or any(r not in ("off", "on") for r in self.rta):
-            raise ValueError(f"rta_modes must list one or both of ['off', 'on'], got {self.rta!r}")
+            raise ValueError(f"rta_settings must list one or both of ['off', 'on'], got {self.rta!r}")
         object.__setattr__(self, "rta", tuple(dict.fromkeys(self.rta)))
         if self.env is not None and not isinstance(self.env, Mapping):
             raise ValueError(f"env must be a mapping of InspectionEnv keywords or None, got {self.env!r}")
@@ -228,9 +229,9 @@ def settings_from_config(cfg: DictConfig) -> EvaluationSettings:
     rta_spec = OmegaConf.to_container(cfg.rta, resolve=True)
     noise = OmegaConf.to_container(cfg.lab_noise, resolve=True)
     keep_own_noise = cfg.in_training_env and not transform_enabled(noise)
-    modes = [m for m in cfg.rta_modes if transform_enabled(rta_spec) or m == "off"]
+    modes = [m for m in cfg.rta_settings if transform_enabled(rta_spec) or m == "off"]
     return EvaluationSettings(
-        episodes=cfg.episodes, seed=cfg.seed, rta=tuple(modes),
+        episodes=cfg.episodes, seed=cfg.seed, rta=tuple(resolved_settings(modes) if modes else ()),
         rta_spec={k: v for k, v in rta_spec.items() if k != "enabled"},
         transforms={} if keep_own_noise else {"lab_noise": noise},
         env=None if cfg.in_training_env else OmegaConf.to_container(cfg.env, resolve=True),
@@ -241,14 +242,6 @@ def settings_from_config(cfg: DictConfig) -> EvaluationSettings:
 
 schema.register()
 register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
-
-
-def team_settings(rta_modes: Sequence[str]) -> list[str]:
-    """The team filter settings of the evaluation's ``rta_modes``: off, and for "on" both team modes
-    (``inspection.rta.team.MODES``: per deputy, the reference's, and joint)."""
-    from inspection.rta.team import MODES
-
-    return [setting for mode in rta_modes for setting in (("off",) if mode == "off" else MODES)]
 
 
 def _team_runs(root: Path) -> list[Path]:
@@ -267,15 +260,13 @@ def _team_runs(root: Path) -> list[Path]:
 
 def evaluate_teams(cfg: DictConfig) -> dict:
     """The team runs under ``cfg.run`` through :func:`inspection.team.evaluate.evaluate_team_runs`, with this
-    config's episodes, seed, env choice, episode length, the filter's discrete rows and ``rta_modes``
-    (:func:`team_settings`)."""
-    from inspection.team.evaluate import evaluate_team_runs
+    config's episodes, seed, env choice, episode length, ``rta_settings`` and the rta group's filter."""
+    from inspection.team.evaluate import evaluate_team_runs, team_filter_settings
 
-    modes = [m for m in cfg.rta_modes if transform_enabled(OmegaConf.to_container(cfg.rta)) or m == "off"]
-    return evaluate_team_runs(cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_modes=team_settings(modes),
+    return evaluate_team_runs(cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_settings=team_filter_settings(cfg),
                               in_training_env=bool(cfg.in_training_env), max_steps=cfg.max_steps,
                               figures=bool(cfg.figures), progress=cfg.progress, progress_every=cfg.progress_every,
-                              discrete_dt=cfg.rta.discrete_dt)
+                              rta=OmegaConf.to_container(cfg.rta, resolve=True))
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")

@@ -57,7 +57,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from inspection.constants import constant
+from inspection.constants import constant, renamed
 
 log = logging.getLogger(__name__)
 
@@ -581,9 +581,11 @@ def quote_numeric_group(argv: list[str], group: str) -> list[str]:
 
 
 def cli(main) -> None:
-    """Run a Hydra ``main`` as a command: a config that does not compose (``seed=abc`` against a typed key, a group
-    option that does not exist) ends with one line and exit status 2, not Hydra's report of several lines; so does
-    a folder Hydra cannot make (one line, status 1) and a stop raised outside a job."""
+    """Run a Hydra ``main`` as a command: a config that does not compose (``seed=abc``, a group option that does not
+    exist, an old spelling: ``constants.renamed``) ends with one line and exit status 2, not Hydra's report of
+    several lines; so does a folder Hydra cannot make (one line, status 1) and a stop raised outside a job."""
+    if renamed(sys.argv[1:]):
+        raise SystemExit(print(renamed(sys.argv[1:]), file=sys.stderr) or 2)
     if _traces_asked():
         return main()
     os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra re-raises its composition errors to us instead of printing them

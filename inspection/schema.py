@@ -40,6 +40,8 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from inspection.constants import EVALUATION_SEED
 from inspection.env import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
+from inspection.rta.team import MODES
+from inspection.rta.transform import SETTINGS as RTA_SETTINGS
 from inspection.runs import register_resolvers
 
 
@@ -229,10 +231,11 @@ class EnvSchema:
 
 @dataclass
 class RTASchema:
-    """conf/rta/*.yaml: the SafetyFilter transform (docs/filter.md)."""
+    """conf/rta/*.yaml: the SafetyFilter transform of one deputy or a team (docs/filter.md), in every entry point."""
 
     _target_: str = "inspection.rta.transform.SafetyFilter"
     enabled: bool = MISSING
+    mode: str = "decentralized"  # a team's filter (MODES); one deputy's has none (ignored)
     position_key: str = "position"
     velocity_key: str = "velocity"
     solver: Solver = Solver.exact
@@ -243,6 +246,18 @@ class RTASchema:
     robust_velocity_margin: float = number(0.0, ge=0)
     robust_std_key: Optional[str] = None
     robust_sigmas: float = number(3.0, ge=0)
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        if node.mode == "off":
+            return [f"{prefix}mode=off: the filter is switched off with rta=off; {prefix}mode is the team filter's, "
+                    f"one of [{_spelled(MODES)}]"]
+        if node.mode not in MODES:
+            return [f"{prefix}mode must be one of [{_spelled(MODES)}], got {node.mode!r}"]
+        if not node.enabled and node.discrete_dt is not None:
+            return [f"{prefix}discrete_dt={node.discrete_dt} sets the filter's rows, but rta=off runs without a "
+                    "filter: add rta=on"]
+        return []
 
 
 @dataclass
@@ -355,7 +370,7 @@ class EvaluateConfig(ProgressSchema):
     run: str = MISSING
     episodes: int = number(100, ge=1, le=MAX_BATCH)
     seed: int = number(EVALUATION_SEED, ge=0)
-    rta_modes: List[str] = some_of(("off", "on"))
+    rta_settings: List[str] = some_of(RTA_SETTINGS)
     obs: Optional[str] = None
     in_training_env: bool = False
     max_steps: Optional[int] = number(None, ge=1)

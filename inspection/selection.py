@@ -116,7 +116,7 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
                 lines.append(table3_row(name.replace("_", " "), shown_name(row), row))
     if not selected and rows and not any(r["rta"] == "off" for r in rows):
         lines += ["", "No selection: it is made on the RTA-off evaluation, and this one ran only "
-                      f"rta_modes={sorted({r['rta'] for r in rows})} (every run is below)."]
+                      f"rta_settings={sorted({r['rta'] for r in rows})} (every run is below)."]
     unselected = [obs for obs in dict.fromkeys(r["obs"] for r in rows)
                   if f"best_{obs}" not in selected and any(r["obs"] == obs and r["rta"] == "off" for r in rows)]
     if unselected:

@@ -131,7 +131,7 @@ FLOORS = {
         "lab.setup"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
     2: ("transforms", "rta.transform", "rta", "team.env", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
-    3: ("networks", "team", "team.rollout", "team.transforms"),
+    3: ("networks", "team", "team.rollout"),
     4: ("factory", "gym", "team.networks"),
     5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema", "ppo"),
     6: ("trainer", "report", "team.checkpoint"),

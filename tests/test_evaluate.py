@@ -298,7 +298,7 @@ def test_one_run_per_variant_is_said_in_table3():
     on_only = [{**r, "rta": "on"} for r in rows]
     assert select(on_only) == {}
     text = table3(on_only, {})
-    assert "No selection" in text and "rta_modes=['on']" in text and text.count("| c | all |") == 1
+    assert "No selection" in text and "rta_settings=['on']" in text and text.count("| c | all |") == 1
 
 
 def test_an_evaluation_never_writes_a_run_another_process_holds(sweep):

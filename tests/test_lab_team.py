@@ -274,7 +274,7 @@ def test_the_trained_team_course_through_its_entry_point(tmp_path):
 
     results = tmp_path / "lab_trained_team"
     out = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=trained_team", "duration=20",
-                          "filters=[decentralized]", f"results={results}", f"hydra.run.dir={tmp_path / 'run'}",
+                          "rta_settings=[decentralized]", f"results={results}", f"hydra.run.dir={tmp_path / 'run'}",
                           "progress=false", "progress_every=0.01"],
                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
@@ -290,7 +290,7 @@ def test_the_trained_team_course_through_its_entry_point(tmp_path):
 
 @pytest.mark.parametrize("overrides, suffix", [([], ""), (["estimator.enabled=true"], "_estimator"),
                                                (["estimator.enabled=true", "robust=true"], "_robust"),
-                                               (["estimator.enabled=true", "robust=true", "robust_sigmas=1.5"],
+                                               (["estimator.enabled=true", "robust=true", "rta.robust_sigmas=1.5"],
                                                 "_robust_1.5sigma")])
 def test_the_default_results_name_says_what_the_filter_read(overrides, suffix):
     # a run on the estimate must not overwrite the raw motion capture's file (the names the docs link to)
@@ -319,7 +319,7 @@ def test_the_team_lab_writes_into_its_run_folder_not_into_results(tmp_path):
     tracked.write_text("tracked")
     run = tmp_path / "run"
     out = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=collision_course",
-                          "duration=20", "filters=[off]", "figures=false", f"hydra.run.dir={run}", "progress=false"],
+                          "duration=20", "rta_settings=[off]", "figures=false", f"hydra.run.dir={run}", "progress=false"],
                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
     assert tracked.read_text() == "tracked" and sorted(tracked.parent.iterdir()) == [tracked]

@@ -327,7 +327,7 @@ def test_population_members_are_run_folders_a_separate_runs_tools_read(tmp_path)
         assert (member / ".hydra" / "config.yaml").is_file()
     # evaluate reads the job folder as a sweep of its members
     evaluation = subprocess.run([sys.executable, "-m", "inspection.evaluate", f"run={job}", "episodes=2", "record=0",
-                                 "figures=false", "export=false", "rta_modes=[off]", f"hydra.run.dir={tmp_path / 'ev'}", *QUIET],
+                                 "figures=false", "export=false", "rta_settings=[off]", f"hydra.run.dir={tmp_path / 'ev'}", *QUIET],
                                 cwd=REPO,
                                 capture_output=True, text=True, timeout=600)
     assert evaluation.returncode == 0, evaluation.stderr[-2000:]

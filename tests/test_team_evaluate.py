@@ -70,10 +70,12 @@ def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_ru
 
 
 @pytest.mark.parametrize("args, message", [
-    (["rta_modes=[maybe]"], "rta_modes must list some of [off, decentralized, centralized], each once, got ['maybe']"),
+    (["rta_settings=[maybe]"], "rta_settings must list some of [off, on, decentralized, centralized], each once, got ['maybe']"),
+    (["rta_modes=[off]"], "error: rta_modes is spelled rta_settings now: rta_settings=[off]"),
+    (["discrete_dt=10"], "error: discrete_dt is spelled rta.discrete_dt now: rta.discrete_dt=10"),
     (["episodes=0"], "episodes must be >= 1 and <= 1048576, got 0"),
     (["run=does/not/exist"], "'does/not/exist', which is not a folder"),
-    (["discrete_dt=-10"], "discrete_dt must be > 0, got -10"),
+    (["rta.discrete_dt=-10"], "rta.discrete_dt must be > 0, got -10"),
 ])
 def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, args, message):
     given = {a.split("=")[0] for a in args}
@@ -86,16 +88,16 @@ def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, ar
 
 
 def test_the_discrete_rows_in_the_evaluation(two_team_runs, tmp_path):
-    """discrete_dt=10: the filters' discrete rows over the 10 s step; stored with the metrics, named in the table."""
+    """rta.discrete_dt=10: the filters' discrete rows over the 10 s step; stored with the metrics, named in the table."""
     root = two_team_runs / "seed0"
-    result = run("inspection.team.evaluate", f"run={root}", "episodes=4", "max_steps=40", "discrete_dt=10",
-                 "rta_modes=[decentralized,centralized]", "figures=false", f"hydra.run.dir={tmp_path / 'launch'}",
+    result = run("inspection.team.evaluate", f"run={root}", "episodes=4", "max_steps=40", "rta.discrete_dt=10",
+                 "rta_settings=[decentralized,centralized]", "figures=false", f"hydra.run.dir={tmp_path / 'launch'}",
                  cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     stored = json.loads((root / "team_evaluation" / "metrics.json").read_text())
     assert stored["discrete_dt"] == 10
     assert "discrete-time rows over 10 s" in (root / "team_evaluation" / "team_table.md").read_text()
-    env = evaluation_env(load_team_policy(root)[1], "centralized", 2, 0, discrete_dt=10.0)
+    env = evaluation_env(load_team_policy(root)[1], "centralized", 2, 0, rta={"discrete_dt": 10.0})
     assert env.transform[0].rta.discrete_dt == 10.0
 
 
@@ -127,8 +129,8 @@ def test_the_one_evaluation_reads_team_runs_and_single_runs_side_by_side(two_tea
     drop = ("run",)
     assert [{k: v for k, v in r.items() if k not in drop} for r in rows] == \
         [{k: v for k, v in r.items() if k not in drop} for r in expected]
-    # rta_modes=[off]: the teams without a filter only
+    # rta_settings=[off]: the teams without a filter only
     off = run("inspection.evaluate", f"run={alone}", "episodes=2", "max_steps=20", "figures=false", "progress=false",
-              "rta_modes=[off]", f"hydra.run.dir={tmp_path / 'evaluate_off'}", cwd=tmp_path)
+              "rta_settings=[off]", f"hydra.run.dir={tmp_path / 'evaluate_off'}", cwd=tmp_path)
     assert off.returncode == 0, off.stderr[-3000:]
     assert {r["rta"] for r in csv.DictReader((alone / "team_evaluation" / "team_runs.csv").open())} == {"off"}

@@ -13,7 +13,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "CI": "1"}
 
 def reproduce(root, *args):
     return subprocess.run([sys.executable, "-m", "inspection.team.reproduce", "team_scale=smoke", f"root={root}",
-                           "rta_modes=[off,centralized]", *args], cwd=root.parent, env=ENV, capture_output=True,
+                           "rta_settings=[off,centralized]", *args], cwd=root.parent, env=ENV, capture_output=True,
                           text=True, timeout=900)
 
 

@@ -23,7 +23,7 @@ from inspection.lab.team import run_collision_course, team_lab_env
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.team import MODES, TeamRTA, teammates
 from inspection.team.env import GROUP, TeamInspectionEnv
-from inspection.team.transforms import TeamSafetyFilter
+from inspection.rta.transform import SafetyFilter
 
 F64 = torch.float64
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,8 +129,8 @@ def test_the_team_transform_adds_sigmas_of_the_groups_std_to_its_margins():
     u = torch.randn(5, 3, 3, generator=torch.Generator().manual_seed(6))
     td[GROUP, "action"] = u
     states = torch.cat([td[GROUP, "position"], td[GROUP, "velocity"]], -1)
-    f = TeamSafetyFilter("centralized", robust_position_margin=0.2, robust_velocity_margin=0.01,
-                         robust_std_key="estimate_std", robust_sigmas=2.0)
+    f = SafetyFilter(mode="centralized", robust_position_margin=0.2, robust_velocity_margin=0.01,
+                     robust_std_key="estimate_std", robust_sigmas=2.0)
     applied = f._inv_call(td.clone())[GROUP, "action_applied"]
     expected = TeamRTA("centralized")(states, u.to(F64), torch.tensor([0.2, 0.01], dtype=F64) + 2.0 * std)["action"]
     torch.testing.assert_close(applied, expected, rtol=0, atol=0)
@@ -140,9 +140,9 @@ def test_the_team_transform_adds_sigmas_of_the_groups_std_to_its_margins():
         f._inv_call(missing)
     for kwargs, match in (({"robust_position_margin": -1.0}, "robust_position_margin must be a finite number >= 0"),
                           ({"robust_sigmas": float("inf")}, "robust_sigmas must be a finite number >= 0"),
-                          ({"robust_std_key": ("deputies", "x")}, "robust_std_key must name a key")):
+                          ({"mode": "sideways"}, "mode must be one of")):
         with pytest.raises(ValueError, match=match):
-            TeamSafetyFilter("centralized", **kwargs)
+            SafetyFilter(**{"mode": "centralized", **kwargs})
 
 
 # ------------------------------------------------------------------ the lab
@@ -215,13 +215,12 @@ def test_the_lab_margin_is_robust_sigmas_times_each_estimate_sigma():
     from inspection.lab.frames import LabScale
     from inspection.lab.setup import LabSetup
     from inspection.lab.team import team_lab_env
-    from inspection.team.transforms import TeamSafetyFilter
 
     lab, course = LabSetup(), short_course()
     scale = LabScale(course["position_scale"], course["time_scale"], lab.origin, lab.rate_hz)
     env = team_lab_env(2, scale, lab, torch.Generator().manual_seed(0), 10, "centralized", loop="closed",
-                       estimator=EstimatorParams(), robust=True, robust_sigmas=1.5)
-    team_filter = next(t for t in env.transform if isinstance(t, TeamSafetyFilter))
+                       estimator=EstimatorParams(), robust=True, rta={"robust_sigmas": 1.5})
+    team_filter = next(t for t in env.transform if isinstance(t, SafetyFilter))
     td = env.rollout(3, break_when_any_done=False)
     std = td["next", GROUP, "estimate_std"][:, -1]
     torch.testing.assert_close(team_filter._margins(td["next"][:, -1], (1, 2)), 1.5 * std.to(torch.float64),
@@ -231,7 +230,8 @@ def test_the_lab_margin_is_robust_sigmas_times_each_estimate_sigma():
 @pytest.mark.integration
 @pytest.mark.parametrize("overrides, message", [
     (["robust=true"], "robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true"),
-    (["estimator.enabled=true", "robust=true", "robust_sigmas=0"], "robust_sigmas"),
+    (["estimator.enabled=true", "robust=true", "rta.robust_sigmas=0"], "rta.robust_sigmas must be > 0"),
+    (["estimator.enabled=true", "robust=true", "robust_sigmas=1"], "robust_sigmas is spelled rta.robust_sigmas now"),
 ])
 def test_the_entry_point_refuses_robust_without_the_estimator(tmp_path, overrides, message):
     done = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=collision_course",

@@ -1,4 +1,4 @@
-"""The team filter on the team env's action path (inspection.team.transforms.TeamSafetyFilter)."""
+"""The team filter on the team env's action path (inspection.rta.transform.SafetyFilter on a team env)."""
 
 import pytest
 import torch
@@ -9,7 +9,7 @@ from torchrl.envs.utils import check_env_specs
 from inspection.team import GROUP, TeamInspectionEnv
 from inspection.team.env import team_observation_norm
 from inspection.team.rollout import run_team_episodes
-from inspection.team.transforms import TeamSafetyFilter
+from inspection.rta.transform import SafetyFilter
 
 
 def toward_teammate(magnitude: float):
@@ -28,7 +28,7 @@ def toward_teammate(magnitude: float):
 
 def team(M, filtered, mode="decentralized", B=8, dt=0.2, steps=1500, seed=0):
     base = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs="none", dt=dt, max_steps=steps, seed=seed)
-    chain = ([TeamSafetyFilter(mode)] if filtered else []) + [team_observation_norm()]
+    chain = ([SafetyFilter(mode=mode)] if filtered else []) + [team_observation_norm()]
     return TransformedEnv(base, Compose(*chain))
 
 
@@ -91,3 +91,63 @@ def test_the_rollout_keeps_the_policy_action_and_the_env_gets_the_filtered_one()
     expected = applied.float().double().abs().sum(-1, keepdim=True) / 12.0 * 10.0
     assert torch.allclose(nxt[GROUP, "delta_v"], expected, rtol=1e-6)
     assert nxt[GROUP, "rta_intervened"].all()
+
+
+def pushed_team(M: int, B: int = 16, seed: int = 3):
+    """A team env's reset [B] with actions of up to 5 N toward the chief and a teammate (the filter intervenes)."""
+    env = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs="none", seed=seed)
+    td = toward_teammate(5.0)(env.reset()) if M > 1 else env.reset()
+    if M == 1:
+        p = td[GROUP, "position"]
+        td[GROUP, "action"] = (-5.0 * p / p.norm(dim=-1, keepdim=True)).to(torch.float32)
+    return env, td
+
+
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_on_a_team_env_the_one_filter_gives_team_rtas_answers(mode):
+    """SafetyFilter on a team of 3 (the agent group's keys) writes what an independent TeamRTA call on the same
+    states and actions returns, bit for bit: the applied action (the env receives it as float32), the interventions,
+    the infeasible flags, each deputy's six h and the pair barriers."""
+    from inspection.rta.team import TeamRTA
+
+    env, td = pushed_team(3)
+    states = torch.cat([td[GROUP, "position"], td[GROUP, "velocity"]], -1)
+    u = td[GROUP, "action"].to(torch.float64)
+    expected = TeamRTA(mode, discrete_dt=10.0)(states, u)
+    filtered = TransformedEnv(env, SafetyFilter(mode=mode, discrete_dt=10.0))
+    sent = filtered.transform._inv_call(td.clone())  # what the base env receives
+    out = filtered.step(td.clone())["next"]
+    assert torch.equal(out[GROUP, "action_applied"], expected["action"])
+    assert torch.equal(sent[GROUP, "action"], expected["action"].to(torch.float32))
+    assert torch.equal(out[GROUP, "rta_intervened"][..., 0], expected["intervened"])
+    assert torch.equal(out["rta_infeasible"][:, 0], expected["infeasible"])
+    assert torch.equal(out[GROUP, "h"], expected["h"]) and torch.equal(out["h_pair"], expected["h_pair"])
+    assert expected["intervened"].float().mean() > 0.3  # the pushes are filtered: not a pass-through
+
+
+def test_a_team_of_one_is_the_single_filter():
+    """M = 1 of a team (either mode) filters as the single deputy's SafetyFilter on the flat keys, bit for bit."""
+    from tensordict import TensorDict
+
+    _, td = pushed_team(1)
+    flat = TensorDict({"position": td[GROUP, "position"][:, 0], "velocity": td[GROUP, "velocity"][:, 0],
+                       "action": td[GROUP, "action"][:, 0]}, batch_size=td.batch_size)
+    single = SafetyFilter(discrete_dt=10.0)._inv_call(flat)
+    assert single["rta_intervened"].float().mean() > 0.3
+    for mode in ("decentralized", "centralized"):
+        team = SafetyFilter(mode=mode, discrete_dt=10.0)._inv_call(td.clone())
+        assert torch.equal(team[GROUP, "action_applied"][:, 0], single["action_applied"])
+        assert torch.equal(team[GROUP, "action"][:, 0], single["action"])
+        assert torch.equal(team[GROUP, "rta_intervened"][:, 0], single["rta_intervened"])
+        assert torch.equal(team["rta_infeasible"], single["rta_infeasible"])
+        assert torch.equal(team[GROUP, "h"][:, 0], single["h"])
+
+
+def test_the_single_filters_options_are_refused_on_a_team_by_name():
+    _, td = pushed_team(2, B=2)
+    with pytest.raises(ValueError, match="solver='qpth' is the single filter's backend"):
+        SafetyFilter(solver="qpth")._inv_call(td.clone())
+    from inspection.rta.filter import InspectionRTA
+
+    with pytest.raises(ValueError, match="needs rta=TeamRTA"):
+        SafetyFilter(rta=InspectionRTA())._inv_call(td.clone())

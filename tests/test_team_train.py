@@ -257,14 +257,14 @@ def toward_teammates_and_chief(td):
 
 @pytest.mark.parametrize("mode", ["decentralized", "centralized"])
 def test_the_training_env_of_rta_mode_filters_the_action_the_env_receives(mode):
-    """``rta.mode`` builds the learner's env with the team filter: under an adversary the rollout keeps the
+    """``rta=on`` with ``rta.mode`` builds the learner's env with the team filter: under an adversary the rollout keeps the
     policy's raw actions (what PPO's ratio needs), the env moves every deputy by the filtered one (the ZOH of 10 s
     from the recorded state), and with the discrete rows no deputy is ever within 10 m of a teammate or the
-    chief; ``rta.mode=off`` builds the plain env."""
+    chief; ``rta=off`` (the default) builds the plain env."""
     from inspection.dynamics import step
     from inspection.team.train import build
 
-    learner = build(composed(f"rta.mode={mode}", "rta.discrete_dt=10"), torch.device("cpu"), 0)
+    learner = build(composed("rta=on", f"rta.mode={mode}", "rta.discrete_dt=10"), torch.device("cpu"), 0)
     data = learner.env.rollout(40, toward_teammates_and_chief, break_when_any_done=False)
     raw, applied = data[GROUP, "action"], data["next", GROUP, "action_applied"]
     pushed = toward_teammates_and_chief(data.reshape(-1).clone())[GROUP, "action"].reshape(raw.shape)
@@ -280,28 +280,31 @@ def test_the_training_env_of_rta_mode_filters_the_action_the_env_receives(mode):
     pair = (p.unsqueeze(-2) - p.unsqueeze(-3)).norm(dim=-1) + torch.eye(3, dtype=p.dtype) * 1e9
     assert pair.min() >= 10.0 and p.norm(dim=-1).min() >= 10.0
     assert not data["next", "deputy_collision"].any() and not data["next", "crash"].any()
-    plain = build(composed("rta.mode=off"), torch.device("cpu"), 0)
+    plain = build(composed(), torch.device("cpu"), 0)
     assert ("next", GROUP, "action_applied") not in plain.env.rollout(2, toward_teammates_and_chief).keys(True)
 
 
 @pytest.mark.integration
 def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
-    result = run_team_train("+obs=all", "team=3", "seed=0", *TINY, "rta.mode=centralized", "rta.discrete_dt=10",
+    result = run_team_train("+obs=all", "team=3", "seed=0", *TINY, "rta=on", "rta.mode=centralized", "rta.discrete_dt=10",
                             f"hydra.run.dir={run_dir}")
     assert "rta=centralized (discrete_dt=10)" in result.stderr + result.stdout
     assert "done: 768 steps, 3 iterations" in result.stdout
     checkpoint = load_team_checkpoint(run_dir)
-    assert checkpoint["config"]["rta"] == {"mode": "centralized", "discrete_dt": 10.0}
+    stored = checkpoint["config"]["rta"]
+    assert stored["enabled"] and (stored["mode"], stored["discrete_dt"]) == ("centralized", 10.0)
     events = scalars(run_dir)
     assert [e.step for e in events.Scalars("train/kl")] == [256, 512, 768]
 
 
 @pytest.mark.integration
 @pytest.mark.parametrize("override, message", [
-    ("rta.discrete_dt=10", "error: rta.discrete_dt=10.0 sets the team filter's rows, but rta.mode=off trains without "
-                           "a filter: add rta.mode=decentralized or rta.mode=centralized"),
-    ("rta.mode=sideways", "error: rta.mode must be one of [off, decentralized, centralized], got 'sideways'"),
+    ("rta.discrete_dt=10", "error: rta.discrete_dt=10.0 sets the filter's rows, but rta=off runs without a filter: "
+                           "add rta=on"),
+    ("rta.mode=sideways", "error: rta.mode must be one of [decentralized, centralized], got 'sideways'"),
+    ("rta.mode=off", "error: rta.mode=off: the filter is switched off with rta=off; rta.mode is the team filter's, "
+                     "one of [decentralized, centralized]"),
     ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0, got -10.0"),
 ])
 def test_a_bad_team_filter_is_one_line_before_any_work(tmp_path, override, message):

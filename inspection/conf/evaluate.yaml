@@ -11,7 +11,9 @@ defaults:
 run: ???             # required: a folder holding checkpoints/last.pt, or a folder above several
 episodes: 100        # deterministic episodes per run and RTA setting
 seed: ${inspection.const:EVALUATION_SEED}   # env seed of the evaluation starts (2024): the same episodes for every run
-rta_modes: ["off", "on"]   # evaluate with the safety filter off and/or on (on uses the rta group's options)
+# the filter settings evaluated (docs/filter.md "Filter settings"): off | on (the rta group's filter, a team's in
+# rta.mode) | decentralized | centralized (on, in that team mode; one deputy's filter has no mode: both are its on)
+rta_settings: ["off", "decentralized", "centralized"]
 obs: null            # null: each run's own variant; none | all: require it
 in_training_env: false   # true: each run in its own training env instead of the env group's
 max_steps: null      # shorter episodes (null: the env's own, 1223)

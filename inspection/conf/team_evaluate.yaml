@@ -3,10 +3,9 @@
 run: ???             # required: a folder holding a team checkpoint (checkpoints/last.pt), or a folder above several
 episodes: 100        # deterministic team episodes per run and filter setting
 seed: ${inspection.const:EVALUATION_SEED}   # env seed of the evaluation starts (2024): the same episodes for every run of a team size
-rta_modes: ["off", "decentralized", "centralized"]   # the team filter off, per deputy (the reference's), or joint
+rta_settings: ["off", "decentralized", "centralized"]   # off | on (rta.mode) | decentralized (the reference's) | centralized
 in_training_env: false   # true: each run in its own training env instead of the paper's (crash 10 m, bounds 1000 m)
 max_steps: null      # shorter episodes (null: the env's own, 1223)
-discrete_dt: null    # null: the filters' continuous-time rows (the reference) | 10: discrete rows over the 10 s step
 figures: true        # trajectories_<setting>.png|pdf per run
 progress: auto       # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
 progress_every: 30   # seconds between progress lines when there is no bar (logs, pipes, clusters)
@@ -14,6 +13,7 @@ num_threads: 2
 
 defaults:
   - team_evaluate_config   # the types and ranges of every key (inspection/team/schema.py)
+  - rta: "on"         # the filter's options: rta.discrete_dt=10 (discrete rows over the 10 s step) ... (rta=off: only off)
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 

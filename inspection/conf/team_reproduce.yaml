@@ -11,7 +11,7 @@ defaults:
 
 root: outputs/team_reproduce/${team_scale.name}
 stages: [train, evaluate, report]   # any subset, in this order
-rta_modes: ["off", "decentralized", "centralized"]
+rta_settings: ["off", "decentralized", "centralized"]   # off | on | decentralized | centralized (docs/filter.md)
 seed: ${inspection.const:EVALUATION_SEED}   # env seed of the evaluation starts (2024)
 progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
 progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)

@@ -3,6 +3,7 @@
 defaults:
   - team_train_config # the types and ranges of every key (inspection/team/schema.py: TeamTrainConfig)
   - env: paper        # paper | act3 (the team env's reward and bounds)
+  - rta: "off"        # off | on (training under the team filter, docs/teams.md "Training with the filter"): rta.mode=centralized rta.discrete_dt=10 ...
   - ppo: paper        # paper (Table 2) | fast; batch sizes and budgets count team steps
   - team: "3"         # 1 | 2 | 3 (conf/team/<M>.yaml); options: team.num_deputies=4 team.algorithm=ippo team.policy=per_deputy
   - override hydra/launcher: basic   # basic | joblib | submitit_slurm | slurm (conf/hydra/launcher/slurm.yaml)
@@ -14,12 +15,6 @@ device: auto          # auto (cuda when available, else cpu) | cpu | cuda | cuda
 num_threads: 1        # torch CPU threads (one per job when sweeping on few cores)
 progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
 progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
-
-# the team filter in the training env (TeamSafetyFilter, docs/teams.md "Training with the filter"): the policy
-# learns under it, the rollout keeps its raw actions (PPO's ratio), the env receives the filtered ones
-rta:
-  mode: "off"         # off | decentralized | centralized
-  discrete_dt: null   # null: continuous-time rows | the env's dt (10): the discrete rows over its hold
 
 train:
   total_steps: ${ppo.total_steps}   # team steps; rounded up to whole batches

@@ -44,7 +44,7 @@ class LabRTAParams:
     max_acceleration: tuple[float, float, float] = (2.0, 2.0, 2.0)  # m/s^2 per axis
     braking_acceleration: float = 1.0  # a_b, m/s^2, at most min(max_acceleration)
     alpha: float = 5.0  # 1/s, linear class-K gain
-    intervention_tolerance: float = 1e-3  # m/s^2
+    intervention_tol: float = 1e-3  # m/s^2
 
     def __post_init__(self):
         lower, upper = tuple(map(float, self.lower)), tuple(map(float, self.upper))
@@ -147,7 +147,7 @@ def lab_rta_filter(
     backup = torch.where((upper < -a_max) & (lower > a_max), 0.5 * (lower + upper), backup)
     backup = torch.maximum(torch.minimum(backup, a_max), -a_max)
     safe = torch.where(infeasible_axis, backup, filtered)
-    intervened = (safe - desired).norm(dim=-1) > params.intervention_tolerance
+    intervened = (safe - desired).norm(dim=-1) > params.intervention_tol
     return {"acceleration": safe, "intervened": intervened, "infeasible": infeasible_axis.any(-1), "h": h}
 
 

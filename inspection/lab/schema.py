@@ -23,7 +23,7 @@ from inspection.lab.estimator import EstimatorParams
 from inspection.lab.setup import LabSetup
 from inspection.lab.lab_rta import SeparationParams
 from inspection.rta.robust import ROBUST_SIGMAS
-from inspection.rta.team import SETTINGS as FILTERS
+from inspection.rta.transform import SETTINGS as RTA_SETTINGS
 from inspection.runs import path_safe
 from inspection.schema import MAX_DURATION, ProgressSchema, RTASchema, choices, number, one_of, some_of
 from inspection.schema import register as schema_register
@@ -180,7 +180,8 @@ class LabTeamConfig(ProgressSchema):
 
     lab: LabSchema = MISSING
     team_experiment: Optional[TeamExperimentSchema] = None  # +team_experiment=<name> (required)
-    filters: List[str] = some_of(FILTERS)
+    rta: RTASchema = MISSING
+    rta_settings: List[str] = some_of(RTA_SETTINGS)
     loop: Loop = Loop.open  # open: the LQRs and the filter read the simulated state; closed: the measured one
     duration: Optional[float] = number(None, gt=0, le=MAX_DURATION)
     seed: int = number(0, ge=0)
@@ -189,11 +190,13 @@ class LabTeamConfig(ProgressSchema):
     figures: bool = True
     estimator: EstimatorSchema = field(default_factory=EstimatorSchema)
     robust: bool = False
-    robust_sigmas: float = number(ROBUST_SIGMAS, gt=0)   # the margin in multiples of each deputy's estimate sigma
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
         problems = _lab_problems(node, prefix) + _estimator_problems(node, prefix)
+        if node.robust and not node.rta.robust_sigmas > 0:
+            problems.append(f"rta.robust_sigmas must be > 0 with robust=true (the margin in multiples of each "
+                            f"deputy's estimate sigma), got {node.rta.robust_sigmas!r}")
         if node.robust and node.estimator.enabled and node.estimator.filter_reads != "estimate":
             problems.append("robust=true is a multiple of the filter's estimate's sigma: with estimator.filter_reads="
                             f"{node.estimator.filter_reads} the filter reads the controller's estimate, which has no "
@@ -203,7 +206,7 @@ class LabTeamConfig(ProgressSchema):
 
 def state_suffix(estimator: bool, robust: bool, sigmas: float = ROBUST_SIGMAS) -> str:
     """The end of the team lab's default results name (``${inspection.lab.state_suffix:<estimator.enabled>,<robust>,
-    <robust_sigmas>}`` in conf/lab_team.yaml): ``""``, ``"_estimator"``, ``"_robust"`` (the default margin) or
+    <rta.robust_sigmas>}`` in conf/lab_team.yaml): ``""``, ``"_estimator"``, ``"_robust"`` (the default margin) or
     ``"_robust_<s>sigma"``, so that a run on the estimate never overwrites the raw motion capture's, nor one margin
     another's."""
     if robust:

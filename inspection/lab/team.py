@@ -2,7 +2,7 @@
 
 The lab of one deputy (docs/lab.md) is the env at the lab tick plus ``LabLoop``; the team's lab is the same with
 the team env: ``TeamInspectionEnv`` at dt = S_t/50 s, then ``LabLoop(group="deputies")`` (one quadrotor, one lab
-RTA and one motion-capture track per deputy, batched [B, M]), then, if the run has one, ``TeamSafetyFilter`` on
+RTA and one motion-capture track per deputy, batched [B, M]), then, if the run has one, ``SafetyFilter`` on
 the simulated team state (the open loop: the controller and the filter see the simulation).
 
 What the team adds in the aviary: the quadrotors must also keep off each other. ``TeamLabRTA`` is the lab RTA of
@@ -58,10 +58,9 @@ from inspection.lab.lab_rta import LabRTAParams, SeparationParams, acceleration_
 from inspection.lab.loop import LabLoop
 from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
-from inspection.rta.robust import ROBUST_SIGMAS
-from inspection.rta.team import SETTINGS as FILTERS
+from inspection.rta.team import MODES
+from inspection.rta.transform import SafetyFilter
 from inspection.team.env import GROUP, TeamInspectionEnv, pair_distances, team_observation_norm
-from inspection.team.transforms import TeamSafetyFilter
 
 F64 = torch.float64
 log = logging.getLogger(__name__)
@@ -113,7 +112,7 @@ def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, accelera
     if position.shape[-2] > 1:
         team, solved = _team_projection(position, velocity, desired, n, bound, walls)
         out["acceleration"] = torch.where(solved[..., None, None], team, out["acceleration"])
-    out["intervened"] = (out["acceleration"] - desired).norm(dim=-1) > walls.intervention_tolerance
+    out["intervened"] = (out["acceleration"] - desired).norm(dim=-1) > walls.intervention_tol
     out["h_pair"] = h_pair
     return out
 
@@ -179,23 +178,26 @@ class TeamLabRTA:
 
 
 LOOPS = ("open", "closed")
+# the filter's keywords the lab sets itself (the state of its loop, the mode of the run); the rest come from the rta group
+LAB_SETS = ("_target_", "enabled", "position_key", "velocity_key", "action_key", "robust_std_key", "mode")
 
 
 def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: torch.Generator, ticks: int,
                  team_filter: str = "off", separation: SeparationParams = SeparationParams(), batch_size: int = 1,
                  illumination: bool = False, seed: int = 0, loop: str = "open", obs: str = "none",
                  sun_angle_obs: str = "wrapped", estimator: EstimatorParams | None = None,
-                 robust: bool = False, robust_sigmas: float = ROBUST_SIGMAS) -> TransformedEnv:
+                 robust: bool = False, rta: Mapping | None = None) -> TransformedEnv:
     """The team's lab for ``batch_size`` teams of ``num_deputies``: the team env at the lab tick (observation
     ``obs``), ``LabLoop`` per deputy (with ``TeamLabRTA``), with ``estimator`` the lab's Kalman estimator per
-    vehicle (``StateEstimator(group=...)``), then the team filter (``team_filter`` in ``FILTERS``) on the
+    vehicle (``StateEstimator(group=...)``), then the team filter (``team_filter``: off or a mode of ``MODES``) on the
     simulated state (``loop="open"``) or on each deputy's state as the lab measures it (``"closed"``: the single
     deputy's closed loop, docs/lab.md: the raw motion capture, or with the estimator its estimate; the
     observation then holds the measured state too, the estimator's smoothed one), then the team policy's float32
-    door. ``robust``: the filter's margin is ``robust_sigmas`` (3) times each deputy's estimate σ (needs the
+    door. ``rta``: ``SafetyFilter``'s other keywords (the rta group's; the lab sets the state keys and the mode).
+    ``robust``: the filter's margin is ``rta``'s ``robust_sigmas`` (3) times each deputy's estimate σ (needs the
     estimator reading ``estimate``)."""
-    if team_filter not in FILTERS:
-        raise ValueError(f"team_filter must be one of {list(FILTERS)}, got {team_filter!r}")
+    if team_filter not in ("off", *MODES):
+        raise ValueError(f"team_filter must be one of {['off', *MODES]}, got {team_filter!r}")
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
     if robust and (estimator is None or estimator.filter_reads != "estimate"):
@@ -211,10 +213,10 @@ def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: t
                                          group=GROUP))
     if team_filter != "off":
         prefix = filter_prefix(estimator) if closed else ""
-        transforms.append(TeamSafetyFilter(mode=team_filter, position_key=f"{prefix}position",
-                                           velocity_key=f"{prefix}velocity",
-                                           robust_std_key="estimate_std" if robust else None,
-                                           robust_sigmas=float(robust_sigmas)))
+        options = {k: v for k, v in dict(rta or {}).items() if k not in LAB_SETS}
+        transforms.append(SafetyFilter(**options, mode=team_filter, position_key=f"{prefix}position",
+                                       velocity_key=f"{prefix}velocity",
+                                       robust_std_key="estimate_std" if robust else None))
     transforms.append(team_observation_norm())
     return TransformedEnv(base, Compose(*transforms))
 
@@ -238,7 +240,7 @@ def _target(course: Mapping, M: int) -> list[int]:
 def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetup | None = None,
                          duration: float | None = None, seed: int = 0, loop: str = "open",
                          policy_path: str | None = None, progress=None, estimator: EstimatorParams | None = None,
-                         robust: bool = False, robust_sigmas: float = ROBUST_SIGMAS) -> dict[str, np.ndarray]:
+                         robust: bool = False, rta: Mapping | None = None) -> dict[str, np.ndarray]:
     """One collision course (``course``: ``position_scale``, ``time_scale``, ``initial_position`` and
     ``initial_velocity`` [M][3] space m, m/s, ``sun_angle`` rad, ``duration`` space s, optional ``target``) in the
     open loop (the LQRs and the filter read the simulated state) or the closed loop (both read the measured one),
@@ -252,8 +254,8 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     LQRs: its deterministic policy acts at every lab tick on its own observation of the team (the env it trained
     in: obs, Sun-angle encoding, illumination on), measured in the closed loop; ``course["target"]`` is then
     unused. Its team size must be the course's. ``progress(done, total)`` is called after every tick.
-    ``estimator``, ``robust``, ``robust_sigmas``: the closed loop's Kalman estimate and the filter's robust margin
-    (``team_lab_env``);
+    ``estimator``, ``robust``, ``rta``: the closed loop's Kalman estimate, the filter's robust margin and its
+    keywords (``team_lab_env``);
     the LQRs then read the smoothed estimate, as the single lab's controllers do."""
     lab = lab or LabSetup()
     duration = float(course["duration"] if duration is None else duration)
@@ -277,7 +279,7 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
                                                                                             or {})), seed=int(seed),
                        loop=loop, obs=keywords["obs"], sun_angle_obs=keywords["sun_angle_obs"],
                        illumination=keywords["illumination"], estimator=estimator, robust=robust,
-                       robust_sigmas=robust_sigmas)
+                       rta=rta)
     seen = controller_prefix(estimator) if loop == "closed" else ""
     read = (f"{seen}position", f"{seen}velocity")
     td = env.reset(TensorDict({GROUP: TensorDict({"position": position, "velocity": velocity}, batch_size=[1, M]),
@@ -379,7 +381,7 @@ def results_base(results: str) -> Path:
 
 
 def main(cfg) -> dict:
-    """``python -m inspection.lab.team +team_experiment=collision_course``: the course with each of ``cfg.filters``,
+    """``python -m inspection.lab.team +team_experiment=collision_course``: the course with each of ``cfg.rta_settings``,
     the numbers into ``<cfg.results>.json`` (``inspection.results.write_results``) and the figure beside them."""
     from omegaconf import OmegaConf
 
@@ -387,6 +389,7 @@ def main(cfg) -> dict:
     from inspection import runs as run_folders
     from inspection.lab.schema import LabTeamConfig
     from inspection.results import write_results
+    from inspection.rta.transform import resolved_settings
 
     with run_folders.discarded_on_failure():  # a bad config leaves no run folder behind
         if cfg.get("team_experiment") is None:
@@ -394,7 +397,8 @@ def main(cfg) -> dict:
         cfg = schema.checked(cfg, LabTeamConfig)
         torch.set_num_threads(int(cfg.num_threads))
         course = OmegaConf.to_container(cfg.team_experiment, resolve=True)
-        filters = list(cfg.filters)
+        rta = OmegaConf.to_container(cfg.rta, resolve=True)
+        filters = resolved_settings([s for s in cfg.rta_settings if rta["enabled"] or s == "off"], rta["mode"])
         lab = LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
         estimator = OmegaConf.to_container(cfg.estimator, resolve=True)
         estimator = EstimatorParams(**estimator) if estimator.pop("enabled") else None
@@ -415,7 +419,7 @@ def main(cfg) -> dict:
             shown.update(done - shown.done)
 
         runs[name] = run_collision_course(course, name, lab, cfg.duration, int(cfg.seed), cfg.loop, policy, progress,
-                                          estimator, bool(cfg.robust), float(cfg.robust_sigmas))
+                                          estimator, bool(cfg.robust), rta)
         shown.update(shown.total - shown.done)
         shown.close()
         log.info("filter %s: %s", name, summarize({name: runs[name]})[name])
@@ -424,7 +428,7 @@ def main(cfg) -> dict:
             "separation_lab_m": SeparationParams(**dict(course.get("separation") or {})).distance,
             "duration_space_s": float(runs[filters[0]]["time_space"][-1]), "seed": int(cfg.seed), "loop": cfg.loop,
             "estimator": None if estimator is None else dataclasses.asdict(estimator), "robust": bool(cfg.robust),
-            "robust_sigmas": float(cfg.robust_sigmas) if cfg.robust else None, "runs": summary}
+            "robust_sigmas": float(cfg.rta.robust_sigmas) if cfg.robust else None, "runs": summary}
     base = results_base(cfg.results)
     path = write_results(f"{base}.json", data)
     if cfg.figures:

@@ -1,22 +1,37 @@
-"""SafetyFilter: the ASIF filter as a torchrl transform on the action path of a ``TransformedEnv``.
+"""SafetyFilter: the ASIF filter as a torchrl transform on the action path of a ``TransformedEnv``, for one deputy
+or a team.
 
-The policy writes ``action``; before the base env steps, the filter reads the state it protects from its own
+The policy writes the action; before the base env steps, the filter reads the state it protects from its own
 keys (default the true ``position`` / ``velocity``; the lab's closed loop points it at measured keys) and
 replaces the action the base env receives by the filtered one. ``TransformedEnv`` runs the inverse on a
-shallow copy, so the rollout keeps the policy's raw ``action`` (right for PPO log-probabilities), and the
-filter's record of the step is written into the step's output (``next``):
+shallow copy, so the rollout keeps the policy's raw action (right for PPO log-probabilities), and the
+filter's record of the step is written into the step's output (``next``). On a flat single-deputy env the
+filter is ``InspectionRTA`` and its record is:
 
 | key | shape, dtype | meaning |
 |---|---|---|
 | ``action_desired`` | [*B, 3] float64, N | the policy's action as it came |
 | ``action_applied`` | [*B, 3] float64, N | the filtered action the base env received (before its cast to the action spec's dtype) |
-| ``rta_intervened`` | [*B, 1] bool | ‖action_desired − action_applied‖ > 1e-2 N |
+| ``rta_intervened`` | [*B, 1] bool | ‖action_desired − action_applied‖ > ``intervention_tol`` (1e-2 N) |
 | ``rta_infeasible`` | [*B, 1] bool | the QP had no feasible point; ``action_applied`` is the least-violation control |
 | ``h`` | [*B, K] float64 | the K constraints' h (the filter's order: h1..h6 for the paper's set; no bias) at the state the filter read for this step |
 
-At reset they are zeros / False, and ``h`` is that of the reset state. How: ``_inv_call`` computes
-everything and writes it into the shallow copy it was given; torchrl passes that same copy to ``_step``,
-which moves the record into the step's output. No state is kept in the transform between calls.
+On a team env (torchrl's agent group ``deputies``: the action at ``("deputies", "action")`` [B, M, 3], the state
+keys inside the group) it is ``inspection.rta.team.TeamRTA`` in ``mode`` (decentralized | centralized; at M = 1
+both are ``InspectionRTA``), and its record is the same per deputy, inside the group, plus the team's:
+
+| key | shape, dtype | meaning |
+|---|---|---|
+| ``("deputies", "action_desired")``, ``("deputies", "action_applied")`` | [B, M, 3] float64, N | as above, per deputy |
+| ``("deputies", "rta_intervened")`` | [B, M, 1] bool | as above, per deputy |
+| ``("deputies", "h")`` | [B, M, 6] float64 | each deputy's six CBFs at the state protected (the worst case with a robust margin) |
+| ``rta_infeasible`` | [B, 1] bool | a deputy's QP (decentralized) or the team's QP (centralized) had no point |
+| ``h_pair`` | [B, M, M] float64 | the pair barriers h_ij (+inf on the diagonal) |
+
+Which one is decided once, by the env: its spec (or the first tensordict) holding the group. At reset the record
+is zeros / False and the barriers are those of the reset state. How: ``_inv_call`` computes everything and writes
+it into the shallow copy it was given; torchrl passes that same copy to ``_step``, which moves the record into
+the step's output. No state is kept in the transform between calls.
 """
 
 from __future__ import annotations
@@ -26,26 +41,51 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from inspection.constants import GROUP
 from inspection.dynamics import U_MAX
 from inspection.rta.cbf import barriers
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.robust import checked_options, margins, worst_case_state
+from inspection.rta.team import MODES, TeamRTA, pair_barrier
 
 RECORD_KEYS = ("action_desired", "action_applied", "rta_intervened", "rta_infeasible", "h")
+TEAM_RECORD_KEYS = tuple((GROUP, key) for key in ("action_desired", "action_applied", "rta_intervened", "h")) + (
+    "rta_infeasible", "h_pair")
+TEAM_OPTIONS = ("pair_radius", "pair_weight", "max_iterations")  # TeamRTA's own keywords (unused by one deputy)
+SINGLE_OPTIONS = ("compile_solver", "constraints", "extra_constraints")  # InspectionRTA's own (the team has six CBFs)
+# an evaluation's filter settings (docs/filter.md "Filter settings"): off, on (the filter as configured, a team's in
+# its mode), or on in that team mode (one deputy's filter has no mode: there a mode is on)
+SETTINGS = ("off", "on", *MODES)
+
+
+def resolved_settings(settings, mode: str | None = None) -> list[str]:
+    """The distinct filters that ``settings`` (each of ``SETTINGS``) evaluate, in order: for one deputy
+    (``mode`` None) each ``off`` or ``on``; for a team each ``off`` or a mode (``on``: ``mode``)."""
+    bad = [s for s in settings if s not in SETTINGS]
+    if bad or isinstance(settings, str) or not list(settings):
+        raise ValueError(f"rta_settings must list some of {list(SETTINGS)}, got {settings!r}")
+    each = ["off" if s == "off" else ("on" if mode is None else mode if s == "on" else s) for s in settings]
+    return list(dict.fromkeys(each))
 
 
 class SafetyFilter(Transform):
-    """Run time assurance on the action path; see the module doc for the keys it writes.
+    """Run time assurance on the action path of one deputy or a team; see the module doc for the keys it writes.
 
     Args:
-        position_key, velocity_key: where the protected state is read, [*B, 3] each (m, m/s).
-        action_key: the action the policy writes and the base env reads.
-        rta: an ``InspectionRTA``; default one built from ``rta_kwargs`` (e.g. ``solver="exact"``,
-            ``discrete_dt=10.0`` to close the sampled-data leak of a 10 s step).
+        position_key, velocity_key: where the protected state is read, [*B, 3] each (m, m/s); on a team env a
+            key of the group (a str) or a full key (a tuple), [B, M, 3] each.
+        action_key: the action the policy writes and the base env reads (on a team env inside the group).
+        rta: an ``InspectionRTA`` (one deputy) or a ``TeamRTA`` (a team); default one built from ``mode`` and
+            ``rta_kwargs`` (e.g. ``discrete_dt=10.0`` to close the sampled-data leak of a 10 s step; ``solver``
+            and ``compile_solver``, ``constraints``, ``extra_constraints`` are the single filter's,
+            ``pair_radius``, ``pair_weight``, ``max_iterations`` the team's).
+        mode: the team filter's mode, one of ``inspection.rta.team.MODES`` (ignored for one deputy).
         robust_position_margin, robust_velocity_margin: a bound on the error of the state read (m, m/s, ≥ 0):
-            the filter protects the worst-case state of ``inspection.rta.robust`` instead (0: the nominal filter).
+            the filter protects the worst-case state of ``inspection.rta.robust`` (of ``TeamRTA.protected_states``
+            for a team) instead (0: the nominal filter).
         robust_std_key: a key holding the read state's 1σ [*B, 2] (position m, velocity m/s; the lab's state
-            estimator writes ``estimate_std``), whose ``robust_sigmas`` multiples are added to the margins.
+            estimator writes ``estimate_std``; a team's inside the group, [B, M, 2]), whose ``robust_sigmas``
+            multiples are added to the margins.
     """
 
     def __init__(
@@ -53,22 +93,63 @@ class SafetyFilter(Transform):
         position_key: str = "position",
         velocity_key: str = "velocity",
         action_key: str = "action",
-        rta: InspectionRTA | None = None,
+        rta: InspectionRTA | TeamRTA | None = None,
         robust_position_margin: float = 0.0,
         robust_velocity_margin: float = 0.0,
         robust_std_key: str | None = None,
         robust_sigmas: float = 3.0,
+        mode: str = "decentralized",
         **rta_kwargs,
     ):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         if rta is not None and rta_kwargs:
             raise ValueError(f"pass either rta or rta keyword arguments, got both (kwargs {sorted(rta_kwargs)})")
-        self.rta = rta if rta is not None else InspectionRTA(**rta_kwargs)
+        if rta is not None and not isinstance(rta, (InspectionRTA, TeamRTA)):
+            raise ValueError(f"rta must be an InspectionRTA or a TeamRTA, got {type(rta).__name__}")
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
+        self.mode, self._rta_kwargs = mode, dict(rta_kwargs)
+        self._team = None  # one deputy or a team: decided by the env (module doc)
+        single = {k: v for k, v in rta_kwargs.items() if k not in TEAM_OPTIONS}
+        self.rta = rta if rta is not None else InspectionRTA(**single)
+        self._given = rta is not None
         self.position_key, self.velocity_key, self.action_key = position_key, velocity_key, action_key
+        key = lambda k: k if isinstance(k, tuple) else (GROUP, k)  # noqa: E731
+        self.team_keys = {"position": key(position_key), "velocity": key(velocity_key), "action": key(action_key),
+                          "std": None if robust_std_key is None else key(robust_std_key)}
         self.robust_margins, self.robust_std_key, self.robust_sigmas = checked_options(
             robust_position_margin, robust_velocity_margin, robust_std_key, robust_sigmas)
         self._dtype = None  # the base env's action dtype, looked up once
 
+    # ------------------------------------------------------------------ one deputy or a team
+    def _on_team(self, data) -> bool:
+        """Whether the env is a team's (``data``: a tensordict or the observation spec), decided on the first call."""
+        if self._team is None:
+            team = GROUP in data.keys()
+            if team and not isinstance(self.rta, TeamRTA):
+                self.rta = self._team_rta(data.device)
+            if not team and isinstance(self.rta, TeamRTA):
+                raise ValueError(f"rta is a TeamRTA, but the env is one deputy's (no {GROUP!r} group): pass an "
+                                 "InspectionRTA or the filter's keywords")
+            self._team = team
+        return self._team
+
+    def _team_rta(self, device) -> TeamRTA:
+        """The team filter of ``mode`` and the keywords (those of one deputy's filter alone refused by name)."""
+        if self._given:
+            raise ValueError(f"SafetyFilter on a team env (the {GROUP!r} group) needs rta=TeamRTA(...) or the "
+                             "filter's keywords, got an InspectionRTA")
+        options = dict(self._rta_kwargs)
+        if options.pop("solver", "exact") != "exact":
+            raise ValueError(f"solver={self._rta_kwargs['solver']!r} is the single filter's backend; the team filter "
+                             "solves exactly (solver=exact)")
+        single_only = sorted(k for k in options if k in SINGLE_OPTIONS)
+        if single_only:
+            raise ValueError(f"{single_only} are the single filter's options; the team filter has the six CBFs and "
+                             f"its pair rows (its own options: {list(TEAM_OPTIONS)})")
+        return TeamRTA(self.mode, **options).to(device if device is not None else "cpu")
+
+    # ------------------------------------------------------------------ one deputy
     def _state(self, tensordict: TensorDictBase) -> torch.Tensor:
         parts = []
         for key in (self.position_key, self.velocity_key):
@@ -98,6 +179,8 @@ class SafetyFilter(Transform):
         return worst_case_state(flat, delta[:, 0], delta[:, 1]).reshape(state.shape)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._team is not False and self._on_team(tensordict):
+            return self._team_inv_call(tensordict)
         action = tensordict.get(self.action_key)
         state = self._state(tensordict)
         batch = action.shape[:-1]
@@ -125,11 +208,13 @@ class SafetyFilter(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         # ``tensordict`` is the copy _inv_call wrote into (see the module doc)
-        for key in RECORD_KEYS:
+        for key in TEAM_RECORD_KEYS if self._team else RECORD_KEYS:
             next_tensordict.set(key, tensordict.get(key))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if self._on_team(tensordict_reset):
+            return self._team_reset(tensordict_reset)
         batch = tensordict_reset.batch_size
         dev = tensordict_reset.device
         zeros = lambda *s, dtype=torch.float64: torch.zeros(*batch, *s, dtype=dtype, device=dev)  # noqa: E731
@@ -146,6 +231,8 @@ class SafetyFilter(Transform):
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        if self._on_team(observation_spec):
+            return self._team_observation_spec(observation_spec)
         B = observation_spec.shape
         dev = observation_spec.device
         f64 = torch.float64
@@ -154,4 +241,69 @@ class SafetyFilter(Transform):
         observation_spec["rta_intervened"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
         observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
         observation_spec["h"] = Unbounded(shape=(*B, len(self.rta.cbfs)), dtype=f64, device=dev)
+        return observation_spec
+
+    # ------------------------------------------------------------------ a team
+    def _margins(self, tensordict: TensorDictBase, shape) -> torch.Tensor | None:
+        """Each deputy's margins [B, M, 2] (None: the nominal filter)."""
+        if self.robust_std_key is None and self.robust_margins == (0.0, 0.0):
+            return None
+        std = None
+        if self.robust_std_key is not None:
+            std = tensordict.get(self.team_keys["std"], None)
+            if std is None:
+                raise KeyError(f"SafetyFilter reads the robust margin's std from {self.team_keys['std']!r}, which "
+                               "is missing from the tensordict (the lab's StateEstimator(group=...) writes it)")
+        return margins(shape, self.robust_margins, std, self.robust_sigmas, self.rta.A.device)
+
+    def _team_states(self, tensordict: TensorDictBase) -> torch.Tensor:
+        keys = tensordict.keys(include_nested=True)
+        parts = (self.team_keys["position"], self.team_keys["velocity"])
+        for key in parts:
+            if key not in keys:
+                raise KeyError(f"SafetyFilter reads the team's state from {key!r}, which is missing from the "
+                               f"tensordict (a team env's output holds ('{GROUP}', 'position'/'velocity'))")
+        return torch.cat([tensordict[key] for key in parts], -1).to(torch.float64)
+
+    def _team_inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        key = self.team_keys["action"]
+        action = tensordict.get(key)
+        states = self._team_states(tensordict)
+        B, M = states.shape[:2]
+        u_des = action.to(torch.float64)
+        out = self.rta(states, u_des, self._margins(tensordict, (B, M)))
+        applied = out["action"]
+        tensordict.set(key, applied.to(action.dtype if action.dtype != torch.float64 else torch.float32))
+        tensordict.set((GROUP, "action_desired"), u_des)
+        tensordict.set((GROUP, "action_applied"), applied)
+        tensordict.set((GROUP, "rta_intervened"), out["intervened"].unsqueeze(-1))
+        tensordict.set((GROUP, "h"), out["h"])
+        tensordict.set("rta_infeasible", out["infeasible"].reshape(B, 1))
+        tensordict.set("h_pair", out["h_pair"])
+        return tensordict
+
+    def _team_reset(self, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        states = self._team_states(tensordict_reset)
+        B, M = states.shape[:2]
+        cbfs = self.rta.filters[0].cbfs
+        zeros = lambda *s, dtype=torch.float64: torch.zeros(*s, dtype=dtype, device=states.device)  # noqa: E731
+        tensordict_reset.set((GROUP, "action_desired"), zeros(B, M, 3))
+        tensordict_reset.set((GROUP, "action_applied"), zeros(B, M, 3))
+        tensordict_reset.set((GROUP, "rta_intervened"), zeros(B, M, 1, dtype=torch.bool))
+        tensordict_reset.set((GROUP, "h"), barriers(states.reshape(B * M, 6), cbfs)[0].reshape(B, M, len(cbfs)))
+        tensordict_reset.set("rta_infeasible", zeros(B, 1, dtype=torch.bool))
+        tensordict_reset.set("h_pair", pair_barrier(states, self.rta.pair)[0])
+        return tensordict_reset
+
+    def _team_observation_spec(self, observation_spec: Composite) -> Composite:
+        B = observation_spec.shape
+        group = observation_spec[GROUP]
+        M = group.shape[-1]
+        dev, f64 = observation_spec.device, torch.float64
+        group["action_desired"] = Unbounded(shape=(*B, M, 3), dtype=f64, device=dev)
+        group["action_applied"] = Bounded(-U_MAX, U_MAX, shape=(*B, M, 3), dtype=f64, device=dev)
+        group["rta_intervened"] = Binary(n=1, shape=(*B, M, 1), dtype=torch.bool, device=dev)
+        group["h"] = Unbounded(shape=(*B, M, len(self.rta.filters[0].cbfs)), dtype=f64, device=dev)
+        observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
+        observation_spec["h_pair"] = Unbounded(shape=(*B, M, M), dtype=f64, device=dev)
         return observation_spec

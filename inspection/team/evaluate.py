@@ -4,12 +4,13 @@ Usage::
 
     python -m inspection.team.evaluate run=outputs/team_train/<date>/<run>        # one run
     python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_team_train episodes=100
-    python -m inspection.team.evaluate run=... 'rta_modes=[off,centralized]'
+    python -m inspection.team.evaluate run=... 'rta_settings=[off,centralized]' rta.discrete_dt=10
 
 Every team run under ``run`` (a folder holding a team checkpoint, or a folder above several) flies ``episodes``
 deterministic team episodes from the env seed ``seed`` (the same starts for every run of a team size) in the
 paper's env (crash 10 m, bounds 1000 m, the paper reward; ``in_training_env=true``: the run's own env), once per
-filter setting of ``rta_modes``: ``off``, ``decentralized`` or ``centralized`` (``TeamSafetyFilter``). Written:
+filter setting of ``rta_settings``: ``off``, ``on`` (the rta group's ``rta.mode``), ``decentralized`` or ``centralized``
+(``SafetyFilter`` with the rta group's options). Written:
 
 - ``<run>/team_evaluation/metrics.json``: per setting, the means and stds of
   :func:`inspection.team.rollout.team_episode_metrics` and every episode's numbers; figures
@@ -40,14 +41,14 @@ from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, read_each
 from inspection.constants import EVALUATION_SEED
 from inspection.progress import Progress
-from inspection.rta.team import SETTINGS as RTA_SETTINGS
+from inspection.rta.transform import SETTINGS as RTA_SETTINGS
+from inspection.rta.transform import SafetyFilter, resolved_settings
 from inspection.rollout import summarize
 from inspection.runs import atomic_text, cli, discarded_on_failure, one_line_errors
 from inspection.team import schema as team_schema
 from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
 from inspection.team.env import TeamInspectionEnv, team_observation_norm
 from inspection.team.rollout import run_team_episodes
-from inspection.team.transforms import TeamSafetyFilter
 
 log = logging.getLogger(__name__)
 
@@ -102,14 +103,15 @@ def find_team_runs(root: str | Path) -> list[Path]:
 
 
 def evaluation_env(keywords: Mapping, setting: str, episodes: int, seed: int, in_training_env: bool = False,
-                   max_steps: int | None = None, discrete_dt: float | None = None) -> TransformedEnv:
+                   max_steps: int | None = None, rta: Mapping | None = None) -> TransformedEnv:
     """``episodes`` teams of the run's size and observation in the paper's env (or its own), with the filter of
-    ``setting`` (``RTA_SETTINGS``) on the action path (``discrete_dt``: its discrete-time rows, ``TeamRTA``)."""
+    ``setting`` (``off`` or a mode of ``TeamRTA``) on the action path (``rta``: ``SafetyFilter``'s other keywords,
+    e.g. ``discrete_dt``)."""
     env_keywords = dict(keywords) if in_training_env else {**keywords, **paper_env()}
     if max_steps is not None:
         env_keywords["max_steps"] = max_steps
     base = TeamInspectionEnv(batch_size=[episodes], seed=seed, **env_keywords)
-    chain = ([TeamSafetyFilter(setting, discrete_dt=discrete_dt)] if setting != "off" else []) + [team_observation_norm()]
+    chain = ([SafetyFilter(**{**dict(rta or {}), "mode": setting})] if setting != "off" else []) + [team_observation_norm()]
     return TransformedEnv(base, Compose(*chain))
 
 
@@ -208,14 +210,19 @@ def _plain(metrics: Mapping[str, torch.Tensor]) -> dict:
 
 
 def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = EVALUATION_SEED,
-                       rta_modes: Sequence[str] = RTA_SETTINGS, in_training_env: bool = False,
-                       max_steps: int | None = None, figures: bool = True, progress: str | bool = "auto",
-                       progress_every: float = 30, bootstrap_reps: int = 2000, discrete_dt: float | None = None) -> dict:
-    """Evaluate every team run under ``root`` (module doc); returns ``{"folder", "rows", "table"}``."""
-    rta_modes = list(rta_modes)
-    bad = [m for m in rta_modes if m not in RTA_SETTINGS]
-    if bad or not rta_modes:
-        raise EvaluationError(f"rta_modes must be a non-empty list of {list(RTA_SETTINGS)}, got {rta_modes!r}")
+                       rta_settings: Sequence[str] = ("off", "decentralized", "centralized"),
+                       in_training_env: bool = False, max_steps: int | None = None, figures: bool = True,
+                       progress: str | bool = "auto", progress_every: float = 30, bootstrap_reps: int = 2000,
+                       rta: Mapping | None = None) -> dict:
+    """Evaluate every team run under ``root`` (module doc) in each of ``rta_settings`` (``on``: ``rta``'s mode, by
+    default decentralized) with the filter's keywords ``rta`` (``SafetyFilter``'s, its ``_target_`` and
+    ``enabled`` left out); returns ``{"folder", "rows", "table"}``."""
+    rta = {k: v for k, v in dict(rta or {}).items() if k not in ("_target_", "enabled")}
+    try:
+        rta_modes = resolved_settings(list(rta_settings), rta.get("mode", "decentralized"))
+    except ValueError as error:
+        raise EvaluationError(str(error)) from None
+    discrete_dt = rta.get("discrete_dt")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise EvaluationError(f"episodes must be an integer >= 1, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -238,7 +245,7 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = EVALUA
     for run, (policy, keywords, checkpoint) in teams:
         per_setting = {}
         for setting in rta_modes:
-            env = evaluation_env(keywords, setting, episodes, seed, in_training_env, max_steps, discrete_dt)
+            env = evaluation_env(keywords, setting, episodes, seed, in_training_env, max_steps, rta)
             metrics, recorded = run_team_episodes(policy, env, record=1 if figures else 0)
             summary = summarize({k: v if v.dim() == 1 else v.mean(-1) for k, v in metrics.items()})
             per_setting[setting] = {"summary": summary, "episodes": _plain(metrics)}
@@ -276,6 +283,12 @@ def evaluate_team_runs(root: str | Path, episodes: int = 100, seed: int = EVALUA
     return {"folder": folder, "rows": rows, "table": table}
 
 
+def team_filter_settings(cfg: DictConfig) -> list[str]:
+    """The config's ``rta_settings``, only ``off`` where its rta group is off (``rta=off``)."""
+    enabled = bool(cfg.rta.enabled)
+    return [s for s in OmegaConf.to_container(cfg.rta_settings) if enabled or s == "off"]
+
+
 team_schema.register()
 runs.register_resolvers()
 
@@ -287,9 +300,9 @@ def main(cfg: DictConfig) -> None:
         cfg = schema.checked(cfg, team_schema.TeamEvaluateConfig)
         torch.set_num_threads(int(cfg.num_threads))
         result = evaluate_team_runs(
-            cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_modes=OmegaConf.to_container(cfg.rta_modes),
+            cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_settings=team_filter_settings(cfg),
             in_training_env=bool(cfg.in_training_env), max_steps=cfg.max_steps, figures=bool(cfg.figures),
-            progress=cfg.progress, progress_every=cfg.progress_every, discrete_dt=cfg.discrete_dt)
+            progress=cfg.progress, progress_every=cfg.progress_every, rta=OmegaConf.to_container(cfg.rta, resolve=True))
     print(result["table"])
     print(f"wrote {runs.shown(result['folder'])} (team_table.md, team_runs.csv) and */{FOLDER}/ per run")
 

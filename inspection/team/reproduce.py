@@ -114,7 +114,7 @@ def reproduce(cfg: DictConfig) -> Path:
                 stage_train(root, cfg)
             elif stage == "evaluate":
                 evaluate_team_runs(root / "train", episodes=cfg.team_scale.episodes, seed=cfg.seed,
-                                   rta_modes=list(cfg.rta_modes), max_steps=cfg.team_scale.max_steps,
+                                   rta_settings=list(cfg.rta_settings), max_steps=cfg.team_scale.max_steps,
                                    progress=cfg.progress, progress_every=cfg.progress_every)
             else:
                 write_report(root, cfg, times)

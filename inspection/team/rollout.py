@@ -70,7 +70,7 @@ def run_team_episodes(
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
     """One deterministic episode in each of the env's B teams; record the first ``record`` of them.
 
-    ``env`` is a team env, possibly transformed (a ``TeamSafetyFilter`` adds its record, counted here as
+    ``env`` is a team env, possibly transformed (a ``SafetyFilter`` adds its record, counted here as
     ``rta_intervention_rate``, the share of deputy-steps where it intervened, and ``rta_infeasible``, the steps
     with an infeasible QP). Returns :func:`team_episode_metrics` (each [B] or [B, M]) plus those two, and the
     recorded episodes as numpy arrays: ``time`` [T+1] s, ``position`` and ``velocity`` [T+1, M, 3], ``thrust``

@@ -1,7 +1,7 @@
 """Typed configs of the team's entry points (``conf/team_train.yaml``, ``conf/team_evaluate.yaml``,
 ``conf/team_reproduce.yaml``), as :mod:`inspection.schema` types the single deputy's: the same two layers of checks
 (types and choices by Hydra, ranges and relations by :func:`inspection.schema.checked`), on the groups they share
-with it (``env``, ``ppo``, ``train``) and the team's own (``team``, the team filter's ``rta``, ``team_scale``).
+with it (``env``, ``rta``, ``ppo``, ``train``) and the team's own (``team``, ``team_scale``).
 
 Apart from :mod:`inspection.schema` so that the single deputy's entry points do not load the team's modules.
 """
@@ -15,10 +15,9 @@ from omegaconf import MISSING
 
 from inspection.constants import EVALUATION_SEED
 from inspection.env import OBSERVATIONS
-from inspection.rta.team import SETTINGS as TEAM_FILTERS
 from inspection.schema import (
-    MAX_BATCH, EnvSchema, Launcher, ObsSchema, PPOSchema, ProgressSchema, RunSchema, TrainSchema, choices, number,
-    one_of, overrides_relation, some_of, steps,
+    MAX_BATCH, RTA_SETTINGS, EnvSchema, Launcher, ObsSchema, PPOSchema, ProgressSchema, RTASchema, RunSchema,
+    TrainSchema, choices, number, one_of, overrides_relation, some_of, steps,
 )
 from inspection.schema import register as schema_register
 from inspection.team.env import MAX_DEPUTIES
@@ -38,15 +37,6 @@ class TeamSchema:
 
 
 @dataclass
-class TeamTrainRTASchema:
-    """conf/team_train.yaml's ``rta``: the team filter in the training env (docs/teams.md "Training with the
-    filter")."""
-
-    mode: str = one_of(TEAM_FILTERS, "off")
-    discrete_dt: Optional[float] = number(None, gt=0)
-
-
-@dataclass
 class TeamTrainConfig(RunSchema):
     """conf/team_train.yaml (``python -m inspection.team.train``)."""
 
@@ -55,13 +45,10 @@ class TeamTrainConfig(RunSchema):
     ppo: PPOSchema = MISSING
     team: TeamSchema = MISSING
     train: TrainSchema = MISSING
-    rta: TeamTrainRTASchema = field(default_factory=TeamTrainRTASchema)
+    rta: RTASchema = MISSING
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        if node.rta.discrete_dt is not None and node.rta.mode == "off":
-            return [f"rta.discrete_dt={node.rta.discrete_dt} sets the team filter's rows, but rta.mode=off trains "
-                    "without a filter: add rta.mode=decentralized or rta.mode=centralized"]
         return [] if node.train.population == 1 else [
             f"train.population is inspection.train's (one deputy); a team trains one run per job, got "
             f"train.population={node.train.population}"]
@@ -74,10 +61,10 @@ class TeamEvaluateConfig(ProgressSchema):
     run: str = MISSING
     episodes: int = number(100, ge=1, le=MAX_BATCH)
     seed: int = number(EVALUATION_SEED, ge=0)
-    rta_modes: List[str] = some_of(TEAM_FILTERS)
+    rta_settings: List[str] = some_of(RTA_SETTINGS)
     in_training_env: bool = False
     max_steps: Optional[int] = number(None, ge=1)
-    discrete_dt: Optional[float] = number(None, gt=0)
+    rta: RTASchema = MISSING
     figures: bool = True
     num_threads: int = number(2, ge=1)
 
@@ -116,7 +103,7 @@ class TeamReproduceConfig(ProgressSchema):
     team_scale: TeamScaleSchema = MISSING
     root: str = MISSING
     stages: List[str] = some_of(TEAM_STAGES)
-    rta_modes: List[str] = some_of(TEAM_FILTERS)
+    rta_settings: List[str] = some_of(RTA_SETTINGS)
     seed: int = number(EVALUATION_SEED, ge=0)
 
 

@@ -6,12 +6,12 @@ Usage::
     python -m inspection.team.train +obs=all team=3 team.algorithm=ippo      # IPPO: each deputy's critic sees its own observation
     python -m inspection.team.train +obs=all team=3 team.policy=per_deputy   # one policy per deputy (the reference's setup)
     python -m inspection.team.train +obs=all team=3 ppo=fast train.total_steps=300000
-    python -m inspection.team.train +obs=all team=3 rta.mode=centralized rta.discrete_dt=10   # train under the filter
+    python -m inspection.team.train +obs=all team=3 rta=on rta.mode=centralized rta.discrete_dt=10   # under the filter
     python -m inspection.team.train train.resume=outputs/team_train/<date>/<run>   # continue a killed run
     python -m inspection.team.train -m +obs=all team=1,2,3 seed=0,1                # a sweep into outputs/multirun/
 
 The team env is ``TeamInspectionEnv`` (torchrl's agent group ``deputies`` at [B, M]) with ``team_observation_norm``
-and, with ``rta.mode``, ``TeamSafetyFilter`` on the action path; the networks are :mod:`inspection.team.networks`
+and, with ``rta=on``, ``SafetyFilter`` (in ``rta.mode``) on the action path; the networks are :mod:`inspection.team.networks`
 (shared or per-deputy policy, MAPPO's centralized or IPPO's own critic); PPO is :mod:`inspection.train`'s, piece by
 piece, on the group's keys, each deputy's step one sample and a step a team step. The run folder gets TensorBoard
 events over team steps and ``checkpoints/last.pt`` (:class:`inspection.team.checkpoint.TeamCheckpoint`, read back by
@@ -36,19 +36,18 @@ from torch.utils.tensorboard.summary import hparams
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from inspection import runs
+from inspection.factory import build_transform
 from inspection.networks import HIDDEN
 from inspection.progress import Progress
 from inspection.rollout import summarize
 from inspection.runs import cli, one_line_errors
 from inspection.team.checkpoint import TeamCheckpoint, env_keywords, load_team_checkpoint
-from inspection.rta.team import TeamRTA
 from inspection.team.env import GROUP, TeamInspectionEnv, team_observation_norm
 from inspection.team import schema as team_schema
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
 from inspection.team.rollout import finished_team_episodes, run_team_episodes
-from inspection.team.transforms import TeamSafetyFilter
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
 from inspection.trainer import (
     Learner, Run, collect_and_update, launch, log_iteration, make_learner, open_writer, ppo_update, restore, save_state,
@@ -75,12 +74,10 @@ def validate(cfg: DictConfig) -> DictConfig:
 # ------------------------------------------------------------------ pieces
 def make_env(keywords: dict, num_envs: int, device, seed: int, rta: dict | None = None) -> TransformedEnv:
     """``TeamInspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door; with ``rta`` (the config's
-    ``rta`` block: ``mode`` off | decentralized | centralized, ``discrete_dt``) the team filter on the action path."""
+    rta group, a ``SafetyFilter`` spec: ``enabled``, ``mode``, ``discrete_dt``, ...) the team filter on the action path."""
     base = TeamInspectionEnv(batch_size=[num_envs], device=device, seed=seed, **keywords)
-    transforms = [InitTracker()]
-    if rta is not None and rta["mode"] != "off":
-        filter_ = TeamRTA(rta["mode"], discrete_dt=rta.get("discrete_dt")).to(base.device)
-        transforms.append(TeamSafetyFilter(rta=filter_))
+    safety = build_transform(rta)  # None with rta=off
+    transforms = [InitTracker()] + ([safety] if safety is not None else [])
     return TransformedEnv(base, Compose(*transforms, team_observation_norm()))
 
 
@@ -89,7 +86,7 @@ def write_team_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, de
     ppo, team = cfg.ppo, cfg.team
     label = f"{cfg.obs.variant} M{team.num_deputies} {team.algorithm} {team.policy} s{cfg.seed} {choices.get('ppo', '?')}"
     values = {"name": label, "obs": cfg.obs.variant, "num_deputies": team.num_deputies, "algorithm": team.algorithm,
-              "rta": cfg.rta.mode, "rta_discrete_dt": cfg.rta.discrete_dt or 0.0,
+              "rta": cfg.rta.mode if cfg.rta.enabled else "off", "rta_discrete_dt": cfg.rta.discrete_dt or 0.0,
               "policy": team.policy, "seed": cfg.seed, "preset": choices.get("ppo", "?"), "env": choices.get("env", "?"),
               "num_envs": ppo.num_envs, "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size,
               "epochs": ppo.epochs, "lr": ppo.lr, "total_steps": cfg.train.total_steps, "device": str(device)}
@@ -168,7 +165,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
                         setting=cfg.progress, every=cfg.progress_every, initial=learner.collected, logger=log)
     log.info("run %s: obs=%s M=%d %s policy=%s seed=%d ppo=%s rta=%s, %d iterations of %d team steps on %s, "
              "threads=%d", runs.shown(run_dir), obs, M, team.algorithm, team.policy, seed, run.choices.get("ppo", "?"),
-             cfg.rta.mode if cfg.rta.discrete_dt is None else f"{cfg.rta.mode} (discrete_dt={cfg.rta.discrete_dt:g})",
+             "off" if not cfg.rta.enabled else cfg.rta.mode if cfg.rta.discrete_dt is None else
+             f"{cfg.rta.mode} (discrete_dt={cfg.rta.discrete_dt:g})",
              run.num_iterations, cfg.ppo.batch_size, run.device, torch.get_num_threads())
 
     save = functools.partial(write_checkpoint, learner, run, keywords)

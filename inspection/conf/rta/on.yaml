@@ -4,7 +4,10 @@ enabled: true
 # where the filter reads the state it protects ([B, 3] each); the lab's closed loop points these at measured keys
 position_key: position
 velocity_key: velocity
-# QP backend: exact (active-set enumeration, default) or qpth (optional extra `qp`)
+# a team's filter (docs/teams.md): decentralized (each deputy's QP, its teammates drifting: the reference's) |
+# centralized (one QP over the team's 3M controls); one deputy's filter has no mode (ignored)
+mode: decentralized
+# QP backend: exact (active-set enumeration, default) or qpth (optional extra `qp`; one deputy's only)
 solver: exact
 # null: the reference's continuous-time rows. A hold in seconds (e.g. 10.0 for the training step) switches
 # to discrete-time rows over that hold, which close the sampled-data leak of long steps (our addition)
