@@ -27,7 +27,10 @@ def constant(name: str) -> int | float:
 # the old spellings of the filter's settings (docs/filter.md "Filter settings"): an entry point refuses each in one
 # line naming its new one
 RENAMED = {"rta_modes": "rta_settings", "filters": "rta_settings", "robust_sigmas": "rta.robust_sigmas",
-           "discrete_dt": "rta.discrete_dt", "lab.lab_rta.intervention_tolerance": "lab.lab_rta.intervention_tol"}
+           "discrete_dt": "rta.discrete_dt", "lab.lab_rta.intervention_tolerance": "lab.lab_rta.intervention_tol",
+           "compare_without_rta": "experiment.rta_settings", "experiment.rta": "experiment.rta_settings"}
+# where the old value does not carry over
+_EXAMPLES = {"compare_without_rta": "[on,off] (the filter, then without it) or [on]", "experiment.rta": "[on] or [off]"}
 
 
 def renamed(overrides: list[str]) -> str | None:
@@ -36,5 +39,5 @@ def renamed(overrides: list[str]) -> str | None:
         key, equals, value = override.partition("=")
         key = key.lstrip("+~")
         if equals and key in RENAMED:
-            return f"error: {key} is spelled {RENAMED[key]} now: {RENAMED[key]}={value}"
+            return f"error: {key} is spelled {RENAMED[key]} now: {RENAMED[key]}={_EXAMPLES.get(key, value)}"
     return None

@@ -84,7 +84,7 @@ def test_the_same_option_reaches_the_filter_in_the_lab(tmp_path):
         run = tmp_path / name
         result = subprocess.run(
             [sys.executable, "-m", "inspection.lab", "+experiment=2", "duration=300", "figures=false",
-             "compare_without_rta=false", "progress=false", *extra, f"hydra.run.dir={run}"],
+             "experiment.rta_settings=[on]", "progress=false", *extra, f"hydra.run.dir={run}"],
             cwd=REPO, capture_output=True, text=True, timeout=300)
         assert result.returncode == 0, result.stderr[-2000:]
         summaries[name] = json.loads((run / "summary.json").read_text())

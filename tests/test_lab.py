@@ -249,7 +249,7 @@ def test_experiment_configs_match_the_paper_table():
              5: ("nnc", "best_none", True, True, 65, 15), 6: ("nnc", "best_all", True, True, 100, 20)}
     for i, row in table.items():
         cfg = _experiment(i)
-        assert (cfg["controller"], cfg["policy"], cfg["rta"], cfg["illumination"],
+        assert (cfg["controller"], cfg["policy"], cfg["rta_settings"][0] == "on", cfg["illumination"],
                 cfg["position_scale"], cfg["time_scale"]) == row
         assert cfg["obs"] == ("all" if i in (4, 6) else "none")
         assert cfg["initial_state"] == [21.8, -11.3, 41.8, 0.0, 0.0, 0.0] and cfg["sun_angle"] == 3.42

@@ -58,7 +58,7 @@ def _compose(*overrides):
 def test_experiment_2_rta_holds_10_m_where_the_lqr_alone_collides():
     experiment = _experiment(2)
     with_rta = emulator.summarize(emulator.run(experiment, emulator.lqr_controller(), duration=400.0))
-    alone = emulator.summarize(emulator.run({**experiment, "rta": False}, emulator.lqr_controller(), duration=400.0))
+    alone = emulator.summarize(emulator.run({**experiment, "rta_settings": ["off"]}, emulator.lqr_controller(), duration=400.0))
     assert alone["collided"] and alone["min_distance_m"] < 1.0
     assert with_rta["min_distance_m"] >= 10.0 - 1e-6 and with_rta["final_distance_m"] < 11.0
     assert with_rta["rta_interventions"] > 0 and with_rta["rta_infeasible"] == 0
@@ -96,7 +96,7 @@ def test_each_experiment_runs_and_keeps_the_quadrotor_in_the_aviary(experiment_i
         assert 0 < summary["tracking_error_lab_cm"] < 3.0
         recording = emulator.load_recording(tmp_path / loop / "recording.npz")
         assert int(recording["ticks"]) == summary["ticks"]
-        if not experiment["rta"]:
+        if not emulator.filtered(experiment):
             assert summary["rta_interventions"] == 0
 
 
@@ -223,7 +223,7 @@ def _run_in_a_terminal(args, cwd, **env) -> str:
 
 def test_the_lab_shows_a_progress_bar_in_a_terminal_by_default(tmp_path):
     """(CI and pipes get log lines instead: tests/test_runs.py checks show_bar's rules, tests/test_cli.py the lines.)"""
-    args = ["+experiment=2", "duration=20", "figures=false", "compare_without_rta=false"]
+    args = ["+experiment=2", "duration=20", "figures=false", "experiment.rta_settings=[on]"]
     assert "experiment 2 open loop: 100%" in _run_in_a_terminal(args, tmp_path)
 
 

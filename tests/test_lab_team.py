@@ -190,7 +190,7 @@ def test_the_team_projection_is_the_joint_qp_against_cvxpy():
 
 
 def test_one_deputy_is_the_single_lab_loop_bit_for_bit():
-    experiment = {**experiment_config(2), "rta": False}
+    experiment = {**experiment_config(2), "rta_settings": ["off"]}
     lab, duration, seed = LabSetup(), 20.0, 3
     env, td, _, scale, ticks = _lab_env(experiment, "open", lab, duration, seed, "wrapped", None, None, 1)
     team = team_lab_env(1, LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz),

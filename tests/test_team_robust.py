@@ -150,7 +150,7 @@ def test_the_team_transform_adds_sigmas_of_the_groups_std_to_its_margins():
 def test_the_team_estimator_is_one_kalman_filter_per_vehicle_and_m1_the_single_one():
     """M = 1 with the estimator: the single lab's estimate bit for bit; M = 2: each vehicle's estimate is a Kalman
     filter run on that vehicle's measurements alone."""
-    experiment = {**experiment_config(2), "rta": False}
+    experiment = {**experiment_config(2), "rta_settings": ["off"]}
     lab, seed, params = LabSetup(), 3, EstimatorParams()
     env, td, _, scale, ticks = _lab_env(experiment, "closed", lab, 6.0, seed, "wrapped", None, params, 1)
     team = team_lab_env(1, LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz),

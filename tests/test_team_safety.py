@@ -151,3 +151,17 @@ def test_the_single_filters_options_are_refused_on_a_team_by_name():
 
     with pytest.raises(ValueError, match="needs rta=TeamRTA"):
         SafetyFilter(rta=InspectionRTA())._inv_call(td.clone())
+
+
+def test_the_filter_settings_of_one_deputy_and_of_a_team():
+    """off | on | decentralized | centralized: for one deputy each is off or on (its filter has no mode), for a team
+    off or a mode (on: the configured one); each evaluated once, in order."""
+    from inspection.rta.transform import resolved_settings
+
+    assert resolved_settings(["off", "on"]) == ["off", "on"]
+    assert resolved_settings(["off", "decentralized", "centralized"]) == ["off", "on"]
+    assert resolved_settings(["centralized", "off"], "decentralized") == ["centralized", "off"]
+    assert resolved_settings(["off", "on", "centralized"], "decentralized") == ["off", "decentralized", "centralized"]
+    assert resolved_settings(["on", "centralized"], "centralized") == ["centralized"]
+    with pytest.raises(ValueError, match="rta_settings must list some of"):
+        resolved_settings(["maybe"])

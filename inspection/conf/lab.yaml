@@ -4,7 +4,7 @@
 defaults:
   - lab_config   # the types and ranges of every key (inspection/lab/schema.py)
   - lab: default
-  - rta: "on"         # the filter of the experiments that run one (experiment.rta): rta.discrete_dt=0.2 ...; off: none
+  - rta: "on"         # the filter of the experiments that run one (experiment.rta_settings): rta.discrete_dt=0.2 ...; off: none
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 
@@ -16,7 +16,6 @@ figures: true
 progress: auto        # a bar in a terminal (auto; not when CI is set) | true: a bar | false: log lines only
 progress_every: 30    # seconds between progress lines when there is no bar (logs, pipes, clusters)
 num_threads: 1        # torch CPU threads: one tick is tiny, more threads only add contention
-compare_without_rta: null   # also run the same controller with the RTA off (null: only for experiment 2)
 # The closed loop's state (docs/lab.md "State estimation"): estimator.enabled=true feeds the controller and the
 # filter a Kalman estimate of the motion capture instead of raw positions and differenced velocities;
 # robust=true (with the estimator) widens the filter's margin by rta.robust_sigmas of the estimate's sigma

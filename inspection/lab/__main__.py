@@ -6,7 +6,7 @@ All nine of the paper's runs in one multirun:
     python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
 
 Each run folder (or loop subfolder) gets ``recording.npz`` (written as it goes), ``summary.json`` and the
-figures (PNG + PDF). For experiment 2 the same LQR is also run without the RTA (``compare_without_rta``)
+figures (PNG + PDF). For experiment 2 the same LQR is also run without the RTA (its ``rta_settings: [on, off]``)
 to show the collision the RTA prevents.
 """
 
@@ -142,7 +142,7 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
 
     options = filter_options(cfg) or {}
     estimator = estimator_params(cfg)
-    if cfg.robust and experiment["rta"]:
+    if cfg.robust and emulator.filtered(experiment):
         options["robust_std_key"] = "estimate_std"
     common = dict(lab=lab, duration=float(cfg.duration), seed=int(cfg.seed), save_every=int(cfg.save_every),
                   sun_angle_obs=sun_angle_obs, rta_options=options, estimator=estimator)
@@ -152,15 +152,14 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
     finally:
         shown.close()
     summary = emulator.summarize(rec)
-    summary["rta_options"] = options if experiment["rta"] else None  # the filter this run flew with
+    summary["rta_options"] = options if emulator.filtered(experiment) else None  # the filter this run flew with
     summary["estimator"] = None if estimator is None else dataclasses.asdict(estimator)
     summary["controller"] = experiment["controller"]
     summary["policy"] = experiment.get("policy") if experiment["controller"] == "nnc" else None
     summary["policy_path"] = policy_path  # the NNC file it flew (None for the LQR)
     comparison = None
-    if experiment["rta"] and (cfg.compare_without_rta if cfg.compare_without_rta is not None
-                              else experiment["id"] == 2):
-        comparison = emulator.run({**experiment, "rta": False}, controller, loop,
+    if emulator.filtered(experiment) and "off" in experiment["rta_settings"]:  # [on, off]: also without the filter
+        comparison = emulator.run({**experiment, "rta_settings": ["off"]}, controller, loop,
                                   recording=directory / "recording_without_rta.npz", **common)
         summary["without_rta"] = {k: emulator.summarize(comparison)[k]
                                   for k in ("min_distance_m", "collided", "points_inspected", "delta_v")}
@@ -185,8 +184,9 @@ def main(cfg: DictConfig) -> dict:
         loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
         experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
         # the rta group holds the filter's options (the same as in train and evaluate); rta=off turns it off in
-        # every experiment, experiment.rta says whether the experiment runs it at all
-        experiment["rta"] = bool(experiment["rta"]) and filter_options(cfg) is not None
+        # every experiment, experiment.rta_settings says whether the experiment runs it at all
+        if filter_options(cfg) is None:
+            experiment["rta_settings"] = ["off"]
         lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
         controller, sun_angle_obs = make_controller(cfg)
         policy_path = str(policy_location(cfg)[1].resolve()) if cfg.experiment.controller == "nnc" else None

@@ -83,6 +83,11 @@ def experiment_config(number: int | str) -> dict:
     return composed_group("experiment", number)
 
 
+def filtered(experiment: Mapping) -> bool:
+    """Whether ``experiment`` runs the filter: the first of its ``rta_settings`` (the others are comparisons)."""
+    return experiment["rta_settings"][0] == "on"
+
+
 def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller:
     """An NNC (e.g. ``inspection.checkpoint.load_policy``'s) as a ``Controller``: it takes the docs/observations_and_reward.md
     observation (the env's), float32 at the policy's door."""
@@ -129,7 +134,7 @@ def _lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, see
     if measured == "smoothed_" and closed and (rta_options or {}).get("robust_std_key"):
         raise ValueError("the robust margin is 3σ of the filter's estimate: with estimator.filter_reads=smoothed the "
                          "filter reads the controller's estimate, which has no honest σ; use filter_reads=estimate")
-    if experiment["rta"]:
+    if filtered(experiment):
         prefix = measured if closed else ""
         transforms.append(SafetyFilter(position_key=f"{prefix}position", velocity_key=f"{prefix}velocity",
                                        **dict(rta_options or {})))
@@ -175,10 +180,10 @@ def run_vehicles(
     previous = None
     for k in range(ticks):
         u_desired = controller(torch.cat([td[key] for key in seen_keys], -1), td["observation"]).reshape(vehicles, 3)
-        td["action"] = u_desired if experiment["rta"] else u_desired.to(torch.float32)
+        td["action"] = u_desired if filtered(experiment) else u_desired.to(torch.float32)
         nxt = env.step(td)["next"]
-        thrust = nxt["action_applied"].to(torch.float32).to(F64) if experiment["rta"] else dynamics.clip_thrust(u_desired)
-        if experiment["rta"]:
+        thrust = nxt["action_applied"].to(torch.float32).to(F64) if filtered(experiment) else dynamics.clip_thrust(u_desired)
+        if filtered(experiment):
             interventions += nxt["rta_intervened"][:, 0].long()
         if previous is not None:
             variation += (thrust - previous).abs().sum(-1)
@@ -231,7 +236,7 @@ def run(
             "origin": np.asarray(lab.origin), "walls_lower": np.asarray(lab.lab_rta.lower),
             "walls_upper": np.asarray(lab.lab_rta.upper), "margin": lab.lab_rta.margin,
             "feedback": lab.feedback, "illumination": bool(experiment["illumination"]),
-            "rta": bool(experiment["rta"]), "estimator": estimator is not None}
+            "rta": filtered(experiment), "estimator": estimator is not None}
     path = None if recording is None else Path(recording)
     done = 0
     wall_start = time.perf_counter()
@@ -242,9 +247,9 @@ def run(
             u_desired = controller(seen, td["observation"])
             # with a filter the command goes in as it is (float64) and comes out in the env's dtype; without,
             # it goes to the env in the env's action dtype
-            td["action"] = u_desired if experiment["rta"] else u_desired.to(torch.float32)
+            td["action"] = u_desired if filtered(experiment) else u_desired.to(torch.float32)
             nxt = env.step(td)["next"]
-            if experiment["rta"]:
+            if filtered(experiment):
                 thrust = nxt["action_applied"].to(torch.float32).to(F64)  # what the deputy received
                 h, intervened, infeasible = nxt["h"], bool(nxt["rta_intervened"][0, 0]), bool(nxt["rta_infeasible"][0, 0])
             else:

@@ -86,7 +86,7 @@ def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=p
     else:
         plan = [(n, s, name, path) for n in (1, 3) for name, path in nncs.items() for s in settings or NNC_SETTINGS]
     # experiment 1 runs without a filter: a filter-only setting would fly "closed + estimator" again
-    plan = [p for p in plan if emulator.experiment_config(p[0])["rta"] or not changes_only_the_filter(p[1])]
+    plan = [p for p in plan if emulator.filtered(emulator.experiment_config(p[0])) or not changes_only_the_filter(p[1])]
     for number, setting, name, path in plan:
         config = emulator.experiment_config(number)
         controller, sun_angle_obs = controller_of(config, path)

@@ -110,13 +110,19 @@ class ExperimentSchema:
     controller: Controller = MISSING
     policy: Optional[str] = None
     obs: str = one_of(OBSERVATIONS)
-    rta: bool = MISSING
+    rta_settings: List[str] = some_of(("off", "on"))  # the run's filter, then "off": the comparison without it
     illumination: bool = MISSING
     position_scale: float = number(gt=0)  # S_p, space m per lab m
     time_scale: float = number(gt=0)  # S_t, space s per lab s
     paper_loops: List[Loop] = MISSING
     initial_state: List[float] = MISSING  # m, m/s (Hill's frame)
     sun_angle: float = number()  # rad
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        settings = list(node.rta_settings)
+        return [] if settings in (["off"], ["on"], ["on", "off"]) else [
+            f"{prefix}rta_settings must be [off], [on] or [on, off] (the filter, then also without it), got {settings}"]
 
 
 @dataclass
@@ -132,7 +138,6 @@ class LabConfig(ProgressSchema):
     save_every: int = number(500, ge=1)
     figures: bool = True
     num_threads: int = number(1, ge=1)
-    compare_without_rta: Optional[bool] = None
     estimator: EstimatorSchema = field(default_factory=EstimatorSchema)
     robust: bool = False
     policies: Dict[str, str] = field(default_factory=dict)

@@ -6,7 +6,7 @@ id: 4
 controller: nnc         # nnc | lqr
 policy: baseline_all    # selected NNC: baseline_none | best_none | baseline_all | best_all (null: none)
 obs: all                # observation variant of the NNC: none | all
-rta: false
+rta_settings: ["off"]   # off | on: the filter in this experiment; [on, off]: then also without it (the comparison)
 illumination: true
 position_scale: 300.0    # S_p, space m per lab m
 time_scale: 20.0        # S_t, space s per lab s
