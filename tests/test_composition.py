@@ -84,7 +84,7 @@ def test_the_same_option_reaches_the_filter_in_the_lab(tmp_path):
         run = tmp_path / name
         result = subprocess.run(
             [sys.executable, "-m", "inspection.lab", "+experiment=2", "duration=300", "figures=false",
-             "compare_without_rta=false", "progress=false", *extra, f"hydra.run.dir={run}"],
+             "experiment.rta_settings=[on]", "progress=false", *extra, f"hydra.run.dir={run}"],
             cwd=REPO, capture_output=True, text=True, timeout=300)
         assert result.returncode == 0, result.stderr[-2000:]
         summaries[name] = json.loads((run / "summary.json").read_text())
@@ -131,7 +131,7 @@ FLOORS = {
         "lab.setup"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
     2: ("transforms", "rta.transform", "rta", "team.env", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
-    3: ("networks", "team", "team.rollout", "team.transforms"),
+    3: ("networks", "team", "team.rollout"),
     4: ("factory", "gym", "team.networks"),
     5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema", "ppo"),
     6: ("trainer", "report", "team.checkpoint"),
