@@ -43,7 +43,7 @@ def commands(job: str, folder: Path, total_steps: int) -> list[str]:
     if job == "population":
         return [sys.executable, "-m", "inspection.train", "+obs=none", "train.population=2", *common]
     if job == "team":
-        return [sys.executable, "-m", "inspection.team.train", "+obs=none", "team=2", *common]
+        return [sys.executable, "-m", "inspection.train", "+obs=none", "team=2", *common]
     raise ValueError(f"job must be one of ['population', 'team'], got {job!r}")
 
 

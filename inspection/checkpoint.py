@@ -11,8 +11,11 @@ A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can re
 | ``composition`` | the env it trained in: ``inspection.factory.Composition.to_dict`` (obs, env keywords, transform specs by slot) |
 | ``config``, ``choices`` | the run's resolved config and its group choices |
 | ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only; ``env_state``: the act3 reward's adaptive Δv scale, ``AdaptiveDeltaVScale.state_dict``) |
+| ``num_deputies`` | absent or None: one deputy; M: a team (``inspection.train team=M``), whose ``composition`` is None |
+| ``env``, ``policy``, ``algorithm``, ``critic`` | a team's: the team env's keywords; shared or per_deputy; mappo or ippo; centralized or per_deputy |
 
-:data:`SHIPPED_KEYS` is the slim form the lab reads (``slim``). Written atomically by :func:`save_checkpoint`.
+:data:`SHIPPED_KEYS` is the slim form the lab reads (``slim``). Written atomically by :func:`save_checkpoint`. A
+team's checkpoint of the earlier format ("inspection-team-ppo", 1) reads as this one (:func:`load_checkpoint`).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from inspection.networks import DeterministicPolicy, policy_network
 from inspection.transforms import observation_scale
 
 CHECKPOINT_FORMAT = "inspection-ppo"
-TEAM_CHECKPOINT_FORMAT = "inspection-team-ppo"  # a team's (inspection.team.checkpoint): named here, so a reader tells them apart
+TEAM_CHECKPOINT_FORMAT = "inspection-team-ppo"  # a team's before the one format (version 1): still read
 CHECKPOINT_VERSION = 2
 CHECKPOINT_NAME = "last.pt"
 
@@ -49,7 +52,7 @@ class Checkpoint:
     state_dict: dict  # the actor MLP: observation -> mean, log-std
     value: dict  # the critic MLP ({} in a slim checkpoint)
     config: dict  # the run's resolved config
-    composition: dict  # the env it trained in (inspection.factory.Composition.to_dict)
+    composition: dict | None  # the env it trained in (inspection.factory.Composition.to_dict); None: a team's
     choices: dict = field(default_factory=dict)
     collected_steps: int = 0
     iteration: int = 0
@@ -59,6 +62,11 @@ class Checkpoint:
     kl_coeff: float | None = None
     rng: dict | None = None
     env_state: dict | None = None
+    num_deputies: int | None = None  # None: one deputy; else a team's, with the four fields below
+    env: dict | None = None  # the team env's keywords (inspection.team.checkpoint.env_keywords)
+    policy: str | None = None
+    algorithm: str | None = None
+    critic: str | None = None
 
     def to_dict(self) -> dict:
         """The dict ``torch.save`` writes: format, version, the observation factors and every field."""
@@ -141,8 +149,25 @@ def load_failure(error: Exception) -> str:
     return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
 
 
+def is_team(checkpoint) -> bool:
+    """Whether a loaded checkpoint (or any object) is a team's, of this format or the earlier one."""
+    return isinstance(checkpoint, Mapping) and (checkpoint.get("num_deputies") is not None
+                                                or checkpoint.get("format") == TEAM_CHECKPOINT_FORMAT)
+
+
+def _upgraded(checkpoint):
+    """A team checkpoint of the earlier format ("inspection-team-ppo", 1) in this one; anything else as it is."""
+    env = checkpoint.get("env") if isinstance(checkpoint, dict) else None
+    if not (is_team(checkpoint) and checkpoint.get("format") == TEAM_CHECKPOINT_FORMAT
+            and checkpoint.get("version") == 1 and isinstance(env, dict)):
+        return checkpoint
+    return {**checkpoint, "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "composition": None,
+            **{key: env.get(key) for key in ("num_deputies", "obs", "sun_angle_obs")}}
+
+
 def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
-    """Read a training checkpoint with ``torch.load(weights_only=True)``; clear errors when it is not one."""
+    """Read a training checkpoint, one deputy's or a team's, with ``torch.load(weights_only=True)``; clear errors
+    when it is not one."""
     path = checkpoint_path(path_or_run_dir)
     if path.stat().st_size == 0:
         raise ValueError(f"{str(path)!r} is empty (0 bytes): a checkpoint is a file inspection.train wrote (atomically: "
@@ -153,6 +178,7 @@ def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
         # torch's own message advises weights_only=False, which would run whatever code the file holds
         raise ValueError(f"{str(path)!r} is not a readable checkpoint: corrupt, truncated or not written by "
                          f"inspection.train ({load_failure(error)})") from None
+    checkpoint = _upgraded(checkpoint)
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{str(path)!r} is not an {CHECKPOINT_FORMAT} checkpoint written by inspection.train")
     if checkpoint.get("version") != CHECKPOINT_VERSION:
@@ -210,6 +236,9 @@ def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bo
     a registered transform of plain options, unless ``trusted`` (docs/composition.md#a-checkpoint-is-data).
     """
     checkpoint = load_checkpoint(path_or_run_dir, map_location)
+    if is_team(checkpoint):
+        raise ValueError(f"{checkpoint['path']!r} is a team of {checkpoint['num_deputies']} deputies: "
+                         "inspection.team.checkpoint.load_team_policy reads it")
     variant = checkpoint["obs"]
     if obs is not None:
         check_choice("obs", obs, OBS_VARIANTS)
@@ -236,7 +265,8 @@ def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bo
 
 # The slim form the lab reads: the policy, its normalization and where it came from; no optimizer, no critic.
 SHIPPED_KEYS = ("format", "version", "obs", "sun_angle_obs", "observation_scale", "hidden", "state_dict",
-                "collected_steps", "iteration", "finished", "composition", "config", "choices")
+                "collected_steps", "iteration", "finished", "composition", "config", "choices",
+                "num_deputies", "env", "policy", "algorithm", "critic")
 
 
 def slim(checkpoint: Mapping) -> dict:

@@ -11,6 +11,9 @@ from __future__ import annotations
 EPISODE_STEPS = 1223  # steps of 10 s in the paper's episode (≈ 2 orbits)
 MAX_DISTANCE = 1000.0  # r_max, m: the paper env's bound (an episode ends beyond it) and its filter's keep-in radius
 EVALUATION_SEED = 2024  # env seed of the evaluations' episodes: the same starts for every run evaluated
+MAX_DEPUTIES = 8  # the largest team (conf/team: team.num_deputies)
+TEAM_POLICIES = ("shared", "per_deputy")  # one policy for every deputy | one each
+TEAM_ALGORITHMS = {"mappo": "centralized", "ippo": "per_deputy"}  # the algorithm -> its critic's kind
 
 # what ``${inspection.const:NAME}`` may read: names, not code
 CONSTANTS = {"EPISODE_STEPS": EPISODE_STEPS, "MAX_DISTANCE": MAX_DISTANCE, "EVALUATION_SEED": EVALUATION_SEED}

@@ -41,7 +41,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import plots, schema
-from inspection.checkpoint import TEAM_CHECKPOINT_FORMAT, find_runs, load_policy, read_each
+from inspection.checkpoint import find_runs, is_team, load_policy, read_each
 from inspection.constants import EVALUATION_SEED
 from inspection.export import check_ship_folder, export_policy, ship_selected
 from inspection.factory import Composition, transform_enabled
@@ -260,7 +260,7 @@ def _team_runs(root: Path) -> list[Path]:
             stored = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
         except Exception:
             continue
-        if isinstance(stored, dict) and stored.get("format") == TEAM_CHECKPOINT_FORMAT:
+        if is_team(stored):
             found.append(run)
     return found
 

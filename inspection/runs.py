@@ -569,8 +569,8 @@ def one_line_errors(task):
 def quote_numeric_group(argv: list[str], group: str) -> list[str]:
     """Hydra parses ``team=3`` as an int, which a config-group override cannot be ("Config group override must be
     a string or a list. Got int"): quote the numeric option names of ``group``, ``team='3'``, ``team='1','2','3'``
-    (``+`` prefixes kept)."""
-    pattern = re.compile(rf"(\+{{0,2}}{re.escape(group)})=(\d+(?:,\d+)*)")
+    (``+`` prefixes kept; ``team=none,2``: ``team='none','2'``)."""
+    pattern = re.compile(rf"(\+{{0,2}}{re.escape(group)})=((?:\d+|none)(?:,(?:\d+|none))*)")
     quoted = []
     for arg in argv:
         match = pattern.fullmatch(arg)

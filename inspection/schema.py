@@ -37,7 +37,7 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from inspection.constants import EVALUATION_SEED
+from inspection.constants import EVALUATION_SEED, MAX_DEPUTIES, TEAM_ALGORITHMS, TEAM_POLICIES
 from inspection.env import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.runs import register_resolvers
@@ -66,6 +66,8 @@ def choices(name: str, allowed, module: str = __name__) -> type[Enum]:
 SunAngleObs = choices("SunAngleObs", SUN_ANGLE_OBS)
 Solver = choices("Solver", SOLVERS)
 ValueClipStyle = choices("ValueClipStyle", ("rllib", "ppo2"))
+TeamPolicy = choices("TeamPolicy", TEAM_POLICIES)
+TeamAlgorithm = choices("TeamAlgorithm", TEAM_ALGORITHMS)
 
 
 def number(default: Any = MISSING, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
@@ -283,7 +285,7 @@ MAX_POPULATION = 256
 
 @dataclass
 class TrainSchema:
-    """The ``train`` node of conf/train.yaml and conf/team_train.yaml."""
+    """The ``train`` node of conf/train.yaml."""
 
     total_steps: Any = steps()
     checkpoint_every: int = number(ge=1)
@@ -329,6 +331,25 @@ class RunSchema(ProgressSchema):
 
 
 @dataclass
+class TeamSchema:
+    """conf/team/*.yaml: the team and its algorithm (docs/teams.md); ``num_deputies`` None (``team=none``): one
+    deputy."""
+
+    num_deputies: Optional[int] = number(None, ge=1, le=MAX_DEPUTIES)
+    policy: Optional[TeamPolicy] = None
+    algorithm: Optional[TeamAlgorithm] = None
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        given = [f"{prefix}{key}={node[key]}" for key in ("policy", "algorithm") if node[key] is not None]
+        if node.num_deputies is None and given:
+            return [f"{given[0]} is a team's setting, but there is no team (team=none: one deputy): add team=<M>"]
+        if node.num_deputies is not None and len(given) < 2:
+            return [f"{prefix}policy and {prefix}algorithm must be given for a team, got {OmegaConf.to_container(node)}"]
+        return []
+
+
+@dataclass
 class TrainConfig(RunSchema):
     """conf/train.yaml (``python -m inspection.train``)."""
 
@@ -339,13 +360,22 @@ class TrainConfig(RunSchema):
     ppo: PPOSchema = MISSING
     train: TrainSchema = MISSING
     transforms: Any = MISSING  # slot -> a transform spec (_target_ and keywords) or null
+    team: TeamSchema = MISSING  # team=<M>: a team of M deputies (inspection.team.train); team=none: one deputy
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
         envs = node.train.population * node.ppo.num_envs
-        return [] if envs <= MAX_BATCH else [
-            f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
-            f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
+        if envs > MAX_BATCH:
+            return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
+                    f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
+        if node.team.num_deputies is None:
+            return []
+        if node.train.population != 1:
+            return [f"train.population is one deputy's: a team trains one run per job, got "
+                    f"train.population={node.train.population}"]
+        return [f"transforms.{slot} is one deputy's: a team's env takes the filter (rta) only, got transforms.{slot}="
+                f"{OmegaConf.to_container(spec)}" for slot, spec in node.transforms.items()
+                if slot != "rta" and spec is not None and spec.get("enabled", True)][:1]
 
 
 @dataclass

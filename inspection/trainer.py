@@ -1,9 +1,10 @@
 """The training loop of one run (docs/training.md): its config checks and resume rules, the run's facts
-(:class:`Run`), the env and networks (:func:`build`), collection and update (:func:`collect_and_update`, PPO from
-:mod:`inspection.ppo`), TensorBoard (:func:`open_writer`, :func:`log_iteration`), checkpoints (:func:`write_checkpoint`,
-:func:`restore`), stops at safe points, and the Hydra job around it (:func:`launch`). The entry point is
-:mod:`inspection.train`; the team's (:mod:`inspection.team.train`) and the population's (:mod:`inspection.population`)
-loops are built on these parts.
+(:class:`Run`), what differs between one deputy and a team (a :class:`Recipe`: the env and networks, the episodes
+logged, the checkpoint's fields, the final evaluation; :class:`OneDeputy`, ``inspection.team.train.Team``), collection
+and update (:func:`collect_and_update`, PPO from :mod:`inspection.ppo`), TensorBoard (:func:`open_writer`,
+:func:`log_iteration`), checkpoints (:func:`write_checkpoint`, :func:`restore`), stops at safe points, and the Hydra
+job around it (:func:`launch`). The entry point is :mod:`inspection.train`; the population's loop
+(:mod:`inspection.population`) is built on these parts.
 
 Semantics and why: docs/training.md#what-a-run-writes, docs/training.md#stopping-and-going-on.
 """
@@ -17,6 +18,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import torch
 from hydra.core.hydra_config import HydraConfig
@@ -62,15 +64,15 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def validate(cfg: DictConfig, config_schema: type = schema.TrainConfig) -> DictConfig:
+def validate(cfg: DictConfig) -> DictConfig:
     """Every check that can fail before training starts (:func:`inspection.schema.checked` against
-    ``config_schema``, the obs choice, the device, the transform specs), with the offending value in the
-    message; returns the checked config (plain strings). Shared with ``inspection.team.train``."""
+    :class:`inspection.schema.TrainConfig`, the obs choice, the device, the transform specs), with the offending value in the
+    message; returns the checked config (plain strings)."""
     if cfg.get("obs") is None:
         raise ConfigError(
             "choose the observation variant: add +obs=all (all sensors, 11 inputs) or +obs=none (no sensors, 6 inputs)"
         )
-    cfg = schema.checked(cfg, config_schema)
+    cfg = schema.checked(cfg, schema.TrainConfig)
     resolve_device(cfg.device)
     if "transforms" in cfg:
         _require(OmegaConf.is_dict(cfg.transforms),
@@ -216,7 +218,7 @@ def final_evaluation(policy: DeterministicPolicy, episodes: int, seed: int, devi
 @dataclass
 class Run:
     """One run's fixed facts: its validated config (and the plain dict a checkpoint stores), the group choices,
-    the folder, the device and the budget rounded up to whole iterations. Shared with ``inspection.team.train``."""
+    the folder, the device and the budget rounded up to whole iterations."""
     cfg: DictConfig
     config: dict
     choices: dict
@@ -239,21 +241,78 @@ def start(cfg: DictConfig, run_dir: Path, choices: dict | None) -> Run:
                num_iterations * cfg.ppo.batch_size)
 
 
-def build(cfg: DictConfig, composition: Composition, device: torch.device, seed: int) -> Learner:
-    """The env of ``composition`` for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)``
-    in this order: env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
-    ppo = cfg.ppo
-    torch.manual_seed(seed)
-    env = composition.build(ppo.num_envs, device=device, seed=seed)
-    actor_net = policy_network(cfg.obs.variant, init_log_std=ppo.init_log_std).to(device)
-    value_net = value_network(cfg.obs.variant).to(device)
-    return make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
-                        value_operator(value_net), ppo)
+# -------------------------------------------------------------------- one deputy or a team
+class Recipe(Protocol):
+    """What the loop asks of the kind of run it trains, made from the validated config and the group choices:
+    one deputy (:class:`OneDeputy`) or a team (``inspection.team.train.Team``)."""
+
+    group: str | None  # the agent group holding the batch's values and the policy's scale (None: top-level keys)
+    label: str  # the progress line's name of the run
+    settings: str  # the start line's: obs, seed, preset, filter, ...
+
+    def build(self, device: torch.device, seed: int) -> Learner:
+        """The env for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)`` in this order:
+        env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
+
+    def episodes(self, data) -> tuple[dict, dict]:
+        """A batch's ended episodes' metrics (logged as ``episode/<key>``) and further scalars by tag."""
+
+    def checkpoint_fields(self, learner: Learner) -> dict:
+        """The :class:`inspection.checkpoint.Checkpoint` fields beside the training state."""
+
+    def hparams(self, writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
+        """The run's row in TensorBoard's HPARAMS tab."""
+
+    def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
+        """``train.eval_episodes`` deterministic episodes from ``train.eval_seed`` into TensorBoard: their summary
+        and the closing line's words for it."""
+
+
+class OneDeputy:
+    """One deputy's run: the env of its composition (``env`` and the ``transforms`` slots), the MLP policy and critic."""
+
+    group = None
+
+    def __init__(self, cfg: DictConfig, choices: dict):
+        self.cfg, obs = cfg, cfg.obs.variant
+        self.composition = Composition(obs, cfg.obs.sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
+                                       OmegaConf.to_container(cfg.transforms, resolve=True))
+        self.label = f"train obs={obs} seed={cfg.seed}"
+        self.settings = (f"obs={obs} seed={cfg.seed} ppo={choices.get('ppo', '?')} "
+                         f"rta={'on' if self.composition.enabled('rta') else 'off'}")
+
+    def build(self, device: torch.device, seed: int) -> Learner:
+        ppo, obs = self.cfg.ppo, self.cfg.obs.variant
+        torch.manual_seed(seed)
+        env = self.composition.build(ppo.num_envs, device=device, seed=seed)
+        actor_net = policy_network(obs, init_log_std=ppo.init_log_std).to(device)
+        value_net = value_network(obs).to(device)
+        return make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
+                            value_operator(value_net), ppo)
+
+    def episodes(self, data) -> tuple[dict, dict]:
+        return finished_episodes(data), {}
+
+    def checkpoint_fields(self, learner: Learner) -> dict:
+        composition = self.composition
+        return {"obs": composition.obs, "sun_angle_obs": composition.sun_angle_obs, "hidden": list(HIDDEN),
+                "composition": composition.to_dict()}
+
+    hparams = staticmethod(write_hparams)
+
+    def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
+        episodes = run.cfg.train.eval_episodes
+        result = final_evaluation(DeterministicPolicy(learner.actor_net, self.composition), episodes,
+                                  run.cfg.train.eval_seed, run.device, writer)
+        return result, (f"deterministic eval over {episodes} episodes: reward {result['reward']:.2f} ± "
+                        f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± "
+                        f"{result['num_inspected_std']:.1f}, ΔV {result['delta_v']:.1f} ± {result['delta_v_std']:.1f} "
+                        f"m/s, success {100 * result['success']:.0f} %")
 
 
 # -------------------------------------------------------------------- checkpoints
 def restore(learner: Learner, checkpoint: dict) -> None:
-    """Go on from ``checkpoint``: weights, Adam, counters, RNG and the env's state. Shared with the team's."""
+    """Go on from ``checkpoint``: weights, Adam, counters, RNG and the env's state."""
     learner.actor_net.load_state_dict(checkpoint["state_dict"])
     learner.value_net.load_state_dict(checkpoint["value"])
     learner.optimizer.load_state_dict(checkpoint["optimizer"])
@@ -280,10 +339,10 @@ def save_state(run: Run, state: dict, collected: int) -> None:
         save_checkpoint(run.run_dir / "checkpoints" / f"step_{collected:09d}.pt", state)
 
 
-def write_checkpoint(learner: Learner, run: Run, composition: Composition, finished: bool) -> None:
-    """The run's :class:`inspection.checkpoint.Checkpoint`: the policy with its composition, and the training state."""
-    state = Checkpoint(obs=composition.obs, sun_angle_obs=composition.sun_angle_obs, hidden=list(HIDDEN),
-                       composition=composition.to_dict(), **training_state(learner, run, finished)).to_dict()
+def write_checkpoint(learner: Learner, run: Run, recipe: Recipe, finished: bool) -> None:
+    """The run's :class:`inspection.checkpoint.Checkpoint`: the recipe's fields (the policy with its composition, or
+    a team's) and the training state."""
+    state = Checkpoint(**recipe.checkpoint_fields(learner), **training_state(learner, run, finished)).to_dict()
     save_state(run, state, learner.collected)
 
 
@@ -318,18 +377,22 @@ def progress_fields(episodes: dict, means: dict) -> dict:
             "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
 
 
-def iteration(learner: Learner, run: Run, writer: SummaryWriter, data, collect_s: float) -> tuple[dict, dict]:
-    """Learn from one batch ``data`` [num_envs, T] collected in ``collect_s`` and log it: GAE with the critic that
-    collected it, :func:`ppo_update`, :func:`log_iteration`. Returns the ended episodes' metrics and the means."""
+def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, data,
+              collect_s: float) -> tuple[dict, dict]:
+    """Learn from one batch ``data`` [num_envs, T] (a team's deputies at [num_envs, T, M]) collected in ``collect_s``
+    and log it: GAE with the critic that collected it, :func:`ppo_update`, :func:`log_iteration` and the recipe's
+    further scalars. Returns the ended episodes' metrics and the means."""
     tick = time.perf_counter()
-    episodes = finished_episodes(data)
+    episodes, scalars = recipe.episodes(data)
     with torch.no_grad():  # advantages with the critic that collected the batch
         learner.gae(data)
     flat = data.reshape(-1)
-    means = ppo_update(flat, learner, run.cfg.ppo)
+    means = ppo_update(flat, learner, run.cfg.ppo, group=recipe.group)
     log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat,
                   learner.optimizer.param_groups[0]["lr"], data.numel(),
-                  collect_s, time.perf_counter() - tick)
+                  collect_s, time.perf_counter() - tick, group=recipe.group)
+    for tag, value in scalars.items():
+        writer.add_scalar(tag, value, learner.collected)
     return episodes, means
 
 
@@ -352,7 +415,7 @@ def collect_and_update(learner: Learner, run: Run, progress: Progress, step, sav
     ``train.stop_after_iterations`` more iterations are done; ``save(finished=False)`` every
     ``train.checkpoint_every`` iterations, and before it raises :class:`inspection.runs.Stopped` on a stop signal
     (:func:`stop_at_safe_point`). Returns whether it stopped early and the first iteration's means.
-    Shared with ``inspection.team.train``."""
+   """
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
     stopped, first_iteration = False, None
@@ -381,14 +444,14 @@ def collect_and_update(learner: Learner, run: Run, progress: Progress, step, sav
 
 
 # -------------------------------------------------------------------- train
-def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
-    """Train with a validated config, writing events and checkpoints into ``run_dir``; returns a summary."""
+def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None,
+          kind: type = OneDeputy) -> dict:
+    """Train a run of ``kind`` (a :class:`Recipe`: one deputy, or a team) with a validated config, writing events and
+    checkpoints into ``run_dir``; returns a summary."""
     started = time.perf_counter()
-    obs, seed = cfg.obs.variant, cfg.seed
-    composition = Composition(obs, cfg.obs.sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
-                              OmegaConf.to_container(cfg.transforms, resolve=True))
     run = start(cfg, run_dir, choices)
-    learner = build(cfg, composition, run.device, seed)
+    recipe = kind(cfg, run.choices)
+    learner = recipe.build(run.device, cfg.seed)
     if checkpoint is not None:
         restore(learner, checkpoint)
         log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), learner.iteration,
@@ -396,16 +459,15 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     start_collected = learner.collected
     stopped_before_training()
 
-    writer = open_writer(run, learner.collected, resumed=checkpoint is not None)
-    progress = Progress(run.total_steps, f"train obs={obs} seed={seed}", setting=cfg.progress, every=cfg.progress_every,
+    writer = open_writer(run, learner.collected, resumed=checkpoint is not None, hparams=recipe.hparams)
+    progress = Progress(run.total_steps, recipe.label, setting=cfg.progress, every=cfg.progress_every,
                         initial=learner.collected, logger=log)
-    log.info("run %s: obs=%s seed=%d ppo=%s rta=%s, %d iterations of %d steps on %s, threads=%d", runs.shown(run_dir),
-             obs, seed, run.choices.get("ppo", "?"), "on" if composition.enabled("rta") else "off", run.num_iterations,
-             cfg.ppo.batch_size, run.device, torch.get_num_threads())
+    log.info("run %s: %s, %d iterations of %d steps on %s, threads=%d", runs.shown(run_dir), recipe.settings,
+             run.num_iterations, cfg.ppo.batch_size, run.device, torch.get_num_threads())
 
-    save = functools.partial(write_checkpoint, learner, run, composition)
+    save = functools.partial(write_checkpoint, learner, run, recipe)
     stopped, first_iteration = collect_and_update(learner, run, progress,
-                                                  functools.partial(iteration, learner, run, writer), save)
+                                                  functools.partial(iteration, learner, run, recipe, writer), save)
     progress.close()
     summary = {"run_dir": str(run_dir), "collected_steps": learner.collected, "total_steps": run.total_steps,
                "iteration": learner.iteration, "wall_time_s": time.perf_counter() - started,
@@ -417,39 +479,31 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         writer.close()
         return summary
     save(finished=True)
-    return finish(learner, run, composition, writer, summary, learner.collected - start_collected)
+    return finish(learner, run, recipe, writer, summary, learner.collected - start_collected)
 
 
 def stopped_before_training() -> None:
     """A stop signal that came while the run was being set up: :class:`inspection.runs.Stopped`, before anything of
-    the run's own is written. Shared with ``inspection.team.train`` and :mod:`inspection.population`."""
+    the run's own is written. Shared with :mod:`inspection.population`."""
     name = runs.stop_signal()
     if name is not None:
         raise runs.Stopped(f"stopped by {name} before training began, nothing new written")
 
 
-def finish(learner: Learner, run: Run, composition: Composition, writer: SummaryWriter, summary: dict,
-           steps_here: int) -> dict:
-    """The end of a run that collected its budget: the deterministic evaluation (``train.eval_episodes``, from
-    ``train.eval_seed``) into the summary and TensorBoard, the closing log lines."""
+def finish(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, summary: dict, steps_here: int) -> dict:
+    """The end of a run that collected its budget: the recipe's deterministic evaluation into the summary and
+    TensorBoard, the closing log lines."""
     cfg, wall_s = run.cfg, summary["wall_time_s"]
     message = (f"done: {learner.collected} steps, {learner.iteration} iterations; {steps_here} steps in {wall_s:.1f} s "
                f"here ({steps_here / wall_s:.0f} steps/s)")
     if cfg.train.eval_episodes > 0:
-        result = summary["eval"] = final_evaluation(DeterministicPolicy(learner.actor_net, composition),
-                                                    cfg.train.eval_episodes, cfg.train.eval_seed, run.device, writer)
-        message += (
-            f"; deterministic eval over {cfg.train.eval_episodes} episodes: reward {result['reward']:.2f} ± "
-            f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± {result['num_inspected_std']:.1f}, "
-            f"ΔV {result['delta_v']:.1f} ± {result['delta_v_std']:.1f} m/s, success {100 * result['success']:.0f} %"
-        )
+        summary["eval"], words = recipe.evaluate(learner, run, writer)
+        message += f"; {words}"
     writer.close()
     log.info(message)
     log.info("evaluate with: python -m inspection.evaluate run=%s", runs.shown(run.run_dir))
     print(f"wrote {runs.shown(run.run_dir)} (checkpoints/last.pt, TensorBoard events)")
     return summary
-
-
 
 
 def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict:
@@ -459,7 +513,7 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str
     A launch refused because another process holds the folder touches nothing in it; one that fails before training
     writes anything leaves no folder (in a resumed run: no record of itself) behind. A stop or a refused write ends
     with one line that says how to go on (:func:`go_on`). ``name``: the checkpoint file ``load`` reads in
-    ``<run>/checkpoints``. Shared with ``inspection.team.train`` and ``inspection.population``."""
+    ``<run>/checkpoints``. Shared with ``inspection.population``."""
     hydra_cfg = HydraConfig.get()
     output_dir, log_name = Path(hydra_cfg.runtime.output_dir), f"{hydra_cfg.job.name}.log"
     task_cfg = cfg

@@ -135,7 +135,7 @@ FLOORS = {
     4: ("factory", "gym", "team.networks"),
     5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema", "ppo"),
     6: ("trainer", "report", "team.checkpoint"),
-    7: ("team.train", "team.evaluate", "population"),  # teams of deputies, populations: built on the trainer's parts
+    7: ("team.train", "team.evaluate", "population"),  # a team's recipe and evaluation, populations: on the trainer
     7.5: ("train", "evaluate"),  # the entry points over one deputy's and a team's parts (a population's too)
     8: ("lab.figures",),
     9: ("lab.schema",),
@@ -154,9 +154,9 @@ TEAM = ("team", "lab.team")
 # point whose defaults list names the group or that takes it appended (+obs=all), and sit on the lowest of their
 # floors: a _target_ they name is built there (conf/lab_noise/* by train, so LabNoise must be on train's floor).
 PRIMARY_CONFIGS = {"train": "train", "evaluate": "evaluate", "reproduce": "reproduce", "lab": "lab.__main__",
-                   "lab_team": "lab.team", "team_train": "team.train", "team_evaluate": "team.evaluate",
+                   "lab_team": "lab.team", "team_evaluate": "team.evaluate",
                    "team_reproduce": "team.reproduce"}
-APPENDED_GROUPS = {"train": ("obs",), "team_train": ("obs",), "lab": ("experiment",), "lab_team": ("team_experiment",)}
+APPENDED_GROUPS = {"train": ("obs",), "lab": ("experiment",), "lab_team": ("team_experiment",)}
 
 
 def _floor(module: str) -> int | None:
@@ -314,7 +314,7 @@ def test_the_layer_check_catches_each_arrow(tmp_path, name, source, home):
 def test_a_file_of_a_group_no_entry_point_composes_has_no_floor():
     assert _conf_home("lab_noise/on.yaml")[1:] == (7.5, False)  # train's and evaluate's floor
     assert _conf_home("experiment/2.yaml")[1:] == (12, False)  # the lab's
-    assert _conf_home("team/3.yaml")[1:] == (7, True)
+    assert _conf_home("team/3.yaml")[1:] == (7.5, False)  # train composes it: one deputy or a team
     assert _conf_home("nowhere/probe.yaml") is None
 
 

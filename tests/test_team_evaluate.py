@@ -30,7 +30,7 @@ def two_team_runs(tmp_path_factory):
     """Two seeds of a team of 2 trained for one fast iteration, under one folder."""
     root = tmp_path_factory.mktemp("teams")
     for seed in (0, 1):
-        result = run("inspection.team.train", "+obs=none", "team=2", "ppo=fast", "train.total_steps=8192",
+        result = run("inspection.train", "+obs=none", "team=2", "ppo=fast", "train.total_steps=8192",
                      "train.eval_episodes=0", f"seed={seed}", f"hydra.run.dir={root / f'seed{seed}'}", cwd=root)
         assert result.returncode == 0, result.stderr[-2000:]
     return root

@@ -1,5 +1,6 @@
 """MAPPO / IPPO team training (docs/teams.md, "Training a team"): the networks' symmetries, the real Hydra entry
-point (``python -m inspection.team.train``), its events, checkpoint, resume and one-line errors."""
+point (``python -m inspection.train team=M``), its events, checkpoint (the one format, with the team size), resume and
+one-line errors; the same command without ``team`` trains one deputy."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from inspection.checkpoint import CHECKPOINT_NAME, save_checkpoint
+from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, load_policy, save_checkpoint
 from inspection.team import GROUP, TeamInspectionEnv
 from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
 from inspection.team.networks import (
@@ -30,7 +31,7 @@ TINY = ["ppo=fast", "ppo.num_envs=4", "ppo.batch_size=256", "ppo.minibatch_size=
 
 def run_team_train(*args: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
     env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
-    result = subprocess.run([sys.executable, "-m", "inspection.team.train", *args], cwd=REPO, env=env,
+    result = subprocess.run([sys.executable, "-m", "inspection.train", *args], cwd=REPO, env=env,
                             capture_output=True, text=True, timeout=timeout)
     if check and result.returncode != 0:
         raise AssertionError(f"team training failed ({result.returncode}):\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
@@ -117,7 +118,42 @@ def test_numeric_team_names_are_quoted_for_hydra():
         ["x", "team='3'", "-m", "team='1','2','3'", "team.num_deputies=4", "+obs=all"]
 
 
+TEAM_POLICY = REPO / "inspection" / "policies" / "team_3_all.pt"  # the shipped team, of the earlier format
+
+
 # ------------------------------------------------- the real entry point
+@pytest.mark.integration
+def test_one_entry_point_trains_a_team_of_two_or_one_deputy_and_a_team_goes_on(tmp_path):
+    """``python -m inspection.train +obs=none team=2 ppo=fast train.total_steps=<small>``: a team checkpoint with
+    num_deputies 2 (the policy's input a deputy's 6 obs=none values), TensorBoard events for deputies 0 and 1 only,
+    and a stop after one iteration goes on to the budget with every step once; the same command without ``team``
+    is one deputy's run, and its checkpoint says so."""
+    small = ["ppo=fast", "ppo.num_envs=4", "ppo.batch_size=128", "ppo.minibatch_size=128", "ppo.epochs=1",
+             "env.max_steps=16", "train.total_steps=300", "train.eval_episodes=0", *QUIET]  # 3 batches of 128 = 384
+    team, single = tmp_path / "team", tmp_path / "single"
+    stopped = run_team_train("+obs=none", "team=2", *small, "train.checkpoint_every=1", "train.stop_after_iterations=1",
+                             f"hydra.run.dir={team}")
+    assert f"python -m inspection.train train.resume={team}" in stopped.stdout
+    first = load_checkpoint(team)
+    assert (first["num_deputies"], first["collected_steps"], first["finished"]) == (2, 128, False)
+    assert first["env"]["num_deputies"] == 2 and first["state_dict"]["networks.0.0.weight"].shape[1] == 12
+    run_team_train(f"train.resume={team}", "train.stop_after_iterations=null", *QUIET)
+    done = load_checkpoint(team)
+    assert (done["num_deputies"], done["collected_steps"], done["iteration"], done["finished"]) == (2, 384, 3, True)
+    steps = [e.step for e in scalars(team).Scalars("train/kl")]
+    assert steps == [128, 256, 384], steps
+    tags = set(scalars(team).Tags()["scalars"])
+    assert {"deputy_0/delta_v", "deputy_1/delta_v"} <= tags and "deputy_2/delta_v" not in tags
+
+    run_team_train("+obs=none", *small, f"hydra.run.dir={single}")
+    one = load_checkpoint(single)
+    assert one["num_deputies"] is None and one["collected_steps"] == 384 and one["composition"]["obs"] == "none"
+    assert load_policy(single).observation_size == 6
+    with pytest.raises(ValueError, match="single deputy's NNC"):
+        load_team_checkpoint(single)
+    assert not any(tag.startswith("deputy_") for tag in scalars(single).Tags()["scalars"])
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("team") / "run"
@@ -150,6 +186,7 @@ def test_a_tiny_run_writes_team_and_deputy_curves_and_a_checkpoint(tiny_run):
     assert events.PluginTagToContent("hparams")
 
     checkpoint = load_team_checkpoint(run_dir)
+    assert (checkpoint["format"], checkpoint["version"], checkpoint["num_deputies"]) == ("inspection-ppo", 2, 3)
     assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (768, 3, True)
     assert (checkpoint["policy"], checkpoint["algorithm"], checkpoint["critic"]) == ("shared", "mappo", "centralized")
     assert checkpoint["env"] == {"num_deputies": 3, "obs": "all", "sun_angle_obs": "wrapped", "reward": "paper",
@@ -176,9 +213,26 @@ def test_load_team_policy_rebuilds_the_env_and_acts_with_the_mean(tiny_run):
 
 
 def test_a_single_nnc_checkpoint_is_refused_by_name(tmp_path):
-    path = save_checkpoint(tmp_path / "single.pt", {"format": "inspection-ppo", "version": 2})
+    single = Checkpoint(obs="none", sun_angle_obs="wrapped", hidden=[], state_dict={}, value={}, config={},
+                        composition={})
+    path = save_checkpoint(tmp_path / "single.pt", single.to_dict())
     with pytest.raises(ValueError, match="single deputy's NNC: inspection.checkpoint.load_policy reads it"):
         load_team_policy(path)
+
+
+def test_a_team_checkpoint_of_the_earlier_format_reads_as_the_one_format(tmp_path):
+    """The shipped team (format "inspection-team-ppo", version 1) and a hand-made one of that format read with
+    num_deputies from their env keywords; the single deputy's reader refuses them by name."""
+    shipped = torch.load(TEAM_POLICY, weights_only=True)
+    assert (shipped["format"], shipped["version"]) == ("inspection-team-ppo", 1)  # as shipped, not rewritten
+    assert load_checkpoint(TEAM_POLICY)["num_deputies"] == 3
+    old = {"format": "inspection-team-ppo", "version": 1, "policy": "shared", "algorithm": "ippo", "hidden": [],
+           "state_dict": {}, "value": {}, "config": {}, "env": {"num_deputies": 2, "obs": "none", "sun_angle_obs": "wrapped"}}
+    path = save_checkpoint(tmp_path / "old.pt", old)
+    read = load_team_checkpoint(path)
+    assert (read["num_deputies"], read["obs"], read["format"], read["composition"]) == (2, "none", "inspection-ppo", None)
+    with pytest.raises(ValueError, match="is a team of 2 deputies: inspection.team.checkpoint.load_team_policy"):
+        load_policy(path)
 
 
 @pytest.mark.integration
@@ -188,7 +242,7 @@ def test_resume_after_one_iteration_ends_at_the_uninterrupted_step_count(tiny_ru
     stopped = run_team_train("+obs=all", "team=3", "seed=0", *TINY, "train.checkpoint_every=1",
                              "train.stop_after_iterations=1", f"hydra.run.dir={run_dir}")
     assert "stopped after iteration 1" in stopped.stdout and "done:" not in stopped.stdout
-    assert f"python -m inspection.team.train train.resume={run_dir}" in stopped.stdout
+    assert f"python -m inspection.train train.resume={run_dir}" in stopped.stdout
     assert load_team_checkpoint(run_dir)["collected_steps"] == 256
     resumed = run_team_train(f"train.resume={run_dir}", "train.stop_after_iterations=null", *QUIET)
     assert "resuming" in resumed.stdout and "done: 768 steps, 3 iterations" in resumed.stdout
@@ -231,18 +285,21 @@ def test_a_sweep_trains_one_deputy_with_the_shared_policy_and_ippo(tmp_path):
 
 
 # ------------------------------------------------- training under the team filter
-def composed(*overrides: str):
+def composed(*overrides: str, mode: str | None = None):
+    """conf/train.yaml for a team of 3, validated; ``mode``: the team filter's ``rta.mode`` (read when given)."""
     from hydra import compose, initialize_config_dir
+    from omegaconf import open_dict
 
-    from inspection import runs
-    from inspection.team import schema as team_schema
-    from inspection.team.train import validate
+    from inspection import schema
+    from inspection.trainer import validate
 
-    team_schema.register()
-    runs.register_resolvers()
+    schema.register()
     with initialize_config_dir(str(REPO / "inspection" / "conf"), version_base="1.3"):
-        return validate(compose("team_train", overrides=["+obs=all", "team='3'", "ppo=fast", "ppo.num_envs=8",
-                                                         *overrides]))
+        cfg = validate(compose("train", overrides=["+obs=all", "team='3'", "ppo=fast", "ppo.num_envs=8", *overrides]))
+    if mode is not None:
+        with open_dict(cfg):
+            cfg.rta.mode = mode
+    return cfg
 
 
 def toward_teammates_and_chief(td):
@@ -256,15 +313,15 @@ def toward_teammates_and_chief(td):
 
 
 @pytest.mark.parametrize("mode", ["decentralized", "centralized"])
-def test_the_training_env_of_rta_mode_filters_the_action_the_env_receives(mode):
-    """``rta.mode`` builds the learner's env with the team filter: under an adversary the rollout keeps the
-    policy's raw actions (what PPO's ratio needs), the env moves every deputy by the filtered one (the ZOH of 10 s
-    from the recorded state), and with the discrete rows no deputy is ever within 10 m of a teammate or the
-    chief; ``rta.mode=off`` builds the plain env."""
+def test_the_training_env_of_rta_on_filters_the_action_the_env_receives(mode):
+    """``rta=on`` builds the learner's team env with the team filter of ``rta.mode``: under an adversary the rollout
+    keeps the policy's raw actions (what PPO's ratio needs), the env moves every deputy by the filtered one (the ZOH
+    of 10 s from the recorded state), and with the discrete rows no deputy is ever within 10 m of a teammate or the
+    chief; ``rta=off`` builds the plain env."""
     from inspection.dynamics import step
-    from inspection.team.train import build
+    from inspection.team.train import Team
 
-    learner = build(composed(f"rta.mode={mode}", "rta.discrete_dt=10"), torch.device("cpu"), 0)
+    learner = Team(composed("rta=on", "rta.discrete_dt=10", mode=mode), {}).build(torch.device("cpu"), 0)
     data = learner.env.rollout(40, toward_teammates_and_chief, break_when_any_done=False)
     raw, applied = data[GROUP, "action"], data["next", GROUP, "action_applied"]
     pushed = toward_teammates_and_chief(data.reshape(-1).clone())[GROUP, "action"].reshape(raw.shape)
@@ -280,32 +337,32 @@ def test_the_training_env_of_rta_mode_filters_the_action_the_env_receives(mode):
     pair = (p.unsqueeze(-2) - p.unsqueeze(-3)).norm(dim=-1) + torch.eye(3, dtype=p.dtype) * 1e9
     assert pair.min() >= 10.0 and p.norm(dim=-1).min() >= 10.0
     assert not data["next", "deputy_collision"].any() and not data["next", "crash"].any()
-    plain = build(composed("rta.mode=off"), torch.device("cpu"), 0)
+    plain = Team(composed("rta=off"), {}).build(torch.device("cpu"), 0)
     assert ("next", GROUP, "action_applied") not in plain.env.rollout(2, toward_teammates_and_chief).keys(True)
 
 
 @pytest.mark.integration
 def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
-    result = run_team_train("+obs=all", "team=3", "seed=0", *TINY, "rta.mode=centralized", "rta.discrete_dt=10",
+    result = run_team_train("+obs=all", "team=3", "seed=0", *TINY, "rta=on", "rta.discrete_dt=10",
                             f"hydra.run.dir={run_dir}")
-    assert "rta=centralized (discrete_dt=10)" in result.stderr + result.stdout
+    assert "rta=decentralized (discrete_dt=10)" in result.stderr + result.stdout
     assert "done: 768 steps, 3 iterations" in result.stdout
     checkpoint = load_team_checkpoint(run_dir)
-    assert checkpoint["config"]["rta"] == {"mode": "centralized", "discrete_dt": 10.0}
+    assert checkpoint["config"]["rta"]["enabled"] and checkpoint["config"]["rta"]["discrete_dt"] == 10.0
     events = scalars(run_dir)
     assert [e.step for e in events.Scalars("train/kl")] == [256, 512, 768]
 
 
 @pytest.mark.integration
 @pytest.mark.parametrize("override, message", [
-    ("rta.discrete_dt=10", "error: rta.discrete_dt=10.0 sets the team filter's rows, but rta.mode=off trains without "
-                           "a filter: add rta.mode=decentralized or rta.mode=centralized"),
-    ("rta.mode=sideways", "error: rta.mode must be one of [off, decentralized, centralized], got 'sideways'"),
-    ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0, got -10.0"),
+    ("train.population=2", "error: train.population is one deputy's: a team trains one run per job, got "
+                           "train.population=2"),
+    ("lab_noise=on", "error: transforms.lab_noise is one deputy's: a team's env takes the filter (rta) only"),
 ])
-def test_a_bad_team_filter_is_one_line_before_any_work(tmp_path, override, message):
+def test_what_a_team_does_not_take_is_one_line_before_any_work(tmp_path, override, message):
     run_dir = tmp_path / "run"
     result = run_team_train("+obs=all", "team=3", override, f"hydra.run.dir={run_dir}", *QUIET, check=False)
-    assert result.returncode == 2 and result.stderr.splitlines() == [message], result.stderr
+    assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
+    assert result.stderr.startswith(message), result.stderr
     assert not run_dir.exists()

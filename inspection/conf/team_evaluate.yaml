@@ -1,5 +1,5 @@
 # Evaluate every trained team under `run` (a team run folder or a folder above several), docs/teams.md:
-#   python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_team_train
+#   python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_train
 run: ???             # required: a folder holding a team checkpoint (checkpoints/last.pt), or a folder above several
 episodes: 100        # deterministic team episodes per run and filter setting
 seed: ${inspection.const:EVALUATION_SEED}   # env seed of the evaluation starts (2024): the same episodes for every run of a team size

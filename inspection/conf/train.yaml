@@ -1,4 +1,5 @@
 # PPO training of one NNC (docs/training.md): python -m inspection.train +obs=all seed=3
+# or of a team of deputies (docs/teams.md): python -m inspection.train +obs=all team=3
 # The obs group is chosen with +obs=none | +obs=all (not in the defaults list, so `+` appends it).
 defaults:
   - train_config      # the types and ranges of every key (inspection/schema.py: TrainConfig)
@@ -6,6 +7,8 @@ defaults:
   - rta: "off"        # off | on (training with the safety filter in the loop); options: rta.discrete_dt=10 ...
   - lab_noise: "off"  # off | on (train on the state the lab's closed loop would measure) | closed_loop (in that loop)
   - ppo: paper        # paper (Table 2) | fast
+  - team: none        # none: one deputy | 1 | 2 | 3 (conf/team/<M>.yaml; MAPPO or IPPO); options: team.num_deputies=4
+                      # team.algorithm=ippo team.policy=per_deputy; batch sizes and budgets then count team steps
   - override hydra/launcher: basic   # basic | joblib | submitit_slurm | slurm (conf/hydra/launcher/slurm.yaml)
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_

@@ -37,10 +37,10 @@ from inspection.env import (
     sample_deputy_starts,
     uniform,
 )
+from inspection.constants import MAX_DEPUTIES
 from inspection.rta.cbf import COLLISION_RADIUS
 
 GROUP = "deputies"  # the agent group's key
-MAX_DEPUTIES = 8
 DEPUTY_RADIUS = 5.0  # m: two deputies collide when their centres are closer than twice this
 START_SEPARATION = 20.0  # m: a deputy drawn closer than this to an earlier one is drawn again (ours)
 

@@ -2,8 +2,8 @@
 
 Usage::
 
-    python -m inspection.team.evaluate run=outputs/team_train/<date>/<run>        # one run
-    python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_team_train episodes=100
+    python -m inspection.team.evaluate run=outputs/train/<date>/<run>        # one run
+    python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_train episodes=100
     python -m inspection.team.evaluate run=... 'rta_modes=[off,centralized]'
 
 Every team run under ``run`` (a folder holding a team checkpoint, or a folder above several) flies ``episodes``

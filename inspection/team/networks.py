@@ -28,11 +28,9 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
+from inspection.constants import TEAM_ALGORITHMS as ALGORITHMS, TEAM_POLICIES as POLICIES
 from inspection.networks import ACTION_SIZE, HIDDEN, mlp
 from inspection.team.env import GROUP, team_observation_size
-
-POLICIES = ("shared", "per_deputy")
-ALGORITHMS = {"mappo": "centralized", "ippo": "per_deputy"}  # the algorithm -> its critic's kind
 
 
 def _check(name: str, value, allowed) -> None:

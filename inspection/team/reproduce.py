@@ -5,7 +5,7 @@
 
 Three stages into ``root`` (``outputs/team_reproduce/<scale>`` by default):
 
-1. ``train``: per team size M, one Hydra multirun of :mod:`inspection.team.train` over the seeds into
+1. ``train``: per team size M, one Hydra multirun of :mod:`inspection.train` (``team=M``) over the seeds into
    ``<root>/train/team-<M>_seed-<seed>`` (fixed names) with ``train.resume=auto``: a relaunch skips the runs whose
    checkpoint is finished, goes on with the ones a kill left unfinished from their last checkpoint, and trains
    again the ones killed before their first;
@@ -72,7 +72,7 @@ def stage_train(root: Path, cfg: DictConfig) -> dict:
             log.info("team of %d: every seed is trained, skipped", size)
             continue
         launch(python_module(
-            "inspection.team.train", "-m", f"+obs={scale.obs}", f"team={size}", f"seed={','.join(map(str, todo))}",
+            "inspection.train", "-m", f"+obs={scale.obs}", f"team={size}", f"seed={','.join(map(str, todo))}",
             f"ppo={scale.ppo}", f"train.total_steps={scale.total_steps}", "train.resume=auto", f"progress={cfg.progress}",
             f"progress_every={cfg.progress_every}", "num_threads=1", f"hydra/launcher={scale.launcher}",
             f"hydra.sweep.dir={root / 'train'}", f"hydra.sweep.subdir=team-{size}_seed-${{seed}}",

@@ -1,7 +1,6 @@
-"""Typed configs of the team's entry points (``conf/team_train.yaml``, ``conf/team_evaluate.yaml``,
-``conf/team_reproduce.yaml``), as :mod:`inspection.schema` types the single deputy's: the same two layers of checks
-(types and choices by Hydra, ranges and relations by :func:`inspection.schema.checked`), on the groups they share
-with it (``env``, ``ppo``, ``train``) and the team's own (``team``, the team filter's ``rta``, ``team_scale``).
+"""Typed configs of the team's evaluation and study (``conf/team_evaluate.yaml``, ``conf/team_reproduce.yaml``; a
+team trains through ``conf/train.yaml``, its ``team`` group typed by :class:`inspection.schema.TeamSchema`), checked
+as :mod:`inspection.schema` checks the single deputy's.
 
 Apart from :mod:`inspection.schema` so that the single deputy's entry points do not load the team's modules.
 """
@@ -13,58 +12,11 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING
 
-from inspection.constants import EVALUATION_SEED
+from inspection.constants import EVALUATION_SEED, MAX_DEPUTIES
 from inspection.env import OBSERVATIONS
 from inspection.rta.team import SETTINGS as TEAM_FILTERS
-from inspection.schema import (
-    MAX_BATCH, EnvSchema, Launcher, ObsSchema, PPOSchema, ProgressSchema, RunSchema, TrainSchema, choices, number,
-    one_of, overrides_relation, some_of, steps,
-)
+from inspection.schema import MAX_BATCH, Launcher, ProgressSchema, number, one_of, overrides_relation, some_of, steps
 from inspection.schema import register as schema_register
-from inspection.team.env import MAX_DEPUTIES
-from inspection.team.networks import ALGORITHMS, POLICIES
-
-TeamPolicy = choices("TeamPolicy", POLICIES, module=__name__)
-TeamAlgorithm = choices("TeamAlgorithm", ALGORITHMS, module=__name__)
-
-
-@dataclass
-class TeamSchema:
-    """conf/team/*.yaml: the team and its algorithm (docs/teams.md)."""
-
-    num_deputies: int = number(ge=1, le=MAX_DEPUTIES)
-    policy: TeamPolicy = MISSING
-    algorithm: TeamAlgorithm = MISSING
-
-
-@dataclass
-class TeamTrainRTASchema:
-    """conf/team_train.yaml's ``rta``: the team filter in the training env (docs/teams.md "Training with the
-    filter")."""
-
-    mode: str = one_of(TEAM_FILTERS, "off")
-    discrete_dt: Optional[float] = number(None, gt=0)
-
-
-@dataclass
-class TeamTrainConfig(RunSchema):
-    """conf/team_train.yaml (``python -m inspection.team.train``)."""
-
-    obs: Optional[ObsSchema] = None
-    env: EnvSchema = MISSING
-    ppo: PPOSchema = MISSING
-    team: TeamSchema = MISSING
-    train: TrainSchema = MISSING
-    rta: TeamTrainRTASchema = field(default_factory=TeamTrainRTASchema)
-
-    @staticmethod
-    def relations(node, prefix: str) -> list[str]:
-        if node.rta.discrete_dt is not None and node.rta.mode == "off":
-            return [f"rta.discrete_dt={node.rta.discrete_dt} sets the team filter's rows, but rta.mode=off trains "
-                    "without a filter: add rta.mode=decentralized or rta.mode=centralized"]
-        return [] if node.train.population == 1 else [
-            f"train.population is inspection.train's (one deputy); a team trains one run per job, got "
-            f"train.population={node.train.population}"]
 
 
 @dataclass
@@ -120,8 +72,7 @@ class TeamReproduceConfig(ProgressSchema):
     seed: int = number(EVALUATION_SEED, ge=0)
 
 
-ENTRY_POINTS = {"team_train_config": TeamTrainConfig, "team_evaluate_config": TeamEvaluateConfig,
-                "team_reproduce_config": TeamReproduceConfig}
+ENTRY_POINTS = {"team_evaluate_config": TeamEvaluateConfig, "team_reproduce_config": TeamReproduceConfig}
 
 
 def register() -> None:
