@@ -248,7 +248,7 @@ def run_collision_course(course: Mapping, team_filter: str = "off", lab: LabSetu
     quadrotors, lab m, ``lab_rta_interventions`` [] and ``rta_interventions`` [] (ticks × deputies),
     ``chief_distance`` [K+1] the deputy closest to the chief, space m, and ``num_inspected`` [K+1] the team's points.
 
-    ``policy_path``: a trained team (``inspection.team.train``'s run folder or checkpoint) flies instead of the
+    ``policy_path``: a trained team (``inspection.train team=M``'s run folder or checkpoint) flies instead of the
     LQRs: its deterministic policy acts at every lab tick on its own observation of the team (the env it trained
     in: obs, Sun-angle encoding, illumination on), measured in the closed loop; ``course["target"]`` is then
     unused. Its team size must be the course's. ``progress(done, total)`` is called after every tick.

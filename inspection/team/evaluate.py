@@ -37,7 +37,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
 from inspection import runs, schema
-from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, read_each
+from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, is_team, read_each
 from inspection.constants import EVALUATION_SEED
 from inspection.progress import Progress
 from inspection.rta.team import SETTINGS as RTA_SETTINGS
@@ -79,7 +79,7 @@ class EvaluationError(ValueError):
 
 
 def find_team_runs(root: str | Path) -> list[Path]:
-    """Team run folders (``checkpoints/last.pt`` written by ``inspection.team.train``) at or under ``root``."""
+    """Team run folders (``checkpoints/last.pt`` of ``inspection.train team=M``) at or under ``root``."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"run must be a team run folder or a folder above several, got {str(root)!r}, "
@@ -93,11 +93,11 @@ def find_team_runs(root: str | Path) -> list[Path]:
         except Exception:
             found.append(run)
             continue
-        if not (isinstance(stored, dict) and stored.get("format") == CHECKPOINT_FORMAT):
+        if is_team(stored) or not (isinstance(stored, dict) and stored.get("format") == CHECKPOINT_FORMAT):
             found.append(run)
     if not found:
-        raise FileNotFoundError(f"no trained team under {str(root)!r}: no checkpoints/{CHECKPOINT_NAME} written by "
-                                "inspection.team.train")
+        raise FileNotFoundError(f"no trained team under {str(root)!r}: no checkpoints/{CHECKPOINT_NAME} of a team "
+                                "(inspection.train team=M)")
     return found
 
 

@@ -1,5 +1,5 @@
 # A trained team in the lab (docs/teams.md "The team in the lab"): three deputies fly a team policy trained by
-# inspection.team.train (obs all, shared MAPPO; the shipped inspection/policies/team_3_all.pt, or a team run
+# inspection.train team=3 (obs all, shared MAPPO; the shipped inspection/policies/team_3_all.pt, or a team run
 # folder: 'team_experiment.policy=<folder>'), its action at every lab tick, with each team filter setting:
 #   python -m inspection.lab.team +team_experiment=trained_team [loop=open|closed]
 name: trained_team
