@@ -93,13 +93,14 @@ def test_training_outside_a_terminal_speaks_at_the_interval(tmp_path):
     ("inspection.reproduce", "scale.lab.duration=-1", "scale.lab.duration must be > 0 and <= 1e+06, got -1.0"),
     # a + on a typed group adds nothing its schema lacks
     ("inspection.train", "+ppo.lrr=1", "ppo.lrr is not a setting here (did you mean 'lr'?)"),
-    ("inspection.team.train", "+team.num_deputes=4", "team.num_deputes is not a setting here (did you mean "
-                                                     "'num_deputies'?)"),
+    ("inspection.train", "team=3 +team.num_deputes=4", "team.num_deputes is not a setting here (did you mean "
+                                                       "'num_deputies'?)"),
+    ("inspection.train", "team=2 train.population=2", "train.population is one deputy's: a team trains one run per job"),
     ("inspection.evaluate", "run=. +episdoes=3", "episdoes is not a setting here (did you mean 'episodes'?)"),
     ("inspection.lab", "+experiment=2 +experiment.durration=1", "experiment.durration is not a setting here"),
 ])
 def test_a_bad_setting_is_one_line_and_exit_status_2(tmp_path, module, override, says):
-    extra = ["+obs=all"] if module in ("inspection.train", "inspection.team.train") else []
+    extra = ["+obs=all"] if module == "inspection.train" else []
     out = subprocess.run([sys.executable, "-m", module, *extra, *override.split()], capture_output=True, text=True,
                          timeout=120, env=ENV, cwd=tmp_path)
     assert out.returncode == 2, out.stderr

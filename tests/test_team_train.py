@@ -137,7 +137,9 @@ def test_one_entry_point_trains_a_team_of_two_or_one_deputy_and_a_team_goes_on(t
     first = load_checkpoint(team)
     assert (first["num_deputies"], first["collected_steps"], first["finished"]) == (2, 128, False)
     assert first["env"]["num_deputies"] == 2 and first["state_dict"]["networks.0.0.weight"].shape[1] == 12
-    run_team_train(f"train.resume={team}", "train.stop_after_iterations=null", *QUIET)
+    resumed = run_team_train(f"train.resume={team}", "train.stop_after_iterations=null", *QUIET)
+    assert "at iteration 1, 128 of 384 steps" in resumed.stdout + resumed.stderr  # goes on, not again from 0
+    assert "done: 384 steps, 3 iterations; 256 steps in" in resumed.stdout + resumed.stderr
     done = load_checkpoint(team)
     assert (done["num_deputies"], done["collected_steps"], done["iteration"], done["finished"]) == (2, 384, 3, True)
     steps = [e.step for e in scalars(team).Scalars("train/kl")]

@@ -11,6 +11,8 @@ group's keys, each deputy's step one sample and a step a team step. The checkpoi
 
 from __future__ import annotations
 
+import sys
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
@@ -123,5 +125,6 @@ class Team:
             f"crash {100 * result['crash']:.0f} %, deputy collision {100 * result['deputy_collision']:.0f} %")
 
 
-if __name__ == "__main__":
-    raise SystemExit("a team trains with: python -m inspection.train +obs=all team=3 (docs/teams.md)")
+if __name__ == "__main__":  # the entry point this module was: one line, exit status 2
+    print("error: a team trains with: python -m inspection.train +obs=all team=3 (docs/teams.md)", file=sys.stderr)
+    raise SystemExit(2)
