@@ -2,8 +2,8 @@
 
 Usage::
 
-    python -m inspection.team.evaluate run=outputs/team_train/<date>/<run>        # one run
-    python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_team_train episodes=100
+    python -m inspection.team.evaluate run=outputs/train/<date>/<run>        # one run
+    python -m inspection.team.evaluate run=outputs/multirun/<date>/<time>_train episodes=100
     python -m inspection.team.evaluate run=... 'rta_settings=[off,centralized]' rta.discrete_dt=10
 
 Every team run under ``run`` (a folder holding a team checkpoint, or a folder above several) flies ``episodes``
@@ -38,7 +38,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, TransformedEnv
 
 from inspection import runs, schema
-from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, read_each
+from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, is_team, read_each
 from inspection.constants import EVALUATION_SEED
 from inspection.progress import Progress
 from inspection.rta.transform import SETTINGS as RTA_SETTINGS
@@ -80,7 +80,7 @@ class EvaluationError(ValueError):
 
 
 def find_team_runs(root: str | Path) -> list[Path]:
-    """Team run folders (``checkpoints/last.pt`` written by ``inspection.team.train``) at or under ``root``."""
+    """Team run folders (``checkpoints/last.pt`` of ``inspection.train team=M``) at or under ``root``."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"run must be a team run folder or a folder above several, got {str(root)!r}, "
@@ -94,11 +94,11 @@ def find_team_runs(root: str | Path) -> list[Path]:
         except Exception:
             found.append(run)
             continue
-        if not (isinstance(stored, dict) and stored.get("format") == CHECKPOINT_FORMAT):
+        if is_team(stored) or not (isinstance(stored, dict) and stored.get("format") == CHECKPOINT_FORMAT):
             found.append(run)
     if not found:
-        raise FileNotFoundError(f"no trained team under {str(root)!r}: no checkpoints/{CHECKPOINT_NAME} written by "
-                                "inspection.team.train")
+        raise FileNotFoundError(f"no trained team under {str(root)!r}: no checkpoints/{CHECKPOINT_NAME} of a team "
+                                "(inspection.train team=M)")
     return found
 
 

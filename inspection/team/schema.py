@@ -1,7 +1,6 @@
-"""Typed configs of the team's entry points (``conf/team_train.yaml``, ``conf/team_evaluate.yaml``,
-``conf/team_reproduce.yaml``), as :mod:`inspection.schema` types the single deputy's: the same two layers of checks
-(types and choices by Hydra, ranges and relations by :func:`inspection.schema.checked`), on the groups they share
-with it (``env``, ``rta``, ``ppo``, ``train``) and the team's own (``team``, ``team_scale``).
+"""Typed configs of the team's evaluation and study (``conf/team_evaluate.yaml``, ``conf/team_reproduce.yaml``; a
+team trains through ``conf/train.yaml``, its ``team`` group typed by :class:`inspection.schema.TeamSchema`), checked
+as :mod:`inspection.schema` checks the single deputy's.
 
 Apart from :mod:`inspection.schema` so that the single deputy's entry points do not load the team's modules.
 """
@@ -13,45 +12,12 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING
 
-from inspection.constants import EVALUATION_SEED
+from inspection.constants import EVALUATION_SEED, MAX_DEPUTIES
 from inspection.env import OBSERVATIONS
 from inspection.schema import (
-    MAX_BATCH, RTA_SETTINGS, EnvSchema, Launcher, ObsSchema, PPOSchema, ProgressSchema, RTASchema, RunSchema,
-    TrainSchema, choices, number, one_of, overrides_relation, some_of, steps,
+    MAX_BATCH, RTA_SETTINGS, Launcher, ProgressSchema, RTASchema, number, one_of, overrides_relation, some_of, steps,
 )
 from inspection.schema import register as schema_register
-from inspection.team.env import MAX_DEPUTIES
-from inspection.team.networks import ALGORITHMS, POLICIES
-
-TeamPolicy = choices("TeamPolicy", POLICIES, module=__name__)
-TeamAlgorithm = choices("TeamAlgorithm", ALGORITHMS, module=__name__)
-
-
-@dataclass
-class TeamSchema:
-    """conf/team/*.yaml: the team and its algorithm (docs/teams.md)."""
-
-    num_deputies: int = number(ge=1, le=MAX_DEPUTIES)
-    policy: TeamPolicy = MISSING
-    algorithm: TeamAlgorithm = MISSING
-
-
-@dataclass
-class TeamTrainConfig(RunSchema):
-    """conf/team_train.yaml (``python -m inspection.team.train``)."""
-
-    obs: Optional[ObsSchema] = None
-    env: EnvSchema = MISSING
-    ppo: PPOSchema = MISSING
-    team: TeamSchema = MISSING
-    train: TrainSchema = MISSING
-    rta: RTASchema = MISSING
-
-    @staticmethod
-    def relations(node, prefix: str) -> list[str]:
-        return [] if node.train.population == 1 else [
-            f"train.population is inspection.train's (one deputy); a team trains one run per job, got "
-            f"train.population={node.train.population}"]
 
 
 @dataclass
@@ -107,8 +73,7 @@ class TeamReproduceConfig(ProgressSchema):
     seed: int = number(EVALUATION_SEED, ge=0)
 
 
-ENTRY_POINTS = {"team_train_config": TeamTrainConfig, "team_evaluate_config": TeamEvaluateConfig,
-                "team_reproduce_config": TeamReproduceConfig}
+ENTRY_POINTS = {"team_evaluate_config": TeamEvaluateConfig, "team_reproduce_config": TeamReproduceConfig}
 
 
 def register() -> None:
