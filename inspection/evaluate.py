@@ -1,13 +1,18 @@
-"""Evaluate trained NNCs into the paper's Table 3; select the baseline and best NNCs; figures; export.
+"""Evaluate trained NNCs, a single deputy's and teams': Table 3 and the team table; select the baseline and best
+NNCs; figures; export. The one evaluation entry point:
 
-    python -m inspection.evaluate run=outputs/multirun/2026-12-12/10-00-00   # a sweep (or one run folder)
+    python -m inspection.evaluate run=outputs/multirun/2026-12-12/10-00-00   # a sweep, a run folder, team runs too
 
 For every run folder under ``run`` (a folder holding ``checkpoints/last.pt``) it plays ``episodes``
-deterministic episodes from the fixed ``seed`` with the RTA off and on, and writes into
-``<run>/evaluation/``: ``metrics.json``, ``metrics.csv``, ``episodes.csv`` (one row per episode),
-figures of the first episode and the exported policy. Into ``<run root>/evaluation/``: ``table3.md`` (laid
-out like the paper's Table 3, mean ± std), ``runs.csv``, ``selected.yaml`` (read by the lab experiments) and
-box plots across seeds.
+deterministic episodes from the fixed ``seed`` per filter setting: a single deputy's with the RTA off and on, a
+team's off and with each team filter (``decentralized``, ``centralized``: "on" is both). It first logs the folders
+it writes, then a line as each setting (run × filter) starts and ends, with step counts every
+``progress_every`` seconds between. A single deputy's run gets into ``<run>/evaluation/``: ``metrics.json``,
+``metrics.csv``, ``episodes.csv`` (one row per episode), figures of the first episode and the exported policy;
+into ``<run root>/evaluation/``: ``table3.md`` (laid out like the paper's Table 3, mean ± std), ``runs.csv``,
+``selected.yaml`` (read by the lab experiments) and box plots across seeds. A team run gets
+``<run>/team_evaluation/`` (``metrics.json``, ``trajectories_<setting>`` figures), the root
+``team_evaluation/team_table.md`` and ``team_runs.csv`` (:func:`team_table`; docs/teams.md).
 
 TensorBoard: into the run folder itself (one event file ``*.evaluation``, replaced by the next evaluation),
 so that the run's one HParams row (written by :mod:`inspection.train`) gets these metrics beside its
@@ -30,23 +35,27 @@ import csv
 import io
 import json
 import logging
+import math
 import re
+from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
+import numpy as np
 import torch
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import plots, schema
-from inspection.checkpoint import TEAM_CHECKPOINT_FORMAT, find_runs, load_policy, read_each
+from inspection.checkpoint import CHECKPOINT_NAME, TEAM_CHECKPOINT_FORMAT, find_runs, load_policy, read_each
 from inspection.constants import EVALUATION_SEED
 from inspection.export import check_ship_folder, export_policy, ship_selected
 from inspection.factory import Composition, transform_enabled
 from inspection.progress import Progress, check_every, show_bar
 from inspection.rollout import run_episodes, summarize
+from inspection.rta.team import MODES
 from inspection.runs import atomic_text, cli, discarded_on_failure, lock_run, one_line_errors, register_resolvers, shown
 from inspection.selection import METRICS, run_info, select, table3
 from inspection.tensorboard import write_evaluation_events
@@ -68,7 +77,8 @@ class EvaluationSettings:
       keeps each run's own. ``max_steps`` shortens the episodes (wins over ``env["max_steps"]``).
     - ``transforms``: slot -> spec, replacing those slots (e.g. ``lab_noise`` switched off: the paper's env has
       none, whatever the run trained with); a slot not named keeps the run's own transform.
-    - ``rta``: the modes, "off" and/or "on"; ``rta_spec`` the filter of the RTA-on mode (a ``SafetyFilter``
+    - ``rta``: the modes, "off" and/or "on" (a team: both team filters, ``inspection.rta.team.MODES``; a team
+      filter named alone is a team's setting and "on" for one deputy, :func:`team_settings`); ``rta_spec`` the filter of the RTA-on mode (a ``SafetyFilter``
       spec; its state keys default to those of the run's own ``rta`` slot, so a run trained on measured
       states is filtered on them, when ``transforms`` replaces none). The RTA-off mode switches the slot off.
     - ``trusted``: build whatever the checkpoints' stored compositions name (default: registered transforms only,
@@ -107,8 +117,8 @@ class EvaluationSettings:
             raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-        if isinstance(self.rta, str) or not self.rta or any(r not in ("off", "on") for r in self.rta):
-            raise ValueError(f"rta_modes must list one or both of ['off', 'on'], got {self.rta!r}")
+        if isinstance(self.rta, str) or not self.rta or any(r not in ("off", "on", *MODES) for r in self.rta):
+            raise ValueError(f"rta_modes must list some of {['off', 'on', *MODES]}, got {self.rta!r}")
         object.__setattr__(self, "rta", tuple(dict.fromkeys(self.rta)))
         if self.env is not None and not isinstance(self.env, Mapping):
             raise ValueError(f"env must be a mapping of InspectionEnv keywords or None, got {self.env!r}")
@@ -130,49 +140,113 @@ class EvaluationSettings:
         return stored.replace(env, **dict(self.transforms), rta=spec)
 
 
-def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None, skip: Sequence[Path] = ()) -> dict:
-    """Evaluate every run under ``root`` but those in ``skip`` (see :class:`EvaluationSettings`); write the
-    per-run and per-sweep files; return the rows, the selection and the folder written."""
+def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) -> dict:
+    """Evaluate every run under ``root``, a single deputy's or a team's (see :class:`EvaluationSettings` and the
+    module doc); write the per-run and per-sweep files; return Table 3's ``rows``, ``selected`` and ``folder``
+    (``None`` without a single deputy's run) and the team table's ``team_rows``, ``team_table``, ``team_folder``."""
     settings = settings or EvaluationSettings()
     if settings.ship is not None:
         check_ship_folder(settings.ship, settings.ship_overwrite)  # before the evaluation, not after it
     root = Path(root)
-    runs = [run for run in find_runs(root) if run not in set(skip)]
     # Every policy is read before anything is written: a refused run is one line, and the others go on.
-    policies, refused = read_each(runs, lambda run: load_policy(run, settings.obs, trusted=settings.trusted), log)
+    policies, refused = read_each(find_runs(root), lambda run: _read_run(run, settings), log)
     with contextlib.ExitStack() as locks:  # one writer per run: a training or another evaluation holds it
         for run, _ in policies:
             locks.enter_context(lock_run(run))
         return _evaluate_locked(root, policies, settings, refused)
 
 
+@dataclass(frozen=True)
+class TeamRun:
+    """A team run as the evaluation reads it: its policy (``load_team_policy``), env keywords and checkpoint."""
+
+    policy: object
+    keywords: dict
+    checkpoint: dict
+
+
+def _read_run(run: Path, settings: EvaluationSettings):
+    """A single deputy's policy (:func:`inspection.checkpoint.load_policy`) or a :class:`TeamRun`, by the format
+    the checkpoint names; a file that cannot be read is the single reader's to refuse in one line."""
+    try:
+        stored = torch.load(run / "checkpoints" / CHECKPOINT_NAME, map_location="cpu", weights_only=True)
+    except Exception:
+        stored = None
+    if not (isinstance(stored, dict) and stored.get("format") == TEAM_CHECKPOINT_FORMAT):
+        return load_policy(run, settings.obs, trusted=settings.trusted)
+    from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
+
+    return TeamRun(*load_team_policy(run), load_team_checkpoint(run))
+
+
 def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused: Sequence[str] = ()) -> dict:
-    rows, groups = [], {}
-    jobs = [(run, policy, rta) for run, policy in policies for rta in settings.rta]
-    log.info("evaluating %d run(s), RTA %s, %d episodes each, into %s and <run>/%s", len(policies),
-             " and ".join(settings.rta), settings.episodes, shown(root / settings.folder), settings.folder)
-    progress = Progress(len(jobs), f"evaluate {settings.episodes} episodes", unit="evaluation", setting=settings.progress,
-                        every=settings.progress_every, logger=log)
-    per_run: dict[Path, dict] = {}
-    for run, policy, rta in jobs:
-        composition = settings.composition(policy.composition, rta)
-        eval_env = composition.build(settings.episodes, seed=settings.seed)
-        metrics, recorded = run_episodes(policy, eval_env, settings.record)
-        info = run_info(run, policy)
-        summary = summarize(metrics)
+    singles = [(run, p) for run, p in policies if not isinstance(p, TeamRun)]
+    teams = [(run, p) for run, p in policies if isinstance(p, TeamRun)]
+    from inspection.team.rollout import run_team_episodes
+
+    jobs = [(run, p, rta) for run, p in singles for rta in single_settings(settings.rta)] + \
+        [(run, p, setting) for run, p in teams for setting in team_settings(settings.rta)]
+    folders = ([root / settings.folder] if singles else []) + ([root / team_folder(settings)] if teams else [])
+    # the first line a user reads names where the results go
+    log.info("evaluating %d run(s) into %s and <run>/%s: %d settings (run x RTA) of %d episodes", len(policies),
+             " and ".join(shown(f) for f in folders), "|".join(f.name for f in folders), len(jobs), settings.episodes)
+    envs = [_env(p, rta, settings) for _, p, rta in jobs]  # before any episode: a bad option fails first
+    progress = Progress(sum(env.base_env.max_steps for env in envs), "evaluate", unit="step",
+                        setting=settings.progress, every=settings.progress_every, logger=log)
+    done = {}
+    for i, ((run, policy, rta), env) in enumerate(zip(jobs, envs), 1):
+        name = f"{run.name} rta={rta}"
+        log.info("setting %d/%d: %s, %d episodes", i, len(jobs), name, settings.episodes)
+        progress.metrics["setting"] = name
+        before = progress.done
+        if isinstance(policy, TeamRun):
+            metrics, recorded = run_team_episodes(policy.policy, env, 1 if settings.figures else 0, progress.update)
+        else:
+            metrics, recorded = run_episodes(policy, env, settings.record, progress.update)
+        progress.update(env.base_env.max_steps - (progress.done - before))  # the steps after every episode ended
+        done[run, rta] = metrics, recorded
+        log.info("%s: n_p %.1f, ΔV %.3g m/s, reward %.3g, success %.0f %%", name, metrics["num_inspected"].mean(),
+                 metrics["delta_v"].mean(), metrics["reward"].mean(), 100 * metrics["success"].mean())
+    progress.close()
+    out = _write_single(root, singles, done, settings, refused) if singles else {"rows": [], "selected": {}, "folder": None}
+    return {**out, **(_write_teams(root, teams, done, settings, refused) if teams else
+                      {"team_rows": [], "team_table": None, "team_folder": None})}
+
+
+def _env(policy, rta: str, settings: EvaluationSettings):
+    """The env of one run in one filter setting: a single deputy's stored composition with the settings'
+    replacements; a team's env with the team filter of ``rta`` (an ``inspection.rta.team`` setting)."""
+    if not isinstance(policy, TeamRun):
+        return settings.composition(policy.composition, rta).build(settings.episodes, seed=settings.seed)
+    from torchrl.envs import Compose, TransformedEnv
+
+    from inspection.team.env import TeamInspectionEnv, team_observation_norm
+    from inspection.team.transforms import TeamSafetyFilter
+
+    keywords = {**policy.keywords, **team_env(settings)}
+    if settings.max_steps is not None:
+        keywords["max_steps"] = settings.max_steps
+    base = TeamInspectionEnv(batch_size=[settings.episodes], seed=settings.seed, **keywords)
+    discrete_dt = settings.rta_spec.get("discrete_dt")
+    chain = ([TeamSafetyFilter(rta, discrete_dt=discrete_dt)] if rta != "off" else []) + [team_observation_norm()]
+    return TransformedEnv(base, Compose(*chain))
+
+
+def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSettings, refused) -> dict:
+    """Table 3 and every single deputy's files from its episodes ``done[run, rta]``."""
+    rows, groups, per_run = [], {}, {}
+    for run, policy, rta in [(run, policy, rta) for run, policy in policies for rta in single_settings(settings.rta)]:
+        metrics, recorded = done[run, rta]
+        info, summary = run_info(run, policy), summarize(metrics)
         rows.append({**info, "rta": rta, "episodes": settings.episodes, **summary})
         entry = per_run.setdefault(run, {"info": info, "results": {}, "episodes": [], "recorded": {}, "metrics": {},
                                          "composition": {}})
         entry["results"][rta] = summary
         entry["metrics"][rta] = metrics
         entry["recorded"][rta] = recorded
-        entry["composition"][rta] = composition.to_dict()
+        entry["composition"][rta] = settings.composition(policy.composition, rta).to_dict()
         for i in range(settings.episodes):
             entry["episodes"].append({"rta": rta, "episode": i, **{k: float(v[i]) for k, v in metrics.items()}})
-        progress.update(1, run=f"{run.name} rta={rta}", n_p=round(summary["num_inspected"], 1),
-                        reward=round(summary["reward"], 2))
-    progress.close()
-
     folder = settings.folder
     for run, entry in per_run.items():
         out = run / folder
@@ -244,59 +318,149 @@ register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 
 
 def team_settings(rta_modes: Sequence[str]) -> list[str]:
-    """The team filter settings of the evaluation's ``rta_modes``: off, and for "on" both team modes
+    """The team filter settings of the evaluation's ``rta_modes``: off, a team mode named, and for "on" both
     (``inspection.rta.team.MODES``: per deputy, the reference's, and joint)."""
-    from inspection.rta.team import MODES
-
-    return [setting for mode in rta_modes for setting in (("off",) if mode == "off" else MODES)]
+    return list(dict.fromkeys(s for mode in rta_modes for s in (MODES if mode == "on" else (mode,))))
 
 
-def _team_runs(root: Path) -> list[Path]:
-    """The runs under ``root`` whose checkpoint is a team's (``inspection.team.checkpoint``); a file that cannot be
-    read is not a team's here (the single evaluation refuses it in one line)."""
-    found = []
-    for run in find_runs(root):
-        try:
-            stored = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
-        except Exception:
-            continue
-        if isinstance(stored, dict) and stored.get("format") == TEAM_CHECKPOINT_FORMAT:
-            found.append(run)
-    return found
+def single_settings(rta_modes: Sequence[str]) -> list[str]:
+    """The single deputy's settings of ``rta_modes``: off, and "on" for "on" or a team mode (one filter at M = 1)."""
+    return list(dict.fromkeys("off" if mode == "off" else "on" for mode in rta_modes))
 
 
-def evaluate_teams(cfg: DictConfig) -> dict:
-    """The team runs under ``cfg.run`` through :func:`inspection.team.evaluate.evaluate_team_runs`, with this
-    config's episodes, seed, env choice, episode length, the filter's discrete rows and ``rta_modes``
-    (:func:`team_settings`)."""
-    from inspection.team.evaluate import evaluate_team_runs
+def team_folder(settings: EvaluationSettings) -> str:
+    """The team results' folder name, in each team run and in the root: ``team_<folder>``."""
+    return f"team_{settings.folder}"
 
-    modes = [m for m in cfg.rta_modes if transform_enabled(OmegaConf.to_container(cfg.rta)) or m == "off"]
-    return evaluate_team_runs(cfg.run, episodes=cfg.episodes, seed=cfg.seed, rta_modes=team_settings(modes),
-                              in_training_env=bool(cfg.in_training_env), max_steps=cfg.max_steps,
-                              figures=bool(cfg.figures), progress=cfg.progress, progress_every=cfg.progress_every,
-                              discrete_dt=cfg.rta.discrete_dt)
+
+TEAM_ENV_KEYS = ("reward", "crash_radius", "max_distance")  # what a team takes of the evaluation's env
+
+
+def team_env(settings: EvaluationSettings) -> dict:
+    """The team env keywords the evaluation replaces: the env's reward, crash radius and bounds (none: each run's
+    own env)."""
+    return {k: settings.env[k] for k in TEAM_ENV_KEYS if k in settings.env} if settings.env is not None else {}
+
+
+# Table 3's team columns: (metric, label, how a run's episodes become one number)
+COLUMNS = (
+    ("num_inspected", "team n_p", "mean"),
+    ("delta_v", "team ΔV (m/s)", "mean"),
+    ("deputy_delta_v", "ΔV per deputy (m/s)", "mean"),
+    ("success", "success (%)", "mean"),
+    ("steps_to_success", "steps to success", "nanmean"),
+    ("reward", "reward", "mean"),
+    ("min_pair_distance", "min pair distance (m)", "min"),
+    ("crash", "crashes", "sum"),
+    ("deputy_collision", "deputy collisions", "sum"),
+)
+
+
+def run_scores(episodes: Mapping[str, Sequence]) -> dict[str, float]:
+    """One run's numbers of Table 3's team columns from its per-episode metrics (``metrics.json``'s episodes;
+    ``deputy_delta_v`` [n, M] is averaged over the deputies first)."""
+    out = {}
+    for metric, _, how in COLUMNS:
+        values = np.asarray(episodes[metric], dtype=np.float64)
+        values = values.mean(-1) if values.ndim == 2 else values
+        if how == "nanmean":
+            value = float(np.nanmean(values)) if np.isfinite(values).any() else math.nan
+        else:
+            value = float(getattr(np, how)(values))
+        out[metric] = value * (100.0 if metric == "success" else 1.0)
+    return out
+
+
+def team_table(rows: Sequence[Mapping], reps: int = 2000) -> str:
+    """Markdown: per (team size, algorithm, policy, setting), the IQM over runs of each column with its 95 %
+    interval (``inspection.report.iqm_with_interval``); a column whose runs all lack it (steps to success
+    without a success) is a dash."""
+    from inspection.report import iqm_with_interval
+    from inspection.rta.team import SETTINGS
+
+    groups = defaultdict(list)
+    for row in rows:
+        groups[(row["num_deputies"], row["algorithm"], row["policy"], row["rta"])].append(row)
+    header = ["M", "algorithm", "policy", "RTA", "runs", *[label for _, label, _ in COLUMNS]]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for key in sorted(groups, key=lambda k: (k[0], k[1], k[2], SETTINGS.index(k[3]))):
+        members = groups[key]
+        unfinished = sum(not m.get("finished", True) for m in members)
+        cells = [str(key[0]), key[1], key[2], key[3],
+                 f"{len(members)} ({unfinished} unfinished)" if unfinished else str(len(members))]
+        for metric, _, _ in COLUMNS:
+            scores = np.array([m[metric] for m in members], dtype=np.float64)
+            scores = scores[np.isfinite(scores)]
+            if not len(scores):
+                cells.append("–")
+                continue
+            if len(scores) == 1:  # one run: its number, no interval to draw
+                cells.append(f"{scores[0]:.3g}")
+                continue
+            iqm, low, high = iqm_with_interval(scores[:, None], reps=reps)[:, 0]
+            cells.append(f"{iqm:.3g} [{low:.3g}, {high:.3g}]")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings, refused) -> dict:
+    """The team table and every team run's files from its episodes ``done[run, setting]``:
+    ``<run>/team_<folder>/metrics.json`` (per setting the means and stds of
+    :func:`inspection.team.rollout.team_episode_metrics` and every episode's numbers), ``trajectories_<setting>``
+    figures; ``<root>/team_<folder>/team_table.md`` and ``team_runs.csv``."""
+    folder, rows = team_folder(settings), []
+    replaced = team_env(settings)
+    discrete_dt = settings.rta_spec.get("discrete_dt")
+    for run, team in teams:
+        per_setting = {}
+        for setting in team_settings(settings.rta):
+            metrics, recorded = done[run, setting]
+            episodes = {k: v.tolist() for k, v in metrics.items()}
+            summary = summarize({k: v if v.dim() == 1 else v.mean(-1) for k, v in metrics.items()})
+            per_setting[setting] = {"summary": summary, "episodes": episodes}
+            rows.append({"run": shown(run), "num_deputies": team.keywords["num_deputies"], "obs": team.keywords["obs"],
+                         "algorithm": team.checkpoint["algorithm"], "policy": team.checkpoint["policy"],
+                         "seed": team.checkpoint["config"].get("seed"), "finished": bool(team.checkpoint["finished"]),
+                         "rta": setting, **run_scores(episodes)})
+            if settings.figures and recorded:
+                title = f"{shown(run)}: M = {team.keywords['num_deputies']}, RTA {setting}"
+                plots.save(plots.team_figure(recorded[0], title), run / folder / f"trajectories_{setting}")
+        evaluated = {"episodes": settings.episodes, "seed": settings.seed,
+                     "env": "training" if settings.env is None else replaced, "discrete_dt": discrete_dt,
+                     "settings": per_setting}
+        atomic_text(run / folder / "metrics.json", json.dumps(evaluated, indent=1, default=float) + "\n")
+    table = team_table(rows)
+    where = "runs' own envs" if settings.env is None else \
+        "env " + ", ".join(f"{k} {v}" for k, v in replaced.items()) + " (the rest each run's own)"
+    if discrete_dt is not None:
+        where += f", the filter's discrete-time rows over {discrete_dt:g} s"
+    header = (f"# Teams: Table 3's columns\n\n{settings.episodes} deterministic episodes per run and setting from env "
+              f"seed {settings.seed}, in the {where}; each cell: the interquartile mean over runs of the runs' numbers "
+              "(means; the minimum for the pair distance; counts for crashes and collisions) and its 95 % "
+              "stratified-bootstrap interval.\n\n")
+    refusals = "".join(f"\n- {reason}" for reason in refused)
+    out = root / folder
+    atomic_text(out / "team_table.md", header + table + (f"\nRefused, not evaluated:\n{refusals}\n" if refused else ""))
+    atomic_text(out / "team_runs.csv", _csv(rows))
+    return {"team_rows": rows, "team_table": table, "team_folder": out}
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
-    """Every run under ``run``: a single deputy's into Table 3 (:func:`evaluate_runs`), a team's into the team
-    table (:func:`evaluate_teams`); a folder may hold both."""
+    """Every run under ``run``: a single deputy's into Table 3, a team's into the team table (:func:`evaluate_runs`);
+    a folder may hold both."""
     with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
         cfg = schema.checked(cfg, schema.EvaluateConfig)
         torch.set_num_threads(int(cfg.num_threads))
-        root = Path(cfg.run)
-        teams = _team_runs(root) if root.is_dir() else []
-        only_teams = bool(teams) and len(teams) == len(find_runs(root))
-        team_result = evaluate_teams(cfg) if teams else None
-        result = None if only_teams else evaluate_runs(cfg.run, settings_from_config(cfg), skip=teams)
-    if team_result is not None:
-        print(team_result["table"])
-        print(f"wrote {shown(team_result['folder'])} (team_table.md, team_runs.csv) and */team_evaluation/ per team run")
-    if result is not None:
+        result = evaluate_runs(cfg.run, settings_from_config(cfg))
+    if result["team_folder"] is not None:
+        print(result["team_table"])
+        print(f"wrote {shown(result['team_folder'])} (team_table.md, team_runs.csv) and */{result['team_folder'].name}/ "
+              "per team run")
+    if result["folder"] is not None:
         print((result["folder"] / "table3.md").read_text())
-        print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */evaluation/ per run")
+        print(f"wrote {result['folder']} (table3.md, runs.csv, selected.yaml) and */{result['folder'].name}/ per run")
 
 
 if __name__ == "__main__":

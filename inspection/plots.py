@@ -126,3 +126,41 @@ def metric_boxplots(groups: Mapping[str, Mapping[str, Sequence[float]]], metrics
         ax.set_title(label, fontsize=9)
     figure.tight_layout()
     return figure
+
+
+def team_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
+    """A team episode (:func:`inspection.team.rollout.run_team_episodes`' record). Left: each deputy's path (3D, Hill's frame; a dot at its start) around the chief. Right: the chief's 99
+    points on a map of azimuth and elevation, coloured by the deputy that saw each first (grey: never seen)."""
+    figure = Figure(figsize=(11, 4.8))
+    ax = figure.add_subplot(1, 2, 1, projection="3d")
+    positions, first, points = episode["position"], episode["first_seen_by"], episode["points"]
+    M = positions.shape[1]
+    colors = [f"C{i}" for i in range(M)]
+    u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]  # the chief (its points are on the map at the right)
+    ax.plot_surface(CHIEF_RADIUS * np.cos(u) * np.sin(v), CHIEF_RADIUS * np.sin(u) * np.sin(v), CHIEF_RADIUS * np.cos(v),
+                    color="0.6", alpha=0.5, linewidth=0)
+    for i in range(M):
+        ax.plot(*positions[:, i].T, lw=1, color=colors[i], label=f"deputy {i}")
+        ax.scatter(*positions[0, i], marker="o", s=15, color=colors[i])
+    equal_3d(ax, np.concatenate([positions.reshape(-1, 3), points]))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(fontsize=7, loc="upper left")
+    chart = figure.add_subplot(1, 2, 2)
+    azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
+    elevation = np.degrees(np.arcsin(np.clip(points[:, 2] / np.linalg.norm(points, axis=1), -1, 1)))
+    never = first < 0
+    chart.scatter(azimuth[never], elevation[never], s=30, c="0.75", label="never seen")
+    for i in range(M):
+        mine = first == i
+        chart.scatter(azimuth[mine], elevation[mine], s=30, color=colors[i], label=f"deputy {i} ({mine.sum()})")
+    chart.set_xlabel("azimuth (deg)")
+    chart.set_ylabel("elevation (deg)")
+    chart.set_xlim(-185, 185)
+    chart.set_ylim(-95, 95)
+    chart.set_title("the chief's points, by the deputy that saw them first", fontsize=9)
+    chart.legend(fontsize=7, loc="lower left")
+    figure.suptitle(title, fontsize=10)
+    figure.subplots_adjust(wspace=0.3)
+    return figure

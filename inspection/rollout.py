@@ -6,7 +6,7 @@ per-episode metric comes from :func:`episode_metrics`, and :func:`summarize` giv
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -48,8 +48,10 @@ def episode_metrics(end: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     }
 
 @torch.no_grad()
-def run_episodes(policy: nn.Module, env: TransformedEnv, record: int = 0) -> tuple[dict[str, torch.Tensor], list[dict]]:
-    """One deterministic episode in each of the env's B sub-envs; record the first ``record`` of them.
+def run_episodes(policy: nn.Module, env: TransformedEnv, record: int = 0,
+                 on_step: Callable[[], object] | None = None) -> tuple[dict[str, torch.Tensor], list[dict]]:
+    """One deterministic episode in each of the env's B sub-envs; record the first ``record`` of them;
+    ``on_step()`` after every step (a progress line's count).
 
     Returns per-episode metrics, each [B]: ``num_inspected``, ``delta_v`` (m/s), ``success``, ``reward``
     (0.1·n_p − 0.1·ΔV), ``return`` (the env's own reward sum), ``length`` (steps), ``crash``,
@@ -74,6 +76,8 @@ def run_episodes(policy: nn.Module, env: TransformedEnv, record: int = 0) -> tup
     for _ in range(base.max_steps):
         td["action"] = policy(td["observation"])
         td = env.step(td)
+        if on_step is not None:
+            on_step()
         nxt = td["next"]
         alive = ~finished
         if "action_applied" in nxt.keys():  # the safety filter's output

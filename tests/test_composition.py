@@ -135,7 +135,7 @@ FLOORS = {
     4: ("factory", "gym", "team.networks"),
     5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema", "ppo"),
     6: ("trainer", "report", "team.checkpoint"),
-    7: ("team.train", "team.evaluate", "population"),  # teams of deputies, populations: built on the trainer's parts
+    7: ("team.train", "population"),  # teams of deputies, populations: built on the trainer's parts
     7.5: ("train", "evaluate"),  # the entry points over one deputy's and a team's parts (a population's too)
     8: ("lab.figures",),
     9: ("lab.schema",),
@@ -154,7 +154,7 @@ TEAM = ("team", "lab.team")
 # point whose defaults list names the group or that takes it appended (+obs=all), and sit on the lowest of their
 # floors: a _target_ they name is built there (conf/lab_noise/* by train, so LabNoise must be on train's floor).
 PRIMARY_CONFIGS = {"train": "train", "evaluate": "evaluate", "reproduce": "reproduce", "lab": "lab.__main__",
-                   "lab_team": "lab.team", "team_train": "team.train", "team_evaluate": "team.evaluate",
+                   "lab_team": "lab.team", "team_train": "team.train",
                    "team_reproduce": "team.reproduce"}
 APPENDED_GROUPS = {"train": ("obs",), "team_train": ("obs",), "lab": ("experiment",), "lab_team": ("team_experiment",)}
 

@@ -1,23 +1,29 @@
-"""The team evaluation entry point (inspection.team.evaluate), run as a user runs it."""
+"""Team runs through the one evaluation entry point (``python -m inspection.evaluate run=``), run as a user runs it."""
 
 import csv
 import json
+import math
 import os
+import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
+from torchrl.envs import TransformedEnv
 
 from inspection.team.checkpoint import load_team_policy
-from inspection.team.evaluate import evaluation_env
+from inspection.team.env import TeamInspectionEnv, team_observation_norm
 from inspection.team.rollout import run_team_episodes
 
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "CI": "1"}
+PAPER = {"reward": "paper", "crash_radius": 10.0, "max_distance": 1000.0}  # conf/env/paper.yaml, by hand
+SETTINGS = ("off", "decentralized", "centralized")
 
 
 def run(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -36,21 +42,27 @@ def two_team_runs(tmp_path_factory):
     return root
 
 
+def fresh(runs: Path, to: Path) -> Path:
+    shutil.copytree(runs, to, ignore=shutil.ignore_patterns("team_evaluation", "evaluation"))
+    return to
+
+
 def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_runs, tmp_path):
-    root = two_team_runs
-    result = run("inspection.team.evaluate", f"run={root}", "episodes=6", "max_steps=60", "seed=7",
+    root = fresh(two_team_runs, tmp_path / "teams")
+    result = run("inspection.evaluate", f"run={root}", "episodes=6", "max_steps=60", "seed=7", "export=false",
                  f"hydra.run.dir={tmp_path / 'launch'}", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert f"wrote {root / 'team_evaluation'}" in result.stdout or "wrote " in result.stdout
+    assert "wrote teams/team_evaluation (team_table.md" in result.stdout  # relative to where it ran
+    assert not (root / "evaluation").exists()  # no single deputy's run: no Table 3
     table = (root / "team_evaluation" / "team_table.md").read_text()
-    for setting in ("off", "decentralized", "centralized"):
+    for setting in SETTINGS:
         assert f"| 2 | mappo | shared | {setting} | 2 |" in table
     rows = list(csv.DictReader((root / "team_evaluation" / "team_runs.csv").open()))
     assert len(rows) == 6
     for seed in (0, 1):
         stored = json.loads((root / f"seed{seed}" / "team_evaluation" / "metrics.json").read_text())
-        assert stored["env"] == "paper" and stored["episodes"] == 6
-        for setting in ("off", "decentralized", "centralized"):
+        assert stored["env"] == PAPER and stored["episodes"] == 6
+        for setting in SETTINGS:
             episodes = stored["settings"][setting]["episodes"]
             assert len(episodes["num_inspected"]) == 6 and max(episodes["length"]) <= 60
             row = next(r for r in rows if r["run"].endswith(f"seed{seed}") and r["rta"] == setting)
@@ -62,23 +74,64 @@ def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_ru
         assert (root / f"seed{seed}" / "team_evaluation" / "trajectories_centralized.png").is_file()
     # the unfiltered numbers are the policy's own episodes in the paper env from the same seed, replayed here
     policy, keywords = load_team_policy(root / "seed0")
-    metrics, _ = run_team_episodes(policy, evaluation_env(keywords, "off", 6, 7, max_steps=60))
+    env = TransformedEnv(TeamInspectionEnv(batch_size=[6], seed=7, **{**keywords, **PAPER, "max_steps": 60}),
+                         team_observation_norm())
+    metrics, _ = run_team_episodes(policy, env)
     off = json.loads((root / "seed0" / "team_evaluation" / "metrics.json").read_text())["settings"]["off"]["episodes"]
     assert off["num_inspected"] == metrics["num_inspected"].tolist()
     # the float32 policy's last bits differ between processes (other kernels, other threads): ΔV to 1e-6
     assert torch.allclose(torch.tensor(off["delta_v"], dtype=torch.float64), metrics["delta_v"], rtol=1e-6)
 
 
+def test_piped_it_names_its_folder_first_speaks_per_setting_and_prints_the_episodes_numbers(two_team_runs, tmp_path):
+    """Behind ``| cat`` (no terminal): the first line names the folder, and comes while the evaluation still runs
+    (the team table is not written yet); each setting has a line as it starts and one with its numbers; the printed
+    table holds what the stored episodes give, computed here from them."""
+    root = fresh(two_team_runs / "seed0", tmp_path / "seed0")
+    command = [sys.executable, "-m", "inspection.evaluate", f"run={root}", "episodes=4", "max_steps=40",
+               "export=false", "figures=false", f"hydra.run.dir={tmp_path / 'launch'}"]
+    started = time.monotonic()
+    process = subprocess.Popen(" ".join(map(str, command)) + " 2>&1 | cat", shell=True, cwd=tmp_path,
+                               env={k: v for k, v in ENV.items() if k != "CI"}, stdout=subprocess.PIPE, text=True)
+    first = process.stdout.readline()
+    waited = time.monotonic() - started
+    table_then = (root / "team_evaluation" / "team_table.md").exists()
+    rest = process.stdout.read()
+    assert process.wait(timeout=600) == 0, first + rest
+    assert "into seed0/team_evaluation and <run>/team_evaluation" in first, first
+    assert not table_then and waited < 30, (table_then, waited)
+    lines = rest.splitlines()
+    stored = json.loads((root / "team_evaluation" / "metrics.json").read_text())["settings"]
+    for k, setting in enumerate(SETTINGS, 1):
+        starts = [i for i, line in enumerate(lines) if f"setting {k}/3: seed0 rta={setting}, 4 episodes" in line]
+        ends = [i for i, line in enumerate(lines) if f"seed0 rta={setting}: n_p " in line]
+        assert len(starts) == 1 and len(ends) == 1 and starts[0] < ends[0], rest
+        n_p = sum(stored[setting]["episodes"]["num_inspected"]) / 4
+        assert f"n_p {n_p:.1f}," in lines[ends[0]]
+    printed = {line.split("|")[4].strip(): [c.strip() for c in line.split("|")[6:-1]]
+               for line in lines if line.startswith("| 2 | mappo | shared |")}
+    assert list(printed) == list(SETTINGS)
+    for setting in SETTINGS:
+        episodes = stored[setting]["episodes"]
+        success = [s * 100 for s in episodes["success"]]
+        lengths = [n for n, s in zip(episodes["length"], episodes["success"]) if s > 0]
+        expected = [sum(episodes["num_inspected"]) / 4, sum(episodes["delta_v"]) / 4,
+                    sum(sum(d) / 2 for d in episodes["deputy_delta_v"]) / 4, sum(success) / 4,
+                    sum(lengths) / len(lengths) if lengths else None, sum(episodes["reward"]) / 4,
+                    min(episodes["min_pair_distance"]), sum(episodes["crash"]), sum(episodes["deputy_collision"])]
+        assert printed[setting] == ["–" if v is None else f"{v:.3g}" for v in expected], (setting, printed[setting])
+        assert math.isfinite(expected[6])
+
+
 @pytest.mark.parametrize("args, message", [
-    (["rta_modes=[maybe]"], "rta_modes must list some of [off, decentralized, centralized], each once, got ['maybe']"),
-    (["episodes=0"], "episodes must be >= 1 and <= 1048576, got 0"),
+    (["rta_modes=[maybe]"], "rta_modes must list some of [off, on], each once, got ['maybe']"),
     (["run=does/not/exist"], "'does/not/exist', which is not a folder"),
-    (["discrete_dt=-10"], "discrete_dt must be > 0, got -10"),
+    (["rta.discrete_dt=-10"], "rta.discrete_dt must be > 0, got -10"),
 ])
 def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, args, message):
     given = {a.split("=")[0] for a in args}
     base = [] if "run" in given else [f"run={two_team_runs}"]
-    result = run("inspection.team.evaluate", *base, *args, f"hydra.run.dir={tmp_path / 'launch'}", cwd=tmp_path)
+    result = run("inspection.evaluate", *base, *args, f"hydra.run.dir={tmp_path / 'launch'}", cwd=tmp_path)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], result.stderr
@@ -86,29 +139,23 @@ def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, ar
 
 
 def test_the_discrete_rows_in_the_evaluation(two_team_runs, tmp_path):
-    """discrete_dt=10: the filters' discrete rows over the 10 s step; stored with the metrics, named in the table."""
-    root = two_team_runs / "seed0"
-    result = run("inspection.team.evaluate", f"run={root}", "episodes=4", "max_steps=40", "discrete_dt=10",
-                 "rta_modes=[decentralized,centralized]", "figures=false", f"hydra.run.dir={tmp_path / 'launch'}",
-                 cwd=tmp_path)
+    """rta.discrete_dt=10: the filters' discrete rows over the 10 s step; stored with the metrics, named in the table."""
+    root = fresh(two_team_runs / "seed0", tmp_path / "seed0")
+    result = run("inspection.evaluate", f"run={root}", "episodes=4", "max_steps=40", "rta.discrete_dt=10",
+                 "rta_modes=[on]", "figures=false", "export=false", f"hydra.run.dir={tmp_path / 'launch'}", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     stored = json.loads((root / "team_evaluation" / "metrics.json").read_text())
-    assert stored["discrete_dt"] == 10
+    assert stored["discrete_dt"] == 10 and list(stored["settings"]) == ["decentralized", "centralized"]
     assert "discrete-time rows over 10 s" in (root / "team_evaluation" / "team_table.md").read_text()
-    env = evaluation_env(load_team_policy(root)[1], "centralized", 2, 0, discrete_dt=10.0)
-    assert env.transform[0].rta.discrete_dt == 10.0
 
 
 def test_the_one_evaluation_reads_team_runs_and_single_runs_side_by_side(two_team_runs, tmp_path):
     """``inspection.evaluate run=`` on a folder of two team runs and one single deputy's run: the teams into the
     team table (RTA on: both team modes), the single run into Table 3, both folders named; the team table's
-    numbers are those of the team evaluation itself (same episodes, seed, settings)."""
-    import shutil
-
+    numbers are those of the teams evaluated alone (same episodes, seed, settings)."""
     from inspection import POLICIES_DIR
 
-    root = tmp_path / "mixed"
-    shutil.copytree(two_team_runs, root, ignore=shutil.ignore_patterns("team_evaluation"))
+    root = fresh(two_team_runs, tmp_path / "mixed")
     (root / "single" / "checkpoints").mkdir(parents=True)
     shutil.copy(POLICIES_DIR / "baseline_none.pt", root / "single" / "checkpoints" / "last.pt")
     out = run("inspection.evaluate", f"run={root}", "episodes=2", "max_steps=20", "figures=false", "export=false",
@@ -118,9 +165,8 @@ def test_the_one_evaluation_reads_team_runs_and_single_runs_side_by_side(two_tea
     rows = list(csv.DictReader((root / "team_evaluation" / "team_runs.csv").open()))
     assert sorted({r["rta"] for r in rows}) == ["centralized", "decentralized", "off"] and len(rows) == 6
     assert [r["name"] for r in csv.DictReader((root / "evaluation" / "runs.csv").open())] == ["single", "single"]
-    alone = tmp_path / "alone"
-    shutil.copytree(two_team_runs, alone, ignore=shutil.ignore_patterns("team_evaluation"))
-    team = run("inspection.team.evaluate", f"run={alone}", "episodes=2", "max_steps=20", "figures=false",
+    alone = fresh(two_team_runs, tmp_path / "alone")
+    team = run("inspection.evaluate", f"run={alone}", "episodes=2", "max_steps=20", "figures=false",
                "progress=false", f"hydra.run.dir={tmp_path / 'team_evaluate'}", cwd=tmp_path)
     assert team.returncode == 0, team.stderr[-3000:]
     expected = list(csv.DictReader((alone / "team_evaluation" / "team_runs.csv").open()))

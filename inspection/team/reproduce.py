@@ -9,7 +9,7 @@ Three stages into ``root`` (``outputs/team_reproduce/<scale>`` by default):
    ``<root>/train/team-<M>_seed-<seed>`` (fixed names) with ``train.resume=auto``: a relaunch skips the runs whose
    checkpoint is finished, goes on with the ones a kill left unfinished from their last checkpoint, and trains
    again the ones killed before their first;
-2. ``evaluate``: :func:`inspection.team.evaluate.evaluate_team_runs` over ``<root>/train`` (the paper's env, the team
+2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` (the paper's env, the team
    filter off, decentralized and centralized) into ``<root>/train/team_evaluation``;
 3. ``report``: ``<root>/report.md``: the team table, the settings and what each stage took, stamped
    (:mod:`inspection.results`).
@@ -35,8 +35,8 @@ from inspection.checkpoint import CHECKPOINT_NAME
 from inspection.reproduce import launch, python_module
 from inspection.results import stamp
 from inspection.runs import atomic_text, cli, one_line_errors
+from inspection.evaluate import EvaluationSettings, evaluate_runs
 from inspection.team import schema as team_schema
-from inspection.team.evaluate import evaluate_team_runs
 
 log = logging.getLogger(__name__)
 
@@ -113,9 +113,10 @@ def reproduce(cfg: DictConfig) -> Path:
             if stage == "train":
                 stage_train(root, cfg)
             elif stage == "evaluate":
-                evaluate_team_runs(root / "train", episodes=cfg.team_scale.episodes, seed=cfg.seed,
-                                   rta_modes=list(cfg.rta_modes), max_steps=cfg.team_scale.max_steps,
-                                   progress=cfg.progress, progress_every=cfg.progress_every)
+                evaluate_runs(root / "train", EvaluationSettings(
+                    episodes=cfg.team_scale.episodes, seed=cfg.seed, rta=tuple(cfg.rta_modes),
+                    env=runs.composed_group("env", "paper"), max_steps=cfg.team_scale.max_steps, export=False,
+                    progress=cfg.progress, progress_every=cfg.progress_every))
             else:
                 write_report(root, cfg, times)
             times[stage] = time.perf_counter() - started

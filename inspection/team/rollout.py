@@ -66,9 +66,11 @@ def finished_team_episodes(data: TensorDictBase) -> dict[str, torch.Tensor]:
 
 @torch.no_grad()
 def run_team_episodes(
-    policy: Callable[[TensorDictBase], TensorDictBase], env: EnvBase, record: int = 0
+    policy: Callable[[TensorDictBase], TensorDictBase], env: EnvBase, record: int = 0,
+    on_step: Callable[[], object] | None = None,
 ) -> tuple[dict[str, torch.Tensor], list[dict]]:
-    """One deterministic episode in each of the env's B teams; record the first ``record`` of them.
+    """One deterministic episode in each of the env's B teams; record the first ``record`` of them;
+    ``on_step()`` after every step (a progress line's count).
 
     ``env`` is a team env, possibly transformed (a ``TeamSafetyFilter`` adds its record, counted here as
     ``rta_intervention_rate``, the share of deputy-steps where it intervened, and ``rta_infeasible``, the steps
@@ -102,6 +104,8 @@ def run_team_episodes(
     for _ in range(base.max_steps):
         td = policy(td)
         td = env.step(td)
+        if on_step is not None:
+            on_step()
         nxt = td["next"]
         alive = ~finished
         if (GROUP, "action_applied") in nxt.keys(include_nested=True):

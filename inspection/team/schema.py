@@ -1,5 +1,4 @@
-"""Typed configs of the team's entry points (``conf/team_train.yaml``, ``conf/team_evaluate.yaml``,
-``conf/team_reproduce.yaml``), as :mod:`inspection.schema` types the single deputy's: the same two layers of checks
+"""Typed configs of the team's entry points (``conf/team_train.yaml``, ``conf/team_reproduce.yaml``), as :mod:`inspection.schema` types the single deputy's: the same two layers of checks
 (types and choices by Hydra, ranges and relations by :func:`inspection.schema.checked`), on the groups they share
 with it (``env``, ``ppo``, ``train``) and the team's own (``team``, the team filter's ``rta``, ``team_scale``).
 
@@ -67,21 +66,6 @@ class TeamTrainConfig(RunSchema):
             f"train.population={node.train.population}"]
 
 
-@dataclass
-class TeamEvaluateConfig(ProgressSchema):
-    """conf/team_evaluate.yaml (``python -m inspection.team.evaluate``)."""
-
-    run: str = MISSING
-    episodes: int = number(100, ge=1, le=MAX_BATCH)
-    seed: int = number(EVALUATION_SEED, ge=0)
-    rta_modes: List[str] = some_of(TEAM_FILTERS)
-    in_training_env: bool = False
-    max_steps: Optional[int] = number(None, ge=1)
-    discrete_dt: Optional[float] = number(None, gt=0)
-    figures: bool = True
-    num_threads: int = number(2, ge=1)
-
-
 TEAM_STAGES = ("train", "evaluate", "report")  # inspection.team.reproduce's, in their order
 
 
@@ -120,8 +104,7 @@ class TeamReproduceConfig(ProgressSchema):
     seed: int = number(EVALUATION_SEED, ge=0)
 
 
-ENTRY_POINTS = {"team_train_config": TeamTrainConfig, "team_evaluate_config": TeamEvaluateConfig,
-                "team_reproduce_config": TeamReproduceConfig}
+ENTRY_POINTS = {"team_train_config": TeamTrainConfig, "team_reproduce_config": TeamReproduceConfig}
 
 
 def register() -> None:
