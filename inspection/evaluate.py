@@ -180,25 +180,26 @@ def _read_run(run: Path, settings: EvaluationSettings):
 
 
 def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused: Sequence[str] = ()) -> dict:
-    singles = [(run, p) for run, p in policies if not isinstance(p, TeamRun)]
-    teams = [(run, p) for run, p in policies if isinstance(p, TeamRun)]
     from inspection.team.rollout import run_team_episodes
 
+    singles = [(run, p) for run, p in policies if not isinstance(p, TeamRun)]
+    teams = [(run, p) for run, p in policies if isinstance(p, TeamRun)]
     jobs = [(run, p, rta) for run, p in singles for rta in single_settings(settings.rta)] + \
         [(run, p, setting) for run, p in teams for setting in team_settings(settings.rta)]
     folders = ([root / settings.folder] if singles else []) + ([root / team_folder(settings)] if teams else [])
     # the first line a user reads names where the results go
     log.info("evaluating %d run(s) into %s and <run>/%s: %d settings (run x RTA) of %d episodes", len(policies),
              " and ".join(shown(f) for f in folders), "|".join(f.name for f in folders), len(jobs), settings.episodes)
-    envs = [_env(p, rta, settings) for _, p, rta in jobs]  # before any episode: a bad option fails first
-    progress = Progress(sum(env.base_env.max_steps for env in envs), "evaluate", unit="step",
-                        setting=settings.progress, every=settings.progress_every, logger=log)
+    progress = Progress(0, "evaluate", unit="step", setting=settings.progress, every=settings.progress_every,
+                        logger=log)
     done = {}
-    for i, ((run, policy, rta), env) in enumerate(zip(jobs, envs), 1):
+    for i, (run, policy, rta) in enumerate(jobs, 1):
         name = f"{run.name} rta={rta}"
         log.info("setting %d/%d: %s, %d episodes", i, len(jobs), name, settings.episodes)
+        env = _env(policy, rta, settings)
+        before = progress.done  # the total: the settings left as long as this one (exact when every run's env is)
+        progress.set_total(before + env.base_env.max_steps * (len(jobs) - i + 1))
         progress.metrics["setting"] = name
-        before = progress.done
         if isinstance(policy, TeamRun):
             metrics, recorded = run_team_episodes(policy.policy, env, 1 if settings.figures else 0, progress.update)
         else:

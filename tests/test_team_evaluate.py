@@ -27,7 +27,8 @@ SETTINGS = ("off", "decentralized", "centralized")
 
 
 def run(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env=ENV, capture_output=True, text=True,
+    threads = ["num_threads=1"] if module == "inspection.evaluate" else []  # 2 threads crawl on a shared machine
+    return subprocess.run([sys.executable, "-m", module, *args, *threads], cwd=cwd, env=ENV, capture_output=True, text=True,
                           timeout=600)
 
 
@@ -89,7 +90,7 @@ def test_piped_it_names_its_folder_first_speaks_per_setting_and_prints_the_episo
     table holds what the stored episodes give, computed here from them."""
     root = fresh(two_team_runs / "seed0", tmp_path / "seed0")
     command = [sys.executable, "-m", "inspection.evaluate", f"run={root}", "episodes=4", "max_steps=40",
-               "export=false", "figures=false", f"hydra.run.dir={tmp_path / 'launch'}"]
+               "export=false", "figures=false", "num_threads=1", f"hydra.run.dir={tmp_path / 'launch'}"]
     started = time.monotonic()
     process = subprocess.Popen(" ".join(map(str, command)) + " 2>&1 | cat", shell=True, cwd=tmp_path,
                                env={k: v for k, v in ENV.items() if k != "CI"}, stdout=subprocess.PIPE, text=True)
