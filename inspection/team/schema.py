@@ -1,4 +1,4 @@
-"""Typed configs of the team's evaluation and study (``conf/team_evaluate.yaml``, ``conf/team_reproduce.yaml``; a
+"""Typed configs of the team study (``conf/team_reproduce.yaml``; a
 team trains through ``conf/train.yaml``, its ``team`` group typed by :class:`inspection.schema.TeamSchema`), checked
 as :mod:`inspection.schema` checks the single deputy's.
 
@@ -18,21 +18,6 @@ from inspection.schema import (
     MAX_BATCH, RTA_SETTINGS, Launcher, ProgressSchema, RTASchema, number, one_of, overrides_relation, some_of, steps,
 )
 from inspection.schema import register as schema_register
-
-
-@dataclass
-class TeamEvaluateConfig(ProgressSchema):
-    """conf/team_evaluate.yaml (``python -m inspection.team.evaluate``)."""
-
-    run: str = MISSING
-    episodes: int = number(100, ge=1, le=MAX_BATCH)
-    seed: int = number(EVALUATION_SEED, ge=0)
-    rta_settings: List[str] = some_of(RTA_SETTINGS)
-    in_training_env: bool = False
-    max_steps: Optional[int] = number(None, ge=1)
-    rta: RTASchema = MISSING
-    figures: bool = True
-    num_threads: int = number(2, ge=1)
 
 
 TEAM_STAGES = ("train", "evaluate", "report")  # inspection.team.reproduce's, in their order
@@ -73,7 +58,7 @@ class TeamReproduceConfig(ProgressSchema):
     seed: int = number(EVALUATION_SEED, ge=0)
 
 
-ENTRY_POINTS = {"team_evaluate_config": TeamEvaluateConfig, "team_reproduce_config": TeamReproduceConfig}
+ENTRY_POINTS = {"team_reproduce_config": TeamReproduceConfig}
 
 
 def register() -> None:
