@@ -2,7 +2,7 @@
 
     python benchmarks/team_env_throughput.py [--deputies 4096] [--steps 50] [--threads 1] [--out results/team_env_throughput.json]
 
-For each team size M and observation variant, ``TeamInspectionEnv`` with B = deputies / M teams and
+For each team size M and observation variant, ``InspectionEnv(num_deputies=M)`` with B = deputies / M teams and
 ``InspectionEnv`` with B = deputies envs step the same number of deputies (random thrust, auto resets), and the
 ratio is team deputy-steps/s over single env-steps/s. A team costs more than M single deputies in the sharing
 (the teammate blocks of the observation, the pair distances, the union of what the deputies see) and less in
@@ -17,9 +17,8 @@ import time
 
 import torch
 
-from inspection.env import InspectionEnv
+from inspection.env import GROUP, InspectionEnv
 from inspection.results import write_results
-from inspection.team import GROUP, TeamInspectionEnv
 
 
 def rate(env, deputies: int, steps: int, team: bool, warmup: int = 5) -> float:
@@ -56,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
         single_env = InspectionEnv(batch_size=[args.deputies], obs=obs, seed=0)
         for M in sizes:
             B = max(1, args.deputies // M)
-            team_env = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs=obs, seed=0)
+            team_env = InspectionEnv(batch_size=[B], num_deputies=M, obs=obs, seed=0)
             # interleaved, the median of each: a noisy machine slows both alike, and the ratio holds
             singles, teams = [], []
             for _ in range(args.repeats):

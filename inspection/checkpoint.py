@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from inspection.env import OBS_VARIANTS, check_choice
+from inspection.task import OBS_VARIANTS, check_choice
 from inspection.factory import Composition, UntrustedSpec
 from inspection.networks import DeterministicPolicy, policy_network
 from inspection.transforms import observation_scale

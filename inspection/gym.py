@@ -11,8 +11,9 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
 from inspection import chief, dynamics
-from inspection.env import InspectionEnv, observation_features, observation_scale, observation_size
+from inspection.env import InspectionEnv
 from inspection.rollout import END_KEYS, episode_metrics
+from inspection.task import observation_features, observation_scale, observation_size
 from inspection.transforms import observation_norm
 
 START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box

@@ -22,7 +22,7 @@ from torch.nn import functional as F
 from torchrl.data import TensorSpec
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-from inspection.env import OBS_VARIANTS, SUN_ANGLE_OBS, check_choice, observation_size
+from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, check_choice, observation_size
 
 if TYPE_CHECKING:  # a policy holds its composition as data; the networks build no env
     from inspection.factory import Composition

@@ -47,7 +47,7 @@ from torchrl.objectives.value.functional import vec_generalized_advantage_estima
 from inspection import runs, schema
 from inspection.checkpoint import Checkpoint, non_finite_tensors, save_checkpoint
 from inspection.collect import rollouts
-from inspection.env import AdaptiveDeltaVScale
+from inspection.task import AdaptiveDeltaVScale
 from inspection.factory import Composition
 from inspection.networks import HIDDEN, DeterministicPolicy, SamplingPolicy, policy_network, value_network
 from inspection.progress import Progress

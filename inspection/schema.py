@@ -38,7 +38,7 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED
-from inspection.env import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
+from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.runs import register_resolvers
 

@@ -96,12 +96,12 @@ def test_the_same_option_reaches_the_filter_in_the_lab(tmp_path):
 
 @pytest.mark.integration
 def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path, monkeypatch):
-    """pos_only (the position alone, 3 inputs): an entry in inspection.env.OBSERVATIONS and a conf/obs file
+    """pos_only (the position alone, 3 inputs): an entry in inspection.task.OBSERVATIONS and a conf/obs file
     (here in a searched folder of the test's own). It trains a few iterations and evaluates."""
-    from inspection import env as env_module
+    from inspection import task
     from inspection import evaluate, trainer
 
-    monkeypatch.setitem(env_module.OBSERVATIONS, "pos_only", ("position",))
+    monkeypatch.setitem(task.OBSERVATIONS, "pos_only", ("position",))
     extra = tmp_path / "conf"
     (extra / "obs").mkdir(parents=True)
     (extra / "obs" / "pos_only.yaml").write_text("variant: pos_only\nsun_angle_obs: wrapped\n")
@@ -127,10 +127,10 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 # physics, its noise and its loop in the training env, lab_noise=on | closed_loop) sit low; its entry points on top.
 FLOORS = {
     0: ("dynamics", "chief", "rta.cbf", "rta.qp", "rta.robust", "rta.filter", "controllers", "runs", "results",
-        "progress", "conf", "slurm", "constants", "lab", "lab.frames", "lab.mocap", "lab.quadrotor", "lab.lab_rta",
-        "lab.setup"),
+        "progress", "conf", "slurm", "constants", "task", "lab", "lab.frames", "lab.mocap", "lab.quadrotor",
+        "lab.lab_rta", "lab.setup"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
-    2: ("transforms", "rta.transform", "rta", "team.env", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
+    2: ("transforms", "rta.transform", "rta", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
     3: ("networks", "team", "team.rollout", "team.transforms"),
     4: ("factory", "gym", "team.networks"),
     5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema", "ppo"),
@@ -295,7 +295,7 @@ def test_layers_import_one_way():
     # issue 33: the lab's schema importing the team lab, which imports the lab's schema
     ("probe.py", "from inspection.lab.team import SeparationParams", "lab.schema"),
     # issue 33: the single deputy's schema importing the team's stack, which every entry point then loads
-    ("probe.py", "from inspection.team.env import MAX_DEPUTIES", "schema"),
+    ("probe.py", "from inspection.team.rollout import TEAM_END_KEYS", "schema"),
     ("probe.py", "from inspection.team.networks import POLICIES", "schema"),
     # issue 33: a training config naming a transform of the lab's top floor, which train instantiates
     ("lab_noise/probe.yaml", "lab_noise:\n  _target_: inspection.lab.emulator.Probe\n", "conf"),

@@ -11,7 +11,8 @@ from gymnasium.utils.env_checker import check_env
 
 import inspection  # noqa: F401  (registers the env)
 from inspection import chief, dynamics
-from inspection.env import InspectionEnv, observation_entries
+from inspection.env import InspectionEnv
+from inspection.task import observation_entries
 from inspection.gym import InspectionGymEnv
 
 ROOT = Path(__file__).resolve().parents[1]

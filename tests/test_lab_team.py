@@ -24,7 +24,7 @@ from inspection.lab.team import (
     team_lab_env,
     team_lab_rta_filter,
 )
-from inspection.team.env import GROUP
+from inspection.env import GROUP
 
 pytestmark = pytest.mark.integration  # lab runs of the team (README: test tiers)
 

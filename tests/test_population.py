@@ -21,7 +21,7 @@ from torchrl.objectives.value import GAE
 from inspection import CONFIG_DIR, population, schema
 from inspection.checkpoint import find_runs, load_checkpoint
 from inspection.collect import rollouts
-from inspection.env import ACT3_SCALE_PERIOD, AdaptiveDeltaVScale
+from inspection.task import ACT3_SCALE_PERIOD, AdaptiveDeltaVScale
 from inspection.factory import Composition
 from inspection.networks import policy_network, value_network, value_operator
 from inspection.ppo import MINIBATCH_KEYS, ppo_loss

@@ -13,7 +13,7 @@ from torchrl.modules import IndependentNormal
 from torchrl.objectives import ClipPPOLoss
 
 from inspection.networks import policy_network, stochastic_actor, value_network, value_operator
-from inspection.team.env import team_observation_size
+from inspection.task import team_observation_size
 from inspection.team.networks import team_actor, team_critic, team_policy_network, team_value_network
 from inspection.ppo import MINIBATCH_KEYS, ppo_loss
 

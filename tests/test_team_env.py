@@ -1,4 +1,5 @@
-"""The team env (docs/teams.md): M = 1 is the single env bit for bit; shared inspection; starts; team ends."""
+"""The env's team layout (docs/teams.md): M = 1 is the flat layout bit for bit; shared inspection; reward terms;
+starts; team ends."""
 
 import math
 
@@ -8,9 +9,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from inspection import chief
-from inspection.env import InspectionEnv
+from inspection.env import GROUP, InspectionEnv
 from inspection.rta.cbf import barrier_values
-from inspection.team import GROUP, TeamInspectionEnv
 
 N = 0.001027
 
@@ -34,7 +34,7 @@ def step_team(env, td, action):
 @pytest.mark.parametrize("M", [1, 2, 3])
 @pytest.mark.parametrize("obs", ["none", "all"])
 def test_check_env_specs(M, obs):
-    env = TeamInspectionEnv(batch_size=[5], num_deputies=M, obs=obs, seed=0)
+    env = InspectionEnv(batch_size=[5], num_deputies=M, obs=obs, seed=0)
     check_env_specs(env, seed=0)
     td = env.reset()
     assert td[GROUP, "observation"].shape == (5, M, (6 if obs == "none" else 11) + 6 * (M - 1))
@@ -43,12 +43,14 @@ def test_check_env_specs(M, obs):
 
 
 @pytest.mark.parametrize("obs,reward", [("all", "paper"), ("none", "paper"), ("all", "act3")])
-def test_one_deputy_is_the_single_env_bit_for_bit(obs, reward):
-    """The same seed and actions (some far outside the box) through 300 steps with auto resets (after truncations and terminations): every number of
-    the single env is the team env's at M = 1."""
+def test_one_deputy_in_the_group_is_the_flat_layout_bit_for_bit(obs, reward):
+    """One class, two layouts: ``num_deputies=1`` (the group at [B, 1]) and None (flat keys) run different code (the
+    union over deputies, the broadcast reward, the per-deputy sensor, the sampler's squeeze). The same seed and
+    actions (some far outside the box) through 300 steps with auto resets (after truncations and terminations):
+    every number of the flat layout is the group's at M = 1."""
     kwargs = dict(obs=obs, reward=reward, max_steps=40, seed=11)
     single = InspectionEnv(batch_size=[16], **kwargs)
-    team = TeamInspectionEnv(batch_size=[16], num_deputies=1, **kwargs)
+    team = InspectionEnv(batch_size=[16], num_deputies=1, **kwargs)
     a, b = single.reset(), team.reset()
     g = torch.Generator().manual_seed(0)
     pairs = {"position": (GROUP, "position"), "velocity": (GROUP, "velocity"),
@@ -89,7 +91,7 @@ def _visible_by_hand(position):
 
 def test_a_point_seen_only_by_deputy_2_counts_once_for_the_team():
     positions = [[60.0, 0.0, 0.0], [-60.0, 0.0, 0.0], [0.0, 0.0, 60.0]]
-    env = TeamInspectionEnv(batch_size=[1], num_deputies=3, obs="all", illumination=False, seed=0)
+    env = InspectionEnv(batch_size=[1], num_deputies=3, obs="all", illumination=False, seed=0)
     td = env.reset(team_start(positions))
     sees = [_visible_by_hand(p) for p in positions]
     union = sees[0] | sees[1] | sees[2]
@@ -109,7 +111,7 @@ def _sweep_by_hand(steps: int = 4):
     """Two deputies 30 m off the z axis, 60 m below the chief, rising at 3 m/s (no thrust, no illumination), and
     per step the points each deputy sees at the env's positions by ``_visible_by_hand``: (env's step outputs,
     by-hand sights [2, 99] per step, the reset's first)."""
-    env = TeamInspectionEnv(batch_size=[1], num_deputies=2, obs="all", illumination=False, seed=0)
+    env = InspectionEnv(batch_size=[1], num_deputies=2, obs="all", illumination=False, seed=0)
     td = env.reset(team_start([[30.0, 0.0, -60.0], [0.0, 30.0, -60.0]], [[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]]))
     outputs, sights = [td], [torch.stack([_visible_by_hand(p) for p in td[GROUP, "position"][0].tolist()])]
     for _ in range(steps):
@@ -144,7 +146,7 @@ def test_shared_inspection_on_every_step_is_the_union_of_what_each_deputy_saw():
 
 def test_team_reward_sums_the_deputies_delta_v_and_act3_punishes_every_deputy_for_one_crash():
     positions = [[200.0, 0.0, 0.0], [-200.0, 0.0, 0.0]]
-    env = TeamInspectionEnv(batch_size=[1], num_deputies=2, illumination=False, seed=0)
+    env = InspectionEnv(batch_size=[1], num_deputies=2, illumination=False, seed=0)
     td = env.reset(team_start(positions))
     nxt = step_team(env, td, [[1.0, 0.0, 0.0], [0.0, -0.5, 0.5]])
     n_new = nxt["num_inspected"].item()
@@ -154,7 +156,7 @@ def test_team_reward_sums_the_deputies_delta_v_and_act3_punishes_every_deputy_fo
     assert nxt[GROUP, "delta_v"].flatten().tolist() == pytest.approx(dv, abs=1e-15)
     assert nxt["episode_delta_v"].item() == pytest.approx(sum(dv), abs=1e-15)
     # act3: deputy 0 starts inside the chief's crash radius after one step: both get -1
-    act3 = TeamInspectionEnv(batch_size=[1], num_deputies=2, reward="act3", illumination=False, seed=0)
+    act3 = InspectionEnv(batch_size=[1], num_deputies=2, reward="act3", illumination=False, seed=0)
     td = act3.reset(team_start([[10.5, 0.0, 0.0], [-300.0, 0.0, 0.0]], [[-0.5, 0, 0], [0, 0, 0]]))
     nxt = step_team(act3, td, torch.zeros(2, 3))
     assert nxt["crash"].item() and nxt["terminated"].item()
@@ -163,8 +165,47 @@ def test_team_reward_sums_the_deputies_delta_v_and_act3_punishes_every_deputy_fo
     assert r.tolist() == pytest.approx([0.01 * nxt["num_inspected"].item() - 1.0] * 2, abs=1e-12)
 
 
+def test_reward_terms_as_a_mapping_for_a_team():
+    """Reward terms as data at M = 3: ``{new_point: 0.2, delta_v: 0}`` pays every deputy 0.2 per point new to the
+    team, counted here from the ``inspected`` masks (points seen at reset paid at the first step)."""
+    B, M = 8, 3
+    env = InspectionEnv(batch_size=[B], num_deputies=M, obs="none", reward={"new_point": 0.2, "delta_v": 0.0}, seed=3)
+    td = env.reset()
+    paid = torch.zeros(B, chief.NUM_POINTS, dtype=torch.bool)
+    g = torch.Generator().manual_seed(1)
+    later = 0
+    for t in range(12):
+        td[GROUP, "action"] = (torch.rand(B, M, 3, generator=g) * 2 - 1) * 0.05
+        nxt = env.step(td)["next"]
+        assert not nxt["done"].any()
+        assert (nxt["inspected"] | ~paid).all()  # a point once inspected stays so
+        new = (nxt["inspected"] & ~paid).sum(-1).double()
+        expected = (0.2 * new).reshape(B, 1, 1).expand(B, M, 1)
+        assert torch.allclose(nxt[GROUP, "reward"], expected, rtol=0, atol=1e-12), t
+        later += int(new.sum()) if t else 0
+        paid, td = nxt["inspected"].clone(), nxt
+    assert later > 0  # points new after the first step were paid too
+
+
+@pytest.mark.parametrize("reward,own", [({"new_point": 0.0, "delta_v": 1.0, "team_delta_v": False}, True),
+                                        ({"new_point": 0.0, "delta_v": 1.0, "team_delta_v": True}, False),
+                                        ({"new_point": 0.0, "delta_v": 1.0}, False), ("paper", False), ("act3", True)])
+def test_a_team_reward_charges_its_delta_v_as_the_team_sum_or_each_deputy_its_own(reward, own):
+    """Δv_i = |u_i|_1 / m · dt (m = 12 kg, dt = 10 s) by hand; ``team_delta_v`` true (the default, "paper"): every
+    deputy pays Σ_i Δv_i; false ("act3"): deputy i its own."""
+    env = InspectionEnv(batch_size=[1], num_deputies=3, illumination=False, reward=reward, seed=0)
+    td = env.reset(team_start([[200.0, 0.0, 0.0], [-200.0, 0.0, 0.0], [0.0, 0.0, 200.0]]))
+    nxt = step_team(env, td, [[1.0, 0.0, 0.0], [0.0, -0.5, 0.5], [0.25, 0.25, 0.25]])
+    dv = [10 / 12, 10 / 12, 7.5 / 12]
+    # (per new point, per m/s): act3's adaptive s starts at 1e-3
+    terms = {"paper": (0.1, 0.1), "act3": (0.01, 1e-3)}[reward] if isinstance(reward, str) else (0.0, 1.0)
+    points = terms[0] * nxt["num_inspected"].item()
+    expected = [points - terms[1] * (d if own else sum(dv)) for d in dv]
+    assert nxt[GROUP, "reward"].flatten().tolist() == pytest.approx(expected, abs=1e-12)
+
+
 def test_a_deputy_collision_ends_the_episode_for_the_team():
-    env = TeamInspectionEnv(batch_size=[1], num_deputies=3, illumination=False, seed=0)
+    env = InspectionEnv(batch_size=[1], num_deputies=3, illumination=False, seed=0)
     # deputies 0 and 1 are 14 m apart, closing at 1 m/s: 10 s later 4 m apart (< 10 m)
     td = env.reset(team_start([[100.0, 7.0, 0.0], [100.0, -7.0, 0.0], [-100.0, 0.0, 0.0]],
                               [[0.0, -0.5, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, 0.0]]))
@@ -179,7 +220,7 @@ def test_a_deputy_collision_ends_the_episode_for_the_team():
 def test_teammates_are_listed_nearest_first_relative_to_the_deputy():
     positions = [[100.0, 0.0, 0.0], [0.0, 300.0, 0.0], [130.0, 0.0, 0.0]]
     velocities = [[0.1, 0.0, 0.0], [0.0, -0.2, 0.0], [0.0, 0.0, 0.3]]
-    env = TeamInspectionEnv(batch_size=[1], num_deputies=3, obs="none", seed=0)
+    env = InspectionEnv(batch_size=[1], num_deputies=3, obs="none", seed=0)
     o = env.reset(team_start(positions, velocities))[GROUP, "observation"][0]
     p, v = torch.tensor(positions, dtype=torch.float64), torch.tensor(velocities, dtype=torch.float64)
     # deputy 0: nearest is 2 (30 m), then 1; deputy 1: nearest is 0 (316 m) then 2 (328 m); deputy 2: 0 then 1
@@ -191,7 +232,7 @@ def test_teammates_are_listed_nearest_first_relative_to_the_deputy():
 
 
 def test_starts_are_safe_and_at_least_20_m_apart():
-    env = TeamInspectionEnv(batch_size=[2000], num_deputies=8, obs="none", seed=4)
+    env = InspectionEnv(batch_size=[2000], num_deputies=8, obs="none", seed=4)
     td = env.reset()
     p, v = td[GROUP, "position"], td[GROUP, "velocity"]
     gap = torch.linalg.vector_norm(p.unsqueeze(1) - p.unsqueeze(2), dim=-1) + torch.eye(8) * 1e9
@@ -203,7 +244,7 @@ def test_starts_are_safe_and_at_least_20_m_apart():
 
 
 def test_partial_reset_renews_only_the_finished_teams():
-    env = TeamInspectionEnv(batch_size=[4], num_deputies=2, obs="all", seed=1)
+    env = InspectionEnv(batch_size=[4], num_deputies=2, obs="all", seed=1)
     td = env.reset()
     td = step_team(env, td, torch.zeros(4, 2, 3))
     keep = td[GROUP, "position"].clone()
@@ -222,11 +263,11 @@ def test_partial_reset_renews_only_the_finished_teams():
 ])
 def test_bad_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        TeamInspectionEnv(**kwargs)
+        InspectionEnv(**kwargs)
 
 
 def test_bad_actions_and_starts_are_named_and_change_nothing():
-    env = TeamInspectionEnv(batch_size=[2], num_deputies=2, seed=0)
+    env = InspectionEnv(batch_size=[2], num_deputies=2, seed=0)
     td = env.reset()
     before = td[GROUP, "position"].clone()
     td[GROUP, "action"] = torch.tensor([[[0.0, math.nan, 0.0], [0, 0, 0]], [[0, 0, 0], [0, 0, 0]]])
@@ -238,6 +279,6 @@ def test_bad_actions_and_starts_are_named_and_change_nothing():
         env._step(td)
     bad = team_start([[60.0, 0.0, 0.0], [0.0, 60.0, math.inf]])
     with pytest.raises(ValueError, match="finite"):
-        TeamInspectionEnv(batch_size=[1], num_deputies=2).reset(bad)
+        InspectionEnv(batch_size=[1], num_deputies=2).reset(bad)
     with pytest.raises(ValueError, match="shape"):
-        TeamInspectionEnv(batch_size=[1], num_deputies=3).reset(team_start([[60.0, 0, 0], [0, 60.0, 0]]))
+        InspectionEnv(batch_size=[1], num_deputies=3).reset(team_start([[60.0, 0, 0], [0, 60.0, 0]]))

@@ -15,6 +15,7 @@ import yaml
 from tensordict import TensorDict
 
 from inspection.controllers import lqr_control
+from inspection.env import GROUP, InspectionEnv
 from inspection.lab.emulator import _lab_env, experiment_config
 from inspection.lab.estimator import EstimatorParams, MocapKalman
 from inspection.lab.frames import LabScale
@@ -22,7 +23,6 @@ from inspection.lab.setup import LabSetup
 from inspection.lab.team import run_collision_course, team_lab_env
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.team import MODES, TeamRTA, teammates
-from inspection.team.env import GROUP, TeamInspectionEnv
 from inspection.team.transforms import TeamSafetyFilter
 
 F64 = torch.float64
@@ -122,7 +122,7 @@ def test_with_a_lying_estimate_the_margin_holds_the_true_pairs():
 
 # ------------------------------------------------------------------ the transform
 def test_the_team_transform_adds_sigmas_of_the_groups_std_to_its_margins():
-    env = TeamInspectionEnv(batch_size=5, num_deputies=3, seed=0)
+    env = InspectionEnv(batch_size=5, num_deputies=3, seed=0)
     td = env.reset()
     std = torch.rand(5, 3, 2, dtype=F64, generator=torch.Generator().manual_seed(5))
     td[GROUP, "estimate_std"] = std

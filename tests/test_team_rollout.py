@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from inspection.team import GROUP, TeamInspectionEnv
+from inspection.env import GROUP, InspectionEnv
 from inspection.team.rollout import run_team_episodes
 
 N, MASS = 0.001027, 12.0
@@ -28,7 +28,7 @@ def cw_A():
 
 
 def test_constant_thrust_team_metrics_add_up():
-    env = TeamInspectionEnv(batch_size=[6], num_deputies=3, obs="none", max_steps=25, seed=2)
+    env = InspectionEnv(batch_size=[6], num_deputies=3, obs="none", max_steps=25, seed=2)
     metrics, episodes = run_team_episodes(constant([0.5, -0.25, 0.0]), env, record=2)
     step_dv = (0.5 + 0.25) / MASS * 10.0
     length = metrics["length"]
@@ -49,8 +49,8 @@ def test_a_collision_course_ends_at_the_step_the_relative_cw_motion_predicts():
     v = torch.tensor([[[0.0, -0.6, 0.0], [0.0, 0.6, 0.0]]], dtype=torch.float64)
     start = TensorDict({GROUP: TensorDict({"position": p, "velocity": v}, batch_size=[1, 2]),
                         "sun_angle": torch.zeros(1, 1, dtype=torch.float64)}, batch_size=[1])
-    env = TeamInspectionEnv(batch_size=[1], num_deputies=2, obs="none", illumination=False, seed=0)
-    env.reset = lambda *a, **k: TeamInspectionEnv.reset(env, start)  # the rollout's reset starts there
+    env = InspectionEnv(batch_size=[1], num_deputies=2, obs="none", illumination=False, seed=0)
+    env.reset = lambda *a, **k: InspectionEnv.reset(env, start)  # the rollout's reset starts there
     metrics, _ = run_team_episodes(constant([0.0, 0.0, 0.0]), env)
     dx0 = torch.cat([p[0, 0] - p[0, 1], v[0, 0] - v[0, 1]])
     for k in range(1, 100):

@@ -6,10 +6,10 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from inspection.team import GROUP, TeamInspectionEnv
-from inspection.team.env import team_observation_norm
+from inspection.env import GROUP, InspectionEnv
 from inspection.team.rollout import run_team_episodes
 from inspection.team.transforms import TeamSafetyFilter
+from inspection.transforms import observation_norm
 
 
 def toward_teammate(magnitude: float):
@@ -27,8 +27,8 @@ def toward_teammate(magnitude: float):
 
 
 def team(M, filtered, mode="decentralized", B=8, dt=0.2, steps=1500, seed=0):
-    base = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs="none", dt=dt, max_steps=steps, seed=seed)
-    chain = ([TeamSafetyFilter(mode)] if filtered else []) + [team_observation_norm()]
+    base = InspectionEnv(batch_size=[B], num_deputies=M, obs="none", dt=dt, max_steps=steps, seed=seed)
+    chain = ([TeamSafetyFilter(mode)] if filtered else []) + [observation_norm(group=GROUP)]
     return TransformedEnv(base, Compose(*chain))
 
 

@@ -14,7 +14,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from inspection.checkpoint import CHECKPOINT_NAME, save_checkpoint
-from inspection.team import GROUP, TeamInspectionEnv
+from inspection.env import GROUP, InspectionEnv
 from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
@@ -45,7 +45,7 @@ def scalars(run_dir: Path) -> EventAccumulator:
 
 def team_td(M: int, obs: str = "all", B: int = 5, seed: int = 0):
     """A reset team tensordict of the real env (float32 observations, as the policy sees them)."""
-    td = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs=obs, seed=seed).reset()
+    td = InspectionEnv(batch_size=[B], num_deputies=M, obs=obs, seed=seed).reset()
     td[GROUP, "observation"] = td[GROUP, "observation"].float()
     return td
 
@@ -165,7 +165,7 @@ def test_a_tiny_run_writes_team_and_deputy_curves_and_a_checkpoint(tiny_run):
 def test_load_team_policy_rebuilds_the_env_and_acts_with_the_mean(tiny_run):
     run_dir, _ = tiny_run
     policy, keywords = load_team_policy(run_dir)
-    env = TeamInspectionEnv(batch_size=[4], seed=1, **keywords)
+    env = InspectionEnv(batch_size=[4], seed=1, **keywords)
     td = env.reset()
     action = policy(td.clone())[GROUP, "action"]
     assert action.shape == (4, 3, 3) and action.dtype == torch.float32 and not action.requires_grad

@@ -38,7 +38,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from inspection.env import observation_entries
+from inspection.task import observation_entries
 from inspection.lab.frames import LabScale
 from inspection.lab.loop import substitute_state
 from inspection.lab.mocap import MocapParams

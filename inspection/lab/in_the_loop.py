@@ -37,7 +37,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from inspection import dynamics
-from inspection.env import OBSERVATIONS, observation_entries, observation_size
+from inspection.task import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab import quadrotor
 from inspection.lab.estimator import EstimatorParams, MocapKalman
 from inspection.lab.frames import LabScale

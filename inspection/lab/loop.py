@@ -38,7 +38,7 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from inspection import dynamics
-from inspection.env import observation_entries
+from inspection.task import observation_entries
 from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA

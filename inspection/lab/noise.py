@@ -32,7 +32,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from inspection.env import OBSERVATIONS, observation_entries, observation_size
+from inspection.task import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab.frames import LAB_RATE_HZ, LabScale
 from inspection.lab.mocap import MocapParams
 

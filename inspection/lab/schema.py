@@ -18,7 +18,7 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING, OmegaConf
 
-from inspection.env import OBSERVATIONS
+from inspection.task import OBSERVATIONS
 from inspection.lab.estimator import EstimatorParams
 from inspection.lab.setup import LabSetup
 from inspection.lab.lab_rta import SeparationParams

@@ -1,7 +1,7 @@
 """The team in the lab (docs/teams.md "The team in the lab"): M quadrotors in one aviary, each flying its deputy.
 
 The lab of one deputy (docs/lab.md) is the env at the lab tick plus ``LabLoop``; the team's lab is the same with
-the team env: ``TeamInspectionEnv`` at dt = S_t/50 s, then ``LabLoop(group="deputies")`` (one quadrotor, one lab
+the team env: ``InspectionEnv(num_deputies=M)`` at dt = S_t/50 s, then ``LabLoop(group="deputies")`` (one quadrotor, one lab
 RTA and one motion-capture track per deputy, batched [B, M]), then, if the run has one, ``TeamSafetyFilter`` on
 the simulated team state (the open loop: the controller and the filter see the simulation).
 
@@ -52,6 +52,7 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 
 from inspection.controllers import lqr_control
+from inspection.env import GROUP, InspectionEnv
 from inspection.lab.estimator import EstimatorParams, StateEstimator, controller_prefix, filter_prefix
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTAParams, SeparationParams, acceleration_bounds, lab_rta_filter
@@ -60,8 +61,9 @@ from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.rta.robust import ROBUST_SIGMAS
 from inspection.rta.team import SETTINGS as FILTERS
-from inspection.team.env import GROUP, TeamInspectionEnv, pair_distances, team_observation_norm
+from inspection.task import pair_distances
 from inspection.team.transforms import TeamSafetyFilter
+from inspection.transforms import observation_norm
 
 F64 = torch.float64
 log = logging.getLogger(__name__)
@@ -202,8 +204,8 @@ def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: t
         raise ValueError("robust=true widens the team filter's margin by the estimator's sigma: turn "
                          "the estimator on (estimator.enabled=true) with estimator.filter_reads=estimate")
     closed = loop == "closed"
-    base = TeamInspectionEnv(batch_size=batch_size, num_deputies=num_deputies, obs=obs, sun_angle_obs=sun_angle_obs,
-                             illumination=illumination, dt=scale.space_dt, max_steps=ticks + 1, seed=seed)
+    base = InspectionEnv(batch_size=batch_size, num_deputies=num_deputies, obs=obs, sun_angle_obs=sun_angle_obs,
+                         illumination=illumination, dt=scale.space_dt, max_steps=ticks + 1, seed=seed)
     transforms = [LabLoop(scale, lab, generator, obs=obs, closed=closed, group=GROUP,
                           lab_rta=TeamLabRTA(lab.lab_rta, separation))]
     if estimator is not None:
@@ -215,7 +217,7 @@ def team_lab_env(num_deputies: int, scale: LabScale, lab: LabSetup, generator: t
                                            velocity_key=f"{prefix}velocity",
                                            robust_std_key="estimate_std" if robust else None,
                                            robust_sigmas=float(robust_sigmas)))
-    transforms.append(team_observation_norm())
+    transforms.append(observation_norm(group=GROUP))
     return TransformedEnv(base, Compose(*transforms))
 
 

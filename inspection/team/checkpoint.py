@@ -3,7 +3,7 @@
 | key | meaning |
 |---|---|
 | ``format``, ``version`` | "inspection-team-ppo", 1 (not the single NNC's "inspection-ppo": ``load_policy`` refuses it) |
-| ``env`` | the ``TeamInspectionEnv`` keywords that rebuild the team's env: ``num_deputies``, ``obs``, ``sun_angle_obs``, ``reward``, ``illumination``, ``crash_radius``, ``collision_distance``, ``max_distance``, ``max_steps``, ``dt``, ``start_separation`` |
+| ``env`` | the ``InspectionEnv`` keywords that rebuild the team's env: ``num_deputies``, ``obs``, ``sun_angle_obs``, ``reward``, ``illumination``, ``crash_radius``, ``collision_distance``, ``max_distance``, ``max_steps``, ``dt``, ``start_separation`` |
 | ``policy``, ``algorithm``, ``critic`` | shared \\| per_deputy; mappo \\| ippo; centralized \\| per_deputy (the algorithm's critic) |
 | ``hidden``, ``state_dict`` | the policy (:func:`inspection.team.networks.team_policy_network`: observation -> mean, log-std per deputy) |
 | ``value`` | the critic (:func:`inspection.team.networks.team_value_network`) |
@@ -23,8 +23,8 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from inspection.checkpoint import CHECKPOINT_FORMAT, TEAM_CHECKPOINT_FORMAT, checkpoint_path, load_failure, non_finite_tensors
+from inspection.env import InspectionEnv
 from inspection.factory import UntrustedSpec, check_plain_data
-from inspection.team.env import TeamInspectionEnv
 from inspection.team.networks import ALGORITHMS, deterministic_team_policy, team_policy_network
 
 TEAM_CHECKPOINT_VERSION = 1
@@ -34,7 +34,7 @@ TEAM_CHECKPOINT_VERSION = 1
 class TeamCheckpoint:
     """The team checkpoint as one typed definition (the module's table); ``to_dict`` is what is written."""
 
-    env: dict  # TeamInspectionEnv keywords (env_keywords)
+    env: dict  # InspectionEnv keywords (env_keywords)
     policy: str
     algorithm: str
     hidden: list
@@ -62,10 +62,10 @@ REQUIRED_KEYS = ("format", "version") + tuple(f.name for f in fields(TeamCheckpo
                                                and f.default_factory is MISSING)
 
 
-def env_keywords(env: TeamInspectionEnv) -> dict:
-    """The keywords that rebuild ``env`` (batch size, device and seed aside): ``TeamInspectionEnv(**keywords)``."""
+def env_keywords(env: InspectionEnv) -> dict:
+    """The keywords that rebuild ``env`` (batch size, device and seed aside): ``InspectionEnv(**keywords)``."""
     return {"num_deputies": env.num_deputies, "obs": env.obs, "sun_angle_obs": env.sun_angle_obs,
-            "reward": env.reward_mode, "illumination": env.illumination, "crash_radius": env.crash_radius,
+            "reward": env.reward, "illumination": env.illumination, "crash_radius": env.crash_radius,
             "collision_distance": env.collision_distance, "max_distance": env.max_distance,
             "max_steps": env.max_steps, "dt": env.dt, "start_separation": env.start_separation}
 
@@ -110,8 +110,8 @@ def load_team_policy(path_or_run_dir: str | Path, *, clip: bool = True,
 
     ``policy`` maps a team tensordict's ``("deputies", "observation")`` [B, M, n] to ``("deputies", "action")``
     [B, M, 3] N, deterministically: each deputy's mean, clipped to [-1, 1] N (``clip=False``: raw), in eval mode
-    without gradients. ``keywords`` rebuild the env it trained in: ``TeamInspectionEnv(batch_size=[B], seed=s,
-    **keywords)`` (float64 observations are cast to float32 by the policy; ``team_observation_norm`` does it too).
+    without gradients. ``keywords`` rebuild the env it trained in: ``InspectionEnv(batch_size=[B], seed=s,
+    **keywords)`` (float64 observations are cast to float32 by the policy; ``observation_norm(group=GROUP)`` does it too).
     """
     checkpoint = load_team_checkpoint(path_or_run_dir, map_location)
     keywords = dict(checkpoint["env"])

@@ -39,15 +39,16 @@ from torchrl.envs import Compose, TransformedEnv
 from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, read_each
 from inspection.constants import EVALUATION_SEED
+from inspection.env import GROUP, InspectionEnv
 from inspection.progress import Progress
 from inspection.rta.team import SETTINGS as RTA_SETTINGS
 from inspection.rollout import summarize
 from inspection.runs import atomic_text, cli, discarded_on_failure, one_line_errors
 from inspection.team import schema as team_schema
 from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
-from inspection.team.env import TeamInspectionEnv, team_observation_norm
 from inspection.team.rollout import run_team_episodes
 from inspection.team.transforms import TeamSafetyFilter
+from inspection.transforms import observation_norm
 
 log = logging.getLogger(__name__)
 
@@ -108,8 +109,8 @@ def evaluation_env(keywords: Mapping, setting: str, episodes: int, seed: int, in
     env_keywords = dict(keywords) if in_training_env else {**keywords, **paper_env()}
     if max_steps is not None:
         env_keywords["max_steps"] = max_steps
-    base = TeamInspectionEnv(batch_size=[episodes], seed=seed, **env_keywords)
-    chain = ([TeamSafetyFilter(setting, discrete_dt=discrete_dt)] if setting != "off" else []) + [team_observation_norm()]
+    base = InspectionEnv(batch_size=[episodes], seed=seed, **env_keywords)
+    chain = ([TeamSafetyFilter(setting, discrete_dt=discrete_dt)] if setting != "off" else []) + [observation_norm(group=GROUP)]
     return TransformedEnv(base, Compose(*chain))
 
 

@@ -28,8 +28,9 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
+from inspection.env import GROUP
 from inspection.networks import ACTION_SIZE, HIDDEN, mlp
-from inspection.team.env import GROUP, team_observation_size
+from inspection.task import team_observation_size
 
 POLICIES = ("shared", "per_deputy")
 ALGORITHMS = {"mappo": "centralized", "ippo": "per_deputy"}  # the algorithm -> its critic's kind

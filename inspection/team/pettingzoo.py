@@ -15,8 +15,9 @@ import torch
 from pettingzoo import ParallelEnv
 from torchrl.envs import TransformedEnv
 
+from inspection.env import GROUP, InspectionEnv
 from inspection.gym import observation_bounds
-from inspection.team.env import GROUP, TeamInspectionEnv, team_observation_norm
+from inspection.transforms import observation_norm
 
 TEAM_INFO_KEYS = ("num_inspected", "episode_delta_v", "success", "crash", "deputy_collision", "out_of_bounds",
                   "min_pair_distance", "step_count")
@@ -33,16 +34,16 @@ class InspectionParallelEnv(ParallelEnv):
     | reward | each deputy's (``reward="paper"``: the team reward, the same for all) |
     | info | the team's ``num_inspected``, ``episode_delta_v``, ``success``, ``crash``, ``deputy_collision``, ``out_of_bounds``, ``min_pair_distance``, ``step_count``; each deputy's ``delta_v`` |
 
-    Keyword arguments go to :class:`inspection.team.TeamInspectionEnv` (batch size 1).
+    Keyword arguments go to :class:`inspection.env.InspectionEnv` (batch size 1).
     """
 
     metadata = {"name": "inspection_team_v0", "render_modes": []}
 
     def __init__(self, num_deputies: int = 2, **env_kwargs):
         env_kwargs.pop("batch_size", None)
-        base = TeamInspectionEnv(batch_size=[1], num_deputies=num_deputies, **env_kwargs)
+        base = InspectionEnv(batch_size=[1], num_deputies=num_deputies, **env_kwargs)
         self._base = base
-        self._env = TransformedEnv(base, team_observation_norm())
+        self._env = TransformedEnv(base, observation_norm(group=GROUP))
         self.possible_agents = [f"deputy_{i}" for i in range(num_deputies)]
         self.agents: list[str] = []
         low, high = observation_bounds(base)

@@ -16,7 +16,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
 from inspection.rollout import paper_reward
-from inspection.team.env import GROUP
+from inspection.env import GROUP
 
 # what a team's episode ended with, as the team env reports it (team keys [B, 1])
 TEAM_END_KEYS = ("num_inspected", "episode_delta_v", "success", "crash", "deputy_collision", "out_of_bounds",

@@ -14,14 +14,14 @@ from typing import Any, List, Optional
 from omegaconf import MISSING
 
 from inspection.constants import EVALUATION_SEED
-from inspection.env import OBSERVATIONS
+from inspection.env import MAX_DEPUTIES
 from inspection.rta.team import SETTINGS as TEAM_FILTERS
 from inspection.schema import (
     MAX_BATCH, EnvSchema, Launcher, ObsSchema, PPOSchema, ProgressSchema, RunSchema, TrainSchema, choices, number,
     one_of, overrides_relation, some_of, steps,
 )
 from inspection.schema import register as schema_register
-from inspection.team.env import MAX_DEPUTIES
+from inspection.task import OBSERVATIONS
 from inspection.team.networks import ALGORITHMS, POLICIES
 
 TeamPolicy = choices("TeamPolicy", POLICIES, module=__name__)

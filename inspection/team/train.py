@@ -10,7 +10,7 @@ Usage::
     python -m inspection.team.train train.resume=outputs/team_train/<date>/<run>   # continue a killed run
     python -m inspection.team.train -m +obs=all team=1,2,3 seed=0,1                # a sweep into outputs/multirun/
 
-The team env is ``TeamInspectionEnv`` (torchrl's agent group ``deputies`` at [B, M]) with ``team_observation_norm``
+The team env is ``InspectionEnv(num_deputies=M)`` (torchrl's agent group ``deputies`` at [B, M]) with ``observation_norm``
 and, with ``rta.mode``, ``TeamSafetyFilter`` on the action path; the networks are :mod:`inspection.team.networks`
 (shared or per-deputy policy, MAPPO's centralized or IPPO's own critic); PPO is :mod:`inspection.train`'s, piece by
 piece, on the group's keys, each deputy's step one sample and a step a team step. The run folder gets TensorBoard
@@ -36,13 +36,13 @@ from torch.utils.tensorboard.summary import hparams
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from inspection import runs
+from inspection.env import GROUP, InspectionEnv
 from inspection.networks import HIDDEN
 from inspection.progress import Progress
 from inspection.rollout import summarize
 from inspection.runs import cli, one_line_errors
 from inspection.team.checkpoint import TeamCheckpoint, env_keywords, load_team_checkpoint
 from inspection.rta.team import TeamRTA
-from inspection.team.env import GROUP, TeamInspectionEnv, team_observation_norm
 from inspection.team import schema as team_schema
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
@@ -50,6 +50,7 @@ from inspection.team.networks import (
 from inspection.team.rollout import finished_team_episodes, run_team_episodes
 from inspection.team.transforms import TeamSafetyFilter
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
+from inspection.transforms import observation_norm
 from inspection.trainer import (
     Learner, Run, collect_and_update, launch, log_iteration, make_learner, open_writer, ppo_update, restore, save_state,
     start, stopped_before_training, training_state,
@@ -74,14 +75,14 @@ def validate(cfg: DictConfig) -> DictConfig:
 
 # ------------------------------------------------------------------ pieces
 def make_env(keywords: dict, num_envs: int, device, seed: int, rta: dict | None = None) -> TransformedEnv:
-    """``TeamInspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door; with ``rta`` (the config's
+    """``InspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door; with ``rta`` (the config's
     ``rta`` block: ``mode`` off | decentralized | centralized, ``discrete_dt``) the team filter on the action path."""
-    base = TeamInspectionEnv(batch_size=[num_envs], device=device, seed=seed, **keywords)
+    base = InspectionEnv(batch_size=[num_envs], device=device, seed=seed, **keywords)
     transforms = [InitTracker()]
     if rta is not None and rta["mode"] != "off":
         filter_ = TeamRTA(rta["mode"], discrete_dt=rta.get("discrete_dt")).to(base.device)
         transforms.append(TeamSafetyFilter(rta=filter_))
-    return TransformedEnv(base, Compose(*transforms, team_observation_norm()))
+    return TransformedEnv(base, Compose(*transforms, observation_norm(group=GROUP)))
 
 
 def write_team_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:

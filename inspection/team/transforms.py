@@ -28,7 +28,7 @@ from inspection.dynamics import U_MAX
 from inspection.rta.cbf import barriers
 from inspection.rta.robust import checked_options, margins
 from inspection.rta.team import TeamRTA, pair_barrier
-from inspection.team.env import GROUP
+from inspection.env import GROUP
 
 NUM_CBFS = 6
 

@@ -1,0 +1,286 @@
+"""The inspection task as data (docs/observations_and_reward.md, docs/teams.md): the observation features, the
+reward terms, the act3 reward's adaptive Δv scale and the start distribution, as pure batched functions that
+:class:`inspection.env.InspectionEnv` composes for one deputy or a team."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from inspection import chief
+from inspection.rta.cbf import barrier_values
+
+SUN_ANGLE_OBS = ("wrapped", "unwrapped")
+
+# docs/observations_and_reward.md, option "act3": adaptive delta-v penalty scale.
+ACT3_SCALE_INIT, ACT3_SCALE_MIN, ACT3_SCALE_MAX = 1e-3, 1e-3, 0.1
+ACT3_SCALE_STEP, ACT3_SCALE_PERIOD = 5e-5, 1500
+
+
+def check_choice(name: str, value, allowed: Sequence) -> None:
+    """Raise ``ValueError`` naming ``name``, ``value`` and the ``allowed`` ones unless ``value`` is one of them."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+
+
+
+POSITION_SCALE = 100.0  # m: the paper assumes the task happens within 100 m
+VELOCITY_SCALE = 0.5  # m/s: "each velocity value is multiplied by 2"
+POINTS_SCALE = 100.0
+
+
+@dataclass(frozen=True)
+class Feature:
+    """One block of the observation vector: the state key it reads, its size and its factor (the factor of
+    ``sun_angle`` depends on ``sun_angle_obs``: 1/π wrapped, 1 unwrapped)."""
+
+    key: str
+    size: int
+    scale: float
+
+
+FEATURES = {
+    "position": Feature("position", 3, 1 / POSITION_SCALE),
+    "velocity": Feature("velocity", 3, 1 / VELOCITY_SCALE),
+    "num_inspected": Feature("num_inspected", 1, 1 / POINTS_SCALE),
+    "sun_angle": Feature("sun_angle", 1, 1 / math.pi),
+    "cluster_direction": Feature("cluster_direction", 3, 1.0),  # needs the k-means sensor
+}
+# The observation variants as data: a variant is the features it concatenates, in order. Adding one is an
+# entry here and a conf/obs/<name>.yaml (variant: <name>); everything else reads sizes and scales from here.
+OBSERVATIONS: dict[str, tuple[str, ...]] = {
+    "none": ("position", "velocity"),
+    "all": ("position", "velocity", "num_inspected", "sun_angle", "cluster_direction"),
+}
+OBS_VARIANTS = OBSERVATIONS  # the allowed names (a live view: a variant added to OBSERVATIONS is allowed too)
+
+
+def observation_features(obs: str) -> tuple[Feature, ...]:
+    check_choice("obs", obs, OBSERVATIONS)
+    return tuple(FEATURES[name] for name in OBSERVATIONS[obs])
+
+
+def observation_entries(obs: str) -> dict[str, tuple[slice, float]]:
+    """Where each feature of variant ``obs`` sits in its observation vector, and its factor: {key: (slice, scale)}."""
+    entries, start = {}, 0
+    for feature in observation_features(obs):
+        entries[feature.key] = (slice(start, start + feature.size), feature.scale)
+        start += feature.size
+    return entries
+
+
+def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
+    """Per-entry factors [n] from the physical observation (m, m/s, count, rad, unit vector) to the
+    docs/observations_and_reward.md one: 1/100 for positions, 2 for velocities, 1/100 for n_p, 1/π for a wrapped θ_Sun."""
+    check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
+    scale = []
+    for f in observation_features(obs):
+        factor = 1.0 if (f.key == "sun_angle" and sun_angle_obs == "unwrapped") else f.scale
+        scale += [factor] * f.size
+    return torch.tensor(scale, dtype=torch.float64)
+
+
+def observation_size(obs: str) -> int:
+    """Length of the observation vector of variant ``obs`` (6 for "none", 11 for "all")."""
+    return sum(f.size for f in observation_features(obs))
+
+
+def team_observation_size(obs: str, num_deputies: int) -> int:
+    """The length of deputy i's observation: its own variant ``obs`` vector, then 6 per teammate."""
+    return observation_size(obs) + 6 * (num_deputies - 1)
+
+
+def pair_distances(position: torch.Tensor) -> torch.Tensor:
+    """‖p_i − p_j‖ [B, M, M] m for positions [B, M, 3]; +inf on the diagonal (a deputy is no teammate of itself)."""
+    M = position.shape[-2]
+    distance = torch.linalg.vector_norm(position.unsqueeze(-2) - position.unsqueeze(-3), dim=-1)
+    return distance.masked_fill(torch.eye(M, dtype=torch.bool, device=position.device), math.inf)
+
+
+def first_seer(seen: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+    """[B, P] int64: the lowest index of the deputies that see each point in ``seen`` [B, M, P], ``before`` [B, P]
+    where none does. A loop over the M <= 8 deputies: a reduction over the deputy axis (argmax, amin) is 10-50x
+    slower on CPU than M selections."""
+    first = before
+    for i in reversed(range(seen.shape[1])):
+        first = torch.where(seen[:, i], i, first)
+    return first
+
+
+def teammate_features(position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+    """Per deputy i, its teammates sorted by distance to i (nearest first), each as (p_j − p_i)/100 and
+    (v_j − v_i)/0.5: [B, M, 6 (M − 1)] from position, velocity [B, M, 3]. Ties keep the lower index first."""
+    B, M, _ = position.shape
+    if M == 1:
+        return position.new_zeros(B, 1, 0)
+    order = pair_distances(position).argsort(dim=-1, stable=True)[..., : M - 1]  # [B, M, M-1]
+    rel_p = position.unsqueeze(-3) - position.unsqueeze(-2)  # [B, i, j, 3] = p_j - p_i
+    rel_v = velocity.unsqueeze(-3) - velocity.unsqueeze(-2)
+    index = order.unsqueeze(-1).expand(B, M, M - 1, 3)
+    near_p = rel_p.gather(2, index) / POSITION_SCALE
+    near_v = rel_v.gather(2, index) / VELOCITY_SCALE
+    return torch.cat([near_p, near_v], dim=-1).flatten(-2)
+
+
+@dataclass(frozen=True)
+class RewardTerms:
+    """The reward as named terms (docs/observations_and_reward.md); per step, for deputy i::
+
+        new_point · (new points) + success · [all inspected] − crash · [crash] − delta_v · Δv
+
+    ``delta_v`` None: the act3 reward's adaptive scale s (:class:`AdaptiveDeltaVScale`) instead of a constant. In a
+    team (docs/teams.md) the points are the team's and [crash] is any deputy's crash or a deputy collision;
+    ``team_delta_v`` charges every deputy the team's Σ_j Δv_j (true) or deputy i its own Δv_i (false). One deputy:
+    the same either way."""
+
+    new_point: float
+    delta_v: float | None
+    success: float = 0.0
+    crash: float = 0.0
+    team_delta_v: bool = True
+
+    def __post_init__(self):
+        for name in ("new_point", "success", "crash") + (("delta_v",) if self.delta_v is not None else ()):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"reward term {name} must be a finite number, got {value!r}")
+        if not isinstance(self.team_delta_v, bool):
+            raise ValueError(f"reward term team_delta_v must be true or false, got {self.team_delta_v!r}")
+
+
+# The named rewards (``reward="paper"``); a mapping of RewardTerms' fields gives any other.
+REWARDS: dict[str, RewardTerms] = {
+    # 0.1 per new point − 0.1 per m/s (a return is 0.1·n_p − 0.1·ΔV); in a team one reward, for every deputy
+    "paper": RewardTerms(new_point=0.1, delta_v=0.1, team_delta_v=True),
+    # the reference's training reward; in a team each deputy pays its own Δv
+    "act3": RewardTerms(new_point=0.01, delta_v=None, success=1.0, crash=1.0, team_delta_v=False),
+}
+
+
+def reward_terms(reward) -> RewardTerms:
+    """A reward given by name (a key of :data:`REWARDS`), as a mapping of :class:`RewardTerms` fields
+    (``{new_point: 0.2, delta_v: 0.1}``), or as terms."""
+    if isinstance(reward, RewardTerms):
+        return reward
+    if isinstance(reward, str):
+        check_choice("reward", reward, REWARDS)
+        return REWARDS[reward]
+    if isinstance(reward, Mapping):
+        fields = [f.name for f in dataclasses.fields(RewardTerms)]
+        unknown = sorted(set(reward) - set(fields))
+        if unknown or not {"new_point", "delta_v"} <= set(reward):
+            raise ValueError(f"reward terms are {fields} (new_point and delta_v required), got {dict(reward)!r}")
+        return RewardTerms(**reward)
+    raise ValueError(f"reward must be one of {list(REWARDS)} or a mapping of reward terms, got {reward!r}")
+
+
+def step_reward(terms: RewardTerms, new_points: torch.Tensor, delta_v: torch.Tensor, success: torch.Tensor,
+                crash: torch.Tensor, delta_v_scale: torch.Tensor) -> torch.Tensor:
+    """One step's reward [..., 1] from the step's new points, Δv (m/s), success and crash flags [..., 1] (broadcast:
+    a team's [B, 1, 1] points and flags with its deputies' [B, M, 1] Δv)."""
+    reward = terms.new_point * new_points
+    if terms.success:
+        reward = reward + terms.success * success.double()
+    if terms.crash:
+        reward = reward - terms.crash * crash.double()
+    return reward - (delta_v_scale if terms.delta_v is None else terms.delta_v) * delta_v
+
+
+class AdaptiveDeltaVScale:
+    """The act3 reward's adaptive Δv penalty scale s (docs/observations_and_reward.md): starts at 0.001, stays in
+    [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished since
+    the last update is >= 0.9, s -= 5e-5 if it is <= 0.8. Its state: ``scale``, the finished episodes' sums and
+    the env-step count.
+
+    ``groups=G``: G scales in one env of G equal blocks of envs (a population's members,
+    ``inspection.population``), each adapted on its own block's episodes and env steps as a separate run's env
+    adapts its own; ``scale`` is then [G] and :meth:`per_env` spreads it over the envs."""
+
+    def __init__(self, device=None, groups: int | None = None):
+        shape = () if groups is None else (groups,)
+        self.groups = groups
+        self.scale = torch.full(shape, ACT3_SCALE_INIT, dtype=torch.float64, device=device)
+        self._fraction_sum = torch.zeros(shape, dtype=torch.float64, device=device)
+        self._count = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.env_steps = 0
+
+    def per_env(self, num_envs: int) -> torch.Tensor:
+        """The scale the reward of ``num_envs`` envs reads: 0-dim, or with groups [num_envs, 1] (group g's over its
+        block of num_envs / G envs)."""
+        if self.groups is None:
+            return self.scale
+        return self.scale.repeat_interleave(num_envs // self.groups).unsqueeze(-1)
+
+    def update(self, done: torch.Tensor, num_inspected: torch.Tensor, steps: int) -> None:
+        """After ``steps`` env steps that ended the episodes flagged in ``done`` [B, 1] with ``num_inspected`` [B, 1]."""
+        fraction = num_inspected.to(torch.float64) / chief.NUM_POINTS
+        if self.groups is None:
+            self._fraction_sum += (fraction * done).sum()
+            self._count += done.sum()
+        else:  # each group its own block of envs, and so steps / G env steps
+            self._fraction_sum += (fraction * done).reshape(self.groups, -1).sum(-1)
+            self._count += done.reshape(self.groups, -1).sum(-1)
+            steps //= self.groups
+        before, self.env_steps = self.env_steps, self.env_steps + steps
+        if self.env_steps // ACT3_SCALE_PERIOD == before // ACT3_SCALE_PERIOD:
+            return
+        mean = self._fraction_sum / self._count.clamp_min(1.0)
+        any_finished = self._count > 0
+        change = torch.where(mean >= 0.9, ACT3_SCALE_STEP, torch.where(mean <= 0.8, -ACT3_SCALE_STEP, 0.0))
+        self.scale.copy_((self.scale + change * any_finished).clamp(ACT3_SCALE_MIN, ACT3_SCALE_MAX))
+        self._fraction_sum.zero_()
+        self._count.zero_()
+
+    def state_dict(self, group: int | None = None) -> dict:
+        """Everything the next update depends on (a checkpoint holds it: a resumed run adapts as the run would);
+        ``group``: that group's alone, as a separate run's env would hold it."""
+        pick = (lambda t: t.clone()) if group is None else (lambda t: t[group].clone())
+        return {"delta_v_scale": pick(self.scale), "fraction_sum": pick(self._fraction_sum),
+                "count": pick(self._count), "env_steps": self.env_steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        """In place (the env's reward reads ``scale``); a state holding only ``delta_v_scale`` keeps the rest."""
+        self.scale.copy_(state["delta_v_scale"])
+        if "fraction_sum" in state:
+            self._fraction_sum.copy_(state["fraction_sum"])
+            self._count.copy_(state["count"])
+            self.env_steps = int(state["env_steps"])
+
+
+def uniform(low: float, high: float, shape, generator: torch.Generator, device) -> torch.Tensor:
+    """float64 draws from U[low, high) of ``shape`` with ``generator``."""
+    return low + (high - low) * torch.rand(shape, dtype=torch.float64, generator=generator, device=device)
+
+
+def sample_starts(n: int, num_deputies: int, separation: float, generator: torch.Generator,
+                  device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``n`` start states of docs/observations_and_reward.md for teams of ``num_deputies`` (docs/teams.md): position
+    [n, M, 3] m, velocity [n, M, 3] m/s, sun angle [n, 1] rad ~ U[0, 2π).
+
+    Deputy k: radius ~ U[50, 100] m and speed ~ U[0, 0.3] m/s, each with a direction uniform in azimuth and
+    elevation angle, drawn again while one of its six CBFs is negative or it is within ``separation`` m of a
+    deputy 0..k−1. Deputy by deputy, so one deputy draws the same whatever the layout around it."""
+
+    def direction(m: int) -> torch.Tensor:
+        azimuth = uniform(0.0, 2 * math.pi, (m, 1), generator, device)
+        elevation = uniform(-math.pi / 2, math.pi / 2, (m, 1), generator, device)
+        return torch.cat([elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()], dim=-1)
+
+    position = torch.empty(n, num_deputies, 3, dtype=torch.float64, device=device)
+    velocity = torch.empty_like(position)
+    for k in range(num_deputies):
+        todo = torch.arange(n, device=device)
+        while todo.numel():
+            m = todo.numel()
+            position[todo, k] = p = uniform(50.0, 100.0, (m, 1), generator, device) * direction(m)
+            velocity[todo, k] = v = uniform(0.0, 0.3, (m, 1), generator, device) * direction(m)
+            again = (barrier_values(torch.cat([p, v], dim=-1)) < 0).any(-1)
+            if k:
+                gap = torch.linalg.vector_norm(position[todo, :k] - p.unsqueeze(1), dim=-1)
+                again = again | (gap < separation).any(-1)
+            todo = todo[again]
+    return position, velocity, uniform(0.0, 2 * math.pi, (n, 1), generator, device)
