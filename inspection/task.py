@@ -27,7 +27,6 @@ def check_choice(name: str, value, allowed: Sequence) -> None:
         raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
 
 
-
 POSITION_SCALE = 100.0  # m: the paper assumes the task happens within 100 m
 VELOCITY_SCALE = 0.5  # m/s: "each velocity value is multiplied by 2"
 POINTS_SCALE = 100.0
