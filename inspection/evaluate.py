@@ -223,15 +223,16 @@ def _env(policy, rta: str, settings: EvaluationSettings):
         return settings.composition(policy.composition, rta).build(settings.episodes, seed=settings.seed)
     from torchrl.envs import Compose, TransformedEnv
 
-    from inspection.team.env import TeamInspectionEnv, team_observation_norm
+    from inspection.env import GROUP, InspectionEnv
+    from inspection.transforms import observation_norm
     from inspection.rta.transform import SafetyFilter
 
     keywords = {**policy.keywords, **team_env(settings)}
     if settings.max_steps is not None:
         keywords["max_steps"] = settings.max_steps
-    base = TeamInspectionEnv(batch_size=[settings.episodes], seed=settings.seed, **keywords)
+    base = InspectionEnv(batch_size=[settings.episodes], seed=settings.seed, **keywords)
     options = {k: v for k, v in settings.rta_spec.items() if k != "_target_"}
-    chain = ([SafetyFilter(**{**options, "mode": rta})] if rta != "off" else []) + [team_observation_norm()]
+    chain = ([SafetyFilter(**{**options, "mode": rta})] if rta != "off" else []) + [observation_norm(group=GROUP)]
     return TransformedEnv(base, Compose(*chain))
 
 

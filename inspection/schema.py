@@ -38,7 +38,7 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED, MAX_DEPUTIES, TEAM_ALGORITHMS, TEAM_POLICIES
-from inspection.env import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
+from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
 from inspection.rta.transform import SETTINGS as RTA_SETTINGS

@@ -15,7 +15,8 @@ import torch
 from torchrl.envs import TransformedEnv
 
 from inspection.team.checkpoint import load_team_policy
-from inspection.team.env import TeamInspectionEnv, team_observation_norm
+from inspection.env import GROUP, InspectionEnv
+from inspection.transforms import observation_norm
 from inspection.team.rollout import run_team_episodes
 
 pytestmark = pytest.mark.integration
@@ -75,8 +76,8 @@ def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_ru
         assert (root / f"seed{seed}" / "team_evaluation" / "trajectories_centralized.png").is_file()
     # the unfiltered numbers are the policy's own episodes in the paper env from the same seed, replayed here
     policy, keywords = load_team_policy(root / "seed0")
-    env = TransformedEnv(TeamInspectionEnv(batch_size=[6], seed=7, **{**keywords, **PAPER, "max_steps": 60}),
-                         team_observation_norm())
+    env = TransformedEnv(InspectionEnv(batch_size=[6], seed=7, **{**keywords, **PAPER, "max_steps": 60}),
+                         observation_norm(group=GROUP))
     metrics, _ = run_team_episodes(policy, env)
     off = json.loads((root / "seed0" / "team_evaluation" / "metrics.json").read_text())["settings"]["off"]["episodes"]
     assert off["num_inspected"] == metrics["num_inspected"].tolist()

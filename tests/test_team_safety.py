@@ -6,10 +6,10 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from inspection.team import GROUP, TeamInspectionEnv
-from inspection.team.env import team_observation_norm
+from inspection.env import GROUP, InspectionEnv
 from inspection.team.rollout import run_team_episodes
 from inspection.rta.transform import SafetyFilter
+from inspection.transforms import observation_norm
 
 
 def toward_teammate(magnitude: float):
@@ -27,8 +27,8 @@ def toward_teammate(magnitude: float):
 
 
 def team(M, filtered, mode="decentralized", B=8, dt=0.2, steps=1500, seed=0):
-    base = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs="none", dt=dt, max_steps=steps, seed=seed)
-    chain = ([SafetyFilter(mode=mode)] if filtered else []) + [team_observation_norm()]
+    base = InspectionEnv(batch_size=[B], num_deputies=M, obs="none", dt=dt, max_steps=steps, seed=seed)
+    chain = ([SafetyFilter(mode=mode)] if filtered else []) + [observation_norm(group=GROUP)]
     return TransformedEnv(base, Compose(*chain))
 
 
@@ -95,7 +95,7 @@ def test_the_rollout_keeps_the_policy_action_and_the_env_gets_the_filtered_one()
 
 def pushed_team(M: int, B: int = 16, seed: int = 3):
     """A team env's reset [B] with actions of up to 5 N toward the chief and a teammate (the filter intervenes)."""
-    env = TeamInspectionEnv(batch_size=[B], num_deputies=M, obs="none", seed=seed)
+    env = InspectionEnv(batch_size=[B], num_deputies=M, obs="none", seed=seed)
     td = toward_teammate(5.0)(env.reset()) if M > 1 else env.reset()
     if M == 1:
         p = td[GROUP, "position"]

@@ -8,15 +8,15 @@ from pathlib import Path
 from tensordict.nn import TensorDictModule
 
 from inspection.checkpoint import is_team, load_checkpoint
+from inspection.env import InspectionEnv
 from inspection.factory import UntrustedSpec, check_plain_data
-from inspection.team.env import TeamInspectionEnv
 from inspection.team.networks import deterministic_team_policy, team_policy_network
 
 
-def env_keywords(env: TeamInspectionEnv) -> dict:
-    """The keywords that rebuild ``env`` (batch size, device and seed aside): ``TeamInspectionEnv(**keywords)``."""
+def env_keywords(env: InspectionEnv) -> dict:
+    """The keywords that rebuild ``env`` (batch size, device and seed aside): ``InspectionEnv(**keywords)``."""
     return {"num_deputies": env.num_deputies, "obs": env.obs, "sun_angle_obs": env.sun_angle_obs,
-            "reward": env.reward_mode, "illumination": env.illumination, "crash_radius": env.crash_radius,
+            "reward": env.reward, "illumination": env.illumination, "crash_radius": env.crash_radius,
             "collision_distance": env.collision_distance, "max_distance": env.max_distance,
             "max_steps": env.max_steps, "dt": env.dt, "start_separation": env.start_separation}
 
@@ -42,8 +42,8 @@ def load_team_policy(path_or_run_dir: str | Path, *, clip: bool = True,
 
     ``policy`` maps a team tensordict's ``("deputies", "observation")`` [B, M, n] to ``("deputies", "action")``
     [B, M, 3] N, deterministically: each deputy's mean, clipped to [-1, 1] N (``clip=False``: raw), in eval mode
-    without gradients. ``keywords`` rebuild the env it trained in: ``TeamInspectionEnv(batch_size=[B], seed=s,
-    **keywords)`` (float64 observations are cast to float32 by the policy; ``team_observation_norm`` does it too).
+    without gradients. ``keywords`` rebuild the env it trained in: ``InspectionEnv(batch_size=[B], seed=s,
+    **keywords)`` (float64 observations are cast to float32 by the policy; ``observation_norm(group=GROUP)`` does it too).
     """
     checkpoint = load_team_checkpoint(path_or_run_dir, map_location)
     keywords = dict(checkpoint["env"])

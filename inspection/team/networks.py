@@ -29,8 +29,9 @@ from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from inspection.constants import TEAM_ALGORITHMS as ALGORITHMS, TEAM_POLICIES as POLICIES
+from inspection.env import GROUP
 from inspection.networks import ACTION_SIZE, HIDDEN, mlp
-from inspection.team.env import GROUP, team_observation_size
+from inspection.task import team_observation_size
 
 
 def _check(name: str, value, allowed) -> None:

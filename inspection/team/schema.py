@@ -13,7 +13,7 @@ from typing import Any, List, Optional
 from omegaconf import MISSING
 
 from inspection.constants import EVALUATION_SEED, MAX_DEPUTIES
-from inspection.env import OBSERVATIONS
+from inspection.task import OBSERVATIONS
 from inspection.schema import (
     MAX_BATCH, RTA_SETTINGS, Launcher, ProgressSchema, RTASchema, number, one_of, overrides_relation, some_of, steps,
 )

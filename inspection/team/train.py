@@ -1,7 +1,7 @@
 """A team of deputies' run (docs/teams.md, "Training a team"): the :class:`inspection.trainer.Recipe` that
 ``python -m inspection.train +obs=all team=3`` trains with :mod:`inspection.trainer`'s loop.
 
-The team env is ``TeamInspectionEnv`` (torchrl's agent group ``deputies`` at [B, M]) with ``team_observation_norm``
+The team env is ``InspectionEnv(num_deputies=M)`` (torchrl's agent group ``deputies`` at [B, M]) with ``observation_norm``
 and, with ``rta=on``, ``SafetyFilter`` (in ``rta.mode``) on the action path; the networks are :mod:`inspection.team.networks`
 (shared or per-deputy policy, MAPPO's centralized or IPPO's own critic); PPO is :mod:`inspection.ppo`'s on the
 group's keys, each deputy's step one sample and a step a team step. The checkpoint is
@@ -20,18 +20,19 @@ from torch.utils.tensorboard.summary import hparams
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from inspection.constants import TEAM_ALGORITHMS
+from inspection.env import GROUP, InspectionEnv
 from inspection.factory import build_transform
 from inspection.networks import HIDDEN
 from inspection.ppo import Learner, make_learner
 from inspection.rollout import summarize
 from inspection.team.checkpoint import env_keywords
-from inspection.team.env import GROUP, TeamInspectionEnv, team_observation_norm
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
 from inspection.team.rollout import finished_team_episodes, run_team_episodes
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
 from inspection.trainer import Run
+from inspection.transforms import observation_norm
 
 # the team metrics of inspection.team.rollout that the curves show (min_pair_distance only for M > 1)
 TEAM_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "deputy_collision", "out_of_bounds", "length",
@@ -43,12 +44,12 @@ NESTED_KEYS = {"value": (GROUP, "state_value"),
 
 # ------------------------------------------------------------------ pieces
 def make_env(keywords: dict, num_envs: int, device, seed: int, rta: dict | None = None) -> TransformedEnv:
-    """``TeamInspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door; with ``rta`` (the config's
+    """``InspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door; with ``rta`` (the config's
     rta group, a ``SafetyFilter`` spec: ``enabled``, ``mode``, ``discrete_dt``, ...) the team filter on the action path."""
-    base = TeamInspectionEnv(batch_size=[num_envs], device=device, seed=seed, **keywords)
+    base = InspectionEnv(batch_size=[num_envs], device=device, seed=seed, **keywords)
     safety = build_transform(rta) if rta is not None else None  # None with rta=off
     transforms = [InitTracker()] + ([safety] if safety is not None else [])
-    return TransformedEnv(base, Compose(*transforms, team_observation_norm()))
+    return TransformedEnv(base, Compose(*transforms, observation_norm(group=GROUP)))
 
 
 class Team:
