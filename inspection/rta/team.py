@@ -27,13 +27,13 @@ from torch import nn
 from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
 from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, constraint_rows
 from inspection.rta.filter import InspectionRTA, sane_rows
+from inspection.constants import MAX_DEPUTIES
 from inspection.rta.robust import worst_case_state
 from inspection.rta.least_violation import solve_min_violation_active_set
 from inspection.rta.qp import feasibility_tolerance, solve_qp_active_set
 
 MODES = ("decentralized", "centralized")
 SETTINGS = ("off", *MODES)  # a team filter setting: off, or one of the modes
-MAX_DEPUTIES = 8
 PAIR_WEIGHT = 100.0  # least-violation priority of a pair row: that of the chief collision
 TEAM_CHUNK = 4096  # teams per pass of the centralized solver
 
