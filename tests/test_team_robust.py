@@ -23,7 +23,6 @@ from inspection.lab.setup import LabSetup
 from inspection.lab.team import run_collision_course, team_lab_env
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.team import MODES, TeamRTA, teammates
-from inspection.env import GROUP, InspectionEnv
 from inspection.rta.transform import SafetyFilter
 
 F64 = torch.float64

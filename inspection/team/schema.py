@@ -15,7 +15,7 @@ from omegaconf import MISSING
 from inspection.constants import EVALUATION_SEED, MAX_DEPUTIES
 from inspection.task import OBSERVATIONS
 from inspection.schema import (
-    MAX_BATCH, RTA_SETTINGS, Launcher, ProgressSchema, RTASchema, number, one_of, overrides_relation, some_of, steps,
+    MAX_BATCH, RTA_SETTINGS, Launcher, ProgressSchema, number, one_of, overrides_relation, some_of, steps,
 )
 from inspection.schema import register as schema_register
 
