@@ -7,8 +7,9 @@ linear program; the least-violation answers by the enumeration of every piece of
 formulas. Batches: the benchmark's mix (benchmarks/team_filter.py, many infeasible teams), a loose mix with no
 infeasible team, and adversarial teams (on one line, at d = R exactly, at one point, huge commands).
 
-Largest differences seen here (float64): decentralized 3e-14 N against the brute force, least violation 2e-12 N
-against the enumeration; centralized KKT residuals within 1e-9 (primal) and 1e-8 (stationarity).
+Largest differences seen here (float64, M = 3 and 5): decentralized 1.0e-13 N against the brute force; least
+violation 0 against the enumeration (the same piece of f, solved by the same least squares); centralized KKT
+residuals within 1e-9 (primal) and 1e-8 (stationarity). Each is asserted within 1e-9 N.
 """
 
 from __future__ import annotations
