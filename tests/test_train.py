@@ -456,6 +456,9 @@ def test_missing_obs_fails_from_the_command_line(tmp_path):
 
 
 def composed(*overrides: str):
+    from inspection import schema
+
+    schema.register()  # the typed schemas train.yaml names (inspection.train registers them at its import)
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return compose("train", overrides=list(overrides), return_hydra_config=True)
 
