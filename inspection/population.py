@@ -1,28 +1,14 @@
-"""Populations: K members of ``inspection.train`` trained in one process (docs/training.md, "Populations").
+"""Populations: K members of ``inspection.train`` trained in one process (docs/training.md#populations-many-runs-in-one-process).
 
     python -m inspection.train +obs=all ppo=fast train.population=10                  # seeds 0..9
     python -m inspection.train +obs=all ppo=fast train.population=3 train.population_key=ppo.lr \\
         'train.population_values=[1e-4,2e-4,4e-4]'                                   # a grid at one seed
 
-A member is a run. It has its own networks, Adam state, KL coefficient, learning rate and act3 Δv scale, and
-its own folder (``<job>/<member>``, or ``train.member_dir``) with TensorBoard events and ``checkpoints/last.pt``
-in a separate run's format: evaluate, select, ship and ``train.resume`` read it unchanged, and its config is
-the one a separate run of that seed (or value) would have. What the members share is the machinery: one env of
-K × ``ppo.num_envs`` (member k drives envs k·E .. (k+1)·E − 1), one collection, batched matmuls over the
-members' stacked weights (:class:`StackedMLP`) and one Adam over the stacked tensors (:class:`StackedAdam`).
-
-The population's own state, every member's checkpoint in one atomic file, is ``<job>/checkpoints/population.pt``
-(written before the members' files): ``train.resume=<job>`` and ``train.resume=auto`` go on from it.
-
-Equivalence to separate runs is statistical, not bitwise. A member's networks start from the weights a separate
-run of its seed draws (``torch.manual_seed(seed)``, then policy, then critic), and its loss, clipping, Adam
-and KL schedule are a separate run's (tests/test_population.py checks them against torch's Adam and
-:func:`inspection.ppo.ppo_loss` member by member). But its env starts, its action noise and its minibatch
-orders come from the population's streams (seeded with the first member's seed), not from its own.
-
-A member whose update is not finite is stopped alone: its networks go back to the last finite ones, its
-folder keeps the checkpoint written then, and the others go on (its envs keep running with the frozen policy,
-their data unused).
+A member is a run with its own folder, networks, Adam state, KL coefficient, learning rate and act3 Δv scale,
+written in a separate run's format; the members share one env of K × ``ppo.num_envs``, one collection, stacked
+matmuls (:class:`StackedMLP`) and one Adam over the stacked tensors (:class:`StackedAdam`). The population's state
+is ``<job>/checkpoints/population.pt`` (atomic, written before the members' files). Equivalence to separate runs
+is statistical, not bitwise; a member whose update is not finite is stopped alone (the docs say how).
 """
 
 from __future__ import annotations
@@ -35,7 +21,6 @@ import math
 import os
 import time
 from collections import defaultdict
-from collections.abc import Sequence
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -52,6 +37,7 @@ from inspection.factory import Composition
 from inspection.networks import HIDDEN, DeterministicPolicy, SamplingPolicy, policy_network, value_network
 from inspection.progress import Progress
 from inspection.schema import ConfigError
+from inspection.stacked import MemberView, StackedAdam, StackedMLP, clip_grad_norms, per_member
 from inspection import trainer as single
 from inspection.ppo import MINIBATCH_KEYS, TrainingDiverged, ppo_loss
 
@@ -63,144 +49,6 @@ POPULATION_VERSION = 1
 # what a member's config keeps of the population's: everything but these (a separate run's values)
 MEMBER_DEFAULTS = {"train.population": 1, "train.population_key": None, "train.population_values": [],
                    "train.member_dir": None}
-
-
-# ------------------------------------------------------------------ stacked networks and Adam
-class StackedMLP(nn.Module):
-    """K copies of one :func:`inspection.networks.mlp` (``Linear Tanh … Linear``) with their weights stacked:
-    [K, N, in] -> [K, N, out], member k through its own weights, one batched matmul per layer."""
-
-    def __init__(self, networks: Sequence[nn.Sequential]):
-        super().__init__()
-        self.layers = [str(i) for i, module in enumerate(networks[0]) if isinstance(module, nn.Linear)]
-        for network in networks:
-            kinds = [type(m) for m in network]
-            if kinds != [nn.Linear if str(i) in self.layers else nn.Tanh for i in range(len(kinds))]:
-                raise ValueError(f"StackedMLP stacks Linear/Tanh MLPs of one shape, got {network}")
-        self.weights = nn.ParameterList(
-            [nn.Parameter(torch.stack([n[int(i)].weight.detach() for n in networks])) for i in self.layers])
-        self.biases = nn.ParameterList(
-            [nn.Parameter(torch.stack([n[int(i)].bias.detach() for n in networks])) for i in self.layers])
-
-    @property
-    def members(self) -> int:
-        return self.weights[0].shape[0]
-
-    def ordered_parameters(self) -> list[nn.Parameter]:
-        """weight, bias of each layer in turn: the order of ``nn.Sequential.parameters()`` (Adam's state order)."""
-        return [p for pair in zip(self.weights, self.biases) for p in pair]
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        last = len(self.weights) - 1
-        for j, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
-            if j < last:
-                x = torch.tanh(x)
-        return x
-
-    def member_state_dict(self, k: int) -> dict[str, torch.Tensor]:
-        """Member k's weights as its ``nn.Sequential``'s ``state_dict``."""
-        out = {}
-        for name, weight, bias in zip(self.layers, self.weights, self.biases):
-            out[f"{name}.weight"] = weight[k].detach().clone()
-            out[f"{name}.bias"] = bias[k].detach().clone()
-        return out
-
-    @torch.no_grad()
-    def load_member(self, k: int, state: dict) -> None:
-        for name, weight, bias in zip(self.layers, self.weights, self.biases):
-            weight[k].copy_(state[f"{name}.weight"])
-            bias[k].copy_(state[f"{name}.bias"])
-
-
-class MemberView(nn.Module):
-    """A stacked network seen from an env of K blocks: [K·E, ..., n] (member-major) -> [K·E, ..., out]."""
-
-    def __init__(self, network: StackedMLP):
-        super().__init__()
-        self.network = network
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = self.network(x.reshape(self.network.members, -1, x.shape[-1]))
-        return out.reshape(*x.shape[:-1], out.shape[-1])
-
-
-def _per_member(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return values.reshape(-1, *(1,) * (like.ndim - 1))
-
-
-class StackedAdam:
-    """torch's Adam (its default, non-amsgrad update) for K members' stacked parameters, with a learning rate
-    and a step count per member; ``step(alive)`` moves only the members flagged alive. Member k's state converts
-    to and from a ``torch.optim.Adam`` ``state_dict`` over that member's parameters (:meth:`member_state_dict`)."""
-
-    def __init__(self, parameters: list[nn.Parameter], lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.parameters, self.betas, self.eps = parameters, betas, eps
-        self.lr = lr.to(torch.float64)
-        self.steps = torch.zeros_like(self.lr)
-        self.exp_avg = [torch.zeros_like(p) for p in parameters]
-        self.exp_avg_sq = [torch.zeros_like(p) for p in parameters]
-
-    def zero_grad(self) -> None:
-        for p in self.parameters:
-            p.grad = None
-
-    @torch.no_grad()
-    def step(self, alive: torch.Tensor) -> None:
-        beta1, beta2 = self.betas
-        self.steps += alive.to(self.steps.dtype)
-        steps = self.steps.clamp_min(1.0)  # a member that has not stepped is masked below
-        step_size = self.lr / (1 - beta1 ** steps)
-        bias_correction2_sqrt = (1 - beta2 ** steps).sqrt()
-        for p, m, v in zip(self.parameters, self.exp_avg, self.exp_avg_sq):
-            keep = _per_member(alive, p)
-            grad = p.grad
-            m_new = m.lerp(grad, 1 - beta1)
-            v_new = v * beta2 + (1 - beta2) * grad * grad
-            denom = (v_new.sqrt() / _per_member(bias_correction2_sqrt, p).to(p.dtype)).add_(self.eps)
-            p_new = p - _per_member(step_size, p).to(p.dtype) * m_new / denom
-            p.copy_(torch.where(keep, p_new, p))
-            m.copy_(torch.where(keep, m_new, m))
-            v.copy_(torch.where(keep, v_new, v))
-
-    def member_state_dict(self, k: int) -> dict:
-        """Member k's state in the format of ``torch.optim.Adam(member_parameters, lr).state_dict()``."""
-        template = torch.optim.Adam([torch.zeros(1)], lr=float(self.lr[k]), betas=self.betas, eps=self.eps)
-        group = {**template.state_dict()["param_groups"][0], "params": list(range(len(self.parameters)))}
-        if self.steps[k] == 0:
-            return {"state": {}, "param_groups": [group]}
-        state = {i: {"step": torch.tensor(float(self.steps[k])), "exp_avg": m[k].clone(), "exp_avg_sq": v[k].clone()}
-                 for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq))}
-        return {"state": state, "param_groups": [group]}
-
-    @torch.no_grad()
-    def load_member(self, k: int, state: dict) -> None:
-        self.lr[k] = state["param_groups"][0]["lr"]
-        if not state["state"]:
-            self.steps[k] = 0
-            return
-        self.steps[k] = float(state["state"][0]["step"])
-        for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq)):
-            m[k].copy_(state["state"][i]["exp_avg"].reshape(m[k].shape))
-            v[k].copy_(state["state"][i]["exp_avg_sq"].reshape(v[k].shape))
-
-    def snapshot(self) -> list[torch.Tensor]:
-        return [t.clone() for t in (*self.exp_avg, *self.exp_avg_sq, self.steps)]
-
-    @torch.no_grad()
-    def restore_members(self, snapshot: list[torch.Tensor], members: torch.Tensor) -> None:
-        for t, saved in zip((*self.exp_avg, *self.exp_avg_sq, self.steps), snapshot):
-            t.copy_(torch.where(_per_member(members, t), saved, t))
-
-
-def clip_grad_norms(parameters: list[nn.Parameter], max_norm: torch.Tensor) -> torch.Tensor:
-    """``torch.nn.utils.clip_grad_norm_`` per member: member k's gradients scaled to at most ``max_norm[k]``.
-    Returns the norms before clipping [K]."""
-    norms = torch.stack([p.grad.flatten(1).norm(dim=1) for p in parameters]).norm(dim=0)
-    coefficient = (max_norm.to(norms.dtype) / (norms + 1e-6)).clamp(max=1.0)
-    for p in parameters:
-        p.grad.mul_(_per_member(coefficient, p.grad))
-    return norms
 
 
 # ------------------------------------------------------------------ members
@@ -281,7 +129,7 @@ class Population:
     kl_target: torch.Tensor  # [K]
     max_grad_norm: torch.Tensor  # [K]
     alive: torch.Tensor  # [K] bool
-    envs_per_member: int
+    envsper_member: int
     sampling: SamplingPolicy
     collected: int = 0  # env steps per member
     iteration: int = 0
@@ -372,7 +220,7 @@ def stop_diverged(population: Population, means: dict, saved: tuple) -> list[int
         bad[newly] = True
         with torch.no_grad():
             for p, before in zip(population.parameters, saved[0]):
-                p.copy_(torch.where(_per_member(bad, p), before, p))
+                p.copy_(torch.where(per_member(bad, p), before, p))
         population.optimizer.restore_members(saved[1], bad)
         population.alive &= ~bad
         for k in newly:
@@ -481,7 +329,7 @@ def log_members(population: Population, writers: list, data, flat, means: dict, 
                 update_s: float) -> list[dict]:
     """Each running member's iteration into its own TensorBoard run, as ``inspection.trainer.iteration`` logs a separate
     run's (``perf/*``: the member's steps over the population's time). Returns the members' ended episodes."""
-    E, T = population.envs_per_member, data.shape[1]
+    E, T = population.envsper_member, data.shape[1]
     episodes = []
     for k, writer in enumerate(writers):
         member_episodes = single.finished_episodes(data[k * E:(k + 1) * E])
