@@ -310,6 +310,7 @@ def test_population_members_are_run_folders_a_separate_runs_tools_read(tmp_path)
     assert find_runs(job) == [job / "seed-4", job / "seed-5"]
     assert "wrote " in result.stdout and "seed-5" in result.stdout
     theirs = load_checkpoint(separate)
+    schema.register()  # this process has not imported inspection.train, which registers the schemas
     with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
         composed = compose("train", overrides=["+obs=all", "seed=5", *BUDGET, *QUIET])
     expected = OmegaConf.to_container(schema.checked(composed, schema.TrainConfig), resolve=True)
