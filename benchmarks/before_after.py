@@ -424,7 +424,7 @@ def team_env(obs: str, batch: int, deputies: int):
             return team.TeamInspectionEnv(batch_size=[batch], num_deputies=deputies, obs=obs, seed=0)
     from inspection.env import InspectionEnv  # one env class for M >= 1 deputies
 
-    if "num_deputies" in inspect.signature(InspectionEnv).parameters:
+    if "num_deputies" in inspect.signature(InspectionEnv.__init__).parameters:
         return InspectionEnv(batch_size=[batch], num_deputies=deputies, obs=obs, seed=0)
     raise LookupError("no team env found: add its factory to before_after.team_env")
 
@@ -460,14 +460,27 @@ def single_evaluation(path: Path, episodes: int, max_steps: int) -> Callable[[],
 
 def team_evaluation(path: Path, episodes: int, max_steps: int, setting: str) -> Callable[[], int]:
     """``play()``: ``episodes`` deterministic team episodes of the team at ``path`` with the team filter
-    ``setting``; returns the deputy-episodes played."""
-    if importlib.util.find_spec("inspection.team.evaluate") is None:
-        raise LookupError("no team evaluation found: add its factory to before_after.team_evaluation")
+    ``setting`` in the paper env's reward, crash radius and bounds; returns the deputy-episodes played."""
     from inspection.team.checkpoint import load_team_policy
-    from inspection.team.evaluate import evaluation_env
     from inspection.team.rollout import run_team_episodes
 
     policy, keywords = load_team_policy(path)
+    if importlib.util.find_spec("inspection.team.evaluate") is not None:  # a team evaluation of its own
+        from inspection.team.evaluate import evaluation_env
+    else:  # the one evaluation's team env: InspectionEnv(num_deputies=M), the one SafetyFilter in a team mode
+        from torchrl.envs import Compose, TransformedEnv
+
+        from inspection.env import GROUP, InspectionEnv
+        from inspection.rta.transform import SafetyFilter
+        from inspection.runs import composed_group
+        from inspection.transforms import observation_norm
+
+        def evaluation_env(keywords, setting, episodes, seed, max_steps):
+            paper = {k: v for k, v in composed_group("env", "paper").items()
+                     if k in ("reward", "crash_radius", "max_distance")}
+            base = InspectionEnv(batch_size=[episodes], seed=seed, **{**keywords, **paper, "max_steps": max_steps})
+            chain = ([SafetyFilter(mode=setting)] if setting != "off" else []) + [observation_norm(group=GROUP)]
+            return TransformedEnv(base, Compose(*chain))
 
     def play() -> int:
         run_team_episodes(policy, evaluation_env(keywords, setting, episodes, 2024, max_steps=max_steps))
