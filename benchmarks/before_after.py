@@ -462,7 +462,10 @@ def team_evaluation(path: Path, episodes: int, max_steps: int, setting: str) -> 
     """``play()``: ``episodes`` deterministic team episodes of the team at ``path`` with the team filter
     ``setting`` in the paper env's reward, crash radius and bounds; returns the deputy-episodes played."""
     from inspection.team.checkpoint import load_team_policy
-    from inspection.team.rollout import run_team_episodes
+    if importlib.util.find_spec("inspection.team.rollout") is not None:  # a team rollout of its own
+        from inspection.team.rollout import run_team_episodes
+    else:  # the one rollout, for any M
+        from inspection.rollout import run_episodes as run_team_episodes
 
     policy, keywords = load_team_policy(path)
     if importlib.util.find_spec("inspection.team.evaluate") is not None:  # a team evaluation of its own

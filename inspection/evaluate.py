@@ -182,8 +182,6 @@ def _read_run(run: Path, settings: EvaluationSettings):
 
 
 def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused: Sequence[str] = ()) -> dict:
-    from inspection.team.rollout import run_team_episodes
-
     singles = [(run, p) for run, p in policies if not isinstance(p, TeamRun)]
     teams = [(run, p) for run, p in policies if isinstance(p, TeamRun)]
     jobs = [(run, p, rta) for run, p in singles for rta in resolved_settings(settings.rta)] + \
@@ -202,10 +200,9 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused
         before = progress.done  # the total: the settings left as long as this one (exact when every run's env is)
         progress.set_total(before + env.base_env.max_steps * (len(jobs) - i + 1))
         progress.metrics["setting"] = name
-        if isinstance(policy, TeamRun):
-            metrics, recorded = run_team_episodes(policy.policy, env, 1 if settings.figures else 0, progress.update)
-        else:
-            metrics, recorded = run_episodes(policy, env, settings.record, progress.update)
+        team = isinstance(policy, TeamRun)
+        metrics, recorded = run_episodes(policy.policy if team else policy, env,
+                                         (1 if settings.figures else 0) if team else settings.record, progress.update)
         progress.update(env.base_env.max_steps - (progress.done - before))  # the steps after every episode ended
         done[run, rta] = metrics, recorded
         log.info("%s: n_p %.1f, ΔV %.3g m/s, reward %.3g, success %.0f %%", name, metrics["num_inspected"].mean(),
@@ -404,7 +401,7 @@ def team_table(rows: Sequence[Mapping], reps: int = 2000) -> str:
 def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings, refused) -> dict:
     """The team table and every team run's files from its episodes ``done[run, setting]``:
     ``<run>/team_<folder>/metrics.json`` (per setting the means and stds of
-    :func:`inspection.team.rollout.team_episode_metrics` and every episode's numbers), ``trajectories_<setting>``
+    :func:`inspection.rollout.episode_metrics` and every episode's numbers), ``trajectories_<setting>``
     figures; ``<root>/team_<folder>/team_table.md`` and ``team_runs.csv``."""
     folder, rows = team_folder(settings), []
     replaced = team_env(settings)

@@ -1,6 +1,7 @@
-"""Deterministic episodes of a policy in an env and their metrics (docs/observations_and_reward.md).
+"""Deterministic episodes of a policy in an env of one deputy or a team, and their metrics
+(docs/observations_and_reward.md, docs/teams.md).
 
-:func:`run_episodes` serves train (its end-of-training evaluation), evaluate and the tests; every
+:func:`run_episodes` serves train (its end-of-training evaluation), evaluate and the tests, for any M; every
 per-episode metric comes from :func:`episode_metrics`, and :func:`summarize` gives means and stds.
 """
 
@@ -10,12 +11,18 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
-from torch import nn
-from torchrl.envs import TransformedEnv
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
-# what an episode ended with, as the env reports it (the keys episode_metrics reads)
+from inspection.constants import GROUP
+
+# what an episode ended with, as the env reports it (the keys episode_metrics reads): one deputy's [n]; a team's
+# at the root [n] and each deputy's under the group [n, M]
 END_KEYS = ("num_inspected", "episode_delta_v", "episode_reward", "success", "crash", "out_of_bounds", "step_count")
+TEAM_END_KEYS = ("num_inspected", "episode_delta_v", "success", "crash", "deputy_collision", "out_of_bounds",
+                 "step_count", "min_chief_distance", "min_pair_distance",
+                 (GROUP, "episode_delta_v"), (GROUP, "episode_reward"))
 
 PAPER_TABLE_3 = {  # docs/training.md: mean, std of n_p, ΔV, success (%), reward
     "baseline none": ((98.6, 0.49), (73.6, 36.9), 59, (2.50, 3.73)),
@@ -30,109 +37,131 @@ def paper_reward(num_inspected, delta_v):
     return 0.1 * num_inspected - 0.1 * delta_v
 
 
-def episode_metrics(end: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The per-episode metrics of episodes from what they ended with (``END_KEYS``, each [n]), float64 [n] each:
-    ``num_inspected``, ``delta_v`` (m/s), ``success``, ``reward`` (the paper's), ``return`` (the env's own
-    reward sum, different only with the act3 reward), ``crash``, ``out_of_bounds``, ``length`` (steps).
-    Train's episode curves and evaluate's tables both come from here."""
-    value = {k: end[k].reshape(-1).double() for k in END_KEYS}
-    return {
-        "num_inspected": value["num_inspected"],
-        "delta_v": value["episode_delta_v"],
-        "success": value["success"],
-        "reward": paper_reward(value["num_inspected"], value["episode_delta_v"]),
-        "return": value["episode_reward"],
-        "crash": value["crash"],
-        "out_of_bounds": value["out_of_bounds"],
-        "length": value["step_count"],
-    }
+def episode_metrics(end: Mapping) -> dict[str, torch.Tensor]:
+    """The per-episode metrics of n episodes from what they ended with (``END_KEYS``, or a team's ``TEAM_END_KEYS``,
+    read by key from a mapping or a tensordict), float64: ``num_inspected``, ``delta_v`` (m/s; a team's: the sum
+    over deputies), ``success``, ``reward`` (the paper's), ``return`` (the env's own reward sum, different only
+    with the act3 reward; a team's: the mean over deputies), ``crash``, ``out_of_bounds``, ``length`` (steps),
+    each [n]; a team's also [n] ``deputy_collision``, ``steps_to_success`` (the length of a successful episode,
+    NaN otherwise), ``min_chief_distance``, ``min_pair_distance`` (m, +inf for one deputy) and [n, M]
+    ``deputy_delta_v`` (each deputy's ΔV, m/s). Train's episode curves and evaluate's tables both come from here."""
+    team = "deputy_collision" in end.keys()
+    n = end["step_count"].shape[0]
+    value = {k: end[k].reshape(n, -1).double() for k in (TEAM_END_KEYS if team else END_KEYS)}
+    value = {k: v[:, 0] if v.shape[1] == 1 and not isinstance(k, tuple) else v for k, v in value.items()}
+    success, length = value["success"], value["step_count"]
+    metrics = {"num_inspected": value["num_inspected"], "delta_v": value["episode_delta_v"], "success": success,
+               "reward": paper_reward(value["num_inspected"], value["episode_delta_v"]),
+               "return": value[GROUP, "episode_reward"].mean(-1) if team else value["episode_reward"],
+               "crash": value["crash"]}
+    if team:
+        metrics["deputy_collision"] = value["deputy_collision"]
+    metrics.update(out_of_bounds=value["out_of_bounds"], length=length)
+    if team:
+        metrics.update(steps_to_success=torch.where(success > 0, length, torch.full_like(success, float("nan"))),
+                       min_chief_distance=value["min_chief_distance"], min_pair_distance=value["min_pair_distance"],
+                       deputy_delta_v=value[GROUP, "episode_delta_v"])
+    return metrics
+
+
+def act(policy: Callable, td, team: bool):
+    """``td`` with the policy's action: a tensordict module (a torchrl actor) writes it itself; any other callable
+    maps the observation (a team's ``("deputies", "observation")``) to the action."""
+    if isinstance(policy, TensorDictModuleBase):
+        return policy(td)
+    key = (lambda k: (GROUP, k)) if team else (lambda k: k)
+    return td.set(key("action"), policy(td[key("observation")]))
+
 
 @torch.no_grad()
-def run_episodes(policy: nn.Module, env: TransformedEnv, record: int = 0,
+def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
                  on_step: Callable[[], object] | None = None) -> tuple[dict[str, torch.Tensor], list[dict]]:
-    """One deterministic episode in each of the env's B sub-envs; record the first ``record`` of them;
-    ``on_step()`` after every step (a progress line's count).
+    """One deterministic episode in each of the env's B sub-envs (deputies or teams, possibly transformed); record
+    the first ``record`` of them; ``on_step()`` after every step (a progress line's count). ``policy``: see :func:`act`.
 
-    Returns per-episode metrics, each [B]: ``num_inspected``, ``delta_v`` (m/s), ``success``, ``reward``
-    (0.1·n_p − 0.1·ΔV), ``return`` (the env's own reward sum), ``length`` (steps), ``crash``,
-    ``out_of_bounds``, ``min_distance`` (m), ``max_speed`` (m/s), ``rta_intervention_rate`` and
-    ``rta_infeasible`` (zero without a safety filter), each a float64 tensor; and the recorded episodes
-    as numpy arrays (time, position, velocity, thrust, num_inspected, delta_v, inspected at the end).
+    Returns per-episode metrics, each [B] (a team's ``deputy_delta_v`` [B, M]): :func:`episode_metrics`, one
+    deputy's ``min_distance`` (m) and ``max_speed`` (m/s), and ``rta_intervention_rate`` (the share of
+    deputy-steps where the safety filter intervened) and ``rta_infeasible`` (steps with an infeasible QP), zero
+    without a filter, each a float64 tensor; and the recorded episodes as numpy arrays: ``time`` [T+1] s,
+    ``position`` and ``velocity`` [T+1, (M,) 3], ``thrust`` [T, (M,) 3] (applied) and ``delta_v`` [T, (M)], step
+    t's, held from time t·dt to (t + 1)·dt, ``num_inspected`` [T+1], ``inspected`` [99] at the end, a team's also
+    ``first_seen_by`` [99] (−1: never seen) and ``points`` [99, 3] m.
     """
     td = env.reset()
     B = td.batch_size[0]
-    base = env.base_env
+    base = env.base_env if hasattr(env, "base_env") else env
+    team = base.num_deputies is not None
+    key = (lambda k: (GROUP, k)) if team else (lambda k: k)
     finished = torch.zeros(B, dtype=torch.bool)
     final = {}
-    min_distance = td["position"].norm(dim=-1)
-    max_speed = td["velocity"].norm(dim=-1)
+    if not team:
+        min_distance, max_speed = td["position"].norm(dim=-1), td["velocity"].norm(dim=-1)
     interventions = torch.zeros(B, dtype=torch.float64)
     infeasible = torch.zeros(B, dtype=torch.float64)
     record = min(record, B)
     trace = {k: [] for k in ("position", "velocity", "thrust", "num_inspected", "delta_v")}
-    trace["position"].append(td["position"][:record].clone())
-    trace["velocity"].append(td["velocity"][:record].clone())
-    trace["num_inspected"].append(td["num_inspected"][:record, 0].clone())
+    last = ("inspected", "first_seen_by") if team else ("inspected",)
+    end_state = {k: td[k][:record].clone() for k in last}
+
+    def keep(state):
+        for name in ("position", "velocity"):
+            trace[name].append(state[key(name)][:record].clone())
+        trace["num_inspected"].append(state["num_inspected"][:record, 0].clone())
+
+    keep(td)
     for _ in range(base.max_steps):
-        td["action"] = policy(td["observation"])
+        td = act(policy, td, team)
         td = env.step(td)
         if on_step is not None:
             on_step()
         nxt = td["next"]
         alive = ~finished
-        if "action_applied" in nxt.keys():  # the safety filter's output
-            applied = nxt["action_applied"]
-        else:
-            applied = td["action"].to(torch.float64).clamp(-1.0, 1.0)
-        if "rta_intervened" in nxt.keys():
-            interventions += (nxt["rta_intervened"].reshape(B) & alive).double()
+        if key("action_applied") in nxt.keys(include_nested=True):  # the safety filter's output
+            applied = nxt[key("action_applied")]
+            interventions += nxt[key("rta_intervened")].reshape(B, -1).double().mean(-1) * alive
             infeasible += (nxt["rta_infeasible"].reshape(B) & alive).double()
-        min_distance = torch.where(alive, torch.minimum(min_distance, nxt["position"].norm(dim=-1)), min_distance)
-        max_speed = torch.where(alive, torch.maximum(max_speed, nxt["velocity"].norm(dim=-1)), max_speed)
+        else:
+            applied = td[key("action")].to(torch.float64).clamp(-1.0, 1.0)
+        if not team:
+            min_distance = torch.where(alive, torch.minimum(min_distance, nxt["position"].norm(dim=-1)), min_distance)
+            max_speed = torch.where(alive, torch.maximum(max_speed, nxt["velocity"].norm(dim=-1)), max_speed)
         if record:
-            trace["position"].append(nxt["position"][:record].clone())
-            trace["velocity"].append(nxt["velocity"][:record].clone())
+            keep(nxt)
             trace["thrust"].append(applied[:record].to(torch.float64).clone())
-            trace["num_inspected"].append(nxt["num_inspected"][:record, 0].clone())
-            trace["delta_v"].append(nxt["delta_v"][:record, 0].clone())
+            trace["delta_v"].append(nxt[key("delta_v")][:record, ..., 0].clone())
         done = nxt["done"].reshape(B) & alive
-        for key in END_KEYS:
-            value = nxt[key].reshape(B).to(torch.float64)
-            final[key] = torch.where(done, value, final.get(key, torch.zeros_like(value)))
+        for name in (TEAM_END_KEYS if team else END_KEYS):
+            value = nxt[name].to(torch.float64)
+            ended = done.view(B, *(1,) * (value.dim() - 1))
+            final[name] = torch.where(ended, value, final.get(name, torch.zeros_like(value)))
         if record:
-            final.setdefault("inspected", nxt["inspected"][:record].clone())
-            keep = done[:record].unsqueeze(-1) | ~finished[:record].unsqueeze(-1)
-            final["inspected"] = torch.where(keep, nxt["inspected"][:record], final["inspected"])
+            ended = done[:record].unsqueeze(-1) | ~finished[:record].unsqueeze(-1)
+            end_state = {k: torch.where(ended, nxt[k][:record], v) for k, v in end_state.items()}
         finished |= done
         if finished.all():
             break
         td = step_mdp(td)
-    length = final["step_count"]
-    metrics = {
-        **episode_metrics(final),
-        "min_distance": min_distance,
-        "max_speed": max_speed,
-        "rta_intervention_rate": interventions / length.clamp_min(1.0),
-        "rta_infeasible": infeasible,
-    }
+    metrics = episode_metrics(final)
+    length = metrics["length"]
+    if not team:
+        metrics.update(min_distance=min_distance, max_speed=max_speed)
+    metrics["rta_intervention_rate"] = interventions / length.clamp_min(1.0)
+    metrics["rta_infeasible"] = infeasible
     episodes = []
     stacked = {k: torch.stack(v).numpy() for k, v in trace.items()} if record else {}
     for i in range(record):
         steps = int(length[i])
-        episodes.append({
-            "time": np.arange(steps + 1) * base.dt,
-            "position": stacked["position"][: steps + 1, i],
-            "velocity": stacked["velocity"][: steps + 1, i],
-            "num_inspected": stacked["num_inspected"][: steps + 1, i],
-            # thrust [T - 1, 3] and delta_v [T - 1]: step t's, held from time t·dt to (t + 1)·dt.
-            "thrust": stacked["thrust"][:steps, i],
-            "delta_v": stacked["delta_v"][:steps, i],
-            "inspected": final["inspected"][i].numpy(),
-        })
+        episode = {"time": np.arange(steps + 1) * base.dt,
+                   **{k: stacked[k][: steps + 1, i] for k in ("position", "velocity", "num_inspected")},
+                   **{k: stacked[k][:steps, i] for k in ("thrust", "delta_v")},
+                   **{k: v[i].numpy() for k, v in end_state.items()}}
+        if team:
+            episode["points"] = base.points.cpu().numpy()
+        episodes.append(episode)
     return metrics, episodes
 
 
-def evaluate(policy: nn.Module, env: TransformedEnv) -> dict[str, torch.Tensor]:
+def evaluate(policy: Callable, env: EnvBase) -> dict[str, torch.Tensor]:
     """The per-episode metrics of :func:`run_episodes`, nothing recorded."""
     return run_episodes(policy, env)[0]
 
@@ -144,5 +173,3 @@ def summarize(metrics: Mapping[str, torch.Tensor]) -> dict[str, float]:
         out[key] = value.double().mean().item()
         out[f"{key}_std"] = value.double().std(correction=0).item() if value.numel() > 1 else 0.0
     return out
-
-

@@ -156,7 +156,7 @@ def check_resume(cfg: DictConfig, checkpoint: dict) -> None:
 
 # ------------------------------------------------------------------ helpers
 def finished_episodes(data) -> dict[str, torch.Tensor]:
-    """docs/observations_and_reward.md metrics of the episodes that ended in a collected batch [B, T] (each [n_ended])."""
+    """:func:`inspection.rollout.episode_metrics` of the episodes that ended in a collected batch [B, T] (a team's too)."""
     done = data["next", "done"].squeeze(-1)
     return episode_metrics(data["next"][done])
 

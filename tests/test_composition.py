@@ -131,7 +131,7 @@ FLOORS = {
         "lab.lab_rta", "lab.setup"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
     2: ("transforms", "rta.transform", "rta", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
-    3: ("networks", "team", "team.rollout"),
+    3: ("networks", "team"),
     4: ("factory", "gym", "team.networks"),
     5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema", "ppo"),
     6: ("trainer", "report", "team.checkpoint"),
@@ -295,7 +295,7 @@ def test_layers_import_one_way():
     # issue 33: the lab's schema importing the team lab, which imports the lab's schema
     ("probe.py", "from inspection.lab.team import SeparationParams", "lab.schema"),
     # issue 33: the single deputy's schema importing the team's stack, which every entry point then loads
-    ("probe.py", "from inspection.team.rollout import TEAM_END_KEYS", "schema"),
+    ("probe.py", "from inspection.team.checkpoint import load_team_policy", "schema"),
     ("probe.py", "from inspection.team.networks import POLICIES", "schema"),
     # issue 33: a training config naming a transform of the lab's top floor, which train instantiates
     ("lab_noise/probe.yaml", "lab_noise:\n  _target_: inspection.lab.emulator.Probe\n", "conf"),

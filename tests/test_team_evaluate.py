@@ -17,7 +17,7 @@ from torchrl.envs import TransformedEnv
 from inspection.team.checkpoint import load_team_policy
 from inspection.env import GROUP, InspectionEnv
 from inspection.transforms import observation_norm
-from inspection.team.rollout import run_team_episodes
+from inspection.rollout import run_episodes
 
 pytestmark = pytest.mark.integration
 
@@ -78,7 +78,7 @@ def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_ru
     policy, keywords = load_team_policy(root / "seed0")
     env = TransformedEnv(InspectionEnv(batch_size=[6], seed=7, **{**keywords, **PAPER, "max_steps": 60}),
                          observation_norm(group=GROUP))
-    metrics, _ = run_team_episodes(policy, env)
+    metrics, _ = run_episodes(policy, env)
     off = json.loads((root / "seed0" / "team_evaluation" / "metrics.json").read_text())["settings"]["off"]["episodes"]
     assert off["num_inspected"] == metrics["num_inspected"].tolist()
     # the float32 policy's last bits differ between processes (other kernels, other threads): ΔV to 1e-6

@@ -1,4 +1,4 @@
-"""Team episodes and their metrics (inspection.team.rollout) against numbers computed apart from the env."""
+"""Team episodes and their metrics (inspection.rollout) against numbers computed apart from the env."""
 
 import math
 
@@ -7,17 +7,13 @@ import torch
 from tensordict import TensorDict
 
 from inspection.env import GROUP, InspectionEnv
-from inspection.team.rollout import run_team_episodes
+from inspection.rollout import run_episodes
 
 N, MASS = 0.001027, 12.0
 
 
 def constant(thrust):
-    def policy(td):
-        B, M = td[GROUP].batch_size
-        td[GROUP, "action"] = torch.tensor(thrust, dtype=torch.float32).expand(B, M, 3).clone()
-        return td
-    return policy
+    return lambda observation: torch.tensor(thrust, dtype=torch.float32).expand(*observation.shape[:-1], 3).clone()
 
 
 def cw_A():
@@ -29,7 +25,7 @@ def cw_A():
 
 def test_constant_thrust_team_metrics_add_up():
     env = InspectionEnv(batch_size=[6], num_deputies=3, obs="none", max_steps=25, seed=2)
-    metrics, episodes = run_team_episodes(constant([0.5, -0.25, 0.0]), env, record=2)
+    metrics, episodes = run_episodes(constant([0.5, -0.25, 0.0]), env, record=2)
     step_dv = (0.5 + 0.25) / MASS * 10.0
     length = metrics["length"]
     assert torch.allclose(metrics["deputy_delta_v"], (step_dv * length).unsqueeze(-1).expand(6, 3), rtol=1e-12)
@@ -51,7 +47,7 @@ def test_a_collision_course_ends_at_the_step_the_relative_cw_motion_predicts():
                         "sun_angle": torch.zeros(1, 1, dtype=torch.float64)}, batch_size=[1])
     env = InspectionEnv(batch_size=[1], num_deputies=2, obs="none", illumination=False, seed=0)
     env.reset = lambda *a, **k: InspectionEnv.reset(env, start)  # the rollout's reset starts there
-    metrics, _ = run_team_episodes(constant([0.0, 0.0, 0.0]), env)
+    metrics, _ = run_episodes(constant([0.0, 0.0, 0.0]), env)
     dx0 = torch.cat([p[0, 0] - p[0, 1], v[0, 0] - v[0, 1]])
     for k in range(1, 100):
         gap = (torch.linalg.matrix_exp(cw_A() * 10.0 * k) @ dx0)[:3].norm().item()

@@ -3,27 +3,26 @@
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from inspection.env import GROUP, InspectionEnv
-from inspection.team.rollout import run_team_episodes
+from inspection.rollout import run_episodes
 from inspection.rta.transform import SafetyFilter
 from inspection.transforms import observation_norm
 
 
 def toward_teammate(magnitude: float):
     """Each deputy pushed at ``magnitude`` toward its nearest teammate and toward the chief (the issue's adversary)."""
-    def policy(td):
-        p = td[GROUP, "position"]
+    def push(p):
         gap = p.unsqueeze(2) - p.unsqueeze(1)  # [B, i, j, 3] = p_i - p_j
         d = gap.norm(dim=-1) + torch.eye(p.shape[1], dtype=p.dtype) * 1e12
         nearest = d.argmin(-1)
         to_mate = -torch.take_along_dim(gap, nearest[..., None, None].expand(-1, -1, 1, 3), dim=2).squeeze(2)
         u = magnitude * (to_mate / to_mate.norm(dim=-1, keepdim=True) - p / p.norm(dim=-1, keepdim=True))
-        td[GROUP, "action"] = u.to(torch.float32)
-        return td
-    return policy
+        return u.to(torch.float32)
+    return TensorDictModule(push, in_keys=[(GROUP, "position")], out_keys=[(GROUP, "action")])
 
 
 def team(M, filtered, mode="decentralized", B=8, dt=0.2, steps=1500, seed=0):
@@ -54,9 +53,9 @@ def collision_course(env):
 def test_the_filter_holds_a_collision_course_at_10_m(mode, magnitude):
     """M = 3, 0.2 s steps, 30 s: unfiltered the push collides both teams; filtered no sample comes within 10 m of a
     teammate or of the chief."""
-    crashed, _ = run_team_episodes(toward_teammate(magnitude), collision_course(team(3, False, B=2, steps=150)))
+    crashed, _ = run_episodes(toward_teammate(magnitude), collision_course(team(3, False, B=2, steps=150)))
     assert crashed["deputy_collision"].tolist() == [1.0, 1.0]
-    metrics, _ = run_team_episodes(toward_teammate(magnitude), collision_course(team(3, True, mode, B=2, steps=150)))
+    metrics, _ = run_episodes(toward_teammate(magnitude), collision_course(team(3, True, mode, B=2, steps=150)))
     assert metrics["deputy_collision"].sum() == 0 and metrics["crash"].sum() == 0
     assert metrics["min_pair_distance"].min() >= 10.0 and metrics["min_chief_distance"].min() >= 10.0
     assert metrics["length"].tolist() == [150.0, 150.0]
@@ -68,9 +67,9 @@ def test_the_filter_holds_random_teams_at_10_m_where_the_adversary_collides(mode
     """M = 3, 0.2 s steps, 100 s: unfiltered the push collides (in most teams: where the pushes toward the chief and
     toward the teammate cancel, a team coasts); filtered no sample comes within 10 m of a teammate or of the chief.
     (benchmarks/team_filter_closed_loop.py: M = 2, 3, 5, 200 episodes of 2000 s.)"""
-    crashed, _ = run_team_episodes(toward_teammate(magnitude), team(3, False, B=6, steps=500))
+    crashed, _ = run_episodes(toward_teammate(magnitude), team(3, False, B=6, steps=500))
     assert (crashed["deputy_collision"] + crashed["crash"]).clamp_max(1).sum() >= 4
-    metrics, _ = run_team_episodes(toward_teammate(magnitude), team(3, True, mode, B=6, steps=500))
+    metrics, _ = run_episodes(toward_teammate(magnitude), team(3, True, mode, B=6, steps=500))
     assert metrics["deputy_collision"].sum() == 0 and metrics["crash"].sum() == 0
     assert metrics["min_pair_distance"].min() >= 10.0 and metrics["min_chief_distance"].min() >= 10.0
     assert metrics["rta_intervention_rate"].min() > 0

@@ -24,17 +24,16 @@ from inspection.env import GROUP, InspectionEnv
 from inspection.factory import build_transform
 from inspection.networks import HIDDEN
 from inspection.ppo import Learner, make_learner
-from inspection.rollout import summarize
+from inspection.rollout import run_episodes, summarize
 from inspection.team.checkpoint import env_keywords
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
-from inspection.team.rollout import finished_team_episodes, run_team_episodes
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
-from inspection.trainer import Run
+from inspection.trainer import Run, finished_episodes
 from inspection.transforms import observation_norm
 
-# the team metrics of inspection.team.rollout that the curves show (min_pair_distance only for M > 1)
+# the team metrics of inspection.rollout.episode_metrics that the curves show (min_pair_distance only for M > 1)
 TEAM_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "deputy_collision", "out_of_bounds", "length",
              "min_pair_distance")
 # GAE's keys: the group's (torchrl's defaults are top-level)
@@ -84,7 +83,7 @@ class Team:
     def episodes(self, data) -> tuple[dict, dict]:
         """The ended team episodes' :data:`TEAM_TAGS` and each deputy's ΔV and return (``deputy_<i>/``)."""
         done = data["next", "done"].squeeze(-1)
-        metrics = finished_team_episodes(data)
+        metrics = finished_episodes(data)
         deputies = {"delta_v": metrics["deputy_delta_v"], "return": data["next", GROUP, "episode_reward"][done][..., 0]}
         scalars = {f"deputy_{i}/{key}": mean for key, values in deputies.items()  # values [n, M]
                    for i, mean in enumerate(values.mean(0).tolist())} if done.any() else {}
@@ -114,7 +113,7 @@ class Team:
         """``train.eval_episodes`` deterministic team episodes in the run's own env, its filter too."""
         episodes = run.cfg.train.eval_episodes
         env = make_env(env_keywords(learner.env.base_env), episodes, run.device, run.cfg.train.eval_seed, self.rta)
-        metrics, _ = run_team_episodes(deterministic_team_policy(learner.actor_net), env)
+        metrics, _ = run_episodes(deterministic_team_policy(learner.actor_net), env)
         write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys=self.tags)
         result = summarize(metrics)
         return result, (
