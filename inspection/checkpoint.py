@@ -8,14 +8,15 @@ A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can re
 | ``obs``, ``sun_angle_obs``, ``observation_scale`` | the observation variant and its factors |
 | ``hidden``, ``state_dict`` | the actor MLP (observation -> mean, log-std) |
 | ``value`` | the critic MLP (empty in a slim checkpoint) |
-| ``composition`` | the env it trained in: ``inspection.factory.Composition.to_dict`` (obs, env keywords, transform specs by slot) |
+| ``composition`` | the env it trained in: ``inspection.factory.Composition.to_dict`` (obs, env keywords, a team's with ``num_deputies``, transform specs by slot) |
 | ``config``, ``choices`` | the run's resolved config and its group choices |
 | ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only; ``env_state``: the act3 reward's adaptive Δv scale, ``AdaptiveDeltaVScale.state_dict``) |
-| ``num_deputies`` | absent or None: one deputy; M: a team (``inspection.train team=M``), whose ``composition`` is None |
-| ``env``, ``policy``, ``algorithm``, ``critic`` | a team's: the team env's keywords; shared or per_deputy; mappo or ippo; centralized or per_deputy |
+| ``num_deputies`` | absent or None: one deputy; M: a team (``inspection.train team=M``) |
+| ``policy``, ``algorithm``, ``critic`` | a team's: shared or per_deputy; mappo or ippo; centralized or per_deputy |
 
 :data:`SHIPPED_KEYS` is the slim form the lab reads (``slim``). Written atomically by :func:`save_checkpoint`. A
-team's checkpoint of the earlier format ("inspection-team-ppo", 1) reads as this one (:func:`load_checkpoint`).
+team's checkpoint of the earlier formats ("inspection-team-ppo", 1; or with its env keywords ``env`` in place of a
+composition) reads as this one (:func:`load_checkpoint`).
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ class Checkpoint:
     state_dict: dict  # the actor MLP: observation -> mean, log-std
     value: dict  # the critic MLP ({} in a slim checkpoint)
     config: dict  # the run's resolved config
-    composition: dict | None  # the env it trained in (inspection.factory.Composition.to_dict); None: a team's
+    composition: dict  # the env it trained in (inspection.factory.Composition.to_dict)
     choices: dict = field(default_factory=dict)
     collected_steps: int = 0
     iteration: int = 0
@@ -62,8 +63,7 @@ class Checkpoint:
     kl_coeff: float | None = None
     rng: dict | None = None
     env_state: dict | None = None
-    num_deputies: int | None = None  # None: one deputy; else a team's, with the four fields below
-    env: dict | None = None  # the team env's keywords (inspection.team.checkpoint.env_keywords)
+    num_deputies: int | None = None  # None: one deputy; else a team's, with the three fields below
     policy: str | None = None
     algorithm: str | None = None
     critic: str | None = None
@@ -156,13 +156,18 @@ def is_team(checkpoint) -> bool:
 
 
 def _upgraded(checkpoint):
-    """A team checkpoint of the earlier format ("inspection-team-ppo", 1) in this one; anything else as it is."""
+    """A team checkpoint of an earlier format ("inspection-team-ppo", 1; or its env keywords in ``env``, no
+    composition) in this one; anything else as it is."""
     env = checkpoint.get("env") if isinstance(checkpoint, dict) else None
-    if not (is_team(checkpoint) and checkpoint.get("format") == TEAM_CHECKPOINT_FORMAT
-            and checkpoint.get("version") == 1 and isinstance(env, dict)):
+    if not (is_team(checkpoint) and isinstance(env, dict) and checkpoint.get("composition") is None):
         return checkpoint
-    return {**checkpoint, "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "composition": None,
-            **{key: env.get(key) for key in ("num_deputies", "obs", "sun_angle_obs")}}
+    if checkpoint.get("format") == TEAM_CHECKPOINT_FORMAT and checkpoint.get("version") == 1:
+        checkpoint = {**checkpoint, "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                      "num_deputies": env.get("num_deputies")}
+    composition = {"obs": env.get("obs"), "sun_angle_obs": env.get("sun_angle_obs", "wrapped"), "transforms": {},
+                   "env": {k: v for k, v in env.items() if k not in ("obs", "sun_angle_obs")}}
+    return {**checkpoint, "composition": composition,
+            "obs": composition["obs"], "sun_angle_obs": composition["sun_angle_obs"]}
 
 
 def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
@@ -224,18 +229,29 @@ def non_finite_tensors(checkpoint: Mapping) -> list[str]:
     return found
 
 
+def stored_composition(checkpoint: Mapping, trusted: bool = False) -> Composition:
+    """A loaded checkpoint's composition, checked unless ``trusted``: :class:`inspection.factory.UntrustedSpec` (a
+    ``ValueError``) names the file and a slot that is not a registered transform of plain options
+    (docs/composition.md#a-checkpoint-is-data)."""
+    try:
+        return Composition.from_dict(checkpoint["composition"], trusted=trusted)
+    except UntrustedSpec as error:
+        raise UntrustedSpec(f"{checkpoint['path']!r} was refused, nothing built: its stored composition's {error}. "
+                            "Evaluate it only if you trust the file: trust=true (Python: trusted=True)") from None
 
 
 def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bool = True,
                 map_location="cpu", trusted: bool = False) -> DeterministicPolicy:
-    """The trained NNC of a run folder (or checkpoint file) as a :class:`DeterministicPolicy` in eval mode.
+    """The trained NNC of a run folder (or checkpoint file) as a :class:`DeterministicPolicy` in eval mode:
+    :func:`read_policy` of :func:`load_checkpoint`. Raises ``FileNotFoundError`` when there is no checkpoint."""
+    return read_policy(load_checkpoint(path_or_run_dir, map_location), obs, clip=clip, trusted=trusted)
 
-    ``obs`` (if given) must be the checkpoint's observation variant. Raises ``FileNotFoundError`` when there
-    is no checkpoint and ``ValueError`` when it is corrupt, not ours, or for the wrong variant; its stored
-    composition is data: :class:`inspection.factory.UntrustedSpec` (a ``ValueError``) names a slot that is not
-    a registered transform of plain options, unless ``trusted`` (docs/composition.md#a-checkpoint-is-data).
-    """
-    checkpoint = load_checkpoint(path_or_run_dir, map_location)
+
+def read_policy(checkpoint: Mapping, obs: str | None = None, *, clip: bool = True,
+                trusted: bool = False) -> DeterministicPolicy:
+    """The NNC of a loaded checkpoint (:func:`load_checkpoint`'s). ``obs`` (if given) must be its observation
+    variant. Raises ``ValueError`` when it is a team's or for the wrong variant, and
+    :func:`stored_composition`'s refusal unless ``trusted``."""
     if is_team(checkpoint):
         raise ValueError(f"{checkpoint['path']!r} is a team of {checkpoint['num_deputies']} deputies: "
                          "inspection.team.checkpoint.load_team_policy reads it")
@@ -254,19 +270,14 @@ def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bo
     except RuntimeError as error:
         raise ValueError(f"{checkpoint['path']!r}: the policy weights do not fit the network: {error}") from error
     metadata = {key: checkpoint.get(key) for key in ("path", "collected_steps", "iteration", "finished", "choices")}
-    try:
-        composition = Composition.from_dict(checkpoint["composition"], trusted=trusted)
-    except UntrustedSpec as error:
-        raise UntrustedSpec(f"{checkpoint['path']!r} was refused, nothing built: its stored composition's {error}. "
-                            "Evaluate it only if you trust the file: trust=true (Python: trusted=True)") from None
-    return DeterministicPolicy(network.eval(), composition, clip=clip,
+    return DeterministicPolicy(network.eval(), stored_composition(checkpoint, trusted), clip=clip,
                                config=checkpoint["config"], metadata=metadata).eval()
 
 
 # The slim form the lab reads: the policy, its normalization and where it came from; no optimizer, no critic.
 SHIPPED_KEYS = ("format", "version", "obs", "sun_angle_obs", "observation_scale", "hidden", "state_dict",
                 "collected_steps", "iteration", "finished", "composition", "config", "choices",
-                "num_deputies", "env", "policy", "algorithm", "critic")
+                "num_deputies", "policy", "algorithm", "critic")
 
 
 def slim(checkpoint: Mapping) -> dict:

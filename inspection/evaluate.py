@@ -49,7 +49,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import plots, schema
-from inspection.checkpoint import CHECKPOINT_NAME, find_runs, is_team, load_policy, read_each
+from inspection.checkpoint import find_runs, is_team, load_checkpoint, read_each, read_policy
 from inspection.constants import EVALUATION_SEED
 from inspection.export import check_ship_folder, export_policy, ship_selected
 from inspection.factory import Composition, transform_enabled
@@ -66,16 +66,18 @@ log = logging.getLogger(__name__)
 DEFAULT_FOLDER = "evaluation"  # <run>/evaluation/ and <root>/evaluation/
 FOLDER_NAME = re.compile(r"[A-Za-z0-9._-]+")
 SAFETY_FILTER = {"_target_": "inspection.rta.transform.SafetyFilter"}  # the RTA-on mode's filter by default
+TEAM_ENV_KEYS = ("reward", "crash_radius", "max_distance")  # what a team takes of the evaluation's env
 
 
 @dataclass(frozen=True)
 class EvaluationSettings:
-    """How :func:`evaluate_runs` evaluates. Each run's env is its stored composition (the checkpoint's
-    ``composition``: base env keywords and transforms by slot) replayed with these replacements:
+    """How :func:`evaluate_runs` evaluates. Each run's env, one deputy's or a team's, is its stored composition (the
+    checkpoint's ``composition``: base env keywords and transforms by slot) replayed with these replacements:
 
     - ``env``: ``InspectionEnv`` keywords merged over the run's (the CLI's default: the paper's env, crash radius
-      10 m, bounds 1000 m, illumination on, so that runs trained in other envs stand on one footing); ``None``
-      keeps each run's own. ``max_steps`` shortens the episodes (wins over ``env["max_steps"]``).
+      10 m, bounds 1000 m, illumination on, so that runs trained in other envs stand on one footing; a team takes
+      its ``TEAM_ENV_KEYS``); ``None`` keeps each run's own. ``max_steps`` shortens the episodes (wins over
+      ``env["max_steps"]``).
     - ``transforms``: slot -> spec, replacing those slots (e.g. ``lab_noise`` switched off: the paper's env has
       none, whatever the run trained with); a slot not named keeps the run's own transform.
     - ``rta``: the filter settings, each of ``inspection.rta.transform.SETTINGS`` (one deputy evaluates "off" and
@@ -132,11 +134,14 @@ class EvaluationSettings:
         check_every(self.progress_every)
 
     def composition(self, stored: Composition, rta: str) -> Composition:
-        """The env of one run in one RTA mode: its stored composition with this evaluation's replacements."""
-        env = {**(self.env or {}), **({} if self.max_steps is None else {"max_steps": self.max_steps})}
-        spec = {**dict(self.rta_spec), "enabled": rta == "on"}
+        """The env of one run in one filter setting (a team's: ``off`` or a team mode): its stored composition with
+        this evaluation's replacements."""
+        team = stored.num_deputies is not None
+        env = {k: v for k, v in (self.env or {}).items() if not team or k in TEAM_ENV_KEYS}
+        env.update({} if self.max_steps is None else {"max_steps": self.max_steps})
+        spec = {**dict(self.rta_spec), "enabled": rta != "off", **({"mode": rta} if team and rta != "off" else {})}
         own = stored.transforms.get("rta")
-        if rta == "on" and not self.transforms and isinstance(own, Mapping):
+        if rta != "off" and not self.transforms and isinstance(own, Mapping):
             # every transform of the run is kept: filter the state its own filter read (measured, with lab noise)
             spec = {**{k: own[k] for k in ("position_key", "velocity_key") if k in own}, **spec}
         return stored.replace(env, **dict(self.transforms), rta=spec)
@@ -160,25 +165,25 @@ def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) 
 
 @dataclass(frozen=True)
 class TeamRun:
-    """A team run as the evaluation reads it: its policy (``load_team_policy``), env keywords and checkpoint."""
+    """A team run as the evaluation reads it: its policy and composition
+    (:func:`inspection.team.checkpoint.read_team_policy`) and its checkpoint."""
 
     policy: object
-    keywords: dict
+    composition: Composition
     checkpoint: dict
 
 
 def _read_run(run: Path, settings: EvaluationSettings):
-    """A single deputy's policy (:func:`inspection.checkpoint.load_policy`) or a :class:`TeamRun`, by the format
-    the checkpoint names; a file that cannot be read is the single reader's to refuse in one line."""
-    try:
-        stored = torch.load(run / "checkpoints" / CHECKPOINT_NAME, map_location="cpu", weights_only=True)
-    except Exception:
-        stored = None
-    if not is_team(stored):
-        return load_policy(run, settings.obs, trusted=settings.trusted)
-    from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
+    """A single deputy's policy (:func:`inspection.checkpoint.read_policy`) or a :class:`TeamRun`, by the checkpoint
+    (read once); a stored composition that is not data, or that the settings cannot replay, is refused here."""
+    checkpoint = load_checkpoint(run)
+    if not is_team(checkpoint):
+        return read_policy(checkpoint, settings.obs, trusted=settings.trusted)
+    from inspection.team.checkpoint import read_team_policy
 
-    return TeamRun(*load_team_policy(run), load_team_checkpoint(run))
+    team = TeamRun(*read_team_policy(checkpoint, trusted=settings.trusted), checkpoint)
+    settings.composition(team.composition, "off")  # e.g. lab_noise on a team: one line now, not mid-evaluation
+    return team
 
 
 def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused: Sequence[str] = ()) -> dict:
@@ -214,23 +219,8 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused
 
 
 def _env(policy, rta: str, settings: EvaluationSettings):
-    """The env of one run in one filter setting: a single deputy's stored composition with the settings'
-    replacements; a team's env with the team filter of ``rta`` (an ``inspection.rta.team`` setting)."""
-    if not isinstance(policy, TeamRun):
-        return settings.composition(policy.composition, rta).build(settings.episodes, seed=settings.seed)
-    from torchrl.envs import Compose, TransformedEnv
-
-    from inspection.env import GROUP, InspectionEnv
-    from inspection.transforms import observation_norm
-    from inspection.rta.transform import SafetyFilter
-
-    keywords = {**policy.keywords, **team_env(settings)}
-    if settings.max_steps is not None:
-        keywords["max_steps"] = settings.max_steps
-    base = InspectionEnv(batch_size=[settings.episodes], seed=settings.seed, **keywords)
-    options = {k: v for k, v in settings.rta_spec.items() if k != "_target_"}
-    chain = ([SafetyFilter(**{**options, "mode": rta})] if rta != "off" else []) + [observation_norm(group=GROUP)]
-    return TransformedEnv(base, Compose(*chain))
+    """The env of one run in one filter setting: its stored composition with the settings' replacements."""
+    return settings.composition(policy.composition, rta).build(settings.episodes, seed=settings.seed)
 
 
 def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSettings, refused) -> dict:
@@ -328,15 +318,6 @@ def team_folder(settings: EvaluationSettings) -> str:
     return f"team_{settings.folder}"
 
 
-TEAM_ENV_KEYS = ("reward", "crash_radius", "max_distance")  # what a team takes of the evaluation's env
-
-
-def team_env(settings: EvaluationSettings) -> dict:
-    """The team env keywords the evaluation replaces: the env's reward, crash radius and bounds (none: each run's
-    own env)."""
-    return {k: settings.env[k] for k in TEAM_ENV_KEYS if k in settings.env} if settings.env is not None else {}
-
-
 # Table 3's team columns: (metric, label, how a run's episodes become one number)
 COLUMNS = (
     ("num_inspected", "team n_p", "mean"),
@@ -404,25 +385,26 @@ def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings,
     :func:`inspection.rollout.episode_metrics` and every episode's numbers), ``trajectories_<setting>``
     figures; ``<root>/team_<folder>/team_table.md`` and ``team_runs.csv``."""
     folder, rows = team_folder(settings), []
-    replaced = team_env(settings)
+    replaced = {k: v for k, v in (settings.env or {}).items() if k in TEAM_ENV_KEYS}
     discrete_dt = settings.rta_spec.get("discrete_dt")
     for run, team in teams:
-        per_setting = {}
+        per_setting, M, composed = {}, team.composition.num_deputies, {}
         for setting in team_settings(settings):
             metrics, recorded = done[run, setting]
             episodes = {k: v.tolist() for k, v in metrics.items()}
             summary = summarize({k: v if v.dim() == 1 else v.mean(-1) for k, v in metrics.items()})
             per_setting[setting] = {"summary": summary, "episodes": episodes}
-            rows.append({"run": shown(run), "num_deputies": team.keywords["num_deputies"], "obs": team.keywords["obs"],
+            composed[setting] = settings.composition(team.composition, setting).to_dict()
+            rows.append({"run": shown(run), "num_deputies": M, "obs": team.composition.obs,
                          "algorithm": team.checkpoint["algorithm"], "policy": team.checkpoint["policy"],
                          "seed": team.checkpoint["config"].get("seed"), "finished": bool(team.checkpoint["finished"]),
                          "rta": setting, **run_scores(episodes)})
             if settings.figures and recorded:
-                title = f"{shown(run)}: M = {team.keywords['num_deputies']}, RTA {setting}"
+                title = f"{shown(run)}: M = {M}, RTA {setting}"
                 plots.save(plots.team_figure(recorded[0], title), run / folder / f"trajectories_{setting}")
         evaluated = {"episodes": settings.episodes, "seed": settings.seed,
                      "env": "training" if settings.env is None else replaced, "discrete_dt": discrete_dt,
-                     "settings": per_setting}
+                     "composition_eval": composed, "settings": per_setting}
         atomic_text(run / folder / "metrics.json", json.dumps(evaluated, indent=1, default=float) + "\n")
     table = team_table(rows)
     where = "runs' own envs" if settings.env is None else \

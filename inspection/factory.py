@@ -1,9 +1,10 @@
 """The one place an env is assembled: the base ``InspectionEnv``, then the transforms a config lists, in order.
 
-Every entry point (train, evaluate, the lab) builds its env here::
+Every entry point (train, evaluate, the lab) builds its env here, one deputy's or a team's (``num_deputies`` among
+the env keywords: the observation normalization is then the agent group's)::
 
     base = InspectionEnv(batch_size=[num_envs], obs=..., **env)
-    TransformedEnv(base, Compose(InitTracker(), *transforms, observation_norm(obs)))
+    TransformedEnv(base, Compose(InitTracker(), *transforms, observation_norm(obs, group=GROUP if a team else None)))
 
 ``transforms`` is a sequence of transform specs, each one of
 - a torchrl ``Transform`` instance (used as it is);
@@ -34,8 +35,13 @@ from dataclasses import dataclass, field
 import torch
 from torchrl.envs import Compose, InitTracker, Transform, TransformedEnv
 
+from inspection.constants import GROUP
 from inspection.env import InspectionEnv
 from inspection.transforms import observation_norm
+
+# the one slot a team refuses, and why (the schema says it before any work, the composition of a stored run too)
+LAB_NOISE_ON_A_TEAM = ("lab_noise is one deputy's: LabNoise and LabInTheLoop measure the flat position and velocity, "
+                       f"a team's sit under its {GROUP!r} group; a team trains and evaluates with lab_noise=off")
 
 
 def transform_enabled(spec) -> bool:
@@ -174,8 +180,8 @@ def make_env(
 
     Args:
         obs: the observation variant ("none" | "all").
-        env: ``InspectionEnv`` keywords (reward, illumination, crash_radius, max_distance, max_steps, dt); a
-            ``_target_`` key, if any, is ignored (the base env is always ``InspectionEnv``).
+        env: ``InspectionEnv`` keywords (reward, illumination, crash_radius, max_distance, max_steps, dt; a team's
+            ``num_deputies``); a ``_target_`` key, if any, is ignored (the base env is always ``InspectionEnv``).
         transforms: transform specs (see the module doc), e.g. a ``LabNoise`` then a ``SafetyFilter``, in a
             sequence or by slot name (a mapping, in order).
         trusted: False for specs read from a file: only registered transforms, see :func:`build_transform`.
@@ -187,15 +193,16 @@ def make_env(
     keywords = {str(k): v for k, v in dict(env or {}).items() if k != "_target_"}
     base = InspectionEnv(batch_size=[num_envs], obs=obs, sun_angle_obs=sun_angle_obs, device=device, seed=seed,
                          **keywords)
-    chain = [InitTracker(), *(t for t in built if t is not None), observation_norm(obs, sun_angle_obs)]
+    group = GROUP if keywords.get("num_deputies") is not None else None
+    chain = [InitTracker(), *(t for t in built if t is not None), observation_norm(obs, sun_angle_obs, group)]
     return TransformedEnv(base, Compose(*chain))
 
 
 # ------------------------------------------------- the composition, stored and replayed
 @dataclass(frozen=True)
 class Composition:
-    """What an env is, as data: the observation variant, the base env's keywords and the transform specs by
-    slot, in the order they act. Train stores it in every checkpoint (:meth:`to_dict`); evaluate rebuilds the
+    """What an env is, as data: the observation variant, the base env's keywords (a team's with ``num_deputies``)
+    and the transform specs by slot, in the order they act. Train stores it in every checkpoint (:meth:`to_dict`); evaluate rebuilds the
     run's env from it (:meth:`replace` swaps one slot, e.g. the filter, and keeps every other transform).
 
     ``transforms`` maps a slot name (the config's ``transforms`` keys: ``lab_noise``, ``rta``, or any a user
@@ -219,6 +226,13 @@ class Composition:
             check_plain_data(self.env, "env")
             for slot, spec in self.transforms.items():
                 check_stored(spec, slot)
+        if self.num_deputies is not None and self.enabled("lab_noise"):
+            raise ValueError(f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={self.transforms['lab_noise']!r}")
+
+    @property
+    def num_deputies(self) -> int | None:
+        """A team's size (its env keyword), None for one deputy."""
+        return self.env.get("num_deputies")
 
     def replace(self, env: Mapping | None = None, **transforms) -> "Composition":
         """The same composition with ``env`` keywords merged over its own and the given slots replaced (a slot

@@ -38,6 +38,7 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED, MAX_DEPUTIES, TEAM_ALGORITHMS, TEAM_POLICIES
+from inspection.factory import LAB_NOISE_ON_A_TEAM
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
@@ -388,9 +389,10 @@ class TrainConfig(RunSchema):
         if node.train.population != 1:
             return [f"train.population is one deputy's: a team trains one run per job, got "
                     f"train.population={node.train.population}"]
-        return [f"transforms.{slot} is one deputy's: a team's env takes the filter (rta) only, got transforms.{slot}="
-                f"{OmegaConf.to_container(spec)}" for slot, spec in node.transforms.items()
-                if slot != "rta" and spec is not None and spec.get("enabled", True)][:1]
+        noise = node.transforms.get("lab_noise")
+        if noise is not None and noise.get("enabled", True):
+            return [f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={OmegaConf.to_container(noise)}"]
+        return []
 
 
 @dataclass

@@ -10,10 +10,9 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 
 from inspection.collect import bulk_door, rollouts
-from inspection.factory import Composition
+from inspection.factory import Composition, make_env
 from inspection.networks import SamplingPolicy, policy_network, stochastic_actor
 from inspection.team.networks import team_actor, team_policy_network
-from inspection.team.train import make_env as make_team_env
 
 FILTER = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
 
@@ -31,7 +30,7 @@ def plain():
 
 
 def team():
-    env = make_team_env({"num_deputies": 2, "obs": "none", "max_steps": 20}, 4, "cpu", 0)
+    env = make_env("none", 4, env={"num_deputies": 2, "max_steps": 20}, device="cpu", seed=0)
     network = team_policy_network("none", 2, init_log_std=-1.0)
     return env, team_actor(network), SamplingPolicy(network, group="deputies")
 

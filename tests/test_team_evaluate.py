@@ -182,3 +182,41 @@ def test_the_one_evaluation_reads_team_runs_and_single_runs_side_by_side(two_tea
               "rta_settings=[off]", f"hydra.run.dir={tmp_path / 'evaluate_off'}", cwd=tmp_path)
     assert off.returncode == 0, off.stderr[-3000:]
     assert {r["rta"] for r in csv.DictReader((alone / "team_evaluation" / "team_runs.csv").open())} == {"off"}
+
+
+def test_a_team_trained_with_a_transform_of_its_own_and_a_reward_mapping_is_replayed(tmp_path):
+    """A team of 2 trained with ``+transforms.mine`` (torchrl's StepCounter, ending every episode after 7 steps) and
+    ``env.reward={new_point: 0.2, delta_v: 0}`` stores both in its checkpoint's composition; ``inspection.evaluate``
+    in the run's own env rebuilds them: every episode lasts 7 of the 30 steps asked, and each deputy's return is 0.2
+    times the team's n_p (the mapping by hand; the paper's reward would charge ΔV). In the replayed env, a step's
+    reward is 0.2 per point seen so far (those seen at reset are paid at the first step)."""
+    from inspection.team.checkpoint import load_team_checkpoint, read_team_policy
+
+    run_dir = tmp_path / "run"
+    mine = "{_target_: torchrl.envs.StepCounter, max_steps: 7, step_count_key: mine_steps}"
+    trained = run("inspection.train", "+obs=none", "team=2", "ppo=fast", "ppo.num_envs=4", "ppo.batch_size=256",
+                  "ppo.minibatch_size=128", "ppo.epochs=1", "train.total_steps=256", "train.eval_episodes=0",
+                  "env.reward={new_point: 0.2, delta_v: 0}", f"+transforms.mine={mine}", "progress=false",
+                  f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    evaluated = run("inspection.evaluate", f"run={run_dir}", "episodes=3", "max_steps=30", "in_training_env=true",
+                    "rta_settings=[off,centralized]", "figures=false", "export=false", "progress=false",
+                    f"hydra.run.dir={tmp_path / 'launch'}", cwd=tmp_path)
+    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    stored = json.loads((run_dir / "team_evaluation" / "metrics.json").read_text())
+    for setting in ("off", "centralized"):
+        composition = stored["composition_eval"][setting]
+        assert composition["transforms"]["mine"]["_target_"] == "torchrl.envs.StepCounter"
+        assert composition["env"]["reward"] == {"new_point": 0.2, "delta_v": 0}
+        episodes = stored["settings"][setting]["episodes"]
+        assert episodes["length"] == [7.0, 7.0, 7.0]
+        assert episodes["return"] == pytest.approx([0.2 * n for n in episodes["num_inspected"]], rel=1e-12)
+        assert min(episodes["delta_v"]) > 0  # the paper's reward would differ from the mapping's
+    _, replayed = read_team_policy(load_team_checkpoint(run_dir))
+    env = replayed.build(2, seed=0)
+    assert [type(t).__name__ for t in env.transform] == ["InitTracker", "StepCounter", "Compose"]
+    td = env.reset()
+    td[GROUP, "action"] = torch.zeros(2, 2, 3)
+    nxt = env.step(td)["next"]
+    expected = (0.2 * nxt["num_inspected"].double()).float().unsqueeze(1).expand(2, 2, 1)
+    assert torch.allclose(nxt[GROUP, "reward"], expected, rtol=1e-6) and nxt["mine_steps"].tolist() == [[1], [1]]

@@ -136,7 +136,7 @@ def test_one_entry_point_trains_a_team_of_two_or_one_deputy_and_a_team_goes_on(t
     assert f"python -m inspection.train train.resume={team}" in stopped.stdout
     first = load_checkpoint(team)
     assert (first["num_deputies"], first["collected_steps"], first["finished"]) == (2, 128, False)
-    assert first["env"]["num_deputies"] == 2 and first["state_dict"]["networks.0.0.weight"].shape[1] == 12
+    assert first["composition"]["env"]["num_deputies"] == 2 and first["state_dict"]["networks.0.0.weight"].shape[1] == 12
     resumed = run_team_train(f"train.resume={team}", "train.stop_after_iterations=null", *QUIET)
     assert "at iteration 1, 128 of 384 steps" in resumed.stdout + resumed.stderr  # goes on, not again from 0
     assert "done: 384 steps, 3 iterations; 256 steps in" in resumed.stdout + resumed.stderr
@@ -191,9 +191,12 @@ def test_a_tiny_run_writes_team_and_deputy_curves_and_a_checkpoint(tiny_run):
     assert (checkpoint["format"], checkpoint["version"], checkpoint["num_deputies"]) == ("inspection-ppo", 2, 3)
     assert (checkpoint["collected_steps"], checkpoint["iteration"], checkpoint["finished"]) == (768, 3, True)
     assert (checkpoint["policy"], checkpoint["algorithm"], checkpoint["critic"]) == ("shared", "mappo", "centralized")
-    assert checkpoint["env"] == {"num_deputies": 3, "obs": "all", "sun_angle_obs": "wrapped", "reward": "paper",
-                                 "illumination": True, "crash_radius": 10.0, "collision_distance": 10.0,
-                                 "max_distance": 1000.0, "max_steps": 20, "dt": 10.0, "start_separation": 20.0}
+    composition = checkpoint["composition"]  # as one deputy's: the env keywords and the transform slots
+    assert (composition["obs"], composition["sun_angle_obs"]) == ("all", "wrapped")
+    assert composition["env"] == {"num_deputies": 3, "reward": "paper", "illumination": True, "crash_radius": 10.0,
+                                  "max_distance": 1000.0, "max_steps": 20, "dt": 10.0}
+    assert [(slot, spec["enabled"]) for slot, spec in composition["transforms"].items()] == [("lab_noise", False),
+                                                                                            ("rta", False)]
     assert {"optimizer", "kl_coeff", "rng", "value", "state_dict", "config", "choices"} <= checkpoint.keys()
     assert checkpoint["env_state"]["delta_v_scale"].item() == pytest.approx(0.001)
     assert checkpoint["choices"]["team"] == "3" and checkpoint["config"]["team"]["num_deputies"] == 3
@@ -224,7 +227,7 @@ def test_a_single_nnc_checkpoint_is_refused_by_name(tmp_path):
 
 def test_a_team_checkpoint_of_the_earlier_format_reads_as_the_one_format(tmp_path):
     """The shipped team (format "inspection-team-ppo", version 1) and a hand-made one of that format read with
-    num_deputies from their env keywords; the single deputy's reader refuses them by name."""
+    num_deputies and a composition from their env keywords; the single deputy's reader refuses them by name."""
     shipped = torch.load(TEAM_POLICY, weights_only=True)
     assert (shipped["format"], shipped["version"]) == ("inspection-team-ppo", 1)  # as shipped, not rewritten
     assert load_checkpoint(TEAM_POLICY)["num_deputies"] == 3
@@ -232,7 +235,8 @@ def test_a_team_checkpoint_of_the_earlier_format_reads_as_the_one_format(tmp_pat
            "state_dict": {}, "value": {}, "config": {}, "env": {"num_deputies": 2, "obs": "none", "sun_angle_obs": "wrapped"}}
     path = save_checkpoint(tmp_path / "old.pt", old)
     read = load_team_checkpoint(path)
-    assert (read["num_deputies"], read["obs"], read["format"], read["composition"]) == (2, "none", "inspection-ppo", None)
+    assert (read["num_deputies"], read["obs"], read["format"]) == (2, "none", "inspection-ppo")
+    assert read["composition"] == {"obs": "none", "sun_angle_obs": "wrapped", "env": {"num_deputies": 2}, "transforms": {}}
     with pytest.raises(ValueError, match="is a team of 2 deputies: inspection.team.checkpoint.load_team_policy"):
         load_policy(path)
 
@@ -278,12 +282,12 @@ def test_a_sweep_trains_one_deputy_with_the_shared_policy_and_ippo(tmp_path):
     jobs = sorted(p for p in sweep.iterdir() if p.is_dir())
     assert [p.name for p in jobs] == ["0_M1", "1_M2"]
     one = load_team_checkpoint(jobs[0])
-    assert one["finished"] and one["collected_steps"] == 768 and one["env"]["num_deputies"] == 1
+    assert one["finished"] and one["collected_steps"] == 768 and one["composition"]["env"]["num_deputies"] == 1
     assert (one["policy"], one["algorithm"], one["critic"]) == ("shared", "ippo", "per_deputy")
     tags = set(scalars(jobs[0]).Tags()["scalars"])
     assert {"episode/reward", "deputy_0/delta_v", "train_eval/mean/num_inspected"} <= tags
     assert "episode/min_pair_distance" not in tags  # no pairs in a team of one
-    assert load_team_checkpoint(jobs[1])["env"]["num_deputies"] == 2
+    assert load_team_checkpoint(jobs[1])["composition"]["env"]["num_deputies"] == 2
 
 
 # ------------------------------------------------- training under the team filter
@@ -362,7 +366,8 @@ def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_
     ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0, got -10.0"),
     ("train.population=2", "error: train.population is one deputy's: a team trains one run per job, got "
                            "train.population=2"),
-    ("lab_noise=on", "error: transforms.lab_noise is one deputy's: a team's env takes the filter (rta) only"),
+    ("lab_noise=on", "error: lab_noise is one deputy's: LabNoise and LabInTheLoop measure the flat position and "
+                     "velocity, a team's sit under its 'deputies' group"),
 ])
 def test_what_a_team_does_not_take_is_one_line_before_any_work(tmp_path, override, message):
     run_dir = tmp_path / "run"

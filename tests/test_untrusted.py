@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from inspection import POLICIES_DIR
-from inspection.checkpoint import load_policy
+from inspection.checkpoint import load_checkpoint, load_policy
 from inspection.factory import UntrustedSpec, build_transform, register_transform, registered_transform
 from inspection.rta.transform import SafetyFilter
-from inspection.team.checkpoint import load_team_policy
+from inspection.team.checkpoint import load_team_checkpoint, load_team_policy, read_team_policy
 
 SHIPPED = POLICIES_DIR / "baseline_none.pt"
 TEAM = POLICIES_DIR / "team_3_all.pt"
@@ -48,9 +48,11 @@ def _cases(tmp_path):
     ]
 
 
-def _malicious_run(tmp_path, spec, name="run"):
-    """A run folder whose checkpoint is the shipped NNC with ``spec`` in a transform slot of its own."""
-    checkpoint = torch.load(SHIPPED, weights_only=True)
+def _malicious_run(tmp_path, spec, name="run", team=False):
+    """A run folder whose checkpoint is the shipped NNC (``team``: the shipped team of 3, in the one format: its
+    composition stored as one deputy's) with ``spec`` in a transform slot of its own."""
+    checkpoint = {k: v for k, v in load_checkpoint(TEAM).items() if k not in ("path", "env")} if team else \
+        torch.load(SHIPPED, weights_only=True)
     checkpoint["composition"]["transforms"]["mine"] = spec
     run = tmp_path / name
     (run / "checkpoints").mkdir(parents=True)
@@ -76,6 +78,26 @@ def test_load_policy_refuses_each_by_name_and_runs_nothing(tmp_path):
         assert name in message and "'mine'" in message and "trust" in message, message
         assert "\n" not in message
         assert _untouched(effect) and _snapshot(tmp_path) == before, name
+
+
+def test_a_team_checkpoint_is_refused_the_same_and_runs_only_when_trusted(tmp_path):
+    """A team's stored composition is read by the same rules: each case refused by name, nothing run; trusted, the
+    file's torch.load of a pickle runs its shell command."""
+    for i, (name, spec, effect) in enumerate(_cases(tmp_path)):
+        run = _malicious_run(tmp_path, spec, f"team{i}", team=True)
+        before = _snapshot(tmp_path)
+        for read in (load_team_policy, lambda path: read_team_policy(load_team_checkpoint(path))):
+            with pytest.raises(UntrustedSpec) as error:
+                read(run)
+            message = str(error.value)
+            assert name in message and "'mine'" in message and "trust" in message and "\n" not in message, message
+            assert _untouched(effect) and _snapshot(tmp_path) == before, name
+    _, spec, marker = _cases(tmp_path)[0]
+    _, composition = read_team_policy(load_team_checkpoint(_malicious_run(tmp_path, spec, "team", team=True)),
+                                      trusted=True)
+    with pytest.raises(ValueError, match="not a torchrl Transform"):
+        composition.build(1)
+    assert marker.exists()
 
 
 def test_trusted_runs_the_same_file(tmp_path):
@@ -107,6 +129,19 @@ def test_the_evaluation_and_the_lab_refuse_each_in_one_line(tmp_path):
             assert out.returncode == 2, (entry[0], out.stderr[-2000:])
             assert len(lines) == 1 and name in lines[0] and "trust=true" in lines[0], (entry[0], out.stderr)
             assert _untouched(effect) and _snapshot(tmp_path) == before, (entry[0], name)
+
+
+@pytest.mark.integration
+def test_the_evaluation_refuses_each_in_a_team_checkpoint_in_one_line(tmp_path):
+    for i, (name, spec, effect) in enumerate(_cases(tmp_path)):
+        run = _malicious_run(tmp_path, spec, f"team{i}", team=True)
+        before = _snapshot(tmp_path)
+        out = _cli("inspection.evaluate", f"run={run}", "episodes=2", "max_steps=5", "progress=false",
+                   f"hydra.run.dir={tmp_path / 'evaluate'}", cwd=tmp_path)
+        lines = out.stderr.strip().splitlines()
+        assert out.returncode == 2, out.stderr[-2000:]
+        assert len(lines) == 1 and name in lines[0] and "'mine'" in lines[0] and "trust=true" in lines[0], out.stderr
+        assert _untouched(effect) and _snapshot(tmp_path) == before, name
 
 
 @pytest.mark.integration

@@ -1,11 +1,12 @@
 """A team of deputies' run (docs/teams.md, "Training a team"): the :class:`inspection.trainer.Recipe` that
 ``python -m inspection.train +obs=all team=3`` trains with :mod:`inspection.trainer`'s loop.
 
-The team env is ``InspectionEnv(num_deputies=M)`` (torchrl's agent group ``deputies`` at [B, M]) with ``observation_norm``
-and, with ``rta=on``, ``SafetyFilter`` (in ``rta.mode``) on the action path; the networks are :mod:`inspection.team.networks`
+The team env is the factory's composition of ``InspectionEnv(num_deputies=M)`` (torchrl's agent group ``deputies`` at
+[B, M]), its transform slots as one deputy's (``rta=on``: ``SafetyFilter`` in ``rta.mode``; ``+transforms.<name>``)
+and the group's ``observation_norm``; the networks are :mod:`inspection.team.networks`
 (shared or per-deputy policy, MAPPO's centralized or IPPO's own critic); PPO is :mod:`inspection.ppo`'s on the
 group's keys, each deputy's step one sample and a step a team step. The checkpoint is
-:class:`inspection.checkpoint.Checkpoint` with ``num_deputies`` = M, read back by
+:class:`inspection.checkpoint.Checkpoint` with ``num_deputies`` = M and the composition, read back by
 :func:`inspection.team.checkpoint.load_team_policy`.
 """
 
@@ -17,21 +18,18 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
-from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from inspection.constants import TEAM_ALGORITHMS
-from inspection.env import GROUP, InspectionEnv
-from inspection.factory import build_transform
+from inspection.env import GROUP
+from inspection.factory import Composition
 from inspection.networks import HIDDEN
 from inspection.ppo import Learner, make_learner
 from inspection.rollout import run_episodes, summarize
-from inspection.team.checkpoint import env_keywords
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
 from inspection.trainer import Run, finished_episodes
-from inspection.transforms import observation_norm
 
 # the team metrics of inspection.rollout.episode_metrics that the curves show (min_pair_distance only for M > 1)
 TEAM_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "deputy_collision", "out_of_bounds", "length",
@@ -41,26 +39,18 @@ NESTED_KEYS = {"value": (GROUP, "state_value"),
                **{name: (GROUP, name) for name in ("reward", "done", "terminated", "advantage", "value_target")}}
 
 
-# ------------------------------------------------------------------ pieces
-def make_env(keywords: dict, num_envs: int, device, seed: int, rta: dict | None = None) -> TransformedEnv:
-    """``InspectionEnv(**keywords)`` for ``num_envs`` teams behind the float32 door; with ``rta`` (the config's
-    rta group, a ``SafetyFilter`` spec: ``enabled``, ``mode``, ``discrete_dt``, ...) the team filter on the action path."""
-    base = InspectionEnv(batch_size=[num_envs], device=device, seed=seed, **keywords)
-    safety = build_transform(rta) if rta is not None else None  # None with rta=off
-    transforms = [InitTracker()] + ([safety] if safety is not None else [])
-    return TransformedEnv(base, Compose(*transforms, observation_norm(group=GROUP)))
-
-
 class Team:
-    """A team's run: ``cfg.team`` (M deputies, the policy's and critic's layout), the team env of ``cfg.env`` with
-    ``cfg.rta``'s team filter (``rta=on``: ``rta.mode``, decentralized unless given)."""
+    """A team's run: ``cfg.team`` (M deputies, the policy's and critic's layout), the env of its composition (``env``
+    with ``num_deputies`` and the ``transforms`` slots; ``rta=on``: the team filter in ``rta.mode``)."""
 
     group = GROUP
 
     def __init__(self, cfg: DictConfig, choices: dict):
         self.cfg, team, rta, M = cfg, cfg.team, cfg.rta, cfg.team.num_deputies
-        self.rta = OmegaConf.to_container(rta, resolve=True)
-        self.mode = rta.mode if rta.enabled else "off"
+        self.composition = Composition(cfg.obs.variant, cfg.obs.sun_angle_obs,
+                                       {"num_deputies": M, **OmegaConf.to_container(cfg.env, resolve=True)},
+                                       OmegaConf.to_container(cfg.transforms, resolve=True))
+        self.mode = rta.mode if self.composition.enabled("rta") else "off"
         self.tags = TEAM_TAGS if M > 1 else TEAM_TAGS[:-1]  # no pair in a team of one (+inf)
         self.label = f"team train M={M} {team.algorithm} obs={cfg.obs.variant} seed={cfg.seed}"
         mode = self.mode if rta.discrete_dt is None else f"{self.mode} (discrete_dt={rta.discrete_dt:g})"
@@ -70,10 +60,9 @@ class Team:
     def build(self, device: torch.device, seed: int) -> Learner:
         """The team env for ``ppo.num_envs`` teams and fresh networks; the loss and GAE on the group's keys,
         advantages standardized per deputy."""
-        cfg, ppo, team, obs = self.cfg, self.cfg.ppo, self.cfg.team, self.cfg.obs.variant
+        ppo, team, obs = self.cfg.ppo, self.cfg.team, self.cfg.obs.variant
         torch.manual_seed(seed)
-        env = make_env({"num_deputies": team.num_deputies, "obs": obs, "sun_angle_obs": cfg.obs.sun_angle_obs,
-                        **OmegaConf.to_container(cfg.env, resolve=True)}, ppo.num_envs, device, seed, self.rta)
+        env = self.composition.build(ppo.num_envs, device=device, seed=seed)
         actor_net = team_policy_network(obs, team.num_deputies, team.policy, init_log_std=ppo.init_log_std).to(device)
         value_net = team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device)
         return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), ppo,
@@ -92,7 +81,7 @@ class Team:
     def checkpoint_fields(self, learner: Learner) -> dict:
         team = self.cfg.team
         return {"obs": self.cfg.obs.variant, "sun_angle_obs": self.cfg.obs.sun_angle_obs, "hidden": list(HIDDEN),
-                "composition": None, "num_deputies": team.num_deputies, "env": env_keywords(learner.env.base_env),
+                "composition": self.composition.to_dict(), "num_deputies": team.num_deputies,
                 "policy": team.policy, "algorithm": team.algorithm, "critic": TEAM_ALGORITHMS[team.algorithm]}
 
     def hparams(self, writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
@@ -112,7 +101,7 @@ class Team:
     def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
         """``train.eval_episodes`` deterministic team episodes in the run's own env, its filter too."""
         episodes = run.cfg.train.eval_episodes
-        env = make_env(env_keywords(learner.env.base_env), episodes, run.device, run.cfg.train.eval_seed, self.rta)
+        env = self.composition.build(episodes, device=run.device, seed=run.cfg.train.eval_seed)
         metrics, _ = run_episodes(deterministic_team_policy(learner.actor_net), env)
         write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys=self.tags)
         result = summarize(metrics)
