@@ -225,6 +225,20 @@ def test_a_single_nnc_checkpoint_is_refused_by_name(tmp_path):
         load_team_policy(path)
 
 
+def test_the_evaluation_reads_a_team_checkpoint_once(tmp_path, monkeypatch):
+    """``inspection.evaluate`` reads a team run's file once (one torch.load), and its policy and composition from it."""
+    import shutil
+
+    from inspection import evaluate
+
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    shutil.copy(TEAM_POLICY, tmp_path / "run" / "checkpoints" / CHECKPOINT_NAME)
+    loads, load = [], torch.load
+    monkeypatch.setattr(torch, "load", lambda *args, **kwargs: loads.append(args) or load(*args, **kwargs))
+    team = evaluate._read_run(tmp_path / "run", evaluate.EvaluationSettings())
+    assert len(loads) == 1 and isinstance(team, evaluate.TeamRun) and team.composition.num_deputies == 3
+
+
 def test_a_team_checkpoint_of_the_earlier_format_reads_as_the_one_format(tmp_path):
     """The shipped team (format "inspection-team-ppo", version 1) and a hand-made one of that format read with
     num_deputies and a composition from their env keywords; the single deputy's reader refuses them by name."""
