@@ -8,13 +8,12 @@ import gymnasium
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.envs import TransformedEnv
 
 from inspection import chief, dynamics
 from inspection.env import InspectionEnv
+from inspection.factory import make_env
 from inspection.rollout import END_KEYS, episode_metrics
 from inspection.task import observation_features, observation_scale, observation_size
-from inspection.transforms import observation_norm
 
 START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box
 STEP_INFO_KEYS = ("num_inspected", "delta_v", "episode_delta_v", "success", "crash", "out_of_bounds", "step_count")
@@ -75,13 +74,14 @@ class InspectionGymEnv(gymnasium.Env):
             raise ValueError(
                 f"render_mode must be one of {list(RENDER_MODES)}, got {render_mode!r}")
         self.render_mode = render_mode
-        env_kwargs.setdefault("obs", "all")
         env_kwargs.pop("batch_size", None)
-        base = InspectionEnv(batch_size=[1], **env_kwargs)
+        obs, sun_angle_obs, seed, device = (env_kwargs.pop(k, default) for k, default in (
+            ("obs", "all"), ("sun_angle_obs", "wrapped"), ("seed", None), ("device", None)))
+        self._env = make_env(obs, 1, env=env_kwargs, sun_angle_obs=sun_angle_obs, seed=seed, device=device)
+        base = self._env.base_env
         self.max_steps = base.max_steps  # steps: the env's own truncation
-        self._env = TransformedEnv(base, observation_norm(env_kwargs["obs"], env_kwargs.get("sun_angle_obs", "wrapped")))
         low, high = observation_bounds(base)
-        self.observation_space = gymnasium.spaces.Box(low, high, shape=(observation_size(env_kwargs["obs"]),),
+        self.observation_space = gymnasium.spaces.Box(low, high, shape=(observation_size(obs),),
                                                       dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self._td = None

@@ -13,11 +13,10 @@ import gymnasium
 import numpy as np
 import torch
 from pettingzoo import ParallelEnv
-from torchrl.envs import TransformedEnv
 
-from inspection.env import GROUP, InspectionEnv
+from inspection.constants import GROUP
+from inspection.factory import make_env
 from inspection.gym import observation_bounds
-from inspection.transforms import observation_norm
 
 TEAM_INFO_KEYS = ("num_inspected", "episode_delta_v", "success", "crash", "deputy_collision", "out_of_bounds",
                   "min_pair_distance", "step_count")
@@ -41,9 +40,11 @@ class InspectionParallelEnv(ParallelEnv):
 
     def __init__(self, num_deputies: int = 2, **env_kwargs):
         env_kwargs.pop("batch_size", None)
-        base = InspectionEnv(batch_size=[1], num_deputies=num_deputies, **env_kwargs)
-        self._base = base
-        self._env = TransformedEnv(base, observation_norm(group=GROUP))
+        obs, sun_angle_obs, seed, device = (env_kwargs.pop(k, default) for k, default in (
+            ("obs", "all"), ("sun_angle_obs", "wrapped"), ("seed", None), ("device", None)))
+        self._env = make_env(obs, 1, env={"num_deputies": num_deputies, **env_kwargs}, sun_angle_obs=sun_angle_obs,
+                             seed=seed, device=device)
+        base = self._env.base_env
         self.possible_agents = [f"deputy_{i}" for i in range(num_deputies)]
         self.agents: list[str] = []
         low, high = observation_bounds(base)
