@@ -47,8 +47,8 @@ def episode_metrics(end: Mapping) -> dict[str, torch.Tensor]:
     ``deputy_delta_v`` (each deputy's ΔV, m/s). Train's episode curves and evaluate's tables both come from here."""
     team = "deputy_collision" in end.keys()
     n = end["step_count"].shape[0]
-    value = {k: end[k].reshape(n, -1).double() for k in (TEAM_END_KEYS if team else END_KEYS)}
-    value = {k: v[:, 0] if v.shape[1] == 1 and not isinstance(k, tuple) else v for k, v in value.items()}
+    value = {k: end[k].reshape(end[k].shape[:2] if isinstance(k, tuple) else n).double()  # [n, M] or [n]
+             for k in (TEAM_END_KEYS if team else END_KEYS)}
     success, length = value["success"], value["step_count"]
     metrics = {"num_inspected": value["num_inspected"], "delta_v": value["episode_delta_v"], "success": success,
                "reward": paper_reward(value["num_inspected"], value["episode_delta_v"]),

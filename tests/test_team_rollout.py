@@ -56,3 +56,17 @@ def test_a_collision_course_ends_at_the_step_the_relative_cw_motion_predicts():
     assert metrics["deputy_collision"].item() == 1 and metrics["length"].item() == k
     assert metrics["min_pair_distance"].item() == pytest.approx(gap, rel=1e-9)
     assert metrics["crash"].item() == 0 and math.isnan(metrics["steps_to_success"].item())
+
+
+def test_a_batch_where_no_episode_ended_has_empty_metrics():
+    """A collected batch may end no episode (one deputy's or a team's): every metric is then empty, [0] ([0, M])."""
+    from inspection.trainer import finished_episodes
+
+    for M in (None, 3):
+        env = InspectionEnv(batch_size=[2], num_deputies=M, obs="none", seed=0)
+        data = env.rollout(3, break_when_any_done=False)  # [B, T]: 30 s, no episode ends
+        assert not data["next", "done"].any()
+        metrics = finished_episodes(data)
+        assert metrics["length"].shape == (0,) and metrics["reward"].shape == (0,)
+        if M is not None:
+            assert metrics["deputy_delta_v"].shape == (0, 3)
