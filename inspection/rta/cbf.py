@@ -1,24 +1,8 @@
-"""The six control barrier functions of the inspection task (docs/filter.md), with analytic gradients.
+"""The control barrier functions of the filter as data, with analytic gradients (docs/filter.md, "The six CBFs").
 
-Pure, batched tensor functions of a state ``[N, 6]`` = (x, y, z, vx, vy, vz) in Hill's frame (m, m/s),
-float64. ``h >= 0`` is safe. Every function stays finite at ``d = r_c``, ``d = r_max`` and ``p = 0``
-(where the reference returns NaN): square roots and divisions are guarded, see ``_SQRT_FLOOR`` and
-``_D_FLOOR``. Away from those points the guards change nothing in float64.
-
-| # | h(x)                                                   | alpha(s)            | bias  |
-|---|--------------------------------------------------------|---------------------|-------|
-| 1 | +-sqrt(2 a_max |d - r_c|) + v_r   (- when d < r_c)    | 0.01 s + 0.001 s^3  | 0     |
-| 2 | +-sqrt(2 a_max |r_max - d|) - v_r (- when d > r_max)  | 0.01 s + 0.001 s^3  | -1e-3 |
-| 3 | nu0 + nu1 sqrt(|p|^2 + 1e-5) - sqrt(|v|^2 + 1e-5)      | 0.05 s + 0.005 s^3  | -1e-3 |
-| 4-6 | v_max^2 - v_i^2                                      | 0.1 s + 0.01 s^3    | -1e-3 |
-
-with d = |p|, v_r = p.v / d (m/s).
-
-A constraint may also read the state *relative to another spacecraft*: an entry with ``other = k`` (such as
-``DeputyCollision``, the pair barrier of a team, docs/teams.md) is evaluated at x - x_k, with x_k the k-th of
-the ``others`` [N, J, 6] handed to ``barriers`` / ``constraint_rows``. Its row takes x_k to drift by CW
-without control (x_k' = A x_k), so ∇h·(x' - x_k') = ∇h·A (x - x_k) + ∇h·B u: the rows of a relative entry
-are those of the relative state, with the deputy's own control.
+Pure, batched functions of states [N, 6] = (x, y, z, vx, vy, vz) in Hill's frame (m, m/s), float64; h >= 0 is safe;
+finite at d = r_c, d = r_max and p = 0 (docs/filter.md, "Finiteness of the barriers"). An entry with ``other = k``
+reads the state relative to ``others[:, k]`` [N, J, 6], which drifts by CW without control (docs/teams.md).
 """
 
 from __future__ import annotations
@@ -38,13 +22,9 @@ NU1 = 2.0 * MEAN_MOTION  # 1/s
 # Computed from constants, as the reference does; the paper rounds it to 0.078.
 A_MAX = U_MAX / MASS - 3.0 * MEAN_MOTION**2 * MAX_DISTANCE - 2.0 * MEAN_MOTION * V_MAX  # m/s^2
 
-# sqrt(2 a_max |d - r_c|) has an infinite slope at the boundary; flooring its argument keeps the gradient
-# finite (a_max / 1e-12 ~ 8e10) and only touches states within 1e-24 m^2/s^2 of it.
-_SQRT_FLOOR = 1e-24
-# v_r = p.v / d is undefined at p = 0; a 1e-9 m floor on d makes it 0 there and changes nothing elsewhere.
-_D_FLOOR = 1e-9
-# sqrt(|.|^2 + eps) of h3, part of its definition in the reference.
-_H3_EPS = 1e-5
+_SQRT_FLOOR = 1e-24  # m^2/s^2 under the roots of h1, h2: a finite slope at the boundary
+_D_FLOOR = 1e-9  # m under v_r = p.v / d: 0 at p = 0
+_H3_EPS = 1e-5  # the reference's sqrt(|.|^2 + eps) of h3
 
 CBF_NAMES = ("chief_collision", "keep_in", "speed_distance", "speed_x", "speed_y", "speed_z")
 # least-violation priority of h1..h6 (larger = violated last): the chief collision first
@@ -100,7 +80,6 @@ def _signed_sqrt_term(gap: torch.Tensor, a_max: float) -> tuple[torch.Tensor, to
     """sign(gap) sqrt(2 a_max |gap|) and its derivative wrt gap, a_max / sqrt(2 a_max |gap|) (> 0)."""
     root = torch.sqrt((2.0 * a_max * gap.abs()).clamp_min(_SQRT_FLOOR))
     value = torch.where(gap >= 0, root, -root)
-    # Both branches have the same slope: d/dg sqrt(2a g) = a/sqrt(2a g), d/dg -sqrt(-2a g) = a/sqrt(-2a g).
     return value, a_max / root
 
 
@@ -126,14 +105,9 @@ def _braking_margin(state: torch.Tensor, a_max: float, radius: float, sign: floa
 
 @dataclass(frozen=True)
 class CBF:
-    """One control barrier function h(x) >= 0 of the filter's constraint set: one row of its QP.
-
-    A constraint is data: its class gives h and its gradient (``value_and_gradient``), the fields its class-K
-    term alpha(s) = alpha_linear s + alpha_cubic s^3 with s = h + bias (for s < 0: negative_gain alpha(s) +
-    negative_offset), its priority ``weight`` in the least-violation fallback, and ``axis``: j when the
-    row's control coefficient lies on u_j alone for every state (the solver folds such rows into bounds).
-    Add a constraint to the filter by adding an instance to its set (``InspectionRTA(extra_constraints=...)``).
-    """
+    """One constraint h(x) >= 0, one row of the QP: its class gives h and dh/dx, its fields the class-K term, the
+    least-violation ``weight`` and ``axis`` (the one control axis of its row, or None); docs/filter.md,
+    "Constraints are data"."""
 
     name: str
     alpha_linear: float
@@ -151,8 +125,7 @@ class CBF:
         raise NotImplementedError
 
     def smooth_value_and_gradient(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """g [N] and dg/dx [N, 6]: a smooth barrier with the zero set and sign of h + bias, for the discrete-time
-        rows (they linearize it). By default h + bias itself."""
+        """g [N] and dg/dx [N, 6]: a smooth barrier with the zero set and sign of h + bias (default h + bias)."""
         h, grad = self.value_and_gradient(state)
         return h + self.bias, grad
 
@@ -226,9 +199,7 @@ class AxisSpeed(CBF):
 
 @dataclass(frozen=True)
 class PlaneKeepOut(CBF):
-    """Stay on the side normal . p >= offset of a plane (m): +-sqrt(2 a_max |n.p - c|) + n.v, like h1 with the
-    plane in place of the chief's sphere. Not one of the paper's six: an example of a constraint added as data.
-    """
+    """Stay where normal . p >= offset (m): +-sqrt(2 a_max |n.p - c|) + n.v, h1 with a plane for the sphere."""
 
     normal: tuple[float, float, float] = (1.0, 0.0, 0.0)
     offset: float = 0.0
@@ -244,15 +215,8 @@ class PlaneKeepOut(CBF):
 
 @dataclass(frozen=True)
 class DeputyCollision(CBF):
-    """Two deputies apart (the reference's ``ConstraintCWHDeputyCollision``), on the relative state
-    Δx = x_i - x_k [N, 6] of this deputy i and the teammate ``other`` = k:
-
-        h = +-sqrt(4 a_max |d - R|) + Δp.Δv / d   (- when d < R),  d = |Δp|, R = ``collision_radius``.
-
-    4 a_max rather than h1's 2 a_max: both deputies can brake, so their separation can be braked at 2 a_max,
-    and sqrt(2 (2 a_max) (d - R)) is the closing speed that this stops within d - R. Guarded at d = R and
-    Δp = 0 like h1 (``_SQRT_FLOOR``, ``_D_FLOOR``): finite there, where the reference returns NaN.
-    """
+    """The pair barrier +-sqrt(4 a_max |d - R|) + Δp.Δv / d (- when d < R) on Δx = x_i - others[:, k] [N, 6]
+    (docs/teams.md, "The pair barrier")."""
 
     collision_radius: float = COLLISION_RADIUS
     a_max: float = A_MAX
@@ -260,7 +224,6 @@ class DeputyCollision(CBF):
 
     def value_and_gradient(self, state):
         d, p_hat, v_r, dvr_dp = _radial(state)
-        # sqrt(2 a' |gap|) with a' = 2 a_max is sqrt(4 a_max |gap|); its slope a' / sqrt(...)
         root, slope = _signed_sqrt_term(d - self.collision_radius, 2.0 * self.a_max)
         return root + v_r, torch.cat([slope[:, None] * p_hat + dvr_dp, p_hat], -1)
 
@@ -285,8 +248,7 @@ def paper_cbfs(params: CBFParams = CBFParams(), weights: tuple[float, ...] = PAP
 
 
 def _frame(state: torch.Tensor, cbf: CBF, others: torch.Tensor | None) -> torch.Tensor:
-    """The state [N, 6] that ``cbf`` reads: the deputy's own, or for an entry with ``other = k`` the state
-    relative to ``others[:, k]`` ([N, J, 6])."""
+    """The state [N, 6] that ``cbf`` reads: its own, or relative to ``others[:, k]``."""
     if cbf.other is None:
         return state
     if others is None or not 0 <= cbf.other < others.shape[1]:
@@ -299,11 +261,8 @@ def _frame(state: torch.Tensor, cbf: CBF, others: torch.Tensor | None) -> torch.
 
 
 def barriers(state: torch.Tensor, cbfs, others: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """h [N, K] (without bias) and dh/dx [N, K, 6] of a constraint set ``cbfs`` (K entries) at state [N, 6].
-
-    ``others`` [N, J, 6]: the other spacecraft that relative entries (``other = k``) read; for such an entry
-    the gradient is the one wrt the relative state (= wrt the deputy's state; wrt x_k it is its negative).
-    """
+    """h [N, K] (without bias) and dh/dx [N, K, 6] of the K entries ``cbfs`` at state [N, 6]; a relative entry's
+    gradient is wrt the relative state (``others`` [N, J, 6])."""
     values, grads = zip(*(c.value_and_gradient(_frame(state, c, others)) for c in cbfs))
     return torch.stack(values, -1), torch.stack(grads, 1)
 
@@ -311,11 +270,7 @@ def barriers(state: torch.Tensor, cbfs, others: torch.Tensor | None = None) -> t
 def barrier_values_and_gradients(
     state: torch.Tensor, params: CBFParams = CBFParams()
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """h [N, 6] (without bias) and its gradient dh/dx [N, 6, 6] (CBF, state component) of the paper's six.
-
-    ``state``: [N, 6] float64 (m, m/s). Rows of h in the paper's order: collision, keep-in, speed vs
-    distance, speed x, y, z.
-    """
+    """h [N, 6] (without bias, h1..h6) and dh/dx [N, 6, 6] of the paper's six at state [N, 6] (m, m/s)."""
     return barriers(state, paper_cbfs(params))
 
 
@@ -331,13 +286,8 @@ def constraint_rows(
     cbfs: CBFParams | tuple[CBF, ...] = CBFParams(),
     others: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The CBF rows as ``G u <= b``: G [N, K, 3] (per newton), b [N, K], and h [N, K].
-
-    Row i is grad h_i . (A x + B u) + alpha_term_i >= 0, i.e. ``-(grad h_i B) u <= grad h_i A x + alpha_term_i``
-    (continuous time, units of h per second). ``A`` [6, 6], ``B`` [6, 3] are the CW matrices; ``cbfs`` is a
-    constraint set, or ``CBFParams`` for the paper's six. A relative entry (``other = k``) reads x - others[:, k]
-    and its row is that of the relative state: the other spacecraft drifts by CW, uncontrolled (module doc).
-    """
+    """The continuous-time rows ``G u <= b`` (docs/filter.md, "Constraint rows"): G [N, K, 3] (per N), b [N, K] (h
+    per s) and h [N, K], for CW matrices ``A`` [6, 6], ``B`` [6, 3] and a constraint set (``CBFParams``: the paper's)."""
     cbfs = paper_cbfs(cbfs) if isinstance(cbfs, CBFParams) else tuple(cbfs)
     h, grad = barriers(state, cbfs, others)
     if all(c.other is None for c in cbfs):
@@ -357,8 +307,7 @@ def _alpha_table(cbfs: tuple[CBF, ...]) -> torch.Tensor:
 
 
 def _alpha_terms(h: torch.Tensor, cbfs: tuple[CBF, ...]) -> torch.Tensor:
-    """The alpha term of every row at once, [N, K]: with s = h + bias, alpha(s) = alpha_linear s + alpha_cubic s³
-    where s >= 0, negative_gain alpha(s) + negative_offset where s < 0."""
+    """The alpha term [N, K] of every row (docs/filter.md, "Constraint rows")."""
     lin, cub, bias, gain, offset = _alpha_table(cbfs).to(h.device)
     s = h + bias
     alpha = lin * s + cub * s**3

@@ -1,33 +1,6 @@
-"""InspectionRTA: the active set invariance filter (ASIF) of the paper with the six CBFs of docs/filter.md.
-
-    u_act = argmin_u ||u - u_des||^2
-            s.t.  grad h_i(x) . (A x + B u) + alpha_term_i(h_i(x)) >= 0,  i = 1..6   (continuous time)
-                  -u_max <= u_j <= u_max,                                 j = x, y, z
-    then u_act is clipped to the box (a no-op up to rounding: the box rows are in the QP).
-
-Batched over states, float64, no Python loop over the batch. Exact QP (``solver="exact"``, default) by
-active-set enumeration (``inspection.rta.qp``); ``solver="qpth"`` uses qpth's interior point method.
-
-Infeasible QPs (the reference warns and passes u_des through): we flag them (``infeasible``) and return the
-box control of least weighted constraint violation (``least_violation.solve_min_violation``). Default priority
-``violation_weights`` = (100, 1, 1, 10, 10, 10): the chief collision row first, then the three axis speed
-limits, then keep-in and speed-vs-distance.
-
-Discrete-time option (``discrete_dt``): the rows above hold at the sample only, so with a long hold (the
-training step, dt = 10 s) the state can leave the safe set between filter calls (measured in
-tests/test_rta_closed_loop.py). With ``discrete_dt`` set, the rows are replaced by discrete-time conditions
-over one zero-order-hold step of that length, x+ = Phi x + Gamma u (``discrete_rows``): each barrier must
-satisfy  b(x+) >= exp(-alpha_linear dt) b(x),  the collision and keep-in barriers in a smooth form with the
-same zero set, plus two rows that are exact: |p+| >= r_c (a supporting hyperplane) and |v+_j| <= v_max.
-The rows are linear in u or linearized and re-solved ``discrete_iters`` times (sequential QP from
-clip(u_des)). This is our addition, not the reference's (docs/filter.md: the reference uses the continuous rows
-whatever the period); it is off by default.
-
-Other spacecraft (``others``): a constraint that reads the state relative to another spacecraft (``other = k``,
-e.g. ``cbf.DeputyCollision``) takes the k-th of ``rta(state, u_des, others=[N, J, 6])``, drifting by CW without
-control; this is how ``inspection.rta.team.TeamRTA`` filters each deputy of a team (docs/teams.md).
-Continuous-time rows only.
-"""
+"""InspectionRTA: the paper's active set invariance filter (ASIF), min ||u - u_des||^2 over the thrust box subject to the
+CBF rows, batched in float64 (docs/filter.md: the QP, the exact solver, the least-violation fallback, the
+discrete-time rows of ``discrete_dt``; relative constraints and ``others``: docs/teams.md)."""
 
 from __future__ import annotations
 
@@ -81,15 +54,9 @@ _ROW_SCALE_LIMIT = 1e50
 
 
 def sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Rows ``G u <= b`` (G [N, M, n], b [N, M], float64; u in N) that the solvers can take at any finite state:
-    (G [N, M, n], b [N, M], impossible [N, M] bool).
-
-    At absurd states (|p| or |v| ~ 1e150 and beyond) the barrier terms overflow. A row with b = +inf holds for
-    every u: it becomes 0 <= 0. A row with b = -inf or NaN, or a non-finite G, holds for no u: it becomes
-    0 <= -1, which makes the QP infeasible (flagged), and it is marked ``impossible`` so the least-violation
-    fallback ignores it (no control changes it). Finite rows with entries beyond 1e50 are divided by their
-    size (same half-space) so no product in the solvers overflows. Rows of sane states are unchanged.
-    """
+    """Rows ``G u <= b`` (G [N, M, n], b [N, M], float64) that the solvers can take at any finite state, and
+    ``impossible`` [N, M] (rows no u satisfies); rows of sane states unchanged (docs/filter.md, "Rows at absurd
+    states")."""
     if b.numel() == 0 or bool(
         (G.abs().amax() <= _ROW_SCALE_LIMIT) & (b.abs().amax() <= _ROW_SCALE_LIMIT)  # False for NaN and inf
     ):
@@ -106,32 +73,15 @@ def sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
 
 
 class InspectionRTA(nn.Module):
-    """The ASIF filter. ``rta(state [N, 6], u_des [N, 3] N)`` -> TensorDict with batch size [N]:
+    """``rta(state [N, 6], u_des [N, 3] N, others=None)`` -> TensorDict [N] of ``action`` [N, 3] N (in the box),
+    ``intervened`` [N] (||u_des - action|| > ``intervention_tol`` N), ``infeasible`` [N] (``action`` is then the
+    least-violation control) and ``h`` [N, K] (without bias); docs/filter.md, "Output".
 
-    - ``action`` [N, 3] float64, N: the filtered thrust, inside [-u_max, u_max]^3.
-    - ``intervened`` [N] bool: ||u_des - action|| > ``intervention_tol`` (1e-2 N).
-    - ``infeasible`` [N] bool: no control satisfies all rows; ``action`` is then the least-violation control.
-    - ``h`` [N, K] float64: the K constraints' h at ``state`` (h1..h6 for the paper's set), without bias.
-
-    ``others`` [N, J, 6] (optional, float64): the other spacecraft that relative constraints read (module doc).
-
-    Its solver is public for filters built on it (``inspection.rta.team.TeamRTA`` adds rows to each deputy's):
-    ``continuous_rows`` and ``discrete_rows`` give the rows, ``bounds_from_axis_rows`` folds the rows of one
-    control axis into bounds, ``general_rows`` lists the others, and ``solve`` solves a batch of them.
-
-    Args:
-        params: CBF constants (defaults: the paper's, a_max from constants).
-        mean_motion: n, rad/s. mass: kg. u_max: N per axis.
-        solver: one of ``SOLVERS``.
-        intervention_tol: N.
-        violation_weights: priority of the constraints in the infeasible fallback (larger = kept longer), one
-            per constraint; default each constraint's own ``weight`` (the paper's: 100, 1, 1, 10, 10, 10).
-        discrete_dt: None (continuous-time rows, the reference) or the hold time in s for discrete rows.
-        discrete_iters: sequential-QP iterations of the discrete option.
-        constraints: the constraint set (``inspection.rta.cbf.CBF`` instances); default the paper's six.
-        extra_constraints: constraints appended to the set (e.g. a ``PlaneKeepOut``).
-        compile_solver: wrap the enumeration in ``torch.compile`` (dynamic shapes): about 2x the eager
-            throughput once compiled (tens of seconds the first time). Falls back to eager if compilation fails.
+    ``params``: the CBF constants; ``mean_motion`` rad/s, ``mass`` kg, ``u_max`` N per axis; ``solver`` one of
+    ``SOLVERS``; ``violation_weights`` one per constraint (default each one's ``weight``); ``discrete_dt`` None
+    (the reference's continuous rows) or the hold in s, re-linearized ``discrete_iters`` times; ``constraints``
+    replaces the paper's six, ``extra_constraints`` are appended; ``compile_solver`` wraps the enumeration in
+    ``torch.compile`` (eager if that fails). The rows and ``solve`` are public for ``TeamRTA``.
     """
 
     def __init__(
@@ -183,10 +133,8 @@ class InspectionRTA(nn.Module):
         self._select = select_candidate
         if compile_solver:
             self._select = _compiled_select()
-        # continuous-time layout: rows on one control axis fold into bounds, the others stay general rows;
-        # a chief-collision and a keep-in row (both along p_hat, opposite signs) are never active together
+        # a chief-collision and a keep-in row (along p_hat, opposite signs) are never active together
         self._axis_rows = [(i, c.axis) for i, c in enumerate(cbfs) if c.axis is not None]
-        # the constraints (indices into the K continuous-time rows) that bounds_from_axis_rows leaves as rows
         self.general_rows: list[int] = [i for i, c in enumerate(cbfs) if c.axis is None]
         self._axis_index = (
             torch.tensor([i for i, _ in self._axis_rows], dtype=torch.long),
@@ -217,13 +165,11 @@ class InspectionRTA(nn.Module):
     def continuous_rows(
         self, state: torch.Tensor, others: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """CBF rows ``G u <= b`` (G [N, K, 3], b [N, K]) of the K constraints and h [N, K] at ``state``
-        (relative constraints read ``others`` [N, J, 6])."""
+        """``cbf.constraint_rows`` of this filter's set: G [N, K, 3], b [N, K], h [N, K]."""
         return constraint_rows(state, self.A, self.B, self.cbfs, others)
 
     def _discrete_layout(self) -> None:
-        """Which discrete-time rows each constraint contributes (see ``discrete_rows``), their weights and the
-        pairs of them never active together."""
+        """The discrete-time rows each constraint gives, their weights and the pairs never active together."""
         linear, distance, speed = [], [], []
         for i, c in enumerate(self.cbfs):
             if isinstance(c, AxisSpeed):
@@ -241,19 +187,9 @@ class InspectionRTA(nn.Module):
         self.register_buffer("decay", torch.exp(-lin * self.discrete_dt), persistent=False)
 
     def discrete_rows(self, state: torch.Tensor, u_lin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Discrete-time rows over one hold of ``discrete_dt`` s, linearized at u_lin [N, 3]: G [N, R, 3], b [N, R].
-
-        With x+ = Phi x + Gamma u and decay_i = exp(-alpha_linear_i dt), each constraint gives, in this order:
-        - every constraint but the axis speeds: g_i(x+) >= decay_i g_i(x), first order in u at u_lin. For the
-          chief collision g1 = 2 a_max (d - r_c) + v_r |v_r| and the keep-in g2 = 2 a_max (r_max - d) -
-          v_r |v_r| (the zero sets and signs of h1, h2, but smooth: their square roots have an infinite slope
-          at the boundary, where a linearization breaks); for the others g = h + bias;
-        - a chief collision also gives |p+| >= r_c + 0.1 mm through p_hat . p+(u) >= r_c + 0.1 mm with p_hat the
-          direction of p+(u_lin): a supporting hyperplane of the ball, so it implies |p+| >= r_c exactly;
-        - an axis speed j gives v+_j <= w and -v+_j <= w, w^2 = v_max^2 + bias - decay_j (h_j(x) + bias): exact,
-          v+ is affine in u.
-        The sequential solve re-linearizes at each answer.
-        """
+        """The rows over one hold of ``discrete_dt`` s, linearized at u_lin [N, 3]: G [N, R, 3], b [N, R], in the
+        order of docs/filter.md, "Discrete-time rows": each non-axis constraint's g(x+) >= decay g(x), each chief
+        collision's supporting hyperplane, then v+_j <= w_j and -v+_j <= w_j."""
         N = state.shape[0]
         x_next = state @ self.Phi.T + u_lin @ self.Gamma.T
         linear, distance, speed = self._discrete
@@ -286,15 +222,8 @@ class InspectionRTA(nn.Module):
         return torch.stack(G_rows, 1), torch.stack(b_rows, 1)
 
     def bounds_from_axis_rows(self, G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fold the continuous-time rows that act on one control axis (the axis speeds: (2 v_j / m) u_j <= b_j)
-        into the box: for the K rows G [N, K, 3] (per N), b [N, K] of ``continuous_rows``, the bounds
-        ``(lower, upper)`` [N, 3] N on the thrust, within [-2 u_max, 2 u_max].
-
-        Each such row involves u_j alone, so with the box it is a bound lo_j <= u_j <= hi_j; the QP then has
-        only the general rows (same feasible set, same optimum: 72 candidates instead of 299 for the paper's
-        six). Ratios are clamped to +-2 u_max: a bound past the box is either inactive or (below -u_max)
-        makes the axis infeasible, and stays finite.
-        """
+        """The rows of ``continuous_rows`` (G [N, K, 3], b [N, K]) that act on one control axis, folded with the box
+        into bounds ``(lower, upper)`` [N, 3] N within [-2 u_max, 2 u_max] (same feasible set and optimum)."""
         N = G.shape[0]
         full = G.new_full((N, 3), self.u_max)
         if not self._axis_rows:
@@ -318,19 +247,13 @@ class InspectionRTA(nn.Module):
         self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
         weights: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """min ||u - u_des||^2 over the box subject to G u <= b: ``(u [N, 3] N, infeasible [N] bool, active [N, 3])``.
+        """min ||u - u_des||^2 over the box subject to G u <= b: ``(u [N, 3] N, infeasible [N], active [N, 3])``.
 
-        Takes the rows G [N, M, 3] (per N), b [N, M] and u_des [N, 3] N inside the box, all float64:
-        ``continuous=True`` the K rows of ``continuous_rows`` (the axis rows fold into bounds, the exact solver
-        takes ``general_rows``), ``continuous=False`` the rows of ``discrete_rows``; either optionally followed by
-        rows of the caller's (``TeamRTA``'s pair rows), which are general rows and need ``weights``. Where no u
-        satisfies every row, ``u`` is the box control of least weighted violation and ``infeasible`` is set;
-        ``weights`` [M]: the rows' priorities in that fallback (default: the constraints' ``violation_weights``,
-        or ``discrete_weights``). A u that is not finite is returned as 0 and flagged. ``active``: the rows active
-        at u (long, -1 pad; all -1 where u is the clip of u_des to the bounds, where infeasible, and for
-        ``solver="qpth"``) as ids of the solved system: the general rows in order (continuous: ``general_rows``,
-        then the caller's), then u_j <= upper_j, then -u_j <= -lower_j (j = x, y, z; continuous: the bounds of
-        ``bounds_from_axis_rows``)."""
+        G [N, M, 3], b [N, M], u_des [N, 3] in the box, float64: the K rows of ``continuous_rows``
+        (``continuous=True``) or of ``discrete_rows``, optionally followed by the caller's general rows, which need
+        ``weights`` [M] (the least-violation priorities where infeasible). A non-finite u is returned as 0 and
+        flagged. ``active``: the ids of the rows active at u (-1 pad; all -1 at clip(u_des), where infeasible and
+        for qpth): the general rows in order, then u_j <= upper_j, then -u_j <= -lower_j."""
         G, b, impossible = sane_rows(G, b)
         if self.solver == "exact":
             if continuous:
@@ -356,7 +279,6 @@ class InspectionRTA(nn.Module):
             b_fb = torch.where(impossible, torch.zeros_like(b), b)
             u_fb = solve_min_violation(G[idx], b_fb[idx], u_des[idx], weights, self.u_max)
             u = u.index_put((idx,), u_fb)
-        # last line of defence: an answer that is not a number is no answer; flag it and coast
         lost = ~torch.isfinite(u).all(-1)
         if bool(lost.any()):
             u = torch.where(lost[:, None], torch.zeros_like(u), u)
@@ -364,11 +286,7 @@ class InspectionRTA(nn.Module):
         return u, infeasible, torch.where(infeasible[:, None], torch.full_like(active, -1), active)
 
     def forward(self, state: torch.Tensor, u_des: torch.Tensor, others: torch.Tensor | None = None) -> TensorDict:
-        """Filter ``u_des`` [N, 3] (N, float64) at ``state`` [N, 6] (m, m/s, float64); see the class doc.
-
-        ``others`` [N, J, 6]: the spacecraft that relative constraints read (module doc); needed only then.
-        float64 numpy arrays are taken as tensors (the reference works in numpy); other dtypes are errors.
-        """
+        """Filter ``u_des`` [N, 3] N at ``state`` [N, 6] (m, m/s), float64 tensors or numpy arrays (class doc)."""
         state = torch.from_numpy(state) if isinstance(state, np.ndarray) else state
         u_des = torch.from_numpy(u_des) if isinstance(u_des, np.ndarray) else u_des
         check_state(state)
@@ -389,7 +307,7 @@ class InspectionRTA(nn.Module):
 
         if state.shape[0] <= FILTER_CHUNK:
             return self._filter(state, u_des, others)
-        # in chunks: every stage's temporaries then stay bounded whatever N (10^6 states take < 2 GB)
+        # in chunks: every stage's temporaries stay bounded whatever N
         chunks = [None] * len(state.split(FILTER_CHUNK)) if others is None else others.split(FILTER_CHUNK)
         parts = [self._filter(s, u, o) for s, u, o in zip(state.split(FILTER_CHUNK), u_des.split(FILTER_CHUNK), chunks)]
         return torch.cat(parts)
@@ -419,9 +337,7 @@ class InspectionRTA(nn.Module):
         return others
 
     def _filter(self, state: torch.Tensor, u_des: torch.Tensor, others: torch.Tensor | None = None) -> TensorDict:
-        # The actuator saturates each axis at u_max: the filter protects the command that can be applied, so
-        # an out-of-box u_des is first clipped to the box (the env clips actions before use, docs/dynamics.md) and the QP
-        # projects the clipped command. This also keeps every term of the QP the size of the box.
+        # the filter protects the command that can be applied (docs/filter.md, "Out-of-box commands are clipped first")
         u_box = u_des.clamp(-self.u_max, self.u_max)
         G, b, h = self.continuous_rows(state, others)
         if self.discrete_dt is None:
@@ -429,7 +345,7 @@ class InspectionRTA(nn.Module):
         else:
             u = u_box
             for _ in range(self.discrete_iters):
-                # linearize at the current answer; the detach keeps autograd to the last solve's active set
+                # the detach keeps autograd to the last solve's active set
                 Gd, bd = self.discrete_rows(state, u.detach().clamp(-self.u_max, self.u_max))
                 u, infeasible, _ = self.solve(Gd, bd, u_box, continuous=False)
         action = u.clamp(-self.u_max, self.u_max)

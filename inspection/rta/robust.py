@@ -1,23 +1,5 @@
-"""The robust margin of the filter (docs/filter.md, "Robust margin"): protect the true state when the filter
-sees only an estimate of it.
-
-Assumption (bounded error): the true position and velocity are within ``δ_p`` (m) and ``δ_v`` (m/s) of the
-estimate the filter reads, ‖p − p̂‖ ≤ δ_p and ‖v − v̂‖ ≤ δ_v.
-
-The chief-collision barrier depends on the state through the distance d = ‖p‖ and the radial velocity
-v_r = p·v/‖p‖ only, and grows with both. Over the error ball, d ≥ d̂ − δ_p exactly and v_r ≥ v̂_r − δ_v to
-first order in δ_p/d̂; so the filter is handed the *worst-case state*
-
-    p' = p̂ − δ_p p̂/‖p̂‖,   v' = v̂ − δ_v p̂/‖p̂‖
-
-(closer to the chief by δ_p and closing faster by δ_v), whose chief-collision barrier is at most the true
-state's. Where the filter keeps ‖p'‖ ≥ r_c, the true distance is ‖p‖ ≥ d̂ − δ_p = ‖p'‖ ≥ r_c. The
-other rows are evaluated at p', v' too (the keep-in is then less conservative by δ_p, the speed limits
-move by at most δ_v): the guarantee is the chief collision's. Where d̂ ≤ δ_p the worst case is inside the
-chief; p' is then kept 1 mm out along p̂ (the filter flags it infeasible and pushes away).
-
-A margin of zero returns the state itself (bit for bit the nominal filter).
-"""
+"""The filter's robust margin: the worst-case state p' = p̂ − δ_p p̂/‖p̂‖, v' = v̂ − δ_v p̂/‖p̂‖ of an estimate under
+a bounded error (docs/filter.md, "Robust margin"); zero margins return the state bit for bit."""
 
 from __future__ import annotations
 
@@ -29,8 +11,7 @@ _INSIDE = 1e-3  # m: where the margin swallows the whole distance, p' stays this
 
 def worst_case_state(state: torch.Tensor, position_margin: torch.Tensor | float,
                      velocity_margin: torch.Tensor | float = 0.0) -> torch.Tensor:
-    """The worst-case state [N, 6] of the module doc for estimates ``state`` [N, 6] and margins (floats or
-    [N] / [N, 1] tensors, m and m/s, ≥ 0)."""
+    """The worst-case state [N, 6] of estimates ``state`` [N, 6] (m, m/s) and margins (floats or [N] / [N, 1], ≥ 0)."""
     position_margin = torch.as_tensor(position_margin, dtype=state.dtype, device=state.device).reshape(-1, 1)
     velocity_margin = torch.as_tensor(velocity_margin, dtype=state.dtype, device=state.device).reshape(-1, 1)
     if bool((position_margin < 0).any()) or bool((velocity_margin < 0).any()) \

@@ -1,37 +1,14 @@
-"""SafetyFilter: the ASIF filter as a torchrl transform on the action path of a ``TransformedEnv``, for one deputy
-or a team.
+"""SafetyFilter: the filter as a torchrl transform on the action path, for one deputy or a team (docs/filter.md,
+"Output"; docs/teams.md). The base env receives the filtered action; the rollout keeps the policy's, and the
+step's output (``next``) gets the filter's record, zeros / False at reset (the barriers of the reset state):
 
-The policy writes the action; before the base env steps, the filter reads the state it protects from its own
-keys (default the true ``position`` / ``velocity``; the lab's closed loop points it at measured keys) and
-replaces the action the base env receives by the filtered one. ``TransformedEnv`` runs the inverse on a
-shallow copy, so the rollout keeps the policy's raw action (right for PPO log-probabilities), and the
-filter's record of the step is written into the step's output (``next``). On a flat single-deputy env the
-filter is ``InspectionRTA`` and its record is:
+- one deputy (``InspectionRTA``): ``action_desired``, ``action_applied`` [*B, 3] float64 N, ``rta_intervened``,
+  ``rta_infeasible`` [*B, 1] bool and ``h`` [*B, K] float64 (no bias) at the state read;
+- a team (the ``deputies`` group; ``TeamRTA`` in ``mode``): the same per deputy inside the group ([B, M, ...],
+  ``h`` [B, M, 6] at the state protected), ``rta_infeasible`` [B, 1] and ``h_pair`` [B, M, M] (+inf diagonal).
 
-| key | shape, dtype | meaning |
-|---|---|---|
-| ``action_desired`` | [*B, 3] float64, N | the policy's action as it came |
-| ``action_applied`` | [*B, 3] float64, N | the filtered action the base env received (before its cast to the action spec's dtype) |
-| ``rta_intervened`` | [*B, 1] bool | ‖action_desired − action_applied‖ > ``intervention_tol`` (1e-2 N) |
-| ``rta_infeasible`` | [*B, 1] bool | the QP had no feasible point; ``action_applied`` is the least-violation control |
-| ``h`` | [*B, K] float64 | the K constraints' h (the filter's order: h1..h6 for the paper's set; no bias) at the state the filter read for this step |
-
-On a team env (torchrl's agent group ``deputies``: the action at ``("deputies", "action")`` [B, M, 3], the state
-keys inside the group) it is ``inspection.rta.team.TeamRTA`` in ``mode`` (decentralized | centralized; at M = 1
-both are ``InspectionRTA``), and its record is the same per deputy, inside the group, plus the team's:
-
-| key | shape, dtype | meaning |
-|---|---|---|
-| ``("deputies", "action_desired")``, ``("deputies", "action_applied")`` | [B, M, 3] float64, N | as above, per deputy |
-| ``("deputies", "rta_intervened")`` | [B, M, 1] bool | as above, per deputy |
-| ``("deputies", "h")`` | [B, M, 6] float64 | each deputy's six CBFs at the state protected (the worst case with a robust margin) |
-| ``rta_infeasible`` | [B, 1] bool | a deputy's QP (decentralized) or the team's QP (centralized) had no point |
-| ``h_pair`` | [B, M, M] float64 | the pair barriers h_ij (+inf on the diagonal) |
-
-Which one is decided once, by the env: its spec (or the first tensordict) holding the group. At reset the record
-is zeros / False and the barriers are those of the reset state. How: ``_inv_call`` computes everything and writes
-it into the shallow copy it was given; torchrl passes that same copy to ``_step``, which moves the record into
-the step's output. No state is kept in the transform between calls.
+The env decides which, once (its spec or first tensordict holding the group). ``_inv_call`` writes the record into
+the shallow copy that torchrl hands on to ``_step``: the transform keeps no state between calls.
 """
 
 from __future__ import annotations
@@ -53,8 +30,7 @@ TEAM_RECORD_KEYS = tuple((GROUP, key) for key in ("action_desired", "action_appl
     "rta_infeasible", "h_pair")
 TEAM_OPTIONS = ("pair_radius", "pair_weight", "max_iterations")  # TeamRTA's own keywords (unused by one deputy)
 SINGLE_OPTIONS = ("compile_solver", "constraints", "extra_constraints")  # InspectionRTA's own (the team has six CBFs)
-# an evaluation's filter settings (docs/filter.md "Filter settings"): off, on (the filter as configured, a team's in
-# its mode), or on in that team mode (one deputy's filter has no mode: there a mode is on)
+# an evaluation's filter settings (docs/filter.md "Filter settings")
 SETTINGS = ("off", "on", *MODES)
 
 
@@ -69,23 +45,13 @@ def resolved_settings(settings, mode: str | None = None) -> list[str]:
 
 
 class SafetyFilter(Transform):
-    """Run time assurance on the action path of one deputy or a team; see the module doc for the keys it writes.
+    """The filter on an env's action path (module doc).
 
-    Args:
-        position_key, velocity_key: where the protected state is read, [*B, 3] each (m, m/s); on a team env a
-            key of the group (a str) or a full key (a tuple), [B, M, 3] each.
-        action_key: the action the policy writes and the base env reads (on a team env inside the group).
-        rta: an ``InspectionRTA`` (one deputy) or a ``TeamRTA`` (a team); default one built from ``mode`` and
-            ``rta_kwargs`` (e.g. ``discrete_dt=10.0`` to close the sampled-data leak of a 10 s step; ``solver``
-            and ``compile_solver``, ``constraints``, ``extra_constraints`` are the single filter's,
-            ``pair_radius``, ``pair_weight``, ``max_iterations`` the team's).
-        mode: the team filter's mode, one of ``inspection.rta.team.MODES`` (ignored for one deputy).
-        robust_position_margin, robust_velocity_margin: a bound on the error of the state read (m, m/s, ≥ 0):
-            the filter protects the worst-case state of ``inspection.rta.robust`` (of ``TeamRTA.protected_states``
-            for a team) instead (0: the nominal filter).
-        robust_std_key: a key holding the read state's 1σ [*B, 2] (position m, velocity m/s; the lab's state
-            estimator writes ``estimate_std``; a team's inside the group, [B, M, 2]), whose ``robust_sigmas``
-            multiples are added to the margins.
+    ``position_key``, ``velocity_key``, ``action_key``: [*B, 3] m, m/s, N (on a team env a key of the group or a full
+    key, [B, M, 3]). ``rta``: an ``InspectionRTA`` or ``TeamRTA``, else built from ``mode`` (ignored for one
+    deputy) and ``rta_kwargs`` (``SINGLE_OPTIONS`` the single filter's, ``TEAM_OPTIONS`` the team's). Robust margin
+    (docs/filter.md): fixed bounds ``robust_position_margin`` m, ``robust_velocity_margin`` m/s, plus
+    ``robust_sigmas`` times the 1σ [*B, 2] at ``robust_std_key`` (a team's inside the group).
     """
 
     def __init__(
@@ -187,8 +153,7 @@ class SafetyFilter(Transform):
         u_des = action.to(torch.float64)
         out = self.rta(state.reshape(-1, 6), u_des.reshape(-1, 3))
         applied = out["action"].reshape(*batch, 3)
-        # the base env gets its action spec's dtype (float32 here), whatever the policy wrote: a float64
-        # command (the lab's controllers) is filtered in float64 and rounded once, as the env would round it
+        # a float64 command (the lab's controllers) is rounded once to the action spec's dtype, as the env would
         tensordict.set(self.action_key, applied.to(self._action_dtype(action)))
         tensordict.set("action_desired", u_des)
         tensordict.set("action_applied", applied)
@@ -207,7 +172,6 @@ class SafetyFilter(Transform):
         return self._dtype
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # ``tensordict`` is the copy _inv_call wrote into (see the module doc)
         for key in TEAM_RECORD_KEYS if self._team else RECORD_KEYS:
             next_tensordict.set(key, tensordict.get(key))
         return next_tensordict
