@@ -1,27 +1,10 @@
-"""Collection for training: the batches torchrl's ``Collector`` gives, from a loop of our own.
+"""Collection for training: the batches [B, frames_per_batch / B] torchrl's ``Collector`` yields on one process
+(sampling policy, envs going on across batches, ``step_and_maybe_reset``), key by key and bit for bit
+(tests/test_collect.py), from a loop of our own (docs/training.md, "PPO hyperparameters").
 
-:func:`rollouts` yields what ``Collector(env, policy, frames_per_batch, total_frames)`` yields on one process:
-batches [B, T] (T = frames_per_batch / B) of the env's root and ``"next"`` entries, the policy sampling
-(``ExplorationType.RANDOM``), the envs going on across batches and resetting where they end
-(``step_and_maybe_reset``). It leaves out what training here does not read: trajectory ids, the split into
-trajectories, device casts, the collector's policy-weight and seed bookkeeping, and it stacks the T steps once
-per batch. ``tests/test_collect.py`` checks its batches against the Collector's, key by key, bit for bit.
-
-The door, once per batch. Training's env is ``TransformedEnv(base, Compose(InitTracker(), <slots>,
-DoubleToFloat(observation, reward)))`` (``inspection.factory``). When no slot is switched on (no safety filter,
-no lab noise: every training preset), the loop steps the base env itself and does the two door transforms'
-work in bulk: the policy's input observation is cast to float32 before the policy reads it (as the door does
-after every step and reset), the stacked batch's ``("next", observation)`` and ``("next", reward)`` are cast
-once, and ``is_init`` is written from the done flags (true at the very first step and after every env that
-ended, as ``InitTracker`` sets it from torchrl's ``_reset``; false in ``"next"``). Through ``TransformedEnv`` each
-step and partial reset pays for the wrapper's plumbing (the inverse and forward calls, the reset's merge and the
-door's per-step casts); in bulk it costs a few microseconds a step. With a slot switched on (a transform acting
-on the action or the observation each step) the loop steps the whole ``TransformedEnv`` as the Collector does.
-
-The policy may leave per-step work for the batch: a ``complete(batch)`` method, when it has one, runs on each
-stacked batch before it is yielded (``networks.SamplingPolicy`` computes the log-probabilities there, one
-vectorized formula instead of one per step). docs/training.md (PPO, the collection bullet) says how collection
-is measured: benchmarks/train_throughput.py, results/train_throughput.json.
+With no slot switched on, the loop steps the base env and does the door's work (``DoubleToFloat``, ``InitTracker``'s
+``is_init``) once per batch; a policy's ``complete(batch)``, when it has one, runs on each stacked batch (the
+log-probabilities of ``networks.SamplingPolicy``).
 """
 
 from __future__ import annotations
@@ -66,10 +49,8 @@ def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int) -> 
 
 
 def stack(record: list[TensorDictBase], batch_size: torch.Size) -> TensorDictBase:
-    """``torch.stack(record, dim=len(batch_size))``: the same tensordict (nested ones with their own batch sizes,
-    a team's group [B, T, N]), built level by level in half the time of tensordict's stack at 45 leaves and 128
-    steps (its per-leaf checks and lookups are what it costs). Steps that disagree in their keys or hold anything
-    but tensors and plain tensordicts go to tensordict's stack, which says how they disagree."""
+    """``torch.stack(record, dim=len(batch_size))``, built level by level without tensordict's per-leaf checks;
+    steps that disagree in their keys or hold more than tensors and plain tensordicts go to tensordict's stack."""
     try:
         return _stack(record, len(batch_size))
     except _Disagree:
@@ -129,9 +110,8 @@ def _tuple(key) -> tuple:
 
 
 def bulk_door(env: EnvBase) -> BulkDoor | None:
-    """A :class:`BulkDoor` standing in for ``env``'s transforms when they are exactly ``InitTracker()`` (root
-    ``is_init``, one root ``_reset``) then ``DoubleToFloat`` (forward keys only), with nothing between; None
-    otherwise (the loop then steps ``env`` whole)."""
+    """A :class:`BulkDoor` for ``env``'s transforms when they are exactly ``InitTracker()`` (root ``is_init``) then
+    ``DoubleToFloat`` (forward keys only); None otherwise (the loop then steps ``env`` whole)."""
     if not isinstance(env, TransformedEnv) or isinstance(env.base_env, TransformedEnv):
         return None
     chain = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]

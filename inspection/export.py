@@ -1,13 +1,6 @@
-"""The NNCs leaving the project: a policy exported for other runtimes, and the selected NNCs shipped as slim
-checkpoints (the lab's defaults in ``policies/``).
-
-- :func:`export_policy`: ``policy.pt2`` (``torch.export``) and, where the exporter works, ``policy.onnx``, of
-  :class:`ExportedPolicy`: the deterministic NNC with its observation normalization folded in, raw observation
-  → thrust (N), any batch size.
-- :func:`ship_selected`: the NNCs of a selection (:func:`inspection.selection.select`) as ``<folder>/<name>.pt``
-  plus ``selected.yaml`` naming their sources; files that git tracks there are replaced only when told
-  (:func:`check_ship_folder`).
-"""
+"""The NNCs leaving the project: :func:`export_policy` (``policy.pt2`` and ``policy.onnx`` of :class:`ExportedPolicy`,
+raw observation → thrust N), and :func:`ship_selected` (a selection as slim checkpoints, the lab's defaults in
+``policies/``)."""
 
 from __future__ import annotations
 
@@ -42,9 +35,8 @@ class ExportedPolicy(nn.Module):
 
 
 def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
-    """Write ``policy.pt2`` (``torch.export``; run it with ``torch.export.load(path).module()``) and, where
-    the exporter works, ``policy.onnx`` (``torch.onnx.export(..., dynamo=True)``, which needs onnxscript);
-    both take a batch of any size. Say what happened."""
+    """Write ``policy.pt2`` (``torch.export.load(path).module()`` runs it) and, where the exporter works (it needs
+    onnxscript), ``policy.onnx``, both for any batch size: {format: file or why not}."""
     module = ExportedPolicy(policy).eval()
     example = torch.zeros(2, policy.observation_size)  # a batch of 1 would be specialized to a constant
     batch = {0: torch.export.Dim("batch")}
@@ -68,9 +60,8 @@ def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
 
 @contextlib.contextmanager
 def _quiet_onnx_exporter():
-    """Silence what torch 2.13's ONNX exporter says about itself, not about our model: a warning per
-    torchvision operator it skips when torchvision is absent, and a FutureWarning its own decomposition
-    pass raises on torch's pytree ``LeafSpec``."""
+    """Silence what torch's ONNX exporter says about itself (skipped torchvision operators, its own ``LeafSpec``
+    FutureWarning), not about our model."""
     registration = logging.getLogger("torch.onnx._internal.exporter._registration")
     level = registration.level
     registration.setLevel(logging.ERROR)
@@ -115,11 +106,8 @@ def check_ship_folder(folder: str | Path, overwrite: bool = False) -> None:
 
 
 def ship_selected(selected: Mapping[str, Mapping], folder: str | Path, overwrite: bool = False) -> list[Path]:
-    """Write the selected NNCs as slim checkpoints ``<folder>/<name>.pt`` (policy weights, normalization,
-    config; no critic, optimizer or RNG state) plus ``<folder>/selected.yaml`` naming their sources.
-
-    Files that git tracks there are replaced only with ``overwrite`` (:func:`check_ship_folder`)."""
-
+    """Write the selected NNCs as slim checkpoints ``<folder>/<name>.pt`` and ``selected.yaml`` naming their sources;
+    files that git tracks there are replaced only with ``overwrite``."""
     check_ship_folder(folder, overwrite)
     folder = Path(folder)
     written, sources = [], {}

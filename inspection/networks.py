@@ -1,12 +1,5 @@
-"""The NNC's networks (paper Table 2): actor and critic MLPs, the training policy and the deterministic one.
-
-- :func:`policy_network` / :func:`value_network`: 2×256 tanh MLPs with RLlib's initialization.
-- :func:`stochastic_actor`: the training policy, a torchrl ``ProbabilisticActor`` over a diagonal Gaussian
-  whose log-std is a network output (RLlib's ``DiagGaussian``, ``free_log_std=False``). Samples are not
-  squashed: the env clips them to [-1, 1] N, as RLlib's action clipping does, and the log-probabilities
-  PPO needs are those of the unclipped samples.
-- :class:`DeterministicPolicy`: the trained NNC, the mean action, with the composition of the env it was trained in.
-"""
+"""The NNC's networks (docs/training.md, "Networks"): the MLPs with RLlib's initialization, the training policy
+(unsquashed diagonal Gaussian, log-std a network output) and the deterministic one."""
 
 from __future__ import annotations
 
@@ -51,10 +44,8 @@ def mlp(in_features: int, out_features: int, hidden: tuple[int, ...] = HIDDEN, o
 
 
 def policy_network(obs: str, hidden: tuple[int, ...] = HIDDEN, init_log_std: float = 0.0) -> nn.Sequential:
-    """observation [..., 6 | 11] -> [..., 6]: the mean of the 3 thrusts, then their log-std.
-
-    ``init_log_std`` is the initial bias of the log-std outputs (RLlib: 0, a std of 1 N at the start).
-    """
+    """observation [..., 6 | 11] -> [..., 6]: the 3 thrust means (N), then their log-std (initial bias
+    ``init_log_std``)."""
     network = mlp(observation_size(obs), 2 * ACTION_SIZE, hidden)
     with torch.no_grad():
         network[-1].bias[ACTION_SIZE:] = init_log_std
@@ -88,15 +79,9 @@ LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 class SamplingPolicy:
-    """The training policy's sampling in plain tensors, for collection: what :func:`stochastic_actor` (or the team's
-    ``team_actor``) writes, ``loc``, ``scale``, ``action`` and ``action_log_prob``, drawn the same way
-    (``torch.normal``, so the same random stream gives the same actions) without its tensordict modules.
-    ``group``: the agent group holding the keys (a team's ``deputies``).
-
-    A call writes ``loc``, ``scale`` and ``action``; :meth:`complete` writes ``action_log_prob`` for a whole
-    collected batch at once (``inspection.collect.rollouts`` calls it), with the formula and order of operations
-    of ``torch.distributions.Normal.log_prob``, so with the same bits as the actor's per-step value
-    (tests/test_collect.py). An :func:`mlp` network runs as its layers' functions, without module calls."""
+    """:func:`stochastic_actor`'s (or ``team_actor``'s) sampling in plain tensors, bit for bit (tests/test_collect.py):
+    a call writes ``loc``, ``scale`` and ``action`` (inside ``group`` when given); :meth:`complete` writes a
+    collected batch's ``action_log_prob`` at once, by ``Normal.log_prob``'s formula and order of operations."""
 
     def __init__(self, network: nn.Module, group: str | None = None):
         self.network = network
@@ -105,7 +90,6 @@ class SamplingPolicy:
         self.forward = self._layers if plain else network
 
     def _layers(self, x: torch.Tensor) -> torch.Tensor:
-        # nn.Linear and nn.Tanh's own functions, layer by layer: the same bits as calling the Sequential
         for layer in self.network:
             x = F.linear(x, layer.weight, layer.bias) if type(layer) is nn.Linear else torch.tanh(x)
         return x
@@ -131,14 +115,9 @@ def value_operator(network: nn.Module) -> ValueOperator:
 
 
 class DeterministicPolicy(nn.Module):
-    """The deterministic NNC: normalized float32 observation [..., 6 | 11] -> mean thrust [..., 3] N.
-
-    The mean is clipped to [-1, 1] N like every action the env applies (``clip=False`` returns it raw).
-    Attributes: ``composition`` (the env it was trained in, an ``inspection.factory.Composition``: build it,
-    or replace a slot first, to get an env it can drive), ``obs``, ``sun_angle_obs``, ``observation_size``,
-    ``config`` (the run's resolved config, a plain dict) and ``metadata`` (the checkpoint's step count,
-    iteration, path, ...).
-    """
+    """The deterministic NNC: normalized observation [..., 6 | 11] -> mean thrust [..., 3] N, clipped to [-1, 1] N
+    (``clip=False``: raw). ``composition``: the env it was trained in (an ``inspection.factory.Composition``);
+    ``config``: the run's resolved config; ``metadata``: the checkpoint's step count, iteration, path, ..."""
 
     def __init__(self, network: nn.Module, composition: Composition, clip: bool = True,
                  config: Mapping | None = None, metadata: Mapping | None = None):

@@ -3,7 +3,6 @@ change; each figure saved as PNG and PDF)."""
 
 from __future__ import annotations
 
-
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -16,8 +15,7 @@ from inspection.runs import atomic_write  # noqa: E402
 
 
 def save(figure: Figure, path_without_suffix: str | Path) -> list[Path]:
-    """Save ``figure`` as ``<path>.png`` and ``<path>.pdf``, each through a temporary file beside it and
-    ``os.replace`` (a run killed mid-save leaves the previous figure, never half of one); return both paths."""
+    """Save ``figure`` as ``<path>.png`` and ``<path>.pdf``, each atomically; return both paths."""
     base = Path(path_without_suffix)
     base.parent.mkdir(parents=True, exist_ok=True)
     paths = [base.with_suffix(".png"), base.with_suffix(".pdf")]
@@ -54,6 +52,10 @@ def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray
         ax.scatter(*np.asarray(xyz)[0], marker="o", s=15)
         stacked.append(np.asarray(xyz))
     equal_3d(ax, np.concatenate(stacked + [np.zeros((1, 3))]))
+    _label_3d(ax)
+
+
+def _label_3d(ax) -> None:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
@@ -81,11 +83,9 @@ def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], rad
 
 
 def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
-    """The paper's per-experiment panel for one episode.
-
-    ``episode``: ``time`` [T] s, ``position`` [T, 3] m, ``num_inspected`` [T], ``thrust`` [T - 1, 3] N (applied)
-    and ``delta_v`` [T - 1] m/s, each step's, held over the step, ``inspected`` [99] bool at the end; optional ``sensed_position`` [T, 3].
-    """
+    """The paper's per-experiment panel of one episode: ``time`` [T] s, ``position`` [T, 3] m, ``num_inspected`` [T],
+    each step's applied ``thrust`` [T - 1, 3] N and ``delta_v`` [T - 1] m/s, ``inspected`` [99] bool at the end;
+    optional ``sensed_position`` [T, 3] m."""
     time = np.asarray(episode["time"])
     figure = Figure(figsize=(13, 7.5))
     ax = figure.add_subplot(2, 3, (1, 4), projection="3d")
@@ -129,8 +129,8 @@ def metric_boxplots(groups: Mapping[str, Mapping[str, Sequence[float]]], metrics
 
 
 def team_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
-    """A team episode (:func:`inspection.team.rollout.run_team_episodes`' record). Left: each deputy's path (3D, Hill's frame; a dot at its start) around the chief. Right: the chief's 99
-    points on a map of azimuth and elevation, coloured by the deputy that saw each first (grey: never seen)."""
+    """A team episode's record: each deputy's path around the chief (3D), and the chief's points on an azimuth and
+    elevation map, coloured by the deputy that saw each first."""
     figure = Figure(figsize=(11, 4.8))
     ax = figure.add_subplot(1, 2, 1, projection="3d")
     positions, first, points = episode["position"], episode["first_seen_by"], episode["points"]
@@ -143,10 +143,7 @@ def team_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
         ax.plot(*positions[:, i].T, lw=1, color=colors[i], label=f"deputy {i}")
         ax.scatter(*positions[0, i], marker="o", s=15, color=colors[i])
     equal_3d(ax, np.concatenate([positions.reshape(-1, 3), points]))
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m)")
-    ax.legend(fontsize=7, loc="upper left")
+    _label_3d(ax)
     chart = figure.add_subplot(1, 2, 2)
     azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
     elevation = np.degrees(np.arcsin(np.clip(points[:, 2] / np.linalg.norm(points, axis=1), -1, 1)))

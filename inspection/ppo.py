@@ -1,7 +1,5 @@
-"""PPO's loss and update in plain tensors (docs/training.md#ppo-hyperparameters-table-2): torchrl's
-``ClipPPOLoss`` with RLlib's adaptive KL penalty and clamped value loss (:func:`ppo_loss`), ``ppo.epochs`` passes of
-minibatch Adam (:func:`ppo_update`), and the :class:`Learner` they train (networks, GAE, Adam, counters). Used by
-the single deputy's, the team's and the population's loops (:mod:`inspection.trainer`)."""
+"""PPO's loss (:func:`ppo_loss`), its minibatch update (:func:`ppo_update`) and the :class:`Learner` they train, in
+plain tensors, for every training loop (docs/training.md, "PPO hyperparameters")."""
 
 from __future__ import annotations
 
@@ -54,21 +52,16 @@ def standardize(advantage: torch.Tensor, exclude_dims: tuple[int, ...] = ()) -> 
 
 def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict, ppo, kl_coeff,
              exclude_dims: tuple[int, ...] = (), members: bool = False) -> tuple[torch.Tensor, dict]:
-    """One minibatch's PPO loss in plain tensors, and its diagnostics: torchrl's ``ClipPPOLoss`` (the clipped
-    surrogate on the log-ratio, the l2 critic with ``ppo2``'s clip of the change of V) with RLlib's additions (the
-    critic loss clamped at ``value_clip`` per sample, the analytic KL(π_old ‖ π) at ``kl_coeff``).
+    """One minibatch's loss and diagnostics (docs/training.md, "PPO hyperparameters"): torchrl's ``ClipPPOLoss`` with
+    RLlib's clamped critic loss and analytic KL(π_old ‖ π) at ``kl_coeff``.
 
-    ``batch``: :data:`MINIBATCH_KEYS` as tensors, ``observation`` [N, (M,) n], ``action``, ``loc``, ``scale``
-    [N, (M,) 3], ``action_log_prob`` [N, (M)], ``advantage``, ``value_target``, ``state_value`` [N, (M,) 1]. The
-    policy's output [..., 6] is the mean and log-std of the 3 thrusts (:func:`inspection.networks.policy_network`).
-
-    ``members``: a population's batch, every tensor [K, N, ...] with member k's samples in row k (its own networks,
-    ``inspection.population``): the loss and every diagnostic are then per-member means [K], and ``kl_coeff``,
-    ``ppo.clip_epsilon`` and ``ppo.entropy_coeff`` may be [K] tensors, one value per member."""
+    ``batch``: :data:`MINIBATCH_KEYS`, ``observation`` [N, (M,) n], ``action``, ``loc``, ``scale`` [N, (M,) 3],
+    ``action_log_prob`` [N, (M)], ``advantage``, ``value_target``, ``state_value`` [N, (M,) 1]. ``members``: a
+    population's batch [K, N, ...]: per-member means [K], and ``kl_coeff``, ``ppo.clip_epsilon``,
+    ``ppo.entropy_coeff`` may be [K]."""
     mean = (lambda x: x.flatten(1).mean(1)) if members else torch.mean
     loc, log_std = actor_net(batch["observation"]).chunk(2, -1)
-    # no argument checks: a non-finite output must reach the means (TrainingDiverged, or a population member
-    # stopped alone), not raise mid-update; the arithmetic is the same
+    # no argument checks: a non-finite output must reach the means (TrainingDiverged), not raise mid-update
     dist = Normal(loc, log_std.exp().clamp_min(SCALE_MIN), validate_args=False)
     advantage = batch["advantage"]
     if ppo.normalize_advantage and advantage.numel() > 1:
@@ -105,10 +98,8 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
 
 
 def ppo_update(flat, learner: Learner, ppo, group: str | None = None) -> dict[str, float]:
-    """``ppo.epochs`` passes of minibatch SGD over one batch ``flat`` [batch] (advantages already in it):
-    :func:`ppo_loss` at the learner's KL coefficient, backward, gradient-norm clipping, Adam. Returns the means of
-    the losses and diagnostics over the minibatches. ``group``: the agent group whose keys hold the batch (a
-    team's ``deputies``; the KL is then the mean over its agents)."""
+    """``ppo.epochs`` passes of minibatch Adam over ``flat`` [batch] (advantages in it, inside ``group`` when given):
+    the means of the losses and diagnostics over the minibatches; :class:`TrainingDiverged` where one is not finite."""
     batch = {name: flat.get(group_key(group, name)) for name in MINIBATCH_KEYS}
     stats = defaultdict(list)
     for _ in range(ppo.epochs):
@@ -136,9 +127,8 @@ class TrainingDiverged(ValueError):
 
 @dataclass
 class Learner:
-    """What PPO trains and a checkpoint saves: the env it collects in, the networks and their torchrl operators,
-    the loss, GAE, Adam over both networks, and the counters (the adaptive KL coefficient, the env steps
-    collected, the iterations done). Shared with ``inspection.team.train``."""
+    """What PPO trains and a checkpoint saves: the env, the networks and their operators, GAE, Adam, and the counters
+    (the adaptive KL coefficient, env steps collected, iterations done)."""
     env: TransformedEnv
     actor_net: torch.nn.Module
     value_net: torch.nn.Module
@@ -156,9 +146,7 @@ class Learner:
 
 def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None,
                  advantage_exclude_dims: tuple = (), group: str | None = None) -> Learner:
-    """GAE and Adam for built networks (the loss is :func:`ppo_loss`, the collection's sampling
-    ``SamplingPolicy``). ``keys``: GAE's keys where they are not torchrl's defaults (a team's group, ``group``);
-    ``advantage_exclude_dims``: see :func:`standardize`."""
+    """The :class:`Learner` of built networks; ``keys``: GAE's where not torchrl's defaults (a team's ``group``)."""
     gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
     if keys:
         gae.set_keys(**keys)

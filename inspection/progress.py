@@ -1,14 +1,6 @@
-"""How a long job speaks: a progress bar in a terminal, plain log lines everywhere else.
-
-On a cluster, under ``nohup``, in CI or behind ``| cat`` there is no terminal and a bar shows nothing useful, so
-:class:`Progress` writes one line through :mod:`logging` every ``every`` seconds instead (and once at the end)::
-
-    train obs=all seed=0: 49152/200704 steps (24 %), 1.8e+03 steps/s, ETA 1 min 24 s; reward 5.75, n_p 61.5
-
-The lines go to every handler of the logger: the console and, in a Hydra job, the job's log file. The
-setting is ``progress`` in every entry point's config (``auto``: a bar in a terminal unless ``CI`` is set, lines
-otherwise; ``true``: a bar; ``false``: lines only) and ``progress_every`` (seconds between lines, default 30).
-"""
+"""How a long job speaks: a bar in a terminal, else one :mod:`logging` line every ``every`` seconds and at the end
+(the console and a Hydra job's log file; README "Progress"), e.g.
+``train obs=all seed=0: 49152/200704 steps (24 %), 1.8e+03 steps/s, ETA 1 min 24 s; reward 5.75, n_p 61.5``."""
 
 from __future__ import annotations
 
@@ -18,9 +10,6 @@ import os
 import sys
 import time
 from collections.abc import Callable
-
-PROGRESS_SETTINGS = (True, False, "auto")
-
 
 def show_bar(setting) -> bool:
     """Whether a ``progress`` setting shows a bar: ``true``/``false``, or ``auto``: in a terminal, not when ``CI``
@@ -52,11 +41,8 @@ def duration(seconds: float) -> str:
 
 
 class Progress:
-    """Progress of ``total`` units of work (steps, ticks, runs), shown as :mod:`inspection.progress` says.
-
-    ``update(n, **metrics)`` adds ``n`` done units and replaces the latest metrics shown; ``close()`` writes the
-    last line. ``clock`` is for tests.
-    """
+    """Progress of ``total`` units (steps, ticks, runs): ``update(n, **metrics)`` adds ``n`` done and replaces the
+    latest metrics shown; ``close()`` writes the last line. ``clock`` is for tests."""
 
     def __init__(self, total: int, description: str, *, unit: str = "step", setting=True, every: float = 30.0,
                  initial: int = 0, logger: logging.Logger | None = None, clock: Callable[[], float] = time.monotonic):

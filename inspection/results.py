@@ -1,10 +1,5 @@
-"""Results files: each measured number lives in a JSON file written by the command that measured it, stamped
-with the commit, the date, the machine and the command line (README "Results").
-
-    write_results("results/team_env_throughput.json", {"ratios": ...})
-
-The file is written atomically (``inspection.runs.atomic_text``): a killed benchmark leaves the previous one.
-"""
+"""Results files: JSON written atomically by the command that measured it, stamped with the commit, the date, the
+machine and the command line (README "Results")."""
 
 from __future__ import annotations
 
@@ -38,8 +33,7 @@ def git_state() -> dict:
 
 
 def stamp() -> dict:
-    """Where a number came from: commit, UTC date, machine (node, processor, cores, torch threads, device) and the
-    command line that ran."""
+    """Where a number came from: commit, UTC date, machine and the command line."""
     return {
         **git_state(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -65,8 +59,7 @@ def synchronize() -> None:
 
 
 def best_time(fn, repeats: int) -> float:
-    """The fastest of ``repeats`` calls of ``fn`` in seconds, after one warm-up call (caches, lazy tables): the
-    benchmarks' timing, whose ratios are taken in one process (on a GPU, each call's queued work included)."""
+    """The fastest of ``repeats`` calls of ``fn`` in s (GPU work included), after one warm-up call."""
     fn()
     times = []
     for _ in range(repeats):

@@ -1,14 +1,6 @@
-"""The selection of the baseline and best NNCs and the paper's Table 3, from the evaluation's rows (one per run
-and RTA mode: :func:`run_info` and the mean and std of each metric of :data:`METRICS`).
-
-Selection, per observation variant, on the RTA-off evaluation: **best** = the highest mean reward;
-**baseline** = the run of median mean reward (the lower median, the best excluded when there are two or
-more runs). Only finished runs are selected (a run stopped early, or a population member that diverged and
-kept its initial weights, is ``finished: false``): every table marks the others, and ``unfinished=True``
-selects among them too. The paper's baseline NNCs are ordinary members of the population, which orbit the chief and
-inspect nearly everything at a higher ΔV, not its worst; the median is a reproducible stand-in for "a
-typical NNC".
-"""
+"""The selection of the baseline and best NNCs (docs/training.md, "Seeds and selection") and the paper's Table 3,
+from the evaluation's rows (one per run and RTA mode: :func:`run_info` and the mean and std of each of
+:data:`METRICS`). Only finished runs are selected unless ``unfinished``; every table marks the others."""
 
 from __future__ import annotations
 
@@ -58,8 +50,7 @@ def shown_name(row: Mapping) -> str:
 
 
 def select(rows: Sequence[Mapping], unfinished: bool = False) -> dict[str, dict]:
-    """``best``/``baseline`` per obs variant from the RTA-off rows of finished runs (all runs with
-    ``unfinished``; see the module docstring)."""
+    """``best``/``baseline`` per obs variant from the RTA-off rows of finished runs (all runs with ``unfinished``)."""
     selected = {}
     for obs in dict.fromkeys(r["obs"] for r in rows):  # every variant present, in the order of the rows
         runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"
@@ -74,7 +65,6 @@ def select(rows: Sequence[Mapping], unfinished: bool = False) -> dict[str, dict]
     return selected
 
 
-# The selection's names, in the order of Table 3's rows
 SELECTED = ("baseline_none", "best_none", "baseline_all", "best_all")
 TABLE3_HEADER = (
     "| NNC | run | RTA | n_p | ΔV (m/s) | success | reward | paper n_p | paper ΔV | paper success | paper reward |",
@@ -90,9 +80,8 @@ def cell(row: Mapping, key: str) -> str:
 
 
 def table3_row(nnc: str, run: str, row: Mapping) -> str:
-    """A row under :data:`TABLE3_HEADER`: the selected NNC ``nnc`` ("best all"), the name of its ``run``, and
-    ``row``'s RTA mode (``row["rta"]``) and n_p, ΔV, success and reward (:func:`cell`); beside an RTA-off row
-    the paper's (its Table 3 does not say whether the RTA was on)."""
+    """A row under :data:`TABLE3_HEADER` for the selected NNC ``nnc`` ("best all") and its ``run``; an RTA-off row
+    has the paper's beside it (its Table 3 does not say whether the RTA was on)."""
     ours = [cell(row, key) for key in ("num_inspected", "delta_v", "success", "reward")]
     if row["rta"] == "off":
         p = PAPER_TABLE_3[nnc]

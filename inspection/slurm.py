@@ -1,24 +1,8 @@
-"""Sweeps on Slurm: the launcher behind ``hydra/launcher=slurm`` (docs/cluster.md).
-
-hydra-submitit-launcher submits a sweep as one ``sbatch`` job array and runs each job through submitit; this
-module keeps that (the same settings, ``conf/hydra/launcher/slurm.yaml``) and changes what the launching command
-does while it waits and after:
-
-- It follows the jobs through ``squeue`` (and ``scontrol`` for the state of one that ended), never ``sacct``:
-  on a cluster without accounting submitit's ``sacct`` fails at every poll ("Bypassing sacct error") and a job
-  that ends without a result (killed, cancelled, a one-line error's exit status 2) stays UNKNOWN, so the
-  launching command would wait forever.
-- Each job that ends is one line as it ends, and the command ends with a summary of the sweep: which jobs
-  finished, which failed and the last line of their error file. Exit status 1 when any failed.
-- A job that fails with an exception writes it at the end of its own error file (Hydra hands the exception back
-  to the launching command only).
-- A job that Slurm requeues (preemption, or the time limit with ``max_num_timeout`` > 0: submitit's signal,
-  ``signal_delay_s`` before the limit) goes on from its own checkpoint: the requeued job gets
-  ``train.resume=auto`` when its entry point has ``train.resume`` and it gave none.
-
-The plugin class Hydra instantiates is ``hydra_plugins.inspection_slurm.slurm_launcher.SlurmLauncher`` (Hydra
-takes launchers from the ``hydra_plugins`` package only); it hands everything to :func:`launch`.
-"""
+"""Sweeps on Slurm: the launcher behind ``hydra/launcher=slurm`` (docs/cluster.md), hydra-submitit-launcher's with
+its settings, following the jobs through ``squeue`` and ``scontrol`` (never ``sacct``), a line per job as it ends
+and a summary (exit status 1 when any failed), a failed job's exception at the end of its error file, and a
+requeued job going on from its checkpoint (``train.resume=auto``). Hydra instantiates
+``hydra_plugins.inspection_slurm.slurm_launcher.SlurmLauncher``, which hands everything to :func:`launch`."""
 
 from __future__ import annotations
 
@@ -51,8 +35,8 @@ def submitit_launcher(params: dict, hydra_context, task_function, config):
 
 # ------------------------------------------------------------------ inside each job
 class Job:
-    """What each array task runs: the plugin's job (``run_job`` of one sweep entry), with its failure at the end of
-    the job's error file, and a requeue that goes on from the job's checkpoint (module doc)."""
+    """What each array task runs: the plugin's job, its failure at the end of the job's error file, and a requeue that
+    goes on from the job's checkpoint."""
 
     def __init__(self, launcher):
         self.launcher = launcher
@@ -68,8 +52,7 @@ class Job:
         return result
 
     def checkpoint(self, overrides: list[str], *rest):
-        """Called by submitit in the job when Slurm signals it (preemption, or the time limit near): the job to
-        requeue, with ``train.resume=auto`` added where it applies (:func:`requeued_overrides`)."""
+        """submitit's call when Slurm signals the job: the job to requeue, with :func:`requeued_overrides`."""
         import submitit
 
         return submitit.helpers.DelayedSubmission(self, requeued_overrides(overrides, self.launcher.config), *rest)
@@ -85,8 +68,8 @@ def failure(result) -> BaseException:
 
 
 def requeued_overrides(overrides: list[str], config) -> list[str]:
-    """A requeued job's overrides: ``train.resume=auto`` added when the entry point has ``train.resume`` (null) and
-    the job gave none, so that it goes on from its own folder's checkpoint instead of starting over in it."""
+    """A requeued job's overrides: ``train.resume=auto`` added when the entry point has ``train.resume`` and the job
+    gave none."""
     from omegaconf import OmegaConf
 
     if any(o.lstrip("+~").startswith("train.resume=") for o in overrides):
@@ -103,7 +86,6 @@ def queue_states(array_ids: list[str]) -> dict[str, str] | None:
     out = subprocess.run(["squeue", "-h", "-r", "-o", "%i|%T", "-j", ",".join(array_ids)], capture_output=True,
                          text=True)
     if out.returncode != 0:
-        # squeue fails on a list of ids it no longer knows at all: none of them is queued
         return {} if "Invalid job id" in out.stderr else None
     states = {}
     for line in out.stdout.splitlines():
@@ -124,8 +106,7 @@ def ended_state(job_id: str) -> str:
 
 
 def last_line(path: Path) -> str:
-    """The last non-empty line of a job's error file that is not submitit's own (``submitit WARNING ... Bypassing
-    signal SIGTERM``), or ``""``."""
+    """The last non-empty line of a job's error file that is not submitit's own, or ``""``."""
     try:
         lines = [line.strip() for line in path.read_text(errors="replace").splitlines()
                  if line.strip() and not line.startswith("submitit ")]

@@ -1,12 +1,6 @@
-"""What inspection writes for TensorBoard, in one place: the tags, the HParams row of a run and the dashboard
-layout. Used by :mod:`inspection.train` (training curves, hparams, the end-of-training evaluation) and
-:mod:`inspection.evaluate` (the Table 3 evaluation), read back by :mod:`inspection.report`.
-
-Tags: ``episode/<metric>`` (training episodes per env step), ``train_eval/{episode,mean}/<metric>`` (the
-end-of-training evaluation), ``evaluation/rta_<off|on>/{episode,mean}/<metric>`` (inspection.evaluate), the
-histograms of :func:`distribution_tag`; the custom-scalars layout is :func:`dashboard_layout`. The evaluation's
-event file is :func:`write_evaluation_events`.
-"""
+"""What inspection writes for TensorBoard (docs/training.md, "What a run writes"): the tags ``episode/<metric>``,
+``train_eval/{episode,mean}/<metric>``, ``evaluation/rta_<off|on>/{episode,mean}/<metric>`` and the histograms of
+:func:`distribution_tag`, the HParams row of a run and the custom-scalars layout."""
 
 from __future__ import annotations
 
@@ -20,11 +14,10 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
 EVAL_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "out_of_bounds", "length")
-# The tag prefixes of the two deterministic evaluations, never mixed: train's own at the end of training
-# (train.eval_seed) and inspection.evaluate's (its seed, 2024 by default), one per RTA mode.
+# the two deterministic evaluations, never mixed: train's at the end of training and inspection.evaluate's
 TRAIN_EVAL_PREFIX = "train_eval"
 EVALUATION_PREFIX = "evaluation/rta_{rta}"
-# The HParams metric columns, the same in every run (TensorBoard shows the columns of one run's experiment).
+# the same in every run (TensorBoard shows the columns of one run's experiment)
 HPARAMS_METRIC_KEYS = ("reward", "num_inspected", "delta_v", "success")
 HPARAMS_METRICS = (
     tuple(f"{EVALUATION_PREFIX.format(rta=rta)}/mean/{key}" for rta in ("off", "on") for key in HPARAMS_METRIC_KEYS)
@@ -32,7 +25,7 @@ HPARAMS_METRICS = (
     + ("episode/reward", "episode/success")
 )
 HISTOGRAM_KEYS = ("reward", "num_inspected", "delta_v", "min_distance")
-# The hparams the HParams table shows by default (TensorBoard shows five, those marked "differs" first).
+# shown by default (TensorBoard shows five, those marked "differs" first)
 HPARAMS_SHOWN = ("obs", "seed", "preset", "env", "rta")
 _SHORT = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV", "success": "success"}
 
@@ -59,10 +52,7 @@ def run_label(cfg: DictConfig, choices: dict) -> str:
 
 
 def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
-    """The run's hparams for TensorBoard's HPARAMS tab, one row per run named by :func:`run_label`.
-
-    The metric columns (:data:`HPARAMS_METRICS`) are scalars of this run folder: ``train_eval/mean/*`` from
-    the end of training, ``evaluation/rta_{off,on}/mean/*`` written later by ``inspection.evaluate``."""
+    """The run's row in TensorBoard's HPARAMS tab, named by :func:`run_label`, with the :data:`HPARAMS_METRICS` columns."""
     ppo = cfg.ppo
     label = run_label(cfg, choices)
     values = {
@@ -73,7 +63,6 @@ def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device:
         "total_steps": cfg.train.total_steps, "device": str(device), "sun_angle_obs": cfg.obs.sun_angle_obs,
     }
     experiment, session_start, _ = hparams(values, {tag: 0.0 for tag in HPARAMS_METRICS})
-    # short column headers; obs, seed, preset, env and rta shown by default
     value = experiment.value[0]
     data = plugin_data_pb2.HParamsPluginData.FromString(value.metadata.plugin_data.content)
     for info in data.experiment.hparam_infos:
@@ -92,8 +81,7 @@ def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device:
 
 
 def dashboard_layout() -> dict:
-    """The custom-scalars layout, the same in every run folder (TensorBoard merges them): training curves
-    per env step, and both deterministic evaluations per episode (running mean and each episode)."""
+    """The custom-scalars layout, the same in every run folder (TensorBoard merges them)."""
     labels = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV (m/s)", "success": "success"}
     return {
         "training (per env step)": {
@@ -116,9 +104,8 @@ def dashboard_layout() -> dict:
 
 def write_episode_series(writer: SummaryWriter, prefix: str, metrics: dict[str, torch.Tensor],
                          keys=EVAL_TAGS) -> None:
-    """Per-episode metrics [n] as series over the episode index: ``<prefix>/episode/<key>`` (each episode),
-    ``<prefix>/mean/<key>`` (the running mean; its last point is the mean) and, for :data:`HISTOGRAM_KEYS`,
-    the histogram :func:`distribution_tag`. Used by train (``train_eval``) and ``inspection.evaluate``."""
+    """Per-episode metrics [n] as ``<prefix>/episode/<key>`` and its running mean ``<prefix>/mean/<key>`` over the
+    episode index, and for :data:`HISTOGRAM_KEYS` the histogram :func:`distribution_tag`."""
     for key in keys:
         if key not in metrics:
             continue
@@ -132,22 +119,17 @@ def write_episode_series(writer: SummaryWriter, prefix: str, metrics: dict[str, 
 
 
 def distribution_tag(prefix: str, key: str) -> str:
-    """The histogram tag of a metric: ``train_eval`` -> ``train_eval_distribution/<key>``, ``evaluation/rta_off``
-    -> ``evaluation_distribution/rta_off/<key>`` (a group of its own in TensorBoard's TIME SERIES, after the
-    scalar series; one card per run)."""
+    """``train_eval`` -> ``train_eval_distribution/<key>``, ``evaluation/rta_off`` ->
+    ``evaluation_distribution/rta_off/<key>`` (a group of its own in TensorBoard's TIME SERIES)."""
     head, _, tail = prefix.partition("/")
     return "/".join(part for part in (f"{head}_distribution", tail, key) if part)
 
 
 def write_evaluation_events(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tensor]], keys: Sequence[str],
                             folder: str = "evaluation") -> Path:
-    """An evaluation's event file in the run folder itself, so that the run's one HParams row (from training) gets
-    its metrics beside the training hparams; the previous evaluation's file is replaced. ``per_mode``: RTA mode
-    ("off" | "on") -> per-episode metrics [episodes], written as the series ``<folder>/rta_<rta>/...`` of
-    :func:`write_episode_series` for ``keys``, with the custom-scalars layout.
-
-    The file's suffix is ``.<folder>``: the default folder's tags are :data:`EVALUATION_PREFIX` (the HParams
-    columns), an evaluation into another folder (``evaluation-closed_loop``) keeps a file and tags of its own."""
+    """An evaluation's event file ``*.<folder>`` in the run folder itself (the run's HParams row gets its metrics),
+    replacing the previous one: ``per_mode`` RTA mode -> per-episode metrics [episodes], as the series
+    ``<folder>/rta_<rta>/...`` of :func:`write_episode_series` for ``keys``."""
     suffix = f".{folder}"
     for old in run.glob(f"events.out.tfevents.*{suffix}"):
         old.unlink()

@@ -1,24 +1,15 @@
-"""The team's networks (docs/teams.md, "Training a team"): the deputies' policy and critic, MAPPO and IPPO.
-
-Every network is the single NNC's 2×256 tanh MLP with RLlib's initialization (:func:`inspection.networks.mlp`),
-applied per deputy to the agent group's ``("deputies", "observation")`` [..., M, n]:
+"""The team's networks (docs/teams.md, "Training a team"): the single NNC's MLP (:func:`inspection.networks.mlp`)
+per deputy on ``("deputies", "observation")`` [..., M, n]:
 
 | | shared (``team.policy=shared``, default) | per deputy (``team.policy=per_deputy``) |
 |---|---|---|
-| policy | one MLP for every deputy: the deputy index is no input, so permuting the deputies permutes the actions | deputy i's own MLP |
-| critic, MAPPO (``team.algorithm=mappo``) | V_i = one MLP of (o_i, o_1, ..., o_M): each deputy's value from the whole team's observations | deputy i's own MLP of (o_i, o_1, ..., o_M) |
+| policy | one MLP for every deputy (no deputy index in its input) | deputy i's own MLP |
+| critic, MAPPO (``team.algorithm=mappo``) | V_i = one MLP of (o_i, o_1, ..., o_M) | deputy i's own MLP of (o_i, o_1, ..., o_M) |
 | critic, IPPO (``team.algorithm=ippo``) | V_i = one MLP of o_i | deputy i's own MLP of o_i |
 
-The critic shares its weights when the policy does (torchrl's MAPPO/IPPO examples tie both to one flag). The
-centralized critic puts the deputy's own observation first, so a shared one still gives each deputy its own
-value (the act3 reward's Δv term differs per deputy); torchrl's ``MultiAgentMLP(centralized=True)`` with shared
-weights gives one value for the whole team.
-
-Why :class:`DeputyMLPs` and not ``torchrl.modules.MultiAgentMLP``: the CPU matrix product rounds a row's last bits
-by where the row lies (its place in a kernel's block, its memory alignment), so one product over the [B·M] rows of a
-team batch (a 1 × 3 team here), or one over a deputy's strided [B, n] slice (a 7 × 3 batch), is not bit-exact under
-a permutation of the deputies. The shared network runs once per deputy on an aligned copy of its slice, so a
-permuted team gets exactly the permuted actions (tests/test_team_train.py).
+Not ``torchrl.modules.MultiAgentMLP``: the CPU matrix product rounds a row's last bits by where the row lies, so one
+product over the team's rows is not bit-exact under a permutation of the deputies; :class:`DeputyMLPs` runs each
+deputy on an aligned copy of its slice, so a permuted team gets exactly the permuted actions (tests/test_team_train.py).
 """
 
 from __future__ import annotations
@@ -40,10 +31,8 @@ def _check(name: str, value, allowed) -> None:
 
 
 class DeputyMLPs(nn.Module):
-    """Per deputy i: ``networks[i]`` (or ``networks[0]`` when ``shared``) of its input, [..., M, n] -> [..., M, out].
-
-    ``centralized``: deputy i's input is its own row followed by all M rows, [n + M·n]; else its own row [n].
-    """
+    """Per deputy i: ``networks[i]`` (``networks[0]`` when ``shared``) of its row, [..., M, n] -> [..., M, out];
+    ``centralized``: of its own row followed by all M rows, [n + M·n]."""
 
     def __init__(self, num_deputies: int, in_features: int, out_features: int, *, shared: bool,
                  centralized: bool = False, hidden: tuple[int, ...] = HIDDEN, output_std: float = 0.01):
