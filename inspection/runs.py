@@ -1,37 +1,13 @@
-"""Run folders of the Hydra entry points: names that paste, one writer at a time, nothing left by a failed start.
+"""Run folders of the Hydra entry points (docs/training.md, "Stopping and going on", "One writer"): names that paste,
+one writer at a time (:func:`lock_run`, an ``flock`` the kernel releases however its holder dies), atomic files
+(:func:`atomic_write`, :class:`CannotWrite`), nothing left by a failed start, stops at a safe point
+(:func:`handling_stops`, :class:`Stopped`), and one-line errors.
 
-Names. A run folder is ``<time>-<id>_<overrides>`` (``conf/*.yaml``, ``hydra.run.dir``), e.g.
-``outputs/train/2026-12-13/20-51-14-3fa2c1_obs-all_seed-3``: ``<id>`` is random per launch, so two
-launches in the same second never share a folder, and the overrides are spelled with ``-`` and ``_``
-only, so that the printed path pastes into ``run=`` and ``train.resume=`` unquoted (Hydra's own
-``override_dirname`` holds ``=`` and ``,``, which its override parser rejects). The resolvers the
-configs use are registered by :func:`register_resolvers`, which every entry module calls before its
-``@hydra.main`` (and so does every worker process that imports it, as joblib's and submitit's do):
-
-- ``${inspection.run_id:}``: 6 random hex digits, drawn once per launch (cached, as Hydra's ``now``);
-- ``${inspection.join:a,b,...}``: the non-empty parts made path-safe and joined with ``_``;
-- ``${inspection.resume_dir:<train.resume>,<new folder>}``: the run folder being resumed, else the new one;
-- ``${inspection.const:NAME}``: a number the code shares with the configs (:mod:`inspection.constants`).
-
-The train entry points record a launch's config themselves (:func:`record_launch`, ``hydra.output_subdir: null``),
-once they hold the run folder: ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one (its own
-``.hydra`` stays). Code that reads a config outside an entry point's composition reads it through Hydra too
-(:func:`composed_group`), never as a bare YAML file: the configs' ``${...}`` and defaults lists hold.
-
-One writer. :func:`lock_run` holds an OS lock (``flock``) on ``<run>/.lock`` for as long as a process
-writes the run; a second process is refused with the folder and the holder's pid. The kernel releases
-the lock when its holder dies, however it dies (``kill -9`` included).
-
-Atomic files. :func:`atomic_write` / :func:`atomic_text` write every file the entry points leave (checkpoints,
-tables, figures, recordings) through a temporary file beside it and ``os.replace``: a process killed mid-write
-leaves the previous file or none, never half of one. A write the system refuses (a full disk, a read-only
-folder, a file where a folder should be) raises :class:`CannotWrite`, which names the path and the cause.
-
-Stops. :func:`handling_stops` turns SIGINT (Ctrl-C), SIGTERM, SIGUSR1 and SIGUSR2 (what Slurm sends before a time limit)
-into a request that a training loop reads at its next safe point (:func:`stop_signal`): it writes its
-checkpoint and raises :class:`Stopped`, whose one line says how to go on; the command ends with
-:data:`STOPPED_STATUS`. A second signal stops at once, from the last checkpoint written (docs/training.md,
-"Stopping and going on").
+A run folder is ``<time>-<id>_<overrides>``, spelled with ``-`` and ``_`` only so that it pastes into ``run=`` and
+``train.resume=`` unquoted. The resolvers (:func:`register_resolvers`, called by every entry module and worker):
+``${inspection.run_id:}`` (6 random hex digits, once per launch), ``${inspection.join:a,b,...}`` (path-safe parts
+joined with ``_``), ``${inspection.resume_dir:<train.resume>,<new>}`` (the run resumed, else the new folder),
+``${inspection.const:NAME}`` (:mod:`inspection.constants`).
 """
 
 from __future__ import annotations
@@ -86,9 +62,8 @@ class CannotWrite(OSError):
 
 
 class Stopped(BaseException):
-    """A command ended before its work was done, on request or because a write failed: ``line`` (one line) says
-    what happened and how to go on; the command exits with ``status``. A ``BaseException``, as ``KeyboardInterrupt``:
-    a sweep's basic launcher stops with it instead of going on to the next job."""
+    """A command ended before its work was done: ``line`` says what happened and how to go on, ``status`` is its exit
+    status. A ``BaseException``, so that a sweep's basic launcher stops with it instead of going on."""
 
     def __init__(self, line: str, status: int = STOPPED_STATUS):
         super().__init__(line)
@@ -110,8 +85,8 @@ def join_name(*parts) -> str:
 
 
 def resumable_folder(resume: str | None) -> Path | None:
-    """The run folder of a ``train.resume`` value (a run folder, its checkpoints folder or a checkpoint
-    file) when it holds a checkpoint; ``None`` otherwise (training then reports what is wrong)."""
+    """The run folder of a ``train.resume`` value (a run folder, its checkpoints folder or a checkpoint file) when it
+    holds a checkpoint, else ``None``."""
     if resume is None or str(resume) == "":
         return None
     path = Path(str(resume)).expanduser()
@@ -125,8 +100,6 @@ def resumable_folder(resume: str | None) -> Path | None:
 def _resume_dir(resume, new: str) -> str:
     folder = resumable_folder(resume)
     return new if folder is None else str(folder)
-
-
 
 
 def register_resolvers() -> None:
@@ -255,8 +228,7 @@ def own_files(folder: str | Path, log_name: str) -> set[str]:
 
 
 def _remove_empty_parents(folder: Path) -> None:
-    """The empty folders above ``folder`` that an entry point made (``outputs/<entry>/<date>``): up to the working
-    directory when ``folder`` lies below it, else its parent only."""
+    """Remove the empty folders above ``folder`` up to the working directory when it lies below it, else its parent."""
     cwd = Path.cwd().resolve()
     folder = folder.resolve()
     parents = list(folder.parents)
@@ -270,14 +242,10 @@ def _remove_empty_parents(folder: Path) -> None:
 
 def discard_failed_start(output_dir: str | Path, output_subdir: str | None, log_name: str,
                          before: set[str] | None = None, folder: bool = True) -> None:
-    """Remove what a launch that failed before writing anything of its own created.
-
-    A new run folder holding no file but the launch's record (``.hydra/``, ``<job>.log``, ``.lock``) goes, and so do
-    the folders above it that it leaves empty. Of a folder that other launches recorded themselves in (a resumed run)
-    only this launch's record ``output_subdir`` (``.hydra/resume-*``) goes, and only while the run's files are those
-    it found (``before``, :func:`own_files`). Call it holding the run's lock: the folder of a live process is never
-    this launch's to remove (``folder=False``: only a record of its own goes).
-    """
+    """Remove what a launch that failed before writing anything of its own created (docs/training.md, "One writer"):
+    a new run folder holding only the launch's record, log and lock, with the empty folders above it; of a resumed
+    run only this launch's record ``output_subdir``, while the run's files are those it found (``before``). Call it
+    holding the run's lock (``folder=False``: only a record of its own goes)."""
     output_dir = Path(output_dir)
     if not output_dir.is_dir():
         return
@@ -295,17 +263,15 @@ def discard_failed_start(output_dir: str | Path, output_subdir: str | None, log_
 
 
 def record_subdir(resume) -> str:
-    """Where a launch records its config in the run folder: ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of
-    a resumed one (``resume``: a folder holding a checkpoint; its own ``.hydra`` stays)."""
+    """Where a launch records its config: ``.hydra`` of a new run, ``.hydra/resume-<stamp>`` of a resumed one."""
     if resumable_folder(resume) is None:
         return ".hydra"
     return f".hydra/resume-{time.strftime('%Y-%m-%d_%H-%M-%S')}-{secrets.token_hex(3)}"
 
 
 def record_launch(folder: str | Path, subdir: str, task_cfg) -> Path:
-    """Hydra's record of this launch (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``, as Hydra writes them)
-    in ``<folder>/<subdir>``. The train entry points write it themselves, after taking the run's lock
-    (``hydra.output_subdir: null``): a launch refused for a live run leaves that run's record as it was."""
+    """Hydra's record of this launch (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``) in ``<folder>/<subdir>``,
+    written by the train entry points once they hold the run's lock (``hydra.output_subdir: null``)."""
     from hydra.core.hydra_config import HydraConfig
 
     hydra = HydraConfig.get()
@@ -318,8 +284,8 @@ def record_launch(folder: str | Path, subdir: str, task_cfg) -> Path:
 
 @contextlib.contextmanager
 def discarded_on_failure() -> Iterator[None]:
-    """Inside a Hydra job: on an exception, :func:`discard_failed_start` of the job's folder, then re-raise; after a
-    :class:`RunInUse` only Hydra's record of this launch goes, if it has one of its own (the folder is the holder's)."""
+    """Inside a Hydra job: on an exception, :func:`discard_failed_start` of the job's folder (after a
+    :class:`RunInUse` only this launch's record), then re-raise."""
     from hydra.core.hydra_config import HydraConfig
 
     try:
@@ -333,8 +299,7 @@ def discarded_on_failure() -> Iterator[None]:
 
 # ------------------------------------------------------------------- atomic files
 class _Watched:
-    """A file whose ``write`` remembers the OSError it raised: a serializer (``torch.save``) that turns it into
-    its own error ("unexpected pos") still lets :func:`atomic_write` name the system's cause."""
+    """A file whose ``write`` remembers its OSError, for a serializer (``torch.save``) that raises its own instead."""
 
     def __init__(self, file):
         self.file, self.error = file, None
@@ -358,9 +323,8 @@ def _refused(path: Path, error: OSError) -> CannotWrite:
 
 
 def atomic_write(path: str | Path, write) -> Path:
-    """Write ``path`` by ``write(file)`` (a binary file object) into a temporary file beside it, flushed to
-    disk, then ``os.replace`` it into place (module doc); the temporary file never outlives a failure. A write the
-    system refuses raises :class:`CannotWrite` (the previous file stays as it was)."""
+    """Write ``path`` by ``write(file)`` (binary) into a temporary file beside it, fsync, ``os.replace``: a kill
+    leaves the previous file or none; a refused write raises :class:`CannotWrite`."""
     path = Path(path)
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     watched = None
@@ -390,9 +354,8 @@ def atomic_text(path: str | Path, text: str) -> Path:
 
 
 def check_writable(folder: str | Path) -> None:
-    """Make ``folder`` and write a file into it (removed again), so that a run that could not save learns it
-    before any work: :class:`CannotWrite` otherwise. (The probe is named as a temporary file: one a kill leaves
-    behind goes with :func:`remove_orphaned_temporaries`.)"""
+    """Make ``folder`` and write a probe into it (removed again, named as a temporary file): :class:`CannotWrite`
+    before any work where it cannot be written."""
     folder = Path(folder)
     probe = folder / f".probe.{os.getpid()}.tmp"
     try:
@@ -419,12 +382,10 @@ def stop_signal() -> str | None:
 
 @contextlib.contextmanager
 def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
-    """While the block runs, the first of ``signals`` is a request (:func:`stop_signal`) that the loop honours at
-    its next safe point; the second raises :class:`Stopped` at once. The handlers before it come back after it, and
-    a handler of a program's own that the stop signal would have reached (submitit's, which requeues a Slurm job on
-    its signal) is called once the block has stopped: after the checkpoint, with the stop's line already printed.
-    A signal ignored when the block begins stays ignored; outside the main thread (where Python cannot handle
-    signals) it does nothing."""
+    """While the block runs, the first of ``signals`` is a request (:func:`stop_signal`), the second raises
+    :class:`Stopped` at once (docs/training.md, "Stopping and going on"). The handlers before come back after; one of
+    a program's own (submitit's requeue) is called once the block has stopped. Ignored signals stay ignored; outside
+    the main thread it does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -436,7 +397,6 @@ def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
             raise Stopped(f"stopped by a second signal ({name}) before the checkpoint of the first ({_received[0]})")
 
     _received.clear()
-    # a signal the process was started to ignore stays ignored (a script's `cmd &` ignores SIGINT: Ctrl-C is the script's)
     previous = {number: signal.signal(number, handle) for number in signals
                 if signal.getsignal(number) is not signal.SIG_IGN}
     try:
@@ -471,8 +431,7 @@ def entry_command(*arguments: str) -> str:
 
 # ------------------------------------------------------------------- the command line
 def error_line(error: BaseException) -> str:
-    """One line for a user's mistake: Hydra's composition errors (``seed=abc``: the override, what OmegaConf
-    said and the key) and our own ValueErrors (the value and what is allowed), without a traceback."""
+    """One line for a user's mistake (Hydra's composition errors with the key, our ValueErrors), no traceback."""
     parts, seen = [], error
     while seen is not None and len(parts) < 3:
         lines = [line.strip() for line in str(seen).splitlines() if line.strip()]
@@ -511,8 +470,7 @@ def _write_refused(error: BaseException) -> bool:
 
 
 def _to_log_files(line: str) -> None:
-    """``line`` into the job's log files too (the console has it on stderr); silently not where the log cannot be
-    written (a full disk: logging would print a traceback of its own)."""
+    """``line`` into the job's log files too, silently not where they cannot be written."""
     record = logging.LogRecord("inspection", logging.WARNING, __file__, 0, line, None, None)
     for handler in logging.getLogger().handlers:
         if isinstance(handler, logging.FileHandler):
@@ -523,9 +481,8 @@ def _to_log_files(line: str) -> None:
 
 
 def _ended(error: BaseException) -> SystemExit | None:
-    """What a command ends with for ``error``: one line on stderr and its exit status (None: keep the traceback).
-    A stop (:class:`Stopped`): its line and status; a refused write: the path and the cause, status 1; a user's
-    mistake: :func:`error_line`, status 2."""
+    """What a command ends with for ``error``: one line on stderr and its exit status (docs/training.md, "Exit
+    statuses"); None: keep the traceback."""
     if isinstance(error, Stopped):
         line, status = error.line, error.status
         _to_log_files(line)
@@ -544,13 +501,8 @@ def _ended(error: BaseException) -> SystemExit | None:
 
 
 def one_line_errors(task):
-    """Decorate a Hydra task function (under ``@hydra.main``): a user's mistake (a value out of range, a missing
-    file, a run in use) ends the command with one line on stderr and exit status 2, before any work; a stop
-    (:class:`Stopped`) with its line and status, a write the system refused with one line naming the path and the
-    cause (status 1); any other error keeps its traceback. ``INSPECTION_TRACEBACK=1`` shows the traceback of every
-    error (a stop's line stays one line)."""
-    import functools
-
+    """Decorate a Hydra task function: a user's mistake, a stop or a refused write ends with one line (:func:`_ended`),
+    any other error keeps its traceback; ``INSPECTION_TRACEBACK=1`` shows every traceback but a stop's."""
     @functools.wraps(task)
     def run(cfg):
         try:
@@ -567,9 +519,8 @@ def one_line_errors(task):
 
 
 def quote_numeric_group(argv: list[str], group: str) -> list[str]:
-    """Hydra parses ``team=3`` as an int, which a config-group override cannot be ("Config group override must be
-    a string or a list. Got int"): quote the numeric option names of ``group``, ``team='3'``, ``team='1','2','3'``
-    (``+`` prefixes kept; ``team=none,2``: ``team='none','2'``)."""
+    """Quote the numeric options of ``group`` (``team=3`` -> ``team='3'``, ``team=none,2`` -> ``team='none','2'``):
+    Hydra parses a bare 3 as an int, which a config-group override cannot be."""
     pattern = re.compile(rf"(\+{{0,2}}{re.escape(group)})=((?:\d+|none)(?:,(?:\d+|none))*)")
     quoted = []
     for arg in argv:
@@ -581,9 +532,8 @@ def quote_numeric_group(argv: list[str], group: str) -> list[str]:
 
 
 def cli(main) -> None:
-    """Run a Hydra ``main`` as a command: a config that does not compose (``seed=abc``, a group option that does not
-    exist, an old spelling: ``constants.renamed``) ends with one line and exit status 2, not Hydra's report of
-    several lines; so does a folder Hydra cannot make (one line, status 1) and a stop raised outside a job."""
+    """Run a Hydra ``main`` as a command: a config that does not compose or an old spelling (``constants.renamed``)
+    ends with one line and status 2, a folder Hydra cannot make with one line and status 1."""
     if renamed(sys.argv[1:]):
         raise SystemExit(print(renamed(sys.argv[1:]), file=sys.stderr) or 2)
     if _traces_asked():
