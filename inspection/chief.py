@@ -31,17 +31,12 @@ def _points_cached(radius: float, requested: int) -> torch.Tensor:
         count = round(2.0 * math.pi * math.sin(theta) / d_phi)
         for k in range(count):
             phi = 2.0 * math.pi * k / count
-            points.append(
-                [math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta)]
-            )
+            points.append([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta)])
     return radius * torch.tensor(points, dtype=torch.float64)
 
 
-def inspection_points(
-    radius: float = CHIEF_RADIUS,
-    dtype: torch.dtype = torch.float64,
-    device: torch.device | str | None = None,
-) -> torch.Tensor:
+def inspection_points(radius: float = CHIEF_RADIUS, dtype: torch.dtype = torch.float64,
+                      device: torch.device | str | None = None) -> torch.Tensor:
     """The inspection points, [99, 3] m, ring by ring from +z down, azimuth ascending (docs/chief.md)."""
     return _points_cached(float(radius), 100).to(dtype=dtype, device=device)
 
@@ -52,71 +47,43 @@ def sun_vector(sun_angle: torch.Tensor) -> torch.Tensor:
 
 
 def visible(position: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_RADIUS) -> torch.Tensor:
-    """Points on the deputy's side of the spherical horizon: n̂·ĉ ≥ r/‖c‖.
-
-    position: [..., 3] m; points: [P, 3] m → [..., P] bool. A deputy inside the sphere sees nothing.
-    """
-    # n̂·c ≥ r, written without dividing by ‖c‖ so that c = 0 stays finite.
+    """Points on the deputy's side of the horizon, n̂·c ≥ r (finite at c = 0; inside the sphere: none): position
+    [..., 3] m, points [P, 3] m → [..., P] bool."""
     return position @ (points / radius).T >= radius
 
 
 def lit(sun_angle: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_RADIUS) -> torch.Tensor:
-    """Points whose Sun ray, from the point lifted ε along its normal, misses the chief (docs/chief.md).
-
-    sun_angle: [..., 1] rad; points: [P, 3] m → [..., P] bool.
-    """
+    """Points whose Sun ray, from the point lifted ε along its normal, misses the chief (docs/chief.md): sun_angle
+    [..., 1] rad, points [P, 3] m → [..., P] bool."""
     eps = LIGHT_EPSILON
     threshold = -math.sqrt(2.0 * radius * eps + eps * eps) / (radius + eps)
     return sun_vector(sun_angle) @ (points / radius).T >= threshold
 
 
-def inspectable(
-    position: torch.Tensor,
-    sun_angle: torch.Tensor,
-    points: torch.Tensor,
-    illumination: bool = True,
-    radius: float = CHIEF_RADIUS,
-) -> torch.Tensor:
+def inspectable(position: torch.Tensor, sun_angle: torch.Tensor, points: torch.Tensor, illumination: bool = True,
+                radius: float = CHIEF_RADIUS) -> torch.Tensor:
     """Points the deputy inspects from ``position`` [..., 3] at ``sun_angle`` [..., 1] → [..., P] bool."""
     seen = visible(position, points, radius)
     return seen & lit(sun_angle, points, radius) if illumination else seen
 
 
 def _spread_seeds(eligible: torch.Tensor, slots: int) -> torch.Tensor:
-    """Indices [B, slots] of eligible points at evenly spaced ranks: a deterministic k-means seed.
-
-    Slot j of an env with c eligible points gets the eligible point of rank floor(j·c/k), where
-    k = ceil(c/10); slots at or beyond k get rank 0 (they are inactive).
-    """
+    """Indices [B, slots] of the eligible points of rank floor(j·c/k) (k = ceil(c/10); rank 0 past k): the seeds."""
     count = eligible.sum(-1, keepdim=True)  # [B, 1]
     k = torch.div(count + 9, 10, rounding_mode="floor").clamp_min(1)
     j = torch.arange(slots, device=eligible.device)
     rank = torch.where(j < k, torch.div(j * count, k, rounding_mode="floor"), torch.zeros_like(j))
-    # The index of the point with a given rank among the eligible ones, via the running count.
     running = eligible.long().cumsum(-1)  # [B, P]
     return torch.searchsorted(running, rank + 1).clamp_max(eligible.shape[-1] - 1)
 
 
-def kmeans(
-    points: torch.Tensor,
-    eligible: torch.Tensor,
-    centers: torch.Tensor,
-    fresh: torch.Tensor,
-    max_iterations: int = MAX_KMEANS_ITERATIONS,
-    settled: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Batched Lloyd k-means over the eligible points of each env, k = ceil(count/10) per env.
-
-    points: [P, 3]; eligible: [B, P] bool; centers: [B, K, 3] the previous centres (warm start);
-    fresh: [B] bool, envs whose centres start anew (at reset). Slots at or beyond an env's k are
-    inactive. When k grows, new slots are seeded from the eligible points (as are fresh envs).
-    settled: [B] bool or None, envs whose ``centers`` are known to be an exact Lloyd fixed point of this
-    very ``eligible`` set (the caller's record from the last call): they are returned as they are, which is
-    what a pass would give them (a fixed point maps to itself), without the pass.
-    Returns (centers [B, K, 3], active [B, K] bool, settled [B] bool: the last pass left the centres exactly
-    where they were, or there is nothing to cluster). Envs with no eligible point keep zeros.
-    Iterates only on envs whose assignment still changes, at most ``max_iterations`` times.
-    """
+def kmeans(points: torch.Tensor, eligible: torch.Tensor, centers: torch.Tensor, fresh: torch.Tensor,
+           max_iterations: int = MAX_KMEANS_ITERATIONS,
+           settled: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Batched Lloyd k-means, k = ceil(count/10) per env (docs/chief.md, "The cluster sensor"): points [P, 3] m,
+    eligible [B, P], the previous ``centers`` [B, K, 3] (warm start), ``fresh`` [B] (start anew), ``settled`` [B]
+    (centres known to be an exact fixed point of this ``eligible``: returned as they are).
+    Returns (centers [B, K, 3], active [B, K], settled [B]); envs with nothing eligible keep zeros."""
     slots = centers.shape[1]
     count = eligible.sum(-1, keepdim=True)
     k = torch.div(count + 9, 10, rounding_mode="floor")  # [B, 1]; 0 when nothing is eligible
@@ -151,7 +118,6 @@ def kmeans(
         moved = torch.where((size > 0).unsqueeze(-1), total / size.clamp_min(1.0).unsqueeze(-1), c)
         step = (moved - c).abs().flatten(1).amax(-1)
         c = moved
-        # Lloyd has converged once the centres stop moving (a warm start often is there already).
         go_on = step > 1e-12
         if not bool(go_on.all()):
             stop = ~go_on
@@ -166,10 +132,7 @@ def kmeans(
 
 
 def nearest_cluster_direction(position: torch.Tensor, centers: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
-    """Unit vector from the chief toward the active centre closest to the deputy; zeros if none.
-
-    position: [B, 3] m; centers: [B, K, 3] m; active: [B, K] bool → [B, 3].
-    """
+    """Unit vector [B, 3] toward the ``active`` [B, K] centre [B, K, 3] m nearest ``position`` [B, 3] m; 0 if none."""
     distance = (centers - position.unsqueeze(-2)).norm(dim=-1).masked_fill(~active, math.inf)
     best = distance.argmin(-1)
     center = centers[torch.arange(centers.shape[0], device=centers.device), best]

@@ -1,17 +1,6 @@
-"""Primary controllers that are not learned: the LQR of experiment 2 and two test controllers.
-
-All are batched functions of a state ``[N, 6]`` (x, y, z m; vx, vy, vz m/s; float64) returning thrust
-``[N, 3]`` in N, clipped to the box [-u_max, u_max]^3; ``ControllerPolicy`` wraps any of them as a torchrl
-policy (reads ``position``/``velocity``, writes ``action``).
-
-LQR (experiment 2, "drives the deputy to the origin of Hill's frame"; the paper does not publish its
-weights, so these are ours):
-    Q = diag(1, 1, 1, 100, 100, 100)   (per m^2 of position error and per (m/s)^2 of velocity)
-    R = diag(1000, 1000, 1000)         (per N^2)
-for the continuous CW dynamics x' = A x + B u; u = -K x with K = R^-1 B^T X and X the stabilizing solution
-of the continuous algebraic Riccati equation. From 50 m it saturates the thrust at first and closes in
-within a few hundred seconds: left alone it flies through the chief (the point of experiment 2).
-"""
+"""Controllers that are not learned, batched: state [N, 6] (m, m/s, float64) -> thrust [N, 3] N in the box. The LQR
+of experiment 2 (our weights, docs/lab.md "The six experiments"), toward-chief and random thrust for tests;
+``ControllerPolicy`` wraps one as a torchrl policy."""
 
 from __future__ import annotations
 
@@ -26,11 +15,8 @@ LQR_R = (1000.0, 1000.0, 1000.0)
 
 
 def solve_care(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
-    """Stabilizing solution X [n, n] of A^T X + X A - X B R^-1 B^T X + Q = 0 (float64).
-
-    Hamiltonian method: the stable invariant subspace [V1; V2] of H = [[A, -B R^-1 B^T], [-Q, -A^T]] gives
-    X = V2 V1^-1. Raises ValueError if H has eigenvalues on the imaginary axis (no stabilizing solution).
-    """
+    """Stabilizing X [n, n] of A^T X + X A - X B R^-1 B^T X + Q = 0 (float64) from the stable subspace [V1; V2] of
+    H = [[A, -B R^-1 B^T], [-Q, -A^T]], X = V2 V1^-1; ValueError where H has eigenvalues on the imaginary axis."""
     n = A.shape[0]
     S = B @ torch.linalg.solve(R, B.T)
     H = torch.cat([torch.cat([A, -S], 1), torch.cat([-Q, -A.T], 1)], 0)
@@ -45,12 +31,8 @@ def solve_care(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tenso
     return 0.5 * (X + X.T)
 
 
-def lqr_gain(
-    q: tuple[float, ...] = LQR_Q,
-    r: tuple[float, ...] = LQR_R,
-    mean_motion: float = MEAN_MOTION,
-    mass: float = MASS,
-) -> torch.Tensor:
+def lqr_gain(q: tuple[float, ...] = LQR_Q, r: tuple[float, ...] = LQR_R, mean_motion: float = MEAN_MOTION,
+             mass: float = MASS) -> torch.Tensor:
     """K [3, 6] (N per m, N per m/s) of u = -K x for the CW dynamics and weights diag(q), diag(r)."""
     if len(q) != 6 or len(r) != 3 or min(q) < 0 or min(r) <= 0:
         raise ValueError(f"q must be 6 weights >= 0 and r 3 weights > 0, got q={q!r}, r={r!r}")
@@ -88,22 +70,11 @@ def random_control(state: torch.Tensor, generator: torch.Generator | None = None
 
 
 class ControllerPolicy(TensorDictModuleBase):
-    """A state-feedback controller as a torchrl policy: ``action = controller(cat(position, velocity))``.
+    """A state-feedback ``controller`` (state [N, 6] float64 -> thrust [N, 3] N) as a torchrl policy:
+    ``action_key`` = controller(cat(position, velocity)) in ``action_dtype``."""
 
-    Args:
-        controller: a function state [N, 6] float64 -> thrust [N, 3]; default ``lqr_control``.
-        position_key, velocity_key, action_key: tensordict keys.
-        action_dtype: dtype written to ``action`` (the env's action spec is float32).
-    """
-
-    def __init__(
-        self,
-        controller=lqr_control,
-        position_key: str = "position",
-        velocity_key: str = "velocity",
-        action_key: str = "action",
-        action_dtype: torch.dtype = torch.float32,
-    ):
+    def __init__(self, controller=lqr_control, position_key: str = "position", velocity_key: str = "velocity",
+                 action_key: str = "action", action_dtype: torch.dtype = torch.float32):
         super().__init__()
         self.controller = controller
         self.in_keys = [position_key, velocity_key]

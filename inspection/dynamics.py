@@ -17,12 +17,8 @@ U_MAX = 1.0  # N, per axis
 ORBIT_PERIOD = 2.0 * math.pi / MEAN_MOTION  # s, about 6118
 
 
-def cw_matrices(
-    mean_motion: float = MEAN_MOTION,
-    mass: float = MASS,
-    dtype: torch.dtype = torch.float64,
-    device: torch.device | str | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
+def cw_matrices(mean_motion: float = MEAN_MOTION, mass: float = MASS, dtype: torch.dtype = torch.float64,
+                device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """A [6, 6] and B [6, 3] of x' = A x + B u (the paper's eq. for the CW dynamics)."""
     n = mean_motion
     A = torch.zeros(6, 6, dtype=dtype, device=device)
@@ -47,26 +43,16 @@ def _zoh_cached(dt: float, mean_motion: float, mass: float, dtype, device) -> tu
     return E[:6, :6].to(dtype=dtype, device=device), E[:6, 6:].to(dtype=dtype, device=device)
 
 
-def zoh_matrices(
-    dt: float,
-    mean_motion: float = MEAN_MOTION,
-    mass: float = MASS,
-    dtype: torch.dtype = torch.float64,
-    device: torch.device | str | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
+def zoh_matrices(dt: float, mean_motion: float = MEAN_MOTION, mass: float = MASS, dtype: torch.dtype = torch.float64,
+                 device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Phi = e^{A dt} [6, 6] and Gamma = int_0^dt e^{As} ds B [6, 3], exact, for a step of ``dt`` s."""
     if not dt > 0:
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
     return _zoh_cached(float(dt), float(mean_motion), float(mass), dtype, torch.device(device or "cpu"))
 
 
-def step(
-    state: torch.Tensor,
-    thrust: torch.Tensor,
-    dt: float,
-    mean_motion: float = MEAN_MOTION,
-    mass: float = MASS,
-) -> torch.Tensor:
+def step(state: torch.Tensor, thrust: torch.Tensor, dt: float, mean_motion: float = MEAN_MOTION,
+         mass: float = MASS) -> torch.Tensor:
     """State after ``dt`` s of constant ``thrust``: [..., 6] from state [..., 6] and thrust [..., 3] N.
 
     The thrust is used as given; clip it to the box before calling (the env does).

@@ -99,10 +99,9 @@ def check_ship_folder(folder: str | Path, overwrite: bool = False) -> None:
         return
     tracked = tracked_by_git([Path(folder) / name for name in SHIPPED_NAMES])
     if tracked:
-        raise FileExistsError(
-            f"ship={str(folder)} would overwrite files tracked by git: {', '.join(str(p) for p in tracked)}. "
-            "Add ship_overwrite=true to replace them, or ship into another folder (ship=<folder>)."
-        )
+        raise FileExistsError(f"ship={str(folder)} would overwrite files tracked by git: "
+                              f"{', '.join(str(p) for p in tracked)}. Add ship_overwrite=true to replace them, or ship "
+                              "into another folder (ship=<folder>).")
 
 
 def ship_selected(selected: Mapping[str, Mapping], folder: str | Path, overwrite: bool = False) -> list[Path]:

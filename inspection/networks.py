@@ -59,11 +59,8 @@ def value_network(obs: str, hidden: tuple[int, ...] = HIDDEN) -> nn.Sequential:
 
 def stochastic_actor(network: nn.Module, action_spec: TensorSpec | None = None) -> ProbabilisticActor:
     """The training policy: writes ``loc``, ``scale`` = exp(log-std), ``action`` and ``action_log_prob``."""
-    module = TensorDictModule(
-        nn.Sequential(network, NormalParamExtractor(scale_mapping="exp")),
-        in_keys=["observation"],
-        out_keys=["loc", "scale"],
-    )
+    module = TensorDictModule(nn.Sequential(network, NormalParamExtractor(scale_mapping="exp")),
+                              in_keys=["observation"], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
@@ -133,9 +130,7 @@ class DeterministicPolicy(nn.Module):
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         if observation.shape[-1] != self.observation_size:
-            raise ValueError(
-                f"this policy was trained with obs={self.obs!r} ({self.observation_size} inputs), "
-                f"got an observation of shape {list(observation.shape)}"
-            )
+            raise ValueError(f"this policy was trained with obs={self.obs!r} ({self.observation_size} inputs), "
+                             f"got an observation of shape {list(observation.shape)}")
         mean = self.network(observation.to(torch.float32))[..., :ACTION_SIZE]
         return mean.clamp(-1.0, 1.0) if self.clip else mean

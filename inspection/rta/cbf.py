@@ -55,9 +55,8 @@ class CBFParams:
             if len(value) != 6:
                 raise ValueError(f"{name} must hold 6 numbers (one per CBF), got {value!r}")
         if not 0 < self.collision_radius < self.max_distance:
-            raise ValueError(
-                f"need 0 < collision_radius < max_distance, got {self.collision_radius!r}, {self.max_distance!r}"
-            )
+            raise ValueError(f"need 0 < collision_radius < max_distance, got {self.collision_radius!r}, "
+                             f"{self.max_distance!r}")
         if not self.a_max > 0:
             raise ValueError(f"a_max must be positive (m/s^2), got {self.a_max!r}")
 
@@ -97,9 +96,8 @@ def _braking_margin(state: torch.Tensor, a_max: float, radius: float, sign: floa
     """sign (2 a_max (d - radius) + v_r |v_r|) [N] and its gradient [N, 6]: the braking margin toward (sign
     +1, from outside) or away from (sign -1, from inside) a sphere, smooth where the square-root forms are not."""
     d, p_hat, v_r, dvr_dp = _radial(state)
-    grad = 2 * a_max * torch.cat([p_hat, torch.zeros_like(p_hat)], -1) + 2 * v_r.abs()[:, None] * torch.cat(
-        [dvr_dp, p_hat], -1
-    )
+    grad = (2 * a_max * torch.cat([p_hat, torch.zeros_like(p_hat)], -1)
+            + 2 * v_r.abs()[:, None] * torch.cat([dvr_dp, p_hat], -1))
     return sign * (2 * a_max * (d - radius) + v_r * v_r.abs()), sign * grad
 
 
@@ -253,10 +251,8 @@ def _frame(state: torch.Tensor, cbf: CBF, others: torch.Tensor | None) -> torch.
         return state
     if others is None or not 0 <= cbf.other < others.shape[1]:
         count = None if others is None else others.shape[1]
-        raise ValueError(
-            f"constraint {cbf.name!r} reads the state relative to others[:, {cbf.other}], "
-            f"but {'no others were given' if others is None else f'others holds {count} states'}"
-        )
+        raise ValueError(f"constraint {cbf.name!r} reads the state relative to others[:, {cbf.other}], "
+                         f"but {'no others were given' if others is None else f'others holds {count} states'}")
     return state - others[:, cbf.other]
 
 
@@ -279,15 +275,12 @@ def barrier_values(state: torch.Tensor, params: CBFParams = CBFParams()) -> torc
     return barrier_values_and_gradients(state, params)[0]
 
 
-def constraint_rows(
-    state: torch.Tensor,
-    A: torch.Tensor,
-    B: torch.Tensor,
-    cbfs: CBFParams | tuple[CBF, ...] = CBFParams(),
-    others: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The continuous-time rows ``G u <= b`` (docs/filter.md, "Constraint rows"): G [N, K, 3] (per N), b [N, K] (h
-    per s) and h [N, K], for CW matrices ``A`` [6, 6], ``B`` [6, 3] and a constraint set (``CBFParams``: the paper's)."""
+def constraint_rows(state: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
+                    cbfs: CBFParams | tuple[CBF, ...] = CBFParams(),
+                    others: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The continuous-time rows ``G u <= b`` (docs/filter.md, "Constraint rows"): G [N, K, 3] (per N), b [N, K]
+    (h per s) and h [N, K], for CW matrices ``A`` [6, 6], ``B`` [6, 3] and a constraint set (``CBFParams``: the
+    paper's)."""
     cbfs = paper_cbfs(cbfs) if isinstance(cbfs, CBFParams) else tuple(cbfs)
     h, grad = barriers(state, cbfs, others)
     if all(c.other is None for c in cbfs):

@@ -1,5 +1,5 @@
-"""InspectionRTA: the paper's active set invariance filter (ASIF), min ||u - u_des||^2 over the thrust box subject to the
-CBF rows, batched in float64 (docs/filter.md: the QP, the exact solver, the least-violation fallback, the
+"""InspectionRTA: the paper's active set invariance filter (ASIF), min ||u - u_des||^2 over the thrust box subject to
+the CBF rows, batched in float64 (docs/filter.md: the QP, the exact solver, the least-violation fallback, the
 discrete-time rows of ``discrete_dt``; relative constraints and ``others``: docs/teams.md)."""
 
 from __future__ import annotations
@@ -14,16 +14,8 @@ from tensordict import TensorDict
 from torch import nn
 
 from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
-from inspection.rta.cbf import (
-    CBF,
-    AxisSpeed,
-    CBFParams,
-    ChiefCollision,
-    KeepIn,
-    check_state,
-    constraint_rows,
-    paper_cbfs,
-)
+from inspection.rta.cbf import (CBF, AxisSpeed, CBFParams, ChiefCollision, KeepIn, check_state, constraint_rows,
+                                paper_cbfs)
 from inspection.rta.least_violation import solve_min_violation
 from inspection.rta.qp import select_candidate, solve_qp_exact, solve_qp_qpth
 
@@ -84,21 +76,11 @@ class InspectionRTA(nn.Module):
     ``torch.compile`` (eager if that fails). The rows and ``solve`` are public for ``TeamRTA``.
     """
 
-    def __init__(
-        self,
-        params: CBFParams | None = None,
-        mean_motion: float = MEAN_MOTION,
-        mass: float = MASS,
-        u_max: float = U_MAX,
-        solver: str = "exact",
-        intervention_tol: float = 1e-2,
-        violation_weights: tuple[float, ...] | None = None,
-        discrete_dt: float | None = None,
-        discrete_iters: int = 2,
-        compile_solver: bool = False,
-        constraints: tuple[CBF, ...] | None = None,
-        extra_constraints: tuple[CBF, ...] = (),
-    ):
+    def __init__(self, params: CBFParams | None = None, mean_motion: float = MEAN_MOTION, mass: float = MASS,
+                 u_max: float = U_MAX, solver: str = "exact", intervention_tol: float = 1e-2,
+                 violation_weights: tuple[float, ...] | None = None, discrete_dt: float | None = None,
+                 discrete_iters: int = 2, compile_solver: bool = False, constraints: tuple[CBF, ...] | None = None,
+                 extra_constraints: tuple[CBF, ...] = ()):
         super().__init__()
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {list(SOLVERS)}, got {solver!r}")
@@ -116,9 +98,8 @@ class InspectionRTA(nn.Module):
         if violation_weights is not None:
             weights = tuple(violation_weights)
             if len(weights) != len(cbfs) or not all(w > 0 for w in weights):
-                raise ValueError(
-                    f"violation_weights must be {len(cbfs)} positive numbers (one per constraint), got {violation_weights!r}"
-                )
+                raise ValueError(f"violation_weights must be {len(cbfs)} positive numbers (one per constraint), "
+                                 f"got {violation_weights!r}")
             cbfs = tuple(dataclasses.replace(c, weight=float(w)) for c, w in zip(cbfs, weights))
         if discrete_dt is not None and any(c.other is not None for c in cbfs):
             raise ValueError("discrete_dt takes constraints on the deputy's own state only; relative constraints "
@@ -136,20 +117,16 @@ class InspectionRTA(nn.Module):
         # a chief-collision and a keep-in row (along p_hat, opposite signs) are never active together
         self._axis_rows = [(i, c.axis) for i, c in enumerate(cbfs) if c.axis is not None]
         self.general_rows: list[int] = [i for i, c in enumerate(cbfs) if c.axis is None]
-        self._axis_index = (
-            torch.tensor([i for i, _ in self._axis_rows], dtype=torch.long),
-            torch.tensor([j for _, j in self._axis_rows], dtype=torch.long),
-        )
+        self._axis_index = (torch.tensor([i for i, _ in self._axis_rows], dtype=torch.long),
+                            torch.tensor([j for _, j in self._axis_rows], dtype=torch.long))
         kinds = [type(cbfs[i]) for i in self.general_rows]
-        self._exclusive = tuple(
-            (a, b) for a in range(len(kinds)) for b in range(a + 1, len(kinds)) if {kinds[a], kinds[b]} == {ChiefCollision, KeepIn}
-        )
+        self._exclusive = tuple((a, b) for a in range(len(kinds)) for b in range(a + 1, len(kinds))
+                                if {kinds[a], kinds[b]} == {ChiefCollision, KeepIn})
         A, B = cw_matrices(mean_motion, mass)
         self.register_buffer("A", A, persistent=False)
         self.register_buffer("B", B, persistent=False)
-        self.register_buffer(
-            "violation_weights", torch.tensor([c.weight for c in cbfs], dtype=torch.float64), persistent=False
-        )
+        self.register_buffer("violation_weights", torch.tensor([c.weight for c in cbfs], dtype=torch.float64),
+                             persistent=False)
         eye = torch.eye(3, dtype=torch.float64)
         self.register_buffer("box_G", torch.cat([eye, -eye]), persistent=False)  # [6, 3]
         if self.discrete_dt is not None:
@@ -236,17 +213,14 @@ class InspectionRTA(nn.Module):
         upper = full.scatter_reduce(1, index, torch.where(coef > 0, ratio, full[:, :1]), "amin", include_self=True)
         lower = (-full).scatter_reduce(1, index, torch.where(coef < 0, ratio, -full[:, :1]), "amax", include_self=True)
         # a zero row with a negative right-hand side can never hold: empty the axis
-        dead = torch.zeros_like(full, dtype=torch.bool).scatter_reduce(
-            1, index, (coef == 0) & (rhs < 0), "amax", include_self=True
-        )
+        dead = torch.zeros_like(full, dtype=torch.bool).scatter_reduce(1, index, (coef == 0) & (rhs < 0), "amax",
+                                                                       include_self=True)
         upper = torch.where(dead, -full, upper)
         lower = torch.where(dead, full, lower)
         return lower, upper
 
-    def solve(
-        self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
-        weights: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def solve(self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
+              weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """min ||u - u_des||^2 over the box subject to G u <= b: ``(u [N, 3] N, infeasible [N], active [N, 3])``.
 
         G [N, M, 3], b [N, M], u_des [N, 3] in the box, float64: the K rows of ``continuous_rows``
@@ -293,9 +267,8 @@ class InspectionRTA(nn.Module):
         if not isinstance(u_des, torch.Tensor):
             raise ValueError(f"u_des must be a torch.Tensor of shape [N, 3], got {type(u_des).__name__}")
         if u_des.dim() != 2 or u_des.shape[-1] != 3 or u_des.shape[0] != state.shape[0]:
-            raise ValueError(
-                f"u_des must have shape [N, 3] with N = {state.shape[0]} (the state's), got {list(u_des.shape)}"
-            )
+            raise ValueError(f"u_des must have shape [N, 3] with N = {state.shape[0]} (the state's), "
+                             f"got {list(u_des.shape)}")
         if u_des.dtype != torch.float64:
             raise ValueError(f"u_des must be float64 (the filter runs in float64), got {u_des.dtype}")
         if not torch.isfinite(u_des).all():
@@ -323,10 +296,8 @@ class InspectionRTA(nn.Module):
         if not isinstance(others, torch.Tensor):
             raise ValueError(f"others must be a torch.Tensor of shape [N, J, 6], got {type(others).__name__}")
         if others.dim() != 3 or others.shape[0] != state.shape[0] or others.shape[-1] != 6 or others.shape[1] < needed:
-            raise ValueError(
-                f"others must have shape [N, J, 6] with N = {state.shape[0]} (the state's) and J >= {needed}, "
-                f"got {list(others.shape)}"
-            )
+            raise ValueError(f"others must have shape [N, J, 6] with N = {state.shape[0]} (the state's) and "
+                             f"J >= {needed}, got {list(others.shape)}")
         if others.dtype != torch.float64:
             raise ValueError(f"others must be float64 (the filter runs in float64), got {others.dtype}")
         if not torch.isfinite(others).all():
@@ -350,7 +321,5 @@ class InspectionRTA(nn.Module):
                 u, infeasible, _ = self.solve(Gd, bd, u_box, continuous=False)
         action = u.clamp(-self.u_max, self.u_max)
         intervened = torch.linalg.vector_norm(u_des - action, dim=-1) > self.intervention_tol
-        return TensorDict(
-            {"action": action, "intervened": intervened, "infeasible": infeasible, "h": h},
-            batch_size=[state.shape[0]],
-        )
+        return TensorDict({"action": action, "intervened": intervened, "infeasible": infeasible, "h": h},
+                          batch_size=[state.shape[0]])

@@ -1,5 +1,5 @@
-"""The filter's robust margin: the worst-case state p' = p̂ − δ_p p̂/‖p̂‖, v' = v̂ − δ_v p̂/‖p̂‖ of an estimate under
-a bounded error (docs/filter.md, "Robust margin"); zero margins return the state bit for bit."""
+"""The filter's robust margin: the worst-case state p' = p̂ − δ_p p̂/‖p̂‖, v' = v̂ − δ_v p̂/‖p̂‖ of an estimate
+under a bounded error (docs/filter.md, "Robust margin"); zero margins return the state bit for bit."""
 
 from __future__ import annotations
 

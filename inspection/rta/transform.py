@@ -54,19 +54,10 @@ class SafetyFilter(Transform):
     ``robust_sigmas`` times the 1σ [*B, 2] at ``robust_std_key`` (a team's inside the group).
     """
 
-    def __init__(
-        self,
-        position_key: str = "position",
-        velocity_key: str = "velocity",
-        action_key: str = "action",
-        rta: InspectionRTA | TeamRTA | None = None,
-        robust_position_margin: float = 0.0,
-        robust_velocity_margin: float = 0.0,
-        robust_std_key: str | None = None,
-        robust_sigmas: float = 3.0,
-        mode: str = "decentralized",
-        **rta_kwargs,
-    ):
+    def __init__(self, position_key: str = "position", velocity_key: str = "velocity", action_key: str = "action",
+                 rta: InspectionRTA | TeamRTA | None = None, robust_position_margin: float = 0.0,
+                 robust_velocity_margin: float = 0.0, robust_std_key: str | None = None, robust_sigmas: float = 3.0,
+                 mode: str = "decentralized", **rta_kwargs):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         if rta is not None and rta_kwargs:
             raise ValueError(f"pass either rta or rta keyword arguments, got both (kwargs {sorted(rta_kwargs)})")
@@ -121,10 +112,8 @@ class SafetyFilter(Transform):
         for key in (self.position_key, self.velocity_key):
             value = tensordict.get(key, None)
             if value is None:
-                raise KeyError(
-                    f"SafetyFilter reads the state from {key!r}, which is missing from the tensordict "
-                    f"(keys: {sorted(map(str, tensordict.keys()))})"
-                )
+                raise KeyError(f"SafetyFilter reads the state from {key!r}, which is missing from the tensordict "
+                               f"(keys: {sorted(map(str, tensordict.keys()))})")
             parts.append(value.to(torch.float64))
         state = torch.cat(parts, -1)
         return self._robust(tensordict, state)

@@ -79,11 +79,8 @@ def team_value_network(obs: str, num_deputies: int, policy: str = "shared", algo
 def team_actor(network: nn.Module) -> ProbabilisticActor:
     """The training policy over the group: writes ``("deputies", k)`` for k in ``loc``, ``scale`` = exp(log-std),
     ``action`` [B, M, 3] and ``action_log_prob`` [B, M] (each deputy's own: the PPO ratio is per deputy)."""
-    module = TensorDictModule(
-        nn.Sequential(network, NormalParamExtractor(scale_mapping="exp")),
-        in_keys=[(GROUP, "observation")],
-        out_keys=[(GROUP, "loc"), (GROUP, "scale")],
-    )
+    module = TensorDictModule(nn.Sequential(network, NormalParamExtractor(scale_mapping="exp")),
+                              in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "loc"), (GROUP, "scale")])
     return ProbabilisticActor(
         module,
         in_keys={"loc": (GROUP, "loc"), "scale": (GROUP, "scale")},
