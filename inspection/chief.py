@@ -92,12 +92,10 @@ def kmeans(points: torch.Tensor, eligible: torch.Tensor, centers: torch.Tensor, 
     todo = (~skip).nonzero().squeeze(-1)
     out_settled = skip.clone()
     previous = centers
-    # slots past k hold zeros (envs with nothing eligible: all of them)
     centers = torch.where(active.unsqueeze(-1), centers, torch.zeros_like(centers))
     if todo.numel() == 0:
         return centers, active, out_settled
 
-    # the envs to iterate on, compacted; written back as each one converges
     c_all, el, act = previous[todo], eligible[todo], active[todo]
     previous_k = (c_all.abs().sum(-1) > 0).sum(-1, keepdim=True)
     previous_k = torch.where(fresh[todo].unsqueeze(-1), torch.zeros_like(previous_k), previous_k)

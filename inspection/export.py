@@ -73,7 +73,6 @@ def _quiet_onnx_exporter():
         registration.setLevel(level)
 
 
-# ------------------------------------------------------------------- ship
 SHIPPED_NAMES = ("baseline_none.pt", "best_none.pt", "baseline_all.pt", "best_all.pt", "selected.yaml")
 
 

@@ -70,7 +70,6 @@ class Stopped(BaseException):
         self.line, self.status, self.printed = line, status, False
 
 
-# ------------------------------------------------------------------- names
 def path_safe(text: str) -> str:
     """``text`` with only letters, digits, ``.``, ``_`` and ``-``: ``+obs-all`` -> ``obs-all``; never hidden."""
     text = _UNSAFE.sub("-", re.sub(r"[+~'\"]", "", str(text)))
@@ -153,7 +152,6 @@ def shown(path: str | Path) -> str:
         return str(path)
 
 
-# -------------------------------------------------------------------- lock
 def _holder(lock_file: Path) -> str:
     try:
         return lock_file.read_text().strip() or "unknown"
@@ -213,7 +211,6 @@ def remove_orphaned_temporaries(folder: str | Path) -> list[Path]:
     return removed
 
 
-# ------------------------------------------------------------- failed starts
 START_FILES = (".hydra", LOCK_NAME)  # what a launch writes before the work (with its log file)
 
 
@@ -297,7 +294,6 @@ def discarded_on_failure() -> Iterator[None]:
         raise
 
 
-# ------------------------------------------------------------------- atomic files
 class _Watched:
     """A file whose ``write`` remembers its OSError, for a serializer (``torch.save``) that raises its own instead."""
 
@@ -371,7 +367,6 @@ def check_writable(folder: str | Path) -> None:
             probe.unlink(missing_ok=True)
 
 
-# ------------------------------------------------------------------- stops
 _received: list[str] = []  # the stop signals received since handling_stops began (signals are process-wide)
 
 
@@ -429,7 +424,6 @@ def entry_command(*arguments: str) -> str:
     return " ".join([*program, *map(shlex.quote, typed)])  # team=3 as the user typed it, not quote_numeric_group's
 
 
-# ------------------------------------------------------------------- the command line
 def error_line(error: BaseException) -> str:
     """One line for a user's mistake (Hydra's composition errors with the key, our ValueErrors), no traceback."""
     parts, seen = [], error

@@ -33,7 +33,6 @@ def submitit_launcher(params: dict, hydra_context, task_function, config):
     return launcher
 
 
-# ------------------------------------------------------------------ inside each job
 class Job:
     """What each array task runs: the plugin's job, its failure at the end of the job's error file, and a requeue that
     goes on from the job's checkpoint."""
@@ -79,7 +78,6 @@ def requeued_overrides(overrides: list[str], config) -> list[str]:
     return [*overrides, "train.resume=auto"]
 
 
-# ------------------------------------------------------------------ the queue
 def queue_states(array_ids: list[str]) -> dict[str, str] | None:
     """``{job id: state}`` of the array tasks still in the queue (``2_0``: PENDING, RUNNING, COMPLETING, ...);
     ``None`` when squeue does not answer (the controller busy or restarting: ask again later)."""
@@ -115,7 +113,6 @@ def last_line(path: Path) -> str:
     return lines[-1] if lines else ""
 
 
-# ------------------------------------------------------------------ the launching command
 @dataclass
 class Outcome:
     """How one job of the sweep ended."""

@@ -61,18 +61,25 @@ class CBFParams:
             raise ValueError(f"a_max must be positive (m/s^2), got {self.a_max!r}")
 
 
+def check_tensor(value, name: str, shape: str, fits, expected: str) -> torch.Tensor:
+    """``value`` unchanged if a float64 tensor (``shape``) for which ``fits(value)`` holds, finite; else a ValueError
+    naming it (``expected``: the shape the message asks for)."""
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of shape {shape}, got {type(value).__name__}")
+    if not fits(value):
+        raise ValueError(f"{name} must have shape {expected}, got {list(value.shape)}")
+    if value.dtype != torch.float64:
+        raise ValueError(f"{name} must be float64 (the filter runs in float64), got {value.dtype}")
+    if not torch.isfinite(value).all():
+        bad = (~torch.isfinite(value)).flatten(1).any(-1).nonzero().flatten()[:5].tolist()
+        raise ValueError(f"{name} must be finite; rows {bad} hold NaN or inf")
+    return value
+
+
 def check_state(state: torch.Tensor, name: str = "state") -> torch.Tensor:
     """Validate a state: a float64 tensor ``[N, 6]`` with finite entries; returns it unchanged."""
-    if not isinstance(state, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor of shape [N, 6], got {type(state).__name__}")
-    if state.dim() != 2 or state.shape[-1] != 6:
-        raise ValueError(f"{name} must have shape [N, 6] (x, y, z, vx, vy, vz), got {list(state.shape)}")
-    if state.dtype != torch.float64:
-        raise ValueError(f"{name} must be float64 (the filter runs in float64), got {state.dtype}")
-    if not torch.isfinite(state).all():
-        bad = (~torch.isfinite(state)).any(-1).nonzero().flatten()[:5].tolist()
-        raise ValueError(f"{name} must be finite; rows {bad} hold NaN or inf")
-    return state
+    return check_tensor(state, name, "[N, 6]", lambda s: s.dim() == 2 and s.shape[-1] == 6,
+                        "[N, 6] (x, y, z, vx, vy, vz)")
 
 
 def _signed_sqrt_term(gap: torch.Tensor, a_max: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -14,8 +14,8 @@ from tensordict import TensorDict
 from torch import nn
 
 from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
-from inspection.rta.cbf import (CBF, AxisSpeed, CBFParams, ChiefCollision, KeepIn, check_state, constraint_rows,
-                                paper_cbfs)
+from inspection.rta.cbf import (CBF, AxisSpeed, CBFParams, ChiefCollision, KeepIn, check_state, check_tensor,
+                                constraint_rows, paper_cbfs)
 from inspection.rta.least_violation import solve_min_violation
 from inspection.rta.qp import select_candidate, solve_qp_exact, solve_qp_qpth
 
@@ -138,7 +138,6 @@ class InspectionRTA(nn.Module):
     def extra_repr(self) -> str:
         return f"solver={self.solver!r}, discrete_dt={self.discrete_dt}, constraints={list(self.cbf_names)}"
 
-    # --- rows -------------------------------------------------------------------------------------------
     def continuous_rows(
         self, state: torch.Tensor, others: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -263,17 +262,9 @@ class InspectionRTA(nn.Module):
         """Filter ``u_des`` [N, 3] N at ``state`` [N, 6] (m, m/s), float64 tensors or numpy arrays (class doc)."""
         state = torch.from_numpy(state) if isinstance(state, np.ndarray) else state
         u_des = torch.from_numpy(u_des) if isinstance(u_des, np.ndarray) else u_des
-        check_state(state)
-        if not isinstance(u_des, torch.Tensor):
-            raise ValueError(f"u_des must be a torch.Tensor of shape [N, 3], got {type(u_des).__name__}")
-        if u_des.dim() != 2 or u_des.shape[-1] != 3 or u_des.shape[0] != state.shape[0]:
-            raise ValueError(f"u_des must have shape [N, 3] with N = {state.shape[0]} (the state's), "
-                             f"got {list(u_des.shape)}")
-        if u_des.dtype != torch.float64:
-            raise ValueError(f"u_des must be float64 (the filter runs in float64), got {u_des.dtype}")
-        if not torch.isfinite(u_des).all():
-            bad = (~torch.isfinite(u_des)).any(-1).nonzero().flatten()[:5].tolist()
-            raise ValueError(f"u_des must be finite; rows {bad} hold NaN or inf")
+        N = check_state(state).shape[0]
+        check_tensor(u_des, "u_des", "[N, 3]", lambda u: u.dim() == 2 and u.shape[-1] == 3 and u.shape[0] == N,
+                     f"[N, 3] with N = {N} (the state's)")
         if state.device != self.A.device:
             raise ValueError(f"state is on {state.device}, the filter on {self.A.device}: move one of them")
         others = self._check_others(others, state)
@@ -293,16 +284,9 @@ class InspectionRTA(nn.Module):
                 raise ValueError(f"the constraint set reads {needed} other spacecraft: pass others [N, {needed}, 6]")
             return None
         others = torch.from_numpy(others) if isinstance(others, np.ndarray) else others
-        if not isinstance(others, torch.Tensor):
-            raise ValueError(f"others must be a torch.Tensor of shape [N, J, 6], got {type(others).__name__}")
-        if others.dim() != 3 or others.shape[0] != state.shape[0] or others.shape[-1] != 6 or others.shape[1] < needed:
-            raise ValueError(f"others must have shape [N, J, 6] with N = {state.shape[0]} (the state's) and "
-                             f"J >= {needed}, got {list(others.shape)}")
-        if others.dtype != torch.float64:
-            raise ValueError(f"others must be float64 (the filter runs in float64), got {others.dtype}")
-        if not torch.isfinite(others).all():
-            bad = (~torch.isfinite(others)).flatten(1).any(-1).nonzero().flatten()[:5].tolist()
-            raise ValueError(f"others must be finite; rows {bad} hold NaN or inf")
+        N = state.shape[0]
+        check_tensor(others, "others", "[N, J, 6]", lambda o: o.dim() == 3 and o.shape[0] == N and o.shape[-1] == 6
+                     and o.shape[1] >= needed, f"[N, J, 6] with N = {N} (the state's) and J >= {needed}")
         if others.device != state.device:
             raise ValueError(f"others is on {others.device}, the state on {state.device}: move one of them")
         return others

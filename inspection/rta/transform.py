@@ -78,7 +78,6 @@ class SafetyFilter(Transform):
             robust_position_margin, robust_velocity_margin, robust_std_key, robust_sigmas)
         self._dtype = None  # the base env's action dtype, looked up once
 
-    # ------------------------------------------------------------------ one deputy or a team
     def _on_team(self, data) -> bool:
         """Whether the env is a team's (``data``: a tensordict or the observation spec), decided on the first call."""
         if self._team is None:
@@ -106,7 +105,6 @@ class SafetyFilter(Transform):
                              f"its pair rows (its own options: {list(TEAM_OPTIONS)})")
         return TeamRTA(self.mode, **options).to(device if device is not None else "cpu")
 
-    # ------------------------------------------------------------------ one deputy
     def _state(self, tensordict: TensorDictBase) -> torch.Tensor:
         parts = []
         for key in (self.position_key, self.velocity_key):
@@ -196,7 +194,6 @@ class SafetyFilter(Transform):
         observation_spec["h"] = Unbounded(shape=(*B, len(self.rta.cbfs)), dtype=f64, device=dev)
         return observation_spec
 
-    # ------------------------------------------------------------------ a team
     def _margins(self, tensordict: TensorDictBase, shape) -> torch.Tensor | None:
         """Each deputy's margins [B, M, 2] (None: the nominal filter)."""
         if self.robust_std_key is None and self.robust_margins == (0.0, 0.0):
