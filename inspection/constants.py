@@ -1,10 +1,6 @@
-"""Numbers that the code and the configs share, one definition each.
-
-The code imports them; a config reads one as ``${inspection.const:NAME}`` (the resolver that
-:func:`inspection.runs.register_resolvers` registers), so ``conf/env/paper.yaml``'s episode length is the env's
-default and the Gymnasium registration's ``max_episode_steps``. They live in code, not in a config, because code
-needs them where no config is composed: the env's keyword defaults, ``import inspection`` (the registration).
-"""
+"""Numbers that the code and the configs share, one definition each: the code imports them, a config reads one as
+``${inspection.const:NAME}`` (:func:`inspection.runs.register_resolvers`). They live in code because code needs them
+where no config is composed (the env's keyword defaults, the Gymnasium registration at ``import inspection``)."""
 
 from __future__ import annotations
 

@@ -129,8 +129,8 @@ def metric_boxplots(groups: Mapping[str, Mapping[str, Sequence[float]]], metrics
 
 
 def team_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
-    """A team episode's record: each deputy's path around the chief (3D), and the chief's points on an azimuth and
-    elevation map, coloured by the deputy that saw each first."""
+    """A team episode (:func:`inspection.team.rollout.run_team_episodes`' record). Left: each deputy's path (3D, Hill's frame; a dot at its start) around the chief. Right: the chief's 99
+    points on a map of azimuth and elevation, coloured by the deputy that saw each first (grey: never seen)."""
     figure = Figure(figsize=(11, 4.8))
     ax = figure.add_subplot(1, 2, 1, projection="3d")
     positions, first, points = episode["position"], episode["first_seen_by"], episode["points"]

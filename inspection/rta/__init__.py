@@ -1,9 +1,6 @@
-"""Run time assurance: the six CBFs (``cbf``), the batched exact QP (``qp``), the ASIF filter (``filter``), the
-filter of a team of deputies (``team``, docs/teams.md).
-
-``SafetyFilter`` (the torchrl action transform) lives in ``inspection.rta.transform`` and is imported lazily
-so that the filter itself needs only torch and tensordict.
-"""
+"""Run time assurance (docs/filter.md, docs/teams.md): the CBFs (``cbf``), the exact QP (``qp``), the filter
+(``filter``) and a team's (``team``); ``SafetyFilter`` (``transform``) is imported lazily, so the filter needs
+only torch and tensordict."""
 
 from inspection.rta.cbf import A_MAX, CBF_NAMES, CBFParams, barrier_values, barrier_values_and_gradients
 from inspection.rta.filter import InspectionRTA
@@ -11,18 +8,8 @@ from inspection.rta.least_violation import solve_min_violation
 from inspection.rta.qp import solve_qp_exact
 from inspection.rta.team import TeamRTA
 
-__all__ = [
-    "A_MAX",
-    "CBF_NAMES",
-    "CBFParams",
-    "InspectionRTA",
-    "SafetyFilter",
-    "TeamRTA",
-    "barrier_values",
-    "barrier_values_and_gradients",
-    "solve_min_violation",
-    "solve_qp_exact",
-]
+__all__ = ["A_MAX", "CBF_NAMES", "CBFParams", "InspectionRTA", "SafetyFilter", "TeamRTA", "barrier_values",
+           "barrier_values_and_gradients", "solve_min_violation", "solve_qp_exact"]
 
 
 def __getattr__(name):
