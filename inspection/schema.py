@@ -1,12 +1,26 @@
-"""Typed configs: one schema per config group and per entry point, checked before any work.
+"""Typed configs: one schema per config group and per entry point, checked when the config is composed.
 
-Hydra checks the types and choices while it composes (every group's node is a structured config; the choices are
-enums built from the code's own tuples, the observation variants read live); :func:`checked` then checks the
-ranges (:func:`number` metadata) and a schema's ``relations``, raising :class:`ConfigError` with one line naming
-the key, the value and the range, and returns plain containers (what a checkpoint stores). :func:`register` stores
-the entry points' schemas in Hydra's ConfigStore, named first in each primary config's defaults list; code that
-composes these configs itself calls it first. The team's and the lab's schemas live in :mod:`inspection.team.schema`
-and :mod:`inspection.lab.schema`, so that the single deputy's entry points load neither.
+Two layers of checks, both before any work:
+
+1. **Types and choices, by Hydra while it composes.** Every group's node is a structured config: a value of
+   the wrong type (``seed=abc``) or a choice outside its enum (``obs.variant=al``) stops the composition
+   with the key, the value and what is allowed (``Invalid value 'al', expected one of [none, all]``). The
+   choices are enums built from the tuples that define them in the code below (``rta.filter.SOLVERS``, ...),
+   so an option added there is allowed here; the observation variants are read live from
+   ``env.OBSERVATIONS`` (checked by :func:`checked`), so that a test can add one.
+2. **Ranges and relations, by :func:`checked` right after.** A field declares its range in its metadata
+   (:func:`number`), a schema its relations between fields in ``relations``; :func:`checked` walks the
+   composed config against the entry point's schema and raises :class:`ConfigError` with one line that names
+   the key, its value and the range (``ppo.lr must be > 0 and <= 1, got -1.0``).
+
+:func:`checked` returns the config with the enums as plain strings, so what a checkpoint stores is plain
+containers (``torch.load(weights_only=True)`` reads them back).
+
+:func:`register` stores the entry points' schemas in Hydra's ConfigStore; each primary config names its schema
+first in its defaults list (``conf/train.yaml``: ``- train_config``), which types the groups merged after it.
+The entry points call it before Hydra composes; so must code that composes these configs itself
+(``hydra.compose``). The team's schemas are :mod:`inspection.team.schema`'s, the lab's :mod:`inspection.lab.schema`'s
+(each with its ``register``), so that the single deputy's entry points load neither.
 """
 
 from __future__ import annotations
