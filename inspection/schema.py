@@ -58,9 +58,8 @@ MAX_STEPS = 10**12
 
 
 def choices(name: str, allowed, module: str = __name__) -> type[Enum]:
-    """An enum whose members are the ``allowed`` names (each member's name is its value, and it compares and
-    hashes as that string). ``module``: the module that holds it under ``name``, so that pickle (Hydra's joblib and
-    Slurm launchers send the ConfigStore by cloudpickle) sends it by reference."""
+    """A str enum of the ``allowed`` names, held by ``module`` under ``name`` so that cloudpickle (Hydra's joblib and
+    Slurm launchers) sends it by reference."""
     from enum import StrEnum
 
     return StrEnum(name, {str(option): str(option) for option in allowed}, module=module)
@@ -87,9 +86,8 @@ def steps(default: Any = MISSING):
 
 
 def one_of(allowed, default: Any = MISSING):
-    """A field whose choices an enum cannot hold: of mixed types (``progress: auto | true | false``), or read
-    live from a table that may grow (``obs.variant``: the keys of ``env.OBSERVATIONS``, so that a third variant
-    is one entry there and one file in conf/obs)."""
+    """A field whose choices an enum cannot hold: of mixed types (``progress``), or read live from a table that may
+    grow (``obs.variant``)."""
     return field(default=default, metadata={"one_of": allowed})
 
 
