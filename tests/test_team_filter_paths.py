@@ -22,7 +22,7 @@ import pytest
 import torch
 
 from inspection.rta.least_violation import _min_violation_piece, min_violation_by_enumeration
-from inspection.rta.qp import stack_rows
+from inspection.rta.qp import solve_qp_active_set, stack_rows
 from inspection.rta.team import TeamRTA
 
 optimize = pytest.importorskip("scipy.optimize")
@@ -196,3 +196,38 @@ def test_centralized_fast_path_is_certified_by_scipy(M):
             assert excess.max().item() <= 1e-9 and residual <= 1e-8, (name, k, excess.max().item(), residual)
         if name == "no infeasible team":
             assert not out["infeasible"].any()
+
+
+@pytest.mark.parametrize("M", [3, 5])
+def test_deputy_fast_paths_against_the_slow_path(M):
+    """Each deputy's QP by ``InspectionRTA.solve`` (the fast paths: the clip, one row, a row that no point of the
+    box satisfies, then the active-set method; the least violation with slacks on the rows seen violated first)
+    against the slow path: the active-set method alone on every deputy, with its own Farkas certificates, and the
+    least violation by the enumeration of every piece of f. Same flags, answers within 1e-9 N. The box test is
+    not vacuous: some deputy has a row above b at all 8 corners of its bounds (computed here, corner by corner),
+    and every such deputy is flagged."""
+    rta = TeamRTA("decentralized")
+    single = rta.filters[0]
+    for name, (states, u_des) in batches(M).items():
+        N = states.shape[0]
+        _, G, b = deputy_rows(rta, states)
+        target = u_des.reshape(N * M, 3).clamp(-1, 1)
+        w = torch.tensor(PAPER_WEIGHTS + (100.0,) * (M - 1), dtype=F64)
+        fast, infeasible, _ = single.solve(G, b, target, continuous=True, weights=w)
+        lower, upper = single.bounds_from_axis_rows(G, b)
+        general = single.general_rows + list(range(6, G.shape[1]))
+        slow, certified, empty, _ = solve_qp_active_set(G[:, general], b[:, general], target, lower, upper)
+        assert torch.equal(infeasible, ~certified), name
+        assert torch.equal(empty, ~certified), name  # every deputy is certified one way or the other
+        assert (fast[certified] - slow[certified]).abs().max().item() <= BOUND, name
+        corners = torch.tensor(list(itertools.product((0, 1), repeat=3)), dtype=F64)  # [8, 3]
+        at = lower[:, None] + corners * (upper - lower)[:, None]  # [N M, 8, 3]
+        above = ((at @ G[:, general].transpose(1, 2)) - b[:, general, None].transpose(1, 2) > 1e-6).all(1).any(-1)
+        assert infeasible[above].all(), name
+        if name == "benchmark mix":
+            assert above.sum() >= 3, name
+        lost = infeasible.nonzero()[:12, 0]
+        if lost.numel():
+            P, S = min_violation_by_enumeration(G[lost], b[lost], target[lost], w)
+            ref = _min_violation_piece(G[lost], b[lost], target[lost], w, P, S, 1.0, 1e6)
+            assert (fast[lost] - ref).abs().max().item() <= BOUND, name

@@ -67,7 +67,13 @@ def solve_min_violation(
         if not bool(certified.all()):
             idx = (~certified).nonzero()[:, 0]
             if G.shape[1] > ENUMERATED_ROWS:  # many rows: seldom 3 or fewer seen violated, the QP in (u, s)
-                P_l, S_l, ok = _slack_qp_piece(Gd[idx], bd[idx], ud[idx], w, u_max, penalty)
+                # with slacks on the rows seen violated first (fewer variables), then on every row
+                P_l, S_l, ok = _slack_qp_piece(Gd[idx], bd[idx], ud[idx], w, u_max, penalty, soft=seen[idx])
+                if not bool(ok.all()):
+                    rest = (~ok).nonzero()[:, 0]
+                    P_r, S_r, ok_r = _slack_qp_piece(Gd[idx[rest]], bd[idx[rest]], ud[idx[rest]], w, u_max, penalty)
+                    P_l, S_l = P_l.index_put((rest,), P_r), S_l.index_put((rest,), S_r)
+                    ok = ok.index_put((rest,), ok_r)
             else:  # the pieces of the rows seen violated
                 P_l, S_l, ok = _min_violation_local(Gd[idx], bd[idx], ud[idx], w, seen[idx], u_max, penalty)
             P, S = P.index_put((idx,), P_l), S.index_put((idx,), S_l)

@@ -368,6 +368,10 @@ def solve_qp_exact(
                     feasible = feasible.index_put((hit,), torch.ones_like(hit, dtype=torch.bool))
                     active = active.index_put((hit,), a_1[one])
                 idx = idx[~one & ~empty]  # the certainly infeasible stay flagged (feasible False), not enumerated
+            elif idx.numel():  # the same infeasibility test alone: a row above b at the box's best point for it
+                G_i, lo_i, hi_i = Gd[idx], lo[idx], hi[idx]
+                lowest = torch.minimum(G_i * lo_i[:, None, :], G_i * hi_i[:, None, :]).sum(-1)
+                idx = idx[~((lowest - bd[idx] > tol[idx]).any(-1) | (lo_i > hi_i).any(-1))]
         # more general rows than the single filter's three (a deputy's pair rows): the enumeration grows with
         # their subsets, so the dual active-set method goes first; its answers are certified (KKT, or a Farkas
         # certificate of infeasibility), and only the states it leaves uncertified are enumerated

@@ -325,12 +325,14 @@ class TeamRTA(nn.Module):
             start = _joint_working_set(active, target, lower.reshape(-1, 3), upper.reshape(-1, 3), M, len(general),
                                        C_pair.shape[1])[joint]
             for working in (start, None):
-                u_joint, certified, _, _ = solve_qp_active_set(
+                u_joint, certified, empty, _ = solve_qp_active_set(
                     C, d, u_box.reshape(N, n)[joint], lower[joint], upper[joint], self.max_iterations, working
                 )
                 u = u.index_put((joint[certified],), u_joint[certified])
-                joint, C, d = joint[~certified], C[~certified], d[~certified]
-                start = start[~certified]
+                # a Farkas certificate holds from any start (its working rows are tight): no second try
+                failed = failed.index_put((joint[empty],), torch.ones_like(joint[empty], dtype=torch.bool))
+                retry = ~certified & ~empty
+                joint, C, d, start = joint[retry], C[retry], d[retry], start[retry]
             failed = failed.index_put((joint,), torch.ones_like(joint, dtype=torch.bool))
         # stage 3: the joint least-violation control where the joint QP is infeasible or not certified
         lost = failed.nonzero()[:, 0]
