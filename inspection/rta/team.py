@@ -36,6 +36,7 @@ MODES = ("decentralized", "centralized")
 SETTINGS = ("off", *MODES)  # a team filter setting: off, or one of the modes
 PAIR_WEIGHT = 100.0  # least-violation priority of a pair row: that of the chief collision
 TEAM_CHUNK = 4096  # teams per pass of the centralized solver
+JOINT_NEWTON_STEPS = 6  # past these the joint least violation's QP in (u, s), also certified, costs less
 
 
 def pair_constraint(other: int = 0, collision_radius: float = COLLISION_RADIUS, a_max: float | None = None,
@@ -342,7 +343,8 @@ class TeamRTA(nn.Module):
             b_all = torch.where(torch.cat([impossible6.reshape(N, -1), impossible_pair], 1), 0.0,
                                 torch.cat([b6.reshape(N, -1), d_pair], 1))[lost]
             weights = torch.cat([weights6.repeat(M), torch.full_like(d_pair[0], self.pair.weight)])
-            u_fb, certified = solve_min_violation_active_set(C_all, b_all, u_box.reshape(N, n)[lost], weights, self.u_max)
+            u_fb, certified = solve_min_violation_active_set(C_all, b_all, u_box.reshape(N, n)[lost], weights, self.u_max,
+                                                            max_newton=JOINT_NEWTON_STEPS)
             u = u.index_put((lost,), u_fb)
             if not bool(certified.all()):
                 rest = lost[~certified]
