@@ -36,6 +36,7 @@ MODES = ("decentralized", "centralized")
 SETTINGS = ("off", *MODES)  # a team filter setting: off, or one of the modes
 PAIR_WEIGHT = 100.0  # least-violation priority of a pair row: that of the chief collision
 TEAM_CHUNK = 4096  # teams per pass of the centralized solver
+JOINT_NEWTON_STEPS = 6  # past these the joint least violation's QP in (u, s), also certified, costs less
 
 
 def pair_constraint(other: int = 0, collision_radius: float = COLLISION_RADIUS, a_max: float | None = None,
@@ -325,12 +326,14 @@ class TeamRTA(nn.Module):
             start = _joint_working_set(active, target, lower.reshape(-1, 3), upper.reshape(-1, 3), M, len(general),
                                        C_pair.shape[1])[joint]
             for working in (start, None):
-                u_joint, certified, _, _ = solve_qp_active_set(
+                u_joint, certified, empty, _ = solve_qp_active_set(
                     C, d, u_box.reshape(N, n)[joint], lower[joint], upper[joint], self.max_iterations, working
                 )
                 u = u.index_put((joint[certified],), u_joint[certified])
-                joint, C, d = joint[~certified], C[~certified], d[~certified]
-                start = start[~certified]
+                # a Farkas certificate holds from any start (its working rows are tight): no second try
+                failed = failed.index_put((joint[empty],), torch.ones_like(joint[empty], dtype=torch.bool))
+                retry = ~certified & ~empty
+                joint, C, d, start = joint[retry], C[retry], d[retry], start[retry]
             failed = failed.index_put((joint,), torch.ones_like(joint, dtype=torch.bool))
         # stage 3: the joint least-violation control where the joint QP is infeasible or not certified
         lost = failed.nonzero()[:, 0]
@@ -340,7 +343,8 @@ class TeamRTA(nn.Module):
             b_all = torch.where(torch.cat([impossible6.reshape(N, -1), impossible_pair], 1), 0.0,
                                 torch.cat([b6.reshape(N, -1), d_pair], 1))[lost]
             weights = torch.cat([weights6.repeat(M), torch.full_like(d_pair[0], self.pair.weight)])
-            u_fb, certified = solve_min_violation_active_set(C_all, b_all, u_box.reshape(N, n)[lost], weights, self.u_max)
+            u_fb, certified = solve_min_violation_active_set(C_all, b_all, u_box.reshape(N, n)[lost], weights, self.u_max,
+                                                            max_newton=JOINT_NEWTON_STEPS)
             u = u.index_put((lost,), u_fb)
             if not bool(certified.all()):
                 rest = lost[~certified]
