@@ -1,11 +1,13 @@
 """Closed-loop safety of the team filter (``TeamRTA``, docs/teams.md) against an adversarial controller.
 
     python benchmarks/team_filter_closed_loop.py [--episodes 200] [--duration 2000] [--teams 2 3 4 5]
-                                                 [--dt 0.2 1] [--discrete] [--estimate-error M M_PER_S [--robust]]
+                                                 [--dt 0.2 1] [--push both|teammate] [--discrete]
+                                                 [--estimate-error M M_PER_S [--robust]]
                                                  [--small] [--out results/team_filter_closed_loop.json]
 
 Each deputy is pushed toward its nearest teammate and toward the chief, u_i = -m (p_i - p_j)/|p_i - p_j| -
-m p_i/|p_i| (j the nearest teammate), for m in {1, 1e3, 1e12} N (the filter clips to the box first), at each
+m p_i/|p_i| (j the nearest teammate; ``--push teammate`` drops the chief's term), for m in {1, 1e3, 1e12} N
+(the filter clips to the box first), at each
 control period ``--dt`` with exact zero-order-hold propagation (``inspection.dynamics.step``). Starts: positions 50-100 m
 from the chief in uniform directions, teams redrawn until every pair is >= 20 m apart, speeds U[0, 0.3] m/s,
 every barrier (the six with their bias, the pair barriers) >= 0 at the start. The episodes are split evenly
@@ -60,13 +62,14 @@ def start_states(teams: int, num_deputies: int, seed: int = 0) -> torch.Tensor:
     return out[:teams]
 
 
-def adversary(states: torch.Tensor, magnitude: torch.Tensor) -> torch.Tensor:
-    """u_des [N, M, 3]: -m (p_i - p_j)/|p_i - p_j| toward the nearest teammate j, -m p_i/|p_i| toward the chief."""
+def adversary(states: torch.Tensor, magnitude: torch.Tensor, chief: bool = True) -> torch.Tensor:
+    """u_des [N, M, 3]: -m (p_i - p_j)/|p_i - p_j| toward the nearest teammate j, and (``chief``) -m p_i/|p_i|
+    toward the chief."""
     p = states[..., :3]
     M = p.shape[1]
     rel = p[:, :, None] - p[:, None]  # [N, M, M, 3]: p_i - p_j
     gap = rel.norm(dim=-1).masked_fill(torch.eye(M, dtype=torch.bool), math.inf)
-    push = -p / p.norm(dim=-1, keepdim=True)
+    push = -p / p.norm(dim=-1, keepdim=True) if chief else torch.zeros_like(p)
     if M > 1:
         nearest = gap.argmin(-1)  # [N, M]
         r = torch.gather(rel, 2, nearest[..., None, None].expand(-1, -1, 1, 3))[:, :, 0]
@@ -86,12 +89,13 @@ def lying_estimate(states: torch.Tensor, error: tuple[float, float]) -> torch.Te
 
 def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0.2, seed: int = 0,
              rta: TeamRTA | None = None, discrete: bool = False, error: tuple[float, float] | None = None,
-             robust: bool = False) -> dict:
+             robust: bool = False, chief: bool = True) -> dict:
     """Fly ``teams`` teams for ``steps`` steps (magnitudes split evenly) with the filter in ``mode`` (None: none);
     returns the minima of the pair and chief distances over all samples and the infeasible team-steps.
     ``discrete``: the filter's discrete-time rows over one hold of dt (``TeamRTA(discrete_dt=dt)``).
     ``error``: the filter reads ``lying_estimate(states, error)`` instead of the states; ``robust``: with margins
-    equal to that error (the robust margin, ``TeamRTA(..., margins)``). The minima are the true states'."""
+    equal to that error (the robust margin, ``TeamRTA(..., margins)``); ``chief``: the adversary also pushes toward
+    the chief. The minima are the true states'."""
     states = start_states(teams, num_deputies, seed)
     magnitude = torch.tensor(MAGNITUDES, dtype=F64).repeat(math.ceil(teams / len(MAGNITUDES)))[:teams]
     filt = None if mode == "none" else (rta or TeamRTA(mode, discrete_dt=dt if discrete else None))
@@ -99,7 +103,7 @@ def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0
     infeasible = 0
     eye = torch.eye(num_deputies, dtype=torch.bool)
     for _ in range(steps):
-        u = adversary(states, magnitude)
+        u = adversary(states, magnitude, chief)
         if filt is None:
             u = u.clamp(-1.0, 1.0)
         else:
@@ -123,6 +127,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--dt", type=float, nargs="+", default=[0.2, 1.0], help="control periods in s (default 0.2 1)")
     parser.add_argument("--teams", type=int, nargs="+", default=[2, 3, 4, 5], help="team sizes M (default 2 3 4 5)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--push", choices=["both", "teammate"], default="both",
+                        help="the adversary pushes toward the nearest teammate and the chief (both, default) or "
+                             "toward the teammate only")
     parser.add_argument("--discrete", action="store_true",
                         help="the filter's discrete-time rows over one hold of --dt (for the 10 s training step)")
     parser.add_argument("--estimate-error", type=float, nargs=2, default=None, metavar=("M", "M_PER_S"),
@@ -154,7 +161,7 @@ def main(argv: list[str] | None = None) -> dict:
             for mode in MODES:
                 started = time.perf_counter()
                 res = simulate(M, mode, args.episodes, steps, dt, args.seed, discrete=args.discrete, error=error,
-                               robust=args.robust)
+                               robust=args.robust, chief=args.push == "both")
                 leaks = {"pair_leak": max(0.0, COLLISION_RADIUS - res["min_pair_distance"]),
                          "chief_leak": max(0.0, COLLISION_RADIUS - res["min_chief_distance"])}
                 res = {"M": M, "dt": dt, "mode": mode, **res, **leaks, "seconds": round(time.perf_counter() - started, 1)}
@@ -164,7 +171,8 @@ def main(argv: list[str] | None = None) -> dict:
                       f"{res['chief_leak']:.2e} m), infeasible team-steps {res['infeasible_team_steps']} "
                       f"({res['seconds']:.0f} s)", flush=True)
     result = {
-        "what": "TeamRTA closed loop: each deputy pushed toward its nearest teammate and the chief with magnitude "
+        "what": "TeamRTA closed loop: each deputy pushed toward its nearest teammate"
+                + (" and the chief" if args.push == "both" else " only") + " with magnitude "
                 f"{list(MAGNITUDES)} N (split over the teams), dt = {args.dt} s, {args.episodes} teams of "
                 f"{args.duration:g} s per M and mode, "
                 + ("discrete-time rows over one hold" if args.discrete else "continuous-time rows")
