@@ -46,12 +46,12 @@ def json_stamp(data: dict) -> dict | None:
 
 
 def lab_description(data: dict) -> str | None:
-    """What a team-lab results file (``inspection.lab.team``) ran, from its own fields."""
+    """What a team's lab results file (``inspection.lab +experiment=<course>``) ran, from its own fields."""
     course = data.get("course")
     if not isinstance(course, dict) or "loop" not in data:
         return None
     deputies = len(course.get("initial_position", []))
-    parts = [f"the team lab: {course.get('name')}, {deputies} deputies, {data['loop']} loop"]
+    parts = [f"the team lab: {course.get('id', course.get('name'))}, {deputies} deputies, {data['loop']} loop"]
     if course.get("policy"):
         parts.append(f"policy {course['policy']}")
     if data.get("estimator"):

@@ -137,18 +137,19 @@ def register_resolvers() -> None:
     OmegaConf.register_new_resolver("inspection.const", constant, replace=True)
 
 
-def composed_group(group: str, option: str | int) -> dict:
+def composed_group(group: str, option: str | int, primary: str | None = None) -> dict:
     """``conf/<group>/<option>.yaml`` as ``+<group>=<option>`` composes it (its defaults list merged in order, every
     ``${...}`` resolved), as plain containers: the group's node only (a file that also writes elsewhere, ``# @package
     _global_``, gives its own group's part). Composed by Hydra's compose API on :data:`inspection.CONFIG_DIR`, also
-    inside a running entry point (whose Hydra is put back after). ``ValueError`` for an option no file has."""
+    inside a running entry point (whose Hydra is put back after); with ``primary`` (``conf/<primary>.yaml``) onto
+    that config, so its schema's defaults fill the node. ``ValueError`` for an option no file has."""
     if not re.fullmatch(r"[\w.-]+", str(option)) or not re.fullmatch(r"[\w/]+", group):
         raise ValueError(f"a config group and option are names ([A-Za-z0-9_.-]), got {group!r} and {option!r}")
-    return copy.deepcopy(_composed_group(group, str(option)))
+    return copy.deepcopy(_composed_group(group, str(option), primary))
 
 
 @functools.cache
-def _composed_group(group: str, option: str) -> dict:
+def _composed_group(group: str, option: str, primary: str | None) -> dict:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from hydra.errors import MissingConfigException
@@ -160,7 +161,7 @@ def _composed_group(group: str, option: str) -> dict:
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-            cfg = compose(overrides=[f"+{group}='{option}'"])
+            cfg = compose(primary, overrides=[f"+{group}='{option}'"])
     except MissingConfigException:
         raise ValueError(f"conf/{group} has no option {option!r}") from None
     finally:

@@ -100,7 +100,7 @@ def test_training_outside_a_terminal_speaks_at_the_interval(tmp_path):
     ("inspection.lab", "+experiment=2 +experiment.durration=1", "experiment.durration is not a setting here"),
     # one vocabulary for the filter (docs/filter.md "Filter settings"): an old spelling names the new one
     ("inspection.evaluate", "run=. rta_modes=[off,on]", "rta_modes is spelled rta_settings now: rta_settings=[off,on]"),
-    ("inspection.lab.team", "+team_experiment=collision_course filters=[off]", "filters is spelled rta_settings now"),
+    ("inspection.lab", "+experiment=collision_course filters=[off]", "filters is spelled rta_settings now"),
     ("inspection.lab", "+experiment=2 compare_without_rta=false", "compare_without_rta is spelled experiment.rta_settings"),
     ("inspection.train", "team=3 rta=on rta.mode=off", "rta.mode=off: the filter is switched off with rta=off"),
     ("inspection.lab", "+experiment=2 experiment.rta_settings=[off,on]", "experiment.rta_settings must be [off], [on] "

@@ -154,9 +154,8 @@ TEAM = ("team", "lab.team")
 # point whose defaults list names the group or that takes it appended (+obs=all), and sit on the lowest of their
 # floors: a _target_ they name is built there (conf/lab_noise/* by train, so LabNoise must be on train's floor).
 PRIMARY_CONFIGS = {"train": "train", "evaluate": "evaluate", "reproduce": "reproduce", "lab": "lab.__main__",
-                   "lab_team": "lab.team",
                    "team_reproduce": "team.reproduce"}
-APPENDED_GROUPS = {"train": ("obs",), "lab": ("experiment",), "lab_team": ("team_experiment",)}
+APPENDED_GROUPS = {"train": ("obs",), "lab": ("experiment",)}
 
 
 def _floor(module: str) -> int | None:

@@ -1,5 +1,5 @@
-"""The team in the lab (inspection/lab/team.py): the collision course, the aviary, the lab separation, and M = 1
-against the single lab loop."""
+"""A team in the lab (inspection/lab/emulator.py, lab_rta.py): the collision course, the aviary, the lab separation,
+and M = 1 against the single lab loop."""
 
 from __future__ import annotations
 
@@ -12,18 +12,9 @@ import yaml
 from tensordict import TensorDict
 
 from inspection.controllers import lqr_control
-from inspection.lab.emulator import _lab_env, experiment_config
-from inspection.lab.frames import LabScale
-from inspection.lab.lab_rta import LabRTAParams, lab_rta_filter
+from inspection.lab.emulator import experiment_config, inside_aviary, lab_env, run_team
+from inspection.lab.lab_rta import LabRTAParams, SeparationParams, lab_rta_filter, separation_barriers, team_lab_rta_filter
 from inspection.lab.setup import LabSetup
-from inspection.lab.team import (
-    SeparationParams,
-    inside_aviary,
-    run_collision_course,
-    separation_barriers,
-    team_lab_env,
-    team_lab_rta_filter,
-)
 from inspection.env import GROUP
 
 pytestmark = pytest.mark.integration  # lab runs of the team (README: test tiers)
@@ -33,7 +24,7 @@ CONF = Path(__file__).resolve().parents[1] / "inspection" / "conf"
 
 
 def course(**overrides):
-    with open(CONF / "team_experiment" / "collision_course.yaml") as file:
+    with open(CONF / "experiment" / "collision_course.yaml") as file:
         config = yaml.safe_load(file)
     return {**config, **overrides}
 
@@ -45,7 +36,7 @@ SHORT = dict(initial_position=[[0.0, -15.0, 20.0], [0.0, 15.0, 20.0]],
 
 @pytest.fixture(scope="module")
 def short_runs():
-    return {name: run_collision_course(course(**SHORT), name) for name in ("off", "decentralized", "centralized")}
+    return {name: run_team(course(**SHORT), name) for name in ("off", "decentralized", "centralized")}
 
 
 def test_the_lqrs_alone_collide(short_runs):
@@ -65,14 +56,14 @@ def test_the_closed_loop_filters_the_measured_state(mode):
     """The closed loop: the LQRs and the team filter read each deputy's motion-capture state, not the simulated one;
     on the short course the filter still holds the simulated pair >= 10 m where the LQRs alone meet (the full
     course's leak on the raw motion capture is in results/lab_collision_course_closed.json)."""
-    off = run_collision_course(course(**SHORT), "off", loop="closed")
-    on = run_collision_course(course(**SHORT), mode, loop="closed")
+    off = run_team(course(**SHORT), "off", loop="closed")
+    on = run_team(course(**SHORT), mode, loop="closed")
     assert off["pair_distance"].min() < 5.0 and on["pair_distance"].min() >= 10.0
     assert on["rta_interventions"] > 0 and inside_aviary(on["quadrotor_lab"])
-    open_loop = run_collision_course(course(**SHORT), mode)
+    open_loop = run_team(course(**SHORT), mode)
     assert not np.array_equal(on["position"], open_loop["position"])  # the measured state steered it
     with pytest.raises(ValueError, match="loop must be one of"):
-        run_collision_course(course(**SHORT), mode, loop="sideways")
+        run_team(course(**SHORT), mode, loop="sideways")
 
 
 def test_every_quadrotor_stays_inside_the_aviary(short_runs):
@@ -91,8 +82,8 @@ def test_the_lab_separation_keeps_colliding_deputies_quadrotors_apart(short_runs
 def test_three_deputies_in_a_ring():
     ring = dict(initial_position=[[0.0, -15.0, 20.0], [0.0, 15.0, 20.0], [0.0, 0.0, 46.0]],
                 initial_velocity=[[0.0] * 3] * 3, duration=40.0)
-    off = run_collision_course(course(**ring), "off")
-    on = run_collision_course(course(**ring), "centralized")
+    off = run_team(course(**ring), "off")
+    on = run_team(course(**ring), "centralized")
     assert off["pair_distance"].min() < 10.0
     assert on["pair_distance"].min() >= 10.0 - 1e-2
     assert inside_aviary(off["quadrotor_lab"]) and inside_aviary(on["quadrotor_lab"])
@@ -127,7 +118,7 @@ def test_at_a_wall_the_pair_rows_and_the_walls_hold_together():
     takes what vehicle 0 cannot) and the walls, checked against the rows as separation_barriers and the walls
     define them."""
     from inspection.lab.lab_rta import acceleration_bounds
-    from inspection.lab.team import _pair_rows
+    from inspection.lab.lab_rta import _pair_rows
 
     walls, params = LabRTAParams(), SeparationParams()
     position = torch.tensor([[[0.84, 0.0, 1.5], [0.80, 0.14, 1.5]]], dtype=F64)
@@ -192,13 +183,10 @@ def test_the_team_projection_is_the_joint_qp_against_cvxpy():
 def test_one_deputy_is_the_single_lab_loop_bit_for_bit():
     experiment = {**experiment_config(2), "rta_settings": ["off"]}
     lab, duration, seed = LabSetup(), 20.0, 3
-    env, td, _, scale, ticks = _lab_env(experiment, "open", lab, duration, seed, "wrapped", None, None, 1)
-    team = team_lab_env(1, LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz),
-                        lab, torch.Generator().manual_seed(seed), ticks, "off", seed=seed)
-    x0 = torch.tensor(experiment["initial_state"], dtype=F64).reshape(1, 1, 6)
-    tt = team.reset(TensorDict({GROUP: TensorDict({"position": x0[..., :3], "velocity": x0[..., 3:]}, batch_size=[1, 1]),
-                                "sun_angle": torch.full((1, 1), experiment["sun_angle"], dtype=F64)}, batch_size=[1]),
-                    set_state=True)
+    env, td, _, scale, ticks = lab_env(experiment, "open", lab, duration, seed)
+    x0 = experiment["initial_state"]
+    team, tt, _, _, _ = lab_env({**experiment, "initial_position": [x0[:3]], "initial_velocity": [x0[3:]]}, "open",
+                                lab, duration, seed)
     for _ in range(ticks):
         for key in ("quadrotor_lab", "measured_position", "measured_velocity"):
             torch.testing.assert_close(tt[GROUP, key][:, 0], td[key], rtol=0, atol=0)
@@ -213,7 +201,7 @@ def test_one_deputy_is_the_single_lab_loop_bit_for_bit():
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["decentralized", "centralized"])
 def test_the_full_collision_course(mode):
-    off, on = run_collision_course(course(), "off"), run_collision_course(course(), mode)
+    off, on = run_team(course(), "off"), run_team(course(), mode)
     assert off["pair_distance"].min() < 1.0
     assert on["pair_distance"].min() >= 10.0 - 1e-2
     assert inside_aviary(off["quadrotor_lab"]) and inside_aviary(on["quadrotor_lab"])
@@ -221,7 +209,7 @@ def test_the_full_collision_course(mode):
 
 # ------------------------------------------------------------------ a trained team
 def trained_course(**overrides):
-    with open(CONF / "team_experiment" / "trained_team.yaml") as file:
+    with open(CONF / "experiment" / "trained_team.yaml") as file:
         config = yaml.safe_load(file)
     return {**config, **overrides}
 
@@ -232,7 +220,7 @@ TEAM_POLICY = Path(__file__).resolve().parents[1] / "inspection" / "policies" / 
 @pytest.fixture(scope="module")
 def trained_runs():
     """The shipped team of 3 for 120 space s (600 ticks), filter off and centralized."""
-    return {name: run_collision_course(trained_course(duration=120.0), name, policy_path=TEAM_POLICY)
+    return {name: run_team(trained_course(duration=120.0), name, policy_path=TEAM_POLICY)
             for name in ("off", "centralized")}
 
 
@@ -264,7 +252,7 @@ def test_a_team_policy_of_another_size_is_refused():
     two = trained_course(initial_position=[[50.0, 0.0, 25.0], [-25.0, 45.0, -20.0]],
                          initial_velocity=[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], duration=1.0)
     with pytest.raises(ValueError, match="is a team of 3 deputies; the course starts 2"):
-        run_collision_course(two, "off", policy_path=TEAM_POLICY)
+        run_team(two, "off", policy_path=TEAM_POLICY)
 
 
 def test_the_trained_team_course_through_its_entry_point(tmp_path):
@@ -273,8 +261,8 @@ def test_the_trained_team_course_through_its_entry_point(tmp_path):
     import sys
 
     results = tmp_path / "lab_trained_team"
-    out = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=trained_team", "duration=20",
-                          "rta_settings=[decentralized]", f"results={results}", f"hydra.run.dir={tmp_path / 'run'}",
+    out = subprocess.run([sys.executable, "-m", "inspection.lab", "+experiment=trained_team", "duration=20",
+                          "experiment.rta_settings=[decentralized]", f"results={results}", f"hydra.run.dir={tmp_path / 'run'}",
                           "progress=false", "progress_every=0.01"],
                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
@@ -304,7 +292,7 @@ def test_the_default_results_name_says_what_the_filter_read(overrides, suffix):
     register()
     register_resolvers()
     with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("lab_team", overrides=["+team_experiment=collision_course", "loop=closed", *overrides])
+        cfg = compose("lab", overrides=["+experiment=collision_course", "loop=closed", *overrides])
     assert OmegaConf.to_container(cfg, resolve=True)["results"] == f"lab_collision_course_closed{suffix}"
 
 
@@ -318,8 +306,8 @@ def test_the_team_lab_writes_into_its_run_folder_not_into_results(tmp_path):
     tracked.parent.mkdir()
     tracked.write_text("tracked")
     run = tmp_path / "run"
-    out = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=collision_course",
-                          "duration=20", "rta_settings=[off]", "figures=false", f"hydra.run.dir={run}", "progress=false"],
+    out = subprocess.run([sys.executable, "-m", "inspection.lab", "+experiment=collision_course",
+                          "duration=20", "experiment.rta_settings=[off]", "figures=false", f"hydra.run.dir={run}", "progress=false"],
                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
     assert tracked.read_text() == "tracked" and sorted(tracked.parent.iterdir()) == [tracked]

@@ -16,11 +16,10 @@ from tensordict import TensorDict
 
 from inspection.controllers import lqr_control
 from inspection.env import GROUP, InspectionEnv
-from inspection.lab.emulator import _lab_env, experiment_config
+from inspection.lab.emulator import experiment_config, lab_env, run_team
 from inspection.lab.estimator import EstimatorParams, MocapKalman
 from inspection.lab.frames import LabScale
 from inspection.lab.setup import LabSetup
-from inspection.lab.team import run_collision_course, team_lab_env
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.team import MODES, TeamRTA, teammates
 from inspection.rta.transform import SafetyFilter
@@ -152,14 +151,10 @@ def test_the_team_estimator_is_one_kalman_filter_per_vehicle_and_m1_the_single_o
     filter run on that vehicle's measurements alone."""
     experiment = {**experiment_config(2), "rta_settings": ["off"]}
     lab, seed, params = LabSetup(), 3, EstimatorParams()
-    env, td, _, scale, ticks = _lab_env(experiment, "closed", lab, 6.0, seed, "wrapped", None, params, 1)
-    team = team_lab_env(1, LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz),
-                        lab, torch.Generator().manual_seed(seed), ticks, "off", seed=seed, loop="closed",
-                        estimator=params)
-    x0 = torch.tensor(experiment["initial_state"], dtype=F64).reshape(1, 1, 6)
-    tt = team.reset(TensorDict({GROUP: TensorDict({"position": x0[..., :3], "velocity": x0[..., 3:]}, batch_size=[1, 1]),
-                                "sun_angle": torch.full((1, 1), experiment["sun_angle"], dtype=F64)}, batch_size=[1]),
-                    set_state=True)
+    env, td, _, scale, ticks = lab_env(experiment, "closed", lab, 6.0, seed, estimator=params)
+    x0 = experiment["initial_state"]
+    team, tt, _, _, _ = lab_env({**experiment, "initial_position": [x0[:3]], "initial_velocity": [x0[3:]]}, "closed",
+                                lab, 6.0, seed, estimator=params)
     for _ in range(ticks):
         for key in ("estimated_position", "estimated_velocity", "estimate_std", "smoothed_position"):
             torch.testing.assert_close(tt[GROUP, key][:, 0], td[key], rtol=0, atol=0)
@@ -167,13 +162,9 @@ def test_the_team_estimator_is_one_kalman_filter_per_vehicle_and_m1_the_single_o
         td["action"], tt[GROUP, "action"] = u.float(), u.float().unsqueeze(1)
         td, tt = env.step(td)["next"], team.step(tt)["next"]
 
-    course = yaml.safe_load((ROOT / "inspection" / "conf" / "team_experiment" / "collision_course.yaml").read_text())
+    course = {**experiment_config("collision_course"), "rta_settings": ["off"], "sun_angle": 0.0}
     scale = LabScale(course["position_scale"], course["time_scale"], lab.origin, lab.rate_hz)
-    team = team_lab_env(2, scale, lab, torch.Generator().manual_seed(0), 40, "off", loop="closed", estimator=params)
-    tt = team.reset(TensorDict({GROUP: TensorDict({"position": torch.tensor([course["initial_position"]], dtype=F64),
-                                                   "velocity": torch.tensor([course["initial_velocity"]], dtype=F64)},
-                                                  batch_size=[1, 2]),
-                                "sun_angle": torch.zeros(1, 1, dtype=F64)}, batch_size=[1]), set_state=True)
+    team, tt, _, _, _ = lab_env(course, "closed", lab, 40 * scale.space_dt, 0, estimator=params)
     kalmans = [MocapKalman(lab.mocap, scale.lab_dt, params.density(lab.quadrotor)) for _ in range(2)]
     for i, k in enumerate(kalmans):
         k.reset(tt[GROUP, "sensed_lab"][:, i, :3])
@@ -188,7 +179,7 @@ def test_the_team_estimator_is_one_kalman_filter_per_vehicle_and_m1_the_single_o
 
 
 def short_course(**overrides):
-    course = yaml.safe_load((ROOT / "inspection" / "conf" / "team_experiment" / "collision_course.yaml").read_text())
+    course = yaml.safe_load((ROOT / "inspection" / "conf" / "experiment" / "collision_course.yaml").read_text())
     return {**course, "initial_position": [[0.0, -15.0, 20.0], [0.0, 15.0, 20.0]],
             "initial_velocity": [[0.0, 0.3, 0.0], [0.0, -0.3, 0.0]], "duration": 60.0, **overrides}
 
@@ -198,28 +189,25 @@ def test_the_closed_loop_with_the_estimator_and_the_margin_holds_the_pair():
     """The short course in the closed loop, the LQRs on the smoothed estimate and the centralized filter on the
     Kalman estimate with a margin of 3σ: the simulated pair stays >= 10 m; the LQRs alone collide."""
     params = EstimatorParams()
-    off = run_collision_course(short_course(), "off", loop="closed", estimator=params)
-    on = run_collision_course(short_course(), "centralized", loop="closed", estimator=params, robust=True)
+    off = run_team(short_course(), "off", loop="closed", estimator=params)
+    on = run_team(short_course(), "centralized", loop="closed", estimator=params, robust=True)
     assert off["pair_distance"].min() < 5.0
     assert on["pair_distance"].min() >= R and on["rta_interventions"] > 0
-    with pytest.raises(ValueError, match="robust=true widens the team filter's margin"):
-        run_collision_course(short_course(), "centralized", loop="closed", robust=True)
+    with pytest.raises(ValueError, match="robust=true widens the filter's margin"):
+        run_team(short_course(), "centralized", loop="closed", robust=True)
     with pytest.raises(ValueError, match="filter_reads=estimate"):
-        run_collision_course(short_course(), "centralized", loop="closed", robust=True,
+        run_team(short_course(), "centralized", loop="closed", robust=True,
                              estimator=EstimatorParams(filter_reads="smoothed"))
 
 
 def test_the_lab_margin_is_robust_sigmas_times_each_estimate_sigma():
     """robust_sigmas reaches the team filter: its margins are that many of each deputy's estimate σ (the
     estimator's ``estimate_std``), checked against the σ the lab env wrote on the same tick."""
-    from inspection.lab.frames import LabScale
     from inspection.lab.setup import LabSetup
-    from inspection.lab.team import team_lab_env
 
-    lab, course = LabSetup(), short_course()
-    scale = LabScale(course["position_scale"], course["time_scale"], lab.origin, lab.rate_hz)
-    env = team_lab_env(2, scale, lab, torch.Generator().manual_seed(0), 10, "centralized", loop="closed",
-                       estimator=EstimatorParams(), robust=True, rta={"robust_sigmas": 1.5})
+    lab, course = LabSetup(), {**short_course(), "rta_settings": ["centralized"]}
+    env, *_ = lab_env(course, "closed", lab, 10 * course["time_scale"] / lab.rate_hz, 0, estimator=EstimatorParams(),
+                      rta_options={"robust_std_key": "estimate_std", "robust_sigmas": 1.5})
     team_filter = next(t for t in env.transform if isinstance(t, SafetyFilter))
     td = env.rollout(3, break_when_any_done=False)
     std = td["next", GROUP, "estimate_std"][:, -1]
@@ -234,7 +222,7 @@ def test_the_lab_margin_is_robust_sigmas_times_each_estimate_sigma():
     (["estimator.enabled=true", "robust=true", "robust_sigmas=1"], "robust_sigmas is spelled rta.robust_sigmas now"),
 ])
 def test_the_entry_point_refuses_robust_without_the_estimator(tmp_path, overrides, message):
-    done = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=collision_course",
+    done = subprocess.run([sys.executable, "-m", "inspection.lab", "+experiment=collision_course",
                            "loop=closed", *overrides, f"hydra.run.dir={tmp_path / 'run'}",
                            f"results={tmp_path / 'x'}"], capture_output=True, text=True, cwd=tmp_path)
     assert done.returncode != 0

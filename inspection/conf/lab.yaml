@@ -1,5 +1,6 @@
 # Lab emulation (docs/lab.md): python -m inspection.lab +experiment=1 [loop=closed]
-# The experiment group is chosen with +experiment=1..6 (not in the defaults list, so `+` appends it).
+# The experiment is chosen with +experiment=<name> (not in the defaults list, so `+` appends it): 1..6, the paper's
+# with one deputy, or a team's, M quadrotors in one aviary (docs/teams.md): collision_course, trained_team.
 # All nine runs of the paper: python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
 defaults:
   - lab_config   # the types and ranges of every key (inspection/lab/schema.py)
@@ -9,7 +10,7 @@ defaults:
   - _self_
 
 loop: open            # open | closed | paper (the paper's loops of the experiment, one subfolder each)
-duration: 3000.0      # space s of each run (15000 ticks at S_t = 10); the paper does not give its lengths
+duration: null        # space s of each run (null: the experiment's: 3000, 15000 ticks at S_t = 10, for 1..6)
 seed: 0               # motion-capture noise and gusts
 save_every: 500       # ticks between atomic rewrites of recording.npz
 figures: true
@@ -39,6 +40,10 @@ policies:
 selected: null        # a selected.yaml (inspection.evaluate) whose entries override `policies`
 policy_path: null     # this run's NNC, overriding both
 trust: false          # true: accept an NNC whose stored composition names unregistered transforms (only files you trust)
+# A team's numbers (JSON, stamped by inspection.results) and its figure (PNG + PDF) share this base: a bare name goes
+# into the run's folder, a path (results=results/<name>) where it says, from the working directory; a run on the
+# estimate ends in _estimator, with the margin in _robust (_robust_<s>sigma when rta.robust_sigmas is not 3)
+results: lab_${experiment.id}_${loop}${inspection.lab.state_suffix:${estimator.enabled},${robust},${rta.robust_sigmas}}
 
 # Folder names: <time>-<id>_<overrides>, unique per launch (inspection/runs.py)
 hydra:

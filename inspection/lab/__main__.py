@@ -1,17 +1,21 @@
-"""Hydra entry point of the lab emulation: ``python -m inspection.lab +experiment=1 [loop=closed]``.
+"""Hydra entry point of the lab emulation: ``python -m inspection.lab +experiment=<name> [loop=closed]``.
 
-``+experiment=N`` (1..6, ``conf/experiment/N.yaml``) is required; ``loop`` is open (default), closed, or
-paper (the loops the paper ran for that experiment: open, and closed for 1-3, each in a subfolder).
-All nine of the paper's runs in one multirun:
+``+experiment=<name>`` (``conf/experiment/<name>.yaml``) is required: 1..6, the paper's experiments with one
+deputy, or a team's (``collision_course``, ``trained_team``: M quadrotors in one aviary, docs/teams.md). ``loop``
+is open (default), closed, or paper (the loops the paper ran for that experiment: open, and closed for 1-3, each
+in a subfolder). All nine of the paper's runs in one multirun:
     python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
 
-Each run folder (or loop subfolder) gets ``recording.npz`` (written as it goes), ``summary.json`` and the
+A run of one deputy writes into its folder ``recording.npz`` (written as it goes), ``summary.json`` and the
 figures (PNG + PDF). For experiment 2 the same LQR is also run without the RTA (its ``rta_settings: [on, off]``)
-to show the collision the RTA prevents.
+to show the collision the RTA prevents. A team flies each of its ``rta_settings`` (off, decentralized,
+centralized) and writes the numbers (stamped JSON) and one figure at ``results``: a bare name into its folder, a
+path where it says (``results=results/<name>``: the tracked results only when asked for).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -31,6 +35,9 @@ from inspection.lab.estimator import EstimatorParams
 from inspection.lab import schema as lab_schema
 from inspection.lab.schema import LabConfig
 from inspection.progress import Progress
+from inspection.results import write_results
+from inspection.rta.cbf import COLLISION_RADIUS
+from inspection.rta.transform import resolved_settings
 
 log = logging.getLogger(__name__)
 
@@ -38,12 +45,12 @@ POLICY_NAMES = ("baseline_none", "best_none", "baseline_all", "best_all")
 
 
 def _resolve(path: str | Path) -> Path:
-    """A relative path from the working directory, else from the package (``policies/...``: the shipped NNCs)."""
+    """A relative path from the working directory, else from the package (``policies/...``) or its shipped
+    policies (``team_3_all.pt``)."""
     path = Path(path).expanduser()
     if path.is_absolute() or path.exists():
         return path
-    shipped = POLICIES_DIR.parent / path
-    return shipped if shipped.exists() else path
+    return next((shipped for shipped in (POLICIES_DIR.parent / path, POLICIES_DIR / path) if shipped.exists()), path)
 
 
 def _selected_entry(selected: Path, name: str) -> str | None:
@@ -112,15 +119,15 @@ def filter_options(cfg: DictConfig) -> dict | None:
     spec = OmegaConf.to_container(cfg.rta, resolve=True)
     if not transform_enabled(spec):
         return None
-    return {k: v for k, v in spec.items() if k not in ("_target_", "enabled", "position_key", "velocity_key", "action_key")}
+    return {k: v for k, v in spec.items() if k not in emulator.STATE_KEYWORDS}
 
 
 def validate(cfg: DictConfig) -> DictConfig:
     """The experiment's presence, then every type, range and relation of :class:`inspection.lab.schema.LabConfig`;
     returns the checked config."""
     if cfg.get("experiment") is None:
-        raise ValueError("choose an experiment: python -m inspection.lab +experiment=N with N in 1..6 "
-                         "(conf/experiment/N.yaml)")
+        raise ValueError("choose an experiment: python -m inspection.lab +experiment=<name>, 1..6 (the paper's, one "
+                         "deputy) or a team's: collision_course, trained_team (conf/experiment/<name>.yaml)")
     return schema.checked(cfg, LabConfig)
 
 
@@ -130,27 +137,33 @@ def estimator_params(cfg: DictConfig) -> EstimatorParams | None:
     return EstimatorParams(**settings) if settings.pop("enabled") else None
 
 
-def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, loop: str, directory: Path,
-            lab: emulator.LabSetup, policy_path: str | None = None) -> dict:
-    directory.mkdir(parents=True, exist_ok=True)
-    shown = Progress(1, f"experiment {experiment['id']} {loop} loop", unit="tick", setting=cfg.progress,
-                     every=cfg.progress_every, logger=log)
+@contextlib.contextmanager
+def ticks_shown(cfg: DictConfig, title: str):
+    """A ``progress(done, total)`` callback for a run's ticks: a bar or log lines (``cfg.progress``)."""
+    shown = Progress(1, title, unit="tick", setting=cfg.progress, every=cfg.progress_every, logger=log)
 
     def progress(done: int, total: int) -> None:
         shown.set_total(total)
         shown.update(done - shown.done)
 
+    try:
+        yield progress
+    finally:
+        shown.close()
+
+
+def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, loop: str, directory: Path,
+            lab: emulator.LabSetup, policy_path: str | None = None) -> dict:
+    directory.mkdir(parents=True, exist_ok=True)
     options = filter_options(cfg) or {}
     estimator = estimator_params(cfg)
     if cfg.robust and emulator.filtered(experiment):
         options["robust_std_key"] = "estimate_std"
-    common = dict(lab=lab, duration=float(cfg.duration), seed=int(cfg.seed), save_every=int(cfg.save_every),
+    common = dict(lab=lab, duration=duration(cfg, experiment), seed=int(cfg.seed), save_every=int(cfg.save_every),
                   sun_angle_obs=sun_angle_obs, rta_options=options, estimator=estimator)
-    try:
+    with ticks_shown(cfg, f"experiment {experiment['id']} {loop} loop") as progress:
         rec = emulator.run(experiment, controller, loop, recording=directory / "recording.npz",
                            progress=progress, **common)
-    finally:
-        shown.close()
     summary = emulator.summarize(rec)
     summary["rta_options"] = options if emulator.filtered(experiment) else None  # the filter this run flew with
     summary["estimator"] = None if estimator is None else dataclasses.asdict(estimator)
@@ -170,6 +183,52 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
     return summary
 
 
+def duration(cfg: DictConfig, experiment: dict) -> float:
+    """Space s of each run: ``duration``, else the experiment's."""
+    return float(experiment["duration"] if cfg.duration is None else cfg.duration)
+
+
+def results_base(results: str, out: Path) -> Path:
+    """Where ``results=`` writes: a bare name into the run's folder ``out``, a path with a folder in it where it
+    says (the tracked ``results/`` only when asked for)."""
+    return Path(results) if Path(results).parent != Path(".") else out / results
+
+
+def run_team(cfg: DictConfig, experiment: dict, out: Path) -> dict:
+    """A team's experiment with each of its ``rta_settings``: the numbers into ``<results>.json`` (stamped), the
+    figure beside them; returns the summary per setting."""
+    rta = OmegaConf.to_container(cfg.rta, resolve=True)
+    settings = resolved_settings([s for s in experiment["rta_settings"] if rta["enabled"] or s == "off"], rta["mode"])
+    lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
+    estimator = estimator_params(cfg)
+    policy = None
+    if experiment["controller"] == "nnc":
+        if not (cfg.policy_path or experiment["policy"]):
+            raise ValueError(f"experiment {experiment['id']} flies a trained team: give experiment.policy or "
+                             "policy_path (a team run folder, python -m inspection.train team=M makes one)")
+        policy = str(_resolve(cfg.policy_path or experiment["policy"]))
+    log.info("experiment %s (%d deputies, %s loop, filter %s) into %s", experiment["id"],
+             emulator.num_deputies(experiment), cfg.loop, " | ".join(settings), runs.shown(out))
+    flown = {}
+    for name in settings:
+        with ticks_shown(cfg, f"{experiment['id']} {cfg.loop} loop, filter {name}") as progress:
+            flown[name] = emulator.run_team(experiment, name, lab, duration(cfg, experiment), int(cfg.seed), cfg.loop,
+                                            policy, progress, estimator, bool(cfg.robust), rta)
+        log.info("filter %s: %s", name, emulator.summarize_team({name: flown[name]})[name])
+    summary = emulator.summarize_team(flown)
+    data = {"course": experiment, "collision_radius_m": COLLISION_RADIUS,
+            "separation_lab_m": lab.lab_rta.separation.distance,
+            "duration_space_s": float(flown[settings[0]]["time_space"][-1]), "seed": int(cfg.seed), "loop": cfg.loop,
+            "estimator": None if estimator is None else dataclasses.asdict(estimator), "robust": bool(cfg.robust),
+            "robust_sigmas": float(cfg.rta.robust_sigmas) if cfg.robust else None, "runs": summary}
+    base = results_base(cfg.results, out)
+    path = write_results(f"{base}.json", data)
+    if cfg.figures:
+        figures.team_figure(flown, base, points=policy is not None)
+    print(f"wrote {path}" + (" and its figure (PNG + PDF)" if cfg.figures else ""))
+    return summary
+
+
 lab_schema.register()
 runs.register_resolvers()  # before @hydra.main composes conf/lab.yaml
 
@@ -181,6 +240,9 @@ def main(cfg: DictConfig) -> dict:
     with runs.discarded_on_failure():  # a bad config leaves no folder behind; a stopped run keeps its recording
         cfg = validate(cfg)  # bad settings fail here, before any work
         torch.set_num_threads(int(cfg.num_threads))  # one tick is tiny: threads only add contention
+        if emulator.num_deputies(cfg.experiment) is not None:
+            with runs.lock_run(out):
+                return run_team(cfg, OmegaConf.to_container(cfg.experiment, resolve=True), out)
         loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
         experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
         # the rta group holds the filter's options (the same as in train and evaluate); rta=off turns it off in
@@ -192,7 +254,7 @@ def main(cfg: DictConfig) -> dict:
         policy_path = str(policy_location(cfg)[1].resolve()) if cfg.experiment.controller == "nnc" else None
         with runs.lock_run(out):
             log.info("experiment %s (%s loop%s, %g space s) into %s", experiment["id"], cfg.loop,
-                     "s" if len(loops) > 1 else "", float(cfg.duration), runs.shown(out))
+                     "s" if len(loops) > 1 else "", duration(cfg, experiment), runs.shown(out))
             summaries = {}
             for loop in loops:
                 directory = out / loop if cfg.loop == "paper" else out

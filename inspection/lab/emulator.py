@@ -24,23 +24,31 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl.envs import Compose, TransformedEnv
+
 from inspection import dynamics
+from inspection.constants import GROUP
+from inspection.controllers import lqr_control
+from inspection.env import InspectionEnv
 from inspection.factory import make_env
 from inspection.runs import atomic_write, composed_group
 from inspection.lab.frames import LabScale
 from inspection.lab.estimator import EstimatorParams, StateEstimator, controller_prefix, filter_prefix
+from inspection.lab.lab_rta import LabRTAParams
 from inspection.lab.loop import LabLoop
 from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.rta.transform import SafetyFilter
 from inspection.rollout import paper_reward
+from inspection.task import pair_distances
+from inspection.transforms import observation_norm
 
 LOOPS = ("open", "closed")
 CONTROLLERS = ("nnc", "lqr")
@@ -76,16 +84,24 @@ RECORD_KEYS = {
 Controller = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def experiment_config(number: int | str) -> dict:
-    """``conf/experiment/<number>.yaml`` as Hydra's ``+experiment=<number>`` composes it (its ``defaults``: the
-    group's ``_common.yaml``, what every experiment shares, then the experiment's own keys), for code that reads an
-    experiment outside the lab's entry point (:func:`inspection.runs.composed_group`)."""
-    return composed_group("experiment", number)
+def experiment_config(name: int | str) -> dict:
+    """``conf/experiment/<name>.yaml`` as the lab's ``+experiment=<name>`` composes it (its ``defaults``, then its
+    own keys, onto the schema's defaults), for code that reads an experiment outside the lab's entry point."""
+    from inspection.lab import schema as lab_schema
+
+    lab_schema.register()
+    return composed_group("experiment", name, primary="lab")
+
+
+def num_deputies(experiment: Mapping) -> int | None:
+    """The experiment's team size M (``initial_position`` [M][3]); None for one deputy (``initial_state`` [6])."""
+    start = experiment.get("initial_position")
+    return None if start is None else len(start)
 
 
 def filtered(experiment: Mapping) -> bool:
     """Whether ``experiment`` runs the filter: the first of its ``rta_settings`` (the others are comparisons)."""
-    return experiment["rta_settings"][0] == "on"
+    return experiment["rta_settings"][0] != "off"
 
 
 def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller:
@@ -111,43 +127,61 @@ def load_recording(path: str | Path) -> dict[str, np.ndarray]:
         return {k: data[k] for k in data.files}
 
 
-def _lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, seed: int, sun_angle_obs: str,
-             rta_options: Mapping | None, estimator: EstimatorParams | None, num_envs: int):
-    """The lab's env for ``num_envs`` vehicles (one noise stream: each draws its own), reset at the
-    experiment's start: (env, reset tensordict, the keys of the state the controller sees, scale, ticks)."""
+# the filter's keywords that say which state it reads: the lab points them at the state of its loop
+STATE_KEYWORDS = ("_target_", "enabled", "position_key", "velocity_key", "action_key")
+
+
+def lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, seed: int, sun_angle_obs: str = "wrapped",
+            rta_options: Mapping | None = None, estimator: EstimatorParams | None = None, num_envs: int = 1):
+    """The lab's env for ``num_envs`` runs of ``experiment`` (one noise stream: each draws its own), one deputy or
+    a team of M (:func:`num_deputies`: its keys under the agent group, [B, M, ...]), reset at the experiment's
+    start: (env, reset tensordict, the keys of the state the controller sees, scale, ticks).
+
+    The env at the lab tick, ``LabLoop`` (a team's lab RTA keeps the quadrotors apart too), with ``estimator``
+    the Kalman estimate, then, if the experiment runs one (:func:`filtered`; a team's setting is the filter's
+    ``mode``), the ``SafetyFilter`` with ``rta_options`` on the state of its loop: the simulated one (open) or the
+    motion-capture one (closed; its Kalman estimate with an estimator)."""
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be a positive number of space seconds, got {duration!r}")
+    M = num_deputies(experiment)
+    key = (lambda name: name) if M is None else (lambda name: (GROUP, name))  # noqa: E731
+    group = None if M is None else GROUP
     scale = LabScale(experiment["position_scale"], experiment["time_scale"], lab.origin, lab.rate_hz)
     ticks = max(1, int(round(duration / scale.space_dt)))
     generator = torch.Generator().manual_seed(int(seed))
-
-    # The lab is the env at the lab tick plus what the lab adds (inspection.lab.loop.LabLoop), then, if the
-    # experiment runs one, the safety filter on the state of its loop: the simulated one (open) or the
-    # motion-capture one (closed; its Kalman estimate with an estimator).
-    closed = loop == "closed"
-    transforms = [LabLoop(scale, lab, generator, obs=experiment["obs"], closed=closed)]
+    closed, obs = loop == "closed", experiment["obs"]
+    transforms = [LabLoop(scale, lab, generator, obs=obs, closed=closed, group=group)]
     if estimator is not None:
-        transforms.append(StateEstimator(scale, lab.mocap, lab.quadrotor, estimator, obs=experiment["obs"], closed=closed))
-    measured = filter_prefix(estimator)
-    if measured == "smoothed_" and closed and (rta_options or {}).get("robust_std_key"):
-        raise ValueError("the robust margin is 3σ of the filter's estimate: with estimator.filter_reads=smoothed the "
-                         "filter reads the controller's estimate, which has no honest σ; use filter_reads=estimate")
+        transforms.append(StateEstimator(scale, lab.mocap, lab.quadrotor, estimator, obs=obs, closed=closed, group=group))
+    options = {k: v for k, v in dict(rta_options or {}).items() if k not in STATE_KEYWORDS}
+    if options.get("robust_std_key") and (estimator is None or estimator.filter_reads != "estimate"):
+        raise ValueError("robust=true widens the filter's margin by the estimator's sigma: turn the estimator on "
+                         "(estimator.enabled=true) with estimator.filter_reads=estimate (the smoothed estimate, the "
+                         "controller's, has no honest σ)")
     if filtered(experiment):
-        prefix = measured if closed else ""
-        transforms.append(SafetyFilter(position_key=f"{prefix}position", velocity_key=f"{prefix}velocity",
-                                       **dict(rta_options or {})))
-    env = make_env(experiment["obs"], num_envs, env={"illumination": bool(experiment["illumination"]),
-                                                     "dt": scale.space_dt, "max_steps": ticks + 1},
-                   transforms=transforms, sun_angle_obs=sun_angle_obs, seed=int(seed))
-    x0 = torch.tensor([experiment["initial_state"]], dtype=F64).expand(num_envs, 6)
+        prefix = filter_prefix(estimator) if closed else ""
+        mode = {} if M is None else {"mode": experiment["rta_settings"][0]}
+        transforms.append(SafetyFilter(**{**options, **mode}, position_key=f"{prefix}position",
+                                       velocity_key=f"{prefix}velocity"))
+    keywords = {"illumination": bool(experiment["illumination"]), "dt": scale.space_dt, "max_steps": ticks + 1}
     sun = torch.full((num_envs, 1), float(experiment["sun_angle"]), dtype=F64)
-    td = env.reset(TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:], "sun_angle": sun}, batch_size=[num_envs]),
-                   set_state=True)
-    seen = controller_prefix(estimator)  # the controller's (the filter reads estimated_*)
-    seen_keys = (f"{seen}position", f"{seen}velocity") if closed else ("position", "velocity")
-    return env, td, seen_keys, scale, ticks
+    if M is None:
+        env = make_env(obs, num_envs, env=keywords, transforms=transforms, sun_angle_obs=sun_angle_obs, seed=int(seed))
+        x0 = torch.tensor([experiment["initial_state"]], dtype=F64).expand(num_envs, 6)
+        start = TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:], "sun_angle": sun}, batch_size=[num_envs])
+    else:
+        base = InspectionEnv(batch_size=num_envs, num_deputies=M, obs=obs, sun_angle_obs=sun_angle_obs, seed=int(seed),
+                             **keywords)
+        env = TransformedEnv(base, Compose(*transforms, observation_norm(group=GROUP)))
+        deputies = {name: torch.tensor(experiment[f"initial_{name}"], dtype=F64).expand(num_envs, M, 3)
+                    for name in ("position", "velocity")}
+        start = TensorDict({GROUP: TensorDict(deputies, batch_size=[num_envs, M]), "sun_angle": sun},
+                           batch_size=[num_envs])
+    td = env.reset(start, set_state=True)
+    seen = controller_prefix(estimator) if closed else ""  # the controller's (the filter reads estimated_*)
+    return env, td, (key(f"{seen}position"), key(f"{seen}velocity")), scale, ticks
 
 
 def run_vehicles(
@@ -170,7 +204,7 @@ def run_vehicles(
     if not (isinstance(vehicles, int) and not isinstance(vehicles, bool) and vehicles >= 1):
         raise ValueError(f"vehicles must be an integer >= 1, got {vehicles!r}")
     lab = lab or LabSetup()
-    env, td, seen_keys, scale, ticks = _lab_env(experiment, loop, lab, duration, seed, sun_angle_obs, rta_options,
+    env, td, seen_keys, scale, ticks = lab_env(experiment, loop, lab, duration, seed, sun_angle_obs, rta_options,
                                                 estimator, vehicles)
     origin = torch.tensor(lab.origin, dtype=F64)
     min_distance = torch.linalg.vector_norm(td["position"], dim=-1)
@@ -224,7 +258,7 @@ def run(
     ``recording`` if given.
     """
     lab = lab or LabSetup()
-    env, td, seen_keys, scale, ticks = _lab_env(experiment, loop, lab, duration, seed, sun_angle_obs, rta_options,
+    env, td, seen_keys, scale, ticks = lab_env(experiment, loop, lab, duration, seed, sun_angle_obs, rta_options,
                                                 estimator, 1)
 
     filters = [t for t in env.transform if isinstance(t, SafetyFilter)]
@@ -341,9 +375,113 @@ def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = COLLISION_RAD
 def lqr_controller() -> Controller:
     """Experiment 2's primary controller, the LQR of ``inspection.controllers`` driving the deputy to the
     origin, as a ``Controller`` (it reads the state it is given)."""
-    from inspection.controllers import lqr_control
 
     def control(state: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
         return lqr_control(state)
 
     return control
+
+
+# ------------------------------------------------------------------ a team in the aviary (docs/teams.md)
+def collision_course_control(position: torch.Tensor, velocity: torch.Tensor, target: Sequence[int]) -> torch.Tensor:
+    """u_i = clip(−K (x_i − x_target(i))) [B, M, 3] N for position, velocity [B, M, 3]: each deputy's LQR toward
+    its target's current state (experiment 2's LQR, ``inspection.controllers``)."""
+    state = torch.cat([position, velocity], -1).to(F64)
+    relative = state - state[:, list(target)]
+    return lqr_control(relative.reshape(-1, 6)).reshape(state.shape[0], state.shape[1], 3)
+
+
+def _target(experiment: Mapping, M: int) -> list[int]:
+    target = experiment.get("target")
+    target = [(i + 1) % M for i in range(M)] if target is None else [int(t) for t in target]
+    if len(target) != M or any(t == i or not 0 <= t < M for i, t in enumerate(target)):
+        raise ValueError(f"target must give each of the {M} deputies another deputy's index, got {target!r}")
+    return target
+
+
+def run_team(experiment: Mapping, setting: str = "off", lab: LabSetup | None = None, duration: float | None = None,
+             seed: int = 0, loop: str = "open", policy_path: str | Path | None = None, progress=None,
+             estimator: EstimatorParams | None = None, robust: bool = False,
+             rta: Mapping | None = None) -> dict[str, np.ndarray]:
+    """A team's experiment (``initial_position`` and ``initial_velocity`` [M][3] space m, m/s; ``duration`` space
+    s unless ``duration``) with the team filter ``setting`` (off or a mode) in the open or the closed loop.
+    Deputy i flies experiment 2's LQR toward deputy ``target[i]`` (:func:`collision_course_control`), or, with
+    ``policy_path`` (a team run folder or checkpoint of the experiment's size), the trained team acts on its own
+    observation (the env it trained in). ``estimator``, ``robust``, ``rta``: the Kalman estimate, the filter's
+    margin of ``rta.robust_sigmas`` σ, the filter's keywords (:func:`lab_env`). ``progress(done, total)`` per tick.
+
+    Returns arrays over the K + 1 ticks: ``time_space`` [K+1] s, ``position`` [K+1, M, 3] space m (simulated),
+    ``quadrotor_lab`` [K+1, M, 6] lab m, m/s, ``pair_distance`` [K+1] the closest simulated pair, space m,
+    ``quadrotor_pair_distance`` [K+1] the closest quadrotors, lab m, ``chief_distance`` [K+1] the deputy closest to
+    the chief, space m, ``num_inspected`` [K+1] the team's points, ``lab_rta_interventions`` and
+    ``rta_interventions`` [] (ticks × deputies)."""
+    lab = lab or LabSetup()
+    M = num_deputies(experiment)
+    experiment, sun_angle_obs = {**experiment, "rta_settings": [setting]}, "wrapped"
+    policy = None
+    if policy_path is not None:
+        from inspection.team.checkpoint import load_team_policy  # the top floor reads the team's checkpoints
+
+        policy, keywords = load_team_policy(policy_path)
+        if keywords["num_deputies"] != M:
+            raise ValueError(f"{str(policy_path)!r} is a team of {keywords['num_deputies']} deputies; the course "
+                             f"starts {M} (give initial_position and initial_velocity for {keywords['num_deputies']})")
+        experiment.update(obs=keywords["obs"], illumination=keywords["illumination"])
+        sun_angle_obs = keywords["sun_angle_obs"]
+    else:
+        target = _target(experiment, M)
+    options = {**dict(rta or {}), "robust_std_key": "estimate_std" if robust else None}
+    env, td, read, scale, ticks = lab_env(experiment, loop, lab, float(experiment["duration"] if duration is None
+                                                                       else duration), seed, sun_angle_obs,
+                                          options, estimator)
+    keys = ("position", "quadrotor_lab")
+    record = {key: [td[GROUP, key][0]] for key in keys}
+    record["num_inspected"] = [td["num_inspected"][0, 0]]
+    rta_interventions = 0
+    for tick in range(ticks):
+        if policy is None:
+            td[GROUP, "action"] = collision_course_control(td[read[0]], td[read[1]], target).float()
+        else:
+            with torch.no_grad():
+                td = policy(td)
+        td = env.step(td)["next"]
+        for key in keys:
+            record[key].append(td[GROUP, key][0])
+        record["num_inspected"].append(td["num_inspected"][0, 0])
+        if setting != "off":
+            rta_interventions += int(td[GROUP, "rta_intervened"].sum())
+        if progress is not None:
+            progress(tick + 1, ticks)
+    position = torch.stack(record["position"])
+    quadrotor_lab = torch.stack(record["quadrotor_lab"])
+    lab_loop = next(t for t in env.transform if isinstance(t, LabLoop))
+    return {
+        "time_space": np.arange(ticks + 1) * scale.space_dt,
+        "position": position.numpy(),
+        "quadrotor_lab": quadrotor_lab.numpy(),
+        "pair_distance": pair_distances(position).flatten(1).amin(-1).numpy(),
+        "quadrotor_pair_distance": pair_distances(quadrotor_lab[..., :3]).flatten(1).amin(-1).numpy(),
+        "lab_rta_interventions": np.int64(lab_loop.lab_rta.interventions),
+        "rta_interventions": np.int64(rta_interventions),
+        "chief_distance": position.norm(dim=-1).amin(-1).numpy(),
+        "num_inspected": torch.stack(record["num_inspected"]).numpy(),
+    }
+
+
+def inside_aviary(quadrotor_lab: np.ndarray, walls: LabRTAParams = LabRTAParams()) -> bool:
+    """Every quadrotor position ``quadrotor_lab`` [..., 6 or 3] lab m inside the aviary's walls."""
+    p = np.asarray(quadrotor_lab)[..., :3]
+    return bool(((p >= np.asarray(walls.lower)) & (p <= np.asarray(walls.upper))).all())
+
+
+def summarize_team(runs: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, float]]:
+    """Per run of :func:`run_team`: the minimum pair distance (space m, simulated), the quadrotors' (lab m), the
+    team filter's and the lab RTA's interventions (ticks × deputies), and whether every quadrotor stayed inside."""
+    return {name: {"min_pair_distance_m": float(run["pair_distance"].min()),
+                   "min_chief_distance_m": float(run["chief_distance"].min()),
+                   "points_inspected": int(run["num_inspected"][-1]),
+                   "min_quadrotor_pair_distance_lab_m": float(run["quadrotor_pair_distance"].min()),
+                   "rta_interventions": int(run["rta_interventions"]),
+                   "lab_rta_interventions": int(run["lab_rta_interventions"]),
+                   "inside_aviary": inside_aviary(run["quadrotor_lab"])}
+            for name, run in runs.items()}

@@ -6,6 +6,8 @@
   interventions marked.
 - ``distance`` (experiment 2, or any run with the RTA on): distance to the chief vs time, the safe set
   (≥ 10 m) shaded green, the unsafe one red, the 10 m collision radius dotted.
+- ``team_figure`` (a team's runs): the closest pair's distance over time per filter setting, and each run's
+  trajectories in Hill's y-z plane.
 """
 
 from __future__ import annotations
@@ -124,3 +126,34 @@ def all_figures(rec: Mapping, directory: str | Path, with_distance: bool | None 
     if with_distance if with_distance is not None else (int(rec["meta_experiment"]) == 2 or without_rta is not None):
         paths += distance(rec, directory, without_rta=without_rta)
     return paths
+
+
+def team_figure(runs: Mapping[str, Mapping[str, np.ndarray]], base: str | Path, points: bool = False,
+                collision_radius: float = COLLISION_RADIUS) -> list[Path]:
+    """The figure of a team's runs (``emulator.run_team``) at ``base`` (.png, .pdf): the closest pair's distance
+    over time per run (the ``collision_radius`` line dashed), with ``points`` the team's points inspected over
+    time, and each run's trajectories in Hill's y-z plane (space m; o start, x end, * the chief)."""
+    panels = 1 + int(points)
+    fig = Figure(figsize=(4.0 * (panels + len(runs)), 3.6))
+    axes = fig.subplots(1, panels + len(runs))
+    for name, run in runs.items():
+        axes[0].plot(run["time_space"], run["pair_distance"], label=f"filter {name}")
+        if points:
+            axes[1].plot(run["time_space"], run["num_inspected"], label=f"filter {name}")
+    axes[0].axhline(collision_radius, color="k", ls="--", lw=1, label=f"{collision_radius:g} m")
+    axes[0].set(xlabel="time (space s)", ylabel="closest pair distance (m)", ylim=(0, None))
+    axes[0].legend(fontsize=8)
+    if points:
+        axes[1].set(xlabel="time (space s)", ylabel="points inspected by the team", ylim=(0, 100))
+        axes[1].legend(fontsize=8)
+    for ax, (name, run) in zip(axes[panels:], runs.items()):
+        p = run["position"]
+        for i in range(p.shape[1]):
+            line, = ax.plot(p[:, i, 1], p[:, i, 2], lw=1, label=f"deputy {i}")
+            ax.plot(p[0, i, 1], p[0, i, 2], "o", color=line.get_color(), ms=4)
+            ax.plot(p[-1, i, 1], p[-1, i, 2], "x", color=line.get_color(), ms=5)
+        ax.plot(0, 0, "k*", ms=8)
+        ax.set(title=f"filter {name}", xlabel="y along-track (m)", ylabel="z cross-track (m)", aspect="equal")
+    axes[panels].legend(fontsize=8)
+    fig.tight_layout()
+    return plots.save(fig, base)

@@ -22,16 +22,44 @@ Defaults (``conf/lab/default.yaml``; not published, chosen from the paper's hint
 the lab RTA engaged near space [50, −50] m at S_p = 65, i.e. ≈ 0.8 lab m from the centre): walls at
 x, y ∈ [−1, 1] m and z ∈ [0, 3] m, margin 0.15 m (vehicle radius plus clearance), a_max = 2 m/s² per
 axis, a_b = 1 m/s², α = 5 1/s. "Intervened" when ‖a_des − a‖ > 1e-3 m/s².
+
+A team's quadrotors (``LabRTA(team=True)``, ``team_lab_rta_filter``) also keep ``separation.distance`` apart: a
+barrier per pair built like the wall rows, with Δp = p_i − p_j, d = ‖Δp‖, n = Δp/d, ḋ = n·Δv,
+    h_ij = √(2 a_b (d − d_sep)) + ḋ,   ḣ_ij = a_b ḋ / √(2 a_b (d − d_sep)) + (‖Δv‖² − ḋ²)/d + n·(a_i − a_j) ≥ −α h_ij.
+The team's commands are projected onto every pair row and every vehicle's wall bounds at once (one QP over the 3M
+accelerations, ``inspection.rta.qp.solve_qp_active_set``, certified by its KKT conditions); where that has no
+certified answer, each vehicle takes half of each row and one 3-variable QP (``solve_qp_exact``); where that has
+none either, the rows one pair after another, then the walls' clip: the walls have the last word. d_sep = 0.12 lab m
+(docs/teams.md "The team in the lab": below the space filter's 10 m, 0.154 lab m at S_p = 65, by a tracking budget).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 
+from inspection.rta.qp import solve_qp_active_set, solve_qp_exact
+
 _MIN_DISTANCE = 1e-9  # m
+
+
+@dataclass(frozen=True)
+class SeparationParams:
+    """The lab separation between quadrotors (lab units): the pair rows of the lab RTA of a team
+    (``team_lab_rta_filter``, docs/teams.md "The team in the lab")."""
+
+    distance: float = 0.12  # d_sep, m between vehicle centres
+    braking_acceleration: float = 1.0  # a_b of the pair, m/s^2
+    alpha: float = 5.0  # 1/s
+
+    def __post_init__(self):
+        for name in ("distance", "braking_acceleration", "alpha"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"separation {name} must be a positive number, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -45,8 +73,11 @@ class LabRTAParams:
     braking_acceleration: float = 1.0  # a_b, m/s^2, at most min(max_acceleration)
     alpha: float = 5.0  # 1/s, linear class-K gain
     intervention_tol: float = 1e-3  # m/s^2
+    separation: SeparationParams = SeparationParams()  # between the quadrotors of a team
 
     def __post_init__(self):
+        if isinstance(self.separation, Mapping):
+            object.__setattr__(self, "separation", SeparationParams(**self.separation))
         lower, upper = tuple(map(float, self.lower)), tuple(map(float, self.upper))
         acc = tuple(map(float, self.max_acceleration))
         if len(lower) != 3 or len(upper) != 3 or len(acc) != 3:
@@ -74,22 +105,6 @@ class LabRTAParams:
         lo = torch.tensor(self.lower, dtype=like.dtype, device=like.device) + self.margin
         hi = torch.tensor(self.upper, dtype=like.dtype, device=like.device) - self.margin
         return lo, hi
-
-
-@dataclass(frozen=True)
-class SeparationParams:
-    """The lab separation between quadrotors (lab units): the pair rows of the team's lab RTA
-    (``inspection.lab.team.TeamLabRTA``, docs/teams.md "The team in the lab")."""
-
-    distance: float = 0.12  # d_sep, m between vehicle centres
-    braking_acceleration: float = 1.0  # a_b of the pair, m/s^2
-    alpha: float = 5.0  # 1/s
-
-    def __post_init__(self):
-        for name in ("distance", "braking_acceleration", "alpha"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"separation {name} must be a positive number, got {value!r}")
 
 
 def _braking_root(distance: torch.Tensor, braking: float) -> torch.Tensor:
@@ -151,16 +166,108 @@ def lab_rta_filter(
     return {"acceleration": safe, "intervened": intervened, "infeasible": infeasible_axis.any(-1), "h": h}
 
 
-class LabRTA:
-    """``lab_rta_filter`` with running counts: ``interventions`` and ``infeasible`` (ticks × batch)."""
+def separation_barriers(position: torch.Tensor, velocity: torch.Tensor,
+                        params: SeparationParams = SeparationParams()) -> torch.Tensor:
+    """h_ij [..., M, M] m/s for quadrotors at position, velocity [..., M, 3] (lab m, m/s); +inf on the diagonal."""
+    return _pair_rows(position, velocity, params)[0]
 
-    def __init__(self, params: LabRTAParams = LabRTAParams()):
-        self.params = params
+
+def _pair_rows(position, velocity, params):
+    """(h [..., M, M], n [..., M, M, 3] unit Δp = p_i − p_j, bound [..., M, M]: n·a_i ≥ bound for each j)."""
+    M = position.shape[-2]
+    dp = position.unsqueeze(-2) - position.unsqueeze(-3)  # [..., i, j, 3] = p_i - p_j
+    dv = velocity.unsqueeze(-2) - velocity.unsqueeze(-3)
+    d = dp.norm(dim=-1).clamp_min(_MIN_DISTANCE)
+    n = dp / d.unsqueeze(-1)
+    d_dot = (n * dv).sum(-1)
+    gap = d - params.distance
+    root = torch.sign(gap) * torch.sqrt(2.0 * params.braking_acceleration * gap.abs())
+    h = root + d_dot
+    slope = params.braking_acceleration * d_dot / torch.sqrt(2.0 * params.braking_acceleration
+                                                              * gap.abs().clamp_min(_MIN_DISTANCE))
+    curvature = ((dv * dv).sum(-1) - d_dot**2) / d
+    bound = 0.5 * (-params.alpha * h - slope - curvature)
+    eye = torch.eye(M, dtype=torch.bool, device=position.device)
+    return h.masked_fill(eye, math.inf), n, bound.masked_fill(eye, -math.inf)
+
+
+def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, acceleration: torch.Tensor,
+                        walls: LabRTAParams = LabRTAParams(),
+                        separation: SeparationParams | None = None) -> dict[str, torch.Tensor]:
+    """The lab RTA of M quadrotors at position, velocity [..., M, 3] on their commands [..., M, 3] (lab m/s²):
+    the pair separation rows, then the walls (module doc). Returns ``acceleration`` [..., M, 3], ``intervened``
+    and ``infeasible`` [..., M] bool, ``h`` [..., M, 6] (the walls') and ``h_pair`` [..., M, M]."""
+    position, velocity = position.to(torch.float64), velocity.to(torch.float64)
+    desired = acceleration.to(torch.float64)
+    h_pair, n, bound = _pair_rows(position, velocity, walls.separation if separation is None else separation)
+    command = desired
+    for j in range(position.shape[-2]):
+        normal, need = n[..., j, :], bound[..., j]  # vehicle i's row for its pair with j (i = j: no row)
+        shortfall = (need - (normal * command).sum(-1)).clamp_min(0.0)
+        command = command + shortfall.unsqueeze(-1) * normal
+    out = lab_rta_filter(position, velocity, command, walls)  # the sequential projection, then the walls
+    joint, solved = _joint_projection(position, velocity, desired, n, bound, walls)
+    out["acceleration"] = torch.where(solved.unsqueeze(-1), joint, out["acceleration"])
+    if position.shape[-2] > 1:
+        team, solved = _team_projection(position, velocity, desired, n, bound, walls)
+        out["acceleration"] = torch.where(solved[..., None, None], team, out["acceleration"])
+    out["intervened"] = (out["acceleration"] - desired).norm(dim=-1) > walls.intervention_tol
+    out["h_pair"] = h_pair
+    return out
+
+
+def _joint_projection(position, velocity, desired, n, bound, walls):
+    """Each vehicle's command projected onto its pair rows and the walls' bounds at once (one 3-variable QP per
+    vehicle, ``inspection.rta.qp.solve_qp_exact``): ``(acceleration [..., M, 3], solved [..., M])``, solved where
+    the walls' axes are feasible and the QP is. Elsewhere the walls have the last word (the caller's fallback)."""
+    bounds = acceleration_bounds(position, velocity, walls)
+    bottom, top = bounds["bottom"], bounds["top"]
+    M = position.shape[-2]
+    eye = torch.eye(M, dtype=torch.bool, device=position.device)
+    G = torch.where(eye.unsqueeze(-1), 0.0, -n)  # n·a_i >= bound  <=>  -n·a_i <= -bound; no row for i = j
+    b = torch.where(eye, 1.0, -bound)
+    shape = desired.shape
+    u, feasible, _ = solve_qp_exact(G.reshape(-1, M, 3), b.reshape(-1, M), desired.reshape(-1, 3),
+                                    bottom.reshape(-1, 3), top.reshape(-1, 3))
+    solved = feasible.reshape(shape[:-1]) & (bottom <= top).all(-1) & torch.isfinite(u).all(-1).reshape(shape[:-1])
+    return u.reshape(shape), solved
+
+
+def _team_projection(position, velocity, desired, n, bound, walls):
+    """All the vehicles' commands projected at once: min sum_i ||a_i - a_des,i||^2 over the team's 3M accelerations
+    s.t. every pair's whole row n_ij.(a_i - a_j) >= 2 bound_ij (the two halves added) and each vehicle's wall
+    bounds, by the batched dual active-set method (``inspection.rta.qp.solve_qp_active_set``), certified by its KKT
+    conditions: ``(acceleration [..., M, 3], solved [...])``. A vehicle pinned at a wall that cannot take its half
+    of a row leaves it to its partner here; where the team QP has no certified answer, the per-vehicle QPs and the
+    walls' last word stand (the caller's fallback)."""
+    bounds = acceleration_bounds(position, velocity, walls)
+    M = position.shape[-2]
+    lead = position.shape[:-2]
+    first, second = torch.triu_indices(M, M, 1, device=position.device)
+    eye = torch.eye(M, dtype=position.dtype, device=position.device)
+    normal = n[..., first, second, :]  # [..., P, 3]: n_ij = (p_i - p_j)/d
+    # -n.(a_i - a_j) <= -2 bound_ij, on the team's controls [a_0, ..., a_{M-1}]
+    C = -((eye[first] - eye[second])[..., :, None] * normal[..., None, :]).reshape(*lead, first.numel(), 3 * M)
+    d = -2.0 * bound[..., first, second]
+    flat = lambda t, *s: t.reshape(-1, *s)  # noqa: E731
+    u, certified, _, _ = solve_qp_active_set(flat(C, first.numel(), 3 * M), flat(d, first.numel()),
+                                             flat(desired, 3 * M), flat(bounds["bottom"], 3 * M),
+                                             flat(bounds["top"], 3 * M))
+    solved = certified & (flat(bounds["bottom"], 3 * M) <= flat(bounds["top"], 3 * M)).all(-1) & torch.isfinite(u).all(-1)
+    return u.reshape(desired.shape), solved.reshape(lead)
+
+
+class LabRTA:
+    """``lab_rta_filter`` with running counts: ``interventions`` and ``infeasible`` (ticks × batch). ``team``: the
+    vehicles are a team's, ``[..., M, 3]``, kept ``params.separation`` apart too (``team_lab_rta_filter``)."""
+
+    def __init__(self, params: LabRTAParams = LabRTAParams(), team: bool = False):
+        self.params, self.team = params, bool(team)
         self.interventions = 0
         self.infeasible = 0
 
     def __call__(self, position, velocity, acceleration) -> dict[str, torch.Tensor]:
-        out = lab_rta_filter(position, velocity, acceleration, self.params)
+        out = (team_lab_rta_filter if self.team else lab_rta_filter)(position, velocity, acceleration, self.params)
         self.interventions += int(out["intervened"].sum())
         self.infeasible += int(out["infeasible"].sum())
         return out

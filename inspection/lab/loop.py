@@ -15,9 +15,8 @@ around it. This transform owns them (their state lives here, between steps) and,
 
 With ``group`` (a team env's agent group, e.g. ``"deputies"``) it reads the group's ``position``, ``velocity``
 and ``action`` [B, M, ...] and writes every key above under the group, [B, M, ...]: one quadrotor per deputy,
-batched (the quadrotor, the lab RTA and the motion capture are batched functions of ``[..., 3]``). ``lab_rta``
-replaces the single vehicle's ``LabRTA`` by any callable of the same signature, e.g. one that also keeps the
-vehicles apart (``inspection.lab.team.TeamLabRTA``).
+batched (the quadrotor, the lab RTA and the motion capture are batched functions of ``[..., 3]``); the lab RTA
+then also keeps the quadrotors ``lab.lab_rta.separation`` apart (``LabRTA(team=True)``).
 
 In the closed loop (``closed=True``) it also puts the measured state, scaled as the env scales its own, into
 the observation's position and velocity entries, so a policy and a ``SafetyFilter`` pointed at the measured
@@ -108,17 +107,15 @@ class LabLoop(Transform):
         obs: the env's observation variant (where its position and velocity entries are).
         closed: write the measured state into the observation (the closed loop).
         group: the agent group of a team env (keys under it, [B, M, ...]); None: the single env's root keys.
-        lab_rta: a callable ``(position, velocity, acceleration) -> dict`` like ``LabRTA``; default
-            ``LabRTA(lab.lab_rta)``.
     """
 
     def __init__(self, scale: LabScale, lab, generator: torch.Generator, obs: str = "none", closed: bool = False,
-                 group: str | None = None, lab_rta=None):
+                 group: str | None = None):
         keys = STATE_KEYS + TRANSITION_KEYS
         super().__init__(in_keys=[], out_keys=list(keys) if group is None else [(group, k) for k in keys])
         self.group = group
         self.scale, self.lab, self.generator, self.closed = scale, lab, generator, bool(closed)
-        self.lab_rta = LabRTA(lab.lab_rta) if lab_rta is None else lab_rta
+        self.lab_rta = LabRTA(lab.lab_rta, team=group is not None)
         self.mocap = MotionCapture(lab.mocap, scale.lab_dt, generator)
         self.A, self.B = dynamics.cw_matrices()
         self._entries = observation_entries(obs)  # where the position and velocity sit in the observation

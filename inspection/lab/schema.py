@@ -1,8 +1,7 @@
-"""Typed configs of the lab's entry points (``conf/lab.yaml``, ``conf/lab_team.yaml``), as :mod:`inspection.schema`
-types the others.
+"""Typed config of the lab's entry point (``conf/lab.yaml``), as :mod:`inspection.schema` types the others.
 
 The lab's constants have one definition each: the parameter dataclasses (``LabSetup`` with ``LabRTAParams``,
-``QuadrotorParams``, ``MocapParams``; ``EstimatorParams``; ``SeparationParams``). Hydra cannot merge into their
+``QuadrotorParams``, ``MocapParams``, ``SeparationParams``; ``EstimatorParams``). Hydra cannot merge into their
 frozen instances, so :func:`mirror` derives a config schema from each (the same fields, types and defaults, not
 frozen, tuples as lists): ``conf/lab/default.yaml`` restates no value, and ``lab.mocap.position_std=2e-4`` sets
 one. Their ranges are the dataclasses' own checks (``__post_init__``), run by the ``relations`` below on the
@@ -21,7 +20,6 @@ from omegaconf import MISSING, OmegaConf
 from inspection.task import OBSERVATIONS
 from inspection.lab.estimator import EstimatorParams
 from inspection.lab.setup import LabSetup
-from inspection.lab.lab_rta import SeparationParams
 from inspection.rta.robust import ROBUST_SIGMAS
 from inspection.rta.transform import SETTINGS as RTA_SETTINGS
 from inspection.runs import path_safe
@@ -63,7 +61,6 @@ def mirror(params: type, extra: tuple = ()) -> type:
 
 LabSchema = mirror(LabSetup)  # conf/lab/*.yaml
 EstimatorSchema = mirror(EstimatorParams, extra=(("enabled", bool, field(default=False)),))
-SeparationSchema = mirror(SeparationParams)
 
 
 def _built(build, key: str | None) -> list[str]:
@@ -104,36 +101,51 @@ def _estimator_problems(node, prefix: str, alternative: str = "") -> list[str]:
 
 @dataclass
 class ExperimentSchema:
-    """conf/experiment/<N>.yaml: one of the paper's six experiments (docs/lab.md)."""
+    """conf/experiment/<name>.yaml: one of the paper's six experiments (docs/lab.md; ``id`` 1..6, one deputy at
+    ``initial_state``) or a team's (docs/teams.md; ``id`` its name, M deputies at ``initial_position`` and
+    ``initial_velocity``)."""
 
-    id: int = one_of(EXPERIMENTS)
-    controller: Controller = MISSING
+    id: Any = MISSING  # 1..6, or a team experiment's name
+    controller: Controller = MISSING  # a team: lqr (each toward its target) | nnc (the team policy at ``policy``)
     policy: Optional[str] = None
     obs: str = one_of(OBSERVATIONS)
-    rta_settings: List[str] = some_of(("off", "on"))  # the run's filter, then "off": the comparison without it
+    rta_settings: List[str] = some_of(RTA_SETTINGS)  # the run's filter, then "off": the comparison without it
     illumination: bool = MISSING
     position_scale: float = number(gt=0)  # S_p, space m per lab m
     time_scale: float = number(gt=0)  # S_t, space s per lab s
-    paper_loops: List[Loop] = MISSING
-    initial_state: List[float] = MISSING  # m, m/s (Hill's frame)
+    paper_loops: List[Loop] = field(default_factory=lambda: ["open"])
+    initial_state: Optional[List[float]] = None  # m, m/s (Hill's frame): one deputy
+    initial_position: Optional[List[List[float]]] = None  # [M][3] space m: a team
+    initial_velocity: Optional[List[List[float]]] = None  # [M][3] space m/s
+    target: Any = None  # a team's LQRs: deputy i flies toward target[i] (null: i + 1 mod M)
     sun_angle: float = number()  # rad
+    duration: float = number(gt=0, le=MAX_DURATION)  # space s
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
         settings = list(node.rta_settings)
-        return [] if settings in (["off"], ["on"], ["on", "off"]) else [
-            f"{prefix}rta_settings must be [off], [on] or [on, off] (the filter, then also without it), got {settings}"]
+        if node.initial_position is None:
+            if node.initial_state is None or node.id not in EXPERIMENTS:
+                return [f"{prefix}id must be one of {list(EXPERIMENTS)} with an initial_state (one deputy), or a team's "
+                        f"name with initial_position and initial_velocity, got {node.id!r}"]
+            return [] if settings in (["off"], ["on"], ["on", "off"]) else [
+                f"{prefix}rta_settings must be [off], [on] or [on, off] (the filter, then also without it), got {settings}"]
+        start = [node.initial_position, node.initial_velocity or []]
+        if node.initial_state is not None or len(start[0]) != len(start[1]) or any(len(row) != 3 for row in [*start[0], *start[1]]):
+            return [f"{prefix}initial_position and {prefix}initial_velocity must both be [M][3] (and no initial_state), "
+                    f"got {OmegaConf.to_container(node.initial_position)} and {OmegaConf.to_container(node.initial_velocity)}"]
+        return []
 
 
 @dataclass
 class LabConfig(ProgressSchema):
-    """conf/lab.yaml (``python -m inspection.lab +experiment=N``)."""
+    """conf/lab.yaml (``python -m inspection.lab +experiment=<name>``)."""
 
     lab: LabSchema = MISSING
     rta: RTASchema = MISSING
-    experiment: Optional[ExperimentSchema] = None  # +experiment=N (required: inspection.lab says so)
+    experiment: Optional[ExperimentSchema] = None  # +experiment=<name> (required: inspection.lab says so)
     loop: LoopSetting = LoopSetting.open
-    duration: float = number(3000.0, gt=0, le=MAX_DURATION)
+    duration: Optional[float] = number(None, gt=0, le=MAX_DURATION)  # null: the experiment's
     seed: int = number(0, ge=0)
     save_every: int = number(500, ge=1)
     figures: bool = True
@@ -144,61 +156,12 @@ class LabConfig(ProgressSchema):
     selected: Optional[str] = None
     policy_path: Optional[str] = None
     trust: bool = False
+    results: str = MISSING  # a team's numbers and figure: a bare name into the run's folder, or a path
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        return _lab_problems(node, prefix) + _estimator_problems(
+        problems = _lab_problems(node, prefix) + _estimator_problems(
             node, prefix, " (or give fixed bounds: rta.robust_position_margin=<m> rta.robust_velocity_margin=<m/s>)")
-
-
-@dataclass
-class TeamExperimentSchema:
-    """conf/team_experiment/<name>.yaml: a team course in the lab (docs/teams.md)."""
-
-    name: str = MISSING
-    position_scale: float = number(gt=0)
-    time_scale: float = number(gt=0)
-    initial_position: List[List[float]] = MISSING  # [M][3] space m
-    initial_velocity: List[List[float]] = MISSING  # [M][3] space m/s
-    target: Any = None
-    policy: Optional[str] = None  # a trained team flies instead of the LQRs: a team run folder, or a shipped name
-    sun_angle: float = number()
-    duration: float = number(gt=0, le=MAX_DURATION)  # space s
-    separation: SeparationSchema = field(default_factory=SeparationSchema)
-
-    @staticmethod
-    def relations(node, prefix: str) -> list[str]:
-        from omegaconf import OmegaConf
-
-        separation = OmegaConf.to_container(node.separation, resolve=True)
-        problems = _built(lambda: SeparationParams(**separation), f"{prefix}separation")
-        shapes = [len(node.initial_position), len(node.initial_velocity)]
-        if shapes[0] != shapes[1] or any(len(row) != 3 for row in [*node.initial_position, *node.initial_velocity]):
-            problems.append(f"{prefix}initial_position and {prefix}initial_velocity must both be [M][3], got "
-                            f"{OmegaConf.to_container(node.initial_position)} and {OmegaConf.to_container(node.initial_velocity)}")
-        return problems
-
-
-@dataclass
-class LabTeamConfig(ProgressSchema):
-    """conf/lab_team.yaml (``python -m inspection.lab.team +team_experiment=<name>``)."""
-
-    lab: LabSchema = MISSING
-    team_experiment: Optional[TeamExperimentSchema] = None  # +team_experiment=<name> (required)
-    rta: RTASchema = MISSING
-    rta_settings: List[str] = some_of(RTA_SETTINGS)
-    loop: Loop = Loop.open  # open: the LQRs and the filter read the simulated state; closed: the measured one
-    duration: Optional[float] = number(None, gt=0, le=MAX_DURATION)
-    seed: int = number(0, ge=0)
-    num_threads: int = number(1, ge=1)
-    results: str = MISSING
-    figures: bool = True
-    estimator: EstimatorSchema = field(default_factory=EstimatorSchema)
-    robust: bool = False
-
-    @staticmethod
-    def relations(node, prefix: str) -> list[str]:
-        problems = _lab_problems(node, prefix) + _estimator_problems(node, prefix)
         if node.robust and not node.rta.robust_sigmas > 0:
             problems.append(f"rta.robust_sigmas must be > 0 with robust=true (the margin in multiples of each "
                             f"deputy's estimate sigma), got {node.rta.robust_sigmas!r}")
@@ -206,12 +169,14 @@ class LabTeamConfig(ProgressSchema):
             problems.append("robust=true is a multiple of the filter's estimate's sigma: with estimator.filter_reads="
                             f"{node.estimator.filter_reads} the filter reads the controller's estimate, which has no "
                             "honest sigma; use estimator.filter_reads=estimate")
+        if node.experiment is not None and node.experiment.initial_position is not None and node.loop == "paper":
+            problems.append("loop=paper is the paper's experiments' (1..6): a team flies loop=open or loop=closed")
         return problems
 
 
 def state_suffix(estimator: bool, robust: bool, sigmas: float = ROBUST_SIGMAS) -> str:
-    """The end of the team lab's default results name (``${inspection.lab.state_suffix:<estimator.enabled>,<robust>,
-    <rta.robust_sigmas>}`` in conf/lab_team.yaml): ``""``, ``"_estimator"``, ``"_robust"`` (the default margin) or
+    """The end of a team's default results name (``${inspection.lab.state_suffix:<estimator.enabled>,<robust>,
+    <rta.robust_sigmas>}`` in conf/lab.yaml): ``""``, ``"_estimator"``, ``"_robust"`` (the default margin) or
     ``"_robust_<s>sigma"``, so that a run on the estimate never overwrites the raw motion capture's, nor one margin
     another's."""
     if robust:
@@ -222,5 +187,5 @@ def state_suffix(estimator: bool, robust: bool, sigmas: float = ROBUST_SIGMAS) -
 def register() -> None:
     """Store the lab's schemas in Hydra's ConfigStore (:func:`inspection.schema.register`) and register the team
     lab's naming resolver (:func:`state_suffix`)."""
-    schema_register({"lab_config": LabConfig, "lab_team_config": LabTeamConfig})
+    schema_register({"lab_config": LabConfig})
     OmegaConf.register_new_resolver("inspection.lab.state_suffix", state_suffix, replace=True)
