@@ -242,7 +242,10 @@ def _references(path: Path) -> set[str]:
     return names
 
 
-DISPATCHES: set = set()  # no arrow up: the entry point train sits above the population it hands a job to
+DISPATCHES: set = {  # no arrow up: the entry point train sits above the population it hands a job to
+    # the one lab flies a trained team (lazily: a deputy's run never loads it) until load_policy reads a team's
+    ("lab.emulator", "team.checkpoint"),
+}
 
 
 def _arrow(source: str, floor: int, team: bool, target: str) -> str | None:

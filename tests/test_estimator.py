@@ -226,8 +226,8 @@ def test_the_nnc_comparison_flies_every_nnc_on_the_same_noise_draws(tmp_path):
 
 def test_the_filter_on_the_smoothed_estimate_reads_it_and_refuses_the_robust_margin():
     smoothed = EstimatorParams(filter_reads="smoothed")
-    env, td, seen, _, _ = emulator._lab_env(EXPERIMENT_2, "closed", emulator.LabSetup(), 10.0, 0, "wrapped", {},
-                                           smoothed, 1)
+    env, td, seen, _, _ = emulator.lab_env(EXPERIMENT_2, "closed", emulator.LabSetup(), 10.0, 0, "wrapped", {},
+                                          smoothed, 1)
     safety = next(t for t in env.transform if isinstance(t, SafetyFilter))
     assert (safety.position_key, safety.velocity_key) == ("smoothed_position", "smoothed_velocity")
     assert seen == ("smoothed_position", "smoothed_velocity")  # the controller's, as before

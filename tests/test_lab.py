@@ -279,10 +279,12 @@ def test_the_lab_schemas_pickle_by_reference():
 
     from inspection.lab import schema
 
-    mirrored = [schema.LabSchema, schema.EstimatorSchema, schema.SeparationSchema]
+    mirrored = [schema.LabSchema, schema.EstimatorSchema]
     nested = [f.type for cls in mirrored for f in dataclasses.fields(cls) if dataclasses.is_dataclass(f.type)]
     assert len(nested) >= 3  # the lab's rta, quadrotor and mocap blocks
-    for cls in [*mirrored, *nested, schema.LabConfig, schema.LabTeamConfig, schema.Loop, schema.LoopSetting,
+    nested += [f.type for cls in nested for f in dataclasses.fields(cls) if dataclasses.is_dataclass(f.type)]
+    assert schema.SeparationParamsSchema in nested  # the lab RTA's separation of a team's quadrotors
+    for cls in [*mirrored, *nested, schema.LabConfig, schema.Loop, schema.LoopSetting,
                 schema.Controller]:
         assert pickle.loads(pickle.dumps(cls)) is cls
 

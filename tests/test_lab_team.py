@@ -313,3 +313,14 @@ def test_the_team_lab_writes_into_its_run_folder_not_into_results(tmp_path):
     assert tracked.read_text() == "tracked" and sorted(tracked.parent.iterdir()) == [tracked]
     written = run / "lab_collision_course_open.json"
     assert written.is_file() and f"wrote {written}" in out.stdout
+
+
+def test_the_old_team_lab_command_names_the_new_one(tmp_path):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "inspection.lab.team", "+team_experiment=collision_course"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 2 and out.stdout == "" and not list(tmp_path.iterdir())
+    assert out.stderr.strip().splitlines() == ["error: a team flies in the lab with: python -m inspection.lab "
+                                               "+experiment=collision_course|trained_team (docs/teams.md)"]

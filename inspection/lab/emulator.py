@@ -1,23 +1,10 @@
-"""The 50 Hz lab loop of docs/lab.md, open and closed loop, recorded tick by tick.
+"""The 50 Hz lab loop of docs/lab.md ("The 50 Hz loop", "Open and closed loop"), for one deputy or a team.
 
-The lab is the one composition (``inspection.factory.make_env``): the ``InspectionEnv`` at the lab tick
-(dt = S_t/50 s: the dynamics, the Sun, the points with the experiment's illumination, the cluster sensor),
-then ``LabLoop`` (``inspection/lab/loop.py``: the quadrotor tracking the scaled deputy, the lab RTA, the motion
-capture), then, if the experiment runs one, the ``SafetyFilter`` on the state of its loop. Each tick k (lab
-time k/50 s, space time k·S_t/50 s):
-1. the controller (NNC or LQR) sees the simulated deputy's state (open loop) or the motion-capture state
-   in the space frame (closed loop, ``measured_*``; the NNC's observation then carries it too, while n_p,
-   θ_Sun and the cluster direction stay the simulation's, where the paper records points and ΔV);
-2. the filter, on that same state, and the env step with the (filtered, clipped) thrust;
-3. ``LabLoop`` flies the quadrotor toward the new scaled deputy state and measures it for tick k + 1.
-
-Everything is written into arrays (``RECORD_KEYS``) and saved with ``np.savez`` every ``save_every``
-ticks through a temporary file and ``os.replace``, and once more at the end or on an exception or
-Ctrl-C, so a run stopped midway leaves a readable recording of the ticks it did.
-
-Default horizon (``conf/lab.yaml``): 3000 space s, half an orbit: 300 lab s at S_t = 10 (a quadrotor
-battery's flight), 150 lab s at S_t = 20. The paper does not give its runs' lengths; its figures show the
-inspection done within a few hundred seconds and closed-loop effects after one circumnavigation.
+:func:`lab_env` is the one composition: the env at the lab tick, ``LabLoop`` (the quadrotor, the lab RTA, the
+motion capture), the estimator, then, if the experiment runs one, the ``SafetyFilter`` on the state of its loop.
+:func:`run` flies one deputy and records every tick (``RECORD_KEYS``) with ``np.savez`` every ``save_every`` ticks
+(atomic; once more at the end, on an exception or Ctrl-C: a stopped run leaves the ticks it did);
+:func:`run_vehicles` flies a batch unrecorded; :func:`run_team` flies a team (docs/teams.md "The team in the lab").
 """
 
 from __future__ import annotations
