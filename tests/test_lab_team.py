@@ -111,6 +111,23 @@ def test_separation_filter_against_the_analytic_rows():
     torch.testing.assert_close(both["acceleration"], alone["acceleration"], rtol=0, atol=0)
 
 
+def test_the_separation_is_a_setting_of_the_lab_rta():
+    """``lab.lab_rta.separation.distance=0.2`` reaches the team's rows, checked against the row of d_sep = 0.2 m
+    by hand: two vehicles 0.3 m apart closing at 0.5 m/s, h = sqrt(2 a_b (0.3 - 0.2)) - 0.5."""
+    walls = LabSetup.from_config({"lab_rta": {"separation": {"distance": 0.2}}}).lab_rta
+    assert walls.separation == SeparationParams(distance=0.2)
+    position = torch.tensor([[[-0.15, 0.0, 1.5], [0.15, 0.0, 1.5]]], dtype=F64)
+    velocity = torch.tensor([[[0.25, 0.0, 0.0], [-0.25, 0.0, 0.0]]], dtype=F64)
+    out = team_lab_rta_filter(position, velocity, torch.zeros(1, 2, 3, dtype=F64), walls)
+    h = np.sqrt(2 * 0.1) - 0.5
+    bound = 0.5 * (-walls.separation.alpha * h + 0.5 / np.sqrt(2 * 0.1))  # n.a_0 >= bound, n = -x
+    assert 0 < bound < min(walls.max_acceleration)  # inside the acceleration box: the row alone decides
+    assert out["acceleration"][0, 0, 0].item() == pytest.approx(-bound)
+    assert out["acceleration"][0, 1, 0].item() == pytest.approx(bound)
+    with pytest.raises(ValueError, match="separation distance must be a positive number"):
+        LabSetup.from_config({"lab_rta": {"separation": {"distance": -1.0}}})
+
+
 def test_at_a_wall_the_pair_rows_and_the_walls_hold_together():
     """Vehicle 0 near the +x wall and moving to it, vehicle 1 closing along the wall: the pair's row for vehicle 0
     pushes partly into the wall. Projecting the pair rows first and clipping at the walls after loses that row
