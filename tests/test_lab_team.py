@@ -8,8 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
-from tensordict import TensorDict
 
 from inspection.controllers import lqr_control
 from inspection.lab.emulator import experiment_config, inside_aviary, lab_env, run_team
@@ -20,13 +18,10 @@ from inspection.env import GROUP
 pytestmark = pytest.mark.integration  # lab runs of the team (README: test tiers)
 
 F64 = torch.float64
-CONF = Path(__file__).resolve().parents[1] / "inspection" / "conf"
 
 
 def course(**overrides):
-    with open(CONF / "experiment" / "collision_course.yaml") as file:
-        config = yaml.safe_load(file)
-    return {**config, **overrides}
+    return {**experiment_config("collision_course"), **overrides}
 
 
 # a short course: 30 m apart along-track, closing at 0.3 m/s each; the LQRs alone meet within 60 s
@@ -226,9 +221,7 @@ def test_the_full_collision_course(mode):
 
 # ------------------------------------------------------------------ a trained team
 def trained_course(**overrides):
-    with open(CONF / "experiment" / "trained_team.yaml") as file:
-        config = yaml.safe_load(file)
-    return {**config, **overrides}
+    return {**experiment_config("trained_team"), **overrides}
 
 
 TEAM_POLICY = Path(__file__).resolve().parents[1] / "inspection" / "policies" / "team_3_all.pt"

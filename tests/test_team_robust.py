@@ -11,8 +11,6 @@ from pathlib import Path
 
 import pytest
 import torch
-import yaml
-from tensordict import TensorDict
 
 from inspection.controllers import lqr_control
 from inspection.env import GROUP, InspectionEnv
@@ -179,7 +177,7 @@ def test_the_team_estimator_is_one_kalman_filter_per_vehicle_and_m1_the_single_o
 
 
 def short_course(**overrides):
-    course = yaml.safe_load((ROOT / "inspection" / "conf" / "experiment" / "collision_course.yaml").read_text())
+    course = experiment_config("collision_course")
     return {**course, "initial_position": [[0.0, -15.0, 20.0], [0.0, 15.0, 20.0]],
             "initial_velocity": [[0.0, 0.3, 0.0], [0.0, -0.3, 0.0]], "duration": 60.0, **overrides}
 
