@@ -10,7 +10,7 @@ A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can re
 | ``value`` | the critic MLP (empty in a slim checkpoint) |
 | ``composition`` | the env it trained in: ``inspection.factory.Composition.to_dict`` (obs, env keywords, transform specs by slot) |
 | ``config``, ``choices`` | the run's resolved config and its group choices |
-| ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only; ``env_state``: the act3 reward's adaptive Δv scale, ``AdaptiveDeltaVScale.state_dict``) |
+| ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only; ``env_state``: the trainer's act3 Δv curriculum, ``AdaptiveDeltaVScale.state_dict``) |
 | ``num_deputies`` | absent or None: one deputy; M: a team (``inspection.train team=M``), whose ``composition`` is None |
 | ``env``, ``policy``, ``algorithm``, ``critic`` | a team's: the team env's keywords; shared or per_deputy; mappo or ippo; centralized or per_deputy |
 

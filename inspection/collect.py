@@ -34,9 +34,11 @@ from torchrl.envs import Compose, DoubleToFloat, EnvBase, InitTracker, Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 
-def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int) -> Iterator[TensorDictBase]:
+def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int,
+             after_step=None) -> Iterator[TensorDictBase]:
     """Batches [B, frames_per_batch / B] from ``env`` (batch size [B]) driven by ``policy`` until ``total_frames``
-    env steps (rounded up to whole batches), starting from ``env.reset()``."""
+    env steps (rounded up to whole batches), starting from ``env.reset()``. ``after_step(out)``, when given, sees
+    each step's tensordict (root and ``"next"``) before the next step (the trainer's Δv curriculum)."""
     B = env.batch_size.numel()
     if frames_per_batch % B:
         raise ValueError(f"frames_per_batch ({frames_per_batch}) must be a multiple of the env's batch size ({B})")
@@ -54,6 +56,8 @@ def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int) -> 
                 if door is not None:
                     door.cast_root(carrier)
                 out, carrier = stepped.step_and_maybe_reset(policy(carrier))
+                if after_step is not None:
+                    after_step(out)
                 record.append(out)
         collected += frames_per_batch
         batch = stack(record, env.batch_size)

@@ -22,8 +22,8 @@ from inspection.constants import EPISODE_STEPS, GROUP, MAX_DEPUTIES, MAX_DISTANC
 from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.task import (
     OBSERVATIONS,
+    ACT3_SCALE_INIT,
     SUN_ANGLE_OBS,
-    AdaptiveDeltaVScale,
     check_choice,
     first_seer,
     observation_features,
@@ -80,7 +80,7 @@ class InspectionEnv(EnvBase):
     | observation † | ``observation`` [B, n] float64 (6 for "none", 11 for "all": the features of ``OBSERVATIONS``), docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. A team's deputy i: its own vector (the team's n_p, the team's cluster nearest i), then per teammate, nearest first, (p_j − p_i)/100 and (v_j − v_i)/0.5: n + 6(M − 1). :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
     | state keys | ``position`` † [B, 3] m, ``velocity`` † [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool (a team's: any deputy's sight), ``num_inspected`` [B, 1], ``cluster_direction`` † [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1]; a team's ``first_seen_by`` [B, 99] int64 (the deputy that saw a point first, lowest index on a tie, −1 not yet), ``min_chief_distance`` and ``min_pair_distance`` [B, 1] m so far (+inf for M = 1) |
     | per step | ``delta_v`` † [B, 1] m/s of this step, ``success``, ``crash`` (and †), ``out_of_bounds`` [B, 1] bool, a team's ``deputy_collision`` [B, 1], ``episode_delta_v`` (and †; the team's: the deputies' sum) and ``episode_reward`` † [B, 1] so far |
-    | reward † | named terms (:class:`inspection.task.RewardTerms`, :func:`inspection.task.step_reward`): "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s adaptive (docs/observations_and_reward.md); or a mapping of the terms. A team's: its new points, any crash or deputy collision, and Δv the team's sum or each deputy's own (``team_delta_v``: the sum for "paper", own for "act3") |
+    | reward † | named terms (:class:`inspection.task.RewardTerms`, :func:`inspection.task.step_reward`): "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s the attribute ``delta_v_scale`` (0-dim or [B, 1] float64: 0.001, unless training's curriculum sets it, docs/observations_and_reward.md); or a mapping of the terms. A team's: its new points, any crash or deputy collision, and Δv the team's sum or each deputy's own (``team_delta_v``: the sum for "paper", own for "act3") |
     | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative, a team's deputy k also while within ``start_separation`` of deputy 0..k−1. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` († under the group) without ``_reset`` starts exactly at the given state |
     | end | terminated: all 99 inspected (success), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds), in a team any deputy's or a deputy collision (‖p_i − p_j‖ < ``collision_distance``); truncated: ``max_steps`` steps. A team's ``done``, ``terminated``, ``truncated`` [B, 1] are copied under the group |
 
@@ -140,8 +140,9 @@ class InspectionEnv(EnvBase):
         self.sensor = wants_sensor if sensor is None else bool(sensor)
         self.points = chief.inspection_points(device=self.device)
         self.observation_scale = observation_scale(obs, sun_angle_obs).to(self.device)
-        # the adaptive Δv scale (act3's; inert with a constant delta_v term) and the episodes since its last update
-        self.act3_scale = AdaptiveDeltaVScale(self.device)
+        # act3's Δv scale s, a plain value: training's curriculum (inspection.task.AdaptiveDeltaVScale, the trainer's
+        # state) sets it before each step; an env built alone keeps the first value
+        self.delta_v_scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
         self._make_spec()
@@ -321,7 +322,7 @@ class InspectionEnv(EnvBase):
         distance = torch.linalg.vector_norm(position, dim=-1, keepdim=True)
         success = num_inspected >= chief.NUM_POINTS
         crash, out_of_bounds = distance < self.crash_radius, distance > self.max_distance
-        terms = self.reward_terms
+        terms, scale = self.reward_terms, self.delta_v_scale
         if M:  # the team's ends, points and Δv: any deputy's, the union's, the sum
             deputy_crash, crash, out_of_bounds = crash, crash.any(1), out_of_bounds.any(1)
             pair = pair_distances(position).flatten(1).amin(-1, keepdim=True)
@@ -329,15 +330,14 @@ class InspectionEnv(EnvBase):
             team_delta_v = delta_v.sum(1)
             charged = team_delta_v.unsqueeze(1) if terms.team_delta_v else delta_v
             reward = step_reward(terms, new_points.unsqueeze(1), charged, success.unsqueeze(1),
-                                 (crash | collision).unsqueeze(1), self.delta_v_scale).expand(B, M, 1)
+                                 (crash | collision).unsqueeze(1), scale.unsqueeze(1) if scale.dim() else scale
+                                 ).expand(B, M, 1)
             terminated = success | crash | collision | out_of_bounds
         else:
-            reward = step_reward(terms, new_points, delta_v, success, crash, self.delta_v_scale)
+            reward = step_reward(terms, new_points, delta_v, success, crash, scale)
             terminated = success | crash | out_of_bounds
         truncated = step_count >= self.max_steps
         done = terminated | truncated
-        if terms.delta_v is None:
-            self.act3_scale.update(done, num_inspected, B)
         team = {
             "sun_angle": sun_angle,
             "inspected": inspected,
@@ -368,13 +368,6 @@ class InspectionEnv(EnvBase):
         fresh = torch.zeros(B, dtype=torch.bool, device=self.device)
         team.update(self._sense(team, deputies, tensordict, fresh, lit))
         return TensorDict(self._pack(team, deputies, B), batch_size=self.batch_size, device=self.device)
-
-    @property
-    def delta_v_scale(self) -> torch.Tensor:
-        """The act3 reward's adaptive Δv scale s (a 0-dim tensor, or [B, 1] with groups, a team's [B, 1, 1];
-        ``act3_scale`` holds its whole state)."""
-        scale = self.act3_scale.per_env(self.batch_size[0])
-        return scale.unsqueeze(1) if self.num_deputies and scale.dim() else scale
 
     def _pack(self, team: dict, deputies: dict, n: int) -> dict:
         """A step's or reset's entries: one deputy's keys beside the rest at [n]; a team's under the group at

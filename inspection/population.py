@@ -131,6 +131,7 @@ class Population:
     alive: torch.Tensor  # [K] bool
     envsper_member: int
     sampling: SamplingPolicy
+    curriculum: AdaptiveDeltaVScale  # the act3 Δv scale per member
     collected: int = 0  # env steps per member
     iteration: int = 0
     diverged_at: dict = dataclasses.field(default_factory=dict)  # member index -> the iteration it stopped at
@@ -159,7 +160,6 @@ def build(cfg: DictConfig, composition: Composition, device: torch.device, membe
         critics.append(value_network(cfg.obs.variant))
     torch.manual_seed(members[0].seed)
     env = composition.build(K * ppo.num_envs, device=device, seed=members[0].seed)
-    env.base_env.act3_scale = AdaptiveDeltaVScale(env.device, groups=K)
     actor, critic = StackedMLP(actors).to(device), StackedMLP(critics).to(device)
     parameters = actor.ordered_parameters() + critic.ordered_parameters()
     settings = SimpleNamespace(**OmegaConf.to_container(ppo, resolve=True))
@@ -168,7 +168,7 @@ def build(cfg: DictConfig, composition: Composition, device: torch.device, membe
     return Population(env, actor, critic, StackedAdam(parameters, _grid(cfg, "lr", K).to(device)), parameters,
                       settings, _grid(cfg, "kl_coeff", K), _grid(cfg, "kl_target", K), _grid(cfg, "max_grad_norm", K).to(device),
                       torch.ones(K, dtype=torch.bool, device=device), ppo.num_envs,
-                      SamplingPolicy(MemberView(actor)))
+                      SamplingPolicy(MemberView(actor)), AdaptiveDeltaVScale(env.device, groups=K))
 
 
 # ------------------------------------------------------------------ one iteration
@@ -253,7 +253,7 @@ def member_state(population: Population, k: int, member: Member, run: single.Run
         choices=run.choices, collected_steps=population.collected, iteration=population.iteration,
         total_steps=run.total_steps, finished=finished, optimizer=population.optimizer.member_state_dict(k),
         kl_coeff=float(population.kl_coeff[k]), rng=single.rng_state(population.env),
-        env_state=population.env.base_env.act3_scale.state_dict(k)).to_dict()
+        env_state=population.curriculum.state_dict(k)).to_dict()
 
 
 def save(population: Population, run: single.Run, members: list[Member], member_runs: list[single.Run],
@@ -265,7 +265,7 @@ def save(population: Population, run: single.Run, members: list[Member], member_
              "total_steps": run.total_steps, "finished": finished, "members": states,
              "member_folders": [str(m.folder) for m in members], "alive": population.alive.tolist(),
              "diverged_at": {str(k): v for k, v in population.diverged_at.items()},
-             "rng": single.rng_state(population.env), "env_state": population.env.base_env.act3_scale.state_dict()}
+             "rng": single.rng_state(population.env), "env_state": population.curriculum.state_dict()}
     save_checkpoint(run.run_dir / "checkpoints" / POPULATION_NAME, state)
     for k, member_run in enumerate(member_runs):
         if population.alive[k]:
@@ -321,7 +321,7 @@ def restore(population: Population, checkpoint: dict) -> None:
     population.diverged_at = {int(k): v for k, v in checkpoint["diverged_at"].items()}
     population.collected, population.iteration = checkpoint["collected_steps"], checkpoint["iteration"]
     single.set_rng_state(population.env, checkpoint["rng"])
-    population.env.base_env.act3_scale.load_state_dict(checkpoint["env_state"])
+    population.curriculum.load_state_dict(checkpoint["env_state"])
 
 
 # ------------------------------------------------------------------ train
@@ -421,7 +421,8 @@ def loop(population: Population, run: single.Run, members, member_runs, composit
     cfg, K = run.cfg, population.members
     start_iteration = population.iteration
     remaining = run.num_iterations - population.iteration
-    batches = rollouts(population.env, population.sampling, K * cfg.ppo.batch_size, remaining * K * cfg.ppo.batch_size)
+    batches = rollouts(population.env, population.sampling, K * cfg.ppo.batch_size, remaining * K * cfg.ppo.batch_size,
+                       single.curriculum_step(population.env, population.curriculum))
     checkpoint = functools.partial(save, population, run, members, member_runs, composition)
     tick = time.perf_counter()
     for data in batches:

@@ -16,6 +16,7 @@ from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives.value import GAE
 
 from inspection.networks import SamplingPolicy
+from inspection.task import AdaptiveDeltaVScale
 
 
 def update_kl_coeff(kl_coeff: float, kl: float, target: float) -> float:
@@ -152,6 +153,7 @@ class Learner:
     iteration: int = 0
     advantage_exclude_dims: tuple = ()  # dims standardized apart (a team's deputies)
     sampling: SamplingPolicy | None = None  # the actor's sampling in plain tensors, for collection
+    curriculum: AdaptiveDeltaVScale | None = None  # the act3 reward's Δv scale (inspection.trainer.curriculum_step)
 
 
 def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None,
@@ -165,6 +167,6 @@ def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | Non
     parameters = list(actor_net.parameters()) + list(value_net.parameters())
     return Learner(env, actor_net, value_net, actor, critic, gae, torch.optim.Adam(parameters, lr=ppo.lr),
                    parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims),
-                   sampling=SamplingPolicy(actor_net, group))
+                   sampling=SamplingPolicy(actor_net, group), curriculum=AdaptiveDeltaVScale(env.device))
 
 

@@ -190,14 +190,14 @@ def step_reward(terms: RewardTerms, new_points: torch.Tensor, delta_v: torch.Ten
 
 
 class AdaptiveDeltaVScale:
-    """The act3 reward's adaptive Δv penalty scale s (docs/observations_and_reward.md): starts at 0.001, stays in
-    [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished since
-    the last update is >= 0.9, s -= 5e-5 if it is <= 0.8. Its state: ``scale``, the finished episodes' sums and
-    the env-step count.
+    """The act3 reward's Δv curriculum (docs/observations_and_reward.md), the trainer's state: s starts at 0.001,
+    stays in [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished
+    since the last update is >= 0.9, s -= 5e-5 if it is <= 0.8. Its state: ``scale``, the finished episodes' sums
+    and the env-step count; the env reads :meth:`per_env` as its ``delta_v_scale``.
 
-    ``groups=G``: G scales in one env of G equal blocks of envs (a population's members,
-    ``inspection.population``), each adapted on its own block's episodes and env steps as a separate run's env
-    adapts its own; ``scale`` is then [G] and :meth:`per_env` spreads it over the envs."""
+    ``groups=G``: G scales for one env of G equal blocks of envs (a population's members,
+    ``inspection.population``), each adapted on its own block's episodes and env steps as a separate run's;
+    ``scale`` is then [G] and :meth:`per_env` spreads it over the envs."""
 
     def __init__(self, device=None, groups: int | None = None):
         shape = () if groups is None else (groups,)
@@ -242,7 +242,7 @@ class AdaptiveDeltaVScale:
                 "count": pick(self._count), "env_steps": self.env_steps}
 
     def load_state_dict(self, state: dict) -> None:
-        """In place (the env's reward reads ``scale``); a state holding only ``delta_v_scale`` keeps the rest."""
+        """In place; a state holding only ``delta_v_scale`` keeps the rest."""
         self.scale.copy_(state["delta_v_scale"])
         if "fraction_sum" in state:
             self._fraction_sum.copy_(state["fraction_sum"])

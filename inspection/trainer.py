@@ -34,6 +34,7 @@ from inspection.ppo import Learner, group_key, make_learner, ppo_update, update_
 from inspection.progress import Progress
 from inspection.rollout import episode_metrics, evaluate, summarize
 from inspection.schema import ConfigError
+from inspection.task import AdaptiveDeltaVScale
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series, write_hparams
 
 log = logging.getLogger(__name__)
@@ -319,7 +320,7 @@ def restore(learner: Learner, checkpoint: dict) -> None:
     learner.kl_coeff, learner.collected, learner.iteration = (
         checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"])
     set_rng_state(learner.env, checkpoint["rng"])
-    learner.env.base_env.act3_scale.load_state_dict(checkpoint["env_state"])  # the adaptive Δv scale, mid-period
+    learner.curriculum.load_state_dict(checkpoint["env_state"])  # the Δv curriculum, mid-period
 
 
 def training_state(learner: Learner, run: Run, finished: bool) -> dict:
@@ -329,7 +330,7 @@ def training_state(learner: Learner, run: Run, finished: bool) -> dict:
             "config": run.config, "choices": run.choices, "collected_steps": learner.collected,
             "iteration": learner.iteration, "total_steps": run.total_steps, "finished": finished,
             "optimizer": learner.optimizer.state_dict(), "kl_coeff": learner.kl_coeff, "rng": rng_state(env),
-            "env_state": env.base_env.act3_scale.state_dict()}
+            "env_state": learner.curriculum.state_dict()}
 
 
 def save_state(run: Run, state: dict, collected: int) -> None:
@@ -396,6 +397,23 @@ def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter,
     return episodes, means
 
 
+def curriculum_step(env, curriculum: AdaptiveDeltaVScale):
+    """The ``after_step`` of :func:`inspection.collect.rollouts` for ``env``: ``curriculum`` adapts on each step's
+    ended episodes and hands the base env its next s (``delta_v_scale``), which it holds from the start; None
+    where the reward's Δv term is a constant."""
+    base = env.base_env
+    if base.reward_terms.delta_v is not None:
+        return None
+    B = base.batch_size[0]
+    base.delta_v_scale = curriculum.per_env(B)
+
+    def after_step(out) -> None:
+        curriculum.update(out["next", "done"], out["next", "num_inspected"], B)
+        base.delta_v_scale = curriculum.per_env(B)
+
+    return after_step
+
+
 def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, progress: Progress) -> None:
     """Between iterations (the networks, Adam, counters and RNG agree: what a checkpoint holds), on a stop signal
     (:func:`inspection.runs.stop_signal`): ``save(finished=False)``, then :class:`inspection.runs.Stopped`.
@@ -419,7 +437,8 @@ def collect_and_update(learner: Learner, run: Run, progress: Progress, step, sav
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
     stopped, first_iteration = False, None
-    batches = rollouts(learner.env, learner.sampling, batch_size, remaining * batch_size)
+    batches = rollouts(learner.env, learner.sampling, batch_size, remaining * batch_size,
+                       curriculum_step(learner.env, learner.curriculum))
     tick = time.perf_counter()
     for data in batches:
         collect_s = time.perf_counter() - tick

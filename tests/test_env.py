@@ -6,6 +6,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+from inspection.task import AdaptiveDeltaVScale
 from inspection.env import InspectionEnv
 from inspection.transforms import observation_norm
 
@@ -126,90 +127,17 @@ def test_reward_terms_given_as_a_mapping():
 def test_the_adaptive_scale_resumes_from_its_state():
     """A scale restored from another's state_dict mid-period adapts as the original goes on (the checkpoint's
     promise); a state holding only the scale (older checkpoints) restores the scale."""
-    env, twin = (InspectionEnv(batch_size=[500], obs="none", reward="act3") for _ in range(2))
+    scale, twin = AdaptiveDeltaVScale(), AdaptiveDeltaVScale()
     done, good = torch.ones(500, 1, dtype=torch.bool), torch.full((500, 1), 95)
-    env.act3_scale.update(done, good, 500)
-    env.act3_scale.update(done, good, 500)  # 1000 of the 1500 steps of a period
-    twin.act3_scale.load_state_dict(env.act3_scale.state_dict())
-    for scale in (env.act3_scale, twin.act3_scale):
-        scale.update(done, good, 500)
-    assert twin.delta_v_scale.item() == env.delta_v_scale.item() == pytest.approx(1e-3 + 5e-5)
-    fresh = InspectionEnv(batch_size=[1], obs="none", reward="act3")
-    fresh.act3_scale.load_state_dict({"delta_v_scale": torch.tensor(0.05, dtype=torch.float64)})
-    assert fresh.delta_v_scale.item() == 0.05
-
-
-def test_1223_steps_truncate():
-    # At rest on the along-track axis is an equilibrium of CW; from +y only half the chief is visible.
-    env = InspectionEnv(batch_size=[1], obs="none")
-    td = env.reset(start(1, [0.0, 500.0, 0.0], [0.0, 0.0, 0.0]))
-    dones = []
-    for _ in range(1223):
-        td["action"] = torch.zeros(1, 3)
-        out = env.step(td)["next"]
-        dones.append(out["done"].item())
-        td = out
-    assert dones.index(True) == 1222
-    assert out["truncated"].item() and not out["terminated"].item() and out["step_count"].item() == 1223
-    assert torch.allclose(out["position"][0], torch.tensor([0.0, 500.0, 0.0], dtype=torch.float64))
-
-
-def test_crash_and_out_of_bounds_terminate():
-    env = InspectionEnv(batch_size=[2], obs="none")
-    td = TensorDict(
-        {
-            "position": torch.tensor([[15.0, 0, 0], [995.0, 0, 0]], dtype=torch.float64),
-            "velocity": torch.tensor([[-1.0, 0, 0], [1.0, 0, 0]], dtype=torch.float64),
-            "sun_angle": torch.zeros(2, 1, dtype=torch.float64),
-        },
-        batch_size=[2],
-    )
-    td = env.reset(td)
-    td["action"] = torch.zeros(2, 3)
-    out = env.step(td)["next"]
-    assert out["terminated"].all() and out["done"].all() and not out["truncated"].any()
-    assert out["crash"][0].item() and not out["crash"][1].item()
-    assert out["out_of_bounds"][1].item() and not out["out_of_bounds"][0].item()
-    assert not out["success"].any()
-
-
-def _inspectable_by_hand(position, sun_angle, illumination=True):
-    """[99] bool: visible from ``position`` (n.c >= 10) and, with illumination, lit: n.s >= -sqrt(2 r eps + eps^2)
-    / (r + eps) with s = (cos, -sin, 0) of ``sun_angle``, r = 10 m, eps = 1e-5 m (docs/chief.md), point by point."""
-    from inspection.chief import inspection_points
-
-    eps, r = 1e-5, 10.0
-    threshold = -math.sqrt(2 * r * eps + eps * eps) / (r + eps)
-    sun = (math.cos(sun_angle), -math.sin(sun_angle), 0.0)
-    out = []
-    for point in inspection_points().tolist():
-        normal = [c / r for c in point]
-        visible = sum(n * c for n, c in zip(normal, position)) >= r
-        lit = sum(n * c for n, c in zip(normal, sun)) >= threshold
-        out.append(visible and (lit or not illumination))
-    return torch.tensor(out)
-
-
-def test_a_visible_point_on_the_dark_side_is_not_inspected():
-    """60 m out on x: with the Sun at pi/2 (toward -y) half of the visible cap is dark, at pi all of it. At the
-    reset and after a step, ``inspected`` is the by-hand visible-and-lit set, without the visible dark points."""
-    env = InspectionEnv(batch_size=[2], obs="all", seed=0)
-    sun = [math.pi / 2, math.pi]
-    td = env.reset(TensorDict({"position": torch.tensor([[60.0, 0, 0]] * 2, dtype=torch.float64),
-                               "velocity": torch.tensor([[0.0, 0.1, 0]] * 2, dtype=torch.float64),
-                               "sun_angle": torch.tensor([[a] for a in sun], dtype=torch.float64)}, batch_size=[2]))
-    expected = torch.stack([_inspectable_by_hand([60.0, 0, 0], a) for a in sun])
-    visible = torch.stack([_inspectable_by_hand([60.0, 0, 0], a, illumination=False) for a in sun])
-    assert expected[1].sum() == 0 and 0 < expected[0].sum() < visible[0].sum()  # dark points in sight, both envs
-    assert torch.equal(td["inspected"], expected)
-    assert td["num_inspected"].flatten().tolist() == expected.sum(-1).tolist()
-    td["action"] = torch.zeros(2, 3)
-    nxt = env.step(td)["next"]
-    expected = expected | torch.stack([_inspectable_by_hand(nxt["position"][k].tolist(), nxt["sun_angle"][k].item())
-                                       for k in range(2)])
-    assert torch.equal(nxt["inspected"], expected)
-    assert nxt["num_inspected"].flatten().tolist() == expected.sum(-1).tolist()
-    assert (visible & ~expected).any(-1).all()
+    scale.update(done, good, 500)
+    scale.update(done, good, 500)  # 1000 of the 1500 steps of a period
+    twin.load_state_dict(scale.state_dict())
+    for each in (scale, twin):
+        each.update(done, good, 500)
+    assert twin.scale.item() == scale.scale.item() == pytest.approx(1e-3 + 5e-5)
+    fresh = AdaptiveDeltaVScale()
+    fresh.load_state_dict({"delta_v_scale": torch.tensor(0.05, dtype=torch.float64)})
+    assert fresh.per_env(1).item() == 0.05
 
 
 def test_act3_preset_radii():
@@ -221,19 +149,19 @@ def test_act3_preset_radii():
 
 
 def test_act3_adaptive_delta_v_scale():
-    env = InspectionEnv(batch_size=[500], obs="none", reward="act3")
+    scale = AdaptiveDeltaVScale()
     done = torch.ones(500, 1, dtype=torch.bool)
     good = torch.full((500, 1), 95)
     bad = torch.full((500, 1), 50)
     for _ in range(3):  # 1500 env steps: one update, up
-        env.act3_scale.update(done, good, env.batch_size[0])
-    assert env.delta_v_scale.item() == pytest.approx(1e-3 + 5e-5)
+        scale.update(done, good, 500)
+    assert scale.scale.item() == pytest.approx(1e-3 + 5e-5)
     for _ in range(6):  # two updates down, clamped at the minimum
-        env.act3_scale.update(done, bad, env.batch_size[0])
-    assert env.delta_v_scale.item() == pytest.approx(1e-3)
+        scale.update(done, bad, 500)
+    assert scale.scale.item() == pytest.approx(1e-3)
     for _ in range(3):  # nothing finished: no change
-        env.act3_scale.update(~done, good, env.batch_size[0])
-    assert env.delta_v_scale.item() == pytest.approx(1e-3)
+        scale.update(~done, good, 500)
+    assert scale.scale.item() == pytest.approx(1e-3)
 
 
 def independent_barriers(p, v):

@@ -340,6 +340,56 @@ def test_a_resumed_act3_run_keeps_its_adaptive_scale_mid_period(tmp_path):
     assert final["collected_steps"] == 2048 and final["env_state"]["env_steps"] == 2048
 
 
+def test_the_act3_curriculum_is_trainer_state_that_a_checkpoint_resumes_mid_period(tmp_path):
+    """The Δv curriculum of docs/observations_and_reward.md, by hand on 250 envs (6 steps a 1500-step period):
+    period 1 ends 100 episodes at 95 points and 50 at 90 (mean fraction 93.3/99 >= 0.9: s 0.001 -> 0.00105);
+    period 2 ends 30 at 99, then (after a checkpoint mid-period) 10 at 70 (91.75/99 >= 0.9: s -> 0.0011); period 3
+    ends none (unchanged). A run resumed from the checkpoint gives the values of the uninterrupted one (losing the
+    period's sums would give 70/99 <= 0.8, down; losing the step count, no update yet), and the env's reward
+    reads the trainer's s."""
+    from tensordict import TensorDict
+
+    from inspection.trainer import OneDeputy, curriculum_step, restore, start, write_checkpoint
+
+    from omegaconf import open_dict
+
+    cfg = composed("+obs=none", "env=act3", "ppo.num_envs=250", "ppo.batch_size=500", "ppo.minibatch_size=250", *QUIET)
+    with open_dict(cfg):
+        del cfg["hydra"]  # the run's config without Hydra's node, as launch hands it over
+    cfg = validate(cfg)
+    recipe, run = OneDeputy(cfg, {}), start(cfg, tmp_path, {})
+    events = {2: (100, 95), 5: (50, 90), 8: (30, 99), 11: (10, 70)}  # call -> (episodes ended, their points)
+
+    def step(call: int):
+        ended, points = events.get(call, (0, 0))
+        done = torch.arange(250).unsqueeze(-1) < ended
+        return TensorDict({"next": {"done": done, "num_inspected": torch.full((250, 1), points)}}, batch_size=[250])
+
+    whole = recipe.build(torch.device("cpu"), 0)
+    hook, expected = curriculum_step(whole.env, whole.curriculum), {6: 1.05e-3, 9: 1.05e-3, 12: 1.1e-3, 18: 1.1e-3}
+    for call in range(1, 19):
+        hook(step(call))
+        if call in expected:
+            assert whole.env.base_env.delta_v_scale.item() == pytest.approx(expected[call], rel=1e-6), call  # a float32 step
+        if call == 9:
+            write_checkpoint(whole, run, recipe, finished=False)
+    resumed = recipe.build(torch.device("cpu"), 0)
+    restore(resumed, load_checkpoint(tmp_path))
+    hook = curriculum_step(resumed.env, resumed.curriculum)
+    assert resumed.env.base_env.delta_v_scale.item() == pytest.approx(1.05e-3, rel=1e-6)  # before its first step
+    for call in range(10, 19):
+        hook(step(call))
+    assert resumed.curriculum.state_dict().keys() == whole.curriculum.state_dict().keys()
+    for key, value in whole.curriculum.state_dict().items():
+        assert torch.equal(torch.as_tensor(resumed.curriculum.state_dict()[key]), torch.as_tensor(value)), key
+    env = resumed.env.base_env  # one step at full thrust: 0.01 · (points seen) − s · Δv
+    td = env.reset()
+    td["action"] = torch.ones(250, 3)
+    out = env.step(td)["next"]
+    torch.testing.assert_close(out["reward"], 0.01 * out["num_inspected"].double() - 1.1e-3 * out["delta_v"] - 1.0 *
+                               out["crash"].double() + out["success"].double(), rtol=0, atol=1e-8)
+
+
 def wait_for(path: Path, seconds: float = 120) -> None:
     deadline = time.time() + seconds
     while not path.exists():
