@@ -26,20 +26,18 @@ from types import SimpleNamespace
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torch import nn
 from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
 
 from inspection import runs, schema
 from inspection.checkpoint import Checkpoint, non_finite_tensors, save_checkpoint
 from inspection.collect import rollouts
 from inspection.task import AdaptiveDeltaVScale
-from inspection.factory import Composition
-from inspection.networks import HIDDEN, DeterministicPolicy, SamplingPolicy, policy_network, value_network
+from inspection.networks import SamplingPolicy
 from inspection.progress import Progress
 from inspection.schema import ConfigError
-from inspection.stacked import MemberView, StackedAdam, StackedMLP, clip_grad_norms, per_member
+from inspection.stacked import MemberView, Stacked, StackedAdam, clip_grad_norms, per_member
 from inspection import trainer as single
-from inspection.ppo import MINIBATCH_KEYS, TrainingDiverged, ppo_loss
+from inspection.ppo import MINIBATCH_KEYS, TrainingDiverged, group_key, ppo_loss
 
 log = logging.getLogger(__name__)
 
@@ -120,10 +118,11 @@ def member_folder(cfg: DictConfig, run_dir: Path, name: str, seed: int, value: f
 class Population:
     """What a population trains and its checkpoint saves (the stacked counterpart of ``inspection.ppo.Learner``)."""
     env: object
-    actor: StackedMLP
-    critic: StackedMLP
+    actor: Stacked
+    critic: Stacked
     optimizer: StackedAdam
     parameters: list
+    recipe: single.Recipe  # the kind of run each member is (the first member's: one deputy or a team)
     settings: SimpleNamespace  # the ppo node, its grid key a [K] tensor
     kl_coeff: torch.Tensor  # [K], float64
     kl_target: torch.Tensor  # [K]
@@ -149,49 +148,61 @@ def _grid(cfg: DictConfig, key: str, K: int) -> torch.Tensor:
     return torch.full((K,), math.inf if value is None else float(value), dtype=torch.float64)
 
 
-def build(cfg: DictConfig, composition: Composition, device: torch.device, members: list[Member]) -> Population:
-    """Each member's networks as a separate run of its seed draws them, stacked; one env of K × num_envs seeded
-    with the first member's seed; the act3 Δv scale per member."""
+def build(cfg: DictConfig, kind: type, device: torch.device, members: list[Member], choices: dict | None = None
+          ) -> Population:
+    """Each member's networks as a separate run of its seed draws them (a :class:`inspection.trainer.Recipe` of
+    ``kind`` per member), stacked; one env of K × num_envs seeded with the first member's seed; the act3 Δv
+    curriculum per member."""
     ppo, K = cfg.ppo, len(members)
-    actors, critics = [], []
-    for member in members:
+    recipes = [kind(member.cfg, choices or {}) for member in members]
+    nets = []
+    for member, recipe in zip(members, recipes):
         torch.manual_seed(member.seed)
-        actors.append(policy_network(cfg.obs.variant, init_log_std=member.cfg.ppo.init_log_std))
-        critics.append(value_network(cfg.obs.variant))
+        nets.append(recipe.networks(device))
     torch.manual_seed(members[0].seed)
-    env = composition.build(K * ppo.num_envs, device=device, seed=members[0].seed)
-    actor, critic = StackedMLP(actors).to(device), StackedMLP(critics).to(device)
+    env = recipes[0].make_env(K * ppo.num_envs, device, members[0].seed)
+    actor, critic = (Stacked([pair[i] for pair in nets]) for i in (0, 1))
     parameters = actor.ordered_parameters() + critic.ordered_parameters()
     settings = SimpleNamespace(**OmegaConf.to_container(ppo, resolve=True))
     for key in ("clip_epsilon", "entropy_coeff"):
         setattr(settings, key, _grid(cfg, key, K).to(device))
+    group = recipes[0].group
     return Population(env, actor, critic, StackedAdam(parameters, _grid(cfg, "lr", K).to(device)), parameters,
-                      settings, _grid(cfg, "kl_coeff", K), _grid(cfg, "kl_target", K), _grid(cfg, "max_grad_norm", K).to(device),
-                      torch.ones(K, dtype=torch.bool, device=device), ppo.num_envs,
-                      SamplingPolicy(MemberView(actor)), AdaptiveDeltaVScale(env.device, groups=K))
+                      recipes[0], settings, _grid(cfg, "kl_coeff", K), _grid(cfg, "kl_target", K),
+                      _grid(cfg, "max_grad_norm", K).to(device), torch.ones(K, dtype=torch.bool, device=device),
+                      ppo.num_envs, SamplingPolicy(MemberView(actor, 1 + (group is not None)), group),
+                      AdaptiveDeltaVScale(env.device, groups=K))
 
 
 # ------------------------------------------------------------------ one iteration
+def in_group(group: str | None, *path: str) -> tuple:
+    """The key ``path`` with the agent group before its last name (a team's), or as it is."""
+    return (*path[:-1], group, path[-1]) if group else path
+
+
 def advantages(population: Population, data) -> None:
     """GAE(γ, λ) with each member's critic into ``data`` [K·E, T]: ``state_value``, ``advantage``,
-    ``value_target`` (torchrl's ``GAE`` with ``average_gae=False``, as :mod:`inspection.train` uses it)."""
-    critic = MemberView(population.critic)
+    ``value_target`` (a team's under its group; torchrl's ``GAE`` with ``average_gae=False``, as a separate run's)."""
+    group = population.recipe.group
+    key = functools.partial(in_group, group)
+    critic = MemberView(population.critic, 1 + (group is not None))
     with torch.no_grad():
-        value, next_value = critic(data["observation"]), critic(data["next", "observation"])
+        value, next_value = critic(data.get(key("observation"))), critic(data.get(key("next", "observation")))
         advantage, target = vec_generalized_advantage_estimate(
-            population.settings.gamma, population.settings.gae_lambda, value, next_value, data["next", "reward"],
-            done=data["next", "done"], terminated=data["next", "terminated"], time_dim=-2)
-    data.set("state_value", value)
-    data.set("advantage", advantage)
-    data.set("value_target", target)
+            population.settings.gamma, population.settings.gae_lambda, value, next_value,
+            data.get(key("next", "reward")), done=data.get(key("next", "done")),
+            terminated=data.get(key("next", "terminated")), time_dim=1 - value.ndim)
+    data.set(key("state_value"), value)
+    data.set(key("advantage"), advantage)
+    data.set(key("value_target"), target)
 
 
 def update(population: Population, flat) -> dict[str, torch.Tensor]:
     """``ppo.epochs`` passes of minibatch steps over ``flat`` [K, N] (member k's samples in row k, each member
     its own minibatch order): :func:`inspection.ppo.ppo_loss` per member, per-member gradient clipping and
     Adam. Returns each diagnostic's mean over the minibatches, [K] per key."""
-    ppo, K = population.settings, population.members
-    batch = {name: flat.get(name) for name in MINIBATCH_KEYS}
+    ppo, K, recipe = population.settings, population.members, population.recipe
+    batch = {name: flat.get(group_key(recipe.group, name)) for name in MINIBATCH_KEYS}
     rows = torch.arange(K, device=flat.device).unsqueeze(1)
     stats = defaultdict(list)
     kl_coeff = population.kl_coeff.to(flat.device, torch.float32)
@@ -200,7 +211,7 @@ def update(population: Population, flat) -> dict[str, torch.Tensor]:
         for index in order.split(ppo.minibatch_size, dim=1):
             loss, step = ppo_loss(population.actor, population.critic,
                                          {k: v[rows, index] for k, v in batch.items()}, ppo, kl_coeff,
-                                         exclude_dims=(0,), members=True)
+                                  exclude_dims=(0, *recipe.exclude_dims), members=True)
             population.optimizer.zero_grad()
             loss.sum().backward()
             step["grad_norm"] = clip_grad_norms(population.parameters, population.max_grad_norm)
@@ -237,18 +248,10 @@ def update_kl_coeffs(population: Population, kl: torch.Tensor) -> None:
 
 
 # ------------------------------------------------------------------ checkpoints
-def member_network(population: Population, k: int, obs: str) -> nn.Sequential:
-    network = policy_network(obs).to(population.actor.weights[0].device)
-    network.load_state_dict(population.actor.member_state_dict(k))
-    return network
-
-
-def member_state(population: Population, k: int, member: Member, run: single.Run, composition: Composition,
-                 finished: bool) -> dict:
+def member_state(population: Population, k: int, member: Member, run: single.Run, finished: bool) -> dict:
     """Member k's checkpoint: what a separate run of its config writes (``inspection.trainer.write_checkpoint``)."""
     return Checkpoint(
-        obs=composition.obs, sun_angle_obs=composition.sun_angle_obs, hidden=list(HIDDEN),
-        composition=composition.to_dict(), state_dict=population.actor.member_state_dict(k),
+        **population.recipe.checkpoint_fields(population.env), state_dict=population.actor.member_state_dict(k),
         value=population.critic.member_state_dict(k), config=OmegaConf.to_container(member.cfg, resolve=True),
         choices=run.choices, collected_steps=population.collected, iteration=population.iteration,
         total_steps=run.total_steps, finished=finished, optimizer=population.optimizer.member_state_dict(k),
@@ -257,9 +260,9 @@ def member_state(population: Population, k: int, member: Member, run: single.Run
 
 
 def save(population: Population, run: single.Run, members: list[Member], member_runs: list[single.Run],
-         composition: Composition, finished: bool) -> None:
+         finished: bool) -> None:
     """``<job>/checkpoints/population.pt`` (every member, atomic), then each running member's own checkpoint."""
-    states = [member_state(population, k, m, run, composition, finished) for k, m in enumerate(members)]
+    states = [member_state(population, k, m, run, finished) for k, m in enumerate(members)]
     state = {"format": POPULATION_FORMAT, "version": POPULATION_VERSION, "config": run.config, "choices": run.choices,
              "collected_steps": population.collected, "iteration": population.iteration,
              "total_steps": run.total_steps, "finished": finished, "members": states,
@@ -329,15 +332,18 @@ def log_members(population: Population, writers: list, data, flat, means: dict, 
                 update_s: float) -> list[dict]:
     """Each running member's iteration into its own TensorBoard run, as ``inspection.trainer.iteration`` logs a separate
     run's (``perf/*``: the member's steps over the population's time). Returns the members' ended episodes."""
-    E, T = population.envsper_member, data.shape[1]
+    E, T, recipe = population.envsper_member, data.shape[1], population.recipe
     episodes = []
     for k, writer in enumerate(writers):
-        member_episodes = single.finished_episodes(data[k * E:(k + 1) * E])
+        member_episodes, scalars = recipe.episodes(data[k * E:(k + 1) * E])
         episodes.append(member_episodes)
         if population.alive[k]:
             single.log_iteration(writer, population.collected, member_episodes,
                                  {key: float(v[k]) for key, v in means.items()}, float(population.kl_coeff[k]),
-                                 flat[k], float(population.optimizer.lr[k]), E * T, collect_s, update_s)
+                                 flat[k], float(population.optimizer.lr[k]), E * T, collect_s, update_s,
+                                 group=recipe.group)
+            for tag, value in scalars.items():
+                writer.add_scalar(tag, value, population.collected)
     return episodes
 
 
@@ -349,11 +355,11 @@ def progress_fields(episodes: list[dict], means: dict, alive: torch.Tensor) -> d
     return {**fields, "members": int(alive.sum())}
 
 
-def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None) -> dict:
-    """Train the population of a validated config into ``run_dir`` (the job) and its members' folders."""
+def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None,
+          kind: type = single.OneDeputy) -> dict:
+    """Train the population of a validated config, each member a run of ``kind`` (a
+    :class:`inspection.trainer.Recipe`: one deputy or a team), into ``run_dir`` (the job) and its members' folders."""
     started = time.perf_counter()
-    composition = Composition(cfg.obs.variant, cfg.obs.sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
-                              OmegaConf.to_container(cfg.transforms, resolve=True))
     run = single.start(cfg, run_dir, choices)
     members = [Member(name, seed, value, member_cfg, member_folder(cfg, run_dir, name, seed, value))
                for name, seed, value, member_cfg in member_configs(cfg)]
@@ -362,7 +368,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
         if taken:
             raise ConfigError(f"train.population: {', '.join(taken)} already hold a run; a new population writes no member "
                               "over one: remove them, or give train.member_dir another place")
-    population = build(cfg, composition, run.device, members)
+    population = build(cfg, kind, run.device, members, run.choices)
     single.stopped_before_training()
     if checkpoint is not None:
         restore(population, checkpoint)
@@ -378,16 +384,15 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
             runs.check_writable(member.folder / "checkpoints")
             if checkpoint is None:  # the record Hydra keeps of a separate run's config
                 runs.atomic_text(member.folder / ".hydra" / "config.yaml", OmegaConf.to_yaml(member.cfg))
-        writers = [hold.enter_context(contextlib.closing(single.open_writer(member_run, population.collected,
-                                                                            resumed=checkpoint is not None)))
-                   for member_run in member_runs]
-        log.info("population %s: %d members (%s) of obs=%s ppo=%s, %d iterations of %d steps each on one env of "
-                 "%d, %s, threads=%d", runs.shown(run_dir), K, ", ".join(m.name for m in members), cfg.obs.variant,
-                 run.choices.get("ppo", "?"), run.num_iterations, batch_size, K * cfg.ppo.num_envs, run.device,
-                 torch.get_num_threads())
+        writers = [hold.enter_context(contextlib.closing(single.open_writer(
+            member_run, population.collected, resumed=checkpoint is not None, hparams=population.recipe.hparams)))
+            for member_run in member_runs]
+        log.info("population %s: %d members (%s) of %s, %d iterations of %d steps each on one env of %d, %s, "
+                 "threads=%d", runs.shown(run_dir), K, ", ".join(m.name for m in members), population.recipe.settings,
+                 run.num_iterations, batch_size, K * cfg.ppo.num_envs, run.device, torch.get_num_threads())
         progress = Progress(K * run.total_steps, f"train population K={K} obs={cfg.obs.variant}", setting=cfg.progress,
                             every=cfg.progress_every, initial=K * population.collected, logger=log)
-        stopped = loop(population, run, members, member_runs, composition, writers, progress)
+        stopped = loop(population, run, members, member_runs, writers, progress)
         progress.close()
         summary = {"run_dir": str(run_dir), "members": [str(m.folder) for m in members], "collected_steps": population.collected,
                    "total_steps": run.total_steps, "iteration": population.iteration, "stopped": stopped,
@@ -398,8 +403,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
                      "inspection.train train.resume=%s", population.iteration, cfg.train.stop_after_iterations,
                      runs.shown(run_dir))
             return summary
-        save(population, run, members, member_runs, composition, finished=True)
-        summary["eval"] = final_evaluations(population, members, composition, writers, run)
+        save(population, run, members, member_runs, finished=True)
+        summary["eval"] = final_evaluations(population, members, member_runs, writers)
     log.info("done: %d members, %d steps each in %.1f s (%.0f steps/s in all)", K, population.collected,
              summary["wall_time_s"], K * population.collected / summary["wall_time_s"])
     for k, member in enumerate(members):
@@ -414,7 +419,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     return summary
 
 
-def loop(population: Population, run: single.Run, members, member_runs, composition, writers, progress) -> bool:
+def loop(population: Population, run: single.Run, members, member_runs, writers, progress) -> bool:
     """Collect and learn until the budget is collected (or ``train.stop_after_iterations``); returns whether it
     stopped early. Checkpoints every ``train.checkpoint_every`` iterations, and on a stop signal before it raises
     :class:`inspection.runs.Stopped` (``inspection.trainer.stop_at_safe_point``)."""
@@ -423,7 +428,7 @@ def loop(population: Population, run: single.Run, members, member_runs, composit
     remaining = run.num_iterations - population.iteration
     batches = rollouts(population.env, population.sampling, K * cfg.ppo.batch_size, remaining * K * cfg.ppo.batch_size,
                        single.curriculum_step(population.env, population.curriculum))
-    checkpoint = functools.partial(save, population, run, members, member_runs, composition)
+    checkpoint = functools.partial(save, population, run, members, member_runs)
     tick = time.perf_counter()
     for data in batches:
         collect_s = time.perf_counter() - tick
@@ -438,7 +443,7 @@ def loop(population: Population, run: single.Run, members, member_runs, composit
             log.warning("member %s diverged at iteration %d (not finite: %s); it stops with its last finite networks, "
                         "the others go on", members[k].name, population.iteration,
                         ", ".join(key for key, v in means.items() if not torch.isfinite(v[k])))
-            single.save_state(member_runs[k], member_state(population, k, members[k], run, composition, False),
+            single.save_state(member_runs[k], member_state(population, k, members[k], run, False),
                               population.collected)
         if not population.alive.any():
             raise TrainingDiverged(f"every member of the population diverged by iteration {population.iteration}")
@@ -457,21 +462,17 @@ def loop(population: Population, run: single.Run, members, member_runs, composit
     return False
 
 
-def final_evaluations(population: Population, members, composition, writers, run: single.Run) -> list | None:
-    """Each running member's ``train.eval_episodes`` deterministic episodes into its own TensorBoard run."""
-    episodes = run.cfg.train.eval_episodes
-    if episodes <= 0:
+def final_evaluations(population: Population, members, member_runs, writers) -> list | None:
+    """Each running member's ``train.eval_episodes`` deterministic episodes into its own TensorBoard run (its
+    recipe's evaluation)."""
+    if member_runs[0].cfg.train.eval_episodes <= 0:
         return None
     results = []
-    for k, (member, writer) in enumerate(zip(members, writers)):
+    for k, (member, member_run, writer) in enumerate(zip(members, member_runs, writers)):
         if not population.alive[k]:
             results.append(None)
             continue
-        policy = DeterministicPolicy(member_network(population, k, run.cfg.obs.variant), composition)
-        result = single.final_evaluation(policy, episodes, run.cfg.train.eval_seed, run.device, writer)
-        log.info("%s: deterministic eval over %d episodes: reward %.2f, n_p %.1f, ΔV %.1f m/s, success %.0f %%",
-                 member.name, episodes, result["reward"], result["num_inspected"], result["delta_v"],
-                 100 * result["success"])
+        result, words = population.recipe.evaluate(population.actor.member(k), member_run, writer)
+        log.info("%s: %s", member.name, words)
         results.append(result)
     return results
-

@@ -385,9 +385,6 @@ class TrainConfig(RunSchema):
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
         if node.team.num_deputies is None:
             return []
-        if node.train.population != 1:
-            return [f"train.population is one deputy's: a team trains one run per job, got "
-                    f"train.population={node.train.population}"]
         return [f"transforms.{slot} is one deputy's: a team's env takes the filter (rta) only, got transforms.{slot}="
                 f"{OmegaConf.to_container(spec)}" for slot, spec in node.transforms.items()
                 if slot != "rta" and spec is not None and spec.get("enabled", True)][:1]

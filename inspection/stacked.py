@@ -3,6 +3,7 @@ machinery, docs/training.md#populations-many-runs-in-one-process)."""
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 
 import torch
@@ -56,16 +57,70 @@ class StackedMLP(nn.Module):
             bias[k].copy_(state[f"{name}.bias"])
 
 
-class MemberView(nn.Module):
-    """A stacked network seen from an env of K blocks: [K·E, ..., n] (member-major) -> [K·E, ..., out]."""
+def _is_mlp(module: nn.Module) -> bool:
+    return type(module) is nn.Sequential and all(type(m) in (nn.Linear, nn.Tanh) for m in module)
 
-    def __init__(self, network: StackedMLP):
+
+class Stacked(nn.Module):
+    """K members' copies of one network whose MLPs (the network itself, or submodules of it such as a team's
+    ``DeputyMLPs.networks``) are each a :class:`StackedMLP`: the network's own forward on [K, N, ...] inputs, member
+    k through its own weights. Member k's weights read and write as its network's ``state_dict``."""
+
+    def __init__(self, networks: Sequence[nn.Module]):
         super().__init__()
-        self.network = network
+        first = networks[0]
+        self.paths = [name for name, module in first.named_modules() if _is_mlp(module)]
+        if not self.paths:
+            raise ValueError(f"Stacked stacks networks of Linear/Tanh MLPs, got {first}")
+        self._template = [copy.deepcopy(first)]  # a list: not a submodule, its weights are no parameters here
+        self.network = StackedMLP(networks) if self.paths == [""] else copy.deepcopy(first)
+        self.mlps = []
+        for path in self.paths:
+            mlp = self.network if path == "" else StackedMLP([n.get_submodule(path) for n in networks])
+            if path:
+                parent, _, name = path.rpartition(".")
+                setattr(self.network.get_submodule(parent), name, mlp)
+            self.mlps.append(mlp)
+
+    @property
+    def members(self) -> int:
+        return self.mlps[0].members
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = self.network(x.reshape(self.network.members, -1, x.shape[-1]))
-        return out.reshape(*x.shape[:-1], out.shape[-1])
+        return self.network(x)
+
+    def ordered_parameters(self) -> list[nn.Parameter]:
+        """In the order of the member network's ``parameters()`` (Adam's state order)."""
+        return [p for mlp in self.mlps for p in mlp.ordered_parameters()]
+
+    def member_state_dict(self, k: int) -> dict[str, torch.Tensor]:
+        return {f"{path}.{name}" if path else name: value for path, mlp in zip(self.paths, self.mlps)
+                for name, value in mlp.member_state_dict(k).items()}
+
+    def load_member(self, k: int, state: dict) -> None:
+        for path, mlp in zip(self.paths, self.mlps):
+            mlp.load_member(k, {name[len(path) + 1:] if path else name: value for name, value in state.items()
+                                if not path or name.startswith(f"{path}.")})
+
+    def member(self, k: int) -> nn.Module:
+        """Member k's own network (a copy of the network type it was stacked from)."""
+        network = copy.deepcopy(self._template[0])
+        network.load_state_dict(self.member_state_dict(k))
+        return network
+
+
+class MemberView(nn.Module):
+    """A stacked network seen from an env of K blocks: [K·E, ..., *event] (member-major) -> [K·E, ..., *out], the
+    last ``event_dims`` dims the network's own (1: an observation [n]; a team's 2: [M, n])."""
+
+    def __init__(self, network: Stacked, event_dims: int = 1):
+        super().__init__()
+        self.network, self.event_dims = network, event_dims
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead, event = x.shape[:-self.event_dims], x.shape[-self.event_dims:]
+        out = self.network(x.reshape(self.network.members, -1, *event))
+        return out.reshape(*lead, *out.shape[2:])
 
 
 def per_member(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

@@ -35,6 +35,7 @@ docs/training.md#stopping-and-going-on (stops, budgets, refused writes, exit sta
 
 from __future__ import annotations
 
+import functools
 import sys
 from pathlib import Path
 
@@ -56,17 +57,19 @@ def main(cfg: DictConfig) -> dict:
     one process (:mod:`inspection.population`)."""
     if cfg.train.get("population", 1) != 1 or cfg.train.get("population_key") is not None \
             or population.holds_population(cfg.train.resume):
-        return trainer.launch(cfg, population.train, population.validate, population.load, population.POPULATION_NAME)
-    return trainer.launch(cfg, train_one)
+        return trainer.launch(cfg, functools.partial(of_its_kind, population.train), population.validate,
+                              population.load, population.POPULATION_NAME)
+    return trainer.launch(cfg, functools.partial(of_its_kind, trainer.train))
 
 
-def train_one(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, choices: dict) -> dict:
-    """:func:`inspection.trainer.train` of the run's kind, known once a resumed run has its checkpoint's config."""
+def of_its_kind(train, cfg: DictConfig, run_dir: Path, checkpoint: dict | None, choices: dict) -> dict:
+    """``train`` (a run's or a population's) with the run's kind of :class:`inspection.trainer.Recipe`, known once
+    a resumed run has its checkpoint's config."""
     if cfg.team.num_deputies is None:
-        return trainer.train(cfg, run_dir, checkpoint, choices)
+        return train(cfg, run_dir, checkpoint, choices, kind=trainer.OneDeputy)
     from inspection.team.train import Team  # a team's stack, loaded for a team only
 
-    return trainer.train(cfg, run_dir, checkpoint, choices, kind=Team)
+    return train(cfg, run_dir, checkpoint, choices, kind=Team)
 
 
 if __name__ == "__main__":

@@ -247,32 +247,47 @@ class Recipe(Protocol):
     """What the loop asks of the kind of run it trains, made from the validated config and the group choices:
     one deputy (:class:`OneDeputy`) or a team (``inspection.team.train.Team``)."""
 
+    cfg: DictConfig
     group: str | None  # the agent group holding the batch's values and the policy's scale (None: top-level keys)
+    exclude_dims: tuple  # the advantage's dims standardized apart (a team's deputies: (-2,))
     label: str  # the progress line's name of the run
     settings: str  # the start line's: obs, seed, preset, filter, ...
 
-    def build(self, device: torch.device, seed: int) -> Learner:
-        """The env for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)`` in this order:
-        env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
+    def make_env(self, num_envs: int, device: torch.device, seed: int):
+        """The run's training env (a ``TransformedEnv``) of ``num_envs`` envs or teams."""
+
+    def networks(self, device: torch.device) -> tuple[torch.nn.Module, torch.nn.Module]:
+        """Fresh policy and critic networks, drawn from torch's global generator in this order."""
+
+    def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
+        """GAE and Adam for ``env`` and the networks (:func:`inspection.ppo.make_learner`)."""
 
     def episodes(self, data) -> tuple[dict, dict]:
         """A batch's ended episodes' metrics (logged as ``episode/<key>``) and further scalars by tag."""
 
-    def checkpoint_fields(self, learner: Learner) -> dict:
+    def checkpoint_fields(self, env) -> dict:
         """The :class:`inspection.checkpoint.Checkpoint` fields beside the training state."""
 
     def hparams(self, writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
         """The run's row in TensorBoard's HPARAMS tab."""
 
-    def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
-        """``train.eval_episodes`` deterministic episodes from ``train.eval_seed`` into TensorBoard: their summary
-        and the closing line's words for it."""
+    def evaluate(self, actor_net: torch.nn.Module, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
+        """``train.eval_episodes`` deterministic episodes of the policy ``actor_net`` from ``train.eval_seed`` into
+        TensorBoard: their summary and the closing line's words for it."""
+
+
+def build(recipe: Recipe, device: torch.device, seed: int) -> Learner:
+    """The recipe's env for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)`` in this
+    order: env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
+    torch.manual_seed(seed)
+    env = recipe.make_env(recipe.cfg.ppo.num_envs, device, seed)
+    return recipe.learner(env, *recipe.networks(device))
 
 
 class OneDeputy:
     """One deputy's run: the env of its composition (``env`` and the ``transforms`` slots), the MLP policy and critic."""
 
-    group = None
+    group, exclude_dims = None, ()
 
     def __init__(self, cfg: DictConfig, choices: dict):
         self.cfg, obs = cfg, cfg.obs.variant
@@ -282,28 +297,30 @@ class OneDeputy:
         self.settings = (f"obs={obs} seed={cfg.seed} ppo={choices.get('ppo', '?')} "
                          f"rta={'on' if self.composition.enabled('rta') else 'off'}")
 
-    def build(self, device: torch.device, seed: int) -> Learner:
-        ppo, obs = self.cfg.ppo, self.cfg.obs.variant
-        torch.manual_seed(seed)
-        env = self.composition.build(ppo.num_envs, device=device, seed=seed)
-        actor_net = policy_network(obs, init_log_std=ppo.init_log_std).to(device)
-        value_net = value_network(obs).to(device)
+    def make_env(self, num_envs: int, device: torch.device, seed: int):
+        return self.composition.build(num_envs, device=device, seed=seed)
+
+    def networks(self, device: torch.device) -> tuple[torch.nn.Module, torch.nn.Module]:
+        obs = self.cfg.obs.variant
+        return policy_network(obs, init_log_std=self.cfg.ppo.init_log_std).to(device), value_network(obs).to(device)
+
+    def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
         return make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
-                            value_operator(value_net), ppo)
+                            value_operator(value_net), self.cfg.ppo)
 
     def episodes(self, data) -> tuple[dict, dict]:
         return finished_episodes(data), {}
 
-    def checkpoint_fields(self, learner: Learner) -> dict:
+    def checkpoint_fields(self, env) -> dict:
         composition = self.composition
         return {"obs": composition.obs, "sun_angle_obs": composition.sun_angle_obs, "hidden": list(HIDDEN),
                 "composition": composition.to_dict()}
 
     hparams = staticmethod(write_hparams)
 
-    def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
+    def evaluate(self, actor_net: torch.nn.Module, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
         episodes = run.cfg.train.eval_episodes
-        result = final_evaluation(DeterministicPolicy(learner.actor_net, self.composition), episodes,
+        result = final_evaluation(DeterministicPolicy(actor_net, self.composition), episodes,
                                   run.cfg.train.eval_seed, run.device, writer)
         return result, (f"deterministic eval over {episodes} episodes: reward {result['reward']:.2f} ± "
                         f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± "
@@ -343,7 +360,7 @@ def save_state(run: Run, state: dict, collected: int) -> None:
 def write_checkpoint(learner: Learner, run: Run, recipe: Recipe, finished: bool) -> None:
     """The run's :class:`inspection.checkpoint.Checkpoint`: the recipe's fields (the policy with its composition, or
     a team's) and the training state."""
-    state = Checkpoint(**recipe.checkpoint_fields(learner), **training_state(learner, run, finished)).to_dict()
+    state = Checkpoint(**recipe.checkpoint_fields(learner.env), **training_state(learner, run, finished)).to_dict()
     save_state(run, state, learner.collected)
 
 
@@ -470,7 +487,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     started = time.perf_counter()
     run = start(cfg, run_dir, choices)
     recipe = kind(cfg, run.choices)
-    learner = recipe.build(run.device, cfg.seed)
+    learner = build(recipe, run.device, cfg.seed)
     if checkpoint is not None:
         restore(learner, checkpoint)
         log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), learner.iteration,
@@ -516,7 +533,7 @@ def finish(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, su
     message = (f"done: {learner.collected} steps, {learner.iteration} iterations; {steps_here} steps in {wall_s:.1f} s "
                f"here ({steps_here / wall_s:.0f} steps/s)")
     if cfg.train.eval_episodes > 0:
-        summary["eval"], words = recipe.evaluate(learner, run, writer)
+        summary["eval"], words = recipe.evaluate(learner.actor_net, run, writer)
         message += f"; {words}"
     writer.close()
     log.info(message)

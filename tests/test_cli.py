@@ -95,7 +95,6 @@ def test_training_outside_a_terminal_speaks_at_the_interval(tmp_path):
     ("inspection.train", "+ppo.lrr=1", "ppo.lrr is not a setting here (did you mean 'lr'?)"),
     ("inspection.train", "team=3 +team.num_deputes=4", "team.num_deputes is not a setting here (did you mean "
                                                        "'num_deputies'?)"),
-    ("inspection.train", "team=2 train.population=2", "train.population is one deputy's: a team trains one run per job"),
     ("inspection.evaluate", "run=. +episdoes=3", "episdoes is not a setting here (did you mean 'episodes'?)"),
     ("inspection.lab", "+experiment=2 +experiment.durration=1", "experiment.durration is not a setting here"),
     # one vocabulary for the filter (docs/filter.md "Filter settings"): an old spelling names the new one

@@ -5,6 +5,7 @@ run's tools read unchanged, resume."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -22,12 +23,16 @@ from inspection import CONFIG_DIR, population, schema
 from inspection.checkpoint import find_runs, load_checkpoint
 from inspection.collect import rollouts
 from inspection.task import ACT3_SCALE_PERIOD, AdaptiveDeltaVScale
-from inspection.factory import Composition
 from inspection.networks import policy_network, value_network, value_operator
 from inspection.ppo import MINIBATCH_KEYS, ppo_loss
+from inspection.stacked import MemberView, StackedAdam, StackedMLP, clip_grad_norms
+from inspection.trainer import OneDeputy
 
 REPO = Path(__file__).resolve().parents[1]
 QUIET = ["progress=false", "num_threads=1"]
+
+
+BARE = {"seed": 0, "env": {}, "transforms": {}}  # the one deputy's recipe of a hand-made config: the paper env
 
 
 def members(K=3, obs="all", seed=0):
@@ -38,7 +43,7 @@ def members(K=3, obs="all", seed=0):
 # ------------------------------------------------------------------ the stacked parts
 def test_a_stacked_mlp_gives_each_member_its_own_networks_outputs():
     actors, _ = members()
-    stacked = population.StackedMLP(actors)
+    stacked = StackedMLP(actors)
     x = torch.randn(3, 17, 11)
     out = stacked(x)
     for k, actor in enumerate(actors):
@@ -46,17 +51,17 @@ def test_a_stacked_mlp_gives_each_member_its_own_networks_outputs():
         assert stacked.member_state_dict(k).keys() == actor.state_dict().keys()
         for name, tensor in actor.state_dict().items():
             assert torch.equal(stacked.member_state_dict(k)[name], tensor)
-    view = population.MemberView(stacked)  # an env of 3 blocks of 5 envs, T = 4 steps
+    view = MemberView(stacked)  # an env of 3 blocks of 5 envs, T = 4 steps
     y = torch.randn(15, 4, 11)
     torch.testing.assert_close(view(y)[5:10], actors[1](y[5:10]), rtol=1e-5, atol=1e-6)
 
 
 def test_stacked_adam_and_clipping_follow_torchs_adam_member_by_member():
     actors, critics = members(K=3)
-    stacked_a, stacked_c = population.StackedMLP(actors), population.StackedMLP(critics)
+    stacked_a, stacked_c = StackedMLP(actors), StackedMLP(critics)
     parameters = stacked_a.ordered_parameters() + stacked_c.ordered_parameters()
     lr = torch.tensor([1e-3, 3e-4, 1e-2])
-    adam = population.StackedAdam(parameters, lr)
+    adam = StackedAdam(parameters, lr)
     references = [torch.optim.Adam(list(a.parameters()) + list(c.parameters()), lr=float(r))
                   for a, c, r in zip(actors, critics, lr)]
     alive = torch.tensor([True, True, False])  # member 2 stopped: it must not move
@@ -67,7 +72,7 @@ def test_stacked_adam_and_clipping_follow_torchs_adam_member_by_member():
         grads = [torch.randn(p.shape, generator=g) for p in parameters]
         for p, grad in zip(parameters, grads):
             p.grad = grad.clone()
-        norms = population.clip_grad_norms(parameters, max_norm)
+        norms = clip_grad_norms(parameters, max_norm)
         adam.step(alive)
         for k in (0, 1):
             own = list(actors[k].parameters()) + list(critics[k].parameters())
@@ -97,10 +102,10 @@ def test_each_member_counts_its_own_adam_steps_like_torchs_adam_run_on_it_alone(
     """Member 1 sits out step 3 and goes on, member 2 stops after step 2: each member's weights and Adam state
     (step count, moments) are those of a torch.optim.Adam stepped on that member alone, only when it ran."""
     actors, critics = members(K=3)
-    stacked_a, stacked_c = population.StackedMLP(actors), population.StackedMLP(critics)
+    stacked_a, stacked_c = StackedMLP(actors), StackedMLP(critics)
     parameters = stacked_a.ordered_parameters() + stacked_c.ordered_parameters()
     lr = torch.tensor([1e-2, 3e-3, 1e-2])
-    adam = population.StackedAdam(parameters, lr)
+    adam = StackedAdam(parameters, lr)
     own = [list(a.parameters()) + list(c.parameters()) for a, c in zip(actors, critics)]
     references = [torch.optim.Adam(p, lr=float(r)) for p, r in zip(own, lr)]
     runs = torch.tensor([[True, True, True], [True, True, True], [True, False, False],
@@ -131,7 +136,7 @@ def test_the_population_loss_gives_each_member_the_gradient_of_its_own_loss():
     per-member clip epsilon and KL coefficients (the grid's forms)."""
     K, N = 3, 64
     actors, critics = members(K)
-    stacked_a, stacked_c = population.StackedMLP(actors), population.StackedMLP(critics)
+    stacked_a, stacked_c = StackedMLP(actors), StackedMLP(critics)
     g = torch.Generator().manual_seed(2)
     batch = {"observation": torch.randn(K, N, 11, generator=g), "action": torch.randn(K, N, 3, generator=g),
              "action_log_prob": torch.randn(K, N, generator=g) - 3, "advantage": torch.randn(K, N, 1, generator=g),
@@ -157,15 +162,15 @@ def test_the_population_loss_gives_each_member_the_gradient_of_its_own_loss():
 
 
 def test_population_advantages_are_torchrls_gae_with_each_members_critic():
-    composition = Composition("all", "wrapped", {}, {})
     built = [population.Member(f"seed-{s}", s, None, None, Path(".")) for s in (0, 1)]
-    cfg = OmegaConf.create({"obs": {"variant": "all"}, "train": {"population_key": None, "population_values": []},
+    cfg = OmegaConf.create({**BARE, "obs": {"variant": "all", "sun_angle_obs": "wrapped"},
+                            "train": {"population_key": None, "population_values": []},
                             "ppo": {"num_envs": 4, "clip_epsilon": 0.3, "entropy_coeff": 0.0, "lr": 1e-3,
                                     "kl_coeff": 0.2, "kl_target": 0.01, "max_grad_norm": None, "gamma": 0.99,
                                     "gae_lambda": 0.95, "init_log_std": 0.0}})
     for member in built:
         member.cfg = cfg
-    pop = population.build(cfg, composition, torch.device("cpu"), built)
+    pop = population.build(cfg, OneDeputy, torch.device("cpu"), built)
     data = next(rollouts(pop.env, pop.sampling, 8 * 50, 8 * 50))  # [8, 50]: long enough for some episodes to end
     population.advantages(pop, data)
     for k in (0, 1):
@@ -195,15 +200,15 @@ def test_a_grouped_act3_scale_adapts_each_block_as_a_separate_env_would():
 
 
 def test_a_member_whose_update_is_not_finite_stops_alone():
-    composition = Composition("none", "wrapped", {}, {})
-    cfg = OmegaConf.create({"obs": {"variant": "none"}, "train": {"population_key": None, "population_values": []},
+    cfg = OmegaConf.create({**BARE, "obs": {"variant": "none", "sun_angle_obs": "wrapped"},
+                            "train": {"population_key": None, "population_values": []},
                             "ppo": {"num_envs": 8, "clip_epsilon": 0.3, "entropy_coeff": 0.0, "lr": 1e-3,
                                     "kl_coeff": 0.2, "kl_target": 0.01, "max_grad_norm": 0.5, "gamma": 0.99,
                                     "gae_lambda": 0.95, "init_log_std": 0.0, "epochs": 2, "minibatch_size": 64,
                                     "critic_coeff": 1.0, "value_clip": 10.0, "value_clip_style": "rllib",
                                     "normalize_advantage": True}})
     built = [population.Member(f"seed-{s}", s, None, cfg, Path(".")) for s in (0, 1)]
-    pop = population.build(cfg, composition, torch.device("cpu"), built)
+    pop = population.build(cfg, OneDeputy, torch.device("cpu"), built)
     data = next(rollouts(pop.env, pop.sampling, 16 * 16, 16 * 16))
     population.advantages(pop, data)
     data["advantage"][:8] = float("nan")  # member 0's batch is poisoned
@@ -227,15 +232,15 @@ def test_each_member_adapts_and_uses_its_own_kl_coefficient():
     apart, 2 -> 4.5 and 2 -> 0.5 (by hand); then one update of two epochs on a full-batch minibatch gives each
     member the weights of its own networks trained alone (ppo_loss at its coefficient, clip_grad_norm_,
     torch.optim.Adam). The KL term acts from the second epoch on, where the policy has moved off the batch's."""
-    composition = Composition("none", "wrapped", {}, {})
-    cfg = OmegaConf.create({"obs": {"variant": "none"}, "train": {"population_key": None, "population_values": []},
+    cfg = OmegaConf.create({**BARE, "obs": {"variant": "none", "sun_angle_obs": "wrapped"},
+                            "train": {"population_key": None, "population_values": []},
                             "ppo": {"num_envs": 8, "clip_epsilon": 0.3, "entropy_coeff": 0.0, "lr": 1e-2,
                                     "kl_coeff": 2.0, "kl_target": 0.01, "max_grad_norm": 0.5, "gamma": 0.99,
                                     "gae_lambda": 0.95, "init_log_std": 0.0, "epochs": 2, "minibatch_size": 128,
                                     "critic_coeff": 1.0, "value_clip": 10.0, "value_clip_style": "rllib",
                                     "normalize_advantage": True}})
     built = [population.Member(f"seed-{s}", s, None, cfg, Path(".")) for s in (0, 1)]
-    pop = population.build(cfg, composition, torch.device("cpu"), built)
+    pop = population.build(cfg, OneDeputy, torch.device("cpu"), built)
     for _ in range(2):
         population.update_kl_coeffs(pop, torch.tensor([1.0, 1e-4]))  # member 0 far above its target, 1 below
     assert pop.kl_coeff.tolist() == pytest.approx([2.0 * 1.5 * 1.5, 2.0 * 0.5 * 0.5], rel=1e-12)
@@ -440,3 +445,73 @@ def test_a_grid_value_out_of_its_keys_range_is_named(tmp_path):
                        "train.population_values=[1e-3,5.0]", f"hydra.run.dir={tmp_path / 'job'}", *QUIET, check=False)
     assert result.returncode == 2
     assert "train.population member lr-5: ppo.lr must be > 0 and <= 1, got 5" in result.stderr, result.stderr[-2000:]
+
+
+# ------------------------------------------------------------------ a population of teams
+def composed(*overrides: str):
+    schema.register()
+    with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
+        return schema.checked(compose("train", overrides=list(overrides)), schema.TrainConfig)
+
+
+def test_a_team_member_starts_and_makes_the_first_update_of_its_own_team_run():
+    """A population of two teams of 2 (MAPPO, shared policy): member k's networks are those a separate team run of
+    its seed draws (inspection.trainer.build of Team), its advantages are torchrl's GAE on the group's keys with
+    that run's critic, and one update (two epochs of one full-batch minibatch: its order does not matter) leaves
+    it with the weights that run's own ppo_update gives on member k's batch (torch's Adam, clip_grad_norm_, each
+    deputy's advantages standardized apart)."""
+    from inspection.env import GROUP
+    from inspection.ppo import ppo_update
+    from inspection.team.train import Team
+    from inspection.trainer import build
+
+    cfg = composed("+obs=none", "team='2'", "seed=3", "train.population=2", "ppo=fast", "ppo.num_envs=4",
+                   "ppo.batch_size=64", "ppo.minibatch_size=64", "ppo.epochs=2", "ppo.lr=1e-2", "env.max_steps=8", *QUIET)
+    built = [population.Member(name, seed, value, member_cfg, Path("."))
+             for name, seed, value, member_cfg in population.member_configs(cfg)]
+    pop = population.build(cfg, Team, torch.device("cpu"), built)
+    alone = [build(Team(m.cfg, {}), torch.device("cpu"), m.seed) for m in built]
+    for k, learner in enumerate(alone):
+        for network, stacked in ((learner.actor_net, pop.actor), (learner.value_net, pop.critic)):
+            mine = stacked.member_state_dict(k)
+            assert mine.keys() == network.state_dict().keys()
+            assert all(torch.equal(mine[name], value) for name, value in network.state_dict().items())
+    data = next(rollouts(pop.env, pop.sampling, 2 * 64, 2 * 64))  # [8, 16]: 8-step episodes end in it
+    population.advantages(pop, data)
+    flat = data.reshape(2, -1)
+    population.update(pop, flat)
+    for k, learner in enumerate(alone):
+        block = data[4 * k:4 * (k + 1)].exclude((GROUP, "advantage"), (GROUP, "value_target"), (GROUP, "state_value"))
+        with torch.no_grad():
+            learner.gae(block)
+        for key in ("state_value", "advantage", "value_target"):
+            torch.testing.assert_close(data[4 * k:4 * (k + 1)][GROUP, key], block[GROUP, key], rtol=1e-5, atol=1e-5)
+        ppo_update(flat[k].clone(), learner, cfg.ppo, group=GROUP)
+        mine, theirs = pop.actor.member_state_dict(k), learner.actor_net.state_dict()
+        assert max((mine[n] - theirs[n]).abs().max().item() for n in theirs) <= 1e-4, k
+        moved = max((mine[n] - p).abs().max().item() for n, p in build(Team(built[k].cfg, {}), torch.device("cpu"),
+                                                                     built[k].seed).actor_net.state_dict().items())
+        assert moved >= 1e-2, k  # the update moved it (the comparison above means something)
+
+
+@pytest.mark.integration
+def test_a_population_of_teams_writes_team_runs_that_evaluate(tmp_path):
+    job = tmp_path / "job"
+    tiny = ["ppo=fast", "ppo.num_envs=4", "ppo.batch_size=256", "ppo.minibatch_size=128", "ppo.epochs=1",
+            "env.max_steps=20", "train.total_steps=512", "train.eval_episodes=2"]
+    result = run_train("+obs=all", "team=2", "train.population=2", *tiny, f"hydra.run.dir={job}", *QUIET)
+    assert "wrote " in result.stdout and "seed-1" in result.stdout
+    assert find_runs(job) == [job / "seed-0", job / "seed-1"]
+    for seed in (0, 1):
+        member = job / f"seed-{seed}"
+        checkpoint = load_checkpoint(member)
+        assert (checkpoint["num_deputies"], checkpoint["config"]["seed"], checkpoint["collected_steps"]) == (2, seed, 512)
+        assert checkpoint["finished"] and checkpoint["config"]["train"]["population"] == 1
+        assert {"episode/min_pair_distance", "deputy_1/delta_v", "train_eval/mean/reward"} <= tags(member)
+        evaluation = subprocess.run([sys.executable, "-m", "inspection.evaluate", f"run={member}", "episodes=2",
+                                     "max_steps=20", "figures=false", "export=false",
+                                     f"hydra.run.dir={tmp_path / f'ev{seed}'}", *QUIET],
+                                    cwd=REPO, capture_output=True, text=True, timeout=600)
+        assert evaluation.returncode == 0, evaluation.stderr[-2000:]
+        metrics = json.loads((member / "team_evaluation" / "metrics.json").read_text())
+        assert metrics

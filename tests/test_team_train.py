@@ -317,8 +317,9 @@ def test_the_training_env_of_rta_on_filters_the_action_the_env_receives(mode):
     chief; ``rta=off`` builds the plain env."""
     from inspection.dynamics import step
     from inspection.team.train import Team
+    from inspection.trainer import build
 
-    learner = Team(composed("rta=on", f"rta.mode={mode}", "rta.discrete_dt=10"), {}).build(torch.device("cpu"), 0)
+    learner = build(Team(composed("rta=on", f"rta.mode={mode}", "rta.discrete_dt=10"), {}), torch.device("cpu"), 0)
     data = learner.env.rollout(40, toward_teammates_and_chief, break_when_any_done=False)
     raw, applied = data[GROUP, "action"], data["next", GROUP, "action_applied"]
     pushed = toward_teammates_and_chief(data.reshape(-1).clone())[GROUP, "action"].reshape(raw.shape)
@@ -334,7 +335,7 @@ def test_the_training_env_of_rta_on_filters_the_action_the_env_receives(mode):
     pair = (p.unsqueeze(-2) - p.unsqueeze(-3)).norm(dim=-1) + torch.eye(3, dtype=p.dtype) * 1e9
     assert pair.min() >= 10.0 and p.norm(dim=-1).min() >= 10.0
     assert not data["next", "deputy_collision"].any() and not data["next", "crash"].any()
-    plain = Team(composed("rta=off"), {}).build(torch.device("cpu"), 0)
+    plain = build(Team(composed("rta=off"), {}), torch.device("cpu"), 0)
     assert ("next", GROUP, "action_applied") not in plain.env.rollout(2, toward_teammates_and_chief).keys(True)
 
 
@@ -360,8 +361,6 @@ def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_
     ("rta.mode=off", "error: rta.mode=off: the filter is switched off with rta=off; rta.mode is the team filter's, "
                      "one of [decentralized, centralized]"),
     ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0, got -10.0"),
-    ("train.population=2", "error: train.population is one deputy's: a team trains one run per job, got "
-                           "train.population=2"),
     ("lab_noise=on", "error: transforms.lab_noise is one deputy's: a team's env takes the filter (rta) only"),
 ])
 def test_what_a_team_does_not_take_is_one_line_before_any_work(tmp_path, override, message):

@@ -349,7 +349,7 @@ def test_the_act3_curriculum_is_trainer_state_that_a_checkpoint_resumes_mid_peri
     reads the trainer's s."""
     from tensordict import TensorDict
 
-    from inspection.trainer import OneDeputy, curriculum_step, restore, start, write_checkpoint
+    from inspection.trainer import OneDeputy, build, curriculum_step, restore, start, write_checkpoint
 
     from omegaconf import open_dict
 
@@ -365,7 +365,7 @@ def test_the_act3_curriculum_is_trainer_state_that_a_checkpoint_resumes_mid_peri
         done = torch.arange(250).unsqueeze(-1) < ended
         return TensorDict({"next": {"done": done, "num_inspected": torch.full((250, 1), points)}}, batch_size=[250])
 
-    whole = recipe.build(torch.device("cpu"), 0)
+    whole = build(recipe, torch.device("cpu"), 0)
     hook, expected = curriculum_step(whole.env, whole.curriculum), {6: 1.05e-3, 9: 1.05e-3, 12: 1.1e-3, 18: 1.1e-3}
     for call in range(1, 19):
         hook(step(call))
@@ -373,7 +373,7 @@ def test_the_act3_curriculum_is_trainer_state_that_a_checkpoint_resumes_mid_peri
             assert whole.env.base_env.delta_v_scale.item() == pytest.approx(expected[call], rel=1e-6), call  # a float32 step
         if call == 9:
             write_checkpoint(whole, run, recipe, finished=False)
-    resumed = recipe.build(torch.device("cpu"), 0)
+    resumed = build(recipe, torch.device("cpu"), 0)
     restore(resumed, load_checkpoint(tmp_path))
     hook = curriculum_step(resumed.env, resumed.curriculum)
     assert resumed.env.base_env.delta_v_scale.item() == pytest.approx(1.05e-3, rel=1e-6)  # before its first step

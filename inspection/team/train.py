@@ -56,11 +56,13 @@ class Team:
     """A team's run: ``cfg.team`` (M deputies, the policy's and critic's layout), the team env of ``cfg.env`` with
     ``cfg.rta``'s team filter (``rta=on``: ``rta.mode``, decentralized unless given)."""
 
-    group = GROUP
+    group, exclude_dims = GROUP, (-2,)  # the deputy dim of the advantage [minibatch, M, 1]
 
     def __init__(self, cfg: DictConfig, choices: dict):
         self.cfg, team, rta, M = cfg, cfg.team, cfg.rta, cfg.team.num_deputies
         self.rta = OmegaConf.to_container(rta, resolve=True)
+        self.keywords = {"num_deputies": M, "obs": cfg.obs.variant, "sun_angle_obs": cfg.obs.sun_angle_obs,
+                         **OmegaConf.to_container(cfg.env, resolve=True)}
         self.mode = rta.mode if rta.enabled else "off"
         self.tags = TEAM_TAGS if M > 1 else TEAM_TAGS[:-1]  # no pair in a team of one (+inf)
         self.label = f"team train M={M} {team.algorithm} obs={cfg.obs.variant} seed={cfg.seed}"
@@ -68,18 +70,18 @@ class Team:
         self.settings = (f"obs={cfg.obs.variant} M={M} {team.algorithm} policy={team.policy} seed={cfg.seed} "
                          f"ppo={choices.get('ppo', '?')} rta={mode}")
 
-    def build(self, device: torch.device, seed: int) -> Learner:
-        """The team env for ``ppo.num_envs`` teams and fresh networks; the loss and GAE on the group's keys,
-        advantages standardized per deputy."""
-        cfg, ppo, team, obs = self.cfg, self.cfg.ppo, self.cfg.team, self.cfg.obs.variant
-        torch.manual_seed(seed)
-        env = make_env({"num_deputies": team.num_deputies, "obs": obs, "sun_angle_obs": cfg.obs.sun_angle_obs,
-                        **OmegaConf.to_container(cfg.env, resolve=True)}, ppo.num_envs, device, seed, self.rta)
-        actor_net = team_policy_network(obs, team.num_deputies, team.policy, init_log_std=ppo.init_log_std).to(device)
-        value_net = team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device)
-        return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), ppo,
-                            keys=NESTED_KEYS, group=GROUP,
-                            advantage_exclude_dims=(-2,))  # the deputy dim of the advantage [minibatch, M, 1]
+    def make_env(self, num_envs: int, device: torch.device, seed: int):
+        return make_env(self.keywords, num_envs, device, seed, self.rta)
+
+    def networks(self, device: torch.device) -> tuple[torch.nn.Module, torch.nn.Module]:
+        ppo, team, obs = self.cfg.ppo, self.cfg.team, self.cfg.obs.variant
+        return (team_policy_network(obs, team.num_deputies, team.policy, init_log_std=ppo.init_log_std).to(device),
+                team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device))
+
+    def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
+        """The loss and GAE on the group's keys, advantages standardized per deputy."""
+        return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), self.cfg.ppo,
+                            keys=NESTED_KEYS, group=GROUP, advantage_exclude_dims=self.exclude_dims)
 
     def episodes(self, data) -> tuple[dict, dict]:
         """The ended team episodes' :data:`TEAM_TAGS` and each deputy's ΔV and return (``deputy_<i>/``)."""
@@ -90,10 +92,10 @@ class Team:
                    for i, mean in enumerate(values.mean(0).tolist())} if done.any() else {}
         return {key: metrics[key] for key in self.tags}, scalars
 
-    def checkpoint_fields(self, learner: Learner) -> dict:
+    def checkpoint_fields(self, env) -> dict:
         team = self.cfg.team
         return {"obs": self.cfg.obs.variant, "sun_angle_obs": self.cfg.obs.sun_angle_obs, "hidden": list(HIDDEN),
-                "composition": None, "num_deputies": team.num_deputies, "env": env_keywords(learner.env.base_env),
+                "composition": None, "num_deputies": team.num_deputies, "env": env_keywords(env.base_env),
                 "policy": team.policy, "algorithm": team.algorithm, "critic": TEAM_ALGORITHMS[team.algorithm]}
 
     def hparams(self, writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
@@ -110,11 +112,11 @@ class Team:
         writer.file_writer.add_summary(experiment)
         writer.file_writer.add_summary(session_start)
 
-    def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
+    def evaluate(self, actor_net: torch.nn.Module, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
         """``train.eval_episodes`` deterministic team episodes in the run's own env, its filter too."""
         episodes = run.cfg.train.eval_episodes
-        env = make_env(env_keywords(learner.env.base_env), episodes, run.device, run.cfg.train.eval_seed, self.rta)
-        metrics, _ = run_team_episodes(deterministic_team_policy(learner.actor_net), env)
+        env = self.make_env(episodes, run.device, run.cfg.train.eval_seed)
+        metrics, _ = run_team_episodes(deterministic_team_policy(actor_net), env)
         write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys=self.tags)
         result = summarize(metrics)
         return result, (
