@@ -161,8 +161,13 @@ def _upgraded(checkpoint):
     if not (is_team(checkpoint) and checkpoint.get("format") == TEAM_CHECKPOINT_FORMAT
             and checkpoint.get("version") == 1 and isinstance(env, dict)):
         return checkpoint
+    config = dict(checkpoint.get("config") or {})
+    rta = config.get("rta")
+    if isinstance(rta, dict) and "enabled" not in rta:  # its rta.mode: off | a filter mode, now rta=off|on + mode
+        mode = rta.get("mode", "off")
+        config["rta"] = {**rta, "enabled": mode != "off", "mode": "decentralized" if mode == "off" else mode}
     return {**checkpoint, "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "composition": None,
-            **{key: env.get(key) for key in ("num_deputies", "obs", "sun_angle_obs")}}
+            "config": config, **{key: env.get(key) for key in ("num_deputies", "obs", "sun_angle_obs")}}
 
 
 def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:

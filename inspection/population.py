@@ -4,11 +4,11 @@
     python -m inspection.train +obs=all ppo=fast train.population=3 train.population_key=ppo.lr \\
         'train.population_values=[1e-4,2e-4,4e-4]'                                   # a grid at one seed
 
-A member is a run with its own folder, networks, Adam state, KL coefficient, learning rate and act3 Δv scale,
-written in a separate run's format; the members share one env of K × ``ppo.num_envs``, one collection, stacked
-matmuls (:class:`StackedMLP`) and one Adam over the stacked tensors (:class:`StackedAdam`). The population's state
-is ``<job>/checkpoints/population.pt`` (atomic, written before the members' files). Equivalence to separate runs
-is statistical, not bitwise; a member whose update is not finite is stopped alone (the docs say how).
+A member is a run (one deputy's or a team's: an :class:`inspection.trainer.Recipe`) with its own folder, networks,
+Adam state, KL coefficient, learning rate and act3 Δv curriculum, written in a separate run's format; the members
+share one env of K × ``ppo.num_envs``, one collection (:func:`inspection.trainer.collect_and_update`), stacked
+matmuls (:class:`inspection.stacked.Stacked`) and one Adam over the stacked tensors. The population's state is
+``<job>/checkpoints/population.pt`` (atomic, written before the members' files).
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from torchrl.objectives.value.functional import vec_generalized_advantage_estima
 
 from inspection import runs, schema
 from inspection.checkpoint import Checkpoint, non_finite_tensors, save_checkpoint
-from inspection.collect import rollouts
 from inspection.task import AdaptiveDeltaVScale
 from inspection.networks import SamplingPolicy
 from inspection.progress import Progress
@@ -392,7 +391,10 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
                  run.num_iterations, batch_size, K * cfg.ppo.num_envs, run.device, torch.get_num_threads())
         progress = Progress(K * run.total_steps, f"train population K={K} obs={cfg.obs.variant}", setting=cfg.progress,
                             every=cfg.progress_every, initial=K * population.collected, logger=log)
-        stopped = loop(population, run, members, member_runs, writers, progress)
+        stopped, _ = single.collect_and_update(
+            population, run, progress, functools.partial(iteration, population, run, members, member_runs, writers,
+                                                         progress),
+            functools.partial(save, population, run, members, member_runs), members=K)
         progress.close()
         summary = {"run_dir": str(run_dir), "members": [str(m.folder) for m in members], "collected_steps": population.collected,
                    "total_steps": run.total_steps, "iteration": population.iteration, "stopped": stopped,
@@ -419,47 +421,27 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     return summary
 
 
-def loop(population: Population, run: single.Run, members, member_runs, writers, progress) -> bool:
-    """Collect and learn until the budget is collected (or ``train.stop_after_iterations``); returns whether it
-    stopped early. Checkpoints every ``train.checkpoint_every`` iterations, and on a stop signal before it raises
-    :class:`inspection.runs.Stopped` (``inspection.trainer.stop_at_safe_point``)."""
-    cfg, K = run.cfg, population.members
-    start_iteration = population.iteration
-    remaining = run.num_iterations - population.iteration
-    batches = rollouts(population.env, population.sampling, K * cfg.ppo.batch_size, remaining * K * cfg.ppo.batch_size,
-                       single.curriculum_step(population.env, population.curriculum))
-    checkpoint = functools.partial(save, population, run, members, member_runs)
-    tick = time.perf_counter()
-    for data in batches:
-        collect_s = time.perf_counter() - tick
-        tick = time.perf_counter()
-        population.iteration += 1
-        population.collected += cfg.ppo.batch_size
-        advantages(population, data)
-        flat = data.reshape(K, -1)
-        saved = ([p.detach().clone() for p in population.parameters], population.optimizer.snapshot())
-        means = update(population, flat)
-        for k in stop_diverged(population, means, saved):
-            log.warning("member %s diverged at iteration %d (not finite: %s); it stops with its last finite networks, "
-                        "the others go on", members[k].name, population.iteration,
-                        ", ".join(key for key, v in means.items() if not torch.isfinite(v[k])))
-            single.save_state(member_runs[k], member_state(population, k, members[k], run, False),
-                              population.collected)
-        if not population.alive.any():
-            raise TrainingDiverged(f"every member of the population diverged by iteration {population.iteration}")
-        episodes = log_members(population, writers, data, flat, means, collect_s, time.perf_counter() - tick)
-        update_kl_coeffs(population, means["kl"])
-        progress.update(K * cfg.ppo.batch_size, **progress_fields(episodes, means, population.alive))
-        unfinished = population.iteration < run.num_iterations
-        if population.iteration % cfg.train.checkpoint_every == 0 and unfinished:
-            checkpoint(finished=False)
-        if unfinished:
-            single.stop_at_safe_point(population.iteration, population.collected, run.total_steps, checkpoint, progress)
-        if cfg.train.stop_after_iterations is not None and unfinished \
-                and population.iteration - start_iteration >= cfg.train.stop_after_iterations:
-            return True
-        tick = time.perf_counter()
-    return False
+def iteration(population: Population, run: single.Run, members, member_runs, writers, progress, data,
+              collect_s: float) -> dict:
+    """Learn from one batch ``data`` [K·E, T] (member-major) collected in ``collect_s``: GAE, the update, members
+    that diverge stopped alone (their own checkpoint written), each member's log, KL coefficient and the progress
+    line. Returns the means ([K] per key)."""
+    tick, K = time.perf_counter(), population.members
+    advantages(population, data)
+    flat = data.reshape(K, -1)
+    saved = ([p.detach().clone() for p in population.parameters], population.optimizer.snapshot())
+    means = update(population, flat)
+    for k in stop_diverged(population, means, saved):
+        log.warning("member %s diverged at iteration %d (not finite: %s); it stops with its last finite networks, "
+                    "the others go on", members[k].name, population.iteration,
+                    ", ".join(key for key, v in means.items() if not torch.isfinite(v[k])))
+        single.save_state(member_runs[k], member_state(population, k, members[k], run, False), population.collected)
+    if not population.alive.any():
+        raise TrainingDiverged(f"every member of the population diverged by iteration {population.iteration}")
+    episodes = log_members(population, writers, data, flat, means, collect_s, time.perf_counter() - tick)
+    update_kl_coeffs(population, means["kl"])
+    progress.update(K * run.cfg.ppo.batch_size, **progress_fields(episodes, means, population.alive))
+    return means
 
 
 def final_evaluations(population: Population, members, member_runs, writers) -> list | None:

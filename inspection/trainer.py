@@ -395,11 +395,11 @@ def progress_fields(episodes: dict, means: dict) -> dict:
             "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
 
 
-def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, data,
-              collect_s: float) -> tuple[dict, dict]:
+def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, progress: Progress, data,
+              collect_s: float) -> dict:
     """Learn from one batch ``data`` [num_envs, T] (a team's deputies at [num_envs, T, M]) collected in ``collect_s``
     and log it: GAE with the critic that collected it, :func:`ppo_update`, :func:`log_iteration` and the recipe's
-    further scalars. Returns the ended episodes' metrics and the means."""
+    further scalars, then adapt the KL coefficient and update ``progress``. Returns the means."""
     tick = time.perf_counter()
     episodes, scalars = recipe.episodes(data)
     with torch.no_grad():  # advantages with the critic that collected the batch
@@ -411,7 +411,9 @@ def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter,
                   collect_s, time.perf_counter() - tick, group=recipe.group)
     for tag, value in scalars.items():
         writer.add_scalar(tag, value, learner.collected)
-    return episodes, means
+    learner.kl_coeff = update_kl_coeff(learner.kl_coeff, means["kl"], run.cfg.ppo.kl_target)
+    progress.update(data.numel(), **progress_fields(episodes, means))
+    return means
 
 
 def curriculum_step(env, curriculum: AdaptiveDeltaVScale):
@@ -444,28 +446,27 @@ def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, p
                        "checkpoint written")
 
 
-def collect_and_update(learner: Learner, run: Run, progress: Progress, step, save) -> tuple[bool, dict | None]:
-    """Collect ``ppo.batch_size`` steps at a time and learn from them (``step(data, collect_s)`` returns the
-    episodes and means of :func:`iteration`), then adapt the KL coefficient, until the budget is collected or
+def collect_and_update(learner, run: Run, progress: Progress, step, save, members: int = 1) -> tuple[bool, dict | None]:
+    """Collect ``ppo.batch_size`` steps at a time (of each of ``members`` runs: a population's) and learn from them
+    (``step(data, collect_s)`` returns the means, :func:`iteration`), until the budget is collected or
     ``train.stop_after_iterations`` more iterations are done; ``save(finished=False)`` every
     ``train.checkpoint_every`` iterations, and before it raises :class:`inspection.runs.Stopped` on a stop signal
-    (:func:`stop_at_safe_point`). Returns whether it stopped early and the first iteration's means.
-   """
+    (:func:`stop_at_safe_point`). ``learner``: a :class:`inspection.ppo.Learner` or a population, whose ``env``,
+    ``sampling``, ``curriculum``, ``iteration`` and ``collected`` (one run's steps) it uses. Returns whether it
+    stopped early and the first iteration's means."""
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
     stopped, first_iteration = False, None
-    batches = rollouts(learner.env, learner.sampling, batch_size, remaining * batch_size,
+    batches = rollouts(learner.env, learner.sampling, members * batch_size, remaining * members * batch_size,
                        curriculum_step(learner.env, learner.curriculum))
     tick = time.perf_counter()
     for data in batches:
         collect_s = time.perf_counter() - tick
         learner.iteration += 1
-        learner.collected += data.numel()
-        episodes, means = step(data, collect_s)
+        learner.collected += batch_size
+        means = step(data, collect_s)
         if first_iteration is None:
             first_iteration = {"iteration": learner.iteration, **means}
-        learner.kl_coeff = update_kl_coeff(learner.kl_coeff, means["kl"], run.cfg.ppo.kl_target)
-        progress.update(data.numel(), **progress_fields(episodes, means))
         unfinished = learner.iteration < run.num_iterations
         if learner.iteration % train_cfg.checkpoint_every == 0 and unfinished:
             save(finished=False)
@@ -503,7 +504,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
     save = functools.partial(write_checkpoint, learner, run, recipe)
     stopped, first_iteration = collect_and_update(learner, run, progress,
-                                                  functools.partial(iteration, learner, run, recipe, writer), save)
+                                                  functools.partial(iteration, learner, run, recipe, writer, progress), save)
     progress.close()
     summary = {"run_dir": str(run_dir), "collected_steps": learner.collected, "total_steps": run.total_steps,
                "iteration": learner.iteration, "wall_time_s": time.perf_counter() - started,

@@ -254,6 +254,30 @@ def test_resume_after_one_iteration_ends_at_the_uninterrupted_step_count(tiny_ru
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize("mode", ["off", "centralized"])
+def test_a_stopped_team_run_of_the_earlier_format_resumes_with_its_filter(tmp_path, mode):
+    """A team checkpoint as the earlier team entry point wrote it ("inspection-team-ppo", 1: no num_deputies, obs
+    or composition; its config's filter ``rta.mode``, "off" or a mode, without ``rta.enabled``) resumes with
+    ``inspection.train train.resume=``: "off" as rta=off, a mode as rta=on with that mode."""
+    run_dir = tmp_path / "run"
+    run_team_train("+obs=all", "team=2", "seed=0", *TINY, "rta=on", "rta.mode=centralized", "train.checkpoint_every=1",
+                   "train.stop_after_iterations=1", f"hydra.run.dir={run_dir}")
+    path = run_dir / "checkpoints" / "last.pt"
+    old = torch.load(path, weights_only=True)
+    for key in ("num_deputies", "obs", "sun_angle_obs", "composition"):
+        del old[key]
+    old["config"] = {key: value for key, value in old["config"].items() if key not in ("transforms", "lab_noise")}
+    old.update(format="inspection-team-ppo", version=1)
+    old["config"]["rta"] = {"mode": mode, "discrete_dt": None}
+    save_checkpoint(path, old)
+    resumed = run_team_train(f"train.resume={run_dir}", "train.stop_after_iterations=null", *QUIET)
+    assert "resuming" in resumed.stdout and "done: 768 steps, 3 iterations" in resumed.stdout
+    assert f"rta={mode}, " in resumed.stdout + resumed.stderr  # the start line
+    stored = load_team_checkpoint(run_dir)["config"]["rta"]
+    assert (stored["enabled"], stored["mode"]) == (mode != "off", "decentralized" if mode == "off" else mode)
+
+
+@pytest.mark.integration
 @pytest.mark.parametrize("override, message", [
     ("team.num_deputies=9", "error: team.num_deputies must be >= 1 and <= 8, got 9"),
     ("team.algorithm=xyz", "error: Error merging override team.algorithm=xyz: Invalid value 'xyz', expected one of "
