@@ -56,18 +56,11 @@ def check_positive(name: str, value) -> None:
 
 def check_batch_size(batch_size) -> torch.Size:
     """``B`` or ``[B]`` (an integer >= 1) as ``torch.Size([B])``; a clear error for anything else."""
-    given = batch_size
-    if isinstance(batch_size, int) and not isinstance(batch_size, bool):
-        batch_size = [batch_size]
-    if (
-        not isinstance(batch_size, (list, tuple, torch.Size))
-        or len(batch_size) != 1
-        or isinstance(batch_size[0], bool)
-        or not isinstance(batch_size[0], int)
-        or batch_size[0] < 1
-    ):
-        raise ValueError(f"batch_size must be an integer B >= 1 or [B], got {given!r}")
-    return torch.Size(batch_size)
+    size = [batch_size] if isinstance(batch_size, int) and not isinstance(batch_size, bool) else batch_size
+    if not isinstance(size, (list, tuple, torch.Size)) or len(size) != 1 or isinstance(size[0], bool) \
+            or not isinstance(size[0], int) or size[0] < 1:
+        raise ValueError(f"batch_size must be an integer B >= 1 or [B], got {batch_size!r}")
+    return torch.Size(size)
 
 
 class InspectionEnv(EnvBase):

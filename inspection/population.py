@@ -401,9 +401,6 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
                    "diverged": {members[k].name: it for k, it in population.diverged_at.items()},
                    "wall_time_s": time.perf_counter() - started, "eval": None}
         if stopped:
-            log.info("stopped after iteration %d (train.stop_after_iterations=%d); continue with: python -m "
-                     "inspection.train train.resume=%s", population.iteration, cfg.train.stop_after_iterations,
-                     runs.shown(run_dir))
             return summary
         save(population, run, members, member_runs, finished=True)
         summary["eval"] = final_evaluations(population, members, member_runs, writers)

@@ -42,20 +42,6 @@ class StackedMLP(nn.Module):
                 x = torch.tanh(x)
         return x
 
-    def member_state_dict(self, k: int) -> dict[str, torch.Tensor]:
-        """Member k's weights as its ``nn.Sequential``'s ``state_dict``."""
-        out = {}
-        for name, weight, bias in zip(self.layers, self.weights, self.biases):
-            out[f"{name}.weight"] = weight[k].detach().clone()
-            out[f"{name}.bias"] = bias[k].detach().clone()
-        return out
-
-    @torch.no_grad()
-    def load_member(self, k: int, state: dict) -> None:
-        for name, weight, bias in zip(self.layers, self.weights, self.biases):
-            weight[k].copy_(state[f"{name}.weight"])
-            bias[k].copy_(state[f"{name}.bias"])
-
 
 def _is_mlp(module: nn.Module) -> bool:
     return type(module) is nn.Sequential and all(type(m) in (nn.Linear, nn.Tanh) for m in module)
@@ -93,14 +79,19 @@ class Stacked(nn.Module):
         """In the order of the member network's ``parameters()`` (Adam's state order)."""
         return [p for mlp in self.mlps for p in mlp.ordered_parameters()]
 
-    def member_state_dict(self, k: int) -> dict[str, torch.Tensor]:
-        return {f"{path}.{name}" if path else name: value for path, mlp in zip(self.paths, self.mlps)
-                for name, value in mlp.member_state_dict(k).items()}
+    def _tensors(self):
+        """(state_dict name, stacked tensor) of every weight and bias."""
+        return [(f"{path}.{layer}.{kind}".lstrip("."), tensor) for path, mlp in zip(self.paths, self.mlps)
+                for layer, weight, bias in zip(mlp.layers, mlp.weights, mlp.biases)
+                for kind, tensor in (("weight", weight), ("bias", bias))]
 
+    def member_state_dict(self, k: int) -> dict[str, torch.Tensor]:
+        return {name: tensor[k].detach().clone() for name, tensor in self._tensors()}
+
+    @torch.no_grad()
     def load_member(self, k: int, state: dict) -> None:
-        for path, mlp in zip(self.paths, self.mlps):
-            mlp.load_member(k, {name[len(path) + 1:] if path else name: value for name, value in state.items()
-                                if not path or name.startswith(f"{path}.")})
+        for name, tensor in self._tensors():
+            tensor[k].copy_(state[name])
 
     def member(self, k: int) -> nn.Module:
         """Member k's own network (a copy of the network type it was stacked from)."""

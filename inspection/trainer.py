@@ -156,12 +156,6 @@ def check_resume(cfg: DictConfig, checkpoint: dict) -> None:
 
 
 # ------------------------------------------------------------------ helpers
-def finished_episodes(data) -> dict[str, torch.Tensor]:
-    """docs/observations_and_reward.md metrics of the episodes that ended in a collected batch [B, T] (each [n_ended])."""
-    done = data["next", "done"].squeeze(-1)
-    return episode_metrics(data["next"][done])
-
-
 def rng_state(env) -> dict:
     state = {"torch": torch.get_rng_state(), "env": env.base_env.rng.get_state()}
     if torch.cuda.is_available():
@@ -185,26 +179,19 @@ def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict,
         for key, value in episodes.items():
             writer.add_scalar(f"episode/{key}", value.mean().item(), step)
         writer.add_scalar("episode/count", episodes["reward"].numel(), step)
-    writer.add_scalar("loss/objective", means["objective"], step)
-    writer.add_scalar("loss/critic", means["critic"], step)
-    writer.add_scalar("loss/kl_penalty", kl_coeff * means["kl"], step)
-    writer.add_scalar("loss/entropy", means.get("entropy_loss", 0.0), step)
-    writer.add_scalar("loss/total", means["total"], step)
-    writer.add_scalar("train/kl", means["kl"], step)
-    writer.add_scalar("train/kl_coeff", kl_coeff, step)
-    writer.add_scalar("train/clip_fraction", means["clip_fraction"], step)
-    writer.add_scalar("train/explained_variance",
-                      explained_variance(flat[group_key(group, "value_target")], flat[group_key(group, "state_value")]), step)
-    if "value_clip_fraction" in means:
-        writer.add_scalar("train/value_clip_fraction", means["value_clip_fraction"], step)
-    writer.add_scalar("train/learning_rate", learning_rate, step)
-    writer.add_scalar("train/action_std", flat[group_key(group, "scale")].mean().item(), step)
-    writer.add_scalar("train/entropy", means["entropy"], step)
-    writer.add_scalar("train/grad_norm", means["grad_norm"], step)
-    writer.add_scalar("perf/env_steps_per_s", steps / collect_s, step)
-    writer.add_scalar("perf/steps_per_s", steps / (collect_s + update_s), step)
-    writer.add_scalar("perf/collect_s", collect_s, step)
-    writer.add_scalar("perf/update_s", update_s, step)
+    value = lambda name: flat[group_key(group, name)]  # noqa: E731
+    scalars = {
+        "loss/objective": means["objective"], "loss/critic": means["critic"], "loss/kl_penalty": kl_coeff * means["kl"],
+        "loss/entropy": means.get("entropy_loss", 0.0), "loss/total": means["total"], "train/kl": means["kl"],
+        "train/kl_coeff": kl_coeff, "train/clip_fraction": means["clip_fraction"],
+        "train/explained_variance": explained_variance(value("value_target"), value("state_value")),
+        **({"train/value_clip_fraction": means["value_clip_fraction"]} if "value_clip_fraction" in means else {}),
+        "train/learning_rate": learning_rate, "train/action_std": value("scale").mean().item(),
+        "train/entropy": means["entropy"], "train/grad_norm": means["grad_norm"],
+        "perf/env_steps_per_s": steps / collect_s, "perf/steps_per_s": steps / (collect_s + update_s),
+        "perf/collect_s": collect_s, "perf/update_s": update_s}
+    for tag, scalar in scalars.items():
+        writer.add_scalar(tag, scalar, step)
 
 
 def final_evaluation(policy: DeterministicPolicy, episodes: int, seed: int, device, writer: SummaryWriter) -> dict:
@@ -309,7 +296,8 @@ class OneDeputy:
                             value_operator(value_net), self.cfg.ppo)
 
     def episodes(self, data) -> tuple[dict, dict]:
-        return finished_episodes(data), {}
+        """docs/observations_and_reward.md metrics of the episodes that ended in a batch [B, T] (each [n_ended])."""
+        return episode_metrics(data["next"][data["next", "done"].squeeze(-1)]), {}
 
     def checkpoint_fields(self, env) -> dict:
         composition = self.composition
@@ -474,6 +462,9 @@ def collect_and_update(learner, run: Run, progress: Progress, step, save, member
             stop_at_safe_point(learner.iteration, learner.collected, run.total_steps, save, progress)
         if train_cfg.stop_after_iterations is not None and unfinished \
                 and learner.iteration - start_iteration >= train_cfg.stop_after_iterations:
+            log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
+                     "python -m inspection.train train.resume=%s", learner.iteration, train_cfg.stop_after_iterations,
+                     learner.collected, run.total_steps, runs.shown(run.run_dir))
             stopped = True
             break
         tick = time.perf_counter()
@@ -510,9 +501,6 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
                "iteration": learner.iteration, "wall_time_s": time.perf_counter() - started,
                "first_iteration": first_iteration, "stopped": stopped, "eval": None}
     if stopped:
-        log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
-                 "python -m inspection.train train.resume=%s", learner.iteration, cfg.train.stop_after_iterations,
-                 learner.collected, run.total_steps, runs.shown(run_dir))
         writer.close()
         return summary
     save(finished=True)

@@ -25,7 +25,7 @@ from inspection.collect import rollouts
 from inspection.task import ACT3_SCALE_PERIOD, AdaptiveDeltaVScale
 from inspection.networks import policy_network, value_network, value_operator
 from inspection.ppo import MINIBATCH_KEYS, ppo_loss
-from inspection.stacked import MemberView, StackedAdam, StackedMLP, clip_grad_norms
+from inspection.stacked import MemberView, Stacked, StackedAdam, StackedMLP, clip_grad_norms
 from inspection.trainer import OneDeputy
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,7 +43,7 @@ def members(K=3, obs="all", seed=0):
 # ------------------------------------------------------------------ the stacked parts
 def test_a_stacked_mlp_gives_each_member_its_own_networks_outputs():
     actors, _ = members()
-    stacked = StackedMLP(actors)
+    stacked = Stacked(actors)
     x = torch.randn(3, 17, 11)
     out = stacked(x)
     for k, actor in enumerate(actors):
