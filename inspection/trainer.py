@@ -423,8 +423,7 @@ def curriculum_step(env, curriculum: AdaptiveDeltaVScale):
 
 def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, progress: Progress) -> None:
     """Between iterations (the networks, Adam, counters and RNG agree: what a checkpoint holds), on a stop signal
-    (:func:`inspection.runs.stop_signal`): ``save(finished=False)``, then :class:`inspection.runs.Stopped`.
-    Shared with :mod:`inspection.population`."""
+    (:func:`inspection.runs.stop_signal`): ``save(finished=False)``, then :class:`inspection.runs.Stopped`."""
     name = runs.stop_signal()
     if name is None:
         return
@@ -508,8 +507,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
 
 def stopped_before_training() -> None:
-    """A stop signal that came while the run was being set up: :class:`inspection.runs.Stopped`, before anything of
-    the run's own is written. Shared with :mod:`inspection.population`."""
+    """A stop signal during the set-up of a run or population: :class:`inspection.runs.Stopped`, nothing written."""
     name = runs.stop_signal()
     if name is not None:
         raise runs.Stopped(f"stopped by {name} before training began, nothing new written")
