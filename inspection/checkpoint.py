@@ -10,7 +10,7 @@ A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can re
 | ``value`` | the critic MLP (empty in a slim checkpoint) |
 | ``composition`` | the env it trained in: ``inspection.factory.Composition.to_dict`` (obs, env keywords, a team's with ``num_deputies``, transform specs by slot) |
 | ``config``, ``choices`` | the run's resolved config and its group choices |
-| ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only; ``env_state``: the act3 reward's adaptive Δv scale, ``AdaptiveDeltaVScale.state_dict``) |
+| ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only; ``env_state``: the trainer's act3 Δv curriculum, ``AdaptiveDeltaVScale.state_dict``) |
 | ``num_deputies`` | absent or None: one deputy; M: a team (``inspection.train team=M``) |
 | ``policy``, ``algorithm``, ``critic`` | a team's: shared or per_deputy; mappo or ippo; centralized or per_deputy |
 
@@ -164,9 +164,16 @@ def _upgraded(checkpoint):
     if checkpoint.get("format") == TEAM_CHECKPOINT_FORMAT and checkpoint.get("version") == 1:
         checkpoint = {**checkpoint, "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                       "num_deputies": env.get("num_deputies")}
+    config = dict(checkpoint.get("config") or {})
+    rta = config.get("rta")
+    if isinstance(rta, dict) and "enabled" not in rta:  # its rta.mode: off | a filter mode, now rta=off|on + mode
+        mode = rta.get("mode", "off")
+        config["rta"] = {**rta, "enabled": mode != "off", "mode": "decentralized" if mode == "off" else mode}
+    if isinstance(config.get("rta"), dict) and "transforms" not in config:  # the filter's slot, as train.yaml has it
+        config["transforms"] = {"rta": config["rta"]}
     composition = {"obs": env.get("obs"), "sun_angle_obs": env.get("sun_angle_obs", "wrapped"), "transforms": {},
                    "env": {k: v for k, v in env.items() if k not in ("obs", "sun_angle_obs")}}
-    return {**checkpoint, "composition": composition,
+    return {**checkpoint, "composition": composition, "config": config,
             "obs": composition["obs"], "sun_angle_obs": composition["sun_angle_obs"]}
 
 

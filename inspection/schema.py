@@ -384,9 +384,6 @@ class TrainConfig(RunSchema):
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
         if node.team.num_deputies is None:
             return []
-        if node.train.population != 1:
-            return [f"train.population is one deputy's: a team trains one run per job, got "
-                    f"train.population={node.train.population}"]
         noise = node.transforms.get("lab_noise")
         if noise is not None and noise.get("enabled", True):
             return [f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={OmegaConf.to_container(noise)}"]

@@ -34,6 +34,7 @@ from inspection.ppo import Learner, group_key, make_learner, ppo_update, update_
 from inspection.progress import Progress
 from inspection.rollout import episode_metrics, evaluate, summarize
 from inspection.schema import ConfigError
+from inspection.task import AdaptiveDeltaVScale
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series, write_hparams
 
 log = logging.getLogger(__name__)
@@ -184,26 +185,19 @@ def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict,
         for key, value in episodes.items():
             writer.add_scalar(f"episode/{key}", value.mean().item(), step)
         writer.add_scalar("episode/count", episodes["reward"].numel(), step)
-    writer.add_scalar("loss/objective", means["objective"], step)
-    writer.add_scalar("loss/critic", means["critic"], step)
-    writer.add_scalar("loss/kl_penalty", kl_coeff * means["kl"], step)
-    writer.add_scalar("loss/entropy", means.get("entropy_loss", 0.0), step)
-    writer.add_scalar("loss/total", means["total"], step)
-    writer.add_scalar("train/kl", means["kl"], step)
-    writer.add_scalar("train/kl_coeff", kl_coeff, step)
-    writer.add_scalar("train/clip_fraction", means["clip_fraction"], step)
-    writer.add_scalar("train/explained_variance",
-                      explained_variance(flat[group_key(group, "value_target")], flat[group_key(group, "state_value")]), step)
-    if "value_clip_fraction" in means:
-        writer.add_scalar("train/value_clip_fraction", means["value_clip_fraction"], step)
-    writer.add_scalar("train/learning_rate", learning_rate, step)
-    writer.add_scalar("train/action_std", flat[group_key(group, "scale")].mean().item(), step)
-    writer.add_scalar("train/entropy", means["entropy"], step)
-    writer.add_scalar("train/grad_norm", means["grad_norm"], step)
-    writer.add_scalar("perf/env_steps_per_s", steps / collect_s, step)
-    writer.add_scalar("perf/steps_per_s", steps / (collect_s + update_s), step)
-    writer.add_scalar("perf/collect_s", collect_s, step)
-    writer.add_scalar("perf/update_s", update_s, step)
+    value = lambda name: flat[group_key(group, name)]  # noqa: E731
+    scalars = {
+        "loss/objective": means["objective"], "loss/critic": means["critic"], "loss/kl_penalty": kl_coeff * means["kl"],
+        "loss/entropy": means.get("entropy_loss", 0.0), "loss/total": means["total"], "train/kl": means["kl"],
+        "train/kl_coeff": kl_coeff, "train/clip_fraction": means["clip_fraction"],
+        "train/explained_variance": explained_variance(value("value_target"), value("state_value")),
+        **({"train/value_clip_fraction": means["value_clip_fraction"]} if "value_clip_fraction" in means else {}),
+        "train/learning_rate": learning_rate, "train/action_std": value("scale").mean().item(),
+        "train/entropy": means["entropy"], "train/grad_norm": means["grad_norm"],
+        "perf/env_steps_per_s": steps / collect_s, "perf/steps_per_s": steps / (collect_s + update_s),
+        "perf/collect_s": collect_s, "perf/update_s": update_s}
+    for tag, scalar in scalars.items():
+        writer.add_scalar(tag, scalar, step)
 
 
 def final_evaluation(policy: DeterministicPolicy, episodes: int, seed: int, device, writer: SummaryWriter) -> dict:
@@ -246,32 +240,47 @@ class Recipe(Protocol):
     """What the loop asks of the kind of run it trains, made from the validated config and the group choices:
     one deputy (:class:`OneDeputy`) or a team (``inspection.team.train.Team``)."""
 
+    cfg: DictConfig
     group: str | None  # the agent group holding the batch's values and the policy's scale (None: top-level keys)
+    exclude_dims: tuple  # the advantage's dims standardized apart (a team's deputies: (-2,))
     label: str  # the progress line's name of the run
     settings: str  # the start line's: obs, seed, preset, filter, ...
 
-    def build(self, device: torch.device, seed: int) -> Learner:
-        """The env for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)`` in this order:
-        env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
+    def make_env(self, num_envs: int, device: torch.device, seed: int):
+        """The run's training env (a ``TransformedEnv``) of ``num_envs`` envs or teams."""
+
+    def networks(self, device: torch.device) -> tuple[torch.nn.Module, torch.nn.Module]:
+        """Fresh policy and critic networks, drawn from torch's global generator in this order."""
+
+    def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
+        """GAE and Adam for ``env`` and the networks (:func:`inspection.ppo.make_learner`)."""
 
     def episodes(self, data) -> tuple[dict, dict]:
         """A batch's ended episodes' metrics (logged as ``episode/<key>``) and further scalars by tag."""
 
-    def checkpoint_fields(self, learner: Learner) -> dict:
+    def checkpoint_fields(self, env) -> dict:
         """The :class:`inspection.checkpoint.Checkpoint` fields beside the training state."""
 
     def hparams(self, writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
         """The run's row in TensorBoard's HPARAMS tab."""
 
-    def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
-        """``train.eval_episodes`` deterministic episodes from ``train.eval_seed`` into TensorBoard: their summary
-        and the closing line's words for it."""
+    def evaluate(self, actor_net: torch.nn.Module, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
+        """``train.eval_episodes`` deterministic episodes of the policy ``actor_net`` from ``train.eval_seed`` into
+        TensorBoard: their summary and the closing line's words for it."""
+
+
+def build(recipe: Recipe, device: torch.device, seed: int) -> Learner:
+    """The recipe's env for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)`` in this
+    order: env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
+    torch.manual_seed(seed)
+    env = recipe.make_env(recipe.cfg.ppo.num_envs, device, seed)
+    return recipe.learner(env, *recipe.networks(device))
 
 
 class OneDeputy:
     """One deputy's run: the env of its composition (``env`` and the ``transforms`` slots), the MLP policy and critic."""
 
-    group = None
+    group, exclude_dims = None, ()
 
     def __init__(self, cfg: DictConfig, choices: dict):
         self.cfg, obs = cfg, cfg.obs.variant
@@ -281,28 +290,31 @@ class OneDeputy:
         self.settings = (f"obs={obs} seed={cfg.seed} ppo={choices.get('ppo', '?')} "
                          f"rta={'on' if self.composition.enabled('rta') else 'off'}")
 
-    def build(self, device: torch.device, seed: int) -> Learner:
-        ppo, obs = self.cfg.ppo, self.cfg.obs.variant
-        torch.manual_seed(seed)
-        env = self.composition.build(ppo.num_envs, device=device, seed=seed)
-        actor_net = policy_network(obs, init_log_std=ppo.init_log_std).to(device)
-        value_net = value_network(obs).to(device)
+    def make_env(self, num_envs: int, device: torch.device, seed: int):
+        return self.composition.build(num_envs, device=device, seed=seed)
+
+    def networks(self, device: torch.device) -> tuple[torch.nn.Module, torch.nn.Module]:
+        obs = self.cfg.obs.variant
+        return policy_network(obs, init_log_std=self.cfg.ppo.init_log_std).to(device), value_network(obs).to(device)
+
+    def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
         return make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
-                            value_operator(value_net), ppo)
+                            value_operator(value_net), self.cfg.ppo)
 
     def episodes(self, data) -> tuple[dict, dict]:
-        return finished_episodes(data), {}
+        """docs/observations_and_reward.md metrics of the episodes that ended in a batch [B, T] (each [n_ended])."""
+        return episode_metrics(data["next"][data["next", "done"].squeeze(-1)]), {}
 
-    def checkpoint_fields(self, learner: Learner) -> dict:
+    def checkpoint_fields(self, env) -> dict:
         composition = self.composition
         return {"obs": composition.obs, "sun_angle_obs": composition.sun_angle_obs, "hidden": list(HIDDEN),
                 "composition": composition.to_dict()}
 
     hparams = staticmethod(write_hparams)
 
-    def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
+    def evaluate(self, actor_net: torch.nn.Module, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
         episodes = run.cfg.train.eval_episodes
-        result = final_evaluation(DeterministicPolicy(learner.actor_net, self.composition), episodes,
+        result = final_evaluation(DeterministicPolicy(actor_net, self.composition), episodes,
                                   run.cfg.train.eval_seed, run.device, writer)
         return result, (f"deterministic eval over {episodes} episodes: reward {result['reward']:.2f} ± "
                         f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± "
@@ -319,7 +331,7 @@ def restore(learner: Learner, checkpoint: dict) -> None:
     learner.kl_coeff, learner.collected, learner.iteration = (
         checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"])
     set_rng_state(learner.env, checkpoint["rng"])
-    learner.env.base_env.act3_scale.load_state_dict(checkpoint["env_state"])  # the adaptive Δv scale, mid-period
+    learner.curriculum.load_state_dict(checkpoint["env_state"])  # the Δv curriculum, mid-period
 
 
 def training_state(learner: Learner, run: Run, finished: bool) -> dict:
@@ -329,7 +341,7 @@ def training_state(learner: Learner, run: Run, finished: bool) -> dict:
             "config": run.config, "choices": run.choices, "collected_steps": learner.collected,
             "iteration": learner.iteration, "total_steps": run.total_steps, "finished": finished,
             "optimizer": learner.optimizer.state_dict(), "kl_coeff": learner.kl_coeff, "rng": rng_state(env),
-            "env_state": env.base_env.act3_scale.state_dict()}
+            "env_state": learner.curriculum.state_dict()}
 
 
 def save_state(run: Run, state: dict, collected: int) -> None:
@@ -342,7 +354,7 @@ def save_state(run: Run, state: dict, collected: int) -> None:
 def write_checkpoint(learner: Learner, run: Run, recipe: Recipe, finished: bool) -> None:
     """The run's :class:`inspection.checkpoint.Checkpoint`: the recipe's fields (the policy with its composition, or
     a team's) and the training state."""
-    state = Checkpoint(**recipe.checkpoint_fields(learner), **training_state(learner, run, finished)).to_dict()
+    state = Checkpoint(**recipe.checkpoint_fields(learner.env), **training_state(learner, run, finished)).to_dict()
     save_state(run, state, learner.collected)
 
 
@@ -377,11 +389,11 @@ def progress_fields(episodes: dict, means: dict) -> dict:
             "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
 
 
-def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, data,
-              collect_s: float) -> tuple[dict, dict]:
+def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, progress: Progress, data,
+              collect_s: float) -> dict:
     """Learn from one batch ``data`` [num_envs, T] (a team's deputies at [num_envs, T, M]) collected in ``collect_s``
     and log it: GAE with the critic that collected it, :func:`ppo_update`, :func:`log_iteration` and the recipe's
-    further scalars. Returns the ended episodes' metrics and the means."""
+    further scalars, then adapt the KL coefficient and update ``progress``. Returns the means."""
     tick = time.perf_counter()
     episodes, scalars = recipe.episodes(data)
     with torch.no_grad():  # advantages with the critic that collected the batch
@@ -393,13 +405,31 @@ def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter,
                   collect_s, time.perf_counter() - tick, group=recipe.group)
     for tag, value in scalars.items():
         writer.add_scalar(tag, value, learner.collected)
-    return episodes, means
+    learner.kl_coeff = update_kl_coeff(learner.kl_coeff, means["kl"], run.cfg.ppo.kl_target)
+    progress.update(data.numel(), **progress_fields(episodes, means))
+    return means
+
+
+def curriculum_step(env, curriculum: AdaptiveDeltaVScale):
+    """The ``after_step`` of :func:`inspection.collect.rollouts` for ``env``: ``curriculum`` adapts on each step's
+    ended episodes and hands the base env its next s (``delta_v_scale``), which it holds from the start; None
+    where the reward's Δv term is a constant."""
+    base = env.base_env
+    if base.reward_terms.delta_v is not None:
+        return None
+    B = base.batch_size[0]
+    base.delta_v_scale = curriculum.per_env(B)
+
+    def after_step(out) -> None:
+        curriculum.update(out["next", "done"], out["next", "num_inspected"], B)
+        base.delta_v_scale = curriculum.per_env(B)
+
+    return after_step
 
 
 def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, progress: Progress) -> None:
     """Between iterations (the networks, Adam, counters and RNG agree: what a checkpoint holds), on a stop signal
-    (:func:`inspection.runs.stop_signal`): ``save(finished=False)``, then :class:`inspection.runs.Stopped`.
-    Shared with :mod:`inspection.population`."""
+    (:func:`inspection.runs.stop_signal`): ``save(finished=False)``, then :class:`inspection.runs.Stopped`."""
     name = runs.stop_signal()
     if name is None:
         return
@@ -409,27 +439,27 @@ def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, p
                        "checkpoint written")
 
 
-def collect_and_update(learner: Learner, run: Run, progress: Progress, step, save) -> tuple[bool, dict | None]:
-    """Collect ``ppo.batch_size`` steps at a time and learn from them (``step(data, collect_s)`` returns the
-    episodes and means of :func:`iteration`), then adapt the KL coefficient, until the budget is collected or
+def collect_and_update(learner, run: Run, progress: Progress, step, save, members: int = 1) -> tuple[bool, dict | None]:
+    """Collect ``ppo.batch_size`` steps at a time (of each of ``members`` runs: a population's) and learn from them
+    (``step(data, collect_s)`` returns the means, :func:`iteration`), until the budget is collected or
     ``train.stop_after_iterations`` more iterations are done; ``save(finished=False)`` every
     ``train.checkpoint_every`` iterations, and before it raises :class:`inspection.runs.Stopped` on a stop signal
-    (:func:`stop_at_safe_point`). Returns whether it stopped early and the first iteration's means.
-   """
+    (:func:`stop_at_safe_point`). ``learner``: a :class:`inspection.ppo.Learner` or a population, whose ``env``,
+    ``sampling``, ``curriculum``, ``iteration`` and ``collected`` (one run's steps) it uses. Returns whether it
+    stopped early and the first iteration's means."""
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
     stopped, first_iteration = False, None
-    batches = rollouts(learner.env, learner.sampling, batch_size, remaining * batch_size)
+    batches = rollouts(learner.env, learner.sampling, members * batch_size, remaining * members * batch_size,
+                       curriculum_step(learner.env, learner.curriculum))
     tick = time.perf_counter()
     for data in batches:
         collect_s = time.perf_counter() - tick
         learner.iteration += 1
-        learner.collected += data.numel()
-        episodes, means = step(data, collect_s)
+        learner.collected += batch_size
+        means = step(data, collect_s)
         if first_iteration is None:
             first_iteration = {"iteration": learner.iteration, **means}
-        learner.kl_coeff = update_kl_coeff(learner.kl_coeff, means["kl"], run.cfg.ppo.kl_target)
-        progress.update(data.numel(), **progress_fields(episodes, means))
         unfinished = learner.iteration < run.num_iterations
         if learner.iteration % train_cfg.checkpoint_every == 0 and unfinished:
             save(finished=False)
@@ -437,6 +467,9 @@ def collect_and_update(learner: Learner, run: Run, progress: Progress, step, sav
             stop_at_safe_point(learner.iteration, learner.collected, run.total_steps, save, progress)
         if train_cfg.stop_after_iterations is not None and unfinished \
                 and learner.iteration - start_iteration >= train_cfg.stop_after_iterations:
+            log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
+                     "python -m inspection.train train.resume=%s", learner.iteration, train_cfg.stop_after_iterations,
+                     learner.collected, run.total_steps, runs.shown(run.run_dir))
             stopped = True
             break
         tick = time.perf_counter()
@@ -451,7 +484,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
     started = time.perf_counter()
     run = start(cfg, run_dir, choices)
     recipe = kind(cfg, run.choices)
-    learner = recipe.build(run.device, cfg.seed)
+    learner = build(recipe, run.device, cfg.seed)
     if checkpoint is not None:
         restore(learner, checkpoint)
         log.info("resuming %s at iteration %d, %d of %d steps", runs.shown(run_dir), learner.iteration,
@@ -467,15 +500,12 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
     save = functools.partial(write_checkpoint, learner, run, recipe)
     stopped, first_iteration = collect_and_update(learner, run, progress,
-                                                  functools.partial(iteration, learner, run, recipe, writer), save)
+                                                  functools.partial(iteration, learner, run, recipe, writer, progress), save)
     progress.close()
     summary = {"run_dir": str(run_dir), "collected_steps": learner.collected, "total_steps": run.total_steps,
                "iteration": learner.iteration, "wall_time_s": time.perf_counter() - started,
                "first_iteration": first_iteration, "stopped": stopped, "eval": None}
     if stopped:
-        log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
-                 "python -m inspection.train train.resume=%s", learner.iteration, cfg.train.stop_after_iterations,
-                 learner.collected, run.total_steps, runs.shown(run_dir))
         writer.close()
         return summary
     save(finished=True)
@@ -483,8 +513,7 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
 
 def stopped_before_training() -> None:
-    """A stop signal that came while the run was being set up: :class:`inspection.runs.Stopped`, before anything of
-    the run's own is written. Shared with :mod:`inspection.population`."""
+    """A stop signal during the set-up of a run or population: :class:`inspection.runs.Stopped`, nothing written."""
     name = runs.stop_signal()
     if name is not None:
         raise runs.Stopped(f"stopped by {name} before training began, nothing new written")
@@ -497,7 +526,7 @@ def finish(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, su
     message = (f"done: {learner.collected} steps, {learner.iteration} iterations; {steps_here} steps in {wall_s:.1f} s "
                f"here ({steps_here / wall_s:.0f} steps/s)")
     if cfg.train.eval_episodes > 0:
-        summary["eval"], words = recipe.evaluate(learner, run, writer)
+        summary["eval"], words = recipe.evaluate(learner.actor_net, run, writer)
         message += f"; {words}"
     writer.close()
     log.info(message)

@@ -272,6 +272,32 @@ def test_resume_after_one_iteration_ends_at_the_uninterrupted_step_count(tiny_ru
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize("mode", ["off", "centralized"])
+def test_a_stopped_team_run_of_the_earlier_format_resumes_with_its_filter(tmp_path, mode):
+    """A team checkpoint as the earlier team entry point wrote it ("inspection-team-ppo", 1: no num_deputies, obs
+    or composition; its config's filter ``rta.mode``, "off" or a mode, without ``rta.enabled``) resumes with
+    ``inspection.train train.resume=``: "off" as rta=off, a mode as rta=on with that mode."""
+    run_dir = tmp_path / "run"
+    run_team_train("+obs=all", "team=2", "seed=0", *TINY, "rta=on", "rta.mode=centralized", "train.checkpoint_every=1",
+                   "train.stop_after_iterations=1", f"hydra.run.dir={run_dir}")
+    path = run_dir / "checkpoints" / "last.pt"
+    old = torch.load(path, weights_only=True)
+    composition = old["composition"]  # the earlier format kept the team env's keywords in "env"
+    old["env"] = {**composition["env"], "obs": composition["obs"], "sun_angle_obs": composition["sun_angle_obs"]}
+    for key in ("num_deputies", "obs", "sun_angle_obs", "composition"):
+        del old[key]
+    old["config"] = {key: value for key, value in old["config"].items() if key not in ("transforms", "lab_noise")}
+    old.update(format="inspection-team-ppo", version=1)
+    old["config"]["rta"] = {"mode": mode, "discrete_dt": None}
+    save_checkpoint(path, old)
+    resumed = run_team_train(f"train.resume={run_dir}", "train.stop_after_iterations=null", *QUIET)
+    assert "resuming" in resumed.stdout and "done: 768 steps, 3 iterations" in resumed.stdout
+    assert f"rta={mode}, " in resumed.stdout + resumed.stderr  # the start line
+    stored = load_team_checkpoint(run_dir)["config"]["rta"]
+    assert (stored["enabled"], stored["mode"]) == (mode != "off", "decentralized" if mode == "off" else mode)
+
+
+@pytest.mark.integration
 @pytest.mark.parametrize("override, message", [
     ("team.num_deputies=9", "error: team.num_deputies must be >= 1 and <= 8, got 9"),
     ("team.algorithm=xyz", "error: Error merging override team.algorithm=xyz: Invalid value 'xyz', expected one of "
@@ -335,8 +361,9 @@ def test_the_training_env_of_rta_on_filters_the_action_the_env_receives(mode):
     chief; ``rta=off`` builds the plain env."""
     from inspection.dynamics import step
     from inspection.team.train import Team
+    from inspection.trainer import build
 
-    learner = Team(composed("rta=on", f"rta.mode={mode}", "rta.discrete_dt=10"), {}).build(torch.device("cpu"), 0)
+    learner = build(Team(composed("rta=on", f"rta.mode={mode}", "rta.discrete_dt=10"), {}), torch.device("cpu"), 0)
     data = learner.env.rollout(40, toward_teammates_and_chief, break_when_any_done=False)
     raw, applied = data[GROUP, "action"], data["next", GROUP, "action_applied"]
     pushed = toward_teammates_and_chief(data.reshape(-1).clone())[GROUP, "action"].reshape(raw.shape)
@@ -352,7 +379,7 @@ def test_the_training_env_of_rta_on_filters_the_action_the_env_receives(mode):
     pair = (p.unsqueeze(-2) - p.unsqueeze(-3)).norm(dim=-1) + torch.eye(3, dtype=p.dtype) * 1e9
     assert pair.min() >= 10.0 and p.norm(dim=-1).min() >= 10.0
     assert not data["next", "deputy_collision"].any() and not data["next", "crash"].any()
-    plain = Team(composed("rta=off"), {}).build(torch.device("cpu"), 0)
+    plain = build(Team(composed("rta=off"), {}), torch.device("cpu"), 0)
     assert ("next", GROUP, "action_applied") not in plain.env.rollout(2, toward_teammates_and_chief).keys(True)
 
 
@@ -378,8 +405,6 @@ def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_
     ("rta.mode=off", "error: rta.mode=off: the filter is switched off with rta=off; rta.mode is the team filter's, "
                      "one of [decentralized, centralized]"),
     ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0, got -10.0"),
-    ("train.population=2", "error: train.population is one deputy's: a team trains one run per job, got "
-                           "train.population=2"),
     ("lab_noise=on", "error: lab_noise is one deputy's: LabNoise and LabInTheLoop measure the flat position and "
                      "velocity, a team's sit under its 'deputies' group"),
 ])

@@ -43,7 +43,7 @@ class Team:
     """A team's run: ``cfg.team`` (M deputies, the policy's and critic's layout), the env of its composition (``env``
     with ``num_deputies`` and the ``transforms`` slots; ``rta=on``: the team filter in ``rta.mode``)."""
 
-    group = GROUP
+    group, exclude_dims = GROUP, (-2,)  # the deputy dim of the advantage [minibatch, M, 1]
 
     def __init__(self, cfg: DictConfig, choices: dict):
         self.cfg, team, rta, M = cfg, cfg.team, cfg.rta, cfg.team.num_deputies
@@ -57,17 +57,18 @@ class Team:
         self.settings = (f"obs={cfg.obs.variant} M={M} {team.algorithm} policy={team.policy} seed={cfg.seed} "
                          f"ppo={choices.get('ppo', '?')} rta={mode}")
 
-    def build(self, device: torch.device, seed: int) -> Learner:
-        """The team env for ``ppo.num_envs`` teams and fresh networks; the loss and GAE on the group's keys,
-        advantages standardized per deputy."""
+    def make_env(self, num_envs: int, device: torch.device, seed: int):
+        return self.composition.build(num_envs, device=device, seed=seed)
+
+    def networks(self, device: torch.device) -> tuple[torch.nn.Module, torch.nn.Module]:
         ppo, team, obs = self.cfg.ppo, self.cfg.team, self.cfg.obs.variant
-        torch.manual_seed(seed)
-        env = self.composition.build(ppo.num_envs, device=device, seed=seed)
-        actor_net = team_policy_network(obs, team.num_deputies, team.policy, init_log_std=ppo.init_log_std).to(device)
-        value_net = team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device)
-        return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), ppo,
-                            keys=NESTED_KEYS, group=GROUP,
-                            advantage_exclude_dims=(-2,))  # the deputy dim of the advantage [minibatch, M, 1]
+        return (team_policy_network(obs, team.num_deputies, team.policy, init_log_std=ppo.init_log_std).to(device),
+                team_value_network(obs, team.num_deputies, team.policy, team.algorithm).to(device))
+
+    def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
+        """The loss and GAE on the group's keys, advantages standardized per deputy."""
+        return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), self.cfg.ppo,
+                            keys=NESTED_KEYS, group=GROUP, advantage_exclude_dims=self.exclude_dims)
 
     def episodes(self, data) -> tuple[dict, dict]:
         """The ended team episodes' :data:`TEAM_TAGS` and each deputy's ΔV and return (``deputy_<i>/``)."""
@@ -78,7 +79,7 @@ class Team:
                    for i, mean in enumerate(values.mean(0).tolist())} if done.any() else {}
         return {key: metrics[key] for key in self.tags}, scalars
 
-    def checkpoint_fields(self, learner: Learner) -> dict:
+    def checkpoint_fields(self, env) -> dict:
         team = self.cfg.team
         return {"obs": self.cfg.obs.variant, "sun_angle_obs": self.cfg.obs.sun_angle_obs, "hidden": list(HIDDEN),
                 "composition": self.composition.to_dict(), "num_deputies": team.num_deputies,
@@ -98,11 +99,11 @@ class Team:
         writer.file_writer.add_summary(experiment)
         writer.file_writer.add_summary(session_start)
 
-    def evaluate(self, learner: Learner, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
+    def evaluate(self, actor_net: torch.nn.Module, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
         """``train.eval_episodes`` deterministic team episodes in the run's own env, its filter too."""
         episodes = run.cfg.train.eval_episodes
-        env = self.composition.build(episodes, device=run.device, seed=run.cfg.train.eval_seed)
-        metrics, _ = run_episodes(deterministic_team_policy(learner.actor_net), env)
+        env = self.make_env(episodes, run.device, run.cfg.train.eval_seed)
+        metrics, _ = run_episodes(deterministic_team_policy(actor_net), env)
         write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys=self.tags)
         result = summarize(metrics)
         return result, (
