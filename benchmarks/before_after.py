@@ -15,8 +15,10 @@ a. ``table3``: the four shipped NNCs (the before commit's ``inspection/policies/
    and on: ``runs.csv``, each run's ``episodes.csv`` and ``metrics.json``, the numbers of ``table3.md``;
 b. ``train``: a 65,536-step fast training at seed 0 (``inspection.train``): every TensorBoard scalar (tag, step,
    value) and the final weights;
-c. ``team``: a team of 3's smoke study (``inspection.team.reproduce team_scale=smoke``): the numbers of the report's
-   table, every ``*.csv`` and ``metrics.json`` of the evaluation, every run's TensorBoard scalars and weights;
+c. ``team``: a team of 3's smoke study (``inspection.reproduce scale=team_smoke``; a commit that still has
+   ``conf/team_reproduce.yaml`` runs ``inspection.team.reproduce team_scale=smoke``, :data:`TEAM_STUDY_BEFORE`): the
+   numbers of the report's table lines, every ``*.csv`` and ``metrics.json`` of the evaluation, every run's
+   TensorBoard scalars and weights (the runs' folder ``teams/``, or the older ``train/``, as the base of the names);
 d. ``lab``: the lab's experiment 2, both of its loops (``inspection.lab``): every number of ``summary.json``
    (interventions, minimum distance, ...) and every array of the recordings.
 
@@ -80,11 +82,13 @@ COMMANDS = {
          "export=false progress=false hydra.run.dir={out}/hydra",
     "b": "{python} -m inspection.train +obs=all ppo=fast seed=0 train.total_steps={steps} "
          "train.eval_episodes={eval_episodes} progress=false hydra.run.dir={out}/run",
-    "c": "{python} -m inspection.team.reproduce team_scale=smoke team_scale.team_sizes=[3] team_scale.seeds={seeds} "
-         "root={out}/team progress=false",
+    "c": "{python} -m inspection.reproduce scale=team_smoke scale.teams.sizes=[3] seeds={seeds} root={out}/team "
+         "progress=false",
     "d": "{python} -m inspection.lab +experiment=2 loop=paper duration={duration} figures=false progress=false "
          "hydra.run.dir={out}/lab",
 }
+TEAM_STUDY_BEFORE = ("{python} -m inspection.team.reproduce team_scale=smoke team_scale.team_sizes=[3] "
+                     "team_scale.seeds={seeds} root={out}/team progress=false")
 NAMES = {"a": "table3", "b": "train", "c": "team", "d": "lab"}
 SIZES = {  # (full, quick)
     "episodes": (100, 4), "max_steps": ("null", 60), "steps": (65536, 16384), "eval_episodes": (20, 2),
@@ -337,9 +341,10 @@ def compare_train(c: Comparison, outs, wts) -> None:
 
 def compare_team(c: Comparison, outs, wts) -> None:
     each_file(c, outs, wts, "team/report.md", compare_table_numbers)
-    each_file(c, outs, wts, "team/**/*evaluation*/**/*.csv", compare_csv)
-    each_file(c, outs, wts, "team/**/*evaluation*/**/metrics.json", compare_json)
-    for name, before, after in pairs(outs, "team/train/*/checkpoints/last.pt"):
+    teams = tuple(out / "team" / ("teams" if (out / "team" / "teams").is_dir() else "train") for out in outs)
+    each_file(c, teams, wts, "**/*evaluation*/**/*.csv", compare_csv)
+    each_file(c, teams, wts, "**/*evaluation*/**/metrics.json", compare_json)
+    for name, before, after in pairs(teams, "*/checkpoints/last.pt"):
         if before is None or after is None:
             c.missing(name, "before" if after is None else "after")
             continue
@@ -361,7 +366,9 @@ def sizes(quick: bool) -> dict:
     return {name: values[1 if quick else 0] for name, values in SIZES.items()}
 
 
-def template(args, key: str, side: str) -> str:
+def template(args, key: str, side: str, worktree: Path | None = None) -> str:
+    if key == "c" and worktree is not None and (worktree / "inspection" / "conf" / "team_reproduce.yaml").is_file():
+        return getattr(args, f"{NAMES[key]}_cmd_{side}") or TEAM_STUDY_BEFORE
     return getattr(args, f"{NAMES[key]}_cmd_{side}") or COMMANDS[key]
 
 
@@ -372,7 +379,7 @@ def run_check(key: str, args, commits: dict, wts: dict[str, Path], scratch: Path
     for side, worktree in wts.items():
         outs[side].mkdir(parents=True)
         extra = prepare_table3(outs[side], wts) if key == "a" else {}
-        command = shlex.split(template(args, key, side).format(python=shlex.quote(sys.executable), out=outs[side],
+        command = shlex.split(template(args, key, side, worktree).format(python=shlex.quote(sys.executable), out=outs[side],
                                                                **sizes(args.quick), **extra))
         record["commands"][side] = unplaced(shlex.join(command), outs[side], worktree)
         started = time.perf_counter()

@@ -12,6 +12,8 @@ files and the lab's ``summary.json``, never taken from another table:
 - **learning curves**: the training episodes' means (``episode/<metric>`` of :mod:`inspection.train`) per run,
   interpolated onto a common grid of env steps; the mean over seeds and a 95 % bootstrap band of that mean;
 - **the lab**: one row per run of the nine (experiment, loop), with links to its figures.
+- **teams** (a scale with ``teams``): the team table of ``<root>/teams/team_evaluation/team_table.md`` and a
+  stamp (:func:`inspection.results.stamp`).
 
 What the runs were evaluated in (env, lab noise, seed, RTA modes) is read from each run's
 ``evaluation/metrics.json``, not assumed: a run evaluated in other settings than the rest is named.
@@ -31,6 +33,7 @@ import yaml
 from matplotlib.figure import Figure
 
 from inspection import plots
+from inspection.results import stamp
 from inspection.runs import atomic_text, composed_group
 from inspection.selection import SELECTED, TABLE3_HEADER, table3_row
 
@@ -243,9 +246,29 @@ def _stage_times(root: Path) -> dict[str, float]:
 
 def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: int = BOOTSTRAP_REPS) -> Path:
     """Write ``<root>/report.md`` (+ ``report.json``, figures, TensorBoard) from the stages' files.
-    ``cfg``: the reproduction's config (its scale is named in the report); ``bootstrap_reps``: resamples of
-    the across-seed intervals."""
+    ``cfg``: the reproduction's config (its scale is named in the report; with ``scale.teams`` the team table is
+    added, and with ``observations: []`` it is all); ``bootstrap_reps``: resamples of the across-seed intervals."""
     root = Path(root)
+    data: dict = {"root": str(root), "written": time.strftime("%Y-%m-%d %H:%M:%S"), "stage_wall_s": _stage_times(root),
+                  "bootstrap_reps": bootstrap_reps}
+    if cfg is not None:
+        scale = cfg["scale"]
+        data["scale"] = {"name": scale["name"], "seeds": cfg["seeds"], "ppo": scale["train"]["ppo"],
+                         "env": scale["train"]["env"], "total_steps": scale["train"]["total_steps"]}
+    if cfg is None or cfg["observations"]:
+        _single_deputy(root, data)
+    if cfg is not None and cfg["scale"]["teams"]["sizes"]:
+        table = root / "teams" / "team_evaluation" / "team_table.md"
+        data["teams"] = {**cfg["scale"]["teams"], "table": table.read_text() if table.is_file() else None,
+                         "stamp": stamp()}
+    atomic_text(root / "report.json", json.dumps(data, indent=2) + "\n")
+    atomic_text(root / "report.md", _markdown(root, data))
+    return root / "report.md"
+
+
+def _single_deputy(root: Path, data: dict) -> None:
+    """The single deputy's parts of the report into ``data``: the evaluation settings, Table 3, the across-seed
+    statistics, the learning curves (figures, TensorBoard) and the lab."""
     evaluation = root / "train" / "evaluation"
     selected_file = evaluation / "selected.yaml"
     if not selected_file.is_file():
@@ -256,12 +279,6 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
     episodes = {run.name: read_episodes(run) for run in runs}
     figures = root / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    data: dict = {"root": str(root), "written": time.strftime("%Y-%m-%d %H:%M:%S"), "stage_wall_s": _stage_times(root),
-                  "bootstrap_reps": bootstrap_reps}
-    if cfg is not None:
-        scale = cfg["scale"]
-        data["scale"] = {"name": scale["name"], "seeds": cfg["seeds"], "ppo": scale["train"]["ppo"],
-                         "env": scale["train"]["env"], "total_steps": scale["train"]["total_steps"]}
     variants = [v for v in ("none", "all") if any(i["obs"] == v for i in info.values())]
     settings: dict[str, list[str]] = {}  # what the runs were evaluated in -> the runs
     for name, metrics in info.items():
@@ -294,7 +311,7 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
             label = f"obs {variant}, RTA {rta}"
             stats[label] = {"runs": len(means), "variant": variant, "rta": rta}
             scores = np.array([[m[key] for key, _ in METRICS] for m in means.values()])  # [runs, metrics]
-            estimates = iqm_with_interval(scores, reps=bootstrap_reps)
+            estimates = iqm_with_interval(scores, reps=data["bootstrap_reps"])
             for j, (key, _) in enumerate(METRICS):
                 stats[label][key] = {"iqm": float(estimates[0, j]), "low": float(estimates[1, j]),
                                      "high": float(estimates[2, j]), "mean": float(scores[:, j].mean())}
@@ -330,18 +347,14 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
                              "figures": [_relative(f, root) for f in figure_files]})
     data["lab"] = lab_rows
 
-    atomic_text(root / "report.json", json.dumps(data, indent=2) + "\n")
-    atomic_text(root / "report.md", _markdown(root, data, stats, table3, lab_rows))
-    return root / "report.md"
 
-
-def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list) -> str:
-    scale = data.get("scale", {})
+def _markdown(root: Path, data: dict) -> str:
+    scale, teams = data.get("scale", {}), data.get("teams")
     lines = [f"# Reproduction: scale {scale.get('name', '?')}", ""]
     if scale:
-        lines += [f"`python -m inspection.reproduce scale={scale['name']}`: {scale['seeds']} seeds per observation "
-                  f"variant, the {scale['ppo']} preset trained in the {scale['env']} env for {scale['total_steps']} "
-                  "steps each.", ""]
+        per = "observation variant" if "table3" in data else "team size"
+        lines += [f"`python -m inspection.reproduce scale={scale['name']}`: {scale['seeds']} seeds per {per}, the "
+                  f"{scale['ppo']} preset trained in the {scale['env']} env for {scale['total_steps']} steps each.", ""]
     evaluated = data.get("evaluation", [])
     if len(evaluated) == 1:
         lines += [f"Every run evaluated in {evaluated[0]['setting']} (each run's `evaluation/metrics.json`).", ""]
@@ -354,8 +367,23 @@ def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list)
     times = data["stage_wall_s"]
     if times:
         lines += ["Wall time per stage: " + ", ".join(f"{stage} {seconds / 60:.1f} min" for stage, seconds in times.items()), ""]
+    if "table3" in data:
+        lines += _single_markdown(root, data)
+    if teams:
+        table = teams["table"] or "(no evaluation yet: stages=[evaluate,report])\n"
+        lines += ([""] if lines[-1] else []) + [
+            f"## Teams of {teams['sizes']} deputies", "",
+            f"Obs {teams['obs']}, trained as the scale says (its budget in team steps) into `teams/`; evaluated with "
+            f"the team filter {' | '.join(teams['rta_settings'])} (`teams/team_evaluation/team_table.md`).", "",
+            table.split("\n", 2)[2] if table.startswith("# ") else table,
+            "```json", json.dumps(teams["stamp"], indent=1), "```"]
+    return "\n".join(lines) + "\n"
 
-    lines += ["## Table 3: the selected NNCs beside the paper's", "",
+
+def _single_markdown(root: Path, data: dict) -> list[str]:
+    """The single deputy's sections: Table 3, across seeds, the learning curves and the lab."""
+    stats, table3, lab_rows = data["across_seeds"], data["table3"], data["lab"]
+    lines = ["## Table 3: the selected NNCs beside the paper's", "",
               "Mean ± std over the evaluation episodes (best: highest mean reward of its variant, RTA off; baseline: "
               "the median run). The paper's columns are its Table 3 (\"NNC expected performance\"; it does not say whether "
               "the RTA was on), beside our RTA-off rows.", "",
@@ -398,7 +426,7 @@ def _markdown(root: Path, data: dict, stats: dict, table3: list, lab_rows: list)
             lines.append("")
             lines.append(f"Experiment {row['experiment']} ({row['loop']} loop) without the RTA: min ‖p‖ "
                          f"{_number(w['min_distance_m'])} m ({'collided' if w['collided'] else 'no collision'}).")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 # -------------------------------------------------------------------- curves of chosen runs

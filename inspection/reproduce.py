@@ -3,8 +3,11 @@
     python -m inspection.reproduce scale=smoke     # the whole chain at tiny budgets
     python -m inspection.reproduce scale=fast      # the fast preset, 10 seeds per observation variant
     python -m inspection.reproduce scale=paper 'launcher_overrides=["hydra.launcher.partition=<p>"]'
+    python -m inspection.reproduce scale=team_smoke   # teams of 1 and 2 deputies (scale.teams), no single deputy
 
-Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>`` by default):
+Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>`` by default); a scale with
+``teams`` also trains teams of each of its sizes (:func:`team_command`) in ``train`` and evaluates them in
+``evaluate`` into ``<root>/teams`` (:func:`team_runs`), and the report holds their table:
 
 1. ``train``: one Hydra multirun of :mod:`inspection.train` into ``<root>/train/obs-<variant>_seed-<seed>`` (fixed
    names, ``train.resume=auto``: a relaunch skips finished jobs and resumes killed ones), through the scale's
@@ -15,7 +18,7 @@ Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>``
 2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` in the paper's env (no lab noise,
    whatever the runs trained with), RTA off and on, into ``<root>/train/evaluation`` (Table 3, selection), the
    four NNCs shipped into ``<root>/policies`` (and into ``policies/`` only with ``install_policies=true``);
-3. ``lab``: one Hydra multirun of :mod:`inspection.lab` over the six experiments with ``loop=paper`` (the nine
+3. ``lab`` (not without a single deputy's runs, ``observations=[]``): one Hydra multirun of :mod:`inspection.lab` over the six experiments with ``loop=paper`` (the nine
    runs of the paper) flying ``<root>/policies``, into ``<root>/lab/experiment-<N>``;
 4. ``report``: :func:`inspection.report.write_report`: ``<root>/report.md``, ``<root>/report.json``, figures in
    ``<root>/figures``, learning curves in TensorBoard under ``<root>/tensorboard``.
@@ -30,10 +33,12 @@ over every launch with the same inputs, killed ones included up to their last ti
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -42,6 +47,7 @@ import time
 from pathlib import Path
 
 import hydra
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import POLICIES_DIR, runs, schema
@@ -149,6 +155,19 @@ def _digest(path: Path) -> str:
 def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
     """The run folders the train stage makes, in its order."""
     return [root / "train" / f"obs-{obs}_seed-{seed}" for obs in cfg.observations for seed in range(cfg.seeds)]
+
+
+def team_runs(root: Path, cfg: DictConfig, sizes=None) -> list[Path]:
+    """The team runs' folders ``<root>/teams/team-<M>_seed-<seed>`` (of ``sizes``, default the scale's)."""
+    sizes = cfg.scale.teams.sizes if sizes is None else sizes
+    return [root / "teams" / f"team-{size}_seed-{seed}" for size in sizes for seed in range(cfg.seeds)]
+
+
+def finished(run: Path) -> bool:
+    try:
+        return bool(torch.load(run / "checkpoints" / CHECKPOINT_NAME, map_location="cpu", weights_only=True)["finished"])
+    except Exception:  # none, or one a kill cut short: train again
+        return False
 
 
 # ------------------------------------------------------------------ stages
@@ -264,11 +283,43 @@ def stage_train(root: Path, cfg: DictConfig) -> dict:
                 f"{runs.shown(root / 'train')} holds the populations {trained}, and scale.train.population_size="
                 f"{cfg.scale.train.population_size} with seeds={cfg.seeds} trains {population_jobs(cfg)}: give the "
                 "size they were trained with, or another root")
-    launch(train_command(root, cfg))
+    if cfg.observations:
+        launch(train_command(root, cfg))
     missing = [str(run) for run in training_runs(root, cfg) if not (run / "checkpoints" / CHECKPOINT_NAME).is_file()]
     if missing:
         raise RuntimeError(f"training ended without a checkpoint in {missing}")
-    return {"runs": len(training_runs(root, cfg))}
+    if not cfg.scale.teams.sizes:
+        return {"runs": len(training_runs(root, cfg))}
+    todo = []
+    for size in cfg.scale.teams.sizes:
+        unfinished = [run for run in team_runs(root, cfg, [size]) if not finished(run)]
+        for run in unfinished:  # killed before its first checkpoint: nothing to go on from, its events start again
+            if not (run / "checkpoints" / CHECKPOINT_NAME).is_file():
+                shutil.rmtree(run, ignore_errors=True)
+        if unfinished:
+            todo.append(size)
+        else:
+            log.info("team of %d: every seed is trained, skipped", size)
+    if todo:  # the finished seeds of these sizes skip themselves (train.resume=auto)
+        launch(team_command(root, cfg, todo))
+    missing = [str(run) for run in team_runs(root, cfg) if not finished(run)]
+    if missing:
+        raise RuntimeError(f"training ended without a finished checkpoint in {missing}")
+    return {"runs": len(training_runs(root, cfg)), "team_runs": len(team_runs(root, cfg))}
+
+
+def team_command(root: Path, cfg: DictConfig, sizes) -> list[str]:
+    """The team trainings: ``team=<M>`` over ``sizes`` × the seeds, one job each (``train.resume=auto``), with the
+    scale's preset, env, budget (team steps) and overrides: a team is a setting of the single deputy's training."""
+    train = cfg.scale.train
+    return python_module(
+        "inspection.train", "-m", f"+obs={cfg.scale.teams.obs}", f"team={','.join(map(str, sizes))}",
+        f"seed=range(0,{cfg.seeds})", f"ppo={train.ppo}", f"env={train.env}", f"train.total_steps={train.total_steps}",
+        "train.resume=auto", f"progress={cfg.progress}", f"progress_every={cfg.progress_every}", "num_threads=1",
+        f"hydra/launcher={cfg.launcher}", f"hydra.sweep.dir={root / 'teams'}",
+        "hydra.sweep.subdir=team-${team.num_deputies}_seed-${seed}", *train.overrides, *cfg.train_overrides,
+        *cfg.launcher_overrides,
+    )
 
 
 def evaluation_inputs(root: Path, cfg: DictConfig) -> dict:
@@ -289,10 +340,28 @@ def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
         episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"), env=runs.composed_group("env", "paper"),
         transforms={"lab_noise": runs.composed_group("lab_noise", "off")}, max_steps=evaluation.max_steps, export=evaluation.export,
         progress=cfg.progress, progress_every=cfg.progress_every, ship=root / "policies")
-    result = evaluate_runs(root / "train", settings)
-    if cfg.install_policies:
-        ship_selected(result["selected"], POLICIES_DIR, overwrite=True)
-    return {"selected": {k: Path(v["run"]).name for k, v in result["selected"].items()}}
+    outcome = {}
+    if cfg.observations:
+        result = evaluate_runs(root / "train", settings)
+        if cfg.install_policies:
+            ship_selected(result["selected"], POLICIES_DIR, overwrite=True)
+        outcome["selected"] = {k: Path(v["run"]).name for k, v in result["selected"].items()}
+    if cfg.scale.teams.sizes:  # in the same env, the team filter off and in each mode of rta_settings
+        teams = dataclasses.replace(settings, rta=tuple(cfg.scale.teams.rta_settings), transforms={}, export=False,
+                                    ship=None)
+        outcome["team_table"] = str(evaluate_runs(root / "teams", teams)["team_folder"] / "team_table.md")
+    return outcome
+
+
+def team_evaluation_inputs(root: Path, cfg: DictConfig) -> dict:
+    return {"team_checkpoints": {run.name: _digest(run / "checkpoints" / CHECKPOINT_NAME) for run in team_runs(root, cfg)},
+            "rta_settings": list(cfg.scale.teams.rta_settings)}
+
+
+def evaluated(root: Path, cfg: DictConfig) -> bool:
+    """Whether the evaluation's results are there: the shipped NNCs, the team table (of what the scale trains)."""
+    return ((not cfg.observations or (root / "policies" / "selected.yaml").is_file())
+            and (not cfg.scale.teams.sizes or (root / "teams" / "team_evaluation" / "team_table.md").is_file()))
 
 
 def lab_inputs(root: Path, cfg: DictConfig) -> dict:
@@ -319,10 +388,12 @@ def stage_lab(root: Path, cfg: DictConfig, redo: bool) -> dict:
 
 def stage_inputs(root: Path, cfg: DictConfig, stage: str) -> dict:
     """What a stage is computed from (its stamp's ``inputs``): a relaunch with the same ones goes on from it."""
+    teams = cfg.scale.teams.sizes  # none: the single deputy's inputs alone (the stamps of a scale without teams hold)
     if stage == "train":
-        return {"command": train_command(root, cfg)[3:]}
+        return {"command": train_command(root, cfg)[3:],
+                **({"teams": team_command(root, cfg, teams)[3:]} if teams else {})}
     if stage == "evaluate":
-        return evaluation_inputs(root, cfg)
+        return {**evaluation_inputs(root, cfg), **(team_evaluation_inputs(root, cfg) if teams else {})}
     if stage == "lab":
         return lab_inputs(root, cfg)
     return {}
@@ -332,16 +403,17 @@ def reproduce(cfg: DictConfig) -> Path:
     """Run the configured stages; return the report's path (or the root when no report was asked for)."""
     cfg = validate(cfg)
     root = Path(cfg.root).resolve()
-    stages = [s for s in STAGES if s in cfg.stages]
-    log.info("reproduction %s into %s: %s; %d seeds × %s, %s preset in env %s, %d steps each", cfg.scale.name,
-             runs.shown(root), " → ".join(stages), cfg.seeds, "/".join(cfg.observations), cfg.scale.train.ppo,
-             cfg.scale.train.env, cfg.scale.train.total_steps)
+    # the lab flies the single deputy's shipped NNCs: none without its runs
+    stages = [s for s in STAGES if s in cfg.stages and (s != "lab" or cfg.observations)]
+    teams = f" and teams of {list(cfg.scale.teams.sizes)} (obs {cfg.scale.teams.obs})" if cfg.scale.teams.sizes else ""
+    log.info("reproduction %s into %s: %s; %d seeds × %s%s, %s preset in env %s, %d steps each", cfg.scale.name,
+             runs.shown(root), " → ".join(stages), cfg.seeds, "/".join(cfg.observations) or "no single deputy", teams,
+             cfg.scale.train.ppo, cfg.scale.train.env, cfg.scale.train.total_steps)
     for number, stage in enumerate(stages, 1):
         previous = read_stamp(root, stage)
         log.info("[%d/%d] %s", number, len(stages), stage)
         inputs = stage_inputs(root, cfg, stage)
-        if stage == "evaluate" and previous is not None and previous.get("inputs") == inputs \
-                and (root / "policies" / "selected.yaml").is_file():
+        if stage == "evaluate" and previous is not None and previous.get("inputs") == inputs and evaluated(root, cfg):
             log.info("evaluation is up to date with the checkpoints (%s): kept", runs.shown(_stamp_path(root, stage)))
             continue
         if stage == "lab" and inputs["selected"] == "missing":

@@ -19,8 +19,8 @@ containers (``torch.load(weights_only=True)`` reads them back).
 :func:`register` stores the entry points' schemas in Hydra's ConfigStore; each primary config names its schema
 first in its defaults list (``conf/train.yaml``: ``- train_config``), which types the groups merged after it.
 The entry points call it before Hydra composes; so must code that composes these configs itself
-(``hydra.compose``). The team's schemas are :mod:`inspection.team.schema`'s, the lab's :mod:`inspection.lab.schema`'s
-(each with its ``register``), so that the single deputy's entry points load neither.
+(``hydra.compose``). The lab's schemas are :mod:`inspection.lab.schema`'s (with its ``register``), so that the
+single deputy's entry points do not load the lab.
 """
 
 from __future__ import annotations
@@ -92,9 +92,13 @@ def one_of(allowed, default: Any = MISSING):
     return field(default=default, metadata={"one_of": allowed})
 
 
-def some_of(allowed, default: Any = MISSING):
-    """A list of distinct choices, at least one (``stages: [train, evaluate]``); ``allowed`` may be a live table."""
-    return field(default=default, metadata={"some_of": allowed})
+def some_of(allowed, default: Any = MISSING, may_be_empty: bool = False):
+    """A list of distinct choices, at least one unless ``may_be_empty`` (``stages: [train, evaluate]``); ``allowed``
+    may be a live table."""
+    metadata = {"some_of": allowed, "may_be_empty": may_be_empty}
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda: list(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
 
 
 def _spelled(allowed) -> str:
@@ -177,7 +181,8 @@ def _problems(node, schema: type, prefix: str, integral: dict | None = None) -> 
             problems.append(f"{key} must be one of [{_spelled(f.metadata['one_of'])}], got {value!r}")
         elif "some_of" in f.metadata:
             listed = list(value)
-            if not listed or len(set(listed)) < len(listed) or any(v not in f.metadata["some_of"] for v in listed):
+            empty = not listed and not f.metadata["may_be_empty"]
+            if empty or len(set(listed)) < len(listed) or any(v not in f.metadata["some_of"] for v in listed):
                 problems.append(f"{key} must list some of [{_spelled(f.metadata['some_of'])}], each once, got {listed}")
     if not problems and hasattr(schema, "relations"):
         problems += schema.relations(node, prefix)
@@ -467,16 +472,35 @@ class ScaleReportSchema:
 
 
 @dataclass
+class ScaleTeamsSchema:
+    """A scale's ``teams`` (docs/reproduce.md): teams of these sizes (none: one deputy only), trained and evaluated
+    as the scale says."""
+
+    sizes: List[int] = field(default_factory=list)
+    obs: str = one_of(OBSERVATIONS, "all")
+    rta_settings: List[str] = some_of(RTA_SETTINGS, ("off", "decentralized", "centralized"))
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        sizes = list(node.sizes)
+        if len(set(sizes)) < len(sizes) or any(not 1 <= m <= MAX_DEPUTIES for m in sizes):
+            return [f"{prefix}sizes must list distinct integers in [1, {MAX_DEPUTIES}], got {sizes}"]
+        return []
+
+
+@dataclass
 class ScaleSchema:
     """conf/scale/*.yaml: the reproduction's size."""
 
     name: str = MISSING
     seeds: int = number(ge=1)
+    observations: List[str] = some_of(OBSERVATIONS, may_be_empty=True)  # []: no single deputy's runs
     launcher: Launcher = MISSING
     train: ScaleTrainSchema = MISSING
     evaluate: ScaleEvaluateSchema = MISSING
     lab: ScaleLabSchema = MISSING
     report: ScaleReportSchema = MISSING
+    teams: ScaleTeamsSchema = field(default_factory=ScaleTeamsSchema)
 
 
 @dataclass
@@ -486,7 +510,7 @@ class ReproduceConfig(ProgressSchema):
     scale: ScaleSchema = MISSING
     root: str = MISSING
     seeds: int = number(ge=1)
-    observations: List[str] = some_of(OBSERVATIONS)
+    observations: List[str] = some_of(OBSERVATIONS, may_be_empty=True)
     stages: List[str] = some_of(STAGES)
     launcher: Launcher = MISSING
     launcher_overrides: List[str] = field(default_factory=list)
@@ -495,10 +519,12 @@ class ReproduceConfig(ProgressSchema):
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
+        if not node.observations and not node.scale.teams.sizes:
+            return ["observations=[] trains no single deputy, and the scale has no teams: nothing to train"]
         return overrides_relation(node, prefix, ("train_overrides", "launcher_overrides"))
 
 
-# the single deputy's entry points (the team's: inspection.team.schema, the lab's: inspection.lab.schema)
+# train, evaluate and reproduce, one deputy's or a team's (the lab's: inspection.lab.schema)
 ENTRY_POINTS = {"train_config": TrainConfig, "evaluate_config": EvaluateConfig, "reproduce_config": ReproduceConfig}
 
 

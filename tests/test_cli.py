@@ -91,6 +91,8 @@ def test_training_outside_a_terminal_speaks_at_the_interval(tmp_path):
     ("inspection.train", "ppo.kl_coeff=1e6 ppo.lr=1 ppo=fast ppo.batch_size=640 ppo.minibatch_size=640 "
                          "train.total_steps=640", "training diverged at iteration 1"),
     ("inspection.reproduce", "scale.lab.duration=-1", "scale.lab.duration must be > 0 and <= 1e+06, got -1.0"),
+    # the team study's old entry point names the new command
+    ("inspection.team.reproduce", "team_scale=smoke", "python -m inspection.reproduce scale=team_smoke|team_fast"),
     # a + on a typed group adds nothing its schema lacks
     ("inspection.train", "+ppo.lrr=1", "ppo.lrr is not a setting here (did you mean 'lr'?)"),
     ("inspection.train", "team=3 +team.num_deputes=4", "team.num_deputes is not a setting here (did you mean "

@@ -133,7 +133,7 @@ FLOORS = {
     2: ("transforms", "rta.transform", "rta", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
     3: ("networks", "team", "team.rollout"),
     4: ("factory", "gym", "team.networks"),
-    5: ("checkpoint", "export", "team.pettingzoo", "schema", "team.schema", "ppo"),
+    5: ("checkpoint", "export", "team.pettingzoo", "schema", "ppo"),
     6: ("trainer", "report", "team.checkpoint"),
     7: ("team.train", "population"),  # teams of deputies, populations: built on the trainer's parts
     7.5: ("train", "evaluate"),  # the entry points over one deputy's and a team's parts (a population's too)
@@ -143,7 +143,7 @@ FLOORS = {
     11: ("lab.emulator",),
     12: ("lab.__main__", "lab.robustness"),
     13: ("reproduce",),  # drives train, evaluate, the lab and the report
-    14: ("team.reproduce",),  # drives the team's train and evaluate through reproduce's launcher
+    14: ("team.reproduce",),  # the entry point it was: one line naming inspection.reproduce's scales
 }
 ENTRY_FLOORS = (6, 7.5)  # modules on these floors do not reach into each other (entry points and the loop they share)
 UNIFIED = 7.5  # the entry points of one deputy and of a team: they may hand a team's run to the team's parts
@@ -154,8 +154,7 @@ TEAM = ("team", "lab.team")
 # point whose defaults list names the group or that takes it appended (+obs=all), and sit on the lowest of their
 # floors: a _target_ they name is built there (conf/lab_noise/* by train, so LabNoise must be on train's floor).
 PRIMARY_CONFIGS = {"train": "train", "evaluate": "evaluate", "reproduce": "reproduce", "lab": "lab.__main__",
-                   "lab_team": "lab.team",
-                   "team_reproduce": "team.reproduce"}
+                   "lab_team": "lab.team"}
 APPENDED_GROUPS = {"train": ("obs",), "lab": ("experiment",), "lab_team": ("team_experiment",)}
 
 

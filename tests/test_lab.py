@@ -288,13 +288,11 @@ def test_the_lab_schemas_pickle_by_reference():
 
 
 def test_the_schemas_of_every_entry_point_pickle_by_reference():
-    """As the lab's: the single deputy's and the team's schemas and their choice enums come back as themselves."""
+    """As the lab's: the entry points' schemas (one deputy's and a team's) and their choice enums come back as themselves."""
     import pickle
 
     from inspection import schema
-    from inspection.team import schema as team_schema
 
-    for module in (schema, team_schema):
-        for cls in [*module.ENTRY_POINTS.values(), *(v for v in vars(module).values()
-                                                     if isinstance(v, type) and issubclass(v, enum.Enum))]:
-            assert pickle.loads(pickle.dumps(cls)) is cls, cls
+    for cls in [*schema.ENTRY_POINTS.values(), *(v for v in vars(schema).values()
+                                                 if isinstance(v, type) and issubclass(v, enum.Enum))]:
+        assert pickle.loads(pickle.dumps(cls)) is cls, cls

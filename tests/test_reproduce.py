@@ -238,6 +238,7 @@ def test_bad_settings_are_refused_before_anything_runs(tmp_path):
                               ("stages=[train,fly]", "stages must list some of"),
                               ("launcher=cloud", "Invalid value 'cloud', expected one of [basic, local2"),
                               ("observations=[some]", "observations must list some of"),
+                              ("observations=[]", "observations=[] trains no single deputy, and the scale has no teams"),
                               ("train_overrides=[oops]", "train_overrides must be a list of key=value overrides")):
         out = reproduce("scale=smoke", override, cwd=tmp_path)
         assert out.returncode != 0 and message in out.stderr, (override, out.stderr[-2000:])
@@ -253,17 +254,19 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads process states from /proc")
-def test_a_killed_reproduction_takes_its_training_jobs_with_it_and_one_relaunch_finishes(tmp_path):
+@pytest.mark.parametrize("study, run_name", [(("scale=smoke", "observations=[none]"), "train/obs-none_seed-0"),
+                                             (("scale=team_smoke", "scale.teams.sizes=[1]"), "teams/team-1_seed-0")])
+def test_a_killed_reproduction_takes_its_training_jobs_with_it_and_one_relaunch_finishes(tmp_path, study, run_name):
     # local2: the job trains in a joblib worker, a grandchild of the reproduction; 16 iterations of about a second
-    args = ("scale=smoke", "seeds=1", "observations=[none]", "stages=[train,evaluate,report]", "launcher=local2",
+    args = (*study, "seeds=1", "stages=[train,evaluate,report]", "launcher=local2",
             "scale.train.total_steps=32768", 'train_overrides=["train.checkpoint_every=1"]', "scale.evaluate.episodes=2",
             "scale.evaluate.max_steps=20", "progress=false")
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     launched = time.monotonic()
     first = subprocess.Popen([sys.executable, "-m", "inspection.reproduce", *args], cwd=tmp_path, env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    root = tmp_path / "outputs" / "reproduce" / "smoke"
-    run = root / "train" / "obs-none_seed-0"
+    root = tmp_path / "outputs" / "reproduce" / study[0].removeprefix("scale=")
+    run = root / run_name
     clock = root / "stages" / "train.running.json"
     deadline = time.monotonic() + 240
 
@@ -438,3 +441,96 @@ def test_a_stage_stopped_by_a_signal_is_a_stop_not_a_failure():
     assert "\n" not in stop.value.line
     with pytest.raises(RuntimeError, match="failed \\(exit 3\\)"):
         reproduce.launch([sys.executable, "-c", "import sys; sys.exit(3)"])
+
+
+# ------------------------------------------------------------------ a scale with teams (scale.teams)
+def team_study(root, *args):
+    """``scale=team_smoke`` (teams of 1 and 2, no single deputy) into ``root``, as a user runs it."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CI": "1"}
+    return subprocess.run([sys.executable, "-m", "inspection.reproduce", "scale=team_smoke", f"root={root}",
+                           "scale.teams.rta_settings=[off,centralized]", *args], cwd=root.parent, env=env,
+                          capture_output=True, text=True, timeout=900)
+
+
+def test_the_team_smoke_study_reports_every_team_size_and_a_relaunch_trains_nothing_again(tmp_path):
+    root = tmp_path / "study"
+    first = team_study(root)
+    assert first.returncode == 0, first.stderr[-3000:]
+    report = (root / "report.md").read_text()
+    for size, algorithm in ((1, "ippo"), (2, "mappo")):
+        for setting in ("off", "centralized"):
+            assert f"| {size} | {algorithm} | shared | {setting} | 2 |" in report
+    assert '"commit"' in report and '"command"' in report  # stamped
+    assert "## Table 3" not in report and not (root / "train").exists() and not (root / "lab").exists()
+    checkpoint = root / "teams" / "team-2_seed-1" / "checkpoints" / "last.pt"
+    written = checkpoint.stat().st_mtime_ns
+    # a killed run (a folder without a finished checkpoint) is trained again; finished ones are skipped
+    (root / "teams" / "team-1_seed-0" / "checkpoints" / "last.pt").unlink()
+    again = team_study(root, "stages=[train,report]")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "team of 2: every seed is trained, skipped" in again.stderr + again.stdout
+    assert checkpoint.stat().st_mtime_ns == written
+    assert (root / "teams" / "team-1_seed-0" / "checkpoints" / "last.pt").is_file()
+
+
+def test_a_relaunch_goes_on_with_a_stopped_team_training_from_its_checkpoint(tmp_path):
+    """A team run stopped after its first of two iterations (as if killed) is resumed by the relaunch, not trained
+    again: its events hold both iterations once, and the budget is the study's."""
+    from inspection.team.checkpoint import load_team_checkpoint
+
+    root = tmp_path / "study"
+    small = ["scale.teams.sizes=[2]", "seeds=1", "scale.train.total_steps=4096", "stages=[train]"]
+    overrides = ",".join(f"'{o}'" for o in ("ppo.num_envs=16", "ppo.batch_size=2048", "ppo.minibatch_size=1024",
+                                               "ppo.epochs=1", "train.eval_episodes=0"))
+    stop = "'train.stop_after_iterations=1','train.checkpoint_every=1'"
+    stopped = team_study(root, *small, f"scale.train.overrides=[{overrides},{stop}]")
+    assert stopped.returncode != 0 and "without a finished checkpoint" in stopped.stderr
+    run = root / "teams" / "team-2_seed-0"
+    assert load_team_checkpoint(run)["collected_steps"] == 2048
+    again = team_study(root, *small, f"scale.train.overrides=[{overrides}]")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resuming" in again.stdout + again.stderr
+    checkpoint = load_team_checkpoint(run)
+    assert checkpoint["finished"] and (checkpoint["collected_steps"], checkpoint["iteration"]) == (4096, 2)
+    events = EventAccumulator(str(run))
+    events.Reload()
+    assert [e.step for e in events.Scalars("train/kl")] == [2048, 4096]
+
+
+def test_a_bad_team_setting_is_one_line_before_anything_runs(tmp_path):
+    result = team_study(tmp_path / "study", "scale.teams.sizes=[1,9]")
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == ["error: scale.teams.sizes must list distinct integers in [1, 8], got [1, 9]"]
+    assert not (tmp_path / "study" / "train").exists() and not (tmp_path / "study" / "teams").exists()
+
+
+def test_a_scale_without_teams_has_the_single_deputy_inputs_and_teams_add_theirs(tmp_path):
+    """The stamps' inputs of a scale without teams are the single deputy's alone (a root stamped before teams
+    existed is not redone); teams add a key each and leave the single deputy's command as it is."""
+    from inspection.reproduce import stage_inputs
+
+    teams = ("scale.teams.sizes=[1,3]", "scale.teams.rta_settings=[off]")
+    for scale in ("smoke", "fast", "paper"):
+        alone = _reproduce_config(f"scale={scale}", f"root={tmp_path}")
+        both = _reproduce_config(f"scale={scale}", f"root={tmp_path}", *teams)
+        train, evaluate = (stage_inputs(tmp_path, alone, stage) for stage in ("train", "evaluate"))
+        assert list(train) == ["command"] and "team_checkpoints" not in evaluate
+        with_teams = stage_inputs(tmp_path, both, "train")
+        assert with_teams["command"] == train["command"]
+        assert "team=1,3" in with_teams["teams"] and f"seed=range(0,{alone.seeds})" in with_teams["teams"]
+        assert stage_inputs(tmp_path, both, "evaluate") == {**evaluate, "rta_settings": ["off"], "team_checkpoints": {
+            f"team-{m}_seed-{s}": "missing" for m in (1, 3) for s in range(alone.seeds)}}
+
+
+def test_a_scale_with_teams_and_one_deputy_reports_both(tmp_path):
+    root = tmp_path / "study"
+    out = team_study(root, "scale.observations=[none]", "seeds=1", "scale.teams.sizes=[1]", "stages=[train,evaluate,report]",
+                     "scale.evaluate.episodes=2", "scale.evaluate.max_steps=20", "progress=false")
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    report = (root / "report.md").read_text()
+    assert "## Table 3" in report and "## Teams of [1] deputies" in report
+    assert "| 1 | ippo | shared | off | 1 |" in report and "| 1 | ippo | shared | centralized | 1 |" in report
+    single = table_rows(report, "## Table 3")
+    assert {(r[0], r[1], r[2]) for r in single} == {(nnc, "obs-none_seed-0", rta) for nnc in ("baseline none", "best none")
+                                                    for rta in ("off", "on")}
+    assert (root / "policies" / "selected.yaml").is_file() and (root / "teams" / "team-1_seed-0" / "team_evaluation").is_dir()

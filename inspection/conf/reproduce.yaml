@@ -4,17 +4,18 @@
 #   python -m inspection.reproduce scale=smoke      # the whole chain at tiny budgets (minutes; for tests)
 #   python -m inspection.reproduce scale=fast       # the fast preset, 10 seeds per variant
 #   python -m inspection.reproduce scale=paper 'launcher_overrides=["hydra.launcher.partition=<p>"]'   # Table 2, Slurm
+#   python -m inspection.reproduce scale=team_smoke|team_fast   # teams of deputies (scale.teams; docs/reproduce.md)
 # A second launch with the same scale goes on where the first stopped: finished trainings are skipped, a killed
 # one resumes from its checkpoint, a stage whose inputs have not changed is not redone.
 defaults:
   - reproduce_config   # the types and ranges of every key (inspection/schema.py)
-  - scale: fast       # smoke | fast | paper
+  - scale: fast       # smoke | fast | paper | team_smoke | team_fast
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 
 root: outputs/reproduce/${scale.name}   # everything of the reproduction goes here (a relaunch goes on in it)
 seeds: ${scale.seeds}                   # seeds 0..N-1 per observation variant
-observations: [none, all]
+observations: ${scale.observations}   # the single deputy's variants ([]: none, a scale's teams only)
 stages: [train, evaluate, lab, report]  # any subset, in this order
 launcher: ${scale.launcher}             # the Hydra launcher of the training and lab sweeps: basic | local2 | slurm
 launcher_overrides: []                  # given to both sweeps, e.g. ["hydra.launcher.partition=cpu"]

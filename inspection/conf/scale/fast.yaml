@@ -2,6 +2,7 @@
 # (two jobs at a time), Table 3 from 100 episodes per run in the paper's env.
 name: fast
 seeds: 10
+observations: [none, all]
 launcher: local2
 train:
   ppo: fast

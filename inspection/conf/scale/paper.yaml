@@ -4,6 +4,7 @@
 # evaluated, like every scale, in the paper's env.
 name: paper
 seeds: 10
+observations: [none, all]
 launcher: slurm
 train:
   ppo: paper

@@ -1,6 +1,7 @@
 # The whole chain at tiny budgets: every stage runs, nothing is trained to quality (a few minutes on 2 cores).
 name: smoke
 seeds: 2
+observations: [none, all]
 launcher: basic
 train:
   ppo: fast
