@@ -18,8 +18,9 @@ Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>``
 2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` in the paper's env (no lab noise,
    whatever the runs trained with), RTA off and on, into ``<root>/train/evaluation`` (Table 3, selection), the
    four NNCs shipped into ``<root>/policies`` (and into ``policies/`` only with ``install_policies=true``);
-3. ``lab`` (not without a single deputy's runs, ``observations=[]``): one Hydra multirun of :mod:`inspection.lab` over the six experiments with ``loop=paper`` (the nine
-   runs of the paper) flying ``<root>/policies``, into ``<root>/lab/experiment-<N>``;
+3. ``lab`` (none without a single deputy's runs, ``observations=[]``): one Hydra multirun of :mod:`inspection.lab`
+   over the six experiments with ``loop=paper`` (the nine runs) flying ``<root>/policies``, into
+   ``<root>/lab/experiment-<N>``;
 4. ``report``: :func:`inspection.report.write_report`: ``<root>/report.md``, ``<root>/report.json``, figures in
    ``<root>/figures``, learning curves in TensorBoard under ``<root>/tensorboard``.
 
