@@ -329,7 +329,8 @@ def test_the_wall_time_benchmark_spans_a_killed_launch_in_calibrations(tmp_path)
     args = ("--scale", "smoke", "--root", str(root), "--calibration-steps", "4096", "--out", str(out), "seeds=1",
             "observations=[none]", "stages=[train]", "scale.train.total_steps=32768",
             'train_overrides=["train.checkpoint_every=1"]', "progress=false")
-    for bad, message in ((("--scale", "huge"), "--scale must be one of ['fast', 'paper', 'smoke'], got 'huge'"),
+    scales = "['fast', 'paper', 'smoke', 'team_fast', 'team_smoke']"
+    for bad, message in ((("--scale", "huge"), f"--scale must be one of {scales}, got 'huge'"),
                          (("--root", str(root), "root=elsewhere"), "give the scale and the root as --scale and --root")):
         refused = wall_benchmark(*bad, cwd=tmp_path)
         assert refused.returncode != 0 and message in refused.stderr, refused.stderr[-2000:]
