@@ -13,7 +13,7 @@ from inspection import chief, dynamics
 from inspection.env import InspectionEnv
 from inspection.factory import make_env
 from inspection.rollout import END_KEYS, episode_metrics
-from inspection.task import observation_features, observation_scale, observation_size
+from inspection.task import AdaptiveDeltaVScale, observation_features, observation_scale, observation_size
 
 START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box
 STEP_INFO_KEYS = ("num_inspected", "delta_v", "episode_delta_v", "success", "crash", "out_of_bounds", "step_count")
@@ -56,7 +56,7 @@ class InspectionGymEnv(gymnasium.Env):
     |---|---|
     | observation | Box [6 | 11] float32, finite: :func:`observation_bounds` (for the env's own starts, and any within ``max_distance`` below 10 m/s) |
     | action | Box [3] float32 in [-1, 1], thrust N (the env clips it) |
-    | reward | the env's (``reward="paper"``: 0.1·(new points) − 0.1·Δv) |
+    | reward | the env's (``reward="paper"``: 0.1·(new points) − 0.1·Δv; ``reward="act3"``: its Δv scale s adapted by :attr:`curriculum` over this env's episodes, as training adapts it) |
     | info, every step | ``num_inspected``, ``delta_v`` (this step, m/s), ``episode_delta_v`` (m/s so far), ``success``, ``crash``, ``out_of_bounds``, ``step_count``, ``is_success`` (= ``success``: the key Stable-Baselines3 reads when an episode ends) |
     | info, the step that ends the episode | also ``episode_metrics``: :func:`inspection.rollout.episode_metrics` of it as floats (``num_inspected``, ``delta_v``, ``success``, ``reward`` (the paper's), ``return``, ``crash``, ``out_of_bounds``, ``length``), the numbers train and evaluate report |
     | episode end | terminated: success, crash or out of bounds; truncated: ``max_steps`` steps (1223 by default), the same step as the registration's ``max_episode_steps`` |
@@ -84,6 +84,9 @@ class InspectionGymEnv(gymnasium.Env):
         self.observation_space = gymnasium.spaces.Box(low, high, shape=(observation_size(obs),),
                                                       dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        # the act3 reward's Δv curriculum (inspection.task.AdaptiveDeltaVScale), which inspection.train keeps as
+        # its own state: here this env's, so a third-party learner trains on the same reward; None for a fixed Δv
+        self.curriculum = AdaptiveDeltaVScale(base.device) if base.reward_terms.delta_v is None else None
         self._td = None
 
     @staticmethod
@@ -133,6 +136,9 @@ class InspectionGymEnv(gymnasium.Env):
         action = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, 3)
         self._td["action"] = action
         out = self._env.step(self._td)["next"]
+        if self.curriculum is not None:
+            self.curriculum.update(out["done"], out["num_inspected"], 1)
+            self._env.base_env.delta_v_scale = self.curriculum.per_env(1)
         self._td = out.exclude("reward", "done", "terminated", "truncated")
         terminated, truncated = bool(out["terminated"][0, 0]), bool(out["truncated"][0, 0])
         return (

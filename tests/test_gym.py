@@ -186,3 +186,24 @@ def test_stable_baselines3_trains_the_recipe_through_make_vec_env_without_warnin
     out = subprocess.run([sys.executable, "-c", SB3_CLIENT, str(ROOT / "benchmarks" / "sb3_recipe.py")],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "sb3 client ok" in out.stdout, out.stdout[-2000:] + out.stderr[-3000:]
+
+
+def test_the_act3_reward_adapts_its_delta_v_scale_over_the_envs_own_episodes_as_training_does():
+    """reward="act3": every 1500 env steps s falls by 5e-5 when the episodes since the last update inspected
+    <= 80 % of the points (docs/observations_and_reward.md); the reward then charges the new s per m/s of Δv."""
+    env = InspectionGymEnv(obs="none", reward="act3", max_steps=5, seed=0)
+    env.curriculum.scale.fill_(0.002)
+    env.reset(seed=0)
+    rewards, previous = [], None
+    for step in range(1502):
+        _, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0, 0.0], dtype=np.float32))
+        if previous is not None and step in (1498, 1501):  # mid-episode: the reward is 0.01·new points − s·Δv
+            rewards.append((reward, info["num_inspected"] - previous, info["delta_v"]))
+        previous = None if terminated or truncated else info["num_inspected"]
+        if terminated or truncated:
+            env.reset()
+    assert len(rewards) == 2
+    for (reward, new, delta_v), scale in zip(rewards, (0.002, 0.002 - 5e-5)):
+        assert delta_v > 0.5  # a full-thrust step: 10 s at 1 N on 12 kg
+        assert reward == pytest.approx(0.01 * new - scale * delta_v, rel=1e-5, abs=1e-7)
+    assert float(env.curriculum.scale) == pytest.approx(0.002 - 5e-5, rel=1e-6)
