@@ -1,32 +1,16 @@
-"""A state estimator for the closed loop: a Kalman filter on the motion-capture positions (docs/lab.md,
-"State estimation").
+"""A Kalman filter on the motion-capture positions for the closed loop (docs/lab.md, "State estimation").
 
-The closed loop of the paper feeds the controller and the filter raw motion-capture positions and
-finite-difference velocities (``mocap.py``): velocity noise ≈ √2 σ / dt, 20 ms late. Here, per axis and
-per vehicle, a constant-acceleration model (state p, v, a; white jerk of spectral density ``q``):
+Per axis and vehicle, a constant-acceleration model (state p, v, a; white jerk of spectral density ``q``):
 
     x_{k+1} = F x_k + w_k,   F = [[1, dt, dt²/2], [0, 1, dt], [0, 0, 1]],
     Q = q [[dt⁵/20, dt⁴/8, dt³/6], [dt⁴/8, dt³/3, dt²/2], [dt³/6, dt²/2, dt]],
     z_k = p_{k−L} + n_k,   n_k ~ N(0, σ²),   σ = position_std + position_std_per_speed · ‖v̂‖,
 
-the motion capture's own noise model (``MocapParams``: σ grows with the speed, here the estimate's) and
-latency L = ``latency_ticks``. The filter estimates the state of the measured instant (k − L) and
-predicts it L ticks ahead to now, with its covariance; the three axes share one covariance (the same R and Q).
-
-The jerk density comes from the quadrotor model (``quadrotor.py``): the gusts are an Ornstein-Uhlenbeck
-acceleration of stationary std σ_g and correlation time τ, whose increments over a tick have variance
-≈ 2 σ_g² dt / τ, a white jerk of density 2 σ_g²/τ; the position loop's reaction to them about doubles the
-acceleration's changes, so ``q = jerk_factor · 2 σ_g² / τ`` with ``jerk_factor`` 4 (variance, so twice
-the std). The estimate's error stays inside its own 3σ on ≥ 99 % of ticks (``tests/test_estimator.py``).
-
-``StateEstimator`` is the torchrl transform: after ``LabLoop`` (which writes ``sensed_lab``) it writes
-``estimated_position`` / ``estimated_velocity`` [B, 3] (space m, m/s) and ``estimate_std`` [B, 2] (the 1σ of
-position and velocity, space m and m/s, the largest over the axes): the estimate the safety filter reads,
-honest about its error. The controller gets a second, smoother one, ``smoothed_position`` /
-``smoothed_velocity``: the same filter with q scaled by ``controller_jerk_scale`` (0.005), which trusts the
-model more, lags the gusts a little and passes far less measurement noise to the NNC (whose thrust
-otherwise chatters); in the closed loop it replaces the raw measurement in the observation. The filter
-does not use it: its error is outside its σ too often to bound anything.
+L = ``latency_ticks`` (``MocapParams``): the estimate of instant k − L is predicted L ticks to now; the three axes
+share one covariance. q = ``jerk_factor`` · 2 σ_g²/τ from the quadrotor's gusts unless ``jerk_density``.
+``StateEstimator`` writes ``estimated_position`` / ``estimated_velocity`` [B, 3] (space m, m/s), ``estimate_std``
+[B, 2] (1σ of position and velocity, the largest over the axes; what the filter reads) and the controller's
+``smoothed_position`` / ``smoothed_velocity`` (q scaled by ``controller_jerk_scale``).
 """
 
 from __future__ import annotations
@@ -57,11 +41,8 @@ class EstimatorParams:
     jerk_factor: float = 4.0           # q = jerk_factor · 2 σ_g² / τ when jerk_density is None
     initial_velocity_std: float = 0.05  # m/s, the prior at reset (the vehicle hovers)
     initial_acceleration_std: float = 0.5  # m/s²
-    # the controller's estimate: the same filter with q scaled by this (smoother, later; None: the filter's own)
-    controller_jerk_scale: float | None = 0.005
-    # the state the safety filter reads: "estimate" (the filter's, with its honest 1σ; the robust margin needs
-    # it) or "smoothed" (the controller's: less noise for the filter to chatter on, a little later, no σ)
-    filter_reads: str = "estimate"
+    controller_jerk_scale: float | None = 0.005  # the controller's filter: q scaled by this (None: the filter's own)
+    filter_reads: str = "estimate"  # the safety filter's state: "estimate" (with its 1σ) or "smoothed" (no σ)
 
     def __post_init__(self):
         if self.filter_reads not in FILTER_READS:
@@ -94,11 +75,8 @@ def controller_prefix(params: "EstimatorParams | None") -> str:
 
 
 class MocapKalman:
-    """The constant-acceleration Kalman filter of the module doc for a batch of vehicles (lab units).
-
-    ``reset(position)``, then each tick ``update(measured_position) -> (position, velocity, std)`` with
-    ``position``, ``velocity`` [B, 3] the estimate of now and ``std`` [B, 2] its position and velocity 1σ.
-    """
+    """The module doc's filter for B vehicles (lab units): ``reset(position)``, then per tick ``update(measured)``
+    -> (position, velocity [B, 3] of now, std [B, 2] their 1σ)."""
 
     def __init__(self, mocap: MocapParams, dt: float, jerk_density: float, initial_velocity_std: float = 0.05,
                  initial_acceleration_std: float = 0.5):
@@ -160,17 +138,9 @@ class MocapKalman:
 
 
 class StateEstimator(Transform):
-    """The Kalman estimate of the measured vehicle, in the space frame, after ``LabLoop`` (module doc).
-
-    Args:
-        scale: the experiment's ``LabScale``.
-        mocap: the motion capture's ``MocapParams`` (its noise model and latency).
-        quad: the ``QuadrotorParams`` (the gusts set the default jerk density).
-        params: ``EstimatorParams``.
-        obs: the env's observation variant; closed: write the estimate into the observation.
-        group: the agent group of a team env (``LabLoop``'s ``group``): reads ``(group, "sensed_lab")`` [B, M, 6]
-            and writes every key under the group, [B, M, ...], one filter per vehicle; None: the single env's.
-    """
+    """The Kalman estimate in the space frame, after ``LabLoop`` (module doc). ``quad``'s gusts set the default
+    jerk density; ``closed``: the smoothed estimate goes into the ``obs`` observation; ``group``: a team env's agent
+    group (reads ``(group, "sensed_lab")`` [B, M, 6], writes under it, one filter per vehicle)."""
 
     def __init__(self, scale: LabScale, mocap: MocapParams, quad: QuadrotorParams,
                  params: EstimatorParams = EstimatorParams(), obs: str = "none", closed: bool = False,
@@ -212,7 +182,7 @@ class StateEstimator(Transform):
             smooth = space
         out.set(self._key("smoothed_position"), smooth[..., :3])
         out.set(self._key("smoothed_velocity"), smooth[..., 3:])
-        if self.closed:  # the controller sees the smoothed estimate
+        if self.closed:
             substitute_state(out, self._entries, smooth, self._key("observation"))
         return out
 

@@ -1,29 +1,12 @@
 """``LabInTheLoop``: the lab's closed loop flown under every env step, for robust training and evaluation
 (docs/lab.md, "Training in the loop").
 
-``LabNoise`` draws the closed loop's measurement error independently at each 10 s training step. This
-transform runs the loop itself instead: under one env step of ``dt`` space s it flies the lab's ticks
-(``dt / space_dt``: 50 at S_t = 10 and 50 Hz), each the tick ``LabLoop`` flies (``loop.lab_tick``):
-
-1. the deputy's reference at the tick, exact (the step's start state and held thrust, CW propagated to the
-   tick's time, scaled to the lab), with the CW acceleration of that thrust as feedforward;
-2. the quadrotor's position loop on its onboard (or the measured, ``lab.feedback``) state, the quadrotor
-   model with its gusts over the tick (``quadrotor.py``);
-3. the motion capture (``mocap.py``: its noise, its latency) and, with ``estimator`` on, the two Kalman
-   filters of the lab's estimator (``estimator.py``): the filter's estimate with its 1σ and the controller's
-   smoother one.
-
-The filters, the quadrotor and the motion capture carry on across steps, as in the lab, and start again
-(hovering at the scaled start state) where an env is reset. At the end of the step it writes, like ``LabNoise``:
-``measured_position`` / ``measured_velocity`` [B, 3] (space m, m/s): the state the safety filter reads (the
-estimate; without the estimator the raw motion capture with its finite-difference velocity, the paper's
-closed loop), ``estimate_std`` [B, 2] (with the estimator: the 1σ of position and velocity, space units,
-what ``SafetyFilter``'s ``robust_std_key`` reads), and puts the controller's state (the smoothed estimate, or
-the raw measurement) into the observation's position and velocity entries. The env's own state, the
-points and ΔV stay the simulation's.
-
-The lab RTA (the lab volume's box) is off by default: training episodes range beyond the lab's volume,
-where it would hold the quadrotor back and the "measurement" would stop following the deputy.
+Under one env step of ``dt`` space s it flies the ``dt / space_dt`` lab ticks of ``LabLoop`` (``loop.lab_tick``) on
+the deputy's exact reference (the step's start state and held thrust, CW propagated), with the motion capture and,
+with ``estimator``, the lab estimator's two Kalman filters; they carry on across steps and restart where an env is
+reset. It writes ``measured_position`` / ``measured_velocity`` [B, 3] (space m, m/s: the filter's state, the
+estimate or the raw motion capture), ``estimate_std`` [B, 2] (with the estimator) and puts the controller's state
+into the observation. The lab RTA is off by default: training ranges beyond the aviary.
 """
 
 from __future__ import annotations
@@ -49,25 +32,10 @@ from inspection.lab.setup import LabSetup
 F64 = torch.float64
 
 
-def _lab_setup(lab: Mapping | None) -> LabSetup:
-    return LabSetup.from_config(dict(lab or {}))
-
-
 class LabInTheLoop(Transform):
-    """See the module docstring.
-
-    Args:
-        position_scale, time_scale: S_p, S_t of the emulated experiment (default: experiments 1–3).
-        estimator: run the lab's state estimator (``StateEstimator``'s filters) on the motion capture.
-        estimator_params: ``EstimatorParams`` keywords.
-        lab: the ``lab`` config group's constants (``conf/lab/default.yaml``: quadrotor, mocap, lab_rta,
-            rate_hz, feedback); missing keys take their defaults.
-        lab_rta: run the lab volume's RTA on the quadrotor's command (module doc: off by default).
-        env_dt: the env's step in space s (None: the base env's ``dt``); a whole number of ticks.
-        observation_key: the raw observation whose position and velocity entries get the controller's state
-            (None: only write the keys).
-        seed: of the transform's own generator (None: nondeterministic).
-    """
+    """The module doc's transform. ``lab``: the ``lab`` group's constants (missing keys take their defaults);
+    ``env_dt``: the env's step in space s (None: the base env's), a whole number of ticks; ``observation_key``: the
+    observation that gets the controller's state (None: only write the keys); ``seed``: None is nondeterministic."""
 
     def __init__(self, position_scale: float = 65.0, time_scale: float = 10.0, estimator: bool = True,
                  estimator_params: Mapping | None = None, lab: Mapping | None = None, lab_rta: bool = False,
@@ -75,7 +43,7 @@ class LabInTheLoop(Transform):
         self.estimator = bool(estimator)
         out_keys = ["measured_position", "measured_velocity"] + (["estimate_std"] if self.estimator else [])
         super().__init__(in_keys=["position", "velocity"], out_keys=out_keys)
-        self.lab = _lab_setup(lab)
+        self.lab = LabSetup.from_config(dict(lab or {}))
         self.scale = LabScale(position_scale, time_scale, origin=self.lab.origin, rate_hz=self.lab.rate_hz)
         self.params = EstimatorParams(**dict(estimator_params or {}))
         if env_dt is not None and not (isinstance(env_dt, (int, float)) and math.isfinite(env_dt) and env_dt > 0):
@@ -88,12 +56,10 @@ class LabInTheLoop(Transform):
         self.generator.manual_seed(torch.seed() % 2**63 if seed is None else int(seed))
         self.A, self.B = dynamics.cw_matrices()
         self._propagation = None  # (Phi [N, 6, 6], Gamma [N, 6, 3]) from the step's start to each tick
-        self.vehicle = None
-        self.mocap = None
+        self.vehicle = self.mocap = None
         self.filters = None  # (the filter's Kalman, the controller's) with the estimator
         self._estimates = None  # per filter: (position, velocity, std) of the step's last tick, lab units
 
-    # ------------------------------------------------------------------ setup
     def ticks(self) -> int:
         """Lab ticks per env step (the env's dt over the tick's space seconds)."""
         dt = self.env_dt if self.env_dt is not None else float(self.parent.base_env.dt)
@@ -121,7 +87,6 @@ class LabInTheLoop(Transform):
             filters.append(kalman)
         return tuple(filters)
 
-    # ------------------------------------------------------------------ the loop
     def _start(self, start_lab: torch.Tensor, mask: torch.Tensor | None) -> None:
         """(Re)start the vehicles where ``mask`` [B] is true (all when None) hovering at ``start_lab`` [B, 6]."""
         fresh = quadrotor.hover(start_lab[:, :3], start_lab[:, 3:])
@@ -193,8 +158,7 @@ class LabInTheLoop(Transform):
         return self._write(tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # what the deputy received: the base env's action (after any filter), clipped as the env clips it
-        thrust = dynamics.clip_thrust(tensordict["action"].to(F64))
+        thrust = dynamics.clip_thrust(tensordict["action"].to(F64))  # what the deputy received
         start = torch.cat([tensordict["position"], tensordict["velocity"]], -1).to(F64)
         self._fly(start, thrust)
         return self._write(next_tensordict)
