@@ -1,17 +1,8 @@
-"""Space frame <-> lab frame: the scaling of docs/lab.md and the chief's place in the aviary.
-
-The space frame is Hill's frame (x radial, y along-track, z cross-track; m, s) with the chief at its
-origin. The lab frame is the aviary's (x, y horizontal, z up; m, s). The axes map one to one (Hill x to
-lab x, Hill y to lab y, Hill z to lab z, the cross-track axis vertical), and the chief sits at
-``origin`` in the lab. With position scale S_p and time scale S_t:
+"""Space frame (Hill's: x radial, y along-track, z cross-track) <-> lab frame (the aviary's, z up), docs/lab.md
+"Space ↔ lab scaling": the axes map one to one, the chief at ``origin``; with position scale S_p, time scale S_t:
 
     p_lab = origin + p_space / S_p        t_lab = t_space / S_t
     v_lab = v_space * S_t / S_p           a_lab = a_space * S_t**2 / S_p
-
-One tick of the 50 Hz lab loop is 1/50 s of lab time, hence S_t/50 s of space time.
-
-Assumption (not published): the chief is mapped to ``origin = (0, 0, 1.5)`` m, the middle of an
-aviary whose floor is at z = 0 (see ``conf/lab/default.yaml``).
 """
 
 from __future__ import annotations
@@ -32,19 +23,12 @@ def _positive(name: str, value: float) -> float:
 
 @dataclass(frozen=True)
 class LabScale:
-    """The space <-> lab map of one experiment.
+    """The space <-> lab map of one experiment."""
 
-    Attributes:
-        position_scale: S_p, space metres per lab metre (> 0).
-        time_scale: S_t, space seconds per lab second (> 0).
-        origin: lab position of the chief (the space origin), (3,) m.
-        rate_hz: lab loop rate, ticks per lab second (> 0).
-    """
-
-    position_scale: float
-    time_scale: float
-    origin: tuple[float, float, float] = (0.0, 0.0, 1.5)
-    rate_hz: float = LAB_RATE_HZ
+    position_scale: float  # S_p, space m per lab m (> 0)
+    time_scale: float  # S_t, space s per lab s (> 0)
+    origin: tuple[float, float, float] = (0.0, 0.0, 1.5)  # the chief's lab position, m
+    rate_hz: float = LAB_RATE_HZ  # ticks per lab s (> 0)
 
     def __post_init__(self):
         object.__setattr__(self, "position_scale", _positive("position_scale", self.position_scale))
@@ -55,7 +39,6 @@ class LabScale:
             raise ValueError(f"origin must be 3 finite numbers (lab m), got {self.origin!r}")
         object.__setattr__(self, "origin", origin)
 
-    # --- time -------------------------------------------------------------------------------------
     @property
     def lab_dt(self) -> float:
         """Lab seconds per tick (0.02 s at 50 Hz)."""
@@ -74,7 +57,6 @@ class LabScale:
         """Space time (s) of a lab time (s); tensors or floats."""
         return t_lab * self.time_scale
 
-    # --- kinematics -------------------------------------------------------------------------------
     def _origin(self, like: torch.Tensor) -> torch.Tensor:
         return torch.tensor(self.origin, dtype=like.dtype, device=like.device)
 

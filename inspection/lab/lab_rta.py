@@ -1,36 +1,18 @@
-"""The lab RTA: keep the quadrotor inside the aviary and limit its acceleration per axis.
+"""The lab RTA (our version, docs/lab.md): keep the quadrotor inside the aviary and limit its acceleration per axis,
+on its double-integrator model p'' = a, the commanded acceleration a [..., 3] (lab m/s²) as the control.
 
-The paper's lab RTA is described in Phillips et al. 2024 and not reproduced there (docs/lab.md); this is
-our version, on the quadrotor's double-integrator model p'' = a, with the commanded acceleration
-a [..., 3] (lab m/s²) as the control.
-
-Constraints (per axis i, with the keep-in interval [lo_i, hi_i] = the walls shrunk by ``margin``):
+Per axis i, with the keep-in interval [lo_i, hi_i] = the walls shrunk by ``margin``:
     upper wall: h = √(2 a_b (hi − p)) − v          lower wall: h = √(2 a_b (p − lo)) + v
-(for a distance d < 0, outside the interval, −√(2 a_b |d|) replaces √(2 a_b d), as in the space RTA's
-h1/h2), i.e. "the quadrotor can still stop before the boundary braking at a_b"; and |a_i| ≤ a_max,i.
-Each CBF row ḣ + α h ≥ 0 (α linear) bounds a_i alone:
+(outside the interval, −√(2 a_b |d|) replaces √(2 a_b d)), and |a_i| ≤ a_max,i. Each CBF row ḣ + α h ≥ 0 bounds a_i:
     a_i ≤ α h_up − a_b v / √(2 a_b |hi − p|)        a_i ≥ −α h_lo − a_b v / √(2 a_b |p − lo|)
+so the QP is a clip of a_des to [max(L, −a_max), min(U, a_max)] per axis; an axis with no feasible a is flagged
+``infeasible`` and saturates toward the violated wall's side (both walls: the bounds' midpoint, clipped). Distances
+are floored at 1e-9 m. "Intervened" when ‖a_des − a‖ > ``intervention_tol``.
 
-Why a closed form: the walls of a box, the acceleration limits and the cost ‖a − a_des‖² all
-separate by axis, so the 3-variable QP is three scalar QPs over an interval, solved by clipping a_des to
-[max(L, −a_max), min(U, a_max)]. On the boundary (h = 0, v > 0) the bound is a ≤ −a_b, so the QP stays
-feasible while a_b ≤ a_max; when it is not (outside the set, or both walls closer than braking allows)
-the axis is flagged ``infeasible`` and saturates the acceleration limit on the violated wall's side
-(both walls: the midpoint of the two bounds, clipped). Distances are floored at 1e-9 m so rows stay finite.
-
-Defaults (``conf/lab/default.yaml``; not published, chosen from the paper's hint that in experiment 1
-the lab RTA engaged near space [50, −50] m at S_p = 65, i.e. ≈ 0.8 lab m from the centre): walls at
-x, y ∈ [−1, 1] m and z ∈ [0, 3] m, margin 0.15 m (vehicle radius plus clearance), a_max = 2 m/s² per
-axis, a_b = 1 m/s², α = 5 1/s. "Intervened" when ‖a_des − a‖ > 1e-3 m/s².
-
-A team's quadrotors (``LabRTA(team=True)``, ``team_lab_rta_filter``) also keep ``separation.distance`` apart: a
-barrier per pair built like the wall rows, with Δp = p_i − p_j, d = ‖Δp‖, n = Δp/d, ḋ = n·Δv,
-    h_ij = √(2 a_b (d − d_sep)) + ḋ,   ḣ_ij = a_b ḋ / √(2 a_b (d − d_sep)) + (‖Δv‖² − ḋ²)/d + n·(a_i − a_j) ≥ −α h_ij.
-The team's commands are projected onto every pair row and every vehicle's wall bounds at once (one QP over the 3M
-accelerations, ``inspection.rta.qp.solve_qp_active_set``, certified by its KKT conditions); where that has no
-certified answer, each vehicle takes half of each row and one 3-variable QP (``solve_qp_exact``); where that has
-none either, the rows one pair after another, then the walls' clip: the walls have the last word. d_sep = 0.12 lab m
-(docs/teams.md "The team in the lab": below the space filter's 10 m, 0.154 lab m at S_p = 65, by a tracking budget).
+A team's quadrotors (``team_lab_rta_filter``) also keep ``separation.distance`` apart, a row per pair with
+Δp = p_i − p_j, d = ‖Δp‖, n = Δp/d, ḋ = n·Δv:
+    h_ij = √(2 a_b (d − d_sep)) + ḋ,   ḣ_ij = a_b ḋ / √(2 a_b (d − d_sep)) + (‖Δv‖² − ḋ²)/d + n·(a_i − a_j) ≥ −α h_ij,
+projected with the walls as in docs/teams.md "The team in the lab".
 """
 
 from __future__ import annotations
@@ -48,8 +30,7 @@ _MIN_DISTANCE = 1e-9  # m
 
 @dataclass(frozen=True)
 class SeparationParams:
-    """The lab separation between quadrotors (lab units): the pair rows of the lab RTA of a team
-    (``team_lab_rta_filter``, docs/teams.md "The team in the lab")."""
+    """The pair rows of a team's lab RTA (lab units; docs/teams.md "The team in the lab")."""
 
     distance: float = 0.12  # d_sep, m between vehicle centres
     braking_acceleration: float = 1.0  # a_b of the pair, m/s^2
@@ -138,17 +119,10 @@ def acceleration_bounds(position: torch.Tensor, velocity: torch.Tensor,
             "h": h}
 
 
-def lab_rta_filter(
-    position: torch.Tensor,
-    velocity: torch.Tensor,
-    acceleration: torch.Tensor,
-    params: LabRTAParams = LabRTAParams(),
-) -> dict[str, torch.Tensor]:
-    """Filter a desired acceleration [..., 3] m/s² for a quadrotor at position/velocity [..., 3].
-
-    Returns ``acceleration`` [..., 3] (the safe one), ``intervened`` [...] bool, ``infeasible`` [...] bool
-    (some axis had no acceleration satisfying its rows), ``h`` [..., 6] (``wall_barriers``).
-    """
+def lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, acceleration: torch.Tensor,
+                   params: LabRTAParams = LabRTAParams()) -> dict[str, torch.Tensor]:
+    """Filter a desired acceleration [..., 3] m/s² at position/velocity [..., 3]: ``acceleration`` [..., 3] (the safe
+    one), ``intervened`` and ``infeasible`` (some axis had no feasible acceleration) [...] bool, ``h`` [..., 6]."""
     position, velocity = position.to(torch.float64), velocity.to(torch.float64)
     desired = acceleration.to(torch.float64)
     bounds = acceleration_bounds(position, velocity, params)
@@ -156,8 +130,6 @@ def lab_rta_filter(
     a_max = torch.tensor(params.max_acceleration, dtype=position.dtype, device=position.device)
     infeasible_axis = bottom > top
     filtered = torch.minimum(torch.maximum(desired, bottom), top)
-    # Backup where an axis has no feasible acceleration: brake as hard as allowed away from the
-    # violated wall(s); with both walls violated, aim between the two bounds.
     backup = torch.where(upper < -a_max, -a_max, torch.where(lower > a_max, a_max, 0.5 * (lower + upper)))
     backup = torch.where((upper < -a_max) & (lower > a_max), 0.5 * (lower + upper), backup)
     backup = torch.maximum(torch.minimum(backup, a_max), -a_max)
@@ -217,9 +189,8 @@ def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, accelera
 
 
 def _joint_projection(position, velocity, desired, n, bound, walls):
-    """Each vehicle's command projected onto its pair rows and the walls' bounds at once (one 3-variable QP per
-    vehicle, ``inspection.rta.qp.solve_qp_exact``): ``(acceleration [..., M, 3], solved [..., M])``, solved where
-    the walls' axes are feasible and the QP is. Elsewhere the walls have the last word (the caller's fallback)."""
+    """Each vehicle's command projected onto its pair rows and wall bounds (one 3-variable QP per vehicle):
+    ``(acceleration [..., M, 3], solved [..., M])``, solved where the walls' axes and the QP are feasible."""
     bounds = acceleration_bounds(position, velocity, walls)
     bottom, top = bounds["bottom"], bounds["top"]
     M = position.shape[-2]
@@ -234,12 +205,8 @@ def _joint_projection(position, velocity, desired, n, bound, walls):
 
 
 def _team_projection(position, velocity, desired, n, bound, walls):
-    """All the vehicles' commands projected at once: min sum_i ||a_i - a_des,i||^2 over the team's 3M accelerations
-    s.t. every pair's whole row n_ij.(a_i - a_j) >= 2 bound_ij (the two halves added) and each vehicle's wall
-    bounds, by the batched dual active-set method (``inspection.rta.qp.solve_qp_active_set``), certified by its KKT
-    conditions: ``(acceleration [..., M, 3], solved [...])``. A vehicle pinned at a wall that cannot take its half
-    of a row leaves it to its partner here; where the team QP has no certified answer, the per-vehicle QPs and the
-    walls' last word stand (the caller's fallback)."""
+    """min Σ_i ‖a_i − a_des,i‖² over the team's 3M accelerations s.t. n_ij·(a_i − a_j) ≥ 2 bound_ij per pair and each
+    vehicle's wall bounds (``solve_qp_active_set``, KKT-certified): ``(acceleration [..., M, 3], solved [...])``."""
     bounds = acceleration_bounds(position, velocity, walls)
     M = position.shape[-2]
     lead = position.shape[:-2]

@@ -1,17 +1,7 @@
-"""Motion capture: noisy, late positions, and velocities from their differences.
-
-Model (docs/lab.md publishes only proxies: ≈ 0.15 mm static and < 2 mm dynamic error, 8–26 ms latency):
-- the measurement at tick k is the true position of tick k − latency_ticks plus white Gaussian noise,
-  per axis, of std  position_std + position_std_per_speed · ‖v‖  (markers blur when moving);
-- the measured velocity is the backward difference of consecutive measured positions over one tick,
-  (p̂_k − p̂_{k−1}) / dt, so its noise is about √2 σ / dt: ≈ 10 mm/s at rest, ≈ 80 mm/s at 1 m/s,
-  far noisier than the position (the paper's "much noisier" relative speed).
-
-Defaults (``MocapParams``, their one definition: ``conf/lab/default.yaml`` and ``conf/lab_noise/on.yaml`` leave
-them out): position_std 0.15 mm, position_std_per_speed 1 mm per m/s (so
-≈ 1.8 mm mean 3-D error at 1 m/s), latency 1 tick = 20 ms at 50 Hz (inside 8–26 ms).
-Before the first tick the vehicle is taken to have hovered at its initial position (the buffer is
-filled with it), so the first velocity is noise only. Tensors float64, ``[..., 3]`` lab m, m/s.
+"""Motion capture (our model of docs/lab.md's proxies): the measurement at tick k is the true position of tick
+k − latency_ticks plus white Gaussian noise per axis of std position_std + position_std_per_speed · ‖v‖; the measured
+velocity is (p̂_k − p̂_{k−1}) / dt. Before the first tick the vehicle has hovered at its initial position, so the
+first velocity is noise only. Tensors float64, ``[..., 3]`` lab m, m/s.
 """
 
 from __future__ import annotations
@@ -39,14 +29,9 @@ class MocapParams:
 
 
 class MotionCapture:
-    """One motion-capture system for a batch of vehicles, sampled once per lab tick.
+    """A motion capture for a batch of vehicles: ``reset(position)``, then per tick ``measure(position, velocity)``."""
 
-    ``reset(position)`` then, every tick, ``measure(position, velocity) -> (position, velocity)``;
-    ``take(other, mask)`` restarts some vehicles of the batch from another system's state.
-    """
-
-    def __init__(self, params: MocapParams = MocapParams(), dt: float = 0.02,
-                 generator: torch.Generator | None = None):
+    def __init__(self, params: MocapParams = MocapParams(), dt: float = 0.02, generator: torch.Generator | None = None):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
         self.params, self.dt, self.generator = params, float(dt), generator
@@ -78,10 +63,8 @@ class MotionCapture:
         return measured, velocity_measured
 
     def take(self, other: MotionCapture, mask: torch.Tensor) -> None:
-        """Where ``mask`` [B] (bool) is true, take ``other``'s state for vehicle b: its latency buffer (the true
-        positions and velocities of the last ``latency_ticks`` + 1 ticks, lab m, m/s) and its last measured
-        position (lab m, what the next velocity differences against); elsewhere keep this one's. Both systems
-        track the same batch [B, 3] with the same ``latency_ticks`` (the partial reset of a batch of vehicles)."""
+        """Where ``mask`` [B] is true, take ``other``'s latency buffer and last measurement (the same batch [B, 3] and
+        ``latency_ticks``): a partial reset."""
         m = mask[:, None]
         history = [(torch.where(m, p_other, p), torch.where(m, v_other, v))
                    for (p_other, v_other), (p, v) in zip(other._history, self._history)]

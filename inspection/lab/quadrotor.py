@@ -1,29 +1,13 @@
-"""A quadrotor that tracks a lab-frame position/velocity/acceleration setpoint.
+"""A quadrotor tracking a lab-frame setpoint (our model, not the LINCS vehicle's: docs/lab.md), per tick of the loop
+with the command held and integrated in ``substeps``:
 
-Not the LINCS vehicle (its model is unpublished, docs/lab.md): a translational model with the parts that
-shape how a real one follows a reference, every number configurable (``conf/lab/default.yaml``).
-
-Model, per tick of the 50 Hz loop (the command is held over the tick and integrated in ``substeps``):
-
-1. Position loop (runs at the tick on whatever state the caller gives it): a PD law with feedforward,
-       a_cmd = a_ref + ω_n² (p_ref − p) + 2 ζ ω_n (v_ref − v).
-   The lab RTA (``lab_rta.py``) filters a_cmd before it reaches the vehicle.
-2. Thrust limits (``realizable_acceleration``): the vertical acceleration is clamped to
-   ±max_vertical_acceleration, then the horizontal one is scaled so the thrust vector
-   a + g ẑ tilts at most max_tilt from vertical: |a_xy| ≤ (g + a_z) tan(max_tilt).
-3. Attitude/thrust response: the achieved acceleration follows the limited command through a
-   first-order lag of time constant attitude_time_constant (the inner loops are not instantaneous).
-4. Environment: linear drag −drag·v and a gust acceleration per axis, an Ornstein-Uhlenbeck process of
-   stationary std gust_std and correlation time gust_time_constant (propwash recirculation in a cage).
-   The position loop does not know either.
-
-Defaults: ω_n = 5 rad/s, ζ = 1, lag 0.05 s, tilt ≤ 30°, |a_z| ≤ 5 m/s², drag 0.2 1/s, gusts 0.15 m/s²
-with 1 s correlation, 10 substeps. With the vehicle's own (onboard) state estimate as feedback they
-give ≈ 1 cm mean error on a 0.7 m circle at 1 m/s (``tests/test_lab.py``), under the paper's < 2 cm
-proxy; most of it is the gusts, the rest lag and drag. Feeding the loop the raw motion-capture
-measurement instead (late by 20 ms, velocity from differences) roughly doubles it, ≈ 2.1 cm at 1 m/s
-(the lag v · latency plus the differenced noise through the D term); the experiments fly ≈ 0.1 m/s. The emulator's default is the
-onboard estimate, modelled as exact (an IMU-aided filter's error is small next to the gusts).
+1. position loop, on the state the caller gives: a_cmd = a_ref + ω_n² (p_ref − p) + 2 ζ ω_n (v_ref − v), then the
+   lab RTA (``lab_rta.py``);
+2. thrust limits (``realizable_acceleration``): |a_z| ≤ max_vertical_acceleration, then |a_xy| ≤ (g + a_z)
+   tan(max_tilt);
+3. the achieved acceleration follows through a first-order lag of ``attitude_time_constant``;
+4. linear drag −drag·v and per axis an Ornstein-Uhlenbeck gust of stationary std ``gust_std`` and correlation time
+   ``gust_time_constant``, unknown to the position loop.
 
 All tensors float64, batched: position, velocity, acceleration ``[..., 3]`` in lab m, m/s, m/s².
 """
@@ -41,7 +25,7 @@ GRAVITY = 9.81  # m/s^2
 
 @dataclass(frozen=True)
 class QuadrotorParams:
-    """Quadrotor model constants (lab units). See the module docstring for the model."""
+    """Quadrotor model constants (lab units, module doc)."""
 
     natural_frequency: float = 5.0  # ω_n of the position loop, rad/s
     damping: float = 1.0  # ζ of the position loop
@@ -84,23 +68,17 @@ def hover(position: torch.Tensor, velocity: torch.Tensor | None = None) -> Quadr
     return QuadrotorState(position, velocity, zeros.clone(), zeros.clone())
 
 
-def tracking_acceleration(
-    position: torch.Tensor,
-    velocity: torch.Tensor,
-    reference_position: torch.Tensor,
-    reference_velocity: torch.Tensor,
-    reference_acceleration: torch.Tensor,
-    params: QuadrotorParams = QuadrotorParams(),
-) -> torch.Tensor:
+def tracking_acceleration(position: torch.Tensor, velocity: torch.Tensor, reference_position: torch.Tensor,
+                          reference_velocity: torch.Tensor, reference_acceleration: torch.Tensor,
+                          params: QuadrotorParams = QuadrotorParams()) -> torch.Tensor:
     """The position loop's command a_cmd [..., 3] m/s² (PD on the errors plus feedforward)."""
     wn, zeta = params.natural_frequency, params.damping
     return (reference_acceleration + wn * wn * (reference_position - position)
             + 2.0 * zeta * wn * (reference_velocity - velocity))
 
 
-def realizable_acceleration(
-    acceleration: torch.Tensor, params: QuadrotorParams = QuadrotorParams(), gravity: float = GRAVITY
-) -> torch.Tensor:
+def realizable_acceleration(acceleration: torch.Tensor, params: QuadrotorParams = QuadrotorParams(),
+                            gravity: float = GRAVITY) -> torch.Tensor:
     """The command [..., 3] m/s² after the vertical-thrust and tilt limits (direction kept in xy)."""
     a_z = acceleration[..., 2:].clamp(-params.max_vertical_acceleration, params.max_vertical_acceleration)
     a_xy = acceleration[..., :2]
@@ -110,18 +88,10 @@ def realizable_acceleration(
     return torch.cat([a_xy * scale, a_z], -1)
 
 
-def step(
-    state: QuadrotorState,
-    acceleration_command: torch.Tensor,
-    dt: float,
-    params: QuadrotorParams = QuadrotorParams(),
-    generator: torch.Generator | None = None,
-) -> QuadrotorState:
-    """The state after ``dt`` lab s with ``acceleration_command`` [..., 3] m/s² held (after the lab RTA).
-
-    Integration: the lag and the OU gust are advanced exactly over each substep, velocity and position
-    by semi-implicit Euler (error O(h) with h = dt/substeps = 2 ms at the defaults).
-    """
+def step(state: QuadrotorState, acceleration_command: torch.Tensor, dt: float,
+         params: QuadrotorParams = QuadrotorParams(), generator: torch.Generator | None = None) -> QuadrotorState:
+    """The state after ``dt`` lab s with ``acceleration_command`` [..., 3] m/s² held: the lag and the gust exact over
+    each substep, velocity and position by semi-implicit Euler."""
     target = realizable_acceleration(acceleration_command.to(torch.float64), params)
     h = dt / params.substeps
     lag = 1.0 - math.exp(-h / params.attitude_time_constant)

@@ -1,6 +1,5 @@
-"""The lab's constants as one typed object (``conf/lab/default.yaml``): the aviary, the loop rate, the feedback the
-quadrotor's loops use, the lab RTA, the quadrotor model and the motion capture. Read by the emulator and by
-training in the loop (:mod:`inspection.lab.in_the_loop`)."""
+"""The lab's constants as one typed object (``conf/lab/default.yaml``), read by the emulator and by training in the
+loop."""
 
 from __future__ import annotations
 
@@ -32,11 +31,7 @@ class LabSetup:
         if feedback not in FEEDBACK:
             raise ValueError(f"lab.feedback must be one of {list(FEEDBACK)}, got {feedback!r}")
         tup = lambda d: {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in dict(d).items()}  # noqa: E731
-        return cls(
-            origin=tuple(cfg.get("origin", (0.0, 0.0, 1.5))),
-            rate_hz=float(cfg.get("rate_hz", 50.0)),
-            feedback=feedback,
-            lab_rta=LabRTAParams(**tup(cfg.get("lab_rta", {}))),
-            quadrotor=quadrotor.QuadrotorParams(**dict(cfg.get("quadrotor", {}))),
-            mocap=MocapParams(**dict(cfg.get("mocap", {}))),
-        )
+        return cls(origin=tuple(cfg.get("origin", (0.0, 0.0, 1.5))), rate_hz=float(cfg.get("rate_hz", 50.0)),
+                   feedback=feedback, lab_rta=LabRTAParams(**tup(cfg.get("lab_rta", {}))),
+                   quadrotor=quadrotor.QuadrotorParams(**dict(cfg.get("quadrotor", {}))),
+                   mocap=MocapParams(**dict(cfg.get("mocap", {}))))
