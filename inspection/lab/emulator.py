@@ -1,10 +1,8 @@
 """The 50 Hz lab loop of docs/lab.md ("The 50 Hz loop", "Open and closed loop"), for one deputy or a team.
 
-:func:`lab_env` is the one composition: the env at the lab tick, ``LabLoop`` (the quadrotor, the lab RTA, the
-motion capture), the estimator, then, if the experiment runs one, the ``SafetyFilter`` on the state of its loop.
-:func:`run` flies one deputy and records every tick (``RECORD_KEYS``) with ``np.savez`` every ``save_every`` ticks
-(atomic; once more at the end, on an exception or Ctrl-C: a stopped run leaves the ticks it did);
-:func:`run_vehicles` flies a batch unrecorded; :func:`run_team` flies a team (docs/teams.md "The team in the lab").
+:func:`lab_env` composes it; :func:`run` flies one deputy and records every tick (``RECORD_KEYS``, saved atomically
+every ``save_every`` ticks and at the end, also on an exception); :func:`run_vehicles` flies a batch unrecorded;
+:func:`run_team` flies a team (docs/teams.md "The team in the lab").
 """
 
 from __future__ import annotations
@@ -72,8 +70,7 @@ Controller = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def experiment_config(name: int | str) -> dict:
-    """``conf/experiment/<name>.yaml`` as the lab's ``+experiment=<name>`` composes it (its ``defaults``, then its
-    own keys, onto the schema's defaults), for code that reads an experiment outside the lab's entry point."""
+    """``conf/experiment/<name>.yaml`` as the lab's ``+experiment=<name>`` composes it, outside its entry point."""
     from inspection.lab import schema as lab_schema
 
     lab_schema.register()
@@ -120,14 +117,10 @@ STATE_KEYWORDS = ("_target_", "enabled", "position_key", "velocity_key", "action
 
 def lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, seed: int, sun_angle_obs: str = "wrapped",
             rta_options: Mapping | None = None, estimator: EstimatorParams | None = None, num_envs: int = 1):
-    """The lab's env for ``num_envs`` runs of ``experiment`` (one noise stream: each draws its own), one deputy or
-    a team of M (:func:`num_deputies`: its keys under the agent group, [B, M, ...]), reset at the experiment's
-    start: (env, reset tensordict, the keys of the state the controller sees, scale, ticks).
-
-    The env at the lab tick, ``LabLoop`` (a team's lab RTA keeps the quadrotors apart too), with ``estimator``
-    the Kalman estimate, then, if the experiment runs one (:func:`filtered`; a team's setting is the filter's
-    ``mode``), the ``SafetyFilter`` with ``rta_options`` on the state of its loop: the simulated one (open) or the
-    motion-capture one (closed; its Kalman estimate with an estimator)."""
+    """The lab's env for ``num_envs`` runs of ``experiment`` (one deputy, or a team of M with keys under the agent
+    group), reset at its start: (env, reset tensordict, the keys of the state the controller sees, scale, ticks).
+    The env at the lab tick, ``LabLoop``, the ``estimator``, then, if :func:`filtered`, the ``SafetyFilter`` with
+    ``rta_options`` (a team's setting as its ``mode``) on the simulated (open) or the measured (closed) state."""
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
@@ -171,23 +164,13 @@ def lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, seed
     return env, td, (key(f"{seen}position"), key(f"{seen}velocity")), scale, ticks
 
 
-def run_vehicles(
-    experiment: Mapping,
-    controller: Controller,
-    loop: str = "open",
-    vehicles: int = 100,
-    lab: LabSetup | None = None,
-    duration: float = 3000.0,
-    seed: int = 0,
-    sun_angle_obs: str = "wrapped",
-    rta_options: Mapping | None = None,
-    estimator: EstimatorParams | None = None,
-    progress: Callable[[int, int], None] | None = None,
-) -> dict[str, np.ndarray]:
-    """``vehicles`` runs of ``experiment`` at once, each with its own motion-capture noise and gusts (one
-    batched env), not recorded: per run [vehicles], the minimum distance to the chief of the simulated deputy
-    (``min_distance_m``) and of the true quadrotor in space units (``min_quadrotor_distance_m``), ΔV,
-    points inspected, RTA interventions and the thrust's total variation. ``controller`` takes [V, 6] states."""
+def run_vehicles(experiment: Mapping, controller: Controller, loop: str = "open", vehicles: int = 100,
+                 lab: LabSetup | None = None, duration: float = 3000.0, seed: int = 0, sun_angle_obs: str = "wrapped",
+                 rta_options: Mapping | None = None, estimator: EstimatorParams | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
+    """``vehicles`` runs at once, each with its own noise and gusts, unrecorded: per run [vehicles] the closest
+    approach of the simulated deputy (``min_distance_m``) and of the quadrotor in space m
+    (``min_quadrotor_distance_m``), ΔV, points, RTA interventions, the thrust's total variation."""
     if not (isinstance(vehicles, int) and not isinstance(vehicles, bool) and vehicles >= 1):
         raise ValueError(f"vehicles must be an integer >= 1, got {vehicles!r}")
     lab = lab or LabSetup()
@@ -220,30 +203,13 @@ def run_vehicles(
             "rta_interventions": interventions.numpy(), "thrust_total_variation": variation.numpy()}
 
 
-def run(
-    experiment: Mapping,
-    controller: Controller,
-    loop: str = "open",
-    lab: LabSetup | None = None,
-    duration: float = 3000.0,
-    seed: int = 0,
-    recording: str | Path | None = None,
-    save_every: int = 500,
-    progress: Callable[[int, int], None] | None = None,
-    sun_angle_obs: str = "wrapped",
-    rta_options: Mapping | None = None,
-    estimator: EstimatorParams | None = None,
-) -> dict[str, np.ndarray]:
-    """Emulate ``experiment`` (a ``conf/experiment/*.yaml`` mapping) for ``duration`` space s.
-
-    ``controller``: see ``Controller`` (``nnc_controller`` or ``lqr_controller``). ``loop``: "open" |
-    "closed". ``sun_angle_obs``: the θ_Sun convention of the NNC's observation (its training env's).
-    ``estimator``: with ``EstimatorParams``, the Kalman estimate of the motion capture
-    (``inspection.lab.estimator``) is computed each tick and, in the closed loop, is what the controller and
-    the filter see instead of the raw measurement.
-    Returns the recording (``RECORD_KEYS`` arrays over the ticks, ``ticks``, ``meta_*``), also written to
-    ``recording`` if given.
-    """
+def run(experiment: Mapping, controller: Controller, loop: str = "open", lab: LabSetup | None = None,
+        duration: float = 3000.0, seed: int = 0, recording: str | Path | None = None, save_every: int = 500,
+        progress: Callable[[int, int], None] | None = None, sun_angle_obs: str = "wrapped",
+        rta_options: Mapping | None = None, estimator: EstimatorParams | None = None) -> dict[str, np.ndarray]:
+    """Emulate ``experiment`` (a ``conf/experiment/*.yaml`` mapping) for ``duration`` space s; ``sun_angle_obs``:
+    the NNC's θ_Sun convention. Returns the recording (``RECORD_KEYS`` arrays over the ticks, ``ticks``,
+    ``meta_*``), also written to ``recording`` if given."""
     lab = lab or LabSetup()
     env, td, seen_keys, scale, ticks = lab_env(experiment, loop, lab, duration, seed, sun_angle_obs, rta_options,
                                                 estimator, 1)
@@ -266,8 +232,6 @@ def run(
             simulated = torch.cat([td["position"], td["velocity"]], -1)
             seen = torch.cat([td[key] for key in seen_keys], -1)
             u_desired = controller(seen, td["observation"])
-            # with a filter the command goes in as it is (float64) and comes out in the env's dtype; without,
-            # it goes to the env in the env's action dtype
             td["action"] = u_desired if filtered(experiment) else u_desired.to(torch.float32)
             nxt = env.step(td)["next"]
             if filtered(experiment):
@@ -341,7 +305,6 @@ def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = COLLISION_RAD
         "reward": float(paper_reward(int(rec["num_inspected"][-1]), float(rec["delta_v"][-1]))),
         "min_distance_m": float(distance.min()),
         "min_sensed_distance_m": float(sensed_distance.min()),
-        # the true vehicle: the quadrotor's lab position in space units (what the closed loop must keep safe)
         "min_quadrotor_distance_m": float(np.linalg.norm((quad - origin) * scale, axis=-1).min()),
         "collided": bool(distance.min() < crash_radius),
         "final_distance_m": float(distance[-1]),
@@ -360,8 +323,7 @@ def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = COLLISION_RAD
 
 
 def lqr_controller() -> Controller:
-    """Experiment 2's primary controller, the LQR of ``inspection.controllers`` driving the deputy to the
-    origin, as a ``Controller`` (it reads the state it is given)."""
+    """Experiment 2's LQR (``inspection.controllers``) to the origin as a ``Controller`` of the state it is given."""
 
     def control(state: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
         return lqr_control(state)
@@ -390,18 +352,12 @@ def run_team(experiment: Mapping, setting: str = "off", lab: LabSetup | None = N
              seed: int = 0, loop: str = "open", policy_path: str | Path | None = None, progress=None,
              estimator: EstimatorParams | None = None, robust: bool = False,
              rta: Mapping | None = None) -> dict[str, np.ndarray]:
-    """A team's experiment (``initial_position`` and ``initial_velocity`` [M][3] space m, m/s; ``duration`` space
-    s unless ``duration``) with the team filter ``setting`` (off or a mode) in the open or the closed loop.
-    Deputy i flies experiment 2's LQR toward deputy ``target[i]`` (:func:`collision_course_control`), or, with
-    ``policy_path`` (a team run folder or checkpoint of the experiment's size), the trained team acts on its own
-    observation (the env it trained in). ``estimator``, ``robust``, ``rta``: the Kalman estimate, the filter's
-    margin of ``rta.robust_sigmas`` σ, the filter's keywords (:func:`lab_env`). ``progress(done, total)`` per tick.
-
-    Returns arrays over the K + 1 ticks: ``time_space`` [K+1] s, ``position`` [K+1, M, 3] space m (simulated),
-    ``quadrotor_lab`` [K+1, M, 6] lab m, m/s, ``pair_distance`` [K+1] the closest simulated pair, space m,
-    ``quadrotor_pair_distance`` [K+1] the closest quadrotors, lab m, ``chief_distance`` [K+1] the deputy closest to
-    the chief, space m, ``num_inspected`` [K+1] the team's points, ``lab_rta_interventions`` and
-    ``rta_interventions`` [] (ticks × deputies)."""
+    """A team's experiment with the team filter ``setting`` (off or a mode): deputy i flies the LQR toward
+    ``target[i]`` (:func:`collision_course_control`), or the team policy at ``policy_path`` acts. ``robust``: the
+    filter's margin of ``rta.robust_sigmas`` σ. Returns over the K + 1 ticks ``time_space`` s, ``position``
+    [K+1, M, 3] space m, ``quadrotor_lab`` [K+1, M, 6] lab m, m/s, the closest ``pair_distance`` (space m),
+    ``quadrotor_pair_distance`` (lab m), ``chief_distance`` (space m), ``num_inspected``, and
+    ``lab_rta_interventions``, ``rta_interventions`` [] (ticks × deputies)."""
     lab = lab or LabSetup()
     M = num_deputies(experiment)
     experiment, sun_angle_obs = {**experiment, "rta_settings": [setting]}, "wrapped"
@@ -462,8 +418,7 @@ def inside_aviary(quadrotor_lab: np.ndarray, walls: LabRTAParams = LabRTAParams(
 
 
 def summarize_team(runs: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, float]]:
-    """Per run of :func:`run_team`: the minimum pair distance (space m, simulated), the quadrotors' (lab m), the
-    team filter's and the lab RTA's interventions (ticks × deputies), and whether every quadrotor stayed inside."""
+    """Per run of :func:`run_team`: its closest approaches, points, interventions and whether it stayed inside."""
     return {name: {"min_pair_distance_m": float(run["pair_distance"].min()),
                    "min_chief_distance_m": float(run["chief_distance"].min()),
                    "points_inspected": int(run["num_inspected"][-1]),

@@ -1,14 +1,6 @@
-"""The paper's lab figures from a recording (``emulator.run``): PNG and PDF, matplotlib ``Figure`` objects (no pyplot).
-
-- ``trajectory``: simulated deputy vs sensed quadrotor (space frame) in 3-D and the x-y, x-z planes,
-  plus the relative speed of both (the sensed one is much noisier).
-- ``inspection``: points inspected, thrust (3 axes) and cumulative ΔV vs time, with RTA and lab-RTA
-  interventions marked.
-- ``distance`` (experiment 2, or any run with the RTA on): distance to the chief vs time, the safe set
-  (≥ 10 m) shaded green, the unsafe one red, the 10 m collision radius dotted.
-- ``team_figure`` (a team's runs): the closest pair's distance over time per filter setting, and each run's
-  trajectories in Hill's y-z plane.
-"""
+"""The paper's lab figures from a recording (``emulator.run``), PNG and PDF: ``trajectory`` (simulated deputy vs
+sensed quadrotor, space frame), ``inspection`` (points, thrust, ΔV, interventions marked), ``distance`` (to the
+chief, with the safety bands) and ``team_figure`` (a team's runs)."""
 
 from __future__ import annotations
 
@@ -29,10 +21,6 @@ SENSED_STYLE = {"color": "tab:orange", "label": "sensed quadrotor", "lw": 0.8, "
 
 def _title(rec: Mapping) -> str:
     return f"experiment {int(rec['meta_experiment'])}, {str(rec['meta_loop'])} loop"
-
-
-def _save(fig, directory: Path, name: str) -> list[Path]:
-    return plots.save(fig, directory / name)
 
 
 def _chief(ax, radius: float = CHIEF_RADIUS, three_d: bool = False):
@@ -57,7 +45,6 @@ def trajectory(rec: Mapping, directory: Path) -> list[Path]:
         ax = fig.add_subplot(2, 2, position)
         ax.plot(sim[:, i], sim[:, j], **SIM_STYLE)
         ax.plot(sensed[:, i], sensed[:, j], **SENSED_STYLE)
-        # the aviary walls in space units, where the quadrotor must stay
         scale, origin = float(rec["meta_position_scale"]), np.asarray(rec["meta_origin"], dtype=float)
         lo = (np.asarray(rec["meta_walls_lower"], dtype=float) - origin) * scale
         hi = (np.asarray(rec["meta_walls_upper"], dtype=float) - origin) * scale
@@ -72,7 +59,7 @@ def trajectory(rec: Mapping, directory: Path) -> list[Path]:
     ax.plot(t, np.linalg.norm(sim[:, 3:], axis=-1), **SIM_STYLE)
     ax.set_xlabel("time [s]"), ax.set_ylabel("relative speed [m/s]"), ax.legend(fontsize=8)
     fig.suptitle(f"{_title(rec)}: simulated vs sensed trajectory (space frame)")
-    return _save(fig, directory, "trajectory")
+    return plots.save(fig, directory / "trajectory")
 
 
 def inspection(rec: Mapping, directory: Path) -> list[Path]:
@@ -92,7 +79,7 @@ def inspection(rec: Mapping, directory: Path) -> list[Path]:
     axes[2].plot(t, rec["delta_v"], color="tab:brown")
     axes[2].set_ylabel(r"$\Delta V$ [m/s]"), axes[2].set_xlabel("time [s]")
     fig.suptitle(f"{_title(rec)}: inspection, thrust, ΔV")
-    return _save(fig, directory, "inspection")
+    return plots.save(fig, directory / "inspection")
 
 
 def distance(rec: Mapping, directory: Path, collision_radius: float = COLLISION_RADIUS,
@@ -111,19 +98,18 @@ def distance(rec: Mapping, directory: Path, collision_radius: float = COLLISION_
     ax.set_xlabel("time [s]"), ax.set_ylabel("distance to chief [m]")
     ax.legend(fontsize=8)
     ax.set_title(f"{_title(rec)}: relative distance")
-    return _save(fig, directory, "distance")
+    return plots.save(fig, directory / "distance")
 
 
-def all_figures(rec: Mapping, directory: str | Path, with_distance: bool | None = None,
-                without_rta: Mapping | None = None) -> list[Path]:
-    """Every figure of the run into ``directory``; ``distance`` for experiment 2 or with a ``without_rta``
-    recording (drawn in it), unless ``with_distance`` says otherwise."""
+def all_figures(rec: Mapping, directory: str | Path, without_rta: Mapping | None = None) -> list[Path]:
+    """Every figure of the run into ``directory``; ``distance`` for experiment 2 or with a ``without_rta`` recording
+    (drawn in it)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     if int(rec["ticks"]) == 0:
         return []
     paths = trajectory(rec, directory) + inspection(rec, directory)
-    if with_distance if with_distance is not None else (int(rec["meta_experiment"]) == 2 or without_rta is not None):
+    if int(rec["meta_experiment"]) == 2 or without_rta is not None:
         paths += distance(rec, directory, without_rta=without_rta)
     return paths
 

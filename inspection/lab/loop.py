@@ -1,30 +1,13 @@
-"""``LabLoop``: what the lab adds to the env at the lab tick, as a torchrl transform (docs/lab.md).
+"""``LabLoop``: the quadrotor, the lab RTA and the motion capture around the env at the lab tick (docs/lab.md,
+"The 50 Hz loop"), as a torchrl transform placed before the ``SafetyFilter``.
 
-The lab is the same ``InspectionEnv`` at dt = S_t / 50 s with, per step, the quadrotor and the motion capture
-around it. This transform owns them (their state lives here, between steps) and, at each step:
-
-1. takes the step's applied thrust (the base env's action, after the safety filter) and the new simulated
-   deputy state, scales them to the lab (``LabScale``): the quadrotor's setpoint (position, velocity and the
-   CW acceleration of that thrust as feedforward);
-2. runs the quadrotor's position loop on the feedback of ``lab.feedback`` (its onboard state, or the last
-   measurement), the lab RTA on its command, and flies the quadrotor one lab tick;
-3. measures it with the motion capture and writes, for the next tick, ``measured_position`` /
-   ``measured_velocity`` [B, 3] (space m, m/s), ``sensed_lab`` and ``quadrotor_lab`` [B, 6] (lab m, m/s);
-   and the transition's ``lab_reference`` [B, 6], ``lab_acceleration_desired``, ``lab_acceleration`` [B, 3]
-   (lab m/s²), ``lab_rta_intervened``, ``lab_rta_infeasible`` [B, 1].
-
-With ``group`` (a team env's agent group, e.g. ``"deputies"``) it reads the group's ``position``, ``velocity``
-and ``action`` [B, M, ...] and writes every key above under the group, [B, M, ...]: one quadrotor per deputy,
-batched (the quadrotor, the lab RTA and the motion capture are batched functions of ``[..., 3]``); the lab RTA
-then also keeps the quadrotors ``lab.lab_rta.separation`` apart (``LabRTA(team=True)``).
-
-In the closed loop (``closed=True``) it also puts the measured state, scaled as the env scales its own, into
-the observation's position and velocity entries, so a policy and a ``SafetyFilter`` pointed at the measured
-keys see what the lab would feed them. Put it before the filter in the ``Compose``. At reset the quadrotor
-hovers at the scaled start state and is measured once.
-
-The tick itself (``lab_reference`` then ``lab_tick``) is written once, here: ``LabInTheLoop`` flies the same
-function under each env step.
+Each step it scales the applied thrust and the new simulated state to the quadrotor's setpoint (``lab_reference``),
+flies one ``lab_tick`` and writes, for the next tick, ``measured_position`` / ``measured_velocity`` [B, 3] (space m,
+m/s), ``sensed_lab`` and ``quadrotor_lab`` [B, 6] (lab m, m/s), and the transition's ``lab_reference`` [B, 6],
+``lab_acceleration_desired``, ``lab_acceleration`` [B, 3] (lab m/s²), ``lab_rta_intervened``,
+``lab_rta_infeasible`` [B, 1]. With ``group`` (a team env's agent group) every key is under the group, [B, M, ...],
+and the lab RTA keeps the quadrotors ``lab.lab_rta.separation`` apart. ``closed=True`` also puts the measured state
+into the observation. At reset the quadrotor hovers at the scaled start state and is measured once.
 """
 
 from __future__ import annotations
@@ -98,16 +81,8 @@ def substitute_state(out: TensorDictBase, entries: dict, state: torch.Tensor, ke
 
 
 class LabLoop(Transform):
-    """The quadrotor, the lab RTA and the motion capture around an env at the lab tick (module doc).
-
-    Args:
-        scale: the experiment's ``LabScale`` (S_p, S_t, the lab origin and rate).
-        lab: the ``emulator.LabSetup`` (quadrotor, lab RTA, motion capture, feedback).
-        generator: the random stream of the motion capture and the gusts.
-        obs: the env's observation variant (where its position and velocity entries are).
-        closed: write the measured state into the observation (the closed loop).
-        group: the agent group of a team env (keys under it, [B, M, ...]); None: the single env's root keys.
-    """
+    """The module doc's transform: ``lab`` a ``LabSetup``, ``generator`` the stream of the motion capture and the
+    gusts, ``obs`` the env's observation variant, ``group`` a team env's agent group (None: root keys)."""
 
     def __init__(self, scale: LabScale, lab, generator: torch.Generator, obs: str = "none", closed: bool = False,
                  group: str | None = None):
@@ -118,7 +93,7 @@ class LabLoop(Transform):
         self.lab_rta = LabRTA(lab.lab_rta, team=group is not None)
         self.mocap = MotionCapture(lab.mocap, scale.lab_dt, generator)
         self.A, self.B = dynamics.cw_matrices()
-        self._entries = observation_entries(obs)  # where the position and velocity sit in the observation
+        self._entries = observation_entries(obs)
         self.vehicle = None
         self._sensed = None
 
@@ -151,8 +126,7 @@ class LabLoop(Transform):
         return self._write_state(tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        # what the deputy received: the base env's action (after any filter), clipped as the env clips it
-        thrust = dynamics.clip_thrust(tensordict[self._key("action")].to(F64))
+        thrust = dynamics.clip_thrust(tensordict[self._key("action")].to(F64))  # what the deputy received
         nxt = torch.cat([next_tensordict[self._key("position")], next_tensordict[self._key("velocity")]], -1)
         reference, reference_acceleration = lab_reference(nxt, thrust, self.scale, self.A, self.B)
         tick = lab_tick(self.vehicle, self._sensed, reference, reference_acceleration, self.lab, self.mocap,
