@@ -1,8 +1,4 @@
-"""Lab emulation of the inspection task (docs/lab.md): a quadrotor in an aviary follows the scaled deputy.
-
-frames (space <-> lab scaling), quadrotor (tracking model), lab_rta (aviary walls and acceleration
-limits), mocap (motion capture), and the 50 Hz emulator loop of the paper's experiments.
-"""
+"""Lab emulation of the inspection task (docs/lab.md): a quadrotor in an aviary follows the scaled deputy."""
 
 from inspection.lab.frames import LAB_RATE_HZ, LabScale
 from inspection.lab.lab_rta import LabRTA, LabRTAParams, lab_rta_filter, wall_barriers

@@ -1,16 +1,9 @@
-"""Hydra entry point of the lab emulation: ``python -m inspection.lab +experiment=<name> [loop=closed]``.
-
-``+experiment=<name>`` (``conf/experiment/<name>.yaml``) is required: 1..6, the paper's experiments with one
-deputy, or a team's (``collision_course``, ``trained_team``: M quadrotors in one aviary, docs/teams.md). ``loop``
-is open (default), closed, or paper (the loops the paper ran for that experiment: open, and closed for 1-3, each
-in a subfolder). All nine of the paper's runs in one multirun:
+"""Hydra entry point of the lab emulation: ``python -m inspection.lab +experiment=<name> [loop=open|closed|paper]``
+(docs/lab.md; a team's experiment: docs/teams.md). All nine of the paper's runs in one multirun:
     python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
 
-A run of one deputy writes into its folder ``recording.npz`` (written as it goes), ``summary.json`` and the
-figures (PNG + PDF). For experiment 2 the same LQR is also run without the RTA (its ``rta_settings: [on, off]``)
-to show the collision the RTA prevents. A team flies each of its ``rta_settings`` (off, decentralized,
-centralized) and writes the numbers (stamped JSON) and one figure at ``results``: a bare name into its folder, a
-path where it says (``results=results/<name>``: the tracked results only when asked for).
+One deputy writes ``recording.npz`` (as it goes), ``summary.json`` and the figures into its folder (``loop=paper``:
+a subfolder per loop); a team writes its numbers (stamped JSON) and one figure at ``results``.
 """
 
 from __future__ import annotations
@@ -63,7 +56,6 @@ def _selected_entry(selected: Path, name: str) -> str | None:
     entry = table.get(name) if isinstance(table, dict) else None
     if not isinstance(entry, dict):
         return None
-    # a shipped folder names its slim checkpoint (path); inspection.evaluate's selection names the run folder
     location = entry.get("path", entry.get("run"))
     return None if location is None else str(location)
 
@@ -114,8 +106,7 @@ def make_controller(cfg: DictConfig):
 
 
 def filter_options(cfg: DictConfig) -> dict | None:
-    """The rta group's ``SafetyFilter`` options (None when it is off), less the keys of the state it reads:
-    the lab feeds the filter the state of its loop itself."""
+    """The rta group's ``SafetyFilter`` options (None when it is off), less the keys of the state it reads."""
     spec = OmegaConf.to_container(cfg.rta, resolve=True)
     if not transform_enabled(spec):
         return None
@@ -123,8 +114,7 @@ def filter_options(cfg: DictConfig) -> dict | None:
 
 
 def validate(cfg: DictConfig) -> DictConfig:
-    """The experiment's presence, then every type, range and relation of :class:`inspection.lab.schema.LabConfig`;
-    returns the checked config."""
+    """The config checked against :class:`inspection.lab.schema.LabConfig`, an experiment required."""
     if cfg.get("experiment") is None:
         raise ValueError("choose an experiment: python -m inspection.lab +experiment=<name>, 1..6 (the paper's, one "
                          "deputy) or a team's: collision_course, trained_team (conf/experiment/<name>.yaml)")
@@ -169,7 +159,7 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
     summary["estimator"] = None if estimator is None else dataclasses.asdict(estimator)
     summary["controller"] = experiment["controller"]
     summary["policy"] = experiment.get("policy") if experiment["controller"] == "nnc" else None
-    summary["policy_path"] = policy_path  # the NNC file it flew (None for the LQR)
+    summary["policy_path"] = policy_path
     comparison = None
     if emulator.filtered(experiment) and "off" in experiment["rta_settings"]:  # [on, off]: also without the filter
         comparison = emulator.run({**experiment, "rta_settings": ["off"]}, controller, loop,
@@ -245,9 +235,7 @@ def main(cfg: DictConfig) -> dict:
                 return run_team(cfg, OmegaConf.to_container(cfg.experiment, resolve=True), out)
         loops = list(cfg.experiment.paper_loops) if cfg.loop == "paper" else [cfg.loop]
         experiment = OmegaConf.to_container(cfg.experiment, resolve=True)
-        # the rta group holds the filter's options (the same as in train and evaluate); rta=off turns it off in
-        # every experiment, experiment.rta_settings says whether the experiment runs it at all
-        if filter_options(cfg) is None:
+        if filter_options(cfg) is None:  # rta=off: off in every experiment
             experiment["rta_settings"] = ["off"]
         lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))
         controller, sun_angle_obs = make_controller(cfg)
@@ -267,7 +255,6 @@ def main(cfg: DictConfig) -> dict:
                 runs.atomic_text(out / "summary.json", json.dumps(summaries, indent=2) + "\n")
     print(f"wrote {runs.shown(out)} (summary.json, recording.npz{', figures' if cfg.figures else ''})")
     return summaries
-
 
 
 if __name__ == "__main__":

@@ -1,20 +1,12 @@
-"""The closed-loop robustness study (docs/lab.md, "State estimation"; README "Results"):
+"""The closed-loop robustness study (docs/lab.md, "State estimation"):
 
     python -m inspection.lab.robustness                      # 100 noise draws per setting, 3000 space s
     python -m inspection.lab.robustness --vehicles 10 --duration 600 --out outputs/robustness-short
     python -m inspection.lab.robustness --nnc shipped=shipped --nnc robust=outputs/train/<date>/<run>   # NNCs
 
-Experiment 2 (the LQR pushing into the chief, RTA on) in every setting of :data:`SETTINGS`, and experiments 1
-and 3 (NNCs of ``policies/``) open, closed and closed with the estimator, each as ``--vehicles`` runs with
-their own motion-capture noise and gusts (``emulator.run_vehicles``). Writes ``<out>/robustness.md`` and
-``robustness.json`` (per setting: the closest approach of the true vehicle, the quadrotor in space units,
-over all runs; of the simulated deputy; ΔV; thrust total variation; points) and the figures: experiment 2's
-distance to the chief over time, one run per setting, and experiment 1's and 3's thrust in closed loop with and
-without the estimator.
-
-With ``--nnc NAME=PATH`` (repeated) it compares NNCs instead, e.g. one trained in the loop
-(``lab_noise=closed_loop``) against the shipped one: experiments 1 and 3 open, closed and closed with the
-estimator, each NNC on the same noise draws, and their thrust in closed loop with the estimator.
+Experiment 2 in every setting of :data:`SETTINGS`, experiments 1 and 3 in :data:`NNC_SETTINGS` (or each ``--nnc``
+on the same noise draws), each as ``--vehicles`` runs (``emulator.run_vehicles``): writes ``<out>/robustness.md``,
+``robustness.json`` (per setting the closest approaches, ΔV, thrust total variation, points) and the figures.
 """
 
 from __future__ import annotations
@@ -42,7 +34,6 @@ SETTINGS = {
     "closed + estimator": ("closed", True, {}),
     "closed + estimator + robust": ("closed", True, {"robust_std_key": "estimate_std"}),
     "closed + estimator + robust + discrete": ("closed", True, {"robust_std_key": "estimate_std", "discrete_dt": 0.2}),
-    # the filter on the controller's smoothed estimate, discrete rows at the tick: experiment 3's chatter
     "closed + estimator, filter on smoothed + discrete": ("closed", {"filter_reads": "smoothed"}, {"discrete_dt": 0.2}),
 }
 NNC_SETTINGS = ("open", "closed (the paper's)", "closed + estimator", "closed + estimator, filter on smoothed + discrete")

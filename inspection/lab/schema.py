@@ -1,12 +1,6 @@
-"""Typed config of the lab's entry point (``conf/lab.yaml``), as :mod:`inspection.schema` types the others.
-
-The lab's constants have one definition each: the parameter dataclasses (``LabSetup`` with ``LabRTAParams``,
-``QuadrotorParams``, ``MocapParams``, ``SeparationParams``; ``EstimatorParams``). Hydra cannot merge into their
-frozen instances, so :func:`mirror` derives a config schema from each (the same fields, types and defaults, not
-frozen, tuples as lists): ``conf/lab/default.yaml`` restates no value, and ``lab.mocap.position_std=2e-4`` sets
-one. Their ranges are the dataclasses' own checks (``__post_init__``), run by the ``relations`` below on the
-composed values, so a bad value stops the command before any work with its key in the message.
-"""
+"""Typed config of the lab's entry point (``conf/lab.yaml``), as :mod:`inspection.schema` types the others: the
+parameter dataclasses are the constants' one definition, :func:`mirror` derives a schema from each, and the
+``relations`` run their own checks on the composed values, naming the key."""
 
 from __future__ import annotations
 
@@ -75,8 +69,6 @@ def _built(build, key: str | None) -> list[str]:
 
 def _lab_problems(node, prefix: str) -> list[str]:
     """The lab group's values through its dataclasses, each part named by its key (``lab.mocap: ...``)."""
-    from omegaconf import OmegaConf
-
     lab = OmegaConf.to_container(node.lab, resolve=True)
     parts = {f.name: hint for f, hint in ((f, typing.get_type_hints(LabSetup)[f.name]) for f in dataclasses.fields(LabSetup))
              if dataclasses.is_dataclass(hint)}
@@ -88,8 +80,6 @@ def _lab_problems(node, prefix: str) -> list[str]:
 
 def _estimator_problems(node, prefix: str, alternative: str = "") -> list[str]:
     """The ``estimator`` block through ``EstimatorParams``, and ``robust`` only with the estimator's estimate."""
-    from omegaconf import OmegaConf
-
     settings = OmegaConf.to_container(node.estimator, resolve=True)
     settings.pop("enabled")
     problems = _built(lambda: EstimatorParams(**settings), f"{prefix}estimator")
