@@ -3,29 +3,13 @@ NNCs; figures; export. The one evaluation entry point:
 
     python -m inspection.evaluate run=outputs/multirun/2026-12-12/10-00-00   # a sweep, a run folder, team runs too
 
-For every run folder under ``run`` (a folder holding ``checkpoints/last.pt``) it plays ``episodes``
-deterministic episodes from the fixed ``seed`` per filter setting: a single deputy's with the RTA off and on, a
-team's off and with each team filter (``decentralized``, ``centralized``: "on" is both). It first logs the folders
-it writes, then a line as each setting (run × filter) starts and ends, with step counts every
-``progress_every`` seconds between. A single deputy's run gets into ``<run>/evaluation/``: ``metrics.json``,
-``metrics.csv``, ``episodes.csv`` (one row per episode), figures of the first episode and the exported policy;
-into ``<run root>/evaluation/``: ``table3.md`` (laid out like the paper's Table 3, mean ± std), ``runs.csv``,
-``selected.yaml`` (read by the lab experiments) and box plots across seeds. A team run gets
-``<run>/team_evaluation/`` (``metrics.json``, ``trajectories_<setting>`` figures), the root
-``team_evaluation/team_table.md`` and ``team_runs.csv`` (:func:`team_table`; docs/teams.md).
-
-TensorBoard: into the run folder itself (one event file ``*.evaluation``, replaced by the next evaluation),
-so that the run's one HParams row (written by :mod:`inspection.train`) gets these metrics beside its
-training hparams; the episode index is the step. Per RTA mode ``<rta>`` (off | on):
-``evaluation/rta_<rta>/episode/<metric>`` (each episode), ``evaluation/rta_<rta>/mean/<metric>`` (the running
-mean; its last point is the Table 3 mean, the HParams column), for the metrics of ``metrics.csv``, and the
-histograms ``evaluation_distribution/rta_<rta>/{reward, num_inspected, delta_v, min_distance}``. The end-of-training
-evaluation of :mod:`inspection.train` is tagged ``train_eval/`` (another seed, fewer episodes): never mixed.
-The custom-scalars layout is :func:`inspection.tensorboard.dashboard_layout`, written into every run folder
-(:func:`inspection.tensorboard.write_evaluation_events`).
-
-The selection (best and baseline per observation variant) and Table 3 are :mod:`inspection.selection`'s; the
-exported policy and the shipped NNCs (``ship=<folder>``) :mod:`inspection.export`'s.
+Every run folder under ``run`` plays ``episodes`` deterministic episodes from ``seed`` per filter setting (one
+deputy: RTA off, on; a team: off and each team filter). Writes ``<run>/evaluation/`` (``metrics.json``,
+``metrics.csv``, ``episodes.csv``, figures, the exported policy) or ``<run>/team_evaluation/``, and into the root's
+``evaluation/`` ``table3.md``, ``runs.csv``, ``selected.yaml`` (:mod:`inspection.selection`) and box plots, or
+``team_evaluation/team_table.md`` (:func:`team_table`; docs/teams.md). TensorBoard: one ``*.evaluation`` event file
+per run, tags ``evaluation/rta_<off|on>/{episode,mean}/<metric>`` and ``evaluation_distribution/rta_<off|on>/*``
+(:func:`inspection.tensorboard.write_evaluation_events`; docs/training.md).
 """
 
 from __future__ import annotations
@@ -71,26 +55,18 @@ TEAM_ENV_KEYS = ("reward", "crash_radius", "max_distance")  # what a team takes 
 
 @dataclass(frozen=True)
 class EvaluationSettings:
-    """How :func:`evaluate_runs` evaluates. Each run's env, one deputy's or a team's, is its stored composition (the
-    checkpoint's ``composition``: base env keywords and transforms by slot) replayed with these replacements:
+    """How :func:`evaluate_runs` evaluates: each run's stored composition replayed with these replacements
+    (docs/reproduce.md#evaluation-on-one-footing).
 
-    - ``env``: ``InspectionEnv`` keywords merged over the run's (the CLI's default: the paper's env, crash radius
-      10 m, bounds 1000 m, illumination on, so that runs trained in other envs stand on one footing; a team takes
-      its ``TEAM_ENV_KEYS``); ``None`` keeps each run's own. ``max_steps`` shortens the episodes (wins over
-      ``env["max_steps"]``).
-    - ``transforms``: slot -> spec, replacing those slots (e.g. ``lab_noise`` switched off: the paper's env has
-      none, whatever the run trained with); a slot not named keeps the run's own transform.
-    - ``rta``: the filter settings, each of ``inspection.rta.transform.SETTINGS`` (one deputy evaluates "off" and
-      "on", a team named mode as "on"; a team "off" and each mode, "on" being ``rta_spec``'s mode,
-      :func:`team_settings`); ``rta_spec`` the filter of the RTA-on mode (a ``SafetyFilter``
-      spec; its state keys default to those of the run's own ``rta`` slot, so a run trained on measured
-      states is filtered on them, when ``transforms`` replaces none). The RTA-off mode switches the slot off.
-    - ``trusted``: build whatever the checkpoints' stored compositions name (default: registered transforms only,
-      :func:`inspection.checkpoint.load_policy`).
-    - ``select_unfinished``: let the selection pick runs that did not finish training (marked in every table).
-    - ``ship``: a folder to write the selected NNCs into (:func:`inspection.export.ship_selected`), whose
-      git-tracked files are replaced only with ``ship_overwrite``. ``folder``: the results' folder name, in each
-      run and in the root.
+    - ``env``: env keywords merged over the run's (a team takes its ``TEAM_ENV_KEYS``); ``None`` keeps the run's.
+      ``max_steps`` wins over ``env["max_steps"]``.
+    - ``transforms``: slot -> spec replacing those slots; others keep the run's own.
+    - ``rta``: settings of ``inspection.rta.transform.SETTINGS`` (:func:`team_settings`); ``rta_spec``: the RTA-on
+      ``SafetyFilter`` spec (state keys default to the run's own ``rta`` slot's).
+    - ``trusted``: build whatever the stored compositions name (:func:`inspection.checkpoint.load_policy`).
+    - ``select_unfinished``: the selection may pick unfinished runs. ``ship``: folder for the selected NNCs
+      (:func:`inspection.export.ship_selected`; tracked files replaced only with ``ship_overwrite``).
+      ``folder``: the results' folder name.
     """
 
     episodes: int = 100

@@ -1,28 +1,10 @@
 """The one place an env is assembled: the base ``InspectionEnv``, then the transforms a config lists, in order.
 
-Every entry point (train, evaluate, the lab) builds its env here, one deputy's or a team's (``num_deputies`` among
-the env keywords: the observation normalization is then the agent group's)::
-
-    base = InspectionEnv(batch_size=[num_envs], obs=..., **env)
-    TransformedEnv(base, Compose(InitTracker(), *transforms, observation_norm(obs, group=GROUP if a team else None)))
-
-``transforms`` is a sequence of transform specs, each one of
-- a torchrl ``Transform`` instance (used as it is);
-- a mapping with ``_target_`` (a Hydra config node or a plain dict), built with ``hydra.utils.instantiate``;
-  ``enabled: false`` in it leaves the transform out, so a config group can switch a transform off and
-  keep its options beside it (``conf/rta/off.yaml``, ``conf/lab_noise/off.yaml``);
-- ``None`` (left out).
-
-In the configs, ``transforms: {lab_noise: ${lab_noise}, rta: ${rta}}`` names the slots in the order they act:
-the lab's measurement noise first (so the filter and the policy see the measured state), then the safety
-filter on the action path. The observation normalization (the policy's float32 door) always comes last.
-A :class:`Composition` is that recipe as data: train stores it in the checkpoint, evaluate replays it.
-
-A stored composition is data from a file someone else may have written: replaying it builds only a registered
-transform (:func:`registered_transform`: a torchrl ``Transform`` class of ``inspection`` or ``torchrl.envs``)
-from plain options, without Hydra (no nested ``_target_``, no interpolation), and refuses anything else by
-name before any env is made; ``trusted=True`` lifts the rule for a file its user vouches for
-(docs/composition.md#a-checkpoint-is-data).
+Every entry point builds its env here (:func:`make_env`), one deputy's or a team's (``num_deputies`` among the
+env keywords). A transform spec is one of: a torchrl ``Transform`` (used as it is); a mapping with ``_target_``,
+built with ``hydra.utils.instantiate`` (``enabled: false`` leaves it out); ``None`` (left out). A
+:class:`Composition` is the recipe as data; a stored one builds only registered transforms
+(:func:`registered_transform`) unless ``trusted`` (docs/composition.md).
 """
 
 from __future__ import annotations
@@ -164,17 +146,9 @@ def build_transform(spec, trusted: bool = True) -> Transform | None:
     return transform
 
 
-def make_env(
-    obs: str = "all",
-    num_envs: int = 1,
-    *,
-    env: Mapping | None = None,
-    transforms: Sequence | Mapping = (),
-    sun_angle_obs: str = "wrapped",
-    device=None,
-    seed: int | None = None,
-    trusted: bool = True,
-) -> TransformedEnv:
+def make_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None,
+             transforms: Sequence | Mapping = (), sun_angle_obs: str = "wrapped", device=None,
+             seed: int | None = None, trusted: bool = True) -> TransformedEnv:
     """``InspectionEnv(batch_size=[num_envs], obs, **env)`` with ``transforms`` (specs, in order) between the
     ``InitTracker`` and the observation normalization.
 
@@ -201,14 +175,9 @@ def make_env(
 # ------------------------------------------------- the composition, stored and replayed
 @dataclass(frozen=True)
 class Composition:
-    """What an env is, as data: the observation variant, the base env's keywords (a team's with ``num_deputies``)
-    and the transform specs by slot, in the order they act. Train stores it in every checkpoint (:meth:`to_dict`); evaluate rebuilds the
-    run's env from it (:meth:`replace` swaps one slot, e.g. the filter, and keeps every other transform).
-
-    ``transforms`` maps a slot name (the config's ``transforms`` keys: ``lab_noise``, ``rta``, or any a user
-    adds) to a transform spec of the module doc. ``trusted`` is False for a composition read from a file
-    (:meth:`from_dict`): then every spec is checked when the composition is made (:func:`check_stored`), and
-    built without Hydra; one made by code, from the user's own config, is trusted.
+    """What an env is, as data: the observation variant, the base env's keywords and the transform specs by slot,
+    in the order they act (docs/composition.md#stored-and-replayed). ``trusted`` is False for one read from a
+    file (:meth:`from_dict`): every spec is then checked (:func:`check_stored`) and built without Hydra.
     """
 
     obs: str

@@ -5,30 +5,12 @@
     python -m inspection.reproduce scale=paper 'launcher_overrides=["hydra.launcher.partition=<p>"]'
     python -m inspection.reproduce scale=team_smoke   # teams of 1 and 2 deputies (scale.teams), no single deputy
 
-Four stages, each into its own folder of ``root`` (``outputs/reproduce/<scale>`` by default); a scale with
-``teams`` also trains teams of each of its sizes (:func:`team_command`) in ``train`` and evaluates them in
-``evaluate`` into ``<root>/teams`` (:func:`team_runs`), and the report holds their table:
-
-1. ``train``: one Hydra multirun of :mod:`inspection.train` into ``<root>/train/obs-<variant>_seed-<seed>`` (fixed
-   names, ``train.resume=auto``: a relaunch skips finished jobs and resumes killed ones), through the scale's
-   launcher (two local jobs, or Slurm): with ``scale.train.population`` (smoke, fast) over ``+obs=none,all``,
-   the N seeds of a variant as populations (:mod:`inspection.population`) of ``scale.train.population_size``
-   (:func:`population_layout`; jobs ``<root>/train/population_obs-<variant>[_seed-<first seed>]``);
-   else over ``+obs=none,all`` × ``seed=0..N-1`` as separate jobs (paper: one Slurm job per run);
-2. ``evaluate``: :func:`inspection.evaluate.evaluate_runs` over ``<root>/train`` in the paper's env (no lab noise,
-   whatever the runs trained with), RTA off and on, into ``<root>/train/evaluation`` (Table 3, selection), the
-   four NNCs shipped into ``<root>/policies`` (and into ``policies/`` only with ``install_policies=true``);
-3. ``lab`` (none without a single deputy's runs, ``observations=[]``): one Hydra multirun of :mod:`inspection.lab`
-   over the six experiments with ``loop=paper`` (the nine runs) flying ``<root>/policies``, into
-   ``<root>/lab/experiment-<N>``;
-4. ``report``: :func:`inspection.report.write_report`: ``<root>/report.md``, ``<root>/report.json``, figures in
-   ``<root>/figures``, learning curves in TensorBoard under ``<root>/tensorboard``.
-
-A stage records what it was computed from in ``<root>/stages/<stage>.json``; a relaunch redoes the evaluation
-and the lab only when that changed (new checkpoints, other settings). While a stage runs, a clock
-(:class:`StageClock`) writes ``<root>/stages/<stage>.running.json`` every few seconds, so that a launch killed
-part-way (``kill -9``, a session's end) still counts: the stamp's ``total_wall_s`` is the stage's wall time summed
-over every launch with the same inputs, killed ones included up to their last tick.
+Four stages into ``root`` (``outputs/reproduce/<scale>``): ``train`` (one Hydra multirun of
+:mod:`inspection.train`, or populations: :func:`population_layout`; teams: :func:`team_command`), ``evaluate``
+(:func:`inspection.evaluate.evaluate_runs`, RTA off and on; teams: :func:`team_runs`), ``lab`` (the six experiments
+flying ``<root>/policies``) and ``report`` (:func:`inspection.report.write_report`). Each stage stamps its inputs
+and wall time in ``<root>/stages/<stage>.json`` (:class:`StageClock`); what is redone after a stop, and why:
+docs/reproduce.md#going-on-after-a-stop.
 """
 
 from __future__ import annotations
@@ -93,11 +75,8 @@ def write_stamp(root: Path, stage: str, inputs: dict, outcome: dict, wall_s: flo
 
 
 class StageClock:
-    """A stage's wall time over launches. Started, it adds the time of a killed earlier launch with the same inputs
-    (``<stage>.running.json``, written every ``tick_s`` by a daemon thread while the stage runs: at most one tick
-    is lost to a ``kill -9``) and, for ``train`` (which a relaunch continues), the total of its last finished
-    launch with the same inputs; :meth:`finish` stops it and removes the running record. A stage that ends with an
-    exception leaves the record, up to date, for the next launch."""
+    """A stage's wall time summed over launches with the same inputs; a killed one counts up to its last tick of
+    ``<stage>.running.json`` (every ``tick_s``). :meth:`finish` removes the record (docs/reproduce.md)."""
 
     tick_s = 5.0
 
@@ -190,12 +169,8 @@ def _in_group(group: int) -> dict:
 
 
 def launch(command: list[str]) -> None:
-    """Run a child entry point with our stdout/stderr (its progress bars and logs show as they come).
-
-    The child and all its processes (a launcher's job processes: joblib workers) run in a process group led by
-    a guard that kills the group when we end: a reproduction killed with ``kill -9`` leaves no training behind
-    that would hold the run folders (:class:`inspection.runs.RunInUse`) against the relaunch. Ctrl-C reaches
-    that group through us (it is not the terminal's foreground group)."""
+    """Run a child entry point with our stdout/stderr in a process group that a guard kills when we end (even by
+    ``kill -9``), so no training outlives us holding the run folders (:class:`inspection.runs.RunInUse`)."""
     log.info("running: %s", " ".join(command))
     guard = subprocess.Popen([sys.executable, "-c", _GUARD], stdin=subprocess.PIPE, **_in_group(0))
     try:
