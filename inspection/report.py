@@ -1,22 +1,11 @@
 """The reproduction's report (docs/reproduce.md): ``<root>/report.md`` and ``report.json`` from the files the
 stages wrote, figures in ``<root>/figures``, learning curves in TensorBoard under ``<root>/tensorboard``.
 
-Everything is recomputed from the per-episode files (``<run>/evaluation/episodes.csv``), the training event
-files and the lab's ``summary.json``, never taken from another table:
-
-- **Table 3**: the four selected NNCs (``<root>/train/evaluation/selected.yaml``), mean ± std (population std,
-  as Table 3 of :mod:`inspection.evaluate`) over their evaluation episodes, beside the paper's rows;
-- **across seeds**: per observation variant and RTA mode, each run's mean over its episodes, then the
-  interquartile mean (IQM: the mean of the middle 50 % of runs) with a 95 % stratified-bootstrap percentile
-  interval (``rliable``, :data:`BOOTSTRAP_REPS` resamples, a fixed seed), for reward, n_p, ΔV and success;
-- **learning curves**: the training episodes' means (``episode/<metric>`` of :mod:`inspection.train`) per run,
-  interpolated onto a common grid of env steps; the mean over seeds and a 95 % bootstrap band of that mean;
-- **the lab**: one row per run of the nine (experiment, loop), with links to its figures.
-- **teams** (a scale with ``teams``): the team table of ``<root>/teams/team_evaluation/team_table.md`` and a
-  stamp (:func:`inspection.results.stamp`).
-
-What the runs were evaluated in (env, lab noise, seed, RTA modes) is read from each run's
-``evaluation/metrics.json``, not assumed: a run evaluated in other settings than the rest is named.
+Recomputed from the per-episode files (``<run>/evaluation/episodes.csv``), the training event files and the lab's
+``summary.json``, never from another table: Table 3 of the selected NNCs (mean ± population std), per variant and
+RTA mode the IQM across seeds with a 95 % stratified-bootstrap interval (:data:`BOOTSTRAP_REPS` resamples, fixed
+seed), learning curves (mean over seeds, 95 % bootstrap band), the lab's nine runs and the team table
+(docs/reproduce.md#the-report).
 """
 
 from __future__ import annotations
