@@ -3,22 +3,14 @@ weighted squared row violation,
 
     min_u  f(u) = ||u - u_des||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2   s.t.  |u_j| <= u_max.
 
-f is strictly convex and C^1: its minimizer over the box is unique, and it is the minimizer of one quadratic
-piece (the rows in the penalized set P) on one face of the box (the coordinates S held at a bound). Every
-stage below finds a candidate piece and keeps it only where the KKT conditions of f over the box hold at its
-solution (``_piece_is_optimal``), so each is exact, and a failed stage costs a later one, never a wrong answer.
+f is strictly convex and piecewise quadratic: its minimizer is that of one piece (the penalized rows P) on one face
+of the box (the coordinates S held at a bound). Every stage keeps a candidate only where the KKT conditions of f
+over the box hold (``_piece_is_optimal``), so a failed stage costs a later one, never a wrong answer
+(docs/filter.md#least-violation-fallback). With slacks s, the QP in (u, s)
 
-3 variables (``solve_min_violation``, the single filter's and each deputy's of a decentralized team):
-1. an active-set Newton iteration on (P, S) from clip(u_des) (``_min_violation_newton``);
-2. the pieces whose rows were seen violated by that iteration (``_min_violation_local``, at most 3 rows);
-3. for more than ``ENUMERATED_ROWS`` rows (a deputy with teammates), the QP in (u, s) below;
-4. the enumeration of all 2^M * 27 pieces (``min_violation_by_enumeration``), the reference the tests use.
+    min ||u - t||^2 + ||s||^2  s.t.  G_i u - s_i / sqrt(penalty w_i) <= b_i,  u in the box
 
-n variables (``solve_min_violation_active_set``, the centralized team's): stage 1, then the QP in (u, s),
-min ||u - t||^2 + ||s||^2 s.t. G_i u - s_i / sqrt(penalty w_i) <= b_i, u in the box, solved by
-``qp.solve_qp_active_set``; at its optimum s_i = sqrt(penalty w_i) max(0, G_i u - b_i), so it minimizes f
-exactly. It always has a feasible point (any s large enough), and every row has its own s, so its rows are
-independent.
+(always feasible) has f's minimizer at its optimum, s_i = sqrt(penalty w_i) max(0, G_i u - b_i).
 """
 
 from __future__ import annotations
@@ -37,28 +29,14 @@ MIN_VIOLATION_NEWTON_STEPS = 8  # active-set steps before a state falls back to 
 ENUMERATED_ROWS = 6
 
 
-def solve_min_violation(
-    G: torch.Tensor,
-    b: torch.Tensor,
-    u_des: torch.Tensor,
-    weights: torch.Tensor,
-    u_max: float = 1.0,
-    penalty: float = 1e6,
-    max_newton: int = MIN_VIOLATION_NEWTON_STEPS,
-) -> torch.Tensor:
-    """Weighted least-violation control over the hard box, for problems with no feasible point.
+def solve_min_violation(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, weights: torch.Tensor,
+                        u_max: float = 1.0, penalty: float = 1e6,
+                        max_newton: int = MIN_VIOLATION_NEWTON_STEPS) -> torch.Tensor:
+    """The minimizer u [N, 3] of f over |u_j| <= u_max (3 variables), differentiable through the chosen piece.
 
-    Minimizes  f(u) = ||u - u_des||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2  over |u_j| <= u_max. With
-    the large ``penalty`` this is, to within 1/penalty, the box point of least weighted squared violation,
-    closest to u_des among ties; ``weights`` [M] sets the priority (larger = violated last).
-
-    Found by the stages of the module doc, each certified by the KKT conditions of f over the box
-    (``_piece_is_optimal``): the Newton iteration on (P, S) (``max_newton`` steps), the local enumeration, for
-    M > ``ENUMERATED_ROWS`` the QP in (u, s), and the full enumeration of the 2^M * 27 pieces for the rest.
-
-    Args:
-        G: [N, M, 3], b: [N, M] finite, u_des: [N, 3], weights: [M] (positive). Returns u [N, 3],
-        differentiable (through the chosen piece).
+    G: [N, M, 3], b: [N, M] finite, u_des: [N, 3], weights: [M] positive (larger = violated last). Stages: the
+    Newton iteration (``max_newton`` steps), then the pieces of the rows it saw violated (M <= ``ENUMERATED_ROWS``)
+    or the QP in (u, s), then :func:`min_violation_by_enumeration`.
     """
     w = weights.to(G.dtype)
     with torch.no_grad():
@@ -265,32 +243,16 @@ def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
     return torch.linalg.lstsq(stacked, rhs, driver="gels").solution[..., 0]
 
 
-def solve_min_violation_active_set(
-    G: torch.Tensor,
-    b: torch.Tensor,
-    target: torch.Tensor,
-    weights: torch.Tensor,
-    u_max: float = 1.0,
-    penalty: float = 1e6,
-    max_newton: int = 2 * MIN_VIOLATION_NEWTON_STEPS,
-    max_iterations: int | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weighted least-violation control in n variables over the box |u_j| <= u_max, for problems with no
-    feasible point: the minimizer of f(u) = ||u - target||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2, the
-    objective of ``solve_min_violation`` (its 3-variable case), found in two stages:
+def solve_min_violation_active_set(G: torch.Tensor, b: torch.Tensor, target: torch.Tensor, weights: torch.Tensor,
+                                   u_max: float = 1.0, penalty: float = 1e6,
+                                   max_newton: int = 2 * MIN_VIOLATION_NEWTON_STEPS,
+                                   max_iterations: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The minimizer of f in n variables over |u_j| <= u_max (u_des = ``target``): the Newton iteration, then the
+    QP in (u, s) by ``solve_qp_active_set``, whose working set's piece is re-solved by ``_min_violation_piece``
+    (its own multipliers, ~penalty, are too large for an accurate re-solve) and certified.
 
-    1. the certified active-set Newton iteration of ``solve_min_violation`` (it is written for any n);
-    2. where it is not certified within ``max_newton`` steps: the QP in (u, s) of the module doc, by
-       ``solve_qp_active_set``. Its working set gives the piece of f (P: the rows in it, S: the bounds in it),
-       which is solved again as the least-squares problem it is (``_min_violation_piece``: the multipliers of
-       the (u, s) problem are ~penalty, too large for its own re-solve to be accurate) and certified by the
-       same KKT test as stage 1 (``_piece_is_optimal``).
-
-    Args:
-        G: [N, K, n], b: [N, K] finite. target: [N, n] in the box. weights: [K] positive.
-    Returns:
-        u [N, n] (differentiable through the chosen piece), certified [N] bool (the KKT conditions of f over
-        the box hold at u: it is the unique minimizer).
+    G: [N, K, n], b: [N, K] finite, target: [N, n] in the box, weights: [K] positive. Returns u [N, n]
+    (differentiable through the chosen piece) and certified [N] bool (u is the unique minimizer).
     """
     w = weights.to(G.dtype)
     with torch.no_grad():

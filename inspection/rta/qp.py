@@ -116,14 +116,9 @@ def stack_rows(G, b, lower, upper):
     return torch.cat([G, eye, -eye], 1), torch.cat([b, upper, -lower], 1)
 
 
-def enumerate_candidates(
-    G: torch.Tensor,
-    b: torch.Tensor,
-    u_des: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-    exclusive_pairs: tuple[tuple[int, int], ...] = (),
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def enumerate_candidates(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower: torch.Tensor,
+                         upper: torch.Tensor, exclusive_pairs: tuple[tuple[int, int], ...] = (),
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """All closed-form candidates: U [N, K, 3], valid [N, K] (non-singular), active [K, 3] row ids (-1 pad).
 
     ``G`` [N, M, 3], ``b`` [N, M] general rows, ``lower``/``upper`` [N, 3] bounds, ``u_des`` [N, 3].
@@ -211,14 +206,9 @@ def solve_active_set(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, acti
     return u_des - (A.transpose(1, 2) @ lam)[..., 0]
 
 
-def select_candidate(
-    G: torch.Tensor,
-    b: torch.Tensor,
-    u_des: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-    exclusive_pairs: tuple[tuple[int, int], ...] = (),
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def select_candidate(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower: torch.Tensor,
+                     upper: torch.Tensor, exclusive_pairs: tuple[tuple[int, int], ...] = (),
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The enumeration itself, no autograd: (u [N, 3], feasible [N], active [N, 3]); see ``solve_qp_exact``.
 
     Pure tensor code with static shapes, so it can be wrapped by ``torch.compile``.
@@ -311,23 +301,13 @@ def _row_and_box_optimum(G, b, u_des, lower, upper, tol):
     return u, active, found & ~infeasible, infeasible
 
 
-def solve_qp_exact(
-    G: torch.Tensor,
-    b: torch.Tensor,
-    u_des: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-    exclusive_pairs: tuple[tuple[int, int], ...] = (),
-    select=select_candidate,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                   exclusive_pairs: tuple[tuple[int, int], ...] = (),
+                   select=select_candidate) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Exact batched solve of  min ||u - u_des||^2  s.t.  G u <= b,  lower <= u <= upper.
 
-    States where clip(u_des, lower, upper) already satisfies every general row (most states, away from the
-    constraints) are answered by that clip, which is then the exact optimum; states where the projection onto
-    one violated row is feasible, or else the optimum with one violated row and the box satisfies the other
-    rows, are answered by it (also exact); states where one
-    row alone has no point in the box are infeasible at once; only the others go through the enumeration
-    (``select``, which may be a compiled ``select_candidate``).
+    The clip, then one violated row alone (with the box), answer most states exactly; a row with no point in the
+    box is infeasible at once; the rest go through the enumeration ``select`` (maybe a compiled ``select_candidate``).
 
     Args:
         G: [N, M, 3] float64 general rows. b: [N, M]. u_des: [N, 3]. lower, upper: [N, 3] bounds.
@@ -537,15 +517,9 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
     return out_slots, status
 
 
-def solve_qp_active_set(
-    C: torch.Tensor,
-    d: torch.Tensor,
-    target: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-    max_iterations: int | None = None,
-    working: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def solve_qp_active_set(C: torch.Tensor, d: torch.Tensor, target: torch.Tensor, lower: torch.Tensor,
+                        upper: torch.Tensor, max_iterations: int | None = None, working: torch.Tensor | None = None,
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Exact batched solve of  min ||u - target||^2  s.t.  C u <= d,  lower <= u <= upper,  u in R^n (module doc).
 
     Args:

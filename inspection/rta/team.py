@@ -1,14 +1,9 @@
 """TeamRTA: the run-time-assurance filter of a team of M deputies (1 <= M <= 8) around one chief.
 
-Each deputy keeps the six CBFs of the single filter (``InspectionRTA``, docs/filter.md) and gains one pair barrier
-per teammate (``cbf.DeputyCollision``, the reference's ``ConstraintCWHDeputyCollision``; ``pair_barrier`` gives
-h_ij [..., M, M] and g_ij = dh_ij/dΔx). Two modes: ``decentralized`` (the reference's: each deputy's own QP with
-its teammates drifting, N M independent 3-variable QPs of ``InspectionRTA``'s exact solver) and ``centralized``
-(ours: one QP over the team's 3M controls, solved by the team split, then ``qp.solve_qp_active_set``, certified;
-the joint least-violation control where infeasible). Options: ``discrete_dt`` (rows over one zero-order hold,
-the pair's slack halved between the deputies in the decentralized mode) and ``margins`` (rows at worst-case
-states of an estimate). Batched over N teams, float64, u_des clipped to the box first, differentiable wrt u_des,
-finite at d = R and Δp = 0; with M = 1 both modes are ``InspectionRTA`` bit for bit.
+Each deputy keeps the single filter's six CBFs (``InspectionRTA``) plus one pair barrier per teammate
+(``pair_barrier``: h_ij [..., M, M], g_ij = dh_ij/dΔx). Modes: ``decentralized`` (each deputy's own QP, teammates
+drifting) and ``centralized`` (one certified QP over the team's 3M controls; least violation where infeasible).
+Batched over N teams, float64, differentiable wrt u_des; with M = 1 both modes are ``InspectionRTA`` bit for bit.
 
 Semantics, formulas and why: docs/teams.md#the-team-filter (#the-pair-barrier, #two-modes,
 #the-solver-of-the-centralized-mode, #infeasible-teams, #discrete-time-the-10-s-training-step,
@@ -92,25 +87,15 @@ class TeamRTA(nn.Module):
         pair_radius: R, m (r_d + r_d). pair_weight: a pair row's least-violation weight.
         max_iterations: cap of the centralized active-set loop (default ``qp.solve_qp_active_set``'s).
         discrete_dt: None (continuous-time rows, the reference) or the hold time in s: every row becomes its
-            discrete-time form over one zero-order hold of that length (module doc, "Discrete time").
+            discrete-time form over one zero-order hold of that length (docs/teams.md).
         discrete_iters: sequential-QP iterations of the discrete rows (as ``InspectionRTA``'s).
     """
 
-    def __init__(
-        self,
-        mode: str = "decentralized",
-        params: CBFParams | None = None,
-        mean_motion: float = MEAN_MOTION,
-        mass: float = MASS,
-        u_max: float = U_MAX,
-        intervention_tol: float = 1e-2,
-        violation_weights: tuple[float, ...] | None = None,
-        pair_radius: float = COLLISION_RADIUS,
-        pair_weight: float = PAIR_WEIGHT,
-        max_iterations: int | None = None,
-        discrete_dt: float | None = None,
-        discrete_iters: int = 2,
-    ):
+    def __init__(self, mode: str = "decentralized", params: CBFParams | None = None, mean_motion: float = MEAN_MOTION,
+                 mass: float = MASS, u_max: float = U_MAX, intervention_tol: float = 1e-2,
+                 violation_weights: tuple[float, ...] | None = None, pair_radius: float = COLLISION_RADIUS,
+                 pair_weight: float = PAIR_WEIGHT, max_iterations: int | None = None,
+                 discrete_dt: float | None = None, discrete_iters: int = 2):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
