@@ -177,9 +177,7 @@ def enumerate_candidates(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, 
 def feasibility_tolerance(G: torch.Tensor, b: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
     """Per-row slack [N, M] allowed in ``G u <= b``, scaled to the size of the row's terms at a point of the box.
 
-    The scale is that of G u for u in [lower, upper], never that of u_des: a desired control of 1e9 N must
-    not buy a row slack (it once did, and a huge command then passed a violated collision row).
-    """
+    The scale is that of G u for u in [lower, upper], never that of u_des: a huge command must not buy a row slack."""
     u_scale = torch.maximum(lower.abs(), upper.abs()).amax(-1, keepdim=True).clamp_min(1.0)
     return FEASIBILITY_TOL * (1.0 + b.abs() + G.abs().sum(-1) * u_scale)
 
@@ -381,12 +379,10 @@ def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower:
 
 
 def solve_qp_qpth(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, max_iter: int = 20):
-    """The same QP by qpth's batched primal-dual interior point method (optional backend).
+    """The same QP by qpth's batched primal-dual interior point method (optional dependency, imported here).
 
-    qpth is imported here, not at module import: it is an optional dependency (see README "Install").
-    Returns u [N, 3] and feasible [N] (a posteriori: all rows hold to 1e-6 at qpth's answer). qpth does not
-    certify its answers: in our measurements ~0.05 % of random problems stall (see benchmarks/rta_throughput.py).
-    """
+    Returns u [N, 3] and feasible [N] (a posteriori: all rows hold to 1e-6 at qpth's answer); uncertified
+    (docs/filter.md#the-exact-solver-solverexact-default)."""
     try:
         from qpth.qp import QPFunction, QPSolvers
     except ImportError as err:  # pragma: no cover - depends on the install

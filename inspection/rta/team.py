@@ -173,12 +173,9 @@ class TeamRTA(nn.Module):
 
     def protected_states(self, states: torch.Tensor, margins: torch.Tensor | None = None):
         """The states the rows are built at: ``(own [N, M, 6], others [N, M, M - 1, 6] or None)``, ``others[:, i, k]``
-        standing for deputy i's k-th teammate (``teammates``). Without margins (or all zero) they are the states
-        read. With margins δ [N, M, 2] (the robust margin, docs/teams.md "Robust margin"): ``own`` is each deputy's
-        worst-case state for the chief (``inspection.rta.robust.worst_case_state`` with its δ), and each pair's
-        relative state Δx_ij = x_i − x_j is replaced by its worst case with δ_i + δ_j (the pair barrier, like the
-        chief's, depends on Δx through the distance and the radial velocity only and grows with both), written
-        as the teammate ``own_i − Δx'_ij``: every pair row reads Δx'_ij exactly as it reads Δx_ij."""
+        deputy i's k-th teammate (``teammates``). Without margins: the states read; with margins δ [N, M, 2]: each
+        deputy's worst case for the chief and each pair's worst-case relative state with δ_i + δ_j, written as the
+        teammate ``own_i − Δx'_ij`` (docs/teams.md#robust-margin-an-estimate-of-the-state)."""
         N, M, _ = states.shape
         slots = teammates(M, states.device)
         if margins is None or not bool((margins != 0).any()):
@@ -392,11 +389,9 @@ class TeamRTA(nn.Module):
         return u.reshape(N, M, 3), infeasible.reshape(N, M).any(-1), h.reshape(N, M, 6)
 
     def _solve_rows(self, G: torch.Tensor, b: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
-        """(u [K, 3], infeasible [K]): min ||u - target||^2 s.t. G u <= b and the box, for many rows (a deputy's
-        discrete rows, then its teammates'), by the dual active-set method (the enumerations of
-        ``solve_qp_exact`` and ``solve_min_violation`` grow with the rows combinatorially). Where it is not
-        certified (flagged): the least-violation control (``solve_min_violation_active_set``), and where that is
-        not certified either, the answer of the deputy's own discrete rows (``InspectionRTA``'s, still flagged)."""
+        """(u [K, 3], infeasible [K]): min ||u - target||^2 s.t. G u <= b and the box, for many rows, by the dual
+        active-set method; where not certified (flagged), the least-violation control
+        (``solve_min_violation_active_set``), else the deputy's own discrete rows' answer (still flagged)."""
         G, b, impossible = sane_rows(G, b)
         box = target.new_full(target.shape, self.u_max)
         u, certified, _, _ = solve_qp_active_set(G, b, target, -box, box, self.max_iterations)
