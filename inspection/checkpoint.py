@@ -80,8 +80,7 @@ def save_checkpoint(path: str | Path, checkpoint: Mapping) -> Path:
     """Write ``checkpoint`` to ``path`` atomically: a temporary file beside it, then ``os.replace``."""
     from inspection.runs import atomic_write
 
-    path = atomic_write(path, lambda file: torch.save(dict(checkpoint), file))
-    return path
+    return atomic_write(path, lambda file: torch.save(dict(checkpoint), file))
 
 
 def _unresolvable(path: Path) -> str | None:

@@ -84,24 +84,12 @@ class InspectionEnv(EnvBase):
     batch_locked = True
     _supports_set_state = True
 
-    def __init__(
-        self,
-        batch_size: Sequence[int] | int = (1,),
-        obs: str = "all",
-        illumination: bool = True,
-        reward: str = "paper",
-        crash_radius: float = COLLISION_RADIUS,
-        max_distance: float = MAX_DISTANCE,
-        max_steps: int = EPISODE_STEPS,
-        dt: float = 10.0,
-        sun_angle_obs: str = "wrapped",
-        sensor: bool | None = None,
-        device: torch.device | str | None = None,
-        seed: int | None = None,
-        num_deputies: int | None = None,
-        collision_distance: float = 2 * DEPUTY_RADIUS,
-        start_separation: float = START_SEPARATION,
-    ):
+    def __init__(self, batch_size: Sequence[int] | int = (1,), obs: str = "all", illumination: bool = True,
+                 reward: str = "paper", crash_radius: float = COLLISION_RADIUS, max_distance: float = MAX_DISTANCE,
+                 max_steps: int = EPISODE_STEPS, dt: float = 10.0, sun_angle_obs: str = "wrapped",
+                 sensor: bool | None = None, device: torch.device | str | None = None, seed: int | None = None,
+                 num_deputies: int | None = None, collision_distance: float = 2 * DEPUTY_RADIUS,
+                 start_separation: float = START_SEPARATION):
         batch_size = check_batch_size(batch_size)
         if num_deputies is not None and (isinstance(num_deputies, bool) or not isinstance(num_deputies, int)
                                          or not 1 <= num_deputies <= MAX_DEPUTIES):
@@ -384,14 +372,10 @@ class InspectionEnv(EnvBase):
 
     def _sense(self, team: dict, deputies: dict, previous, fresh: torch.Tensor,
                lit: torch.Tensor | None = None) -> dict:
-        """The k-means cluster sensor over the uninspected (and, with illumination, lit) points: one clustering per
-        env or team; each deputy's ``cluster_direction`` (set in ``deputies``) points to the centre nearest to it.
-
-        ``previous`` holds the last step's ``cluster_centers`` and, except at reset, ``cluster_eligible`` and
-        ``cluster_settled``: an env whose eligible set has not changed since a call that left its centres an
-        exact fixed point keeps them without a Lloyd pass (the pass would return them unchanged). ``lit``:
-        the lighting of the points at ``team``'s Sun angle when the caller has it.
-        """
+        """The k-means cluster sensor over the uninspected (and, with illumination, lit) points, one clustering per
+        env or team; sets each deputy's ``cluster_direction`` in ``deputies`` to its nearest centre. An env whose
+        ``previous`` centres are an exact fixed point of an unchanged eligible set keeps them without a Lloyd pass.
+        ``lit``: the points' lighting at ``team``'s Sun angle, when the caller has it."""
         centers, position, M = previous["cluster_centers"], deputies["position"], self.num_deputies
         n = centers.shape[0]
         if not self.sensor:

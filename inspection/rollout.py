@@ -44,7 +44,7 @@ def episode_metrics(end: Mapping) -> dict[str, torch.Tensor]:
     with the act3 reward; a team's: the mean over deputies), ``crash``, ``out_of_bounds``, ``length`` (steps),
     each [n]; a team's also [n] ``deputy_collision``, ``steps_to_success`` (the length of a successful episode,
     NaN otherwise), ``min_chief_distance``, ``min_pair_distance`` (m, +inf for one deputy) and [n, M]
-    ``deputy_delta_v`` (each deputy's ΔV, m/s). Train's episode curves and evaluate's tables both come from here."""
+    ``deputy_delta_v`` (each deputy's ΔV, m/s)."""
     team = "deputy_collision" in end.keys()
     n = end["step_count"].shape[0]
     value = {k: end[k].reshape(end[k].shape[:2] if isinstance(k, tuple) else n).double()  # [n, M] or [n]

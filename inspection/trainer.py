@@ -123,11 +123,9 @@ def config_differences(cfg: DictConfig, checkpoint: dict) -> list[str]:
 
 
 def auto_resume(cfg: DictConfig, run_dir: Path, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict | None:
-    """``train.resume=auto``: the checkpoint in this job's own folder, if it holds one, else ``None`` (a new
-    run). For a sweep whose folders are fixed (``hydra.sweep.subdir`` without time stamps, as
-    ``inspection.reproduce`` launches it): a relaunch goes on where each job stopped. The config must be the
-    checkpoint's, budget keys aside. ``load`` reads the checkpoint ``checkpoints/<name>`` (the team's and a
-    population's have formats of their own)."""
+    """``train.resume=auto``: the checkpoint in this job's own folder (``load`` reads ``checkpoints/<name>``), else
+    ``None`` (a new run); its config must be the checkpoint's, budget keys aside
+    (docs/training.md#stopping-and-going-on)."""
     path = run_dir / "checkpoints" / name
     if not path.is_file():
         return None
@@ -440,13 +438,11 @@ def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, p
 
 
 def collect_and_update(learner, run: Run, progress: Progress, step, save, members: int = 1) -> tuple[bool, dict | None]:
-    """Collect ``ppo.batch_size`` steps at a time (of each of ``members`` runs: a population's) and learn from them
-    (``step(data, collect_s)`` returns the means, :func:`iteration`), until the budget is collected or
-    ``train.stop_after_iterations`` more iterations are done; ``save(finished=False)`` every
-    ``train.checkpoint_every`` iterations, and before it raises :class:`inspection.runs.Stopped` on a stop signal
-    (:func:`stop_at_safe_point`). ``learner``: a :class:`inspection.ppo.Learner` or a population, whose ``env``,
-    ``sampling``, ``curriculum``, ``iteration`` and ``collected`` (one run's steps) it uses. Returns whether it
-    stopped early and the first iteration's means."""
+    """Collect ``ppo.batch_size`` steps at a time (of each of ``members`` runs) and ``step(data, collect_s)`` on them
+    (returns the means) until the budget or ``train.stop_after_iterations``; ``save(finished=False)`` every
+    ``train.checkpoint_every`` iterations and on a stop signal (:func:`stop_at_safe_point`). ``learner``: an
+    :class:`inspection.ppo.Learner` or a population. Returns whether it stopped early and the first iteration's
+    means."""
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
     stopped, first_iteration = False, None
@@ -536,13 +532,10 @@ def finish(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, su
 
 
 def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict:
-    """Inside a Hydra job: take the run folder's lock, validate (``check``), find the checkpoint to resume from
-    (``load`` reads it), record the launch (``.hydra``, or ``.hydra/resume-*`` of a resumed run), then
-    ``run(cfg, run_dir, checkpoint, choices)`` with stop signals handled (:func:`inspection.runs.handling_stops`).
-    A launch refused because another process holds the folder touches nothing in it; one that fails before training
-    writes anything leaves no folder (in a resumed run: no record of itself) behind. A stop or a refused write ends
-    with one line that says how to go on (:func:`go_on`). ``name``: the checkpoint file ``load`` reads in
-    ``<run>/checkpoints``. Shared with ``inspection.population``."""
+    """Inside a Hydra job: lock the run folder, validate (``check``), find the checkpoint (``load``, file ``name``),
+    record the launch, then ``run(cfg, run_dir, checkpoint, choices)`` with stop signals handled. A refused or failed
+    launch leaves the folder as it was; a stop ends with one line on how to go on (:func:`go_on`;
+    docs/training.md#stopping-and-going-on). Shared with ``inspection.population``."""
     hydra_cfg = HydraConfig.get()
     output_dir, log_name = Path(hydra_cfg.runtime.output_dir), f"{hydra_cfg.job.name}.log"
     task_cfg = cfg

@@ -1,13 +1,9 @@
 """A team of deputies' run (docs/teams.md, "Training a team"): the :class:`inspection.trainer.Recipe` that
 ``python -m inspection.train +obs=all team=3`` trains with :mod:`inspection.trainer`'s loop.
 
-The team env is the factory's composition of ``InspectionEnv(num_deputies=M)`` (torchrl's agent group ``deputies`` at
-[B, M]), its transform slots as one deputy's (``rta=on``: ``SafetyFilter`` in ``rta.mode``; ``+transforms.<name>``)
-and the group's ``observation_norm``; the networks are :mod:`inspection.team.networks`
-(shared or per-deputy policy, MAPPO's centralized or IPPO's own critic); PPO is :mod:`inspection.ppo`'s on the
-group's keys, each deputy's step one sample and a step a team step. The checkpoint is
-:class:`inspection.checkpoint.Checkpoint` with ``num_deputies`` = M and the composition, read back by
-:func:`inspection.team.checkpoint.load_team_policy`.
+Its env is the factory's composition with ``num_deputies`` = M, its networks :mod:`inspection.team.networks`, its
+checkpoint :class:`inspection.checkpoint.Checkpoint` with ``num_deputies`` (read back by
+:func:`inspection.team.checkpoint.load_team_policy`).
 """
 
 from __future__ import annotations
