@@ -4,11 +4,9 @@
     python -m inspection.train +obs=all ppo=fast train.population=3 train.population_key=ppo.lr \\
         'train.population_values=[1e-4,2e-4,4e-4]'                                   # a grid at one seed
 
-A member is a run (one deputy's or a team's: an :class:`inspection.trainer.Recipe`) with its own folder, networks,
-Adam state, KL coefficient, learning rate and act3 Δv curriculum, written in a separate run's format; the members
-share one env of K × ``ppo.num_envs``, one collection (:func:`inspection.trainer.collect_and_update`), stacked
-matmuls (:class:`inspection.stacked.Stacked`) and one Adam over the stacked tensors. The population's state is
-``<job>/checkpoints/population.pt`` (atomic, written before the members' files).
+A member is a run (an :class:`inspection.trainer.Recipe`) with its own folder and separate run's files; the members
+share one env of K × ``ppo.num_envs``, one collection and stacked networks (:class:`inspection.stacked.Stacked`).
+The population's state: ``<job>/checkpoints/population.pt`` (atomic, written before the members' files).
 """
 
 from __future__ import annotations

@@ -190,14 +190,11 @@ def step_reward(terms: RewardTerms, new_points: torch.Tensor, delta_v: torch.Ten
 
 
 class AdaptiveDeltaVScale:
-    """The act3 reward's Δv curriculum (docs/observations_and_reward.md), the trainer's state: s starts at 0.001,
-    stays in [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished
-    since the last update is >= 0.9, s -= 5e-5 if it is <= 0.8. Its state: ``scale``, the finished episodes' sums
-    and the env-step count; the env reads :meth:`per_env` as its ``delta_v_scale``.
-
-    ``groups=G``: G scales for one env of G equal blocks of envs (a population's members,
-    ``inspection.population``), each adapted on its own block's episodes and env steps as a separate run's;
-    ``scale`` is then [G] and :meth:`per_env` spreads it over the envs."""
+    """The act3 reward's Δv curriculum (docs/observations_and_reward.md), the trainer's state: s starts at 0.001, stays
+    in [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished since the
+    last update is >= 0.9, s -= 5e-5 if it is <= 0.8. The env reads :meth:`per_env` as its ``delta_v_scale``.
+    ``groups=G``: G scales ([G] ``scale``), one per equal block of envs (a population's members), each adapted on
+    its own block as a separate run's."""
 
     def __init__(self, device=None, groups: int | None = None):
         shape = () if groups is None else (groups,)

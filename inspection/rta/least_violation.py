@@ -68,10 +68,7 @@ _LOCAL_ROWS = 3  # the local enumeration handles states with at most this many r
 def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty):
     """Enumerate the pieces whose rows are a subset of ``seen`` [n, M] (on every face): (P, S, certified).
 
-    2^3 * 27 = 216 pieces per state instead of 2^M * 27; the best box-feasible one is certified with
-    ``_piece_is_optimal``, so a wrong guess of the rows costs a fall back to the full enumeration, never a
-    wrong answer.
-    """
+    2^3 * 27 = 216 pieces per state instead of 2^M * 27; the best box-feasible one is certified."""
     n, M, _ = G.shape
     dev, dt = G.device, G.dtype
     ok_rows = seen.sum(-1) <= _LOCAL_ROWS
@@ -112,12 +109,9 @@ def _min_violation_pattern(G, b, u, u_des, weights, u_max, penalty):
 def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps):
     """The active-set iteration of ``solve_min_violation``: (P [n, M], S [n, 3], certified [n] bool, seen [n, M]).
 
-    Each step solves the piece (P, S) of the current point u; where that solution satisfies the piece's own
-    pattern (the KKT conditions, see ``solve_min_violation``) the state is certified and keeps the piece,
-    elsewhere u moves to the solution clipped to the box. ``seen`` marks the rows that were violated at some
-    iterate: near a kink the iteration can flip between two pieces, and the optimum's rows are then among
-    these (``_min_violation_local``).
-    """
+    Each step solves the piece of the current point u; a state whose solution satisfies its piece's own pattern is
+    certified, the others move to the solution clipped to the box. ``seen``: the rows violated at some iterate (the
+    optimum's are among them where the iteration flips between two pieces near a kink)."""
     n = G.shape[0]
     u = u_des.clamp(-u_max, u_max)
     P = torch.zeros_like(b)
@@ -143,12 +137,8 @@ def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps):
 
 
 def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):
-    """[n] bool: u [n, 3], the solution of the piece (P, S), satisfies the KKT conditions of f over the box.
-
-    It lies in the box, its violated rows are P (rows within rounding of zero may go either way: the two
-    pieces meet there) and the held coordinates S push out of the box. f is convex, so such a u is the
-    unique global minimizer.
-    """
+    """[n] bool: u [n, 3], the solution of the piece (P, S), satisfies the KKT conditions of f over the box (in it,
+    violated rows P up to rounding, held coordinates S pushing out): f is convex, so u is the unique minimizer."""
     r = (G @ u[:, :, None])[..., 0] - b
     g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
     row_tol = 1e-12 * (1.0 + b.abs() + G.abs().sum(-1) * u_max)
@@ -160,12 +150,9 @@ def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):
 
 
 def min_violation_by_enumeration(G, b, u_des, weights, u_max: float = 1.0, penalty: float = 1e6):
-    """The (P [N, M], S [N, 3]) piece of the least-violation problem by enumerating all 2^M * 27 pieces.
-
-    Each piece is solved on its face in closed form; the box-feasible candidate of smallest true objective
-    wins. Exact, and slow (1728 3x3 solves per state for M = 6): the fallback of ``solve_min_violation`` and
-    the independent check in the tests. Chunked so the [chunk, 1728, M, 3] intermediates stay near 40 MB.
-    """
+    """The (P [N, M], S [N, 3]) piece of the least-violation problem by enumerating all 2^M * 27 pieces, each solved
+    on its face in closed form; the box-feasible one of least f wins. Exact and slow (1728 3x3 solves per state for
+    M = 6); chunked so the [chunk, 1728, M, 3] intermediates stay near 40 MB."""
     N, M, _ = G.shape
     dev, dt = G.device, G.dtype
     patterns = torch.tensor(list(itertools.product((0.0, 1.0), repeat=M)), dtype=dt, device=dev)  # [2^M, M]
@@ -223,13 +210,9 @@ def _min_violation_candidates(G, b, u_des, weights, patterns, faces, u_max, pena
 
 
 def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
-    """The chosen piece per state (P [N, M], S [N, 3]), differentiable.
-
-    The piece's normal equations (I + Gᵀ W G) u = u_des + Gᵀ W b (W = penalty · weights · P) are solved as the
-    least-squares problem they come from, min ‖u − t‖² + ‖√W (G u − b)‖², by QR of the stacked [I; √W G]: at
-    absurd states (‖G_i‖ ~ 1e9 and more) the normal matrix is singular in float64 (I lost beside Gᵀ W G ~ 1e24),
-    the stacked one is not. A component on a box face (S ≠ 0) is fixed there: its column of G is moved to the
-    right-hand side and its target t_j = S_j u_max."""
+    """The chosen piece per state (P [N, M], S [N, 3]), differentiable: min ‖u − t‖² + ‖√W (G u − b)‖² (W = penalty ·
+    weights · P) by QR of the stacked [I; √W G], whose normal matrix is singular in float64 at absurd states
+    (‖G_i‖ ≳ 1e9); a component on a face (S ≠ 0) is fixed at t_j = S_j u_max."""
     fixed = S != 0
     target = torch.where(fixed, S * u_max, u_des)  # [N, 3]
     root = (penalty * weights * P).sqrt()[..., None]  # [N, M, 1]
@@ -271,12 +254,10 @@ def solve_min_violation_active_set(G: torch.Tensor, b: torch.Tensor, target: tor
 
 
 def _slack_qp_piece(G, b, target, weights, u_max, penalty, max_iterations=None, soft=None):
-    """The piece (P [m, K], S [m, n]) of f at the optimum of the QP in (u, s) of the module doc, solved by
-    ``solve_qp_active_set``, and certified [m] bool (``_piece_is_optimal`` at the piece's own solution).
+    """The piece (P [m, K], S [m, n]) of f at the optimum of the QP in (u, s) (module doc), and certified [m] bool.
 
-    ``soft`` [m, K] bool (optional): only these rows get a slack, the others stay hard rows, so the QP has
-    n + max(soft rows) variables instead of n + K. Its optimum is f's where the rows f violates are among
-    them; elsewhere the certificate fails, never a wrong answer."""
+    ``soft`` [m, K] bool (optional): only these rows get a slack (fewer variables); where f violates a row outside
+    them the certificate fails, never a wrong answer."""
     m, K, n = G.shape
     if soft is None:
         soft = torch.ones(m, K, dtype=torch.bool, device=G.device)
