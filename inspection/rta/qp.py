@@ -25,20 +25,16 @@ Infeasible problems (no candidate satisfies all rows) are flagged; their least-v
 ``inspection.rta.least_violation``'s.
 
 Any number of variables (``solve_qp_active_set``, the team filter's joint QP in 3M variables, docs/teams.md):
-the enumeration grows combinatorially, so there the same QP, min ||u - t||^2 s.t. C u <= d, lower <= u <= upper,
-is solved by the dual active-set method of Goldfarb and Idnani, batched. The Hessian is the identity, so with
-the working set W (linearly independent rows, at most n) the primal step is the projection z = (I - A_W^T
-(A_W A_W^T)^-1 A_W) a_p of the most violated row a_p, and the dual step r = (A_W A_W^T)^-1 A_W a_p. A step of
-length t = min(full, partial) moves u <- u - t z, lambda_W <- lambda_W - t r, lambda_p <- lambda_p + t, which
-keeps u the minimizer over {A_W u = d_W} with multipliers >= 0 (dual feasible) and decreases a_p u. The full
-step (a_p u = d_p) adds p to W; the partial one drops the row whose multiplier reaches 0 first. Each iterate is
-dual feasible and the dual objective never decreases, so the method ends, in at most a few times n + rows
-steps in practice: at a primal feasible point (the optimum), or where a_p is a combination of the rows of W
-with multipliers r <= 0 and no row can be dropped (a Farkas certificate: the QP is infeasible). One batched
-[T, n, n] linear solve per step, for the T states not yet done; no Python loop over the batch. The answer
-is re-solved on its final working set by one differentiable linear solve (gradients to t, C, d and the
-bounds) and certified by its KKT conditions: primal feasibility within the feasibility tolerance, multipliers
->= 0, stationarity and tight working rows. A state not certified within the iteration cap is reported so.
+min ||u - t||^2 s.t. C u <= d, lower <= u <= upper, by the dual active-set method of Goldfarb and Idnani, batched.
+With the identity Hessian and working set W (independent rows, at most n), the primal step is
+z = (I - A_W^T (A_W A_W^T)^-1 A_W) a_p for the most violated row a_p and the dual step r = (A_W A_W^T)^-1 A_W a_p;
+a step t = min(full, partial) sets u <- u - t z, lambda_W <- lambda_W - t r, lambda_p <- lambda_p + t, keeping u
+the minimizer over {A_W u = d_W} with multipliers >= 0. The full step adds p to W, the partial one drops the row
+whose multiplier reaches 0 first; the dual objective never decreases, so it ends at a primal feasible point (the
+optimum) or where a_p is a combination of W's rows with r <= 0 and none can be dropped (a Farkas certificate:
+infeasible). One batched [T, n, n] solve per step for the T states not done; the answer is re-solved on its final
+working set (differentiable wrt t, C, d and the bounds) and certified by its KKT conditions; a state not certified
+within the iteration cap is reported so.
 """
 
 from __future__ import annotations
@@ -65,15 +61,12 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def _subset_tables(num_general: int, exclusive_pairs: tuple[tuple[int, int], ...]):
     """Index tables of the enumeration, built once per row layout (on CPU).
 
-    Rows: ``num_general`` general rows, then the three upper bounds u_j <= hi_j, then the three lower bounds
-    -u_j <= -lo_j. Subsets made of bound rows only are dropped: if no general row is active the optimum is
-    clip(u_des, lo, hi), which is added as its own candidate. Subsets holding an exclusive pair (the two
-    bounds of one axis, or rows known to be antiparallel) are dropped too: they are singular.
+    Rows: ``num_general`` general rows, then the upper bounds u_j <= hi_j, then the lower -u_j <= -lo_j. Dropped:
+    subsets of bound rows only (the clip is its own candidate) and those holding an exclusive pair (singular).
 
     Returns ``pairs [P, 2]`` (every pair i < j: their cross products are shared), ``cand_pairs [P']`` (index
     into ``pairs``), ``triples [T, 3]``, ``triple_cross [T, 3]`` (pair index of (j, k), (k, i), (i, j)) and
-    ``triple_sign [T, 3]`` (the sign that turns the stored (min, max) order into the needed one).
-    """
+    ``triple_sign [T, 3]`` (the sign that turns the stored (min, max) order into the needed one)."""
     num_rows = num_general + 6
     excluded = {frozenset(p) for p in exclusive_pairs} | {frozenset((num_general + j, num_general + 3 + j)) for j in range(3)}
     all_pairs = list(itertools.combinations(range(num_rows), 2))

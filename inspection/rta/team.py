@@ -411,10 +411,9 @@ class TeamRTA(nn.Module):
         return torch.where(lost[:, None], torch.zeros_like(u), u), failed | lost
 
     def _centralized_discrete(self, states: torch.Tensor, others: torch.Tensor, u_box: torch.Tensor):
-        """(action [N, M, 3], infeasible [N], h [N, M, 6]): the joint QP of the discrete rows, re-linearized at
-        each answer (sequential QP): the first solve takes each deputy's rows at its clipped command and the pair
-        rows at the free drift (where the decentralized answer is a feasible point), the next ones both at the
-        last answer; a team whose new QP is infeasible where the last one was not keeps the last answer."""
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]): the joint QP of the discrete rows as a sequential QP,
+        re-linearized at each answer (first at the clipped commands and the pairs' free drift); a team whose new QP is
+        infeasible where the last was not keeps the last answer."""
         N, M, _ = states.shape
         f = self.discrete
         x = states.reshape(N * M, 6)
