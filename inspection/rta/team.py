@@ -242,9 +242,8 @@ class TeamRTA(nn.Module):
 
     def pair_rows(self, states: torch.Tensor, others: torch.Tensor):
         """Each deputy's continuous-time pair rows with its teammates drifting, ``G u_i <= b``: G [N, M, M - 1, 3],
-        b [N, M, M - 1] and h [N, M, M - 1] (teammate slot k of deputy i: ``teammates``), at ``states``
-        [N, M, 6] and ``others`` [N, M, M - 1, 6] (``protected_states``). The row of the pair's joint QP is G on
-        u_i and -G on u_j (the CW drift of both deputies, A x_i - A x_j, is the drift of the relative state)."""
+        b [N, M, M - 1] and h [N, M, M - 1] (teammate slot k of deputy i: ``teammates``), at ``states`` [N, M, 6] and
+        ``others`` [N, M, M - 1, 6] (``protected_states``); the pair's joint row is G on u_i and -G on u_j."""
         N, M, _ = states.shape
         rel = (states[:, :, None] - others).reshape(-1, 6)
         G, b, h = constraint_rows(rel, self.A, self.B, (self.relative_pair,))
