@@ -25,20 +25,16 @@ Infeasible problems (no candidate satisfies all rows) are flagged; their least-v
 ``inspection.rta.least_violation``'s.
 
 Any number of variables (``solve_qp_active_set``, the team filter's joint QP in 3M variables, docs/teams.md):
-the enumeration grows combinatorially, so there the same QP, min ||u - t||^2 s.t. C u <= d, lower <= u <= upper,
-is solved by the dual active-set method of Goldfarb and Idnani, batched. The Hessian is the identity, so with
-the working set W (linearly independent rows, at most n) the primal step is the projection z = (I - A_W^T
-(A_W A_W^T)^-1 A_W) a_p of the most violated row a_p, and the dual step r = (A_W A_W^T)^-1 A_W a_p. A step of
-length t = min(full, partial) moves u <- u - t z, lambda_W <- lambda_W - t r, lambda_p <- lambda_p + t, which
-keeps u the minimizer over {A_W u = d_W} with multipliers >= 0 (dual feasible) and decreases a_p u. The full
-step (a_p u = d_p) adds p to W; the partial one drops the row whose multiplier reaches 0 first. Each iterate is
-dual feasible and the dual objective never decreases, so the method ends, in at most a few times n + rows
-steps in practice: at a primal feasible point (the optimum), or where a_p is a combination of the rows of W
-with multipliers r <= 0 and no row can be dropped (a Farkas certificate: the QP is infeasible). One batched
-[T, n, n] linear solve per step, for the T states not yet done; no Python loop over the batch. The answer
-is re-solved on its final working set by one differentiable linear solve (gradients to t, C, d and the
-bounds) and certified by its KKT conditions: primal feasibility within the feasibility tolerance, multipliers
->= 0, stationarity and tight working rows. A state not certified within the iteration cap is reported so.
+min ||u - t||^2 s.t. C u <= d, lower <= u <= upper, by the dual active-set method of Goldfarb and Idnani, batched.
+With the identity Hessian and working set W (independent rows, at most n), the primal step is
+z = (I - A_W^T (A_W A_W^T)^-1 A_W) a_p for the most violated row a_p and the dual step r = (A_W A_W^T)^-1 A_W a_p;
+a step t = min(full, partial) sets u <- u - t z, lambda_W <- lambda_W - t r, lambda_p <- lambda_p + t, keeping u
+the minimizer over {A_W u = d_W} with multipliers >= 0. The full step adds p to W, the partial one drops the row
+whose multiplier reaches 0 first; the dual objective never decreases, so it ends at a primal feasible point (the
+optimum) or where a_p is a combination of W's rows with r <= 0 and none can be dropped (a Farkas certificate:
+infeasible). One batched [T, n, n] solve per step for the T states not done; the answer is re-solved on its final
+working set (differentiable wrt t, C, d and the bounds) and certified by its KKT conditions; a state not certified
+within the iteration cap is reported so.
 """
 
 from __future__ import annotations
@@ -65,15 +61,12 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def _subset_tables(num_general: int, exclusive_pairs: tuple[tuple[int, int], ...]):
     """Index tables of the enumeration, built once per row layout (on CPU).
 
-    Rows: ``num_general`` general rows, then the three upper bounds u_j <= hi_j, then the three lower bounds
-    -u_j <= -lo_j. Subsets made of bound rows only are dropped: if no general row is active the optimum is
-    clip(u_des, lo, hi), which is added as its own candidate. Subsets holding an exclusive pair (the two
-    bounds of one axis, or rows known to be antiparallel) are dropped too: they are singular.
+    Rows: ``num_general`` general rows, then the upper bounds u_j <= hi_j, then the lower -u_j <= -lo_j. Dropped:
+    subsets of bound rows only (the clip is its own candidate) and those holding an exclusive pair (singular).
 
     Returns ``pairs [P, 2]`` (every pair i < j: their cross products are shared), ``cand_pairs [P']`` (index
     into ``pairs``), ``triples [T, 3]``, ``triple_cross [T, 3]`` (pair index of (j, k), (k, i), (i, j)) and
-    ``triple_sign [T, 3]`` (the sign that turns the stored (min, max) order into the needed one).
-    """
+    ``triple_sign [T, 3]`` (the sign that turns the stored (min, max) order into the needed one)."""
     num_rows = num_general + 6
     excluded = {frozenset(p) for p in exclusive_pairs} | {frozenset((num_general + j, num_general + 3 + j)) for j in range(3)}
     all_pairs = list(itertools.combinations(range(num_rows), 2))
@@ -116,14 +109,9 @@ def stack_rows(G, b, lower, upper):
     return torch.cat([G, eye, -eye], 1), torch.cat([b, upper, -lower], 1)
 
 
-def enumerate_candidates(
-    G: torch.Tensor,
-    b: torch.Tensor,
-    u_des: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-    exclusive_pairs: tuple[tuple[int, int], ...] = (),
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def enumerate_candidates(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower: torch.Tensor,
+                         upper: torch.Tensor, exclusive_pairs: tuple[tuple[int, int], ...] = (),
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """All closed-form candidates: U [N, K, 3], valid [N, K] (non-singular), active [K, 3] row ids (-1 pad).
 
     ``G`` [N, M, 3], ``b`` [N, M] general rows, ``lower``/``upper`` [N, 3] bounds, ``u_des`` [N, 3].
@@ -182,9 +170,7 @@ def enumerate_candidates(
 def feasibility_tolerance(G: torch.Tensor, b: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
     """Per-row slack [N, M] allowed in ``G u <= b``, scaled to the size of the row's terms at a point of the box.
 
-    The scale is that of G u for u in [lower, upper], never that of u_des: a desired control of 1e9 N must
-    not buy a row slack (it once did, and a huge command then passed a violated collision row).
-    """
+    The scale is that of G u for u in [lower, upper], never that of u_des: a huge command must not buy a row slack."""
     u_scale = torch.maximum(lower.abs(), upper.abs()).amax(-1, keepdim=True).clamp_min(1.0)
     return FEASIBILITY_TOL * (1.0 + b.abs() + G.abs().sum(-1) * u_scale)
 
@@ -211,14 +197,9 @@ def solve_active_set(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, acti
     return u_des - (A.transpose(1, 2) @ lam)[..., 0]
 
 
-def select_candidate(
-    G: torch.Tensor,
-    b: torch.Tensor,
-    u_des: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-    exclusive_pairs: tuple[tuple[int, int], ...] = (),
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def select_candidate(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower: torch.Tensor,
+                     upper: torch.Tensor, exclusive_pairs: tuple[tuple[int, int], ...] = (),
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The enumeration itself, no autograd: (u [N, 3], feasible [N], active [N, 3]); see ``solve_qp_exact``.
 
     Pure tensor code with static shapes, so it can be wrapped by ``torch.compile``.
@@ -311,23 +292,13 @@ def _row_and_box_optimum(G, b, u_des, lower, upper, tol):
     return u, active, found & ~infeasible, infeasible
 
 
-def solve_qp_exact(
-    G: torch.Tensor,
-    b: torch.Tensor,
-    u_des: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-    exclusive_pairs: tuple[tuple[int, int], ...] = (),
-    select=select_candidate,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                   exclusive_pairs: tuple[tuple[int, int], ...] = (),
+                   select=select_candidate) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Exact batched solve of  min ||u - u_des||^2  s.t.  G u <= b,  lower <= u <= upper.
 
-    States where clip(u_des, lower, upper) already satisfies every general row (most states, away from the
-    constraints) are answered by that clip, which is then the exact optimum; states where the projection onto
-    one violated row is feasible, or else the optimum with one violated row and the box satisfies the other
-    rows, are answered by it (also exact); states where one
-    row alone has no point in the box are infeasible at once; only the others go through the enumeration
-    (``select``, which may be a compiled ``select_candidate``).
+    The clip, then one violated row alone (with the box), answer most states exactly; a row with no point in the
+    box is infeasible at once; the rest go through the enumeration ``select`` (maybe a compiled ``select_candidate``).
 
     Args:
         G: [N, M, 3] float64 general rows. b: [N, M]. u_des: [N, 3]. lower, upper: [N, 3] bounds.
@@ -401,12 +372,10 @@ def solve_qp_exact(
 
 
 def solve_qp_qpth(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, max_iter: int = 20):
-    """The same QP by qpth's batched primal-dual interior point method (optional backend).
+    """The same QP by qpth's batched primal-dual interior point method (optional dependency, imported here).
 
-    qpth is imported here, not at module import: it is an optional dependency (see README "Install").
-    Returns u [N, 3] and feasible [N] (a posteriori: all rows hold to 1e-6 at qpth's answer). qpth does not
-    certify its answers: in our measurements ~0.05 % of random problems stall (see benchmarks/rta_throughput.py).
-    """
+    Returns u [N, 3] and feasible [N] (a posteriori: all rows hold to 1e-6 at qpth's answer); uncertified
+    (docs/filter.md#the-exact-solver-solverexact-default)."""
     try:
         from qpth.qp import QPFunction, QPSolvers
     except ImportError as err:  # pragma: no cover - depends on the install
@@ -537,15 +506,9 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
     return out_slots, status
 
 
-def solve_qp_active_set(
-    C: torch.Tensor,
-    d: torch.Tensor,
-    target: torch.Tensor,
-    lower: torch.Tensor,
-    upper: torch.Tensor,
-    max_iterations: int | None = None,
-    working: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def solve_qp_active_set(C: torch.Tensor, d: torch.Tensor, target: torch.Tensor, lower: torch.Tensor,
+                        upper: torch.Tensor, max_iterations: int | None = None, working: torch.Tensor | None = None,
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Exact batched solve of  min ||u - target||^2  s.t.  C u <= d,  lower <= u <= upper,  u in R^n (module doc).
 
     Args:

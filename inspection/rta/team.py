@@ -1,14 +1,9 @@
 """TeamRTA: the run-time-assurance filter of a team of M deputies (1 <= M <= 8) around one chief.
 
-Each deputy keeps the six CBFs of the single filter (``InspectionRTA``, docs/filter.md) and gains one pair barrier
-per teammate (``cbf.DeputyCollision``, the reference's ``ConstraintCWHDeputyCollision``; ``pair_barrier`` gives
-h_ij [..., M, M] and g_ij = dh_ij/dΔx). Two modes: ``decentralized`` (the reference's: each deputy's own QP with
-its teammates drifting, N M independent 3-variable QPs of ``InspectionRTA``'s exact solver) and ``centralized``
-(ours: one QP over the team's 3M controls, solved by the team split, then ``qp.solve_qp_active_set``, certified;
-the joint least-violation control where infeasible). Options: ``discrete_dt`` (rows over one zero-order hold,
-the pair's slack halved between the deputies in the decentralized mode) and ``margins`` (rows at worst-case
-states of an estimate). Batched over N teams, float64, u_des clipped to the box first, differentiable wrt u_des,
-finite at d = R and Δp = 0; with M = 1 both modes are ``InspectionRTA`` bit for bit.
+Each deputy keeps the single filter's six CBFs (``InspectionRTA``) plus one pair barrier per teammate
+(``pair_barrier``: h_ij [..., M, M], g_ij = dh_ij/dΔx). Modes: ``decentralized`` (each deputy's own QP, teammates
+drifting) and ``centralized`` (one certified QP over the team's 3M controls; least violation where infeasible).
+Batched over N teams, float64, differentiable wrt u_des; with M = 1 both modes are ``InspectionRTA`` bit for bit.
 
 Semantics, formulas and why: docs/teams.md#the-team-filter (#the-pair-barrier, #two-modes,
 #the-solver-of-the-centralized-mode, #infeasible-teams, #discrete-time-the-10-s-training-step,
@@ -92,25 +87,15 @@ class TeamRTA(nn.Module):
         pair_radius: R, m (r_d + r_d). pair_weight: a pair row's least-violation weight.
         max_iterations: cap of the centralized active-set loop (default ``qp.solve_qp_active_set``'s).
         discrete_dt: None (continuous-time rows, the reference) or the hold time in s: every row becomes its
-            discrete-time form over one zero-order hold of that length (module doc, "Discrete time").
+            discrete-time form over one zero-order hold of that length (docs/teams.md).
         discrete_iters: sequential-QP iterations of the discrete rows (as ``InspectionRTA``'s).
     """
 
-    def __init__(
-        self,
-        mode: str = "decentralized",
-        params: CBFParams | None = None,
-        mean_motion: float = MEAN_MOTION,
-        mass: float = MASS,
-        u_max: float = U_MAX,
-        intervention_tol: float = 1e-2,
-        violation_weights: tuple[float, ...] | None = None,
-        pair_radius: float = COLLISION_RADIUS,
-        pair_weight: float = PAIR_WEIGHT,
-        max_iterations: int | None = None,
-        discrete_dt: float | None = None,
-        discrete_iters: int = 2,
-    ):
+    def __init__(self, mode: str = "decentralized", params: CBFParams | None = None, mean_motion: float = MEAN_MOTION,
+                 mass: float = MASS, u_max: float = U_MAX, intervention_tol: float = 1e-2,
+                 violation_weights: tuple[float, ...] | None = None, pair_radius: float = COLLISION_RADIUS,
+                 pair_weight: float = PAIR_WEIGHT, max_iterations: int | None = None,
+                 discrete_dt: float | None = None, discrete_iters: int = 2):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
@@ -188,12 +173,9 @@ class TeamRTA(nn.Module):
 
     def protected_states(self, states: torch.Tensor, margins: torch.Tensor | None = None):
         """The states the rows are built at: ``(own [N, M, 6], others [N, M, M - 1, 6] or None)``, ``others[:, i, k]``
-        standing for deputy i's k-th teammate (``teammates``). Without margins (or all zero) they are the states
-        read. With margins δ [N, M, 2] (the robust margin, docs/teams.md "Robust margin"): ``own`` is each deputy's
-        worst-case state for the chief (``inspection.rta.robust.worst_case_state`` with its δ), and each pair's
-        relative state Δx_ij = x_i − x_j is replaced by its worst case with δ_i + δ_j (the pair barrier, like the
-        chief's, depends on Δx through the distance and the radial velocity only and grows with both), written
-        as the teammate ``own_i − Δx'_ij``: every pair row reads Δx'_ij exactly as it reads Δx_ij."""
+        deputy i's k-th teammate (``teammates``). Without margins: the states read; with margins δ [N, M, 2]: each
+        deputy's worst case for the chief and each pair's worst-case relative state with δ_i + δ_j, written as the
+        teammate ``own_i − Δx'_ij`` (docs/teams.md#robust-margin-an-estimate-of-the-state)."""
         N, M, _ = states.shape
         slots = teammates(M, states.device)
         if margins is None or not bool((margins != 0).any()):
@@ -260,9 +242,8 @@ class TeamRTA(nn.Module):
 
     def pair_rows(self, states: torch.Tensor, others: torch.Tensor):
         """Each deputy's continuous-time pair rows with its teammates drifting, ``G u_i <= b``: G [N, M, M - 1, 3],
-        b [N, M, M - 1] and h [N, M, M - 1] (teammate slot k of deputy i: ``teammates``), at ``states``
-        [N, M, 6] and ``others`` [N, M, M - 1, 6] (``protected_states``). The row of the pair's joint QP is G on
-        u_i and -G on u_j (the CW drift of both deputies, A x_i - A x_j, is the drift of the relative state)."""
+        b [N, M, M - 1] and h [N, M, M - 1] (teammate slot k of deputy i: ``teammates``), at ``states`` [N, M, 6] and
+        ``others`` [N, M, M - 1, 6] (``protected_states``); the pair's joint row is G on u_i and -G on u_j."""
         N, M, _ = states.shape
         rel = (states[:, :, None] - others).reshape(-1, 6)
         G, b, h = constraint_rows(rel, self.A, self.B, (self.relative_pair,))
@@ -407,11 +388,9 @@ class TeamRTA(nn.Module):
         return u.reshape(N, M, 3), infeasible.reshape(N, M).any(-1), h.reshape(N, M, 6)
 
     def _solve_rows(self, G: torch.Tensor, b: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
-        """(u [K, 3], infeasible [K]): min ||u - target||^2 s.t. G u <= b and the box, for many rows (a deputy's
-        discrete rows, then its teammates'), by the dual active-set method (the enumerations of
-        ``solve_qp_exact`` and ``solve_min_violation`` grow with the rows combinatorially). Where it is not
-        certified (flagged): the least-violation control (``solve_min_violation_active_set``), and where that is
-        not certified either, the answer of the deputy's own discrete rows (``InspectionRTA``'s, still flagged)."""
+        """(u [K, 3], infeasible [K]): min ||u - target||^2 s.t. G u <= b and the box, for many rows, by the dual
+        active-set method; where not certified (flagged), the least-violation control
+        (``solve_min_violation_active_set``), else the deputy's own discrete rows' answer (still flagged)."""
         G, b, impossible = sane_rows(G, b)
         box = target.new_full(target.shape, self.u_max)
         u, certified, _, _ = solve_qp_active_set(G, b, target, -box, box, self.max_iterations)
@@ -431,10 +410,9 @@ class TeamRTA(nn.Module):
         return torch.where(lost[:, None], torch.zeros_like(u), u), failed | lost
 
     def _centralized_discrete(self, states: torch.Tensor, others: torch.Tensor, u_box: torch.Tensor):
-        """(action [N, M, 3], infeasible [N], h [N, M, 6]): the joint QP of the discrete rows, re-linearized at
-        each answer (sequential QP): the first solve takes each deputy's rows at its clipped command and the pair
-        rows at the free drift (where the decentralized answer is a feasible point), the next ones both at the
-        last answer; a team whose new QP is infeasible where the last one was not keeps the last answer."""
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]): the joint QP of the discrete rows as a sequential QP,
+        re-linearized at each answer (first at the clipped commands and the pairs' free drift); a team whose new QP is
+        infeasible where the last was not keeps the last answer."""
         N, M, _ = states.shape
         f = self.discrete
         x = states.reshape(N * M, 6)
