@@ -385,7 +385,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
             member_run, population.collected, resumed=checkpoint is not None, hparams=population.recipe.hparams)))
             for member_run in member_runs]
         log.info("population %s: %d members (%s) of %s, %d iterations of %d steps each on one env of %d, %s, "
-                 "threads=%d", runs.shown(run_dir), K, ", ".join(m.name for m in members), population.recipe.settings,
+                 "threads=%d", runs.shown(run_dir), K, ", ".join(m.name for m in members),
+                 population.recipe.settings.replace(f" seed={cfg.seed}", ""),  # the members' seeds are listed
                  run.num_iterations, batch_size, K * cfg.ppo.num_envs, run.device, torch.get_num_threads())
         progress = Progress(K * run.total_steps, f"train population K={K} obs={cfg.obs.variant}", setting=cfg.progress,
                             every=cfg.progress_every, initial=K * population.collected, logger=log)

@@ -126,7 +126,7 @@ def test_a_population_trains_as_one_slurm_job(slurm, tmp_path):
     assert "sweep sweep: 1 of 1 jobs finished" in result.stdout
     (job,) = run_folders(tmp_path / "sweep")
     lines = project_lines(tmp_path / job_logs(result.stdout)[0])
-    assert f"population {job.relative_to(tmp_path)}: 2 members (seed-4, seed-5) of obs=none ppo=fast" in lines[0]
+    assert f"population {job.relative_to(tmp_path)}: 2 members (seed-4, seed-5) of obs=none ppo=fast rta=off" in lines[0]
     for seed in (4, 5):  # members seed..seed+K-1, each a run folder of its own
         member = job / f"seed-{seed}"
         checkpoint = load_checkpoint(member)
