@@ -11,6 +11,9 @@ GROUP = "deputies"  # torchrl's agent group of a team env: its per-deputy keys l
 MAX_DEPUTIES = 8  # the largest team (conf/team: team.num_deputies)
 TEAM_POLICIES = ("shared", "per_deputy")  # one policy for every deputy | one each
 TEAM_ALGORITHMS = {"mappo": "centralized", "ippo": "per_deputy"}  # the algorithm -> its critic's kind
+# how training learns with the safety filter (conf/learn, docs/training.md): env (the filter in the env, PPO on the
+# proposal) | replace (PPO on the executed action) | layer (the filter inside the actor) | lagrangian (no filter: PPO-Lagrangian)
+LEARN_WAYS = ("env", "replace", "layer", "lagrangian")
 
 # what ``${inspection.const:NAME}`` may read: names, not code
 CONSTANTS = {"EPISODE_STEPS": EPISODE_STEPS, "MAX_DISTANCE": MAX_DISTANCE, "EVALUATION_SEED": EVALUATION_SEED}

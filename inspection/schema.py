@@ -37,7 +37,7 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from inspection.constants import EVALUATION_SEED, MAX_DEPUTIES, TEAM_ALGORITHMS, TEAM_POLICIES
+from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, TEAM_ALGORITHMS, TEAM_POLICIES
 from inspection.factory import LAB_NOISE_ON_A_TEAM
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
@@ -368,6 +368,23 @@ class TeamSchema:
         return []
 
 
+LearnWay = choices("LearnWay", LEARN_WAYS)
+IMPLEMENTED_WAYS = ("env",)  # the ways the trainer runs so far
+
+
+@dataclass
+class LearnSchema:
+    """conf/learn/*.yaml: how training learns with the safety filter (docs/training.md)."""
+
+    way: LearnWay = LearnWay.env
+
+    @staticmethod
+    def relations(node, prefix: str) -> list[str]:
+        if str(node.way) not in IMPLEMENTED_WAYS:
+            return [f"{prefix}way={node.way} is not implemented yet: one of {list(IMPLEMENTED_WAYS)}"]
+        return []
+
+
 @dataclass
 class TrainConfig(RunSchema):
     """conf/train.yaml (``python -m inspection.train``)."""
@@ -380,6 +397,7 @@ class TrainConfig(RunSchema):
     train: TrainSchema = MISSING
     transforms: Any = MISSING  # slot -> a transform spec (_target_ and keywords) or null
     team: TeamSchema = MISSING  # team=<M>: a team of M deputies (inspection.team.train); team=none: one deputy
+    learn: LearnSchema = MISSING  # learn=env | replace | layer | lagrangian
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
