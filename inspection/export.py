@@ -5,6 +5,7 @@ raw observation → thrust N), and :func:`ship_selected` (a selection as slim ch
 from __future__ import annotations
 
 import contextlib
+import io
 import logging
 import subprocess
 import tempfile
@@ -42,7 +43,9 @@ def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
     batch = {0: torch.export.Dim("batch")}
     notes = {}
     program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
-    atomic_write(folder / "policy.pt2", lambda f: torch.export.save(program, f))
+    buffer = io.BytesIO()  # torch.export.save wants a path ending in .pt2 or a seekable buffer, not our atomic file
+    torch.export.save(program, buffer)
+    atomic_write(folder / "policy.pt2", lambda f: f.write(buffer.getvalue()))
     notes["torch_export"] = "policy.pt2"
     try:
         with _quiet_onnx_exporter():

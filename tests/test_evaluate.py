@@ -156,15 +156,18 @@ def test_exports_match_the_module(sweep):
         assert np.allclose(out, policy(batch * scale).numpy(), atol=1e-5)
 
 
-def test_the_export_raises_no_deprecation_or_future_warning(sweep, tmp_path):
+def test_the_export_raises_no_deprecation_or_future_warning_and_logs_no_warning(sweep, tmp_path, caplog):
+    import logging
     import warnings
 
     from inspection.export import export_policy
 
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, caplog.at_level(logging.WARNING):
         warnings.simplefilter("always")
         notes = export_policy(load_policy(find_runs(sweep)[0]), tmp_path)
     assert notes == {"torch_export": "policy.pt2", "onnx": "policy.onnx"}
+    # torch.export.save logs (a future error) when handed a file object that is neither a .pt2 path nor a buffer
+    assert not [r.getMessage() for r in caplog.records if r.name.startswith("torch")]
     assert not [f"{w.category.__name__}: {w.message}" for w in caught
                 if issubclass(w.category, (DeprecationWarning, FutureWarning))]
 
