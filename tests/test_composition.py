@@ -524,3 +524,15 @@ def test_a_transform_trained_with_is_replayed_by_the_evaluation(tmp_path):
     policy = load_policy(run_dir, trusted=True)
     alone = evaluate(policy, policy.composition.replace({"max_steps": 30}, probe=None).build(3, seed=2024))
     assert alone["delta_v"].min() > 0
+
+
+@pytest.mark.integration
+def test_the_lab_speaks_while_it_flies_the_comparison_without_the_filter(tmp_path):
+    """Experiment 2 flies twice (with the filter, then without it): both runs report their ticks, piped."""
+    result = subprocess.run(
+        [sys.executable, "-m", "inspection.lab", "+experiment=2", "duration=100", "figures=false", "progress=false",
+         f"hydra.run.dir={tmp_path / 'run'}"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = (result.stdout + result.stderr).splitlines()
+    assert [line for line in lines if "open loop: 500/500 ticks" in line], lines
+    assert [line for line in lines if "open loop without the filter: 500/500 ticks" in line], lines

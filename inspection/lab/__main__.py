@@ -162,8 +162,9 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
     summary["policy_path"] = policy_path
     comparison = None
     if emulator.filtered(experiment) and "off" in experiment["rta_settings"]:  # [on, off]: also without the filter
-        comparison = emulator.run({**experiment, "rta_settings": ["off"]}, controller, loop,
-                                  recording=directory / "recording_without_rta.npz", **common)
+        with ticks_shown(cfg, f"experiment {experiment['id']} {loop} loop without the filter") as progress:
+            comparison = emulator.run({**experiment, "rta_settings": ["off"]}, controller, loop,
+                                      recording=directory / "recording_without_rta.npz", progress=progress, **common)
         summary["without_rta"] = {k: emulator.summarize(comparison)[k]
                                   for k in ("min_distance_m", "collided", "points_inspected", "delta_v")}
     if cfg.figures:
