@@ -67,6 +67,17 @@ def inspectable(position: torch.Tensor, sun_angle: torch.Tensor, points: torch.T
     return seen & lit(sun_angle, points, radius) if illumination else seen
 
 
+def point_weights(priority: torch.Tensor, points: torch.Tensor, half_weighted: bool = False) -> torch.Tensor:
+    """The weighted task's point weights (docs/tasks.md) for a priority unit vector ``priority`` [..., 3] and
+    ``points`` [P, 3] m → [..., P], summing to 1: w_i ∝ 1 − θ_i/π, θ_i the angle between p̂ and the point's
+    direction; ``half_weighted``: 0 where p̂·x̂_i < 0 (the far hemisphere), normalised over the rest."""
+    cosine = (priority @ (points / points.norm(dim=-1, keepdim=True)).T).clamp(-1.0, 1.0)
+    weight = 1.0 - torch.arccos(cosine) / math.pi
+    if half_weighted:
+        weight = torch.where(cosine < 0, torch.zeros_like(weight), weight)
+    return weight / weight.sum(-1, keepdim=True)
+
+
 def _spread_seeds(eligible: torch.Tensor, slots: int) -> torch.Tensor:
     """Indices [B, slots] of the eligible points of rank floor(j·c/k) (k = ceil(c/10); rank 0 past k): the seeds."""
     count = eligible.sum(-1, keepdim=True)  # [B, 1]

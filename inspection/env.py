@@ -24,6 +24,7 @@ from inspection.task import (
     OBSERVATIONS,
     ACT3_SCALE_INIT,
     SUN_ANGLE_OBS,
+    TASKS,
     check_choice,
     first_seer,
     observation_features,
@@ -32,6 +33,8 @@ from inspection.task import (
     reward_terms,
     sample_starts,
     step_reward,
+    unit_vectors,
+    task_variant,
     team_observation_size,
     teammate_features,
 )
@@ -45,6 +48,7 @@ DEPUTY_STATE_KEYS = ("position", "velocity", "episode_delta_v", "episode_reward"
 STATE_KEYS = ("sun_angle", "inspected", "num_inspected", "cluster_centers", "step_count")
 TEAM_STATE_KEYS = ("first_seen_by", "episode_delta_v", "min_chief_distance", "min_pair_distance")
 SENSOR_CACHE_KEYS = ("cluster_eligible", "cluster_settled")
+WEIGHTED_STATE_KEYS = ("priority", "weights", "inspected_weight")  # the weighted task's, the team's (docs/tasks.md)
 ENDS = ("done", "terminated", "truncated")
 
 
@@ -68,14 +72,15 @@ class InspectionEnv(EnvBase):
 
     | | |
     |---|---|
+    | task | ``task``: a key of :data:`inspection.task.TASKS` (docs/tasks.md): "inspection" (the paper's, below) or "weighted": the points weighted by a priority p̂, the weights ``half_weighted`` or not; it sets the observation's extra features, the default ``reward``, the success rule and the starts |
     | layout | ``num_deputies=None``: one deputy, every key below at [B]. ``num_deputies=M`` (1..8): a team (docs/teams.md); a deputy's keys (†) sit under torchrl's agent group ``("deputies", k)`` at [B, M, ...], the team's at [B] |
     | action † | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env; held for ``dt`` s |
     | observation † | ``observation`` [B, n] float64 (6 for "none", 11 for "all": the features of ``OBSERVATIONS``), docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. A team's deputy i: its own vector (the team's n_p, the team's cluster nearest i), then per teammate, nearest first, (p_j − p_i)/100 and (v_j − v_i)/0.5: n + 6(M − 1). :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
-    | state keys | ``position`` † [B, 3] m, ``velocity`` † [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool (a team's: any deputy's sight), ``num_inspected`` [B, 1], ``cluster_direction`` † [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1]; a team's ``first_seen_by`` [B, 99] int64 (the deputy that saw a point first, lowest index on a tie, −1 not yet), ``min_chief_distance`` and ``min_pair_distance`` [B, 1] m so far (+inf for M = 1) |
+    | state keys | ``position`` † [B, 3] m, ``velocity`` † [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool (a team's: any deputy's sight), ``num_inspected`` [B, 1], ``cluster_direction`` † [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1]; the weighted task's ``priority`` [B, 3] (p̂), ``weights`` [B, 99] and ``inspected_weight`` [B, 1] (W: the inspected points' weight sum); a team's ``first_seen_by`` [B, 99] int64 (the deputy that saw a point first, lowest index on a tie, −1 not yet), ``min_chief_distance`` and ``min_pair_distance`` [B, 1] m so far (+inf for M = 1) |
     | per step | ``delta_v`` † [B, 1] m/s of this step, ``success``, ``crash`` (and †), ``out_of_bounds`` [B, 1] bool, a team's ``deputy_collision`` [B, 1], ``episode_delta_v`` (and †; the team's: the deputies' sum) and ``episode_reward`` † [B, 1] so far |
     | reward † | named terms (:class:`inspection.task.RewardTerms`, :func:`inspection.task.step_reward`): "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s the attribute ``delta_v_scale`` (0-dim or [B, 1] float64: 0.001, unless training's curriculum sets it, docs/observations_and_reward.md); or a mapping of the terms. A team's: its new points, any crash or deputy collision, and Δv the team's sum or each deputy's own (``team_delta_v``: the sum for "paper", own for "act3") |
-    | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative, a team's deputy k also while within ``start_separation`` of deputy 0..k−1. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` († under the group) without ``_reset`` starts exactly at the given state |
-    | end | terminated: all 99 inspected (success), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds), in a team any deputy's or a deputy collision (‖p_i − p_j‖ < ``collision_distance``); truncated: ``max_steps`` steps. A team's ``done``, ``terminated``, ``truncated`` [B, 1] are copied under the group |
+    | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative, a team's deputy k also while within ``start_separation`` of deputy 0..k−1. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` († under the group) without ``_reset`` starts exactly at the given state (the weighted task's ``priority`` too, when given: drawn otherwise). The weighted task's directions are uniform on the sphere, p̂ too |
+    | end | terminated: all 99 inspected (success; the weighted task's: W >= 0.95), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds), in a team any deputy's or a deputy collision (‖p_i − p_j‖ < ``collision_distance``); truncated: ``max_steps`` steps. A team's ``done``, ``terminated``, ``truncated`` [B, 1] are copied under the group |
 
     The k-means cluster sensor runs when ``sensor`` is true (default: only for variants that observe ``cluster_direction``, where the
     policy sees it); otherwise ``cluster_direction`` stays zero.
@@ -85,18 +90,24 @@ class InspectionEnv(EnvBase):
     _supports_set_state = True
 
     def __init__(self, batch_size: Sequence[int] | int = (1,), obs: str = "all", illumination: bool = True,
-                 reward: str = "paper", crash_radius: float = COLLISION_RADIUS, max_distance: float = MAX_DISTANCE,
+                 reward: str | None = None, crash_radius: float = COLLISION_RADIUS, max_distance: float = MAX_DISTANCE,
                  max_steps: int = EPISODE_STEPS, dt: float = 10.0, sun_angle_obs: str = "wrapped",
                  sensor: bool | None = None, device: torch.device | str | None = None, seed: int | None = None,
                  num_deputies: int | None = None, collision_distance: float = 2 * DEPUTY_RADIUS,
-                 start_separation: float = START_SEPARATION):
+                 start_separation: float = START_SEPARATION, task: str = "inspection", half_weighted: bool = False):
         batch_size = check_batch_size(batch_size)
         if num_deputies is not None and (isinstance(num_deputies, bool) or not isinstance(num_deputies, int)
                                          or not 1 <= num_deputies <= MAX_DEPUTIES):
             raise ValueError(f"num_deputies must be None (one deputy, flat keys) or an integer in [1, {MAX_DEPUTIES}], "
                              f"got {num_deputies!r}")
-        check_choice("obs", obs, OBSERVATIONS)
+        check_choice("task", task, TASKS)
+        check_choice("half_weighted", half_weighted, (True, False))
+        obs = task_variant(task, obs)  # "all" of the weighted task observes p̂ and W too: "weighted_all"
+        reward = TASKS[task].reward if reward is None else reward
         terms = reward_terms(reward)
+        if terms.new_weight and not TASKS[task].weighted:
+            raise ValueError(f"reward term new_weight pays the inspected weight, which task {task!r} has none of: "
+                             f"use task=weighted or new_weight: 0")
         check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
         check_choice("illumination", illumination, (True, False))
         for name, value in (("crash_radius", crash_radius), ("collision_distance", collision_distance),
@@ -110,7 +121,8 @@ class InspectionEnv(EnvBase):
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         super().__init__(batch_size=batch_size, device=device or "cpu")
-        self.num_deputies = num_deputies
+        self.num_deputies, self.task_name, self.task = num_deputies, task, TASKS[task]
+        self.half_weighted = bool(half_weighted)
         self.obs, self.illumination, self.reward_terms = obs, bool(illumination), terms
         # the reward as given, a name or its terms as plain data: what a checkpoint stores to rebuild the env
         self.reward = reward if isinstance(reward, str) else dataclasses.asdict(terms)
@@ -158,10 +170,14 @@ class InspectionEnv(EnvBase):
             "crash": flag(),
             "out_of_bounds": flag(),
         }
+        if self.task.weighted:
+            team.update(priority=Bounded(-1.0, 1.0, shape=(*B, 3), dtype=f64, device=dev),
+                        weights=Bounded(0.0, 1.0, shape=(*B, P), dtype=f64, device=dev),
+                        inspected_weight=Bounded(0.0, 1.0, shape=(*B, 1), dtype=f64, device=dev))
         if self.sensor:
             team.update(cluster_eligible=Binary(n=P, shape=(*B, P), dtype=torch.bool, device=dev),
                         cluster_settled=flag())
-        state = STATE_KEYS + (SENSOR_CACHE_KEYS if self.sensor else ())
+        state = STATE_KEYS + (SENSOR_CACHE_KEYS if self.sensor else ()) + (WEIGHTED_STATE_KEYS if self.task.weighted else ())
         ends = lambda *s: {k: flag(*s) for k in ENDS}  # noqa: E731
         if M:
             team.update(first_seen_by=Bounded(-1, M - 1, shape=(*B, P), dtype=torch.int64, device=dev),
@@ -188,12 +204,13 @@ class InspectionEnv(EnvBase):
         """``n`` start states (:func:`inspection.task.sample_starts`): position [n, 3] m, velocity [n, 3] m/s (a
         team's [n, M, 3]), sun angle [n, 1] rad."""
         position, velocity, sun_angle = sample_starts(n, self.num_deputies or 1, self.start_separation, self.rng,
-                                                      self.device)
+                                                      self.device, self.task.starts)
         if not self.num_deputies:
             position, velocity = position.squeeze(1), velocity.squeeze(1)
         return position, velocity, sun_angle
 
-    def _initial(self, position: torch.Tensor, velocity: torch.Tensor, sun_angle: torch.Tensor) -> dict:
+    def _initial(self, position: torch.Tensor, velocity: torch.Tensor, sun_angle: torch.Tensor,
+                 priority: torch.Tensor | None = None) -> dict:
         n, M = position.shape[0], self.num_deputies
         D = (M,) if M else ()
         zeros = lambda *s, dtype=torch.float64: torch.zeros(n, *s, dtype=dtype, device=self.device)  # noqa: E731
@@ -204,9 +221,13 @@ class InspectionEnv(EnvBase):
             "inspected": inspected,
             "num_inspected": inspected.sum(-1, keepdim=True),
             "step_count": zeros(1, dtype=torch.int64),
-            "success": inspected.all(-1, keepdim=True),
             **{k: zeros(1, dtype=torch.bool) for k in ("crash", "out_of_bounds") + ENDS},
         }
+        if self.task.weighted:  # p̂ drawn after the starts: a seed draws the same starts as the task's without p̂
+            priority = unit_vectors(n, self.rng, self.device) if priority is None else priority
+            weights = chief.point_weights(priority, self.points, self.half_weighted)
+            team.update(priority=priority, weights=weights, inspected_weight=self._weight(weights, inspected))
+        team["success"] = team[self.task.success_key] >= self.task.success_at
         deputies = {"position": position, "velocity": velocity, "delta_v": zeros(*D, 1),
                     "episode_delta_v": zeros(*D, 1), "episode_reward": zeros(*D, 1)}
         if M:
@@ -258,19 +279,28 @@ class InspectionEnv(EnvBase):
             return self._key("position") in keys and "_reset" not in keys
         return super()._resolve_set_state(set_state, tensordict, select_reset_only)
 
-    def _given_state(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _given_state(self, td: TensorDictBase) -> tuple[torch.Tensor, ...]:
+        """(position, velocity, sun_angle) and, for the weighted task when ``td`` has it, ``priority`` (normalised)."""
         B, D = self.batch_size[0], (self.num_deputies,) if self.num_deputies else ()
         shapes = {self._key("position"): (B, *D, 3), self._key("velocity"): (B, *D, 3), "sun_angle": (B, 1)}
+        needed = list(shapes)
+        if self.task.weighted and "priority" in td.keys():
+            shapes["priority"] = (B, 3)
         values = []
         for key, shape in shapes.items():
             if key not in td.keys(include_nested=True):
-                raise ValueError(f"a reset to a given state needs {list(shapes)}; {key!r} is missing")
+                raise ValueError(f"a reset to a given state needs {needed}; {key!r} is missing")
             value = td[key]
             if tuple(value.shape) != shape:
                 raise ValueError(f"{key} must have shape {list(shape)}, got {list(value.shape)}")
             value = value.to(device=self.device, dtype=torch.float64)
             if not torch.isfinite(value).all():
                 raise ValueError(f"{key} must be finite, got {value.tolist()}")
+            if key == "priority":
+                norm = torch.linalg.vector_norm(value, dim=-1, keepdim=True)
+                if not (norm > 0).all():
+                    raise ValueError(f"priority must be nonzero vectors (a direction), got {value.tolist()}")
+                value = value / norm
             values.append(value)
         return tuple(values)
 
@@ -299,9 +329,14 @@ class InspectionEnv(EnvBase):
         # Points seen at reset are paid at the first step.
         paid = torch.where(step_count == 1, torch.zeros_like(num_inspected), tensordict["num_inspected"])
         new_points = (num_inspected - paid).to(torch.float64)
+        weighted = {}
+        if self.task.weighted:  # W and its step's gain, paid as the points are
+            weighted = {k: tensordict[k] for k in ("priority", "weights")}
+            weighted["inspected_weight"] = weight = self._weight(tensordict["weights"], inspected)
+            new_weight = weight - torch.where(step_count == 1, torch.zeros_like(weight), tensordict["inspected_weight"])
         delta_v = dynamics.delta_v(thrust, self.dt).unsqueeze(-1)  # [B, 1], a team's [B, M, 1]
         distance = torch.linalg.vector_norm(position, dim=-1, keepdim=True)
-        success = num_inspected >= chief.NUM_POINTS
+        success = {"num_inspected": num_inspected, **weighted}[self.task.success_key] >= self.task.success_at
         crash, out_of_bounds = distance < self.crash_radius, distance > self.max_distance
         terms, scale = self.reward_terms, self.delta_v_scale
         if M:  # the team's ends, points and Δv: any deputy's, the union's, the sum
@@ -311,11 +346,11 @@ class InspectionEnv(EnvBase):
             team_delta_v = delta_v.sum(1)
             charged = team_delta_v.unsqueeze(1) if terms.team_delta_v else delta_v
             reward = step_reward(terms, new_points.unsqueeze(1), charged, success.unsqueeze(1),
-                                 (crash | collision).unsqueeze(1), scale.unsqueeze(1) if scale.dim() else scale
-                                 ).expand(B, M, 1)
+                                 (crash | collision).unsqueeze(1), scale.unsqueeze(1) if scale.dim() else scale,
+                                 new_weight.unsqueeze(1) if weighted else None).expand(B, M, 1)
             terminated = success | crash | collision | out_of_bounds
         else:
-            reward = step_reward(terms, new_points, delta_v, success, crash, scale)
+            reward = step_reward(terms, new_points, delta_v, success, crash, scale, new_weight if weighted else None)
             terminated = success | crash | out_of_bounds
         truncated = step_count >= self.max_steps
         done = terminated | truncated
@@ -330,6 +365,7 @@ class InspectionEnv(EnvBase):
             "done": done,
             "terminated": terminated,
             "truncated": truncated,
+            **weighted,
         }
         deputies = {
             "position": position,
@@ -362,6 +398,11 @@ class InspectionEnv(EnvBase):
         return {**team, GROUP: TensorDict(deputies, batch_size=[n, M], device=self.device)}
 
     # -------------------------------------------------------------- sensing
+    @staticmethod
+    def _weight(weights: torch.Tensor, inspected: torch.Tensor) -> torch.Tensor:
+        """W [n, 1]: the sum of ``weights`` [n, P] over the ``inspected`` [n, P] points."""
+        return (weights * inspected).sum(-1, keepdim=True)
+
     def _seen(self, position: torch.Tensor, lit: torch.Tensor | None) -> torch.Tensor:
         """[n, P] bool (a team's [n, M, P]): the points each deputy inspects from ``position`` [n, 3] ([n, M, 3])
         under ``lit`` [n, P] (None: without illumination)."""
@@ -384,6 +425,8 @@ class InspectionEnv(EnvBase):
         eligible = ~team["inspected"]
         if self.illumination:
             eligible = eligible & (lit if lit is not None else chief.lit(team["sun_angle"], self.points))
+        if self.task.weighted:  # a point of no weight is not worth a visit
+            eligible = eligible & (team["weights"] > 0)
         settled = None
         if "cluster_settled" in previous.keys():
             settled = previous["cluster_settled"].reshape(n) & (previous["cluster_eligible"] == eligible).all(-1)

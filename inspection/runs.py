@@ -107,6 +107,14 @@ def register_resolvers() -> None:
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)
     OmegaConf.register_new_resolver("inspection.const", constant, replace=True)
+    OmegaConf.register_new_resolver("inspection.variant", _task_variant, replace=True)
+
+
+def _task_variant(task: str, variant: str) -> str:
+    """``${inspection.variant:${env.task},all}``: the variant as the env's task observes it (inspection.task)."""
+    from inspection.task import task_variant  # torch, only when a config asks
+
+    return task_variant(task, variant)
 
 
 def composed_group(group: str, option: str | int, primary: str | None = None) -> dict:

@@ -39,7 +39,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, TEAM_ALGORITHMS, TEAM_POLICIES
 from inspection.factory import LAB_NOISE_ON_A_TEAM
-from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
+from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
 from inspection.rta.transform import SETTINGS as RTA_SETTINGS
@@ -216,7 +216,9 @@ class ObsSchema:
 class EnvSchema:
     """conf/env/*.yaml: InspectionEnv's keywords."""
 
-    reward: Any = MISSING  # a name of env.REWARDS (paper | act3) or the terms: {new_point: 0.2, delta_v: 0.1, ...}
+    task: str = one_of(TASKS, "inspection")  # a key of task.TASKS: inspection | weighted (docs/tasks.md)
+    half_weighted: bool = False  # the weighted task's: no weight on the far hemisphere
+    reward: Any = MISSING  # a name of env.REWARDS (paper | act3 | weighted) or the terms: {new_point: 0.2, delta_v: 0.1, ...}
     illumination: bool = True
     crash_radius: float = number(gt=0)
     max_distance: float = number(gt=0)
@@ -227,7 +229,10 @@ class EnvSchema:
     def relations(node, prefix: str) -> list[str]:
         problems = []
         try:
-            reward_terms(OmegaConf.to_container(node.reward) if OmegaConf.is_config(node.reward) else node.reward)
+            terms = reward_terms(OmegaConf.to_container(node.reward) if OmegaConf.is_config(node.reward) else node.reward)
+            if terms.new_weight and node.task in TASKS and not TASKS[node.task].weighted:
+                problems.append(f"{prefix}reward term new_weight needs a weighted task ({prefix}task=weighted), got "
+                                f"{prefix}task={node.task}")
         except ValueError as error:
             problems.append(f"{prefix}{error}")
         if node.max_distance <= node.crash_radius:

@@ -1,6 +1,6 @@
-"""The inspection task as data (docs/observations_and_reward.md, docs/teams.md): the observation features, the
-reward terms, the act3 reward's adaptive Δv scale and the start distribution, as pure batched functions that
-:class:`inspection.env.InspectionEnv` composes for one deputy or a team."""
+"""The inspection tasks as data (docs/observations_and_reward.md, docs/teams.md, docs/tasks.md): the tasks, the
+observation features, the reward terms, the act3 reward's adaptive Δv scale and the start distribution, as pure
+batched functions that :class:`inspection.env.InspectionEnv` composes for one deputy or a team."""
 
 from __future__ import annotations
 
@@ -48,14 +48,64 @@ FEATURES = {
     "num_inspected": Feature("num_inspected", 1, 1 / POINTS_SCALE),
     "sun_angle": Feature("sun_angle", 1, 1 / math.pi),
     "cluster_direction": Feature("cluster_direction", 3, 1.0),  # needs the k-means sensor
+    "priority": Feature("priority", 3, 1.0),  # the weighted task's p̂, a unit vector
+    "inspected_weight": Feature("inspected_weight", 1, 1.0),  # the weighted task's W in [0, 1]
 }
+
+
+@dataclass(frozen=True)
+class Task:
+    """What differs between the tasks of the one env (docs/tasks.md), as data: the features observed after the
+    variant's own, the default reward (a key of :data:`REWARDS`), the success rule (state key >= threshold), the start
+    directions (``angles``: uniform in azimuth and elevation angle; ``sphere``: uniform on the sphere) and whether
+    the points carry weights (``priority``, ``weights``, ``inspected_weight`` in the state)."""
+
+    features: tuple[str, ...] = ()
+    reward: str = "paper"
+    success_key: str = "num_inspected"
+    success_at: float = chief.NUM_POINTS
+    starts: str = "angles"
+    weighted: bool = False
+
+
+WEIGHTED_SUCCESS = 0.95  # W at which the weighted task succeeds
+# The tasks by name: one entry, a conf/env/<name>.yaml (task: <name>) and what the entry's fields name make a task.
+TASKS: dict[str, Task] = {
+    "inspection": Task(),  # the paper's: every point counts the same, success at all 99
+    "weighted": Task(features=("priority", "inspected_weight"), reward="weighted", success_key="inspected_weight",
+                     success_at=WEIGHTED_SUCCESS, starts="sphere", weighted=True),
+}
+START_DIRECTIONS = ("angles", "sphere")
+
 # The observation variants as data: a variant is the features it concatenates, in order. Adding one is an
 # entry here and a conf/obs/<name>.yaml (variant: <name>); everything else reads sizes and scales from here.
 OBSERVATIONS: dict[str, tuple[str, ...]] = {
     "none": ("position", "velocity"),
     "all": ("position", "velocity", "num_inspected", "sun_angle", "cluster_direction"),
 }
+# A task that observes more has its own variants, ``<task>_<variant>``: the variant's features, then the task's
+# (a policy's input size is its variant's, so a run's variant names what its networks read).
+OBSERVATIONS.update({f"{name}_{variant}": features + task.features for name, task in TASKS.items() if task.features
+                     for variant, features in list(OBSERVATIONS.items())})
 OBS_VARIANTS = OBSERVATIONS  # the allowed names (a live view: a variant added to OBSERVATIONS is allowed too)
+
+
+def variant_task(obs: str) -> str:
+    """The task whose variant ``obs`` is: ``weighted_all`` is the weighted task's, ``all`` the translational one's."""
+    return next((name for name, task in TASKS.items() if task.features and obs.startswith(f"{name}_")), "inspection")
+
+
+def task_variant(task: str, obs: str) -> str:
+    """Variant ``obs`` as ``task`` observes it: ``task_variant("weighted", "all")`` is ``weighted_all`` (a name
+    already the task's stays); ``ValueError`` for an unknown task, or a variant of another task."""
+    check_choice("task", task, TASKS)
+    name = obs if not TASKS[task].features or variant_task(obs) == task else f"{task}_{obs}"
+    if variant_task(name) != task:
+        raise ValueError(f"obs {obs!r} is the {variant_task(name)!r} task's variant, not the {task!r} task's")
+    if name not in OBSERVATIONS:  # named as a user names it: none, all
+        plain = [v for v in OBSERVATIONS if variant_task(v) == "inspection"]
+        check_choice("obs", obs, [v for v in plain if not TASKS[task].features or f"{task}_{v}" in OBSERVATIONS])
+    return name
 
 
 def observation_features(obs: str) -> tuple[Feature, ...]:
@@ -129,21 +179,23 @@ def teammate_features(position: torch.Tensor, velocity: torch.Tensor) -> torch.T
 class RewardTerms:
     """The reward as named terms (docs/observations_and_reward.md); per step, for deputy i::
 
-        new_point · (new points) + success · [all inspected] − crash · [crash] − delta_v · Δv
+        new_point · (new points) + new_weight · (W_t − W_{t−1}) + success · [success] − crash · [crash] − delta_v · Δv
 
     ``delta_v`` None: the act3 reward's adaptive scale s (:class:`AdaptiveDeltaVScale`) instead of a constant. In a
     team (docs/teams.md) the points are the team's and [crash] is any deputy's crash or a deputy collision;
     ``team_delta_v`` charges every deputy the team's Σ_j Δv_j (true) or deputy i its own Δv_i (false). One deputy:
-    the same either way."""
+    the same either way. ``new_weight``: the weighted task's (W the inspected weight, docs/tasks.md); [success] is the
+task's success rule."""
 
     new_point: float
     delta_v: float | None
     success: float = 0.0
     crash: float = 0.0
     team_delta_v: bool = True
+    new_weight: float = 0.0
 
     def __post_init__(self):
-        for name in ("new_point", "success", "crash") + (("delta_v",) if self.delta_v is not None else ()):
+        for name in ("new_point", "new_weight", "success", "crash") + (("delta_v",) if self.delta_v is not None else ()):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"reward term {name} must be a finite number, got {value!r}")
@@ -157,6 +209,8 @@ REWARDS: dict[str, RewardTerms] = {
     "paper": RewardTerms(new_point=0.1, delta_v=0.1, team_delta_v=True),
     # the reference's training reward; in a team each deputy pays its own Δv
     "act3": RewardTerms(new_point=0.01, delta_v=None, success=1.0, crash=1.0, team_delta_v=False),
+    # the reference's weighted reward (docs/tasks.md): ΔW, 0.001 per m/s, +1 at W >= 0.95, −1 on a crash
+    "weighted": RewardTerms(new_point=0.0, new_weight=1.0, delta_v=1e-3, success=1.0, crash=1.0, team_delta_v=False),
 }
 
 
@@ -178,10 +232,12 @@ def reward_terms(reward) -> RewardTerms:
 
 
 def step_reward(terms: RewardTerms, new_points: torch.Tensor, delta_v: torch.Tensor, success: torch.Tensor,
-                crash: torch.Tensor, delta_v_scale: torch.Tensor) -> torch.Tensor:
+                crash: torch.Tensor, delta_v_scale: torch.Tensor, new_weight: torch.Tensor | None = None) -> torch.Tensor:
     """One step's reward [..., 1] from the step's new points, Δv (m/s), success and crash flags [..., 1] (broadcast:
-    a team's [B, 1, 1] points and flags with its deputies' [B, M, 1] Δv)."""
+    a team's [B, 1, 1] points and flags with its deputies' [B, M, 1] Δv) and the weighted task's W_t − W_{t−1}."""
     reward = terms.new_point * new_points
+    if terms.new_weight:
+        reward = reward + terms.new_weight * new_weight
     if terms.success:
         reward = reward + terms.success * success.double()
     if terms.crash:
@@ -252,16 +308,26 @@ def uniform(low: float, high: float, shape, generator: torch.Generator, device) 
     return low + (high - low) * torch.rand(shape, dtype=torch.float64, generator=generator, device=device)
 
 
+def unit_vectors(n: int, generator: torch.Generator, device) -> torch.Tensor:
+    """[n, 3] float64 unit vectors uniform on the sphere (normalised standard normals)."""
+    x = torch.randn(n, 3, dtype=torch.float64, generator=generator, device=device)
+    return x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-300)
+
+
 def sample_starts(n: int, num_deputies: int, separation: float, generator: torch.Generator,
-                  device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                  device, starts: str = "angles") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``n`` start states of docs/observations_and_reward.md for teams of ``num_deputies`` (docs/teams.md): position
     [n, M, 3] m, velocity [n, M, 3] m/s, sun angle [n, 1] rad ~ U[0, 2π).
 
     Deputy k: radius ~ U[50, 100] m and speed ~ U[0, 0.3] m/s, each with a direction uniform in azimuth and
-    elevation angle, drawn again while one of its six CBFs is negative or it is within ``separation`` m of a
+    elevation angle (``starts="angles"``) or on the sphere (``"sphere"``, docs/tasks.md), drawn again while one of its six CBFs is negative or it is within ``separation`` m of a
     deputy 0..k−1. Deputy by deputy, so one deputy draws the same whatever the layout around it."""
 
+    check_choice("starts", starts, START_DIRECTIONS)
+
     def direction(m: int) -> torch.Tensor:
+        if starts == "sphere":
+            return unit_vectors(m, generator, device)
         azimuth = uniform(0.0, 2 * math.pi, (m, 1), generator, device)
         elevation = uniform(-math.pi / 2, math.pi / 2, (m, 1), generator, device)
         return torch.cat([elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()], dim=-1)
