@@ -16,3 +16,6 @@ if "inspection/Inspection-v0" not in gymnasium.registry:
     # max_episode_steps = InspectionEnv's max_steps: TimeLimit and the env's own truncation end the same step
     gymnasium.register(id="inspection/Inspection-v0", entry_point="inspection.gym:InspectionGymEnv",
                        max_episode_steps=EPISODE_STEPS)
+if "inspection/WeightedInspection-v0" not in gymnasium.registry:  # the weighted task (docs/tasks.md)
+    gymnasium.register(id="inspection/WeightedInspection-v0", entry_point="inspection.gym:InspectionGymEnv",
+                       max_episode_steps=EPISODE_STEPS, kwargs={"task": "weighted"})

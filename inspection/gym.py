@@ -1,4 +1,5 @@
-"""A gymnasium adapter: one unbatched numpy env, ``gymnasium.make("inspection/Inspection-v0", obs="all")``."""
+"""A gymnasium adapter: one unbatched numpy env, ``gymnasium.make("inspection/Inspection-v0", obs="all")`` (the weighted
+task: ``inspection/WeightedInspection-v0``, docs/tasks.md)."""
 
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUN
     # θ_Sun wrapped: [-π, π); unwrapped: θ0 in [0, 2π) growing at n
     sun = (-math.pi, math.pi) if env.sun_angle_obs == "wrapped" else (0.0, 2.0 * math.pi + n * duration)
     bounds = {"position": (-radius, radius), "velocity": (-speed, speed), "num_inspected": (0.0, float(chief.NUM_POINTS)),
-              "sun_angle": sun, "cluster_direction": (-1.0, 1.0)}
+              "sun_angle": sun, "cluster_direction": (-1.0, 1.0), "priority": (-1.0, 1.0), "inspected_weight": (0.0, 1.0)}
     low, high = [], []
     for feature in observation_features(env.obs):
         low += [bounds[feature.key][0]] * feature.size
@@ -81,17 +82,17 @@ class InspectionGymEnv(gymnasium.Env):
         base = self._env.base_env
         self.max_steps = base.max_steps  # steps: the env's own truncation
         low, high = observation_bounds(base)
-        self.observation_space = gymnasium.spaces.Box(low, high, shape=(observation_size(obs),),
+        self.observation_space = gymnasium.spaces.Box(low, high, shape=(observation_size(base.obs),),
                                                       dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         # the act3 reward's Δv curriculum (inspection.task.AdaptiveDeltaVScale), which inspection.train keeps as
         # its own state: here this env's, so a third-party learner trains on the same reward; None for a fixed Δv
         self.curriculum = AdaptiveDeltaVScale(base.device) if base.reward_terms.delta_v is None else None
+        self._info_keys = STEP_INFO_KEYS + (("inspected_weight",) if base.task.weighted else ())
         self._td = None
 
-    @staticmethod
-    def _info(td, done: bool = False) -> dict:
-        info = {k: td[k][0].item() for k in STEP_INFO_KEYS}
+    def _info(self, td, done: bool = False) -> dict:
+        info = {k: td[k][0].item() for k in self._info_keys}
         info["is_success"] = info["success"]
         if done:
             info["episode_metrics"] = {k: v.item() for k, v in episode_metrics({k: td[k][0] for k in END_KEYS}).items()}
@@ -103,10 +104,9 @@ class InspectionGymEnv(gymnasium.Env):
             self._env.set_seed(seed)
         start = None
         if options and "position" in options:
-            start = TensorDict(
-                {k: torch.as_tensor(options[k], dtype=torch.float64).reshape(1, -1) for k in ("position", "velocity", "sun_angle")},
-                batch_size=[1],
-            )
+            keys = ("position", "velocity", "sun_angle") + (("priority",) if "priority" in options else ())
+            start = TensorDict({k: torch.as_tensor(options[k], dtype=torch.float64).reshape(1, -1) for k in keys},
+                               batch_size=[1])
         self._td = self._env.reset(start, set_state=True) if start is not None else self._env.reset()
         return self._td["observation"][0].numpy().copy(), self._info(self._td)
 
