@@ -186,8 +186,9 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused
                                          (1 if settings.figures else 0) if team else settings.record, progress.update)
         progress.update(env.base_env.max_steps - (progress.done - before))  # the steps after every episode ended
         done[run, rta] = metrics, recorded
-        log.info("%s: n_p %.1f, ΔV %.3g m/s, reward %.3g, success %.0f %%", name, metrics["num_inspected"].mean(),
-                 metrics["delta_v"].mean(), metrics["reward"].mean(), 100 * metrics["success"].mean())
+        weight = f", W {metrics['inspected_weight'].mean():.3f}" if "inspected_weight" in metrics else ""
+        log.info("%s: n_p %.1f%s, ΔV %.3g m/s, reward %.3g, success %.0f %%", name, metrics["num_inspected"].mean(),
+                 weight, metrics["delta_v"].mean(), metrics["reward"].mean(), 100 * metrics["success"].mean())
     progress.close()
     out = _write_single(root, singles, done, settings, refused) if singles else {"rows": [], "selected": {}, "folder": None}
     return {**out, **(_write_teams(root, teams, done, settings, refused) if teams else

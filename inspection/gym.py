@@ -95,7 +95,8 @@ class InspectionGymEnv(gymnasium.Env):
         info = {k: td[k][0].item() for k in self._info_keys}
         info["is_success"] = info["success"]
         if done:
-            info["episode_metrics"] = {k: v.item() for k, v in episode_metrics({k: td[k][0] for k in END_KEYS}).items()}
+            keys = END_KEYS + self._info_keys[len(STEP_INFO_KEYS):]  # and the weighted task's W
+            info["episode_metrics"] = {k: v.item() for k, v in episode_metrics({k: td[k][0] for k in keys}).items()}
         return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -23,6 +23,7 @@ END_KEYS = ("num_inspected", "episode_delta_v", "episode_reward", "success", "cr
 TEAM_END_KEYS = ("num_inspected", "episode_delta_v", "success", "crash", "deputy_collision", "out_of_bounds",
                  "step_count", "min_chief_distance", "min_pair_distance",
                  (GROUP, "episode_delta_v"), (GROUP, "episode_reward"))
+WEIGHTED_END_KEYS = ("inspected_weight",)  # the weighted task's W (docs/tasks.md), beside the others when the env has it
 
 PAPER_TABLE_3 = {  # docs/training.md: mean, std of n_p, ΔV, success (%), reward
     "baseline none": ((98.6, 0.49), (73.6, 36.9), 59, (2.50, 3.73)),
@@ -42,7 +43,7 @@ def episode_metrics(end: Mapping) -> dict[str, torch.Tensor]:
     read by key from a mapping or a tensordict), float64: ``num_inspected``, ``delta_v`` (m/s; a team's: the sum
     over deputies), ``success``, ``reward`` (the paper's), ``return`` (the env's own reward sum, different only
     with the act3 reward; a team's: the mean over deputies), ``crash``, ``out_of_bounds``, ``length`` (steps),
-    each [n]; a team's also [n] ``deputy_collision``, ``steps_to_success`` (the length of a successful episode,
+    each [n]; the weighted task's also [n] ``inspected_weight`` (W at the end); a team's also [n] ``deputy_collision``, ``steps_to_success`` (the length of a successful episode,
     NaN otherwise), ``min_chief_distance``, ``min_pair_distance`` (m, +inf for one deputy) and [n, M]
     ``deputy_delta_v`` (each deputy's ΔV, m/s)."""
     team = "deputy_collision" in end.keys()
@@ -54,6 +55,8 @@ def episode_metrics(end: Mapping) -> dict[str, torch.Tensor]:
                "reward": paper_reward(value["num_inspected"], value["episode_delta_v"]),
                "return": value[GROUP, "episode_reward"].mean(-1) if team else value["episode_reward"],
                "crash": value["crash"]}
+    if "inspected_weight" in end.keys():
+        metrics["inspected_weight"] = end["inspected_weight"].reshape(n).double()
     if team:
         metrics["deputy_collision"] = value["deputy_collision"]
     metrics.update(out_of_bounds=value["out_of_bounds"], length=length)
@@ -130,7 +133,7 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
             trace["thrust"].append(applied[:record].to(torch.float64).clone())
             trace["delta_v"].append(nxt[key("delta_v")][:record, ..., 0].clone())
         done = nxt["done"].reshape(B) & alive
-        for name in (TEAM_END_KEYS if team else END_KEYS):
+        for name in (TEAM_END_KEYS if team else END_KEYS) + (WEIGHTED_END_KEYS if base.task.weighted else ()):
             value = nxt[name].to(torch.float64)
             ended = done.view(B, *(1,) * (value.dim() - 1))
             final[name] = torch.where(ended, value, final.get(name, torch.zeros_like(value)))

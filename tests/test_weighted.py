@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -227,6 +228,11 @@ def test_weighted_inspection_v0_passes_gymnasiums_and_sb3s_checkers(obs, size):
     assert space.contains(o) and (o[-4:-1] == [0, 0, 1]).all() and o[-1] == pytest.approx(info["inspected_weight"])
     o, r, terminated, truncated, info = env.step(np.zeros(3, dtype=np.float32))
     assert {"inspected_weight", "is_success", "num_inspected"} <= set(info) and info["is_success"] is False
+    short = gymnasium.make("inspection/WeightedInspection-v0", obs=obs, max_steps=2, max_episode_steps=2)
+    short.reset(seed=0)
+    short.step(np.zeros(3, dtype=np.float32))
+    *_, truncated, info = short.step(np.zeros(3, dtype=np.float32))
+    assert truncated and info["episode_metrics"]["inspected_weight"] == info["inspected_weight"] > 0
 
 
 @pytest.mark.integration
@@ -251,4 +257,4 @@ def test_training_on_the_weighted_task_writes_a_checkpoint_that_evaluates(tmp_pa
          "rta_settings=[off]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval'}"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
-    assert "n_p" in evaluate.stdout + evaluate.stderr
+    assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
