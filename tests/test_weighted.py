@@ -258,3 +258,17 @@ def test_training_on_the_weighted_task_writes_a_checkpoint_that_evaluates(tmp_pa
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
     assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
+
+
+def test_the_pettingzoo_team_env_takes_the_weighted_task():
+    from pettingzoo.test import parallel_api_test
+
+    from inspection.team.pettingzoo import InspectionParallelEnv
+
+    env = InspectionParallelEnv(num_deputies=2, obs="all", task="weighted")
+    parallel_api_test(env, num_cycles=50)
+    observations, _ = env.reset(seed=0)
+    space = env.observation_space("deputy_0")
+    assert space.shape == (15 + 6,) and all(space.contains(o) for o in observations.values())
+    np.testing.assert_allclose(observations["deputy_0"][11:15], observations["deputy_1"][11:15])
+    assert np.linalg.norm(observations["deputy_0"][11:14]) == pytest.approx(1.0, rel=1e-6)
