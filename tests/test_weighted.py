@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict
 
 import inspection  # noqa: F401  (registers the gymnasium envs)
-from inspection import chief, dynamics
+from inspection import dynamics
 from inspection.env import InspectionEnv
 
 REPO = Path(__file__).resolve().parents[1]
