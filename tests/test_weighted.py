@@ -243,7 +243,7 @@ def test_training_on_the_weighted_task_writes_a_checkpoint_that_evaluates(tmp_pa
     env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
     train = subprocess.run(
         [sys.executable, "-m", "inspection.train", "+obs=all", "env=weighted", "ppo=fast", "ppo.num_envs=4",
-         "ppo.batch_size=64", "ppo.minibatch_size=64", "ppo.epochs=1", "train.total_steps=64", "train.eval_episodes=0",
+         "ppo.batch_size=64", "ppo.minibatch_size=64", "ppo.epochs=1", "train.total_steps=64", "train.eval_episodes=2",
          "env.max_steps=16", "progress=false", "num_threads=1", f"hydra.run.dir={run_dir}"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
@@ -272,3 +272,14 @@ def test_the_pettingzoo_team_env_takes_the_weighted_task():
     assert space.shape == (15 + 6,) and all(space.contains(o) for o in observations.values())
     np.testing.assert_allclose(observations["deputy_0"][11:15], observations["deputy_1"][11:15])
     assert np.linalg.norm(observations["deputy_0"][11:14]) == pytest.approx(1.0, rel=1e-6)
+
+
+@pytest.mark.integration
+def test_the_weighted_reward_on_the_translational_task_is_refused_in_one_line_before_any_work(tmp_path):
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
+    out = subprocess.run([sys.executable, "-m", "inspection.train", "+obs=all", "env.reward=weighted",
+                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2 and not (tmp_path / "run" / "checkpoints").exists()
+    assert "error: env.reward term new_weight needs a weighted task (env.task=weighted), got env.task=inspection" \
+        in out.stdout + out.stderr, out.stderr[-2000:]
