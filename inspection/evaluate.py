@@ -43,6 +43,7 @@ from inspection.rta.transform import SETTINGS as RTA_SETTINGS
 from inspection.rta.transform import resolved_settings
 from inspection.runs import atomic_text, cli, discarded_on_failure, lock_run, one_line_errors, register_resolvers, shown
 from inspection.selection import METRICS, run_info, select, table3
+from inspection.task import REWARDS, TASKS
 from inspection.tensorboard import write_evaluation_events
 
 log = logging.getLogger(__name__)
@@ -51,6 +52,7 @@ DEFAULT_FOLDER = "evaluation"  # <run>/evaluation/ and <root>/evaluation/
 FOLDER_NAME = re.compile(r"[A-Za-z0-9._-]+")
 SAFETY_FILTER = {"_target_": "inspection.rta.transform.SafetyFilter"}  # the RTA-on mode's filter by default
 TEAM_ENV_KEYS = ("reward", "crash_radius", "max_distance")  # what a team takes of the evaluation's env
+TASK_KEYS = ("task", "half_weighted")  # a run's own, whatever the evaluation's env says (on_its_task)
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,7 @@ class EvaluationSettings:
         this evaluation's replacements."""
         team = stored.num_deputies is not None
         env = {k: v for k, v in (self.env or {}).items() if not team or k in TEAM_ENV_KEYS}
+        env = on_its_task(env, stored.env)
         env.update({} if self.max_steps is None else {"max_steps": self.max_steps})
         spec = {**dict(self.rta_spec), "enabled": rta != "off", **({"mode": rta} if team and rta != "off" else {})}
         own = stored.transforms.get("rta")
@@ -193,6 +196,18 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused
     out = _write_single(root, singles, done, settings, refused) if singles else {"rows": [], "selected": {}, "folder": None}
     return {**out, **(_write_teams(root, teams, done, settings, refused) if teams else
                       {"team_rows": [], "team_table": None, "team_folder": None})}
+
+
+def on_its_task(env: Mapping, stored: Mapping) -> dict:
+    """The evaluation's env keywords for a run trained on ``stored``'s task: the task and its options stay the run's
+    (its network reads that task's observation), and a named reward made for another task becomes the run's task's
+    own (docs/tasks.md); the rest (crash radius, bound, steps) is the evaluation's common footing."""
+    task = stored.get("task", "inspection")
+    env = {k: v for k, v in env.items() if k not in TASK_KEYS}
+    named = env.get("reward")
+    if isinstance(named, str) and TASKS[task].weighted != bool(REWARDS[named].new_weight):
+        env["reward"] = TASKS[task].reward
+    return {**env, **{k: stored[k] for k in TASK_KEYS if k in stored}}
 
 
 def _env(policy, rta: str, settings: EvaluationSettings):

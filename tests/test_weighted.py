@@ -253,7 +253,8 @@ def test_training_on_the_weighted_task_writes_a_checkpoint_that_evaluates(tmp_pa
     assert policy.observation_size == 15 and policy.composition.env["task"] == "weighted"
     assert policy.composition.build(2, seed=0).reset()["observation"].shape == (2, 15)
     evaluate = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "env=weighted", "episodes=2", "max_steps=8",
+        # the evaluation's default env (paper): the run keeps its task, and the paper reward becomes the task's own
+        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8",
          "rta_settings=[off]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval'}"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
@@ -283,3 +284,17 @@ def test_the_weighted_reward_on_the_translational_task_is_refused_in_one_line_be
     assert out.returncode == 2 and not (tmp_path / "run" / "checkpoints").exists()
     assert "error: env.reward term new_weight needs a weighted task (env.task=weighted), got env.task=inspection" \
         in out.stdout + out.stderr, out.stderr[-2000:]
+
+
+def test_an_evaluation_keeps_a_runs_task_and_gives_it_its_tasks_reward():
+    from inspection.evaluate import on_its_task
+
+    weighted = {"task": "weighted", "half_weighted": True, "reward": "weighted", "crash_radius": 15.0}
+    paper = {"task": "inspection", "half_weighted": False, "reward": "paper", "crash_radius": 10.0}
+    assert on_its_task(paper, weighted) == {"task": "weighted", "half_weighted": True, "reward": "weighted",
+                                            "crash_radius": 10.0}
+    assert on_its_task({**paper, "reward": "act3"}, weighted)["reward"] == "weighted"
+    assert on_its_task({**paper, "reward": {"new_weight": 2.0, "new_point": 0}}, weighted)["reward"] == \
+        {"new_weight": 2.0, "new_point": 0}  # a mapping is the user's own: kept
+    assert on_its_task({**weighted, "reward": "weighted"}, {"reward": "act3"}) == \
+        {"reward": "paper", "crash_radius": 15.0}  # an earlier run (no task stored): the paper's task
