@@ -4,17 +4,23 @@
 
 With no slot switched on, the loop steps the base env and does the door's work (``DoubleToFloat``, ``InitTracker``'s
 ``is_init``) once per batch; a policy's ``complete(batch)``, when it has one, runs on each stacked batch (the
-log-probabilities of ``networks.SamplingPolicy``).
+log-probabilities of ``networks.SamplingPolicy``; the ``replace`` way's :class:`Replace`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from inspection.constants import PENALTY_KINDS
+
+if TYPE_CHECKING:
+    from inspection.networks import SamplingPolicy
 
 
 def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int,
@@ -132,3 +138,30 @@ def bulk_door(env: EnvBase) -> BulkDoor | None:
     observed = set(env.base_env.full_observation_spec.keys(True, True))
     keys = list(cast.in_keys)
     return BulkDoor(keys, [key for key in keys if key in observed])
+
+
+# ------------------------------------------------------------------ the ways to learn with the filter
+class Replace:
+    """The ``replace`` way: ``sampling``'s actions, and in each collected batch the executed (filtered) action as
+    ``action`` with its log-probability under the policy, so PPO's ratio is on what the env did; ``penalty`` c ≥ 0
+    takes −c‖u_safe − u_des‖ N (``norm``) or −c per intervention (``count``) off each step's reward."""
+
+    def __init__(self, sampling: SamplingPolicy, penalty: float = 0.0, penalty_kind: str = "norm"):
+        if penalty_kind not in PENALTY_KINDS:
+            raise ValueError(f"penalty_kind must be one of {list(PENALTY_KINDS)}, got {penalty_kind!r}")
+        self.sampling, self.penalty, self.penalty_kind = sampling, float(penalty), penalty_kind
+
+    def __call__(self, tensordict):
+        return self.sampling(tensordict)
+
+    def complete(self, batch) -> None:
+        executed = batch.get(("next", "action_applied"))
+        batch.set("action", executed.to(batch.get("action").dtype))
+        if self.penalty:
+            if self.penalty_kind == "norm":
+                term = torch.linalg.vector_norm(executed - batch.get(("next", "action_desired")), dim=-1, keepdim=True)
+            else:
+                term = batch.get(("next", "rta_intervened")).to(torch.float64)
+            reward = batch.get(("next", "reward"))
+            batch.set(("next", "reward"), reward - (self.penalty * term).to(reward.dtype))
+        self.sampling.complete(batch)

@@ -1,5 +1,6 @@
 """The NNC's networks (docs/training.md, "Networks"): the MLPs with RLlib's initialization, the training policy
-(unsquashed diagonal Gaussian, log-std a network output) and the deterministic one."""
+(unsquashed diagonal Gaussian, log-std a network output) and the deterministic one; the ways to learn with the
+filter that change what the policy samples (:func:`with_way`, docs/training.md#ways-to-learn-with-the-filter)."""
 
 from __future__ import annotations
 
@@ -15,10 +16,14 @@ from torch.nn import functional as F
 from torchrl.data import TensorSpec
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
+from inspection.collect import Replace
+from inspection.rta.transform import safety_filter_of
 from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, check_choice, observation_size
 
 if TYPE_CHECKING:  # a policy holds its composition as data; the networks build no env
     from inspection.factory import Composition
+    from inspection.ppo import Learner
+    from inspection.rta.transform import SafetyFilter
 
 HIDDEN = (256, 256)
 ACTION_SIZE = 3
@@ -75,13 +80,29 @@ SCALE_MIN = 1e-4  # N: the smallest std, NormalParamExtractor's bound
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
+class SafetyLayer:
+    """The ``layer`` way (SP-RL, docs/training.md#ways-to-learn-with-the-filter): the Gaussian's mean μ [..., 3] N
+    projected through ``safety_filter``'s QP (the env's own filter) at the raw state its :attr:`keys` hold,
+    differentiable through the QP's active set; ``alias_penalty`` c adds c·mean ‖μ − proj(μ)‖² to the loss (the
+    aliasing penalty of Markgraf et al., arXiv 2509.12833)."""
+
+    def __init__(self, safety_filter: SafetyFilter, alias_penalty: float = 0.0):
+        self.filter, self.alias_penalty = safety_filter, float(alias_penalty)
+        self.keys = safety_filter.state_keys
+
+    def __call__(self, loc: torch.Tensor, inputs) -> torch.Tensor:
+        """proj(``loc``) in ``loc``'s dtype at the state of ``inputs`` (a tensordict or a mapping of :attr:`keys`)."""
+        return self.filter.project(inputs, loc).to(loc.dtype)
+
+
 class SamplingPolicy:
     """:func:`stochastic_actor`'s (or ``team_actor``'s) sampling in plain tensors, bit for bit (tests/test_collect.py):
     a call writes ``loc``, ``scale`` and ``action`` (inside ``group`` when given); :meth:`complete` writes a
-    collected batch's ``action_log_prob`` at once, by ``Normal.log_prob``'s formula and order of operations."""
+    collected batch's ``action_log_prob`` at once, by ``Normal.log_prob``'s formula and order of operations.
+    ``layer``: a :class:`SafetyLayer` the mean goes through (the ``layer`` way)."""
 
-    def __init__(self, network: nn.Module, group: str | None = None):
-        self.network = network
+    def __init__(self, network: nn.Module, group: str | None = None, layer: SafetyLayer | None = None):
+        self.network, self.layer = network, layer
         self.key = (lambda name: name) if group is None else (lambda name: (group, name))
         plain = type(network) is nn.Sequential and all(type(layer) in (nn.Linear, nn.Tanh) for layer in network)
         self.forward = self._layers if plain else network
@@ -94,6 +115,8 @@ class SamplingPolicy:
     def __call__(self, tensordict):
         loc, log_std = self.forward(tensordict.get(self.key("observation"))).chunk(2, -1)
         scale = log_std.exp().clamp_min(SCALE_MIN)
+        if self.layer is not None:
+            loc = self.layer(loc, tensordict)
         tensordict.set(self.key("loc"), loc)
         tensordict.set(self.key("scale"), scale)
         tensordict.set(self.key("action"), torch.normal(loc, scale))
@@ -134,3 +157,21 @@ class DeterministicPolicy(nn.Module):
                              f"got an observation of shape {list(observation.shape)}")
         mean = self.network(observation.to(torch.float32))[..., :ACTION_SIZE]
         return mean.clamp(-1.0, 1.0) if self.clip else mean
+
+
+def with_way(learner: Learner, learn) -> Learner:
+    """``learner`` (an ``inspection.ppo.Learner``) set up for ``learn.way``: ``env`` as it is; ``replace`` collecting
+    through :class:`inspection.collect.Replace`; ``layer`` with a :class:`SafetyLayer` of the env's own filter in its
+    sampling and its loss. ``replace`` and ``layer`` need the filter on the env's action path."""
+    if learn.way == "env":
+        return learner
+    safety_filter = safety_filter_of(learner.env)
+    if safety_filter is None:
+        raise ValueError(f"learn.way={learn.way} learns with the env's safety filter, which is off: add rta=on")
+    if learn.way == "replace":
+        learner.sampling = Replace(learner.sampling, learn.penalty, learn.penalty_kind)
+    elif learn.way == "layer":
+        learner.layer = learner.sampling.layer = SafetyLayer(safety_filter, learn.alias_penalty)
+    else:
+        raise ValueError(f"learn.way={learn.way} is not a way this trainer runs: one of ['env', 'replace', 'layer']")
+    return learner

@@ -52,16 +52,18 @@ def standardize(advantage: torch.Tensor, exclude_dims: tuple[int, ...] = ()) -> 
 
 
 def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict, ppo, kl_coeff,
-             exclude_dims: tuple[int, ...] = (), members: bool = False) -> tuple[torch.Tensor, dict]:
+             exclude_dims: tuple[int, ...] = (), members: bool = False, layer=None) -> tuple[torch.Tensor, dict]:
     """One minibatch's loss and diagnostics (docs/training.md, "PPO hyperparameters"): torchrl's ``ClipPPOLoss`` with
     RLlib's clamped critic loss and analytic KL(π_old ‖ π) at ``kl_coeff``.
 
     ``batch``: :data:`MINIBATCH_KEYS`, ``observation`` [N, (M,) n], ``action``, ``loc``, ``scale`` [N, (M,) 3],
     ``action_log_prob`` [N, (M)], ``advantage``, ``value_target``, ``state_value`` [N, (M,) 1]. ``members``: a
     population's batch [K, N, ...]: per-member means [K], and ``kl_coeff``, ``ppo.clip_epsilon``,
-    ``ppo.entropy_coeff`` may be [K]."""
+    ``ppo.entropy_coeff`` may be [K]. ``layer``: the ``layer`` way's ``networks.SafetyLayer`` (its keys in ``batch``)."""
     mean = (lambda x: x.flatten(1).mean(1)) if members else torch.mean
     loc, log_std = actor_net(batch["observation"]).chunk(2, -1)
+    if layer is not None:
+        proposed, loc = loc, layer(loc, batch)
     # no argument checks: a non-finite output must reach the means (TrainingDiverged), not raise mid-update
     dist = Normal(loc, log_std.exp().clamp_min(SCALE_MIN), validate_args=False)
     advantage = batch["advantage"]
@@ -91,6 +93,9 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
     entropy = dist.entropy().sum(-1)
     stats["entropy"] = mean(entropy)
     loss = objective + stats["critic"] + kl_coeff * stats["kl"]
+    if layer is not None and layer.alias_penalty > 0:
+        stats["alias"] = mean(((proposed - loc) ** 2).sum(-1))
+        loss = loss + layer.alias_penalty * stats["alias"]
     if bool((torch.as_tensor(ppo.entropy_coeff) > 0).any()):
         stats["entropy_loss"] = -ppo.entropy_coeff * stats["entropy"]
         loss = loss + stats["entropy_loss"]
@@ -101,12 +106,13 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
 def ppo_update(flat, learner: Learner, ppo, group: str | None = None) -> dict[str, float]:
     """``ppo.epochs`` passes of minibatch Adam over ``flat`` [batch] (advantages in it, inside ``group`` when given):
     the means of the losses and diagnostics over the minibatches; :class:`TrainingDiverged` where one is not finite."""
-    batch = {name: flat.get(group_key(group, name)) for name in MINIBATCH_KEYS}
+    layer = learner.layer
+    batch = {name: flat.get(group_key(group, name)) for name in MINIBATCH_KEYS + (layer.keys if layer else ())}
     stats = defaultdict(list)
     for _ in range(ppo.epochs):
         for index in torch.randperm(flat.numel(), device=flat.device).split(ppo.minibatch_size):
             loss, step = ppo_loss(learner.actor_net, learner.value_net, {k: v[index] for k, v in batch.items()}, ppo,
-                                  learner.kl_coeff, learner.advantage_exclude_dims)
+                                  learner.kl_coeff, learner.advantage_exclude_dims, layer=layer)
             learner.optimizer.zero_grad()
             loss.backward()
             step["grad_norm"] = torch.nn.utils.clip_grad_norm_(learner.parameters, ppo.max_grad_norm or float("inf"))
@@ -144,6 +150,7 @@ class Learner:
     advantage_exclude_dims: tuple = ()  # dims standardized apart (a team's deputies)
     sampling: SamplingPolicy | None = None  # the actor's sampling in plain tensors, for collection
     curriculum: AdaptiveDeltaVScale | None = None  # the act3 reward's Δv scale (inspection.trainer.curriculum_step)
+    layer: object | None = None  # the layer way's networks.SafetyLayer, in the loss and the sampling (collect.with_way)
 
 
 def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None,

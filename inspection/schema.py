@@ -37,7 +37,7 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, TEAM_ALGORITHMS, TEAM_POLICIES
+from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, PENALTY_KINDS, TEAM_ALGORITHMS, TEAM_POLICIES
 from inspection.factory import LAB_NOISE_ON_A_TEAM
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, reward_terms
 from inspection.rta.filter import SOLVERS
@@ -369,19 +369,27 @@ class TeamSchema:
 
 
 LearnWay = choices("LearnWay", LEARN_WAYS)
-IMPLEMENTED_WAYS = ("env",)  # the ways the trainer runs so far
+PenaltyKind = choices("PenaltyKind", PENALTY_KINDS)
+IMPLEMENTED_WAYS = ("env", "replace", "layer")  # the ways the trainer runs so far
+FILTERED_WAYS = ("replace", "layer")  # the ways that learn through the env's filter: rta=on, one deputy, one run
 
 
 @dataclass
 class LearnSchema:
-    """conf/learn/*.yaml: how training learns with the safety filter (docs/training.md)."""
+    """conf/learn/*.yaml: how training learns with the safety filter (docs/training.md#ways-to-learn-with-the-filter)."""
 
     way: LearnWay = LearnWay.env
+    penalty: float = number(0.0, ge=0)  # replace: c of the intervention penalty in the reward
+    penalty_kind: PenaltyKind = PenaltyKind.norm  # norm: -c ||u_safe - u_des|| | count: -c per intervention
+    alias_penalty: float = number(0.0, ge=0)  # layer: c of c * ||mu - proj(mu)||^2 in the loss
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
         if str(node.way) not in IMPLEMENTED_WAYS:
             return [f"{prefix}way={node.way} is not implemented yet: one of {list(IMPLEMENTED_WAYS)}"]
+        for key, way in (("penalty", "replace"), ("alias_penalty", "layer")):
+            if node[key] > 0 and str(node.way) != way:
+                return [f"{prefix}{key}={node[key]} is the {way} way's, but {prefix}way={node.way}: add learn={way}"]
         return []
 
 
@@ -405,6 +413,14 @@ class TrainConfig(RunSchema):
         if envs > MAX_BATCH:
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
+        if str(node.learn.way) in FILTERED_WAYS:
+            way, filtered = node.learn.way, node.transforms.get("rta")
+            if filtered is None or not filtered.get("enabled", True):
+                return [f"learn.way={way} learns through the env's safety filter, but rta=off: add rta=on"]
+            if node.team.num_deputies is not None:
+                return [f"learn.way={way} trains one deputy so far, got team={node.team.num_deputies}: use team=none"]
+            if node.train.population > 1:
+                return [f"learn.way={way} trains one run at a time, got train.population={node.train.population}"]
         if node.team.num_deputies is None:
             return []
         noise = node.transforms.get("lab_noise")

@@ -34,6 +34,13 @@ SINGLE_OPTIONS = ("compile_solver", "constraints", "extra_constraints")  # Inspe
 SETTINGS = ("off", "on", *MODES)
 
 
+def safety_filter_of(env) -> SafetyFilter | None:
+    """The :class:`SafetyFilter` on ``env``'s action path (a ``TransformedEnv``), None when there is none."""
+    transforms = getattr(env, "transform", None)
+    found = [t for t in (transforms.modules() if transforms is not None else ()) if isinstance(t, SafetyFilter)]
+    return found[0] if found else None
+
+
 def resolved_settings(settings, mode: str | None = None) -> list[str]:
     """The distinct filters that ``settings`` (each of ``SETTINGS``) evaluate, in order: for one deputy
     (``mode`` None) each ``off`` or ``on``; for a team each ``off`` or a mode (``on``: ``mode``)."""
@@ -105,7 +112,15 @@ class SafetyFilter(Transform):
                              f"its pair rows (its own options: {list(TEAM_OPTIONS)})")
         return TeamRTA(self.mode, **options).to(device if device is not None else "cpu")
 
-    def _state(self, tensordict: TensorDictBase) -> torch.Tensor:
+    @property
+    def state_keys(self) -> tuple:
+        """The keys :meth:`state` reads: position, velocity and the robust margin's std when there is one."""
+        keys = (self.position_key, self.velocity_key)
+        return keys if self.robust_std_key is None else (*keys, self.robust_std_key)
+
+    def state(self, tensordict) -> torch.Tensor:
+        """The state [*B, 6] float64 this filter protects (worst-case under a robust margin), from ``tensordict`` (or a
+        mapping holding :attr:`state_keys`)."""
         parts = []
         for key in (self.position_key, self.velocity_key):
             value = tensordict.get(key, None)
@@ -135,7 +150,7 @@ class SafetyFilter(Transform):
         if self._team is not False and self._on_team(tensordict):
             return self._team_inv_call(tensordict)
         action = tensordict.get(self.action_key)
-        state = self._state(tensordict)
+        state = self.state(tensordict)
         batch = action.shape[:-1]
         u_des = action.to(torch.float64)
         out = self.rta(state.reshape(-1, 6), u_des.reshape(-1, 3))
@@ -148,6 +163,12 @@ class SafetyFilter(Transform):
         tensordict.set("rta_infeasible", out["infeasible"].reshape(*batch, 1))
         tensordict.set("h", out["h"].reshape(*batch, len(self.rta.cbfs)))
         return tensordict
+
+    def project(self, inputs, u_des: torch.Tensor) -> torch.Tensor:
+        """The filtered action [*B, 3] float64 N of ``u_des`` [*B, 3] N at the state of ``inputs`` (:meth:`state`),
+        differentiable in ``u_des`` through the QP's active set (the ``layer`` way, docs/training.md)."""
+        state, batch = self.state(inputs), u_des.shape[:-1]
+        return self.rta(state.reshape(-1, 6), u_des.to(torch.float64).reshape(-1, 3))["action"].reshape(*batch, 3)
 
     def _action_dtype(self, action: torch.Tensor) -> torch.dtype:
         if self._dtype is None:
@@ -174,7 +195,7 @@ class SafetyFilter(Transform):
         tensordict_reset.set("rta_intervened", zeros(1, dtype=torch.bool))
         tensordict_reset.set("rta_infeasible", zeros(1, dtype=torch.bool))
         try:
-            state = self._state(tensordict_reset)
+            state = self.state(tensordict_reset)
             h = barriers(state.reshape(-1, 6), self.rta.cbfs)[0].reshape(*batch, len(self.rta.cbfs))
         except KeyError:
             h = zeros(len(self.rta.cbfs))  # the measured keys of a lab loop may appear only after the first step
