@@ -191,6 +191,7 @@ def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict,
         "train/kl_coeff": kl_coeff, "train/clip_fraction": means["clip_fraction"],
         "train/explained_variance": explained_variance(value("value_target"), value("state_value")),
         **({"train/value_clip_fraction": means["value_clip_fraction"]} if "value_clip_fraction" in means else {}),
+        **({"loss/alias": means["alias"]} if "alias" in means else {}),  # learn=layer's ||mu - proj(mu)||^2
         "train/learning_rate": learning_rate, "train/action_std": value("scale").mean().item(),
         "train/entropy": means["entropy"], "train/grad_norm": means["grad_norm"],
         "perf/env_steps_per_s": steps / collect_s, "perf/steps_per_s": steps / (collect_s + update_s),

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from torch.distributions import Normal
 
 from inspection import CONFIG_DIR, schema
@@ -22,7 +23,7 @@ from inspection.factory import Composition
 from inspection.networks import SafetyLayer, SamplingPolicy, policy_network, value_network
 from inspection.ppo import ppo_loss
 from inspection.rta.filter import InspectionRTA
-from inspection.rta.transform import SafetyFilter
+from inspection.rta.transform import SafetyFilter, safety_filter_of
 from inspection.trainer import ConfigError, validate
 
 F64 = torch.float64
@@ -114,6 +115,28 @@ def test_the_layers_gradient_is_the_identity_where_no_row_is_active():
     assert torch.allclose(autograd, finite, atol=1e-6)
 
 
+def test_layer_samples_around_the_projected_mean_and_its_loss_starts_at_ratio_one():
+    """Collection's ``loc`` is the filter's projection of the network's mean (an independent filter's), and the loss
+    at the collecting weights recomputes it: ratio 1, KL 0 on every sample."""
+    torch.manual_seed(0)
+    env = Composition("all", env={"max_steps": 30}, transforms={"rta": FILTER}).build(ENVS, seed=0)
+    network = policy_network("all", init_log_std=-2.3)
+    layer = SafetyLayer(safety_filter_of(env))
+    batch = next(rollouts(env, SamplingPolicy(network, layer=layer), ENVS * STEPS, ENVS * STEPS)).reshape(-1)
+    with torch.no_grad():
+        mu = network(batch["observation"])[:, :3]
+    state = torch.cat([batch["position"], batch["velocity"]], -1)
+    projected = InspectionRTA()(state, mu.to(F64))["action"].to(torch.float32)
+    assert torch.equal(batch["loc"], projected)
+    assert (torch.linalg.vector_norm(projected - mu, dim=-1) > 1e-3).float().mean() > 0.05  # rows active
+    zeros = torch.zeros(batch.numel(), 1)
+    inputs = {**{key: batch[key] for key in ("observation", "action", "action_log_prob", "loc", "scale", "position",
+                                             "velocity")}, "advantage": zeros, "value_target": zeros,
+              "state_value": zeros}
+    _, stats = ppo_loss(network, value_network("all"), inputs, compose_train("+obs=all").ppo, 0.0, layer=layer)
+    assert stats["kl"].item() < 1e-9 and stats["clip_fraction"].item() == 0.0
+
+
 def test_the_aliasing_penalty_is_the_hand_value():
     torch.manual_seed(0)
     network = policy_network("none", init_log_std=-1.0)
@@ -178,15 +201,20 @@ SMALL = ["ppo.num_envs=8", "ppo.batch_size=256", "ppo.minibatch_size=128", "ppo.
 
 
 @pytest.mark.integration
-def test_a_layer_run_trains_checkpoints_and_evaluates(tmp_path):
-    run_dir = tmp_path / "layer"
-    trained = run_module("inspection.train", "+obs=all", "rta=on", "learn=layer", "learn.alias_penalty=0.1",
-                         "ppo=fast", *SMALL, f"hydra.run.dir={run_dir}")
+@pytest.mark.parametrize("way, options", [("layer", ["learn.alias_penalty=0.1"]),
+                                          ("replace", ["learn.penalty=0.1", "learn.penalty_kind=count"])])
+def test_a_run_of_each_way_trains_checkpoints_and_evaluates(tmp_path, way, options):
+    run_dir = tmp_path / way
+    trained = run_module("inspection.train", "+obs=all", "rta=on", f"learn={way}", *options, "ppo=fast", *SMALL,
+                         f"hydra.run.dir={run_dir}")
     assert "done: 256 steps, 1 iterations" in trained.stdout
     checkpoint = load_checkpoint(run_dir)
-    assert checkpoint["config"]["learn"]["way"] == "layer"
-    # the stored composition holds the filter: its replay is the layer policy, proj(mu) (the QP is a projection)
+    assert checkpoint["config"]["learn"]["way"] == way
+    # the stored composition holds the filter: for layer its replay is the layer policy, proj(mu) (a projection)
     assert checkpoint["composition"]["transforms"]["rta"]["enabled"]
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    assert ("loss/alias" in events.Tags()["scalars"]) == (way == "layer")
     run_module("inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=20", "figures=false", "export=false",
                "progress=false", f"hydra.run.dir={tmp_path / 'evaluate'}")
     assert (run_dir / "evaluation" / "metrics.json").is_file()
