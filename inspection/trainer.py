@@ -29,8 +29,7 @@ from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
 from inspection.collect import rollouts
 from inspection.factory import Composition
-from inspection.networks import (HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network,
-                                 value_operator, with_way)
+from inspection.networks import HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator, with_way
 from inspection.ppo import Learner, group_key, make_learner, ppo_update, update_kl_coeff, explained_variance
 from inspection.progress import Progress
 from inspection.rollout import episode_metrics, evaluate, summarize
