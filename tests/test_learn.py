@@ -104,6 +104,9 @@ def test_the_layers_gradient_is_the_filters_finite_differences_where_rows_are_ac
     eye = torch.eye(3, dtype=F64).expand_as(autograd)
     assert (torch.linalg.matrix_norm(autograd - eye) > 0.5).all()  # a row takes a direction out: rank deficient
     assert (torch.linalg.matrix_rank(autograd) < 3).all()
+    # I - G_a^T (G_a G_a^T)^-1 G_a (docs/training.md): an orthogonal projector, symmetric and idempotent
+    assert torch.allclose(autograd, autograd.transpose(1, 2), atol=1e-9)
+    assert torch.allclose(autograd @ autograd, autograd, atol=1e-9)
 
 
 def test_the_layers_gradient_is_the_identity_where_no_row_is_active():
