@@ -126,7 +126,7 @@ def test_a_third_observation_variant_is_one_table_entry_and_one_config(tmp_path,
 # below; the entry points of floor 6 do not reach into each other. The lab's parts that training composes (its
 # physics, its noise and its loop in the training env, lab_noise=on | closed_loop) sit low; its entry points on top.
 FLOORS = {
-    0: ("dynamics", "attitude", "chief", "stacked", "rta.cbf", "rta.qp", "rta.least_violation", "rta.robust", "rta.filter",
+    0: ("dynamics", "attitude", "rta.attitude", "chief", "stacked", "rta.cbf", "rta.qp", "rta.least_violation", "rta.robust", "rta.filter",
         "controllers", "runs", "results", "progress", "conf", "slurm", "constants", "task", "lab", "lab.frames", "lab.mocap", "lab.quadrotor",
         "lab.lab_rta", "lab.setup"),
     1: ("env", "rollout", "plots", "tensorboard", "selection", "collect"),
