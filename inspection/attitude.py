@@ -19,9 +19,9 @@ INERTIA = 0.0573  # J, kg·m², the same about every body axis (SPEC §11)
 TORQUE_MAX = 0.001  # N·m, per body axis
 RATE_MAX = math.radians(2.0)  # rad/s per body axis: the rate limit (a safety constraint, never a clamp)
 FIELD_OF_VIEW = math.radians(60.0)  # rad, full cone angle of the camera
-BORESIGHT = (1.0, 0.0, 0.0)  # the camera's axis, body frame
 # The longest sub-step of the rotation, s (16 per 10 s hold): its measured error is in docs/dynamics.md.
 MAX_SUBSTEP = 0.625
+
 
 def multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     """The Hamilton product p ⊗ q, [..., 4] (scalar last) from p, q [..., 4]."""
