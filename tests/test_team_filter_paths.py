@@ -231,3 +231,25 @@ def test_deputy_fast_paths_against_the_slow_path(M):
             P, S = min_violation_by_enumeration(G[lost], b[lost], target[lost], w)
             ref = _min_violation_piece(G[lost], b[lost], target[lost], w, P, S, 1.0, 1e6)
             assert (fast[lost] - ref).abs().max().item() <= BOUND, name
+
+
+def test_active_set_batch_is_each_state_alone():
+    """The dual active-set method compacts its batch lazily: states that finish early ride along, unchanged, until
+    enough are done. The joint QPs of the benchmark mix (some teams finish in one step, some take twenty, some are
+    infeasible) solved as one batch and one team at a time give the same flags and working sets, and answers within
+    1e-12 N."""
+    rta = TeamRTA("centralized")
+    states, u_des = benchmark_states("crowded", 24, 5, seed=5)
+    C_all, d_all = joint_rows(rta, states)
+    K = C_all.shape[1] - 2 * 15
+    C, d = C_all[:, :K], d_all[:, :K]
+    target = u_des.reshape(-1, 15).clamp(-1, 1)
+    box = torch.ones_like(target)
+    u, certified, empty, slots = solve_qp_active_set(C, d, target, -box, box)
+    assert certified.sum() >= 3 and empty.sum() >= 3
+    for k in range(C.shape[0]):
+        u_k, c_k, e_k, s_k = solve_qp_active_set(C[k:k + 1], d[k:k + 1], target[k:k + 1], -box[k:k + 1], box[k:k + 1])
+        assert (c_k.item(), e_k.item()) == (certified[k].item(), empty[k].item()), k
+        assert torch.equal(s_k[0].sort().values, slots[k].sort().values), k
+        if c_k.item():
+            assert (u_k[0] - u[k]).abs().max().item() <= 1e-12, k

@@ -395,6 +395,7 @@ def solve_qp_qpth(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, max_ite
 ACTIVE_SET_DEPENDENT_TOL = 1e-12  # |z|^2 of a unit row below which it counts as a combination of the working set
 ACTIVE_SET_RATIO_TOL = 1e-12  # dual-step coefficients r_k at or below this count as <= 0 (no drop through row k)
 KKT_TOL = 1e-9  # relative, for the multipliers' sign and the stationarity of the certified answer
+COMPACT_FRACTION = 4  # the iterating states are compacted once 1 / COMPACT_FRACTION of them are done
 
 
 def _active_set_tolerance(C: torch.Tensor, d: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
@@ -410,8 +411,11 @@ def _working_rows(C: torch.Tensor, d: torch.Tensor, slots: torch.Tensor):
     and the Gram matrix A A^T with ones on the diagonal of the empty slots (so it stays invertible)."""
     valid = slots >= 0
     idx = slots.clamp_min(0)
-    A = torch.gather(C, 1, idx[..., None].expand(-1, -1, C.shape[-1])) * valid[..., None]
-    d_w = torch.gather(d, 1, idx) * valid
+    rows = torch.arange(C.shape[0], device=C.device)[:, None]
+    # advanced indexing and a float mask: several times faster on CPU than gather and a bool mask at n = 15
+    mask = valid.to(C.dtype)
+    A = C[rows, idx] * mask[..., None]
+    d_w = d[rows, idx] * mask
     gram = A @ A.transpose(1, 2) + torch.diag_embed((~valid).to(C.dtype))
     return A, d_w, gram, valid
 
@@ -449,6 +453,7 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
     out_slots = slots.clone()
     # the states still iterating, compacted: iterate, working set, multipliers, row being added and its multiplier
     u, sl, lam, p, lam_p, Cw, dw, tolw = (t[work] for t in (u, slots, lam, p, lam_p, C, d, tol))
+    done = torch.zeros_like(p, dtype=torch.int8)  # 1 optimal, 2 infeasible, 0 still iterating
     for _ in range(max_iterations):
         if work.numel() == 0:
             break
@@ -456,7 +461,8 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
         rows = torch.arange(T, device=dev)
         valid = sl >= 0
         # a new row to add where none is being added: the most violated one (rows of unit norm)
-        excess = (Cw @ u[:, :, None])[..., 0] - dw - tolw  # [T, R]
+        # [T, R]: the general rows by a row times C^T (a faster bmm than C u), the bound rows (+-I) elementwise
+        excess = torch.cat([(u[:, None, :] @ Cw[:, :K].transpose(1, 2))[:, 0], u, -u], -1) - dw - tolw
         # (empty slots scatter into a spare last column, so they never overwrite a row's mark)
         in_set = torch.zeros(T, R + 1, dtype=torch.bool, device=dev).scatter(1, torch.where(valid, sl, R), True)[:, :R]
         worst, which = torch.where(in_set, torch.full_like(excess, -math.inf), excess).max(-1)
@@ -494,14 +500,19 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
         gone = torch.zeros_like(valid).scatter(1, k[:, None], drop[:, None])
         sl = torch.where(gone, torch.full_like(sl, -1), sl)
         lam = torch.where(gone, torch.zeros_like(lam), lam)
-        finished = optimal | infeasible
-        if bool(finished.any()):  # compact only when some state is done (the copies cost more than the step)
-            status[work[optimal]] = 1
-            status[work[infeasible]] = 2
+        # a finished state is a fixed point of the step (optimal: p reset, nothing moves; infeasible: the same step
+        # again), so it may ride along until enough are done to pay for the copies of the compaction
+        p = torch.where(optimal, torch.full_like(p, -1), p)
+        done = torch.where(optimal, 1, torch.where(infeasible, 2, done)).to(torch.int8)
+        finished = done > 0
+        count = int(finished.sum())
+        if count == T or count * COMPACT_FRACTION >= T:
+            status[work[finished]] = done[finished]
             out_slots[work[finished]] = sl[finished]
             keep = ~finished
             work = work[keep]
-            u, sl, lam, p, lam_p, Cw, dw, tolw = (t[keep] for t in (u, sl, lam, p, lam_p, Cw, dw, tolw))
+            u, sl, lam, p, lam_p, Cw, dw, tolw, done = (t[keep] for t in (u, sl, lam, p, lam_p, Cw, dw, tolw, done))
+    status[work] = done
     out_slots[work] = sl
     return out_slots, status
 
