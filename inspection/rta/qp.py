@@ -354,7 +354,8 @@ def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower:
             active = active.index_put((hit,), slots[certified])
             idx = idx[~certified & ~empty]
         # the enumeration in chunks: its [n, 72, 3] candidates would take GBs for a million states at once
-        for part in () if idx is None else idx.split(ENUMERATION_CHUNK):
+        # (split of an empty index is one empty part: skipped, the enumeration costs ~50 ops even on no state)
+        for part in () if idx is None or idx.numel() == 0 else idx.split(ENUMERATION_CHUNK):
             u_s, f_s, a_s = select(Gd[part], bd[part], ud[part], lo[part], hi[part], exclusive_pairs)
             u_fast = u_fast.index_put((part,), u_s)
             feasible = feasible.index_put((part,), f_s)
