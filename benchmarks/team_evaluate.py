@@ -7,7 +7,7 @@ evaluation (``inspection.evaluate.evaluate_runs``), with the filter off and on.
 The runs are the shipped NNCs (``inspection/policies``): the team of 3 (``team_3_all.pt``) and one deputy
 (``best_all.pt``), each copied into a run folder of its own. Each evaluation is one ``evaluate_runs`` call (the same
 episodes budget for both: ``--episodes`` episodes from the evaluation seed in the paper's env, one filter setting,
-no figures, no export), timed whole: reading the checkpoint, building the env, the episodes, the tables and files.
+no figures, no export), timed whole in process time (less disturbed than wall time on a shared machine): reading the checkpoint, building the env, the episodes, the tables and files.
 A rate is deputy-episodes per second (episodes × deputies / the fastest of ``--repeats`` calls, after a warm-up
 call at 2 episodes of 5 steps); the printed ratio is the team's rate over the single deputy's. RTA on: the single
 filter against each team mode. The absolute rates are for reference only (the machine may be shared).
@@ -47,9 +47,9 @@ def timed(run: Path, setting: str, episodes: int, max_steps: int | None, repeats
                                   export=False, progress=False)
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         result = evaluate_runs(run, settings)
-        times.append(time.perf_counter() - start)
+        times.append(time.process_time() - start)
     if result["rows"]:
         return min(times), result["rows"][0]["length"]
     stored = json.loads((run / "team_evaluation" / "metrics.json").read_text())["settings"][setting]
