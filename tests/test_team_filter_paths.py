@@ -235,9 +235,9 @@ def test_deputy_fast_paths_against_the_slow_path(M):
 
 def test_active_set_batch_is_each_state_alone():
     """The dual active-set method compacts its batch lazily: states that finish early ride along, unchanged, until
-    enough are done. The joint QPs of the benchmark mix (some teams finish in one step, some take twenty, some are
-    infeasible) solved as one batch and one team at a time give the same flags and working sets, and answers within
-    1e-12 N."""
+    enough are done. The joint QPs of the benchmark mix (teams finishing at different steps, some infeasible) solved
+    as one batch and one team at a time (each then compacted at once) give the same flags and working sets, and
+    answers within 1e-12 N."""
     rta = TeamRTA("centralized")
     states, u_des = benchmark_states("crowded", 24, 5, seed=5)
     C_all, d_all = joint_rows(rta, states)
