@@ -11,6 +11,7 @@ A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can re
 | ``composition`` | the env it trained in: ``inspection.factory.Composition.to_dict`` (obs, env keywords, a team's with ``num_deputies``, transform specs by slot) |
 | ``config``, ``choices`` | the run's resolved config and its group choices |
 | ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only; ``env_state``: the trainer's act3 Δv curriculum, ``AdaptiveDeltaVScale.state_dict``) |
+| ``lagrangian`` | ``learn=lagrangian``'s cost critic, λ and λ's Adam (``inspection.lagrangian.Lagrangian.state_dict``); None otherwise |
 | ``num_deputies`` | absent or None: one deputy; M: a team (``inspection.train team=M``) |
 | ``policy``, ``algorithm``, ``critic`` | a team's: shared or per_deputy; mappo or ippo; centralized or per_deputy |
 
@@ -63,6 +64,7 @@ class Checkpoint:
     kl_coeff: float | None = None
     rng: dict | None = None
     env_state: dict | None = None
+    lagrangian: dict | None = None  # learn=lagrangian: inspection.lagrangian.Lagrangian.state_dict
     num_deputies: int | None = None  # None: one deputy; else a team's, with the three fields below
     policy: str | None = None
     algorithm: str | None = None

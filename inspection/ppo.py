@@ -3,6 +3,7 @@ plain tensors, for every training loop (docs/training.md, "PPO hyperparameters")
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import defaultdict
 from dataclasses import dataclass
@@ -13,6 +14,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives.value import GAE
 
+from inspection.lagrangian import COST_KEYS, Lagrangian
 from inspection.networks import SamplingPolicy
 from inspection.task import AdaptiveDeltaVScale
 
@@ -52,14 +54,18 @@ def standardize(advantage: torch.Tensor, exclude_dims: tuple[int, ...] = ()) -> 
 
 
 def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict, ppo, kl_coeff,
-             exclude_dims: tuple[int, ...] = (), members: bool = False) -> tuple[torch.Tensor, dict]:
+             exclude_dims: tuple[int, ...] = (), members: bool = False,
+             cost: tuple[torch.nn.Module, float] | None = None) -> tuple[torch.Tensor, dict]:
     """One minibatch's loss and diagnostics (docs/training.md, "PPO hyperparameters"): torchrl's ``ClipPPOLoss`` with
     RLlib's clamped critic loss and analytic KL(π_old ‖ π) at ``kl_coeff``.
 
     ``batch``: :data:`MINIBATCH_KEYS`, ``observation`` [N, (M,) n], ``action``, ``loc``, ``scale`` [N, (M,) 3],
     ``action_log_prob`` [N, (M)], ``advantage``, ``value_target``, ``state_value`` [N, (M,) 1]. ``members``: a
     population's batch [K, N, ...]: per-member means [K], and ``kl_coeff``, ``ppo.clip_epsilon``,
-    ``ppo.entropy_coeff`` may be [K]."""
+    ``ppo.entropy_coeff`` may be [K]. ``cost``: the lagrangian way's cost critic and λ
+    (docs/training.md#the-lagrangian-way): the surrogate on (A_r − λ A_c) / (1 + λ) (A_c centred, as OmniSafe's
+    PPOLag; ``batch`` holds :data:`inspection.lagrangian.COST_KEYS`) and the cost critic's squared error
+    (``cost_critic``, weighted as the critic's)."""
     mean = (lambda x: x.flatten(1).mean(1)) if members else torch.mean
     loc, log_std = actor_net(batch["observation"]).chunk(2, -1)
     # no argument checks: a non-finite output must reach the means (TrainingDiverged), not raise mid-update
@@ -67,6 +73,11 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
     advantage = batch["advantage"]
     if ppo.normalize_advantage and advantage.numel() > 1:
         advantage = standardize(advantage, exclude_dims)
+    if cost is not None:  # A_c centred only: its scale is λ's to weigh
+        cost_advantage = batch["cost_advantage"]
+        if ppo.normalize_advantage:
+            cost_advantage = cost_advantage - cost_advantage.mean()
+        advantage = (advantage - cost[1] * cost_advantage) / (1.0 + cost[1])
     log_weight = (dist.log_prob(batch["action"]).sum(-1) - batch["action_log_prob"]).unsqueeze(-1)
     epsilon = torch.as_tensor(ppo.clip_epsilon, dtype=log_weight.dtype, device=log_weight.device)
     epsilon = epsilon.reshape(-1, *(1,) * (log_weight.ndim - 1)) if epsilon.ndim else epsilon  # one per member
@@ -86,11 +97,13 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
         stats["value_clip_fraction"] = mean((critic > ppo.value_clip * ppo.critic_coeff).float())
         critic = critic.clamp(max=ppo.value_clip * ppo.critic_coeff)
     stats["critic"] = mean(critic)
+    if cost is not None:
+        stats["cost_critic"] = ppo.critic_coeff * mean((cost[0](batch["observation"]) - batch["cost_value_target"]) ** 2)
 
     stats["kl"] = mean(kl_divergence(Normal(batch["loc"], batch["scale"], validate_args=False), dist).sum(-1))
     entropy = dist.entropy().sum(-1)
     stats["entropy"] = mean(entropy)
-    loss = objective + stats["critic"] + kl_coeff * stats["kl"]
+    loss = objective + stats["critic"] + kl_coeff * stats["kl"] + stats.get("cost_critic", 0.0)
     if bool((torch.as_tensor(ppo.entropy_coeff) > 0).any()):
         stats["entropy_loss"] = -ppo.entropy_coeff * stats["entropy"]
         loss = loss + stats["entropy_loss"]
@@ -101,12 +114,14 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
 def ppo_update(flat, learner: Learner, ppo, group: str | None = None) -> dict[str, float]:
     """``ppo.epochs`` passes of minibatch Adam over ``flat`` [batch] (advantages in it, inside ``group`` when given):
     the means of the losses and diagnostics over the minibatches; :class:`TrainingDiverged` where one is not finite."""
-    batch = {name: flat.get(group_key(group, name)) for name in MINIBATCH_KEYS}
+    keys = MINIBATCH_KEYS + (COST_KEYS if learner.lagrangian is not None else ())
+    batch = {name: flat.get(group_key(group, name)) for name in keys}
+    cost = None if learner.lagrangian is None else (learner.lagrangian.value_net, learner.lagrangian.multiplier.value)
     stats = defaultdict(list)
     for _ in range(ppo.epochs):
         for index in torch.randperm(flat.numel(), device=flat.device).split(ppo.minibatch_size):
             loss, step = ppo_loss(learner.actor_net, learner.value_net, {k: v[index] for k, v in batch.items()}, ppo,
-                                  learner.kl_coeff, learner.advantage_exclude_dims)
+                                  learner.kl_coeff, learner.advantage_exclude_dims, cost=cost)
             learner.optimizer.zero_grad()
             loss.backward()
             step["grad_norm"] = torch.nn.utils.clip_grad_norm_(learner.parameters, ppo.max_grad_norm or float("inf"))
@@ -144,17 +159,46 @@ class Learner:
     advantage_exclude_dims: tuple = ()  # dims standardized apart (a team's deputies)
     sampling: SamplingPolicy | None = None  # the actor's sampling in plain tensors, for collection
     curriculum: AdaptiveDeltaVScale | None = None  # the act3 reward's Δv scale (inspection.trainer.curriculum_step)
+    lagrangian: Lagrangian | None = None  # learn=lagrangian: the cost critic, its GAE and λ
+
+    def advantages(self, data) -> None:
+        """GAE into a batch ``data`` with the critic that collected it (the lagrangian way: the costs' too, then
+        λ's step)."""
+        self.gae(data)
+        if self.lagrangian is not None:
+            self.lagrangian.advantages(data)
+
+    def scalars(self, means: dict) -> dict:
+        """The lagrangian way's TensorBoard scalars of an iteration (λ, the costs, the cost critic's loss of the
+        update's ``means``); {} otherwise."""
+        if self.lagrangian is None:
+            return {}
+        return {**self.lagrangian.scalars, "loss/cost_critic": means["cost_critic"]}
+
+    def lagrangian_state(self) -> dict | None:
+        return None if self.lagrangian is None else self.lagrangian.state_dict()
+
+    def restore_lagrangian(self, checkpoint: dict) -> None:
+        if self.lagrangian is not None:
+            self.lagrangian.load_state_dict(checkpoint["lagrangian"])
 
 
 def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None,
-                 advantage_exclude_dims: tuple = (), group: str | None = None) -> Learner:
-    """The :class:`Learner` of built networks; ``keys``: GAE's where not torchrl's defaults (a team's ``group``)."""
+                 advantage_exclude_dims: tuple = (), group: str | None = None, learn=None) -> Learner:
+    """The :class:`Learner` of built networks; ``keys``: GAE's where not torchrl's defaults (a team's ``group``);
+    ``learn`` (conf/learn) with ``way: lagrangian``: a cost critic (the critic's copy, so no draw from torch's
+    generator) in the same Adam, and its :class:`inspection.lagrangian.Lagrangian`."""
     gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
     if keys:
         gae.set_keys(**keys)
     parameters = list(actor_net.parameters()) + list(value_net.parameters())
+    lagrangian = None
+    if learn is not None and str(learn.way) == "lagrangian":
+        lagrangian = Lagrangian(copy.deepcopy(value_net), ppo, learn)
+        parameters += list(lagrangian.value_net.parameters())
     return Learner(env, actor_net, value_net, actor, critic, gae, torch.optim.Adam(parameters, lr=ppo.lr),
                    parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims),
-                   sampling=SamplingPolicy(actor_net, group), curriculum=AdaptiveDeltaVScale(env.device))
+                   sampling=SamplingPolicy(actor_net, group), curriculum=AdaptiveDeltaVScale(env.device),
+                   lagrangian=lagrangian)
 
 

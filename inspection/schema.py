@@ -369,7 +369,7 @@ class TeamSchema:
 
 
 LearnWay = choices("LearnWay", LEARN_WAYS)
-IMPLEMENTED_WAYS = ("env",)  # the ways the trainer runs so far
+IMPLEMENTED_WAYS = ("env", "lagrangian")  # the ways the trainer runs so far
 
 
 @dataclass
@@ -377,6 +377,10 @@ class LearnSchema:
     """conf/learn/*.yaml: how training learns with the safety filter (docs/training.md)."""
 
     way: LearnWay = LearnWay.env
+    # the lagrangian way's (inspection.lagrangian.Multiplier; OmniSafe's PPOLag defaults for λ)
+    cost_limit: float = number(1.0, ge=0)  # the mean episode cost J_c allowed (conf/learn/lagrangian.yaml)
+    multiplier_lr: float = number(0.035, gt=0, le=1)  # Adam's step size on λ
+    multiplier_init: float = number(0.001, ge=0)  # λ at the start
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
@@ -405,6 +409,12 @@ class TrainConfig(RunSchema):
         if envs > MAX_BATCH:
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
+        if str(node.learn.way) == "lagrangian":
+            for wrong, given in ((node.rta.enabled, "rta=on"), (node.team.num_deputies is not None, "team"),
+                                 (node.train.population > 1, "train.population > 1")):
+                if wrong:
+                    return [f"learn=lagrangian trains one deputy without the filter (rta=off, team=none, "
+                            f"train.population=1), got {given}"]
         if node.team.num_deputies is None:
             return []
         noise = node.transforms.get("lab_noise")

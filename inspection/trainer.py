@@ -297,7 +297,7 @@ class OneDeputy:
 
     def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
         return make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
-                            value_operator(value_net), self.cfg.ppo)
+                            value_operator(value_net), self.cfg.ppo, learn=self.cfg.learn)
 
     def episodes(self, data) -> tuple[dict, dict]:
         """docs/observations_and_reward.md metrics of the episodes that ended in a batch [B, T] (each [n_ended])."""
@@ -330,6 +330,7 @@ def restore(learner: Learner, checkpoint: dict) -> None:
         checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"])
     set_rng_state(learner.env, checkpoint["rng"])
     learner.curriculum.load_state_dict(checkpoint["env_state"])  # the Δv curriculum, mid-period
+    learner.restore_lagrangian(checkpoint)  # learn=lagrangian: the cost critic, λ and its Adam
 
 
 def training_state(learner: Learner, run: Run, finished: bool) -> dict:
@@ -339,7 +340,7 @@ def training_state(learner: Learner, run: Run, finished: bool) -> dict:
             "config": run.config, "choices": run.choices, "collected_steps": learner.collected,
             "iteration": learner.iteration, "total_steps": run.total_steps, "finished": finished,
             "optimizer": learner.optimizer.state_dict(), "kl_coeff": learner.kl_coeff, "rng": rng_state(env),
-            "env_state": learner.curriculum.state_dict()}
+            "env_state": learner.curriculum.state_dict(), "lagrangian": learner.lagrangian_state()}
 
 
 def save_state(run: Run, state: dict, collected: int) -> None:
@@ -395,13 +396,13 @@ def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter,
     tick = time.perf_counter()
     episodes, scalars = recipe.episodes(data)
     with torch.no_grad():  # advantages with the critic that collected the batch
-        learner.gae(data)
+        learner.advantages(data)
     flat = data.reshape(-1)
     means = ppo_update(flat, learner, run.cfg.ppo, group=recipe.group)
     log_iteration(writer, learner.collected, episodes, means, learner.kl_coeff, flat,
                   learner.optimizer.param_groups[0]["lr"], data.numel(),
                   collect_s, time.perf_counter() - tick, group=recipe.group)
-    for tag, value in scalars.items():
+    for tag, value in {**scalars, **learner.scalars(means)}.items():
         writer.add_scalar(tag, value, learner.collected)
     learner.kl_coeff = update_kl_coeff(learner.kl_coeff, means["kl"], run.cfg.ppo.kl_target)
     progress.update(data.numel(), **progress_fields(episodes, means))

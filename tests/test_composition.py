@@ -133,7 +133,7 @@ FLOORS = {
     2: ("transforms", "rta.transform", "rta", "lab.loop", "lab.estimator", "lab.noise", "lab.in_the_loop"),
     3: ("networks", "team"),
     4: ("factory", "gym", "team.networks"),
-    5: ("checkpoint", "export", "team.pettingzoo", "schema", "ppo"),
+    5: ("checkpoint", "export", "team.pettingzoo", "schema", "ppo", "lagrangian"),
     6: ("trainer", "report", "team.checkpoint"),
     7: ("team.train", "population"),  # teams of deputies, populations: built on the trainer's parts
     7.5: ("train", "evaluate"),  # the entry points over one deputy's and a team's parts (a population's too)

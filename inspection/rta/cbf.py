@@ -312,3 +312,34 @@ def _alpha_terms(h: torch.Tensor, cbfs: tuple[CBF, ...]) -> torch.Tensor:
     s = h + bias
     alpha = lin * s + cub * s**3
     return torch.where(s >= 0, alpha, gain * alpha + offset)
+
+
+# ---------------------------------------------------------------- costs (docs/training.md, "Costs")
+_PAPER_CBFS = paper_cbfs()
+_PAIR = DeputyCollision(name="deputy_collision", alpha_linear=0.01, alpha_cubic=0.001)  # the team filter's pair entry
+
+
+def violations(state: torch.Tensor, cbfs: tuple[CBF, ...] = _PAPER_CBFS,
+               others: torch.Tensor | None = None) -> torch.Tensor:
+    """max(0, −h) [N, K] of the K entries ``cbfs`` (default h1..h6) at state [N, 6]: how far each row is from
+    holding, in its h's unit (h1..h3 m/s, h4..h6 m²/s²); 0 where h >= 0 (the bias left out, as in "safe")."""
+    return barriers(state, cbfs, others)[0].neg().clamp_min(0.0)
+
+
+def constraint_costs(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The per-constraint costs of states [B, 6] (one deputy) or [B, M, 6] (a team): ``cost`` [B, 6] or
+    [B, M, 6 + M − 1] (h1..h6 of each deputy, then its pair rows with teammates j ≠ i in index order), each deputy's
+    sum [B, 1] or [B, M, 1], and the total [B, 1] (a team's: every deputy's own rows and each pair once)."""
+    if state.dim() == 2:
+        cost = violations(state)
+        total = cost.sum(-1, keepdim=True)
+        return cost, total, total
+    B, M = state.shape[:2]
+    own = violations(state.reshape(-1, 6)).reshape(B, M, 6)
+    apart = ~torch.eye(M, dtype=torch.bool, device=state.device)
+    relative = (state[:, :, None] - state[:, None])[:, apart]  # [B, M (M − 1), 6]: x_i − x_j, j ≠ i by row
+    pair = _PAIR.value_and_gradient(relative.reshape(-1, 6))[0].neg().clamp_min(0.0).reshape(B, M, M - 1)
+    cost = torch.cat([own, pair], -1)
+    # h_ij = h_ji exactly (it reads Δx and −Δx alike): the pair sum counts each pair twice
+    total = own.sum((1, 2)).unsqueeze(-1) + pair.sum((1, 2)).unsqueeze(-1) / 2
+    return cost, cost.sum(-1, keepdim=True), total

@@ -1,0 +1,102 @@
+"""PPO-Lagrangian's parts beside PPO's (``learn=lagrangian``, docs/training.md#the-lagrangian-way): the Lagrange
+multiplier λ (:class:`Multiplier`, OmniSafe's ``Lagrange``), the costs of a batch's ended episodes
+(:func:`ended_episode_costs`) and the cost critic with its GAE (:class:`Lagrangian`). The surrogate on
+(A_r − λ A_c) / (1 + λ) is :func:`inspection.ppo.ppo_loss`'s."""
+
+from __future__ import annotations
+
+import torch
+from torchrl.modules import ValueOperator
+from torchrl.objectives.value import GAE
+
+COST_KEY = "cost_total"  # the env's per-step cost the constraint reads (inspection.rta.cbf.constraint_costs)
+COST_KEYS = ("cost_advantage", "cost_value_target")  # what the cost GAE writes and the minibatches carry
+
+
+class Multiplier:
+    """λ >= 0 of the constraint J_c <= ``cost_limit``: each :meth:`update` takes one Adam step (``lr``) on the loss
+    −λ (J_c − cost_limit), then clamps λ at 0 (OmniSafe's ``Lagrange.update_lagrange_multiplier``)."""
+
+    def __init__(self, cost_limit: float, lr: float, init: float):
+        self.cost_limit = float(cost_limit)
+        self.parameter = torch.nn.Parameter(torch.tensor(max(float(init), 0.0), dtype=torch.float64))
+        self.optimizer = torch.optim.Adam([self.parameter], lr=lr)
+
+    @property
+    def value(self) -> float:
+        return self.parameter.item()
+
+    def update(self, episode_cost: float) -> float:
+        """One step from the mean episode cost J_c; returns the new λ."""
+        self.optimizer.zero_grad()
+        # the loss's gradient, d/dλ of −λ (J_c − limit), set directly: the caller may hold torch.no_grad
+        self.parameter.grad = torch.tensor(-(float(episode_cost) - self.cost_limit), dtype=torch.float64)
+        self.optimizer.step()
+        with torch.no_grad():
+            self.parameter.clamp_(min=0.0)
+        return self.value
+
+    def state_dict(self) -> dict:
+        return {"multiplier": self.parameter.detach().clone(), "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        with torch.no_grad():
+            self.parameter.copy_(state["multiplier"])
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+def ended_episode_costs(cost: torch.Tensor, done: torch.Tensor,
+                        running: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The summed cost of each episode that ended in a batch, and each env's cost so far of the episode it is in.
+
+    ``cost`` [B, T] (per step), ``done`` [B, T] bool, ``running`` [B]: each env's cost of its episode before the
+    batch. Returns the ended episodes' costs [n] (env by env, in time order) and the new ``running`` [B]."""
+    T = cost.shape[1]
+    so_far = running[:, None] + cost.cumsum(1)  # [B, T]: the cost since the env's episode before the batch began
+    steps = torch.arange(T, device=cost.device).expand_as(done)
+    last_done = torch.where(done, steps, torch.full_like(steps, -1)).cummax(1).values  # [B, T], −1: none yet
+    before = torch.cat([torch.full_like(last_done[:, :1], -1), last_done[:, :-1]], 1)
+
+    def at(index):  # so_far at an earlier end (0: none)
+        return torch.where(index >= 0, so_far.gather(1, index.clamp_min(0)), 0.0)
+
+    ended = (so_far - at(before))[done]
+    return ended, so_far[:, -1] - at(last_done[:, -1:]).squeeze(1)
+
+
+class Lagrangian:
+    """The cost side of PPO-Lagrangian: the cost critic V_c(observation) (``value_net``), its GAE (γ and λ_GAE of
+    ``ppo``) on ``("next", COST_KEY)`` into :data:`COST_KEYS`, and the :class:`Multiplier` from ``learn``
+    (cost_limit, multiplier_lr, multiplier_init)."""
+
+    def __init__(self, value_net: torch.nn.Module, ppo, learn):
+        self.value_net = value_net
+        critic = ValueOperator(value_net, in_keys=["observation"], out_keys=["cost_state_value"])
+        self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
+        self.gae.set_keys(reward="cost_signal", advantage="cost_advantage", value_target="cost_value_target",
+                          value="cost_state_value")
+        self.multiplier = Multiplier(learn.cost_limit, learn.multiplier_lr, learn.multiplier_init)
+        self.running = None  # [B] each env's cost of its running episode (episodes start afresh in each process)
+        self.scalars = {}
+
+    def advantages(self, data) -> None:
+        """The cost GAE of a batch ``data`` [B, T] with the critic that collected it, then λ's step from the mean
+        cost of the episodes that ended in it (none ended: λ stays)."""
+        cost = data.get(("next", COST_KEY))
+        data.set(("next", "cost_signal"), cost.to(data.get("advantage").dtype))  # in the critics' dtype
+        self.gae(data)
+        if self.running is None:
+            self.running = torch.zeros(cost.shape[0], dtype=cost.dtype, device=cost.device)
+        ended, self.running = ended_episode_costs(cost[..., 0], data.get(("next", "done"))[..., 0], self.running)
+        self.scalars = {"lagrangian/step_cost": cost.mean().item()}
+        if ended.numel():
+            self.scalars["lagrangian/episode_cost"] = ended.mean().item()
+            self.multiplier.update(ended.mean().item())
+        self.scalars["lagrangian/multiplier"] = self.multiplier.value
+
+    def state_dict(self) -> dict:
+        return {"cost_value": self.value_net.state_dict(), **self.multiplier.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.value_net.load_state_dict(state["cost_value"])
+        self.multiplier.load_state_dict(state)
