@@ -67,14 +67,18 @@ def ended_episode_costs(cost: torch.Tensor, done: torch.Tensor,
 class Lagrangian:
     """The cost side of PPO-Lagrangian: the cost critic V_c(observation) (``value_net``), its GAE (γ and λ_GAE of
     ``ppo``) on ``("next", COST_KEY)`` into :data:`COST_KEYS`, and the :class:`Multiplier` from ``learn``
-    (cost_limit, multiplier_lr, multiplier_init)."""
+    (cost_limit, multiplier_lr, multiplier_init). A team's (``group``): each deputy's cost under the group (its own
+    rows and its pair rows), J_c the team's (each pair once)."""
 
-    def __init__(self, value_net: torch.nn.Module, ppo, learn):
-        self.value_net = value_net
-        critic = ValueOperator(value_net, in_keys=["observation"], out_keys=["cost_state_value"])
+    def __init__(self, value_net: torch.nn.Module, ppo, learn, group: str | None = None):
+        self.value_net, self.group = value_net, group
+        key = (lambda name: name) if group is None else (lambda name: (group, name))  # noqa: E731
+        self.key = key
+        critic = ValueOperator(value_net, in_keys=[key("observation")], out_keys=[key("cost_state_value")])
         self.gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
-        self.gae.set_keys(reward="cost_signal", advantage="cost_advantage", value_target="cost_value_target",
-                          value="cost_state_value")
+        self.gae.set_keys(reward=key("cost_signal"), advantage=key("cost_advantage"),
+                          value_target=key("cost_value_target"), value=key("cost_state_value"),
+                          done=key("done"), terminated=key("terminated"))
         self.multiplier = Multiplier(learn.cost_limit, learn.multiplier_lr, learn.multiplier_init)
         self.running = None  # [B] each env's cost of its running episode (episodes start afresh in each process)
         self.scalars = {}
@@ -82,9 +86,10 @@ class Lagrangian:
     def advantages(self, data) -> None:
         """The cost GAE of a batch ``data`` [B, T] with the critic that collected it, then λ's step from the mean
         cost of the episodes that ended in it (none ended: λ stays)."""
-        cost = data.get(("next", COST_KEY))
-        data.set(("next", "cost_signal"), cost.to(data.get("advantage").dtype))  # in the critics' dtype
+        signal = data.get(("next", *_tuple(self.key(COST_KEY))))
+        data.set(("next", *_tuple(self.key("cost_signal"))), signal.to(torch.float32))  # in the critics' dtype
         self.gae(data)
+        cost = data.get(("next", COST_KEY))  # [B, T, 1]: the team's (one deputy's own)
         if self.running is None:
             self.running = torch.zeros(cost.shape[0], dtype=cost.dtype, device=cost.device)
         ended, self.running = ended_episode_costs(cost[..., 0], data.get(("next", "done"))[..., 0], self.running)
@@ -100,3 +105,7 @@ class Lagrangian:
     def load_state_dict(self, state: dict) -> None:
         self.value_net.load_state_dict(state["cost_value"])
         self.multiplier.load_state_dict(state)
+
+
+def _tuple(key) -> tuple:
+    return key if isinstance(key, tuple) else (key,)

@@ -75,8 +75,10 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
         advantage = standardize(advantage, exclude_dims)
     if cost is not None:  # A_c centred only: its scale is λ's to weigh
         cost_advantage = batch["cost_advantage"]
-        if ppo.normalize_advantage:
-            cost_advantage = cost_advantage - cost_advantage.mean()
+        if ppo.normalize_advantage:  # a team's per deputy, as A_r
+            apart = {d % cost_advantage.ndim for d in exclude_dims}
+            dims = tuple(d for d in range(cost_advantage.ndim) if d not in apart)
+            cost_advantage = cost_advantage - cost_advantage.mean(dim=dims, keepdim=True)
         advantage = (advantage - cost[1] * cost_advantage) / (1.0 + cost[1])
     log_weight = (dist.log_prob(batch["action"]).sum(-1) - batch["action_log_prob"]).unsqueeze(-1)
     epsilon = torch.as_tensor(ppo.clip_epsilon, dtype=log_weight.dtype, device=log_weight.device)
@@ -194,7 +196,7 @@ def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | Non
     parameters = list(actor_net.parameters()) + list(value_net.parameters())
     lagrangian = None
     if learn is not None and str(learn.way) == "lagrangian":
-        lagrangian = Lagrangian(copy.deepcopy(value_net), ppo, learn)
+        lagrangian = Lagrangian(copy.deepcopy(value_net), ppo, learn, group)
         parameters += list(lagrangian.value_net.parameters())
     return Learner(env, actor_net, value_net, actor, critic, gae, torch.optim.Adam(parameters, lr=ppo.lr),
                    parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims),

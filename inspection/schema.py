@@ -410,11 +410,10 @@ class TrainConfig(RunSchema):
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
         if str(node.learn.way) == "lagrangian":
-            for wrong, given in ((node.rta.enabled, "rta=on"), (node.team.num_deputies is not None, "team"),
-                                 (node.train.population > 1, "train.population > 1")):
+            for wrong, given in ((node.rta.enabled, "rta=on"), (node.train.population > 1, "train.population > 1")):
                 if wrong:
-                    return [f"learn=lagrangian trains one deputy without the filter (rta=off, team=none, "
-                            f"train.population=1), got {given}"]
+                    return [f"learn=lagrangian trains one run without the filter (rta=off, train.population=1), "
+                            f"got {given}"]
         if node.team.num_deputies is None:
             return []
         noise = node.transforms.get("lab_noise")

@@ -62,21 +62,23 @@ def test_the_episodes_costs_of_a_batch_by_hand():
     assert left.tolist() == [3 + 4, 0.0, 1 + 2.0]
 
 
-def test_the_surrogate_weighs_the_cost_advantage_as_omnisafe():
+@pytest.mark.parametrize("team", [(), (3,)])  # one deputy's minibatch [n, ...], a team's [n, M, ...]
+def test_the_surrogate_weighs_the_cost_advantage_as_omnisafe(team):
     torch.manual_seed(0)
     actor, critic, cost_critic = (torch.nn.Linear(4, 6), torch.nn.Linear(4, 1), torch.nn.Linear(4, 1))
-    n = 32
-    batch = {"observation": torch.randn(n, 4), "action": torch.randn(n, 3), "action_log_prob": torch.randn(n),
-             "advantage": torch.randn(n, 1), "value_target": torch.randn(n, 1), "state_value": torch.randn(n, 1),
-             "loc": torch.randn(n, 3), "scale": torch.rand(n, 3) + 0.5, "cost_advantage": torch.randn(n, 1) * 3,
-             "cost_value_target": torch.randn(n, 1)}
+    n, exclude = (32, *team), (-2,) if team else ()
+    batch = {"observation": torch.randn(*n, 4), "action": torch.randn(*n, 3), "action_log_prob": torch.randn(*n),
+             "advantage": torch.randn(*n, 1), "value_target": torch.randn(*n, 1), "state_value": torch.randn(*n, 1),
+             "loc": torch.randn(*n, 3), "scale": torch.rand(*n, 3) + 0.5,
+             "cost_advantage": torch.randn(*n, 1) * 3 + (torch.arange(3.0).reshape(3, 1) if team else 0.0),
+             "cost_value_target": torch.randn(*n, 1)}
     ppo = SimpleNamespace(normalize_advantage=True, clip_epsilon=0.2, value_clip_style="rllib", value_clip=None,
                           critic_coeff=0.5, entropy_coeff=0.0)
     lam = 0.4
-    _, stats = ppo_loss(actor, critic, batch, ppo, 0.2, cost=(cost_critic, lam))
-    a_r = batch["advantage"]
-    a_r = (a_r - a_r.mean()) / a_r.std()  # standardized (Bessel), A_c centred: OmniSafe's buffer
-    a_c = batch["cost_advantage"] - batch["cost_advantage"].mean()
+    _, stats = ppo_loss(actor, critic, batch, ppo, 0.2, exclude, cost=(cost_critic, lam))
+    a_r = batch["advantage"]  # standardized (Bessel), A_c centred: OmniSafe's buffer; a team's per deputy
+    a_r = (a_r - a_r.mean(0)) / a_r.std(0)
+    a_c = batch["cost_advantage"] - batch["cost_advantage"].mean(0)
     plain = dict(batch, advantage=(a_r - lam * a_c) / (1 + lam))
     _, expected = ppo_loss(actor, critic, plain, SimpleNamespace(**{**vars(ppo), "normalize_advantage": False}), 0.2)
     torch.testing.assert_close(stats["objective"], expected["objective"])
@@ -85,15 +87,14 @@ def test_the_surrogate_weighs_the_cost_advantage_as_omnisafe():
     torch.testing.assert_close(stats["total"], expected["total"] + 0.5 * error)
 
 
-@pytest.mark.parametrize("extra, given", [(["rta=on"], "rta=on"), (["team='2'"], "team"),
-                                          (["train.population=2"], "train.population > 1")])
-def test_the_lagrangian_way_refuses_the_filter_teams_and_populations(extra, given):
+@pytest.mark.parametrize("extra, given", [(["rta=on"], "rta=on"), (["train.population=2"], "train.population > 1")])
+def test_the_lagrangian_way_refuses_the_filter_and_populations(extra, given):
     schema.register()
     with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("train", overrides=["+obs=none", "learn=lagrangian", *extra])
     with pytest.raises(schema.ConfigError) as error:
         schema.checked(cfg, schema.TrainConfig)
-    assert str(error.value).endswith(f"learn=lagrangian trains one deputy without the filter (rta=off, team=none, "
+    assert str(error.value).endswith(f"learn=lagrangian trains one run without the filter (rta=off, "
                                      f"train.population=1), got {given}")
 
 
@@ -112,9 +113,10 @@ def train(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.integration
-def test_a_lagrangian_run_logs_the_multiplier_and_the_cost_and_resumes_them(tmp_path):
+@pytest.mark.parametrize("team", [[], ["team=2"]])
+def test_a_lagrangian_run_logs_the_multiplier_and_the_cost_and_resumes_them(tmp_path, team):
     run_dir = tmp_path / "run"
-    train(*TINY, "train.stop_after_iterations=1", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    train(*TINY, *team, "train.stop_after_iterations=1", f"hydra.run.dir={run_dir}", cwd=tmp_path)
     first = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)["lagrangian"]
     train(f"train.resume={run_dir}", "progress=false", "num_threads=1", cwd=tmp_path)
     events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
@@ -131,4 +133,6 @@ def test_a_lagrangian_run_logs_the_multiplier_and_the_cost_and_resumes_them(tmp_
     assert final["lagrangian"]["optimizer"]["state"][0]["step"].item() == 2
     assert final["config"]["learn"] == {"way": "lagrangian", "cost_limit": 1.0, "multiplier_lr": LR,
                                         "multiplier_init": INIT}
-    assert not torch.equal(final["lagrangian"]["cost_value"]["0.weight"], first["cost_value"]["0.weight"])
+    assert final["lagrangian"]["cost_value"].keys() == final["value"].keys()  # the critic's layout, trained apart
+    assert not any(torch.equal(final["lagrangian"]["cost_value"][k], first["cost_value"][k]) for k in final["value"]
+                   if k.endswith("weight"))

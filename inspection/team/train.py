@@ -64,7 +64,8 @@ class Team:
     def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
         """The loss and GAE on the group's keys, advantages standardized per deputy."""
         return make_learner(env, actor_net, value_net, team_actor(actor_net), team_critic(value_net), self.cfg.ppo,
-                            keys=NESTED_KEYS, group=GROUP, advantage_exclude_dims=self.exclude_dims)
+                            keys=NESTED_KEYS, group=GROUP, advantage_exclude_dims=self.exclude_dims,
+                            learn=self.cfg.learn)
 
     def episodes(self, data) -> tuple[dict, dict]:
         """The ended team episodes' :data:`TEAM_TAGS` and each deputy's ΔV and return (``deputy_<i>/``)."""
