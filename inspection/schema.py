@@ -375,7 +375,6 @@ class TeamSchema:
 
 LearnWay = choices("LearnWay", LEARN_WAYS)
 PenaltyKind = choices("PenaltyKind", PENALTY_KINDS)
-IMPLEMENTED_WAYS = ("env", "replace", "layer")  # the ways the trainer runs so far
 FILTERED_WAYS = ("replace", "layer")  # the ways that learn through the env's filter: rta=on, one deputy, one run
 
 
@@ -387,11 +386,13 @@ class LearnSchema:
     penalty: float = number(0.0, ge=0)  # replace: c of the intervention penalty in the reward
     penalty_kind: PenaltyKind = PenaltyKind.norm  # norm: -c ||u_safe - u_des|| | count: -c per intervention
     alias_penalty: float = number(0.0, ge=0)  # layer: c of c * ||mu - proj(mu)||^2 in the loss
+    # the lagrangian way's (inspection.lagrangian.Multiplier; OmniSafe's PPOLag defaults for λ)
+    cost_limit: float = number(1.0, ge=0)  # the mean episode cost J_c allowed (conf/learn/lagrangian.yaml)
+    multiplier_lr: float = number(0.035, gt=0, le=1)  # Adam's step size on λ
+    multiplier_init: float = number(0.001, ge=0)  # λ at the start
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        if str(node.way) not in IMPLEMENTED_WAYS:
-            return [f"{prefix}way={node.way} is not implemented yet: one of {list(IMPLEMENTED_WAYS)}"]
         for key, way in (("penalty", "replace"), ("alias_penalty", "layer")):
             if node[key] > 0 and str(node.way) != way:
                 return [f"{prefix}{key}={node[key]} is the {way} way's, but {prefix}way={node.way}: add learn={way}"]
@@ -426,6 +427,11 @@ class TrainConfig(RunSchema):
                 return [f"learn.way={way} trains one deputy so far, got team={node.team.num_deputies}: use team=none"]
             if node.train.population > 1:
                 return [f"learn.way={way} trains one run at a time, got train.population={node.train.population}"]
+        if str(node.learn.way) == "lagrangian":
+            for wrong, given in ((node.rta.enabled, "rta=on"), (node.train.population > 1, "train.population > 1")):
+                if wrong:
+                    return [f"learn=lagrangian trains one run without the filter (rta=off, train.population=1), "
+                            f"got {given}"]
         if node.team.num_deputies is None:
             return []
         noise = node.transforms.get("lab_noise")
