@@ -160,10 +160,10 @@ class DeterministicPolicy(nn.Module):
 
 
 def with_way(learner: Learner, learn) -> Learner:
-    """``learner`` (an ``inspection.ppo.Learner``) set up for ``learn.way``: ``env`` as it is; ``replace`` collecting
+    """``learner`` (an ``inspection.ppo.Learner``) set up for ``learn.way``: ``env`` and ``lagrangian`` as it is; ``replace`` collecting
     through :class:`inspection.collect.Replace`; ``layer`` with a :class:`SafetyLayer` of the env's own filter in its
     sampling and its loss. ``replace`` and ``layer`` need the filter on the env's action path."""
-    if learn.way == "env":
+    if learn.way in ("env", "lagrangian"):  # lagrangian: no filter; its cost critic is make_learner's
         return learner
     safety_filter = safety_filter_of(learner.env)
     if safety_filter is None:
@@ -173,5 +173,5 @@ def with_way(learner: Learner, learn) -> Learner:
     elif learn.way == "layer":
         learner.layer = learner.sampling.layer = SafetyLayer(safety_filter, learn.alias_penalty)
     else:
-        raise ValueError(f"learn.way={learn.way} is not a way this trainer runs: one of ['env', 'replace', 'layer']")
+        raise ValueError(f"learn.way={learn.way} is not a way this trainer runs: one of ['env', 'replace', 'layer', 'lagrangian']")
     return learner

@@ -131,8 +131,8 @@ def test_a_lagrangian_run_logs_the_multiplier_and_the_cost_and_resumes_them(tmp_
     assert first["multiplier"].item() == pytest.approx(adam_by_hand(costs[:1], 1.0)[0], rel=1e-9)
     final = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
     assert final["lagrangian"]["optimizer"]["state"][0]["step"].item() == 2
-    assert final["config"]["learn"] == {"way": "lagrangian", "cost_limit": 1.0, "multiplier_lr": LR,
-                                        "multiplier_init": INIT}
+    assert {k: final["config"]["learn"][k] for k in ("way", "cost_limit", "multiplier_lr", "multiplier_init")} == \
+        {"way": "lagrangian", "cost_limit": 1.0, "multiplier_lr": LR, "multiplier_init": INIT}
     assert final["lagrangian"]["cost_value"].keys() == final["value"].keys()  # the critic's layout, trained apart
     assert not any(torch.equal(final["lagrangian"]["cost_value"][k], first["cost_value"][k]) for k in final["value"]
                    if k.endswith("weight"))
