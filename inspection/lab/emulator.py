@@ -16,12 +16,9 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl.envs import Compose, TransformedEnv
-
 from inspection import dynamics
 from inspection.constants import GROUP
 from inspection.controllers import lqr_control
-from inspection.env import InspectionEnv
 from inspection.factory import make_env
 from inspection.runs import atomic_write, composed_group
 from inspection.lab.frames import LabScale
@@ -33,7 +30,6 @@ from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.rta.transform import SafetyFilter
 from inspection.rollout import paper_reward
 from inspection.task import pair_distances
-from inspection.transforms import observation_norm
 
 LOOPS = ("open", "closed")
 CONTROLLERS = ("nnc", "lqr")
@@ -147,14 +143,13 @@ def lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, seed
                                        velocity_key=f"{prefix}velocity"))
     keywords = {"illumination": bool(experiment["illumination"]), "dt": scale.space_dt, "max_steps": ticks + 1}
     sun = torch.full((num_envs, 1), float(experiment["sun_angle"]), dtype=F64)
+    if M is not None:
+        keywords["num_deputies"] = M
+    env = make_env(obs, num_envs, env=keywords, transforms=transforms, sun_angle_obs=sun_angle_obs, seed=int(seed))
     if M is None:
-        env = make_env(obs, num_envs, env=keywords, transforms=transforms, sun_angle_obs=sun_angle_obs, seed=int(seed))
         x0 = torch.tensor([experiment["initial_state"]], dtype=F64).expand(num_envs, 6)
         start = TensorDict({"position": x0[:, :3], "velocity": x0[:, 3:], "sun_angle": sun}, batch_size=[num_envs])
     else:
-        base = InspectionEnv(batch_size=num_envs, num_deputies=M, obs=obs, sun_angle_obs=sun_angle_obs, seed=int(seed),
-                             **keywords)
-        env = TransformedEnv(base, Compose(*transforms, observation_norm(group=GROUP)))
         deputies = {name: torch.tensor(experiment[f"initial_{name}"], dtype=F64).expand(num_envs, M, 3)
                     for name in ("position", "velocity")}
         start = TensorDict({GROUP: TensorDict(deputies, batch_size=[num_envs, M]), "sun_angle": sun},
