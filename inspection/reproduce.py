@@ -1,15 +1,7 @@
-"""The paper by one command (docs/reproduce.md), a Hydra entry point.
-
-    python -m inspection.reproduce scale=smoke     # the whole chain at tiny budgets
-    python -m inspection.reproduce scale=fast      # the fast preset, 10 seeds per observation variant
-    python -m inspection.reproduce scale=paper 'launcher_overrides=["hydra.launcher.partition=<p>"]'
-    python -m inspection.reproduce scale=team_smoke   # teams of 1 and 2 deputies (scale.teams), no single deputy
-
-Four stages into ``root`` (``outputs/reproduce/<scale>``): ``train`` (one Hydra multirun of
-:mod:`inspection.train`, or populations: :func:`population_layout`; teams: :func:`team_command`), ``evaluate``
-(:func:`inspection.evaluate.evaluate_runs`, RTA off and on; teams: :func:`team_runs`), ``lab`` (the six experiments
-flying ``<root>/policies``) and ``report`` (:func:`inspection.report.write_report`). Each stage stamps its inputs
-and wall time in ``<root>/stages/<stage>.json`` (:class:`StageClock`); what is redone after a stop, and why:
+"""The paper by one command, a Hydra entry point: ``python -m inspection.reproduce scale=smoke|fast|paper|team_smoke``
+(docs/reproduce.md). Four stages into ``root``: ``train`` (:func:`train_command`, :func:`team_command`),
+``evaluate``, ``lab`` and ``report`` (:func:`inspection.report.write_report`), each stamped in
+``<root>/stages/<stage>.json`` (:class:`StageClock`); what is redone after a stop:
 docs/reproduce.md#going-on-after-a-stop.
 """
 
@@ -132,6 +124,10 @@ def _digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "missing"
 
 
+def _digests(runs: list[Path]) -> dict[str, str]:
+    return {run.name: _digest(run / "checkpoints" / CHECKPOINT_NAME) for run in runs}
+
+
 def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
     """The run folders the train stage makes, in its order."""
     return [root / "train" / f"obs-{obs}_seed-{seed}" for obs in cfg.observations for seed in range(cfg.seeds)]
@@ -232,7 +228,6 @@ def uses_populations(root: Path, cfg: DictConfig) -> bool:
 def train_command(root: Path, cfg: DictConfig) -> list[str]:
     """The training sweep: over obs × seeds as separate jobs, or over obs (× first seeds) with populations of the
     seeds, whose members go into the same ``<root>/train/obs-<variant>_seed-<seed>`` folders."""
-    train = cfg.scale.train
     if uses_populations(root, cfg):
         size, firsts = population_layout(cfg)
         subdir = "population_obs-${obs.variant}" + ("" if size == cfg.seeds else "_seed-${seed}")
@@ -240,11 +235,18 @@ def train_command(root: Path, cfg: DictConfig) -> list[str]:
                 f"train.member_dir='{root / 'train'}/obs-{{obs}}_seed-{{seed}}'", f"hydra.sweep.subdir={subdir}"]
     else:
         jobs = [f"seed=range(0,{cfg.seeds})", "hydra.sweep.subdir=obs-${obs.variant}_seed-${seed}"]
+    return _training(cfg, [f"+obs={','.join(cfg.observations)}", jobs[0]], root / "train", jobs[1:])
+
+
+def _training(cfg: DictConfig, head: list[str], sweep_dir: Path, tail: list[str]) -> list[str]:
+    """``inspection.train -m <head>`` with the scale's preset, env, budget and launcher into ``sweep_dir``, each job
+    going on from its checkpoint (``train.resume=auto``), then ``tail`` and the overrides."""
+    train = cfg.scale.train
     return python_module(
-        "inspection.train", "-m", f"+obs={','.join(cfg.observations)}", jobs[0],
-        f"ppo={train.ppo}", f"env={train.env}", f"train.total_steps={train.total_steps}", "train.resume=auto",
-        f"progress={cfg.progress}", f"progress_every={cfg.progress_every}", "num_threads=1", f"hydra/launcher={cfg.launcher}",
-        f"hydra.sweep.dir={root / 'train'}", *jobs[1:],
+        "inspection.train", "-m", *head, f"ppo={train.ppo}", f"env={train.env}",
+        f"train.total_steps={train.total_steps}", "train.resume=auto", f"progress={cfg.progress}",
+        f"progress_every={cfg.progress_every}", "num_threads=1", f"hydra/launcher={cfg.launcher}",
+        f"hydra.sweep.dir={sweep_dir}", *tail,
         *train.overrides, *cfg.train_overrides, *cfg.launcher_overrides,
     )
 
@@ -285,25 +287,10 @@ def stage_train(root: Path, cfg: DictConfig) -> dict:
 
 
 def team_command(root: Path, cfg: DictConfig, sizes) -> list[str]:
-    """The team trainings: ``team=<M>`` over ``sizes`` × the seeds, one job each (``train.resume=auto``), with the
-    scale's preset, env, budget (team steps) and overrides: a team is a setting of the single deputy's training."""
-    train = cfg.scale.train
-    return python_module(
-        "inspection.train", "-m", f"+obs={cfg.scale.teams.obs}", f"team={','.join(map(str, sizes))}",
-        f"seed=range(0,{cfg.seeds})", f"ppo={train.ppo}", f"env={train.env}", f"train.total_steps={train.total_steps}",
-        "train.resume=auto", f"progress={cfg.progress}", f"progress_every={cfg.progress_every}", "num_threads=1",
-        f"hydra/launcher={cfg.launcher}", f"hydra.sweep.dir={root / 'teams'}",
-        "hydra.sweep.subdir=team-${team.num_deputies}_seed-${seed}", *train.overrides, *cfg.train_overrides,
-        *cfg.launcher_overrides,
-    )
-
-
-def evaluation_inputs(root: Path, cfg: DictConfig) -> dict:
-    checkpoints = {run.name: _digest(run / "checkpoints" / CHECKPOINT_NAME) for run in training_runs(root, cfg)}
-    return {"checkpoints": checkpoints, **OmegaConf.to_container(cfg.scale.evaluate, resolve=True),
-            "seed": EVALUATION_SEED, "install_policies": cfg.install_policies,
-            # what stage_evaluate evaluates in: a stamp without them (each run in its own lab noise) is redone
-            "env": "paper", "lab_noise": "off"}
+    """The team trainings: ``team=<M>`` over ``sizes`` × the seeds, one job each, as the single deputy's
+    (:func:`_training`; the budget in team steps): a team is a setting of the single deputy's training."""
+    return _training(cfg, [f"+obs={cfg.scale.teams.obs}", f"team={','.join(map(str, sizes))}", f"seed=range(0,{cfg.seeds})"],
+                     root / "teams", ["hydra.sweep.subdir=team-${team.num_deputies}_seed-${seed}"])
 
 
 def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
@@ -329,19 +316,10 @@ def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
     return outcome
 
 
-def team_evaluation_inputs(root: Path, cfg: DictConfig) -> dict:
-    return {"team_checkpoints": {run.name: _digest(run / "checkpoints" / CHECKPOINT_NAME) for run in team_runs(root, cfg)},
-            "rta_settings": list(cfg.scale.teams.rta_settings)}
-
-
 def evaluated(root: Path, cfg: DictConfig) -> bool:
     """Whether the evaluation's results are there: the shipped NNCs, the team table (of what the scale trains)."""
     return ((not cfg.observations or (root / "policies" / "selected.yaml").is_file())
             and (not cfg.scale.teams.sizes or (root / "teams" / "team_evaluation" / "team_table.md").is_file()))
-
-
-def lab_inputs(root: Path, cfg: DictConfig) -> dict:
-    return {"selected": _digest(root / "policies" / "selected.yaml"), "duration": float(cfg.scale.lab.duration)}
 
 
 def lab_command(root: Path, cfg: DictConfig, experiments) -> list[str]:
@@ -369,9 +347,16 @@ def stage_inputs(root: Path, cfg: DictConfig, stage: str) -> dict:
         return {"command": train_command(root, cfg)[3:],
                 **({"teams": team_command(root, cfg, teams)[3:]} if teams else {})}
     if stage == "evaluate":
-        return {**evaluation_inputs(root, cfg), **(team_evaluation_inputs(root, cfg) if teams else {})}
+        inputs = {"checkpoints": _digests(training_runs(root, cfg)),
+                  **OmegaConf.to_container(cfg.scale.evaluate, resolve=True), "seed": EVALUATION_SEED,
+                  "install_policies": cfg.install_policies,
+                  # what stage_evaluate evaluates in: a stamp without them (each run in its own lab noise) is redone
+                  "env": "paper", "lab_noise": "off"}
+        if teams:
+            inputs.update(team_checkpoints=_digests(team_runs(root, cfg)), rta_settings=list(cfg.scale.teams.rta_settings))
+        return inputs
     if stage == "lab":
-        return lab_inputs(root, cfg)
+        return {"selected": _digest(root / "policies" / "selected.yaml"), "duration": float(cfg.scale.lab.duration)}
     return {}
 
 
