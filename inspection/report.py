@@ -121,6 +121,13 @@ def band_over_seeds(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int
             "high": np.percentile(resampled, 97.5, axis=0), "runs": np.array(len(values))}
 
 
+def metric_bands(runs: Sequence[Path]) -> dict[str, dict[str, np.ndarray]]:
+    """Per metric of :data:`METRICS` that the runs logged: :func:`band_over_seeds` of their training curves."""
+    per_run = [read_curves(run, [f"episode/{key}" for key, _ in METRICS]) for run in runs]
+    return {key: band for key, _ in METRICS
+            if (band := band_over_seeds([c[f"episode/{key}"] for c in per_run if f"episode/{key}" in c]))}
+
+
 # -------------------------------------------------------------------- figures
 def learning_figure(bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]], prefix: str = "obs ",
                     title: str = "training episodes: mean over seeds, 95 % bootstrap band of the mean") -> Figure:
@@ -190,10 +197,6 @@ def _interval(s: Mapping[str, float], percent: bool = False) -> str:
     if percent:
         return f"{100 * s['iqm']:.0f} % [{100 * s['low']:.0f}, {100 * s['high']:.0f}]"
     return f"{_number(s['iqm'])} [{_number(s['low'])}, {_number(s['high'])}]"
-
-
-def _relative(path: Path, root: Path) -> str:
-    return os.path.relpath(path, root)
 
 
 def evaluation_setting(metrics: Mapping) -> str:
@@ -306,15 +309,11 @@ def _single_deputy(root: Path, data: dict) -> None:
                                      "high": float(estimates[2, j]), "mean": float(scores[:, j].mean())}
     data["across_seeds"] = stats
     if stats:
-        plots.save(interval_figure({k: v for k, v in stats.items()}), figures / "iqm_intervals")
+        plots.save(interval_figure(stats), figures / "iqm_intervals")
 
     # ---- learning curves
-    bands = {}
-    for variant in variants:
-        per_run = [read_curves(root / "train" / name, [f"episode/{key}" for key, _ in METRICS])
-                   for name in info if info[name]["obs"] == variant]
-        bands[variant] = {key: band for key, _ in METRICS
-                          if (band := band_over_seeds([c[f"episode/{key}"] for c in per_run if f"episode/{key}" in c]))}
+    bands = {variant: metric_bands([root / "train" / name for name in info if info[name]["obs"] == variant])
+             for variant in variants}
     if any(bands.values()):
         plots.save(learning_figure(bands), figures / "learning_curves")
         write_learning_tensorboard(root / "tensorboard", bands)
@@ -333,7 +332,7 @@ def _single_deputy(root: Path, data: dict) -> None:
                              "controller": (summary.get("policy") or summary.get("controller") or "?").replace("_", " "),
                              **{key: summary.get(key) for key, _ in LAB_COLUMNS},
                              "without_rta": summary.get("without_rta"),
-                             "figures": [_relative(f, root) for f in figure_files]})
+                             "figures": [os.path.relpath(f, root) for f in figure_files]})
     data["lab"] = lab_rows
 
 
@@ -391,11 +390,11 @@ def _single_markdown(root: Path, data: dict) -> list[str]:
     if data["learning_curves"]:
         lines += ["", "## Learning curves", "",
                   "Training episodes that ended in each iteration (mean over seeds, 95 % bootstrap band of the mean); "
-                  f"also in TensorBoard: `tensorboard --logdir {_relative(root / 'tensorboard', Path.cwd())}` "
+                  f"also in TensorBoard: `tensorboard --logdir {os.path.relpath(root / 'tensorboard', Path.cwd())}` "
                   "(CUSTOM SCALARS, margin charts).", "", "![learning curves](figures/learning_curves.png)"]
     boxplots = root / "train" / "evaluation" / "boxplots.png"
     if boxplots.is_file():
-        lines += ["", "Per-run values across seeds (RTA off):", "", f"![box plots]({_relative(boxplots, root)})"]
+        lines += ["", "Per-run values across seeds (RTA off):", "", f"![box plots]({os.path.relpath(boxplots, root)})"]
 
     if lab_rows:
         lines += ["", "## The lab: the paper's nine runs", "",
@@ -442,12 +441,7 @@ def curves_main(argv: Sequence[str] | None = None) -> Path:
             chosen[label] = find_runs(folder)
         except FileNotFoundError as error:
             parser.error(f"--run {label}={folder}: {error}")
-    tags = [f"episode/{key}" for key, _ in METRICS]
-    bands = {}
-    for label, runs in chosen.items():
-        per_run = [read_curves(run, tags) for run in runs]
-        bands[label] = {key: band for key, _ in METRICS
-                        if (band := band_over_seeds([c[f"episode/{key}"] for c in per_run if f"episode/{key}" in c]))}
+    bands = {label: metric_bands(runs) for label, runs in chosen.items()}
     out = Path(args.out)
     plots.save(learning_figure(bands, prefix="", title=args.title), out)
     print(f"wrote {out}.png")
