@@ -1,22 +1,6 @@
-"""The one checkpoint format of a trained NNC, read with ``torch.load(weights_only=True)``.
-
-A checkpoint is a dict (plain tensors and containers, so ``weights_only`` can read it):
-
-| key | meaning |
-|---|---|
-| ``format``, ``version`` | "inspection-ppo", 2 |
-| ``obs``, ``sun_angle_obs``, ``observation_scale`` | the observation variant and its factors |
-| ``hidden``, ``state_dict`` | the actor MLP (observation -> mean, log-std) |
-| ``value`` | the critic MLP (empty in a slim checkpoint) |
-| ``composition`` | the env it trained in: ``inspection.factory.Composition.to_dict`` (obs, env keywords, a team's with ``num_deputies``, transform specs by slot) |
-| ``config``, ``choices`` | the run's resolved config and its group choices |
-| ``optimizer``, ``kl_coeff``, ``collected_steps``, ``iteration``, ``total_steps``, ``finished``, ``rng``, ``env_state`` | the training state (full checkpoints only; ``env_state``: the trainer's act3 Δv curriculum, ``AdaptiveDeltaVScale.state_dict``) |
-| ``num_deputies`` | absent or None: one deputy; M: a team (``inspection.train team=M``) |
-| ``policy``, ``algorithm``, ``critic`` | a team's: shared or per_deputy; mappo or ippo; centralized or per_deputy |
-
-:data:`SHIPPED_KEYS` is the slim form the lab reads (``slim``). Written atomically by :func:`save_checkpoint`. A
-team's checkpoint of the earlier formats ("inspection-team-ppo", 1; or with its env keywords ``env`` in place of a
-composition) reads as this one (:func:`load_checkpoint`).
+"""The one checkpoint format of a trained NNC, one deputy's or a team's (:class:`Checkpoint`, its fields), read with
+``torch.load(weights_only=True)`` (:func:`load_checkpoint`; a team's of the earlier formats reads as this one) and
+written atomically (:func:`save_checkpoint`); :data:`SHIPPED_KEYS` is the slim form the lab reads.
 """
 
 from __future__ import annotations
@@ -42,19 +26,18 @@ CHECKPOINT_NAME = "last.pt"
 
 @dataclass
 class Checkpoint:
-    """The checkpoint format as one typed definition (the module's table); ``to_dict`` is what is written.
+    """The checkpoint format as one typed definition; ``to_dict`` is what is written (with ``format``,
+    ``version`` and ``observation_scale``). The required fields are those every checkpoint holds (a slim one too);
+    the training state is optional (a full checkpoint's)."""
 
-    The required fields are those every checkpoint holds (a slim one too); the training state is optional.
-    """
-
-    obs: str
+    obs: str  # the observation variant
     sun_angle_obs: str
     hidden: list
     state_dict: dict  # the actor MLP: observation -> mean, log-std
     value: dict  # the critic MLP ({} in a slim checkpoint)
     config: dict  # the run's resolved config
-    composition: dict  # the env it trained in (inspection.factory.Composition.to_dict)
-    choices: dict = field(default_factory=dict)
+    composition: dict  # the env it trained in (inspection.factory.Composition.to_dict; a team's with num_deputies)
+    choices: dict = field(default_factory=dict)  # the run's config group choices
     collected_steps: int = 0
     iteration: int = 0
     total_steps: int = 0
@@ -62,11 +45,11 @@ class Checkpoint:
     optimizer: dict | None = None
     kl_coeff: float | None = None
     rng: dict | None = None
-    env_state: dict | None = None
+    env_state: dict | None = None  # the trainer's act3 Δv curriculum (AdaptiveDeltaVScale.state_dict)
     num_deputies: int | None = None  # None: one deputy; else a team's, with the three fields below
-    policy: str | None = None
-    algorithm: str | None = None
-    critic: str | None = None
+    policy: str | None = None  # shared | per_deputy
+    algorithm: str | None = None  # mappo | ippo
+    critic: str | None = None  # centralized | per_deputy
 
     def to_dict(self) -> dict:
         """The dict ``torch.save`` writes: format, version, the observation factors and every field."""

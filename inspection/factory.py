@@ -149,17 +149,9 @@ def build_transform(spec, trusted: bool = True) -> Transform | None:
 def make_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None,
              transforms: Sequence | Mapping = (), sun_angle_obs: str = "wrapped", device=None,
              seed: int | None = None, trusted: bool = True) -> TransformedEnv:
-    """``InspectionEnv(batch_size=[num_envs], obs, **env)`` with ``transforms`` (specs, in order) between the
-    ``InitTracker`` and the observation normalization.
-
-    Args:
-        obs: the observation variant ("none" | "all").
-        env: ``InspectionEnv`` keywords (reward, illumination, crash_radius, max_distance, max_steps, dt; a team's
-            ``num_deputies``); a ``_target_`` key, if any, is ignored (the base env is always ``InspectionEnv``).
-        transforms: transform specs (see the module doc), e.g. a ``LabNoise`` then a ``SafetyFilter``, in a
-            sequence or by slot name (a mapping, in order).
-        trusted: False for specs read from a file: only registered transforms, see :func:`build_transform`.
-    """
+    """``InspectionEnv(batch_size=[num_envs], obs, **env)`` (``env``: its keywords, a team's ``num_deputies`` among
+    them; a ``_target_`` is ignored) with ``transforms`` (specs, in a sequence or by slot name, in order) between the
+    ``InitTracker`` and the observation normalization; ``trusted=False``: see :func:`build_transform`."""
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
     specs = transforms.values() if isinstance(transforms, Mapping) else transforms

@@ -1,12 +1,6 @@
-"""Populations: K members of ``inspection.train`` trained in one process (docs/training.md#populations-many-runs-in-one-process).
-
-    python -m inspection.train +obs=all ppo=fast train.population=10                  # seeds 0..9
-    python -m inspection.train +obs=all ppo=fast train.population=3 train.population_key=ppo.lr \\
-        'train.population_values=[1e-4,2e-4,4e-4]'                                   # a grid at one seed
-
-A member is a run (an :class:`inspection.trainer.Recipe`) with its own folder and separate run's files; the members
-share one env of K × ``ppo.num_envs``, one collection and stacked networks (:class:`inspection.stacked.Stacked`).
-The population's state: ``<job>/checkpoints/population.pt`` (atomic, written before the members' files).
+"""Populations: K members of ``inspection.train`` trained in one process (``train.population=K``; what a member is,
+what it shares and how it resumes: docs/training.md#populations-many-runs-in-one-process). A member is a run (an
+:class:`inspection.trainer.Recipe`) with its own folder; the job's state is ``<job>/checkpoints/population.pt``.
 """
 
 from __future__ import annotations

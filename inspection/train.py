@@ -1,36 +1,13 @@
-"""PPO training of one inspection NNC (docs/training.md) or of a team of deputies (docs/teams.md), a Hydra entry point.
+"""PPO training of one NNC or of a team of deputies, a Hydra entry point (docs/training.md, docs/teams.md).
 
-Usage::
+    python -m inspection.train +obs=all seed=3                   # the paper preset (Table 2)
+    python -m inspection.train +obs=all team=3 ppo=fast          # MAPPO: one policy shared by 3 deputies
+    python -m inspection.train -m +obs=none,all seed=0,1         # a sweep (docs/cluster.md: local2, slurm)
+    python -m inspection.train train.resume=outputs/train/<date>/<run>   # go on after a stop (exit status 75)
 
-    python -m inspection.train +obs=all seed=3                      # the paper preset (Table 2), 5e6 steps
-    python -m inspection.train +obs=none ppo=fast                   # the fast preset
-    python -m inspection.train +obs=all train.total_steps=30000     # a smaller budget
-    python -m inspection.train +obs=all env=act3 rta=on device=cuda
-    python -m inspection.train +obs=all team=3 ppo=fast                    # MAPPO: one policy shared by 3 deputies
-    python -m inspection.train +obs=all team=3 team.algorithm=ippo team.policy=per_deputy
-    python -m inspection.train -m +obs=all team=1,2,3 seed=0,1             # a sweep over team sizes and seeds
-    python -m inspection.train train.resume=outputs/train/<date>/<run>   # continue a killed run (the printed folder)
-    python -m inspection.train -m +obs=none,all seed=0,1            # a sweep, one job after the other
-    python -m inspection.train -m hydra/launcher=joblib hydra.launcher.n_jobs=2 +obs=none,all seed=0,1
-    python -m inspection.train -m hydra/launcher=local2 ...          # the same: conf/hydra/launcher/local2.yaml
-    python -m inspection.train -m hydra/launcher=slurm hydra.launcher.partition=<p> +obs=none,all seed='range(10)'
-
-PPO as the paper's RLlib PPO has it: torchrl's ``ClipPPOLoss`` in plain tensors (:func:`ppo_loss`) plus RLlib's
-adaptive KL penalty and clamped value loss; one iteration collects ``batch_size`` steps from ``num_envs`` envs
-(``inspection.collect.rollouts``), computes GAE with the collecting critic and runs ``epochs`` passes of
-minibatch Adam steps (:mod:`inspection.ppo`, the loop :mod:`inspection.trainer`). ``team=<M>`` trains a team with
-the same loop (:class:`inspection.team.train.Team`), ``train.population=K`` hands the job to
-:mod:`inspection.population`. The run folder gets
-TensorBoard events, an HPARAMS row, the custom-scalars layout and ``checkpoints/last.pt`` (atomic, an
-:class:`inspection.checkpoint.Checkpoint`); ``train.resume`` goes on from it.
-
-Ctrl-C, SIGTERM, SIGUSR1 and SIGUSR2 (submitit's, under Slurm) write the checkpoint at the end of the iteration in progress and end with one line
-that says how to go on, exit status 75.
-
-Semantics and why: docs/training.md#ppo-hyperparameters-table-2 (the loss, RLlib's terms, the presets),
-docs/training.md#what-a-run-writes (every tag, the HPARAMS row, the checkpoint),
-docs/training.md#populations-many-runs-in-one-process,
-docs/training.md#stopping-and-going-on (stops, budgets, refused writes, exit statuses).
+The loop is :mod:`inspection.trainer` (a team: :class:`inspection.team.train.Team`), the loss
+:mod:`inspection.ppo`; ``train.population=K`` trains K runs in one process (:mod:`inspection.population`). What
+a run writes, stops and exit statuses: docs/training.md#what-a-run-writes, docs/training.md#stopping-and-going-on.
 """
 
 from __future__ import annotations
