@@ -18,14 +18,13 @@ from torch.utils.tensorboard.summary import hparams
 from inspection.constants import TEAM_ALGORITHMS
 from inspection.env import GROUP
 from inspection.factory import Composition
-from inspection.networks import HIDDEN
 from inspection.ppo import Learner, make_learner
 from inspection.rollout import run_episodes, summarize
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
 from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
-from inspection.trainer import Run, finished_episodes
+from inspection.trainer import OneDeputy, Run, finished_episodes
 
 # the team metrics of inspection.rollout.episode_metrics that the curves show (min_pair_distance only for M > 1)
 TEAM_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "deputy_collision", "out_of_bounds", "length",
@@ -35,7 +34,7 @@ NESTED_KEYS = {"value": (GROUP, "state_value"),
                **{name: (GROUP, name) for name in ("reward", "done", "terminated", "advantage", "value_target")}}
 
 
-class Team:
+class Team(OneDeputy):
     """A team's run: ``cfg.team`` (M deputies, the policy's and critic's layout), the env of its composition (``env``
     with ``num_deputies`` and the ``transforms`` slots; ``rta=on``: the team filter in ``rta.mode``)."""
 
@@ -52,9 +51,6 @@ class Team:
         mode = self.mode if rta.discrete_dt is None else f"{self.mode} (discrete_dt={rta.discrete_dt:g})"
         self.settings = (f"obs={cfg.obs.variant} M={M} {team.algorithm} policy={team.policy} seed={cfg.seed} "
                          f"ppo={choices.get('ppo', '?')} rta={mode}")
-
-    def make_env(self, num_envs: int, device: torch.device, seed: int):
-        return self.composition.build(num_envs, device=device, seed=seed)
 
     def networks(self, device: torch.device) -> tuple[torch.nn.Module, torch.nn.Module]:
         ppo, team, obs = self.cfg.ppo, self.cfg.team, self.cfg.obs.variant
@@ -77,9 +73,8 @@ class Team:
 
     def checkpoint_fields(self, env) -> dict:
         team = self.cfg.team
-        return {"obs": self.cfg.obs.variant, "sun_angle_obs": self.cfg.obs.sun_angle_obs, "hidden": list(HIDDEN),
-                "composition": self.composition.to_dict(), "num_deputies": team.num_deputies,
-                "policy": team.policy, "algorithm": team.algorithm, "critic": TEAM_ALGORITHMS[team.algorithm]}
+        return {**super().checkpoint_fields(env), "num_deputies": team.num_deputies, "policy": team.policy,
+                "algorithm": team.algorithm, "critic": TEAM_ALGORITHMS[team.algorithm]}
 
     def hparams(self, writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
         """The run's HPARAMS row, named ``<obs> M<M> <algorithm> <policy> s<seed> <preset>``."""
