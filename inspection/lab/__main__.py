@@ -178,12 +178,6 @@ def duration(cfg: DictConfig, experiment: dict) -> float:
     return float(experiment["duration"] if cfg.duration is None else cfg.duration)
 
 
-def results_base(results: str, out: Path) -> Path:
-    """Where ``results=`` writes: a bare name into the run's folder ``out``, a path with a folder in it where it
-    says (the tracked ``results/`` only when asked for)."""
-    return Path(results) if Path(results).parent != Path(".") else out / results
-
-
 def run_team(cfg: DictConfig, experiment: dict, out: Path) -> dict:
     """A team's experiment with each of its ``rta_settings``: the numbers into ``<results>.json`` (stamped), the
     figure beside them; returns the summary per setting."""
@@ -211,7 +205,8 @@ def run_team(cfg: DictConfig, experiment: dict, out: Path) -> dict:
             "duration_space_s": float(flown[settings[0]]["time_space"][-1]), "seed": int(cfg.seed), "loop": cfg.loop,
             "estimator": None if estimator is None else dataclasses.asdict(estimator), "robust": bool(cfg.robust),
             "robust_sigmas": float(cfg.rta.robust_sigmas) if cfg.robust else None, "runs": summary}
-    base = results_base(cfg.results, out)
+    # a bare name into the run's folder, a path with a folder in it where it says (results/ only when asked for)
+    base = Path(cfg.results) if Path(cfg.results).parent != Path(".") else out / cfg.results
     path = write_results(f"{base}.json", data)
     if cfg.figures:
         figures.team_figure(flown, base, points=policy is not None)

@@ -319,11 +319,7 @@ def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = COLLISION_RAD
 
 def lqr_controller() -> Controller:
     """Experiment 2's LQR (``inspection.controllers``) to the origin as a ``Controller`` of the state it is given."""
-
-    def control(state: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
-        return lqr_control(state)
-
-    return control
+    return lambda state, observation: lqr_control(state)
 
 
 # ------------------------------------------------------------------ a team in the aviary (docs/teams.md)

@@ -153,8 +153,7 @@ def _pair_rows(position, velocity, params):
     n = dp / d.unsqueeze(-1)
     d_dot = (n * dv).sum(-1)
     gap = d - params.distance
-    root = torch.sign(gap) * torch.sqrt(2.0 * params.braking_acceleration * gap.abs())
-    h = root + d_dot
+    h = _braking_root(gap, params.braking_acceleration) + d_dot
     slope = params.braking_acceleration * d_dot / torch.sqrt(2.0 * params.braking_acceleration
                                                               * gap.abs().clamp_min(_MIN_DISTANCE))
     curvature = ((dv * dv).sum(-1) - d_dot**2) / d

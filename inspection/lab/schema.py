@@ -78,17 +78,6 @@ def _lab_problems(node, prefix: str) -> list[str]:
     return problems or _built(lambda: LabSetup.from_config(lab), None)
 
 
-def _estimator_problems(node, prefix: str, alternative: str = "") -> list[str]:
-    """The ``estimator`` block through ``EstimatorParams``, and ``robust`` only with the estimator's estimate."""
-    settings = OmegaConf.to_container(node.estimator, resolve=True)
-    settings.pop("enabled")
-    problems = _built(lambda: EstimatorParams(**settings), f"{prefix}estimator")
-    if node.robust and not node.estimator.enabled:
-        problems.append(f"robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true"
-                        f"{alternative}")
-    return problems
-
-
 @dataclass
 class ExperimentSchema:
     """conf/experiment/<name>.yaml: one of the paper's six experiments (docs/lab.md; ``id`` 1..6, one deputy at
@@ -150,8 +139,12 @@ class LabConfig(ProgressSchema):
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
-        problems = _lab_problems(node, prefix) + _estimator_problems(
-            node, prefix, " (or give fixed bounds: rta.robust_position_margin=<m> rta.robust_velocity_margin=<m/s>)")
+        estimator = OmegaConf.to_container(node.estimator, resolve=True)
+        estimator.pop("enabled")
+        problems = _lab_problems(node, prefix) + _built(lambda: EstimatorParams(**estimator), f"{prefix}estimator")
+        if node.robust and not node.estimator.enabled:
+            problems.append("robust=true widens the filter's margin by the estimator's sigma: add estimator.enabled=true"
+                            " (or give fixed bounds: rta.robust_position_margin=<m> rta.robust_velocity_margin=<m/s>)")
         if node.robust and not node.rta.robust_sigmas > 0:
             problems.append(f"rta.robust_sigmas must be > 0 with robust=true (the margin in multiples of each "
                             f"deputy's estimate sigma), got {node.rta.robust_sigmas!r}")
