@@ -51,13 +51,9 @@ class Member:
     folder: Path
 
 
-def population_size(cfg: DictConfig) -> int:
-    return int(cfg.train.get("population", 1) or 1)
-
-
 def member_configs(cfg: DictConfig) -> list[tuple[str, int, float | None, DictConfig]]:
     """(name, seed, value, config) per member: seeds ``seed .. seed+K-1``, or the grid's values at ``seed``."""
-    K, key = population_size(cfg), cfg.train.population_key
+    K, key = int(cfg.train.get("population", 1) or 1), cfg.train.population_key
     out = []
     for k in range(K):
         member = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
