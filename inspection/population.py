@@ -1,12 +1,6 @@
-"""Populations: K members of ``inspection.train`` trained in one process (docs/training.md#populations-many-runs-in-one-process).
-
-    python -m inspection.train +obs=all ppo=fast train.population=10                  # seeds 0..9
-    python -m inspection.train +obs=all ppo=fast train.population=3 train.population_key=ppo.lr \\
-        'train.population_values=[1e-4,2e-4,4e-4]'                                   # a grid at one seed
-
-A member is a run (an :class:`inspection.trainer.Recipe`) with its own folder and separate run's files; the members
-share one env of K × ``ppo.num_envs``, one collection and stacked networks (:class:`inspection.stacked.Stacked`).
-The population's state: ``<job>/checkpoints/population.pt`` (atomic, written before the members' files).
+"""Populations: K members of ``inspection.train`` trained in one process (``train.population=K``; what a member is,
+what it shares and how it resumes: docs/training.md#populations-many-runs-in-one-process). A member is a run (an
+:class:`inspection.trainer.Recipe`) with its own folder; the job's state is ``<job>/checkpoints/population.pt``.
 """
 
 from __future__ import annotations
@@ -57,13 +51,9 @@ class Member:
     folder: Path
 
 
-def population_size(cfg: DictConfig) -> int:
-    return int(cfg.train.get("population", 1) or 1)
-
-
 def member_configs(cfg: DictConfig) -> list[tuple[str, int, float | None, DictConfig]]:
     """(name, seed, value, config) per member: seeds ``seed .. seed+K-1``, or the grid's values at ``seed``."""
-    K, key = population_size(cfg), cfg.train.population_key
+    K, key = int(cfg.train.get("population", 1) or 1), cfg.train.population_key
     out = []
     for k in range(K):
         member = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
