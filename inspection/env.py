@@ -77,7 +77,7 @@ class InspectionEnv(EnvBase):
     | action † | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env; held for ``dt`` s |
     | observation † | ``observation`` [B, n] float64 (6 for "none", 11 for "all": the features of ``OBSERVATIONS``; the weighted task's ``weighted_<variant>`` end with p̂ and W: 10, 15), docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. A team's deputy i: its own vector (the team's n_p, the team's cluster nearest i), then per teammate, nearest first, (p_j − p_i)/100 and (v_j − v_i)/0.5: n + 6(M − 1). :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
     | state keys | ``position`` † [B, 3] m, ``velocity`` † [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool (a team's: any deputy's sight), ``num_inspected`` [B, 1], ``cluster_direction`` † [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1]; the weighted task's ``priority`` [B, 3] (p̂), ``weights`` [B, 99] and ``inspected_weight`` [B, 1] (W: the inspected points' weight sum); a team's ``first_seen_by`` [B, 99] int64 (the deputy that saw a point first, lowest index on a tie, −1 not yet), ``min_chief_distance`` and ``min_pair_distance`` [B, 1] m so far (+inf for M = 1) |
-    | per step | ``delta_v`` † [B, 1] m/s of this step, ``cost`` † [B, 6] (a team's [B, M, 6 + M − 1]) and ``cost_total`` († and the team's) [B, 1]: the rows' violations at the state (docs/training.md#costs), ``success``, ``crash`` (and †), ``out_of_bounds`` [B, 1] bool, a team's ``deputy_collision`` [B, 1], ``episode_delta_v`` (and †; the team's: the deputies' sum) and ``episode_reward`` † [B, 1] so far |
+    | per step | ``delta_v`` † [B, 1] m/s of this step, with ``costs=True`` ``cost`` † [B, 6] (a team's [B, M, 6 + M − 1]) and ``cost_total`` († and the team's) [B, 1]: the rows' violations at the state (docs/training.md#costs), ``success``, ``crash`` (and †), ``out_of_bounds`` [B, 1] bool, a team's ``deputy_collision`` [B, 1], ``episode_delta_v`` (and †; the team's: the deputies' sum) and ``episode_reward`` † [B, 1] so far |
     | reward † | named terms (:class:`inspection.task.RewardTerms`, :func:`inspection.task.step_reward`): "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s the attribute ``delta_v_scale`` (0-dim or [B, 1] float64: 0.001, unless training's curriculum sets it, docs/observations_and_reward.md); "weighted" (the weighted task's): (W_t − W_{t−1}) + 1 on success − 1 on crash − 0.001·Δv; or a mapping of the terms. A team's: its new points, any crash or deputy collision, and Δv the team's sum or each deputy's own (``team_delta_v``: the sum for "paper", own for "act3") |
     | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative, a team's deputy k also while within ``start_separation`` of deputy 0..k−1. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` († under the group) without ``_reset`` starts exactly at the given state (the weighted task's ``priority`` too, when given: drawn otherwise). The weighted task's directions are uniform on the sphere, p̂ too |
     | end | terminated: all 99 inspected (success; the weighted task's: W >= 0.95), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds), in a team any deputy's or a deputy collision (‖p_i − p_j‖ < ``collision_distance``); truncated: ``max_steps`` steps. A team's ``done``, ``terminated``, ``truncated`` [B, 1] are copied under the group |
@@ -94,7 +94,8 @@ class InspectionEnv(EnvBase):
                  max_steps: int = EPISODE_STEPS, dt: float = 10.0, sun_angle_obs: str = "wrapped",
                  sensor: bool | None = None, device: torch.device | str | None = None, seed: int | None = None,
                  num_deputies: int | None = None, collision_distance: float = 2 * DEPUTY_RADIUS,
-                 start_separation: float = START_SEPARATION, task: str = "inspection", half_weighted: bool = False):
+                 start_separation: float = START_SEPARATION, task: str = "inspection", half_weighted: bool = False,
+                 costs: bool = False):
         batch_size = check_batch_size(batch_size)
         if num_deputies is not None and (isinstance(num_deputies, bool) or not isinstance(num_deputies, int)
                                          or not 1 <= num_deputies <= MAX_DEPUTIES):
@@ -110,6 +111,7 @@ class InspectionEnv(EnvBase):
                              f"use task=weighted or new_weight: 0")
         check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
         check_choice("illumination", illumination, (True, False))
+        check_choice("costs", costs, (True, False))
         for name, value in (("crash_radius", crash_radius), ("collision_distance", collision_distance),
                             ("max_distance", max_distance), ("dt", dt)):
             check_positive(name, value)
@@ -122,7 +124,7 @@ class InspectionEnv(EnvBase):
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         super().__init__(batch_size=batch_size, device=device or "cpu")
         self.num_deputies, self.task = num_deputies, TASKS[task]
-        self.half_weighted = bool(half_weighted)
+        self.half_weighted, self.costs = bool(half_weighted), bool(costs)
         self.obs, self.illumination, self.reward_terms = obs, bool(illumination), terms
         # the reward as given, a name or its terms as plain data: what a checkpoint stores to rebuild the env
         self.reward = reward if isinstance(reward, str) else dataclasses.asdict(terms)
@@ -159,9 +161,9 @@ class InspectionEnv(EnvBase):
             "crash": flag(*D),
             "episode_delta_v": real(*D, 1),
             "episode_reward": real(*D, 1),
-            "cost": real(*D, 6 + (M or 1) - 1),  # the rows' violations (rta.cbf.constraint_costs)
-            "cost_total": real(*D, 1),
         }
+        if self.costs:  # the rows' violations (rta.cbf.constraint_costs): a learner's cost signal, asked for
+            deputy.update(cost=real(*D, 6 + (M or 1) - 1), cost_total=real(*D, 1))
         team = {
             "sun_angle": real(1),
             "inspected": Binary(n=P, shape=(*B, P), dtype=torch.bool, device=dev),
@@ -184,7 +186,7 @@ class InspectionEnv(EnvBase):
         if M:
             team.update(first_seen_by=Bounded(-1, M - 1, shape=(*B, P), dtype=torch.int64, device=dev),
                         episode_delta_v=real(1), min_chief_distance=real(1), min_pair_distance=real(1),
-                        deputy_collision=flag(), cost_total=real(1))
+                        deputy_collision=flag(), **({"cost_total": real(1)} if self.costs else {}))
             group = lambda specs: {GROUP: Composite(specs, shape=(*B, M), device=dev)}  # noqa: E731
             self.observation_spec = Composite(group(deputy), **team, shape=B, device=dev)
             self.state_spec = Composite({k: team[k].clone() for k in state + TEAM_STATE_KEYS},
@@ -392,8 +394,9 @@ class InspectionEnv(EnvBase):
         """A step's or reset's entries: one deputy's keys beside the rest at [n]; a team's under the group at
         [n, M], where its ends copy the team's."""
         deputies["observation"] = self._observation(team, deputies)
-        deputies["cost"], deputies["cost_total"], team["cost_total"] = constraint_costs(
-            torch.cat([deputies["position"], deputies["velocity"]], -1))
+        if self.costs:
+            deputies["cost"], deputies["cost_total"], team["cost_total"] = constraint_costs(
+                torch.cat([deputies["position"], deputies["velocity"]], -1))
         M = self.num_deputies
         if not M:
             return {**team, **deputies}

@@ -218,6 +218,7 @@ class EnvSchema:
 
     task: str = one_of(TASKS, "inspection")  # a key of task.TASKS: inspection | weighted (docs/tasks.md)
     half_weighted: bool = False  # the weighted task's: no weight on the far hemisphere
+    costs: bool = False  # each step's row violations as keys (docs/training.md#costs); on for learn=lagrangian
     reward: Any = MISSING  # a name of env.REWARDS (paper | act3 | weighted) or the terms: {new_point: 0.2, delta_v: 0.1, ...}
     illumination: bool = True
     crash_radius: float = number(gt=0)
@@ -438,6 +439,12 @@ class TrainConfig(RunSchema):
         if noise is not None and noise.get("enabled", True):
             return [f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={OmegaConf.to_container(noise)}"]
         return []
+
+
+def env_keywords(cfg: DictConfig) -> dict:
+    """The env keywords of a training config: its ``env``, the costs on where ``learn=lagrangian`` learns from them."""
+    env = OmegaConf.to_container(cfg.env, resolve=True)
+    return {**env, "costs": True} if str(cfg.learn.way) == "lagrangian" else env
 
 
 @dataclass

@@ -283,7 +283,7 @@ class OneDeputy:
 
     def __init__(self, cfg: DictConfig, choices: dict):
         self.cfg, obs = cfg, cfg.obs.variant
-        self.composition = Composition(obs, cfg.obs.sun_angle_obs, OmegaConf.to_container(cfg.env, resolve=True),
+        self.composition = Composition(obs, cfg.obs.sun_angle_obs, schema.env_keywords(cfg),
                                        OmegaConf.to_container(cfg.transforms, resolve=True))
         self.label = f"train obs={obs} seed={cfg.seed}"
         self.settings = (f"obs={obs} seed={cfg.seed} ppo={choices.get('ppo', '?')} "

@@ -59,7 +59,7 @@ def start(states, team: bool):
 
 def test_one_deputy_costs_are_zero_inside_and_the_violation_outside():
     states = INSIDE + OUTSIDE
-    td = InspectionEnv(batch_size=[len(states)], obs="none", seed=0).reset(start(states, team=False))
+    td = InspectionEnv(batch_size=[len(states)], obs="none", seed=0, costs=True).reset(start(states, team=False))
     expected = torch.tensor([violation(rows(p, v)) for p, v in states], dtype=torch.float64)
     assert td["cost"].shape == (len(states), 6)
     assert (td["cost"][: len(INSIDE)] == 0).all()
@@ -69,7 +69,7 @@ def test_one_deputy_costs_are_zero_inside_and_the_violation_outside():
 
 
 def test_the_cost_is_that_of_the_state_a_step_reaches():
-    env = InspectionEnv(batch_size=[len(OUTSIDE)], obs="none", seed=0)
+    env = InspectionEnv(batch_size=[len(OUTSIDE)], obs="none", seed=0, costs=True)
     td = env.reset(start(OUTSIDE, team=False))
     td["action"] = torch.tensor([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
     out = env.step(td)["next"]
@@ -78,7 +78,7 @@ def test_the_cost_is_that_of_the_state_a_step_reaches():
 
 
 def test_fresh_starts_cost_nothing():
-    td = InspectionEnv(batch_size=[256], obs="none", seed=3).reset()  # starts are drawn inside every row
+    td = InspectionEnv(batch_size=[256], obs="none", seed=3, costs=True).reset()  # starts are drawn inside every row
     assert (td["cost"] == 0).all() and (td["cost_total"] == 0).all()
 
 
@@ -87,7 +87,7 @@ def test_a_team_s_costs_hold_its_own_rows_and_its_pair_rows(M):
     # deputies 0 and 1 6 m apart and closing (their pair row violated), deputy 2 far from both and too fast
     deputies = [((60.0, 0.0, 0.0), (-0.05, 0.0, 0.0)), ((60.0, 6.0, 0.0), (0.0, -0.1, 0.0)),
                 ((0.0, 300.0, 0.0), (0.0, 0.0, 1.3))][:M]
-    td = InspectionEnv(batch_size=[1], obs="none", num_deputies=M, seed=0).reset(start(deputies, team=True))
+    td = InspectionEnv(batch_size=[1], obs="none", num_deputies=M, seed=0, costs=True).reset(start(deputies, team=True))
     cost = td[GROUP, "cost"][0]
     assert cost.shape == (M, 6 + M - 1)
     pairs = [[violation([pair_row(*deputies[i], *deputies[j])])[0] for j in range(M) if j != i] for i in range(M)]
@@ -99,3 +99,37 @@ def test_a_team_s_costs_hold_its_own_rows_and_its_pair_rows(M):
     torch.testing.assert_close(td[GROUP, "cost_total"][0], expected.sum(-1, keepdim=True), rtol=1e-9, atol=1e-12)
     own, pair_once = expected[:, :6].sum(), sum(pairs[i][j - 1] for i in range(M) for j in range(i + 1, M))
     torch.testing.assert_close(td["cost_total"][0], (own + pair_once).reshape(1), rtol=1e-9, atol=1e-12)
+
+
+def test_the_envs_value_only_costs_equal_the_filters_barriers():
+    """The env's fast path (values, no gradients) against the filter's own CBF objects, on states far out, at the
+    boundaries and near the chief's centre (the floors)."""
+    from inspection.rta.cbf import DeputyCollision, _pair_violations, barriers, paper_cbfs, violations
+
+    g = torch.Generator().manual_seed(5)
+    state = torch.cat([torch.randn(4000, 6, dtype=torch.float64, generator=g) * torch.tensor([300.0] * 3 + [2.0] * 3,
+                       dtype=torch.float64), torch.tensor([[10.0, 0, 0, 0, 0, 0], [0, 0, 0, 1, 1, 1],
+                                                           [1000.0, 0, 0, 1.0, 0, 0], [1e-12, 0, 0, 0, 0, 0]],
+                                                          dtype=torch.float64)])
+    assert torch.allclose(violations(state), barriers(state, paper_cbfs())[0].neg().clamp_min(0.0),
+                          rtol=1e-13, atol=1e-13)
+    pair = DeputyCollision(name="deputy_collision", alpha_linear=0.01, alpha_cubic=0.001)
+    assert torch.allclose(_pair_violations(state), pair.value_and_gradient(state)[0].neg().clamp_min(0.0),
+                          rtol=1e-13, atol=1e-13)
+
+
+def test_the_costs_are_there_only_when_asked_for_and_lagrangian_asks():
+    from inspection.runs import register_resolvers
+    from inspection.schema import env_keywords
+
+    for M in (None, 2):
+        keys = set(InspectionEnv(batch_size=[2], obs="none", num_deputies=M, seed=0).rollout(2).keys(True, True))
+        assert not [k for k in keys if "cost" in str(k)], keys
+    register_resolvers()
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create({"env": {"dt": 10.0}, "learn": {"way": "lagrangian"}})
+    assert env_keywords(cfg) == {"dt": 10.0, "costs": True}
+    assert env_keywords(OmegaConf.merge(cfg, {"learn": {"way": "env"}})) == {"dt": 10.0}
+    with pytest.raises(ValueError, match="costs must be one of"):
+        InspectionEnv(batch_size=[1], costs="yes")

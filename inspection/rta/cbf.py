@@ -315,15 +315,31 @@ def _alpha_terms(h: torch.Tensor, cbfs: tuple[CBF, ...]) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------- costs (docs/training.md, "Costs")
-_PAPER_CBFS = paper_cbfs()
-_PAIR = DeputyCollision(name="deputy_collision", alpha_linear=0.01, alpha_cubic=0.001)  # the team filter's pair entry
+def _signed_root(gap: torch.Tensor, a_max: float) -> torch.Tensor:
+    """:func:`_signed_sqrt_term`'s value alone."""
+    root = torch.sqrt((2.0 * a_max * gap.abs()).clamp_min(_SQRT_FLOOR))
+    return torch.where(gap >= 0, root, -root)
 
 
-def violations(state: torch.Tensor, cbfs: tuple[CBF, ...] = _PAPER_CBFS,
-               others: torch.Tensor | None = None) -> torch.Tensor:
-    """max(0, −h) [N, K] of the K entries ``cbfs`` (default h1..h6) at state [N, 6]: how far each row is from
-    holding, in its h's unit (h1..h3 m/s, h4..h6 m²/s²); 0 where h >= 0 (the bias left out, as in "safe")."""
-    return barriers(state, cbfs, others)[0].neg().clamp_min(0.0)
+def violations(state: torch.Tensor) -> torch.Tensor:
+    """max(0, −h) [N, 6] of the paper's h1..h6 (default constants) at state [N, 6]: how far each row is from
+    holding, in its h's unit (h1..h3 m/s, h4..h6 m²/s²); 0 where h >= 0 (the bias left out, as in "safe"). The
+    values of :func:`barriers` without their gradients: the env computes them every step."""
+    p, v = state[:, :3], state[:, 3:]
+    d2, v2 = (p * p).sum(-1), (v * v).sum(-1)
+    d = d2.sqrt()
+    v_r = (p * v).sum(-1) / d.clamp_min(_D_FLOOR)
+    h = torch.stack([_signed_root(d - COLLISION_RADIUS, A_MAX) + v_r, _signed_root(MAX_DISTANCE - d, A_MAX) - v_r,
+                     NU0 + NU1 * torch.sqrt(d2 + _H3_EPS) - torch.sqrt(v2 + _H3_EPS)], -1)
+    return torch.cat([h, V_MAX**2 - v * v], -1).neg().clamp_min(0.0)
+
+
+def _pair_violations(relative: torch.Tensor) -> torch.Tensor:
+    """max(0, −h) [N] of the pair barrier (:class:`DeputyCollision`, the team filter's constants) at Δx [N, 6]."""
+    p, v = relative[:, :3], relative[:, 3:]
+    d = torch.linalg.vector_norm(p, dim=-1)
+    h = _signed_root(d - COLLISION_RADIUS, 2.0 * A_MAX) + (p * v).sum(-1) / d.clamp_min(_D_FLOOR)
+    return h.neg().clamp_min(0.0)
 
 
 def constraint_costs(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -338,7 +354,7 @@ def constraint_costs(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, t
     own = violations(state.reshape(-1, 6)).reshape(B, M, 6)
     apart = ~torch.eye(M, dtype=torch.bool, device=state.device)
     relative = (state[:, :, None] - state[:, None])[:, apart]  # [B, M (M − 1), 6]: x_i − x_j, j ≠ i by row
-    pair = _PAIR.value_and_gradient(relative.reshape(-1, 6))[0].neg().clamp_min(0.0).reshape(B, M, M - 1)
+    pair = _pair_violations(relative.reshape(-1, 6)).reshape(B, M, M - 1)
     cost = torch.cat([own, pair], -1)
     # h_ij = h_ji exactly (it reads Δx and −Δx alike): the pair sum counts each pair twice
     total = own.sum((1, 2)).unsqueeze(-1) + pair.sum((1, 2)).unsqueeze(-1) / 2

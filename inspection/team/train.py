@@ -15,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
+from inspection import schema
 from inspection.constants import TEAM_ALGORITHMS
 from inspection.env import GROUP
 from inspection.factory import Composition
@@ -43,7 +44,7 @@ class Team(OneDeputy):
     def __init__(self, cfg: DictConfig, choices: dict):
         self.cfg, team, rta, M = cfg, cfg.team, cfg.rta, cfg.team.num_deputies
         self.composition = Composition(cfg.obs.variant, cfg.obs.sun_angle_obs,
-                                       {"num_deputies": M, **OmegaConf.to_container(cfg.env, resolve=True)},
+                                       {"num_deputies": M, **schema.env_keywords(cfg)},
                                        OmegaConf.to_container(cfg.transforms, resolve=True))
         self.mode = rta.mode if self.composition.enabled("rta") else "off"
         self.tags = TEAM_TAGS if M > 1 else TEAM_TAGS[:-1]  # no pair in a team of one (+inf)
