@@ -17,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from inspection import chief, dynamics
+from inspection import attitude, chief, dynamics
 from inspection.constants import EPISODE_STEPS, GROUP, MAX_DEPUTIES, MAX_DISTANCE
 from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.task import (
@@ -49,7 +49,10 @@ STATE_KEYS = ("sun_angle", "inspected", "num_inspected", "cluster_centers", "ste
 TEAM_STATE_KEYS = ("first_seen_by", "episode_delta_v", "min_chief_distance", "min_pair_distance")
 SENSOR_CACHE_KEYS = ("cluster_eligible", "cluster_settled")
 WEIGHTED_STATE_KEYS = ("priority", "weights", "inspected_weight")  # the weighted task's, the team's (docs/tasks.md)
+ATTITUDE_STATE_KEYS = ("quaternion", "angular_velocity")  # the sixdof task's, the deputy's
+START_RATE = 0.01  # rad/s: the sixdof task's start rates are U[-0.01, 0.01] per body axis
 ENDS = ("done", "terminated", "truncated")
+START_KEYS = ("position", "velocity", "sun_angle")  # what sample_initial_states draws, in order
 
 
 def check_positive(name: str, value) -> None:
@@ -108,6 +111,12 @@ class InspectionEnv(EnvBase):
         if terms.new_weight and not TASKS[task].weighted:
             raise ValueError(f"reward term new_weight pays the inspected weight, which task {task!r} has none of: "
                              f"use task=weighted or new_weight: 0")
+        if terms.facing and not TASKS[task].attitude:
+            raise ValueError(f"reward term facing pays pointing the camera, which task {task!r} has none of: "
+                             f"use task=sixdof or facing: 0")
+        if TASKS[task].attitude and num_deputies is not None:
+            raise ValueError(f"task {task!r} is one deputy's: num_deputies must be None (a team of 6-DOF deputies is "
+                             f"not built yet), got {num_deputies!r}")
         check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
         check_choice("illumination", illumination, (True, False))
         for name, value in (("crash_radius", crash_radius), ("collision_distance", collision_distance),
@@ -155,6 +164,8 @@ class InspectionEnv(EnvBase):
             "position": real(*D, 3),
             "velocity": real(*D, 3),
             "cluster_direction": Bounded(-1.0, 1.0, shape=(*B, *D, 3), dtype=f64, device=dev),
+            **({"quaternion": Bounded(-1.0, 1.0, shape=(*B, *D, 4), dtype=f64, device=dev),
+                "angular_velocity": real(*D, 3)} if self.task.attitude else {}),
             "delta_v": real(*D, 1),
             "crash": flag(*D),
             "episode_delta_v": real(*D, 1),
@@ -193,9 +204,11 @@ class InspectionEnv(EnvBase):
             self.done_spec = Composite(group(ends(M)), **ends(), shape=B, device=dev)
             return
         self.observation_spec = Composite({**deputy, **team}, shape=B, device=dev)
-        keys = DEPUTY_STATE_KEYS + state
+        keys = DEPUTY_STATE_KEYS + state + (ATTITUDE_STATE_KEYS if self.task.attitude else ())
         self.state_spec = Composite({k: self.observation_spec[k].clone() for k in keys}, shape=B, device=dev)
-        self.action_spec = Bounded(-dynamics.U_MAX, dynamics.U_MAX, shape=(*B, 3), dtype=torch.float32, device=dev)
+        box = torch.tensor([dynamics.U_MAX] * 3 + [attitude.TORQUE_MAX] * 3, dtype=torch.float32)[:self.task.action_size]
+        self.action_spec = Bounded(-box.expand(*B, -1), box.expand(*B, -1), shape=(*B, box.numel()),
+                                   dtype=torch.float32, device=dev)
         self.reward_spec = real(1)
         self.done_spec = Composite(ends(), shape=B, device=dev)
 
@@ -210,11 +223,20 @@ class InspectionEnv(EnvBase):
         return position, velocity, sun_angle
 
     def _initial(self, position: torch.Tensor, velocity: torch.Tensor, sun_angle: torch.Tensor,
-                 priority: torch.Tensor | None = None) -> dict:
+                 priority: torch.Tensor | None = None, quaternion: torch.Tensor | None = None,
+                 angular_velocity: torch.Tensor | None = None) -> dict:
         n, M = position.shape[0], self.num_deputies
         D = (M,) if M else ()
         zeros = lambda *s, dtype=torch.float64: torch.zeros(n, *s, dtype=dtype, device=self.device)  # noqa: E731
-        seen = self._seen(position, chief.lit(sun_angle, self.points) if self.illumination else None)
+        turn = {}
+        if self.task.attitude:  # drawn after the starts and p̂: a seed draws the weighted task's starts and p̂
+            draw_q, draw_rate = quaternion is None, angular_velocity is None
+            priority = unit_vectors(n, self.rng, self.device) if priority is None else priority
+            turn["quaternion"] = attitude.random_quaternion((n,), self.rng, device=self.device) if draw_q else quaternion
+            turn["angular_velocity"] = (START_RATE * (2 * torch.rand(n, 3, dtype=torch.float64, generator=self.rng,
+                                        device=self.device) - 1)) if draw_rate else angular_velocity
+        seen = self._seen(position, chief.lit(sun_angle, self.points) if self.illumination else None,
+                          turn.get("quaternion"))
         inspected = seen.any(1) if M else seen
         team = {
             "sun_angle": sun_angle,
@@ -229,7 +251,7 @@ class InspectionEnv(EnvBase):
             team.update(priority=priority, weights=weights, inspected_weight=self._weight(weights, inspected))
         team["success"] = team[self.task.success_key] >= self.task.success_at
         deputies = {"position": position, "velocity": velocity, "delta_v": zeros(*D, 1),
-                    "episode_delta_v": zeros(*D, 1), "episode_reward": zeros(*D, 1)}
+                    "episode_delta_v": zeros(*D, 1), "episode_reward": zeros(*D, 1), **turn}
         if M:
             team.update(first_seen_by=first_seer(seen, torch.full_like(inspected, -1, dtype=torch.int64)),
                         episode_delta_v=zeros(1),
@@ -254,8 +276,8 @@ class InspectionEnv(EnvBase):
                 group_mask = tensordict[GROUP, "_reset"].reshape(B, -1).any(-1)
                 mask = group_mask if mask is None else mask | group_mask
         if mask is None or mask.all():
-            start = given if given is not None else self.sample_initial_states(B)
-            return TensorDict(self._initial(*start), batch_size=self.batch_size, device=self.device)
+            start = given if given is not None else dict(zip(START_KEYS, self.sample_initial_states(B)))
+            return TensorDict(self._initial(**start), batch_size=self.batch_size, device=self.device)
         # A partial reset: new values for the flagged envs only. torchrl merges them into the running
         # batch with the same mask, so the other rows are the input's (or zeros where it has none).
         index = mask.nonzero().squeeze(-1)
@@ -265,8 +287,9 @@ class InspectionEnv(EnvBase):
         keys = out.keys(include_nested=True, leaves_only=True)
         out.update(tensordict.select(*keys, strict=False).clone())  # never write into the caller's tensors
         if index.numel():
-            start = [x[index] for x in given] if given is not None else self.sample_initial_states(index.numel())
-            for key, value in self._initial(*start).items():
+            start = ({k: x[index] for k, x in given.items()} if given is not None
+                     else dict(zip(START_KEYS, self.sample_initial_states(index.numel()))))
+            for key, value in self._initial(**start).items():
                 out[key][index] = value
         return out
 
@@ -279,14 +302,16 @@ class InspectionEnv(EnvBase):
             return self._key("position") in keys and "_reset" not in keys
         return super()._resolve_set_state(set_state, tensordict, select_reset_only)
 
-    def _given_state(self, td: TensorDictBase) -> tuple[torch.Tensor, ...]:
-        """(position, velocity, sun_angle) and, for the weighted task when ``td`` has it, ``priority`` (normalised)."""
+    def _given_state(self, td: TensorDictBase) -> dict[str, torch.Tensor]:
+        """{position, velocity, sun_angle} and what ``td`` has of the weighted task's ``priority`` and the sixdof
+        task's ``quaternion`` and ``angular_velocity`` (a direction and a rotation normalised)."""
         B, D = self.batch_size[0], (self.num_deputies,) if self.num_deputies else ()
         shapes = {self._key("position"): (B, *D, 3), self._key("velocity"): (B, *D, 3), "sun_angle": (B, 1)}
         needed = list(shapes)
-        if self.task.weighted and "priority" in td.keys():
-            shapes["priority"] = (B, 3)
-        values = []
+        optional = {"priority": 3} if self.task.weighted else {}
+        optional.update({"quaternion": 4, "angular_velocity": 3} if self.task.attitude else {})
+        shapes.update({k: (B, size) for k, size in optional.items() if k in td.keys()})
+        values = {}
         for key, shape in shapes.items():
             if key not in td.keys(include_nested=True):
                 raise ValueError(f"a reset to a given state needs {needed}; {key!r} is missing")
@@ -296,32 +321,41 @@ class InspectionEnv(EnvBase):
             value = value.to(device=self.device, dtype=torch.float64)
             if not torch.isfinite(value).all():
                 raise ValueError(f"{key} must be finite, got {value.tolist()}")
-            if key == "priority":
+            if key in ("priority", "quaternion"):
                 norm = torch.linalg.vector_norm(value, dim=-1, keepdim=True)
                 if not (norm > 0).all():
-                    raise ValueError(f"priority must be nonzero vectors (a direction), got {value.tolist()}")
+                    raise ValueError(f"{key} must be nonzero vectors (a {'direction' if key == 'priority' else 'rotation'}"
+                                     f"), got {value.tolist()}")
                 value = value / norm
-            values.append(value)
-        return tuple(values)
+            values[key[-1] if isinstance(key, tuple) else key] = value
+        return values
 
     # ----------------------------------------------------------------- step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         B, M = self.batch_size[0], self.num_deputies
         given = tensordict[GROUP] if M else tensordict  # the deputies' keys
-        action, shape = given["action"], ((B, M, 3) if M else (B, 3))
+        size = self.task.action_size
+        action, shape = given["action"], ((B, M, size) if M else (B, size))
         if tuple(action.shape) != shape:
-            raise ValueError(f"{self._key('action')} must have shape {list(shape)} (N), got {list(action.shape)}")
+            units = "N, then N·m" if self.task.attitude else "N"
+            raise ValueError(f"{self._key('action')} must have shape {list(shape)} ({units}), got {list(action.shape)}")
         if not torch.isfinite(action).all():
             bad = (~torch.isfinite(action)).any(-1).nonzero().squeeze(-1).tolist()
             raise ValueError(f"action must be finite; {'[team, deputy]' if M else 'envs'} {bad} got NaN or inf, the "
                              f"state was not advanced")
-        thrust = dynamics.clip_thrust(action.to(torch.float64))
-        state = torch.cat([given["position"], given["velocity"]], dim=-1)
-        state = dynamics.step(state.reshape(-1, 6), thrust.reshape(-1, 3), self.dt).reshape(state.shape)
-        position, velocity = state[..., :3], state[..., 3:]
+        thrust = dynamics.clip_thrust(action[..., :3].to(torch.float64))  # body axes for the sixdof task
+        turn = {}
+        if self.task.attitude:
+            state = torch.cat([given[k] for k in ("position", "velocity") + ATTITUDE_STATE_KEYS], dim=-1)
+            state = attitude.step(state, action.to(torch.float64), self.dt)
+            turn = {"quaternion": state[..., 6:10], "angular_velocity": state[..., 10:]}
+        else:
+            state = torch.cat([given["position"], given["velocity"]], dim=-1)
+            state = dynamics.step(state.reshape(-1, 6), thrust.reshape(-1, 3), self.dt).reshape(state.shape)
+        position, velocity = state[..., :3], state[..., 3:6]
         sun_angle = tensordict["sun_angle"] + dynamics.MEAN_MOTION * self.dt
         lit = chief.lit(sun_angle, self.points) if self.illumination else None
-        seen = self._seen(position, lit)
+        seen = self._seen(position, lit, turn.get("quaternion"))
         before = tensordict["inspected"]
         inspected = before | (seen.any(1) if M else seen)
         num_inspected = inspected.sum(-1, keepdim=True)
@@ -350,7 +384,11 @@ class InspectionEnv(EnvBase):
                                  new_weight.unsqueeze(1) if weighted else None).expand(B, M, 1)
             terminated = success | crash | collision | out_of_bounds
         else:
-            reward = step_reward(terms, new_points, delta_v, success, crash, scale, new_weight if weighted else None)
+            facing = None
+            if self.task.attitude:  # f: the boresight against the direction to the chief
+                facing = -(attitude.boresight(turn["quaternion"]) * position).sum(-1, keepdim=True) / distance.clamp_min(1e-12)
+            reward = step_reward(terms, new_points, delta_v, success, crash, scale, new_weight if weighted else None,
+                                 out_of_bounds, step_count * self.dt, facing)
             terminated = success | crash | out_of_bounds
         truncated = step_count >= self.max_steps
         done = terminated | truncated
@@ -374,6 +412,7 @@ class InspectionEnv(EnvBase):
             "episode_delta_v": given["episode_delta_v"] + delta_v,
             "episode_reward": given["episode_reward"] + reward,
             "reward": reward,
+            **turn,
         }
         if M:
             team.update(first_seen_by=first_seer(seen & ~before.unsqueeze(1), tensordict["first_seen_by"]),
@@ -403,10 +442,13 @@ class InspectionEnv(EnvBase):
         """W [n, 1]: the sum of ``weights`` [n, P] over the ``inspected`` [n, P] points."""
         return (weights * inspected).sum(-1, keepdim=True)
 
-    def _seen(self, position: torch.Tensor, lit: torch.Tensor | None) -> torch.Tensor:
+    def _seen(self, position: torch.Tensor, lit: torch.Tensor | None, quaternion: torch.Tensor | None = None) -> torch.Tensor:
         """[n, P] bool (a team's [n, M, P]): the points each deputy inspects from ``position`` [n, 3] ([n, M, 3])
-        under ``lit`` [n, P] (None: without illumination)."""
+        under ``lit`` [n, P] (None: without illumination); with the attitude ``quaternion`` [n, 4] only those its
+        camera sees (``attitude.inspectable``'s test, the lighting computed once)."""
         seen = chief.visible(position.reshape(-1, 3), self.points).reshape(*position.shape[:-1], -1)
+        if quaternion is not None:
+            seen = seen & attitude.in_view(position, quaternion, self.points)
         if lit is None:
             return seen
         return seen & (lit.unsqueeze(1) if self.num_deputies else lit)

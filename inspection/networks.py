@@ -18,7 +18,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from inspection.collect import Replace
 from inspection.rta.transform import safety_filter_of
-from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, check_choice, observation_size
+from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, action_size, check_choice, observation_size
 
 if TYPE_CHECKING:  # a policy holds its composition as data; the networks build no env
     from inspection.factory import Composition
@@ -26,7 +26,7 @@ if TYPE_CHECKING:  # a policy holds its composition as data; the networks build 
     from inspection.rta.transform import SafetyFilter
 
 HIDDEN = (256, 256)
-ACTION_SIZE = 3
+ACTION_SIZE = 3  # a thrust; a variant's task may act with more (task.action_size: the sixdof task's thrust and torque)
 
 
 def _normc_(linear: nn.Linear, std: float) -> nn.Linear:
@@ -49,11 +49,12 @@ def mlp(in_features: int, out_features: int, hidden: tuple[int, ...] = HIDDEN, o
 
 
 def policy_network(obs: str, hidden: tuple[int, ...] = HIDDEN, init_log_std: float = 0.0) -> nn.Sequential:
-    """observation [..., 6 | 11] -> [..., 6]: the 3 thrust means (N), then their log-std (initial bias
-    ``init_log_std``)."""
-    network = mlp(observation_size(obs), 2 * ACTION_SIZE, hidden)
+    """observation [..., 6 | 11] -> [..., 2a]: the a action means (a = 3 thrusts N; the sixdof task's 6: then 3
+    torques N·m), then their log-std (initial bias ``init_log_std``)."""
+    size = action_size(obs)
+    network = mlp(observation_size(obs), 2 * size, hidden)
     with torch.no_grad():
-        network[-1].bias[ACTION_SIZE:] = init_log_std
+        network[-1].bias[size:] = init_log_std
     return network
 
 
@@ -147,7 +148,7 @@ class DeterministicPolicy(nn.Module):
         self.network = network
         self.composition, self.clip = composition, clip
         self.obs, self.sun_angle_obs = composition.obs, composition.sun_angle_obs
-        self.observation_size = observation_size(self.obs)
+        self.observation_size, self.action_size = observation_size(self.obs), action_size(self.obs)
         self.config = dict(config or {})
         self.metadata = dict(metadata or {})
 
@@ -155,8 +156,8 @@ class DeterministicPolicy(nn.Module):
         if observation.shape[-1] != self.observation_size:
             raise ValueError(f"this policy was trained with obs={self.obs!r} ({self.observation_size} inputs), "
                              f"got an observation of shape {list(observation.shape)}")
-        mean = self.network(observation.to(torch.float32))[..., :ACTION_SIZE]
-        return mean.clamp(-1.0, 1.0) if self.clip else mean
+        mean = self.network(observation.to(torch.float32))[..., :self.action_size]
+        return mean.clamp(-1.0, 1.0) if self.clip else mean  # a torque past its box the env clips
 
 
 def with_way(learner: Learner, learn) -> Learner:

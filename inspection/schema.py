@@ -216,7 +216,7 @@ class ObsSchema:
 class EnvSchema:
     """conf/env/*.yaml: InspectionEnv's keywords."""
 
-    task: str = one_of(TASKS, "inspection")  # a key of task.TASKS: inspection | weighted (docs/tasks.md)
+    task: str = one_of(TASKS, "inspection")  # a key of task.TASKS: inspection | weighted | sixdof (docs/tasks.md)
     half_weighted: bool = False  # the weighted task's: no weight on the far hemisphere
     reward: Any = MISSING  # a name of env.REWARDS (paper | act3 | weighted) or the terms: {new_point: 0.2, delta_v: 0.1, ...}
     illumination: bool = True
@@ -232,6 +232,9 @@ class EnvSchema:
             terms = reward_terms(OmegaConf.to_container(node.reward) if OmegaConf.is_config(node.reward) else node.reward)
             if terms.new_weight and node.task in TASKS and not TASKS[node.task].weighted:
                 problems.append(f"{prefix}reward term new_weight needs a weighted task ({prefix}task=weighted), got "
+                                f"{prefix}task={node.task}")
+            if terms.facing and node.task in TASKS and not TASKS[node.task].attitude:
+                problems.append(f"{prefix}reward term facing needs the sixdof task ({prefix}task=sixdof), got "
                                 f"{prefix}task={node.task}")
         except ValueError as error:
             problems.append(f"{prefix}{error}")

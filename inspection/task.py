@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
-from inspection import chief
+from inspection import attitude, chief
 from inspection.rta.cbf import barrier_values
 
 SUN_ANGLE_OBS = ("wrapped", "unwrapped")
@@ -50,6 +50,9 @@ FEATURES = {
     "cluster_direction": Feature("cluster_direction", 3, 1.0),  # needs the k-means sensor
     "priority": Feature("priority", 3, 1.0),  # the weighted task's p̂, a unit vector
     "inspected_weight": Feature("inspected_weight", 1, 1.0),  # the weighted task's W in [0, 1]
+    # the sixdof task's: ω over the rate limit (1 at 2°/s), q a unit quaternion as it is
+    "angular_velocity": Feature("angular_velocity", 3, 1 / attitude.RATE_MAX),
+    "quaternion": Feature("quaternion", 4, 1.0),
 }
 
 
@@ -57,8 +60,10 @@ FEATURES = {
 class Task:
     """What differs between the tasks of the one env (docs/tasks.md), as data: the features observed after the
     variant's own, the default reward (a key of :data:`REWARDS`), the success rule (state key >= threshold), the start
-    directions (``angles``: uniform in azimuth and elevation angle; ``sphere``: uniform on the sphere) and whether
-    the points carry weights (``priority``, ``weights``, ``inspected_weight`` in the state)."""
+    directions (``angles``: uniform in azimuth and elevation angle; ``sphere``: uniform on the sphere), whether
+    the points carry weights (``priority``, ``weights``, ``inspected_weight`` in the state) and whether the deputy
+    has an attitude (``quaternion``, ``angular_velocity`` in the state, the action [thrust 3 N, torque 3 N·m] in body
+    axes, inspection by the camera: inspection.attitude)."""
 
     features: tuple[str, ...] = ()
     reward: str = "paper"
@@ -66,6 +71,12 @@ class Task:
     success_at: float = chief.NUM_POINTS
     starts: str = "angles"
     weighted: bool = False
+    attitude: bool = False
+
+    @property
+    def action_size(self) -> int:
+        """The action's length: thrust (3 N), then for a deputy with attitude its torque (3 N·m)."""
+        return 6 if self.attitude else 3
 
 
 WEIGHTED_SUCCESS = 0.95  # W at which the weighted task succeeds
@@ -74,6 +85,10 @@ TASKS: dict[str, Task] = {
     "inspection": Task(),  # the paper's: every point counts the same, success at all 99
     "weighted": Task(features=("priority", "inspected_weight"), reward="weighted", success_key="inspected_weight",
                      success_at=WEIGHTED_SUCCESS, starts="sphere", weighted=True),
+    # six degrees of freedom (docs/tasks.md): the weighted task's points, a camera to point, body thrust and torque
+    "sixdof": Task(features=("angular_velocity", "quaternion", "priority", "inspected_weight"), reward="sixdof",
+                   success_key="inspected_weight", success_at=WEIGHTED_SUCCESS, starts="sphere", weighted=True,
+                   attitude=True),
 }
 START_DIRECTIONS = ("angles", "sphere")
 
@@ -106,6 +121,12 @@ def task_variant(task: str, obs: str) -> str:
         plain = [v for v in OBSERVATIONS if variant_task(v) == "inspection"]
         check_choice("obs", obs, [v for v in plain if not TASKS[task].features or f"{task}_{v}" in OBSERVATIONS])
     return name
+
+
+def action_size(obs: str) -> int:
+    """The action's length for a policy that reads variant ``obs``: its task's (3, or 6 for ``sixdof_*``)."""
+    check_choice("obs", obs, OBSERVATIONS)
+    return TASKS[variant_task(obs)].action_size
 
 
 def observation_features(obs: str) -> tuple[Feature, ...]:
@@ -180,12 +201,15 @@ class RewardTerms:
     """The reward as named terms (docs/observations_and_reward.md); per step, for deputy i::
 
         new_point · (new points) + new_weight · (W_t − W_{t−1}) + success · [success] − crash · [crash] − delta_v · Δv
+        − out_of_bounds · [out of bounds] + live · [t ≤ live_until] + facing · exp(−(f − 1)² / facing_width)
 
     ``delta_v`` None: the act3 reward's adaptive scale s (:class:`AdaptiveDeltaVScale`) instead of a constant. In a
     team (docs/teams.md) the points are the team's and [crash] is any deputy's crash or a deputy collision;
     ``team_delta_v`` charges every deputy the team's Σ_j Δv_j (true) or deputy i its own Δv_i (false). One deputy:
     the same either way. ``new_weight``: the weighted task's (W the inspected weight, docs/tasks.md); [success] is the
-task's success rule."""
+task's success rule. The sixdof task's (docs/tasks.md): ``live`` per step while the time after the step
+t ≤ ``live_until`` s, and ``facing`` with f the cosine of the angle between the boresight and the direction to the
+chief (after the step)."""
 
     new_point: float
     delta_v: float | None
@@ -193,14 +217,22 @@ task's success rule."""
     crash: float = 0.0
     team_delta_v: bool = True
     new_weight: float = 0.0
+    out_of_bounds: float = 0.0
+    live: float = 0.0
+    live_until: float = 3000.0  # s
+    facing: float = 0.0
+    facing_width: float = 0.15
 
     def __post_init__(self):
-        for name in ("new_point", "new_weight", "success", "crash") + (("delta_v",) if self.delta_v is not None else ()):
+        for name in ("new_point", "new_weight", "success", "crash", "out_of_bounds", "live", "live_until", "facing",
+                     "facing_width") + (("delta_v",) if self.delta_v is not None else ()):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"reward term {name} must be a finite number, got {value!r}")
         if not isinstance(self.team_delta_v, bool):
             raise ValueError(f"reward term team_delta_v must be true or false, got {self.team_delta_v!r}")
+        if not self.facing_width > 0:
+            raise ValueError(f"reward term facing_width must be > 0, got {self.facing_width!r}")
 
 
 # The named rewards (``reward="paper"``); a mapping of RewardTerms' fields gives any other.
@@ -211,6 +243,10 @@ REWARDS: dict[str, RewardTerms] = {
     "act3": RewardTerms(new_point=0.01, delta_v=None, success=1.0, crash=1.0, team_delta_v=False),
     # the reference's weighted reward (docs/tasks.md): ΔW, 0.001 per m/s, +1 at W >= 0.95, −1 on a crash
     "weighted": RewardTerms(new_point=0.0, new_weight=1.0, delta_v=1e-3, success=1.0, crash=1.0, team_delta_v=False),
+    # the reference's 6-DOF reward (docs/tasks.md): its 0.005·Σ|u|/m·dt a step is 0.005 per m/s of thrust Δv (5x the
+    # weighted reward's), +0.001 a step for the first 3000 s, up to 0.0005 a step for facing the chief, −1 out of bounds
+    "sixdof": RewardTerms(new_point=0.0, new_weight=1.0, delta_v=5e-3, success=1.0, crash=1.0, team_delta_v=False,
+                          out_of_bounds=1.0, live=1e-3, live_until=3000.0, facing=5e-4, facing_width=0.15),
 }
 
 
@@ -232,10 +268,19 @@ def reward_terms(reward) -> RewardTerms:
 
 
 def step_reward(terms: RewardTerms, new_points: torch.Tensor, delta_v: torch.Tensor, success: torch.Tensor,
-                crash: torch.Tensor, delta_v_scale: torch.Tensor, new_weight: torch.Tensor | None = None) -> torch.Tensor:
+                crash: torch.Tensor, delta_v_scale: torch.Tensor, new_weight: torch.Tensor | None = None,
+                out_of_bounds: torch.Tensor | None = None, time: torch.Tensor | None = None,
+                facing: torch.Tensor | None = None) -> torch.Tensor:
     """One step's reward [..., 1] from the step's new points, Δv (m/s), success and crash flags [..., 1] (broadcast:
-    a team's [B, 1, 1] points and flags with its deputies' [B, M, 1] Δv) and the weighted task's W_t − W_{t−1}."""
+    a team's [B, 1, 1] points and flags with its deputies' [B, M, 1] Δv), the weighted task's W_t − W_{t−1} and the
+    sixdof task's out-of-bounds flag, time after the step (s) and facing cosine f [..., 1]."""
     reward = terms.new_point * new_points
+    if terms.out_of_bounds:
+        reward = reward - terms.out_of_bounds * out_of_bounds.double()
+    if terms.live:
+        reward = reward + terms.live * (time <= terms.live_until).double()
+    if terms.facing:
+        reward = reward + terms.facing * torch.exp(-((facing - 1.0) ** 2) / terms.facing_width)
     if terms.new_weight:
         reward = reward + terms.new_weight * new_weight
     if terms.success:
