@@ -203,7 +203,7 @@ def test_starts_and_priority_are_uniform_on_the_sphere():
 
 
 def test_bad_task_settings_are_refused_by_name():
-    with pytest.raises(ValueError, match=r"task must be one of \['inspection', 'weighted'\], got 'weigthed'"):
+    with pytest.raises(ValueError, match=r"task must be one of \['inspection', 'weighted', 'sixdof'\], got 'weigthed'"):
         InspectionEnv(1, task="weigthed")
     with pytest.raises(ValueError, match="reward term new_weight pays the inspected weight"):
         InspectionEnv(1, reward="weighted")
