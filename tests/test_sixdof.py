@@ -194,7 +194,9 @@ def test_a_given_start_is_kept_normalised_and_a_drawn_one_is_uniform():
     axis = Rotation.from_quat(many["quaternion"].numpy()).apply([1.0, 0.0, 0.0])
     assert np.abs(axis.mean(0)).max() < 0.02 and np.abs((axis**2).mean(0) - 1 / 3).max() < 0.01
     rate = many["angular_velocity"].numpy()
-    assert np.abs(rate).max() <= 0.01 and abs(np.abs(rate).mean() - 0.005) < 1e-4
+    # U[-0.01, 0.01] per axis: within the box, reaching both ends, mean 0 and mean |ω| 0.005
+    assert np.abs(rate).max() <= 0.01 and rate.min() < -0.0099 and rate.max() > 0.0099
+    assert np.abs(rate.mean(0)).max() < 1e-4 and abs(np.abs(rate).mean() - 0.005) < 1e-4
 
 
 @pytest.mark.parametrize("huge", [1e300, -1e300])
