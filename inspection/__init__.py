@@ -19,3 +19,6 @@ if "inspection/Inspection-v0" not in gymnasium.registry:
 if "inspection/WeightedInspection-v0" not in gymnasium.registry:  # the weighted task (docs/tasks.md)
     gymnasium.register(id="inspection/WeightedInspection-v0", entry_point="inspection.gym:InspectionGymEnv",
                        max_episode_steps=EPISODE_STEPS, kwargs={"task": "weighted"})
+if "inspection/SixDofInspection-v0" not in gymnasium.registry:  # the sixdof task (docs/tasks.md)
+    gymnasium.register(id="inspection/SixDofInspection-v0", entry_point="inspection.gym:InspectionGymEnv",
+                       max_episode_steps=EPISODE_STEPS, kwargs={"task": "sixdof"})

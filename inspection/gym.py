@@ -1,5 +1,5 @@
 """A gymnasium adapter: one unbatched numpy env, ``gymnasium.make("inspection/Inspection-v0", obs="all")`` (the weighted
-task: ``inspection/WeightedInspection-v0``, docs/tasks.md)."""
+task: ``inspection/WeightedInspection-v0``, the sixdof task: ``inspection/SixDofInspection-v0``, docs/tasks.md)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,14 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from inspection import chief, dynamics
+from inspection import attitude, chief, dynamics
 from inspection.env import InspectionEnv
 from inspection.factory import make_env
 from inspection.rollout import END_KEYS, episode_metrics
 from inspection.task import AdaptiveDeltaVScale, observation_features, observation_scale, observation_size
 
 START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box
+START_RATE_BOUND = 1.0  # rad/s per axis: the same for the sixdof task's body rates (its own are <= 0.01 rad/s)
 STEP_INFO_KEYS = ("num_inspected", "delta_v", "episode_delta_v", "success", "crash", "out_of_bounds", "step_count")
 RENDER_MODES = (None, "rgb_array")  # rgb_array: a top view of the deputy and the points it has seen
 RENDER_SIZE = 128  # pixels
@@ -39,8 +40,10 @@ def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUN
         radius = env.max_distance + speed * env.dt + acceleration * env.dt**2
     # θ_Sun wrapped: [-π, π); unwrapped: θ0 in [0, 2π) growing at n
     sun = (-math.pi, math.pi) if env.sun_angle_obs == "wrapped" else (0.0, 2.0 * math.pi + n * duration)
+    rate = START_RATE_BOUND + attitude.TORQUE_MAX / attitude.INERTIA * duration  # ω̇ = τ/J exactly (J = J·I)
     bounds = {"position": (-radius, radius), "velocity": (-speed, speed), "num_inspected": (0.0, float(chief.NUM_POINTS)),
-              "sun_angle": sun, "cluster_direction": (-1.0, 1.0), "priority": (-1.0, 1.0), "inspected_weight": (0.0, 1.0)}
+              "sun_angle": sun, "cluster_direction": (-1.0, 1.0), "priority": (-1.0, 1.0), "inspected_weight": (0.0, 1.0),
+              "quaternion": (-1.0, 1.0), "angular_velocity": (-rate, rate)}
     low, high = [], []
     for feature in observation_features(env.obs):
         low += [bounds[feature.key][0]] * feature.size
@@ -56,7 +59,7 @@ class InspectionGymEnv(gymnasium.Env):
     | | |
     |---|---|
     | observation | Box [6 | 11] float32, finite: :func:`observation_bounds` (for the env's own starts, and any within ``max_distance`` below 10 m/s) |
-    | action | Box [3] float32 in [-1, 1], thrust N (the env clips it) |
+    | action | Box [3] float32 in [-1, 1], thrust N (the env clips it); the sixdof task's Box [6]: body thrust in [-1, 1] N, then body torque in [-0.001, 0.001] N·m |
     | reward | the env's (``reward="paper"``: 0.1·(new points) − 0.1·Δv; ``reward="act3"``: its Δv scale s adapted by :attr:`curriculum` over this env's episodes, as training adapts it) |
     | info, every step | ``num_inspected``, ``delta_v`` (this step, m/s), ``episode_delta_v`` (m/s so far), ``success``, ``crash``, ``out_of_bounds``, ``step_count``, ``is_success`` (= ``success``: the key Stable-Baselines3 reads when an episode ends) |
     | info, the step that ends the episode | also ``episode_metrics``: :func:`inspection.rollout.episode_metrics` of it as floats (``num_inspected``, ``delta_v``, ``success``, ``reward`` (the paper's), ``return``, ``crash``, ``out_of_bounds``, ``length``), the numbers train and evaluate report |
@@ -84,7 +87,9 @@ class InspectionGymEnv(gymnasium.Env):
         low, high = observation_bounds(base)
         self.observation_space = gymnasium.spaces.Box(low, high, shape=(observation_size(base.obs),),
                                                       dtype=np.float32)
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        box = base.action_spec.space.high[0].numpy()  # [3] N, or the sixdof task's [6]: then N·m
+        self.action_space = gymnasium.spaces.Box(-box, box, dtype=np.float32)
+        self._action_size = box.shape[0]
         # the act3 reward's Δv curriculum (inspection.task.AdaptiveDeltaVScale), which inspection.train keeps as
         # its own state: here this env's, so a third-party learner trains on the same reward; None for a fixed Δv
         self.curriculum = AdaptiveDeltaVScale(base.device) if base.reward_terms.delta_v is None else None
@@ -105,7 +110,8 @@ class InspectionGymEnv(gymnasium.Env):
             self._env.set_seed(seed)
         start = None
         if options and "position" in options:
-            keys = ("position", "velocity", "sun_angle") + (("priority",) if "priority" in options else ())
+            keys = ("position", "velocity", "sun_angle") + tuple(k for k in ("priority", "quaternion", "angular_velocity")
+                                                                 if k in options)
             start = TensorDict({k: torch.as_tensor(options[k], dtype=torch.float64).reshape(1, -1) for k in keys},
                                batch_size=[1])
         self._td = self._env.reset(start, set_state=True) if start is not None else self._env.reset()
@@ -134,7 +140,7 @@ class InspectionGymEnv(gymnasium.Env):
     def step(self, action):
         if self._td is None:
             raise RuntimeError("call reset() before step()")
-        action = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, 3)
+        action = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, self._action_size)
         self._td["action"] = action
         out = self._env.step(self._td)["next"]
         if self.curriculum is not None:

@@ -250,3 +250,30 @@ def test_training_on_the_sixdof_task_writes_a_checkpoint_that_evaluates(tmp_path
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
     assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
+
+
+@pytest.mark.parametrize("obs, size", [("none", 17), ("all", 22)])
+def test_sixdof_inspection_v0_passes_gymnasiums_and_sb3s_checkers(obs, size):
+    import warnings
+
+    import gymnasium
+    import gymnasium.utils.env_checker
+
+    import inspection  # noqa: F401  (registers the gymnasium envs)
+
+    env = gymnasium.make("inspection/SixDofInspection-v0", obs=obs)
+    gymnasium.utils.env_checker.check_env(env.unwrapped)
+    sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3.check_env(env.unwrapped, warn=True)
+    # the one advice: the torque box is N·m, not [-1, 1] (gymnasium.wrappers.RescaleAction gives that)
+    assert [str(w.message)[:40] for w in caught] == ["We recommend you to use a symmetric and "]
+    space, action = env.observation_space, env.action_space
+    assert space.shape == (size,) and np.isfinite(space.low).all() and np.isfinite(space.high).all()
+    assert action.shape == (6,) and (action.high == np.float32([1, 1, 1, 1e-3, 1e-3, 1e-3])).all()
+    o, info = env.reset(seed=0, options={"position": [60.0, 0.0, 0.0], "velocity": [0.0] * 3, "sun_angle": [0.5],
+                                         "quaternion": [0.0, 0.0, 1.0, 0.0], "angular_velocity": [0.0, 0.0, 0.01]})
+    assert space.contains(o) and o[-11:-8] == pytest.approx([0, 0, 0.01 / (math.pi / 90)]) and info["num_inspected"] > 0
+    o, r, terminated, truncated, info = env.step(np.zeros(6, dtype=np.float32))
+    assert space.contains(o) and info["is_success"] is False and "inspected_weight" in info
