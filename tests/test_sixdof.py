@@ -225,6 +225,26 @@ def test_what_the_task_cannot_do_is_refused_by_name():
         InspectionEnv(1, task="sixdof", num_deputies=2)
     with pytest.raises(ValueError, match="reward term facing pays pointing the camera"):
         InspectionEnv(1, task="weighted", reward="sixdof")
+    from inspection.factory import Composition
+
+    on = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
+    with pytest.raises(ValueError, match=r"rta=on filters a thrust of 3 entries; task=sixdof .* use rta=off"):
+        Composition("sixdof_all", env={"task": "sixdof"}, transforms={"rta": on})  # every entry point's composition
+    Composition("sixdof_all", env={"task": "sixdof"}, transforms={"rta": {**on, "enabled": False}})
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("override, line", [
+    ("rta=on", "error: rta=on filters a thrust of 3 entries; task=sixdof acts with thrust and torque (6)"),
+    ("team=3", "error: env.task=sixdof is one deputy's so far, got team=3: use team=none"),
+])
+def test_train_refuses_what_the_task_lacks_in_one_line_before_any_work(tmp_path, override, line):
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
+    out = subprocess.run([sys.executable, "-m", "inspection.train", "+obs=all", "env=sixdof", override,
+                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2 and not (tmp_path / "run" / "checkpoints").exists()
+    assert line in out.stdout + out.stderr, out.stderr[-2000:]
 
 
 @pytest.mark.integration
