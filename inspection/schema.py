@@ -38,7 +38,7 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, PENALTY_KINDS, TEAM_ALGORITHMS, TEAM_POLICIES
-from inspection.factory import LAB_NOISE_ON_A_TEAM
+from inspection.factory import LAB_NOISE_ON_A_TEAM, NO_ATTITUDE_FILTER
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
@@ -216,7 +216,7 @@ class ObsSchema:
 class EnvSchema:
     """conf/env/*.yaml: InspectionEnv's keywords."""
 
-    task: str = one_of(TASKS, "inspection")  # a key of task.TASKS: inspection | weighted (docs/tasks.md)
+    task: str = one_of(TASKS, "inspection")  # a key of task.TASKS: inspection | weighted | sixdof (docs/tasks.md)
     half_weighted: bool = False  # the weighted task's: no weight on the far hemisphere
     costs: bool = False  # each step's row violations as keys (docs/training.md#costs); on for learn=lagrangian
     reward: Any = MISSING  # a name of env.REWARDS (paper | act3 | weighted) or the terms: {new_point: 0.2, delta_v: 0.1, ...}
@@ -233,6 +233,9 @@ class EnvSchema:
             terms = reward_terms(OmegaConf.to_container(node.reward) if OmegaConf.is_config(node.reward) else node.reward)
             if terms.new_weight and node.task in TASKS and not TASKS[node.task].weighted:
                 problems.append(f"{prefix}reward term new_weight needs a weighted task ({prefix}task=weighted), got "
+                                f"{prefix}task={node.task}")
+            if terms.facing and node.task in TASKS and not TASKS[node.task].attitude:
+                problems.append(f"{prefix}reward term facing needs the sixdof task ({prefix}task=sixdof), got "
                                 f"{prefix}task={node.task}")
         except ValueError as error:
             problems.append(f"{prefix}{error}")
@@ -420,6 +423,12 @@ class TrainConfig(RunSchema):
         if envs > MAX_BATCH:
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
+        if node.env.task in TASKS and TASKS[node.env.task].attitude:  # one deputy, no filter yet (docs/tasks.md)
+            filtered = node.transforms.get("rta")
+            if filtered is not None and filtered.get("enabled", True):
+                return [NO_ATTITUDE_FILTER]
+            if node.team.num_deputies is not None:
+                return [f"env.task={node.env.task} is one deputy's so far, got team={node.team.num_deputies}: use team=none"]
         if str(node.learn.way) in FILTERED_WAYS:
             way, filtered = node.learn.way, node.transforms.get("rta")
             if filtered is None or not filtered.get("enabled", True):
