@@ -43,7 +43,7 @@ from inspection.rta.transform import SETTINGS as RTA_SETTINGS
 from inspection.rta.transform import resolved_settings
 from inspection.runs import atomic_text, cli, discarded_on_failure, lock_run, one_line_errors, register_resolvers, shown
 from inspection.selection import METRICS, run_info, select, table3
-from inspection.task import REWARDS, TASKS
+from inspection.task import TASKS
 from inspection.tensorboard import write_evaluation_events
 
 log = logging.getLogger(__name__)
@@ -157,7 +157,10 @@ def _read_run(run: Path, settings: EvaluationSettings):
     (read once); a stored composition that is not data, or that the settings cannot replay, is refused here."""
     checkpoint = load_checkpoint(run)
     if not is_team(checkpoint):
-        return read_policy(checkpoint, settings.obs, trusted=settings.trusted)
+        policy = read_policy(checkpoint, settings.obs, trusted=settings.trusted)
+        for rta in resolved_settings(settings.rta):  # e.g. the filter on a 6-DOF run: one line now, not mid-evaluation
+            settings.composition(policy.composition, rta)
+        return policy
     from inspection.team.checkpoint import read_team_policy
 
     team = TeamRun(*read_team_policy(checkpoint, trusted=settings.trusted), checkpoint)
@@ -204,8 +207,8 @@ def on_its_task(env: Mapping, stored: Mapping) -> dict:
     own (docs/tasks.md); the rest (crash radius, bound, steps) is the evaluation's common footing."""
     task = stored.get("task", "inspection")
     env = {k: v for k, v in env.items() if k not in TASK_KEYS}
-    named = env.get("reward")
-    if isinstance(named, str) and TASKS[task].weighted != bool(REWARDS[named].new_weight):
+    made_for = {t.reward: name for name, t in TASKS.items()}  # a task's own reward; the rest (act3) the paper task's
+    if isinstance(env.get("reward"), str) and made_for.get(env["reward"], "inspection") != task:
         env["reward"] = TASKS[task].reward
     return {**env, **{k: stored[k] for k in TASK_KEYS if k in stored}}
 

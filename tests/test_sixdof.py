@@ -270,6 +270,13 @@ def test_training_on_the_sixdof_task_writes_a_checkpoint_that_evaluates(tmp_path
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
     assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
+    # the default settings hold the filter on, which a 6-DOF run has none of yet: refused before any episode
+    refused = subprocess.run(
+        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8", "figures=false",
+         "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval2'}"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "task=sixdof" in refused.stderr, refused.stdout[-2000:] + refused.stderr[-3000:]
+    assert "setting 1/" not in refused.stdout + refused.stderr
 
 
 @pytest.mark.parametrize("obs, size", [("none", 17), ("all", 22)])

@@ -296,5 +296,7 @@ def test_an_evaluation_keeps_a_runs_task_and_gives_it_its_tasks_reward():
     assert on_its_task({**paper, "reward": "act3"}, weighted)["reward"] == "weighted"
     assert on_its_task({**paper, "reward": {"new_weight": 2.0, "new_point": 0}}, weighted)["reward"] == \
         {"new_weight": 2.0, "new_point": 0}  # a mapping is the user's own: kept
+    assert on_its_task(paper, {**weighted, "task": "sixdof"})["reward"] == "sixdof"
+    assert on_its_task({**paper, "reward": "act3"}, {"task": "inspection"})["reward"] == "act3"
     assert on_its_task({**weighted, "reward": "weighted"}, {"reward": "act3"}) == \
         {"reward": "paper", "crash_radius": 15.0}  # an earlier run (no task stored): the paper's task
