@@ -22,3 +22,9 @@ def test_every_relative_link_resolves(page):
         if not path.exists():
             missing.append(target)
     assert not missing, f"{page.relative_to(ROOT)} links to files that are not in the repository: {missing}"
+
+
+def test_docs_stay_a_reference_of_at_most_110k_characters():
+    """docs/ says what the code computes (issue 33's bound): a page that grows past it is narrative, not reference."""
+    sizes = {page.name: len(page.read_text(encoding="utf-8")) for page in (ROOT / "docs").glob("*.md")}
+    assert sum(sizes.values()) <= 110_000, sorted(sizes.items(), key=lambda item: -item[1])[:4]
