@@ -64,6 +64,43 @@ def sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return G / scale[..., None], b / scale, impossible
 
 
+def axis_bounds(G: torch.Tensor, b: torch.Tensor, rows: torch.Tensor, axes: torch.Tensor,
+                u_max: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows ``rows`` [R] of G u <= b (G [N, K, 3], b [N, K]), each acting on control axis ``axes`` [R] only, folded with
+    the box |u_j| <= u_max into bounds ``(lower, upper)`` [N, 3] within [-2 u_max, 2 u_max] (same feasible set)."""
+    N = G.shape[0]
+    full = G.new_full((N, 3), u_max)
+    if rows.numel() == 0:
+        return -full, full
+    coef = G[:, rows, axes]  # [N, R]: each row's coefficient on its axis
+    rhs = b[:, rows]
+    ratio = (rhs / torch.where(coef != 0, coef, torch.ones_like(coef))).clamp(-2 * u_max, 2 * u_max)
+    index = axes.expand(N, -1)
+    upper = full.scatter_reduce(1, index, torch.where(coef > 0, ratio, full[:, :1]), "amin", include_self=True)
+    lower = (-full).scatter_reduce(1, index, torch.where(coef < 0, ratio, -full[:, :1]), "amax", include_self=True)
+    # a zero row with a negative right-hand side can never hold: empty the axis
+    dead = torch.zeros_like(full, dtype=torch.bool).scatter_reduce(1, index, (coef == 0) & (rhs < 0), "amax",
+                                                                   include_self=True)
+    return torch.where(dead, full, lower), torch.where(dead, -full, upper)
+
+
+def fall_back(u: torch.Tensor, infeasible: torch.Tensor, G: torch.Tensor, b: torch.Tensor, impossible: torch.Tensor,
+              u_des: torch.Tensor, weights: torch.Tensor, u_max: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """A QP's answer u [N, 3] where feasible, the least-violation control of all rows (G [N, M, 3], b [N, M], less the
+    ``impossible`` ones of ``sane_rows``; ``weights`` [M]) where ``infeasible`` [N], and 0 flagged where not finite:
+    ``(u, infeasible)`` (docs/filter.md, "Least-violation fallback")."""
+    if infeasible.any():
+        idx = infeasible.nonzero()[:, 0]
+        # a row no control can change (non-finite at this state) takes no part in the least violation
+        b_fb = torch.where(impossible, torch.zeros_like(b), b)
+        u = u.index_put((idx,), solve_min_violation(G[idx], b_fb[idx], u_des[idx], weights, u_max))
+    lost = ~torch.isfinite(u).all(-1)
+    if bool(lost.any()):
+        u = torch.where(lost[:, None], torch.zeros_like(u), u)
+        infeasible = infeasible | lost
+    return u, infeasible
+
+
 class InspectionRTA(nn.Module):
     """``rta(state [N, 6], u_des [N, 3] N, others=None)`` -> TensorDict [N] of ``action`` [N, 3] N (in the box),
     ``intervened`` [N] (||u_des - action|| > ``intervention_tol`` N), ``infeasible`` [N] (``action`` is then the
@@ -200,23 +237,7 @@ class InspectionRTA(nn.Module):
     def bounds_from_axis_rows(self, G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The rows of ``continuous_rows`` (G [N, K, 3], b [N, K]) that act on one control axis, folded with the box
         into bounds ``(lower, upper)`` [N, 3] N within [-2 u_max, 2 u_max] (same feasible set and optimum)."""
-        N = G.shape[0]
-        full = G.new_full((N, 3), self.u_max)
-        if not self._axis_rows:
-            return -full, full
-        rows, axes = (t.to(G.device) for t in self._axis_index)
-        coef = G[:, rows, axes]  # [N, R]: each row's coefficient on its axis
-        rhs = b[:, rows]
-        ratio = (rhs / torch.where(coef != 0, coef, torch.ones_like(coef))).clamp(-2 * self.u_max, 2 * self.u_max)
-        index = axes.expand(N, -1)
-        upper = full.scatter_reduce(1, index, torch.where(coef > 0, ratio, full[:, :1]), "amin", include_self=True)
-        lower = (-full).scatter_reduce(1, index, torch.where(coef < 0, ratio, -full[:, :1]), "amax", include_self=True)
-        # a zero row with a negative right-hand side can never hold: empty the axis
-        dead = torch.zeros_like(full, dtype=torch.bool).scatter_reduce(1, index, (coef == 0) & (rhs < 0), "amax",
-                                                                       include_self=True)
-        upper = torch.where(dead, -full, upper)
-        lower = torch.where(dead, full, lower)
-        return lower, upper
+        return axis_bounds(G, b, *(t.to(G.device) for t in self._axis_index), self.u_max)
 
     def solve(self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
               weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -243,19 +264,8 @@ class InspectionRTA(nn.Module):
             bf = torch.cat([b, b.new_full((N, 6), self.u_max)], 1)
             u, feasible = solve_qp_qpth(Gf, bf, u_des)
             active = torch.full_like(u, -1, dtype=torch.long)
-        infeasible = ~feasible
-        if infeasible.any():
-            idx = infeasible.nonzero()[:, 0]
-            if weights is None:
-                weights = self.violation_weights if continuous else self.discrete_weights
-            # a row no control can change (non-finite at this state) takes no part in the least violation
-            b_fb = torch.where(impossible, torch.zeros_like(b), b)
-            u_fb = solve_min_violation(G[idx], b_fb[idx], u_des[idx], weights, self.u_max)
-            u = u.index_put((idx,), u_fb)
-        lost = ~torch.isfinite(u).all(-1)
-        if bool(lost.any()):
-            u = torch.where(lost[:, None], torch.zeros_like(u), u)
-            infeasible = infeasible | lost
+        u, infeasible = fall_back(u, ~feasible, G, b, impossible, u_des, weights if weights is not None else (
+            self.violation_weights if continuous else self.discrete_weights), self.u_max)
         return u, infeasible, torch.where(infeasible[:, None], torch.full_like(active, -1), active)
 
     def forward(self, state: torch.Tensor, u_des: torch.Tensor, others: torch.Tensor | None = None) -> TensorDict:
