@@ -17,12 +17,14 @@ from torch import nn
 
 from inspection import attitude, dynamics
 from inspection.rta.attitude import AttitudeParams, thrust_rows, torque_rows
-from inspection.rta.cbf import check_tensor
+from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, check_tensor
 from inspection.rta.filter import InspectionRTA, axis_bounds, fall_back, sane_rows
 from inspection.rta.qp import solve_qp_exact
 
 FILTER_DT = 0.5  # s: the filter's period inside the agent's 10 s hold (docs/filter.md, "Six degrees of freedom")
 SUN_MARGIN = math.radians(0.5)  # rad: added to the keep-out cone in the rows, covering one hold of FILTER_DT
+# m: added to the chief's collision radius in the thrust rows, covering the hold (the thrust turns with the body)
+COLLISION_MARGIN = 0.05
 # least-violation priorities of the torque rows (rate x, y, z, Sun): the rate limit is kept longer, as it bounds
 # how fast the boresight can swing toward the Sun
 TORQUE_WEIGHTS = (10.0, 10.0, 10.0, 1.0)
@@ -35,7 +37,8 @@ class SixDofRTA(nn.Module):
     ``torque_infeasible`` apart: the least-violation control there) and ``h`` [N, 10] (§6's six, the three rates,
     the Sun's h1).
 
-    ``translation``: the ``InspectionRTA`` whose rows, weights and tolerance the thrust takes (its continuous rows);
+    ``translation``: the ``InspectionRTA`` whose rows, weights and tolerance the thrust takes (its continuous rows;
+    default: the paper's six with the collision radius COLLISION_MARGIN larger);
     ``params``: the attitude rows' constants; ``sun_margin`` rad is added to ``params.keep_out`` in the rows.
     NaN or inf in any input is refused (ValueError); finite commands of any size are clipped first.
     """
@@ -43,7 +46,8 @@ class SixDofRTA(nn.Module):
     def __init__(self, translation: InspectionRTA | None = None, params: AttitudeParams = AttitudeParams(),
                  sun_margin: float = SUN_MARGIN, torque_max: float = attitude.TORQUE_MAX):
         super().__init__()
-        self.translation = translation if translation is not None else InspectionRTA()
+        self.translation = translation if translation is not None else InspectionRTA(
+            CBFParams(collision_radius=COLLISION_RADIUS + COLLISION_MARGIN))
         if self.translation.discrete_dt is not None or self.translation.solver != "exact":
             raise ValueError("SixDofRTA takes the translational filter's continuous rows and exact solver, got "
                              f"{self.translation.extra_repr()}")
@@ -78,7 +82,8 @@ class SixDofRTA(nn.Module):
         target = torque / self.torque_max
         u, feasible, _ = solve_qp_exact(G[:, 3:], b[:, 3:], target, lower, upper)
         u, infeasible = fall_back(u, ~feasible, G, b, impossible, target, self.torque_weights, 1.0)
-        return u * self.torque_max, infeasible, h
+        # the command kept (no row active) is returned as given, not rescaled twice
+        return torch.where(u == target, torque, u * self.torque_max), infeasible, h
 
     def forward(self, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor) -> TensorDict:
         """Filter ``action`` [N, 6] at ``state`` [N, 13] and ``sun_angle`` [N, 1] rad, float64 (class doc)."""
