@@ -194,7 +194,8 @@ def test_a_tiny_run_writes_team_and_deputy_curves_and_a_checkpoint(tiny_run):
     composition = checkpoint["composition"]  # as one deputy's: the env keywords and the transform slots
     assert (composition["obs"], composition["sun_angle_obs"]) == ("all", "wrapped")
     assert composition["env"] == {"num_deputies": 3, "reward": "paper", "illumination": True, "crash_radius": 10.0,
-                                  "max_distance": 1000.0, "max_steps": 20, "dt": 10.0}
+                                  "max_distance": 1000.0, "max_steps": 20, "dt": 10.0, "task": "inspection",
+                                  "half_weighted": False, "costs": False}
     assert [(slot, spec["enabled"]) for slot, spec in composition["transforms"].items()] == [("lab_noise", False),
                                                                                             ("rta", False)]
     assert {"optimizer", "kl_coeff", "rng", "value", "state_dict", "config", "choices"} <= checkpoint.keys()
