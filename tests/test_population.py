@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 QUIET = ["progress=false", "num_threads=1"]
 
 
-BARE = {"seed": 0, "env": {}, "transforms": {}}  # the one deputy's recipe of a hand-made config: the paper env
+BARE = {"seed": 0, "env": {}, "transforms": {}, "learn": {"way": "env"}}  # a hand-made config: the paper env
 
 
 def members(K=3, obs="all", seed=0):
