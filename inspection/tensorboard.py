@@ -26,7 +26,7 @@ HPARAMS_METRICS = (
 )
 HISTOGRAM_KEYS = ("reward", "num_inspected", "delta_v", "min_distance")
 # shown by default (TensorBoard shows five, those marked "differs" first)
-HPARAMS_SHOWN = ("obs", "seed", "preset", "env", "rta")
+HPARAMS_SHOWN = ("obs", "seed", "preset", "env", "rta", "learn")
 _SHORT = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV", "success": "success"}
 
 
@@ -58,7 +58,8 @@ def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device:
     values = {
         "name": label, "obs": cfg.obs.variant, "seed": cfg.seed, "preset": choices.get("ppo", "?"),
         "env": choices.get("env", "?"), "rta": choices.get("rta", "on" if cfg.rta.enabled else "off"),
-        "lab_noise": choices.get("lab_noise", "off"), "reward": cfg.env.reward if isinstance(cfg.env.reward, str) else "custom", "num_envs": ppo.num_envs,
+        "learn": choices.get("learn", "env"), "lab_noise": choices.get("lab_noise", "off"),
+        "reward": cfg.env.reward if isinstance(cfg.env.reward, str) else "custom", "num_envs": ppo.num_envs,
         "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size, "epochs": ppo.epochs, "lr": ppo.lr,
         "total_steps": cfg.train.total_steps, "device": str(device), "sun_angle_obs": cfg.obs.sun_angle_obs,
     }

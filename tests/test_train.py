@@ -144,6 +144,7 @@ def test_hparams_row_holds_the_preset_a_short_trial_id_and_both_evaluations(trai
     hp = start.hparams
     assert (hp["name"].string_value, hp["obs"].string_value, hp["preset"].string_value) == ("all s3 paper", "all", "paper")
     assert (hp["env"].string_value, hp["rta"].string_value, int(hp["seed"].number_value)) == ("paper", "off", 3)
+    assert hp["learn"].string_value == "env"  # how it learned with the filter: a column of the study's comparison
     experiment = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
     metrics = [m.name.tag for m in experiment.metric_infos]
     assert metrics == list(HPARAMS_METRICS)
@@ -151,7 +152,7 @@ def test_hparams_row_holds_the_preset_a_short_trial_id_and_both_evaluations(trai
     assert all(m.name.group == "" for m in experiment.metric_infos)  # looked up in the run folder itself
     assert {m.display_name for m in experiment.metric_infos} >= {"eval RTA off: reward", "train_eval: n_p"}
     shown = {h.name for h in experiment.hparam_infos if h.differs}
-    assert shown == {"obs", "seed", "preset", "env", "rta"}
+    assert shown == {"obs", "seed", "preset", "env", "rta", "learn"}
     # the train_eval metric columns have values in this run
     tags = set(events.Tags()["scalars"])
     assert {m for m in metrics if m.startswith("train_eval/")} <= tags
