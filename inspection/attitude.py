@@ -15,7 +15,7 @@ import torch
 
 from inspection import chief, dynamics
 
-INERTIA = 0.0573  # J, kg·m², the same about every body axis (SPEC §11)
+INERTIA = 0.0573  # J, kg·m², the same about every body axis (docs/dynamics.md#six-degrees-of-freedom)
 TORQUE_MAX = 0.001  # N·m, per body axis
 RATE_MAX = math.radians(2.0)  # rad/s per body axis: the rate limit (a safety constraint, never a clamp)
 FIELD_OF_VIEW = math.radians(60.0)  # rad, full cone angle of the camera
