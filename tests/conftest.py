@@ -76,3 +76,17 @@ def the_test_leaves_the_standard_streams_as_it_found_them(request):
         if now is not stream or getattr(now, "closed", False):
             setattr(sys, name, stream if not getattr(stream, "closed", False) else getattr(sys, f"__{name}__"))
             warnings.warn(f"{request.node.nodeid} left sys.{name} replaced or closed; restored", stacklevel=1)
+
+
+def train_one_iteration(task: str, run_dir: Path, repo: Path):
+    """``python -m inspection.train +obs=all env=<task>``, one tiny iteration into ``run_dir``; returns the process
+    (the tasks' integration tests: tests/test_weighted.py, tests/test_sixdof.py)."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "inspection.train", "+obs=all", f"env={task}", "ppo=fast", "ppo.num_envs=4",
+         "ppo.batch_size=64", "ppo.minibatch_size=64", "ppo.epochs=1", "train.total_steps=64", "train.eval_episodes=2",
+         "env.max_steps=16", "progress=false", "num_threads=1", f"hydra.run.dir={run_dir}"],
+        cwd=repo, env=env, capture_output=True, text=True, timeout=300)

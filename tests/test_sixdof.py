@@ -252,12 +252,10 @@ def test_training_on_the_sixdof_task_writes_a_checkpoint_that_evaluates(tmp_path
     from inspection.checkpoint import load_checkpoint, load_policy
 
     run_dir = tmp_path / "run"
+    from conftest import train_one_iteration
+
     env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
-    train = subprocess.run(
-        [sys.executable, "-m", "inspection.train", "+obs=all", "env=sixdof", "ppo=fast", "ppo.num_envs=4",
-         "ppo.batch_size=64", "ppo.minibatch_size=64", "ppo.epochs=1", "train.total_steps=64", "train.eval_episodes=2",
-         "env.max_steps=16", "progress=false", "num_threads=1", f"hydra.run.dir={run_dir}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    train = train_one_iteration("sixdof", run_dir, REPO)
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
     checkpoint = load_checkpoint(run_dir)
     assert checkpoint["finished"] and checkpoint["iteration"] == 1 and checkpoint["obs"] == "sixdof_all"
