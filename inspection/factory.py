@@ -22,9 +22,16 @@ from inspection.env import InspectionEnv
 from inspection.task import TASKS
 from inspection.transforms import observation_norm
 
-# the one slot a team refuses, and why (the schema says it before any work, the composition of a stored run too)
-LAB_NOISE_ON_A_TEAM = ("lab_noise is one deputy's: LabNoise and LabInTheLoop measure the flat position and velocity, "
-                       f"a team's sit under its {GROUP!r} group; a team trains and evaluates with lab_noise=off")
+# the one lab noise a team refuses, and why (the schema says it before any work, the composition of a stored run too)
+LAB_NOISE_ON_A_TEAM = ("lab_noise=closed_loop flies one deputy's lab loop (LabInTheLoop measures the flat position and "
+                       f"velocity, a team's sit under its {GROUP!r} group); a team takes lab_noise=on or off")
+
+
+def flies_the_lab(spec) -> bool:
+    """Whether a ``lab_noise`` spec that is switched on is ``LabInTheLoop`` (one deputy's loop; named, not imported:
+    the lab is a floor above)."""
+    name = spec.get("_target_", "") if isinstance(spec, Mapping) else type(spec).__name__
+    return transform_enabled(spec) and str(name).rsplit(".", 1)[-1] == "LabInTheLoop"
 # the filter a 6-DOF deputy lacks so far (docs/tasks.md): said before any work, as the team's lab_noise
 NO_ATTITUDE_FILTER = ("rta=on filters a thrust of 3 entries; task=sixdof acts with thrust and torque (6) and its filter "
                       "is not in the composition yet: use rta=off")
@@ -191,7 +198,7 @@ class Composition:
             check_plain_data(self.env, "env")
             for slot, spec in self.transforms.items():
                 check_stored(spec, slot)
-        if self.num_deputies is not None and self.enabled("lab_noise"):
+        if self.num_deputies is not None and flies_the_lab(self.transforms.get("lab_noise")):
             raise ValueError(f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={self.transforms['lab_noise']!r}")
         if TASKS.get(self.env.get("task"), TASKS["inspection"]).attitude and self.enabled("rta"):
             raise ValueError(f"{NO_ATTITUDE_FILTER}, got rta={self.transforms['rta']!r}")

@@ -38,7 +38,7 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, PENALTY_KINDS, TEAM_ALGORITHMS, TEAM_POLICIES
-from inspection.factory import LAB_NOISE_ON_A_TEAM, NO_ATTITUDE_FILTER
+from inspection.factory import LAB_NOISE_ON_A_TEAM, NO_ATTITUDE_FILTER, flies_the_lab
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
@@ -445,7 +445,7 @@ class TrainConfig(RunSchema):
         if node.team.num_deputies is None:
             return []
         noise = node.transforms.get("lab_noise")
-        if noise is not None and noise.get("enabled", True):
+        if flies_the_lab(noise):
             return [f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={OmegaConf.to_container(noise)}"]
         return []
 

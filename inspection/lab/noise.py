@@ -10,7 +10,9 @@ Relative to the simulated deputy (lab units, then scaled to space: positions × 
 
 Reads ``position`` and ``velocity`` [B, 3] (space m, m/s), writes ``measured_position`` and ``measured_velocity``
 [B, 3] (float64) and, unless ``observation_key`` is None, puts them into the observation's position and velocity
-entries: put it before ``observation_norm`` in the ``Compose``. The env's own state is untouched.
+entries: put it before ``observation_norm`` in the ``Compose``. On a team env (the ``deputies`` group) the same keys
+inside the group, [B, M, ...], each deputy drawn on its own, its own entries replaced (the teammates' relative ones
+stay the simulation's, as in the team lab's closed loop). The env's own state is untouched.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from inspection.constants import GROUP
 from inspection.task import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab.frames import LAB_RATE_HZ, LabScale
 from inspection.lab.loop import substitute_state
@@ -70,12 +73,15 @@ class LabNoise(Transform):
         return tracked_position + e_now, tracked_velocity + (e_now - e_before) / s.space_dt
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        position, velocity = self.measure(next_tensordict["position"], next_tensordict["velocity"])
-        next_tensordict.set("measured_position", position)
-        next_tensordict.set("measured_velocity", velocity)
+        team = GROUP in next_tensordict.keys()
+        key = (lambda k: (GROUP, k)) if team else (lambda k: k)  # noqa: E731
+        position, velocity = self.measure(next_tensordict[key("position")], next_tensordict[key("velocity")])
+        next_tensordict.set(key("measured_position"), position)
+        next_tensordict.set(key("measured_velocity"), velocity)
         if self.observation_key is not None:
-            entries = self._entries.get(next_tensordict[self.observation_key].shape[-1], {})
-            substitute_state(next_tensordict, entries, torch.cat([position, velocity], -1), self.observation_key)
+            teammates = 6 * (position.shape[-2] - 1) if team else 0  # deputy i's own vector comes first
+            entries = self._entries.get(next_tensordict[key(self.observation_key)].shape[-1] - teammates, {})
+            substitute_state(next_tensordict, entries, torch.cat([position, velocity], -1), key(self.observation_key))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -85,7 +91,12 @@ class LabNoise(Transform):
         return self._call(tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        reference = observation_spec["position"]
-        for key in self.out_keys:
-            observation_spec[key] = Unbounded(shape=reference.shape, dtype=torch.float64, device=reference.device)
+        team = GROUP in observation_spec.keys()
+        spec = observation_spec[GROUP] if team else observation_spec
+        reference = spec["position"]
+        for key in ("measured_position", "measured_velocity"):
+            spec[key] = Unbounded(shape=reference.shape, dtype=torch.float64, device=reference.device)
+        if team:  # the keys torchrl checks a step's output against
+            self.in_keys = [(GROUP, "position"), (GROUP, "velocity")]
+            self.out_keys = [(GROUP, "measured_position"), (GROUP, "measured_velocity")]
         return observation_spec
