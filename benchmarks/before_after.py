@@ -468,13 +468,20 @@ def single_evaluation(path: Path, episodes: int, max_steps: int) -> Callable[[],
 def team_evaluation(path: Path, episodes: int, max_steps: int, setting: str) -> Callable[[], int]:
     """``play()``: ``episodes`` deterministic team episodes of the team at ``path`` with the team filter
     ``setting`` in the paper env's reward, crash radius and bounds; returns the deputy-episodes played."""
-    from inspection.team.checkpoint import load_team_policy
     if importlib.util.find_spec("inspection.team.rollout") is not None:  # a team rollout of its own
         from inspection.team.rollout import run_team_episodes
     else:  # the one rollout, for any M
         from inspection.rollout import run_episodes as run_team_episodes
 
-    policy, keywords = load_team_policy(path)
+    if hasattr(importlib.import_module("inspection.team.checkpoint"), "load_team_policy"):  # before one load_policy
+        from inspection.team.checkpoint import load_team_policy
+
+        policy, keywords = load_team_policy(path)
+    else:  # the one load_policy: the same policy, its keywords from its composition
+        from inspection.checkpoint import load_policy
+
+        policy = load_policy(path)
+        keywords = {"obs": policy.obs, "sun_angle_obs": policy.sun_angle_obs, **policy.composition.env}
     if importlib.util.find_spec("inspection.team.evaluate") is not None:  # a team evaluation of its own
         from inspection.team.evaluate import evaluation_env
     else:  # the one evaluation's team env: InspectionEnv(num_deputies=M), the one SafetyFilter in a team mode

@@ -232,36 +232,43 @@ def stored_composition(checkpoint: Mapping, trusted: bool = False) -> Compositio
 
 def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bool = True,
                 map_location="cpu", trusted: bool = False) -> DeterministicPolicy:
-    """The trained NNC of a run folder (or checkpoint file) as a :class:`DeterministicPolicy` in eval mode:
-    :func:`read_policy` of :func:`load_checkpoint`. Raises ``FileNotFoundError`` when there is no checkpoint."""
+    """The trained NNC of a run folder (or checkpoint file), one deputy's or a team's, as a
+    :class:`DeterministicPolicy` in eval mode: :func:`read_policy` of :func:`load_checkpoint`. Raises
+    ``FileNotFoundError`` when there is no checkpoint."""
     return read_policy(load_checkpoint(path_or_run_dir, map_location), obs, clip=clip, trusted=trusted)
 
 
 def read_policy(checkpoint: Mapping, obs: str | None = None, *, clip: bool = True,
                 trusted: bool = False) -> DeterministicPolicy:
-    """The NNC of a loaded checkpoint (:func:`load_checkpoint`'s). ``obs`` (if given) must be its observation
-    variant. Raises ``ValueError`` when it is a team's or for the wrong variant, and
-    :func:`stored_composition`'s refusal unless ``trusted``."""
-    if is_team(checkpoint):
-        raise ValueError(f"{checkpoint['path']!r} is a team of {checkpoint['num_deputies']} deputies: "
-                         "inspection.team.checkpoint.load_team_policy reads it")
+    """The NNC of a loaded checkpoint (:func:`load_checkpoint`'s), one deputy's or a team's (its ``num_deputies``
+    and ``composition`` say which). ``obs`` (if given) must be its observation variant. Raises ``ValueError`` for
+    the wrong variant or weights, and :func:`stored_composition`'s refusal unless ``trusted``."""
     variant = checkpoint["obs"]
     if obs is not None:
         check_choice("obs", obs, OBS_VARIANTS)
         if obs != variant:
             raise ValueError(f"{checkpoint['path']!r} is an NNC for obs={variant!r}, asked for obs={obs!r}")
     expected = observation_scale(variant, checkpoint["sun_angle_obs"])
-    if "observation_scale" in checkpoint and not torch.allclose(checkpoint["observation_scale"].double(), expected):
+    stored = checkpoint.get("observation_scale")
+    if stored is not None and (stored.shape != expected.shape or not torch.allclose(stored.double(), expected)):
         raise ValueError(f"{checkpoint['path']!r} was trained with an observation normalization this code does not "
                          "produce; retrain or fix inspection.transforms")
-    network = policy_network(variant, tuple(checkpoint["hidden"])).requires_grad_(False)
+    composition = stored_composition(checkpoint, trusted)
+    if is_team(checkpoint):  # lazily: a deputy's run never loads the team's networks
+        from inspection.team.networks import team_policy_network
+
+        network = team_policy_network(variant, composition.num_deputies, checkpoint["policy"],
+                                      tuple(checkpoint["hidden"]))
+    else:
+        network = policy_network(variant, tuple(checkpoint["hidden"]))
+    network.requires_grad_(False)
     try:
         network.load_state_dict(checkpoint["state_dict"])
     except RuntimeError as error:
         raise ValueError(f"{checkpoint['path']!r}: the policy weights do not fit the network: {error}") from error
     metadata = {key: checkpoint.get(key) for key in ("path", "collected_steps", "iteration", "finished", "choices")}
-    return DeterministicPolicy(network.eval(), stored_composition(checkpoint, trusted), clip=clip,
-                               config=checkpoint["config"], metadata=metadata).eval()
+    return DeterministicPolicy(network.eval(), composition, clip=clip, config=checkpoint["config"],
+                               metadata=metadata).eval()
 
 
 # The slim form the lab reads: the policy, its normalization and where it came from; no optimizer, no critic.

@@ -145,7 +145,7 @@ def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) 
 @dataclass(frozen=True)
 class TeamRun:
     """A team run as the evaluation reads it: its policy and composition
-    (:func:`inspection.team.checkpoint.read_team_policy`) and its checkpoint."""
+    (:func:`inspection.checkpoint.read_policy`) and its checkpoint."""
 
     policy: object
     composition: Composition
@@ -161,9 +161,8 @@ def _read_run(run: Path, settings: EvaluationSettings):
         for rta in resolved_settings(settings.rta):  # e.g. the filter on a 6-DOF run: one line now, not mid-evaluation
             settings.composition(policy.composition, rta)
         return policy
-    from inspection.team.checkpoint import read_team_policy
-
-    team = TeamRun(*read_team_policy(checkpoint, trusted=settings.trusted), checkpoint)
+    policy = read_policy(checkpoint, trusted=settings.trusted)
+    team = TeamRun(policy, policy.composition, checkpoint)
     settings.composition(team.composition, "off")  # e.g. lab_noise on a team: one line now, not mid-evaluation
     return team
 

@@ -18,7 +18,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from inspection.collect import Replace
 from inspection.rta.transform import safety_filter_of
-from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, action_size, check_choice, observation_size
+from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, action_size, check_choice, observation_size, team_observation_size
 
 if TYPE_CHECKING:  # a policy holds its composition as data; the networks build no env
     from inspection.factory import Composition
@@ -137,7 +137,8 @@ def value_operator(network: nn.Module) -> ValueOperator:
 
 class DeterministicPolicy(nn.Module):
     """The deterministic NNC: normalized observation [..., 6 | 11] -> mean thrust [..., 3] N, clipped to [-1, 1] N
-    (``clip=False``: raw). ``composition``: the env it was trained in (an ``inspection.factory.Composition``);
+    (``clip=False``: raw); a team's (``num_deputies`` = M of its composition, else None): [..., M, n] -> each deputy's
+    [..., M, 3] N. ``composition``: the env it was trained in (an ``inspection.factory.Composition``);
     ``config``: the run's resolved config; ``metadata``: the checkpoint's step count, iteration, path, ..."""
 
     def __init__(self, network: nn.Module, composition: Composition, clip: bool = True,
@@ -148,7 +149,10 @@ class DeterministicPolicy(nn.Module):
         self.network = network
         self.composition, self.clip = composition, clip
         self.obs, self.sun_angle_obs = composition.obs, composition.sun_angle_obs
-        self.observation_size, self.action_size = observation_size(self.obs), action_size(self.obs)
+        self.num_deputies = composition.num_deputies
+        self.observation_size = (observation_size(self.obs) if self.num_deputies is None
+                                 else team_observation_size(self.obs, self.num_deputies))
+        self.action_size = action_size(self.obs)
         self.config = dict(config or {})
         self.metadata = dict(metadata or {})
 

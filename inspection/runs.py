@@ -1,13 +1,6 @@
-"""Run folders of the Hydra entry points (docs/training.md, "Stopping and going on", "One writer"): names that paste,
-one writer at a time (:func:`lock_run`, an ``flock`` the kernel releases however its holder dies), atomic files
-(:func:`atomic_write`, :class:`CannotWrite`), nothing left by a failed start, stops at a safe point
-(:func:`handling_stops`, :class:`Stopped`), and one-line errors.
-
-A run folder is ``<time>-<id>_<overrides>``, spelled with ``-`` and ``_`` only so that it pastes into ``run=`` and
-``train.resume=`` unquoted. The resolvers (:func:`register_resolvers`, called by every entry module and worker):
-``${inspection.run_id:}`` (6 random hex digits, once per launch), ``${inspection.join:a,b,...}`` (path-safe parts
-joined with ``_``), ``${inspection.resume_dir:<train.resume>,<new>}`` (the run resumed, else the new folder),
-``${inspection.const:NAME}`` (:mod:`inspection.constants`).
+"""Run folders of the Hydra entry points (docs/training.md, "Stopping and going on", "One writer"): :func:`lock_run`,
+:func:`atomic_write`, :func:`handling_stops`, failed starts, one-line errors. A folder is ``<time>-<id>_<overrides>``
+in ``-`` and ``_`` only (it pastes unquoted); the ``${inspection.*:}`` resolvers: :func:`register_resolvers`.
 """
 
 from __future__ import annotations
@@ -102,7 +95,9 @@ def _resume_dir(resume, new: str) -> str:
 
 
 def register_resolvers() -> None:
-    """Register the ``inspection.*`` resolvers of ``conf/`` (idempotent)."""
+    """Register (idempotent) ``${inspection.run_id:}`` (6 hex digits, once per launch), ``${inspection.join:a,...}``
+    (path-safe parts joined with ``_``), ``${inspection.resume_dir:<resume>,<new>}`` (the run resumed, else the new
+    folder), ``${inspection.const:NAME}`` and ``${inspection.variant:<task>,<variant>}``."""
     OmegaConf.register_new_resolver("inspection.run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)

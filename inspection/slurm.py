@@ -1,7 +1,4 @@
-"""Sweeps on Slurm: the launcher behind ``hydra/launcher=slurm`` (docs/cluster.md), hydra-submitit-launcher's with
-its settings, following the jobs through ``squeue`` and ``scontrol`` (never ``sacct``), a line per job as it ends
-and a summary (exit status 1 when any failed), a failed job's exception at the end of its error file, and a
-requeued job going on from its checkpoint (``train.resume=auto``). Hydra instantiates
+"""The launcher behind ``hydra/launcher=slurm`` (what it does and prints: docs/cluster.md). Hydra instantiates
 ``hydra_plugins.inspection_slurm.slurm_launcher.SlurmLauncher``, which hands everything to :func:`launch`."""
 
 from __future__ import annotations

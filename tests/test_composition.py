@@ -242,8 +242,8 @@ def _references(path: Path) -> set[str]:
 
 
 DISPATCHES: set = {  # no arrow up: the entry point train sits above the population it hands a job to
-    # the one lab flies a trained team (lazily: a deputy's run never loads it) until load_policy reads a team's
-    ("lab.emulator", "team.checkpoint"),
+    # the one load_policy builds a team's network (lazily: a deputy's run never loads it)
+    ("checkpoint", "team.networks"),
 }
 
 
@@ -296,7 +296,7 @@ def test_layers_import_one_way():
     # issue 33: the lab's schema importing the team lab, which imports the lab's schema
     ("probe.py", "from inspection.lab.team import SeparationParams", "lab.schema"),
     # issue 33: the single deputy's schema importing the team's stack, which every entry point then loads
-    ("probe.py", "from inspection.team.checkpoint import load_team_policy", "schema"),
+    ("probe.py", "from inspection.team.checkpoint import load_team_checkpoint", "schema"),
     ("probe.py", "from inspection.team.networks import POLICIES", "schema"),
     # issue 33: a training config naming a transform of the lab's top floor, which train instantiates
     ("lab_noise/probe.yaml", "lab_noise:\n  _target_: inspection.lab.emulator.Probe\n", "conf"),

@@ -14,7 +14,7 @@ import pytest
 import torch
 from torchrl.envs import TransformedEnv
 
-from inspection.team.checkpoint import load_team_policy
+from inspection.checkpoint import load_checkpoint, load_policy, read_policy
 from inspection.env import GROUP, InspectionEnv
 from inspection.transforms import observation_norm
 from inspection.rollout import run_episodes
@@ -75,7 +75,8 @@ def test_the_table_and_the_per_run_files_hold_what_the_episodes_give(two_team_ru
             assert float(row["deputy_delta_v"]) == pytest.approx(sum(per_deputy) / 6, rel=1e-12)
         assert (root / f"seed{seed}" / "team_evaluation" / "trajectories_centralized.png").is_file()
     # the unfiltered numbers are the policy's own episodes in the paper env from the same seed, replayed here
-    policy, keywords = load_team_policy(root / "seed0")
+    policy = load_policy(root / "seed0")
+    keywords = {"obs": policy.obs, "sun_angle_obs": policy.sun_angle_obs, **policy.composition.env}
     env = TransformedEnv(InspectionEnv(batch_size=[6], seed=7, **{**keywords, **PAPER, "max_steps": 60}),
                          observation_norm(group=GROUP))
     metrics, _ = run_episodes(policy, env)
@@ -190,8 +191,6 @@ def test_a_team_trained_with_a_transform_of_its_own_and_a_reward_mapping_is_repl
     in the run's own env rebuilds them: every episode lasts 7 of the 30 steps asked, and each deputy's return is 0.2
     times the team's n_p (the mapping by hand; the paper's reward would charge ΔV). In the replayed env, a step's
     reward is 0.2 per point seen so far (those seen at reset are paid at the first step)."""
-    from inspection.team.checkpoint import load_team_checkpoint, read_team_policy
-
     run_dir = tmp_path / "run"
     mine = "{_target_: torchrl.envs.StepCounter, max_steps: 7, step_count_key: mine_steps}"
     trained = run("inspection.train", "+obs=none", "team=2", "ppo=fast", "ppo.num_envs=4", "ppo.batch_size=256",
@@ -212,7 +211,7 @@ def test_a_team_trained_with_a_transform_of_its_own_and_a_reward_mapping_is_repl
         assert episodes["length"] == [7.0, 7.0, 7.0]
         assert episodes["return"] == pytest.approx([0.2 * n for n in episodes["num_inspected"]], rel=1e-12)
         assert min(episodes["delta_v"]) > 0  # the paper's reward would differ from the mapping's
-    _, replayed = read_team_policy(load_team_checkpoint(run_dir))
+    replayed = read_policy(load_checkpoint(run_dir)).composition
     env = replayed.build(2, seed=0)
     assert [type(t).__name__ for t in env.transform] == ["InitTracker", "StepCounter", "Compose"]
     td = env.reset()

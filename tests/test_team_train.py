@@ -16,7 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, load_policy, save_checkpoint
 from inspection.env import GROUP, InspectionEnv
-from inspection.team.checkpoint import load_team_checkpoint, load_team_policy
+from inspection.team.checkpoint import load_team_checkpoint
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
@@ -205,25 +205,32 @@ def test_a_tiny_run_writes_team_and_deputy_curves_and_a_checkpoint(tiny_run):
 
 
 @pytest.mark.integration
-def test_load_team_policy_rebuilds_the_env_and_acts_with_the_mean(tiny_run):
+def test_load_policy_reads_a_team_rebuilds_its_env_and_acts_with_the_mean(tiny_run):
+    """The one ``load_policy`` reads a team run: the same return as one deputy's, a policy of the team's
+    observation [B, M, n], the deterministic mean of the trained actor's Gaussian clipped to the box."""
     run_dir, _ = tiny_run
-    policy, keywords = load_team_policy(run_dir)
-    env = InspectionEnv(batch_size=[4], seed=1, **keywords)
-    td = env.reset()
-    action = policy(td.clone())[GROUP, "action"]
+    policy = load_policy(run_dir)
+    assert policy.num_deputies == 3 and policy.composition.num_deputies == 3
+    env = policy.composition.build(4, seed=1)
+    observation = env.reset()[GROUP, "observation"]
+    action = policy(observation)
     assert action.shape == (4, 3, 3) and action.dtype == torch.float32 and not action.requires_grad
-    assert torch.equal(policy(td.clone())[GROUP, "action"], action)  # deterministic
-    raw = load_team_policy(run_dir, clip=False)[0](td.clone())[GROUP, "action"]
-    assert torch.equal(action, raw.clamp(-1, 1))
-    assert env.rollout(5, policy)[GROUP, "action"].shape == (4, 5, 3, 3)
+    assert torch.equal(policy(observation), action)  # deterministic
+    checkpoint = load_checkpoint(run_dir)  # the mean by hand: the actor's first 3 outputs of its stored weights
+    actor = team_policy_network("all", 3, checkpoint["policy"], tuple(checkpoint["hidden"]))
+    actor.load_state_dict(checkpoint["state_dict"])
+    with torch.no_grad():
+        mean = actor(observation.float())[..., :3]
+    assert torch.equal(load_policy(run_dir, clip=False)(observation), mean)
+    assert torch.equal(action, mean.clamp(-1, 1))
 
 
 def test_a_single_nnc_checkpoint_is_refused_by_name(tmp_path):
     single = Checkpoint(obs="none", sun_angle_obs="wrapped", hidden=[], state_dict={}, value={}, config={},
                         composition={})
     path = save_checkpoint(tmp_path / "single.pt", single.to_dict())
-    with pytest.raises(ValueError, match="single deputy's NNC: inspection.checkpoint.load_policy reads it"):
-        load_team_policy(path)
+    with pytest.raises(ValueError, match="is not a team's checkpoint \\(it is a single deputy's NNC\\)"):
+        load_team_checkpoint(path)
 
 
 def test_the_evaluation_reads_a_team_checkpoint_once(tmp_path, monkeypatch):
@@ -252,8 +259,7 @@ def test_a_team_checkpoint_of_the_earlier_format_reads_as_the_one_format(tmp_pat
     read = load_team_checkpoint(path)
     assert (read["num_deputies"], read["obs"], read["format"]) == (2, "none", "inspection-ppo")
     assert read["composition"] == {"obs": "none", "sun_angle_obs": "wrapped", "env": {"num_deputies": 2}, "transforms": {}}
-    with pytest.raises(ValueError, match="is a team of 2 deputies: inspection.team.checkpoint.load_team_policy"):
-        load_policy(path)
+    assert load_policy(TEAM_POLICY).num_deputies == 3  # the one reader takes both formats
 
 
 @pytest.mark.integration

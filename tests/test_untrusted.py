@@ -11,10 +11,9 @@ import pytest
 import torch
 
 from inspection import POLICIES_DIR
-from inspection.checkpoint import load_checkpoint, load_policy
+from inspection.checkpoint import load_checkpoint, load_policy, read_policy
 from inspection.factory import UntrustedSpec, build_transform, register_transform, registered_transform
 from inspection.rta.transform import SafetyFilter
-from inspection.team.checkpoint import load_team_checkpoint, load_team_policy, read_team_policy
 
 SHIPPED = POLICIES_DIR / "baseline_none.pt"
 TEAM = POLICIES_DIR / "team_3_all.pt"
@@ -86,15 +85,15 @@ def test_a_team_checkpoint_is_refused_the_same_and_runs_only_when_trusted(tmp_pa
     for i, (name, spec, effect) in enumerate(_cases(tmp_path)):
         run = _malicious_run(tmp_path, spec, f"team{i}", team=True)
         before = _snapshot(tmp_path)
-        for read in (load_team_policy, lambda path: read_team_policy(load_team_checkpoint(path))):
+        for read in (load_policy, lambda path: read_policy(load_checkpoint(path))):
             with pytest.raises(UntrustedSpec) as error:
                 read(run)
             message = str(error.value)
             assert name in message and "'mine'" in message and "trust" in message and "\n" not in message, message
             assert _untouched(effect) and _snapshot(tmp_path) == before, name
     _, spec, marker = _cases(tmp_path)[0]
-    _, composition = read_team_policy(load_team_checkpoint(_malicious_run(tmp_path, spec, "team", team=True)),
-                                      trusted=True)
+    composition = read_policy(load_checkpoint(_malicious_run(tmp_path, spec, "team", team=True)),
+                              trusted=True).composition
     with pytest.raises(ValueError, match="not a torchrl Transform"):
         composition.build(1)
     assert marker.exists()
@@ -161,7 +160,7 @@ def test_a_team_checkpoint_holding_a_target_is_refused(tmp_path):
     checkpoint["env"]["reward"] = {"_target_": "subprocess.run", "args": ["touch", str(marker)]}
     torch.save(checkpoint, tmp_path / "last.pt")
     with pytest.raises(ValueError, match="_target_"):
-        load_team_policy(tmp_path / "last.pt")
+        load_policy(tmp_path / "last.pt")
     assert not marker.exists()
 
 

@@ -354,14 +354,15 @@ def run_team(experiment: Mapping, setting: str = "off", lab: LabSetup | None = N
     experiment, sun_angle_obs = {**experiment, "rta_settings": [setting]}, "wrapped"
     policy = None
     if policy_path is not None:
-        from inspection.team.checkpoint import load_team_policy  # the top floor reads the team's checkpoints
+        from inspection.checkpoint import load_policy
 
-        policy, keywords = load_team_policy(policy_path)
-        if keywords["num_deputies"] != M:
-            raise ValueError(f"{str(policy_path)!r} is a team of {keywords['num_deputies']} deputies; the course "
-                             f"starts {M} (give initial_position and initial_velocity for {keywords['num_deputies']})")
-        experiment.update(obs=keywords["obs"], illumination=keywords["illumination"])
-        sun_angle_obs = keywords["sun_angle_obs"]
+        policy = load_policy(policy_path)
+        if policy.num_deputies != M:
+            what = "one deputy's NNC" if policy.num_deputies is None else f"a team of {policy.num_deputies} deputies"
+            raise ValueError(f"{str(policy_path)!r} is {what}; the course starts {M} (give initial_position and "
+                             "initial_velocity for its deputies)")
+        experiment.update(obs=policy.obs, illumination=policy.composition.env["illumination"])
+        sun_angle_obs = policy.sun_angle_obs
     else:
         target = _target(experiment, M)
     options = {**dict(rta or {}), "robust_std_key": "estimate_std" if robust else None}
@@ -377,7 +378,7 @@ def run_team(experiment: Mapping, setting: str = "off", lab: LabSetup | None = N
             td[GROUP, "action"] = collision_course_control(td[read[0]], td[read[1]], target).float()
         else:
             with torch.no_grad():
-                td = policy(td)
+                td[GROUP, "action"] = policy(td[GROUP, "observation"])
         td = env.step(td)["next"]
         for key in keys:
             record[key].append(td[GROUP, key][0])

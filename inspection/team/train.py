@@ -3,7 +3,7 @@
 
 Its env is the factory's composition with ``num_deputies`` = M, its networks :mod:`inspection.team.networks`, its
 checkpoint :class:`inspection.checkpoint.Checkpoint` with ``num_deputies`` (read back by
-:func:`inspection.team.checkpoint.load_team_policy`).
+:func:`inspection.checkpoint.load_policy`).
 """
 
 from __future__ import annotations
