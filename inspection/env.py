@@ -75,9 +75,9 @@ class InspectionEnv(EnvBase):
 
     | | |
     |---|---|
-    | task | ``task``: a key of :data:`inspection.task.TASKS` (docs/tasks.md): "inspection" (the paper's, below) or "weighted": the points weighted by a priority p̂, the weights ``half_weighted`` or not; "sixdof": weighted, with ``quaternion`` † [B, 4] and ``angular_velocity`` † [B, 3] rad/s in the state (settable at reset), the action [B, 6] (body thrust N, body torque N·m, clipped to ±1, ±0.001), inspection by the camera (docs/tasks.md; one deputy); it sets the observation's extra features, the default ``reward``, the success rule and the starts |
+    | task | ``task``: a key of :data:`inspection.task.TASKS` (docs/tasks.md): "inspection" (the paper's, below) or "weighted": the points weighted by a priority p̂, the weights ``half_weighted`` or not; "sixdof": weighted, with ``quaternion`` † [B, 4] and ``angular_velocity`` † [B, 3] rad/s in the state (settable at reset), the action [B, 6] (body thrust N, body torque N·m, clipped to ±1, ±0.001), inspection by the camera (docs/tasks.md; a team's: each deputy's, † under the group); it sets the observation's extra features, the default ``reward``, the success rule and the starts |
     | layout | ``num_deputies=None``: one deputy, every key below at [B]. ``num_deputies=M`` (1..8): a team (docs/teams.md); a deputy's keys (†) sit under torchrl's agent group ``("deputies", k)`` at [B, M, ...], the team's at [B] |
-    | action † | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env; held for ``dt`` s |
+    | action † | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env (the sixdof task's [B, 6]); held for ``dt`` s |
     | observation † | ``observation`` [B, n] float64 (6 for "none", 11 for "all": the features of ``OBSERVATIONS``; the weighted task's ``weighted_<variant>`` end with p̂ and W: 10, 15), docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. A team's deputy i: its own vector (the team's n_p, the team's cluster nearest i), then per teammate, nearest first, (p_j − p_i)/100 and (v_j − v_i)/0.5: n + 6(M − 1). :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
     | state keys | ``position`` † [B, 3] m, ``velocity`` † [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool (a team's: any deputy's sight), ``num_inspected`` [B, 1], ``cluster_direction`` † [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1]; the weighted task's ``priority`` [B, 3] (p̂), ``weights`` [B, 99] and ``inspected_weight`` [B, 1] (W: the inspected points' weight sum); a team's ``first_seen_by`` [B, 99] int64 (the deputy that saw a point first, lowest index on a tie, −1 not yet), ``min_chief_distance`` and ``min_pair_distance`` [B, 1] m so far (+inf for M = 1) |
     | per step | ``delta_v`` † [B, 1] m/s of this step, with ``costs=True`` ``cost`` † [B, 6] (a team's [B, M, 6 + M − 1]) and ``cost_total`` († and the team's) [B, 1]: the rows' violations at the state (docs/training.md#costs), ``success``, ``crash`` (and †), ``out_of_bounds`` [B, 1] bool, a team's ``deputy_collision`` [B, 1], ``episode_delta_v`` (and †; the team's: the deputies' sum) and ``episode_reward`` † [B, 1] so far |
@@ -115,9 +115,6 @@ class InspectionEnv(EnvBase):
         if terms.facing and not TASKS[task].attitude:
             raise ValueError(f"reward term facing pays pointing the camera, which task {task!r} has none of: "
                              f"use task=sixdof or facing: 0")
-        if TASKS[task].attitude and num_deputies is not None:
-            raise ValueError(f"task {task!r} is one deputy's: num_deputies must be None (a team of 6-DOF deputies is "
-                             f"not built yet), got {num_deputies!r}")
         check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
         check_choice("illumination", illumination, (True, False))
         check_choice("costs", costs, (True, False))
@@ -194,6 +191,10 @@ class InspectionEnv(EnvBase):
                         cluster_settled=flag())
         state = STATE_KEYS + (SENSOR_CACHE_KEYS if self.sensor else ()) + (WEIGHTED_STATE_KEYS if self.task.weighted else ())
         ends = lambda *s: {k: flag(*s) for k in ENDS}  # noqa: E731
+        own = DEPUTY_STATE_KEYS + (ATTITUDE_STATE_KEYS if self.task.attitude else ())
+        box = torch.tensor([dynamics.U_MAX] * 3 + [attitude.TORQUE_MAX] * 3, dtype=torch.float32)[:self.task.action_size]
+        action = Bounded(-box.expand(*B, *D, -1), box.expand(*B, *D, -1), shape=(*B, *D, box.numel()),
+                         dtype=torch.float32, device=dev)  # thrust N, then the sixdof task's torque N·m
         if M:
             team.update(first_seen_by=Bounded(-1, M - 1, shape=(*B, P), dtype=torch.int64, device=dev),
                         episode_delta_v=real(1), min_chief_distance=real(1), min_pair_distance=real(1),
@@ -201,18 +202,14 @@ class InspectionEnv(EnvBase):
             group = lambda specs: {GROUP: Composite(specs, shape=(*B, M), device=dev)}  # noqa: E731
             self.observation_spec = Composite(group(deputy), **team, shape=B, device=dev)
             self.state_spec = Composite({k: team[k].clone() for k in state + TEAM_STATE_KEYS},
-                                        **group({k: deputy[k].clone() for k in DEPUTY_STATE_KEYS}), shape=B, device=dev)
-            action = Bounded(-dynamics.U_MAX, dynamics.U_MAX, shape=(*B, M, 3), dtype=torch.float32, device=dev)
+                                        **group({k: deputy[k].clone() for k in own}), shape=B, device=dev)
             self.action_spec = Composite(group({"action": action}), shape=B, device=dev)
             self.reward_spec = Composite(group({"reward": real(M, 1)}), shape=B, device=dev)
             self.done_spec = Composite(group(ends(M)), **ends(), shape=B, device=dev)
             return
         self.observation_spec = Composite({**deputy, **team}, shape=B, device=dev)
-        keys = DEPUTY_STATE_KEYS + state + (ATTITUDE_STATE_KEYS if self.task.attitude else ())
-        self.state_spec = Composite({k: self.observation_spec[k].clone() for k in keys}, shape=B, device=dev)
-        box = torch.tensor([dynamics.U_MAX] * 3 + [attitude.TORQUE_MAX] * 3, dtype=torch.float32)[:self.task.action_size]
-        self.action_spec = Bounded(-box.expand(*B, -1), box.expand(*B, -1), shape=(*B, box.numel()),
-                                   dtype=torch.float32, device=dev)
+        self.state_spec = Composite({k: self.observation_spec[k].clone() for k in own + state}, shape=B, device=dev)
+        self.action_spec = action
         self.reward_spec = real(1)
         self.done_spec = Composite(ends(), shape=B, device=dev)
 
@@ -236,8 +233,8 @@ class InspectionEnv(EnvBase):
         if self.task.attitude:  # drawn after the starts and p̂: a seed draws the weighted task's starts and p̂
             draw_q, draw_rate = quaternion is None, angular_velocity is None
             priority = unit_vectors(n, self.rng, self.device) if priority is None else priority
-            turn["quaternion"] = attitude.random_quaternion((n,), self.rng, device=self.device) if draw_q else quaternion
-            turn["angular_velocity"] = (START_RATE * (2 * torch.rand(n, 3, dtype=torch.float64, generator=self.rng,
+            turn["quaternion"] = attitude.random_quaternion((n, *D), self.rng, device=self.device) if draw_q else quaternion
+            turn["angular_velocity"] = (START_RATE * (2 * torch.rand(n, *D, 3, dtype=torch.float64, generator=self.rng,
                                         device=self.device) - 1)) if draw_rate else angular_velocity
         seen = self._seen(position, chief.lit(sun_angle, self.points) if self.illumination else None,
                           turn.get("quaternion"))
@@ -312,9 +309,10 @@ class InspectionEnv(EnvBase):
         B, D = self.batch_size[0], (self.num_deputies,) if self.num_deputies else ()
         shapes = {self._key("position"): (B, *D, 3), self._key("velocity"): (B, *D, 3), "sun_angle": (B, 1)}
         needed = list(shapes)
-        optional = {"priority": 3} if self.task.weighted else {}
-        optional.update({"quaternion": 4, "angular_velocity": 3} if self.task.attitude else {})
-        shapes.update({k: (B, size) for k, size in optional.items() if k in td.keys()})
+        optional = {"priority": (B, 3)} if self.task.weighted else {}
+        optional.update({self._key(k): (B, *D, size) for k, size in (("quaternion", 4), ("angular_velocity", 3))
+                         if self.task.attitude})
+        shapes.update({k: shape for k, shape in optional.items() if k in td.keys(include_nested=True)})
         values = {}
         for key, shape in shapes.items():
             if key not in td.keys(include_nested=True):
@@ -325,7 +323,7 @@ class InspectionEnv(EnvBase):
             value = value.to(device=self.device, dtype=torch.float64)
             if not torch.isfinite(value).all():
                 raise ValueError(f"{key} must be finite, got {value.tolist()}")
-            if key in ("priority", "quaternion"):
+            if key in ("priority", self._key("quaternion")):
                 norm = torch.linalg.vector_norm(value, dim=-1, keepdim=True)
                 if not (norm > 0).all():
                     raise ValueError(f"{key} must be nonzero vectors (a {'direction' if key == 'priority' else 'rotation'}"
@@ -376,8 +374,11 @@ class InspectionEnv(EnvBase):
         distance = torch.linalg.vector_norm(position, dim=-1, keepdim=True)
         success = {"num_inspected": num_inspected, **weighted}[self.task.success_key] >= self.task.success_at
         crash, out_of_bounds = distance < self.crash_radius, distance > self.max_distance
-        terms, scale = self.reward_terms, self.delta_v_scale
-        if M:  # the team's ends, points and Δv: any deputy's, the union's, the sum
+        terms, scale, time = self.reward_terms, self.delta_v_scale, step_count * self.dt
+        facing = None  # f (each deputy's): the boresight against the direction to the chief
+        if self.task.attitude:
+            facing = -(attitude.boresight(turn["quaternion"]) * position).sum(-1, keepdim=True) / distance.clamp_min(1e-12)
+        if M:  # the team's ends, points and Δv: any deputy's, the union's, the sum; a deputy's own f
             deputy_crash, crash, out_of_bounds = crash, crash.any(1), out_of_bounds.any(1)
             pair = pair_distances(position).flatten(1).amin(-1, keepdim=True)
             collision = pair < self.collision_distance
@@ -385,14 +386,12 @@ class InspectionEnv(EnvBase):
             charged = team_delta_v.unsqueeze(1) if terms.team_delta_v else delta_v
             reward = step_reward(terms, new_points.unsqueeze(1), charged, success.unsqueeze(1),
                                  (crash | collision).unsqueeze(1), scale.unsqueeze(1) if scale.dim() else scale,
-                                 new_weight.unsqueeze(1) if weighted else None).expand(B, M, 1)
+                                 new_weight.unsqueeze(1) if weighted else None, out_of_bounds.unsqueeze(1),
+                                 time.unsqueeze(1), facing).expand(B, M, 1)
             terminated = success | crash | collision | out_of_bounds
         else:
-            facing = None
-            if self.task.attitude:  # f: the boresight against the direction to the chief
-                facing = -(attitude.boresight(turn["quaternion"]) * position).sum(-1, keepdim=True) / distance.clamp_min(1e-12)
             reward = step_reward(terms, new_points, delta_v, success, crash, scale, new_weight if weighted else None,
-                                 out_of_bounds, step_count * self.dt, facing)
+                                 out_of_bounds, time, facing)
             terminated = success | crash | out_of_bounds
         truncated = step_count >= self.max_steps
         done = terminated | truncated

@@ -26,7 +26,6 @@ if TYPE_CHECKING:  # a policy holds its composition as data; the networks build 
     from inspection.rta.transform import SafetyFilter
 
 HIDDEN = (256, 256)
-ACTION_SIZE = 3  # a thrust; a variant's task may act with more (task.action_size: the sixdof task's thrust and torque)
 
 
 def _normc_(linear: nn.Linear, std: float) -> nn.Linear:

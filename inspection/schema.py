@@ -423,12 +423,10 @@ class TrainConfig(RunSchema):
         if envs > MAX_BATCH:
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
-        if node.env.task in TASKS and TASKS[node.env.task].attitude:  # one deputy, no filter yet (docs/tasks.md)
+        if node.env.task in TASKS and TASKS[node.env.task].attitude:  # no filter yet (docs/tasks.md)
             filtered = node.transforms.get("rta")
             if filtered is not None and filtered.get("enabled", True):
                 return [NO_ATTITUDE_FILTER]
-            if node.team.num_deputies is not None:
-                return [f"env.task={node.env.task} is one deputy's so far, got team={node.team.num_deputies}: use team=none"]
         if str(node.learn.way) in FILTERED_WAYS:
             way, filtered = node.learn.way, node.transforms.get("rta")
             if filtered is None or not filtered.get("enabled", True):

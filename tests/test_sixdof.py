@@ -221,8 +221,6 @@ def test_a_huge_command_is_clipped_to_the_boxes_and_nan_is_refused(huge):
 
 
 def test_what_the_task_cannot_do_is_refused_by_name():
-    with pytest.raises(ValueError, match="task 'sixdof' is one deputy's: num_deputies must be None"):
-        InspectionEnv(1, task="sixdof", num_deputies=2)
     with pytest.raises(ValueError, match="reward term facing pays pointing the camera"):
         InspectionEnv(1, task="weighted", reward="sixdof")
     from inspection.factory import Composition
@@ -236,7 +234,6 @@ def test_what_the_task_cannot_do_is_refused_by_name():
 @pytest.mark.integration
 @pytest.mark.parametrize("override, line", [
     ("rta=on", "error: rta=on filters a thrust of 3 entries; task=sixdof acts with thrust and torque (6)"),
-    ("team=3", "error: env.task=sixdof is one deputy's so far, got team=3: use team=none"),
 ])
 def test_train_refuses_what_the_task_lacks_in_one_line_before_any_work(tmp_path, override, line):
     env = {**os.environ, "HYDRA_FULL_ERROR": "0"}

@@ -29,8 +29,8 @@ def read_team_policy(checkpoint: Mapping, *, clip: bool = True,
     """The team of a loaded team checkpoint: ``(policy, composition)``.
 
     ``policy`` maps a team tensordict's ``("deputies", "observation")`` [B, M, n] to ``("deputies", "action")``
-    [B, M, 3] N, deterministically: each deputy's mean, clipped to [-1, 1] N (``clip=False``: raw), in eval mode
-    without gradients. ``composition`` is the env it trained in (``composition.build(B, seed=s)``), checked unless
+    [B, M, a] (thrust N, the sixdof task's torque N·m), deterministically: each deputy's mean, clipped to [-1, 1]
+    (``clip=False``: raw), in eval mode without gradients. ``composition`` is the env it trained in (``composition.build(B, seed=s)``), checked unless
     ``trusted`` (:func:`inspection.checkpoint.stored_composition`: a file's transform slots and env keywords are data).
     """
     composition = stored_composition(checkpoint, trusted)

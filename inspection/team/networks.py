@@ -21,8 +21,8 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from inspection.constants import TEAM_ALGORITHMS as ALGORITHMS, TEAM_POLICIES as POLICIES
 from inspection.env import GROUP
-from inspection.networks import ACTION_SIZE, HIDDEN, mlp
-from inspection.task import team_observation_size
+from inspection.networks import HIDDEN, mlp
+from inspection.task import action_size, team_observation_size
 
 
 def _check(name: str, value, allowed) -> None:
@@ -56,14 +56,16 @@ class DeputyMLPs(nn.Module):
 
 def team_policy_network(obs: str, num_deputies: int, policy: str = "shared", hidden: tuple[int, ...] = HIDDEN,
                         init_log_std: float = 0.0) -> DeputyMLPs:
-    """observation [..., M, n] -> [..., M, 6]: each deputy's mean thrust (3), then its log-std (3), as
-    :func:`inspection.networks.policy_network` (``init_log_std`` the initial log-std bias)."""
+    """observation [..., M, n] -> [..., M, 2a]: each deputy's a action means (3 thrusts N; the sixdof task's 6: then
+    3 torques N·m), then their log-std, as :func:`inspection.networks.policy_network` (``init_log_std`` the initial
+    log-std bias)."""
     _check("team.policy", policy, POLICIES)
-    network = DeputyMLPs(num_deputies, team_observation_size(obs, num_deputies), 2 * ACTION_SIZE,
+    size = action_size(obs)
+    network = DeputyMLPs(num_deputies, team_observation_size(obs, num_deputies), 2 * size,
                          shared=policy == "shared", hidden=hidden)
     with torch.no_grad():
         for each in network.networks:
-            each[-1].bias[ACTION_SIZE:] = init_log_std
+            each[-1].bias[size:] = init_log_std
     return network
 
 
@@ -78,7 +80,7 @@ def team_value_network(obs: str, num_deputies: int, policy: str = "shared", algo
 
 def team_actor(network: nn.Module) -> ProbabilisticActor:
     """The training policy over the group: writes ``("deputies", k)`` for k in ``loc``, ``scale`` = exp(log-std),
-    ``action`` [B, M, 3] and ``action_log_prob`` [B, M] (each deputy's own: the PPO ratio is per deputy)."""
+    ``action`` [B, M, a] and ``action_log_prob`` [B, M] (each deputy's own: the PPO ratio is per deputy)."""
     module = TensorDictModule(nn.Sequential(network, NormalParamExtractor(scale_mapping="exp")),
                               in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "loc"), (GROUP, "scale")])
     return ProbabilisticActor(
@@ -98,15 +100,16 @@ def team_critic(network: nn.Module) -> ValueOperator:
 
 
 class TeamMean(nn.Module):
-    """The deterministic team policy: observation [..., M, n] -> each deputy's mean thrust [..., M, 3] N, clipped
-    to [-1, 1] N like every action the env applies (``clip=False``: raw). Casts the observation to float32."""
+    """The deterministic team policy: observation [..., M, n] -> each deputy's mean action [..., M, a] (the first
+    half of the network's output: thrust N, and the sixdof task's torque N·m), clipped to [-1, 1] like every thrust
+    the env applies (``clip=False``: raw; a torque past its box the env clips). Casts the observation to float32."""
 
     def __init__(self, network: nn.Module, clip: bool = True):
         super().__init__()
         self.network, self.clip = network, clip
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        mean = self.network(observation.to(torch.float32))[..., :ACTION_SIZE]
+        mean = self.network(observation.to(torch.float32)).chunk(2, -1)[0]
         return mean.clamp(-1.0, 1.0) if self.clip else mean
 
 

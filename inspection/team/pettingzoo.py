@@ -1,7 +1,7 @@
 """A PettingZoo parallel adapter for the team env: one team, numpy in and out (docs/teams.md).
 
 ``InspectionParallelEnv(num_deputies=3, obs="all")`` has agents ``deputy_0 .. deputy_{M-1}``; every step takes a
-dict of thrusts and returns PettingZoo's five dicts. The episode is the team's: all agents end together (and
+dict of actions (thrusts; ``task="sixdof"``: thrust and torque) and returns PettingZoo's five dicts. The episode is the team's: all agents end together (and
 ``agents`` is then empty, as PettingZoo's parallel API asks).
 """
 
@@ -29,9 +29,9 @@ class InspectionParallelEnv(ParallelEnv):
     |---|---|
     | agents | ``deputy_0`` … ``deputy_{M-1}`` |
     | observation | Box float32 per agent: the team env's ``("deputies", "observation")`` row of that deputy, bounded by the single env's bounds (:func:`inspection.gym.observation_bounds`) and, for the teammate blocks, twice them |
-    | action | Box [3] float32 in [-1, 1], thrust N (the env clips it) |
+    | action | Box [3] float32 in [-1, 1], thrust N (the env clips it); the sixdof task's Box [6]: then torque in [-0.001, 0.001] N·m |
     | reward | each deputy's (``reward="paper"``: the team reward, the same for all) |
-    | info | the team's ``num_inspected``, ``episode_delta_v``, ``success``, ``crash``, ``deputy_collision``, ``out_of_bounds``, ``min_pair_distance``, ``step_count``; each deputy's ``delta_v`` |
+    | info | the team's ``num_inspected``, ``episode_delta_v``, ``success``, ``crash``, ``deputy_collision``, ``out_of_bounds``, ``min_pair_distance``, ``step_count`` (a weighted task's ``inspected_weight`` too); each deputy's ``delta_v`` |
 
     Keyword arguments go to :class:`inspection.env.InspectionEnv` (batch size 1).
     """
@@ -54,7 +54,9 @@ class InspectionParallelEnv(ParallelEnv):
         low = np.concatenate([low, np.tile(-reach, num_deputies - 1)]).astype(np.float32)
         high = np.concatenate([high, np.tile(reach, num_deputies - 1)]).astype(np.float32)
         self._observation_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
-        self._action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        box = base.action_spec[GROUP, "action"].space.high[0, 0].numpy()  # [3] N, or the sixdof task's [6]: then N·m
+        self._action_space = gymnasium.spaces.Box(-box, box, dtype=np.float32)
+        self._info_keys = TEAM_INFO_KEYS + (("inspected_weight",) if base.task.weighted else ())
         self._td = None
 
     @functools.lru_cache(maxsize=None)  # noqa: B019 (PettingZoo asks for the same space object every call)
@@ -70,7 +72,7 @@ class InspectionParallelEnv(ParallelEnv):
         return {agent: o[i].copy() for i, agent in enumerate(self.possible_agents)}
 
     def _infos(self, td) -> dict:
-        team = {k: td[k][0].item() for k in TEAM_INFO_KEYS}
+        team = {k: td[k][0].item() for k in self._info_keys}
         delta_v = td[GROUP, "delta_v"][0, :, 0].tolist()
         return {agent: {**team, "delta_v": delta_v[i]} for i, agent in enumerate(self.possible_agents)}
 
@@ -86,9 +88,10 @@ class InspectionParallelEnv(ParallelEnv):
             raise RuntimeError("call reset() before step() (and again after the episode ends)")
         missing = [a for a in self.possible_agents if a not in actions]
         if missing:
-            raise ValueError(f"actions must hold one thrust per agent; missing {missing}")
-        thrust = np.stack([np.asarray(actions[a], dtype=np.float32).reshape(3) for a in self.possible_agents])
-        self._td[GROUP, "action"] = torch.from_numpy(thrust).unsqueeze(0)
+            raise ValueError(f"actions must hold one action per agent; missing {missing}")
+        size = self._action_space.shape[0]
+        action = np.stack([np.asarray(actions[a], dtype=np.float32).reshape(size) for a in self.possible_agents])
+        self._td[GROUP, "action"] = torch.from_numpy(action).unsqueeze(0)
         out = self._env.step(self._td)["next"]
         self._td = out
         terminated, truncated = bool(out["terminated"][0, 0]), bool(out["truncated"][0, 0])
