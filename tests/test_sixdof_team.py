@@ -109,6 +109,12 @@ def test_a_team_of_two_moves_each_deputy_as_its_own_single_env_and_inspects_the_
         for k in range(2):
             for key in ("position", "velocity", "quaternion", "angular_velocity", "delta_v"):
                 assert torch.equal(td[GROUP, key][:, k], tds[k][key]), (t, k, key)
+            # deputy k observes its own p, v, ω and q as its single env does (22 entries), then its teammate's
+            own, single = td[GROUP, "observation"][:, k], tds[k]["observation"]
+            assert torch.equal(own[:, :6], single[:, :6]) and torch.equal(own[:, 11:18], single[:, 11:18]), (t, k)
+            mate = tds[1 - k]
+            relative = torch.cat([(mate["position"] - tds[k]["position"]) / 100, (mate["velocity"] - tds[k]["velocity"]) * 2], -1)
+            torch.testing.assert_close(own[:, 22:], relative, rtol=1e-13, atol=1e-15)
         seen = sights(tds)
         only_1 += int((seen[1] & ~seen[0] & ~union).sum())
         union = union | seen[0] | seen[1]
