@@ -16,7 +16,9 @@ from torch.nn import functional as F
 from torchrl.data import TensorSpec
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
+from inspection.attitude import TORQUE_MAX
 from inspection.collect import Replace
+from inspection.dynamics import U_MAX
 from inspection.rta.transform import safety_filter_of
 from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, action_size, check_choice, observation_size
 
@@ -49,12 +51,18 @@ def mlp(in_features: int, out_features: int, hidden: tuple[int, ...] = HIDDEN, o
 
 def policy_network(obs: str, hidden: tuple[int, ...] = HIDDEN, init_log_std: float = 0.0) -> nn.Sequential:
     """observation [..., 6 | 11] -> [..., 2a]: the a action means (a = 3 thrusts N; the sixdof task's 6: then 3
-    torques N·m), then their log-std (initial bias ``init_log_std``)."""
+    torques N·m), then their log-std (initial bias :func:`initial_log_std`)."""
     size = action_size(obs)
     network = mlp(observation_size(obs), 2 * size, hidden)
     with torch.no_grad():
-        network[-1].bias[size:] = init_log_std
+        network[-1].bias[size:] = initial_log_std(size, init_log_std)
     return network
+
+
+def initial_log_std(size: int, init_log_std: float) -> torch.Tensor:
+    """The a initial log-stds: ``init_log_std`` for the thrusts (N), shifted by log(0.001 N·m / 1 N) for the torques,
+    so that one setting is the same fraction of each box (docs/tasks.md)."""
+    return torch.tensor([init_log_std] * 3 + [init_log_std + math.log(TORQUE_MAX / U_MAX)] * (size - 3))
 
 
 def value_network(obs: str, hidden: tuple[int, ...] = HIDDEN) -> nn.Sequential:

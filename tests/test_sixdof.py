@@ -299,3 +299,15 @@ def test_sixdof_inspection_v0_passes_gymnasiums_and_sb3s_checkers(obs, size):
     assert space.contains(o) and o[-11:-8] == pytest.approx([0, 0, 0.01 / (math.pi / 90)]) and info["num_inspected"] > 0
     o, r, terminated, truncated, info = env.step(np.zeros(6, dtype=np.float32))
     assert space.contains(o) and info["is_success"] is False and "inspected_weight" in info
+
+
+@pytest.mark.parametrize("init_log_std", [0.0, -2.3])
+def test_one_initial_std_is_the_same_fraction_of_the_thrust_and_the_torque_box(init_log_std):
+    from inspection.networks import policy_network
+    from inspection.team.networks import team_policy_network
+
+    for network in (policy_network("sixdof_all", init_log_std=init_log_std),
+                    team_policy_network("sixdof_all", 3, init_log_std=init_log_std).networks[0]):
+        std = network[-1].bias[6:].detach().double().exp()
+        box = torch.tensor([1.0] * 3 + [0.001] * 3, dtype=torch.float64)  # N, N·m (SPEC §11)
+        assert torch.allclose(std / box, torch.full((6,), math.exp(init_log_std), dtype=torch.float64), rtol=1e-6)

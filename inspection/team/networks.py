@@ -21,7 +21,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from inspection.constants import TEAM_ALGORITHMS as ALGORITHMS, TEAM_POLICIES as POLICIES
 from inspection.env import GROUP
-from inspection.networks import HIDDEN, mlp
+from inspection.networks import HIDDEN, initial_log_std, mlp
 from inspection.task import action_size, team_observation_size
 
 
@@ -65,7 +65,7 @@ def team_policy_network(obs: str, num_deputies: int, policy: str = "shared", hid
                          shared=policy == "shared", hidden=hidden)
     with torch.no_grad():
         for each in network.networks:
-            each[-1].bias[size:] = init_log_std
+            each[-1].bias[size:] = initial_log_std(size, init_log_std)
     return network
 
 
