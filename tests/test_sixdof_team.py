@@ -193,12 +193,11 @@ def test_a_team_of_3_six_dof_deputies_trains_and_evaluates_through_the_same_comm
          "env.max_steps=16", "progress=false", "num_threads=1", f"hydra.run.dir={run_dir}"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
-    from inspection.team.checkpoint import load_team_policy
+    from inspection.checkpoint import load_policy
 
-    policy, keywords = load_team_policy(run_dir)
-    assert keywords["task"] == "sixdof" and keywords["num_deputies"] == 3 and keywords["obs"] == "sixdof_all"
-    observation = TensorDict({GROUP: TensorDict({"observation": torch.zeros(2, 3, 22 + 12)}, [2, 3])}, [2])
-    assert policy(observation)[GROUP, "action"].shape == (2, 3, 6)  # each deputy's thrust and torque
+    policy = load_policy(run_dir)
+    assert policy.composition.env["task"] == "sixdof" and policy.num_deputies == 3 and policy.obs == "sixdof_all"
+    assert policy(torch.zeros(2, 3, 22 + 12)).shape == (2, 3, 6)  # each deputy's thrust and torque
     evaluate = subprocess.run(
         [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8",
          "rta_settings=[off]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval'}"],
