@@ -143,8 +143,9 @@ def bulk_door(env: EnvBase) -> BulkDoor | None:
 # ------------------------------------------------------------------ the ways to learn with the filter
 class Replace:
     """The ``replace`` way: ``sampling``'s actions, and in each collected batch the executed (filtered) action as
-    ``action`` with its log-probability under the policy, so PPO's ratio is on what the env did; ``penalty`` c ≥ 0
-    takes −c‖u_safe − u_des‖ N (``norm``) or −c per intervention (``count``) off each step's reward."""
+    ``action`` with its log-probability under the policy, so PPO's ratio is on what the env did (a team's: each
+    deputy's, inside ``sampling``'s agent group); ``penalty`` c ≥ 0 takes −c‖u_safe − u_des‖ N (``norm``) or −c per
+    intervention (``count``) off each step's reward (a team's: each deputy's own)."""
 
     def __init__(self, sampling: SamplingPolicy, penalty: float = 0.0, penalty_kind: str = "norm"):
         if penalty_kind not in PENALTY_KINDS:
@@ -155,13 +156,15 @@ class Replace:
         return self.sampling(tensordict)
 
     def complete(self, batch) -> None:
-        executed = batch.get(("next", "action_applied"))
-        batch.set("action", executed.to(batch.get("action").dtype))
+        key = self.sampling.key
+        after = lambda name: ("next", *_tuple(key(name)))  # noqa: E731
+        executed = batch.get(after("action_applied"))
+        batch.set(key("action"), executed.to(batch.get(key("action")).dtype))
         if self.penalty:
             if self.penalty_kind == "norm":
-                term = torch.linalg.vector_norm(executed - batch.get(("next", "action_desired")), dim=-1, keepdim=True)
+                term = torch.linalg.vector_norm(executed - batch.get(after("action_desired")), dim=-1, keepdim=True)
             else:
-                term = batch.get(("next", "rta_intervened")).to(torch.float64)
-            reward = batch.get(("next", "reward"))
-            batch.set(("next", "reward"), reward - (self.penalty * term).to(reward.dtype))
+                term = batch.get(after("rta_intervened")).to(torch.float64)
+            reward = batch.get(after("reward"))
+            batch.set(after("reward"), reward - (self.penalty * term).to(reward.dtype))
         self.sampling.complete(batch)

@@ -89,8 +89,9 @@ LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 class SafetyLayer:
-    """The ``layer`` way (SP-RL, docs/training.md#ways-to-learn-with-the-filter): the Gaussian's mean μ [..., 3] N
-    projected through ``safety_filter``'s QP (the env's own filter) at the raw state its :attr:`keys` hold,
+    """The ``layer`` way (SP-RL, docs/training.md#ways-to-learn-with-the-filter): the Gaussian's mean μ [..., (M,) 3] N
+    projected through ``safety_filter``'s QP (the env's own filter; a team's in its mode) at the raw state its
+    :attr:`keys` hold (a team's: inside the agent group),
     differentiable through the QP's active set; ``alias_penalty`` c adds c·mean ‖μ − proj(μ)‖² to the loss (the
     aliasing penalty of Markgraf et al., arXiv 2509.12833)."""
 
@@ -99,7 +100,8 @@ class SafetyLayer:
         self.keys = safety_filter.state_keys
 
     def __call__(self, loc: torch.Tensor, inputs) -> torch.Tensor:
-        """proj(``loc``) in ``loc``'s dtype at the state of ``inputs`` (a tensordict or a mapping of :attr:`keys`)."""
+        """proj(``loc``) in ``loc``'s dtype at the state of ``inputs`` (a tensordict or a mapping of :attr:`keys`; a
+        team's: the group's)."""
         return self.filter.project(inputs, loc).to(loc.dtype)
 
 
@@ -110,7 +112,7 @@ class SamplingPolicy:
     ``layer``: a :class:`SafetyLayer` the mean goes through (the ``layer`` way)."""
 
     def __init__(self, network: nn.Module, group: str | None = None, layer: SafetyLayer | None = None):
-        self.network, self.layer = network, layer
+        self.network, self.layer, self.group = network, layer, group
         self.key = (lambda name: name) if group is None else (lambda name: (group, name))
         plain = type(network) is nn.Sequential and all(type(layer) in (nn.Linear, nn.Tanh) for layer in network)
         self.forward = self._layers if plain else network
@@ -124,7 +126,7 @@ class SamplingPolicy:
         loc, log_std = self.forward(tensordict.get(self.key("observation"))).chunk(2, -1)
         scale = log_std.exp().clamp_min(SCALE_MIN)
         if self.layer is not None:
-            loc = self.layer(loc, tensordict)
+            loc = self.layer(loc, tensordict if self.group is None else tensordict.get(self.group))
         tensordict.set(self.key("loc"), loc)
         tensordict.set(self.key("scale"), scale)
         tensordict.set(self.key("action"), torch.normal(loc, scale))
@@ -172,10 +174,11 @@ class DeterministicPolicy(nn.Module):
 
 
 def with_way(learner: Learner, learn) -> Learner:
-    """``learner`` (an ``inspection.ppo.Learner``) set up for ``learn.way``: ``env`` and ``lagrangian`` as it is; ``replace`` collecting
-    through :class:`inspection.collect.Replace`; ``layer`` with a :class:`SafetyLayer` of the env's own filter in its
-    sampling and its loss. ``replace`` and ``layer`` need the filter on the env's action path."""
-    if learn.way in ("env", "lagrangian"):  # lagrangian: no filter; its cost critic is make_learner's
+    """``learner`` (an ``inspection.ppo.Learner``, one deputy's or a team's) set up for ``learn.way``: ``env`` and
+    ``lagrangian`` (or no ``learn``) as it is; ``replace`` collecting through :class:`inspection.collect.Replace`;
+    ``layer`` with a :class:`SafetyLayer` of the env's own filter in its sampling and its loss. ``replace`` and
+    ``layer`` need the filter on the env's action path."""
+    if learn is None or learn.way in ("env", "lagrangian"):  # lagrangian: no filter; its cost critic is make_learner's
         return learner
     safety_filter = safety_filter_of(learner.env)
     if safety_filter is None:

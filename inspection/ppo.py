@@ -15,7 +15,7 @@ from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives.value import GAE
 
 from inspection.lagrangian import COST_KEYS, Lagrangian
-from inspection.networks import SamplingPolicy
+from inspection.networks import SamplingPolicy, with_way
 from inspection.task import AdaptiveDeltaVScale
 
 
@@ -168,7 +168,7 @@ class Learner:
     advantage_exclude_dims: tuple = ()  # dims standardized apart (a team's deputies)
     sampling: SamplingPolicy | None = None  # the actor's sampling in plain tensors, for collection
     curriculum: AdaptiveDeltaVScale | None = None  # the act3 reward's Δv scale (inspection.trainer.curriculum_step)
-    layer: object | None = None  # the layer way's networks.SafetyLayer, in the loss and the sampling (collect.with_way)
+    layer: object | None = None  # the layer way's networks.SafetyLayer, in the loss and the sampling (networks.with_way)
     lagrangian: Lagrangian | None = None  # learn=lagrangian: the cost critic, its GAE and λ
 
     def advantages(self, data) -> None:
@@ -197,7 +197,8 @@ def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | Non
                  advantage_exclude_dims: tuple = (), group: str | None = None, learn=None) -> Learner:
     """The :class:`Learner` of built networks; ``keys``: GAE's where not torchrl's defaults (a team's ``group``);
     ``learn`` (conf/learn) with ``way: lagrangian``: a cost critic (the critic's copy, so no draw from torch's
-    generator) in the same Adam, and its :class:`inspection.lagrangian.Lagrangian`."""
+    generator) in the same Adam, and its :class:`inspection.lagrangian.Lagrangian`; the other ways:
+    :func:`inspection.networks.with_way`."""
     gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
     if keys:
         gae.set_keys(**keys)
@@ -206,9 +207,9 @@ def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | Non
     if learn is not None and str(learn.way) == "lagrangian":
         lagrangian = Lagrangian(copy.deepcopy(value_net), ppo, learn, group)
         parameters += list(lagrangian.value_net.parameters())
-    return Learner(env, actor_net, value_net, actor, critic, gae, torch.optim.Adam(parameters, lr=ppo.lr),
-                   parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims),
-                   sampling=SamplingPolicy(actor_net, group), curriculum=AdaptiveDeltaVScale(env.device),
-                   lagrangian=lagrangian)
+    return with_way(Learner(env, actor_net, value_net, actor, critic, gae, torch.optim.Adam(parameters, lr=ppo.lr),
+                            parameters, float(ppo.kl_coeff), advantage_exclude_dims=tuple(advantage_exclude_dims),
+                            sampling=SamplingPolicy(actor_net, group), curriculum=AdaptiveDeltaVScale(env.device),
+                            lagrangian=lagrangian), learn)
 
 

@@ -431,8 +431,6 @@ class TrainConfig(RunSchema):
             way, filtered = node.learn.way, node.transforms.get("rta")
             if filtered is None or not filtered.get("enabled", True):
                 return [f"learn.way={way} learns through the env's safety filter, but rta=off: add rta=on"]
-            if node.team.num_deputies is not None:
-                return [f"learn.way={way} trains one deputy so far, got team={node.team.num_deputies}: use team=none"]
             if node.train.population > 1:
                 return [f"learn.way={way} trains one run at a time, got train.population={node.train.population}"]
         if str(node.learn.way) == "lagrangian":

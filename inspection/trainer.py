@@ -29,7 +29,7 @@ from inspection import runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME, Checkpoint, load_checkpoint, save_checkpoint
 from inspection.collect import rollouts
 from inspection.factory import Composition
-from inspection.networks import HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator, with_way
+from inspection.networks import HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator
 from inspection.ppo import Learner, group_key, make_learner, ppo_update, update_kl_coeff, explained_variance
 from inspection.progress import Progress
 from inspection.rollout import episode_metrics, evaluate, summarize
@@ -297,8 +297,8 @@ class OneDeputy:
         return policy_network(obs, init_log_std=self.cfg.ppo.init_log_std).to(device), value_network(obs).to(device)
 
     def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
-        return with_way(make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
-                                     value_operator(value_net), self.cfg.ppo, learn=self.cfg.learn), self.cfg.learn)
+        return make_learner(env, actor_net, value_net, stochastic_actor(actor_net, env.action_spec),
+                            value_operator(value_net), self.cfg.ppo, learn=self.cfg.learn)
 
     def episodes(self, data) -> tuple[dict, dict]:
         """docs/observations_and_reward.md metrics of the episodes that ended in a batch [B, T] (each [n_ended])."""

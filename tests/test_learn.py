@@ -175,7 +175,6 @@ def compose_train(*overrides: str):
 @pytest.mark.parametrize("overrides, line", [
     (["learn=replace"], "learn.way=replace learns through the env's safety filter, but rta=off: add rta=on"),
     (["learn=layer"], "learn.way=layer learns through the env's safety filter, but rta=off: add rta=on"),
-    (["learn=layer", "rta=on", "team='2'"], "learn.way=layer trains one deputy so far, got team=2: use team=none"),
     (["learn=replace", "rta=on", "train.population=2"], "learn.way=replace trains one run at a time"),
     (["learn.penalty=0.1", "rta=on"], "learn.penalty=0.1 is the replace way's, but learn.way=env: add learn=replace"),
     (["learn=replace", "rta=on", "learn.penalty=-1"], "learn.penalty"),
@@ -187,7 +186,8 @@ def test_the_config_refuses_what_a_way_cannot_run(overrides, line):
 
 def test_the_filtered_ways_pass_with_the_filter_on():
     for way in ("replace", "layer"):
-        assert validate(compose_train("+obs=all", f"learn={way}", "rta=on")).learn.way == way
+        for team in ("team=none", "team='2'"):
+            assert validate(compose_train("+obs=all", f"learn={way}", "rta=on", team)).learn.way == way
 
 
 # ---------------------------------------------------------------- through the entry points

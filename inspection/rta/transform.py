@@ -166,7 +166,16 @@ class SafetyFilter(Transform):
 
     def project(self, inputs, u_des: torch.Tensor) -> torch.Tensor:
         """The filtered action [*B, 3] float64 N of ``u_des`` [*B, 3] N at the state of ``inputs`` (:meth:`state`),
-        differentiable in ``u_des`` through the QP's active set (the ``layer`` way, docs/training.md)."""
+        differentiable in ``u_des`` through the QP's active set (the ``layer`` way, docs/training.md); on a team env
+        ``u_des`` [*B, M, 3] and ``inputs`` the group's (its :attr:`state_keys`), filtered as the team's action."""
+        if self._team is None and self.parent is not None:
+            self._on_team(self.parent.observation_spec)  # the env decides (module doc), before its first reset
+        if self._team:
+            M = u_des.shape[-2]
+            states = torch.cat([inputs.get(key) for key in self.state_keys[:2]], -1).to(torch.float64).reshape(-1, M, 6)
+            std = {} if self.robust_std_key is None else {self.team_keys["std"]: inputs.get(self.robust_std_key)}
+            margins = self._margins(std, states.shape[:2])
+            return self.rta(states, u_des.to(torch.float64).reshape(-1, M, 3), margins)["action"].reshape(u_des.shape)
         state, batch = self.state(inputs), u_des.shape[:-1]
         return self.rta(state.reshape(-1, 6), u_des.to(torch.float64).reshape(-1, 3))["action"].reshape(*batch, 3)
 
