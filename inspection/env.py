@@ -149,6 +149,10 @@ class InspectionEnv(EnvBase):
         self.delta_v_scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
+        # the sixdof task's hold at the filter's rate, read by its step only (SafetyFilter sets it; docs/filter.md,
+        # "Six degrees of freedom"): hold_filter(state [B, 13], action [B, 6], sun_angle [B, 1], dt) -> (state after
+        # dt [B, 13], Δv [B, 1] m/s), the command filtered at each sub-step's state
+        self.hold_filter = None
         self._make_spec()
         self.set_seed(seed)
 
@@ -348,10 +352,13 @@ class InspectionEnv(EnvBase):
             raise ValueError(f"action must be finite; {'[team, deputy]' if M else 'envs'} {bad} got NaN or inf, the "
                              f"state was not advanced")
         thrust = dynamics.clip_thrust(action[..., :3].to(torch.float64))  # body axes for the sixdof task
-        turn = {}
+        turn, hold_delta_v = {}, None
         if self.task.attitude:
             state = torch.cat([given[k] for k in ("position", "velocity") + ATTITUDE_STATE_KEYS], dim=-1)
-            state = attitude.step(state, action.to(torch.float64), self.dt)
+            if self.hold_filter is None:
+                state = attitude.step(state, action.to(torch.float64), self.dt)
+            else:
+                state, hold_delta_v = self.hold_filter(state, action.to(torch.float64), tensordict["sun_angle"], self.dt)
             turn = {"quaternion": state[..., 6:10], "angular_velocity": state[..., 10:]}
         else:
             state = torch.cat([given["position"], given["velocity"]], dim=-1)
@@ -372,7 +379,7 @@ class InspectionEnv(EnvBase):
             weighted = {k: tensordict[k] for k in ("priority", "weights")}
             weighted["inspected_weight"] = weight = self._weight(tensordict["weights"], inspected)
             new_weight = weight - torch.where(step_count == 1, torch.zeros_like(weight), tensordict["inspected_weight"])
-        delta_v = dynamics.delta_v(thrust, self.dt).unsqueeze(-1)  # [B, 1], a team's [B, M, 1]
+        delta_v = dynamics.delta_v(thrust, self.dt).unsqueeze(-1) if hold_delta_v is None else hold_delta_v  # [B, (M,) 1]
         distance = torch.linalg.vector_norm(position, dim=-1, keepdim=True)
         success = {"num_inspected": num_inspected, **weighted}[self.task.success_key] >= self.task.success_at
         crash, out_of_bounds = distance < self.crash_radius, distance > self.max_distance

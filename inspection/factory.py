@@ -19,15 +19,11 @@ from torchrl.envs import Compose, InitTracker, Transform, TransformedEnv
 
 from inspection.constants import GROUP
 from inspection.env import InspectionEnv
-from inspection.task import TASKS
 from inspection.transforms import observation_norm
 
 # the one slot a team refuses, and why (the schema says it before any work, the composition of a stored run too)
 LAB_NOISE_ON_A_TEAM = ("lab_noise is one deputy's: LabNoise and LabInTheLoop measure the flat position and velocity, "
                        f"a team's sit under its {GROUP!r} group; a team trains and evaluates with lab_noise=off")
-# the filter a 6-DOF deputy lacks so far (docs/tasks.md): said before any work, as the team's lab_noise
-NO_ATTITUDE_FILTER = ("rta=on filters a thrust of 3 entries; task=sixdof acts with thrust and torque (6) and its filter "
-                      "is not in the composition yet: use rta=off")
 
 
 def transform_enabled(spec) -> bool:
@@ -193,8 +189,6 @@ class Composition:
                 check_stored(spec, slot)
         if self.num_deputies is not None and self.enabled("lab_noise"):
             raise ValueError(f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={self.transforms['lab_noise']!r}")
-        if TASKS.get(self.env.get("task"), TASKS["inspection"]).attitude and self.enabled("rta"):
-            raise ValueError(f"{NO_ATTITUDE_FILTER}, got rta={self.transforms['rta']!r}")
 
     @property
     def num_deputies(self) -> int | None:

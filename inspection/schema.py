@@ -38,7 +38,7 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, PENALTY_KINDS, TEAM_ALGORITHMS, TEAM_POLICIES
-from inspection.factory import LAB_NOISE_ON_A_TEAM, NO_ATTITUDE_FILTER
+from inspection.factory import LAB_NOISE_ON_A_TEAM
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
@@ -423,12 +423,8 @@ class TrainConfig(RunSchema):
         if envs > MAX_BATCH:
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
-        if node.env.task in TASKS and TASKS[node.env.task].attitude:  # one deputy, no filter yet (docs/tasks.md)
-            filtered = node.transforms.get("rta")
-            if filtered is not None and filtered.get("enabled", True):
-                return [NO_ATTITUDE_FILTER]
-            if node.team.num_deputies is not None:
-                return [f"env.task={node.env.task} is one deputy's so far, got team={node.team.num_deputies}: use team=none"]
+        if node.env.task in TASKS and TASKS[node.env.task].attitude and node.team.num_deputies is not None:
+            return [f"env.task={node.env.task} is one deputy's so far, got team={node.team.num_deputies}: use team=none"]
         if str(node.learn.way) in FILTERED_WAYS:
             way, filtered = node.learn.way, node.transforms.get("rta")
             if filtered is None or not filtered.get("enabled", True):

@@ -78,9 +78,9 @@ def the_test_leaves_the_standard_streams_as_it_found_them(request):
             warnings.warn(f"{request.node.nodeid} left sys.{name} replaced or closed; restored", stacklevel=1)
 
 
-def train_one_iteration(task: str, run_dir: Path, repo: Path):
-    """``python -m inspection.train +obs=all env=<task>``, one tiny iteration into ``run_dir``; returns the process
-    (the tasks' integration tests: tests/test_weighted.py, tests/test_sixdof.py)."""
+def train_one_iteration(task: str, run_dir: Path, repo: Path, *overrides: str):
+    """``python -m inspection.train +obs=all env=<task> *overrides``, one tiny iteration into ``run_dir``; returns the
+    process (the tasks' integration tests: tests/test_weighted.py, tests/test_sixdof.py)."""
     import subprocess
     import sys
 
@@ -88,5 +88,5 @@ def train_one_iteration(task: str, run_dir: Path, repo: Path):
     return subprocess.run(
         [sys.executable, "-m", "inspection.train", "+obs=all", f"env={task}", "ppo=fast", "ppo.num_envs=4",
          "ppo.batch_size=64", "ppo.minibatch_size=64", "ppo.epochs=1", "train.total_steps=64", "train.eval_episodes=2",
-         "env.max_steps=16", "progress=false", "num_threads=1", f"hydra.run.dir={run_dir}"],
+         "env.max_steps=16", "progress=false", "num_threads=1", f"hydra.run.dir={run_dir}", *overrides],
         cwd=repo, env=env, capture_output=True, text=True, timeout=300)

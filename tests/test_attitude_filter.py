@@ -212,12 +212,18 @@ def test_gradients_through_both_qps_match_finite_differences():
 def test_filtered_hold_equals_filtering_step_by_step():
     """``filtered_hold`` is the loop it says: filter, ``attitude.step`` for filter_dt, the Sun advanced."""
     state, sun_angle, action = cases(32, seed=8)
-    end, sun_end, intervened, _ = filtered_hold(RTA, state, action, sun_angle, 2.0, FILTER_DT)
+    hold = filtered_hold(RTA, state, action, sun_angle, 2.0, FILTER_DT)
     s, a, flag = state, sun_angle, torch.zeros(state.shape[0], dtype=torch.bool)
+    applied = []
     for _ in range(4):
         out = RTA(s, action, a)
+        applied.append(out["action"])
         s, a, flag = attitude.step(s, out["action"], FILTER_DT), a + dynamics.MEAN_MOTION * FILTER_DT, flag | out["intervened"]
-    assert torch.equal(end, s) and torch.equal(sun_end, a) and torch.equal(intervened, flag)
+    assert torch.equal(hold["state"], s) and torch.equal(hold["sun_angle"], a) and torch.equal(hold["intervened"], flag)
+    applied = torch.stack(applied)  # [4, N, 6]
+    assert torch.allclose(hold["action"], applied.mean(0), rtol=0, atol=1e-15)
+    # ΔV by hand: (|ux| + |uy| + |uz|) / m per second of each sub-step
+    assert torch.allclose(hold["delta_v"], applied[..., :3].abs().sum((0, -1)) * FILTER_DT / dynamics.MASS, rtol=1e-14)
     with pytest.raises(ValueError, match="dt must be a whole number of filter_dt"):
         filtered_hold(RTA, state, action, sun_angle, 10.0, 3.0)
 

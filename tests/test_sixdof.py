@@ -225,17 +225,10 @@ def test_what_the_task_cannot_do_is_refused_by_name():
         InspectionEnv(1, task="sixdof", num_deputies=2)
     with pytest.raises(ValueError, match="reward term facing pays pointing the camera"):
         InspectionEnv(1, task="weighted", reward="sixdof")
-    from inspection.factory import Composition
-
-    on = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
-    with pytest.raises(ValueError, match=r"rta=on filters a thrust of 3 entries; task=sixdof .* use rta=off"):
-        Composition("sixdof_all", env={"task": "sixdof"}, transforms={"rta": on})  # every entry point's composition
-    Composition("sixdof_all", env={"task": "sixdof"}, transforms={"rta": {**on, "enabled": False}})
 
 
 @pytest.mark.integration
 @pytest.mark.parametrize("override, line", [
-    ("rta=on", "error: rta=on filters a thrust of 3 entries; task=sixdof acts with thrust and torque (6)"),
     ("team=3", "error: env.task=sixdof is one deputy's so far, got team=3: use team=none"),
 ])
 def test_train_refuses_what_the_task_lacks_in_one_line_before_any_work(tmp_path, override, line):
@@ -268,13 +261,6 @@ def test_training_on_the_sixdof_task_writes_a_checkpoint_that_evaluates(tmp_path
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
     assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
-    # the default settings hold the filter on, which a 6-DOF run has none of yet: refused before any episode
-    refused = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8", "figures=false",
-         "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval2'}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert refused.returncode == 2 and "task=sixdof" in refused.stderr, refused.stdout[-2000:] + refused.stderr[-3000:]
-    assert "setting 1/" not in refused.stdout + refused.stderr
 
 
 @pytest.mark.parametrize("obs, size", [("none", 17), ("all", 22)])

@@ -107,18 +107,23 @@ class SixDofRTA(nn.Module):
 
 
 def filtered_hold(rta: SixDofRTA, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor, dt: float,
-                  filter_dt: float = FILTER_DT, mean_motion: float = dynamics.MEAN_MOTION):
-    """The agent's ``action`` [N, 6] held for ``dt`` s from ``state`` [N, 13], filtered every ``filter_dt`` s (dt a
-    whole number of them) and flown by ``attitude.step``: (state [N, 13], sun_angle [N, 1], intervened [N],
-    infeasible [N]; the flags: at any sub-step)."""
+                  filter_dt: float = FILTER_DT, mean_motion: float = dynamics.MEAN_MOTION) -> TensorDict:
+    """The agent's ``action`` [N, 6] held for ``dt`` s from ``state`` [N, 13] and ``sun_angle`` [N, 1] rad, filtered
+    every ``filter_dt`` s (dt a whole number of them) and flown by ``attitude.step``: TensorDict [N] of ``state``
+    [N, 13] and ``sun_angle`` [N, 1] after dt, ``action`` [N, 6] (the filtered commands' mean over the hold),
+    ``delta_v`` [N] m/s (the sub-steps' sum), ``intervened`` and ``infeasible`` [N] (at any sub-step), ``h`` [N, 10]
+    (at the first: the state read)."""
     steps = round(dt / filter_dt)
     if not (filter_dt > 0 and steps >= 1 and abs(steps * filter_dt - dt) <= 1e-9 * dt):
         raise ValueError(f"dt must be a whole number of filter_dt > 0, got dt={dt!r}, filter_dt={filter_dt!r}")
     intervened = torch.zeros(state.shape[0], dtype=torch.bool, device=state.device)
-    infeasible = torch.zeros_like(intervened)
+    infeasible, total, delta_v, h = torch.zeros_like(intervened), torch.zeros_like(action), 0.0, None
     for _ in range(steps):
         out = rta(state, action, sun_angle)
         state = attitude.step(state, out["action"], filter_dt, mean_motion)
         sun_angle = sun_angle + mean_motion * filter_dt
         intervened, infeasible = intervened | out["intervened"], infeasible | out["infeasible"]
-    return state, sun_angle, intervened, infeasible
+        total, delta_v = total + out["action"], delta_v + dynamics.delta_v(out["action"][:, :3], filter_dt)
+        h = out["h"] if h is None else h
+    return TensorDict({"state": state, "sun_angle": sun_angle, "action": total / steps, "delta_v": delta_v,
+                       "intervened": intervened, "infeasible": infeasible, "h": h}, batch_size=[state.shape[0]])

@@ -5,24 +5,34 @@ step's output (``next``) gets the filter's record, zeros / False at reset (the b
 - one deputy (``InspectionRTA``): ``action_desired``, ``action_applied`` [*B, 3] float64 N, ``rta_intervened``,
   ``rta_infeasible`` [*B, 1] bool and ``h`` [*B, K] float64 (no bias) at the state read;
 - a team (the ``deputies`` group; ``TeamRTA`` in ``mode``): the same per deputy inside the group ([B, M, ...],
-  ``h`` [B, M, 6] at the state protected), ``rta_infeasible`` [B, 1] and ``h_pair`` [B, M, M] (+inf diagonal).
+  ``h`` [B, M, 6] at the state protected), ``rta_infeasible`` [B, 1] and ``h_pair`` [B, M, M] (+inf diagonal);
+- a 6-DOF deputy (the sixdof task: ``quaternion`` in its keys; ``SixDofRTA``): the action reaches the env as the
+  policy's, and the env's step flies its hold in ``filter_dt`` sub-steps, each command filtered at its sub-step's
+  state (the env's ``hold_filter``, which this transform sets; ``rta.sixdof.filtered_hold``). The record: the same
+  keys, ``action_applied`` [B, 6] the filtered commands' mean over the hold, the flags at any sub-step, ``h`` [B, 10]
+  at the state read (docs/filter.md, "Six degrees of freedom").
 
-The env decides which, once (its spec or first tensordict holding the group). ``_inv_call`` writes the record into
-the shallow copy that torchrl hands on to ``_step``: the transform keeps no state between calls.
+The env decides which, once (its spec or first tensordict holding the group or the attitude). ``_inv_call`` writes
+the record into the shallow copy that torchrl hands on to ``_step``: the transform keeps no state between calls,
+but for a 6-DOF step's record, from the env's sub-steps to the ``_step`` of that same step.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from inspection.attitude import TORQUE_MAX
 from inspection.constants import GROUP
 from inspection.dynamics import U_MAX
-from inspection.rta.cbf import barriers
+from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, barriers
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.robust import checked_options, margins, worst_case_state
+from inspection.rta.sixdof import COLLISION_MARGIN, FILTER_DT, SixDofRTA, filtered_hold
 from inspection.rta.team import MODES, TeamRTA, pair_barrier
 
 RECORD_KEYS = ("action_desired", "action_applied", "rta_intervened", "rta_infeasible", "h")
@@ -30,6 +40,7 @@ TEAM_RECORD_KEYS = tuple((GROUP, key) for key in ("action_desired", "action_appl
     "rta_infeasible", "h_pair")
 TEAM_OPTIONS = ("pair_radius", "pair_weight", "max_iterations")  # TeamRTA's own keywords (unused by one deputy)
 SINGLE_OPTIONS = ("compile_solver", "constraints", "extra_constraints")  # InspectionRTA's own (the team has six CBFs)
+ATTITUDE_KEYS = ("quaternion", "angular_velocity")  # the sixdof task's state beside position and velocity
 # an evaluation's filter settings (docs/filter.md "Filter settings")
 SETTINGS = ("off", "on", *MODES)
 
@@ -58,22 +69,27 @@ class SafetyFilter(Transform):
     key, [B, M, 3]). ``rta``: an ``InspectionRTA`` or ``TeamRTA``, else built from ``mode`` (ignored for one
     deputy) and ``rta_kwargs`` (``SINGLE_OPTIONS`` the single filter's, ``TEAM_OPTIONS`` the team's). Robust margin
     (docs/filter.md): fixed bounds ``robust_position_margin`` m, ``robust_velocity_margin`` m/s, plus
-    ``robust_sigmas`` times the 1σ [*B, 2] at ``robust_std_key`` (a team's inside the group).
+    ``robust_sigmas`` times the 1σ [*B, 2] at ``robust_std_key`` (a team's inside the group). A 6-DOF deputy's
+    ``rta``: a ``SixDofRTA``, else one whose thrust takes an ``InspectionRTA`` of ``rta_kwargs`` (collision radius
+    ``COLLISION_MARGIN`` larger unless ``params`` is given), filtering every ``filter_dt`` s; no robust margin.
     """
 
     def __init__(self, position_key: str = "position", velocity_key: str = "velocity", action_key: str = "action",
                  rta: InspectionRTA | TeamRTA | None = None, robust_position_margin: float = 0.0,
                  robust_velocity_margin: float = 0.0, robust_std_key: str | None = None, robust_sigmas: float = 3.0,
-                 mode: str = "decentralized", **rta_kwargs):
+                 mode: str = "decentralized", filter_dt: float = FILTER_DT, **rta_kwargs):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         if rta is not None and rta_kwargs:
             raise ValueError(f"pass either rta or rta keyword arguments, got both (kwargs {sorted(rta_kwargs)})")
-        if rta is not None and not isinstance(rta, (InspectionRTA, TeamRTA)):
-            raise ValueError(f"rta must be an InspectionRTA or a TeamRTA, got {type(rta).__name__}")
+        if rta is not None and not isinstance(rta, (InspectionRTA, TeamRTA, SixDofRTA)):
+            raise ValueError(f"rta must be an InspectionRTA, a TeamRTA or a SixDofRTA, got {type(rta).__name__}")
+        if isinstance(filter_dt, bool) or not isinstance(filter_dt, (int, float)) or not 0 < filter_dt < math.inf:
+            raise ValueError(f"filter_dt must be a positive number of seconds, got {filter_dt!r}")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
         self.mode, self._rta_kwargs = mode, dict(rta_kwargs)
-        self._team = None  # one deputy or a team: decided by the env (module doc)
+        self._team = self._attitude = None  # one deputy, a team or a 6-DOF deputy: decided by the env (module doc)
+        self.filter_dt, self._hold_record = float(filter_dt), None
         single = {k: v for k, v in rta_kwargs.items() if k not in TEAM_OPTIONS}
         self.rta = rta if rta is not None else InspectionRTA(**single)
         self._given = rta is not None
@@ -88,14 +104,53 @@ class SafetyFilter(Transform):
     def _on_team(self, data) -> bool:
         """Whether the env is a team's (``data``: a tensordict or the observation spec), decided on the first call."""
         if self._team is None:
-            team = GROUP in data.keys()
+            team, attitude = GROUP in data.keys(), "quaternion" in data.keys()
+            if team and "quaternion" in data[GROUP].keys():
+                raise ValueError("a team of 6-DOF deputies has no safety filter yet (one deputy's is SixDofRTA): "
+                                 "use rta=off")
             if team and not isinstance(self.rta, TeamRTA):
                 self.rta = self._team_rta(data.device)
             if not team and isinstance(self.rta, TeamRTA):
                 raise ValueError(f"rta is a TeamRTA, but the env is one deputy's (no {GROUP!r} group): pass an "
                                  "InspectionRTA or the filter's keywords")
-            self._team = team
+            if attitude != isinstance(self.rta, SixDofRTA) and (self._given or not attitude):
+                raise ValueError(f"rta is a {type(self.rta).__name__}, but the env's deputy is "
+                                 f"{'6-DOF: pass a SixDofRTA' if attitude else 'translational: pass an InspectionRTA'}"
+                                 " or the filter's keywords")
+            if attitude:
+                self._attitude_setup(data.device)
+            self._team, self._attitude = team, attitude
         return self._team
+
+    def _attitude_setup(self, device) -> None:
+        """The 6-DOF filter (class doc) and the env's sub-step hook set to :meth:`_hold`."""
+        if self.robust_std_key is not None or self.robust_margins != (0.0, 0.0):
+            raise ValueError("the robust margin is the translational filter's: a 6-DOF deputy's filter reads the env's "
+                             f"own state, got robust_std_key={self.robust_std_key!r}, margins {self.robust_margins}")
+        if not self._given:
+            options = {k: v for k, v in self._rta_kwargs.items() if k not in TEAM_OPTIONS}
+            options.setdefault("params", CBFParams(collision_radius=COLLISION_RADIUS + COLLISION_MARGIN))
+            self.rta = SixDofRTA(InspectionRTA(**options)).to(device if device is not None else "cpu")
+        try:
+            base = getattr(self.parent, "base_env", None)
+        except AttributeError:  # no container: a transform used on its own
+            base = None
+        if base is None or not hasattr(base, "hold_filter"):
+            raise ValueError("SafetyFilter filters a 6-DOF deputy inside the env's hold: put it on an InspectionEnv's "
+                             "action path (TransformedEnv)")
+        steps = round(base.dt / self.filter_dt)
+        if steps < 1 or abs(steps * self.filter_dt - base.dt) > 1e-9 * base.dt:
+            raise ValueError(f"filter_dt must divide the env's step dt={base.dt} s into whole sub-steps, got "
+                             f"{self.filter_dt}")
+        base.hold_filter = self._hold
+
+    def _hold(self, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor, dt: float):
+        """The env's ``hold_filter`` (inspection.env): the hold flown by ``filtered_hold``, its record kept for
+        :meth:`_step`."""
+        hold = filtered_hold(self.rta, state, action, sun_angle, dt, self.filter_dt)
+        self._hold_record = {"action_applied": hold["action"], "rta_intervened": hold["intervened"].unsqueeze(-1),
+                             "rta_infeasible": hold["infeasible"].unsqueeze(-1), "h": hold["h"]}
+        return hold["state"], hold["delta_v"].unsqueeze(-1)
 
     def _team_rta(self, device) -> TeamRTA:
         """The team filter of ``mode`` and the keywords (those of one deputy's filter alone refused by name)."""
@@ -112,24 +167,38 @@ class SafetyFilter(Transform):
                              f"its pair rows (its own options: {list(TEAM_OPTIONS)})")
         return TeamRTA(self.mode, **options).to(device if device is not None else "cpu")
 
+    def _layout(self) -> None:
+        """Decide the layout from the env's spec before the first call needs it (:attr:`state_keys`' readers)."""
+        if self._team is None:
+            try:
+                parent = self.parent
+            except AttributeError:  # no container yet
+                parent = None
+            if parent is not None:
+                self._on_team(parent.observation_spec)
+
     @property
     def state_keys(self) -> tuple:
-        """The keys :meth:`state` reads: position, velocity and the robust margin's std when there is one."""
+        """The keys :meth:`state` reads: position, velocity and the robust margin's std when there is one; a 6-DOF
+        deputy's attitude (``ATTITUDE_KEYS``) and ``sun_angle``."""
+        self._layout()
         keys = (self.position_key, self.velocity_key)
+        if self._attitude:
+            return (*keys, *ATTITUDE_KEYS, "sun_angle")
         return keys if self.robust_std_key is None else (*keys, self.robust_std_key)
 
     def state(self, tensordict) -> torch.Tensor:
         """The state [*B, 6] float64 this filter protects (worst-case under a robust margin), from ``tensordict`` (or a
-        mapping holding :attr:`state_keys`)."""
+        mapping holding :attr:`state_keys`); a 6-DOF deputy's [*B, 13] (``attitude.step``'s layout)."""
         parts = []
-        for key in (self.position_key, self.velocity_key):
+        for key in (self.position_key, self.velocity_key, *(ATTITUDE_KEYS if self._attitude else ())):
             value = tensordict.get(key, None)
             if value is None:
                 raise KeyError(f"SafetyFilter reads the state from {key!r}, which is missing from the tensordict "
                                f"(keys: {sorted(map(str, tensordict.keys()))})")
             parts.append(value.to(torch.float64))
         state = torch.cat(parts, -1)
-        return self._robust(tensordict, state)
+        return state if self._attitude else self._robust(tensordict, state)
 
     def _robust(self, tensordict: TensorDictBase, state: torch.Tensor) -> torch.Tensor:
         """The worst-case state of the margins (the state itself without any)."""
@@ -149,6 +218,10 @@ class SafetyFilter(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._team is not False and self._on_team(tensordict):
             return self._team_inv_call(tensordict)
+        if self._attitude:  # the env filters at each sub-step (module doc); the policy's command, as given, is the record's
+            self._hold_record = None
+            tensordict.set("action_desired", tensordict.get(self.action_key).to(torch.float64))
+            return tensordict
         action = tensordict.get(self.action_key)
         state = self.state(tensordict)
         batch = action.shape[:-1]
@@ -167,8 +240,11 @@ class SafetyFilter(Transform):
     def project(self, inputs, u_des: torch.Tensor) -> torch.Tensor:
         """The filtered action [*B, 3] float64 N of ``u_des`` [*B, 3] N at the state of ``inputs`` (:meth:`state`),
         differentiable in ``u_des`` through the QP's active set (the ``layer`` way, docs/training.md)."""
-        state, batch = self.state(inputs), u_des.shape[:-1]
-        return self.rta(state.reshape(-1, 6), u_des.to(torch.float64).reshape(-1, 3))["action"].reshape(*batch, 3)
+        self._layout()
+        state, batch, n = self.state(inputs), u_des.shape[:-1], u_des.shape[-1]
+        args = (inputs["sun_angle"].to(torch.float64).reshape(-1, 1),) if self._attitude else ()
+        return self.rta(state.reshape(-1, state.shape[-1]), u_des.to(torch.float64).reshape(-1, n),
+                        *args)["action"].reshape(*batch, n)
 
     def _action_dtype(self, action: torch.Tensor) -> torch.dtype:
         if self._dtype is None:
@@ -180,6 +256,12 @@ class SafetyFilter(Transform):
         return self._dtype
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self._attitude:
+            if self._hold_record is None:
+                raise RuntimeError("the env's step flew no filtered hold: its hold_filter is not this SafetyFilter's")
+            next_tensordict.update({"action_desired": tensordict.get("action_desired"), **self._hold_record})
+            self._hold_record = None
+            return next_tensordict
         for key in TEAM_RECORD_KEYS if self._team else RECORD_KEYS:
             next_tensordict.set(key, tensordict.get(key))
         return next_tensordict
@@ -190,10 +272,15 @@ class SafetyFilter(Transform):
         batch = tensordict_reset.batch_size
         dev = tensordict_reset.device
         zeros = lambda *s, dtype=torch.float64: torch.zeros(*batch, *s, dtype=dtype, device=dev)  # noqa: E731
-        tensordict_reset.set("action_desired", zeros(3))
-        tensordict_reset.set("action_applied", zeros(3))
+        n = 6 if self._attitude else 3
+        tensordict_reset.set("action_desired", zeros(n))
+        tensordict_reset.set("action_applied", zeros(n))
         tensordict_reset.set("rta_intervened", zeros(1, dtype=torch.bool))
         tensordict_reset.set("rta_infeasible", zeros(1, dtype=torch.bool))
+        if self._attitude:
+            state, sun = self.state(tensordict_reset).reshape(-1, 13), tensordict_reset["sun_angle"].reshape(-1, 1)
+            tensordict_reset.set("h", self.rta(state, state.new_zeros(state.shape[0], 6), sun)["h"].reshape(*batch, -1))
+            return tensordict_reset
         try:
             state = self.state(tensordict_reset)
             h = barriers(state.reshape(-1, 6), self.rta.cbfs)[0].reshape(*batch, len(self.rta.cbfs))
@@ -208,11 +295,14 @@ class SafetyFilter(Transform):
         B = observation_spec.shape
         dev = observation_spec.device
         f64 = torch.float64
-        observation_spec["action_desired"] = Unbounded(shape=(*B, 3), dtype=f64, device=dev)
-        observation_spec["action_applied"] = Bounded(-U_MAX, U_MAX, shape=(*B, 3), dtype=f64, device=dev)
+        box = torch.tensor([U_MAX] * 3 + [TORQUE_MAX] * 3 if self._attitude else [U_MAX] * 3, dtype=f64, device=dev)
+        observation_spec["action_desired"] = Unbounded(shape=(*B, box.numel()), dtype=f64, device=dev)
+        observation_spec["action_applied"] = Bounded(-box.expand(*B, -1).clone(), box.expand(*B, -1).clone(),
+                                                   dtype=f64, device=dev)
         observation_spec["rta_intervened"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
         observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
-        observation_spec["h"] = Unbounded(shape=(*B, len(self.rta.cbfs)), dtype=f64, device=dev)
+        h_size = len(self.rta.translation.cbfs) + 4 if self._attitude else len(self.rta.cbfs)  # 4: rates, Sun
+        observation_spec["h"] = Unbounded(shape=(*B, h_size), dtype=f64, device=dev)
         return observation_spec
 
     def _margins(self, tensordict: TensorDictBase, shape) -> torch.Tensor | None:
