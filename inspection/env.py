@@ -20,6 +20,7 @@ from torchrl.envs import EnvBase
 from inspection import attitude, chief, dynamics
 from inspection.constants import EPISODE_STEPS, GROUP, MAX_DEPUTIES, MAX_DISTANCE
 from inspection.rta.cbf import COLLISION_RADIUS, constraint_costs
+from inspection.rta.sixdof import start_attitudes
 from inspection.task import (
     OBSERVATIONS,
     ACT3_SCALE_INIT,
@@ -240,7 +241,8 @@ class InspectionEnv(EnvBase):
         if self.task.attitude:  # drawn after the starts and p̂: a seed draws the weighted task's starts and p̂
             draw_q, draw_rate = quaternion is None, angular_velocity is None
             priority = unit_vectors(n, self.rng, self.device) if priority is None else priority
-            turn["quaternion"] = attitude.random_quaternion((n,), self.rng, device=self.device) if draw_q else quaternion
+            # outside the Sun's keep-out cone (docs/filter.md, "Six degrees of freedom"), as the starts hold the CBFs
+            turn["quaternion"] = start_attitudes(sun_angle, self.rng) if draw_q else quaternion
             turn["angular_velocity"] = (START_RATE * (2 * torch.rand(n, 3, dtype=torch.float64, generator=self.rng,
                                         device=self.device) - 1)) if draw_rate else angular_velocity
         seen = self._seen(position, chief.lit(sun_angle, self.points) if self.illumination else None,

@@ -121,11 +121,14 @@ def test_the_env_step_is_the_hand_rolled_filtered_hold():
     the Sun advanced): the state bit for bit, ΔV the sub-steps' (|ux| + |uy| + |uz|)·0.5/m, the record's applied
     command their mean, intervened any sub-step's; and the unfiltered env's step is one ``attitude.step`` of 10 s."""
     env = sixdof_env(5, True, seed=3)
-    td = env.reset()
+    keys = ("position", "velocity", "sun_angle", "quaternion", "angular_velocity")
+    start = env.reset().select(*keys)
+    start["angular_velocity"][1] = torch.tensor([1.1 * RATE_MAX, 0.0, 0.0])  # braked early in the hold, not late
+    td = env.reset(start)
     g = torch.Generator().manual_seed(4)
     action = torch.cat([2 * torch.rand(5, 3, generator=g, dtype=F64) - 1,
                         2e-3 * torch.rand(5, 3, generator=g, dtype=F64) - 1e-3], -1)
-    action[0] = 1e300
+    action[0], action[1] = 1e300, 0.0
     state = torch.cat([td[k].to(F64) for k in ("position", "velocity", "quaternion", "angular_velocity")], -1)
     theta = td["sun_angle"].to(F64)
     nxt = env.step(td.set("action", action))["next"]
@@ -140,10 +143,10 @@ def test_the_env_step_is_the_hand_rolled_filtered_hold():
     assert torch.equal(got, s) and torch.equal(nxt["sun_angle"], theta + dynamics.MEAN_MOTION * 10.0)
     assert torch.allclose(nxt["delta_v"][:, 0], delta_v, rtol=1e-13, atol=0)
     assert torch.allclose(nxt["action_applied"], torch.stack(applied).mean(0), rtol=0, atol=1e-15)
-    assert torch.equal(nxt["rta_intervened"][:, 0], flag) and flag[0]
+    assert torch.equal(nxt["rta_intervened"][:, 0], flag) and flag[0] and flag[1] and not out["intervened"][1]
     assert torch.equal(nxt["action_desired"], action)
     plain = sixdof_env(5, False, seed=3)
-    nxt = plain.step(plain.reset().set("action", action))["next"]
+    nxt = plain.step(plain.reset(start.clone()).set("action", action))["next"]
     got = torch.cat([nxt[k] for k in ("position", "velocity", "quaternion", "angular_velocity")], -1)
     assert torch.equal(got, attitude.step(state, action, 10.0)) and plain.base_env.hold_filter is None
 

@@ -192,7 +192,12 @@ def test_a_given_start_is_kept_normalised_and_a_drawn_one_is_uniform():
         start(env, [[-60.0, 0, 0]], [[0.0] * 3], [[0.0]], [[0.0] * 4])
     many = InspectionEnv(20_000, obs="none", task="sixdof", seed=1).reset()
     axis = Rotation.from_quat(many["quaternion"].numpy()).apply([1.0, 0.0, 0.0])
-    assert np.abs(axis.mean(0)).max() < 0.02 and np.abs((axis**2).mean(0) - 1 / 3).max() < 0.01
+    theta = many["sun_angle"].numpy()[:, 0]
+    toward_sun = axis @ np.eye(3)[0] * np.cos(theta) - axis @ np.eye(3)[1] * np.sin(theta)  # b·ŝ, ŝ = [cos, -sin, 0]
+    # uniform on SO(3) less the Sun's 30.5° cone: b·ŝ uniform on [-1, cos 30.5°] (Archimedes), b's mean 0 over θ
+    c = math.cos(math.radians(30.5))
+    assert toward_sun.max() <= c and toward_sun.min() < -0.999 and np.abs(axis.mean(0)).max() < 0.02
+    assert abs(toward_sun.mean() - (c - 1) / 2) < 0.01 and abs(toward_sun.var() - (1 + c) ** 2 / 12) < 0.01
     rate = many["angular_velocity"].numpy()
     # U[-0.01, 0.01] per axis: within the box, reaching both ends, mean 0 and mean |ω| 0.005
     assert np.abs(rate).max() <= 0.01 and rate.min() < -0.0099 and rate.max() > 0.0099
