@@ -18,6 +18,9 @@ from inspection.chief import sun_vector
 from inspection.rta.cbf import CBFParams, constraint_rows
 
 
+SUN_MARGIN = math.radians(0.5)  # rad: added to the keep-out cone in SixDofRTA's rows, covering one hold of its FILTER_DT
+
+
 @dataclass(frozen=True)
 class AttitudeParams:
     """Constants of the attitude rows (docs/dynamics.md, "Attitude rows")."""
@@ -86,3 +89,17 @@ def thrust_rows(state: torch.Tensor, q: torch.Tensor, A: torch.Tensor, B: torch.
     (G [N, K, 3], b [N, K], h [N, K])."""
     G, b, h = constraint_rows(state, A, B, cbfs)
     return body_thrust_rows(G, q), b, h
+
+
+def start_attitudes(sun_angle: torch.Tensor, generator: torch.Generator, cone: float = AttitudeParams.keep_out
+                    + SUN_MARGIN) -> torch.Tensor:
+    """Unit quaternions [n, 4] uniform on SO(3) less the attitudes whose boresight lies within ``cone`` rad of the Sun
+    at ``sun_angle`` [n, 1] (the filter's rows' cone; drawn again while inside): the sixdof task's starts, where the
+    filter holds the Sun keep-out from the first step, as the translational starts hold the six CBFs."""
+    n, device, sun = sun_angle.shape[0], sun_angle.device, sun_vector(sun_angle)
+    q = attitude.random_quaternion((n,), generator, device=device)
+    inside = (attitude.boresight(q) * sun).sum(-1) > math.cos(cone)
+    while inside.any():
+        q[inside] = attitude.random_quaternion((int(inside.sum()),), generator, device=device)
+        inside = (attitude.boresight(q) * sun).sum(-1) > math.cos(cone)
+    return q

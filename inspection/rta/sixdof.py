@@ -16,14 +16,12 @@ from tensordict import TensorDict
 from torch import nn
 
 from inspection import attitude, dynamics
-from inspection.chief import sun_vector
-from inspection.rta.attitude import AttitudeParams, thrust_rows, torque_rows
+from inspection.rta.attitude import SUN_MARGIN, AttitudeParams, thrust_rows, torque_rows
 from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, check_tensor
 from inspection.rta.filter import InspectionRTA, axis_bounds, fall_back, sane_rows
 from inspection.rta.qp import solve_qp_exact
 
 FILTER_DT = 0.5  # s: the filter's period inside the agent's 10 s hold (docs/filter.md, "Six degrees of freedom")
-SUN_MARGIN = math.radians(0.5)  # rad: added to the keep-out cone in the rows, covering one hold of FILTER_DT
 # m: added to the chief's collision radius in the thrust rows, covering the hold (the thrust turns with the body)
 COLLISION_MARGIN = 0.05
 # least-violation priorities of the torque rows (rate x, y, z, Sun): the rate limit is kept longer, as it bounds
@@ -105,20 +103,6 @@ class SixDofRTA(nn.Module):
                            "infeasible": thrust_infeasible | torque_infeasible, "thrust_infeasible": thrust_infeasible,
                            "torque_infeasible": torque_infeasible, "h": torch.cat([h_thrust, h_torque], -1)},
                           batch_size=[N])
-
-
-def start_attitudes(sun_angle: torch.Tensor, generator: torch.Generator, cone: float = AttitudeParams.keep_out
-                    + SUN_MARGIN) -> torch.Tensor:
-    """Unit quaternions [n, 4] uniform on SO(3) less the attitudes whose boresight lies within ``cone`` rad of the Sun
-    at ``sun_angle`` [n, 1] (the filter's rows' cone; drawn again while inside): the sixdof task's starts, where the
-    filter holds the Sun keep-out from the first step, as the translational starts hold the six CBFs."""
-    n, device, sun = sun_angle.shape[0], sun_angle.device, sun_vector(sun_angle)
-    q = attitude.random_quaternion((n,), generator, device=device)
-    inside = (attitude.boresight(q) * sun).sum(-1) > math.cos(cone)
-    while inside.any():
-        q[inside] = attitude.random_quaternion((int(inside.sum()),), generator, device=device)
-        inside = (attitude.boresight(q) * sun).sum(-1) > math.cos(cone)
-    return q
 
 
 def filtered_hold(rta: SixDofRTA, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor, dt: float,
