@@ -68,6 +68,8 @@ def fly(run: str, episodes: int, max_steps: int, seed: int) -> dict:
         intervened += int((nxt["rta_intervened"][:, 0] & live).sum())
         infeasible += int((nxt["rta_infeasible"][:, 0] & live).sum())
         running = running & ~nxt["done"][:, 0]
+        if int(nxt["step_count"][0, 0]) % 100 == 0:  # a long run speaks
+            print(f"step {int(nxt['step_count'][0, 0])}: {steps} deputy-steps, violations {counts}, {worst}", flush=True)
         if not running.any():
             break
         td = step_mdp(td)
