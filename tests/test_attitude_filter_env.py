@@ -229,3 +229,25 @@ def test_train_and_evaluate_a_sixdof_run_with_the_filter_on(tmp_path):
         td = step_mdp(td)
     broken = violations({k: torch.stack(v) for k, v in trace.items()}, torch.stack(alive))
     assert broken == {k: 0 for k in broken}, broken
+
+
+def test_project_is_the_filter_at_the_state_read():
+    """``project`` (the layer way's) of a 6-DOF deputy: SixDofRTA's command at the env's state and Sun angle, with a
+    gradient; ``state`` the 13 entries in ``attitude.step``'s order."""
+    from tensordict import TensorDict
+
+    env = sixdof_env(3, True, seed=6)
+    safety_filter = safety_filter_of(env)
+    # the boresight (identity: Hill's x) 31° from the Sun and turning toward it at 0.5°/s: the Sun row binds
+    td = env.reset(TensorDict({"position": torch.tensor([[60.0, 0, 0]] * 3), "velocity": torch.zeros(3, 3),
+                               "sun_angle": torch.full((3, 1), math.radians(31.0)),
+                               "quaternion": torch.tensor([[0.0, 0, 0, 1]] * 3),
+                               "angular_velocity": torch.tensor([[0.0, 0, -math.radians(0.5)]] * 3)}, batch_size=[3]))
+    state = torch.cat([td[k].to(F64) for k in ("position", "velocity", "quaternion", "angular_velocity")], -1)
+    assert torch.equal(safety_filter.state(td), state)
+    u = torch.tensor([[1.0, 0.0, 0.0, 0.0, 0.0, -1e-3]] * 3, dtype=F64, requires_grad=True)
+    projected = safety_filter.project(td, u)
+    assert projected[0, 5] > -0.9e-3  # the turn toward the Sun is cut
+    assert torch.equal(projected, SixDofRTA()(state, u, td["sun_angle"].to(F64))["action"])
+    projected.sum().backward()
+    assert torch.isfinite(u.grad).all()
