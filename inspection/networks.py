@@ -16,9 +16,11 @@ from torch.nn import functional as F
 from torchrl.data import TensorSpec
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
+from inspection.attitude import TORQUE_MAX
 from inspection.collect import Replace
+from inspection.dynamics import U_MAX
 from inspection.rta.transform import safety_filter_of
-from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, action_size, check_choice, observation_size
+from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, action_size, check_choice, observation_size, team_observation_size
 
 if TYPE_CHECKING:  # a policy holds its composition as data; the networks build no env
     from inspection.factory import Composition
@@ -26,7 +28,6 @@ if TYPE_CHECKING:  # a policy holds its composition as data; the networks build 
     from inspection.rta.transform import SafetyFilter
 
 HIDDEN = (256, 256)
-ACTION_SIZE = 3  # a thrust; a variant's task may act with more (task.action_size: the sixdof task's thrust and torque)
 
 
 def _normc_(linear: nn.Linear, std: float) -> nn.Linear:
@@ -50,12 +51,18 @@ def mlp(in_features: int, out_features: int, hidden: tuple[int, ...] = HIDDEN, o
 
 def policy_network(obs: str, hidden: tuple[int, ...] = HIDDEN, init_log_std: float = 0.0) -> nn.Sequential:
     """observation [..., 6 | 11] -> [..., 2a]: the a action means (a = 3 thrusts N; the sixdof task's 6: then 3
-    torques N·m), then their log-std (initial bias ``init_log_std``)."""
+    torques N·m), then their log-std (initial bias :func:`initial_log_std`)."""
     size = action_size(obs)
     network = mlp(observation_size(obs), 2 * size, hidden)
     with torch.no_grad():
-        network[-1].bias[size:] = init_log_std
+        network[-1].bias[size:] = initial_log_std(size, init_log_std)
     return network
+
+
+def initial_log_std(size: int, init_log_std: float) -> torch.Tensor:
+    """The a initial log-stds: ``init_log_std`` for the thrusts (N), shifted by log(0.001 N·m / 1 N) for the torques,
+    so that one setting is the same fraction of each box (docs/tasks.md)."""
+    return torch.tensor([init_log_std] * 3 + [init_log_std + math.log(TORQUE_MAX / U_MAX)] * (size - 3))
 
 
 def value_network(obs: str, hidden: tuple[int, ...] = HIDDEN) -> nn.Sequential:
@@ -137,7 +144,8 @@ def value_operator(network: nn.Module) -> ValueOperator:
 
 class DeterministicPolicy(nn.Module):
     """The deterministic NNC: normalized observation [..., 6 | 11] -> mean thrust [..., 3] N, clipped to [-1, 1] N
-    (``clip=False``: raw). ``composition``: the env it was trained in (an ``inspection.factory.Composition``);
+    (``clip=False``: raw); a team's (``num_deputies`` = M of its composition, else None): [..., M, n] -> each deputy's
+    [..., M, 3] N. ``composition``: the env it was trained in (an ``inspection.factory.Composition``);
     ``config``: the run's resolved config; ``metadata``: the checkpoint's step count, iteration, path, ..."""
 
     def __init__(self, network: nn.Module, composition: Composition, clip: bool = True,
@@ -148,7 +156,10 @@ class DeterministicPolicy(nn.Module):
         self.network = network
         self.composition, self.clip = composition, clip
         self.obs, self.sun_angle_obs = composition.obs, composition.sun_angle_obs
-        self.observation_size, self.action_size = observation_size(self.obs), action_size(self.obs)
+        self.num_deputies = composition.num_deputies
+        self.observation_size = (observation_size(self.obs) if self.num_deputies is None
+                                 else team_observation_size(self.obs, self.num_deputies))
+        self.action_size = action_size(self.obs)
         self.config = dict(config or {})
         self.metadata = dict(metadata or {})
 

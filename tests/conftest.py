@@ -79,8 +79,8 @@ def the_test_leaves_the_standard_streams_as_it_found_them(request):
 
 
 def train_one_iteration(task: str, run_dir: Path, repo: Path, *overrides: str):
-    """``python -m inspection.train +obs=all env=<task> *overrides``, one tiny iteration into ``run_dir``; returns the
-    process (the tasks' integration tests: tests/test_weighted.py, tests/test_sixdof.py)."""
+    """``python -m inspection.train +obs=all env=<task> <overrides>``, one tiny iteration into ``run_dir``; returns
+    the process (the tasks' integration tests: tests/test_weighted.py, tests/test_sixdof.py)."""
     import subprocess
     import sys
 

@@ -91,13 +91,16 @@ def thrust_rows(state: torch.Tensor, q: torch.Tensor, A: torch.Tensor, B: torch.
     return body_thrust_rows(G, q), b, h
 
 
-def start_attitudes(sun_angle: torch.Tensor, generator: torch.Generator, cone: float = AttitudeParams.keep_out
-                    + SUN_MARGIN) -> torch.Tensor:
-    """Unit quaternions [n, 4] uniform on SO(3) less the attitudes whose boresight lies within ``cone`` rad of the Sun
-    at ``sun_angle`` [n, 1] (the filter's rows' cone; drawn again while inside): the sixdof task's starts, where the
-    filter holds the Sun keep-out from the first step, as the translational starts hold the six CBFs."""
-    n, device, sun = sun_angle.shape[0], sun_angle.device, sun_vector(sun_angle)
-    q = attitude.random_quaternion((n,), generator, device=device)
+def start_attitudes(sun_angle: torch.Tensor, generator: torch.Generator, shape: tuple[int, ...] | None = None,
+                    cone: float = AttitudeParams.keep_out + SUN_MARGIN) -> torch.Tensor:
+    """Unit quaternions [*shape, 4] (default [n]; a team's [n, M]) uniform on SO(3) less the attitudes whose boresight
+    lies within ``cone`` rad of the Sun at ``sun_angle`` [n, 1] (the filter's rows' cone; drawn again while inside):
+    the sixdof task's starts, where the filter holds the Sun keep-out from the first step, as the translational
+    starts hold the six CBFs."""
+    shape = tuple(shape) if shape is not None else (sun_angle.shape[0],)
+    device = sun_angle.device
+    sun = sun_vector(sun_angle).reshape(shape[0], *(1,) * (len(shape) - 1), 3)
+    q = attitude.random_quaternion(shape, generator, device=device)
     inside = (attitude.boresight(q) * sun).sum(-1) > math.cos(cone)
     while inside.any():
         q[inside] = attitude.random_quaternion((int(inside.sum()),), generator, device=device)
