@@ -20,6 +20,7 @@ from torchrl.envs import EnvBase
 from inspection import attitude, chief, dynamics
 from inspection.constants import EPISODE_STEPS, GROUP, MAX_DEPUTIES, MAX_DISTANCE
 from inspection.rta.cbf import COLLISION_RADIUS, constraint_costs
+from inspection.rta.attitude import start_attitudes
 from inspection.task import (
     OBSERVATIONS,
     ACT3_SCALE_INIT,
@@ -82,7 +83,7 @@ class InspectionEnv(EnvBase):
     | state keys | ``position`` † [B, 3] m, ``velocity`` † [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool (a team's: any deputy's sight), ``num_inspected`` [B, 1], ``cluster_direction`` † [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1]; the weighted task's ``priority`` [B, 3] (p̂), ``weights`` [B, 99] and ``inspected_weight`` [B, 1] (W: the inspected points' weight sum); a team's ``first_seen_by`` [B, 99] int64 (the deputy that saw a point first, lowest index on a tie, −1 not yet), ``min_chief_distance`` and ``min_pair_distance`` [B, 1] m so far (+inf for M = 1) |
     | per step | ``delta_v`` † [B, 1] m/s of this step, with ``costs=True`` ``cost`` † [B, 6] (a team's [B, M, 6 + M − 1]) and ``cost_total`` († and the team's) [B, 1]: the rows' violations at the state (docs/training.md#costs), ``success``, ``crash`` (and †), ``out_of_bounds`` [B, 1] bool, a team's ``deputy_collision`` [B, 1], ``episode_delta_v`` (and †; the team's: the deputies' sum) and ``episode_reward`` † [B, 1] so far |
     | reward † | named terms (:class:`inspection.task.RewardTerms`, :func:`inspection.task.step_reward`): "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s the attribute ``delta_v_scale`` (0-dim or [B, 1] float64: 0.001, unless training's curriculum sets it, docs/observations_and_reward.md); "weighted" (the weighted task's): (W_t − W_{t−1}) + 1 on success − 1 on crash − 0.001·Δv; or a mapping of the terms. A team's: its new points, any crash or deputy collision, and Δv the team's sum or each deputy's own (``team_delta_v``: the sum for "paper", own for "act3") |
-    | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative, a team's deputy k also while within ``start_separation`` of deputy 0..k−1. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` († under the group) without ``_reset`` starts exactly at the given state (the weighted task's ``priority`` too, when given: drawn otherwise). The weighted task's directions are uniform on the sphere, p̂ too |
+    | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative, a team's deputy k also while within ``start_separation`` of deputy 0..k−1. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` († under the group) without ``_reset`` starts exactly at the given state (the weighted task's ``priority`` too, when given: drawn otherwise). The weighted task's directions are uniform on the sphere, p̂ too; the sixdof task's q uniform outside the Sun's 30.5° cone |
     | end | terminated: all 99 inspected (success; the weighted task's: W >= 0.95), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds), in a team any deputy's or a deputy collision (‖p_i − p_j‖ < ``collision_distance``); truncated: ``max_steps`` steps. A team's ``done``, ``terminated``, ``truncated`` [B, 1] are copied under the group |
 
     The k-means cluster sensor runs when ``sensor`` is true (default: only for variants that observe ``cluster_direction``, where the
@@ -146,6 +147,10 @@ class InspectionEnv(EnvBase):
         self.delta_v_scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
+        # the sixdof task's hold at the filter's rate, read by its step only (SafetyFilter sets it; docs/filter.md,
+        # "Six degrees of freedom"): hold_filter(state [B, 13], action [B, 6], sun_angle [B, 1], dt) -> (state after
+        # dt [B, 13], Δv [B, 1] m/s), the command filtered at each sub-step's state
+        self.hold_filter = None
         self._make_spec()
         self.set_seed(seed)
 
@@ -233,7 +238,8 @@ class InspectionEnv(EnvBase):
         if self.task.attitude:  # drawn after the starts and p̂: a seed draws the weighted task's starts and p̂
             draw_q, draw_rate = quaternion is None, angular_velocity is None
             priority = unit_vectors(n, self.rng, self.device) if priority is None else priority
-            turn["quaternion"] = attitude.random_quaternion((n, *D), self.rng, device=self.device) if draw_q else quaternion
+            # outside the Sun's keep-out cone (docs/filter.md, "Six degrees of freedom"), as the starts hold the CBFs
+            turn["quaternion"] = start_attitudes(sun_angle, self.rng, (n, *D)) if draw_q else quaternion
             turn["angular_velocity"] = (START_RATE * (2 * torch.rand(n, *D, 3, dtype=torch.float64, generator=self.rng,
                                         device=self.device) - 1)) if draw_rate else angular_velocity
         seen = self._seen(position, chief.lit(sun_angle, self.points) if self.illumination else None,
@@ -346,10 +352,13 @@ class InspectionEnv(EnvBase):
             raise ValueError(f"action must be finite; {'[team, deputy]' if M else 'envs'} {bad} got NaN or inf, the "
                              f"state was not advanced")
         thrust = dynamics.clip_thrust(action[..., :3].to(torch.float64))  # body axes for the sixdof task
-        turn = {}
+        turn, hold_delta_v = {}, None
         if self.task.attitude:
             state = torch.cat([given[k] for k in ("position", "velocity") + ATTITUDE_STATE_KEYS], dim=-1)
-            state = attitude.step(state, action.to(torch.float64), self.dt)
+            if self.hold_filter is None:
+                state = attitude.step(state, action.to(torch.float64), self.dt)
+            else:
+                state, hold_delta_v = self.hold_filter(state, action.to(torch.float64), tensordict["sun_angle"], self.dt)
             turn = {"quaternion": state[..., 6:10], "angular_velocity": state[..., 10:]}
         else:
             state = torch.cat([given["position"], given["velocity"]], dim=-1)
@@ -370,7 +379,7 @@ class InspectionEnv(EnvBase):
             weighted = {k: tensordict[k] for k in ("priority", "weights")}
             weighted["inspected_weight"] = weight = self._weight(tensordict["weights"], inspected)
             new_weight = weight - torch.where(step_count == 1, torch.zeros_like(weight), tensordict["inspected_weight"])
-        delta_v = dynamics.delta_v(thrust, self.dt).unsqueeze(-1)  # [B, 1], a team's [B, M, 1]
+        delta_v = dynamics.delta_v(thrust, self.dt).unsqueeze(-1) if hold_delta_v is None else hold_delta_v  # [B, (M,) 1]
         distance = torch.linalg.vector_norm(position, dim=-1, keepdim=True)
         success = {"num_inspected": num_inspected, **weighted}[self.task.success_key] >= self.task.success_at
         crash, out_of_bounds = distance < self.crash_radius, distance > self.max_distance

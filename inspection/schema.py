@@ -38,11 +38,11 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, PENALTY_KINDS, TEAM_ALGORITHMS, TEAM_POLICIES
-from inspection.factory import LAB_NOISE_ON_A_TEAM, NO_ATTITUDE_FILTER, flies_the_lab
+from inspection.factory import LAB_NOISE_ON_A_TEAM, flies_the_lab
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
-from inspection.rta.transform import SETTINGS as RTA_SETTINGS
+from inspection.rta.transform import NO_TEAM_ATTITUDE_FILTER, SETTINGS as RTA_SETTINGS
 from inspection.runs import register_resolvers
 
 
@@ -423,10 +423,6 @@ class TrainConfig(RunSchema):
         if envs > MAX_BATCH:
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
-        if node.env.task in TASKS and TASKS[node.env.task].attitude:  # no filter yet (docs/tasks.md)
-            filtered = node.transforms.get("rta")
-            if filtered is not None and filtered.get("enabled", True):
-                return [NO_ATTITUDE_FILTER]
         if str(node.learn.way) in FILTERED_WAYS:
             way, filtered = node.learn.way, node.transforms.get("rta")
             if filtered is None or not filtered.get("enabled", True):
@@ -443,6 +439,9 @@ class TrainConfig(RunSchema):
         noise = node.transforms.get("lab_noise")
         if flies_the_lab(noise):
             return [f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={OmegaConf.to_container(noise)}"]
+        filtered = node.transforms.get("rta")
+        if TASKS[node.env.task].attitude and filtered is not None and filtered.get("enabled", True):
+            return [f"{NO_TEAM_ATTITUDE_FILTER}, got env.task={node.env.task} team={node.team.num_deputies}"]
         return []
 
 

@@ -192,7 +192,12 @@ def test_a_given_start_is_kept_normalised_and_a_drawn_one_is_uniform():
         start(env, [[-60.0, 0, 0]], [[0.0] * 3], [[0.0]], [[0.0] * 4])
     many = InspectionEnv(20_000, obs="none", task="sixdof", seed=1).reset()
     axis = Rotation.from_quat(many["quaternion"].numpy()).apply([1.0, 0.0, 0.0])
-    assert np.abs(axis.mean(0)).max() < 0.02 and np.abs((axis**2).mean(0) - 1 / 3).max() < 0.01
+    theta = many["sun_angle"].numpy()[:, 0]
+    toward_sun = axis @ np.eye(3)[0] * np.cos(theta) - axis @ np.eye(3)[1] * np.sin(theta)  # b·ŝ, ŝ = [cos, -sin, 0]
+    # uniform on SO(3) less the Sun's 30.5° cone: b·ŝ uniform on [-1, cos 30.5°] (Archimedes), b's mean 0 over θ
+    c = math.cos(math.radians(30.5))
+    assert toward_sun.max() <= c and toward_sun.min() < -0.999 and np.abs(axis.mean(0)).max() < 0.02
+    assert abs(toward_sun.mean() - (c - 1) / 2) < 0.01 and abs(toward_sun.var() - (1 + c) ** 2 / 12) < 0.01
     rate = many["angular_velocity"].numpy()
     # U[-0.01, 0.01] per axis: within the box, reaching both ends, mean 0 and mean |ω| 0.005
     assert np.abs(rate).max() <= 0.01 and rate.min() < -0.0099 and rate.max() > 0.0099
@@ -223,25 +228,6 @@ def test_a_huge_command_is_clipped_to_the_boxes_and_nan_is_refused(huge):
 def test_what_the_task_cannot_do_is_refused_by_name():
     with pytest.raises(ValueError, match="reward term facing pays pointing the camera"):
         InspectionEnv(1, task="weighted", reward="sixdof")
-    from inspection.factory import Composition
-
-    on = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
-    with pytest.raises(ValueError, match=r"rta=on filters a thrust of 3 entries; task=sixdof .* use rta=off"):
-        Composition("sixdof_all", env={"task": "sixdof"}, transforms={"rta": on})  # every entry point's composition
-    Composition("sixdof_all", env={"task": "sixdof"}, transforms={"rta": {**on, "enabled": False}})
-
-
-@pytest.mark.integration
-@pytest.mark.parametrize("override, line", [
-    ("rta=on", "error: rta=on filters a thrust of 3 entries; task=sixdof acts with thrust and torque (6)"),
-])
-def test_train_refuses_what_the_task_lacks_in_one_line_before_any_work(tmp_path, override, line):
-    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
-    out = subprocess.run([sys.executable, "-m", "inspection.train", "+obs=all", "env=sixdof", override,
-                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=REPO, env=env, capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 2 and not (tmp_path / "run" / "checkpoints").exists()
-    assert line in out.stdout + out.stderr, out.stderr[-2000:]
 
 
 @pytest.mark.integration
@@ -265,13 +251,6 @@ def test_training_on_the_sixdof_task_writes_a_checkpoint_that_evaluates(tmp_path
         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
     assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
-    # the default settings hold the filter on, which a 6-DOF run has none of yet: refused before any episode
-    refused = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8", "figures=false",
-         "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval2'}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert refused.returncode == 2 and "task=sixdof" in refused.stderr, refused.stdout[-2000:] + refused.stderr[-3000:]
-    assert "setting 1/" not in refused.stdout + refused.stderr
 
 
 @pytest.mark.parametrize("obs, size", [("none", 17), ("all", 22)])

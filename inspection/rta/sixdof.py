@@ -16,13 +16,12 @@ from tensordict import TensorDict
 from torch import nn
 
 from inspection import attitude, dynamics
-from inspection.rta.attitude import AttitudeParams, thrust_rows, torque_rows
+from inspection.rta.attitude import SUN_MARGIN, AttitudeParams, thrust_rows, torque_rows
 from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, check_tensor
 from inspection.rta.filter import InspectionRTA, axis_bounds, fall_back, sane_rows
 from inspection.rta.qp import solve_qp_exact
 
 FILTER_DT = 0.5  # s: the filter's period inside the agent's 10 s hold (docs/filter.md, "Six degrees of freedom")
-SUN_MARGIN = math.radians(0.5)  # rad: added to the keep-out cone in the rows, covering one hold of FILTER_DT
 # m: added to the chief's collision radius in the thrust rows, covering the hold (the thrust turns with the body)
 COLLISION_MARGIN = 0.05
 # least-violation priorities of the torque rows (rate x, y, z, Sun): the rate limit is kept longer, as it bounds
@@ -107,18 +106,23 @@ class SixDofRTA(nn.Module):
 
 
 def filtered_hold(rta: SixDofRTA, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor, dt: float,
-                  filter_dt: float = FILTER_DT, mean_motion: float = dynamics.MEAN_MOTION):
-    """The agent's ``action`` [N, 6] held for ``dt`` s from ``state`` [N, 13], filtered every ``filter_dt`` s (dt a
-    whole number of them) and flown by ``attitude.step``: (state [N, 13], sun_angle [N, 1], intervened [N],
-    infeasible [N]; the flags: at any sub-step)."""
+                  filter_dt: float = FILTER_DT, mean_motion: float = dynamics.MEAN_MOTION) -> TensorDict:
+    """The agent's ``action`` [N, 6] held for ``dt`` s from ``state`` [N, 13] and ``sun_angle`` [N, 1] rad, filtered
+    every ``filter_dt`` s (dt a whole number of them) and flown by ``attitude.step``: TensorDict [N] of ``state``
+    [N, 13] and ``sun_angle`` [N, 1] after dt, ``action`` [N, 6] (the filtered commands' mean over the hold),
+    ``delta_v`` [N] m/s (the sub-steps' sum), ``intervened`` and ``infeasible`` [N] (at any sub-step), ``h`` [N, 10]
+    (at the first: the state read)."""
     steps = round(dt / filter_dt)
     if not (filter_dt > 0 and steps >= 1 and abs(steps * filter_dt - dt) <= 1e-9 * dt):
         raise ValueError(f"dt must be a whole number of filter_dt > 0, got dt={dt!r}, filter_dt={filter_dt!r}")
     intervened = torch.zeros(state.shape[0], dtype=torch.bool, device=state.device)
-    infeasible = torch.zeros_like(intervened)
+    infeasible, total, delta_v, h = torch.zeros_like(intervened), torch.zeros_like(action), 0.0, None
     for _ in range(steps):
         out = rta(state, action, sun_angle)
         state = attitude.step(state, out["action"], filter_dt, mean_motion)
         sun_angle = sun_angle + mean_motion * filter_dt
         intervened, infeasible = intervened | out["intervened"], infeasible | out["infeasible"]
-    return state, sun_angle, intervened, infeasible
+        total, delta_v = total + out["action"], delta_v + dynamics.delta_v(out["action"][:, :3], filter_dt)
+        h = out["h"] if h is None else h
+    return TensorDict({"state": state, "sun_angle": sun_angle, "action": total / steps, "delta_v": delta_v,
+                       "intervened": intervened, "infeasible": infeasible, "h": h}, batch_size=[state.shape[0]])
