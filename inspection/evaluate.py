@@ -42,7 +42,7 @@ from inspection.rollout import run_episodes, summarize
 from inspection.rta.transform import SETTINGS as RTA_SETTINGS
 from inspection.rta.transform import resolved_settings
 from inspection.runs import atomic_text, cli, discarded_on_failure, lock_run, one_line_errors, register_resolvers, shown
-from inspection.selection import METRICS, run_info, select, table3
+from inspection.selection import METRICS, row_metrics, run_info, select, table3
 from inspection.task import TASKS
 from inspection.tensorboard import write_evaluation_events
 
@@ -152,13 +152,38 @@ class TeamRun:
     checkpoint: dict
 
 
+def filter_refused(task: str) -> str | None:
+    """Why a deputy of ``task`` cannot be evaluated with the RTA on, None where it can: the composition's own rule
+    (:class:`inspection.factory.Composition`), so the evaluation follows it when a task gains its filter."""
+    try:
+        Composition("all", env={"task": task}, transforms={"rta": SAFETY_FILTER})
+    except ValueError as error:
+        return str(error)
+    return None
+
+
+def run_settings(composition: Composition, settings: EvaluationSettings) -> list[str]:
+    """A single deputy's RTA settings of ``settings.rta``: ``on`` left out for a task without a filter
+    (:func:`filter_refused`); ``ValueError`` when nothing is left."""
+    modes = resolved_settings(settings.rta)
+    refused = filter_refused(composition.env.get("task", "inspection")) if "on" in modes else None
+    if refused is not None:
+        modes.remove("on")
+        if not modes:
+            raise ValueError(refused)
+    return modes
+
+
 def _read_run(run: Path, settings: EvaluationSettings):
     """A single deputy's policy (:func:`inspection.checkpoint.read_policy`) or a :class:`TeamRun`, by the checkpoint
     (read once); a stored composition that is not data, or that the settings cannot replay, is refused here."""
     checkpoint = load_checkpoint(run)
     if not is_team(checkpoint):
         policy = read_policy(checkpoint, settings.obs, trusted=settings.trusted)
-        for rta in resolved_settings(settings.rta):  # e.g. the filter on a 6-DOF run: one line now, not mid-evaluation
+        modes = run_settings(policy.composition, settings)
+        if len(modes) < len(resolved_settings(settings.rta)):
+            log.info("%s: rta=on is not evaluated: %s", shown(run), filter_refused(policy.composition.env["task"]))
+        for rta in modes:  # a bad setting: one line now, not mid-evaluation
             settings.composition(policy.composition, rta)
         return policy
     from inspection.team.checkpoint import read_team_policy
@@ -171,7 +196,7 @@ def _read_run(run: Path, settings: EvaluationSettings):
 def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused: Sequence[str] = ()) -> dict:
     singles = [(run, p) for run, p in policies if not isinstance(p, TeamRun)]
     teams = [(run, p) for run, p in policies if isinstance(p, TeamRun)]
-    jobs = [(run, p, rta) for run, p in singles for rta in resolved_settings(settings.rta)] + \
+    jobs = [(run, p, rta) for run, p in singles for rta in run_settings(p.composition, settings)] + \
         [(run, p, setting) for run, p in teams for setting in team_settings(settings)]
     folders = ([root / settings.folder] if singles else []) + ([root / team_folder(settings)] if teams else [])
     # the first line a user reads names where the results go
@@ -221,7 +246,7 @@ def _env(policy, rta: str, settings: EvaluationSettings):
 def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSettings, refused) -> dict:
     """Table 3 and every single deputy's files from its episodes ``done[run, rta]``."""
     rows, groups, per_run = [], {}, {}
-    for run, policy, rta in [(run, policy, rta) for run, policy in policies for rta in resolved_settings(settings.rta)]:
+    for run, policy, rta in [(run, p, rta) for run, p in policies for rta in run_settings(p.composition, settings)]:
         metrics, recorded = done[run, rta]
         info, summary = run_info(run, policy), summarize(metrics)
         rows.append({**info, "rta": rta, "episodes": settings.episodes, **summary})
@@ -249,7 +274,7 @@ def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSetti
         atomic_text(out / "metrics.json", json.dumps(result, indent=2))
         atomic_text(out / "metrics.csv", _csv([r for r in rows if r["run"] == str(run)]))
         atomic_text(out / "episodes.csv", _csv(entry["episodes"]))
-        write_evaluation_events(run, entry["metrics"], [key for key, _ in METRICS], folder)
+        write_evaluation_events(run, entry["metrics"], [key for key, _ in row_metrics(next(iter(entry["results"].values())))], folder)
         for rta_name in entry["results"]:
             if settings.figures and entry["recorded"][rta_name]:
                 # the trial id of the HParams tab (obs, seed, preset), not the run's long folder name
@@ -262,7 +287,11 @@ def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSetti
     out = root / folder
     selected = select(rows, settings.select_unfinished)
     refusals = "".join(f"\n- {reason}" for reason in refused)
-    atomic_text(out / "table3.md", table3(rows, selected) + (f"\nRefused, not evaluated:\n{refusals}\n" if refused else ""))
+    unfiltered = [shown(run) for run, entry in per_run.items() if "on" in resolved_settings(settings.rta)
+                  and "on" not in entry["results"]]
+    refusals += f"\n- RTA on (its task has no filter yet: inspection.factory), RTA off only: {', '.join(unfiltered)}" \
+        if unfiltered else ""
+    atomic_text(out / "table3.md", table3(rows, selected) + (f"\nRefused, not evaluated:\n{refusals}\n" if refusals else ""))
     atomic_text(out / "runs.csv", _csv(rows))
     atomic_text(out / "selected.yaml", yaml.safe_dump({"episodes": settings.episodes, "seed": settings.seed, **selected},
                                                       sort_keys=False))
@@ -275,7 +304,7 @@ def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSetti
 
 def _csv(rows: Sequence[Mapping]) -> str:
     out = io.StringIO()
-    writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+    writer = csv.DictWriter(out, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))  # tasks' keys differ
     writer.writeheader()
     writer.writerows(rows)
     return out.getvalue()

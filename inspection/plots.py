@@ -8,7 +8,9 @@ from pathlib import Path
 
 from matplotlib.figure import Figure
 import numpy as np  # noqa: E402
+import torch
 
+from inspection.attitude import boresight
 from inspection.chief import CHIEF_RADIUS, inspection_points  # noqa: E402
 from inspection.rta.cbf import COLLISION_RADIUS  # noqa: E402  (m, r_d + r_c)
 from inspection.runs import atomic_write  # noqa: E402
@@ -24,15 +26,24 @@ def save(figure: Figure, path_without_suffix: str | Path) -> list[Path]:
     return paths
 
 
-def draw_chief(ax, inspected: np.ndarray | None = None) -> None:
-    """The chief's sphere and its 99 points on a 3D axis, inspected points green, the others red."""
+BORESIGHT_ARROWS = 20  # about this many boresight arrows along a path (one every k steps)
+
+
+def draw_chief(ax, inspected: np.ndarray | None = None, weights: np.ndarray | None = None):
+    """The chief's sphere and its 99 points on a 3D axis, inspected points green, the others red; with ``weights``
+    [99] (a weighted task's) every point coloured by its weight (viridis), inspected ones larger: that scatter is
+    returned (its colorbar's mappable), else None."""
     u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
     r = CHIEF_RADIUS * 0.97
     ax.plot_surface(r * np.cos(u) * np.sin(v), r * np.sin(u) * np.sin(v), r * np.cos(v), color="0.8", alpha=0.3, linewidth=0)
     points = inspection_points().numpy()
     seen = np.zeros(len(points), bool) if inspected is None else np.asarray(inspected, bool)
+    if weights is not None:
+        return ax.scatter(*points.T, s=np.where(seen, 16.0, 4.0), c=np.asarray(weights), cmap="viridis",
+                          label="points by weight (large: inspected)")
     ax.scatter(*points[seen].T, s=6, c="tab:green", label="inspected")
     ax.scatter(*points[~seen].T, s=6, c="tab:red", label="not inspected")
+    return None
 
 
 def equal_3d(ax, xyz: np.ndarray) -> None:
@@ -43,9 +54,11 @@ def equal_3d(ax, xyz: np.ndarray) -> None:
         getattr(ax, f"set_{axis}lim")(c - half, c + half)
 
 
-def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray | None = None) -> None:
-    """Trajectories [T, 3] m in Hill's frame around the chief; ``positions`` maps a label to each."""
-    draw_chief(ax, inspected)
+def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray | None = None,
+                  weights: np.ndarray | None = None):
+    """Trajectories [T, 3] m in Hill's frame around the chief; ``positions`` maps a label to each. Returns
+    :func:`draw_chief`'s weighted scatter (None without ``weights``)."""
+    points = draw_chief(ax, inspected, weights)
     stacked = []
     for label, xyz in positions.items():
         ax.plot(*np.asarray(xyz).T, lw=1, label=label)
@@ -53,6 +66,16 @@ def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray
         stacked.append(np.asarray(xyz))
     equal_3d(ax, np.concatenate(stacked + [np.zeros((1, 3))]))
     _label_3d(ax)
+    return points
+
+
+def boresight_arrows(ax, position: np.ndarray, quaternion: np.ndarray, length: float):
+    """The camera's boresight R(q)·[1, 0, 0] (:func:`inspection.attitude.boresight`) as arrows of ``length`` m from
+    the path ``position`` [T, 3] m every k steps (about :data:`BORESIGHT_ARROWS` of them), q [T, 4]."""
+    every = max(1, len(position) // BORESIGHT_ARROWS)
+    direction = boresight(torch.as_tensor(np.asarray(quaternion)[::every], dtype=torch.float64)).numpy()
+    return ax.quiver(*np.asarray(position)[::every].T, *direction.T, length=length, normalize=True,
+                     color="tab:orange", lw=0.8, label=f"boresight (every {every} steps)")
 
 
 def _label_3d(ax) -> None:
@@ -85,14 +108,22 @@ def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], rad
 def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
     """The paper's per-experiment panel of one episode: ``time`` [T] s, ``position`` [T, 3] m, ``num_inspected`` [T],
     each step's applied ``thrust`` [T - 1, 3] N and ``delta_v`` [T - 1] m/s, ``inspected`` [99] bool at the end;
-    optional ``sensed_position`` [T, 3] m."""
+    optional ``sensed_position`` [T, 3] m, a weighted task's ``weights`` [99] (the points coloured by weight, a
+    colorbar) and a deputy with an attitude's ``quaternion`` [T, 4] (its boresight along the path)."""
     time = np.asarray(episode["time"])
     figure = Figure(figsize=(13, 7.5))
     ax = figure.add_subplot(2, 3, (1, 4), projection="3d")
     positions = {"deputy": episode["position"]}
     if "sensed_position" in episode:
         positions["sensed"] = episode["sensed_position"]
-    trajectory_3d(ax, positions, episode.get("inspected"))
+    weighted = trajectory_3d(ax, positions, episode.get("inspected"), episode.get("weights"))
+    if weighted is not None:
+        figure.colorbar(weighted, ax=ax, shrink=0.5, pad=0.1, label="point weight")
+    if "quaternion" in episode:
+        xyz = np.asarray(episode["position"])
+        size = max(float(np.ptp(xyz, axis=0).max()), 2 * CHIEF_RADIUS)
+        boresight_arrows(ax, xyz, episode["quaternion"], 0.06 * size)
+        ax.legend(fontsize=7, loc="upper left")
     ax = figure.add_subplot(2, 3, 2)
     ax.plot(time, episode["num_inspected"])
     ax.set_xlabel("time (s)")

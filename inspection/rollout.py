@@ -15,7 +15,9 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
-from inspection.constants import GROUP
+from inspection.constants import GROUP, MAX_DISTANCE
+from inspection.rta.cbf import COLLISION_RADIUS, NU0, NU1, V_MAX
+from inspection.task import TASKS
 
 # what an episode ended with, as the env reports it (the keys episode_metrics reads): one deputy's [n]; a team's
 # at the root [n] and each deputy's under the group [n, M]
@@ -24,6 +26,16 @@ TEAM_END_KEYS = ("num_inspected", "episode_delta_v", "success", "crash", "deputy
                  "step_count", "min_chief_distance", "min_pair_distance",
                  (GROUP, "episode_delta_v"), (GROUP, "episode_reward"))
 WEIGHTED_END_KEYS = ("inspected_weight",)  # the weighted task's W (docs/tasks.md), beside the others when the env has it
+
+
+
+def constraint_violated(position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+    """[...] bool: the state breaks one of the filter's safety constraints (docs/filter.md), themselves and not
+    their barriers: ‖p‖ < r_c, ‖p‖ > r_max, ‖v‖ > ν0 + ν1‖p‖ or |v_i| > v_max, for position, velocity [..., 3]."""
+    distance, speed = position.norm(dim=-1), velocity.norm(dim=-1)
+    return ((distance < COLLISION_RADIUS) | (distance > MAX_DISTANCE) | (speed > NU0 + NU1 * distance)
+            | (velocity.abs() > V_MAX).any(-1))
+
 
 PAPER_TABLE_3 = {  # docs/training.md: mean, std of n_p, ΔV, success (%), reward
     "baseline none": ((98.6, 0.49), (73.6, 36.9), 59, (2.50, 3.73)),
@@ -85,10 +97,13 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
     Returns per-episode metrics, each [B] (a team's ``deputy_delta_v`` [B, M]): :func:`episode_metrics`, one
     deputy's ``min_distance`` (m) and ``max_speed`` (m/s), and ``rta_intervention_rate`` (the share of
     deputy-steps where the safety filter intervened) and ``rta_infeasible`` (steps with an infeasible QP), zero
-    without a filter, each a float64 tensor; and the recorded episodes as numpy arrays: ``time`` [T+1] s,
+    without a filter, and for a task other than the paper's (whose files keep their keys) ``violations`` (steps
+    ending in a state that breaks a safety constraint, :func:`constraint_violated`), each a float64 tensor; and the
+    recorded episodes as numpy arrays: ``time`` [T+1] s,
     ``position`` and ``velocity`` [T+1, (M,) 3], ``thrust`` [T, (M,) 3] (applied) and ``delta_v`` [T, (M)], step
     t's, held from time t·dt to (t + 1)·dt, ``num_inspected`` [T+1], ``inspected`` [99] at the end, a team's also
-    ``first_seen_by`` [99] (−1: never seen) and ``points`` [99, 3] m.
+    ``first_seen_by`` [99] (−1: never seen) and ``points`` [99, 3] m, a weighted task's ``weights`` [99] and a
+    deputy with an attitude's ``quaternion`` [T+1, 4].
     """
     td = env.reset()
     B = td.batch_size[0]
@@ -101,13 +116,16 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
         min_distance, max_speed = td["position"].norm(dim=-1), td["velocity"].norm(dim=-1)
     interventions = torch.zeros(B, dtype=torch.float64)
     infeasible = torch.zeros(B, dtype=torch.float64)
+    violations = None if team or base.task == TASKS["inspection"] else torch.zeros(B, dtype=torch.float64)
     record = min(record, B)
-    trace = {k: [] for k in ("position", "velocity", "thrust", "num_inspected", "delta_v")}
+    paths = ("position", "velocity") + (("quaternion",) if base.task.attitude else ())
+    trace = {k: [] for k in paths + ("thrust", "num_inspected", "delta_v")}
     last = ("inspected", "first_seen_by") if team else ("inspected",)
     end_state = {k: td[k][:record].clone() for k in last}
+    weights = td["weights"][:record].clone() if base.task.weighted and not team else None  # fixed at the reset
 
     def keep(state):
-        for name in ("position", "velocity"):
+        for name in paths:
             trace[name].append(state[key(name)][:record].clone())
         trace["num_inspected"].append(state["num_inspected"][:record, 0].clone())
 
@@ -128,6 +146,8 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
         if not team:
             min_distance = torch.where(alive, torch.minimum(min_distance, nxt["position"].norm(dim=-1)), min_distance)
             max_speed = torch.where(alive, torch.maximum(max_speed, nxt["velocity"].norm(dim=-1)), max_speed)
+        if violations is not None:
+            violations += (constraint_violated(nxt["position"], nxt["velocity"]) & alive).double()
         if record:
             keep(nxt)
             trace["thrust"].append(applied[:record].to(torch.float64).clone())
@@ -150,16 +170,20 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
         metrics.update(min_distance=min_distance, max_speed=max_speed)
     metrics["rta_intervention_rate"] = interventions / length.clamp_min(1.0)
     metrics["rta_infeasible"] = infeasible
+    if violations is not None:
+        metrics["violations"] = violations
     episodes = []
     stacked = {k: torch.stack(v).numpy() for k, v in trace.items()} if record else {}
     for i in range(record):
         steps = int(length[i])
         episode = {"time": np.arange(steps + 1) * base.dt,
-                   **{k: stacked[k][: steps + 1, i] for k in ("position", "velocity", "num_inspected")},
+                   **{k: stacked[k][: steps + 1, i] for k in paths + ("num_inspected",)},
                    **{k: stacked[k][:steps, i] for k in ("thrust", "delta_v")},
                    **{k: v[i].numpy() for k, v in end_state.items()}}
         if team:
             episode["points"] = base.points.cpu().numpy()
+        if weights is not None:
+            episode["weights"] = weights[i].numpy()
         episodes.append(episode)
     return metrics, episodes
 

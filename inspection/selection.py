@@ -25,6 +25,24 @@ METRICS = (
     ("rta_intervention_rate", "RTA intervention rate"),
     ("rta_infeasible", "RTA infeasible steps"),
 )
+# A task other than the paper's (docs/tasks.md): its rows carry ``violations``, W where its points are weighted,
+# and are scored by the task's own ``return``, not the paper's reward formula.
+TASK_METRICS = (("length", "steps"), ("violations", "violations"), ("return", "return"))
+WEIGHT_METRIC = ("inspected_weight", "W")
+
+
+def row_metrics(row: Mapping) -> tuple[tuple[str, str], ...]:
+    """Table 3's columns of an evaluation row: :data:`METRICS` for the paper task's (exactly its table), for another
+    task's W beside n_p (a weighted task) and :data:`TASK_METRICS` after the others."""
+    if "violations" not in row:
+        return METRICS
+    weight = (WEIGHT_METRIC,) if WEIGHT_METRIC[0] in row else ()
+    return METRICS[:1] + weight + METRICS[1:] + TASK_METRICS
+
+
+def score_key(row: Mapping) -> str:
+    """What the selection ranks a row by: the paper's reward for the paper task, the task's own return otherwise."""
+    return "reward" if "violations" not in row else "return"
 
 
 def run_info(run: Path, policy: DeterministicPolicy) -> dict:
@@ -50,18 +68,19 @@ def shown_name(row: Mapping) -> str:
 
 
 def select(rows: Sequence[Mapping], unfinished: bool = False) -> dict[str, dict]:
-    """``best``/``baseline`` per obs variant from the RTA-off rows of finished runs (all runs with ``unfinished``)."""
+    """``best``/``baseline`` per obs variant from the RTA-off rows of finished runs (all runs with ``unfinished``),
+    ranked by :func:`score_key` (its value is the entry's ``reward``)."""
     selected = {}
     for obs in dict.fromkeys(r["obs"] for r in rows):  # every variant present, in the order of the rows
         runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"
-                       and (unfinished or r.get("finished", True))), key=lambda r: r["reward"])
+                       and (unfinished or r.get("finished", True))), key=lambda r: r[score_key(r)])
         if not runs:
             continue
         best = runs[-1]
         pool = runs[:-1] or runs
         baseline = pool[(len(pool) - 1) // 2]
-        selected[f"best_{obs}"] = {"run": best["run"], "reward": best["reward"]}
-        selected[f"baseline_{obs}"] = {"run": baseline["run"], "reward": baseline["reward"]}
+        selected[f"best_{obs}"] = {"run": best["run"], "reward": best[score_key(best)]}
+        selected[f"baseline_{obs}"] = {"run": baseline["run"], "reward": baseline[score_key(baseline)]}
     return selected
 
 
@@ -91,18 +110,35 @@ def table3_row(nnc: str, run: str, row: Mapping) -> str:
     return f"| {nnc} | {run} | {row['rta']} | " + " | ".join(ours + paper) + " |"
 
 
+def task_header(metrics: Sequence[tuple[str, str]]) -> tuple[str, str]:
+    """The selected NNCs' header of a task other than the paper's (no paper columns: its Table 3 is the paper task's)."""
+    return ("| NNC | run | RTA | " + " | ".join(label for _, label in metrics) + " |",
+            "|---|---|---|" + "---|" * len(metrics))
+
+
+def selected_names(selected: Mapping) -> list[str]:
+    """The selection's names in table order: the paper's four (:data:`SELECTED`), then any other variant's."""
+    return [n for n in SELECTED if n in selected] + [n for n in selected if n not in SELECTED]
+
+
 def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
-    """Markdown: the selected NNCs laid out like the paper's Table 3 beside it, then every run."""
-    lines = ["# Table 3: NNC performance", "", *TABLE3_HEADER]
+    """Markdown: the selected NNCs laid out like the paper's Table 3 beside it (another task's with its own columns,
+    :func:`row_metrics`), then every run."""
+    paper = any(row_metrics(r) is METRICS for r in rows)  # the paper's header whenever a paper task's run is there
+    lines = ["# Table 3: NNC performance", "", *(TABLE3_HEADER if paper or not rows else ())]
     by_run = {(r["run"], r["rta"]): r for r in rows}
-    for name in SELECTED:
-        choice = selected.get(name)
-        if choice is None:
-            continue
+    other = []  # the selected rows of another task than the paper's
+    for name in selected_names(selected):
         for rta in ("off", "on"):
-            row = by_run.get((choice["run"], rta))
-            if row is not None:
+            row = by_run.get((selected[name]["run"], rta))
+            if row is not None and row_metrics(row) is METRICS:
                 lines.append(table3_row(name.replace("_", " "), shown_name(row), row))
+            elif row is not None:
+                other.append((name.replace("_", " "), row))
+    for metrics in dict.fromkeys(row_metrics(row) for _, row in other):
+        lines += ([""] if lines[-1] else []) + [*task_header(metrics)] + [
+            f"| {nnc} | {shown_name(row)} | {row['rta']} | " + " | ".join(cell(row, k) for k, _ in metrics) + " |"
+            for nnc, row in other if row_metrics(row) == metrics]
     if not selected and rows and not any(r["rta"] == "off" for r in rows):
         lines += ["", "No selection: it is made on the RTA-off evaluation, and this one ran only "
                       f"rta_settings={sorted({r['rta'] for r in rows})} (every run is below)."]
@@ -111,15 +147,17 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
     if unselected:
         lines += ["", f"No selection for obs {' and '.join(unselected)}: none of its runs finished training "
                       "(select_unfinished=true selects among them)."]
-    alone = [obs for obs in ("none", "all")
+    alone = [obs for obs in dict.fromkeys(["none", "all", *(r["obs"] for r in rows)])
              if f"best_{obs}" in selected and selected[f"best_{obs}"]["run"] == selected[f"baseline_{obs}"]["run"]]
     if alone:
         lines += ["", f"Note: only one run with obs {' and '.join(alone)}: its baseline and best are that same run "
                       "(the selection needs several seeds per variant; the paper trained 10)."]
-    lines += ["", "## Every run", "",
-              "| run | obs | seed | preset | RTA | " + " | ".join(label for _, label in METRICS) + " |",
-              "|---|---|---|---|---|" + "---|" * len(METRICS)]
-    for r in rows:
-        values = [cell(r, key) for key, _ in METRICS]
-        lines.append(f"| {shown_name(r)} | {r['obs']} | {r['seed']} | {r['preset']} | {r['rta']} | " + " | ".join(values) + " |")
+    lines += ["", "## Every run"]
+    for metrics in dict.fromkeys(row_metrics(r) for r in rows):  # one table per task's columns
+        lines += ["", "| run | obs | seed | preset | RTA | " + " | ".join(label for _, label in metrics) + " |",
+                  "|---|---|---|---|---|" + "---|" * len(metrics)]
+        for r in (r for r in rows if row_metrics(r) == metrics):
+            values = [cell(r, key) for key, _ in metrics]
+            lines.append(f"| {shown_name(r)} | {r['obs']} | {r['seed']} | {r['preset']} | {r['rta']} | "
+                         + " | ".join(values) + " |")
     return "\n".join(lines) + "\n"
