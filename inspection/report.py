@@ -24,9 +24,21 @@ from matplotlib.figure import Figure
 from inspection import plots
 from inspection.results import stamp
 from inspection.runs import atomic_text, composed_group
-from inspection.selection import SELECTED, TABLE3_HEADER, table3_row
+from inspection.selection import METRICS as RUN_METRICS
+from inspection.selection import TABLE3_HEADER, cell, row_metrics, selected_names, table3_row, task_header
 
 METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
+# another task's across-seed columns (docs/tasks.md): its own return, W where its points are weighted, steps,
+# interventions and violations (:func:`inspection.selection.row_metrics`)
+TASK_METRICS = (("return", "return"), ("num_inspected", "n_p"), ("inspected_weight", "W"), ("delta_v", "ΔV (m/s)"),
+                ("success", "success"), ("length", "steps"), ("rta_intervention_rate", "RTA intervention rate"),
+                ("violations", "violations"))
+
+
+def report_metrics(episode: Mapping) -> tuple[tuple[str, str], ...]:
+    """The across-seed columns of a run, from one of its episodes: :data:`METRICS` for the paper task's, else
+    :data:`TASK_METRICS` (those it has)."""
+    return METRICS if row_metrics(episode) is RUN_METRICS else tuple(m for m in TASK_METRICS if m[0] in episode)
 BOOTSTRAP_REPS = 10000
 BOOTSTRAP_SEED = 0
 CURVE_POINTS = 100
@@ -42,13 +54,13 @@ def read_episodes(run: Path) -> list[dict]:
         return [{k: (v if k == "rta" else float(v)) for k, v in row.items()} for row in csv.DictReader(file)]
 
 
-def run_means(runs: Mapping[str, Sequence[dict]], rta: str) -> dict[str, dict[str, float]]:
-    """Per run: the mean of each metric over its episodes with the RTA ``rta``."""
+def run_means(runs: Mapping[str, Sequence[dict]], rta: str, metrics=METRICS) -> dict[str, dict[str, float]]:
+    """Per run: the mean of each of ``metrics`` over its episodes with the RTA ``rta``."""
     out = {}
     for name, episodes in runs.items():
         rows = [e for e in episodes if e["rta"] == rta]
         if rows:
-            out[name] = {key: float(np.mean([e[key] for e in rows])) for key, _ in METRICS}
+            out[name] = {key: float(np.mean([e[key] for e in rows])) for key, _ in metrics}
     return out
 
 
@@ -150,12 +162,12 @@ def learning_figure(bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]],
     return figure
 
 
-def interval_figure(stats: Mapping[str, Mapping[str, Mapping[str, float]]]) -> Figure:
+def interval_figure(stats: Mapping[str, Mapping[str, Mapping[str, float]]], metrics=METRICS) -> Figure:
     """stats[row label][metric] -> IQM with its interval, one panel per metric (rliable's interval plot)."""
     labels = list(stats)
-    figure = Figure(figsize=(3.3 * len(METRICS), 0.55 * len(labels) + 1.6))
-    axes = figure.subplots(1, len(METRICS))
-    for ax, (key, label) in zip(np.atleast_1d(axes), METRICS):
+    figure = Figure(figsize=(3.3 * len(metrics), 0.55 * len(labels) + 1.6))
+    axes = figure.subplots(1, len(metrics))
+    for ax, (key, label) in zip(np.atleast_1d(axes), metrics):
         for i, row in enumerate(labels):
             s = stats[row][key]
             ax.plot([s["low"], s["high"]], [i, i], lw=6, alpha=0.5, solid_capstyle="butt")
@@ -247,6 +259,11 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
         scale = cfg["scale"]
         data["scale"] = {"name": scale["name"], "seeds": cfg["seeds"], "ppo": scale["train"]["ppo"],
                          "env": scale["train"]["env"], "total_steps": scale["train"]["total_steps"]}
+        task = composed_group("env", scale["train"]["env"]).get("task", "inspection")
+        if task != "inspection":  # the paper task's report.json keeps its keys
+            from inspection.evaluate import filter_refused
+
+            data["scale"].update(task=task, rta_on_refused=filter_refused(task))
     if cfg is None or cfg["observations"]:
         _single_deputy(root, data)
     if cfg is not None and cfg["scale"]["teams"]["sizes"]:
@@ -271,7 +288,8 @@ def _single_deputy(root: Path, data: dict) -> None:
     episodes = {run.name: read_episodes(run) for run in runs}
     figures = root / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    variants = [v for v in ("none", "all") if any(i["obs"] == v for i in info.values())]
+    variants = [v for v in ("none", "all") if any(i["obs"] == v for i in info.values())] + \
+        sorted({i["obs"] for i in info.values()} - {"none", "all"})  # another task's: weighted_all, ...
     settings: dict[str, list[str]] = {}  # what the runs were evaluated in -> the runs
     for name, metrics in info.items():
         settings.setdefault(evaluation_setting(metrics), []).append(name)
@@ -280,36 +298,39 @@ def _single_deputy(root: Path, data: dict) -> None:
 
     # ---- Table 3: the selected NNCs
     table3 = []
-    for name in SELECTED:
-        if name not in selected:
-            continue
+    for name in selected_names({k: v for k, v in selected.items() if isinstance(v, Mapping)}):
         run = Path(selected[name]["run"]).name
         for rta in ("off", "on"):
             rows = [e for e in episodes[run] if e["rta"] == rta]
             if not rows:
                 continue
+            columns = METRICS if row_metrics(rows[0]) is RUN_METRICS else row_metrics(rows[0])
             table3.append({"nnc": name.replace("_", " "), "run": run, "rta": rta, "episodes": len(rows),
-                           **{key: float(np.mean([e[key] for e in rows])) for key, _ in METRICS},
-                           **{f"{key}_std": float(np.std([e[key] for e in rows])) for key, _ in METRICS}})
+                           **{key: float(np.mean([e[key] for e in rows])) for key, _ in columns},
+                           **{f"{key}_std": float(np.std([e[key] for e in rows])) for key, _ in columns},
+                           **({} if columns is METRICS else {"columns": [list(c) for c in columns]})})
     data["table3"] = table3
 
     # ---- across seeds: IQM and intervals
-    stats = {}
+    stats, columns = {}, METRICS
     for variant in variants:
         for rta in ("off", "on"):
-            means = run_means({n: e for n, e in episodes.items() if info[n]["obs"] == variant}, rta)
+            chosen = {n: e for n, e in episodes.items() if info[n]["obs"] == variant}
+            columns = report_metrics(next(iter(chosen.values()))[0])
+            means = run_means(chosen, rta, columns)
             if not means:
                 continue
             label = f"obs {variant}, RTA {rta}"
-            stats[label] = {"runs": len(means), "variant": variant, "rta": rta}
-            scores = np.array([[m[key] for key, _ in METRICS] for m in means.values()])  # [runs, metrics]
+            stats[label] = {"runs": len(means), "variant": variant, "rta": rta,
+                            **({} if columns is METRICS else {"columns": [list(c) for c in columns]})}
+            scores = np.array([[m[key] for key, _ in columns] for m in means.values()])  # [runs, metrics]
             estimates = iqm_with_interval(scores, reps=data["bootstrap_reps"])
-            for j, (key, _) in enumerate(METRICS):
+            for j, (key, _) in enumerate(columns):
                 stats[label][key] = {"iqm": float(estimates[0, j]), "low": float(estimates[1, j]),
                                      "high": float(estimates[2, j]), "mean": float(scores[:, j].mean())}
     data["across_seeds"] = stats
     if stats:
-        plots.save(interval_figure(stats), figures / "iqm_intervals")
+        plots.save(interval_figure(stats, columns), figures / "iqm_intervals")  # one task per reproduction
 
     # ---- learning curves
     bands = {variant: metric_bands([root / "train" / name for name in info if info[name]["obs"] == variant])
@@ -343,6 +364,12 @@ def _markdown(root: Path, data: dict) -> str:
         per = "observation variant" if "table3" in data else "team size"
         lines += [f"`python -m inspection.reproduce scale={scale['name']}`: {scale['seeds']} seeds per {per}, the "
                   f"{scale['ppo']} preset trained in the {scale['env']} env for {scale['total_steps']} steps each.", ""]
+    if "task" in scale:
+        refused = scale["rta_on_refused"]
+        lines += [f"Task {scale['task']} (docs/tasks.md): Table 3 has its own columns (W beside n_p where the points "
+                  "are weighted, steps, violations of the safety constraints, the task's return, which also selects); "
+                  "the lab is skipped (it flies the paper task's NNCs)"
+                  + (f"; RTA on is not evaluated: {refused}." if refused else "."), ""]
     evaluated = data.get("evaluation", [])
     if len(evaluated) == 1:
         lines += [f"Every run evaluated in {evaluated[0]['setting']} (each run's `evaluation/metrics.json`).", ""]
@@ -371,20 +398,30 @@ def _markdown(root: Path, data: dict) -> str:
 def _single_markdown(root: Path, data: dict) -> list[str]:
     """The single deputy's sections: Table 3, across seeds, the learning curves and the lab."""
     stats, table3, lab_rows = data["across_seeds"], data["table3"], data["lab"]
-    lines = ["## Table 3: the selected NNCs beside the paper's", "",
-              "Mean ± std over the evaluation episodes (best: highest mean reward of its variant, RTA off; baseline: "
-              "the median run). The paper's columns are its Table 3 (\"NNC expected performance\"; it does not say whether "
-              "the RTA was on), beside our RTA-off rows.", "",
-              *TABLE3_HEADER]
-    lines += [table3_row(row["nnc"], row["run"], row) for row in table3]
+    paper = [row for row in table3 if "columns" not in row]
+    if paper or not table3:
+        lines = ["## Table 3: the selected NNCs beside the paper's", "",
+                 "Mean ± std over the evaluation episodes (best: highest mean reward of its variant, RTA off; baseline: "
+                 "the median run). The paper's columns are its Table 3 (\"NNC expected performance\"; it does not say "
+                 "whether the RTA was on), beside our RTA-off rows.", "", *TABLE3_HEADER]
+    else:  # another task's (docs/tasks.md): the paper has no numbers for it
+        lines = ["## Table 3: the selected NNCs", "", "Mean ± std over the evaluation episodes (best: highest mean "
+                 "return of its variant, RTA off; baseline: the median run)."]
+    lines += [table3_row(row["nnc"], row["run"], row) for row in paper]
+    for columns in dict.fromkeys(tuple(map(tuple, row["columns"])) for row in table3 if "columns" in row):
+        lines += ["", *task_header(columns)] + [
+            f"| {row['nnc']} | {row['run']} | {row['rta']} | " + " | ".join(cell(row, k) for k, _ in columns) + " |"
+            for row in table3 if tuple(map(tuple, row.get("columns", ()))) == columns]
 
     lines += ["", "## Across seeds: interquartile mean and 95 % interval", "",
               "Each run's mean over its episodes; over the runs of a variant the IQM and a 95 % stratified-bootstrap "
-              "interval (rliable). The paper reports only its selected NNCs (rows above).", "",
-              "| variant | RTA | runs | reward | n_p | ΔV (m/s) | success |", "|---|---|---|---|---|---|---|"]
+              "interval (rliable). The paper reports only its selected NNCs (rows above).", ""]
+    columns = [tuple(c) for c in next(iter(stats.values()), {}).get("columns", METRICS)]  # one task per reproduction
+    lines += ["| variant | RTA | runs | " + " | ".join(label for _, label in columns) + " |",
+              "|---|---|---|" + "---|" * len(columns)]
     for label, s in stats.items():
         lines.append(f"| obs {s['variant']} | {s['rta']} | {s['runs']} | " + " | ".join(
-            _interval(s[key], key == "success") for key, _ in METRICS) + " |")
+            _interval(s[key], key == "success") for key, _ in columns) + " |")
     if stats:
         lines += ["", "![IQM and intervals](figures/iqm_intervals.png)"]
     if data["learning_curves"]:

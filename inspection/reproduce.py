@@ -30,6 +30,7 @@ from inspection.checkpoint import CHECKPOINT_NAME
 from inspection.constants import EVALUATION_SEED
 from inspection.population import POPULATION_NAME
 from inspection.schema import STAGES
+from inspection.task import task_variant
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +44,17 @@ class ReproduceError(ValueError):
 def validate(cfg: DictConfig) -> DictConfig:
     """Every check that can fail before any stage starts (:class:`inspection.schema.ReproduceConfig`), naming
     the value and what is allowed; returns the checked config."""
-    return schema.checked(cfg, schema.ReproduceConfig)
+    cfg = schema.checked(cfg, schema.ReproduceConfig)
+    task_of(cfg)  # an env group no file has: one line now
+    return cfg
+
+
+def task_of(cfg: DictConfig) -> str:
+    """The task the scale trains: its env group's ``task`` (docs/tasks.md; the paper's is ``inspection``)."""
+    try:
+        return runs.composed_group("env", cfg.scale.train.env).get("task", "inspection")
+    except ValueError:
+        raise ReproduceError(f"scale.train.env must name a file of conf/env/, got {cfg.scale.train.env!r}") from None
 
 
 # ------------------------------------------------------------------ stamps
@@ -130,7 +141,12 @@ def _digests(runs: list[Path]) -> dict[str, str]:
 
 def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
     """The run folders the train stage makes, in its order."""
-    return [root / "train" / f"obs-{obs}_seed-{seed}" for obs in cfg.observations for seed in range(cfg.seeds)]
+    return [root / "train" / f"obs-{obs}_seed-{seed}" for obs in variants(cfg) for seed in range(cfg.seeds)]
+
+
+def variants(cfg: DictConfig) -> list[str]:
+    """The observation variants as the scale's task names them (its runs' folders): ``all``, ``weighted_all``, ..."""
+    return [task_variant(task_of(cfg), obs) for obs in cfg.observations]
 
 
 def team_runs(root: Path, cfg: DictConfig, sizes=None) -> list[Path]:
@@ -213,8 +229,8 @@ def population_jobs(cfg: DictConfig) -> list[str]:
     """The population jobs' folders under ``<root>/train``: one per variant, or one per variant and first seed."""
     size, firsts = population_layout(cfg)
     if size == cfg.seeds:
-        return [f"population_obs-{obs}" for obs in cfg.observations]
-    return [f"population_obs-{obs}_seed-{first}" for obs in cfg.observations for first in firsts]
+        return [f"population_obs-{obs}" for obs in variants(cfg)]
+    return [f"population_obs-{obs}_seed-{first}" for obs in variants(cfg) for first in firsts]
 
 
 def uses_populations(root: Path, cfg: DictConfig) -> bool:
@@ -364,8 +380,12 @@ def reproduce(cfg: DictConfig) -> Path:
     """Run the configured stages; return the report's path (or the root when no report was asked for)."""
     cfg = validate(cfg)
     root = Path(cfg.root).resolve()
-    # the lab flies the single deputy's shipped NNCs: none without its runs
-    stages = [s for s in STAGES if s in cfg.stages and (s != "lab" or cfg.observations)]
+    # the lab flies the paper task's shipped NNCs (obs none, all) in its translational experiments: none without them
+    lab = bool(cfg.observations) and task_of(cfg) == "inspection"
+    if "lab" in cfg.stages and cfg.observations and not lab:
+        log.info("lab skipped: it flies the paper task's NNCs, and this scale trains task %s (docs/reproduce.md)",
+                 task_of(cfg))
+    stages = [s for s in STAGES if s in cfg.stages and (s != "lab" or lab)]
     teams = f" and teams of {list(cfg.scale.teams.sizes)} (obs {cfg.scale.teams.obs})" if cfg.scale.teams.sizes else ""
     log.info("reproduction %s into %s: %s; %d seeds × %s%s, %s preset in env %s, %d steps each", cfg.scale.name,
              runs.shown(root), " → ".join(stages), cfg.seeds, "/".join(cfg.observations) or "no single deputy", teams,

@@ -329,7 +329,8 @@ def test_the_wall_time_benchmark_spans_a_killed_launch_in_calibrations(tmp_path)
     args = ("--scale", "smoke", "--root", str(root), "--calibration-steps", "4096", "--out", str(out), "seeds=1",
             "observations=[none]", "stages=[train]", "scale.train.total_steps=32768",
             'train_overrides=["train.checkpoint_every=1"]', "progress=false")
-    scales = "['fast', 'paper', 'smoke', 'team_fast', 'team_smoke']"
+    scales = str(sorted(path.stem for path in (ROOT / "conf" / "scale").glob("*.yaml")))  # fast, paper, smoke, ...
+    assert "'smoke'" in scales and "'fast'" in scales
     for bad, message in ((("--scale", "huge"), f"--scale must be one of {scales}, got 'huge'"),
                          (("--root", str(root), "root=elsewhere"), "give the scale and the root as --scale and --root")):
         refused = wall_benchmark(*bad, cwd=tmp_path)
