@@ -36,7 +36,7 @@ from inspection import plots, schema
 from inspection.checkpoint import find_runs, is_team, load_checkpoint, read_each, read_policy
 from inspection.constants import EVALUATION_SEED
 from inspection.export import check_ship_folder, export_policy, ship_selected
-from inspection.factory import Composition, transform_enabled
+from inspection.factory import Composition, filter_refused, transform_enabled
 from inspection.progress import Progress, check_every, show_bar
 from inspection.rollout import run_episodes, summarize
 from inspection.rta.transform import SETTINGS as RTA_SETTINGS
@@ -150,16 +150,6 @@ class TeamRun:
     policy: object
     composition: Composition
     checkpoint: dict
-
-
-def filter_refused(task: str) -> str | None:
-    """Why a deputy of ``task`` cannot be evaluated with the RTA on, None where it can: the composition's own rule
-    (:class:`inspection.factory.Composition`), so the evaluation follows it when a task gains its filter."""
-    try:
-        Composition("all", env={"task": task}, transforms={"rta": SAFETY_FILTER})
-    except ValueError as error:
-        return str(error)
-    return None
 
 
 def run_settings(composition: Composition, settings: EvaluationSettings) -> list[str]:

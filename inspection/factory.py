@@ -227,3 +227,13 @@ class Composition:
         the first slot that is not a registered transform of plain options."""
         return cls(stored["obs"], stored.get("sun_angle_obs", "wrapped"), stored.get("env", {}),
                    stored.get("transforms", {}), trusted)
+
+
+def filter_refused(task: str) -> str | None:
+    """Why a deputy of ``task`` cannot have the RTA on, None where it can: :class:`Composition`'s own rule, so the
+    evaluation and the report follow it when a task gains its filter."""
+    try:
+        Composition("all", env={"task": task}, transforms={"rta": {"_target_": "inspection.rta.transform.SafetyFilter"}})
+    except ValueError as error:
+        return str(error)
+    return None

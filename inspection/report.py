@@ -22,10 +22,11 @@ import yaml
 from matplotlib.figure import Figure
 
 from inspection import plots
+from inspection.factory import filter_refused
 from inspection.results import stamp
 from inspection.runs import atomic_text, composed_group
 from inspection.selection import METRICS as RUN_METRICS
-from inspection.selection import TABLE3_HEADER, cell, row_metrics, selected_names, table3_row, task_header
+from inspection.selection import SELECTED, TABLE3_HEADER, cell, row_metrics, selected_names, table3_row, task_header
 
 METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
 # another task's across-seed columns (docs/tasks.md): its own return, W where its points are weighted, steps,
@@ -261,8 +262,6 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
                          "env": scale["train"]["env"], "total_steps": scale["train"]["total_steps"]}
         task = composed_group("env", scale["train"]["env"]).get("task", "inspection")
         if task != "inspection":  # the paper task's report.json keeps its keys
-            from inspection.evaluate import filter_refused
-
             data["scale"].update(task=task, rta_on_refused=filter_refused(task))
     if cfg is None or cfg["observations"]:
         _single_deputy(root, data)
@@ -304,7 +303,11 @@ def _single_deputy(root: Path, data: dict) -> None:
             rows = [e for e in episodes[run] if e["rta"] == rta]
             if not rows:
                 continue
-            columns = METRICS if row_metrics(rows[0]) is RUN_METRICS else row_metrics(rows[0])
+            columns = row_metrics(rows[0])
+            if columns is RUN_METRICS:  # the paper task's: its Table 3's four NNCs, its four columns
+                if name not in SELECTED:
+                    continue
+                columns = METRICS
             table3.append({"nnc": name.replace("_", " "), "run": run, "rta": rta, "episodes": len(rows),
                            **{key: float(np.mean([e[key] for e in rows])) for key, _ in columns},
                            **{f"{key}_std": float(np.std([e[key] for e in rows])) for key, _ in columns},

@@ -132,7 +132,8 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
         for rta in ("off", "on"):
             row = by_run.get((selected[name]["run"], rta))
             if row is not None and row_metrics(row) is METRICS:
-                lines.append(table3_row(name.replace("_", " "), shown_name(row), row))
+                if name in SELECTED:  # the paper's Table 3 has its four
+                    lines.append(table3_row(name.replace("_", " "), shown_name(row), row))
             elif row is not None:
                 other.append((name.replace("_", " "), row))
     for metrics in dict.fromkeys(row_metrics(row) for _, row in other):
