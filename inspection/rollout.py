@@ -28,7 +28,6 @@ TEAM_END_KEYS = ("num_inspected", "episode_delta_v", "success", "crash", "deputy
 WEIGHTED_END_KEYS = ("inspected_weight",)  # the weighted task's W (docs/tasks.md), beside the others when the env has it
 
 
-
 def constraint_violated(position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
     """[...] bool: the state breaks one of the filter's safety constraints (docs/filter.md), themselves and not
     their barriers: ‖p‖ < r_c, ‖p‖ > r_max, ‖v‖ > ν0 + ν1‖p‖ or |v_i| > v_max, for position, velocity [..., 3]."""

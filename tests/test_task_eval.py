@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from inspection import chief, plots
 from inspection.factory import make_env
 from inspection.report import write_report
-from inspection.rollout import run_episodes
+from inspection.rollout import constraint_violated, run_episodes
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -65,6 +65,18 @@ def test_the_reports_w_column_is_the_iqm_over_seeds_of_the_runs_mean_w(tmp_path)
     assert header.split(" | ")[3:6] == ["return", "n_p", "W"]
     row = next(line for line in report.splitlines() if line.startswith("| obs weighted_all | off | 8 |"))
     assert row.split(" | ")[5].startswith(f"{numpy_iqm([m['inspected_weight'] for m in means.values()]):.3g} [")
+
+
+def test_a_violation_is_a_state_outside_one_of_the_constraints_themselves():
+    n = 0.001027  # rad/s, the chief's mean motion: the speed limit 0.2 m/s + 2n·‖p‖
+    cases = [((5.0, 0, 0), (0, 0, 0), True),  # inside the 10 m collision radius
+             ((0, 11.0, 0), (0, 0, 0), False),
+             ((50.0, 0, 0), (0, 0.2 + 2 * n * 50 - 0.005, 0), False), ((50.0, 0, 0), (0, 0.2 + 2 * n * 50 + 0.005, 0), True),
+             ((900.0, 0, 0), (0, 0, 0.99), False), ((900.0, 0, 0), (0, 0, 1.01), True),  # |v_z| > 1 m/s
+             ((0, 0, 1001.0), (0, 0, 0), True)]  # past the 1000 m bound
+    position = torch.tensor([c[0] for c in cases], dtype=torch.float64)
+    velocity = torch.tensor([c[1] for c in cases], dtype=torch.float64)
+    assert constraint_violated(position, velocity).tolist() == [c[2] for c in cases]
 
 
 def one_episode(task: str, policy, steps: int = 60):
