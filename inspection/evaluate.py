@@ -172,7 +172,7 @@ def _read_run(run: Path, settings: EvaluationSettings):
         policy = read_policy(checkpoint, settings.obs, trusted=settings.trusted)
         modes = run_settings(policy.composition, settings)
         if len(modes) < len(resolved_settings(settings.rta)):
-            log.info("%s: rta=on is not evaluated: %s", shown(run), filter_refused(policy.composition.env["task"]))
+            log.info("%s: rta=on is not evaluated: %s", shown(run), filter_refused(policy.composition.env.get("task", "inspection")))
         for rta in modes:  # a bad setting: one line now, not mid-evaluation
             settings.composition(policy.composition, rta)
         return policy
