@@ -42,7 +42,8 @@ def main(argv=None) -> Path:
         report = json.loads((root / "report.json").read_text())
         tasks[env] = {"across_seeds": report["across_seeds"], "stage_wall_s": report["stage_wall_s"],
                       "scale": report["scale"]}
-    out = write_results(args.out, {"steps": args.steps, "seeds": args.seeds, "episodes": 100, "obs": "all",
+    out = write_results(args.out, {"what": "the translational, weighted and sixdof tasks at one budget through "
+                                           "inspection.reproduce: across-seed IQMs, RTA off and on", "steps": args.steps, "seeds": args.seeds, "episodes": 100, "obs": "all",
                                    "preset": "fast", "tasks": tasks})
     lines = [f"# The tasks at {args.steps} steps, {args.seeds} seeds (fast preset, obs all)", "",
              "IQM over seeds of each run's mean over 100 episodes, [95 % stratified-bootstrap interval]; a dash: "
