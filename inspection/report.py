@@ -247,7 +247,11 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
         scale = cfg["scale"]
         data["scale"] = {"name": scale["name"], "seeds": cfg["seeds"], "ppo": scale["train"]["ppo"],
                          "env": scale["train"]["env"], "total_steps": scale["train"]["total_steps"]}
-    if cfg is None or cfg["observations"]:
+    if cfg is not None and cfg["scale"].get("ways"):  # the learning study's runs, in their own section
+        from inspection.study import study_data
+
+        data["study"] = study_data(root, cfg["scale"]["ways"], bootstrap_reps)
+    elif cfg is None or cfg["observations"]:
         _single_deputy(root, data)
     if cfg is not None and cfg["scale"]["teams"]["sizes"]:
         table = root / "teams" / "team_evaluation" / "team_table.md"
@@ -340,7 +344,7 @@ def _markdown(root: Path, data: dict) -> str:
     scale, teams = data.get("scale", {}), data.get("teams")
     lines = [f"# Reproduction: scale {scale.get('name', '?')}", ""]
     if scale:
-        per = "observation variant" if "table3" in data else "team size"
+        per = "observation variant" if "table3" in data else "observation variant and way" if "study" in data else "team size"
         lines += [f"`python -m inspection.reproduce scale={scale['name']}`: {scale['seeds']} seeds per {per}, the "
                   f"{scale['ppo']} preset trained in the {scale['env']} env for {scale['total_steps']} steps each.", ""]
     evaluated = data.get("evaluation", [])
@@ -357,6 +361,10 @@ def _markdown(root: Path, data: dict) -> str:
         lines += ["Wall time per stage: " + ", ".join(f"{stage} {seconds / 60:.1f} min" for stage, seconds in times.items()), ""]
     if "table3" in data:
         lines += _single_markdown(root, data)
+    if "study" in data:
+        from inspection.study import study_markdown
+
+        lines += study_markdown(root, data["study"])
     if teams:
         table = teams["table"] or "(no evaluation yet: stages=[evaluate,report])\n"
         lines += ([""] if lines[-1] else []) + [

@@ -129,7 +129,10 @@ def _digests(runs: list[Path]) -> dict[str, str]:
 
 
 def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
-    """The run folders the train stage makes, in its order."""
+    """The run folders the train stage makes, in its order (the learning study's: per obs × way × seed)."""
+    if cfg.scale.ways:
+        return [root / "train" / f"obs-{obs}_way-{way}_seed-{seed}" for obs in cfg.observations
+                for way in cfg.scale.ways for seed in range(cfg.seeds)]
     return [root / "train" / f"obs-{obs}_seed-{seed}" for obs in cfg.observations for seed in range(cfg.seeds)]
 
 
@@ -221,7 +224,7 @@ def uses_populations(root: Path, cfg: DictConfig) -> bool:
     """``scale.train.population``: the seeds of each observation variant as populations (inspection.population,
     :func:`population_layout`) when they hold two members or more, unless an earlier launch trained separate
     runs here (those go on as they are)."""
-    return (bool(cfg.scale.train.population) and population_layout(cfg)[0] > 1
+    return (bool(cfg.scale.train.population) and population_layout(cfg)[0] > 1 and not cfg.scale.ways
             and not separate_runs_exist(root, cfg))
 
 
@@ -236,6 +239,21 @@ def train_command(root: Path, cfg: DictConfig) -> list[str]:
     else:
         jobs = [f"seed=range(0,{cfg.seeds})", "hydra.sweep.subdir=obs-${obs.variant}_seed-${seed}"]
     return _training(cfg, [f"+obs={','.join(cfg.observations)}", jobs[0]], root / "train", jobs[1:])
+
+
+def study_commands(root: Path, cfg: DictConfig) -> list[list[str]]:
+    """The learning study's trainings (``scale.ways``): obs × way × seeds as separate jobs into
+    ``<root>/train/obs-<obs>_way-<way>_seed-<seed>``, a sweep per filter in training (``lagrangian`` without it,
+    the others with it), every run with the env's costs on so that its violations are logged."""
+    from inspection.study import filter_in_training
+
+    by_filter: dict[str, list[str]] = {}
+    for way in cfg.scale.ways:
+        by_filter.setdefault(filter_in_training(way), []).append(way)
+    return [_training(cfg, [f"+obs={','.join(cfg.observations)}", f"learn={','.join(ways)}", f"rta={rta}",
+                            f"seed=range(0,{cfg.seeds})"], root / "train",
+                      ["env.costs=true", "hydra.sweep.subdir=obs-${obs.variant}_way-${learn.way}_seed-${seed}"])
+            for rta, ways in by_filter.items()]
 
 
 def _training(cfg: DictConfig, head: list[str], sweep_dir: Path, tail: list[str]) -> list[str]:
@@ -261,8 +279,8 @@ def stage_train(root: Path, cfg: DictConfig) -> dict:
                 f"{runs.shown(root / 'train')} holds the populations {trained}, and scale.train.population_size="
                 f"{cfg.scale.train.population_size} with seeds={cfg.seeds} trains {population_jobs(cfg)}: give the "
                 "size they were trained with, or another root")
-    if cfg.observations:
-        launch(train_command(root, cfg))
+    for command in study_commands(root, cfg) if cfg.scale.ways else [train_command(root, cfg)] if cfg.observations else []:
+        launch(command)
     missing = [str(run) for run in training_runs(root, cfg) if not (run / "checkpoints" / CHECKPOINT_NAME).is_file()]
     if missing:
         raise RuntimeError(f"training ended without a checkpoint in {missing}")
@@ -299,10 +317,12 @@ def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
 
     evaluation = cfg.scale.evaluate
     # the paper's env for every run, whatever it trained with: its env keywords and no lab noise
+    env = {**runs.composed_group("env", "paper"), **({"costs": True} if cfg.scale.ways else {})}  # the study counts violations
     settings = EvaluationSettings(
-        episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"), env=runs.composed_group("env", "paper"),
+        episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"), env=env,
         transforms={"lab_noise": runs.composed_group("lab_noise", "off")}, max_steps=evaluation.max_steps, export=evaluation.export,
-        progress=cfg.progress, progress_every=cfg.progress_every, ship=root / "policies")
+        progress=cfg.progress, progress_every=cfg.progress_every, ship=root / "policies",
+        figures=not cfg.scale.ways)  # the study's runs: its own figure, not one per run and filter
     outcome = {}
     if cfg.observations:
         result = evaluate_runs(root / "train", settings)
@@ -344,14 +364,14 @@ def stage_inputs(root: Path, cfg: DictConfig, stage: str) -> dict:
     """What a stage is computed from (its stamp's ``inputs``): a relaunch with the same ones goes on from it."""
     teams = cfg.scale.teams.sizes  # none: the single deputy's inputs alone (the stamps of a scale without teams hold)
     if stage == "train":
-        return {"command": train_command(root, cfg)[3:],
+        return {"command": [c[3:] for c in study_commands(root, cfg)] if cfg.scale.ways else train_command(root, cfg)[3:],
                 **({"teams": team_command(root, cfg, teams)[3:]} if teams else {})}
     if stage == "evaluate":
         inputs = {"checkpoints": _digests(training_runs(root, cfg)),
                   **OmegaConf.to_container(cfg.scale.evaluate, resolve=True), "seed": EVALUATION_SEED,
                   "install_policies": cfg.install_policies,
                   # what stage_evaluate evaluates in: a stamp without them (each run in its own lab noise) is redone
-                  "env": "paper", "lab_noise": "off"}
+                  "env": "paper", "lab_noise": "off", **({"costs": True} if cfg.scale.ways else {})}
         if teams:
             inputs.update(team_checkpoints=_digests(team_runs(root, cfg)), rta_settings=list(cfg.scale.teams.rta_settings))
         return inputs
@@ -364,11 +384,12 @@ def reproduce(cfg: DictConfig) -> Path:
     """Run the configured stages; return the report's path (or the root when no report was asked for)."""
     cfg = validate(cfg)
     root = Path(cfg.root).resolve()
-    # the lab flies the single deputy's shipped NNCs: none without its runs
-    stages = [s for s in STAGES if s in cfg.stages and (s != "lab" or cfg.observations)]
+    # the lab flies the single deputy's shipped NNCs: none without its runs, nor for the learning study
+    stages = [s for s in STAGES if s in cfg.stages and (s != "lab" or (cfg.observations and not cfg.scale.ways))]
     teams = f" and teams of {list(cfg.scale.teams.sizes)} (obs {cfg.scale.teams.obs})" if cfg.scale.teams.sizes else ""
     log.info("reproduction %s into %s: %s; %d seeds × %s%s, %s preset in env %s, %d steps each", cfg.scale.name,
-             runs.shown(root), " → ".join(stages), cfg.seeds, "/".join(cfg.observations) or "no single deputy", teams,
+             runs.shown(root), " → ".join(stages), cfg.seeds,
+             "/".join(cfg.observations) + (f" × ways {'/'.join(cfg.scale.ways)}" if cfg.scale.ways else "") or "no single deputy", teams,
              cfg.scale.train.ppo, cfg.scale.train.env, cfg.scale.train.total_steps)
     for number, stage in enumerate(stages, 1):
         previous = read_stamp(root, stage)

@@ -85,7 +85,7 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
     Returns per-episode metrics, each [B] (a team's ``deputy_delta_v`` [B, M]): :func:`episode_metrics`, one
     deputy's ``min_distance`` (m) and ``max_speed`` (m/s), and ``rta_intervention_rate`` (the share of
     deputy-steps where the safety filter intervened) and ``rta_infeasible`` (steps with an infeasible QP), zero
-    without a filter, each a float64 tensor; and the recorded episodes as numpy arrays: ``time`` [T+1] s,
+    without a filter, with the env's costs on ``violations`` (steps at which a row is violated), each a float64 tensor; and the recorded episodes as numpy arrays: ``time`` [T+1] s,
     ``position`` and ``velocity`` [T+1, (M,) 3], ``thrust`` [T, (M,) 3] (applied) and ``delta_v`` [T, (M)], step
     t's, held from time t·dt to (t + 1)·dt, ``num_inspected`` [T+1], ``inspected`` [99] at the end, a team's also
     ``first_seen_by`` [99] (−1: never seen) and ``points`` [99, 3] m.
@@ -101,6 +101,7 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
         min_distance, max_speed = td["position"].norm(dim=-1), td["velocity"].norm(dim=-1)
     interventions = torch.zeros(B, dtype=torch.float64)
     infeasible = torch.zeros(B, dtype=torch.float64)
+    violations = torch.zeros(B, dtype=torch.float64) if base.costs else None
     record = min(record, B)
     trace = {k: [] for k in ("position", "velocity", "thrust", "num_inspected", "delta_v")}
     last = ("inspected", "first_seen_by") if team else ("inspected",)
@@ -125,6 +126,8 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
             infeasible += (nxt["rta_infeasible"].reshape(B) & alive).double()
         else:
             applied = td[key("action")].to(torch.float64).clamp(-1.0, 1.0)
+        if violations is not None:  # steps at which some row is violated (env costs on: docs/training.md#costs)
+            violations += ((nxt["cost_total"].reshape(B) > 0) & alive).double()
         if not team:
             min_distance = torch.where(alive, torch.minimum(min_distance, nxt["position"].norm(dim=-1)), min_distance)
             max_speed = torch.where(alive, torch.maximum(max_speed, nxt["velocity"].norm(dim=-1)), max_speed)
@@ -150,6 +153,8 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
         metrics.update(min_distance=min_distance, max_speed=max_speed)
     metrics["rta_intervention_rate"] = interventions / length.clamp_min(1.0)
     metrics["rta_infeasible"] = infeasible
+    if violations is not None:
+        metrics["violations"] = violations
     episodes = []
     stacked = {k: torch.stack(v).numpy() for k, v in trace.items()} if record else {}
     for i in range(record):

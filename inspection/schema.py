@@ -531,8 +531,7 @@ class ScaleReportSchema:
 
 @dataclass
 class ScaleTeamsSchema:
-    """A scale's ``teams`` (docs/reproduce.md): teams of these sizes (none: one deputy only), trained and evaluated
-    as the scale says."""
+    """A scale's ``teams`` (docs/reproduce.md): teams of these sizes (none: one deputy only), trained as it says."""
 
     sizes: List[int] = field(default_factory=list)
     obs: str = one_of(OBSERVATIONS, "all")
@@ -559,6 +558,7 @@ class ScaleSchema:
     lab: ScaleLabSchema = MISSING
     report: ScaleReportSchema = MISSING
     teams: ScaleTeamsSchema = field(default_factory=ScaleTeamsSchema)
+    ways: List[str] = some_of(LEARN_WAYS, (), may_be_empty=True)  # the learning study's (docs/reproduce.md#the-learning-study)
 
 
 @dataclass

@@ -3,8 +3,7 @@
 logged, the checkpoint's fields, the final evaluation; :class:`OneDeputy`, ``inspection.team.train.Team``), collection
 and update (:func:`collect_and_update`, PPO from :mod:`inspection.ppo`), TensorBoard (:func:`open_writer`,
 :func:`log_iteration`), checkpoints (:func:`write_checkpoint`, :func:`restore`), stops at safe points, and the Hydra
-job around it (:func:`launch`). The entry point is :mod:`inspection.train`; the population's loop
-(:mod:`inspection.population`) is built on these parts.
+job around it (:func:`launch`). Entry points: :mod:`inspection.train`, :mod:`inspection.population`.
 
 Semantics and why: docs/training.md#what-a-run-writes, docs/training.md#stopping-and-going-on.
 """
@@ -301,8 +300,9 @@ class OneDeputy:
                                      value_operator(value_net), self.cfg.ppo, learn=self.cfg.learn), self.cfg.learn)
 
     def episodes(self, data) -> tuple[dict, dict]:
-        """docs/observations_and_reward.md metrics of the episodes that ended in a batch [B, T] (each [n_ended])."""
-        return episode_metrics(data["next"][data["next", "done"].squeeze(-1)]), {}
+        """Metrics of a batch's ended episodes, each [n_ended]; with costs on, its steps with a violated row."""
+        cost, ended = data["next"].get("cost_total", None), data["next"][data["next", "done"].squeeze(-1)]
+        return episode_metrics(ended), {} if cost is None else {"train/violating_steps": (cost > 0).sum().item()}
 
     def checkpoint_fields(self, env) -> dict:
         composition = self.composition

@@ -1,0 +1,105 @@
+"""The time per training step of each way to learn with the filter against ``env``, measured in one process.
+
+    python benchmarks/learn_ways.py [--iterations 4] [--repeats 3] [--obs all] [--write]   # the fast preset
+    python benchmarks/learn_ways.py --quick                                                  # a tiny check
+
+Each way's learner is built by the trainer's own parts (``conf/train.yaml`` composed with ``learn=<way>`` and its
+filter: ``lagrangian`` with ``rta=off``, the others with ``rta=on``; :func:`inspection.trainer.build`), then
+``--iterations`` iterations are collected and learned from (GAE, the cost GAE and λ's step for ``lagrangian``,
+``ppo_update``: for ``layer`` the backward pass through the QP's active set). The ways take turns (env, replace,
+layer, lagrangian, env, ...) ``--repeats`` times so that a slow stretch of a shared machine hits them all; per
+way the median seconds per env step of collection, of the update and of both, and their ratio to ``env``'s.
+``--write`` writes ``results/learn_ways.json`` (only on a quiet machine: the ratios are what it is for).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+WAYS = ("env", "replace", "layer", "lagrangian")
+QUICK = ["ppo.num_envs=8", "ppo.batch_size=256", "ppo.minibatch_size=128", "ppo.epochs=1", "env.max_steps=40"]
+
+
+def learner_of(way: str, obs: str, overrides: list[str]):
+    """The way's trainer learner (env, networks, sampling, loss parts) from the composed train config."""
+    from hydra import compose, initialize_config_dir
+
+    import inspection.train  # noqa: F401  (registers the schemas and resolvers conf/train.yaml names)
+    from inspection import schema, trainer
+
+    rta = "off" if way == "lagrangian" else "on"
+    with initialize_config_dir(config_dir=str(ROOT / "inspection" / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=[f"+obs={obs}", "ppo=fast", f"learn={way}", f"rta={rta}", *overrides])
+    cfg = schema.checked(cfg, schema.TrainConfig)
+    return trainer.build(trainer.OneDeputy(cfg, {}), torch.device("cpu"), seed=0), cfg
+
+
+def time_iterations(learner, cfg, iterations: int) -> dict[str, float]:
+    """Median seconds per env step over ``iterations`` iterations (the first, warm-up, dropped when there are more)."""
+    from inspection.collect import rollouts
+    from inspection.ppo import ppo_update
+    from inspection.trainer import curriculum_step
+
+    batch = cfg.ppo.batch_size
+    collect, update = [], []
+    batches = rollouts(learner.env, learner.sampling, batch, iterations * batch,
+                       curriculum_step(learner.env, learner.curriculum))
+    tick = time.perf_counter()
+    for data in batches:
+        collect.append((time.perf_counter() - tick) / batch)
+        tick = time.perf_counter()
+        with torch.no_grad():
+            learner.advantages(data)
+        ppo_update(data.reshape(-1), learner, cfg.ppo)
+        update.append((time.perf_counter() - tick) / batch)
+        tick = time.perf_counter()
+    keep = slice(1, None) if iterations > 1 else slice(None)
+    collect, update = collect[keep], update[keep]
+    return {"collect_s": statistics.median(collect), "update_s": statistics.median(update),
+            "step_s": statistics.median(c + u for c, u in zip(collect, update))}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--iterations", type=int, default=4, help="iterations per way and repeat (>= 1)")
+    parser.add_argument("--repeats", type=int, default=3, help="turns of the ways (>= 1)")
+    parser.add_argument("--obs", default="all", choices=["none", "all"])
+    parser.add_argument("--quick", action="store_true", help="tiny batches, 2 iterations, 1 repeat: a check, not a timing")
+    parser.add_argument("--write", action="store_true", help="write results/learn_ways.json (a quiet machine only)")
+    args = parser.parse_args(argv)
+    for name in ("iterations", "repeats"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.quick and args.write:
+        parser.error("--quick is a check, not a timing: leave out --write")
+    overrides = QUICK if args.quick else []
+    iterations, repeats = (2, 1) if args.quick else (args.iterations, args.repeats)
+    torch.set_num_threads(1)
+    learners = {way: learner_of(way, args.obs, overrides) for way in WAYS}
+    times: dict[str, list[dict]] = {way: [] for way in WAYS}
+    for _ in range(repeats):
+        for way, (learner, cfg) in learners.items():
+            times[way].append(time_iterations(learner, cfg, iterations))
+    medians = {way: {k: statistics.median(t[k] for t in each) for k in each[0]} for way, each in times.items()}
+    result = {"obs": args.obs, "preset": "fast" + (" (quick)" if args.quick else ""), "iterations": iterations,
+              "repeats": repeats, "batch_size": learners["env"][1].ppo.batch_size, "seconds_per_step": medians,
+              "ratio_to_env": {way: {k: m[k] / medians["env"][k] for k in m} for way, m in medians.items()}}
+    print(f"{'way':11s} {'collect µs/step':>16s} {'update µs/step':>15s} {'total µs/step':>14s} {'× env':>6s}")
+    for way, m in medians.items():
+        print(f"{way:11s} {1e6 * m['collect_s']:16.1f} {1e6 * m['update_s']:15.1f} {1e6 * m['step_s']:14.1f} "
+              f"{result['ratio_to_env'][way]['step_s']:6.2f}")
+    if args.write:
+        from inspection.results import write_results
+
+        print(f"wrote {write_results(ROOT / 'results' / 'learn_ways.json', result)}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

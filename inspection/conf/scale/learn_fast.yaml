@@ -1,0 +1,21 @@
+# The learning study (docs/reproduce.md#the-learning-study): obs none and all × the four ways to learn with the
+# filter × 5 seeds, the fast preset at 5e5 steps each (40 separate jobs, two at a time: hours on 2 cores),
+# each evaluated with the filter off and on in 100 of the paper's episodes.
+name: learn_fast
+seeds: 5
+observations: [none, all]
+launcher: local2
+ways: [env, replace, layer, lagrangian]
+train:
+  ppo: fast
+  env: paper
+  total_steps: 500000
+  overrides: []
+evaluate:
+  episodes: 100
+  max_steps: null
+  export: false
+lab:
+  duration: 3000.0    # unused: the study has no lab stage
+report:
+  bootstrap_reps: 10000   # resamples of the across-seed intervals
