@@ -6,6 +6,7 @@ TensorBoard events), the learning curves by way (a figure, TensorBoard) into ``d
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -15,6 +16,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from inspection import plots
+from inspection.results import stamp
 from inspection.report import band_over_seeds, iqm_with_interval, metric_bands, read_curves, read_episodes, \
     write_learning_tensorboard
 
@@ -88,7 +90,7 @@ def study_data(root: Path, ways: Sequence[str], reps: int) -> dict:
         plots.save(learning_by_way(curves_by), figures / "learning_by_way")
         write_learning_tensorboard(root / "tensorboard", bands)
     return {"ways": list(ways), "level": SUCCESS_LEVEL, "cells": cells, "training": training,
-            "figure": "figures/learning_by_way.png" if curves_by else None}
+            "figure": "figures/learning_by_way.png" if curves_by else None, "stamp": stamp()}
 
 
 def _estimates(values: Mapping[str, Sequence[float]], reps: int) -> dict:
@@ -166,4 +168,4 @@ def study_markdown(root: Path, study: Mapping) -> list[str]:
         lines += ["", f"Learning curves by way (also in TensorBoard: `tensorboard --logdir "
                       f"{os.path.relpath(root / 'tensorboard', Path.cwd())}`, runs `obs-<obs>_way-<way>`).", "",
                   f"![learning by way]({study['figure']})"]
-    return lines
+    return lines + ["", "```json", json.dumps(study["stamp"], indent=1), "```"]

@@ -5,11 +5,12 @@
 #   python -m inspection.reproduce scale=fast       # the fast preset, 10 seeds per variant
 #   python -m inspection.reproduce scale=paper 'launcher_overrides=["hydra.launcher.partition=<p>"]'   # Table 2, Slurm
 #   python -m inspection.reproduce scale=team_smoke|team_fast   # teams of deputies (scale.teams; docs/reproduce.md)
+#   python -m inspection.reproduce scale=learn_smoke|learn_fast # the learning study (scale.ways; docs/reproduce.md)
 # A second launch with the same scale goes on where the first stopped: finished trainings are skipped, a killed
 # one resumes from its checkpoint, a stage whose inputs have not changed is not redone.
 defaults:
   - reproduce_config   # the types and ranges of every key (inspection/schema.py)
-  - scale: fast       # smoke | fast | paper | team_smoke | team_fast
+  - scale: fast       # smoke | fast | paper | team_smoke | team_fast | learn_smoke | learn_fast
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
 
