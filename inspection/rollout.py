@@ -85,7 +85,8 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
     Returns per-episode metrics, each [B] (a team's ``deputy_delta_v`` [B, M]): :func:`episode_metrics`, one
     deputy's ``min_distance`` (m) and ``max_speed`` (m/s), and ``rta_intervention_rate`` (the share of
     deputy-steps where the safety filter intervened) and ``rta_infeasible`` (steps with an infeasible QP), zero
-    without a filter, with the env's costs on ``violations`` (steps at which a row is violated), each a float64 tensor; and the recorded episodes as numpy arrays: ``time`` [T+1] s,
+    without a filter, with the env's costs on ``violations`` (steps at which a row is violated), each a float64
+    tensor; and the recorded episodes as numpy arrays: ``time`` [T+1] s,
     ``position`` and ``velocity`` [T+1, (M,) 3], ``thrust`` [T, (M,) 3] (applied) and ``delta_v`` [T, (M)], step
     t's, held from time t·dt to (t + 1)·dt, ``num_inspected`` [T+1], ``inspected`` [99] at the end, a team's also
     ``first_seen_by`` [99] (−1: never seen) and ``points`` [99, 3] m.
