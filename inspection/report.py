@@ -249,10 +249,13 @@ def _stage_times(root: Path) -> dict[str, float]:
     return times
 
 
-def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: int = BOOTSTRAP_REPS) -> Path:
+def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: int = BOOTSTRAP_REPS,
+                 study=None) -> Path:
     """Write ``<root>/report.md`` (+ ``report.json``, figures, TensorBoard) from the stages' files.
     ``cfg``: the reproduction's config (its scale is named in the report; with ``scale.teams`` the team table is
-    added, and with ``observations: []`` it is all); ``bootstrap_reps``: resamples of the across-seed intervals."""
+    added, and with ``observations: []`` it is all); ``bootstrap_reps``: resamples of the across-seed intervals;
+    ``study``: the learning study's section in place of Table 3 (:mod:`inspection.study`, given by the caller
+    above this floor)."""
     root = Path(root)
     data: dict = {"root": str(root), "written": time.strftime("%Y-%m-%d %H:%M:%S"), "stage_wall_s": _stage_times(root),
                   "bootstrap_reps": bootstrap_reps}
@@ -263,14 +266,16 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
         task = composed_group("env", scale["train"]["env"]).get("task", "inspection")
         if task != "inspection":  # the paper task's report.json keeps its keys
             data["scale"].update(task=task, rta_on_refused=filter_refused(task))
-    if cfg is None or cfg["observations"]:
+    if study is not None and cfg is not None and cfg["scale"].get("ways"):  # the study's runs, in their own section
+        data["study"] = study.study_data(root, cfg["scale"]["ways"], bootstrap_reps)
+    elif cfg is None or cfg["observations"]:
         _single_deputy(root, data)
     if cfg is not None and cfg["scale"]["teams"]["sizes"]:
         table = root / "teams" / "team_evaluation" / "team_table.md"
         data["teams"] = {**cfg["scale"]["teams"], "table": table.read_text() if table.is_file() else None,
                          "stamp": stamp()}
     atomic_text(root / "report.json", json.dumps(data, indent=2) + "\n")
-    atomic_text(root / "report.md", _markdown(root, data))
+    atomic_text(root / "report.md", _markdown(root, data, study))
     return root / "report.md"
 
 
@@ -360,11 +365,11 @@ def _single_deputy(root: Path, data: dict) -> None:
     data["lab"] = lab_rows
 
 
-def _markdown(root: Path, data: dict) -> str:
+def _markdown(root: Path, data: dict, study=None) -> str:
     scale, teams = data.get("scale", {}), data.get("teams")
     lines = [f"# Reproduction: scale {scale.get('name', '?')}", ""]
     if scale:
-        per = "observation variant" if "table3" in data else "team size"
+        per = "observation variant" if "table3" in data else "observation variant and way" if "study" in data else "team size"
         lines += [f"`python -m inspection.reproduce scale={scale['name']}`: {scale['seeds']} seeds per {per}, the "
                   f"{scale['ppo']} preset trained in the {scale['env']} env for {scale['total_steps']} steps each.", ""]
     if "task" in scale:
@@ -387,6 +392,8 @@ def _markdown(root: Path, data: dict) -> str:
         lines += ["Wall time per stage: " + ", ".join(f"{stage} {seconds / 60:.1f} min" for stage, seconds in times.items()), ""]
     if "table3" in data:
         lines += _single_markdown(root, data)
+    if "study" in data:
+        lines += study.study_markdown(root, data["study"])
     if teams:
         table = teams["table"] or "(no evaluation yet: stages=[evaluate,report])\n"
         lines += ([""] if lines[-1] else []) + [

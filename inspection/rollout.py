@@ -96,9 +96,9 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
     Returns per-episode metrics, each [B] (a team's ``deputy_delta_v`` [B, M]): :func:`episode_metrics`, one
     deputy's ``min_distance`` (m) and ``max_speed`` (m/s), and ``rta_intervention_rate`` (the share of
     deputy-steps where the safety filter intervened) and ``rta_infeasible`` (steps with an infeasible QP), zero
-    without a filter, and for a task other than the paper's (whose files keep their keys) ``violations`` (steps
-    ending in a state that breaks a safety constraint, :func:`constraint_violated`), each a float64 tensor; and the
-    recorded episodes as numpy arrays: ``time`` [T+1] s,
+    without a filter, and for a task other than the paper's (whose files keep their keys) or with the env's costs on
+    ``violations`` (steps ending in a state that breaks a safety constraint, :func:`constraint_violated`), each a
+    float64 tensor; and the recorded episodes as numpy arrays: ``time`` [T+1] s,
     ``position`` and ``velocity`` [T+1, (M,) 3], ``thrust`` [T, (M,) 3] (applied) and ``delta_v`` [T, (M)], step
     t's, held from time t·dt to (t + 1)·dt, ``num_inspected`` [T+1], ``inspected`` [99] at the end, a team's also
     ``first_seen_by`` [99] (−1: never seen) and ``points`` [99, 3] m, a weighted task's ``weights`` [99] and a
@@ -115,7 +115,8 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
         min_distance, max_speed = td["position"].norm(dim=-1), td["velocity"].norm(dim=-1)
     interventions = torch.zeros(B, dtype=torch.float64)
     infeasible = torch.zeros(B, dtype=torch.float64)
-    violations = None if team or base.task == TASKS["inspection"] else torch.zeros(B, dtype=torch.float64)
+    counted = not team and (base.costs or base.task != TASKS["inspection"])  # the paper's files keep their keys
+    violations = torch.zeros(B, dtype=torch.float64) if counted else None
     record = min(record, B)
     paths = ("position", "velocity") + (("quaternion",) if base.task.attitude else ())
     trace = {k: [] for k in paths + ("thrust", "num_inspected", "delta_v")}

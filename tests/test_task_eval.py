@@ -141,10 +141,10 @@ def test_evaluate_gives_each_task_its_columns_and_the_rta_on_only_where_the_task
     table = (tmp_path / "runs" / "evaluation" / "table3.md").read_text()
     every = table.split("## Every run")[1]
     assert "| n_p | W | ΔV (m/s) | success |" in every and "| steps | violations | return |" in every
-    assert [line.split(" | ")[4] for line in every.splitlines() if line.startswith("| sixdof |")] == ["off"]
-    assert sorted(line.split(" | ")[4] for line in every.splitlines() if line.startswith("| weighted |")) == \
-        ["off", "on"]
-    assert "RTA off only: " in table and "sixdof" in table.split("RTA off only: ")[1]
+    for task in ("weighted", "sixdof"):  # each task's filter (the 6-DOF one at its sub-steps): RTA off and on
+        assert sorted(line.split(" | ")[4] for line in every.splitlines() if line.startswith(f"| {task} |")) == \
+            ["off", "on"]
+    assert "RTA off only: " not in table
     for task in ("weighted", "sixdof"):
         episodes = list(csv.DictReader(open(tmp_path / "runs" / task / "evaluation" / "episodes.csv")))
         assert {"inspected_weight", "violations", "length"} <= set(episodes[0])
