@@ -110,6 +110,7 @@ def learning_by_way(curves: Mapping[tuple[str, str], Mapping[str, Mapping[str, n
     """curves[obs, way][tag] -> the mean and band over seeds vs env steps: a row per obs, a panel per tag, a
     line per way."""
     observations = list(dict.fromkeys(obs for obs, _ in curves))
+    ways = list(dict.fromkeys(way for _, way in curves))  # a way's colour is the same in every panel
     figure = Figure(figsize=(4.2 * len(CURVES), 3.2 * len(observations)))
     axes = np.atleast_2d(figure.subplots(len(observations), len(CURVES)))
     for row, obs in zip(axes, observations):
@@ -118,8 +119,9 @@ def learning_by_way(curves: Mapping[tuple[str, str], Mapping[str, Mapping[str, n
                 band = per_tag.get(tag)
                 if o != obs or not band:
                     continue
-                line, = ax.plot(band["step"], band["mean"], lw=1.5, label=f"{way} ({int(band['runs'])} runs)")
-                ax.fill_between(band["step"], band["low"], band["high"], color=line.get_color(), alpha=0.2, lw=0)
+                color = f"C{ways.index(way)}"
+                ax.plot(band["step"], band["mean"], lw=1.5, color=color, label=f"{way} ({int(band['runs'])} runs)")
+                ax.fill_between(band["step"], band["low"], band["high"], color=color, alpha=0.2, lw=0)
             if tag == SUCCESS_TAG:
                 ax.axhline(SUCCESS_LEVEL, color="k", lw=0.8, ls=":")
             ax.set_title(f"obs {obs}: {label}", fontsize=9)

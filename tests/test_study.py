@@ -160,3 +160,18 @@ def test_steps_to_90_percent_success_against_a_hand_built_events_file(tmp_path):
     assert steps_to_success(read_curves(tmp_path / "reached", [SUCCESS_TAG])[SUCCESS_TAG]) == 1536
     assert steps_to_success(read_curves(tmp_path / "never", [SUCCESS_TAG])[SUCCESS_TAG]) is None
     assert steps_to_success(None) is None
+
+
+def test_a_way_has_one_colour_in_every_panel_of_the_learning_figure():
+    """A way that lacks a curve in one panel (no filtered training episode ended) keeps its colour in the others."""
+    from inspection.study import CURVES, VIOLATING_TAG, learning_by_way
+
+    band = {"step": np.arange(3.0), "mean": np.ones(3), "low": np.zeros(3), "high": np.full(3, 2.0), "runs": 5}
+    curves = {("none", "env"): {VIOLATING_TAG: band}, ("none", "lagrangian"): {tag: band for tag, _ in CURVES}}
+    figure = learning_by_way(curves)
+    colours = {}
+    for ax in figure.axes:
+        for line in ax.get_lines():
+            if line.get_label().startswith(("env", "lagrangian")):
+                colours.setdefault(line.get_label().split()[0], set()).add(line.get_color())
+    assert len(colours["lagrangian"]) == 1 and len(colours["env"]) == 1 and colours["env"] != colours["lagrangian"]
