@@ -143,6 +143,12 @@ def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure
     distance_axes(ax, time, {"deputy": np.linalg.norm(episode["position"], axis=-1)})
     figure.suptitle(title)
     figure.tight_layout()
+    if weighted is not None:  # after the layout, which an inset would upset
+        chief_only = figure.add_axes((0.0, 0.0, 0.2, 0.3), projection="3d")  # the weights, legible at any path's scale
+        draw_chief(chief_only, episode.get("inspected"), episode.get("weights"))
+        equal_3d(chief_only, np.zeros((1, 3)))
+        chief_only.set_axis_off()
+        chief_only.set_title("the chief's points by weight", fontsize=8, y=-0.05)
     return figure
 
 

@@ -96,6 +96,11 @@ def test_the_weighted_figure_colours_the_chiefs_points_by_the_closed_form_weight
     assert len(scatters) == 1
     np.testing.assert_allclose(scatters[0].get_array(), weights, rtol=1e-12, atol=1e-15)
     assert any(ax.get_ylabel() == "point weight" for ax in figure.axes)  # the colorbar
+    chief_only = [ax for ax in figure.axes if ax.get_title() == "the chief's points by weight"]  # legible at any scale
+    assert len(chief_only) == 1
+    np.testing.assert_allclose([c for c in chief_only[0].collections if c.get_array() is not None][0].get_array(),
+                               weights, rtol=1e-12, atol=1e-15)
+    assert max(abs(v) for v in chief_only[0].get_xlim() + chief_only[0].get_zlim()) <= 2 * chief.CHIEF_RADIUS
     paper_figure = plots.episode_figure(one_episode("inspection", lambda obs: torch.zeros(*obs.shape[:-1], 3))[1])
     assert all(c.get_array() is None for c in paper_figure.axes[0].collections)  # the paper's: green and red
 
