@@ -148,8 +148,8 @@ def study_markdown(root: Path, study: Mapping) -> list[str]:
              f"Ways {', '.join(study['ways'])} (conf/learn): `lagrangian` trained without the filter, the others with it, "
              "every run with the env's costs on; each evaluated with the filter off and on at test time in the paper's "
              "env. Per run the mean over its episodes; over the seeds the IQM and a 95 % stratified-bootstrap interval "
-             "(rliable). Violations: steps ending in a state that breaks one of the six constraints (h < 0, the env's cost > 0); interventions: steps "
-             "at which the filter changed the action.", "",
+             "(rliable). Violations: steps ending in a state that breaks one of the six constraints (h < 0, the env's "
+             "cost > 0); interventions: steps at which the filter changed the action.", "",
              "| obs | way | trained with filter | filter at test | runs | " + " | ".join(l for _, l in METRICS) + " |",
              "|---|---|---|---|---|" + "---|" * len(METRICS)]
     for c in study["cells"]:
