@@ -90,3 +90,19 @@ def train_one_iteration(task: str, run_dir: Path, repo: Path, *overrides: str):
          "ppo.batch_size=64", "ppo.minibatch_size=64", "ppo.epochs=1", "train.total_steps=64", "train.eval_episodes=2",
          "env.max_steps=16", "progress=false", "num_threads=1", f"hydra.run.dir={run_dir}", *overrides],
         cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+
+
+def evaluate_briefly(run_dir: Path, out: Path, repo: Path, env: dict):
+    """``python -m inspection.evaluate run=<run_dir>``, 2 episodes of 8 steps, RTA off, no figures or export, Hydra's
+    folder in ``out``; asserts it exits 0 and prints a weighted task's W line; returns the process."""
+    import re
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8",
+         "rta_settings=[off]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={out}"],
+        cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", done.stdout + done.stderr), done.stdout[-2000:]
+    return done

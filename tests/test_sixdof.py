@@ -6,9 +6,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -235,7 +232,7 @@ def test_training_on_the_sixdof_task_writes_a_checkpoint_that_evaluates(tmp_path
     from inspection.checkpoint import load_checkpoint, load_policy
 
     run_dir = tmp_path / "run"
-    from conftest import train_one_iteration
+    from conftest import evaluate_briefly, train_one_iteration
 
     env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
     train = train_one_iteration("sixdof", run_dir, REPO)
@@ -245,12 +242,7 @@ def test_training_on_the_sixdof_task_writes_a_checkpoint_that_evaluates(tmp_path
     policy = load_policy(run_dir)
     assert policy.observation_size == 22 and policy.composition.env["task"] == "sixdof"
     assert policy(torch.zeros(2, 22)).shape == (2, 6)  # thrust and torque
-    evaluate = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8",
-         "rta_settings=[off]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval'}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
-    assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
+    evaluate_briefly(run_dir, tmp_path / "eval", REPO, env)
 
 
 @pytest.mark.parametrize("obs, size", [("none", 17), ("all", 22)])

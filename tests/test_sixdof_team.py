@@ -8,9 +8,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -187,26 +184,19 @@ def test_the_pettingzoo_api_test_passes_for_a_team_of_six_dof_deputies(M):
 def test_a_team_of_3_six_dof_deputies_trains_and_evaluates_through_the_same_commands(tmp_path):
     run_dir = tmp_path / "run"
     env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
-    train = subprocess.run(
-        [sys.executable, "-m", "inspection.train", "+obs=all", "env=sixdof", "team=3", "ppo=fast", "ppo.num_envs=4",
-         "ppo.batch_size=64", "ppo.minibatch_size=64", "ppo.epochs=1", "train.total_steps=64", "train.eval_episodes=2",
-         "env.max_steps=16", "progress=false", "num_threads=1", f"hydra.run.dir={run_dir}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    from conftest import evaluate_briefly, train_one_iteration
+
+    train = train_one_iteration("sixdof", run_dir, REPO, "team=3")
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
     from inspection.checkpoint import load_policy
 
     policy = load_policy(run_dir)
     assert policy.composition.env["task"] == "sixdof" and policy.num_deputies == 3 and policy.obs == "sixdof_all"
     assert policy(torch.zeros(2, 3, 22 + 12)).shape == (2, 3, 6)  # each deputy's thrust and torque
-    evaluate = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8",
-         "rta_settings=[off]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval'}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
-    assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
+    evaluate_briefly(run_dir, tmp_path / "eval", REPO, env)
     (metrics_file,) = run_dir.glob("team_*/metrics.json")
     metrics = json.loads(metrics_file.read_text())
-    assert list(metrics["settings"]) == ["off"]  # RTA off: the 6-DOF filter is not in the composition yet
+    assert list(metrics["settings"]) == ["off"]  # RTA off: a team of 6-DOF deputies has no filter (refused)
     stored = metrics["composition_eval"]["off"]["env"]
     assert stored["task"] == "sixdof" and stored["num_deputies"] == 3 and stored["reward"] == "sixdof"
     episodes = metrics["settings"]["off"]["episodes"]

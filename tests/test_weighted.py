@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -240,7 +239,7 @@ def test_training_on_the_weighted_task_writes_a_checkpoint_that_evaluates(tmp_pa
     from inspection.checkpoint import load_checkpoint, load_policy
 
     run_dir = tmp_path / "run"
-    from conftest import train_one_iteration
+    from conftest import evaluate_briefly, train_one_iteration
 
     env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
     train = train_one_iteration("weighted", run_dir, REPO)
@@ -250,13 +249,8 @@ def test_training_on_the_weighted_task_writes_a_checkpoint_that_evaluates(tmp_pa
     policy = load_policy(run_dir)
     assert policy.observation_size == 15 and policy.composition.env["task"] == "weighted"
     assert policy.composition.build(2, seed=0).reset()["observation"].shape == (2, 15)
-    evaluate = subprocess.run(
-        # the evaluation's default env (paper): the run keeps its task, and the paper reward becomes the task's own
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8",
-         "rta_settings=[off]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval'}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
-    assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", evaluate.stdout + evaluate.stderr), evaluate.stdout[-2000:]
+    # the evaluation's default env (paper): the run keeps its task, and the paper reward becomes the task's own
+    evaluate_briefly(run_dir, tmp_path / "eval", REPO, env)
 
 
 def test_the_pettingzoo_team_env_takes_the_weighted_task():
