@@ -25,7 +25,9 @@ from inspection import attitude, dynamics  # noqa: E402
 from inspection.chief import sun_vector  # noqa: E402
 from inspection.rta.attitude import sun_keep_out  # noqa: E402
 from inspection.rta.cbf import barrier_values  # noqa: E402
-from inspection.rta.sixdof import FILTER_DT, SUN_MARGIN, SixDofRTA  # noqa: E402
+from inspection.rta.attitude import SUN_MARGIN  # noqa: E402
+from inspection.rta.hold import FILTER_DT  # noqa: E402
+from inspection.rta.sixdof import SixDofRTA  # noqa: E402
 from inspection.results import write_results  # noqa: E402
 
 F64 = torch.float64

@@ -147,9 +147,9 @@ class InspectionEnv(EnvBase):
         self.delta_v_scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
-        # the sixdof task's hold at the filter's rate, read by its step only (SafetyFilter sets it; docs/filter.md,
-        # "Six degrees of freedom"): hold_filter(state [B, 13], action [B, 6], sun_angle [B, 1], dt) -> (state after
-        # dt [B, 13], Δv [B, 1] m/s), the command filtered at each sub-step's state
+        # the hold at the filter's rate (SafetyFilter sets it; docs/filter.md, "Filtering inside the hold"):
+        # hold_filter(state [B, 13], action [B, 6], sun_angle [B, 1], dt) -> (state after dt [B, 13], Δv [B, 1] m/s),
+        # the command filtered at each sub-step's state; one translational deputy's: [B, 6], [B, 3], None, dt
         self.hold_filter = None
         self._make_spec()
         self.set_seed(seed)
@@ -362,7 +362,10 @@ class InspectionEnv(EnvBase):
             turn = {"quaternion": state[..., 6:10], "angular_velocity": state[..., 10:]}
         else:
             state = torch.cat([given["position"], given["velocity"]], dim=-1)
-            state = dynamics.step(state.reshape(-1, 6), thrust.reshape(-1, 3), self.dt).reshape(state.shape)
+            if self.hold_filter is None:
+                state = dynamics.step(state.reshape(-1, 6), thrust.reshape(-1, 3), self.dt).reshape(state.shape)
+            else:
+                state, hold_delta_v = self.hold_filter(state, thrust, None, self.dt)
         position, velocity = state[..., :3], state[..., 3:6]
         sun_angle = tensordict["sun_angle"] + dynamics.MEAN_MOTION * self.dt
         lit = chief.lit(sun_angle, self.points) if self.illumination else None

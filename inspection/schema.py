@@ -42,7 +42,7 @@ from inspection.factory import LAB_NOISE_ON_A_TEAM, flies_the_lab
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
-from inspection.rta.transform import NO_TEAM_ATTITUDE_FILTER, SETTINGS as RTA_SETTINGS
+from inspection.rta.transform import NO_TEAM_ATTITUDE_FILTER, NO_TEAM_HOLD, SETTINGS as RTA_SETTINGS
 from inspection.runs import register_resolvers
 
 
@@ -256,6 +256,7 @@ class RTASchema:
     solver: Solver = Solver.exact
     discrete_dt: Optional[float] = number(None, gt=0)
     discrete_iters: int = number(2, ge=1)
+    filter_dt: Optional[float] = number(None, gt=0)  # s: one deputy's filter inside the env's hold (None: once a step)
     intervention_tol: float = number(0.01, ge=0)
     robust_position_margin: float = number(0.0, ge=0)
     robust_velocity_margin: float = number(0.0, ge=0)
@@ -269,9 +270,9 @@ class RTASchema:
                     f"one of [{_spelled(MODES)}]"]
         if node.mode not in MODES:
             return [f"{prefix}mode must be one of [{_spelled(MODES)}], got {node.mode!r}"]
-        if not node.enabled and node.discrete_dt is not None:
-            return [f"{prefix}discrete_dt={node.discrete_dt} sets the filter's rows, but rta=off runs without a "
-                    "filter: add rta=on"]
+        for key, what in (("discrete_dt", "the filter's rows"), ("filter_dt", "the filter's rate")):
+            if not node.enabled and node[key] is not None:
+                return [f"{prefix}{key}={node[key]} sets {what}, but rta=off runs without a filter: add rta=on"]
         return []
 
 
@@ -442,6 +443,8 @@ class TrainConfig(RunSchema):
         filtered = node.transforms.get("rta")
         if TASKS[node.env.task].attitude and filtered is not None and filtered.get("enabled", True):
             return [f"{NO_TEAM_ATTITUDE_FILTER}, got env.task={node.env.task} team={node.team.num_deputies}"]
+        if filtered is not None and filtered.get("filter_dt") is not None:
+            return [f"{NO_TEAM_HOLD}, got rta.filter_dt={filtered.filter_dt} team={node.team.num_deputies}"]
         return []
 
 

@@ -17,7 +17,8 @@ from inspection.chief import sun_vector
 from inspection.rta import InspectionRTA
 from inspection.rta.attitude import torque_rows
 from inspection.rta.cbf import constraint_rows
-from inspection.rta.sixdof import FILTER_DT, SixDofRTA, filtered_hold
+from inspection.rta.hold import FILTER_DT, filtered_hold
+from inspection.rta.sixdof import SixDofRTA
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import attitude_closed_loop  # noqa: E402
@@ -95,7 +96,7 @@ def _cvxpy_qp(G: np.ndarray, b: np.ndarray, target: np.ndarray, bound: float) ->
 def test_the_action_is_cvxpy_s_solution_of_both_qps():
     """Thrust: min ‖u − clip(u_des)‖² s.t. the Hill rows on R(q) u and |u_j| ≤ 1 N; torque: the rate and Sun rows
     (``torque_rows`` at the filter's cone) and |τ_j| ≤ 0.001 N·m, in units of 0.001 N·m; each QP by cvxpy."""
-    state, sun_angle, action = cases(120, seed=2)
+    state, sun_angle, action = cases(150, seed=2)
     out = RTA(state, action, sun_angle)
     A, B = dynamics.cw_matrices()
     G_t, b_t, _ = constraint_rows(state[:, :6], A, B, RTA.translation.cbfs)

@@ -17,7 +17,8 @@ from torchrl.envs.utils import step_mdp
 from inspection import attitude, dynamics
 from inspection.factory import make_env
 from inspection.rta import InspectionRTA
-from inspection.rta.sixdof import FILTER_DT, SixDofRTA
+from inspection.rta.hold import FILTER_DT
+from inspection.rta.sixdof import SixDofRTA
 from inspection.rta.transform import safety_filter_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -151,17 +152,12 @@ def test_the_env_step_is_the_hand_rolled_filtered_hold():
     assert torch.equal(got, attitude.step(state, action, 10.0)) and plain.base_env.hold_filter is None
 
 
-def test_the_paper_task_s_step_never_reaches_the_hook():
-    """On the translational task the filter installs no hook, and a hook planted on the env is never called: the
-    step equals the hand-rolled one (InspectionRTA's thrust rounded to the action's float32, then §1's ZOH)."""
+def test_the_paper_task_s_filter_is_once_a_step_unless_filter_dt_is_set():
+    """On the translational task with filter_dt unset the filter installs no hook: the step equals the hand-rolled
+    one (InspectionRTA's thrust rounded to the action's float32, then §1's ZOH; the hold: tests/test_hold_filter.py)."""
     env = make_env("all", 6, transforms=[RTA_ON], seed=2)
     td = env.reset()
     assert env.base_env.hold_filter is None and safety_filter_of(env).rta.__class__ is InspectionRTA
-
-    def planted(*args):
-        raise AssertionError("the paper task's step called the sixdof hook")
-
-    env.base_env.hold_filter = planted
     g = torch.Generator().manual_seed(5)
     u_des = 3 * torch.rand(6, 3, generator=g) - 1.5
     state = torch.cat([td["position"], td["velocity"]], -1).to(F64)
@@ -181,7 +177,7 @@ def test_the_filter_refuses_what_it_cannot_protect():
         make_env("sixdof_none", 1, env={"task": "sixdof"}, transforms=[SafetyFilter(rta=InspectionRTA())]).reset()
     with pytest.raises(ValueError, match="filter_dt must divide the env's step dt=10.0 s into whole sub-steps, got 3.0"):
         make_env("sixdof_none", 1, env={"task": "sixdof"}, transforms=[{**RTA_ON, "filter_dt": 3.0}]).reset()
-    with pytest.raises(ValueError, match="the robust margin is the translational filter's"):
+    with pytest.raises(ValueError, match="the filter inside the hold reads the env's own state"):
         make_env("sixdof_none", 1, env={"task": "sixdof"}, transforms=[{**RTA_ON, "robust_position_margin": 1.0}]).reset()
     with pytest.raises(ValueError, match="SixDofRTA takes the translational filter's continuous rows"):
         make_env("sixdof_none", 1, env={"task": "sixdof"}, transforms=[{**RTA_ON, "discrete_dt": 10.0}]).reset()

@@ -408,6 +408,10 @@ def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_
 @pytest.mark.parametrize("override, message", [
     ("rta.discrete_dt=10", "error: rta.discrete_dt=10.0 sets the filter's rows, but rta=off runs without a filter: "
                            "add rta=on"),
+    ("rta.filter_dt=0.5", "error: rta.filter_dt=0.5 sets the filter's rate, but rta=off runs without a filter: "
+                          "add rta=on"),
+    ("rta=on rta.filter_dt=0.5", "error: filter_dt filters one deputy inside the env's hold; a team's filter runs "
+                                 "once per step: leave it null, got rta.filter_dt=0.5 team=3"),
     ("rta.mode=sideways", "error: rta.mode must be one of [decentralized, centralized], got 'sideways'"),
     ("rta.mode=off", "error: rta.mode=off: the filter is switched off with rta=off; rta.mode is the team filter's, "
                      "one of [decentralized, centralized]"),
@@ -417,7 +421,7 @@ def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_
 ])
 def test_what_a_team_does_not_take_is_one_line_before_any_work(tmp_path, override, message):
     run_dir = tmp_path / "run"
-    result = run_team_train("+obs=all", "team=3", override, f"hydra.run.dir={run_dir}", *QUIET, check=False)
+    result = run_team_train("+obs=all", "team=3", *override.split(), f"hydra.run.dir={run_dir}", *QUIET, check=False)
     assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
     assert result.stderr.startswith(message), result.stderr
     assert not run_dir.exists()

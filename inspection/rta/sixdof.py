@@ -3,7 +3,7 @@
 The body thrust takes §6's six rows through R(q) (``rta.attitude.thrust_rows``), the torque the rate rows and the
 Sun keep-out (``rta.attitude.torque_rows``); no row reads both, so each is its own QP, min ‖u − clip(u_des)‖² over
 its box, solved by ``solve_qp_exact`` with ``InspectionRTA``'s rules (``sane_rows``, the least-violation
-``fall_back``). ``filtered_hold`` flies an agent's held action for dt s, re-filtering every ``filter_dt`` s.
+``fall_back``); ``rta.hold.filtered_hold`` flies it inside the agent's hold.
 """
 
 from __future__ import annotations
@@ -15,18 +15,21 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from inspection import attitude, dynamics
+from inspection import attitude
 from inspection.rta.attitude import SUN_MARGIN, AttitudeParams, thrust_rows, torque_rows
-from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, check_tensor
+from inspection.rta.cbf import check_tensor
 from inspection.rta.filter import InspectionRTA, axis_bounds, fall_back, sane_rows
+from inspection.rta.hold import FILTER_DT, hold_params
 from inspection.rta.qp import solve_qp_exact
 
-FILTER_DT = 0.5  # s: the filter's period inside the agent's 10 s hold (docs/filter.md, "Six degrees of freedom")
-# m: added to the chief's collision radius in the thrust rows, covering the hold (the thrust turns with the body)
-COLLISION_MARGIN = 0.05
 # least-violation priorities of the torque rows (rate x, y, z, Sun): the rate limit is kept longer, as it bounds
 # how fast the boresight can swing toward the Sun
 TORQUE_WEIGHTS = (10.0, 10.0, 10.0, 1.0)
+
+
+def turn_rate(params: AttitudeParams) -> float:
+    """rad/s: the fastest a body (and its thrust) turns under the rate limit, √3·rate_max."""
+    return math.sqrt(3) * params.rate_max
 
 
 class SixDofRTA(nn.Module):
@@ -37,7 +40,7 @@ class SixDofRTA(nn.Module):
     the Sun's h1).
 
     ``translation``: the ``InspectionRTA`` whose rows, weights and tolerance the thrust takes (its continuous rows;
-    default: the paper's six with the collision radius COLLISION_MARGIN larger);
+    default: the paper's six with ``rta.hold.hold_params`` of FILTER_DT and the rate limit);
     ``params``: the attitude rows' constants; ``sun_margin`` rad is added to ``params.keep_out`` in the rows.
     NaN or inf in any input is refused (ValueError); finite commands of any size are clipped first.
     """
@@ -46,7 +49,7 @@ class SixDofRTA(nn.Module):
                  sun_margin: float = SUN_MARGIN, torque_max: float = attitude.TORQUE_MAX):
         super().__init__()
         self.translation = translation if translation is not None else InspectionRTA(
-            CBFParams(collision_radius=COLLISION_RADIUS + COLLISION_MARGIN))
+            hold_params(FILTER_DT, turn_rate(params)))
         if self.translation.discrete_dt is not None or self.translation.solver != "exact":
             raise ValueError("SixDofRTA takes the translational filter's continuous rows and exact solver, got "
                              f"{self.translation.extra_repr()}")
@@ -104,25 +107,3 @@ class SixDofRTA(nn.Module):
                            "torque_infeasible": torque_infeasible, "h": torch.cat([h_thrust, h_torque], -1)},
                           batch_size=[N])
 
-
-def filtered_hold(rta: SixDofRTA, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor, dt: float,
-                  filter_dt: float = FILTER_DT, mean_motion: float = dynamics.MEAN_MOTION) -> TensorDict:
-    """The agent's ``action`` [N, 6] held for ``dt`` s from ``state`` [N, 13] and ``sun_angle`` [N, 1] rad, filtered
-    every ``filter_dt`` s (dt a whole number of them) and flown by ``attitude.step``: TensorDict [N] of ``state``
-    [N, 13] and ``sun_angle`` [N, 1] after dt, ``action`` [N, 6] (the filtered commands' mean over the hold),
-    ``delta_v`` [N] m/s (the sub-steps' sum), ``intervened`` and ``infeasible`` [N] (at any sub-step), ``h`` [N, 10]
-    (at the first: the state read)."""
-    steps = round(dt / filter_dt)
-    if not (filter_dt > 0 and steps >= 1 and abs(steps * filter_dt - dt) <= 1e-9 * dt):
-        raise ValueError(f"dt must be a whole number of filter_dt > 0, got dt={dt!r}, filter_dt={filter_dt!r}")
-    intervened = torch.zeros(state.shape[0], dtype=torch.bool, device=state.device)
-    infeasible, total, delta_v, h = torch.zeros_like(intervened), torch.zeros_like(action), 0.0, None
-    for _ in range(steps):
-        out = rta(state, action, sun_angle)
-        state = attitude.step(state, out["action"], filter_dt, mean_motion)
-        sun_angle = sun_angle + mean_motion * filter_dt
-        intervened, infeasible = intervened | out["intervened"], infeasible | out["infeasible"]
-        total, delta_v = total + out["action"], delta_v + dynamics.delta_v(out["action"][:, :3], filter_dt)
-        h = out["h"] if h is None else h
-    return TensorDict({"state": state, "sun_angle": sun_angle, "action": total / steps, "delta_v": delta_v,
-                       "intervened": intervened, "infeasible": infeasible, "h": h}, batch_size=[state.shape[0]])

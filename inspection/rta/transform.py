@@ -8,9 +8,11 @@ step's output (``next``) gets the filter's record, zeros / False at reset (the b
   ``h`` [B, M, 6] at the state protected), ``rta_infeasible`` [B, 1] and ``h_pair`` [B, M, M] (+inf diagonal);
 - a 6-DOF deputy (the sixdof task: ``quaternion`` in its keys; ``SixDofRTA``): the action reaches the env as the
   policy's, and the env's step flies its hold in ``filter_dt`` sub-steps, each command filtered at its sub-step's
-  state (the env's ``hold_filter``, which this transform sets; ``rta.sixdof.filtered_hold``). The record: the same
+  state (the env's ``hold_filter``, which this transform sets; ``rta.hold.filtered_hold``). The record: the same
   keys, ``action_applied`` [B, 6] the filtered commands' mean over the hold, the flags at any sub-step, ``h`` [B, 10]
-  at the state read (docs/filter.md, "Six degrees of freedom").
+  at the state read (docs/filter.md, "Six degrees of freedom");
+- one deputy with ``filter_dt`` set: filtered inside the env's hold as a 6-DOF deputy is (``InspectionRTA``, the
+  record's ``action_applied`` the commands' mean; docs/filter.md, "Filtering inside the hold").
 
 The env decides which, once (its spec or first tensordict holding the group or the attitude). ``_inv_call`` writes
 the record into the shallow copy that torchrl hands on to ``_step``: the transform keeps no state between calls,
@@ -29,16 +31,19 @@ from torchrl.envs.transforms import Transform
 from inspection.attitude import TORQUE_MAX
 from inspection.constants import GROUP
 from inspection.dynamics import U_MAX
-from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, barriers
+from inspection.rta.attitude import AttitudeParams
+from inspection.rta.cbf import barriers
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.robust import checked_options, margins, worst_case_state
-from inspection.rta.sixdof import COLLISION_MARGIN, FILTER_DT, SixDofRTA, filtered_hold
+from inspection.rta.hold import FILTER_DT, filtered_hold, hold_params, substeps
+from inspection.rta.sixdof import SixDofRTA, turn_rate
 from inspection.rta.team import MODES, TeamRTA, pair_barrier
 
 RECORD_KEYS = ("action_desired", "action_applied", "rta_intervened", "rta_infeasible", "h")
 TEAM_RECORD_KEYS = tuple((GROUP, key) for key in ("action_desired", "action_applied", "rta_intervened", "h")) + (
     "rta_infeasible", "h_pair")
 NO_TEAM_ATTITUDE_FILTER = "a team of 6-DOF deputies has no safety filter yet (one deputy's is SixDofRTA): use rta=off"
+NO_TEAM_HOLD = "filter_dt filters one deputy inside the env's hold; a team's filter runs once per step: leave it null"
 TEAM_OPTIONS = ("pair_radius", "pair_weight", "max_iterations")  # TeamRTA's own keywords (unused by one deputy)
 SINGLE_OPTIONS = ("compile_solver", "constraints", "extra_constraints")  # InspectionRTA's own (the team has six CBFs)
 ATTITUDE_KEYS = ("quaternion", "angular_velocity")  # the sixdof task's state beside position and velocity
@@ -72,25 +77,30 @@ class SafetyFilter(Transform):
     (docs/filter.md): fixed bounds ``robust_position_margin`` m, ``robust_velocity_margin`` m/s, plus
     ``robust_sigmas`` times the 1σ [*B, 2] at ``robust_std_key`` (a team's inside the group). A 6-DOF deputy's
     ``rta``: a ``SixDofRTA``, else one whose thrust takes an ``InspectionRTA`` of ``rta_kwargs`` (collision radius
-    ``COLLISION_MARGIN`` larger unless ``params`` is given), filtering every ``filter_dt`` s; no robust margin.
+    ``rta.hold.hold_params`` unless ``params`` is given), filtering every ``filter_dt`` s (None: FILTER_DT); no
+    robust margin. ``filter_dt`` for a translational deputy: None filters once per env step at the state read (the
+    reference's), a number inside the hold with ``hold_params`` (a team's filter has no hold).
     """
 
     def __init__(self, position_key: str = "position", velocity_key: str = "velocity", action_key: str = "action",
                  rta: InspectionRTA | TeamRTA | None = None, robust_position_margin: float = 0.0,
                  robust_velocity_margin: float = 0.0, robust_std_key: str | None = None, robust_sigmas: float = 3.0,
-                 mode: str = "decentralized", filter_dt: float = FILTER_DT, **rta_kwargs):
+                 mode: str = "decentralized", filter_dt: float | None = None, **rta_kwargs):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         if rta is not None and rta_kwargs:
             raise ValueError(f"pass either rta or rta keyword arguments, got both (kwargs {sorted(rta_kwargs)})")
         if rta is not None and not isinstance(rta, (InspectionRTA, TeamRTA, SixDofRTA)):
             raise ValueError(f"rta must be an InspectionRTA, a TeamRTA or a SixDofRTA, got {type(rta).__name__}")
-        if isinstance(filter_dt, bool) or not isinstance(filter_dt, (int, float)) or not 0 < filter_dt < math.inf:
-            raise ValueError(f"filter_dt must be a positive number of seconds, got {filter_dt!r}")
+        if filter_dt is not None and (isinstance(filter_dt, bool) or not isinstance(filter_dt, (int, float))
+                                      or not 0 < filter_dt < math.inf):
+            raise ValueError(f"filter_dt must be None or a positive number of seconds, got {filter_dt!r}")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
         self.mode, self._rta_kwargs = mode, dict(rta_kwargs)
-        self._team = self._attitude = None  # one deputy, a team or a 6-DOF deputy: decided by the env (module doc)
-        self.filter_dt, self._hold_record = float(filter_dt), None
+        # one deputy, a team or a 6-DOF deputy, and whether the env's hold is filtered: decided by the env (module doc)
+        self._team = self._attitude = None
+        self._holding = False
+        self.filter_dt, self._hold_record = None if filter_dt is None else float(filter_dt), None
         single = {k: v for k, v in rta_kwargs.items() if k not in TEAM_OPTIONS}
         self.rta = rta if rta is not None else InspectionRTA(**single)
         self._given = rta is not None
@@ -117,34 +127,43 @@ class SafetyFilter(Transform):
                 raise ValueError(f"rta is a {type(self.rta).__name__}, but the env's deputy is "
                                  f"{'6-DOF: pass a SixDofRTA' if attitude else 'translational: pass an InspectionRTA'}"
                                  " or the filter's keywords")
-            if attitude:
-                self._attitude_setup(data.device)
-            self._team, self._attitude = team, attitude
+            if team and self.filter_dt is not None:
+                raise ValueError(f"{NO_TEAM_HOLD}, got filter_dt={self.filter_dt}")
+            if attitude or self.filter_dt is not None:
+                self._hold_setup(data.device, attitude)
+            self._team, self._attitude, self._holding = team, attitude, attitude or self.filter_dt is not None
         return self._team
 
-    def _attitude_setup(self, device) -> None:
-        """The 6-DOF filter (class doc) and the env's sub-step hook set to :meth:`_hold`."""
-        if self.robust_std_key is not None or self.robust_margins != (0.0, 0.0):
-            raise ValueError("the robust margin is the translational filter's: a 6-DOF deputy's filter reads the env's "
-                             f"own state, got robust_std_key={self.robust_std_key!r}, margins {self.robust_margins}")
-        if not self._given:
-            options = {k: v for k, v in self._rta_kwargs.items() if k not in TEAM_OPTIONS}
-            options.setdefault("params", CBFParams(collision_radius=COLLISION_RADIUS + COLLISION_MARGIN))
-            self.rta = SixDofRTA(InspectionRTA(**options)).to(device if device is not None else "cpu")
+    def _hold_setup(self, device, attitude: bool) -> None:
+        """The filter of the hold (class doc) and the env's sub-step hook set to :meth:`_hold`."""
+        if self.filter_dt is None:
+            self.filter_dt = FILTER_DT
+        if self.robust_std_key is not None or self.robust_margins != (0.0, 0.0) or (
+                self.position_key, self.velocity_key) != ("position", "velocity"):
+            raise ValueError("the filter inside the hold reads the env's own state (position, velocity): no robust "
+                             f"margin or other keys, got robust_std_key={self.robust_std_key!r}, margins "
+                             f"{self.robust_margins}, keys {self.position_key!r}, {self.velocity_key!r}")
         try:
             base = getattr(self.parent, "base_env", None)
         except AttributeError:  # no container: a transform used on its own
             base = None
         if base is None or not hasattr(base, "hold_filter"):
-            raise ValueError("SafetyFilter filters a 6-DOF deputy inside the env's hold: put it on an InspectionEnv's "
-                             "action path (TransformedEnv)")
-        steps = round(base.dt / self.filter_dt)
-        if steps < 1 or abs(steps * self.filter_dt - base.dt) > 1e-9 * base.dt:
+            raise ValueError("SafetyFilter filters inside the env's hold: put it on an InspectionEnv's action path "
+                             "(TransformedEnv)")
+        try:
+            substeps(base.dt, self.filter_dt)
+        except ValueError:
             raise ValueError(f"filter_dt must divide the env's step dt={base.dt} s into whole sub-steps, got "
-                             f"{self.filter_dt}")
+                             f"{self.filter_dt}") from None
+        if not self._given:
+            options = {k: v for k, v in self._rta_kwargs.items() if k not in TEAM_OPTIONS}
+            options.setdefault("params", hold_params(
+                self.filter_dt, turn_rate(AttitudeParams()) if attitude else 0.0))
+            rta = InspectionRTA(**options)
+            self.rta = (SixDofRTA(rta) if attitude else rta).to(device if device is not None else "cpu")
         base.hold_filter = self._hold
 
-    def _hold(self, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor, dt: float):
+    def _hold(self, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor | None, dt: float):
         """The env's ``hold_filter`` (inspection.env): the hold flown by ``filtered_hold``, its record kept for
         :meth:`_step`."""
         hold = filtered_hold(self.rta, state, action, sun_angle, dt, self.filter_dt)
@@ -218,7 +237,7 @@ class SafetyFilter(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._team is not False and self._on_team(tensordict):
             return self._team_inv_call(tensordict)
-        if self._attitude:  # the env filters at each sub-step (module doc); the policy's command, as given, is the record's
+        if self._holding:  # the env filters at each sub-step (module doc); the policy's command, as given, is the record's
             self._hold_record = None
             tensordict.set("action_desired", tensordict.get(self.action_key).to(torch.float64))
             return tensordict
@@ -263,7 +282,7 @@ class SafetyFilter(Transform):
         return self._dtype
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        if self._attitude:
+        if self._holding:
             if self._hold_record is None:
                 raise RuntimeError("the env's step flew no filtered hold: its hold_filter is not this SafetyFilter's")
             next_tensordict.update({"action_desired": tensordict.get("action_desired"), **self._hold_record})

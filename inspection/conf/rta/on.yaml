@@ -13,6 +13,10 @@ solver: exact
 # to discrete-time rows over that hold, which close the sampled-data leak of long steps (our addition)
 discrete_dt: null
 discrete_iters: 2
+# null: filtered once per env step at the state read (the reference's). A period in seconds (e.g. 0.5) filters one
+# deputy's held action every filter_dt s inside the env's step, with the hold's margins (docs/filter.md,
+# "Filtering inside the hold"; a 6-DOF deputy is always filtered so, every 0.5 s when null)
+filter_dt: null
 # ||u_des - u_act|| above this counts as an intervention, N
 intervention_tol: 0.01
 # robust margin (docs/filter.md): a bound on the error of the state the filter reads (m, m/s); the filter then

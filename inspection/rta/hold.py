@@ -1,0 +1,78 @@
+"""The filter inside the agent's hold (docs/filter.md, "Filtering inside the hold"): the 10 s action re-filtered
+every ``filter_dt`` s, each command at its sub-step's state, with the constants that make the continuous-time rows
+hold between two filter calls. One loop for a translational deputy (``InspectionRTA``) and a 6-DOF one
+(``SixDofRTA``, which also reads the Sun's angle).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+
+from inspection import attitude, dynamics
+from inspection.rta.cbf import COLLISION_RADIUS, MAX_DISTANCE, NU0, NU1, V_MAX, CBFParams
+
+FILTER_DT = 0.5  # s: the filter's period inside the agent's 10 s hold (docs/filter.md, "Filtering inside the hold")
+# m: added to the chief's collision radius in the rows, covering the hold (a 6-DOF deputy's thrust turns with the body)
+COLLISION_MARGIN = 0.05
+
+
+def speed_margin(filter_dt: float, turn_rate: float = 0.0, u_max: float = dynamics.U_MAX, mass: float = dynamics.MASS,
+                 mean_motion: float = dynamics.MEAN_MOTION) -> float:
+    """m/s taken off ν0 so that h3 = ν0 + ν1‖p‖ − ‖v‖ stays ≥ 0 between filter calls ``filter_dt`` s apart.
+
+    Over one sub-step of a thrust of at most √3·u_max (turning at ``turn_rate`` rad/s with the body), ‖v̇‖ ≤ a =
+    √3 u_max/m + 3n² r_max + 2n √3 v_max and h3's second derivative is at least −(a²/v_lo + 3√3 n² v_max + 2n a +
+    turn_rate·√3 u_max/m + ν1 a), v_lo = ν0 − a·dt the least speed on a sub-step that reaches h3 = 0. The row keeps
+    ḣ3 ≥ −α(h3 + bias) at the sample, so the sub-step loses at most half that bound times dt² (docs/filter.md)."""
+    a = math.sqrt(3) * u_max / mass + 3 * mean_motion**2 * MAX_DISTANCE + 2 * mean_motion * math.sqrt(3) * V_MAX
+    v_lo = NU0 - a * filter_dt
+    if v_lo <= 0:
+        raise ValueError(f"filter_dt={filter_dt!r} s is too long for a sampled-data margin of the speed row (the "
+                         f"thrust can change the speed by ν0 = {NU0} m/s in one sub-step): use < {NU0 / a:.3g} s")
+    curvature = (a * a / v_lo + 3 * math.sqrt(3) * mean_motion**2 * V_MAX + 2 * mean_motion * a
+                 + turn_rate * math.sqrt(3) * u_max / mass + NU1 * a)
+    return 0.5 * curvature * filter_dt**2
+
+
+def hold_params(filter_dt: float, turn_rate: float = 0.0) -> CBFParams:
+    """The six CBFs' constants of a filter run every ``filter_dt`` s inside the hold: the collision radius
+    COLLISION_MARGIN larger, ν0 :func:`speed_margin` smaller; the others the paper's."""
+    return CBFParams(collision_radius=COLLISION_RADIUS + COLLISION_MARGIN, nu0=NU0 - speed_margin(filter_dt, turn_rate))
+
+
+def substeps(dt: float, filter_dt: float) -> int:
+    """The whole number of ``filter_dt`` sub-steps in ``dt`` (ValueError otherwise)."""
+    steps = round(dt / filter_dt) if filter_dt > 0 else 0
+    if not (steps >= 1 and abs(steps * filter_dt - dt) <= 1e-9 * dt):
+        raise ValueError(f"dt must be a whole number of filter_dt > 0, got dt={dt!r}, filter_dt={filter_dt!r}")
+    return steps
+
+
+def filtered_hold(rta, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor | None, dt: float,
+                  filter_dt: float = FILTER_DT, mean_motion: float = dynamics.MEAN_MOTION) -> TensorDict:
+    """The agent's ``action`` held for ``dt`` s from ``state``, filtered by ``rta`` every ``filter_dt`` s (dt a whole
+    number of them). A translational deputy: state [N, 6], action [N, 3], ``sun_angle`` None, flown by
+    ``dynamics.step``; a 6-DOF one: [N, 13], [N, 6], [N, 1] rad, flown by ``attitude.step``. TensorDict [N] of
+    ``state`` after dt, ``action`` (the filtered commands' mean over the hold), ``delta_v`` [N] m/s (the sub-steps'
+    sum), ``intervened`` and ``infeasible`` [N] (at any sub-step), ``h`` (at the first: the state read); a 6-DOF
+    deputy's also ``sun_angle`` [N, 1] after dt."""
+    steps = substeps(dt, filter_dt)
+    intervened = torch.zeros(state.shape[0], dtype=torch.bool, device=state.device)
+    infeasible, total, delta_v, h = torch.zeros_like(intervened), torch.zeros_like(action), 0.0, None
+    for _ in range(steps):
+        if sun_angle is None:
+            out = rta(state, action)
+            state = dynamics.step(state, out["action"], filter_dt, mean_motion)
+        else:
+            out = rta(state, action, sun_angle)
+            state = attitude.step(state, out["action"], filter_dt, mean_motion)
+            sun_angle = sun_angle + mean_motion * filter_dt
+        intervened, infeasible = intervened | out["intervened"], infeasible | out["infeasible"]
+        total, delta_v = total + out["action"], delta_v + dynamics.delta_v(out["action"][:, :3], filter_dt)
+        h = out["h"] if h is None else h
+    record = {"state": state, "action": total / steps, "delta_v": delta_v, "intervened": intervened,
+              "infeasible": infeasible, "h": h}
+    return TensorDict(record if sun_angle is None else {**record, "sun_angle": sun_angle}, batch_size=[state.shape[0]])
