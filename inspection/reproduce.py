@@ -266,9 +266,11 @@ def study_commands(root: Path, cfg: DictConfig) -> list[list[str]]:
     by_filter: dict[str, list[str]] = {}
     for way in cfg.scale.ways:
         by_filter.setdefault(filter_in_training(way), []).append(way)
+    hold = [] if cfg.scale.filter_dt is None else [f"rta.filter_dt={cfg.scale.filter_dt}"]
     return [_training(cfg, [f"+obs={','.join(cfg.observations)}", f"learn={','.join(ways)}", f"rta={rta}",
                             f"seed=range(0,{cfg.seeds})"], root / "train",
-                      ["env.costs=true", "hydra.sweep.subdir=obs-${obs.variant}_way-${learn.way}_seed-${seed}"])
+                      ["env.costs=true", *(hold if rta == "on" else []),
+                       "hydra.sweep.subdir=obs-${obs.variant}_way-${learn.way}_seed-${seed}"])
             for rta, ways in by_filter.items()]
 
 
@@ -335,7 +337,7 @@ def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
     # the paper's env for every run, whatever it trained with: its env keywords and no lab noise
     env = {**runs.composed_group("env", "paper"), **({"costs": True} if cfg.scale.ways else {})}  # the study counts violations
     settings = EvaluationSettings(
-        episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"), env=env,
+        episodes=evaluation.episodes, seed=EVALUATION_SEED, rta=("off", "on"), env=env, rta_spec=_filter_spec(cfg),
         transforms={"lab_noise": runs.composed_group("lab_noise", "off")}, max_steps=evaluation.max_steps, export=evaluation.export,
         progress=cfg.progress, progress_every=cfg.progress_every, ship=root / "policies",
         figures=not cfg.scale.ways)  # the study's runs: its own figure, not one per run and filter
@@ -347,9 +349,17 @@ def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
         outcome["selected"] = {k: Path(v["run"]).name for k, v in result["selected"].items()}
     if cfg.scale.teams.sizes:  # in the same env, the team filter off and in each mode of rta_settings
         teams = dataclasses.replace(settings, rta=tuple(cfg.scale.teams.rta_settings), transforms={}, export=False,
-                                    ship=None)
+                                    ship=None, rta_spec=_filter_spec(cfg, team=True))
         outcome["team_table"] = str(evaluate_runs(root / "teams", teams)["team_folder"] / "team_table.md")
     return outcome
+
+
+def _filter_spec(cfg: DictConfig, team: bool = False) -> dict:
+    """The RTA-on filter of the evaluation: one deputy's inside the hold of ``scale.filter_dt`` when set."""
+    from inspection.evaluate import SAFETY_FILTER
+
+    hold = cfg.scale.filter_dt is not None and not team
+    return {**SAFETY_FILTER, **({"filter_dt": float(cfg.scale.filter_dt)} if hold else {})}
 
 
 def evaluated(root: Path, cfg: DictConfig) -> bool:
@@ -387,7 +397,8 @@ def stage_inputs(root: Path, cfg: DictConfig, stage: str) -> dict:
                   **OmegaConf.to_container(cfg.scale.evaluate, resolve=True), "seed": EVALUATION_SEED,
                   "install_policies": cfg.install_policies,
                   # what stage_evaluate evaluates in: a stamp without them (each run in its own lab noise) is redone
-                  "env": "paper", "lab_noise": "off", **({"costs": True} if cfg.scale.ways else {})}
+                  "env": "paper", "lab_noise": "off", **({"costs": True} if cfg.scale.ways else {}),
+                  **({} if cfg.scale.filter_dt is None else {"filter_dt": float(cfg.scale.filter_dt)})}
         if teams:
             inputs.update(team_checkpoints=_digests(team_runs(root, cfg)), rta_settings=list(cfg.scale.teams.rta_settings))
         return inputs

@@ -557,6 +557,9 @@ class ScaleSchema:
     report: ScaleReportSchema = MISSING
     teams: ScaleTeamsSchema = field(default_factory=ScaleTeamsSchema)
     ways: List[str] = some_of(LEARN_WAYS, (), may_be_empty=True)  # the learning study's (docs/reproduce.md#the-learning-study)
+    # s: one deputy's filter inside the env's hold (rta.filter_dt) wherever the scale trains or tests with it; None:
+    # once a step, the reference's (docs/filter.md, "Filtering inside the hold")
+    filter_dt: Optional[float] = number(None, gt=0)
 
 
 @dataclass

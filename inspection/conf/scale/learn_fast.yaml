@@ -6,6 +6,7 @@ seeds: 5
 observations: [none, all]
 launcher: local2
 ways: [env, replace, layer, lagrangian]
+filter_dt: 0.5      # the filter inside the hold, in training and at test (docs/filter.md)
 train:
   ppo: fast
   env: paper

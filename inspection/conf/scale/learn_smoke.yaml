@@ -5,6 +5,7 @@ seeds: 4
 observations: [none]
 launcher: basic
 ways: [env, replace, layer, lagrangian]
+filter_dt: 0.5      # the filter inside the hold, in training and at test (docs/filter.md)
 train:
   ppo: fast
   env: paper
