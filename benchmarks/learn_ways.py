@@ -1,10 +1,11 @@
 """The time per training step of each way to learn with the filter against ``env``, measured in one process.
 
-    python benchmarks/learn_ways.py [--iterations 4] [--repeats 3] [--obs all] [--write]   # the fast preset
+    python benchmarks/learn_ways.py [--iterations 4] [--repeats 3] [--obs all] [--filter-dt 0.5] [--write]
     python benchmarks/learn_ways.py --quick                                                  # a tiny check
 
 Each way's learner is built by the trainer's own parts (``conf/train.yaml`` composed with ``learn=<way>`` and its
-filter: ``lagrangian`` with ``rta=off``, the others with ``rta=on``; :func:`inspection.trainer.build`), then
+filter: ``lagrangian`` with ``rta=off``, the others with ``rta=on`` and ``rta.filter_dt`` the study's (0.5 s inside
+the hold; ``--filter-dt 0``: once a step); :func:`inspection.trainer.build`), then
 ``--iterations`` iterations are collected and learned from (GAE, the cost GAE and λ's step for ``lagrangian``,
 ``ppo_update``: for ``layer`` the backward pass through the QP's active set). The ways take turns (env, replace,
 layer, lagrangian, env, ...) ``--repeats`` times so that a slow stretch of a shared machine hits them all; per
@@ -26,7 +27,7 @@ WAYS = ("env", "replace", "layer", "lagrangian")
 QUICK = ["ppo.num_envs=8", "ppo.batch_size=256", "ppo.minibatch_size=128", "ppo.epochs=1", "env.max_steps=40"]
 
 
-def learner_of(way: str, obs: str, overrides: list[str]):
+def learner_of(way: str, obs: str, overrides: list[str], filter_dt: float = 0.0):
     """The way's trainer learner (env, networks, sampling, loss parts) from the composed train config."""
     from hydra import compose, initialize_config_dir
 
@@ -34,6 +35,8 @@ def learner_of(way: str, obs: str, overrides: list[str]):
     from inspection import schema, trainer
 
     rta = "off" if way == "lagrangian" else "on"
+    if rta == "on" and filter_dt > 0:
+        overrides = [*overrides, f"rta.filter_dt={filter_dt}"]
     with initialize_config_dir(config_dir=str(ROOT / "inspection" / "conf"), version_base="1.3"):
         cfg = compose("train", overrides=[f"+obs={obs}", "ppo=fast", f"learn={way}", f"rta={rta}", *overrides])
     cfg = schema.checked(cfg, schema.TrainConfig)
@@ -70,6 +73,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--iterations", type=int, default=4, help="iterations per way and repeat (>= 1)")
     parser.add_argument("--repeats", type=int, default=3, help="turns of the ways (>= 1)")
     parser.add_argument("--obs", default="all", choices=["none", "all"])
+    parser.add_argument("--filter-dt", type=float, default=0.5, help="s: the filter inside the hold (0: once a step)")
     parser.add_argument("--quick", action="store_true", help="tiny batches, 2 iterations, 1 repeat: a check, not a timing")
     parser.add_argument("--write", action="store_true", help="write results/learn_ways.json (a quiet machine only)")
     args = parser.parse_args(argv)
@@ -81,13 +85,13 @@ def main(argv=None) -> dict:
     overrides = QUICK if args.quick else []
     iterations, repeats = (2, 1) if args.quick else (args.iterations, args.repeats)
     torch.set_num_threads(1)
-    learners = {way: learner_of(way, args.obs, overrides) for way in WAYS}
+    learners = {way: learner_of(way, args.obs, overrides, args.filter_dt) for way in WAYS}
     times: dict[str, list[dict]] = {way: [] for way in WAYS}
     for _ in range(repeats):
         for way, (learner, cfg) in learners.items():
             times[way].append(time_iterations(learner, cfg, iterations))
     medians = {way: {k: statistics.median(t[k] for t in each) for k in each[0]} for way, each in times.items()}
-    result = {"obs": args.obs, "preset": "fast" + (" (quick)" if args.quick else ""), "iterations": iterations,
+    result = {"obs": args.obs, "filter_dt": args.filter_dt, "preset": "fast" + (" (quick)" if args.quick else ""), "iterations": iterations,
               "repeats": repeats, "batch_size": learners["env"][1].ppo.batch_size, "seconds_per_step": medians,
               "ratio_to_env": {way: {k: m[k] / medians["env"][k] for k in m} for way, m in medians.items()}}
     print(f"{'way':11s} {'collect µs/step':>16s} {'update µs/step':>15s} {'total µs/step':>14s} {'× env':>6s}")

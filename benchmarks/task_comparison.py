@@ -1,8 +1,9 @@
 """The tasks side by side at one small budget (issue 34, "Trained"): ``inspection.reproduce`` of the translational
 (paper), weighted and sixdof tasks, obs all, the same seeds and steps, each evaluated over 100 episodes of 1223
-steps RTA off and (where the task has a filter) on; the across-seed IQMs of each report in one table.
+steps RTA off and (where the task has a filter) on, the filter inside the hold (``scale.filter_dt``, docs/filter.md);
+the across-seed IQMs of each report in one table.
 
-    python benchmarks/task_comparison.py [--steps 100000] [--seeds 3] [--root outputs/task_comparison]
+    python benchmarks/task_comparison.py [--steps 100000] [--seeds 3] [--filter-dt 0.5] [--root outputs/task_comparison]
         [--out results/task_comparison.json]
 
 Writes the JSON (each task's ``across_seeds`` from its ``report.json``, stamped) and beside it a ``.md`` table.
@@ -29,6 +30,7 @@ def main(argv=None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=100000)
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--filter-dt", type=float, default=0.5, help="s: the test filter's period inside the hold")
     parser.add_argument("--root", default=str(REPO / "outputs" / "task_comparison"))
     parser.add_argument("--out", default=str(REPO / "results" / "task_comparison.json"))
     args = parser.parse_args(argv)
@@ -36,16 +38,17 @@ def main(argv=None) -> Path:
     for env in TASKS:
         root = Path(args.root) / env
         subprocess.run([sys.executable, "-m", "inspection.reproduce", "scale=fast", f"scale.train.env={env}",
-                        "observations=[all]", f"seeds={args.seeds}", f"scale.train.total_steps={args.steps}",
+                        "observations=[all]", f"seeds={args.seeds}", f"scale.train.total_steps={args.steps}", f"scale.filter_dt={args.filter_dt}",
                         "launcher=basic", "stages=[train,evaluate,report]", f"root={root}", "progress=false"],
                        check=True)
         report = json.loads((root / "report.json").read_text())
         tasks[env] = {"across_seeds": report["across_seeds"], "stage_wall_s": report["stage_wall_s"],
                       "scale": report["scale"]}
     out = write_results(args.out, {"what": "the translational, weighted and sixdof tasks at one budget through "
-                                           "inspection.reproduce: across-seed IQMs, RTA off and on", "steps": args.steps, "seeds": args.seeds, "episodes": 100, "obs": "all",
+                                           "inspection.reproduce: across-seed IQMs, RTA off and on", "steps": args.steps, "seeds": args.seeds, "episodes": 100, "obs": "all", "filter_dt": args.filter_dt,
                                    "preset": "fast", "tasks": tasks})
-    lines = [f"# The tasks at {args.steps} steps, {args.seeds} seeds (fast preset, obs all)", "",
+    lines = [f"# The tasks at {args.steps} steps, {args.seeds} seeds (fast preset, obs all; RTA on: the filter every "
+             f"{args.filter_dt} s inside the hold)", "",
              "IQM over seeds of each run's mean over 100 episodes, [95 % stratified-bootstrap interval]; a dash: "
              "the task has no such number (the paper task's files keep the paper's columns).", "",
              "| task | RTA | " + " | ".join(label for _, label in COLUMNS) + " |", "|---|---|" + "---|" * len(COLUMNS)]
