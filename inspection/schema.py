@@ -42,7 +42,7 @@ from inspection.factory import LAB_NOISE_ON_A_TEAM, flies_the_lab
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.team import MODES
-from inspection.rta.transform import NO_TEAM_ATTITUDE_FILTER, NO_TEAM_HOLD, SETTINGS as RTA_SETTINGS
+from inspection.rta.transform import NO_CENTRALIZED_ATTITUDE, NO_TEAM_HOLD, SETTINGS as RTA_SETTINGS
 from inspection.runs import register_resolvers
 
 
@@ -440,12 +440,11 @@ class TrainConfig(RunSchema):
         noise = node.transforms.get("lab_noise")
         if flies_the_lab(noise):
             return [f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={OmegaConf.to_container(noise)}"]
-        filtered = node.transforms.get("rta")
-        if TASKS[node.env.task].attitude and filtered is not None and filtered.get("enabled", True):
-            return [f"{NO_TEAM_ATTITUDE_FILTER}, got env.task={node.env.task} team={node.team.num_deputies}"]
-        if filtered is not None and filtered.get("filter_dt") is not None:
-            return [f"{NO_TEAM_HOLD}, got rta.filter_dt={filtered.filter_dt} team={node.team.num_deputies}"]
-        return []
+        filtered, attitude = node.transforms.get("rta") or {}, TASKS[node.env.task].attitude
+        if attitude and filtered.get("enabled", True) and filtered.get("mode") == "centralized":
+            return [f"{NO_CENTRALIZED_ATTITUDE}, got env.task={node.env.task} rta.mode=centralized"]
+        return [f"{NO_TEAM_HOLD}, got rta.filter_dt={filtered.filter_dt} team={node.team.num_deputies}"] if (
+            not attitude and filtered.get("enabled", True) and filtered.get("filter_dt") is not None) else []
 
 
 def env_keywords(cfg: DictConfig) -> dict:

@@ -178,7 +178,7 @@ def compose_train(*overrides: str):
     (["learn=replace", "rta=on", "train.population=2"], "learn.way=replace trains one run at a time"),
     (["learn.penalty=0.1", "rta=on"], "learn.penalty=0.1 is the replace way's, but learn.way=env: add learn=replace"),
     (["learn=replace", "rta=on", "learn.penalty=-1"], "learn.penalty"),
-    (["env=sixdof", "team='2'", "rta=on"], "a team of 6-DOF deputies has no safety filter yet"),
+    (["env=sixdof", "team='2'", "rta=on", "rta.mode=centralized"], "a team of 6-DOF deputies is filtered decentralized"),
 ])
 def test_the_config_refuses_what_a_way_cannot_run(overrides, line):
     with pytest.raises(ConfigError, match=line.replace(".", r"\.").replace("(", r"\(")):

@@ -196,7 +196,7 @@ def test_a_team_of_3_six_dof_deputies_trains_and_evaluates_through_the_same_comm
     evaluate_briefly(run_dir, tmp_path / "eval", REPO, env)
     (metrics_file,) = run_dir.glob("team_*/metrics.json")
     metrics = json.loads(metrics_file.read_text())
-    assert list(metrics["settings"]) == ["off"]  # RTA off: a team of 6-DOF deputies has no filter (refused)
+    assert list(metrics["settings"]) == ["off"]  # RTA off (on: tests/test_sixdof_team_filter.py)
     stored = metrics["composition_eval"]["off"]["env"]
     assert stored["task"] == "sixdof" and stored["num_deputies"] == 3 and stored["reward"] == "sixdof"
     episodes = metrics["settings"]["off"]["episodes"]

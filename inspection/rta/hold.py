@@ -55,13 +55,12 @@ def filtered_hold(rta, state: torch.Tensor, action: torch.Tensor, sun_angle: tor
                   filter_dt: float = FILTER_DT, mean_motion: float = dynamics.MEAN_MOTION) -> TensorDict:
     """The agent's ``action`` held for ``dt`` s from ``state``, filtered by ``rta`` every ``filter_dt`` s (dt a whole
     number of them). A translational deputy: state [N, 6], action [N, 3], ``sun_angle`` None, flown by
-    ``dynamics.step``; a 6-DOF one: [N, 13], [N, 6], [N, 1] rad, flown by ``attitude.step``. TensorDict [N] of
-    ``state`` after dt, ``action`` (the filtered commands' mean over the hold), ``delta_v`` [N] m/s (the sub-steps'
-    sum), ``intervened`` and ``infeasible`` [N] (at any sub-step), ``h`` (at the first: the state read); a 6-DOF
-    deputy's also ``sun_angle`` [N, 1] after dt."""
-    steps = substeps(dt, filter_dt)
-    intervened = torch.zeros(state.shape[0], dtype=torch.bool, device=state.device)
-    infeasible, total, delta_v, h = torch.zeros_like(intervened), torch.zeros_like(action), 0.0, None
+    ``dynamics.step``; a 6-DOF one: [N, 13], [N, 6], [N, 1] rad, flown by ``attitude.step``; a team of 6-DOF deputies
+    (``SixDofRTA(team=...)``): [N, M, 13], [N, M, 6], [N, 1]. TensorDict [N] of ``state`` after dt, ``action`` (the
+    filtered commands' mean over the hold), ``delta_v`` [N, (M)] m/s (the sub-steps' sum), ``rta``'s flags
+    (``intervened``, ``infeasible``, ...: at any sub-step) and its other outputs (``h``, a team's ``h_pair``: at the
+    first, the state read); a 6-DOF deputy's also ``sun_angle`` [N, 1] after dt."""
+    steps, record = substeps(dt, filter_dt), None
     for _ in range(steps):
         if sun_angle is None:
             out = rta(state, action)
@@ -70,9 +69,17 @@ def filtered_hold(rta, state: torch.Tensor, action: torch.Tensor, sun_angle: tor
             out = rta(state, action, sun_angle)
             state = attitude.step(state, out["action"], filter_dt, mean_motion)
             sun_angle = sun_angle + mean_motion * filter_dt
-        intervened, infeasible = intervened | out["intervened"], infeasible | out["infeasible"]
-        total, delta_v = total + out["action"], delta_v + dynamics.delta_v(out["action"][:, :3], filter_dt)
-        h = out["h"] if h is None else h
-    record = {"state": state, "action": total / steps, "delta_v": delta_v, "intervened": intervened,
-              "infeasible": infeasible, "h": h}
-    return TensorDict(record if sun_angle is None else {**record, "sun_angle": sun_angle}, batch_size=[state.shape[0]])
+        out["delta_v"] = dynamics.delta_v(out["action"][..., :3], filter_dt)
+        if record is None:
+            record = out
+        else:
+            for key, value in out.items():
+                if value.dtype == torch.bool:
+                    record[key] = record[key] | value
+                elif key in ("action", "delta_v"):
+                    record[key] = record[key] + value
+    record["action"] = record["action"] / steps
+    record["state"] = state
+    if sun_angle is not None:
+        record["sun_angle"] = sun_angle
+    return record

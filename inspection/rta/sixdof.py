@@ -1,7 +1,9 @@
-"""SixDofRTA: the filter of a 6-DOF deputy, two exact QPs (docs/filter.md, "Six degrees of freedom").
+"""SixDofRTA: the filter of a 6-DOF deputy or a team of them, two exact QPs a deputy (docs/filter.md, "Six degrees of
+freedom"; docs/teams.md, "Six degrees of freedom").
 
-The body thrust takes §6's six rows through R(q) (``rta.attitude.thrust_rows``), the torque the rate rows and the
-Sun keep-out (``rta.attitude.torque_rows``); no row reads both, so each is its own QP, min ‖u − clip(u_des)‖² over
+The body thrust takes §6's six rows through R(q) (``rta.attitude.thrust_rows``) and, in a team, the pair rows to its
+teammates (``TeamRTA.pair_rows``, half the pair's slack each) through the same R(q); the torque the rate rows and
+the Sun keep-out (``rta.attitude.torque_rows``); no row reads both, so each is its own QP, min ‖u − clip(u_des)‖² over
 its box, solved by ``solve_qp_exact`` with ``InspectionRTA``'s rules (``sane_rows``, the least-violation
 ``fall_back``); ``rta.hold.filtered_hold`` flies it inside the agent's hold.
 """
@@ -21,10 +23,13 @@ from inspection.rta.cbf import check_tensor
 from inspection.rta.filter import InspectionRTA, axis_bounds, fall_back, sane_rows
 from inspection.rta.hold import FILTER_DT, hold_params
 from inspection.rta.qp import solve_qp_exact
+from inspection.rta.team import TeamRTA, pair_barrier
 
 # least-violation priorities of the torque rows (rate x, y, z, Sun): the rate limit is kept longer, as it bounds
 # how fast the boresight can swing toward the Sun
 TORQUE_WEIGHTS = (10.0, 10.0, 10.0, 1.0)
+NO_CENTRALIZED_ATTITUDE = ("a team of 6-DOF deputies is filtered decentralized, each deputy's thrust in its own body "
+                           "axes (rta.mode=decentralized, continuous rows)")
 
 
 def turn_rate(params: AttitudeParams) -> float:
@@ -37,7 +42,9 @@ class SixDofRTA(nn.Module):
     body torque N·m, in their boxes), ``intervened`` [N] (thrust moved by more than ``intervention_tol`` N or torque
     by more than ``intervention_tol``·torque_max N·m), ``infeasible`` [N] (either QP; ``thrust_infeasible``,
     ``torque_infeasible`` apart: the least-violation control there) and ``h`` [N, 10] (§6's six, the three rates,
-    the Sun's h1).
+    the Sun's h1). With ``team`` (a decentralized ``TeamRTA``: its pair barrier) the filter of N teams of M:
+    state [N, M, 13], action [N, M, 6], the per-deputy outputs [N, M, ...], ``infeasible`` [N] (any deputy's QP),
+    the flags ``thrust_infeasible``, ``torque_infeasible`` [N, M] and ``h_pair`` [N, M, M] (+inf diagonal).
 
     ``translation``: the ``InspectionRTA`` whose rows, weights and tolerance the thrust takes (its continuous rows;
     default: the paper's six with ``rta.hold.hold_params`` of FILTER_DT and the rate limit);
@@ -46,7 +53,7 @@ class SixDofRTA(nn.Module):
     """
 
     def __init__(self, translation: InspectionRTA | None = None, params: AttitudeParams = AttitudeParams(),
-                 sun_margin: float = SUN_MARGIN, torque_max: float = attitude.TORQUE_MAX):
+                 sun_margin: float = SUN_MARGIN, torque_max: float = attitude.TORQUE_MAX, team: TeamRTA | None = None):
         super().__init__()
         self.translation = translation if translation is not None else InspectionRTA(
             hold_params(FILTER_DT, turn_rate(params)))
@@ -56,19 +63,31 @@ class SixDofRTA(nn.Module):
         if not (0 <= sun_margin and params.keep_out + sun_margin < math.pi and torque_max > 0):
             raise ValueError(f"sun_margin must be >= 0 with keep_out + sun_margin < pi, torque_max > 0, got "
                              f"{sun_margin!r}, {torque_max!r}")
-        self.params, self.sun_margin, self.torque_max = params, float(sun_margin), float(torque_max)
+        if team is not None and (team.mode != "decentralized" or team.discrete_dt is not None):
+            raise ValueError(f"{NO_CENTRALIZED_ATTITUDE}, got TeamRTA({team.extra_repr()})")
+        self.params, self.sun_margin, self.torque_max, self.team = params, float(sun_margin), float(torque_max), team
         self.row_params = dataclasses.replace(params, keep_out=params.keep_out + sun_margin)
         self.register_buffer("torque_weights", torch.tensor(TORQUE_WEIGHTS, dtype=torch.float64), persistent=False)
 
-    def thrust(self, state: torch.Tensor, thrust: torch.Tensor):
+    def pair_rows(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each deputy's pair rows on its body thrust at the team's ``state`` [N, M, 13], G u_i <= b: G [N, M, M - 1, 3],
+        b [N, M, M - 1] (teammate slot k: ``team.teammates``). ``TeamRTA.pair_rows`` (the teammates drifting) through
+        R(q_i), with half the pair's slack: b = (g·AΔx + α(h)) / 2 (docs/teams.md, "Six degrees of freedom")."""
+        G, b, _ = self.team.pair_rows(*self.team.protected_states(state[..., :6]))
+        return G @ attitude.rotation_matrix(state[..., 6:10]), 0.5 * b
+
+    def thrust(self, state: torch.Tensor, thrust: torch.Tensor, pair_rows=None):
         """The thrust QP at ``state`` [N, 13] for the body ``thrust`` [N, 3] N in the box: (u [N, 3], infeasible [N],
-        h [N, 6])."""
-        rta = self.translation
+        h [N, 6]). ``pair_rows``: more rows on the body thrust (G [N, K, 3], b [N, K]) of the team's pair weight."""
+        rta, weights = self.translation, self.translation.violation_weights
         G, b, h = thrust_rows(state[:, :6], state[:, 6:10], rta.A, rta.B, rta.cbfs)
+        if pair_rows is not None:
+            G, b = torch.cat([G, pair_rows[0]], 1), torch.cat([b, pair_rows[1]], 1)
+            weights = torch.cat([weights, weights.new_full(pair_rows[1].shape[1:], self.team.pair.weight)])
         G, b, impossible = sane_rows(G, b)
         box = thrust.new_full(thrust.shape, rta.u_max)
         u, feasible, _ = solve_qp_exact(G, b, thrust, -box, box)
-        return (*fall_back(u, ~feasible, G, b, impossible, thrust, rta.violation_weights, rta.u_max), h)
+        return (*fall_back(u, ~feasible, G, b, impossible, thrust, weights, rta.u_max), h)
 
     def torque(self, state: torch.Tensor, torque: torch.Tensor, sun_angle: torch.Tensor):
         """The torque QP for the body ``torque`` [N, 3] N·m in the box: (τ [N, 3], infeasible [N], h [N, 4]).
@@ -88,22 +107,33 @@ class SixDofRTA(nn.Module):
         return torch.where(u == target, torque, u * self.torque_max), infeasible, h
 
     def forward(self, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor) -> TensorDict:
-        """Filter ``action`` [N, 6] at ``state`` [N, 13] and ``sun_angle`` [N, 1] rad, float64 (class doc)."""
-        check_tensor(state, "state", "[N, 13]", lambda s: s.dim() == 2 and s.shape[-1] == 13,
-                     "[N, 13] (position, velocity, q, rate)")
-        N = state.shape[0]
-        check_tensor(action, "action", "[N, 6]", lambda a: a.shape == (N, 6), f"[{N}, 6] (thrust N, torque N·m)")
+        """Filter ``action`` [N, (M,) 6] at ``state`` [N, (M,) 13] and ``sun_angle`` [N, 1] rad, float64 (class doc)."""
+        lead, dims = ("[N, M, ", 3) if self.team is not None else ("[N, ", 2)
+        check_tensor(state, "state", f"{lead}13]", lambda s: s.dim() == dims and s.shape[-1] == 13,
+                     f"{lead}13] (position, velocity, q, rate)")
+        batch = state.shape[:-1]
+        check_tensor(action, "action", f"{lead}6]", lambda a: a.shape == (*batch, 6),
+                     f"{[*batch, 6]} (thrust N, torque N·m)")
+        N = batch[0]
         check_tensor(sun_angle, "sun_angle", "[N, 1]", lambda s: s.shape == (N, 1), f"[{N}, 1] rad")
+        pair_rows, extra = None, {}
+        if self.team is not None:
+            if batch[1] > 1:
+                pair_rows = tuple(t.flatten(0, 1) for t in self.pair_rows(state))
+            extra = {"h_pair": pair_barrier(state[..., :6], self.team.pair)[0]}
+            sun_angle = sun_angle[:, None].expand(*batch, 1)
+        state, action, sun_angle = state.reshape(-1, 13), action.reshape(-1, 6), sun_angle.reshape(-1, 1)
         u_max = self.translation.u_max
-        thrust, thrust_infeasible, h_thrust = self.thrust(state, action[:, :3].clamp(-u_max, u_max))
+        thrust, thrust_infeasible, h_thrust = self.thrust(state, action[:, :3].clamp(-u_max, u_max), pair_rows)
         torque, torque_infeasible, h_torque = self.torque(
             state, action[:, 3:].clamp(-self.torque_max, self.torque_max), sun_angle)
         thrust, torque = thrust.clamp(-u_max, u_max), torque.clamp(-self.torque_max, self.torque_max)
         tol = self.translation.intervention_tol
         intervened = ((torch.linalg.vector_norm(action[:, :3] - thrust, dim=-1) > tol)
                       | (torch.linalg.vector_norm(action[:, 3:] - torque, dim=-1) > tol * self.torque_max))
-        return TensorDict({"action": torch.cat([thrust, torque], -1), "intervened": intervened,
-                           "infeasible": thrust_infeasible | torque_infeasible, "thrust_infeasible": thrust_infeasible,
-                           "torque_infeasible": torque_infeasible, "h": torch.cat([h_thrust, h_torque], -1)},
-                          batch_size=[N])
-
+        thrust_infeasible, torque_infeasible = thrust_infeasible.reshape(batch), torque_infeasible.reshape(batch)
+        return TensorDict({"action": torch.cat([thrust, torque], -1).reshape(*batch, 6),
+                           "intervened": intervened.reshape(batch),
+                           "infeasible": (thrust_infeasible | torque_infeasible).reshape(N, -1).any(-1),
+                           "thrust_infeasible": thrust_infeasible, "torque_infeasible": torque_infeasible,
+                           "h": torch.cat([h_thrust, h_torque], -1).reshape(*batch, 10), **extra}, batch_size=[N])

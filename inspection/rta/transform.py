@@ -10,7 +10,8 @@ step's output (``next``) gets the filter's record, zeros / False at reset (the b
   policy's, and the env's step flies its hold in ``filter_dt`` sub-steps, each command filtered at its sub-step's
   state (the env's ``hold_filter``, which this transform sets; ``rta.hold.filtered_hold``). The record: the same
   keys, ``action_applied`` [B, 6] the filtered commands' mean over the hold, the flags at any sub-step, ``h`` [B, 10]
-  at the state read (docs/filter.md, "Six degrees of freedom");
+  at the state read (docs/filter.md, "Six degrees of freedom"); a team of them (``SixDofRTA(team=TeamRTA)``,
+  decentralized) the team's keys, so filtered;
 - one deputy with ``filter_dt`` set: filtered inside the env's hold as a 6-DOF deputy is (``InspectionRTA``, the
   record's ``action_applied`` the commands' mean; docs/filter.md, "Filtering inside the hold").
 
@@ -36,13 +37,12 @@ from inspection.rta.cbf import barriers
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.robust import checked_options, margins, worst_case_state
 from inspection.rta.hold import FILTER_DT, filtered_hold, hold_params, substeps
-from inspection.rta.sixdof import SixDofRTA, turn_rate
+from inspection.rta.sixdof import NO_CENTRALIZED_ATTITUDE, SixDofRTA, turn_rate  # noqa: F401 (schema's)
 from inspection.rta.team import MODES, TeamRTA, pair_barrier
 
 RECORD_KEYS = ("action_desired", "action_applied", "rta_intervened", "rta_infeasible", "h")
 TEAM_RECORD_KEYS = tuple((GROUP, key) for key in ("action_desired", "action_applied", "rta_intervened", "h")) + (
     "rta_infeasible", "h_pair")
-NO_TEAM_ATTITUDE_FILTER = "a team of 6-DOF deputies has no safety filter yet (one deputy's is SixDofRTA): use rta=off"
 NO_TEAM_HOLD = "filter_dt filters one deputy inside the env's hold; a team's filter runs once per step: leave it null"
 TEAM_OPTIONS = ("pair_radius", "pair_weight", "max_iterations")  # TeamRTA's own keywords (unused by one deputy)
 SINGLE_OPTIONS = ("compile_solver", "constraints", "extra_constraints")  # InspectionRTA's own (the team has six CBFs)
@@ -115,10 +115,9 @@ class SafetyFilter(Transform):
     def _on_team(self, data) -> bool:
         """Whether the env is a team's (``data``: a tensordict or the observation spec), decided on the first call."""
         if self._team is None:
-            team, attitude = GROUP in data.keys(), "quaternion" in data.keys()
-            if team and "quaternion" in data[GROUP].keys():
-                raise ValueError(NO_TEAM_ATTITUDE_FILTER)
-            if team and not isinstance(self.rta, TeamRTA):
+            team = GROUP in data.keys()
+            attitude = "quaternion" in (data[GROUP] if team else data).keys()
+            if team and not attitude and not isinstance(self.rta, TeamRTA):
                 self.rta = self._team_rta(data.device)
             if not team and isinstance(self.rta, TeamRTA):
                 raise ValueError(f"rta is a TeamRTA, but the env is one deputy's (no {GROUP!r} group): pass an "
@@ -127,14 +126,17 @@ class SafetyFilter(Transform):
                 raise ValueError(f"rta is a {type(self.rta).__name__}, but the env's deputy is "
                                  f"{'6-DOF: pass a SixDofRTA' if attitude else 'translational: pass an InspectionRTA'}"
                                  " or the filter's keywords")
-            if team and self.filter_dt is not None:
+            if attitude and self._given and team != (self.rta.team is not None):
+                raise ValueError(f"rta is a SixDofRTA {'without' if team else 'with'} a team, but the env is "
+                                 f"{'a team' if team else 'one deputy'}'s")
+            if team and not attitude and self.filter_dt is not None:
                 raise ValueError(f"{NO_TEAM_HOLD}, got filter_dt={self.filter_dt}")
             if attitude or self.filter_dt is not None:
-                self._hold_setup(data.device, attitude)
+                self._hold_setup(data.device, attitude, team)
             self._team, self._attitude, self._holding = team, attitude, attitude or self.filter_dt is not None
         return self._team
 
-    def _hold_setup(self, device, attitude: bool) -> None:
+    def _hold_setup(self, device, attitude: bool, team: bool = False) -> None:
         """The filter of the hold (class doc) and the env's sub-step hook set to :meth:`_hold`."""
         if self.filter_dt is None:
             self.filter_dt = FILTER_DT
@@ -160,15 +162,21 @@ class SafetyFilter(Transform):
             options.setdefault("params", hold_params(
                 self.filter_dt, turn_rate(AttitudeParams()) if attitude else 0.0))
             rta = InspectionRTA(**options)
-            self.rta = (SixDofRTA(rta) if attitude else rta).to(device if device is not None else "cpu")
+            pairs = TeamRTA(self.mode, options["params"], **{k: v for k, v in self._rta_kwargs.items()
+                                                            if k in TEAM_OPTIONS}) if team else None
+            self.rta = (SixDofRTA(rta, team=pairs) if attitude else rta).to(device if device is not None else "cpu")
         base.hold_filter = self._hold
 
     def _hold(self, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor | None, dt: float):
         """The env's ``hold_filter`` (inspection.env): the hold flown by ``filtered_hold``, its record kept for
         :meth:`_step`."""
         hold = filtered_hold(self.rta, state, action, sun_angle, dt, self.filter_dt)
-        self._hold_record = {"action_applied": hold["action"], "rta_intervened": hold["intervened"].unsqueeze(-1),
-                             "rta_infeasible": hold["infeasible"].unsqueeze(-1), "h": hold["h"]}
+        deputy = (lambda k: (GROUP, k)) if self._team else (lambda k: k)  # noqa: E731
+        self._hold_record = {deputy("action_applied"): hold["action"], deputy("h"): hold["h"],
+                             deputy("rta_intervened"): hold["intervened"].unsqueeze(-1),
+                             "rta_infeasible": hold["infeasible"].unsqueeze(-1)}
+        if self._team:
+            self._hold_record["h_pair"] = hold["h_pair"]
         return hold["state"], hold["delta_v"].unsqueeze(-1)
 
     def _team_rta(self, device) -> TeamRTA:
@@ -235,12 +243,14 @@ class SafetyFilter(Transform):
         return worst_case_state(flat, delta[:, 0], delta[:, 1]).reshape(state.shape)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self._team is not False and self._on_team(tensordict):
-            return self._team_inv_call(tensordict)
+        team = self._team is not False and self._on_team(tensordict)
         if self._holding:  # the env filters at each sub-step (module doc); the policy's command, as given, is the record's
             self._hold_record = None
-            tensordict.set("action_desired", tensordict.get(self.action_key).to(torch.float64))
+            key = self.team_keys["action"] if team else self.action_key
+            tensordict.set((GROUP, "action_desired") if team else "action_desired", tensordict.get(key).to(torch.float64))
             return tensordict
+        if team:
+            return self._team_inv_call(tensordict)
         action = tensordict.get(self.action_key)
         state = self.state(tensordict)
         batch = action.shape[:-1]
@@ -261,6 +271,9 @@ class SafetyFilter(Transform):
         differentiable in ``u_des`` through the QP's active set (the ``layer`` way, docs/training.md); on a team env
         ``u_des`` [*B, M, 3] and ``inputs`` the group's (its :attr:`state_keys`), filtered as the team's action."""
         self._layout()  # the env decides (module doc), before its first reset
+        if self._team and self._attitude:
+            raise ValueError("a team of 6-DOF deputies is filtered inside the env's hold, not through the policy's "
+                             "projection: use learn.way=ppo")
         if self._team:
             M = u_des.shape[-2]
             states = torch.cat([inputs.get(key) for key in self.state_keys[:2]], -1).to(torch.float64).reshape(-1, M, 6)
@@ -285,7 +298,9 @@ class SafetyFilter(Transform):
         if self._holding:
             if self._hold_record is None:
                 raise RuntimeError("the env's step flew no filtered hold: its hold_filter is not this SafetyFilter's")
-            next_tensordict.update({"action_desired": tensordict.get("action_desired"), **self._hold_record})
+            desired = (GROUP, "action_desired") if self._team else "action_desired"
+            for key, value in {desired: tensordict.get(desired), **self._hold_record}.items():
+                next_tensordict.set(key, value)
             self._hold_record = None
             return next_tensordict
         for key in TEAM_RECORD_KEYS if self._team else RECORD_KEYS:
@@ -321,15 +336,24 @@ class SafetyFilter(Transform):
         B = observation_spec.shape
         dev = observation_spec.device
         f64 = torch.float64
-        box = torch.tensor([U_MAX] * 3 + [TORQUE_MAX] * 3 if self._attitude else [U_MAX] * 3, dtype=f64, device=dev)
+        box = self._box(dev)
         observation_spec["action_desired"] = Unbounded(shape=(*B, box.numel()), dtype=f64, device=dev)
         observation_spec["action_applied"] = Bounded(-box.expand(*B, -1).clone(), box.expand(*B, -1).clone(),
                                                    dtype=f64, device=dev)
         observation_spec["rta_intervened"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
         observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
-        h_size = len(self.rta.translation.cbfs) + 4 if self._attitude else len(self.rta.cbfs)  # 4: rates, Sun
-        observation_spec["h"] = Unbounded(shape=(*B, h_size), dtype=f64, device=dev)
+        observation_spec["h"] = Unbounded(shape=(*B, self._h_size()), dtype=f64, device=dev)
         return observation_spec
+
+    def _box(self, device) -> torch.Tensor:
+        """The action box [3] N, a 6-DOF deputy's [6] (N, N·m)."""
+        return torch.tensor([U_MAX] * 3 + [TORQUE_MAX] * 3 if self._attitude else [U_MAX] * 3, dtype=torch.float64,
+                            device=device)
+
+    def _h_size(self) -> int:
+        if self._attitude:
+            return len(self.rta.translation.cbfs) + 4  # 4: rates, Sun
+        return len((self.rta.filters[0] if self._team else self.rta).cbfs)
 
     def _margins(self, tensordict: TensorDictBase, shape) -> torch.Tensor | None:
         """Each deputy's margins [B, M, 2] (None: the nominal filter)."""
@@ -345,7 +369,8 @@ class SafetyFilter(Transform):
 
     def _team_states(self, tensordict: TensorDictBase) -> torch.Tensor:
         keys = tensordict.keys(include_nested=True)
-        parts = (self.team_keys["position"], self.team_keys["velocity"])
+        parts = (self.team_keys["position"], self.team_keys["velocity"],
+                 *((GROUP, k) for k in (ATTITUDE_KEYS if self._attitude else ())))
         for key in parts:
             if key not in keys:
                 raise KeyError(f"SafetyFilter reads the team's state from {key!r}, which is missing from the "
@@ -371,15 +396,21 @@ class SafetyFilter(Transform):
 
     def _team_reset(self, tensordict_reset: TensorDictBase) -> TensorDictBase:
         states = self._team_states(tensordict_reset)
-        B, M = states.shape[:2]
-        cbfs = self.rta.filters[0].cbfs
+        B, M, n = *states.shape[:2], 6 if self._attitude else 3
         zeros = lambda *s, dtype=torch.float64: torch.zeros(*s, dtype=dtype, device=states.device)  # noqa: E731
-        tensordict_reset.set((GROUP, "action_desired"), zeros(B, M, 3))
-        tensordict_reset.set((GROUP, "action_applied"), zeros(B, M, 3))
+        if self._attitude:  # the barriers of the reset state, as the filter reads them
+            out = self.rta(states, zeros(B, M, 6), tensordict_reset["sun_angle"].to(torch.float64))
+            h, h_pair = out["h"], out["h_pair"]
+        else:
+            cbfs = self.rta.filters[0].cbfs
+            h = barriers(states.reshape(B * M, 6), cbfs)[0].reshape(B, M, len(cbfs))
+            h_pair = pair_barrier(states, self.rta.pair)[0]
+        tensordict_reset.set((GROUP, "action_desired"), zeros(B, M, n))
+        tensordict_reset.set((GROUP, "action_applied"), zeros(B, M, n))
         tensordict_reset.set((GROUP, "rta_intervened"), zeros(B, M, 1, dtype=torch.bool))
-        tensordict_reset.set((GROUP, "h"), barriers(states.reshape(B * M, 6), cbfs)[0].reshape(B, M, len(cbfs)))
+        tensordict_reset.set((GROUP, "h"), h)
         tensordict_reset.set("rta_infeasible", zeros(B, 1, dtype=torch.bool))
-        tensordict_reset.set("h_pair", pair_barrier(states, self.rta.pair)[0])
+        tensordict_reset.set("h_pair", h_pair)
         return tensordict_reset
 
     def _team_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -387,10 +418,11 @@ class SafetyFilter(Transform):
         group = observation_spec[GROUP]
         M = group.shape[-1]
         dev, f64 = observation_spec.device, torch.float64
-        group["action_desired"] = Unbounded(shape=(*B, M, 3), dtype=f64, device=dev)
-        group["action_applied"] = Bounded(-U_MAX, U_MAX, shape=(*B, M, 3), dtype=f64, device=dev)
+        box = self._box(dev).expand(*B, M, -1).clone()
+        group["action_desired"] = Unbounded(shape=box.shape, dtype=f64, device=dev)
+        group["action_applied"] = Bounded(-box, box, dtype=f64, device=dev)
         group["rta_intervened"] = Binary(n=1, shape=(*B, M, 1), dtype=torch.bool, device=dev)
-        group["h"] = Unbounded(shape=(*B, M, len(self.rta.filters[0].cbfs)), dtype=f64, device=dev)
+        group["h"] = Unbounded(shape=(*B, M, self._h_size()), dtype=f64, device=dev)
         observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
         observation_spec["h_pair"] = Unbounded(shape=(*B, M, M), dtype=f64, device=dev)
         return observation_spec
