@@ -146,11 +146,14 @@ def test_the_env_s_team_step_is_the_hand_rolled_filtered_hold():
     ``attitude.step`` for 0.5 s, the Sun advanced): the state bit for bit, each deputy's ΔV the sub-steps'
     (|ux| + |uy| + |uz|)·0.5/m, the applied command their mean, the flags at any sub-step, h and h_pair at the first."""
     env = team_env(5, True, seed=3)
-    td = env.reset(close_start(env, 7))
+    start = close_start(env, 7)
+    start[GROUP, "angular_velocity"][2, 0] = torch.tensor([1.1 * RATE_MAX, 0.0, 0.0])  # braked early in the hold only
+    td = env.reset(start)
     g = torch.Generator().manual_seed(4)
     action = torch.cat([2 * torch.rand(5, 3, 3, generator=g, dtype=F64) - 1,
                         2e-3 * torch.rand(5, 3, 3, generator=g, dtype=F64) - 1e-3], -1)
     action[0, 0], action[1] = 1e300, adversary(td, torch.tensor([0.0, 0.0, 1.0], dtype=F64), 1.0)[1]
+    action[2, 0] = 0.0
     state = torch.cat([td[GROUP, k].to(F64) for k in STATE_KEYS], -1)
     theta = td["sun_angle"].to(F64)
     td[GROUP, "action"] = action
@@ -172,6 +175,7 @@ def test_the_env_s_team_step_is_the_hand_rolled_filtered_hold():
     assert torch.allclose(nxt[GROUP, "delta_v"][..., 0], delta_v, rtol=1e-13, atol=0)
     assert torch.allclose(nxt[GROUP, "action_applied"], torch.stack(applied).mean(0), rtol=0, atol=1e-15)
     assert torch.equal(nxt[GROUP, "rta_intervened"][..., 0], intervened) and intervened[0, 0] and intervened[1].all()
+    assert intervened[2, 0] and not out["intervened"][2, 0]
     assert torch.equal(nxt["rta_infeasible"][:, 0], infeasible)
     assert torch.equal(nxt[GROUP, "h"], first["h"]) and torch.equal(nxt["h_pair"], first["h_pair"])
     assert torch.equal(nxt[GROUP, "action_desired"], action)
