@@ -441,8 +441,9 @@ class TrainConfig(RunSchema):
         if flies_the_lab(noise):
             return [f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={OmegaConf.to_container(noise)}"]
         filtered, attitude = node.transforms.get("rta") or {}, TASKS[node.env.task].attitude
-        if attitude and filtered.get("enabled", True) and filtered.get("mode") == "centralized":
-            return [f"{NO_CENTRALIZED_ATTITUDE}, got env.task={node.env.task} rta.mode=centralized"]
+        if attitude and filtered.get("enabled", True) and (
+                filtered.get("mode") == "centralized" or str(node.learn.way) == "layer"):
+            return [f"{NO_CENTRALIZED_ATTITUDE}, got rta.mode={filtered.get('mode')} learn={node.learn.way}"]
         return [f"{NO_TEAM_HOLD}, got rta.filter_dt={filtered.filter_dt} team={node.team.num_deputies}"] if (
             not attitude and filtered.get("enabled", True) and filtered.get("filter_dt") is not None) else []
 

@@ -272,6 +272,16 @@ def test_what_the_team_filter_refuses():
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize("override", ["rta.mode=centralized", "learn=layer"])
+def test_the_train_entry_point_refuses_what_the_team_filter_cannot_do_before_any_work(override, tmp_path):
+    train = subprocess.run([sys.executable, "-m", "inspection.train", "+obs=all", "env=sixdof", "team=3", "rta=on",
+                            override, f"hydra.run.dir={tmp_path / 'run'}"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert train.returncode == 2 and train.stderr.count("\n") == 1, train.stderr
+    assert "a team of 6-DOF deputies is filtered decentralized inside the env's hold" in train.stderr
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.integration
 def test_a_team_of_3_six_dof_deputies_trains_and_evaluates_with_the_filter_on(tmp_path):
     """``inspection.train env=sixdof team=3 rta=on`` for one iteration, then ``inspection.evaluate`` with the filter
     on: both exit 0; the evaluation's episodes have no crash, collision or infeasible step; the stored composition

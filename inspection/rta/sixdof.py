@@ -28,8 +28,8 @@ from inspection.rta.team import TeamRTA, pair_barrier
 # least-violation priorities of the torque rows (rate x, y, z, Sun): the rate limit is kept longer, as it bounds
 # how fast the boresight can swing toward the Sun
 TORQUE_WEIGHTS = (10.0, 10.0, 10.0, 1.0)
-NO_CENTRALIZED_ATTITUDE = ("a team of 6-DOF deputies is filtered decentralized, each deputy's thrust in its own body "
-                           "axes (rta.mode=decentralized, continuous rows)")
+NO_CENTRALIZED_ATTITUDE = ("a team of 6-DOF deputies is filtered decentralized inside the env's hold, each deputy's "
+                           "thrust in its own body axes (rta.mode=decentralized, continuous rows, not learn=layer)")
 
 
 def turn_rate(params: AttitudeParams) -> float:

@@ -37,7 +37,7 @@ from inspection.rta.cbf import barriers
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.robust import checked_options, margins, worst_case_state
 from inspection.rta.hold import FILTER_DT, filtered_hold, hold_params, substeps
-from inspection.rta.sixdof import NO_CENTRALIZED_ATTITUDE, SixDofRTA, turn_rate  # noqa: F401 (schema's)
+from inspection.rta.sixdof import NO_CENTRALIZED_ATTITUDE, SixDofRTA, turn_rate
 from inspection.rta.team import MODES, TeamRTA, pair_barrier
 
 RECORD_KEYS = ("action_desired", "action_applied", "rta_intervened", "rta_infeasible", "h")
@@ -272,8 +272,7 @@ class SafetyFilter(Transform):
         ``u_des`` [*B, M, 3] and ``inputs`` the group's (its :attr:`state_keys`), filtered as the team's action."""
         self._layout()  # the env decides (module doc), before its first reset
         if self._team and self._attitude:
-            raise ValueError("a team of 6-DOF deputies is filtered inside the env's hold, not through the policy's "
-                             "projection: use learn.way=ppo")
+            raise ValueError(f"{NO_CENTRALIZED_ATTITUDE}: it has no projection of the policy's action")
         if self._team:
             M = u_des.shape[-2]
             states = torch.cat([inputs.get(key) for key in self.state_keys[:2]], -1).to(torch.float64).reshape(-1, M, 6)
