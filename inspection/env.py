@@ -148,8 +148,8 @@ class InspectionEnv(EnvBase):
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
         # the hold at the filter's rate (SafetyFilter sets it; docs/filter.md, "Filtering inside the hold"):
-        # hold_filter(state [B, 13], action [B, 6], sun_angle [B, 1], dt) -> (state after dt [B, 13], Δv [B, 1] m/s),
-        # the command filtered at each sub-step's state; one translational deputy's: [B, 6], [B, 3], None, dt
+        # hold_filter(state [B, (M,) 13], action [B, (M,) 6], sun_angle [B, 1], dt) -> (state after dt, Δv [B, (M,) 1]
+        # m/s), the command filtered at each sub-step's state; one translational deputy's: [B, 6], [B, 3], None, dt
         self.hold_filter = None
         self._make_spec()
         self.set_seed(seed)

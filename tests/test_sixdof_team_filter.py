@@ -309,3 +309,21 @@ def test_a_team_of_3_six_dof_deputies_trains_and_evaluates_with_the_filter_on(tm
     flown = policy.composition.replace(env={"max_steps": 4}).build(2, seed=11)
     flown.reset()
     assert isinstance(safety_filter_of(flown).rta.team, TeamRTA) and flown.base_env.hold_filter is not None
+
+
+def test_a_filtered_team_of_one_is_the_filtered_single_six_dof_env_bit_for_bit():
+    """8 steps of random and huge commands, with an auto reset: the group's state and record are the flat env's."""
+    kwargs = dict(env={"task": "sixdof", "max_steps": 5}, transforms=[RTA_ON], seed=4)
+    single = make_env("sixdof_none", 4, **kwargs)
+    team = make_env("sixdof_none", 4, **{**kwargs, "env": {**kwargs["env"], "num_deputies": 1}})
+    a, b = single.reset(), team.reset()
+    g = torch.Generator().manual_seed(2)
+    for t in range(8):
+        action = (2 * torch.rand(4, 6, generator=g) - 1) * torch.tensor([1.0] * 3 + [1e-3] * 3) * (1e30 if t % 4 else 3)
+        a["action"], b[GROUP, "action"] = action, action[:, None]
+        out_a, a = single.step_and_maybe_reset(a)
+        out_b, b = team.step_and_maybe_reset(b)
+        for key in (*STATE_KEYS, "action_applied", "rta_intervened", "h", "delta_v"):
+            assert torch.equal(out_a["next", key], out_b["next", GROUP, key][:, 0]), (t, key)
+        assert torch.equal(out_a["next", "rta_infeasible"], out_b["next", "rta_infeasible"]), t
+        assert out_b["next", "h_pair"].isinf().all()
