@@ -13,9 +13,9 @@ from pathlib import Path
 
 import torch
 
-from inspection.task import OBS_VARIANTS, check_choice
+from inspection.task import OBS_VARIANTS, action_size, check_choice
 from inspection.factory import Composition, UntrustedSpec
-from inspection.networks import DeterministicPolicy, policy_network
+from inspection.networks import DeterministicPolicy, policy_network, squashed
 from inspection.transforms import observation_scale
 
 CHECKPOINT_FORMAT = "inspection-ppo"
@@ -47,6 +47,7 @@ class Checkpoint:
     rng: dict | None = None
     env_state: dict | None = None  # the trainer's act3 Δv curriculum (AdaptiveDeltaVScale.state_dict)
     lagrangian: dict | None = None  # learn=lagrangian: inspection.lagrangian.Lagrangian.state_dict
+    replay: dict | None = None  # learn.learner=sac: the replay buffer, oldest first (inspection.sac)
     num_deputies: int | None = None  # None: one deputy; else a team's, with the three fields below
     policy: str | None = None  # shared | per_deputy
     algorithm: str | None = None  # mappo | ippo
@@ -261,6 +262,8 @@ def read_policy(checkpoint: Mapping, obs: str | None = None, *, clip: bool = Tru
                                       tuple(checkpoint["hidden"]))
     else:
         network = policy_network(variant, tuple(checkpoint["hidden"]))
+        if ((checkpoint["config"] or {}).get("learn") or {}).get("learner") == "sac":  # a tanh-squashed Gaussian's
+            network = squashed(network, action_size(variant))
     network.requires_grad_(False)
     try:
         network.load_state_dict(checkpoint["state_dict"])

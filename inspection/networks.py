@@ -84,6 +84,28 @@ def stochastic_actor(network: nn.Module, action_spec: TensorSpec | None = None) 
     )
 
 
+def action_box(size: int) -> torch.Tensor:
+    """The env's action box [size]: ±1 N of thrust, then (the sixdof task) ±0.001 N·m of torque."""
+    return torch.tensor([U_MAX] * 3 + [TORQUE_MAX] * 3)[:size]
+
+
+class Squash(nn.Module):
+    """A tanh-squashed Gaussian's deterministic action (``learn.learner=sac``): [..., 2a] -> box · tanh(the first a),
+    the rest as it is; holds no weights, so a squashed network's ``state_dict`` is its MLP's."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.register_buffer("box", action_box(size), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n = self.box.numel()
+        return torch.cat([self.box.to(x.dtype) * torch.tanh(x[..., :n]), x[..., n:]], -1)
+
+
+def squashed(network: nn.Sequential, size: int) -> nn.Sequential:
+    return nn.Sequential(*network, Squash(size))
+
+
 SCALE_MIN = 1e-4  # N: the smallest std, NormalParamExtractor's bound
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 

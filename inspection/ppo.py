@@ -188,7 +188,7 @@ class Learner:
     def lagrangian_state(self) -> dict | None:
         return None if self.lagrangian is None else self.lagrangian.state_dict()
 
-    def restore_lagrangian(self, checkpoint: dict) -> None:
+    def restore_state(self, checkpoint: dict) -> None:
         if self.lagrangian is not None:
             self.lagrangian.load_state_dict(checkpoint["lagrangian"])
 

@@ -2,25 +2,17 @@
 
 Two layers of checks, both before any work:
 
-1. **Types and choices, by Hydra while it composes.** Every group's node is a structured config: a value of
-   the wrong type (``seed=abc``) or a choice outside its enum (``obs.variant=al``) stops the composition
-   with the key, the value and what is allowed (``Invalid value 'al', expected one of [none, all]``). The
-   choices are enums built from the tuples that define them in the code below (``rta.filter.SOLVERS``, ...),
-   so an option added there is allowed here; the observation variants are read live from
-   ``env.OBSERVATIONS`` (checked by :func:`checked`), so that a test can add one.
+1. **Types and choices, by Hydra while it composes** (structured configs): a wrong type (``seed=abc``) or a choice
+   outside its enum (``obs.variant=al``) stops it with the key, the value and what is allowed. The enums come from
+   the code's tuples (``rta.filter.SOLVERS``, ...); the observation variants live from ``env.OBSERVATIONS``.
 2. **Ranges and relations, by :func:`checked` right after.** A field declares its range in its metadata
-   (:func:`number`), a schema its relations between fields in ``relations``; :func:`checked` walks the
-   composed config against the entry point's schema and raises :class:`ConfigError` with one line that names
-   the key, its value and the range (``ppo.lr must be > 0 and <= 1, got -1.0``).
+   (:func:`number`), a schema its relations in ``relations``; :func:`checked` raises :class:`ConfigError` with one
+   line naming the key, its value and the range (``ppo.lr must be > 0 and <= 1, got -1.0``), and returns the config
+   with the enums as plain strings, so a checkpoint stores plain containers (``torch.load(weights_only=True)``).
 
-:func:`checked` returns the config with the enums as plain strings, so what a checkpoint stores is plain
-containers (``torch.load(weights_only=True)`` reads them back).
-
-:func:`register` stores the entry points' schemas in Hydra's ConfigStore; each primary config names its schema
-first in its defaults list (``conf/train.yaml``: ``- train_config``), which types the groups merged after it.
-The entry points call it before Hydra composes; so must code that composes these configs itself
-(``hydra.compose``). The lab's schemas are :mod:`inspection.lab.schema`'s (with its ``register``), so that the
-single deputy's entry points do not load the lab.
+:func:`register` stores the entry points' schemas in Hydra's ConfigStore (each primary config names its own first in
+its defaults list, ``- train_config``); the entry points, and code that calls ``hydra.compose``, call it first. The
+lab's are :mod:`inspection.lab.schema`'s, so that the single deputy's entry points do not load the lab.
 """
 
 from __future__ import annotations
@@ -52,8 +44,7 @@ class ConfigError(ValueError):
 
 MAX_BATCH = 2**20  # envs or episodes in one batch: beyond, the k-means sensor alone needs more memory than a machine has
 MAX_DURATION = 1e6  # space s of one lab run (185 orbits; 5e6 ticks at S_t = 10): beyond, a recording outgrows memory
-# env steps of one training budget: 11.6 days at 10^6 steps/s, far beyond any device's rate here (docs/training.md,
-# "Budgets"); a larger budget is a typo, not a run
+# env steps of one budget: 11.6 days at 10^6 steps/s, beyond any device's rate (docs/training.md): a typo, not a run
 MAX_STEPS = 10**12
 
 
@@ -79,21 +70,18 @@ def number(default: Any = MISSING, *, ge: float | None = None, gt: float | None 
 
 
 def steps(default: Any = MISSING):
-    """A budget of env steps, as a person types it: an integer, or a float with an integral value (``1e6`` is
-    1000000; ``1.5`` is refused), from 1 to :data:`MAX_STEPS`. :func:`checked` returns it as an int. (Typed ``Any``
-    for Hydra, which refuses a float for an int field.)"""
+    """A budget of env steps as a person types it: an int or a float of integral value (``1e6``; ``1.5`` is refused),
+    1 to :data:`MAX_STEPS`, an int once :func:`checked` (typed ``Any``: Hydra refuses a float for an int field)."""
     return field(default=default, metadata={"ge": 1, "le": MAX_STEPS, "integral": True})
 
 
 def one_of(allowed, default: Any = MISSING):
-    """A field whose choices an enum cannot hold: of mixed types (``progress``), or read live from a table that may
-    grow (``obs.variant``)."""
+    """A field whose choices an enum cannot hold: of mixed types (``progress``) or a live table (``obs.variant``)."""
     return field(default=default, metadata={"one_of": allowed})
 
 
 def some_of(allowed, default: Any = MISSING, may_be_empty: bool = False):
-    """A list of distinct choices, at least one unless ``may_be_empty`` (``stages: [train, evaluate]``); ``allowed``
-    may be a live table."""
+    """A list of distinct choices (``allowed`` may be a live table), at least one unless ``may_be_empty``."""
     metadata = {"some_of": allowed, "may_be_empty": may_be_empty}
     if isinstance(default, (list, tuple)):
         return field(default_factory=lambda: list(default), metadata=metadata)
@@ -189,9 +177,8 @@ def _problems(node, schema: type, prefix: str, integral: dict | None = None) -> 
 
 
 def checked(cfg: DictConfig, schema: type) -> DictConfig:
-    """The composed ``cfg`` checked against ``schema``'s ranges and relations (the types and choices Hydra has
-    checked already), as a plain struct config (enums as strings). Raises :class:`ConfigError` naming the
-    first key out of range."""
+    """The composed ``cfg`` checked against ``schema``'s ranges and relations (Hydra checked the types and choices),
+    as a plain struct config (enums as strings); :class:`ConfigError` names the first key out of range."""
     integral = {}
     problems = _problems(cfg, schema, "", integral)
     if problems:
@@ -381,6 +368,20 @@ class TeamSchema:
 LearnWay = choices("LearnWay", LEARN_WAYS)
 PenaltyKind = choices("PenaltyKind", PENALTY_KINDS)
 FILTERED_WAYS = ("replace", "layer")  # the ways that learn through the env's filter: rta=on, one deputy, one run
+Learner = choices("Learner", ("ppo", "sac"))
+
+
+@dataclass
+class SACSchema:
+    """conf/sac/*.yaml: ``learn.learner=sac``'s settings (docs/training.md#ways-to-learn-with-the-filter)."""
+
+    lr: float = number(gt=0, le=1)  # Adam's, for the actor, both critics and α
+    batch_size: int = number(ge=1)  # transitions per gradient step
+    buffer_size: int = number(ge=1, le=MAX_BATCH * 64)  # the replay buffer's transitions
+    updates_per_step: float = number(gt=0, le=64)  # gradient steps per env step collected
+    warmup_steps: int = number(ge=0)  # env steps of uniform random actions before the first update
+    tau: float = number(gt=0, le=1)  # the target critics' soft update
+    gamma: float = number(gt=0, le=1)  # α starts at 1 and is tuned toward the entropy -|A| (torchrl's SACLoss)
 
 
 @dataclass
@@ -390,7 +391,8 @@ class LearnSchema:
     way: LearnWay = LearnWay.env
     penalty: float = number(0.0, ge=0)  # replace: c of the intervention penalty in the reward
     penalty_kind: PenaltyKind = PenaltyKind.norm  # norm: -c ||u_safe - u_des|| | count: -c per intervention
-    alias_penalty: float = number(0.0, ge=0)  # layer: c of c * ||mu - proj(mu)||^2 in the loss
+    alias_penalty: float = number(0.0, ge=0)  # layer: c of c * ||mu - proj(mu)||^2 in the loss (sac: of a - proj(a))
+    learner: Learner = Learner.ppo  # ppo | sac (inspection.sac: one deputy, learn=env | layer; the sac group's settings)
     # the lagrangian way's (inspection.lagrangian.Multiplier; OmniSafe's PPOLag defaults for λ)
     cost_limit: float = number(1.0, ge=0)  # the mean episode cost J_c allowed (conf/learn/lagrangian.yaml)
     multiplier_lr: float = number(0.035, gt=0, le=1)  # Adam's step size on λ
@@ -417,6 +419,7 @@ class TrainConfig(RunSchema):
     transforms: Any = MISSING  # slot -> a transform spec (_target_ and keywords) or null
     team: TeamSchema = MISSING  # team=<M>: a team of M deputies (inspection.team.train); team=none: one deputy
     learn: LearnSchema = MISSING  # learn=env | replace | layer | lagrangian
+    sac: SACSchema = MISSING  # learn.learner=sac's (conf/sac)
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
@@ -424,17 +427,19 @@ class TrainConfig(RunSchema):
         if envs > MAX_BATCH:
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
+        if node.learn.learner == "sac" and (node.team.num_deputies is not None or node.train.population > 1
+                                            or str(node.learn.way) not in ("env", "layer")):
+            return [f"learn.learner=sac trains one deputy in one run with learn=env or layer, got team="
+                    f"{node.team.num_deputies or 'none'} train.population={node.train.population} learn={node.learn.way}"]
         if str(node.learn.way) in FILTERED_WAYS:
             way, filtered = node.learn.way, node.transforms.get("rta")
             if filtered is None or not filtered.get("enabled", True):
                 return [f"learn.way={way} learns through the env's safety filter, but rta=off: add rta=on"]
             if node.train.population > 1:
                 return [f"learn.way={way} trains one run at a time, got train.population={node.train.population}"]
-        if str(node.learn.way) == "lagrangian":
-            for wrong, given in ((node.rta.enabled, "rta=on"), (node.train.population > 1, "train.population > 1")):
-                if wrong:
-                    return [f"learn=lagrangian trains one run without the filter (rta=off, train.population=1), "
-                            f"got {given}"]
+        if str(node.learn.way) == "lagrangian" and (node.rta.enabled or node.train.population > 1):
+            return ["learn=lagrangian trains one run without the filter (rta=off, train.population=1), got "
+                    + ("rta=on" if node.rta.enabled else "train.population > 1")]
         if node.team.num_deputies is None:
             return []
         noise = node.transforms.get("lab_noise")
@@ -500,8 +505,7 @@ class ScaleTrainSchema:
     env: str = MISSING
     total_steps: Any = steps()
     population: bool = False  # the seeds of a variant as populations (inspection.population), not separate jobs
-    # members per population (docs/reproduce.md): the seeds split into equal populations of the largest size that
-    # divides them and is at most this (None: one population of all the seeds of a variant)
+    # members per population: the largest size <= this that divides the seeds (None: all); docs/reproduce.md
     population_size: Optional[int] = number(None, ge=1, le=MAX_POPULATION)
     overrides: List[str] = field(default_factory=list)
 
@@ -557,8 +561,7 @@ class ScaleSchema:
     report: ScaleReportSchema = MISSING
     teams: ScaleTeamsSchema = field(default_factory=ScaleTeamsSchema)
     ways: List[str] = some_of(LEARN_WAYS, (), may_be_empty=True)  # the learning study's (docs/reproduce.md#the-learning-study)
-    # s: one deputy's filter inside the env's hold (rta.filter_dt) wherever the scale trains or tests with it; None:
-    # once a step, the reference's (docs/filter.md, "Filtering inside the hold")
+    # s: rta.filter_dt wherever the scale trains or tests one deputy with the filter (None: once a step; docs/filter.md)
     filter_dt: Optional[float] = number(None, gt=0)
 
 
@@ -588,9 +591,8 @@ ENTRY_POINTS = {"train_config": TrainConfig, "evaluate_config": EvaluateConfig, 
 
 
 def register(schemas: dict | None = None) -> None:
-    """Store entry-point schemas (name -> schema; default :data:`ENTRY_POINTS`) in Hydra's ConfigStore, where each
-    primary config's defaults list names them, and register the resolvers the configs use
-    (:func:`inspection.runs.register_resolvers`). Storing one again replaces it with itself."""
+    """Store entry-point schemas (name -> schema; :data:`ENTRY_POINTS`) in Hydra's ConfigStore (again: replaced by
+    itself), where the primary configs' defaults lists name them, and the configs' resolvers (``runs``)."""
     from hydra.core.config_store import ConfigStore
 
     register_resolvers()

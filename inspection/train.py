@@ -42,6 +42,10 @@ def main(cfg: DictConfig) -> dict:
 def of_its_kind(train, cfg: DictConfig, run_dir: Path, checkpoint: dict | None, choices: dict) -> dict:
     """``train`` (a run's or a population's) with the run's kind of :class:`inspection.trainer.Recipe`, known once
     a resumed run has its checkpoint's config."""
+    if cfg.team.num_deputies is None and cfg.learn.get("learner", "ppo") == "sac":
+        from inspection.sac import OneDeputySAC  # torchrl's SACLoss and the replay buffer, for a SAC run only
+
+        return train(cfg, run_dir, checkpoint, choices, kind=OneDeputySAC)
     if cfg.team.num_deputies is None:
         return train(cfg, run_dir, checkpoint, choices, kind=trainer.OneDeputy)
     from inspection.team.train import Team  # a team's stack, loaded for a team only

@@ -331,7 +331,7 @@ def restore(learner: Learner, checkpoint: dict) -> None:
         checkpoint["kl_coeff"], checkpoint["collected_steps"], checkpoint["iteration"])
     set_rng_state(learner.env, checkpoint["rng"])
     learner.curriculum.load_state_dict(checkpoint["env_state"])  # the Δv curriculum, mid-period
-    learner.restore_lagrangian(checkpoint)  # learn=lagrangian: the cost critic, λ and its Adam
+    learner.restore_state(checkpoint)  # lagrangian: the cost critic, λ and its Adam; sac: the replay buffer
 
 
 def training_state(learner: Learner, run: Run, finished: bool) -> dict:
@@ -497,8 +497,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
              run.num_iterations, cfg.ppo.batch_size, run.device, torch.get_num_threads())
 
     save = functools.partial(write_checkpoint, learner, run, recipe)
-    stopped, first_iteration = collect_and_update(learner, run, progress,
-                                                  functools.partial(iteration, learner, run, recipe, writer, progress), save)
+    step = functools.partial(getattr(recipe, "update", iteration), learner, run, recipe, writer, progress)  # sac's own
+    stopped, first_iteration = collect_and_update(learner, run, progress, step, save)
     progress.close()
     summary = {"run_dir": str(run_dir), "collected_steps": learner.collected, "total_steps": run.total_steps,
                "iteration": learner.iteration, "wall_time_s": time.perf_counter() - started,

@@ -136,7 +136,7 @@ FLOORS = {
     5: ("checkpoint", "export", "team.pettingzoo", "schema", "ppo", "lagrangian"),
     6: ("trainer", "report", "team.checkpoint"),
     6.2: ("study",),  # the learning study's section of the report (reproduce's scale.ways)
-    7: ("team.train", "population"),  # teams of deputies, populations: built on the trainer's parts
+    7: ("team.train", "population", "sac"),  # teams of deputies, populations, SAC: built on the trainer's parts
     7.5: ("train", "evaluate"),  # the entry points over one deputy's and a team's parts (a population's too)
     8: ("lab.figures",),
     9: ("lab.schema",),
