@@ -11,6 +11,8 @@ With ``learn=env`` (SE-RL) there is no projection: the env's filter corrects a, 
 Collection, budget, checkpoints, stops and resume are :mod:`inspection.trainer`'s (:class:`OneDeputySAC` is its
 recipe, :func:`sac_iteration` its step): each iteration collects ``ppo.batch_size`` steps from ``ppo.num_envs`` envs
 into the buffer, then takes ``sac.updates_per_step`` gradient steps per env step once ``sac.warmup_steps`` are in.
+TensorBoard: ``episode/*``, ``loss/{actor, critic, alpha, alias}``, ``train/{alpha, entropy, updates, buffer_size,
+learning_rate}``, ``perf/*``; the checkpoint's ``value`` is the loss module's state (critics, targets, α).
 """
 
 from __future__ import annotations

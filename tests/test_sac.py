@@ -13,11 +13,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from torchrl.objectives import SACLoss
 
+from inspection import CONFIG_DIR, schema
 from inspection.checkpoint import load_checkpoint, load_policy
 from inspection.collect import rollouts
 from inspection.factory import Composition
@@ -25,7 +28,7 @@ from inspection.networks import SafetyLayer, action_box, mlp, policy_network
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.transform import SafetyFilter
 from inspection.sac import critic, critic_network, make_sac_learner, tanh_actor
-from torchrl.objectives import SACLoss
+from inspection.trainer import validate
 
 F64 = torch.float64
 FILTER = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
@@ -151,6 +154,34 @@ def test_the_critic_target_is_the_hand_formula():
                                batch["velocity"])[0] for i in range(2)]).to(F64)
     expected = (now - y).abs().max(0).values
     assert torch.allclose(batch["td_error"].to(F64), expected, rtol=1e-4, atol=1e-4)
+
+
+def test_the_checkpointed_buffer_is_oldest_first_and_goes_on_as_the_buffer_did():
+    """A buffer of 5 after 7 writes holds writes 2..6; stored and extended into an empty buffer, its next write
+    replaces write 2 (the oldest), as the original's does."""
+    env = Composition("none").build(1, seed=0)
+    make = lambda: make_sac_learner(env, policy_network("none"), critic_network("none"),  # noqa: E731
+                                    OmegaConf.create({**SAC, "buffer_size": 5}),
+                                    OmegaConf.create({"way": "env", "alias_penalty": 0.0}), "none")
+    items = lambda ids: TensorDict({"observation": torch.tensor(ids, dtype=torch.float32)[:, None]}, [len(ids)])  # noqa: E731
+    original, copy = make(), make()
+    original.buffer.extend(items([0, 1, 2, 3]))
+    original.buffer.extend(items([4, 5, 6]))
+    stored = original.replay_state()
+    assert stored["observation"].squeeze(-1).tolist() == [2, 3, 4, 5, 6]
+    copy.restore_state({"replay": stored})
+    for learner in (original, copy):
+        learner.buffer.extend(items([7]))
+    assert copy.replay_state()["observation"].squeeze(-1).tolist() == [3, 4, 5, 6, 7]
+    assert original.replay_state()["observation"].squeeze(-1).tolist() == [3, 4, 5, 6, 7]
+
+
+def test_sac_passes_the_config_with_env_and_layer():
+    schema.register()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        for way in ("learn=env", "learn=layer"):
+            cfg = validate(compose("train", overrides=["+obs=none", "learn.learner=sac", way, "rta=on"]))
+            assert cfg.learn.learner == "sac" and cfg.sac.buffer_size == 100000 and cfg.sac.tau == 0.005
 
 
 # ---------------------------------------------------------------- through the entry points
