@@ -111,15 +111,16 @@ class SACLearner:
     curriculum: AdaptiveDeltaVScale | None = None
 
     def lagrangian_state(self) -> None:
-        return None
+        return None  # the checkpoint's lagrangian field: SAC has no multiplier
 
     def replay_state(self) -> dict:
         """The buffer's transitions oldest first (as plain tensors): extended into an empty buffer they are the same
         buffer, its next write replacing the oldest."""
         n = len(self.buffer)
+        if not n:
+            return {}
         start = self.buffer.write_count % n if n == self.buffer.storage.max_size else 0
-        order = (torch.arange(n) + start) % n
-        return self.buffer.storage[order].to("cpu").to_dict() if n else {}
+        return self.buffer.storage[(torch.arange(n) + start) % n].to("cpu").to_dict()
 
     def restore_state(self, checkpoint: dict) -> None:
         replay = checkpoint.get("replay") or {}
