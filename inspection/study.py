@@ -122,9 +122,12 @@ def learning_by_way(curves: Mapping[tuple[str, str], Mapping[str, Mapping[str, n
                 color = f"C{ways.index(way)}"
                 ax.plot(band["step"], band["mean"], lw=1.5, color=color, label=f"{way} ({int(band['runs'])} runs)")
                 ax.fill_between(band["step"], band["low"], band["high"], color=color, alpha=0.2, lw=0)
+            # e.g. a filtered way whose 1223-step episodes outlast a short budget
+            missing = [way for (o, way), per_tag in curves.items() if o == obs and not per_tag.get(tag)]
             if tag == SUCCESS_TAG:
                 ax.axhline(SUCCESS_LEVEL, color="k", lw=0.8, ls=":")
-            ax.set_title(f"obs {obs}: {label}", fontsize=9)
+            ax.set_title(f"obs {obs}: {label}" + (f"\nno training episode ended: {', '.join(missing)}" if missing else ""),
+                         fontsize=9)
             ax.set_xlabel("env steps")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
