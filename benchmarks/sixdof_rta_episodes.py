@@ -5,7 +5,7 @@
 The run's stored composition with the filter on (SafetyFilter's 6-DOF mode: every 0.5 s sub-step of the env's
 hold filtered), ``episodes`` deterministic episodes at once. At each step's state (the env's, every 10 s), counted
 over the running episodes: a body rate above 2°/s, the boresight within 30° of the Sun, the deputy within 10 m of the
-chief or beyond 1000 m, a speed over 1 m/s on an axis; with the worst margins, the share of steps the filter
+chief or beyond 1000 m, a speed over 1 m/s on an axis or over ν0 + ν1‖p‖ (``rollout``'s limit); with the worst margins, the share of steps the filter
 intervened at, its infeasible steps, and the episodes' n_p, W, ΔV.
 """
 
@@ -26,6 +26,7 @@ from inspection import attitude  # noqa: E402
 from inspection.checkpoint import load_policy  # noqa: E402
 from inspection.chief import sun_vector  # noqa: E402
 from inspection.results import write_results  # noqa: E402
+from inspection.rollout import NU0, NU1  # noqa: E402
 
 F64 = torch.float64
 RTA_ON = {"_target_": "inspection.rta.transform.SafetyFilter", "enabled": True}
@@ -41,8 +42,9 @@ def fly(run: str, episodes: int, max_steps: int, seed: int) -> dict:
     td = env.reset()
     running = torch.ones(episodes, dtype=torch.bool)
     worst = {"rate_over_limit_deg_s": -math.inf, "sun_angle_minus_cone_deg": math.inf,
-             "chief_distance_minus_10m": math.inf, "speed_under_1m_s": math.inf, "keep_in_margin_m": math.inf}
-    counts = {"rate": 0, "sun_cone": 0, "chief": 0, "keep_in": 0, "axis_speed": 0}
+             "chief_distance_minus_10m": math.inf, "speed_under_1m_s": math.inf, "keep_in_margin_m": math.inf,
+             "speed_distance_margin_m_s": math.inf}
+    counts = {"rate": 0, "sun_cone": 0, "chief": 0, "keep_in": 0, "axis_speed": 0, "speed_distance": 0}
     steps = intervened = infeasible = 0
     for _ in range(max_steps):
         td["action"] = policy(td["observation"])
@@ -54,16 +56,18 @@ def fly(run: str, episodes: int, max_steps: int, seed: int) -> dict:
         cone = torch.arccos(cosine) - math.radians(30.0)
         distance = nxt["position"].norm(dim=-1)
         speed = 1.0 - nxt["velocity"].abs().amax(-1)
+        below = NU0 + NU1 * distance - nxt["velocity"].norm(dim=-1)
         for name, value, bad in (("rate", rate, rate > 1e-12), ("sun_cone", cone, cone < 0),
                                  ("chief", distance - 10.0, distance < 10.0), ("keep_in", 1000.0 - distance,
                                                                                 distance > 1000.0),
-                                 ("axis_speed", speed, speed < -1e-9)):
+                                 ("axis_speed", speed, speed < -1e-9), ("speed_distance", below, below < 0)):
             counts[name] += int((bad & live).sum())
         worst["rate_over_limit_deg_s"] = max(worst["rate_over_limit_deg_s"], math.degrees(float(rate[live].max())))
         worst["sun_angle_minus_cone_deg"] = min(worst["sun_angle_minus_cone_deg"], math.degrees(float(cone[live].min())))
         worst["chief_distance_minus_10m"] = min(worst["chief_distance_minus_10m"], float(distance[live].min()) - 10.0)
         worst["keep_in_margin_m"] = min(worst["keep_in_margin_m"], 1000.0 - float(distance[live].max()))
         worst["speed_under_1m_s"] = min(worst["speed_under_1m_s"], float(speed[live].min()))
+        worst["speed_distance_margin_m_s"] = min(worst["speed_distance_margin_m_s"], float(below[live].min()))
         steps += int(live.sum())
         intervened += int((nxt["rta_intervened"][:, 0] & live).sum())
         infeasible += int((nxt["rta_infeasible"][:, 0] & live).sum())
