@@ -72,7 +72,7 @@ def test_paper_preset_run_finishes_with_checkpoint_and_events(trained_run):
     assert checkpoint["collected_steps"] == STEPS and checkpoint["iteration"] == ITERATIONS and checkpoint["finished"]
     assert checkpoint["obs"] == "all" and checkpoint["config"]["seed"] == 3
     assert checkpoint["choices"] == {"obs": "all", "env": "paper", "rta": "off", "lab_noise": "off", "ppo": "paper",
-                                     "team": "none", "learn": "env"}
+                                     "team": "none", "learn": "env", "sac": "default"}
     assert checkpoint["num_deputies"] is None  # one deputy
     assert {"optimizer", "kl_coeff", "rng", "value", "observation_scale"} <= checkpoint.keys()
     assert list(run_dir.glob("events.out.tfevents.*"))
