@@ -61,9 +61,30 @@ def adversary(td, axis: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     return scale * torch.cat([thrust, torch.where(odd, turn, axis)], -1)
 
 
+def closed_loop(env, td, command, steps: int, keys: dict, flag_keys: dict):
+    """``steps`` steps of ``command(td)`` (the action set) from ``td``: ``{name: [T, ...]}`` of each of ``keys``
+    ({name: the next tensordict's key}) after each step, ``alive`` [T, B] (the step began in a running episode) and
+    the filter's flags of ``flag_keys`` where the env writes them (last dim dropped)."""
+    trace, alive, flags = {k: [] for k in keys}, [], {k: [] for k in flag_keys}
+    running = torch.ones(td.batch_size[0], dtype=torch.bool)
+    for _ in range(steps):
+        td = env.step(command(td))
+        nxt = td["next"]
+        for name, key in keys.items():
+            trace[name].append(nxt[key].to(F64))
+        for name, key in flag_keys.items():
+            if key in nxt.keys(include_nested=True):
+                flags[name].append(nxt[key][..., 0])
+        alive.append(running.clone())
+        running &= ~nxt["done"][:, 0]
+        td = step_mdp(td)
+    return {k: torch.stack(v) for k, v in trace.items()}, torch.stack(alive), \
+        {k: torch.stack(v) for k, v in flags.items() if v}
+
+
 def fly(env, steps: int, seed: int = 0):
-    """The adversary's closed loop: the states after each step, stacked [T, B, ...] (position, velocity, quaternion,
-    angular_velocity, sun_angle), ``alive`` [T, B] (the step began in a running episode) and the filter's flags."""
+    """The adversary's closed loop (:func:`closed_loop`): position, velocity, quaternion, angular_velocity, sun_angle
+    [T, B, ...], ``alive`` [T, B] and the filter's flags."""
     g = torch.Generator().manual_seed(seed)
     td = env.reset()
     B = td.batch_size[0]
@@ -71,22 +92,9 @@ def fly(env, steps: int, seed: int = 0):
     scale = torch.full((B, 1), 1e3, dtype=F64)
     scale[-1] = 1e300  # a huge command is clipped and filtered like the box's edge
     keys = ("position", "velocity", "quaternion", "angular_velocity", "sun_angle")
-    trace, alive, flags = {k: [] for k in keys}, [], {"rta_intervened": [], "rta_infeasible": []}
-    running = torch.ones(B, dtype=torch.bool)
-    for _ in range(steps):
-        td["action"] = adversary(td, axis, scale)
-        td = env.step(td)
-        nxt = td["next"]
-        for k in keys:
-            trace[k].append(nxt[k].to(F64))
-        for k in flags:
-            if k in nxt.keys():
-                flags[k].append(nxt[k][:, 0])
-        alive.append(running.clone())
-        running &= ~nxt["done"][:, 0]
-        td = step_mdp(td)
-    return {k: torch.stack(v) for k, v in trace.items()}, torch.stack(alive), \
-        {k: torch.stack(v) for k, v in flags.items() if v}
+    flags = ("rta_intervened", "rta_infeasible")
+    return closed_loop(env, td, lambda td: td.set("action", adversary(td, axis, scale)), steps,
+                       {k: k for k in keys}, {k: k for k in flags})
 
 
 def violations(trace: dict, alive: torch.Tensor) -> dict:

@@ -15,8 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDict
-from test_attitude_filter_env import KEEP_OUT, N_MEAN, RATE_MAX, body_to_hill, sun
-from torchrl.envs.utils import step_mdp
+from test_attitude_filter_env import KEEP_OUT, N_MEAN, RATE_MAX, body_to_hill, closed_loop, sun
 
 from inspection import attitude, dynamics
 from inspection.env import GROUP
@@ -91,23 +90,9 @@ def fly(env, steps: int, seed: int = 0):
     axis = torch.nn.functional.normalize(torch.randn(B, 3, 3, dtype=F64, generator=g), dim=-1)
     scale = torch.full((B, 3, 1), 1e3, dtype=F64)
     scale[0, 0] = 1e300  # a huge command is clipped and filtered like the box's edge
-    trace = {k: [] for k in (*STATE_KEYS, "sun_angle")}
-    alive, flags, running = [], {"rta_intervened": [], "rta_infeasible": []}, torch.ones(B, dtype=torch.bool)
-    for _ in range(steps):
-        td[GROUP, "action"] = adversary(td, axis, scale)
-        td = env.step(td)
-        nxt = td["next"]
-        for k in STATE_KEYS:
-            trace[k].append(nxt[GROUP, k].to(F64))
-        trace["sun_angle"].append(nxt["sun_angle"].to(F64))
-        if "rta_infeasible" in nxt.keys():
-            flags["rta_intervened"].append(nxt[GROUP, "rta_intervened"][..., 0])
-            flags["rta_infeasible"].append(nxt["rta_infeasible"][:, 0])
-        alive.append(running.clone())
-        running &= ~nxt["done"][:, 0]
-        td = step_mdp(td)
-    return {k: torch.stack(v) for k, v in trace.items()}, torch.stack(alive), \
-        {k: torch.stack(v) for k, v in flags.items() if v}
+    keys = {**{k: (GROUP, k) for k in STATE_KEYS}, "sun_angle": "sun_angle"}
+    flags = {"rta_intervened": (GROUP, "rta_intervened"), "rta_infeasible": "rta_infeasible"}
+    return closed_loop(env, td, lambda td: td.set((GROUP, "action"), adversary(td, axis, scale)), steps, keys, flags)
 
 
 def violations(trace: dict, alive: torch.Tensor) -> dict:
