@@ -225,7 +225,7 @@ def test_filtered_hold_equals_filtering_step_by_step():
     assert torch.allclose(hold["action"], applied.mean(0), rtol=0, atol=1e-15)
     # ΔV by hand: (|ux| + |uy| + |uz|) / m per second of each sub-step
     assert torch.allclose(hold["delta_v"], applied[..., :3].abs().sum((0, -1)) * FILTER_DT / dynamics.MASS, rtol=1e-14)
-    with pytest.raises(ValueError, match="dt must be a whole number of filter_dt"):
+    with pytest.raises(ValueError, match=r"dt must be a whole number \(1 to 1000\) of filter_dt"):
         filtered_hold(RTA, state, action, sun_angle, 10.0, 3.0)
 
 

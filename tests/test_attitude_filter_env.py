@@ -183,7 +183,7 @@ def test_the_filter_refuses_what_it_cannot_protect():
         make_env("all", 1, transforms=[SafetyFilter(rta=SixDofRTA())]).reset()
     with pytest.raises(ValueError, match="rta is a InspectionRTA, but the env's deputy is 6-DOF"):
         make_env("sixdof_none", 1, env={"task": "sixdof"}, transforms=[SafetyFilter(rta=InspectionRTA())]).reset()
-    with pytest.raises(ValueError, match="filter_dt must divide the env's step dt=10.0 s into whole sub-steps, got 3.0"):
+    with pytest.raises(ValueError, match="filter_dt must divide the env's step dt=10.0 s into 1 to 1000 whole sub-steps, got 3.0"):
         make_env("sixdof_none", 1, env={"task": "sixdof"}, transforms=[{**RTA_ON, "filter_dt": 3.0}]).reset()
     with pytest.raises(ValueError, match="the filter inside the hold reads the env's own state"):
         make_env("sixdof_none", 1, env={"task": "sixdof"}, transforms=[{**RTA_ON, "robust_position_margin": 1.0}]).reset()

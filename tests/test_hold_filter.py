@@ -126,8 +126,11 @@ def test_adversaries_break_no_limit_inside_the_hold_where_once_a_step_they_do(na
 def test_the_hold_refuses_what_it_cannot_protect():
     from inspection.rta.transform import SafetyFilter
 
-    with pytest.raises(ValueError, match="filter_dt must divide the env's step dt=10.0 s into whole sub-steps, got 3.0"):
+    with pytest.raises(ValueError, match="filter_dt must divide the env's step dt=10.0 s into 1 to 1000 whole sub-steps, got 3.0"):
         make_env("all", 1, transforms=[{**RTA_ON, "filter_dt": 3.0}]).reset()
+    for tiny in (1e-3, 1e-300):  # 10^4 and 10^301 sub-steps a step: refused before any step
+        with pytest.raises(ValueError, match="filter_dt must divide the env's step dt=10.0 s into 1 to 1000 whole sub-steps"):
+            make_env("all", 1, transforms=[{**RTA_ON, "filter_dt": tiny}]).reset()
     with pytest.raises(ValueError, match="the filter inside the hold reads the env's own state"):
         make_env("all", 1, transforms=[{**RTA_ON, "filter_dt": 0.5, "robust_position_margin": 1.0}]).reset()
     with pytest.raises(ValueError, match="a team's filter runs once per step"):

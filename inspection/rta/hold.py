@@ -17,6 +17,7 @@ from inspection.rta.cbf import COLLISION_RADIUS, MAX_DISTANCE, NU0, NU1, V_MAX, 
 FILTER_DT = 0.5  # s: the filter's period inside the agent's 10 s hold (docs/filter.md, "Filtering inside the hold")
 # m: added to the chief's collision radius in the rows, covering the hold (a 6-DOF deputy's thrust turns with the body)
 COLLISION_MARGIN = 0.05
+MAX_SUBSTEPS = 1000  # filter calls per hold: 10 ms at the 10 s step
 
 
 def speed_margin(filter_dt: float, turn_rate: float = 0.0, u_max: float = dynamics.U_MAX, mass: float = dynamics.MASS,
@@ -44,10 +45,12 @@ def hold_params(filter_dt: float, turn_rate: float = 0.0) -> CBFParams:
 
 
 def substeps(dt: float, filter_dt: float) -> int:
-    """The whole number of ``filter_dt`` sub-steps in ``dt`` (ValueError otherwise)."""
-    steps = round(dt / filter_dt) if filter_dt > 0 else 0
-    if not (steps >= 1 and abs(steps * filter_dt - dt) <= 1e-9 * dt):
-        raise ValueError(f"dt must be a whole number of filter_dt > 0, got dt={dt!r}, filter_dt={filter_dt!r}")
+    """The whole number of ``filter_dt`` sub-steps in ``dt``, at most MAX_SUBSTEPS (ValueError otherwise: a tiny
+    filter_dt would make one env step run for ever)."""
+    steps = round(dt / filter_dt) if filter_dt > 0 and dt / filter_dt < 2 * MAX_SUBSTEPS else 0
+    if not (1 <= steps <= MAX_SUBSTEPS and abs(steps * filter_dt - dt) <= 1e-9 * dt):
+        raise ValueError(f"dt must be a whole number (1 to {MAX_SUBSTEPS}) of filter_dt > 0, got dt={dt!r}, "
+                         f"filter_dt={filter_dt!r}")
     return steps
 
 

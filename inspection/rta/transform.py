@@ -36,7 +36,7 @@ from inspection.rta.attitude import AttitudeParams
 from inspection.rta.cbf import barriers
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.robust import checked_options, margins, worst_case_state
-from inspection.rta.hold import FILTER_DT, filtered_hold, hold_params, substeps
+from inspection.rta.hold import FILTER_DT, MAX_SUBSTEPS, filtered_hold, hold_params, substeps
 from inspection.rta.sixdof import NO_CENTRALIZED_ATTITUDE, SixDofRTA, turn_rate
 from inspection.rta.team import MODES, TeamRTA, pair_barrier
 
@@ -155,8 +155,8 @@ class SafetyFilter(Transform):
         try:
             substeps(base.dt, self.filter_dt)
         except ValueError:
-            raise ValueError(f"filter_dt must divide the env's step dt={base.dt} s into whole sub-steps, got "
-                             f"{self.filter_dt}") from None
+            raise ValueError(f"filter_dt must divide the env's step dt={base.dt} s into 1 to {MAX_SUBSTEPS} whole "
+                             f"sub-steps, got {self.filter_dt}") from None
         if not self._given:
             options = {k: v for k, v in self._rta_kwargs.items() if k not in TEAM_OPTIONS}
             options.setdefault("params", hold_params(
