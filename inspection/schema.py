@@ -10,9 +10,8 @@ Two layers of checks, both before any work:
    line naming the key, its value and the range (``ppo.lr must be > 0 and <= 1, got -1.0``), and returns the config
    with the enums as plain strings, so a checkpoint stores plain containers (``torch.load(weights_only=True)``).
 
-:func:`register` stores the entry points' schemas in Hydra's ConfigStore (each primary config names its own first in
-its defaults list, ``- train_config``); the entry points, and code that calls ``hydra.compose``, call it first. The
-lab's are :mod:`inspection.lab.schema`'s, so that the single deputy's entry points do not load the lab.
+:func:`register` stores the entry points' schemas in Hydra's ConfigStore (called first by each entry point and
+``hydra.compose`` caller); the lab's are :mod:`inspection.lab.schema`'s (single-deputy entry points skip the lab).
 """
 
 from __future__ import annotations
@@ -33,6 +32,7 @@ from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, PENA
 from inspection.factory import LAB_NOISE_ON_A_TEAM, flies_the_lab
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
+from inspection.rta.hold import MAX_SUBSTEPS, divides
 from inspection.rta.team import MODES
 from inspection.rta.transform import NO_CENTRALIZED_ATTITUDE, NO_TEAM_HOLD, SETTINGS as RTA_SETTINGS
 from inspection.runs import register_resolvers
@@ -440,6 +440,9 @@ class TrainConfig(RunSchema):
         if str(node.learn.way) == "lagrangian" and (node.rta.enabled or node.train.population > 1):
             return ["learn=lagrangian trains one run without the filter (rta=off, train.population=1), got "
                     + ("rta=on" if node.rta.enabled else "train.population > 1")]
+        if node.rta.enabled and node.rta.get("filter_dt") is not None and not divides(node.env.dt, node.rta.filter_dt):
+            return [f"rta.filter_dt must divide env.dt={node.env.dt} s into 1 to {MAX_SUBSTEPS} whole sub-steps, got "
+                    f"{node.rta.filter_dt}"]
         if node.team.num_deputies is None:
             return []
         noise = node.transforms.get("lab_noise")
@@ -561,8 +564,7 @@ class ScaleSchema:
     report: ScaleReportSchema = MISSING
     teams: ScaleTeamsSchema = field(default_factory=ScaleTeamsSchema)
     ways: List[str] = some_of(LEARN_WAYS, (), may_be_empty=True)  # the learning study's (docs/reproduce.md#the-learning-study)
-    # s: rta.filter_dt wherever the scale trains or tests one deputy with the filter (None: once a step; docs/filter.md)
-    filter_dt: Optional[float] = number(None, gt=0)
+    filter_dt: Optional[float] = number(None, gt=0)  # s: rta.filter_dt of its runs and tests (docs/filter.md)
 
 
 @dataclass
@@ -586,13 +588,11 @@ class ReproduceConfig(ProgressSchema):
         return overrides_relation(node, prefix, ("train_overrides", "launcher_overrides"))
 
 
-# train, evaluate and reproduce, one deputy's or a team's (the lab's: inspection.lab.schema)
 ENTRY_POINTS = {"train_config": TrainConfig, "evaluate_config": EvaluateConfig, "reproduce_config": ReproduceConfig}
 
 
 def register(schemas: dict | None = None) -> None:
-    """Store entry-point schemas (name -> schema; :data:`ENTRY_POINTS`) in Hydra's ConfigStore (again: replaced by
-    itself), where the primary configs' defaults lists name them, and the configs' resolvers (``runs``)."""
+    """Store ``schemas`` (name -> schema; :data:`ENTRY_POINTS`, the lab's in its own) in Hydra's ConfigStore, and the resolvers."""
     from hydra.core.config_store import ConfigStore
 
     register_resolvers()

@@ -138,3 +138,18 @@ def test_the_hold_refuses_what_it_cannot_protect():
     for bad in (0.0, -1.0, math.inf, True, "0.5"):
         with pytest.raises(ValueError, match="filter_dt must be None or a positive number of seconds"):
             SafetyFilter(filter_dt=bad)
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("value", ["3", "1e-300"])
+def test_a_filter_dt_that_does_not_divide_the_step_is_one_line_before_any_work(tmp_path, value):
+    import subprocess
+    import sys
+
+    run_dir = tmp_path / "run"
+    result = subprocess.run([sys.executable, "-m", "inspection.train", "+obs=none", "rta=on", f"rta.filter_dt={value}",
+                             f"hydra.run.dir={run_dir}"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
+    assert result.stderr.startswith(f"error: rta.filter_dt must divide env.dt=10.0 s into 1 to 1000 whole sub-steps, "
+                                    f"got {float(value)}"), result.stderr
+    assert not run_dir.exists()

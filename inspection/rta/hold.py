@@ -44,14 +44,19 @@ def hold_params(filter_dt: float, turn_rate: float = 0.0) -> CBFParams:
     return CBFParams(collision_radius=COLLISION_RADIUS + COLLISION_MARGIN, nu0=NU0 - speed_margin(filter_dt, turn_rate))
 
 
-def substeps(dt: float, filter_dt: float) -> int:
-    """The whole number of ``filter_dt`` sub-steps in ``dt``, at most MAX_SUBSTEPS (ValueError otherwise: a tiny
-    filter_dt would make one env step run for ever)."""
+def divides(dt: float, filter_dt: float) -> bool:
+    """Whether ``dt`` is a whole number of ``filter_dt`` sub-steps, 1 to MAX_SUBSTEPS (more would make one env step
+    run for ever)."""
     steps = round(dt / filter_dt) if filter_dt > 0 and dt / filter_dt < 2 * MAX_SUBSTEPS else 0
-    if not (1 <= steps <= MAX_SUBSTEPS and abs(steps * filter_dt - dt) <= 1e-9 * dt):
+    return 1 <= steps <= MAX_SUBSTEPS and abs(steps * filter_dt - dt) <= 1e-9 * dt
+
+
+def substeps(dt: float, filter_dt: float) -> int:
+    """The number of ``filter_dt`` sub-steps in ``dt`` (ValueError unless :func:`divides`)."""
+    if not divides(dt, filter_dt):
         raise ValueError(f"dt must be a whole number (1 to {MAX_SUBSTEPS}) of filter_dt > 0, got dt={dt!r}, "
                          f"filter_dt={filter_dt!r}")
-    return steps
+    return round(dt / filter_dt)
 
 
 def filtered_hold(rta, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor | None, dt: float,
