@@ -21,18 +21,6 @@ from inspection.constants import GROUP
 from inspection.env import InspectionEnv
 from inspection.transforms import observation_norm
 
-# the one lab noise a team refuses, and why (the schema says it before any work, the composition of a stored run too)
-LAB_NOISE_ON_A_TEAM = ("lab_noise=closed_loop flies one deputy's lab loop (LabInTheLoop measures the flat position and "
-                       f"velocity, a team's sit under its {GROUP!r} group); a team takes lab_noise=on or off")
-
-
-def flies_the_lab(spec) -> bool:
-    """Whether a ``lab_noise`` spec that is switched on is ``LabInTheLoop`` (one deputy's loop; named, not imported:
-    the lab is a floor above)."""
-    name = spec.get("_target_", "") if isinstance(spec, Mapping) else type(spec).__name__
-    return transform_enabled(spec) and str(name).rsplit(".", 1)[-1] == "LabInTheLoop"
-
-
 def transform_enabled(spec) -> bool:
     """Whether a transform spec (see the module doc) stands for a transform: not None, not ``enabled: false``."""
     if spec is None:
@@ -194,8 +182,6 @@ class Composition:
             check_plain_data(self.env, "env")
             for slot, spec in self.transforms.items():
                 check_stored(spec, slot)
-        if self.num_deputies is not None and flies_the_lab(self.transforms.get("lab_noise")):
-            raise ValueError(f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={self.transforms['lab_noise']!r}")
 
     @property
     def num_deputies(self) -> int | None:

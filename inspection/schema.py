@@ -29,7 +29,6 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, PENALTY_KINDS, TEAM_ALGORITHMS, TEAM_POLICIES
-from inspection.factory import LAB_NOISE_ON_A_TEAM, flies_the_lab
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.hold import MAX_SUBSTEPS, divides
@@ -445,9 +444,6 @@ class TrainConfig(RunSchema):
                     f"{node.rta.filter_dt}"]
         if node.team.num_deputies is None:
             return []
-        noise = node.transforms.get("lab_noise")
-        if flies_the_lab(noise):
-            return [f"{LAB_NOISE_ON_A_TEAM}, got lab_noise={OmegaConf.to_container(noise)}"]
         filtered, attitude = node.transforms.get("rta") or {}, TASKS[node.env.task].attitude
         if attitude and filtered.get("enabled", True) and (
                 filtered.get("mode") == "centralized" or str(node.learn.way) == "layer"):

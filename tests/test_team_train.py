@@ -416,8 +416,6 @@ def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_
     ("rta.mode=off", "error: rta.mode=off: the filter is switched off with rta=off; rta.mode is the team filter's, "
                      "one of [decentralized, centralized]"),
     ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0, got -10.0"),
-    ("lab_noise=closed_loop", "error: lab_noise=closed_loop flies one deputy's lab loop (LabInTheLoop measures the "
-                              "flat position and velocity, a team's sit under its 'deputies' group)"),
 ])
 def test_what_a_team_does_not_take_is_one_line_before_any_work(tmp_path, override, message):
     run_dir = tmp_path / "run"

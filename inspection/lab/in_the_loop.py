@@ -6,7 +6,10 @@ the deputy's exact reference (the step's start state and held thrust, CW propaga
 with ``estimator``, the lab estimator's two Kalman filters; they carry on across steps and restart where an env is
 reset. It writes ``measured_position`` / ``measured_velocity`` [B, 3] (space m, m/s: the filter's state, the
 estimate or the raw motion capture), ``estimate_std`` [B, 2] (with the estimator) and puts the controller's state
-into the observation. The lab RTA is off by default: training ranges beyond the aviary.
+into the observation. On a team env (the ``deputies`` group) the B·M quadrotors fly as one batch and the same keys sit
+inside the group, [B, M, ...], each deputy's own entries of its observation replaced (the teammates' relative ones
+stay the simulation's, as ``LabNoise``'s); the lab RTA then keeps them apart too. The lab RTA is off by default:
+training ranges beyond the aviary.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from inspection import dynamics
+from inspection.constants import GROUP
 from inspection.task import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab import quadrotor
 from inspection.lab.estimator import EstimatorParams, MocapKalman
@@ -49,7 +53,7 @@ class LabInTheLoop(Transform):
         if env_dt is not None and not (isinstance(env_dt, (int, float)) and math.isfinite(env_dt) and env_dt > 0):
             raise ValueError(f"env_dt must be None or a number of space seconds > 0, got {env_dt!r}")
         self.env_dt = None if env_dt is None else float(env_dt)
-        self.lab_rta = LabRTA(self.lab.lab_rta) if lab_rta else None
+        self._lab_rta_on, self.lab_rta = bool(lab_rta), None  # LabRTA, built at the first reset (a team's or not)
         self.observation_key = observation_key
         self._entries = {observation_size(v): observation_entries(v) for v in OBSERVATIONS}
         self.generator = torch.Generator()
@@ -59,6 +63,20 @@ class LabInTheLoop(Transform):
         self.vehicle = self.mocap = None
         self.filters = None  # (the filter's Kalman, the controller's) with the estimator
         self._estimates = None  # per filter: (position, velocity, std) of the step's last tick, lab units
+        self.group, self._shape = None, None  # GROUP on a team env; the deputies' batch shape, [B] or [B, M]
+
+    def _key(self, name: str):
+        return name if self.group is None else (self.group, name)
+
+    def _flat(self, tensordict: TensorDictBase, name: str) -> torch.Tensor:
+        """``name`` [B, n] or a team's [B, M, n] as the flat batch [B·M, n] float64 that the lab flies."""
+        value = tensordict[self._key(name)]
+        return value.reshape(-1, value.shape[-1]).to(F64)
+
+    def _paired_lab_rta(self, position, velocity, command) -> dict:
+        """The lab RTA on the flat batch's [N, 3] (lab units), a team's as its [B, M, 3] (kept apart too)."""
+        out = self.lab_rta(*(x.reshape(*self._shape, 3) for x in (position, velocity, command)))
+        return {**out, "acceleration": out["acceleration"].reshape(command.shape)}
 
     def ticks(self) -> int:
         """Lab ticks per env step (the env's dt over the tick's space seconds)."""
@@ -114,7 +132,7 @@ class LabInTheLoop(Transform):
         references, accelerations = lab_reference(states, thrust, self.scale, self.A, self.B)
         for reference, acceleration in zip(references, accelerations):
             tick = lab_tick(self.vehicle, self._last, reference, acceleration, self.lab, self.mocap, self.scale.lab_dt,
-                            self.generator, self.lab_rta)
+                            self.generator, None if self.lab_rta is None else self._paired_lab_rta)
             self.vehicle, self._last = tick.vehicle, tick.measured
             if self.estimator:
                 for kalman in self.filters:
@@ -123,28 +141,40 @@ class LabInTheLoop(Transform):
             self._estimates = [kalman.estimate() for kalman in self.filters]
 
     def _write(self, out: TensorDictBase) -> TensorDictBase:
+        shape = self._shape
         if self.estimator:
             position, velocity, std = self._estimates[0]
             filtered = self.scale.state_to_space(torch.cat([position, velocity], -1))
             controller = self.scale.state_to_space(torch.cat(self._estimates[-1][:2], -1))
             factor = torch.tensor([self.scale.position_scale, self.scale.position_scale / self.scale.time_scale],
                                   dtype=F64)
-            out.set("estimate_std", std * factor)
+            out.set(self._key("estimate_std"), (std * factor).reshape(*shape, 2))
         else:
             filtered = controller = self.scale.state_to_space(torch.cat(self._last, -1))
-        out.set("measured_position", filtered[:, :3])
-        out.set("measured_velocity", filtered[:, 3:])
+        out.set(self._key("measured_position"), filtered[:, :3].reshape(*shape, 3))
+        out.set(self._key("measured_velocity"), filtered[:, 3:].reshape(*shape, 3))
         if self.observation_key is not None:
-            entries = self._entries.get(out[self.observation_key].shape[-1], {})
-            substitute_state(out, entries, controller)
+            key = self._key(self.observation_key)
+            teammates = 6 * (shape[-1] - 1) if self.group is not None else 0  # deputy i's own vector comes first
+            entries = self._entries.get(out[key].shape[-1] - teammates, {})
+            substitute_state(out, entries, controller.reshape(*shape, 6), key)
         return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         self._tick_propagation()  # a step that is no whole number of ticks is refused here, before any step
-        start = torch.cat([tensordict_reset["position"], tensordict_reset["velocity"]], -1).to(F64)
-        mask = None if tensordict is None else tensordict.get("_reset", None)
+        self.group = GROUP if GROUP in tensordict_reset.keys() else None
+        self._shape = tensordict_reset[self._key("position")].shape[:-1]
+        if self.lab_rta is None and self._lab_rta_on:  # a team's quadrotors are kept apart too (M > 1)
+            self.lab_rta = LabRTA(self.lab.lab_rta, team=self.group is not None and self._shape[-1] > 1)
+        start = torch.cat([self._flat(tensordict_reset, "position"), self._flat(tensordict_reset, "velocity")], -1)
+        mask = None  # per env [B], from the root's or the group's flags, then per vehicle [B·M]
+        for key in ("_reset", (GROUP, "_reset")):
+            flags = None if tensordict is None else tensordict.get(key, None)
+            if flags is not None:
+                flags = flags.reshape(self._shape[0], -1).any(-1)
+                mask = flags if mask is None else mask | flags
         if mask is not None:
-            mask = mask.reshape(start.shape[0], -1).any(-1)
+            mask = mask.repeat_interleave(start.shape[0] // self._shape[0])
         self._start(self.scale.state_to_lab(start), mask)
         if self.estimator:  # at a start the estimate is the measured position, at rest (StateEstimator's)
             lab = self._last[0]
@@ -158,8 +188,8 @@ class LabInTheLoop(Transform):
         return self._write(tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        thrust = dynamics.clip_thrust(tensordict["action"].to(F64))  # what the deputy received
-        start = torch.cat([tensordict["position"], tensordict["velocity"]], -1).to(F64)
+        thrust = dynamics.clip_thrust(self._flat(tensordict, "action"))  # what the deputy received
+        start = torch.cat([self._flat(tensordict, "position"), self._flat(tensordict, "velocity")], -1)
         self._fly(start, thrust)
         return self._write(next_tensordict)
 
@@ -167,10 +197,15 @@ class LabInTheLoop(Transform):
         raise RuntimeError("LabInTheLoop flies the lab under env steps: use it in a TransformedEnv, not on a tensordict")
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        reference = observation_spec["position"]
+        team = GROUP in observation_spec.keys()
+        spec = observation_spec[GROUP] if team else observation_spec
+        reference = spec["position"]
         for key in ("measured_position", "measured_velocity"):
-            observation_spec[key] = Unbounded(shape=reference.shape, dtype=F64, device=reference.device)
+            spec[key] = Unbounded(shape=reference.shape, dtype=F64, device=reference.device)
         if self.estimator:
             shape = (*reference.shape[:-1], 2)
-            observation_spec["estimate_std"] = Unbounded(shape=shape, dtype=F64, device=reference.device)
+            spec["estimate_std"] = Unbounded(shape=shape, dtype=F64, device=reference.device)
+        if team:  # the keys torchrl checks a step's output against
+            self.in_keys = [(GROUP, "position"), (GROUP, "velocity")]
+            self.out_keys = [(GROUP, k if isinstance(k, str) else k[-1]) for k in self.out_keys]
         return observation_spec
