@@ -22,7 +22,7 @@ import logging
 import math
 import re
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +30,7 @@ import hydra
 import numpy as np
 import torch
 import yaml
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from inspection import plots, schema
@@ -64,7 +65,7 @@ class EvaluationSettings:
       ``max_steps`` wins over ``env["max_steps"]``.
     - ``transforms``: slot -> spec replacing those slots; others keep the run's own.
     - ``rta``: settings of ``inspection.rta.transform.SETTINGS`` (:func:`team_settings`); ``rta_spec``: the RTA-on
-      ``SafetyFilter`` spec (state keys default to the run's own ``rta`` slot's).
+      ``SafetyFilter`` spec (state keys default to the run's own ``rta`` slot's; without ``filter_dt``, its hold).
     - ``trusted``: build whatever the stored compositions name (:func:`inspection.checkpoint.load_policy`).
     - ``select_unfinished``: the selection may pick unfinished runs. ``ship``: folder for the selected NNCs
       (:func:`inspection.export.ship_selected`; tracked files replaced only with ``ship_overwrite``).
@@ -120,9 +121,11 @@ class EvaluationSettings:
         env.update({} if self.max_steps is None else {"max_steps": self.max_steps})
         spec = {**dict(self.rta_spec), "enabled": rta != "off", **({"mode": rta} if team and rta != "off" else {})}
         own = stored.transforms.get("rta")
-        if rta != "off" and not self.transforms and isinstance(own, Mapping):
-            # every transform of the run is kept: filter the state its own filter read (measured, with lab noise)
-            spec = {**{k: own[k] for k in ("position_key", "velocity_key") if k in own}, **spec}
+        if rta != "off" and isinstance(own, Mapping):
+            # the filter's period its policy trained with; every transform of the run kept: the state its filter read
+            kept = [] if "filter_dt" in self.rta_spec else ["filter_dt"]
+            kept += [] if self.transforms else ["position_key", "velocity_key"]
+            spec = {**{k: own[k] for k in kept if k in own}, **spec}
         return stored.replace(env, **dict(self.transforms), rta=spec)
 
 
@@ -299,17 +302,19 @@ def _csv(rows: Sequence[Mapping]) -> str:
     return out.getvalue()
 
 
-def settings_from_config(cfg: DictConfig) -> EvaluationSettings:
+def settings_from_config(cfg: DictConfig, given: Collection[str] = ()) -> EvaluationSettings:
     """The CLI's settings: the env group's env and no lab noise (the paper's), or each run's own env and
     lab noise with ``in_training_env=true``; a lab_noise group that is on replaces the run's in either case.
-    The rta group is the RTA-on mode's filter; ``rta=off`` drops that mode."""
+    The rta group is the RTA-on mode's filter; ``rta=off`` drops that mode; its ``filter_dt`` each run's own unless
+    ``given`` (the command line's keys) holds ``rta.filter_dt``."""
     rta_spec = OmegaConf.to_container(cfg.rta, resolve=True)
+    rta_spec = {k: v for k, v in rta_spec.items() if k != "enabled" and (k != "filter_dt" or "rta.filter_dt" in given)}
     noise = OmegaConf.to_container(cfg.lab_noise, resolve=True)
     keep_own_noise = cfg.in_training_env and not transform_enabled(noise)
-    modes = [m for m in cfg.rta_settings if transform_enabled(rta_spec) or m == "off"]
+    modes = [m for m in cfg.rta_settings if cfg.rta.enabled or m == "off"]
     return EvaluationSettings(
         episodes=cfg.episodes, seed=cfg.seed, rta=tuple(modes),
-        rta_spec={k: v for k, v in rta_spec.items() if k != "enabled"},
+        rta_spec=rta_spec,
         transforms={} if keep_own_noise else {"lab_noise": noise},
         env=None if cfg.in_training_env else OmegaConf.to_container(cfg.env, resolve=True),
         max_steps=cfg.max_steps, obs=cfg.obs, record=cfg.record, figures=cfg.figures, export=cfg.export,
@@ -443,7 +448,8 @@ def main(cfg: DictConfig) -> None:
     with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
         cfg = schema.checked(cfg, schema.EvaluateConfig)
         torch.set_num_threads(int(cfg.num_threads))
-        result = evaluate_runs(cfg.run, settings_from_config(cfg))
+        given = {override.split("=", 1)[0].lstrip("+~") for override in HydraConfig.get().overrides.task}
+        result = evaluate_runs(cfg.run, settings_from_config(cfg, given))
     if result["team_folder"] is not None:
         print(result["team_table"])
         print(f"wrote {shown(result['team_folder'])} (team_table.md, team_runs.csv) and */{result['team_folder'].name}/ "

@@ -1,0 +1,68 @@
+"""A run trained with the filter inside the hold (``rta.filter_dt``) is evaluated with that hold unless the command line
+says otherwise (``rta.filter_dt=null``: once a step), read from the env the evaluation builds and from what it writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from inspection import CONFIG_DIR, evaluate, schema
+from inspection.checkpoint import load_checkpoint, read_policy
+from inspection.rta.transform import safety_filter_of
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["+obs=none", "rta=on", "rta.filter_dt=0.5", "ppo=fast", "ppo.num_envs=8", "ppo.batch_size=64",
+        "ppo.minibatch_size=64", "ppo.epochs=1", "train.total_steps=64", "train.eval_episodes=2", "env.max_steps=12",
+        "progress=false", "num_threads=1"]
+
+
+def run_module(module: str, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", module, *args], env=env, capture_output=True, text=True,
+                            timeout=300, cwd=REPO)
+    assert result.returncode == 0, f"{module} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("hold") / "run"
+    result = run_module("inspection.train", *TINY, "progress_every=0.001", f"hydra.run.dir={run_dir}")
+    return run_dir, result
+
+
+def built_filter(run_dir: Path, *overrides: str):
+    """The RTA-on env :mod:`inspection.evaluate` builds for the run, reset: its SafetyFilter and base env."""
+    schema.register()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = schema.checked(compose("evaluate", overrides=[f"run={run_dir}", *overrides]), schema.EvaluateConfig)
+    settings = evaluate.settings_from_config(cfg, {o.split("=", 1)[0] for o in overrides})
+    env = evaluate._env(read_policy(load_checkpoint(run_dir)), "on", settings)
+    env.reset()
+    return safety_filter_of(env), env.base_env
+
+
+@pytest.mark.integration
+def test_the_evaluation_flies_the_runs_hold_unless_told_otherwise(trained):
+    run_dir, _ = trained
+    inherited, base = built_filter(run_dir)
+    assert inherited.filter_dt == 0.5 and base.hold_filter is not None  # the env's step is filtered every 0.5 s
+    once, base = built_filter(run_dir, "rta.filter_dt=null")
+    assert once.filter_dt is None and base.hold_filter is None  # once a step, at the state read
+    assert built_filter(run_dir, "rta.filter_dt=1.0")[0].filter_dt == 1.0
+
+    def evaluated(*overrides: str, folder: str):
+        run_module("inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=20", "figures=false", "export=false",
+                   "progress=false", f"folder={folder}", *overrides, f"hydra.run.dir={run_dir.parent / folder}")
+        written = json.loads((run_dir / folder / "metrics.json").read_text())["composition_eval"]
+        assert written["off"]["transforms"]["rta"]["enabled"] is False
+        return written["on"]["transforms"]["rta"].get("filter_dt")
+
+    assert evaluated(folder="inherited") == 0.5
+    assert evaluated("rta.filter_dt=null", folder="once") is None
