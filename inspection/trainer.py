@@ -1,10 +1,9 @@
-"""The training loop of one run (docs/training.md): its config checks and resume rules, the run's facts
-(:class:`Run`), what differs between one deputy and a team (a :class:`Recipe`: the env and networks, the episodes
-logged, the checkpoint's fields, the final evaluation; :class:`OneDeputy`, ``inspection.team.train.Team``), collection
-and update (:func:`collect_and_update`, PPO from :mod:`inspection.ppo`), TensorBoard (:func:`open_writer`,
-:func:`log_iteration`), checkpoints (:func:`write_checkpoint`, :func:`restore`), stops at safe points, and the Hydra
-job around it (:func:`launch`). Entry points: :mod:`inspection.train`, :mod:`inspection.population`.
-
+"""The training loop of one run (docs/training.md): its config checks and resume rules, the run's facts (:class:`Run`),
+what differs between one deputy and a team (a :class:`Recipe`: the env and networks, the episodes logged, the
+checkpoint's fields, the final evaluation; :class:`OneDeputy`, ``inspection.team.train.Team``), collection and update
+(:func:`collect_and_update`, PPO from :mod:`inspection.ppo`; the off-policy learners' step :mod:`inspection.sac`),
+TensorBoard (:func:`open_writer`, :func:`log_iteration`), checkpoints (:func:`write_checkpoint`, :func:`restore`), stops
+at safe points, the Hydra job around it (:func:`launch`). Entry points: :mod:`inspection.train`, :mod:`inspection.population`.
 Semantics and why: docs/training.md#what-a-run-writes, docs/training.md#stopping-and-going-on.
 """
 
@@ -31,10 +30,10 @@ from inspection.factory import Composition
 from inspection.networks import HIDDEN, DeterministicPolicy, policy_network, stochastic_actor, value_network, value_operator
 from inspection.ppo import Learner, group_key, make_learner, ppo_update, update_kl_coeff, explained_variance
 from inspection.progress import Progress
-from inspection.rollout import episode_metrics, evaluate, summarize
+from inspection.rollout import episode_metrics, run_episodes, summarize
 from inspection.schema import ConfigError
 from inspection.task import AdaptiveDeltaVScale
-from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series, write_hparams
+from inspection.tensorboard import EVAL_TAGS, TRAIN_EVAL_PREFIX, write_episode_series, write_hparams
 
 log = logging.getLogger(__name__)
 
@@ -104,12 +103,9 @@ def resumed_config(cfg: DictConfig, checkpoint: dict, overrides: list[str]) -> D
 
 
 def _flat(config, prefix: str = "") -> dict:
-    if isinstance(config, dict):
-        out = {}
-        for key, value in config.items():
-            out.update(_flat(value, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: config}
+    if not isinstance(config, dict):
+        return {prefix[:-1]: config}
+    return {k: v for key, value in config.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
 
 
 def config_differences(cfg: DictConfig, checkpoint: dict) -> list[str]:
@@ -198,11 +194,16 @@ def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict,
         writer.add_scalar(tag, scalar, step)
 
 
-def final_evaluation(policy: DeterministicPolicy, episodes: int, seed: int, device, writer: SummaryWriter) -> dict:
-    """``episodes`` deterministic episodes in the run's own env (its composition) from the env seed ``seed``,
-    written as ``train_eval/`` series; returns their summary (means and stds)."""
-    metrics = evaluate(policy, policy.composition.build(episodes, device=device, seed=seed))
-    write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics)
+def final_evaluation(policy, env, run: Run, writer: SummaryWriter, label: str, keys=EVAL_TAGS) -> dict:
+    """A deterministic episode of ``policy`` in each of ``env``'s sub-envs, its steps a progress line as training's
+    (``label``; rate, ETA), written as ``train_eval/`` series of ``keys``; returns their summary (means and stds)."""
+    steps = env.base_env.max_steps
+    progress = Progress(steps, f"{label}, deterministic eval", setting=run.cfg.progress, every=run.cfg.progress_every,
+                        logger=log)
+    metrics = run_episodes(policy, env, 0, progress.update)[0]
+    progress.update(steps - progress.done)  # the steps left after every episode ended
+    progress.close()
+    write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys)
     return summarize(metrics)
 
 
@@ -313,8 +314,8 @@ class OneDeputy:
 
     def evaluate(self, actor_net: torch.nn.Module, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
         episodes = run.cfg.train.eval_episodes
-        result = final_evaluation(DeterministicPolicy(actor_net, self.composition), episodes,
-                                  run.cfg.train.eval_seed, run.device, writer)
+        env = self.make_env(episodes, run.device, run.cfg.train.eval_seed)
+        result = final_evaluation(DeterministicPolicy(actor_net, self.composition), env, run, writer, self.label)
         return result, (f"deterministic eval over {episodes} episodes: reward {result['reward']:.2f} ± "
                         f"{result['reward_std']:.2f}, n_p {result['num_inspected']:.1f} ± "
                         f"{result['num_inspected_std']:.1f}, ΔV {result['delta_v']:.1f} ± {result['delta_v_std']:.1f} "
@@ -383,10 +384,9 @@ def open_writer(run: Run, collected: int, resumed: bool, hparams=write_hparams) 
 
 def progress_fields(episodes: dict, means: dict) -> dict:
     """What a progress line shows of an iteration: its ended episodes' means (none ended: nothing) and the KL."""
-    if not episodes["reward"].numel():
-        return {}
-    return {"reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
-            "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
+    return {} if not episodes["reward"].numel() else {
+        "reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
+        "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
 
 
 def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, progress: Progress, data,

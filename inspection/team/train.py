@@ -20,12 +20,11 @@ from inspection.constants import TEAM_ALGORITHMS
 from inspection.env import GROUP
 from inspection.factory import Composition
 from inspection.ppo import Learner, make_learner
-from inspection.rollout import run_episodes, summarize
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
-from inspection.tensorboard import TRAIN_EVAL_PREFIX, write_episode_series
-from inspection.trainer import OneDeputy, Run, finished_episodes
+from inspection.tensorboard import TRAIN_EVAL_PREFIX
+from inspection.trainer import OneDeputy, Run, final_evaluation, finished_episodes
 
 # the team metrics of inspection.rollout.episode_metrics that the curves show (min_pair_distance only for M > 1)
 TEAM_TAGS = ("reward", "num_inspected", "delta_v", "success", "crash", "deputy_collision", "out_of_bounds", "length",
@@ -96,9 +95,7 @@ class Team(OneDeputy):
         """``train.eval_episodes`` deterministic team episodes in the run's own env, its filter too."""
         episodes = run.cfg.train.eval_episodes
         env = self.make_env(episodes, run.device, run.cfg.train.eval_seed)
-        metrics, _ = run_episodes(deterministic_team_policy(actor_net), env)
-        write_episode_series(writer, TRAIN_EVAL_PREFIX, metrics, keys=self.tags)
-        result = summarize(metrics)
+        result = final_evaluation(deterministic_team_policy(actor_net), env, run, writer, self.label, self.tags)
         return result, (
             f"deterministic eval over {episodes} team episodes: reward {result['reward']:.2f} ± "
             f"{result['reward_std']:.2f}, team n_p {result['num_inspected']:.1f} ± {result['num_inspected_std']:.1f}, "

@@ -1,10 +1,12 @@
-"""A run trained with the filter inside the hold (``rta.filter_dt``) is evaluated with that hold unless the command line
+"""A tiny run's evaluations: the trainer's closing one speaks as training does (progress lines with rate and ETA, piped);
+a run trained with the filter inside the hold (``rta.filter_dt``) is evaluated with that hold unless the command line
 says otherwise (``rta.filter_dt=null``: once a step), read from the env the evaluation builds and from what it writes."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +37,17 @@ def trained(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("hold") / "run"
     result = run_module("inspection.train", *TINY, "progress_every=0.001", f"hydra.run.dir={run_dir}")
     return run_dir, result
+
+
+@pytest.mark.integration
+def test_the_closing_evaluation_prints_its_progress_with_rate_and_eta(trained):
+    """Piped (no terminal: log lines, not a bar), every 1 ms: the 12 steps of the closing evaluation's episodes."""
+    out = trained[1].stdout.splitlines()
+    lines = [line for line in out if "train obs=none seed=0, deterministic eval: " in line]
+    step = r"deterministic eval: (\d+)/12 steps \((\d+) %\), [0-9.e+]+ steps/s, "
+    assert any(re.search(step + r"ETA \d+ s$", line) for line in lines), out[-20:]
+    assert re.search(step + r"took \d+ s$", lines[-1]) and "12/12 steps (100 %)" in lines[-1], lines
+    assert "deterministic eval over 2 episodes" in out[out.index(lines[-1]) + 1]  # then the closing line
 
 
 def built_filter(run_dir: Path, *overrides: str):
