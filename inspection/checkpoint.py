@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from inspection.constants import OFF_POLICY_LEARNERS
 from inspection.task import OBS_VARIANTS, action_size, check_choice
 from inspection.factory import Composition, UntrustedSpec
 from inspection.networks import DeterministicPolicy, policy_network, squashed
@@ -47,7 +48,7 @@ class Checkpoint:
     rng: dict | None = None
     env_state: dict | None = None  # the trainer's act3 Δv curriculum (AdaptiveDeltaVScale.state_dict)
     lagrangian: dict | None = None  # learn=lagrangian: inspection.lagrangian.Lagrangian.state_dict
-    replay: dict | None = None  # learn.learner=sac: the replay buffer, oldest first (inspection.sac)
+    replay: dict | None = None  # learn.learner=sac | td3: the replay buffer, oldest first (inspection.sac)
     num_deputies: int | None = None  # None: one deputy; else a team's, with the three fields below
     policy: str | None = None  # shared | per_deputy
     algorithm: str | None = None  # mappo | ippo
@@ -262,7 +263,7 @@ def read_policy(checkpoint: Mapping, obs: str | None = None, *, clip: bool = Tru
                                       tuple(checkpoint["hidden"]))
     else:
         network = policy_network(variant, tuple(checkpoint["hidden"]))
-        if ((checkpoint["config"] or {}).get("learn") or {}).get("learner") == "sac":  # a tanh-squashed Gaussian's
+        if ((checkpoint["config"] or {}).get("learn") or {}).get("learner") in OFF_POLICY_LEARNERS:  # box·tanh(loc)
             network = squashed(network, action_size(variant))
     network.requires_grad_(False)
     try:

@@ -14,6 +14,7 @@ TEAM_ALGORITHMS = {"mappo": "centralized", "ippo": "per_deputy"}  # the algorith
 # how training learns with the safety filter (conf/learn, docs/training.md): env (the filter in the env, PPO on the
 # proposal) | replace (PPO on the executed action) | layer (the filter inside the actor) | lagrangian (no filter: PPO-Lagrangian)
 LEARN_WAYS = ("env", "replace", "layer", "lagrangian")
+OFF_POLICY_LEARNERS = ("sac", "td3")  # learn.learner beside ppo (inspection.sac): one deputy, box·tanh(loc) policies
 PENALTY_KINDS = ("norm", "count")  # replace's intervention penalty: -c ||u_safe - u_des|| | -c per intervention
 
 # what ``${inspection.const:NAME}`` may read: names, not code

@@ -90,7 +90,7 @@ def action_box(size: int) -> torch.Tensor:
 
 
 class Squash(nn.Module):
-    """A tanh-squashed Gaussian's deterministic action (``learn.learner=sac``): [..., 2a] -> box · tanh(the first a),
+    """An off-policy policy's deterministic action (``learn.learner=sac | td3``): [..., 2a] -> box · tanh(the first a),
     the rest as it is; holds no weights, so a squashed network's ``state_dict`` is its MLP's."""
 
     def __init__(self, size: int):

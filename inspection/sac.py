@@ -1,25 +1,32 @@
-"""SAC, the trainer's off-policy learner (``learn.learner=sac``, one deputy; docs/training.md#ways-to-learn-with-the-filter):
-torchrl's ``SACLoss`` on a tanh-squashed Gaussian actor, two critics with soft-updated targets, a torchrl replay buffer.
+"""The trainer's off-policy learners (``learn.learner=sac | td3``, one deputy; docs/training.md#ways-to-learn-with-the-filter),
+one code with a table of what differs (:data:`ALGORITHMS`): torchrl's ``SACLoss`` on a tanh-squashed Gaussian actor, or
+``TD3Loss`` on the deterministic actor box·tanh(loc) explored with Gaussian noise (target policy smoothing, the actor
+and the targets updated every ``sac.policy_delay`` critic steps); two critics with soft-updated targets, a torchrl
+replay buffer.
 
-With ``learn=layer`` (SP-RL, Markgraf et al., arXiv 2509.12833) the reparameterized sample a is projected by the env's
+With ``learn=layer`` (SP-RL, Markgraf et al., arXiv 2509.12833) the actor's action a is projected by the env's
 own filter: the env receives proj(a) (its filter stays behind, idempotent), and the critics read Q(s, proj(a)),
-the projection inside the critic's module (:class:`ProjectedQ`), so SACLoss's actor loss α log π(a|s) − min Q(s, proj(a))
-reaches the actor through the QP's active set, and its target r + γ(1 − terminated)(min Q'(s', proj(a')) −
-α log π(a'|s')) uses the next state's projection. ``learn.alias_penalty`` c adds c·‖a − proj(a)‖² on a fresh sample.
+the projection inside the critic's module (:class:`ProjectedQ`), so the actor loss (SAC: α log π(a|s) − min Q(s,
+proj(a)); TD3: −Q₁(s, proj(a))) reaches the actor through the QP's active set, and the target (SAC: r + γ(1 −
+terminated)(min Q'(s', proj(a')) − α log π(a'|s')); TD3: r + γ(1 − terminated) min Q'(s', proj(clip(a'(s') + ε)))) uses
+the next state's projection. ``learn.alias_penalty`` c adds c·‖a − proj(a)‖² (SAC: a fresh sample; TD3: a(s)).
 With ``learn=env`` (SE-RL) there is no projection: the env's filter corrects a, the critics read the proposal.
 
-Collection, budget, checkpoints, stops and resume are :mod:`inspection.trainer`'s (:class:`OneDeputySAC` is its
-recipe, :func:`sac_iteration` its step): each iteration collects ``ppo.batch_size`` steps from ``ppo.num_envs`` envs
-into the buffer, then takes ``sac.updates_per_step`` gradient steps per env step once ``sac.warmup_steps`` are in.
+Collection, budget, checkpoints, stops and resume are :mod:`inspection.trainer`'s (:class:`OneDeputyOffPolicy` is its
+recipe, :func:`off_policy_iteration` its step): each iteration collects ``ppo.batch_size`` steps from ``ppo.num_envs``
+envs into the buffer, then takes ``sac.updates_per_step`` gradient steps per env step once ``sac.warmup_steps`` are in.
 TensorBoard: ``episode/*``, ``loss/{actor, critic, alpha, alias}``, ``train/{alpha, entropy, updates, buffer_size,
-learning_rate}``, ``perf/*``; the checkpoint's ``value`` is the loss module's state (critics, targets, α).
+learning_rate}``, ``perf/*``; the checkpoint's ``value`` is the loss module's state (critics, targets, SAC's α, TD3's
+target actor).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -28,7 +35,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import LossModule, SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
 from inspection.networks import SafetyLayer, action_box, mlp, policy_network, squashed
 from inspection.rta.transform import safety_filter_of
@@ -70,48 +77,114 @@ def critic(network: nn.Module, layer: SafetyLayer | None = None) -> ValueOperato
     return ValueOperator(ProjectedQ(network, layer), in_keys=keys)
 
 
+class TanhLoc(nn.Module):
+    """TD3's deterministic actor: ``observation`` [N, n] -> box · tanh(the policy MLP's first a outputs) [N, a] (its
+    log-std half unused: the checkpoint is a SAC run's); the filter's state it is handed rides along to the critics."""
+
+    def __init__(self, network: nn.Module, box: torch.Tensor):
+        super().__init__()
+        self.network = network
+        self.register_buffer("box", box, persistent=False)
+
+    def forward(self, observation: torch.Tensor, *state: torch.Tensor) -> torch.Tensor:
+        return self.box * torch.tanh(self.network(observation)[..., :self.box.numel()])
+
+
+def sac_parts(actor_net: nn.Module, q: ValueOperator, box: torch.Tensor, sac, layer) -> tuple:
+    actor = tanh_actor(actor_net, box)
+    return actor, SACLoss(actor, q, num_qvalue_nets=2, loss_function="l2", target_entropy=-float(box.numel()))
+
+
+def td3_parts(actor_net: nn.Module, q: ValueOperator, box: torch.Tensor, sac, layer) -> tuple:
+    """The deterministic actor (reading the filter's state under a layer: TD3Loss hands the critics only the actor's
+    inputs) and TD3Loss, its target noise N(0, (``sac.policy_noise``·box)²) clipped to ±``sac.noise_clip``·box; under a
+    layer the two critics in a loop, not vmap (which hands the QP batched states it cannot check)."""
+    actor = TensorDictModule(TanhLoc(actor_net, box), in_keys=["observation", *(layer.keys if layer else ())],
+                             out_keys=["action"])
+    return actor, TD3Loss(actor, q, bounds=(-box, box), num_qvalue_nets=2, policy_noise=sac.policy_noise * box,
+                          noise_clip=sac.noise_clip * box, loss_function="l2", deactivate_vmap=layer is not None)
+
+
+def td3_explore(actor: TensorDictModule, box: torch.Tensor, sac, tensordict) -> torch.Tensor:
+    """a(s) + N(0, (``sac.exploration_noise``·box)²), clipped to the box."""
+    action = actor(tensordict.select(*actor.in_keys)).get("action")
+    return (action + torch.randn_like(action) * sac.exploration_noise * box).clamp(-box, box)
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """What differs between the off-policy learners: ``parts`` (actor MLP, critic, box, sac config, layer) -> (actor,
+    loss), ``explore`` (actor, box, sac config, tensordict) -> collection's action a, ``act`` (actor, batch) -> the
+    differentiable a the alias penalty reads, the actor's losses (``actor_losses``, summed with ``loss_qvalue`` on the
+    steps that update the actor and the targets: every ``delay(sac)``-th) and the scalars logged."""
+    parts: Callable
+    explore: Callable
+    act: Callable
+    actor_losses: tuple[str, ...]
+    stats: tuple[str, ...]
+    delay: Callable
+
+
+ALGORITHMS = {
+    "sac": Algorithm(sac_parts, lambda actor, box, sac, td: actor(td.select("observation")).get("action"),
+                     lambda actor, batch: actor.get_dist(batch.select("observation")).rsample(),
+                     ("loss_actor", "loss_alpha"), ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"),
+                     lambda sac: 1),
+    "td3": Algorithm(td3_parts, td3_explore, lambda actor, batch: actor(batch.select(*actor.in_keys)).get("action"),
+                     ("loss_actor",), ("loss_actor", "loss_qvalue"), lambda sac: sac.policy_delay),
+}
+
+
 class Sampling:
-    """Collection's actions: the actor's sample a (uniform in the box while ``learner.collected`` is below
+    """Collection's actions: the algorithm's ``explore`` (uniform in the box while ``learner.collected`` is below
     ``warmup``), through the layer when there is one; writes ``action`` (what the env receives) and
     ``action_proposed`` (a)."""
 
-    def __init__(self, actor: ProbabilisticActor, box: torch.Tensor, layer: SafetyLayer | None, warmup: int):
-        self.actor, self.box, self.layer, self.warmup, self.learner = actor, box, layer, warmup, None
+    def __init__(self, explore: Callable, box: torch.Tensor, layer: SafetyLayer | None, warmup: int):
+        self.explore, self.box, self.layer, self.warmup, self.learner = explore, box, layer, warmup, None
 
     def __call__(self, tensordict):
         if self.learner.collected < self.warmup:
             shape = tensordict.get("observation").shape[:-1]
             proposed = (2 * torch.rand(*shape, self.box.numel(), device=self.box.device) - 1) * self.box
         else:
-            proposed = self.actor(tensordict.select("observation")).get("action")
+            proposed = self.explore(tensordict)
         tensordict.set("action_proposed", proposed)
         tensordict.set("action", proposed if self.layer is None else self.layer(proposed, tensordict))
         return tensordict
 
 
 @dataclass
-class SACLearner:
-    """What SAC trains and the trainer's checkpoint saves (the fields :func:`inspection.trainer.training_state` and
-    ``restore`` read): ``value_net`` is the ``SACLoss`` (both critics, their targets, α; its ``state_dict``), one Adam
-    on all of them (each loss reaches only its own parameters, so one Adam at one lr is three)."""
+class OffPolicyLearner:
+    """What an off-policy learner trains and the trainer's checkpoint saves (the fields
+    :func:`inspection.trainer.training_state` and ``restore`` read): ``value_net`` is the loss module (both critics,
+    their targets, SAC's α, TD3's target actor; its ``state_dict``), one Adam on all of them (each loss reaches only its
+    own parameters, so one Adam at one lr is three; a TD3 step that leaves the actor out leaves its Adam state as it
+    is)."""
     env: object
     actor_net: nn.Module
-    actor: ProbabilisticActor
-    value_net: SACLoss
+    actor: TensorDictModule
+    value_net: LossModule
     optimizer: torch.optim.Optimizer
     target: SoftUpdate
     buffer: TensorDictReplayBuffer
     sampling: Sampling
     layer: SafetyLayer | None
     sac: object  # the sac config node
+    algorithm: Algorithm
     alias_penalty: float = 0.0
-    kl_coeff: float = 0.0  # the checkpoint's field; SAC has none
+    kl_coeff: float = 0.0  # the checkpoint's field; none here
     collected: int = 0
     iteration: int = 0
     curriculum: AdaptiveDeltaVScale | None = None
 
+    def critic_steps(self) -> int:
+        """The critics' gradient steps so far: Adam's count of a critic parameter (restored with it on resume)."""
+        state = self.optimizer.state.get(next(iter(self.value_net.qvalue_network_params.values(True, True))))
+        return int(state["step"]) if state else 0
+
     def lagrangian_state(self) -> None:
-        return None  # the checkpoint's lagrangian field: SAC has no multiplier
+        return None  # the checkpoint's lagrangian field: no multiplier here
 
     def replay_state(self) -> dict:
         """The buffer's transitions oldest first (as plain tensors): extended into an empty buffer they are the same
@@ -133,25 +206,24 @@ REPLAY_KEYS = ("observation", "action")
 NEXT_KEYS = ("observation", "reward", "terminated", "done")
 
 
-def make_sac_learner(env, actor_net: nn.Module, critic_net: nn.Module, sac, learn, obs: str) -> SACLearner:
-    """The :class:`SACLearner` of the built networks (the policy MLP, a critic's MLP: SACLoss draws the second critic)
-    on ``env``, with a layer of its filter under ``learn.way=layer``."""
+def make_off_policy_learner(env, actor_net: nn.Module, critic_net: nn.Module, sac, learn, obs: str) -> OffPolicyLearner:
+    """The :class:`OffPolicyLearner` of ``learn.learner`` (sac without it) for the built networks (the policy MLP, a
+    critic's MLP: the loss draws the second critic) on ``env``, with a layer of its filter under ``learn.way=layer``."""
     layer = None
     if learn.way == "layer":
         safety_filter = safety_filter_of(env)
         if safety_filter is None:
             raise ValueError("learn.way=layer learns with the env's safety filter, which is off: add rta=on")
         layer = SafetyLayer(safety_filter, learn.alias_penalty)
-    box = action_box(action_size(obs)).to(env.device)
-    actor = tanh_actor(actor_net, box)
-    loss = SACLoss(actor, critic(critic_net, layer), num_qvalue_nets=2, loss_function="l2", target_entropy=-float(box.numel()))
+    box, algorithm = action_box(action_size(obs)).to(env.device), ALGORITHMS[learn.get("learner", "sac")]
+    actor, loss = algorithm.parts(actor_net, critic(critic_net, layer), box, sac, layer)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=sac.gamma)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(sac.buffer_size, device=env.device),
                                     batch_size=sac.batch_size)
-    sampling = Sampling(actor, box, layer, sac.warmup_steps)
-    learner = SACLearner(env, actor_net, actor, loss, torch.optim.Adam(loss.parameters(), lr=sac.lr),
-                         SoftUpdate(loss, tau=sac.tau), buffer, sampling, layer, sac,
-                         alias_penalty=float(learn.alias_penalty), curriculum=AdaptiveDeltaVScale(env.device))
+    sampling = Sampling(functools.partial(algorithm.explore, actor, box, sac), box, layer, sac.warmup_steps)
+    learner = OffPolicyLearner(env, actor_net, actor, loss, torch.optim.Adam(loss.parameters(), lr=sac.lr),
+                               SoftUpdate(loss, tau=sac.tau), buffer, sampling, layer, sac, algorithm,
+                               alias_penalty=float(learn.alias_penalty), curriculum=AdaptiveDeltaVScale(env.device))
     sampling.learner = learner
     return learner
 
@@ -166,19 +238,21 @@ def transitions(data, layer: SafetyLayer | None) -> TensorDict:
     return out
 
 
-def alias(learner: SACLearner, batch) -> torch.Tensor:
-    """mean ‖a − proj(a)‖² over a fresh reparameterized sample a of the actor at the batch's states."""
-    proposed = learner.actor.get_dist(batch.select("observation")).rsample()
+def alias(learner: OffPolicyLearner, batch) -> torch.Tensor:
+    """mean ‖a − proj(a)‖² over the actor's differentiable action a at the batch's states (SAC: a fresh sample)."""
+    proposed = learner.algorithm.act(learner.actor, batch)
     return ((proposed - learner.layer(proposed, batch)) ** 2).sum(-1).mean()
 
 
-def sac_update(learner: SACLearner) -> dict[str, torch.Tensor]:
-    """One gradient step on a batch drawn from the buffer, then the targets' soft update; the step's losses."""
-    batch = learner.buffer.sample()
+def off_policy_update(learner: OffPolicyLearner) -> dict[str, torch.Tensor]:
+    """One gradient step on a batch drawn from the buffer: the critics', and on every ``delay``-th step (SAC: each) the
+    actor's (its alias penalty too) and the targets' soft update; the step's losses."""
+    algorithm, batch = learner.algorithm, learner.buffer.sample()
+    acting = learner.critic_steps() % algorithm.delay(learner.sac) == 0
     out = learner.value_net(batch)
-    loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-    stats = {key: out[key].detach() for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")}
-    if learner.layer is not None:
+    loss = out["loss_qvalue"] + (sum(out[key] for key in algorithm.actor_losses) if acting else 0.0)  # no grad: Adam skips
+    stats = {key: out[key].detach() for key in algorithm.stats}
+    if learner.layer is not None and acting:
         stats["alias"] = alias(learner, batch)
         if learner.alias_penalty > 0:
             loss = loss + learner.alias_penalty * stats["alias"]
@@ -186,7 +260,8 @@ def sac_update(learner: SACLearner) -> dict[str, torch.Tensor]:
     learner.optimizer.zero_grad()
     loss.backward()
     learner.optimizer.step()
-    learner.target.step()
+    if acting:
+        learner.target.step()
     return stats
 
 
@@ -194,8 +269,8 @@ TAGS = {"loss_actor": "loss/actor", "loss_qvalue": "loss/critic", "loss_alpha": 
         "alpha": "train/alpha", "entropy": "train/entropy"}
 
 
-def sac_iteration(learner: SACLearner, run, recipe, writer, progress, data, collect_s: float) -> dict:
-    """The trainer's step for SAC: a collected batch ``data`` [B, T] into the buffer, the iteration's gradient steps
+def off_policy_iteration(learner: OffPolicyLearner, run, recipe, writer, progress, data, collect_s: float) -> dict:
+    """The trainer's step for an off-policy learner: a collected batch ``data`` [B, T] into the buffer, the iteration's gradient steps
     (none before ``sac.warmup_steps``), its TensorBoard scalars and progress line. Returns the means."""
     tick = time.perf_counter()
     episodes, scalars = recipe.episodes(data)
@@ -203,7 +278,7 @@ def sac_iteration(learner: SACLearner, run, recipe, writer, progress, data, coll
     updates = 0 if learner.collected < learner.sac.warmup_steps else math.ceil(data.numel() * learner.sac.updates_per_step)
     stats = defaultdict(list)
     for _ in range(updates if len(learner.buffer) >= learner.sac.batch_size else 0):
-        for key, value in sac_update(learner).items():
+        for key, value in off_policy_update(learner).items():
             stats[key].append(value)
     means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
     bad = sorted(key for key, value in means.items() if not math.isfinite(value))
@@ -230,24 +305,24 @@ def sac_iteration(learner: SACLearner, run, recipe, writer, progress, data, coll
     return means
 
 
-class OneDeputySAC(OneDeputy):
-    """One deputy's run with SAC (:mod:`inspection.trainer`'s recipe): the tanh-Gaussian actor (the policy MLP, its
-    mean squashed when it acts deterministically), two critics, :func:`sac_iteration` as the trainer's step, the
+class OneDeputyOffPolicy(OneDeputy):
+    """One deputy's run with SAC or TD3 (:mod:`inspection.trainer`'s recipe): the actor of the policy MLP (its mean
+    squashed when it acts deterministically), two critics, :func:`off_policy_iteration` as the trainer's step, the
     replay buffer in the checkpoint."""
 
-    update = staticmethod(sac_iteration)
+    update = staticmethod(off_policy_iteration)
 
     def __init__(self, cfg, choices: dict):
         super().__init__(cfg, choices)
-        self.settings += f" learner=sac learn={cfg.learn.way}"
-        self.built: SACLearner | None = None
+        self.settings += f" learner={cfg.learn.learner} learn={cfg.learn.way}"
+        self.built: OffPolicyLearner | None = None
 
     def networks(self, device: torch.device) -> tuple[nn.Module, nn.Module]:
         obs = self.cfg.obs.variant
         return policy_network(obs).to(device), critic_network(obs).to(device)
 
-    def learner(self, env, actor_net: nn.Module, value_net: nn.Module) -> SACLearner:
-        self.built = make_sac_learner(env, actor_net, value_net, self.cfg.sac, self.cfg.learn, self.cfg.obs.variant)
+    def learner(self, env, actor_net: nn.Module, value_net: nn.Module) -> OffPolicyLearner:
+        self.built = make_off_policy_learner(env, actor_net, value_net, self.cfg.sac, self.cfg.learn, self.cfg.obs.variant)
         return self.built
 
     def checkpoint_fields(self, env) -> dict:

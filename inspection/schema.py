@@ -28,7 +28,8 @@ from typing import Any, List, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from inspection.constants import EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, PENALTY_KINDS, TEAM_ALGORITHMS, TEAM_POLICIES
+from inspection.constants import (EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, OFF_POLICY_LEARNERS, PENALTY_KINDS,
+                                  TEAM_ALGORITHMS, TEAM_POLICIES)
 from inspection.factory import LAB_NOISE_ON_A_TEAM, flies_the_lab
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
@@ -82,10 +83,8 @@ def one_of(allowed, default: Any = MISSING):
 
 def some_of(allowed, default: Any = MISSING, may_be_empty: bool = False):
     """A list of distinct choices (``allowed`` may be a live table), at least one unless ``may_be_empty``."""
-    metadata = {"some_of": allowed, "may_be_empty": may_be_empty}
-    if isinstance(default, (list, tuple)):
-        return field(default_factory=lambda: list(default), metadata=metadata)
-    return field(default=default, metadata=metadata)
+    value = {"default_factory": lambda: list(default)} if isinstance(default, (list, tuple)) else {"default": default}
+    return field(**value, metadata={"some_of": allowed, "may_be_empty": may_be_empty})
 
 
 def _spelled(allowed) -> str:
@@ -135,9 +134,8 @@ def _unknown(key: str, name: str, known: list[str]) -> str:
 
 
 def _integral_error(key: str, value) -> str | None:
-    if isinstance(value, float) and math.isfinite(value) and not value.is_integer():
-        return f"{key} must be a whole number of steps, got {value!r}"
-    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+    fractional = isinstance(value, float) and math.isfinite(value) and not value.is_integer()
+    if fractional or (value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)))):
         return f"{key} must be a whole number of steps, got {value!r}"
     return None
 
@@ -154,8 +152,7 @@ def _problems(node, schema: type, prefix: str, integral: dict | None = None) -> 
         key, value = f"{prefix}{f.name}", node.get(f.name)
         inner = _schema_of(schema, f)
         if inner is not None:
-            if value is not None:
-                problems += _problems(value, inner, f"{key}.", integral)
+            problems += [] if value is None else _problems(value, inner, f"{key}.", integral)
         elif f.metadata.get("integral") and _integral_error(key, value):
             problems.append(_integral_error(key, value))
         elif {"ge", "gt", "le", "lt"} & f.metadata.keys():
@@ -368,20 +365,24 @@ class TeamSchema:
 LearnWay = choices("LearnWay", LEARN_WAYS)
 PenaltyKind = choices("PenaltyKind", PENALTY_KINDS)
 FILTERED_WAYS = ("replace", "layer")  # the ways that learn through the env's filter: rta=on, one deputy, one run
-Learner = choices("Learner", ("ppo", "sac"))
+Learner = choices("Learner", ("ppo", *OFF_POLICY_LEARNERS))
 
 
 @dataclass
 class SACSchema:
-    """conf/sac/*.yaml: ``learn.learner=sac``'s settings (docs/training.md#ways-to-learn-with-the-filter)."""
+    """conf/sac/*.yaml: ``learn.learner=sac | td3``'s settings (docs/training.md#ways-to-learn-with-the-filter)."""
 
-    lr: float = number(gt=0, le=1)  # Adam's, for the actor, both critics and α
+    lr: float = number(gt=0, le=1)  # Adam's, for the actor, both critics and (sac) α
     batch_size: int = number(ge=1)  # transitions per gradient step
     buffer_size: int = number(ge=1, le=MAX_BATCH * 64)  # the replay buffer's transitions
     updates_per_step: float = number(gt=0, le=64)  # gradient steps per env step collected
     warmup_steps: int = number(ge=0)  # env steps of uniform random actions before the first update
     tau: float = number(gt=0, le=1)  # the target critics' soft update
-    gamma: float = number(gt=0, le=1)  # α starts at 1 and is tuned toward the entropy -|A| (torchrl's SACLoss)
+    gamma: float = number(gt=0, le=1)  # sac: α starts at 1 and is tuned toward the entropy -|A| (torchrl's SACLoss)
+    exploration_noise: float = number(0.1, ge=0)  # td3: collection's N(0, σ²), σ a fraction of the action box
+    policy_noise: float = number(0.2, ge=0)  # td3: the target policy smoothing noise's σ (of the box)
+    noise_clip: float = number(0.5, ge=0)  # td3: that noise clipped to ± this (of the box)
+    policy_delay: int = number(2, ge=1)  # td3: critic steps per actor step (and soft update of the targets)
 
 
 @dataclass
@@ -391,8 +392,8 @@ class LearnSchema:
     way: LearnWay = LearnWay.env
     penalty: float = number(0.0, ge=0)  # replace: c of the intervention penalty in the reward
     penalty_kind: PenaltyKind = PenaltyKind.norm  # norm: -c ||u_safe - u_des|| | count: -c per intervention
-    alias_penalty: float = number(0.0, ge=0)  # layer: c of c * ||mu - proj(mu)||^2 in the loss (sac: of a - proj(a))
-    learner: Learner = Learner.ppo  # ppo | sac (inspection.sac: one deputy, learn=env | layer; the sac group's settings)
+    alias_penalty: float = number(0.0, ge=0)  # layer: c of c * ||mu - proj(mu)||^2 in the loss (sac, td3: a - proj(a))
+    learner: Learner = Learner.ppo  # ppo | sac | td3 (inspection.sac: one deputy, learn=env | layer; the sac group's)
     # the lagrangian way's (inspection.lagrangian.Multiplier; OmniSafe's PPOLag defaults for λ)
     cost_limit: float = number(1.0, ge=0)  # the mean episode cost J_c allowed (conf/learn/lagrangian.yaml)
     multiplier_lr: float = number(0.035, gt=0, le=1)  # Adam's step size on λ
@@ -419,7 +420,7 @@ class TrainConfig(RunSchema):
     transforms: Any = MISSING  # slot -> a transform spec (_target_ and keywords) or null
     team: TeamSchema = MISSING  # team=<M>: a team of M deputies (inspection.team.train); team=none: one deputy
     learn: LearnSchema = MISSING  # learn=env | replace | layer | lagrangian
-    sac: SACSchema = MISSING  # learn.learner=sac's (conf/sac)
+    sac: SACSchema = MISSING  # learn.learner=sac | td3's (conf/sac)
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
@@ -427,9 +428,9 @@ class TrainConfig(RunSchema):
         if envs > MAX_BATCH:
             return [f"train.population × ppo.num_envs must be <= {MAX_BATCH} (one env holds every member's), got "
                     f"{node.train.population} × {node.ppo.num_envs} = {envs}"]
-        if node.learn.learner == "sac" and (node.team.num_deputies is not None or node.train.population > 1
-                                            or str(node.learn.way) not in ("env", "layer")):
-            return [f"learn.learner=sac trains one deputy in one run with learn=env or layer, got team="
+        if node.learn.learner in OFF_POLICY_LEARNERS and (node.team.num_deputies is not None or node.train.population > 1
+                                                          or str(node.learn.way) not in ("env", "layer")):
+            return [f"learn.learner={node.learn.learner} trains one deputy in one run with learn=env or layer, got team="
                     f"{node.team.num_deputies or 'none'} train.population={node.train.population} learn={node.learn.way}"]
         if str(node.learn.way) in FILTERED_WAYS:
             way, filtered = node.learn.way, node.transforms.get("rta")
@@ -545,9 +546,8 @@ class ScaleTeamsSchema:
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
         sizes = list(node.sizes)
-        if len(set(sizes)) < len(sizes) or any(not 1 <= m <= MAX_DEPUTIES for m in sizes):
-            return [f"{prefix}sizes must list distinct integers in [1, {MAX_DEPUTIES}], got {sizes}"]
-        return []
+        bad = len(set(sizes)) < len(sizes) or any(not 1 <= m <= MAX_DEPUTIES for m in sizes)
+        return [f"{prefix}sizes must list distinct integers in [1, {MAX_DEPUTIES}], got {sizes}"] if bad else []
 
 
 @dataclass

@@ -20,6 +20,7 @@ import hydra
 from omegaconf import DictConfig
 
 from inspection import population, runs, schema, trainer
+from inspection.constants import OFF_POLICY_LEARNERS
 from inspection.runs import cli, one_line_errors
 
 schema.register()  # the typed schemas of conf/ppo and the train node
@@ -42,10 +43,10 @@ def main(cfg: DictConfig) -> dict:
 def of_its_kind(train, cfg: DictConfig, run_dir: Path, checkpoint: dict | None, choices: dict) -> dict:
     """``train`` (a run's or a population's) with the run's kind of :class:`inspection.trainer.Recipe`, known once
     a resumed run has its checkpoint's config."""
-    if cfg.team.num_deputies is None and cfg.learn.get("learner", "ppo") == "sac":
-        from inspection.sac import OneDeputySAC  # torchrl's SACLoss and the replay buffer, for a SAC run only
+    if cfg.team.num_deputies is None and cfg.learn.get("learner", "ppo") in OFF_POLICY_LEARNERS:
+        from inspection.sac import OneDeputyOffPolicy  # torchrl's SAC or TD3 loss and the buffer, for their runs only
 
-        return train(cfg, run_dir, checkpoint, choices, kind=OneDeputySAC)
+        return train(cfg, run_dir, checkpoint, choices, kind=OneDeputyOffPolicy)
     if cfg.team.num_deputies is None:
         return train(cfg, run_dir, checkpoint, choices, kind=trainer.OneDeputy)
     from inspection.team.train import Team  # a team's stack, loaded for a team only

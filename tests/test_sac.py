@@ -27,7 +27,7 @@ from inspection.factory import Composition
 from inspection.networks import SafetyLayer, action_box, mlp, policy_network
 from inspection.rta.filter import InspectionRTA
 from inspection.rta.transform import SafetyFilter
-from inspection.sac import critic, critic_network, make_sac_learner, tanh_actor
+from inspection.sac import critic, critic_network, make_off_policy_learner, tanh_actor
 from inspection.trainer import validate
 
 F64 = torch.float64
@@ -43,7 +43,7 @@ def test_the_env_receives_the_projected_sample():
     filter's projection of the actor's sample, which the env's filter then leaves as it is."""
     torch.manual_seed(0)
     env = Composition("all", env={"max_steps": 30}, transforms={"rta": FILTER}).build(8, seed=0)
-    learner = make_sac_learner(env, policy_network("all"), critic_network("all"), OmegaConf.create(SAC),
+    learner = make_off_policy_learner(env, policy_network("all"), critic_network("all"), OmegaConf.create(SAC),
                                OmegaConf.create({"way": "layer", "alias_penalty": 0.0}), "all")
     batch = next(rollouts(env, learner.sampling, 8 * 40, 8 * 40)).reshape(-1)
     state = torch.cat([batch["position"], batch["velocity"]], -1)
@@ -106,24 +106,31 @@ def test_the_actors_gradient_through_the_projection_is_finite_differences(where)
 
 
 # ---------------------------------------------------------------- the critic target by hand
-def test_the_critic_target_is_the_hand_formula():
-    """y = r + γ (1 − terminated) (min_i Q'_i(s', proj(a')) − α log π(a'|s')) on a hand-built batch, a' the actor's
-    sample at s' (read where the critic is handed it), Q' the target critics' weights in a plain MLP, proj an
-    independent filter, log π the tanh-Gaussian's density by hand; SACLoss reports max_i |Q_i(s, proj(a)) − y|."""
-    torch.manual_seed(0)
-    N, gamma = 4, SAC["gamma"]
+def hand_batch() -> TensorDict:
+    """Four transitions: three at the collision radius closing in, one far from every row; the second terminated, the
+    last truncated; the filter's state beside the observations."""
+    N = 4
     state = torch.tensor([BOUNDARY, BOUNDARY, FAR, BOUNDARY], dtype=F64)
     g = torch.Generator().manual_seed(2)
-    batch = TensorDict({
+    return TensorDict({
         "observation": torch.randn(N, 6, generator=g), "action": torch.tensor([[-0.9, 0.1, 0.0]]).repeat(N, 1),
         "position": state[:, :3], "velocity": state[:, 3:],
         "next": {"observation": torch.randn(N, 6, generator=g), "position": state[:, :3] + 1.0,
                  "velocity": state[:, 3:], "reward": torch.tensor([[0.5], [-1.0], [2.0], [0.1]]),
                  "terminated": torch.tensor([[False], [True], [False], [False]]),
                  "done": torch.tensor([[False], [True], [False], [True]])}}, [N])  # the last: truncated
+
+
+def test_the_critic_target_is_the_hand_formula():
+    """y = r + γ (1 − terminated) (min_i Q'_i(s', proj(a')) − α log π(a'|s')) on a hand-built batch, a' the actor's
+    sample at s' (read where the critic is handed it), Q' the target critics' weights in a plain MLP, proj an
+    independent filter, log π the tanh-Gaussian's density by hand; SACLoss reports max_i |Q_i(s, proj(a)) − y|."""
+    torch.manual_seed(0)
+    gamma = SAC["gamma"]
+    batch = hand_batch()
     env = Composition("none", transforms={"rta": FILTER}).build(1, seed=0)
     actor_net = policy_network("none")
-    loss = make_sac_learner(env, actor_net, critic_network("none"), OmegaConf.create(SAC),
+    loss = make_off_policy_learner(env, actor_net, critic_network("none"), OmegaConf.create(SAC),
                             OmegaConf.create({"way": "layer", "alias_penalty": 0.0}), "none").value_net
     handed = []
     hook = loss.qvalue_network.module.register_forward_pre_hook(lambda module, args: handed.append(args))
@@ -160,7 +167,7 @@ def test_the_checkpointed_buffer_is_oldest_first_and_goes_on_as_the_buffer_did()
     """A buffer of 5 after 7 writes holds writes 2..6; stored and extended into an empty buffer, its next write
     replaces write 2 (the oldest), as the original's does."""
     env = Composition("none").build(1, seed=0)
-    make = lambda: make_sac_learner(env, policy_network("none"), critic_network("none"),  # noqa: E731
+    make = lambda: make_off_policy_learner(env, policy_network("none"), critic_network("none"),  # noqa: E731
                                     OmegaConf.create({**SAC, "buffer_size": 5}),
                                     OmegaConf.create({"way": "env", "alias_penalty": 0.0}), "none")
     items = lambda ids: TensorDict({"observation": torch.tensor(ids, dtype=torch.float32)[:, None]}, [len(ids)])  # noqa: E731
@@ -198,11 +205,16 @@ def run_module(module: str, *args: str, status: int = 0) -> subprocess.Completed
 
 @pytest.mark.integration
 @pytest.mark.parametrize("overrides, line", [
-    (["learn.learner=xyz"], "Invalid value 'xyz', expected one of [ppo, sac]"),
+    (["learn.learner=xyz"], "Invalid value 'xyz', expected one of [ppo, sac, td3]"),
     (["learn.learner=sac", "team=2"], "learn.learner=sac trains one deputy in one run with learn=env or layer, got team=2"),
     (["learn.learner=sac", "learn=replace", "rta=on"], "got team=none train.population=1 learn=replace"),
 ])
 def test_a_bad_setting_is_one_line_and_status_2_before_any_work(tmp_path, overrides, line):
+    refused(tmp_path, overrides, line)
+
+
+def refused(tmp_path, overrides: list[str], line: str) -> None:
+    """``inspection.train`` with ``overrides`` exits 2 with ``line`` as its one line and no run folder."""
     result = run_module("inspection.train", "+obs=none", *overrides, f"hydra.run.dir={tmp_path / 'run'}", status=2)
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and line in lines[0], result.stderr

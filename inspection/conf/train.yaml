@@ -10,7 +10,7 @@ defaults:
   - team: none        # none: one deputy | 1 | 2 | 3 (conf/team/<M>.yaml; MAPPO or IPPO); options: team.num_deputies=4
                       # team.algorithm=ippo team.policy=per_deputy; batch sizes and budgets then count team steps
   - learn: env        # env (the filter in the env, PPO on the proposal) | replace | layer | lagrangian (conf/learn)
-  - sac: default      # learn.learner=sac's settings (conf/sac; the learner is ppo by default)
+  - sac: default      # learn.learner=sac | td3's settings (conf/sac; the learner is ppo by default)
   - override hydra/launcher: basic   # basic | joblib | submitit_slurm | slurm (conf/hydra/launcher/slurm.yaml)
   - override hydra/job_logging: inspection   # our INFO lines, not third-party ones
   - _self_
