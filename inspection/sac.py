@@ -79,7 +79,7 @@ def critic(network: nn.Module, layer: SafetyLayer | None = None) -> ValueOperato
 
 class TanhLoc(nn.Module):
     """TD3's deterministic actor: ``observation`` [N, n] -> box · tanh(the policy MLP's first a outputs) [N, a] (its
-    log-std half unused: the checkpoint is a SAC run's); the filter's state it is handed rides along to the critics."""
+    log-std half unused: a checkpoint of a SAC run's shape); the filter's state it is handed rides along to the critics."""
 
     def __init__(self, network: nn.Module, box: torch.Tensor):
         super().__init__()
