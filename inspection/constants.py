@@ -15,6 +15,8 @@ TEAM_ALGORITHMS = {"mappo": "centralized", "ippo": "per_deputy"}  # the algorith
 # proposal) | replace (PPO on the executed action) | layer (the filter inside the actor) | lagrangian (no filter: PPO-Lagrangian)
 LEARN_WAYS = ("env", "replace", "layer", "lagrangian")
 OFF_POLICY_LEARNERS = ("sac", "td3")  # learn.learner beside ppo (inspection.sac): one deputy, box·tanh(loc) policies
+# the learning study's ways (scale.ways): PPO's, then <learner>_<way> for an off-policy learner with learn=env | layer
+STUDY_WAYS = LEARN_WAYS + tuple(f"{learner}_{way}" for learner in OFF_POLICY_LEARNERS for way in ("env", "layer"))
 PENALTY_KINDS = ("norm", "count")  # replace's intervention penalty: -c ||u_safe - u_des|| | -c per intervention
 
 # what ``${inspection.const:NAME}`` may read: names, not code

@@ -261,17 +261,21 @@ def study_commands(root: Path, cfg: DictConfig) -> list[list[str]]:
     """The learning study's trainings (``scale.ways``): obs × way × seeds as separate jobs into
     ``<root>/train/obs-<obs>_way-<way>_seed-<seed>``, a sweep per filter in training (``lagrangian`` without it,
     the others with it), every run with the env's costs on so that its violations are logged."""
-    from inspection.study import filter_in_training
+    from inspection.study import filter_in_training, learner_and_way
 
-    by_filter: dict[str, list[str]] = {}
+    sweeps: dict[tuple[str, str], list[str]] = {}  # (learner, filter) -> its ways: PPO's in one sweep per filter
     for way in cfg.scale.ways:
-        by_filter.setdefault(filter_in_training(way), []).append(way)
+        learner, learn = learner_and_way(way)
+        sweeps.setdefault((learner if learner == "ppo" else way, filter_in_training(way)), []).append(learn)
     hold = [] if cfg.scale.filter_dt is None else [f"rta.filter_dt={cfg.scale.filter_dt}"]
+    # an off-policy way's own sweep names its folders with the way, PPO's with learn.way
+    learner = {name: [] if name == "ppo" else [f"learn.learner={learner_and_way(name)[0]}"] for name, _ in sweeps}
+    folder = {name: "${learn.way}" if name == "ppo" else name for name, _ in sweeps}
     return [_training(cfg, [f"+obs={','.join(cfg.observations)}", f"learn={','.join(ways)}", f"rta={rta}",
                             f"seed=range(0,{cfg.seeds})"], root / "train",
-                      ["env.costs=true", *(hold if rta == "on" else []),
-                       "hydra.sweep.subdir=obs-${obs.variant}_way-${learn.way}_seed-${seed}"])
-            for rta, ways in by_filter.items()]
+                      ["env.costs=true", *(hold if rta == "on" else []), *learner[name],
+                       f"hydra.sweep.subdir=obs-${{obs.variant}}_way-{folder[name]}_seed-${{seed}}"])
+            for (name, rta), ways in sweeps.items()]
 
 
 def _training(cfg: DictConfig, head: list[str], sweep_dir: Path, tail: list[str]) -> list[str]:

@@ -29,7 +29,7 @@ from typing import Any, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import (EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, OFF_POLICY_LEARNERS, PENALTY_KINDS,
-                                  TEAM_ALGORITHMS, TEAM_POLICIES)
+                                  STUDY_WAYS, TEAM_ALGORITHMS, TEAM_POLICIES)
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.hold import MAX_SUBSTEPS, divides
@@ -559,7 +559,7 @@ class ScaleSchema:
     lab: ScaleLabSchema = MISSING
     report: ScaleReportSchema = MISSING
     teams: ScaleTeamsSchema = field(default_factory=ScaleTeamsSchema)
-    ways: List[str] = some_of(LEARN_WAYS, (), may_be_empty=True)  # the learning study's (docs/reproduce.md#the-learning-study)
+    ways: List[str] = some_of(STUDY_WAYS, (), may_be_empty=True)  # the learning study's (docs/reproduce.md#the-learning-study)
     filter_dt: Optional[float] = number(None, gt=0)  # s: rta.filter_dt of its runs and tests (docs/filter.md)
 
 

@@ -34,6 +34,13 @@ def filter_in_training(way: str) -> str:
     return "off" if way == "lagrangian" else "on"
 
 
+def learner_and_way(way: str) -> tuple[str, str]:
+    """A study way (``inspection.constants.STUDY_WAYS``) as (``learn.learner``, ``learn``): ``layer`` is PPO's,
+    ``sac_layer`` SAC with the filter inside its actor."""
+    learner, _, learn = way.rpartition("_")
+    return learner or "ppo", learn
+
+
 def episode_scores(episodes: Sequence[Mapping], rta: str) -> dict[str, float] | None:
     """One run's means of :data:`METRICS` over its evaluation episodes with the filter ``rta`` (None: none); a
     metric the episodes lack (``violations`` without the env's costs) is NaN."""

@@ -15,7 +15,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from inspection.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
-WAYS = ("env", "replace", "layer", "lagrangian")
+WAYS = ("env", "replace", "layer", "lagrangian", "sac_layer", "td3_env")  # conf/scale/learn_smoke.yaml
 SEEDS = 4  # conf/scale/learn_smoke.yaml
 
 
@@ -57,7 +57,9 @@ def test_each_way_trains_with_its_own_filter_and_is_evaluated_with_the_filter_of
         for seed in range(SEEDS):
             run = run_folder(root, way, seed)
             config = load_checkpoint(run)["config"]
-            assert config["learn"]["way"] == way and config["seed"] == seed
+            learner, _, learn = way.rpartition("_")  # sac_layer: SAC with learn=layer
+            assert (config["learn"]["learner"], config["learn"]["way"]) == (learner or "ppo", learn), way
+            assert config["seed"] == seed
             # lagrangian learns without the filter, the others through it; every run logs its violations
             assert config["transforms"]["rta"]["enabled"] is (way != "lagrangian"), (way, config["transforms"]["rta"])
             assert config["env"]["costs"] is True

@@ -4,14 +4,15 @@ name: learn_smoke
 seeds: 4
 observations: [none]
 launcher: basic
-ways: [env, replace, layer, lagrangian]
+ways: [env, replace, layer, lagrangian, sac_layer, td3_env]
 filter_dt: 0.5      # the filter inside the hold, in training and at test (docs/filter.md)
 train:
   ppo: fast
   env: paper
   total_steps: 1024
   overrides: [ppo.num_envs=16, ppo.batch_size=512, ppo.minibatch_size=512, ppo.epochs=1, train.eval_episodes=0,
-              env.max_steps=32]   # short training episodes, so that some end and the learning curves have points
+              env.max_steps=32,   # short training episodes, so that some end and the learning curves have points
+              sac.warmup_steps=256, sac.updates_per_step=0.05]   # the off-policy ways: a few gradient steps
 evaluate:
   episodes: 3
   max_steps: 60
