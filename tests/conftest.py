@@ -92,16 +92,18 @@ def train_one_iteration(task: str, run_dir: Path, repo: Path, *overrides: str):
         cwd=repo, env=env, capture_output=True, text=True, timeout=300)
 
 
-def evaluate_briefly(run_dir: Path, out: Path, repo: Path, env: dict):
-    """``python -m inspection.evaluate run=<run_dir>``, 2 episodes of 8 steps, RTA off, no figures or export, Hydra's
-    folder in ``out``; asserts it exits 0 and prints a weighted task's W line; returns the process."""
+def evaluate_briefly(run_dir: Path, out: Path, repo: Path, env: dict | None = None, episodes: int = 2, rta: str = "off"):
+    """``python -m inspection.evaluate run=<run_dir>``, ``episodes`` episodes of 8 steps with the filter ``rta``, no
+    figures or export, Hydra's folder in ``out``; asserts it exits 0 and prints a weighted task's W line; returns the
+    process."""
     import re
     import subprocess
     import sys
 
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"} if env is None else env
     done = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8",
-         "rta_settings=[off]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={out}"],
+        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", f"episodes={episodes}", "max_steps=8",
+         f"rta_settings=[{rta}]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={out}"],
         cwd=repo, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     assert re.search(r"n_p [\d.]+, W [01]\.\d{3}, ΔV", done.stdout + done.stderr), done.stdout[-2000:]

@@ -5,9 +5,6 @@ paper task's step untouched by the hook, and the train and evaluate entry points
 
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -195,19 +192,14 @@ def test_the_filter_refuses_what_it_cannot_protect():
 def test_train_and_evaluate_a_sixdof_run_with_the_filter_on(tmp_path):
     """``inspection.train env=sixdof rta=on`` for one iteration, then ``inspection.evaluate`` with the filter on: both
     exit 0, no crash; the trained policy in the stored composition's env (filter on) for 4 episodes: no limit broken."""
-    from conftest import train_one_iteration
+    from conftest import evaluate_briefly, train_one_iteration
 
     from inspection.checkpoint import load_policy
 
     run_dir = tmp_path / "run"
     train = train_one_iteration("sixdof", run_dir, REPO, "rta=on")
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
-    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
-    evaluate = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=3", "max_steps=8",
-         "rta_settings=[on]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval'}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
+    evaluate_briefly(run_dir, tmp_path / "eval", REPO, episodes=3, rta="on")
     metrics = json.loads((run_dir / "evaluation" / "metrics.json").read_text())
     on = metrics["results"]["on"]
     assert metrics["composition_eval"]["on"]["transforms"]["rta"]["enabled"] and metrics["episodes"] == 3

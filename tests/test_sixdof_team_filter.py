@@ -7,7 +7,6 @@ evaluate entry points."""
 
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -271,19 +270,14 @@ def test_a_team_of_3_six_dof_deputies_trains_and_evaluates_with_the_filter_on(tm
     """``inspection.train env=sixdof team=3 rta=on`` for one iteration, then ``inspection.evaluate`` with the filter
     on: both exit 0; the evaluation's episodes have no crash, collision or infeasible step; the stored composition
     replays the team's SixDofRTA inside the hold."""
-    from conftest import train_one_iteration
+    from conftest import evaluate_briefly, train_one_iteration
 
     from inspection.checkpoint import load_policy
 
     run_dir = tmp_path / "run"
     train = train_one_iteration("sixdof", run_dir, REPO, "obs=none", "team=3", "rta=on")
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
-    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
-    evaluate = subprocess.run(
-        [sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=8",
-         "rta_settings=[on]", "figures=false", "export=false", "progress=false", f"hydra.run.dir={tmp_path / 'eval'}"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert evaluate.returncode == 0, evaluate.stdout[-2000:] + evaluate.stderr[-3000:]
+    evaluate_briefly(run_dir, tmp_path / "eval", REPO, rta="on")
     (metrics_file,) = run_dir.glob("team_*/metrics.json")
     metrics = json.loads(metrics_file.read_text())
     assert list(metrics["settings"]) == ["decentralized"]
