@@ -40,7 +40,7 @@ from torchrl.objectives import LossModule, SACLoss, SoftUpdate, TD3Loss, ValueEs
 from inspection.networks import SafetyLayer, action_box, mlp, policy_network, squashed
 from inspection.rta.transform import safety_filter_of
 from inspection.task import AdaptiveDeltaVScale, action_size, observation_size
-from inspection.trainer import OneDeputy
+from inspection.trainer import OneDeputy, progress_fields
 from inspection.ppo import TrainingDiverged
 
 
@@ -298,10 +298,8 @@ def off_policy_iteration(learner: OffPolicyLearner, run, recipe, writer, progres
                        "perf/steps_per_s": data.numel() / (collect_s + update_s), "perf/collect_s": collect_s,
                        "perf/update_s": update_s}.items():
         writer.add_scalar(tag, value, step)
-    fields = {} if not episodes["reward"].numel() else {
-        "reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
-        "ΔV": round(episodes["delta_v"].mean().item(), 1)}
-    progress.update(data.numel(), **fields, **({"α": round(means["alpha"], 3)} if "alpha" in means else {}))
+    progress.update(data.numel(), **progress_fields(episodes, {}),
+                    **({"α": round(means["alpha"], 3)} if "alpha" in means else {}))
     return means
 
 

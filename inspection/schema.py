@@ -449,8 +449,9 @@ class TrainConfig(RunSchema):
         if attitude and filtered.get("enabled", True) and (
                 filtered.get("mode") == "centralized" or str(node.learn.way) == "layer"):
             return [f"{NO_CENTRALIZED_ATTITUDE}, got rta.mode={filtered.get('mode')} learn={node.learn.way}"]
-        return [f"{NO_TEAM_HOLD}, got rta.filter_dt={filtered.filter_dt} team={node.team.num_deputies}"] if (
-            not attitude and filtered.get("enabled", True) and filtered.get("filter_dt") is not None) else []
+        if not attitude and filtered.get("enabled", True) and filtered.get("filter_dt") is not None:
+            return [f"{NO_TEAM_HOLD}, got rta.filter_dt={filtered.filter_dt} team={node.team.num_deputies}"]
+        return []
 
 
 def env_keywords(cfg: DictConfig) -> dict:

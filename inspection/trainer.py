@@ -382,11 +382,11 @@ def open_writer(run: Run, collected: int, resumed: bool, hparams=write_hparams) 
     return writer
 
 
-def progress_fields(episodes: dict, means: dict) -> dict:
-    """What a progress line shows of an iteration: its ended episodes' means (none ended: nothing) and the KL."""
+def progress_fields(episodes: dict, shown: dict) -> dict:
+    """An iteration's progress fields: its ended episodes' means, ``shown`` (PPO: the KL) to 4 decimals; or none."""
     return {} if not episodes["reward"].numel() else {
         "reward": round(episodes["reward"].mean().item(), 2), "n_p": round(episodes["num_inspected"].mean().item(), 1),
-        "ΔV": round(episodes["delta_v"].mean().item(), 1), "kl": round(means["kl"], 4)}
+        "ΔV": round(episodes["delta_v"].mean().item(), 1), **{key: round(v, 4) for key, v in shown.items()}}
 
 
 def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, progress: Progress, data,
@@ -406,7 +406,7 @@ def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter,
     for tag, value in {**scalars, **learner.scalars(means)}.items():
         writer.add_scalar(tag, value, learner.collected)
     learner.kl_coeff = update_kl_coeff(learner.kl_coeff, means["kl"], run.cfg.ppo.kl_target)
-    progress.update(data.numel(), **progress_fields(episodes, means))
+    progress.update(data.numel(), **progress_fields(episodes, {"kl": means["kl"]}))
     return means
 
 
