@@ -155,7 +155,8 @@ def study_markdown(root: Path, study: Mapping) -> list[str]:
     """The report's section of the study (``study``: :func:`study_data`'s)."""
     level = f"{100 * study['level']:.0f} %"
     lines = ["## The learning study: ways to learn with the filter", "",
-             f"Ways {', '.join(study['ways'])} (conf/learn): `lagrangian` trained without the filter, the others with it, "
+             f"Ways {', '.join(study['ways'])} (conf/learn; `<learner>_<way>`: `learn.learner=<learner> learn=<way>`): "
+             "`lagrangian` trained without the filter, the others with it, "
              "every run with the env's costs on; each evaluated with the filter off and on at test time in the paper's "
              "env. Per run the mean over its episodes; over the seeds the IQM and a 95 % stratified-bootstrap interval "
              "(rliable). Violations: steps ending in a state that breaks one of the six constraints (h < 0, the env's "
