@@ -378,9 +378,9 @@ class SACSchema:
     warmup_steps: int = number(ge=0)  # env steps of uniform random actions before the first update
     tau: float = number(gt=0, le=1)  # the target critics' soft update
     gamma: float = number(gt=0, le=1)  # sac: α starts at 1 and is tuned toward the entropy -|A| (torchrl's SACLoss)
-    exploration_noise: float = number(0.1, ge=0)  # td3: collection's N(0, σ²), σ a fraction of the action box
-    policy_noise: float = number(0.2, ge=0)  # td3: the target policy smoothing noise's σ (of the box)
-    noise_clip: float = number(0.5, ge=0)  # td3: that noise clipped to ± this (of the box)
+    exploration_noise: float = number(0.1, ge=0, le=10)  # td3: collection's N(0, σ²), σ a fraction of the action box
+    policy_noise: float = number(0.2, ge=0, le=10)  # td3: the target policy smoothing noise's σ (of the box)
+    noise_clip: float = number(0.5, ge=0, le=10)  # td3: that noise clipped to ± this (of the box)
     policy_delay: int = number(2, ge=1)  # td3: critic steps per actor step (and soft update of the targets)
 
 
