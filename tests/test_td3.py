@@ -141,7 +141,7 @@ def test_the_actor_and_the_targets_move_every_policy_delay_critic_steps():
     (["learn.learner=td3", "team=2"], "learn.learner=td3 trains one deputy in one run with learn=env or layer, got team=2"),
     (["learn.learner=td3", "learn=replace", "rta=on"], "got team=none train.population=1 learn=replace"),
     (["learn.learner=td3", "sac.policy_delay=0"], "sac.policy_delay must be >= 1, got 0"),
-    (["learn.learner=td3", "sac.noise_clip=-0.5"], "sac.noise_clip must be >= 0, got -0.5"),
+    (["learn.learner=td3", "sac.noise_clip=-0.5"], "sac.noise_clip must be >= 0 and <= 10, got -0.5"),
 ])
 def test_a_bad_setting_is_one_line_and_status_2_before_any_work(tmp_path, overrides, line):
     refused(tmp_path, overrides, line)
