@@ -52,6 +52,7 @@ log = logging.getLogger(__name__)
 DEFAULT_FOLDER = "evaluation"  # <run>/evaluation/ and <root>/evaluation/
 FOLDER_NAME = re.compile(r"[A-Za-z0-9._-]+")
 SAFETY_FILTER = {"_target_": "inspection.rta.transform.SafetyFilter"}  # the RTA-on mode's filter by default
+INHERITED = ("filter_dt", "discrete_dt")  # a run's own filter options, unless the evaluation's rta gives them
 TEAM_ENV_KEYS = ("reward", "crash_radius", "max_distance")  # what a team takes of the evaluation's env
 TASK_KEYS = ("task", "half_weighted")  # a run's own, whatever the evaluation's env says (on_its_task)
 
@@ -122,8 +123,8 @@ class EvaluationSettings:
         spec = {**dict(self.rta_spec), "enabled": rta != "off", **({"mode": rta} if team and rta != "off" else {})}
         own = stored.transforms.get("rta")
         if rta != "off" and isinstance(own, Mapping):
-            # the filter's period its policy trained with; every transform of the run kept: the state its filter read
-            kept = [] if "filter_dt" in self.rta_spec else ["filter_dt"]
+            # the filter's period and rows its policy trained with; every transform of the run kept: the state read
+            kept = [k for k in INHERITED if k not in self.rta_spec]
             kept += [] if self.transforms else ["position_key", "velocity_key"]
             spec = {**{k: own[k] for k in kept if k in own}, **spec}
         return stored.replace(env, **dict(self.transforms), rta=spec)
@@ -305,10 +306,10 @@ def _csv(rows: Sequence[Mapping]) -> str:
 def settings_from_config(cfg: DictConfig, given: Collection[str] = ()) -> EvaluationSettings:
     """The CLI's settings: the env group's env and no lab noise (the paper's), or each run's own env and
     lab noise with ``in_training_env=true``; a lab_noise group that is on replaces the run's in either case.
-    The rta group is the RTA-on mode's filter; ``rta=off`` drops that mode; its ``filter_dt`` each run's own unless
-    ``given`` (the command line's keys) holds ``rta.filter_dt``."""
+    The rta group is the RTA-on mode's filter; ``rta=off`` drops that mode; each of its :data:`INHERITED` options
+    each run's own unless ``given`` (the command line's keys) holds it (``rta.filter_dt``, ``rta.discrete_dt``)."""
     rta_spec = OmegaConf.to_container(cfg.rta, resolve=True)
-    rta_spec = {k: v for k, v in rta_spec.items() if k != "enabled" and (k != "filter_dt" or "rta.filter_dt" in given)}
+    rta_spec = {k: v for k, v in rta_spec.items() if k != "enabled" and (k not in INHERITED or f"rta.{k}" in given)}
     noise = OmegaConf.to_container(cfg.lab_noise, resolve=True)
     keep_own_noise = cfg.in_training_env and not transform_enabled(noise)
     modes = [m for m in cfg.rta_settings if cfg.rta.enabled or m == "off"]
@@ -404,7 +405,7 @@ def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings,
     figures; ``<root>/team_<folder>/team_table.md`` and ``team_runs.csv``."""
     folder, rows = team_folder(settings), []
     replaced = {k: v for k, v in (settings.env or {}).items() if k in TEAM_ENV_KEYS}
-    discrete_dt = settings.rta_spec.get("discrete_dt")
+    given = settings.rta_spec.get("discrete_dt")
     for run, team in teams:
         per_setting, M, composed = {}, team.composition.num_deputies, {}
         for setting in team_settings(settings):
@@ -420,6 +421,8 @@ def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings,
             if settings.figures and recorded:
                 title = f"{shown(run)}: M = {M}, RTA {setting}"
                 plots.save(plots.team_figure(recorded[0], title), run / folder / f"trajectories_{setting}")
+        filtered = [c["transforms"]["rta"] for c in composed.values() if c["transforms"]["rta"].get("enabled")]
+        discrete_dt = filtered[0].get("discrete_dt") if filtered else given
         evaluated = {"episodes": settings.episodes, "seed": settings.seed,
                      "env": "training" if settings.env is None else replaced, "discrete_dt": discrete_dt,
                      "composition_eval": composed, "settings": per_setting}
@@ -427,8 +430,8 @@ def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings,
     table = team_table(rows)
     where = "runs' own envs" if settings.env is None else \
         "env " + ", ".join(f"{k} {v}" for k, v in replaced.items()) + " (the rest each run's own)"
-    if discrete_dt is not None:
-        where += f", the filter's discrete-time rows over {discrete_dt:g} s"
+    where += "" if given is None else f", the filter's discrete-time rows over {given:g} s"
+    where += "" if "discrete_dt" in settings.rta_spec else ", the filter's rows each run's own (rta.discrete_dt)"
     header = (f"# Teams: Table 3's columns\n\n{settings.episodes} deterministic episodes per run and setting from env "
               f"seed {settings.seed}, in the {where}; each cell: the interquartile mean over runs of the runs' numbers "
               "(means; the minimum for the pair distance; counts for crashes and collisions) and its 95 % "

@@ -1,6 +1,7 @@
 """A tiny run's evaluations: the trainer's closing one speaks as training does (progress lines with rate and ETA, piped);
-a run trained with the filter inside the hold (``rta.filter_dt``) is evaluated with that hold unless the command line
-says otherwise (``rta.filter_dt=null``: once a step), read from the env the evaluation builds and from what it writes."""
+a run trained with the filter inside the hold (``rta.filter_dt``) or with its discrete-time rows (``rta.discrete_dt``)
+is evaluated with that filter unless the command line says otherwise (``rta.filter_dt=null``: once a step;
+``rta.discrete_dt=null``: the continuous rows), read from the env the evaluation builds and from what it writes."""
 
 from __future__ import annotations
 
@@ -79,3 +80,29 @@ def test_the_evaluation_flies_the_runs_hold_unless_told_otherwise(trained):
 
     assert evaluated(folder="inherited") == 0.5
     assert evaluated("rta.filter_dt=null", folder="once") is None
+
+
+@pytest.fixture(scope="module")
+def trained_discrete(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("discrete") / "run"
+    tiny = [o for o in TINY if not o.startswith("rta.filter_dt")]
+    run_module("inspection.train", *tiny, "rta.discrete_dt=10", f"hydra.run.dir={run_dir}")
+    return run_dir
+
+
+@pytest.mark.integration
+def test_the_evaluation_keeps_the_runs_discrete_rows_unless_told_otherwise(trained_discrete):
+    """The rows are the run's: the filter's own discrete_dt and its one-step transition (e^{A·10 s}'s decay) are built,
+    and null gives the continuous rows back; the stored eval composition says so for both."""
+    run_dir = trained_discrete
+    inherited = built_filter(run_dir)[0].rta
+    assert inherited.discrete_dt == 10.0 and hasattr(inherited, "decay")
+    assert built_filter(run_dir, "rta.discrete_dt=null")[0].rta.discrete_dt is None
+    assert built_filter(run_dir, "rta.discrete_dt=5")[0].rta.discrete_dt == 5.0
+    for overrides, expected in (((), 10.0), (("rta.discrete_dt=null",), None)):
+        folder = "continuous" if overrides else "inherited"
+        run_module("inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=20", "figures=false",
+                   "export=false", "progress=false", f"folder={folder}", *overrides,
+                   f"hydra.run.dir={run_dir.parent / folder}")
+        written = json.loads((run_dir / folder / "metrics.json").read_text())["composition_eval"]
+        assert written["on"]["transforms"]["rta"].get("discrete_dt") == expected, written["on"]["transforms"]["rta"]
