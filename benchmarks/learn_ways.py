@@ -69,8 +69,9 @@ def time_iterations(learner, cfg, iterations: int, gradient_steps: int) -> dict[
         if isinstance(learner, OffPolicyLearner):
             learner.buffer.extend(transitions(data, learner.layer))
             learner.collected += batch
+            measured = False  # as the trainer: the alias diagnostic on an iteration's first actor step
             for _ in range(gradient_steps):
-                off_policy_update(learner)
+                measured |= "alias" in off_policy_update(learner, diagnose=not measured)
             update.append((time.perf_counter() - tick) / gradient_steps * cfg.sac.updates_per_step)
         else:
             with torch.no_grad():

@@ -15,9 +15,9 @@ With ``learn=env`` (SE-RL) there is no projection: the env's filter corrects a, 
 Collection, budget, checkpoints, stops and resume are :mod:`inspection.trainer`'s (:class:`OneDeputyOffPolicy` is its
 recipe, :func:`off_policy_iteration` its step): each iteration collects ``ppo.batch_size`` steps from ``ppo.num_envs``
 envs into the buffer, then takes ``sac.updates_per_step`` gradient steps per env step once ``sac.warmup_steps`` are in.
-TensorBoard: ``episode/*``, ``loss/{actor, critic, alpha, alias}``, ``train/{alpha, entropy, updates, buffer_size,
-learning_rate}``, ``perf/*``; the checkpoint's ``value`` is the loss module's state (critics, targets, SAC's α, TD3's
-target actor).
+TensorBoard: ``episode/*``, ``loss/{actor, critic, alpha, alias}`` (alias at penalty 0: an iteration's first actor
+step), ``train/{alpha, entropy, updates, buffer_size, learning_rate}``, ``perf/*``; the checkpoint's ``value`` is the
+loss module's state (critics, targets, SAC's α, TD3's target actor).
 """
 
 from __future__ import annotations
@@ -46,16 +46,28 @@ from inspection.ppo import TrainingDiverged
 
 class ProjectedQ(nn.Module):
     """A critic Q(s, proj(a)): ``observation`` [N, n], ``action`` [N, a] and the filter's state (``layer.keys``, as
-    ``state``) -> [N, 1]; ``layer`` None: Q(s, a)."""
+    ``state``) -> [N, 1]; ``layer`` None: Q(s, a). TD3's loss reads its two critics on views of one action: an
+    action and state outside autograd that are the same memory at the same version as the last call's (held here,
+    so the memory is not reused) get that call's projection, not a second QP."""
 
     def __init__(self, network: nn.Module, layer: SafetyLayer | None = None):
         super().__init__()
-        self.network, self.layer = network, layer
+        self.network, self.layer, self._last = network, layer, None
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor, *state: torch.Tensor) -> torch.Tensor:
         if self.layer is not None:
-            action = self.layer(action, dict(zip(self.layer.keys, state)))
+            action = self._projected(action, state)
         return self.network(torch.cat([observation, action], -1))
+
+    def _projected(self, action: torch.Tensor, state: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        read = (action, *state)
+        key = None if any(t.requires_grad for t in read) else \
+            tuple((t.data_ptr(), t.shape, t.stride(), t.dtype, t._version) for t in read)
+        if key is not None and self._last is not None and self._last[0] == key:
+            return self._last[2]
+        projected = self.layer(action, dict(zip(self.layer.keys, state)))
+        self._last = None if key is None else (key, read, projected)
+        return projected
 
 
 def tanh_actor(network: nn.Module, box: torch.Tensor) -> ProbabilisticActor:
@@ -244,15 +256,16 @@ def alias(learner: OffPolicyLearner, batch) -> torch.Tensor:
     return ((proposed - learner.layer(proposed, batch)) ** 2).sum(-1).mean()
 
 
-def off_policy_update(learner: OffPolicyLearner) -> dict[str, torch.Tensor]:
+def off_policy_update(learner: OffPolicyLearner, diagnose: bool = True) -> dict[str, torch.Tensor]:
     """One gradient step on a batch drawn from the buffer: the critics', and on every ``delay``-th step (SAC: each) the
-    actor's (its alias penalty too) and the targets' soft update; the step's losses."""
+    actor's (its alias penalty too) and the targets' soft update; the step's losses. ``diagnose`` False: at alias
+    penalty 0 the alias (a QP projection that only logs) is not measured."""
     algorithm, batch = learner.algorithm, learner.buffer.sample()
     acting = learner.critic_steps() % algorithm.delay(learner.sac) == 0
     out = learner.value_net(batch)
     loss = out["loss_qvalue"] + (sum(out[key] for key in algorithm.actor_losses) if acting else 0.0)  # no grad: Adam skips
     stats = {key: out[key].detach() for key in algorithm.stats}
-    if learner.layer is not None and acting:
+    if learner.layer is not None and acting and (diagnose or learner.alias_penalty > 0):
         stats["alias"] = alias(learner, batch)
         if learner.alias_penalty > 0:
             loss = loss + learner.alias_penalty * stats["alias"]
@@ -277,8 +290,8 @@ def off_policy_iteration(learner: OffPolicyLearner, run, recipe, writer, progres
     learner.buffer.extend(transitions(data, learner.layer))
     updates = 0 if learner.collected < learner.sac.warmup_steps else math.ceil(data.numel() * learner.sac.updates_per_step)
     stats = defaultdict(list)
-    for _ in range(updates if len(learner.buffer) >= learner.sac.batch_size else 0):
-        for key, value in off_policy_update(learner).items():
+    for _ in range(updates if len(learner.buffer) >= learner.sac.batch_size else 0):  # loss/alias: its first step's
+        for key, value in off_policy_update(learner, diagnose="alias" not in stats).items():
             stats[key].append(value)
     means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
     bad = sorted(key for key, value in means.items() if not math.isfinite(value))

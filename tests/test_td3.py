@@ -114,6 +114,41 @@ def test_the_critic_target_is_the_hand_formula():
     assert torch.allclose(batch["td_error"], ((now - y) ** 2).max(0).values, rtol=1e-4, atol=1e-5)
 
 
+def test_one_action_read_by_both_critics_is_projected_once_and_a_changed_one_again(monkeypatch):
+    """TD3's loss on a batch: outside autograd the twin critics read views of the buffer's and of the smoothed target
+    action (two QPs, not four); the same loss with every call projected anew gives the same losses bit for bit; an
+    action written in place (same memory, new version) and a copy are projected again, against an independent filter."""
+    torch.manual_seed(0)
+    env = Composition("none", transforms={"rta": FILTER}).build(1, seed=0)
+    learner = td3(env, "none")
+    calls = []
+    project = type(learner.layer.filter).project
+    monkeypatch.setattr(type(learner.layer.filter), "project",
+                        lambda self, inputs, u: calls.append(u.requires_grad) or project(self, inputs, u))
+    batch = hand_batch()
+    torch.manual_seed(1)
+    memo = learner.value_net(batch.clone())
+    assert calls.count(False) == 2, calls
+    q = learner.value_net.qvalue_network.module
+    monkeypatch.setattr(type(q), "_projected", lambda self, a, state: self.layer(a, dict(zip(self.layer.keys, state))))
+    torch.manual_seed(1)
+    fresh = learner.value_net(batch.clone())
+    assert calls.count(False) == 6
+    for key in ("loss_actor", "loss_qvalue", "target_value", "pred_value"):
+        assert torch.equal(memo[key], fresh[key]), key
+    monkeypatch.undo()
+    state = (batch["position"], batch["velocity"])
+    ref = lambda a: InspectionRTA()(torch.cat(state, -1), a.to(F64))["action"].to(a.dtype)  # noqa: E731
+    action = batch["action"].clone()
+    first = q._projected(action, state)
+    assert q._projected(action, state) is first  # the same memory at the same version
+    action[:, 0] = 0.9  # in place: the projection of what the action now holds
+    assert torch.allclose(q._projected(action, state), ref(action), atol=1e-6)
+    assert not torch.allclose(ref(action), first, atol=1e-3)
+    other = torch.tensor([[0.0, 0.0, -1.0]]).repeat(4, 1)
+    assert torch.allclose(q._projected(other.clone(), state), ref(other), atol=1e-6)
+
+
 def test_the_actor_and_the_targets_move_every_policy_delay_critic_steps():
     """policy_delay=3, five updates: the critics step five times, the actor and the target networks at the first and
     the fourth (critic steps 0 and 3 before them), unchanged by the steps between."""
