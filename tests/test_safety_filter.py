@@ -66,6 +66,27 @@ def test_records_each_step_and_keeps_raw_action():
     assert torch.allclose(nxt["delta_v"][:, 0, 0], nxt["action_applied"][:, 0].to(torch.float32).to(F64).abs().sum(-1) / 12.0)
 
 
+def test_an_env_past_its_episodes_end_gets_zero_thrust_and_the_others_their_filter():
+    """Sub-envs whose step input reports done: zero thrust reaches the env (its Δv 0), no flags, h of their state;
+    the others exactly the filter's answer on the whole batch (it reads each state alone)."""
+    env = TransformedEnv(InspectionEnv(batch_size=[6], obs="none", dt=10.0, seed=0), SafetyFilter())
+    td = env.reset()
+    p = td["position"]
+    td["action"] = (-p / p.norm(dim=-1, keepdim=True)).to(torch.float32)  # 1 N toward the chief
+    done = torch.tensor([[False], [True], [False], [False], [True], [False]])
+    td["done"] = done
+    state = torch.cat([td["position"], td["velocity"]], -1)
+    expected = InspectionRTA()(state, td["action"].to(F64))
+    nxt = env.step(td.clone())["next"]
+    run, end = ~done[:, 0], done[:, 0]
+    assert torch.equal(nxt["action_applied"][run], expected["action"][run])
+    assert torch.equal(nxt["h"], expected["h"]) and torch.equal(nxt["rta_intervened"][run, 0], expected["intervened"][run])
+    assert torch.equal(nxt["action_applied"][end], torch.zeros(2, 3, dtype=F64))
+    assert not nxt["rta_intervened"][end].any() and not nxt["rta_infeasible"].any()
+    assert torch.equal(nxt["delta_v"][end], torch.zeros(2, 1, dtype=nxt["delta_v"].dtype))
+    assert (nxt["delta_v"][run] > 0).all()
+
+
 def test_reads_state_from_configured_keys():
     """Pointed at other keys (the lab's measured state), the filter reads those and not the true state."""
     env = TransformedEnv(InspectionEnv(batch_size=[1], obs="none", illumination=False, dt=1.0, seed=0),

@@ -124,6 +124,34 @@ def test_on_a_team_env_the_one_filter_gives_team_rtas_answers(mode):
     assert expected["intervened"].float().mean() > 0.3  # the pushes are filtered: not a pass-through
 
 
+@pytest.mark.parametrize("mode", ["decentralized", "centralized"])
+def test_a_team_past_its_episodes_end_is_not_filtered_and_the_others_are_as_alone(mode):
+    """Teams whose step input reports done (a rollout stepping on until every episode is over): zero thrust, no
+    flags, the barriers of their state (cbf.barriers, pair_barrier); the others get what TeamRTA gives the whole
+    batch: bit for bit decentralized, within 1e-12 N centralized (its joint QP's batched algebra rounds by batch)."""
+    from inspection.rta.cbf import barriers, paper_cbfs
+    from inspection.rta.team import TeamRTA, pair_barrier
+
+    env, td = pushed_team(3)
+    done = torch.zeros(16, 1, dtype=torch.bool)
+    done[[1, 5, 6]] = True
+    td["done"] = done
+    states = torch.cat([td[GROUP, "position"], td[GROUP, "velocity"]], -1)
+    expected = TeamRTA(mode)(states, td[GROUP, "action"].to(torch.float64))
+    out = TransformedEnv(env, SafetyFilter(mode=mode)).step(td.clone())["next"]
+    run, end = ~done[:, 0], done[:, 0]
+    same = torch.equal if mode == "decentralized" else lambda a, b: torch.allclose(a, b, rtol=0, atol=1e-12)
+    assert same(out[GROUP, "action_applied"][run], expected["action"][run])
+    assert torch.equal(out[GROUP, "rta_intervened"][run, ..., 0], expected["intervened"][run])
+    assert torch.equal(out[GROUP, "h"][run], expected["h"][run]) and torch.equal(out["h_pair"], expected["h_pair"])
+    assert torch.equal(out[GROUP, "action_applied"][end], torch.zeros(3, 3, 3, dtype=torch.float64))
+    assert not out[GROUP, "rta_intervened"][end].any() and not out["rta_infeasible"][end].any()
+    h = barriers(states[end].reshape(-1, 6), paper_cbfs())[0].reshape(3, 3, 6)
+    assert torch.allclose(out[GROUP, "h"][end], h, rtol=1e-12)
+    assert torch.equal(out["h_pair"][end], pair_barrier(states[end])[0])
+    assert expected["intervened"][end].any()  # a filtered step would have moved them
+
+
 def test_a_team_of_one_is_the_single_filter():
     """M = 1 of a team (either mode) filters as the single deputy's SafetyFilter on the flat keys, bit for bit."""
     from tensordict import TensorDict

@@ -58,6 +58,16 @@ def safety_filter_of(env) -> SafetyFilter | None:
     return found[0] if found else None
 
 
+def _running(tensordict: TensorDictBase, n: int) -> torch.Tensor | None:
+    """The flat indices of the n sub-envs that a step runs, None for all: one whose input reports ``done`` is past
+    its episode's end (a rollout that steps on until every episode is over, as ``inspection.rollout``; a collector
+    resets it first) and is not filtered."""
+    done = tensordict.get("done", None)
+    if done is None or done.numel() != n or not bool(done.any()):
+        return None
+    return (~done.reshape(n)).nonzero()[:, 0]
+
+
 def resolved_settings(settings, mode: str | None = None) -> list[str]:
     """The distinct filters that ``settings`` (each of ``SETTINGS``) evaluate, in order: for one deputy
     (``mode`` None) each ``off`` or ``on``; for a team each ``off`` or a mode (``on``: ``mode``)."""
@@ -255,7 +265,16 @@ class SafetyFilter(Transform):
         state = self.state(tensordict)
         batch = action.shape[:-1]
         u_des = action.to(torch.float64)
-        out = self.rta(state.reshape(-1, 6), u_des.reshape(-1, 3))
+        running = _running(tensordict, batch.numel())
+        flat, u_flat = state.reshape(-1, 6), u_des.reshape(-1, 3)
+        if running is None:
+            out = self.rta(flat, u_flat)
+        else:  # past the episode's end: zero thrust, no flags, the barriers of the state
+            out = {"action": torch.zeros_like(u_flat), "intervened": torch.zeros_like(u_flat[:, 0], dtype=torch.bool),
+                   "h": barriers(flat, self.rta.cbfs)[0]}
+            out["infeasible"] = out["intervened"].clone()
+            for k, v in self.rta(flat[running], u_flat[running]).items():
+                out[k] = out[k].index_put((running,), v)
         applied = out["action"].reshape(*batch, 3)
         # a float64 command (the lab's controllers) is rounded once to the action spec's dtype, as the env would
         tensordict.set(self.action_key, applied.to(self._action_dtype(action)))
@@ -382,7 +401,20 @@ class SafetyFilter(Transform):
         states = self._team_states(tensordict)
         B, M = states.shape[:2]
         u_des = action.to(torch.float64)
-        out = self.rta(states, u_des, self._margins(tensordict, (B, M)))
+        margins_ = self._margins(tensordict, (B, M))
+        running = _running(tensordict, B)
+        if running is None:
+            out = self.rta(states, u_des, margins_)
+        else:  # teams past their episode's end: zero thrust, no flags, the barriers of the state
+            cbfs = self.rta.filters[0].cbfs
+            out = {"action": torch.zeros_like(u_des), "intervened": torch.zeros_like(u_des[..., 0], dtype=torch.bool),
+                   "h": barriers(states.reshape(B * M, 6), cbfs)[0].reshape(B, M, len(cbfs)),
+                   "infeasible": torch.zeros(B, dtype=torch.bool, device=states.device),
+                   "h_pair": pair_barrier(states, self.rta.pair)[0]}
+            sub = self.rta(states[running], u_des[running], None if margins_ is None else margins_[running])
+            for k, v in sub.items():
+                if k in out:
+                    out[k] = out[k].index_put((running,), v)
         applied = out["action"]
         tensordict.set(key, applied.to(action.dtype if action.dtype != torch.float64 else torch.float32))
         tensordict.set((GROUP, "action_desired"), u_des)
