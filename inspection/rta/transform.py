@@ -68,6 +68,11 @@ def _running(tensordict: TensorDictBase, n: int) -> torch.Tensor | None:
     return (~done.reshape(n)).nonzero()[:, 0]
 
 
+def _ended(running: torch.Tensor, n: int) -> torch.Tensor:
+    """[n] bool: the sub-envs outside ``running``."""
+    return torch.ones(n, dtype=torch.bool, device=running.device).index_fill(0, running, False)
+
+
 def resolved_settings(settings, mode: str | None = None) -> list[str]:
     """The distinct filters that ``settings`` (each of ``SETTINGS``) evaluate, in order: for one deputy
     (``mode`` None) each ``off`` or ``on``; for a team each ``off`` or a mode (``on``: ``mode``)."""
@@ -270,11 +275,10 @@ class SafetyFilter(Transform):
         if running is None:
             out = self.rta(flat, u_flat)
         else:  # past the episode's end: zero thrust, no flags, the barriers of the state
-            out = {"action": torch.zeros_like(u_flat), "intervened": torch.zeros_like(u_flat[:, 0], dtype=torch.bool),
-                   "h": barriers(flat, self.rta.cbfs)[0]}
-            out["infeasible"] = out["intervened"].clone()
-            for k, v in self.rta(flat[running], u_flat[running]).items():
-                out[k] = out[k].index_put((running,), v)
+            out = {k: v.new_zeros((len(flat), *v.shape[1:])).index_put((running,), v)
+                   for k, v in self.rta(flat[running], u_flat[running]).items()}
+            ended = _ended(running, len(flat))
+            out["h"][ended] = barriers(flat[ended], self.rta.cbfs)[0]
         applied = out["action"].reshape(*batch, 3)
         # a float64 command (the lab's controllers) is rounded once to the action spec's dtype, as the env would
         tensordict.set(self.action_key, applied.to(self._action_dtype(action)))
@@ -406,15 +410,11 @@ class SafetyFilter(Transform):
         if running is None:
             out = self.rta(states, u_des, margins_)
         else:  # teams past their episode's end: zero thrust, no flags, the barriers of the state
-            cbfs = self.rta.filters[0].cbfs
-            out = {"action": torch.zeros_like(u_des), "intervened": torch.zeros_like(u_des[..., 0], dtype=torch.bool),
-                   "h": barriers(states.reshape(B * M, 6), cbfs)[0].reshape(B, M, len(cbfs)),
-                   "infeasible": torch.zeros(B, dtype=torch.bool, device=states.device),
-                   "h_pair": pair_barrier(states, self.rta.pair)[0]}
             sub = self.rta(states[running], u_des[running], None if margins_ is None else margins_[running])
-            for k, v in sub.items():
-                if k in out:
-                    out[k] = out[k].index_put((running,), v)
+            out = {k: v.new_zeros((B, *v.shape[1:])).index_put((running,), v) for k, v in sub.items()}
+            ended, cbfs = _ended(running, B), self.rta.filters[0].cbfs
+            out["h"][ended] = barriers(states[ended].reshape(-1, 6), cbfs)[0].reshape(-1, M, len(cbfs))
+            out["h_pair"][ended] = pair_barrier(states[ended], self.rta.pair)[0]
         applied = out["action"]
         tensordict.set(key, applied.to(action.dtype if action.dtype != torch.float64 else torch.float32))
         tensordict.set((GROUP, "action_desired"), u_des)
