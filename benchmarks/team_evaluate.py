@@ -9,7 +9,7 @@ The runs are the shipped NNCs (``inspection/policies``): the team of 3 (``team_3
 episodes budget for both: ``--episodes`` episodes from the evaluation seed in the paper's env, one filter setting,
 no figures, no export), timed whole in process time (less disturbed than wall time on a shared machine): reading the checkpoint, building the env, the episodes, the tables and files.
 A rate is deputy-episodes per second (episodes × deputies / the fastest of ``--repeats`` calls, after a warm-up
-call at 2 episodes of 5 steps); the printed ratio is the team's rate over the single deputy's. RTA on: the single
+call at 2 episodes of 5 steps; the cases take turns, each once a repeat); the printed ratio is the team's rate over the single deputy's. RTA on: the single
 filter against each team mode. The absolute rates are for reference only (the machine may be shared).
 """
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import shutil
 import tempfile
 import time
@@ -40,20 +41,18 @@ def run_folder(root: Path, name: str, policy: str) -> Path:
     return root / name
 
 
-def timed(run: Path, setting: str, episodes: int, max_steps: int | None, repeats: int) -> tuple[float, float]:
-    """(the fastest of ``repeats`` evaluations in s, the mean episode length in steps)."""
+def timed(run: Path, setting: str, episodes: int, max_steps: int | None) -> tuple[float, float]:
+    """(one evaluation's process time in s, the mean episode length in steps)."""
     env = composed_group("env", "paper")
     settings = EvaluationSettings(episodes=episodes, max_steps=max_steps, rta=(setting,), env=env, figures=False,
                                   export=False, progress=False)
-    times = []
-    for _ in range(repeats):
-        start = time.process_time()
-        result = evaluate_runs(run, settings)
-        times.append(time.process_time() - start)
+    start = time.process_time()
+    result = evaluate_runs(run, settings)
+    seconds = time.process_time() - start
     if result["rows"]:
-        return min(times), result["rows"][0]["length"]
+        return seconds, result["rows"][0]["length"]
     stored = json.loads((run / "team_evaluation" / "metrics.json").read_text())["settings"][setting]
-    return min(times), stored["summary"]["length"]
+    return seconds, stored["summary"]["length"]
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -80,9 +79,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
             evaluate_runs(run, EvaluationSettings(episodes=2, max_steps=5, figures=False, export=False, progress=False))
         print(f"{args.episodes} episodes per evaluation, max_steps {args.max_steps or 'the env'}, {args.threads} "
               "thread(s); rate = deputy-episodes/s, ratio = the team's rate / the single deputy's")
+        cases = {(run, setting) for single_setting, team_setting in PAIRS
+                 for run, setting in ((single, single_setting), (team, team_setting))}
+        best = {}
+        for _ in range(args.repeats):  # in turns, so that a slow spell of the machine touches every case alike
+            for case in sorted(cases, key=str):
+                seconds, length = timed(*case, args.episodes, args.max_steps)
+                best[case] = (min(seconds, best.get(case, (math.inf,))[0]), length)
         for single_setting, team_setting in PAIRS:
-            single_time, single_length = timed(single, single_setting, args.episodes, args.max_steps, args.repeats)
-            team_time, team_length = timed(team, team_setting, args.episodes, args.max_steps, args.repeats)
+            (single_time, single_length), (team_time, team_length) = best[single, single_setting], best[team, team_setting]
             single_rate, team_rate = args.episodes / single_time, 3 * args.episodes / team_time
             row = {"single": single_setting, "team": team_setting, "single_rate": single_rate,
                    "team_rate": team_rate, "ratio": team_rate / single_rate, "single_seconds": single_time,
