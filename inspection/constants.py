@@ -8,6 +8,7 @@ EPISODE_STEPS = 1223  # steps of 10 s in the paper's episode (≈ 2 orbits)
 MAX_DISTANCE = 1000.0  # r_max, m: the paper env's bound (an episode ends beyond it) and its filter's keep-in radius
 EVALUATION_SEED = 2024  # env seed of the evaluations' episodes: the same starts for every run evaluated
 GROUP = "deputies"  # torchrl's agent group of a team env: its per-deputy keys live under it
+PAST_END = "past_end"  # [B, 1] bool on a step's input, set by a rollout: that sub-env's episode is over, its step unread
 MAX_DEPUTIES = 8  # the largest team (conf/team: team.num_deputies)
 TEAM_POLICIES = ("shared", "per_deputy")  # one policy for every deputy | one each
 TEAM_ALGORITHMS = {"mappo": "centralized", "ippo": "per_deputy"}  # the algorithm -> its critic's kind

@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
-from inspection.constants import GROUP, MAX_DISTANCE
+from inspection.constants import GROUP, MAX_DISTANCE, PAST_END
 from inspection.rta.cbf import COLLISION_RADIUS, NU0, NU1, V_MAX
 from inspection.task import TASKS
 
@@ -132,6 +132,8 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
     keep(td)
     for _ in range(base.max_steps):
         td = act(policy, td, team)
+        if finished.any():  # what an ended episode's env does is not read: the filter skips it
+            td.set(PAST_END, finished.unsqueeze(-1))
         td = env.step(td)
         if on_step is not None:
             on_step()

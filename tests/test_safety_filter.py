@@ -67,14 +67,15 @@ def test_records_each_step_and_keeps_raw_action():
 
 
 def test_an_env_past_its_episodes_end_gets_zero_thrust_and_the_others_their_filter():
-    """Sub-envs whose step input reports done: zero thrust reaches the env (its Δv 0), no flags, h of their state;
-    the others exactly the filter's answer on the whole batch (it reads each state alone)."""
+    """Sub-envs that the step's input marks past_end (inspection.rollout's mark): zero thrust reaches the env (its Δv
+    0), no flags, h of their state; the others exactly the filter's answer on the whole batch (it reads each state
+    alone). ``done`` alone (the lab flies on after an episode's end) is filtered as any step."""
     env = TransformedEnv(InspectionEnv(batch_size=[6], obs="none", dt=10.0, seed=0), SafetyFilter())
     td = env.reset()
     p = td["position"]
     td["action"] = (-p / p.norm(dim=-1, keepdim=True)).to(torch.float32)  # 1 N toward the chief
     done = torch.tensor([[False], [True], [False], [False], [True], [False]])
-    td["done"] = done
+    td["past_end"] = done
     state = torch.cat([td["position"], td["velocity"]], -1)
     expected = InspectionRTA()(state, td["action"].to(F64))
     nxt = env.step(td.clone())["next"]
@@ -85,6 +86,36 @@ def test_an_env_past_its_episodes_end_gets_zero_thrust_and_the_others_their_filt
     assert not nxt["rta_intervened"][end].any() and not nxt["rta_infeasible"].any()
     assert torch.equal(nxt["delta_v"][end], torch.zeros(2, 1, dtype=nxt["delta_v"].dtype))
     assert (nxt["delta_v"][run] > 0).all()
+    td = td.exclude("past_end").set("done", done)
+    assert torch.equal(env.step(td)["next", "action_applied"], expected["action"])
+
+
+def test_an_evaluation_marks_the_ended_episodes_and_its_numbers_stay_the_filters(monkeypatch):
+    """run_episodes on three envs, one crashing at its first step (it starts at 2 m): every later
+    step's QP has the two others only, and each episode's numbers are those of the same rollout filtering all three."""
+    from inspection.rollout import run_episodes
+    from inspection.rta import transform
+
+    def episodes(mark: bool):
+        env = TransformedEnv(InspectionEnv(batch_size=[3], obs="none", dt=10.0, max_steps=6, seed=0), SafetyFilter())
+        start = TensorDict({"position": torch.tensor([[2.0, 0, 0], [60.0, 0, 0], [0, 80.0, 0]], dtype=F64),
+                            "velocity": torch.zeros(3, 3, dtype=F64), "sun_angle": torch.zeros(3, 1, dtype=F64)}, [3])
+        env.reset = lambda *args, **kwargs: reset_to(env, start.clone())
+        sizes, rta = [], env.transform.rta
+        monkeypatch.setattr(rta, "forward", lambda state, u, *a, f=rta.forward: sizes.append(len(state)) or f(state, u, *a))
+        if not mark:
+            monkeypatch.setattr(transform, "_running", lambda tensordict, n: None)
+        policy = ControllerPolicy(lambda state: 0.5 * toward_chief_control(state))
+        metrics = run_episodes(policy, env)[0]
+        monkeypatch.undo()
+        return metrics, sizes
+
+    marked, sizes = episodes(True)
+    assert sizes == [3] + [2] * 5 and marked["length"].tolist() == [1, 6, 6] and marked["crash"].tolist() == [1, 0, 0]
+    unmarked, sizes = episodes(False)
+    assert sizes == [3] * 6
+    for key, value in marked.items():
+        assert torch.equal(value, unmarked[key]), key
 
 
 def test_reads_state_from_configured_keys():

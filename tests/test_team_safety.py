@@ -126,7 +126,7 @@ def test_on_a_team_env_the_one_filter_gives_team_rtas_answers(mode):
 
 @pytest.mark.parametrize("mode", ["decentralized", "centralized"])
 def test_a_team_past_its_episodes_end_is_not_filtered_and_the_others_are_as_alone(mode):
-    """Teams whose step input reports done (a rollout stepping on until every episode is over): zero thrust, no
+    """Teams that the step's input marks past_end (a rollout stepping on until every episode is over): zero thrust, no
     flags, the barriers of their state (cbf.barriers, pair_barrier); the others get what TeamRTA gives the whole
     batch: bit for bit decentralized, within 1e-12 N centralized (its joint QP's batched algebra rounds by batch)."""
     from inspection.rta.cbf import barriers, paper_cbfs
@@ -135,7 +135,7 @@ def test_a_team_past_its_episodes_end_is_not_filtered_and_the_others_are_as_alon
     env, td = pushed_team(3)
     done = torch.zeros(16, 1, dtype=torch.bool)
     done[[1, 5, 6]] = True
-    td["done"] = done
+    td["past_end"] = done
     states = torch.cat([td[GROUP, "position"], td[GROUP, "velocity"]], -1)
     expected = TeamRTA(mode)(states, td[GROUP, "action"].to(torch.float64))
     out = TransformedEnv(env, SafetyFilter(mode=mode)).step(td.clone())["next"]

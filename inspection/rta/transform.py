@@ -30,7 +30,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from inspection.attitude import TORQUE_MAX
-from inspection.constants import GROUP
+from inspection.constants import GROUP, PAST_END
 from inspection.dynamics import U_MAX
 from inspection.rta.attitude import AttitudeParams
 from inspection.rta.cbf import barriers
@@ -59,10 +59,10 @@ def safety_filter_of(env) -> SafetyFilter | None:
 
 
 def _running(tensordict: TensorDictBase, n: int) -> torch.Tensor | None:
-    """The flat indices of the n sub-envs that a step runs, None for all: one whose input reports ``done`` is past
-    its episode's end (a rollout that steps on until every episode is over, as ``inspection.rollout``; a collector
-    resets it first) and is not filtered."""
-    done = tensordict.get("done", None)
+    """The flat indices of the n sub-envs that a step runs, None for all: one that the input marks ``PAST_END`` (a
+    rollout that steps every env until all episodes are over and reads none past its end, ``inspection.rollout``)
+    is not filtered. ``done`` alone is not such a mark: the lab flies on after an episode's end."""
+    done = tensordict.get(PAST_END, None)
     if done is None or done.numel() != n or not bool(done.any()):
         return None
     return (~done.reshape(n)).nonzero()[:, 0]
@@ -274,7 +274,7 @@ class SafetyFilter(Transform):
         flat, u_flat = state.reshape(-1, 6), u_des.reshape(-1, 3)
         if running is None:
             out = self.rta(flat, u_flat)
-        else:  # past the episode's end: zero thrust, no flags, the barriers of the state
+        else:  # past the episode's end (PAST_END): zero thrust, no flags, the barriers of the state
             out = {k: v.new_zeros((len(flat), *v.shape[1:])).index_put((running,), v)
                    for k, v in self.rta(flat[running], u_flat[running]).items()}
             ended = _ended(running, len(flat))
@@ -409,7 +409,7 @@ class SafetyFilter(Transform):
         running = _running(tensordict, B)
         if running is None:
             out = self.rta(states, u_des, margins_)
-        else:  # teams past their episode's end: zero thrust, no flags, the barriers of the state
+        else:  # teams past their episode's end (PAST_END): zero thrust, no flags, the barriers of the state
             sub = self.rta(states[running], u_des[running], None if margins_ is None else margins_[running])
             out = {k: v.new_zeros((B, *v.shape[1:])).index_put((running,), v) for k, v in sub.items()}
             ended, cbfs = _ended(running, B), self.rta.filters[0].cbfs
