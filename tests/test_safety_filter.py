@@ -88,6 +88,9 @@ def test_an_env_past_its_episodes_end_gets_zero_thrust_and_the_others_their_filt
     assert (nxt["delta_v"][run] > 0).all()
     td = td.exclude("past_end").set("done", done)
     assert torch.equal(env.step(td)["next", "action_applied"], expected["action"])
+    for bad in (done.float(), done.expand(6, 2)):  # not bool, one mark per env
+        with pytest.raises(ValueError, match="'past_end' marks each of the 6 sub-envs"):
+            env.step(td.clone().set("past_end", bad))
 
 
 def test_an_evaluation_marks_the_ended_episodes_and_its_numbers_stay_the_filters(monkeypatch):

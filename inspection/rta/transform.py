@@ -63,7 +63,10 @@ def _running(tensordict: TensorDictBase, n: int) -> torch.Tensor | None:
     rollout that steps every env until all episodes are over and reads none past its end, ``inspection.rollout``)
     is not filtered. ``done`` alone is not such a mark: the lab flies on after an episode's end."""
     done = tensordict.get(PAST_END, None)
-    if done is None or done.numel() != n or not bool(done.any()):
+    if done is not None and (done.dtype != torch.bool or done.numel() != n):
+        raise ValueError(f"{PAST_END!r} marks each of the {n} sub-envs: a bool tensor of {n} entries, got "
+                         f"{done.dtype} of shape {list(done.shape)}")
+    if done is None or not bool(done.any()):
         return None
     return (~done.reshape(n)).nonzero()[:, 0]
 
