@@ -47,8 +47,8 @@ from inspection.ppo import TrainingDiverged
 class ProjectedQ(nn.Module):
     """A critic Q(s, proj(a)): ``observation`` [N, n], ``action`` [N, a] and the filter's state (``layer.keys``, as
     ``state``) -> [N, 1]; ``layer`` None: Q(s, a). TD3's loss reads its two critics on views of one action: an
-    action and state outside autograd that are the same memory at the same version as the last call's (held here,
-    so the memory is not reused) get that call's projection, not a second QP."""
+    action and state outside autograd equal to the last call's (shape, dtype and every value; kept as copies) get
+    that call's projection, not a second QP (the projection is a function of those values)."""
 
     def __init__(self, network: nn.Module, layer: SafetyLayer | None = None):
         super().__init__()
@@ -61,12 +61,12 @@ class ProjectedQ(nn.Module):
 
     def _projected(self, action: torch.Tensor, state: tuple[torch.Tensor, ...]) -> torch.Tensor:
         read = (action, *state)
-        key = None if any(t.requires_grad for t in read) else \
-            tuple((t.data_ptr(), t.shape, t.stride(), t.dtype, t._version) for t in read)
-        if key is not None and self._last is not None and self._last[0] == key:
-            return self._last[2]
+        graph = any(t.requires_grad for t in read)
+        if not graph and self._last is not None and len(self._last[0]) == len(read) and all(
+                a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b) for a, b in zip(read, self._last[0])):
+            return self._last[1]
         projected = self.layer(action, dict(zip(self.layer.keys, state)))
-        self._last = None if key is None else (key, read, projected)
+        self._last = None if graph else (tuple(t.clone() for t in read), projected)
         return projected
 
 

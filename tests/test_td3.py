@@ -117,7 +117,8 @@ def test_the_critic_target_is_the_hand_formula():
 def test_one_action_read_by_both_critics_is_projected_once_and_a_changed_one_again(monkeypatch):
     """TD3's loss on a batch: outside autograd the twin critics read views of the buffer's and of the smoothed target
     action (two QPs, not four); the same loss with every call projected anew gives the same losses bit for bit; an
-    action written in place (same memory, new version) and a copy are projected again, against an independent filter."""
+    action written in place (new values in the same memory) and another one are projected again, against an
+    independent filter."""
     torch.manual_seed(0)
     env = Composition("none", transforms={"rta": FILTER}).build(1, seed=0)
     learner = td3(env, "none")
@@ -141,7 +142,7 @@ def test_one_action_read_by_both_critics_is_projected_once_and_a_changed_one_aga
     ref = lambda a: InspectionRTA()(torch.cat(state, -1), a.to(F64))["action"].to(a.dtype)  # noqa: E731
     action = batch["action"].clone()
     first = q._projected(action, state)
-    assert q._projected(action, state) is first  # the same memory at the same version
+    assert q._projected(action, state) is first and q._projected(action.clone(), state) is first  # equal values
     action[:, 0] = 0.9  # in place: the projection of what the action now holds
     assert torch.allclose(q._projected(action, state), ref(action), atol=1e-6)
     assert not torch.allclose(ref(action), first, atol=1e-3)
