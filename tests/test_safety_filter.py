@@ -107,7 +107,7 @@ def test_an_evaluation_marks_the_ended_episodes_and_its_numbers_stay_the_filters
         sizes, rta = [], env.transform.rta
         monkeypatch.setattr(rta, "forward", lambda state, u, *a, f=rta.forward: sizes.append(len(state)) or f(state, u, *a))
         if not mark:
-            monkeypatch.setattr(transform, "_running", lambda tensordict, n: None)
+            monkeypatch.setattr(transform, "_past_end", lambda tensordict, n: None)
         policy = ControllerPolicy(lambda state: 0.5 * toward_chief_control(state))
         metrics = run_episodes(policy, env)[0]
         monkeypatch.undo()

@@ -127,10 +127,9 @@ def test_on_a_team_env_the_one_filter_gives_team_rtas_answers(mode):
 @pytest.mark.parametrize("mode", ["decentralized", "centralized"])
 def test_a_team_past_its_episodes_end_is_not_filtered_and_the_others_are_as_alone(mode):
     """Teams that the step's input marks past_end (a rollout stepping on until every episode is over): zero thrust, no
-    flags, the barriers of their state (cbf.barriers, pair_barrier); the others get what TeamRTA gives the whole
+    flags, the barriers of their state (TeamRTA's h and h_pair there); the others get what TeamRTA gives the whole
     batch: bit for bit decentralized, within 1e-12 N centralized (its joint QP's batched algebra rounds by batch)."""
-    from inspection.rta.cbf import barriers, paper_cbfs
-    from inspection.rta.team import TeamRTA, pair_barrier
+    from inspection.rta.team import TeamRTA
 
     env, td = pushed_team(3)
     done = torch.zeros(16, 1, dtype=torch.bool)
@@ -146,9 +145,8 @@ def test_a_team_past_its_episodes_end_is_not_filtered_and_the_others_are_as_alon
     assert torch.equal(out[GROUP, "h"][run], expected["h"][run]) and torch.equal(out["h_pair"], expected["h_pair"])
     assert torch.equal(out[GROUP, "action_applied"][end], torch.zeros(3, 3, 3, dtype=torch.float64))
     assert not out[GROUP, "rta_intervened"][end].any() and not out["rta_infeasible"][end].any()
-    h = barriers(states[end].reshape(-1, 6), paper_cbfs())[0].reshape(3, 3, 6)
-    assert torch.allclose(out[GROUP, "h"][end], h, rtol=1e-12)
-    assert torch.equal(out["h_pair"][end], pair_barrier(states[end])[0])
+    assert torch.allclose(out[GROUP, "h"][end], expected["h"][end], rtol=1e-12)  # the filter's own h at those states
+    assert torch.equal(out["h_pair"][end], expected["h_pair"][end])
     assert expected["intervened"][end].any()  # a filtered step would have moved them
 
 

@@ -23,6 +23,7 @@ but for a 6-DOF step's record, from the env's sub-steps to the ``_step`` of that
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -58,22 +59,24 @@ def safety_filter_of(env) -> SafetyFilter | None:
     return found[0] if found else None
 
 
-def _running(tensordict: TensorDictBase, n: int) -> torch.Tensor | None:
-    """The flat indices of the n sub-envs that a step runs, None for all: one that the input marks ``PAST_END`` (a
-    rollout that steps every env until all episodes are over and reads none past its end, ``inspection.rollout``)
-    is not filtered. ``done`` alone is not such a mark: the lab flies on after an episode's end."""
-    done = tensordict.get(PAST_END, None)
-    if done is not None and (done.dtype != torch.bool or done.numel() != n):
+def _past_end(tensordict: TensorDictBase, n: int) -> torch.Tensor | None:
+    """[n] bool: the sub-envs that the step's input marks ``PAST_END`` (a rollout that steps every env until all
+    episodes are over and reads none past its end, ``inspection.rollout``), which are not filtered; None where none
+    is. ``done`` alone is not such a mark: the lab flies on after an episode's end."""
+    ended = tensordict.get(PAST_END, None)
+    if ended is not None and (ended.dtype != torch.bool or ended.numel() != n):
         raise ValueError(f"{PAST_END!r} marks each of the {n} sub-envs: a bool tensor of {n} entries, got "
-                         f"{done.dtype} of shape {list(done.shape)}")
-    if done is None or not bool(done.any()):
-        return None
-    return (~done.reshape(n)).nonzero()[:, 0]
+                         f"{ended.dtype} of shape {list(ended.shape)}")
+    return ended.reshape(n) if ended is not None and bool(ended.any()) else None
 
 
-def _ended(running: torch.Tensor, n: int) -> torch.Tensor:
-    """[n] bool: the sub-envs outside ``running``."""
-    return torch.ones(n, dtype=torch.bool, device=running.device).index_fill(0, running, False)
+def _merged(running: Mapping, ended: torch.Tensor) -> dict:
+    """The filter's outputs of the running sub-envs (``~ended``), zeros for the ended ones (no thrust, no flags)."""
+    out = {}
+    for key, value in running.items():
+        out[key] = value.new_zeros((len(ended), *value.shape[1:]))
+        out[key][~ended] = value
+    return out
 
 
 def resolved_settings(settings, mode: str | None = None) -> list[str]:
@@ -273,14 +276,12 @@ class SafetyFilter(Transform):
         state = self.state(tensordict)
         batch = action.shape[:-1]
         u_des = action.to(torch.float64)
-        running = _running(tensordict, batch.numel())
+        ended = _past_end(tensordict, batch.numel())
         flat, u_flat = state.reshape(-1, 6), u_des.reshape(-1, 3)
-        if running is None:
+        if ended is None:
             out = self.rta(flat, u_flat)
-        else:  # past the episode's end (PAST_END): zero thrust, no flags, the barriers of the state
-            out = {k: v.new_zeros((len(flat), *v.shape[1:])).index_put((running,), v)
-                   for k, v in self.rta(flat[running], u_flat[running]).items()}
-            ended = _ended(running, len(flat))
+        else:  # past the episode's end: zero thrust, no flags, the barriers of the state
+            out = _merged(self.rta(flat[~ended], u_flat[~ended]), ended)
             out["h"][ended] = barriers(flat[ended], self.rta.cbfs)[0]
         applied = out["action"].reshape(*batch, 3)
         # a float64 command (the lab's controllers) is rounded once to the action spec's dtype, as the env would
@@ -409,13 +410,13 @@ class SafetyFilter(Transform):
         B, M = states.shape[:2]
         u_des = action.to(torch.float64)
         margins_ = self._margins(tensordict, (B, M))
-        running = _running(tensordict, B)
-        if running is None:
+        ended = _past_end(tensordict, B)
+        if ended is None:
             out = self.rta(states, u_des, margins_)
-        else:  # teams past their episode's end (PAST_END): zero thrust, no flags, the barriers of the state
-            sub = self.rta(states[running], u_des[running], None if margins_ is None else margins_[running])
-            out = {k: v.new_zeros((B, *v.shape[1:])).index_put((running,), v) for k, v in sub.items()}
-            ended, cbfs = _ended(running, B), self.rta.filters[0].cbfs
+        else:  # teams past their episode's end: zero thrust, no flags, the barriers of the state
+            run = ~ended
+            out = _merged(self.rta(states[run], u_des[run], None if margins_ is None else margins_[run]), ended)
+            cbfs = self.rta.filters[0].cbfs
             out["h"][ended] = barriers(states[ended].reshape(-1, 6), cbfs)[0].reshape(-1, M, len(cbfs))
             out["h_pair"][ended] = pair_barrier(states[ended], self.rta.pair)[0]
         applied = out["action"]
