@@ -122,6 +122,8 @@ class InspectionEnv(EnvBase):
         for name, value in (("crash_radius", crash_radius), ("collision_distance", collision_distance),
                             ("max_distance", max_distance), ("dt", dt)):
             check_positive(name, value)
+        if not dt <= dynamics.ORBIT_PERIOD:  # past an orbit a held thrust's drift overflows float32 observations
+            raise ValueError(f"dt must be at most one orbit ({dynamics.ORBIT_PERIOD:.0f} s), got {dt!r}")
         if isinstance(start_separation, bool) or not isinstance(start_separation, (int, float)) \
                 or not 0 <= start_separation <= 50 or not math.isfinite(start_separation):
             raise ValueError(f"start_separation must be a number of m in [0, 50], got {start_separation!r}")

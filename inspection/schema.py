@@ -30,6 +30,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from inspection.constants import (EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, OFF_POLICY_LEARNERS, PENALTY_KINDS,
                                   STUDY_WAYS, TEAM_ALGORITHMS, TEAM_POLICIES)
+from inspection.dynamics import ORBIT_PERIOD
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
 from inspection.rta.filter import SOLVERS
 from inspection.rta.hold import MAX_SUBSTEPS, divides
@@ -207,7 +208,7 @@ class EnvSchema:
     crash_radius: float = number(gt=0)
     max_distance: float = number(gt=0)
     max_steps: int = number(ge=1)
-    dt: float = number(gt=0)
+    dt: float = number(gt=0, le=ORBIT_PERIOD)  # s, at most one orbit (InspectionEnv's bound)
 
     @staticmethod
     def relations(node, prefix: str) -> list[str]:

@@ -238,6 +238,8 @@ def test_all_points_inspected_gives_zero_cluster_direction_and_success():
         ({"batch_size": [0]}, "batch_size"),
         ({"batch_size": [2, 3]}, "batch_size"),
         ({"dt": -1.0}, "dt"),
+        ({"dt": 1e300}, "dt must be at most one orbit \\(6118 s\\), got 1e\\+300"),
+        ({"dt": 7000.0}, "dt must be at most one orbit"),
         ({"max_steps": 0}, "max_steps"),
         ({"crash_radius": 20.0, "max_distance": 10.0}, "max_distance"),
         ({"sun_angle_obs": "degrees"}, "sun_angle_obs"),

@@ -540,6 +540,7 @@ def test_the_schema_types_the_config_before_anything_runs(tmp_path):
         ("train.total_steps=1000000000001", "train.total_steps must be >= 1 and <= 1e12, got 1000000000001"),
         ("env.max_distance=8", "env.max_distance (8.0) must be > env.crash_radius (10.0)"),
         ("rta.discrete_dt=0", "rta.discrete_dt must be > 0, got 0.0"),
+        ("env.dt=1e300", "env.dt must be > 0 and <= 6118"),
         ("ppo.lr=1e300", "ppo.lr must be > 0 and <= 1, got 1e+300"),
         ("ppo.lr=nan", "ppo.lr must be a finite number, got nan"),
         ("ppo.init_log_std=1e300", "ppo.init_log_std must be >= -20 and <= 5, got 1e+300"),
