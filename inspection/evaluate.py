@@ -178,11 +178,12 @@ def _read_run(run: Path, settings: EvaluationSettings):
         if len(modes) < len(resolved_settings(settings.rta)):
             log.info("%s: rta=on is not evaluated: %s", shown(run), filter_refused(policy.composition.env.get("task", "inspection")))
         for rta in modes:  # a bad setting: one line now, not mid-evaluation
-            settings.composition(policy.composition, rta)
+            _first_step(_env(policy, rta, settings, episodes=1))
         return policy
     policy = read_policy(checkpoint, trusted=settings.trusted)
     team = TeamRun(policy, policy.composition, checkpoint)
-    settings.composition(team.composition, "off")  # e.g. lab_noise on a team: one line now, not mid-evaluation
+    for setting in team_settings(settings):  # the same for a team
+        _first_step(_env(team, setting, settings, episodes=1))
     return team
 
 
@@ -231,9 +232,18 @@ def on_its_task(env: Mapping, stored: Mapping) -> dict:
     return {**env, **{k: stored[k] for k in TASK_KEYS if k in stored}}
 
 
-def _env(policy, rta: str, settings: EvaluationSettings):
-    """The env of one run in one filter setting: its stored composition with the settings' replacements."""
-    return settings.composition(policy.composition, rta).build(settings.episodes, seed=settings.seed)
+def _first_step(env) -> None:
+    """Reset ``env`` and step it once with zero actions: what a setting gets wrong and only its transforms find at
+    reset or at a step (a filter_dt that does not divide dt, a key the filter reads that the env does not write)."""
+    td = env.reset()
+    td.update(env.full_action_spec.zero())
+    env.step(td)
+
+
+def _env(policy, rta: str, settings: EvaluationSettings, episodes: int | None = None):
+    """The env of one run in one filter setting (``episodes`` sub-envs, default the settings'): its stored
+    composition with the settings' replacements."""
+    return settings.composition(policy.composition, rta).build(episodes or settings.episodes, seed=settings.seed)
 
 
 def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSettings, refused) -> dict:

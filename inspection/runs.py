@@ -519,7 +519,7 @@ def one_line_errors(task):
 def quote_numeric_group(argv: list[str], group: str) -> list[str]:
     """Quote the numeric options of ``group`` (``team=3`` -> ``team='3'``, ``team=none,2`` -> ``team='none','2'``):
     Hydra parses a bare 3 as an int, which a config-group override cannot be."""
-    pattern = re.compile(rf"(\+{{0,2}}{re.escape(group)})=((?:\d+|none)(?:,(?:\d+|none))*)")
+    pattern = re.compile(rf"(\+{{0,2}}{re.escape(group)})=((?:-?\d+|none)(?:,(?:-?\d+|none))*)")
     quoted = []
     for arg in argv:
         match = pattern.fullmatch(arg)

@@ -32,7 +32,7 @@ from inspection.constants import (EVALUATION_SEED, LEARN_WAYS, MAX_DEPUTIES, OFF
                                   STUDY_WAYS, TEAM_ALGORITHMS, TEAM_POLICIES)
 from inspection.dynamics import ORBIT_PERIOD
 from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, TASKS, reward_terms
-from inspection.rta.filter import SOLVERS
+from inspection.rta.filter import MAX_DISCRETE_ITERS, SOLVERS
 from inspection.rta.hold import MAX_SUBSTEPS, divides
 from inspection.rta.team import MODES
 from inspection.rta.transform import NO_CENTRALIZED_ATTITUDE, NO_TEAM_HOLD, SETTINGS as RTA_SETTINGS
@@ -238,8 +238,8 @@ class RTASchema:
     position_key: str = "position"
     velocity_key: str = "velocity"
     solver: Solver = Solver.exact
-    discrete_dt: Optional[float] = number(None, gt=0)
-    discrete_iters: int = number(2, ge=1)
+    discrete_dt: Optional[float] = number(None, gt=0, le=ORBIT_PERIOD)  # s, at most one orbit
+    discrete_iters: int = number(2, ge=1, le=MAX_DISCRETE_ITERS)
     filter_dt: Optional[float] = number(None, gt=0)  # s: one deputy's filter inside the env's hold (None: once a step)
     intervention_tol: float = number(0.01, ge=0)
     robust_position_margin: float = number(0.0, ge=0)

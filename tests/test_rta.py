@@ -323,6 +323,12 @@ def test_bad_options():
         InspectionRTA(solver="cvx")
     with pytest.raises(ValueError, match="discrete_dt"):
         InspectionRTA(discrete_dt=-1.0)
+    for hold in (1e300, float("inf"), float("nan"), 7000.0):  # past one orbit the hold's matrices overflow
+        with pytest.raises(ValueError, match=r"discrete_dt must be None or a hold of seconds in \(0, 6118\]"):
+            InspectionRTA(discrete_dt=hold)
+    for iters in (0, 101, 10**9, 2.0):  # 1e9 re-linearizations would never return
+        with pytest.raises(ValueError, match=r"discrete_iters must be an integer in \[1, 100\]"):
+            InspectionRTA(discrete_dt=1.0, discrete_iters=iters)
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -82,6 +82,26 @@ def test_the_evaluation_flies_the_runs_hold_unless_told_otherwise(trained):
     assert evaluated("rta.filter_dt=null", folder="once") is None
 
 
+@pytest.mark.integration
+@pytest.mark.parametrize("override, message", [  # the run filters inside its hold; a robust margin is the step's
+    (["rta.filter_dt=3"], "filter_dt must divide the env's step dt=10.0 s into 1 to 1000 whole sub-steps, got 3.0"),
+    (["rta.filter_dt=null", "rta.robust_std_key=foo"], "SafetyFilter reads the robust margin's std from 'foo', which is missing"),
+])
+def test_a_setting_only_a_step_refuses_is_refused_before_any_setting_runs(trained, override, message):
+    """rta.filter_dt=3 (10 s is no whole number of 3 s sub-steps), a robust std key the env does not write: one line
+    naming it, before the RTA-off setting (the first) is flown; no results folder."""
+    run_dir, _ = trained
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0", "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "inspection.evaluate", f"run={run_dir}", "episodes=2", "max_steps=5",
+                             *override, "progress=false", "folder=refused",
+                             f"hydra.run.dir={run_dir.parent / 'refused'}"],
+                            env=env, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert result.returncode != 0
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr + result.stdout and "setting 1/" not in result.stdout + result.stderr
+    assert not (run_dir / "refused").exists()
+
+
 @pytest.fixture(scope="module")
 def trained_discrete(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("discrete") / "run"

@@ -130,7 +130,7 @@ def test_piped_it_names_its_folder_first_speaks_per_setting_and_prints_the_episo
     (["rta_settings=[maybe]"], "rta_settings must list some of [off, on, decentralized, centralized], each once, got ['maybe']"),
     (["rta_modes=[off]"], "error: rta_modes is spelled rta_settings now: rta_settings=[off]"),
     (["run=does/not/exist"], "'does/not/exist', which is not a folder"),
-    (["rta.discrete_dt=-10"], "rta.discrete_dt must be > 0, got -10"),
+    (["rta.discrete_dt=-10"], "rta.discrete_dt must be > 0 and <= 6118, got -10"),
 ])
 def test_a_bad_setting_is_one_line_and_exit_status_2(two_team_runs, tmp_path, args, message):
     given = {a.split("=")[0] for a in args}

@@ -116,6 +116,7 @@ def test_the_centralized_critic_sees_the_teammates_and_the_ippo_critic_does_not(
 def test_numeric_team_names_are_quoted_for_hydra():
     assert quote_numeric_group(["x", "team=3", "-m", "team=1,2,3", "team.num_deputies=4", "+obs=all"], "team") == \
         ["x", "team='3'", "-m", "team='1','2','3'", "team.num_deputies=4", "+obs=all"]
+    assert quote_numeric_group(["team=-1", "team=2,-3"], "team") == ["team='-1'", "team='2','-3'"]  # a group name
 
 
 TEAM_POLICY = REPO / "inspection" / "policies" / "team_3_all.pt"  # the shipped team, of the earlier format
@@ -415,7 +416,7 @@ def test_a_tiny_run_under_the_filter_logs_it_and_keeps_it_in_its_checkpoint(tmp_
     ("rta.mode=sideways", "error: rta.mode must be one of [decentralized, centralized], got 'sideways'"),
     ("rta.mode=off", "error: rta.mode=off: the filter is switched off with rta=off; rta.mode is the team filter's, "
                      "one of [decentralized, centralized]"),
-    ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0, got -10.0"),
+    ("rta.discrete_dt=-10", "error: rta.discrete_dt must be > 0 and <= 6118, got -10.0"),
 ])
 def test_what_a_team_does_not_take_is_one_line_before_any_work(tmp_path, override, message):
     run_dir = tmp_path / "run"

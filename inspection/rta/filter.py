@@ -13,13 +13,14 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
+from inspection.dynamics import MASS, MEAN_MOTION, ORBIT_PERIOD, U_MAX, cw_matrices, zoh_matrices
 from inspection.rta.cbf import (CBF, AxisSpeed, CBFParams, ChiefCollision, KeepIn, check_state, check_tensor,
                                 constraint_rows, paper_cbfs)
 from inspection.rta.least_violation import solve_min_violation
 from inspection.rta.qp import select_candidate, solve_qp_exact, solve_qp_qpth
 
 SOLVERS = ("exact", "qpth")
+MAX_DISCRETE_ITERS = 100  # sequential-QP re-linearizations of the discrete rows; 2 converge (docs/filter.md)
 
 
 def _compiled_select():
@@ -121,10 +122,11 @@ class InspectionRTA(nn.Module):
         super().__init__()
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {list(SOLVERS)}, got {solver!r}")
-        if discrete_dt is not None and not 0 < discrete_dt < math.inf:
-            raise ValueError(f"discrete_dt must be None or a positive, finite number of seconds, got {discrete_dt!r}")
-        if not (isinstance(discrete_iters, int) and discrete_iters >= 1):
-            raise ValueError(f"discrete_iters must be an integer >= 1, got {discrete_iters!r}")
+        if discrete_dt is not None and not 0 < discrete_dt <= ORBIT_PERIOD:
+            raise ValueError(f"discrete_dt must be None or a hold of seconds in (0, {ORBIT_PERIOD:.0f}] (one orbit), "
+                             f"got {discrete_dt!r}")
+        if not (isinstance(discrete_iters, int) and 1 <= discrete_iters <= MAX_DISCRETE_ITERS):
+            raise ValueError(f"discrete_iters must be an integer in [1, {MAX_DISCRETE_ITERS}], got {discrete_iters!r}")
         if not u_max > 0:
             raise ValueError(f"u_max must be positive (N), got {u_max!r}")
         self.params = params if params is not None else CBFParams()

@@ -52,6 +52,14 @@ ATTITUDE_KEYS = ("quaternion", "angular_velocity")  # the sixdof task's state be
 SETTINGS = ("off", "on", *MODES)
 
 
+class MissingKey(KeyError, ValueError):
+    """A key the filter reads is not in the tensordict: a lookup that failed (``KeyError``) and, for a command, a
+    setting that names what the env does not write (``ValueError``: one line, no traceback)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
 def safety_filter_of(env) -> SafetyFilter | None:
     """The :class:`SafetyFilter` on ``env``'s action path (a ``TransformedEnv``), None when there is none."""
     transforms = getattr(env, "transform", None)
@@ -242,7 +250,7 @@ class SafetyFilter(Transform):
         for key in (self.position_key, self.velocity_key, *(ATTITUDE_KEYS if self._attitude else ())):
             value = tensordict.get(key, None)
             if value is None:
-                raise KeyError(f"SafetyFilter reads the state from {key!r}, which is missing from the tensordict "
+                raise MissingKey(f"SafetyFilter reads the state from {key!r}, which is missing from the tensordict "
                                f"(keys: {sorted(map(str, tensordict.keys()))})")
             parts.append(value.to(torch.float64))
         state = torch.cat(parts, -1)
@@ -258,7 +266,7 @@ class SafetyFilter(Transform):
         if self.robust_std_key is not None:
             std = tensordict.get(self.robust_std_key, None)
             if std is None:
-                raise KeyError(f"SafetyFilter reads the robust margin's std from {self.robust_std_key!r}, which is "
+                raise MissingKey(f"SafetyFilter reads the robust margin's std from {self.robust_std_key!r}, which is "
                                f"missing from the tensordict (keys: {sorted(map(str, tensordict.keys()))})")
         delta = margins(flat.shape[:1], self.robust_margins, std, self.robust_sigmas, flat.device)
         return worst_case_state(flat, delta[:, 0], delta[:, 1]).reshape(state.shape)
@@ -389,7 +397,7 @@ class SafetyFilter(Transform):
         if self.robust_std_key is not None:
             std = tensordict.get(self.team_keys["std"], None)
             if std is None:
-                raise KeyError(f"SafetyFilter reads the robust margin's std from {self.team_keys['std']!r}, which "
+                raise MissingKey(f"SafetyFilter reads the robust margin's std from {self.team_keys['std']!r}, which "
                                "is missing from the tensordict (the lab's StateEstimator(group=...) writes it)")
         return margins(shape, self.robust_margins, std, self.robust_sigmas, self.rta.A.device)
 
@@ -399,7 +407,7 @@ class SafetyFilter(Transform):
                  *((GROUP, k) for k in (ATTITUDE_KEYS if self._attitude else ())))
         for key in parts:
             if key not in keys:
-                raise KeyError(f"SafetyFilter reads the team's state from {key!r}, which is missing from the "
+                raise MissingKey(f"SafetyFilter reads the team's state from {key!r}, which is missing from the "
                                f"tensordict (a team env's output holds ('{GROUP}', 'position'/'velocity'))")
         return torch.cat([tensordict[key] for key in parts], -1).to(torch.float64)
 
