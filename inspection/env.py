@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import secrets
 from collections.abc import Sequence
 
@@ -519,4 +520,6 @@ class InspectionEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         # without a seed, one from the OS: torch.seed() would reseed torch's global generator as a side effect
+        if seed is not None and not (isinstance(seed, numbers.Integral) and 0 <= seed < 2**64):
+            raise ValueError(f"seed must be an integer in [0, 2**64), got {seed!r}")
         self.rng.manual_seed(int(seed) if seed is not None else secrets.randbits(31))

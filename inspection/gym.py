@@ -19,6 +19,7 @@ from inspection.task import AdaptiveDeltaVScale, observation_features, observati
 START_SPEED_BOUND = 10.0  # m/s: starts faster than this (the env's own are <= 0.3 m/s) may leave the box
 START_RATE_BOUND = 1.0  # rad/s per axis: the same for the sixdof task's body rates (its own are <= 0.01 rad/s)
 STEP_INFO_KEYS = ("num_inspected", "delta_v", "episode_delta_v", "success", "crash", "out_of_bounds", "step_count")
+START_KEYS = ("position", "velocity", "sun_angle", "priority", "quaternion", "angular_velocity")  # reset options
 RENDER_MODES = (None, "rgb_array")  # rgb_array: a top view of the deputy and the points it has seen
 RENDER_SIZE = 128  # pixels
 
@@ -108,14 +109,30 @@ class InspectionGymEnv(gymnasium.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._env.set_seed(seed)
-        start = None
-        if options and "position" in options:
-            keys = ("position", "velocity", "sun_angle") + tuple(k for k in ("priority", "quaternion", "angular_velocity")
-                                                                 if k in options)
-            start = TensorDict({k: torch.as_tensor(options[k], dtype=torch.float64).reshape(1, -1) for k in keys},
-                               batch_size=[1])
+        start = self._start(options) if options else None
         self._td = self._env.reset(start, set_state=True) if start is not None else self._env.reset()
         return self._td["observation"][0].numpy().copy(), self._info(self._td)
+
+    def _start(self, options: dict) -> TensorDict:
+        """The start state of ``reset(options=...)``, refused (``ValueError``) where a key is unknown or missing, or
+        where it starts outside what :func:`observation_bounds` covers (the observation space would not hold it)."""
+        unknown = sorted(set(options) - set(START_KEYS))
+        missing = [k for k in START_KEYS[:3] if k not in options]
+        if unknown or missing:
+            raise ValueError(f"reset options start a state: {list(START_KEYS[:3])} (and the task's {list(START_KEYS[3:])});"
+                             f" unknown {unknown}, missing {missing}")
+        start = TensorDict({k: torch.as_tensor(np.asarray(options[k], dtype=np.float64)).reshape(1, -1)
+                            for k in START_KEYS if k in options}, batch_size=[1])
+        limits = (("position", self._env.base_env.max_distance, "m from the chief (max_distance)"),
+                  ("velocity", START_SPEED_BOUND, "m/s"), ("angular_velocity", START_RATE_BOUND, "rad/s per axis"))
+        for key, limit, unit in limits:
+            if key in start.keys():
+                value = start[key]
+                size = value.norm() if key != "angular_velocity" else value.abs().max()
+                if not bool(size <= limit):  # NaN too
+                    raise ValueError(f"reset option {key} must be finite and at most {limit:g} {unit}, got "
+                                     f"{value[0].tolist()}")
+        return start
 
     def render(self) -> np.ndarray | None:
         """``rgb_array``: [RENDER_SIZE, RENDER_SIZE, 3] uint8, the Hill x-y plane out to ``max_distance``: the chief's
@@ -140,7 +157,11 @@ class InspectionGymEnv(gymnasium.Env):
     def step(self, action):
         if self._td is None:
             raise RuntimeError("call reset() before step()")
-        action = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, self._action_size)
+        action = np.asarray(action, dtype=np.float32)
+        if action.size != self._action_size:
+            raise ValueError(f"action must have the action space's shape ({self._action_size},), got shape "
+                             f"{action.shape}")
+        action = torch.as_tensor(action).reshape(1, self._action_size)
         self._td["action"] = action
         out = self._env.step(self._td)["next"]
         if self.curriculum is not None:

@@ -207,3 +207,24 @@ def test_the_act3_reward_adapts_its_delta_v_scale_over_the_envs_own_episodes_as_
         assert delta_v > 0.5  # a full-thrust step: 10 s at 1 N on 12 kg
         assert reward == pytest.approx(0.01 * new - scale * delta_v, rel=1e-5, abs=1e-7)
     assert float(env.curriculum.scale) == pytest.approx(0.002 - 5e-5, rel=1e-6)
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda e: e.step(np.zeros(4, np.float32)), r"action must have the action space's shape \(3,\), got shape \(4,\)"),
+    (lambda e: e.reset(seed=2**70), r"seed must be an integer in \[0, 2\*\*64\), got 1180591620717411303424"),
+    (lambda e: e.reset(options={"pos": [200.0, 0, 0]}), r"unknown \['pos'\], missing \['position', 'velocity', 'sun_angle'\]"),
+    (lambda e: e.reset(options={"position": [200.0, 0, 0], "velocity": [0, 0, 0]}), r"missing \['sun_angle'\]"),
+    (lambda e: e.reset(options={"position": [1e300, 0, 0], "velocity": [0, 0, 0], "sun_angle": [0]}),
+     r"position must be finite and at most 1000 m from the chief"),
+    (lambda e: e.reset(options={"position": [200.0, 0, 0], "velocity": [np.nan, 0, 0], "sun_angle": [0]}),
+     r"velocity must be finite and at most 10 m/s"),
+])
+def test_a_bad_action_seed_or_start_is_named_and_the_episode_is_untouched(call, message):
+    """What the observation space cannot hold (a start past max_distance or at 10 m/s or more: docs/gymnasium.md), an
+    unknown or missing start key, a seed torch cannot take, an action of the wrong size: one error naming it."""
+    env = gymnasium.make("inspection/Inspection-v0", obs="all").unwrapped
+    observation, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        call(env)
+    assert np.array_equal(env._td["observation"][0].numpy(), observation)
+

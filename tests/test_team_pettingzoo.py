@@ -2,8 +2,10 @@
 
 import numpy as np
 import pytest
+import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
+from inspection.constants import GROUP
 from inspection.team.pettingzoo import InspectionParallelEnv
 
 
@@ -39,3 +41,16 @@ def test_a_missing_agent_action_is_named():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="deputy_1"):
         env.step({"deputy_0": np.zeros(3, dtype=np.float32)})
+
+
+def test_an_unknown_agent_or_a_wrong_shape_is_named_and_the_team_does_not_move():
+    env = InspectionParallelEnv(num_deputies=2)
+    env.reset(seed=0)
+    before = env._td[GROUP, "position"].clone()
+    zero = np.zeros(3, dtype=np.float32)
+    with pytest.raises(ValueError, match=r"missing \[\], unknown \['deputy_7'\]"):
+        env.step({"deputy_0": zero, "deputy_1": zero, "deputy_7": zero})
+    with pytest.raises(ValueError, match=r"shape \(3,\), got \{'deputy_1': \(4,\)\}"):
+        env.step({"deputy_0": zero, "deputy_1": np.zeros(4, dtype=np.float32)})
+    assert torch.equal(env._td[GROUP, "position"], before)
+

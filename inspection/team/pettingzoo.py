@@ -76,7 +76,7 @@ class InspectionParallelEnv(ParallelEnv):
         delta_v = td[GROUP, "delta_v"][0, :, 0].tolist()
         return {agent: {**team, "delta_v": delta_v[i]} for i, agent in enumerate(self.possible_agents)}
 
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(self, seed: int | None = None, options: dict | None = None):  # options: PettingZoo's, none are read
         if seed is not None:
             self._env.set_seed(seed)
         self._td = self._env.reset()
@@ -87,10 +87,16 @@ class InspectionParallelEnv(ParallelEnv):
         if self._td is None or not self.agents:
             raise RuntimeError("call reset() before step() (and again after the episode ends)")
         missing = [a for a in self.possible_agents if a not in actions]
-        if missing:
-            raise ValueError(f"actions must hold one action per agent; missing {missing}")
+        unknown = sorted(map(str, set(actions) - set(self.possible_agents)))
+        if missing or unknown:
+            raise ValueError(f"actions must hold one action per agent of {self.possible_agents}; missing {missing}, "
+                             f"unknown {unknown}")
         size = self._action_space.shape[0]
-        action = np.stack([np.asarray(actions[a], dtype=np.float32).reshape(size) for a in self.possible_agents])
+        action = [np.asarray(actions[a], dtype=np.float32) for a in self.possible_agents]
+        wrong = {a: u.shape for a, u in zip(self.possible_agents, action) if u.size != size}
+        if wrong:
+            raise ValueError(f"each action must have the action space's shape ({size},), got {wrong}")
+        action = np.stack([u.reshape(size) for u in action])
         self._td[GROUP, "action"] = torch.from_numpy(action).unsqueeze(0)
         out = self._env.step(self._td)["next"]
         self._td = out
