@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -215,6 +216,34 @@ def test_cluster_direction_is_a_unit_vector_toward_an_uninspected_lit_point_clus
         eligible = ~td["inspected"] & lit(td["sun_angle"], inspection_points())
         best = ((d @ pts.T).masked_fill(~eligible, -2)).max(-1).values
         assert (best > 0).all()
+
+
+def test_inspected_points_are_the_union_of_the_lit_points_each_state_saw_by_hand():
+    """With illumination, a point counts once it is on the deputy's side of the horizon (n·c >= r) and its Sun ray,
+    from the point lifted 1e-5 m along n, misses the chief (n·s >= -sqrt(2 r e + e^2) / (r + e)): rebuilt here with
+    numpy from the states the env reports, at the reset and after each step. A deputy on the night side sees almost
+    nothing lit, so an env that ignored the lighting fails here."""
+    env = InspectionEnv(batch_size=[4], obs="all", illumination=True)
+    positions = [[-200.0, 0, 0], [0, 200.0, 0], [150.0, 0, 150.0], [0, 0, -200.0]]
+    td = env.reset(TensorDict({"position": torch.tensor(positions, dtype=torch.float64),
+                               "velocity": torch.zeros(4, 3, dtype=torch.float64),
+                               "sun_angle": torch.tensor([[0.0], [0.5], [2.0], [4.0]], dtype=torch.float64)}, [4]),
+                   set_state=True)
+    normals = env.points.numpy() / 10.0
+    r, eps = 10.0, 1e-5
+    threshold = -np.sqrt(2 * r * eps + eps**2) / (r + eps)
+    seen = np.zeros((4, 99), dtype=bool)
+    seen_dark = np.zeros((4, 99), dtype=bool)
+    for step in range(4):
+        c, theta = td["position"].numpy(), td["sun_angle"].numpy()[:, 0]
+        sun = np.stack([np.cos(theta), -np.sin(theta), np.zeros(4)], -1)
+        visible = c @ normals.T >= r
+        seen |= visible & (sun @ normals.T >= threshold)
+        seen_dark |= visible
+        assert np.array_equal(td["inspected"].numpy(), seen), step
+        td["action"] = torch.zeros(4, 3)
+        td = env.step(td)["next"]
+    assert seen[0].sum() < seen_dark[0].sum() - 20  # the night side: the lighting decides
 
 
 def test_all_points_inspected_gives_zero_cluster_direction_and_success():
