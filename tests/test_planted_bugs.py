@@ -3,11 +3,13 @@ results/planted_bugs.json (its output) covers every bug and finds each caught.""
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("planted_bugs_under_test", ROOT / "benchmarks" / "planted_bugs.py")
 planted = importlib.util.module_from_spec(spec)
+sys.modules[spec.name] = planted  # its dataclass looks its module up there
 spec.loader.exec_module(planted)
 
 
