@@ -1,14 +1,15 @@
 """Closed-loop safety of the team filter (``TeamRTA``, docs/teams.md) against an adversarial controller.
 
     python benchmarks/team_filter_closed_loop.py [--episodes 200] [--duration 2000] [--teams 2 3 4 5]
-                                                 [--dt 0.2 1] [--push both|teammate] [--discrete]
+                                                 [--dt 0.2 1] [--push both|teammate] [--discrete] [--samples 10]
                                                  [--estimate-error M M_PER_S [--robust]]
                                                  [--small] [--out results/team_filter_closed_loop.json]
 
 Each deputy is pushed toward its nearest teammate and toward the chief, u_i = -m (p_i - p_j)/|p_i - p_j| -
 m p_i/|p_i| (j the nearest teammate; ``--push teammate`` drops the chief's term), for m in {1, 1e3, 1e12} N
 (the filter clips to the box first), at each
-control period ``--dt`` with exact zero-order-hold propagation (``inspection.dynamics.step``). Starts: positions 50-100 m
+control period ``--dt`` with exact zero-order-hold propagation (``inspection.dynamics.step``), in ``--samples``
+equal parts of the hold (the same held thrust), so that the minima see the path between control instants. Starts: positions 50-100 m
 from the chief in uniform directions, teams redrawn until every pair is >= 20 m apart, speeds U[0, 0.3] m/s,
 every barrier (the six with their bias, the pair barriers) >= 0 at the start. The episodes are split evenly
 between the three magnitudes. For every M and both modes the script prints and writes the minima over all
@@ -89,13 +90,13 @@ def lying_estimate(states: torch.Tensor, error: tuple[float, float]) -> torch.Te
 
 def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0.2, seed: int = 0,
              rta: TeamRTA | None = None, discrete: bool = False, error: tuple[float, float] | None = None,
-             robust: bool = False, chief: bool = True) -> dict:
+             robust: bool = False, chief: bool = True, samples: int = 1) -> dict:
     """Fly ``teams`` teams for ``steps`` steps (magnitudes split evenly) with the filter in ``mode`` (None: none);
     returns the minima of the pair and chief distances over all samples and the infeasible team-steps.
     ``discrete``: the filter's discrete-time rows over one hold of dt (``TeamRTA(discrete_dt=dt)``).
     ``error``: the filter reads ``lying_estimate(states, error)`` instead of the states; ``robust``: with margins
     equal to that error (the robust margin, ``TeamRTA(..., margins)``); ``chief``: the adversary also pushes toward
-    the chief. The minima are the true states'."""
+    the chief. The minima are the true states', at ``samples`` equal parts of each hold."""
     states = start_states(teams, num_deputies, seed)
     magnitude = torch.tensor(MAGNITUDES, dtype=F64).repeat(math.ceil(teams / len(MAGNITUDES)))[:teams]
     filt = None if mode == "none" else (rta or TeamRTA(mode, discrete_dt=dt if discrete else None))
@@ -112,11 +113,12 @@ def simulate(num_deputies: int, mode: str, teams: int, steps: int, dt: float = 0
             out = filt(read, u, margins)
             u = out["action"]
             infeasible += int(out["infeasible"].sum())
-        states = step(states, u, dt)
-        p = states[..., :3]
-        chief_min = min(chief_min, p.norm(dim=-1).min().item())
-        if num_deputies > 1:
-            pair_min = min(pair_min, (p[:, :, None] - p[:, None]).norm(dim=-1).masked_fill(eye, math.inf).min().item())
+        for _ in range(samples):  # the held thrust over equal parts of the hold: the path between control instants
+            states = step(states, u, dt / samples)
+            p = states[..., :3]
+            chief_min = min(chief_min, p.norm(dim=-1).min().item())
+            if num_deputies > 1:
+                pair_min = min(pair_min, (p[:, :, None] - p[:, None]).norm(dim=-1).masked_fill(eye, math.inf).min().item())
     return {"min_pair_distance": pair_min, "min_chief_distance": chief_min, "infeasible_team_steps": infeasible}
 
 
@@ -137,15 +139,16 @@ def main(argv: list[str] | None = None) -> dict:
                              "velocity, away from its nearest teammate and the chief (lying_estimate)")
     parser.add_argument("--robust", action="store_true",
                         help="with --estimate-error: the filter's robust margins equal to that error")
+    parser.add_argument("--samples", type=int, default=10, help="samples of the true state per hold (default 10)")
     parser.add_argument("--small", action="store_true", help="6 teams of 20 s, no results file unless --out")
     parser.add_argument("--out", default=None, help="the results file (JSON; default results/team_filter_closed_loop.json)")
     args = parser.parse_args(argv)
     if args.small:
         args.episodes, args.duration = 6, 20.0
     out = args.out if args.out is not None or args.small else "results/team_filter_closed_loop.json"
-    if args.episodes < 1 or not args.duration > 0 or not all(dt > 0 for dt in args.dt):
-        parser.error(f"need --episodes >= 1, --duration > 0 and every --dt > 0, got {args.episodes}, {args.duration}, "
-                     f"{args.dt}")
+    if args.episodes < 1 or not args.duration > 0 or not all(dt > 0 for dt in args.dt) or args.samples < 1:
+        parser.error(f"need --episodes >= 1, --duration > 0, every --dt > 0 and --samples >= 1, got {args.episodes}, "
+                     f"{args.duration}, {args.dt}, {args.samples}")
     if not all(1 <= M <= MAX_DEPUTIES for M in args.teams):
         parser.error(f"--teams must be team sizes from 1 to {MAX_DEPUTIES}, got {args.teams}")
     error = None if args.estimate_error is None else tuple(args.estimate_error)
@@ -161,7 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
             for mode in MODES:
                 started = time.perf_counter()
                 res = simulate(M, mode, args.episodes, steps, dt, args.seed, discrete=args.discrete, error=error,
-                               robust=args.robust, chief=args.push == "both")
+                               robust=args.robust, chief=args.push == "both", samples=args.samples)
                 leaks = {"pair_leak": max(0.0, COLLISION_RADIUS - res["min_pair_distance"]),
                          "chief_leak": max(0.0, COLLISION_RADIUS - res["min_chief_distance"])}
                 res = {"M": M, "dt": dt, "mode": mode, **res, **leaks, "seconds": round(time.perf_counter() - started, 1)}
@@ -178,7 +181,7 @@ def main(argv: list[str] | None = None) -> dict:
                 + ("discrete-time rows over one hold" if args.discrete else "continuous-time rows")
                 + ("" if error is None else f"; the filter reads an estimate off by {error[0]} m and {error[1]} m/s "
                    "(lying_estimate)" + (", with robust margins of that size" if args.robust else ", no margin"))
-                + "; minima over all samples (true states), leaks into the 10 m spheres",
+                + f"; minima over all samples (true states, {args.samples} per hold), leaks into the 10 m spheres",
         "results": rows,
     }
     if out is not None:
