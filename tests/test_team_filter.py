@@ -523,6 +523,21 @@ def test_closed_loop_adversary_short(M):
         assert res["min_pair_distance"] >= R and res["min_chief_distance"] >= R, (mode, res)
 
 
+def test_closed_loop_samples_see_the_path_between_control_instants():
+    """``samples`` splits each hold into equal parts of the same held thrust: the path is the same (a ZOH of dt/K
+    K times is one of dt), so the minima over more samples are at most those over the control instants, and at a
+    1 s hold with unfiltered pushes strictly below (the closest approach falls between instants)."""
+    torch.set_num_threads(1)
+    sim = closed_loop_module().simulate
+    for mode in ("none", "centralized"):
+        once = sim(3, mode, teams=6, steps=60, dt=1.0)
+        fine = sim(3, mode, teams=6, steps=60, dt=1.0, samples=20)
+        assert fine["min_pair_distance"] <= once["min_pair_distance"] + 1e-9, (mode, once, fine)
+        assert fine["min_chief_distance"] <= once["min_chief_distance"] + 1e-9, (mode, once, fine)
+    crash_once, crash_fine = (sim(3, "none", teams=6, steps=60, dt=1.0, samples=k)["min_pair_distance"] for k in (1, 20))
+    assert crash_fine < crash_once - 1e-3
+
+
 @pytest.mark.slow
 def test_closed_loop_adversary_long(tmp_path):
     """The long version: M = 2, 3, 5, 200 teams of 2000 s each, both modes (benchmarks/team_filter_closed_loop.py).
