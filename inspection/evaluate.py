@@ -194,8 +194,9 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused
         [(run, p, setting) for run, p in teams for setting in team_settings(settings)]
     folders = ([root / settings.folder] if singles else []) + ([root / team_folder(settings)] if teams else [])
     # the first line a user reads names where the results go
-    log.info("evaluating %d run(s) into %s and <run>/%s: %d settings (run x RTA) of %d episodes", len(policies),
-             " and ".join(shown(f) for f in folders), "|".join(f.name for f in folders), len(jobs), settings.episodes)
+    each = "" if all(run == root for run, _ in policies) else f" and <run>/{'|'.join(f.name for f in folders)}"
+    log.info("evaluating %d run(s) into %s%s: %d settings (run x RTA) of %d episodes", len(policies),
+             " and ".join(shown(f) for f in folders), each, len(jobs), settings.episodes)
     progress = Progress(0, "evaluate", unit="step", setting=settings.progress, every=settings.progress_every,
                         logger=log)
     done = {}
