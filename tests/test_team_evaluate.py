@@ -101,7 +101,7 @@ def test_piped_it_names_its_folder_first_speaks_per_setting_and_prints_the_episo
     table_then = (root / "team_evaluation" / "team_table.md").exists()
     rest = process.stdout.read()
     assert process.wait(timeout=600) == 0, first + rest
-    assert "into seed0/team_evaluation and <run>/team_evaluation" in first, first
+    assert "evaluating 1 run(s) into seed0/team_evaluation: 3 settings" in first, first  # the run itself: once
     assert not table_then and waited < 30, (table_then, waited)
     lines = rest.splitlines()
     stored = json.loads((root / "team_evaluation" / "metrics.json").read_text())["settings"]
