@@ -114,13 +114,12 @@ class InspectionGymEnv(gymnasium.Env):
         return self._td["observation"][0].numpy().copy(), self._info(self._td)
 
     def _start(self, options: dict) -> TensorDict:
-        """The start state of ``reset(options=...)``, refused (``ValueError``) where a key is unknown or missing, or
-        where it starts outside what :func:`observation_bounds` covers (the observation space would not hold it)."""
-        unknown = sorted(set(options) - set(START_KEYS))
-        missing = [k for k in START_KEYS[:3] if k not in options]
-        if unknown or missing:
-            raise ValueError(f"reset options start a state: {list(START_KEYS[:3])} (and the task's {list(START_KEYS[3:])});"
-                             f" unknown {unknown}, missing {missing}")
+        """The start state of ``reset(options=...)``, refused (``ValueError``) where a key is unknown or where it
+        starts outside what :func:`observation_bounds` covers (the observation space would not hold it); the env's
+        reset names a missing key."""
+        unknown = sorted(map(str, set(options) - set(START_KEYS)))
+        if unknown:
+            raise ValueError(f"reset options start a state from some of {list(START_KEYS)}, got unknown {unknown}")
         start = TensorDict({k: torch.as_tensor(np.asarray(options[k], dtype=np.float64)).reshape(1, -1)
                             for k in START_KEYS if k in options}, batch_size=[1])
         limits = (("position", self._env.base_env.max_distance, "m from the chief (max_distance)"),

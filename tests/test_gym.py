@@ -212,8 +212,8 @@ def test_the_act3_reward_adapts_its_delta_v_scale_over_the_envs_own_episodes_as_
 @pytest.mark.parametrize("call, message", [
     (lambda e: e.step(np.zeros(4, np.float32)), r"action must have the action space's shape \(3,\), got shape \(4,\)"),
     (lambda e: e.reset(seed=2**70), r"seed must be an integer in \[0, 2\*\*64\), got 1180591620717411303424"),
-    (lambda e: e.reset(options={"pos": [200.0, 0, 0]}), r"unknown \['pos'\], missing \['position', 'velocity', 'sun_angle'\]"),
-    (lambda e: e.reset(options={"position": [200.0, 0, 0], "velocity": [0, 0, 0]}), r"missing \['sun_angle'\]"),
+    (lambda e: e.reset(options={"pos": [200.0, 0, 0]}), r"got unknown \['pos'\]"),
+    (lambda e: e.reset(options={"position": [200.0, 0, 0], "velocity": [0, 0, 0]}), r"'sun_angle' is missing"),
     (lambda e: e.reset(options={"position": [1e300, 0, 0], "velocity": [0, 0, 0], "sun_angle": [0]}),
      r"position must be finite and at most 1000 m from the chief"),
     (lambda e: e.reset(options={"position": [200.0, 0, 0], "velocity": [np.nan, 0, 0], "sun_angle": [0]}),
