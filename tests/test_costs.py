@@ -104,7 +104,8 @@ def test_a_team_s_costs_hold_its_own_rows_and_its_pair_rows(M):
 def test_the_envs_value_only_costs_equal_the_filters_barriers():
     """The env's fast path (values, no gradients) against the filter's own CBF objects, on states far out, at the
     boundaries and near the chief's centre (the floors)."""
-    from inspection.rta.cbf import DeputyCollision, _pair_violations, barriers, paper_cbfs, violations
+    from inspection.rta.cbf import (DeputyCollision, PlaneKeepOut, _pair_violations, barriers, paper_cbfs,
+                                    violations)
 
     g = torch.Generator().manual_seed(5)
     state = torch.cat([torch.randn(4000, 6, dtype=torch.float64, generator=g) * torch.tensor([300.0] * 3 + [2.0] * 3,
@@ -116,6 +117,11 @@ def test_the_envs_value_only_costs_equal_the_filters_barriers():
     pair = DeputyCollision(name="deputy_collision", alpha_linear=0.01, alpha_cubic=0.001)
     assert torch.allclose(_pair_violations(state), pair.value_and_gradient(state)[0].neg().clamp_min(0.0),
                           rtol=1e-13, atol=1e-13)
+    # the filter's value-only path (a step past an episode's end, a reset) is its full path's h, bit for bit
+    for cbf in (*paper_cbfs(), pair, PlaneKeepOut("plane", 0.01, 0.001, normal=(1.0, 2.0, -2.0), offset=5.0)):
+        assert torch.equal(cbf.value(state), cbf.value_and_gradient(state)[0]), cbf.name
+    h, none = barriers(state, paper_cbfs(), gradient=False)
+    assert none is None and torch.equal(h, barriers(state, paper_cbfs())[0])
 
 
 def test_the_costs_are_there_only_when_asked_for_and_lagrangian_asks():

@@ -158,6 +158,7 @@ def test_pair_barrier_and_gradient_against_the_formula(inside):
     assert torch.equal(h[:, 0, 1], h[:, 1, 0]) and torch.isinf(h[:, 0, 0]).all()
     assert torch.allclose(g[:, 0, 1], reference_pair_grad(xi, xj), rtol=1e-10, atol=1e-12)
     assert torch.allclose(g[:, 1, 0], -g[:, 0, 1], rtol=0, atol=1e-15)
+    assert torch.equal(pair_barrier(torch.stack([xi, xj], 1), gradient=False)[0], h)  # the filter's output path
     assert bool(((xi - xj)[:, :3].norm(dim=-1) < R).all()) == inside  # the branch meant
 
 

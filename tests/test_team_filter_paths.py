@@ -116,11 +116,25 @@ def batches(M: int):
     }
 
 
+def solver_path(monkeypatch, path: str) -> list:
+    """Send each deputy's QP (past the clip and one row) down one ``path``: "enumeration" (what a small batch takes)
+    or "active set" (a large one), by ``qp.ENUMERATION_BUDGET``; the returned list collects the active-set calls."""
+    from inspection.rta import qp
+
+    monkeypatch.setattr(qp, "ENUMERATION_BUDGET", 10**12 if path == "enumeration" else 0)
+    calls, solve = [], qp.solve_qp_active_set
+    monkeypatch.setattr(qp, "solve_qp_active_set", lambda *a, **k: calls.append(1) or solve(*a, **k))
+    return calls
+
+
+@pytest.mark.parametrize("path", ["enumeration", "active set"])
 @pytest.mark.parametrize("M", [3, 5])
-def test_decentralized_fast_path_is_the_brute_force_kkt_answer(M):
+def test_decentralized_fast_path_is_the_brute_force_kkt_answer(M, path, monkeypatch):
     """Feasible deputies: the answer is the brute-force KKT optimum (to 1e-9 N); a team is flagged exactly where a
     deputy has no KKT point; infeasible deputies get the least-violation control of the full enumeration of f's
-    pieces (the slow reference path), to 1e-9 N. The loose mix has no infeasible team, the benchmark mix many."""
+    pieces (the slow reference path), to 1e-9 N. The loose mix has no infeasible team, the benchmark mix many.
+    Both solver paths of a deputy's QP (a small batch's enumeration, a large one's active-set method)."""
+    calls = solver_path(monkeypatch, path)
     rta = TeamRTA("decentralized")
     worst = 0.0
     for name, (states, u_des) in batches(M).items():
@@ -146,6 +160,7 @@ def test_decentralized_fast_path_is_the_brute_force_kkt_answer(M):
             diff = (action[lost] - slow).abs().max().item()
             assert diff <= BOUND, (name, diff)
     assert worst > 0.0 or M == 3  # the comparison is not vacuous: answers come from different algebra
+    assert bool(calls) == (path == "active set")  # the path meant (the least violation's own QPs come after)
 
 
 def joint_rows(rta: TeamRTA, states: torch.Tensor):

@@ -99,6 +99,13 @@ def _radial(state: torch.Tensor):
     return d, p_hat, v_r, (v - v_r[:, None] * p_hat) / d_safe[:, None]
 
 
+def _distance_and_radial_speed(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``_radial``'s d [N] and v_r [N] alone, the same floats."""
+    p, v = state[:, :3], state[:, 3:]
+    d = torch.linalg.vector_norm(p, dim=-1)
+    return d, (p * v).sum(-1) / d.clamp_min(_D_FLOOR)
+
+
 def _braking_margin(state: torch.Tensor, a_max: float, radius: float, sign: float):
     """sign (2 a_max (d - radius) + v_r |v_r|) [N] and its gradient [N, 6]: the braking margin toward (sign
     +1, from outside) or away from (sign -1, from inside) a sphere, smooth where the square-root forms are not."""
@@ -129,6 +136,10 @@ class CBF:
         """h [N] (without bias) and dh/dx [N, 6] at ``state`` [N, 6] (m, m/s)."""
         raise NotImplementedError
 
+    def value(self, state: torch.Tensor) -> torch.Tensor:
+        """h [N] alone, the same floats as ``value_and_gradient``'s (a class may compute it without the gradient)."""
+        return self.value_and_gradient(state)[0]
+
     def smooth_value_and_gradient(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """g [N] and dg/dx [N, 6]: a smooth barrier with the zero set and sign of h + bias (default h + bias)."""
         h, grad = self.value_and_gradient(state)
@@ -147,6 +158,10 @@ class ChiefCollision(CBF):
         root, slope = _signed_sqrt_term(d - self.collision_radius, self.a_max)
         return root + v_r, torch.cat([slope[:, None] * p_hat + dvr_dp, p_hat], -1)
 
+    def value(self, state):
+        d, v_r = _distance_and_radial_speed(state)
+        return _signed_root(d - self.collision_radius, self.a_max) + v_r
+
     def smooth_value_and_gradient(self, state):
         """g1 = 2 a_max (d - r_c) + v_r |v_r|: h1's zero set and sign, without its infinite slope at d = r_c."""
         return _braking_margin(state, self.a_max, self.collision_radius, 1.0)
@@ -163,6 +178,10 @@ class KeepIn(CBF):
         d, p_hat, v_r, dvr_dp = _radial(state)
         root, slope = _signed_sqrt_term(self.max_distance - d, self.a_max)
         return root - v_r, torch.cat([-slope[:, None] * p_hat - dvr_dp, -p_hat], -1)
+
+    def value(self, state):
+        d, v_r = _distance_and_radial_speed(state)
+        return _signed_root(self.max_distance - d, self.a_max) - v_r
 
     def smooth_value_and_gradient(self, state):
         """g2 = 2 a_max (r_max - d) - v_r |v_r|: h2's zero set and sign, without its infinite slope at r_max."""
@@ -183,6 +202,10 @@ class SpeedDistance(CBF):
         grad = torch.cat([self.nu1 * p / p_soft[:, None], -v / v_soft[:, None]], -1)
         return self.nu0 + self.nu1 * p_soft - v_soft, grad
 
+    def value(self, state):
+        p, v = state[:, :3], state[:, 3:]
+        return self.nu0 + self.nu1 * torch.sqrt((p * p).sum(-1) + _H3_EPS) - torch.sqrt((v * v).sum(-1) + _H3_EPS)
+
 
 @dataclass(frozen=True)
 class AxisSpeed(CBF):
@@ -200,6 +223,10 @@ class AxisSpeed(CBF):
         onehot = torch.zeros(6, dtype=state.dtype, device=state.device)
         onehot[3 + self.velocity_axis] = 1.0
         return self.v_max**2 - v * v, (-2.0 * v)[:, None] * onehot
+
+    def value(self, state):
+        v = state[:, 3 + self.velocity_axis]
+        return self.v_max**2 - v * v
 
 
 @dataclass(frozen=True)
@@ -232,6 +259,10 @@ class DeputyCollision(CBF):
         root, slope = _signed_sqrt_term(d - self.collision_radius, 2.0 * self.a_max)
         return root + v_r, torch.cat([slope[:, None] * p_hat + dvr_dp, p_hat], -1)
 
+    def value(self, state):
+        d, v_r = _distance_and_radial_speed(state)
+        return _signed_root(d - self.collision_radius, 2.0 * self.a_max) + v_r
+
     def smooth_value_and_gradient(self, state):
         """g = 4 a_max (d - R) + v_r |v_r|: h's zero set and sign, without its infinite slope at d = R."""
         return _braking_margin(state, 2.0 * self.a_max, self.collision_radius, 1.0)
@@ -263,9 +294,12 @@ def _frame(state: torch.Tensor, cbf: CBF, others: torch.Tensor | None) -> torch.
     return state - others[:, cbf.other]
 
 
-def barriers(state: torch.Tensor, cbfs, others: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def barriers(state: torch.Tensor, cbfs, others: torch.Tensor | None = None,
+             gradient: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
     """h [N, K] (without bias) and dh/dx [N, K, 6] of the K entries ``cbfs`` at state [N, 6]; a relative entry's
-    gradient is wrt the relative state (``others`` [N, J, 6])."""
+    gradient is wrt the relative state (``others`` [N, J, 6]). ``gradient=False``: (h, None), h the same floats."""
+    if not gradient:
+        return torch.stack([c.value(_frame(state, c, others)) for c in cbfs], -1), None
     values, grads = zip(*(c.value_and_gradient(_frame(state, c, others)) for c in cbfs))
     return torch.stack(values, -1), torch.stack(grads, 1)
 
@@ -334,12 +368,12 @@ def violations(state: torch.Tensor) -> torch.Tensor:
     return torch.cat([h, V_MAX**2 - v * v], -1).neg().clamp_min(0.0)
 
 
+_PAIR = DeputyCollision("pair", alpha_linear=0.0, alpha_cubic=0.0)  # the team filter's constants (its h alone)
+
+
 def _pair_violations(relative: torch.Tensor) -> torch.Tensor:
     """max(0, −h) [N] of the pair barrier (:class:`DeputyCollision`, the team filter's constants) at Δx [N, 6]."""
-    p, v = relative[:, :3], relative[:, 3:]
-    d = torch.linalg.vector_norm(p, dim=-1)
-    h = _signed_root(d - COLLISION_RADIUS, 2.0 * A_MAX) + (p * v).sum(-1) / d.clamp_min(_D_FLOOR)
-    return h.neg().clamp_min(0.0)
+    return _PAIR.value(relative).neg().clamp_min(0.0)
 
 
 def constraint_costs(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -48,7 +48,10 @@ import torch
 FEASIBILITY_TOL = 1e-9  # relative to 1 + |b_i| + |a_i|_1 max(1, bound): float64 rounding plus margin
 SINGULAR_TOL = 1e-12  # relative determinant below which a subset is treated as dependent
 ENUMERATION_CHUNK = 16384  # states per call of the enumeration (about 30 MB of candidates each)
-ENUMERATED_GENERAL_ROWS = 3  # past the single filter's three general rows, the active-set method comes first
+ENUMERATED_GENERAL_ROWS = 3  # past the single filter's three general rows, the active-set method comes first...
+# ...unless states x candidates stay within this: few states (a small batch, an evaluation's) enumerate faster than
+# the active-set loop's fixed cost per step runs
+ENUMERATION_BUDGET = 16384
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -95,6 +98,13 @@ def _subset_tables(num_general: int, exclusive_pairs: tuple[tuple[int, int], ...
         torch.tensor(cross_idx, dtype=torch.long).reshape(-1, 3),
         torch.tensor(cross_sign, dtype=torch.float64).reshape(-1, 3),
     )
+
+
+@functools.lru_cache(maxsize=16)
+def candidate_count(num_general: int, exclusive_pairs: tuple[tuple[int, int], ...] = ()) -> int:
+    """K of ``enumerate_candidates`` for this row layout: the clip, the singles, the pairs and the triples."""
+    singles, _, cand_pairs, triples, _, _ = _subset_tables(num_general, exclusive_pairs)
+    return 1 + len(singles) + len(cand_pairs) + len(triples)
 
 
 @functools.lru_cache(maxsize=16)
@@ -329,9 +339,14 @@ def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower:
                 feasible = feasible.index_put((hit,), torch.ones_like(hit, dtype=torch.bool))
                 active = active.index_put((hit,), a_1[one])
                 idx = idx[~one]
-            # Third fast path and a cheap infeasibility test: one violated row with the box, solved exactly
-            # (``_row_and_box_optimum``); its answer is the optimum where it satisfies the other rows too.
-            if idx.numel() and G.shape[1] <= ENUMERATED_GENERAL_ROWS:
+            # The single filter's three rows, or few states: the third fast path and a cheap infeasibility test,
+            # one violated row with the box solved exactly (``_row_and_box_optimum``: the optimum where it satisfies
+            # the other rows too), then the enumeration. More rows (a deputy's pair rows: the enumeration grows with
+            # their subsets) for many states: the infeasibility test alone, then the dual active-set method, whose
+            # answers are certified (KKT, or a Farkas certificate), only the states it leaves uncertified enumerated.
+            enumerated = G.shape[1] <= ENUMERATED_GENERAL_ROWS or (
+                idx.numel() * candidate_count(G.shape[1], exclusive_pairs) <= ENUMERATION_BUDGET)
+            if idx.numel() and enumerated:
                 u_1, a_1, one, empty = _row_and_box_optimum(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx], tol[idx])
                 if bool(one.any()):
                     hit = idx[one]
@@ -343,10 +358,7 @@ def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower:
                 G_i, lo_i, hi_i = Gd[idx], lo[idx], hi[idx]
                 lowest = torch.minimum(G_i * lo_i[:, None, :], G_i * hi_i[:, None, :]).sum(-1)
                 idx = idx[~((lowest - bd[idx] > tol[idx]).any(-1) | (lo_i > hi_i).any(-1))]
-        # more general rows than the single filter's three (a deputy's pair rows): the enumeration grows with
-        # their subsets, so the dual active-set method goes first; its answers are certified (KKT, or a Farkas
-        # certificate of infeasibility), and only the states it leaves uncertified are enumerated
-        if idx is not None and idx.numel() and G.shape[1] > ENUMERATED_GENERAL_ROWS:
+        if idx is not None and idx.numel() and not enumerated:
             u_a, certified, empty, slots = solve_qp_active_set(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx])
             hit = idx[certified]
             u_fast = u_fast.index_put((hit,), u_a[certified])

@@ -120,7 +120,7 @@ class SixDofRTA(nn.Module):
         if self.team is not None:
             if batch[1] > 1:
                 pair_rows = tuple(t.flatten(0, 1) for t in self.pair_rows(state))
-            extra = {"h_pair": pair_barrier(state[..., :6], self.team.pair)[0]}
+            extra = {"h_pair": pair_barrier(state[..., :6], self.team.pair, gradient=False)[0]}
             sun_angle = sun_angle[:, None].expand(*batch, 1)
         state, action, sun_angle = state.reshape(-1, 13), action.reshape(-1, 6), sun_angle.reshape(-1, 1)
         u_max = self.translation.u_max

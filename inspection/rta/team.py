@@ -50,8 +50,10 @@ def teammates(num_deputies: int, device=None) -> torch.Tensor:
     return table[keep].reshape(num_deputies, num_deputies - 1)
 
 
-def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """h_ij [..., M, M] and g_ij = dh_ij / dΔx_ij [..., M, M, 6] (Δx_ij = x_i - x_j) for states [..., M, 6] (m, m/s).
+def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None,
+                 gradient: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """h_ij [..., M, M] and g_ij = dh_ij / dΔx_ij [..., M, M, 6] (Δx_ij = x_i - x_j) for states [..., M, 6] (m, m/s);
+    g is None with ``gradient=False`` (h the same floats).
 
     dh_ij/dx_i = g_ij, dh_ij/dx_j = -g_ij. The diagonal (no pair) holds h = +inf and g = 0.
     """
@@ -59,10 +61,12 @@ def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None) -> t
     M = states.shape[-2]
     first, second = torch.triu_indices(M, M, 1, device=states.device)
     rel = states[..., first, :] - states[..., second, :]  # [..., P, 6]: each pair once, i < j
-    h_p, g_p = pair.value_and_gradient(rel.reshape(-1, 6))
     h = states.new_full((*states.shape[:-1], M), float("inf"))
+    h[..., first, second] = h[..., second, first] = pair.value(rel.reshape(-1, 6)).reshape(rel.shape[:-1])
+    if not gradient:
+        return h, None
+    g_p = pair.value_and_gradient(rel.reshape(-1, 6))[1]
     g = states.new_zeros((*states.shape[:-1], M, 6))
-    h[..., first, second] = h[..., second, first] = h_p.reshape(rel.shape[:-1])
     g[..., first, second, :] = g_p.reshape(rel.shape)
     g[..., second, first, :] = -g_p.reshape(rel.shape)
     return h, g
@@ -216,7 +220,7 @@ class TeamRTA(nn.Module):
                 "intervened": torch.linalg.vector_norm(u_des - action, dim=-1) > self.intervention_tol,
                 "infeasible": infeasible,
                 "h": h,
-                "h_pair": pair_barrier(states, self.pair)[0],
+                "h_pair": pair_barrier(states, self.pair, gradient=False)[0],
             },
             batch_size=[N],
         )

@@ -290,7 +290,7 @@ class SafetyFilter(Transform):
             out = self.rta(flat, u_flat)
         else:  # past the episode's end: zero thrust, no flags, the barriers of the state
             out = _merged(self.rta(flat[~ended], u_flat[~ended]), ended)
-            out["h"][ended] = barriers(flat[ended], self.rta.cbfs)[0]
+            out["h"][ended] = barriers(flat[ended], self.rta.cbfs, gradient=False)[0]
         applied = out["action"].reshape(*batch, 3)
         # a float64 command (the lab's controllers) is rounded once to the action spec's dtype, as the env would
         tensordict.set(self.action_key, applied.to(self._action_dtype(action)))
@@ -358,7 +358,7 @@ class SafetyFilter(Transform):
             return tensordict_reset
         try:
             state = self.state(tensordict_reset)
-            h = barriers(state.reshape(-1, 6), self.rta.cbfs)[0].reshape(*batch, len(self.rta.cbfs))
+            h = barriers(state.reshape(-1, 6), self.rta.cbfs, gradient=False)[0].reshape(*batch, len(self.rta.cbfs))
         except KeyError:
             h = zeros(len(self.rta.cbfs))  # the measured keys of a lab loop may appear only after the first step
         tensordict_reset.set("h", h)
@@ -425,8 +425,8 @@ class SafetyFilter(Transform):
             run = ~ended
             out = _merged(self.rta(states[run], u_des[run], None if margins_ is None else margins_[run]), ended)
             cbfs = self.rta.filters[0].cbfs
-            out["h"][ended] = barriers(states[ended].reshape(-1, 6), cbfs)[0].reshape(-1, M, len(cbfs))
-            out["h_pair"][ended] = pair_barrier(states[ended], self.rta.pair)[0]
+            out["h"][ended] = barriers(states[ended].reshape(-1, 6), cbfs, gradient=False)[0].reshape(-1, M, len(cbfs))
+            out["h_pair"][ended] = pair_barrier(states[ended], self.rta.pair, gradient=False)[0]
         applied = out["action"]
         tensordict.set(key, applied.to(action.dtype if action.dtype != torch.float64 else torch.float32))
         tensordict.set((GROUP, "action_desired"), u_des)
@@ -446,8 +446,8 @@ class SafetyFilter(Transform):
             h, h_pair = out["h"], out["h_pair"]
         else:
             cbfs = self.rta.filters[0].cbfs
-            h = barriers(states.reshape(B * M, 6), cbfs)[0].reshape(B, M, len(cbfs))
-            h_pair = pair_barrier(states, self.rta.pair)[0]
+            h = barriers(states.reshape(B * M, 6), cbfs, gradient=False)[0].reshape(B, M, len(cbfs))
+            h_pair = pair_barrier(states, self.rta.pair, gradient=False)[0]
         tensordict_reset.set((GROUP, "action_desired"), zeros(B, M, n))
         tensordict_reset.set((GROUP, "action_applied"), zeros(B, M, n))
         tensordict_reset.set((GROUP, "rta_intervened"), zeros(B, M, 1, dtype=torch.bool))
