@@ -242,18 +242,20 @@ class InspectionRTA(nn.Module):
         return axis_bounds(G, b, *(t.to(G.device) for t in self._axis_index), self.u_max)
 
     def solve(self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
-              weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+              weights: torch.Tensor | None = None,
+              bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """min ||u - u_des||^2 over the box subject to G u <= b: ``(u [N, 3] N, infeasible [N], active [N, 3])``.
 
         G [N, M, 3], b [N, M], u_des [N, 3] in the box, float64: the K rows of ``continuous_rows``
         (``continuous=True``) or of ``discrete_rows``, optionally followed by the caller's general rows, which need
-        ``weights`` [M] (the least-violation priorities where infeasible). A non-finite u is returned as 0 and
+        ``weights`` [M] (the least-violation priorities where infeasible); ``bounds``: ``bounds_from_axis_rows`` of
+        these rows where the caller has them (continuous rows only). A non-finite u is returned as 0 and
         flagged. ``active``: the ids of the rows active at u (-1 pad; all -1 at clip(u_des), where infeasible and
         for qpth): the general rows in order, then u_j <= upper_j, then -u_j <= -lower_j."""
         G, b, impossible = sane_rows(G, b)
         if self.solver == "exact":
             if continuous:
-                lower, upper = self.bounds_from_axis_rows(G, b)
+                lower, upper = self.bounds_from_axis_rows(G, b) if bounds is None else bounds
                 general = self.general_rows + list(range(len(self.cbfs), G.shape[1]))
                 u, feasible, active = solve_qp_exact(G[:, general], b[:, general], u_des, lower, upper, self._exclusive,
                                                      self._select)

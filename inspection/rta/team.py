@@ -13,6 +13,7 @@ Semantics, formulas and why: docs/teams.md#the-team-filter (#the-pair-barrier, #
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import torch
@@ -43,11 +44,17 @@ def pair_constraint(other: int = 0, collision_radius: float = COLLISION_RADIUS, 
     )
 
 
+@functools.lru_cache(maxsize=32)
 def teammates(num_deputies: int, device=None) -> torch.Tensor:
-    """[M, M - 1] long: row i lists the teammates j != i of deputy i in increasing order."""
+    """[M, M - 1] long: row i lists the teammates j != i of deputy i in increasing order (built once per M)."""
     table = torch.arange(num_deputies, device=device).expand(num_deputies, num_deputies)
-    keep = ~torch.eye(num_deputies, dtype=torch.bool, device=device)
-    return table[keep].reshape(num_deputies, num_deputies - 1)
+    return table[_apart(num_deputies, device)].reshape(num_deputies, num_deputies - 1)
+
+
+@functools.lru_cache(maxsize=32)
+def _apart(num_deputies: int, device=None) -> torch.Tensor:
+    """[M, M] bool: the pairs (i, j != i); in row-major order, each row i's ``teammates``."""
+    return ~torch.eye(num_deputies, dtype=torch.bool, device=device)
 
 
 def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None,
@@ -115,6 +122,7 @@ class TeamRTA(nn.Module):
         self.intervention_tol = float(intervention_tol)
         self.max_iterations = max_iterations
         self.pair = pair_constraint(0, pair_radius, self.params.a_max, pair_weight)
+        self._weights_of: dict[int, torch.Tensor] = {}
         options = dict(params=self.params, mean_motion=mean_motion, mass=mass, u_max=u_max,
                        intervention_tol=intervention_tol, violation_weights=violation_weights)
         six = InspectionRTA(**options).cbfs
@@ -204,10 +212,13 @@ class TeamRTA(nn.Module):
         own, others = self.protected_states(states, margins)
         # the actuator saturates: protect the command that can be applied (as InspectionRTA._filter)
         u_box = u_des.clamp(-self.u_max, self.u_max)
+        h_pair = None
         if self.discrete is not None and (self.mode == "decentralized" or M == 1):
             action, infeasible, h = self._decentralized_discrete(own, others, u_box)
         elif self.mode == "decentralized" or M == 1:
-            action, infeasible, h = self._decentralized(own, others, u_box)
+            action, infeasible, h, h_rows = self._decentralized(own, others, u_box)
+            if h_rows is not None and own is states:  # the rows' h_ij are those of the state read (no margin)
+                h_pair = states.new_full((N, M, M), math.inf).masked_scatter_(_apart(M, states.device), h_rows)
         else:
             solve = self._centralized if self.discrete is None else self._centralized_discrete
             parts = [solve(s, o, u) for s, o, u in zip(own.split(TEAM_CHUNK), others.split(TEAM_CHUNK),
@@ -220,29 +231,37 @@ class TeamRTA(nn.Module):
                 "intervened": torch.linalg.vector_norm(u_des - action, dim=-1) > self.intervention_tol,
                 "infeasible": infeasible,
                 "h": h,
-                "h_pair": pair_barrier(states, self.pair, gradient=False)[0],
+                "h_pair": pair_barrier(states, self.pair, gradient=False)[0] if h_pair is None else h_pair,
             },
             batch_size=[N],
         )
 
     # --- the two modes ----------------------------------------------------------------------------------
     def _decentralized(self, states: torch.Tensor, others: torch.Tensor | None, u_box: torch.Tensor):
-        """(action [N, M, 3], infeasible [N], h [N, M, 6]): N M single-deputy QPs, each with its teammates
-        ``others`` [N, M, M - 1, 6] (``protected_states``) as drifting others, in one batch of the single
-        filter's solver (its six rows, then the deputy's M - 1 pair rows as more general rows)."""
+        """(action [N, M, 3], infeasible [N], h [N, M, 6], h_ij [N, M, M - 1] of the pair rows or None at M = 1):
+        N M single-deputy QPs, each with its teammates ``others`` [N, M, M - 1, 6] (``protected_states``) as
+        drifting others, in one batch of the single filter's solver (its six rows, then the deputy's M - 1 pair
+        rows as more general rows)."""
         N, M, _ = states.shape
         single = self.filters[0]
         if M == 1:
             out = single(states.reshape(N, 6), u_box.reshape(N, 3))
-            return out["action"].reshape(N, 1, 3), out["infeasible"], out["h"].reshape(N, 1, 6)
+            return out["action"].reshape(N, 1, 3), out["infeasible"], out["h"].reshape(N, 1, 6), None
         G6, b6, h = single.continuous_rows(states.reshape(N * M, 6))
-        G_pair, b_pair, _ = self.pair_rows(states, others)  # [N, M, M - 1, 3], [N, M, M - 1]
-        weights = torch.cat([single.violation_weights, single.violation_weights.new_full((M - 1,), self.pair.weight)])
+        G_pair, b_pair, h_pair = self.pair_rows(states, others)  # [N, M, M - 1, 3], [N, M, M - 1] twice
         u, infeasible, _ = single.solve(torch.cat([G6, G_pair.reshape(N * M, M - 1, 3)], 1),
                                      torch.cat([b6, b_pair.reshape(N * M, M - 1)], 1),
-                                     u_box.reshape(N * M, 3), continuous=True, weights=weights)
+                                     u_box.reshape(N * M, 3), continuous=True, weights=self._weights(M))
         return (u.clamp(-self.u_max, self.u_max).reshape(N, M, 3), infeasible.reshape(N, M).any(-1),
-                h.reshape(N, M, 6))
+                h.reshape(N, M, 6), h_pair)
+
+    def _weights(self, M: int) -> torch.Tensor:
+        """[6 + M - 1]: a deputy's least-violation weights, its six rows' then its pair rows' (built once per M)."""
+        cached = self._weights_of.get(M)
+        if cached is None or cached.device != self.A.device:
+            own = self.filters[0].violation_weights
+            cached = self._weights_of[M] = torch.cat([own, own.new_full((M - 1,), self.pair.weight)])
+        return cached
 
     def pair_rows(self, states: torch.Tensor, others: torch.Tensor):
         """Each deputy's continuous-time pair rows with its teammates drifting, ``G u_i <= b``: G [N, M, M - 1, 3],
@@ -285,17 +304,18 @@ class TeamRTA(nn.Module):
         n = 3 * M
         target = u_box.reshape(N * M, 3)
         G6, b6, impossible6 = sane_rows(G6, b6)
-        # stage 1: the M single QPs (the joint QP without its pair rows)
-        u, deputy_infeasible, active = single.solve(G6, b6, target, continuous=continuous)
-        u = u.reshape(N, n)
-        infeasible = deputy_infeasible.reshape(N, M).any(-1)
         if continuous:  # the axis speeds fold into bounds (InspectionRTA's layout)
-            lower, upper = (t.reshape(N, n) for t in single.bounds_from_axis_rows(G6, b6))
+            bounds = single.bounds_from_axis_rows(G6, b6)
+            lower, upper = (t.reshape(N, n) for t in bounds)
             general, weights6 = single.general_rows, single.violation_weights
         else:  # discrete rows are all general (a velocity after the hold moves with two axes' thrust)
-            upper = u_box.new_full((N, n), self.u_max)
+            bounds, upper = None, u_box.new_full((N, n), self.u_max)
             lower = -upper
             general, weights6 = list(range(G6.shape[1])), single.discrete_weights
+        # stage 1: the M single QPs (the joint QP without its pair rows)
+        u, deputy_infeasible, active = single.solve(G6, b6, target, continuous=continuous, bounds=bounds)
+        u = u.reshape(N, n)
+        infeasible = deputy_infeasible.reshape(N, M).any(-1)
         tol = feasibility_tolerance(C_pair, d_pair, lower, upper)
         pairs_hold = ((C_pair @ u.detach()[:, :, None])[..., 0] - d_pair <= tol).all(-1)
         # stage 2: the joint QP where a pair row binds
