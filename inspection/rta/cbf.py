@@ -89,21 +89,19 @@ def _signed_sqrt_term(gap: torch.Tensor, a_max: float) -> tuple[torch.Tensor, to
     return value, a_max / root
 
 
-def _radial(state: torch.Tensor):
-    """d [N], p_hat [N, 3], v_r [N] and d v_r / d p [N, 3] (d v_r / d v = p_hat), guarded at p = 0."""
-    p, v = state[:, :3], state[:, 3:]
-    d = torch.linalg.vector_norm(p, dim=-1)
-    d_safe = d.clamp_min(_D_FLOOR)
-    p_hat = p / d_safe[:, None]
-    v_r = (p * v).sum(-1) / d_safe
-    return d, p_hat, v_r, (v - v_r[:, None] * p_hat) / d_safe[:, None]
-
-
 def _distance_and_radial_speed(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``_radial``'s d [N] and v_r [N] alone, the same floats."""
+    """d [N] and v_r [N] at state [N, 6], guarded at p = 0 (what a barrier's value alone reads)."""
     p, v = state[:, :3], state[:, 3:]
     d = torch.linalg.vector_norm(p, dim=-1)
     return d, (p * v).sum(-1) / d.clamp_min(_D_FLOOR)
+
+
+def _radial(state: torch.Tensor):
+    """d [N], p_hat [N, 3], v_r [N] and d v_r / d p [N, 3] (d v_r / d v = p_hat), guarded at p = 0."""
+    d, v_r = _distance_and_radial_speed(state)
+    d_safe = d.clamp_min(_D_FLOOR)
+    p_hat = state[:, :3] / d_safe[:, None]
+    return d, p_hat, v_r, (state[:, 3:] - v_r[:, None] * p_hat) / d_safe[:, None]
 
 
 def _braking_margin(state: torch.Tensor, a_max: float, radius: float, sign: float):

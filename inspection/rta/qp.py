@@ -327,7 +327,7 @@ def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower:
         u_fast = clip
         feasible = clip_ok.clone()
         active = torch.full_like(clip, -1, dtype=torch.long)
-        idx = None
+        idx, enumerated = None, True
         if not bool(clip_ok.all()):
             idx = (~clip_ok).nonzero()[:, 0]
             # Second fast path: the projection onto one violated row, where it lies in the box and satisfies
@@ -358,7 +358,7 @@ def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower:
                 G_i, lo_i, hi_i = Gd[idx], lo[idx], hi[idx]
                 lowest = torch.minimum(G_i * lo_i[:, None, :], G_i * hi_i[:, None, :]).sum(-1)
                 idx = idx[~((lowest - bd[idx] > tol[idx]).any(-1) | (lo_i > hi_i).any(-1))]
-        if idx is not None and idx.numel() and not enumerated:
+        if not enumerated and idx.numel():
             u_a, certified, empty, slots = solve_qp_active_set(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx])
             hit = idx[certified]
             u_fast = u_fast.index_put((hit,), u_a[certified])

@@ -122,7 +122,6 @@ class TeamRTA(nn.Module):
         self.intervention_tol = float(intervention_tol)
         self.max_iterations = max_iterations
         self.pair = pair_constraint(0, pair_radius, self.params.a_max, pair_weight)
-        self._weights_of: dict[int, torch.Tensor] = {}
         options = dict(params=self.params, mean_motion=mean_motion, mass=mass, u_max=u_max,
                        intervention_tol=intervention_tol, violation_weights=violation_weights)
         six = InspectionRTA(**options).cbfs
@@ -249,19 +248,12 @@ class TeamRTA(nn.Module):
             return out["action"].reshape(N, 1, 3), out["infeasible"], out["h"].reshape(N, 1, 6), None
         G6, b6, h = single.continuous_rows(states.reshape(N * M, 6))
         G_pair, b_pair, h_pair = self.pair_rows(states, others)  # [N, M, M - 1, 3], [N, M, M - 1] twice
+        weights = torch.cat([single.violation_weights, single.violation_weights.new_full((M - 1,), self.pair.weight)])
         u, infeasible, _ = single.solve(torch.cat([G6, G_pair.reshape(N * M, M - 1, 3)], 1),
                                      torch.cat([b6, b_pair.reshape(N * M, M - 1)], 1),
-                                     u_box.reshape(N * M, 3), continuous=True, weights=self._weights(M))
+                                     u_box.reshape(N * M, 3), continuous=True, weights=weights)
         return (u.clamp(-self.u_max, self.u_max).reshape(N, M, 3), infeasible.reshape(N, M).any(-1),
                 h.reshape(N, M, 6), h_pair)
-
-    def _weights(self, M: int) -> torch.Tensor:
-        """[6 + M - 1]: a deputy's least-violation weights, its six rows' then its pair rows' (built once per M)."""
-        cached = self._weights_of.get(M)
-        if cached is None or cached.device != self.A.device:
-            own = self.filters[0].violation_weights
-            cached = self._weights_of[M] = torch.cat([own, own.new_full((M - 1,), self.pair.weight)])
-        return cached
 
     def pair_rows(self, states: torch.Tensor, others: torch.Tensor):
         """Each deputy's continuous-time pair rows with its teammates drifting, ``G u_i <= b``: G [N, M, M - 1, 3],
