@@ -185,7 +185,7 @@ def team_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
     azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
     elevation = np.degrees(np.arcsin(np.clip(points[:, 2] / np.linalg.norm(points, axis=1), -1, 1)))
     never = first < 0
-    chart.scatter(azimuth[never], elevation[never], s=30, c="0.75", label="never seen")
+    chart.scatter(azimuth[never], elevation[never], s=30, c="0.75", label=f"never seen ({never.sum()})")
     for i in range(M):
         mine = first == i
         chart.scatter(azimuth[mine], elevation[mine], s=30, color=colors[i], label=f"deputy {i} ({mine.sum()})")
@@ -194,7 +194,7 @@ def team_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
     chart.set_xlim(-185, 185)
     chart.set_ylim(-95, 95)
     chart.set_title("the chief's points, by the deputy that saw them first", fontsize=9)
-    chart.legend(fontsize=7, loc="lower left")
+    chart.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=min(M + 1, 4))  # off the points
     figure.suptitle(title, fontsize=10)
-    figure.subplots_adjust(wspace=0.3)
+    figure.subplots_adjust(wspace=0.3, bottom=0.22)
     return figure
