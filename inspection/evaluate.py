@@ -329,7 +329,7 @@ def settings_from_config(cfg: DictConfig, given: Collection[str] = ()) -> Evalua
         rta_spec=rta_spec,
         transforms={} if keep_own_noise else {"lab_noise": noise},
         env=None if cfg.in_training_env else OmegaConf.to_container(cfg.env, resolve=True),
-        max_steps=cfg.max_steps, obs=cfg.obs, record=cfg.record, figures=cfg.figures, export=cfg.export,
+        max_steps=cfg.max_steps, obs=cfg.require_obs, record=cfg.record, figures=cfg.figures, export=cfg.export,
         progress=cfg.progress, progress_every=cfg.progress_every, ship=cfg.ship, ship_overwrite=cfg.ship_overwrite, folder=cfg.folder,
         trusted=cfg.trust, select_unfinished=cfg.select_unfinished)
 

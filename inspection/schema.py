@@ -469,7 +469,7 @@ class EvaluateConfig(ProgressSchema):
     episodes: int = number(100, ge=1, le=MAX_BATCH)
     seed: int = number(EVALUATION_SEED, ge=0)
     rta_settings: List[str] = some_of(RTA_SETTINGS)
-    obs: Optional[str] = None
+    require_obs: Optional[str] = None
     in_training_env: bool = False
     max_steps: Optional[int] = number(None, ge=1)
     record: int = number(1, ge=0)
@@ -488,7 +488,7 @@ class EvaluateConfig(ProgressSchema):
     @staticmethod
     def relations(node, prefix: str) -> list[str]:
         allowed = [None, *OBSERVATIONS]
-        return [] if node.obs in allowed else [f"{prefix}obs must be one of [null, {_spelled(OBSERVATIONS)}], got {node.obs!r}"]
+        return [] if node.require_obs in allowed else [f"{prefix}require_obs must be one of [null, {_spelled(OBSERVATIONS)}], got {node.require_obs!r}"]
 
 
 STAGES = ("train", "evaluate", "lab", "report")  # inspection.reproduce's, in their order

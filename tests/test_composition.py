@@ -537,3 +537,28 @@ def test_the_lab_speaks_while_it_flies_the_comparison_without_the_filter(tmp_pat
     lines = (result.stdout + result.stderr).splitlines()
     assert [line for line in lines if "open loop: 500/500 ticks" in line], lines
     assert [line for line in lines if "open loop without the filter: 500/500 ticks" in line], lines
+
+
+@pytest.mark.parametrize("name", ["train", "evaluate", "reproduce", "lab"])
+def test_every_plain_key_of_an_entry_config_can_be_set_from_the_command_line(name):
+    """A key written in an entry point's YAML is set as ``key=value``; one that shares its name with a config group
+    cannot be (a key ``obs`` beside the obs group: ``obs=none`` fails, "No match in the defaults list"). Each key of
+    the file's body, set to its own value, composes."""
+    import yaml
+
+    if name == "lab":
+        from inspection.lab import schema as lab_schema
+        lab_schema.register()
+    body = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())
+    plain = {k: v for k, v in body.items() if k not in ("defaults", "hydra") and not isinstance(v, dict)}
+    assert plain, f"{name}.yaml has no plain keys"
+    groups = sorted(p.name for p in CONFIG_DIR.iterdir() if p.is_dir() and p.name in plain)
+    assert not groups, f"{name}.yaml's keys {groups} share their names with config groups: key=value cannot set them"
+    for key, value in plain.items():
+        if isinstance(value, str) and (value.startswith("${") or value == "???"):
+            continue  # an interpolation or a required value: their own tests
+        text = "null" if value is None else f"'{value}'" if isinstance(value, str) else json.dumps(value)
+        try:
+            composed(name, f"{key}={text}")
+        except Exception as error:  # noqa: BLE001 - the key is the message
+            raise AssertionError(f"{name}: {key}={text} does not compose: {error}") from None

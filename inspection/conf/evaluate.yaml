@@ -14,7 +14,7 @@ seed: ${inspection.const:EVALUATION_SEED}   # env seed of the evaluation starts 
 # the filter settings evaluated (docs/filter.md "Filter settings"): off | on (the rta group's filter, a team's in
 # rta.mode) | decentralized | centralized (on, in that team mode; one deputy's filter has no mode: both are its on)
 rta_settings: ["off", "decentralized", "centralized"]
-obs: null            # null: each run's own variant; none | all: require it
+require_obs: null    # null: each run's own variant; none | all: refuse a run trained with another
 in_training_env: false   # true: each run in its own training env instead of the env group's
 max_steps: null      # shorter episodes (null: the env's own, 1223)
 record: 1            # episodes recorded for the figures
