@@ -68,7 +68,7 @@ def test_records_each_step_and_keeps_raw_action():
 
 def test_an_env_past_its_episodes_end_gets_zero_thrust_and_the_others_their_filter():
     """Sub-envs that the step's input marks past_end (inspection.rollout's mark): zero thrust reaches the env (its Δv
-    0), no flags, h of their state; the others exactly the filter's answer on the whole batch (it reads each state
+    0), no flags, h NaN (not computed); the others exactly the filter's answer on the whole batch (it reads each state
     alone). ``done`` alone (the lab flies on after an episode's end) is filtered as any step."""
     env = TransformedEnv(InspectionEnv(batch_size=[6], obs="none", dt=10.0, seed=0), SafetyFilter())
     td = env.reset()
@@ -81,7 +81,8 @@ def test_an_env_past_its_episodes_end_gets_zero_thrust_and_the_others_their_filt
     nxt = env.step(td.clone())["next"]
     run, end = ~done[:, 0], done[:, 0]
     assert torch.equal(nxt["action_applied"][run], expected["action"][run])
-    assert torch.equal(nxt["h"], expected["h"]) and torch.equal(nxt["rta_intervened"][run, 0], expected["intervened"][run])
+    assert torch.equal(nxt["h"][run], expected["h"][run]) and nxt["h"][end].isnan().all()
+    assert torch.equal(nxt["rta_intervened"][run, 0], expected["intervened"][run])
     assert torch.equal(nxt["action_applied"][end], torch.zeros(2, 3, dtype=F64))
     assert not nxt["rta_intervened"][end].any() and not nxt["rta_infeasible"].any()
     assert torch.equal(nxt["delta_v"][end], torch.zeros(2, 1, dtype=nxt["delta_v"].dtype))

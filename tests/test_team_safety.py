@@ -127,7 +127,7 @@ def test_on_a_team_env_the_one_filter_gives_team_rtas_answers(mode):
 @pytest.mark.parametrize("mode", ["decentralized", "centralized"])
 def test_a_team_past_its_episodes_end_is_not_filtered_and_the_others_are_as_alone(mode):
     """Teams that the step's input marks past_end (a rollout stepping on until every episode is over): zero thrust, no
-    flags, the barriers of their state (TeamRTA's h and h_pair there); the others get what TeamRTA gives the whole
+    flags, h and h_pair NaN (not computed: nothing reads them); the others get what TeamRTA gives the whole
     batch: bit for bit decentralized, within 1e-12 N centralized (its joint QP's batched algebra rounds by batch)."""
     from inspection.rta.team import TeamRTA
 
@@ -142,11 +142,11 @@ def test_a_team_past_its_episodes_end_is_not_filtered_and_the_others_are_as_alon
     same = torch.equal if mode == "decentralized" else lambda a, b: torch.allclose(a, b, rtol=0, atol=1e-12)
     assert same(out[GROUP, "action_applied"][run], expected["action"][run])
     assert torch.equal(out[GROUP, "rta_intervened"][run, ..., 0], expected["intervened"][run])
-    assert torch.equal(out[GROUP, "h"][run], expected["h"][run]) and torch.equal(out["h_pair"], expected["h_pair"])
+    assert torch.equal(out[GROUP, "h"][run], expected["h"][run])
+    assert torch.equal(out["h_pair"][run], expected["h_pair"][run])
     assert torch.equal(out[GROUP, "action_applied"][end], torch.zeros(3, 3, 3, dtype=torch.float64))
     assert not out[GROUP, "rta_intervened"][end].any() and not out["rta_infeasible"][end].any()
-    assert torch.allclose(out[GROUP, "h"][end], expected["h"][end], rtol=1e-12)  # the filter's own h at those states
-    assert torch.equal(out["h_pair"][end], expected["h_pair"][end])
+    assert out[GROUP, "h"][end].isnan().all() and out["h_pair"][end].isnan().all()
     assert expected["intervened"][end].any()  # a filtered step would have moved them
 
 

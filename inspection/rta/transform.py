@@ -78,11 +78,15 @@ def _past_end(tensordict: TensorDictBase, n: int) -> torch.Tensor | None:
     return ended.reshape(n) if ended is not None and bool(ended.any()) else None
 
 
+UNREAD = ("h", "h_pair")  # past the end: not computed, NaN (nothing reads them: ``_past_end``)
+
+
 def _merged(running: Mapping, ended: torch.Tensor) -> dict:
-    """The filter's outputs of the running sub-envs (``~ended``), zeros for the ended ones (no thrust, no flags)."""
+    """The filter's outputs of the running sub-envs (``~ended``); for the ended ones zero thrust, no flags and NaN
+    barriers (``UNREAD``)."""
     out = {}
     for key, value in running.items():
-        out[key] = value.new_zeros((len(ended), *value.shape[1:]))
+        out[key] = value.new_full((len(ended), *value.shape[1:]), math.nan if key in UNREAD else 0)
         out[key][~ended] = value
     return out
 
@@ -288,9 +292,8 @@ class SafetyFilter(Transform):
         flat, u_flat = state.reshape(-1, 6), u_des.reshape(-1, 3)
         if ended is None:
             out = self.rta(flat, u_flat)
-        else:  # past the episode's end: zero thrust, no flags, the barriers of the state
+        else:  # past the episode's end: zero thrust, no flags, no barriers
             out = _merged(self.rta(flat[~ended], u_flat[~ended]), ended)
-            out["h"][ended] = barriers(flat[ended], self.rta.cbfs, gradient=False)[0]
         applied = out["action"].reshape(*batch, 3)
         # a float64 command (the lab's controllers) is rounded once to the action spec's dtype, as the env would
         tensordict.set(self.action_key, applied.to(self._action_dtype(action)))
@@ -421,12 +424,9 @@ class SafetyFilter(Transform):
         ended = _past_end(tensordict, B)
         if ended is None:
             out = self.rta(states, u_des, margins_)
-        else:  # teams past their episode's end: zero thrust, no flags, the barriers of the state
+        else:  # teams past their episode's end: zero thrust, no flags, no barriers
             run = ~ended
             out = _merged(self.rta(states[run], u_des[run], None if margins_ is None else margins_[run]), ended)
-            cbfs = self.rta.filters[0].cbfs
-            out["h"][ended] = barriers(states[ended].reshape(-1, 6), cbfs, gradient=False)[0].reshape(-1, M, len(cbfs))
-            out["h_pair"][ended] = pair_barrier(states[ended], self.rta.pair, gradient=False)[0]
         applied = out["action"]
         tensordict.set(key, applied.to(action.dtype if action.dtype != torch.float64 else torch.float32))
         tensordict.set((GROUP, "action_desired"), u_des)
