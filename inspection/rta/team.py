@@ -68,11 +68,11 @@ def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None,
     M = states.shape[-2]
     first, second = torch.triu_indices(M, M, 1, device=states.device)
     rel = states[..., first, :] - states[..., second, :]  # [..., P, 6]: each pair once, i < j
+    h_p, g_p = pair.value_and_gradient(rel.reshape(-1, 6)) if gradient else (pair.value(rel.reshape(-1, 6)), None)
     h = states.new_full((*states.shape[:-1], M), float("inf"))
-    h[..., first, second] = h[..., second, first] = pair.value(rel.reshape(-1, 6)).reshape(rel.shape[:-1])
-    if not gradient:
+    h[..., first, second] = h[..., second, first] = h_p.reshape(rel.shape[:-1])
+    if g_p is None:
         return h, None
-    g_p = pair.value_and_gradient(rel.reshape(-1, 6))[1]
     g = states.new_zeros((*states.shape[:-1], M, 6))
     g[..., first, second, :] = g_p.reshape(rel.shape)
     g[..., second, first, :] = -g_p.reshape(rel.shape)
