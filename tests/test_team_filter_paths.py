@@ -268,3 +268,37 @@ def test_active_set_batch_is_each_state_alone():
         assert torch.equal(s_k[0].sort().values, slots[k].sort().values), k
         if c_k.item():
             assert (u_k[0] - u[k]).abs().max().item() <= 1e-12, k
+
+
+@pytest.mark.parametrize("M, teams", [(3, 512), (5, 384)])
+def test_least_violation_stages_past_six_rows_against_the_enumeration(M, teams):
+    """A deputy's least violation with its pair rows (8 rows at M = 3, 10 at M = 5): where the Newton iteration runs
+    out of steps (it flips between two pieces), the pieces between its last two (``_cycle_pieces``) and then the
+    pieces of the rows it saw violated (up to 4 rows) certify most states before the QP in (u, s). Each stage's
+    certified answers are the enumeration's of every piece of f (to 1e-9 N), the pieces between the last two certify
+    states the iteration left, and the whole chain (``solve_min_violation``) gives the enumeration's answer on every state."""
+    from inspection.rta import least_violation as lv
+
+    rta = TeamRTA("decentralized")
+    states, u_des = benchmark_states("crowded", teams, M, seed=4)
+    _, G, b = deputy_rows(rta, states)
+    target = u_des.reshape(-1, 3).clamp(-1, 1)
+    w = torch.tensor(PAPER_WEIGHTS + (100.0,) * (M - 1), dtype=F64)
+    _, infeasible, _ = rta.filters[0].solve(G, b, target, continuous=True, weights=w)
+    G, b, target = G[infeasible], b[infeasible], target[infeasible]
+    P_e, S_e = min_violation_by_enumeration(G, b, target, w)
+    ref = _min_violation_piece(G, b, target, w, P_e, S_e, 1.0, 1e6)
+    steps = lv.MIN_VIOLATION_NEWTON_STEPS
+    _, _, plain, seen = lv._min_violation_newton(G, b, target, w, 1.0, 1e6, steps)
+    P, S, cycled, _ = lv._min_violation_newton(G, b, target, w, 1.0, 1e6, steps, cycle=True)
+    assert (cycled & ~plain).sum() >= 5 and (plain <= cycled).all()
+    answer = _min_violation_piece(G, b, target, w, P, S, 1.0, 1e6)
+    assert (answer[cycled] - ref[cycled]).abs().max().item() <= BOUND
+    left = (~cycled).nonzero()[:, 0]
+    P_l, S_l, local = lv._min_violation_local(G[left], b[left], target[left], w, seen[left], 1.0, 1e6,
+                                              lv._MANY_LOCAL_ROWS)
+    # at M = 3 the rows seen violated are few enough for all that are left, at M = 5 the QP in (u, s) has work
+    assert bool(local.all()) if M == 3 else not local.all()
+    answer = _min_violation_piece(G[left], b[left], target[left], w, P_l, S_l, 1.0, 1e6)
+    assert ((answer[local] - ref[left][local]).abs() <= BOUND).all()
+    assert (lv.solve_min_violation(G, b, target, w) - ref).abs().max().item() <= BOUND

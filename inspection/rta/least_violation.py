@@ -27,6 +27,9 @@ MIN_VIOLATION_NEWTON_STEPS = 8  # active-set steps before a state falls back to 
 # rows up to which the full enumeration (2^M * 27 pieces) is the last stage: the single filter's six (1728
 # pieces); past them (a deputy's six and its pair rows) the QP in (u, s) comes first
 ENUMERATED_ROWS = 6
+_CYCLE_ROWS = 3  # rows in which the two pieces of a cycle may differ (``_cycle_pieces``)
+_LOCAL_ROWS = 3  # the local enumeration handles states with at most this many rows seen violated...
+_MANY_LOCAL_ROWS = 4  # ...or this many past ENUMERATED_ROWS rows, where the next stage, the QP in (u, s), costs more
 
 
 def solve_min_violation(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, weights: torch.Tensor,
@@ -35,45 +38,49 @@ def solve_min_violation(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, w
     """The minimizer u [N, 3] of f over |u_j| <= u_max (3 variables), differentiable through the chosen piece.
 
     G: [N, M, 3], b: [N, M] finite, u_des: [N, 3], weights: [M] positive (larger = violated last). Stages: the
-    Newton iteration (``max_newton`` steps), then the pieces of the rows it saw violated (M <= ``ENUMERATED_ROWS``)
-    or the QP in (u, s), then :func:`min_violation_by_enumeration`.
+    Newton iteration (``max_newton`` steps; past ``ENUMERATED_ROWS`` rows, then the pieces between its last two),
+    the pieces of the rows it saw violated where they are few (``_LOCAL_ROWS``, ``_MANY_LOCAL_ROWS``), past
+    ``ENUMERATED_ROWS`` rows the QP in (u, s), then :func:`min_violation_by_enumeration`.
     """
     w = weights.to(G.dtype)
     with torch.no_grad():
         Gd, bd, ud = G.detach(), b.detach(), u_des.detach()
-        P, S, certified, seen = _min_violation_newton(Gd, bd, ud, w, u_max, penalty, max_newton)
-        if not bool(certified.all()):
+        P, S, certified, seen = _min_violation_newton(Gd, bd, ud, w, u_max, penalty, max_newton,
+                                                      cycle=G.shape[1] > ENUMERATED_ROWS)
+        # the pieces of the rows seen violated where they are few; with many rows, then the QP in (u, s) with slacks
+        # on the rows seen violated (fewer variables), then on every row
+        rows = _LOCAL_ROWS if G.shape[1] <= ENUMERATED_ROWS else _MANY_LOCAL_ROWS
+        few = lambda i: i[seen[i].sum(-1) <= rows]  # noqa: E731
+        stages = [(few, lambda i: _min_violation_local(Gd[i], bd[i], ud[i], w, seen[i], u_max, penalty, rows))]
+        if G.shape[1] > ENUMERATED_ROWS:
+            stages += [(None, lambda i: _slack_qp_piece(Gd[i], bd[i], ud[i], w, u_max, penalty, soft=seen[i])),
+                       (None, lambda i: _slack_qp_piece(Gd[i], bd[i], ud[i], w, u_max, penalty))]
+        for states, stage in stages:
             idx = (~certified).nonzero()[:, 0]
-            if G.shape[1] > ENUMERATED_ROWS:  # many rows: seldom 3 or fewer seen violated, the QP in (u, s)
-                # with slacks on the rows seen violated first (fewer variables), then on every row
-                P_l, S_l, ok = _slack_qp_piece(Gd[idx], bd[idx], ud[idx], w, u_max, penalty, soft=seen[idx])
-                if not bool(ok.all()):
-                    rest = (~ok).nonzero()[:, 0]
-                    P_r, S_r, ok_r = _slack_qp_piece(Gd[idx[rest]], bd[idx[rest]], ud[idx[rest]], w, u_max, penalty)
-                    P_l, S_l = P_l.index_put((rest,), P_r), S_l.index_put((rest,), S_r)
-                    ok = ok.index_put((rest,), ok_r)
-            else:  # the pieces of the rows seen violated
-                P_l, S_l, ok = _min_violation_local(Gd[idx], bd[idx], ud[idx], w, seen[idx], u_max, penalty)
-            P, S = P.index_put((idx,), P_l), S.index_put((idx,), S_l)
-            idx = idx[~ok]
+            idx = idx if states is None else states(idx)
             if idx.numel():
-                P_e, S_e = min_violation_by_enumeration(Gd[idx], bd[idx], ud[idx], w, u_max, penalty)
-                P, S = P.index_put((idx,), P_e), S.index_put((idx,), S_e)
+                P_l, S_l, ok = stage(idx)
+                P, S = P.index_put((idx,), P_l), S.index_put((idx,), S_l)
+                certified = certified.index_put((idx,), ok)
+        idx = (~certified).nonzero()[:, 0]
+        if idx.numel():
+            P_e, S_e = min_violation_by_enumeration(Gd[idx], bd[idx], ud[idx], w, u_max, penalty)
+            P, S = P.index_put((idx,), P_e), S.index_put((idx,), S_e)
     return _min_violation_piece(G, b, u_des, w, P, S, u_max, penalty)
 
 
-_LOCAL_ROWS = 3  # the local enumeration handles states with at most this many rows seen violated
 
 
-def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty):
+def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty, rows=_LOCAL_ROWS):
     """Enumerate the pieces whose rows are a subset of ``seen`` [n, M] (on every face): (P, S, certified).
 
-    2^3 * 27 = 216 pieces per state instead of 2^M * 27; the best box-feasible one is certified."""
+    2^rows * 27 pieces per state (216 for 3 rows) instead of 2^M * 27; the best box-feasible one is certified where
+    at most ``rows`` rows were seen."""
     n, M, _ = G.shape
     dev, dt = G.device, G.dtype
-    ok_rows = seen.sum(-1) <= _LOCAL_ROWS
+    ok_rows = seen.sum(-1) <= rows
     rank = (seen.long().cumsum(-1) - 1).clamp_min(0)  # [n, M]: position of a seen row among the seen ones
-    codes = torch.arange(2**_LOCAL_ROWS, device=dev)
+    codes = torch.arange(2**rows, device=dev)
     bits = (codes[None, :, None] >> rank[:, None, :]) & 1  # [n, 8, M]
     patterns = (seen[:, None, :] & (bits > 0)).to(dt)
     faces = torch.tensor(list(itertools.product((0, 1, -1), repeat=3)), dtype=dt, device=dev)  # [27, 3]
@@ -106,12 +113,13 @@ def _min_violation_pattern(G, b, u, u_des, weights, u_max, penalty):
     return P, S, r, g
 
 
-def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps):
+def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps, cycle=False):
     """The active-set iteration of ``solve_min_violation``: (P [n, M], S [n, 3], certified [n] bool, seen [n, M]).
 
     Each step solves the piece of the current point u; a state whose solution satisfies its piece's own pattern is
     certified, the others move to the solution clipped to the box. ``seen``: the rows violated at some iterate (the
-    optimum's are among them where the iteration flips between two pieces near a kink)."""
+    optimum's are among them where the iteration flips between two pieces near a kink). ``cycle``: where the
+    steps run out, also try the pieces that mix the last two (``_cycle_pieces``)."""
     n = G.shape[0]
     u = u_des.clamp(-u_max, u_max)
     P = torch.zeros_like(b)
@@ -119,6 +127,8 @@ def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps):
     seen = torch.zeros_like(b, dtype=torch.bool)
     certified = torch.zeros(n, dtype=torch.bool, device=G.device)
     todo = torch.arange(n, device=G.device)
+    last = torch.zeros(2, *b.shape, dtype=b.dtype, device=b.device), torch.zeros(2, *u.shape, dtype=u.dtype,
+                                                                                   device=u.device)
     for _ in range(steps):
         Gt, bt, ut = G[todo], b[todo], u_des[todo]
         Pt, St, _, _ = _min_violation_pattern(Gt, bt, u[todo], ut, weights, u_max, penalty)
@@ -131,9 +141,45 @@ def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps):
         keep = ~done
         u[todo[keep]] = u_piece[keep].clamp(-u_max, u_max)
         todo = todo[keep]
+        for piece, now in zip(last, (Pt, St)):
+            piece[0, todo], piece[1, todo] = piece[1, todo], now[keep]
         if todo.numel() == 0:
             break
+    if cycle and todo.numel():
+        P_c, S_c, ok = _cycle_pieces(G[todo], b[todo], u_des[todo], weights, u_max, penalty,
+                                     last[0][:, todo], last[1][:, todo])
+        hit = todo[ok]
+        certified[hit] = True
+        P[hit], S[hit] = P_c[ok], S_c[ok]
     return P, S, certified, seen
+
+
+def _cycle_pieces(G, b, u_des, weights, u_max, penalty, P2, S2):
+    """Where the iteration flips between two pieces (P2 [2, m, M], S2 [2, m, 3]), the minimizer lies on a piece
+    between them: rows P0 & P1, and any of the rows where they differ (at most ``_CYCLE_ROWS`` of them), with faces
+    S0, S1, their merge (S0 where it holds a bound, else S1) or their agreement (where S0 = S1): up to
+    4 2^_CYCLE_ROWS pieces per state, solved at once. Returns (P [m, M], S [m, 3], certified [m]): the first
+    certified piece; certified False where none is."""
+    m, M, n = G.shape
+    P0, P1 = P2
+    S0, S1 = S2
+    differ = P0 != P1
+    rank = (differ.long().cumsum(-1) - 1).clamp_min(0)
+    codes = torch.arange(2**_CYCLE_ROWS, device=G.device)
+    bits = ((codes[None, :, None] >> rank[:, None, :]) & 1) > 0  # [m, 2^r, M]
+    Ps = torch.where(differ[:, None] & bits, 1.0, torch.minimum(P0, P1)[:, None]).to(G.dtype)
+    Ss = torch.stack([S0, S1, torch.where(S0 != 0, S0, S1), torch.where(S0 == S1, S0, 0.0)], 1)  # [m, 4, n]
+    C = Ps.shape[1] * Ss.shape[1]
+    P = Ps.repeat_interleave(Ss.shape[1], 1).reshape(m * C, M)
+    S = Ss.repeat(1, Ps.shape[1], 1).reshape(m * C, n)
+    # closed form, as the local enumeration's; the caller re-solves the chosen piece by QR
+    u = _solve3(*_piece_system(G, b, u_des, weights, P.reshape(m, C, M), S.reshape(m, C, n), u_max, penalty))
+    rep = lambda t: t.repeat_interleave(C, 0)  # noqa: E731
+    ok = _piece_is_optimal(rep(G), rep(b), rep(u_des), weights, P, S, u.reshape(m * C, n), u_max, penalty)
+    ok = ok.reshape(m, C)
+    ok &= (differ.sum(-1) <= _CYCLE_ROWS)[:, None]
+    pick = torch.arange(m, device=G.device) * C + ok.to(torch.int8).argmax(-1)
+    return P[pick], S[pick], ok.any(-1)
 
 
 def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):

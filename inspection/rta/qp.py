@@ -60,6 +60,12 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.einsum("...d,...d->...", a, b)
 
 
+def row_sum(x: torch.Tensor) -> torch.Tensor:
+    """``x.sum(-1)`` as a product with a vector of ones: torch's CPU sum over a short last dim (3 to 30) runs about
+    ten times slower than the matrix-vector product."""
+    return x @ x.new_ones(x.shape[-1])
+
+
 @functools.lru_cache(maxsize=16)
 def _subset_tables(num_general: int, exclusive_pairs: tuple[tuple[int, int], ...]):
     """Index tables of the enumeration, built once per row layout (on CPU).
@@ -182,7 +188,7 @@ def feasibility_tolerance(G: torch.Tensor, b: torch.Tensor, lower: torch.Tensor,
 
     The scale is that of G u for u in [lower, upper], never that of u_des: a huge command must not buy a row slack."""
     u_scale = torch.maximum(lower.abs(), upper.abs()).amax(-1, keepdim=True).clamp_min(1.0)
-    return FEASIBILITY_TOL * (1.0 + b.abs() + G.abs().sum(-1) * u_scale)
+    return FEASIBILITY_TOL * (1.0 + b.abs() + row_sum(G.abs()) * u_scale)
 
 
 def candidates_feasible(U, G, b, lower, upper, tol) -> torch.Tensor:
@@ -416,19 +422,20 @@ def _active_set_tolerance(C: torch.Tensor, d: torch.Tensor, lower: torch.Tensor,
     scale of u is that of the finite bounds (at least 1)."""
     finite = lambda t: torch.where(torch.isfinite(t), t.abs(), torch.zeros_like(t))  # noqa: E731
     u_scale = torch.maximum(finite(lower), finite(upper)).amax(-1, keepdim=True).clamp_min(1.0)
-    return FEASIBILITY_TOL * (1.0 + d.abs() + C.abs().sum(-1) * u_scale)
+    return FEASIBILITY_TOL * (1.0 + d.abs() + row_sum(C.abs()) * u_scale)
 
 
 def _working_rows(C: torch.Tensor, d: torch.Tensor, slots: torch.Tensor):
     """The rows in the working set (``slots`` [T, n], -1 = empty): A [T, n, n] (zero rows where empty), d_W [T, n]
     and the Gram matrix A A^T with ones on the diagonal of the empty slots (so it stays invertible)."""
     valid = slots >= 0
-    idx = slots.clamp_min(0)
-    rows = torch.arange(C.shape[0], device=C.device)[:, None]
-    # advanced indexing and a float mask: several times faster on CPU than gather and a bool mask at n = 15
+    T, R, n = C.shape
+    # rows picked from the flattened system by index_select, and a float mask: several times faster on CPU than
+    # advanced indexing, gather or a bool mask
+    flat = (slots.clamp_min(0) + R * torch.arange(T, device=C.device)[:, None]).flatten()
     mask = valid.to(C.dtype)
-    A = C[rows, idx] * mask[..., None]
-    d_w = d[rows, idx] * mask
+    A = C.reshape(T * R, n).index_select(0, flat).reshape(slots.shape + (n,)) * mask[..., None]
+    d_w = d.reshape(T * R).index_select(0, flat).reshape(slots.shape) * mask
     gram = A @ A.transpose(1, 2) + torch.diag_embed((~valid).to(C.dtype))
     return A, d_w, gram, valid
 
@@ -484,12 +491,13 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
         p = torch.where(fresh, which, p)
         lam_p = torch.where(fresh, torch.zeros_like(lam_p), lam_p)
         A, _, gram, _ = _working_rows(Cw, dw, sl)
-        a = Cw[rows, p]  # [T, n]
+        at = p + R * rows  # row p of each state in the flattened system
+        a = Cw.reshape(T * R, n).index_select(0, at)  # [T, n]
         r = torch.linalg.solve(gram, (A @ a[:, :, None]))[..., 0] * valid  # dual step
         z = a - (A.transpose(1, 2) @ r[:, :, None])[..., 0]  # primal step: a_p projected off the working rows
-        zz = (z * z).sum(-1)
+        zz = row_sum(z * z)
         dependent = (zz <= ACTIVE_SET_DEPENDENT_TOL) | valid.all(-1)
-        s_p = (a * u).sum(-1) - dw[rows, p]
+        s_p = row_sum(a * u) - dw.reshape(T * R).index_select(0, at)
         t_full = (s_p / torch.where(dependent, torch.ones_like(zz), zz)).clamp_min(0.0)
         t_full = torch.where(dependent, torch.full_like(zz, math.inf), t_full)  # to where a_p u = d_p
         droppable = valid & (r > ACTIVE_SET_RATIO_TOL)
@@ -522,9 +530,10 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
         if count == T or count * COMPACT_FRACTION >= T:
             status[work[finished]] = done[finished]
             out_slots[work[finished]] = sl[finished]
-            keep = ~finished
+            keep = (~finished).nonzero()[:, 0]
             work = work[keep]
-            u, sl, lam, p, lam_p, Cw, dw, tolw, done = (t[keep] for t in (u, sl, lam, p, lam_p, Cw, dw, tolw, done))
+            u, sl, lam, p, lam_p, Cw, dw, tolw, done = (t.index_select(0, keep)
+                                                         for t in (u, sl, lam, p, lam_p, Cw, dw, tolw, done))
     status[work] = done
     out_slots[work] = sl
     return out_slots, status
@@ -575,10 +584,10 @@ def solve_qp_active_set(C: torch.Tensor, d: torch.Tensor, target: torch.Tensor, 
         ud, lamd, Ad = u.detach(), lam.detach(), A.detach()
         resid = (Cu @ ud[:, :, None])[..., 0] - du  # [N, R]
         primal = (resid <= tolu).all(-1)
-        step = (target.detach() - ud).abs().sum(-1, keepdim=True)
+        step = row_sum((target.detach() - ud).abs())[:, None]
         dual = (lamd >= -KKT_TOL * (1 + step)).all(-1)
         station = ud - target.detach() + (Ad.transpose(1, 2) @ lamd[:, :, None])[..., 0]
-        stationary = (station.abs() <= KKT_TOL * (1 + target.detach().abs() + lamd.abs().sum(-1, keepdim=True))).all(-1)
+        stationary = (station.abs() <= KKT_TOL * (1 + target.detach().abs() + row_sum(lamd.abs())[:, None])).all(-1)
         tight = torch.where(valid, ((Ad @ ud[:, :, None])[..., 0] - torch.gather(du, 1, slots.clamp_min(0))).abs()
                             <= torch.gather(tolu, 1, slots.clamp_min(0)), True).all(-1)
         certified = (status == 1) & primal & dual & stationary & tight & torch.isfinite(ud).all(-1)
