@@ -20,7 +20,7 @@ import math
 
 import torch
 
-from inspection.rta.qp import solve_qp_active_set
+from inspection.rta.qp import row_sum, solve_qp_active_set
 
 _MIN_VIOLATION_CHUNK = 256  # states per chunk in the enumeration of the infeasible fallback (M = 6)
 MIN_VIOLATION_NEWTON_STEPS = 8  # active-set steps before a state falls back to the enumeration
@@ -133,7 +133,7 @@ def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps, cycle=Fal
         Gt, bt, ut = G[todo], b[todo], u_des[todo]
         Pt, St, _, _ = _min_violation_pattern(Gt, bt, u[todo], ut, weights, u_max, penalty)
         seen[todo] |= Pt > 0
-        u_piece = _min_violation_piece(Gt, bt, ut, weights, Pt, St, u_max, penalty)
+        u_piece = _min_violation_piece(Gt, bt, ut, weights, Pt, St, u_max, penalty, search=True)
         done = _piece_is_optimal(Gt, bt, ut, weights, Pt, St, u_piece, u_max, penalty)
         hit = todo[done]
         certified[hit] = True
@@ -187,7 +187,7 @@ def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):
     violated rows P up to rounding, held coordinates S pushing out): f is convex, so u is the unique minimizer."""
     r = (G @ u[:, :, None])[..., 0] - b
     g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
-    row_tol = 1e-12 * (1.0 + b.abs() + G.abs().sum(-1) * u_max)
+    row_tol = 1e-12 * (1.0 + b.abs() + row_sum(G.abs()) * u_max)
     inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
     consistent = torch.where(P > 0, r >= -row_tol, r <= row_tol).all(-1)
     grad_tol = 1e-9 * (1.0 + (u - u_des).abs() + penalty * ((weights * P * r.abs())[..., None] * G.abs()).sum(-2))
@@ -255,10 +255,12 @@ def _min_violation_candidates(G, b, u_des, weights, patterns, faces, u_max, pena
     return _solve3(H, rhs)  # [N, C, 3]
 
 
-def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
+def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty, search=False):
     """The chosen piece per state (P [N, M], S [N, 3]), differentiable: min ‖u − t‖² + ‖√W (G u − b)‖² (W = penalty ·
     weights · P) by QR of the stacked [I; √W G], whose normal matrix is singular in float64 at absurd states
-    (‖G_i‖ ≳ 1e9); a component on a face (S ≠ 0) is fixed at t_j = S_j u_max."""
+    (‖G_i‖ ≳ 1e9); a component on a face (S ≠ 0) is fixed at t_j = S_j u_max. ``search``: by torch's QR factors
+    and a triangular solve, about twice as fast on CPU as LAPACK's least squares and the same to rounding, for the
+    iterations that only pick a piece; the answer a caller returns is always the least squares'."""
     fixed = S != 0
     target = torch.where(fixed, S * u_max, u_des)  # [N, 3]
     root = (penalty * weights * P).sqrt()[..., None]  # [N, M, 1]
@@ -269,6 +271,9 @@ def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty):
     eye = torch.eye(n, dtype=G.dtype, device=G.device).expand(G.shape[0], n, n)
     stacked = torch.cat([eye, A], -2)  # [N, n + M, n], full column rank
     rhs = torch.cat([target, residual], -1)[..., None]
+    if search:
+        Q, R = torch.linalg.qr(stacked)
+        return torch.linalg.solve_triangular(R, Q.transpose(1, 2) @ rhs, upper=True)[..., 0]
     return torch.linalg.lstsq(stacked, rhs, driver="gels").solution[..., 0]
 
 
@@ -324,5 +329,5 @@ def _slack_qp_piece(G, b, target, weights, u_max, penalty, max_iterations=None, 
     member = member.scatter(1, torch.where(slots >= 0, slots, member.shape[1] - 1), True)
     P = torch.zeros_like(b).scatter(1, order, member[:, :K].to(G.dtype))
     S = member[:, K:K + n].to(G.dtype) - member[:, K + n + L:K + 2 * n + L].to(G.dtype)
-    u = _min_violation_piece(G, b, target, weights, P, S, u_max, penalty)
+    u = _min_violation_piece(G, b, target, weights, P, S, u_max, penalty, search=True)
     return P, S, _piece_is_optimal(G, b, target, weights, P, S, u, u_max, penalty)

@@ -276,7 +276,7 @@ def _row_and_box_optimum(G, b, u_des, lower, upper, tol):
     crossings = torch.where(torch.cat([G, G], -1) != 0, crossings, torch.zeros_like(crossings)).clamp_min(0.0)
     knots = torch.cat([torch.zeros_like(crossings[..., :1]), crossings], -1).sort(-1).values  # [n, M, 7]
     u_at = torch.minimum(torch.maximum(ud[:, :, None, :] - knots[..., None] * G[:, :, None, :], lo[:, :, None, :]), hi[:, :, None, :])
-    phi = (u_at * G[:, :, None, :]).sum(-1) - b[..., None]  # [n, M, 7], non-increasing along the knots
+    phi = row_sum(u_at * G[:, :, None, :]) - b[..., None]  # [n, M, 7], non-increasing along the knots
     infeasible = dead | (phi[..., -1] > tol).any(-1)
     below = phi <= 0
     first = below.to(torch.int8).argmax(-1)  # [n, M]: first knot with phi <= 0 (0 if the row holds at u_des)
@@ -362,7 +362,7 @@ def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower:
                 idx = idx[~one & ~empty]  # the certainly infeasible stay flagged (feasible False), not enumerated
             elif idx.numel():  # the same infeasibility test alone: a row above b at the box's best point for it
                 G_i, lo_i, hi_i = Gd[idx], lo[idx], hi[idx]
-                lowest = torch.minimum(G_i * lo_i[:, None, :], G_i * hi_i[:, None, :]).sum(-1)
+                lowest = row_sum(torch.minimum(G_i * lo_i[:, None, :], G_i * hi_i[:, None, :]))
                 idx = idx[~((lowest - bd[idx] > tol[idx]).any(-1) | (lo_i > hi_i).any(-1))]
         if not enumerated and idx.numel():
             u_a, certified, empty, slots = solve_qp_active_set(Gd[idx], bd[idx], ud[idx], lo[idx], hi[idx])
