@@ -574,9 +574,12 @@ def solve_qp_active_set(C: torch.Tensor, d: torch.Tensor, target: torch.Tensor, 
                                          working)
         status = torch.where(dead, torch.full_like(status, 2), status)
     # the answer on its working set, differentiable: u = t - A^T (A A^T)^-1 (A t - d_W) with unit rows A
-    norm = torch.linalg.vector_norm(Cs, dim=-1, keepdim=True)
-    unit = Cs / torch.where(norm > 0, norm, torch.ones_like(norm))
-    d_unit = ds / torch.where(norm[..., 0] > 0, norm[..., 0], torch.ones_like(norm[..., 0]))
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (C, d, target, lower, upper)):
+        norm = torch.linalg.vector_norm(Cs, dim=-1, keepdim=True)
+        unit = Cs / torch.where(norm > 0, norm, torch.ones_like(norm))
+        d_unit = ds / torch.where(norm[..., 0] > 0, norm[..., 0], torch.ones_like(norm[..., 0]))
+    else:  # no gradient: the iteration's unit rows, the same floats
+        unit, d_unit = Cu, torch.where(bounded, du, 0.0)
     A, d_w, gram, valid = _working_rows(unit, d_unit, slots)
     lam = torch.linalg.solve(gram, ((A @ target[:, :, None])[..., 0] - d_w)[..., None])[..., 0] * valid
     u = target - (A.transpose(1, 2) @ lam[:, :, None])[..., 0]
