@@ -478,7 +478,6 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
         if work.numel() == 0:
             break
         T = work.numel()
-        rows = torch.arange(T, device=dev)
         valid = sl >= 0
         # a new row to add where none is being added: the most violated one (rows of unit norm)
         # [T, R]: the general rows by a row times C^T (a faster bmm than C u), the bound rows (+-I) elementwise
@@ -490,6 +489,22 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
         optimal = fresh & ~(worst > 0)
         p = torch.where(fresh, which, p)
         lam_p = torch.where(fresh, torch.zeros_like(lam_p), lam_p)
+        # a finished state is a fixed point of the step (optimal: nothing moves; infeasible: the same step again), so
+        # it may ride along until enough are done to pay for the copies of the compaction, done before the step
+        done = torch.where(optimal, 1, done).to(torch.int8)
+        finished = done > 0
+        count = int(finished.sum())
+        if count == T or count * COMPACT_FRACTION >= T:
+            status[work[finished]] = done[finished]
+            out_slots[work[finished]] = sl[finished]
+            keep = (~finished).nonzero()[:, 0]
+            work = work[keep]
+            u, sl, lam, p, lam_p, Cw, dw, tolw, done, optimal, valid = (
+                t.index_select(0, keep) for t in (u, sl, lam, p, lam_p, Cw, dw, tolw, done, optimal, valid))
+            T = work.numel()
+            if T == 0:
+                break
+        rows = torch.arange(T, device=dev)
         A, _, gram, _ = _working_rows(Cw, dw, sl)
         at = p + R * rows  # row p of each state in the flattened system
         a = Cw.reshape(T * R, n).index_select(0, at)  # [T, n]
@@ -516,24 +531,12 @@ def _dual_active_set(C, d, tol, target, lower, upper, max_iterations, working=No
         add = torch.zeros_like(valid).scatter(1, first_empty[:, None], full[:, None])
         sl = torch.where(add, p[:, None], sl)
         lam = torch.where(add, lam_p[:, None], lam)
-        p = torch.where(full, torch.full_like(p, -1), p)
+        p = torch.where(full | optimal, torch.full_like(p, -1), p)
         # partial step: the row whose multiplier reached zero leaves
         gone = torch.zeros_like(valid).scatter(1, k[:, None], drop[:, None])
         sl = torch.where(gone, torch.full_like(sl, -1), sl)
         lam = torch.where(gone, torch.zeros_like(lam), lam)
-        # a finished state is a fixed point of the step (optimal: p reset, nothing moves; infeasible: the same step
-        # again), so it may ride along until enough are done to pay for the copies of the compaction
-        p = torch.where(optimal, torch.full_like(p, -1), p)
-        done = torch.where(optimal, 1, torch.where(infeasible, 2, done)).to(torch.int8)
-        finished = done > 0
-        count = int(finished.sum())
-        if count == T or count * COMPACT_FRACTION >= T:
-            status[work[finished]] = done[finished]
-            out_slots[work[finished]] = sl[finished]
-            keep = (~finished).nonzero()[:, 0]
-            work = work[keep]
-            u, sl, lam, p, lam_p, Cw, dw, tolw, done = (t.index_select(0, keep)
-                                                         for t in (u, sl, lam, p, lam_p, Cw, dw, tolw, done))
+        done = torch.where(infeasible, 2, done).to(torch.int8)
     status[work] = done
     out_slots[work] = sl
     return out_slots, status
