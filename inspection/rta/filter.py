@@ -17,7 +17,7 @@ from inspection.dynamics import MASS, MEAN_MOTION, ORBIT_PERIOD, U_MAX, cw_matri
 from inspection.rta.cbf import (CBF, AxisSpeed, CBFParams, ChiefCollision, KeepIn, check_state, check_tensor,
                                 constraint_rows, paper_cbfs)
 from inspection.rta.least_violation import solve_min_violation
-from inspection.rta.qp import select_candidate, solve_qp_exact, solve_qp_qpth
+from inspection.rta.qp import all_last, select_candidate, solve_qp_exact, solve_qp_qpth
 
 SOLVERS = ("exact", "qpth")
 MAX_DISCRETE_ITERS = 100  # sequential-QP re-linearizations of the discrete rows; 2 converge (docs/filter.md)
@@ -54,7 +54,7 @@ def sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
         (G.abs().amax() <= _ROW_SCALE_LIMIT) & (b.abs().amax() <= _ROW_SCALE_LIMIT)  # False for NaN and inf
     ):
         return G, b, torch.zeros_like(b, dtype=torch.bool)  # sane already (every state short of absurd)
-    finite_G = torch.isfinite(G).all(-1)
+    finite_G = all_last(torch.isfinite(G))
     always = finite_G & (b == math.inf)
     impossible = ~finite_G | torch.isnan(b) | (b == -math.inf)
     blank = always | impossible

@@ -20,7 +20,7 @@ import math
 
 import torch
 
-from inspection.rta.qp import row_sum, solve_qp_active_set
+from inspection.rta.qp import all_last, row_sum, solve_qp_active_set
 
 _MIN_VIOLATION_CHUNK = 256  # states per chunk in the enumeration of the infeasible fallback (M = 6)
 MIN_VIOLATION_NEWTON_STEPS = 8  # active-set steps before a state falls back to the enumeration
@@ -88,7 +88,7 @@ def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty, rows=_LOCAL
     S = faces.repeat(patterns.shape[1], 1).expand(n, -1, -1)  # [n, C, 3]
     H, rhs = _piece_system(G, b, u_des, weights, P, S, u_max, penalty)
     u = _solve3(H, rhs)
-    inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+    inside = all_last(u.abs() <= u_max * (1 + 1e-12))
     excess = (u @ G.transpose(1, 2) - b[:, None, :]).clamp_min(0.0)
     obj = ((u - u_des[:, None, :]) ** 2).sum(-1) + penalty * (weights * excess**2).sum(-1)
     best = torch.where(inside, obj, torch.full_like(obj, math.inf)).argmin(-1)
@@ -188,10 +188,10 @@ def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):
     r = (G @ u[:, :, None])[..., 0] - b
     g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
     row_tol = 1e-12 * (1.0 + b.abs() + row_sum(G.abs()) * u_max)
-    inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
-    consistent = torch.where(P > 0, r >= -row_tol, r <= row_tol).all(-1)
+    inside = all_last(u.abs() <= u_max * (1 + 1e-12))
+    consistent = all_last(torch.where(P > 0, r >= -row_tol, r <= row_tol))
     grad_tol = 1e-9 * (1.0 + (u - u_des).abs() + penalty * ((weights * P * r.abs())[..., None] * G.abs()).sum(-2))
-    pushes_out = torch.where(S > 0, g <= grad_tol, torch.where(S < 0, g >= -grad_tol, True)).all(-1)
+    pushes_out = all_last(torch.where(S > 0, g <= grad_tol, torch.where(S < 0, g >= -grad_tol, True)))
     return inside & consistent & pushes_out
 
 
@@ -209,7 +209,7 @@ def min_violation_by_enumeration(G, b, u_des, weights, u_max: float = 1.0, penal
     for start in range(0, N, chunk):
         sl = slice(start, start + chunk)
         u = _min_violation_candidates(G[sl], b[sl], u_des[sl], w, patterns, faces, u_max, penalty)  # [n, C, 3]
-        inside = (u.abs() <= u_max * (1 + 1e-12)).all(-1)
+        inside = all_last(u.abs() <= u_max * (1 + 1e-12))
         excess = (u @ G[sl].transpose(1, 2) - b[sl, None, :]).clamp_min(0.0)
         obj = ((u - u_des[sl, None, :]) ** 2).sum(-1) + penalty * (w * excess**2).sum(-1)
         obj = torch.where(inside, obj, torch.full_like(obj, float("inf")))

@@ -60,6 +60,18 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.einsum("...d,...d->...", a, b)
 
 
+def all_last(x: torch.Tensor) -> torch.Tensor:
+    """``x.all(-1)`` of a bool tensor; over a short last dim (2 to 8) by ``&`` of its slices, about three times
+    faster on CPU than torch's reduction there."""
+    if not 2 <= x.shape[-1] <= 8:
+        return x.all(-1)
+    parts = x.unbind(-1)
+    out = parts[0] & parts[1]
+    for part in parts[2:]:
+        out &= part
+    return out
+
+
 def row_sum(x: torch.Tensor) -> torch.Tensor:
     """``x.sum(-1)`` as a product with a vector of ones: torch's CPU sum over a short last dim (3 to 30) runs about
     ten times slower than the matrix-vector product."""
@@ -193,9 +205,9 @@ def feasibility_tolerance(G: torch.Tensor, b: torch.Tensor, lower: torch.Tensor,
 
 def candidates_feasible(U, G, b, lower, upper, tol) -> torch.Tensor:
     """[N, K] bool: candidates U [N, K, 3] within the bounds and every row (slack ``tol`` [N, M])."""
-    ok = (U >= lower[:, None] - FEASIBILITY_TOL * (1 + lower.abs()[:, None])).all(-1)
-    ok &= (U <= upper[:, None] + FEASIBILITY_TOL * (1 + upper.abs()[:, None])).all(-1)
-    return ok & (U @ G.transpose(1, 2) - b[:, None, :] <= tol[:, None, :]).all(-1)
+    ok = all_last(U >= lower[:, None] - FEASIBILITY_TOL * (1 + lower.abs()[:, None]))
+    ok &= all_last(U <= upper[:, None] + FEASIBILITY_TOL * (1 + upper.abs()[:, None]))
+    return ok & all_last(U @ G.transpose(1, 2) - b[:, None, :] <= tol[:, None, :])
 
 
 def solve_active_set(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
