@@ -9,7 +9,8 @@ Two mixes per team size M. ``crowded`` (the module's ``team_states`` defaults): 
 toward the centroid (plus noise): the pair rows bind for many teams, many teams are infeasible (the fallbacks
 run). ``loose``: the same within ~30 sqrt(M/2) m closing at up to 0.2 m/s, every pair >= 20 m apart (redrawn): rows
 bind, no team is infeasible. A
-rate is deputy-states per second, the minimum process time over ``--repeats`` calls (after one warm-up call).
+rate is deputy-states per second, the minimum process time over ``--repeats`` rounds (after one warm-up call), each
+round timing the single filter and both modes in turn.
 The ratios are rate / rate of the single filter on the same states; the absolute rates are for reference only
 (the machine may be shared). ``--small``: 32 teams, one repeat, written nowhere unless ``--out`` is given (a
 check that the script runs).
@@ -65,15 +66,18 @@ def mix_states(mix: str, n: int, M: int, seed: int = 0) -> tuple[torch.Tensor, t
     return states[keep[:n]], u_des[keep[:n]]
 
 
-def best_process_time(fn, repeats: int) -> float:
-    """The minimum process time of ``fn()`` over ``repeats`` calls after one warm-up, s (CPU time of this process:
+def best_process_times(fns, repeats: int) -> list[float]:
+    """The minimum process time of each ``fn()`` over ``repeats`` rounds, s, after one warm-up call each. A round calls
+    every fn once, in turn, so each is timed in the same stretches of the machine's load (CPU time of this process:
     less disturbed than wall time by other processes on a shared machine)."""
-    fn()
-    best = math.inf
-    for _ in range(repeats):
-        start = time.process_time()
+    for fn in fns:
         fn()
-        best = min(best, time.process_time() - start)
+    best = [math.inf] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            start = time.process_time()
+            fn()
+            best[i] = min(best[i], time.process_time() - start)
     return best
 
 
@@ -103,11 +107,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
             states, u_des = mix_states(mix, args.teams, M)
             flat_s, flat_u = states.reshape(-1, 6), u_des.reshape(-1, 3)
             count = args.teams * M
-            base = count / best_process_time(lambda: single(flat_s, flat_u), args.repeats)
+            times = best_process_times([lambda: single(flat_s, flat_u)]
+                                       + [lambda rta=rta: rta(states, u_des) for rta in filters.values()], args.repeats)
+            base = count / times[0]
             row = {"mix": mix, "M": M, "single_rate": base}
             line = f"{mix:>7} M={M}: single {base:10.3g}/s"
-            for mode, rta in filters.items():
-                rate = count / best_process_time(lambda rta=rta: rta(states, u_des), args.repeats)
+            for (mode, rta), seconds in zip(filters.items(), times[1:]):
+                rate = count / seconds
                 result = rta(states, u_des)
                 row[mode] = {"rate": rate, "ratio": rate / base, "infeasible_teams": int(result["infeasible"].sum()),
                              "intervened": float(result["intervened"].float().mean())}
