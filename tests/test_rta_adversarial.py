@@ -190,3 +190,26 @@ def test_gradients_through_the_row_and_box_path():
     s, u = s[pick], u[pick]
     assert torch.autograd.gradcheck(lambda x: rta(s, x)["action"], (u.clone().requires_grad_(),))
     assert torch.autograd.gradcheck(lambda x: rta(x, u)["action"], (s.clone().requires_grad_(),), atol=1e-5)
+
+
+@pytest.mark.parametrize("last", [0, 1, 2, 3, 5, 8, 9, 15])
+def test_short_reductions_match_torch_s(last):
+    """``qp.all_last`` is ``all(-1)`` for every last-dim size and batch shape (empty ones too); ``qp.row_sum`` is
+    ``sum(-1)`` bit for bit over the 3 components the tolerances sum, to rounding elsewhere, and carries NaN and inf
+    as the sum does."""
+    from inspection.rta.qp import all_last, row_sum
+
+    g = torch.Generator().manual_seed(last)
+    for shape in ((0, last), (7, last), (5, 4, last), (3, 0, last)):
+        x = torch.rand(shape, generator=g, dtype=F64)
+        for threshold in (0.0, 0.2, 1.0):
+            assert torch.equal(all_last(x >= threshold), (x >= threshold).all(-1)), (shape, threshold)
+        scaled = (x - 0.5) * 10.0 ** torch.randint(-200, 200, shape, generator=g).to(F64)
+        if last == 3:
+            assert torch.equal(row_sum(scaled), scaled.sum(-1)), shape
+        else:
+            assert torch.allclose(row_sum(scaled), scaled.sum(-1), rtol=1e-15, atol=0.0) or scaled.numel() == 0
+    if last:
+        bad = torch.ones(2, last, dtype=F64)
+        bad[0, 0], bad[1, -1] = float("nan"), float("inf")
+        assert torch.isnan(row_sum(bad)[0]) and torch.isinf(row_sum(bad)[1])
