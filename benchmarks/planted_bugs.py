@@ -4,7 +4,8 @@
 
 Each bug of ``BUGS`` is a one-place change of the source (an exact text, found once, replaced): a least-violation
 weight, a tolerance, a double count, an ignored deputy, a shared optimizer counter, a shared coefficient, a write in
-place, an ignored light, an alpha off by 10x. For each, the working tree's tracked files are copied into a temporary
+place, an ignored light, an alpha off by 10x, an uncertified least-violation piece, a short reduction that skips
+its last slice. For each, the working tree's tracked files are copied into a temporary
 folder, the change is made there (the checkout is never touched) and ``pytest -m unit`` runs the named test files
 in that copy. A bug is caught when pytest reports a failed test (exit status 1); any other status (the change no
 longer applies, an error collecting the tests) is reported as such and fails the script. The results file lists, per
@@ -66,6 +67,10 @@ BUGS = (
     Bug("h3's linear alpha off by 10x", "inspection/rta/cbf.py",
         "    alpha_linear: tuple[float, ...] = (0.01, 0.01, 0.05, 0.1, 0.1, 0.1)",
         "    alpha_linear: tuple[float, ...] = (0.01, 0.01, 0.5, 0.1, 0.1, 0.1)", ("tests/test_rta.py",)),
+    Bug("the pieces between the Newton iteration's last two taken uncertified", "inspection/rta/least_violation.py",
+        "    ok = ok.reshape(m, C)\n", "    ok = torch.ones_like(ok).reshape(m, C)\n", ("tests/test_team_filter_paths.py",)),
+    Bug("all_last ignoring the last slice past two", "inspection/rta/qp.py",
+        "    for part in parts[2:]:", "    for part in parts[2:-1]:", ("tests/test_rta_adversarial.py",)),
 )
 
 
