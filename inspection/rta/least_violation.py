@@ -69,8 +69,6 @@ def solve_min_violation(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, w
     return _min_violation_piece(G, b, u_des, w, P, S, u_max, penalty)
 
 
-
-
 def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty, rows=_LOCAL_ROWS):
     """Enumerate the pieces whose rows are a subset of ``seen`` [n, M] (on every face): (P, S, certified).
 
@@ -127,8 +125,7 @@ def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps, cycle=Fal
     seen = torch.zeros_like(b, dtype=torch.bool)
     certified = torch.zeros(n, dtype=torch.bool, device=G.device)
     todo = torch.arange(n, device=G.device)
-    last = torch.zeros(2, *b.shape, dtype=b.dtype, device=b.device), torch.zeros(2, *u.shape, dtype=u.dtype,
-                                                                                   device=u.device)
+    last = b.new_zeros(2, *b.shape), u.new_zeros(2, *u.shape)  # the pieces (P, S) of the last two steps
     for _ in range(steps):
         Gt, bt, ut = G[todo], b[todo], u_des[todo]
         Pt, St, _, _ = _min_violation_pattern(Gt, bt, u[todo], ut, weights, u_max, penalty)
