@@ -302,3 +302,16 @@ def test_least_violation_stages_past_six_rows_against_the_enumeration(M, teams):
     answer = _min_violation_piece(G[left], b[left], target[left], w, P_l, S_l, 1.0, 1e6)
     assert ((answer[local] - ref[left][local]).abs() <= BOUND).all()
     assert (lv.solve_min_violation(G, b, target, w) - ref).abs().max().item() <= BOUND
+
+
+def test_least_violation_stages_in_chunks_are_the_whole_batch(monkeypatch):
+    """The stages past the Newton iteration run in chunks of ``_STAGE_CHUNK`` states (bounded temporaries): with
+    chunks of 7 the decentralized team filter gives bitwise the answers and flags of one chunk."""
+    from inspection.rta import least_violation as lv
+
+    states, u_des = benchmark_states("crowded", 256, 5, seed=6)
+    whole = TeamRTA("decentralized")(states, u_des)
+    monkeypatch.setattr(lv, "_STAGE_CHUNK", 7)
+    parts = TeamRTA("decentralized")(states, u_des)
+    assert whole["infeasible"].sum() >= 20
+    assert torch.equal(whole["action"], parts["action"]) and torch.equal(whole["infeasible"], parts["infeasible"])

@@ -30,6 +30,7 @@ ENUMERATED_ROWS = 6
 _CYCLE_ROWS = 3  # rows in which the two pieces of a cycle may differ (``_cycle_pieces``)
 _LOCAL_ROWS = 3  # the local enumeration handles states with at most this many rows seen violated...
 _MANY_LOCAL_ROWS = 4  # ...or this many past ENUMERATED_ROWS rows, where the next stage, the QP in (u, s), costs more
+_STAGE_CHUNK = 1024  # states per call of a stage past the iteration: its pieces' temporaries stay near 200 MB
 
 
 def solve_min_violation(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, weights: torch.Tensor,
@@ -58,10 +59,10 @@ def solve_min_violation(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, w
         for states, stage in stages:
             idx = (~certified).nonzero()[:, 0]
             idx = idx if states is None else states(idx)
-            if idx.numel():
-                P_l, S_l, ok = stage(idx)
-                P, S = P.index_put((idx,), P_l), S.index_put((idx,), S_l)
-                certified = certified.index_put((idx,), ok)
+            for part in idx.split(_STAGE_CHUNK) if idx.numel() else ():
+                P_l, S_l, ok = stage(part)
+                P, S = P.index_put((part,), P_l), S.index_put((part,), S_l)
+                certified = certified.index_put((part,), ok)
         idx = (~certified).nonzero()[:, 0]
         if idx.numel():
             P_e, S_e = min_violation_by_enumeration(Gd[idx], bd[idx], ud[idx], w, u_max, penalty)
@@ -142,10 +143,10 @@ def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps, cycle=Fal
             piece[0, todo], piece[1, todo] = piece[1, todo], now[keep]
         if todo.numel() == 0:
             break
-    if cycle and todo.numel():
-        P_c, S_c, ok = _cycle_pieces(G[todo], b[todo], u_des[todo], weights, u_max, penalty,
-                                     last[0][:, todo], last[1][:, todo])
-        hit = todo[ok]
+    for part in todo.split(_STAGE_CHUNK) if cycle and todo.numel() else ():
+        P_c, S_c, ok = _cycle_pieces(G[part], b[part], u_des[part], weights, u_max, penalty,
+                                     last[0][:, part], last[1][:, part])
+        hit = part[ok]
         certified[hit] = True
         P[hit], S[hit] = P_c[ok], S_c[ok]
     return P, S, certified, seen
