@@ -498,11 +498,29 @@ def _ended(error: BaseException) -> SystemExit | None:
     return SystemExit(status)
 
 
+def _quiet_refused_writes_in_threads() -> None:
+    """A write the system refuses in a background thread (TensorBoard's event writer on a full disk) keeps its error
+    for the main thread, whose next write raises it (or fails the same way) and ends in one line: the thread's own
+    traceback would be a second report, racing the first. Other thread errors keep their traceback."""
+    previous = threading.excepthook
+    if getattr(previous, "quiet_refused_writes", False):
+        return
+
+    def hook(args):
+        if not _write_refused(args.exc_value):
+            previous(args)
+
+    hook.quiet_refused_writes = True
+    threading.excepthook = hook
+
+
 def one_line_errors(task):
     """Decorate a Hydra task function: a user's mistake, a stop or a refused write ends with one line (:func:`_ended`),
     any other error keeps its traceback; ``INSPECTION_TRACEBACK=1`` shows every traceback but a stop's."""
     @functools.wraps(task)
     def run(cfg):
+        if not _traces_asked():
+            _quiet_refused_writes_in_threads()
         try:
             return task(cfg)
         except (Stopped, Exception) as error:

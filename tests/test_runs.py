@@ -1,7 +1,10 @@
 """Run folder names (inspection.runs): path-safe, unique per launch, and what Hydra makes of them."""
 
+import os
+import subprocess
 import sys
 import re
+from pathlib import Path
 
 import pytest
 
@@ -238,3 +241,28 @@ def test_the_go_on_command_reads_as_the_user_typed_it(monkeypatch):
     assert runs.quote_numeric_group(typed, "team")[1] == "team='3'"  # what Hydra gets
     # python -m <module> (run with -m) or python prog (in-process): the arguments follow either way
     assert runs.entry_command().endswith(" +obs=none team=3 team=1,2 seed=3 'hydra.run.dir=a b'")
+
+
+def test_a_refused_write_in_a_background_thread_leaves_its_report_to_the_main_thread():
+    """TensorBoard's event writer thread on a full disk keeps its error for the main thread (which ends in one line):
+    with the entry points' hook, that thread prints nothing, while any other error of a thread keeps its
+    traceback; ``INSPECTION_TRACEBACK=1`` keeps every traceback."""
+    script = (
+        "import errno, threading\n"
+        "from inspection import runs\n"
+        "task = runs.one_line_errors(lambda cfg: None)\n"
+        "task(None)\n"
+        "def fail(error):\n"
+        "    t = threading.Thread(target=lambda: (_ for _ in ()).throw(error)); t.start(); t.join()\n"
+        "fail(OSError(errno.ENOSPC, 'No space left on device'))\n"
+        "print('--', flush=True)\n"
+        "fail(ValueError('a bug'))\n"
+    )
+    ROOT = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "INSPECTION_TRACEBACK": "0", "PYTHONPATH": str(ROOT)}
+    quiet = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert quiet.returncode == 0, quiet.stderr
+    assert "OSError" not in quiet.stderr and "ValueError: a bug" in quiet.stderr, quiet.stderr
+    loud = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env={**env, "INSPECTION_TRACEBACK": "1"}, cwd=ROOT)
+    assert "OSError: [Errno 28]" in loud.stderr and "ValueError: a bug" in loud.stderr, loud.stderr
