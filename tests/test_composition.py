@@ -275,6 +275,12 @@ def _sources() -> dict[str, tuple[Path, int | None, bool]]:
     return sources
 
 
+def test_no_module_is_longer_than_600_lines():
+    """A module that outgrows 600 lines holds more than one job (the house rule of issue 33)."""
+    lengths = {str(p.relative_to(REPO)): len(p.read_text().splitlines()) for p in (REPO / "inspection").rglob("*.py")}
+    assert lengths and not {p: n for p, n in lengths.items() if n > 600}, sorted(lengths.items(), key=lambda x: -x[1])[:3]
+
+
 def test_layers_import_one_way():
     """No arrow runs up: not by an import, not by a dotted name in code (a factory naming a lab transform), not by
     a ``_target_`` in a config (train building a transform of the lab's top floor); the single deputy loads

@@ -15,14 +15,10 @@ Closed forms, with r_i = a_i . u_des - b_i:
 - 1 row: u = u_des - r_i a_i / |a_i|^2.
 - 2 rows: u = u_des - l_i a_i - l_j a_j with the 2x2 Gram system; det = |a_i x a_j|^2 (Lagrange identity).
 - 3 rows: the vertex, u = (b_i (a_j x a_k) + b_j (a_k x a_i) + b_k (a_i x a_j)) / det, det = a_i . (a_j x a_k).
-The 66 pairwise cross products are computed once and shared by the 2- and 3-row subsets.
-
-The enumeration runs without autograd; the chosen active set is then re-solved by one differentiable
-[N, 3, 3] linear solve, so gradients flow to u_des, G and b through the active set (the usual QP-layer
-derivative, exact away from degenerate points where the active set changes).
-
-Infeasible problems (no candidate satisfies all rows) are flagged; their least-violation control is
-``inspection.rta.least_violation``'s.
+The pairwise cross products are shared by the 2- and 3-row subsets. The enumeration runs without autograd; the
+chosen active set is re-solved by one differentiable [N, 3, 3] solve, so gradients flow to u_des, G and b through
+the active set (exact away from degenerate points). Infeasible problems are flagged (their least-violation
+control: ``inspection.rta.least_violation``).
 
 Any number of variables (``solve_qp_active_set``, the team filter's joint QP in 3M variables, docs/teams.md):
 min ||u - t||^2 s.t. C u <= d, lower <= u <= upper, by the dual active-set method of Goldfarb and Idnani, batched.
@@ -48,21 +44,17 @@ import torch
 FEASIBILITY_TOL = 1e-9  # relative to 1 + |b_i| + |a_i|_1 max(1, bound): float64 rounding plus margin
 SINGULAR_TOL = 1e-12  # relative determinant below which a subset is treated as dependent
 ENUMERATION_CHUNK = 16384  # states per call of the enumeration (about 30 MB of candidates each)
-ENUMERATED_GENERAL_ROWS = 3  # past the single filter's three general rows, the active-set method comes first...
-# ...unless states x candidates stay within this: few states (a small batch, an evaluation's) enumerate faster than
-# the active-set loop's fixed cost per step runs
-ENUMERATION_BUDGET = 16384
+ENUMERATED_GENERAL_ROWS = 3  # past the single filter's three general rows the active-set method comes first, unless
+ENUMERATION_BUDGET = 16384  # states x candidates stay within this (a small batch enumerates faster than its loop)
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Dot product over the last dim (3) of equally shaped tensors; einsum runs it as a batched matmul,
-    several times faster on CPU than ``(a * b).sum(-1)`` over so short a dimension."""
+    """Dot product over the last dim (3): a batched matmul, several times faster on CPU than ``(a * b).sum(-1)``."""
     return torch.einsum("...d,...d->...", a, b)
 
 
 def all_last(x: torch.Tensor) -> torch.Tensor:
-    """``x.all(-1)`` of a bool tensor; over a short last dim (2 to 8) by ``&`` of its slices, about three times
-    faster on CPU than torch's reduction there."""
+    """``x.all(-1)`` of a bool tensor; over a last dim of 2 to 8 by ``&`` of its slices (~3x faster on CPU)."""
     if not 2 <= x.shape[-1] <= 8:
         return x.all(-1)
     parts = x.unbind(-1)
@@ -73,8 +65,7 @@ def all_last(x: torch.Tensor) -> torch.Tensor:
 
 
 def row_sum(x: torch.Tensor) -> torch.Tensor:
-    """``x.sum(-1)`` as a product with a vector of ones: torch's CPU sum over a short last dim (3 to 30) runs about
-    ten times slower than the matrix-vector product."""
+    """``x.sum(-1)`` as a product with ones (torch's CPU sum over a last dim of 3 to 30 is ~10x slower)."""
     return x @ x.new_ones(x.shape[-1])
 
 
@@ -328,13 +319,10 @@ def solve_qp_exact(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, lower:
     The clip, then one violated row alone (with the box), answer most states exactly; a row with no point in the
     box is infeasible at once; the rest go through the enumeration ``select`` (maybe a compiled ``select_candidate``).
 
-    Args:
-        G: [N, M, 3] float64 general rows. b: [N, M]. u_des: [N, 3]. lower, upper: [N, 3] bounds.
-        exclusive_pairs: general-row pairs that can never be active together (antiparallel rows).
-    Returns:
-        u [N, 3] (differentiable wrt G, b, bounds and u_des; meaningless where infeasible),
-        feasible [N] bool, active [N, 3] long: the chosen active set as ids of the ``stack_rows`` system
-        (-1 pad; all -1 for the clip candidate and where infeasible).
+    Takes G [N, M, 3] float64 general rows, b [N, M], u_des [N, 3], bounds lower, upper [N, 3] and
+    ``exclusive_pairs`` (general-row pairs never active together: antiparallel rows). Returns u [N, 3]
+    (differentiable wrt G, b, bounds and u_des; meaningless where infeasible), feasible [N] bool and active [N, 3]
+    long: the active set as ids of the ``stack_rows`` system (-1 pad; all -1 for the clip and where infeasible).
     """
     with torch.no_grad():
         Gd, bd, ud, lo, hi = (t.detach() for t in (G, b, u_des, lower, upper))
