@@ -1,10 +1,8 @@
 """Six degrees of freedom: quaternions, the rigid-body hold step, the body-thrust translation and the camera.
 
-Pure, batched, float64 tensor functions (docs/dynamics.md, "Six degrees of freedom"). A quaternion is ``[..., 4]``
-(x, y, z, w), scalar last, Hamilton product; q is the body's attitude relative to Hill's frame, so R(q) maps body
-vectors into Hill's frame. The body rate ω ``[..., 3]`` rad/s is in body axes and relative to inertial space. A
-6-DOF state is ``[..., 13]`` = (position 3 m, velocity 3 m/s, Hill frame; q 4; ω 3), an action ``[..., 6]`` =
-(thrust 3 N, torque 3 N·m), both in body axes.
+Pure, batched, float64 tensor functions (docs/dynamics.md#six-degrees-of-freedom). q ``[..., 4]`` = (x, y, z, w),
+R(q): body to Hill; ω ``[..., 3]`` rad/s in body axes. A state is ``[..., 13]`` = (position m, velocity m/s in
+Hill's frame; q; ω), an action ``[..., 6]`` = (thrust N, torque N·m) in body axes.
 """
 
 from __future__ import annotations
@@ -19,7 +17,7 @@ INERTIA = 0.0573  # J, kg·m², the same about every body axis (docs/dynamics.md
 TORQUE_MAX = 0.001  # N·m, per body axis
 RATE_MAX = math.radians(2.0)  # rad/s per body axis: the rate limit (a safety constraint, never a clamp)
 FIELD_OF_VIEW = math.radians(60.0)  # rad, full cone angle of the camera
-# The longest sub-step of the rotation, s (16 per 10 s hold): its measured error is in docs/dynamics.md.
+# The longest sub-step of the rotation, s (16 per 10 s hold; its error: docs/dynamics.md).
 MAX_SUBSTEP = 0.625
 
 
@@ -41,8 +39,7 @@ def normalize(q: torch.Tensor) -> torch.Tensor:
 
 
 def rotation_matrix(q: torch.Tensor) -> torch.Tensor:
-    """R(q) [..., 3, 3] of a unit q [..., 4]: body vectors to Hill's frame, v_hill = R v_body. The identity
-    quaternion gives the identity matrix exactly."""
+    """R(q) [..., 3, 3] of a unit q [..., 4], v_hill = R v_body; exactly I at the identity."""
     x, y, z, w = q.unbind(-1)
     rows = [
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -58,12 +55,12 @@ def rotate(q: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
 
 
 def boresight(q: torch.Tensor) -> torch.Tensor:
-    """The camera's axis in Hill's frame, R(q)·[1, 0, 0], [..., 3], for q [..., 4]."""
+    """The camera's axis R(q)·[1, 0, 0] [..., 3] in Hill's frame, for q [..., 4]."""
     return rotation_matrix(q)[..., :, 0]
 
 
 def _exp(half_angle: torch.Tensor) -> torch.Tensor:
-    """exp of the pure quaternion ``half_angle`` [..., 3] (rad): [sin|v| v/|v|, cos|v|], exact and unit at v = 0."""
+    """exp of the pure quaternion ``half_angle`` [..., 3] rad: [sin|v| v/|v|, cos|v|], unit at v = 0."""
     angle = torch.linalg.vector_norm(half_angle, dim=-1, keepdim=True)
     return torch.cat([torch.sinc(angle / math.pi) * half_angle, torch.cos(angle)], -1)
 
@@ -83,14 +80,10 @@ def hill_turn(dt: float, mean_motion: float = dynamics.MEAN_MOTION, dtype: torch
 def rotation_step(q: torch.Tensor, rate: torch.Tensor, torque: torch.Tensor, dt: float,
                   inertia: float = INERTIA, mean_motion: float = dynamics.MEAN_MOTION,
                   substeps: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(q, ω) after ``dt`` s of constant ``torque`` [..., 3] N·m from q [..., 4] and ω [..., 3] rad/s.
+    """(q, ω) after ``dt`` s of ``torque`` [..., 3] N·m, used unclipped, from q [..., 4] and ω [..., 3] rad/s.
 
-    J ω̇ = −ω × (J ω) + τ with J = ``inertia``·I: the gyroscopic term vanishes, so ω(t) = ω + τ t / J exactly.
-    q̇ = ½ q ⊗ (ω − Rᵀ(q) [0, 0, n]) = ½ (q ⊗ ω − [0, 0, n] ⊗ q): the two products act on either side of q and
-    commute, so q(dt) = hill_turn(dt) ⊗ q ⊗ b(dt) with ḃ = ½ b ⊗ ω(t), b(0) = 1. The Hill factor is exact; b
-    takes ``substeps`` (default ⌈dt / MAX_SUBSTEP⌉) steps of the sixth-order Magnus expansion of a generator
-    linear in time: one exact exponential a sub-step, exact for a constant ω (its measured error: docs/dynamics.md,
-    "Six degrees of freedom"). The result is renormalised. The torque is used as given; clip it first (``step``).
+    ω(t) = ω + τ t / J exactly; q(dt) = hill_turn(dt) ⊗ q ⊗ b(dt) with ḃ = ½ b ⊗ ω(t), b(0) = 1, b by
+    ``substeps`` (default ⌈dt / MAX_SUBSTEP⌉) sixth-order Magnus steps, exact for a constant ω; q renormalised.
     """
     if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
@@ -119,8 +112,7 @@ def rotation_step(q: torch.Tensor, rate: torch.Tensor, torque: torch.Tensor, dt:
 
 
 def check_action(action: torch.Tensor, name: str = "action") -> torch.Tensor:
-    """``action`` unchanged if finite; else a ``ValueError`` naming the rows (leading index) that hold NaN or inf,
-    as the translational env refuses a non-finite thrust before it changes any state."""
+    """``action`` unchanged if finite, else a ``ValueError`` naming the rows that hold NaN or inf."""
     if not torch.isfinite(action).all():
         bad = (~torch.isfinite(action)).reshape(-1, action.shape[-1]).any(-1).nonzero().squeeze(-1)[:5].tolist()
         raise ValueError(f"{name} must be finite; rows {bad} hold NaN or inf, the state was not advanced")
@@ -134,11 +126,8 @@ def clip_torque(torque: torch.Tensor, torque_max: float = TORQUE_MAX) -> torch.T
 
 def step(state: torch.Tensor, action: torch.Tensor, dt: float, mean_motion: float = dynamics.MEAN_MOTION,
          mass: float = dynamics.MASS, inertia: float = INERTIA, substeps: int | None = None) -> torch.Tensor:
-    """The 6-DOF state [..., 13] after ``dt`` s of the held ``action`` [..., 6] (body thrust N, body torque N·m).
-
-    The action is refused if not finite (``check_action``), then clipped to its boxes (±1 N, ±0.001 N·m per body
-    axis). The translation is §1's exact ZOH step (``dynamics.step``) with the body thrust rotated into Hill's
-    frame by q at the sample; the rotation is ``rotation_step``.
+    """The state [..., 13] after ``dt`` s of the held ``action`` [..., 6]: refused if not finite, clipped to the
+    boxes; the translation ``dynamics.step`` of R(q) thrust (bit for bit at q = 1), the rotation ``rotation_step``.
     """
     check_action(action)
     thrust = dynamics.clip_thrust(action[..., :3].to(state.dtype))
@@ -154,8 +143,8 @@ def step(state: torch.Tensor, action: torch.Tensor, dt: float, mean_motion: floa
 
 def in_view(position: torch.Tensor, q: torch.Tensor, points: torch.Tensor,
             field_of_view: float = FIELD_OF_VIEW) -> torch.Tensor:
-    """Points within half the field of view of the boresight, [..., P] bool: the angle between (point − deputy)
-    and the boresight ≤ ``field_of_view``/2; position [..., 3] m, q [..., 4], points [P, 3] m."""
+    """[..., P] bool: angle(boresight, point − deputy) ≤ ``field_of_view``/2; position [..., 3] m, q [..., 4],
+    points [P, 3] m."""
     axis = boresight(q)  # [..., 3]
     offset = points - position.unsqueeze(-2)  # [..., P, 3]
     along = (offset * axis.unsqueeze(-2)).sum(-1)
@@ -171,6 +160,6 @@ def random_quaternion(shape: tuple[int, ...], generator: torch.Generator | None 
 
 def inspectable(position: torch.Tensor, q: torch.Tensor, sun_angle: torch.Tensor, points: torch.Tensor,
                 illumination: bool = True, field_of_view: float = FIELD_OF_VIEW) -> torch.Tensor:
-    """Points the camera inspects, [..., P] bool: in view (``in_view``) and, by §3's tests, on the visible cap and
-    lit (``chief.inspectable``); position [..., 3] m, q [..., 4], sun_angle [..., 1] rad, points [P, 3] m."""
+    """[..., P] bool: ``in_view`` and ``chief.inspectable``; position [..., 3] m, q [..., 4], sun_angle [..., 1]
+    rad, points [P, 3] m."""
     return in_view(position, q, points, field_of_view) & chief.inspectable(position, sun_angle, points, illumination)

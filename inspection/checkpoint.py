@@ -1,6 +1,6 @@
-"""The one checkpoint format of a trained NNC, one deputy's or a team's (:class:`Checkpoint`, its fields), read with
-``torch.load(weights_only=True)`` (:func:`load_checkpoint`; a team's of the earlier formats reads as this one) and
-written atomically (:func:`save_checkpoint`); :data:`SHIPPED_KEYS` is the slim form the lab reads.
+"""The one checkpoint format of a trained NNC, one deputy's or a team's: :class:`Checkpoint`, read and written.
+
+A team's earlier formats read as this one; why a checkpoint is data: docs/composition.md#a-checkpoint-is-data.
 """
 
 from __future__ import annotations
@@ -27,9 +27,7 @@ CHECKPOINT_NAME = "last.pt"
 
 @dataclass
 class Checkpoint:
-    """The checkpoint format as one typed definition; ``to_dict`` is what is written (with ``format``,
-    ``version`` and ``observation_scale``). The required fields are those every checkpoint holds (a slim one too);
-    the training state is optional (a full checkpoint's)."""
+    """The checkpoint format: required fields every checkpoint holds (a slim one too), optional the training state."""
 
     obs: str  # the observation variant
     sun_angle_obs: str
@@ -55,7 +53,7 @@ class Checkpoint:
     critic: str | None = None  # centralized | per_deputy
 
     def to_dict(self) -> dict:
-        """The dict ``torch.save`` writes: format, version, the observation factors and every field."""
+        """What ``torch.save`` writes: format, version, ``observation_scale`` and every field."""
         out = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                "observation_scale": observation_scale(self.obs, self.sun_angle_obs)}
         out.update({f.name: getattr(self, f.name) for f in fields(self)})
@@ -63,14 +61,14 @@ class Checkpoint:
 
 
 def save_checkpoint(path: str | Path, checkpoint: Mapping) -> Path:
-    """Write ``checkpoint`` to ``path`` atomically: a temporary file beside it, then ``os.replace``."""
+    """Write ``checkpoint`` to ``path`` atomically (:func:`inspection.runs.atomic_write`); returns ``path``."""
     from inspection.runs import atomic_write
 
     return atomic_write(path, lambda file: torch.save(dict(checkpoint), file))
 
 
 def _unresolvable(path: Path) -> str | None:
-    """Why ``path`` does not resolve when a symbolic link on it is a loop or points nowhere (else None)."""
+    """Why ``path`` does not resolve (a symbolic link loop or a dangling link on it), else None."""
     for part in (*reversed(path.parents), path):  # from the root: past a loop, lstat fails and is_symlink is False
         if not part.is_symlink():
             continue
@@ -89,7 +87,7 @@ def _unresolvable(path: Path) -> str | None:
 
 
 def checkpoint_path(path_or_run_dir: str | Path) -> Path:
-    """The checkpoint file of a run folder (``<run>/checkpoints/last.pt``), a checkpoints folder or a file."""
+    """The checkpoint file of a run folder, a checkpoints folder or a file; ``FileNotFoundError`` if none."""
     path = Path(path_or_run_dir)
     if path.is_file():
         return path
@@ -126,7 +124,7 @@ REQUIRED_KEYS = ("format", "version") + tuple(f.name for f in fields(Checkpoint)
 
 
 def load_failure(error: Exception) -> str:
-    """What torch.load said, less its advice to load untrusted files with weights_only=False."""
+    """torch.load's error in one line, less its advice to load with weights_only=False."""
     text = str(error)
     if "WeightsUnpickler error:" in text:
         text = text.split("WeightsUnpickler error:", 1)[1]
@@ -135,14 +133,13 @@ def load_failure(error: Exception) -> str:
 
 
 def is_team(checkpoint) -> bool:
-    """Whether a loaded checkpoint (or any object) is a team's, of this format or the earlier one."""
+    """Whether a loaded checkpoint (or any object) is a team's, of either format."""
     return isinstance(checkpoint, Mapping) and (checkpoint.get("num_deputies") is not None
                                                 or checkpoint.get("format") == TEAM_CHECKPOINT_FORMAT)
 
 
 def _upgraded(checkpoint):
-    """A team checkpoint of an earlier format ("inspection-team-ppo", 1; or its env keywords in ``env``, no
-    composition) in this one; anything else as it is."""
+    """A team checkpoint of an earlier format in this one; anything else as it is."""
     env = checkpoint.get("env") if isinstance(checkpoint, dict) else None
     if not (is_team(checkpoint) and isinstance(env, dict) and checkpoint.get("composition") is None):
         return checkpoint
@@ -163,8 +160,7 @@ def _upgraded(checkpoint):
 
 
 def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
-    """Read a training checkpoint, one deputy's or a team's, with ``torch.load(weights_only=True)``; clear errors
-    when it is not one."""
+    """The checkpoint dict (with ``path``) by ``torch.load(weights_only=True)``; a one-line ``ValueError`` if none."""
     path = checkpoint_path(path_or_run_dir)
     if path.stat().st_size == 0:
         raise ValueError(f"{str(path)!r} is empty (0 bytes): a checkpoint is a file inspection.train wrote (atomically: "
@@ -193,9 +189,8 @@ def load_checkpoint(path_or_run_dir: str | Path, map_location="cpu") -> dict:
 
 
 def read_each(runs, read, log) -> tuple[list, list[str]]:
-    """``([(run, read(run)), ...], refusals)``: every run that ``read`` accepts, in order; a run it refuses (a
-    ``ValueError`` or ``OSError``: empty, corrupt, not ours, untrusted, the wrong variant) is left out with one
-    line on ``log`` (its message, which names the file). Raises the first refusal when every run is refused."""
+    """``([(run, read(run)), ...], refusals)``, each refusal (``ValueError``, ``OSError``) one line on ``log``; the
+    first is raised when all are refused."""
     read_runs, errors = [], []
     for run in runs:
         try:
@@ -210,7 +205,7 @@ def read_each(runs, read, log) -> tuple[list, list[str]]:
 
 
 def non_finite_tensors(checkpoint: Mapping) -> list[str]:
-    """The actor's and critic's tensors holding NaN or inf, each with its counts: ``state_dict['0.weight']: 1 NaN``."""
+    """The actor's and critic's non-finite tensors with counts: ``state_dict['0.weight']: 1 NaN of 64 values``."""
     found = []
     for part in ("state_dict", "value"):
         for name, tensor in (checkpoint.get(part) or {}).items():
@@ -222,9 +217,7 @@ def non_finite_tensors(checkpoint: Mapping) -> list[str]:
 
 
 def stored_composition(checkpoint: Mapping, trusted: bool = False) -> Composition:
-    """A loaded checkpoint's composition, checked unless ``trusted``: :class:`inspection.factory.UntrustedSpec` (a
-    ``ValueError``) names the file and a slot that is not a registered transform of plain options
-    (docs/composition.md#a-checkpoint-is-data)."""
+    """A loaded checkpoint's composition, checked unless ``trusted`` (``UntrustedSpec`` names file and slot)."""
     try:
         return Composition.from_dict(checkpoint["composition"], trusted=trusted)
     except UntrustedSpec as error:
@@ -234,17 +227,14 @@ def stored_composition(checkpoint: Mapping, trusted: bool = False) -> Compositio
 
 def load_policy(path_or_run_dir: str | Path, obs: str | None = None, *, clip: bool = True,
                 map_location="cpu", trusted: bool = False) -> DeterministicPolicy:
-    """The trained NNC of a run folder (or checkpoint file), one deputy's or a team's, as a
-    :class:`DeterministicPolicy` in eval mode: :func:`read_policy` of :func:`load_checkpoint`. Raises
-    ``FileNotFoundError`` when there is no checkpoint."""
+    """:func:`read_policy` of :func:`load_checkpoint`: a run's NNC; ``FileNotFoundError`` without a checkpoint."""
     return read_policy(load_checkpoint(path_or_run_dir, map_location), obs, clip=clip, trusted=trusted)
 
 
 def read_policy(checkpoint: Mapping, obs: str | None = None, *, clip: bool = True,
                 trusted: bool = False) -> DeterministicPolicy:
-    """The NNC of a loaded checkpoint (:func:`load_checkpoint`'s), one deputy's or a team's (its ``num_deputies``
-    and ``composition`` say which). ``obs`` (if given) must be its observation variant. Raises ``ValueError`` for
-    the wrong variant or weights, and :func:`stored_composition`'s refusal unless ``trusted``."""
+    """A loaded checkpoint's NNC as a :class:`DeterministicPolicy` in eval mode; ``ValueError`` for a variant other
+    than ``obs``, misfit weights, or an untrusted composition."""
     variant = checkpoint["obs"]
     if obs is not None:
         check_choice("obs", obs, OBS_VARIANTS)
@@ -282,7 +272,7 @@ SHIPPED_KEYS = ("format", "version", "obs", "sun_angle_obs", "observation_scale"
 
 
 def slim(checkpoint: Mapping) -> dict:
-    """The slim checkpoint of a full one (``SHIPPED_KEYS``, an empty critic): what the lab needs to act."""
+    """The slim checkpoint of a full one: ``SHIPPED_KEYS``, an empty critic."""
     out = {k: checkpoint[k] for k in SHIPPED_KEYS if k in checkpoint}
     out["value"] = {}
     return out

@@ -1,6 +1,6 @@
 """The chief: its 99 inspection points, the visibility and lighting tests, the k-means sensor.
 
-Pure, batched tensor functions (docs/dynamics.md and docs/observations_and_reward.md). Positions are in Hill's frame, m, chief at the origin.
+Pure, batched tensor functions (docs/chief.md); positions in Hill's frame, m, chief at the origin.
 """
 
 from __future__ import annotations
@@ -37,24 +37,22 @@ def _points_cached(radius: float, requested: int) -> torch.Tensor:
 
 def inspection_points(radius: float = CHIEF_RADIUS, dtype: torch.dtype = torch.float64,
                       device: torch.device | str | None = None) -> torch.Tensor:
-    """The inspection points, [99, 3] m, ring by ring from +z down, azimuth ascending (docs/chief.md)."""
+    """[99, 3] m, ring by ring from +z down, azimuth ascending (docs/chief.md#the-99-inspection-points)."""
     return _points_cached(float(radius), 100).to(dtype=dtype, device=device)
 
 
 def sun_vector(sun_angle: torch.Tensor) -> torch.Tensor:
-    """Unit vector from the chief to the Sun, [..., 3], for ``sun_angle`` [..., 1] rad: [cos, -sin, 0]."""
+    """ŝ [..., 3] (docs/dynamics.md#the-sun) for ``sun_angle`` [..., 1] rad."""
     return torch.cat([torch.cos(sun_angle), -torch.sin(sun_angle), torch.zeros_like(sun_angle)], dim=-1)
 
 
 def visible(position: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_RADIUS) -> torch.Tensor:
-    """Points on the deputy's side of the horizon, n̂·c ≥ r (finite at c = 0; inside the sphere: none): position
-    [..., 3] m, points [P, 3] m → [..., P] bool."""
+    """n̂·c ≥ r (docs/chief.md#visibility): position [..., 3] m, points [P, 3] m → [..., P] bool."""
     return position @ (points / radius).T >= radius
 
 
 def lit(sun_angle: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_RADIUS) -> torch.Tensor:
-    """Points whose Sun ray, from the point lifted ε along its normal, misses the chief (docs/chief.md): sun_angle
-    [..., 1] rad, points [P, 3] m → [..., P] bool."""
+    """The lit points (docs/chief.md#lighting): sun_angle [..., 1] rad, points [P, 3] m → [..., P] bool."""
     eps = LIGHT_EPSILON
     threshold = -math.sqrt(2.0 * radius * eps + eps * eps) / (radius + eps)
     return sun_vector(sun_angle) @ (points / radius).T >= threshold
@@ -62,15 +60,13 @@ def lit(sun_angle: torch.Tensor, points: torch.Tensor, radius: float = CHIEF_RAD
 
 def inspectable(position: torch.Tensor, sun_angle: torch.Tensor, points: torch.Tensor, illumination: bool = True,
                 radius: float = CHIEF_RADIUS) -> torch.Tensor:
-    """Points the deputy inspects from ``position`` [..., 3] at ``sun_angle`` [..., 1] → [..., P] bool."""
+    """Visible (and lit): ``position`` [..., 3] m, ``sun_angle`` [..., 1] rad → [..., P] bool."""
     seen = visible(position, points, radius)
     return seen & lit(sun_angle, points, radius) if illumination else seen
 
 
 def point_weights(priority: torch.Tensor, points: torch.Tensor, half_weighted: bool = False) -> torch.Tensor:
-    """The weighted task's point weights (docs/tasks.md) for a priority unit vector ``priority`` [..., 3] and
-    ``points`` [P, 3] m → [..., P], summing to 1: w_i ∝ 1 − θ_i/π, θ_i the angle between p̂ and the point's
-    direction; ``half_weighted``: 0 where p̂·x̂_i < 0 (the far hemisphere), normalised over the rest."""
+    """Weights [..., P] summing to 1 for unit ``priority`` [..., 3], ``points`` [P, 3] m (docs/tasks.md)."""
     cosine = (priority @ (points / points.norm(dim=-1, keepdim=True)).T).clamp(-1.0, 1.0)
     weight = 1.0 - torch.arccos(cosine) / math.pi
     if half_weighted:
@@ -79,7 +75,7 @@ def point_weights(priority: torch.Tensor, points: torch.Tensor, half_weighted: b
 
 
 def _spread_seeds(eligible: torch.Tensor, slots: int) -> torch.Tensor:
-    """Indices [B, slots] of the eligible points of rank floor(j·c/k) (k = ceil(c/10); rank 0 past k): the seeds."""
+    """The seeds: indices [B, slots] of eligible points at evenly spaced ranks (rank 0 past k)."""
     count = eligible.sum(-1, keepdim=True)  # [B, 1]
     k = torch.div(count + 9, 10, rounding_mode="floor").clamp_min(1)
     j = torch.arange(slots, device=eligible.device)
@@ -91,10 +87,9 @@ def _spread_seeds(eligible: torch.Tensor, slots: int) -> torch.Tensor:
 def kmeans(points: torch.Tensor, eligible: torch.Tensor, centers: torch.Tensor, fresh: torch.Tensor,
            max_iterations: int = MAX_KMEANS_ITERATIONS,
            settled: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Batched Lloyd k-means, k = ceil(count/10) per env (docs/chief.md, "The cluster sensor"): points [P, 3] m,
-    eligible [B, P], the previous ``centers`` [B, K, 3] (warm start), ``fresh`` [B] (start anew), ``settled`` [B]
-    (centres known to be an exact fixed point of this ``eligible``: returned as they are).
-    Returns (centers [B, K, 3], active [B, K], settled [B]); envs with nothing eligible keep zeros."""
+    """Batched Lloyd k-means (docs/chief.md#the-cluster-sensor-ups): points [P, 3] m, eligible [B, P], warm-start
+    ``centers`` [B, K, 3], ``fresh`` [B] (seed anew), ``settled`` [B] (kept as is) -> (centers [B, K, 3] m,
+    active [B, K], settled [B]); nothing eligible: zeros."""
     slots = centers.shape[1]
     count = eligible.sum(-1, keepdim=True)
     k = torch.div(count + 9, 10, rounding_mode="floor")  # [B, 1]; 0 when nothing is eligible

@@ -1,10 +1,7 @@
-"""Collection for training: the batches [B, frames_per_batch / B] torchrl's ``Collector`` yields on one process
-(sampling policy, envs going on across batches, ``step_and_maybe_reset``), key by key and bit for bit
-(tests/test_collect.py), from a loop of our own (docs/training.md, "PPO hyperparameters").
+"""Collection for training: torchrl's one-process ``Collector``'s batches, bit for bit, from a loop of our own.
 
-With no slot switched on, the loop steps the base env and does the door's work (``DoubleToFloat``, ``InitTracker``'s
-``is_init``) once per batch; a policy's ``complete(batch)``, when it has one, runs on each stacked batch (the
-log-probabilities of ``networks.SamplingPolicy``; the ``replace`` way's :class:`Replace`).
+Equality: tests/test_collect.py. Why: docs/training.md#ppo-hyperparameters-table-2. A policy's ``complete(batch)``,
+if any, runs on each stacked batch.
 """
 
 from __future__ import annotations
@@ -25,9 +22,9 @@ if TYPE_CHECKING:
 
 def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int,
              after_step=None) -> Iterator[TensorDictBase]:
-    """Batches [B, frames_per_batch / B] from ``env`` (batch size [B]) driven by ``policy`` until ``total_frames``
-    env steps (rounded up to whole batches), starting from ``env.reset()``. ``after_step(out)``, when given, sees
-    each step's tensordict (root and ``"next"``) before the next step (the trainer's Δv curriculum)."""
+    """Batches [B, frames_per_batch / B] from ``env`` [B] driven by ``policy`` until ``total_frames`` env steps
+    (rounded up to whole batches), from ``env.reset()``; ``after_step(out)`` sees each step's tensordict. Raises
+    ValueError where B does not divide ``frames_per_batch``."""
     B = env.batch_size.numel()
     if frames_per_batch % B:
         raise ValueError(f"frames_per_batch ({frames_per_batch}) must be a multiple of the env's batch size ({B})")
@@ -59,8 +56,8 @@ def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int,
 
 
 def stack(record: list[TensorDictBase], batch_size: torch.Size) -> TensorDictBase:
-    """``torch.stack(record, dim=len(batch_size))``, built level by level without tensordict's per-leaf checks;
-    steps that disagree in their keys or hold more than tensors and plain tensordicts go to tensordict's stack."""
+    """``torch.stack(record, dim=len(batch_size))`` without tensordict's per-leaf checks (steps that disagree in keys
+    or hold more than tensors and plain tensordicts: tensordict's stack)."""
     try:
         return _stack(record, len(batch_size))
     except _Disagree:
@@ -120,8 +117,8 @@ def _tuple(key) -> tuple:
 
 
 def bulk_door(env: EnvBase) -> BulkDoor | None:
-    """A :class:`BulkDoor` for ``env``'s transforms when they are exactly ``InitTracker()`` (root ``is_init``) then
-    ``DoubleToFloat`` (forward keys only); None otherwise (the loop then steps ``env`` whole)."""
+    """A :class:`BulkDoor` where ``env``'s transforms are exactly ``InitTracker()`` then ``DoubleToFloat`` (forward
+    keys only); None otherwise (the loop then steps ``env`` whole)."""
     if not isinstance(env, TransformedEnv) or isinstance(env.base_env, TransformedEnv):
         return None
     chain = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
@@ -142,10 +139,8 @@ def bulk_door(env: EnvBase) -> BulkDoor | None:
 
 # ------------------------------------------------------------------ the ways to learn with the filter
 class Replace:
-    """The ``replace`` way: ``sampling``'s actions, and in each collected batch the executed (filtered) action as
-    ``action`` with its log-probability under the policy, so PPO's ratio is on what the env did (a team's: each
-    deputy's, inside ``sampling``'s agent group); ``penalty`` c ≥ 0 takes −c‖u_safe − u_des‖ N (``norm``) or −c per
-    intervention (``count``) off each step's reward (a team's: each deputy's own)."""
+    """The ``replace`` way (docs/training.md#ways-to-learn-with-the-filter): ``complete`` makes each batch's ``action``
+    the executed one and takes the ``penalty`` off the reward; ValueError for an unknown ``penalty_kind``."""
 
     def __init__(self, sampling: SamplingPolicy, penalty: float = 0.0, penalty_kind: str = "norm"):
         if penalty_kind not in PENALTY_KINDS:

@@ -1,6 +1,6 @@
-"""Numbers that the code and the configs share, one definition each: the code imports them, a config reads one as
-``${inspection.const:NAME}`` (:func:`inspection.runs.register_resolvers`). They live in code because code needs them
-where no config is composed (the env's keyword defaults, the Gymnasium registration at ``import inspection``)."""
+"""Numbers that the code and the configs share, one definition each; a config reads one as ``${inspection.const:NAME}``.
+
+Why in code: docs/composition.md#read-through-hydra-one-definition-per-number."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ CONSTANTS = {"EPISODE_STEPS": EPISODE_STEPS, "MAX_DISTANCE": MAX_DISTANCE, "EVAL
 
 
 def constant(name: str) -> int | float:
-    """The value of ``name``, one of :data:`CONSTANTS` (``ValueError`` naming the allowed ones otherwise)."""
+    """The value of ``name``, a key of :data:`CONSTANTS`, else ``ValueError``."""
     if name not in CONSTANTS:
         raise ValueError(f"inspection.const must name one of {list(CONSTANTS)}, got {name!r}")
     return CONSTANTS[name]

@@ -1,6 +1,6 @@
-"""Controllers that are not learned, batched: state [N, 6] (m, m/s, float64) -> thrust [N, 3] N in the box. The LQR
-of experiment 2 (our weights, docs/lab.md "The six experiments"), toward-chief and random thrust for tests;
-``ControllerPolicy`` wraps one as a torchrl policy."""
+"""Controllers that are not learned, batched: state [N, 6] (m, m/s, float64) -> thrust [N, 3] N in the box.
+
+The LQR of experiment 2 (docs/lab.md#the-six-experiments-table-4), toward-chief and random thrust for tests."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ LQR_R = (1000.0, 1000.0, 1000.0)
 
 
 def solve_care(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
-    """Stabilizing X [n, n] of A^T X + X A - X B R^-1 B^T X + Q = 0 (float64) from the stable subspace [V1; V2] of
-    H = [[A, -B R^-1 B^T], [-Q, -A^T]], X = V2 V1^-1; ValueError where H has eigenvalues on the imaginary axis."""
+    """Stabilizing X [n, n] of A^T X + X A - X B R^-1 B^T X + Q = 0 (float64); ValueError where the Hamiltonian
+    has eigenvalues on the imaginary axis."""
     n = A.shape[0]
     S = B @ torch.linalg.solve(R, B.T)
     H = torch.cat([torch.cat([A, -S], 1), torch.cat([-Q, -A.T], 1)], 0)
@@ -47,7 +47,7 @@ _DEFAULT_GAIN: torch.Tensor | None = None
 
 
 def lqr_control(state: torch.Tensor, gain: torch.Tensor | None = None, u_max: float = U_MAX) -> torch.Tensor:
-    """u = clip(-K x) [N, 3] N, for state [N, 6]; ``gain`` [3, 6] defaults to ``lqr_gain()``."""
+    """u = clip(-K x) [N, 3] N for state [N, 6]; ``gain`` [3, 6], default ``lqr_gain()``."""
     global _DEFAULT_GAIN
     if gain is None:
         if _DEFAULT_GAIN is None:
@@ -57,21 +57,20 @@ def lqr_control(state: torch.Tensor, gain: torch.Tensor | None = None, u_max: fl
 
 
 def toward_chief_control(state: torch.Tensor, u_max: float = U_MAX) -> torch.Tensor:
-    """The largest thrust in the box pointing at the chief: -u_max p / max_i |p_i|, [N, 3] N (0 at p = 0)."""
+    """-u_max p / max_i |p_i| [N, 3] N: the largest thrust in the box toward the chief (0 at p = 0)."""
     p = state[..., :3]
     scale = p.abs().amax(-1, keepdim=True)
     return torch.where(scale > 0, -u_max * p / scale.clamp_min(1e-300), torch.zeros_like(p))
 
 
 def random_control(state: torch.Tensor, generator: torch.Generator | None = None, u_max: float = U_MAX) -> torch.Tensor:
-    """Uniform thrust in the box, [N, 3] N, independent of the state (except for its batch size and dtype)."""
+    """Uniform thrust [N, 3] N in the box, of the state's batch shape and dtype."""
     u = torch.rand(state.shape[:-1] + (3,), dtype=state.dtype, device=state.device, generator=generator)
     return u_max * (2.0 * u - 1.0)
 
 
 class ControllerPolicy(TensorDictModuleBase):
-    """A state-feedback ``controller`` (state [N, 6] float64 -> thrust [N, 3] N) as a torchrl policy:
-    ``action_key`` = controller(cat(position, velocity)) in ``action_dtype``."""
+    """A ``controller`` as a torchrl policy: ``action_key`` = controller(cat(position, velocity)), ``action_dtype``."""
 
     def __init__(self, controller=lqr_control, position_key: str = "position", velocity_key: str = "velocity",
                  action_key: str = "action", action_dtype: torch.dtype = torch.float32):
@@ -90,7 +89,7 @@ class ControllerPolicy(TensorDictModuleBase):
 
 
 class LQRPolicy(ControllerPolicy):
-    """``ControllerPolicy`` with the LQR of experiment 2 (Q, R in the module doc)."""
+    """``ControllerPolicy`` of :func:`lqr_control` (``LQR_Q``, ``LQR_R``)."""
 
     def __init__(self, **kwargs):
         super().__init__(controller=lqr_control, **kwargs)

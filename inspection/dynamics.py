@@ -1,7 +1,7 @@
 """Clohessy-Wiltshire relative motion: matrices, the exact zero-order-hold step, delta-v.
 
-Pure, batched tensor functions. A state is ``[..., 6]`` = (x, y, z, vx, vy, vz) in Hill's frame
-(m, m/s); a control is ``[..., 3]`` thrust in N, held constant over a step. Physics runs in float64.
+Pure, batched tensor functions (docs/dynamics.md). A state is ``[..., 6]`` = (x, y, z, vx, vy, vz) in Hill's frame
+(m, m/s); a control ``[..., 3]`` thrust N, held over a step. Physics runs in float64.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ ORBIT_PERIOD = 2.0 * math.pi / MEAN_MOTION  # s, about 6118
 
 def cw_matrices(mean_motion: float = MEAN_MOTION, mass: float = MASS, dtype: torch.dtype = torch.float64,
                 device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """A [6, 6] and B [6, 3] of x' = A x + B u (the paper's eq. for the CW dynamics)."""
+    """A [6, 6] and B [6, 3] of x' = A x + B u."""
     n = mean_motion
     A = torch.zeros(6, 6, dtype=dtype, device=device)
     A[0, 3] = A[1, 4] = A[2, 5] = 1.0
@@ -45,7 +45,7 @@ def _zoh_cached(dt: float, mean_motion: float, mass: float, dtype, device) -> tu
 
 def zoh_matrices(dt: float, mean_motion: float = MEAN_MOTION, mass: float = MASS, dtype: torch.dtype = torch.float64,
                  device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Phi = e^{A dt} [6, 6] and Gamma = int_0^dt e^{As} ds B [6, 3], exact, for a step of ``dt`` s."""
+    """Φ [6, 6] and Γ [6, 3] of the exact ZOH step of ``dt`` s (docs/dynamics.md#exact-zero-order-hold-propagation)."""
     if not dt > 0:
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
     return _zoh_cached(float(dt), float(mean_motion), float(mass), dtype, torch.device(device or "cpu"))
@@ -53,16 +53,13 @@ def zoh_matrices(dt: float, mean_motion: float = MEAN_MOTION, mass: float = MASS
 
 def step(state: torch.Tensor, thrust: torch.Tensor, dt: float, mean_motion: float = MEAN_MOTION,
          mass: float = MASS) -> torch.Tensor:
-    """State after ``dt`` s of constant ``thrust``: [..., 6] from state [..., 6] and thrust [..., 3] N.
-
-    The thrust is used as given; clip it to the box before calling (the env does).
-    """
+    """State [..., 6] after ``dt`` s of ``thrust`` [..., 3] N, used unclipped, from ``state`` [..., 6]."""
     Phi, Gamma = zoh_matrices(dt, mean_motion, mass, state.dtype, state.device)
     return state @ Phi.T + thrust.to(state.dtype) @ Gamma.T
 
 
 def delta_v(thrust: torch.Tensor, dt: float, mass: float = MASS) -> torch.Tensor:
-    """Delta-v of one step, [...] m/s: (|ux| + |uy| + |uz|) / m * dt for thrust [..., 3] N."""
+    """Δv [...] m/s of one step of ``thrust`` [..., 3] N (docs/dynamics.md#δv-of-a-step)."""
     return thrust.abs().sum(-1) / mass * dt
 
 

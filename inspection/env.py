@@ -1,8 +1,7 @@
 """The batched inspection environment of one deputy or a team of M: a TensorDict-native torchrl ``EnvBase``.
 
-One class for both layouts (docs/teams.md#one-env): the physics, sensing, observation, reward and starts are the
-pure functions of ``inspection.dynamics``, ``inspection.chief`` and ``inspection.task``; the layouts differ only in
-where a deputy's keys sit (the root, or torchrl's agent group ``deputies``) and in what exists only for a team.
+One class, two layouts (a deputy's keys at the root, or under torchrl's agent group ``deputies``):
+docs/teams.md#one-env.
 """
 
 from __future__ import annotations
@@ -44,8 +43,8 @@ from inspection.task import (
 DEPUTY_RADIUS = 5.0  # m: two deputies collide when their centres are closer than twice this
 START_SEPARATION = 20.0  # m: a deputy drawn closer than this to an earlier one is drawn again (ours)
 
-# What a step reads back: a deputy's (under the group in a team), the team's (at the root; one deputy's too) and,
-# only in a team, its extras; the sensor's cache only with the sensor on.
+# What a step reads back: a deputy's (under the group in a team), the team's (at the root), a team's extras, the
+# sensor's cache (sensor on only).
 DEPUTY_STATE_KEYS = ("position", "velocity", "episode_delta_v", "episode_reward")
 STATE_KEYS = ("sun_angle", "inspected", "num_inspected", "cluster_centers", "step_count")
 TEAM_STATE_KEYS = ("first_seen_by", "episode_delta_v", "min_chief_distance", "min_pair_distance")
@@ -77,18 +76,18 @@ class InspectionEnv(EnvBase):
 
     | | |
     |---|---|
-    | task | ``task``: a key of :data:`inspection.task.TASKS` (docs/tasks.md): "inspection" (the paper's, below) or "weighted": the points weighted by a priority p̂, the weights ``half_weighted`` or not; "sixdof": weighted, with ``quaternion`` † [B, 4] and ``angular_velocity`` † [B, 3] rad/s in the state (settable at reset), the action [B, 6] (body thrust N, body torque N·m, clipped to ±1, ±0.001), inspection by the camera (docs/tasks.md; a team's: each deputy's, † under the group); it sets the observation's extra features, the default ``reward``, the success rule and the starts |
-    | layout | ``num_deputies=None``: one deputy, every key below at [B]. ``num_deputies=M`` (1..8): a team (docs/teams.md); a deputy's keys (†) sit under torchrl's agent group ``("deputies", k)`` at [B, M, ...], the team's at [B] |
-    | action † | ``action`` [B, 3] thrust, N, clipped to [-1, 1] inside the env (the sixdof task's [B, 6]); held for ``dt`` s |
-    | observation † | ``observation`` [B, n] float64 (6 for "none", 11 for "all": the features of ``OBSERVATIONS``; the weighted task's ``weighted_<variant>`` end with p̂ and W: 10, 15), docs/observations_and_reward.md: [x, y, z]/100, [vx, vy, vz]/0.5 and, for ``obs="all"``, n_p/100, θ_Sun (wrapped to [-π, π) and /π, or unwrapped rad), the unit vector to the nearest uninspected cluster. A team's deputy i: its own vector (the team's n_p, the team's cluster nearest i), then per teammate, nearest first, (p_j − p_i)/100 and (v_j − v_i)/0.5: n + 6(M − 1). :func:`inspection.transforms.observation_norm` casts it to float32 for the policy |
-    | state keys | ``position`` † [B, 3] m, ``velocity`` † [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped, grows at n), ``inspected`` [B, 99] bool (a team's: any deputy's sight), ``num_inspected`` [B, 1], ``cluster_direction`` † [B, 3], ``cluster_centers`` [B, 10, 3] m (the sensor's warm start), with the sensor on ``cluster_eligible`` [B, 99] bool and ``cluster_settled`` [B, 1] bool (the points those centres cluster, and whether they are an exact Lloyd fixed point of them: the sensor then skips its pass), ``step_count`` [B, 1]; the weighted task's ``priority`` [B, 3] (p̂), ``weights`` [B, 99] and ``inspected_weight`` [B, 1] (W: the inspected points' weight sum); a team's ``first_seen_by`` [B, 99] int64 (the deputy that saw a point first, lowest index on a tie, −1 not yet), ``min_chief_distance`` and ``min_pair_distance`` [B, 1] m so far (+inf for M = 1) |
-    | per step | ``delta_v`` † [B, 1] m/s of this step, with ``costs=True`` ``cost`` † [B, 6] (a team's [B, M, 6 + M − 1]) and ``cost_total`` († and the team's) [B, 1]: the rows' violations at the state (docs/training.md#costs), ``success``, ``crash`` (and †), ``out_of_bounds`` [B, 1] bool, a team's ``deputy_collision`` [B, 1], ``episode_delta_v`` (and †; the team's: the deputies' sum) and ``episode_reward`` † [B, 1] so far |
-    | reward † | named terms (:class:`inspection.task.RewardTerms`, :func:`inspection.task.step_reward`): "paper": 0.1·(new points) − 0.1·Δv, so a return is 0.1·n_p − 0.1·ΔV (points seen at reset are paid at the first step); "act3": 0.01·(new points) + 1 on success − 1 on crash − s·Δv, s the attribute ``delta_v_scale`` (0-dim or [B, 1] float64: 0.001, unless training's curriculum sets it, docs/observations_and_reward.md); "weighted" (the weighted task's): (W_t − W_{t−1}) + 1 on success − 1 on crash − 0.001·Δv; or a mapping of the terms. A team's: its new points, any crash or deputy collision, and Δv the team's sum or each deputy's own (``team_delta_v``: the sum for "paper", own for "act3") |
-    | start | r ~ U[50, 100] m, speed ~ U[0, 0.3] m/s, directions uniform in azimuth and elevation angle, θ0 ~ U[0, 2π); resampled while any of the six CBFs of docs/filter.md is negative, a team's deputy k also while within ``start_separation`` of deputy 0..k−1. ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` († under the group) without ``_reset`` starts exactly at the given state (the weighted task's ``priority`` too, when given: drawn otherwise). The weighted task's directions are uniform on the sphere, p̂ too; the sixdof task's q uniform outside the Sun's 30.5° cone |
-    | end | terminated: all 99 inspected (success; the weighted task's: W >= 0.95), ‖p‖ < ``crash_radius`` (crash), ‖p‖ > ``max_distance`` (out of bounds), in a team any deputy's or a deputy collision (‖p_i − p_j‖ < ``collision_distance``); truncated: ``max_steps`` steps. A team's ``done``, ``terminated``, ``truncated`` [B, 1] are copied under the group |
+    | task | ``task``: "inspection" (the paper's), "weighted" (``half_weighted``) or "sixdof" (:data:`inspection.task.TASKS`, docs/tasks.md) |
+    | layout | ``num_deputies=None``: one deputy, keys at [B]; ``num_deputies=M`` (1..8): a deputy's keys (†) under the group ``"deputies"`` at [B, M, ...], the team's at [B] |
+    | action † | ``action`` [B, 3] thrust N, clipped to ±1 in the env (sixdof: [B, 6], then body torque N·m, ±0.001); held ``dt`` s |
+    | observation † | ``observation`` [B, n] float64, the scaled features of ``OBSERVATIONS[obs]`` (docs/observations_and_reward.md#observation-vectors); a team's: n + 6(M − 1) (docs/teams.md#semantics) |
+    | state | ``position`` † [B, 3] m, ``velocity`` † [B, 3] m/s, ``sun_angle`` [B, 1] rad (unwrapped), ``inspected`` [B, 99] bool, ``num_inspected`` [B, 1], ``cluster_direction`` † [B, 3], ``cluster_centers`` [B, 10, 3] m, ``step_count`` [B, 1]; sensor on: ``cluster_eligible`` [B, 99], ``cluster_settled`` [B, 1] bool (docs/chief.md#what-the-project-adds-rules-the-specification-leaves-open); weighted: ``priority`` [B, 3], ``weights`` [B, 99], ``inspected_weight`` W [B, 1]; sixdof: ``quaternion`` † [B, 4], ``angular_velocity`` † [B, 3] rad/s; a team's ``first_seen_by`` [B, 99] int64 (lowest index on a tie, −1 unseen), ``min_chief_distance``, ``min_pair_distance`` [B, 1] m so far (+inf at M = 1) |
+    | per step | ``delta_v`` † [B, 1] m/s; ``episode_delta_v`` (and †; the team's the sum), ``episode_reward`` † [B, 1]; ``success``, ``crash`` (and †), ``out_of_bounds``, a team's ``deputy_collision`` [B, 1] bool; ``costs=True``: ``cost`` † [B, 6 + M − 1], ``cost_total`` (and †) [B, 1] (docs/training.md#costs) |
+    | reward † | ``reward``, a name or terms (docs/observations_and_reward.md#reward); act3's Δv scale: the attribute ``delta_v_scale`` (0-dim or [B, 1] float64) |
+    | start | docs/observations_and_reward.md#start-states (a team's deputies ``start_separation`` m apart); ``reset(TensorDict({"position", "velocity", "sun_angle"}))`` († under the group; optional ``priority``, ``quaternion``, ``angular_velocity``) without ``_reset`` starts exactly there |
+    | end | terminated: success, ‖p‖ < ``crash_radius``, ‖p‖ > ``max_distance``, a team's ‖p_i − p_j‖ < ``collision_distance``; truncated at ``max_steps``; a team's copied under the group (docs/observations_and_reward.md#end-of-an-episode) |
 
-    The k-means cluster sensor runs when ``sensor`` is true (default: only for variants that observe ``cluster_direction``, where the
-    policy sees it); otherwise ``cluster_direction`` stays zero.
+    ``sensor`` (default: when the variant observes ``cluster_direction``) runs the k-means sensor; off, the direction is
+    zero.
     """
 
     batch_locked = True
@@ -145,8 +144,7 @@ class InspectionEnv(EnvBase):
         self.sensor = wants_sensor if sensor is None else bool(sensor)
         self.points = chief.inspection_points(device=self.device)
         self.observation_scale = observation_scale(obs, sun_angle_obs).to(self.device)
-        # act3's Δv scale s, a plain value: training's curriculum (inspection.task.AdaptiveDeltaVScale, the trainer's
-        # state) sets it before each step; an env built alone keeps the first value
+        # act3's Δv scale s: training's curriculum (inspection.task.AdaptiveDeltaVScale) sets it before each step
         self.delta_v_scale = torch.tensor(ACT3_SCALE_INIT, dtype=torch.float64, device=self.device)
         self.rng = torch.Generator(device=self.device)
         self._zeros = None  # the partial reset's template, built on first use
@@ -223,8 +221,7 @@ class InspectionEnv(EnvBase):
 
     # ---------------------------------------------------------------- reset
     def sample_initial_states(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``n`` start states (:func:`inspection.task.sample_starts`): position [n, 3] m, velocity [n, 3] m/s (a
-        team's [n, M, 3]), sun angle [n, 1] rad."""
+        """``n`` starts: position [n, 3] m, velocity [n, 3] m/s (a team's [n, M, 3]), sun angle [n, 1] rad."""
         position, velocity, sun_angle = sample_starts(n, self.num_deputies or 1, self.start_separation, self.rng,
                                                       self.device, self.task.starts)
         if not self.num_deputies:
@@ -274,8 +271,7 @@ class InspectionEnv(EnvBase):
         return self._pack(team, deputies, n)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        # torchrl resolves ``set_state``: true when the caller hands over a start state (see
-        # ``_resolve_set_state``), false on the collectors' auto-reset path.
+        # ``set_state``: true when the caller hands over a start state (``_resolve_set_state``), false on auto-reset
         B = self.batch_size[0]
         given = self._given_state(tensordict) if kwargs.get("set_state") else None
         mask = None
@@ -304,17 +300,16 @@ class InspectionEnv(EnvBase):
         return out
 
     def _resolve_set_state(self, set_state, tensordict, select_reset_only):
-        # Our documented API: a reset tensordict with a start state and no ``_reset`` starts there,
-        # without torchrl's transition warning; one with ``_reset`` (a partial reset of a running
-        # batch, which carries its last state) draws new starts. set_state=True/False forces either.
+        # A start state without ``_reset`` starts there (no torchrl transition warning); with ``_reset`` (a partial
+        # reset, carrying the batch's last state) new starts are drawn. set_state=True/False forces either.
         if set_state is None and not select_reset_only and tensordict is not None:
             keys = tensordict.keys(include_nested=True)
             return self._key("position") in keys and "_reset" not in keys
         return super()._resolve_set_state(set_state, tensordict, select_reset_only)
 
     def _given_state(self, td: TensorDictBase) -> dict[str, torch.Tensor]:
-        """{position, velocity, sun_angle} and what ``td`` has of the weighted task's ``priority`` and the sixdof
-        task's ``quaternion`` and ``angular_velocity`` (a direction and a rotation normalised)."""
+        """{position, velocity, sun_angle} and any given ``priority``, ``quaternion`` (both normalised),
+        ``angular_velocity``."""
         B, D = self.batch_size[0], (self.num_deputies,) if self.num_deputies else ()
         shapes = {self._key("position"): (B, *D, 3), self._key("velocity"): (B, *D, 3), "sun_angle": (B, 1)}
         needed = list(shapes)
@@ -444,8 +439,7 @@ class InspectionEnv(EnvBase):
         return TensorDict(self._pack(team, deputies, B), batch_size=self.batch_size, device=self.device)
 
     def _pack(self, team: dict, deputies: dict, n: int) -> dict:
-        """A step's or reset's entries: one deputy's keys beside the rest at [n]; a team's under the group at
-        [n, M], where its ends copy the team's."""
+        """A step's or reset's entries at [n]; a team's deputy keys under the group at [n, M], ends copied."""
         deputies["observation"] = self._observation(team, deputies)
         if self.costs:
             deputies["cost"], deputies["cost_total"], team["cost_total"] = constraint_costs(
@@ -464,9 +458,8 @@ class InspectionEnv(EnvBase):
         return (weights * inspected).sum(-1, keepdim=True)
 
     def _seen(self, position: torch.Tensor, lit: torch.Tensor | None, quaternion: torch.Tensor | None = None) -> torch.Tensor:
-        """[n, P] bool (a team's [n, M, P]): the points each deputy inspects from ``position`` [n, 3] ([n, M, 3])
-        under ``lit`` [n, P] (None: without illumination); with the attitude ``quaternion`` [n, 4] only those its
-        camera sees (``attitude.inspectable``'s test, the lighting computed once)."""
+        """[n, (M,) P] bool inspected from ``position`` [n, (M,) 3] under ``lit`` [n, P] (None: no illumination), in
+        view of ``quaternion`` [n, (M,) 4] when given."""
         seen = chief.visible(position.reshape(-1, 3), self.points).reshape(*position.shape[:-1], -1)
         if quaternion is not None:
             seen = seen & attitude.in_view(position, quaternion, self.points)
@@ -476,10 +469,8 @@ class InspectionEnv(EnvBase):
 
     def _sense(self, team: dict, deputies: dict, previous, fresh: torch.Tensor,
                lit: torch.Tensor | None = None) -> dict:
-        """The k-means cluster sensor over the uninspected (and, with illumination, lit) points, one clustering per
-        env or team; sets each deputy's ``cluster_direction`` in ``deputies`` to its nearest centre. An env whose
-        ``previous`` centres are an exact fixed point of an unchanged eligible set keeps them without a Lloyd pass.
-        ``lit``: the points' lighting at ``team``'s Sun angle, when the caller has it."""
+        """The k-means sensor (docs/chief.md#the-cluster-sensor-ups), one clustering per env or team: sets each
+        deputy's ``cluster_direction`` in ``deputies``; returns the cluster state keys. ``lit``: [n, P] if known."""
         centers, position, M = previous["cluster_centers"], deputies["position"], self.num_deputies
         n = centers.shape[0]
         if not self.sensor:

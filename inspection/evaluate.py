@@ -1,15 +1,11 @@
-"""Evaluate trained NNCs, a single deputy's and teams': Table 3 and the team table; select the baseline and best
-NNCs; figures; export. The one evaluation entry point:
+"""Evaluate trained NNCs, one deputy's and teams': Table 3, the team table, the selection, figures, export.
 
     python -m inspection.evaluate run=outputs/multirun/2026-12-12/10-00-00   # a sweep, a run folder, team runs too
 
-Every run folder under ``run`` plays ``episodes`` deterministic episodes from ``seed`` per filter setting (one
-deputy: RTA off, on; a team: off and each team filter). Writes ``<run>/evaluation/`` (``metrics.json``,
-``metrics.csv``, ``episodes.csv``, figures, the exported policy) or ``<run>/team_evaluation/``, and into the root's
-``evaluation/`` ``table3.md``, ``runs.csv``, ``selected.yaml`` (:mod:`inspection.selection`) and box plots, or
-``team_evaluation/team_table.md`` (:func:`team_table`; docs/teams.md). TensorBoard: one ``*.evaluation`` event file
-per run, tags ``evaluation/rta_<off|on>/{episode,mean}/<metric>`` and ``evaluation_distribution/rta_<off|on>/*``
-(:func:`inspection.tensorboard.write_evaluation_events`; docs/training.md).
+Writes ``<run>/evaluation/`` (``metrics.json``, ``metrics.csv``, ``episodes.csv``, figures, exported policy) and
+``<root>/evaluation/`` (``table3.md``, ``runs.csv``, ``selected.yaml``, box plots), a team's into
+``team_evaluation/`` (:func:`_write_teams`); TensorBoard tags ``evaluation[_distribution]/rta_<off|on>/...``.
+Why: docs/reproduce.md#evaluation-on-one-footing.
 """
 
 from __future__ import annotations
@@ -59,19 +55,11 @@ TASK_KEYS = ("task", "half_weighted")  # a run's own, whatever the evaluation's 
 
 @dataclass(frozen=True)
 class EvaluationSettings:
-    """How :func:`evaluate_runs` evaluates: each run's stored composition replayed with these replacements
-    (docs/reproduce.md#evaluation-on-one-footing).
+    """How :func:`evaluate_runs` replays each run's stored composition; ``ValueError`` on a bad value.
 
-    - ``env``: env keywords merged over the run's (a team takes its ``TEAM_ENV_KEYS``); ``None`` keeps the run's.
-      ``max_steps`` wins over ``env["max_steps"]``.
-    - ``transforms``: slot -> spec replacing those slots; others keep the run's own.
-    - ``rta``: settings of ``inspection.rta.transform.SETTINGS`` (:func:`team_settings`); ``rta_spec``: the RTA-on
-      ``SafetyFilter`` spec (state keys default to the run's own ``rta`` slot's; without ``filter_dt``, its hold).
-    - ``trusted``: build whatever the stored compositions name (:func:`inspection.checkpoint.load_policy`).
-    - ``select_unfinished``: the selection may pick unfinished runs. ``ship``: folder for the selected NNCs
-      (:func:`inspection.export.ship_selected`; tracked files replaced only with ``ship_overwrite``).
-      ``folder``: the results' folder name.
-    """
+    ``env``: keywords merged over the run's (a team's: ``TEAM_ENV_KEYS`` only; None: the run's); ``transforms``: slot ->
+    spec; ``rta_spec``: the RTA-on filter (state keys and :data:`INHERITED` options default to the run's); ``ship``:
+    folder for the selected NNCs (tracked files replaced only with ``ship_overwrite``)."""
 
     episodes: int = 100
     seed: int = EVALUATION_SEED
@@ -114,8 +102,7 @@ class EvaluationSettings:
         check_every(self.progress_every)
 
     def composition(self, stored: Composition, rta: str) -> Composition:
-        """The env of one run in one filter setting (a team's: ``off`` or a team mode): its stored composition with
-        this evaluation's replacements."""
+        """One run's composition in filter setting ``rta``."""
         team = stored.num_deputies is not None
         env = {k: v for k, v in (self.env or {}).items() if not team or k in TEAM_ENV_KEYS}
         env = on_its_task(env, stored.env)
@@ -131,9 +118,8 @@ class EvaluationSettings:
 
 
 def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) -> dict:
-    """Evaluate every run under ``root``, a single deputy's or a team's (see :class:`EvaluationSettings` and the
-    module doc); write the per-run and per-sweep files; return Table 3's ``rows``, ``selected`` and ``folder``
-    (``None`` without a single deputy's run) and the team table's ``team_rows``, ``team_table``, ``team_folder``."""
+    """Evaluate every run under ``root``; returns ``rows``, ``selected``, ``folder`` (None without a single
+    deputy) and ``team_rows``, ``team_table``, ``team_folder``."""
     settings = settings or EvaluationSettings()
     if settings.ship is not None:
         check_ship_folder(settings.ship, settings.ship_overwrite)  # before the evaluation, not after it
@@ -148,8 +134,7 @@ def evaluate_runs(root: str | Path, settings: EvaluationSettings | None = None) 
 
 @dataclass(frozen=True)
 class TeamRun:
-    """A team run as the evaluation reads it: its policy and composition
-    (:func:`inspection.checkpoint.read_policy`) and its checkpoint."""
+    """A team run's policy, composition and checkpoint."""
 
     policy: object
     composition: Composition
@@ -157,8 +142,7 @@ class TeamRun:
 
 
 def run_settings(composition: Composition, settings: EvaluationSettings) -> list[str]:
-    """A single deputy's RTA settings of ``settings.rta``: ``on`` left out for a task without a filter
-    (:func:`filter_refused`); ``ValueError`` when nothing is left."""
+    """One deputy's RTA settings, ``on`` dropped for a task without a filter; ``ValueError`` if none left."""
     modes = resolved_settings(settings.rta)
     refused = filter_refused(composition.env.get("task", "inspection")) if "on" in modes else None
     if refused is not None:
@@ -169,8 +153,7 @@ def run_settings(composition: Composition, settings: EvaluationSettings) -> list
 
 
 def _read_run(run: Path, settings: EvaluationSettings):
-    """A single deputy's policy (:func:`inspection.checkpoint.read_policy`) or a :class:`TeamRun`, by the checkpoint
-    (read once); a stored composition that is not data, or that the settings cannot replay, is refused here."""
+    """A single deputy's policy or a :class:`TeamRun`; raises for a composition it cannot replay."""
     checkpoint = load_checkpoint(run)
     if not is_team(checkpoint):
         policy = read_policy(checkpoint, settings.obs, trusted=settings.trusted)
@@ -222,9 +205,8 @@ def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused
 
 
 def on_its_task(env: Mapping, stored: Mapping) -> dict:
-    """The evaluation's env keywords for a run trained on ``stored``'s task: the task and its options stay the run's
-    (its network reads that task's observation), and a named reward made for another task becomes the run's task's
-    own (docs/tasks.md); the rest (crash radius, bound, steps) is the evaluation's common footing."""
+    """Env keywords for a run trained on ``stored``: its task and options kept, another task's reward
+    replaced by its task's own."""
     task = stored.get("task", "inspection")
     env = {k: v for k, v in env.items() if k not in TASK_KEYS}
     made_for = {t.reward: name for name, t in TASKS.items()}  # a task's own reward; the rest (act3) the paper task's
@@ -234,21 +216,17 @@ def on_its_task(env: Mapping, stored: Mapping) -> dict:
 
 
 def _first_step(env) -> None:
-    """Reset ``env`` and step it once with zero actions: what a setting gets wrong and only its transforms find at
-    reset or at a step (a filter_dt that does not divide dt, a key the filter reads that the env does not write)."""
+    """Reset and step ``env`` once, to raise what only a reset or a step finds."""
     td = env.reset()
     td.update(env.full_action_spec.zero())
     env.step(td)
 
 
 def _env(policy, rta: str, settings: EvaluationSettings, episodes: int | None = None):
-    """The env of one run in one filter setting (``episodes`` sub-envs, default the settings'): its stored
-    composition with the settings' replacements."""
     return settings.composition(policy.composition, rta).build(episodes or settings.episodes, seed=settings.seed)
 
 
 def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSettings, refused) -> dict:
-    """Table 3 and every single deputy's files from its episodes ``done[run, rta]``."""
     rows, groups, per_run = [], {}, {}
     for run, policy, rta in [(run, p, rta) for run, p in policies for rta in run_settings(p.composition, settings)]:
         metrics, recorded = done[run, rta]
@@ -315,10 +293,8 @@ def _csv(rows: Sequence[Mapping]) -> str:
 
 
 def settings_from_config(cfg: DictConfig, given: Collection[str] = ()) -> EvaluationSettings:
-    """The CLI's settings: the env group's env and no lab noise (the paper's), or each run's own env and
-    lab noise with ``in_training_env=true``; a lab_noise group that is on replaces the run's in either case.
-    The rta group is the RTA-on mode's filter; ``rta=off`` drops that mode; each of its :data:`INHERITED` options
-    each run's own unless ``given`` (the command line's keys) holds it (``rta.filter_dt``, ``rta.discrete_dt``)."""
+    """The CLI's :class:`EvaluationSettings`; an :data:`INHERITED` rta option stays each run's
+    unless ``given`` (the command line's keys) holds it. Why: docs/composition.md#stored-and-replayed."""
     rta_spec = OmegaConf.to_container(cfg.rta, resolve=True)
     rta_spec = {k: v for k, v in rta_spec.items() if k != "enabled" and (k not in INHERITED or f"rta.{k}" in given)}
     noise = OmegaConf.to_container(cfg.lab_noise, resolve=True)
@@ -339,12 +315,12 @@ register_resolvers()  # before @hydra.main composes conf/evaluate.yaml
 
 
 def team_settings(settings: EvaluationSettings) -> list[str]:
-    """A team's filters of ``settings.rta``: ``off`` or a team mode (``on``: the rta group's ``rta.mode``)."""
+    """A team's filters of ``settings.rta``: ``off`` or a team mode."""
     return resolved_settings(settings.rta, settings.rta_spec.get("mode") or "decentralized")
 
 
 def team_folder(settings: EvaluationSettings) -> str:
-    """The team results' folder name, in each team run and in the root: ``team_<folder>``."""
+    """``team_<folder>``: the team results' folder name."""
     return f"team_{settings.folder}"
 
 
@@ -363,8 +339,7 @@ COLUMNS = (
 
 
 def run_scores(episodes: Mapping[str, Sequence]) -> dict[str, float]:
-    """One run's numbers of Table 3's team columns from its per-episode metrics (``metrics.json``'s episodes;
-    ``deputy_delta_v`` [n, M] is averaged over the deputies first)."""
+    """One run's :data:`COLUMNS` from its per-episode metrics (``deputy_delta_v`` [n, M] averaged first)."""
     out = {}
     for metric, _, how in COLUMNS:
         values = np.asarray(episodes[metric], dtype=np.float64)
@@ -378,9 +353,7 @@ def run_scores(episodes: Mapping[str, Sequence]) -> dict[str, float]:
 
 
 def team_table(rows: Sequence[Mapping], reps: int = 2000) -> str:
-    """Markdown: per (team size, algorithm, policy, setting), the IQM over runs of each column with its 95 %
-    interval (``inspection.report.iqm_with_interval``); a column whose runs all lack it (steps to success
-    without a success) is a dash."""
+    """Markdown: per (M, algorithm, policy, setting) each column's IQM over runs and 95 % interval."""
     from inspection.report import iqm_with_interval
     from inspection.rta.team import SETTINGS
 
@@ -410,10 +383,8 @@ def team_table(rows: Sequence[Mapping], reps: int = 2000) -> str:
 
 
 def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings, refused) -> dict:
-    """The team table and every team run's files from its episodes ``done[run, setting]``:
-    ``<run>/team_<folder>/metrics.json`` (per setting the means and stds of
-    :func:`inspection.rollout.episode_metrics` and every episode's numbers), ``trajectories_<setting>``
-    figures; ``<root>/team_<folder>/team_table.md`` and ``team_runs.csv``."""
+    """Writes ``<run>/team_<folder>/`` ``metrics.json``, ``trajectories_<setting>`` figures and
+    ``<root>/team_<folder>/`` ``team_table.md``, ``team_runs.csv``."""
     folder, rows = team_folder(settings), []
     replaced = {k: v for k, v in (settings.env or {}).items() if k in TEAM_ENV_KEYS}
     given = settings.rta_spec.get("discrete_dt")
@@ -457,8 +428,7 @@ def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings,
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
-    """Every run under ``run``: a single deputy's into Table 3, a team's into the team table (:func:`evaluate_runs`);
-    a folder may hold both."""
+    """Evaluate every run under ``run`` (:func:`evaluate_runs`)."""
     with discarded_on_failure():  # a failed evaluation leaves no folder of its own behind
         cfg = schema.checked(cfg, schema.EvaluateConfig)
         torch.set_num_threads(int(cfg.num_threads))

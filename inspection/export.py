@@ -1,6 +1,4 @@
-"""The NNCs leaving the project: :func:`export_policy` (``policy.pt2`` and ``policy.onnx`` of :class:`ExportedPolicy`,
-raw observation → thrust N), and :func:`ship_selected` (a selection as slim checkpoints, the lab's defaults in
-``policies/``)."""
+"""The NNCs leaving the project: :func:`export_policy` (``policy.pt2``, ``policy.onnx``), :func:`ship_selected`."""
 
 from __future__ import annotations
 
@@ -24,7 +22,7 @@ from inspection.transforms import observation_scale
 
 
 class ExportedPolicy(nn.Module):
-    """The deterministic NNC with its docs/observations_and_reward.md normalization folded in: raw observation → thrust (N)."""
+    """The deterministic NNC, its normalization folded in: raw observation [N, n] → thrust [N, 3] N."""
 
     def __init__(self, policy: DeterministicPolicy):
         super().__init__()
@@ -36,8 +34,8 @@ class ExportedPolicy(nn.Module):
 
 
 def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
-    """Write ``policy.pt2`` (``torch.export.load(path).module()`` runs it) and, where the exporter works (it needs
-    onnxscript), ``policy.onnx``, both for any batch size: {format: file or why not}."""
+    """Write ``policy.pt2`` (``torch.export.load(path).module()``) and, with onnxscript, ``policy.onnx``, any batch
+    size: {format: file or why not}."""
     module = ExportedPolicy(policy).eval()
     example = torch.zeros(2, policy.observation_size)  # a batch of 1 would be specialized to a constant
     batch = {0: torch.export.Dim("batch")}
@@ -63,8 +61,7 @@ def export_policy(policy: DeterministicPolicy, folder: Path) -> dict[str, str]:
 
 @contextlib.contextmanager
 def _quiet_onnx_exporter():
-    """Silence what torch's ONNX exporter says about itself (skipped torchvision operators, its own ``LeafSpec``
-    FutureWarning), not about our model."""
+    """Silence what torch's ONNX exporter says about itself, not about our model."""
     registration = logging.getLogger("torch.onnx._internal.exporter._registration")
     level = registration.level
     registration.setLevel(logging.ERROR)
@@ -80,7 +77,7 @@ SHIPPED_NAMES = ("baseline_none.pt", "best_none.pt", "baseline_all.pt", "best_al
 
 
 def tracked_by_git(paths: Sequence[Path]) -> list[Path]:
-    """Those of ``paths`` that exist and that git tracks (none outside a git work tree, or without git)."""
+    """Those of ``paths`` that exist and git tracks (none without git)."""
     tracked = []
     for path in paths:
         if not path.is_file():
@@ -96,7 +93,7 @@ def tracked_by_git(paths: Sequence[Path]) -> list[Path]:
 
 
 def check_ship_folder(folder: str | Path, overwrite: bool = False) -> None:
-    """Refuse to overwrite shipped NNCs that git tracks (the lab's defaults in ``policies/``) unless told to."""
+    """``FileExistsError`` for shipped NNCs git tracks in ``folder``, unless ``overwrite``."""
     if overwrite:
         return
     tracked = tracked_by_git([Path(folder) / name for name in SHIPPED_NAMES])
@@ -107,8 +104,8 @@ def check_ship_folder(folder: str | Path, overwrite: bool = False) -> None:
 
 
 def ship_selected(selected: Mapping[str, Mapping], folder: str | Path, overwrite: bool = False) -> list[Path]:
-    """Write the selected NNCs as slim checkpoints ``<folder>/<name>.pt`` and ``selected.yaml`` naming their sources;
-    files that git tracks there are replaced only with ``overwrite``."""
+    """Write the selected NNCs as slim checkpoints ``<folder>/<name>.pt`` and ``selected.yaml`` naming their sources
+    (git-tracked files replaced only with ``overwrite``)."""
     check_ship_folder(folder, overwrite)
     folder = Path(folder)
     written, sources = [], {}

@@ -1,10 +1,8 @@
 """The one place an env is assembled: the base ``InspectionEnv``, then the transforms a config lists, in order.
 
-Every entry point builds its env here (:func:`make_env`), one deputy's or a team's (``num_deputies`` among the
-env keywords). A transform spec is one of: a torchrl ``Transform`` (used as it is); a mapping with ``_target_``,
-built with ``hydra.utils.instantiate`` (``enabled: false`` leaves it out); ``None`` (left out). A
-:class:`Composition` is the recipe as data; a stored one builds only registered transforms
-(:func:`registered_transform`) unless ``trusted`` (docs/composition.md).
+A transform spec is a torchrl ``Transform`` (used as it is), a mapping with ``_target_`` (``enabled: false`` leaves it
+out) or ``None`` (left out). A stored :class:`Composition` builds only registered transforms unless ``trusted``
+(docs/composition.md#a-checkpoint-is-data).
 """
 
 from __future__ import annotations
@@ -22,7 +20,7 @@ from inspection.env import InspectionEnv
 from inspection.transforms import observation_norm
 
 def transform_enabled(spec) -> bool:
-    """Whether a transform spec (see the module doc) stands for a transform: not None, not ``enabled: false``."""
+    """Whether a spec stands for a transform: not None, not ``enabled: false``."""
     if spec is None:
         return False
     if isinstance(spec, Mapping):
@@ -37,13 +35,12 @@ _registered: dict[str, type] = {}  # classes a program registered itself (regist
 
 
 class UntrustedSpec(ValueError):
-    """A stored transform spec that names something other than a registered transform, or holds code."""
+    """A stored transform spec that names no registered transform, or holds code."""
 
 
 def register_transform(cls: type) -> type:
-    """Let stored compositions name ``cls`` (a torchrl ``Transform`` subclass of the caller's own), by its
-    ``module.QualifiedName``; returns ``cls`` (usable as a class decorator). A program that registers a class
-    vouches for it; a file never can."""
+    """Let stored compositions name ``cls`` (a torchrl ``Transform`` subclass) by ``module.QualifiedName``; returns
+    ``cls`` (a class decorator)."""
     if not (isinstance(cls, type) and issubclass(cls, Transform)):
         raise ValueError(f"register_transform takes a torchrl Transform subclass, got {cls!r}")
     _registered[f"{cls.__module__}.{cls.__qualname__}"] = cls
@@ -51,9 +48,8 @@ def register_transform(cls: type) -> type:
 
 
 def registered_transform(target) -> type:
-    """The Transform class a stored ``_target_`` names, when it is registered: a class of the caller's
-    (:func:`register_transform`) or a ``Transform`` subclass defined in a module of ``REGISTERED_PACKAGES``.
-    Raises :class:`UntrustedSpec` naming ``target`` otherwise; only those packages' modules are imported."""
+    """The registered Transform class ``target`` names (:func:`register_transform`'s, or of ``REGISTERED_PACKAGES``),
+    else :class:`UntrustedSpec`; only those packages' modules are imported."""
     if isinstance(target, str) and target in _registered:
         return _registered[target]
     if not (isinstance(target, str) and _DOTTED.fullmatch(target)):
@@ -77,8 +73,8 @@ HYDRA_KEYS = ("_target_", "_args_", "_partial_", "_recursive_", "_convert_")
 
 
 def check_plain_data(value, where: str) -> None:
-    """Raise :class:`UntrustedSpec` when ``value`` holds anything but data: a Hydra key (``_target_``, ...) at
-    any depth, or an object other than None, bool, int, float, str, a tensor, a list/tuple or a str-keyed dict."""
+    """:class:`UntrustedSpec` unless ``value`` is None, bool, int, float, str, a tensor, or lists, tuples and
+    str-keyed dicts of them with no Hydra key at any depth."""
     if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
         return
     if isinstance(value, (list, tuple)):
@@ -97,8 +93,8 @@ def check_plain_data(value, where: str) -> None:
 
 
 def check_stored(spec, slot: str = "?") -> None:
-    """Raise :class:`UntrustedSpec` (naming ``slot`` and what it holds) unless ``spec`` is None or a mapping of a
-    registered ``_target_`` and plain-data options: what :func:`build_transform` builds with ``trusted=False``."""
+    """:class:`UntrustedSpec` naming ``slot`` unless ``spec`` is None or a registered ``_target_`` with plain-data
+    options."""
     if spec is None:
         return
     if not isinstance(spec, Mapping):
@@ -115,10 +111,8 @@ def check_stored(spec, slot: str = "?") -> None:
 
 
 def build_transform(spec, trusted: bool = True) -> Transform | None:
-    """A transform from its spec (see the module doc), or None when it is switched off.
-
-    ``trusted=False`` (a spec read from a file): only what :func:`check_stored` passes, built as
-    ``cls(**options)`` without Hydra; ``True`` (the user's own config): ``hydra.utils.instantiate``."""
+    """A transform from its spec, or None when switched off. ``trusted=False``: :func:`check_stored`, then
+    ``cls(**options)`` without Hydra; ``True``: ``hydra.utils.instantiate``."""
     if not transform_enabled(spec):
         return None
     if isinstance(spec, Transform):
@@ -144,9 +138,8 @@ def build_transform(spec, trusted: bool = True) -> Transform | None:
 def make_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None,
              transforms: Sequence | Mapping = (), sun_angle_obs: str = "wrapped", device=None,
              seed: int | None = None, trusted: bool = True) -> TransformedEnv:
-    """``InspectionEnv(batch_size=[num_envs], obs, **env)`` (``env``: its keywords, a team's ``num_deputies`` among
-    them; a ``_target_`` is ignored) with ``transforms`` (specs, in a sequence or by slot name, in order) between the
-    ``InitTracker`` and the observation normalization; ``trusted=False``: see :func:`build_transform`."""
+    """``InspectionEnv(batch_size=[num_envs], obs, **env)`` (a ``_target_`` ignored) with ``transforms`` (specs, a
+    sequence or by slot, in order) between ``InitTracker`` and the observation normalization."""
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
     specs = transforms.values() if isinstance(transforms, Mapping) else transforms
@@ -162,9 +155,8 @@ def make_env(obs: str = "all", num_envs: int = 1, *, env: Mapping | None = None,
 # ------------------------------------------------- the composition, stored and replayed
 @dataclass(frozen=True)
 class Composition:
-    """What an env is, as data: the observation variant, the base env's keywords and the transform specs by slot,
-    in the order they act (docs/composition.md#stored-and-replayed). ``trusted`` is False for one read from a
-    file (:meth:`from_dict`): every spec is then checked (:func:`check_stored`) and built without Hydra.
+    """An env as data: the variant, the base env's keywords, the transform specs by slot in the order they act
+    (docs/composition.md#stored-and-replayed). Not ``trusted`` (read from a file): every spec checked at once.
     """
 
     obs: str
@@ -189,13 +181,12 @@ class Composition:
         return self.env.get("num_deputies")
 
     def replace(self, env: Mapping | None = None, **transforms) -> "Composition":
-        """The same composition with ``env`` keywords merged over its own and the given slots replaced (a slot
-        it lacks is added after the others: last on the action path, before the observation normalization)."""
+        """A copy with ``env`` merged over its keywords and the given slots replaced (a new slot goes last)."""
         return Composition(self.obs, self.sun_angle_obs, {**self.env, **dict(env or {})},
                            {**self.transforms, **transforms}, self.trusted)
 
     def build(self, num_envs: int = 1, *, device=None, seed: int | None = None) -> TransformedEnv:
-        """The env: :func:`make_env` of this composition for ``num_envs`` parallel envs."""
+        """:func:`make_env` of this composition, ``num_envs`` envs."""
         return make_env(self.obs, num_envs, env=self.env, transforms=self.transforms,
                         sun_angle_obs=self.sun_angle_obs, device=device, seed=seed, trusted=self.trusted)
 
@@ -204,21 +195,19 @@ class Composition:
         return transform_enabled(self.transforms.get(slot))
 
     def to_dict(self) -> dict:
-        """Plain containers (what a checkpoint holds; ``torch.load(weights_only=True)`` reads them back)."""
+        """Plain containers (``torch.load(weights_only=True)`` reads them back)."""
         return {"obs": self.obs, "sun_angle_obs": self.sun_angle_obs, "env": dict(self.env),
                 "transforms": dict(self.transforms)}
 
     @classmethod
     def from_dict(cls, stored: Mapping, trusted: bool = False) -> "Composition":
-        """A stored composition (:meth:`to_dict`'s), checked unless ``trusted``: :class:`UntrustedSpec` names
-        the first slot that is not a registered transform of plain options."""
+        """:meth:`to_dict`'s, checked unless ``trusted`` (:class:`UntrustedSpec` names the first bad slot)."""
         return cls(stored["obs"], stored.get("sun_angle_obs", "wrapped"), stored.get("env", {}),
                    stored.get("transforms", {}), trusted)
 
 
 def filter_refused(task: str) -> str | None:
-    """Why a deputy of ``task`` cannot have the RTA on, None where it can: :class:`Composition`'s own rule, so the
-    evaluation and the report follow it when a task gains its filter."""
+    """Why a deputy of ``task`` cannot have the RTA on (:class:`Composition`'s own rule), None where it can."""
     try:
         Composition("all", env={"task": task}, transforms={"rta": {"_target_": "inspection.rta.transform.SafetyFilter"}})
     except ValueError as error:

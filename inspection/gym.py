@@ -1,5 +1,6 @@
-"""A gymnasium adapter: one unbatched numpy env, ``gymnasium.make("inspection/Inspection-v0", obs="all")`` (the weighted
-task: ``inspection/WeightedInspection-v0``, the sixdof task: ``inspection/SixDofInspection-v0``, docs/tasks.md)."""
+"""A gymnasium adapter: one unbatched numpy env, ``gymnasium.make("inspection/Inspection-v0", obs="all")``.
+
+The tasks' ids: ``inspection/WeightedInspection-v0``, ``inspection/SixDofInspection-v0``."""
 
 from __future__ import annotations
 
@@ -25,13 +26,11 @@ RENDER_SIZE = 128  # pixels
 
 
 def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUND) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) [6 | 11] of the docs/observations_and_reward.md observation over any episode of ``env`` that starts within
-    ``max_distance`` at a speed <= ``start_speed`` (m/s).
+    """(low, high) [n] float32 of the observation over any episode of ``env`` that starts within ``max_distance``
+    at a speed <= ``start_speed`` m/s.
 
-    The speed changes at most at a = √3·u_max/m (thrust) + 3n²·r (the CW tidal terms; the Coriolis
-    term turns the velocity without changing its size) for ``max_steps·dt`` s, and the last step ends at
-    most one step's travel beyond ``max_distance``: r = max_distance + v·dt + a·dt², solved for r by a few
-    fixed-point passes (they converge because 3n²·dt·(T + dt) << 1).
+    |v̇| <= a = √3·u_max/m + 3n²·r (Coriolis turns v without changing |v|) for T = ``max_steps·dt`` s, and the last
+    step ends within r = max_distance + v·dt + a·dt², solved by fixed-point passes (3n²·dt·(T + dt) << 1).
     """
     n, duration = dynamics.MEAN_MOTION, env.max_steps * env.dt
     radius = env.max_distance
@@ -54,22 +53,18 @@ def observation_bounds(env: InspectionEnv, start_speed: float = START_SPEED_BOUN
 
 
 class InspectionGymEnv(gymnasium.Env):
-    """The inspection task for one deputy, with the docs/observations_and_reward.md normalized float32 observation
-    (docs/gymnasium.md).
+    """The inspection task for one deputy, unbatched numpy (docs/gymnasium.md).
 
     | | |
     |---|---|
-    | observation | Box [6 | 11] float32, finite: :func:`observation_bounds` (for the env's own starts, and any within ``max_distance`` below 10 m/s) |
-    | action | Box [3] float32 in [-1, 1], thrust N (the env clips it); the sixdof task's Box [6]: body thrust in [-1, 1] N, then body torque in [-0.001, 0.001] N·m |
-    | reward | the env's (``reward="paper"``: 0.1·(new points) − 0.1·Δv; ``reward="act3"``: its Δv scale s adapted by :attr:`curriculum` over this env's episodes, as training adapts it) |
-    | info, every step | ``num_inspected``, ``delta_v`` (this step, m/s), ``episode_delta_v`` (m/s so far), ``success``, ``crash``, ``out_of_bounds``, ``step_count``, ``is_success`` (= ``success``: the key Stable-Baselines3 reads when an episode ends) |
-    | info, the step that ends the episode | also ``episode_metrics``: :func:`inspection.rollout.episode_metrics` of it as floats (``num_inspected``, ``delta_v``, ``success``, ``reward`` (the paper's), ``return``, ``crash``, ``out_of_bounds``, ``length``), the numbers train and evaluate report |
-    | episode end | terminated: success, crash or out of bounds; truncated: ``max_steps`` steps (1223 by default), the same step as the registration's ``max_episode_steps`` |
+    | observation | Box [n] float32 (6 | 11; the tasks' variants more), finite: :func:`observation_bounds` |
+    | action | Box [3] float32 thrust N in [-1, 1] (the env clips it); sixdof: Box [6], then body torque N·m in ±0.001 |
+    | reward | the env's; ``reward="act3"``: its Δv scale adapted by :attr:`curriculum` over this env's episodes |
+    | info, every step | ``num_inspected``, ``delta_v`` (this step, m/s), ``episode_delta_v`` (m/s), ``success``, ``crash``, ``out_of_bounds``, ``step_count`` (the weighted tasks' ``inspected_weight``), ``is_success`` (= ``success``) |
+    | info, the last step | also ``episode_metrics``: :func:`inspection.rollout.episode_metrics` as floats |
+    | episode end | docs/gymnasium.md#episode-end-and-the-time-limit: a length other than ``max_steps`` needs ``max_episode_steps`` too |
 
-    Keyword arguments go to :class:`inspection.env.InspectionEnv`; ``render_mode`` is None or ``rgb_array``
-    (:meth:`render`: a top view, x-y plane, of the deputy and the inspected points). ``max_steps`` is the env's own truncation; gymnasium's ``TimeLimit`` (the registration's
-    ``max_episode_steps``) ends episodes at the same step, so a different episode length needs both:
-    ``gymnasium.make(..., max_steps=N, max_episode_steps=N)``.
+    Keywords go to :class:`inspection.env.InspectionEnv`; ``render_mode``: None or ``"rgb_array"``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -91,8 +86,8 @@ class InspectionGymEnv(gymnasium.Env):
         box = base.action_spec.space.high[0].numpy()  # [3] N, or the sixdof task's [6]: then N·m
         self.action_space = gymnasium.spaces.Box(-box, box, dtype=np.float32)
         self._action_size = box.shape[0]
-        # the act3 reward's Δv curriculum (inspection.task.AdaptiveDeltaVScale), which inspection.train keeps as
-        # its own state: here this env's, so a third-party learner trains on the same reward; None for a fixed Δv
+        # act3's Δv curriculum, this env's own (training keeps its own), so a third-party learner trains on the same
+        # reward; None for a fixed Δv
         self.curriculum = AdaptiveDeltaVScale(base.device) if base.reward_terms.delta_v is None else None
         self._info_keys = STEP_INFO_KEYS + (("inspected_weight",) if base.task.weighted else ())
         self._td = None
@@ -114,9 +109,8 @@ class InspectionGymEnv(gymnasium.Env):
         return self._td["observation"][0].numpy().copy(), self._info(self._td)
 
     def _start(self, options: dict) -> TensorDict:
-        """The start state of ``reset(options=...)``, refused (``ValueError``) where a key is unknown or where it
-        starts outside what :func:`observation_bounds` covers (the observation space would not hold it); the env's
-        reset names a missing key."""
+        """The start of ``reset(options=...)``; ``ValueError`` for an unknown key or a start
+        :func:`observation_bounds` does not cover."""
         unknown = sorted(map(str, set(options) - set(START_KEYS)))
         if unknown:
             raise ValueError(f"reset options start a state from some of {list(START_KEYS)}, got unknown {unknown}")
@@ -134,9 +128,8 @@ class InspectionGymEnv(gymnasium.Env):
         return start
 
     def render(self) -> np.ndarray | None:
-        """``rgb_array``: [RENDER_SIZE, RENDER_SIZE, 3] uint8, the Hill x-y plane out to ``max_distance``: the chief's
-        points drawn at the centre, magnified (±4 chief radii; grey, green once inspected) and the deputy (red).
-        None without a render mode."""
+        """[RENDER_SIZE, RENDER_SIZE, 3] uint8 top view (Hill x-y, to ``max_distance``; the points magnified, green
+        once inspected); None without a render mode."""
         if self.render_mode is None or self._td is None:
             return None
         size, base = RENDER_SIZE, self._env.base_env

@@ -1,7 +1,6 @@
-"""PPO-Lagrangian's parts beside PPO's (``learn=lagrangian``, docs/training.md#the-lagrangian-way): the Lagrange
-multiplier λ (:class:`Multiplier`, OmniSafe's ``Lagrange``), the costs of a batch's ended episodes
-(:func:`ended_episode_costs`) and the cost critic with its GAE (:class:`Lagrangian`). The surrogate on
-(A_r − λ A_c) / (1 + λ) is :func:`inspection.ppo.ppo_loss`'s."""
+"""PPO-Lagrangian's parts beside PPO's (``learn=lagrangian``): the multiplier λ, episode costs, the cost critic.
+
+The surrogate is :func:`inspection.ppo.ppo_loss`'s. Why: docs/training.md#the-lagrangian-way."""
 
 from __future__ import annotations
 
@@ -14,8 +13,7 @@ COST_KEYS = ("cost_advantage", "cost_value_target")  # what the cost GAE writes 
 
 
 class Multiplier:
-    """λ >= 0 of the constraint J_c <= ``cost_limit``: each :meth:`update` takes one Adam step (``lr``) on the loss
-    −λ (J_c − cost_limit), then clamps λ at 0 (OmniSafe's ``Lagrange.update_lagrange_multiplier``)."""
+    """λ >= 0 (float64) of the constraint J_c <= ``cost_limit``, updated as OmniSafe's ``Lagrange``."""
 
     def __init__(self, cost_limit: float, lr: float, init: float):
         self.cost_limit = float(cost_limit)
@@ -47,10 +45,8 @@ class Multiplier:
 
 def ended_episode_costs(cost: torch.Tensor, done: torch.Tensor,
                         running: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The summed cost of each episode that ended in a batch, and each env's cost so far of the episode it is in.
-
-    ``cost`` [B, T] (per step), ``done`` [B, T] bool, ``running`` [B]: each env's cost of its episode before the
-    batch. Returns the ended episodes' costs [n] (env by env, in time order) and the new ``running`` [B]."""
+    """``cost`` [B, T] per step, ``done`` [B, T] bool, ``running`` [B] each env's episode cost before the batch ->
+    the ended episodes' summed costs [n] (env by env, in time order), the new ``running`` [B]."""
     T = cost.shape[1]
     so_far = running[:, None] + cost.cumsum(1)  # [B, T]: the cost since the env's episode before the batch began
     steps = torch.arange(T, device=cost.device).expand_as(done)
@@ -65,10 +61,9 @@ def ended_episode_costs(cost: torch.Tensor, done: torch.Tensor,
 
 
 class Lagrangian:
-    """The cost side of PPO-Lagrangian: the cost critic V_c(observation) (``value_net``), its GAE (γ and λ_GAE of
-    ``ppo``) on ``("next", COST_KEY)`` into :data:`COST_KEYS`, and the :class:`Multiplier` from ``learn``
-    (cost_limit, multiplier_lr, multiplier_init). A team's (``group``): each deputy's cost under the group (its own
-    rows and its pair rows), J_c the team's (each pair once)."""
+    """The cost critic V_c (``value_net``), its GAE (``ppo``'s γ, λ) on ``("next", COST_KEY)`` into
+    :data:`COST_KEYS`, the :class:`Multiplier` of ``learn``. A team's (``group``): each deputy's cost under the
+    group, J_c the team's."""
 
     def __init__(self, value_net: torch.nn.Module, ppo, learn, group: str | None = None):
         self.value_net, self.group = value_net, group
@@ -84,8 +79,8 @@ class Lagrangian:
         self.scalars = {}
 
     def advantages(self, data) -> None:
-        """The cost GAE of a batch ``data`` [B, T] with the critic that collected it, then λ's step from the mean
-        cost of the episodes that ended in it (none ended: λ stays)."""
+        """The cost GAE of ``data`` [B, T] with the critic that collected it, then λ's step from the ended episodes'
+        mean cost (none ended: λ stays)."""
         signal = data.get(("next", *_tuple(self.key(COST_KEY))))
         data.set(("next", *_tuple(self.key("cost_signal"))), signal.to(torch.float32))  # in the critics' dtype
         self.gae(data)

@@ -1,6 +1,6 @@
-"""The NNC's networks (docs/training.md, "Networks"): the MLPs with RLlib's initialization, the training policy
-(unsquashed diagonal Gaussian, log-std a network output) and the deterministic one; the ways to learn with the
-filter that change what the policy samples (:func:`with_way`, docs/training.md#ways-to-learn-with-the-filter)."""
+"""The NNC's networks: RLlib-initialized MLPs, training and deterministic policies, ways to learn with the filter.
+
+Why: docs/training.md#networks, docs/training.md#ways-to-learn-with-the-filter (:func:`with_way`)."""
 
 from __future__ import annotations
 
@@ -50,8 +50,8 @@ def mlp(in_features: int, out_features: int, hidden: tuple[int, ...] = HIDDEN, o
 
 
 def policy_network(obs: str, hidden: tuple[int, ...] = HIDDEN, init_log_std: float = 0.0) -> nn.Sequential:
-    """observation [..., 6 | 11] -> [..., 2a]: the a action means (a = 3 thrusts N; the sixdof task's 6: then 3
-    torques N·m), then their log-std (initial bias :func:`initial_log_std`)."""
+    """observation [..., 6 | 11] -> [..., 2a]: the a action means (3 thrusts N; sixdof: then 3 torques N·m), then
+    their log-stds (initial bias :func:`initial_log_std`)."""
     size = action_size(obs)
     network = mlp(observation_size(obs), 2 * size, hidden)
     with torch.no_grad():
@@ -60,13 +60,13 @@ def policy_network(obs: str, hidden: tuple[int, ...] = HIDDEN, init_log_std: flo
 
 
 def initial_log_std(size: int, init_log_std: float) -> torch.Tensor:
-    """The a initial log-stds: ``init_log_std`` for the thrusts (N), shifted by log(0.001 N·m / 1 N) for the torques,
-    so that one setting is the same fraction of each box (docs/tasks.md)."""
+    """The a initial log-stds [a]: ``init_log_std`` for the thrusts, lower by log 1000 for the torques
+    (docs/tasks.md#six-degrees-of-freedom)."""
     return torch.tensor([init_log_std] * 3 + [init_log_std + math.log(TORQUE_MAX / U_MAX)] * (size - 3))
 
 
 def value_network(obs: str, hidden: tuple[int, ...] = HIDDEN) -> nn.Sequential:
-    """observation [..., 6 | 11] -> state value [..., 1] (a separate network, RLlib ``vf_share_layers=False``)."""
+    """observation [..., 6 | 11] -> state value [..., 1]."""
     return mlp(observation_size(obs), 1, hidden)
 
 
@@ -90,8 +90,8 @@ def action_box(size: int) -> torch.Tensor:
 
 
 class Squash(nn.Module):
-    """An off-policy policy's deterministic action (``learn.learner=sac | td3``): [..., 2a] -> box · tanh(the first a),
-    the rest as it is; holds no weights, so a squashed network's ``state_dict`` is its MLP's."""
+    """SAC's and TD3's deterministic action: [..., 2a] -> box · tanh(the first a), the rest as it is; no weights (a
+    squashed network's ``state_dict`` is its MLP's)."""
 
     def __init__(self, size: int):
         super().__init__()
@@ -111,11 +111,8 @@ LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 class SafetyLayer:
-    """The ``layer`` way (SP-RL, docs/training.md#ways-to-learn-with-the-filter): the Gaussian's mean μ [..., (M,) 3] N
-    projected through ``safety_filter``'s QP (the env's own filter; a team's in its mode) at the raw state its
-    :attr:`keys` hold (a team's: inside the agent group),
-    differentiable through the QP's active set; ``alias_penalty`` c adds c·mean ‖μ − proj(μ)‖² to the loss (the
-    aliasing penalty of Markgraf et al., arXiv 2509.12833)."""
+    """The ``layer`` way: the mean μ [..., (M,) 3] N projected by the env's own filter at the raw state under
+    :attr:`keys`, differentiable; ``alias_penalty`` c adds c·mean ‖μ − proj(μ)‖² to the loss."""
 
     def __init__(self, safety_filter: SafetyFilter, alias_penalty: float = 0.0):
         self.filter, self.alias_penalty = safety_filter, float(alias_penalty)
@@ -128,10 +125,8 @@ class SafetyLayer:
 
 
 class SamplingPolicy:
-    """:func:`stochastic_actor`'s (or ``team_actor``'s) sampling in plain tensors, bit for bit (tests/test_collect.py):
-    a call writes ``loc``, ``scale`` and ``action`` (inside ``group`` when given); :meth:`complete` writes a
-    collected batch's ``action_log_prob`` at once, by ``Normal.log_prob``'s formula and order of operations.
-    ``layer``: a :class:`SafetyLayer` the mean goes through (the ``layer`` way)."""
+    """:func:`stochastic_actor`'s (or ``team_actor``'s) sampling in plain tensors, bit for bit: a call writes ``loc``,
+    ``scale``, ``action`` (in ``group``); :meth:`complete` the batch's ``action_log_prob``."""
 
     def __init__(self, network: nn.Module, group: str | None = None, layer: SafetyLayer | None = None):
         self.network, self.layer, self.group = network, layer, group
@@ -155,7 +150,7 @@ class SamplingPolicy:
         return tensordict
 
     def complete(self, batch) -> None:
-        """``action_log_prob`` = Σ log N(action; loc, scale) over the action's entries, for every step of ``batch``."""
+        """``action_log_prob`` = Σ log N(action; loc, scale) per step, in ``Normal.log_prob``'s order of operations."""
         loc, scale, action = (batch.get(self.key(name)) for name in ("loc", "scale", "action"))
         log_prob = -((action - loc) ** 2) / (2 * scale**2) - scale.log() - LOG_SQRT_2PI
         batch.set(self.key("action_log_prob"), log_prob.sum(-1))
@@ -167,10 +162,9 @@ def value_operator(network: nn.Module) -> ValueOperator:
 
 
 class DeterministicPolicy(nn.Module):
-    """The deterministic NNC: normalized observation [..., 6 | 11] -> mean thrust [..., 3] N, clipped to [-1, 1] N
-    (``clip=False``: raw); a team's (``num_deputies`` = M of its composition, else None): [..., M, n] -> each deputy's
-    [..., M, 3] N. ``composition``: the env it was trained in (an ``inspection.factory.Composition``);
-    ``config``: the run's resolved config; ``metadata``: the checkpoint's step count, iteration, path, ..."""
+    """The deterministic NNC: observation [..., 6 | 11] -> mean thrust [..., 3] N, clipped to [-1, 1] N (``clip=False``:
+    raw); a team's: [..., M, n] -> [..., M, 3] N; ValueError on another size. ``composition``: its training env;
+    ``config``, ``metadata``: its checkpoint's."""
 
     def __init__(self, network: nn.Module, composition: Composition, clip: bool = True,
                  config: Mapping | None = None, metadata: Mapping | None = None):
@@ -196,10 +190,8 @@ class DeterministicPolicy(nn.Module):
 
 
 def with_way(learner: Learner, learn) -> Learner:
-    """``learner`` (an ``inspection.ppo.Learner``, one deputy's or a team's) set up for ``learn.way``: ``env`` and
-    ``lagrangian`` (or no ``learn``) as it is; ``replace`` collecting through :class:`inspection.collect.Replace`;
-    ``layer`` with a :class:`SafetyLayer` of the env's own filter in its sampling and its loss. ``replace`` and
-    ``layer`` need the filter on the env's action path."""
+    """``learner`` set up for ``learn.way`` (``replace``: :class:`Replace`; ``layer``: a :class:`SafetyLayer`);
+    ValueError where those two find no filter on the env, or for another way."""
     if learn is None or learn.way in ("env", "lagrangian"):  # lagrangian: no filter; its cost critic is make_learner's
         return learner
     safety_filter = safety_filter_of(learner.env)

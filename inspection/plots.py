@@ -1,5 +1,4 @@
-"""The paper's figures, from recorded episodes (matplotlib ``Figure`` objects, no pyplot and no global backend
-change; each figure saved as PNG and PDF)."""
+"""The paper's figures from recorded episodes: matplotlib ``Figure`` objects (no pyplot, no backend change)."""
 
 from __future__ import annotations
 
@@ -17,7 +16,7 @@ from inspection.runs import atomic_write  # noqa: E402
 
 
 def save(figure: Figure, path_without_suffix: str | Path) -> list[Path]:
-    """Save ``figure`` as ``<path>.png`` and ``<path>.pdf``, each atomically; return both paths."""
+    """Save ``<path>.png`` and ``<path>.pdf``, each atomically; returns both paths."""
     base = Path(path_without_suffix)
     base.parent.mkdir(parents=True, exist_ok=True)
     paths = [base.with_suffix(".png"), base.with_suffix(".pdf")]
@@ -30,9 +29,8 @@ BORESIGHT_ARROWS = 20  # about this many boresight arrows along a path (one ever
 
 
 def draw_chief(ax, inspected: np.ndarray | None = None, weights: np.ndarray | None = None):
-    """The chief's sphere and its 99 points on a 3D axis, inspected points green, the others red; with ``weights``
-    [99] (a weighted task's) every point coloured by its weight (viridis), inspected ones larger: that scatter is
-    returned (its colorbar's mappable), else None."""
+    """The chief's sphere and 99 points (inspected green, others red) on a 3D axis; with ``weights`` [99]
+    coloured by weight and that scatter returned (a colorbar's mappable), else None."""
     u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
     r = CHIEF_RADIUS * 0.97
     ax.plot_surface(r * np.cos(u) * np.sin(v), r * np.sin(u) * np.sin(v), r * np.cos(v), color="0.8", alpha=0.3, linewidth=0)
@@ -47,7 +45,7 @@ def draw_chief(ax, inspected: np.ndarray | None = None, weights: np.ndarray | No
 
 
 def equal_3d(ax, xyz: np.ndarray) -> None:
-    """Equal x, y, z limits on the 3-D axes ``ax``, a cube around the points ``xyz`` [K, 3] m (at least the chief)."""
+    """Equal 3-D limits on ``ax``: a cube around ``xyz`` [K, 3] m and the chief."""
     center = (xyz.max(0) + xyz.min(0)) / 2
     half = max((xyz.max(0) - xyz.min(0)).max() / 2, CHIEF_RADIUS)
     for axis, c in zip("xyz", center):
@@ -56,8 +54,7 @@ def equal_3d(ax, xyz: np.ndarray) -> None:
 
 def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray | None = None,
                   weights: np.ndarray | None = None):
-    """Trajectories [T, 3] m in Hill's frame around the chief; ``positions`` maps a label to each. Returns
-    :func:`draw_chief`'s weighted scatter (None without ``weights``)."""
+    """``positions[label]`` [T, 3] m in Hill's frame around the chief; returns :func:`draw_chief`'s."""
     points = draw_chief(ax, inspected, weights)
     stacked = []
     for label, xyz in positions.items():
@@ -70,8 +67,7 @@ def trajectory_3d(ax, positions: Mapping[str, np.ndarray], inspected: np.ndarray
 
 
 def boresight_arrows(ax, position: np.ndarray, quaternion: np.ndarray, length: float):
-    """The camera's boresight R(q)·[1, 0, 0] (:func:`inspection.attitude.boresight`) as arrows of ``length`` m from
-    the path ``position`` [T, 3] m every k steps (about :data:`BORESIGHT_ARROWS` of them), q [T, 4]."""
+    """Boresight R(q)·[1, 0, 0] arrows (``length`` m) along ``position`` [T, 3] m, q [T, 4]."""
     every = max(1, len(position) // BORESIGHT_ARROWS)
     direction = boresight(torch.as_tensor(np.asarray(quaternion)[::every], dtype=torch.float64)).numpy()
     return ax.quiver(*np.asarray(position)[::every].T, *direction.T, length=length, normalize=True,
@@ -86,7 +82,7 @@ def _label_3d(ax) -> None:
 
 
 def safety_bands(ax, top: float, radius: float = COLLISION_RADIUS) -> None:
-    """The paper's distance-plot background: safe (green) above the collision radius, unsafe (red) below."""
+    """Safe (green) band above the collision radius, unsafe (red) below."""
     ax.axhspan(radius, top, color="tab:green", alpha=0.12, label="safe")
     ax.axhspan(0, radius, color="tab:red", alpha=0.12, label="unsafe")
     ax.axhline(radius, color="k", ls=":", label=f"collision radius {radius:g} m")
@@ -96,7 +92,7 @@ def safety_bands(ax, top: float, radius: float = COLLISION_RADIUS) -> None:
 
 
 def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], radius: float = COLLISION_RADIUS) -> None:
-    """Distance to the chief vs time with the safe (green) and unsafe (red) bands and the collision radius."""
+    """Distance to the chief vs time on :func:`safety_bands`."""
     safety_bands(ax, max(float(np.max(d)) for d in distances.values()) * 1.05, radius)
     for label, d in distances.items():
         ax.plot(time, d, lw=1, label=label)
@@ -106,10 +102,9 @@ def distance_axes(ax, time: np.ndarray, distances: Mapping[str, np.ndarray], rad
 
 
 def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
-    """The paper's per-experiment panel of one episode: ``time`` [T] s, ``position`` [T, 3] m, ``num_inspected`` [T],
-    each step's applied ``thrust`` [T - 1, 3] N and ``delta_v`` [T - 1] m/s, ``inspected`` [99] bool at the end;
-    optional ``sensed_position`` [T, 3] m, a weighted task's ``weights`` [99] (the points coloured by weight, a
-    colorbar) and a deputy with an attitude's ``quaternion`` [T, 4] (its boresight along the path)."""
+    """One episode's panel: ``time`` [T] s, ``position`` [T, 3] m, ``num_inspected`` [T], applied
+    ``thrust`` [T - 1, 3] N, ``delta_v`` [T - 1] m/s, ``inspected`` [99] bool; optional ``sensed_position`` [T, 3] m,
+    ``weights`` [99], ``quaternion`` [T, 4]."""
     time = np.asarray(episode["time"])
     figure = Figure(figsize=(13, 7.5))
     ax = figure.add_subplot(2, 3, (1, 4), projection="3d")
@@ -153,7 +148,7 @@ def episode_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure
 
 
 def metric_boxplots(groups: Mapping[str, Mapping[str, Sequence[float]]], metrics: Sequence[tuple[str, str]]) -> Figure:
-    """Box plots of per-run metric values across seeds: ``groups[label][metric]`` lists one value per run."""
+    """Box plots of ``groups[label][metric]``, one value per run."""
     figure = Figure(figsize=(3.2 * len(metrics), 3.4))
     axes = figure.subplots(1, len(metrics))
     for ax, (key, label) in zip(np.atleast_1d(axes), metrics):
@@ -166,8 +161,8 @@ def metric_boxplots(groups: Mapping[str, Mapping[str, Sequence[float]]], metrics
 
 
 def team_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
-    """A team episode (:func:`inspection.rollout.run_episodes`' record of a team). Left: each deputy's path (3D, Hill's frame; a dot at its start) around the chief. Right: the chief's 99
-    points on a map of azimuth and elevation, coloured by the deputy that saw each first (grey: never seen)."""
+    """A team episode record: each deputy's 3D path, and the points on an azimuth/elevation map coloured
+    by the deputy that saw each first (grey: none)."""
     figure = Figure(figsize=(11, 4.8))
     ax = figure.add_subplot(1, 2, 1, projection="3d")
     positions, first, points = episode["position"], episode["first_seen_by"], episode["points"]

@@ -1,6 +1,7 @@
-"""Populations: K members of ``inspection.train`` trained in one process (``train.population=K``; what a member is,
-what it shares and how it resumes: docs/training.md#populations-many-runs-in-one-process). A member is a run (an
-:class:`inspection.trainer.Recipe`) with its own folder; the job's state is ``<job>/checkpoints/population.pt``.
+"""Populations: K members of ``inspection.train`` trained in one process (``train.population=K``).
+
+Members are :class:`inspection.trainer.Recipe` runs; the job's state is ``<job>/checkpoints/population.pt``.
+Why: docs/training.md#populations-many-runs-in-one-process.
 """
 
 from __future__ import annotations
@@ -72,8 +73,7 @@ def member_configs(cfg: DictConfig) -> list[tuple[str, int, float | None, DictCo
 
 
 def validate(cfg: DictConfig) -> DictConfig:
-    """:func:`inspection.trainer.validate`, then every member's own config (a grid value out of its key's range is
-    named with the key)."""
+    """:func:`inspection.trainer.validate` and each member's; :class:`ConfigError` names the member."""
     cfg = single.validate(cfg)
     folders = {}
     for name, seed, value, member in member_configs(cfg):
@@ -103,7 +103,7 @@ def member_folder(cfg: DictConfig, run_dir: Path, name: str, seed: int, value: f
 # ------------------------------------------------------------------ the population
 @dataclasses.dataclass
 class Population:
-    """What a population trains and its checkpoint saves (the stacked counterpart of ``inspection.ppo.Learner``)."""
+    """The stacked counterpart of ``inspection.ppo.Learner``."""
     env: object
     actor: Stacked
     critic: Stacked
@@ -137,9 +137,8 @@ def _grid(cfg: DictConfig, key: str, K: int) -> torch.Tensor:
 
 def build(cfg: DictConfig, kind: type, device: torch.device, members: list[Member], choices: dict | None = None
           ) -> Population:
-    """Each member's networks as a separate run of its seed draws them (a :class:`inspection.trainer.Recipe` of
-    ``kind`` per member), stacked; one env of K × num_envs seeded with the first member's seed; the act3 Δv
-    curriculum per member."""
+    """Each member's networks as a separate run of its seed draws them, stacked; one env of K × num_envs seeded with
+    the first member's seed."""
     ppo, K = cfg.ppo, len(members)
     recipes = [kind(member.cfg, choices or {}) for member in members]
     nets = []
@@ -168,8 +167,7 @@ def in_group(group: str | None, *path: str) -> tuple:
 
 
 def advantages(population: Population, data) -> None:
-    """GAE(γ, λ) with each member's critic into ``data`` [K·E, T]: ``state_value``, ``advantage``,
-    ``value_target`` (a team's under its group; torchrl's ``GAE`` with ``average_gae=False``, as a separate run's)."""
+    """GAE(γ, λ) with each member's critic into ``data`` [K·E, T], as a separate run's."""
     group = population.recipe.group
     key = functools.partial(in_group, group)
     critic = MemberView(population.critic, 1 + (group is not None))
@@ -185,9 +183,8 @@ def advantages(population: Population, data) -> None:
 
 
 def update(population: Population, flat) -> dict[str, torch.Tensor]:
-    """``ppo.epochs`` passes of minibatch steps over ``flat`` [K, N] (member k's samples in row k, each member
-    its own minibatch order): :func:`inspection.ppo.ppo_loss` per member, per-member gradient clipping and
-    Adam. Returns each diagnostic's mean over the minibatches, [K] per key."""
+    """``ppo.epochs`` passes over ``flat`` [K, N] (member k's in row k, its own minibatch order), per-member
+    clipping and Adam; each diagnostic's mean, [K] per key."""
     ppo, K, recipe = population.settings, population.members, population.recipe
     batch = {name: flat.get(group_key(recipe.group, name)) for name in MINIBATCH_KEYS}
     rows = torch.arange(K, device=flat.device).unsqueeze(1)
@@ -209,8 +206,7 @@ def update(population: Population, flat) -> dict[str, torch.Tensor]:
 
 
 def stop_diverged(population: Population, means: dict, saved: tuple) -> list[int]:
-    """Members whose means are not finite: back to their weights and Adam state before the update, stopped.
-    Returns their indices (newly stopped)."""
+    """Stop the members newly not finite, at their weights and Adam state before the update; their indices."""
     finite = torch.stack([torch.isfinite(v) for v in means.values()]).all(0)
     newly = (~finite & population.alive).nonzero().flatten().tolist()
     if newly:
@@ -236,7 +232,7 @@ def update_kl_coeffs(population: Population, kl: torch.Tensor) -> None:
 
 # ------------------------------------------------------------------ checkpoints
 def member_state(population: Population, k: int, member: Member, run: single.Run, finished: bool) -> dict:
-    """Member k's checkpoint: what a separate run of its config writes (``inspection.trainer.write_checkpoint``)."""
+    """Member k's checkpoint, as a separate run of its config writes it."""
     return Checkpoint(
         **population.recipe.checkpoint_fields(population.env), state_dict=population.actor.member_state_dict(k),
         value=population.critic.member_state_dict(k), config=OmegaConf.to_container(member.cfg, resolve=True),
@@ -317,8 +313,7 @@ def restore(population: Population, checkpoint: dict) -> None:
 # ------------------------------------------------------------------ train
 def log_members(population: Population, writers: list, data, flat, means: dict, collect_s: float,
                 update_s: float) -> list[dict]:
-    """Each running member's iteration into its own TensorBoard run, as ``inspection.trainer.iteration`` logs a separate
-    run's (``perf/*``: the member's steps over the population's time). Returns the members' ended episodes."""
+    """Each running member's iteration into its own TensorBoard run, as a separate run's; its ended episodes."""
     E, T, recipe = population.envsper_member, data.shape[1], population.recipe
     episodes = []
     for k, writer in enumerate(writers):
@@ -335,7 +330,7 @@ def log_members(population: Population, writers: list, data, flat, means: dict, 
 
 
 def progress_fields(episodes: list[dict], means: dict, alive: torch.Tensor) -> dict:
-    """The progress line of a population: the running members' ended episodes pooled, their mean KL."""
+    """A population's progress fields: the running members' ended episodes pooled, their mean KL."""
     pooled = {key: torch.cat([e[key] for e, a in zip(episodes, alive.tolist()) if a]) for key in episodes[0]} \
         if alive.any() else {"reward": torch.zeros(0)}
     fields = single.progress_fields(pooled, {"kl": float(means["kl"][alive].mean()) if alive.any() else math.nan})
@@ -344,8 +339,7 @@ def progress_fields(episodes: list[dict], means: dict, alive: torch.Tensor) -> d
 
 def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None,
           kind: type = single.OneDeputy) -> dict:
-    """Train the population of a validated config, each member a run of ``kind`` (a
-    :class:`inspection.trainer.Recipe`: one deputy or a team), into ``run_dir`` (the job) and its members' folders."""
+    """Train a validated population, each member a run of ``kind`` (a Recipe), into ``run_dir``; returns a summary."""
     started = time.perf_counter()
     run = single.start(cfg, run_dir, choices)
     members = [Member(name, seed, value, member_cfg, member_folder(cfg, run_dir, name, seed, value))
@@ -409,9 +403,8 @@ def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choice
 
 def iteration(population: Population, run: single.Run, members, member_runs, writers, progress, data,
               collect_s: float) -> dict:
-    """Learn from one batch ``data`` [K·E, T] (member-major) collected in ``collect_s``: GAE, the update, members
-    that diverge stopped alone (their own checkpoint written), each member's log, KL coefficient and the progress
-    line. Returns the means ([K] per key)."""
+    """GAE, update, logging and KL step on ``data`` [K·E, T] (member-major), a diverged member stopped alone; the
+    means, [K] per key."""
     tick, K = time.perf_counter(), population.members
     advantages(population, data)
     flat = data.reshape(K, -1)
@@ -431,8 +424,7 @@ def iteration(population: Population, run: single.Run, members, member_runs, wri
 
 
 def final_evaluations(population: Population, members, member_runs, writers) -> list | None:
-    """Each running member's ``train.eval_episodes`` deterministic episodes into its own TensorBoard run (its
-    recipe's evaluation)."""
+    """Each running member's recipe evaluation into its own TensorBoard run (None: stopped), or None."""
     if member_runs[0].cfg.train.eval_episodes <= 0:
         return None
     results = []

@@ -1,5 +1,6 @@
-"""PPO's loss (:func:`ppo_loss`), its minibatch update (:func:`ppo_update`) and the :class:`Learner` they train, in
-plain tensors, for every training loop (docs/training.md, "PPO hyperparameters")."""
+"""PPO's loss, its minibatch update and the :class:`Learner` they train, in plain tensors, for every training loop.
+
+Semantics: docs/training.md#ppo-hyperparameters-table-2."""
 
 from __future__ import annotations
 
@@ -42,8 +43,8 @@ MINIBATCH_KEYS = ("observation", "action", "action_log_prob", "advantage", "valu
 
 
 def standardize(advantage: torch.Tensor, exclude_dims: tuple[int, ...] = ()) -> torch.Tensor:
-    """(A − mean) / std over every dim but ``exclude_dims`` (a team's deputy dim: each deputy's own), the std with
-    Bessel's correction and at least float32's resolution, as torchrl standardizes."""
+    """(A − mean) / std over every dim but ``exclude_dims`` (a team's deputies apart); the std Bessel-corrected and at
+    least float32's resolution, as torchrl's."""
     if not exclude_dims:
         mean, std = advantage.mean(), advantage.std()
     else:
@@ -56,17 +57,14 @@ def standardize(advantage: torch.Tensor, exclude_dims: tuple[int, ...] = ()) -> 
 def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict, ppo, kl_coeff,
              exclude_dims: tuple[int, ...] = (), members: bool = False, layer=None,
              cost: tuple[torch.nn.Module, float] | None = None) -> tuple[torch.Tensor, dict]:
-    """One minibatch's loss and diagnostics (docs/training.md, "PPO hyperparameters"): torchrl's ``ClipPPOLoss`` with
-    RLlib's clamped critic loss and analytic KL(π_old ‖ π) at ``kl_coeff``.
+    """One minibatch's (loss, diagnostics): ``ClipPPOLoss`` with RLlib's clamped critic loss and KL(π_old ‖ π) at
+    ``kl_coeff``.
 
     ``batch``: :data:`MINIBATCH_KEYS`, ``observation`` [N, (M,) n], ``action``, ``loc``, ``scale`` [N, (M,) 3],
     ``action_log_prob`` [N, (M)], ``advantage``, ``value_target``, ``state_value`` [N, (M,) 1]. ``members``: a
-    population's batch [K, N, ...]: per-member means [K], and ``kl_coeff``, ``ppo.clip_epsilon``,
-    ``ppo.entropy_coeff`` may be [K]. ``layer``: the ``layer`` way's ``networks.SafetyLayer`` (its keys in ``batch``).
-    ``cost``: the lagrangian way's cost critic and λ
-    (docs/training.md#the-lagrangian-way): the surrogate on (A_r − λ A_c) / (1 + λ) (A_c centred, as OmniSafe's
-    PPOLag; ``batch`` holds :data:`inspection.lagrangian.COST_KEYS`) and the cost critic's squared error
-    (``cost_critic``, weighted as the critic's)."""
+    population's batch [K, N, ...], means [K]; ``kl_coeff``, ``ppo.clip_epsilon``,
+    ``ppo.entropy_coeff`` may be [K]. ``layer``: the ``layer`` way's ``SafetyLayer`` (its keys in ``batch``).
+    ``cost``: the lagrangian way's (cost critic, λ), ``batch`` holding :data:`inspection.lagrangian.COST_KEYS`."""
     mean = (lambda x: x.flatten(1).mean(1)) if members else torch.mean
     loc, log_std = actor_net(batch["observation"]).chunk(2, -1)
     if layer is not None:
@@ -120,8 +118,8 @@ def ppo_loss(actor_net: torch.nn.Module, value_net: torch.nn.Module, batch: dict
 
 
 def ppo_update(flat, learner: Learner, ppo, group: str | None = None) -> dict[str, float]:
-    """``ppo.epochs`` passes of minibatch Adam over ``flat`` [batch] (advantages in it, inside ``group`` when given):
-    the means of the losses and diagnostics over the minibatches; :class:`TrainingDiverged` where one is not finite."""
+    """``ppo.epochs`` passes of minibatch Adam over ``flat`` [batch] (keys inside ``group`` when given): the means of
+    the losses and diagnostics; raises :class:`TrainingDiverged` where one is not finite."""
     layer = learner.layer
     keys = MINIBATCH_KEYS + (COST_KEYS if learner.lagrangian is not None else ()) + (layer.keys if layer else ())
     batch = {name: flat.get(group_key(group, name)) for name in keys}
@@ -152,8 +150,7 @@ class TrainingDiverged(ValueError):
 
 @dataclass
 class Learner:
-    """What PPO trains and a checkpoint saves: the env, the networks and their operators, GAE, Adam, and the counters
-    (the adaptive KL coefficient, env steps collected, iterations done)."""
+    """What PPO trains and a checkpoint saves: env, networks, operators, GAE, Adam, KL coefficient, counters."""
     env: TransformedEnv
     actor_net: torch.nn.Module
     value_net: torch.nn.Module
@@ -172,15 +169,13 @@ class Learner:
     lagrangian: Lagrangian | None = None  # learn=lagrangian: the cost critic, its GAE and λ
 
     def advantages(self, data) -> None:
-        """GAE into a batch ``data`` with the critic that collected it (the lagrangian way: the costs' too, then
-        λ's step)."""
+        """GAE into ``data`` with the critic that collected it (the lagrangian way: the costs' too, then λ's step)."""
         self.gae(data)
         if self.lagrangian is not None:
             self.lagrangian.advantages(data)
 
     def scalars(self, means: dict) -> dict:
-        """The lagrangian way's TensorBoard scalars of an iteration (λ, the costs, the cost critic's loss of the
-        update's ``means``); {} otherwise."""
+        """The lagrangian way's TensorBoard scalars by tag (``means``: the update's); {} otherwise."""
         if self.lagrangian is None:
             return {}
         return {**self.lagrangian.scalars, "loss/cost_critic": means["cost_critic"]}
@@ -195,10 +190,8 @@ class Learner:
 
 def make_learner(env, actor_net, value_net, actor, critic, ppo, keys: dict | None = None,
                  advantage_exclude_dims: tuple = (), group: str | None = None, learn=None) -> Learner:
-    """The :class:`Learner` of built networks; ``keys``: GAE's where not torchrl's defaults (a team's ``group``);
-    ``learn`` (conf/learn) with ``way: lagrangian``: a cost critic (the critic's copy, so no draw from torch's
-    generator) in the same Adam, and its :class:`inspection.lagrangian.Lagrangian`; the other ways:
-    :func:`inspection.networks.with_way`."""
+    """The :class:`Learner` of built networks; ``keys``: GAE's where not torchrl's defaults. ``learn.way=lagrangian``
+    copies the critic (no draw from torch's generator) as the cost critic."""
     gae = GAE(gamma=ppo.gamma, lmbda=ppo.gae_lambda, value_network=critic, average_gae=False)
     if keys:
         gae.set_keys(**keys)

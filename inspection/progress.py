@@ -1,6 +1,6 @@
-"""How a long job speaks: a bar in a terminal, else one :mod:`logging` line every ``every`` seconds and at the end
-(the console and a Hydra job's log file; README "Progress"), e.g.
-``train obs=all seed=0: 49152/200704 steps (24 %), 1.8e+03 steps/s, ETA 1 min 24 s; reward 5.75, n_p 61.5``."""
+"""How a long job speaks: a bar in a terminal, else one :mod:`logging` line every ``every`` seconds and at the end.
+
+E.g. ``train obs=all seed=0: 49152/200704 steps (24 %), 1.8e+03 steps/s, ETA 1 min 24 s; reward 5.75, n_p 61.5``."""
 
 from __future__ import annotations
 
@@ -12,8 +12,7 @@ import time
 from collections.abc import Callable
 
 def show_bar(setting) -> bool:
-    """Whether a ``progress`` setting shows a bar: ``true``/``false``, or ``auto``: in a terminal, not when ``CI``
-    is set or stderr is not a terminal (logs, pipes, batch jobs)."""
+    """Whether a ``progress`` setting (``True``, ``False``, ``"auto"``: stderr a terminal, ``CI`` unset) shows a bar."""
     if isinstance(setting, bool):
         return setting
     if setting != "auto":
@@ -24,7 +23,7 @@ def show_bar(setting) -> bool:
 
 
 def check_every(every) -> float:
-    """``progress_every`` as seconds (> 0, finite)."""
+    """``every`` as float seconds, > 0 and finite."""
     if isinstance(every, bool) or not isinstance(every, (int, float)) or not (0 < every < math.inf):
         raise ValueError(f"progress_every must be a number of seconds > 0, got {every!r}")
     return float(every)
@@ -41,8 +40,7 @@ def duration(seconds: float) -> str:
 
 
 class Progress:
-    """Progress of ``total`` units (steps, ticks, runs): ``update(n, **metrics)`` adds ``n`` done and replaces the
-    latest metrics shown; ``close()`` writes the last line. ``clock`` is for tests."""
+    """Progress of ``total`` units: ``update(n, **metrics)`` adds ``n`` done, ``close()`` writes the last line."""
 
     def __init__(self, total: int, description: str, *, unit: str = "step", setting=True, every: float = 30.0,
                  initial: int = 0, logger: logging.Logger | None = None, clock: Callable[[], float] = time.monotonic):
@@ -78,7 +76,7 @@ class Progress:
             self.logger.info(self.line(now))
 
     def line(self, now: float | None = None) -> str:
-        """The plain line: done/total, percent, rate, ETA and the latest metrics."""
+        """The plain line: done/total, percent, rate, ETA, metrics."""
         now = self.clock() if now is None else now
         elapsed = max(now - self.start, 1e-9)
         rate = (self.done - self.started_at) / elapsed

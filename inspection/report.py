@@ -1,11 +1,7 @@
-"""The reproduction's report (docs/reproduce.md): ``<root>/report.md`` and ``report.json`` from the files the
-stages wrote, figures in ``<root>/figures``, learning curves in TensorBoard under ``<root>/tensorboard``.
+"""The reproduction's report: ``<root>/report.md``, ``report.json``, ``figures/``, TensorBoard in ``tensorboard/``.
 
-Recomputed from the per-episode files (``<run>/evaluation/episodes.csv``), the training event files and the lab's
-``summary.json``, never from another table: Table 3 of the selected NNCs (mean ± population std), per variant and
-RTA mode the IQM across seeds with a 95 % stratified-bootstrap interval (:data:`BOOTSTRAP_REPS` resamples, fixed
-seed), learning curves (mean over seeds, 95 % bootstrap band), the lab's nine runs and the team table
-(docs/reproduce.md#the-report).
+Recomputed from ``<run>/evaluation/episodes.csv``, training events and the lab's ``summary.json``; intervals of
+:data:`BOOTSTRAP_REPS` resamples, fixed seed. Why: docs/reproduce.md#the-report.
 """
 
 from __future__ import annotations
@@ -37,8 +33,7 @@ TASK_METRICS = (("return", "return"), ("num_inspected", "n_p"), ("inspected_weig
 
 
 def report_metrics(episode: Mapping) -> tuple[tuple[str, str], ...]:
-    """The across-seed columns of a run, from one of its episodes: :data:`METRICS` for the paper task's, else
-    :data:`TASK_METRICS` (those it has)."""
+    """A run's across-seed columns: :data:`METRICS` for the paper task, else its :data:`TASK_METRICS`."""
     return METRICS if row_metrics(episode) is RUN_METRICS else tuple(m for m in TASK_METRICS if m[0] in episode)
 BOOTSTRAP_REPS = 10000
 BOOTSTRAP_SEED = 0
@@ -56,7 +51,7 @@ def read_episodes(run: Path) -> list[dict]:
 
 
 def run_means(runs: Mapping[str, Sequence[dict]], rta: str, metrics=METRICS) -> dict[str, dict[str, float]]:
-    """Per run: the mean of each of ``metrics`` over its episodes with the RTA ``rta``."""
+    """Per run: each of ``metrics``' mean over its episodes with RTA ``rta``."""
     out = {}
     for name, episodes in runs.items():
         rows = [e for e in episodes if e["rta"] == rta]
@@ -66,8 +61,7 @@ def run_means(runs: Mapping[str, Sequence[dict]], rta: str, metrics=METRICS) -> 
 
 
 def iqm_with_interval(scores: np.ndarray, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED) -> np.ndarray:
-    """Per column of per-run scores [runs, metrics]: the IQM and its 95 % stratified-bootstrap percentile
-    interval (rliable; runs resampled with replacement), as [3, metrics] rows (iqm, low, high)."""
+    """Scores [runs, metrics] -> [3, metrics] (IQM, low, high): 95 % stratified-bootstrap interval."""
     import logging
     import warnings
 
@@ -119,8 +113,7 @@ def read_curves(run: Path, tags: Sequence[str]) -> dict[str, tuple[np.ndarray, n
 
 def band_over_seeds(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = CURVE_POINTS,
                     reps: int = 2000, seed: int = BOOTSTRAP_SEED) -> dict[str, np.ndarray]:
-    """Curves of several runs on a common grid of steps (from the latest first step to the earliest last
-    step): ``step``, ``mean`` over runs, ``low``/``high`` the 95 % bootstrap interval of that mean."""
+    """Runs' curves on a common step grid: ``step``, ``mean``, ``low``/``high`` (95 % bootstrap)."""
     curves = [c for c in curves if len(c[0])]
     if not curves:
         return {}
@@ -135,7 +128,7 @@ def band_over_seeds(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int
 
 
 def metric_bands(runs: Sequence[Path]) -> dict[str, dict[str, np.ndarray]]:
-    """Per metric of :data:`METRICS` that the runs logged: :func:`band_over_seeds` of their training curves."""
+    """:func:`band_over_seeds` of each logged metric of :data:`METRICS`."""
     per_run = [read_curves(run, [f"episode/{key}" for key, _ in METRICS]) for run in runs]
     return {key: band for key, _ in METRICS
             if (band := band_over_seeds([c[f"episode/{key}"] for c in per_run if f"episode/{key}" in c]))}
@@ -144,7 +137,7 @@ def metric_bands(runs: Sequence[Path]) -> dict[str, dict[str, np.ndarray]]:
 # -------------------------------------------------------------------- figures
 def learning_figure(bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]], prefix: str = "obs ",
                     title: str = "training episodes: mean over seeds, 95 % bootstrap band of the mean") -> Figure:
-    """bands[variant][metric] -> the mean and band over seeds vs env steps, one panel per metric."""
+    """bands[variant][metric] -> figure of mean and band vs env steps."""
     figure = Figure(figsize=(12, 7.5))
     axes = figure.subplots(2, 2).ravel()
     for ax, (key, label) in zip(axes, METRICS):
@@ -164,7 +157,7 @@ def learning_figure(bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]],
 
 
 def interval_figure(stats: Mapping[str, Mapping[str, Mapping[str, float]]], metrics=METRICS) -> Figure:
-    """stats[row label][metric] -> IQM with its interval, one panel per metric (rliable's interval plot)."""
+    """stats[row label][metric] -> figure of IQM with interval."""
     labels = list(stats)
     figure = Figure(figsize=(3.3 * len(metrics), 0.55 * len(labels) + 1.6))
     axes = figure.subplots(1, len(metrics))
@@ -181,8 +174,8 @@ def interval_figure(stats: Mapping[str, Mapping[str, Mapping[str, float]]], metr
 
 
 def write_learning_tensorboard(folder: Path, bands: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]) -> None:
-    """One TensorBoard run per variant (``<folder>/obs-<variant>``): ``learning/<metric>/{mean, low, high}``
-    per env step, and a custom-scalars margin chart per metric (the band drawn around the mean)."""
+    """One TensorBoard run per variant, ``learning/<metric>/{mean, low, high}`` per env step,
+    and a margin chart per metric."""
     from torch.utils.tensorboard import SummaryWriter
 
     layout = {"reproduction: learning curves (mean over seeds, 95 % bootstrap band)": {
@@ -213,8 +206,8 @@ def _interval(s: Mapping[str, float], percent: bool = False) -> str:
 
 
 def evaluation_setting(metrics: Mapping) -> str:
-    """What one run was evaluated in, in words, from its ``evaluation/metrics.json``: the env (the paper's when its
-    keywords are ``conf/env/paper.yaml``'s, episode length aside), the lab noise, the seed and the RTA modes."""
+    """What a run was evaluated in, in words, from ``evaluation/metrics.json``: env (the paper's if
+    ``conf/env/paper.yaml``'s keywords, episode length aside), lab noise, seed, RTA modes."""
     env, noise = metrics.get("env_eval") or {}, metrics.get("lab_noise_eval")
     paper = composed_group("env", "paper")
     # a keyword it lacks is InspectionEnv's default, which is the paper's
@@ -251,11 +244,8 @@ def _stage_times(root: Path) -> dict[str, float]:
 
 def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: int = BOOTSTRAP_REPS,
                  study=None) -> Path:
-    """Write ``<root>/report.md`` (+ ``report.json``, figures, TensorBoard) from the stages' files.
-    ``cfg``: the reproduction's config (its scale is named in the report; with ``scale.teams`` the team table is
-    added, and with ``observations: []`` it is all); ``bootstrap_reps``: resamples of the across-seed intervals;
-    ``study``: the learning study's section in place of Table 3 (:mod:`inspection.study`, given by the caller
-    above this floor)."""
+    """Write ``<root>/report.md`` (+ ``report.json``, figures, TensorBoard); returns its path. ``cfg``: the
+    reproduction's config; ``study``: :mod:`inspection.study`, its section replacing Table 3 with ``scale.ways``."""
     root = Path(root)
     data: dict = {"root": str(root), "written": time.strftime("%Y-%m-%d %H:%M:%S"), "stage_wall_s": _stage_times(root),
                   "bootstrap_reps": bootstrap_reps}
@@ -280,8 +270,6 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
 
 
 def _single_deputy(root: Path, data: dict) -> None:
-    """The single deputy's parts of the report into ``data``: the evaluation settings, Table 3, the across-seed
-    statistics, the learning curves (figures, TensorBoard) and the lab."""
     evaluation = root / "train" / "evaluation"
     selected_file = evaluation / "selected.yaml"
     if not selected_file.is_file():
@@ -406,7 +394,6 @@ def _markdown(root: Path, data: dict, study=None) -> str:
 
 
 def _single_markdown(root: Path, data: dict) -> list[str]:
-    """The single deputy's sections: Table 3, across seeds, the learning curves and the lab."""
     stats, table3, lab_rows = data["across_seeds"], data["table3"], data["lab"]
     paper = [row for row in table3 if "columns" not in row]
     if paper or not table3:
@@ -467,7 +454,7 @@ def _single_markdown(root: Path, data: dict) -> list[str]:
 # -------------------------------------------------------------------- curves of chosen runs
 def curves_main(argv: Sequence[str] | None = None) -> Path:
     """``python -m inspection.report --run LABEL=FOLDER ... --out FIGURE``: the training curves of chosen runs
-    (a folder with several runs under it: their mean and band), one line per label."""
+    (a folder holding several runs: their mean and band)."""
     import argparse
 
     from inspection.checkpoint import find_runs

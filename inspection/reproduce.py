@@ -1,8 +1,7 @@
-"""The paper by one command, a Hydra entry point: ``python -m inspection.reproduce scale=smoke|fast|paper|team_smoke``
-(docs/reproduce.md). Four stages into ``root``: ``train`` (:func:`train_command`, :func:`team_command`),
-``evaluate``, ``lab`` and ``report`` (:func:`inspection.report.write_report`), each stamped in
-``<root>/stages/<stage>.json`` (:class:`StageClock`); what is redone after a stop:
-docs/reproduce.md#going-on-after-a-stop.
+"""The paper by one command, a Hydra entry point: ``python -m inspection.reproduce scale=smoke|fast|paper|team_smoke``.
+
+Stages ``train``, ``evaluate``, ``lab``, ``report`` into ``root``, stamped in ``<root>/stages/<stage>.json``.
+Why: docs/reproduce.md.
 """
 
 from __future__ import annotations
@@ -42,15 +41,14 @@ class ReproduceError(ValueError):
 
 
 def validate(cfg: DictConfig) -> DictConfig:
-    """Every check that can fail before any stage starts (:class:`inspection.schema.ReproduceConfig`), naming
-    the value and what is allowed; returns the checked config."""
+    """The config checked against :class:`inspection.schema.ReproduceConfig`, before any stage."""
     cfg = schema.checked(cfg, schema.ReproduceConfig)
     task_of(cfg)  # an env group no file has: one line now
     return cfg
 
 
 def task_of(cfg: DictConfig) -> str:
-    """The task the scale trains: its env group's ``task`` (docs/tasks.md; the paper's is ``inspection``)."""
+    """The scale's task (its env group's ``task``); :class:`ReproduceError` for an unknown env."""
     try:
         return runs.composed_group("env", cfg.scale.train.env).get("task", "inspection")
     except ValueError:
@@ -70,16 +68,15 @@ def read_stamp(root: Path, stage: str) -> dict | None:
 
 
 def write_stamp(root: Path, stage: str, inputs: dict, outcome: dict, wall_s: float, total_wall_s: float) -> None:
-    """``<root>/stages/<stage>.json`` (atomic): what the stage was computed from, what it made, its wall time
-    in this launch and summed over the launches with the same inputs (a resumed training)."""
+    """Write ``<root>/stages/<stage>.json`` atomically; ``wall_s`` this launch's, ``total_wall_s`` all of them."""
     path = _stamp_path(root, stage)
     runs.atomic_text(path, json.dumps({"inputs": inputs, "outcome": outcome, "wall_s": wall_s, "total_wall_s": total_wall_s,
                                   "finished": time.strftime("%Y-%m-%d %H:%M:%S")}, indent=2) + "\n")
 
 
 class StageClock:
-    """A stage's wall time summed over launches with the same inputs; a killed one counts up to its last tick of
-    ``<stage>.running.json`` (every ``tick_s``). :meth:`finish` removes the record (docs/reproduce.md)."""
+    """A stage's wall time in s summed over launches with the same inputs, ticked into
+    ``<stage>.running.json``."""
 
     tick_s = 5.0
 
@@ -117,14 +114,14 @@ class StageClock:
                 self._write()
 
     def stop(self) -> None:
-        """Stop the ticks, leaving the running record up to date (what a relaunch adds)."""
+        """Stop the ticks, the running record up to date."""
         self._stop.set()
         self._thread.join()
         with contextlib.suppress(OSError):
             self._write()
 
     def finish(self) -> tuple[float, float]:
-        """Stop; returns (this launch's wall time, the total over launches) and removes the running record."""
+        """Stop, remove the running record; returns (this launch's wall s, total)."""
         self.stop()
         wall = self.launch_s
         self.path.unlink(missing_ok=True)
@@ -140,7 +137,7 @@ def _digests(runs: list[Path]) -> dict[str, str]:
 
 
 def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
-    """The run folders the train stage makes, in its order (the learning study's: per obs × way × seed)."""
+    """The train stage's run folders, in its order."""
     if cfg.scale.ways:
         return [root / "train" / f"obs-{obs}_way-{way}_seed-{seed}" for obs in variants(cfg)
                 for way in cfg.scale.ways for seed in range(cfg.seeds)]
@@ -148,12 +145,12 @@ def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
 
 
 def variants(cfg: DictConfig) -> list[str]:
-    """The observation variants as the scale's task names them (its runs' folders): ``all``, ``weighted_all``, ..."""
+    """The observation variants as the task names them: ``all``, ``weighted_all``, ..."""
     return [task_variant(task_of(cfg), obs) for obs in cfg.observations]
 
 
 def team_runs(root: Path, cfg: DictConfig, sizes=None) -> list[Path]:
-    """The team runs' folders ``<root>/teams/team-<M>_seed-<seed>`` (of ``sizes``, default the scale's)."""
+    """``<root>/teams/team-<M>_seed-<seed>`` for ``sizes`` (default the scale's)."""
     sizes = cfg.scale.teams.sizes if sizes is None else sizes
     return [root / "teams" / f"team-{size}_seed-{seed}" for size in sizes for seed in range(cfg.seeds)]
 
@@ -177,15 +174,15 @@ _GUARD = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN);
 
 
 def _in_group(group: int) -> dict:
-    """``Popen`` keywords that start the child in process group ``group`` (0: a new one it leads)."""
+    """``Popen`` keywords for process group ``group`` (0: a new one)."""
     if sys.version_info >= (3, 11):
         return {"process_group": group}  # set by the C fork code: no Python runs between fork and exec
     return {"preexec_fn": lambda: os.setpgid(0, group)}
 
 
 def launch(command: list[str]) -> None:
-    """Run a child entry point with our stdout/stderr in a process group that a guard kills when we end (even by
-    ``kill -9``), so no training outlives us holding the run folders (:class:`inspection.runs.RunInUse`)."""
+    """Run a child entry point in a process group a guard kills when we end (even by ``kill -9``); raises
+    :class:`inspection.runs.Stopped` on a stop, ``RuntimeError`` on a failure."""
     log.info("running: %s", " ".join(command))
     guard = subprocess.Popen([sys.executable, "-c", _GUARD], stdin=subprocess.PIPE, **_in_group(0))
     try:
@@ -215,21 +212,20 @@ def launch(command: list[str]) -> None:
 
 
 def separate_runs_exist(root: Path, cfg: DictConfig) -> bool:
-    """Whether an earlier launch trained the runs as separate jobs (run checkpoints, no population's)."""
+    """Whether an earlier launch trained separate runs (checkpoints, no population's)."""
     populations = list((root / "train").glob(f"population_obs-*/checkpoints/{POPULATION_NAME}"))
     return not populations and any((run / "checkpoints" / CHECKPOINT_NAME).is_file() for run in training_runs(root, cfg))
 
 
 def population_layout(cfg: DictConfig) -> tuple[int, list[int]]:
-    """(members per population, each population's first seed): the seeds 0..N-1 in equal populations of the
-    largest size that divides N and is at most ``scale.train.population_size`` (all N when it is unset)."""
+    """(members per population, first seeds): docs/reproduce.md#scales."""
     cap = min(cfg.scale.train.population_size or cfg.seeds, cfg.seeds)
     size = max(d for d in range(1, cap + 1) if cfg.seeds % d == 0)
     return size, list(range(0, cfg.seeds, size))
 
 
 def population_jobs(cfg: DictConfig) -> list[str]:
-    """The population jobs' folders under ``<root>/train``: one per variant, or one per variant and first seed."""
+    """The population jobs' folder names under ``<root>/train``."""
     size, firsts = population_layout(cfg)
     if size == cfg.seeds:
         return [f"population_obs-{obs}" for obs in variants(cfg)]
@@ -237,16 +233,13 @@ def population_jobs(cfg: DictConfig) -> list[str]:
 
 
 def uses_populations(root: Path, cfg: DictConfig) -> bool:
-    """``scale.train.population``: the seeds of each observation variant as populations (inspection.population,
-    :func:`population_layout`) when they hold two members or more, unless an earlier launch trained separate
-    runs here (those go on as they are)."""
+    """Whether the seeds train as populations (and no earlier separate runs)."""
     return (bool(cfg.scale.train.population) and population_layout(cfg)[0] > 1 and not cfg.scale.ways
             and not separate_runs_exist(root, cfg))
 
 
 def train_command(root: Path, cfg: DictConfig) -> list[str]:
-    """The training sweep: over obs × seeds as separate jobs, or over obs (× first seeds) with populations of the
-    seeds, whose members go into the same ``<root>/train/obs-<variant>_seed-<seed>`` folders."""
+    """The training sweep (jobs or populations) into ``<root>/train/obs-<variant>_seed-<seed>``."""
     if uses_populations(root, cfg):
         size, firsts = population_layout(cfg)
         subdir = "population_obs-${obs.variant}" + ("" if size == cfg.seeds else "_seed-${seed}")
@@ -258,9 +251,7 @@ def train_command(root: Path, cfg: DictConfig) -> list[str]:
 
 
 def study_commands(root: Path, cfg: DictConfig) -> list[list[str]]:
-    """The learning study's trainings (``scale.ways``): obs × way × seeds as separate jobs into
-    ``<root>/train/obs-<obs>_way-<way>_seed-<seed>``, a sweep per filter in training (``lagrangian`` without it,
-    the others with it), every run with the env's costs on so that its violations are logged."""
+    """The learning study's sweeps, one per learner and filter (docs/reproduce.md#the-learning-study)."""
     from inspection.study import filter_in_training, learner_and_way
 
     sweeps: dict[tuple[str, str], list[str]] = {}  # (learner, filter) -> its ways: PPO's in one sweep per filter
@@ -279,8 +270,7 @@ def study_commands(root: Path, cfg: DictConfig) -> list[list[str]]:
 
 
 def _training(cfg: DictConfig, head: list[str], sweep_dir: Path, tail: list[str]) -> list[str]:
-    """``inspection.train -m <head>`` with the scale's preset, env, budget and launcher into ``sweep_dir``, each job
-    going on from its checkpoint (``train.resume=auto``), then ``tail`` and the overrides."""
+    """``inspection.train -m <head>`` with the scale's settings into ``sweep_dir``, then ``tail``."""
     train = cfg.scale.train
     return python_module(
         "inspection.train", "-m", *head, f"ppo={train.ppo}", f"env={train.env}",
@@ -327,8 +317,7 @@ def stage_train(root: Path, cfg: DictConfig) -> dict:
 
 
 def team_command(root: Path, cfg: DictConfig, sizes) -> list[str]:
-    """The team trainings: ``team=<M>`` over ``sizes`` × the seeds, one job each, as the single deputy's
-    (:func:`_training`; the budget in team steps): a team is a setting of the single deputy's training."""
+    """``team=<M>`` over ``sizes`` × seeds into ``<root>/teams``."""
     return _training(cfg, [f"+obs={cfg.scale.teams.obs}", f"team={','.join(map(str, sizes))}", f"seed=range(0,{cfg.seeds})"],
                      root / "teams", ["hydra.sweep.subdir=team-${team.num_deputies}_seed-${seed}"])
 
@@ -359,7 +348,7 @@ def stage_evaluate(root: Path, cfg: DictConfig) -> dict:
 
 
 def _filter_spec(cfg: DictConfig, team: bool = False) -> dict:
-    """The RTA-on filter of the evaluation: one deputy's inside the hold of ``scale.filter_dt`` when set."""
+    """The evaluation's RTA-on filter spec."""
     from inspection.evaluate import SAFETY_FILTER
 
     hold = cfg.scale.filter_dt is not None and not team
@@ -367,7 +356,7 @@ def _filter_spec(cfg: DictConfig, team: bool = False) -> dict:
 
 
 def evaluated(root: Path, cfg: DictConfig) -> bool:
-    """Whether the evaluation's results are there: the shipped NNCs, the team table (of what the scale trains)."""
+    """Whether the shipped NNCs and team table are there."""
     return ((not cfg.observations or (root / "policies" / "selected.yaml").is_file())
             and (not cfg.scale.teams.sizes or (root / "teams" / "team_evaluation" / "team_table.md").is_file()))
 
@@ -383,7 +372,7 @@ def lab_command(root: Path, cfg: DictConfig, experiments) -> list[str]:
 
 
 def stage_lab(root: Path, cfg: DictConfig, redo: bool) -> dict:
-    """The nine runs; with ``redo`` false, only the experiments without a summary (killed before the end)."""
+    """Fly the experiments (``redo`` false: only those without a ``summary.json``)."""
     todo = [e for e in EXPERIMENTS if redo or not (root / "lab" / f"experiment-{e}" / "summary.json").is_file()]
     if todo:
         launch(lab_command(root, cfg, todo))
@@ -391,7 +380,7 @@ def stage_lab(root: Path, cfg: DictConfig, redo: bool) -> dict:
 
 
 def stage_inputs(root: Path, cfg: DictConfig, stage: str) -> dict:
-    """What a stage is computed from (its stamp's ``inputs``): a relaunch with the same ones goes on from it."""
+    """A stage's stamp ``inputs``: a relaunch with the same goes on from it."""
     teams = cfg.scale.teams.sizes  # none: the single deputy's inputs alone (the stamps of a scale without teams hold)
     if stage == "train":
         return {"command": [c[3:] for c in study_commands(root, cfg)] if cfg.scale.ways else train_command(root, cfg)[3:],
@@ -412,7 +401,7 @@ def stage_inputs(root: Path, cfg: DictConfig, stage: str) -> dict:
 
 
 def reproduce(cfg: DictConfig) -> Path:
-    """Run the configured stages; return the report's path (or the root when no report was asked for)."""
+    """Run the configured stages; returns the report's path (the root without a report)."""
     cfg = validate(cfg)
     root = Path(cfg.root).resolve()
     # the lab flies the paper task's shipped NNCs (obs none, all) in its translational experiments: none without them,

@@ -1,5 +1,6 @@
-"""Results files: JSON written atomically by the command that measured it, stamped with the commit, the date, the
-machine and the command line (README "Results")."""
+"""Results files: JSON written atomically, stamped with the commit, date, machine and command line.
+
+README.md#results."""
 
 from __future__ import annotations
 
@@ -20,8 +21,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def git_state() -> dict:
-    """``commit`` of the checkout and ``modified``: the tracked files that differ from it (``unknown`` without git,
-    e.g. from an installed wheel)."""
+    """``commit`` of the checkout and ``modified`` tracked files (``unknown`` without git)."""
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
                                 check=True).stdout.strip()
@@ -33,7 +33,7 @@ def git_state() -> dict:
 
 
 def stamp() -> dict:
-    """Where a number came from: commit, UTC date, machine and the command line."""
+    """Where a number came from: commit, UTC date, machine, command line."""
     return {
         **git_state(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -53,13 +53,13 @@ def write_results(path: str | Path, data: dict) -> Path:
 
 
 def synchronize() -> None:
-    """Wait for the GPU's queued work, when CUDA is in use, so that a clock read after it counts that work."""
+    """Wait for the GPU's queued work when CUDA is in use (before a clock read)."""
     if torch.cuda.is_initialized():
         torch.cuda.synchronize()
 
 
 def best_time(fn, repeats: int) -> float:
-    """The fastest of ``repeats`` calls of ``fn`` in s (GPU work included), after one warm-up call."""
+    """The fastest of ``repeats`` calls of ``fn``, s (GPU work included), after a warm-up call."""
     fn()
     times = []
     for _ in range(repeats):

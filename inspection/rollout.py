@@ -1,8 +1,6 @@
-"""Deterministic episodes of a policy in an env of one deputy or a team, and their metrics
-(docs/observations_and_reward.md, docs/teams.md).
+"""Deterministic episodes of a policy in an env of one deputy or a team, and their metrics.
 
-:func:`run_episodes` serves train (its end-of-training evaluation), evaluate and the tests, for any M; every
-per-episode metric comes from :func:`episode_metrics`, and :func:`summarize` gives means and stds.
+Metric definitions: docs/observations_and_reward.md#episode-metrics, docs/teams.md.
 """
 
 from __future__ import annotations
@@ -29,8 +27,8 @@ WEIGHTED_END_KEYS = ("inspected_weight",)  # the weighted task's W (docs/tasks.m
 
 
 def constraint_violated(position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
-    """[...] bool: the state breaks one of the filter's safety constraints (docs/filter.md), themselves and not
-    their barriers: ‖p‖ < r_c, ‖p‖ > r_max, ‖v‖ > ν0 + ν1‖p‖ or |v_i| > v_max, for position, velocity [..., 3]."""
+    """position, velocity [..., 3] -> [...] bool: ‖p‖ < r_c, ‖p‖ > r_max, ‖v‖ > ν0 + ν1‖p‖ or some
+    |v_i| > v_max (the constraints, not their barriers)."""
     distance, speed = position.norm(dim=-1), velocity.norm(dim=-1)
     return ((distance < COLLISION_RADIUS) | (distance > MAX_DISTANCE) | (speed > NU0 + NU1 * distance)
             | (velocity.abs() > V_MAX).any(-1))
@@ -45,18 +43,16 @@ PAPER_TABLE_3 = {  # docs/training.md: mean, std of n_p, ΔV, success (%), rewar
 
 
 def paper_reward(num_inspected, delta_v):
-    """The paper's episode reward, 0.1 n_p - 0.1 ΔV (Table 3's column), of tensors, arrays or numbers."""
+    """0.1 n_p − 0.1 ΔV of tensors, arrays or numbers."""
     return 0.1 * num_inspected - 0.1 * delta_v
 
 
 def episode_metrics(end: Mapping) -> dict[str, torch.Tensor]:
-    """The per-episode metrics of n episodes from what they ended with (``END_KEYS``, or a team's ``TEAM_END_KEYS``,
-    read by key from a mapping or a tensordict), float64: ``num_inspected``, ``delta_v`` (m/s; a team's: the sum
-    over deputies), ``success``, ``reward`` (the paper's), ``return`` (the env's own reward sum, different only
-    with the act3 reward; a team's: the mean over deputies), ``crash``, ``out_of_bounds``, ``length`` (steps),
-    each [n]; the weighted task's also [n] ``inspected_weight`` (W at the end); a team's also [n] ``deputy_collision``, ``steps_to_success`` (the length of a successful episode,
-    NaN otherwise), ``min_chief_distance``, ``min_pair_distance`` (m, +inf for one deputy) and [n, M]
-    ``deputy_delta_v`` (each deputy's ΔV, m/s)."""
+    """Per-episode metrics, float64 [n], from the ``END_KEYS`` (a team's ``TEAM_END_KEYS``) of a mapping or
+    tensordict: ``num_inspected``, ``delta_v`` m/s (a team's: summed over deputies), ``success``, ``reward`` (the
+    paper's), ``return`` (the env's reward sum; a team's: mean over deputies), ``crash``, ``out_of_bounds``, ``length``
+    (steps); weighted: ``inspected_weight``; a team's also ``deputy_collision``, ``steps_to_success`` (NaN if not a
+    success), ``min_chief_distance``, ``min_pair_distance`` m (+inf for one deputy), ``deputy_delta_v`` [n, M] m/s."""
     team = "deputy_collision" in end.keys()
     n = end["step_count"].shape[0]
     value = {k: end[k].reshape(end[k].shape[:2] if isinstance(k, tuple) else n).double()  # [n, M] or [n]
@@ -79,8 +75,7 @@ def episode_metrics(end: Mapping) -> dict[str, torch.Tensor]:
 
 
 def act(policy: Callable, td, team: bool):
-    """``td`` with the policy's action: a tensordict module (a torchrl actor) writes it itself; any other callable
-    maps the observation (a team's ``("deputies", "observation")``) to the action."""
+    """``td`` with the action: a tensordict module writes it, another callable maps the observation to it."""
     if isinstance(policy, TensorDictModuleBase):
         return policy(td)
     key = (lambda k: (GROUP, k)) if team else (lambda k: k)
@@ -90,20 +85,16 @@ def act(policy: Callable, td, team: bool):
 @torch.no_grad()
 def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
                  on_step: Callable[[], object] | None = None) -> tuple[dict[str, torch.Tensor], list[dict]]:
-    """One deterministic episode in each of the env's B sub-envs (deputies or teams, possibly transformed); record
-    the first ``record`` of them; ``on_step()`` after every step (a progress line's count). ``policy``: see :func:`act`.
+    """One deterministic episode in each of the env's B sub-envs, the first ``record`` recorded;
+    ``on_step()`` after every step.
 
-    Returns per-episode metrics, each [B] (a team's ``deputy_delta_v`` [B, M]): :func:`episode_metrics`, one
-    deputy's ``min_distance`` (m) and ``max_speed`` (m/s), and ``rta_intervention_rate`` (the share of
-    deputy-steps where the safety filter intervened) and ``rta_infeasible`` (steps with an infeasible QP), zero
-    without a filter, and for a task other than the paper's (whose files keep their keys) or with the env's costs on
-    ``violations`` (steps ending in a state that breaks a safety constraint, :func:`constraint_violated`), each a
-    float64 tensor; and the recorded episodes as numpy arrays: ``time`` [T+1] s,
-    ``position`` and ``velocity`` [T+1, (M,) 3], ``thrust`` [T, (M,) 3] (applied) and ``delta_v`` [T, (M)], step
-    t's, held from time t·dt to (t + 1)·dt, ``num_inspected`` [T+1], ``inspected`` [99] at the end, a team's also
-    ``first_seen_by`` [99] (−1: never seen) and ``points`` [99, 3] m, a weighted task's ``weights`` [99] and a
-    deputy with an attitude's ``quaternion`` [T+1, 4].
-    """
+    Returns (metrics, recorded). metrics, float64 [B] (``deputy_delta_v`` [B, M]): :func:`episode_metrics`, one
+    deputy's ``min_distance`` m and ``max_speed`` m/s, ``rta_intervention_rate`` (share of deputy-steps changed) and
+    ``rta_infeasible`` (steps), 0 without a filter; ``violations`` (steps ending in :func:`constraint_violated`) with
+    costs on or another task than the paper's. recorded, numpy: ``time`` [T+1] s, ``position``, ``velocity``
+    [T+1, (M,) 3], applied ``thrust`` [T, (M,) 3] N and ``delta_v`` [T, (M)] (step t's, held over [t·dt, (t+1)·dt)),
+    ``num_inspected`` [T+1], ``inspected`` [99]; a team's ``first_seen_by`` [99] (−1: never), ``points`` [99, 3] m;
+    weighted: ``weights`` [99]; with attitude: ``quaternion`` [T+1, 4]."""
     td = env.reset()
     B = td.batch_size[0]
     base = env.base_env if hasattr(env, "base_env") else env
@@ -191,12 +182,12 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
 
 
 def evaluate(policy: Callable, env: EnvBase) -> dict[str, torch.Tensor]:
-    """The per-episode metrics of :func:`run_episodes`, nothing recorded."""
+    """:func:`run_episodes`' metrics, nothing recorded."""
     return run_episodes(policy, env)[0]
 
 
 def summarize(metrics: Mapping[str, torch.Tensor]) -> dict[str, float]:
-    """Mean (and ``<name>_std``) of each per-episode metric of :func:`evaluate`."""
+    """Mean and ``<name>_std`` of each per-episode metric."""
     out = {}
     for key, value in metrics.items():
         out[key] = value.double().mean().item()

@@ -1,6 +1,6 @@
-"""Run folders of the Hydra entry points (docs/training.md, "Stopping and going on", "One writer"): :func:`lock_run`,
-:func:`atomic_write`, :func:`handling_stops`, failed starts, one-line errors. A folder is ``<time>-<id>_<overrides>``
-in ``-`` and ``_`` only (it pastes unquoted); the ``${inspection.*:}`` resolvers: :func:`register_resolvers`.
+"""Run folders of the Hydra entry points: the lock, atomic writes, stop signals, failed starts, one-line errors.
+
+Why: docs/training.md#stopping-and-going-on.
 """
 
 from __future__ import annotations
@@ -38,8 +38,7 @@ _TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")  # save_checkpoi
 
 STOPPED_STATUS = 75  # the exit status of a run stopped by a signal (sysexits' EX_TEMPFAIL: go on later)
 WRITE_FAILED_STATUS = 1  # the exit status of a write the system refused (one line; other failures: a traceback)
-# SIGUSR2: submitit's signal before a Slurm time limit or at a preemption; its own handler (the requeue) runs after
-# the checkpoint, so a requeued job goes on from the iteration the signal interrupted
+# SIGUSR2: submitit's before a Slurm time limit; its handler (the requeue) runs after the checkpoint
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2)
 
 
@@ -55,8 +54,8 @@ class CannotWrite(OSError):
 
 
 class Stopped(BaseException):
-    """A command ended before its work was done: ``line`` says what happened and how to go on, ``status`` is its exit
-    status. A ``BaseException``, so that a sweep's basic launcher stops with it instead of going on."""
+    """A command ended early: ``line`` (what happened, how to go on), exit ``status``. A ``BaseException``, so that
+    a sweep's launcher stops."""
 
     def __init__(self, line: str, status: int = STOPPED_STATUS):
         super().__init__(line)
@@ -64,7 +63,7 @@ class Stopped(BaseException):
 
 
 def path_safe(text: str) -> str:
-    """``text`` with only letters, digits, ``.``, ``_`` and ``-``: ``+obs-all`` -> ``obs-all``; never hidden."""
+    """``text`` in letters, digits, ``.``, ``_``, ``-`` (``+obs-all`` -> ``obs-all``), never hidden, <= 120 chars."""
     text = _UNSAFE.sub("-", re.sub(r"[+~'\"]", "", str(text)))
     text = re.sub(r"-{2,}", "-", text).strip("-_.")
     if len(text) > MAX_NAME:  # keep it unique: a digest of the whole stands in for the cut tail
@@ -77,8 +76,7 @@ def join_name(*parts) -> str:
 
 
 def resumable_folder(resume: str | None) -> Path | None:
-    """The run folder of a ``train.resume`` value (a run folder, its checkpoints folder or a checkpoint file) when it
-    holds a checkpoint, else ``None``."""
+    """The run folder of a ``train.resume`` value when it holds a checkpoint, else ``None``."""
     if resume is None or str(resume) == "":
         return None
     path = Path(str(resume)).expanduser()
@@ -95,9 +93,8 @@ def _resume_dir(resume, new: str) -> str:
 
 
 def register_resolvers() -> None:
-    """Register (idempotent) ``${inspection.run_id:}`` (6 hex digits, once per launch), ``${inspection.join:a,...}``
-    (path-safe parts joined with ``_``), ``${inspection.resume_dir:<resume>,<new>}`` (the run resumed, else the new
-    folder), ``${inspection.const:NAME}`` and ``${inspection.variant:<task>,<variant>}``."""
+    """Register (idempotent) the resolvers ``inspection.run_id`` (6 hex digits a launch), ``join``, ``resume_dir``,
+    ``const``, ``variant``."""
     OmegaConf.register_new_resolver("inspection.run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
     OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)
@@ -106,18 +103,15 @@ def register_resolvers() -> None:
 
 
 def _task_variant(task: str, variant: str) -> str:
-    """``${inspection.variant:${env.task},all}``: the variant as the env's task observes it (inspection.task)."""
+    """``${inspection.variant:${env.task},all}``: :func:`inspection.task.task_variant`."""
     from inspection.task import task_variant  # torch, only when a config asks
 
     return task_variant(task, variant)
 
 
 def composed_group(group: str, option: str | int, primary: str | None = None) -> dict:
-    """``conf/<group>/<option>.yaml`` as ``+<group>=<option>`` composes it (its defaults list merged in order, every
-    ``${...}`` resolved), as plain containers: the group's node only (a file that also writes elsewhere, ``# @package
-    _global_``, gives its own group's part). Composed by Hydra's compose API on :data:`inspection.CONFIG_DIR`, also
-    inside a running entry point (whose Hydra is put back after); with ``primary`` (``conf/<primary>.yaml``) onto
-    that config, so its schema's defaults fill the node. ``ValueError`` for an option no file has."""
+    """The group's node of ``+<group>=<option>`` as Hydra composes it (resolved, plain containers), also inside a
+    running entry point; ``primary``: onto ``conf/<primary>.yaml``. ``ValueError`` for an unknown option."""
     if not re.fullmatch(r"[\w.-]+", str(option)) or not re.fullmatch(r"[\w/]+", group):
         raise ValueError(f"a config group and option are names ([A-Za-z0-9_.-]), got {group!r} and {option!r}")
     return copy.deepcopy(_composed_group(group, str(option), primary))
@@ -148,7 +142,7 @@ def _composed_group(group: str, option: str, primary: str | None) -> dict:
 
 
 def shown(path: str | Path) -> str:
-    """``path`` relative to the working directory when it lies below it (as a user would type it)."""
+    """``path`` relative to the working directory when below it, else absolute."""
     path = Path(path).resolve()
     try:
         return str(path.relative_to(Path.cwd()))
@@ -229,7 +223,7 @@ def own_files(folder: str | Path, log_name: str) -> set[str]:
 
 
 def _remove_empty_parents(folder: Path) -> None:
-    """Remove the empty folders above ``folder`` up to the working directory when it lies below it, else its parent."""
+    """Remove the empty folders above ``folder`` up to the working directory (else only its parent)."""
     cwd = Path.cwd().resolve()
     folder = folder.resolve()
     parents = list(folder.parents)
@@ -243,10 +237,8 @@ def _remove_empty_parents(folder: Path) -> None:
 
 def discard_failed_start(output_dir: str | Path, output_subdir: str | None, log_name: str,
                          before: set[str] | None = None, folder: bool = True) -> None:
-    """Remove what a launch that failed before writing anything of its own created (docs/training.md, "One writer"):
-    a new run folder holding only the launch's record, log and lock, with the empty folders above it; of a resumed
-    run only this launch's record ``output_subdir``, while the run's files are those it found (``before``). Call it
-    holding the run's lock (``folder=False``: only a record of its own goes)."""
+    """Remove what a launch that wrote nothing of its own created: a new run's folder, or a resumed run's record
+    ``output_subdir`` while its files are ``before``. Hold the lock (``folder=False``: only the record goes)."""
     output_dir = Path(output_dir)
     if not output_dir.is_dir():
         return
@@ -271,8 +263,8 @@ def record_subdir(resume) -> str:
 
 
 def record_launch(folder: str | Path, subdir: str, task_cfg) -> Path:
-    """Hydra's record of this launch (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``) in ``<folder>/<subdir>``,
-    written by the train entry points once they hold the run's lock (``hydra.output_subdir: null``)."""
+    """Write Hydra's record of this launch (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``) to
+    ``<folder>/<subdir>``."""
     from hydra.core.hydra_config import HydraConfig
 
     hydra = HydraConfig.get()
@@ -285,8 +277,7 @@ def record_launch(folder: str | Path, subdir: str, task_cfg) -> Path:
 
 @contextlib.contextmanager
 def discarded_on_failure() -> Iterator[None]:
-    """Inside a Hydra job: on an exception, :func:`discard_failed_start` of the job's folder (after a
-    :class:`RunInUse` only this launch's record), then re-raise."""
+    """In a Hydra job, on an exception: :func:`discard_failed_start`, then re-raise."""
     from hydra.core.hydra_config import HydraConfig
 
     try:
@@ -299,7 +290,7 @@ def discarded_on_failure() -> Iterator[None]:
 
 
 class _Watched:
-    """A file whose ``write`` remembers its OSError, for a serializer (``torch.save``) that raises its own instead."""
+    """A file whose ``write`` keeps its OSError, for a serializer (``torch.save``) that raises its own instead."""
 
     def __init__(self, file):
         self.file, self.error = file, None
@@ -323,8 +314,8 @@ def _refused(path: Path, error: OSError) -> CannotWrite:
 
 
 def atomic_write(path: str | Path, write) -> Path:
-    """Write ``path`` by ``write(file)`` (binary) into a temporary file beside it, fsync, ``os.replace``: a kill
-    leaves the previous file or none; a refused write raises :class:`CannotWrite`."""
+    """Write ``path`` by ``write(file)`` (binary) beside it, fsync, ``os.replace``: a kill leaves the previous file or
+    none; a refused write raises :class:`CannotWrite`."""
     path = Path(path)
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     watched = None
@@ -354,8 +345,7 @@ def atomic_text(path: str | Path, text: str) -> Path:
 
 
 def check_writable(folder: str | Path) -> None:
-    """Make ``folder`` and write a probe into it (removed again, named as a temporary file): :class:`CannotWrite`
-    before any work where it cannot be written."""
+    """Make ``folder`` and write (and remove) a probe: :class:`CannotWrite` before any work where it cannot be."""
     folder = Path(folder)
     probe = folder / f".probe.{os.getpid()}.tmp"
     try:
@@ -375,16 +365,14 @@ _received: list[str] = []  # the stop signals received since handling_stops bega
 
 
 def stop_signal() -> str | None:
-    """The name of the first stop signal received (``SIGINT``, ``SIGTERM``, ``SIGUSR1``, ``SIGUSR2``), else ``None``."""
+    """The name of the first stop signal received (``"SIGINT"``...), else ``None``."""
     return _received[0] if _received else None
 
 
 @contextlib.contextmanager
 def handling_stops(signals=STOP_SIGNALS) -> Iterator[None]:
-    """While the block runs, the first of ``signals`` is a request (:func:`stop_signal`), the second raises
-    :class:`Stopped` at once (docs/training.md, "Stopping and going on"). The handlers before come back after; one of
-    a program's own (submitit's requeue) is called once the block has stopped. Ignored signals stay ignored; outside
-    the main thread it does nothing."""
+    """In the block the first of ``signals`` is a request (:func:`stop_signal`), the second raises :class:`Stopped`;
+    a handler before (submitit's requeue) is called after the stop. No-op outside the main thread."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -429,7 +417,7 @@ def entry_command(*arguments: str) -> str:
 
 
 def error_line(error: BaseException) -> str:
-    """One line for a user's mistake (Hydra's composition errors with the key, our ValueErrors), no traceback."""
+    """``"error: ..."``, one line for a user's mistake (Hydra's errors with the key, our ValueErrors)."""
     parts, seen = [], error
     while seen is not None and len(parts) < 3:
         lines = [line.strip() for line in str(seen).splitlines() if line.strip()]
@@ -479,8 +467,7 @@ def _to_log_files(line: str) -> None:
 
 
 def _ended(error: BaseException) -> SystemExit | None:
-    """What a command ends with for ``error``: one line on stderr and its exit status (docs/training.md, "Exit
-    statuses"); None: keep the traceback."""
+    """Print ``error``'s line, return its ``SystemExit`` (docs/training.md#exit-statuses); None: keep the traceback."""
     if isinstance(error, Stopped):
         line, status = error.line, error.status
         _to_log_files(line)
@@ -499,9 +486,7 @@ def _ended(error: BaseException) -> SystemExit | None:
 
 
 def _quiet_refused_writes_in_threads() -> None:
-    """A write the system refuses in a background thread (TensorBoard's event writer on a full disk) keeps its error
-    for the main thread, whose next write raises it (or fails the same way) and ends in one line: the thread's own
-    traceback would be a second report, racing the first. Other thread errors keep their traceback."""
+    """No traceback for a refused write in a background thread (TensorBoard's writer): the main thread reports it."""
     previous = threading.excepthook
     if getattr(previous, "quiet_refused_writes", False):
         return
@@ -515,8 +500,7 @@ def _quiet_refused_writes_in_threads() -> None:
 
 
 def one_line_errors(task):
-    """Decorate a Hydra task function: a user's mistake, a stop or a refused write ends with one line (:func:`_ended`),
-    any other error keeps its traceback; ``INSPECTION_TRACEBACK=1`` shows every traceback but a stop's."""
+    """Decorate a Hydra task to end as :func:`_ended` says; ``INSPECTION_TRACEBACK=1``: every traceback but a stop's."""
     @functools.wraps(task)
     def run(cfg):
         if not _traces_asked():
@@ -535,8 +519,7 @@ def one_line_errors(task):
 
 
 def quote_numeric_group(argv: list[str], group: str) -> list[str]:
-    """Quote the numeric options of ``group`` (``team=3`` -> ``team='3'``, ``team=none,2`` -> ``team='none','2'``):
-    Hydra parses a bare 3 as an int, which a config-group override cannot be."""
+    """``argv`` with ``group``'s numeric options quoted (``team=none,2`` -> ``team='none','2'``) for Hydra."""
     pattern = re.compile(rf"(\+{{0,2}}{re.escape(group)})=((?:-?\d+|none)(?:,(?:-?\d+|none))*)")
     quoted = []
     for arg in argv:
@@ -548,8 +531,8 @@ def quote_numeric_group(argv: list[str], group: str) -> list[str]:
 
 
 def cli(main) -> None:
-    """Run a Hydra ``main`` as a command: a config that does not compose or an old spelling (``constants.renamed``)
-    ends with one line and status 2, a folder Hydra cannot make with one line and status 1."""
+    """Run a Hydra ``main``: a config that does not compose or an old spelling ends in one line, status 2; a folder
+    Hydra cannot make, status 1."""
     if renamed(sys.argv[1:]):
         raise SystemExit(print(renamed(sys.argv[1:]), file=sys.stderr) or 2)
     if _traces_asked():

@@ -1,23 +1,15 @@
-"""The trainer's off-policy learners (``learn.learner=sac | td3``, one deputy; docs/training.md#ways-to-learn-with-the-filter),
-one code with a table of what differs (:data:`ALGORITHMS`): torchrl's ``SACLoss`` on a tanh-squashed Gaussian actor, or
-``TD3Loss`` on the deterministic actor box·tanh(loc) explored with Gaussian noise (target policy smoothing, the actor
-and the targets updated every ``sac.policy_delay`` critic steps); two critics with soft-updated targets, a torchrl
-replay buffer.
+"""The trainer's off-policy learners SAC and TD3 (``learn.learner=sac|td3``, one deputy), one code: :data:`ALGORITHMS`.
 
-With ``learn=layer`` (SP-RL, Markgraf et al., arXiv 2509.12833) the actor's action a is projected by the env's
-own filter: the env receives proj(a) (its filter stays behind, idempotent), and the critics read Q(s, proj(a)),
-the projection inside the critic's module (:class:`ProjectedQ`), so the actor loss (SAC: α log π(a|s) − min Q(s,
-proj(a)); TD3: −Q₁(s, proj(a))) reaches the actor through the QP's active set, and the target (SAC: r + γ(1 −
-terminated)(min Q'(s', proj(a')) − α log π(a'|s')); TD3: r + γ(1 − terminated) min Q'(s', proj(clip(a'(s') + ε)))) uses
-the next state's projection. ``learn.alias_penalty`` c adds c·‖a − proj(a)‖² (SAC: a fresh sample; TD3: a(s)).
-With ``learn=env`` (SE-RL) there is no projection: the env's filter corrects a, the critics read the proposal.
-
-Collection, budget, checkpoints, stops and resume are :mod:`inspection.trainer`'s (:class:`OneDeputyOffPolicy` is its
-recipe, :func:`off_policy_iteration` its step): each iteration collects ``ppo.batch_size`` steps from ``ppo.num_envs``
-envs into the buffer, then takes ``sac.updates_per_step`` gradient steps per env step once ``sac.warmup_steps`` are in.
-TensorBoard: ``episode/*``, ``loss/{actor, critic, alpha, alias}`` (alias at penalty 0: an iteration's first actor
-step), ``train/{alpha, entropy, updates, buffer_size, learning_rate}``, ``perf/*``; the checkpoint's ``value`` is the
-loss module's state (critics, targets, SAC's α, TD3's target actor).
+torchrl's ``SACLoss`` on a tanh-squashed Gaussian actor, or ``TD3Loss`` on the deterministic actor box·tanh(loc)
+with Gaussian exploration; two critics with soft-updated targets. ``learn=layer`` (SP-RL; why:
+docs/training.md#ways-to-learn-with-the-filter): the env gets proj(a) (its own filter behind it is idempotent), the
+critics read Q(s, proj(a)) (:class:`ProjectedQ`), so the actor loss (SAC: α log π(a|s) − min Q(s, proj(a)); TD3:
+−Q₁(s, proj(a))) reaches the actor through the QP's active set, and the targets use the next state's projection
+(SAC: r + γ(1 − terminated)(min Q'(s', proj(a')) − α log π(a'|s')); TD3: of proj(clip(a'(s') + ε))). The alias
+penalty c·‖a − proj(a)‖² reads a fresh sample (SAC) or a(s) (TD3). Each iteration collects ``ppo.batch_size`` steps into the
+buffer, then takes ``sac.updates_per_step`` gradient steps per env step once ``sac.warmup_steps`` are in.
+TensorBoard: ``loss/{actor, critic, alpha, alias}``, ``train/{alpha, entropy, updates, buffer_size, learning_rate}``,
+``episode/*``, ``perf/*``. Checkpoint: ``value`` the loss module's state, ``replay`` the buffer.
 """
 
 from __future__ import annotations
@@ -46,9 +38,8 @@ from inspection.ppo import TrainingDiverged
 
 class ProjectedQ(nn.Module):
     """A critic Q(s, proj(a)): ``observation`` [N, n], ``action`` [N, a] and the filter's state (``layer.keys``, as
-    ``state``) -> [N, 1]; ``layer`` None: Q(s, a). TD3's loss reads its two critics on views of one action: an
-    action and state outside autograd equal to the last call's (shape, dtype and every value; kept as copies) get
-    that call's projection, not a second QP (the projection is a function of those values)."""
+    ``state``) -> [N, 1]; ``layer`` None: Q(s, a). Inputs outside autograd equal to the last call's (shape, dtype,
+    values) reuse its projection, not a second QP (TD3 reads two critics on one action)."""
 
     def __init__(self, network: nn.Module, layer: SafetyLayer | None = None):
         super().__init__()
@@ -90,8 +81,8 @@ def critic(network: nn.Module, layer: SafetyLayer | None = None) -> ValueOperato
 
 
 class TanhLoc(nn.Module):
-    """TD3's deterministic actor: ``observation`` [N, n] -> box · tanh(the policy MLP's first a outputs) [N, a] (its
-    log-std half unused: a checkpoint of a SAC run's shape); the filter's state it is handed rides along to the critics."""
+    """TD3's actor: ``observation`` [N, n] -> box · tanh(the policy MLP's first a outputs) [N, a]; ``state`` is
+    read only for the critics."""
 
     def __init__(self, network: nn.Module, box: torch.Tensor):
         super().__init__()
@@ -108,9 +99,9 @@ def sac_parts(actor_net: nn.Module, q: ValueOperator, box: torch.Tensor, sac, la
 
 
 def td3_parts(actor_net: nn.Module, q: ValueOperator, box: torch.Tensor, sac, layer) -> tuple:
-    """The deterministic actor (reading the filter's state under a layer: TD3Loss hands the critics only the actor's
-    inputs) and TD3Loss, its target noise N(0, (``sac.policy_noise``·box)²) clipped to ±``sac.noise_clip``·box; under a
-    layer the two critics in a loop, not vmap (which hands the QP batched states it cannot check)."""
+    """(actor, TD3Loss), target noise N(0, (``sac.policy_noise``·box)²) clipped to ±``sac.noise_clip``·box. Under a
+    layer the actor reads the filter's state (TD3Loss hands the critics only its inputs), the critics run unvmapped
+    (the QP cannot check batched states)."""
     actor = TensorDictModule(TanhLoc(actor_net, box), in_keys=["observation", *(layer.keys if layer else ())],
                              out_keys=["action"])
     return actor, TD3Loss(actor, q, bounds=(-box, box), num_qvalue_nets=2, policy_noise=sac.policy_noise * box,
@@ -125,10 +116,9 @@ def td3_explore(actor: TensorDictModule, box: torch.Tensor, sac, tensordict) -> 
 
 @dataclass(frozen=True)
 class Algorithm:
-    """What differs between the off-policy learners: ``parts`` (actor MLP, critic, box, sac config, layer) -> (actor,
-    loss), ``explore`` (actor, box, sac config, tensordict) -> collection's action a, ``act`` (actor, batch) -> the
-    differentiable a the alias penalty reads, the actor's losses (``actor_losses``, summed with ``loss_qvalue`` on the
-    steps that update the actor and the targets: every ``delay(sac)``-th) and the scalars logged."""
+    """What differs between the learners: ``parts`` (actor MLP, critic, box, sac, layer) -> (actor, loss),
+    ``explore`` (actor, box, sac, tensordict) -> collection's a, ``act`` (actor, batch) -> the differentiable a of the
+    alias penalty, ``actor_losses`` (added on every ``delay(sac)``-th step), ``stats`` (logged)."""
     parts: Callable
     explore: Callable
     act: Callable
@@ -148,9 +138,8 @@ ALGORITHMS = {
 
 
 class Sampling:
-    """Collection's actions: the algorithm's ``explore`` (uniform in the box while ``learner.collected`` is below
-    ``warmup``), through the layer when there is one; writes ``action`` (what the env receives) and
-    ``action_proposed`` (a)."""
+    """Collection's actions: ``explore`` (uniform in the box before ``warmup`` steps), through the layer if any, as
+    ``action``; a itself as ``action_proposed``."""
 
     def __init__(self, explore: Callable, box: torch.Tensor, layer: SafetyLayer | None, warmup: int):
         self.explore, self.box, self.layer, self.warmup, self.learner = explore, box, layer, warmup, None
@@ -168,11 +157,8 @@ class Sampling:
 
 @dataclass
 class OffPolicyLearner:
-    """What an off-policy learner trains and the trainer's checkpoint saves (the fields
-    :func:`inspection.trainer.training_state` and ``restore`` read): ``value_net`` is the loss module (both critics,
-    their targets, SAC's α, TD3's target actor; its ``state_dict``), one Adam on all of them (each loss reaches only its
-    own parameters, so one Adam at one lr is three; a TD3 step that leaves the actor out leaves its Adam state as it
-    is)."""
+    """The learner, with the fields :func:`inspection.trainer.training_state` reads; ``value_net`` is the loss module
+    (critics, targets, SAC's α, TD3's target actor) under one Adam, each loss reaching only its own parameters."""
     env: object
     actor_net: nn.Module
     actor: TensorDictModule
@@ -199,8 +185,7 @@ class OffPolicyLearner:
         return None  # the checkpoint's lagrangian field: no multiplier here
 
     def replay_state(self) -> dict:
-        """The buffer's transitions oldest first (as plain tensors): extended into an empty buffer they are the same
-        buffer, its next write replacing the oldest."""
+        """The buffer's transitions oldest first, plain tensors: extended into an empty buffer, the same buffer."""
         n = len(self.buffer)
         if not n:
             return {}
@@ -219,8 +204,8 @@ NEXT_KEYS = ("observation", "reward", "terminated", "done")
 
 
 def make_off_policy_learner(env, actor_net: nn.Module, critic_net: nn.Module, sac, learn, obs: str) -> OffPolicyLearner:
-    """The :class:`OffPolicyLearner` of ``learn.learner`` (sac without it) for the built networks (the policy MLP, a
-    critic's MLP: the loss draws the second critic) on ``env``, with a layer of its filter under ``learn.way=layer``."""
+    """The :class:`OffPolicyLearner` of ``learn.learner`` (default sac) for the policy MLP and one critic MLP (the
+    loss draws the second); raises ValueError under ``learn.way=layer`` where ``env`` has no filter."""
     layer = None
     if learn.way == "layer":
         safety_filter = safety_filter_of(env)
@@ -241,8 +226,7 @@ def make_off_policy_learner(env, actor_net: nn.Module, critic_net: nn.Module, sa
 
 
 def transitions(data, layer: SafetyLayer | None) -> TensorDict:
-    """A collected batch [B, T] as the buffer's flat transitions: what the critics and the actor read, float32
-    rewards, the filter's state beside the observations."""
+    """A batch [B, T] as flat transitions [B·T]: float32 rewards, the filter's state beside the observations."""
     state = layer.keys if layer is not None else ()
     flat = data.reshape(-1)
     out = flat.select(*REPLAY_KEYS, *state, *(("next", key) for key in (*NEXT_KEYS, *state)))
@@ -257,9 +241,8 @@ def alias(learner: OffPolicyLearner, batch) -> torch.Tensor:
 
 
 def off_policy_update(learner: OffPolicyLearner, diagnose: bool = True) -> dict[str, torch.Tensor]:
-    """One gradient step on a batch drawn from the buffer: the critics', and on every ``delay``-th step (SAC: each) the
-    actor's (its alias penalty too) and the targets' soft update; the step's losses. ``diagnose`` False: at alias
-    penalty 0 the alias (a QP projection that only logs) is not measured."""
+    """One gradient step on a buffer batch: the critics', every ``delay``-th (SAC: each) the actor's and the targets';
+    returns the losses (``diagnose`` False: no alias at penalty 0)."""
     algorithm, batch = learner.algorithm, learner.buffer.sample()
     acting = learner.critic_steps() % algorithm.delay(learner.sac) == 0
     out = learner.value_net(batch)
@@ -283,8 +266,8 @@ TAGS = {"loss_actor": "loss/actor", "loss_qvalue": "loss/critic", "loss_alpha": 
 
 
 def off_policy_iteration(learner: OffPolicyLearner, run, recipe, writer, progress, data, collect_s: float) -> dict:
-    """The trainer's step for an off-policy learner: a collected batch ``data`` [B, T] into the buffer, the iteration's gradient steps
-    (none before ``sac.warmup_steps``), its TensorBoard scalars and progress line. Returns the means."""
+    """The trainer's step: ``data`` [B, T] into the buffer, the gradient steps (none before ``sac.warmup_steps``),
+    logging; returns the means; raises :class:`TrainingDiverged` where one is not finite."""
     tick = time.perf_counter()
     episodes, scalars = recipe.episodes(data)
     learner.buffer.extend(transitions(data, learner.layer))
@@ -317,9 +300,7 @@ def off_policy_iteration(learner: OffPolicyLearner, run, recipe, writer, progres
 
 
 class OneDeputyOffPolicy(OneDeputy):
-    """One deputy's run with SAC or TD3 (:mod:`inspection.trainer`'s recipe): the actor of the policy MLP (its mean
-    squashed when it acts deterministically), two critics, :func:`off_policy_iteration` as the trainer's step, the
-    replay buffer in the checkpoint."""
+    """One deputy's recipe with SAC or TD3; evaluated by the actor's squashed mean."""
 
     update = staticmethod(off_policy_iteration)
 

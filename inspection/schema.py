@@ -2,16 +2,12 @@
 
 Two layers of checks, both before any work:
 
-1. **Types and choices, by Hydra while it composes** (structured configs): a wrong type (``seed=abc``) or a choice
-   outside its enum (``obs.variant=al``) stops it with the key, the value and what is allowed. The enums come from
-   the code's tuples (``rta.filter.SOLVERS``, ...); the observation variants live from ``env.OBSERVATIONS``.
-2. **Ranges and relations, by :func:`checked` right after.** A field declares its range in its metadata
-   (:func:`number`), a schema its relations in ``relations``; :func:`checked` raises :class:`ConfigError` with one
-   line naming the key, its value and the range (``ppo.lr must be > 0 and <= 1, got -1.0``), and returns the config
-   with the enums as plain strings, so a checkpoint stores plain containers (``torch.load(weights_only=True)``).
+1. **Types and choices**, by Hydra while it composes (structured configs; enums from the code's tuples).
+2. **Ranges and relations**, by :func:`checked` right after: a field's range in its metadata (:func:`number`), a
+   schema's ``relations``; :class:`ConfigError` in one line (``ppo.lr must be > 0 and <= 1, got -1.0``). Enums come
+   back as plain strings, so a checkpoint stores plain containers.
 
-:func:`register` stores the entry points' schemas in Hydra's ConfigStore (called first by each entry point and
-``hydra.compose`` caller); the lab's are :mod:`inspection.lab.schema`'s (single-deputy entry points skip the lab).
+:func:`register` stores the schemas in Hydra's ConfigStore (the lab's: :mod:`inspection.lab.schema`).
 """
 
 from __future__ import annotations
@@ -40,7 +36,7 @@ from inspection.runs import register_resolvers
 
 
 class ConfigError(ValueError):
-    """A config value an entry point cannot start with (one line: the key, the value, what is allowed)."""
+    """A config value out of range (one line: the key, the value, what is allowed)."""
 
 
 MAX_BATCH = 2**20  # envs or episodes in one batch: beyond, the k-means sensor alone needs more memory than a machine has
@@ -50,8 +46,7 @@ MAX_STEPS = 10**12
 
 
 def choices(name: str, allowed, module: str = __name__) -> type[Enum]:
-    """A str enum of the ``allowed`` names, held by ``module`` under ``name`` so that cloudpickle (Hydra's joblib and
-    Slurm launchers) sends it by reference."""
+    """A str enum of ``allowed``, ``module``'s ``name`` (cloudpickle sends it by reference)."""
     from enum import StrEnum
 
     return StrEnum(name, {str(option): str(option) for option in allowed}, module=module)
@@ -66,23 +61,22 @@ TeamAlgorithm = choices("TeamAlgorithm", TEAM_ALGORITHMS)
 
 def number(default: Any = MISSING, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
            lt: float | None = None):
-    """A numeric field with its range (checked by :func:`checked`; ``None`` passes for Optional fields)."""
+    """A numeric field with its range for :func:`checked` (``None`` passes)."""
     return field(default=default, metadata={"ge": ge, "gt": gt, "le": le, "lt": lt})
 
 
 def steps(default: Any = MISSING):
-    """A budget of env steps as a person types it: an int or a float of integral value (``1e6``; ``1.5`` is refused),
-    1 to :data:`MAX_STEPS`, an int once :func:`checked` (typed ``Any``: Hydra refuses a float for an int field)."""
+    """A budget of env steps, 1 to :data:`MAX_STEPS`, ``1e6`` allowed (typed ``Any``); an int once :func:`checked`."""
     return field(default=default, metadata={"ge": 1, "le": MAX_STEPS, "integral": True})
 
 
 def one_of(allowed, default: Any = MISSING):
-    """A field whose choices an enum cannot hold: of mixed types (``progress``) or a live table (``obs.variant``)."""
+    """A field of choices an enum cannot hold (mixed types, a live table)."""
     return field(default=default, metadata={"one_of": allowed})
 
 
 def some_of(allowed, default: Any = MISSING, may_be_empty: bool = False):
-    """A list of distinct choices (``allowed`` may be a live table), at least one unless ``may_be_empty``."""
+    """A list of distinct choices of ``allowed``, at least one unless ``may_be_empty``."""
     value = {"default_factory": lambda: list(default)} if isinstance(default, (list, tuple)) else {"default": default}
     return field(**value, metadata={"some_of": allowed, "may_be_empty": may_be_empty})
 
@@ -113,7 +107,7 @@ def _range_error(key: str, value, meta: dict) -> str | None:
 
 @functools.cache
 def _hints(schema: type) -> dict:
-    """A schema's field types, resolved (its module writes them as strings), ``Optional[X]`` as ``X``."""
+    """A schema's field types, resolved, ``Optional[X]`` as ``X``."""
     resolved = {}
     for name, hint in typing.get_type_hints(schema).items():
         inner = [a for a in typing.get_args(hint) if a is not type(None)]
@@ -122,7 +116,7 @@ def _hints(schema: type) -> dict:
 
 
 def _schema_of(schema: type, f: dataclasses.Field) -> type | None:
-    """The dataclass a field of ``schema`` holds (its type, or the one inside ``Optional[...]``), else None."""
+    """The dataclass a field of ``schema`` holds (maybe Optional), else None."""
     hint = _hints(schema)[f.name]
     return hint if isinstance(hint, type) and dataclasses.is_dataclass(hint) else None
 
@@ -141,9 +135,8 @@ def _integral_error(key: str, value) -> str | None:
 
 
 def _problems(node, schema: type, prefix: str, integral: dict | None = None) -> list[str]:
-    """Every range and relation that ``node`` breaks, as ``<key> must be ..., got ...`` lines; a key the schema
-    lacks (``+ppo.lrr=1``: a ``+`` adds nothing a typed group does not have) first. ``integral`` collects the
-    floats with integral values of :func:`steps` fields (key -> the int)."""
+    """``<key> must be ..., got ...`` lines for what ``node`` breaks, unknown keys first; fills ``integral``
+    {key: int} for :func:`steps` floats."""
     known = [f.name for f in dataclasses.fields(schema)]
     problems = [_unknown(f"{prefix}{key}", key, known) for key in (node.keys() if OmegaConf.is_dict(node) else ())
                 if key not in known and not (key == "hydra" and not prefix)]  # Hydra's own node, when composed with it
@@ -174,8 +167,7 @@ def _problems(node, schema: type, prefix: str, integral: dict | None = None) -> 
 
 
 def checked(cfg: DictConfig, schema: type) -> DictConfig:
-    """The composed ``cfg`` checked against ``schema``'s ranges and relations (Hydra checked the types and choices),
-    as a plain struct config (enums as strings); :class:`ConfigError` names the first key out of range."""
+    """``cfg`` as a plain struct config once ``schema``'s ranges and relations hold, else :class:`ConfigError`."""
     integral = {}
     problems = _problems(cfg, schema, "", integral)
     if problems:
@@ -230,7 +222,7 @@ class EnvSchema:
 
 @dataclass
 class RTASchema:
-    """conf/rta/*.yaml: the SafetyFilter transform of one deputy or a team (docs/filter.md), in every entry point."""
+    """conf/rta/*.yaml: the SafetyFilter transform (docs/filter.md#filter-settings)."""
 
     _target_: str = "inspection.rta.transform.SafetyFilter"
     enabled: bool = MISSING
@@ -262,7 +254,7 @@ class RTASchema:
 
 @dataclass
 class PPOSchema:
-    """conf/ppo/*.yaml: docs/training.md (the paper's Table 2 with RLlib's semantics, and the fast preset)."""
+    """conf/ppo/*.yaml: docs/training.md#ppo-hyperparameters-table-2."""
 
     total_steps: Any = steps()
     num_envs: int = number(ge=1, le=MAX_BATCH)
@@ -328,7 +320,7 @@ PROGRESS = ("auto", True, False)
 
 @dataclass
 class ProgressSchema:
-    """What every long-running entry point has: how it shows progress (inspection.progress)."""
+    """How a long-running entry point shows progress (inspection.progress)."""
 
     progress: Any = one_of(PROGRESS, "auto")
     progress_every: float = number(30.0, gt=0)
@@ -336,7 +328,7 @@ class ProgressSchema:
 
 @dataclass
 class RunSchema(ProgressSchema):
-    """What every training entry point has at its top: seed, device, threads (and progress)."""
+    """A training entry point's top: seed, device, threads, progress."""
 
     seed: int = number(0, ge=0, lt=2**31)
     device: str = "auto"  # checked by inspection.trainer.resolve_device (it asks torch what is available)
@@ -345,8 +337,7 @@ class RunSchema(ProgressSchema):
 
 @dataclass
 class TeamSchema:
-    """conf/team/*.yaml: the team and its algorithm (docs/teams.md); ``num_deputies`` None (``team=none``): one
-    deputy."""
+    """conf/team/*.yaml (docs/teams.md#training-a-team); ``num_deputies`` None (``team=none``): one deputy."""
 
     num_deputies: Optional[int] = number(None, ge=1, le=MAX_DEPUTIES)
     policy: Optional[TeamPolicy] = None
@@ -370,7 +361,7 @@ Learner = choices("Learner", ("ppo", *OFF_POLICY_LEARNERS))
 
 @dataclass
 class SACSchema:
-    """conf/sac/*.yaml: ``learn.learner=sac | td3``'s settings (docs/training.md#ways-to-learn-with-the-filter)."""
+    """conf/sac/*.yaml: ``learn.learner=sac | td3``'s settings."""
 
     lr: float = number(gt=0, le=1)  # Adam's, for the actor, both critics and (sac) α
     batch_size: int = number(ge=1)  # transitions per gradient step
@@ -456,7 +447,7 @@ class TrainConfig(RunSchema):
 
 
 def env_keywords(cfg: DictConfig) -> dict:
-    """The env keywords of a training config: its ``env``, the costs on where ``learn=lagrangian`` learns from them."""
+    """``cfg.env`` as keywords, ``costs`` on for ``learn=lagrangian``."""
     env = OmegaConf.to_container(cfg.env, resolve=True)
     return {**env, "costs": True} if str(cfg.learn.way) == "lagrangian" else env
 
@@ -535,7 +526,7 @@ class ScaleReportSchema:
 
 @dataclass
 class ScaleTeamsSchema:
-    """A scale's ``teams`` (docs/reproduce.md): teams of these sizes (none: one deputy only), trained as it says."""
+    """A scale's ``teams`` (docs/reproduce.md#teams): the team sizes to train (none: one deputy only)."""
 
     sizes: List[int] = field(default_factory=list)
     obs: str = one_of(OBSERVATIONS, "all")
@@ -590,7 +581,7 @@ ENTRY_POINTS = {"train_config": TrainConfig, "evaluate_config": EvaluateConfig, 
 
 
 def register(schemas: dict | None = None) -> None:
-    """Store ``schemas`` (name -> schema; :data:`ENTRY_POINTS`, the lab's in its own) in Hydra's ConfigStore, and the resolvers."""
+    """Store ``schemas`` (default :data:`ENTRY_POINTS`) in Hydra's ConfigStore; register the resolvers."""
     from hydra.core.config_store import ConfigStore
 
     register_resolvers()

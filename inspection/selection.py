@@ -1,6 +1,8 @@
-"""The selection of the baseline and best NNCs (docs/training.md, "Seeds and selection") and the paper's Table 3,
-from the evaluation's rows (one per run and RTA mode: :func:`run_info` and the mean and std of each of
-:data:`METRICS`). Only finished runs are selected unless ``unfinished``; every table marks the others."""
+"""The selection of the baseline and best NNCs and the paper's Table 3, from the evaluation's rows.
+
+A row: one run and RTA mode, :func:`run_info` and each of :data:`METRICS`' mean and ``<key>_std``. Only finished
+runs are selected unless ``unfinished``. Why: docs/training.md#seeds-and-selection.
+"""
 
 from __future__ import annotations
 
@@ -32,8 +34,8 @@ WEIGHT_METRIC = ("inspected_weight", "W")
 
 
 def row_metrics(row: Mapping) -> tuple[tuple[str, str], ...]:
-    """Table 3's columns of an evaluation row: :data:`METRICS` for the paper task's (exactly its table), for another
-    task's W beside n_p (a weighted task) and :data:`TASK_METRICS` after the others."""
+    """Table 3's columns of a row: :data:`METRICS`, for another task with W (weighted) and
+    :data:`TASK_METRICS`."""
     if "violations" not in row:
         return METRICS
     weight = (WEIGHT_METRIC,) if WEIGHT_METRIC[0] in row else ()
@@ -41,12 +43,12 @@ def row_metrics(row: Mapping) -> tuple[tuple[str, str], ...]:
 
 
 def score_key(row: Mapping) -> str:
-    """What the selection ranks a row by: the paper's reward for the paper task, the task's own return otherwise."""
+    """The ranking key: the paper's reward for the paper task, else the task's return."""
     return "reward" if "violations" not in row else "return"
 
 
 def run_info(run: Path, policy: DeterministicPolicy) -> dict:
-    """What identifies a run in the tables: name, obs, seed, preset, env and training rta."""
+    """A run's identity in the tables: name, obs, seed, preset, env, training rta."""
     config = policy.config or {}
     choices = policy.metadata.get("choices") or {}
     return {
@@ -63,13 +65,12 @@ def run_info(run: Path, policy: DeterministicPolicy) -> dict:
 
 
 def shown_name(row: Mapping) -> str:
-    """A run's name in a table: marked when the run did not finish its training (rows without the key did)."""
+    """A run's table name, marked when unfinished."""
     return row["name"] if row.get("finished", True) else f"{row['name']} (unfinished)"
 
 
 def select(rows: Sequence[Mapping], unfinished: bool = False) -> dict[str, dict]:
-    """``best``/``baseline`` per obs variant from the RTA-off rows of finished runs (all runs with ``unfinished``),
-    ranked by :func:`score_key` (its value is the entry's ``reward``)."""
+    """``best``/``baseline`` per obs variant from the RTA-off rows, by :func:`score_key` (as ``reward``)."""
     selected = {}
     for obs in dict.fromkeys(r["obs"] for r in rows):  # every variant present, in the order of the rows
         runs = sorted((r for r in rows if r["obs"] == obs and r["rta"] == "off"
@@ -92,15 +93,15 @@ TABLE3_HEADER = (
 
 
 def cell(row: Mapping, key: str) -> str:
-    """One metric of a table row: ``mean ± std`` (the std is ``row[key + "_std"]``); success a percentage."""
+    """``mean ± std`` of ``row[key]`` and ``row[key + "_std"]``; success in %."""
     if key == "success":
         return f"{100 * row[key]:.0f} %"
     return f"{row[key]:.3g} ± {row[key + '_std']:.3g}"
 
 
 def table3_row(nnc: str, run: str, row: Mapping) -> str:
-    """A row under :data:`TABLE3_HEADER` for the selected NNC ``nnc`` ("best all") and its ``run``; an RTA-off row
-    has the paper's beside it (its Table 3 does not say whether the RTA was on)."""
+    """A row under :data:`TABLE3_HEADER` for ``nnc`` ("best all") and its ``run``; RTA off: the paper's
+    beside it."""
     ours = [cell(row, key) for key in ("num_inspected", "delta_v", "success", "reward")]
     if row["rta"] == "off":
         p = PAPER_TABLE_3[nnc]
@@ -111,19 +112,18 @@ def table3_row(nnc: str, run: str, row: Mapping) -> str:
 
 
 def task_header(metrics: Sequence[tuple[str, str]]) -> tuple[str, str]:
-    """The selected NNCs' header of a task other than the paper's (no paper columns: its Table 3 is the paper task's)."""
+    """The selected NNCs' header for another task (no paper columns)."""
     return ("| NNC | run | RTA | " + " | ".join(label for _, label in metrics) + " |",
             "|---|---|---|" + "---|" * len(metrics))
 
 
 def selected_names(selected: Mapping) -> list[str]:
-    """The selection's names in table order: the paper's four (:data:`SELECTED`), then any other variant's."""
+    """:data:`SELECTED`, then other variants' names."""
     return [n for n in SELECTED if n in selected] + [n for n in selected if n not in SELECTED]
 
 
 def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
-    """Markdown: the selected NNCs laid out like the paper's Table 3 beside it (another task's with its own columns,
-    :func:`row_metrics`), then every run."""
+    """Markdown: the selected NNCs beside the paper's Table 3, then every run."""
     paper = any(row_metrics(r) is METRICS for r in rows)  # the paper's header whenever a paper task's run is there
     lines = ["# Table 3: NNC performance", "", *(TABLE3_HEADER if paper or not rows else ())]
     by_run = {(r["run"], r["rta"]): r for r in rows}

@@ -1,5 +1,6 @@
-"""The launcher behind ``hydra/launcher=slurm`` (what it does and prints: docs/cluster.md). Hydra instantiates
-``hydra_plugins.inspection_slurm.slurm_launcher.SlurmLauncher``, which hands everything to :func:`launch`."""
+"""The launcher behind ``hydra/launcher=slurm`` (docs/cluster.md).
+
+``hydra_plugins.inspection_slurm.slurm_launcher.SlurmLauncher`` hands everything to :func:`launch`."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ ENDED = "ended"  # the state of a job that left the queue when Slurm no longer r
 
 
 def submitit_launcher(params: dict, hydra_context, task_function, config):
-    """hydra-submitit-launcher's Slurm launcher with ``params`` (``conf/hydra/launcher/slurm.yaml``), set up."""
+    """hydra-submitit-launcher's Slurm launcher with ``params``, set up."""
     from hydra_plugins.hydra_submitit_launcher.submitit_launcher import SlurmLauncher
 
     launcher = SlurmLauncher(**params)
@@ -31,8 +32,7 @@ def submitit_launcher(params: dict, hydra_context, task_function, config):
 
 
 class Job:
-    """What each array task runs: the plugin's job, its failure at the end of the job's error file, and a requeue that
-    goes on from the job's checkpoint."""
+    """An array task: the plugin's job, its failure last in the error file, a requeue from its checkpoint."""
 
     def __init__(self, launcher):
         self.launcher = launcher
@@ -48,14 +48,14 @@ class Job:
         return result
 
     def checkpoint(self, overrides: list[str], *rest):
-        """submitit's call when Slurm signals the job: the job to requeue, with :func:`requeued_overrides`."""
+        """submitit's call on Slurm's signal: the job to requeue, with :func:`requeued_overrides`."""
         import submitit
 
         return submitit.helpers.DelayedSubmission(self, requeued_overrides(overrides, self.launcher.config), *rest)
 
 
 def failure(result) -> BaseException:
-    """The exception a failed Hydra job ended with (``JobReturn.return_value`` raises it)."""
+    """The exception a failed Hydra job ended with."""
     try:
         result.return_value
     except BaseException as error:  # noqa: BLE001 - the job's own exception, whatever it is
@@ -64,8 +64,7 @@ def failure(result) -> BaseException:
 
 
 def requeued_overrides(overrides: list[str], config) -> list[str]:
-    """A requeued job's overrides: ``train.resume=auto`` added when the entry point has ``train.resume`` and the job
-    gave none."""
+    """A requeued job's overrides, with ``train.resume=auto`` where the entry point has it and the job gave none."""
     from omegaconf import OmegaConf
 
     if any(o.lstrip("+~").startswith("train.resume=") for o in overrides):
@@ -76,8 +75,7 @@ def requeued_overrides(overrides: list[str], config) -> list[str]:
 
 
 def queue_states(array_ids: list[str]) -> dict[str, str] | None:
-    """``{job id: state}`` of the array tasks still in the queue (``2_0``: PENDING, RUNNING, COMPLETING, ...);
-    ``None`` when squeue does not answer (the controller busy or restarting: ask again later)."""
+    """``{job id: state}`` of the array tasks still queued; ``None`` when squeue does not answer."""
     out = subprocess.run(["squeue", "-h", "-r", "-o", "%i|%T", "-j", ",".join(array_ids)], capture_output=True,
                          text=True)
     if out.returncode != 0:
@@ -91,8 +89,7 @@ def queue_states(array_ids: list[str]) -> dict[str, str] | None:
 
 
 def ended_state(job_id: str) -> str:
-    """The final state of a job that left the queue (``FAILED (exit 2)``, ``CANCELLED``, ``TIMEOUT``, ...), from
-    ``scontrol`` while the controller remembers it, else :data:`ENDED`."""
+    """A job's final state by ``scontrol`` (``FAILED (exit 2)``, ``TIMEOUT``...), :data:`ENDED` once forgotten."""
     out = subprocess.run(["scontrol", "show", "job", "-o", job_id], capture_output=True, text=True)
     fields = dict(item.partition("=")[::2] for item in out.stdout.split()) if out.returncode == 0 else {}
     state = fields.get("JobState", ENDED)
@@ -130,7 +127,7 @@ class Outcome:
 
 
 def _outcome(job, number: int, overrides: str) -> Outcome:
-    """The outcome of a job that has ended (its result file is there, or it left the queue without one)."""
+    """The outcome of an ended job (a result file, or gone from the queue without one)."""
     from hydra.core.utils import JobStatus
 
     outcome = Outcome(number, overrides, job.job_id, finished=False, log=str(job.paths.stderr))
@@ -153,7 +150,7 @@ def _outcome(job, number: int, overrides: str) -> Outcome:
 
 
 def wait(jobs: list, numbers: list[int], overrides: list[str]) -> list[Outcome]:
-    """Wait until every job has left a result or left the queue; one log line per job as it ends."""
+    """Wait until every job has a result or left the queue, logging each as it ends."""
     outcomes: dict[int, Outcome] = {}
     missing = {i: 0 for i in range(len(jobs))}  # polls in a row that squeue did not list the job
     array_ids = sorted({job.job_id.split("_")[0] for job in jobs})
@@ -188,7 +185,7 @@ def summary(sweep_dir: str, outcomes: list[Outcome]) -> str:
 
 
 def _executor(launcher):
-    """The submitit executor of the plugin's settings, as ``BaseSubmititLauncher.launch`` builds it."""
+    """The submitit executor of the plugin's settings (as ``BaseSubmititLauncher.launch`` builds it)."""
     import submitit
     from hydra_plugins.hydra_submitit_launcher.config import BaseQueueConf
     from omegaconf import OmegaConf
@@ -204,8 +201,8 @@ def _executor(launcher):
 
 
 def launch(launcher, job_overrides, initial_job_idx: int) -> list:
-    """Submit the sweep as one job array, wait for it (:func:`wait`), print its :func:`summary`; the jobs' Hydra
-    results when all finished, else exit status 1 after the summary."""
+    """Submit the sweep as one job array, :func:`wait`, print the :func:`summary`; the Hydra results when all
+    finished, else exit status 1."""
     from hydra.core.singleton import Singleton
     from hydra.core.utils import filter_overrides
 

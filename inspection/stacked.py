@@ -1,5 +1,6 @@
-"""K members' networks and Adam stacked in tensors with a leading member dimension (:mod:`inspection.population`'s
-machinery, docs/training.md#populations-many-runs-in-one-process)."""
+"""K members' networks and Adam stacked in tensors with a leading member dimension [K, ...].
+
+For :mod:`inspection.population`; why: docs/training.md#populations-many-runs-in-one-process."""
 
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from torch import nn
 
 
 class StackedMLP(nn.Module):
-    """K copies of one :func:`inspection.networks.mlp` (``Linear Tanh … Linear``) with their weights stacked:
-    [K, N, in] -> [K, N, out], member k through its own weights, one batched matmul per layer."""
+    """K copies of one :func:`inspection.networks.mlp` stacked: [K, N, in] -> [K, N, out], member k through its own
+    weights; ValueError for other MLPs."""
 
     def __init__(self, networks: Sequence[nn.Sequential]):
         super().__init__()
@@ -31,7 +32,7 @@ class StackedMLP(nn.Module):
         return self.weights[0].shape[0]
 
     def ordered_parameters(self) -> list[nn.Parameter]:
-        """weight, bias of each layer in turn: the order of ``nn.Sequential.parameters()`` (Adam's state order)."""
+        """weight, bias of each layer in turn, as ``nn.Sequential.parameters()`` (Adam's state order)."""
         return [p for pair in zip(self.weights, self.biases) for p in pair]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -48,9 +49,8 @@ def _is_mlp(module: nn.Module) -> bool:
 
 
 class Stacked(nn.Module):
-    """K members' copies of one network whose MLPs (the network itself, or submodules of it such as a team's
-    ``DeputyMLPs.networks``) are each a :class:`StackedMLP`: the network's own forward on [K, N, ...] inputs, member
-    k through its own weights. Member k's weights read and write as its network's ``state_dict``."""
+    """K copies of one network, each of its MLPs a :class:`StackedMLP`: its forward on [K, N, ...], member k's
+    weights read and written as its network's ``state_dict``."""
 
     def __init__(self, networks: Sequence[nn.Module]):
         super().__init__()
@@ -101,8 +101,8 @@ class Stacked(nn.Module):
 
 
 class MemberView(nn.Module):
-    """A stacked network seen from an env of K blocks: [K·E, ..., *event] (member-major) -> [K·E, ..., *out], the
-    last ``event_dims`` dims the network's own (1: an observation [n]; a team's 2: [M, n])."""
+    """A stacked network on an env of K blocks: [K·E, ..., *event] (member-major) -> [K·E, ..., *out];
+    ``event_dims``: 1 ([n]), a team's 2 ([M, n])."""
 
     def __init__(self, network: Stacked, event_dims: int = 1):
         super().__init__()
@@ -120,9 +120,8 @@ def per_member(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 
 class StackedAdam:
-    """torch's Adam (its default, non-amsgrad update) for K members' stacked parameters, with a learning rate
-    and a step count per member; ``step(alive)`` moves only the members flagged alive. Member k's state converts
-    to and from a ``torch.optim.Adam`` ``state_dict`` over that member's parameters (:meth:`member_state_dict`)."""
+    """torch's Adam (non-amsgrad) on K members' stacked parameters, lr and step count per member; ``step(alive)``
+    moves only the alive."""
 
     def __init__(self, parameters: list[nn.Parameter], lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
         self.parameters, self.betas, self.eps = parameters, betas, eps
@@ -184,8 +183,7 @@ class StackedAdam:
 
 
 def clip_grad_norms(parameters: list[nn.Parameter], max_norm: torch.Tensor) -> torch.Tensor:
-    """``torch.nn.utils.clip_grad_norm_`` per member: member k's gradients scaled to at most ``max_norm[k]``.
-    Returns the norms before clipping [K]."""
+    """``clip_grad_norm_`` per member, to at most ``max_norm`` [K]; returns the norms before clipping [K]."""
     norms = torch.stack([p.grad.flatten(1).norm(dim=1) for p in parameters]).norm(dim=0)
     coefficient = (max_norm.to(norms.dtype) / (norms + 1e-6)).clamp(max=1.0)
     for p in parameters:

@@ -1,7 +1,6 @@
-"""The learning study's part of the reproduction report (``scale.ways``; docs/reproduce.md#the-learning-study):
-per obs × way × filter at test time the IQM over seeds and its 95 % interval of the evaluation's per-run means,
-per obs × way the steps to 90 % training success and the violating steps during training (from each run's
-TensorBoard events), the learning curves by way (a figure, TensorBoard) into ``data["study"]`` and markdown.
+"""The learning study's part of the reproduction report (``scale.ways``): ``data["study"]``, figures, markdown.
+
+What it reports: docs/reproduce.md#the-learning-study.
 """
 
 from __future__ import annotations
@@ -35,8 +34,7 @@ def filter_in_training(way: str) -> str:
 
 
 def learner_and_way(way: str) -> tuple[str, str]:
-    """A study way (``inspection.constants.STUDY_WAYS``) as (``learn.learner``, ``learn``): ``layer`` is PPO's,
-    ``sac_layer`` SAC with the filter inside its actor."""
+    """A study way (``layer``, ``sac_layer``, ...) as (``learn.learner``, ``learn``)."""
     learner, _, learn = way.rpartition("_")
     return learner or "ppo", learn
 
@@ -53,9 +51,8 @@ def episode_scores(episodes: Sequence[Mapping], rta: str) -> dict[str, float] | 
 
 
 def steps_to_success(curve: tuple[np.ndarray, np.ndarray] | None, level: float = SUCCESS_LEVEL) -> float | None:
-    """The first env step at which the logged success (the mean over the training episodes that ended in an
-    iteration) reached ``level``; None when it never did (or nothing was logged). The events hold float32, so the
-    level is compared as float32 (a logged 0.9 reaches 0.9)."""
+    """The first env step at which the logged success reached ``level``, compared as float32 (the events' dtype: a
+    logged 0.9 reaches 0.9); None when it never did or nothing was logged."""
     if curve is None:
         return None
     steps, values = curve
@@ -64,8 +61,8 @@ def steps_to_success(curve: tuple[np.ndarray, np.ndarray] | None, level: float =
 
 
 def study_data(root: Path, ways: Sequence[str], reps: int) -> dict:
-    """The study's numbers from ``<root>/train/obs-<obs>_way-<way>_seed-<seed>`` (their ``evaluation/episodes.csv``
-    and event files); also writes ``figures/learning_by_way`` and ``tensorboard/obs-<obs>_way-<way>``."""
+    """The study's numbers from ``<root>/train/obs-<obs>_way-<way>_seed-<seed>``; also writes the figure and the
+    TensorBoard runs."""
     runs: dict[tuple[str, str], list[Path]] = {}
     for folder in sorted((root / "train").glob("obs-*_way-*_seed-*")):
         match = RUN_NAME.fullmatch(folder.name)
@@ -114,8 +111,7 @@ def _estimates(values: Mapping[str, Sequence[float]], reps: int) -> dict:
 
 
 def learning_by_way(curves: Mapping[tuple[str, str], Mapping[str, Mapping[str, np.ndarray]]]) -> Figure:
-    """curves[obs, way][tag] -> the mean and band over seeds vs env steps: a row per obs, a panel per tag, a
-    line per way."""
+    """curves[obs, way][tag] (bands over seeds) -> a row per obs, a panel per tag, a line per way."""
     observations = list(dict.fromkeys(obs for obs, _ in curves))
     ways = list(dict.fromkeys(way for _, way in curves))  # a way's colour is the same in every panel
     figure = Figure(figsize=(4.2 * len(CURVES), 3.2 * len(observations)))

@@ -1,6 +1,7 @@
-"""The inspection tasks as data (docs/observations_and_reward.md, docs/teams.md, docs/tasks.md): the tasks, the
-observation features, the reward terms, the act3 reward's adaptive Δv scale and the start distribution, as pure
-batched functions that :class:`inspection.env.InspectionEnv` composes for one deputy or a team."""
+"""The inspection tasks as data: tasks, observation features, reward terms, act3's adaptive Δv scale and starts.
+
+Pure batched functions that :class:`inspection.env.InspectionEnv` composes (docs/tasks.md,
+docs/observations_and_reward.md)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ ACT3_SCALE_STEP, ACT3_SCALE_PERIOD = 5e-5, 1500
 
 
 def check_choice(name: str, value, allowed: Sequence) -> None:
-    """Raise ``ValueError`` naming ``name``, ``value`` and the ``allowed`` ones unless ``value`` is one of them."""
+    """``ValueError`` naming ``name`` and ``allowed`` unless ``value`` is in ``allowed``."""
     if value not in allowed:
         raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
 
@@ -34,8 +35,7 @@ POINTS_SCALE = 100.0
 
 @dataclass(frozen=True)
 class Feature:
-    """One block of the observation vector: the state key it reads, its size and its factor (the factor of
-    ``sun_angle`` depends on ``sun_angle_obs``: 1/π wrapped, 1 unwrapped)."""
+    """One block of the observation vector: state key, size, factor (``sun_angle``'s: 1/π wrapped, 1 unwrapped)."""
 
     key: str
     size: int
@@ -58,12 +58,9 @@ FEATURES = {
 
 @dataclass(frozen=True)
 class Task:
-    """What differs between the tasks of the one env (docs/tasks.md), as data: the features observed after the
-    variant's own, the default reward (a key of :data:`REWARDS`), the success rule (state key >= threshold), the start
-    directions (``angles``: uniform in azimuth and elevation angle; ``sphere``: uniform on the sphere), whether
-    the points carry weights (``priority``, ``weights``, ``inspected_weight`` in the state) and whether the deputy
-    has an attitude (``quaternion``, ``angular_velocity`` in the state, the action [thrust 3 N, torque 3 N·m] in body
-    axes, inspection by the camera: inspection.attitude)."""
+    """What differs between the tasks (docs/tasks.md): features observed after the variant's, the default reward
+    (a key of :data:`REWARDS`), success (``success_key`` >= ``success_at``), start directions (:func:`sample_starts`),
+    weighted points, an attitude."""
 
     features: tuple[str, ...] = ()
     reward: str = "paper"
@@ -75,44 +72,41 @@ class Task:
 
     @property
     def action_size(self) -> int:
-        """The action's length: thrust (3 N), then for a deputy with attitude its torque (3 N·m)."""
+        """3 (thrust N), or 6 with an attitude (then torque N·m)."""
         return 6 if self.attitude else 3
 
 
 WEIGHTED_SUCCESS = 0.95  # W at which the weighted task succeeds
-# The tasks by name: one entry, a conf/env/<name>.yaml (task: <name>) and what the entry's fields name make a task.
+# A new task: one entry here and a conf/env/<name>.yaml (task: <name>).
 TASKS: dict[str, Task] = {
     "inspection": Task(),  # the paper's: every point counts the same, success at all 99
     "weighted": Task(features=("priority", "inspected_weight"), reward="weighted", success_key="inspected_weight",
                      success_at=WEIGHTED_SUCCESS, starts="sphere", weighted=True),
-    # six degrees of freedom (docs/tasks.md): the weighted task's points, a camera to point, body thrust and torque
     "sixdof": Task(features=("angular_velocity", "quaternion", "priority", "inspected_weight"), reward="sixdof",
                    success_key="inspected_weight", success_at=WEIGHTED_SUCCESS, starts="sphere", weighted=True,
                    attitude=True),
 }
 START_DIRECTIONS = ("angles", "sphere")
 
-# The observation variants as data: a variant is the features it concatenates, in order. Adding one is an
-# entry here and a conf/obs/<name>.yaml (variant: <name>); everything else reads sizes and scales from here.
+# A variant is the features it concatenates, in order (docs/observations_and_reward.md#variants-are-data).
 OBSERVATIONS: dict[str, tuple[str, ...]] = {
     "none": ("position", "velocity"),
     "all": ("position", "velocity", "num_inspected", "sun_angle", "cluster_direction"),
 }
-# A task that observes more has its own variants, ``<task>_<variant>``: the variant's features, then the task's
-# (a policy's input size is its variant's, so a run's variant names what its networks read).
+# A task that observes more has its own variants ``<task>_<variant>``: the variant's features, then the task's.
 OBSERVATIONS.update({f"{name}_{variant}": features + task.features for name, task in TASKS.items() if task.features
                      for variant, features in list(OBSERVATIONS.items())})
 OBS_VARIANTS = OBSERVATIONS  # the allowed names (a live view: a variant added to OBSERVATIONS is allowed too)
 
 
 def variant_task(obs: str) -> str:
-    """The task whose variant ``obs`` is: ``weighted_all`` is the weighted task's, ``all`` the translational one's."""
+    """The task of variant ``obs``: ``weighted_all`` -> ``weighted``, ``all`` -> ``inspection``."""
     return next((name for name, task in TASKS.items() if task.features and obs.startswith(f"{name}_")), "inspection")
 
 
 def task_variant(task: str, obs: str) -> str:
-    """Variant ``obs`` as ``task`` observes it: ``task_variant("weighted", "all")`` is ``weighted_all`` (a name
-    already the task's stays); ``ValueError`` for an unknown task, or a variant of another task."""
+    """Variant ``obs`` as ``task`` observes it (``("weighted", "all")`` -> ``weighted_all``; the task's own names
+    stay); ``ValueError`` for an unknown task or another task's variant."""
     check_choice("task", task, TASKS)
     name = obs if not TASKS[task].features or variant_task(obs) == task else f"{task}_{obs}"
     if variant_task(name) != task:
@@ -124,7 +118,7 @@ def task_variant(task: str, obs: str) -> str:
 
 
 def action_size(obs: str) -> int:
-    """The action's length for a policy that reads variant ``obs``: its task's (3, or 6 for ``sixdof_*``)."""
+    """The action length of variant ``obs``'s task: 3, or 6 for ``sixdof_*``."""
     check_choice("obs", obs, OBSERVATIONS)
     return TASKS[variant_task(obs)].action_size
 
@@ -135,7 +129,7 @@ def observation_features(obs: str) -> tuple[Feature, ...]:
 
 
 def observation_entries(obs: str) -> dict[str, tuple[slice, float]]:
-    """Where each feature of variant ``obs`` sits in its observation vector, and its factor: {key: (slice, scale)}."""
+    """{key: (slice, scale)}: each feature's place in variant ``obs``'s vector, and its factor."""
     entries, start = {}, 0
     for feature in observation_features(obs):
         entries[feature.key] = (slice(start, start + feature.size), feature.scale)
@@ -144,8 +138,8 @@ def observation_entries(obs: str) -> dict[str, tuple[slice, float]]:
 
 
 def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
-    """Per-entry factors [n] from the physical observation (m, m/s, count, rad, unit vector) to the
-    docs/observations_and_reward.md one: 1/100 for positions, 2 for velocities, 1/100 for n_p, 1/π for a wrapped θ_Sun."""
+    """Per-entry factors [n] float64 from the raw features (m, m/s, count, rad, unit vector) to the observation
+    (docs/observations_and_reward.md#observation-vectors)."""
     check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
     scale = []
     for f in observation_features(obs):
@@ -160,12 +154,12 @@ def observation_size(obs: str) -> int:
 
 
 def team_observation_size(obs: str, num_deputies: int) -> int:
-    """The length of deputy i's observation: its own variant ``obs`` vector, then 6 per teammate."""
+    """Deputy i's observation length: its variant ``obs`` vector, then 6 per teammate."""
     return observation_size(obs) + 6 * (num_deputies - 1)
 
 
 def pair_distances(position: torch.Tensor) -> torch.Tensor:
-    """‖p_i − p_j‖ [B, M, M] m for positions [B, M, 3]; +inf on the diagonal (a deputy is no teammate of itself)."""
+    """‖p_i − p_j‖ [B, M, M] m for positions [B, M, 3]; +inf on the diagonal."""
     M = position.shape[-2]
     distance = torch.linalg.vector_norm(position.unsqueeze(-2) - position.unsqueeze(-3), dim=-1)
     return distance.masked_fill(torch.eye(M, dtype=torch.bool, device=position.device), math.inf)
@@ -173,8 +167,7 @@ def pair_distances(position: torch.Tensor) -> torch.Tensor:
 
 def first_seer(seen: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
     """[B, P] int64: the lowest index of the deputies that see each point in ``seen`` [B, M, P], ``before`` [B, P]
-    where none does. A loop over the M <= 8 deputies: a reduction over the deputy axis (argmax, amin) is 10-50x
-    slower on CPU than M selections."""
+    where none does (a loop over M: faster on CPU than a reduction over the deputy axis)."""
     first = before
     for i in reversed(range(seen.shape[1])):
         first = torch.where(seen[:, i], i, first)
@@ -182,8 +175,8 @@ def first_seer(seen: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
 
 
 def teammate_features(position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
-    """Per deputy i, its teammates sorted by distance to i (nearest first), each as (p_j − p_i)/100 and
-    (v_j − v_i)/0.5: [B, M, 6 (M − 1)] from position, velocity [B, M, 3]. Ties keep the lower index first."""
+    """[B, M, 6 (M − 1)] from position, velocity [B, M, 3]: per deputy i its teammates nearest first (ties: lower
+    index first), each (p_j − p_i)/100, (v_j − v_i)/0.5."""
     B, M, _ = position.shape
     if M == 1:
         return position.new_zeros(B, 1, 0)
@@ -198,18 +191,14 @@ def teammate_features(position: torch.Tensor, velocity: torch.Tensor) -> torch.T
 
 @dataclass(frozen=True)
 class RewardTerms:
-    """The reward as named terms (docs/observations_and_reward.md); per step, for deputy i::
+    """The reward as named terms (docs/observations_and_reward.md#reward-terms-our-addition); per step, deputy i::
 
         new_point · (new points) + new_weight · (W_t − W_{t−1}) + success · [success] − crash · [crash] − delta_v · Δv
         − out_of_bounds · [out of bounds] + live · [t ≤ live_until] + facing · exp(−(f − 1)² / facing_width)
 
-    ``delta_v`` None: the act3 reward's adaptive scale s (:class:`AdaptiveDeltaVScale`) instead of a constant. In a
-    team (docs/teams.md) the points are the team's and [crash] is any deputy's crash or a deputy collision;
-    ``team_delta_v`` charges every deputy the team's Σ_j Δv_j (true) or deputy i its own Δv_i (false). One deputy:
-    the same either way. ``new_weight``: the weighted task's (W the inspected weight, docs/tasks.md); [success] is the
-task's success rule. The sixdof task's (docs/tasks.md): ``live`` per step while the time after the step
-t ≤ ``live_until`` s, and ``facing`` with f the cosine of the angle between the boresight and the direction to the
-chief (after the step)."""
+    ``delta_v`` None: act3's adaptive s (:class:`AdaptiveDeltaVScale`). t: s after the step; f: the cosine between
+    boresight and the direction to the chief. ``team_delta_v``: a deputy pays the team's Σ_j Δv_j, or its own
+    (docs/teams.md#semantics)."""
 
     new_point: float
     delta_v: float | None
@@ -237,22 +226,19 @@ chief (after the step)."""
 
 # The named rewards (``reward="paper"``); a mapping of RewardTerms' fields gives any other.
 REWARDS: dict[str, RewardTerms] = {
-    # 0.1 per new point − 0.1 per m/s (a return is 0.1·n_p − 0.1·ΔV); in a team one reward, for every deputy
+    # a return is 0.1·n_p − 0.1·ΔV; in a team one reward, for every deputy
     "paper": RewardTerms(new_point=0.1, delta_v=0.1, team_delta_v=True),
     # the reference's training reward; in a team each deputy pays its own Δv
     "act3": RewardTerms(new_point=0.01, delta_v=None, success=1.0, crash=1.0, team_delta_v=False),
-    # the reference's weighted reward (docs/tasks.md): ΔW, 0.001 per m/s, +1 at W >= 0.95, −1 on a crash
+    # the reference's weighted and 6-DOF rewards (docs/tasks.md)
     "weighted": RewardTerms(new_point=0.0, new_weight=1.0, delta_v=1e-3, success=1.0, crash=1.0, team_delta_v=False),
-    # the reference's 6-DOF reward (docs/tasks.md): its 0.005·Σ|u|/m·dt a step is 0.005 per m/s of thrust Δv (5x the
-    # weighted reward's), +0.001 a step for the first 3000 s, up to 0.0005 a step for facing the chief, −1 out of bounds
     "sixdof": RewardTerms(new_point=0.0, new_weight=1.0, delta_v=5e-3, success=1.0, crash=1.0, team_delta_v=False,
                           out_of_bounds=1.0, live=1e-3, live_until=3000.0, facing=5e-4, facing_width=0.15),
 }
 
 
 def reward_terms(reward) -> RewardTerms:
-    """A reward given by name (a key of :data:`REWARDS`), as a mapping of :class:`RewardTerms` fields
-    (``{new_point: 0.2, delta_v: 0.1}``), or as terms."""
+    """The terms of a reward given by name (a key of :data:`REWARDS`), as a mapping of fields, or as terms."""
     if isinstance(reward, RewardTerms):
         return reward
     if isinstance(reward, str):
@@ -271,9 +257,8 @@ def step_reward(terms: RewardTerms, new_points: torch.Tensor, delta_v: torch.Ten
                 crash: torch.Tensor, delta_v_scale: torch.Tensor, new_weight: torch.Tensor | None = None,
                 out_of_bounds: torch.Tensor | None = None, time: torch.Tensor | None = None,
                 facing: torch.Tensor | None = None) -> torch.Tensor:
-    """One step's reward [..., 1] from the step's new points, Δv (m/s), success and crash flags [..., 1] (broadcast:
-    a team's [B, 1, 1] points and flags with its deputies' [B, M, 1] Δv), the weighted task's W_t − W_{t−1} and the
-    sixdof task's out-of-bounds flag, time after the step (s) and facing cosine f [..., 1]."""
+    """One step's reward [..., 1] float64 from [..., 1] new points, Δv m/s, flags, W_t − W_{t−1}, time s and f
+    (broadcast: a team's [B, 1, 1] points and flags with its deputies' [B, M, 1] Δv)."""
     reward = terms.new_point * new_points
     if terms.out_of_bounds:
         reward = reward - terms.out_of_bounds * out_of_bounds.double()
@@ -291,11 +276,10 @@ def step_reward(terms: RewardTerms, new_points: torch.Tensor, delta_v: torch.Ten
 
 
 class AdaptiveDeltaVScale:
-    """The act3 reward's Δv curriculum (docs/observations_and_reward.md), the trainer's state: s starts at 0.001, stays
-    in [0.001, 0.1]; every 1500 env steps, s += 5e-5 if the mean inspected fraction of the episodes finished since the
-    last update is >= 0.9, s -= 5e-5 if it is <= 0.8. The env reads :meth:`per_env` as its ``delta_v_scale``.
-    ``groups=G``: G scales ([G] ``scale``), one per equal block of envs (a population's members), each adapted on
-    its own block as a separate run's."""
+    """The act3 reward's Δv curriculum s, the trainer's state.
+
+    Rule: docs/observations_and_reward.md#act3-option-the-references-training-reward. ``groups=G``: [G] ``scale``,
+    one per equal block of envs (a population's members), each adapted as a separate run's."""
 
     def __init__(self, device=None, groups: int | None = None):
         shape = () if groups is None else (groups,)
@@ -306,8 +290,7 @@ class AdaptiveDeltaVScale:
         self.env_steps = 0
 
     def per_env(self, num_envs: int) -> torch.Tensor:
-        """The scale the reward of ``num_envs`` envs reads: 0-dim, or with groups [num_envs, 1] (group g's over its
-        block of num_envs / G envs)."""
+        """The env's ``delta_v_scale``: 0-dim, or with groups [num_envs, 1] (group g's over its block)."""
         if self.groups is None:
             return self.scale
         return self.scale.repeat_interleave(num_envs // self.groups).unsqueeze(-1)
@@ -333,14 +316,14 @@ class AdaptiveDeltaVScale:
         self._count.zero_()
 
     def state_dict(self, group: int | None = None) -> dict:
-        """Everything the next update depends on (a checkpoint holds it: a resumed run adapts as the run would);
-        ``group``: that group's alone, as a separate run's env would hold it."""
+        """Everything the next update depends on (a resumed run adapts as the run would); ``group``: that group's
+        alone, as a separate run's."""
         pick = (lambda t: t.clone()) if group is None else (lambda t: t[group].clone())
         return {"delta_v_scale": pick(self.scale), "fraction_sum": pick(self._fraction_sum),
                 "count": pick(self._count), "env_steps": self.env_steps}
 
     def load_state_dict(self, state: dict) -> None:
-        """In place; a state holding only ``delta_v_scale`` keeps the rest."""
+        """In place; a state of ``delta_v_scale`` alone keeps the rest."""
         self.scale.copy_(state["delta_v_scale"])
         if "fraction_sum" in state:
             self._fraction_sum.copy_(state["fraction_sum"])
@@ -361,12 +344,12 @@ def unit_vectors(n: int, generator: torch.Generator, device) -> torch.Tensor:
 
 def sample_starts(n: int, num_deputies: int, separation: float, generator: torch.Generator,
                   device, starts: str = "angles") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``n`` start states of docs/observations_and_reward.md for teams of ``num_deputies`` (docs/teams.md): position
-    [n, M, 3] m, velocity [n, M, 3] m/s, sun angle [n, 1] rad ~ U[0, 2π).
+    """``n`` starts (docs/observations_and_reward.md#start-states) of ``num_deputies`` M: position [n, M, 3] m,
+    velocity [n, M, 3] m/s, sun angle [n, 1] rad.
 
-    Deputy k: radius ~ U[50, 100] m and speed ~ U[0, 0.3] m/s, each with a direction uniform in azimuth and
-    elevation angle (``starts="angles"``) or on the sphere (``"sphere"``, docs/tasks.md), drawn again while one of its six CBFs is negative or it is within ``separation`` m of a
-    deputy 0..k−1. Deputy by deputy, so one deputy draws the same whatever the layout around it."""
+    Directions uniform in azimuth and elevation (``starts="angles"``) or on the sphere (``"sphere"``); deputy k is
+    also redrawn within ``separation`` m of deputies 0..k−1. Drawn deputy by deputy, so deputy 0 draws the same
+    whatever M."""
 
     check_choice("starts", starts, START_DIRECTIONS)
 

@@ -1,6 +1,6 @@
-"""What inspection writes for TensorBoard (docs/training.md, "What a run writes"): the tags ``episode/<metric>``,
-``train_eval/{episode,mean}/<metric>``, ``evaluation/rta_<off|on>/{episode,mean}/<metric>`` and the histograms of
-:func:`distribution_tag`, the HParams row of a run and the custom-scalars layout."""
+"""What inspection writes for TensorBoard: the tags, a run's HParams row, the custom-scalars layout.
+
+The tags: docs/training.md#what-a-run-writes."""
 
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ _SHORT = {"reward": "reward", "num_inspected": "n_p", "delta_v": "ΔV", "success
 
 
 def metric_display_name(tag: str) -> str:
-    """A short HParams column header: ``evaluation/rta_off/mean/delta_v`` -> ``eval RTA off: ΔV``."""
+    """HParams column header: ``evaluation/rta_off/mean/delta_v`` -> ``eval RTA off: ΔV``."""
     parts = tag.split("/")
     key = _SHORT.get(parts[-1], parts[-1])
     if parts[0] == "evaluation":
@@ -42,8 +42,8 @@ def metric_display_name(tag: str) -> str:
 
 
 def run_label(cfg: DictConfig, choices: dict) -> str:
-    """A short name of a run for TensorBoard (the HParams trial id): ``<obs> s<seed> <preset>``, plus the env,
-    rta and lab-noise choices when they are not the defaults (``none s1 fast``, ``all s3 paper rta-on``)."""
+    """A run's HParams trial id: ``<obs> s<seed> <preset>``, plus non-default env, rta, lab-noise choices
+    (``all s3 paper rta-on``)."""
     label = f"{cfg.obs.variant} s{cfg.seed} {choices.get('ppo', '?')}"
     for group, default in (("env", "paper"), ("rta", "off"), ("lab_noise", "off")):
         if choices.get(group, default) != default:
@@ -52,7 +52,7 @@ def run_label(cfg: DictConfig, choices: dict) -> str:
 
 
 def write_hparams(writer: SummaryWriter, cfg: DictConfig, choices: dict, device: torch.device) -> None:
-    """The run's row in TensorBoard's HPARAMS tab, named by :func:`run_label`, with the :data:`HPARAMS_METRICS` columns."""
+    """The run's HPARAMS row, named by :func:`run_label`, with the :data:`HPARAMS_METRICS` columns."""
     ppo = cfg.ppo
     label = run_label(cfg, choices)
     values = {
@@ -105,8 +105,7 @@ def dashboard_layout() -> dict:
 
 def write_episode_series(writer: SummaryWriter, prefix: str, metrics: dict[str, torch.Tensor],
                          keys=EVAL_TAGS) -> None:
-    """Per-episode metrics [n] as ``<prefix>/episode/<key>`` and its running mean ``<prefix>/mean/<key>`` over the
-    episode index, and for :data:`HISTOGRAM_KEYS` the histogram :func:`distribution_tag`."""
+    """Metrics [n] as ``<prefix>/episode/<key>``, their running mean ``<prefix>/mean/<key>``, and histograms."""
     for key in keys:
         if key not in metrics:
             continue
@@ -121,16 +120,15 @@ def write_episode_series(writer: SummaryWriter, prefix: str, metrics: dict[str, 
 
 def distribution_tag(prefix: str, key: str) -> str:
     """``train_eval`` -> ``train_eval_distribution/<key>``, ``evaluation/rta_off`` ->
-    ``evaluation_distribution/rta_off/<key>`` (a group of its own in TensorBoard's TIME SERIES)."""
+    ``evaluation_distribution/rta_off/<key>``: a TIME SERIES group of its own."""
     head, _, tail = prefix.partition("/")
     return "/".join(part for part in (f"{head}_distribution", tail, key) if part)
 
 
 def write_evaluation_events(run: Path, per_mode: Mapping[str, Mapping[str, torch.Tensor]], keys: Sequence[str],
                             folder: str = "evaluation") -> Path:
-    """An evaluation's event file ``*.<folder>`` in the run folder itself (the run's HParams row gets its metrics),
-    replacing the previous one: ``per_mode`` RTA mode -> per-episode metrics [episodes], as the series
-    ``<folder>/rta_<rta>/...`` of :func:`write_episode_series` for ``keys``."""
+    """Replace the run folder's event file ``*.<folder>`` (so the HParams row gets its metrics) with ``per_mode``
+    (RTA mode -> metrics [episodes]) as ``<folder>/rta_<rta>/...`` series; returns its path."""
     suffix = f".{folder}"
     for old in run.glob(f"events.out.tfevents.*{suffix}"):
         old.unlink()

@@ -5,9 +5,7 @@
     python -m inspection.train -m +obs=none,all seed=0,1         # a sweep (docs/cluster.md: local2, slurm)
     python -m inspection.train train.resume=outputs/train/<date>/<run>   # go on after a stop (exit status 75)
 
-The loop is :mod:`inspection.trainer` (a team: :class:`inspection.team.train.Team`), the loss
-:mod:`inspection.ppo`; ``train.population=K`` trains K runs in one process (:mod:`inspection.population`). What
-a run writes, stops and exit statuses: docs/training.md#what-a-run-writes, docs/training.md#stopping-and-going-on.
+Loop: :mod:`inspection.trainer`. Why: docs/training.md#what-a-run-writes, docs/training.md#stopping-and-going-on.
 """
 
 from __future__ import annotations
@@ -30,9 +28,8 @@ runs.register_resolvers()  # before @hydra.main composes conf/train.yaml, here a
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 @one_line_errors
 def main(cfg: DictConfig) -> dict:
-    """Validate, take the run folder's lock, train (:func:`inspection.trainer.launch`) one deputy or, with ``team``
-    (also a resumed team's), a team; ``train.population=K`` (or a resumed population's folder) trains K members in
-    one process (:mod:`inspection.population`)."""
+    """:func:`inspection.trainer.launch` of one deputy, a team (``team``) or K members in one process
+    (``train.population=K``, or a resumed population's folder); returns the run's summary."""
     if cfg.train.get("population", 1) != 1 or cfg.train.get("population_key") is not None \
             or population.holds_population(cfg.train.resume):
         return trainer.launch(cfg, functools.partial(of_its_kind, population.train), population.validate,
@@ -41,8 +38,8 @@ def main(cfg: DictConfig) -> dict:
 
 
 def of_its_kind(train, cfg: DictConfig, run_dir: Path, checkpoint: dict | None, choices: dict) -> dict:
-    """``train`` (a run's or a population's) with the run's kind of :class:`inspection.trainer.Recipe`, known once
-    a resumed run has its checkpoint's config."""
+    """``train`` (a run's or a population's) with the run's :class:`inspection.trainer.Recipe`, known once a resumed
+    run has its checkpoint's config."""
     if cfg.team.num_deputies is None and cfg.learn.get("learner", "ppo") in OFF_POLICY_LEARNERS:
         from inspection.sac import OneDeputyOffPolicy  # torchrl's SAC or TD3 loss and the buffer, for their runs only
 

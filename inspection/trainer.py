@@ -1,10 +1,7 @@
-"""The training loop of one run (docs/training.md): its config checks and resume rules, the run's facts (:class:`Run`),
-what differs between one deputy and a team (a :class:`Recipe`: the env and networks, the episodes logged, the
-checkpoint's fields, the final evaluation; :class:`OneDeputy`, ``inspection.team.train.Team``), collection and update
-(:func:`collect_and_update`, PPO from :mod:`inspection.ppo`; the off-policy learners' step :mod:`inspection.sac`),
-TensorBoard (:func:`open_writer`, :func:`log_iteration`), checkpoints (:func:`write_checkpoint`, :func:`restore`), stops
-at safe points, the Hydra job around it (:func:`launch`). Entry points: :mod:`inspection.train`, :mod:`inspection.population`.
-Semantics and why: docs/training.md#what-a-run-writes, docs/training.md#stopping-and-going-on.
+"""The training loop of one run: config checks, resume rules, collection and update, TensorBoard, checkpoints.
+
+A :class:`Recipe` is what differs between one deputy and a team. Why: docs/training.md#what-a-run-writes,
+docs/training.md#stopping-and-going-on.
 """
 
 from __future__ import annotations
@@ -64,9 +61,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 def validate(cfg: DictConfig) -> DictConfig:
-    """Every check that can fail before training starts (:func:`inspection.schema.checked` against
-    :class:`inspection.schema.TrainConfig`, the obs choice, the device, the transform specs), with the offending value in the
-    message; returns the checked config (plain strings)."""
+    """The checked config (plain strings); raises :class:`ConfigError` naming the offending value."""
     if cfg.get("obs") is None:
         raise ConfigError(
             "choose the observation variant: add +obs=all (all sensors, 11 inputs) or +obs=none (no sensors, 6 inputs)"
@@ -109,8 +104,7 @@ def _flat(config, prefix: str = "") -> dict:
 
 
 def config_differences(cfg: DictConfig, checkpoint: dict) -> list[str]:
-    """The keys (with both values) where a composed config and a checkpoint's disagree, leaving out what a
-    resumed run may change (:data:`RESUME_OVERRIDABLE`) and keys one of them lacks (newer code)."""
+    """``"key: old in the checkpoint, new now"`` per key both hold and disagree on, :data:`RESUME_OVERRIDABLE` aside."""
     ours = _flat(OmegaConf.to_container(cfg, resolve=True))
     theirs = _flat(checkpoint["config"])
     return [f"{key}: {theirs[key]!r} in the checkpoint, {ours[key]!r} now" for key in sorted(ours.keys() & theirs.keys())
@@ -118,9 +112,8 @@ def config_differences(cfg: DictConfig, checkpoint: dict) -> list[str]:
 
 
 def auto_resume(cfg: DictConfig, run_dir: Path, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict | None:
-    """``train.resume=auto``: the checkpoint in this job's own folder (``load`` reads ``checkpoints/<name>``), else
-    ``None`` (a new run); its config must be the checkpoint's, budget keys aside
-    (docs/training.md#stopping-and-going-on)."""
+    """``train.resume=auto``: the checkpoint ``run_dir/checkpoints/<name>``, or ``None`` (a new run); raises
+    :class:`ConfigError` where its config differs."""
     path = run_dir / "checkpoints" / name
     if not path.is_file():
         return None
@@ -137,8 +130,7 @@ def rounded_budget(total_steps: int, batch_size: int) -> int:
 
 
 def check_resume(cfg: DictConfig, checkpoint: dict) -> None:
-    """A resumed run's budget (rounded up to whole batches, as training collects it) must cover the steps it has
-    collected."""
+    """Raises :class:`ConfigError` where the budget, rounded up to whole batches, is below the collected steps."""
     collected = checkpoint["collected_steps"]
     budget = rounded_budget(cfg.train.total_steps, cfg.ppo.batch_size)
     rounded = "" if budget == cfg.train.total_steps else f" ({budget} in whole batches of {cfg.ppo.batch_size})"
@@ -150,7 +142,7 @@ def check_resume(cfg: DictConfig, checkpoint: dict) -> None:
 
 # ------------------------------------------------------------------ helpers
 def finished_episodes(data) -> dict[str, torch.Tensor]:
-    """:func:`inspection.rollout.episode_metrics` of the episodes that ended in a collected batch [B, T] (a team's too)."""
+    """:func:`inspection.rollout.episode_metrics` of the episodes ended in a batch [B, T] (a team's too)."""
     done = data["next", "done"].squeeze(-1)
     return episode_metrics(data["next"][done])
 
@@ -171,9 +163,7 @@ def set_rng_state(env, state: dict) -> None:
 
 def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict, kl_coeff: float, flat,
                   learning_rate: float, steps: int, collect_s: float, update_s: float, group: str | None = None) -> None:
-    """One iteration's TensorBoard scalars at env step ``step``: the finished episodes' means, the losses, the
-    PPO diagnostics and the timing of ``steps`` collected in ``collect_s`` and learned from in ``update_s``
-    (``group``: the agent group holding the values and the policy's ``scale``, as in :func:`ppo_update`)."""
+    """One iteration's scalars at env step ``step`` (times in s; ``group`` as in :func:`ppo_update`)."""
     if episodes["reward"].numel():
         for key, value in episodes.items():
             writer.add_scalar(f"episode/{key}", value.mean().item(), step)
@@ -195,8 +185,7 @@ def log_iteration(writer: SummaryWriter, step: int, episodes: dict, means: dict,
 
 
 def final_evaluation(policy, env, run: Run, writer: SummaryWriter, label: str, keys=EVAL_TAGS) -> dict:
-    """A deterministic episode of ``policy`` in each of ``env``'s sub-envs, its steps a progress line as training's
-    (``label``; rate, ETA), written as ``train_eval/`` series of ``keys``; returns their summary (means and stds)."""
+    """One deterministic episode of ``policy`` per sub-env, as ``train_eval/`` series of ``keys``; their summary."""
     steps = env.base_env.max_steps
     progress = Progress(steps, f"{label}, deterministic eval", setting=run.cfg.progress, every=run.cfg.progress_every,
                         logger=log)
@@ -210,8 +199,7 @@ def final_evaluation(policy, env, run: Run, writer: SummaryWriter, label: str, k
 # -------------------------------------------------------------------- build
 @dataclass
 class Run:
-    """One run's fixed facts: its validated config (and the plain dict a checkpoint stores), the group choices,
-    the folder, the device and the budget rounded up to whole iterations."""
+    """One run's fixed facts; ``config`` is ``cfg`` as a plain dict, the budget is in whole iterations."""
     cfg: DictConfig
     config: dict
     choices: dict
@@ -222,13 +210,12 @@ class Run:
 
 
 def start(cfg: DictConfig, run_dir: Path, choices: dict | None) -> Run:
-    """Set torch's threads and denormal flushing, resolve the device and round the budget up to whole iterations."""
+    """The :class:`Run`; sets torch's threads and denormal flushing."""
     num_iterations = rounded_budget(cfg.train.total_steps, cfg.ppo.batch_size) // cfg.ppo.batch_size
     config = OmegaConf.to_container(cfg, resolve=True)
     torch.set_num_threads(cfg.num_threads)
-    # Saturated tanh units give float32 gradients below 1e-38 (denormals), on which CPU arithmetic runs 10-100x
-    # slower: the paper preset's backward pass went from 13 to 150 ms late in a 5e6-step run. Flushing them to
-    # zero left 14 resumed iterations bit for bit the same (benchmarks/train_denormals.py measures the cost).
+    # Saturated tanh units give float32 denormal gradients, 10-100x slower on CPU; flushing them to zero keeps
+    # resumed runs bit for bit (benchmarks/train_denormals.py).
     torch.set_flush_denormal(True)
     return Run(cfg, config, dict(choices or {}), run_dir, resolve_device(cfg.device), num_iterations,
                num_iterations * cfg.ppo.batch_size)
@@ -236,8 +223,7 @@ def start(cfg: DictConfig, run_dir: Path, choices: dict | None) -> Run:
 
 # -------------------------------------------------------------------- one deputy or a team
 class Recipe(Protocol):
-    """What the loop asks of the kind of run it trains, made from the validated config and the group choices:
-    one deputy (:class:`OneDeputy`) or a team (``inspection.team.train.Team``)."""
+    """What the loop asks of one deputy (:class:`OneDeputy`) or a team (``inspection.team.train.Team``)."""
 
     cfg: DictConfig
     group: str | None  # the agent group holding the batch's values and the policy's scale (None: top-level keys)
@@ -249,13 +235,13 @@ class Recipe(Protocol):
         """The run's training env (a ``TransformedEnv``) of ``num_envs`` envs or teams."""
 
     def networks(self, device: torch.device) -> tuple[torch.nn.Module, torch.nn.Module]:
-        """Fresh policy and critic networks, drawn from torch's global generator in this order."""
+        """Fresh policy and critic, drawn from torch's generator in this order."""
 
     def learner(self, env, actor_net: torch.nn.Module, value_net: torch.nn.Module) -> Learner:
-        """GAE and Adam for ``env`` and the networks (:func:`inspection.ppo.make_learner`)."""
+        """The :class:`Learner` of ``env`` and the networks."""
 
     def episodes(self, data) -> tuple[dict, dict]:
-        """A batch's ended episodes' metrics (logged as ``episode/<key>``) and further scalars by tag."""
+        """A batch's ended episodes' metrics (``episode/<key>``) and further scalars by tag."""
 
     def checkpoint_fields(self, env) -> dict:
         """The :class:`inspection.checkpoint.Checkpoint` fields beside the training state."""
@@ -264,20 +250,19 @@ class Recipe(Protocol):
         """The run's row in TensorBoard's HPARAMS tab."""
 
     def evaluate(self, actor_net: torch.nn.Module, run: Run, writer: SummaryWriter) -> tuple[dict, str]:
-        """``train.eval_episodes`` deterministic episodes of the policy ``actor_net`` from ``train.eval_seed`` into
-        TensorBoard: their summary and the closing line's words for it."""
+        """``train.eval_episodes`` deterministic episodes from ``train.eval_seed``: their summary, the closing words."""
 
 
 def build(recipe: Recipe, device: torch.device, seed: int) -> Learner:
-    """The recipe's env for ``ppo.num_envs`` envs and fresh networks, all from ``torch.manual_seed(seed)`` in this
-    order: env, policy, critic (a resumed run's RNG state replaces it, :func:`restore`)."""
+    """The recipe's env (``ppo.num_envs``) and fresh networks, drawn after ``torch.manual_seed(seed)`` in the order
+    env, policy, critic."""
     torch.manual_seed(seed)
     env = recipe.make_env(recipe.cfg.ppo.num_envs, device, seed)
     return recipe.learner(env, *recipe.networks(device))
 
 
 class OneDeputy:
-    """One deputy's run: the env of its composition (``env`` and the ``transforms`` slots), the MLP policy and critic."""
+    """One deputy's run: its composition's env, the MLP policy and critic."""
 
     group, exclude_dims = None, ()
 
@@ -336,7 +321,7 @@ def restore(learner: Learner, checkpoint: dict) -> None:
 
 
 def training_state(learner: Learner, run: Run, finished: bool) -> dict:
-    """The checkpoint fields that :func:`restore` reads and the run's, as both checkpoint formats hold them."""
+    """The checkpoint fields that :func:`restore` reads, and the run's."""
     env = learner.env
     return {"state_dict": learner.actor_net.state_dict(), "value": learner.value_net.state_dict(),
             "config": run.config, "choices": run.choices, "collected_steps": learner.collected,
@@ -353,8 +338,7 @@ def save_state(run: Run, state: dict, collected: int) -> None:
 
 
 def write_checkpoint(learner: Learner, run: Run, recipe: Recipe, finished: bool) -> None:
-    """The run's :class:`inspection.checkpoint.Checkpoint`: the recipe's fields (the policy with its composition, or
-    a team's) and the training state."""
+    """Save the run's :class:`inspection.checkpoint.Checkpoint`: the recipe's fields and the training state."""
     state = Checkpoint(**recipe.checkpoint_fields(learner.env), **training_state(learner, run, finished)).to_dict()
     save_state(run, state, learner.collected)
 
@@ -364,9 +348,8 @@ EVENTS_GLOB = "events.out.tfevents.*"
 
 
 def open_writer(run: Run, collected: int, resumed: bool, hparams=write_hparams) -> SummaryWriter:
-    """The run folder's TensorBoard writer; a new run's gets its ``hparams`` row and the config as text. A new run
-    first removes the event files an earlier start left in its folder without a checkpoint (killed before its
-    first one): its steps and its hparams row would show beside this run's."""
+    """The run folder's TensorBoard writer; a new run's first removes an earlier start's event files, then writes
+    its ``hparams`` row and the config."""
     if not resumed:
         stale = sorted(run.run_dir.glob(EVENTS_GLOB))
         for path in stale:
@@ -391,9 +374,8 @@ def progress_fields(episodes: dict, shown: dict) -> dict:
 
 def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, progress: Progress, data,
               collect_s: float) -> dict:
-    """Learn from one batch ``data`` [num_envs, T] (a team's deputies at [num_envs, T, M]) collected in ``collect_s``
-    and log it: GAE with the critic that collected it, :func:`ppo_update`, :func:`log_iteration` and the recipe's
-    further scalars, then adapt the KL coefficient and update ``progress``. Returns the means."""
+    """GAE, :func:`ppo_update`, logging and the KL step on a batch ``data`` [num_envs, T] (a team's [num_envs, T, M])
+    collected in ``collect_s`` s; returns the means."""
     tick = time.perf_counter()
     episodes, scalars = recipe.episodes(data)
     with torch.no_grad():  # advantages with the critic that collected the batch
@@ -411,9 +393,8 @@ def iteration(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter,
 
 
 def curriculum_step(env, curriculum: AdaptiveDeltaVScale):
-    """The ``after_step`` of :func:`inspection.collect.rollouts` for ``env``: ``curriculum`` adapts on each step's
-    ended episodes and hands the base env its next s (``delta_v_scale``), which it holds from the start; None
-    where the reward's Δv term is a constant."""
+    """The ``after_step`` of :func:`inspection.collect.rollouts` that adapts ``curriculum`` and sets the base env's
+    ``delta_v_scale``; None where the Δv term is a constant."""
     base = env.base_env
     if base.reward_terms.delta_v is not None:
         return None
@@ -428,8 +409,7 @@ def curriculum_step(env, curriculum: AdaptiveDeltaVScale):
 
 
 def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, progress: Progress) -> None:
-    """Between iterations (the networks, Adam, counters and RNG agree: what a checkpoint holds), on a stop signal
-    (:func:`inspection.runs.stop_signal`): ``save(finished=False)``, then :class:`inspection.runs.Stopped`."""
+    """On a stop signal (between iterations): ``save(finished=False)``, then raises :class:`inspection.runs.Stopped`."""
     name = runs.stop_signal()
     if name is None:
         return
@@ -440,11 +420,8 @@ def stop_at_safe_point(iteration: int, collected: int, total_steps: int, save, p
 
 
 def collect_and_update(learner, run: Run, progress: Progress, step, save, members: int = 1) -> tuple[bool, dict | None]:
-    """Collect ``ppo.batch_size`` steps at a time (of each of ``members`` runs) and ``step(data, collect_s)`` on them
-    (returns the means) until the budget or ``train.stop_after_iterations``; ``save(finished=False)`` every
-    ``train.checkpoint_every`` iterations and on a stop signal (:func:`stop_at_safe_point`). ``learner``: an
-    :class:`inspection.ppo.Learner` or a population. Returns whether it stopped early and the first iteration's
-    means."""
+    """``step(data, collect_s)`` per batch (``ppo.batch_size`` steps per member) until the budget or
+    ``train.stop_after_iterations``, saving as configured; returns (stopped early, the first iteration's means)."""
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
     stopped, first_iteration = False, None
@@ -477,8 +454,7 @@ def collect_and_update(learner, run: Run, progress: Progress, step, save, member
 # -------------------------------------------------------------------- train
 def train(cfg: DictConfig, run_dir: Path, checkpoint: dict | None = None, choices: dict | None = None,
           kind: type = OneDeputy) -> dict:
-    """Train a run of ``kind`` (a :class:`Recipe`: one deputy, or a team) with a validated config, writing events and
-    checkpoints into ``run_dir``; returns a summary."""
+    """Train a run of ``kind`` (a :class:`Recipe`) with a validated config into ``run_dir``; returns a summary."""
     started = time.perf_counter()
     run = start(cfg, run_dir, choices)
     recipe = kind(cfg, run.choices)
@@ -518,8 +494,7 @@ def stopped_before_training() -> None:
 
 
 def finish(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, summary: dict, steps_here: int) -> dict:
-    """The end of a run that collected its budget: the recipe's deterministic evaluation into the summary and
-    TensorBoard, the closing log lines."""
+    """End a run that collected its budget: the recipe's evaluation into ``summary`` (returned)."""
     cfg, wall_s = run.cfg, summary["wall_time_s"]
     message = (f"done: {learner.collected} steps, {learner.iteration} iterations; {steps_here} steps in {wall_s:.1f} s "
                f"here ({steps_here / wall_s:.0f} steps/s)")
@@ -534,10 +509,9 @@ def finish(learner: Learner, run: Run, recipe: Recipe, writer: SummaryWriter, su
 
 
 def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str = CHECKPOINT_NAME) -> dict:
-    """Inside a Hydra job: lock the run folder, validate (``check``), find the checkpoint (``load``, file ``name``),
-    record the launch, then ``run(cfg, run_dir, checkpoint, choices)`` with stop signals handled. A refused or failed
-    launch leaves the folder as it was; a stop ends with one line on how to go on (:func:`go_on`;
-    docs/training.md#stopping-and-going-on). Shared with ``inspection.population``."""
+    """Inside a Hydra job: ``run(cfg, run_dir, checkpoint, choices)``, locked, checked, recorded. A refused or failed
+    launch leaves the folder as it was; a stop raises :class:`inspection.runs.Stopped` with :func:`go_on`'s line.
+    Why: docs/training.md#one-writer-and-what-a-launch-leaves."""
     hydra_cfg = HydraConfig.get()
     output_dir, log_name = Path(hydra_cfg.runtime.output_dir), f"{hydra_cfg.job.name}.log"
     task_cfg = cfg
@@ -591,8 +565,7 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str
 
 
 def go_on(cfg: DictConfig, run_dir: Path, name: str = CHECKPOINT_NAME, when: str = "") -> str:
-    """How a stopped launch goes on: ``train.resume=<run>`` from its checkpoint, or this launch's own command line
-    (``train.resume=auto`` resumes; a run with no checkpoint yet starts again)."""
+    """The command that goes on: ``train.resume=<run>``, or this launch's own (``train.resume=auto``, no checkpoint)."""
     checkpoint = run_dir / "checkpoints" / name
     when = f" {when}" if when else ""
     if cfg.train.resume == AUTO_RESUME or not checkpoint.is_file():

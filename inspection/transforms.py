@@ -1,6 +1,6 @@
-"""The policy's float32 door (docs/observations_and_reward.md); ``observation_scale`` re-exported from
-:mod:`inspection.task`. The filter's transform: :mod:`inspection.rta.transform`; the lab noise:
-:mod:`inspection.lab.noise`."""
+"""The policy's float32 door, :func:`observation_norm` (docs/observations_and_reward.md).
+
+``observation_scale`` is re-exported from :mod:`inspection.task`."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, check_choice, observati
 
 
 def observation_norm(obs: str = "all", sun_angle_obs: str = "wrapped", group: str | None = None) -> Compose:
-    """The policy's door: the env's (already normalized, float64) ``observation`` and ``reward`` (a team's: under its
-    agent ``group``) cast to float32; the state keys stay float64. ``obs``, ``sun_angle_obs``: checked."""
+    """The env's (scaled, float64) ``observation`` and ``reward`` (under ``group`` in a team) cast to float32; the
+    state keys stay float64."""
     check_choice("obs", obs, OBS_VARIANTS)
     check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
     keys = ["observation", "reward"]

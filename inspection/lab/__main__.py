@@ -1,9 +1,8 @@
-"""Hydra entry point of the lab emulation: ``python -m inspection.lab +experiment=<name> [loop=open|closed|paper]``
-(docs/lab.md; a team's experiment: docs/teams.md). All nine of the paper's runs in one multirun:
-    python -m inspection.lab -m +experiment=1,2,3,4,5,6 loop=paper
+"""Hydra entry point of the lab emulation: ``python -m inspection.lab +experiment=<name> [loop=open|closed|paper]``.
 
-One deputy writes ``recording.npz`` (as it goes), ``summary.json`` and the figures into its folder (``loop=paper``:
-a subfolder per loop); a team writes its numbers (stamped JSON) and one figure at ``results``.
+The paper's nine runs: ``-m +experiment=1,2,3,4,5,6 loop=paper``. One deputy writes ``recording.npz`` (as it goes),
+``summary.json`` and figures into its folder (a subfolder per loop with ``loop=paper``); a team, stamped JSON and a
+figure at ``results``. Why: docs/lab.md.
 """
 
 from __future__ import annotations
@@ -38,8 +37,7 @@ POLICY_NAMES = ("baseline_none", "best_none", "baseline_all", "best_all")
 
 
 def _resolve(path: str | Path) -> Path:
-    """A relative path from the working directory, else from the package (``policies/...``) or its shipped
-    policies (``team_3_all.pt``)."""
+    """``path`` from the working directory, else the package or its shipped policies."""
     path = Path(path).expanduser()
     if path.is_absolute() or path.exists():
         return path
@@ -78,7 +76,7 @@ def policy_location(cfg: DictConfig) -> tuple[str, Path]:
 
 
 def make_controller(cfg: DictConfig):
-    """(controller, sun_angle_obs) of the experiment; a missing NNC is a FileNotFoundError naming it."""
+    """(controller, sun_angle_obs); FileNotFoundError naming a missing NNC."""
     kind = cfg.experiment.controller
     if kind == "lqr":
         return emulator.lqr_controller(), "wrapped"
@@ -106,7 +104,7 @@ def make_controller(cfg: DictConfig):
 
 
 def filter_options(cfg: DictConfig) -> dict | None:
-    """The rta group's ``SafetyFilter`` options (None when it is off), less the keys of the state it reads."""
+    """The rta group's ``SafetyFilter`` options less its state keys; None when off."""
     spec = OmegaConf.to_container(cfg.rta, resolve=True)
     if not transform_enabled(spec):
         return None
@@ -122,14 +120,14 @@ def validate(cfg: DictConfig) -> DictConfig:
 
 
 def estimator_params(cfg: DictConfig) -> EstimatorParams | None:
-    """The closed loop's estimator (``estimator.enabled``), None when it is off."""
+    """The closed loop's estimator (None: off)."""
     settings = OmegaConf.to_container(cfg.estimator, resolve=True)
     return EstimatorParams(**settings) if settings.pop("enabled") else None
 
 
 @contextlib.contextmanager
 def ticks_shown(cfg: DictConfig, title: str):
-    """A ``progress(done, total)`` callback for a run's ticks: a bar or log lines (``cfg.progress``)."""
+    """A ``progress(done, total)`` callback: a bar or log lines."""
     shown = Progress(1, title, unit="tick", setting=cfg.progress, every=cfg.progress_every, logger=log)
 
     def progress(done: int, total: int) -> None:
@@ -180,8 +178,8 @@ def duration(cfg: DictConfig, experiment: dict) -> float:
 
 
 def run_team(cfg: DictConfig, experiment: dict, out: Path) -> dict:
-    """A team's experiment with each of its ``rta_settings``: the numbers into ``<results>.json`` (stamped), the
-    figure beside them; returns the summary per setting."""
+    """Fly a team's experiment per ``rta_settings`` into stamped ``<results>.json`` and a figure; returns the
+    summaries."""
     rta = OmegaConf.to_container(cfg.rta, resolve=True)
     settings = resolved_settings([s for s in experiment["rta_settings"] if rta["enabled"] or s == "off"], rta["mode"])
     lab = emulator.LabSetup.from_config(OmegaConf.to_container(cfg.lab, resolve=True))

@@ -1,8 +1,7 @@
-"""The 50 Hz lab loop of docs/lab.md ("The 50 Hz loop", "Open and closed loop"), for one deputy or a team.
+"""The 50 Hz lab loop for one deputy or a team (docs/lab.md#the-50-hz-loop, docs/teams.md#the-team-in-the-lab).
 
-:func:`lab_env` composes it; :func:`run` flies one deputy and records every tick (``RECORD_KEYS``, saved atomically
-every ``save_every`` ticks and at the end, also on an exception); :func:`run_vehicles` flies a batch unrecorded;
-:func:`run_team` flies a team (docs/teams.md "The team in the lab").
+:func:`run` records every tick (``RECORD_KEYS``; saved atomically every ``save_every`` ticks, at the end and on an
+exception).
 """
 
 from __future__ import annotations
@@ -66,7 +65,7 @@ Controller = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def experiment_config(name: int | str) -> dict:
-    """``conf/experiment/<name>.yaml`` as the lab's ``+experiment=<name>`` composes it, outside its entry point."""
+    """``conf/experiment/<name>.yaml`` as ``+experiment=<name>`` composes it."""
     from inspection.lab import schema as lab_schema
 
     lab_schema.register()
@@ -74,19 +73,18 @@ def experiment_config(name: int | str) -> dict:
 
 
 def num_deputies(experiment: Mapping) -> int | None:
-    """The experiment's team size M (``initial_position`` [M][3]); None for one deputy (``initial_state`` [6])."""
+    """Team size M (``initial_position`` [M][3]); None for one deputy (``initial_state`` [6])."""
     start = experiment.get("initial_position")
     return None if start is None else len(start)
 
 
 def filtered(experiment: Mapping) -> bool:
-    """Whether ``experiment`` runs the filter: the first of its ``rta_settings`` (the others are comparisons)."""
+    """Whether the first of ``rta_settings`` runs the filter."""
     return experiment["rta_settings"][0] != "off"
 
 
 def nnc_controller(policy: Callable[[torch.Tensor], torch.Tensor]) -> Controller:
-    """An NNC (e.g. ``inspection.checkpoint.load_policy``'s) as a ``Controller``: it takes the docs/observations_and_reward.md
-    observation (the env's), float32 at the policy's door."""
+    """An NNC as a ``Controller`` (observation in float32, thrust out float64 [1, 3] N)."""
 
     def control(state: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
@@ -102,7 +100,7 @@ def _save(path: Path, arrays: dict[str, np.ndarray], ticks: int, meta: dict) -> 
 
 
 def load_recording(path: str | Path) -> dict[str, np.ndarray]:
-    """A recording written by ``run`` as a dict of arrays (``ticks`` = how many ticks it holds)."""
+    """A :func:`run` recording as a dict of arrays."""
     with np.load(path) as data:
         return {k: data[k] for k in data.files}
 
@@ -113,10 +111,8 @@ STATE_KEYWORDS = ("_target_", "enabled", "position_key", "velocity_key", "action
 
 def lab_env(experiment: Mapping, loop: str, lab: LabSetup, duration: float, seed: int, sun_angle_obs: str = "wrapped",
             rta_options: Mapping | None = None, estimator: EstimatorParams | None = None, num_envs: int = 1):
-    """The lab's env for ``num_envs`` runs of ``experiment`` (one deputy, or a team of M with keys under the agent
-    group), reset at its start: (env, reset tensordict, the keys of the state the controller sees, scale, ticks).
-    The env at the lab tick, ``LabLoop``, the ``estimator``, then, if :func:`filtered`, the ``SafetyFilter`` with
-    ``rta_options`` (a team's setting as its ``mode``) on the simulated (open) or the measured (closed) state."""
+    """``num_envs`` runs of ``experiment`` reset at its start: (env, reset td, keys of the state the controller
+    sees, scale, ticks). ``ValueError`` on a bad loop, duration or robust setting."""
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {list(LOOPS)}, got {loop!r}")
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
@@ -163,9 +159,8 @@ def run_vehicles(experiment: Mapping, controller: Controller, loop: str = "open"
                  lab: LabSetup | None = None, duration: float = 3000.0, seed: int = 0, sun_angle_obs: str = "wrapped",
                  rta_options: Mapping | None = None, estimator: EstimatorParams | None = None,
                  progress: Callable[[int, int], None] | None = None) -> dict[str, np.ndarray]:
-    """``vehicles`` runs at once, each with its own noise and gusts, unrecorded: per run [vehicles] the closest
-    approach of the simulated deputy (``min_distance_m``) and of the quadrotor in space m
-    (``min_quadrotor_distance_m``), ΔV, points, RTA interventions, the thrust's total variation."""
+    """``vehicles`` runs at once (own noise and gusts), unrecorded; returns [vehicles] arrays, distances in
+    space m."""
     if not (isinstance(vehicles, int) and not isinstance(vehicles, bool) and vehicles >= 1):
         raise ValueError(f"vehicles must be an integer >= 1, got {vehicles!r}")
     lab = lab or LabSetup()
@@ -202,9 +197,8 @@ def run(experiment: Mapping, controller: Controller, loop: str = "open", lab: La
         duration: float = 3000.0, seed: int = 0, recording: str | Path | None = None, save_every: int = 500,
         progress: Callable[[int, int], None] | None = None, sun_angle_obs: str = "wrapped",
         rta_options: Mapping | None = None, estimator: EstimatorParams | None = None) -> dict[str, np.ndarray]:
-    """Emulate ``experiment`` (a ``conf/experiment/*.yaml`` mapping) for ``duration`` space s; ``sun_angle_obs``:
-    the NNC's θ_Sun convention. Returns the recording (``RECORD_KEYS`` arrays over the ticks, ``ticks``,
-    ``meta_*``), also written to ``recording`` if given."""
+    """Emulate ``experiment`` for ``duration`` space s; returns the recording (``RECORD_KEYS`` arrays over the ticks,
+    ``ticks``, ``meta_*``), also written to ``recording`` if given."""
     lab = lab or LabSetup()
     env, td, seen_keys, scale, ticks = lab_env(experiment, loop, lab, duration, seed, sun_angle_obs, rta_options,
                                                 estimator, 1)
@@ -270,12 +264,12 @@ def run(experiment: Mapping, controller: Controller, loop: str = "open", lab: La
 
 
 def total_variation(signal: np.ndarray) -> float:
-    """Σ_k ‖s_{k+1} − s_k‖₁ of a [T, ...] signal (the chattering measure of the thrust)."""
+    """Σ_k ‖s_{k+1} − s_k‖₁ of a [T, ...] signal."""
     return float(np.abs(np.diff(signal, axis=0)).sum()) if len(signal) > 1 else 0.0
 
 
 def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = COLLISION_RADIUS) -> dict:
-    """The run's numbers (``summary.json``) from a recording."""
+    """A recording's ``summary.json`` numbers."""
     n = int(rec["ticks"])
     if n == 0:
         return {"ticks": 0}
@@ -318,14 +312,13 @@ def summarize(rec: Mapping[str, np.ndarray], crash_radius: float = COLLISION_RAD
 
 
 def lqr_controller() -> Controller:
-    """Experiment 2's LQR (``inspection.controllers``) to the origin as a ``Controller`` of the state it is given."""
+    """Experiment 2's LQR to the origin as a ``Controller``."""
     return lambda state, observation: lqr_control(state)
 
 
 # ------------------------------------------------------------------ a team in the aviary (docs/teams.md)
 def collision_course_control(position: torch.Tensor, velocity: torch.Tensor, target: Sequence[int]) -> torch.Tensor:
-    """u_i = clip(−K (x_i − x_target(i))) [B, M, 3] N for position, velocity [B, M, 3]: each deputy's LQR toward
-    its target's current state (experiment 2's LQR, ``inspection.controllers``)."""
+    """position, velocity [B, M, 3] -> u_i = clip(−K (x_i − x_target(i))) [B, M, 3] N."""
     state = torch.cat([position, velocity], -1).to(F64)
     relative = state - state[:, list(target)]
     return lqr_control(relative.reshape(-1, 6)).reshape(state.shape[0], state.shape[1], 3)
@@ -343,12 +336,10 @@ def run_team(experiment: Mapping, setting: str = "off", lab: LabSetup | None = N
              seed: int = 0, loop: str = "open", policy_path: str | Path | None = None, progress=None,
              estimator: EstimatorParams | None = None, robust: bool = False,
              rta: Mapping | None = None) -> dict[str, np.ndarray]:
-    """A team's experiment with the team filter ``setting`` (off or a mode): deputy i flies the LQR toward
-    ``target[i]`` (:func:`collision_course_control`), or the team policy at ``policy_path`` acts. ``robust``: the
-    filter's margin of ``rta.robust_sigmas`` σ. Returns over the K + 1 ticks ``time_space`` s, ``position``
-    [K+1, M, 3] space m, ``quadrotor_lab`` [K+1, M, 6] lab m, m/s, the closest ``pair_distance`` (space m),
-    ``quadrotor_pair_distance`` (lab m), ``chief_distance`` (space m), ``num_inspected``, and
-    ``lab_rta_interventions``, ``rta_interventions`` [] (ticks × deputies)."""
+    """A team's experiment with team filter ``setting`` (LQR toward ``target[i]``, or the policy at
+    ``policy_path``). Returns over K + 1 ticks ``time_space`` s, ``position`` [K+1, M, 3] space m, ``quadrotor_lab``
+    [K+1, M, 6] lab m, m/s, ``num_inspected``, closest ``pair_distance``, ``chief_distance`` (space m),
+    ``quadrotor_pair_distance`` (lab m); counts ``lab_rta_interventions``, ``rta_interventions`` []."""
     lab = lab or LabSetup()
     M = num_deputies(experiment)
     experiment, sun_angle_obs = {**experiment, "rta_settings": [setting]}, "wrapped"
@@ -404,13 +395,13 @@ def run_team(experiment: Mapping, setting: str = "off", lab: LabSetup | None = N
 
 
 def inside_aviary(quadrotor_lab: np.ndarray, walls: LabRTAParams = LabRTAParams()) -> bool:
-    """Every quadrotor position ``quadrotor_lab`` [..., 6 or 3] lab m inside the aviary's walls."""
+    """Whether every ``quadrotor_lab`` [..., 6 or 3] lab m position is inside the walls."""
     p = np.asarray(quadrotor_lab)[..., :3]
     return bool(((p >= np.asarray(walls.lower)) & (p <= np.asarray(walls.upper))).all())
 
 
 def summarize_team(runs: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, float]]:
-    """Per run of :func:`run_team`: its closest approaches, points, interventions and whether it stayed inside."""
+    """Per :func:`run_team` run: closest approaches, points, interventions, ``inside_aviary``."""
     return {name: {"min_pair_distance_m": float(run["pair_distance"].min()),
                    "min_chief_distance_m": float(run["chief_distance"].min()),
                    "points_inspected": int(run["num_inspected"][-1]),

@@ -1,16 +1,14 @@
-"""A Kalman filter on the motion-capture positions for the closed loop (docs/lab.md, "State estimation").
+"""A Kalman filter on the motion-capture positions for the closed loop.
 
-Per axis and vehicle, a constant-acceleration model (state p, v, a; white jerk of spectral density ``q``):
+Per axis and vehicle, constant acceleration (state p, v, a; white jerk of spectral density ``q``):
 
     x_{k+1} = F x_k + w_k,   F = [[1, dt, dt²/2], [0, 1, dt], [0, 0, 1]],
     Q = q [[dt⁵/20, dt⁴/8, dt³/6], [dt⁴/8, dt³/3, dt²/2], [dt³/6, dt²/2, dt]],
     z_k = p_{k−L} + n_k,   n_k ~ N(0, σ²),   σ = position_std + position_std_per_speed · ‖v̂‖,
 
-L = ``latency_ticks`` (``MocapParams``): the estimate of instant k − L is predicted L ticks to now; the three axes
-share one covariance. q = ``jerk_factor`` · 2 σ_g²/τ from the quadrotor's gusts unless ``jerk_density``.
-``StateEstimator`` writes ``estimated_position`` / ``estimated_velocity`` [B, 3] (space m, m/s), ``estimate_std``
-[B, 2] (1σ of position and velocity, the largest over the axes; what the filter reads) and the controller's
-``smoothed_position`` / ``smoothed_velocity`` (q scaled by ``controller_jerk_scale``).
+L = ``latency_ticks``: the estimate of instant k − L is predicted L ticks to now; the axes share one covariance.
+The controller's smoothed estimate scales q by ``controller_jerk_scale``.
+Why: docs/lab.md#state-estimation-estimatorenabledtrue-our-addition.
 """
 
 from __future__ import annotations
@@ -35,7 +33,7 @@ ESTIMATE_KEYS = ("estimated_position", "estimated_velocity", "estimate_std", "sm
 
 @dataclass(frozen=True)
 class EstimatorParams:
-    """Kalman filter settings (lab units); ``jerk_density`` None: from the quadrotor's gusts (module doc)."""
+    """Kalman filter settings (lab units); ``jerk_density`` None: from the gusts."""
 
     jerk_density: float | None = None  # q, (m/s³)² s
     jerk_factor: float = 4.0           # q = jerk_factor · 2 σ_g² / τ when jerk_density is None
@@ -62,21 +60,20 @@ class EstimatorParams:
 
 
 def filter_prefix(params: "EstimatorParams | None") -> str:
-    """The prefix of the keys the closed loop's safety filter reads: the raw motion capture's ``measured_``, or the
-    estimator's ``estimated_`` / ``smoothed_`` (``EstimatorParams.filter_reads``)."""
+    """Key prefix the closed loop's filter reads: ``measured_``, ``estimated_`` or ``smoothed_``."""
     if params is None:
         return "measured_"
     return "smoothed_" if params.filter_reads == "smoothed" else "estimated_"
 
 
 def controller_prefix(params: "EstimatorParams | None") -> str:
-    """The prefix of what the closed loop's controller reads: the raw motion capture or the smoothed estimate."""
+    """Key prefix the closed loop's controller reads: ``measured_`` or ``smoothed_``."""
     return "measured_" if params is None else "smoothed_"
 
 
 class MocapKalman:
-    """The module doc's filter for B vehicles (lab units): ``reset(position)``, then per tick ``update(measured)``
-    -> (position, velocity [B, 3] of now, std [B, 2] their 1σ)."""
+    """The filter for B vehicles (lab units): ``reset(position)``, then per tick ``update(measured)`` ->
+    (position, velocity [B, 3], std [B, 2] 1σ) of now."""
 
     def __init__(self, mocap: MocapParams, dt: float, jerk_density: float, initial_velocity_std: float = 0.05,
                  initial_acceleration_std: float = 0.5):
@@ -97,7 +94,7 @@ class MocapKalman:
         return (self.mocap.position_std + self.mocap.position_std_per_speed * speed) ** 2
 
     def reset(self, position: torch.Tensor) -> None:
-        """Start at the measured ``position`` [B, 3] (lab m), hovering."""
+        """Start at the measured ``position`` [B, 3] lab m, hovering."""
         position = position.to(F64)
         B = position.shape[0]
         self.x = torch.zeros(B, 3, 3, dtype=F64)
@@ -110,7 +107,7 @@ class MocapKalman:
         return x @ self.F.T, self.F @ P @ self.F.T + self.Q
 
     def correct(self, measured: torch.Tensor) -> None:
-        """Predict the measured instant and correct it with ``measured`` [B, 3] (lab m)."""
+        """Predict the measured instant, correct with ``measured`` [B, 3] lab m."""
         if self.x is None:
             self.reset(measured)
         else:
@@ -124,7 +121,7 @@ class MocapKalman:
         self.P = 0.5 * (self.P + self.P.transpose(1, 2))
 
     def estimate(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The estimate of now: the corrected state predicted over the latency; (position, velocity, std)."""
+        """(position, velocity, std) of now."""
         x, P = self.x, self.P
         for _ in range(self.latency):  # the measurement is L ticks old: predict it to now
             x, P = self._predict(x, P)
@@ -132,15 +129,15 @@ class MocapKalman:
         return x[:, :, 0], x[:, :, 1], std
 
     def update(self, measured: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One tick: predict the measured instant, correct with ``measured`` [B, 3] (lab m), predict to now."""
+        """One tick: :meth:`correct` with ``measured`` [B, 3] lab m, then :meth:`estimate`."""
         self.correct(measured)
         return self.estimate()
 
 
 class StateEstimator(Transform):
-    """The Kalman estimate in the space frame, after ``LabLoop`` (module doc). ``quad``'s gusts set the default
-    jerk density; ``closed``: the smoothed estimate goes into the ``obs`` observation; ``group``: a team env's agent
-    group (reads ``(group, "sensed_lab")`` [B, M, 6], writes under it, one filter per vehicle)."""
+    """Transform after ``LabLoop``: writes ``estimated_*`` and ``smoothed_*`` position, velocity [B, 3]
+    space m, m/s and ``estimate_std`` [B, 2] (1σ of position, velocity). ``closed``: the smoothed estimate goes into
+    the observation; ``group``: a team's agent group ([B, M, ...])."""
 
     def __init__(self, scale: LabScale, mocap: MocapParams, quad: QuadrotorParams,
                  params: EstimatorParams = EstimatorParams(), obs: str = "none", closed: bool = False,

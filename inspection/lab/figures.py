@@ -1,6 +1,8 @@
-"""The paper's lab figures from a recording (``emulator.run``), PNG and PDF: ``trajectory`` (simulated deputy vs
-sensed quadrotor, space frame), ``inspection`` (points, thrust, ΔV, interventions marked), ``distance`` (to the
-chief, with the safety bands) and ``team_figure`` (a team's runs)."""
+"""The paper's lab figures from a recording (``emulator.run``), PNG and PDF.
+
+``trajectory`` (simulated deputy vs sensed quadrotor, space frame), ``inspection`` (points, thrust, ΔV,
+interventions), ``distance`` (to the chief, safety bands).
+"""
 
 from __future__ import annotations
 
@@ -102,8 +104,8 @@ def distance(rec: Mapping, directory: Path, collision_radius: float = COLLISION_
 
 
 def all_figures(rec: Mapping, directory: str | Path, without_rta: Mapping | None = None) -> list[Path]:
-    """Every figure of the run into ``directory``; ``distance`` for experiment 2 or with a ``without_rta`` recording
-    (drawn in it)."""
+    """Every figure of the run into ``directory`` (``distance``: for experiment 2 or with a ``without_rta``
+    recording, drawn in it); returns the paths."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     if int(rec["ticks"]) == 0:
@@ -116,9 +118,8 @@ def all_figures(rec: Mapping, directory: str | Path, without_rta: Mapping | None
 
 def team_figure(runs: Mapping[str, Mapping[str, np.ndarray]], base: str | Path, points: bool = False,
                 collision_radius: float = COLLISION_RADIUS) -> list[Path]:
-    """The figure of a team's runs (``emulator.run_team``) at ``base`` (.png, .pdf): the closest pair's distance
-    over time per run (the ``collision_radius`` line dashed), with ``points`` the team's points inspected over
-    time, and each run's trajectories in Hill's y-z plane (space m; o start, x end, * the chief)."""
+    """A team's runs (``emulator.run_team``) at ``base``: closest pair distance over time per run, with
+    ``points`` the points inspected, and trajectories in Hill's y-z plane (space m; o start, x end, * chief)."""
     panels = 1 + int(points)
     fig = Figure(figsize=(4.0 * (panels + len(runs)), 3.6))
     axes = fig.subplots(1, panels + len(runs))

@@ -1,8 +1,6 @@
-"""Space frame (Hill's: x radial, y along-track, z cross-track) <-> lab frame (the aviary's, z up), docs/lab.md
-"Space ↔ lab scaling": the axes map one to one, the chief at ``origin``; with position scale S_p, time scale S_t:
+"""Space frame (Hill's: x radial, y along-track, z cross-track) <-> lab frame (the aviary's, z up).
 
-    p_lab = origin + p_space / S_p        t_lab = t_space / S_t
-    v_lab = v_space * S_t / S_p           a_lab = a_space * S_t**2 / S_p
+Axes map one to one, the chief at ``origin``; the scalings with S_p, S_t: docs/lab.md#space--lab-scaling.
 """
 
 from __future__ import annotations
@@ -41,20 +39,20 @@ class LabScale:
 
     @property
     def lab_dt(self) -> float:
-        """Lab seconds per tick (0.02 s at 50 Hz)."""
+        """Lab s per tick (0.02 s at 50 Hz)."""
         return 1.0 / self.rate_hz
 
     @property
     def space_dt(self) -> float:
-        """Space seconds one tick advances the simulation: S_t / rate (0.2 s at S_t = 10)."""
+        """Space s per tick: S_t / rate (0.2 s at S_t = 10)."""
         return self.time_scale / self.rate_hz
 
     def time_to_lab(self, t_space):
-        """Lab time (s) of a space time (s); tensors or floats."""
+        """Lab time s of a space time s; tensors or floats."""
         return t_space / self.time_scale
 
     def time_to_space(self, t_lab):
-        """Space time (s) of a lab time (s); tensors or floats."""
+        """Space time s of a lab time s; tensors or floats."""
         return t_lab * self.time_scale
 
     def _origin(self, like: torch.Tensor) -> torch.Tensor:

@@ -1,15 +1,12 @@
-"""``LabInTheLoop``: the lab's closed loop flown under every env step, for robust training and evaluation
-(docs/lab.md, "Training in the loop").
+"""``LabInTheLoop``: the lab's closed loop flown under every env step, for robust training and evaluation.
 
-Under one env step of ``dt`` space s it flies the ``dt / space_dt`` lab ticks of ``LabLoop`` (``loop.lab_tick``) on
-the deputy's exact reference (the step's start state and held thrust, CW propagated), with the motion capture and,
-with ``estimator``, the lab estimator's two Kalman filters; they carry on across steps and restart where an env is
-reset. It writes ``measured_position`` / ``measured_velocity`` [B, 3] (space m, m/s: the filter's state, the
-estimate or the raw motion capture), ``estimate_std`` [B, 2] (with the estimator) and puts the controller's state
-into the observation. On a team env (the ``deputies`` group) the B·M quadrotors fly as one batch and the same keys sit
-inside the group, [B, M, ...], each deputy's own entries of its observation replaced (the teammates' relative ones
-stay the simulation's, as ``LabNoise``'s); the lab RTA then keeps them apart too. The lab RTA is off by default:
-training ranges beyond the aviary.
+Under one env step of ``dt`` space s it flies ``dt / space_dt`` lab ticks (``loop.lab_tick``) on the deputy's exact
+reference (start state and held thrust, CW propagated), with the motion capture and, with ``estimator``, both
+Kalman filters, carried across steps and restarted where an env is reset. Writes ``measured_position`` /
+``measured_velocity`` [B, 3] (space m, m/s: the filter's state), ``estimate_std`` [B, 2] (with the estimator) and
+the controller's state into the observation. A team's B·M quadrotors fly as one batch, keys under the group
+[B, M, ...], only each deputy's own observation entries replaced (as ``LabNoise``).
+Why: docs/lab.md#training-in-the-loop-lab_noiseclosed_loop-our-addition.
 """
 
 from __future__ import annotations
@@ -37,9 +34,9 @@ F64 = torch.float64
 
 
 class LabInTheLoop(Transform):
-    """The module doc's transform. ``lab``: the ``lab`` group's constants (missing keys take their defaults);
-    ``env_dt``: the env's step in space s (None: the base env's), a whole number of ticks; ``observation_key``: the
-    observation that gets the controller's state (None: only write the keys); ``seed``: None is nondeterministic."""
+    """The module's transform. ``lab``: the ``lab`` group's constants; ``env_dt``: the env's step in space s
+    (None: the base env's), whole ticks; ``observation_key``: gets the controller's state (None: keys only);
+    ``lab_rta``: off by default; ``seed`` None: nondeterministic."""
 
     def __init__(self, position_scale: float = 65.0, time_scale: float = 10.0, estimator: bool = True,
                  estimator_params: Mapping | None = None, lab: Mapping | None = None, lab_rta: bool = False,
@@ -69,17 +66,17 @@ class LabInTheLoop(Transform):
         return name if self.group is None else (self.group, name)
 
     def _flat(self, tensordict: TensorDictBase, name: str) -> torch.Tensor:
-        """``name`` [B, n] or a team's [B, M, n] as the flat batch [B·M, n] float64 that the lab flies."""
+        """``name`` [B, n] or [B, M, n] -> float64 [B·M, n]."""
         value = tensordict[self._key(name)]
         return value.reshape(-1, value.shape[-1]).to(F64)
 
     def _paired_lab_rta(self, position, velocity, command) -> dict:
-        """The lab RTA on the flat batch's [N, 3] (lab units), a team's as its [B, M, 3] (kept apart too)."""
+        """The lab RTA on the flat batch [N, 3], a team's as [B, M, 3]."""
         out = self.lab_rta(*(x.reshape(*self._shape, 3) for x in (position, velocity, command)))
         return {**out, "acceleration": out["acceleration"].reshape(command.shape)}
 
     def ticks(self) -> int:
-        """Lab ticks per env step (the env's dt over the tick's space seconds)."""
+        """Lab ticks per env step."""
         dt = self.env_dt if self.env_dt is not None else float(self.parent.base_env.dt)
         ticks = dt / self.scale.space_dt
         if not (ticks >= 1 and abs(ticks - round(ticks)) < 1e-9 * ticks):
@@ -106,7 +103,7 @@ class LabInTheLoop(Transform):
         return tuple(filters)
 
     def _start(self, start_lab: torch.Tensor, mask: torch.Tensor | None) -> None:
-        """(Re)start the vehicles where ``mask`` [B] is true (all when None) hovering at ``start_lab`` [B, 6]."""
+        """(Re)start vehicles where ``mask`` [B] (None: all), hovering at ``start_lab`` [B, 6]."""
         fresh = quadrotor.hover(start_lab[:, :3], start_lab[:, 3:])
         mocap = MotionCapture(self.lab.mocap, self.scale.lab_dt, self.generator)
         mocap.reset(fresh.position, fresh.velocity)

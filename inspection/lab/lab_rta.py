@@ -1,18 +1,17 @@
-"""The lab RTA (our version, docs/lab.md): keep the quadrotor inside the aviary and limit its acceleration per axis,
-on its double-integrator model p'' = a, the commanded acceleration a [..., 3] (lab m/s²) as the control.
+"""The lab RTA (ours): keeps the quadrotor in the aviary, |a_i| ≤ a_max,i, on p̈ = a (a [..., 3] lab m/s²).
 
-Per axis i, with the keep-in interval [lo_i, hi_i] = the walls shrunk by ``margin``:
+Per axis i, with [lo_i, hi_i] the walls shrunk by ``margin``:
     upper wall: h = √(2 a_b (hi − p)) − v          lower wall: h = √(2 a_b (p − lo)) + v
-(outside the interval, −√(2 a_b |d|) replaces √(2 a_b d)), and |a_i| ≤ a_max,i. Each CBF row ḣ + α h ≥ 0 bounds a_i:
+(outside the interval, −√(2 a_b |d|) replaces √(2 a_b d)). Each row ḣ + α h ≥ 0 bounds a_i:
     a_i ≤ α h_up − a_b v / √(2 a_b |hi − p|)        a_i ≥ −α h_lo − a_b v / √(2 a_b |p − lo|)
 so the QP is a clip of a_des to [max(L, −a_max), min(U, a_max)] per axis; an axis with no feasible a is flagged
 ``infeasible`` and saturates toward the violated wall's side (both walls: the bounds' midpoint, clipped). Distances
-are floored at 1e-9 m. "Intervened" when ‖a_des − a‖ > ``intervention_tol``.
+are floored at 1e-9 m. "Intervened": ‖a_des − a‖ > ``intervention_tol``.
 
-A team's quadrotors (``team_lab_rta_filter``) also keep ``separation.distance`` apart, a row per pair with
-Δp = p_i − p_j, d = ‖Δp‖, n = Δp/d, ḋ = n·Δv:
-    h_ij = √(2 a_b (d − d_sep)) + ḋ,   ḣ_ij = a_b ḋ / √(2 a_b (d − d_sep)) + (‖Δv‖² − ḋ²)/d + n·(a_i − a_j) ≥ −α h_ij,
-projected with the walls as in docs/teams.md "The team in the lab".
+A team's quadrotors also keep ``separation.distance`` apart, a row per pair (Δp = p_i − p_j, d = ‖Δp‖, n = Δp/d,
+ḋ = n·Δv):
+    h_ij = √(2 a_b (d − d_sep)) + ḋ,   ḣ_ij = a_b ḋ / √(2 a_b (d − d_sep)) + (‖Δv‖² − ḋ²)/d + n·(a_i − a_j) ≥ −α h_ij.
+Why: docs/lab.md#the-50-hz-loop.
 """
 
 from __future__ import annotations
@@ -30,7 +29,7 @@ _MIN_DISTANCE = 1e-9  # m
 
 @dataclass(frozen=True)
 class SeparationParams:
-    """The pair rows of a team's lab RTA (lab units; docs/teams.md "The team in the lab")."""
+    """The pair rows of a team's lab RTA (lab units)."""
 
     distance: float = 0.12  # d_sep, m between vehicle centres
     braking_acceleration: float = 1.0  # a_b of the pair, m/s^2
@@ -82,19 +81,19 @@ class LabRTAParams:
         object.__setattr__(self, "max_acceleration", acc)
 
     def keep_in(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The keep-in interval (lo [3], hi [3]) in lab m, as tensors like ``like``."""
+        """(lo [3], hi [3]) lab m, tensors like ``like``."""
         lo = torch.tensor(self.lower, dtype=like.dtype, device=like.device) + self.margin
         hi = torch.tensor(self.upper, dtype=like.dtype, device=like.device) - self.margin
         return lo, hi
 
 
 def _braking_root(distance: torch.Tensor, braking: float) -> torch.Tensor:
-    """Signed √(2 a_b |d|): the speed that can still be stopped within ``distance``."""
+    """Signed √(2 a_b |d|)."""
     return torch.sign(distance) * torch.sqrt(2.0 * braking * distance.abs())
 
 
 def wall_barriers(position: torch.Tensor, velocity: torch.Tensor, params: LabRTAParams = LabRTAParams()):
-    """The six CBF values h [..., 6] (m/s): upper walls x, y, z then lower walls x, y, z; ≥ 0 is safe."""
+    """h [..., 6] m/s: upper walls x, y, z, then lower; ≥ 0 is safe."""
     lo, hi = params.keep_in(position)
     a_b = params.braking_acceleration
     h_up = _braking_root(hi - position, a_b) - velocity
@@ -104,8 +103,8 @@ def wall_barriers(position: torch.Tensor, velocity: torch.Tensor, params: LabRTA
 
 def acceleration_bounds(position: torch.Tensor, velocity: torch.Tensor,
                         params: LabRTAParams = LabRTAParams()) -> dict[str, torch.Tensor]:
-    """The wall rows as per-axis acceleration bounds [..., 3] m/s² at position/velocity [..., 3]: ``lower`` and
-    ``upper`` (the barriers' rows alone), ``bottom`` and ``top`` (with the acceleration box), and ``h`` [..., 6]."""
+    """Wall bounds [..., 3] m/s² at position, velocity [..., 3]: ``lower``, ``upper`` (rows alone),
+    ``bottom``, ``top`` (with the box), and ``h`` [..., 6]."""
     lo, hi = params.keep_in(position)
     a_b, alpha = params.braking_acceleration, params.alpha
     a_max = torch.tensor(params.max_acceleration, dtype=position.dtype, device=position.device)
@@ -121,8 +120,8 @@ def acceleration_bounds(position: torch.Tensor, velocity: torch.Tensor,
 
 def lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, acceleration: torch.Tensor,
                    params: LabRTAParams = LabRTAParams()) -> dict[str, torch.Tensor]:
-    """Filter a desired acceleration [..., 3] m/s² at position/velocity [..., 3]: ``acceleration`` [..., 3] (the safe
-    one), ``intervened`` and ``infeasible`` (some axis had no feasible acceleration) [...] bool, ``h`` [..., 6]."""
+    """Desired acceleration [..., 3] m/s² at position, velocity [..., 3] -> ``acceleration`` [..., 3],
+    ``intervened``, ``infeasible`` [...] bool, ``h`` [..., 6]."""
     position, velocity = position.to(torch.float64), velocity.to(torch.float64)
     desired = acceleration.to(torch.float64)
     bounds = acceleration_bounds(position, velocity, params)
@@ -140,12 +139,12 @@ def lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, acceleration:
 
 def separation_barriers(position: torch.Tensor, velocity: torch.Tensor,
                         params: SeparationParams = SeparationParams()) -> torch.Tensor:
-    """h_ij [..., M, M] m/s for quadrotors at position, velocity [..., M, 3] (lab m, m/s); +inf on the diagonal."""
+    """h_ij [..., M, M] m/s at position, velocity [..., M, 3] lab m, m/s; +inf on the diagonal."""
     return _pair_rows(position, velocity, params)[0]
 
 
 def _pair_rows(position, velocity, params):
-    """(h [..., M, M], n [..., M, M, 3] unit Δp = p_i − p_j, bound [..., M, M]: n·a_i ≥ bound for each j)."""
+    """(h [..., M, M], n [..., M, M, 3] unit p_i − p_j, bound [..., M, M]: n·a_i ≥ bound for each j)."""
     M = position.shape[-2]
     dp = position.unsqueeze(-2) - position.unsqueeze(-3)  # [..., i, j, 3] = p_i - p_j
     dv = velocity.unsqueeze(-2) - velocity.unsqueeze(-3)
@@ -165,9 +164,9 @@ def _pair_rows(position, velocity, params):
 def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, acceleration: torch.Tensor,
                         walls: LabRTAParams = LabRTAParams(),
                         separation: SeparationParams | None = None) -> dict[str, torch.Tensor]:
-    """The lab RTA of M quadrotors at position, velocity [..., M, 3] on their commands [..., M, 3] (lab m/s²):
-    the pair separation rows, then the walls (module doc). Returns ``acceleration`` [..., M, 3], ``intervened``
-    and ``infeasible`` [..., M] bool, ``h`` [..., M, 6] (the walls') and ``h_pair`` [..., M, M]."""
+    """M quadrotors at position, velocity [..., M, 3], commands [..., M, 3] lab m/s² ->
+    ``acceleration`` [..., M, 3], ``intervened``, ``infeasible`` [..., M] bool, ``h`` [..., M, 6], ``h_pair``
+    [..., M, M]."""
     position, velocity = position.to(torch.float64), velocity.to(torch.float64)
     desired = acceleration.to(torch.float64)
     h_pair, n, bound = _pair_rows(position, velocity, walls.separation if separation is None else separation)
@@ -188,8 +187,7 @@ def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, accelera
 
 
 def _joint_projection(position, velocity, desired, n, bound, walls):
-    """Each vehicle's command projected onto its pair rows and wall bounds (one 3-variable QP per vehicle):
-    ``(acceleration [..., M, 3], solved [..., M])``, solved where the walls' axes and the QP are feasible."""
+    """A 3-variable QP per vehicle on its pair rows and wall bounds: (acceleration, solved [..., M])."""
     bounds = acceleration_bounds(position, velocity, walls)
     bottom, top = bounds["bottom"], bounds["top"]
     M = position.shape[-2]
@@ -204,8 +202,8 @@ def _joint_projection(position, velocity, desired, n, bound, walls):
 
 
 def _team_projection(position, velocity, desired, n, bound, walls):
-    """min Σ_i ‖a_i − a_des,i‖² over the team's 3M accelerations s.t. n_ij·(a_i − a_j) ≥ 2 bound_ij per pair and each
-    vehicle's wall bounds (``solve_qp_active_set``, KKT-certified): ``(acceleration [..., M, 3], solved [...])``."""
+    """min Σ_i ‖a_i − a_des,i‖² s.t. n_ij·(a_i − a_j) ≥ 2 bound_ij and wall bounds, KKT-certified:
+    (acceleration [..., M, 3], solved [...])."""
     bounds = acceleration_bounds(position, velocity, walls)
     M = position.shape[-2]
     lead = position.shape[:-2]
@@ -224,8 +222,8 @@ def _team_projection(position, velocity, desired, n, bound, walls):
 
 
 class LabRTA:
-    """``lab_rta_filter`` with running counts: ``interventions`` and ``infeasible`` (ticks × batch). ``team``: the
-    vehicles are a team's, ``[..., M, 3]``, kept ``params.separation`` apart too (``team_lab_rta_filter``)."""
+    """The lab RTA with running counts ``interventions`` and ``infeasible`` (ticks × batch); ``team``: [..., M, 3]
+    vehicles kept ``params.separation`` apart too."""
 
     def __init__(self, params: LabRTAParams = LabRTAParams(), team: bool = False):
         self.params, self.team = params, bool(team)

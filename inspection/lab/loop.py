@@ -1,13 +1,11 @@
-"""``LabLoop``: the quadrotor, the lab RTA and the motion capture around the env at the lab tick (docs/lab.md,
-"The 50 Hz loop"), as a torchrl transform placed before the ``SafetyFilter``.
+"""``LabLoop``: the quadrotor, the lab RTA and the motion capture around the env at the lab tick, a torchrl transform.
 
-Each step it scales the applied thrust and the new simulated state to the quadrotor's setpoint (``lab_reference``),
-flies one ``lab_tick`` and writes, for the next tick, ``measured_position`` / ``measured_velocity`` [B, 3] (space m,
-m/s), ``sensed_lab`` and ``quadrotor_lab`` [B, 6] (lab m, m/s), and the transition's ``lab_reference`` [B, 6],
-``lab_acceleration_desired``, ``lab_acceleration`` [B, 3] (lab m/s²), ``lab_rta_intervened``,
-``lab_rta_infeasible`` [B, 1]. With ``group`` (a team env's agent group) every key is under the group, [B, M, ...],
-and the lab RTA keeps the quadrotors ``lab.lab_rta.separation`` apart. ``closed=True`` also puts the measured state
-into the observation. At reset the quadrotor hovers at the scaled start state and is measured once.
+Placed before the ``SafetyFilter`` (docs/lab.md#the-50-hz-loop). Writes, for the next tick, ``measured_position`` /
+``measured_velocity`` [B, 3] (space m, m/s), ``sensed_lab``, ``quadrotor_lab`` [B, 6] (lab m, m/s), and the
+transition's ``lab_reference`` [B, 6], ``lab_acceleration_desired``, ``lab_acceleration`` [B, 3] (lab m/s²),
+``lab_rta_intervened``, ``lab_rta_infeasible`` [B, 1]; with ``group`` each under the group, [B, M, ...].
+``closed=True`` also puts the measured state into the observation. At reset the quadrotor hovers at the scaled
+start state.
 """
 
 from __future__ import annotations
@@ -34,9 +32,8 @@ TRANSITION_KEYS = ("lab_reference", "lab_acceleration_desired", "lab_acceleratio
 
 def lab_reference(state: torch.Tensor, thrust: torch.Tensor, scale: LabScale, A: torch.Tensor,
                   B: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The quadrotor's setpoint for the deputy at ``state`` [..., 6] (space m, m/s) under ``thrust`` [..., 3] N
-    (broadcast against it): the reference [..., 6] (lab m, m/s) and, as feedforward, the CW acceleration
-    (A x + B u)[3:] of that thrust [..., 3] (lab m/s²). ``A``, ``B``: ``dynamics.cw_matrices()``."""
+    """Setpoint for the deputy at ``state`` [..., 6] (space m, m/s) under ``thrust`` [..., 3] N: reference
+    [..., 6] lab m, m/s, and feedforward (A x + B u)[3:] [..., 3] lab m/s²."""
     reference = scale.state_to_lab(state)
     acceleration = scale.acceleration_to_lab((state @ A.T + thrust @ B.T)[..., 3:])
     return reference, acceleration
@@ -54,10 +51,8 @@ class LabTick(NamedTuple):
 def lab_tick(vehicle: quadrotor.QuadrotorState, measured: tuple[torch.Tensor, torch.Tensor],
              reference: torch.Tensor, reference_acceleration: torch.Tensor, lab, mocap: MotionCapture, dt: float,
              generator: torch.Generator, lab_rta=None) -> LabTick:
-    """One lab tick of ``dt`` lab s: the position loop toward ``reference`` [..., 6] with its feedforward
-    ``reference_acceleration`` [..., 3] (``lab_reference``) on the feedback of ``lab.feedback`` (the onboard state
-    or ``measured``, the last measurement), the lab RTA on its command (``lab_rta``: a callable like ``LabRTA``;
-    None: none), the quadrotor flown over the tick with its gusts, then measured by ``mocap``."""
+    """One tick of ``dt`` lab s toward ``reference`` [..., 6] with feedforward ``reference_acceleration``
+    [..., 3]: position loop on ``lab.feedback``'s state, ``lab_rta`` (None: none), flight, then ``mocap``."""
     if lab.feedback == "measured":
         position, velocity = measured
     else:
@@ -70,8 +65,7 @@ def lab_tick(vehicle: quadrotor.QuadrotorState, measured: tuple[torch.Tensor, to
 
 
 def substitute_state(out: TensorDictBase, entries: dict, state: torch.Tensor, key="observation") -> None:
-    """Put ``state`` [..., 6] (space m, m/s) into ``out``'s observation where its position and velocity entries
-    are (``observation_entries``), scaled as the env scales its own: what the closed loop feeds a policy."""
+    """``out`` with ``state`` [..., 6] space m, m/s in its observation, scaled as the env's own."""
     observation = out[key].clone()
     for name, value in (("position", state[..., :3]), ("velocity", state[..., 3:])):
         if name in entries:
@@ -81,8 +75,8 @@ def substitute_state(out: TensorDictBase, entries: dict, state: torch.Tensor, ke
 
 
 class LabLoop(Transform):
-    """The module doc's transform: ``lab`` a ``LabSetup``, ``generator`` the stream of the motion capture and the
-    gusts, ``obs`` the env's observation variant, ``group`` a team env's agent group (None: root keys)."""
+    """The module's transform: ``lab`` a ``LabSetup``, ``generator`` the noise and gust stream, ``group`` a
+    team's agent group (None: root keys)."""
 
     def __init__(self, scale: LabScale, lab, generator: torch.Generator, obs: str = "none", closed: bool = False,
                  group: str | None = None):

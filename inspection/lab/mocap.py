@@ -1,7 +1,8 @@
-"""Motion capture (our model of docs/lab.md's proxies): the measurement at tick k is the true position of tick
-k − latency_ticks plus white Gaussian noise per axis of std position_std + position_std_per_speed · ‖v‖; the measured
-velocity is (p̂_k − p̂_{k−1}) / dt. Before the first tick the vehicle has hovered at its initial position, so the
-first velocity is noise only. Tensors float64, ``[..., 3]`` lab m, m/s.
+"""Motion capture (our model of docs/lab.md's proxies), tensors float64 ``[..., 3]`` lab m, m/s.
+
+At tick k: p̂_k = p_{k − latency_ticks} + white Gaussian noise per axis of std position_std + position_std_per_speed
+· ‖v‖; velocity (p̂_k − p̂_{k−1}) / dt. Before the first tick the vehicle hovered at its start: the first velocity is
+noise only.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ class MocapParams:
 
 
 class MotionCapture:
-    """A motion capture for a batch of vehicles: ``reset(position)``, then per tick ``measure(position, velocity)``."""
+    """A motion capture for a batch: ``reset(position)``, then per tick ``measure(position, velocity)``."""
 
     def __init__(self, params: MocapParams = MocapParams(), dt: float = 0.02, generator: torch.Generator | None = None):
         if not dt > 0:
@@ -63,8 +64,7 @@ class MotionCapture:
         return measured, velocity_measured
 
     def take(self, other: MotionCapture, mask: torch.Tensor) -> None:
-        """Where ``mask`` [B] is true, take ``other``'s latency buffer and last measurement (the same batch [B, 3] and
-        ``latency_ticks``): a partial reset."""
+        """Partial reset: where ``mask`` [B], take ``other``'s latency buffer and last measurement."""
         m = mask[:, None]
         history = [(torch.where(m, p_other, p), torch.where(m, v_other, v))
                    for (p_other, v_other), (p, v) in zip(other._history, self._history)]

@@ -1,18 +1,15 @@
-"""``LabNoise``: the state a controller and the RTA see in the lab's closed loop, drawn at each env step
-(docs/lab.md, "Training in the loop").
+"""``LabNoise``: the state a controller and the RTA see in the lab's closed loop, drawn at each env step.
 
-Relative to the simulated deputy (lab units, then scaled to space: positions × S_p, velocities × S_p / S_t):
-- the quadrotor's tracking deviation, per axis std ``tracking_position_std`` and ``tracking_velocity_std``, drawn
-  independently at each step;
-- the motion-capture latency of ``latency_ticks`` ticks τ, to first order p − v τ;
+Relative to the simulated deputy (lab units, then positions × S_p, velocities × S_p / S_t):
+- the tracking deviation, per axis std ``tracking_position_std``, ``tracking_velocity_std``, drawn at each step;
+- the latency of ``latency_ticks`` ticks τ, to first order p − v τ;
 - the motion-capture noise: p̂ = p + e₁, velocity (p̂ − p̂_prev) / δ with δ one tick in space s and e₀, e₁
-  independent of std S_p (σ_static + σ_per_speed ‖v_lab‖) (``mocap.py``).
+  independent of std S_p (σ_static + σ_per_speed ‖v_lab‖).
 
-Reads ``position`` and ``velocity`` [B, 3] (space m, m/s), writes ``measured_position`` and ``measured_velocity``
-[B, 3] (float64) and, unless ``observation_key`` is None, puts them into the observation's position and velocity
-entries: put it before ``observation_norm`` in the ``Compose``. On a team env (the ``deputies`` group) the same keys
-inside the group, [B, M, ...], each deputy drawn on its own, its own entries replaced (the teammates' relative ones
-stay the simulation's, as in the team lab's closed loop). The env's own state is untouched.
+Reads ``position``, ``velocity`` [B, 3] space m, m/s; writes float64 ``measured_position``, ``measured_velocity``
+[B, 3] and, unless ``observation_key`` is None, into the observation (place it before ``observation_norm``). A
+team's keys sit under the group [B, M, ...], each deputy drawn on its own and only its own entries replaced (the
+teammates' relative ones stay the simulation's). The env's state is untouched. Why: docs/lab.md.
 """
 
 from __future__ import annotations
@@ -32,8 +29,8 @@ from inspection.lab.mocap import MocapParams
 
 
 class LabNoise(Transform):
-    """The module doc's transform; stds in lab m and m/s (``position_std_per_speed`` m per m/s), ``latency_ticks``
-    ticks of ``rate_hz``; ``seed`` None: nondeterministic."""
+    """The module's transform; stds in lab m, m/s (``position_std_per_speed`` m per m/s); ``seed`` None:
+    nondeterministic."""
 
     def __init__(self, position_scale: float = 65.0, time_scale: float = 10.0, tracking_position_std: float = 5.3e-3,
                  tracking_velocity_std: float = 9.1e-3, position_std: float = MocapParams.position_std,
@@ -57,7 +54,7 @@ class LabNoise(Transform):
         self.generator.manual_seed(torch.seed() % 2**63 if seed is None else int(seed))
 
     def measure(self, position: torch.Tensor, velocity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Measured (position [..., 3] m, velocity [..., 3] m/s) in space units from the true ones."""
+        """True (position, velocity) [..., 3] -> measured, space m, m/s."""
         s, S_p = self.scale, self.scale.position_scale
         position, velocity = position.to(torch.float64), velocity.to(torch.float64)
 

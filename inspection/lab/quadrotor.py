@@ -1,15 +1,13 @@
-"""A quadrotor tracking a lab-frame setpoint (our model, not the LINCS vehicle's: docs/lab.md), per tick of the loop
-with the command held and integrated in ``substeps``:
+"""A quadrotor tracking a lab-frame setpoint (our model: docs/lab.md), per tick with the command held over ``substeps``:
 
-1. position loop, on the state the caller gives: a_cmd = a_ref + ω_n² (p_ref − p) + 2 ζ ω_n (v_ref − v), then the
-   lab RTA (``lab_rta.py``);
-2. thrust limits (``realizable_acceleration``): |a_z| ≤ max_vertical_acceleration, then |a_xy| ≤ (g + a_z)
-   tan(max_tilt);
+1. position loop on the state the caller gives: a_cmd = a_ref + ω_n² (p_ref − p) + 2 ζ ω_n (v_ref − v), then the
+   lab RTA;
+2. thrust limits: |a_z| ≤ max_vertical_acceleration, then |a_xy| ≤ (g + a_z) tan(max_tilt);
 3. the achieved acceleration follows through a first-order lag of ``attitude_time_constant``;
-4. linear drag −drag·v and per axis an Ornstein-Uhlenbeck gust of stationary std ``gust_std`` and correlation time
-   ``gust_time_constant``, unknown to the position loop.
+4. linear drag −drag·v and per axis an Ornstein-Uhlenbeck gust (std ``gust_std``, correlation time
+   ``gust_time_constant``), unknown to the position loop.
 
-All tensors float64, batched: position, velocity, acceleration ``[..., 3]`` in lab m, m/s, m/s².
+Tensors float64, batched: position, velocity, acceleration ``[..., 3]`` lab m, m/s, m/s².
 """
 
 from __future__ import annotations
@@ -25,7 +23,7 @@ GRAVITY = 9.81  # m/s^2
 
 @dataclass(frozen=True)
 class QuadrotorParams:
-    """Quadrotor model constants (lab units, module doc)."""
+    """Quadrotor constants (lab units)."""
 
     natural_frequency: float = 5.0  # ω_n of the position loop, rad/s
     damping: float = 1.0  # ζ of the position loop
@@ -52,7 +50,7 @@ class QuadrotorParams:
 
 
 class QuadrotorState(NamedTuple):
-    """position, velocity, acceleration (achieved, without drag/gust), gust: each [..., 3] lab units."""
+    """position, velocity, acceleration (achieved, without drag and gust), gust: [..., 3] lab units."""
 
     position: torch.Tensor
     velocity: torch.Tensor
@@ -61,7 +59,7 @@ class QuadrotorState(NamedTuple):
 
 
 def hover(position: torch.Tensor, velocity: torch.Tensor | None = None) -> QuadrotorState:
-    """A quadrotor at ``position`` [..., 3] m (with ``velocity``, default 0), no acceleration, calm air."""
+    """At ``position`` [..., 3] m (``velocity`` default 0), no acceleration, calm air."""
     position = position.to(torch.float64)
     zeros = torch.zeros_like(position)
     velocity = zeros.clone() if velocity is None else velocity.to(torch.float64)
@@ -71,7 +69,7 @@ def hover(position: torch.Tensor, velocity: torch.Tensor | None = None) -> Quadr
 def tracking_acceleration(position: torch.Tensor, velocity: torch.Tensor, reference_position: torch.Tensor,
                           reference_velocity: torch.Tensor, reference_acceleration: torch.Tensor,
                           params: QuadrotorParams = QuadrotorParams()) -> torch.Tensor:
-    """The position loop's command a_cmd [..., 3] m/s² (PD on the errors plus feedforward)."""
+    """The position loop's a_cmd [..., 3] m/s²."""
     wn, zeta = params.natural_frequency, params.damping
     return (reference_acceleration + wn * wn * (reference_position - position)
             + 2.0 * zeta * wn * (reference_velocity - velocity))
@@ -79,7 +77,7 @@ def tracking_acceleration(position: torch.Tensor, velocity: torch.Tensor, refere
 
 def realizable_acceleration(acceleration: torch.Tensor, params: QuadrotorParams = QuadrotorParams(),
                             gravity: float = GRAVITY) -> torch.Tensor:
-    """The command [..., 3] m/s² after the vertical-thrust and tilt limits (direction kept in xy)."""
+    """The command [..., 3] m/s² after the thrust and tilt limits (xy direction kept)."""
     a_z = acceleration[..., 2:].clamp(-params.max_vertical_acceleration, params.max_vertical_acceleration)
     a_xy = acceleration[..., :2]
     limit = (gravity + a_z).clamp_min(0.0) * math.tan(params.max_tilt)
@@ -90,8 +88,8 @@ def realizable_acceleration(acceleration: torch.Tensor, params: QuadrotorParams 
 
 def step(state: QuadrotorState, acceleration_command: torch.Tensor, dt: float,
          params: QuadrotorParams = QuadrotorParams(), generator: torch.Generator | None = None) -> QuadrotorState:
-    """The state after ``dt`` lab s with ``acceleration_command`` [..., 3] m/s² held: the lag and the gust exact over
-    each substep, velocity and position by semi-implicit Euler."""
+    """The state after ``dt`` lab s with ``acceleration_command`` [..., 3] m/s² held: lag and gust exact per
+    substep, semi-implicit Euler for velocity and position."""
     target = realizable_acceleration(acceleration_command.to(torch.float64), params)
     h = dt / params.substeps
     lag = 1.0 - math.exp(-h / params.attitude_time_constant)

@@ -1,12 +1,11 @@
-"""The closed-loop robustness study (docs/lab.md, "State estimation"):
+"""The lab's closed-loop robustness study: experiments 1-3 over noise draws, per loop, estimator and filter setting.
 
     python -m inspection.lab.robustness                      # 100 noise draws per setting, 3000 space s
     python -m inspection.lab.robustness --vehicles 10 --duration 600 --out outputs/robustness-short
     python -m inspection.lab.robustness --nnc shipped=shipped --nnc robust=outputs/train/<date>/<run>   # NNCs
 
-Experiment 2 in every setting of :data:`SETTINGS`, experiments 1 and 3 in :data:`NNC_SETTINGS` (or each ``--nnc``
-on the same noise draws), each as ``--vehicles`` runs (``emulator.run_vehicles``): writes ``<out>/robustness.md``,
-``robustness.json`` (per setting the closest approaches, ΔV, thrust total variation, points) and the figures.
+Experiment 2 in every :data:`SETTINGS`, 1 and 3 in :data:`NNC_SETTINGS` (per ``--nnc``, on the same draws), into
+``<out>/robustness.md``, ``robustness.json`` and figures. Why: docs/lab.md.
 """
 
 from __future__ import annotations
@@ -40,8 +39,7 @@ NNC_SETTINGS = ("open", "closed (the paper's)", "closed + estimator", "closed + 
 
 
 def controller_of(config: dict, policy_path: str | Path | None = None):
-    """(controller, sun_angle_obs) of an experiment: the LQR or its NNC, from ``policies/`` or ``policy_path``
-    (a checkpoint or run folder of the experiment's observation variant)."""
+    """(controller, sun_angle_obs): the LQR or the NNC from ``policies/`` or ``policy_path``."""
     if config["controller"] == "lqr":
         return emulator.lqr_controller(), "wrapped"
     from inspection.checkpoint import load_policy
@@ -60,16 +58,16 @@ def options(setting: str, robust_margin: float) -> dict:
 
 
 def changes_only_the_filter(setting: str) -> bool:
-    """Whether ``setting`` differs from its loop and estimator only in what the safety filter does (its rows, its
-    margin, the state it reads): an experiment without a filter flies it as that plainer setting."""
+    """Whether ``setting`` changes only the filter (rows, margin, state read) over its loop and
+    estimator."""
     _, estimator, rta = SETTINGS[setting]
     return bool(rta) or (isinstance(estimator, dict) and "filter_reads" in estimator)
 
 
 def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=print,
           nncs: dict[str, str | Path | None] | None = None, settings: list[str] | None = None) -> dict:
-    """Every setting of the plan; ``nncs`` (name -> checkpoint, None: the experiment's own from ``policies/``):
-    only experiments 1 and 3, once per NNC, each on the same noise draws (the same ``seed``)."""
+    """Every setting; ``nncs`` (name -> checkpoint, None: ``policies/``'s): experiments 1 and 3 per NNC, same
+    draws."""
     rows = []
     if nncs is None:
         plan = [(2, s, None, None) for s in SETTINGS if s not in NNC_SETTINGS[3:]] + [(n, s, None, None) for n in (1, 3)
@@ -98,7 +96,7 @@ def study(vehicles: int, duration: float, robust_margin: float, seed: int, log=p
 
 
 def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
-    """Experiment 2: the true vehicle's distance to the chief over time, one run per closed-loop setting."""
+    """Experiment 2: the vehicle's distance to the chief over time per closed-loop setting."""
     config = emulator.experiment_config(2)
     controller, _ = controller_of(config)
     figure = Figure(figsize=(9, 4.5))
@@ -123,7 +121,6 @@ def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
 
 def _thrust_panels(number: int, panels: list[tuple[str, str, str | Path | None]], duration: float,
                    seed: int) -> Figure:
-    """An experiment's thrust, one panel per (label, setting, NNC checkpoint or None for ``policies/``)."""
     config = emulator.experiment_config(number)
     figure = Figure(figsize=(10, 2.5 * len(panels) + 0.5))
     axes = figure.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
@@ -144,7 +141,7 @@ def _thrust_panels(number: int, panels: list[tuple[str, str, str | Path | None]]
 
 def thrust_figure(duration: float, seed: int, number: int = 1,
                   settings: tuple[str, ...] = ("closed (the paper's)", "closed + estimator")) -> Figure:
-    """An experiment's NNC thrust in closed loop, one panel per setting (raw measurement, estimator, ...)."""
+    """An experiment's closed-loop NNC thrust, a panel per setting."""
     return _thrust_panels(number, [(setting, setting, None) for setting in settings], duration, seed)
 
 
@@ -152,7 +149,7 @@ EXPERIMENT_3_SETTINGS = ("closed (the paper's)", "closed + estimator", "closed +
 
 
 def nnc_thrust_figure(nncs: dict[str, str | Path | None], number: int, duration: float, seed: int) -> Figure:
-    """One experiment's thrust in closed loop with the estimator, one panel per NNC (the same noise draw)."""
+    """An experiment's closed-loop thrust with the estimator, a panel per NNC."""
     setting = "closed + estimator"
     return _thrust_panels(number, [(f"{setting}, NNC {name}", setting, path) for name, path in nncs.items()],
                           duration, seed)
@@ -178,7 +175,7 @@ def markdown(result: dict) -> str:
 
 
 def parse_nnc(text: str) -> tuple[str, Path | None]:
-    """``NAME=PATH`` (a checkpoint or run folder; ``NAME=shipped``: the experiment's own from ``policies/``)."""
+    """``NAME=PATH`` (checkpoint or run folder; ``NAME=shipped``: ``policies/``'s) -> (name, path)."""
     name, sep, path = text.partition("=")
     if not sep or not name or not path:
         raise argparse.ArgumentTypeError(f"--nnc takes NAME=PATH (or NAME=shipped), got {text!r}")

@@ -1,6 +1,7 @@
-"""Typed config of the lab's entry point (``conf/lab.yaml``), as :mod:`inspection.schema` types the others: the
-parameter dataclasses are the constants' one definition, :func:`mirror` derives a schema from each, and the
-``relations`` run their own checks on the composed values, naming the key."""
+"""Typed config of the lab's entry point (``conf/lab.yaml``), as :mod:`inspection.schema` types the others.
+
+The parameter dataclasses are the constants' one definition: :func:`mirror` derives each schema.
+"""
 
 from __future__ import annotations
 
@@ -28,8 +29,8 @@ Controller = choices("Controller", ("nnc", "lqr"), module=__name__)
 
 
 def mirror(params: type, extra: tuple = ()) -> type:
-    """A config schema of the dataclass ``params``: its fields with their types and defaults, nested dataclasses
-    mirrored too, tuples as lists (``extra``: more ``(name, type, field)`` entries)."""
+    """A config schema of dataclass ``params`` (nested ones mirrored, tuples as lists; ``extra``: more
+    ``(name, type, field)``)."""
     hints = typing.get_type_hints(params)
     entries = []
     for f in dataclasses.fields(params):
@@ -58,8 +59,7 @@ EstimatorSchema = mirror(EstimatorParams, extra=(("enabled", bool, field(default
 
 
 def _built(build, key: str | None) -> list[str]:
-    """What a parameter dataclass's own checks say of the composed values, with the config key in front (None:
-    the message names it already)."""
+    """``[message]`` of ``build()``'s own check, prefixed with the config ``key`` unless None; ``[]`` if it passes."""
     try:
         build()
     except (TypeError, ValueError) as error:
@@ -68,7 +68,7 @@ def _built(build, key: str | None) -> list[str]:
 
 
 def _lab_problems(node, prefix: str) -> list[str]:
-    """The lab group's values through its dataclasses, each part named by its key (``lab.mocap: ...``)."""
+    """The lab group's values through its dataclasses, problems named by key."""
     lab = OmegaConf.to_container(node.lab, resolve=True)
     parts = {f.name: hint for f, hint in ((f, typing.get_type_hints(LabSetup)[f.name]) for f in dataclasses.fields(LabSetup))
              if dataclasses.is_dataclass(hint)}
@@ -80,9 +80,8 @@ def _lab_problems(node, prefix: str) -> list[str]:
 
 @dataclass
 class ExperimentSchema:
-    """conf/experiment/<name>.yaml: one of the paper's six experiments (docs/lab.md; ``id`` 1..6, one deputy at
-    ``initial_state``) or a team's (docs/teams.md; ``id`` its name, M deputies at ``initial_position`` and
-    ``initial_velocity``)."""
+    """conf/experiment/<name>.yaml: a paper experiment (``id`` 1..6, one deputy at ``initial_state``) or
+    a team's (``id`` its name, M deputies at ``initial_position``, ``initial_velocity``)."""
 
     id: Any = MISSING  # 1..6, or a team experiment's name
     controller: Controller = MISSING  # a team: lqr (each toward its target) | nnc (the team policy at ``policy``)
@@ -158,17 +157,13 @@ class LabConfig(ProgressSchema):
 
 
 def state_suffix(estimator: bool, robust: bool, sigmas: float = ROBUST_SIGMAS) -> str:
-    """The end of a team's default results name (``${inspection.lab.state_suffix:<estimator.enabled>,<robust>,
-    <rta.robust_sigmas>}`` in conf/lab.yaml): ``""``, ``"_estimator"``, ``"_robust"`` (the default margin) or
-    ``"_robust_<s>sigma"``, so that a run on the estimate never overwrites the raw motion capture's, nor one margin
-    another's."""
+    """A team's results-name suffix: ``""``, ``"_estimator"``, ``"_robust"`` or ``"_robust_<s>sigma"``."""
     if robust:
         return "_robust" if float(sigmas) == ROBUST_SIGMAS else f"_robust_{path_safe(f'{float(sigmas):g}')}sigma"
     return "_estimator" if estimator else ""
 
 
 def register() -> None:
-    """Store the lab's schemas in Hydra's ConfigStore (:func:`inspection.schema.register`) and register the team
-    lab's naming resolver (:func:`state_suffix`)."""
+    """Store the lab's schemas in Hydra's ConfigStore; register :func:`state_suffix`."""
     schema_register({"lab_config": LabConfig})
     OmegaConf.register_new_resolver("inspection.lab.state_suffix", state_suffix, replace=True)

@@ -1,5 +1,4 @@
-"""The lab's constants as one typed object (``conf/lab/default.yaml``), read by the emulator and by training in the
-loop."""
+"""The lab's constants as one typed object (``conf/lab/default.yaml``), for the emulator and training in the loop."""
 
 from __future__ import annotations
 
@@ -15,7 +14,7 @@ FEEDBACK = ("onboard", "measured")
 
 @dataclass
 class LabSetup:
-    """Everything a run needs besides the experiment: lab constants (``conf/lab/default.yaml``)."""
+    """The lab constants a run needs besides the experiment (``conf/lab/default.yaml``)."""
 
     origin: tuple[float, float, float] = (0.0, 0.0, 1.5)
     rate_hz: float = 50.0
@@ -26,7 +25,7 @@ class LabSetup:
 
     @classmethod
     def from_config(cls, cfg: Mapping) -> LabSetup:
-        """From the ``lab`` config group (a mapping of plain values)."""
+        """From the ``lab`` config group's plain values; ``ValueError`` on a bad ``feedback``."""
         feedback = cfg.get("feedback", "onboard")
         if feedback not in FEEDBACK:
             raise ValueError(f"lab.feedback must be one of {list(FEEDBACK)}, got {feedback!r}")

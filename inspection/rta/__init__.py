@@ -1,6 +1,6 @@
-"""Run time assurance (docs/filter.md, docs/teams.md): the CBFs (``cbf``), the exact QP (``qp``), the filter
-(``filter``) and a team's (``team``); ``SafetyFilter`` (``transform``) is imported lazily, so the filter needs
-only torch and tensordict."""
+"""Run time assurance: the CBFs, the exact QP, the single and team filters (docs/filter.md, docs/teams.md).
+
+``SafetyFilter`` is imported lazily: the filter needs only torch and tensordict."""
 
 from inspection.rta.cbf import A_MAX, CBF_NAMES, CBFParams, barrier_values, barrier_values_and_gradients
 from inspection.rta.filter import InspectionRTA

@@ -1,9 +1,7 @@
-"""The 6-DOF filter's rows (docs/dynamics.md, "Six degrees of freedom"): the rate limit and the Sun keep-out on the
-body torque, §6's six on the body thrust through R(q).
+"""The 6-DOF filter's rows: the rate limit and the Sun keep-out on the body torque, §6's six on the body thrust.
 
-Pure, batched, float64. Rows read ``G u <= b`` as in ``rta.cbf.constraint_rows``: G [N, K, 3], b [N, K], h [N, K].
-q [N, 4] (scalar last, body to Hill), ω [N, 3] rad/s (body axes, relative to inertial space), sun_angle [N, 1] rad.
-With J = j·I the gyroscopic term of J ω̇ = −ω × Jω + τ vanishes, so ω̇ = τ / j.
+Pure, batched, float64; rows ``G u <= b`` as ``rta.cbf.constraint_rows``'s. q [N, 4] (scalar last, body to Hill),
+ω [N, 3] rad/s (body axes, relative to inertial space), sun_angle [N, 1] rad. Why: docs/dynamics.md#attitude-rows.
 """
 
 from __future__ import annotations
@@ -23,7 +21,7 @@ SUN_MARGIN = math.radians(0.5)  # rad: added to the keep-out cone in SixDofRTA's
 
 @dataclass(frozen=True)
 class AttitudeParams:
-    """Constants of the attitude rows (docs/dynamics.md, "Attitude rows")."""
+    """Constants of the attitude rows (docs/dynamics.md#attitude-rows)."""
 
     rate_max: float = attitude.RATE_MAX  # rad/s per body axis
     rate_gain: float = 0.5  # 1/s: α(s) = rate_gain·s of the rate rows
@@ -39,8 +37,7 @@ class AttitudeParams:
 
 
 def rate_rows(rate: torch.Tensor, params: AttitudeParams = AttitudeParams()):
-    """The rate limit per body axis, h_i = ω_max² − ω_i² (relative degree 1 in the torque): ḣ_i = −2 ω_i τ_i / j,
-    so ḣ_i + rate_gain·h_i ≥ 0 is the row 2 ω_i / j · τ_i ≤ rate_gain·h_i. Returns (G [N, 3, 3], b [N, 3],
+    """The rate rows 2 ω_i τ_i / inertia ≤ rate_gain·h_i, h_i = ω_max² − ω_i²: (G [N, 3, 3], b [N, 3],
     h [N, 3], dh/dω [N, 3, 3])."""
     h = params.rate_max**2 - rate * rate
     gradient = torch.diag_embed(-2.0 * rate)
@@ -49,12 +46,9 @@ def rate_rows(rate: torch.Tensor, params: AttitudeParams = AttitudeParams()):
 
 def sun_keep_out(q: torch.Tensor, rate: torch.Tensor, sun_angle: torch.Tensor,
                  params: AttitudeParams = AttitudeParams()):
-    """The Sun keep-out of the boresight b = R(q) e1, h0 = cos(keep_out) − b·ŝ ≥ 0 (relative degree 2 in τ).
-
-    With s = Rᵀ(q) ŝ the Sun in body axes and g = e1 × s: ḣ0 = −ω·g (the Hill frame's turn moves b and ŝ alike,
-    so only the inertial rate counts) and ḧ0 = −(τ / j)·g + ω·(e1 × (ω × s)). The high-order barrier
-    h1 = ḣ0 + k1 h0 ≥ 0 and its row ḣ1 + k2 h1 ≥ 0: g / j · τ ≤ ω·(e1 × (ω × s)) + (k1 + k2) ḣ0 + k1 k2 h0.
-    Returns (G [N, 1, 3], b [N, 1], h1 [N, 1], h0 [N], ḣ0 [N])."""
+    """The Sun keep-out's high-order barrier row on τ, h0 = cos(keep_out) − b·ŝ (docs/dynamics.md#attitude-rows):
+    (G [N, 1, 3], b [N, 1], h1 [N, 1], h0 [N], ḣ0 [N]). ḣ0 = −ω·g with ω the inertial rate: the Hill frame's turn
+    moves b and ŝ alike."""
     k1, k2 = params.sun_gains
     sun = (attitude.rotation_matrix(q).transpose(-1, -2) @ sun_vector(sun_angle).unsqueeze(-1)).squeeze(-1)
     e1 = torch.zeros_like(sun)
@@ -70,33 +64,30 @@ def sun_keep_out(q: torch.Tensor, rate: torch.Tensor, sun_angle: torch.Tensor,
 
 def torque_rows(q: torch.Tensor, rate: torch.Tensor, sun_angle: torch.Tensor,
                 params: AttitudeParams = AttitudeParams()) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The torque QP's rows: the three rate rows, then the Sun row. (G [N, 4, 3], b [N, 4], h [N, 4]; the Sun's h
-    is h1)."""
+    """The torque QP's rows, the three rate rows then the Sun row: G [N, 4, 3], b [N, 4], h [N, 4] (Sun: h1)."""
     G_rate, b_rate, h_rate, _ = rate_rows(rate, params)
     G_sun, b_sun, h_sun, _, _ = sun_keep_out(q, rate, sun_angle, params)
     return torch.cat([G_rate, G_sun], -2), torch.cat([b_rate, b_sun], -1), torch.cat([h_rate, h_sun], -1)
 
 
 def body_thrust_rows(G: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Rows on the Hill thrust, G [N, K, 3], as rows on the body thrust: u_hill = R(q) u_body, so a·u_hill ≤ b is
-    (Rᵀ a)·u_body ≤ b, G R(q) [N, K, 3]."""
+    """Rows G [N, K, 3] on the Hill thrust as rows on the body thrust, G R(q) (u_hill = R(q) u_body)."""
     return G @ attitude.rotation_matrix(q)
 
 
 def thrust_rows(state: torch.Tensor, q: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
                 cbfs=CBFParams()) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """§6's rows (``rta.cbf.constraint_rows`` of ``cbfs`` at the translational state [N, 6]) on the body thrust:
-    (G [N, K, 3], b [N, K], h [N, K])."""
+    """§6's rows (``constraint_rows`` of ``cbfs`` at the state [N, 6]) on the body thrust: (G [N, K, 3],
+    b [N, K], h [N, K])."""
     G, b, h = constraint_rows(state, A, B, cbfs)
     return body_thrust_rows(G, q), b, h
 
 
 def start_attitudes(sun_angle: torch.Tensor, generator: torch.Generator, shape: tuple[int, ...] | None = None,
                     cone: float = AttitudeParams.keep_out + SUN_MARGIN) -> torch.Tensor:
-    """Unit quaternions [*shape, 4] (default [n]; a team's [n, M]) uniform on SO(3) less the attitudes whose boresight
-    lies within ``cone`` rad of the Sun at ``sun_angle`` [n, 1] (the filter's rows' cone; drawn again while inside):
-    the sixdof task's starts, where the filter holds the Sun keep-out from the first step, as the translational
-    starts hold the six CBFs."""
+    """The sixdof task's starts: unit quaternions [*shape, 4] (default [n]; a team's [n, M]), uniform
+    on SO(3) less the attitudes whose boresight lies within ``cone`` rad of the Sun at ``sun_angle`` [n, 1] (redrawn),
+    so the Sun row holds from the first step."""
     shape = tuple(shape) if shape is not None else (sun_angle.shape[0],)
     device = sun_angle.device
     sun = sun_vector(sun_angle).reshape(shape[0], *(1,) * (len(shape) - 1), 3)

@@ -1,8 +1,7 @@
-"""The control barrier functions of the filter as data, with analytic gradients (docs/filter.md, "The six CBFs").
+"""The control barrier functions of the filter as data, with analytic gradients (docs/filter.md#the-six-cbfs).
 
-Pure, batched functions of states [N, 6] = (x, y, z, vx, vy, vz) in Hill's frame (m, m/s), float64; h >= 0 is safe;
-finite at d = r_c, d = r_max and p = 0 (docs/filter.md, "Finiteness of the barriers"). An entry with ``other = k``
-reads the state relative to ``others[:, k]`` [N, J, 6], which drifts by CW without control (docs/teams.md).
+Pure, batched, float64, on states [N, 6] (m, m/s, Hill's frame); h >= 0 is safe; finite at d = r_c, d = r_max and
+p = 0. An entry with ``other = k`` reads x - ``others[:, k]`` [N, J, 6].
 """
 
 from __future__ import annotations
@@ -33,7 +32,7 @@ PAPER_WEIGHTS = (100.0, 1.0, 1.0, 10.0, 10.0, 10.0)
 
 @dataclass(frozen=True)
 class CBFParams:
-    """Constants of the six CBFs; the defaults are the paper's (docs/filter.md)."""
+    """Constants of the six CBFs, the paper's by default (docs/filter.md#constants)."""
 
     collision_radius: float = COLLISION_RADIUS
     max_distance: float = MAX_DISTANCE
@@ -62,8 +61,7 @@ class CBFParams:
 
 
 def check_tensor(value, name: str, shape: str, fits, expected: str) -> torch.Tensor:
-    """``value`` unchanged if a float64 tensor (``shape``) for which ``fits(value)`` holds, finite; else a ValueError
-    naming it (``expected``: the shape the message asks for)."""
+    """``value`` unchanged if a finite float64 tensor that ``fits``; else a ValueError naming it."""
     if not isinstance(value, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor of shape {shape}, got {type(value).__name__}")
     if not fits(value):
@@ -77,27 +75,27 @@ def check_tensor(value, name: str, shape: str, fits, expected: str) -> torch.Ten
 
 
 def check_state(state: torch.Tensor, name: str = "state") -> torch.Tensor:
-    """Validate a state: a float64 tensor ``[N, 6]`` with finite entries; returns it unchanged."""
+    """``state`` unchanged if a finite float64 tensor [N, 6]; else a ValueError."""
     return check_tensor(state, name, "[N, 6]", lambda s: s.dim() == 2 and s.shape[-1] == 6,
                         "[N, 6] (x, y, z, vx, vy, vz)")
 
 
 def _signed_sqrt_term(gap: torch.Tensor, a_max: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """sign(gap) sqrt(2 a_max |gap|) and its derivative wrt gap, a_max / sqrt(2 a_max |gap|) (> 0)."""
+    """sign(gap) sqrt(2 a_max |gap|) and its derivative a_max / sqrt(2 a_max |gap|) (> 0)."""
     root = torch.sqrt((2.0 * a_max * gap.abs()).clamp_min(_SQRT_FLOOR))
     value = torch.where(gap >= 0, root, -root)
     return value, a_max / root
 
 
 def _distance_and_radial_speed(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """d [N] and v_r [N] at state [N, 6], guarded at p = 0 (what a barrier's value alone reads)."""
+    """d [N] and v_r [N] at state [N, 6], guarded at p = 0."""
     p, v = state[:, :3], state[:, 3:]
     d = torch.linalg.vector_norm(p, dim=-1)
     return d, (p * v).sum(-1) / d.clamp_min(_D_FLOOR)
 
 
 def _radial(state: torch.Tensor):
-    """d [N], p_hat [N, 3], v_r [N] and d v_r / d p [N, 3] (d v_r / d v = p_hat), guarded at p = 0."""
+    """d [N], p_hat [N, 3], v_r [N] and d v_r / d p [N, 3], guarded at p = 0."""
     d, v_r = _distance_and_radial_speed(state)
     d_safe = d.clamp_min(_D_FLOOR)
     p_hat = state[:, :3] / d_safe[:, None]
@@ -105,8 +103,8 @@ def _radial(state: torch.Tensor):
 
 
 def _braking_margin(state: torch.Tensor, a_max: float, radius: float, sign: float):
-    """sign (2 a_max (d - radius) + v_r |v_r|) [N] and its gradient [N, 6]: the braking margin toward (sign
-    +1, from outside) or away from (sign -1, from inside) a sphere, smooth where the square-root forms are not."""
+    """sign (2 a_max (d - radius) + v_r |v_r|) [N] and its gradient [N, 6]: the smooth braking margin
+    outside (sign +1) or inside (sign -1) a sphere."""
     d, p_hat, v_r, dvr_dp = _radial(state)
     grad = (2 * a_max * torch.cat([p_hat, torch.zeros_like(p_hat)], -1)
             + 2 * v_r.abs()[:, None] * torch.cat([dvr_dp, p_hat], -1))
@@ -115,9 +113,7 @@ def _braking_margin(state: torch.Tensor, a_max: float, radius: float, sign: floa
 
 @dataclass(frozen=True)
 class CBF:
-    """One constraint h(x) >= 0, one row of the QP: its class gives h and dh/dx, its fields the class-K term, the
-    least-violation ``weight`` and ``axis`` (the one control axis of its row, or None); docs/filter.md,
-    "Constraints are data"."""
+    """One constraint h(x) >= 0, one QP row (docs/filter.md#constraints-are-data)."""
 
     name: str
     alpha_linear: float
@@ -135,18 +131,18 @@ class CBF:
         raise NotImplementedError
 
     def value(self, state: torch.Tensor) -> torch.Tensor:
-        """h [N] alone, the same floats as ``value_and_gradient``'s (a class may compute it without the gradient)."""
+        """h [N] alone, the same floats as ``value_and_gradient``'s."""
         return self.value_and_gradient(state)[0]
 
     def smooth_value_and_gradient(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """g [N] and dg/dx [N, 6]: a smooth barrier with the zero set and sign of h + bias (default h + bias)."""
+        """g [N], dg/dx [N, 6]: a smooth barrier with the zero set and sign of h + bias."""
         h, grad = self.value_and_gradient(state)
         return h + self.bias, grad
 
 
 @dataclass(frozen=True)
 class ChiefCollision(CBF):
-    """h1: +-sqrt(2 a_max |d - r_c|) + v_r (- inside r_c): the deputy can still brake before the chief."""
+    """h1, chief collision: +-sqrt(2 a_max |d - r_c|) + v_r (- inside r_c)."""
 
     collision_radius: float = COLLISION_RADIUS
     a_max: float = A_MAX
@@ -161,13 +157,13 @@ class ChiefCollision(CBF):
         return _signed_root(d - self.collision_radius, self.a_max) + v_r
 
     def smooth_value_and_gradient(self, state):
-        """g1 = 2 a_max (d - r_c) + v_r |v_r|: h1's zero set and sign, without its infinite slope at d = r_c."""
+        """g1 = 2 a_max (d - r_c) + v_r |v_r| and its gradient."""
         return _braking_margin(state, self.a_max, self.collision_radius, 1.0)
 
 
 @dataclass(frozen=True)
 class KeepIn(CBF):
-    """h2: +-sqrt(2 a_max |r_max - d|) - v_r (- outside r_max): the deputy can still brake before r_max."""
+    """h2, keep-in: +-sqrt(2 a_max |r_max - d|) - v_r (- outside r_max)."""
 
     max_distance: float = MAX_DISTANCE
     a_max: float = A_MAX
@@ -182,13 +178,13 @@ class KeepIn(CBF):
         return _signed_root(self.max_distance - d, self.a_max) - v_r
 
     def smooth_value_and_gradient(self, state):
-        """g2 = 2 a_max (r_max - d) - v_r |v_r|: h2's zero set and sign, without its infinite slope at r_max."""
+        """g2 = 2 a_max (r_max - d) - v_r |v_r| and its gradient."""
         return _braking_margin(state, self.a_max, self.max_distance, -1.0)
 
 
 @dataclass(frozen=True)
 class SpeedDistance(CBF):
-    """h3: nu0 + nu1 sqrt(|p|^2 + 1e-5) - sqrt(|v|^2 + 1e-5): slower closer in."""
+    """h3: nu0 + nu1 sqrt(|p|^2 + 1e-5) - sqrt(|v|^2 + 1e-5)."""
 
     nu0: float = NU0
     nu1: float = NU1
@@ -207,7 +203,7 @@ class SpeedDistance(CBF):
 
 @dataclass(frozen=True)
 class AxisSpeed(CBF):
-    """h4..h6: v_max^2 - v_j^2 for one axis j (its row acts on u_j alone)."""
+    """h4..h6: v_max^2 - v_j^2 of axis j (a row on u_j alone)."""
 
     velocity_axis: int = 0
     v_max: float = V_MAX
@@ -229,7 +225,7 @@ class AxisSpeed(CBF):
 
 @dataclass(frozen=True)
 class PlaneKeepOut(CBF):
-    """Stay where normal . p >= offset (m): +-sqrt(2 a_max |n.p - c|) + n.v, h1 with a plane for the sphere."""
+    """n.p >= offset (m, n the unit ``normal``): +-sqrt(2 a_max |n.p - c|) + n.v."""
 
     normal: tuple[float, float, float] = (1.0, 0.0, 0.0)
     offset: float = 0.0
@@ -245,8 +241,7 @@ class PlaneKeepOut(CBF):
 
 @dataclass(frozen=True)
 class DeputyCollision(CBF):
-    """The pair barrier +-sqrt(4 a_max |d - R|) + Δp.Δv / d (- when d < R) on Δx = x_i - others[:, k] [N, 6]
-    (docs/teams.md, "The pair barrier")."""
+    """The pair barrier on Δx = x_i - others[:, k] [N, 6] (docs/teams.md#the-pair-barrier)."""
 
     collision_radius: float = COLLISION_RADIUS
     a_max: float = A_MAX
@@ -262,7 +257,7 @@ class DeputyCollision(CBF):
         return _signed_root(d - self.collision_radius, 2.0 * self.a_max) + v_r
 
     def smooth_value_and_gradient(self, state):
-        """g = 4 a_max (d - R) + v_r |v_r|: h's zero set and sign, without its infinite slope at d = R."""
+        """g = 4 a_max (d - R) + v_r |v_r| and its gradient."""
         return _braking_margin(state, 2.0 * self.a_max, self.collision_radius, 1.0)
 
 
@@ -294,8 +289,8 @@ def _frame(state: torch.Tensor, cbf: CBF, others: torch.Tensor | None) -> torch.
 
 def barriers(state: torch.Tensor, cbfs, others: torch.Tensor | None = None,
              gradient: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """h [N, K] (without bias) and dh/dx [N, K, 6] of the K entries ``cbfs`` at state [N, 6]; a relative entry's
-    gradient is wrt the relative state (``others`` [N, J, 6]). ``gradient=False``: (h, None), h the same floats."""
+    """h [N, K] (without bias) and dh/dx [N, K, 6] of the entries ``cbfs`` at state [N, 6] (a relative
+    entry's wrt the relative state). ``gradient=False``: (h, None), the same floats."""
     if not gradient:
         return torch.stack([c.value(_frame(state, c, others)) for c in cbfs], -1), None
     values, grads = zip(*(c.value_and_gradient(_frame(state, c, others)) for c in cbfs))
@@ -305,21 +300,20 @@ def barriers(state: torch.Tensor, cbfs, others: torch.Tensor | None = None,
 def barrier_values_and_gradients(
     state: torch.Tensor, params: CBFParams = CBFParams()
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """h [N, 6] (without bias, h1..h6) and dh/dx [N, 6, 6] of the paper's six at state [N, 6] (m, m/s)."""
+    """h [N, 6] (without bias) and dh/dx [N, 6, 6] of h1..h6 at state [N, 6] (m, m/s)."""
     return barriers(state, paper_cbfs(params))
 
 
 def barrier_values(state: torch.Tensor, params: CBFParams = CBFParams()) -> torch.Tensor:
-    """h [N, 6] (without bias) for state [N, 6]; see ``barrier_values_and_gradients``."""
+    """h [N, 6] (without bias) for state [N, 6]."""
     return barrier_values_and_gradients(state, params)[0]
 
 
 def constraint_rows(state: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
                     cbfs: CBFParams | tuple[CBF, ...] = CBFParams(),
                     others: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The continuous-time rows ``G u <= b`` (docs/filter.md, "Constraint rows"): G [N, K, 3] (per N), b [N, K]
-    (h per s) and h [N, K], for CW matrices ``A`` [6, 6], ``B`` [6, 3] and a constraint set (``CBFParams``: the
-    paper's)."""
+    """The continuous-time rows ``G u <= b`` (docs/filter.md#constraint-rows): G [N, K, 3] (per N),
+    b [N, K] (h per s), h [N, K], for CW matrices ``A`` [6, 6], ``B`` [6, 3]."""
     cbfs = paper_cbfs(cbfs) if isinstance(cbfs, CBFParams) else tuple(cbfs)
     h, grad = barriers(state, cbfs, others)
     if all(c.other is None for c in cbfs):
@@ -333,13 +327,13 @@ def constraint_rows(state: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
 
 @functools.lru_cache(maxsize=32)
 def _alpha_table(cbfs: tuple[CBF, ...]) -> torch.Tensor:
-    """[5, K] float64: alpha_linear, alpha_cubic, bias, negative_gain, negative_offset of each constraint."""
+    """[5, K] float64: each constraint's alpha_linear, alpha_cubic, bias, negative_gain, negative_offset."""
     fields = ("alpha_linear", "alpha_cubic", "bias", "negative_gain", "negative_offset")
     return torch.tensor([[getattr(c, f) for c in cbfs] for f in fields], dtype=torch.float64)
 
 
 def _alpha_terms(h: torch.Tensor, cbfs: tuple[CBF, ...]) -> torch.Tensor:
-    """The alpha term [N, K] of every row (docs/filter.md, "Constraint rows")."""
+    """The alpha term [N, K] of every row (docs/filter.md#constraint-rows)."""
     lin, cub, bias, gain, offset = _alpha_table(cbfs).to(h.device)
     s = h + bias
     alpha = lin * s + cub * s**3
@@ -354,9 +348,8 @@ def _signed_root(gap: torch.Tensor, a_max: float) -> torch.Tensor:
 
 
 def violations(state: torch.Tensor) -> torch.Tensor:
-    """max(0, −h) [N, 6] of the paper's h1..h6 (default constants) at state [N, 6]: how far each row is from
-    holding, in its h's unit (h1..h3 m/s, h4..h6 m²/s²); 0 where h >= 0 (the bias left out, as in "safe"). The
-    values of :func:`barriers` without their gradients: the env computes them every step."""
+    """max(0, −h) [N, 6] of the paper's h1..h6 (default constants, no bias) at state [N, 6] (h1..h3 m/s,
+    h4..h6 m²/s²): :func:`barriers`' values."""
     p, v = state[:, :3], state[:, 3:]
     d2, v2 = (p * p).sum(-1), (v * v).sum(-1)
     d = d2.sqrt()
@@ -370,14 +363,14 @@ _PAIR = DeputyCollision("pair", alpha_linear=0.0, alpha_cubic=0.0)  # the team f
 
 
 def _pair_violations(relative: torch.Tensor) -> torch.Tensor:
-    """max(0, −h) [N] of the pair barrier (:class:`DeputyCollision`, the team filter's constants) at Δx [N, 6]."""
+    """max(0, −h) [N] of the pair barrier (the team filter's constants) at Δx [N, 6]."""
     return _PAIR.value(relative).neg().clamp_min(0.0)
 
 
 def constraint_costs(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The per-constraint costs of states [B, 6] (one deputy) or [B, M, 6] (a team): ``cost`` [B, 6] or
-    [B, M, 6 + M − 1] (h1..h6 of each deputy, then its pair rows with teammates j ≠ i in index order), each deputy's
-    sum [B, 1] or [B, M, 1], and the total [B, 1] (a team's: every deputy's own rows and each pair once)."""
+    """Per-constraint costs of states [B, 6] or [B, M, 6]: ``cost`` [B, 6] or [B, M, 6 + M − 1]
+    (h1..h6, then the pair rows by teammate index), each deputy's sum [B, 1] or [B, M, 1], the total [B, 1] (pairs
+    once)."""
     if state.dim() == 2:
         cost = violations(state)
         total = cost.sum(-1, keepdim=True)

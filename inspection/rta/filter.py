@@ -1,6 +1,4 @@
-"""InspectionRTA: the paper's active set invariance filter (ASIF), min ||u - u_des||^2 over the thrust box subject to
-the CBF rows, batched in float64 (docs/filter.md: the QP, the exact solver, the least-violation fallback, the
-discrete-time rows of ``discrete_dt``; relative constraints and ``others``: docs/teams.md)."""
+"""InspectionRTA: the paper's active set invariance filter (ASIF), batched in float64 (docs/filter.md)."""
 
 from __future__ import annotations
 
@@ -24,7 +22,7 @@ MAX_DISCRETE_ITERS = 100  # sequential-QP re-linearizations of the discrete rows
 
 
 def _compiled_select():
-    """``select_candidate`` under torch.compile, falling back to eager (with a warning) if compiling fails."""
+    """``select_candidate`` under torch.compile, eager (with a warning) if compiling fails."""
     compiled = torch.compile(select_candidate, dynamic=True)
     state = {"fn": compiled}
 
@@ -47,9 +45,9 @@ _ROW_SCALE_LIMIT = 1e50
 
 
 def sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Rows ``G u <= b`` (G [N, M, n], b [N, M], float64) that the solvers can take at any finite state, and
-    ``impossible`` [N, M] (rows no u satisfies); rows of sane states unchanged (docs/filter.md, "Rows at absurd
-    states")."""
+    """Rows ``G u <= b`` (G [N, M, n], b [N, M], float64) the solvers take at any finite state, and
+    ``impossible`` [N, M] (no u satisfies them); sane rows unchanged
+    (docs/filter.md#rows-at-absurd-states-sane_rows)."""
     if b.numel() == 0 or bool(
         (G.abs().amax() <= _ROW_SCALE_LIMIT) & (b.abs().amax() <= _ROW_SCALE_LIMIT)  # False for NaN and inf
     ):
@@ -67,8 +65,8 @@ def sane_rows(G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
 
 def axis_bounds(G: torch.Tensor, b: torch.Tensor, rows: torch.Tensor, axes: torch.Tensor,
                 u_max: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows ``rows`` [R] of G u <= b (G [N, K, 3], b [N, K]), each acting on control axis ``axes`` [R] only, folded with
-    the box |u_j| <= u_max into bounds ``(lower, upper)`` [N, 3] within [-2 u_max, 2 u_max] (same feasible set)."""
+    """Rows ``rows`` [R] of G u <= b (G [N, K, 3], b [N, K]), each on axis ``axes`` [R] alone, folded with
+    the box |u_j| <= u_max into ``(lower, upper)`` [N, 3] within [-2 u_max, 2 u_max]: the same feasible set."""
     N = G.shape[0]
     full = G.new_full((N, 3), u_max)
     if rows.numel() == 0:
@@ -87,9 +85,8 @@ def axis_bounds(G: torch.Tensor, b: torch.Tensor, rows: torch.Tensor, axes: torc
 
 def fall_back(u: torch.Tensor, infeasible: torch.Tensor, G: torch.Tensor, b: torch.Tensor, impossible: torch.Tensor,
               u_des: torch.Tensor, weights: torch.Tensor, u_max: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """A QP's answer u [N, 3] where feasible, the least-violation control of all rows (G [N, M, 3], b [N, M], less the
-    ``impossible`` ones of ``sane_rows``; ``weights`` [M]) where ``infeasible`` [N], and 0 flagged where not finite:
-    ``(u, infeasible)`` (docs/filter.md, "Least-violation fallback")."""
+    """(u [N, 3], infeasible [N]): the QP's u where feasible, else the least-violation control of the rows
+    G [N, M, 3] <= b [N, M] (less the ``impossible`` ones; ``weights`` [M]); a non-finite u becomes 0, flagged."""
     if infeasible.any():
         idx = infeasible.nonzero()[:, 0]
         # a row no control can change (non-finite at this state) takes no part in the least violation
@@ -103,15 +100,12 @@ def fall_back(u: torch.Tensor, infeasible: torch.Tensor, G: torch.Tensor, b: tor
 
 
 class InspectionRTA(nn.Module):
-    """``rta(state [N, 6], u_des [N, 3] N, others=None)`` -> TensorDict [N] of ``action`` [N, 3] N (in the box),
-    ``intervened`` [N] (||u_des - action|| > ``intervention_tol`` N), ``infeasible`` [N] (``action`` is then the
-    least-violation control) and ``h`` [N, K] (without bias); docs/filter.md, "Output".
+    """``rta(state [N, 6], u_des [N, 3] N, others=None)`` -> TensorDict [N]: ``action`` [N, 3] N,
+    ``intervened``, ``infeasible`` [N] bool, ``h`` [N, K] (docs/filter.md#output).
 
-    ``params``: the CBF constants; ``mean_motion`` rad/s, ``mass`` kg, ``u_max`` N per axis; ``solver`` one of
-    ``SOLVERS``; ``violation_weights`` one per constraint (default each one's ``weight``); ``discrete_dt`` None
-    (the reference's continuous rows) or the hold in s, re-linearized ``discrete_iters`` times; ``constraints``
-    replaces the paper's six, ``extra_constraints`` are appended; ``compile_solver`` wraps the enumeration in
-    ``torch.compile`` (eager if that fails). The rows and ``solve`` are public for ``TeamRTA``.
+    ``mean_motion`` rad/s, ``mass`` kg, ``u_max`` N per axis; ``violation_weights``: one per constraint (default each
+    one's ``weight``); ``discrete_dt``: None or the hold in s; ``constraints`` replace the paper's six,
+    ``extra_constraints`` are appended (docs/filter.md#constraints-are-data). ``TeamRTA`` uses the rows and ``solve``.
     """
 
     def __init__(self, params: CBFParams | None = None, mean_motion: float = MEAN_MOTION, mass: float = MASS,
@@ -184,7 +178,7 @@ class InspectionRTA(nn.Module):
         return constraint_rows(state, self.A, self.B, self.cbfs, others)
 
     def _discrete_layout(self) -> None:
-        """The discrete-time rows each constraint gives, their weights and the pairs never active together."""
+        """The discrete rows' layout, weights and pairs never active together."""
         linear, distance, speed = [], [], []
         for i, c in enumerate(self.cbfs):
             if isinstance(c, AxisSpeed):
@@ -202,9 +196,9 @@ class InspectionRTA(nn.Module):
         self.register_buffer("decay", torch.exp(-lin * self.discrete_dt), persistent=False)
 
     def discrete_rows(self, state: torch.Tensor, u_lin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The rows over one hold of ``discrete_dt`` s, linearized at u_lin [N, 3]: G [N, R, 3], b [N, R], in the
-        order of docs/filter.md, "Discrete-time rows": each non-axis constraint's g(x+) >= decay g(x), each chief
-        collision's supporting hyperplane, then v+_j <= w_j and -v+_j <= w_j."""
+        """The rows over one hold of ``discrete_dt`` s, linearized at u_lin [N, 3]:
+        G [N, R, 3], b [N, R]: the non-axis constraints' g(x+) >= decay g(x), the chief collisions' hyperplanes,
+        v+_j <= w_j, then -v+_j <= w_j (docs/filter.md#discrete-time-rows-discrete_dt-option)."""
         N = state.shape[0]
         x_next = state @ self.Phi.T + u_lin @ self.Gamma.T
         linear, distance, speed = self._discrete
@@ -237,21 +231,19 @@ class InspectionRTA(nn.Module):
         return torch.stack(G_rows, 1), torch.stack(b_rows, 1)
 
     def bounds_from_axis_rows(self, G: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The rows of ``continuous_rows`` (G [N, K, 3], b [N, K]) that act on one control axis, folded with the box
-        into bounds ``(lower, upper)`` [N, 3] N within [-2 u_max, 2 u_max] (same feasible set and optimum)."""
+        """The one-axis rows of ``continuous_rows`` (G [N, K, 3], b [N, K]) folded with
+        the box into ``(lower, upper)`` [N, 3] N (``axis_bounds``)."""
         return axis_bounds(G, b, *(t.to(G.device) for t in self._axis_index), self.u_max)
 
     def solve(self, G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, continuous: bool,
               weights: torch.Tensor | None = None,
               bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """min ||u - u_des||^2 over the box subject to G u <= b: ``(u [N, 3] N, infeasible [N], active [N, 3])``.
+        """min ||u - u_des||^2 over the box s.t. G u <= b: ``(u [N, 3] N, infeasible [N], active [N, 3])``.
 
-        G [N, M, 3], b [N, M], u_des [N, 3] in the box, float64: the K rows of ``continuous_rows``
-        (``continuous=True``) or of ``discrete_rows``, optionally followed by the caller's general rows, which need
-        ``weights`` [M] (the least-violation priorities where infeasible); ``bounds``: ``bounds_from_axis_rows`` of
-        these rows where the caller has them (continuous rows only). A non-finite u is returned as 0 and
-        flagged. ``active``: the ids of the rows active at u (-1 pad; all -1 at clip(u_des), where infeasible and
-        for qpth): the general rows in order, then u_j <= upper_j, then -u_j <= -lower_j."""
+        G [N, M, 3], b [N, M], u_des [N, 3] in the box: the rows of ``continuous_rows`` (``continuous``) or
+        ``discrete_rows``, then the caller's, with ``weights`` [M]; ``bounds``: ``bounds_from_axis_rows`` if known. A
+        non-finite u is 0, flagged. ``active``: the active rows' ids (general, then upper, then lower bounds; -1 pad;
+        all -1 at the clip, where infeasible and for qpth)."""
         G, b, impossible = sane_rows(G, b)
         if self.solver == "exact":
             if continuous:
@@ -273,7 +265,7 @@ class InspectionRTA(nn.Module):
         return u, infeasible, torch.where(infeasible[:, None], torch.full_like(active, -1), active)
 
     def forward(self, state: torch.Tensor, u_des: torch.Tensor, others: torch.Tensor | None = None) -> TensorDict:
-        """Filter ``u_des`` [N, 3] N at ``state`` [N, 6] (m, m/s), float64 tensors or numpy arrays (class doc)."""
+        """Filter ``u_des`` [N, 3] N at ``state`` [N, 6] (m, m/s): float64 tensors or numpy arrays."""
         state = torch.from_numpy(state) if isinstance(state, np.ndarray) else state
         u_des = torch.from_numpy(u_des) if isinstance(u_des, np.ndarray) else u_des
         N = check_state(state).shape[0]
@@ -291,7 +283,7 @@ class InspectionRTA(nn.Module):
         return torch.cat(parts)
 
     def _check_others(self, others, state: torch.Tensor) -> torch.Tensor | None:
-        """``others`` validated: None, or a finite float64 [N, J, 6] with J covering every relative constraint."""
+        """``others``: None, or a finite float64 [N, J, 6] covering every relative constraint."""
         needed = max((c.other + 1 for c in self.cbfs if c.other is not None), default=0)
         if others is None:
             if needed:

@@ -1,7 +1,6 @@
-"""The filter inside the agent's hold (docs/filter.md, "Filtering inside the hold"): the 10 s action re-filtered
-every ``filter_dt`` s, each command at its sub-step's state, with the constants that make the continuous-time rows
-hold between two filter calls. One loop for a translational deputy (``InspectionRTA``) and a 6-DOF one
-(``SixDofRTA``, which also reads the Sun's angle).
+"""The filter inside the agent's hold: the held action re-filtered every ``filter_dt`` s at its sub-step's state.
+
+For ``InspectionRTA`` and ``SixDofRTA``. Why: docs/filter.md#filtering-inside-the-hold-filter_dt-option.
 """
 
 from __future__ import annotations
@@ -22,12 +21,9 @@ MAX_SUBSTEPS = 1000  # filter calls per hold: 10 ms at the 10 s step
 
 def speed_margin(filter_dt: float, turn_rate: float = 0.0, u_max: float = dynamics.U_MAX, mass: float = dynamics.MASS,
                  mean_motion: float = dynamics.MEAN_MOTION) -> float:
-    """m/s taken off ν0 so that h3 = ν0 + ν1‖p‖ − ‖v‖ stays ≥ 0 between filter calls ``filter_dt`` s apart.
-
-    Over one sub-step of a thrust of at most √3·u_max (turning at ``turn_rate`` rad/s with the body), ‖v̇‖ ≤ a =
-    √3 u_max/m + 3n² r_max + 2n √3 v_max and h3's second derivative is at least −(a²/v_lo + 3√3 n² v_max + 2n a +
-    turn_rate·√3 u_max/m + ν1 a), v_lo = ν0 − a·dt the least speed on a sub-step that reaches h3 = 0. The row keeps
-    ḣ3 ≥ −α(h3 + bias) at the sample, so the sub-step loses at most half that bound times dt² (docs/filter.md)."""
+    """m/s taken off ν0 so that h3 stays ≥ 0 between filter calls ``filter_dt`` s apart, the thrust turning
+    at ``turn_rate`` rad/s: m = ½MΔ² of docs/filter.md#filtering-inside-the-hold-filter_dt-option. ValueError where
+    v_lo = ν0 − a·filter_dt ≤ 0."""
     a = math.sqrt(3) * u_max / mass + 3 * mean_motion**2 * MAX_DISTANCE + 2 * mean_motion * math.sqrt(3) * V_MAX
     v_lo = NU0 - a * filter_dt
     if v_lo <= 0:
@@ -39,14 +35,13 @@ def speed_margin(filter_dt: float, turn_rate: float = 0.0, u_max: float = dynami
 
 
 def hold_params(filter_dt: float, turn_rate: float = 0.0) -> CBFParams:
-    """The six CBFs' constants of a filter run every ``filter_dt`` s inside the hold: the collision radius
-    COLLISION_MARGIN larger, ν0 :func:`speed_margin` smaller; the others the paper's."""
+    """The six CBFs' constants of a filter every ``filter_dt`` s inside the hold: the collision radius
+    COLLISION_MARGIN larger, ν0 :func:`speed_margin` smaller, the rest the paper's."""
     return CBFParams(collision_radius=COLLISION_RADIUS + COLLISION_MARGIN, nu0=NU0 - speed_margin(filter_dt, turn_rate))
 
 
 def divides(dt: float, filter_dt: float) -> bool:
-    """Whether ``dt`` is a whole number of ``filter_dt`` sub-steps, 1 to MAX_SUBSTEPS (more would make one env step
-    run for ever)."""
+    """Whether ``dt`` is a whole number, 1 to MAX_SUBSTEPS, of ``filter_dt`` sub-steps."""
     steps = round(dt / filter_dt) if filter_dt > 0 and dt / filter_dt < 2 * MAX_SUBSTEPS else 0
     return 1 <= steps <= MAX_SUBSTEPS and abs(steps * filter_dt - dt) <= 1e-9 * dt
 
@@ -61,13 +56,12 @@ def substeps(dt: float, filter_dt: float) -> int:
 
 def filtered_hold(rta, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor | None, dt: float,
                   filter_dt: float = FILTER_DT, mean_motion: float = dynamics.MEAN_MOTION) -> TensorDict:
-    """The agent's ``action`` held for ``dt`` s from ``state``, filtered by ``rta`` every ``filter_dt`` s (dt a whole
-    number of them). A translational deputy: state [N, 6], action [N, 3], ``sun_angle`` None, flown by
-    ``dynamics.step``; a 6-DOF one: [N, 13], [N, 6], [N, 1] rad, flown by ``attitude.step``; a team of 6-DOF deputies
-    (``SixDofRTA(team=...)``): [N, M, 13], [N, M, 6], [N, 1]. TensorDict [N] of ``state`` after dt, ``action`` (the
-    filtered commands' mean over the hold), ``delta_v`` [N, (M)] m/s (the sub-steps' sum), ``rta``'s flags
-    (``intervened``, ``infeasible``, ...: at any sub-step) and its other outputs (``h``, a team's ``h_pair``: at the
-    first, the state read); a 6-DOF deputy's also ``sun_angle`` [N, 1] after dt."""
+    """``action`` held ``dt`` s from ``state``, filtered by ``rta`` every ``filter_dt`` s: TensorDict [N]
+    of ``state`` after dt, ``action`` (the filtered commands' mean), ``delta_v`` [N, (M)] m/s (summed), ``rta``'s flags
+    (at any sub-step), its other outputs (``h``, ``h_pair``) at the first, a 6-DOF deputy's ``sun_angle`` after dt.
+
+    Translational: state [N, 6], action [N, 3], ``sun_angle`` None; 6-DOF: [N, 13], [N, 6], [N, 1] rad; a 6-DOF team:
+    [N, M, 13], [N, M, 6], [N, 1]."""
     steps, record = substeps(dt, filter_dt), None
     for _ in range(steps):
         if sun_angle is None:

@@ -1,16 +1,14 @@
-"""The weighted least-violation control of an infeasible QP: the box point closest to u_des among those of least
-weighted squared row violation,
+"""The weighted least-violation control of an infeasible QP (docs/filter.md#least-violation-fallback).
 
     min_u  f(u) = ||u - u_des||^2 + penalty * sum_i w_i max(0, G_i u - b_i)^2   s.t.  |u_j| <= u_max.
 
-f is strictly convex and piecewise quadratic: its minimizer is that of one piece (the penalized rows P) on one face
-of the box (the coordinates S held at a bound). Every stage keeps a candidate only where the KKT conditions of f
-over the box hold (``_piece_is_optimal``), so a failed stage costs a later one, never a wrong answer
-(docs/filter.md#least-violation-fallback). With slacks s, the QP in (u, s)
+Its minimizer is that of one piece (penalized rows P, coordinates S held at a bound), kept only where f's KKT
+conditions hold (``_piece_is_optimal``): a failed stage costs a later one, never a wrong answer. With slacks s, the
+always-feasible QP in (u, s)
 
     min ||u - t||^2 + ||s||^2  s.t.  G_i u - s_i / sqrt(penalty w_i) <= b_i,  u in the box
 
-(always feasible) has f's minimizer at its optimum, s_i = sqrt(penalty w_i) max(0, G_i u - b_i).
+has f's minimizer at its optimum, s_i = sqrt(penalty w_i) max(0, G_i u - b_i).
 """
 
 from __future__ import annotations
@@ -36,12 +34,10 @@ _STAGE_CHUNK = 1024  # states per call of a stage past the iteration: its pieces
 def solve_min_violation(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, weights: torch.Tensor,
                         u_max: float = 1.0, penalty: float = 1e6,
                         max_newton: int = MIN_VIOLATION_NEWTON_STEPS) -> torch.Tensor:
-    """The minimizer u [N, 3] of f over |u_j| <= u_max (3 variables), differentiable through the chosen piece.
+    """The minimizer u [N, 3] of f over |u_j| <= u_max, differentiable through the chosen piece.
 
-    G: [N, M, 3], b: [N, M] finite, u_des: [N, 3], weights: [M] positive (larger = violated last). Stages: the
-    Newton iteration (``max_newton`` steps; past ``ENUMERATED_ROWS`` rows, then the pieces between its last two),
-    the pieces of the rows it saw violated where they are few (``_LOCAL_ROWS``, ``_MANY_LOCAL_ROWS``), past
-    ``ENUMERATED_ROWS`` rows the QP in (u, s), then :func:`min_violation_by_enumeration`.
+    G [N, M, 3], b [N, M] finite, u_des [N, 3], weights [M] > 0 (larger = violated last). Stages: the iteration, the
+    local enumerations, past ``ENUMERATED_ROWS`` rows the QP in (u, s), then :func:`min_violation_by_enumeration`.
     """
     w = weights.to(G.dtype)
     with torch.no_grad():
@@ -71,10 +67,8 @@ def solve_min_violation(G: torch.Tensor, b: torch.Tensor, u_des: torch.Tensor, w
 
 
 def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty, rows=_LOCAL_ROWS):
-    """Enumerate the pieces whose rows are a subset of ``seen`` [n, M] (on every face): (P, S, certified).
-
-    2^rows * 27 pieces per state (216 for 3 rows) instead of 2^M * 27; the best box-feasible one is certified where
-    at most ``rows`` rows were seen."""
+    """(P, S, certified): the best box-feasible of the 2^rows * 27 pieces whose rows lie in
+    ``seen`` [n, M], certified where at most ``rows`` rows were seen."""
     n, M, _ = G.shape
     dev, dt = G.device, G.dtype
     ok_rows = seen.sum(-1) <= rows
@@ -98,11 +92,8 @@ def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty, rows=_LOCAL
 
 
 def _min_violation_pattern(G, b, u, u_des, weights, u_max, penalty):
-    """The piece (P [n, M], S [n, 3]) that f is at u [n, 3] (in the box), and half of f's gradient g [n, 3].
-
-    P: the rows violated at u. S: +1 / -1 for coordinates at the upper / lower bound whose gradient points out
-    of the box (held there), 0 for the free ones.
-    """
+    """(P [n, M], S [n, 3], r [n, M], g [n, 3]) at u [n, 3] in the box: the rows violated,
+    the coordinates held at +-u_max by a gradient pushing out (+-1, else 0), residuals G u - b, half f's gradient."""
     r = (G @ u[:, :, None])[..., 0] - b  # [n, M]
     P = (r > 0).to(G.dtype)
     g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
@@ -113,12 +104,8 @@ def _min_violation_pattern(G, b, u, u_des, weights, u_max, penalty):
 
 
 def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps, cycle=False):
-    """The active-set iteration of ``solve_min_violation``: (P [n, M], S [n, 3], certified [n] bool, seen [n, M]).
-
-    Each step solves the piece of the current point u; a state whose solution satisfies its piece's own pattern is
-    certified, the others move to the solution clipped to the box. ``seen``: the rows violated at some iterate (the
-    optimum's are among them where the iteration flips between two pieces near a kink). ``cycle``: where the
-    steps run out, also try the pieces that mix the last two (``_cycle_pieces``)."""
+    """The active-set iteration: (P [n, M], S [n, 3], certified [n] bool, seen [n, M]: the rows
+    violated at some iterate). ``cycle``: where the steps run out, also try ``_cycle_pieces`` of the last two."""
     n = G.shape[0]
     u = u_des.clamp(-u_max, u_max)
     P = torch.zeros_like(b)
@@ -153,11 +140,9 @@ def _min_violation_newton(G, b, u_des, weights, u_max, penalty, steps, cycle=Fal
 
 
 def _cycle_pieces(G, b, u_des, weights, u_max, penalty, P2, S2):
-    """Where the iteration flips between two pieces (P2 [2, m, M], S2 [2, m, 3]), the minimizer lies on a piece
-    between them: rows P0 & P1, and any of the rows where they differ (at most ``_CYCLE_ROWS`` of them), with faces
-    S0, S1, their merge (S0 where it holds a bound, else S1) or their agreement (where S0 = S1): up to
-    4 2^_CYCLE_ROWS pieces per state, solved at once. Returns (P [m, M], S [m, 3], certified [m]): the first
-    certified piece; certified False where none is."""
+    """(P [m, M], S [m, 3], certified [m]): the first certified piece between the last two, P2 [2, m, M],
+    S2 [2, m, 3]: rows P0 & P1 plus any of the (<= ``_CYCLE_ROWS``) rows where they differ, on faces S0, S1, their merge
+    or their agreement."""
     m, M, n = G.shape
     P0, P1 = P2
     S0, S1 = S2
@@ -181,8 +166,8 @@ def _cycle_pieces(G, b, u_des, weights, u_max, penalty, P2, S2):
 
 
 def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):
-    """[n] bool: u [n, 3], the solution of the piece (P, S), satisfies the KKT conditions of f over the box (in it,
-    violated rows P up to rounding, held coordinates S pushing out): f is convex, so u is the unique minimizer."""
+    """[n] bool: u [n, 3], piece (P, S)'s solution, meets f's KKT conditions over the box (inside,
+    violated rows P up to rounding, held coordinates S pushing out), so it is the unique minimizer."""
     r = (G @ u[:, :, None])[..., 0] - b
     g = (u - u_des) + penalty * ((weights * P * r)[..., None] * G).sum(-2)
     row_tol = 1e-12 * (1.0 + b.abs() + row_sum(G.abs()) * u_max)
@@ -194,9 +179,8 @@ def _piece_is_optimal(G, b, u_des, weights, P, S, u, u_max, penalty):
 
 
 def min_violation_by_enumeration(G, b, u_des, weights, u_max: float = 1.0, penalty: float = 1e6):
-    """The (P [N, M], S [N, 3]) piece of the least-violation problem by enumerating all 2^M * 27 pieces, each solved
-    on its face in closed form; the box-feasible one of least f wins. Exact and slow (1728 3x3 solves per state for
-    M = 6); chunked so the [chunk, 1728, M, 3] intermediates stay near 40 MB."""
+    """The piece (P [N, M], S [N, 3]) of least f among all 2^M * 27, each solved in
+    closed form, box-feasible; exact, chunked (temporaries near 40 MB)."""
     N, M, _ = G.shape
     dev, dt = G.device, G.dtype
     patterns = torch.tensor(list(itertools.product((0.0, 1.0), repeat=M)), dtype=dt, device=dev)  # [2^M, M]
@@ -216,11 +200,9 @@ def min_violation_by_enumeration(G, b, u_des, weights, u_max: float = 1.0, penal
 
 
 def _piece_system(G, b, u_des, weights, P, S, u_max, penalty):
-    """The linear system H u = rhs of the pieces (P [C, M] or [N, C, M], S [C, 3] or [N, C, 3]) for each state: H [N, C, 3, 3], rhs [N, C, 3].
-
-    H = I + penalty sum_{i in P} w_i a_i a_i^T, rhs = u_des + penalty sum_{i in P} w_i b_i a_i; the rows of the
-    fixed coordinates (S != 0) are replaced by the identity row and the bound.
-    """
+    """H [N, C, 3, 3] u = rhs [N, C, 3] of pieces P [(N,) C, M], S [(N,) C, 3]: H = I + penalty
+    sum_{i in P} w_i a_i a_i^T, rhs = u_des + penalty sum_{i in P} w_i b_i a_i; a held coordinate's (S != 0) row the
+    identity and the bound."""
     N, M, _ = G.shape
     wP = penalty * weights * P  # [C, M] or [N, C, M]
     outer = (G[:, :, :, None] * G[:, :, None, :]).reshape(N, M, 9)
@@ -254,11 +236,9 @@ def _min_violation_candidates(G, b, u_des, weights, patterns, faces, u_max, pena
 
 
 def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty, search=False):
-    """The chosen piece per state (P [N, M], S [N, 3]), differentiable: min ‖u − t‖² + ‖√W (G u − b)‖² (W = penalty ·
-    weights · P) by QR of the stacked [I; √W G], whose normal matrix is singular in float64 at absurd states
-    (‖G_i‖ ≳ 1e9); a component on a face (S ≠ 0) is fixed at t_j = S_j u_max. ``search``: by torch's QR factors
-    and a triangular solve, about twice as fast on CPU as LAPACK's least squares and the same to rounding, for the
-    iterations that only pick a piece; the answer a caller returns is always the least squares'."""
+    """u [N, n] of the piece (P [N, M], S [N, n]), differentiable: min ‖u − t‖² + ‖√W (G u − b)‖²
+    (W = penalty · weights · P; held components fixed at S_j u_max) by least squares on the stacked [I; √W G] (its
+    normal matrix is singular in float64 at ‖G_i‖ ≳ 1e9). ``search``: by QR, the same to rounding, to pick a piece."""
     fixed = S != 0
     target = torch.where(fixed, S * u_max, u_des)  # [N, 3]
     root = (penalty * weights * P).sqrt()[..., None]  # [N, M, 1]
@@ -279,13 +259,10 @@ def solve_min_violation_active_set(G: torch.Tensor, b: torch.Tensor, target: tor
                                    u_max: float = 1.0, penalty: float = 1e6,
                                    max_newton: int = 2 * MIN_VIOLATION_NEWTON_STEPS,
                                    max_iterations: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The minimizer of f in n variables over |u_j| <= u_max (u_des = ``target``): the Newton iteration, then the
-    QP in (u, s) by ``solve_qp_active_set``, whose working set's piece is re-solved by ``_min_violation_piece``
-    (its own multipliers, ~penalty, are too large for an accurate re-solve) and certified.
-
-    G: [N, K, n], b: [N, K] finite, target: [N, n] in the box, weights: [K] positive. Returns u [N, n]
-    (differentiable through the chosen piece) and certified [N] bool (u is the unique minimizer).
-    """
+    """(u [N, n], certified [N] bool): f's minimizer in n variables over |u_j| <= u_max
+    (u_des = ``target`` [N, n], in the box) by the iteration, then the QP in (u, s), its piece re-solved (the QP's
+    multipliers, ~penalty, are inaccurate); differentiable through the piece; certified: the unique minimizer.
+    G [N, K, n], b [N, K] finite, weights [K] > 0."""
     w = weights.to(G.dtype)
     with torch.no_grad():
         Gd, bd, td = G.detach(), b.detach(), target.detach()
@@ -303,10 +280,8 @@ def solve_min_violation_active_set(G: torch.Tensor, b: torch.Tensor, target: tor
 
 
 def _slack_qp_piece(G, b, target, weights, u_max, penalty, max_iterations=None, soft=None):
-    """The piece (P [m, K], S [m, n]) of f at the optimum of the QP in (u, s) (module doc), and certified [m] bool.
-
-    ``soft`` [m, K] bool (optional): only these rows get a slack (fewer variables); where f violates a row outside
-    them the certificate fails, never a wrong answer."""
+    """(P [m, K], S [m, n], certified [m]): f's piece at the optimum of the QP in (u, s) (module doc);
+    ``soft`` [m, K] (optional): only these rows get a slack (fewer variables)."""
     m, K, n = G.shape
     if soft is None:
         soft = torch.ones(m, K, dtype=torch.bool, device=G.device)

@@ -1,5 +1,6 @@
-"""The filter's robust margin: the worst-case state p' = p̂ − δ_p p̂/‖p̂‖, v' = v̂ − δ_v p̂/‖p̂‖ of an estimate
-under a bounded error (docs/filter.md, "Robust margin"); zero margins return the state bit for bit."""
+"""The filter's robust margin: the worst-case state of an estimate under a bounded error.
+
+Zero margins return the state bit for bit (docs/filter.md, "Robust margin")."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ _INSIDE = 1e-3  # m: where the margin swallows the whole distance, p' stays this
 
 def worst_case_state(state: torch.Tensor, position_margin: torch.Tensor | float,
                      velocity_margin: torch.Tensor | float = 0.0) -> torch.Tensor:
-    """The worst-case state [N, 6] of estimates ``state`` [N, 6] (m, m/s) and margins (floats or [N] / [N, 1], ≥ 0)."""
+    """The worst-case state [N, 6] of estimates ``state`` [N, 6] (m, m/s) under margins ≥ 0 (m, m/s;
+    floats, [N] or [N, 1])."""
     position_margin = torch.as_tensor(position_margin, dtype=state.dtype, device=state.device).reshape(-1, 1)
     velocity_margin = torch.as_tensor(velocity_margin, dtype=state.dtype, device=state.device).reshape(-1, 1)
     if bool((position_margin < 0).any()) or bool((velocity_margin < 0).any()) \
@@ -29,7 +31,7 @@ def worst_case_state(state: torch.Tensor, position_margin: torch.Tensor | float,
 
 
 def checked_options(position_margin, velocity_margin, std_key, sigmas) -> tuple[tuple[float, float], str | None, float]:
-    """The robust options of a safety-filter transform, checked: ``((δ_p, δ_v), std_key, sigmas)``."""
+    """The transform's robust options, checked: ``((δ_p, δ_v), std_key, sigmas)``."""
     for name, value in (("robust_position_margin", position_margin), ("robust_velocity_margin", velocity_margin),
                         ("robust_sigmas", sigmas)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value < float("inf")):
@@ -41,7 +43,6 @@ def checked_options(position_margin, velocity_margin, std_key, sigmas) -> tuple[
 
 def margins(shape: torch.Size, fixed: tuple[float, float], std: torch.Tensor | None, sigmas: float,
             device=None) -> torch.Tensor:
-    """The margins [*shape, 2] (m, m/s): the fixed bounds plus ``sigmas`` times the 1σ ``std`` [*shape, 2] when
-    given (the lab estimator's ``estimate_std``)."""
+    """The margins [*shape, 2] (m, m/s): ``fixed`` plus ``sigmas`` times the 1σ ``std`` [*shape, 2] if given."""
     out = torch.tensor(fixed, dtype=torch.float64, device=device).expand(*shape, 2)
     return out if std is None else out + sigmas * std.to(torch.float64).reshape(*shape, 2)

@@ -1,11 +1,8 @@
-"""SixDofRTA: the filter of a 6-DOF deputy or a team of them, two exact QPs a deputy (docs/filter.md, "Six degrees of
-freedom"; docs/teams.md, "Six degrees of freedom").
+"""SixDofRTA: the filter of a 6-DOF deputy or a team of them, two exact QPs a deputy.
 
-The body thrust takes §6's six rows through R(q) (``rta.attitude.thrust_rows``) and, in a team, the pair rows to its
-teammates (``TeamRTA.pair_rows``, half the pair's slack each) through the same R(q); the torque the rate rows and
-the Sun keep-out (``rta.attitude.torque_rows``); no row reads both, so each is its own QP, min ‖u − clip(u_des)‖² over
-its box, solved by ``solve_qp_exact`` with ``InspectionRTA``'s rules (``sane_rows``, the least-violation
-``fall_back``); ``rta.hold.filtered_hold`` flies it inside the agent's hold.
+The body thrust takes §6's six rows and, in a team, the pair rows through R(q); the body torque the rate rows and the
+Sun keep-out; each QP follows ``InspectionRTA``'s rules (``sane_rows``, ``fall_back``).
+Why: docs/filter.md#six-degrees-of-freedom, docs/teams.md#six-degrees-of-freedom.
 """
 
 from __future__ import annotations
@@ -38,18 +35,15 @@ def turn_rate(params: AttitudeParams) -> float:
 
 
 class SixDofRTA(nn.Module):
-    """``rta(state [N, 13], action [N, 6], sun_angle [N, 1])`` -> TensorDict [N] of ``action`` [N, 6] (body thrust N,
-    body torque N·m, in their boxes), ``intervened`` [N] (thrust moved by more than ``intervention_tol`` N or torque
-    by more than ``intervention_tol``·torque_max N·m), ``infeasible`` [N] (either QP; ``thrust_infeasible``,
-    ``torque_infeasible`` apart: the least-violation control there) and ``h`` [N, 10] (§6's six, the three rates,
-    the Sun's h1). With ``team`` (a decentralized ``TeamRTA``: its pair barrier) the filter of N teams of M:
-    state [N, M, 13], action [N, M, 6], the per-deputy outputs [N, M, ...], ``infeasible`` [N] (any deputy's QP),
-    the flags ``thrust_infeasible``, ``torque_infeasible`` [N, M] and ``h_pair`` [N, M, M] (+inf diagonal).
+    """``rta(state [N, 13], action [N, 6], sun_angle [N, 1])`` -> TensorDict [N]: ``action`` [N, 6] (body
+    thrust N, torque N·m, in their boxes), ``intervened`` [N] (thrust moved > ``intervention_tol`` N or torque >
+    ``intervention_tol``·torque_max), ``infeasible`` [N] (either QP; apart: ``thrust_infeasible``,
+    ``torque_infeasible``), ``h`` [N, 10] (§6's six, three rates, the Sun's h1). With ``team`` (a decentralized
+    ``TeamRTA``): N teams of M, [N, M, ...] per deputy, ``infeasible`` [N] (any deputy's), ``h_pair`` [N, M, M].
 
-    ``translation``: the ``InspectionRTA`` whose rows, weights and tolerance the thrust takes (its continuous rows;
-    default: the paper's six with ``rta.hold.hold_params`` of FILTER_DT and the rate limit);
-    ``params``: the attitude rows' constants; ``sun_margin`` rad is added to ``params.keep_out`` in the rows.
-    NaN or inf in any input is refused (ValueError); finite commands of any size are clipped first.
+    ``translation``: the ``InspectionRTA`` whose continuous rows, weights and tolerance the thrust takes (default:
+    ``hold_params`` of FILTER_DT and the rate limit); ``sun_margin`` rad widens ``params.keep_out``. Non-finite input:
+    ValueError; finite commands are clipped first.
     """
 
     def __init__(self, translation: InspectionRTA | None = None, params: AttitudeParams = AttitudeParams(),
@@ -70,15 +64,14 @@ class SixDofRTA(nn.Module):
         self.register_buffer("torque_weights", torch.tensor(TORQUE_WEIGHTS, dtype=torch.float64), persistent=False)
 
     def pair_rows(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each deputy's pair rows on its body thrust at the team's ``state`` [N, M, 13], G u_i <= b: G [N, M, M - 1, 3],
-        b [N, M, M - 1] (teammate slot k: ``team.teammates``). ``TeamRTA.pair_rows`` (the teammates drifting) through
-        R(q_i), with half the pair's slack: b = (g·AΔx + α(h)) / 2 (docs/teams.md, "Six degrees of freedom")."""
+        """Each deputy's pair rows G u_i <= b on its body thrust (G [N, M, M - 1, 3], b [N, M, M - 1])
+        at the team's ``state`` [N, M, 13]: ``TeamRTA.pair_rows`` through R(q_i), half the pair's slack."""
         G, b, _ = self.team.pair_rows(*self.team.protected_states(state[..., :6]))
         return G @ attitude.rotation_matrix(state[..., 6:10]), 0.5 * b
 
     def thrust(self, state: torch.Tensor, thrust: torch.Tensor, pair_rows=None):
-        """The thrust QP at ``state`` [N, 13] for the body ``thrust`` [N, 3] N in the box: (u [N, 3], infeasible [N],
-        h [N, 6]). ``pair_rows``: more rows on the body thrust (G [N, K, 3], b [N, K]) of the team's pair weight."""
+        """The thrust QP at ``state`` [N, 13] for the body ``thrust`` [N, 3] N in the box: (u [N, 3],
+        infeasible [N], h [N, 6]); ``pair_rows`` (G [N, K, 3], b [N, K]): more rows, of the pair weight."""
         rta, weights = self.translation, self.translation.violation_weights
         G, b, h = thrust_rows(state[:, :6], state[:, 6:10], rta.A, rta.B, rta.cbfs)
         if pair_rows is not None:
@@ -90,10 +83,8 @@ class SixDofRTA(nn.Module):
         return (*fall_back(u, ~feasible, G, b, impossible, thrust, weights, rta.u_max), h)
 
     def torque(self, state: torch.Tensor, torque: torch.Tensor, sun_angle: torch.Tensor):
-        """The torque QP for the body ``torque`` [N, 3] N·m in the box: (τ [N, 3], infeasible [N], h [N, 4]).
-
-        Solved in units of torque_max with each row divided by its norm (so the least-violation weights compare
-        violations in those units); the rate rows fold into per-axis bounds, the Sun row is the one general row."""
+        """The torque QP for the body ``torque`` [N, 3] N·m in the box: (τ [N, 3], infeasible [N], h [N, 4]),
+        in units of torque_max with each row normalized (the fallback's weights compare violations in those units)."""
         G, b, h = torque_rows(state[:, 6:10], state[:, 10:], sun_angle, self.row_params)
         G = G * self.torque_max
         size = torch.linalg.vector_norm(G, dim=-1).clamp_min(1e-12)
@@ -107,7 +98,7 @@ class SixDofRTA(nn.Module):
         return torch.where(u == target, torque, u * self.torque_max), infeasible, h
 
     def forward(self, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor) -> TensorDict:
-        """Filter ``action`` [N, (M,) 6] at ``state`` [N, (M,) 13] and ``sun_angle`` [N, 1] rad, float64 (class doc)."""
+        """Filter ``action`` [N, (M,) 6] at ``state`` [N, (M,) 13], ``sun_angle`` [N, 1] rad, float64."""
         lead, dims = ("[N, M, ", 3) if self.team is not None else ("[N, ", 2)
         check_tensor(state, "state", f"{lead}13]", lambda s: s.dim() == dims and s.shape[-1] == 13,
                      f"{lead}13] (position, velocity, q, rate)")

@@ -1,13 +1,7 @@
 """TeamRTA: the run-time-assurance filter of a team of M deputies (1 <= M <= 8) around one chief.
 
-Each deputy keeps the single filter's six CBFs (``InspectionRTA``) plus one pair barrier per teammate
-(``pair_barrier``: h_ij [..., M, M], g_ij = dh_ij/dΔx). Modes: ``decentralized`` (each deputy's own QP, teammates
-drifting) and ``centralized`` (one certified QP over the team's 3M controls; least violation where infeasible).
-Batched over N teams, float64, differentiable wrt u_des; with M = 1 both modes are ``InspectionRTA`` bit for bit.
-
-Semantics, formulas and why: docs/teams.md#the-team-filter (#the-pair-barrier, #two-modes,
-#the-solver-of-the-centralized-mode, #infeasible-teams, #discrete-time-the-10-s-training-step,
-#robust-margin-an-estimate-of-the-state).
+Modes ``decentralized`` and ``centralized``; batched over N teams, float64, differentiable wrt u_des; with M = 1
+both modes are ``InspectionRTA`` bit for bit. Why: docs/teams.md#the-team-filter.
 """
 
 from __future__ import annotations
@@ -46,24 +40,21 @@ def pair_constraint(other: int = 0, collision_radius: float = COLLISION_RADIUS, 
 
 @functools.lru_cache(maxsize=32)
 def teammates(num_deputies: int, device=None) -> torch.Tensor:
-    """[M, M - 1] long: row i lists the teammates j != i of deputy i in increasing order (built once per M)."""
+    """[M, M - 1] long: row i the teammates j != i of deputy i, in increasing order (cached per M)."""
     table = torch.arange(num_deputies, device=device).expand(num_deputies, num_deputies)
     return table[_apart(num_deputies, device)].reshape(num_deputies, num_deputies - 1)
 
 
 @functools.lru_cache(maxsize=32)
 def _apart(num_deputies: int, device=None) -> torch.Tensor:
-    """[M, M] bool: the pairs (i, j != i); in row-major order, each row i's ``teammates``."""
+    """[M, M] bool: True off the diagonal (row-major: each row i's ``teammates``)."""
     return ~torch.eye(num_deputies, dtype=torch.bool, device=device)
 
 
 def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None,
                  gradient: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """h_ij [..., M, M] and g_ij = dh_ij / dΔx_ij [..., M, M, 6] (Δx_ij = x_i - x_j) for states [..., M, 6] (m, m/s);
-    g is None with ``gradient=False`` (h the same floats).
-
-    dh_ij/dx_i = g_ij, dh_ij/dx_j = -g_ij. The diagonal (no pair) holds h = +inf and g = 0.
-    """
+    """h_ij [..., M, M] and g_ij = dh_ij/dΔx_ij [..., M, M, 6] (Δx_ij = x_i - x_j) at states [..., M, 6]
+    (m, m/s); diagonal h = +inf, g = 0. ``gradient=False``: g is None, h the same floats."""
     pair = pair_constraint() if pair is None else pair
     M = states.shape[-2]
     first, second = torch.triu_indices(M, M, 1, device=states.device)
@@ -82,24 +73,15 @@ def pair_barrier(states: torch.Tensor, pair: DeputyCollision | None = None,
 class TeamRTA(nn.Module):
     """The team filter. ``rta(states [N, M, 6], u_des [N, M, 3] N)`` -> TensorDict with batch size [N]:
 
-    - ``action`` [N, M, 3] float64, N: the filtered thrusts, inside [-u_max, u_max]^3.
+    - ``action`` [N, M, 3] float64 N, in the box.
     - ``intervened`` [N, M] bool: ||u_des,i - action_i|| > ``intervention_tol``.
-    - ``infeasible`` [N] bool: some deputy's QP (decentralized) or the joint QP (centralized) has no point;
-      ``action`` is then the least-violation control (module doc).
-    - ``h`` [N, M, 6] float64: the six CBFs of each deputy, without bias.
-    - ``h_pair`` [N, M, M] float64: h_ij (symmetric), +inf on the diagonal.
+    - ``infeasible`` [N] bool: a deputy's QP (decentralized) or the joint QP (centralized) has no point; ``action`` is
+      then the least-violation control.
+    - ``h`` [N, M, 6] float64: each deputy's six CBFs, no bias.
+    - ``h_pair`` [N, M, M] float64: h_ij, symmetric, +inf on the diagonal.
 
-    Args:
-        mode: one of ``MODES``.
-        params: the six CBFs' constants (``CBFParams``; a_max also sets the pair barrier's).
-        mean_motion: rad/s. mass: kg. u_max: N per axis.
-        intervention_tol: N.
-        violation_weights: the six CBFs' least-violation weights (default the paper's 100, 1, 1, 10, 10, 10).
-        pair_radius: R, m (r_d + r_d). pair_weight: a pair row's least-violation weight.
-        max_iterations: cap of the centralized active-set loop (default ``qp.solve_qp_active_set``'s).
-        discrete_dt: None (continuous-time rows, the reference) or the hold time in s: every row becomes its
-            discrete-time form over one zero-order hold of that length (docs/teams.md).
-        discrete_iters: sequential-QP iterations of the discrete rows (as ``InspectionRTA``'s).
+    ``mode``: one of ``MODES``; ``pair_radius``: R, m; ``max_iterations``: the centralized active-set cap;
+    ``discrete_dt``: None or the hold in s; the rest as ``InspectionRTA``'s (``params``' a_max also the pair's).
     """
 
     def __init__(self, mode: str = "decentralized", params: CBFParams | None = None, mean_motion: float = MEAN_MOTION,
@@ -134,7 +116,7 @@ class TeamRTA(nn.Module):
         A, B = cw_matrices(mean_motion, mass)
         self.register_buffer("A", A, persistent=False)
         self.register_buffer("B", B, persistent=False)
-        # discrete time: each deputy's six rows are InspectionRTA's discrete rows, the pair rows ours (module doc)
+        # discrete time: each deputy's six rows are InspectionRTA's discrete rows, the pair rows ours (docs/teams.md)
         self.discrete = None if discrete_dt is None else InspectionRTA(
             **options, constraints=six, discrete_dt=discrete_dt, discrete_iters=discrete_iters)
         self.discrete_dt = None if discrete_dt is None else self.discrete.discrete_dt
@@ -183,10 +165,9 @@ class TeamRTA(nn.Module):
             raise ValueError(f"margins must be finite and >= 0 (m, m/s); teams {bad} are not")
 
     def protected_states(self, states: torch.Tensor, margins: torch.Tensor | None = None):
-        """The states the rows are built at: ``(own [N, M, 6], others [N, M, M - 1, 6] or None)``, ``others[:, i, k]``
-        deputy i's k-th teammate (``teammates``). Without margins: the states read; with margins δ [N, M, 2]: each
-        deputy's worst case for the chief and each pair's worst-case relative state with δ_i + δ_j, written as the
-        teammate ``own_i − Δx'_ij`` (docs/teams.md#robust-margin-an-estimate-of-the-state)."""
+        """``(own [N, M, 6], others [N, M, M - 1, 6] or None at M = 1)``: the states the rows are
+        built at (``others[:, i, k]``: deputy i's k-th of ``teammates``); with margins δ [N, M, 2] the worst cases, a
+        pair's as the teammate own_i − Δx'_ij (docs/teams.md#robust-margin-an-estimate-of-the-state)."""
         N, M, _ = states.shape
         slots = teammates(M, states.device)
         if margins is None or not bool((margins != 0).any()):
@@ -201,9 +182,8 @@ class TeamRTA(nn.Module):
         return own, own[:, :, None] - rel.reshape(N, M, M - 1, 6)
 
     def forward(self, states: torch.Tensor, u_des: torch.Tensor, margins: torch.Tensor | None = None) -> TensorDict:
-        """Filter ``u_des`` [N, M, 3] (N, float64) at ``states`` [N, M, 6] (m, m/s, float64); see the class doc.
-        ``margins`` [N, M, 2] (m, m/s, >= 0, optional): a bound on the error of each deputy's state read; the rows
-        then protect the worst cases of ``protected_states``."""
+        """Filter ``u_des`` [N, M, 3] N at ``states`` [N, M, 6] m, m/s (float64; class doc);
+        ``margins`` [N, M, 2] m, m/s >= 0 (optional): error bounds of the states read."""
         self._check(states, u_des)
         if margins is not None:
             self._check_margins(margins, states.shape)
@@ -237,10 +217,8 @@ class TeamRTA(nn.Module):
 
     # --- the two modes ----------------------------------------------------------------------------------
     def _decentralized(self, states: torch.Tensor, others: torch.Tensor | None, u_box: torch.Tensor):
-        """(action [N, M, 3], infeasible [N], h [N, M, 6], h_ij [N, M, M - 1] of the pair rows or None at M = 1):
-        N M single-deputy QPs, each with its teammates ``others`` [N, M, M - 1, 6] (``protected_states``) as
-        drifting others, in one batch of the single filter's solver (its six rows, then the deputy's M - 1 pair
-        rows as more general rows)."""
+        """(action [N, M, 3], infeasible [N], h [N, M, 6], the pair rows' h_ij [N, M, M - 1] or
+        None at M = 1): the N M single-deputy QPs, teammates drifting, in one batch of the single filter's solver."""
         N, M, _ = states.shape
         single = self.filters[0]
         if M == 1:
@@ -256,22 +234,20 @@ class TeamRTA(nn.Module):
                 h.reshape(N, M, 6), h_pair)
 
     def pair_rows(self, states: torch.Tensor, others: torch.Tensor):
-        """Each deputy's continuous-time pair rows with its teammates drifting, ``G u_i <= b``: G [N, M, M - 1, 3],
-        b [N, M, M - 1] and h [N, M, M - 1] (teammate slot k of deputy i: ``teammates``), at ``states`` [N, M, 6] and
-        ``others`` [N, M, M - 1, 6] (``protected_states``); the pair's joint row is G on u_i and -G on u_j."""
+        """Each deputy's continuous-time pair rows ``G u_i <= b`` (teammates drifting) at ``states``
+        [N, M, 6] and ``others`` [N, M, M - 1, 6] (``protected_states``): G [N, M, M - 1, 3], b and h [N, M, M - 1]."""
         N, M, _ = states.shape
         rel = (states[:, :, None] - others).reshape(-1, 6)
         G, b, h = constraint_rows(rel, self.A, self.B, (self.relative_pair,))
         return G.reshape(N, M, M - 1, 3), b.reshape(N, M, M - 1), h.reshape(N, M, M - 1)
 
     def _pair_rows(self, states: torch.Tensor, others: torch.Tensor):
-        """The joint pair rows, each pair {i < j} once: C [N, P, 3M] (g B on both deputies' controls), d [N, P],
-        and ``impossible`` [N, P] (rows ``sane_rows`` found non-finite)."""
+        """The joint pair rows, each pair {i < j} once: C [N, P, 3M], d [N, P], ``impossible`` [N, P]
+        (``sane_rows``)."""
         N, M, _ = states.shape
         first, second = torch.triu_indices(M, M, 1, device=states.device)
         P = first.numel()
-        # the row of deputy ``first`` with ``second`` (its teammate slot second - 1) as its drifting other: G = -g B,
-        # its coefficient on u_first
+        # deputy ``first``'s row with ``second`` (its teammate slot second - 1) drifting: G = -g B on u_first
         rel = states[:, first] - others[:, first, second - 1]  # [N, P, 6]
         G, d, _ = constraint_rows(rel.reshape(N * P, 6), self.A, self.B, (self.relative_pair,))
         G, d, impossible = sane_rows(G.reshape(N, P, 3), d.reshape(N, P))
@@ -280,7 +256,8 @@ class TeamRTA(nn.Module):
         return (on * G[:, :, None, :]).reshape(N, P, 3 * M), d, impossible
 
     def _centralized(self, states: torch.Tensor, others: torch.Tensor, u_box: torch.Tensor):
-        """(action [N, M, 3], infeasible [N], h [N, M, 6]) of the joint QP, by the stages of the module doc."""
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]) of the joint QP
+        (docs/teams.md#the-solver-of-the-centralized-mode)."""
         N, M, _ = states.shape
         single = self.filters[0]
         G6, b6, h = single.continuous_rows(states.reshape(N * M, 6))
@@ -290,8 +267,8 @@ class TeamRTA(nn.Module):
 
     def _joint(self, states, others, u_box, single: InspectionRTA, G6, b6, C_pair, d_pair, impossible_pair,
                continuous: bool):
-        """(action [N, M, 3], infeasible [N]): the joint QP of each deputy's rows G6 [N M, k, 3] <= b6 on its own
-        controls (``single``'s continuous or discrete rows), the pair rows C_pair [N, P, 3M] <= d_pair and the box."""
+        """(action [N, M, 3], infeasible [N]) of the joint QP: each deputy's rows G6 [N M, k, 3] <= b6
+        (``single``'s, continuous or discrete), the pair rows C_pair [N, P, 3M] <= d_pair, the box."""
         N, M, _ = states.shape
         n = 3 * M
         target = u_box.reshape(N * M, 3)
@@ -347,20 +324,16 @@ class TeamRTA(nn.Module):
                 rest = lost[~certified]
                 fallback = self._decentralized if continuous else self._decentralized_discrete
                 u = u.index_put((rest,), fallback(states[rest], others[rest], u_box[rest])[0].reshape(-1, n))
-        # last line of defence, as InspectionRTA's: an answer that is not a number is no answer; flag it, coast
+        # last line of defence, as InspectionRTA's: a non-finite answer becomes zero thrust, flagged
         not_finite = ~torch.isfinite(u).all(-1)
         u = torch.where(not_finite[:, None], torch.zeros_like(u), u)
         return u.reshape(N, M, 3), failed | not_finite
 
     # --- discrete time ----------------------------------------------------------------------------------
     def _pair_step(self, rel: torch.Tensor, w_lin: torch.Tensor | None):
-        """The two discrete rows of pairs with relative states rel = x_i - x_j [..., 6] over one hold, on the
-        relative control w = u_i - u_j, linearized at w_lin [..., 3] (None: w = 0, the free drift):
-        (coef [..., 2, 3], rhs [..., 2]) with  coef . w <= rhs  for
-        - the smooth barrier g = 4 a_max (d - R) + v_r |v_r| (h's zero set): g(rel+) >= decay g(rel), first order;
-        - |Δp+| >= R + 0.1 mm through p_hat . Δp+(w) >= R + 0.1 mm, p_hat the direction of Δp+(w_lin) (of Δp where
-          that is 0): a supporting hyperplane of the ball, exact.
-        """
+        """The two discrete rows ``coef . w <= rhs`` (coef [..., 2, 3], rhs [..., 2]) of pairs
+        rel = x_i - x_j [..., 6] over one hold, on w = u_i - u_j linearized at w_lin [..., 3] (None: w = 0): the smooth
+        barrier, then the hyperplane along Δp+(w_lin) (Δp where that is 0)."""
         free = rel @ self.Phi.T
         lin = free if w_lin is None else free + w_lin @ self.Gamma.T
         shape = rel.shape[:-1]
@@ -381,8 +354,8 @@ class TeamRTA(nn.Module):
         return coef, torch.stack([smooth_rhs, plane_rhs], -1)
 
     def _decentralized_discrete(self, states: torch.Tensor, others: torch.Tensor | None, u_box: torch.Tensor):
-        """(action [N, M, 3], infeasible [N], h [N, M, 6]): each deputy's QP with its six discrete rows and, per
-        teammate, the two pair rows with half of the pair's slack (module doc, "Discrete time")."""
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]): each deputy's QP of its six
+        discrete rows and, per teammate, two pair rows with half the pair's slack."""
         N, M, _ = states.shape
         f = self.discrete
         x, target = states.reshape(N * M, 6), u_box.reshape(N * M, 3)
@@ -404,9 +377,8 @@ class TeamRTA(nn.Module):
         return u.reshape(N, M, 3), infeasible.reshape(N, M).any(-1), h.reshape(N, M, 6)
 
     def _solve_rows(self, G: torch.Tensor, b: torch.Tensor, target: torch.Tensor, weights: torch.Tensor):
-        """(u [K, 3], infeasible [K]): min ||u - target||^2 s.t. G u <= b and the box, for many rows, by the dual
-        active-set method; where not certified (flagged), the least-violation control
-        (``solve_min_violation_active_set``), else the deputy's own discrete rows' answer (still flagged)."""
+        """(u [K, 3], infeasible [K]): min ||u - target||^2 s.t. G u <= b and the box, by the dual
+        active-set method; uncertified (flagged): the least-violation control, else the own discrete rows' answer."""
         G, b, impossible = sane_rows(G, b)
         box = target.new_full(target.shape, self.u_max)
         u, certified, _, _ = solve_qp_active_set(G, b, target, -box, box, self.max_iterations)
@@ -426,9 +398,8 @@ class TeamRTA(nn.Module):
         return torch.where(lost[:, None], torch.zeros_like(u), u), failed | lost
 
     def _centralized_discrete(self, states: torch.Tensor, others: torch.Tensor, u_box: torch.Tensor):
-        """(action [N, M, 3], infeasible [N], h [N, M, 6]): the joint QP of the discrete rows as a sequential QP,
-        re-linearized at each answer (first at the clipped commands and the pairs' free drift); a team whose new QP is
-        infeasible where the last was not keeps the last answer."""
+        """(action [N, M, 3], infeasible [N], h [N, M, 6]): the sequential joint QP of the
+        discrete rows (docs/teams.md#discrete-time-the-10-s-training-step)."""
         N, M, _ = states.shape
         f = self.discrete
         x = states.reshape(N * M, 6)
@@ -464,10 +435,9 @@ def _block_diagonal(G: torch.Tensor) -> torch.Tensor:
 
 def _joint_working_set(active: torch.Tensor, target: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, M: int,
                        general: int, pairs: int) -> torch.Tensor:
-    """The team split's working set in the joint system: [N, 3M] long ids of ``qp.stack_rows`` over the joint
-    rows (M ``general`` own rows, then ``pairs`` pair rows; then u <= upper, then -u <= -lower, 3M each), from
-    each deputy's ``active`` [N M, 3] (``InspectionRTA.solve``'s ids: ``general`` rows, 3 upper, 3 lower bounds;
-    all -1 for the clip, whose held bounds are read off ``target``, ``lower``, ``upper`` [N M, 3])."""
+    """The team split's working set in the joint rows: [N, 3M] long ids of ``qp.stack_rows`` (M
+    ``general`` own rows, ``pairs`` pair rows, upper, lower bounds) from each deputy's ``active`` [N M, 3]
+    (``InspectionRTA.solve``'s; all -1 at the clip: the bounds held read off ``target``, ``lower``, ``upper``)."""
     K, n = M * general + pairs, 3 * M
     first = 3 * torch.arange(M, device=active.device).repeat(active.shape[0] // M)[:, None]  # [N M, 1]: 3 i
     row = torch.where(active < general, first // 3 * general + active,

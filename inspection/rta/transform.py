@@ -1,23 +1,17 @@
-"""SafetyFilter: the filter as a torchrl transform on the action path, for one deputy or a team (docs/filter.md,
-"Output"; docs/teams.md). The base env receives the filtered action; the rollout keeps the policy's, and the
-step's output (``next``) gets the filter's record, zeros / False at reset (the barriers of the reset state):
+"""SafetyFilter: the filter as a torchrl transform on the action path, for one deputy or a team.
+
+The base env receives the filtered action, the rollout keeps the policy's; the step's output (``next``) gets the
+record, zeros / False at reset (``h``: the reset state's):
 
 - one deputy (``InspectionRTA``): ``action_desired``, ``action_applied`` [*B, 3] float64 N, ``rta_intervened``,
-  ``rta_infeasible`` [*B, 1] bool and ``h`` [*B, K] float64 (no bias) at the state read;
-- a team (the ``deputies`` group; ``TeamRTA`` in ``mode``): the same per deputy inside the group ([B, M, ...],
-  ``h`` [B, M, 6] at the state protected), ``rta_infeasible`` [B, 1] and ``h_pair`` [B, M, M] (+inf diagonal);
-- a 6-DOF deputy (the sixdof task: ``quaternion`` in its keys; ``SixDofRTA``): the action reaches the env as the
-  policy's, and the env's step flies its hold in ``filter_dt`` sub-steps, each command filtered at its sub-step's
-  state (the env's ``hold_filter``, which this transform sets; ``rta.hold.filtered_hold``). The record: the same
-  keys, ``action_applied`` [B, 6] the filtered commands' mean over the hold, the flags at any sub-step, ``h`` [B, 10]
-  at the state read (docs/filter.md, "Six degrees of freedom"); a team of them (``SixDofRTA(team=TeamRTA)``,
-  decentralized) the team's keys, so filtered;
-- one deputy with ``filter_dt`` set: filtered inside the env's hold as a 6-DOF deputy is (``InspectionRTA``, the
-  record's ``action_applied`` the commands' mean; docs/filter.md, "Filtering inside the hold").
+  ``rta_infeasible`` [*B, 1] bool, ``h`` [*B, K] float64 (no bias) at the state read;
+- a team (``TeamRTA``): the same per deputy in the group ([B, M, ...], ``h`` at the state protected),
+  ``rta_infeasible`` [B, 1], ``h_pair`` [B, M, M];
+- filtered inside the env's hold (``SixDofRTA``, or ``filter_dt`` set; this transform sets the env's
+  ``hold_filter``): ``action_applied`` the commands' mean ([B, 6] for 6-DOF), flags at any sub-step, ``h`` at the
+  state read ([B, 10] for 6-DOF); a 6-DOF team: the team's keys.
 
-The env decides which, once (its spec or first tensordict holding the group or the attitude). ``_inv_call`` writes
-the record into the shallow copy that torchrl hands on to ``_step``: the transform keeps no state between calls,
-but for a 6-DOF step's record, from the env's sub-steps to the ``_step`` of that same step.
+The env decides which, once; no state is kept between calls but a held step's record. Why: docs/filter.md#output.
 """
 
 from __future__ import annotations
@@ -53,8 +47,8 @@ SETTINGS = ("off", "on", *MODES)
 
 
 class MissingKey(KeyError, ValueError):
-    """A key the filter reads is not in the tensordict: a lookup that failed (``KeyError``) and, for a command, a
-    setting that names what the env does not write (``ValueError``: one line, no traceback)."""
+    """A key the filter reads is missing: a ``KeyError`` and, for a command, a ``ValueError`` (one line,
+    no traceback)."""
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""
@@ -68,9 +62,8 @@ def safety_filter_of(env) -> SafetyFilter | None:
 
 
 def _past_end(tensordict: TensorDictBase, n: int) -> torch.Tensor | None:
-    """[n] bool: the sub-envs that the step's input marks ``PAST_END`` (a rollout that steps every env until all
-    episodes are over and reads none past its end, ``inspection.rollout``), which are not filtered; None where none
-    is. ``done`` alone is not such a mark: the lab flies on after an episode's end."""
+    """[n] bool: the sub-envs the step's input marks ``PAST_END``, not filtered (docs/filter.md#output);
+    None where none is."""
     ended = tensordict.get(PAST_END, None)
     if ended is not None and (ended.dtype != torch.bool or ended.numel() != n):
         raise ValueError(f"{PAST_END!r} marks each of the {n} sub-envs: a bool tensor of {n} entries, got "
@@ -82,8 +75,7 @@ UNREAD = ("h", "h_pair")  # past the end: not computed, NaN (nothing reads them:
 
 
 def _merged(running: Mapping, ended: torch.Tensor) -> dict:
-    """The filter's outputs of the running sub-envs (``~ended``); for the ended ones zero thrust, no flags and NaN
-    barriers (``UNREAD``)."""
+    """The running sub-envs' outputs (``~ended``); for the ended ones zero thrust, no flags, NaN ``UNREAD``."""
     out = {}
     for key, value in running.items():
         out[key] = value.new_full((len(ended), *value.shape[1:]), math.nan if key in UNREAD else 0)
@@ -92,8 +84,8 @@ def _merged(running: Mapping, ended: torch.Tensor) -> dict:
 
 
 def resolved_settings(settings, mode: str | None = None) -> list[str]:
-    """The distinct filters that ``settings`` (each of ``SETTINGS``) evaluate, in order: for one deputy
-    (``mode`` None) each ``off`` or ``on``; for a team each ``off`` or a mode (``on``: ``mode``)."""
+    """The distinct filters ``settings`` (each of ``SETTINGS``) evaluate, in order: ``off`` or ``on``
+    (``mode`` None), else ``off`` or a mode (``on``: ``mode``)."""
     bad = [s for s in settings if s not in SETTINGS]
     if bad or isinstance(settings, str) or not list(settings):
         raise ValueError(f"rta_settings must list some of {list(SETTINGS)}, got {settings!r}")
@@ -104,15 +96,12 @@ def resolved_settings(settings, mode: str | None = None) -> list[str]:
 class SafetyFilter(Transform):
     """The filter on an env's action path (module doc).
 
-    ``position_key``, ``velocity_key``, ``action_key``: [*B, 3] m, m/s, N (on a team env a key of the group or a full
-    key, [B, M, 3]). ``rta``: an ``InspectionRTA`` or ``TeamRTA``, else built from ``mode`` (ignored for one
-    deputy) and ``rta_kwargs`` (``SINGLE_OPTIONS`` the single filter's, ``TEAM_OPTIONS`` the team's). Robust margin
-    (docs/filter.md): fixed bounds ``robust_position_margin`` m, ``robust_velocity_margin`` m/s, plus
-    ``robust_sigmas`` times the 1σ [*B, 2] at ``robust_std_key`` (a team's inside the group). A 6-DOF deputy's
-    ``rta``: a ``SixDofRTA``, else one whose thrust takes an ``InspectionRTA`` of ``rta_kwargs`` (collision radius
-    ``rta.hold.hold_params`` unless ``params`` is given), filtering every ``filter_dt`` s (None: FILTER_DT); no
-    robust margin. ``filter_dt`` for a translational deputy: None filters once per env step at the state read (the
-    reference's), a number inside the hold with ``hold_params`` (a team's filter has no hold).
+    ``position_key``, ``velocity_key``, ``action_key``: [*B, 3] m, m/s, N (a team's: in the group or full keys,
+    [B, M, 3]). ``rta``: an ``InspectionRTA``, ``TeamRTA`` or ``SixDofRTA``, else built from ``mode`` (a team's) and
+    ``rta_kwargs``. Robust margin: ``robust_position_margin`` m, ``robust_velocity_margin`` m/s plus ``robust_sigmas``
+    times the 1σ [*B, 2] at ``robust_std_key``. ``filter_dt`` s: None filters once a step (a 6-DOF deputy: every
+    FILTER_DT), a number inside the hold with ``hold_params`` unless ``params`` is given (not a translational team's;
+    no robust margin).
     """
 
     def __init__(self, position_key: str = "position", velocity_key: str = "velocity", action_key: str = "action",
@@ -146,7 +135,7 @@ class SafetyFilter(Transform):
         self._dtype = None  # the base env's action dtype, looked up once
 
     def _on_team(self, data) -> bool:
-        """Whether the env is a team's (``data``: a tensordict or the observation spec), decided on the first call."""
+        """Whether the env is a team's (``data``: a tensordict or the observation spec), decided once."""
         if self._team is None:
             team = GROUP in data.keys()
             attitude = "quaternion" in (data[GROUP] if team else data).keys()
@@ -170,7 +159,7 @@ class SafetyFilter(Transform):
         return self._team
 
     def _hold_setup(self, device, attitude: bool, team: bool = False) -> None:
-        """The filter of the hold (class doc) and the env's sub-step hook set to :meth:`_hold`."""
+        """The filter of the hold (class doc); sets the env's ``hold_filter`` to :meth:`_hold`."""
         if self.filter_dt is None:
             self.filter_dt = FILTER_DT
         if self.robust_std_key is not None or self.robust_margins != (0.0, 0.0) or (
@@ -201,8 +190,7 @@ class SafetyFilter(Transform):
         base.hold_filter = self._hold
 
     def _hold(self, state: torch.Tensor, action: torch.Tensor, sun_angle: torch.Tensor | None, dt: float):
-        """The env's ``hold_filter`` (inspection.env): the hold flown by ``filtered_hold``, its record kept for
-        :meth:`_step`."""
+        """The env's ``hold_filter``: ``filtered_hold``, its record kept for :meth:`_step`."""
         hold = filtered_hold(self.rta, state, action, sun_angle, dt, self.filter_dt)
         deputy = (lambda k: (GROUP, k)) if self._team else (lambda k: k)  # noqa: E731
         self._hold_record = {deputy("action_applied"): hold["action"], deputy("h"): hold["h"],
@@ -213,7 +201,7 @@ class SafetyFilter(Transform):
         return hold["state"], hold["delta_v"].unsqueeze(-1)
 
     def _team_rta(self, device) -> TeamRTA:
-        """The team filter of ``mode`` and the keywords (those of one deputy's filter alone refused by name)."""
+        """The team filter of ``mode`` and the keywords (the single filter's own refused)."""
         if self._given:
             raise ValueError(f"SafetyFilter on a team env (the {GROUP!r} group) needs rta=TeamRTA(...) or the "
                              "filter's keywords, got an InspectionRTA")
@@ -228,7 +216,7 @@ class SafetyFilter(Transform):
         return TeamRTA(self.mode, **options).to(device if device is not None else "cpu")
 
     def _layout(self) -> None:
-        """Decide the layout from the env's spec before the first call needs it (:attr:`state_keys`' readers)."""
+        """Decide the layout from the env's spec before the first call needs it."""
         if self._team is None:
             try:
                 parent = self.parent
@@ -239,8 +227,8 @@ class SafetyFilter(Transform):
 
     @property
     def state_keys(self) -> tuple:
-        """The keys :meth:`state` reads: position, velocity and the robust margin's std when there is one; a 6-DOF
-        deputy's attitude (``ATTITUDE_KEYS``) and ``sun_angle``."""
+        """The keys :meth:`state` reads: position, velocity, the robust std if any; a 6-DOF
+        deputy's ``ATTITUDE_KEYS`` and ``sun_angle``."""
         self._layout()
         keys = (self.position_key, self.velocity_key)
         if self._attitude:
@@ -248,8 +236,8 @@ class SafetyFilter(Transform):
         return keys if self.robust_std_key is None else (*keys, self.robust_std_key)
 
     def state(self, tensordict) -> torch.Tensor:
-        """The state [*B, 6] float64 this filter protects (worst-case under a robust margin), from ``tensordict`` (or a
-        mapping holding :attr:`state_keys`); a 6-DOF deputy's [*B, 13] (``attitude.step``'s layout)."""
+        """The state [*B, 6] float64 this filter protects (worst-case under a robust margin) from
+        ``tensordict`` or a mapping of :attr:`state_keys`; a 6-DOF deputy's [*B, 13]."""
         parts = []
         for key in (self.position_key, self.velocity_key, *(ATTITUDE_KEYS if self._attitude else ())):
             value = tensordict.get(key, None)
@@ -305,9 +293,9 @@ class SafetyFilter(Transform):
         return tensordict
 
     def project(self, inputs, u_des: torch.Tensor) -> torch.Tensor:
-        """The filtered action [*B, 3] float64 N of ``u_des`` [*B, 3] N at the state of ``inputs`` (:meth:`state`),
-        differentiable in ``u_des`` through the QP's active set (the ``layer`` way, docs/training.md); on a team env
-        ``u_des`` [*B, M, 3] and ``inputs`` the group's (its :attr:`state_keys`), filtered as the team's action."""
+        """The filtered action [*B, 3] float64 N of ``u_des`` [*B, 3] N at the state of
+        ``inputs``, differentiable in ``u_des`` through the QP's active set
+        (docs/training.md#ways-to-learn-with-the-filter); a team's: ``u_des`` [*B, M, 3], ``inputs`` the group's."""
         self._layout()  # the env decides (module doc), before its first reset
         if self._team and self._attitude:
             raise ValueError(f"{NO_CENTRALIZED_ATTITUDE}: it has no projection of the policy's action")

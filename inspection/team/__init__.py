@@ -1,2 +1,1 @@
-"""Teams of deputies (docs/teams.md): ``inspection.env.InspectionEnv(num_deputies=M)``'s networks, rollout, training,
-evaluation and filter transform."""
+"""Teams of deputies: their networks, training, checkpoints and a PettingZoo adapter (docs/teams.md)."""

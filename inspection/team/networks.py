@@ -1,15 +1,8 @@
-"""The team's networks (docs/teams.md, "Training a team"): the single NNC's MLP (:func:`inspection.networks.mlp`)
-per deputy on ``("deputies", "observation")`` [..., M, n]:
+"""The team's networks: one deputy's MLP (:func:`inspection.networks.mlp`) per deputy on [..., M, n] observations.
 
-| | shared (``team.policy=shared``, default) | per deputy (``team.policy=per_deputy``) |
-|---|---|---|
-| policy | one MLP for every deputy (no deputy index in its input) | deputy i's own MLP |
-| critic, MAPPO (``team.algorithm=mappo``) | V_i = one MLP of (o_i, o_1, ..., o_M) | deputy i's own MLP of (o_i, o_1, ..., o_M) |
-| critic, IPPO (``team.algorithm=ippo``) | V_i = one MLP of o_i | deputy i's own MLP of o_i |
-
-Not ``torchrl.modules.MultiAgentMLP``: the CPU matrix product rounds a row's last bits by where the row lies, so one
-product over the team's rows is not bit-exact under a permutation of the deputies; :class:`DeputyMLPs` runs each
-deputy on an aligned copy of its slice, so a permuted team gets exactly the permuted actions (tests/test_team_train.py).
+Layouts (``team.policy``, ``team.algorithm``): docs/teams.md#training-a-team. Not ``torchrl.modules.MultiAgentMLP``:
+one CPU matrix product over the team's rows rounds a row's last bits by where it lies; :class:`DeputyMLPs` runs each
+deputy on an aligned copy of its row, so a permuted team gets exactly the permuted actions (tests/test_team_train.py).
 """
 
 from __future__ import annotations
@@ -31,8 +24,8 @@ def _check(name: str, value, allowed) -> None:
 
 
 class DeputyMLPs(nn.Module):
-    """Per deputy i: ``networks[i]`` (``networks[0]`` when ``shared``) of its row, [..., M, n] -> [..., M, out];
-    ``centralized``: of its own row followed by all M rows, [n + M·n]."""
+    """Per deputy i: ``networks[i]`` (``shared``: ``networks[0]``) of its row, [..., M, n] -> [..., M, out];
+    ``centralized``: of its row then all M rows, [n + M·n]."""
 
     def __init__(self, num_deputies: int, in_features: int, out_features: int, *, shared: bool,
                  centralized: bool = False, hidden: tuple[int, ...] = HIDDEN, output_std: float = 0.01):
@@ -56,9 +49,8 @@ class DeputyMLPs(nn.Module):
 
 def team_policy_network(obs: str, num_deputies: int, policy: str = "shared", hidden: tuple[int, ...] = HIDDEN,
                         init_log_std: float = 0.0) -> DeputyMLPs:
-    """observation [..., M, n] -> [..., M, 2a]: each deputy's a action means (3 thrusts N; the sixdof task's 6: then
-    3 torques N·m), then their log-std, as :func:`inspection.networks.policy_network` (``init_log_std`` the initial
-    log-std bias)."""
+    """observation [..., M, n] -> [..., M, 2a]: each deputy's action means, then log-stds, as
+    :func:`inspection.networks.policy_network`."""
     _check("team.policy", policy, POLICIES)
     size = action_size(obs)
     network = DeputyMLPs(num_deputies, team_observation_size(obs, num_deputies), 2 * size,
@@ -80,7 +72,7 @@ def team_value_network(obs: str, num_deputies: int, policy: str = "shared", algo
 
 def team_actor(network: nn.Module) -> ProbabilisticActor:
     """The training policy over the group: writes ``("deputies", k)`` for k in ``loc``, ``scale`` = exp(log-std),
-    ``action`` [B, M, a] and ``action_log_prob`` [B, M] (each deputy's own: the PPO ratio is per deputy)."""
+    ``action`` [B, M, a] and ``action_log_prob`` [B, M] (per deputy)."""
     module = TensorDictModule(nn.Sequential(network, NormalParamExtractor(scale_mapping="exp")),
                               in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "loc"), (GROUP, "scale")])
     return ProbabilisticActor(
@@ -100,9 +92,8 @@ def team_critic(network: nn.Module) -> ValueOperator:
 
 
 class TeamMean(nn.Module):
-    """The deterministic team policy: observation [..., M, n] -> each deputy's mean action [..., M, a] (the first
-    half of the network's output: thrust N, and the sixdof task's torque N·m), clipped to [-1, 1] like every thrust
-    the env applies (``clip=False``: raw; a torque past its box the env clips). Casts the observation to float32."""
+    """The deterministic team policy: observation [..., M, n] (cast to float32) -> each deputy's mean action
+    [..., M, a] (thrust N; sixdof: then torque N·m), clipped to [-1, 1] (``clip=False``: raw; the env clips torque)."""
 
     def __init__(self, network: nn.Module, clip: bool = True):
         super().__init__()

@@ -1,8 +1,7 @@
 """A PettingZoo parallel adapter for the team env: one team, numpy in and out (docs/teams.md).
 
-``InspectionParallelEnv(num_deputies=3, obs="all")`` has agents ``deputy_0 .. deputy_{M-1}``; every step takes a
-dict of actions (thrusts; ``task="sixdof"``: thrust and torque) and returns PettingZoo's five dicts. The episode is the team's: all agents end together (and
-``agents`` is then empty, as PettingZoo's parallel API asks).
+A step takes a dict of actions and returns PettingZoo's five dicts; all agents end together (``agents`` is then
+empty, as PettingZoo's parallel API asks).
 """
 
 from __future__ import annotations
@@ -28,10 +27,10 @@ class InspectionParallelEnv(ParallelEnv):
     | | |
     |---|---|
     | agents | ``deputy_0`` … ``deputy_{M-1}`` |
-    | observation | Box float32 per agent: the team env's ``("deputies", "observation")`` row of that deputy, bounded by the single env's bounds (:func:`inspection.gym.observation_bounds`) and, for the teammate blocks, twice them |
-    | action | Box [3] float32 in [-1, 1], thrust N (the env clips it); the sixdof task's Box [6]: then torque in [-0.001, 0.001] N·m |
-    | reward | each deputy's (``reward="paper"``: the team reward, the same for all) |
-    | info | the team's ``num_inspected``, ``episode_delta_v``, ``success``, ``crash``, ``deputy_collision``, ``out_of_bounds``, ``min_pair_distance``, ``step_count`` (a weighted task's ``inspected_weight`` too); each deputy's ``delta_v`` |
+    | observation | Box float32: its ``("deputies", "observation")`` row, in ``observation_bounds`` (teammates: ×2) |
+    | action | Box [3] float32, thrust in [-1, 1] N (the env clips it); sixdof: Box [6], then torque in ±0.001 N·m |
+    | reward | each deputy's (``reward="paper"``: the team's) |
+    | info | the team's :data:`TEAM_INFO_KEYS` (a weighted task's ``inspected_weight`` too); each deputy's ``delta_v`` |
 
     Keyword arguments go to :class:`inspection.env.InspectionEnv` (batch size 1).
     """

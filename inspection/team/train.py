@@ -1,9 +1,6 @@
-"""A team of deputies' run (docs/teams.md, "Training a team"): the :class:`inspection.trainer.Recipe` that
-``python -m inspection.train +obs=all team=3`` trains with :mod:`inspection.trainer`'s loop.
+"""A team of deputies' run: the :class:`inspection.trainer.Recipe` of ``python -m inspection.train +obs=all team=3``.
 
-Its env is the factory's composition with ``num_deputies`` = M, its networks :mod:`inspection.team.networks`, its
-checkpoint :class:`inspection.checkpoint.Checkpoint` with ``num_deputies`` (read back by
-:func:`inspection.checkpoint.load_policy`).
+Why: docs/teams.md#training-a-team.
 """
 
 from __future__ import annotations
@@ -35,8 +32,8 @@ NESTED_KEYS = {"value": (GROUP, "state_value"),
 
 
 class Team(OneDeputy):
-    """A team's run: ``cfg.team`` (M deputies, the policy's and critic's layout), the env of its composition (``env``
-    with ``num_deputies`` and the ``transforms`` slots; ``rta=on``: the team filter in ``rta.mode``)."""
+    """A team's run: ``cfg.team`` (M, the networks' layout), its composition's env with ``num_deputies`` (``rta=on``:
+    the team filter in ``rta.mode``), checkpoint fields with ``num_deputies``."""
 
     group, exclude_dims = GROUP, (-2,)  # the deputy dim of the advantage [minibatch, M, 1]
 
