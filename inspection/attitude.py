@@ -70,6 +70,11 @@ def _bracket(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return 2.0 * torch.linalg.cross(x, y, dim=-1)
 
 
+def action_box(size: int, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> torch.Tensor:
+    """The env's action box [size]: ±U_MAX N of thrust, then (an attitude's) ±TORQUE_MAX N·m of torque."""
+    return torch.tensor([dynamics.U_MAX] * 3 + [TORQUE_MAX] * 3, dtype=dtype, device=device)[:size]
+
+
 def hill_turn(dt: float, mean_motion: float = dynamics.MEAN_MOTION, dtype: torch.dtype = torch.float64,
               device: torch.device | str | None = None) -> torch.Tensor:
     """[4]: the turn of an inertially fixed body seen from Hill's frame over ``dt`` s, −n·dt about Hill's z."""
@@ -111,33 +116,23 @@ def rotation_step(q: torch.Tensor, rate: torch.Tensor, torque: torch.Tensor, dt:
     return normalize(q), rate + acceleration * dt
 
 
-def check_action(action: torch.Tensor, name: str = "action") -> torch.Tensor:
-    """``action`` unchanged if finite, else a ``ValueError`` naming the rows that hold NaN or inf."""
+def step(state: torch.Tensor, action: torch.Tensor, dt: float, mean_motion: float = dynamics.MEAN_MOTION,
+         mass: float = dynamics.MASS, inertia: float = INERTIA) -> torch.Tensor:
+    """The state [..., 13] after ``dt`` s of the held ``action`` [..., 6]: refused if not finite (a ``ValueError``
+    naming the rows that hold NaN or inf), clipped to the boxes; the translation ``dynamics.step`` of R(q) thrust (bit
+    for bit at q = 1), the rotation ``rotation_step``.
+    """
     if not torch.isfinite(action).all():
         bad = (~torch.isfinite(action)).reshape(-1, action.shape[-1]).any(-1).nonzero().squeeze(-1)[:5].tolist()
-        raise ValueError(f"{name} must be finite; rows {bad} hold NaN or inf, the state was not advanced")
-    return action
-
-
-def clip_torque(torque: torch.Tensor, torque_max: float = TORQUE_MAX) -> torch.Tensor:
-    """Torque clipped to the box [−torque_max, torque_max]³ N·m."""
-    return torque.clamp(-torque_max, torque_max)
-
-
-def step(state: torch.Tensor, action: torch.Tensor, dt: float, mean_motion: float = dynamics.MEAN_MOTION,
-         mass: float = dynamics.MASS, inertia: float = INERTIA, substeps: int | None = None) -> torch.Tensor:
-    """The state [..., 13] after ``dt`` s of the held ``action`` [..., 6]: refused if not finite, clipped to the
-    boxes; the translation ``dynamics.step`` of R(q) thrust (bit for bit at q = 1), the rotation ``rotation_step``.
-    """
-    check_action(action)
+        raise ValueError(f"action must be finite; rows {bad} hold NaN or inf, the state was not advanced")
     thrust = dynamics.clip_thrust(action[..., :3].to(state.dtype))
-    torque = clip_torque(action[..., 3:].to(state.dtype))
+    torque = action[..., 3:].to(state.dtype).clamp(-TORQUE_MAX, TORQUE_MAX)
     q, rate = state[..., 6:10], state[..., 10:]
     lead = state.shape[:-1]
     # contiguous as the translational env's: a strided matmul rounds differently, and the two must agree bit for bit
     translation = dynamics.step(state[..., :6].reshape(-1, 6).contiguous(), rotate(q, thrust).reshape(-1, 3), dt,
                                 mean_motion, mass).reshape(*lead, 6)
-    q, rate = rotation_step(q, rate, torque, dt, inertia, mean_motion, substeps)
+    q, rate = rotation_step(q, rate, torque, dt, inertia, mean_motion)
     return torch.cat([translation, q, rate], -1)
 
 

@@ -17,10 +17,10 @@ MAX_KMEANS_ITERATIONS = 50
 MAX_CLUSTERS = math.ceil(NUM_POINTS / 10)  # k = ceil(N_pts / 10) is at most 10
 
 
-@functools.lru_cache(maxsize=8)
-def _points_cached(radius: float, requested: int) -> torch.Tensor:
-    # Deserno's equal-area construction asked for `requested` points (it returns 99 for 100).
-    area = 4.0 * math.pi / requested
+@functools.cache
+def _points_cached() -> torch.Tensor:
+    # Deserno's equal-area construction asked for 100 points (it returns 99).
+    area = 4.0 * math.pi / 100
     d = math.sqrt(area)
     rings = round(math.pi / d)
     d_theta = math.pi / rings
@@ -32,13 +32,12 @@ def _points_cached(radius: float, requested: int) -> torch.Tensor:
         for k in range(count):
             phi = 2.0 * math.pi * k / count
             points.append([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta)])
-    return radius * torch.tensor(points, dtype=torch.float64)
+    return CHIEF_RADIUS * torch.tensor(points, dtype=torch.float64)
 
 
-def inspection_points(radius: float = CHIEF_RADIUS, dtype: torch.dtype = torch.float64,
-                      device: torch.device | str | None = None) -> torch.Tensor:
-    """[99, 3] m, ring by ring from +z down, azimuth ascending (docs/chief.md#the-99-inspection-points)."""
-    return _points_cached(float(radius), 100).to(dtype=dtype, device=device)
+def inspection_points(device: torch.device | str | None = None) -> torch.Tensor:
+    """[99, 3] float64 m, ring by ring from +z down, azimuth ascending (docs/chief.md#the-99-inspection-points)."""
+    return _points_cached().to(device=device)
 
 
 def sun_vector(sun_angle: torch.Tensor) -> torch.Tensor:
@@ -85,7 +84,6 @@ def _spread_seeds(eligible: torch.Tensor, slots: int) -> torch.Tensor:
 
 
 def kmeans(points: torch.Tensor, eligible: torch.Tensor, centers: torch.Tensor, fresh: torch.Tensor,
-           max_iterations: int = MAX_KMEANS_ITERATIONS,
            settled: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Batched Lloyd k-means (docs/chief.md#the-cluster-sensor-ups): points [P, 3] m, eligible [B, P], warm-start
     ``centers`` [B, K, 3], ``fresh`` [B] (seed anew), ``settled`` [B] (kept as is) -> (centers [B, K, 3] m,
@@ -114,7 +112,7 @@ def kmeans(points: torch.Tensor, eligible: torch.Tensor, centers: torch.Tensor, 
     # ‖p − c‖² = r² − 2 p·c + ‖c‖² with every ‖p‖ = r: the constant drops out of the argmin.
     w = el.to(points.dtype)  # [b, P]
     wp = w.unsqueeze(-1) * points  # [b, P, 3]
-    for _ in range(max_iterations):
+    for _ in range(MAX_KMEANS_ITERATIONS):
         norm = torch.where(act, (c * c).sum(-1), math.inf)
         new = (norm.unsqueeze(-2) - 2.0 * points @ c.transpose(-1, -2)).argmin(-1)  # [b, P]
         size = torch.zeros_like(norm).scatter_add_(1, new, w)  # [b, K]

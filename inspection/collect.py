@@ -15,6 +15,7 @@ from torchrl.envs import Compose, DoubleToFloat, EnvBase, InitTracker, Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from inspection.constants import PENALTY_KINDS
+from inspection.task import check_choice
 
 if TYPE_CHECKING:
     from inspection.networks import SamplingPolicy
@@ -33,7 +34,6 @@ def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int,
     stepped = env if door is None else env.base_env
     complete = getattr(policy, "complete", None)  # per-step work the policy leaves for the whole batch
     carrier = stepped.reset()
-    first = True  # the very first root is_init is true everywhere (a full reset)
     collected = 0
     while collected < total_frames:
         record = []
@@ -48,8 +48,7 @@ def rollouts(env: EnvBase, policy, frames_per_batch: int, total_frames: int,
         collected += frames_per_batch
         batch = stack(record, env.batch_size)
         if door is not None:
-            door.finish(batch, first)
-            first = False
+            door.finish(batch)
         if complete is not None:
             complete(batch)
         yield batch
@@ -92,28 +91,25 @@ class BulkDoor:
 
     def __init__(self, keys: list, root: list):
         self.keys, self.root = keys, root  # the door's keys; those of them the policy reads (observations)
-        self.previous_done = None  # the last step's done flags of the batch before, [B, 1]
+        self.previous_done = None  # the last step's done flags of the batch before, [B, 1]; None before the first
 
     def cast_root(self, carrier: TensorDictBase) -> None:
         for key in self.root:
             carrier.set(key, carrier.get(key).to(torch.float32))
 
-    def finish(self, batch: TensorDictBase, first: bool) -> None:
+    def finish(self, batch: TensorDictBase) -> None:
         time_dim = batch.batch_dims - 1
         for key in self.keys:
-            value = batch.get(("next", *_tuple(key)), None)
+            value = batch.get(("next", key), None)
             if value is not None:
-                batch.set(("next", *_tuple(key)), value.to(torch.float32))
+                batch.set(("next", key), value.to(torch.float32))
         done = batch.get(("next", "done"))
-        start = torch.ones_like(done.select(time_dim, 0)) if first else self.previous_done
+        # the very first root is_init is true everywhere (a full reset)
+        start = torch.ones_like(done.select(time_dim, 0)) if self.previous_done is None else self.previous_done
         is_init = torch.cat([start.unsqueeze(time_dim), done.narrow(time_dim, 0, done.shape[time_dim] - 1)], time_dim)
         batch.set("is_init", is_init)
         batch.set(("next", "is_init"), torch.zeros_like(done))
         self.previous_done = done.select(time_dim, done.shape[time_dim] - 1).clone()
-
-
-def _tuple(key) -> tuple:
-    return key if isinstance(key, tuple) else (key,)
 
 
 def bulk_door(env: EnvBase) -> BulkDoor | None:
@@ -143,8 +139,7 @@ class Replace:
     the executed one and takes the ``penalty`` off the reward; ValueError for an unknown ``penalty_kind``."""
 
     def __init__(self, sampling: SamplingPolicy, penalty: float = 0.0, penalty_kind: str = "norm"):
-        if penalty_kind not in PENALTY_KINDS:
-            raise ValueError(f"penalty_kind must be one of {list(PENALTY_KINDS)}, got {penalty_kind!r}")
+        check_choice("penalty_kind", penalty_kind, PENALTY_KINDS)
         self.sampling, self.penalty, self.penalty_kind = sampling, float(penalty), penalty_kind
 
     def __call__(self, tensordict):
@@ -152,7 +147,7 @@ class Replace:
 
     def complete(self, batch) -> None:
         key = self.sampling.key
-        after = lambda name: ("next", *_tuple(key(name)))  # noqa: E731
+        after = lambda name: ("next", key(name))  # noqa: E731
         executed = batch.get(after("action_applied"))
         batch.set(key("action"), executed.to(batch.get(key("action")).dtype))
         if self.penalty:

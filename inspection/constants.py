@@ -4,6 +4,8 @@ Why in code: docs/composition.md#read-through-hydra-one-definition-per-number.""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 EPISODE_STEPS = 1223  # steps of 10 s in the paper's episode (≈ 2 orbits)
 MAX_DISTANCE = 1000.0  # r_max, m: the paper env's bound (an episode ends beyond it) and its filter's keep-in radius
 EVALUATION_SEED = 2024  # env seed of the evaluations' episodes: the same starts for every run evaluated
@@ -22,6 +24,12 @@ PENALTY_KINDS = ("norm", "count")  # replace's intervention penalty: -c ||u_safe
 
 # what ``${inspection.const:NAME}`` may read: names, not code
 CONSTANTS = {"EPISODE_STEPS": EPISODE_STEPS, "MAX_DISTANCE": MAX_DISTANCE, "EVALUATION_SEED": EVALUATION_SEED}
+
+
+def check_choice(name: str, value, allowed: Sequence) -> None:
+    """``ValueError`` naming ``name`` and ``allowed`` unless ``value`` is in ``allowed``."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
 
 
 def constant(name: str) -> int | float:

@@ -198,7 +198,7 @@ class InspectionEnv(EnvBase):
         state = STATE_KEYS + (SENSOR_CACHE_KEYS if self.sensor else ()) + (WEIGHTED_STATE_KEYS if self.task.weighted else ())
         ends = lambda *s: {k: flag(*s) for k in ENDS}  # noqa: E731
         own = DEPUTY_STATE_KEYS + (ATTITUDE_STATE_KEYS if self.task.attitude else ())
-        box = torch.tensor([dynamics.U_MAX] * 3 + [attitude.TORQUE_MAX] * 3, dtype=torch.float32)[:self.task.action_size]
+        box = attitude.action_box(self.task.action_size, torch.float32)
         action = Bounded(-box.expand(*B, *D, -1), box.expand(*B, *D, -1), shape=(*B, *D, box.numel()),
                          dtype=torch.float32, device=dev)  # thrust N, then the sixdof task's torque N·m
         if M:
@@ -242,8 +242,8 @@ class InspectionEnv(EnvBase):
             turn["quaternion"] = start_attitudes(sun_angle, self.rng, (n, *D)) if draw_q else quaternion
             turn["angular_velocity"] = (START_RATE * (2 * torch.rand(n, *D, 3, dtype=torch.float64, generator=self.rng,
                                         device=self.device) - 1)) if draw_rate else angular_velocity
-        seen = self._seen(position, chief.lit(sun_angle, self.points) if self.illumination else None,
-                          turn.get("quaternion"))
+        lit = chief.lit(sun_angle, self.points) if self.illumination else None  # for the points seen and the sensor
+        seen = self._seen(position, lit, turn.get("quaternion"))
         inspected = seen.any(1) if M else seen
         team = {
             "sun_angle": sun_angle,
@@ -255,7 +255,8 @@ class InspectionEnv(EnvBase):
         if self.task.weighted:  # p̂ drawn after the starts: a seed draws the same starts as the task's without p̂
             priority = unit_vectors(n, self.rng, self.device) if priority is None else priority
             weights = chief.point_weights(priority, self.points, self.half_weighted)
-            team.update(priority=priority, weights=weights, inspected_weight=self._weight(weights, inspected))
+            inspected_weight = (weights * inspected).sum(-1, keepdim=True)  # W: the inspected points' weight
+            team.update(priority=priority, weights=weights, inspected_weight=inspected_weight)
         team["success"] = team[self.task.success_key] >= self.task.success_at
         deputies = {"position": position, "velocity": velocity, "delta_v": zeros(*D, 1),
                     "episode_delta_v": zeros(*D, 1), "episode_reward": zeros(*D, 1), **turn}
@@ -267,7 +268,7 @@ class InspectionEnv(EnvBase):
                         deputy_collision=zeros(1, dtype=torch.bool))
             deputies["crash"] = zeros(M, 1, dtype=torch.bool)
         fresh = torch.ones(n, dtype=torch.bool, device=self.device)
-        team.update(self._sense(team, deputies, {"cluster_centers": zeros(chief.MAX_CLUSTERS, 3)}, fresh))
+        team.update(self._sense(team, deputies, {"cluster_centers": zeros(chief.MAX_CLUSTERS, 3)}, fresh, lit))
         return self._pack(team, deputies, n)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -378,7 +379,7 @@ class InspectionEnv(EnvBase):
         weighted = {}
         if self.task.weighted:  # W and its step's gain, paid as the points are
             weighted = {k: tensordict[k] for k in ("priority", "weights")}
-            weighted["inspected_weight"] = weight = self._weight(tensordict["weights"], inspected)
+            weighted["inspected_weight"] = weight = (tensordict["weights"] * inspected).sum(-1, keepdim=True)
             new_weight = weight - torch.where(step_count == 1, torch.zeros_like(weight), tensordict["inspected_weight"])
         delta_v = dynamics.delta_v(thrust, self.dt).unsqueeze(-1) if hold_delta_v is None else hold_delta_v  # [B, (M,) 1]
         distance = torch.linalg.vector_norm(position, dim=-1, keepdim=True)
@@ -452,11 +453,6 @@ class InspectionEnv(EnvBase):
         return {**team, GROUP: TensorDict(deputies, batch_size=[n, M], device=self.device)}
 
     # -------------------------------------------------------------- sensing
-    @staticmethod
-    def _weight(weights: torch.Tensor, inspected: torch.Tensor) -> torch.Tensor:
-        """W [n, 1]: the sum of ``weights`` [n, P] over the ``inspected`` [n, P] points."""
-        return (weights * inspected).sum(-1, keepdim=True)
-
     def _seen(self, position: torch.Tensor, lit: torch.Tensor | None, quaternion: torch.Tensor | None = None) -> torch.Tensor:
         """[n, (M,) P] bool inspected from ``position`` [n, (M,) 3] under ``lit`` [n, P] (None: no illumination), in
         view of ``quaternion`` [n, (M,) 4] when given."""
@@ -467,10 +463,10 @@ class InspectionEnv(EnvBase):
             return seen
         return seen & (lit.unsqueeze(1) if self.num_deputies else lit)
 
-    def _sense(self, team: dict, deputies: dict, previous, fresh: torch.Tensor,
-               lit: torch.Tensor | None = None) -> dict:
+    def _sense(self, team: dict, deputies: dict, previous, fresh: torch.Tensor, lit: torch.Tensor | None) -> dict:
         """The k-means sensor (docs/chief.md#the-cluster-sensor-ups), one clustering per env or team: sets each
-        deputy's ``cluster_direction`` in ``deputies``; returns the cluster state keys. ``lit``: [n, P] if known."""
+        deputy's ``cluster_direction`` in ``deputies``; returns the cluster state keys. ``lit``: [n, P] (None: no
+        illumination)."""
         centers, position, M = previous["cluster_centers"], deputies["position"], self.num_deputies
         n = centers.shape[0]
         if not self.sensor:
@@ -478,7 +474,7 @@ class InspectionEnv(EnvBase):
             return {"cluster_centers": torch.zeros_like(centers)}
         eligible = ~team["inspected"]
         if self.illumination:
-            eligible = eligible & (lit if lit is not None else chief.lit(team["sun_angle"], self.points))
+            eligible = eligible & lit
         if self.task.weighted:  # a point of no weight is not worth a visit
             eligible = eligible & (team["weights"] > 0)
         settled = None

@@ -33,7 +33,7 @@ from inspection import plots, schema
 from inspection.checkpoint import find_runs, is_team, load_checkpoint, read_each, read_policy
 from inspection.constants import EVALUATION_SEED
 from inspection.export import check_ship_folder, export_policy, ship_selected
-from inspection.factory import Composition, filter_refused, transform_enabled
+from inspection.factory import Composition, transform_enabled
 from inspection.progress import Progress, check_every, show_bar
 from inspection.rollout import run_episodes, summarize
 from inspection.rta.transform import SETTINGS as RTA_SETTINGS
@@ -141,26 +141,12 @@ class TeamRun:
     checkpoint: dict
 
 
-def run_settings(composition: Composition, settings: EvaluationSettings) -> list[str]:
-    """One deputy's RTA settings, ``on`` dropped for a task without a filter; ``ValueError`` if none left."""
-    modes = resolved_settings(settings.rta)
-    refused = filter_refused(composition.env.get("task", "inspection")) if "on" in modes else None
-    if refused is not None:
-        modes.remove("on")
-        if not modes:
-            raise ValueError(refused)
-    return modes
-
-
 def _read_run(run: Path, settings: EvaluationSettings):
     """A single deputy's policy or a :class:`TeamRun`; raises for a composition it cannot replay."""
     checkpoint = load_checkpoint(run)
     if not is_team(checkpoint):
         policy = read_policy(checkpoint, settings.obs, trusted=settings.trusted)
-        modes = run_settings(policy.composition, settings)
-        if len(modes) < len(resolved_settings(settings.rta)):
-            log.info("%s: rta=on is not evaluated: %s", shown(run), filter_refused(policy.composition.env.get("task", "inspection")))
-        for rta in modes:  # a bad setting: one line now, not mid-evaluation
+        for rta in resolved_settings(settings.rta):  # a bad setting: one line now, not mid-evaluation
             _first_step(_env(policy, rta, settings, episodes=1))
         return policy
     policy = read_policy(checkpoint, trusted=settings.trusted)
@@ -173,7 +159,7 @@ def _read_run(run: Path, settings: EvaluationSettings):
 def _evaluate_locked(root: Path, policies, settings: EvaluationSettings, refused: Sequence[str] = ()) -> dict:
     singles = [(run, p) for run, p in policies if not isinstance(p, TeamRun)]
     teams = [(run, p) for run, p in policies if isinstance(p, TeamRun)]
-    jobs = [(run, p, rta) for run, p in singles for rta in run_settings(p.composition, settings)] + \
+    jobs = [(run, p, rta) for run, p in singles for rta in resolved_settings(settings.rta)] + \
         [(run, p, setting) for run, p in teams for setting in team_settings(settings)]
     folders = ([root / settings.folder] if singles else []) + ([root / team_folder(settings)] if teams else [])
     # the first line a user reads names where the results go
@@ -228,7 +214,7 @@ def _env(policy, rta: str, settings: EvaluationSettings, episodes: int | None = 
 
 def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSettings, refused) -> dict:
     rows, groups, per_run = [], {}, {}
-    for run, policy, rta in [(run, p, rta) for run, p in policies for rta in run_settings(p.composition, settings)]:
+    for run, policy, rta in [(run, p, rta) for run, p in policies for rta in resolved_settings(settings.rta)]:
         metrics, recorded = done[run, rta]
         info, summary = run_info(run, policy), summarize(metrics)
         rows.append({**info, "rta": rta, "episodes": settings.episodes, **summary})
@@ -268,12 +254,7 @@ def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSetti
 
     out = root / folder
     selected = select(rows, settings.select_unfinished)
-    refusals = "".join(f"\n- {reason}" for reason in refused)
-    unfiltered = [shown(run) for run, entry in per_run.items() if "on" in resolved_settings(settings.rta)
-                  and "on" not in entry["results"]]
-    refusals += f"\n- RTA on (its task has no filter yet: inspection.factory), RTA off only: {', '.join(unfiltered)}" \
-        if unfiltered else ""
-    atomic_text(out / "table3.md", table3(rows, selected) + (f"\nRefused, not evaluated:\n{refusals}\n" if refusals else ""))
+    atomic_text(out / "table3.md", table3(rows, selected) + _refusals(refused))
     atomic_text(out / "runs.csv", _csv(rows))
     atomic_text(out / "selected.yaml", yaml.safe_dump({"episodes": settings.episodes, "seed": settings.seed, **selected},
                                                       sort_keys=False))
@@ -282,6 +263,13 @@ def _write_single(root: Path, policies, done: Mapping, settings: EvaluationSetti
     if settings.ship is not None:
         ship_selected(selected, settings.ship, settings.ship_overwrite)
     return {"rows": rows, "selected": selected, "folder": out}
+
+
+def _refusals(refused: Sequence[str]) -> str:
+    """The tables' closing list of the runs refused (one reason each), "" when none was."""
+    if not refused:
+        return ""
+    return "\nRefused, not evaluated:\n" + "".join(f"\n- {reason}" for reason in refused) + "\n"
 
 
 def _csv(rows: Sequence[Mapping]) -> str:
@@ -418,9 +406,8 @@ def _write_teams(root: Path, teams, done: Mapping, settings: EvaluationSettings,
               f"seed {settings.seed}, in the {where}; each cell: the interquartile mean over runs of the runs' numbers "
               "(means; the minimum for the pair distance; counts for crashes and collisions) and its 95 % "
               "stratified-bootstrap interval.\n\n")
-    refusals = "".join(f"\n- {reason}" for reason in refused)
     out = root / folder
-    atomic_text(out / "team_table.md", header + table + (f"\nRefused, not evaluated:\n{refusals}\n" if refused else ""))
+    atomic_text(out / "team_table.md", header + table + _refusals(refused))
     atomic_text(out / "team_runs.csv", _csv(rows))
     return {"team_rows": rows, "team_table": table, "team_folder": out}
 

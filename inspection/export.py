@@ -18,6 +18,7 @@ from torch import nn
 from inspection.checkpoint import load_checkpoint, save_checkpoint, slim
 from inspection.networks import DeterministicPolicy
 from inspection.runs import atomic_text, atomic_write
+from inspection.selection import SELECTED
 from inspection.transforms import observation_scale
 
 
@@ -73,7 +74,7 @@ def _quiet_onnx_exporter():
         registration.setLevel(level)
 
 
-SHIPPED_NAMES = ("baseline_none.pt", "best_none.pt", "baseline_all.pt", "best_all.pt", "selected.yaml")
+SHIPPED_NAMES = (*(f"{name}.pt" for name in SELECTED), "selected.yaml")
 
 
 def tracked_by_git(paths: Sequence[Path]) -> list[Path]:

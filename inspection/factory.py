@@ -21,11 +21,7 @@ from inspection.transforms import observation_norm
 
 def transform_enabled(spec) -> bool:
     """Whether a spec stands for a transform: not None, not ``enabled: false``."""
-    if spec is None:
-        return False
-    if isinstance(spec, Mapping):
-        return bool(spec.get("enabled", True))
-    return True
+    return spec is not None and (not isinstance(spec, Mapping) or bool(spec.get("enabled", True)))
 
 
 # ------------------------------------------------- what a stored composition may build
@@ -205,11 +201,3 @@ class Composition:
         return cls(stored["obs"], stored.get("sun_angle_obs", "wrapped"), stored.get("env", {}),
                    stored.get("transforms", {}), trusted)
 
-
-def filter_refused(task: str) -> str | None:
-    """Why a deputy of ``task`` cannot have the RTA on (:class:`Composition`'s own rule), None where it can."""
-    try:
-        Composition("all", env={"task": task}, transforms={"rta": {"_target_": "inspection.rta.transform.SafetyFilter"}})
-    except ValueError as error:
-        return str(error)
-    return None

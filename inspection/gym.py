@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from inspection import attitude, chief, dynamics
+from inspection.constants import check_choice
 from inspection.env import InspectionEnv
 from inspection.factory import make_env
 from inspection.rollout import END_KEYS, episode_metrics
@@ -70,9 +71,7 @@ class InspectionGymEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, render_mode: str | None = None, **env_kwargs):
-        if render_mode not in RENDER_MODES:
-            raise ValueError(
-                f"render_mode must be one of {list(RENDER_MODES)}, got {render_mode!r}")
+        check_choice("render_mode", render_mode, RENDER_MODES)
         self.render_mode = render_mode
         env_kwargs.pop("batch_size", None)
         obs, sun_angle_obs, seed, device = (env_kwargs.pop(k, default) for k, default in (

@@ -81,8 +81,8 @@ class Lagrangian:
     def advantages(self, data) -> None:
         """The cost GAE of ``data`` [B, T] with the critic that collected it, then λ's step from the ended episodes'
         mean cost (none ended: λ stays)."""
-        signal = data.get(("next", *_tuple(self.key(COST_KEY))))
-        data.set(("next", *_tuple(self.key("cost_signal"))), signal.to(torch.float32))  # in the critics' dtype
+        signal = data.get(("next", self.key(COST_KEY)))
+        data.set(("next", self.key("cost_signal")), signal.to(torch.float32))  # in the critics' dtype
         self.gae(data)
         cost = data.get(("next", COST_KEY))  # [B, T, 1]: the team's (one deputy's own)
         if self.running is None:
@@ -100,7 +100,3 @@ class Lagrangian:
     def load_state_dict(self, state: dict) -> None:
         self.value_net.load_state_dict(state["cost_value"])
         self.multiplier.load_state_dict(state)
-
-
-def _tuple(key) -> tuple:
-    return key if isinstance(key, tuple) else (key,)

@@ -16,11 +16,12 @@ from torch.nn import functional as F
 from torchrl.data import TensorSpec
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-from inspection.attitude import TORQUE_MAX
+from inspection.attitude import TORQUE_MAX, action_box  # action_box: also imported from here
 from inspection.collect import Replace
 from inspection.dynamics import U_MAX
 from inspection.rta.transform import safety_filter_of
-from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, action_size, check_choice, observation_size, team_observation_size
+from inspection.task import (OBSERVATIONS, SUN_ANGLE_OBS, action_size, check_choice, observation_size,
+                             team_observation_size)
 
 if TYPE_CHECKING:  # a policy holds its composition as data; the networks build no env
     from inspection.factory import Composition
@@ -82,11 +83,6 @@ def stochastic_actor(network: nn.Module, action_spec: TensorSpec | None = None) 
         distribution_kwargs={"tanh_loc": False},
         return_log_prob=True,
     )
-
-
-def action_box(size: int) -> torch.Tensor:
-    """The env's action box [size]: ±1 N of thrust, then (the sixdof task) ±0.001 N·m of torque."""
-    return torch.tensor([U_MAX] * 3 + [TORQUE_MAX] * 3)[:size]
 
 
 class Squash(nn.Module):
@@ -169,7 +165,7 @@ class DeterministicPolicy(nn.Module):
     def __init__(self, network: nn.Module, composition: Composition, clip: bool = True,
                  config: Mapping | None = None, metadata: Mapping | None = None):
         super().__init__()
-        check_choice("obs", composition.obs, OBS_VARIANTS)
+        check_choice("obs", composition.obs, OBSERVATIONS)
         check_choice("sun_angle_obs", composition.sun_angle_obs, SUN_ANGLE_OBS)
         self.network = network
         self.composition, self.clip = composition, clip

@@ -28,12 +28,17 @@ def save(figure: Figure, path_without_suffix: str | Path) -> list[Path]:
 BORESIGHT_ARROWS = 20  # about this many boresight arrows along a path (one every k steps)
 
 
+def sphere(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, z [24, 12] m: a mesh of the sphere of ``radius`` m around the origin, for ``plot_surface`` or
+    ``plot_wireframe``."""
+    u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
+    return radius * np.cos(u) * np.sin(v), radius * np.sin(u) * np.sin(v), radius * np.cos(v)
+
+
 def draw_chief(ax, inspected: np.ndarray | None = None, weights: np.ndarray | None = None):
     """The chief's sphere and 99 points (inspected green, others red) on a 3D axis; with ``weights`` [99]
     coloured by weight and that scatter returned (a colorbar's mappable), else None."""
-    u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
-    r = CHIEF_RADIUS * 0.97
-    ax.plot_surface(r * np.cos(u) * np.sin(v), r * np.sin(u) * np.sin(v), r * np.cos(v), color="0.8", alpha=0.3, linewidth=0)
+    ax.plot_surface(*sphere(CHIEF_RADIUS * 0.97), color="0.8", alpha=0.3, linewidth=0)
     points = inspection_points().numpy()
     seen = np.zeros(len(points), bool) if inspected is None else np.asarray(inspected, bool)
     if weights is not None:
@@ -168,9 +173,8 @@ def team_figure(episode: Mapping[str, np.ndarray], title: str = "") -> Figure:
     positions, first, points = episode["position"], episode["first_seen_by"], episode["points"]
     M = positions.shape[1]
     colors = [f"C{i}" for i in range(M)]
-    u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]  # the chief (its points are on the map at the right)
-    ax.plot_surface(CHIEF_RADIUS * np.cos(u) * np.sin(v), CHIEF_RADIUS * np.sin(u) * np.sin(v), CHIEF_RADIUS * np.cos(v),
-                    color="0.6", alpha=0.5, linewidth=0)
+    # the chief (its points are on the map at the right)
+    ax.plot_surface(*sphere(CHIEF_RADIUS), color="0.6", alpha=0.5, linewidth=0)
     for i in range(M):
         ax.plot(*positions[:, i].T, lw=1, color=colors[i], label=f"deputy {i}")
         ax.scatter(*positions[0, i], marker="o", s=15, color=colors[i])

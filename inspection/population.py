@@ -29,7 +29,7 @@ from inspection.progress import Progress
 from inspection.schema import ConfigError
 from inspection.stacked import MemberView, Stacked, StackedAdam, clip_grad_norms, per_member
 from inspection import trainer as single
-from inspection.ppo import MINIBATCH_KEYS, TrainingDiverged, group_key, ppo_loss
+from inspection.ppo import MINIBATCH_KEYS, TrainingDiverged, group_key, ppo_loss, update_kl_coeff
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +115,6 @@ class Population:
     kl_target: torch.Tensor  # [K]
     max_grad_norm: torch.Tensor  # [K]
     alive: torch.Tensor  # [K] bool
-    envsper_member: int
     sampling: SamplingPolicy
     curriculum: AdaptiveDeltaVScale  # the act3 Δv scale per member
     collected: int = 0  # env steps per member
@@ -156,27 +155,22 @@ def build(cfg: DictConfig, kind: type, device: torch.device, members: list[Membe
     return Population(env, actor, critic, StackedAdam(parameters, _grid(cfg, "lr", K).to(device)), parameters,
                       recipes[0], settings, _grid(cfg, "kl_coeff", K), _grid(cfg, "kl_target", K),
                       _grid(cfg, "max_grad_norm", K).to(device), torch.ones(K, dtype=torch.bool, device=device),
-                      ppo.num_envs, SamplingPolicy(MemberView(actor, 1 + (group is not None)), group),
+                      SamplingPolicy(MemberView(actor, 1 + (group is not None)), group),
                       AdaptiveDeltaVScale(env.device, groups=K))
 
 
 # ------------------------------------------------------------------ one iteration
-def in_group(group: str | None, *path: str) -> tuple:
-    """The key ``path`` with the agent group before its last name (a team's), or as it is."""
-    return (*path[:-1], group, path[-1]) if group else path
-
-
 def advantages(population: Population, data) -> None:
     """GAE(γ, λ) with each member's critic into ``data`` [K·E, T], as a separate run's."""
     group = population.recipe.group
-    key = functools.partial(in_group, group)
+    key = functools.partial(group_key, group)
     critic = MemberView(population.critic, 1 + (group is not None))
     with torch.no_grad():
-        value, next_value = critic(data.get(key("observation"))), critic(data.get(key("next", "observation")))
+        value, next_value = critic(data.get(key("observation"))), critic(data.get(("next", key("observation"))))
         advantage, target = vec_generalized_advantage_estimate(
             population.settings.gamma, population.settings.gae_lambda, value, next_value,
-            data.get(key("next", "reward")), done=data.get(key("next", "done")),
-            terminated=data.get(key("next", "terminated")), time_dim=1 - value.ndim)
+            data.get(("next", key("reward"))), done=data.get(("next", key("done"))),
+            terminated=data.get(("next", key("terminated"))), time_dim=1 - value.ndim)
     data.set(key("state_value"), value)
     data.set(key("advantage"), advantage)
     data.set(key("value_target"), target)
@@ -208,10 +202,9 @@ def update(population: Population, flat) -> dict[str, torch.Tensor]:
 def stop_diverged(population: Population, means: dict, saved: tuple) -> list[int]:
     """Stop the members newly not finite, at their weights and Adam state before the update; their indices."""
     finite = torch.stack([torch.isfinite(v) for v in means.values()]).all(0)
-    newly = (~finite & population.alive).nonzero().flatten().tolist()
+    bad = ~finite & population.alive
+    newly = bad.nonzero().flatten().tolist()
     if newly:
-        bad = torch.zeros_like(population.alive)
-        bad[newly] = True
         with torch.no_grad():
             for p, before in zip(population.parameters, saved[0]):
                 p.copy_(torch.where(per_member(bad, p), before, p))
@@ -224,20 +217,19 @@ def stop_diverged(population: Population, means: dict, saved: tuple) -> list[int
 
 def update_kl_coeffs(population: Population, kl: torch.Tensor) -> None:
     """:func:`inspection.ppo.update_kl_coeff` per member (the stopped keep theirs)."""
-    kl = kl.to(torch.float64).cpu()
-    coeff, target = population.kl_coeff, population.kl_target
-    new = torch.where(kl > 2.0 * target, coeff * 1.5, torch.where(kl < 0.5 * target, coeff * 0.5, coeff))
-    population.kl_coeff = torch.where(population.alive.cpu(), new, coeff)
+    rows = zip(population.kl_coeff.tolist(), kl.tolist(), population.kl_target.tolist(), population.alive.tolist())
+    population.kl_coeff = torch.tensor([update_kl_coeff(coeff, member_kl, target) if alive else coeff
+                                        for coeff, member_kl, target, alive in rows], dtype=torch.float64)
 
 
 # ------------------------------------------------------------------ checkpoints
-def member_state(population: Population, k: int, member: Member, run: single.Run, finished: bool) -> dict:
-    """Member k's checkpoint, as a separate run of its config writes it."""
+def member_state(population: Population, k: int, member_run: single.Run, finished: bool) -> dict:
+    """Member k's checkpoint, as ``member_run`` (a separate run of its config) writes it."""
     return Checkpoint(
         **population.recipe.checkpoint_fields(population.env), state_dict=population.actor.member_state_dict(k),
-        value=population.critic.member_state_dict(k), config=OmegaConf.to_container(member.cfg, resolve=True),
-        choices=run.choices, collected_steps=population.collected, iteration=population.iteration,
-        total_steps=run.total_steps, finished=finished, optimizer=population.optimizer.member_state_dict(k),
+        value=population.critic.member_state_dict(k), config=member_run.config,
+        choices=member_run.choices, collected_steps=population.collected, iteration=population.iteration,
+        total_steps=member_run.total_steps, finished=finished, optimizer=population.optimizer.member_state_dict(k),
         kl_coeff=float(population.kl_coeff[k]), rng=single.rng_state(population.env),
         env_state=population.curriculum.state_dict(k)).to_dict()
 
@@ -245,7 +237,7 @@ def member_state(population: Population, k: int, member: Member, run: single.Run
 def save(population: Population, run: single.Run, members: list[Member], member_runs: list[single.Run],
          finished: bool) -> None:
     """``<job>/checkpoints/population.pt`` (every member, atomic), then each running member's own checkpoint."""
-    states = [member_state(population, k, m, run, finished) for k, m in enumerate(members)]
+    states = [member_state(population, k, member_run, finished) for k, member_run in enumerate(member_runs)]
     state = {"format": POPULATION_FORMAT, "version": POPULATION_VERSION, "config": run.config, "choices": run.choices,
              "collected_steps": population.collected, "iteration": population.iteration,
              "total_steps": run.total_steps, "finished": finished, "members": states,
@@ -314,7 +306,7 @@ def restore(population: Population, checkpoint: dict) -> None:
 def log_members(population: Population, writers: list, data, flat, means: dict, collect_s: float,
                 update_s: float) -> list[dict]:
     """Each running member's iteration into its own TensorBoard run, as a separate run's; its ended episodes."""
-    E, T, recipe = population.envsper_member, data.shape[1], population.recipe
+    E, T, recipe = population.settings.num_envs, data.shape[1], population.recipe
     episodes = []
     for k, writer in enumerate(writers):
         member_episodes, scalars = recipe.episodes(data[k * E:(k + 1) * E])
@@ -414,7 +406,7 @@ def iteration(population: Population, run: single.Run, members, member_runs, wri
         log.warning("member %s diverged at iteration %d (not finite: %s); it stops with its last finite networks, "
                     "the others go on", members[k].name, population.iteration,
                     ", ".join(key for key, v in means.items() if not torch.isfinite(v[k])))
-        single.save_state(member_runs[k], member_state(population, k, members[k], run, False), population.collected)
+        single.save_state(member_runs[k], member_state(population, k, member_runs[k], False), population.collected)
     if not population.alive.any():
         raise TrainingDiverged(f"every member of the population diverged by iteration {population.iteration}")
     episodes = log_members(population, writers, data, flat, means, collect_s, time.perf_counter() - tick)

@@ -135,17 +135,24 @@ def ppo_update(flat, learner: Learner, ppo, group: str | None = None) -> dict[st
             learner.optimizer.step()
             for key, value in step.items():
                 stats[key].append(value.detach())
-    means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
-    bad = sorted(key for key, value in means.items() if not math.isfinite(value))
-    if bad:
-        raise TrainingDiverged(f"training diverged at iteration {learner.iteration}: {', '.join(bad)} not finite "
-                               f"(kl_coeff {learner.kl_coeff:g}); the last checkpoint holds the last finite networks: "
-                               f"train again with other settings (a smaller ppo.lr, ppo.max_grad_norm=0.5, ...)")
-    return means
+    return finite_means(stats, learner.iteration, f" (kl_coeff {learner.kl_coeff:g})",
+                        " (a smaller ppo.lr, ppo.max_grad_norm=0.5, ...)")
 
 
 class TrainingDiverged(ValueError):
     """An update whose losses are not finite (NaN or inf): the networks are lost, the run stops."""
+
+
+def finite_means(stats: dict[str, list[torch.Tensor]], iteration: int, note: str = "", advice: str = ""
+                 ) -> dict[str, float]:
+    """Each key's mean over its 0-d tensors; :class:`TrainingDiverged` naming the keys whose mean is not finite
+    (``note`` after their names, ``advice`` at the end of the message)."""
+    means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
+    bad = sorted(key for key, value in means.items() if not math.isfinite(value))
+    if bad:
+        raise TrainingDiverged(f"training diverged at iteration {iteration}: {', '.join(bad)} not finite{note}; the "
+                               f"last checkpoint holds the last finite networks: train again with other settings{advice}")
+    return means
 
 
 @dataclass

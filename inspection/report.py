@@ -18,11 +18,11 @@ import yaml
 from matplotlib.figure import Figure
 
 from inspection import plots
-from inspection.factory import filter_refused
 from inspection.results import stamp
 from inspection.runs import atomic_text, composed_group
 from inspection.selection import METRICS as RUN_METRICS
-from inspection.selection import SELECTED, TABLE3_HEADER, cell, row_metrics, selected_names, table3_row, task_header
+from inspection.selection import SELECTED, TABLE3_HEADER, row_metrics, selected_names, table3_row, task_header, \
+    task_row
 
 METRICS = (("reward", "reward"), ("num_inspected", "n_p"), ("delta_v", "ΔV (m/s)"), ("success", "success"))
 # another task's across-seed columns (docs/tasks.md): its own return, W where its points are weighted, steps,
@@ -91,7 +91,7 @@ def read_curves(run: Path, tags: Sequence[str]) -> dict[str, tuple[np.ndarray, n
     """The training scalars ``tags`` of a run folder: tag -> (steps, values)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    curves = {}
+    scalars: dict[str, list] = {}  # tag -> its events of every file, in the files' order
     for events in sorted(run.glob("events.out.tfevents.*")):
         if ".evaluation" in events.name:  # an evaluation's file (.evaluation, .evaluation-closed_loop, ...)
             continue
@@ -99,11 +99,11 @@ def read_curves(run: Path, tags: Sequence[str]) -> dict[str, tuple[np.ndarray, n
         accumulator.Reload()
         for tag in tags:
             if tag in accumulator.Tags()["scalars"]:
-                steps, values = curves.get(tag, (np.empty(0), np.empty(0)))
-                points = accumulator.Scalars(tag)
-                curves[tag] = (np.concatenate([steps, [p.step for p in points]]),
-                               np.concatenate([values, [p.value for p in points]]))
-    for tag, (steps, values) in curves.items():  # a resumed run's events: later files win at equal steps
+                scalars.setdefault(tag, []).extend(accumulator.Scalars(tag))
+    curves = {}
+    for tag, points in scalars.items():  # a resumed run's events: later files win at equal steps
+        steps = np.array([p.step for p in points], dtype=np.float64)
+        values = np.array([p.value for p in points], dtype=np.float64)
         order = np.argsort(steps, kind="stable")
         steps, values = steps[order], values[order]
         last = np.r_[steps[1:] != steps[:-1], True]
@@ -199,7 +199,11 @@ def _number(value: float) -> str:
     return f"{value:.3g}"
 
 
-def _interval(s: Mapping[str, float], percent: bool = False) -> str:
+def interval(s: Mapping[str, float] | None, percent: bool = False) -> str:
+    """An IQM and its interval ``s`` (``iqm``, ``low``, ``high``) as ``iqm [low, high]`` (3 significant digits;
+    ``percent``: a rate in whole %); ``–`` for None."""
+    if s is None:
+        return "–"
     if percent:
         return f"{100 * s['iqm']:.0f} % [{100 * s['low']:.0f}, {100 * s['high']:.0f}]"
     return f"{_number(s['iqm'])} [{_number(s['low'])}, {_number(s['high'])}]"
@@ -255,7 +259,7 @@ def write_report(root: str | Path, cfg: Mapping | None = None, bootstrap_reps: i
                          "env": scale["train"]["env"], "total_steps": scale["train"]["total_steps"]}
         task = composed_group("env", scale["train"]["env"]).get("task", "inspection")
         if task != "inspection":  # the paper task's report.json keeps its keys
-            data["scale"].update(task=task, rta_on_refused=filter_refused(task))
+            data["scale"].update(task=task, rta_on_refused=None)
     if study is not None and cfg is not None and cfg["scale"].get("ways"):  # the study's runs, in their own section
         data["study"] = study.study_data(root, cfg["scale"]["ways"], bootstrap_reps)
     elif cfg is None or cfg["observations"]:
@@ -361,11 +365,9 @@ def _markdown(root: Path, data: dict, study=None) -> str:
         lines += [f"`python -m inspection.reproduce scale={scale['name']}`: {scale['seeds']} seeds per {per}, the "
                   f"{scale['ppo']} preset trained in the {scale['env']} env for {scale['total_steps']} steps each.", ""]
     if "task" in scale:
-        refused = scale["rta_on_refused"]
         lines += [f"Task {scale['task']} (docs/tasks.md): Table 3 has its own columns (W beside n_p where the points "
                   "are weighted, steps, violations of the safety constraints, the task's return, which also selects); "
-                  "the lab is skipped (it flies the paper task's NNCs)"
-                  + (f"; RTA on is not evaluated: {refused}." if refused else "."), ""]
+                  "the lab is skipped (it flies the paper task's NNCs).", ""]
     evaluated = data.get("evaluation", [])
     if len(evaluated) == 1:
         lines += [f"Every run evaluated in {evaluated[0]['setting']} (each run's `evaluation/metrics.json`).", ""]
@@ -407,7 +409,7 @@ def _single_markdown(root: Path, data: dict) -> list[str]:
     lines += [table3_row(row["nnc"], row["run"], row) for row in paper]
     for columns in dict.fromkeys(tuple(map(tuple, row["columns"])) for row in table3 if "columns" in row):
         lines += ["", *task_header(columns)] + [
-            f"| {row['nnc']} | {row['run']} | {row['rta']} | " + " | ".join(cell(row, k) for k, _ in columns) + " |"
+            task_row(row["nnc"], row["run"], row, columns)
             for row in table3 if tuple(map(tuple, row.get("columns", ()))) == columns]
 
     lines += ["", "## Across seeds: interquartile mean and 95 % interval", "",
@@ -418,7 +420,7 @@ def _single_markdown(root: Path, data: dict) -> list[str]:
               "|---|---|---|" + "---|" * len(columns)]
     for label, s in stats.items():
         lines.append(f"| obs {s['variant']} | {s['rta']} | {s['runs']} | " + " | ".join(
-            _interval(s[key], key == "success") for key, _ in columns) + " |")
+            interval(s[key], key == "success") for key, _ in columns) + " |")
     if stats:
         lines += ["", "![IQM and intervals](figures/iqm_intervals.png)"]
     if data["learning_curves"]:
@@ -436,18 +438,15 @@ def _single_markdown(root: Path, data: dict) -> list[str]:
                   "| exp | loop | controller | " + " | ".join(label for _, label in LAB_COLUMNS) + " | figures |",
                   "|---|---|---|" + "---|" * (len(LAB_COLUMNS) + 1)]
         for row in lab_rows:
-            cells = []
-            for key, _ in LAB_COLUMNS:
-                value = row[key]
-                cells.append("" if value is None else (f"{value}" if isinstance(value, int) else _number(value)))
+            values = [row[key] for key, _ in LAB_COLUMNS]
+            cells = ["" if v is None else f"{v}" if isinstance(v, int) else _number(v) for v in values]
             links = " ".join(f"[{Path(f).stem}]({f})" for f in row["figures"])
             lines.append(f"| {row['experiment']} | {row['loop']} | {row['controller']} | " + " | ".join(cells) + f" | {links} |")
-        without = [r for r in lab_rows if r["without_rta"]]
-        for row in without:
-            w = row["without_rta"]
-            lines.append("")
-            lines.append(f"Experiment {row['experiment']} ({row['loop']} loop) without the RTA: min ‖p‖ "
-                         f"{_number(w['min_distance_m'])} m ({'collided' if w['collided'] else 'no collision'}).")
+        for row in lab_rows:
+            if row["without_rta"]:
+                w = row["without_rta"]
+                lines += ["", f"Experiment {row['experiment']} ({row['loop']} loop) without the RTA: min ‖p‖ "
+                              f"{_number(w['min_distance_m'])} m ({'collided' if w['collided'] else 'no collision'})."]
     return lines
 
 

@@ -27,13 +27,12 @@ from omegaconf import DictConfig, OmegaConf
 from inspection import POLICIES_DIR, runs, schema
 from inspection.checkpoint import CHECKPOINT_NAME
 from inspection.constants import EVALUATION_SEED
+from inspection.lab.schema import EXPERIMENTS
 from inspection.population import POPULATION_NAME
 from inspection.schema import STAGES
 from inspection.task import task_variant
 
 log = logging.getLogger(__name__)
-
-EXPERIMENTS = (1, 2, 3, 4, 5, 6)
 
 
 class ReproduceError(ValueError):
@@ -81,12 +80,9 @@ class StageClock:
     tick_s = 5.0
 
     def __init__(self, root: Path, stage: str, inputs: dict, previous: dict | None):
-        self.path = root / "stages" / f"{stage}.running.json"
+        self.path = _stamp_path(root, f"{stage}.running")
         self.inputs = inputs
-        try:
-            running = json.loads(self.path.read_text())
-        except (OSError, ValueError):
-            running = None
+        running = read_stamp(root, f"{stage}.running")
         if running is not None and running.get("inputs") == inputs:
             self.earlier_s = float(running["earlier_s"]) + float(running["launch_s"])
         elif stage == "train" and previous is not None and previous.get("inputs") == inputs:
@@ -138,10 +134,9 @@ def _digests(runs: list[Path]) -> dict[str, str]:
 
 def training_runs(root: Path, cfg: DictConfig) -> list[Path]:
     """The train stage's run folders, in its order."""
-    if cfg.scale.ways:
-        return [root / "train" / f"obs-{obs}_way-{way}_seed-{seed}" for obs in variants(cfg)
-                for way in cfg.scale.ways for seed in range(cfg.seeds)]
-    return [root / "train" / f"obs-{obs}_seed-{seed}" for obs in variants(cfg) for seed in range(cfg.seeds)]
+    ways = [f"_way-{w}" for w in cfg.scale.ways] or [""]
+    return [root / "train" / f"obs-{obs}{way}_seed-{seed}" for obs in variants(cfg) for way in ways
+            for seed in range(cfg.seeds)]
 
 
 def variants(cfg: DictConfig) -> list[str]:

@@ -74,14 +74,6 @@ def episode_metrics(end: Mapping) -> dict[str, torch.Tensor]:
     return metrics
 
 
-def act(policy: Callable, td, team: bool):
-    """``td`` with the action: a tensordict module writes it, another callable maps the observation to it."""
-    if isinstance(policy, TensorDictModuleBase):
-        return policy(td)
-    key = (lambda k: (GROUP, k)) if team else (lambda k: k)
-    return td.set(key("action"), policy(td[key("observation")]))
-
-
 @torch.no_grad()
 def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
                  on_step: Callable[[], object] | None = None) -> tuple[dict[str, torch.Tensor], list[dict]]:
@@ -122,7 +114,10 @@ def run_episodes(policy: Callable, env: EnvBase, record: int = 0,
 
     keep(td)
     for _ in range(base.max_steps):
-        td = act(policy, td, team)
+        if isinstance(policy, TensorDictModuleBase):  # it writes the action
+            td = policy(td)
+        else:  # a callable from the observation to the action
+            td = td.set(key("action"), policy(td[key("observation")]))
         if finished.any():  # what an ended episode's env does is not read: the filter skips it
             td.set(PAST_END, finished.unsqueeze(-1))
         td = env.step(td)

@@ -87,17 +87,14 @@ def resumable_folder(resume: str | None) -> Path | None:
     return path if (path / "checkpoints").is_dir() else None
 
 
-def _resume_dir(resume, new: str) -> str:
-    folder = resumable_folder(resume)
-    return new if folder is None else str(folder)
-
-
 def register_resolvers() -> None:
     """Register (idempotent) the resolvers ``inspection.run_id`` (6 hex digits a launch), ``join``, ``resume_dir``,
     ``const``, ``variant``."""
     OmegaConf.register_new_resolver("inspection.run_id", lambda: secrets.token_hex(3), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("inspection.join", join_name, replace=True)
-    OmegaConf.register_new_resolver("inspection.resume_dir", _resume_dir, replace=True)
+    # a resumed run's folder (a Path: never falsy), else the new one
+    OmegaConf.register_new_resolver("inspection.resume_dir", lambda resume, new: str(resumable_folder(resume) or new),
+                                    replace=True)
     OmegaConf.register_new_resolver("inspection.const", constant, replace=True)
     OmegaConf.register_new_resolver("inspection.variant", _task_variant, replace=True)
 
@@ -196,17 +193,14 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def remove_orphaned_temporaries(folder: str | Path) -> list[Path]:
+def remove_orphaned_temporaries(folder: str | Path) -> None:
     """Delete the ``.<name>.<pid>.tmp`` files that dead processes left in ``folder`` mid-write."""
-    removed = []
     folder = Path(folder)
     for path in sorted(folder.glob(".*.tmp")) if folder.is_dir() else []:
         match = _TEMPORARY.match(path.name)
         if match and int(match["pid"]) != os.getpid() and not _alive(int(match["pid"])):
             path.unlink(missing_ok=True)
-            removed.append(path)
             log.info("removed %s, left by process %s, which died while writing it", path, match["pid"])
-    return removed
 
 
 START_FILES = (".hydra", LOCK_NAME)  # what a launch writes before the work (with its log file)
@@ -262,7 +256,7 @@ def record_subdir(resume) -> str:
     return f".hydra/resume-{time.strftime('%Y-%m-%d_%H-%M-%S')}-{secrets.token_hex(3)}"
 
 
-def record_launch(folder: str | Path, subdir: str, task_cfg) -> Path:
+def record_launch(folder: str | Path, subdir: str, task_cfg) -> None:
     """Write Hydra's record of this launch (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``) to
     ``<folder>/<subdir>``."""
     from hydra.core.hydra_config import HydraConfig
@@ -272,7 +266,6 @@ def record_launch(folder: str | Path, subdir: str, task_cfg) -> Path:
     atomic_text(where / "config.yaml", OmegaConf.to_yaml(task_cfg))
     atomic_text(where / "hydra.yaml", OmegaConf.to_yaml(OmegaConf.create({"hydra": hydra})))
     atomic_text(where / "overrides.yaml", OmegaConf.to_yaml(OmegaConf.create(list(hydra.overrides.task))))
-    return where
 
 
 @contextlib.contextmanager

@@ -33,7 +33,7 @@ from inspection.networks import SafetyLayer, action_box, mlp, policy_network, sq
 from inspection.rta.transform import safety_filter_of
 from inspection.task import AdaptiveDeltaVScale, action_size, observation_size
 from inspection.trainer import OneDeputy, progress_fields
-from inspection.ppo import TrainingDiverged
+from inspection.ppo import finite_means
 
 
 class ProjectedQ(nn.Module):
@@ -267,7 +267,7 @@ TAGS = {"loss_actor": "loss/actor", "loss_qvalue": "loss/critic", "loss_alpha": 
 
 def off_policy_iteration(learner: OffPolicyLearner, run, recipe, writer, progress, data, collect_s: float) -> dict:
     """The trainer's step: ``data`` [B, T] into the buffer, the gradient steps (none before ``sac.warmup_steps``),
-    logging; returns the means; raises :class:`TrainingDiverged` where one is not finite."""
+    logging; returns the means; raises :class:`inspection.ppo.TrainingDiverged` where one is not finite."""
     tick = time.perf_counter()
     episodes, scalars = recipe.episodes(data)
     learner.buffer.extend(transitions(data, learner.layer))
@@ -276,11 +276,7 @@ def off_policy_iteration(learner: OffPolicyLearner, run, recipe, writer, progres
     for _ in range(updates if len(learner.buffer) >= learner.sac.batch_size else 0):  # loss/alias: its first step's
         for key, value in off_policy_update(learner, diagnose="alias" not in stats).items():
             stats[key].append(value)
-    means = {key: torch.stack(values).mean().item() for key, values in stats.items()}
-    bad = sorted(key for key, value in means.items() if not math.isfinite(value))
-    if bad:
-        raise TrainingDiverged(f"training diverged at iteration {learner.iteration}: {', '.join(bad)} not finite; the "
-                               "last checkpoint holds the last finite networks: train again with other settings")
+    means = finite_means(stats, learner.iteration)
     step, update_s = learner.collected, time.perf_counter() - tick
     if episodes["reward"].numel():
         for key, value in episodes.items():

@@ -117,6 +117,11 @@ def task_header(metrics: Sequence[tuple[str, str]]) -> tuple[str, str]:
             "|---|---|---|" + "---|" * len(metrics))
 
 
+def task_row(nnc: str, run: str, row: Mapping, metrics: Sequence[tuple[str, str]]) -> str:
+    """A row under :func:`task_header` ``(metrics)`` for ``nnc`` ("best weighted_all") and its ``run``."""
+    return f"| {nnc} | {run} | {row['rta']} | " + " | ".join(cell(row, k) for k, _ in metrics) + " |"
+
+
 def selected_names(selected: Mapping) -> list[str]:
     """:data:`SELECTED`, then other variants' names."""
     return [n for n in SELECTED if n in selected] + [n for n in selected if n not in SELECTED]
@@ -138,8 +143,7 @@ def table3(rows: Sequence[Mapping], selected: Mapping[str, Mapping]) -> str:
                 other.append((name.replace("_", " "), row))
     for metrics in dict.fromkeys(row_metrics(row) for _, row in other):
         lines += ([""] if lines[-1] else []) + [*task_header(metrics)] + [
-            f"| {nnc} | {shown_name(row)} | {row['rta']} | " + " | ".join(cell(row, k) for k, _ in metrics) + " |"
-            for nnc, row in other if row_metrics(row) == metrics]
+            task_row(nnc, shown_name(row), row, metrics) for nnc, row in other if row_metrics(row) == metrics]
     if not selected and rows and not any(r["rta"] == "off" for r in rows):
         lines += ["", "No selection: it is made on the RTA-off evaluation, and this one ran only "
                       f"rta_settings={sorted({r['rta'] for r in rows})} (every run is below)."]

@@ -67,9 +67,8 @@ def requeued_overrides(overrides: list[str], config) -> list[str]:
     """A requeued job's overrides, with ``train.resume=auto`` where the entry point has it and the job gave none."""
     from omegaconf import OmegaConf
 
-    if any(o.lstrip("+~").startswith("train.resume=") for o in overrides):
-        return list(overrides)
-    if OmegaConf.select(config, "train", default=None) is None or "resume" not in config.train:
+    given = any(o.lstrip("+~").startswith("train.resume=") for o in overrides)
+    if given or OmegaConf.select(config, "train", default=None) is None or "resume" not in config.train:
         return list(overrides)
     return [*overrides, "train.resume=auto"]
 
@@ -80,12 +79,8 @@ def queue_states(array_ids: list[str]) -> dict[str, str] | None:
                          text=True)
     if out.returncode != 0:
         return {} if "Invalid job id" in out.stderr else None
-    states = {}
-    for line in out.stdout.splitlines():
-        job_id, _, state = line.strip().partition("|")
-        if state:
-            states[job_id] = state
-    return states
+    rows = (line.strip().partition("|") for line in out.stdout.splitlines())
+    return {job_id: state for job_id, _, state in rows if state}
 
 
 def ended_state(job_id: str) -> str:

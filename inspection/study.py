@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 
 from inspection import plots
 from inspection.results import stamp
-from inspection.report import band_over_seeds, iqm_with_interval, metric_bands, read_curves, read_episodes, \
+from inspection.report import band_over_seeds, interval, iqm_with_interval, metric_bands, read_curves, read_episodes, \
     write_learning_tensorboard
 
 # the evaluation's per-episode metrics the study reports (interventions: rta_intervention_rate × length)
@@ -139,14 +139,6 @@ def learning_by_way(curves: Mapping[tuple[str, str], Mapping[str, Mapping[str, n
     return figure
 
 
-def _cell(s: Mapping | None, percent: bool = False) -> str:
-    if s is None:
-        return "–"
-    if percent:
-        return f"{100 * s['iqm']:.0f} % [{100 * s['low']:.0f}, {100 * s['high']:.0f}]"
-    return f"{s['iqm']:.3g} [{s['low']:.3g}, {s['high']:.3g}]"
-
-
 def study_markdown(root: Path, study: Mapping) -> list[str]:
     """The report's section of the study (``study``: :func:`study_data`'s)."""
     level = f"{100 * study['level']:.0f} %"
@@ -162,7 +154,7 @@ def study_markdown(root: Path, study: Mapping) -> list[str]:
     for c in study["cells"]:
         runs = next(s["n"] for key, _ in METRICS if (s := c[key]) is not None)
         lines.append(f"| {c['obs']} | {c['way']} | {c['train_filter']} | {c['test_filter']} | {runs} | "
-                     + " | ".join(_cell(c[key], key == "success") for key, _ in METRICS) + " |")
+                     + " | ".join(interval(c[key], key == "success") for key, _ in METRICS) + " |")
     lines += ["", f"Training: the first env step at which the mean success of the training episodes ended in an "
               f"iteration (`{SUCCESS_TAG}`) reached {level} (IQM over the runs that reached it; the others: not "
               f"reached within the budget), and the steps at which a row was violated during training "
@@ -170,9 +162,9 @@ def study_markdown(root: Path, study: Mapping) -> list[str]:
               f"| obs | way | runs | reached {level} success | steps to {level} success | violating steps in training |",
               "|---|---|---|---|---|---|"]
     for t in study["training"]:
-        steps = "not reached" if t["steps_to_success"] is None else _cell(t["steps_to_success"])
+        steps = "not reached" if t["steps_to_success"] is None else interval(t["steps_to_success"])
         lines.append(f"| {t['obs']} | {t['way']} | {t['runs']} | {t['reached']} of {t['runs']} | {steps} | "
-                     f"{_cell(t['violating_steps'])} |")
+                     f"{interval(t['violating_steps'])} |")
     if study["figure"]:
         lines += ["", f"Learning curves by way (also in TensorBoard: `tensorboard --logdir "
                       f"{os.path.relpath(root / 'tensorboard', Path.cwd())}`, runs `obs-<obs>_way-<way>`).", "",

@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 
 from inspection import attitude, chief
+from inspection.constants import check_choice  # also imported from here by other modules
 from inspection.rta.cbf import barrier_values
 
 SUN_ANGLE_OBS = ("wrapped", "unwrapped")
@@ -20,12 +21,6 @@ SUN_ANGLE_OBS = ("wrapped", "unwrapped")
 # docs/observations_and_reward.md, option "act3": adaptive delta-v penalty scale.
 ACT3_SCALE_INIT, ACT3_SCALE_MIN, ACT3_SCALE_MAX = 1e-3, 1e-3, 0.1
 ACT3_SCALE_STEP, ACT3_SCALE_PERIOD = 5e-5, 1500
-
-
-def check_choice(name: str, value, allowed: Sequence) -> None:
-    """``ValueError`` naming ``name`` and ``allowed`` unless ``value`` is in ``allowed``."""
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
 
 
 POSITION_SCALE = 100.0  # m: the paper assumes the task happens within 100 m
@@ -137,7 +132,7 @@ def observation_entries(obs: str) -> dict[str, tuple[slice, float]]:
     return entries
 
 
-def observation_scale(obs: str = "all", sun_angle_obs: str = "wrapped") -> torch.Tensor:
+def observation_scale(obs: str, sun_angle_obs: str) -> torch.Tensor:
     """Per-entry factors [n] float64 from the raw features (m, m/s, count, rad, unit vector) to the observation
     (docs/observations_and_reward.md#observation-vectors)."""
     check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)

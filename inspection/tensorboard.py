@@ -19,10 +19,12 @@ TRAIN_EVAL_PREFIX = "train_eval"
 EVALUATION_PREFIX = "evaluation/rta_{rta}"
 # the same in every run (TensorBoard shows the columns of one run's experiment)
 HPARAMS_METRIC_KEYS = ("reward", "num_inspected", "delta_v", "success")
+# those a run writes itself (a team's run has no others)
+TRAINING_HPARAMS_METRICS = (tuple(f"{TRAIN_EVAL_PREFIX}/mean/{key}" for key in HPARAMS_METRIC_KEYS)
+                            + ("episode/reward", "episode/success"))
 HPARAMS_METRICS = (
     tuple(f"{EVALUATION_PREFIX.format(rta=rta)}/mean/{key}" for rta in ("off", "on") for key in HPARAMS_METRIC_KEYS)
-    + tuple(f"{TRAIN_EVAL_PREFIX}/mean/{key}" for key in HPARAMS_METRIC_KEYS)
-    + ("episode/reward", "episode/success")
+    + TRAINING_HPARAMS_METRICS
 )
 HISTOGRAM_KEYS = ("reward", "num_inspected", "delta_v", "min_distance")
 # shown by default (TensorBoard shows five, those marked "differs" first)

@@ -40,15 +40,13 @@ def main(cfg: DictConfig) -> dict:
 def of_its_kind(train, cfg: DictConfig, run_dir: Path, checkpoint: dict | None, choices: dict) -> dict:
     """``train`` (a run's or a population's) with the run's :class:`inspection.trainer.Recipe`, known once a resumed
     run has its checkpoint's config."""
-    if cfg.team.num_deputies is None and cfg.learn.get("learner", "ppo") in OFF_POLICY_LEARNERS:
-        from inspection.sac import OneDeputyOffPolicy  # torchrl's SAC or TD3 loss and the buffer, for their runs only
-
-        return train(cfg, run_dir, checkpoint, choices, kind=OneDeputyOffPolicy)
-    if cfg.team.num_deputies is None:
-        return train(cfg, run_dir, checkpoint, choices, kind=trainer.OneDeputy)
-    from inspection.team.train import Team  # a team's stack, loaded for a team only
-
-    return train(cfg, run_dir, checkpoint, choices, kind=Team)
+    if cfg.team.num_deputies is not None:
+        from inspection.team.train import Team as kind  # a team's stack, loaded for a team only
+    elif cfg.learn.get("learner", "ppo") in OFF_POLICY_LEARNERS:
+        from inspection.sac import OneDeputyOffPolicy as kind  # torchrl's SAC or TD3 loss and buffer, for their runs
+    else:
+        kind = trainer.OneDeputy
+    return train(cfg, run_dir, checkpoint, choices, kind=kind)
 
 
 if __name__ == "__main__":

@@ -287,8 +287,8 @@ class OneDeputy:
 
     def episodes(self, data) -> tuple[dict, dict]:
         """Metrics of a batch's ended episodes, each [n_ended]; with costs on, its steps with a violated row."""
-        cost, ended = data["next"].get("cost_total", None), data["next"][data["next", "done"].squeeze(-1)]
-        return episode_metrics(ended), {} if cost is None else {"train/violating_steps": (cost > 0).sum().item()}
+        cost = data["next"].get("cost_total", None)
+        return finished_episodes(data), {} if cost is None else {"train/violating_steps": (cost > 0).sum().item()}
 
     def checkpoint_fields(self, env) -> dict:
         composition = self.composition
@@ -424,7 +424,7 @@ def collect_and_update(learner, run: Run, progress: Progress, step, save, member
     ``train.stop_after_iterations``, saving as configured; returns (stopped early, the first iteration's means)."""
     train_cfg, batch_size = run.cfg.train, run.cfg.ppo.batch_size
     start_iteration, remaining = learner.iteration, run.num_iterations - learner.iteration
-    stopped, first_iteration = False, None
+    first_iteration = None
     batches = rollouts(learner.env, learner.sampling, members * batch_size, remaining * members * batch_size,
                        curriculum_step(learner.env, learner.curriculum))
     tick = time.perf_counter()
@@ -435,20 +435,18 @@ def collect_and_update(learner, run: Run, progress: Progress, step, save, member
         means = step(data, collect_s)
         if first_iteration is None:
             first_iteration = {"iteration": learner.iteration, **means}
-        unfinished = learner.iteration < run.num_iterations
-        if learner.iteration % train_cfg.checkpoint_every == 0 and unfinished:
-            save(finished=False)
-        if unfinished:
+        if learner.iteration < run.num_iterations:  # the last iteration's save is the caller's
+            if learner.iteration % train_cfg.checkpoint_every == 0:
+                save(finished=False)
             stop_at_safe_point(learner.iteration, learner.collected, run.total_steps, save, progress)
-        if train_cfg.stop_after_iterations is not None and unfinished \
-                and learner.iteration - start_iteration >= train_cfg.stop_after_iterations:
-            log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue with: "
-                     "python -m inspection.train train.resume=%s", learner.iteration, train_cfg.stop_after_iterations,
-                     learner.collected, run.total_steps, runs.shown(run.run_dir))
-            stopped = True
-            break
+            if train_cfg.stop_after_iterations is not None \
+                    and learner.iteration - start_iteration >= train_cfg.stop_after_iterations:
+                log.info("stopped after iteration %d (train.stop_after_iterations=%d) at %d of %d steps; continue "
+                         "with: python -m inspection.train train.resume=%s", learner.iteration,
+                         train_cfg.stop_after_iterations, learner.collected, run.total_steps, runs.shown(run.run_dir))
+                return True, first_iteration
         tick = time.perf_counter()
-    return stopped, first_iteration
+    return False, first_iteration
 
 
 # -------------------------------------------------------------------- train
@@ -536,10 +534,11 @@ def launch(cfg: DictConfig, run, check=validate, load=load_checkpoint, name: str
             cfg = check(cfg)
             if run_dir.resolve() != output_dir.resolve():
                 hold.enter_context(runs.lock_run(run_dir))
-            if checkpoint is None and (run_dir / "checkpoints" / name).exists():
-                raise ConfigError(f"{runs.shown(run_dir)!r} holds a run (checkpoints/{name}): go on with it with "
-                                  f"train.resume={runs.shown(run_dir)}, or give this run another folder")
-            if checkpoint is not None:
+            if checkpoint is None:
+                if (run_dir / "checkpoints" / name).exists():
+                    raise ConfigError(f"{runs.shown(run_dir)!r} holds a run (checkpoints/{name}): go on with it with "
+                                      f"train.resume={runs.shown(run_dir)}, or give this run another folder")
+            else:
                 checkpoint = load(checkpoint["path"])  # as the last writer left it
                 if cfg.train.resume == AUTO_RESUME and checkpoint["finished"] \
                         and checkpoint["collected_steps"] >= cfg.train.total_steps:

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 from torchrl.envs import Compose, DoubleToFloat
 
-from inspection.task import OBS_VARIANTS, SUN_ANGLE_OBS, check_choice, observation_scale  # noqa: F401 (re-export)
+from inspection.task import OBSERVATIONS, SUN_ANGLE_OBS, check_choice, observation_scale  # noqa: F401 (re-export)
 
 
 def observation_norm(obs: str = "all", sun_angle_obs: str = "wrapped", group: str | None = None) -> Compose:
     """The env's (scaled, float64) ``observation`` and ``reward`` (under ``group`` in a team) cast to float32; the
     state keys stay float64."""
-    check_choice("obs", obs, OBS_VARIANTS)
+    check_choice("obs", obs, OBSERVATIONS)
     check_choice("sun_angle_obs", sun_angle_obs, SUN_ANGLE_OBS)
     keys = ["observation", "reward"]
     return Compose(DoubleToFloat(in_keys=[(group, k) for k in keys] if group else keys))

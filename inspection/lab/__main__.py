@@ -30,10 +30,9 @@ from inspection.progress import Progress
 from inspection.results import write_results
 from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.rta.transform import resolved_settings
+from inspection.selection import SELECTED
 
 log = logging.getLogger(__name__)
-
-POLICY_NAMES = ("baseline_none", "best_none", "baseline_all", "best_all")
 
 
 def _resolve(path: str | Path) -> Path:
@@ -61,8 +60,8 @@ def _selected_entry(selected: Path, name: str) -> str | None:
 def policy_location(cfg: DictConfig) -> tuple[str, Path]:
     """(name, path) of the run's NNC: ``policy_path``, else the selected.yaml entry, else ``policies``."""
     name = cfg.experiment.policy
-    if name not in POLICY_NAMES:
-        raise ValueError(f"experiment.policy must be one of {list(POLICY_NAMES)} for an NNC, got {name!r}")
+    if name not in SELECTED:
+        raise ValueError(f"experiment.policy must be one of {list(SELECTED)} for an NNC, got {name!r}")
     if cfg.policy_path:
         return name, _resolve(cfg.policy_path)
     if cfg.selected:
@@ -81,7 +80,7 @@ def make_controller(cfg: DictConfig):
     if kind == "lqr":
         return emulator.lqr_controller(), "wrapped"
     if kind != "nnc":
-        raise ValueError(f"experiment.controller must be one of {list(emulator.CONTROLLERS)}, got {kind!r}")
+        raise ValueError(f"experiment.controller must be one of {list(lab_schema.CONTROLLERS)}, got {kind!r}")
     from inspection.checkpoint import load_policy
 
     name, path = policy_location(cfg)
@@ -163,8 +162,8 @@ def run_one(cfg: DictConfig, experiment: dict, controller, sun_angle_obs: str, l
         with ticks_shown(cfg, f"experiment {experiment['id']} {loop} loop without the filter") as progress:
             comparison = emulator.run({**experiment, "rta_settings": ["off"]}, controller, loop,
                                       recording=directory / "recording_without_rta.npz", progress=progress, **common)
-        summary["without_rta"] = {k: emulator.summarize(comparison)[k]
-                                  for k in ("min_distance_m", "collided", "points_inspected", "delta_v")}
+        without = emulator.summarize(comparison)
+        summary["without_rta"] = {k: without[k] for k in ("min_distance_m", "collided", "points_inspected", "delta_v")}
     if cfg.figures:
         paths = figures.all_figures(rec, directory, without_rta=comparison)
         summary["figures"] = [p.name for p in paths]

@@ -24,14 +24,13 @@ from inspection.lab.frames import LabScale
 from inspection.lab.estimator import EstimatorParams, StateEstimator, controller_prefix, filter_prefix
 from inspection.lab.lab_rta import LabRTAParams
 from inspection.lab.loop import LabLoop
+from inspection.lab.schema import LOOPS
 from inspection.lab.setup import LabSetup
 from inspection.rta.cbf import COLLISION_RADIUS
 from inspection.rta.transform import SafetyFilter
 from inspection.rollout import paper_reward
 from inspection.task import pair_distances
 
-LOOPS = ("open", "closed")
-CONTROLLERS = ("nnc", "lqr")
 F64 = torch.float64
 
 # name: (shape after the tick axis, dtype); per tick k, at its start unless "after the tick".

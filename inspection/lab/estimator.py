@@ -22,13 +22,15 @@ from torchrl.envs.transforms import Transform
 
 from inspection.task import observation_entries
 from inspection.lab.frames import LabScale
-from inspection.lab.loop import substitute_state
+from inspection.lab.loop import GroupKeys, substitute_state
 from inspection.lab.mocap import MocapParams
 from inspection.lab.quadrotor import QuadrotorParams
 
 F64 = torch.float64
 FILTER_READS = ("estimate", "smoothed")
-ESTIMATE_KEYS = ("estimated_position", "estimated_velocity", "estimate_std", "smoothed_position", "smoothed_velocity")
+# key: its last dimension (float64)
+ESTIMATE_SIZES = {"estimated_position": 3, "estimated_velocity": 3, "estimate_std": 2, "smoothed_position": 3,
+                  "smoothed_velocity": 3}
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,14 @@ class EstimatorParams:
         if self.jerk_density is not None:
             return float(self.jerk_density)
         return self.jerk_factor * 2.0 * quad.gust_std**2 / quad.gust_time_constant
+
+    def filters(self, mocap: MocapParams, dt: float, quad: QuadrotorParams) -> tuple["MocapKalman", ...]:
+        """The filter's :class:`MocapKalman` (q: :meth:`density`), then, unless ``controller_jerk_scale`` is None,
+        the controller's smoother (q scaled by it); ``dt`` lab s per tick."""
+        q = self.density(quad)
+        densities = [q] if self.controller_jerk_scale is None else [q, q * self.controller_jerk_scale]
+        return tuple(MocapKalman(mocap, dt, density, self.initial_velocity_std, self.initial_acceleration_std)
+                     for density in densities)
 
 
 def filter_prefix(params: "EstimatorParams | None") -> str:
@@ -134,7 +144,7 @@ class MocapKalman:
         return self.estimate()
 
 
-class StateEstimator(Transform):
+class StateEstimator(GroupKeys, Transform):
     """Transform after ``LabLoop``: writes ``estimated_*`` and ``smoothed_*`` position, velocity [B, 3]
     space m, m/s and ``estimate_std`` [B, 2] (1σ of position, velocity). ``closed``: the smoothed estimate goes into
     the observation; ``group``: a team's agent group ([B, M, ...])."""
@@ -142,18 +152,12 @@ class StateEstimator(Transform):
     def __init__(self, scale: LabScale, mocap: MocapParams, quad: QuadrotorParams,
                  params: EstimatorParams = EstimatorParams(), obs: str = "none", closed: bool = False,
                  group: str | None = None):
-        super().__init__(in_keys=[], out_keys=list(ESTIMATE_KEYS) if group is None
-                         else [(group, key) for key in ESTIMATE_KEYS])
+        super().__init__(in_keys=[], out_keys=list(ESTIMATE_SIZES) if group is None
+                         else [(group, key) for key in ESTIMATE_SIZES])
         self.scale, self.closed, self.group = scale, bool(closed), group
-        self.kalman = MocapKalman(mocap, scale.lab_dt, params.density(quad), params.initial_velocity_std,
-                                  params.initial_acceleration_std)
-        self.smoother = None if params.controller_jerk_scale is None else MocapKalman(
-            mocap, scale.lab_dt, params.density(quad) * params.controller_jerk_scale, params.initial_velocity_std,
-            params.initial_acceleration_std)
+        self.kalman, *smoother = params.filters(mocap, scale.lab_dt, quad)
+        self.smoother = smoother[0] if smoother else None
         self._entries = observation_entries(obs)
-
-    def _key(self, key: str):
-        return key if self.group is None else (self.group, key)
 
     def _run(self, kalman: MocapKalman, measured: torch.Tensor, reset: bool):
         if reset:
@@ -192,7 +196,6 @@ class StateEstimator(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         spec = observation_spec if self.group is None else observation_spec[self.group]
         B, dev = spec.shape, observation_spec.device
-        for key, size in (("estimated_position", 3), ("estimated_velocity", 3), ("estimate_std", 2),
-                          ("smoothed_position", 3), ("smoothed_velocity", 3)):
+        for key, size in ESTIMATE_SIZES.items():
             spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
         return observation_spec

@@ -27,9 +27,7 @@ def _title(rec: Mapping) -> str:
 
 def _chief(ax, radius: float = CHIEF_RADIUS, three_d: bool = False):
     if three_d:
-        u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
-        ax.plot_wireframe(radius * np.cos(u) * np.sin(v), radius * np.sin(u) * np.sin(v), radius * np.cos(v),
-                          color="grey", lw=0.3)
+        ax.plot_wireframe(*plots.sphere(radius), color="grey", lw=0.3)
     else:
         ax.add_patch(Circle((0, 0), radius, color="grey", alpha=0.4))
 

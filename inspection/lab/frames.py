@@ -29,9 +29,8 @@ class LabScale:
     rate_hz: float = LAB_RATE_HZ  # ticks per lab s (> 0)
 
     def __post_init__(self):
-        object.__setattr__(self, "position_scale", _positive("position_scale", self.position_scale))
-        object.__setattr__(self, "time_scale", _positive("time_scale", self.time_scale))
-        object.__setattr__(self, "rate_hz", _positive("rate_hz", self.rate_hz))
+        for name in ("position_scale", "time_scale", "rate_hz"):
+            object.__setattr__(self, name, _positive(name, getattr(self, name)))
         origin = tuple(float(o) for o in self.origin)
         if len(origin) != 3 or not all(math.isfinite(o) for o in origin):
             raise ValueError(f"origin must be 3 finite numbers (lab m), got {self.origin!r}")

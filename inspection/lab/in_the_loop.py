@@ -21,19 +21,18 @@ from torchrl.envs.transforms import Transform
 
 from inspection import dynamics
 from inspection.constants import GROUP
-from inspection.task import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab import quadrotor
 from inspection.lab.estimator import EstimatorParams, MocapKalman
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA
-from inspection.lab.loop import lab_reference, lab_tick, substitute_state
+from inspection.lab.loop import GroupKeys, entries_by_size, lab_reference, lab_tick, measured_spec, substitute_own_state
 from inspection.lab.mocap import MotionCapture
 from inspection.lab.setup import LabSetup
 
 F64 = torch.float64
 
 
-class LabInTheLoop(Transform):
+class LabInTheLoop(GroupKeys, Transform):
     """The module's transform. ``lab``: the ``lab`` group's constants; ``env_dt``: the env's step in space s
     (None: the base env's), whole ticks; ``observation_key``: gets the controller's state (None: keys only);
     ``lab_rta``: off by default; ``seed`` None: nondeterministic."""
@@ -52,7 +51,7 @@ class LabInTheLoop(Transform):
         self.env_dt = None if env_dt is None else float(env_dt)
         self._lab_rta_on, self.lab_rta = bool(lab_rta), None  # LabRTA, built at the first reset (a team's or not)
         self.observation_key = observation_key
-        self._entries = {observation_size(v): observation_entries(v) for v in OBSERVATIONS}
+        self._entries = entries_by_size()
         self.generator = torch.Generator()
         self.generator.manual_seed(torch.seed() % 2**63 if seed is None else int(seed))
         self.A, self.B = dynamics.cw_matrices()
@@ -61,9 +60,6 @@ class LabInTheLoop(Transform):
         self.filters = None  # (the filter's Kalman, the controller's) with the estimator
         self._estimates = None  # per filter: (position, velocity, std) of the step's last tick, lab units
         self.group, self._shape = None, None  # GROUP on a team env; the deputies' batch shape, [B] or [B, M]
-
-    def _key(self, name: str):
-        return name if self.group is None else (self.group, name)
 
     def _flat(self, tensordict: TensorDictBase, name: str) -> torch.Tensor:
         """``name`` [B, n] or [B, M, n] -> float64 [B·M, n]."""
@@ -92,15 +88,10 @@ class LabInTheLoop(Transform):
         return self._propagation
 
     def _new_filters(self, measured: torch.Tensor) -> tuple[MocapKalman, ...]:
-        q = self.params.density(self.lab.quadrotor)
-        scales = [1.0] + ([self.params.controller_jerk_scale] if self.params.controller_jerk_scale else [])
-        filters = []
-        for s in scales:
-            kalman = MocapKalman(self.lab.mocap, self.scale.lab_dt, q * s, self.params.initial_velocity_std,
-                                 self.params.initial_acceleration_std)
+        filters = self.params.filters(self.lab.mocap, self.scale.lab_dt, self.lab.quadrotor)
+        for kalman in filters:
             kalman.reset(measured)
-            filters.append(kalman)
-        return tuple(filters)
+        return filters
 
     def _start(self, start_lab: torch.Tensor, mask: torch.Tensor | None) -> None:
         """(Re)start vehicles where ``mask`` [B] (None: all), hovering at ``start_lab`` [B, 6]."""
@@ -151,10 +142,8 @@ class LabInTheLoop(Transform):
         out.set(self._key("measured_position"), filtered[:, :3].reshape(*shape, 3))
         out.set(self._key("measured_velocity"), filtered[:, 3:].reshape(*shape, 3))
         if self.observation_key is not None:
-            key = self._key(self.observation_key)
-            teammates = 6 * (shape[-1] - 1) if self.group is not None else 0  # deputy i's own vector comes first
-            entries = self._entries.get(out[key].shape[-1] - teammates, {})
-            substitute_state(out, entries, controller.reshape(*shape, 6), key)
+            substitute_own_state(out, self._entries, controller.reshape(*shape, 6), self._key(self.observation_key),
+                                 self.group is not None)
         return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -194,15 +183,8 @@ class LabInTheLoop(Transform):
         raise RuntimeError("LabInTheLoop flies the lab under env steps: use it in a TransformedEnv, not on a tensordict")
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        team = GROUP in observation_spec.keys()
-        spec = observation_spec[GROUP] if team else observation_spec
-        reference = spec["position"]
-        for key in ("measured_position", "measured_velocity"):
-            spec[key] = Unbounded(shape=reference.shape, dtype=F64, device=reference.device)
+        spec = measured_spec(self, observation_spec)
         if self.estimator:
-            shape = (*reference.shape[:-1], 2)
-            spec["estimate_std"] = Unbounded(shape=shape, dtype=F64, device=reference.device)
-        if team:  # the keys torchrl checks a step's output against
-            self.in_keys = [(GROUP, "position"), (GROUP, "velocity")]
-            self.out_keys = [(GROUP, k if isinstance(k, str) else k[-1]) for k in self.out_keys]
+            reference = spec["position"]
+            spec["estimate_std"] = Unbounded(shape=(*reference.shape[:-1], 2), dtype=F64, device=reference.device)
         return observation_spec

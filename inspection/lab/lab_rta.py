@@ -119,12 +119,13 @@ def acceleration_bounds(position: torch.Tensor, velocity: torch.Tensor,
 
 
 def lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, acceleration: torch.Tensor,
-                   params: LabRTAParams = LabRTAParams()) -> dict[str, torch.Tensor]:
+                   params: LabRTAParams = LabRTAParams(), bounds: dict | None = None) -> dict[str, torch.Tensor]:
     """Desired acceleration [..., 3] m/s² at position, velocity [..., 3] -> ``acceleration`` [..., 3],
-    ``intervened``, ``infeasible`` [...] bool, ``h`` [..., 6]."""
+    ``intervened``, ``infeasible`` [...] bool, ``h`` [..., 6]. ``bounds``: :func:`acceleration_bounds` of the
+    float64 position and velocity where the caller has them (None: computed here)."""
     position, velocity = position.to(torch.float64), velocity.to(torch.float64)
     desired = acceleration.to(torch.float64)
-    bounds = acceleration_bounds(position, velocity, params)
+    bounds = acceleration_bounds(position, velocity, params) if bounds is None else bounds
     lower, upper, bottom, top, h = (bounds[k] for k in ("lower", "upper", "bottom", "top", "h"))
     a_max = torch.tensor(params.max_acceleration, dtype=position.dtype, device=position.device)
     infeasible_axis = bottom > top
@@ -175,20 +176,20 @@ def team_lab_rta_filter(position: torch.Tensor, velocity: torch.Tensor, accelera
         normal, need = n[..., j, :], bound[..., j]  # vehicle i's row for its pair with j (i = j: no row)
         shortfall = (need - (normal * command).sum(-1)).clamp_min(0.0)
         command = command + shortfall.unsqueeze(-1) * normal
-    out = lab_rta_filter(position, velocity, command, walls)  # the sequential projection, then the walls
-    joint, solved = _joint_projection(position, velocity, desired, n, bound, walls)
+    bounds = acceleration_bounds(position, velocity, walls)
+    out = lab_rta_filter(position, velocity, command, walls, bounds)  # the sequential projection, then the walls
+    joint, solved = _joint_projection(position, desired, n, bound, bounds)
     out["acceleration"] = torch.where(solved.unsqueeze(-1), joint, out["acceleration"])
     if position.shape[-2] > 1:
-        team, solved = _team_projection(position, velocity, desired, n, bound, walls)
+        team, solved = _team_projection(position, desired, n, bound, bounds)
         out["acceleration"] = torch.where(solved[..., None, None], team, out["acceleration"])
     out["intervened"] = (out["acceleration"] - desired).norm(dim=-1) > walls.intervention_tol
     out["h_pair"] = h_pair
     return out
 
 
-def _joint_projection(position, velocity, desired, n, bound, walls):
-    """A 3-variable QP per vehicle on its pair rows and wall bounds: (acceleration, solved [..., M])."""
-    bounds = acceleration_bounds(position, velocity, walls)
+def _joint_projection(position, desired, n, bound, bounds):
+    """A 3-variable QP per vehicle on its pair rows and wall ``bounds``: (acceleration, solved [..., M])."""
     bottom, top = bounds["bottom"], bounds["top"]
     M = position.shape[-2]
     eye = torch.eye(M, dtype=torch.bool, device=position.device)
@@ -201,10 +202,9 @@ def _joint_projection(position, velocity, desired, n, bound, walls):
     return u.reshape(shape), solved
 
 
-def _team_projection(position, velocity, desired, n, bound, walls):
-    """min Σ_i ‖a_i − a_des,i‖² s.t. n_ij·(a_i − a_j) ≥ 2 bound_ij and wall bounds, KKT-certified:
+def _team_projection(position, desired, n, bound, bounds):
+    """min Σ_i ‖a_i − a_des,i‖² s.t. n_ij·(a_i − a_j) ≥ 2 bound_ij and the wall ``bounds``, KKT-certified:
     (acceleration [..., M, 3], solved [...])."""
-    bounds = acceleration_bounds(position, velocity, walls)
     M = position.shape[-2]
     lead = position.shape[:-2]
     first, second = torch.triu_indices(M, M, 1, device=position.device)

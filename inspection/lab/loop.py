@@ -18,16 +18,19 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from inspection import dynamics
-from inspection.task import observation_entries
+from inspection.constants import GROUP
+from inspection.task import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab import quadrotor
 from inspection.lab.frames import LabScale
 from inspection.lab.lab_rta import LabRTA
 from inspection.lab.mocap import MotionCapture
 
 F64 = torch.float64
-STATE_KEYS = ("measured_position", "measured_velocity", "sensed_lab", "quadrotor_lab")
-TRANSITION_KEYS = ("lab_reference", "lab_acceleration_desired", "lab_acceleration", "lab_rta_intervened",
-                   "lab_rta_infeasible")
+# key: its last dimension, float64 (the lab RTA's flags: bool); the state for the next tick, then the transition's
+STATE_SIZES = {"measured_position": 3, "measured_velocity": 3, "sensed_lab": 6, "quadrotor_lab": 6}
+TRANSITION_SIZES = {"lab_reference": 6, "lab_acceleration_desired": 3, "lab_acceleration": 3, "lab_rta_intervened": 1,
+                    "lab_rta_infeasible": 1}
+FLAGS = ("lab_rta_intervened", "lab_rta_infeasible")
 
 
 def lab_reference(state: torch.Tensor, thrust: torch.Tensor, scale: LabScale, A: torch.Tensor,
@@ -74,13 +77,50 @@ def substitute_state(out: TensorDictBase, entries: dict, state: torch.Tensor, ke
     out.set(key, observation)
 
 
-class LabLoop(Transform):
+def entries_by_size() -> dict[int, dict]:
+    """Every observation variant's :func:`inspection.task.observation_entries`, by its vector's length."""
+    entries = {}
+    for variant in OBSERVATIONS:
+        entries.setdefault(observation_size(variant), observation_entries(variant))
+    return entries
+
+
+def substitute_own_state(out: TensorDictBase, entries: dict, state: torch.Tensor, key, team: bool) -> None:
+    """:func:`substitute_state` with the ``entries`` (:func:`entries_by_size`'s) of the variant the observation's
+    length names (none: it stays); a team's ``state`` [B, M, 6] goes only into each deputy's own entries (its own
+    vector comes first, then 6 per teammate)."""
+    teammates = 6 * (state.shape[-2] - 1) if team else 0
+    substitute_state(out, entries.get(out[key].shape[-1] - teammates, {}), state, key)
+
+
+def measured_spec(transform: Transform, observation_spec: Composite) -> Composite:
+    """Float64 ``measured_position``, ``measured_velocity`` shaped as ``position`` into ``observation_spec``
+    (a team's: under the group, and ``transform``'s keys moved there); returns the spec they went into."""
+    team = GROUP in observation_spec.keys()
+    spec = observation_spec[GROUP] if team else observation_spec
+    reference = spec["position"]
+    for key in ("measured_position", "measured_velocity"):
+        spec[key] = Unbounded(shape=reference.shape, dtype=F64, device=reference.device)
+    if team:  # the keys torchrl checks a step's output against
+        transform.in_keys = [(GROUP, "position"), (GROUP, "velocity")]
+        transform.out_keys = [(GROUP, k if isinstance(k, str) else k[-1]) for k in transform.out_keys]
+    return spec
+
+
+class GroupKeys:
+    """``self._key(name)``: ``name`` at the root, or under ``self.group`` (a team's agent group) unless None."""
+
+    def _key(self, key: str):
+        return key if self.group is None else (self.group, key)
+
+
+class LabLoop(GroupKeys, Transform):
     """The module's transform: ``lab`` a ``LabSetup``, ``generator`` the noise and gust stream, ``group`` a
     team's agent group (None: root keys)."""
 
     def __init__(self, scale: LabScale, lab, generator: torch.Generator, obs: str = "none", closed: bool = False,
                  group: str | None = None):
-        keys = STATE_KEYS + TRANSITION_KEYS
+        keys = (*STATE_SIZES, *TRANSITION_SIZES)
         super().__init__(in_keys=[], out_keys=list(keys) if group is None else [(group, k) for k in keys])
         self.group = group
         self.scale, self.lab, self.generator, self.closed = scale, lab, generator, bool(closed)
@@ -90,9 +130,6 @@ class LabLoop(Transform):
         self._entries = observation_entries(obs)
         self.vehicle = None
         self._sensed = None
-
-    def _key(self, key: str):
-        return key if self.group is None else (self.group, key)
 
     def _write_state(self, out: TensorDictBase) -> TensorDictBase:
         position, velocity = self._sensed
@@ -113,10 +150,8 @@ class LabLoop(Transform):
         self.mocap.reset(self.vehicle.position, self.vehicle.velocity)
         self._sensed = self.mocap.measure(self.vehicle.position, self.vehicle.velocity)
         shape = state.shape[:-1]  # [B] or [B, M]
-        for key, size in (("lab_reference", 6), ("lab_acceleration_desired", 3), ("lab_acceleration", 3)):
-            tensordict_reset.set(self._key(key), torch.zeros(*shape, size, dtype=F64))
-        for key in ("lab_rta_intervened", "lab_rta_infeasible"):
-            tensordict_reset.set(self._key(key), torch.zeros(*shape, 1, dtype=torch.bool))
+        for key, size in TRANSITION_SIZES.items():
+            tensordict_reset.set(self._key(key), torch.zeros(*shape, size, dtype=torch.bool if key in FLAGS else F64))
         return self._write_state(tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -136,9 +171,9 @@ class LabLoop(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         spec = observation_spec if self.group is None else observation_spec[self.group]
         B, dev = spec.shape, observation_spec.device
-        for key, size in (("measured_position", 3), ("measured_velocity", 3), ("sensed_lab", 6), ("quadrotor_lab", 6),
-                          ("lab_reference", 6), ("lab_acceleration_desired", 3), ("lab_acceleration", 3)):
-            spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
-        for key in ("lab_rta_intervened", "lab_rta_infeasible"):
-            spec[key] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
+        for key, size in {**STATE_SIZES, **TRANSITION_SIZES}.items():
+            if key in FLAGS:
+                spec[key] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
+            else:
+                spec[key] = Unbounded(shape=(*B, size), dtype=F64, device=dev)
         return observation_spec

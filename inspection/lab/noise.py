@@ -18,13 +18,12 @@ import math
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
 from inspection.constants import GROUP
-from inspection.task import OBSERVATIONS, observation_entries, observation_size
 from inspection.lab.frames import LAB_RATE_HZ, LabScale
-from inspection.lab.loop import substitute_state
+from inspection.lab.loop import entries_by_size, measured_spec, substitute_own_state
 from inspection.lab.mocap import MocapParams
 
 
@@ -47,9 +46,7 @@ class LabNoise(Transform):
         self.tracking_position_std = float(tracking_position_std)
         self.tracking_velocity_std = float(tracking_velocity_std)
         self.observation_key = observation_key
-        self._entries = {}
-        for variant in OBSERVATIONS:
-            self._entries.setdefault(observation_size(variant), observation_entries(variant))
+        self._entries = entries_by_size()
         self.generator = torch.Generator()
         self.generator.manual_seed(torch.seed() % 2**63 if seed is None else int(seed))
 
@@ -76,9 +73,8 @@ class LabNoise(Transform):
         next_tensordict.set(key("measured_position"), position)
         next_tensordict.set(key("measured_velocity"), velocity)
         if self.observation_key is not None:
-            teammates = 6 * (position.shape[-2] - 1) if team else 0  # deputy i's own vector comes first
-            entries = self._entries.get(next_tensordict[key(self.observation_key)].shape[-1] - teammates, {})
-            substitute_state(next_tensordict, entries, torch.cat([position, velocity], -1), key(self.observation_key))
+            substitute_own_state(next_tensordict, self._entries, torch.cat([position, velocity], -1),
+                                 key(self.observation_key), team)
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -88,12 +84,5 @@ class LabNoise(Transform):
         return self._call(tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        team = GROUP in observation_spec.keys()
-        spec = observation_spec[GROUP] if team else observation_spec
-        reference = spec["position"]
-        for key in ("measured_position", "measured_velocity"):
-            spec[key] = Unbounded(shape=reference.shape, dtype=torch.float64, device=reference.device)
-        if team:  # the keys torchrl checks a step's output against
-            self.in_keys = [(GROUP, "position"), (GROUP, "velocity")]
-            self.out_keys = [(GROUP, "measured_position"), (GROUP, "measured_velocity")]
+        measured_spec(self, observation_spec)
         return observation_spec

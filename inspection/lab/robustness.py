@@ -121,6 +121,7 @@ def distance_figure(duration: float, robust_margin: float, seed: int) -> Figure:
 
 def _thrust_panels(number: int, panels: list[tuple[str, str, str | Path | None]], duration: float,
                    seed: int) -> Figure:
+    """Experiment ``number``'s closed-loop thrust, a panel per (label, setting, NNC checkpoint or None)."""
     config = emulator.experiment_config(number)
     figure = Figure(figsize=(10, 2.5 * len(panels) + 0.5))
     axes = figure.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
@@ -137,22 +138,6 @@ def _thrust_panels(number: int, panels: list[tuple[str, str, str | Path | None]]
     axes[-1].set_xlabel("space time (s)")
     figure.tight_layout()
     return figure
-
-
-def thrust_figure(duration: float, seed: int, number: int = 1,
-                  settings: tuple[str, ...] = ("closed (the paper's)", "closed + estimator")) -> Figure:
-    """An experiment's closed-loop NNC thrust, a panel per setting."""
-    return _thrust_panels(number, [(setting, setting, None) for setting in settings], duration, seed)
-
-
-EXPERIMENT_3_SETTINGS = ("closed (the paper's)", "closed + estimator", "closed + estimator, filter on smoothed + discrete")
-
-
-def nnc_thrust_figure(nncs: dict[str, str | Path | None], number: int, duration: float, seed: int) -> Figure:
-    """An experiment's closed-loop thrust with the estimator, a panel per NNC."""
-    setting = "closed + estimator"
-    return _thrust_panels(number, [(f"{setting}, NNC {name}", setting, path) for name, path in nncs.items()],
-                          duration, seed)
 
 
 def markdown(result: dict) -> str:
@@ -224,11 +209,15 @@ def main(argv: list[str] | None = None) -> Path:
     atomic_text(out / "robustness.json", json.dumps(result, indent=2) + "\n")
     if nncs is None:
         plots.save(distance_figure(args.duration, args.robust_margin, args.seed), out / "distance_experiment_2")
-        plots.save(thrust_figure(args.duration, args.seed), out / "thrust_experiment_1")
-        plots.save(thrust_figure(args.duration, args.seed, 3, EXPERIMENT_3_SETTINGS), out / "thrust_experiment_3")
+        closed = ("closed (the paper's)", "closed + estimator")  # a panel per setting, the NNC of policies/
+        for number, settings in ((1, closed), (3, (*closed, "closed + estimator, filter on smoothed + discrete"))):
+            plots.save(_thrust_panels(number, [(s, s, None) for s in settings], args.duration, args.seed),
+                       out / f"thrust_experiment_{number}")
     else:
+        setting = "closed + estimator"  # a panel per NNC
+        panels = [(f"{setting}, NNC {name}", setting, path) for name, path in nncs.items()]
         for number in (3, 1):
-            plots.save(nnc_thrust_figure(nncs, number, args.duration, args.seed), out / f"thrust_experiment_{number}")
+            plots.save(_thrust_panels(number, panels, args.duration, args.seed), out / f"thrust_experiment_{number}")
     atomic_text(out / "robustness.md", markdown(result))
     print(f"wrote {out / 'robustness.md'}")
     return out / "robustness.md"

@@ -23,9 +23,10 @@ from inspection.schema import register as schema_register
 
 EXPERIMENTS = (1, 2, 3, 4, 5, 6)
 LOOPS = ("open", "closed")
+CONTROLLERS = ("nnc", "lqr")
 Loop = choices("Loop", LOOPS, module=__name__)
 LoopSetting = choices("LoopSetting", (*LOOPS, "paper"), module=__name__)  # paper: the loops the paper ran
-Controller = choices("Controller", ("nnc", "lqr"), module=__name__)
+Controller = choices("Controller", CONTROLLERS, module=__name__)
 
 
 def mirror(params: type, extra: tuple = ()) -> type:
@@ -70,8 +71,8 @@ def _built(build, key: str | None) -> list[str]:
 def _lab_problems(node, prefix: str) -> list[str]:
     """The lab group's values through its dataclasses, problems named by key."""
     lab = OmegaConf.to_container(node.lab, resolve=True)
-    parts = {f.name: hint for f, hint in ((f, typing.get_type_hints(LabSetup)[f.name]) for f in dataclasses.fields(LabSetup))
-             if dataclasses.is_dataclass(hint)}
+    hints = typing.get_type_hints(LabSetup)
+    parts = {f.name: hints[f.name] for f in dataclasses.fields(LabSetup) if dataclasses.is_dataclass(hints[f.name])}
     problems = [p for name, params in parts.items()
                 for p in _built(lambda: params(**{k: tuple(v) if isinstance(v, list) else v for k, v in lab[name].items()}),
                                 f"{prefix}lab.{name}")]

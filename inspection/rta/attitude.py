@@ -70,25 +70,19 @@ def torque_rows(q: torch.Tensor, rate: torch.Tensor, sun_angle: torch.Tensor,
     return torch.cat([G_rate, G_sun], -2), torch.cat([b_rate, b_sun], -1), torch.cat([h_rate, h_sun], -1)
 
 
-def body_thrust_rows(G: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Rows G [N, K, 3] on the Hill thrust as rows on the body thrust, G R(q) (u_hill = R(q) u_body)."""
-    return G @ attitude.rotation_matrix(q)
-
-
 def thrust_rows(state: torch.Tensor, q: torch.Tensor, A: torch.Tensor, B: torch.Tensor,
                 cbfs=CBFParams()) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """§6's rows (``constraint_rows`` of ``cbfs`` at the state [N, 6]) on the body thrust: (G [N, K, 3],
-    b [N, K], h [N, K])."""
+    b [N, K], h [N, K]); G is the Hill thrust's rows times R(q) (u_hill = R(q) u_body)."""
     G, b, h = constraint_rows(state, A, B, cbfs)
-    return body_thrust_rows(G, q), b, h
+    return G @ attitude.rotation_matrix(q), b, h
 
 
-def start_attitudes(sun_angle: torch.Tensor, generator: torch.Generator, shape: tuple[int, ...] | None = None,
-                    cone: float = AttitudeParams.keep_out + SUN_MARGIN) -> torch.Tensor:
-    """The sixdof task's starts: unit quaternions [*shape, 4] (default [n]; a team's [n, M]), uniform
-    on SO(3) less the attitudes whose boresight lies within ``cone`` rad of the Sun at ``sun_angle`` [n, 1] (redrawn),
-    so the Sun row holds from the first step."""
-    shape = tuple(shape) if shape is not None else (sun_angle.shape[0],)
+def start_attitudes(sun_angle: torch.Tensor, generator: torch.Generator, shape: tuple[int, ...]) -> torch.Tensor:
+    """The sixdof task's starts: unit quaternions [*shape, 4] ([n], a team's [n, M]), uniform on SO(3) less the
+    attitudes whose boresight lies within the keep-out cone plus ``SUN_MARGIN`` of the Sun at ``sun_angle`` [n, 1]
+    (redrawn), so the Sun row holds from the first step."""
+    cone = AttitudeParams.keep_out + SUN_MARGIN  # rad
     device = sun_angle.device
     sun = sun_vector(sun_angle).reshape(shape[0], *(1,) * (len(shape) - 1), 3)
     q = attitude.random_quaternion(shape, generator, device=device)

@@ -74,17 +74,16 @@ def check_tensor(value, name: str, shape: str, fits, expected: str) -> torch.Ten
     return value
 
 
-def check_state(state: torch.Tensor, name: str = "state") -> torch.Tensor:
-    """``state`` unchanged if a finite float64 tensor [N, 6]; else a ValueError."""
-    return check_tensor(state, name, "[N, 6]", lambda s: s.dim() == 2 and s.shape[-1] == 6,
-                        "[N, 6] (x, y, z, vx, vy, vz)")
+def _signed_root(gap: torch.Tensor, a_max: float) -> torch.Tensor:
+    """sign(gap) sqrt(2 a_max |gap|), the root at least sqrt(_SQRT_FLOOR)."""
+    root = torch.sqrt((2.0 * a_max * gap.abs()).clamp_min(_SQRT_FLOOR))
+    return torch.where(gap >= 0, root, -root)
 
 
 def _signed_sqrt_term(gap: torch.Tensor, a_max: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """sign(gap) sqrt(2 a_max |gap|) and its derivative a_max / sqrt(2 a_max |gap|) (> 0)."""
-    root = torch.sqrt((2.0 * a_max * gap.abs()).clamp_min(_SQRT_FLOOR))
-    value = torch.where(gap >= 0, root, -root)
-    return value, a_max / root
+    """:func:`_signed_root` and its derivative a_max / sqrt(2 a_max |gap|) (> 0)."""
+    value = _signed_root(gap, a_max)
+    return value, a_max / value.abs()
 
 
 def _distance_and_radial_speed(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -341,12 +340,6 @@ def _alpha_terms(h: torch.Tensor, cbfs: tuple[CBF, ...]) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------- costs (docs/training.md, "Costs")
-def _signed_root(gap: torch.Tensor, a_max: float) -> torch.Tensor:
-    """:func:`_signed_sqrt_term`'s value alone."""
-    root = torch.sqrt((2.0 * a_max * gap.abs()).clamp_min(_SQRT_FLOOR))
-    return torch.where(gap >= 0, root, -root)
-
-
 def violations(state: torch.Tensor) -> torch.Tensor:
     """max(0, −h) [N, 6] of the paper's h1..h6 (default constants, no bias) at state [N, 6] (h1..h3 m/s,
     h4..h6 m²/s²): :func:`barriers`' values."""

@@ -11,8 +11,9 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from inspection.constants import check_choice
 from inspection.dynamics import MASS, MEAN_MOTION, ORBIT_PERIOD, U_MAX, cw_matrices, zoh_matrices
-from inspection.rta.cbf import (CBF, AxisSpeed, CBFParams, ChiefCollision, KeepIn, check_state, check_tensor,
+from inspection.rta.cbf import (CBF, AxisSpeed, CBFParams, ChiefCollision, KeepIn, check_tensor,
                                 constraint_rows, paper_cbfs)
 from inspection.rta.least_violation import solve_min_violation
 from inspection.rta.qp import all_last, select_candidate, solve_qp_exact, solve_qp_qpth
@@ -92,6 +93,12 @@ def fall_back(u: torch.Tensor, infeasible: torch.Tensor, G: torch.Tensor, b: tor
         # a row no control can change (non-finite at this state) takes no part in the least violation
         b_fb = torch.where(impossible, torch.zeros_like(b), b)
         u = u.index_put((idx,), solve_min_violation(G[idx], b_fb[idx], u_des[idx], weights, u_max))
+    return zero_if_not_finite(u, infeasible)
+
+
+def zero_if_not_finite(u: torch.Tensor, infeasible: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The filters' last line of defence: (u [N, n], infeasible [N]) with each row of u that is not finite made
+    zero and flagged in ``infeasible`` (both as given where every row is finite)."""
     lost = ~torch.isfinite(u).all(-1)
     if bool(lost.any()):
         u = torch.where(lost[:, None], torch.zeros_like(u), u)
@@ -114,8 +121,7 @@ class InspectionRTA(nn.Module):
                  discrete_iters: int = 2, compile_solver: bool = False, constraints: tuple[CBF, ...] | None = None,
                  extra_constraints: tuple[CBF, ...] = ()):
         super().__init__()
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {list(SOLVERS)}, got {solver!r}")
+        check_choice("solver", solver, SOLVERS)
         if discrete_dt is not None and not 0 < discrete_dt <= ORBIT_PERIOD:
             raise ValueError(f"discrete_dt must be None or a hold of seconds in (0, {ORBIT_PERIOD:.0f}] (one orbit), "
                              f"got {discrete_dt!r}")
@@ -268,7 +274,8 @@ class InspectionRTA(nn.Module):
         """Filter ``u_des`` [N, 3] N at ``state`` [N, 6] (m, m/s): float64 tensors or numpy arrays."""
         state = torch.from_numpy(state) if isinstance(state, np.ndarray) else state
         u_des = torch.from_numpy(u_des) if isinstance(u_des, np.ndarray) else u_des
-        N = check_state(state).shape[0]
+        N = check_tensor(state, "state", "[N, 6]", lambda s: s.dim() == 2 and s.shape[-1] == 6,
+                         "[N, 6] (x, y, z, vx, vy, vz)").shape[0]
         check_tensor(u_des, "u_des", "[N, 3]", lambda u: u.dim() == 2 and u.shape[-1] == 3 and u.shape[0] == N,
                      f"[N, 3] with N = {N} (the state's)")
         if state.device != self.A.device:

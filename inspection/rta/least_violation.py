@@ -81,10 +81,7 @@ def _min_violation_local(G, b, u_des, weights, seen, u_max, penalty, rows=_LOCAL
     S = faces.repeat(patterns.shape[1], 1).expand(n, -1, -1)  # [n, C, 3]
     H, rhs = _piece_system(G, b, u_des, weights, P, S, u_max, penalty)
     u = _solve3(H, rhs)
-    inside = all_last(u.abs() <= u_max * (1 + 1e-12))
-    excess = (u @ G.transpose(1, 2) - b[:, None, :]).clamp_min(0.0)
-    obj = ((u - u_des[:, None, :]) ** 2).sum(-1) + penalty * (weights * excess**2).sum(-1)
-    best = torch.where(inside, obj, torch.full_like(obj, math.inf)).argmin(-1)
+    best = _least_violation_candidate(G, b, u_des, weights, u, u_max, penalty)
     take = lambda t: t.gather(1, best[:, None, None].expand(-1, 1, t.shape[-1]))[:, 0]  # noqa: E731
     P_best, S_best, u_best = take(P), take(S), take(u)
     certified = ok_rows & _piece_is_optimal(G, b, u_des, weights, P_best, S_best, u_best, u_max, penalty)
@@ -185,18 +182,25 @@ def min_violation_by_enumeration(G, b, u_des, weights, u_max: float = 1.0, penal
     dev, dt = G.device, G.dtype
     patterns = torch.tensor(list(itertools.product((0.0, 1.0), repeat=M)), dtype=dt, device=dev)  # [2^M, M]
     faces = torch.tensor(list(itertools.product((0, 1, -1), repeat=3)), dtype=dt, device=dev)  # [27, 3]
+    P = patterns.repeat_interleave(faces.shape[0], 0)  # [C, M]
+    S = faces.repeat(patterns.shape[0], 1)  # [C, 3]
     w = weights.to(dt)
     best = torch.empty(N, dtype=torch.long, device=dev)
     chunk = max(1, _MIN_VIOLATION_CHUNK * 64 // 2**M)
     for start in range(0, N, chunk):
         sl = slice(start, start + chunk)
-        u = _min_violation_candidates(G[sl], b[sl], u_des[sl], w, patterns, faces, u_max, penalty)  # [n, C, 3]
-        inside = all_last(u.abs() <= u_max * (1 + 1e-12))
-        excess = (u @ G[sl].transpose(1, 2) - b[sl, None, :]).clamp_min(0.0)
-        obj = ((u - u_des[sl, None, :]) ** 2).sum(-1) + penalty * (w * excess**2).sum(-1)
-        obj = torch.where(inside, obj, torch.full_like(obj, float("inf")))
-        best[sl] = obj.argmin(-1)
+        u = _solve3(*_piece_system(G[sl], b[sl], u_des[sl], w, P, S, u_max, penalty))  # [n, C, 3]
+        best[sl] = _least_violation_candidate(G[sl], b[sl], u_des[sl], w, u, u_max, penalty)
     return patterns[best // faces.shape[0]], faces[best % faces.shape[0]]
+
+
+def _least_violation_candidate(G, b, u_des, weights, u, u_max, penalty):
+    """[n] int64: the candidate of least f among the box-feasible ones of u [n, C, 3] (G [n, M, 3], b [n, M],
+    u_des [n, 3])."""
+    inside = all_last(u.abs() <= u_max * (1 + 1e-12))
+    excess = (u @ G.transpose(1, 2) - b[:, None, :]).clamp_min(0.0)
+    obj = ((u - u_des[:, None, :]) ** 2).sum(-1) + penalty * (weights * excess**2).sum(-1)
+    return torch.where(inside, obj, torch.full_like(obj, math.inf)).argmin(-1)
 
 
 def _piece_system(G, b, u_des, weights, P, S, u_max, penalty):
@@ -226,13 +230,6 @@ def _solve3(H: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
     c2 = torch.linalg.cross(h0, h1, dim=-1)
     det = (h0 * c0).sum(-1, keepdim=True)
     return (rhs[..., 0:1] * c0 + rhs[..., 1:2] * c1 + rhs[..., 2:3] * c2) / det
-
-
-def _min_violation_candidates(G, b, u_des, weights, patterns, faces, u_max, penalty):
-    P = patterns.repeat_interleave(faces.shape[0], 0)  # [C, M]
-    S = faces.repeat(patterns.shape[0], 1)  # [C, 3]
-    H, rhs = _piece_system(G, b, u_des, weights, P, S, u_max, penalty)
-    return _solve3(H, rhs)  # [N, C, 3]
 
 
 def _min_violation_piece(G, b, u_des, weights, P, S, u_max, penalty, search=False):

@@ -14,10 +14,10 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices, zoh_matrices
+from inspection.dynamics import MASS, MEAN_MOTION, U_MAX, cw_matrices
 from inspection.rta.cbf import COLLISION_RADIUS, CBFParams, DeputyCollision, constraint_rows
-from inspection.rta.filter import InspectionRTA, sane_rows
-from inspection.constants import MAX_DEPUTIES
+from inspection.rta.filter import InspectionRTA, sane_rows, zero_if_not_finite
+from inspection.constants import MAX_DEPUTIES, check_choice
 from inspection.rta.robust import worst_case_state
 from inspection.rta.least_violation import solve_min_violation_active_set
 from inspection.rta.qp import feasibility_tolerance, solve_qp_active_set
@@ -90,8 +90,7 @@ class TeamRTA(nn.Module):
                  pair_weight: float = PAIR_WEIGHT, max_iterations: int | None = None,
                  discrete_dt: float | None = None, discrete_iters: int = 2):
         super().__init__()
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
+        check_choice("mode", mode, MODES)
         if not pair_radius > 0:
             raise ValueError(f"pair_radius must be positive (m), got {pair_radius!r}")
         if not pair_weight > 0:
@@ -121,9 +120,6 @@ class TeamRTA(nn.Module):
             **options, constraints=six, discrete_dt=discrete_dt, discrete_iters=discrete_iters)
         self.discrete_dt = None if discrete_dt is None else self.discrete.discrete_dt
         if self.discrete is not None:
-            Phi, Gamma = zoh_matrices(self.discrete_dt, mean_motion, mass)
-            self.register_buffer("Phi", Phi, persistent=False)
-            self.register_buffer("Gamma", Gamma, persistent=False)
             self.pair_decay = math.exp(-self.pair.alpha_linear * self.discrete_dt)
 
     def extra_repr(self) -> str:
@@ -245,14 +241,12 @@ class TeamRTA(nn.Module):
         """The joint pair rows, each pair {i < j} once: C [N, P, 3M], d [N, P], ``impossible`` [N, P]
         (``sane_rows``)."""
         N, M, _ = states.shape
-        first, second = torch.triu_indices(M, M, 1, device=states.device)
+        first, _, rel, on = _pairs(states, others)
         P = first.numel()
-        # deputy ``first``'s row with ``second`` (its teammate slot second - 1) drifting: G = -g B on u_first
-        rel = states[:, first] - others[:, first, second - 1]  # [N, P, 6]
+        # deputy ``first``'s row with ``second`` drifting: G = -g B on u_first
         G, d, _ = constraint_rows(rel.reshape(N * P, 6), self.A, self.B, (self.relative_pair,))
         G, d, impossible = sane_rows(G.reshape(N, P, 3), d.reshape(N, P))
-        eye = torch.eye(M, dtype=states.dtype, device=states.device)
-        on = (eye[first] - eye[second])[None, :, :, None]  # [1, P, M, 1]: +1 on u_first, -1 on u_second
+        on = on[None, :, :, None]  # [1, P, M, 1]
         return (on * G[:, :, None, :]).reshape(N, P, 3 * M), d, impossible
 
     def _centralized(self, states: torch.Tensor, others: torch.Tensor, u_box: torch.Tensor):
@@ -324,23 +318,22 @@ class TeamRTA(nn.Module):
                 rest = lost[~certified]
                 fallback = self._decentralized if continuous else self._decentralized_discrete
                 u = u.index_put((rest,), fallback(states[rest], others[rest], u_box[rest])[0].reshape(-1, n))
-        # last line of defence, as InspectionRTA's: a non-finite answer becomes zero thrust, flagged
-        not_finite = ~torch.isfinite(u).all(-1)
-        u = torch.where(not_finite[:, None], torch.zeros_like(u), u)
-        return u.reshape(N, M, 3), failed | not_finite
+        u, failed = zero_if_not_finite(u, failed)
+        return u.reshape(N, M, 3), failed
 
     # --- discrete time ----------------------------------------------------------------------------------
     def _pair_step(self, rel: torch.Tensor, w_lin: torch.Tensor | None):
         """The two discrete rows ``coef . w <= rhs`` (coef [..., 2, 3], rhs [..., 2]) of pairs
         rel = x_i - x_j [..., 6] over one hold, on w = u_i - u_j linearized at w_lin [..., 3] (None: w = 0): the smooth
         barrier, then the hyperplane along Δp+(w_lin) (Δp where that is 0)."""
-        free = rel @ self.Phi.T
-        lin = free if w_lin is None else free + w_lin @ self.Gamma.T
+        Phi, Gamma = self.discrete.Phi, self.discrete.Gamma  # the ZOH of the hold, the discrete filter's
+        free = rel @ Phi.T
+        lin = free if w_lin is None else free + w_lin @ Gamma.T
         shape = rel.shape[:-1]
         g_now, _ = self.pair.smooth_value_and_gradient(rel.reshape(-1, 6))
         g_lin, dg_lin = self.pair.smooth_value_and_gradient(lin.reshape(-1, 6))
         g_now, g_lin, dg_lin = g_now.reshape(shape), g_lin.reshape(shape), dg_lin.reshape(*shape, 6)
-        slope = dg_lin @ self.Gamma  # [..., 3]: d g(rel+) / d w
+        slope = dg_lin @ Gamma  # [..., 3]: d g(rel+) / d w
         offset = 0.0 if w_lin is None else (slope * w_lin).sum(-1)
         smooth_rhs = g_lin - offset - self.pair_decay * g_now
         p_lin = lin[..., :3]
@@ -350,7 +343,7 @@ class TeamRTA(nn.Module):
                             p_now / torch.linalg.vector_norm(p_now, dim=-1, keepdim=True).clamp_min(1e-9))
         # 0.1 mm of margin, as InspectionRTA's chief row: the env may round the action to float32
         plane_rhs = (p_hat * free[..., :3]).sum(-1) - self.pair.collision_radius - 1e-4
-        coef = torch.stack([-slope, -(p_hat @ self.Gamma[:3])], -2)
+        coef = torch.stack([-slope, -(p_hat @ Gamma[:3])], -2)
         return coef, torch.stack([smooth_rhs, plane_rhs], -1)
 
     def _decentralized_discrete(self, states: torch.Tensor, others: torch.Tensor | None, u_box: torch.Tensor):
@@ -394,8 +387,7 @@ class TeamRTA(nn.Module):
                 u_own, _, _ = self.discrete.solve(G[rest, :own], b[rest, :own], target[rest], continuous=False)
                 u_fb = u_fb.index_put(((~ok).nonzero()[:, 0],), u_own)
             u = u.index_put((idx,), u_fb)
-        lost = ~torch.isfinite(u).all(-1)
-        return torch.where(lost[:, None], torch.zeros_like(u), u), failed | lost
+        return zero_if_not_finite(u, failed)
 
     def _centralized_discrete(self, states: torch.Tensor, others: torch.Tensor, u_box: torch.Tensor):
         """(action [N, M, 3], infeasible [N], h [N, M, 6]): the sequential joint QP of the
@@ -403,10 +395,8 @@ class TeamRTA(nn.Module):
         N, M, _ = states.shape
         f = self.discrete
         x = states.reshape(N * M, 6)
-        first, second = torch.triu_indices(M, M, 1, device=states.device)
-        eye = torch.eye(M, dtype=states.dtype, device=states.device)
-        on = (eye[first] - eye[second])[None, :, None, :, None]  # [1, P, 1, M, 1]: +1 on u_first, -1 on u_second
-        rel = states[:, first] - others[:, first, second - 1]  # [N, P, 6]
+        first, second, rel, on = _pairs(states, others)
+        on = on[None, :, None, :, None]  # [1, P, 1, M, 1]
         u, infeasible = u_box, None
         for k in range(f.discrete_iters):
             u_lin = u.detach().clamp(-self.u_max, self.u_max)
@@ -424,6 +414,16 @@ class TeamRTA(nn.Module):
                 u = torch.where(keep[:, None, None], u, u_new)
                 infeasible = infeasible & infeasible_new
         return u, infeasible, f.continuous_rows(x)[2].reshape(N, M, 6)
+
+
+def _pairs(states: torch.Tensor, others: torch.Tensor):
+    """Each pair i < j of the team once, P = M (M - 1) / 2: (first, second [P] long: i, j; rel [N, P, 6] = x_i − x_j,
+    x_j as deputy i reads it (``others[:, i, j - 1]``, states [N, M, 6], others [N, M, M - 1, 6]); on [P, M]: +1 on
+    u_i, −1 on u_j)."""
+    M = states.shape[1]
+    first, second = torch.triu_indices(M, M, 1, device=states.device)
+    eye = torch.eye(M, dtype=states.dtype, device=states.device)
+    return first, second, states[:, first] - others[:, first, second - 1], eye[first] - eye[second]
 
 
 def _block_diagonal(G: torch.Tensor) -> torch.Tensor:

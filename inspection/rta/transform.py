@@ -24,9 +24,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from inspection.attitude import TORQUE_MAX
-from inspection.constants import GROUP, PAST_END
-from inspection.dynamics import U_MAX
+from inspection.attitude import action_box
+from inspection.constants import GROUP, PAST_END, check_choice
 from inspection.rta.attitude import AttitudeParams
 from inspection.rta.cbf import barriers
 from inspection.rta.filter import InspectionRTA
@@ -116,8 +115,7 @@ class SafetyFilter(Transform):
         if filter_dt is not None and (isinstance(filter_dt, bool) or not isinstance(filter_dt, (int, float))
                                       or not 0 < filter_dt < math.inf):
             raise ValueError(f"filter_dt must be None or a positive number of seconds, got {filter_dt!r}")
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
+        check_choice("mode", mode, MODES)
         self.mode, self._rta_kwargs = mode, dict(rta_kwargs)
         # one deputy, a team or a 6-DOF deputy, and whether the env's hold is filtered: decided by the env (module doc)
         self._team = self._attitude = None
@@ -356,24 +354,20 @@ class SafetyFilter(Transform):
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        if self._on_team(observation_spec):
-            return self._team_observation_spec(observation_spec)
-        B = observation_spec.shape
-        dev = observation_spec.device
-        f64 = torch.float64
-        box = self._box(dev)
-        observation_spec["action_desired"] = Unbounded(shape=(*B, box.numel()), dtype=f64, device=dev)
-        observation_spec["action_applied"] = Bounded(-box.expand(*B, -1).clone(), box.expand(*B, -1).clone(),
-                                                   dtype=f64, device=dev)
-        observation_spec["rta_intervened"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
+        """The record's specs (module doc): a deputy's at [*B] at the root, a team's at [*B, M] in the group."""
+        team = self._on_team(observation_spec)
+        B, dev, f64 = observation_spec.shape, observation_spec.device, torch.float64
+        deputy = observation_spec[GROUP] if team else observation_spec
+        shape = (*B, deputy.shape[-1]) if team else B  # a deputy's dims
+        box = action_box(6 if self._attitude else 3, f64, dev).expand(*shape, -1).clone()  # N, a 6-DOF's then N·m
+        deputy["action_desired"] = Unbounded(shape=box.shape, dtype=f64, device=dev)
+        deputy["action_applied"] = Bounded(-box, box, dtype=f64, device=dev)
+        deputy["rta_intervened"] = Binary(n=1, shape=(*shape, 1), dtype=torch.bool, device=dev)
         observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
-        observation_spec["h"] = Unbounded(shape=(*B, self._h_size()), dtype=f64, device=dev)
+        deputy["h"] = Unbounded(shape=(*shape, self._h_size()), dtype=f64, device=dev)
+        if team:
+            observation_spec["h_pair"] = Unbounded(shape=(*shape, shape[-1]), dtype=f64, device=dev)
         return observation_spec
-
-    def _box(self, device) -> torch.Tensor:
-        """The action box [3] N, a 6-DOF deputy's [6] (N, N·m)."""
-        return torch.tensor([U_MAX] * 3 + [TORQUE_MAX] * 3 if self._attitude else [U_MAX] * 3, dtype=torch.float64,
-                            device=device)
 
     def _h_size(self) -> int:
         if self._attitude:
@@ -443,17 +437,3 @@ class SafetyFilter(Transform):
         tensordict_reset.set("rta_infeasible", zeros(B, 1, dtype=torch.bool))
         tensordict_reset.set("h_pair", h_pair)
         return tensordict_reset
-
-    def _team_observation_spec(self, observation_spec: Composite) -> Composite:
-        B = observation_spec.shape
-        group = observation_spec[GROUP]
-        M = group.shape[-1]
-        dev, f64 = observation_spec.device, torch.float64
-        box = self._box(dev).expand(*B, M, -1).clone()
-        group["action_desired"] = Unbounded(shape=box.shape, dtype=f64, device=dev)
-        group["action_applied"] = Bounded(-box, box, dtype=f64, device=dev)
-        group["rta_intervened"] = Binary(n=1, shape=(*B, M, 1), dtype=torch.bool, device=dev)
-        group["h"] = Unbounded(shape=(*B, M, self._h_size()), dtype=f64, device=dev)
-        observation_spec["rta_infeasible"] = Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=dev)
-        observation_spec["h_pair"] = Unbounded(shape=(*B, M, M), dtype=f64, device=dev)
-        return observation_spec

@@ -15,12 +15,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 from inspection.constants import TEAM_ALGORITHMS as ALGORITHMS, TEAM_POLICIES as POLICIES
 from inspection.env import GROUP
 from inspection.networks import HIDDEN, initial_log_std, mlp
-from inspection.task import action_size, team_observation_size
-
-
-def _check(name: str, value, allowed) -> None:
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+from inspection.task import action_size, check_choice, team_observation_size
 
 
 class DeputyMLPs(nn.Module):
@@ -51,7 +46,7 @@ def team_policy_network(obs: str, num_deputies: int, policy: str = "shared", hid
                         init_log_std: float = 0.0) -> DeputyMLPs:
     """observation [..., M, n] -> [..., M, 2a]: each deputy's action means, then log-stds, as
     :func:`inspection.networks.policy_network`."""
-    _check("team.policy", policy, POLICIES)
+    check_choice("team.policy", policy, POLICIES)
     size = action_size(obs)
     network = DeputyMLPs(num_deputies, team_observation_size(obs, num_deputies), 2 * size,
                          shared=policy == "shared", hidden=hidden)
@@ -64,8 +59,8 @@ def team_policy_network(obs: str, num_deputies: int, policy: str = "shared", hid
 def team_value_network(obs: str, num_deputies: int, policy: str = "shared", algorithm: str = "mappo",
                        hidden: tuple[int, ...] = HIDDEN) -> DeputyMLPs:
     """observation [..., M, n] -> each deputy's state value [..., M, 1]: centralized for MAPPO, own for IPPO."""
-    _check("team.policy", policy, POLICIES)
-    _check("team.algorithm", algorithm, ALGORITHMS)
+    check_choice("team.policy", policy, POLICIES)
+    check_choice("team.algorithm", algorithm, ALGORITHMS)
     return DeputyMLPs(num_deputies, team_observation_size(obs, num_deputies), 1, shared=policy == "shared",
                       centralized=ALGORITHMS[algorithm] == "centralized", hidden=hidden)
 

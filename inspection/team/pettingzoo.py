@@ -6,8 +6,6 @@ empty, as PettingZoo's parallel API asks).
 
 from __future__ import annotations
 
-import functools
-
 import gymnasium
 import numpy as np
 import torch
@@ -58,11 +56,10 @@ class InspectionParallelEnv(ParallelEnv):
         self._info_keys = TEAM_INFO_KEYS + (("inspected_weight",) if base.task.weighted else ())
         self._td = None
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 (PettingZoo asks for the same space object every call)
+    # PettingZoo asks for the same space object every call: the one made in __init__
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._observation_space
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._action_space
 

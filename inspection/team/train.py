@@ -20,7 +20,7 @@ from inspection.ppo import Learner, make_learner
 from inspection.team.networks import (
     deterministic_team_policy, team_actor, team_critic, team_policy_network, team_value_network,
 )
-from inspection.tensorboard import TRAIN_EVAL_PREFIX
+from inspection.tensorboard import TRAINING_HPARAMS_METRICS
 from inspection.trainer import OneDeputy, Run, final_evaluation, finished_episodes
 
 # the team metrics of inspection.rollout.episode_metrics that the curves show (min_pair_distance only for M > 1)
@@ -83,8 +83,7 @@ class Team(OneDeputy):
                   "policy": team.policy, "seed": cfg.seed, "preset": choices.get("ppo", "?"), "env": choices.get("env", "?"),
                   "num_envs": ppo.num_envs, "batch_size": ppo.batch_size, "minibatch_size": ppo.minibatch_size,
                   "epochs": ppo.epochs, "lr": ppo.lr, "total_steps": cfg.train.total_steps, "device": str(device)}
-        metrics = [f"{TRAIN_EVAL_PREFIX}/mean/{key}" for key in ("reward", "num_inspected", "delta_v", "success")]
-        experiment, session_start, _ = hparams(values, {tag: 0.0 for tag in metrics + ["episode/reward", "episode/success"]})
+        experiment, session_start, _ = hparams(values, {tag: 0.0 for tag in TRAINING_HPARAMS_METRICS})
         writer.file_writer.add_summary(experiment)
         writer.file_writer.add_summary(session_start)
 
