@@ -33,10 +33,14 @@ def solve_care(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tenso
     return 0.5 * (X + X.T)
 
 
-@functools.cache
 def lqr_gain() -> torch.Tensor:
-    """K [3, 6] (N per m, N per m/s) of u = -K x for the CW dynamics and weights diag(LQR_Q), diag(LQR_R); computed
-    once (the same tensor every call: do not write to it)."""
+    """K [3, 6] (N per m, N per m/s) of u = -K x for the CW dynamics and weights diag(LQR_Q), diag(LQR_R): a copy
+    of the gain solved once, so a caller that writes to it changes no controller."""
+    return _lqr_gain().clone()
+
+
+@functools.cache
+def _lqr_gain() -> torch.Tensor:
     A, B = cw_matrices()
     Q = torch.diag(torch.tensor(LQR_Q, dtype=torch.float64))
     R = torch.diag(torch.tensor(LQR_R, dtype=torch.float64))
@@ -46,7 +50,7 @@ def lqr_gain() -> torch.Tensor:
 
 def lqr_control(state: torch.Tensor) -> torch.Tensor:
     """u = clip(-K x) [N, 3] N for state [N, 6], K = ``lqr_gain()``."""
-    return (-(state @ lqr_gain().to(state).T)).clamp(-U_MAX, U_MAX)
+    return (-(state @ _lqr_gain().to(state).T)).clamp(-U_MAX, U_MAX)
 
 
 def toward_chief_control(state: torch.Tensor) -> torch.Tensor:

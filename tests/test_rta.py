@@ -10,7 +10,7 @@ import math
 import pytest
 import torch
 
-from inspection.controllers import lqr_gain, solve_care
+from inspection.controllers import lqr_control, lqr_gain, solve_care
 from inspection.dynamics import MEAN_MOTION, cw_matrices
 from inspection.rta import A_MAX, InspectionRTA, barrier_values, barrier_values_and_gradients
 from inspection.rta.cbf import constraint_rows
@@ -345,6 +345,11 @@ def test_lqr_solves_the_riccati_equation():
     assert (torch.linalg.eigvalsh(X) > 0).all()
     K = lqr_gain()
     assert (torch.linalg.eigvals(A - B @ K).real < 0).all()
+    # the gain is solved once; what a caller gets is its own copy: writing to it changes no controller
+    state = torch.tensor([[10.0, -5.0, 2.0, 0.01, 0.0, -0.02]], dtype=F64)
+    K.zero_()
+    assert torch.equal(lqr_control(state), (-(state @ lqr_gain().T)).clamp(-1.0, 1.0))
+    assert lqr_control(state).abs().sum() > 0
 
 
 def test_float64_numpy_inputs_are_taken_as_tensors():
